@@ -1,0 +1,12 @@
+"""loopwatch: model-based fault detection for actuator control loops.
+
+The core defines the stage interfaces and orchestrates them; algorithms live in
+``loopwatch.plugins`` and third-party packages registered through pluggy.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:
+    __version__ = _version("loopwatch")
+except PackageNotFoundError:  # running from a source tree without install
+    __version__ = "0.0.0+unknown"

@@ -1,0 +1,238 @@
+"""The calibration artifact: one zip file, JSON plus ``.npy`` arrays, never pickle.
+
+Layout::
+
+    manifest.json        format name, schema version, package version, creation time,
+                         SHA-256 of every other member (the content checksum)
+    calibration.json     the calibration: config as given, signals mapping, every
+                         stage as {kind, use, params, learned}; arrays referenced by key
+    arrays/<key>.npy     numeric arrays (np.save with allow_pickle=False)
+
+Loading refuses: a file that is not a zip or is truncated, a missing member, a
+checksum mismatch (bit flip), a schema newer than this version reads. Stages are
+rebuilt from their registered classes by name: loading runs no code from the file.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from loopwatch.arx import ArxModel, ArxOrders
+from loopwatch.errors import ArtifactError
+from loopwatch.types import Gap, Segment, SelectionStep, OrderSelection
+
+FORMAT = "loopwatch-calibration"
+SCHEMA_VERSION = 1
+
+_DATACLASSES = {cls.__name__: cls for cls in (Segment, Gap, SelectionStep, OrderSelection)}
+
+
+class ArrayStore:
+    """Collects arrays while encoding; hands them out while decoding."""
+
+    def __init__(self, arrays: dict[str, np.ndarray] | None = None):
+        self.arrays: dict[str, np.ndarray] = {} if arrays is None else arrays
+
+    def put(self, prefix: str, value: np.ndarray) -> str:
+        key = prefix
+        i = 1
+        while key in self.arrays:
+            i += 1
+            key = f"{prefix}~{i}"
+        self.arrays[key] = np.asarray(value)
+        return key
+
+    def get(self, key: str) -> np.ndarray:
+        try:
+            return self.arrays[key]
+        except KeyError:
+            raise ArtifactError(f"artifact is missing array {key!r}") from None
+
+
+def encode(value: Any, store: ArrayStore, prefix: str) -> Any:
+    """JSON-able form of ``value``; arrays go to ``store`` under keys from ``prefix``."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        return v if math.isfinite(v) else {"__float__": repr(v)}
+    if isinstance(value, np.ndarray):
+        if value.dtype == object:
+            raise ArtifactError(f"cannot store object array at {prefix}")
+        return {"__array__": store.put(prefix, value)}
+    if isinstance(value, ArxOrders):
+        return {"__arx_orders__": value.to_dict()}
+    if isinstance(value, ArxModel):
+        meta, arrays = value.to_arrays()
+        return {
+            "__arx_model__": meta,
+            "arrays": {k: encode(np.asarray(v), store, f"{prefix}.{k}") for k, v in arrays.items()},
+        }
+    if is_dataclass(value) and type(value).__name__ in _DATACLASSES:
+        return {
+            "__dataclass__": type(value).__name__,
+            "fields": {f.name: encode(getattr(value, f.name), store, f"{prefix}.{f.name}") for f in fields(value)},
+        }
+    if isinstance(value, tuple):
+        return {"__tuple__": [encode(v, store, f"{prefix}.{i}") for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [encode(v, store, f"{prefix}.{i}") for i, v in enumerate(value)]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise ArtifactError(f"cannot store a mapping with non-string key {k!r} at {prefix}")
+            out[k] = encode(v, store, f"{prefix}.{k}")
+        return {"__dict__": out}
+    raise ArtifactError(f"cannot store a value of type {type(value).__name__} at {prefix}")
+
+
+def decode(value: Any, store: ArrayStore) -> Any:
+    """Inverse of ``encode``."""
+    if isinstance(value, list):
+        return [decode(v, store) for v in value]
+    if not isinstance(value, dict):
+        return value
+    if "__float__" in value:
+        return float(value["__float__"])
+    if "__array__" in value:
+        return store.get(value["__array__"])
+    if "__arx_orders__" in value:
+        return ArxOrders.from_dict(value["__arx_orders__"])
+    if "__arx_model__" in value:
+        arrays = {k: decode(v, store) for k, v in value["arrays"].items()}
+        return ArxModel.from_arrays(value["__arx_model__"], arrays)
+    if "__dataclass__" in value:
+        cls = _DATACLASSES.get(value["__dataclass__"])
+        if cls is None:
+            raise ArtifactError(f"unknown stored type {value['__dataclass__']!r}")
+        return cls(**{k: decode(v, store) for k, v in value["fields"].items()})
+    if "__tuple__" in value:
+        return tuple(decode(v, store) for v in value["__tuple__"])
+    if "__dict__" in value:
+        return {k: decode(v, store) for k, v in value["__dict__"].items()}
+    raise ArtifactError(f"unrecognised stored value with keys {sorted(value)}")
+
+
+def _checksum(members: Mapping[str, bytes]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(members):
+        h.update(name.encode())
+        h.update(b"\0")
+        h.update(hashlib.sha256(members[name]).digest())
+    return h.hexdigest()
+
+
+def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> None:
+    """Write the zip atomically (temporary file in the same folder, then rename)."""
+    from loopwatch import __version__
+
+    members: dict[str, bytes] = {
+        "calibration.json": json.dumps(document, sort_keys=True, indent=1, allow_nan=False).encode()
+    }
+    for key, arr in arrays.items():
+        buf = io.BytesIO()
+        np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
+        members[f"arrays/{key}.npy"] = buf.getvalue()
+    manifest = {
+        "format": FORMAT,
+        "schema_version": SCHEMA_VERSION,
+        "package_version": __version__,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "checksum": _checksum(members),
+    }
+    atomic_write_bytes(path, _zip_bytes({"manifest.json": json.dumps(manifest, indent=1).encode(), **members}))
+
+
+def _zip_bytes(members: Mapping[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            info = zipfile.ZipInfo(name, date_time=(2000, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            zf.writestr(info, data)
+    return buf.getvalue()
+
+
+def read_artifact(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
+    """(manifest, document, arrays) of an artifact, after every integrity check."""
+    path = Path(path)
+    if not path.exists():
+        raise ArtifactError(f"{path}: no such calibration file")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+            if "manifest.json" not in names or "calibration.json" not in names:
+                raise ArtifactError(f"{path}: not a loopwatch calibration (missing manifest.json or calibration.json)")
+            members = {n: zf.read(n) for n in names if not n.endswith("/")}
+    except ArtifactError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, zipfile.LargeZipFile, ValueError) as exc:
+        raise ArtifactError(f"{path}: not a readable calibration file (truncated or corrupted?): {exc}") from None
+    except Exception as exc:  # zlib.error and CRC errors on bit flips inside members
+        raise ArtifactError(f"{path}: corrupted calibration file: {exc}") from None
+    try:
+        manifest = json.loads(members.pop("manifest.json"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{path}: manifest.json is not valid JSON: {exc}") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ArtifactError(f"{path}: not a loopwatch calibration (format {manifest.get('format')!r})")
+    schema = manifest.get("schema_version")
+    if not isinstance(schema, int):
+        raise ArtifactError(f"{path}: manifest has no integer schema_version")
+    if schema > SCHEMA_VERSION:
+        raise ArtifactError(
+            f"{path}: made with schema version {schema} by loopwatch {manifest.get('package_version')}; "
+            f"this loopwatch reads up to schema {SCHEMA_VERSION}: upgrade loopwatch"
+        )
+    if manifest.get("checksum") != _checksum(members):
+        raise ArtifactError(f"{path}: checksum mismatch: the file was modified or corrupted")
+    try:
+        document = json.loads(members.pop("calibration.json"))
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ArtifactError(f"{path}: calibration.json is not valid JSON: {exc}") from None
+    arrays = {}
+    for name, data in members.items():
+        if name.startswith("arrays/") and name.endswith(".npy"):
+            try:
+                arrays[name[len("arrays/"):-len(".npy")]] = np.load(io.BytesIO(data), allow_pickle=False)
+            except ValueError as exc:
+                raise ArtifactError(f"{path}: array {name} is not a plain numeric array: {exc}") from None
+    return manifest, document, arrays
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        # mkstemp creates 0600; give the file the mode a plain open() would have.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise

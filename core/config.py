@@ -1,0 +1,287 @@
+"""Pipeline configuration: one TOML file describes a whole pipeline.
+
+    [signals]                       # column mapping of the recordings
+    time = "time"                   # or: sample_rate = 20.0 (no time column)
+    output = "LVDT"                 # y
+    inputs = ["N1", "N2", "PS3", "WFM", "DMD"]   # x_j, eq. (9)
+    regime = "N2"                   # signal whose plateaus define flight regimes
+    context = ["ALT", "T_AMB"]      # exogenous context for normalisation
+    time_tolerance = 0.01           # allowed relative jitter of the sampling period
+
+    [monitor]
+    window = 2000                   # N samples per local model
+    hop = 20                        # Delta t, in samples
+
+    [calibration]
+    score_windows = "ground"        # learn the scorer on ground-test windows, or "online"
+    online_windows = 100            # P, for "online" (first P windows per regime)
+
+    [pipeline]
+    regime_detector = { use = "plateau", ... }
+    normaliser = { use = "context-regression" }
+    order_selector = { use = "forward-cv", nu = 0.8 }
+    estimator = { use = "batch-arx" }
+    indicators = [ { use = "loss-ratio" }, { use = "spectral-energy" } ]
+    scorer = { use = "cross-projection" }
+    alarm_rule = { use = "quality-weighted", method = "chi2", alpha = 1e-3 }
+
+Every error names the key path (``pipeline.estimator.q: expected a positive number``).
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from loopwatch.errors import ConfigError, PluginError
+
+PIPELINE_STAGES: tuple[str, ...] = (
+    "regime_detector",
+    "normaliser",
+    "order_selector",
+    "estimator",
+    "scorer",
+    "alarm_rule",
+)
+
+_SECTIONS = ("signals", "monitor", "calibration", "pipeline")
+_SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
+_MONITOR_KEYS = ("window", "hop")
+_CALIBRATION_KEYS = ("score_windows", "online_windows")
+
+
+@dataclass(frozen=True)
+class SignalsConfig:
+    """Which columns of a recording are what."""
+
+    output: str
+    inputs: tuple[str, ...]
+    time: str | None = "time"
+    sample_rate: float | None = None
+    regime: str | None = None
+    context: tuple[str, ...] = ()
+    time_tolerance: float = 0.01
+
+    def columns(self) -> tuple[str, ...]:
+        """Every column a recording must have, each once, in a stable order."""
+        cols: list[str] = []
+        for c in ([self.time] if self.time else []) + [self.output, *self.inputs] + (
+            [self.regime] if self.regime else []
+        ) + list(self.context):
+            if c not in cols:
+                cols.append(c)
+        return tuple(cols)
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"output": self.output, "inputs": list(self.inputs)}
+        if self.time is not None:
+            d["time"] = self.time
+        if self.sample_rate is not None:
+            d["sample_rate"] = self.sample_rate
+        if self.regime is not None:
+            d["regime"] = self.regime
+        if self.context:
+            d["context"] = list(self.context)
+        d["time_tolerance"] = self.time_tolerance
+        return d
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """A validated configuration; ``raw`` is the TOML content as given (kept verbatim)."""
+
+    signals: SignalsConfig
+    window: int
+    hop: int
+    stages: Mapping[str, Mapping[str, Any]]
+    indicators: tuple[Mapping[str, Any], ...]
+    score_windows: str = "ground"
+    online_windows: int = 100
+    raw: Mapping[str, Any] = field(default_factory=dict)
+    source: str = "<config>"
+
+
+def load_config(path: str | Path) -> PipelineConfig:
+    """Read and validate a pipeline TOML file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such config file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return parse_config(raw, source=str(path))
+
+
+def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any = None) -> PipelineConfig:
+    """Validate a config mapping; with a registry, also build every stage to check it."""
+    raw = copy.deepcopy(dict(raw))
+
+    def fail(key: str, message: str) -> ConfigError:
+        return ConfigError(f"{source}: {key}: {message}")
+
+    _refuse_unknown(raw, _SECTIONS, "", fail)
+    for section in ("signals", "pipeline"):
+        if section not in raw:
+            raise fail(section, "missing section")
+    for section in _SECTIONS:
+        if section in raw and not isinstance(raw[section], Mapping):
+            raise fail(section, f"expected a table, got {type(raw[section]).__name__}")
+
+    sig = raw["signals"]
+    _refuse_unknown(sig, _SIGNAL_KEYS, "signals", fail)
+    output = _string(sig, "output", "signals", fail, required=True)
+    inputs = _string_list(sig, "inputs", "signals", fail, required=True)
+    if not inputs:
+        raise fail("signals.inputs", "expected at least one input")
+    if len(set(inputs)) != len(inputs):
+        raise fail("signals.inputs", f"duplicated input in {inputs}")
+    if output in inputs:
+        raise fail("signals.output", f"{output!r} is also listed in signals.inputs")
+    time = _string(sig, "time", "signals", fail)
+    sample_rate = sig.get("sample_rate")
+    if sample_rate is not None:
+        if isinstance(sample_rate, bool) or not isinstance(sample_rate, (int, float)) or sample_rate <= 0:
+            raise fail("signals.sample_rate", f"expected a positive number, got {sample_rate!r}")
+        sample_rate = float(sample_rate)
+    if time is None and sample_rate is None:
+        time = "time"
+    if time is not None and sample_rate is not None:
+        raise fail("signals", "give either 'time' (a column) or 'sample_rate', not both")
+    tol = sig.get("time_tolerance", 0.01)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 < tol < 1):
+        raise fail("signals.time_tolerance", f"expected a number in (0, 1), got {tol!r}")
+    signals = SignalsConfig(
+        output=output,
+        inputs=tuple(inputs),
+        time=time,
+        sample_rate=sample_rate,
+        regime=_string(sig, "regime", "signals", fail),
+        context=tuple(_string_list(sig, "context", "signals", fail) or ()),
+        time_tolerance=float(tol),
+    )
+
+    mon = raw.get("monitor", {})
+    _refuse_unknown(mon, _MONITOR_KEYS, "monitor", fail)
+    window = _positive_int(mon, "window", "monitor", fail, default=2000)
+    hop = _positive_int(mon, "hop", "monitor", fail, default=20)
+
+    cal = raw.get("calibration", {})
+    _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
+    score_windows = cal.get("score_windows", "ground")
+    if score_windows not in ("ground", "online"):
+        raise fail("calibration.score_windows", f"expected 'ground' or 'online', got {score_windows!r}")
+    online_windows = _positive_int(cal, "online_windows", "calibration", fail, default=100)
+
+    pipe = raw["pipeline"]
+    _refuse_unknown(pipe, PIPELINE_STAGES + ("indicators",), "pipeline", fail)
+    stages: dict[str, Mapping[str, Any]] = {}
+    for kind in PIPELINE_STAGES:
+        if kind not in pipe:
+            raise fail(f"pipeline.{kind}", 'missing (give a table like { use = "name" })')
+        spec = pipe[kind]
+        if isinstance(spec, str):
+            spec = {"use": spec}
+        if not isinstance(spec, Mapping):
+            raise fail(f"pipeline.{kind}", f"expected a table like {{ use = \"name\" }}, got {spec!r}")
+        stages[kind] = dict(spec)
+    inds = pipe.get("indicators")
+    if inds is None:
+        raise fail("pipeline.indicators", "missing (a list of { use = \"name\" } tables)")
+    if not isinstance(inds, list) or not inds:
+        raise fail("pipeline.indicators", "expected a non-empty list of { use = \"name\" } tables")
+    indicators = []
+    for i, spec in enumerate(inds):
+        if isinstance(spec, str):
+            spec = {"use": spec}
+        if not isinstance(spec, Mapping):
+            raise fail(f"pipeline.indicators[{i}]", f"expected a table, got {spec!r}")
+        indicators.append(dict(spec))
+
+    config = PipelineConfig(
+        signals=signals,
+        window=window,
+        hop=hop,
+        stages=stages,
+        indicators=tuple(indicators),
+        score_windows=score_windows,
+        online_windows=online_windows,
+        raw=raw,
+        source=source,
+    )
+    if registry is not None:
+        build_stages(config, registry)
+    return config
+
+
+@dataclass
+class Stages:
+    """Configured (unfitted) stage instances of a pipeline."""
+
+    regime_detector: Any
+    normaliser: Any
+    order_selector: Any
+    estimator: Any
+    indicators: list[Any]
+    scorer: Any
+    alarm_rule: Any
+
+
+def build_stages(config: PipelineConfig, registry: Any) -> Stages:
+    """Instantiate every stage of ``config``; errors name the key path and the file."""
+    try:
+        built = {kind: registry.create(kind, spec, f"pipeline.{kind}") for kind, spec in config.stages.items()}
+        indicators = [
+            registry.create("indicator", spec, f"pipeline.indicators[{i}]")
+            for i, spec in enumerate(config.indicators)
+        ]
+    except PluginError as exc:
+        raise ConfigError(f"{config.source}: {exc}") from None
+    return Stages(indicators=indicators, **built)
+
+
+def _refuse_unknown(table: Mapping[str, Any], valid: tuple[str, ...], where: str, fail: Any) -> None:
+    import difflib
+
+    for key in table:
+        if key not in valid:
+            close = difflib.get_close_matches(key, list(valid), n=1, cutoff=0.5)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            path = f"{where}.{key}" if where else key
+            raise fail(path, f"unknown key{hint}; valid: {', '.join(valid)}")
+
+
+def _string(table: Mapping[str, Any], key: str, where: str, fail: Any, required: bool = False) -> str | None:
+    if key not in table:
+        if required:
+            raise fail(f"{where}.{key}", "missing")
+        return None
+    value = table[key]
+    if not isinstance(value, str) or not value:
+        raise fail(f"{where}.{key}", f"expected a column name (string), got {value!r}")
+    return value
+
+
+def _string_list(table: Mapping[str, Any], key: str, where: str, fail: Any, required: bool = False) -> list[str] | None:
+    if key not in table:
+        if required:
+            raise fail(f"{where}.{key}", "missing")
+        return None
+    value = table[key]
+    if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+        raise fail(f"{where}.{key}", f"expected a list of column names, got {value!r}")
+    return list(value)
+
+
+def _positive_int(table: Mapping[str, Any], key: str, where: str, fail: Any, default: int) -> int:
+    value = table.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise fail(f"{where}.{key}", f"expected a positive integer, got {value!r}")
+    return value

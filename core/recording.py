@@ -1,0 +1,290 @@
+"""Recordings: loading CSV / Parquet / DataFrames into validated arrays.
+
+What is checked, and what is done about it:
+
+* required columns present (missing ones listed with the nearest existing name);
+* every cell of a used column numeric: a text cell such as ``abc`` is an error naming
+  the file, column and row; an empty cell, NaN or +-inf is a *gap*, not an error;
+* the time column finite, strictly increasing and uniform within ``time_tolerance``
+  (relative to the median period): a duplicated or decreasing time, or a period
+  shorter than allowed, is an error naming the row; a longer step (missing samples) is
+  a gap boundary;
+* at least one sample.
+
+Nothing is interpolated or altered: gaps split the recording into usable ``parts``,
+each reported in ``gaps`` with its reason. Row numbers in messages are data rows
+counted from 1 (the CSV line is the row number + 1, after the header).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from loopwatch.config import SignalsConfig
+from loopwatch.errors import DataError
+from loopwatch.types import Gap, SignalBlock
+
+
+@dataclass(frozen=True, eq=False)
+class Recording:
+    """One recording's signals as float arrays, and its usable parts.
+
+    ``parts`` are the maximal [start, stop) stretches where every used signal is finite
+    and the time steps are regular; ``gaps`` say why the rest is not usable.
+    """
+
+    name: str
+    source: str
+    time: np.ndarray
+    y: np.ndarray
+    x: np.ndarray
+    output_name: str
+    input_names: tuple[str, ...]
+    context: np.ndarray
+    context_names: tuple[str, ...]
+    regime_signal: np.ndarray | None
+    regime_name: str | None
+    dt: float
+    parts: tuple[tuple[int, int], ...]
+    gaps: tuple[Gap, ...]
+
+    def __len__(self) -> int:
+        return self.y.shape[0]
+
+    @property
+    def duration(self) -> float:
+        return float(len(self) * self.dt)
+
+    def block(self, start: int, stop: int) -> SignalBlock:
+        """Samples [start, stop) as a SignalBlock (the caller checks it is gap-free)."""
+        return SignalBlock(
+            y=self.y[start:stop],
+            x=self.x[start:stop],
+            input_names=self.input_names,
+            context=self.context[start:stop],
+            context_names=self.context_names,
+            regime_signal=None if self.regime_signal is None else self.regime_signal[start:stop],
+            start=start,
+            t0=float(self.time[start]) if stop > start else 0.0,
+            dt=self.dt,
+            recording=self.name,
+        )
+
+    def blocks(self, min_length: int = 1) -> list[SignalBlock]:
+        """One block per usable part at least ``min_length`` long."""
+        return [self.block(a, b) for a, b in self.parts if b - a >= min_length]
+
+
+def load_recording(
+    source: str | Path | Any, signals: SignalsConfig, name: str | None = None
+) -> Recording:
+    """Load a CSV (optionally .gz), Parquet file or pandas DataFrame.
+
+    ``name`` defaults to the file's stem (``flight-03.csv`` -> ``flight-03``).
+    """
+    import pandas as pd
+
+    if isinstance(source, pd.DataFrame):
+        frame = source
+        label = name or "<dataframe>"
+        rec_name = name or "dataframe"
+    else:
+        path = Path(source)
+        label = str(path)
+        rec_name = name or _stem(path)
+        frame = _read_frame(path, signals)
+    return recording_from_frame(frame, signals, name=rec_name, source=label)
+
+
+def _stem(path: Path) -> str:
+    n = path.name
+    for ext in (".csv.gz", ".tsv.gz", ".txt.gz", ".parquet", ".csv", ".tsv", ".txt", ".pq"):
+        if n.lower().endswith(ext):
+            return n[: -len(ext)]
+    return path.stem
+
+
+def _read_frame(path: Path, signals: SignalsConfig) -> Any:
+    import pandas as pd
+
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: file is empty")
+    lower = path.name.lower()
+    try:
+        if lower.endswith((".parquet", ".pq")):
+            try:
+                return pd.read_parquet(path)
+            except Exception as exc:  # pyarrow raises many types for damaged files
+                raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {exc}") from None
+        sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+        # Read as text first so a bad cell can be reported with its row, not coerced.
+        frame = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False)
+    except DataError:
+        raise
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: file has no header and no data") from None
+    except pd.errors.ParserError as exc:
+        raise DataError(f"{path}: malformed CSV (truncated file?): {exc}") from None
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read: {exc}") from None
+    return frame
+
+
+_MISSING = {"", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None"}
+
+
+def _column_to_float(frame: Any, column: str, label: str) -> np.ndarray:
+    """A column as float64; empty / NaN / inf cells become NaN / inf, text is an error."""
+    import pandas as pd
+
+    series = frame[column]
+    if pd.api.types.is_bool_dtype(series):
+        raise DataError(f"{label}: column {column!r} is boolean, expected numbers")
+    if pd.api.types.is_numeric_dtype(series):
+        return series.to_numpy(dtype=float, na_value=np.nan)
+    text = series.astype(str).str.strip()
+    missing = text.isin(_MISSING)
+    values = pd.to_numeric(text.where(~missing, "nan"), errors="coerce")
+    bad = values.isna().to_numpy() & ~missing.to_numpy()
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0])
+        raise DataError(
+            f"{label}: column {column!r}, row {row + 1}: not a number: {series.iloc[row]!r}"
+            + (f" ({int(bad.sum())} such cells)" if bad.sum() > 1 else "")
+        )
+    return values.to_numpy(dtype=float)
+
+
+def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: str) -> Recording:
+    """Validate a DataFrame against the signals mapping and split it into usable parts."""
+    label = source
+    columns = [str(c) for c in frame.columns]
+    dup = sorted({c for c in columns if columns.count(c) > 1})
+    if dup:
+        raise DataError(f"{label}: duplicated column name(s) {', '.join(map(repr, dup))}")
+    missing = [c for c in signals.columns() if c not in columns]
+    if missing:
+        hints = []
+        for c in missing:
+            close = difflib.get_close_matches(c, columns, n=1, cutoff=0.5)
+            hints.append(f"{c!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+        raise DataError(
+            f"{label}: missing column(s) {', '.join(hints)}; the file has: {', '.join(columns)}"
+        )
+    n = len(frame)
+    if n == 0:
+        raise DataError(f"{label}: no data rows")
+    arrays = {c: _column_to_float(frame, c, label) for c in signals.columns()}
+
+    breaks: list[tuple[int, str]] = []  # sample index where a new part must start, and why
+    if signals.time is not None:
+        time = arrays[signals.time]
+        nonfinite = ~np.isfinite(time)
+        if nonfinite.any():
+            row = int(np.flatnonzero(nonfinite)[0])
+            raise DataError(f"{label}: column {signals.time!r}, row {row + 1}: time is not a finite number")
+        step = np.diff(time)
+        if n > 1:
+            bad = np.flatnonzero(step <= 0)
+            if bad.size:
+                r = int(bad[0]) + 1
+                what = "duplicated" if step[bad[0]] == 0 else "decreasing"
+                raise DataError(
+                    f"{label}: column {signals.time!r}, row {r + 1}: time is {what} "
+                    f"({time[r]!r} after {time[r - 1]!r}); time must be strictly increasing"
+                )
+            dt = float(np.median(step))
+            tol = signals.time_tolerance
+            short = np.flatnonzero(step < dt * (1 - tol))
+            if short.size:
+                r = int(short[0]) + 1
+                raise DataError(
+                    f"{label}: column {signals.time!r}, row {r + 1}: sampling period {step[short[0]]:.6g} s "
+                    f"is shorter than the median {dt:.6g} s beyond the tolerance {tol:g}; "
+                    "the recording must be uniformly sampled"
+                )
+            for i in np.flatnonzero(step > dt * (1 + tol)):
+                breaks.append((int(i) + 1, f"time jump of {step[i]:.6g} s (period {dt:.6g} s)"))
+        else:
+            dt = 1.0 / signals.sample_rate if signals.sample_rate else 1.0
+    else:
+        dt = 1.0 / float(signals.sample_rate)
+        time = np.arange(n, dtype=float) * dt
+
+    used = [signals.output, *signals.inputs] + ([signals.regime] if signals.regime else []) + list(
+        signals.context
+    )
+    used = list(dict.fromkeys(used))
+    finite = np.ones(n, dtype=bool)
+    bad_cols = np.zeros(n, dtype=object)
+    for c in used:
+        ok = np.isfinite(arrays[c])
+        newly_bad = ~ok & finite
+        bad_cols[newly_bad] = c
+        finite &= ok
+    parts, gaps = _split(finite, bad_cols, breaks, time)
+
+    return Recording(
+        name=name,
+        source=source,
+        time=time,
+        y=arrays[signals.output],
+        x=np.column_stack([arrays[c] for c in signals.inputs]),
+        output_name=signals.output,
+        input_names=tuple(signals.inputs),
+        context=(
+            np.column_stack([arrays[c] for c in signals.context])
+            if signals.context
+            else np.empty((n, 0))
+        ),
+        context_names=tuple(signals.context),
+        regime_signal=arrays[signals.regime] if signals.regime else None,
+        regime_name=signals.regime,
+        dt=dt,
+        parts=tuple(parts),
+        gaps=tuple(gaps),
+    )
+
+
+def _split(finite: np.ndarray, bad_cols: np.ndarray, breaks: list[tuple[int, str]], time: np.ndarray):
+    """Maximal runs of finite samples, cut at time jumps; the rest reported as gaps."""
+    n = finite.shape[0]
+    parts: list[tuple[int, int]] = []
+    gaps: list[Gap] = []
+    cut = {i for i, _ in breaks}
+    why_cut = dict(breaks)
+    # Run boundaries from the finite mask, vectorised, then cut at time jumps.
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+    runs = list(zip(edges[::2], edges[1::2]))
+    bad_runs = []
+    prev = 0
+    for a, b in runs:
+        if a > prev:
+            bad_runs.append((prev, a))
+        prev = b
+    if prev < n:
+        bad_runs.append((prev, n))
+    for a, b in bad_runs:
+        cols = sorted({c for c in bad_cols[a:b] if c})
+        gaps.append(Gap(int(a), int(b), f"non-finite value in {', '.join(cols)}"))
+    for a, b in runs:
+        inner = sorted(c for c in cut if a < c < b)
+        lo = int(a)
+        for c in inner:
+            parts.append((lo, c))
+            gaps.append(Gap(c, c, why_cut[c]))
+            lo = c
+        parts.append((lo, int(b)))
+    gaps.sort(key=lambda g: (g.start, g.stop))
+    return parts, gaps

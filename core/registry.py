@@ -1,0 +1,319 @@
+"""Plugin manager and stage registry.
+
+``get_plugin_manager()`` builds a fresh pluggy manager every call (no module-level
+state for tests to mutate): the built-in plugins listed in ``BUILTIN_PLUGINS`` are
+imported by name and registered through the same hooks as third-party packages, which
+come from the entry-point group ``loopwatch`` unless ``LOOPWATCH_DISABLE_PLUGIN_AUTOLOAD``
+is set. ``StageRegistry`` turns ``{ use = "name", param = value }`` into a configured
+stage instance and refuses unknown names and parameters with the valid ones listed.
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import inspect
+import os
+import types
+import typing
+from dataclasses import dataclass
+from typing import Any, Iterable, Mapping
+
+import pluggy
+
+from loopwatch import hookspecs
+from loopwatch.errors import ParamError, PluginError
+from loopwatch.stages import STAGE_KINDS, param_names
+
+# Module names, not imports: the core does not import plugin code at import time.
+BUILTIN_PLUGINS: tuple[str, ...] = (
+    "loopwatch.plugins.simulator",
+    "loopwatch.plugins.regimes.plateau",
+    "loopwatch.plugins.regimes.single",
+    "loopwatch.plugins.normalisers.context",
+    "loopwatch.plugins.estimators.batch",
+    "loopwatch.plugins.estimators.kalman",
+    "loopwatch.plugins.estimators.rls",
+    "loopwatch.plugins.estimators.statespace",
+    "loopwatch.plugins.order_selection.forward",
+    "loopwatch.plugins.indicators.loss_ratio",
+    "loopwatch.plugins.indicators.spectral",
+    "loopwatch.plugins.indicators.roots",
+    "loopwatch.plugins.indicators.recursive",
+    "loopwatch.plugins.scores.mahalanobis",
+    "loopwatch.plugins.alarms.threshold",
+)
+
+DISABLE_AUTOLOAD_ENV = "LOOPWATCH_DISABLE_PLUGIN_AUTOLOAD"
+
+
+def get_plugin_manager(
+    *, autoload: bool | None = None, extra_plugins: Iterable[object] = ()
+) -> pluggy.PluginManager:
+    """A new plugin manager with the built-in plugins, entry points and ``extra_plugins``.
+
+    ``autoload=None`` loads entry points unless ``LOOPWATCH_DISABLE_PLUGIN_AUTOLOAD`` is
+    set to a non-empty value other than ``0``.
+    """
+    pm = pluggy.PluginManager(hookspecs.PROJECT_NAME)
+    pm.add_hookspecs(hookspecs)
+    for name in BUILTIN_PLUGINS:
+        pm.register(importlib.import_module(name), name=name)
+    if autoload is None:
+        autoload = os.environ.get(DISABLE_AUTOLOAD_ENV, "") in ("", "0")
+    if autoload:
+        pm.load_setuptools_entrypoints(hookspecs.PROJECT_NAME)
+    for plugin in extra_plugins:
+        pm.register(plugin)
+    return pm
+
+
+@dataclass(frozen=True)
+class StageInfo:
+    """One registered stage class and where it came from."""
+
+    kind: str
+    name: str
+    cls: type
+    source: str
+
+    @property
+    def summary(self) -> str:
+        doc = inspect.getdoc(self.cls) or ""
+        return doc.strip().splitlines()[0] if doc.strip() else ""
+
+    def parameters(self) -> list[dict[str, Any]]:
+        sig = inspect.signature(self.cls.__init__)
+        hints = _type_hints(self.cls)
+        out = []
+        for name in param_names(self.cls):
+            p = sig.parameters[name]
+            default = None if p.default is inspect.Parameter.empty else p.default
+            out.append(
+                {
+                    "name": name,
+                    "default": default,
+                    "required": p.default is inspect.Parameter.empty,
+                    "type": _type_name(hints.get(name, Any)),
+                }
+            )
+        return out
+
+
+class StageRegistry:
+    """All stage classes of a plugin manager, by kind and name."""
+
+    def __init__(self, pm: pluggy.PluginManager | None = None):
+        self.pm = pm if pm is not None else get_plugin_manager()
+        self._stages: dict[tuple[str, str], StageInfo] = {}
+        for impl in self.pm.hook.loopwatch_register_stages.get_hookimpls():
+            source = self.pm.get_name(impl.plugin) or repr(impl.plugin)
+            result = impl.function()
+            if result is None:
+                continue
+            if not isinstance(result, (list, tuple)):
+                raise PluginError(
+                    f"plugin {source}: loopwatch_register_stages must return a list of classes, "
+                    f"got {type(result).__name__}"
+                )
+            for cls in result:
+                self._add(cls, source)
+
+    def _add(self, cls: type, source: str) -> None:
+        kind = getattr(cls, "stage_kind", None)
+        name = getattr(cls, "stage_name", None)
+        if kind not in STAGE_KINDS:
+            raise PluginError(
+                f"plugin {source}: {getattr(cls, '__qualname__', cls)!r} has stage_kind {kind!r}; "
+                f"expected one of {', '.join(STAGE_KINDS)}"
+            )
+        if not isinstance(name, str) or not name:
+            raise PluginError(f"plugin {source}: {cls.__qualname__} has no stage_name")
+        try:
+            param_names(cls)
+        except TypeError as exc:
+            raise PluginError(f"plugin {source}: {exc}") from None
+        key = (kind, name)
+        if key in self._stages:
+            other = self._stages[key]
+            raise PluginError(
+                f"duplicate {kind} {name!r}: registered by {other.source} "
+                f"({other.cls.__module__}.{other.cls.__qualname__}) and by {source} "
+                f"({cls.__module__}.{cls.__qualname__})"
+            )
+        self._stages[key] = StageInfo(kind, name, cls, source)
+
+    # ------------------------------------------------------------------ lookup
+
+    def kinds(self) -> tuple[str, ...]:
+        return STAGE_KINDS
+
+    def names(self, kind: str) -> list[str]:
+        return sorted(n for (k, n) in self._stages if k == kind)
+
+    def infos(self, kind: str | None = None) -> list[StageInfo]:
+        return [
+            self._stages[key]
+            for key in sorted(self._stages, key=lambda kn: (STAGE_KINDS.index(kn[0]), kn[1]))
+            if kind is None or key[0] == kind
+        ]
+
+    def get(self, kind: str, name: str, key_path: str = "") -> StageInfo:
+        if kind not in STAGE_KINDS:
+            raise PluginError(f"unknown stage kind {kind!r}; expected one of {', '.join(STAGE_KINDS)}")
+        try:
+            return self._stages[(kind, name)]
+        except KeyError:
+            valid = self.names(kind)
+            where = f"{key_path}: " if key_path else ""
+            raise PluginError(
+                f"{where}unknown {kind} {name!r}{_nearest(name, valid)}; "
+                f"registered: {', '.join(valid) or '(none)'}"
+            ) from None
+
+    def create(self, kind: str, spec: Mapping[str, Any] | str, key_path: str = "") -> Any:
+        """A configured stage from ``{"use": name, **params}`` (or just a name)."""
+        if isinstance(spec, str):
+            spec = {"use": spec}
+        if not isinstance(spec, Mapping):
+            raise PluginError(
+                f"{key_path}: expected a table like {{ use = \"name\", ... }}, got {type(spec).__name__}"
+            )
+        if "use" not in spec:
+            raise PluginError(f"{key_path}: missing key 'use' (the {kind} to use)")
+        name = spec["use"]
+        if not isinstance(name, str):
+            raise PluginError(f"{key_path}.use: expected a stage name (string), got {name!r}")
+        info = self.get(kind, name, f"{key_path}.use" if key_path else "")
+        params = {k: v for k, v in spec.items() if k != "use"}
+        valid = param_names(info.cls)
+        hints = _type_hints(info.cls)
+        sig = inspect.signature(info.cls.__init__)
+        kwargs = {}
+        for key, value in params.items():
+            if key not in valid:
+                raise PluginError(
+                    f"{key_path}.{key}: unknown parameter of {kind} {name!r}{_nearest(key, valid)}; "
+                    f"valid: {', '.join(valid) or '(none)'}"
+                )
+            kwargs[key] = coerce(value, hints.get(key, Any), f"{key_path}.{key}")
+        missing = [
+            p for p in valid
+            if sig.parameters[p].default is inspect.Parameter.empty and p not in kwargs
+        ]
+        if missing:
+            raise PluginError(f"{key_path}: {kind} {name!r} needs parameter(s) {', '.join(missing)}")
+        stage = info.cls(**kwargs)
+        check = getattr(stage, "check_params", None)
+        if check is not None:
+            try:
+                check()
+            except ParamError as exc:
+                raise PluginError(f"{key_path}.{exc.param}: {exc.message}") from None
+        return stage
+
+    def spec_of(self, stage: Any) -> dict[str, Any]:
+        """The config table that recreates ``stage`` (round trip of ``create``)."""
+        from loopwatch.stages import get_params
+
+        return {"use": stage.stage_name, **_jsonable_params(get_params(stage))}
+
+
+def get_registry(**kwargs: Any) -> StageRegistry:
+    """A registry over a new plugin manager (see ``get_plugin_manager``)."""
+    return StageRegistry(get_plugin_manager(**kwargs))
+
+
+# ------------------------------------------------------------------ helpers
+
+
+def _nearest(name: str, valid: list[str] | tuple[str, ...]) -> str:
+    close = difflib.get_close_matches(name, list(valid), n=1, cutoff=0.5)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _type_hints(cls: type) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(cls.__init__)
+    except Exception:  # unresolvable annotations: fall back to no checking
+        return {}
+
+
+def _type_name(tp: Any) -> str:
+    if tp is Any:
+        return "any"
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")
+
+
+def _describe(value: Any) -> str:
+    return f"{value!r}" if not isinstance(value, (dict, list)) else type(value).__name__
+
+
+def coerce(value: Any, tp: Any, key_path: str) -> Any:
+    """Check a config value against a parameter's annotation; ints widen to float.
+
+    Raises PluginError whose message starts with ``key_path``.
+    """
+    if tp is Any or tp is None:
+        return value
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return coerce(value, arg, key_path)
+            except PluginError as exc:
+                errors.append(exc)
+        expected = " or ".join(_type_name(a) for a in args if a is not type(None))
+        raise PluginError(f"{key_path}: expected {expected}, got {_describe(value)}")
+    if origin is typing.Literal:
+        if value in args:
+            return value
+        raise PluginError(
+            f"{key_path}: expected one of {', '.join(repr(a) for a in args)}, got {_describe(value)}"
+        )
+    if origin in (list, tuple, typing.Sequence) or tp in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise PluginError(f"{key_path}: expected a list, got {_describe(value)}")
+        item_tp = args[0] if args else Any
+        items = [coerce(v, item_tp, f"{key_path}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if (origin is tuple or tp is tuple) else items
+    if origin in (dict, typing.Mapping) or tp is dict:
+        if not isinstance(value, Mapping):
+            raise PluginError(f"{key_path}: expected a table, got {_describe(value)}")
+        return dict(value)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise PluginError(f"{key_path}: expected true or false, got {_describe(value)}")
+    if tp is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise PluginError(f"{key_path}: expected a number, got {_describe(value)}")
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise PluginError(f"{key_path}: expected an integer, got {_describe(value)}")
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise PluginError(f"{key_path}: expected a string, got {_describe(value)}")
+    return value
+
+
+def _jsonable_params(params: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in params.items():
+        if isinstance(v, tuple):
+            v = list(v)
+        out[k] = v
+    return out

@@ -1,0 +1,263 @@
+"""The stage protocols: what each kind of plugin must provide.
+
+A stage is a class with two class attributes, ``stage_kind`` (one of ``STAGE_KINDS``)
+and ``stage_name`` (the name a config uses), and an ``__init__`` that takes keyword
+parameters with defaults and stores them, unchanged, as attributes of the same name
+(scikit-learn's convention). What a stage learns is set by ``fit`` in attributes whose
+names end in ``_``; ``fit`` returns ``self``. The core clones a stage per flight regime
+(``clone``) and stores learnt attributes in the calibration artifact, so they must be
+numbers, strings, arrays, lists / dicts of those, ARX values, or None.
+
+An optional ``check_params(self) -> None`` raises ``loopwatch.errors.ParamError`` for a
+bad parameter value; the registry calls it when a config is loaded and prefixes the key
+path. ``StageBase`` provides that plumbing; plugins may use it or not.
+"""
+
+from __future__ import annotations
+
+import inspect
+from typing import Any, ClassVar, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from loopwatch.arx import ArxModel, ArxOrders
+from loopwatch.types import (
+    AlarmDecision,
+    OrderSelection,
+    RegimeMatch,
+    Scores,
+    Segment,
+    SignalBlock,
+    SimulatedRecording,
+)
+
+STAGE_KINDS: tuple[str, ...] = (
+    "regime_detector",
+    "normaliser",
+    "order_selector",
+    "estimator",
+    "indicator",
+    "scorer",
+    "alarm_rule",
+    "simulator",
+)
+
+
+class StageBase:
+    """Parameter plumbing shared by the built-in stages (optional for plugins)."""
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    @classmethod
+    def param_names(cls) -> tuple[str, ...]:
+        return param_names(cls)
+
+    def get_params(self) -> dict[str, Any]:
+        return get_params(self)
+
+    def check_params(self) -> None:
+        """Raise ParamError for a bad parameter; the default accepts everything."""
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+
+def param_names(cls: type) -> tuple[str, ...]:
+    """The keyword parameters of a stage's ``__init__``, in declaration order."""
+    sig = inspect.signature(cls.__init__)
+    names = []
+    for p in list(sig.parameters.values())[1:]:
+        if p.kind in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
+            raise TypeError(f"{cls.__qualname__}.__init__ must not take *args or **kwargs")
+        names.append(p.name)
+    return tuple(names)
+
+
+def get_params(stage: Any) -> dict[str, Any]:
+    """A stage's parameters, read back from the attributes ``__init__`` stored."""
+    return {name: getattr(stage, name) for name in param_names(type(stage))}
+
+
+def clone(stage: Any) -> Any:
+    """A new, unfitted instance with the same parameters (scikit-learn's ``clone``)."""
+    return type(stage)(**get_params(stage))
+
+
+def learned_attributes(stage: Any) -> dict[str, Any]:
+    """What ``fit`` set: public attributes ending in ``_``."""
+    return {
+        k: v for k, v in vars(stage).items() if k.endswith("_") and not k.startswith("_")
+    }
+
+
+# --------------------------------------------------------------------------- protocols
+
+
+@runtime_checkable
+class RegimeDetector(Protocol):
+    """Flight-regime identification (paper, Figure 3; ALGORITHM.md §3.1).
+
+    ``fit`` may learn regime references from ground-test blocks (a detector with fixed,
+    configured references just records them). ``segments`` finds the stable stretches
+    of the regime signal in one gap-free block and classifies each, with Q_FR in [0, 1];
+    indices are absolute sample indices of the recording (``block.start`` based).
+    ``classify`` is the online test of one monitoring window: a ``RegimeMatch`` when the
+    window is stable and belongs to a regime, None otherwise (the window is skipped).
+    After ``fit``, ``regimes_`` lists the regime names it can return.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+    regimes_: tuple[str, ...]
+
+    def fit(self, blocks: Sequence[SignalBlock]) -> "RegimeDetector": ...
+
+    def segments(self, block: SignalBlock) -> list[Segment]: ...
+
+    def classify(self, block: SignalBlock) -> RegimeMatch | None: ...
+
+
+@runtime_checkable
+class Normaliser(Protocol):
+    """Context normalisation of one regime's signals (ALGORITHM.md §3.2, "CNR").
+
+    Fitted on the regime's calibration segments; ``transform`` returns a block of the
+    same shape whose ``y`` and ``x`` are normalised sample by sample, up to at most one
+    constant per block and signal (a normaliser may centre each block on its own
+    mean, so local models describe deviations around the window's operating point).
+    So a window's values do not depend on where the window starts but for that offset.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, blocks: Sequence[SignalBlock]) -> "Normaliser": ...
+
+    def transform(self, block: SignalBlock) -> SignalBlock: ...
+
+
+@runtime_checkable
+class ModelTracker(Protocol):
+    """Monitoring-time source of local models for one regime (Figure 6, step 3).
+
+    ``update`` is called once per window with the (normalised) window and the number
+    of samples at its end that are new since the previous call (the whole window after
+    ``reset``); it returns the local ARX model at the window's end. A batch tracker
+    refits on the window; a recursive one consumes only the new samples.
+    ``get_state`` / ``set_state`` carry its state across a save / resume (arrays only).
+    """
+
+    def update(self, window: SignalBlock, new_samples: int) -> ArxModel: ...
+
+    def reset(self) -> None: ...
+
+    def get_state(self) -> dict[str, np.ndarray]: ...
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None: ...
+
+
+@runtime_checkable
+class ModelEstimator(Protocol):
+    """ARX estimation (paper, eq. 2).
+
+    ``fit`` estimates one model from several gap-free blocks pooled (regressor rows
+    never cross a block boundary) and raises ``EstimationError`` naming the column on
+    rank deficiency. ``tracker`` returns the monitoring-time model source, started
+    from the regime's reference model.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, blocks: Sequence[SignalBlock], orders: ArxOrders) -> ArxModel: ...
+
+    def tracker(self, reference: ArxModel) -> ModelTracker: ...
+
+
+@runtime_checkable
+class OrderSelector(Protocol):
+    """Rank identification (paper, eqs. 10-14): choose ``ArxOrders`` for one regime.
+
+    Returns the chosen orders and the trace of every candidate tried (Figure 7).
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def select(self, blocks: Sequence[SignalBlock], estimator: ModelEstimator) -> OrderSelection: ...
+
+
+@runtime_checkable
+class Indicator(Protocol):
+    """An indicator family (paper, eqs. 4-6, poles / zeros, expert indicators).
+
+    ``fit`` learns per-regime state from the reference model and the regime's
+    (normalised) calibration blocks, e.g. input spectra X_j (eq. 5). ``names`` then
+    gives the names of the values it produces, e.g. ``spectral_energy[N2]``;
+    ``compute`` returns them, in that order, for one window's local model.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "Indicator": ...
+
+    def names(self) -> tuple[str, ...]: ...
+
+    def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Scorer(Protocol):
+    """Scores from indicator vectors (paper, eqs. 7-8).
+
+    ``fit`` learns from calibration indicator vectors, shape (P, m); ``score`` maps one
+    vector (m,) to ``Scores`` (residuals z_j, local scores z~_j, Z^2, dof).
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, indicators: np.ndarray, names: Sequence[str]) -> "Scorer": ...
+
+    def score(self, indicators: np.ndarray) -> Scores: ...
+
+
+@runtime_checkable
+class AlarmRule(Protocol):
+    """Alarm decision (Figure 6, step 6): Q_FR x Z^2 against a threshold.
+
+    ``fit`` sees the calibration scores (and their qualities) so a rule can learn an
+    empirical threshold; a rule with an expert threshold ignores them.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, z2: np.ndarray, qualities: np.ndarray, dof: int) -> "AlarmRule": ...
+
+    def decide(self, scores: Scores, quality: float) -> AlarmDecision: ...
+
+
+@runtime_checkable
+class Simulator(Protocol):
+    """Produces recordings with ground truth from a scenario (dict from a TOML file)."""
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]: ...
+
+
+PROTOCOLS: dict[str, type] = {
+    "regime_detector": RegimeDetector,
+    "normaliser": Normaliser,
+    "order_selector": OrderSelector,
+    "estimator": ModelEstimator,
+    "indicator": Indicator,
+    "scorer": Scorer,
+    "alarm_rule": AlarmRule,
+    "simulator": Simulator,
+}

@@ -1,0 +1,69 @@
+"""Contract suite of the ``regime_detector`` kind, over every registered detector."""
+
+from __future__ import annotations
+
+from loopwatch.stages import PROTOCOLS, clone
+from loopwatch.types import RegimeMatch, Segment
+
+import contract_support as cs
+
+KIND = "regime_detector"
+
+
+def _fitted(stage, plateau_blocks):
+    return stage.fit(plateau_blocks)
+
+
+def test_fit_returns_self_sets_storable_underscore_attributes(stage, plateau_blocks):
+    out = cs.assert_fit_contract(stage, lambda: stage.fit(plateau_blocks))
+    assert out is stage
+    assert isinstance(stage, PROTOCOLS[KIND])
+    assert isinstance(stage.regimes_, tuple) and stage.regimes_, f"regimes_ = {stage.regimes_!r}"
+    assert all(isinstance(r, str) and r for r in stage.regimes_)
+
+
+def test_segments_lie_inside_the_block_sorted_with_quality_in_unit_interval(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    block = recording.slice(100, 4000)  # start != 0: indices must be absolute
+    segments = stage.segments(block)
+    assert isinstance(segments, list)
+    previous_stop = block.start
+    for seg in segments:
+        assert isinstance(seg, Segment)
+        assert block.start <= seg.start < seg.stop <= block.start + len(block), seg
+        assert seg.start >= previous_stop, f"segments overlap or are unsorted: {segments}"
+        previous_stop = seg.stop
+        assert 0.0 <= seg.quality <= 1.0, seg
+        assert seg.regime in stage.regimes_, seg
+        assert seg.recording == block.recording
+
+
+def test_segments_found_on_three_clear_plateaus(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    segments = stage.segments(recording)
+    assert segments, "no stable segment found on 3 plateaus of 60 s with 0.05 % noise"
+
+
+def test_classify_returns_a_match_with_quality_in_unit_interval_on_a_plateau_window(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    match = stage.classify(recording.slice(200, 1000))  # inside the 62 % plateau
+    assert isinstance(match, RegimeMatch), f"classify gave {match!r} on a clear plateau"
+    assert match.regime in stage.regimes_
+    assert 0.0 <= match.quality <= 1.0
+
+
+def test_segments_and_classify_are_deterministic_and_clone_fits_identically(stage, plateau_blocks, recording):
+    twin = clone(stage)
+    _fitted(stage, plateau_blocks)
+    _fitted(twin, plateau_blocks)
+    cs.assert_identical(stage.segments(recording), stage.segments(recording), "segments (twice)")
+    cs.assert_identical(stage.segments(recording), twin.segments(recording), "segments (clone)")
+    window = recording.slice(1500, 2300)
+    cs.assert_identical(stage.classify(window), twin.classify(window), "classify (clone)")
+    cs.assert_identical(stage.regimes_, twin.regimes_, "regimes_")
+
+
+def test_segments_refuse_a_block_without_regime_signal(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    cs.assert_refuses(lambda: stage.segments(recording.replace(regime_signal=None)), ("regime",),
+                      "segments of a block without regime signal")

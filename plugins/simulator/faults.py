@@ -1,0 +1,103 @@
+"""Fault catalogue: what each fault type changes, and how severity maps onto it.
+
+Two families:
+
+* Additive errors of the paper's Figure 8 ("errors from 0 to 10 % variation of the
+  signal"): an error growing linearly from 0 at the onset to ``severity`` times the
+  signal's standard deviation over the recording, reached after ``ramp`` seconds and
+  held. "The signal" is read as its std over the recording (scale reported in truth as
+  ``error_scale``):
+
+  - ``position-error``: on the LVDT observation. The LVDT is the feedback sensor, so the
+    controller sees the error and moves the real jack to cancel it; the scale is the std
+    of the position demand (the healthy LVDT std up to the tracking error, and known
+    before the loop runs, so the pre-onset run is untouched).
+  - ``command-error``: on the recorded command DMD (an acquisition error: the servovalve
+    still receives the true u). This reading makes the paper's Figure 8 plausible: a
+    recorded command that no longer explains the motion breaks the ARX relation u -> y,
+    while an error reaching the servovalve would be absorbed by the PI loop and stay
+    physically consistent. Scale: std of the loop's u over the recording.
+  - ``both-error``: both of the above at once.
+
+* Physical degradations, a step at the onset: parameter factors on the jack
+  (``leakage``, ``gain-loss``, ``damping``, ``stiffness``), LVDT faults (``lvdt-bias``,
+  ``lvdt-drift``, ``lvdt-noise``) and ``stuck`` (jack frozen at its onset position).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class FaultKind:
+    """One fault type: the signal it acts on (truth ``signal``) and its default severity."""
+
+    signal: str
+    default_severity: float
+    description: str
+
+
+FAULT_KINDS: dict[str, FaultKind] = {
+    "none": FaultKind("", 0.0, "healthy"),
+    "position-error": FaultKind("position", 0.10, "LVDT error ramp to severity x std(position)"),
+    "command-error": FaultKind("command", 0.10, "recorded DMD error ramp to severity x std(u)"),
+    "both-error": FaultKind("both", 0.10, "position-error and command-error together"),
+    "leakage": FaultKind("leakage", 0.5, "leakage L x (1 + 4 severity)"),
+    "gain-loss": FaultKind("gain", 0.5, "servovalve gain b x (1 - 0.9 severity)"),
+    "damping": FaultKind("damping", 0.5, "friction c x (1 + 4 severity)"),
+    "stiffness": FaultKind("stiffness", 0.5, "stiffness K x (1 + 4 severity)"),
+    "lvdt-bias": FaultKind("lvdt", 0.10, "LVDT offset step of severity x std(position)"),
+    "lvdt-drift": FaultKind("lvdt", 0.10, "LVDT drift of severity x std(position) per ramp seconds, unbounded"),
+    "lvdt-noise": FaultKind("lvdt", 0.5, "extra LVDT white noise of std 9 severity x sigma_LVDT"),
+    "stuck": FaultKind("position", 1.0, "jack frozen at its position at the onset (severity unused)"),
+}
+FAULT_TYPES = tuple(FAULT_KINDS)
+PARAMETER_FAULTS = {"leakage": ("L", 4.0), "gain-loss": ("b", -0.9), "damping": ("c", 4.0), "stiffness": ("K", 4.0)}
+
+
+def parameter_factors(fault_type: str, severity: float) -> dict[str, float]:
+    """Multiplicative changes of jack parameters for a physical fault ({} for others)."""
+    if fault_type not in PARAMETER_FAULTS:
+        return {}
+    name, slope = PARAMETER_FAULTS[fault_type]
+    return {name: 1.0 + slope * severity}
+
+
+def onset_index(onset: float, sample_rate: float, n: int) -> int:
+    """First sample at or after the onset time (n when the onset is beyond the end)."""
+    return min(n, int(np.ceil(onset * sample_rate - 1e-9)))
+
+
+def ramp_profile(time: np.ndarray, onset: float, ramp: float, hold: bool = True) -> np.ndarray:
+    """0 before the onset, (t - onset) / ramp after it (clipped at 1 when ``hold``).
+
+    Exactly 0.0 before the onset, so adding it leaves the pre-onset samples bitwise equal.
+    """
+    r = np.maximum(time - onset, 0.0) / ramp
+    return np.minimum(r, 1.0) if hold else r
+
+
+def lvdt_fault(
+    fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float,
+    position_scale: float, noise_std: float, extra_white: np.ndarray,
+) -> np.ndarray:
+    """Additive LVDT error (mm) of a fault, zero before the onset (zeros if none)."""
+    if fault_type in ("position-error", "both-error"):
+        return severity * position_scale * ramp_profile(time, onset, ramp)
+    if fault_type == "lvdt-bias":
+        return np.where(time >= onset, severity * position_scale, 0.0)
+    if fault_type == "lvdt-drift":
+        return severity * position_scale * ramp_profile(time, onset, ramp, hold=False)
+    if fault_type == "lvdt-noise":
+        return np.where(time >= onset, 9.0 * severity * noise_std * extra_white, 0.0)
+    return np.zeros_like(time)
+
+
+def command_fault(fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float, command_scale: float) -> np.ndarray:
+    """Additive error (mA) on the recorded DMD, zero before the onset (zeros if none)."""
+    if fault_type in ("command-error", "both-error"):
+        return severity * command_scale * ramp_profile(time, onset, ramp)
+    return np.zeros_like(time)

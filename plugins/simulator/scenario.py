@@ -1,0 +1,258 @@
+"""Scenario files: load, validate and normalise them; expand them into recordings; write
+simulated recordings to disk. The format is documented in specs/simulator.md.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+from loopwatch.errors import ConfigError
+
+from .faults import FAULT_KINDS, FAULT_TYPES
+from .profile import DEFAULT_FLIGHT_DURATIONS, DEFAULT_LEVELS, GROUND_TEST_REGIMES, REGIME_NAMES
+
+KINDS = ("ground-test", "flight")
+SENSORS = ("N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
+# White sensor noise std, in each column's unit (% rpm, kPa, kg/h, mA, mm, m, K).
+DEFAULT_SENSOR_NOISE = {"N1": 0.05, "N2": 0.02, "PS3": 2.0, "WFM": 5.0, "DMD": 0.005, "LVDT": 0.02, "ALT": 2.0, "T_AMB": 0.1}
+COLUMNS = ("time", "N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
+
+SCENARIO_KEYS = ("name", "simulator", "sample_rate", "seed", "description")
+RECORDING_KEYS = (
+    "name", "kind", "engine", "count", "cycles", "degradation", "fault", "durations", "levels",
+    "regimes", "plateau", "cruise_altitude", "altitude", "test_cell", "isa_offset", "sensor_noise",
+)
+FAULT_KEYS = ("type", "severity", "onset", "ramp")
+DEGRADATION_KEYS = ("type", "law", "start_cycle", "final_severity", "growth", "onset", "ramp")
+LAWS = ("linear", "exponential")
+DEFAULT_RAMP = 600.0  # s, duration of the Figure 8 error ramps (and drift time scale)
+# s, ground-test plateau per regime: 600 s gives ~20 independent 30 s windows per
+# regime for learning the score covariance (eq. 8); 180 s gave fewer than 6.
+DEFAULT_PLATEAU = 600.0
+DEFAULT_CRUISE_ALTITUDE = 10000.0  # m
+ISA_OFFSET_RANGE = 10.0  # K, a random day is ISA +/- this
+
+
+class _Checker:
+    """Builds ConfigError messages as '<file>: <key path>: expected ..., got ...'."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, path: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {path}: {message}" if path else f"{self.source}: {message}")
+
+    def table(self, value: Any, path: str, valid: Sequence[str]) -> dict:
+        if not isinstance(value, Mapping):
+            raise self.fail(path, f"expected a table, got {value!r}")
+        for key in value:
+            if key not in valid:
+                raise self.fail(path, f"unknown key {key!r}; valid keys: {', '.join(valid)}")
+        return dict(value)
+
+    def number(self, value: Any, path: str, lo: float | None = None, hi: float | None = None,
+               lo_open: bool = False) -> float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        if ok:
+            ok = (lo is None or (value > lo if lo_open else value >= lo)) and (hi is None or value <= hi)
+        if not ok:
+            if lo is not None and hi is not None:
+                what = f"a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]"
+            elif lo is not None:
+                what = "a positive number" if (lo == 0 and lo_open) else f"a number >= {lo:g}"
+            else:
+                what = "a number"
+            raise self.fail(path, f"expected {what}, got {value!r}")
+        return float(value)
+
+    def integer(self, value: Any, path: str, lo: int) -> int:
+        if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+            raise self.fail(path, f"expected an integer >= {lo}, got {value!r}")
+        return int(value)
+
+    def string(self, value: Any, path: str, choices: Sequence[str] | None = None) -> str:
+        if not isinstance(value, str) or not value or (choices is not None and value not in choices):
+            what = f"one of {', '.join(choices)}" if choices is not None else "a non-empty string"
+            raise self.fail(path, f"expected {what}, got {value!r}")
+        return value
+
+
+def load_scenario(path: str | Path) -> dict:
+    """Read a scenario TOML file, validate it and return its normalised dict.
+
+    Raises ConfigError whose message starts with the file name and the key path, e.g.
+    ``paper-figure8.toml: recordings[2].fault.severity: expected a number in [0, 1], got 'high'``.
+    """
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            raw = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path.name}: no such scenario file ({path})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path.name}: invalid TOML: {exc}") from None
+    return validate_scenario(raw, source=path.name)
+
+
+def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dict:
+    """Validate a scenario mapping and fill every default; idempotent on its own output."""
+    ck = _Checker(source)
+    top = ck.table(raw, "", ("scenario", "recordings"))
+    head = ck.table(top.get("scenario", {}), "scenario", SCENARIO_KEYS)
+    sample_rate = head.get("sample_rate")
+    scenario = {
+        "name": ck.string(head.get("name", Path(source).stem), "scenario.name"),
+        "simulator": ck.string(head.get("simulator", "vsv"), "scenario.simulator", ("vsv",)),
+        "sample_rate": None if sample_rate is None else ck.number(sample_rate, "scenario.sample_rate", 0, None, lo_open=True),
+        "seed": ck.integer(head.get("seed", 0), "scenario.seed", 0),
+        "description": str(head.get("description", "")),
+    }
+    recs = top.get("recordings")
+    if not isinstance(recs, list) or not recs:
+        raise ck.fail("recordings", f"expected a non-empty array of tables ([[recordings]]), got {recs!r}")
+    recordings = [_recording(ck, r, f"recordings[{i}]") for i, r in enumerate(recs)]
+    names = [e["name"] for e in expand_recordings({"scenario": scenario, "recordings": recordings})]
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise ck.fail("recordings", f"two recordings expand to the same name {name!r}")
+        seen.add(name)
+    return {"scenario": scenario, "recordings": recordings}
+
+
+def _recording(ck: _Checker, raw: Any, path: str) -> dict:
+    r = ck.table(raw, path, RECORDING_KEYS)
+    if "name" not in r:
+        raise ck.fail(f"{path}.name", "missing (every recording needs a name)")
+    kind = ck.string(r.get("kind", "flight"), f"{path}.kind", KINDS)
+    engine = r.get("engine", "E1")
+    engines = [engine] if isinstance(engine, str) else engine
+    if not isinstance(engines, list) or not engines:
+        raise ck.fail(f"{path}.engine", f"expected an engine id or a list of them, got {engine!r}")
+    engines = [ck.string(e, f"{path}.engine[{i}]" if not isinstance(engine, str) else f"{path}.engine") for i, e in enumerate(engines)]
+    out: dict[str, Any] = {
+        "name": ck.string(r["name"], f"{path}.name"),
+        "kind": kind,
+        "engine": engines,
+        "count": ck.integer(r.get("count", 1), f"{path}.count", 1),
+        "cycles": ck.integer(r.get("cycles", 0), f"{path}.cycles", 0),
+    }
+    levels = ck.table(r.get("levels", {}), f"{path}.levels", REGIME_NAMES)
+    out["levels"] = {k: ck.number(levels.get(k, v), f"{path}.levels.{k}", 0, 120, lo_open=True) for k, v in DEFAULT_LEVELS.items()}
+    plateau = ck.number(r.get("plateau", DEFAULT_PLATEAU), f"{path}.plateau", 20, None)
+    out["plateau"] = plateau
+    base = DEFAULT_FLIGHT_DURATIONS if kind == "flight" else {k: plateau for k in REGIME_NAMES}
+    durations = ck.table(r.get("durations", {}), f"{path}.durations", REGIME_NAMES)
+    # 20 s minimum: a plateau must outlast the 10 s settling of the spool lags.
+    out["durations"] = {k: ck.number(durations.get(k, v), f"{path}.durations.{k}", 20, None) for k, v in base.items()}
+    regimes = r.get("regimes")
+    if kind == "flight":
+        if regimes is not None:
+            raise ck.fail(f"{path}.regimes", "only a ground-test takes a regimes list (a flight follows Figure 4)")
+        out["regimes"] = None
+    else:
+        regimes = list(GROUND_TEST_REGIMES) if regimes is None else regimes
+        if not isinstance(regimes, list) or not regimes:
+            raise ck.fail(f"{path}.regimes", f"expected a non-empty list of regime names, got {regimes!r}")
+        out["regimes"] = [ck.string(x, f"{path}.regimes[{i}]", REGIME_NAMES) for i, x in enumerate(regimes)]
+    out["cruise_altitude"] = ck.number(r.get("cruise_altitude", DEFAULT_CRUISE_ALTITUDE), f"{path}.cruise_altitude", 1500, 13000)
+    out["altitude"] = ck.number(r.get("altitude", 0.0), f"{path}.altitude", 0, 5000)
+    out["test_cell"] = ck.string(r.get("test_cell", "altitude"), f"{path}.test_cell", ("altitude", "sea-level"))
+    # Default: a standard day (ISA + 0). "random" draws the day in +/-ISA_OFFSET_RANGE:
+    # the VSV schedule runs on corrected N2, so the day's temperature moves the loop's
+    # operating point; calibration data must then cover the days monitored.
+    isa = r.get("isa_offset", 0.0)
+    out["isa_offset"] = None if isa == "random" else ck.number(isa, f"{path}.isa_offset", -40, 40)
+    noise = ck.table(r.get("sensor_noise", {}), f"{path}.sensor_noise", SENSORS)
+    out["sensor_noise"] = {k: ck.number(noise.get(k, v), f"{path}.sensor_noise.{k}", 0, None) for k, v in DEFAULT_SENSOR_NOISE.items()}
+    if "fault" in r and r["fault"] is not None:
+        out["fault"] = _fault(ck, r["fault"], f"{path}.fault", FAULT_KEYS)
+    else:
+        out["fault"] = None
+    if "degradation" in r and r["degradation"] is not None:
+        if out["cycles"] < 1:
+            raise ck.fail(f"{path}.degradation", "needs cycles >= 1 (a degradation grows over a sequence of flight cycles)")
+        if out["fault"] is not None:
+            raise ck.fail(f"{path}.degradation", "a recording takes either fault or degradation, not both")
+        out["degradation"] = _fault(ck, r["degradation"], f"{path}.degradation", DEGRADATION_KEYS)
+    else:
+        out["degradation"] = None
+    return out
+
+
+def _fault(ck: _Checker, raw: Any, path: str, keys: Sequence[str]) -> dict:
+    f = ck.table(raw, path, keys)
+    if "type" not in f:
+        raise ck.fail(f"{path}.type", f"missing; expected one of {', '.join(FAULT_TYPES)}")
+    ftype = ck.string(f["type"], f"{path}.type", FAULT_TYPES)
+    out: dict[str, Any] = {"type": ftype}
+    sev_key = "final_severity" if "law" in keys else "severity"
+    out[sev_key] = ck.number(f.get(sev_key, FAULT_KINDS[ftype].default_severity), f"{path}.{sev_key}", 0, 1)
+    onset = f.get("onset")
+    out["onset"] = None if onset is None else ck.number(onset, f"{path}.onset", 0, None)
+    out["ramp"] = ck.number(f.get("ramp", DEFAULT_RAMP), f"{path}.ramp", 0, None, lo_open=True)
+    if "law" in keys:
+        out["law"] = ck.string(f.get("law", "linear"), f"{path}.law", LAWS)
+        out["start_cycle"] = ck.integer(f.get("start_cycle", 1), f"{path}.start_cycle", 1)
+        out["growth"] = ck.number(f.get("growth", 0.05), f"{path}.growth", 0, None, lo_open=True)
+        if out["onset"] is None:
+            out["onset"] = 0.0  # a degradation is present from the start of each cycle
+    return out
+
+
+def degradation_severity(deg: Mapping[str, Any], cycle: int, last_cycle: int) -> float:
+    """Severity at flight cycle ``cycle`` (1-based): 0 before start_cycle, then growing
+    linearly or exponentially (rate ``growth`` per cycle) to final_severity at the last."""
+    start, final = deg["start_cycle"], deg["final_severity"]
+    if cycle < start:
+        return 0.0
+    if last_cycle <= start:
+        return float(final)
+    k, span = cycle - start, last_cycle - start
+    if deg["law"] == "linear":
+        return float(final * k / span)
+    g = deg["growth"]
+    return float(final * math.expm1(g * k) / math.expm1(g * span))
+
+
+def expand_recordings(scenario: Mapping[str, Any]) -> list[dict]:
+    """One entry per simulated recording: engines x count x cycles, with its own name,
+    engine, cycle index (0 outside sequences) and concrete fault (or None)."""
+    out = []
+    for rec in scenario["recordings"]:
+        engines = rec["engine"]
+        cycles = list(range(1, rec["cycles"] + 1)) if rec["cycles"] else [0]
+        for engine in engines:
+            for i in range(rec["count"]):
+                for cycle in cycles:
+                    name = rec["name"]
+                    if len(engines) > 1:
+                        name += f"-{engine}"
+                    if rec["count"] > 1:
+                        name += f"-{i + 1:02d}"
+                    if cycle:
+                        name += f"-c{cycle:03d}"
+                    fault = rec["fault"]
+                    if rec["degradation"] is not None:
+                        deg = rec["degradation"]
+                        fault = {"type": deg["type"], "severity": degradation_severity(deg, cycle, cycles[-1]),
+                                 "onset": deg["onset"], "ramp": deg["ramp"]}
+                    out.append({**rec, "name": name, "engine": engine, "cycle": cycle, "fault": fault})
+    return out
+
+
+def stable_int(text: str) -> int:
+    """A 64-bit integer from a string, stable across processes (unlike hash())."""
+    return int.from_bytes(hashlib.sha256(text.encode("utf-8")).digest()[:8], "little")
+
+
+def write_recordings(recordings: Iterable[Any], out_dir: str | Path, fmt: str = "csv") -> list[Path]:
+    """Write one file per recording and ``truth.json`` (see ``loopwatch.scenario.write_recordings``)."""
+    from loopwatch.scenario import write_recordings as _write
+
+    return _write(recordings, out_dir, fmt)

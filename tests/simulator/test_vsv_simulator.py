@@ -1,0 +1,249 @@
+"""Tests of the VSV loop simulator: physics, closed loop, faults, determinism, scenarios."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy.signal import lsim
+
+from loopwatch.errors import ConfigError, ParamError
+from loopwatch.plugins.simulator import COLUMNS, VsvSimulator, load_scenario, write_recordings
+from loopwatch.plugins.simulator.faults import FAULT_TYPES
+from loopwatch.plugins.simulator.fadec import position_demand
+from loopwatch.plugins.simulator.jack import JackParameters, continuous_state_space, discretise, eq1_coefficients
+from loopwatch.plugins.simulator.profile import corrected_speed
+
+SCENARIOS = Path(__file__).resolve().parents[2] / "specs" / "scenarios"
+SHORT = {"ground-idle": 40.0, "take-off": 30.0, "climb": 60.0, "cruise": 120.0, "descent": 60.0, "approach": 40.0, "reverse": 20.0}
+ONSET = 200.0  # s, inside the climb plateau of the SHORT flight
+
+
+def short_flight(fault=None, name="f"):
+    rec = {"name": name, "kind": "flight", "engine": "E1", "durations": SHORT, "cruise_altitude": 5000.0}
+    if fault is not None:
+        rec["fault"] = fault
+    return {"scenario": {"name": "t"}, "recordings": [rec]}
+
+
+@pytest.fixture(scope="module")
+def healthy():
+    return VsvSimulator().simulate(short_flight(), seed=3)[0]
+
+
+# --- physics --------------------------------------------------------------------------
+
+def _simulate_discrete(p, dt, u, f):
+    ad, bd = discretise(p, dt)
+    x = np.zeros(3)
+    out = []
+    for uk, fk in zip(u, f):
+        out.append(1000.0 * x[0])
+        x = ad @ x + bd @ np.array([uk, fk])
+    return np.array(out)
+
+
+def test_state_space_has_the_characteristic_polynomial_of_eq1():
+    p = JackParameters()
+    a, _, _, _ = continuous_state_space(p)
+    coefs = eq1_coefficients(p)
+    np.testing.assert_allclose(np.poly(a), coefs / coefs[0], rtol=1e-9)
+
+
+def test_zoh_discretisation_matches_lsim_on_piecewise_constant_input():
+    # lsim(interp=False) holds the input over each step, so both are exact ZOH solutions;
+    # they differ only by rounding in the matrix exponentials: rtol 1e-9 of the range.
+    p = JackParameters()
+    dt = 0.05
+    rng = np.random.default_rng(0)
+    u = np.repeat(rng.uniform(-2, 2, 40), 5)
+    f = np.repeat(rng.uniform(300, 3000, 40), 5)
+    t = np.arange(u.size) * dt
+    _, y_ref, _ = lsim(continuous_state_space(p), np.column_stack([u, f]), t, interp=False)
+    y = _simulate_discrete(p, dt, u, f)
+    np.testing.assert_allclose(y, y_ref, rtol=0, atol=1e-9 * np.ptp(y_ref))
+
+
+def test_sample_rate_does_not_change_the_continuous_step_response():
+    p = JackParameters()
+    t_end = 4.0
+    y20 = _simulate_discrete(p, 1 / 20, np.ones(80), np.zeros(80))
+    y50 = _simulate_discrete(p, 1 / 50, np.ones(200), np.zeros(200))
+    # Common times 0, 0.1, 0.2, ... s; exact ZOH of a constant input: agreement to rounding.
+    np.testing.assert_allclose(y20[::2], y50[::5], rtol=0, atol=1e-9 * np.abs(y50).max())
+    assert y20[-1] > 10.0  # the step moved the jack ~5 mm/s per mA over 4 s
+    assert t_end == 80 / 20
+
+
+# --- closed loop and profile ------------------------------------------------------------
+
+TRACKING_MEAN_BOUND = 0.02  # mm, mean error on a plateau (integral action removes bias)
+TRACKING_RMS_BOUND = 0.1  # mm, rms error on a plateau (LVDT noise 0.02 mm + excitation)
+
+
+@pytest.mark.parametrize("kind", ["flight", "ground-test"])
+def test_healthy_loop_tracks_the_schedule_on_plateaus(kind):
+    rec = {"name": "r", "kind": kind, "durations": SHORT} if kind == "flight" else {"name": "r", "kind": kind, "plateau": 60.0}
+    r = VsvSimulator().simulate({"recordings": [rec]}, seed=5)[0]
+    d = r.data
+    demand = position_demand(corrected_speed(d["N2"].to_numpy(), d["T_AMB"].to_numpy()))
+    err = demand - d["LVDT"].to_numpy()
+    checked = 0
+    for reg in r.truth["regimes"]:
+        m = ((d["time"] >= reg["t_start"]) & (d["time"] <= reg["t_end"])).to_numpy()
+        if m.sum() < 100:
+            continue
+        checked += 1
+        assert abs(err[m].mean()) < TRACKING_MEAN_BOUND, reg
+        assert np.sqrt((err[m] ** 2).mean()) < TRACKING_RMS_BOUND, reg
+        n2 = d["N2"].to_numpy()[m]
+        level = n2.mean()
+        assert np.abs(n2 - level).max() < 0.005 * level  # plateau within +/-0.5 %
+    assert checked >= 5
+
+
+def test_columns_units_and_time_axis(healthy):
+    d = healthy.data
+    assert tuple(d.columns) == COLUMNS
+    assert all(str(t) == "float64" for t in d.dtypes)
+    assert not d.isna().any().any()
+    np.testing.assert_array_equal(d["time"].to_numpy(), np.arange(len(d)) / 20.0)
+    assert 55 < d["N2"].min() and d["N2"].max() < 102
+    assert d["PS3"].max() > 2000 and d["ALT"].max() > 4900
+    t = healthy.truth
+    assert t["fault"] == "none" and t["signal"] is None and t["onset_time"] is None
+    assert t["kind"] == "flight" and t["cycle"] == 0 and t["sample_rate"] == 20.0
+    assert [r["name"] for r in t["regimes"]][:4] == ["ground-idle", "take-off", "climb", "cruise"]
+
+
+def test_engines_differ_and_an_engine_keeps_its_parameters():
+    sim = VsvSimulator()
+    assert sim.engine_parameters("E1", 0) == sim.engine_parameters("E1", 0)
+    assert sim.engine_parameters("E1", 0) != sim.engine_parameters("E2", 0)
+    assert VsvSimulator(engine_spread=0.0).engine_parameters("E2", 7) == JackParameters()
+
+
+# --- determinism ------------------------------------------------------------------------
+
+def _digest(paths):
+    return [hashlib.sha256(p.read_bytes()).hexdigest() for p in paths]
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_same_seed_gives_same_bytes_and_other_seed_other_data(tmp_path, fmt):
+    scenario = short_flight({"type": "leakage", "onset": 100.0})
+    sim = VsvSimulator()
+    a = write_recordings(sim.simulate(scenario, 11), tmp_path / "a", fmt=fmt)
+    b = write_recordings(sim.simulate(scenario, 11), tmp_path / "b", fmt=fmt)
+    assert [p.name for p in a] == [f"f.{fmt}", "truth.json"]
+    assert _digest(a) == _digest(b)
+    c = sim.simulate(scenario, 12)[0].data
+    assert not np.array_equal(c["LVDT"].to_numpy(), sim.simulate(scenario, 11)[0].data["LVDT"].to_numpy())
+
+
+# --- faults -----------------------------------------------------------------------------
+
+AFFECTED = {
+    "position-error": ["LVDT"], "command-error": ["DMD"], "both-error": ["LVDT", "DMD"],
+    "leakage": ["DMD"], "gain-loss": ["DMD"], "damping": ["DMD"], "stiffness": ["DMD"],
+    "lvdt-bias": ["LVDT"], "lvdt-drift": ["LVDT"], "lvdt-noise": ["LVDT"], "stuck": ["LVDT", "DMD"],
+}
+CONTEXT = ["time", "N1", "N2", "PS3", "WFM", "ALT", "T_AMB"]
+
+
+def test_every_fault_type_is_tested():
+    assert set(AFFECTED) == set(FAULT_TYPES) - {"none"}
+
+
+@pytest.mark.parametrize("fault_type", sorted(AFFECTED))
+def test_fault_leaves_the_run_bitwise_healthy_before_onset_and_changes_its_signal_after(healthy, fault_type):
+    r = VsvSimulator().simulate(short_flight({"type": fault_type, "severity": 0.5, "onset": ONSET}), seed=3)[0]
+    d, h = r.data, healthy.data
+    before = (h["time"] < ONSET).to_numpy()
+    np.testing.assert_array_equal(d.to_numpy()[before], h.to_numpy()[before])
+    for col in CONTEXT:  # faults act on the loop only, never on the engine context
+        np.testing.assert_array_equal(d[col].to_numpy(), h[col].to_numpy())
+    for col in AFFECTED[fault_type]:
+        assert not np.array_equal(d[col].to_numpy()[~before], h[col].to_numpy()[~before]), col
+    assert r.truth["fault"] == fault_type and r.truth["onset_time"] == ONSET and r.truth["signal"]
+
+
+def test_command_error_is_a_recording_error_and_does_not_move_the_jack(healthy):
+    r = VsvSimulator().simulate(short_flight({"type": "command-error", "severity": 0.1, "onset": ONSET, "ramp": 60.0}), 3)[0]
+    np.testing.assert_array_equal(r.data["LVDT"].to_numpy(), healthy.data["LVDT"].to_numpy())
+    diff = r.data["DMD"].to_numpy() - healthy.data["DMD"].to_numpy()
+    np.testing.assert_allclose(diff[-1], 0.1 * r.truth["error_scale"]["command"], rtol=1e-9)
+
+
+def test_stuck_jack_holds_its_position():
+    r = VsvSimulator(noise_scale=0.0).simulate(short_flight({"type": "stuck", "onset": ONSET}), 3)[0]
+    y = r.data["LVDT"].to_numpy()[r.data["time"].to_numpy() >= ONSET]
+    assert np.ptp(y) == 0.0
+
+
+@settings(max_examples=8, deadline=None)
+@given(severity=st.floats(0.0, 1.0), fault_type=st.sampled_from(["position-error", "both-error", "leakage", "lvdt-drift"]))
+def test_any_severity_keeps_the_pre_onset_part_bitwise_equal(severity, fault_type):
+    scenario = {"recordings": [{"name": "g", "kind": "ground-test", "plateau": 20.0, "regimes": ["ground-idle", "take-off"],
+                                "fault": {"type": fault_type, "severity": severity, "onset": 30.0}}]}
+    h = {"recordings": [{"name": "g", "kind": "ground-test", "plateau": 20.0, "regimes": ["ground-idle", "take-off"]}]}
+    d = VsvSimulator().simulate(scenario, 1)[0].data.to_numpy()
+    e = VsvSimulator().simulate(h, 1)[0].data.to_numpy()
+    np.testing.assert_array_equal(d[:600], e[:600])
+
+
+def test_degradation_severity_grows_with_cycle():
+    sc = {"recordings": [{"name": "c", "cycles": 6, "durations": SHORT,
+                          "degradation": {"type": "leakage", "law": "linear", "start_cycle": 2, "final_severity": 0.5}}]}
+    recs = VsvSimulator().simulate(sc, 0)
+    assert [r.name for r in recs] == [f"c-c{i:03d}" for i in range(1, 7)]
+    assert [r.truth["cycle"] for r in recs] == list(range(1, 7))
+    np.testing.assert_allclose([r.truth["severity"] for r in recs], [0, 0, 0.125, 0.25, 0.375, 0.5])
+    holding = [r.data["DMD"].mean() for r in recs[1:]]
+    assert all(b > a for a, b in zip(holding, holding[1:]))  # more leakage, more holding current
+
+
+# --- parameters and scenarios ---------------------------------------------------------
+
+def test_check_params_names_the_bad_parameter():
+    with pytest.raises(ParamError, match="sample_rate: expected a positive number, got -1"):
+        VsvSimulator(sample_rate=-1).check_params()
+    VsvSimulator().check_params()
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.name)
+def test_bundled_scenarios_load_and_are_normalised_idempotently(path):
+    from loopwatch.plugins.simulator.scenario import validate_scenario
+
+    sc = load_scenario(path)
+    assert sc["scenario"]["simulator"] == "vsv" and sc["recordings"]
+    assert validate_scenario(sc, path.name) == sc
+
+
+def test_required_scenarios_are_bundled():
+    names = {p.stem for p in SCENARIOS.glob("*.toml")}
+    assert {"ground-test", "healthy-flights", "paper-figure8", "physical-faults", "degradation"} <= names
+
+
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        ('[[recordings]]\nname="a"\n[[recordings]]\nname="b"\n[[recordings]]\nname="c"\nfault={type="leakage", severity="high"}\n',
+         "bad.toml: recordings[2].fault.severity: expected a number in [0, 1], got 'high'"),
+        ('[[recordings]]\nname="a"\ncolour="red"\n', "bad.toml: recordings[0]: unknown key 'colour'; valid keys: name, kind"),
+        ('[[recordings]]\nname="a"\nfault={type="melted"}\n', "bad.toml: recordings[0].fault.type: expected one of none, position-error"),
+        ('[scenario]\nsample_rate=-2\n[[recordings]]\nname="a"\n', "bad.toml: scenario.sample_rate: expected a positive number, got -2"),
+        ('[[recordings]]\nname="a"\ndurations={cruise=5}\n', "bad.toml: recordings[0].durations.cruise: expected a number >= 20, got 5"),
+        ('[[recordings]]\nname="a"\ncount=2\n[[recordings]]\nname="a-01"\n', "bad.toml: recordings: two recordings expand to the same name 'a-01'"),
+        ('[[recordings]]\nname="a"\nfault={type=', "bad.toml: invalid TOML"),
+    ],
+)
+def test_scenario_errors_name_the_file_and_key_path(tmp_path, body, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(body)
+    with pytest.raises(ConfigError) as info:
+        load_scenario(path)
+    assert str(info.value).startswith(message)

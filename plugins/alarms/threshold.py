@@ -1,0 +1,191 @@
+"""Alarm rules: quality-weighted score against a threshold (Figure 6, step 6)."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from scipy import stats
+
+from loopwatch.errors import DataError, EstimationError, ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import AlarmDecision, Scores
+
+_METHODS = ("expert", "chi2", "quantile", "k-sigma")
+
+
+class QualityWeightedAlarm(StageBase):
+    """Alarm when Q_FR x Z^2 exceeds a threshold (Figure 6, step 6; ALGORITHM.md §6).
+
+    The score of a window is ``Q_FR x Z^2``: a window that only loosely belongs to its
+    flight regime (low Q_FR) is trusted less. The threshold is set by ``method``:
+
+    - ``"expert"``: the given ``threshold``, used as is (the paper's "expert-given").
+    - ``"chi2"`` (default): the chi^2(dof) upper quantile at 1 - ``alpha``
+      (``scipy.stats.chi2.ppf``), dof from the scorer. Exact for the cross-projection
+      scorer on Gaussian indicators; since Q_FR <= 1 the weighting only lowers the score,
+      so the false-alarm rate is at most alpha. The paper's "3-sigma / 6-sigma
+      equivalents" of a chi^2 score are this method with alpha = norm.sf(3) = 1.35e-3
+      or norm.sf(6) = 9.9e-10. Not meaningful for the single-indicator scorer
+      (Z^2 = e0 ~ 1, dof = 1 nominal).
+    - ``"quantile"``: the empirical ``quantile`` of the calibration scores Q x Z^2
+      (numpy's linear interpolation). Distribution-free, so it suits any scorer, but it
+      needs at least 1 / (1 - quantile) calibration scores (1000 for 0.999), else
+      EstimationError.
+    - ``"k-sigma"``: mean + ``k`` x standard deviation of the calibration scores (the
+      Shewhart control-chart rule). Chosen over "chi^2 quantile at norm.sf(k)" because
+      it must work on any score distribution (that variant is method "chi2" with
+      alpha = norm.sf(k)). Its false-alarm rate is the Gaussian one (norm.sf(k)) only for
+      near-Gaussian scores, which the loss ratio e0 = MSE / MSE0 is for long windows
+      (about 1 + sqrt(2/N) x Gaussian); for any distribution it is at most 1 / (1 + k^2)
+      (Cantelli). For a chi^2 Z^2 prefer "chi2" or "quantile".
+
+    Use "chi2" (or "quantile") with the cross-projection scorer, "k-sigma" (or
+    "quantile", "expert") with the single-indicator (loss-ratio) scorer.
+
+    With ``consecutive`` = n > 1 the rule is stateful: it alarms only once the score has
+    exceeded the threshold on n consecutive calls of ``decide`` (each call one
+    monitoring window of this rule's regime; a window below the threshold restarts the
+    count; skipped windows do not call it and so do not restart it). ``reset()``
+    clears the count (start of a flight, after maintenance); ``fit`` clears it too.
+    ``AlarmDecision.alarm`` stays True while the run continues. The default 1 is
+    stateless.
+
+    Parameters
+    ----------
+    threshold : float >= 0 or None, default None
+        Expert threshold on Q x Z^2; required by, and only allowed with, method "expert".
+    method : "expert" | "chi2" | "quantile" | "k-sigma", default "chi2"
+        How the threshold is obtained (see above).
+    alpha : float in (0, 1), default 1e-3
+        Nominal false-alarm probability per window of method "chi2".
+    quantile : float in (0, 1), default 0.999
+        Calibration quantile of method "quantile".
+    k : float > 0, default 3.0
+        Number of standard deviations of method "k-sigma".
+    consecutive : int >= 1, default 1
+        Consecutive exceedances needed to raise an alarm.
+    """
+
+    stage_kind = "alarm_rule"
+    stage_name = "quality-weighted"
+
+    def __init__(
+        self,
+        threshold: float | None = None,
+        method: Literal["expert", "chi2", "quantile", "k-sigma"] = "chi2",
+        alpha: float = 1e-3,
+        quantile: float = 0.999,
+        k: float = 3.0,
+        consecutive: int = 1,
+    ):
+        self.threshold = threshold
+        self.method = method
+        self.alpha = alpha
+        self.quantile = quantile
+        self.k = k
+        self.consecutive = consecutive
+
+    def check_params(self) -> None:
+        if self.method not in _METHODS:
+            raise ParamError(
+                "method", f"expected one of {', '.join(map(repr, _METHODS))}, got {self.method!r}"
+            )
+        if self.method == "expert":
+            if self.threshold is None:
+                raise ParamError("threshold", "method 'expert' needs a threshold (a number >= 0)")
+        elif self.threshold is not None:
+            raise ParamError(
+                "threshold",
+                f"an expert threshold is only used with method = 'expert' (method is {self.method!r})",
+            )
+        if self.threshold is not None and not (
+            isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold)
+            and self.threshold >= 0
+        ):
+            raise ParamError("threshold", f"expected a finite number >= 0, got {self.threshold!r}")
+        if not (isinstance(self.alpha, (int, float)) and 0.0 < self.alpha < 1.0):
+            raise ParamError("alpha", f"expected a probability in (0, 1), got {self.alpha!r}")
+        if not (isinstance(self.quantile, (int, float)) and 0.0 < self.quantile < 1.0):
+            raise ParamError("quantile", f"expected a probability in (0, 1), got {self.quantile!r}")
+        if not (isinstance(self.k, (int, float)) and math.isfinite(self.k) and self.k > 0):
+            raise ParamError("k", f"expected a positive number, got {self.k!r}")
+        if not isinstance(self.consecutive, int) or isinstance(self.consecutive, bool) or self.consecutive < 1:
+            raise ParamError("consecutive", f"expected an integer >= 1, got {self.consecutive!r}")
+
+    def fit(self, z2: np.ndarray, qualities: np.ndarray, dof: int) -> "QualityWeightedAlarm":
+        self.check_params()
+        z2 = np.asarray(z2, dtype=float)
+        q = np.asarray(qualities, dtype=float)
+        if z2.ndim != 1 or q.shape != z2.shape:
+            raise DataError(
+                f"alarm rule: z2 and qualities must be 1-D of the same length, got shapes "
+                f"{z2.shape} and {q.shape}"
+            )
+        for name, v in (("Z^2", z2), ("quality", q)):
+            bad = np.flatnonzero(~np.isfinite(v))
+            if bad.size:
+                raise DataError(f"alarm rule: calibration {name} of window {bad[0]} is not finite")
+        if np.any((q < 0) | (q > 1)):
+            j = int(np.flatnonzero((q < 0) | (q > 1))[0])
+            raise DataError(f"alarm rule: quality of calibration window {j} is {q[j]}, not in [0, 1]")
+        scores = q * z2
+        n = scores.size
+        if self.method == "expert":
+            threshold = float(self.threshold)
+        elif self.method == "chi2":
+            if int(dof) < 1:
+                raise EstimationError(f"alarm rule 'chi2' needs dof >= 1, got {dof}")
+            threshold = float(stats.chi2.ppf(1.0 - self.alpha, int(dof)))
+        elif self.method == "quantile":
+            need = math.ceil(1.0 / (1.0 - self.quantile) - 1e-9)
+            if n < need:
+                raise EstimationError(
+                    f"alarm rule 'quantile': the {self.quantile} quantile needs at least {need} "
+                    f"calibration windows, got {n}; lower quantile or use method 'k-sigma'"
+                )
+            threshold = float(np.quantile(scores, self.quantile))
+        else:  # k-sigma
+            if n < 2:
+                raise EstimationError(
+                    f"alarm rule 'k-sigma' needs at least 2 calibration windows, got {n}"
+                )
+            threshold = float(scores.mean() + self.k * scores.std(ddof=1))
+        self.threshold_ = threshold
+        self.dof_ = int(dof)
+        self.n_calibration_ = int(n)
+        # In-sample fraction of calibration windows above the threshold (diagnostic).
+        self.calibration_alarm_rate_ = float(np.mean(scores > threshold)) if n else 0.0
+        self.reset()
+        return self
+
+    def reset(self) -> None:
+        """Forget the count of consecutive exceedances (monitoring state, not learnt)."""
+        self._run = 0
+
+    def decide(self, scores: Scores, quality: float) -> AlarmDecision:
+        if not hasattr(self, "threshold_"):
+            raise EstimationError("alarm rule: decide() called before fit()")
+        z2 = float(scores.z2)
+        quality = float(quality)
+        if not math.isfinite(z2):
+            raise DataError(f"alarm rule: Z^2 is not finite ({z2})")
+        if not (math.isfinite(quality) and 0.0 <= quality <= 1.0):
+            raise DataError(f"alarm rule: quality must be in [0, 1], got {quality}")
+        score = quality * z2  # Figure 6, step 6
+        exceeded = score > self.threshold_
+        if self.consecutive == 1:
+            alarm = exceeded
+        else:
+            run = getattr(self, "_run", 0)
+            run = run + 1 if exceeded else 0
+            self._run = run
+            alarm = run >= self.consecutive
+        return AlarmDecision(score=score, threshold=float(self.threshold_), alarm=bool(alarm))
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [QualityWeightedAlarm]

@@ -1,0 +1,157 @@
+"""Loss ratio e0 = MSE / MSE0 (paper, eq. 4).
+
+Also holds the input-name check shared by the indicator modules of this package
+(``input_columns``): every indicator refuses a window or model whose inputs are not the
+ones it was fitted on, with a ``DataError`` naming the inputs at fault.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+
+from loopwatch.arx import ArxModel
+from loopwatch.errors import DataError, EstimationError, ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import SignalBlock
+
+# A finite stand-in for an exploded value (an unstable local model run in simulation,
+# a pole on the unit circle): compute() must return finite floats, and 1e12 on
+# normalised signals is unmistakably an alarm without poisoning sums with inf / nan.
+VALUE_CAP = 1e12
+
+
+def input_columns(expected: Sequence[str], got: Sequence[str], what: str) -> np.ndarray:
+    """Indices ``idx`` such that ``got[idx] == expected``: columns of ``what`` in fitted order.
+
+    A permutation of the fitted names is accepted (columns are matched by name); a
+    missing or an unexpected input is a ``DataError`` naming it.
+    """
+    expected, got = tuple(expected), tuple(got)
+    missing = [name for name in expected if name not in got]
+    extra = [name for name in got if name not in expected]
+    if missing or extra:
+        parts = []
+        if missing:
+            parts.append(f"missing input(s) {missing}")
+        if extra:
+            parts.append(f"unexpected input(s) {extra}")
+        raise DataError(
+            f"{what}: {' and '.join(parts)}; the indicator was fitted on inputs {list(expected)}, got {list(got)}"
+        )
+    position = {name: i for i, name in enumerate(got)}
+    return np.array([position[name] for name in expected], dtype=np.intp)
+
+
+def finite(values: np.ndarray) -> np.ndarray:
+    """Values with nan / +-inf replaced by +-VALUE_CAP (nan counts as exploded: +cap)."""
+    values = np.asarray(values, dtype=float)
+    return np.clip(np.nan_to_num(values, nan=VALUE_CAP, posinf=VALUE_CAP, neginf=-VALUE_CAP), -VALUE_CAP, VALUE_CAP)
+
+
+def fitted_input_names(reference: ArxModel, blocks: Sequence[SignalBlock]) -> tuple[str, ...]:
+    """The reference's input names, after checking every calibration block has them."""
+    names = tuple(reference.input_names)
+    for i, block in enumerate(blocks):
+        input_columns(names, block.input_names, f"calibration block {i} ({block.recording or 'unnamed'})")
+    return names
+
+
+def _window_signals(model: ArxModel, window: SignalBlock, fitted: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """(y, x) of the window with x's columns in ``model``'s input order."""
+    input_columns(fitted, window.input_names, "window")
+    input_columns(fitted, model.input_names, "model")
+    cols = input_columns(model.input_names, window.input_names, "window")
+    return window.y, window.x[:, cols]
+
+
+class LossRatio(StageBase):
+    """Loss ratio e0 = MSE / MSE0 of the window (paper, eq. 4); column ``loss_ratio``.
+
+    MSE0 is learnt at fit (``mse0_``); e0 near 1 in health, e0 < 1 is possible (a local
+    model better adjusted than the reference), a high value means trouble.
+
+    Parameters
+    ----------
+    mse : "local" | "reference", default "local"
+        Which model's error on the window is the numerator. "local": the window's own
+        local model, recomputed as ``model.mse(window.y, window.x, mode=mode)`` rather
+        than read from ``model.noise_variance`` (a recursive estimator's noise variance
+        is not the window's MSE, so this keeps e0 comparable across estimators; for a
+        batch least-squares fit on the window it is the residual MSE of that fit).
+        "reference": the reference model's error on the window (its one-step predictions
+        or its free run), which needs no local model at all.
+    mode : "prediction" | "simulation", default "prediction"
+        Kind of MSE: one-step-ahead prediction residuals, or the free-run (output-error)
+        simulation started from the window's first max_lag samples (ArxModel.mse).
+    mse0 : "noise-variance" | "calibration", default "noise-variance"
+        MSE0 of eq. (4). "noise-variance": ``reference.noise_variance`` (the reference's
+        one-step MSE on the calibration data), as in the paper. "calibration": the
+        reference's MSE on the calibration blocks with the same ``mode`` as the
+        numerator; use it with ``mode="simulation"``, whose free-run MSE is larger than
+        the one-step MSE even in health (otherwise e0 > 1 in health).
+    """
+
+    stage_kind = "indicator"
+    stage_name = "loss-ratio"
+
+    def __init__(
+        self,
+        mse: Literal["local", "reference"] = "local",
+        mode: Literal["prediction", "simulation"] = "prediction",
+        mse0: Literal["noise-variance", "calibration"] = "noise-variance",
+    ):
+        self.mse = mse
+        self.mode = mode
+        self.mse0 = mse0
+
+    def check_params(self) -> None:
+        if self.mse not in ("local", "reference"):
+            raise ParamError("mse", f"expected 'local' or 'reference', got {self.mse!r}")
+        if self.mode not in ("prediction", "simulation"):
+            raise ParamError("mode", f"expected 'prediction' or 'simulation', got {self.mode!r}")
+        if self.mse0 not in ("noise-variance", "calibration"):
+            raise ParamError("mse0", f"expected 'noise-variance' or 'calibration', got {self.mse0!r}")
+
+    def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "LossRatio":
+        self.check_params()
+        self.input_names_ = fitted_input_names(reference, blocks)
+        if self.mse0 == "noise-variance":
+            mse0 = float(reference.noise_variance)
+        else:
+            # Pooled over blocks, weighted by their scored rows (ArxModel.mse per block).
+            lag = reference.orders.max_lag
+            usable = [b for b in blocks if len(b) > lag]
+            if not usable:
+                raise EstimationError(
+                    f"loss-ratio: no calibration block longer than max_lag = {lag} to compute MSE0 on"
+                )
+            weights = np.array([len(b) - lag for b in usable], dtype=float)
+            values = np.array([reference.mse(*_window_signals(reference, b, self.input_names_), mode=self.mode)
+                               for b in usable])
+            mse0 = float(np.sum(weights * values) / np.sum(weights))
+        if not (np.isfinite(mse0) and mse0 > 0):
+            raise EstimationError(
+                f"loss-ratio: MSE0 = {mse0!r} (reference model, mse0={self.mse0!r}) must be finite and > 0; "
+                "a noiseless reference cannot normalise eq. (4)"
+            )
+        self.mse0_ = mse0
+        return self
+
+    def names(self) -> tuple[str, ...]:
+        return ("loss_ratio",)
+
+    def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray:
+        source = model if self.mse == "local" else reference
+        y, x = _window_signals(source, window, self.input_names_)
+        with np.errstate(over="ignore", invalid="ignore"):
+            mse = source.mse(y, x, mode=self.mode)  # eq. (4) numerator
+        return finite(np.array([mse / self.mse0_]))
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [LossRatio]

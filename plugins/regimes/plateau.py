@@ -1,0 +1,353 @@
+"""Flight-regime detection from plateaus of the regime signal (paper, Figure 3).
+
+ALGORITHM.md §3.1: find the stable segments of N2 (minimum duration, maximum tolerance
+around the segment level), classify each one to the nearest configured regime (each
+regime: reference level and tolerance) and give it a quality Q_FR in [0, 1]; transients
+(acceleration, deceleration, reverse ramps) are not used.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Mapping, Sequence
+
+import numpy as np
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+from loopwatch.errors import DataError, ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import RegimeMatch, Segment, SignalBlock
+
+# Reference N2 levels (% rpm) and classification tolerances (% rpm) of the flight
+# regimes of Figure 4. The levels are those of the VSV simulator's profiles
+# (loopwatch.plugins.simulator.profile.DEFAULT_LEVELS); tolerances are about half the
+# gap to the neighbouring level, so the tables do not overlap much.
+DEFAULT_REGIMES: dict[str, dict[str, float]] = {
+    "ground-idle": {"level": 62.0, "tolerance": 4.0},
+    "descent": {"level": 72.0, "tolerance": 4.0},
+    "approach": {"level": 80.0, "tolerance": 4.0},
+    "reverse": {"level": 88.0, "tolerance": 2.0},
+    "cruise": {"level": 92.0, "tolerance": 2.0},
+    "climb": {"level": 96.0, "tolerance": 2.0},
+    "take-off": {"level": 100.0, "tolerance": 2.0},
+}
+
+_REGIME_KEYS = ("level", "tolerance")
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> np.ndarray:
+    """Boolean array (n - length + 1,): window [s, s + length) has max - min <= 2 tolerance.
+
+    O(n) running max / min (scipy.ndimage), whatever the window length.
+    """
+    n = signal.shape[0]
+    if n < length:
+        return np.zeros(0, dtype=bool)
+    # origin -(length // 2) aligns the filter window to [s, s + length - 1].
+    hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    return (hi - lo)[: n - length + 1] <= 2.0 * tolerance
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [a, b) of True in a boolean array."""
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return list(zip(starts.tolist(), stops.tolist()))
+
+
+def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[int, int]]:
+    """Stable stretches [a, b) (indices into ``signal``) of at least ``length`` samples.
+
+    Definition (documented in PlateauDetector): a candidate run is the union of the
+    windows of ``length`` samples whose range max - min is at most 2 tolerance; the
+    plateau level is the run's median; the plateaus are the maximal sub-stretches of the
+    run where |signal - median| <= tolerance that are at least ``length`` long.
+    """
+    signal = np.asarray(signal, dtype=float)
+    n = signal.shape[0]
+    ok = stable_window_starts(signal, length, tolerance)
+    if not ok.any():
+        return []
+    # Union of the stable windows: sample i is covered when some stable window starts
+    # in [i - length + 1, i]; a cumulative count makes that O(n).
+    starts = np.zeros(n, dtype=np.int64)
+    starts[: ok.shape[0]] = ok
+    csum = np.concatenate(([0], np.cumsum(starts)))
+    idx = np.arange(n)
+    covered = (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0
+    out: list[tuple[int, int]] = []
+    for a, b in _runs(covered):  # at most n / length runs
+        piece = signal[a:b]
+        inside = np.abs(piece - np.median(piece)) <= tolerance
+        for c, d in _runs(inside):
+            if d - c >= length:
+                out.append((a + c, a + d))
+    return out
+
+
+class PlateauDetector(StageBase):
+    """Flight regimes from stable plateaus of the regime signal (N2), with quality Q_FR.
+
+    Paper Figure 3, ALGORITHM.md §3.1. Works on ``block.regime_signal`` (e.g. N2, % rpm).
+
+    Stability rule. With L = ceil(min_duration / dt) samples, a window of L samples is
+    stable when its range max - min is at most 2 x ``tolerance`` (every sample within
+    ``tolerance`` of the window's mid-range). A candidate run is the union of the stable
+    windows; its level is its median; the plateaus (segments) are the maximal stretches
+    of the run where |signal - median| <= ``tolerance``, kept when at least L samples
+    long. A slow drift or two nearby steps merged in one run thus keep only the part
+    near the run's median. Ramps and other transients (acceleration, deceleration,
+    reverse) give no stable window and no segment. Running max / min make this O(n)
+    (about 10 ms on 200,000 samples).
+
+    Classification. A segment's level is its mean signal; it is classified to the
+    nearest regime reference among the regimes whose ``tolerance`` contains it
+    (|level - reference| <= tolerance); when none does, it is dropped (not classified).
+    Quality Q_FR of a distance d to the reference (regime tolerance T):
+    ``quality = "gaussian"``: Q = exp(-0.5 (d / sigma)^2), sigma = T / 3 (the tolerance
+    is a 3-sigma bound: Q = 1 at the reference, 0.61 at T/3, 0.011 at T);
+    ``"linear"``: Q = 1 - d / T. Far from the reference means poor quality even when
+    classified.
+
+    Online test, ``classify(window)``: the whole window must be stable (range at most
+    2 x ``tolerance``; no minimum duration is imposed on a window) and its mean level
+    must classify as above; otherwise None.
+
+    Parameters
+    ----------
+    min_duration : float, s, > 0, default 30.0
+        Minimum length of a plateau.
+    tolerance : float, signal units (% rpm), > 0, default 1.0
+        Stability tolerance around the plateau level (the simulator's plateau
+        fluctuation is within +/- 0.4 %).
+    regimes : table name -> { level = float, tolerance = float }, default DEFAULT_REGIMES
+        Regime references and classification tolerances (signal units). Default::
+
+            ground-idle = { level = 62.0, tolerance = 4.0 }
+            descent     = { level = 72.0, tolerance = 4.0 }
+            approach    = { level = 80.0, tolerance = 4.0 }
+            reverse     = { level = 88.0, tolerance = 2.0 }
+            cruise      = { level = 92.0, tolerance = 2.0 }
+            climb       = { level = 96.0, tolerance = 2.0 }
+            take-off    = { level = 100.0, tolerance = 2.0 }
+
+        May be empty only with ``learn_levels = true``.
+    quality : "gaussian" | "linear", default "gaussian"
+        Q_FR as a function of the distance to the reference (see above).
+    learn_levels : bool, default false
+        Learn the reference levels in ``fit`` from the ground-test blocks: the plateau
+        levels found are sorted and neighbours closer than ``merge_distance`` merged
+        (duration-weighted mean level). Clusters are named one to one by the
+        configured regimes, nearest pairs first (a named cluster keeps the configured
+        tolerance); configured regimes with no cluster are dropped; clusters left
+        unnamed are called ``regime-1 .. regime-n`` (in increasing level) with
+        tolerance ``learned_tolerance``.
+    merge_distance : float, signal units, > 0, default 2.0
+        Plateau levels closer than this are one regime (``learn_levels`` only).
+    learned_tolerance : float, signal units, > 0, default 3.0
+        Classification tolerance of a learnt, unnamed regime.
+
+    Learnt: ``regimes_`` (names), ``levels_`` and ``tolerances_`` (arrays, same order).
+    """
+
+    stage_kind = "regime_detector"
+    stage_name = "plateau"
+
+    def __init__(
+        self,
+        min_duration: float = 30.0,
+        tolerance: float = 1.0,
+        regimes: dict[str, dict[str, float]] = DEFAULT_REGIMES,
+        quality: Literal["gaussian", "linear"] = "gaussian",
+        learn_levels: bool = False,
+        merge_distance: float = 2.0,
+        learned_tolerance: float = 3.0,
+    ):
+        self.min_duration = min_duration
+        self.tolerance = tolerance
+        self.regimes = regimes
+        self.quality = quality
+        self.learn_levels = learn_levels
+        self.merge_distance = merge_distance
+        self.learned_tolerance = learned_tolerance
+
+    # ------------------------------------------------------------------ params
+
+    def check_params(self) -> None:
+        for name in ("min_duration", "tolerance", "merge_distance", "learned_tolerance"):
+            value = getattr(self, name)
+            if not _number(value) or value <= 0:
+                raise ParamError(name, f"expected a positive number, got {value!r}")
+        if self.quality not in ("gaussian", "linear"):
+            raise ParamError("quality", f"expected 'gaussian' or 'linear', got {self.quality!r}")
+        if not isinstance(self.learn_levels, bool):
+            raise ParamError("learn_levels", f"expected true or false, got {self.learn_levels!r}")
+        if not isinstance(self.regimes, Mapping):
+            raise ParamError("regimes", f"expected a table of regimes, got {self.regimes!r}")
+        if not self.regimes and not self.learn_levels:
+            raise ParamError(
+                "regimes", "no regime configured: give at least one { level, tolerance } or set learn_levels = true"
+            )
+        for name, spec in self.regimes.items():
+            where = f"regimes.{name}"
+            if not isinstance(spec, Mapping):
+                raise ParamError(where, f"expected a table {{ level = ..., tolerance = ... }}, got {spec!r}")
+            unknown = sorted(set(spec) - set(_REGIME_KEYS))
+            if unknown:
+                raise ParamError(f"{where}.{unknown[0]}", "unknown key; valid: level, tolerance")
+            for key in _REGIME_KEYS:
+                if key not in spec:
+                    raise ParamError(f"{where}.{key}", "missing")
+            if not _number(spec["level"]):
+                raise ParamError(f"{where}.level", f"expected a number, got {spec['level']!r}")
+            if not _number(spec["tolerance"]) or spec["tolerance"] <= 0:
+                raise ParamError(f"{where}.tolerance", f"expected a positive number, got {spec['tolerance']!r}")
+
+    # ------------------------------------------------------------------ fit
+
+    def _configured(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+        names = tuple(self.regimes)
+        levels = np.array([float(self.regimes[r]["level"]) for r in names], dtype=float)
+        tols = np.array([float(self.regimes[r]["tolerance"]) for r in names], dtype=float)
+        return names, levels, tols
+
+    def fit(self, blocks: Sequence[SignalBlock]) -> "PlateauDetector":
+        """Record the configured references, or learn them (``learn_levels``)."""
+        self.check_params()
+        names, levels, tols = self._configured()
+        if not self.learn_levels:
+            order = np.argsort(levels, kind="stable")
+            self.regimes_ = tuple(names[i] for i in order)
+            self.levels_ = levels[order]
+            self.tolerances_ = tols[order]
+            return self
+        found_levels, found_weights = [], []
+        for block in blocks:
+            signal = self._signal(block)
+            for a, b in plateaus(signal, self._length(block), self.tolerance):
+                found_levels.append(float(np.mean(signal[a:b])))
+                found_weights.append(float(b - a))
+        if not found_levels:
+            raise DataError(
+                "regime_signal: no stable plateau found in the calibration blocks "
+                f"(min_duration = {self.min_duration} s, tolerance = {self.tolerance})"
+            )
+        lv = np.array(found_levels)
+        w = np.array(found_weights)
+        order = np.argsort(lv, kind="stable")
+        lv, w = lv[order], w[order]
+        # Cluster: a new cluster starts where the gap to the previous sorted level is
+        # at least merge_distance (single linkage on the line).
+        cluster_id = np.concatenate(([0], np.cumsum(np.diff(lv) >= self.merge_distance)))
+        n_clusters = int(cluster_id[-1]) + 1
+        centres = np.array(
+            [np.average(lv[cluster_id == c], weights=w[cluster_id == c]) for c in range(n_clusters)]
+        )
+        cl_names: list[str | None] = [None] * n_clusters
+        cl_tols = np.full(n_clusters, float(self.learned_tolerance))
+        if names:
+            # One-to-one naming, nearest (cluster, configured regime) pairs first.
+            dist = np.abs(centres[:, None] - levels[None, :])
+            taken = set()
+            for flat in np.argsort(dist, axis=None, kind="stable"):
+                c, r = divmod(int(flat), len(names))
+                if cl_names[c] is None and r not in taken:
+                    cl_names[c] = names[r]
+                    cl_tols[c] = tols[r]
+                    taken.add(r)
+        unnamed = 0
+        final = []
+        for c in range(n_clusters):
+            if cl_names[c] is None:
+                unnamed += 1
+                final.append(f"regime-{unnamed}")
+            else:
+                final.append(cl_names[c])
+        self.regimes_ = tuple(final)
+        self.levels_ = centres
+        self.tolerances_ = cl_tols
+        return self
+
+    # ------------------------------------------------------------------ helpers
+
+    def _length(self, block: SignalBlock) -> int:
+        if not (block.dt > 0):
+            raise DataError(f"recording {block.recording!r}: sampling period dt must be positive, got {block.dt}")
+        return max(1, int(math.ceil(self.min_duration / block.dt - 1e-9)))
+
+    def _signal(self, block: SignalBlock) -> np.ndarray:
+        if block.regime_signal is None:
+            raise DataError(
+                f"recording {block.recording!r}: the plateau regime detector needs a regime_signal "
+                "(signals.regime, e.g. N2); use the 'single' detector for data without one"
+            )
+        return block.regime_signal
+
+    def _references(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+        if hasattr(self, "regimes_"):
+            return self.regimes_, np.asarray(self.levels_, dtype=float), np.asarray(self.tolerances_, dtype=float)
+        if self.learn_levels:
+            raise DataError("plateau regime detector: learn_levels = true needs fit() before use")
+        return self._configured()
+
+    def _quality(self, distance: float, tol: float) -> float:
+        if self.quality == "linear":
+            return float(max(0.0, 1.0 - distance / tol))
+        sigma = tol / 3.0
+        return float(math.exp(-0.5 * (distance / sigma) ** 2))
+
+    def match(self, level: float) -> RegimeMatch | None:
+        """The regime of a stable level: nearest reference whose tolerance contains it."""
+        names, levels, tols = self._references()
+        if not names:
+            return None
+        dist = np.abs(levels - level)
+        candidates = np.flatnonzero(dist <= tols)
+        if candidates.size == 0:
+            return None
+        best = int(candidates[np.argmin(dist[candidates])])
+        return RegimeMatch(regime=names[best], quality=self._quality(float(dist[best]), float(tols[best])), level=float(level))
+
+    # ------------------------------------------------------------------ protocol
+
+    def segments(self, block: SignalBlock) -> list[Segment]:
+        """Classified stable plateaus of one block, absolute indices (block.start + i)."""
+        signal = self._signal(block)
+        out = []
+        for a, b in plateaus(signal, self._length(block), self.tolerance):
+            level = float(np.mean(signal[a:b]))
+            m = self.match(level)
+            if m is None:
+                continue
+            out.append(
+                Segment(
+                    recording=block.recording,
+                    start=block.start + a,
+                    stop=block.start + b,
+                    regime=m.regime,
+                    quality=m.quality,
+                    level=level,
+                )
+            )
+        return out
+
+    def classify(self, block: SignalBlock) -> RegimeMatch | None:
+        """RegimeMatch when the whole window is stable and its level classifies, else None."""
+        signal = self._signal(block)
+        if signal.shape[0] == 0:
+            return None
+        if float(np.max(signal) - np.min(signal)) > 2.0 * self.tolerance:
+            return None
+        return self.match(float(np.mean(signal)))
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [PlateauDetector]

@@ -1,0 +1,71 @@
+"""The 'single' regime detector: the whole recording is one regime (test benches)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+from loopwatch.errors import ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import RegimeMatch, Segment, SignalBlock
+
+
+class SingleRegime(StageBase):
+    """One regime for everything: each block is one segment with Q_FR = 1.
+
+    For test-bench loops with no regime signal (``block.regime_signal`` may be None):
+    flight-regime identification (paper, Figure 3) is skipped, every block is a single
+    segment of the regime ``name`` and every monitoring window classifies to it with
+    quality 1. A segment's / match's ``level`` is the mean regime signal when there is
+    one, else 0.0.
+
+    Parameters
+    ----------
+    name : str, non-empty, default "all"
+        The name of the one regime.
+
+    Learnt: ``regimes_ = (name,)``.
+    """
+
+    stage_kind = "regime_detector"
+    stage_name = "single"
+
+    def __init__(self, name: str = "all"):
+        self.name = name
+
+    def check_params(self) -> None:
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ParamError("name", f"expected a non-empty string, got {self.name!r}")
+
+    def fit(self, blocks: Sequence[SignalBlock]) -> "SingleRegime":
+        self.check_params()
+        self.regimes_ = (self.name,)
+        return self
+
+    @staticmethod
+    def _level(block: SignalBlock) -> float:
+        if block.regime_signal is None or len(block) == 0:
+            return 0.0
+        return float(block.regime_signal.mean())
+
+    def segments(self, block: SignalBlock) -> list[Segment]:
+        if len(block) == 0:
+            return []
+        return [
+            Segment(
+                recording=block.recording,
+                start=block.start,
+                stop=block.start + len(block),
+                regime=self.name,
+                quality=1.0,
+                level=self._level(block),
+            )
+        ]
+
+    def classify(self, block: SignalBlock) -> RegimeMatch:
+        return RegimeMatch(regime=self.name, quality=1.0, level=self._level(block))
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [SingleRegime]

@@ -1,0 +1,429 @@
+"""Scores: cross-projection residuals and Mahalanobis Z^2 (paper, eqs. 7-8).
+
+Two scorers (ALGORITHM.md §5):
+
+- ``cross-projection``: each indicator is regressed on the others (eq. 7), the residual
+  vector z is standardised by its calibration mean and covariance and summed into the
+  Hotelling / Mahalanobis score Z^2 (eq. 8), nominally chi^2(dof); the local scores
+  z~_j say which indicator's relationship to the others moved.
+- ``single-indicator``: the loss-ratio-only path, Z^2 = e0 (only MSE0 is learnt, by the
+  indicator itself).
+
+A note on eq. (7)-(8) with all m indicators: the residuals are an invertible linear
+map of the indicators, z = (I - C) e - c0, and the covariance of z is learnt on the same
+vectors, so the global Z^2 of the cross-projection equals the plain Mahalanobis distance
+of e (up to rounding; ``regression=False`` computes the latter and the tests check the
+identity). What the regression changes is the *local* scores: z~_j is the part of e_j
+that its usual relation to the other indicators does not explain, which localises a
+fault far better than a standardised e_j would.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Sequence
+
+import numpy as np
+from scipy import linalg, stats
+
+from loopwatch.errors import DataError, EstimationError, ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import Scores
+
+# Relative spread below which a calibration column counts as constant: its values then
+# carry only rounding noise (e.g. spectral_energy of an input absent from the model).
+_CONSTANT_RTOL = 1e-12
+
+
+def _as_indicator_matrix(indicators: np.ndarray, names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Validate the (P, m) calibration matrix and its names; return float copies."""
+    try:
+        e = np.array(indicators, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"indicator vectors are not numeric: {exc}") from None
+    names = tuple(str(n) for n in names)
+    if e.ndim != 2:
+        raise DataError(f"indicator vectors must be a (P, m) matrix, got shape {e.shape}")
+    if e.shape[1] != len(names):
+        raise DataError(
+            f"indicator vectors have {e.shape[1]} columns but {len(names)} names: {', '.join(names)}"
+        )
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise DataError(f"duplicate indicator names: {', '.join(dup)}")
+    bad = ~np.isfinite(e)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise DataError(
+            f"indicator {names[col]!r} is not finite ({e[row, col]}) in calibration vector {row}"
+        )
+    return e, names
+
+
+def _as_indicator_vector(indicators: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    try:
+        e = np.array(indicators, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"indicator vector is not numeric: {exc}") from None
+    if e.shape != (len(names),):
+        raise DataError(
+            f"indicator vector must have shape ({len(names)},) for indicators "
+            f"{', '.join(names)}; got shape {e.shape}"
+        )
+    bad = np.flatnonzero(~np.isfinite(e))
+    if bad.size:
+        j = bad[0]
+        raise DataError(f"indicator {names[j]!r} is not finite ({e[j]})")
+    return e
+
+
+class CrossProjectionScorer(StageBase):
+    """Cross-projection residuals z_j and Hotelling / Mahalanobis Z^2 (eqs. 7-8).
+
+    Fit (on P calibration indicator vectors e, shape (P, m)):
+
+    1. Indicators constant on the calibration vectors (peak-to-peak spread at most
+       1e-12 of their largest magnitude, e.g. the spectral energy of an input absent
+       from the model) are dropped from the scoring; their names are in ``dropped_``
+       and their z and local scores are 0. Fewer than one informative indicator left
+       raises EstimationError.
+    2. Eq. (7): for each remaining indicator j, least squares with intercept
+       ``e_hat_j = c_j0 + sum_{i != j} c_ji e_i`` (on standardised columns, with the
+       minimum-norm solution when the others are collinear), residual z_j = e_j - e_hat_j.
+       With ``regression=False``, z = e (plain Mahalanobis on the indicators).
+    3. Mean z_bar and covariance Sigma *of z* (ALGORITHM.md §5; the paper writes "of
+       e"; of z is what makes eq. (8) and the local scores consistent). Residuals whose
+       variance is below var(e_j) / ``max_condition`` (e_j is an exact linear
+       combination of the others, so z_j is rounding noise) are excluded from Z^2,
+       named in ``degenerate_``, and get local score 0.
+    4. Inverse of Sigma, computed on its correlation matrix R (so the decision is
+       invariant to the indicators' units): Cholesky when cond(R) <= ``max_condition``;
+       otherwise (or if Cholesky fails) the pseudo-inverse restricted to the
+       eigenvectors with eigenvalue > lambda_max / ``max_condition``, and the
+       degrees of freedom ``dof_`` become that rank.
+
+    Robust calibration (§6, "removing the worst outliers until P good observations
+    remain"): with h = ceil(``keep`` x P) and T = ``outlier_iterations``, for
+    t = 1..T the stage fits steps 1-4 on the currently kept vectors, computes Z^2 of
+    *all* P calibration vectors under that fit, and keeps the n_t = P - (P - h) t / T
+    (rounded) vectors with the smallest Z^2 (so the kept set shrinks gradually and a
+    vector dropped early can come back, like the C-steps of MCD). The final fit uses
+    the h kept vectors; ``inliers_`` is their boolean mask. Trimming the 1 - keep most
+    extreme vectors shrinks Sigma; with ``consistency_correction`` Sigma is multiplied
+    by keep / F_{chi2(dof+2)}(chi2_dof^{-1}(keep)) (Croux & Haesbroeck 1999), which
+    makes Z^2 of Gaussian data chi^2(dof) again.
+
+    Score: Z^2 = (z - z_bar)' Sigma^{-1} (z - z_bar) (eq. 8), computed as
+    ||W (z - z_bar)||^2 with the whitening matrix ``whitening_``, nominally chi^2(dof_)
+    for Gaussian indicators; local z~_j = (z_j - z_bar_j) / sigma_j, sigma_j =
+    sqrt(Sigma_jj) (eq. 8's diagonal).
+
+    Parameters
+    ----------
+    regression : bool, default True
+        True: eq. (7) cross-projection residuals. False: z = e (comparison baseline;
+        same Z^2, local scores are then standardised indicators).
+    keep : float in (0, 1], default 0.9
+        Fraction of the calibration vectors kept by the outlier removal.
+    outlier_iterations : int >= 0, default 5
+        Refits of the outlier removal; 0 (or keep = 1) disables it.
+    consistency_correction : bool, default True
+        Rescale the trimmed covariance so Z^2 stays chi^2 for Gaussian data.
+    ridge : float in [0, 1), default 0.0
+        Shrinkage of the residuals' correlation matrix toward the identity,
+        R <- (1 - ridge) R + ridge I (variances unchanged, so local scores are too;
+        Z^2 is then no longer exactly chi^2). For short calibrations.
+    max_condition : float > 1, default 1e12
+        Largest condition number accepted for a Cholesky inverse (see step 4), and
+        the variance ratio that marks a degenerate residual (step 3).
+    transform : "cube-root", "log" or "none", default "cube-root"
+        Step 0, before eq. (7), applied to every indicator that is strictly positive
+        on all calibration vectors (loss ratio, spectral energies; ``log_mask_``).
+        Those indicators are ratios of variances and quadratic forms of parameter
+        errors: right-skewed and chi^2-like, so a Gaussian Mahalanobis score on the raw
+        values has far heavier tails than chi^2(dof) (measured on healthy simulated
+        flights: 5-15 % of windows above the 1e-4 quantile). "cube-root" is the
+        Wilson-Hilferty transform, under which a chi^2 variable is close to Gaussian;
+        it keeps a fault's contrast (a 100x rise of e_j is a 4.6x rise of its cube root)
+        and Z^2 stays invariant to a positive rescaling of the indicator. "log" is more
+        Gaussian still for very skewed indicators but compresses faults (100x -> +4.6).
+        With "log", values below ``log_floor_`` (1e-3 of the smallest calibration
+        value) are clipped to it. Z^2 is invariant to any affine map of the other
+        (untransformed) indicators.
+    """
+
+    stage_kind = "scorer"
+    stage_name = "cross-projection"
+
+    def __init__(
+        self,
+        regression: bool = True,
+        keep: float = 0.9,
+        outlier_iterations: int = 5,
+        consistency_correction: bool = True,
+        ridge: float = 0.0,
+        max_condition: float = 1e12,
+        transform: Literal["cube-root", "log", "none"] = "cube-root",
+    ):
+        self.transform = transform
+        self.regression = regression
+        self.keep = keep
+        self.outlier_iterations = outlier_iterations
+        self.consistency_correction = consistency_correction
+        self.ridge = ridge
+        self.max_condition = max_condition
+
+    def check_params(self) -> None:
+        if self.transform not in ("cube-root", "log", "none"):
+            raise ParamError("transform", f"expected 'cube-root', 'log' or 'none', got {self.transform!r}")
+        if not (isinstance(self.keep, (int, float)) and 0.0 < self.keep <= 1.0):
+            raise ParamError("keep", f"expected a fraction in (0, 1], got {self.keep!r}")
+        if not isinstance(self.outlier_iterations, int) or self.outlier_iterations < 0:
+            raise ParamError(
+                "outlier_iterations", f"expected an integer >= 0, got {self.outlier_iterations!r}"
+            )
+        if not (isinstance(self.ridge, (int, float)) and 0.0 <= self.ridge < 1.0):
+            raise ParamError("ridge", f"expected a number in [0, 1), got {self.ridge!r}")
+        if not (isinstance(self.max_condition, (int, float)) and self.max_condition > 1.0
+                and math.isfinite(self.max_condition)):
+            raise ParamError(
+                "max_condition", f"expected a finite number > 1, got {self.max_condition!r}"
+            )
+
+    # ------------------------------------------------------------------ fit
+
+    def fit(self, indicators: np.ndarray, names: Sequence[str]) -> "CrossProjectionScorer":
+        self.check_params()
+        e, names = _as_indicator_matrix(indicators, names)
+        p, m = e.shape
+        if self.transform != "none" and p:
+            mask = np.all(e > 0.0, axis=0)
+        else:
+            mask = np.zeros(m, dtype=bool)
+        floor = np.where(mask, 1e-3 * np.min(np.where(e > 0, e, np.inf), axis=0), 0.0) if p else np.zeros(m)
+        self.log_mask_ = mask
+        self.log_floor_ = floor
+        e = self._transformed(e)
+        trimming = self.keep < 1.0 and self.outlier_iterations > 0
+        h = math.ceil(self.keep * p - 1e-9) if trimming else p
+        if p <= m + 1 or h <= m + 1:
+            # smallest P with ceil(keep P) > m + 1, i.e. keep P > m + 1
+            need = max(m + 2, math.floor((m + 1) / self.keep + 1e-9) + 1)
+            raise EstimationError(
+                f"cross-projection scorer needs more than m + 1 = {m + 1} calibration windows "
+                f"for {m} indicators" + (f" (at least {need} with keep = {self.keep})" if trimming else "")
+                + f"; got {p}"
+            )
+
+        inliers = np.ones(p, dtype=bool)
+        state = self._fit_subset(e, names)
+        if trimming:
+            for t in range(1, self.outlier_iterations + 1):
+                z2 = self._z2_rows(state, e)
+                n_t = max(h, int(round(p - (p - h) * t / self.outlier_iterations)))
+                order = np.argsort(z2, kind="stable")
+                inliers = np.zeros(p, dtype=bool)
+                inliers[order[:n_t]] = True
+                state = self._fit_subset(e[inliers], names)
+            if self.consistency_correction:
+                # Croux & Haesbroeck (1999): E[trimmed Sigma] = c^-1 Sigma for Gaussian data.
+                q = h / p
+                dof = state["dof"]
+                c = q / stats.chi2.cdf(stats.chi2.ppf(q, dof), dof + 2)
+                state["whitening"] = state["whitening"] / math.sqrt(c)
+                state["sigma"] = state["sigma"] * math.sqrt(c)
+
+        self.names_ = names
+        self.dropped_ = state["dropped"]
+        self.degenerate_ = state["degenerate"]
+        self.used_ = state["used"]
+        self.intercepts_ = state["intercepts"]
+        self.coefficients_ = state["coefficients"]
+        self.z_mean_ = state["z_mean"]
+        self.sigma_ = state["sigma"]
+        self.whitening_ = state["whitening"]
+        self.dof_ = int(state["dof"])
+        self.inliers_ = inliers
+        self.n_calibration_ = int(inliers.sum())
+        return self
+
+    def _fit_subset(self, e: np.ndarray, names: tuple[str, ...]) -> dict:
+        """Steps 1-4 of the class docstring on the rows ``e`` (h, m)."""
+        n, m = e.shape
+        spread = np.ptp(e, axis=0)
+        scale = np.max(np.abs(e), axis=0)
+        informative = spread > _CONSTANT_RTOL * scale
+        if not informative.any():
+            raise EstimationError(
+                "cross-projection scorer: every indicator is constant on the calibration "
+                f"windows ({', '.join(names)}); nothing to score"
+            )
+        idx = np.flatnonzero(informative)
+        dropped = tuple(names[j] for j in np.flatnonzero(~informative))
+        ei = e[:, idx]
+        mean = ei.mean(axis=0)
+        std = ei.std(axis=0)
+        k = idx.size
+
+        # Eq. (7) on standardised columns (scale-free conditioning), mapped back to units.
+        coefficients = np.zeros((m, m))
+        intercepts = np.zeros(m)
+        if self.regression and k > 1:
+            u = (ei - mean) / std
+            for a in range(k):
+                others = [b for b in range(k) if b != a]
+                beta, *_ = np.linalg.lstsq(u[:, others], u[:, a], rcond=None)
+                c = beta * std[a] / std[others]
+                coefficients[idx[a], idx[others]] = c
+                intercepts[idx[a]] = mean[a] - c @ mean[others]
+        z = self._residuals(e, intercepts, coefficients)[:, idx]
+        z_mean = z.mean(axis=0)
+        var_z = z.var(axis=0, ddof=1)
+        var_e = ei.var(axis=0, ddof=1)
+        ok = var_z > var_e / self.max_condition
+        if not ok.any():
+            raise EstimationError(
+                "cross-projection scorer: every informative indicator is an exact linear "
+                f"combination of the others ({', '.join(names[j] for j in idx)}); "
+                "use regression = false or remove the redundant indicators"
+            )
+        degenerate = tuple(names[idx[a]] for a in np.flatnonzero(~ok))
+        used = idx[ok]
+        zu = z[:, ok]
+        cov = np.atleast_2d(np.cov(zu, rowvar=False, ddof=1))
+        sd = np.sqrt(np.diag(cov))
+        corr = cov / np.outer(sd, sd)
+        corr = (1.0 - self.ridge) * corr + self.ridge * np.eye(used.size)
+        corr = 0.5 * (corr + corr.T)
+        inv_root = self._inverse_root(corr)
+        sigma = np.zeros(m)
+        sigma[used] = sd
+        z_mean_full = np.zeros(m)
+        z_mean_full[idx] = z_mean
+        return {
+            "dropped": dropped,
+            "degenerate": degenerate,
+            "used": used.astype(int),
+            "intercepts": intercepts,
+            "coefficients": coefficients,
+            "z_mean": z_mean_full,
+            "sigma": sigma,
+            # Z^2 = ||W (z_used - z_bar_used)||^2, W = R^{-1/2} D^{-1/2} (R = correlation of z)
+            "whitening": inv_root / sd[None, :],
+            "dof": inv_root.shape[0],
+        }
+
+    def _inverse_root(self, corr: np.ndarray) -> np.ndarray:
+        """W with W' W = R^{-1} (Cholesky) or R^+ on its non-null space (rank rows)."""
+        eigval, eigvec = np.linalg.eigh(corr)
+        top = eigval[-1]
+        if eigval[0] > 0 and top / eigval[0] <= self.max_condition:
+            try:
+                chol = np.linalg.cholesky(corr)
+            except np.linalg.LinAlgError:
+                chol = None
+            if chol is not None:
+                # R = L L' => R^{-1} = L^{-T} L^{-1}: W = L^{-1}.
+                return linalg.solve_triangular(chol, np.eye(corr.shape[0]), lower=True)
+        keep = eigval > top / self.max_condition
+        return eigvec[:, keep].T / np.sqrt(eigval[keep])[:, None]
+
+    @staticmethod
+    def _residuals(e: np.ndarray, intercepts: np.ndarray, coefficients: np.ndarray) -> np.ndarray:
+        # z = e - (c0 + C e), C with zero diagonal (eq. 7); rows are vectors.
+        return e - intercepts - e @ coefficients.T
+
+    def _transformed(self, e: np.ndarray) -> np.ndarray:
+        """Step 0: cube root or log of the indicators in ``log_mask_``."""
+        mask = getattr(self, "log_mask_", None)
+        if mask is None or not mask.any():
+            return e
+        out = np.array(e, dtype=float, copy=True)
+        if self.transform == "log":
+            out[..., mask] = np.log(np.maximum(out[..., mask], self.log_floor_[mask]))
+        else:
+            out[..., mask] = np.cbrt(out[..., mask])
+        return out
+
+    def _z2_rows(self, state: dict, e: np.ndarray) -> np.ndarray:
+        z = self._residuals(e, state["intercepts"], state["coefficients"])
+        used = state["used"]
+        d = (z[:, used] - state["z_mean"][used]) @ state["whitening"].T
+        return np.sum(d * d, axis=1)
+
+    # ------------------------------------------------------------------ score
+
+    def score(self, indicators: np.ndarray) -> Scores:
+        if not hasattr(self, "whitening_"):
+            raise EstimationError("cross-projection scorer: score() called before fit()")
+        e = self._transformed(_as_indicator_vector(indicators, tuple(self.names_)))
+        used = np.asarray(self.used_, dtype=int)
+        z_all = e - self.intercepts_ - self.coefficients_ @ e
+        z = np.zeros_like(e)
+        local = np.zeros_like(e)
+        dev = z_all[used] - self.z_mean_[used]
+        keep = np.zeros(e.shape[0], dtype=bool)
+        # Dropped (constant) and degenerate indicators stay at 0.
+        informative = [j for j, n in enumerate(self.names_) if n not in self.dropped_]
+        keep[informative] = True
+        z[keep] = z_all[keep]
+        local[used] = dev / self.sigma_[used]
+        w = self.whitening_ @ dev
+        return Scores(z=z, local=local, z2=float(w @ w), dof=self.dof_)
+
+
+class SingleIndicatorScorer(StageBase):
+    """One indicator taken as the score, Z^2 = e_j (the loss-ratio-only path, §5).
+
+    "With the loss ratio alone, Z^2 = e0 and only MSE0 is learnt" (ALGORITHM.md §5):
+    nothing is learnt here (MSE0 belongs to the loss-ratio indicator); ``fit`` only
+    checks the named indicator exists and records its column. dof = 1 is nominal: e0 is
+    not chi^2(1) (it is about 1 on healthy data), so pair this scorer with an alarm
+    rule of method "k-sigma", "quantile" or "expert", not "chi2".
+
+    ``score`` returns z = local = the indicator vector with every other indicator set to
+    0 (so the vectors keep the length and order of the indicator names, as with the
+    cross-projection scorer), and Z^2 = e_j.
+
+    Parameters
+    ----------
+    indicator : str, default "loss_ratio"
+        Name of the indicator column used as the score (eq. 4's e0 by default).
+    """
+
+    stage_kind = "scorer"
+    stage_name = "single-indicator"
+
+    def __init__(self, indicator: str = "loss_ratio"):
+        self.indicator = indicator
+
+    def check_params(self) -> None:
+        if not isinstance(self.indicator, str) or not self.indicator:
+            raise ParamError("indicator", f"expected an indicator name, got {self.indicator!r}")
+
+    def fit(self, indicators: np.ndarray, names: Sequence[str]) -> "SingleIndicatorScorer":
+        self.check_params()
+        e, names = _as_indicator_matrix(indicators, names)
+        if self.indicator not in names:
+            raise EstimationError(
+                f"single-indicator scorer: indicator {self.indicator!r} is not among the "
+                f"pipeline's indicators ({', '.join(names) or 'none'})"
+            )
+        self.names_ = names
+        self.index_ = names.index(self.indicator)
+        self.n_calibration_ = int(e.shape[0])
+        return self
+
+    def score(self, indicators: np.ndarray) -> Scores:
+        if not hasattr(self, "index_"):
+            raise EstimationError("single-indicator scorer: score() called before fit()")
+        e = _as_indicator_vector(indicators, tuple(self.names_))
+        z = np.zeros_like(e)
+        z[self.index_] = e[self.index_]
+        return Scores(z=z, local=z.copy(), z2=float(e[self.index_]), dof=1)
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [CrossProjectionScorer, SingleIndicatorScorer]

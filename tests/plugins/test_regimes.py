@@ -1,0 +1,270 @@
+"""Regime detectors: 'plateau' (paper Figure 3, ALGORITHM.md §3.1) and 'single'."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loopwatch.errors import DataError, PluginError
+from loopwatch.registry import get_registry
+from loopwatch.types import SignalBlock
+from loopwatch.plugins.regimes.plateau import DEFAULT_REGIMES, PlateauDetector, plateaus, stable_window_starts
+
+RATE = 10.0  # Hz
+DT = 1.0 / RATE
+NOISE_SD = 0.1  # % rpm; max |noise| over 10^4 samples stays well below the tolerance 1.0
+
+
+def registry():
+    return get_registry(autoload=False)
+
+
+def n2_profile(levels, durations, ramp_rate=4.0, seed=0):
+    """Piecewise-linear N2: plateaus joined by ramps of ``ramp_rate`` %/s, plus noise.
+
+    Returns the signal and the true plateau spans [a, b) in samples.
+    """
+    pieces, spans, pos = [], [], 0
+    for i, (level, dur) in enumerate(zip(levels, durations)):
+        if i > 0:
+            prev = levels[i - 1]
+            n_ramp = int(np.ceil(abs(level - prev) / ramp_rate * RATE))
+            ramp = np.linspace(prev, level, n_ramp + 2)[1:-1]
+            pieces.append(ramp)
+            pos += ramp.size
+        n = int(round(dur * RATE))
+        pieces.append(np.full(n, float(level)))
+        spans.append((pos, pos + n))
+        pos += n
+    signal = np.concatenate(pieces)
+    rng = np.random.default_rng(seed)
+    return signal + NOISE_SD * rng.standard_normal(signal.size), spans
+
+
+def block_of(signal, start=0, recording="rec"):
+    n = signal.size
+    return SignalBlock(
+        y=np.zeros(n), x=np.zeros((n, 1)), input_names=("u",), regime_signal=signal,
+        start=start, dt=DT, recording=recording,
+    )
+
+
+# --------------------------------------------------------------------------- plateau
+
+
+def test_plateau_is_registered_with_default_regimes():
+    det = registry().create("regime_detector", {"use": "plateau"})
+    assert isinstance(det, PlateauDetector)
+    assert det.regimes == DEFAULT_REGIMES
+
+
+@pytest.mark.parametrize("ramp_rate", [2.0, 4.0])
+def test_plateaus_found_with_boundaries_within_tolerance_over_ramp_rate_and_correct_labels(ramp_rate):
+    levels = [62.0, 100.0, 96.0, 92.0, 72.0, 80.0, 62.0]
+    names = ["ground-idle", "take-off", "climb", "cruise", "descent", "approach", "ground-idle"]
+    signal, spans = n2_profile(levels, [120, 60, 200, 300, 150, 100, 90], ramp_rate=ramp_rate, seed=1)
+    det = PlateauDetector(min_duration=30.0, tolerance=1.0).fit([])
+    segs = det.segments(block_of(signal))
+    assert [s.regime for s in segs] == names
+    # A ramp sample within `tolerance` of the level may join the plateau: at most
+    # tolerance / ramp_rate seconds, plus 2 samples of rounding.
+    allowed = 1.0 / ramp_rate * RATE + 2
+    for seg, (a, b) in zip(segs, spans):
+        assert abs(seg.start - a) <= allowed
+        assert abs(seg.stop - b) <= allowed
+        assert abs(seg.level - levels[names.index(seg.regime)]) < 0.1
+        assert seg.quality > 0.9
+        assert seg.recording == "rec"
+
+
+def test_segment_indices_are_absolute_block_start_based():
+    signal, _ = n2_profile([62.0, 92.0], [100, 100], seed=2)
+    det = PlateauDetector().fit([])
+    rel = det.segments(block_of(signal, start=0))
+    shifted = det.segments(block_of(signal, start=12345))
+    assert len(rel) == 2
+    assert [(s.start + 12345, s.stop + 12345) for s in rel] == [(s.start, s.stop) for s in shifted]
+
+
+@pytest.mark.parametrize("quality", ["gaussian", "linear"])
+def test_quality_decreases_with_distance_from_reference(quality):
+    regimes = {"idle": {"level": 62.0, "tolerance": 2.0}}
+    det = PlateauDetector(min_duration=20.0, tolerance=0.5, regimes=regimes, quality=quality).fit([])
+    qualities = []
+    for offset in [0.0, 0.4, 0.8, 1.2, 1.6]:
+        signal = 62.0 + offset + 0.01 * np.random.default_rng(3).standard_normal(400)
+        segs = det.segments(block_of(signal))
+        assert len(segs) == 1 and segs[0].regime == "idle"
+        qualities.append(segs[0].quality)
+        m = det.classify(block_of(signal))
+        assert m is not None and m.quality == pytest.approx(segs[0].quality, abs=1e-12)
+    assert qualities[0] == pytest.approx(1.0, abs=1e-3)
+    assert all(q1 > q2 for q1, q2 in zip(qualities, qualities[1:]))
+    assert all(0.0 <= q <= 1.0 for q in qualities)
+
+
+def test_gaussian_quality_is_exp_of_three_sigma_tolerance():
+    det = PlateauDetector(regimes={"r": {"level": 50.0, "tolerance": 3.0}}).fit([])
+    m = det.match(51.0)  # d = 1 = sigma
+    assert m.quality == pytest.approx(np.exp(-0.5), rel=1e-12)
+    lin = PlateauDetector(regimes={"r": {"level": 50.0, "tolerance": 3.0}}, quality="linear").fit([])
+    assert lin.match(51.0).quality == pytest.approx(2.0 / 3.0, rel=1e-12)
+
+
+def test_plateau_farther_than_every_tolerance_is_not_classified():
+    signal, _ = n2_profile([62.0, 84.5, 62.0], [100, 100, 100], seed=4)  # 84.5: 4.5 from approach, 3.5 from reverse
+    det = PlateauDetector().fit([])
+    segs = det.segments(block_of(signal))
+    assert [s.regime for s in segs] == ["ground-idle", "ground-idle"]
+    mid = block_of(signal[1200:1700])
+    assert det.classify(mid) is None
+
+
+def test_nearest_reference_wins_when_tolerances_overlap():
+    regimes = {"a": {"level": 60.0, "tolerance": 5.0}, "b": {"level": 64.0, "tolerance": 5.0}}
+    det = PlateauDetector(regimes=regimes).fit([])
+    assert det.match(61.5).regime == "a"
+    assert det.match(62.5).regime == "b"
+
+
+def test_ramps_give_no_segment_and_classify_none():
+    # 40 % over 400 s: 0.1 %/s, i.e. 3 % per 30 s window > 2 x tolerance.
+    ramp = np.linspace(60.0, 100.0, 4000) + NOISE_SD * np.random.default_rng(5).standard_normal(4000)
+    det = PlateauDetector(min_duration=30.0, tolerance=1.0).fit([])
+    assert det.segments(block_of(ramp)) == []
+    assert det.classify(block_of(ramp[1000:1300])) is None
+
+
+def test_classify_accepts_windows_inside_segments_and_refuses_windows_across_a_transient():
+    signal, spans = n2_profile([62.0, 92.0], [120, 120], seed=6)
+    det = PlateauDetector().fit([])
+    segs = det.segments(block_of(signal))
+    for seg in segs:
+        for a in range(seg.start, seg.stop - 300, 150):
+            m = det.classify(block_of(signal[a : a + 300]))
+            assert m is not None and m.regime == seg.regime
+    across = block_of(signal[spans[0][1] - 150 : spans[1][0] + 150])
+    assert det.classify(across) is None
+
+
+def test_plateau_shorter_than_min_duration_gives_no_segment():
+    signal, _ = n2_profile([62.0, 92.0, 62.0], [100, 20, 100], seed=7)
+    det = PlateauDetector(min_duration=30.0).fit([])
+    assert [s.regime for s in det.segments(block_of(signal))] == ["ground-idle", "ground-idle"]
+
+
+def test_learn_levels_recovers_levels_and_names_by_nearest_configured_regime():
+    truth = [61.0, 93.5, 78.0]
+    sig1, _ = n2_profile([truth[0], truth[1]], [100, 100], seed=8)
+    sig2, _ = n2_profile([truth[2], truth[0], truth[1]], [80, 60, 90], seed=9)
+    det = PlateauDetector(learn_levels=True).fit([block_of(sig1), block_of(sig2)])
+    assert det.regimes_ == ("ground-idle", "approach", "cruise")
+    np.testing.assert_allclose(det.levels_, sorted(truth), atol=0.05)
+    # classification now uses the learnt levels: a 93.5 plateau is 'cruise' with Q ~ 1.
+    segs = det.segments(block_of(sig1))
+    assert segs[1].regime == "cruise" and segs[1].quality > 0.95
+
+
+def test_learn_levels_without_configured_names_numbers_the_regimes():
+    sig, _ = n2_profile([62.0, 90.0, 75.0], [100, 100, 100], seed=10)
+    det = registry().create("regime_detector", {"use": "plateau", "regimes": {}, "learn_levels": True})
+    det.fit([block_of(sig)])
+    assert det.regimes_ == ("regime-1", "regime-2", "regime-3")
+    np.testing.assert_allclose(det.levels_, [62.0, 75.0, 90.0], atol=0.05)
+    np.testing.assert_allclose(det.tolerances_, 3.0)
+    assert det.classify(block_of(sig[:500])).regime == "regime-1"
+
+
+def test_learn_levels_merges_levels_closer_than_merge_distance():
+    sig, _ = n2_profile([62.0, 70.0, 63.0], [100, 100, 100], seed=11)
+    det = PlateauDetector(learn_levels=True, regimes={}, merge_distance=2.0).fit([block_of(sig)])
+    assert det.regimes_ == ("regime-1", "regime-2")
+    assert det.levels_[0] == pytest.approx(62.5, abs=0.1)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), length=st.integers(1, 60), tol=st.floats(0.05, 2.0))
+def test_stable_window_starts_equal_brute_force_range_test(seed, length, tol):
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(200)) * 0.3
+    fast = stable_window_starts(x, length, tol)
+    brute = np.array([x[s : s + length].max() - x[s : s + length].min() <= 2 * tol for s in range(200 - length + 1)])
+    np.testing.assert_array_equal(fast, brute)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
+def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(500)) * 0.2
+    for a, b in plateaus(x, length, tol):
+        assert b - a >= length
+        assert x[a:b].max() - x[a:b].min() <= 2 * tol
+
+
+def test_plateau_detection_on_200000_samples_is_fast():
+    rng = np.random.default_rng(12)
+    levels = rng.choice([62.0, 72.0, 80.0, 92.0, 96.0, 100.0], size=40)
+    signal, _ = n2_profile(list(levels), [480.0] * 40, seed=13)
+    signal = signal[:200_000]
+    det = PlateauDetector().fit([])
+    t = time.perf_counter()
+    segs = det.segments(block_of(signal))
+    elapsed = time.perf_counter() - t
+    assert len(segs) >= 30
+    assert elapsed < 1.0  # measured ~ 0.04 s
+
+
+def test_missing_regime_signal_is_a_data_error():
+    block = SignalBlock(y=np.zeros(10), x=np.zeros((10, 1)), input_names=("u",), recording="bench")
+    with pytest.raises(DataError, match="regime_signal"):
+        PlateauDetector().fit([]).segments(block)
+
+
+@pytest.mark.parametrize(
+    "params, key",
+    [
+        ({"regimes": {}}, "regimes"),
+        ({"tolerance": -1.0}, "tolerance"),
+        ({"min_duration": 0.0}, "min_duration"),
+        ({"merge_distance": 0.0}, "merge_distance"),
+        ({"regimes": {"idle": {"level": 62.0}}}, "regimes.idle.tolerance"),
+        ({"regimes": {"idle": {"level": 62.0, "tolerance": 0.0}}}, "regimes.idle.tolerance"),
+        ({"regimes": {"idle": {"level": "high", "tolerance": 1.0}}}, "regimes.idle.level"),
+        ({"regimes": {"idle": {"level": 62.0, "tolerance": 1.0, "width": 2}}}, "regimes.idle.width"),
+        ({"quality": "cubic"}, "quality"),
+    ],
+)
+def test_plateau_parameter_errors_name_the_parameter(params, key):
+    with pytest.raises(PluginError, match=rf"pipeline\.regime_detector\.{key}:"):
+        registry().create("regime_detector", {"use": "plateau", **params}, "pipeline.regime_detector")
+
+
+# --------------------------------------------------------------------------- single
+
+
+def test_single_detector_makes_one_segment_of_quality_one_without_regime_signal():
+    det = registry().create("regime_detector", {"use": "single", "name": "bench"}).fit([])
+    assert det.regimes_ == ("bench",)
+    block = SignalBlock(y=np.zeros(50), x=np.zeros((50, 1)), input_names=("u",), start=7, recording="r")
+    segs = det.segments(block)
+    assert len(segs) == 1
+    s = segs[0]
+    assert (s.recording, s.start, s.stop, s.regime, s.quality) == ("r", 7, 57, "bench", 1.0)
+    m = det.classify(block.slice(10, 20))
+    assert (m.regime, m.quality) == ("bench", 1.0)
+
+
+def test_single_detector_classifies_even_a_transient():
+    det = registry().create("regime_detector", "single").fit([])
+    ramp = np.linspace(60.0, 100.0, 100)
+    m = det.classify(block_of(ramp))
+    assert m.regime == "all" and m.quality == 1.0
+    assert m.level == pytest.approx(80.0)
+
+
+def test_single_detector_empty_name_is_refused():
+    with pytest.raises(PluginError, match=r"det\.name:"):
+        registry().create("regime_detector", {"use": "single", "name": ""}, "det")

@@ -11,6 +11,7 @@
     [monitor]
     window = 2000                   # N samples per local model
     hop = 20                        # Delta t, in samples
+    settle = 30.0                   # s a regime must have held before its windows count
 
     [calibration]
     score_windows = "ground"        # learn the scorer on ground-test windows, or "online"
@@ -49,7 +50,7 @@ PIPELINE_STAGES: tuple[str, ...] = (
 
 _SECTIONS = ("signals", "monitor", "calibration", "pipeline")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
-_MONITOR_KEYS = ("window", "hop")
+_MONITOR_KEYS = ("window", "hop", "settle")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
 
 
@@ -98,6 +99,7 @@ class PipelineConfig:
     hop: int
     stages: Mapping[str, Mapping[str, Any]]
     indicators: tuple[Mapping[str, Any], ...]
+    settle: float = 0.0
     score_windows: str = "ground"
     online_windows: int = 100
     raw: Mapping[str, Any] = field(default_factory=dict)
@@ -172,6 +174,9 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
     _refuse_unknown(mon, _MONITOR_KEYS, "monitor", fail)
     window = _positive_int(mon, "window", "monitor", fail, default=2000)
     hop = _positive_int(mon, "hop", "monitor", fail, default=20)
+    settle = mon.get("settle", 0.0)
+    if isinstance(settle, bool) or not isinstance(settle, (int, float)) or settle < 0:
+        raise fail("monitor.settle", f"expected a number of seconds >= 0, got {settle!r}")
 
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
@@ -209,6 +214,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         signals=signals,
         window=window,
         hop=hop,
+        settle=float(settle),
         stages=stages,
         indicators=tuple(indicators),
         score_windows=score_windows,

@@ -1,0 +1,114 @@
+"""Charts the CLI writes (matplotlib, PNG, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
+    """Figure 7: the criterion alpha of every candidate per step, the kept one joined."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    steps = [s.step for s in selection.trace]
+    crit = [s.criterion for s in selection.trace]
+    finite = [(s, c) for s, c in zip(steps, crit) if np.isfinite(c)]
+    if finite:
+        ax.scatter(*zip(*finite), s=12, color="0.6", label="candidates")
+    best = {}
+    for s in selection.trace:
+        if np.isfinite(s.criterion) and (s.step not in best or s.criterion < best[s.step].criterion):
+            best[s.step] = s
+    if best:
+        xs = sorted(best)
+        ax.plot(xs, [best[x].criterion for x in xs], "o-", color="C0", label="best of step")
+    acc = [s for s in selection.trace if s.accepted]
+    if acc:
+        ax.plot([s.step for s in acc], [s.criterion for s in acc], "s", color="C3", ms=8,
+                mfc="none", label="accepted")
+    ax.set_xlabel("forward step p")
+    ax.set_ylabel(r"$\alpha_\lambda(r)$ = log MSE$_{test}$ + $\lambda d$")
+    ax.set_title(f"Rank selection, regime {regime}: {selection.orders}")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
+    """Score (Q_FR x Z^2) against threshold over time, regimes shaded, alarms marked."""
+    plt = _plt()
+    rows = frame[frame["recording"] == recording]
+    fig, ax = plt.subplots(figsize=(10, 4))
+    regimes = [r for r in dict.fromkeys(rows["regime"]) if r]
+    colours = {r: plt.cm.tab10(i % 10) for i, r in enumerate(regimes)}
+    t = rows["t_end"].to_numpy()
+    reg = rows["regime"].to_numpy()
+    if len(t):
+        start = 0
+        for i in range(1, len(t) + 1):
+            if i == len(t) or reg[i] != reg[start]:
+                if reg[start]:
+                    ax.axvspan(t[start], t[i - 1], color=colours[reg[start]], alpha=0.12, lw=0)
+                start = i
+    ok = ~rows["skipped"].to_numpy(bool)
+    score = rows["score"].to_numpy(float)
+    ax.plot(t[ok], score[ok], ".", ms=2.5, color="C0", label="score = Q_FR x Z^2")
+    ax.plot(t[ok], rows["threshold"].to_numpy(float)[ok], "-", color="C3", lw=1, label="threshold")
+    alarm = rows["alarm"].to_numpy(bool)
+    if alarm.any():
+        ax.plot(t[alarm], score[alarm], "x", color="C3", ms=5, label="alarm")
+    handles, labels = ax.get_legend_handles_labels()
+    for r in regimes:
+        handles.append(plt.Rectangle((0, 0), 1, 1, color=colours[r], alpha=0.3))
+        labels.append(r)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("score")
+    ax.set_title(f"Control chart: {recording}")
+    ax.legend(handles, labels, fontsize=7, ncol=3, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_series(series: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str | Path, *, title: str,
+                xlabel: str, ylabel: str, marker: float | None = None) -> Path:
+    """Several labelled (x, y) curves on one axis, with an optional vertical marker."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for label, x, y in series:
+        ax.plot(x, y, label=label, lw=1.2)
+    if marker is not None:
+        ax.axvline(marker, color="C3", ls="--", lw=1)
+        ax.plot([marker], [ax.get_ylim()[0]], "*", color="C3", ms=12, clip_on=False)
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

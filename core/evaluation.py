@@ -1,0 +1,961 @@
+"""``loopwatch evaluate``: pipelines compared on scenarios (configs x scenarios x seeds).
+
+Each (config, scenario, seed) is an independent job (``run_job``, a picklable function
+of plain values): simulate the scenario (or read its recorded files), calibrate on its
+ground tests, monitor its flights, score every window against the truth. Jobs return
+plain data (metric rows and per-window arrays), never a Calibration. The metric
+definitions are in specs/evaluation.md; the functions computing them are at the top of
+this module and are tested on hand-built sequences.
+
+Outputs in the output folder: ``metrics.csv``, ``metrics.parquet`` (one row per config x
+scenario x seed x fault), ``summary.md``, ``plots/*.png`` and a self-contained
+``report.html``, each written atomically.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import os
+import re
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from loopwatch.errors import ConfigError, LoopwatchError
+
+#: Fair-threshold target: 1 false alarm per 10 flight hours.
+DEFAULT_TARGET_FAR = 0.1
+
+#: The simulator's truth ``signal`` per fault type (specs/simulator.md, "Faults"), used
+#: when a recorded scenario's truth names a fault type but no signal.
+FAULT_SIGNALS: dict[str, str] = {
+    "position-error": "position", "command-error": "command", "both-error": "both",
+    "leakage": "leakage", "gain-loss": "gain", "damping": "damping", "stiffness": "stiffness",
+    "lvdt-bias": "lvdt", "lvdt-drift": "lvdt", "lvdt-noise": "lvdt", "stuck": "position",
+}
+
+#: Fault isolation hint: the local scores z~_j expected to be the largest at the first
+#: alarm, per truth signal (specs/evaluation.md). Sensor errors on the output (position,
+#: LVDT) break the model's prediction of y: loss ratio. A command acquisition error and
+#: the physical jack faults change the transfer u -> y: the spectral energy of the
+#: command input DMD.
+ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
+    "position": ("loss_ratio",),
+    "lvdt": ("loss_ratio",),
+    "command": ("spectral_energy[DMD]",),
+    "both": ("loss_ratio", "spectral_energy[DMD]"),
+    "leakage": ("spectral_energy[DMD]",),
+    "gain": ("spectral_energy[DMD]",),
+    "damping": ("spectral_energy[DMD]",),
+    "stiffness": ("spectral_energy[DMD]",),
+}
+
+KEY_COLUMNS = ("config", "scenario", "seed", "fault", "severity")
+METRIC_COLUMNS = KEY_COLUMNS + (
+    "signal", "n_flights", "windows",
+    # healthy stretches (fault "none" rows)
+    "exposure_h", "false_alarms", "far_per_h", "flights_with_false_alarm", "arl0_flights",
+    # faulty flights (one row per fault type and severity)
+    "detected", "detection_rate", "delay_s", "delay_windows", "auc",
+    "isolation_top", "isolation_expected", "isolation_match",
+    # common false-alarm-rate threshold
+    "fair_threshold", "fair_far_per_h", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
+    # compute cost (measurements: not reproducible bit for bit)
+    "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
+    "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h",
+    "error",
+)
+#: Columns that are timings, excluded when comparing runs for identity.
+TIMING_COLUMNS = ("calibration_cpu_s", "calibration_cpu_s_per_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h")
+
+
+class EvaluationError(LoopwatchError):
+    """An evaluation cannot start: a missing file, a bad plan or recorded scenario."""
+
+
+# ====================================================================== metrics
+
+
+def midranks(values: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``values``, tied values sharing the mean of their ranks."""
+    v = np.asarray(values, dtype=float)
+    order = np.argsort(v, kind="mergesort")
+    sorted_v = v[order]
+    ranks = np.empty(v.shape[0], dtype=float)
+    n = v.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and sorted_v[j] == sorted_v[i]:
+            j += 1
+        ranks[order[i:j]] = 0.5 * (i + 1 + j)  # mean of ranks i+1 .. j
+        i = j
+    return ranks
+
+
+def mann_whitney_auc(negatives: Sequence[float], positives: Sequence[float]) -> float:
+    """ROC AUC = P(score_pos > score_neg) + 0.5 P(equal), by the Mann-Whitney U statistic.
+
+    U = R_pos - n_pos (n_pos + 1) / 2 with R_pos the sum of the positives' midranks in the
+    pooled sample (ties count one half); AUC = U / (n_pos n_neg). NaN when a class is empty.
+    """
+    neg = np.asarray(negatives, dtype=float)
+    pos = np.asarray(positives, dtype=float)
+    if neg.size == 0 or pos.size == 0:
+        return float("nan")
+    ranks = midranks(np.concatenate([neg, pos]))
+    u = ranks[neg.size:].sum() - pos.size * (pos.size + 1) / 2.0
+    return float(u / (pos.size * neg.size))
+
+
+def roc_curve(negatives: Sequence[float], positives: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(false positive rate, true positive rate) for "alarm when score >= c", every c."""
+    neg = np.sort(np.asarray(negatives, float))
+    pos = np.sort(np.asarray(positives, float))
+    cuts = np.unique(np.concatenate([neg, pos]))[::-1]
+    fpr = (neg.size - np.searchsorted(neg, cuts, side="left")) / max(neg.size, 1)
+    tpr = (pos.size - np.searchsorted(pos, cuts, side="left")) / max(pos.size, 1)
+    return np.concatenate([[0.0], fpr]), np.concatenate([[0.0], tpr])
+
+
+def alarm_episodes(alarm: Sequence[bool]) -> int:
+    """Number of false-alarm events: maximal runs of consecutive alarming windows."""
+    a = np.asarray(alarm, dtype=bool)
+    if a.size == 0:
+        return 0
+    return int(a[0]) + int(np.count_nonzero(a[1:] & ~a[:-1]))
+
+
+def detection_delay(t_end: np.ndarray, alarm: np.ndarray, onset: float) -> tuple[bool, float, float]:
+    """(detected, delay in s, delay in windows) of the first alarm of a window ending at or after onset.
+
+    Delay in s = t_end(first such alarm) - onset; in windows = its index minus the index
+    of the first window ending at or after onset (0 = the first possible window).
+    NaN delays when nothing is detected.
+    """
+    t_end = np.asarray(t_end, float)
+    alarm = np.asarray(alarm, bool)
+    after = t_end >= onset
+    hits = np.flatnonzero(alarm & after)
+    if hits.size == 0:
+        return False, float("nan"), float("nan")
+    first_after = int(np.flatnonzero(after)[0])
+    return True, float(t_end[hits[0]] - onset), float(hits[0] - first_after)
+
+
+def arl0_flights(healthy_flights: int, flights_with_false_alarm: int) -> float:
+    """Average run length in flights between false alarms: inf when none, NaN without healthy flights."""
+    if healthy_flights == 0:
+        return float("nan")
+    if flights_with_false_alarm == 0:
+        return float("inf")
+    return healthy_flights / flights_with_false_alarm
+
+
+def fair_threshold(healthy_scores: Sequence[float], target_far_per_h: float, hop_s: float) -> float:
+    """Score threshold letting ``target_far_per_h`` alarming windows per hour of healthy windows.
+
+    One window is decided every ``hop_s`` seconds, so the target is an exceedance
+    probability p = target x hop_s / 3600 per window: of the n healthy scores, k =
+    floor(p n) may exceed the threshold, which is the (k+1)-th largest score (an empirical
+    1 - p quantile; alarm when ``score > threshold``). With n < 1/p, k = 0: the maximum.
+    """
+    s = np.asarray(healthy_scores, float)
+    s = np.sort(s[np.isfinite(s)])
+    if s.size == 0:
+        return float("nan")
+    p = min(max(target_far_per_h * hop_s / 3600.0, 0.0), 1.0)
+    k = min(int(math.floor(p * s.size + 1e-9)), s.size - 1)
+    return float(s[s.size - 1 - k])
+
+
+def isolation_hint(local_names: Sequence[str], local: np.ndarray) -> str:
+    """Name of the local score z~_j of largest |value| in one window ("" when none is finite)."""
+    v = np.abs(np.asarray(local, float))
+    if v.size == 0 or not np.isfinite(v).any():
+        return ""
+    return str(local_names[int(np.nanargmax(np.where(np.isfinite(v), v, -np.inf)))])
+
+
+def isolation_expected(signal: str | None) -> tuple[str, ...] | None:
+    """The local scores ISOLATION_EXPECTED maps the truth signal to; None when unknown."""
+    if not signal:
+        return None
+    return ISOLATION_EXPECTED.get(str(signal))
+
+
+# ====================================================================== per-flight data
+
+
+@dataclass
+class FlightTrace:
+    """One monitored flight as arrays (one entry per window) plus its truth."""
+
+    name: str
+    fault: str
+    severity: float
+    onset: float | None
+    signal: str | None
+    t_start: np.ndarray
+    t_end: np.ndarray
+    skipped: np.ndarray
+    score: np.ndarray
+    threshold: np.ndarray
+    alarm: np.ndarray
+    local_names: tuple[str, ...] = ()
+    local: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
+    duration_s: float = 0.0
+
+    @property
+    def faulty(self) -> bool:
+        return self.fault not in ("", "none") and self.onset is not None
+
+    def healthy_mask(self) -> np.ndarray:
+        """Scored windows containing no faulty sample (all of a healthy flight, t_end < onset)."""
+        ok = ~self.skipped & np.isfinite(self.score)
+        return ok if not self.faulty else ok & (self.t_end < self.onset)
+
+    def faulty_mask(self) -> np.ndarray:
+        """Scored windows wholly after the onset (t_start >= onset, the ramp included)."""
+        if not self.faulty:
+            return np.zeros(self.t_end.shape[0], dtype=bool)
+        return ~self.skipped & np.isfinite(self.score) & (self.t_start >= self.onset)
+
+    def healthy_alarms(self, alarm: np.ndarray) -> np.ndarray:
+        return alarm & (np.ones_like(alarm) if not self.faulty else self.t_end < self.onset)
+
+
+def trace_from_records(records: Sequence[Mapping[str, Any]], truth: Mapping[str, Any], name: str,
+                       duration_s: float) -> FlightTrace:
+    local_names: list[str] = []
+    for r in records[:1]:
+        local_names = [k[len("local["):-1] for k in r if k.startswith("local[")]
+    col = lambda key, dtype=float: np.array([r[key] for r in records], dtype=dtype)  # noqa: E731
+    local = np.array([[r.get(f"local[{n}]", np.nan) for n in local_names] for r in records], float)
+    fault = str(truth.get("fault") or "none")
+    onset = truth.get("onset_time")
+    return FlightTrace(
+        name=name, fault=fault, severity=float(truth.get("severity") or 0.0),
+        onset=None if onset is None else float(onset), signal=truth.get("signal"),
+        t_start=col("t_start"), t_end=col("t_end"), skipped=col("skipped", bool),
+        score=col("score"), threshold=col("threshold"), alarm=col("alarm", bool),
+        local_names=tuple(local_names), local=local.reshape(len(records), len(local_names)),
+        duration_s=float(duration_s),
+    )
+
+
+def _fault_groups(traces: Sequence[FlightTrace]) -> list[tuple[str, float]]:
+    return sorted({(t.fault, t.severity) for t in traces if t.faulty})
+
+
+def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: float = DEFAULT_TARGET_FAR
+                ) -> list[dict[str, Any]]:
+    """Metric rows of one job: a "none" row (healthy stretches) and one per (fault, severity)."""
+    nan = float("nan")
+    healthy_scores = np.concatenate([t.score[t.healthy_mask()] for t in traces]) if traces else np.empty(0)
+    thr = fair_threshold(healthy_scores, target_far_per_h, hop_s)
+    fair_alarm = {t.name: ~t.skipped & (t.score > thr) for t in traces}
+
+    exposure_windows = int(sum(int(t.healthy_mask().sum()) for t in traces))
+    exposure_h = exposure_windows * hop_s / 3600.0
+    false_alarms = sum(alarm_episodes(t.healthy_alarms(t.alarm)) for t in traces)
+    fair_false = sum(alarm_episodes(t.healthy_alarms(fair_alarm[t.name])) for t in traces)
+    healthy_flights = [t for t in traces if not t.faulty]
+    with_fa = sum(1 for t in healthy_flights if t.alarm.any())
+    rows = [{
+        "fault": "none", "severity": 0.0, "signal": "", "n_flights": len(healthy_flights),
+        "windows": exposure_windows, "exposure_h": exposure_h, "false_alarms": false_alarms,
+        "far_per_h": false_alarms / exposure_h if exposure_h > 0 else nan,
+        "flights_with_false_alarm": with_fa, "arl0_flights": arl0_flights(len(healthy_flights), with_fa),
+        "fair_threshold": thr, "fair_far_per_h": fair_false / exposure_h if exposure_h > 0 else nan,
+    }]
+    for fault, severity in _fault_groups(traces):
+        group = [t for t in traces if t.faulty and t.fault == fault and t.severity == severity]
+        faulty_scores = np.concatenate([t.score[t.faulty_mask()] for t in group])
+        found = [detection_delay(t.t_end, t.alarm, t.onset) for t in group]
+        fair = [detection_delay(t.t_end, fair_alarm[t.name], t.onset) for t in group]
+        signals = sorted({str(t.signal) for t in group if t.signal})
+        expected = isolation_expected(signals[0]) if len(signals) == 1 else None
+        hints = []
+        for t, (hit, _, _) in zip(group, found):
+            if hit and t.local_names:
+                i = int(np.flatnonzero(t.alarm & (t.t_end >= t.onset))[0])
+                hints.append(isolation_hint(t.local_names, t.local[i]))
+        hints = [h for h in hints if h]
+        top = max(sorted(set(hints)), key=hints.count) if hints else ""
+        detected = [f for f in found if f[0]]
+        fair_detected = [f for f in fair if f[0]]
+        rows.append({
+            "fault": fault, "severity": float(severity), "signal": ",".join(signals),
+            "n_flights": len(group), "windows": int(faulty_scores.size),
+            "detected": len(detected), "detection_rate": len(detected) / len(group),
+            "delay_s": float(np.mean([f[1] for f in detected])) if detected else nan,
+            "delay_windows": float(np.mean([f[2] for f in detected])) if detected else nan,
+            "auc": mann_whitney_auc(healthy_scores, faulty_scores),
+            "isolation_top": top or "n/a",
+            "isolation_expected": "|".join(expected) if expected else "n/a",
+            "isolation_match": (float(np.mean([h in expected for h in hints]))
+                                if expected and hints else nan),
+            "fair_threshold": thr,
+            "fair_detection_rate": len(fair_detected) / len(group) if np.isfinite(thr) else nan,
+            "fair_delay_s": float(np.mean([f[1] for f in fair_detected])) if fair_detected else nan,
+            "fair_delay_windows": float(np.mean([f[2] for f in fair_detected])) if fair_detected else nan,
+        })
+    return rows
+
+
+# ====================================================================== scenarios
+
+
+_RECORDED_KEYS = ("file", "name", "truth")
+_TRUTH_KEYS = ("kind", "fault", "severity", "onset_time", "ramp", "signal", "engine")
+
+
+def is_recorded(scenario: Mapping[str, Any]) -> bool:
+    recs = scenario.get("recordings", [])
+    return isinstance(recs, list) and any(isinstance(r, Mapping) and "file" in r for r in recs)
+
+
+def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved."""
+    source = str(scenario.get("scenario", {}).get("source", "<scenario>"))
+    base = Path(source).parent
+    recs = scenario.get("recordings")
+    if not isinstance(recs, list) or not recs:
+        raise ConfigError(f"{source}: recordings: expected at least one [[recordings]] table")
+    out = []
+    for i, r in enumerate(recs):
+        where = f"{source}: recordings[{i}]"
+        if not isinstance(r, Mapping) or "file" not in r:
+            raise ConfigError(f"{where}: a recorded scenario needs file = \"...\" in every recording")
+        unknown = sorted(set(r) - set(_RECORDED_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {list(_RECORDED_KEYS)}")
+        truth = r.get("truth", {})
+        if not isinstance(truth, Mapping):
+            raise ConfigError(f"{where}.truth: expected a table")
+        unknown = sorted(set(truth) - set(_TRUTH_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}.truth: unknown key(s) {unknown}; valid keys: {list(_TRUTH_KEYS)}")
+        path = Path(str(r["file"]))
+        path = path if path.is_absolute() else base / path
+        kind = truth.get("kind", "flight")
+        if kind not in ("flight", "ground-test"):
+            raise ConfigError(f"{where}.truth.kind: expected \"flight\" or \"ground-test\", got {kind!r}")
+        fault = str(truth.get("fault", "none"))
+        onset = truth.get("onset_time")
+        if fault != "none" and not isinstance(onset, (int, float)):
+            raise ConfigError(f"{where}.truth.onset_time: a faulty recording needs its onset time in s")
+        name = str(r.get("name") or _stem(path))
+        out.append({"file": str(path), "name": name, "truth": {
+            "kind": kind, "fault": fault, "severity": float(truth.get("severity", 0.0)),
+            "onset_time": None if onset is None else float(onset), "ramp": truth.get("ramp"),
+            "signal": truth.get("signal", FAULT_SIGNALS.get(fault)), "engine": truth.get("engine", ""),
+        }})
+    return out
+
+
+def _stem(path: Path) -> str:
+    n = path.name
+    for ext in (".csv.gz", ".parquet", ".csv", ".pq"):
+        if n.lower().endswith(ext):
+            return n[: -len(ext)]
+    return path.stem
+
+
+def scenario_recordings(scenario: Mapping[str, Any], seed: int, registry: Any, signals: Any
+                        ) -> list[tuple[Any, dict[str, Any]]]:
+    """(Recording, truth) of every recording of a scenario: simulated, or read from its files."""
+    from loopwatch.recording import load_recording, recording_from_frame
+
+    if is_recorded(scenario):
+        return [(load_recording(e["file"], signals, name=e["name"]), e["truth"]) for e in recorded_entries(scenario)]
+    from loopwatch.scenario import simulate_scenario
+
+    return [(recording_from_frame(s.data, signals, name=s.name, source=s.name), dict(s.truth))
+            for s in simulate_scenario(dict(scenario), seed, registry)]
+
+
+# ====================================================================== one job
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """One (config, scenario, seed) job: plain values only, so it pickles anywhere."""
+
+    config: str
+    config_path: str
+    scenario: str
+    scenario_path: str
+    seed: int
+    target_far_per_h: float = DEFAULT_TARGET_FAR
+
+
+def run_job(spec: JobSpec) -> dict[str, Any]:
+    """Simulate / read, calibrate, monitor and score one job; never raises.
+
+    Returns ``{"rows": [...], "traces": [FlightTrace...], "error": str | None, ...}``;
+    a failure in any step gives rows carrying the ``error`` text instead of metrics.
+    Runs with single-threaded BLAS (loopwatch.executors: same bits on every executor).
+    """
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting its threads)
+
+    from loopwatch.executors import single_threaded_blas
+
+    with single_threaded_blas():
+        return _run_job(spec)
+
+
+def _run_job(spec: JobSpec) -> dict[str, Any]:
+    import traceback as _tb
+
+    from loopwatch.calibration import calibrate
+    from loopwatch.config import load_config
+    from loopwatch.monitor import Monitor, check_recording
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario
+
+    key = {"config": spec.config, "scenario": spec.scenario, "seed": int(spec.seed)}
+    groups: list[tuple[str, float, str]] = []
+    stage = "loading"
+    cost = {"hop_s": float("nan")}
+    try:
+        registry = get_registry()
+        config = load_config(spec.config_path)
+        scenario = read_scenario(spec.scenario_path)
+        stage = "reading the scenario's recordings"
+        recs = scenario_recordings(scenario, spec.seed, registry, config.signals)
+        groups = sorted({(str(t.get("fault")), float(t.get("severity") or 0.0), str(t.get("signal") or ""))
+                         for _, t in recs if t.get("kind") == "flight" and str(t.get("fault")) != "none"})
+        ground = [r for r, t in recs if t.get("kind") == "ground-test"]
+        flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
+        if not ground:
+            raise LoopwatchError("the scenario has no ground-test recording to calibrate on")
+        if not flights:
+            raise LoopwatchError("the scenario has no flight to monitor")
+        stage = "calibration"
+        c0 = time.process_time()
+        cal = calibrate(config, ground, registry)
+        cal_cpu = time.process_time() - c0
+        stage = "monitoring"
+        traces, mon_cpu = [], 0.0
+        for rec, truth in flights:
+            check_recording(cal, rec, artifact=spec.config)
+            m0 = time.process_time()
+            records = Monitor(cal, recording=rec.name).feed_recording(rec)
+            mon_cpu += time.process_time() - m0
+            traces.append(trace_from_records(records, truth, rec.name, rec.duration))
+        stage = "scoring"
+        hop_s = config.hop * cal.dt
+        cal_h = sum(r.duration for r in ground) / 3600.0
+        mon_h = sum(t.duration_s for t in traces) / 3600.0
+        cost = {
+            "hop_s": hop_s, "calibration_h": cal_h, "calibration_cpu_s": cal_cpu,
+            "calibration_cpu_s_per_h": cal_cpu / cal_h if cal_h > 0 else float("nan"),
+            "monitoring_h": mon_h, "monitoring_cpu_s": mon_cpu,
+            "monitoring_cpu_s_per_h": mon_cpu / mon_h if mon_h > 0 else float("nan"),
+        }
+        rows = [{**key, **row, **cost, "error": ""} for row in job_metrics(traces, hop_s, spec.target_far_per_h)]
+        return {**key, "rows": rows, "traces": traces, "error": None, "traceback": ""}
+    except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
+        message = f"{stage}: {type(exc).__name__}: {exc}"
+        return failed_job(spec, message, _tb.format_exc(), groups)
+
+
+def failed_job(spec: JobSpec, message: str, traceback_text: str = "",
+               groups: Sequence[tuple[str, float, str]] = ()) -> dict[str, Any]:
+    key = {"config": spec.config, "scenario": spec.scenario, "seed": int(spec.seed)}
+    rows = [{**key, "fault": "none", "severity": 0.0, "signal": "", "error": message}]
+    rows += [{**key, "fault": f, "severity": s, "signal": sig, "error": message} for f, s, sig in groups]
+    return {**key, "rows": rows, "traces": [], "error": message, "traceback": traceback_text}
+
+
+# ====================================================================== the grid
+
+
+@dataclass
+class EvaluationResult:
+    """What ``evaluate`` produced: the metrics table, the jobs' outputs, the files written."""
+
+    metrics: Any  # pandas DataFrame, METRIC_COLUMNS
+    jobs: list[dict[str, Any]]
+    files: dict[str, Path]
+    executor: str
+    elapsed_s: float
+
+    @property
+    def failures(self) -> list[dict[str, Any]]:
+        return [j for j in self.jobs if j["error"]]
+
+
+def _unique_names(paths: Sequence[str], names: Sequence[str]) -> list[str]:
+    if len(set(names)) == len(names):
+        return list(names)
+    return [str(p) for p in paths]
+
+
+def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
+              target_far_per_h: float = DEFAULT_TARGET_FAR) -> list[JobSpec]:
+    """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
+
+    Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
+    per config, under seed 0.
+    """
+    from loopwatch.config import load_config
+    from loopwatch.scenario import read_scenario
+
+    if not configs:
+        raise EvaluationError("--configs: give at least one config file")
+    if not scenarios:
+        raise EvaluationError("--scenarios: give at least one scenario file")
+    if int(seeds) < 1:
+        raise EvaluationError(f"--seeds: expected a positive number of seeds, got {seeds}")
+    if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
+        raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
+    cfg_paths = [str(Path(p)) for p in configs]
+    for p in cfg_paths:
+        load_config(p)  # a missing or malformed file is the user's error: exit 2 now
+    sc_paths = [str(Path(p)) for p in scenarios]
+    sc_raw = [read_scenario(p) for p in sc_paths]
+    for raw in sc_raw:
+        if is_recorded(raw):
+            for e in recorded_entries(raw):
+                if not Path(e["file"]).exists():
+                    raise EvaluationError(f"{raw['scenario']['source']}: {e['file']}: no such recording file")
+    cfg_names = _unique_names(cfg_paths, [Path(p).stem for p in cfg_paths])
+    sc_names = _unique_names(sc_paths, [str(r["scenario"].get("name") or Path(p).stem)
+                                        for p, r in zip(sc_paths, sc_raw)])
+    specs = []
+    for cn, cp in zip(cfg_names, cfg_paths):
+        for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
+            for seed in ([0] if is_recorded(raw) else range(int(seeds))):
+                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h)))
+    return specs  # in the order given: the summary's columns; the metrics rows are sorted
+
+
+def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
+    """The metrics table: METRIC_COLUMNS, sorted by config, scenario, seed, fault ("none" first), severity."""
+    import pandas as pd
+
+    frame = pd.DataFrame.from_records(list(rows), columns=list(METRIC_COLUMNS))
+    for c in ("isolation_top", "isolation_expected", "signal", "error", "fault", "config", "scenario"):
+        frame[c] = frame[c].fillna("").astype(str)
+    for c in ("seed", "n_flights", "windows", "false_alarms", "flights_with_false_alarm", "detected"):
+        frame[c] = frame[c].astype("Int64") if frame[c].isna().any() else frame[c].astype("int64")
+    num = [c for c in METRIC_COLUMNS if c not in ("config", "scenario", "fault", "signal", "isolation_top",
+                                                  "isolation_expected", "error", "seed", "n_flights",
+                                                  "windows", "false_alarms", "flights_with_false_alarm",
+                                                  "detected")]
+    for c in num:
+        frame[c] = frame[c].astype(float)
+    frame["_none_last"] = frame["fault"] != "none"
+    frame = frame.sort_values(["config", "scenario", "seed", "_none_last", "fault", "severity"], kind="mergesort")
+    return frame.drop(columns="_none_last").reset_index(drop=True)
+
+
+def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path,
+             jobs: int | None = None, scheduler: str | None = None,
+             target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
+             command_line: str | None = None) -> EvaluationResult:
+    """Run the grid on the executor the options name and write every output into ``out``."""
+    from loopwatch.executors import JobFailure, make_executor
+    from loopwatch.progress import Progress
+
+    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h)
+    out = Path(out)
+    t0 = time.perf_counter()
+    bar = Progress(len(specs), "evaluate", enabled=progress)
+    results: dict[int, dict[str, Any]] = {}
+    with make_executor(jobs, scheduler) as executor:
+        for i, res in executor.run(run_job, specs):
+            if isinstance(res, JobFailure):  # the worker itself died or could not run the job
+                res = failed_job(specs[i], f"executor: {res.error}", res.traceback)
+            results[i] = res
+            s = specs[i]
+            bar.advance(f"{s.config} x {s.scenario} seed {s.seed}" + (" FAILED" if res["error"] else ""))
+        name = executor.name
+    elapsed = time.perf_counter() - t0
+    ordered = [results[i] for i in range(len(specs))]
+    frame = metrics_frame(r for j in ordered for r in j["rows"])
+    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler)
+    files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
+    return EvaluationResult(frame, ordered, files, name, elapsed)
+
+
+def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None) -> str:
+    cfgs = list(dict.fromkeys(s.config_path for s in specs))
+    scs = list(dict.fromkeys(s.scenario_path for s in specs))
+    line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
+    if jobs is not None:
+        line += f" --jobs {jobs}"
+    if scheduler:
+        line += f" --scheduler {scheduler}"
+    return line
+
+
+def run_evaluation(args: Any) -> EvaluationResult:
+    """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
+    result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
+                      scheduler=args.scheduler)
+    _print_result(result, args.out)
+    return result
+
+
+def _print_result(result: EvaluationResult, out: str | Path) -> None:
+    n = len(result.jobs)
+    failed = result.failures
+    print(f"evaluated {n} job(s) on {result.executor} in {result.elapsed_s:.1f}s"
+          f"{f', {len(failed)} FAILED' if failed else ''} -> {out}")
+    for j in failed:
+        print(f"  failed: {j['config']} x {j['scenario']} seed {j['seed']}: {j['error']}")
+    for key in ("summary", "report", "metrics_csv"):
+        if key in result.files:
+            print(f"  {result.files[key]}")
+
+
+def read_plan(path: str | Path) -> dict[str, Any]:
+    """An evaluation plan (specs/evaluation.md): configs, scenarios (relative to the plan), seeds."""
+    path = Path(path)
+    try:
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EvaluationError(f"{path}: no such evaluation plan") from None
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise EvaluationError(f"{path}: cannot read evaluation plan: {exc}") from None
+    ev = raw.get("evaluation")
+    if not isinstance(ev, Mapping):
+        raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")
+    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far")
+    unknown = sorted(set(ev) - set(allowed))
+    if unknown:
+        raise EvaluationError(f"{path}: evaluation: unknown key(s) {unknown}; valid keys: {list(allowed)}")
+    for key in ("configs", "scenarios"):
+        v = ev.get(key)
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+            raise EvaluationError(f"{path}: evaluation.{key}: expected a non-empty list of file paths")
+    seeds = ev.get("seeds", 1)
+    if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
+        raise EvaluationError(f"{path}: evaluation.seeds: expected a positive integer, got {seeds!r}")
+    far = ev.get("target_far", DEFAULT_TARGET_FAR)
+    if not isinstance(far, (int, float)) or isinstance(far, bool) or not far > 0:
+        raise EvaluationError(f"{path}: evaluation.target_far: expected a positive number, got {far!r}")
+    base = path.parent
+    resolve = lambda p: os.path.normpath(Path(p) if Path(p).is_absolute() else base / p)  # noqa: E731
+    return {"name": ev.get("name", path.stem), "configs": [resolve(p) for p in ev["configs"]],
+            "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far)}
+
+
+def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = None,
+                        scheduler: str | None = None, progress: bool = True) -> EvaluationResult:
+    """Run the evaluation a plan file describes (e.g. specs/evaluations/paper.toml)."""
+    plan = read_plan(path)
+    result = evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, jobs=jobs, scheduler=scheduler,
+                      target_far_per_h=plan["target_far"], progress=progress)
+    return result
+
+
+# ====================================================================== outputs
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "x"
+
+
+SUMMARY_HEALTHY = (
+    ("n_flights", "healthy flights"), ("exposure_h", "exposure (scored healthy h)"),
+    ("far_per_h", "false alarms / flight h"), ("arl0_flights", "ARL0 (flights)"),
+    ("fair_threshold", "fair threshold (score)"), ("fair_far_per_h", "fair-threshold false alarms / h"),
+    ("calibration_cpu_s_per_h", "calibration CPU s / ground-test h"),
+    ("monitoring_cpu_s_per_h", "monitoring CPU s / flight h"),
+)
+SUMMARY_FAULT = (
+    ("detection_rate", "detection rate"), ("delay_s", "delay (s)"), ("delay_windows", "delay (windows)"),
+    ("auc", "ROC AUC"), ("fair_detection_rate", "detection rate @ fair threshold"),
+    ("fair_delay_s", "delay @ fair threshold (s)"), ("isolation_top", "largest local score at 1st alarm"),
+    ("isolation_match", "isolation match (expected: see spec)"),
+)
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "inf" if x == np.inf else ("-inf" if x == -np.inf else "n/a")
+    a = abs(x)
+    if a != 0 and (a >= 1e4 or a < 1e-3):
+        return f"{x:.3g}"
+    return f"{x:.3f}" if a < 10 else f"{x:.1f}"
+
+
+def aggregate_cell(values: Sequence[Any]) -> str:
+    """mean ± std (sample std, over seeds) of the finite numbers; 'inf' if any is inf; mode for text."""
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not vals:
+        return "n/a"
+    if isinstance(vals[0], str):
+        vals = [v for v in vals if v and v != "n/a"]
+        return max(sorted(set(vals)), key=vals.count) if vals else "n/a"
+    arr = np.asarray(vals, float)
+    if np.isinf(arr).any():
+        return "inf" if (arr == np.inf).all() else f"{_fmt(float(np.mean(arr[np.isfinite(arr)]))) if np.isfinite(arr).any() else ''} (some inf)".strip()
+    if arr.size == 1:
+        return _fmt(float(arr[0]))
+    return f"{_fmt(float(arr.mean()))} ± {_fmt(float(arr.std(ddof=1)))}"
+
+
+def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """One table per (scenario, fault, severity): rows = metrics, columns = configs."""
+    tables = []
+    ok = frame[frame["error"] == ""]
+    keys = frame[["scenario", "fault", "severity"]].drop_duplicates()
+    keys = keys.assign(_n=keys["fault"] != "none").sort_values(["scenario", "_n", "fault", "severity"])
+    for _, k in keys.iterrows():
+        sel = ok[(ok["scenario"] == k["scenario"]) & (ok["fault"] == k["fault"]) & (ok["severity"] == k["severity"])]
+        allsel = frame[(frame["scenario"] == k["scenario"]) & (frame["fault"] == k["fault"])
+                       & (frame["severity"] == k["severity"])]
+        spec = SUMMARY_HEALTHY if k["fault"] == "none" else SUMMARY_FAULT
+        rows = []
+        for col, label in spec:
+            cells = []
+            for c in config_order:
+                part = sel[sel["config"] == c]
+                if part.empty:
+                    cells.append("failed" if not allsel[allsel["config"] == c].empty else "")
+                else:
+                    cells.append(aggregate_cell(part[col].tolist()))
+            rows.append((label, cells))
+        nseeds = {c: int(sel[sel["config"] == c]["seed"].nunique()) for c in config_order}
+        title = ("healthy stretches" if k["fault"] == "none"
+                 else f"{k['fault']} (severity {k['severity']:g}, signal {allsel['signal'].iloc[0] or 'n/a'})")
+        tables.append({"scenario": k["scenario"], "title": title, "rows": rows, "seeds": nseeds})
+    return tables
+
+
+def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
+                     target_far: float, command_line: str, executor: str, elapsed: float) -> str:
+    lines = ["# loopwatch evaluation", "",
+             f"`{command_line}`", "",
+             f"{len(jobs)} job(s) on {executor} in {elapsed:.1f} s. Cells: mean ± sample std over seeds "
+             f"(n/a: undefined, e.g. nothing detected). Fair threshold: the healthy-window score quantile "
+             f"giving {target_far:g} false alarm(s) per flight hour. Definitions: specs/evaluation.md.", ""]
+    scenario = None
+    for t in summary_tables(frame, config_order):
+        if t["scenario"] != scenario:
+            scenario = t["scenario"]
+            lines += [f"## {scenario}", ""]
+        lines += [f"### {t['title']}", "",
+                  "| metric | " + " | ".join(f"{c} ({t['seeds'][c]} seed(s))" for c in config_order) + " |",
+                  "|---|" + "---|" * len(config_order)]
+        lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in t["rows"]]
+        lines.append("")
+    failed = [j for j in jobs if j["error"]]
+    lines += ["## Failed jobs", ""]
+    if failed:
+        lines += ["| config | scenario | seed | error |", "|---|---|---|---|"]
+        lines += [f"| {j['config']} | {j['scenario']} | {j['seed']} | {str(j['error']).replace('|', '/')} |"
+                  for j in failed]
+    else:
+        lines.append("none")
+    lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- plots
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    _plt().close(fig)
+    return buf.getvalue()
+
+
+def _label_of(fault: str, severity: float) -> str:
+    return f"{fault} {severity:g}"
+
+
+def roc_plot(jobs: Sequence[Mapping[str, Any]], config: str) -> bytes:
+    """ROC curves of one config: one per (scenario, fault, severity), windows pooled over seeds."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    pools: dict[tuple[str, str, float], list[list[np.ndarray]]] = {}
+    for j in jobs:
+        if j["config"] != config or j["error"]:
+            continue
+        healthy = np.concatenate([t.score[t.healthy_mask()] for t in j["traces"]] or [np.empty(0)])
+        for t in j["traces"]:
+            if t.faulty:
+                p = pools.setdefault((j["scenario"], t.fault, t.severity), [[], []])
+                p[0].append(healthy)
+                p[1].append(t.score[t.faulty_mask()])
+    for (sc, fault, sev), (negs, poss) in sorted(pools.items()):
+        neg, pos = np.concatenate(negs), np.concatenate(poss)
+        if neg.size and pos.size:
+            fpr, tpr = roc_curve(neg, pos)
+            ax.plot(fpr, tpr, lw=1.2, label=f"{sc}: {_label_of(fault, sev)} (AUC {mann_whitney_auc(neg, pos):.2f})")
+    ax.plot([0, 1], [0, 1], ":", color="0.6")
+    ax.set_xlabel("false positive rate (healthy windows)")
+    ax.set_ylabel("true positive rate (windows after onset)")
+    ax.set_title(f"ROC of the score, config {config}")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.01)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def delay_plot(frame: Any, config_order: Sequence[str]) -> bytes:
+    """Mean detection delay (own alarm rule) against severity; a colour per config, a marker per fault."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    faulty = frame[(frame["fault"] != "none") & (frame["error"] == "")]
+    faults = sorted(faulty["fault"].unique())
+    markers = "osD^v<>pP*Xh"
+    for ci, c in enumerate(config_order):
+        part = faulty[faulty["config"] == c]
+        for fi, f in enumerate(faults):
+            g = part[part["fault"] == f].groupby("severity")["delay_s"].mean().dropna()
+            if not g.empty:
+                ax.plot(g.index, g.values, marker=markers[fi % len(markers)], color=f"C{ci % 10}", ls="-", lw=0.8,
+                        label=f"{c}: {f}")
+    ax.set_xlabel("severity")
+    ax.set_ylabel("mean detection delay after onset (s)")
+    ax.set_title("Detection delay vs severity (undetected faults not shown)")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequence[str]) -> bytes | None:
+    """Example control chart for one fault type: the first such flight (lowest seed), one panel per config."""
+    plt = _plt()
+    picks = []
+    for c in config_order:
+        for j in jobs:
+            if j["config"] == c and not j["error"]:
+                t = next((t for t in j["traces"] if t.fault == fault), None)
+                if t is not None:
+                    picks.append((c, j, t))
+                    break
+    if not picks:
+        return None
+    fig, axes = plt.subplots(len(picks), 1, figsize=(9, 2.6 * len(picks)), squeeze=False, sharex=True)
+    for ax, (c, j, t) in zip(axes[:, 0], picks):
+        ok = ~t.skipped & np.isfinite(t.score)
+        ax.plot(t.t_end[ok], t.score[ok], ".", ms=2, color="C0", label="score")
+        ax.plot(t.t_end[ok], t.threshold[ok], "-", color="C3", lw=0.8, label="own threshold")
+        fair = next((r["fair_threshold"] for r in j["rows"] if r["fault"] == "none"), float("nan"))
+        if np.isfinite(fair):
+            ax.axhline(fair, color="C2", ls="--", lw=0.8, label="fair threshold")
+        if t.alarm.any():
+            ax.plot(t.t_end[t.alarm], t.score[t.alarm], "x", color="C3", ms=3, label="alarm")
+        if t.onset is not None:
+            ax.axvline(t.onset, color="k", ls=":", lw=1, label="onset")
+        if ok.any() and np.nanmin(t.score[ok]) > 0:
+            ax.set_yscale("log")
+        ax.set_title(f"{c}: {j['scenario']} seed {j['seed']}, {t.name} ({_label_of(t.fault, t.severity)})", fontsize=9)
+        ax.set_ylabel("Q_FR x Z^2")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper left")
+    axes[-1, 0].set_xlabel("window end time (s)")
+    fig.tight_layout()
+    return _png(fig)
+
+
+# ---------------------------------------------------------------------- writing
+
+
+def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
+                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str) -> str:
+    esc = html.escape
+    parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #bbb;padding:3px 8px;"
+             "font-size:13px}th{background:#eee}td:first-child{text-align:left}td{text-align:right}"
+             "img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}code{background:#f4f4f4}</style></head><body>",
+             "<h1>loopwatch evaluation</h1>", head]
+    scenario = None
+    for t in summary_tables_:
+        if t["scenario"] != scenario:
+            scenario = t["scenario"]
+            parts.append(f"<h2>{esc(scenario)}</h2>")
+        parts.append(f"<h3>{esc(t['title'])}</h3><table><tr><th>metric</th>"
+                     + "".join(f"<th>{esc(c)} ({t['seeds'][c]} seed(s))</th>" for c in config_order) + "</tr>")
+        for label, cells in t["rows"]:
+            parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{esc(x)}</td>" for x in cells) + "</tr>")
+        parts.append("</table>")
+    failed = [j for j in jobs if j["error"]]
+    parts.append("<h2>Failed jobs</h2>")
+    if failed:
+        parts.append("<table><tr><th>config</th><th>scenario</th><th>seed</th><th>error</th></tr>")
+        parts += [f"<tr><td>{esc(j['config'])}</td><td>{esc(j['scenario'])}</td><td>{j['seed']}</td>"
+                  f"<td style='text-align:left'>{esc(str(j['error']))}</td></tr>" for j in failed]
+        parts.append("</table>")
+    else:
+        parts.append("<p>none</p>")
+    parts.append("<h2>Plots</h2>")
+    for name, png in images:
+        data = base64.b64encode(png).decode("ascii")
+        parts.append(f"<h3>{esc(name)}</h3><img alt='{esc(name)}' src='data:image/png;base64,{data}'>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], specs: Sequence[JobSpec],
+                  target_far: float, command_line: str, executor: str, elapsed: float) -> dict[str, Path]:
+    from loopwatch.artifact import atomic_write_bytes
+
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    buf = io.BytesIO()
+    frame.to_csv(buf, index=False, lineterminator="\n")
+    files["metrics_csv"] = out / "metrics.csv"
+    atomic_write_bytes(files["metrics_csv"], buf.getvalue())
+    buf = io.BytesIO()
+    frame.to_parquet(buf, index=False)
+    files["metrics_parquet"] = out / "metrics.parquet"
+    atomic_write_bytes(files["metrics_parquet"], buf.getvalue())
+
+    config_order = list(dict.fromkeys(s.config for s in specs))
+    md = summary_markdown(frame, jobs, config_order, target_far, command_line, executor, elapsed)
+    files["summary"] = out / "summary.md"
+    atomic_write_bytes(files["summary"], md.encode("utf-8"))
+
+    images: list[tuple[str, bytes]] = []
+    for c in config_order:
+        images.append((f"roc-{_safe(c)}.png", roc_plot(jobs, c)))
+    images.append(("delay-vs-severity.png", delay_plot(frame, config_order)))
+    faults = sorted({t.fault for j in jobs for t in j["traces"] if t.faulty})
+    for f in faults:
+        png = chart_plot(jobs, f, config_order)
+        if png is not None:
+            images.append((f"chart-{_safe(f)}.png", png))
+    for name, png in images:
+        files[name] = out / "plots" / name
+        atomic_write_bytes(files[name], png)
+    head = (f"<p><code>{html.escape(command_line)}</code></p><p>{len(jobs)} job(s) on {html.escape(executor)} "
+            f"in {elapsed:.1f} s. Cells: mean ± sample std over seeds. Fair threshold: the healthy-window "
+            f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
+            f"specs/evaluation.md.</p>")
+    page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head)
+    files["report"] = out / "report.html"
+    atomic_write_bytes(files["report"], page.encode("utf-8"))
+    return files

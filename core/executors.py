@@ -1,0 +1,261 @@
+"""Where independent jobs run: in-process, a local process pool, or a Dask cluster.
+
+Every executor takes a picklable top-level function and a list of plain arguments and
+yields ``(index, result)`` as jobs finish, in completion order; callers sort by index,
+so results never depend on the executor or the number of workers. A job that raises
+(or whose worker dies) yields ``(index, JobFailure)`` instead of aborting the others.
+
+Process pool start method: ``spawn``. A forked child inherits the parent's threads'
+locks in whatever state they were (OpenBLAS, pyarrow and matplotlib start threads), a
+known source of deadlocks, and everything the parent had mutated (monkeypatched
+registries, open files); ``spawn`` starts each worker from a clean interpreter that
+imports loopwatch once, costs ~1 s per worker (not per job), behaves the same on Linux,
+macOS and Windows, and is also what Dask's workers use by default.
+
+Same numbers everywhere: OpenBLAS splits a product differently with 1 or 2 threads, and
+the last bits of a least-squares fit then differ (measured: a borderline window alarmed
+under one thread count and not the other). Dask's nanny starts workers with
+``OPENBLAS_NUM_THREADS=1``; a pool worker or this process would use every core. So every
+job runs under ``single_threaded_blas()``, which sets the loaded OpenBLAS libraries to
+one thread for its duration (and the process pool's workers are started with the
+``*_NUM_THREADS=1`` variables, so they do not oversubscribe the cores either). Where no
+OpenBLAS can be found (MKL, Accelerate), that call does nothing and the results are
+identical only between executors with the same BLAS thread count.
+
+Dask (``distributed``) is an optional extra, imported only when a scheduler is asked for.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import threading
+import traceback
+from dataclasses import dataclass
+from typing import Any, Callable, Iterator, Sequence
+
+from loopwatch.errors import LoopwatchError
+
+DASK_HINT = "pip install 'loopwatch[dask]'"
+
+
+class ExecutorError(LoopwatchError):
+    """An executor cannot be started (bad --jobs, missing distributed, unreachable scheduler)."""
+
+
+@dataclass(frozen=True)
+class JobFailure:
+    """A job that raised instead of returning: exception type, message, traceback text."""
+
+    error: str
+    traceback: str = ""
+
+
+_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+# (set, get) symbol names of the OpenBLAS builds numpy / scipy wheels ship.
+_OPENBLAS_SYMBOLS = (
+    ("openblas_set_num_threads", "openblas_get_num_threads"),
+    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
+    ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
+)
+_blas_lock = threading.Lock()
+_blas_depth = 0
+_blas_saved: list[tuple[Any, Any, int]] = []
+
+
+def _loaded_openblas() -> list[tuple[Any, Any]]:
+    """(set, get) functions of every OpenBLAS shared library loaded in this process (Linux)."""
+    try:
+        with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:
+            paths = sorted({line.split()[-1] for line in fh
+                            if "openblas" in line.rsplit("/", 1)[-1].lower() and ".so" in line})
+    except OSError:
+        return []
+    found = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for set_name, get_name in _OPENBLAS_SYMBOLS:
+            if hasattr(lib, set_name) and hasattr(lib, get_name):
+                setter, getter = getattr(lib, set_name), getattr(lib, get_name)
+                setter.argtypes, setter.restype = [ctypes.c_int], None
+                getter.argtypes, getter.restype = [], ctypes.c_int
+                found.append((setter, getter))
+                break
+    return found
+
+
+@contextlib.contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the block with every loaded OpenBLAS at one thread, restoring the counts after.
+
+    Re-entrant and thread-safe (the outermost block sets and restores); import numpy and
+    scipy.linalg before entering, so their libraries are loaded and found.
+    """
+    global _blas_depth
+    with _blas_lock:
+        if _blas_depth == 0:
+            _blas_saved.clear()
+            for setter, getter in _loaded_openblas():
+                _blas_saved.append((setter, getter, int(getter())))
+                setter(1)
+        _blas_depth += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_depth -= 1
+            if _blas_depth == 0:
+                for setter, _, n in _blas_saved:
+                    setter(n)
+                _blas_saved.clear()
+
+
+def _describe(exc: BaseException) -> JobFailure:
+    return JobFailure(f"{type(exc).__name__}: {exc}",
+                      "".join(traceback.format_exception(type(exc), exc, exc.__traceback__)))
+
+
+class InProcessExecutor:
+    """Runs the jobs one after the other in this process (``--jobs 1``)."""
+
+    name = "in-process"
+
+    def __enter__(self) -> "InProcessExecutor":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        return None
+
+    def run(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        for i, item in enumerate(items):
+            try:
+                result = fn(item)
+            except Exception as exc:  # a failed job is data, not the end of the run
+                result = _describe(exc)
+            yield i, result
+
+
+class ProcessPoolJobExecutor:
+    """A local ``concurrent.futures.ProcessPoolExecutor`` of ``workers`` spawned processes."""
+
+    def __init__(self, workers: int, start_method: str = "spawn"):
+        if workers < 1:
+            raise ExecutorError(f"--jobs: expected a positive number of workers, got {workers}")
+        self.workers = int(workers)
+        self.start_method = start_method
+        self.name = f"process pool ({self.workers} workers, {start_method})"
+        self._pool: Any = None
+
+    def __enter__(self) -> "ProcessPoolJobExecutor":
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._pool = ProcessPoolExecutor(max_workers=self.workers,
+                                         mp_context=multiprocessing.get_context(self.start_method),
+                                         initializer=_limit_worker_threads)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def run(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        from concurrent.futures import as_completed
+
+        futures = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
+        for fut in as_completed(futures):
+            try:
+                result = fut.result()
+            except Exception as exc:  # includes BrokenProcessPool when a worker dies
+                result = _describe(exc)
+            yield futures[fut], result
+
+
+def _limit_worker_threads() -> None:
+    # Runs first in each spawned worker; OpenBLAS reads these when it is loaded (the
+    # jobs also call single_threaded_blas(), which covers a library loaded earlier).
+    for var in _BLAS_THREAD_VARS:
+        os.environ[var] = "1"
+
+
+def _import_distributed() -> Any:
+    try:
+        import distributed
+    except ImportError:
+        raise ExecutorError(f"--scheduler needs the optional dependency 'distributed': {DASK_HINT}") from None
+    return distributed
+
+
+class DaskExecutor:
+    """Jobs as Dask futures on ``distributed.Client(address)``.
+
+    ``address="local"`` starts a ``distributed.LocalCluster`` of ``workers`` processes
+    (default 2), one thread each (the jobs are CPU-bound numpy code holding the GIL
+    often), no dashboard (no fixed port needed), and closes it afterwards.
+    """
+
+    def __init__(self, address: str, workers: int | None = None):
+        self.address = address
+        self.workers = 2 if workers is None else int(workers)
+        if self.workers < 1:
+            raise ExecutorError(f"--jobs: expected a positive number of workers, got {workers}")
+        self.name = (f"dask LocalCluster ({self.workers} workers)" if address == "local"
+                     else f"dask scheduler {address}")
+        self._client: Any = None
+        self._cluster: Any = None
+
+    def __enter__(self) -> "DaskExecutor":
+        distributed = _import_distributed()
+        try:
+            if self.address == "local":
+                self._cluster = distributed.LocalCluster(
+                    n_workers=self.workers, threads_per_worker=1, processes=True,
+                    dashboard_address=None, silence_logs=40,
+                )
+                self._client = distributed.Client(self._cluster)
+            else:
+                self._client = distributed.Client(self.address, timeout="20s")
+        except (OSError, TimeoutError) as exc:
+            self.__exit__()
+            raise ExecutorError(f"--scheduler {self.address}: cannot connect: {exc}") from None
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        if self._cluster is not None:
+            self._cluster.close()
+            self._cluster = None
+
+    def run(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[tuple[int, Any]]:
+        distributed = _import_distributed()
+        futures = [self._client.submit(fn, item, pure=False) for item in items]
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut in distributed.as_completed(futures):
+            try:
+                result = fut.result()
+            except Exception as exc:
+                result = _describe(exc)
+            yield index[fut.key], result
+
+
+def make_executor(jobs: int | None = None, scheduler: str | None = None) -> Any:
+    """The executor the CLI options ask for (a context manager with ``run``).
+
+    ``scheduler`` given: Dask (``"local"`` = a LocalCluster of ``jobs`` or 2 workers);
+    else ``jobs`` 1 in-process, ``jobs`` > 1 (default ``os.cpu_count()``) a process pool.
+    """
+    if jobs is not None and jobs < 1:
+        raise ExecutorError(f"--jobs: expected a positive number of workers, got {jobs}")
+    if scheduler:
+        return DaskExecutor(scheduler, jobs)
+    n = jobs if jobs is not None else (os.cpu_count() or 1)
+    if n == 1:
+        return InProcessExecutor()
+    return ProcessPoolJobExecutor(n)

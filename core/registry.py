@@ -42,6 +42,8 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.indicators.recursive",
     "loopwatch.plugins.scores.mahalanobis",
     "loopwatch.plugins.alarms.threshold",
+    "loopwatch.plugins.alarms.spc",
+    "loopwatch.plugins.isolators.signatures",
 )
 
 DISABLE_AUTOLOAD_ENV = "LOOPWATCH_DISABLE_PLUGIN_AUTOLOAD"

@@ -40,6 +40,7 @@ STAGE_KINDS: tuple[str, ...] = (
     "scorer",
     "alarm_rule",
     "simulator",
+    "isolator",
 )
 
 
@@ -251,6 +252,24 @@ class Simulator(Protocol):
     def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]: ...
 
 
+@runtime_checkable
+class Isolator(Protocol):
+    """Fault isolation (ALGORITHM.md §6, last step): rank likely fault types at an alarm.
+
+    ``fit`` learns fault signatures from labelled local-score vectors (rows of
+    ``local``, shape (n, m), indicator ``names``, one fault type per row in
+    ``labels``); ``rank`` maps one alarm's local scores (m,) to (fault type,
+    confidence in [0, 1]) pairs, most likely first, confidences summing to 1.
+    """
+
+    stage_kind: ClassVar[str]
+    stage_name: ClassVar[str]
+
+    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str]) -> "Isolator": ...
+
+    def rank(self, local: np.ndarray) -> list[tuple[str, float]]: ...
+
+
 PROTOCOLS: dict[str, type] = {
     "regime_detector": RegimeDetector,
     "normaliser": Normaliser,
@@ -260,4 +279,5 @@ PROTOCOLS: dict[str, type] = {
     "scorer": Scorer,
     "alarm_rule": AlarmRule,
     "simulator": Simulator,
+    "isolator": Isolator,
 }

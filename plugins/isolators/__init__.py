@@ -1,0 +1,1 @@
+"""Built-in isolator plugins (fault isolation from local scores)."""

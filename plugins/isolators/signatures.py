@@ -1,0 +1,8 @@
+"""Fault isolation by nearest fault signature."""
+
+from loopwatch.hookspecs import hookimpl
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return []

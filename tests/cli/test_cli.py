@@ -1,0 +1,116 @@
+"""The ``loopwatch`` command line, end to end: exit codes, messages, files written."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+import pytest
+
+from loopwatch.cli import main
+from shared_paths import CONFIGS, SCENARIOS
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_plugins_lists_every_stage_kind_with_parameters(capsys):
+    code, out, _ = run(capsys, "plugins")
+    assert code == 0
+    for kind in ("regime_detector:", "normaliser:", "order_selector:", "estimator:", "indicator:",
+                 "scorer:", "alarm_rule:", "simulator:"):
+        assert kind in out
+    assert "forward-cv" in out and "nu=0.8" in out
+
+
+def test_plugins_json_is_machine_readable(capsys):
+    code, out, _ = run(capsys, "plugins", "--json")
+    assert code == 0
+    stages = json.loads(out)
+    names = {(s["kind"], s["name"]) for s in stages}
+    assert ("estimator", "kalman-arx") in names and ("indicator", "spectral-energy") in names
+    kalman = next(s for s in stages if s["name"] == "kalman-arx")
+    assert {"name": "q", "default": 1e-06, "required": False, "type": "float"} in kalman["parameters"]
+
+
+def test_config_check_accepts_the_bundled_configs(capsys):
+    code, out, _ = run(capsys, "config", "check", *map(str, sorted(CONFIGS.glob("*.toml"))))
+    assert code == 0
+    assert out.count(": ok") == len(list(CONFIGS.glob("*.toml")))
+
+
+def test_a_user_error_exits_2_with_one_line_naming_the_key_and_no_traceback(capsys, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((CONFIGS / "paper.toml").read_text().replace('use = "batch-arx"', 'use = "batch-arx", q = -1'))
+    code, out, err = run(capsys, "config", "check", str(bad))
+    assert code == 2
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert "pipeline.estimator.q: unknown parameter" in err
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    from loopwatch.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        main(["--debug", "config", "check", str(tmp_path / "absent.toml")])
+
+
+def test_simulate_writes_the_same_bytes_for_the_same_seed(capsys, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert run(capsys, "simulate", str(SCENARIOS / "ground-test.toml"), "--out", str(a), "--seed", "3")[0] == 0
+    assert run(capsys, "simulate", str(SCENARIOS / "ground-test.toml"), "--out", str(b), "--seed", "3")[0] == 0
+    for f in sorted(a.iterdir()):
+        assert f.read_bytes() == (b / f.name).read_bytes()
+    truth = json.loads((a / "truth.json").read_text())
+    assert truth["ground-E1"]["kind"] == "ground-test"
+
+
+def test_calibrate_then_monitor_write_the_artifact_records_and_charts(capsys, tmp_path, demo_data):
+    paths = demo_data["paths"]
+    cal = tmp_path / "c.lwcal"
+    code, out, _ = run(capsys, "calibrate", "--config", str(CONFIGS / "paper.toml"), "--out", str(cal),
+                       "--plot", str(tmp_path / "plots"), str(paths["ground-E1"]))
+    assert code == 0 and cal.exists()
+    assert "cruise" in out and "ranks:" in out and "MSE0=" in out
+    assert (tmp_path / "plots" / "rank-selection-cruise.png").stat().st_size > 1000
+    res = tmp_path / "r.parquet"
+    code, out, _ = run(capsys, "monitor", "--calibration", str(cal), "--out", str(res),
+                       "--plot", str(tmp_path / "plots"), str(paths["flight-healthy"]), str(paths["flight-leak"]))
+    assert code == 0
+    assert "flight-leak" in out and "ALARM" in out
+    frame = pd.read_parquet(res)
+    for col in ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason",
+                "loss_ratio", "spectral_energy[DMD]", "local[loss_ratio]", "z2", "score", "threshold", "alarm"):
+        assert col in frame.columns
+    assert set(frame["recording"]) == {"flight-healthy", "flight-leak"}
+    assert (tmp_path / "plots" / "control-chart-flight-leak.png").stat().st_size > 1000
+
+
+def test_monitor_refuses_an_output_that_is_neither_csv_nor_parquet(capsys, tmp_path, paper_calibration, demo_data):
+    code, _, err = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(tmp_path / "r.txt"),
+                       str(demo_data["paths"]["flight-healthy"]))
+    assert code == 2 and "must end in .csv or .parquet" in err
+
+
+def test_monitor_names_a_missing_column_of_the_recording(capsys, tmp_path, paper_calibration, demo_data):
+    frame = pd.read_csv(demo_data["paths"]["flight-healthy"]).drop(columns=["WFM"])
+    path = tmp_path / "no-wfm.csv"
+    frame.to_csv(path, index=False)
+    code, _, err = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(tmp_path / "r.csv"), str(path))
+    assert code == 2 and "no-wfm.csv: missing column(s) 'WFM'" in err
+
+
+def test_demo_runs_the_whole_job_and_reports(capsys, tmp_path):
+    code, out, _ = run(capsys, "demo", "--out", str(tmp_path / "demo"))
+    assert code == 0
+    assert "ranks:" in out and "flight-leak (leakage" in out and "ALARM" in out
+    assert (tmp_path / "demo" / "records.csv").exists()
+    assert (tmp_path / "demo" / "plots" / "control-chart-flight-leak.png").exists()
+
+
+def test_no_command_prints_help_and_exits_2(capsys):
+    code, out, _ = run(capsys)
+    assert code == 2 and "COMMAND" in out

@@ -1,0 +1,102 @@
+"""The paper's pipeline end to end on the simulator: calibration, monitoring, artifact."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from loopwatch.calibration import load_calibration
+from loopwatch.monitor import Monitor, monitor_recording, records_frame
+from loopwatch.recording import load_recording
+
+
+@pytest.fixture(scope="module")
+def cal(paper_calibration):
+    from loopwatch.registry import get_registry
+
+    return load_calibration(paper_calibration, get_registry(autoload=False))
+
+
+@pytest.fixture(scope="module")
+def flights(demo_data, cal):
+    return {
+        name: load_recording(demo_data["paths"][name], cal.config.signals)
+        for name in ("flight-healthy", "flight-leak")
+    }
+
+
+@pytest.fixture(scope="module")
+def records(cal, flights):
+    return {name: records_frame(monitor_recording(cal, rec), cal) for name, rec in flights.items()}
+
+
+def test_calibration_covers_every_ground_test_regime_with_scores_learnt_on_ground_windows(cal):
+    assert set(cal.regimes) == {"ground-idle", "take-off", "climb", "cruise", "descent", "approach"}
+    assert "reverse" in cal.skipped_regimes  # no reverse plateau on a ground test
+    for rc in cal.regimes.values():
+        assert rc.scorer is not None and rc.alarm_rule is not None
+        assert rc.orders.r0 >= 1 and rc.reference.noise_variance > 0
+        assert len(rc.calibration_z2) > 100
+
+
+def test_every_window_is_recorded_and_unscored_windows_say_why(records):
+    frame = records["flight-healthy"]
+    assert len(frame) > 1000
+    skipped = frame[frame["skipped"]]
+    assert (skipped["skip_reason"] != "").all()
+    scored = frame[~frame["skipped"]]
+    numbers = ["quality", "loss_ratio", "z2", "score", "threshold"]
+    assert np.isfinite(scored[numbers].to_numpy(float)).all()
+    np.testing.assert_allclose(scored["score"], scored["quality"] * scored["z2"], rtol=1e-12)
+
+
+def test_the_leak_is_detected_after_its_onset_and_the_healthy_flight_barely_alarms(records, demo_data):
+    onset = demo_data["truth"]["flight-leak"]["onset_time"]
+    leak = records["flight-leak"]
+    healthy = records["flight-healthy"]
+    alarms = leak[leak["alarm"]]
+    assert len(alarms) > 100
+    # first alarm within a minute of the onset (30 s windows, 1 s hop)
+    first = alarms["t_end"].min()
+    assert onset <= first <= onset + 60.0
+    scored = healthy[~healthy["skipped"]]
+    # nominal alpha 1e-4 per window; measured ~0.3 %: calibration on an altitude-cell
+    # ground test does not reproduce every flight condition. Bound: 1 % of windows.
+    assert healthy["alarm"].sum() <= 0.01 * len(scored)
+
+
+def test_loss_ratio_is_near_one_on_the_healthy_flight(records):
+    scored = records["flight-healthy"]
+    e0 = scored.loc[~scored["skipped"], "loss_ratio"]
+    # e0 = MSE / MSE0 of a 30 s local model: near 1 when healthy (median within 0.5-1.5).
+    assert 0.5 < e0.median() < 1.5
+
+
+@pytest.mark.parametrize("chunk", [1, 137, 5000])
+def test_monitoring_in_chunks_gives_the_same_records_as_in_one_piece(cal, flights, chunk):
+    rec = flights["flight-leak"]
+    n = 9000  # a prefix keeps the sample-by-sample case fast
+    from loopwatch.recording import Recording
+    import dataclasses
+
+    part = dataclasses.replace(
+        rec, time=rec.time[:n], y=rec.y[:n], x=rec.x[:n], context=rec.context[:n],
+        regime_signal=rec.regime_signal[:n], parts=((0, n),), gaps=(),
+    )
+    whole = Monitor(cal, recording="r").feed_recording(part)
+    chunked = Monitor(cal, recording="r").feed_recording(part, chunk=chunk)
+    assert pd.DataFrame(chunked).equals(pd.DataFrame(whole))
+
+
+def test_a_saved_and_reloaded_calibration_monitors_identically(paper_calibration, cal, flights, tmp_path):
+    from loopwatch.calibration import save_calibration
+    from loopwatch.registry import get_registry
+
+    again = tmp_path / "again.lwcal"
+    save_calibration(cal, again)
+    reloaded = load_calibration(again, get_registry(autoload=False))
+    rec = flights["flight-healthy"]
+    a = records_frame(monitor_recording(cal, rec), cal)
+    b = records_frame(monitor_recording(reloaded, rec), reloaded)
+    pd.testing.assert_frame_equal(a, b)

@@ -25,7 +25,7 @@ from loopwatch import __version__
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.artifact import ArrayStore, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
-from loopwatch.errors import ArtifactError, EstimationError, LoopwatchError, PluginError
+from loopwatch.errors import ArtifactError, DataError, EstimationError, LoopwatchError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
 from loopwatch.types import OrderSelection, Segment, SignalBlock
@@ -41,6 +41,7 @@ class RegimeCalibration:
     orders: ArxOrders
     reference: ArxModel
     normaliser: Any
+    estimator: Any
     indicators: list[Any]
     indicator_names: tuple[str, ...]
     scorer: Any | None
@@ -104,20 +105,20 @@ def calibrate(
 ) -> Calibration:
     """Calibrate ``config``'s pipeline on ground-test ``recordings``."""
     if not recordings:
-        raise LoopwatchError("calibration needs at least one recording")
+        raise DataError("calibration needs at least one recording")
     stages = build_stages(config, registry)
     dts = {round(r.dt, 12) for r in recordings}
     dt = recordings[0].dt
     for r in recordings:
         if abs(r.dt - dt) > config.signals.time_tolerance * dt:
-            raise LoopwatchError(
+            raise DataError(
                 f"{r.source}: sampled every {r.dt:g} s but {recordings[0].source} every {dt:g} s; "
                 "calibrate recordings of one sampling rate together"
             )
     del dts
     blocks = [b for r in recordings for b in r.blocks(min_length=2)]
     if not blocks:
-        raise LoopwatchError("no usable samples in the calibration recordings (all gaps)")
+        raise DataError("no usable samples in the calibration recordings (all gaps)")
     detector = stages.regime_detector.fit(blocks)
     by_regime: dict[str, list[Segment]] = {}
     block_of: dict[tuple[str, int, int], SignalBlock] = {}
@@ -140,7 +141,7 @@ def calibrate(
             _say(progress, f"regime {name}: not calibrated: {exc}")
     if not regimes:
         reasons = "; ".join(f"{k}: {v}" for k, v in skipped.items()) or "no stable segment found"
-        raise LoopwatchError(f"no regime could be calibrated ({reasons})")
+        raise DataError(f"no regime could be calibrated ({reasons})")
     return Calibration(
         config=config,
         regime_detector=detector,
@@ -178,9 +179,13 @@ def _calibrate_regime(
 ) -> RegimeCalibration:
     normaliser = clone(stages.normaliser).fit(seg_blocks)
     nblocks = [normaliser.transform(b) for b in seg_blocks]
-    selection = stages.order_selector.select(nblocks, stages.estimator)
+    estimator = clone(stages.estimator)
+    selection = stages.order_selector.select(nblocks, estimator)
     orders = selection.orders
-    reference = stages.estimator.fit(nblocks, orders)
+    reference = estimator.fit(nblocks, orders)
+    learn = getattr(estimator, "learn_tracking", None)
+    if learn is not None:
+        learn(nblocks, reference)
     _say(progress, f"regime {name}: ranks {orders}, MSE0 {reference.noise_variance:.4g}")
     indicators = [clone(ind).fit(reference, nblocks) for ind in stages.indicators]
     names: list[str] = []
@@ -198,7 +203,7 @@ def _calibrate_regime(
     z2 = np.empty(0)
     if config.score_windows == "ground":
         vectors, qualities = [], []
-        tracker = stages.estimator.tracker(reference)
+        tracker = estimator.tracker(reference)
         settle = int(round(config.settle / nb_dt(nblocks))) if nblocks else 0
         for seg, nb in zip(segs, nblocks):
             tracker.reset()
@@ -234,6 +239,7 @@ def _calibrate_regime(
         orders=orders,
         reference=reference,
         normaliser=normaliser,
+        estimator=estimator,
         indicators=indicators,
         indicator_names=tuple(names),
         scorer=scorer,
@@ -284,6 +290,7 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
             "orders": encode(rc.orders, store, f"{p}.orders"),
             "reference": encode(rc.reference, store, f"{p}.reference"),
             "normaliser": _stage_doc(rc.normaliser, store, f"{p}.normaliser"),
+            "estimator": _stage_doc(rc.estimator, store, f"{p}.estimator"),
             "indicators": [_stage_doc(ind, store, f"{p}.indicators.{i}") for i, ind in enumerate(rc.indicators)],
             "indicator_names": list(rc.indicator_names),
             "scorer": None if rc.scorer is None else _stage_doc(rc.scorer, store, f"{p}.scorer"),
@@ -327,6 +334,7 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
                 orders=decode(r["orders"], store),
                 reference=decode(r["reference"], store),
                 normaliser=_restore_stage(r["normaliser"], store, registry, where),
+                estimator=_restore_stage(r["estimator"], store, registry, where),
                 indicators=[_restore_stage(d, store, registry, where) for d in r["indicators"]],
                 indicator_names=tuple(r["indicator_names"]),
                 scorer=None if r["scorer"] is None else _restore_stage(r["scorer"], store, registry, where),

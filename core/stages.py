@@ -167,6 +167,12 @@ class ModelEstimator(Protocol):
     never cross a block boundary) and raises ``EstimationError`` naming the column on
     rank deficiency. ``tracker`` returns the monitoring-time model source, started
     from the regime's reference model.
+
+    Optional: ``learn_tracking(blocks, reference) -> self``, called by the core once per
+    regime after the reference fit (never for the rank search's candidates), for an
+    estimator that learns tracking hyper-parameters (e.g. Q and R by maximum
+    likelihood) from the calibration blocks. The core clones the estimator per regime,
+    so what it learns is the regime's.
     """
 
     stage_kind: ClassVar[str]

@@ -103,7 +103,9 @@ class StateSpaceArx(StageBase):
     Same model as kalman-arx (theta_t = theta_{t-1} + w_t, w_t ~ N(0, q I);
     y_t = phi_t' theta_t + v_t, v_t ~ N(0, r)), but q and r are estimated from the
     calibration blocks instead of being configured. ``fit`` returns the batch reference
-    (pooled least squares: F0, MSE0) and sets ``q_`` and ``r_``.
+    (pooled least squares: F0, MSE0); ``learn_tracking(blocks, reference)``, which the
+    core calls once per regime after the reference fit (not for every candidate of the
+    rank search), estimates and sets ``q_`` and ``r_``.
 
     Estimation data: the blocks' regressor rows (rows never cross a block), stacked in
     time order; at most ``max_samples`` rows are used, an equal share of the first rows
@@ -165,9 +167,14 @@ class StateSpaceArx(StageBase):
         return np.vstack(phis), np.concatenate(targets)
 
     def fit(self, blocks: Sequence[SignalBlock], orders: ArxOrders) -> ArxModel:
-        """Batch reference, then (q_, r_) by maximum likelihood on the calibration rows."""
+        """The batch reference (pooled least squares)."""
         self.check_params()
-        reference = pooled_least_squares(blocks, orders)
+        return pooled_least_squares(blocks, orders)
+
+    def learn_tracking(self, blocks: Sequence[SignalBlock], reference: ArxModel) -> "StateSpaceArx":
+        """(q_, r_) by maximum likelihood on the calibration rows, around ``reference``."""
+        self.check_params()
+        orders = reference.orders
         phi, target = self._estimation_rows(blocks, orders)
         d = orders.d
         if phi.shape[0] < 2 * d + 2:
@@ -186,11 +193,11 @@ class StateSpaceArx(StageBase):
         self.q_ = q
         self.r_ = r
         self.loglike_ = float(result.llf)
-        return reference
+        return self
 
     def tracker(self, reference: ArxModel) -> KalmanArxTracker:
         if not hasattr(self, "q_"):
-            raise EstimationError("statespace-arx: tracker() needs fit() first (q_ and r_ are learnt there)")
+            raise EstimationError("statespace-arx: tracker() needs learn_tracking() first (q_ and r_ are learnt there)")
         d = reference.orders.d
         return KalmanArxTracker(
             reference,

@@ -41,8 +41,17 @@ def test_fit_is_deterministic_and_clone_fits_identically(stage, calibration_bloc
     cs.assert_identical(first, clone(stage).fit(calibration_blocks, cs.TRUE_ORDERS), "model (clone)")
 
 
+def _reference(stage, blocks):
+    """The reference fit, then the optional per-regime tracking calibration (as the core does)."""
+    reference = stage.fit(blocks, cs.TRUE_ORDERS)
+    learn = getattr(stage, "learn_tracking", None)
+    if learn is not None:
+        assert learn(blocks, reference) is stage
+    return reference
+
+
 def test_tracker_update_returns_models_of_the_reference_structure(stage, calibration_blocks, recording):
-    reference = stage.fit(calibration_blocks, cs.TRUE_ORDERS)
+    reference = _reference(stage, calibration_blocks)
     tracker = stage.tracker(reference)
     assert isinstance(tracker, ModelTracker)
     w1 = recording.slice(2800, 3600)
@@ -52,7 +61,7 @@ def test_tracker_update_returns_models_of_the_reference_structure(stage, calibra
 
 
 def test_tracker_reset_then_update_repeats_the_first_model_bitwise(stage, calibration_blocks, recording):
-    reference = stage.fit(calibration_blocks, cs.TRUE_ORDERS)
+    reference = _reference(stage, calibration_blocks)
     tracker = stage.tracker(reference)
     w1 = recording.slice(2800, 3600)
     first = tracker.update(w1, len(w1))
@@ -62,7 +71,7 @@ def test_tracker_reset_then_update_repeats_the_first_model_bitwise(stage, calibr
 
 
 def test_tracker_state_round_trip_resumes_identically(stage, calibration_blocks, recording):
-    reference = stage.fit(calibration_blocks, cs.TRUE_ORDERS)
+    reference = _reference(stage, calibration_blocks)
     a = stage.tracker(reference)
     w1, w2 = recording.slice(2800, 3600), recording.slice(2800 + HOP, 3600 + HOP)
     a.update(w1, len(w1))
@@ -109,6 +118,6 @@ def test_fit_refuses_rank_deficiency_naming_the_column(stage, calibration_blocks
 
 
 def test_tracker_update_refuses_a_window_with_a_missing_input(stage, calibration_blocks, window):
-    tracker = stage.tracker(stage.fit(calibration_blocks, cs.TRUE_ORDERS))
+    tracker = stage.tracker(_reference(stage, calibration_blocks))
     bad = cs.drop_input(window)
     cs.assert_refuses(lambda: tracker.update(bad, len(bad)), cs.COLUMN_WORDS, "update with 2 of 3 inputs")

@@ -174,6 +174,8 @@ def test_statespace_maximum_likelihood_recovers_the_noise_variance_and_a_small_d
     blocks = [arx_block(1500, 7), arx_block(1500, 8, start=2000)]
     estimator = StateSpaceArx(max_samples=2000)
     reference = estimator.fit(blocks, TRUE.orders)
+    assert not hasattr(estimator, "q_")  # the rank search's fits stay cheap
+    assert estimator.learn_tracking(blocks, reference) is estimator
     # Constant true parameters (q = 0) and noise variance 0.01: r_ within 10 % (the
     # standard error of a variance from 2000 samples is ~3 %); q_ tiny next to the
     # default 1e-6 of kalman-arx (a drift of 1e-6 per sample over 2000 samples would be
@@ -185,8 +187,8 @@ def test_statespace_maximum_likelihood_recovers_the_noise_variance_and_a_small_d
     np.testing.assert_allclose(model.theta, TRUE.theta, atol=0.05)
 
 
-def test_statespace_tracker_before_fit_is_an_estimation_error():
-    with pytest.raises(EstimationError, match="fit"):
+def test_statespace_tracker_before_learn_tracking_is_an_estimation_error():
+    with pytest.raises(EstimationError, match="learn_tracking"):
         StateSpaceArx().tracker(TRUE)
 
 

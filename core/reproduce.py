@@ -38,11 +38,34 @@ def _by_kind(recs: list[Any], paths: list[Path], kind: str) -> list[tuple[Any, P
     return [(r, p) for r, p in zip(recs, paths) if r.truth.get("kind") == kind]
 
 
-def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
-    """Figure 8: loss ratio e0 per window before and after errors on position / command / both.
+#: Figure 8 curves: fault type -> label (the paper's legend). The ``*-noise`` types are
+#: the bundled reading (specs/reproduce.md); the ``*-error`` ramps are kept for
+#: scenarios that use them.
+FIGURE8_LABELS = {
+    "none": "healthy",
+    "position-noise": "error on position", "command-noise": "error on command", "both-noise": "error on both",
+    "position-error": "error on position", "command-error": "error on command", "both-error": "error on both",
+}
+#: The paper's ordering of e0 after the errors are applied (ALGORITHM.md section 8).
+FIGURE8_ORDER = ("error on both", "error on command", "error on position")
 
-    Writes ``figure8.png`` and ``figure8.csv`` (window index from the onset, time, e0 per
-    flight) and returns the mean e0 before the onset and after the ramp per flight.
+
+def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
+    """Figure 8: loss ratio e0 per monitoring window, healthy vs errors on position / command / both.
+
+    Simulates specs/scenarios/paper-figure8.toml (ground test + four flights), calibrates
+    specs/configs/paper.toml on the ground test, monitors the flights, and keeps the
+    windows of the regime the errors start in (cruise). Writes
+
+    * ``figure8.csv``: one row per window step n (hop apart, n = 0 at the regime's first
+      scored window), columns ``step``, ``t_end`` [s], ``phase`` (before-onset / ramp /
+      after-ramp), then e0 per flight (``loss_ratio``; empty where a window was skipped);
+    * ``figure8-summary.csv``: per flight, mean / min / max e0 over the windows ending
+      before the onset and over those starting after the ramp, their counts, and the
+      error scales of the truth;
+    * ``figure8.png``: e0 against n, one curve per flight, the onset as a red star.
+
+    Returns ``{"<label>: mean e0 before onset": .., "<label>: mean e0 after ramp": ..}``.
     """
     import pandas as pd
 
@@ -58,33 +81,71 @@ def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
     run_calibration(str(bundled("configs", "paper.toml")), ground, str(cal_path), quiet=True)
     _, frame = run_monitor(str(cal_path), [str(p) for _, p in flights], None, quiet=True)
 
-    onset = next(r.truth["onset_time"] for r, _ in flights if r.truth.get("onset_time") is not None)
-    ramp = next(r.truth.get("ramp") or 0.0 for r, _ in flights if r.truth.get("onset_time") is not None)
-    cruise = next(reg for reg in flights[0][0].truth["regimes"] if reg["name"] == "cruise")
-    labels = {"none": "healthy", "position-error": "error on position",
-              "command-error": "error on command", "both-error": "error on both"}
-    series, table, stats = [], {}, {}
+    faulty = [r for r, _ in flights if r.truth.get("onset_time") is not None]
+    onset = float(faulty[0].truth["onset_time"])
+    ramp = float(faulty[0].truth.get("ramp") or 0.0)
+    regime = next(reg for reg in faulty[0].truth["regimes"] if reg["t_start"] <= onset <= reg["t_end"])
+
+    usable = frame[~frame["skipped"].astype(bool) & (frame["regime"] == regime["name"])]
+    t_ends = np.unique(usable["t_end"].to_numpy(float))
+    hop_s = float(np.median(np.diff(t_ends)))
+    t_first = float(t_ends[0])
+    window_s = float(np.median(usable["t_end"] - usable["t_start"]))
+
+    table = pd.DataFrame({"step": np.arange(int(round((t_ends[-1] - t_first) / hop_s)) + 1)})
+    table["t_end"] = t_first + hop_s * table["step"]
+    table["phase"] = np.where(table["t_end"] < onset, "before-onset",
+                              np.where(table["t_end"] - window_s >= onset + ramp, "after-ramp", "ramp"))
+    series, stats, summary = [], {}, []
     for rec, _ in flights:
-        rows = frame[(frame["recording"] == rec.name) & ~frame["skipped"] & (frame["regime"] == "cruise")]
+        rows = usable[usable["recording"] == rec.name]
         t = rows["t_end"].to_numpy(float)
         e0 = rows["loss_ratio"].to_numpy(float)
-        label = labels.get(rec.truth.get("fault", "none"), rec.truth.get("fault"))
-        series.append((label, t, e0))
-        table[f"t[{label}]"] = pd.Series(t)
-        table[f"e0[{label}]"] = pd.Series(e0)
-        before = e0[(t > cruise["t_start"]) & (t < onset)]
-        after = e0[t >= onset + ramp]
-        stats[f"{label}: mean e0 before onset"] = float(np.mean(before)) if before.size else float("nan")
-        stats[f"{label}: mean e0 after ramp"] = float(np.mean(after)) if after.size else float("nan")
-    pd.DataFrame(table).to_csv(out / "figure8.csv", index=False)
-    plot_series(series, out / "figure8.png", title="Figure 8: loss ratio e0 (cruise windows)",
-                xlabel="window end time [s]", ylabel="e0 = MSE / MSE0", marker=onset)
-    pd.Series(stats).to_csv(out / "figure8-summary.csv", header=["value"])
+        step = np.rint((t - t_first) / hop_s).astype(int)
+        fault = rec.truth.get("fault") or "none"
+        label = FIGURE8_LABELS.get(fault, fault)
+        column = np.full(len(table), np.nan)
+        column[step] = e0
+        table[label] = column
+        series.append((label, step.astype(float), e0))
+        before = e0[t < onset]  # whole window before the onset
+        after = e0[rows["t_start"].to_numpy(float) >= onset + ramp]  # whole window at full error
+        row = {"flight": rec.name, "label": label, "fault": fault,
+               "severity": rec.truth.get("severity", 0.0), "onset_s": rec.truth.get("onset_time"),
+               "ramp_s": rec.truth.get("ramp"), "regime": regime["name"]}
+        for name, part in (("before_onset", before), ("after_ramp", after)):
+            row[f"n_{name}"] = int(part.size)
+            for what, fn in (("mean", np.mean), ("min", np.min), ("max", np.max)):
+                row[f"{what}_e0_{name}"] = float(fn(part)) if part.size else float("nan")
+        row["error_scale_position"] = rec.truth.get("error_scale", {}).get("position")
+        row["error_scale_command"] = rec.truth.get("error_scale", {}).get("command")
+        row["error_scale_basis"] = rec.truth.get("error_scale_basis", "recording")
+        summary.append(row)
+        stats[f"{label}: mean e0 before onset"] = row["mean_e0_before_onset"]
+        stats[f"{label}: mean e0 after ramp"] = row["mean_e0_after_ramp"]
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "figure8.csv", index=False, float_format="%.9g")
+    pd.DataFrame(summary).to_csv(out / "figure8-summary.csv", index=False, float_format="%.9g")
+    after = {r["label"]: r["mean_e0_after_ramp"] for r in summary}
+    ordered = all(after.get(a, np.nan) > after.get(b, np.nan) for a, b in zip(FIGURE8_ORDER, FIGURE8_ORDER[1:]))
+    plot_series(series, out / "figure8.png",
+                title=(f"Figure 8: loss ratio e0, {regime['name']} windows (onset = red star, ramp {ramp:.0f} s)\n"
+                       f"after the ramp, both > command > position: {'yes' if ordered else 'no'} "
+                       f"({', '.join(f'{k.split()[-1]} {after[k]:.2f}' for k in FIGURE8_ORDER)})"),
+                xlabel=f"monitoring step n (window of {window_s:.0f} s, every {hop_s:.0f} s)",
+                ylabel="e0 = MSE / MSE0", marker=(onset - t_first) / hop_s)
     return stats
 
 
 def figure7(out: str | Path, seed: int = 0, regime: str = "cruise") -> list[dict[str, Any]]:
-    """Figure 7: the forward rank search's criterion per step on the ground test."""
+    """Figure 7: the forward rank search's criterion alpha per step on the ground test.
+
+    Calibrates specs/configs/paper.toml (forward-cv, nu = 0.8) on the simulated bundled
+    ground test and writes ``figure7.csv`` (every candidate of every step: step, orders,
+    d, criterion alpha, test MSE, accepted, best-of-step), ``figure7-steps.csv`` (every
+    regime: per step the best alpha and whether it was accepted) and ``figure7.png``
+    (``regime``'s trace). Returns ``regime``'s rows.
+    """
     import pandas as pd
 
     from loopwatch.cli import run_calibration
@@ -94,15 +155,41 @@ def figure7(out: str | Path, seed: int = 0, regime: str = "cruise") -> list[dict
     recs, paths = _simulate("ground-test.toml", out / "data", seed)
     cal = run_calibration(str(bundled("configs", "paper.toml")), [str(p) for p in paths],
                           str(out / "figure7.lwcal"), quiet=True)
+
+    def rows_of(rc: Any) -> list[dict[str, Any]]:
+        rows = [{"regime": rc.regime, "step": s.step, "orders": str(s.orders), "d": s.orders.d,
+                 "criterion": s.criterion, "mse_test": s.mse, "accepted": bool(s.accepted)}
+                for s in rc.selection.trace]
+        for step in {r["step"] for r in rows}:
+            best = min((r for r in rows if r["step"] == step), key=lambda r: r["criterion"])
+            for r in rows:
+                r.setdefault("best", False)
+            best["best"] = True
+        return rows
+
+    everything = [r for rc in cal.regimes.values() for r in rows_of(rc)]
     rc = cal.regimes.get(regime) or next(iter(cal.regimes.values()))
-    rows = [
-        {"step": s.step, "orders": str(s.orders), "d": s.orders.d, "criterion": s.criterion,
-         "mse_test": s.mse, "accepted": s.accepted}
-        for s in rc.selection.trace
-    ]
-    pd.DataFrame(rows).to_csv(out / "figure7.csv", index=False)
+    rows = [r for r in everything if r["regime"] == rc.regime]
+    pd.DataFrame(rows).to_csv(out / "figure7.csv", index=False, float_format="%.9g")
+    pd.DataFrame([r for r in everything if r["best"]]).to_csv(out / "figure7-steps.csv", index=False,
+                                                               float_format="%.9g")
     plot_selection_trace(rc.selection, rc.regime, out / "figure7.png")
     return rows
+
+
+def selection_shape(rows: list[dict[str, Any]]) -> tuple[list[float], float | None, bool]:
+    """(accepted alphas per step, best alpha of the first rejected step or None, paper's shape?).
+
+    The paper's shape (Figure 7): alpha falls step after step, then the best candidate
+    of the next step does not fall any more, and the last accepted step is kept.
+    """
+    steps = sorted({r["step"] for r in rows})
+    accepted = [next(r["criterion"] for r in rows if r["step"] == s and r["accepted"])
+                for s in steps if any(r["step"] == s and r["accepted"] for r in rows)]
+    rejected = [s for s in steps if not any(r["step"] == s and r["accepted"] for r in rows)]
+    stop = min(r["criterion"] for r in rows if r["step"] == rejected[0]) if rejected else None
+    falls = all(b < a for a, b in zip(accepted, accepted[1:]))
+    return accepted, stop, bool(falls and len(accepted) >= 2 and (stop is None or stop >= accepted[-1]))
 
 
 def reproduce(figure: str, out: str | Path, seed: int = 0) -> None:
@@ -111,11 +198,20 @@ def reproduce(figure: str, out: str | Path, seed: int = 0) -> None:
         stats = figure8(out, seed)
         for k, v in stats.items():
             print(f"  {k:<40} {v:8.3f}")
+        after = [stats[f"{label}: mean e0 after ramp"] for label in FIGURE8_ORDER]
+        verdict = "holds" if after[0] > after[1] > after[2] else "does NOT hold"
+        print(f"  ordering both > command > position after the ramp {verdict} "
+              f"(both {after[0]:.3f}, command {after[1]:.3f}, position {after[2]:.3f})")
     else:
         rows = figure7(out, seed)
         for r in rows:
-            if r["accepted"]:
-                print(f"  step {r['step']}: {r['orders']:<40} alpha={r['criterion']:.4f}")
+            if r["best"]:
+                state = "accepted" if r["accepted"] else "rejected (alpha no longer falls): stop"
+                print(f"  step {r['step']}: {r['orders']:<40} alpha={r['criterion']:.4f}  {state}")
+        accepted, stop, shape = selection_shape(rows)
+        print(f"  alpha falls for {len(accepted) - 1} step(s), then "
+              f"{'rises' if stop is not None and stop >= accepted[-1] else 'the search ends (no candidate left)'}; "
+              f"kept step {len(accepted) - 1}; paper's shape: {'yes' if shape else 'no'}")
     print(f"{figure} -> {out} ({time.perf_counter() - t0:.1f}s)")
 
 

@@ -111,7 +111,9 @@ class VsvSimulator:
         # Every random number is drawn here, before and independently of the fault, so a
         # faulty run equals the healthy one bit for bit before the onset.
         isa_draw = float(rng.uniform(-ISA_OFFSET_RANGE, ISA_OFFSET_RANGE))
-        white = rng.standard_normal((2 + len(SENSORS), n))
+        # Rows: engine context, one per sensor, lvdt-noise, then the Figure 8 random errors
+        # (position, command). Appending rows leaves the earlier rows' values unchanged.
+        white = rng.standard_normal((4 + len(SENSORS), n))
         isa_offset = isa_draw if rec["isa_offset"] is None else rec["isa_offset"]
         ctx, regimes = engine_context(plateaus, fs, isa_offset, white[0], float(self.excitation))
         sigma = {k: float(v) * float(self.noise_scale) for k, v in rec["sensor_noise"].items()}
@@ -129,16 +131,30 @@ class VsvSimulator:
         t_on = math.inf if healthy else onset
         factors = _faults.parameter_factors(ftype, severity)
         params_after = params.scaled(**factors)
-        position_scale = float(np.std(demand))
+        controller = Controller(kp=float(self.kp), ki=float(self.ki))
+        position_scale, command_scale, scale_basis = float(np.std(demand)), None, "recording"
+        if ftype in _faults.NOISE_FAULTS:
+            # Figure 8 random errors: scales = std of the healthy measured signals over the
+            # regime plateau the error starts in (faults.regime_span), from a healthy run.
+            u_h, lvdt_h, _ = run_loop(params, params, n, n, demand, ctx["PS3"], noise["LVDT"], dt, controller)
+            name, a, b = _faults.regime_span(regimes, onset, float(time[-1]))
+            span = (time >= a) & (time <= b)
+            position_scale = float(np.std(lvdt_h[span]))
+            command_scale = float(np.std(u_h[span] + noise["DMD"][span]))
+            scale_basis = f"regime:{name}"
         lvdt_add = noise["LVDT"] + _faults.lvdt_fault(
-            ftype, severity, time, t_on, ramp, position_scale, sigma["LVDT"], white[1 + len(SENSORS)]
+            ftype, severity, time, t_on, ramp, position_scale, sigma["LVDT"], white[1 + len(SENSORS)],
+            white[2 + len(SENSORS)],
         )
         u, lvdt, _ = run_loop(
             params, params_after, k_on if factors else n, k_on if ftype == "stuck" else n,
-            demand, ctx["PS3"], lvdt_add, dt, Controller(kp=float(self.kp), ki=float(self.ki)),
+            demand, ctx["PS3"], lvdt_add, dt, controller,
         )
-        command_scale = float(np.std(u))
-        dmd = u + noise["DMD"] + _faults.command_fault(ftype, severity, time, t_on, ramp, command_scale)
+        if command_scale is None:
+            command_scale = float(np.std(u))
+        dmd = u + noise["DMD"] + _faults.command_fault(
+            ftype, severity, time, t_on, ramp, command_scale, white[3 + len(SENSORS)]
+        )
 
         data = pd.DataFrame(
             {"time": time, **{k: measured[k] for k in ("N1", "N2", "PS3", "WFM")}, "DMD": dmd, "LVDT": lvdt,
@@ -155,6 +171,7 @@ class VsvSimulator:
             "signal": None if healthy else _faults.FAULT_KINDS[ftype].signal,
             "ramp": None if healthy else ramp,
             "error_scale": {"position": position_scale, "command": command_scale},
+            "error_scale_basis": scale_basis,
             "regimes": [{"name": r["name"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"])} for r in regimes],
             "sample_rate": fs,
             "isa_offset": float(isa_offset),

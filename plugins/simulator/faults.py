@@ -19,6 +19,14 @@ Two families:
     physically consistent. Scale: std of the loop's u over the recording.
   - ``both-error``: both of the above at once.
 
+* Random errors, the reading of Figure 8 used by ``paper-figure8.toml``
+  (``position-noise``, ``command-noise``, ``both-noise``): white measurement errors on the
+  same signals, whose std grows linearly from 0 at the onset to ``severity`` times the
+  healthy signal's std over the regime plateau the error starts in (``regime_span``),
+  reached after ``ramp`` seconds and held. The ramps above are nearly invisible to e0 (the
+  normaliser centres each window, the local fit absorbs a smooth offset); a random error
+  raises the MSE. Measured effect and reasons: specs/reproduce.md.
+
 * Physical degradations, a step at the onset: parameter factors on the jack
   (``leakage``, ``gain-loss``, ``damping``, ``stiffness``), LVDT faults (``lvdt-bias``,
   ``lvdt-drift``, ``lvdt-noise``) and ``stuck`` (jack frozen at its onset position).
@@ -26,7 +34,9 @@ Two families:
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -45,6 +55,9 @@ FAULT_KINDS: dict[str, FaultKind] = {
     "position-error": FaultKind("position", 0.10, "LVDT error ramp to severity x std(position)"),
     "command-error": FaultKind("command", 0.10, "recorded DMD error ramp to severity x std(u)"),
     "both-error": FaultKind("both", 0.10, "position-error and command-error together"),
+    "position-noise": FaultKind("position", 0.10, "random LVDT error, std ramping to severity x regime std(LVDT)"),
+    "command-noise": FaultKind("command", 0.10, "random recorded-DMD error, std ramping to severity x regime std(DMD)"),
+    "both-noise": FaultKind("both", 0.10, "position-noise and command-noise together (independent)"),
     "leakage": FaultKind("leakage", 0.5, "leakage L x (1 + 4 severity)"),
     "gain-loss": FaultKind("gain", 0.5, "servovalve gain b x (1 - 0.9 severity)"),
     "damping": FaultKind("damping", 0.5, "friction c x (1 + 4 severity)"),
@@ -55,6 +68,7 @@ FAULT_KINDS: dict[str, FaultKind] = {
     "stuck": FaultKind("position", 1.0, "jack frozen at its position at the onset (severity unused)"),
 }
 FAULT_TYPES = tuple(FAULT_KINDS)
+NOISE_FAULTS = ("position-noise", "command-noise", "both-noise")
 PARAMETER_FAULTS = {"leakage": ("L", 4.0), "gain-loss": ("b", -0.9), "damping": ("c", 4.0), "stiffness": ("K", 4.0)}
 
 
@@ -64,6 +78,24 @@ def parameter_factors(fault_type: str, severity: float) -> dict[str, float]:
         return {}
     name, slope = PARAMETER_FAULTS[fault_type]
     return {name: 1.0 + slope * severity}
+
+
+def regime_span(regimes: Sequence[Mapping[str, Any]], onset: float, t_last: float) -> tuple[str, float, float]:
+    """(name, t_start, t_end) of the regime plateau whose noise errors are scaled.
+
+    The plateau containing the onset; else the first one starting after it; else the
+    whole recording (name "recording"). The random errors of Figure 8 are scaled by the
+    healthy signal's std over this span: the signal's variation in the regime where the
+    error is applied, which is what the regime's local model sees.
+    """
+    for r in regimes:
+        if r["t_start"] <= onset <= r["t_end"]:
+            return str(r["name"]), float(r["t_start"]), float(r["t_end"])
+    later = [r for r in regimes if r["t_start"] > onset]
+    if later:
+        r = min(later, key=lambda r: r["t_start"])
+        return str(r["name"]), float(r["t_start"]), float(r["t_end"])
+    return "recording", 0.0, t_last
 
 
 def onset_index(onset: float, sample_rate: float, n: int) -> int:
@@ -83,10 +115,17 @@ def ramp_profile(time: np.ndarray, onset: float, ramp: float, hold: bool = True)
 def lvdt_fault(
     fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float,
     position_scale: float, noise_std: float, extra_white: np.ndarray,
+    error_white: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Additive LVDT error (mm) of a fault, zero before the onset (zeros if none)."""
+    """Additive LVDT error (mm) of a fault, zero before the onset (zeros if none).
+
+    ``error_white``: the standard white sequence of the position-noise error (drawn with
+    the recording's other random numbers, independent of ``extra_white``).
+    """
     if fault_type in ("position-error", "both-error"):
         return severity * position_scale * ramp_profile(time, onset, ramp)
+    if fault_type in ("position-noise", "both-noise"):
+        return _growing_noise(severity * position_scale, time, onset, ramp, error_white, "position")
     if fault_type == "lvdt-bias":
         return np.where(time >= onset, severity * position_scale, 0.0)
     if fault_type == "lvdt-drift":
@@ -96,8 +135,26 @@ def lvdt_fault(
     return np.zeros_like(time)
 
 
-def command_fault(fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float, command_scale: float) -> np.ndarray:
+def command_fault(
+    fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float, command_scale: float,
+    error_white: np.ndarray | None = None,
+) -> np.ndarray:
     """Additive error (mA) on the recorded DMD, zero before the onset (zeros if none)."""
     if fault_type in ("command-error", "both-error"):
         return severity * command_scale * ramp_profile(time, onset, ramp)
+    if fault_type in ("command-noise", "both-noise"):
+        return _growing_noise(severity * command_scale, time, onset, ramp, error_white, "command")
     return np.zeros_like(time)
+
+
+def _growing_noise(
+    amplitude: float, time: np.ndarray, onset: float, ramp: float, white: np.ndarray | None, what: str,
+) -> np.ndarray:
+    """Random measurement error: ``amplitude x ramp_profile x white`` (std grows 0 -> amplitude).
+
+    Exactly 0.0 before the onset (the ramp profile is 0 there), so the pre-onset part of
+    the signal stays bitwise equal to the healthy run.
+    """
+    if white is None or white.shape != time.shape:
+        raise ValueError(f"{what}-noise fault: a standard white sequence of the recording's length is required")
+    return amplitude * ramp_profile(time, onset, ramp) * white

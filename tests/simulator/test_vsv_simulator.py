@@ -150,6 +150,7 @@ AFFECTED = {
     "position-error": ["LVDT"], "command-error": ["DMD"], "both-error": ["LVDT", "DMD"],
     "leakage": ["DMD"], "gain-loss": ["DMD"], "damping": ["DMD"], "stiffness": ["DMD"],
     "lvdt-bias": ["LVDT"], "lvdt-drift": ["LVDT"], "lvdt-noise": ["LVDT"], "stuck": ["LVDT", "DMD"],
+    "position-noise": ["LVDT", "DMD"], "command-noise": ["DMD"], "both-noise": ["LVDT", "DMD"],
 }
 CONTEXT = ["time", "N1", "N2", "PS3", "WFM", "ALT", "T_AMB"]
 
@@ -176,6 +177,68 @@ def test_command_error_is_a_recording_error_and_does_not_move_the_jack(healthy):
     np.testing.assert_array_equal(r.data["LVDT"].to_numpy(), healthy.data["LVDT"].to_numpy())
     diff = r.data["DMD"].to_numpy() - healthy.data["DMD"].to_numpy()
     np.testing.assert_allclose(diff[-1], 0.1 * r.truth["error_scale"]["command"], rtol=1e-9)
+
+
+def _span(truth, name):
+    reg = next(r for r in truth["regimes"] if r["name"] == name)
+    return reg["t_start"], reg["t_end"]
+
+
+def test_noise_faults_are_scaled_by_the_healthy_signal_std_over_the_onset_regime(healthy):
+    t = healthy.data["time"].to_numpy()
+    a, b = _span(healthy.truth, "cruise")
+    assert a <= ONSET <= b  # ONSET lies inside the SHORT flight's cruise plateau
+    span = (t >= a) & (t <= b)
+    for fault_type in ("position-noise", "command-noise", "both-noise"):
+        r = VsvSimulator().simulate(short_flight({"type": fault_type, "severity": 0.1, "onset": ONSET}), 3)[0]
+        assert r.truth["error_scale_basis"] == "regime:cruise"
+        # Same name and seed as `healthy`: the scales are exactly the healthy signals' stds.
+        np.testing.assert_allclose(r.truth["error_scale"]["position"], np.std(healthy.data["LVDT"].to_numpy()[span]),
+                                   rtol=1e-12)
+        np.testing.assert_allclose(r.truth["error_scale"]["command"], np.std(healthy.data["DMD"].to_numpy()[span]),
+                                   rtol=1e-12)
+
+
+NOISE_STD_RTOL = 0.1  # 1200 white samples: the sample std is within ~2 % (1 sigma) of the true std
+
+
+def test_command_noise_is_a_zero_mean_recording_error_whose_std_ramps_to_severity_times_scale(healthy):
+    ramp = 30.0
+    r = VsvSimulator().simulate(short_flight({"type": "command-noise", "severity": 0.5, "onset": ONSET, "ramp": ramp}), 3)[0]
+    np.testing.assert_array_equal(r.data["LVDT"].to_numpy(), healthy.data["LVDT"].to_numpy())  # the jack is untouched
+    t = r.data["time"].to_numpy()
+    diff = r.data["DMD"].to_numpy() - healthy.data["DMD"].to_numpy()
+    held = diff[t >= ONSET + ramp]
+    target = 0.5 * r.truth["error_scale"]["command"]
+    assert held.size >= 1200
+    np.testing.assert_allclose(np.std(held), target, rtol=NOISE_STD_RTOL)
+    assert abs(np.mean(held)) < 4 * target / np.sqrt(held.size)
+    first_half = diff[(t >= ONSET) & (t < ONSET + ramp / 2)]
+    assert np.std(first_half) < 0.6 * target  # still growing: std over the first half of the ramp ~ 0.29 target
+
+
+def test_position_noise_reaches_the_controller_and_the_lvdt_error_std_ramps_to_its_target(healthy):
+    ramp = 30.0
+    r = VsvSimulator(noise_scale=0.0).simulate(
+        short_flight({"type": "position-noise", "severity": 0.5, "onset": ONSET, "ramp": ramp}), 3)[0]
+    h = VsvSimulator(noise_scale=0.0).simulate(short_flight(), 3)[0]
+    t = r.data["time"].to_numpy()
+    after = t >= ONSET + ramp
+    # The controller acts on the measured position: the command changes after the onset.
+    assert not np.array_equal(r.data["DMD"].to_numpy()[after], h.data["DMD"].to_numpy()[after])
+    # The LVDT reads true position + error; the loop moves the jack only by a low-passed
+    # part of the error, so the measured deviation has at least the error's white part.
+    dev = r.data["LVDT"].to_numpy()[after] - h.data["LVDT"].to_numpy()[after]
+    assert np.std(np.diff(dev)) > np.sqrt(2) * 0.5 * r.truth["error_scale"]["position"] * (1 - NOISE_STD_RTOL)
+
+
+def test_regime_span_prefers_the_plateau_holding_the_onset_then_the_next_then_the_recording():
+    from loopwatch.plugins.simulator.faults import regime_span
+
+    regs = [{"name": "a", "t_start": 0.0, "t_end": 10.0}, {"name": "b", "t_start": 20.0, "t_end": 30.0}]
+    assert regime_span(regs, 5.0, 40.0) == ("a", 0.0, 10.0)
+    assert regime_span(regs, 15.0, 40.0) == ("b", 20.0, 30.0)
+    assert regime_span(regs, 35.0, 40.0) == ("recording", 0.0, 40.0)
 
 
 def test_stuck_jack_holds_its_position():

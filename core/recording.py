@@ -83,7 +83,13 @@ class Recording:
 def load_recording(
     source: str | Path | Any, signals: SignalsConfig, name: str | None = None
 ) -> Recording:
-    """Load a CSV (optionally .gz), Parquet file or pandas DataFrame.
+    """Load a CSV (optionally .gz), Parquet file, MATLAB .mat file or pandas DataFrame.
+
+    A ``.mat`` file (MATLAB v4 / v5 / v7, read with ``scipy.io.loadmat``) is read as a
+    table whose columns are its numeric vector variables (shape (n,), (n, 1) or (1, n)),
+    named by variable; scalars (controller gains and the like) and non-numeric
+    variables are ignored. Every configured signal must be such a vector, and they must
+    all have the same length (DataError naming the variable otherwise).
 
     ``name`` defaults to the file's stem (``flight-03.csv`` -> ``flight-03``).
     """
@@ -119,6 +125,8 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     if path.stat().st_size == 0:
         raise DataError(f"{path}: file is empty")
     lower = path.name.lower()
+    if lower.endswith(".mat"):
+        return _read_mat(path, signals)
     try:
         if lower.endswith((".parquet", ".pq")):
             try:
@@ -139,6 +147,61 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: cannot read: {exc}") from None
     return frame
+
+
+def _read_mat(path: Path, signals: SignalsConfig) -> Any:
+    """A MAT file's numeric vector variables as a DataFrame (see load_recording)."""
+    import pandas as pd
+    from scipy import io as sio
+
+    try:
+        content = sio.loadmat(str(path), squeeze_me=False, struct_as_record=True)
+    except NotImplementedError:
+        # scipy raises this for MATLAB v7.3 files, which are HDF5 containers.
+        raise DataError(
+            f"{path}: MATLAB v7.3 (HDF5) file: not readable by scipy.io.loadmat; "
+            "re-save it in MATLAB with save(..., '-v7')"
+        ) from None
+    except Exception as exc:  # scipy raises ValueError / MatReadError / TypeError ...
+        raise DataError(f"{path}: not a readable MATLAB .mat file: {exc}") from None
+    variables = {k: v for k, v in content.items() if not k.startswith("__")}
+    wanted = set(signals.columns())
+    vectors: dict[str, np.ndarray] = {}
+    for key, value in variables.items():
+        arr = np.asarray(value)
+        numeric = arr.dtype.kind in "biuf"
+        is_vector = arr.ndim <= 2 and arr.size > 1 and max(arr.shape) == arr.size
+        if numeric and is_vector:
+            vectors[key] = arr.reshape(-1).astype(float)
+        elif key in wanted:
+            what = (
+                f"a {arr.dtype} array" if not numeric
+                else "a scalar" if arr.size == 1
+                else f"an array of shape {arr.shape}"
+            )
+            raise DataError(
+                f"{path}: variable {key!r} is {what}; a signal must be a numeric vector "
+                "(shape (n,), (n, 1) or (1, n))"
+            )
+    # The configured signals fix the length; other vectors of another length are not
+    # samples of this recording and are left out.
+    used = [c for c in signals.columns() if c in vectors]
+    if used:
+        n = vectors[used[0]].shape[0]
+        for c in used[1:]:
+            if vectors[c].shape[0] != n:
+                raise DataError(
+                    f"{path}: variable {c!r} has {vectors[c].shape[0]} samples but "
+                    f"{used[0]!r} has {n}; signals must have equal lengths"
+                )
+        vectors = {k: v for k, v in vectors.items() if v.shape[0] == n}
+    elif vectors:
+        lengths = [v.shape[0] for v in vectors.values()]
+        n = max(set(lengths), key=lengths.count)
+        vectors = {k: v for k, v in vectors.items() if v.shape[0] == n}
+    # Non-vector, non-requested variables are listed too, so a missing-column message
+    # shows everything the file holds.
+    return pd.DataFrame(vectors) if vectors else pd.DataFrame({k: [] for k in variables})
 
 
 _MISSING = {"", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None"}
@@ -202,7 +265,7 @@ def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: 
                 what = "duplicated" if step[bad[0]] == 0 else "decreasing"
                 raise DataError(
                     f"{label}: column {signals.time!r}, row {r + 1}: time is {what} "
-                    f"({time[r]!r} after {time[r - 1]!r}); time must be strictly increasing"
+                    f"({float(time[r])!r} after {float(time[r - 1])!r}); time must be strictly increasing"
                 )
             dt = float(np.median(step))
             tol = signals.time_tolerance

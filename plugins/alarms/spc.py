@@ -1,8 +1,414 @@
-"""SPC charts as alarm rules for flight-cycle series: EWMA, CUSUM, Shewhart."""
+"""SPC charts as alarm rules for flight-cycle series: EWMA, CUSUM, Shewhart.
 
+ALGORITHM.md §7: one score per flight cycle; "the same scores and control charts apply at
+that time scale, with temporal filters (EWMA and the like) to see trends early". Each
+chart is an ``alarm_rule`` stage: ``fit(z2, qualities, dof)`` on the in-control
+(calibration / baseline) per-flight scores s = Q x Z^2, then ``decide(scores, quality)``
+once per flight, stateful over the series, ``reset()`` to restart (after maintenance).
+
+Calibration of the control limit to a target in-control average run length ARL0
+(``arl0`` flights between false alarms), method shared by EWMA and CUSUM:
+
+1. Model of the in-control score distribution (``distribution``): "gamma" (default;
+   moments-matched gamma, which contains chi^2(dof) exactly and fits Q x Z^2 well),
+   "normal" (mean, standard deviation) or "empirical" (bootstrap resampling of the
+   calibration scores).
+2. Monte Carlo: ``n_chains`` independent in-control series of ``horizon`` = 10 x arl0
+   flights are drawn from that model (``np.random.default_rng(seed)``, so a fit is
+   deterministic). The chart statistic's path does not depend on the limit constant
+   (EWMA: W_t; CUSUM: S_t for a fixed reference k), so the run length of every chain is
+   a non-increasing step function of the constant: the first t where the running
+   maximum of the statistic exceeds the limit.
+3. Bisection (60 steps) on the constant (EWMA: L, CUSUM: h) for mean run length = arl0.
+   Chains that never alarm count ``horizon`` (censored; P(RL > 10 ARL0) ~ e^-10 for a
+   near-geometric run length, negligible).
+
+The Monte-Carlo standard error of the mean run length is about arl0 / sqrt(n_chains)
+(5 % with 400 chains). Measured (tests/cycles/test_spc.py): the observed ARL0 on fresh
+chi^2(4) series is within a factor 1.3 of the target for all three charts. Uncertainty
+in the *calibration* scores themselves (a short baseline of 15 flights gives means and
+standard deviations off by ~25 %) is not corrected: ARL0 then holds only for the fitted
+distribution, and is typically shorter in practice.
+
+Reported ``AlarmDecision``: ``score`` = Q x Z^2 (the per-flight score, as every alarm
+rule) and ``threshold`` = the smallest score that would make the chart alarm *at this
+flight*, given its state before the flight (EWMA: (UCL - (1 - lambda) W_{t-1}) / lambda;
+CUSUM: mu0 + sigma0 (h + k - S_{t-1})); so ``score > threshold`` iff the chart statistic
+crosses its limit, and the threshold falls as evidence accumulates. The chart statistic
+itself is ``statistic`` (and its limit ``limit_``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+from scipy import signal as _signal
+from scipy import stats
+
+from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+from loopwatch.types import AlarmDecision, Scores
+
+_DISTRIBUTIONS = ("gamma", "normal", "empirical")
+_BISECTION_STEPS = 60
+_HORIZON_FACTOR = 10.0
+
+
+def _positive(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+class _SpcChart(StageBase):
+    """Shared fitting, validation and Monte-Carlo machinery of the charts."""
+
+    def _check_common(self) -> None:
+        if not _positive(self.arl0) or self.arl0 < 2:
+            raise ParamError("arl0", f"expected a number of flights >= 2, got {self.arl0!r}")
+        if self.distribution not in _DISTRIBUTIONS:
+            raise ParamError("distribution", f"expected one of {', '.join(map(repr, _DISTRIBUTIONS))}, "
+                                             f"got {self.distribution!r}")
+        if not isinstance(self.n_chains, int) or isinstance(self.n_chains, bool) or self.n_chains < 10:
+            raise ParamError("n_chains", f"expected an integer >= 10, got {self.n_chains!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ParamError("seed", f"expected an integer >= 0, got {self.seed!r}")
+
+    # ------------------------------------------------------------------ fit helpers
+
+    def _calibration_scores(self, z2: np.ndarray, qualities: np.ndarray) -> np.ndarray:
+        z2 = np.asarray(z2, dtype=float)
+        q = np.asarray(qualities, dtype=float)
+        if z2.ndim != 1 or q.shape != z2.shape:
+            raise DataError(f"{self.stage_name} chart: z2 and qualities must be 1-D of the same length, "
+                            f"got shapes {z2.shape} and {q.shape}")
+        for name, v in (("Z^2", z2), ("quality", q)):
+            bad = np.flatnonzero(~np.isfinite(v))
+            if bad.size:
+                raise DataError(f"{self.stage_name} chart: calibration {name} of flight {bad[0]} is not finite")
+        if np.any((q < 0) | (q > 1)):
+            j = int(np.flatnonzero((q < 0) | (q > 1))[0])
+            raise DataError(f"{self.stage_name} chart: quality of calibration flight {j} is {q[j]}, not in [0, 1]")
+        s = q * z2
+        if s.size < 3:
+            raise EstimationError(f"{self.stage_name} chart needs at least 3 calibration scores, got {s.size}")
+        if not np.ptp(s) > 0:
+            raise EstimationError(f"{self.stage_name} chart: the calibration scores are all equal ({s[0]:g})")
+        return s
+
+    def _fit_distribution(self, s: np.ndarray) -> None:
+        self.mean_ = float(np.mean(s))
+        self.std_ = float(np.std(s, ddof=1))
+        self.n_calibration_ = int(s.size)
+        if self.distribution == "gamma":
+            if np.any(s <= 0):
+                raise EstimationError(f"{self.stage_name} chart: distribution 'gamma' needs positive scores "
+                                      "(a zero quality gives a zero score); use 'normal' or 'empirical'")
+            self.gamma_shape_ = float(self.mean_ ** 2 / self.std_ ** 2)
+        else:
+            self.gamma_shape_ = float("nan")
+        # Kept for the "empirical" bootstrap only (a few hundred floats at most per regime).
+        self.calibration_scores_ = s.copy() if self.distribution == "empirical" else np.empty(0)
+
+    def _draw(self, rng: np.random.Generator, size: tuple[int, ...]) -> np.ndarray:
+        if self.distribution == "gamma":
+            return rng.gamma(self.gamma_shape_, self.mean_ / self.gamma_shape_, size)
+        if self.distribution == "normal":
+            return self.mean_ + self.std_ * rng.standard_normal(size)
+        return rng.choice(self.calibration_scores_, size=size, replace=True)
+
+    def _simulated_scores(self) -> np.ndarray:
+        horizon = int(math.ceil(_HORIZON_FACTOR * self.arl0))
+        rng = np.random.default_rng(self.seed)
+        return self._draw(rng, (self.n_chains, horizon))
+
+    def _calibrate_constant(self, running_max: np.ndarray, to_limit, lo: float, hi: float) -> float:
+        """Bisection on the limit constant c for mean run length == arl0 (step 3)."""
+        horizon = running_max.shape[1]
+
+        def arl(c: float) -> float:
+            above = running_max > to_limit(c)
+            rl = np.where(above.any(axis=1), above.argmax(axis=1) + 1, horizon)
+            return float(rl.mean())
+
+        while arl(hi) < self.arl0 and hi < 1e6:
+            hi *= 2.0
+        for _ in range(_BISECTION_STEPS):
+            mid = 0.5 * (lo + hi)
+            if arl(mid) < self.arl0:
+                lo = mid
+            else:
+                hi = mid
+        self.arl0_estimate_ = arl(hi)
+        return hi
+
+    # ------------------------------------------------------------------ decide helpers
+
+    def _score(self, scores: Scores, quality: float) -> float:
+        if not hasattr(self, "limit_"):
+            raise EstimationError(f"{self.stage_name} chart: decide() called before fit()")
+        z2 = float(scores.z2)
+        quality = float(quality)
+        if not math.isfinite(z2):
+            raise DataError(f"{self.stage_name} chart: Z^2 is not finite ({z2})")
+        if not (math.isfinite(quality) and 0.0 <= quality <= 1.0):
+            raise DataError(f"{self.stage_name} chart: quality must be in [0, 1], got {quality}")
+        return quality * z2
+
+    @property
+    def statistic(self) -> float:
+        """The chart statistic after the last ``decide`` (NaN before fit)."""
+        return float(getattr(self, "_stat", float("nan")))
+
+
+class EwmaChart(_SpcChart):
+    """EWMA control chart of the per-flight score, ARL0-calibrated (ALGORITHM.md §7).
+
+    W_0 = mu0, W_t = lambda s_t + (1 - lambda) W_{t-1} on the per-flight score
+    s_t = Q x Z^2 (Roberts 1959); one-sided upper chart (a fault raises the score):
+    alarm when W_t > UCL = mu0 + L sigma0 sqrt(lambda / (2 - lambda)) (the asymptotic
+    EWMA standard deviation), mu0 and sigma0 the calibration scores' mean and standard
+    deviation. L is set by Monte Carlo for the in-control average run length ``arl0``
+    (module docstring; a Lucas-Saccucci table would assume Gaussian scores, which a
+    chi^2-like Z^2 is not). The alarm holds while W_t stays above UCL.
+
+    Parameters
+    ----------
+    smoothing : float in (0, 1], default 0.2
+        lambda. Small values see small persistent shifts early (0.05-0.25 usual);
+        1 is a Shewhart chart.
+    arl0 : float >= 2, flights, default 370.0
+        Target in-control average run length (370 = a 3-sigma Shewhart chart's).
+    distribution : "gamma" | "normal" | "empirical", default "gamma"
+        In-control score model of the Monte-Carlo calibration.
+    n_chains : int >= 10, default 400
+        Monte-Carlo series (standard error of the ARL0 ~ arl0 / sqrt(n_chains)).
+    seed : int >= 0, default 0
+        Seed of the Monte-Carlo draws (the fit is deterministic).
+
+    Learnt: ``mean_``, ``std_``, ``gamma_shape_``, ``limit_constant_`` (L), ``limit_``
+    (UCL), ``arl0_estimate_`` (Monte-Carlo ARL0 at L).
+    """
+
+    stage_kind = "alarm_rule"
+    stage_name = "ewma"
+
+    def __init__(
+        self,
+        smoothing: float = 0.2,
+        arl0: float = 370.0,
+        distribution: Literal["gamma", "normal", "empirical"] = "gamma",
+        n_chains: int = 400,
+        seed: int = 0,
+    ):
+        self.smoothing = smoothing
+        self.arl0 = arl0
+        self.distribution = distribution
+        self.n_chains = n_chains
+        self.seed = seed
+
+    def check_params(self) -> None:
+        if not (_positive(self.smoothing) and self.smoothing <= 1.0):
+            raise ParamError("smoothing", f"expected a number in (0, 1], got {self.smoothing!r}")
+        self._check_common()
+
+    def fit(self, z2: np.ndarray, qualities: np.ndarray, dof: int) -> "EwmaChart":
+        self.check_params()
+        s = self._calibration_scores(z2, qualities)
+        self._fit_distribution(s)
+        lam = float(self.smoothing)
+        sigma_w = self.std_ * math.sqrt(lam / (2.0 - lam))
+        x = self._simulated_scores()
+        zi = np.full((x.shape[0], 1), (1.0 - lam) * self.mean_)
+        w, _ = _signal.lfilter([lam], [1.0, -(1.0 - lam)], x, axis=1, zi=zi)
+        running_max = np.maximum.accumulate(w, axis=1)
+        self.limit_constant_ = self._calibrate_constant(
+            running_max, lambda c: self.mean_ + c * sigma_w, 0.0, 10.0)
+        self.limit_ = float(self.mean_ + self.limit_constant_ * sigma_w)
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def reset(self) -> None:
+        """Restart the chart at the in-control mean (start of a series, after maintenance)."""
+        self._stat = float(getattr(self, "mean_", float("nan")))
+
+    def decide(self, scores: Scores, quality: float) -> AlarmDecision:
+        s = self._score(scores, quality)
+        lam = float(self.smoothing)
+        threshold = (self.limit_ - (1.0 - lam) * self._stat) / lam
+        self._stat = lam * s + (1.0 - lam) * self._stat
+        return AlarmDecision(score=s, threshold=float(threshold), alarm=bool(self._stat > self.limit_))
+
+
+class CusumChart(_SpcChart):
+    """Upper CUSUM chart of the standardised per-flight score, ARL0-calibrated (§7).
+
+    x_t = (s_t - mu0) / sigma0, S_0 = 0, S_t = max(0, S_{t-1} + x_t - k) (Page 1954);
+    alarm when S_t > h. k is the reference value (half the standardised shift the chart
+    is tuned to: k = 0.5 for a 1-sigma shift); h is set by Monte Carlo for the in-control
+    ARL ``arl0`` (module docstring). For Gaussian scores this agrees with Siegmund's
+    approximation ARL0 = (exp(2 k b) - 2 k b - 1) / (2 k^2), b = h + 1.166 (tested
+    within 0.2 in h). The alarm holds while S_t stays above h.
+
+    Parameters
+    ----------
+    reference : float >= 0, standard deviations, default 0.5
+        k.
+    arl0 : float >= 2, flights, default 370.0
+        Target in-control average run length.
+    distribution : "gamma" | "normal" | "empirical", default "gamma"
+        In-control score model of the Monte-Carlo calibration.
+    n_chains : int >= 10, default 400
+        Monte-Carlo series.
+    seed : int >= 0, default 0
+        Seed of the Monte-Carlo draws.
+
+    Learnt: ``mean_``, ``std_``, ``gamma_shape_``, ``limit_constant_`` (h), ``limit_``
+    (= h), ``arl0_estimate_``.
+    """
+
+    stage_kind = "alarm_rule"
+    stage_name = "cusum"
+
+    def __init__(
+        self,
+        reference: float = 0.5,
+        arl0: float = 370.0,
+        distribution: Literal["gamma", "normal", "empirical"] = "gamma",
+        n_chains: int = 400,
+        seed: int = 0,
+    ):
+        self.reference = reference
+        self.arl0 = arl0
+        self.distribution = distribution
+        self.n_chains = n_chains
+        self.seed = seed
+
+    def check_params(self) -> None:
+        if not (isinstance(self.reference, (int, float)) and not isinstance(self.reference, bool)
+                and math.isfinite(self.reference) and self.reference >= 0):
+            raise ParamError("reference", f"expected a number >= 0, got {self.reference!r}")
+        self._check_common()
+
+    def fit(self, z2: np.ndarray, qualities: np.ndarray, dof: int) -> "CusumChart":
+        self.check_params()
+        s = self._calibration_scores(z2, qualities)
+        self._fit_distribution(s)
+        x = (self._simulated_scores() - self.mean_) / self.std_ - float(self.reference)
+        path = np.empty_like(x)
+        state = np.zeros(x.shape[0])
+        for t in range(x.shape[1]):  # Page's recursion; vectorised over the chains
+            state = np.maximum(0.0, state + x[:, t])
+            path[:, t] = state
+        running_max = np.maximum.accumulate(path, axis=1)
+        self.limit_constant_ = self._calibrate_constant(running_max, lambda c: c, 0.0, 10.0)
+        self.limit_ = float(self.limit_constant_)
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def reset(self) -> None:
+        """Restart the cumulative sum at 0."""
+        self._stat = 0.0
+
+    def decide(self, scores: Scores, quality: float) -> AlarmDecision:
+        s = self._score(scores, quality)
+        k = float(self.reference)
+        threshold = self.mean_ + self.std_ * (self.limit_ + k - self._stat)
+        self._stat = max(0.0, self._stat + (s - self.mean_) / self.std_ - k)
+        return AlarmDecision(score=s, threshold=float(threshold), alarm=bool(self._stat > self.limit_))
+
+
+class ShewhartChart(_SpcChart):
+    """Shewhart chart: each flight's score against a fixed limit, ARL0-calibrated (§7).
+
+    Alarm when s_t = Q x Z^2 > limit. For independent in-control flights the run length
+    is geometric with ARL0 = 1 / P(s > limit), so the limit is the 1 - 1/``arl0``
+    quantile of the in-control model: gamma.ppf (default), normal ppf, or the empirical
+    quantile (which needs at least ``arl0`` calibration scores, else EstimationError).
+    An expert ``limit`` overrides the calibration. Stateless; ``reset`` does nothing.
+
+    Parameters
+    ----------
+    limit : float > 0 or None, default None
+        Expert limit on Q x Z^2; None = calibrated from ``arl0``.
+    arl0 : float >= 2, flights, default 370.0
+        Target in-control average run length.
+    distribution : "gamma" | "normal" | "empirical", default "gamma"
+        In-control score model.
+    n_chains : int >= 10, default 400
+        Unused (the limit is a quantile; kept so the three charts share parameters).
+    seed : int >= 0, default 0
+        Unused (as ``n_chains``).
+
+    Learnt: ``mean_``, ``std_``, ``gamma_shape_``, ``limit_``, ``arl0_estimate_``
+    (1 / in-model exceedance probability of the limit).
+    """
+
+    stage_kind = "alarm_rule"
+    stage_name = "shewhart"
+
+    def __init__(
+        self,
+        limit: float | None = None,
+        arl0: float = 370.0,
+        distribution: Literal["gamma", "normal", "empirical"] = "gamma",
+        n_chains: int = 400,
+        seed: int = 0,
+    ):
+        self.limit = limit
+        self.arl0 = arl0
+        self.distribution = distribution
+        self.n_chains = n_chains
+        self.seed = seed
+
+    def check_params(self) -> None:
+        if self.limit is not None and not _positive(self.limit):
+            raise ParamError("limit", f"expected a positive number or None, got {self.limit!r}")
+        self._check_common()
+
+    def fit(self, z2: np.ndarray, qualities: np.ndarray, dof: int) -> "ShewhartChart":
+        self.check_params()
+        s = self._calibration_scores(z2, qualities)
+        self._fit_distribution(s)
+        p = 1.0 / float(self.arl0)
+        if self.limit is not None:
+            limit = float(self.limit)
+        elif self.distribution == "gamma":
+            limit = float(stats.gamma.isf(p, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_))
+        elif self.distribution == "normal":
+            limit = float(self.mean_ + self.std_ * stats.norm.isf(p))
+        else:
+            if s.size < self.arl0:
+                raise EstimationError(f"shewhart chart: an empirical 1 - 1/{self.arl0:g} quantile needs at least "
+                                      f"{math.ceil(self.arl0)} calibration scores, got {s.size}; use 'gamma'")
+            limit = float(np.quantile(s, 1.0 - p))
+        if not limit > 0:
+            raise EstimationError(f"shewhart chart: calibrated limit {limit:g} is not positive")
+        self.limit_ = limit
+        if self.distribution == "gamma":
+            tail = stats.gamma.sf(limit, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_)
+        elif self.distribution == "normal":
+            tail = stats.norm.sf((limit - self.mean_) / self.std_)
+        else:
+            tail = float(np.mean(s > limit))
+        self.arl0_estimate_ = float(1.0 / tail) if tail > 1e-300 else 1e300
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def reset(self) -> None:
+        """Stateless chart: nothing to forget."""
+        self._stat = float("nan")
+
+    def decide(self, scores: Scores, quality: float) -> AlarmDecision:
+        s = self._score(scores, quality)
+        self._stat = s
+        return AlarmDecision(score=s, threshold=float(self.limit_), alarm=bool(s > self.limit_))
 
 
 @hookimpl
 def loopwatch_register_stages():
-    return []
+    return [EwmaChart, CusumChart, ShewhartChart]

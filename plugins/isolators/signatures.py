@@ -1,8 +1,115 @@
-"""Fault isolation by nearest fault signature."""
+"""Fault isolation by nearest fault signature (ALGORITHM.md §6, last paragraph).
 
+After an alarm the local scores z~_j (eq. 8's normalised residuals) say which input's
+relationship moved; a fault type moves them in a characteristic *direction*. A signature
+is that direction, learnt from simulated faults of each type.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal, Sequence
+
+import numpy as np
+
+from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+
+
+def _unit_rows(x: np.ndarray, floor: float) -> np.ndarray:
+    norm = np.linalg.norm(x, axis=-1, keepdims=True)
+    return x / np.maximum(norm, floor)
+
+
+class NearestSignature(StageBase):
+    """Rank fault types by the cosine similarity of the local scores to learnt signatures.
+
+    Fit, on labelled local-score vectors z~ (rows of ``local``, one fault type each):
+    each row is scaled to unit length (only its direction matters: the severity sets the
+    length), the unit rows of a type are averaged and the mean scaled to unit length
+    again: ``signatures_`` (one row per type in ``labels_``, sorted).
+
+    Rank, one alarm's z~ (m,): cosine similarity cos_f = <z~ / |z~|, s_f> to each
+    signature, confidences by a softmax with temperature T,
+    p_f = exp(cos_f / T) / sum_g exp(cos_g / T), most likely first. T = 0.1 means a
+    cosine lead of 0.1 is a factor e in odds; T -> 0 is the hard nearest signature.
+    Local scores are used signed: a type that lowers a relationship differs from one that
+    raises it. A zero vector (no informative local score) gives equal confidences.
+
+    Parameters
+    ----------
+    temperature : float > 0, default 0.1
+        T of the softmax.
+    min_norm : float > 0, default 1e-9
+        Vectors shorter than this are not normalised (treated as no direction).
+
+    Learnt: ``labels_`` (fault types), ``names_`` (indicator names, the order of the
+    local scores), ``signatures_`` (F, m) unit rows, ``counts_`` (training rows per type).
+    """
+
+    stage_kind = "isolator"
+    stage_name = "nearest-signature"
+
+    def __init__(self, temperature: float = 0.1, min_norm: float = 1e-9):
+        self.temperature = temperature
+        self.min_norm = min_norm
+
+    def check_params(self) -> None:
+        for name in ("temperature", "min_norm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise ParamError(name, f"expected a positive number, got {v!r}")
+
+    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str]) -> "NearestSignature":
+        self.check_params()
+        x = np.asarray(local, dtype=float)
+        names = tuple(str(n) for n in names)
+        labels = [str(v) for v in labels]
+        if x.ndim != 2 or x.shape[1] != len(names):
+            raise DataError(f"isolator: local scores must have shape (n, {len(names)}) for {len(names)} names, "
+                            f"got {x.shape}")
+        if len(labels) != x.shape[0]:
+            raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(labels)} labels")
+        if x.shape[0] == 0:
+            raise EstimationError("isolator: no labelled local-score vector to learn from")
+        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+        if bad.size:
+            raise DataError(f"isolator: local-score row {bad[0]} is not finite")
+        types = sorted(set(labels))
+        lab = np.array(labels)
+        unit = _unit_rows(x, self.min_norm)
+        sig = np.vstack([unit[lab == t].mean(axis=0) for t in types])
+        self.signatures_ = _unit_rows(sig, self.min_norm)
+        self.labels_ = tuple(types)
+        self.names_ = names
+        self.counts_ = np.array([int((lab == t).sum()) for t in types])
+        return self
+
+    def similarities(self, local: np.ndarray) -> np.ndarray:
+        """Cosine similarity of one local-score vector to each signature (labels_ order)."""
+        if not hasattr(self, "signatures_"):
+            raise EstimationError("isolator: rank() called before fit()")
+        z = np.asarray(local, dtype=float)
+        if z.shape != (len(self.names_),):
+            raise DataError(f"isolator: expected {len(self.names_)} local scores ({', '.join(self.names_)}), "
+                            f"got shape {z.shape}")
+        if not np.isfinite(z).all():
+            raise DataError("isolator: local scores are not finite")
+        norm = float(np.linalg.norm(z))
+        if norm < self.min_norm:
+            return np.zeros(len(self.labels_))
+        return self.signatures_ @ (z / norm)
+
+    def rank(self, local: np.ndarray) -> list[tuple[str, float]]:
+        cos = self.similarities(local)
+        logits = cos / float(self.temperature)
+        p = np.exp(logits - logits.max())
+        p /= p.sum()
+        order = np.argsort(-p, kind="stable")
+        return [(self.labels_[i], float(p[i])) for i in order]
 
 
 @hookimpl
 def loopwatch_register_stages():
-    return []
+    return [NearestSignature]

@@ -114,3 +114,18 @@ def test_demo_runs_the_whole_job_and_reports(capsys, tmp_path):
 def test_no_command_prints_help_and_exits_2(capsys):
     code, out, _ = run(capsys)
     assert code == 2 and "COMMAND" in out
+
+
+def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tmp_path, paper_calibration, demo_data):
+    sig = tmp_path / "sig.json"
+    code, out, _ = run(capsys, "signatures", "--calibration", str(paper_calibration),
+                       "--scenario", str(SCENARIOS / "demo.toml"), "--seed", "1", "--span", "300", "--out", str(sig))
+    assert code == 0 and sig.exists() and "leakage" in out
+    res = tmp_path / "r.csv"
+    code, out, _ = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(res),
+                       "--signatures", str(sig), str(demo_data["paths"]["flight-leak"]))
+    assert code == 0 and "likely fault" in out
+    frame = pd.read_csv(res, keep_default_na=False)
+    alarms = frame[frame["alarm"].astype(str) == "True"]
+    assert (alarms["isolation"] == "leakage").all() and len(alarms) > 100
+    assert (frame.loc[frame["alarm"].astype(str) != "True", "isolation"] == "").all()

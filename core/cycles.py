@@ -1,0 +1,596 @@
+"""Flight-cycle condition monitoring, trend detection, prognosis and fault isolation.
+
+ALGORITHM.md §7 (one model per flight cycle in a standard condition; indicators form a
+series over cycles; the same scores and control charts at that time scale, with EWMA
+and the like to see trends early, toward prognostics) and §6's last paragraph (local
+scores at an alarm -> fault type). The full specification is specs/cycles.md.
+
+Per flight (``flight_indicators``): the calibration's regime detector finds the stable
+segments of the standard regime in every gap-free block; the first ``settle`` seconds
+of each are dropped (as monitoring does); each is normalised with the regime's
+normaliser; ONE ARX model is fitted on the pooled segments (``estimator.fit``, the
+regime's calibrated orders); every indicator is computed with that model against the
+regime reference, on each segment, and averaged weighted by segment length (the loss
+ratio is then the pooled MSE ratio; model-only indicators are the same on every
+segment). Q_FR of the flight = the length-weighted mean of its segments' qualities.
+
+Scores at flight-cycle scale (``score_series``): see specs/cycles.md, "Scores".
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Mapping, Sequence
+
+import numpy as np
+from scipy import stats
+
+from loopwatch.errors import DataError, EstimationError, LoopwatchError
+from loopwatch.history import FlightRow, HistoryStore
+from loopwatch.stages import clone
+from loopwatch.types import Scores
+
+SIGNATURE_FORMAT = "loopwatch-fault-signatures"
+SIGNATURE_VERSION = 1
+CHARTS = ("ewma", "cusum", "shewhart")
+
+_ENGINE_TOKEN = re.compile(r"^[A-Za-z]{1,4}\d+$")
+_CYCLE_TOKEN = re.compile(r"^c(\d+)$")
+
+
+# ------------------------------------------------------------------ identities
+
+
+def flight_identity(path: str | Path, engine: str | None = None) -> tuple[str, str]:
+    """(engine id, flight id) of a recording file.
+
+    Rule: the flight id is the file name without its extension(s) (``cycle-E1-c007.csv``
+    -> ``cycle-E1-c007``). The engine id is ``engine`` when given (``--engine``), else
+    the first token of the flight id split on ``-`` / ``_`` that looks like an engine
+    serial (1-4 letters then digits: ``E1``, ``ESN123``), else ``"engine"`` (a single
+    unnamed engine).
+    """
+    name = Path(path).name
+    for suffix in (".csv.gz", ".parquet", ".csv", ".pq"):
+        if name.lower().endswith(suffix):
+            name = name[: -len(suffix)]
+            break
+    else:
+        name = Path(name).stem
+    if engine:
+        return str(engine), name
+    for token in re.split(r"[-_]", name):
+        if _ENGINE_TOKEN.match(token) and not _CYCLE_TOKEN.match(token):
+            return token, name
+    return "engine", name
+
+
+def default_regime(calibration: Any) -> str:
+    """The calibrated regime with the most calibration samples (the documented default)."""
+    if not calibration.regimes:
+        raise LoopwatchError("the calibration has no calibrated regime")
+    return max(calibration.regimes.values(), key=lambda rc: rc.n_samples).regime
+
+
+# ------------------------------------------------------------------ one flight
+
+
+@dataclass
+class FlightIndicators:
+    """The standard-condition model's indicators of one flight."""
+
+    regime: str
+    names: tuple[str, ...]
+    values: np.ndarray
+    quality: float
+    n_samples: int
+    n_segments: int
+    model: Any = None
+
+
+def flight_indicators(calibration: Any, recording: Any, regime: str, settle: float | None = None) -> FlightIndicators:
+    """Fit one model on the flight's stable segments of ``regime`` and compute its indicators."""
+    rc = calibration.regimes.get(regime)
+    if rc is None:
+        known = ", ".join(calibration.regimes)
+        raise LoopwatchError(f"regime {regime!r} is not calibrated (calibrated: {known})")
+    settle = calibration.config.settle if settle is None else float(settle)
+    skip = int(round(settle / calibration.dt))
+    need = max(rc.orders.max_lag + rc.orders.d + 2, 2 * (rc.orders.d + 1))
+    segs, blocks = [], []
+    for b in recording.blocks(min_length=2):
+        for s in calibration.regime_detector.segments(b):
+            if s.regime != regime:
+                continue
+            a, z = s.start - b.start + skip, s.stop - b.start
+            if z - a >= need:
+                segs.append(s)
+                blocks.append(b.slice(a, z))
+    if not blocks:
+        raise DataError(f"{recording.name}: no stable {regime!r} segment long enough after the {settle:g} s settle")
+    nblocks = [rc.normaliser.transform(b) for b in blocks]
+    model = calibration.estimator.fit(nblocks, rc.orders)
+    lengths = np.array([len(b) for b in nblocks], float)
+    per_segment = np.vstack([
+        np.concatenate([np.asarray(ind.compute(model, rc.reference, nb), float) for ind in rc.indicators])
+        for nb in nblocks
+    ])
+    values = lengths @ per_segment / lengths.sum()
+    if not np.isfinite(values).all():
+        bad = [n for n, v in zip(rc.indicator_names, values) if not np.isfinite(v)]
+        raise EstimationError(f"{recording.name}: non-finite indicator(s) {', '.join(bad)}")
+    quality = float(lengths @ np.array([s.quality for s in segs]) / lengths.sum())
+    return FlightIndicators(regime=regime, names=tuple(rc.indicator_names), values=values, quality=quality,
+                            n_samples=int(lengths.sum()), n_segments=len(blocks), model=model)
+
+
+# ------------------------------------------------------------------ prognosis
+
+
+@dataclass(frozen=True)
+class Prognosis:
+    """Estimated cycles left before the smoothed trend reaches the per-flight threshold.
+
+    ``estimate`` / ``low`` / ``high`` in cycles from the last flight (inf = not within
+    ``horizon`` or no rising trend; 0 = already there).
+    """
+
+    estimate: float
+    low: float
+    high: float
+    slope: float
+    slope_p_value: float
+
+
+def cycles_left(
+    cycles: np.ndarray,
+    scores: np.ndarray,
+    threshold: float,
+    window: int = 20,
+    level: float = 0.9,
+    trend: Literal["exponential", "linear"] = "exponential",
+    horizon: int = 1000,
+) -> Prognosis:
+    """Extrapolate the last ``window`` per-flight scores to ``threshold`` (specs/cycles.md).
+
+    OLS of g(score) on the cycle index, g = log ("exponential", default: leakage and
+    wear grow geometrically and Z^2 is quadratic in an indicator shift) or identity
+    ("linear"). Estimate: where the fitted line reaches g(threshold). Interval: the
+    ``level`` two-sided prediction band of ONE new flight's g(score),
+    yhat(c) +/- t_{n-2} s sqrt(1 + 1/n + (c - cbar)^2 / Sxx): low = first future cycle
+    whose upper bound reaches g(threshold), high = first whose lower bound does (the
+    interval of the first flight to exceed it). The raw per-flight scores are regressed,
+    not their EWMA, so the residuals are roughly independent and the band is valid.
+    """
+    c = np.asarray(cycles, float)[-window:]
+    y = np.asarray(scores, float)[-window:]
+    ok = np.isfinite(c) & np.isfinite(y)
+    c, y = c[ok], y[ok]
+    inf = float("inf")
+    if c.size < 4 or not threshold > 0:
+        return Prognosis(inf, inf, inf, float("nan"), float("nan"))
+    if trend == "exponential":
+        floor = 1e-6 * max(float(threshold), 1e-300)
+        y, target = np.log(np.maximum(y, floor)), math.log(threshold)
+    else:
+        target = float(threshold)
+    n = c.size
+    cbar = c.mean()
+    sxx = float(((c - cbar) ** 2).sum())
+    if sxx <= 0:
+        return Prognosis(inf, inf, inf, float("nan"), float("nan"))
+    slope = float(((c - cbar) * (y - y.mean())).sum() / sxx)
+    intercept = float(y.mean() - slope * cbar)
+    resid = y - (intercept + slope * c)
+    s = math.sqrt(float(resid @ resid) / (n - 2)) if n > 2 else 0.0
+    se_slope = s / math.sqrt(sxx) if s > 0 else 0.0
+    p = float(stats.t.sf(slope / se_slope, n - 2)) if se_slope > 0 else (0.0 if slope > 0 else 1.0)
+    now = float(c[-1])
+    future = now + np.arange(0, horizon + 1, dtype=float)
+    fit = intercept + slope * future
+    half = stats.t.ppf(0.5 + level / 2.0, n - 2) * s * np.sqrt(1.0 + 1.0 / n + (future - cbar) ** 2 / sxx)
+
+    def first(mask: np.ndarray) -> float:
+        idx = np.flatnonzero(mask)
+        return float(future[idx[0]] - now) if idx.size else inf
+
+    if slope > 0:
+        estimate = max(0.0, (target - intercept) / slope - now)
+        estimate = estimate if estimate <= horizon else inf
+    else:
+        estimate = 0.0 if fit[0] >= target else inf
+    return Prognosis(estimate=float(estimate), low=first(fit + half >= target), high=first(fit - half >= target),
+                     slope=slope, slope_p_value=p)
+
+
+# ------------------------------------------------------------------ series scoring
+
+
+@dataclass
+class SeriesScoring:
+    """What ``score_series`` learnt from the baseline flights and the per-flight results."""
+
+    rows: list[FlightRow]
+    table: Any  # pandas.DataFrame, one row per flight
+    threshold: float
+    baseline: int
+    charts: dict[str, Any] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+
+def _chart(registry: Any, name: str, arl0: float) -> Any:
+    return registry.create("alarm_rule", {"use": name, "arl0": float(arl0)}, f"cycles.{name}")
+
+
+def score_series(
+    rows: Sequence[FlightRow],
+    calibration: Any,
+    registry: Any,
+    baseline: int = 20,
+    scores: Literal["baseline", "calibration"] = "baseline",
+    arl0: float = 370.0,
+    trend_chart: str = "ewma",
+    window: int = 20,
+    level: float = 0.9,
+    trend: Literal["exponential", "linear"] = "exponential",
+) -> SeriesScoring:
+    """Score one engine's flight series (sorted by cycle) and run the trend charts."""
+    import pandas as pd
+
+    rows = sorted(rows, key=lambda r: (r.cycle, r.flight))
+    if not rows:
+        raise DataError("no flight in the history for this engine")
+    names = rows[0].indicator_names
+    regime = rows[0].regime
+    for r in rows:
+        if r.indicator_names != names or r.regime != regime:
+            raise DataError(f"flight {r.flight}: indicators {list(r.indicator_names)} in regime {r.regime!r} differ "
+                            f"from the first flight's ({list(names)}, {regime!r}); score one configuration at a time")
+    if trend_chart not in CHARTS:
+        raise LoopwatchError(f"trend chart: expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
+    E = np.array([r.indicators for r in rows], float)
+    Q = np.array([r.quality for r in rows], float)
+    rc = calibration.regimes[regime]
+    notes: list[str] = []
+    P = min(int(baseline), len(rows))
+    if scores == "calibration":
+        if rc.scorer is None or rc.alarm_rule is None:
+            raise EstimationError(f"regime {regime!r} has no calibrated scorer (online calibration); use scores = baseline")
+        scorer = rc.scorer
+        per_flight = clone(rc.alarm_rule)
+        sc = [scorer.score(e) for e in E]
+        base_z2 = np.array([s.z2 for s in sc[:P]])
+        per_flight.fit(base_z2, Q[:P], sc[0].dof)
+    else:
+        if len(rows) < baseline:
+            raise EstimationError(f"scores need {baseline} baseline flights, the history has {len(rows)}")
+        scorer = clone(calibration.scorer_template).fit(E[:P], names)
+        sc = [scorer.score(e) for e in E]
+        # Leave-one-out Z^2 of the baseline flights: in-sample scores would be too small
+        # and make the charts' limits too tight.
+        loo = []
+        for i in range(P):
+            keep = np.arange(P) != i
+            loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
+            loo.append(loo_scorer.score(E[i]))
+        sc[:P] = loo
+        base_z2 = np.array([s.z2 for s in loo])
+        per_flight = None  # the Shewhart chart, below
+    dof = sc[0].dof
+    charts = {name: _chart(registry, name, arl0).fit(base_z2, Q[:P], dof) for name in CHARTS}
+    if per_flight is None:
+        # Per-flight alarm at the same in-control false-alarm rate as the trend charts
+        # (1 / arl0 per flight): each flight's score against the Shewhart limit.
+        per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
+    table: dict[str, list] = {k: [] for k in (
+        "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
+        "z2", "score", "threshold", "alarm", "baseline",
+        "ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
+        "shewhart_alarm", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high")}
+    out_rows = []
+    score_list: list[float] = []
+    cycles_list: list[float] = []
+    for i, (r, s) in enumerate(zip(rows, sc)):
+        d = per_flight.decide(s, r.quality)
+        dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
+        score_list.append(d.score)
+        cycles_list.append(float(r.cycle))
+        prog = cycles_left(np.array(cycles_list), np.array(score_list), d.threshold, window=window,
+                           level=level, trend=trend) if i >= P else None
+        extra = {
+            "baseline": i < P,
+            "ewma": charts["ewma"].statistic, "ewma_limit": charts["ewma"].limit_, "ewma_alarm": dec["ewma"].alarm,
+            "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
+            "cusum_alarm": dec["cusum"].alarm,
+            "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
+            "trend_alarm": dec[trend_chart].alarm,
+            "cycles_left": None if prog is None else prog.estimate,
+            "cycles_left_low": None if prog is None else prog.low,
+            "cycles_left_high": None if prog is None else prog.high,
+        }
+        raw_extra = dict(extra)
+        extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
+        new = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
+                           "score": float(d.score), "threshold": float(d.threshold), "alarm": bool(d.alarm),
+                           "extra": {**r.extra, **extra}})
+        out_rows.append(new)
+        base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime, "quality": r.quality,
+                "n_samples": r.n_samples, "z2": float(s.z2), "score": float(d.score),
+                "threshold": float(d.threshold), "alarm": bool(d.alarm)}
+        for n, v in zip(names, r.indicators):
+            base[n] = v
+        for n, v in zip(names, s.local):
+            base[f"local[{n}]"] = float(v)
+        for k, v in raw_extra.items():
+            base[k] = float("nan") if v is None else v
+        for k in table:
+            table[k].append(base[k])
+    frame = pd.DataFrame(table)
+    threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
+    return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
+                         notes=tuple(notes))
+
+
+def first_alarm_cycle(table: Any, column: str, after: int | None = None) -> int | None:
+    """The first cycle (after ``after``, exclusive) whose ``column`` is True, or None."""
+    t = table if after is None else table[table["cycle"] > after]
+    hit = t[t[column].astype(bool)]
+    return None if hit.empty else int(hit["cycle"].iloc[0])
+
+
+# ------------------------------------------------------------------ the command
+
+
+def run_cycles(
+    calibration_path: str,
+    history_path: str,
+    files: Sequence[str],
+    out: str | None = None,
+    regime: str | None = None,
+    engine: str | None = None,
+    cycle_start: int | None = None,
+    baseline: int = 20,
+    scores: str = "baseline",
+    arl0: float = 370.0,
+    trend_chart: str = "ewma",
+    window: int = 20,
+    plot_dir: str | None = None,
+    quiet: bool = False,
+    registry: Any = None,
+) -> dict[str, SeriesScoring]:
+    """``loopwatch cycles``: add the flights to the history and score every engine touched."""
+    from loopwatch.calibration import load_calibration
+    from loopwatch.monitor import check_recording
+    from loopwatch.recording import load_recording
+
+    if registry is None:
+        from loopwatch.registry import get_registry
+
+        registry = get_registry()
+    if not files:
+        raise LoopwatchError("no flight recording given")
+    cal = load_calibration(calibration_path, registry) if isinstance(calibration_path, (str, Path)) else calibration_path
+    regime = regime or default_regime(cal)
+    if regime not in cal.regimes:
+        raise LoopwatchError(f"--regime {regime!r} is not calibrated (calibrated: {', '.join(cal.regimes)})")
+    say = (lambda m: None) if quiet else print
+    touched: list[str] = []
+    with HistoryStore(history_path) as store:
+        next_cycle: dict[str, int] = {}
+        for path in files:
+            eng, flight = flight_identity(path, engine)
+            existing = store.get(eng, flight)
+            if cycle_start is not None:
+                cycle = next_cycle.get(eng, int(cycle_start))
+            elif existing is not None:
+                cycle = existing.cycle
+            else:
+                cycle = next_cycle.get(eng, (store.last_cycle(eng) or 0) + 1)
+            rec = load_recording(path, cal.config.signals, name=flight)
+            check_recording(cal, rec, artifact=str(calibration_path))
+            fi = flight_indicators(cal, rec, regime)
+            stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+            store.put(FlightRow(engine=eng, flight=flight, cycle=cycle, recorded=stamp, regime=regime,
+                                quality=fi.quality, n_samples=fi.n_samples, indicator_names=fi.names,
+                                indicators=tuple(float(v) for v in fi.values),
+                                extra={"source": str(path), "segments": fi.n_segments}))
+            next_cycle[eng] = max(cycle + 1, next_cycle.get(eng, 0))
+            if eng not in touched:
+                touched.append(eng)
+        results: dict[str, SeriesScoring] = {}
+        for eng in touched:
+            rows = [r for r in store.flights(eng) if r.regime == regime]
+            if len(rows) < baseline and scores == "baseline":
+                say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
+                continue
+            res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
+                               trend_chart=trend_chart, window=window)
+            store.put_many(res.rows)
+            results[eng] = res
+            t = res.table
+            fa = first_alarm_cycle(t, "alarm", after=int(t["cycle"].iloc[res.baseline - 1]))
+            ta = first_alarm_cycle(t, "trend_alarm", after=int(t["cycle"].iloc[res.baseline - 1]))
+            say(f"{eng}: {len(t)} flights in {regime!r}; baseline {res.baseline}; per-flight threshold "
+                f"{res.threshold:.3g}; first trend alarm ({trend_chart}): {ta or 'none'}; first per-flight alarm: "
+                f"{fa or 'none'}")
+            last = t.iloc[-1]
+            if math.isfinite(last["cycles_left"]):
+                say(f"  cycles left from cycle {int(last['cycle'])}: {last['cycles_left']:.0f} "
+                    f"[{last['cycles_left_low']:.0f}, {last['cycles_left_high']:.0f}]")
+    if out is not None and results:
+        import pandas as pd
+
+        from loopwatch.cli import write_table
+
+        write_table(pd.concat([r.table for r in results.values()], ignore_index=True), out)
+        say(f"per-flight rows -> {out}")
+    if plot_dir:
+        for eng, res in results.items():
+            p = plot_cycles(res, eng, Path(plot_dir) / f"cycles-{eng}.png", trend_chart=trend_chart)
+            say(f"  plot: {p}")
+    return results
+
+
+def plot_cycles(result: SeriesScoring, engine: str, path: str | Path, trend_chart: str = "ewma") -> Path:
+    """Per-flight score and threshold, the trend chart with its limit, alarms marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = result.table
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    c = t["cycle"].to_numpy()
+    a1.semilogy(c, t["score"], ".-", lw=0.8, label="per-flight score Q x Z^2")
+    a1.semilogy(c, t["threshold"], "r--", lw=1, label="per-flight threshold")
+    al = t["alarm"].astype(bool).to_numpy()
+    a1.semilogy(c[al], t["score"][al], "rv", label="per-flight alarm")
+    a1.axvspan(c[0], c[result.baseline - 1], color="0.9", label="baseline")
+    a1.legend(fontsize=8)
+    a1.set_ylabel("score")
+    stat, lim = t[trend_chart if trend_chart != "shewhart" else "score"], t[f"{trend_chart}_limit"]
+    a2.plot(c, stat, ".-", lw=0.8, label=f"{trend_chart} statistic")
+    a2.plot(c, lim, "r--", lw=1, label="control limit")
+    ta = t[f"{trend_chart}_alarm"].astype(bool).to_numpy()
+    a2.plot(c[ta], stat[ta], "rv", label="trend alarm")
+    a2.set_xlabel("flight cycle")
+    a2.legend(fontsize=8)
+    fig.suptitle(f"engine {engine}: flight-cycle trend ({t['regime'].iloc[0]})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ------------------------------------------------------------------ fault isolation
+
+
+def save_signatures(isolator: Any, path: str | Path) -> Path:
+    """Write a fitted signature isolator as JSON (format in specs/cycles.md)."""
+    from loopwatch.artifact import atomic_write_bytes
+    from loopwatch.stages import get_params
+
+    if not hasattr(isolator, "signatures_"):
+        raise LoopwatchError("save_signatures: the isolator is not fitted")
+    doc = {
+        "format": SIGNATURE_FORMAT, "version": SIGNATURE_VERSION,
+        "isolator": isolator.stage_name, "params": get_params(isolator),
+        "names": list(isolator.names_), "labels": list(isolator.labels_),
+        "signatures": np.asarray(isolator.signatures_, float).tolist(),
+        "counts": [int(v) for v in isolator.counts_],
+    }
+    path = Path(path)
+    atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+    return path
+
+
+def load_signatures(path: str | Path, registry: Any = None) -> Any:
+    """Read a signature file back into a fitted isolator."""
+    from loopwatch.errors import ArtifactError
+
+    if registry is None:
+        from loopwatch.registry import get_registry
+
+        registry = get_registry()
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ArtifactError(f"{path}: no such signature file") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ArtifactError(f"{path}: not a signature file: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != SIGNATURE_FORMAT:
+        raise ArtifactError(f"{path}: not a loopwatch fault-signature file")
+    if int(doc.get("version", 0)) > SIGNATURE_VERSION:
+        raise ArtifactError(f"{path}: signature format version {doc['version']} is newer than this loopwatch's "
+                            f"{SIGNATURE_VERSION}")
+    try:
+        iso = registry.create("isolator", {"use": doc["isolator"], **doc.get("params", {})}, str(path))
+        iso.names_ = tuple(doc["names"])
+        iso.labels_ = tuple(doc["labels"])
+        iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(iso.labels_), len(iso.names_))
+        iso.counts_ = np.asarray(doc.get("counts", [0] * len(iso.labels_)), int)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{path}: malformed signature file ({exc!r})") from None
+    return iso
+
+
+def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str]) -> np.ndarray:
+    """Local-score vectors (n, m) of records, by indicator name (NaN -> 0: a regime
+    without that indicator column contributes nothing to the direction)."""
+    out = np.array([[float(r.get(f"local[{n}]", float("nan"))) for n in names] for r in records], float)
+    return np.where(np.isfinite(out), out, 0.0).reshape(len(records), len(names))
+
+
+def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict[str, Any]]:
+    """Copies of monitoring records with ``isolation`` (most likely fault type) and
+    ``isolation_confidence`` at alarm rows; "" and NaN on the other rows."""
+    out = []
+    names = tuple(isolator.names_)
+    for r in records:
+        r = dict(r)
+        if r.get("alarm"):
+            ranking = isolator.rank(alarm_local_scores([r], names)[0])
+            r["isolation"], r["isolation_confidence"] = ranking[0][0], float(ranking[0][1])
+        else:
+            r["isolation"], r["isolation_confidence"] = "", float("nan")
+        out.append(r)
+    return out
+
+
+def collect_alarm_signatures(
+    calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any, span: float | None = None,
+) -> tuple[np.ndarray, list[str], list[str], tuple[str, ...]]:
+    """Simulate ``scenario``'s faulty flights, monitor them, and return the local scores
+    of the alarm windows after each fault's onset: (local (n, m), labels, flights, names).
+
+    ``span`` (s): monitor only [onset - window - settle - 10 s, onset + span] of each
+    flight (None: the whole flight) to save time; the alarms before the onset are never
+    used (they are false alarms, not the fault's signature).
+    """
+    from loopwatch.monitor import Monitor, _indicator_columns
+    from loopwatch.recording import recording_from_frame
+    from loopwatch.scenario import simulate_scenario
+
+    names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
+    lead = calibration.config.window * calibration.dt + calibration.config.settle + 10.0
+    local, labels, flights = [], [], []
+    for sim in simulate_scenario(dict(scenario), seed, registry):
+        fault = sim.truth.get("fault")
+        onset = sim.truth.get("onset_time")
+        if sim.truth.get("kind") != "flight" or fault in (None, "none") or onset is None:
+            continue
+        frame = sim.data
+        if span is not None:
+            t = frame[calibration.config.signals.time]
+            frame = frame[(t >= onset - lead) & (t <= onset + span)].reset_index(drop=True)
+        rec = recording_from_frame(frame, calibration.config.signals, name=sim.name, source=sim.name)
+        rows = [r for r in Monitor(calibration, recording=sim.name).feed_recording(rec)
+                if r["alarm"] and r["t_end"] >= onset]
+        if rows:
+            local.append(alarm_local_scores(rows, names))
+            labels.extend([str(fault)] * len(rows))
+            flights.extend([sim.name] * len(rows))
+    if not labels:
+        raise EstimationError("no alarm after any fault onset: nothing to learn signatures from")
+    return np.vstack(local), labels, flights, names
+
+
+def learn_signatures(calibration: Any, scenario_path: str | Path, seed: int, registry: Any,
+                     span: float | None = None, isolator: Any = None) -> Any:
+    """Learn fault signatures from a simulated scenario's faulty flights (see
+    ``collect_alarm_signatures``); returns the fitted isolator (default
+    ``nearest-signature`` with default parameters)."""
+    from loopwatch.scenario import read_scenario
+
+    local, labels, _, names = collect_alarm_signatures(calibration, read_scenario(scenario_path), seed, registry,
+                                                       span=span)
+    if isolator is None:
+        isolator = registry.create("isolator", {"use": "nearest-signature"}, "isolator")
+    return isolator.fit(local, names, labels)

@@ -1,0 +1,269 @@
+"""The engine history store: one row per flight cycle, in an SQLite file (ALGORITHM.md §7).
+
+A real embedded database (the standard library's ``sqlite3``), so several processes
+(one per engine, or per batch of flights) can append to one file safely:
+
+* WAL journal mode (readers never block the writer) and ``busy_timeout`` (a writer
+  waits for another's lock instead of failing with "database is locked"); every write
+  is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` transaction. Tested: two processes inserting
+  200 flights each into one file lose none.
+* Schema, version ``SCHEMA_VERSION`` (recorded in table ``meta``, key
+  ``schema_version``; a file written by a newer loopwatch is refused with a clear
+  error, an older version would be migrated here)::
+
+      meta(key TEXT PRIMARY KEY, value TEXT)
+      flights(engine TEXT, flight TEXT, cycle INTEGER, recorded TEXT, regime TEXT,
+              quality REAL, n_samples INTEGER, indicator_names TEXT (JSON list),
+              indicators TEXT (JSON list, same order), local TEXT (JSON list),
+              z2 REAL, score REAL, threshold REAL, alarm INTEGER,
+              extra TEXT (JSON object: trend statistics, prognosis, source file),
+              PRIMARY KEY (engine, flight))
+
+  Indicator values are stored as JSON lists with their names beside them on each row,
+  so a history survives a change of the indicator set (rows keep the names they were
+  computed with).
+* Idempotence: the key is (engine, flight) and ``put`` is ``INSERT OR REPLACE``: adding
+  the same flight again *replaces* its row (latest computation wins: re-running
+  ``loopwatch cycles`` on the same files after a recalibration updates their values
+  instead of duplicating them). Row count never grows for a flight already stored.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from loopwatch.errors import ArtifactError, DataError
+
+SCHEMA_VERSION = 1
+BUSY_TIMEOUT_MS = 60_000
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS flights (
+    engine TEXT NOT NULL,
+    flight TEXT NOT NULL,
+    cycle INTEGER NOT NULL,
+    recorded TEXT NOT NULL,
+    regime TEXT NOT NULL,
+    quality REAL,
+    n_samples INTEGER,
+    indicator_names TEXT NOT NULL,
+    indicators TEXT NOT NULL,
+    local TEXT NOT NULL,
+    z2 REAL,
+    score REAL,
+    threshold REAL,
+    alarm INTEGER NOT NULL DEFAULT 0,
+    extra TEXT NOT NULL DEFAULT '{}',
+    PRIMARY KEY (engine, flight)
+);
+CREATE INDEX IF NOT EXISTS flights_by_cycle ON flights (engine, cycle);
+"""
+
+_COLUMNS = ("engine", "flight", "cycle", "recorded", "regime", "quality", "n_samples", "indicator_names",
+            "indicators", "local", "z2", "score", "threshold", "alarm", "extra")
+
+
+@dataclass
+class FlightRow:
+    """One flight cycle of one engine, as stored."""
+
+    engine: str
+    flight: str
+    cycle: int
+    recorded: str
+    regime: str
+    quality: float
+    n_samples: int
+    indicator_names: tuple[str, ...]
+    indicators: tuple[float, ...]
+    local: tuple[float, ...] = ()
+    z2: float = float("nan")
+    score: float = float("nan")
+    threshold: float = float("nan")
+    alarm: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _num(v: Any) -> float | None:
+    """SQLite stores NaN as NULL; read back as NaN."""
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _json_floats(values: Sequence[float]) -> str:
+    return json.dumps([float(v) if math.isfinite(float(v)) else None for v in values])
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    return tuple(float("nan") if v is None else float(v) for v in json.loads(text))
+
+
+def _clean_extra(extra: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in extra.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            v = None
+        elif hasattr(v, "item"):  # numpy scalar
+            v = v.item()
+            if isinstance(v, float) and not math.isfinite(v):
+                v = None
+        out[str(k)] = v
+    return out
+
+
+class HistoryStore:
+    """The flight-cycle history of one or more engines in one SQLite file.
+
+    Open with ``HistoryStore(path)`` (created if missing), use as a context manager or
+    call ``close()``. ``put`` / ``put_many`` write rows (INSERT OR REPLACE, one
+    transaction per call), ``flights(engine)`` reads an engine's rows by cycle.
+    """
+
+    def __init__(self, path: str | Path, timeout_ms: int = BUSY_TIMEOUT_MS):
+        self.path = Path(path)
+        try:
+            self._db = sqlite3.connect(str(self.path), timeout=timeout_ms / 1000.0, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise DataError(f"history store {self.path}: cannot open: {exc}") from None
+        try:
+            self._db.execute(f"PRAGMA busy_timeout = {int(timeout_ms)}")
+            mode = self._db.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            self.journal_mode = str(mode).lower()
+            self._db.execute("PRAGMA synchronous = NORMAL")
+            self._init_schema()
+        except sqlite3.DatabaseError as exc:
+            self._db.close()
+            raise DataError(f"history store {self.path}: not a loopwatch history database ({exc})") from None
+
+    # ------------------------------------------------------------------ schema
+
+    def _init_schema(self) -> None:
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            has_meta = self._db.execute(
+                "SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone()
+            version = None
+            if has_meta:
+                row = self._db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+                version = None if row is None else int(row[0])
+            if version is not None and version > SCHEMA_VERSION:
+                raise ArtifactError(
+                    f"history store {self.path}: schema version {version} is newer than this loopwatch "
+                    f"supports ({SCHEMA_VERSION}); upgrade loopwatch to read it")
+            if version is None:
+                has_tables = self._db.execute(
+                    "SELECT name FROM sqlite_master WHERE type = 'table' AND name <> 'meta'").fetchall()
+                if has_tables and not has_meta:
+                    raise ArtifactError(
+                        f"history store {self.path}: an SQLite file with tables "
+                        f"{sorted(r[0] for r in has_tables)} but no loopwatch meta table")
+                for stmt in _SCHEMA.strip().split(";"):
+                    if stmt.strip():
+                        self._db.execute(stmt)
+                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+                from loopwatch import __version__
+
+                self._db.execute("INSERT OR REPLACE INTO meta VALUES ('created_by', ?)", (f"loopwatch {__version__}",))
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
+
+    @property
+    def schema_version(self) -> int:
+        return int(self._db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0])
+
+    # ------------------------------------------------------------------ writing
+
+    def put(self, row: FlightRow) -> None:
+        """Insert or replace one flight (idempotent on (engine, flight))."""
+        self.put_many([row])
+
+    def put_many(self, rows: Iterable[FlightRow]) -> int:
+        """Insert or replace flights in one transaction; returns how many."""
+        values = [self._values(r) for r in rows]
+        if not values:
+            return 0
+        marks = ", ".join("?" for _ in _COLUMNS)
+        try:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                self._db.executemany(f"INSERT OR REPLACE INTO flights ({', '.join(_COLUMNS)}) VALUES ({marks})", values)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+        except sqlite3.OperationalError as exc:
+            raise DataError(f"history store {self.path}: write failed: {exc}") from None
+        return len(values)
+
+    @staticmethod
+    def _values(r: FlightRow) -> tuple[Any, ...]:
+        if len(r.indicators) != len(r.indicator_names):
+            raise DataError(f"flight {r.flight}: {len(r.indicators)} indicator values for "
+                            f"{len(r.indicator_names)} names")
+        return (
+            str(r.engine), str(r.flight), int(r.cycle), str(r.recorded), str(r.regime), _num(r.quality),
+            int(r.n_samples), json.dumps(list(r.indicator_names)), _json_floats(r.indicators),
+            _json_floats(r.local), _num(r.z2), _num(r.score), _num(r.threshold), int(bool(r.alarm)),
+            json.dumps(_clean_extra(r.extra), sort_keys=True),
+        )
+
+    # ------------------------------------------------------------------ reading
+
+    def engines(self) -> list[str]:
+        return [r[0] for r in self._db.execute("SELECT DISTINCT engine FROM flights ORDER BY engine")]
+
+    def count(self, engine: str | None = None) -> int:
+        if engine is None:
+            return int(self._db.execute("SELECT COUNT(*) FROM flights").fetchone()[0])
+        return int(self._db.execute("SELECT COUNT(*) FROM flights WHERE engine = ?", (engine,)).fetchone()[0])
+
+    def get(self, engine: str, flight: str) -> FlightRow | None:
+        row = self._db.execute(f"SELECT {', '.join(_COLUMNS)} FROM flights WHERE engine = ? AND flight = ?",
+                               (engine, flight)).fetchone()
+        return None if row is None else self._row(row)
+
+    def flights(self, engine: str) -> list[FlightRow]:
+        """An engine's flights by cycle index (then flight id)."""
+        rows = self._db.execute(
+            f"SELECT {', '.join(_COLUMNS)} FROM flights WHERE engine = ? ORDER BY cycle, flight", (engine,))
+        return [self._row(r) for r in rows]
+
+    def last_cycle(self, engine: str) -> int | None:
+        v = self._db.execute("SELECT MAX(cycle) FROM flights WHERE engine = ?", (engine,)).fetchone()[0]
+        return None if v is None else int(v)
+
+    @staticmethod
+    def _row(r: Sequence[Any]) -> FlightRow:
+        d = dict(zip(_COLUMNS, r))
+        nan = float("nan")
+        return FlightRow(
+            engine=d["engine"], flight=d["flight"], cycle=int(d["cycle"]), recorded=d["recorded"],
+            regime=d["regime"], quality=nan if d["quality"] is None else float(d["quality"]),
+            n_samples=int(d["n_samples"] or 0), indicator_names=tuple(json.loads(d["indicator_names"])),
+            indicators=_floats(d["indicators"]), local=_floats(d["local"]),
+            z2=nan if d["z2"] is None else float(d["z2"]),
+            score=nan if d["score"] is None else float(d["score"]),
+            threshold=nan if d["threshold"] is None else float(d["threshold"]),
+            alarm=bool(d["alarm"]), extra=json.loads(d["extra"]),
+        )
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> "HistoryStore":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

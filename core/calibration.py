@@ -204,13 +204,15 @@ def _calibrate_regime(
     if config.score_windows == "ground":
         vectors, qualities = [], []
         tracker = estimator.tracker(reference)
-        settle = int(round(config.settle / nb_dt(nblocks))) if nblocks else 0
-        for seg, nb in zip(segs, nblocks):
+        settle = int(round(config.settle / nb_dt(seg_blocks))) if seg_blocks else 0
+        for seg, raw in zip(segs, seg_blocks):
             tracker.reset()
             first = True
-            # As in monitoring: the first `settle` seconds of a plateau are not scored.
-            for a, b in sliding_windows(len(nb), config.window, config.hop, first_end=config.window + settle):
-                w = nb.slice(a, b)
+            # As in monitoring: the first `settle` seconds of a plateau are not scored, and
+            # each window is normalised on its own (a centring normaliser subtracts the
+            # window's mean, not the segment's).
+            for a, b in sliding_windows(len(raw), config.window, config.hop, first_end=config.window + settle):
+                w = normaliser.transform(raw.slice(a, b))
                 try:
                     model = tracker.update(w, config.window if first else config.hop)
                 except EstimationError:
@@ -361,3 +363,7 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
         )
     except (KeyError, TypeError) as exc:
         raise ArtifactError(f"{where}: calibration content is incomplete or malformed ({exc!r})") from None
+    except ArtifactError as exc:  # decode() errors do not know the file: name it
+        if str(exc).startswith(where):
+            raise
+        raise ArtifactError(f"{where}: {exc}") from None

@@ -57,9 +57,12 @@ def test_the_leak_is_detected_after_its_onset_and_the_healthy_flight_barely_alar
     healthy = records["flight-healthy"]
     alarms = leak[leak["alarm"]]
     assert len(alarms) > 100
-    # first alarm within a minute of the onset (30 s windows, 1 s hop)
-    first = alarms["t_end"].min()
+    # first alarm at or after the onset within a minute (30 s windows, 1 s hop)
+    first = alarms.loc[alarms["t_start"] >= onset - 30.0, "t_end"].min()
     assert onset <= first <= onset + 60.0
+    # before the onset the leak flight is a healthy flight: same bound as below
+    before = leak[(leak["t_end"] < onset) & ~leak["skipped"]]
+    assert before["alarm"].sum() <= 0.01 * len(before)
     scored = healthy[~healthy["skipped"]]
     # nominal alpha 1e-4 per window; measured ~0.3 %: calibration on an altitude-cell
     # ground test does not reproduce every flight condition. Bound: 1 % of windows.

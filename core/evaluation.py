@@ -29,6 +29,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from loopwatch.errors import ConfigError, LoopwatchError
+from loopwatch.paths import resolve_config_path
 
 #: Fair-threshold target: 1 false alarm per 10 flight hours.
 DEFAULT_TARGET_FAR = 0.1
@@ -326,7 +327,6 @@ def is_recorded(scenario: Mapping[str, Any]) -> bool:
 def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved."""
     source = str(scenario.get("scenario", {}).get("source", "<scenario>"))
-    base = Path(source).parent
     recs = scenario.get("recordings")
     if not isinstance(recs, list) or not recs:
         raise ConfigError(f"{source}: recordings: expected at least one [[recordings]] table")
@@ -344,8 +344,9 @@ def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
         unknown = sorted(set(truth) - set(_TRUTH_KEYS))
         if unknown:
             raise ConfigError(f"{where}.truth: unknown key(s) {unknown}; valid keys: {list(_TRUTH_KEYS)}")
-        path = Path(str(r["file"]))
-        path = path if path.is_absolute() else base / path
+        # Data paths follow loopwatch.paths' rule (specs/robustness.md): relative to the
+        # scenario file, never climbing above its folder.
+        path = resolve_config_path(source, r["file"], f"recordings[{i}].file")
         kind = truth.get("kind", "flight")
         if kind not in ("flight", "ground-test"):
             raise ConfigError(f"{where}.truth.kind: expected \"flight\" or \"ground-test\", got {kind!r}")

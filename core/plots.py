@@ -17,6 +17,16 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: str | Path) -> Path:
+    """Lay out, write as PNG (folders created) and close a figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
     """Figure 7: the criterion alpha of every candidate per step, the kept one joined."""
     plt = _plt()
@@ -42,12 +52,7 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
     ax.set_title(f"Rank selection, regime {regime}: {selection.orders}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
@@ -83,12 +88,7 @@ def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
     ax.set_title(f"Control chart: {recording}")
     ax.legend(handles, labels, fontsize=7, ncol=3, loc="upper left")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_series(series: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str | Path, *, title: str,
@@ -106,9 +106,4 @@ def plot_series(series: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str 
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)

@@ -17,7 +17,8 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from collections.abc import Sequence
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -62,7 +63,7 @@ class Monitor:
         self._runtime: dict[str, _RegimeRuntime] = {}
         for name, rc in calibration.regimes.items():
             self._runtime[name] = _RegimeRuntime(
-                tracker=calibration.estimator.tracker(rc.reference),
+                tracker=rc.estimator.tracker(rc.reference),
                 scorer=rc.scorer,
                 alarm_rule=rc.alarm_rule,
             )
@@ -115,10 +116,13 @@ class Monitor:
         self._reg = np.concatenate([self._reg, regime_signal])
         self._cont = np.concatenate([self._cont, cont])
         self._seen += n
-        records = []
-        while self._seen >= self._next_end:
-            records.append(self._process(self._next_end - self.window, self._next_end))
-            self._next_end += self.hop
+        ends = list(range(self._next_end, self._seen + 1, self.hop))
+        if self.batched:
+            records = self._process_many(ends) if ends else []
+        else:
+            records = [self._process(stop - self.window, stop) for stop in ends]
+        if ends:
+            self._next_end = ends[-1] + self.hop
         keep_from = self._next_end - self.window
         drop = keep_from - self._offset
         if drop > 0:
@@ -149,6 +153,270 @@ class Monitor:
                 )
             )
         return records
+
+    # ------------------------------------------------------------------ many windows
+    #
+    # The batched path gives the records of ``_process`` window by window (same skips,
+    # same values within rounding): a cheap sequential pass does the gap, regime and
+    # settle checks; the consecutive windows of one calibrated regime then go through
+    # the domain check, normalisation, estimation, indicators and scores together.
+    # Optional batched plugin methods are used when present (``update_many`` on a
+    # stateless tracker, ``compute_many`` on indicators, ``score_many`` on scorers);
+    # otherwise the per-window methods are called, in window order.
+
+    batched = True  # False: the reference path, window by window (``_process``)
+    max_batch = 2048  # windows evaluated together (bounds the memory of one batch)
+
+    def _process_many(self, ends: list[int]) -> list[dict[str, Any]]:
+        cal = self.calibration
+        names = cal.config.signals
+        n_buf = self._y.shape[0]
+        bad = ~np.isfinite(self._y)
+        bad |= ~np.isfinite(self._x).all(axis=1) if self._x.shape[1] else False
+        bad |= ~np.isfinite(self._ctx).all(axis=1) if self._ctx.shape[1] else False
+        if names.regime:
+            bad |= ~np.isfinite(self._reg)
+        bad_count = np.concatenate([[0], np.cumsum(bad)])  # integers: exact window counts
+        jump_count = np.concatenate([[0], np.cumsum(~self._cont)])
+        del n_buf
+        out: list[Any] = [None] * len(ends)
+        entry = (self._last_regime, self._last_end)
+        candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
+        classify_many = getattr(cal.regime_detector, "classify_many", None)
+        for w, stop in enumerate(ends):
+            start = stop - self.window
+            i, j = start - self._offset, stop - self._offset
+            if bad_count[j] - bad_count[i] or jump_count[j] - jump_count[i + 1]:
+                out[w] = self._process(start, stop)  # gap: the per-window path words it
+                continue
+            rec, match = self._classify(start, stop)
+            if rec is not None:
+                out[w] = rec
+            else:
+                candidates.append((w, start, stop, match))
+        del classify_many
+        # The sequential pass's skips set _last_regime; the runs below replay the chain in order.
+        self._last_regime, self._last_end = entry
+        # Runs of consecutive windows of one regime, evaluated together, in order.
+        run: list[tuple[int, int, int, Any]] = []
+        position = 0
+        for item in candidates + [None]:
+            if run and (item is None or item[0] != run[-1][0] + 1 or item[3].regime != run[-1][3].regime
+                        or len(run) >= self.max_batch):
+                self._skips_before(out, position, run[0][0])
+                for w, rec in self._process_run(run):
+                    out[w] = rec
+                position = run[-1][0] + 1
+                run = []
+            if item is not None:
+                run.append(item)
+        self._skips_before(out, position, len(ends))
+        return out
+
+    def _skips_before(self, out: list[Any], a: int, b: int) -> None:
+        """Windows a..b-1 were skipped by the sequential pass: the tracker chain breaks."""
+        if b > a:
+            self._last_regime = None
+
+    def _classify(self, start: int, stop: int) -> tuple[dict[str, Any] | None, Any]:
+        """Steps 2 and the settle / calibrated checks of ``_process``: (skip record, None) or (None, match)."""
+        i, j = start - self._offset, stop - self._offset
+        cal = self.calibration
+        names = cal.config.signals
+        block = SignalBlock(
+            y=self._y[i:j], x=self._x[i:j], input_names=names.inputs, context=self._ctx[i:j],
+            context_names=names.context, regime_signal=self._reg[i:j] if names.regime else None,
+            start=start, t0=float(self._time[i]), dt=self.dt, recording=self.recording,
+        )
+        match = cal.regime_detector.classify(block)
+        if match is None:
+            self._held_regime = None
+            return self._skip(start, stop, "transient: regime signal not stable"), None
+        t_end = float(self._time[j - 1])
+        if match.regime != self._held_regime or self._held_end != start + self.window - self.hop:
+            self._held_regime, self._held_since = match.regime, t_end
+        self._held_end = stop
+        if t_end - self._held_since < self.settle:
+            return self._skip(start, stop, f"settling: regime {match.regime!r} held {t_end - self._held_since:.0f} s "
+                              f"< settle {self.settle:g} s", regime=match.regime, quality=match.quality), None
+        if match.regime not in cal.regimes:
+            why = cal.skipped_regimes.get(match.regime, "not in the calibration")
+            return self._skip(start, stop, f"regime {match.regime!r} not calibrated ({why})",
+                              regime=match.regime, quality=match.quality), None
+        return None, match
+
+    def _process_run(self, run: list[tuple[int, int, int, Any]]) -> list[tuple[int, dict[str, Any]]]:
+        """Records of consecutive windows (hop apart) classified in one calibrated regime."""
+        cal = self.calibration
+        names = cal.config.signals
+        regime = run[0][3].regime
+        rc = cal.regimes[regime]
+        rt = self._runtime[regime]
+        a0 = run[0][1] - self._offset
+        b0 = run[-1][2] - self._offset
+        starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
+        raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
+        outside = _outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
+        names_all = (names.output, *names.inputs)
+        done: list[tuple[int, dict[str, Any]]] = []
+        sub: list[int] = []  # positions in run of the current in-domain stretch
+        for p, (w, start, stop, match) in enumerate(run):
+            if outside[p]:
+                if sub:
+                    done.extend(self._evaluate(run, sub, rc, rt))
+                    sub = []
+                done.append((w, self._skip(start, stop, "out of calibration domain: "
+                                           f"{', '.join(names_all[i] for i in outside[p])}",
+                                           regime=regime, quality=match.quality)))
+            else:
+                sub.append(p)
+        if sub:
+            done.extend(self._evaluate(run, sub, rc, rt))
+        return done
+
+    def _span_block(self, a: int, b: int) -> SignalBlock:
+        names = self.calibration.config.signals
+        return SignalBlock(
+            y=self._y[a:b], x=self._x[a:b], input_names=names.inputs, context=self._ctx[a:b],
+            context_names=names.context, regime_signal=self._reg[a:b] if names.regime else None,
+            start=a + self._offset, t0=float(self._time[a]), dt=self.dt, recording=self.recording,
+        )
+
+    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "_Windows":
+        """Normalised windows [a + s, a + s + N) of the buffer span [a, b), with one transform.
+
+        The normaliser is applied once to the span and checked on the first and last
+        window against its own per-window transform: sample-wise (``transform(w)`` is
+        the span's slice) or sample-wise then centred per window (the slice minus its
+        mean, as context-regression's ``center``). A normaliser that is neither is
+        applied window by window.
+        """
+        span = rc.normaliser.transform(self._span_block(a, b))
+        sig = np.column_stack([span.y, span.x])
+        offsets = _window_sums(sig, starts, self.window) / self.window
+        modes = []
+        for p in {0, len(starts) - 1}:
+            s = int(starts[p])
+            ref = rc.normaliser.transform(self._span_block(a + s, a + s + self.window))
+            got = np.column_stack([ref.y, ref.x])
+            piece = sig[s: s + self.window]
+            scale = max(float(np.max(np.abs(got))), 1.0) if got.size else 1.0
+            if np.allclose(got, piece, rtol=0.0, atol=1e-10 * scale):
+                modes.append("sample")
+            elif np.allclose(got, piece - offsets[p], rtol=0.0, atol=1e-10 * scale):
+                modes.append("centred")
+            else:
+                modes.append("window")
+        mode = modes[0] if len(set(modes)) == 1 else "window"
+        if mode == "centred":
+            # Centred windows do not depend on a constant shift of the span: re-anchor it
+            # on the median window mean, so that outlying samples (which pull the span's
+            # own mean) leave the typical windows' offsets small (no cancellation in the
+            # estimator's centring identity).
+            anchor = np.median(offsets, axis=0)
+            sig = sig - anchor
+            offsets = offsets - anchor
+            span = span.replace(y=np.ascontiguousarray(sig[:, 0]), x=np.ascontiguousarray(sig[:, 1:]))
+        return _Windows(self, rc, span, a, starts, mode, offsets if mode == "centred" else None)
+
+    def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
+                  ) -> list[tuple[int, dict[str, Any]]]:
+        """Estimation, indicators, scores and alarms of in-domain consecutive windows."""
+        cal = self.calibration
+        regime = run[0][3].regime
+        items = [run[p] for p in sub]
+        a = items[0][1] - self._offset
+        b = items[-1][2] - self._offset
+        starts = np.array([start - self._offset - a for _, start, _, _ in items], dtype=np.intp)
+        windows = self._normalised_windows(rc, a, b, starts)
+        done: list[tuple[int, dict[str, Any]]] = []
+        ok: list[int] = []  # positions in items with finite indicators
+        values_rows: list[np.ndarray] = []
+        update_many = getattr(rt.tracker, "update_many", None) if windows.mode != "window" else None
+        if update_many is not None:
+            # Stateless tracker: every window is an independent fit, reset / new_samples unused.
+            models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
+            errors = getattr(models, "errors", {})
+            valid = [p for p in range(len(items)) if p not in errors]
+            for p, exc in sorted(errors.items()):
+                w, start, stop, match = items[p]
+                done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
+                                           quality=match.quality)))
+            if valid:
+                sel = _Subset(models, valid)
+                wins = _Subset(windows, valid)
+                E = np.concatenate([_indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
+                                   axis=1)
+                for r, p in enumerate(valid):
+                    ok.append(p)
+                    values_rows.append(E[r])
+        else:
+            pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
+            for p, (w, start, stop, match) in enumerate(items):
+                fresh = self._last_regime != regime or self._last_end != stop - self.hop
+                if fresh:
+                    rt.tracker.reset()
+                try:
+                    model = rt.tracker.update(windows[p], self.window if fresh else self.hop)
+                except EstimationError as exc:
+                    self._last_regime = None
+                    done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
+                                               quality=match.quality)))
+                    continue
+                e = np.concatenate([np.asarray(ind.compute(model, rc.reference, windows[p]), float)
+                                    for ind in rc.indicators])
+                if np.isfinite(e).all() and pend_left <= 0:
+                    self._last_regime, self._last_end = regime, stop
+                else:
+                    pend_left -= int(np.isfinite(e).all())
+                    self._last_regime = None
+                ok.append(p)
+                values_rows.append(e)
+        # Scores and alarms, in window order (the alarm rule counts consecutive exceedances).
+        chain = (self._last_regime, self._last_end)  # _skip below must not break it again
+        pending_rows: list[tuple[int, np.ndarray, dict[str, float]]] = []
+        for p, e in zip(ok, values_rows):
+            w, start, stop, match = items[p]
+            values = dict(zip(rc.indicator_names, (float(v) for v in e)))
+            if not np.isfinite(e).all():
+                bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
+                done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
+                                           regime=regime, quality=match.quality)))
+                continue
+            if rt.scorer is None:
+                rt.pending.append(e)
+                rt.pending_quality.append(match.quality)
+                need = cal.config.online_windows
+                if len(rt.pending) >= need:
+                    self._fit_online(regime, rt)
+                done.append((w, self._skip(start, stop, "calibrating scores online "
+                                           f"({len(rt.pending) if rt.scorer is None else need}/{need})",
+                                           regime=regime, quality=match.quality, **values)))
+                continue
+            pending_rows.append((p, e, values))
+        if pending_rows:
+            score_many = getattr(rt.scorer, "score_many", None)
+            E = np.vstack([e for _, e, _ in pending_rows])
+            all_scores = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
+            for (p, _, values), scores in zip(pending_rows, all_scores):
+                w, start, stop, match = items[p]
+                decision = rt.alarm_rule.decide(scores, match.quality)
+                local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
+                done.append((w, self._record(
+                    start, stop, regime=regime, quality=float(match.quality), **values, **local,
+                    z2=float(scores.z2), score=float(decision.score), threshold=float(decision.threshold),
+                    alarm=bool(decision.alarm),
+                )))
+        self._last_regime, self._last_end = chain
+        if update_many is not None:
+            last = next(rec for w, rec in done if w == items[-1][0])
+            if last["skipped"]:
+                self._last_regime = None
+            else:
+                self._last_regime, self._last_end = regime, items[-1][2]
+        done.sort(key=lambda item: item[0])
+        return done
+
 
     # ------------------------------------------------------------------ one window
 
@@ -235,7 +503,12 @@ class Monitor:
             rt.pending_quality.append(match.quality)
             need = cal.config.online_windows
             if len(rt.pending) >= need:
-                self._fit_online(match.regime, rt)
+                try:
+                    self._fit_online(match.regime, rt)
+                except EstimationError as exc:
+                    # Keep buffering: more windows may make the fit possible; say why.
+                    return self._skip(start, stop, f"scores not calibrated online: {exc}",
+                                      regime=match.regime, quality=match.quality, **values)
             return self._skip(start, stop, f"calibrating scores online ({len(rt.pending) if rt.scorer is None else need}/{need})",
                               regime=match.regime, quality=match.quality, **values)
         scores = rt.scorer.score(e)
@@ -346,3 +619,111 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
 
 def _reason_kind(reason: str) -> str:
     return reason.split(":")[0].split(" (")[0] if reason else ""
+
+
+# ------------------------------------------------------------------ batched helpers
+
+
+def _window_sums(values: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
+    """sum(values[s : s + window]) per start, each a sum of at most ``window`` terms.
+
+    Samples are grouped in chunks of ``window``; a window spans at most two chunks and
+    its sum is a suffix sum of one plus a prefix sum of the next (no long running sum
+    differenced, so no cancellation however long the buffer).
+    """
+    n = values.shape[0]
+    q = window
+    n_chunks = -(-n // q)
+    shape = (n_chunks, q) + values.shape[1:]
+    suffix = np.zeros(shape)
+    suffix.reshape((n_chunks * q,) + values.shape[1:])[:n] = values
+    prefix = np.cumsum(suffix, axis=1)
+    rev = suffix[:, ::-1]
+    np.cumsum(rev, axis=1, out=rev)
+    prefix[:, -1] = 0.0
+    flat_p = prefix.reshape((n_chunks * q,) + values.shape[1:])
+    flat_s = suffix.reshape(flat_p.shape)
+    starts = np.asarray(starts, dtype=np.intp)
+    return flat_s[starts] + flat_p[starts + q - 1]
+
+
+def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
+    """``_outside_domain`` of every window raw[s : s + window], without sorting each window.
+
+    median < L exactly when enough samples are < L: for odd N, at least (N + 1) / 2; for
+    even N, at least N / 2 + 1 decides yes, fewer than N / 2 decides no, and exactly N / 2
+    (the two middle values straddle L) is settled by the window's own np.median. Counts
+    of samples below / above the bounds are integer prefix sums (exact).
+    """
+    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
+    scale = np.maximum(np.maximum(np.abs(low), np.abs(high)), 1e-12)
+    lo, hi = low - margin * scale, high + margin * scale
+    n_win = len(starts)
+    out: list[list[int]] = [[] for _ in range(n_win)]
+    flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
+    for side, mask in (("low", raw < lo), ("high", raw > hi)):
+        counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
+        c = counts[starts + window] - counts[starts]
+        if window % 2:
+            flagged |= c >= (window + 1) // 2
+        else:
+            half = window // 2
+            flagged |= c >= half + 1
+            for p, j in zip(*np.nonzero(c == half)):
+                med = float(np.median(raw[starts[p]: starts[p] + window, j]))
+                flagged[p, j] |= med < lo[j] if side == "low" else med > hi[j]
+    for p in np.flatnonzero(flagged.any(axis=1)):
+        out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
+    return out
+
+
+class _Windows(Sequence):
+    """Normalised windows of a span, built on demand (see ``Monitor._normalised_windows``)."""
+
+    def __init__(self, monitor: Monitor, rc: Any, span: SignalBlock, a: int, starts: np.ndarray, mode: str,
+                 offsets: np.ndarray | None):
+        self._monitor, self._rc, self.span, self._a = monitor, rc, span, a
+        self.starts, self.mode, self.offsets = starts, mode, offsets
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, p):  # type: ignore[override]
+        s = int(self.starts[p])
+        n = self._monitor.window
+        if self.mode == "window":
+            return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
+        w = self.span.slice(s, s + n)
+        if self.offsets is not None:
+            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:])
+        return w
+
+
+class _Subset(Sequence):
+    """Entries ``idx`` of a sequence; per-window array attributes (W, ...) are subset too."""
+
+    def __init__(self, base: Sequence, idx: list[int]):
+        self._base, self._idx = base, np.asarray(idx, dtype=np.intp)
+
+    def __len__(self) -> int:
+        return len(self._idx)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self._base[int(self._idx[i])]
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        value = getattr(self._base, name)
+        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(self._base):
+            return value[self._idx]
+        return value
+
+
+def _indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
+    """(W, m_i) values of one indicator: its ``compute_many`` when it has one, else ``compute`` per window."""
+    many = getattr(indicator, "compute_many", None)
+    if many is not None:
+        return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
+    return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)
+                      for i in range(len(models))])

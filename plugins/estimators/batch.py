@@ -10,7 +10,8 @@ the small triangular factor, which gives the numerical rank, the solution and
 
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from collections.abc import Sequence
+from typing import Any, Mapping
 
 import numpy as np
 import scipy.linalg
@@ -21,7 +22,7 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
-__all__ = ["BatchArxEstimator", "BatchArxTracker", "pooled_design"]
+__all__ = ["BatchArxEstimator", "BatchArxTracker", "ModelStack", "pooled_design", "sliding_block_sums", "windows_least_squares"]
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -268,3 +269,237 @@ class BatchArxTracker:
 @hookimpl
 def loopwatch_register_stages():
     return [BatchArxEstimator]
+
+
+# ----------------------------------------------------------------------------- fast sliding windows
+
+
+class ModelStack(Sequence):
+    """Local models of consecutive windows, stacked: ``thetas`` (W, d), ``noise_variances`` (W,).
+
+    A read-only sequence of ArxModel (built lazily by ``stack[i]``), so any consumer of
+    a list of models accepts it; batched indicators read the arrays directly.
+    ``window_mse`` (W,) is each model's one-step prediction MSE on its own window's rows
+    (for least squares: the residual MSE, what ``model.mse(window)`` recomputes), or None.
+    ``errors`` maps a window index to the EstimationError of a window with no model
+    (its entry in ``thetas`` is NaN); ``indices`` are the windows that have a model.
+    """
+
+    def __init__(self, orders: ArxOrders, input_names: tuple[str, ...], thetas: np.ndarray,
+                 noise_variances: np.ndarray, n_samples: np.ndarray, covariances: Any = None,
+                 window_mse: np.ndarray | None = None, errors: dict[int, EstimationError] | None = None,
+                 exact: dict[int, ArxModel] | None = None):
+        self.orders = orders
+        self.input_names = tuple(input_names)
+        self.thetas = thetas
+        self.noise_variances = noise_variances
+        self.n_samples = n_samples
+        self._covariances = covariances  # callable i -> (d, d), or None
+        self.window_mse = window_mse
+        self.errors = errors if errors is not None else {}
+        self._exact = exact if exact is not None else {}
+
+    def __len__(self) -> int:
+        return self.thetas.shape[0]
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if i in self.errors:
+            raise self.errors[i]
+        if i in self._exact:
+            return self._exact[i]
+        cov = None if self._covariances is None else self._covariances(i)
+        return ArxModel(self.orders, self.thetas[i], float(self.noise_variances[i]), self.input_names,
+                        n_samples=int(self.n_samples[i]), covariance=cov)
+
+    @property
+    def indices(self) -> np.ndarray:
+        return np.array([i for i in range(len(self)) if i not in self.errors], dtype=np.intp)
+
+    @classmethod
+    def from_models(cls, models: Sequence[ArxModel]) -> "ModelStack":
+        """Stack models of the same orders (e.g. a recursive tracker's per-window models)."""
+        first = models[0]
+        return cls(first.orders, tuple(first.input_names), np.stack([m.theta for m in models]),
+                   np.array([m.noise_variance for m in models], float),
+                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)))
+
+
+def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray) -> np.ndarray:
+    """sum(blocks[s : s + q]) for each s in ``starts``, without long running sums.
+
+    Blocks are grouped in chunks of q; a window of q consecutive blocks spans at most
+    two chunks, so its sum is a suffix sum of one chunk plus a prefix sum of the next:
+    every value is a sum of at most q terms (no prefix-sum differences, hence no
+    cancellation however long the recording; van Herk / Gil-Werman scheme).
+    """
+    n = blocks.shape[0]
+    n_chunks = -(-n // q)
+    shape = (n_chunks, q) + blocks.shape[1:]
+    suffix = np.zeros(shape)
+    suffix.reshape((n_chunks * q,) + blocks.shape[1:])[:n] = blocks
+    prefix = np.cumsum(suffix, axis=1)
+    # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
+    # Computed as a reversed cumulative sum (no subtraction).
+    rev = suffix[:, ::-1]
+    np.cumsum(rev, axis=1, out=rev)
+    prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
+    flat_p = prefix.reshape((n_chunks * q,) + blocks.shape[1:])
+    flat_s = suffix.reshape(flat_p.shape)
+    starts = np.asarray(starts, dtype=np.intp)
+    if starts.size and np.all(np.diff(starts) == 1):
+        a, w = int(starts[0]), starts.size
+        return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
+    return flat_s[starts] + flat_p[starts + q - 1]
+
+
+def _rows_gram(a: np.ndarray) -> np.ndarray:
+    """a (..., r, c) -> (..., c, c) = a' a per leading index."""
+    return np.matmul(np.swapaxes(a, -1, -2), a)
+
+
+class _FastWindows:
+    """Normal-equation fits of sliding windows from hop-block Gram matrices (eq. 2).
+
+    Conditions under which the fast answer is taken, else the window is refitted by
+    the exact QR path ``_least_squares`` (same model or same EstimationError as
+    ``update``): condition number estimate ||C||_F ||C^-1||_F of the equilibrated Gram
+    C <= ``max_condition`` (the normal equations square Phi's condition: relative
+    error of theta ~ cond(C) eps <= 1e-10), and y'y / RSS <= ``max_cancellation``
+    (RSS = y'y - theta' X'y loses log10(y'y / RSS) digits: <= 1e-10 relative here).
+    """
+
+    max_condition = 1e6
+    max_cancellation = 1e6
+
+
+def windows_least_squares(
+    tracker: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,
+    offsets: np.ndarray | None = None,
+) -> ModelStack:
+    """Least-squares fits of the windows [e - window, e), e = first_end, first_end + hop, ... <= len(block).
+
+    ``offsets`` (W, 1 + k), optional: window w's signals are (y, x) - offsets[w] (a
+    normaliser that centres each window), applied exactly through the Gram identity
+    sum (phi - c)(phi - c)' = G - c s' - s c' + m c c' (s = column sums, m = rows).
+    """
+    orders, names = tracker._orders, tracker._names
+    est = tracker.estimator
+    rcond, min_rows = float(est.rcond), int(est.min_rows_per_parameter)
+    n = len(block)
+    ends = np.arange(first_end, n + 1, hop, dtype=np.intp)
+    n_win = ends.shape[0]
+    d, lag = orders.d, orders.max_lag
+    m = window - lag  # rows per window
+    thetas = np.full((n_win, d), np.nan)
+    nv = np.full(n_win, np.nan)
+    wmse = np.full(n_win, np.nan)
+    errors: dict[int, EstimationError] = {}
+    exact: dict[int, ArxModel] = {}
+    stack = ModelStack(orders, names, thetas, nv, np.full(n_win, max(m, 0)), None, wmse, errors, exact)
+    if n_win == 0:
+        return stack
+    starts = ends - window
+
+    def window_block(i: int) -> SignalBlock:
+        w = block.slice(int(starts[i]), int(ends[i]))
+        if offsets is not None:
+            w = w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:])
+        return w
+
+    def exact_fit(i: int) -> None:
+        try:
+            model = tracker.update(window_block(i), window)
+        except EstimationError as exc:
+            errors[i] = exc
+            return
+        exact[i] = model
+        thetas[i] = model.theta
+        nv[i] = model.noise_variance
+        wmse[i] = model.noise_variance
+
+    if d == 0 or m < max(d + 1, min_rows * d) or lag >= window or hop > m or hop < 4:
+        for i in range(n_win):
+            exact_fit(i)
+        return stack
+    # Rows of the whole block: row r has target t = r + lag; window i's rows are
+    # r in [starts[i], starts[i] + m).
+    design = orders.design(block.y, block.x)
+    aug = np.empty((design.phi.shape[0], d + 1))
+    aug[:, :d] = design.phi
+    aug[:, d] = design.target
+    sources, _ = orders._columns()
+    # Window i = q whole hop-blocks of rows from its start + the first `rem` rows of the
+    # next block (window starts are hop apart, so they all lie on the block grid).
+    q, rem, first = m // hop, m % hop, int(starts[0])
+    rel = (starts - first) // hop
+    n_blocks = int(rel[-1]) + q + (1 if rem else 0)
+    rows = np.zeros((n_blocks * hop, d + 1))
+    avail = aug[first: first + n_blocks * hop]
+    rows[: avail.shape[0]] = avail
+    rows = rows.reshape(n_blocks, hop, d + 1)
+    grams = sliding_block_sums(_rows_gram(rows[: int(rel[-1]) + q]), q, rel)  # (W, d+1, d+1)
+    if rem:
+        grams += _rows_gram(rows[rel + q, :rem])
+    if offsets is not None:
+        sums = sliding_block_sums(rows[: int(rel[-1]) + q].sum(axis=1), q, rel)  # (W, d+1)
+        if rem:
+            sums += rows[rel + q, :rem].sum(axis=1)
+        c = np.asarray(offsets, float)[:, np.concatenate([sources, [0]])]
+        cs = c[:, :, None] * sums[:, None, :]
+        grams = grams - cs - np.swapaxes(cs, 1, 2) + m * c[:, :, None] * c[:, None, :]
+    xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
+    diag = np.einsum("wii->wi", xx)
+    ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
+    norms = np.sqrt(np.where(ok[:, None], diag, 1.0))
+    cmat = xx / (norms[:, :, None] * norms[:, None, :])
+    cmat[~ok] = np.eye(d)
+    try:
+        cinv = np.linalg.inv(cmat)
+    except np.linalg.LinAlgError:  # some window exactly singular: invert one by one
+        cinv = np.empty_like(cmat)
+        for i in range(n_win):
+            try:
+                cinv[i] = np.linalg.inv(cmat[i])
+            except np.linalg.LinAlgError:
+                cinv[i] = np.nan
+                ok[i] = False
+    cond = np.sqrt(np.einsum("wij,wij->w", cmat, cmat) * np.einsum("wij,wij->w", cinv, cinv))
+    ok &= np.isfinite(cond) & (cond <= _FastWindows.max_condition)
+    b = xy / norms
+    theta_s = np.einsum("wij,wj->wi", cinv, b)
+    rss = yy - np.einsum("wi,wi->w", theta_s, b)
+    ok &= (rss > 0) & (yy <= _FastWindows.max_cancellation * np.where(rss > 0, rss, np.inf))
+    good = np.flatnonzero(ok)
+    thetas[good] = theta_s[good] / norms[good]
+    nv[good] = rss[good] / m
+    wmse[good] = nv[good]
+
+    def covariance(i: int) -> np.ndarray:
+        return nv[i] * cinv[i] / np.outer(norms[i], norms[i])
+
+    stack._covariances = covariance
+    for i in np.flatnonzero(~ok):
+        exact_fit(int(i))
+    return stack
+
+
+def _update_many(self: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,
+                 offsets: np.ndarray | None = None) -> ModelStack:
+    """Local models of every window [e - window, e), e = first_end + j hop <= len(block), at once.
+
+    Same models as ``update`` on each window (theta within 1e-8 relative, see
+    ``_FastWindows``); a window ``update`` would refuse has its EstimationError in
+    ``stack.errors``. Cost ~ len(block) d^2 + W d^3 instead of W (window d^2).
+    """
+    if tuple(block.input_names) != self._names:
+        raise DataError(f"block has inputs {tuple(block.input_names)}, the reference model has {self._names}")
+    if not (np.all(np.isfinite(block.y)) and np.all(np.isfinite(block.x))):
+        raise DataError(_non_finite_message(block, 0))
+    return windows_least_squares(self, block, window, hop, first_end, offsets)
+
+
+BatchArxTracker.update_many = _update_many  # type: ignore[attr-defined]

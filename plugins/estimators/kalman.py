@@ -45,6 +45,7 @@ __all__ = [
     "KalmanArx",
     "KalmanArxTracker",
     "RecursiveTrackerBase",
+    "kalman_fast_steps",
     "kalman_numpy_steps",
     "pooled_least_squares",
     "pooled_design",
@@ -296,6 +297,69 @@ def kalman_numpy_steps(
     return theta, p, nus, ss
 
 
+def _kalman_fast_loop(theta, p, phi, target, q, r, nus, ss):  # pragma: no cover - compiled by numba
+    """kalman_numpy_steps in scalar loops, O(d^2) per row (in place on theta, p).
+
+    Joseph form expanded without the d x d products: with u = P- h and K = u / S,
+    (I - K h') P- (I - K h')' + K R K' = P- - K u' - u K' + S K K' (P- symmetric, so
+    h' P- = u'); algebraically the same update as filterpy's, O(d^2) instead of O(d^3).
+    """
+    d = theta.shape[0]
+    u = np.empty(d)
+    k = np.empty(d)
+    for i in range(phi.shape[0]):
+        for a in range(d):
+            for b in range(d):
+                p[a, b] += q[a, b]
+        nu = target[i]
+        for a in range(d):
+            nu -= phi[i, a] * theta[a]
+        s = r
+        for a in range(d):
+            acc = 0.0
+            for b in range(d):
+                acc += p[a, b] * phi[i, b]
+            u[a] = acc
+        for a in range(d):
+            s += phi[i, a] * u[a]
+        inv = 1.0 / s
+        for a in range(d):
+            k[a] = u[a] * inv
+            theta[a] += k[a] * nu
+        for a in range(d):  # symmetric update: compute the upper triangle, mirror it
+            for b in range(a, d):
+                p[a, b] += s * k[a] * k[b] - k[a] * u[b] - u[a] * k[b]
+                p[b, a] = p[a, b]
+        nus[i] = nu
+        ss[i] = s
+
+
+try:  # optional extra `loopwatch[fast]`: a compiled loop, ~50x the numpy loop
+    import numba as _numba
+
+    _kalman_compiled = _numba.njit(cache=True, nogil=True)(_kalman_fast_loop)
+    NUMBA_AVAILABLE = True
+except ImportError:  # pragma: no cover - depends on the installation
+    _kalman_compiled = None
+    NUMBA_AVAILABLE = False
+
+
+def kalman_fast_steps(
+    theta: np.ndarray, p: np.ndarray, phi: np.ndarray, target: np.ndarray, q: np.ndarray, r: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """kalman_numpy_steps compiled with numba when importable, else the numpy loop itself."""
+    if _kalman_compiled is None:
+        return kalman_numpy_steps(theta, p, phi, target, q, r)
+    theta = np.array(theta, dtype=float)
+    p = np.array(p, dtype=float)
+    m = phi.shape[0]
+    nus = np.empty(m)
+    ss = np.empty(m)
+    _kalman_compiled(theta, p, np.ascontiguousarray(phi, dtype=float), np.ascontiguousarray(target, dtype=float),
+                     np.ascontiguousarray(q, dtype=float), float(r), nus, ss)
+    return theta, p, nus, ss
+
+
 class KalmanArxTracker(RecursiveTrackerBase):
     """Random-walk ARX parameters tracked by a Kalman filter (filterpy or numpy engine).
 
@@ -313,8 +377,8 @@ class KalmanArxTracker(RecursiveTrackerBase):
         theta0: np.ndarray,
         engine: str = "filterpy",
     ):
-        if engine not in ("filterpy", "numpy"):
-            raise ParamError("engine", f"expected 'filterpy' or 'numpy', got {engine!r}")
+        if engine not in ("filterpy", "numpy", "fast"):
+            raise ParamError("engine", f"expected 'filterpy', 'numpy' or 'fast', got {engine!r}")
         self.engine = engine
         self.q = np.array(q, dtype=float)
         self.r = float(r)
@@ -331,6 +395,9 @@ class KalmanArxTracker(RecursiveTrackerBase):
         super().__init__(reference, theta0, p0, noise_variance=r)
 
     def _step(self, phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.engine == "fast":
+            self._theta, self._P, nus, ss = kalman_fast_steps(self._theta, self._P, phi, target, self.q, self.r)
+            return nus, ss
         if self.engine == "numpy":
             self._theta, self._P, nus, ss = kalman_numpy_steps(self._theta, self._P, phi, target, self.q, self.r)
             return nus, ss
@@ -379,9 +446,12 @@ class KalmanArx(StageBase):
         P after reset = p0 I (theta units^2, > 0); a large value (1e6) is diffuse.
     init : "reference" or "zero", default "reference"
         theta after reset: the reference's theta, or zero (use with a diffuse p0).
-    engine : "filterpy" or "numpy", default "filterpy"
-        filterpy.kalman.KalmanFilter (the reference implementation), or an internal
-        numpy loop with the same equations (agrees to 1e-10; less per-step overhead).
+    engine : "filterpy", "numpy" or "fast", default "fast"
+        filterpy.kalman.KalmanFilter (the reference implementation), an internal
+        numpy loop with the same equations (agrees to 1e-10; less per-step overhead),
+        or "fast": the same filter as an O(d^2)-per-sample loop compiled by numba
+        (optional extra ``loopwatch[fast]``; without numba it runs the numpy loop);
+        filtered theta within 1e-9 relative of filterpy (tests/plugins/test_fast_paths.py).
     """
 
     stage_kind = "estimator"
@@ -394,7 +464,7 @@ class KalmanArx(StageBase):
         r: float | None = None,
         p0: float = 1e-2,
         init: Literal["reference", "zero"] = "reference",
-        engine: Literal["filterpy", "numpy"] = "filterpy",
+        engine: Literal["filterpy", "numpy", "fast"] = "fast",
     ):
         self.q = q
         self.q_diag = q_diag
@@ -412,8 +482,8 @@ class KalmanArx(StageBase):
         _check_number("p0", self.p0)
         if self.init not in ("reference", "zero"):
             raise ParamError("init", f"expected 'reference' or 'zero', got {self.init!r}")
-        if self.engine not in ("filterpy", "numpy"):
-            raise ParamError("engine", f"expected 'filterpy' or 'numpy', got {self.engine!r}")
+        if self.engine not in ("filterpy", "numpy", "fast"):
+            raise ParamError("engine", f"expected 'filterpy', 'numpy' or 'fast', got {self.engine!r}")
 
     def fit(self, blocks: Sequence[SignalBlock], orders: ArxOrders) -> ArxModel:
         """Batch reference: pooled least squares over the blocks (see pooled_least_squares)."""

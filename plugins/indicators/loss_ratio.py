@@ -151,6 +151,24 @@ class LossRatio(StageBase):
             mse = source.mse(y, x, mode=self.mode)  # eq. (4) numerator
         return finite(np.array([mse / self.mse0_]))
 
+    def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
+        """(W, 1): ``compute`` of many windows (optional batched method the monitor uses).
+
+        With ``mse="local"``, ``mode="prediction"`` and models that carry their own
+        window's prediction MSE (``window_mse``, the batch estimator's residual MSE on
+        exactly the window's rows), e0 is read from it instead of recomputing the
+        residuals (same value within 1e-10 relative); otherwise window by window.
+        """
+        wmse = getattr(models, "window_mse", None)
+        if len(models) and self.mse == "local" and self.mode == "prediction" and wmse is not None:
+            wmse = np.asarray(wmse, float)
+            if wmse.shape == (len(models),) and np.all(np.isfinite(wmse)):
+                input_columns(self.input_names_, windows[0].input_names, "window")
+                input_columns(self.input_names_, models.input_names, "model")
+                return finite((wmse / self.mse0_)[:, None])
+        return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(len(models))]).reshape(
+            len(models), 1)
+
 
 @hookimpl
 def loopwatch_register_stages():

@@ -282,6 +282,58 @@ class SpectralEnergy(StageBase):
             values = np.sum(self.weights_ * integrand, axis=-1)
         return finite(values)
 
+    def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
+        """(W, k): ``compute`` of many models of the same orders at once (optional batched method).
+
+        F_j = B_j / A of every model on the grid points where some weight is non-zero,
+        as (W, d) @ (d, n) products of theta with the powers w^i of w = exp(-i omega)
+        (instead of Horner per model); same values within 1e-12 relative.
+        """
+        n_win = len(models)
+        names = self.input_names_
+        if n_win == 0:
+            return np.zeros((0, len(names)))
+        orders = getattr(models, "orders", None) or models[0].orders
+        thetas = getattr(models, "thetas", None)
+        if thetas is None:
+            if any(m.orders != orders for m in models):
+                return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
+            thetas = np.stack([np.asarray(m.theta, float) for m in models])
+        model_names = getattr(models, "input_names", None) or models[0].input_names
+        input_columns(names, windows[0].input_names, "window")
+        rows = input_columns(names, model_names, "model")
+        rows0 = input_columns(names, reference.input_names, "reference model")
+        cols = np.flatnonzero(np.any(self.weights_ > 0, axis=0))
+        out = np.zeros((n_win, len(names)))
+        if cols.size == 0 or not names:
+            return out
+        grid = self.grid_[cols]
+        w = np.exp(-1j * grid)
+        powers = w[None, :] ** np.arange(orders.max_lag + 1)[:, None]  # (max_lag + 1, n)
+        r0 = orders.r0
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            a_w = 1.0 - thetas[:, :r0] @ powers[1: r0 + 1]  # A(w) = 1 - sum a_i w^i
+            f = np.zeros((n_win, orders.k, cols.size), dtype=complex)
+            offset = r0
+            for j, (r, n) in enumerate(zip(orders.rb, orders.delays)):
+                if r > 0:
+                    f[:, j] = (thetas[:, offset: offset + r] @ powers[n: n + r]) / a_w  # B_j / A
+                offset += r
+            f = f[:, rows]
+            f0 = reference.frequency_response(grid)[rows0]
+            weights = self.weights_[:, cols]
+            kernel = np.where(weights > 0, weights * self.spectra_[:, cols], 0.0)
+            if self.variant == "energy-variation":
+                g = f.real**2 + f.imag**2 - (f0.real**2 + f0.imag**2)
+            else:
+                diff = f - f0
+                g = diff.real**2 + diff.imag**2  # |F_j - F0_j|^2, eq. (6)
+            values = np.einsum("wjn,jn->wj", g, kernel)
+            if not np.all(np.isfinite(values)):  # outside the band, ignore whatever g is (as compute)
+                g = np.where(weights > 0, g, 0.0)
+                values = np.sum(g * kernel, axis=-1)
+        return finite(values)
+
 
 class EnergyVariation(SpectralEnergy):
     """Energy variation (|F_j|^2 - |F0_j|^2) weighted by the input spectrum (paper, after eq. 6).

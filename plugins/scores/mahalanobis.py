@@ -78,6 +78,22 @@ def _as_indicator_vector(indicators: np.ndarray, names: tuple[str, ...]) -> np.n
     return e
 
 
+def _as_indicator_rows(indicators: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """(W, m) indicator vectors for score_many; DataError naming a non-finite indicator."""
+    try:
+        e = np.array(indicators, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"indicator vectors are not numeric: {exc}") from None
+    if e.ndim != 2 or e.shape[1] != len(names):
+        raise DataError(f"indicator vectors must have shape (W, {len(names)}) for indicators "
+                        f"{', '.join(names)}; got shape {e.shape}")
+    bad = np.argwhere(~np.isfinite(e))
+    if bad.size:
+        row, col = bad[0]
+        raise DataError(f"indicator {names[col]!r} is not finite ({e[row, col]}) in vector {row}")
+    return e
+
+
 class CrossProjectionScorer(StageBase):
     """Cross-projection residuals z_j and Hotelling / Mahalanobis Z^2 (eqs. 7-8).
 
@@ -372,6 +388,23 @@ class CrossProjectionScorer(StageBase):
         w = self.whitening_ @ dev
         return Scores(z=z, local=local, z2=float(w @ w), dof=self.dof_)
 
+    def score_many(self, indicators: np.ndarray) -> list[Scores]:
+        """``score`` of each row of a (W, m) matrix, computed as matrix products (optional batched method)."""
+        if not hasattr(self, "whitening_"):
+            raise EstimationError("cross-projection scorer: score() called before fit()")
+        e = _as_indicator_rows(indicators, tuple(self.names_))
+        e = self._transformed(e)
+        used = np.asarray(self.used_, dtype=int)
+        z_all = e - self.intercepts_ - e @ self.coefficients_.T
+        dev = z_all[:, used] - self.z_mean_[used]
+        keep = np.array([n not in self.dropped_ for n in self.names_], dtype=bool)
+        z = np.where(keep, z_all, 0.0)
+        local = np.zeros_like(e)
+        local[:, used] = dev / self.sigma_[used]
+        w = dev @ self.whitening_.T
+        z2 = np.sum(w * w, axis=1)
+        return [Scores(z=z[i], local=local[i], z2=float(z2[i]), dof=self.dof_) for i in range(e.shape[0])]
+
 
 class SingleIndicatorScorer(StageBase):
     """One indicator taken as the score, Z^2 = e_j (the loss-ratio-only path, §5).
@@ -422,6 +455,15 @@ class SingleIndicatorScorer(StageBase):
         z = np.zeros_like(e)
         z[self.index_] = e[self.index_]
         return Scores(z=z, local=z.copy(), z2=float(e[self.index_]), dof=1)
+
+    def score_many(self, indicators: np.ndarray) -> list[Scores]:
+        """``score`` of each row of a (W, m) matrix (optional batched method)."""
+        if not hasattr(self, "index_"):
+            raise EstimationError("single-indicator scorer: score() called before fit()")
+        e = _as_indicator_rows(indicators, tuple(self.names_))
+        z = np.zeros_like(e)
+        z[:, self.index_] = e[:, self.index_]
+        return [Scores(z=z[i], local=z[i].copy(), z2=float(e[i, self.index_]), dof=1) for i in range(e.shape[0])]
 
 
 @hookimpl

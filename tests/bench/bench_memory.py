@@ -1,0 +1,51 @@
+"""Memory of a long monitoring run: synthetic 20 Hz chunks fed to Monitor, summaries kept.
+
+Run by run_all.py in a fresh process per duration: prints a JSON line with the peak
+resident set size (getrusage) and tracemalloc's peak of the feeding loop.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import tracemalloc
+
+import numpy as np
+
+import workload as W
+
+
+def main(hours: float) -> None:
+    from loopwatch.monitor import Monitor
+
+    cal = W.reference_calibration()
+    template = W.reference_flight(72_000)  # 1 h of the simulator, replayed with fresh noise
+    mon = Monitor(cal, "long")
+    rng = np.random.default_rng(0)
+    n_total = int(hours * 3600 * 20)
+    chunk = 6000
+    count = alarms = 0
+    rss_after_first_hour = None
+    tracemalloc.start()
+    for a in range(0, n_total, chunk):
+        i = a % len(template)
+        b = min(i + chunk, len(template))
+        sl = slice(i, b)
+        t = template.time[sl] + (a - i) * template.dt
+        y = template.y[sl] + 1e-3 * rng.standard_normal(b - i)
+        recs = mon.feed(t, y, template.x[sl], template.context[sl],
+                        None if template.regime_signal is None else template.regime_signal[sl])
+        count += len(recs)
+        alarms += sum(r["alarm"] for r in recs)
+        if rss_after_first_hour is None and a >= 72_000:
+            rss_after_first_hour = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    _, peak = tracemalloc.get_traced_memory()
+    print(json.dumps({"hours": hours, "samples": n_total, "records": count, "alarms": int(alarms),
+                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "rss_after_first_hour_mb": rss_after_first_hour,
+                      "tracemalloc_peak_mb": peak / 2**20}))
+
+
+if __name__ == "__main__":
+    main(float(sys.argv[1]) if len(sys.argv) > 1 else 1.0)

@@ -1,0 +1,249 @@
+"""The fast monitoring paths give the reference paths' answers (specs/performance.md).
+
+Tolerances: batch window fits vs the per-window QR fit: theta within 1e-7 relative
+(the fast path's own checks keep it near 1e-10), noise variance within 1e-7 relative;
+Kalman "fast" vs filterpy: theta within 1e-9 relative; batched monitor vs the
+per-window monitor: same keys, skips and reasons, floats within 1e-6 relative + 1e-8.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loopwatch.arx import ArxOrders
+from loopwatch.errors import EstimationError
+from loopwatch.plugins.estimators.batch import BatchArxEstimator, sliding_block_sums
+from loopwatch.plugins.estimators.kalman import KalmanArx, kalman_fast_steps
+from loopwatch.types import SignalBlock
+
+
+def _block(y, x, start=0):
+    k = x.shape[1]
+    return SignalBlock(y=y, x=x, input_names=tuple(f"u{j}" for j in range(k)), context=None, context_names=(),
+                       regime_signal=None, start=start, t0=0.0, dt=0.05, recording="r")
+
+
+def _arx_signals(rng, n, k, offset=0.0, constant_input=None):
+    x = rng.standard_normal((n, k)) + 0.3 * np.cumsum(rng.standard_normal((n, k)), axis=0) / np.sqrt(n)
+    if constant_input is not None:
+        x[:, constant_input] = 1.5
+    y = np.zeros(n)
+    e = 0.2 * rng.standard_normal(n)
+    for t in range(2, n):
+        y[t] = 0.6 * y[t - 1] - 0.2 * y[t - 2] + 0.3 * x[t - 1].sum() + e[t]
+    return y + offset, x + offset
+
+
+def _check_same_fits(tracker, block, window, hop, first_end):
+    stack = tracker.update_many(block, window, hop, first_end)
+    ends = range(first_end, len(block) + 1, hop)
+    assert len(stack) == len(ends)
+    for i, end in enumerate(ends):
+        try:
+            ref = tracker.update(block.slice(end - window, end), window)
+        except EstimationError as exc:
+            assert i in stack.errors and str(stack.errors[i]) == str(exc)
+            continue
+        assert i not in stack.errors
+        np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
+        np.testing.assert_allclose(stack.noise_variances[i], ref.noise_variance, rtol=1e-7)
+        np.testing.assert_allclose(stack.window_mse[i], ref.mse(*_window_yx(block, end - window, end)), rtol=1e-7)
+        model = stack[i]
+        np.testing.assert_allclose(model.covariance, ref.covariance, rtol=1e-6, atol=1e-9 * np.max(np.abs(ref.covariance)))
+    return stack
+
+
+def _window_yx(block, a, b):
+    return block.y[a:b], block.x[a:b]
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(60, 160), hop=st.integers(4, 30),
+       r0=st.integers(0, 3), r1=st.integers(0, 3), r2=st.integers(1, 3))
+def test_batch_window_fits_equal_per_window_least_squares(seed, window, hop, r0, r1, r2):
+    rng = np.random.default_rng(seed)
+    y, x = _arx_signals(rng, 600, 2)
+    block = _block(y, x)
+    orders = ArxOrders(r0, (r1, r2), (0, 1))
+    est = BatchArxEstimator(min_rows_per_parameter=2)
+    tracker = est.tracker(est.fit([block], orders))
+    _check_same_fits(tracker, block, window, hop, window + int(rng.integers(0, hop)))
+
+
+def test_batch_window_fits_with_large_offsets_fall_back_to_the_exact_fit():
+    rng = np.random.default_rng(3)
+    y, x = _arx_signals(rng, 3000, 3, offset=1e6)
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 2, 2))))
+    stack = _check_same_fits(tracker, block, 500, 20, 500)
+    assert len(stack._exact) == len(stack)  # every window refitted by QR: the Gram is too ill-conditioned
+
+
+def test_batch_window_fits_report_a_constant_input_like_the_exact_fit():
+    rng = np.random.default_rng(4)
+    y, x = _arx_signals(rng, 1500, 2, constant_input=1)
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1500, 2))], ArxOrders(1, (2, 2))))
+    stack = _check_same_fits(tracker, block, 400, 20, 400)
+    assert len(stack.errors) == len(stack) and "constant" in str(stack.errors[0])
+
+
+def test_batch_window_fits_refit_only_the_ill_conditioned_windows():
+    rng = np.random.default_rng(5)
+    y, x = _arx_signals(rng, 2000, 2)
+    x[1000:1400, 1] = x[1000:1400, 0]  # collinear inputs in the middle of the recording
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2000, 2))], ArxOrders(1, (2, 2))))
+    stack = _check_same_fits(tracker, block, 300, 25, 300)
+    assert 0 < len(stack.errors) + len(stack._exact) < len(stack)
+
+
+def test_batch_window_fits_of_centred_windows_equal_fits_of_the_centred_data():
+    rng = np.random.default_rng(6)
+    y, x = _arx_signals(rng, 1200, 2, offset=3.0)
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 1))))
+    ends = np.arange(300, 1201, 30)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[e - 300:e].mean(axis=0) for e in ends])
+    stack = tracker.update_many(block, 300, 30, 300, offsets)
+    for i, e in enumerate(ends):
+        w = block.slice(e - 300, e)
+        ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), 300)
+        np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-9)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 60), q=st.integers(1, 12))
+def test_sliding_block_sums_equal_direct_sums(seed, n, q):
+    rng = np.random.default_rng(seed)
+    blocks = rng.standard_normal((n + q - 1, 2, 2)) + 1e8
+    starts = np.arange(0, n, max(1, n // 7))
+    direct = np.stack([blocks[s:s + q].sum(axis=0) for s in starts])
+    np.testing.assert_allclose(sliding_block_sums(blocks, q, starts), direct, rtol=1e-14)
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000), d=st.integers(1, 17), p0=st.sampled_from([1e-2, 1.0, 1e6]))
+def test_fast_kalman_equals_filterpy(seed, d, p0):
+    from filterpy.kalman import KalmanFilter
+
+    rng = np.random.default_rng(seed)
+    m = 300
+    phi = rng.standard_normal((m, d))
+    y = phi @ rng.standard_normal(d) + 0.1 * rng.standard_normal(m)
+    q, r = 1e-5 * np.eye(d), 0.01
+    theta, p, nus, ss = kalman_fast_steps(np.zeros(d), p0 * np.eye(d), phi, y, q, r)
+    kf = KalmanFilter(dim_x=d, dim_z=1)
+    kf.F, kf.Q, kf.R = np.eye(d), q.copy(), np.array([[r]])
+    kf.x, kf.P = np.zeros((d, 1)), p0 * np.eye(d)
+    for i in range(m):
+        kf.H = phi[i][None, :]
+        kf.predict()
+        kf.update(y[i])
+    np.testing.assert_allclose(theta, kf.x[:, 0], rtol=1e-9, atol=1e-9 * np.max(np.abs(kf.x)))
+    # P: both Joseph forms cancel ~log10(p0 / |P|) digits with a diffuse P0.
+    np.testing.assert_allclose(p, kf.P, rtol=1e-6, atol=1e-6 * np.max(np.abs(kf.P)))
+
+
+def test_fast_kalman_tracker_equals_the_filterpy_tracker():
+    rng = np.random.default_rng(8)
+    y, x = _arx_signals(rng, 1500, 2)
+    block = _block(y, x)
+    ref = KalmanArx().fit([block], ArxOrders(2, (2, 2)))
+    fast = KalmanArx(engine="fast").tracker(ref)
+    slow = KalmanArx(engine="filterpy").tracker(ref)
+    for end in range(300, 1501, 50):
+        w = block.slice(end - 300, end)
+        new = 300 if end == 300 else 50
+        a, b = fast.update(w, new), slow.update(w, new)
+        np.testing.assert_allclose(a.theta, b.theta, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(a.innovations, b.innovations, rtol=1e-9, atol=1e-9)
+
+
+# ------------------------------------------------------------------ monitor
+
+
+def _simulate(plateau: float, seed: int, name: str):
+    from loopwatch.config import load_config
+    from loopwatch.recording import recording_from_frame
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import simulate_scenario
+    from shared_paths import CONFIGS
+
+    scenario = {"scenario": {"name": name, "simulator": "vsv", "sample_rate": 20.0, "seed": seed},
+                "recordings": [{"name": name, "kind": "ground-test", "engine": "E1", "plateau": plateau}]}
+    cfg = load_config(CONFIGS / "paper.toml")
+    sims = simulate_scenario(scenario, seed, get_registry())
+    return recording_from_frame(sims[0].data, cfg.signals, name, "simulator"), cfg
+
+
+@pytest.fixture(scope="module")
+def small_calibration():
+    """Calibration (window 400, fixed ranks d = 7) of a short ground test, and a flight."""
+    from loopwatch.calibration import calibrate
+    from loopwatch.registry import get_registry
+
+    ground, cfg = _simulate(150.0, 0, "ground")
+    stages = dict(cfg.stages)
+    stages["order_selector"] = {"use": "fixed", "r0": 2, "rb": [1, 1, 1, 1, 1]}
+    cfg = dataclasses.replace(cfg, window=400, hop=20, settle=10.0, stages=stages)
+    cal = calibrate(cfg, [ground], get_registry())
+    flight, _ = _simulate(100.0, 1, "flight")
+    return cal, flight
+
+
+def _assert_same_records(fast, slow, rtol=1e-6, atol=1e-8):
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow):
+        assert a.keys() == b.keys()
+        for key in a:
+            if isinstance(a[key], float) and isinstance(b[key], float):
+                assert np.isnan(a[key]) == np.isnan(b[key]), key
+                if not np.isnan(a[key]):
+                    assert abs(a[key] - b[key]) <= rtol * abs(b[key]) + atol, (key, a[key], b[key])
+            else:
+                assert a[key] == b[key], (key, a[key], b[key])
+
+
+@pytest.mark.parametrize("chunk", [None, 997, 5000])
+def test_batched_monitor_gives_the_per_window_records(small_calibration, chunk):
+    from loopwatch.monitor import Monitor
+
+    cal, rec = small_calibration
+    slow = Monitor(cal, recording="f")
+    slow.batched = False
+    reference = slow.feed_recording(rec, chunk=2000)
+    fast = Monitor(cal, recording="f").feed_recording(rec, chunk=chunk)
+    _assert_same_records(fast, reference)
+    assert sum(not r["skipped"] for r in reference) > 50
+    assert len({r["skip_reason"].split(":")[0] for r in reference if r["skipped"]}) >= 2
+
+
+def test_batched_monitor_gives_the_per_window_records_with_gaps_and_a_unit_error(small_calibration):
+    from loopwatch.monitor import Monitor
+
+    cal, rec = small_calibration
+    y = rec.y.copy()
+    x = rec.x.copy()
+    y[3000:3010] = np.nan  # a gap
+    x[7000:7600, 2] *= 1000.0  # a unit error: out of calibration domain
+    rec2 = dataclasses.replace(rec, y=y, x=x)
+    slow = Monitor(cal, recording="f")
+    slow.batched = False
+    reference = slow.feed_recording(rec2, chunk=1500)
+    fast = Monitor(cal, recording="f").feed_recording(rec2, chunk=4000)
+    # Windows holding a few x1000 samples (median still in the domain) are scored; their
+    # normal equations carry a large dynamic range: local scores agree to 1e-4 there.
+    _assert_same_records(fast, reference, rtol=1e-4, atol=1e-6)
+    reasons = {r["skip_reason"].split(":")[0] for r in reference}
+    assert {"gap", "out of calibration domain"} <= reasons

@@ -376,6 +376,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, metavar="DIR")
     s.add_argument("--jobs", type=int, default=None)
     s.add_argument("--scheduler", default=None, metavar="ADDRESS")
+    s.add_argument("--signatures", default="auto", metavar="auto|FILE|none",
+                   help="fault isolation in the report: auto (learn per job on the scenario simulated with "
+                        "seed + 1000, default), a signature file, or none")
     s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("signatures", help="learn fault signatures for isolation from a scenario's faulty flights")

@@ -7,6 +7,11 @@ plain data (metric rows and per-window arrays), never a Calibration. The metric
 definitions are in specs/evaluation.md; the functions computing them are at the top of
 this module and are tested on hand-built sequences.
 
+Fault isolation (``--signatures auto|FILE|none``): each job ranks the fault types at the
+first alarm after each fault's onset with a ``nearest-signature`` isolator (loopwatch.cycles),
+either learnt inside the job on the same scenario simulated with seed + 1000 or read from a
+signature file; the report has a confusion matrix per config (``confusion_matrix``).
+
 Outputs in the output folder: ``metrics.csv``, ``metrics.parquet`` (one row per config x
 scenario x seed x fault), ``summary.md``, ``plots/*.png`` and a self-contained
 ``report.html``, each written atomically.
@@ -28,7 +33,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from loopwatch.errors import ConfigError, LoopwatchError
+from loopwatch.errors import ConfigError, DataError, LoopwatchError
 from loopwatch.paths import resolve_config_path
 
 #: Fair-threshold target: 1 false alarm per 10 flight hours.
@@ -58,6 +63,17 @@ ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
     "stiffness": ("spectral_energy[DMD]",),
 }
 
+#: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
+#: seed + SIGNATURE_SEED_OFFSET (another realisation of the same flights), never on the
+#: realisation that is scored.
+SIGNATURE_SEED_OFFSET = 1000
+#: ``--signatures auto``: each faulty flight of the learning run is monitored only from
+#: just before its onset to SIGNATURE_SPAN_S after it (the simulator's default ramp
+#: length, so slow faults reach full severity within it), see cycles.collect_alarm_signatures.
+SIGNATURE_SPAN_S = 600.0
+#: Column of the confusion matrix counting faulty flights with no alarm after the onset.
+NOT_DETECTED = "(not detected)"
+
 KEY_COLUMNS = ("config", "scenario", "seed", "fault", "severity")
 METRIC_COLUMNS = KEY_COLUMNS + (
     "signal", "n_flights", "windows",
@@ -66,15 +82,18 @@ METRIC_COLUMNS = KEY_COLUMNS + (
     # faulty flights (one row per fault type and severity)
     "detected", "detection_rate", "delay_s", "delay_windows", "auc",
     "isolation_top", "isolation_expected", "isolation_match",
+    # fault isolation by signatures (first alarm after onset)
+    "isolation", "isolation_confidence", "isolation_correct", "isolation_majority", "isolation_majority_correct",
     # common false-alarm-rate threshold
     "fair_threshold", "fair_far_per_h", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
     # compute cost (measurements: not reproducible bit for bit)
     "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
-    "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h",
+    "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h", "signatures_cpu_s",
     "error",
 )
 #: Columns that are timings, excluded when comparing runs for identity.
-TIMING_COLUMNS = ("calibration_cpu_s", "calibration_cpu_s_per_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h")
+TIMING_COLUMNS = ("calibration_cpu_s", "calibration_cpu_s_per_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h",
+                  "signatures_cpu_s")
 
 
 class EvaluationError(LoopwatchError):
@@ -192,6 +211,62 @@ def isolation_expected(signal: str | None) -> tuple[str, ...] | None:
     return ISOLATION_EXPECTED.get(str(signal))
 
 
+@dataclass(frozen=True)
+class ConfusionMatrix:
+    """Counts of faulty flights by true fault type (rows) and isolated type (columns).
+
+    ``columns`` are the sorted union of the true and predicted types, then NOT_DETECTED
+    (flights without an alarm after the onset: nothing to isolate). ``counts[i, j]`` =
+    flights of true type ``rows[i]`` ranked ``columns[j]`` first.
+    """
+
+    rows: tuple[str, ...]
+    columns: tuple[str, ...]
+    counts: np.ndarray
+
+    @property
+    def isolated(self) -> int:
+        """Flights with a prediction (every column but NOT_DETECTED)."""
+        return int(self.counts[:, :-1].sum()) if self.counts.size else 0
+
+    @property
+    def correct(self) -> int:
+        return int(sum(self.counts[i, self.columns.index(r)] for i, r in enumerate(self.rows)))
+
+    def recall(self) -> dict[str, float]:
+        """Per true type: correct / isolated flights of that type (NaN when none was isolated)."""
+        out = {}
+        for i, r in enumerate(self.rows):
+            n = int(self.counts[i, :-1].sum())
+            out[r] = self.counts[i, self.columns.index(r)] / n if n else float("nan")
+        return out
+
+    @property
+    def accuracy(self) -> float:
+        """correct / isolated flights (detected flights only); NaN when none was isolated."""
+        return self.correct / self.isolated if self.isolated else float("nan")
+
+    @property
+    def balanced_accuracy(self) -> float:
+        """Mean of the per-type recalls over the true types with at least one isolated flight."""
+        r = [v for v in self.recall().values() if np.isfinite(v)]
+        return float(np.mean(r)) if r else float("nan")
+
+
+def confusion_matrix(true: Sequence[str], predicted: Sequence[str]) -> ConfusionMatrix:
+    """Confusion matrix of (true, predicted) fault types; predicted "" = not detected."""
+    true = [str(t) for t in true]
+    predicted = [str(p) for p in predicted]
+    if len(true) != len(predicted):
+        raise DataError(f"confusion_matrix: {len(true)} true labels but {len(predicted)} predictions")
+    rows = tuple(sorted(set(true)))
+    columns = tuple(sorted(set(true) | {p for p in predicted if p})) + (NOT_DETECTED,)
+    counts = np.zeros((len(rows), len(columns)), dtype=int)
+    for t, p in zip(true, predicted):
+        counts[rows.index(t), columns.index(p or NOT_DETECTED)] += 1
+    return ConfusionMatrix(rows, columns, counts)
+
+
 # ====================================================================== per-flight data
 
 
@@ -213,6 +288,13 @@ class FlightTrace:
     local_names: tuple[str, ...] = ()
     local: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
     duration_s: float = 0.0
+    #: Fault type ranked first at the first alarm after the onset: None = the job had no
+    #: isolator (or the flight is healthy), "" = no alarm after the onset.
+    isolation: str | None = None
+    isolation_confidence: float = float("nan")
+    #: Most frequent first-ranked type over every alarm window ending at or after the
+    #: onset, to the end of the flight (a post-flight diagnosis; ties: alphabetical first).
+    isolation_majority: str | None = None
 
     @property
     def faulty(self) -> bool:
@@ -293,6 +375,8 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
         top = max(sorted(set(hints)), key=hints.count) if hints else ""
         detected = [f for f in found if f[0]]
         fair_detected = [f for f in fair if f[0]]
+        isolated = [t for t in group if t.isolation]
+        preds = [t.isolation for t in isolated]
         rows.append({
             "fault": fault, "severity": float(severity), "signal": ",".join(signals),
             "n_flights": len(group), "windows": int(faulty_scores.size),
@@ -304,6 +388,14 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
             "isolation_expected": "|".join(expected) if expected else "n/a",
             "isolation_match": (float(np.mean([h in expected for h in hints]))
                                 if expected and hints else nan),
+            "isolation": max(sorted(set(preds)), key=preds.count) if preds else "n/a",
+            "isolation_confidence": (float(np.mean([t.isolation_confidence for t in isolated]))
+                                     if isolated else nan),
+            "isolation_correct": float(np.mean([p == fault for p in preds])) if preds else nan,
+            "isolation_majority": (max(sorted(set(maj)), key=maj.count)
+                                   if (maj := [t.isolation_majority for t in isolated if t.isolation_majority])
+                                   else "n/a"),
+            "isolation_majority_correct": float(np.mean([p == fault for p in maj])) if maj else nan,
             "fair_threshold": thr,
             "fair_detection_rate": len(fair_detected) / len(group) if np.isfinite(thr) else nan,
             "fair_delay_s": float(np.mean([f[1] for f in fair_detected])) if fair_detected else nan,
@@ -397,6 +489,73 @@ class JobSpec:
     scenario_path: str
     seed: int
     target_far_per_h: float = DEFAULT_TARGET_FAR
+    signatures: str = "auto"  # "auto", "none" or the path of a signature file
+
+
+def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
+    """The scenario restricted to its faulty flights (the signature learning run).
+
+    The simulator draws each recording's noise from (seed, recording name) and each
+    engine's jack from (seed, engine), so a faulty flight simulates bit for bit the same
+    whether or not the ground test and the healthy flights are simulated with it.
+    """
+    keep = [r for r in scenario.get("recordings", [])
+            if isinstance(r, Mapping) and r.get("kind", "flight") == "flight"
+            and ("fault" in r or "degradation" in r)]
+    return {**scenario, "recordings": keep}
+
+
+def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequence[str], calibration: Any,
+                 registry: Any) -> tuple[Any, str]:
+    """(fitted isolator or None, one-line note) for one job's ``--signatures`` choice.
+
+    ``auto``: learn nearest-signature on the scenario's faulty flights simulated with
+    seed + SIGNATURE_SEED_OFFSET, each monitored over [onset - window - settle - 10 s,
+    onset + SIGNATURE_SPAN_S], when the scenario has faulty flights of >= 2 fault types
+    and is simulated (a recorded scenario has one realisation only). A learning failure
+    (e.g. no alarm after any onset) gives None and says why: isolation is then n/a, the
+    detection metrics stand.
+    """
+    from loopwatch.cycles import collect_alarm_signatures, load_signatures
+
+    choice = str(spec.signatures)
+    if choice == "none":
+        return None, "none (--signatures none)"
+    if choice != "auto":
+        iso = load_signatures(choice, registry)
+        known = {n for rc in calibration.regimes.values() for n in rc.indicator_names}
+        common = [n for n in iso.names_ if n in known]
+        note = f"file {Path(choice).name}: {len(iso.labels_)} type(s)"
+        if len(common) < len(iso.names_):
+            note += f"; {len(iso.names_) - len(common)} of its {len(iso.names_)} indicator(s) not in this config"
+        return iso, note
+    if is_recorded(scenario):
+        return None, "none (recorded scenario: nothing to simulate; give --signatures FILE)"
+    if len(set(fault_types)) < 2:
+        return None, f"none (auto: {len(set(fault_types))} fault type(s) in the scenario, 2 needed)"
+    seed = int(spec.seed) + SIGNATURE_SEED_OFFSET
+    try:
+        local, labels, _, names = collect_alarm_signatures(calibration, faulty_simulation(scenario), seed, registry,
+                                                           span=SIGNATURE_SPAN_S)
+        iso = registry.create("isolator", {"use": "nearest-signature"}, "isolator").fit(local, names, labels)
+    except LoopwatchError as exc:
+        return None, f"none (auto, seed {seed}: {type(exc).__name__}: {exc})"
+    counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
+    return iso, f"auto: learnt on seed {seed} ({counts} alarm window(s))"
+
+
+def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolator: Any) -> tuple[str, float, str]:
+    """(type ranked first, its confidence) at the first alarm of a window ending at or
+    after ``onset`` (the window ``detection_delay`` counts), and the majority of the
+    first-ranked types over all those alarm windows; ("", NaN, "") without an alarm."""
+    from loopwatch.cycles import alarm_local_scores
+
+    after = [r for r in records if r.get("alarm") and float(r["t_end"]) >= onset]
+    if not after:
+        return "", float("nan"), ""
+    rankings = [isolator.rank(v) for v in alarm_local_scores(after, tuple(isolator.names_))]
+    tops = [str(rk[0][0]) for rk in rankings]
+    return tops[0], float(rankings[0][0][1]), max(sorted(set(tops)), key=tops.count)
 
 
 def run_job(spec: JobSpec) -> dict[str, Any]:
@@ -445,6 +604,10 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         c0 = time.process_time()
         cal = calibrate(config, ground, registry)
         cal_cpu = time.process_time() - c0
+        stage = "fault signatures"
+        s0 = time.process_time()
+        isolator, iso_note = job_isolator(spec, scenario, [g[0] for g in groups], cal, registry)
+        sig_cpu = time.process_time() - s0
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
         for rec, truth in flights:
@@ -452,7 +615,11 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             m0 = time.process_time()
             records = Monitor(cal, recording=rec.name).feed_recording(rec)
             mon_cpu += time.process_time() - m0
-            traces.append(trace_from_records(records, truth, rec.name, rec.duration))
+            tr = trace_from_records(records, truth, rec.name, rec.duration)
+            if isolator is not None and tr.faulty:
+                tr.isolation, tr.isolation_confidence, tr.isolation_majority = flight_isolation(
+                    records, tr.onset, isolator)
+            traces.append(tr)
         stage = "scoring"
         hop_s = config.hop * cal.dt
         cal_h = sum(r.duration for r in ground) / 3600.0
@@ -462,9 +629,10 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             "calibration_cpu_s_per_h": cal_cpu / cal_h if cal_h > 0 else float("nan"),
             "monitoring_h": mon_h, "monitoring_cpu_s": mon_cpu,
             "monitoring_cpu_s_per_h": mon_cpu / mon_h if mon_h > 0 else float("nan"),
+            "signatures_cpu_s": sig_cpu,
         }
         rows = [{**key, **row, **cost, "error": ""} for row in job_metrics(traces, hop_s, spec.target_far_per_h)]
-        return {**key, "rows": rows, "traces": traces, "error": None, "traceback": ""}
+        return {**key, "rows": rows, "traces": traces, "error": None, "traceback": "", "isolation": iso_note}
     except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
         message = f"{stage}: {type(exc).__name__}: {exc}"
         return failed_job(spec, message, _tb.format_exc(), groups)
@@ -475,7 +643,7 @@ def failed_job(spec: JobSpec, message: str, traceback_text: str = "",
     key = {"config": spec.config, "scenario": spec.scenario, "seed": int(spec.seed)}
     rows = [{**key, "fault": "none", "severity": 0.0, "signal": "", "error": message}]
     rows += [{**key, "fault": f, "severity": s, "signal": sig, "error": message} for f, s, sig in groups]
-    return {**key, "rows": rows, "traces": [], "error": message, "traceback": traceback_text}
+    return {**key, "rows": rows, "traces": [], "error": message, "traceback": traceback_text, "isolation": ""}
 
 
 # ====================================================================== the grid
@@ -502,12 +670,31 @@ def _unique_names(paths: Sequence[str], names: Sequence[str]) -> list[str]:
     return [str(p) for p in paths]
 
 
+def check_signatures_option(signatures: str | Path | None) -> str:
+    """``--signatures``: "auto", "none" or an existing, readable signature file (made absolute)."""
+    from loopwatch.cycles import load_signatures
+
+    if signatures is None or str(signatures) in ("auto", ""):
+        return "auto"
+    if str(signatures) == "none":
+        return "none"
+    path = Path(signatures)
+    if not path.exists():
+        raise EvaluationError(f"--signatures: {path}: no such signature file (or give auto / none)")
+    try:
+        load_signatures(path)
+    except LoopwatchError as exc:
+        raise EvaluationError(f"--signatures: {exc}") from None
+    return str(path.resolve())
+
+
 def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
-              target_far_per_h: float = DEFAULT_TARGET_FAR) -> list[JobSpec]:
+              target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto") -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
-    per config, under seed 0.
+    per config, under seed 0. ``signatures``: "auto", "none" or a signature file (see
+    ``job_isolator``).
     """
     from loopwatch.config import load_config
     from loopwatch.scenario import read_scenario
@@ -520,6 +707,7 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         raise EvaluationError(f"--seeds: expected a positive number of seeds, got {seeds}")
     if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
         raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
+    sig = check_signatures_option(signatures)
     cfg_paths = [str(Path(p)) for p in configs]
     for p in cfg_paths:
         load_config(p)  # a missing or malformed file is the user's error: exit 2 now
@@ -537,7 +725,7 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     for cn, cp in zip(cfg_names, cfg_paths):
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
-                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h)))
+                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
 
 
@@ -546,12 +734,12 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
     import pandas as pd
 
     frame = pd.DataFrame.from_records(list(rows), columns=list(METRIC_COLUMNS))
-    for c in ("isolation_top", "isolation_expected", "signal", "error", "fault", "config", "scenario"):
+    for c in ("isolation_top", "isolation_expected", "isolation", "isolation_majority", "signal", "error", "fault", "config", "scenario"):
         frame[c] = frame[c].fillna("").astype(str)
     for c in ("seed", "n_flights", "windows", "false_alarms", "flights_with_false_alarm", "detected"):
         frame[c] = frame[c].astype("Int64") if frame[c].isna().any() else frame[c].astype("int64")
     num = [c for c in METRIC_COLUMNS if c not in ("config", "scenario", "fault", "signal", "isolation_top",
-                                                  "isolation_expected", "error", "seed", "n_flights",
+                                                  "isolation_expected", "isolation", "isolation_majority", "error", "seed", "n_flights",
                                                   "windows", "false_alarms", "flights_with_false_alarm",
                                                   "detected")]
     for c in num:
@@ -564,12 +752,15 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
 def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path,
              jobs: int | None = None, scheduler: str | None = None,
              target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
-             command_line: str | None = None) -> EvaluationResult:
-    """Run the grid on the executor the options name and write every output into ``out``."""
+             command_line: str | None = None, signatures: str | Path | None = "auto") -> EvaluationResult:
+    """Run the grid on the executor the options name and write every output into ``out``.
+
+    ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file.
+    """
     from loopwatch.executors import JobFailure, make_executor
     from loopwatch.progress import Progress
 
-    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h)
+    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures)
     out = Path(out)
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
@@ -585,12 +776,13 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     elapsed = time.perf_counter() - t0
     ordered = [results[i] for i in range(len(specs))]
     frame = metrics_frame(r for j in ordered for r in j["rows"])
-    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler)
+    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures)
     files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
     return EvaluationResult(frame, ordered, files, name, elapsed)
 
 
-def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None) -> str:
+def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
+                  signatures: str | Path | None = "auto") -> str:
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -598,13 +790,15 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --jobs {jobs}"
     if scheduler:
         line += f" --scheduler {scheduler}"
+    if signatures is not None and str(signatures) not in ("auto", ""):
+        line += f" --signatures {signatures}"
     return line
 
 
 def run_evaluation(args: Any) -> EvaluationResult:
     """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
     result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                      scheduler=args.scheduler)
+                      scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"))
     _print_result(result, args.out)
     return result
 
@@ -675,12 +869,18 @@ SUMMARY_HEALTHY = (
     ("fair_threshold", "fair threshold (score)"), ("fair_far_per_h", "fair-threshold false alarms / h"),
     ("calibration_cpu_s_per_h", "calibration CPU s / ground-test h"),
     ("monitoring_cpu_s_per_h", "monitoring CPU s / flight h"),
+    ("signatures_cpu_s", "signature learning CPU s (per job)"),
 )
 SUMMARY_FAULT = (
     ("detection_rate", "detection rate"), ("delay_s", "delay (s)"), ("delay_windows", "delay (windows)"),
     ("auc", "ROC AUC"), ("fair_detection_rate", "detection rate @ fair threshold"),
     ("fair_delay_s", "delay @ fair threshold (s)"), ("isolation_top", "largest local score at 1st alarm"),
     ("isolation_match", "isolation match (expected: see spec)"),
+    ("isolation", "isolated fault type at 1st alarm (signatures)"),
+    ("isolation_confidence", "isolation confidence"),
+    ("isolation_correct", "isolation correct (fraction of detected)"),
+    ("isolation_majority", "isolated fault type, majority of alarms after onset"),
+    ("isolation_majority_correct", "majority isolation correct"),
 )
 
 
@@ -737,6 +937,54 @@ def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, An
     return tables
 
 
+def isolation_tables(jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """Per config: the confusion matrix of its faulty flights over every scenario x seed
+    whose job had an isolator, the flights without one, and the jobs' isolation notes."""
+    out = []
+    for c in config_order:
+        true, pred, pred_maj, without, notes = [], [], [], 0, []
+        for j in jobs:
+            if j["config"] != c or j["error"]:
+                continue
+            notes.append(f"{j['scenario']} seed {j['seed']}: {j.get('isolation') or 'n/a'}")
+            for t in j["traces"]:
+                if not t.faulty:
+                    continue
+                if t.isolation is None:
+                    without += 1
+                else:
+                    true.append(t.fault)
+                    pred.append(t.isolation)
+                    pred_maj.append(t.isolation_majority or "")
+        out.append({"config": c, "matrix": confusion_matrix(true, pred) if true else None,
+                    "majority": confusion_matrix(true, pred_maj) if true else None,
+                    "without": without, "notes": notes})
+    return out
+
+
+def _isolation_lines(t: Mapping[str, Any], which: str = "matrix") -> tuple[list[str], list[list[str]], str]:
+    """(header, rows, caption) of one config's confusion matrix ("matrix": first alarm,
+    "majority": majority over the alarms after onset), as text cells."""
+    m: ConfusionMatrix = t[which]
+    header = ["true / isolated"] + list(m.columns) + ["recall"]
+    recall = m.recall()
+    rows = [[r] + [str(int(v)) for v in m.counts[i]] + [_fmt(recall[r])] for i, r in enumerate(m.rows)]
+    n = int(m.counts.sum())
+    caption = (f"{'At the first alarm after onset' if which == 'matrix' else 'Majority over the alarms after onset'}"
+               f": {n} faulty flight(s), {m.isolated} isolated (detected): accuracy {_fmt(m.accuracy)} "
+               f"({m.correct}/{m.isolated}), balanced accuracy {_fmt(m.balanced_accuracy)}")
+    if t["without"]:
+        caption += f"; {t['without']} flight(s) of jobs without signatures not counted"
+    return header, rows, caption
+
+
+ISOLATION_INTRO = ("Fault isolation: the fault type the nearest-signature isolator ranks first at the first "
+                   "alarm after each onset, against the true type; counts summed over scenarios x seeds. "
+                   "Accuracy and balanced accuracy (mean per-type recall) over detected flights. "
+                   "Signatures per job (--signatures auto: learnt on the same scenario simulated with seed + "
+                   f"{SIGNATURE_SEED_OFFSET}):")
+
+
 def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
                      target_far: float, command_line: str, executor: str, elapsed: float) -> str:
     lines = ["# loopwatch evaluation", "",
@@ -754,6 +1002,18 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
                   "|---|" + "---|" * len(config_order)]
         lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in t["rows"]]
         lines.append("")
+    lines += ["## Fault isolation", "", ISOLATION_INTRO, ""]
+    for t in isolation_tables(jobs, config_order):
+        lines += [f"### {t['config']}", ""]
+        lines += [f"- {n}" for n in t["notes"]] + [""]
+        if t["matrix"] is None:
+            lines += ["no isolated flight (no signatures or no faulty flight)", ""]
+            continue
+        for which in ("matrix", "majority"):
+            header, rows, caption = _isolation_lines(t, which)
+            lines += [caption, "", "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+            lines += ["| " + " | ".join(r) + " |" for r in rows]
+            lines.append("")
     failed = [j for j in jobs if j["error"]]
     lines += ["## Failed jobs", ""]
     if failed:
@@ -885,7 +1145,8 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
 
 
 def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
-                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str) -> str:
+                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str,
+                 isolation: Sequence[Mapping[str, Any]] = ()) -> str:
     esc = html.escape
     parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
@@ -903,6 +1164,19 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
         for label, cells in t["rows"]:
             parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{esc(x)}</td>" for x in cells) + "</tr>")
         parts.append("</table>")
+    parts.append(f"<h2>Fault isolation</h2><p>{esc(ISOLATION_INTRO)}</p>")
+    for t in isolation:
+        parts.append(f"<h3>{esc(t['config'])}</h3><ul>" + "".join(f"<li>{esc(n)}</li>" for n in t["notes"]) + "</ul>")
+        if t["matrix"] is None:
+            parts.append("<p>no isolated flight (no signatures or no faulty flight)</p>")
+            continue
+        for which in ("matrix", "majority"):
+            header, rows, caption = _isolation_lines(t, which)
+            parts.append(f"<p>{esc(caption)}</p><table class='confusion'><tr>"
+                         + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
+            for r in rows:
+                parts.append(f"<tr><td>{esc(r[0])}</td>" + "".join(f"<td>{esc(x)}</td>" for x in r[1:]) + "</tr>")
+            parts.append("</table>")
     failed = [j for j in jobs if j["error"]]
     parts.append("<h2>Failed jobs</h2>")
     if failed:
@@ -956,7 +1230,8 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
             f"in {elapsed:.1f} s. Cells: mean ± sample std over seeds. Fair threshold: the healthy-window "
             f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
             f"specs/evaluation.md.</p>")
-    page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head)
+    page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
+                        isolation_tables(jobs, config_order))
     files["report"] = out / "report.html"
     atomic_write_bytes(files["report"], page.encode("utf-8"))
     return files

@@ -1,0 +1,205 @@
+"""Fault isolation in the evaluation: confusion matrix, isolation columns, summary tables."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.evaluation import (
+    NOT_DETECTED,
+    SIGNATURE_SEED_OFFSET,
+    SIGNATURE_SPAN_S,
+    FlightTrace,
+    confusion_matrix,
+    evaluate,
+    isolation_tables,
+    job_metrics,
+)
+
+HERE = Path(__file__).parent
+CONFIG = HERE / "tiny-config.toml"
+SCENARIO = HERE / "tiny-isolation.toml"  # two flights of each of two fault types
+
+
+# ---------------------------------------------------------------- confusion matrix
+
+
+def test_confusion_matrix_counts_equal_a_hand_written_reference():
+    true = ["leak", "leak", "leak", "bias", "bias", "stuck", "stuck", "stuck", "stuck"]
+    pred = ["leak", "bias", "", "bias", "bias", "leak", "stuck", "", "noise"]
+    m = confusion_matrix(true, pred)
+    assert m.rows == ("bias", "leak", "stuck")
+    assert m.columns == ("bias", "leak", "noise", "stuck", NOT_DETECTED)
+    reference = np.array([
+        # bias leak noise stuck (not detected)
+        [2, 0, 0, 0, 0],  # bias
+        [1, 1, 0, 0, 1],  # leak
+        [0, 1, 1, 1, 1],  # stuck
+    ])
+    np.testing.assert_array_equal(m.counts, reference)
+    assert m.isolated == 7 and m.correct == 4
+    assert m.accuracy == pytest.approx(4 / 7, abs=1e-15)
+    recall = m.recall()
+    assert recall == pytest.approx({"bias": 1.0, "leak": 0.5, "stuck": 1 / 3}, abs=1e-15)
+    assert m.balanced_accuracy == pytest.approx((1.0 + 0.5 + 1 / 3) / 3, abs=1e-15)
+
+
+def test_confusion_matrix_without_any_detection_has_undefined_accuracy():
+    m = confusion_matrix(["leak", "bias"], ["", ""])
+    assert m.columns == ("bias", "leak", NOT_DETECTED)
+    np.testing.assert_array_equal(m.counts, [[0, 0, 1], [0, 0, 1]])
+    assert m.isolated == 0 and math.isnan(m.accuracy) and math.isnan(m.balanced_accuracy)
+
+
+def test_confusion_matrix_refuses_lists_of_different_lengths():
+    with pytest.raises(DataError, match="3 true labels but 2 predictions"):
+        confusion_matrix(["a", "b", "c"], ["a", "b"])
+
+
+def flight(name, fault, isolation, confidence=float("nan"), majority=None, onset=5.0):
+    t_end = np.arange(1.0, 11.0)
+    n = t_end.size
+    alarm = (t_end >= onset) if isolation else np.zeros(n, bool)
+    return FlightTrace(name=name, fault=fault, severity=0.5, onset=onset, signal=None, t_start=t_end - 2.0,
+                       t_end=t_end, skipped=np.zeros(n, bool), score=np.where(t_end >= onset, 9.0, 1.0),
+                       threshold=np.full(n, 5.0), alarm=alarm, duration_s=10.0, isolation=isolation,
+                       isolation_confidence=confidence, isolation_majority=majority)
+
+
+def test_job_metrics_isolation_columns_on_hand_built_flights():
+    traces = [flight("a", "leak", "leak", 0.9, "leak"), flight("b", "leak", "bias", 0.6, "leak"),
+              flight("c", "leak", "bias", 0.3, "bias"), flight("d", "bias", "", majority=""),
+              flight("e", "stuck", None)]  # None: the job had no isolator
+    rows = {r["fault"]: r for r in job_metrics(traces, hop_s=1.0)}
+    leak = rows["leak"]
+    assert leak["isolation"] == "bias"  # 2 of the 3 first alarms
+    assert leak["isolation_confidence"] == pytest.approx((0.9 + 0.6 + 0.3) / 3, abs=1e-15)
+    assert leak["isolation_correct"] == pytest.approx(1 / 3, abs=1e-15)
+    assert leak["isolation_majority"] == "leak"
+    assert leak["isolation_majority_correct"] == pytest.approx(2 / 3, abs=1e-15)
+    for fault in ("bias", "stuck"):  # undetected / no isolator: nothing to isolate
+        assert rows[fault]["isolation"] == "n/a" and math.isnan(rows[fault]["isolation_correct"])
+    assert "isolation" not in rows["none"]
+
+
+def test_isolation_tables_sum_the_flights_of_every_job_of_a_config():
+    jobs = [
+        {"config": "A", "scenario": "s", "seed": 0, "error": None, "isolation": "auto",
+         "traces": [flight("a", "leak", "leak"), flight("b", "bias", "leak")]},
+        {"config": "A", "scenario": "s", "seed": 1, "error": None, "isolation": "auto",
+         "traces": [flight("a", "leak", "leak"), flight("b", "bias", "")]},
+        {"config": "A", "scenario": "t", "seed": 0, "error": None, "isolation": "none",
+         "traces": [flight("a", "leak", None)]},
+        {"config": "A", "scenario": "s", "seed": 2, "error": "calibration: boom", "traces": []},
+        {"config": "B", "scenario": "s", "seed": 0, "error": None, "isolation": "none",
+         "traces": [flight("a", "leak", None)]},
+    ]
+    a, b = isolation_tables(jobs, ["A", "B"])
+    assert a["matrix"].rows == ("bias", "leak")
+    np.testing.assert_array_equal(a["matrix"].counts, [[0, 1, 1], [0, 2, 0]])
+    assert a["without"] == 1 and len(a["notes"]) == 3  # the failed job is not counted
+    assert b["matrix"] is None and b["without"] == 1
+
+
+# ---------------------------------------------------------------- end to end
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval-isolation")
+    return evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False), out
+
+
+def test_auto_signatures_fill_isolation_columns_consistent_with_the_summary_matrix(grid):
+    result, out = grid
+    m = result.metrics
+    assert (m["error"] == "").all()
+    faulty = m[m["fault"] != "none"]
+    assert set(faulty["fault"]) == {"command-error", "lvdt-bias"}
+    note = result.jobs[0]["isolation"]
+    assert note.startswith(f"auto: learnt on seed {SIGNATURE_SEED_OFFSET}")
+    traces = [t for t in result.jobs[0]["traces"] if t.faulty]
+    assert len(traces) == 4 and all(t.isolation is not None for t in traces)
+    for t in traces:  # a prediction exactly when the flight alarmed after its onset
+        detected = bool((t.alarm & (t.t_end >= t.onset)).any())
+        assert bool(t.isolation) == detected
+        if detected:
+            assert t.isolation in {"command-error", "lvdt-bias"} and 0.5 <= t.isolation_confidence <= 1.0
+    for _, row in faulty.iterrows():
+        group = [t for t in traces if t.fault == row["fault"] and t.isolation]
+        if group:
+            assert row["isolation_correct"] == pytest.approx(np.mean([t.isolation == t.fault for t in group]),
+                                                             abs=1e-15)
+            assert row["isolation"] in {t.isolation for t in group}
+        else:
+            assert row["isolation"] == "n/a"
+    # the summary's matrix is built from the same flights: its diagonal = the correct ones
+    (table,) = isolation_tables(result.jobs, ["tiny-config"])
+    cm = table["matrix"]
+    assert cm.rows == ("command-error", "lvdt-bias") and cm.counts.sum() == 4
+    assert cm.correct == sum(t.isolation == t.fault for t in traces)
+    assert cm.counts[:, -1].sum() == sum(not t.isolation for t in traces)
+    summary = (out / "summary.md").read_text()
+    section = summary.split("## Fault isolation", 1)[1].split("## Failed jobs", 1)[0]
+    assert "| true / isolated | command-error | lvdt-bias | (not detected) | recall |" in section
+    assert f"accuracy {cm.accuracy:.3f} ({cm.correct}/{cm.isolated})" in section or cm.isolated == 0
+    for i, r in enumerate(cm.rows):
+        assert "| " + " | ".join([r] + [str(v) for v in cm.counts[i]]) + " |" in section
+    page = (out / "report.html").read_text()
+    assert "<h2>Fault isolation</h2>" in page and "<table class='confusion'>" in page
+    csv = pd.read_csv(out / "metrics.csv", keep_default_na=False, na_values=[""])
+    for col in ("isolation", "isolation_confidence", "isolation_correct", "isolation_majority"):
+        assert col in csv.columns
+    assert m["signatures_cpu_s"].gt(0).all()
+
+
+def test_signature_file_learnt_on_the_same_realisation_gives_the_same_isolation(grid, tmp_path):
+    """Auto learns on the faulty flights alone: they simulate bit for bit like the whole
+    scenario's, so a file learnt on the whole scenario at seed 1000 isolates the same."""
+    from loopwatch.calibration import calibrate
+    from loopwatch.config import load_config
+    from loopwatch.cycles import learn_signatures, save_signatures
+    from loopwatch.evaluation import scenario_recordings
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario
+
+    result, _ = grid
+    reg = get_registry()
+    config = load_config(CONFIG)
+    recs = scenario_recordings(read_scenario(SCENARIO), 0, reg, config.signals)
+    cal = calibrate(config, [r for r, t in recs if t["kind"] == "ground-test"], reg)
+    path = save_signatures(learn_signatures(cal, SCENARIO, SIGNATURE_SEED_OFFSET, reg, span=SIGNATURE_SPAN_S),
+                           tmp_path / "sig.json")
+    from_file = evaluate([CONFIG], [SCENARIO], 1, tmp_path / "out", jobs=1, progress=False, signatures=path)
+    assert from_file.jobs[0]["isolation"].startswith("file sig.json: 2 type(s)")
+    cols = ["fault", "isolation", "isolation_confidence", "isolation_correct", "isolation_majority"]
+    pd.testing.assert_frame_equal(from_file.metrics[cols], result.metrics[cols], check_exact=True)
+
+
+def test_signatures_none_leaves_isolation_not_applicable_and_keeps_detection(grid, tmp_path):
+    result, _ = grid
+    none = evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, signatures="none")
+    faulty = none.metrics[none.metrics["fault"] != "none"]
+    assert (faulty["isolation"] == "n/a").all() and faulty["isolation_correct"].isna().all()
+    pd.testing.assert_series_equal(none.metrics["detected"], result.metrics["detected"])
+    assert "no isolated flight" in (tmp_path / "summary.md").read_text()
+
+
+def test_missing_signature_file_is_a_user_error_before_any_job(tmp_path):
+    with pytest.raises(LoopwatchError, match="--signatures: .*no such signature file"):
+        evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, signatures=tmp_path / "nope.json")
+
+
+def test_cli_evaluate_takes_the_signatures_option(tmp_path, capsys):
+    from loopwatch.cli import main
+
+    rc = main(["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1",
+               "--out", str(tmp_path), "--jobs", "1", "--signatures", "none"])
+    assert rc == 0
+    summary = (tmp_path / "summary.md").read_text()
+    assert "--signatures none" in summary and "none (--signatures none)" in summary

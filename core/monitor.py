@@ -15,6 +15,7 @@ a skipped window, and after a gap, so a recursive estimator never runs across a 
 
 from __future__ import annotations
 
+import copy
 from collections import Counter
 from dataclasses import dataclass, field
 from collections.abc import Sequence
@@ -44,10 +45,14 @@ class _RegimeRuntime:
 class Monitor:
     """Monitor one recording with a calibration, fed by chunks of samples.
 
-    ``domain_margin``: a window whose raw signals' median leaves the regime's
-    calibration range (0.1 %-99.9 % quantiles) widened by ``domain_margin`` times the
-    signal's calibration magnitude on each side is skipped as "out of calibration
-    domain" instead of being scored (a unit error must not be scored as a fault).
+    ``domain_margin``: a window holding any raw sample of the output or an input
+    outside the regime's calibration range (0.1 %-99.9 % quantiles) widened by
+    ``domain_margin`` times the signal's calibration magnitude on each side is skipped
+    as "out of calibration domain: <signal>" instead of being scored (a unit error or a
+    1e12 spike must not be scored as a fault, nor mask one).
+
+    Records are bitwise the same whatever the chunking of the samples fed (batched
+    path: see ``_normalised_windows`` and the estimator's ``update_many``).
     """
 
     def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float = 2.0):
@@ -288,12 +293,18 @@ class Monitor:
         The normaliser is applied once to the span and checked on the first and last
         window against its own per-window transform: sample-wise (``transform(w)`` is
         the span's slice) or sample-wise then centred per window (the slice minus its
-        mean, as context-regression's ``center``). A normaliser that is neither is
-        applied window by window.
+        mean). A centring normaliser with a ``center`` switch (context-regression,
+        standardise) is applied to the span with ``center`` off, so the span's samples
+        are its per-sample values, the same whatever span they are in; window means
+        are window sums on the absolute sample grid (``_window_sums``). A window's
+        numbers therefore do not depend on the windows sharing its batch (bitwise
+        reproducible across chunkings). A normaliser that is neither is applied window
+        by window.
         """
-        span = rc.normaliser.transform(self._span_block(a, b))
+        base = self._sample_wise_normaliser(rc)
+        span = base.transform(self._span_block(a, b))
         sig = np.column_stack([span.y, span.x])
-        offsets = _window_sums(sig, starts, self.window) / self.window
+        offsets = _window_sums(sig, starts, self.window, first=a + self._offset) / self.window
         modes = []
         for p in {0, len(starts) - 1}:
             s = int(starts[p])
@@ -301,23 +312,31 @@ class Monitor:
             got = np.column_stack([ref.y, ref.x])
             piece = sig[s: s + self.window]
             scale = max(float(np.max(np.abs(got))), 1.0) if got.size else 1.0
-            if np.allclose(got, piece, rtol=0.0, atol=1e-10 * scale):
-                modes.append("sample")
-            elif np.allclose(got, piece - offsets[p], rtol=0.0, atol=1e-10 * scale):
+            # A de-centred copy is tried as "centred" first (a window whose mean is ~0
+            # would also pass as "sample" and flip the batch's mode).
+            if base is not rc.normaliser and np.allclose(got, piece - offsets[p], rtol=0.0, atol=1e-10 * scale):
                 modes.append("centred")
+            elif base is rc.normaliser and np.allclose(got, piece, rtol=0.0, atol=1e-10 * scale):
+                modes.append("sample")
             else:
                 modes.append("window")
         mode = modes[0] if len(set(modes)) == 1 else "window"
-        if mode == "centred":
-            # Centred windows do not depend on a constant shift of the span: re-anchor it
-            # on the median window mean, so that outlying samples (which pull the span's
-            # own mean) leave the typical windows' offsets small (no cancellation in the
-            # estimator's centring identity).
-            anchor = np.median(offsets, axis=0)
-            sig = sig - anchor
-            offsets = offsets - anchor
-            span = span.replace(y=np.ascontiguousarray(sig[:, 0]), x=np.ascontiguousarray(sig[:, 1:]))
+        # No re-anchoring on the batch (that would make the values batch-dependent): the
+        # normalised signals are near zero by construction, and the estimator refits
+        # exactly any window whose centring identity would cancel too many digits.
         return _Windows(self, rc, span, a, starts, mode, offsets if mode == "centred" else None)
+
+    def _sample_wise_normaliser(self, rc: Any) -> Any:
+        """The regime's normaliser, or a copy with ``center = False`` if it centres each block."""
+        cache = self.__dict__.setdefault("_sample_wise", {})
+        key = id(rc.normaliser)
+        if key not in cache:
+            norm = rc.normaliser
+            if getattr(norm, "center", False) is True:
+                norm = copy.copy(norm)
+                norm.center = False
+            cache[key] = (rc.normaliser, norm)  # keep the original alive: its id stays unique
+        return cache[key][1]
 
     def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
                   ) -> list[tuple[int, dict[str, Any]]]:
@@ -532,18 +551,25 @@ class Monitor:
         rt.pending_quality.clear()
 
 
-def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
-    """Signals whose window median lies outside the calibration range, widened by
-    ``margin`` times the signal's calibration magnitude on each side.
+def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The regime's calibration range (0.1 %-99.9 % quantiles) widened by ``margin``
+    times the signal's calibration magnitude on each side.
 
     The margin is relative to the magnitude (max |quantile|), not to the plateau's
     spread: a flight at altitude legitimately moves PS3 or WFM by tens of percent from
     the ground test, while a unit error (x1000) moves it by orders of magnitude.
     """
-    low, high = rc.domain_low, rc.domain_high
+    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
     scale = np.maximum(np.maximum(np.abs(low), np.abs(high)), 1e-12)
-    med = np.median(raw, axis=0)
-    bad = (med < low - margin * scale) | (med > high + margin * scale)
+    return low - margin * scale, high + margin * scale
+
+
+def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
+    """Signals (columns of raw: y, x_1..x_k) with ANY window sample outside the widened
+    calibration range (``_domain_bounds``): a unit error or a spike (1e12) is not a
+    physical value, so scoring the window would say nothing about the loop."""
+    lo, hi = _domain_bounds(rc, margin)
+    bad = (raw.min(axis=0) < lo) | (raw.max(axis=0) > hi)
     return [int(i) for i in np.flatnonzero(bad)]
 
 
@@ -624,54 +650,44 @@ def _reason_kind(reason: str) -> str:
 # ------------------------------------------------------------------ batched helpers
 
 
-def _window_sums(values: np.ndarray, starts: np.ndarray, window: int) -> np.ndarray:
+def _window_sums(values: np.ndarray, starts: np.ndarray, window: int, first: int = 0) -> np.ndarray:
     """sum(values[s : s + window]) per start, each a sum of at most ``window`` terms.
 
-    Samples are grouped in chunks of ``window``; a window spans at most two chunks and
-    its sum is a suffix sum of one plus a prefix sum of the next (no long running sum
-    differenced, so no cancellation however long the buffer).
+    Samples are grouped in chunks of ``window`` aligned on the ABSOLUTE sample grid
+    (``first`` is the absolute index of values[0]; the chunk stack is padded at the
+    front with ``first % window`` zeros, x + 0 == x exactly); a window spans at most two
+    chunks and its sum is a suffix sum of one plus a prefix sum of the next (no long
+    running sum differenced, so no cancellation however long the buffer). Every sum is
+    sequential in a fixed order: a window's sum is the same number whatever span holds it.
     """
     n = values.shape[0]
     q = window
-    n_chunks = -(-n // q)
+    lead = int(first) % q
+    n_chunks = -(-(lead + n) // q)
     shape = (n_chunks, q) + values.shape[1:]
     suffix = np.zeros(shape)
-    suffix.reshape((n_chunks * q,) + values.shape[1:])[:n] = values
+    suffix.reshape((n_chunks * q,) + values.shape[1:])[lead: lead + n] = values
     prefix = np.cumsum(suffix, axis=1)
     rev = suffix[:, ::-1]
     np.cumsum(rev, axis=1, out=rev)
     prefix[:, -1] = 0.0
     flat_p = prefix.reshape((n_chunks * q,) + values.shape[1:])
     flat_s = suffix.reshape(flat_p.shape)
-    starts = np.asarray(starts, dtype=np.intp)
+    starts = np.asarray(starts, dtype=np.intp) + lead
     return flat_s[starts] + flat_p[starts + q - 1]
 
 
 def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
-    """``_outside_domain`` of every window raw[s : s + window], without sorting each window.
-
-    median < L exactly when enough samples are < L: for odd N, at least (N + 1) / 2; for
-    even N, at least N / 2 + 1 decides yes, fewer than N / 2 decides no, and exactly N / 2
-    (the two middle values straddle L) is settled by the window's own np.median. Counts
-    of samples below / above the bounds are integer prefix sums (exact).
-    """
-    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
-    scale = np.maximum(np.maximum(np.abs(low), np.abs(high)), 1e-12)
-    lo, hi = low - margin * scale, high + margin * scale
+    """``_outside_domain`` of every window raw[s : s + window], by exact counting: the
+    numbers of samples below / above the widened bounds are integer prefix sums, and a
+    window is outside for a signal when either count is non-zero."""
+    lo, hi = _domain_bounds(rc, margin)
     n_win = len(starts)
     out: list[list[int]] = [[] for _ in range(n_win)]
     flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
-    for side, mask in (("low", raw < lo), ("high", raw > hi)):
+    for mask in (raw < lo, raw > hi):
         counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
-        c = counts[starts + window] - counts[starts]
-        if window % 2:
-            flagged |= c >= (window + 1) // 2
-        else:
-            half = window // 2
-            flagged |= c >= half + 1
-            for p, j in zip(*np.nonzero(c == half)):
-                med = float(np.median(raw[starts[p]: starts[p] + window, j]))
-                flagged[p, j] |= med < lo[j] if side == "low" else med > hi[j]
+        flagged |= (counts[starts + window] - counts[starts]) > 0
     for p in np.flatnonzero(flagged.any(axis=1)):
         out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
     return out

@@ -328,20 +328,27 @@ class ModelStack(Sequence):
                    np.array([m.n_samples for m in models]), exact=dict(enumerate(models)))
 
 
-def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray) -> np.ndarray:
+def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0) -> np.ndarray:
     """sum(blocks[s : s + q]) for each s in ``starts``, without long running sums.
 
     Blocks are grouped in chunks of q; a window of q consecutive blocks spans at most
     two chunks, so its sum is a suffix sum of one chunk plus a prefix sum of the next:
     every value is a sum of at most q terms (no prefix-sum differences, hence no
     cancellation however long the recording; van Herk / Gil-Werman scheme).
+
+    ``first_block``: index of ``blocks[0]`` on an absolute block grid (e.g. the
+    recording's hop blocks). Chunks start at absolute multiples of q (the stack is
+    padded at the front with ``first_block % q`` zero blocks; x + 0 == x exactly), so
+    a window's sum is the same floating-point number whichever stack it is taken from:
+    it depends only on its own blocks and its absolute position (bitwise reproducible).
     """
     n = blocks.shape[0]
-    n_chunks = -(-n // q)
+    lead = int(first_block) % q
+    n_chunks = -(-(lead + n) // q)
     shape = (n_chunks, q) + blocks.shape[1:]
     suffix = np.zeros(shape)
-    suffix.reshape((n_chunks * q,) + blocks.shape[1:])[:n] = blocks
-    prefix = np.cumsum(suffix, axis=1)
+    suffix.reshape((n_chunks * q,) + blocks.shape[1:])[lead: lead + n] = blocks
+    prefix = np.cumsum(suffix, axis=1)  # sequential sums: each entry's order is fixed
     # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
     # Computed as a reversed cumulative sum (no subtraction).
     rev = suffix[:, ::-1]
@@ -349,11 +356,30 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray) -> np.nda
     prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
     flat_p = prefix.reshape((n_chunks * q,) + blocks.shape[1:])
     flat_s = suffix.reshape(flat_p.shape)
-    starts = np.asarray(starts, dtype=np.intp)
+    starts = np.asarray(starts, dtype=np.intp) + lead
     if starts.size and np.all(np.diff(starts) == 1):
         a, w = int(starts[0]), starts.size
         return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
     return flat_s[starts] + flat_p[starts + q - 1]
+
+
+def _row_sums(rows: np.ndarray) -> np.ndarray:
+    """rows (B, r, c) -> (B, c): sum over r in a fixed sequential order (bitwise the same
+    for a block whatever stack it is in; numpy's reductions may pick their order by shape)."""
+    out = rows[:, 0].copy()
+    for i in range(1, rows.shape[1]):
+        out += rows[:, i]
+    return out
+
+
+def _rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(W, ..., n) x (W, ..., n) -> (W, ...): per-row dot products over the last axis.
+
+    An elementwise product then a reduction over the contiguous last axis: each row's
+    value depends on that row alone (a BLAS product on the stack may not: gemv for one
+    row, gemm kernels for several).
+    """
+    return np.sum(a * b, axis=-1)
 
 
 def _rows_gram(a: np.ndarray) -> np.ndarray:
@@ -370,10 +396,15 @@ class _FastWindows:
     C <= ``max_condition`` (the normal equations square Phi's condition: relative
     error of theta ~ cond(C) eps <= 1e-10), and y'y / RSS <= ``max_cancellation``
     (RSS = y'y - theta' X'y loses log10(y'y / RSS) digits: <= 1e-10 relative here).
+    With per-window offsets (centring through the Gram identity), both figures are
+    multiplied by the identity's own loss, max_i G_ii / Gc_ii (uncentred over centred
+    sum of squares of column i; the target's for the RSS test), so windows far from
+    the span's zero are refitted exactly rather than trusted.
     """
 
     max_condition = 1e6
     max_cancellation = 1e6
+    max_direct_amplification = 1e3  # above: centre on a group anchor rather than on zero
 
 
 def windows_least_squares(
@@ -425,40 +456,144 @@ def windows_least_squares(
         for i in range(n_win):
             exact_fit(i)
         return stack
-    # Rows of the whole block: row r has target t = r + lag; window i's rows are
-    # r in [starts[i], starts[i] + m).
-    design = orders.design(block.y, block.x)
-    aug = np.empty((design.phi.shape[0], d + 1))
-    aug[:, :d] = design.phi
-    aug[:, d] = design.target
     sources, _ = orders._columns()
-    # Window i = q whole hop-blocks of rows from its start + the first `rem` rows of the
-    # next block (window starts are hop apart, so they all lie on the block grid).
-    q, rem, first = m // hop, m % hop, int(starts[0])
+    cols = np.concatenate([sources, [0]])  # signal of each augmented column (target = y)
+    q, rem = m // hop, m % hop
+    # Absolute hop-block index of every window start (starts are hop apart, so they all lie
+    # on one block grid): chunks of sliding_block_sums are anchored on it.
+    abs_blocks = (int(block.start) + starts) // hop
+    phase = (int(block.start) + int(starts[0])) % hop
+
+    def fits(idx: np.ndarray, anchor: np.ndarray | None) -> tuple[np.ndarray, ...]:
+        """Normal-equation fits of windows ``idx`` on the signals minus ``anchor`` (1 + k)."""
+        a = int(starts[idx[0]])
+        b = min(n, int(starts[idx[-1]]) + window)
+        y, x = block.y[a:b], block.x[a:b]
+        if anchor is not None:
+            y, x = y - anchor[0], x - anchor[1:]
+        design = orders.design(y, x)
+        aug = np.empty((design.phi.shape[0], d + 1))
+        aug[:, :d] = design.phi
+        aug[:, d] = design.target
+        c = None
+        if offsets is not None:
+            c = np.asarray(offsets, float)[idx] if anchor is None else np.asarray(offsets, float)[idx] - anchor
+            c = c[:, cols]
+        return _normal_fits(aug, starts[idx] - a, int(abs_blocks[idx[0]]), q, rem, hop, m, d, c)
+
+    def take(idx: np.ndarray, result: tuple[np.ndarray, ...]) -> np.ndarray:
+        theta, rss, norms, cinv, ok, _ = result
+        good = idx[ok]
+        thetas[good] = theta[ok]
+        nv[good] = rss[ok] / m
+        wmse[good] = nv[good]
+        inv_cache[good] = cinv[ok]
+        norm_cache[good] = norms[ok]
+        return ok
+
+    inv_cache = np.full((n_win, d, d), np.nan)
+    norm_cache = np.ones((n_win, d))
+    todo = np.arange(n_win)
+    if offsets is None:
+        ok = take(todo, fits(todo, None))
+        todo = todo[~ok]
+    else:
+        # Centring through the Gram identity cancels about log10(amplification) digits
+        # (uncentred over centred sums of squares). Windows whose offsets are small
+        # against their spread (the monitor's normalised signals) are fitted on the
+        # signals as given; the others, and those that fail only through the identity's
+        # loss, are refitted on the signals minus an anchor shared by a group of windows:
+        # the sample where the group's last possible window starts (inside every window
+        # of the group, a fixed absolute sample), groups = absolute chunks of q blocks.
+        # Every choice is per window and data-determined: bitwise reproducible.
+        amp0 = _offset_amplification(block, starts, window, offsets, int(block.start))
+        direct = todo[amp0 <= _FastWindows.max_direct_amplification]
+        retry = todo[amp0 > _FastWindows.max_direct_amplification]
+        if direct.size:
+            result = fits(direct, None)
+            ok = take(direct, result)
+            identity_loss = ~ok & result[5]
+            retry = np.union1d(retry, direct[identity_loss])
+            todo = direct[~ok & ~identity_loss]
+        else:
+            todo = np.zeros(0, dtype=np.intp)
+        groups = abs_blocks[retry] // q
+        for g in np.unique(groups):
+            idx = retry[groups == g]
+            t = (int(g + 1) * q - 1) * hop + phase - int(block.start)  # in every window of the group
+            anchor = np.concatenate([[block.y[t]], block.x[t]])
+            ok = take(idx, fits(idx, anchor))
+            todo = np.union1d(todo, idx[~ok])
+
+    def covariance(i: int) -> np.ndarray:
+        return nv[i] * inv_cache[i] / np.outer(norm_cache[i], norm_cache[i])
+
+    stack._covariances = covariance
+    for i in todo:
+        exact_fit(int(i))
+    return stack
+
+
+def _offset_amplification(block: SignalBlock, starts: np.ndarray, window: int, offsets: np.ndarray,
+                          start: int) -> np.ndarray:
+    """(W,) max over signals of sum (s - 0)^2 / sum (s - c)^2 on each window: the digits the
+    centring identity would cancel. Sums on the absolute sample grid (deterministic)."""
+    sig = np.column_stack([block.y, block.x])
+    first = start + int(starts[0])
+    span = sig[int(starts[0]): int(starts[-1]) + window]
+    rel = starts - int(starts[0])
+    s1 = sliding_block_sums(span, window, rel, first)
+    s2 = sliding_block_sums(span * span, window, rel, first)
+    c = np.asarray(offsets, float)
+    centred = s2 - 2.0 * c * s1 + window * c * c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        amp = np.where(centred > 0, s2 / centred, np.where(s2 > 0, np.inf, 1.0))
+    return np.max(amp, axis=1)
+
+
+def _normal_fits(aug: np.ndarray, starts: np.ndarray, first_block: int, q: int, rem: int, hop: int, m: int,
+                 d: int, c: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """Normal-equation fits of windows whose rows are aug[s : s + m] (s in ``starts``, hop apart).
+
+    Window i = q whole hop-blocks of rows from its start + the first ``rem`` rows of the
+    next block. ``first_block``: absolute block index of starts[0] (chunks of
+    sliding_block_sums are anchored on it); ``c`` (W, d + 1): per-window column offsets
+    applied through the Gram identity. Every per-window step is a per-slice LAPACK call
+    or an elementwise / last-axis operation: a window's result is the same floating-point
+    number whichever windows share the call. Returns (theta, rss, norms, cinv, ok,
+    identity_loss): ``ok`` the windows passing the checks of ``_FastWindows``,
+    ``identity_loss`` those failing only through the centring identity's loss.
+    """
+    n_win = starts.shape[0]
+    first = int(starts[0])
     rel = (starts - first) // hop
     n_blocks = int(rel[-1]) + q + (1 if rem else 0)
     rows = np.zeros((n_blocks * hop, d + 1))
     avail = aug[first: first + n_blocks * hop]
     rows[: avail.shape[0]] = avail
     rows = rows.reshape(n_blocks, hop, d + 1)
-    grams = sliding_block_sums(_rows_gram(rows[: int(rel[-1]) + q]), q, rel)  # (W, d+1, d+1)
+    grams = sliding_block_sums(_rows_gram(rows[: int(rel[-1]) + q]), q, rel, first_block)  # (W, d+1, d+1)
     if rem:
         grams += _rows_gram(rows[rel + q, :rem])
-    if offsets is not None:
-        sums = sliding_block_sums(rows[: int(rel[-1]) + q].sum(axis=1), q, rel)  # (W, d+1)
+    amplification = None
+    if c is not None:
+        sums = sliding_block_sums(_row_sums(rows[: int(rel[-1]) + q]), q, rel, first_block)  # (W, d+1)
         if rem:
-            sums += rows[rel + q, :rem].sum(axis=1)
-        c = np.asarray(offsets, float)[:, np.concatenate([sources, [0]])]
+            sums += _row_sums(rows[rel + q, :rem])
         cs = c[:, :, None] * sums[:, None, :]
+        raw_diag = np.diagonal(grams, axis1=1, axis2=2).copy()
         grams = grams - cs - np.swapaxes(cs, 1, 2) + m * c[:, :, None] * c[:, None, :]
+        centred_diag = np.diagonal(grams, axis1=1, axis2=2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            amplification = np.where(centred_diag > 0, raw_diag / centred_diag, np.inf)
     xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
-    diag = np.einsum("wii->wi", xx)
+    diag = np.diagonal(xx, axis1=1, axis2=2)
     ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
     norms = np.sqrt(np.where(ok[:, None], diag, 1.0))
     cmat = xx / (norms[:, :, None] * norms[:, None, :])
     cmat[~ok] = np.eye(d)
     try:
-        cinv = np.linalg.inv(cmat)
+        cinv = np.linalg.inv(cmat)  # per-slice LAPACK gesv: each slice's result is its own
     except np.linalg.LinAlgError:  # some window exactly singular: invert one by one
         cinv = np.empty_like(cmat)
         for i in range(n_win):
@@ -467,24 +602,19 @@ def windows_least_squares(
             except np.linalg.LinAlgError:
                 cinv[i] = np.nan
                 ok[i] = False
-    cond = np.sqrt(np.einsum("wij,wij->w", cmat, cmat) * np.einsum("wij,wij->w", cinv, cinv))
-    ok &= np.isfinite(cond) & (cond <= _FastWindows.max_condition)
+    flat_c, flat_ci = cmat.reshape(n_win, -1), cinv.reshape(n_win, -1)
+    cond = np.sqrt(_rowwise_dot(flat_c, flat_c) * _rowwise_dot(flat_ci, flat_ci))
     b = xy / norms
-    theta_s = np.einsum("wij,wj->wi", cinv, b)
-    rss = yy - np.einsum("wi,wi->w", theta_s, b)
+    theta_s = _rowwise_dot(cinv, b[:, None, :])
+    rss = yy - _rowwise_dot(theta_s, b)
+    plain = ok & np.isfinite(cond) & (cond <= _FastWindows.max_condition) & (rss > 0) \
+        & (yy <= _FastWindows.max_cancellation * np.where(rss > 0, rss, np.inf))
+    if amplification is not None:
+        cond = cond * np.max(amplification[:, :d], axis=1)
+        yy = yy * amplification[:, d]
+    ok &= np.isfinite(cond) & (cond <= _FastWindows.max_condition)
     ok &= (rss > 0) & (yy <= _FastWindows.max_cancellation * np.where(rss > 0, rss, np.inf))
-    good = np.flatnonzero(ok)
-    thetas[good] = theta_s[good] / norms[good]
-    nv[good] = rss[good] / m
-    wmse[good] = nv[good]
-
-    def covariance(i: int) -> np.ndarray:
-        return nv[i] * cinv[i] / np.outer(norms[i], norms[i])
-
-    stack._covariances = covariance
-    for i in np.flatnonzero(~ok):
-        exact_fit(int(i))
-    return stack
+    return theta_s / norms, rss, norms, cinv, ok, plain & ~ok
 
 
 def _update_many(self: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,

@@ -286,8 +286,11 @@ class SpectralEnergy(StageBase):
         """(W, k): ``compute`` of many models of the same orders at once (optional batched method).
 
         F_j = B_j / A of every model on the grid points where some weight is non-zero,
-        as (W, d) @ (d, n) products of theta with the powers w^i of w = exp(-i omega)
-        (instead of Horner per model); same values within 1e-12 relative.
+        as sums over i of theta_i times the powers w^i of w = exp(-i omega) (instead of
+        Horner per model); same values within 1e-12 relative. Every operation is
+        elementwise or a reduction along one row, so a window's values do not depend on
+        the other windows of the call (no (W, d) @ (d, n) BLAS product, whose per-row
+        result may change with W): bitwise reproducible across batchings.
         """
         n_win = len(models)
         names = self.input_names_
@@ -312,12 +315,12 @@ class SpectralEnergy(StageBase):
         powers = w[None, :] ** np.arange(orders.max_lag + 1)[:, None]  # (max_lag + 1, n)
         r0 = orders.r0
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            a_w = 1.0 - thetas[:, :r0] @ powers[1: r0 + 1]  # A(w) = 1 - sum a_i w^i
+            a_w = 1.0 - _rows_times(thetas[:, :r0], powers[1: r0 + 1])  # A(w) = 1 - sum a_i w^i
             f = np.zeros((n_win, orders.k, cols.size), dtype=complex)
             offset = r0
             for j, (r, n) in enumerate(zip(orders.rb, orders.delays)):
                 if r > 0:
-                    f[:, j] = (thetas[:, offset: offset + r] @ powers[n: n + r]) / a_w  # B_j / A
+                    f[:, j] = _rows_times(thetas[:, offset: offset + r], powers[n: n + r]) / a_w  # B_j / A
                 offset += r
             f = f[:, rows]
             f0 = reference.frequency_response(grid)[rows0]
@@ -328,11 +331,23 @@ class SpectralEnergy(StageBase):
             else:
                 diff = f - f0
                 g = diff.real**2 + diff.imag**2  # |F_j - F0_j|^2, eq. (6)
-            values = np.einsum("wjn,jn->wj", g, kernel)
+            values = np.sum(g * kernel, axis=-1)  # per-row reduction over the grid
             if not np.all(np.isfinite(values)):  # outside the band, ignore whatever g is (as compute)
                 g = np.where(weights > 0, g, 0.0)
                 values = np.sum(g * kernel, axis=-1)
         return finite(values)
+
+
+def _rows_times(coefs: np.ndarray, powers: np.ndarray) -> np.ndarray:
+    """(W, r) x (r, n) -> (W, n): sum_i coefs[:, i] powers[i], accumulated in order i = 0..r-1.
+
+    Elementwise operations only, so row w's result depends on row w alone (a matrix
+    product would use gemv for one row and gemm kernels for several).
+    """
+    out = np.zeros((coefs.shape[0], powers.shape[1]), dtype=np.result_type(coefs, powers))
+    for i in range(coefs.shape[1]):
+        out += coefs[:, i, None] * powers[i]
+    return out
 
 
 class EnergyVariation(SpectralEnergy):

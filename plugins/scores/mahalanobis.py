@@ -389,21 +389,34 @@ class CrossProjectionScorer(StageBase):
         return Scores(z=z, local=local, z2=float(w @ w), dof=self.dof_)
 
     def score_many(self, indicators: np.ndarray) -> list[Scores]:
-        """``score`` of each row of a (W, m) matrix, computed as matrix products (optional batched method)."""
+        """``score`` of each row of a (W, m) matrix at once (optional batched method).
+
+        Row-wise products (``_rows_times``), not (W, m) @ (m, m) BLAS products: a row's
+        scores do not depend on the other rows of the call (bitwise reproducible).
+        """
         if not hasattr(self, "whitening_"):
             raise EstimationError("cross-projection scorer: score() called before fit()")
         e = _as_indicator_rows(indicators, tuple(self.names_))
         e = self._transformed(e)
         used = np.asarray(self.used_, dtype=int)
-        z_all = e - self.intercepts_ - e @ self.coefficients_.T
+        z_all = e - self.intercepts_ - _rows_times(e, self.coefficients_.T)
         dev = z_all[:, used] - self.z_mean_[used]
         keep = np.array([n not in self.dropped_ for n in self.names_], dtype=bool)
         z = np.where(keep, z_all, 0.0)
         local = np.zeros_like(e)
         local[:, used] = dev / self.sigma_[used]
-        w = dev @ self.whitening_.T
+        w = _rows_times(dev, self.whitening_.T)
         z2 = np.sum(w * w, axis=1)
         return [Scores(z=z[i], local=local[i], z2=float(z2[i]), dof=self.dof_) for i in range(e.shape[0])]
+
+
+def _rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    """(W, p) x (p, n) -> (W, n), accumulated in order over p with elementwise operations,
+    so row w's result depends on row w alone (BLAS uses gemv for one row, gemm for more)."""
+    out = np.zeros((rows.shape[0], matrix.shape[1]))
+    for i in range(rows.shape[1]):
+        out += rows[:, i, None] * matrix[i]
+    return out
 
 
 class SingleIndicatorScorer(StageBase):

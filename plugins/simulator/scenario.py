@@ -34,6 +34,8 @@ DEFAULT_RAMP = 600.0  # s, duration of the Figure 8 error ramps (and drift time 
 # s, ground-test plateau per regime: 600 s gives ~20 independent 30 s windows per
 # regime for learning the score covariance (eq. 8); 180 s gave fewer than 6.
 DEFAULT_PLATEAU = 600.0
+# Regimes whose altitude changes along the flight (held at the flight's rate in the cell).
+RAMPED_REGIMES = ("climb", "descent", "approach")
 DEFAULT_CRUISE_ALTITUDE = 10000.0  # m
 ISA_OFFSET_RANGE = 10.0  # K, a random day is ISA +/- this
 
@@ -146,7 +148,18 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
     out["levels"] = {k: ck.number(levels.get(k, v), f"{path}.levels.{k}", 0, 120, lo_open=True) for k, v in DEFAULT_LEVELS.items()}
     plateau = ck.number(r.get("plateau", DEFAULT_PLATEAU), f"{path}.plateau", 20, None)
     out["plateau"] = plateau
-    base = DEFAULT_FLIGHT_DURATIONS if kind == "flight" else {k: plateau for k in REGIME_NAMES}
+    test_cell = ck.string(r.get("test_cell", "altitude"), f"{path}.test_cell", ("altitude", "sea-level"))
+    if kind == "flight":
+        base = DEFAULT_FLIGHT_DURATIONS
+    else:
+        base = {k: plateau for k in REGIME_NAMES}
+        if test_cell == "altitude" and "plateau" not in r:
+            # In the altitude cell, climb, descent and approach ramp the altitude as in
+            # flight: their default duration is the flight's, so the context drifts at
+            # the flight's rate (at half the rate, the loop's lagged response to the
+            # drift differs and healthy flight climbs were scored as faults: 32 false
+            # alarm episodes per flight hour on physical-faults, 6 with matched rates).
+            base.update({k: DEFAULT_FLIGHT_DURATIONS[k] for k in RAMPED_REGIMES})
     durations = ck.table(r.get("durations", {}), f"{path}.durations", REGIME_NAMES)
     # 20 s minimum: a plateau must outlast the 10 s settling of the spool lags.
     out["durations"] = {k: ck.number(durations.get(k, v), f"{path}.durations.{k}", 20, None) for k, v in base.items()}
@@ -162,7 +175,7 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
         out["regimes"] = [ck.string(x, f"{path}.regimes[{i}]", REGIME_NAMES) for i, x in enumerate(regimes)]
     out["cruise_altitude"] = ck.number(r.get("cruise_altitude", DEFAULT_CRUISE_ALTITUDE), f"{path}.cruise_altitude", 1500, 13000)
     out["altitude"] = ck.number(r.get("altitude", 0.0), f"{path}.altitude", 0, 5000)
-    out["test_cell"] = ck.string(r.get("test_cell", "altitude"), f"{path}.test_cell", ("altitude", "sea-level"))
+    out["test_cell"] = test_cell
     # Default: a standard day (ISA + 0). "random" draws the day in +/-ISA_OFFSET_RANGE:
     # the VSV schedule runs on corrected N2, so the day's temperature moves the loop's
     # operating point; calibration data must then cover the days monitored.

@@ -96,6 +96,7 @@ def test_figure7_alpha_falls_step_by_step_then_the_next_step_does_not_fall(fig7)
     assert shape
     csv = pd.read_csv(out / "figure7.csv")
     kept = csv[csv["accepted"]]
-    np.testing.assert_allclose(kept["criterion"].to_numpy(), accepted, rtol=1e-9)
+    # the CSV holds 9 significant digits (float_format %.9g): rounding is <= 5e-9 relative
+    np.testing.assert_allclose(kept["criterion"].to_numpy(), accepted, rtol=1e-8)
     # One accepted candidate per accepted step, and the accepted one is the step's best.
     assert kept["step"].is_unique and kept["best"].all()

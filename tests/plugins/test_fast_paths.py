@@ -3,7 +3,9 @@
 Tolerances: batch window fits vs the per-window QR fit: theta within 1e-7 relative
 (the fast path's own checks keep it near 1e-10), noise variance within 1e-7 relative;
 Kalman "fast" vs filterpy: theta within 1e-9 relative; batched monitor vs the
-per-window monitor: same keys, skips and reasons, floats within 1e-6 relative + 1e-8.
+per-window monitor: same keys, skips and reasons, floats within 1e-6 relative + 1e-8;
+batched monitor fed whole, sample by sample or in random chunks: bit-identical records
+(batch-arx and kalman-arx).
 """
 
 from __future__ import annotations
@@ -188,18 +190,36 @@ def _simulate(plateau: float, seed: int, name: str):
 
 
 @pytest.fixture(scope="module")
-def small_calibration():
-    """Calibration (window 400, fixed ranks d = 7) of a short ground test, and a flight."""
-    from loopwatch.calibration import calibrate
-    from loopwatch.registry import get_registry
-
+def small_ground_test():
+    """A short ground test and the paper config at window 400, fixed ranks d = 7."""
     ground, cfg = _simulate(150.0, 0, "ground")
     stages = dict(cfg.stages)
     stages["order_selector"] = {"use": "fixed", "r0": 2, "rb": [1, 1, 1, 1, 1]}
-    cfg = dataclasses.replace(cfg, window=400, hop=20, settle=10.0, stages=stages)
+    return ground, dataclasses.replace(cfg, window=400, hop=20, settle=10.0, stages=stages)
+
+
+@pytest.fixture(scope="module")
+def small_calibration(small_ground_test):
+    """Calibration (window 400, fixed ranks d = 7, batch-arx) of a short ground test, and a flight."""
+    from loopwatch.calibration import calibrate
+    from loopwatch.registry import get_registry
+
+    ground, cfg = small_ground_test
     cal = calibrate(cfg, [ground], get_registry())
     flight, _ = _simulate(100.0, 1, "flight")
     return cal, flight
+
+
+@pytest.fixture(scope="module")
+def small_kalman_calibration(small_ground_test, small_calibration):
+    """The same calibration with the Kalman-tracked ARX (specs/configs/kalman.toml's estimator)."""
+    from loopwatch.calibration import calibrate
+    from loopwatch.registry import get_registry
+
+    ground, cfg = small_ground_test
+    stages = dict(cfg.stages)
+    stages["estimator"] = {"use": "kalman-arx", "q": 1e-6, "p0": 1e-2, "init": "reference"}
+    return calibrate(dataclasses.replace(cfg, stages=stages), [ground], get_registry()), small_calibration[1]
 
 
 def _assert_same_records(fast, slow, rtol=1e-6, atol=1e-8):
@@ -242,8 +262,96 @@ def test_batched_monitor_gives_the_per_window_records_with_gaps_and_a_unit_error
     slow.batched = False
     reference = slow.feed_recording(rec2, chunk=1500)
     fast = Monitor(cal, recording="f").feed_recording(rec2, chunk=4000)
-    # Windows holding a few x1000 samples (median still in the domain) are scored; their
-    # normal equations carry a large dynamic range: local scores agree to 1e-4 there.
-    _assert_same_records(fast, reference, rtol=1e-4, atol=1e-6)
+    # Every window holding an x1000 sample is out of the domain (any sample, not the median).
+    _assert_same_records(fast, reference)
     reasons = {r["skip_reason"].split(":")[0] for r in reference}
     assert {"gap", "out of calibration domain"} <= reasons
+
+
+# ------------------------------------------------------------------ reproducibility
+
+
+def _short_flight(rec, n=3000):
+    """The flight's first n samples (ground idle, a transient, the next plateau) with a gap."""
+    y = rec.y[:n].copy()
+    y[1700:1705] = np.nan  # gap, then settling: the batched runs split around it
+    return dataclasses.replace(rec, time=rec.time[:n], y=y, x=rec.x[:n], context=rec.context[:n],
+                               regime_signal=rec.regime_signal[:n], parts=((0, n),), gaps=())
+
+
+def _feed_in(cal, rec, sizes):
+    """Records of a Monitor fed rec in consecutive chunks of ``sizes`` (cycled)."""
+    from loopwatch.monitor import Monitor
+
+    mon = Monitor(cal, recording="f")
+    out, a, i = [], 0, 0
+    n = len(rec.time)
+    while a < n:
+        b = min(n, a + sizes[i % len(sizes)])
+        out.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b], rec.regime_signal[a:b]))
+        a, i = b, i + 1
+    return out
+
+
+def _bit_identical(a, b):
+    import pandas as pd
+
+    return len(a) == len(b) and pd.DataFrame(a).equals(pd.DataFrame(b))
+
+
+@pytest.fixture(scope="module")
+def whole_and_sample_by_sample(small_calibration, small_kalman_calibration):
+    """Per estimator: (calibration, short flight, records fed whole); checks sample by sample once."""
+    out = {}
+    for name, (cal, rec) in (("batch-arx", small_calibration), ("kalman-arx", small_kalman_calibration)):
+        short = _short_flight(rec)
+        whole = _feed_in(cal, short, [len(short.time)])
+        assert sum(not r["skipped"] for r in whole) > 50
+        assert {"gap", "settling", "transient"} <= {r["skip_reason"].split(":")[0] for r in whole}
+        assert _bit_identical(_feed_in(cal, short, [1]), whole), name
+        out[name] = (cal, short, whole)
+    return out
+
+
+@settings(max_examples=12, deadline=None)
+@given(sizes=st.lists(st.integers(1, 1500), min_size=1, max_size=8),
+       estimator=st.sampled_from(["batch-arx", "kalman-arx"]))
+def test_monitor_records_are_bit_identical_whatever_the_chunk_sizes(whole_and_sample_by_sample, sizes, estimator):
+    """Property (specs/performance.md): records fed whole, sample by sample (in the fixture)
+    or in random chunk sizes are the same floating-point numbers (tolerance 0), for the
+    batched least-squares estimator and for the recursive Kalman estimator."""
+    cal, short, whole = whole_and_sample_by_sample[estimator]
+    assert _bit_identical(_feed_in(cal, short, sizes), whole)
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 10_000), q=st.integers(1, 12), cut=st.integers(0, 30), first=st.integers(0, 50))
+def test_sliding_block_sums_on_the_absolute_grid_do_not_depend_on_where_the_stack_starts(seed, q, cut, first):
+    rng = np.random.default_rng(seed)
+    blocks = rng.standard_normal((60, 3)) * 10.0 ** rng.integers(-3, 8, (60, 1))
+    starts = np.arange(cut, 60 - q + 1)
+    whole = sliding_block_sums(blocks, q, np.arange(0, 60 - q + 1), first)[cut:]
+    part = sliding_block_sums(blocks[cut:], q, starts - cut, first + cut)
+    assert np.array_equal(whole, part)  # tolerance 0
+
+
+@pytest.mark.parametrize("offset", [0.0, 50.0])
+def test_batch_window_fits_do_not_depend_on_the_other_windows_of_the_call(offset):
+    """Bitwise: a window's centred fit from a long block equals its fit from a shorter block
+    (absolute position given by block.start), also when large offsets need group anchors."""
+    rng = np.random.default_rng(11)
+    y, x = _arx_signals(rng, 2400, 2, offset=offset)
+    x[:, 0] += np.linspace(0.0, 40.0, 2400)  # a drift: window offsets far from zero
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2400, 2))], ArxOrders(1, (2, 2))))
+    window, hop = 300, 20
+    sig = np.column_stack([y, x])
+    ends = np.arange(window, 2401, hop)
+    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
+    whole = tracker.update_many(block, window, hop, window, offsets)
+    for skip in (1, 7, 33):
+        a = skip * hop
+        part = tracker.update_many(block.slice(a, 2400).replace(start=a), window, hop, window, offsets[skip:])
+        assert np.array_equal(part.thetas, whole.thetas[skip:], equal_nan=True)
+        assert np.array_equal(part.noise_variances, whole.noise_variances[skip:], equal_nan=True)

@@ -82,13 +82,9 @@ def test_output_in_wrong_units_is_out_of_domain(demo, monitor_frame):
 
 
 @pytest.mark.parametrize("signal", ["N1", "LVDT"])
-@pytest.mark.xfail(strict=True, reason=(
-    "monitor bug: the calibration-domain check looks at the window *median* only, so a brief "
-    "1e12 spike passes it and is scored: in a used input (N1 in climb) it dominates the local "
-    "least squares and LOWERS z2 (2.9 -> 0.43, no alarm: the spike masks the loop); in the "
-    "output it gives z2 ~1e11 (alarm). Expected (specs/robustness.md): a window holding any "
-    "sample beyond the widened calibration domain is skipped 'out of calibration domain: <signal>'"))
 def test_spike_of_1e12_is_out_of_calibration_domain(demo, monitor_frame, signal):
+    """Any sample beyond the widened calibration domain skips its window (not the window
+    median only: a spike in a used input would dominate the local fit and mask the loop)."""
     a, b = STRETCH
     frame = demo.flight.copy()
     frame.loc[a:b - 1, signal] = 1e12
@@ -141,15 +137,6 @@ def test_chunked_feeding_with_gaps_gives_the_same_records(demo):
     assert all(same_record(a, b) for a, b in zip(whole, chunked))
 
 
-BATCHING_BUG = (
-    "monitor bug (batched hot path, core/monitor.py _process_many / _window_sums): a window's "
-    "numbers depend at ~1e-13 relative on which other windows share its batch (cumulative "
-    "window sums), so the clean run's window 223 (t_end 252.95 s, 150 s before the bad stretch) "
-    "differs in its last digits from the same window of a run with a NaN at t = 400 s, and "
-    "feeding in chunks changes the last digits: records are not reproducible bit for bit")
-
-
-@pytest.mark.xfail(strict=True, reason=BATCHING_BUG)
 def test_windows_outside_a_bad_stretch_are_bit_identical_to_the_clean_run(demo, monitor_frame):
     a, b = STRETCH
     frame = demo.flight.copy()
@@ -159,7 +146,6 @@ def test_windows_outside_a_bad_stretch_are_bit_identical_to_the_clean_run(demo, 
                                 "gap: non-finite value in PS3", rtol=0.0)
 
 
-@pytest.mark.xfail(strict=True, reason=BATCHING_BUG)
 def test_chunked_feeding_is_bit_identical_to_whole_feeding(demo):
     from loopwatch.monitor import Monitor
     from loopwatch.recording import load_recording

@@ -34,6 +34,11 @@ from loopwatch.errors import ArtifactError
 from loopwatch.types import Gap, Segment, SelectionStep, OrderSelection
 
 FORMAT = "loopwatch-calibration"
+STATE_FORMAT = "loopwatch-monitor-state"  # loopwatch monitor --checkpoint / --resume
+
+
+def _document_member(format: str) -> str:
+    return "calibration.json" if format == FORMAT else "state.json"
 SCHEMA_VERSION = 1
 
 _DATACLASSES = {cls.__name__: cls for cls in (Segment, Gap, SelectionStep, OrderSelection)}
@@ -137,19 +142,20 @@ def _checksum(members: Mapping[str, bytes]) -> str:
     return h.hexdigest()
 
 
-def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> None:
+def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mapping[str, np.ndarray],
+                   format: str = FORMAT) -> None:
     """Write the zip atomically (temporary file in the same folder, then rename)."""
     from loopwatch import __version__
 
     members: dict[str, bytes] = {
-        "calibration.json": json.dumps(document, sort_keys=True, indent=1, allow_nan=False).encode()
+        _document_member(format): json.dumps(document, sort_keys=True, indent=1, allow_nan=False).encode()
     }
     for key, arr in arrays.items():
         buf = io.BytesIO()
         np.save(buf, np.ascontiguousarray(arr), allow_pickle=False)
         members[f"arrays/{key}.npy"] = buf.getvalue()
     manifest = {
-        "format": FORMAT,
+        "format": format,
         "schema_version": SCHEMA_VERSION,
         "package_version": __version__,
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -168,7 +174,7 @@ def _zip_bytes(members: Mapping[str, bytes]) -> bytes:
     return buf.getvalue()
 
 
-def read_artifact(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
+def read_artifact(path: str | Path, format: str = FORMAT) -> tuple[dict[str, Any], dict[str, Any], dict[str, np.ndarray]]:
     """(manifest, document, arrays) of an artifact, after every integrity check."""
     path = Path(path)
     if not path.exists():
@@ -176,8 +182,9 @@ def read_artifact(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dic
     try:
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()
-            if "manifest.json" not in names or "calibration.json" not in names:
-                raise ArtifactError(f"{path}: not a loopwatch calibration (missing manifest.json or calibration.json)")
+            member = _document_member(format)
+            if "manifest.json" not in names or member not in names:
+                raise ArtifactError(f"{path}: not a {format} file (missing manifest.json or {member})")
             members = {n: zf.read(n) for n in names if not n.endswith("/")}
     except ArtifactError:
         raise
@@ -189,8 +196,8 @@ def read_artifact(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dic
         manifest = json.loads(members.pop("manifest.json"))
     except (ValueError, UnicodeDecodeError) as exc:
         raise ArtifactError(f"{path}: manifest.json is not valid JSON: {exc}") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise ArtifactError(f"{path}: not a loopwatch calibration (format {manifest.get('format')!r})")
+    if not isinstance(manifest, dict) or manifest.get("format") != format:
+        raise ArtifactError(f"{path}: not a {format} file (format {manifest.get('format')!r})")
     schema = manifest.get("schema_version")
     if not isinstance(schema, int):
         raise ArtifactError(f"{path}: manifest has no integer schema_version")
@@ -202,9 +209,9 @@ def read_artifact(path: str | Path) -> tuple[dict[str, Any], dict[str, Any], dic
     if manifest.get("checksum") != _checksum(members):
         raise ArtifactError(f"{path}: checksum mismatch: the file was modified or corrupted")
     try:
-        document = json.loads(members.pop("calibration.json"))
+        document = json.loads(members.pop(_document_member(format)))
     except (ValueError, UnicodeDecodeError) as exc:
-        raise ArtifactError(f"{path}: calibration.json is not valid JSON: {exc}") from None
+        raise ArtifactError(f"{path}: {_document_member(format)} is not valid JSON: {exc}") from None
     arrays = {}
     for name, data in members.items():
         if name.startswith("arrays/") and name.endswith(".npy"):

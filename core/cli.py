@@ -185,8 +185,12 @@ def write_table(frame: Any, path: str | Path) -> Path:
     return path
 
 
+CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
+
+
 def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
-                chunk: int | None = None, quiet: bool = False, signatures: str | None = None) -> tuple[Any, Any]:
+                chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
+                checkpoint: str | None = None, resume: str | None = None) -> tuple[Any, Any]:
     import pandas as pd
 
     from loopwatch.calibration import load_calibration
@@ -208,10 +212,50 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
                             f"{cal.config.window} samples (calibration {calibration_path})")
     records: list[dict] = []
-    bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
     for rec in recs:
         check_recording(cal, rec, artifact=str(calibration_path))
-        records.extend(Monitor(cal, recording=rec.name).feed_recording(rec, chunk=chunk))
+    start_file, start_sample, start_state = 0, 0, None
+    if resume is not None:
+        from loopwatch.checkpoint import check_resumable, load_checkpoint
+
+        cp = load_checkpoint(resume)
+        check_resumable(cp, resume, calibration_path, files)
+        records = list(cp.records)
+        start_file, start_sample, start_state = cp.file_index, cp.consumed, cp.monitor
+        if not quiet:
+            _err(f"resuming from {resume}: file {start_file + 1}/{len(recs)}, sample {start_sample}, "
+                 f"{len(records)} window record(s) kept")
+        if checkpoint is None:
+            checkpoint = resume
+    save = None
+    if checkpoint is not None:
+        from loopwatch.checkpoint import Checkpoint, file_digest, files_identity, save_checkpoint
+
+        cal_digest, identity = file_digest(calibration_path), files_identity(files)
+
+        def save(file_index: int, consumed: int, state: Any) -> None:
+            save_checkpoint(checkpoint, Checkpoint(cal_digest, identity, file_index, consumed, records, state))
+
+    bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
+    for fi, rec in enumerate(recs):
+        if fi < start_file:
+            bar.advance(rec.name)
+            continue
+        mon = Monitor(cal, recording=rec.name)
+        a0 = 0
+        if fi == start_file and start_state is not None:
+            mon.set_state(start_state)
+            a0 = start_sample
+        step = chunk or (CHECKPOINT_CHUNK if save else len(rec))
+        reg_sig = rec.regime_signal
+        for a in range(a0, len(rec), max(step, 1)):
+            b = min(len(rec), a + step)
+            records.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
+                                    None if reg_sig is None else reg_sig[a:b]))
+            if save is not None and b < len(rec):
+                save(fi, b, mon.get_state())
+        if save is not None:
+            save(fi + 1, 0, None)
         bar.advance(rec.name)
     frame = records_frame(records, cal)
     if signatures is not None:
@@ -250,7 +294,8 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures)
+    run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
+                checkpoint=args.checkpoint, resume=args.resume)
     return 0
 
 
@@ -347,6 +392,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, metavar="RESULTS", help=".csv or .parquet, one row per window")
     s.add_argument("--plot", metavar="DIR", help="write a control chart per recording")
     s.add_argument("--chunk", type=int, default=None, help="feed recordings in chunks of this many samples")
+    s.add_argument("--checkpoint", metavar="STATE", default=None,
+                   help="save the monitoring state there after every chunk (crash-safe; see --resume)")
+    s.add_argument("--resume", metavar="STATE", default=None,
+                   help="continue an interrupted run from its state file (same calibration and files)")
     s.add_argument("--signatures", metavar="FILE", default=None,
                    help="fault signatures (JSON, see specs/cycles.md): rank the likely fault at each alarm")
     s.add_argument("files", nargs="+", metavar="FILE")

@@ -70,7 +70,9 @@ class Monitor:
             self._runtime[name] = _RegimeRuntime(
                 tracker=rc.estimator.tracker(rc.reference),
                 scorer=rc.scorer,
-                alarm_rule=rc.alarm_rule,
+                # A copy: an alarm rule may count (consecutive exceedances, SPC charts),
+                # and one recording's count must not carry over into the next monitor.
+                alarm_rule=None if rc.alarm_rule is None else copy.deepcopy(rc.alarm_rule),
             )
         k = len(cfg.signals.inputs)
         c = len(cfg.signals.context)
@@ -539,6 +541,58 @@ class Monitor:
             alarm=bool(decision.alarm),
         )
 
+    # ------------------------------------------------------------------ state
+
+    _SCALARS = ("recording", "_offset", "_seen", "_next_end", "_last_regime", "_last_end",
+                "_held_regime", "_held_since", "_held_end")
+    _BUFFERS = ("_time", "_y", "_x", "_ctx", "_reg", "_cont")
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything needed to continue this monitor elsewhere: buffered samples,
+        window counters, the settle / tracker-restart bookkeeping and, per regime, the
+        tracker's state, a scorer or alarm rule fitted online, alarm-rule counters and
+        the indicator vectors waiting for online calibration. Values are plain numbers,
+        strings, arrays, lists and dicts (see ``loopwatch.artifact.encode``)."""
+        regimes = {}
+        for name, rt in self._runtime.items():
+            rc = self.calibration.regimes[name]
+            entry: dict[str, Any] = {
+                "tracker": dict(rt.tracker.get_state()),
+                "pending": [np.asarray(v) for v in rt.pending],
+                "pending_quality": [float(q) for q in rt.pending_quality],
+            }
+            if rt.scorer is not None and rc.scorer is None:  # fitted online
+                entry["scorer"] = _stage_state(rt.scorer)
+            if rt.alarm_rule is not None:
+                entry["alarm_rule"] = _stage_state(rt.alarm_rule)
+                entry["alarm_online"] = rc.alarm_rule is None
+            regimes[name] = entry
+        return {
+            "scalars": {k: getattr(self, k) for k in self._SCALARS},
+            "buffers": {k: getattr(self, k) for k in self._BUFFERS},
+            "regimes": regimes,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from ``get_state``'s result (same calibration)."""
+        for k in self._SCALARS:
+            setattr(self, k, state["scalars"][k])
+        for k in self._BUFFERS:
+            setattr(self, k, np.asarray(state["buffers"][k]))
+        for name, entry in state["regimes"].items():
+            if name not in self._runtime:
+                raise DataError(f"monitor state names regime {name!r}, which the calibration does not have")
+            rt = self._runtime[name]
+            rc = self.calibration.regimes[name]
+            rt.tracker.set_state(entry["tracker"])
+            rt.pending = [np.asarray(v) for v in entry["pending"]]
+            rt.pending_quality = list(entry["pending_quality"])
+            if "scorer" in entry:
+                rt.scorer = _restore_stage_state(clone(self.calibration.scorer_template), entry["scorer"])
+            if "alarm_rule" in entry:
+                base = self.calibration.alarm_template if entry["alarm_online"] else rc.alarm_rule
+                rt.alarm_rule = _restore_stage_state(clone(base), entry["alarm_rule"])
+
     def _fit_online(self, regime: str, rt: _RegimeRuntime) -> None:
         rc = self.calibration.regimes[regime]
         E = np.vstack(rt.pending)
@@ -571,6 +625,21 @@ def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
     lo, hi = _domain_bounds(rc, margin)
     bad = (raw.min(axis=0) < lo) | (raw.max(axis=0) > hi)
     return [int(i) for i in np.flatnonzero(bad)]
+
+
+def _stage_state(stage: Any) -> dict[str, Any]:
+    """A fitted, possibly stateful stage's attributes other than its parameters (what
+    ``fit`` learnt and any running counter, e.g. an alarm rule's consecutive count)."""
+    from loopwatch.stages import param_names
+
+    params = set(param_names(type(stage)))
+    return {k: v for k, v in vars(stage).items() if k not in params}
+
+
+def _restore_stage_state(stage: Any, state: dict[str, Any]) -> Any:
+    for k, v in state.items():
+        setattr(stage, k, v)
+    return stage
 
 
 def _indicator_columns(calibration: Calibration) -> tuple[str, ...]:

@@ -1,0 +1,94 @@
+"""Streaming state: a monitor saved mid-recording and restored gives the uninterrupted
+records; `loopwatch monitor --resume STATE` after a killed run gives the same file."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pandas as pd
+import pytest
+
+from loopwatch.artifact import ArrayStore, decode, encode
+from loopwatch.calibration import load_calibration
+from loopwatch.checkpoint import load_checkpoint
+from loopwatch.cli import main
+from loopwatch.errors import DataError
+from loopwatch.monitor import Monitor
+from loopwatch.recording import load_recording
+
+from test_robust_atomic import LONG_FLIGHT
+
+
+def _feed(monitor, rec, a, b):
+    return monitor.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b], rec.regime_signal[a:b])
+
+
+@pytest.mark.parametrize("cut", [650, 9_001, 21_377])
+def test_a_monitor_saved_mid_recording_and_restored_gives_the_uninterrupted_records(demo, registry, cut):
+    cal = load_calibration(demo.artifact, registry)
+    rec = load_recording(demo.flight_csv, cal.config.signals)
+    whole = Monitor(cal, recording="r").feed_recording(rec)
+    first = Monitor(cal, recording="r")
+    part1 = _feed(first, rec, 0, cut)
+    store = ArrayStore()
+    saved = json.loads(json.dumps(encode(first.get_state(), store, "state")))  # through JSON, as on disk
+    second = Monitor(cal, recording="r")
+    second.set_state(decode(saved, store))
+    part2 = _feed(second, rec, cut, len(rec))
+    assert pd.DataFrame(part1 + part2).equals(pd.DataFrame(whole))
+
+
+def test_monitor_resume_after_a_kill_writes_the_same_records_as_an_uninterrupted_run(demo, tmp_path):
+    scenario = tmp_path / "long.toml"
+    scenario.write_text(LONG_FLIGHT)
+    assert main(["simulate", str(scenario), "--out", str(tmp_path / "data")]) == 0
+    long_csv = str(tmp_path / "data" / "flight-long.csv")
+    files = [long_csv, str(demo.flight_csv), long_csv]
+    reference = tmp_path / "reference.csv"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(reference), *files]) == 0
+
+    state, out = tmp_path / "run.lwstate", tmp_path / "records.csv"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "loopwatch", "monitor", "--calibration", str(demo.artifact), "--out", str(out),
+         "--checkpoint", str(state), "--chunk", "3000", *files],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        for line in proc.stderr:
+            if "1/3 done" in line:
+                break
+        time.sleep(0.2)  # let it checkpoint inside the second file
+        assert proc.poll() is None, "monitor ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+    assert not out.exists()  # the killed run never presented a partial result
+    cp = load_checkpoint(state)
+    assert 1 <= cp.file_index < 3 and len(cp.records) > 0
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--resume", str(state), *files]) == 0
+    assert out.read_bytes() == reference.read_bytes()
+
+
+def test_resume_refuses_other_files_than_the_checkpoints(demo, tmp_path, capsys):
+    state = tmp_path / "s.lwstate"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "a.csv"),
+                 "--checkpoint", str(state), str(demo.flight_csv)]) == 0
+    other = tmp_path / "other.csv"
+    frame = pd.read_csv(demo.flight_csv).iloc[:-10]
+    frame.to_csv(other, index=False)
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "b.csv"),
+                 "--resume", str(state), str(other)])
+    assert code == 2
+    assert "monitoring state is for the files" in capsys.readouterr().err
+    with pytest.raises(DataError):
+        from loopwatch.checkpoint import check_resumable
+
+        check_resumable(load_checkpoint(state), state, demo.artifact, [other])

@@ -405,14 +405,8 @@ class Monitor:
                                            regime=regime, quality=match.quality)))
                 continue
             if rt.scorer is None:
-                rt.pending.append(e)
-                rt.pending_quality.append(match.quality)
-                need = cal.config.online_windows
-                if len(rt.pending) >= need:
-                    self._fit_online(regime, rt)
-                done.append((w, self._skip(start, stop, "calibrating scores online "
-                                           f"({len(rt.pending) if rt.scorer is None else need}/{need})",
-                                           regime=regime, quality=match.quality, **values)))
+                reason = self._calibrate_online(regime, rt, e, match.quality)
+                done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
                 continue
             pending_rows.append((p, e, values))
         if pending_rows:
@@ -520,18 +514,8 @@ class Monitor:
             return self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
                               regime=match.regime, quality=match.quality)
         if rt.scorer is None:
-            rt.pending.append(e)
-            rt.pending_quality.append(match.quality)
-            need = cal.config.online_windows
-            if len(rt.pending) >= need:
-                try:
-                    self._fit_online(match.regime, rt)
-                except EstimationError as exc:
-                    # Keep buffering: more windows may make the fit possible; say why.
-                    return self._skip(start, stop, f"scores not calibrated online: {exc}",
-                                      regime=match.regime, quality=match.quality, **values)
-            return self._skip(start, stop, f"calibrating scores online ({len(rt.pending) if rt.scorer is None else need}/{need})",
-                              regime=match.regime, quality=match.quality, **values)
+            reason = self._calibrate_online(match.regime, rt, e, match.quality)
+            return self._skip(start, stop, reason, regime=match.regime, quality=match.quality, **values)
         scores = rt.scorer.score(e)
         decision = rt.alarm_rule.decide(scores, match.quality)
         local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
@@ -592,6 +576,21 @@ class Monitor:
             if "alarm_rule" in entry:
                 base = self.calibration.alarm_template if entry["alarm_online"] else rc.alarm_rule
                 rt.alarm_rule = _restore_stage_state(clone(base), entry["alarm_rule"])
+
+    def _calibrate_online(self, regime: str, rt: _RegimeRuntime, e: np.ndarray, quality: float) -> str:
+        """Buffer one indicator vector for online score calibration (§6: the first P
+        vectors of the regime); fit when P are there. Returns the window's skip reason.
+        A fit that fails (e.g. a quantile needing more windows) keeps buffering and retries."""
+        rt.pending.append(e)
+        rt.pending_quality.append(quality)
+        need = self.calibration.config.online_windows
+        if len(rt.pending) < need:
+            return f"calibrating scores online ({len(rt.pending)}/{need})"
+        try:
+            self._fit_online(regime, rt)
+        except EstimationError as exc:
+            return f"scores not calibrated online: {exc}"
+        return f"calibrating scores online ({need}/{need})"
 
     def _fit_online(self, regime: str, rt: _RegimeRuntime) -> None:
         rc = self.calibration.regimes[regime]

@@ -103,3 +103,26 @@ def test_a_saved_and_reloaded_calibration_monitors_identically(paper_calibration
     a = records_frame(monitor_recording(cal, rec), cal)
     b = records_frame(monitor_recording(reloaded, rec), reloaded)
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_online_score_calibration_that_cannot_fit_is_a_skip_reason_not_a_crash(demo_data, registry):
+    import tomllib
+
+    from loopwatch.calibration import calibrate
+    from loopwatch.config import parse_config
+    from shared_paths import CONFIGS
+
+    raw = tomllib.loads((CONFIGS / "paper.toml").read_text())
+    raw["calibration"] = {"score_windows": "online", "online_windows": 50}
+    # a 0.999 quantile needs 1000 windows: the online fit keeps failing, and says so
+    raw["pipeline"]["alarm_rule"] = {"use": "quality-weighted", "method": "quantile", "quantile": 0.999}
+    cfg = parse_config(raw, source="online.toml", registry=registry)
+    ground = load_recording(demo_data["paths"]["ground-E1"], cfg.signals)
+    cal = calibrate(cfg, [ground], registry)
+    assert all(rc.scorer is None for rc in cal.regimes.values())
+    rec = load_recording(demo_data["paths"]["flight-healthy"], cfg.signals)
+    frame = records_frame(monitor_recording(cal, rec), cal)
+    reasons = frame.loc[frame["skipped"], "skip_reason"]
+    assert reasons.str.startswith("calibrating scores online (").any()
+    assert reasons.str.contains("scores not calibrated online: alarm rule 'quantile'").any()
+    assert not frame["alarm"].any()

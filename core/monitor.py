@@ -228,13 +228,18 @@ class Monitor:
     def _classify(self, start: int, stop: int) -> tuple[dict[str, Any] | None, Any]:
         """Steps 2 and the settle / calibrated checks of ``_process``: (skip record, None) or (None, match)."""
         i, j = start - self._offset, stop - self._offset
-        cal = self.calibration
-        names = cal.config.signals
+        names = self.calibration.config.signals
         block = SignalBlock(
             y=self._y[i:j], x=self._x[i:j], input_names=names.inputs, context=self._ctx[i:j],
             context_names=names.context, regime_signal=self._reg[i:j] if names.regime else None,
             start=start, t0=float(self._time[i]), dt=self.dt, recording=self.recording,
         )
+        return self._classify_block(start, stop, block)
+
+    def _classify_block(self, start: int, stop: int, block: SignalBlock) -> tuple[dict[str, Any] | None, Any]:
+        """Classify one window's raw block, then the settle and calibrated-regime checks."""
+        cal = self.calibration
+        j = stop - self._offset
         match = cal.regime_detector.classify(block)
         if match is None:
             self._held_regime = None
@@ -475,22 +480,10 @@ class Monitor:
             regime_signal=reg if names.regime else None, start=start,
             t0=float(self._time[i]), dt=self.dt, recording=self.recording,
         )
-        match = cal.regime_detector.classify(block)
-        if match is None:
-            self._held_regime = None
-            return self._skip(start, stop, "transient: regime signal not stable")
-        t_end = float(self._time[j - 1])
-        if match.regime != self._held_regime or self._held_end != start + self.window - self.hop:
-            self._held_regime, self._held_since = match.regime, t_end
-        self._held_end = stop
-        if t_end - self._held_since < self.settle:
-            return self._skip(start, stop, f"settling: regime {match.regime!r} held {t_end - self._held_since:.0f} s "
-                              f"< settle {self.settle:g} s", regime=match.regime, quality=match.quality)
-        rc = cal.regimes.get(match.regime)
-        if rc is None:
-            why = cal.skipped_regimes.get(match.regime, "not in the calibration")
-            return self._skip(start, stop, f"regime {match.regime!r} not calibrated ({why})",
-                              regime=match.regime, quality=match.quality)
+        skipped, match = self._classify_block(start, stop, block)
+        if skipped is not None:
+            return skipped
+        rc = cal.regimes[match.regime]
         out = _outside_domain(np.column_stack([y, x]), rc, self.domain_margin)
         if out:
             names_all = (names.output, *names.inputs)

@@ -2,6 +2,10 @@
 
 Run by run_all.py in a fresh process per duration: prints a JSON line with the peak
 resident set size (getrusage) and tracemalloc's peak of the feeding loop.
+
+The calibration and the 1-hour template flight are made by a separate process and read
+from files here (``prepare``), as a monitoring job would: the peak RSS (a lifetime
+maximum) then measures imports + loading + monitoring, not the calibration.
 """
 
 from __future__ import annotations
@@ -16,11 +20,33 @@ import numpy as np
 import workload as W
 
 
-def main(hours: float) -> None:
-    from loopwatch.monitor import Monitor
+def prepare(folder: str) -> None:
+    """Write the reference calibration and a 1-hour template flight into ``folder``."""
+    from pathlib import Path
 
-    cal = W.reference_calibration()
-    template = W.reference_flight(72_000)  # 1 h of the simulator, replayed with fresh noise
+    import pandas as pd
+
+    from loopwatch.calibration import save_calibration
+
+    folder = Path(folder)
+    save_calibration(W.reference_calibration(), folder / "reference.lwcal")
+    rec = W.reference_flight(72_000)  # 1 h of the simulator, replayed with fresh noise
+    frame = pd.DataFrame({"time": rec.time, "LVDT": rec.y, **{n: rec.x[:, j] for j, n in enumerate(rec.input_names)},
+                          **{n: rec.context[:, j] for j, n in enumerate(rec.context_names)}})
+    frame.to_parquet(folder / "template.parquet")
+
+
+def main(hours: float, folder: str) -> None:
+    from pathlib import Path
+
+    from loopwatch.calibration import load_calibration
+    from loopwatch.monitor import Monitor
+    from loopwatch.recording import load_recording
+    from loopwatch.registry import get_registry
+
+    folder = Path(folder)
+    cal = load_calibration(folder / "reference.lwcal", get_registry())
+    template = load_recording(folder / "template.parquet", cal.config.signals)
     mon = Monitor(cal, "long")
     rng = np.random.default_rng(0)
     n_total = int(hours * 3600 * 20)
@@ -48,4 +74,7 @@ def main(hours: float) -> None:
 
 
 if __name__ == "__main__":
-    main(float(sys.argv[1]) if len(sys.argv) > 1 else 1.0)
+    if sys.argv[1] == "prepare":
+        prepare(sys.argv[2])
+    else:
+        main(float(sys.argv[1]), sys.argv[2])

@@ -153,14 +153,21 @@ def bench_memory(quick: bool) -> dict:
     """Peak RSS while monitoring 1 h and 10 h of synthetic 20 Hz chunks (summaries only)."""
     import subprocess
 
+    import tempfile
+
     out = {}
-    for hours in (1, 10):
-        if quick and hours == 10:
-            continue
-        code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_memory as M; "
-                f"M.main({hours})")
-        res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-        out[f"{hours}h"] = json.loads(res.stdout.strip().splitlines()[-1])
+    here = str(Path(__file__).parent)
+    with tempfile.TemporaryDirectory() as folder:
+        # calibration and template made in their own process: the measured processes only
+        # import, load and monitor (ru_maxrss is a lifetime maximum)
+        prep = f"import sys; sys.path.insert(0, {here!r}); import bench_memory as M; M.prepare({folder!r})"
+        subprocess.run([sys.executable, "-c", prep], capture_output=True, text=True, check=True)
+        for hours in (1, 10):
+            if quick and hours == 10:
+                continue
+            code = f"import sys; sys.path.insert(0, {here!r}); import bench_memory as M; M.main({hours}, {folder!r})"
+            res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+            out[f"{hours}h"] = json.loads(res.stdout.strip().splitlines()[-1])
     return out
 
 

@@ -13,7 +13,31 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
 from loopwatch.types import AlarmDecision, Scores
 
-_METHODS = ("expert", "chi2", "quantile", "k-sigma")
+_METHODS = ("expert", "chi2", "hotelling", "quantile", "k-sigma")
+
+
+def effective_sample_size(series: np.ndarray) -> float:
+    """n / (1 + 2 sum_k rho_k): the number of independent draws a correlated series is
+    worth, with Geyer's initial positive sequence (sum the autocorrelations in pairs
+    rho_2m + rho_2m+1 while the pair is positive). Overlapping monitoring windows give
+    strongly correlated Z^2 values: a 30 s window every 1 s is worth ~1/30 of a draw."""
+    x = np.asarray(series, dtype=float)
+    n = x.size
+    if n < 4:
+        return float(n)
+    x = x - x.mean()
+    var = float(x @ x) / n
+    if var == 0.0:
+        return float(n)
+    spec = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(spec * np.conj(spec))[:n] / (n * var)
+    tau = -1.0  # 1 + 2 sum_{k>=1} rho_k = -1 + 2 sum_m (rho_2m + rho_2m+1)
+    for m in range(n // 2):
+        pair = acf[2 * m] + acf[2 * m + 1]
+        if pair <= 0:
+            break
+        tau += 2.0 * pair
+    return float(n / max(tau, 1.0))
 
 
 class QualityWeightedAlarm(StageBase):
@@ -30,6 +54,14 @@ class QualityWeightedAlarm(StageBase):
       equivalents" of a chi^2 score are this method with alpha = norm.sf(3) = 1.35e-3
       or norm.sf(6) = 9.9e-10. Not meaningful for the single-indicator scorer
       (Z^2 = e0 ~ 1, dof = 1 nominal).
+    - ``"hotelling"``: the chi^2 law of Z^2 holds for a *known* covariance; here Sigma
+      and z_bar are estimated from n calibration windows, and for a new window the
+      exact Gaussian law is Hotelling's prediction law
+      T^2 ~ p (n + 1)(n - 1) / (n (n - p)) F(p, n - p), p = dof. Its 1 - ``alpha``
+      quantile is the threshold, with n the *effective* number of calibration windows
+      (``effective_sample_size`` of their Z^2 series: overlapping windows are far from
+      independent), floored at p + 2. It tends to the chi2 threshold as n grows.
+      ``n_effective_`` records n.
     - ``"quantile"``: the empirical ``quantile`` of the calibration scores Q x Z^2
       (numpy's linear interpolation). Distribution-free, so it suits any scorer, but it
       needs at least 1 / (1 - quantile) calibration scores (1000 for 0.999), else
@@ -57,10 +89,10 @@ class QualityWeightedAlarm(StageBase):
     ----------
     threshold : float >= 0 or None, default None
         Expert threshold on Q x Z^2; required by, and only allowed with, method "expert".
-    method : "expert" | "chi2" | "quantile" | "k-sigma", default "chi2"
+    method : "expert" | "chi2" | "hotelling" | "quantile" | "k-sigma", default "chi2"
         How the threshold is obtained (see above).
     alpha : float in (0, 1), default 1e-3
-        Nominal false-alarm probability per window of method "chi2".
+        Nominal false-alarm probability per window of methods "chi2" and "hotelling".
     quantile : float in (0, 1), default 0.999
         Calibration quantile of method "quantile".
     k : float > 0, default 3.0
@@ -75,7 +107,7 @@ class QualityWeightedAlarm(StageBase):
     def __init__(
         self,
         threshold: float | None = None,
-        method: Literal["expert", "chi2", "quantile", "k-sigma"] = "chi2",
+        method: Literal["expert", "chi2", "hotelling", "quantile", "k-sigma"] = "chi2",
         alpha: float = 1e-3,
         quantile: float = 0.999,
         k: float = 3.0,
@@ -139,6 +171,14 @@ class QualityWeightedAlarm(StageBase):
             if int(dof) < 1:
                 raise EstimationError(f"alarm rule 'chi2' needs dof >= 1, got {dof}")
             threshold = float(stats.chi2.ppf(1.0 - self.alpha, int(dof)))
+        elif self.method == "hotelling":
+            p = int(dof)
+            if p < 1:
+                raise EstimationError(f"alarm rule 'hotelling' needs dof >= 1, got {dof}")
+            n_eff = max(effective_sample_size(z2), p + 2.0)
+            factor = p * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - p))
+            threshold = float(factor * stats.f.ppf(1.0 - self.alpha, p, n_eff - p))
+            self.n_effective_ = float(n_eff)
         elif self.method == "quantile":
             need = math.ceil(1.0 / (1.0 - self.quantile) - 1e-9)
             if n < need:

@@ -136,3 +136,43 @@ def test_registered_rule_with_an_expert_threshold_is_created():
         "alarm_rule", {"use": "quality-weighted", "method": "expert", "threshold": 20}
     )
     assert isinstance(rule, QualityWeightedAlarm) and rule.threshold == 20.0
+
+
+def test_effective_sample_size_of_an_ar1_series_matches_the_theory():
+    # AR(1) with coefficient phi: n_eff / n -> (1 - phi) / (1 + phi). 20,000 draws:
+    # the estimate's relative error is a few percent; tolerance 20 %.
+    from loopwatch.plugins.alarms.threshold import effective_sample_size
+
+    rng = np.random.default_rng(3)
+    for phi in (0.0, 0.5, 0.9):
+        e = rng.standard_normal(20_000)
+        x = np.empty_like(e)
+        x[0] = e[0]
+        for t in range(1, e.size):
+            x[t] = phi * x[t - 1] + e[t]
+        ratio = effective_sample_size(x) / x.size
+        assert ratio == pytest.approx((1 - phi) / (1 + phi), rel=0.2)
+
+
+def test_hotelling_threshold_holds_alpha_when_the_covariance_is_estimated_from_few_windows():
+    # Gaussian indicators (m = 4), mean and covariance estimated from n = 25 vectors:
+    # Z^2 of a fresh vector is p (n+1)(n-1)/(n(n-p)) F(p, n-p), not chi^2(p). Over 400
+    # independent calibrations x 200 fresh vectors, the hotelling rule's false-alarm
+    # rate is alpha = 0.01 within Monte-Carlo error (3 standard errors), chi2's far above.
+    from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
+
+    rng = np.random.default_rng(7)
+    alpha, hits_h, hits_c, total = 0.01, 0, 0, 0
+    for _ in range(400):
+        cal = rng.standard_normal((25, 4))
+        scorer = CrossProjectionScorer(keep=1.0, transform="none").fit(cal, ["a", "b", "c", "d"])
+        z2 = np.array([scorer.score(v).z2 for v in cal])
+        hot = QualityWeightedAlarm(method="hotelling", alpha=alpha).fit(z2, np.ones_like(z2), scorer.dof_)
+        chi = QualityWeightedAlarm(method="chi2", alpha=alpha).fit(z2, np.ones_like(z2), scorer.dof_)
+        fresh = np.array([scorer.score(v).z2 for v in rng.standard_normal((200, 4))])
+        hits_h += int((fresh > hot.threshold_).sum())
+        hits_c += int((fresh > chi.threshold_).sum())
+        total += fresh.size
+    se = np.sqrt(alpha * (1 - alpha) / total) * 5  # calibrations share draws: inflate
+    assert abs(hits_h / total - alpha) < 3 * se
+    assert hits_c / total > 3 * alpha

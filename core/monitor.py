@@ -189,19 +189,31 @@ class Monitor:
         out: list[Any] = [None] * len(ends)
         entry = (self._last_regime, self._last_end)
         candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
+        stops = np.asarray(ends, dtype=np.intp) - self._offset
+        begins = stops - self.window
+        gap = ((bad_count[stops] - bad_count[begins]) != 0) | ((jump_count[stops] - jump_count[begins + 1]) != 0)
+        # Step 2 of every gap-free window at once when the detector can (same matches as classify).
         classify_many = getattr(cal.regime_detector, "classify_many", None)
+        matches: dict[int, Any] = {}
+        if classify_many is not None:
+            clean = np.flatnonzero(~gap)
+            if clean.size:
+                found = classify_many(self._reg if names.regime else None, begins[clean], self.window)
+                matches = dict(zip(clean.tolist(), found))
+        gap_l = gap.tolist()
         for w, stop in enumerate(ends):
             start = stop - self.window
-            i, j = start - self._offset, stop - self._offset
-            if bad_count[j] - bad_count[i] or jump_count[j] - jump_count[i + 1]:
+            if gap_l[w]:
                 out[w] = self._process(start, stop)  # gap: the per-window path words it
                 continue
-            rec, match = self._classify(start, stop)
+            if classify_many is not None:
+                rec, match = self._classify_match(start, stop, matches[w])
+            else:
+                rec, match = self._classify(start, stop)
             if rec is not None:
                 out[w] = rec
             else:
                 candidates.append((w, start, stop, match))
-        del classify_many
         # The sequential pass's skips set _last_regime; the runs below replay the chain in order.
         self._last_regime, self._last_end = entry
         # Runs of consecutive windows of one regime, evaluated together, in order.
@@ -238,9 +250,12 @@ class Monitor:
 
     def _classify_block(self, start: int, stop: int, block: SignalBlock) -> tuple[dict[str, Any] | None, Any]:
         """Classify one window's raw block, then the settle and calibrated-regime checks."""
+        return self._classify_match(start, stop, self.calibration.regime_detector.classify(block))
+
+    def _classify_match(self, start: int, stop: int, match: Any) -> tuple[dict[str, Any] | None, Any]:
+        """The settle and calibrated-regime checks of one window's match (None: not stable)."""
         cal = self.calibration
         j = stop - self._offset
-        match = cal.regime_detector.classify(block)
         if match is None:
             self._held_regime = None
             return self._skip(start, stop, "transient: regime signal not stable"), None
@@ -357,7 +372,7 @@ class Monitor:
         windows = self._normalised_windows(rc, a, b, starts)
         done: list[tuple[int, dict[str, Any]]] = []
         ok: list[int] = []  # positions in items with finite indicators
-        values_rows: list[np.ndarray] = []
+        values_rows: list[np.ndarray] | np.ndarray = []
         update_many = getattr(rt.tracker, "update_many", None) if windows.mode != "window" else None
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
@@ -373,9 +388,8 @@ class Monitor:
                 wins = _Subset(windows, valid)
                 E = np.concatenate([_indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
                                    axis=1)
-                for r, p in enumerate(valid):
-                    ok.append(p)
-                    values_rows.append(E[r])
+                ok.extend(valid)
+                values_rows = E  # (len(valid), m): row r is window valid[r]
         else:
             pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
             for p, (w, start, stop, match) in enumerate(items):
@@ -401,10 +415,14 @@ class Monitor:
         # Scores and alarms, in window order (the alarm rule counts consecutive exceedances).
         chain = (self._last_regime, self._last_end)  # _skip below must not break it again
         pending_rows: list[tuple[int, np.ndarray, dict[str, float]]] = []
-        for p, e in zip(ok, values_rows):
+        E_ok = values_rows if isinstance(values_rows, np.ndarray) else (
+            np.vstack(values_rows) if values_rows else np.empty((0, len(rc.indicator_names))))
+        finite_l = np.isfinite(E_ok).all(axis=1).tolist()
+        names_ind = rc.indicator_names
+        for p, e, row, finite in zip(ok, E_ok, E_ok.tolist(), finite_l):
             w, start, stop, match = items[p]
-            values = dict(zip(rc.indicator_names, (float(v) for v in e)))
-            if not np.isfinite(e).all():
+            values = dict(zip(names_ind, row))  # tolist: the Python floats float(v) gives
+            if not finite:
                 bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
                 done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
                                            regime=regime, quality=match.quality)))
@@ -418,15 +436,21 @@ class Monitor:
             score_many = getattr(rt.scorer, "score_many", None)
             E = np.vstack([e for _, e, _ in pending_rows])
             all_scores = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
+            local_keys = [f"local[{n}]" for n in names_ind]
+            decide = rt.alarm_rule.decide
             for (p, _, values), scores in zip(pending_rows, all_scores):
                 w, start, stop, match = items[p]
-                decision = rt.alarm_rule.decide(scores, match.quality)
-                local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
-                done.append((w, self._record(
-                    start, stop, regime=regime, quality=float(match.quality), **values, **local,
-                    z2=float(scores.z2), score=float(decision.score), threshold=float(decision.threshold),
-                    alarm=bool(decision.alarm),
-                )))
+                decision = decide(scores, match.quality)
+                loc = scores.local
+                local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
+                    [float(v) for v in loc]
+                fields = values
+                fields.update(zip(local_keys, local_v))
+                fields["z2"] = float(scores.z2)
+                fields["score"] = float(decision.score)
+                fields["threshold"] = float(decision.threshold)
+                fields["alarm"] = bool(decision.alarm)
+                done.append((w, self._scored_record(start, stop, regime, float(match.quality), fields)))
         self._last_regime, self._last_end = chain
         if update_many is not None:
             last = next(rec for w, rec in done if w == items[-1][0])
@@ -455,6 +479,29 @@ class Monitor:
             rec[col] = float("nan")
         rec.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "alarm": False})
         rec.update(values)
+        return rec
+
+    def _scored_record(self, start: int, stop: int, regime: str, quality: float, fields: dict[str, Any]
+                       ) -> dict[str, Any]:
+        """``_record(start, stop, regime=regime, quality=quality, **fields)`` of a scored
+        window, without the keyword plumbing (same keys in the same order, same values)."""
+        blank = self.__dict__.get("_blank")
+        if blank is None:
+            blank = dict.fromkeys(self.indicator_columns, float("nan"))
+            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "alarm": False})
+            self._blank = blank
+        time = self._time
+        rec: dict[str, Any] = {
+            "recording": self.recording,
+            "t_start": float(time[start - self._offset]),
+            "t_end": float(time[stop - self._offset - 1]),
+            "regime": regime,
+            "quality": quality,
+            "skipped": False,
+            "skip_reason": "",
+        }
+        rec.update(blank)
+        rec.update(fields)
         return rec
 
     def _skip(self, start: int, stop: int, reason: str, **values: Any) -> dict[str, Any]:

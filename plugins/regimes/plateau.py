@@ -19,6 +19,8 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
 from loopwatch.types import RegimeMatch, Segment, SignalBlock
 
+_CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
+
 # Reference N2 levels (% rpm) and classification tolerances (% rpm) of the flight
 # regimes of Figure 4. The levels are those of the VSV simulator's profiles
 # (loopwatch.plugins.simulator.profile.DEFAULT_LEVELS); tolerances are about half the
@@ -52,6 +54,38 @@ def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> n
     hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     return (hi - lo)[: n - length + 1] <= 2.0 * tolerance
+
+
+def window_reductions(
+    signal: np.ndarray, starts: np.ndarray, window: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(max, min, mean) of every window signal[s : s + window], s in ``starts``.
+
+    Each is bitwise what ``np.max`` / ``np.min`` / ``np.mean`` give on the window alone:
+    the reductions run along the last axis of a sliding-window view, one window per
+    row, so every row is reduced with the same (pairwise) summation as a lone 1-D
+    window, and the mean is that sum / window, as ``np.mean`` divides. Equally spaced
+    starts are a strided view (no copy); others are gathered ``_CHUNK`` windows at a time.
+    """
+    signal = np.asarray(signal, dtype=float)
+    starts = np.asarray(starts, dtype=np.intp)
+    n_win = starts.shape[0]
+    if n_win == 0:
+        return np.empty(0), np.empty(0), np.empty(0)
+    if window < 1 or starts.min() < 0 or starts.max() + window > signal.shape[0]:
+        raise DataError(f"windows of {window} samples starting at {starts.min()}..{starts.max()} "
+                        f"do not fit in a signal of {signal.shape[0]} samples")
+    view = np.lib.stride_tricks.sliding_window_view(signal, window)
+    steps = np.diff(starts)
+    if n_win == 1 or (steps[0] > 0 and np.all(steps == steps[0])):
+        step = int(steps[0]) if n_win > 1 else 1
+        pieces = [view[int(starts[0]):: step][:n_win]]
+    else:
+        pieces = [view[starts[c: c + _CHUNK]] for c in range(0, n_win, _CHUNK)]
+    hi = np.concatenate([np.maximum.reduce(v, axis=-1) for v in pieces])
+    lo = np.concatenate([np.minimum.reduce(v, axis=-1) for v in pieces])
+    mean = np.concatenate([np.add.reduce(v, axis=-1) for v in pieces]) / window
+    return hi, lo, mean
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -346,6 +380,47 @@ class PlateauDetector(StageBase):
         if float(np.max(signal) - np.min(signal)) > 2.0 * self.tolerance:
             return None
         return self.match(float(np.mean(signal)))
+
+    def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
+                      ) -> list[RegimeMatch | None]:
+        """``classify`` of every window regime_signal[s : s + window], s in ``starts``, at once.
+
+        Bitwise the same matches as ``classify`` on each window (``window_reductions``
+        gives the same range and mean; the nearest-reference choice and the quality are
+        computed as in ``match``). A subclass overriding ``classify`` or ``match`` must
+        override this too, or set ``classify_many = None`` (the monitor then calls
+        ``classify`` per window).
+        """
+        starts = np.asarray(starts, dtype=np.intp)
+        if regime_signal is None:
+            raise DataError(
+                "the plateau regime detector needs a regime_signal (signals.regime, e.g. N2); "
+                "use the 'single' detector for data without one"
+            )
+        if window < 1:
+            return [None] * starts.shape[0]
+        hi, lo, mean = window_reductions(regime_signal, starts, window)
+        names, levels, tols = self._references()
+        out: list[RegimeMatch | None] = [None] * starts.shape[0]
+        if not names:
+            return out
+        # classify: None when max - min > 2 tol (a NaN range is not > and goes on to match)
+        stable = ~((hi - lo) > 2.0 * self.tolerance)
+        rows = np.flatnonzero(stable)
+        if rows.size == 0:
+            return out
+        dist = np.abs(levels[None, :] - mean[rows, None])  # as match: |levels - level|
+        inside = dist <= tols[None, :]
+        # first minimum among the candidates, as argmin over dist[candidates]
+        best = np.argmin(np.where(inside, dist, np.inf), axis=1)
+        has = inside.any(axis=1)
+        rows_l, best_l, has_l, mean_l = rows.tolist(), best.tolist(), has.tolist(), mean[rows].tolist()
+        dist_best = dist[np.arange(rows.size), best].tolist()
+        tols_l = tols.tolist()
+        for r, b, h, lv, d in zip(rows_l, best_l, has_l, mean_l, dist_best):
+            if h:
+                out[r] = RegimeMatch(regime=names[b], quality=self._quality(d, tols_l[b]), level=lv)
+        return out
 
 
 @hookimpl

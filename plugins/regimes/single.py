@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
+
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.plugins.regimes.plateau import window_reductions
 from loopwatch.stages import StageBase
 from loopwatch.types import RegimeMatch, Segment, SignalBlock
 
@@ -64,6 +67,16 @@ class SingleRegime(StageBase):
 
     def classify(self, block: SignalBlock) -> RegimeMatch:
         return RegimeMatch(regime=self.name, quality=1.0, level=self._level(block))
+
+    def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int) -> list[RegimeMatch]:
+        """``classify`` of every window regime_signal[s : s + window], s in ``starts``
+        (bitwise the same levels: ``window_reductions``' means are ``np.mean``'s)."""
+        starts = np.asarray(starts, dtype=np.intp)
+        if regime_signal is None or window < 1:
+            levels = [0.0] * starts.shape[0]
+        else:
+            levels = window_reductions(regime_signal, starts, window)[2].tolist()
+        return [RegimeMatch(regime=self.name, quality=1.0, level=lv) for lv in levels]
 
 
 @hookimpl

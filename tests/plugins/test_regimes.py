@@ -268,3 +268,65 @@ def test_single_detector_classifies_even_a_transient():
 def test_single_detector_empty_name_is_refused():
     with pytest.raises(PluginError, match=r"det\.name:"):
         registry().create("regime_detector", {"use": "single", "name": ""}, "det")
+
+
+# --------------------------------------------------------------------------- batched classify
+
+
+def _exact(match):
+    """A match as exact keys (float.hex: bit for bit), None kept."""
+    return None if match is None else (match.regime, float(match.quality).hex(), float(match.level).hex())
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    window=st.integers(1, 300),
+    quality=st.sampled_from(["gaussian", "linear"]),
+    tol=st.floats(0.1, 3.0),
+    regular=st.booleans(),
+)
+def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, window, quality, tol, regular):
+    rng = np.random.default_rng(seed)
+    n = 1500
+    # Plateaus near (and between) the default references, ramps, noise of random size.
+    levels = rng.uniform(55.0, 105.0, size=5)
+    signal, _ = n2_profile(list(levels), [30.0] * 5, ramp_rate=rng.uniform(0.5, 8.0), seed=seed)
+    signal = (signal[:n] + rng.uniform(0.0, 1.0) * rng.standard_normal(min(n, signal.size))).copy()
+    det = PlateauDetector(tolerance=tol, quality=quality).fit([])
+    last = signal.size - window
+    if regular:
+        starts = np.arange(int(rng.integers(0, 20)), last + 1, int(rng.integers(1, 40)))
+    else:
+        starts = np.sort(rng.integers(0, last + 1, size=int(rng.integers(1, 300))))
+    batch = det.classify_many(signal, starts, window)
+    single = [det.classify(block_of(signal[s : s + window], start=int(s))) for s in starts]
+    assert [_exact(m) for m in batch] == [_exact(m) for m in single]
+
+
+def test_plateau_classify_many_finds_stable_and_unstable_windows():
+    signal, spans = n2_profile([62.0, 92.0], [60.0, 60.0], seed=3)
+    det = PlateauDetector().fit([])
+    a, b = spans[0]
+    starts = np.array([a + 10, b - 50, spans[1][0] + 5])  # inside, across the ramp, inside
+    got = det.classify_many(signal, starts, 100)
+    assert got[0].regime == "ground-idle" and got[1] is None and got[2].regime == "cruise"
+
+
+def test_plateau_classify_many_without_regime_signal_is_a_data_error():
+    with pytest.raises(DataError, match="regime_signal"):
+        PlateauDetector().fit([]).classify_many(None, np.array([0]), 10)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(1, 200))
+def test_single_classify_many_equals_per_window_classify_bit_for_bit(seed, window):
+    rng = np.random.default_rng(seed)
+    signal = rng.uniform(50.0, 110.0) + np.cumsum(rng.standard_normal(800))
+    det = registry().create("regime_detector", "single").fit([])
+    starts = np.arange(0, signal.size - window + 1, int(rng.integers(1, 30)))
+    batch = det.classify_many(signal, starts, window)
+    single = [det.classify(block_of(signal[s : s + window])) for s in starts]
+    assert [_exact(m) for m in batch] == [_exact(m) for m in single]
+    no_signal = det.classify_many(None, starts, window)
+    assert all(_exact(m) == ("all", (1.0).hex(), (0.0).hex()) for m in no_signal)

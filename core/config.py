@@ -106,20 +106,25 @@ class PipelineConfig:
     source: str = "<config>"
 
 
-def load_config(path: str | Path) -> PipelineConfig:
-    """Read and validate a pipeline TOML file."""
+def read_toml(path: str | Path, what: str, error: type[Exception] = ConfigError) -> dict[str, Any]:
+    """A TOML file's content; ``error`` (naming the file) when it is absent, unreadable
+    or not TOML. ``what`` names the kind of file in the messages ("config", "scenario")."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
+        raise error(f"{path}: no such {what} file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read config: {exc}") from None
+        raise error(f"{path}: cannot read {what}: {exc}") from None
     try:
-        raw = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
-    return parse_config(raw, source=str(path))
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
+def load_config(path: str | Path) -> PipelineConfig:
+    """Read and validate a pipeline TOML file."""
+    return parse_config(read_toml(path, "config"), source=str(path))
 
 
 def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any = None) -> PipelineConfig:

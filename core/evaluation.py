@@ -26,7 +26,6 @@ import math
 import os
 import re
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -817,13 +816,10 @@ def _print_result(result: EvaluationResult, out: str | Path) -> None:
 
 def read_plan(path: str | Path) -> dict[str, Any]:
     """An evaluation plan (specs/evaluation.md): configs, scenarios (relative to the plan), seeds."""
+    from loopwatch.config import read_toml
+
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise EvaluationError(f"{path}: no such evaluation plan") from None
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise EvaluationError(f"{path}: cannot read evaluation plan: {exc}") from None
+    raw = read_toml(path, "evaluation plan", EvaluationError)
     ev = raw.get("evaluation")
     if not isinstance(ev, Mapping):
         raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")

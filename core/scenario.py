@@ -8,7 +8,6 @@ file per recording plus ``truth.json``, the same bytes for the same recordings.
 from __future__ import annotations
 
 import json
-import tomllib
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -17,15 +16,10 @@ from loopwatch.errors import ConfigError
 
 
 def read_scenario(path: str | Path) -> dict[str, Any]:
+    from loopwatch.config import read_toml
+
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such scenario file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{path}: cannot read scenario: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    raw = read_toml(path, "scenario")
     sc = raw.get("scenario", {})
     if not isinstance(sc, dict):
         raise ConfigError(f"{path}: scenario: expected a table")

@@ -30,6 +30,7 @@ This module also holds the batch reference shared by the recursive estimators
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
@@ -153,7 +154,7 @@ def _keep_last(old: np.ndarray, new: np.ndarray, keep: int) -> np.ndarray:
     return joined[max(len(joined) - max(keep, 0), 0):]
 
 
-class RecursiveTrackerBase:
+class RecursiveTrackerBase(ABC):
     """State handling shared by the recursive trackers (theta, P, window innovations).
 
     Subclasses implement ``_step(phi, y) -> (nu, s)`` arrays for the new rows (updating
@@ -249,11 +250,13 @@ class RecursiveTrackerBase:
     def _set_extra(self, state: Mapping[str, np.ndarray]) -> None:
         pass
 
+    @abstractmethod
     def _step(self, phi: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError
+        """Consume regressor rows ``phi`` and targets: (innovations, their variances)."""
 
+    @abstractmethod
     def _model_covariance(self, mse: float) -> np.ndarray:
-        raise NotImplementedError
+        """The handed-back model's parameter covariance for a window MSE ``mse``."""
 
 
 # ---------------------------------------------------------------------- Kalman tracker

@@ -41,6 +41,17 @@ def _members(path):
         return {n: zf.read(n) for n in zf.namelist()}
 
 
+def _resign(path, members):
+    """Rezip ``members`` with a recomputed checksum: the damage passes the integrity
+    check, so what refuses it is the loader's content check."""
+    from loopwatch.artifact import _checksum
+
+    payload = {n: d for n, d in members.items() if n != "manifest.json"}
+    manifest = json.loads(members["manifest.json"])
+    manifest["checksum"] = _checksum(payload)
+    _rezip(path, {**payload, "manifest.json": json.dumps(manifest).encode()})
+
+
 def _rezip(path, members):
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
@@ -94,12 +105,7 @@ def test_an_array_holding_pickled_objects_is_refused(tmp_path):
     buf = io.BytesIO()
     np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
     members["arrays/x.npy"] = buf.getvalue()
-    from loopwatch.artifact import _checksum
-
-    manifest = json.loads(members.pop("manifest.json"))
-    manifest["checksum"] = _checksum(members)
-    members["manifest.json"] = json.dumps(manifest).encode()
-    _rezip(path, members)
+    _resign(path, members)
     with pytest.raises(ArtifactError, match="not a plain numeric array"):
         read_artifact(path)
 
@@ -109,13 +115,8 @@ def test_an_unknown_stage_in_an_artifact_is_refused_by_name(paper_calibration, t
     doc = json.loads(members["calibration.json"])
     doc["estimator"]["use"] = "os.system"
     members["calibration.json"] = json.dumps(doc).encode()
-    from loopwatch.artifact import _checksum
-
-    members.pop("manifest.json")
-    manifest = {"format": "loopwatch-calibration", "schema_version": 1, "checksum": _checksum(members)}
-    members["manifest.json"] = json.dumps(manifest).encode()
     bad = tmp_path / "u.lwcal"
-    _rezip(bad, members)
+    _resign(bad, members)
     with pytest.raises(ArtifactError, match="stage that is not installed.*'os.system'"):
         load_calibration(bad, registry)
 

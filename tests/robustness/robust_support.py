@@ -79,3 +79,30 @@ def window_numbers_are_finite_unless_skipped(records: list[dict], indicator_colu
             continue
         for k in (*NUMERIC, *indicator_columns):
             assert np.isfinite(r[k]), f"scored window at t_end={r['t_end']} has {k} = {r[k]}"
+
+
+def kill_when(argv: Sequence[str], marker: str, delay: float = 0.0) -> None:
+    """Run ``python -m loopwatch *argv``, SIGKILL it once ``marker`` appears on its stderr
+    (plus ``delay`` seconds); fail if it ended before it could be killed."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "loopwatch", *argv],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        seen = []
+        for line in proc.stderr:
+            seen.append(line)
+            if marker in line:
+                break
+        time.sleep(delay)
+        assert proc.poll() is None, f"monitor ended before it could be killed: {''.join(seen)}"
+        proc.send_signal(signal.SIGKILL)
+        assert proc.wait(timeout=30) == -signal.SIGKILL
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()

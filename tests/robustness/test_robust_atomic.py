@@ -7,16 +7,14 @@ in the target folder, fsync'd, then renamed over the target.
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from loopwatch import artifact as artifact_module
 from loopwatch.cli import main
+
+from robust_support import kill_when
 
 LONG_FLIGHT = """
 [scenario]
@@ -48,25 +46,8 @@ def test_monitor_killed_midway_leaves_the_previous_complete_output(demo, tmp_pat
     assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(demo.flight_csv)]) == 0
     previous = out.read_bytes()
     # Two recordings: the progress line after the first says the run is midway.
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "loopwatch", "monitor", "--calibration", str(demo.artifact), "--out", str(out),
-         str(long_csv), str(long_csv)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )
-    try:
-        seen = []
-        for line in proc.stderr:
-            seen.append(line)
-            if "1/2 done" in line:
-                break
-        assert proc.poll() is None, f"monitor ended before it could be killed: {''.join(seen)}"
-        proc.send_signal(signal.SIGKILL)
-        assert proc.wait(timeout=30) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    kill_when(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(long_csv), str(long_csv)],
+              "1/2 done")
     assert out.read_bytes() == previous
     stray = _leftovers(out_dir, {"records.csv"})
     assert all(n.startswith(".records.csv.") and n.endswith(".tmp") for n in stray), stray

@@ -4,10 +4,7 @@ records; `loopwatch monitor --resume STATE` after a killed run gives the same fi
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
 import sys
-import time
 
 import pandas as pd
 import pytest
@@ -20,6 +17,7 @@ from loopwatch.errors import DataError
 from loopwatch.monitor import Monitor
 from loopwatch.recording import load_recording
 
+from robust_support import kill_when
 from test_robust_atomic import LONG_FLIGHT
 
 
@@ -52,24 +50,9 @@ def test_monitor_resume_after_a_kill_writes_the_same_records_as_an_uninterrupted
     assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(reference), *files]) == 0
 
     state, out = tmp_path / "run.lwstate", tmp_path / "records.csv"
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "loopwatch", "monitor", "--calibration", str(demo.artifact), "--out", str(out),
-         "--checkpoint", str(state), "--chunk", "3000", *files],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )
-    try:
-        for line in proc.stderr:
-            if "1/3 done" in line:
-                break
-        time.sleep(0.2)  # let it checkpoint inside the second file
-        assert proc.poll() is None, "monitor ended before it could be killed"
-        proc.send_signal(signal.SIGKILL)
-        assert proc.wait(timeout=30) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-        proc.stderr.close()
+    # killed inside the second file, after at least one checkpoint
+    kill_when(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--checkpoint", str(state),
+               "--chunk", "3000", *files], "1/3 done", delay=0.2)
     assert not out.exists()  # the killed run never presented a partial result
     cp = load_checkpoint(state)
     assert 1 <= cp.file_index < 3 and len(cp.records) > 0

@@ -25,7 +25,7 @@ from loopwatch import __version__
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.artifact import ArrayStore, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
-from loopwatch.errors import ArtifactError, DataError, EstimationError, LoopwatchError, PluginError
+from loopwatch.errors import ArtifactError, DataError, EstimationError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
 from loopwatch.types import OrderSelection, Segment, SignalBlock
@@ -107,7 +107,6 @@ def calibrate(
     if not recordings:
         raise DataError("calibration needs at least one recording")
     stages = build_stages(config, registry)
-    dts = {round(r.dt, 12) for r in recordings}
     dt = recordings[0].dt
     for r in recordings:
         if abs(r.dt - dt) > config.signals.time_tolerance * dt:
@@ -115,7 +114,6 @@ def calibrate(
                 f"{r.source}: sampled every {r.dt:g} s but {recordings[0].source} every {dt:g} s; "
                 "calibrate recordings of one sampling rate together"
             )
-    del dts
     blocks = [b for r in recordings for b in r.blocks(min_length=2)]
     if not blocks:
         raise DataError("no usable samples in the calibration recordings (all gaps)")
@@ -154,10 +152,6 @@ def calibrate(
         dt=float(dt),
         created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     )
-
-
-def nb_dt(blocks: Sequence[SignalBlock]) -> float:
-    return float(blocks[0].dt) if blocks else 1.0
 
 
 def sliding_windows(length: int, window: int, hop: int, first_end: int | None = None) -> Iterable[tuple[int, int]]:
@@ -204,7 +198,7 @@ def _calibrate_regime(
     if config.score_windows == "ground":
         vectors, qualities = [], []
         tracker = estimator.tracker(reference)
-        settle = int(round(config.settle / nb_dt(seg_blocks))) if seg_blocks else 0
+        settle = int(round(config.settle / seg_blocks[0].dt)) if seg_blocks else 0
         for seg, raw in zip(segs, seg_blocks):
             tracker.reset()
             first = True

@@ -33,7 +33,6 @@ from scipy import stats
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.stages import clone
-from loopwatch.types import Scores
 
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
 SIGNATURE_VERSION = 1

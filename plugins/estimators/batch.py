@@ -419,7 +419,7 @@ def windows_least_squares(
     """
     orders, names = tracker._orders, tracker._names
     est = tracker.estimator
-    rcond, min_rows = float(est.rcond), int(est.min_rows_per_parameter)
+    min_rows = int(est.min_rows_per_parameter)  # rcond applies in the exact QR refit (tracker.update)
     n = len(block)
     ends = np.arange(first_end, n + 1, hop, dtype=np.intp)
     n_win = ends.shape[0]

@@ -8,7 +8,7 @@ is that direction, learnt from simulated faults of each type.
 from __future__ import annotations
 
 import math
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 

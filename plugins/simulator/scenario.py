@@ -5,7 +5,6 @@ simulated recordings to disk. The format is documented in specs/simulator.md.
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import tomllib
 from pathlib import Path

@@ -80,7 +80,6 @@ def test_loss_ratio_is_near_one_on_the_healthy_flight(records):
 def test_monitoring_in_chunks_gives_the_same_records_as_in_one_piece(cal, flights, chunk):
     rec = flights["flight-leak"]
     n = 9000  # a prefix keeps the sample-by-sample case fast
-    from loopwatch.recording import Recording
     import dataclasses
 
     part = dataclasses.replace(

@@ -13,7 +13,7 @@ import pytest
 import statsmodels.api as sm
 from scipy import signal
 
-from loopwatch.arx import ArxModel, ArxOrders
+from loopwatch.arx import ArxOrders
 from loopwatch.errors import DataError, EstimationError, PluginError
 from loopwatch.plugins.estimators.batch import BatchArxEstimator
 from loopwatch.plugins.order_selection.forward import (

@@ -10,7 +10,6 @@ Properties (hypothesis, seeded through its own database-free derandomised runs):
 
 from __future__ import annotations
 
-import io
 
 import numpy as np
 import pandas as pd

@@ -4,7 +4,6 @@ records; `loopwatch monitor --resume STATE` after a killed run gives the same fi
 from __future__ import annotations
 
 import json
-import sys
 
 import pandas as pd
 import pytest

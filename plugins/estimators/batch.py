@@ -328,7 +328,8 @@ class ModelStack(Sequence):
                    np.array([m.n_samples for m in models]), exact=dict(enumerate(models)))
 
 
-def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0) -> np.ndarray:
+def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0,
+                       prefix_blocks: np.ndarray | None = None) -> np.ndarray:
     """sum(blocks[s : s + q]) for each s in ``starts``, without long running sums.
 
     Blocks are grouped in chunks of q; a window of q consecutive blocks spans at most
@@ -341,22 +342,44 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_blo
     padded at the front with ``first_block % q`` zero blocks; x + 0 == x exactly), so
     a window's sum is the same floating-point number whichever stack it is taken from:
     it depends only on its own blocks and its absolute position (bitwise reproducible).
+
+    ``prefix_blocks`` (same shape as ``blocks``), optional: a window's sum is then the
+    suffix part from ``blocks`` plus the prefix part from ``prefix_blocks`` (two
+    versions of each block, e.g. taken about two different anchors).
     """
-    n = blocks.shape[0]
     lead = int(first_block) % q
+    suffix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
+    flat[lead: lead + blocks.shape[0]] = blocks
+    prefix = None
+    if prefix_blocks is not None:
+        prefix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
+        flat[lead: lead + blocks.shape[0]] = prefix_blocks
+    return _chunk_window_sums(suffix, prefix, q, np.asarray(starts, dtype=np.intp) + lead)
+
+
+def _chunk_grid(n: int, q: int, lead: int, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Zeros (n_chunks, q, *tail) for n blocks after ``lead`` padding blocks, and its flat view."""
     n_chunks = -(-(lead + n) // q)
-    shape = (n_chunks, q) + blocks.shape[1:]
-    suffix = np.zeros(shape)
-    suffix.reshape((n_chunks * q,) + blocks.shape[1:])[lead: lead + n] = blocks
-    prefix = np.cumsum(suffix, axis=1)  # sequential sums: each entry's order is fixed
+    grid = np.zeros((n_chunks, q) + tuple(tail))
+    return grid, grid.reshape((n_chunks * q,) + tuple(tail))
+
+
+def _chunk_window_sums(suffix: np.ndarray, prefix: np.ndarray | None, q: int, starts: np.ndarray) -> np.ndarray:
+    """Window sums from chunked blocks (``_chunk_grid``; consumed: the cumulative sums are in place).
+
+    ``starts``: window starts on the padded grid. ``prefix`` None: the prefix part from
+    ``suffix``'s blocks.
+    """
+    # sequential sums: each entry's order is fixed
+    prefix = np.cumsum(suffix, axis=1) if prefix is None else np.cumsum(prefix, axis=1, out=prefix)
     # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
     # Computed as a reversed cumulative sum (no subtraction).
     rev = suffix[:, ::-1]
     np.cumsum(rev, axis=1, out=rev)
     prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
-    flat_p = prefix.reshape((n_chunks * q,) + blocks.shape[1:])
-    flat_s = suffix.reshape(flat_p.shape)
-    starts = np.asarray(starts, dtype=np.intp) + lead
+    tail = suffix.shape[2:]
+    flat_p = prefix.reshape((-1,) + tail)
+    flat_s = suffix.reshape((-1,) + tail)
     if starts.size and np.all(np.diff(starts) == 1):
         a, w = int(starts[0]), starts.size
         return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
@@ -390,21 +413,73 @@ def _rows_gram(a: np.ndarray) -> np.ndarray:
 class _FastWindows:
     """Normal-equation fits of sliding windows from hop-block Gram matrices (eq. 2).
 
-    Conditions under which the fast answer is taken, else the window is refitted by
-    the exact QR path ``_least_squares`` (same model or same EstimationError as
-    ``update``): condition number estimate ||C||_F ||C^-1||_F of the equilibrated Gram
-    C <= ``max_condition`` (the normal equations square Phi's condition: relative
-    error of theta ~ cond(C) eps <= 1e-10), and y'y / RSS <= ``max_cancellation``
-    (RSS = y'y - theta' X'y loses log10(y'y / RSS) digits: <= 1e-10 relative here).
-    With per-window offsets (centring through the Gram identity), both figures are
-    multiplied by the identity's own loss, max_i G_ii / Gc_ii (uncentred over centred
-    sum of squares of column i; the target's for the RSS test), so windows far from
-    the span's zero are refitted exactly rather than trusted.
+    The fits are made in the lag-difference parametrisation (``_lag_differences``),
+    which has the same least-squares residuals and far better conditioned normal
+    equations for smooth signals (on the reference workload's plateau transitions,
+    cond 7e7 -> 4e5 and y'y / RSS 1.5e6 -> 28). The fast answer is taken when, with
+    C the equilibrated Gram matrix of the differenced regressors and
+    kappa = ||C||_F ||C^-1||_F >= cond_2(C):
+
+    - kappa <= ``max_condition``: the relative error of theta (to its largest entry)
+      is ~ kappa eps <= 2e-9;
+    - kappa t't / RSS <= ``max_rss_loss`` (t the differenced target; RSS = t't - b'C^-1 b
+      loses digits both to the cancellation t't / RSS and to the solve, kappa):
+      relative error of the RSS <= ~ 1e9 eps = 2e-7 as a bound, 1e-8 as measured (the
+      bound held with a factor 13 to spare over 2,000 windows of the reference workload);
+    - with per-window offsets (the centring identity on anchored Gram matrices), both
+      figures are multiplied by the identity's own loss, max_i G_ii / Gc_ii (anchored over
+      centred sum of squares of column i).
+
+    Otherwise the window is refitted by the exact QR path ``_least_squares`` (same
+    model or same EstimationError as ``update``).
     """
 
-    max_condition = 1e6
-    max_cancellation = 1e6
-    max_direct_amplification = 1e3  # above: centre on a group anchor rather than on zero
+    max_condition = 1e7
+    max_rss_loss = 1e9
+    batch_groups = 4  # window groups (q windows each) per vectorised batch: arrays stay in cache
+
+
+def _lag_differences(orders: ArxOrders) -> tuple[np.ndarray, bool]:
+    """(level (d + 1,) bool, difference_target) of the lag-difference parametrisation.
+
+    Within each signal's run of consecutive lags (columns c_1..c_r of eq. 2) the
+    regressors u_1 = c_1, u_l = c_l - c_(l-1) span the same space, and when the model
+    has an AR part (r0 >= 1, c_1 = y(t - 1)) the target is y(t) - y(t - 1): the residuals
+    are those of eq. (2) exactly, with theta_i = theta'_i - theta'_(i+1) within a run
+    (theta'_r for the last lag) and the first AR coefficient + 1. ``level`` marks the
+    columns that keep the signal's offset (u_1 per signal, and the target when it is
+    not differenced): the only ones a per-window centring changes.
+    """
+    sources, _ = orders._columns()
+    level = np.ones(orders.d + 1, dtype=bool)
+    level[1: orders.d] = sources[1:] != sources[:-1]
+    difference_target = orders.r0 >= 1
+    level[orders.d] = not difference_target
+    return level, difference_target
+
+
+def _differenced_rows(orders: ArxOrders, block: SignalBlock, a: int, b: int, level: np.ndarray,
+                      difference_target: bool, aug: np.ndarray) -> None:
+    """Rows [u, t] of eq. (2) on samples [a, b) in the lag-difference parametrisation, into ``aug``.
+
+    Column by column from shifted slices of the signals (the same numbers as
+    ``orders.design`` then differences of its columns, without the gather).
+    """
+    sources, lags = orders._columns()
+    lag = orders.max_lag
+    signals = [block.y] + [block.x[:, j] for j in range(block.x.shape[1])]
+    for col, (src, l) in enumerate(zip(sources, lags)):
+        s = signals[src]
+        current = s[a + lag - l: b - l]  # c_l = signal(t - l)
+        if level[col]:
+            aug[:, col] = current
+        else:
+            np.subtract(current, s[a + lag - l + 1: b - l + 1], out=aug[:, col])  # c_l - c_(l-1)
+    target = block.y[a + lag: b]
+    if difference_target:
+        np.subtract(target, block.y[a + lag - 1: b - 1], out=aug[:, orders.d])
+    else:
+        aug[:, orders.d] = target
 
 
 def windows_least_squares(
@@ -414,8 +489,11 @@ def windows_least_squares(
     """Least-squares fits of the windows [e - window, e), e = first_end, first_end + hop, ... <= len(block).
 
     ``offsets`` (W, 1 + k), optional: window w's signals are (y, x) - offsets[w] (a
-    normaliser that centres each window), applied exactly through the Gram identity
-    sum (phi - c)(phi - c)' = G - c s' - s c' + m c c' (s = column sums, m = rows).
+    normaliser that centres each window), applied through the Gram identity
+    sum (phi - c)(phi - c)' = G - c s' - s c' + m c c' (s = column sums, m = rows) on
+    Gram matrices of the signals minus an anchor inside the window (see
+    ``_normal_fits``), so that the identity cancels few digits however large the
+    signals' offsets are.
     """
     orders, names = tracker._orders, tracker._names
     est = tracker.estimator
@@ -458,131 +536,127 @@ def windows_least_squares(
         return stack
     sources, _ = orders._columns()
     cols = np.concatenate([sources, [0]])  # signal of each augmented column (target = y)
+    level, difference_target = _lag_differences(orders)
     q, rem = m // hop, m % hop
     # Absolute hop-block index of every window start (starts are hop apart, so they all lie
     # on one block grid): chunks of sliding_block_sums are anchored on it.
-    abs_blocks = (int(block.start) + starts) // hop
+    first_block = (int(block.start) + int(starts[0])) // hop
     phase = (int(block.start) + int(starts[0])) % hop
-
-    def fits(idx: np.ndarray, anchor: np.ndarray | None) -> tuple[np.ndarray, ...]:
-        """Normal-equation fits of windows ``idx`` on the signals minus ``anchor`` (1 + k)."""
+    diff = np.flatnonzero(~level[:d])
+    anchors = c = None
+    if offsets is not None:
+        # Anchor of the absolute chunk group g (windows whose start block is in
+        # [g q, (g + 1) q)): the sample where the group's last window starts, inside every
+        # window of the group (a fixed absolute sample, whatever the call's span). Groups
+        # with no window here (the one before the first, the one after the last) are
+        # never read through their anchor: 0. Difference columns carry no offset.
+        g0 = first_block // q - 1
+        n_groups = (first_block + n_win - 1 + q - 1) // q - g0 + 1
+        anchors = np.zeros((n_groups, d + 1))
+        signals = np.column_stack([block.y, block.x])
+        for g in range(n_groups):
+            t = ((g0 + g + 1) * q - 1) * hop + phase - int(block.start)
+            if 0 <= t < n:
+                anchors[g] = signals[t, cols] * level
+        c = np.asarray(offsets, float)[:, cols] * level
+    # Windows in batches of whole groups (absolute, so a window's batch-mates never change
+    # its numbers: every step is per window or per absolute chunk).
+    group_of = (first_block + np.arange(n_win)) // q
+    per_batch = _FastWindows.batch_groups
+    cuts = np.flatnonzero(np.diff(group_of // per_batch)) + 1
+    ok = np.zeros(n_win, dtype=bool)
+    cmats = np.full((n_win, d, d), np.nan)
+    norms = np.ones((n_win, d))
+    for idx in np.split(np.arange(n_win), cuts):
         a = int(starts[idx[0]])
-        b = min(n, int(starts[idx[-1]]) + window)
-        y, x = block.y[a:b], block.x[a:b]
-        if anchor is not None:
-            y, x = y - anchor[0], x - anchor[1:]
-        design = orders.design(y, x)
-        aug = np.empty((design.phi.shape[0], d + 1))
-        aug[:, :d] = design.phi
-        aug[:, d] = design.target
-        c = None
-        if offsets is not None:
-            c = np.asarray(offsets, float)[idx] if anchor is None else np.asarray(offsets, float)[idx] - anchor
-            c = c[:, cols]
-        return _normal_fits(aug, starts[idx] - a, int(abs_blocks[idx[0]]), q, rem, hop, m, d, c)
-
-    def take(idx: np.ndarray, result: tuple[np.ndarray, ...]) -> np.ndarray:
-        theta, rss, norms, cinv, ok, _ = result
-        good = idx[ok]
-        thetas[good] = theta[ok]
-        nv[good] = rss[ok] / m
-        wmse[good] = nv[good]
-        inv_cache[good] = cinv[ok]
-        norm_cache[good] = norms[ok]
-        return ok
-
-    inv_cache = np.full((n_win, d, d), np.nan)
-    norm_cache = np.ones((n_win, d))
-    todo = np.arange(n_win)
-    if offsets is None:
-        ok = take(todo, fits(todo, None))
-        todo = todo[~ok]
-    else:
-        # Centring through the Gram identity cancels about log10(amplification) digits
-        # (uncentred over centred sums of squares). Windows whose offsets are small
-        # against their spread (the monitor's normalised signals) are fitted on the
-        # signals as given; the others, and those that fail only through the identity's
-        # loss, are refitted on the signals minus an anchor shared by a group of windows:
-        # the sample where the group's last possible window starts (inside every window
-        # of the group, a fixed absolute sample), groups = absolute chunks of q blocks.
-        # Every choice is per window and data-determined: bitwise reproducible.
-        amp0 = _offset_amplification(block, starts, window, offsets, int(block.start))
-        direct = todo[amp0 <= _FastWindows.max_direct_amplification]
-        retry = todo[amp0 > _FastWindows.max_direct_amplification]
-        if direct.size:
-            result = fits(direct, None)
-            ok = take(direct, result)
-            identity_loss = ~ok & result[5]
-            retry = np.union1d(retry, direct[identity_loss])
-            todo = direct[~ok & ~identity_loss]
-        else:
-            todo = np.zeros(0, dtype=np.intp)
-        groups = abs_blocks[retry] // q
-        for g in np.unique(groups):
-            idx = retry[groups == g]
-            t = (int(g + 1) * q - 1) * hop + phase - int(block.start)  # in every window of the group
-            anchor = np.concatenate([[block.y[t]], block.x[t]])
-            ok = take(idx, fits(idx, anchor))
-            todo = np.union1d(todo, idx[~ok])
+        n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
+        rows = np.zeros((n_blocks * hop, d + 1))
+        b = min(n, a + lag + n_blocks * hop)
+        _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
+        fb = first_block + int(idx[0])
+        part_anchors = None
+        if anchors is not None:
+            part_anchors = anchors[fb // q - first_block // q:]
+        theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
+                                                   None if c is None else c[idx], part_anchors)
+        # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
+        theta = theta_p.copy()
+        theta[:, diff - 1] -= theta_p[:, diff]
+        if difference_target:
+            theta[:, 0] += 1.0
+        thetas[idx[good]] = theta[good]
+        nv[idx[good]] = rss[good] / m
+        ok[idx] = good
+        cmats[idx] = cm
+        norms[idx] = nrm
+    wmse[ok] = nv[ok]
+    transform = np.eye(d)
+    transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
 
     def covariance(i: int) -> np.ndarray:
-        return nv[i] * inv_cache[i] / np.outer(norm_cache[i], norm_cache[i])
+        cinv = np.linalg.inv(cmats[i])  # on demand: the fits themselves need no inverse
+        return transform @ (nv[i] * cinv / np.outer(norms[i], norms[i])) @ transform.T
 
     stack._covariances = covariance
-    for i in todo:
+    for i in np.flatnonzero(~ok):
         exact_fit(int(i))
     return stack
 
 
-def _offset_amplification(block: SignalBlock, starts: np.ndarray, window: int, offsets: np.ndarray,
-                          start: int) -> np.ndarray:
-    """(W,) max over signals of sum (s - 0)^2 / sum (s - c)^2 on each window: the digits the
-    centring identity would cancel. Sums on the absolute sample grid (deterministic)."""
-    sig = np.column_stack([block.y, block.x])
-    first = start + int(starts[0])
-    span = sig[int(starts[0]): int(starts[-1]) + window]
-    rel = starts - int(starts[0])
-    s1 = sliding_block_sums(span, window, rel, first)
-    s2 = sliding_block_sums(span * span, window, rel, first)
-    c = np.asarray(offsets, float)
-    centred = s2 - 2.0 * c * s1 + window * c * c
-    with np.errstate(divide="ignore", invalid="ignore"):
-        amp = np.where(centred > 0, s2 / centred, np.where(s2 > 0, np.inf, 1.0))
-    return np.max(amp, axis=1)
+def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,
+                 c: np.ndarray | None, anchors: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """Normal-equation fits of consecutive windows from their hop blocks of rows (n_blocks, hop, d + 1).
 
-
-def _normal_fits(aug: np.ndarray, starts: np.ndarray, first_block: int, q: int, rem: int, hop: int, m: int,
-                 d: int, c: np.ndarray | None) -> tuple[np.ndarray, ...]:
-    """Normal-equation fits of windows whose rows are aug[s : s + m] (s in ``starts``, hop apart).
-
-    Window i = q whole hop-blocks of rows from its start + the first ``rem`` rows of the
-    next block. ``first_block``: absolute block index of starts[0] (chunks of
-    sliding_block_sums are anchored on it); ``c`` (W, d + 1): per-window column offsets
-    applied through the Gram identity. Every per-window step is a per-slice LAPACK call
-    or an elementwise / last-axis operation: a window's result is the same floating-point
-    number whichever windows share the call. Returns (theta, rss, norms, cinv, ok,
-    identity_loss): ``ok`` the windows passing the checks of ``_FastWindows``,
-    ``identity_loss`` those failing only through the centring identity's loss.
+    Window i = blocks i .. i + q - 1 + the first ``rem`` rows of block i + q (so
+    n_blocks = W - 1 + q + (rem > 0)). ``first_block``: absolute block index of block 0
+    (chunks of the sliding sums are anchored on it). ``c`` (W, d + 1): per-window
+    column offsets, applied through the Gram identity. ``anchors`` (G, d + 1), with
+    ``c``: column anchors of the absolute chunk groups g0 = first_block // q - 1, g0 + 1,
+    ...; the rows of a window of group g are taken minus anchors[g - g0] before any
+    product, so the identity only removes c - anchor (small: the anchor is a sample of
+    the window). A window spans the suffix of its group's chunk and the prefix of the
+    next: each block has two Gram matrices, one on its own chunk's anchor (suffix role)
+    and one on the previous chunk's (prefix role). Every per-window step is a per-slice
+    BLAS / LAPACK call or an elementwise / last-axis operation: a window's result is the
+    same floating-point number whichever windows share the call. Returns (theta, rss,
+    norms, cinv, ok), ``ok`` the windows passing the checks of ``_FastWindows``.
     """
-    n_win = starts.shape[0]
-    first = int(starts[0])
-    rel = (starts - first) // hop
-    n_blocks = int(rel[-1]) + q + (1 if rem else 0)
-    rows = np.zeros((n_blocks * hop, d + 1))
-    avail = aug[first: first + n_blocks * hop]
-    rows[: avail.shape[0]] = avail
-    rows = rows.reshape(n_blocks, hop, d + 1)
-    grams = sliding_block_sums(_rows_gram(rows[: int(rel[-1]) + q]), q, rel, first_block)  # (W, d+1, d+1)
-    if rem:
-        grams += _rows_gram(rows[rel + q, :rem])
+    n_blocks, hop = rows.shape[0], rows.shape[1]
+    n_win = n_blocks - q + 1 - (1 if rem else 0)
+    n_full = n_win - 1 + q
+    lead = first_block % q
+    rel = np.arange(n_win)
+    tail = rows[q: q + n_win, :rem] if rem else None
+    full = rows[:n_full]
     amplification = None
-    if c is not None:
-        sums = sliding_block_sums(_row_sums(rows[: int(rel[-1]) + q]), q, rel, first_block)  # (W, d+1)
+
+    def gram_grid(values: np.ndarray) -> np.ndarray:
+        grid, flat = _chunk_grid(n_full, q, lead, (d + 1, d + 1))
+        np.matmul(np.swapaxes(values, 1, 2), values, out=flat[lead: lead + n_full])
+        return grid
+
+    if c is None:
+        grams = _chunk_window_sums(gram_grid(full), None, q, rel + lead)
         if rem:
-            sums += _row_sums(rows[rel + q, :rem])
+            grams += _rows_gram(tail)
+    else:
+        g0 = first_block // q - 1
+        chunk = (first_block + np.arange(n_full)) // q - g0  # >= 1
+        own = full - anchors[chunk][:, None, :]
+        prev = full - anchors[chunk - 1][:, None, :]
+        group = (first_block + rel) // q - g0
+        grams = _chunk_window_sums(gram_grid(own), gram_grid(prev), q, rel + lead)
+        sums = sliding_block_sums(_row_sums(own), q, rel, first_block, _row_sums(prev))  # (W, d+1)
+        if rem:
+            tail = tail - anchors[group][:, None, :]
+            grams += _rows_gram(tail)
+            sums += _row_sums(tail)
+        c = c - anchors[group]
         cs = c[:, :, None] * sums[:, None, :]
         raw_diag = np.diagonal(grams, axis1=1, axis2=2).copy()
-        grams = grams - cs - np.swapaxes(cs, 1, 2) + m * c[:, :, None] * c[:, None, :]
+        grams -= cs
+        grams -= np.swapaxes(cs, 1, 2)
+        grams += m * c[:, :, None] * c[:, None, :]
         centred_diag = np.diagonal(grams, axis1=1, axis2=2)
         with np.errstate(divide="ignore", invalid="ignore"):
             amplification = np.where(centred_diag > 0, raw_diag / centred_diag, np.inf)
@@ -592,29 +666,74 @@ def _normal_fits(aug: np.ndarray, starts: np.ndarray, first_block: int, q: int, 
     norms = np.sqrt(np.where(ok[:, None], diag, 1.0))
     cmat = xx / (norms[:, :, None] * norms[:, None, :])
     cmat[~ok] = np.eye(d)
-    try:
-        cinv = np.linalg.inv(cmat)  # per-slice LAPACK gesv: each slice's result is its own
-    except np.linalg.LinAlgError:  # some window exactly singular: invert one by one
-        cinv = np.empty_like(cmat)
-        for i in range(n_win):
-            try:
-                cinv[i] = np.linalg.inv(cmat[i])
-            except np.linalg.LinAlgError:
-                cinv[i] = np.nan
-                ok[i] = False
-    flat_c, flat_ci = cmat.reshape(n_win, -1), cinv.reshape(n_win, -1)
-    cond = np.sqrt(_rowwise_dot(flat_c, flat_c) * _rowwise_dot(flat_ci, flat_ci))
     b = xy / norms
-    theta_s = _rowwise_dot(cinv, b[:, None, :])
-    rss = yy - _rowwise_dot(theta_s, b)
-    plain = ok & np.isfinite(cond) & (cond <= _FastWindows.max_condition) & (rss > 0) \
-        & (yy <= _FastWindows.max_cancellation * np.where(rss > 0, rss, np.inf))
+    loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
     if amplification is not None:
-        cond = cond * np.max(amplification[:, :d], axis=1)
         yy = yy * amplification[:, d]
-    ok &= np.isfinite(cond) & (cond <= _FastWindows.max_condition)
-    ok &= (rss > 0) & (yy <= _FastWindows.max_cancellation * np.where(rss > 0, rss, np.inf))
-    return theta_s / norms, rss, norms, cinv, ok, plain & ~ok
+    # cond(C) * loss <= max_condition  <=>  lambda_min(C) >= ||C||_F loss / max_condition
+    # (lambda_max <= ||C||_F), certified by a Cholesky factorisation of C - sigma I.
+    frobenius = np.sqrt(_rowwise_dot(cmat.reshape(n_win, -1), cmat.reshape(n_win, -1)))
+    with np.errstate(invalid="ignore", over="ignore"):
+        sigma = frobenius * loss / _FastWindows.max_condition
+    ok &= np.isfinite(sigma)
+    shifted = cmat.copy()
+    shifted.reshape(n_win, d * d)[:, :: d + 1] -= np.where(ok, sigma, 0.0)[:, None]  # C - sigma I
+    _, certified = _cholesky_where_possible(shifted, ok)
+    ok &= certified
+    chol, factored = _cholesky_where_possible(cmat, ok)
+    ok &= factored
+    z = _forward_substitution(chol, b)  # C theta = b: L z = b, L' theta = z
+    theta_s = _back_substitution(chol, z)
+    rss = yy - _rowwise_dot(z, z)  # b' C^-1 b = z'z, a sum of squares
+    ok &= rss > 0
+    ok &= _FastWindows.max_condition * yy <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
+    return theta_s / norms, rss, norms, cmat, ok
+
+
+def _cholesky_where_possible(a: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(L, ok): lower Cholesky factors of the slices ``wanted``, and which were positive definite.
+
+    One batched LAPACK potrf per slice; a batch with a failing slice is split in halves
+    until the failures are isolated (the factor of a slice is its own, whatever batch).
+    Slices not wanted or not positive definite get NaN.
+    """
+    if np.all(wanted):
+        try:
+            return np.linalg.cholesky(a), np.ones(a.shape[0], dtype=bool)
+        except np.linalg.LinAlgError:
+            pass
+    out = np.full(a.shape, np.nan)
+    ok = np.zeros(a.shape[0], dtype=bool)
+
+    def factor(idx: np.ndarray) -> None:
+        if idx.size == 0:
+            return
+        try:
+            out[idx] = np.linalg.cholesky(a[idx])
+            ok[idx] = True
+        except np.linalg.LinAlgError:
+            if idx.size > 1:
+                factor(idx[: idx.size // 2])
+                factor(idx[idx.size // 2:])
+
+    factor(np.flatnonzero(wanted))
+    return out, ok
+
+
+def _forward_substitution(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z with L z = b per slice (L lower triangular), vectorised over the slices."""
+    z = np.empty_like(b)
+    for i in range(b.shape[1]):
+        z[:, i] = (b[:, i] - _rowwise_dot(chol[:, i, :i], z[:, :i])) / chol[:, i, i]
+    return z
+
+
+def _back_substitution(chol: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """theta with L' theta = z per slice (L lower triangular), vectorised over the slices."""
+    theta = np.empty_like(z)
+    for i in range(z.shape[1] - 1, -1, -1):
+        theta[:, i] = (z[:, i] - _rowwise_dot(chol[:, i + 1:, i], theta[:, i + 1:])) / chol[:, i, i]
+    return theta
 
 
 def _update_many(self: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,

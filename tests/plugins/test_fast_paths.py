@@ -124,6 +124,46 @@ def test_batch_window_fits_of_centred_windows_equal_fits_of_the_centred_data():
         np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-9)
 
 
+def _plateau_signals(rng, n, k, level, noise=1e-3):
+    """Smooth plateau transitions (the reference workload's hard windows) at offset ``level``:
+    inputs ramp between random levels, y is a first-order lag of their sum, small noise."""
+    knots = np.linspace(0, n, 6).astype(int)
+    x = np.zeros((n, k))
+    for j in range(k):
+        levels = rng.uniform(-1.0, 1.0, knots.size)
+        x[:, j] = np.interp(np.arange(n), knots + rng.integers(-20, 20, knots.size), levels)
+    x += noise * rng.standard_normal((n, k))
+    y = np.zeros(n)
+    for t in range(1, n):
+        y[t] = 0.95 * y[t - 1] + 0.05 * x[t - 1].sum() + noise * rng.standard_normal()
+    return y + level, x + level
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 1e3, 1e6]), hop=st.integers(5, 25))
+def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the_exact_fits(seed, level, hop):
+    """Windows centred on their means (the normaliser's ``center``), signals far from zero and
+    nearly collinear lags: the anchored, lag-differenced normal equations give the QR fits
+    (theta within 1e-7 of its largest entry, noise variance within 1e-7 relative) and keep
+    most windows on the fast path."""
+    rng = np.random.default_rng(seed)
+    y, x = _plateau_signals(rng, 1600, 2, level)
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1600, 2))], ArxOrders(2, (2, 2))))
+    window = 400
+    ends = np.arange(window, 1601, hop)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
+    stack = tracker.update_many(block, window, hop, window, offsets)
+    for i, e in enumerate(ends):
+        w = block.slice(e - window, e)
+        ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), window)
+        np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
+        np.testing.assert_allclose(stack.noise_variances[i], ref.noise_variance, rtol=1e-7)
+    assert len(stack._exact) <= len(stack) // 4, f"{len(stack._exact)} of {len(stack)} windows refitted by QR"
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 10_000), n=st.integers(1, 60), q=st.integers(1, 12))
 def test_sliding_block_sums_equal_direct_sums(seed, n, q):

@@ -668,26 +668,38 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     cmat[~ok] = np.eye(d)
     b = xy / norms
     loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
-    if amplification is not None:
-        yy = yy * amplification[:, d]
-    # cond(C) * loss <= max_condition  <=>  lambda_min(C) >= ||C||_F loss / max_condition
-    # (lambda_max <= ||C||_F), certified by a Cholesky factorisation of C - sigma I.
-    frobenius = np.sqrt(_rowwise_dot(cmat.reshape(n_win, -1), cmat.reshape(n_win, -1)))
-    with np.errstate(invalid="ignore", over="ignore"):
-        sigma = frobenius * loss / _FastWindows.max_condition
-    ok &= np.isfinite(sigma)
-    shifted = cmat.copy()
-    shifted.reshape(n_win, d * d)[:, :: d + 1] -= np.where(ok, sigma, 0.0)[:, None]  # C - sigma I
-    _, certified = _cholesky_where_possible(shifted, ok)
-    ok &= certified
+    yy_loss = yy if amplification is None else yy * amplification[:, d]  # for the RSS test only
+    # C = L L' (per-slice LAPACK potrf; not positive definite: refit), M = L^-1. Then
+    # theta = M' M b, b' C^-1 b = |M b|^2 (a sum of squares) and, as lambda_max <= ||C||_F
+    # and ||C^-1||_2 <= trace(C^-1) = ||M||_F^2, kappa = ||C||_F ||M||_F^2 >= cond_2(C).
     chol, factored = _cholesky_where_possible(cmat, ok)
     ok &= factored
-    z = _forward_substitution(chol, b)  # C theta = b: L z = b, L' theta = z
-    theta_s = _back_substitution(chol, z)
-    rss = yy - _rowwise_dot(z, z)  # b' C^-1 b = z'z, a sum of squares
-    ok &= rss > 0
-    ok &= _FastWindows.max_condition * yy <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
+    if not np.all(ok):
+        chol[~ok] = np.eye(d)
+    inv_chol = _lower_triangular_inverse(chol)
+    # einsum sums within each slice in a fixed order (each window's own numbers)
+    z = np.einsum("wij,wj->wi", inv_chol, b)  # M b
+    theta_s = np.einsum("wji,wj->wi", inv_chol, z)  # M' (M b)
+    kappa = np.sqrt(np.einsum("wij,wij->w", cmat, cmat)) * np.einsum("wij,wij->w", inv_chol, inv_chol) * loss
+    rss = yy - np.einsum("wi,wi->w", z, z)
+    ok &= np.isfinite(kappa) & (kappa <= _FastWindows.max_condition) & (rss > 0)
+    ok &= kappa * yy_loss <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
     return theta_s / norms, rss, norms, cmat, ok
+
+
+def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:
+    """M = L^-1 per slice (L lower triangular, non-zero diagonal), by forward substitution
+    vectorised over the slices: row i of M is (e_i - sum_(k<i) L_ik M_k) / L_ii (einsum's
+    sum over k within each slice: each slice's own numbers, whatever the batch)."""
+    n, d, _ = chol.shape
+    inv = np.zeros_like(chol)
+    inv_diag = 1.0 / np.diagonal(chol, axis1=1, axis2=2)
+    inv[:, 0, 0] = inv_diag[:, 0]
+    for i in range(1, d):
+        acc = np.einsum("wk,wkj->wj", chol[:, i, :i], inv[:, :i, :i])
+        inv[:, i, :i] = -acc * inv_diag[:, i, None]
+        inv[:, i, i] = inv_diag[:, i]
+    return inv
 
 
 def _cholesky_where_possible(a: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -718,22 +730,6 @@ def _cholesky_where_possible(a: np.ndarray, wanted: np.ndarray) -> tuple[np.ndar
 
     factor(np.flatnonzero(wanted))
     return out, ok
-
-
-def _forward_substitution(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """z with L z = b per slice (L lower triangular), vectorised over the slices."""
-    z = np.empty_like(b)
-    for i in range(b.shape[1]):
-        z[:, i] = (b[:, i] - _rowwise_dot(chol[:, i, :i], z[:, :i])) / chol[:, i, i]
-    return z
-
-
-def _back_substitution(chol: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """theta with L' theta = z per slice (L lower triangular), vectorised over the slices."""
-    theta = np.empty_like(z)
-    for i in range(z.shape[1] - 1, -1, -1):
-        theta[:, i] = (z[:, i] - _rowwise_dot(chol[:, i + 1:, i], theta[:, i + 1:])) / chol[:, i, i]
-    return theta
 
 
 def _update_many(self: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,

@@ -285,12 +285,16 @@ class SpectralEnergy(StageBase):
     def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
         """(W, k): ``compute`` of many models of the same orders at once (optional batched method).
 
-        F_j = B_j / A of every model on the grid points where some weight is non-zero,
-        as sums over i of theta_i times the powers w^i of w = exp(-i omega) (instead of
-        Horner per model); same values within 1e-12 relative. Every operation is
-        elementwise or a reduction along one row, so a window's values do not depend on
-        the other windows of the call (no (W, d) @ (d, n) BLAS product, whose per-row
-        result may change with W): bitwise reproducible across batchings.
+        Per input j, on the grid points of its band only: with A = 1 - sum a_p w^p and
+        B_j = sum b_l w^l (w = exp(-i omega)), the real and imaginary parts of
+        P_j = B_j - F0_j A (variant "difference"; B_j for "energy-variation") and of A are
+        affine in the model's (a, b_j), so one matrix product (W, r0 + r_j + 1) @
+        (r0 + r_j + 1, 4 n_j) gives them all; then |F_j - F0_j|^2 = |P_j|^2 / |A|^2
+        (eq. 6) elementwise and a per-row sum over the band. Same values as ``compute``
+        within ~1e-12 relative (tests: 1e-9). Bitwise reproducible across batchings: a
+        row of a BLAS product (M >= 2 rows; one row is padded to two, a one-row product
+        takes another kernel) depends on that row alone, and the rest is elementwise or a
+        reduction along one row.
         """
         n_win = len(models)
         names = self.input_names_
@@ -306,48 +310,79 @@ class SpectralEnergy(StageBase):
         input_columns(names, windows[0].input_names, "window")
         rows = input_columns(names, model_names, "model")
         rows0 = input_columns(names, reference.input_names, "reference model")
-        cols = np.flatnonzero(np.any(self.weights_ > 0, axis=0))
         out = np.zeros((n_win, len(names)))
-        if cols.size == 0 or not names:
+        if not names:
             return out
-        grid = self.grid_[cols]
-        w = np.exp(-1j * grid)
-        powers = w[None, :] ** np.arange(orders.max_lag + 1)[:, None]  # (max_lag + 1, n)
+        thetas = np.asarray(thetas, float)
+        if n_win == 1:  # a one-row product goes through gemv, not gemm: pad to two rows
+            thetas = np.vstack([thetas, thetas])
         r0 = orders.r0
+        offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)])
+        energy_variation = self.variant == "energy-variation"
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            a_w = 1.0 - _rows_times(thetas[:, :r0], powers[1: r0 + 1])  # A(w) = 1 - sum a_i w^i
-            f = np.zeros((n_win, orders.k, cols.size), dtype=complex)
-            offset = r0
-            for j, (r, n) in enumerate(zip(orders.rb, orders.delays)):
-                if r > 0:
-                    f[:, j] = _rows_times(thetas[:, offset: offset + r], powers[n: n + r]) / a_w  # B_j / A
-                offset += r
-            f = f[:, rows]
-            f0 = reference.frequency_response(grid)[rows0]
-            weights = self.weights_[:, cols]
-            kernel = np.where(weights > 0, weights * self.spectra_[:, cols], 0.0)
-            if self.variant == "energy-variation":
-                g = f.real**2 + f.imag**2 - (f0.real**2 + f0.imag**2)
-            else:
-                diff = f - f0
-                g = diff.real**2 + diff.imag**2  # |F_j - F0_j|^2, eq. (6)
-            values = np.sum(g * kernel, axis=-1)  # per-row reduction over the grid
-            if not np.all(np.isfinite(values)):  # outside the band, ignore whatever g is (as compute)
-                g = np.where(weights > 0, g, 0.0)
-                values = np.sum(g * kernel, axis=-1)
-        return finite(values)
+            for out_col, (j, j0) in enumerate(zip(rows, rows0)):
+                band = np.flatnonzero(self.weights_[out_col] > 0)
+                if band.size == 0:
+                    continue
+                omega = self.grid_[band]
+                kernel = self.weights_[out_col, band] * self.spectra_[out_col, band]
+                f0 = reference.frequency_response(omega)[j0]
+                r, delay = orders.rb[j], orders.delays[j]
+                coefs = np.empty((thetas.shape[0], r0 + r + 1))
+                coefs[:, :r0] = thetas[:, :r0]
+                coefs[:, r0: r0 + r] = thetas[:, offsets[j]: offsets[j] + r]
+                coefs[:, -1] = 1.0
+                basis = _response_basis(omega, r0, delay, r, None if energy_variation else f0)
+                f0_energy = f0.real**2 + f0.imag**2
+                n = band.size
+                # Tiles of windows keep the (tile, 4 n) products in cache; a tile of one row
+                # would take the gemv kernel, so the last tile is never shorter than two.
+                tile = max(2, _SPECTRAL_TILE_ELEMENTS // (4 * n))
+                cuts = list(range(0, coefs.shape[0], tile))
+                if len(cuts) > 1 and coefs.shape[0] - cuts[-1] < 2:
+                    cuts.pop()
+                for a, b in zip(cuts, cuts[1:] + [coefs.shape[0]]):
+                    parts = coefs[a:b] @ basis  # (tile, 4 n): Re P, Im P, Re A, Im A
+                    np.square(parts, out=parts)
+                    num = parts[:, :n] + parts[:, n: 2 * n]  # |P_j|^2
+                    den = parts[:, 2 * n: 3 * n] + parts[:, 3 * n:]  # |A|^2
+                    np.divide(num, den, out=num)
+                    if energy_variation:
+                        num -= f0_energy  # |F_j|^2 - |F0_j|^2
+                    num *= kernel
+                    out[a: min(b, n_win), out_col] = np.sum(num, axis=-1)[: max(0, min(b, n_win) - a)]
+        return finite(out)
 
 
-def _rows_times(coefs: np.ndarray, powers: np.ndarray) -> np.ndarray:
-    """(W, r) x (r, n) -> (W, n): sum_i coefs[:, i] powers[i], accumulated in order i = 0..r-1.
+_SPECTRAL_TILE_ELEMENTS = 1 << 16  # doubles per (tile, 4 n) product: 512 kB, within a core's L2
 
-    Elementwise operations only, so row w's result depends on row w alone (a matrix
-    product would use gemv for one row and gemm kernels for several).
+
+def _response_basis(omega: np.ndarray, r0: int, delay: int, r: int, f0: np.ndarray | None) -> np.ndarray:
+    """(r0 + r + 1, 4 n): rows for a_1..a_r0, b_1..b_r and the constant 1; columns Re P, Im P, Re A, Im A.
+
+    w^p = cos(p omega) - i sin(p omega). A = 1 - sum a_p w^p; B = sum b_l w^(delay + l - 1).
+    P = B - F0 A when ``f0`` is given, else P = B. Every entry is an exact expansion of
+    those products (no approximation): the matrix product with (a, b, 1) is P and A.
     """
-    out = np.zeros((coefs.shape[0], powers.shape[1]), dtype=np.result_type(coefs, powers))
-    for i in range(coefs.shape[1]):
-        out += coefs[:, i, None] * powers[i]
-    return out
+    n = omega.size
+    basis = np.zeros((r0 + r + 1, 4 * n))
+    re_p, im_p, re_a, im_a = (slice(i * n, (i + 1) * n) for i in range(4))
+    for p in range(1, r0 + 1):
+        c, s = np.cos(p * omega), np.sin(p * omega)
+        basis[p - 1, re_a] = -c  # -a_p w^p = -a_p cos + i a_p sin
+        basis[p - 1, im_a] = s
+        if f0 is not None:  # -F0 A contains + F0 a_p w^p
+            basis[p - 1, re_p] = f0.real * c + f0.imag * s
+            basis[p - 1, im_p] = f0.imag * c - f0.real * s
+    for i in range(r):
+        lag = delay + i
+        basis[r0 + i, re_p] = np.cos(lag * omega)
+        basis[r0 + i, im_p] = -np.sin(lag * omega)
+    basis[-1, re_a] = 1.0
+    if f0 is not None:
+        basis[-1, re_p] = -f0.real
+        basis[-1, im_p] = -f0.imag
+    return basis
 
 
 class EnergyVariation(SpectralEnergy):

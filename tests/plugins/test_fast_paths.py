@@ -139,9 +139,10 @@ def _plateau_signals(rng, n, k, level, noise=1e-3):
     return y + level, x + level
 
 
-@settings(max_examples=10, deadline=None)
-@given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 1e3, 1e6]), hop=st.integers(5, 25))
-def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the_exact_fits(seed, level, hop):
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 1e3, 1e6]), hop=st.integers(5, 25),
+       r0=st.sampled_from([0, 1, 2]))
+def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the_exact_fits(seed, level, hop, r0):
     """Windows centred on their means (the normaliser's ``center``), signals far from zero and
     nearly collinear lags: the anchored, lag-differenced normal equations give the QR fits
     (theta within 1e-7 of its largest entry, noise variance within 1e-7 relative) and keep
@@ -150,7 +151,7 @@ def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the
     y, x = _plateau_signals(rng, 1600, 2, level)
     block = _block(y, x)
     est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1600, 2))], ArxOrders(2, (2, 2))))
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1600, 2))], ArxOrders(r0, (2, 2))))
     window = 400
     ends = np.arange(window, 1601, hop)
     sig = np.column_stack([y, x])
@@ -161,7 +162,8 @@ def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the
         ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), window)
         np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
         np.testing.assert_allclose(stack.noise_variances[i], ref.noise_variance, rtol=1e-7)
-    assert len(stack._exact) <= len(stack) // 4, f"{len(stack._exact)} of {len(stack)} windows refitted by QR"
+    if r0 > 0:  # without an AR part the target keeps its offset (not differenced): more refits
+        assert len(stack._exact) <= len(stack) // 4, f"{len(stack._exact)} of {len(stack)} windows refitted by QR"
 
 
 @settings(max_examples=20, deadline=None)

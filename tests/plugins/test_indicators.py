@@ -276,6 +276,54 @@ def test_spectral_energy_of_a_pole_on_the_unit_circle_is_capped_finite():
     assert np.all(np.isfinite(values)) and np.all(values <= VALUE_CAP)
 
 
+def _perturbed(model: ArxModel, n: int, seed: int, scale: float = 0.02) -> list[ArxModel]:
+    rng = np.random.default_rng(seed)
+    return [model.with_theta(model.theta + scale * rng.standard_normal(model.theta.size)) for _ in range(n)]
+
+
+@settings(max_examples=25, deadline=None)
+@given(model=stable_models(), reference=stable_models(), seed=st.integers(0, 1000),
+       variant=st.sampled_from(["difference", "energy-variation", "peaks"]))
+def test_batched_spectral_energy_equals_the_per_model_integral(model, reference, seed, variant):
+    """compute_many (|P|^2 / |A|^2 from one matrix product per input) = compute (complex F_j on
+    the grid) within 1e-9 relative to the largest value (observed ~1e-13; the two evaluate
+    the same integrand by different roundings)."""
+    stage = fitted_spectral(variant)
+    models = _perturbed(model, 7, seed)
+    windows = [calibration_block()] * len(models)
+    batched = stage.compute_many(models, reference, windows)
+    one_by_one = np.vstack([stage.compute(m, reference, calibration_block()) for m in models])
+    scale = max(1.0, float(np.max(np.abs(one_by_one))))
+    np.testing.assert_allclose(batched, one_by_one, rtol=1e-9, atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("variant", ["difference", "energy-variation"])
+def test_batched_spectral_energy_of_a_window_does_not_depend_on_the_other_windows(variant):
+    """Bitwise: a model's row is the same whether it is computed alone, with one neighbour or
+    within a long stack spanning several tiles (the batched monitor relies on it)."""
+    from loopwatch.plugins.estimators.batch import ModelStack
+
+    stage = fitted_spectral(variant)
+    models = _perturbed(REFERENCE, 700, 3)
+    stack = ModelStack.from_models(models)
+    stack = ModelStack(stack.orders, stack.input_names, stack.thetas, stack.noise_variances, stack.n_samples)
+    windows = [calibration_block()] * len(models)
+    whole = stage.compute_many(stack, REFERENCE, windows)
+    for a, b in [(0, 1), (5, 6), (5, 7), (10, 13), (250, 699), (699, 700)]:
+        part = ModelStack(stack.orders, stack.input_names, stack.thetas[a:b], stack.noise_variances[a:b],
+                          stack.n_samples[a:b])
+        assert np.array_equal(stage.compute_many(part, REFERENCE, windows[a:b]), whole[a:b]), (a, b)
+
+
+def test_batched_spectral_energy_of_a_pole_on_the_unit_circle_is_capped_finite():
+    integrator = REFERENCE.with_theta(np.array([1.0, 0.0, 1.0, 1.0, 0.0]))  # A(1) = 0, REFERENCE's orders
+    stage = SpectralEnergy(bandwidth=1.0).fit(REFERENCE, [calibration_block()])
+    values = stage.compute_many([integrator, REFERENCE], REFERENCE, [calibration_block()] * 2)
+    assert np.all(np.isfinite(values)) and np.all(values <= VALUE_CAP)
+    np.testing.assert_allclose(values[1], 0.0, atol=1e-25)  # P = B - F0 A to rounding (~1e-31)
+    np.testing.assert_array_equal(values[0], stage.compute(integrator, REFERENCE, calibration_block()))
+
+
 def test_window_with_permuted_inputs_is_matched_by_name():
     stage = fitted_spectral("difference")
     block = calibration_block()

@@ -553,11 +553,11 @@ def windows_least_squares(
         g0 = first_block // q - 1
         n_groups = (first_block + n_win - 1 + q - 1) // q - g0 + 1
         anchors = np.zeros((n_groups, d + 1))
-        signals = np.column_stack([block.y, block.x])
         for g in range(n_groups):
             t = ((g0 + g + 1) * q - 1) * hop + phase - int(block.start)
             if 0 <= t < n:
-                anchors[g] = signals[t, cols] * level
+                sample = np.concatenate([[block.y[t]], block.x[t]])
+                anchors[g] = sample[cols] * level
         c = np.asarray(offsets, float)[:, cols] * level
     # Windows in batches of whole groups (absolute, so a window's batch-mates never change
     # its numbers: every step is per window or per absolute chunk).
@@ -565,9 +565,9 @@ def windows_least_squares(
     per_batch = _FastWindows.batch_groups
     cuts = np.flatnonzero(np.diff(group_of // per_batch)) + 1
     ok = np.zeros(n_win, dtype=bool)
-    cmats = np.full((n_win, d, d), np.nan)
-    norms = np.ones((n_win, d))
-    for idx in np.split(np.arange(n_win), cuts):
+    batches = np.split(np.arange(n_win), cuts)
+    kept: list[tuple[np.ndarray, np.ndarray]] = []  # per batch (cmat, norms), for covariances on demand
+    for idx in batches:
         a = int(starts[idx[0]])
         n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
         rows = np.zeros((n_blocks * hop, d + 1))
@@ -587,15 +587,18 @@ def windows_least_squares(
         thetas[idx[good]] = theta[good]
         nv[idx[good]] = rss[good] / m
         ok[idx] = good
-        cmats[idx] = cm
-        norms[idx] = nrm
+        kept.append((cm, nrm))
     wmse[ok] = nv[ok]
     transform = np.eye(d)
     transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
 
+    firsts = np.array([int(idx[0]) for idx in batches])
+
     def covariance(i: int) -> np.ndarray:
-        cinv = np.linalg.inv(cmats[i])  # on demand: the fits themselves need no inverse
-        return transform @ (nv[i] * cinv / np.outer(norms[i], norms[i])) @ transform.T
+        k = int(np.searchsorted(firsts, i, side="right")) - 1
+        cm, nrm = kept[k][0][i - firsts[k]], kept[k][1][i - firsts[k]]
+        cinv = np.linalg.inv(cm)  # on demand: the fits themselves need no inverse
+        return transform @ (nv[i] * cinv / np.outer(nrm, nrm)) @ transform.T
 
     stack._covariances = covariance
     for i in np.flatnonzero(~ok):
@@ -660,6 +663,17 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         centred_diag = np.diagonal(grams, axis1=1, axis2=2)
         with np.errstate(divide="ignore", invalid="ignore"):
             amplification = np.where(centred_diag > 0, raw_diag / centred_diag, np.inf)
+    loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
+    target_loss = np.ones(n_win) if amplification is None else amplification[:, d]
+    if _solve_compiled is not None:
+        theta_s = np.empty((n_win, d))
+        rss = np.empty(n_win)
+        norms = np.empty((n_win, d))
+        cmat = np.empty((n_win, d, d))
+        ok = np.empty(n_win, dtype=np.bool_)
+        _solve_compiled(np.ascontiguousarray(grams), loss, target_loss, _FastWindows.max_condition,
+                        _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
+        return theta_s / norms, rss, norms, cmat, ok
     xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
     diag = np.diagonal(xx, axis1=1, axis2=2)
     ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
@@ -667,8 +681,7 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     cmat = xx / (norms[:, :, None] * norms[:, None, :])
     cmat[~ok] = np.eye(d)
     b = xy / norms
-    loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
-    yy_loss = yy if amplification is None else yy * amplification[:, d]  # for the RSS test only
+    yy_loss = yy * target_loss  # for the RSS test only
     # C = L L' (per-slice LAPACK potrf; not positive definite: refit), M = L^-1. Then
     # theta = M' M b, b' C^-1 b = |M b|^2 (a sum of squares) and, as lambda_max <= ||C||_F
     # and ||C^-1||_2 <= trace(C^-1) = ||M||_F^2, kappa = ||C||_F ||M||_F^2 >= cond_2(C).
@@ -685,6 +698,101 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     ok &= np.isfinite(kappa) & (kappa <= _FastWindows.max_condition) & (rss > 0)
     ok &= kappa * yy_loss <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
     return theta_s / norms, rss, norms, cmat, ok
+
+
+def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
+                        theta, rss, norms, cmat, ok):  # pragma: no cover - compiled by numba
+    """The numpy path of ``_normal_fits`` after the Gram matrices, window by window in loops.
+
+    Same steps and tests (equilibration, Cholesky, M = L^-1, theta = M'M b,
+    RSS = t't - |M b|^2, kappa = ||C||_F ||M||_F^2 * loss); each window's numbers
+    depend on its Gram matrix alone (sums in a fixed order). In place on the outputs.
+    """
+    n_win = grams.shape[0]
+    d = grams.shape[1] - 1
+    chol = np.zeros((d, d))
+    inv = np.zeros((d, d))
+    b = np.empty(d)
+    z = np.empty(d)
+    for w in range(n_win):
+        good = True
+        for i in range(d + 1):
+            for j in range(d + 1):
+                if not np.isfinite(grams[w, i, j]):
+                    good = False
+        for i in range(d):
+            if not grams[w, i, i] > 0.0:
+                good = False
+        theta[w, :] = np.nan
+        rss[w] = np.nan
+        if not good:
+            norms[w, :] = 1.0
+            cmat[w, :, :] = 0.0
+            for i in range(d):
+                cmat[w, i, i] = 1.0
+            ok[w] = False
+            continue
+        for i in range(d):
+            norms[w, i] = np.sqrt(grams[w, i, i])
+        frob = 0.0
+        for i in range(d):
+            b[i] = grams[w, i, d] / norms[w, i]
+            for j in range(d):
+                cij = grams[w, i, j] / (norms[w, i] * norms[w, j])
+                cmat[w, i, j] = cij
+                frob += cij * cij
+        for j in range(d):  # Cholesky C = L L'
+            s = cmat[w, j, j]
+            for k in range(j):
+                s -= chol[j, k] * chol[j, k]
+            if not s > 0.0:
+                good = False
+                break
+            chol[j, j] = np.sqrt(s)
+            for i in range(j + 1, d):
+                s = cmat[w, i, j]
+                for k in range(j):
+                    s -= chol[i, k] * chol[j, k]
+                chol[i, j] = s / chol[j, j]
+        if not good:
+            ok[w] = False
+            continue
+        inv_frob = 0.0
+        for i in range(d):  # M = L^-1, row by row
+            inv[i, i] = 1.0 / chol[i, i]
+            for j in range(i):
+                s = 0.0
+                for k in range(j, i):
+                    s += chol[i, k] * inv[k, j]
+                inv[i, j] = -s * inv[i, i]
+            for j in range(i + 1):
+                inv_frob += inv[i, j] * inv[i, j]
+        zz = 0.0
+        for i in range(d):
+            s = 0.0
+            for j in range(i + 1):
+                s += inv[i, j] * b[j]
+            z[i] = s
+            zz += s * s
+        for i in range(d):
+            s = 0.0
+            for j in range(i, d):
+                s += inv[j, i] * z[j]
+            theta[w, i] = s
+        yy = grams[w, d, d]
+        r = yy - zz
+        rss[w] = r
+        kappa = np.sqrt(frob) * inv_frob * loss[w]
+        ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
+                 and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
+    import numba as _numba
+
+    _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _solve_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

@@ -1,7 +1,9 @@
 """The fast monitoring paths give the reference paths' answers (specs/performance.md).
 
 Tolerances: batch window fits vs the per-window QR fit: theta within 1e-7 relative
-(the fast path's own checks keep it near 1e-10), noise variance within 1e-7 relative;
+(the fast path's own checks bound it by ~1e-9: kappa <= 1e7), noise variance within
+1e-7 relative (bound kappa t't / RSS <= 1e9, i.e. ~2e-7 formally, ~1e-8 as measured);
+both the numpy and the numba-compiled per-window solve (when numba is installed);
 Kalman "fast" vs filterpy: theta within 1e-9 relative; batched monitor vs the
 per-window monitor: same keys, skips and reasons, floats within 1e-6 relative + 1e-8;
 batched monitor fed whole, sample by sample or in random chunks: bit-identical records
@@ -10,6 +12,7 @@ batched monitor fed whole, sample by sample or in random chunks: bit-identical r
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 
 import numpy as np
@@ -19,9 +22,26 @@ from hypothesis import strategies as st
 
 from loopwatch.arx import ArxOrders
 from loopwatch.errors import EstimationError
+from loopwatch.plugins.estimators import batch
 from loopwatch.plugins.estimators.batch import BatchArxEstimator, sliding_block_sums
 from loopwatch.plugins.estimators.kalman import KalmanArx, kalman_fast_steps
 from loopwatch.types import SignalBlock
+
+
+ENGINES = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    batch._solve_compiled is None, reason="numba not installed (optional extra loopwatch[fast])"))]
+
+
+@contextlib.contextmanager
+def solve_engine(engine):
+    """The window fits' per-window solve: the numpy steps or the numba-compiled loop."""
+    saved = batch._solve_compiled
+    if engine == "numpy":
+        batch._solve_compiled = None
+    try:
+        yield
+    finally:
+        batch._solve_compiled = saved
 
 
 def _block(y, x, start=0):
@@ -64,64 +84,74 @@ def _window_yx(block, a, b):
     return block.y[a:b], block.x[a:b]
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @settings(max_examples=15, deadline=None)
 @given(seed=st.integers(0, 10_000), window=st.integers(60, 160), hop=st.integers(4, 30),
        r0=st.integers(0, 3), r1=st.integers(0, 3), r2=st.integers(1, 3))
-def test_batch_window_fits_equal_per_window_least_squares(seed, window, hop, r0, r1, r2):
-    rng = np.random.default_rng(seed)
-    y, x = _arx_signals(rng, 600, 2)
-    block = _block(y, x)
-    orders = ArxOrders(r0, (r1, r2), (0, 1))
-    est = BatchArxEstimator(min_rows_per_parameter=2)
-    tracker = est.tracker(est.fit([block], orders))
-    _check_same_fits(tracker, block, window, hop, window + int(rng.integers(0, hop)))
+def test_batch_window_fits_equal_per_window_least_squares(seed, window, hop, r0, r1, r2, engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(seed)
+        y, x = _arx_signals(rng, 600, 2)
+        block = _block(y, x)
+        orders = ArxOrders(r0, (r1, r2), (0, 1))
+        est = BatchArxEstimator(min_rows_per_parameter=2)
+        tracker = est.tracker(est.fit([block], orders))
+        _check_same_fits(tracker, block, window, hop, window + int(rng.integers(0, hop)))
 
 
-def test_batch_window_fits_with_large_offsets_fall_back_to_the_exact_fit():
-    rng = np.random.default_rng(3)
-    y, x = _arx_signals(rng, 3000, 3, offset=1e6)
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 2, 2))))
-    stack = _check_same_fits(tracker, block, 500, 20, 500)
-    assert len(stack._exact) == len(stack)  # every window refitted by QR: the Gram is too ill-conditioned
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batch_window_fits_with_large_offsets_fall_back_to_the_exact_fit(engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(3)
+        y, x = _arx_signals(rng, 3000, 3, offset=1e6)
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 2, 2))))
+        stack = _check_same_fits(tracker, block, 500, 20, 500)
+        assert len(stack._exact) == len(stack)  # every window refitted by QR: the Gram is too ill-conditioned
 
 
-def test_batch_window_fits_report_a_constant_input_like_the_exact_fit():
-    rng = np.random.default_rng(4)
-    y, x = _arx_signals(rng, 1500, 2, constant_input=1)
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1500, 2))], ArxOrders(1, (2, 2))))
-    stack = _check_same_fits(tracker, block, 400, 20, 400)
-    assert len(stack.errors) == len(stack) and "constant" in str(stack.errors[0])
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batch_window_fits_report_a_constant_input_like_the_exact_fit(engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(4)
+        y, x = _arx_signals(rng, 1500, 2, constant_input=1)
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1500, 2))], ArxOrders(1, (2, 2))))
+        stack = _check_same_fits(tracker, block, 400, 20, 400)
+        assert len(stack.errors) == len(stack) and "constant" in str(stack.errors[0])
 
 
-def test_batch_window_fits_refit_only_the_ill_conditioned_windows():
-    rng = np.random.default_rng(5)
-    y, x = _arx_signals(rng, 2000, 2)
-    x[1000:1400, 1] = x[1000:1400, 0]  # collinear inputs in the middle of the recording
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2000, 2))], ArxOrders(1, (2, 2))))
-    stack = _check_same_fits(tracker, block, 300, 25, 300)
-    assert 0 < len(stack.errors) + len(stack._exact) < len(stack)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batch_window_fits_refit_only_the_ill_conditioned_windows(engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(5)
+        y, x = _arx_signals(rng, 2000, 2)
+        x[1000:1400, 1] = x[1000:1400, 0]  # collinear inputs in the middle of the recording
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2000, 2))], ArxOrders(1, (2, 2))))
+        stack = _check_same_fits(tracker, block, 300, 25, 300)
+        assert 0 < len(stack.errors) + len(stack._exact) < len(stack)
 
 
-def test_batch_window_fits_of_centred_windows_equal_fits_of_the_centred_data():
-    rng = np.random.default_rng(6)
-    y, x = _arx_signals(rng, 1200, 2, offset=3.0)
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 1))))
-    ends = np.arange(300, 1201, 30)
-    sig = np.column_stack([y, x])
-    offsets = np.stack([sig[e - 300:e].mean(axis=0) for e in ends])
-    stack = tracker.update_many(block, 300, 30, 300, offsets)
-    for i, e in enumerate(ends):
-        w = block.slice(e - 300, e)
-        ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), 300)
-        np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-9)
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batch_window_fits_of_centred_windows_equal_fits_of_the_centred_data(engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(6)
+        y, x = _arx_signals(rng, 1200, 2, offset=3.0)
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([block], ArxOrders(2, (2, 1))))
+        ends = np.arange(300, 1201, 30)
+        sig = np.column_stack([y, x])
+        offsets = np.stack([sig[e - 300:e].mean(axis=0) for e in ends])
+        stack = tracker.update_many(block, 300, 30, 300, offsets)
+        for i, e in enumerate(ends):
+            w = block.slice(e - 300, e)
+            ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), 300)
+            np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-9)
 
 
 def _plateau_signals(rng, n, k, level, noise=1e-3):
@@ -139,31 +169,33 @@ def _plateau_signals(rng, n, k, level, noise=1e-3):
     return y + level, x + level
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 10_000), level=st.sampled_from([0.0, 1e3, 1e6]), hop=st.integers(5, 25),
        r0=st.sampled_from([0, 1, 2]))
-def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the_exact_fits(seed, level, hop, r0):
+def test_centred_window_fits_with_large_offsets_and_smooth_transitions_equal_the_exact_fits(seed, level, hop, r0, engine):
     """Windows centred on their means (the normaliser's ``center``), signals far from zero and
     nearly collinear lags: the anchored, lag-differenced normal equations give the QR fits
     (theta within 1e-7 of its largest entry, noise variance within 1e-7 relative) and keep
     most windows on the fast path."""
-    rng = np.random.default_rng(seed)
-    y, x = _plateau_signals(rng, 1600, 2, level)
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1600, 2))], ArxOrders(r0, (2, 2))))
-    window = 400
-    ends = np.arange(window, 1601, hop)
-    sig = np.column_stack([y, x])
-    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
-    stack = tracker.update_many(block, window, hop, window, offsets)
-    for i, e in enumerate(ends):
-        w = block.slice(e - window, e)
-        ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), window)
-        np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
-        np.testing.assert_allclose(stack.noise_variances[i], ref.noise_variance, rtol=1e-7)
-    if r0 > 0:  # without an AR part the target keeps its offset (not differenced): more refits
-        assert len(stack._exact) <= len(stack) // 4, f"{len(stack._exact)} of {len(stack)} windows refitted by QR"
+    with solve_engine(engine):
+        rng = np.random.default_rng(seed)
+        y, x = _plateau_signals(rng, 1600, 2, level)
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1600, 2))], ArxOrders(r0, (2, 2))))
+        window = 400
+        ends = np.arange(window, 1601, hop)
+        sig = np.column_stack([y, x])
+        offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
+        stack = tracker.update_many(block, window, hop, window, offsets)
+        for i, e in enumerate(ends):
+            w = block.slice(e - window, e)
+            ref = tracker.update(w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:]), window)
+            np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
+            np.testing.assert_allclose(stack.noise_variances[i], ref.noise_variance, rtol=1e-7)
+        if r0 > 0:  # without an AR part the target keeps its offset (not differenced): more refits
+            assert len(stack._exact) <= len(stack) // 4, f"{len(stack._exact)} of {len(stack)} windows refitted by QR"
 
 
 @settings(max_examples=20, deadline=None)
@@ -377,23 +409,25 @@ def test_sliding_block_sums_on_the_absolute_grid_do_not_depend_on_where_the_stac
     assert np.array_equal(whole, part)  # tolerance 0
 
 
+@pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("offset", [0.0, 50.0])
-def test_batch_window_fits_do_not_depend_on_the_other_windows_of_the_call(offset):
+def test_batch_window_fits_do_not_depend_on_the_other_windows_of_the_call(offset, engine):
     """Bitwise: a window's centred fit from a long block equals its fit from a shorter block
     (absolute position given by block.start), also when large offsets need group anchors."""
-    rng = np.random.default_rng(11)
-    y, x = _arx_signals(rng, 2400, 2, offset=offset)
-    x[:, 0] += np.linspace(0.0, 40.0, 2400)  # a drift: window offsets far from zero
-    block = _block(y, x)
-    est = BatchArxEstimator()
-    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2400, 2))], ArxOrders(1, (2, 2))))
-    window, hop = 300, 20
-    sig = np.column_stack([y, x])
-    ends = np.arange(window, 2401, hop)
-    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
-    whole = tracker.update_many(block, window, hop, window, offsets)
-    for skip in (1, 7, 33):
-        a = skip * hop
-        part = tracker.update_many(block.slice(a, 2400).replace(start=a), window, hop, window, offsets[skip:])
-        assert np.array_equal(part.thetas, whole.thetas[skip:], equal_nan=True)
-        assert np.array_equal(part.noise_variances, whole.noise_variances[skip:], equal_nan=True)
+    with solve_engine(engine):
+        rng = np.random.default_rng(11)
+        y, x = _arx_signals(rng, 2400, 2, offset=offset)
+        x[:, 0] += np.linspace(0.0, 40.0, 2400)  # a drift: window offsets far from zero
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2400, 2))], ArxOrders(1, (2, 2))))
+        window, hop = 300, 20
+        sig = np.column_stack([y, x])
+        ends = np.arange(window, 2401, hop)
+        offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends])
+        whole = tracker.update_many(block, window, hop, window, offsets)
+        for skip in (1, 7, 33):
+            a = skip * hop
+            part = tracker.update_many(block.slice(a, 2400).replace(start=a), window, hop, window, offsets[skip:])
+            assert np.array_equal(part.thetas, whole.thetas[skip:], equal_nan=True)
+            assert np.array_equal(part.noise_variances, whole.noise_variances[skip:], equal_nan=True)

@@ -19,7 +19,6 @@ from __future__ import annotations
 from typing import Literal, Sequence
 
 import numpy as np
-from statsmodels.tsa.statespace.mlemodel import MLEModel
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError, ParamError
@@ -36,55 +35,74 @@ from loopwatch.types import SignalBlock
 __all__ = ["ArxStateSpace", "StateSpaceArx"]
 
 
-class ArxStateSpace(MLEModel):
-    """statsmodels model of the random-walk ARX: params (q, r), state theta_t.
+def _state_space_class() -> type:
+    """ArxStateSpace, defined on first use: statsmodels is imported only by the processes
+    that use this stage (it adds ~95 MB of resident memory to a monitoring job)."""
+    global _ARX_STATE_SPACE
+    if _ARX_STATE_SPACE is None:
+        from statsmodels.tsa.statespace.mlemodel import MLEModel
 
-    ``initial_state`` / ``initial_state_cov`` give a known initialisation of alpha_1 (the
-    state *before* the first observation, i.e. P0 + Q in the tracker's convention where
-    P0 is the covariance after reset and the first predict adds Q); None = exact diffuse.
-    """
+        class ArxStateSpace(MLEModel):
+            """statsmodels model of the random-walk ARX: params (q, r), state theta_t.
 
-    def __init__(
-        self,
-        target: np.ndarray,
-        phi: np.ndarray,
-        initial_state: np.ndarray | None = None,
-        initial_state_cov: np.ndarray | None = None,
-        start: tuple[float, float] = (1e-6, 1.0),
-    ):
-        phi = np.asarray(phi, dtype=float)
-        d = phi.shape[1]
-        super().__init__(np.asarray(target, dtype=float), k_states=d, k_posdef=d)
-        self["design"] = phi.T[None, :, :].copy()
-        self["transition"] = np.eye(d)
-        self["selection"] = np.eye(d)
-        self["state_cov"] = start[0] * np.eye(d)
-        self["obs_cov"] = np.array([[start[1]]])
-        self._start = np.asarray(start, dtype=float)
-        if initial_state is None:
-            self.ssm.initialize_diffuse()
-        else:
-            self.ssm.initialize_known(np.asarray(initial_state, dtype=float), np.asarray(initial_state_cov, dtype=float))
+            ``initial_state`` / ``initial_state_cov`` give a known initialisation of alpha_1 (the
+            state *before* the first observation, i.e. P0 + Q in the tracker's convention where
+            P0 is the covariance after reset and the first predict adds Q); None = exact diffuse.
+            """
 
-    @property
-    def param_names(self) -> list[str]:
-        return ["q", "r"]
+            def __init__(
+                self,
+                target: np.ndarray,
+                phi: np.ndarray,
+                initial_state: np.ndarray | None = None,
+                initial_state_cov: np.ndarray | None = None,
+                start: tuple[float, float] = (1e-6, 1.0),
+            ):
+                phi = np.asarray(phi, dtype=float)
+                d = phi.shape[1]
+                super().__init__(np.asarray(target, dtype=float), k_states=d, k_posdef=d)
+                self["design"] = phi.T[None, :, :].copy()
+                self["transition"] = np.eye(d)
+                self["selection"] = np.eye(d)
+                self["state_cov"] = start[0] * np.eye(d)
+                self["obs_cov"] = np.array([[start[1]]])
+                self._start = np.asarray(start, dtype=float)
+                if initial_state is None:
+                    self.ssm.initialize_diffuse()
+                else:
+                    self.ssm.initialize_known(np.asarray(initial_state, dtype=float), np.asarray(initial_state_cov, dtype=float))
 
-    @property
-    def start_params(self) -> np.ndarray:
-        return self._start.copy()
+            @property
+            def param_names(self) -> list[str]:
+                return ["q", "r"]
 
-    def transform_params(self, unconstrained: np.ndarray) -> np.ndarray:
-        return np.exp(unconstrained)
+            @property
+            def start_params(self) -> np.ndarray:
+                return self._start.copy()
 
-    def untransform_params(self, constrained: np.ndarray) -> np.ndarray:
-        return np.log(constrained)
+            def transform_params(self, unconstrained: np.ndarray) -> np.ndarray:
+                return np.exp(unconstrained)
 
-    def update(self, params, **kwargs):
-        params = super().update(params, **kwargs)
-        d = self.k_states
-        self["state_cov"] = params[0] * np.eye(d)
-        self["obs_cov", 0, 0] = params[1]
+            def untransform_params(self, constrained: np.ndarray) -> np.ndarray:
+                return np.log(constrained)
+
+            def update(self, params, **kwargs):
+                params = super().update(params, **kwargs)
+                d = self.k_states
+                self["state_cov"] = params[0] * np.eye(d)
+                self["obs_cov", 0, 0] = params[1]
+
+        _ARX_STATE_SPACE = ArxStateSpace
+    return _ARX_STATE_SPACE
+
+
+_ARX_STATE_SPACE = None
+
+
+def __getattr__(name: str):
+    if name == "ArxStateSpace":  # the public name, built lazily (PEP 562)
+        return _state_space_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def filtered_parameters(
@@ -92,7 +110,7 @@ def filtered_parameters(
 ) -> np.ndarray:
     """statsmodels' filtered states theta_{t|t}, shape (m, d), for Q = q I, R = r, P0 = p0 I."""
     d = phi.shape[1]
-    model = ArxStateSpace(target, phi, initial_state=theta0, initial_state_cov=(p0 + q) * np.eye(d))
+    model = _state_space_class()(target, phi, initial_state=theta0, initial_state_cov=(p0 + q) * np.eye(d))
     result = model.filter(np.array([q, r]))
     return np.asarray(result.filtered_state).T
 
@@ -183,9 +201,9 @@ class StateSpaceArx(StageBase):
             )
         start = (float(self.q_start), max(reference.noise_variance, 1e-12))
         if self.ml_init == "reference":
-            model = ArxStateSpace(target, phi, reference.theta, (self.p0 + start[0]) * np.eye(d), start=start)
+            model = _state_space_class()(target, phi, reference.theta, (self.p0 + start[0]) * np.eye(d), start=start)
         else:
-            model = ArxStateSpace(target, phi, start=start)
+            model = _state_space_class()(target, phi, start=start)
         result = model.fit(method="lbfgs", maxiter=self.maxiter, disp=False)
         q, r = (float(v) for v in result.params)
         if not (np.isfinite(q) and np.isfinite(r) and r > 0):

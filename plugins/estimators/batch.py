@@ -671,7 +671,9 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         norms = np.empty((n_win, d))
         cmat = np.empty((n_win, d, d))
         ok = np.empty(n_win, dtype=np.bool_)
-        _solve_compiled(np.ascontiguousarray(grams), loss, target_loss, _FastWindows.max_condition,
+        # contiguous float arrays always: one compiled signature (numba caches per signature)
+        _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
+                        np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
                         _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
         return theta_s / norms, rss, norms, cmat, ok
     xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]

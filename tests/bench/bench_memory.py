@@ -1,7 +1,8 @@
 """Memory of a long monitoring run: synthetic 20 Hz chunks fed to Monitor, summaries kept.
 
 Run by run_all.py in a fresh process per duration: prints a JSON line with the peak
-resident set size (getrusage) and tracemalloc's peak of the feeding loop.
+resident set size (``peak_rss_mb``: VmHWM on Linux) and tracemalloc's peak of the feeding
+loop.
 
 The calibration and the 1-hour template flight are made by a separate process and read
 from files here (``prepare``), as a monitoring job would: the peak RSS (a lifetime
@@ -18,6 +19,24 @@ import tracemalloc
 import numpy as np
 
 import workload as W
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process's own address space, in MB.
+
+    Linux: VmHWM of /proc/self/status, the high-water mark of the current memory map,
+    which starts afresh at exec. getrusage's ru_maxrss does not: a child started from a
+    large parent (run_all.py after the other benchmarks) inherits the parent's RSS at
+    fork as its maximum. Elsewhere: ru_maxrss.
+    """
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def prepare(folder: str) -> None:
@@ -65,10 +84,10 @@ def main(hours: float, folder: str) -> None:
         count += len(recs)
         alarms += sum(r["alarm"] for r in recs)
         if rss_after_first_hour is None and a >= 72_000:
-            rss_after_first_hour = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+            rss_after_first_hour = peak_rss_mb()
     _, peak = tracemalloc.get_traced_memory()
     print(json.dumps({"hours": hours, "samples": n_total, "records": count, "alarms": int(alarms),
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                      "peak_rss_mb": peak_rss_mb(),
                       "rss_after_first_hour_mb": rss_after_first_hour,
                       "tracemalloc_peak_mb": peak / 2**20}))
 

@@ -58,7 +58,15 @@ def bench_batch_estimation(quick: bool) -> dict:
     # ``center``), passed as offsets; the baseline fits the centred windows.
     sig = np.column_stack([block.y, block.x])
     offsets = np.stack([sig[e - W.WINDOW: e].mean(axis=0) for e in ends])
+    from loopwatch.plugins.estimators import batch
+
+    tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets)  # load the numba cache outside the timing
     t_fast, stack = _best(lambda: tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets))
+    compiled, batch._solve_compiled = batch._solve_compiled, None  # the numpy path (no numba)
+    try:
+        t_numpy, _ = _best(lambda: tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets))
+    finally:
+        batch._solve_compiled = compiled
     sample = ends[:: max(1, len(ends) // 200)]  # the loop on a sample of windows, scaled
 
     def straightforward():
@@ -79,8 +87,11 @@ def bench_batch_estimation(quick: bool) -> dict:
     t_qr, _ = _best(lambda: [tracker.update(centred(e), W.WINDOW) for e in sample], repeat=1)
     t_qr *= len(ends) / len(sample)
     err = max(float(np.max(np.abs(stack.thetas[ends.index(e)] - p)) / np.max(np.abs(p))) for e, p in zip(sample, params))
-    return {"samples": n, "windows": len(ends), "fast_s": t_fast, "fast_samples_per_s": n / t_fast,
+    return {"samples": n, "windows": len(ends), "numba_solve": compiled is not None,
+            "fast_s": t_fast, "fast_samples_per_s": n / t_fast,
+            "numpy_path_s": t_numpy, "numpy_path_samples_per_s": n / t_numpy,
             "statsmodels_loop_s": t_loop, "speedup_vs_statsmodels": t_loop / t_fast,
+            "numpy_path_speedup_vs_statsmodels": t_loop / t_numpy,
             "qr_update_loop_s": t_qr, "speedup_vs_qr_update": t_qr / t_fast,
             "exact_refits": len(stack._exact), "max_rel_theta_error_vs_statsmodels": err}
 
@@ -123,7 +134,14 @@ def bench_monitor(quick: bool) -> dict:
     cal = W.reference_calibration()
     rec = W.reference_flight(40_000 if quick else 200_000)
     n = len(rec)
+    from loopwatch.plugins.estimators import batch
+
     t_fast, records = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
+    compiled, batch._solve_compiled = batch._solve_compiled, None  # batch-arx's numpy path (no numba)
+    try:
+        t_numpy, records_numpy = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
+    finally:
+        batch._solve_compiled = compiled
     short = W.cut(rec, 30_000)
 
     def per_window():
@@ -135,6 +153,8 @@ def bench_monitor(quick: bool) -> dict:
     rate_fast, rate_slow = n / t_fast, len(short) / t_slow
     scored = sum(not r["skipped"] for r in records)
     return {"samples": n, "windows": len(records), "scored_windows": scored, "batched_samples_per_s": rate_fast,
+            "numpy_path_samples_per_s": n / t_numpy,
+            "same_alarms_both_paths": [r["alarm"] for r in records] == [r["alarm"] for r in records_numpy],
             "per_window_samples_per_s": rate_slow, "speedup": rate_fast / rate_slow}
 
 

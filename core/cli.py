@@ -277,7 +277,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
                     rows = frame[(frame["recording"] == s.recording) & frame["alarm"]]
                     top = rows["isolation"].value_counts()
                     if len(top):
-                        print(f"  likely fault (nearest signature, by alarm windows): "
+                        print("  likely fault (nearest signature, by alarm windows): "
                               + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
             else:
                 print(f"  no alarm (max score {s.max_score:.3g})")

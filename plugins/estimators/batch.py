@@ -395,16 +395,6 @@ def _row_sums(rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rowwise_dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(W, ..., n) x (W, ..., n) -> (W, ...): per-row dot products over the last axis.
-
-    An elementwise product then a reduction over the contiguous last axis: each row's
-    value depends on that row alone (a BLAS product on the stack may not: gemv for one
-    row, gemm kernels for several).
-    """
-    return np.sum(a * b, axis=-1)
-
-
 def _rows_gram(a: np.ndarray) -> np.ndarray:
     """a (..., r, c) -> (..., c, c) = a' a per leading index."""
     return np.matmul(np.swapaxes(a, -1, -2), a)
@@ -417,8 +407,9 @@ class _FastWindows:
     which has the same least-squares residuals and far better conditioned normal
     equations for smooth signals (on the reference workload's plateau transitions,
     cond 7e7 -> 4e5 and y'y / RSS 1.5e6 -> 28). The fast answer is taken when, with
-    C the equilibrated Gram matrix of the differenced regressors and
-    kappa = ||C||_F ||C^-1||_F >= cond_2(C):
+    C = L L' the equilibrated Gram matrix of the differenced regressors and
+    kappa = ||C||_F ||L^-1||_F^2 >= cond_2(C) (lambda_max <= ||C||_F,
+    ||C^-1||_2 <= trace(C^-1) = ||L^-1||_F^2):
 
     - kappa <= ``max_condition``: the relative error of theta (to its largest entry)
       is ~ kappa eps <= 2e-9;
@@ -620,11 +611,14 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     the window). A window spans the suffix of its group's chunk and the prefix of the
     next: each block has two Gram matrices, one on its own chunk's anchor (suffix role)
     and one on the previous chunk's (prefix role). Every per-window step is a per-slice
-    BLAS / LAPACK call or an elementwise / last-axis operation: a window's result is the
-    same floating-point number whichever windows share the call. Returns (theta, rss,
-    norms, cinv, ok), ``ok`` the windows passing the checks of ``_FastWindows``.
+    BLAS / LAPACK call, an einsum within a slice or an elementwise / last-axis operation
+    (or, with numba, ``_solve_windows_loop``): a window's result is the same
+    floating-point number whichever windows share the call. Returns (theta', rss, norms,
+    cmat, ok) in the lag-difference parametrisation: ``cmat`` the equilibrated Gram
+    matrices (for covariances on demand), ``ok`` the windows passing the checks of
+    ``_FastWindows``.
     """
-    n_blocks, hop = rows.shape[0], rows.shape[1]
+    n_blocks = rows.shape[0]
     n_win = n_blocks - q + 1 - (1 if rem else 0)
     n_full = n_win - 1 + q
     lead = first_block % q

@@ -32,7 +32,7 @@ from loopwatch.plugins.estimators.kalman import (
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
-__all__ = ["ArxStateSpace", "StateSpaceArx"]
+__all__ = ["ArxStateSpace", "StateSpaceArx"]  # noqa: F822 - ArxStateSpace from __getattr__ (lazy)
 
 
 def _state_space_class() -> type:
@@ -92,6 +92,7 @@ def _state_space_class() -> type:
                 self["state_cov"] = params[0] * np.eye(d)
                 self["obs_cov", 0, 0] = params[1]
 
+        ArxStateSpace.__qualname__ = "ArxStateSpace"
         _ARX_STATE_SPACE = ArxStateSpace
     return _ARX_STATE_SPACE
 

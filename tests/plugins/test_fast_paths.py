@@ -431,3 +431,16 @@ def test_batch_window_fits_do_not_depend_on_the_other_windows_of_the_call(offset
             part = tracker.update_many(block.slice(a, 2400).replace(start=a), window, hop, window, offsets[skip:])
             assert np.array_equal(part.thetas, whole.thetas[skip:], equal_nan=True)
             assert np.array_equal(part.noise_variances, whole.noise_variances[skip:], equal_nan=True)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_monitor_records_are_bit_identical_in_any_chunks_with_either_window_solve(small_calibration, engine):
+    """The chunk-size property above for both per-window solves of batch-arx (numpy steps,
+    numba loop): each is reproducible on its own (they differ from each other in the last
+    digits, within the tolerances of the fits' tests)."""
+    with solve_engine(engine):
+        cal, rec = small_calibration
+        short = _short_flight(rec)
+        whole = _feed_in(cal, short, [len(short.time)])
+        for sizes in ([997], [1, 2, 3, 500], [4096, 7], [20]):
+            assert _bit_identical(_feed_in(cal, short, sizes), whole), sizes

@@ -649,11 +649,12 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
             grams += _rows_gram(tail)
             sums += _row_sums(tail)
         c = c - anchors[group]
-        cs = c[:, :, None] * sums[:, None, :]
+        # G - c s' - s c' + m c c' = G - c u' - u c' with u = s - (m / 2) c
+        u = sums - (0.5 * m) * c
+        cu = c[:, :, None] * u[:, None, :]
         raw_diag = np.diagonal(grams, axis1=1, axis2=2).copy()
-        grams -= cs
-        grams -= np.swapaxes(cs, 1, 2)
-        grams += m * c[:, :, None] * c[:, None, :]
+        grams -= cu
+        grams -= np.swapaxes(cu, 1, 2)
         centred_diag = np.diagonal(grams, axis1=1, axis2=2)
         with np.errstate(divide="ignore", invalid="ignore"):
             amplification = np.where(centred_diag > 0, raw_diag / centred_diag, np.inf)

@@ -320,13 +320,14 @@ class SpectralEnergy(StageBase):
         offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)])
         energy_variation = self.variant == "energy-variation"
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            f0_grid = reference.frequency_response(self.grid_)  # every reference input, once
             for out_col, (j, j0) in enumerate(zip(rows, rows0)):
                 band = np.flatnonzero(self.weights_[out_col] > 0)
                 if band.size == 0:
                     continue
                 omega = self.grid_[band]
                 kernel = self.weights_[out_col, band] * self.spectra_[out_col, band]
-                f0 = reference.frequency_response(omega)[j0]
+                f0 = f0_grid[j0, band]
                 r, delay = orders.rb[j], orders.delays[j]
                 coefs = np.empty((thetas.shape[0], r0 + r + 1))
                 coefs[:, :r0] = thetas[:, :r0]

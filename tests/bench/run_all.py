@@ -11,6 +11,7 @@ OPENBLAS_CORETYPE, if the environment sets it, is left as it is and reported.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import resource
@@ -25,6 +26,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 import workload as W  # noqa: E402
+
+
+@contextlib.contextmanager
+def _numpy_window_solve():
+    """batch-arx's per-window solve without numba (what an installation without the
+    ``fast`` extra runs), for the benchmarks' numpy-path figures."""
+    from loopwatch.plugins.estimators import batch
+
+    compiled, batch._solve_compiled = batch._solve_compiled, None
+    try:
+        yield
+    finally:
+        batch._solve_compiled = compiled
 
 
 def _best(f, repeat=3):
@@ -58,15 +72,10 @@ def bench_batch_estimation(quick: bool) -> dict:
     # ``center``), passed as offsets; the baseline fits the centred windows.
     sig = np.column_stack([block.y, block.x])
     offsets = np.stack([sig[e - W.WINDOW: e].mean(axis=0) for e in ends])
-    from loopwatch.plugins.estimators import batch
-
     tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets)  # load the numba cache outside the timing
     t_fast, stack = _best(lambda: tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets))
-    compiled, batch._solve_compiled = batch._solve_compiled, None  # the numpy path (no numba)
-    try:
+    with _numpy_window_solve():
         t_numpy, _ = _best(lambda: tracker.update_many(block, W.WINDOW, W.HOP, W.WINDOW, offsets))
-    finally:
-        batch._solve_compiled = compiled
     sample = ends[:: max(1, len(ends) // 200)]  # the loop on a sample of windows, scaled
 
     def straightforward():
@@ -87,7 +96,9 @@ def bench_batch_estimation(quick: bool) -> dict:
     t_qr, _ = _best(lambda: [tracker.update(centred(e), W.WINDOW) for e in sample], repeat=1)
     t_qr *= len(ends) / len(sample)
     err = max(float(np.max(np.abs(stack.thetas[ends.index(e)] - p)) / np.max(np.abs(p))) for e, p in zip(sample, params))
-    return {"samples": n, "windows": len(ends), "numba_solve": compiled is not None,
+    from loopwatch.plugins.estimators.batch import _solve_compiled
+
+    return {"samples": n, "windows": len(ends), "numba_solve": _solve_compiled is not None,
             "fast_s": t_fast, "fast_samples_per_s": n / t_fast,
             "numpy_path_s": t_numpy, "numpy_path_samples_per_s": n / t_numpy,
             "statsmodels_loop_s": t_loop, "speedup_vs_statsmodels": t_loop / t_fast,
@@ -134,14 +145,9 @@ def bench_monitor(quick: bool) -> dict:
     cal = W.reference_calibration()
     rec = W.reference_flight(40_000 if quick else 200_000)
     n = len(rec)
-    from loopwatch.plugins.estimators import batch
-
     t_fast, records = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
-    compiled, batch._solve_compiled = batch._solve_compiled, None  # batch-arx's numpy path (no numba)
-    try:
+    with _numpy_window_solve():
         t_numpy, records_numpy = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
-    finally:
-        batch._solve_compiled = compiled
     short = W.cut(rec, 30_000)
 
     def per_window():

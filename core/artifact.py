@@ -31,7 +31,7 @@ import numpy as np
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import ArtifactError
-from loopwatch.types import Gap, Segment, SelectionStep, OrderSelection
+from loopwatch.types import Gap, Plateau, Segment, SelectionStep, OrderSelection
 
 FORMAT = "loopwatch-calibration"
 STATE_FORMAT = "loopwatch-monitor-state"  # loopwatch monitor --checkpoint / --resume
@@ -41,7 +41,7 @@ def _document_member(format: str) -> str:
     return "calibration.json" if format == FORMAT else "state.json"
 SCHEMA_VERSION = 1
 
-_DATACLASSES = {cls.__name__: cls for cls in (Segment, Gap, SelectionStep, OrderSelection)}
+_DATACLASSES = {cls.__name__: cls for cls in (Segment, Plateau, Gap, SelectionStep, OrderSelection)}
 
 
 class ArrayStore:

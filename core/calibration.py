@@ -28,7 +28,7 @@ from loopwatch.config import PipelineConfig, build_stages, parse_config
 from loopwatch.errors import ArtifactError, DataError, EstimationError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
-from loopwatch.types import OrderSelection, Segment, SignalBlock
+from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
 
 Progress = Callable[[str], None]
 
@@ -77,6 +77,19 @@ class Calibration:
     dt: float
     package_version: str = __version__
     created: str = ""
+    # Every stable stretch the detector found in the calibration recordings, in order,
+    # with the regime it fed or the reason it was dropped (``Calibration.plateau_lines``).
+    plateaus: tuple[Plateau, ...] = ()
+
+    def plateau_lines(self) -> list[str]:
+        """One line per plateau found: recording, time span, level, duration, fate."""
+        lines = []
+        for p in self.plateaus:
+            t0, dur = p.start * self.dt, len(p) * self.dt
+            fate = f"-> {p.regime} (Q_FR {p.quality:.2f})" if p.regime is not None else f"dropped: {p.reason}"
+            lines.append(f"  {p.recording}  t={t0:8.1f}-{t0 + dur:8.1f} s  level={p.level:9.4g}  "
+                         f"{dur:7.1f} s  {fate}")
+        return lines
 
     def summary_lines(self) -> list[str]:
         lines = []
@@ -120,8 +133,14 @@ def calibrate(
     detector = stages.regime_detector.fit(blocks)
     by_regime: dict[str, list[Segment]] = {}
     block_of: dict[tuple[str, int, int], SignalBlock] = {}
+    found: list[Plateau] = []
     for b in blocks:
-        for s in detector.segments(b):
+        for p in detector.survey(b):
+            found.append(p)
+            if p.regime is None:
+                continue
+            s = Segment(recording=p.recording, start=p.start, stop=p.stop, regime=p.regime,
+                        quality=p.quality, level=p.level)
             by_regime.setdefault(s.regime, []).append(s)
             block_of[(s.recording, s.start, s.stop)] = b.slice(s.start - b.start, s.stop - b.start)
     regimes: dict[str, RegimeCalibration] = {}
@@ -137,6 +156,11 @@ def calibrate(
         except EstimationError as exc:
             skipped[name] = f"estimation failed: {exc}"
             _say(progress, f"regime {name}: not calibrated: {exc}")
+    # A plateau whose regime could not be calibrated fed nothing: say so in the log.
+    found = [p if p.regime is None or p.regime in regimes else
+             Plateau(p.recording, p.start, p.stop, p.level, None, 0.0,
+                     f"regime {p.regime!r} not calibrated: {skipped.get(p.regime, '')}")
+             for p in found]
     if not regimes:
         reasons = "; ".join(f"{k}: {v}" for k, v in skipped.items()) or "no stable segment found"
         raise DataError(f"no regime could be calibrated ({reasons})")
@@ -151,6 +175,7 @@ def calibrate(
         recordings=tuple(r.name for r in recordings),
         dt=float(dt),
         created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        plateaus=tuple(found),
     )
 
 
@@ -311,6 +336,7 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
         "recordings": list(calibration.recordings),
         "dt": calibration.dt,
         "created": calibration.created,
+        "plateaus": encode(list(calibration.plateaus), store, "plateaus"),
     }
     write_artifact(path, document, store.arrays)
 
@@ -354,6 +380,7 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
             dt=float(doc["dt"]),
             package_version=str(manifest.get("package_version")),
             created=str(doc.get("created", "")),
+            plateaus=tuple(decode(doc.get("plateaus", []), store)),
         )
     except (KeyError, TypeError) as exc:
         raise ArtifactError(f"{where}: calibration content is incomplete or malformed ({exc!r})") from None

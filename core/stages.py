@@ -24,6 +24,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.types import (
     AlarmDecision,
     OrderSelection,
+    Plateau,
     RegimeMatch,
     Scores,
     Segment,
@@ -104,8 +105,15 @@ class RegimeDetector(Protocol):
     configured references just records them). ``segments`` finds the stable stretches
     of the regime signal in one gap-free block and classifies each, with Q_FR in [0, 1];
     indices are absolute sample indices of the recording (``block.start`` based).
+    ``survey`` lists every stable stretch it finds, classified or not, each with the
+    reason it was dropped (``segments`` is its classified part, as ``Segment``s).
     ``classify`` is the online test of one monitoring window: a ``RegimeMatch`` when the
     window is stable and belongs to a regime, None otherwise (the window is skipped).
+    ``lookahead(dt)`` is the number of samples after a window that ``classify`` must
+    also see before the window is admitted (0: none): the monitor calls ``classify`` on
+    the window followed by that many samples, so that a window whose regime is about to
+    end (the start of the next ramp still inside the stability band) is not scored;
+    a window's record is then emitted that many samples late.
     After ``fit``, ``regimes_`` lists the regime names it can return.
     """
 
@@ -117,7 +125,11 @@ class RegimeDetector(Protocol):
 
     def segments(self, block: SignalBlock) -> list[Segment]: ...
 
+    def survey(self, block: SignalBlock) -> list[Plateau]: ...
+
     def classify(self, block: SignalBlock) -> RegimeMatch | None: ...
+
+    def lookahead(self, dt: float) -> int: ...
 
 
 @runtime_checkable

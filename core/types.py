@@ -110,6 +110,28 @@ class Segment:
 
 
 @dataclass(frozen=True)
+class Plateau:
+    """A stable stretch [start, stop) found by a regime detector, whatever became of it.
+
+    ``regime`` is the regime it was classified to, or None when it was dropped, with
+    ``reason`` saying why ("" when classified). ``level`` is its mean regime signal,
+    ``quality`` its Q_FR (0 when dropped). Calibration prints and stores every one, so
+    a user sees which ground plateaus fed which regime and which were lost.
+    """
+
+    recording: str
+    start: int
+    stop: int
+    level: float
+    regime: str | None
+    quality: float
+    reason: str = ""
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+@dataclass(frozen=True)
 class RegimeMatch:
     """Online classification of a window: its regime and Q_FR in [0, 1]."""
 

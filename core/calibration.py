@@ -82,7 +82,8 @@ class Calibration:
     plateaus: tuple[Plateau, ...] = ()
 
     def plateau_lines(self) -> list[str]:
-        """One line per plateau found: recording, time span, level, duration, fate."""
+        """One line per plateau found: recording, span (s from the recording's first
+        sample), level, duration, fate."""
         lines = []
         for p in self.plateaus:
             t0, dur = p.start * self.dt, len(p) * self.dt
@@ -164,6 +165,8 @@ def calibrate(
     if not regimes:
         reasons = "; ".join(f"{k}: {v}" for k, v in skipped.items()) or "no stable segment found"
         raise DataError(f"no regime could be calibrated ({reasons})")
+    # Flight plateaus near a regime that could not be calibrated go to the nearest one that was.
+    detector = detector.keep_regimes(tuple(regimes))
     return Calibration(
         config=config,
         regime_detector=detector,

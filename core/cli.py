@@ -150,6 +150,10 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
     save_calibration(cal, out)
     if not quiet:
         print(f"calibrated {len(cal.regimes)} regime(s) on {len(recs)} recording(s) in {time.perf_counter() - t0:.1f}s -> {out}")
+        print(f"plateaus found ({len(cal.plateaus)}), each with the regime it fed or why it was dropped:")
+        for line in cal.plateau_lines():
+            print(line)
+        print("regimes:")
         for line in cal.summary_lines():
             print(line)
     if plot_dir:

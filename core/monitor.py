@@ -64,6 +64,13 @@ class Monitor:
         self.hop = cfg.hop
         self.dt = calibration.dt
         self.tolerance = cfg.signals.time_tolerance
+        # Clean window admission: a window is classified together with the `lookahead`
+        # samples after it (the detector's rule), so its record comes that much later.
+        lookahead = calibration.regime_detector.lookahead_samples(self.dt)
+        if not isinstance(lookahead, (int, np.integer)) or isinstance(lookahead, bool) or lookahead < 0:
+            raise DataError(f"regime detector {calibration.regime_detector.stage_name!r}: lookahead_samples "
+                            f"gave {lookahead!r}, expected a whole number of samples >= 0")
+        self.lookahead = int(lookahead)
         self.indicator_columns = _indicator_columns(calibration)
         self._runtime: dict[str, _RegimeRuntime] = {}
         for name, rc in calibration.regimes.items():
@@ -123,7 +130,7 @@ class Monitor:
         self._reg = np.concatenate([self._reg, regime_signal])
         self._cont = np.concatenate([self._cont, cont])
         self._seen += n
-        ends = list(range(self._next_end, self._seen + 1, self.hop))
+        ends = list(range(self._next_end, self._seen + 1 - self.lookahead, self.hop))
         if self.batched:
             records = self._process_many(ends) if ends else []
         else:
@@ -192,13 +199,21 @@ class Monitor:
         stops = np.asarray(ends, dtype=np.intp) - self._offset
         begins = stops - self.window
         gap = ((bad_count[stops] - bad_count[begins]) != 0) | ((jump_count[stops] - jump_count[begins + 1]) != 0)
+        if self.lookahead:  # as _ahead_gap: a bad regime sample or a time jump in the look-ahead
+            L = self.lookahead
+            reg_bad = np.concatenate([[0], np.cumsum(~np.isfinite(self._reg))]) if names.regime else None
+            ahead = (jump_count[stops + L] - jump_count[stops]) != 0
+            if reg_bad is not None:
+                ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
+            gap = gap | ahead
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
         classify_many = getattr(cal.regime_detector, "classify_many", None)
         matches: dict[int, Any] = {}
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
             if clean.size:
-                found = classify_many(self._reg if names.regime else None, begins[clean], self.window)
+                found = classify_many(self._reg if names.regime else None, begins[clean],
+                                      self.window + self.lookahead)
                 matches = dict(zip(clean.tolist(), found))
         gap_l = gap.tolist()
         for w, stop in enumerate(ends):
@@ -239,7 +254,7 @@ class Monitor:
 
     def _classify(self, start: int, stop: int) -> tuple[dict[str, Any] | None, Any]:
         """Steps 2 and the settle / calibrated checks of ``_process``: (skip record, None) or (None, match)."""
-        i, j = start - self._offset, stop - self._offset
+        i, j = start - self._offset, stop - self._offset + self.lookahead
         names = self.calibration.config.signals
         block = SignalBlock(
             y=self._y[i:j], x=self._x[i:j], input_names=names.inputs, context=self._ctx[i:j],
@@ -259,6 +274,10 @@ class Monitor:
         if match is None:
             self._held_regime = None
             return self._skip(start, stop, "transient: regime signal not stable"), None
+        if match.regime is None:
+            self._held_regime = None
+            return self._skip(start, stop, f"no calibrated regime near this level ({match.level:.4g})",
+                              quality=0.0), None
         t_end = float(self._time[j - 1])
         if match.regime != self._held_regime or self._held_end != start + self.window - self.hop:
             self._held_regime, self._held_since = match.regime, t_end
@@ -504,6 +523,17 @@ class Monitor:
         rec.update(fields)
         return rec
 
+    def _ahead_gap(self, j: int) -> bool:
+        """The look-ahead after a window ending at buffer index j holds a time jump or a
+        non-finite regime sample (its stability cannot be judged)."""
+        L = self.lookahead
+        if not L:
+            return False
+        if not self._cont[j: j + L].all():
+            return True
+        names = self.calibration.config.signals
+        return bool(names.regime) and not np.isfinite(self._reg[j: j + L]).all()
+
     def _skip(self, start: int, stop: int, reason: str, **values: Any) -> dict[str, Any]:
         self._last_regime = None
         return self._record(start, stop, skipped=True, skip_reason=reason, **values)
@@ -522,12 +552,15 @@ class Monitor:
             return self._skip(start, stop, f"gap: non-finite value in {', '.join(dict.fromkeys(bad))}")
         if not self._cont[i + 1 : j].all():
             return self._skip(start, stop, "gap: time jump inside the window")
+        if self._ahead_gap(j):
+            self._held_regime = None
+            return self._skip(start, stop, "transient: gap in the look-ahead after the window")
         block = SignalBlock(
             y=y, x=x, input_names=names.inputs, context=ctx, context_names=names.context,
             regime_signal=reg if names.regime else None, start=start,
             t0=float(self._time[i]), dt=self.dt, recording=self.recording,
         )
-        skipped, match = self._classify_block(start, stop, block)
+        skipped, match = self._classify(start, stop)
         if skipped is not None:
             return skipped
         rc = cal.regimes[match.regime]

@@ -229,6 +229,8 @@ def demo(out: str | Path, seed: int = 0) -> None:
     print("2/4 calibrating specs/configs/paper.toml on the ground test")
     cal = run_calibration(str(bundled("configs", "paper.toml")), ground, str(out / "demo.lwcal"),
                           plot_dir=str(out / "plots"), quiet=True)
+    for line in cal.plateau_lines():
+        print(line)
     for line in cal.summary_lines():
         print(line)
     print("3/4 monitoring the flights")

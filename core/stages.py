@@ -109,11 +109,14 @@ class RegimeDetector(Protocol):
     reason it was dropped (``segments`` is its classified part, as ``Segment``s).
     ``classify`` is the online test of one monitoring window: a ``RegimeMatch`` when the
     window is stable and belongs to a regime, None otherwise (the window is skipped).
-    ``lookahead(dt)`` is the number of samples after a window that ``classify`` must
+    ``lookahead_samples(dt)`` is the number of samples after a window that ``classify`` must
     also see before the window is admitted (0: none): the monitor calls ``classify`` on
     the window followed by that many samples, so that a window whose regime is about to
     end (the start of the next ramp still inside the stability band) is not scored;
-    a window's record is then emitted that many samples late.
+    a window's record is then emitted that many samples late. ``keep_regimes(names)``
+    (called by calibration with the regimes it could calibrate) restricts what
+    ``classify`` and ``segments`` may return to those regimes, and returns the detector.
+    A ``RegimeMatch`` whose ``regime`` is None means "stable, but near no regime".
     After ``fit``, ``regimes_`` lists the regime names it can return.
     """
 
@@ -129,7 +132,9 @@ class RegimeDetector(Protocol):
 
     def classify(self, block: SignalBlock) -> RegimeMatch | None: ...
 
-    def lookahead(self, dt: float) -> int: ...
+    def lookahead_samples(self, dt: float) -> int: ...
+
+    def keep_regimes(self, names: Sequence[str]) -> "RegimeDetector": ...
 
 
 @runtime_checkable

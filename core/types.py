@@ -133,9 +133,12 @@ class Plateau:
 
 @dataclass(frozen=True)
 class RegimeMatch:
-    """Online classification of a window: its regime and Q_FR in [0, 1]."""
+    """Online classification of a window: its regime and Q_FR in [0, 1].
 
-    regime: str
+    ``regime`` is None when the window is stable but its ``level`` is near no regime
+    (the monitor skips it, saying so)."""
+
+    regime: str | None
     quality: float
     level: float
 

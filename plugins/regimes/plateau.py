@@ -17,23 +17,9 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
-from loopwatch.types import RegimeMatch, Segment, SignalBlock
+from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
 
 _CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
-
-# Reference N2 levels (% rpm) and classification tolerances (% rpm) of the flight
-# regimes of Figure 4. The levels are those of the VSV simulator's profiles
-# (loopwatch.plugins.simulator.profile.DEFAULT_LEVELS); tolerances are about half the
-# gap to the neighbouring level, so the tables do not overlap much.
-DEFAULT_REGIMES: dict[str, dict[str, float]] = {
-    "ground-idle": {"level": 62.0, "tolerance": 4.0},
-    "descent": {"level": 72.0, "tolerance": 4.0},
-    "approach": {"level": 80.0, "tolerance": 4.0},
-    "reverse": {"level": 88.0, "tolerance": 2.0},
-    "cruise": {"level": 92.0, "tolerance": 2.0},
-    "climb": {"level": 96.0, "tolerance": 2.0},
-    "take-off": {"level": 100.0, "tolerance": 2.0},
-}
 
 _REGIME_KEYS = ("level", "tolerance")
 
@@ -134,61 +120,81 @@ class PlateauDetector(StageBase):
     Stability rule. With L = ceil(min_duration / dt) samples, a window of L samples is
     stable when its range max - min is at most 2 x ``tolerance`` (every sample within
     ``tolerance`` of the window's mid-range). A candidate run is the union of the stable
-    windows; its level is its median; the plateaus (segments) are the maximal stretches
-    of the run where |signal - median| <= ``tolerance``, kept when at least L samples
-    long. A slow drift or two nearby steps merged in one run thus keep only the part
-    near the run's median. Ramps and other transients (acceleration, deceleration,
-    reverse) give no stable window and no segment. Running max / min make this O(n)
-    (about 10 ms on 200,000 samples).
+    windows; its level is its median; the plateaus are the maximal stretches of the run
+    where |signal - median| <= ``tolerance``, kept when at least L samples long. A slow
+    drift or two nearby steps merged in one run thus keep only the part near the run's
+    median. Ramps and other transients give no stable window and no plateau. Running
+    max / min make this O(n) (about 10 ms on 200,000 samples).
 
-    Classification. A segment's level is its mean signal; it is classified to the
-    nearest regime reference among the regimes whose ``tolerance`` contains it
-    (|level - reference| <= tolerance); when none does, it is dropped (not classified).
-    Quality Q_FR of a distance d to the reference (regime tolerance T):
+    Regime levels (default: learnt, ``learn_levels = true``). ``fit`` finds the plateaus
+    of the calibration (ground-test) blocks, sorts their mean levels and merges
+    neighbours closer than ``merge_distance`` (single linkage; default 2 x
+    ``tolerance``: two plateaus whose levels differ by less than the stability band
+    are one operating point); a regime's level is its cluster's duration-weighted mean.
+    A cluster takes the name of a configured regime when that regime's level lies
+    within its configured tolerance of the cluster (nearest pairs first, one to one),
+    so names are kept only where they match; other clusters are ``regime-1 ..`` in
+    increasing level. Nothing about the engine is assumed: the levels are the user's.
+
+    Classification tolerance, learnt levels. Each regime's tolerance is ``spacing``
+    times the distance to its nearest calibrated neighbour level (a lone level:
+    10 x ``tolerance``), unless ``learned_tolerance`` fixes it. A plateau (or window)
+    goes to the nearest calibrated level, provided it lies within that level's
+    tolerance. A plateau between two calibrated ground levels thus goes to the
+    nearer one with a lower Q_FR (specs/method.md, "Regimes learnt from the ground
+    test", says why not a model interpolated between the two references).
+    After calibration, ``keep_regimes`` restricts the references to the regimes
+    that could be calibrated (tolerances recomputed), so a flight plateau is always
+    scored by the nearest *calibrated* regime.
+
+    Fixed table (``learn_levels = false``): ``regimes`` gives each reference level and
+    its tolerance, as configured.
+
+    Quality Q_FR of a distance d to the regime level (tolerance T):
     ``quality = "gaussian"``: Q = exp(-0.5 (d / sigma)^2), sigma = T / 3 (the tolerance
-    is a 3-sigma bound: Q = 1 at the reference, 0.61 at T/3, 0.011 at T);
-    ``"linear"``: Q = 1 - d / T. Far from the reference means poor quality even when
-    classified.
+    is a 3-sigma bound: Q = 1 at the level, 0.61 at T/3, 0.011 at T);
+    ``"linear"``: Q = 1 - d / T. A stable level within no tolerance gets a match with
+    ``regime = None`` (the monitor skips it as "no calibrated regime near this level").
 
-    Online test, ``classify(window)``: the whole window must be stable (range at most
-    2 x ``tolerance``; no minimum duration is imposed on a window) and its mean level
-    must classify as above; otherwise None.
+    Online admission, ``classify(block)``: the whole block must be stable (range at
+    most 2 x ``tolerance``) and its mean level must match as above. The monitor calls
+    it on the window followed by ``lookahead_samples(dt)`` samples, so that a window is
+    admitted only when the regime signal is still in the band well after its end: a
+    plateau's last windows, where the next ramp has begun but not yet left the band,
+    are not scored (records are emitted ``lookahead`` samples late). The look-ahead
+    (default: learnt) is the longest time, over the calibration plateaus that end
+    inside a block, from a plateau's end until the signal is more than 3 x
+    ``tolerance`` from the plateau level (then the window plus look-ahead has a range
+    above 2 x ``tolerance`` whatever the noise inside the band); it is capped at
+    ``min_duration``, and is ``min_duration`` when no plateau end is seen.
 
     Parameters
     ----------
     min_duration : float, s, > 0, default 30.0
         Minimum length of a plateau.
     tolerance : float, signal units (% rpm), > 0, default 1.0
-        Stability tolerance around the plateau level (the simulator's plateau
-        fluctuation is within +/- 0.4 %).
-    regimes : table name -> { level = float, tolerance = float }, default DEFAULT_REGIMES
-        Regime references and classification tolerances (signal units). Default::
-
-            ground-idle = { level = 62.0, tolerance = 4.0 }
-            descent     = { level = 72.0, tolerance = 4.0 }
-            approach    = { level = 80.0, tolerance = 4.0 }
-            reverse     = { level = 88.0, tolerance = 2.0 }
-            cruise      = { level = 92.0, tolerance = 2.0 }
-            climb       = { level = 96.0, tolerance = 2.0 }
-            take-off    = { level = 100.0, tolerance = 2.0 }
-
-        May be empty only with ``learn_levels = true``.
+        Stability tolerance around the plateau level (the band a plateau's own
+        fluctuation stays in).
+    regimes : table name -> { level = float, tolerance = float }, default {}
+        Learnt levels: names for the clusters that match (level within tolerance).
+        Fixed levels: the reference table. May be empty only with ``learn_levels``.
     quality : "gaussian" | "linear", default "gaussian"
-        Q_FR as a function of the distance to the reference (see above).
-    learn_levels : bool, default false
-        Learn the reference levels in ``fit`` from the ground-test blocks: the plateau
-        levels found are sorted and neighbours closer than ``merge_distance`` merged
-        (duration-weighted mean level). Clusters are named one to one by the
-        configured regimes, nearest pairs first (a named cluster keeps the configured
-        tolerance); configured regimes with no cluster are dropped; clusters left
-        unnamed are called ``regime-1 .. regime-n`` (in increasing level) with
-        tolerance ``learned_tolerance``.
-    merge_distance : float, signal units, > 0, default 2.0
+        Q_FR as a function of the distance to the regime level (see above).
+    learn_levels : bool, default true
+        Learn the regime levels from the calibration blocks (see above).
+    merge_distance : float, signal units, > 0, default None (2 x tolerance)
         Plateau levels closer than this are one regime (``learn_levels`` only).
-    learned_tolerance : float, signal units, > 0, default 3.0
-        Classification tolerance of a learnt, unnamed regime.
+    spacing : float, > 0, default 1.0
+        Classification tolerance of a learnt regime, as a fraction of the distance to
+        its nearest calibrated neighbour level.
+    learned_tolerance : float, signal units, > 0, default None (the spacing rule)
+        A fixed classification tolerance for every learnt regime instead.
+    lookahead : float, s, >= 0, default None (learnt, see above)
+        Time after a window during which the regime signal must stay stable before
+        the window is admitted.
 
-    Learnt: ``regimes_`` (names), ``levels_`` and ``tolerances_`` (arrays, same order).
+    Learnt: ``regimes_`` (names), ``levels_`` and ``tolerances_`` (arrays, same order),
+    ``lookahead_`` (s).
     """
 
     stage_kind = "regime_detector"
@@ -198,11 +204,13 @@ class PlateauDetector(StageBase):
         self,
         min_duration: float = 30.0,
         tolerance: float = 1.0,
-        regimes: dict[str, dict[str, float]] = DEFAULT_REGIMES,
+        regimes: dict[str, dict[str, float]] = {},  # noqa: B006 (never mutated)
         quality: Literal["gaussian", "linear"] = "gaussian",
-        learn_levels: bool = False,
-        merge_distance: float = 2.0,
-        learned_tolerance: float = 3.0,
+        learn_levels: bool = True,
+        merge_distance: float | None = None,
+        spacing: float = 1.0,
+        learned_tolerance: float | None = None,
+        lookahead: float | None = None,
     ):
         self.min_duration = min_duration
         self.tolerance = tolerance
@@ -210,15 +218,23 @@ class PlateauDetector(StageBase):
         self.quality = quality
         self.learn_levels = learn_levels
         self.merge_distance = merge_distance
+        self.spacing = spacing
         self.learned_tolerance = learned_tolerance
+        self.lookahead = lookahead
 
     # ------------------------------------------------------------------ params
 
     def check_params(self) -> None:
-        for name in ("min_duration", "tolerance", "merge_distance", "learned_tolerance"):
+        for name in ("min_duration", "tolerance", "spacing"):
             value = getattr(self, name)
             if not _number(value) or value <= 0:
                 raise ParamError(name, f"expected a positive number, got {value!r}")
+        for name in ("merge_distance", "learned_tolerance"):
+            value = getattr(self, name)
+            if value is not None and (not _number(value) or value <= 0):
+                raise ParamError(name, f"expected a positive number, got {value!r}")
+        if self.lookahead is not None and (not _number(self.lookahead) or self.lookahead < 0):
+            raise ParamError("lookahead", f"expected a number of seconds >= 0, got {self.lookahead!r}")
         if self.quality not in ("gaussian", "linear"):
             raise ParamError("quality", f"expected 'gaussian' or 'linear', got {self.quality!r}")
         if not isinstance(self.learn_levels, bool):
@@ -252,9 +268,21 @@ class PlateauDetector(StageBase):
         tols = np.array([float(self.regimes[r]["tolerance"]) for r in names], dtype=float)
         return names, levels, tols
 
+    def _spacing_tolerances(self, levels: np.ndarray) -> np.ndarray:
+        """Classification tolerance of each (sorted) learnt level: ``spacing`` x the gap
+        to its nearest neighbour; a lone level 10 x ``tolerance``."""
+        if self.learned_tolerance is not None:
+            return np.full(levels.shape, float(self.learned_tolerance))
+        if levels.size < 2:
+            return np.full(levels.shape, 10.0 * float(self.tolerance))
+        gaps = np.diff(levels)
+        nearest = np.minimum(np.concatenate(([np.inf], gaps)), np.concatenate((gaps, [np.inf])))
+        return float(self.spacing) * nearest
+
     def fit(self, blocks: Sequence[SignalBlock]) -> "PlateauDetector":
-        """Record the configured references, or learn them (``learn_levels``)."""
+        """Record the configured references, or learn them (``learn_levels``), and the look-ahead."""
         self.check_params()
+        self.lookahead_ = self._learn_lookahead(blocks)
         names, levels, tols = self._configured()
         if not self.learn_levels:
             order = np.argsort(levels, kind="stable")
@@ -277,24 +305,23 @@ class PlateauDetector(StageBase):
         w = np.array(found_weights)
         order = np.argsort(lv, kind="stable")
         lv, w = lv[order], w[order]
-        # Cluster: a new cluster starts where the gap to the previous sorted level is
-        # at least merge_distance (single linkage on the line).
-        cluster_id = np.concatenate(([0], np.cumsum(np.diff(lv) >= self.merge_distance)))
+        merge = 2.0 * float(self.tolerance) if self.merge_distance is None else float(self.merge_distance)
+        # Single linkage on the line: a new cluster where the gap to the previous level >= merge.
+        cluster_id = np.concatenate(([0], np.cumsum(np.diff(lv) >= merge)))
         n_clusters = int(cluster_id[-1]) + 1
         centres = np.array(
             [np.average(lv[cluster_id == c], weights=w[cluster_id == c]) for c in range(n_clusters)]
         )
         cl_names: list[str | None] = [None] * n_clusters
-        cl_tols = np.full(n_clusters, float(self.learned_tolerance))
         if names:
-            # One-to-one naming, nearest (cluster, configured regime) pairs first.
+            # One-to-one naming, nearest (cluster, configured regime) pairs first, and
+            # only where the configured level is within its tolerance of the cluster.
             dist = np.abs(centres[:, None] - levels[None, :])
             taken = set()
             for flat in np.argsort(dist, axis=None, kind="stable"):
                 c, r = divmod(int(flat), len(names))
-                if cl_names[c] is None and r not in taken:
+                if cl_names[c] is None and r not in taken and dist[c, r] <= tols[r]:
                     cl_names[c] = names[r]
-                    cl_tols[c] = tols[r]
                     taken.add(r)
         unnamed = 0
         final = []
@@ -306,7 +333,41 @@ class PlateauDetector(StageBase):
                 final.append(cl_names[c])
         self.regimes_ = tuple(final)
         self.levels_ = centres
-        self.tolerances_ = cl_tols
+        self.tolerances_ = self._spacing_tolerances(centres)
+        return self
+
+    def _learn_lookahead(self, blocks: Sequence[SignalBlock]) -> float:
+        """Seconds from a calibration plateau's end until the signal is 3 tolerances away
+        from its level (the longest seen), capped at ``min_duration``."""
+        if self.lookahead is not None:
+            return float(self.lookahead)
+        longest = None
+        for block in blocks:
+            if block.regime_signal is None:
+                continue
+            signal = self._signal(block)
+            for a, b in plateaus(signal, self._length(block), self.tolerance):
+                level = float(np.mean(signal[a:b]))
+                away = np.flatnonzero(np.abs(signal[b:] - level) > 3.0 * self.tolerance)
+                if away.size:
+                    exit_s = float(away[0] + 1) * block.dt
+                    longest = exit_s if longest is None else max(longest, exit_s)
+        if longest is None:
+            return float(self.min_duration)
+        return float(min(longest, self.min_duration))
+
+    def keep_regimes(self, names: Sequence[str]) -> "PlateauDetector":
+        """Keep only the regimes ``names`` (those calibration could calibrate): plateaus
+        near a dropped level then go to the nearest kept one. Learnt tolerances are
+        recomputed from the kept levels' spacing. Returns self."""
+        regimes, levels, tols = self._references()
+        keep = [i for i, r in enumerate(regimes) if r in set(names)]
+        self.regimes_ = tuple(regimes[i] for i in keep)
+        self.levels_ = np.asarray(levels, float)[keep]
+        if self.learn_levels:
+            self.tolerances_ = self._spacing_tolerances(self.levels_)
+        else:
+            self.tolerances_ = np.asarray(tols, float)[keep]
         return self
 
     # ------------------------------------------------------------------ helpers
@@ -338,42 +399,49 @@ class PlateauDetector(StageBase):
         return float(math.exp(-0.5 * (distance / sigma) ** 2))
 
     def match(self, level: float) -> RegimeMatch | None:
-        """The regime of a stable level: nearest reference whose tolerance contains it."""
+        """The regime of a stable level: the nearest reference, if its tolerance contains
+        the level; else a match with ``regime = None`` (None when no regime at all)."""
         names, levels, tols = self._references()
         if not names:
             return None
         dist = np.abs(levels - level)
-        candidates = np.flatnonzero(dist <= tols)
-        if candidates.size == 0:
-            return None
-        best = int(candidates[np.argmin(dist[candidates])])
-        return RegimeMatch(regime=names[best], quality=self._quality(float(dist[best]), float(tols[best])), level=float(level))
+        best = int(np.argmin(dist))
+        if not dist[best] <= tols[best]:
+            return RegimeMatch(regime=None, quality=0.0, level=float(level))
+        return RegimeMatch(regime=names[best], quality=self._quality(float(dist[best]), float(tols[best])),
+                           level=float(level))
 
     # ------------------------------------------------------------------ protocol
 
-    def segments(self, block: SignalBlock) -> list[Segment]:
-        """Classified stable plateaus of one block, absolute indices (block.start + i)."""
+    def survey(self, block: SignalBlock) -> list[Plateau]:
+        """Every stable plateau of one block (absolute indices), with its regime or why it was dropped."""
         signal = self._signal(block)
         out = []
         for a, b in plateaus(signal, self._length(block), self.tolerance):
             level = float(np.mean(signal[a:b]))
             m = self.match(level)
-            if m is None:
-                continue
-            out.append(
-                Segment(
-                    recording=block.recording,
-                    start=block.start + a,
-                    stop=block.start + b,
-                    regime=m.regime,
-                    quality=m.quality,
-                    level=level,
-                )
-            )
+            if m is None or m.regime is None:
+                names, levels, tols = self._references()
+                if names:
+                    i = int(np.argmin(np.abs(levels - level)))
+                    why = (f"no calibrated regime near level {level:.4g} (nearest {names[i]!r} at "
+                           f"{levels[i]:.4g}, tolerance {tols[i]:.3g})")
+                else:
+                    why = "no regime"
+                out.append(Plateau(block.recording, block.start + a, block.start + b, level, None, 0.0, why))
+            else:
+                out.append(Plateau(block.recording, block.start + a, block.start + b, level, m.regime, m.quality))
         return out
 
+    def segments(self, block: SignalBlock) -> list[Segment]:
+        """Classified stable plateaus of one block, absolute indices (block.start + i)."""
+        return [Segment(recording=p.recording, start=p.start, stop=p.stop, regime=p.regime,
+                        quality=p.quality, level=p.level)
+                for p in self.survey(block) if p.regime is not None]
+
     def classify(self, block: SignalBlock) -> RegimeMatch | None:
-        """RegimeMatch when the whole window is stable and its level classifies, else None."""
+        """RegimeMatch when the whole block is stable (its regime None when its level
+        matches no regime), None when it is not stable."""
         signal = self._signal(block)
         if signal.shape[0] == 0:
             return None
@@ -381,15 +449,21 @@ class PlateauDetector(StageBase):
             return None
         return self.match(float(np.mean(signal)))
 
+    def lookahead_samples(self, dt: float) -> int:
+        """Samples after a window that must be stable too (``lookahead_`` seconds)."""
+        seconds = getattr(self, "lookahead_", None)
+        if seconds is None:
+            seconds = self.min_duration if self.lookahead is None else self.lookahead
+        return int(math.ceil(float(seconds) / dt - 1e-9))
+
     def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
                       ) -> list[RegimeMatch | None]:
-        """``classify`` of every window regime_signal[s : s + window], s in ``starts``, at once.
+        """``classify`` of every block regime_signal[s : s + window], s in ``starts``, at once.
 
-        Bitwise the same matches as ``classify`` on each window (``window_reductions``
+        Bitwise the same matches as ``classify`` on each block (``window_reductions``
         gives the same range and mean; the nearest-reference choice and the quality are
         computed as in ``match``). A subclass overriding ``classify`` or ``match`` must
-        override this too, or set ``classify_many = None`` (the monitor then calls
-        ``classify`` per window).
+        override this too.
         """
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None:
@@ -410,16 +484,16 @@ class PlateauDetector(StageBase):
         if rows.size == 0:
             return out
         dist = np.abs(levels[None, :] - mean[rows, None])  # as match: |levels - level|
-        inside = dist <= tols[None, :]
-        # first minimum among the candidates, as argmin over dist[candidates]
-        best = np.argmin(np.where(inside, dist, np.inf), axis=1)
-        has = inside.any(axis=1)
-        rows_l, best_l, has_l, mean_l = rows.tolist(), best.tolist(), has.tolist(), mean[rows].tolist()
-        dist_best = dist[np.arange(rows.size), best].tolist()
+        best = np.argmin(dist, axis=1)
+        dist_best = dist[np.arange(rows.size), best]
+        has = (dist_best <= tols[best]).tolist()
+        rows_l, best_l, mean_l = rows.tolist(), best.tolist(), mean[rows].tolist()
         tols_l = tols.tolist()
-        for r, b, h, lv, d in zip(rows_l, best_l, has_l, mean_l, dist_best):
+        for r, b, h, lv, d in zip(rows_l, best_l, has, mean_l, dist_best.tolist()):
             if h:
                 out[r] = RegimeMatch(regime=names[b], quality=self._quality(d, tols_l[b]), level=lv)
+            else:
+                out[r] = RegimeMatch(regime=None, quality=0.0, level=lv)
         return out
 
 

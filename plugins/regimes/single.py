@@ -10,7 +10,7 @@ from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.plugins.regimes.plateau import window_reductions
 from loopwatch.stages import StageBase
-from loopwatch.types import RegimeMatch, Segment, SignalBlock
+from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
 
 
 class SingleRegime(StageBase):
@@ -64,6 +64,17 @@ class SingleRegime(StageBase):
                 level=self._level(block),
             )
         ]
+
+    def survey(self, block: SignalBlock) -> list[Plateau]:
+        return [Plateau(s.recording, s.start, s.stop, s.level, s.regime, s.quality) for s in self.segments(block)]
+
+    def lookahead_samples(self, dt: float) -> int:
+        """No look-ahead: the one regime never ends."""
+        return 0
+
+    def keep_regimes(self, names: Sequence[str]) -> "SingleRegime":
+        """Nothing to restrict: the one regime is calibrated or calibration failed."""
+        return self
 
     def classify(self, block: SignalBlock) -> RegimeMatch:
         return RegimeMatch(regime=self.name, quality=1.0, level=self._level(block))

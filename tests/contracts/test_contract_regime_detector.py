@@ -67,3 +67,29 @@ def test_segments_refuse_a_block_without_regime_signal(stage, plateau_blocks, re
     _fitted(stage, plateau_blocks)
     cs.assert_refuses(lambda: stage.segments(recording.replace(regime_signal=None)), ("regime",),
                       "segments of a block without regime signal")
+
+
+def test_survey_lists_every_plateau_and_its_classified_part_is_segments(stage, plateau_blocks, recording):
+    from loopwatch.types import Plateau
+
+    _fitted(stage, plateau_blocks)
+    found = stage.survey(recording)
+    assert isinstance(found, list) and all(isinstance(p, Plateau) for p in found)
+    for p in found:
+        assert (p.regime is None) == bool(p.reason), f"a dropped plateau says why, a kept one does not: {p}"
+        assert p.regime is None or p.regime in stage.regimes_
+    kept = [(p.start, p.stop, p.regime) for p in found if p.regime is not None]
+    assert kept == [(s.start, s.stop, s.regime) for s in stage.segments(recording)]
+
+
+def test_lookahead_is_a_whole_number_of_samples_at_least_zero(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    n = stage.lookahead_samples(recording.dt)
+    assert isinstance(n, int) and not isinstance(n, bool) and n >= 0, n
+
+
+def test_keep_regimes_with_every_regime_returns_the_detector_and_changes_nothing(stage, plateau_blocks, recording):
+    _fitted(stage, plateau_blocks)
+    before = stage.segments(recording)
+    assert stage.keep_regimes(stage.regimes_) is stage
+    cs.assert_identical(stage.segments(recording), before, "segments after keep_regimes(all)")

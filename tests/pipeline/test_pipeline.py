@@ -125,3 +125,33 @@ def test_online_score_calibration_that_cannot_fit_is_a_skip_reason_not_a_crash(d
     assert reasons.str.startswith("calibrating scores online (").any()
     assert reasons.str.contains("scores not calibrated online: alarm rule 'quantile'").any()
     assert not frame["alarm"].any()
+
+
+@pytest.mark.parametrize("name", ["flight-healthy", "flight-leak"])
+def test_every_scored_window_lies_inside_one_plateau_detected_offline(cal, flights, records, name):
+    """Clean window admission: no scored window holds a sample of a ramp, judged against
+    the plateaus the detector finds afterwards on the whole flight."""
+    rec = flights[name]
+    t = rec.time
+    spans = [(t[s.start], t[s.stop - 1]) for b in rec.blocks(min_length=2) for s in cal.regime_detector.segments(b)]
+    scored = records[name][~records[name]["skipped"]]
+    assert len(scored) > 1000
+    outside = [(a, b) for a, b in zip(scored["t_start"], scored["t_end"])
+               if not any(lo <= a and b <= hi for lo, hi in spans)]
+    assert outside == []
+
+
+def test_without_the_lookahead_windows_straddling_a_plateau_end_would_be_scored(cal, flights):
+    """The look-ahead is what keeps them out (same flight, look-ahead forced to 0)."""
+    import copy
+
+    bare = copy.deepcopy(cal)
+    bare.regime_detector.lookahead_ = 0.0
+    rec = flights["flight-healthy"]
+    frame = records_frame(monitor_recording(bare, rec), bare)
+    t = rec.time
+    spans = [(t[s.start], t[s.stop - 1]) for b in rec.blocks(min_length=2) for s in cal.regime_detector.segments(b)]
+    scored = frame[~frame["skipped"]]
+    outside = [(a, b) for a, b in zip(scored["t_start"], scored["t_end"])
+               if not any(lo <= a and b <= hi for lo, hi in spans)]
+    assert len(outside) > 0

@@ -12,11 +12,29 @@ from hypothesis import strategies as st
 from loopwatch.errors import DataError, PluginError
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
-from loopwatch.plugins.regimes.plateau import DEFAULT_REGIMES, PlateauDetector, plateaus, stable_window_starts
+from loopwatch.plugins.regimes.plateau import PlateauDetector, plateaus, stable_window_starts
 
 RATE = 10.0  # Hz
 DT = 1.0 / RATE
 NOISE_SD = 0.1  # % rpm; max |noise| over 10^4 samples stays well below the tolerance 1.0
+
+
+# A fixed reference table (learn_levels = false): the VSV simulator's Figure 4 levels.
+SIM_REGIMES: dict[str, dict[str, float]] = {
+    "ground-idle": {"level": 62.0, "tolerance": 4.0},
+    "descent": {"level": 72.0, "tolerance": 4.0},
+    "approach": {"level": 80.0, "tolerance": 4.0},
+    "reverse": {"level": 88.0, "tolerance": 2.0},
+    "cruise": {"level": 92.0, "tolerance": 2.0},
+    "climb": {"level": 96.0, "tolerance": 2.0},
+    "take-off": {"level": 100.0, "tolerance": 2.0},
+}
+
+
+def fixed(**params):
+    """A plateau detector on a fixed reference table (SIM_REGIMES unless given)."""
+    params.setdefault("regimes", SIM_REGIMES)
+    return PlateauDetector(learn_levels=False, **params)
 
 
 def registry():
@@ -56,10 +74,10 @@ def block_of(signal, start=0, recording="rec"):
 # --------------------------------------------------------------------------- plateau
 
 
-def test_plateau_is_registered_with_default_regimes():
+def test_plateau_is_registered_and_learns_its_levels_by_default():
     det = registry().create("regime_detector", {"use": "plateau"})
     assert isinstance(det, PlateauDetector)
-    assert det.regimes == DEFAULT_REGIMES
+    assert det.learn_levels is True and det.regimes == {}
 
 
 @pytest.mark.parametrize("ramp_rate", [2.0, 4.0])
@@ -67,7 +85,7 @@ def test_plateaus_found_with_boundaries_within_tolerance_over_ramp_rate_and_corr
     levels = [62.0, 100.0, 96.0, 92.0, 72.0, 80.0, 62.0]
     names = ["ground-idle", "take-off", "climb", "cruise", "descent", "approach", "ground-idle"]
     signal, spans = n2_profile(levels, [120, 60, 200, 300, 150, 100, 90], ramp_rate=ramp_rate, seed=1)
-    det = PlateauDetector(min_duration=30.0, tolerance=1.0).fit([])
+    det = fixed(min_duration=30.0, tolerance=1.0).fit([])
     segs = det.segments(block_of(signal))
     assert [s.regime for s in segs] == names
     # A ramp sample within `tolerance` of the level may join the plateau: at most
@@ -83,7 +101,7 @@ def test_plateaus_found_with_boundaries_within_tolerance_over_ramp_rate_and_corr
 
 def test_segment_indices_are_absolute_block_start_based():
     signal, _ = n2_profile([62.0, 92.0], [100, 100], seed=2)
-    det = PlateauDetector().fit([])
+    det = fixed().fit([])
     rel = det.segments(block_of(signal, start=0))
     shifted = det.segments(block_of(signal, start=12345))
     assert len(rel) == 2
@@ -93,7 +111,7 @@ def test_segment_indices_are_absolute_block_start_based():
 @pytest.mark.parametrize("quality", ["gaussian", "linear"])
 def test_quality_decreases_with_distance_from_reference(quality):
     regimes = {"idle": {"level": 62.0, "tolerance": 2.0}}
-    det = PlateauDetector(min_duration=20.0, tolerance=0.5, regimes=regimes, quality=quality).fit([])
+    det = fixed(min_duration=20.0, tolerance=0.5, regimes=regimes, quality=quality).fit([])
     qualities = []
     for offset in [0.0, 0.4, 0.8, 1.2, 1.6]:
         signal = 62.0 + offset + 0.01 * np.random.default_rng(3).standard_normal(400)
@@ -108,25 +126,26 @@ def test_quality_decreases_with_distance_from_reference(quality):
 
 
 def test_gaussian_quality_is_exp_of_three_sigma_tolerance():
-    det = PlateauDetector(regimes={"r": {"level": 50.0, "tolerance": 3.0}}).fit([])
+    det = fixed(regimes={"r": {"level": 50.0, "tolerance": 3.0}}).fit([])
     m = det.match(51.0)  # d = 1 = sigma
     assert m.quality == pytest.approx(np.exp(-0.5), rel=1e-12)
-    lin = PlateauDetector(regimes={"r": {"level": 50.0, "tolerance": 3.0}}, quality="linear").fit([])
+    lin = fixed(regimes={"r": {"level": 50.0, "tolerance": 3.0}}, quality="linear").fit([])
     assert lin.match(51.0).quality == pytest.approx(2.0 / 3.0, rel=1e-12)
 
 
 def test_plateau_farther_than_every_tolerance_is_not_classified():
     signal, _ = n2_profile([62.0, 84.5, 62.0], [100, 100, 100], seed=4)  # 84.5: 4.5 from approach, 3.5 from reverse
-    det = PlateauDetector().fit([])
+    det = fixed().fit([])
     segs = det.segments(block_of(signal))
     assert [s.regime for s in segs] == ["ground-idle", "ground-idle"]
     mid = block_of(signal[1200:1700])
-    assert det.classify(mid) is None
+    m = det.classify(mid)  # stable, but near no regime: a match without a regime
+    assert m.regime is None and m.level == pytest.approx(84.5, abs=0.1)
 
 
 def test_nearest_reference_wins_when_tolerances_overlap():
     regimes = {"a": {"level": 60.0, "tolerance": 5.0}, "b": {"level": 64.0, "tolerance": 5.0}}
-    det = PlateauDetector(regimes=regimes).fit([])
+    det = fixed(regimes=regimes).fit([])
     assert det.match(61.5).regime == "a"
     assert det.match(62.5).regime == "b"
 
@@ -134,14 +153,14 @@ def test_nearest_reference_wins_when_tolerances_overlap():
 def test_ramps_give_no_segment_and_classify_none():
     # 40 % over 400 s: 0.1 %/s, i.e. 3 % per 30 s window > 2 x tolerance.
     ramp = np.linspace(60.0, 100.0, 4000) + NOISE_SD * np.random.default_rng(5).standard_normal(4000)
-    det = PlateauDetector(min_duration=30.0, tolerance=1.0).fit([])
+    det = fixed(min_duration=30.0, tolerance=1.0).fit([])
     assert det.segments(block_of(ramp)) == []
     assert det.classify(block_of(ramp[1000:1300])) is None
 
 
 def test_classify_accepts_windows_inside_segments_and_refuses_windows_across_a_transient():
     signal, spans = n2_profile([62.0, 92.0], [120, 120], seed=6)
-    det = PlateauDetector().fit([])
+    det = fixed().fit([])
     segs = det.segments(block_of(signal))
     for seg in segs:
         for a in range(seg.start, seg.stop - 300, 150):
@@ -153,7 +172,7 @@ def test_classify_accepts_windows_inside_segments_and_refuses_windows_across_a_t
 
 def test_plateau_shorter_than_min_duration_gives_no_segment():
     signal, _ = n2_profile([62.0, 92.0, 62.0], [100, 20, 100], seed=7)
-    det = PlateauDetector(min_duration=30.0).fit([])
+    det = fixed(min_duration=30.0).fit([])
     assert [s.regime for s in det.segments(block_of(signal))] == ["ground-idle", "ground-idle"]
 
 
@@ -161,7 +180,7 @@ def test_learn_levels_recovers_levels_and_names_by_nearest_configured_regime():
     truth = [61.0, 93.5, 78.0]
     sig1, _ = n2_profile([truth[0], truth[1]], [100, 100], seed=8)
     sig2, _ = n2_profile([truth[2], truth[0], truth[1]], [80, 60, 90], seed=9)
-    det = PlateauDetector(learn_levels=True).fit([block_of(sig1), block_of(sig2)])
+    det = PlateauDetector(learn_levels=True, regimes=SIM_REGIMES).fit([block_of(sig1), block_of(sig2)])
     assert det.regimes_ == ("ground-idle", "approach", "cruise")
     np.testing.assert_allclose(det.levels_, sorted(truth), atol=0.05)
     # classification now uses the learnt levels: a 93.5 plateau is 'cruise' with Q ~ 1.
@@ -175,7 +194,8 @@ def test_learn_levels_without_configured_names_numbers_the_regimes():
     det.fit([block_of(sig)])
     assert det.regimes_ == ("regime-1", "regime-2", "regime-3")
     np.testing.assert_allclose(det.levels_, [62.0, 75.0, 90.0], atol=0.05)
-    np.testing.assert_allclose(det.tolerances_, 3.0)
+    # tolerance: the distance to the nearest calibrated neighbour level
+    np.testing.assert_allclose(det.tolerances_, [13.0, 13.0, 15.0], atol=0.1)
     assert det.classify(block_of(sig[:500])).regime == "regime-1"
 
 
@@ -209,7 +229,7 @@ def test_plateau_detection_on_200000_samples_is_fast():
     levels = rng.choice([62.0, 72.0, 80.0, 92.0, 96.0, 100.0], size=40)
     signal, _ = n2_profile(list(levels), [480.0] * 40, seed=13)
     signal = signal[:200_000]
-    det = PlateauDetector().fit([])
+    det = fixed().fit([])
     t = time.perf_counter()
     segs = det.segments(block_of(signal))
     elapsed = time.perf_counter() - t
@@ -220,13 +240,15 @@ def test_plateau_detection_on_200000_samples_is_fast():
 def test_missing_regime_signal_is_a_data_error():
     block = SignalBlock(y=np.zeros(10), x=np.zeros((10, 1)), input_names=("u",), recording="bench")
     with pytest.raises(DataError, match="regime_signal"):
-        PlateauDetector().fit([]).segments(block)
+        fixed().fit([]).segments(block)
 
 
 @pytest.mark.parametrize(
     "params, key",
     [
-        ({"regimes": {}}, "regimes"),
+        ({"regimes": {}, "learn_levels": False}, "regimes"),
+        ({"spacing": 0.0}, "spacing"),
+        ({"lookahead": -1.0}, "lookahead"),
         ({"tolerance": -1.0}, "tolerance"),
         ({"min_duration": 0.0}, "min_duration"),
         ({"merge_distance": 0.0}, "merge_distance"),
@@ -293,7 +315,7 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
     levels = rng.uniform(55.0, 105.0, size=5)
     signal, _ = n2_profile(list(levels), [30.0] * 5, ramp_rate=rng.uniform(0.5, 8.0), seed=seed)
     signal = (signal[:n] + rng.uniform(0.0, 1.0) * rng.standard_normal(min(n, signal.size))).copy()
-    det = PlateauDetector(tolerance=tol, quality=quality).fit([])
+    det = fixed(tolerance=tol, quality=quality).fit([])
     last = signal.size - window
     if regular:
         starts = np.arange(int(rng.integers(0, 20)), last + 1, int(rng.integers(1, 40)))
@@ -306,7 +328,7 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
 
 def test_plateau_classify_many_finds_stable_and_unstable_windows():
     signal, spans = n2_profile([62.0, 92.0], [60.0, 60.0], seed=3)
-    det = PlateauDetector().fit([])
+    det = fixed().fit([])
     a, b = spans[0]
     starts = np.array([a + 10, b - 50, spans[1][0] + 5])  # inside, across the ramp, inside
     got = det.classify_many(signal, starts, 100)
@@ -315,7 +337,7 @@ def test_plateau_classify_many_finds_stable_and_unstable_windows():
 
 def test_plateau_classify_many_without_regime_signal_is_a_data_error():
     with pytest.raises(DataError, match="regime_signal"):
-        PlateauDetector().fit([]).classify_many(None, np.array([0]), 10)
+        fixed().fit([]).classify_many(None, np.array([0]), 10)
 
 
 @settings(max_examples=20, deadline=None)
@@ -330,3 +352,84 @@ def test_single_classify_many_equals_per_window_classify_bit_for_bit(seed, windo
     assert [_exact(m) for m in batch] == [_exact(m) for m in single]
     no_signal = det.classify_many(None, starts, window)
     assert all(_exact(m) == ("all", (1.0).hex(), (0.0).hex()) for m in no_signal)
+
+
+# --------------------------------------------------------------------------- learnt regimes
+
+
+def test_flight_plateau_between_calibrated_levels_goes_to_the_nearest_with_lower_quality():
+    ground, _ = n2_profile([60.0, 75.0, 90.0], [100, 100, 100], seed=21)
+    det = PlateauDetector(tolerance=0.5).fit([block_of(ground)])
+    np.testing.assert_allclose(det.levels_, [60.0, 75.0, 90.0], atol=0.05)
+    flight, _ = n2_profile([60.0, 86.0, 78.0, 82.0], [100, 100, 100, 100], seed=22)
+    segs = det.segments(block_of(flight))
+    assert [s.regime for s in segs] == ["regime-1", "regime-3", "regime-2", "regime-2"]
+    q = [s.quality for s in segs]
+    # Q_FR = exp(-0.5 (d / (gap / 3))^2) with the gap to the nearest neighbour, 15
+    expected = [1.0, np.exp(-0.5 * (4.0 / 5.0) ** 2), np.exp(-0.5 * (3.0 / 5.0) ** 2), np.exp(-0.5 * (7.0 / 5.0) ** 2)]
+    np.testing.assert_allclose(q, expected, atol=0.02)
+
+
+def test_configured_names_are_kept_only_where_a_learnt_level_matches_them():
+    ground, _ = n2_profile([59.0, 85.0, 97.0], [100, 100, 100], seed=23)
+    det = PlateauDetector(tolerance=0.5, regimes=SIM_REGIMES).fit([block_of(ground)])
+    # 59 is 3 from ground-idle (tolerance 4): named; 85 matches no name; 97 is climb (1 from 96)
+    assert det.regimes_ == ("ground-idle", "regime-1", "climb")
+
+
+def test_keep_regimes_sends_a_dropped_levels_plateaus_to_the_nearest_kept_level():
+    ground, _ = n2_profile([60.0, 75.0, 90.0], [100, 100, 100], seed=24)
+    det = PlateauDetector(tolerance=0.5).fit([block_of(ground)])
+    det.keep_regimes(["regime-1", "regime-3"])
+    assert det.regimes_ == ("regime-1", "regime-3")
+    np.testing.assert_allclose(det.tolerances_, [30.0, 30.0], atol=0.1)
+    flight, _ = n2_profile([76.0], [100], seed=25)
+    assert [s.regime for s in det.segments(block_of(flight))] == ["regime-3"]
+
+
+def test_a_stable_plateau_beyond_every_tolerance_is_surveyed_with_the_reason_it_was_dropped():
+    ground, _ = n2_profile([60.0, 70.0], [100, 100], seed=26)
+    det = PlateauDetector(tolerance=0.5).fit([block_of(ground)])  # tolerances 10
+    flight, _ = n2_profile([60.0, 95.0], [100, 100], seed=27)
+    found = det.survey(block_of(flight))
+    assert [p.regime for p in found] == ["regime-1", None]
+    assert "no calibrated regime near level 95" in found[1].reason
+    assert [s.regime for s in det.segments(block_of(flight))] == ["regime-1"]
+
+
+@pytest.mark.parametrize("ramp_rate", [0.5, 2.0])
+def test_learnt_lookahead_is_the_time_the_calibration_ramps_take_to_leave_three_tolerances(ramp_rate):
+    ground, _ = n2_profile([60.0, 75.0, 90.0], [100, 100, 100], ramp_rate=ramp_rate, seed=28)
+    det = PlateauDetector(tolerance=1.0).fit([block_of(ground)])
+    # from the plateau's last in-band sample, 3 - 1 tolerances more of ramp; noise (sd 0.1,
+    # within +/- 0.4 here) moves both ends of that stretch
+    assert det.lookahead_ == pytest.approx(2.0 / ramp_rate, abs=0.4 / ramp_rate + 2 * DT)
+    assert det.lookahead_samples(DT) == int(np.ceil(det.lookahead_ / DT - 1e-9))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), ramp_rate=st.floats(0.2, 5.0), faster=st.floats(1.0, 3.0),
+       window=st.integers(50, 400))
+def test_no_window_straddling_a_plateau_end_is_admitted(seed, ramp_rate, faster, window):
+    """Calibration ramps at ``ramp_rate``; a flight plateau ends at sample b with a ramp at
+    least as fast. Every window [s, e) with s < b < e, classified with its look-ahead as
+    the monitor does, is refused (noise within +/- tolerance / 2)."""
+    tol = 1.0
+    ground, _ = n2_profile([60.0, 75.0, 90.0], [100, 100, 100], ramp_rate=ramp_rate, seed=seed)
+    det = PlateauDetector(tolerance=tol).fit([block_of(ground)])
+    L = det.lookahead_samples(DT)
+    rng = np.random.default_rng(seed + 1)
+    n_plateau, n_ramp = 600, int(40.0 / (ramp_rate * faster) * RATE) + 1
+    flat = np.full(n_plateau, 75.0)
+    ramp = 75.0 + ramp_rate * faster * DT * np.arange(1, n_ramp + 1)
+    flight = np.concatenate([flat, ramp, np.full(400, ramp[-1])])
+    flight = flight + np.clip(0.1 * rng.standard_normal(flight.size), -tol / 2, tol / 2)
+    b = n_plateau  # first ramp sample
+    for e in range(b + 1, b + window, 3):
+        s = e - window
+        if s < 0:
+            continue
+        m = det.classify(block_of(flight[s: e + L]))
+        assert m is None or m.regime is None, (s, e, L)
+    # and a window well inside the plateau is admitted
+    assert det.classify(block_of(flight[b - window - L - 20: b - L - 20])).regime == "regime-2"

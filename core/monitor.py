@@ -24,6 +24,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from loopwatch.calibration import Calibration
+from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
 from loopwatch.stages import clone
@@ -767,7 +768,7 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
         by.setdefault(r["recording"], []).append(r)
     out = []
     for name, rows in by.items():
-        skipped = Counter(_reason_kind(r["skip_reason"]) for r in rows if r["skipped"])
+        skipped = Counter(reason_kind(r["skip_reason"]) for r in rows if r["skipped"])
         alarms = [r for r in rows if r["alarm"]]
         first = alarms[0] if alarms else None
         local = None
@@ -782,10 +783,6 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
             max_score=max(scores) if scores else float("nan"),
         ))
     return out
-
-
-def _reason_kind(reason: str) -> str:
-    return reason.split(":")[0].split(" (")[0] if reason else ""
 
 
 # ------------------------------------------------------------------ batched helpers

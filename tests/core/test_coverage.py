@@ -1,0 +1,234 @@
+"""Coverage: the partition of a recording's duration by what became of its samples."""
+
+from __future__ import annotations
+
+import time as _time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loopwatch.coverage import (
+    AFTER_LAST_WINDOW,
+    COVERAGE_COLUMNS,
+    MISSING,
+    NOT_IN_ANY_WINDOW,
+    SCORED,
+    SKIPPED,
+    TIME_GAP,
+    UNATTRIBUTED,
+    coverage_rows,
+    missing_periods,
+    reason_kind,
+    recording_coverage,
+)
+from loopwatch.errors import DataError
+
+REASONS = ("transient: regime signal not stable", "settling: regime 'cruise' held 3 s < settle 10 s",
+           "out of calibration domain: PS3", "estimation failed: singular", "calibrating scores online (3/50)",
+           "gap: time jump inside the window", "no calibrated regime near this level (85.2)")
+
+
+def sample_times(n, dt, jumps=()):
+    """n sample times dt apart, with (index, extra periods) time jumps before those samples."""
+    steps = np.ones(n)
+    for i, extra in jumps:
+        steps[i] += extra
+    steps[0] = 0.0
+    return np.cumsum(steps) * dt
+
+
+def windows(time, length, hop, statuses, first_start=0, name="rec"):
+    """Monitor-like records: windows of ``length`` samples every ``hop``; statuses cycle
+    through (skipped, reason, regime) tuples."""
+    recs = []
+    for k, start in enumerate(range(first_start, time.size - length + 1, hop)):
+        skipped, reason, regime = statuses[k % len(statuses)]
+        recs.append({"recording": name, "t_start": float(time[start]), "t_end": float(time[start + length - 1]),
+                     "regime": regime, "skipped": skipped, "skip_reason": reason if skipped else ""})
+    return recs
+
+
+def per_sample_oracle(records, time, plateaus):
+    """The definition, sample by sample: first scored window containing it, else first
+    window containing it, else after the last window / in no window."""
+    index = {float(t): i for i, t in enumerate(time)}
+    spans = sorted(((index[r["t_start"]], index[r["t_end"]], r) for r in records), key=lambda w: w[0])
+    last_end = max((e for _, e, _ in spans), default=-1)
+    counts, in_plateau = {}, {}
+    inside = np.zeros(time.size, bool)
+    for a, b in plateaus:
+        inside[a:b] = True
+    for i in range(time.size):
+        holding = [r for a, e, r in spans if a <= i <= e]
+        scored = [r for r in holding if not r["skipped"]]
+        if scored:
+            key = (SCORED, scored[0]["regime"])
+        elif holding:
+            key = (SKIPPED, reason_kind(holding[0]["skip_reason"]))
+        else:
+            key = (UNATTRIBUTED, AFTER_LAST_WINDOW if spans and i > last_end else NOT_IN_ANY_WINDOW)
+        counts[key] = counts.get(key, 0) + 1
+        if inside[i]:
+            in_plateau[key] = in_plateau.get(key, 0) + 1
+    return counts, in_plateau
+
+
+status_st = st.one_of(
+    st.tuples(st.just(False), st.just(""), st.sampled_from(("cruise", "climb", "ground-idle"))),
+    st.tuples(st.just(True), st.sampled_from(REASONS), st.sampled_from(("", "cruise"))),
+)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    n=st.integers(1, 400),
+    length=st.integers(1, 60),
+    hop=st.integers(1, 80),
+    first_start=st.integers(0, 30),
+    statuses=st.lists(status_st, min_size=1, max_size=12),
+    jumps=st.lists(st.tuples(st.integers(1, 399), st.integers(1, 500)), max_size=5),
+    plateaus=st.lists(st.tuples(st.integers(0, 400), st.integers(0, 120)), max_size=4),
+    dt=st.sampled_from((0.05, 0.001, 1.0, 1 / 3)),
+)
+def test_coverage_partitions_the_duration_exactly_and_matches_the_per_sample_definition(
+        n, length, hop, first_start, statuses, jumps, plateaus, dt):
+    jumps = [(i, extra) for i, extra in jumps if i < n]
+    time = sample_times(n, dt, jumps)
+    records = windows(time, length, hop, statuses, first_start)
+    spans = [(min(a, n), min(a + w, n)) for a, w in plateaus]
+    cov = recording_coverage(records, time, dt, spans)
+    missing = sum(extra for _, extra in jumps)
+    # exact in sampling periods: samples + missing periods, every part counted once
+    assert cov.periods == n + missing == sum(cov.samples.values())
+    assert cov.count(MISSING) == missing
+    assert cov.duration_s == (n + missing) * dt
+    parts = cov.scored_s + cov.skipped_s + cov.unattributed_s + cov.missing_s
+    assert parts == pytest.approx(cov.duration_s, rel=1e-12, abs=1e-12)
+    assert sum(cov.scored_by_regime.values()) == pytest.approx(cov.scored_s, rel=1e-12, abs=1e-12)
+    assert sum(cov.skipped_by_reason.values()) == pytest.approx(cov.skipped_s, rel=1e-12, abs=1e-12)
+    assert 0.0 <= cov.scored_fraction <= 1.0
+    # the same counts as the definition applied sample by sample
+    counts, in_plateau = per_sample_oracle(records, time, spans)
+    expected = {**counts, **({(MISSING, TIME_GAP): missing} if missing else {})}
+    assert dict(cov.samples) == expected
+    assert {k: v for k, v in cov.in_plateau.items() if v} == in_plateau
+    inside = np.zeros(n, bool)
+    for a, b in spans:
+        inside[a:b] = True
+    assert cov.plateau_s == pytest.approx(inside.sum() * dt, rel=1e-12, abs=1e-12)
+    rows = coverage_rows(cov)
+    assert sum(r["fraction"] for r in rows) == pytest.approx(1.0, rel=1e-12)
+    assert sum(r["seconds"] for r in rows) == pytest.approx(cov.duration_s, rel=1e-12, abs=1e-12)
+
+
+def test_a_fully_scored_recording_has_coverage_one():
+    time = sample_times(1000, 0.05)
+    records = windows(time, 200, 20, [(False, "", "cruise")])  # the last window ends at sample 999
+    cov = recording_coverage(records, time, 0.05, [(100, 900)])
+    assert cov.scored_fraction == 1.0
+    assert cov.scored_fraction_of_plateaus == 1.0
+    assert cov.samples == {(SCORED, "cruise"): 1000}
+    assert cov.duration_s == 1000 * 0.05
+    assert "coverage: scored 100 % of 50 s (of plateau time: 100 %): cruise 100 %" == cov.summary_line()
+    assert cov.warning() is None
+
+
+def test_hand_example_seconds_per_regime_reason_tail_and_time_gap():
+    # 12 samples at 0.5 s, 3 missing periods before sample 6; windows of 4 every 2
+    time = sample_times(12, 0.5, [(6, 3)])
+    statuses = [(True, REASONS[0], ""), (False, "", "climb"), (True, REASONS[1], "cruise"), (False, "", "cruise")]
+    records = windows(time, 4, 2, statuses)  # starts 0, 2, 4, 6, 8: ends 3, 5, 7, 9, 11
+    cov = recording_coverage(records, time, 0.5)
+    # samples 0-1 transient (window 0-3 only); 2-5 climb (window 2-5 scored); 6-9 cruise (window 6-9;
+    # the settling window 4-7 is not scored); 10-11 transient (window 8-11, the statuses cycle)
+    assert cov.samples == {(SCORED, "climb"): 4, (SCORED, "cruise"): 4, (SKIPPED, "transient"): 4,
+                           (MISSING, TIME_GAP): 3}
+    assert cov.scored_by_regime == {"climb": 2.0, "cruise": 2.0}
+    assert cov.skipped_by_reason == {"transient": 2.0}
+    assert (cov.missing_s, cov.duration_s, cov.scored_fraction) == (1.5, 7.5, 8 / 15)
+    assert np.isnan(cov.scored_fraction_of_plateaus) and cov.plateau_s is None
+
+
+def test_samples_after_the_last_window_and_before_the_first_are_unattributed():
+    time = sample_times(50, 1.0)
+    records = windows(time, 10, 10, [(False, "", "cruise")], first_start=5)  # 5-14, 15-24, 25-34, 35-44
+    cov = recording_coverage(records, time, 1.0)
+    assert cov.samples == {(SCORED, "cruise"): 40, (UNATTRIBUTED, AFTER_LAST_WINDOW): 5,
+                           (UNATTRIBUTED, NOT_IN_ANY_WINDOW): 5}
+    assert cov.unattributed_s == 10.0
+
+
+def test_no_record_leaves_every_sample_in_no_window():
+    cov = recording_coverage([], sample_times(7, 0.1), 0.1, recording="empty")
+    assert cov.samples == {(UNATTRIBUTED, NOT_IN_ANY_WINDOW): 7}
+    assert cov.scored_fraction == 0.0
+    assert coverage_rows(cov)[0] == {"recording": "empty", "category": SCORED, "detail": "", "seconds": 0.0,
+                                     "fraction": 0.0, "plateau_seconds": pytest.approx(np.nan, nan_ok=True),
+                                     "plateau_fraction": pytest.approx(np.nan, nan_ok=True)}
+
+
+def test_reason_kind_is_the_text_before_colon_or_parenthesis_and_the_monitor_uses_it():
+    import loopwatch.monitor as monitor
+
+    assert [reason_kind(r) for r in REASONS] == [
+        "transient", "settling", "out of calibration domain", "estimation failed", "calibrating scores online",
+        "gap", "no calibrated regime near this level"]
+    assert reason_kind("") == ""
+    assert monitor.reason_kind is reason_kind
+    rows = [{"recording": "r", "skipped": True, "skip_reason": REASONS[4], "alarm": False, "score": np.nan,
+             "t_end": 1.0}]
+    assert monitor.summarise(rows)[0].skipped == {"calibrating scores online": 1}
+
+
+def test_warning_below_half_names_the_largest_skip_reason():
+    time = sample_times(100, 1.0)
+    statuses = [(True, REASONS[0], "")] * 3 + [(True, REASONS[1], "cruise"), (False, "", "cruise")]
+    cov = recording_coverage(windows(time, 10, 10, statuses), time, 1.0)
+    assert cov.samples == {(SCORED, "cruise"): 20, (SKIPPED, "transient"): 60, (SKIPPED, "settling"): 20}
+    assert cov.warning() == "WARNING: rec: only 20 % of its 100 s scored; largest skip reason: transient (60 %)"
+    assert cov.summary_line() == ("coverage: scored 20 % of 100 s: cruise 20 %; skipped: transient 60 %, "
+                                  "settling 20 %")
+
+
+def test_records_whose_times_are_not_sample_times_are_refused_with_the_recording_named():
+    time = sample_times(20, 0.1)
+    rec = windows(time, 5, 5, [(False, "", "cruise")])
+    rec[1]["t_start"] += 1e-9
+    with pytest.raises(DataError, match=r"rec: window record 1 has t_start = .* not a sample time"):
+        recording_coverage(rec, time, 0.1)
+    with pytest.raises(DataError, match="records name 2: a, b"):
+        recording_coverage([{**rec[0], "recording": "a"}, {**rec[2], "recording": "b"}], time, 0.1)
+
+
+def test_missing_periods_round_each_time_jump_to_whole_periods():
+    assert missing_periods(np.array([0.0, 0.05, 0.1, 3.1, 3.15]), 0.05) == 59
+    assert missing_periods(np.array([0.0, 0.0499, 0.1001]), 0.05) == 0  # jitter is not missing time
+
+
+def test_coverage_rows_have_the_table_columns_and_plateau_fractions():
+    time = sample_times(40, 0.5)
+    statuses = [(True, REASONS[1], "cruise"), (False, "", "cruise")]
+    cov = recording_coverage(windows(time, 10, 10, statuses), time, 0.5, [(5, 25)])
+    rows = coverage_rows(cov)
+    assert all(tuple(r) == COVERAGE_COLUMNS for r in rows)
+    by = {(r["category"], r["detail"]): r for r in rows}
+    assert by[(SCORED, "cruise")]["seconds"] == 10.0 and by[(SCORED, "cruise")]["plateau_seconds"] == 5.0
+    assert by[(SKIPPED, "settling")]["plateau_fraction"] == 0.5  # samples 5-9 and 20-24 of 5-24
+    assert cov.scored_fraction_of_plateaus == 0.5
+
+
+def test_two_hundred_thousand_samples_and_ten_thousand_windows_take_milliseconds():
+    n, length, hop = 200_000, 2000, 19
+    time = sample_times(n, 0.05, [(100_000, 60)])
+    rng = np.random.default_rng(0)
+    statuses = [(bool(s), REASONS[int(k)], "cruise") for s, k in zip(rng.random(10_000) < 0.3,
+                                                                    rng.integers(0, len(REASONS), 10_000))]
+    records = windows(time, length, hop, statuses)[:10_000]
+    spans = [(0, 50_000), (60_000, 190_000)]
+    t0 = _time.perf_counter()
+    cov = recording_coverage(records, time, 0.05, spans)
+    elapsed = _time.perf_counter() - t0
+    assert cov.periods == n + 60
+    assert elapsed < 1.0, f"coverage of 200,000 samples took {elapsed:.3f} s"

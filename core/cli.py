@@ -189,6 +189,24 @@ def write_table(frame: Any, path: str | Path) -> Path:
     return path
 
 
+def coverage_table_path(records_path: str | Path) -> Path:
+    """Where the coverage table goes: beside the records, same format
+    (records.csv -> records.coverage.csv, records.parquet -> records.coverage.parquet)."""
+    path = Path(records_path)
+    return path.with_name(f"{path.stem}.coverage{path.suffix}")
+
+
+def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
+    """A recording's coverage line; its warning (less than half scored) on stderr."""
+    if coverage is None:
+        print(f"{indent}coverage: not computed (several recordings are named {recording!r})")
+        return
+    print(f"{indent}{coverage.summary_line()}")
+    warning = coverage.warning()
+    if warning is not None:
+        _err(f"{indent}{warning}")
+
+
 CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
 
 
@@ -270,6 +288,15 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
     if out is not None:
         write_table(frame, out)
+    coverage: dict[str, Any] = {}
+    if out is not None or not quiet:
+        from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage
+
+        found = recordings_coverage(cal, recs, records)
+        coverage = {rec.name: c for rec, c in zip(recs, found)}
+        if out is not None:
+            rows = [row for c in found if c is not None for row in coverage_rows(c)]
+            write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
     if not quiet:
         for s in summarise(records):
             skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
@@ -285,8 +312,9 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
                               + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
             else:
                 print(f"  no alarm (max score {s.max_score:.3g})")
+            print_coverage(coverage.get(s.recording), s.recording)
         if out is not None:
-            print(f"records -> {out}")
+            print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
     if plot_dir:
         from loopwatch.plots import plot_control_chart
 

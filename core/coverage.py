@@ -290,6 +290,9 @@ def recording_coverage(records: Sequence[Mapping[str, Any]], time: np.ndarray, d
         raise DataError(f"{name}: no sample: nothing to cover")
     if not (np.isfinite(dt) and dt > 0):
         raise DataError(f"{name}: sampling period dt = {dt!r}, expected a positive number of seconds")
+    # A recording's dt is a median of time differences: its last digits are the rounding
+    # noise of the time column (0.049999999999954525 for 20 Hz), not a property of the data.
+    dt = float(f"{float(dt):.12g}")
 
     m = len(rows)
     starts = _sample_indices(time, np.fromiter((float(r["t_start"]) for r in rows), float, m), "t_start", name)
@@ -386,3 +389,27 @@ def coverage_rows(coverage: Coverage) -> list[dict[str, Any]]:
             "plateau_fraction": nan if p is None or not plateau_total else p / plateau_total,
         })
     return rows
+
+
+def coverage_from_rows(rows: Iterable[Mapping[str, Any]], dt: float) -> list[Coverage]:
+    """The coverages of a coverage table (``coverage_rows``' rows, e.g. read back from
+    ``records.coverage.csv``), one per recording in the table's order; ``dt`` is the
+    sampling period the table was made with (seconds / dt are whole numbers)."""
+    dt = float(f"{float(dt):.12g}")
+    by: dict[str, tuple[dict[tuple[str, str], int], dict[tuple[str, str], int], list[bool]]] = {}
+    for r in rows:
+        name = str(r["recording"])
+        samples, plateau, known = by.setdefault(name, ({}, {}, []))
+        key = (str(r["category"]), "" if _missing(r["detail"]) else str(r["detail"]))
+        n = int(round(float(r["seconds"]) / dt))
+        if n:
+            samples[key] = n
+            p = r.get("plateau_seconds", float("nan"))
+            known.append(not _missing(p))
+            plateau[key] = 0 if _missing(p) else int(round(float(p) / dt))
+    return [Coverage(recording=name, dt=dt, samples=samples, in_plateau=plateau if all(known) and known else None)
+            for name, (samples, plateau, known) in by.items()]
+
+
+def _missing(value: Any) -> bool:
+    return value is None or (isinstance(value, float) and not np.isfinite(value))

@@ -217,7 +217,10 @@ def reproduce(figure: str, out: str | Path, seed: int = 0) -> None:
 
 def demo(out: str | Path, seed: int = 0) -> None:
     """Simulate a ground test, a healthy and a leaking flight; calibrate; monitor; report."""
-    from loopwatch.cli import run_calibration, run_monitor
+    import pandas as pd
+
+    from loopwatch.cli import coverage_table_path, print_coverage, run_calibration, run_monitor
+    from loopwatch.coverage import coverage_from_rows
     from loopwatch.monitor import summarise
 
     out = Path(out)
@@ -239,6 +242,8 @@ def demo(out: str | Path, seed: int = 0) -> None:
     print("4/4 report")
     records = frame.to_dict("records")
     truth = {r.name: r.truth for r, _ in flights}
+    table = pd.read_csv(coverage_table_path(out / "records.csv"), keep_default_na=False, na_values=[""])
+    coverage = {c.recording: c for c in coverage_from_rows(table.to_dict("records"), cal.dt)}
     for s in summarise(records):
         t = truth.get(s.recording, {})
         fault = t.get("fault", "none")
@@ -251,4 +256,6 @@ def demo(out: str | Path, seed: int = 0) -> None:
                   f"largest local score: {s.first_alarm_local}")
         else:
             print(f"    no alarm (max score {s.max_score:.3g})")
-    print(f"records: {out / 'records.csv'}; charts: {out / 'plots'}; done in {time.perf_counter() - t0:.1f}s")
+        print_coverage(coverage.get(s.recording), s.recording, indent="    ")
+    print(f"records: {out / 'records.csv'}; coverage: {coverage_table_path(out / 'records.csv')}; "
+          f"charts: {out / 'plots'}; done in {time.perf_counter() - t0:.1f}s")

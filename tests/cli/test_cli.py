@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from loopwatch.cli import main
+from loopwatch.coverage import COVERAGE_COLUMNS
 from shared_paths import CONFIGS, SCENARIOS
 
 
@@ -107,7 +108,9 @@ def test_demo_runs_the_whole_job_and_reports(capsys, tmp_path):
     code, out, _ = run(capsys, "demo", "--out", str(tmp_path / "demo"))
     assert code == 0
     assert "ranks:" in out and "flight-leak (leakage" in out and "ALARM" in out
+    assert out.count("    coverage: scored ") == 2 and "(of plateau time: " in out
     assert (tmp_path / "demo" / "records.csv").exists()
+    assert (tmp_path / "demo" / "records.coverage.csv").exists()
     assert (tmp_path / "demo" / "plots" / "control-chart-flight-leak.png").exists()
 
 
@@ -129,3 +132,42 @@ def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tm
     alarms = frame[frame["alarm"].astype(str) == "True"]
     assert (alarms["isolation"] == "leakage").all() and len(alarms) > 100
     assert (frame.loc[frame["alarm"].astype(str) != "True", "isolation"] == "").all()
+
+
+def test_monitor_prints_each_recordings_coverage_and_writes_the_coverage_table(capsys, tmp_path, paper_calibration,
+                                                                               demo_data):
+    res = tmp_path / "r.csv"
+    code, out, err = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(res),
+                         str(demo_data["paths"]["flight-healthy"]))
+    assert code == 0
+    line = next(x for x in out.splitlines() if "coverage: scored" in x)
+    assert line.startswith("  coverage: scored ") and "(of plateau time: " in line and "cruise" in line
+    assert "; skipped: transient" in line
+    assert "WARNING" not in err
+    table = pd.read_csv(tmp_path / "r.coverage.csv", keep_default_na=False)
+    assert tuple(table.columns) == COVERAGE_COLUMNS
+    assert set(table["category"]) <= {"scored", "skipped", "unattributed", "missing"}
+    assert table["fraction"].sum() == pytest.approx(1.0, rel=1e-12)
+    records = pd.read_csv(res)
+    duration = len(pd.read_csv(demo_data["paths"]["flight-healthy"])) * 0.05
+    assert table["seconds"].sum() == pytest.approx(duration, rel=1e-12)
+    scored = table.loc[table["category"] == "scored", "fraction"].sum()
+    assert f"coverage: scored {scored * 100:.0f} %" in line
+    assert set(table.loc[table["category"] == "scored", "detail"]) <= set(records["regime"])
+    assert f"records -> {res}; coverage -> {tmp_path / 'r.coverage.csv'}" in out
+
+
+def test_monitor_warns_on_stderr_when_less_than_half_a_recording_is_scored(capsys, tmp_path, paper_calibration,
+                                                                          demo_data):
+    frame = pd.read_csv(demo_data["paths"]["flight-healthy"])
+    frame.loc[: int(0.6 * len(frame)), "LVDT"] = float("nan")  # the first 60 %: a sensor gap
+    path = tmp_path / "lvdt-gap.csv"
+    frame.to_csv(path, index=False)
+    code, out, err = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out",
+                         str(tmp_path / "r.parquet"), str(path))
+    assert code == 0
+    warning = next(x for x in err.splitlines() if "WARNING" in x)
+    assert "lvdt-gap: only " in warning and "largest skip reason: gap (" in warning
+    table = pd.read_parquet(tmp_path / "r.coverage.parquet")
+    assert table.loc[table["category"] == "scored", "fraction"].sum() < 0.5
+    assert table.loc[table["detail"] == "gap", "fraction"].iloc[0] > 0.55

@@ -30,6 +30,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.simulator",
     "loopwatch.plugins.regimes.plateau",
     "loopwatch.plugins.regimes.single",
+    "loopwatch.plugins.regimes.motion",
     "loopwatch.plugins.normalisers.context",
     "loopwatch.plugins.estimators.batch",
     "loopwatch.plugins.estimators.kalman",

@@ -12,7 +12,12 @@ from __future__ import annotations
 from typing import Any
 
 # (kind, stage_name) -> parameters given to registry.create on top of {"use": name}
-CONTRACT_PARAMS: dict[tuple[str, str], dict[str, Any]] = {}
+CONTRACT_PARAMS: dict[tuple[str, str], dict[str, Any]] = {
+    # The synthetic recording's output is ARX noise with no strokes; its motion is in the
+    # regime signal (plateaus joined by ramps), and the suite classifies a plateau window,
+    # which is a hold.
+    ("regime_detector", "motion"): {"signal": "regime", "phases": ["up", "down", "hold"]},
+}
 
 # (kind, stage_name, check function name) -> reason
 EXPECTED_FAILURES: dict[tuple[str, str, str], str] = {

@@ -18,6 +18,7 @@ from loopwatch.coverage import (
     SKIPPED,
     TIME_GAP,
     UNATTRIBUTED,
+    coverage_from_rows,
     coverage_rows,
     missing_periods,
     reason_kind,
@@ -103,7 +104,8 @@ def test_coverage_partitions_the_duration_exactly_and_matches_the_per_sample_def
     # exact in sampling periods: samples + missing periods, every part counted once
     assert cov.periods == n + missing == sum(cov.samples.values())
     assert cov.count(MISSING) == missing
-    assert cov.duration_s == (n + missing) * dt
+    assert cov.dt == pytest.approx(dt, rel=1e-11)  # dt to 12 significant digits (the time column's noise off)
+    assert cov.duration_s == (n + missing) * cov.dt
     parts = cov.scored_s + cov.skipped_s + cov.unattributed_s + cov.missing_s
     assert parts == pytest.approx(cov.duration_s, rel=1e-12, abs=1e-12)
     assert sum(cov.scored_by_regime.values()) == pytest.approx(cov.scored_s, rel=1e-12, abs=1e-12)
@@ -117,10 +119,11 @@ def test_coverage_partitions_the_duration_exactly_and_matches_the_per_sample_def
     inside = np.zeros(n, bool)
     for a, b in spans:
         inside[a:b] = True
-    assert cov.plateau_s == pytest.approx(inside.sum() * dt, rel=1e-12, abs=1e-12)
+    assert cov.plateau_s == pytest.approx(inside.sum() * cov.dt, rel=1e-12, abs=1e-12)
     rows = coverage_rows(cov)
     assert sum(r["fraction"] for r in rows) == pytest.approx(1.0, rel=1e-12)
     assert sum(r["seconds"] for r in rows) == pytest.approx(cov.duration_s, rel=1e-12, abs=1e-12)
+    assert coverage_from_rows(rows, dt) == [cov]  # the table written beside the records reads back
 
 
 def test_a_fully_scored_recording_has_coverage_one():

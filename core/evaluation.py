@@ -85,6 +85,8 @@ METRIC_COLUMNS = KEY_COLUMNS + (
     "isolation", "isolation_confidence", "isolation_correct", "isolation_majority", "isolation_majority_correct",
     # common false-alarm-rate threshold
     "fair_threshold", "fair_far_per_h", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
+    # coverage of the row's flights (loopwatch.coverage): mean and minimum over flights
+    "scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min",
     # compute cost (measurements: not reproducible bit for bit)
     "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
     "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h", "signatures_cpu_s",
@@ -294,6 +296,8 @@ class FlightTrace:
     #: Most frequent first-ranked type over every alarm window ending at or after the
     #: onset, to the end of the flight (a post-flight diagnosis; ties: alphabetical first).
     isolation_majority: str | None = None
+    #: What became of the flight's time (loopwatch.coverage.Coverage); None when not computed.
+    coverage: Any = None
 
     @property
     def faulty(self) -> bool:
@@ -333,6 +337,22 @@ def trace_from_records(records: Sequence[Mapping[str, Any]], truth: Mapping[str,
     )
 
 
+def coverage_metrics(traces: Sequence[FlightTrace]) -> dict[str, float]:
+    """Scored fraction of the flights' time and of their plateau time: mean and minimum
+    over the flights whose coverage is known (NaN when none; a flight without plateau
+    time does not count in the plateau figures)."""
+    nan = float("nan")
+    covs = [t.coverage for t in traces if t.coverage is not None]
+    whole = [c.scored_fraction for c in covs]
+    plateau = [p for p in (c.scored_fraction_of_plateaus for c in covs) if np.isfinite(p)]
+    return {
+        "scored_fraction": float(np.mean(whole)) if whole else nan,
+        "scored_fraction_min": float(np.min(whole)) if whole else nan,
+        "plateau_scored_fraction": float(np.mean(plateau)) if plateau else nan,
+        "plateau_scored_fraction_min": float(np.min(plateau)) if plateau else nan,
+    }
+
+
 def _fault_groups(traces: Sequence[FlightTrace]) -> list[tuple[str, float]]:
     return sorted({(t.fault, t.severity) for t in traces if t.faulty})
 
@@ -357,6 +377,7 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
         "far_per_h": false_alarms / exposure_h if exposure_h > 0 else nan,
         "flights_with_false_alarm": with_fa, "arl0_flights": arl0_flights(len(healthy_flights), with_fa),
         "fair_threshold": thr, "fair_far_per_h": fair_false / exposure_h if exposure_h > 0 else nan,
+        **coverage_metrics(healthy_flights),
     }]
     for fault, severity in _fault_groups(traces):
         group = [t for t in traces if t.faulty and t.fault == fault and t.severity == severity]
@@ -399,6 +420,7 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
             "fair_detection_rate": len(fair_detected) / len(group) if np.isfinite(thr) else nan,
             "fair_delay_s": float(np.mean([f[1] for f in fair_detected])) if fair_detected else nan,
             "fair_delay_windows": float(np.mean([f[2] for f in fair_detected])) if fair_detected else nan,
+            **coverage_metrics(group),
         })
     return rows
 
@@ -577,6 +599,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
 
     from loopwatch.calibration import calibrate
     from loopwatch.config import load_config
+    from loopwatch.coverage import plateau_spans, recording_coverage
     from loopwatch.monitor import Monitor, check_recording
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario
@@ -615,6 +638,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             records = Monitor(cal, recording=rec.name).feed_recording(rec)
             mon_cpu += time.process_time() - m0
             tr = trace_from_records(records, truth, rec.name, rec.duration)
+            tr.coverage = recording_coverage(records, rec.time, rec.dt, plateau_spans(cal, rec), recording=rec.name)
             if isolator is not None and tr.faulty:
                 tr.isolation, tr.isolation_confidence, tr.isolation_majority = flight_isolation(
                     records, tr.onset, isolator)
@@ -861,6 +885,9 @@ def _safe(name: str) -> str:
 
 SUMMARY_HEALTHY = (
     ("n_flights", "healthy flights"), ("exposure_h", "exposure (scored healthy h)"),
+    (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
+    (("scored_fraction_min", "plateau_scored_fraction_min"),
+     "coverage, worst flight (scored % of flight / of plateau time)"),
     ("far_per_h", "false alarms / flight h"), ("arl0_flights", "ARL0 (flights)"),
     ("fair_threshold", "fair threshold (score)"), ("fair_far_per_h", "fair-threshold false alarms / h"),
     ("calibration_cpu_s_per_h", "calibration CPU s / ground-test h"),
@@ -905,6 +932,25 @@ def aggregate_cell(values: Sequence[Any]) -> str:
     return f"{_fmt(float(arr.mean()))} ± {_fmt(float(arr.std(ddof=1)))}"
 
 
+def aggregate_percent(values: Sequence[Any]) -> str:
+    """A fraction's mean ± std over seeds, in percent ("82 %", "82 ± 3 %"); n/a when none is finite."""
+    arr = np.asarray([v for v in values if v is not None], float)
+    arr = arr[np.isfinite(arr)] * 100.0
+    if arr.size == 0:
+        return "n/a"
+    if arr.size == 1:
+        return f"{arr[0]:.0f} %"
+    std = float(arr.std(ddof=1))
+    return f"{arr.mean():.0f} ± {std:.0f} %" if std >= 1 or std == 0 else f"{arr.mean():.0f} ± {std:.1f} %"
+
+
+def _summary_cell(part: Any, col: str | tuple[str, ...]) -> str:
+    """One metric's cell: ``aggregate_cell`` of a column, or of several fractions joined by " / "."""
+    if isinstance(col, tuple):
+        return " / ".join(aggregate_percent(part[c].tolist()) for c in col)
+    return aggregate_cell(part[col].tolist())
+
+
 def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, Any]]:
     """One table per (scenario, fault, severity): rows = metrics, columns = configs."""
     tables = []
@@ -924,7 +970,7 @@ def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, An
                 if part.empty:
                     cells.append("failed" if not allsel[allsel["config"] == c].empty else "")
                 else:
-                    cells.append(aggregate_cell(part[col].tolist()))
+                    cells.append(_summary_cell(part, col))
             rows.append((label, cells))
         nseeds = {c: int(sel[sel["config"] == c]["seed"].nunique()) for c in config_order}
         title = ("healthy stretches" if k["fault"] == "none"

@@ -59,6 +59,26 @@ def test_grid_has_one_row_per_config_scenario_seed_fault_sorted(in_process):
     assert set(faulty["isolation_expected"]) == {"spectral_energy[DMD]"}
 
 
+def test_metrics_summary_and_report_have_the_coverage_of_the_flights(in_process):
+    result, out = in_process
+    ok = result.metrics[result.metrics["scenario"] == "tiny"]
+    for col in ("scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min"):
+        assert ok[col].between(0.0, 1.0).all(), col
+    assert (ok["scored_fraction_min"] <= ok["scored_fraction"]).all()
+    healthy = ok[ok["fault"] == "none"]
+    job = next(j for j in result.jobs if j["scenario"] == "tiny" and j["seed"] == 0)
+    flight = next(t for t in job["traces"] if t.name == "flight-healthy")
+    assert healthy["scored_fraction"].iloc[0] == flight.coverage.scored_fraction
+    assert flight.coverage.duration_s == pytest.approx(flight.duration_s, rel=1e-9)
+    row = "| coverage (scored % of flight / of plateau time) | "
+    tiny = (out / "summary.md").read_text().split("\n## tiny\n", 1)[1].split("\n## ", 1)[0]
+    line = next(x for x in tiny.splitlines() if x.startswith(row))
+    mean = healthy["scored_fraction"].mean() * 100
+    assert line.startswith(f"{row}{mean:.0f} ± ") and " % / " in line
+    assert "coverage, worst flight (scored % of flight / of plateau time)" in (out / "summary.md").read_text()
+    assert "<td>coverage (scored % of flight / of plateau time)</td>" in (out / "report.html").read_text()
+
+
 def test_failing_job_is_reported_and_does_not_abort_the_others(in_process):
     result, out = in_process
     m = result.metrics

@@ -209,3 +209,29 @@ def test_unknown_truth_signal_gives_isolation_not_applicable():
     assert rows[1]["isolation_expected"] == "n/a"
     assert math.isnan(rows[1]["isolation_match"])
     assert math.isnan(rows[0]["arl0_flights"])  # no healthy flight
+
+
+def test_job_metrics_give_the_mean_and_minimum_coverage_of_each_rows_flights():
+    from loopwatch.coverage import Coverage
+
+    t = np.arange(10.0, 30.0)
+    flights = [trace("h1", t, np.ones(t.size), np.zeros(t.size, bool)),
+               trace("h2", t, np.ones(t.size), np.zeros(t.size, bool)),
+               trace("f", t, np.full(t.size, 9.0), t >= 20.0, fault="leakage", onset=20.0, signal="leakage")]
+    flights[0].coverage = Coverage("h1", 1.0, {("scored", "cruise"): 80, ("skipped", "transient"): 20},
+                                   {("scored", "cruise"): 45, ("skipped", "transient"): 5})
+    flights[1].coverage = Coverage("h2", 1.0, {("scored", "cruise"): 40, ("skipped", "settling"): 60})  # no plateaus
+    flights[2].coverage = Coverage("f", 1.0, {("scored", "cruise"): 30, ("missing", "time gap"): 10},
+                                   {("scored", "cruise"): 30, ("missing", "time gap"): 0})
+    none, leak = job_metrics(flights, hop_s=1.0)
+    assert none["scored_fraction"] == pytest.approx(0.6, abs=1e-15)  # mean of 0.8 and 0.4
+    assert none["scored_fraction_min"] == 0.4
+    assert none["plateau_scored_fraction"] == 0.9 == none["plateau_scored_fraction_min"]  # h2 has no plateau time
+    assert (leak["scored_fraction"], leak["plateau_scored_fraction"]) == (0.75, 1.0)
+
+
+def test_coverage_metrics_are_nan_without_coverage():
+    t = np.arange(10.0, 30.0)
+    none = job_metrics([trace("h", t, np.ones(t.size), np.zeros(t.size, bool))], hop_s=1.0)[0]
+    assert all(math.isnan(none[c]) for c in ("scored_fraction", "scored_fraction_min", "plateau_scored_fraction",
+                                             "plateau_scored_fraction_min"))

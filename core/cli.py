@@ -204,6 +204,7 @@ def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
     print(f"{indent}{coverage.summary_line()}")
     warning = coverage.warning()
     if warning is not None:
+        sys.stdout.flush()  # the warning right after its recording's lines, also when stdout is a pipe
         _err(f"{indent}{warning}")
 
 

@@ -12,26 +12,24 @@ import math
 from typing import Any, Mapping
 
 import numpy as np
-import pandas as pd
 
-from loopwatch.errors import ParamError
+from loopwatch.errors import ConfigError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
+from .acquisition import (
+    draw_inputs,
+    fault_timing,
+    noise_fault_scales,
+    recorded_frame,
+    recording_truth,
+    refuse_unsupported_faults,
+)
 from .fadec import Controller, position_demand, run_loop
 from .jack import JackParameters, draw_parameters
-from .profile import corrected_speed, engine_context, flight_plateaus, ground_test_plateaus, profile_length
-from .scenario import (
-    COLUMNS,
-    ISA_OFFSET_RANGE,
-    SENSORS,
-    expand_recordings,
-    load_scenario,
-    stable_int,
-    validate_scenario,
-    write_recordings,
-)
+from .profile import VSV_REGIMES, corrected_speed
+from .scenario import COLUMNS, expand_recordings, load_scenario, stable_int, validate_scenario, write_recordings
 
 __all__ = ["VsvSimulator", "load_scenario", "write_recordings", "COLUMNS"]
 
@@ -89,7 +87,9 @@ class VsvSimulator:
         self.check_params()
         sc = validate_scenario(scenario)
         fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
-        return [self._simulate_one(rec, int(seed), fs) for rec in expand_recordings(sc)]
+        recordings = expand_recordings(sc)
+        refuse_unsupported_faults(recordings, _faults.FAULT_TYPES, self.stage_name, ConfigError)
+        return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
 
     def engine_parameters(self, engine: str, seed: int) -> JackParameters:
         """The physical parameters of one engine's jack for this seed."""
@@ -99,87 +99,41 @@ class VsvSimulator:
     def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
         dt = 1.0 / fs
         params = self.engine_parameters(rec["engine"], seed)
-        rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int("recording:" + rec["name"])]))
-        if rec["kind"] == "flight":
-            plateaus = flight_plateaus(rec["durations"], rec["levels"], rec["cruise_altitude"])
-        else:
-            plateaus = ground_test_plateaus(
-                rec["regimes"], rec["durations"], rec["levels"], rec["altitude"],
-                rec["test_cell"], rec["cruise_altitude"],
-            )
-        n = profile_length(plateaus, fs)
-        # Every random number is drawn here, before and independently of the fault, so a
-        # faulty run equals the healthy one bit for bit before the onset.
-        isa_draw = float(rng.uniform(-ISA_OFFSET_RANGE, ISA_OFFSET_RANGE))
-        # Rows: engine context, one per sensor, lvdt-noise, then the Figure 8 random errors
-        # (position, command). Appending rows leaves the earlier rows' values unchanged.
-        white = rng.standard_normal((4 + len(SENSORS), n))
-        isa_offset = isa_draw if rec["isa_offset"] is None else rec["isa_offset"]
-        ctx, regimes = engine_context(plateaus, fs, isa_offset, white[0], float(self.excitation))
-        sigma = {k: float(v) * float(self.noise_scale) for k, v in rec["sensor_noise"].items()}
-        noise = {k: sigma[k] * white[1 + i] for i, k in enumerate(SENSORS)}
-        measured = {k: ctx[k] + noise[k] for k in ("N1", "N2", "PS3", "WFM", "ALT", "T_AMB")}
+        inputs = draw_inputs(rec, seed, fs, catalogue=VSV_REGIMES, excitation=float(self.excitation),
+                             noise_scale=float(self.noise_scale))
+        time, noise, n = inputs.time, inputs.noise, inputs.n
         # The FADEC schedules on its own (measured) N2 and temperature.
-        demand = position_demand(corrected_speed(measured["N2"], measured["T_AMB"]))
+        demand = position_demand(corrected_speed(inputs.measured["N2"], inputs.measured["T_AMB"]))
 
-        time = ctx["time"]
-        fault = rec["fault"] or {"type": "none", "severity": 0.0, "onset": None, "ramp": 600.0}
-        ftype, severity, ramp = fault["type"], float(fault["severity"]), float(fault["ramp"])
-        healthy = ftype == "none"
-        onset = None if healthy else float(fault["onset"] if fault["onset"] is not None else round(time[-1] / 2.0, 6))
-        k_on = n if healthy else _faults.onset_index(onset, fs, n)
-        t_on = math.inf if healthy else onset
+        timing = fault_timing(rec, time, fs)
+        ftype, severity, ramp, k_on, t_on = timing.type, timing.severity, timing.ramp, timing.onset_index, timing.onset_time
         factors = _faults.parameter_factors(ftype, severity)
         params_after = params.scaled(**factors)
         controller = Controller(kp=float(self.kp), ki=float(self.ki))
         position_scale, command_scale, scale_basis = float(np.std(demand)), None, "recording"
         if ftype in _faults.NOISE_FAULTS:
-            # Figure 8 random errors: scales = std of the healthy measured signals over the
-            # regime plateau the error starts in (faults.regime_span), from a healthy run.
-            u_h, lvdt_h, _ = run_loop(params, params, n, n, demand, ctx["PS3"], noise["LVDT"], dt, controller)
-            name, a, b = _faults.regime_span(regimes, onset, float(time[-1]))
-            span = (time >= a) & (time <= b)
-            position_scale = float(np.std(lvdt_h[span]))
-            command_scale = float(np.std(u_h[span] + noise["DMD"][span]))
-            scale_basis = f"regime:{name}"
+            # Figure 8 random errors: scales from a healthy run (acquisition.noise_fault_scales).
+            u_h, lvdt_h, _ = run_loop(params, params, n, n, demand, inputs.context["PS3"], noise["LVDT"], dt, controller)
+            position_scale, command_scale, scale_basis = noise_fault_scales(inputs, timing.onset, lvdt_h, u_h)
         lvdt_add = noise["LVDT"] + _faults.lvdt_fault(
-            ftype, severity, time, t_on, ramp, position_scale, sigma["LVDT"], white[1 + len(SENSORS)],
-            white[2 + len(SENSORS)],
+            ftype, severity, time, t_on, ramp, position_scale, inputs.sigma["LVDT"], inputs.spare_white(0),
+            inputs.spare_white(1),
         )
         u, lvdt, _ = run_loop(
             params, params_after, k_on if factors else n, k_on if ftype == "stuck" else n,
-            demand, ctx["PS3"], lvdt_add, dt, controller,
+            demand, inputs.context["PS3"], lvdt_add, dt, controller,
         )
         if command_scale is None:
             command_scale = float(np.std(u))
         dmd = u + noise["DMD"] + _faults.command_fault(
-            ftype, severity, time, t_on, ramp, command_scale, white[3 + len(SENSORS)]
+            ftype, severity, time, t_on, ramp, command_scale, inputs.spare_white(2)
         )
-
-        data = pd.DataFrame(
-            {"time": time, **{k: measured[k] for k in ("N1", "N2", "PS3", "WFM")}, "DMD": dmd, "LVDT": lvdt,
-             "ALT": measured["ALT"], "T_AMB": measured["T_AMB"]},
-            columns=list(COLUMNS),
-        ).astype("float64")
-        truth = {
-            "kind": rec["kind"],
-            "engine": rec["engine"],
-            "cycle": int(rec["cycle"]),
-            "fault": ftype,
-            "severity": severity,
-            "onset_time": onset,
-            "signal": None if healthy else _faults.FAULT_KINDS[ftype].signal,
-            "ramp": None if healthy else ramp,
-            "error_scale": {"position": position_scale, "command": command_scale},
-            "error_scale_basis": scale_basis,
-            "regimes": [{"name": r["name"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"])} for r in regimes],
-            "sample_rate": fs,
-            "isa_offset": float(isa_offset),
-            "physical": params.as_dict(),
-            "physical_after_onset": params_after.as_dict() if factors else None,
-            "seed": seed,
-        }
-        return SimulatedRecording(name=rec["name"], data=data, truth=truth)
+        truth = recording_truth(
+            rec, inputs, timing, fault_kinds=_faults.FAULT_KINDS, position_scale=position_scale,
+            command_scale=command_scale, scale_basis=scale_basis, fs=fs, physical=params.as_dict(),
+            physical_after=params_after.as_dict() if factors else None, seed=seed,
+        )
+        return SimulatedRecording(name=rec["name"], data=recorded_frame(inputs, dmd, lvdt), truth=truth)
 
 
 @hookimpl

@@ -72,11 +72,13 @@ NOISE_FAULTS = ("position-noise", "command-noise", "both-noise")
 PARAMETER_FAULTS = {"leakage": ("L", 4.0), "gain-loss": ("b", -0.9), "damping": ("c", 4.0), "stiffness": ("K", 4.0)}
 
 
-def parameter_factors(fault_type: str, severity: float) -> dict[str, float]:
+def parameter_factors(
+    fault_type: str, severity: float, table: Mapping[str, tuple[str, float]] = PARAMETER_FAULTS,
+) -> dict[str, float]:
     """Multiplicative changes of jack parameters for a physical fault ({} for others)."""
-    if fault_type not in PARAMETER_FAULTS:
+    if fault_type not in table:
         return {}
-    name, slope = PARAMETER_FAULTS[fault_type]
+    name, slope = table[fault_type]
     return {name: 1.0 + slope * severity}
 
 

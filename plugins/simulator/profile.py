@@ -15,7 +15,7 @@ does not depend on the sample rate either.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
@@ -50,6 +50,9 @@ DEFAULT_FLIGHT_DURATIONS = {
     "reverse": 20.0,
 }
 REGIME_NAMES = tuple(DEFAULT_LEVELS)
+# Regimes whose altitude changes along the flight: in the altitude cell a ground test
+# holds them at the flight's rate, so their default ground-test duration is the flight's.
+RAMPED_REGIMES = ("climb", "descent", "approach")
 
 ACCEL_RATE = 4.0  # % N2 per s, spool-up ramps
 DECEL_RATE = 2.0  # % N2 per s, spool-down ramps
@@ -72,6 +75,47 @@ class Plateau:
     alt_end: float
 
 
+@dataclass(frozen=True)
+class RegimeCatalogue:
+    """The regimes one simulated plant's recordings hold, and their defaults.
+
+    ``levels``: N2 level (%) of every regime name a scenario may use; ``flight_regimes``:
+    the plateau order of a flight (Figure 4); ``flight_durations``: default plateau
+    seconds in a flight (every name); ``ground_test_regimes``: default plateau order of a
+    ground test; ``ramped_regimes``: see RAMPED_REGIMES; ``cell_altitudes``: regimes held
+    only on the ground, at a fixed altitude-cell altitude (m, or ``"cruise"`` for the
+    recording's cruise altitude), which the flight profile never visits.
+    """
+
+    levels: Mapping[str, float]
+    flight_regimes: tuple[str, ...]
+    flight_durations: Mapping[str, float]
+    ground_test_regimes: tuple[str, ...]
+    ramped_regimes: tuple[str, ...] = RAMPED_REGIMES
+    cell_altitudes: Mapping[str, float | str] = field(default_factory=dict)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.levels)
+
+    def altitudes(self, cruise_altitude: float) -> dict[str, tuple[float, float]]:
+        """Altitude (m) at the start and end of each regime's plateau."""
+        alts = flight_altitudes(cruise_altitude)
+        for regime, alt in self.cell_altitudes.items():
+            h = cruise_altitude if alt == "cruise" else float(alt)
+            alts[regime] = (h, h)
+        return alts
+
+
+#: The vsv simulator's regimes (its tools were tuned on these levels).
+VSV_REGIMES = RegimeCatalogue(
+    levels=DEFAULT_LEVELS,
+    flight_regimes=FLIGHT_REGIMES,
+    flight_durations=DEFAULT_FLIGHT_DURATIONS,
+    ground_test_regimes=GROUND_TEST_REGIMES,
+)
+
+
 def flight_altitudes(cruise_altitude: float) -> dict[str, tuple[float, float]]:
     """Altitude (m) at the start and end of each regime's plateau along a flight."""
     return {
@@ -86,11 +130,12 @@ def flight_altitudes(cruise_altitude: float) -> dict[str, tuple[float, float]]:
 
 
 def flight_plateaus(
-    durations: Mapping[str, float], levels: Mapping[str, float], cruise_altitude: float
+    durations: Mapping[str, float], levels: Mapping[str, float], cruise_altitude: float,
+    catalogue: RegimeCatalogue = VSV_REGIMES,
 ) -> list[Plateau]:
     """The plateaus of a flight, Figure 4; altitude climbs and descends along them."""
-    alts = flight_altitudes(cruise_altitude)
-    return [Plateau(r, levels[r], durations[r], *alts[r]) for r in FLIGHT_REGIMES]
+    alts = catalogue.altitudes(cruise_altitude)
+    return [Plateau(r, levels[r], durations[r], *alts[r]) for r in catalogue.flight_regimes]
 
 
 def ground_test_plateaus(
@@ -100,6 +145,7 @@ def ground_test_plateaus(
     altitude: float,
     test_cell: str = "altitude",
     cruise_altitude: float = 10000.0,
+    catalogue: RegimeCatalogue = VSV_REGIMES,
 ) -> list[Plateau]:
     """The plateaus of a ground (reception / endurance) test.
 
@@ -109,10 +155,11 @@ def ground_test_plateaus(
     temperature following the flight profile's altitudes, climb and descent included).
     Calibration data must cover the monitored conditions: the VSV schedule is a function
     of *corrected* N2, so a sea-level bench alone does not predict the loop at altitude.
+    A ground-only regime of the catalogue is held at its cell altitude.
     """
     if test_cell == "sea-level":
         return [Plateau(r, levels[r], durations[r], altitude, altitude) for r in regimes]
-    alts = flight_altitudes(cruise_altitude)
+    alts = catalogue.altitudes(cruise_altitude)
     return [Plateau(r, levels[r], durations[r], *alts[r]) for r in regimes]
 
 

@@ -7,13 +7,14 @@ from __future__ import annotations
 import hashlib
 import math
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 from loopwatch.errors import ConfigError
 
-from .faults import FAULT_KINDS, FAULT_TYPES
-from .profile import DEFAULT_FLIGHT_DURATIONS, DEFAULT_LEVELS, GROUND_TEST_REGIMES, REGIME_NAMES
+from .faults import FAULT_KINDS, FaultKind
+from .profile import VSV_REGIMES, RegimeCatalogue
 
 KINDS = ("ground-test", "flight")
 SENSORS = ("N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
@@ -33,10 +34,27 @@ DEFAULT_RAMP = 600.0  # s, duration of the Figure 8 error ramps (and drift time 
 # s, ground-test plateau per regime: 600 s gives ~20 independent 30 s windows per
 # regime for learning the score covariance (eq. 8); 180 s gave fewer than 6.
 DEFAULT_PLATEAU = 600.0
-# Regimes whose altitude changes along the flight (held at the flight's rate in the cell).
-RAMPED_REGIMES = ("climb", "descent", "approach")
 DEFAULT_CRUISE_ALTITUDE = 10000.0  # m
 ISA_OFFSET_RANGE = 10.0  # K, a random day is ISA +/- this
+
+
+@dataclass(frozen=True)
+class ScenarioFormat:
+    """What a scenario's ``simulator`` key selects: its regimes (names, default levels and
+    durations, ground test) and the fault types it may name. The normalised scenario is
+    self-contained (every default filled in), so any simulator can read it."""
+
+    regimes: RegimeCatalogue
+    fault_kinds: Mapping[str, FaultKind]
+
+    @property
+    def fault_types(self) -> tuple[str, ...]:
+        return tuple(self.fault_kinds)
+
+
+SCENARIO_FORMATS: dict[str, ScenarioFormat] = {
+    "vsv": ScenarioFormat(VSV_REGIMES, FAULT_KINDS),
+}
 
 
 class _Checker:
@@ -108,7 +126,7 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
     sample_rate = head.get("sample_rate")
     scenario = {
         "name": ck.string(head.get("name", Path(source).stem), "scenario.name"),
-        "simulator": ck.string(head.get("simulator", "vsv"), "scenario.simulator", ("vsv",)),
+        "simulator": ck.string(head.get("simulator", "vsv"), "scenario.simulator", tuple(SCENARIO_FORMATS)),
         "sample_rate": None if sample_rate is None else ck.number(sample_rate, "scenario.sample_rate", 0, None, lo_open=True),
         "seed": ck.integer(head.get("seed", 0), "scenario.seed", 0),
         "description": str(head.get("description", "")),
@@ -116,7 +134,8 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
     recs = top.get("recordings")
     if not isinstance(recs, list) or not recs:
         raise ck.fail("recordings", f"expected a non-empty array of tables ([[recordings]]), got {recs!r}")
-    recordings = [_recording(ck, r, f"recordings[{i}]") for i, r in enumerate(recs)]
+    fmt = SCENARIO_FORMATS[scenario["simulator"]]
+    recordings = [_recording(ck, r, f"recordings[{i}]", fmt) for i, r in enumerate(recs)]
     names = [e["name"] for e in expand_recordings({"scenario": scenario, "recordings": recordings})]
     seen: set[str] = set()
     for name in names:
@@ -126,7 +145,7 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
     return {"scenario": scenario, "recordings": recordings}
 
 
-def _recording(ck: _Checker, raw: Any, path: str) -> dict:
+def _recording(ck: _Checker, raw: Any, path: str, fmt: ScenarioFormat) -> dict:
     r = ck.table(raw, path, RECORDING_KEYS)
     if "name" not in r:
         raise ck.fail(f"{path}.name", "missing (every recording needs a name)")
@@ -143,23 +162,24 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
         "count": ck.integer(r.get("count", 1), f"{path}.count", 1),
         "cycles": ck.integer(r.get("cycles", 0), f"{path}.cycles", 0),
     }
-    levels = ck.table(r.get("levels", {}), f"{path}.levels", REGIME_NAMES)
-    out["levels"] = {k: ck.number(levels.get(k, v), f"{path}.levels.{k}", 0, 120, lo_open=True) for k, v in DEFAULT_LEVELS.items()}
+    cat = fmt.regimes
+    levels = ck.table(r.get("levels", {}), f"{path}.levels", cat.names)
+    out["levels"] = {k: ck.number(levels.get(k, v), f"{path}.levels.{k}", 0, 120, lo_open=True) for k, v in cat.levels.items()}
     plateau = ck.number(r.get("plateau", DEFAULT_PLATEAU), f"{path}.plateau", 20, None)
     out["plateau"] = plateau
     test_cell = ck.string(r.get("test_cell", "altitude"), f"{path}.test_cell", ("altitude", "sea-level"))
     if kind == "flight":
-        base = DEFAULT_FLIGHT_DURATIONS
+        base = dict(cat.flight_durations)
     else:
-        base = {k: plateau for k in REGIME_NAMES}
+        base = {k: plateau for k in cat.names}
         if test_cell == "altitude" and "plateau" not in r:
             # In the altitude cell, climb, descent and approach ramp the altitude as in
             # flight: their default duration is the flight's, so the context drifts at
             # the flight's rate (at half the rate, the loop's lagged response to the
             # drift differs and healthy flight climbs were scored as faults: 32 false
             # alarm episodes per flight hour on physical-faults, 6 with matched rates).
-            base.update({k: DEFAULT_FLIGHT_DURATIONS[k] for k in RAMPED_REGIMES})
-    durations = ck.table(r.get("durations", {}), f"{path}.durations", REGIME_NAMES)
+            base.update({k: cat.flight_durations[k] for k in cat.ramped_regimes})
+    durations = ck.table(r.get("durations", {}), f"{path}.durations", cat.names)
     # 20 s minimum: a plateau must outlast the 10 s settling of the spool lags.
     out["durations"] = {k: ck.number(durations.get(k, v), f"{path}.durations.{k}", 20, None) for k, v in base.items()}
     regimes = r.get("regimes")
@@ -168,10 +188,10 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
             raise ck.fail(f"{path}.regimes", "only a ground-test takes a regimes list (a flight follows Figure 4)")
         out["regimes"] = None
     else:
-        regimes = list(GROUND_TEST_REGIMES) if regimes is None else regimes
+        regimes = list(cat.ground_test_regimes) if regimes is None else regimes
         if not isinstance(regimes, list) or not regimes:
             raise ck.fail(f"{path}.regimes", f"expected a non-empty list of regime names, got {regimes!r}")
-        out["regimes"] = [ck.string(x, f"{path}.regimes[{i}]", REGIME_NAMES) for i, x in enumerate(regimes)]
+        out["regimes"] = [ck.string(x, f"{path}.regimes[{i}]", cat.names) for i, x in enumerate(regimes)]
     out["cruise_altitude"] = ck.number(r.get("cruise_altitude", DEFAULT_CRUISE_ALTITUDE), f"{path}.cruise_altitude", 1500, 13000)
     out["altitude"] = ck.number(r.get("altitude", 0.0), f"{path}.altitude", 0, 5000)
     out["test_cell"] = test_cell
@@ -183,7 +203,7 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
     noise = ck.table(r.get("sensor_noise", {}), f"{path}.sensor_noise", SENSORS)
     out["sensor_noise"] = {k: ck.number(noise.get(k, v), f"{path}.sensor_noise.{k}", 0, None) for k, v in DEFAULT_SENSOR_NOISE.items()}
     if "fault" in r and r["fault"] is not None:
-        out["fault"] = _fault(ck, r["fault"], f"{path}.fault", FAULT_KEYS)
+        out["fault"] = _fault(ck, r["fault"], f"{path}.fault", FAULT_KEYS, fmt)
     else:
         out["fault"] = None
     if "degradation" in r and r["degradation"] is not None:
@@ -191,20 +211,20 @@ def _recording(ck: _Checker, raw: Any, path: str) -> dict:
             raise ck.fail(f"{path}.degradation", "needs cycles >= 1 (a degradation grows over a sequence of flight cycles)")
         if out["fault"] is not None:
             raise ck.fail(f"{path}.degradation", "a recording takes either fault or degradation, not both")
-        out["degradation"] = _fault(ck, r["degradation"], f"{path}.degradation", DEGRADATION_KEYS)
+        out["degradation"] = _fault(ck, r["degradation"], f"{path}.degradation", DEGRADATION_KEYS, fmt)
     else:
         out["degradation"] = None
     return out
 
 
-def _fault(ck: _Checker, raw: Any, path: str, keys: Sequence[str]) -> dict:
+def _fault(ck: _Checker, raw: Any, path: str, keys: Sequence[str], fmt: ScenarioFormat) -> dict:
     f = ck.table(raw, path, keys)
     if "type" not in f:
-        raise ck.fail(f"{path}.type", f"missing; expected one of {', '.join(FAULT_TYPES)}")
-    ftype = ck.string(f["type"], f"{path}.type", FAULT_TYPES)
+        raise ck.fail(f"{path}.type", f"missing; expected one of {', '.join(fmt.fault_types)}")
+    ftype = ck.string(f["type"], f"{path}.type", fmt.fault_types)
     out: dict[str, Any] = {"type": ftype}
     sev_key = "final_severity" if "law" in keys else "severity"
-    out[sev_key] = ck.number(f.get(sev_key, FAULT_KINDS[ftype].default_severity), f"{path}.{sev_key}", 0, 1)
+    out[sev_key] = ck.number(f.get(sev_key, fmt.fault_kinds[ftype].default_severity), f"{path}.{sev_key}", 0, 1)
     onset = f.get("onset")
     out["onset"] = None if onset is None else ck.number(onset, f"{path}.onset", 0, None)
     out["ramp"] = ck.number(f.get("ramp", DEFAULT_RAMP), f"{path}.ramp", 0, None, lo_open=True)

@@ -1,0 +1,178 @@
+"""What every simulated recording shares, whatever the plant: its random draws, the
+engine context as measured, the fault's timing, the error scales, the recorded frame
+and the truth. A simulator (vsv in __init__.py, vsv-b in plant_b.py) supplies only its
+jack, its FADEC loop and its fault mapping between these steps.
+
+Determinism: the recording's generator is ``SeedSequence([seed, sha256(salt +
+"recording:" + name)])`` and every random number is drawn in ``draw_inputs``, before
+and independently of the fault, so a faulty run equals the healthy one bit for bit
+before the onset.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import pandas as pd
+
+from . import faults as _faults
+from .profile import RegimeCatalogue, engine_context, flight_plateaus, ground_test_plateaus, profile_length
+from .scenario import COLUMNS, ISA_OFFSET_RANGE, SENSORS, stable_int
+
+MEASURED_CONTEXT = ("N1", "N2", "PS3", "WFM", "ALT", "T_AMB")
+
+
+@dataclass(frozen=True)
+class RecordingInputs:
+    """The drawn inputs of one recording: engine context, sensor noise, spare white rows.
+
+    ``white`` rows: 0 engine context, 1..len(SENSORS) sensor noise, then lvdt-noise and
+    the Figure 8 random errors (position, command). Appending rows leaves the earlier
+    rows' values unchanged.
+    """
+
+    time: np.ndarray
+    context: dict[str, np.ndarray]
+    regimes: list[dict]
+    measured: dict[str, np.ndarray]
+    noise: dict[str, np.ndarray]
+    sigma: dict[str, float]
+    white: np.ndarray
+    isa_offset: float
+
+    @property
+    def n(self) -> int:
+        return int(self.time.shape[0])
+
+    def spare_white(self, i: int) -> np.ndarray:
+        """The i-th white row after the sensor rows (0 lvdt-noise, 1 position, 2 command)."""
+        return self.white[1 + len(SENSORS) + i]
+
+
+def draw_inputs(
+    rec: Mapping[str, Any], seed: int, fs: float, *, catalogue: RegimeCatalogue, excitation: float,
+    noise_scale: float, salt: str = "",
+) -> RecordingInputs:
+    """Plateaus, random draws, engine context and measured context of one recording."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int(salt + "recording:" + rec["name"])]))
+    if rec["kind"] == "flight":
+        plateaus = flight_plateaus(rec["durations"], rec["levels"], rec["cruise_altitude"], catalogue)
+    else:
+        plateaus = ground_test_plateaus(
+            rec["regimes"], rec["durations"], rec["levels"], rec["altitude"],
+            rec["test_cell"], rec["cruise_altitude"], catalogue,
+        )
+    n = profile_length(plateaus, fs)
+    isa_draw = float(rng.uniform(-ISA_OFFSET_RANGE, ISA_OFFSET_RANGE))
+    white = rng.standard_normal((4 + len(SENSORS), n))
+    isa_offset = isa_draw if rec["isa_offset"] is None else rec["isa_offset"]
+    ctx, regimes = engine_context(plateaus, fs, isa_offset, white[0], float(excitation))
+    sigma = {k: float(v) * float(noise_scale) for k, v in rec["sensor_noise"].items()}
+    noise = {k: sigma[k] * white[1 + i] for i, k in enumerate(SENSORS)}
+    measured = {k: ctx[k] + noise[k] for k in MEASURED_CONTEXT}
+    return RecordingInputs(ctx["time"], ctx, regimes, measured, noise, sigma, white, float(isa_offset))
+
+
+@dataclass(frozen=True)
+class FaultTiming:
+    """A recording's fault: type, severity, ramp, onset (s; None if healthy), onset index."""
+
+    type: str
+    severity: float
+    ramp: float
+    onset: float | None
+    onset_index: int
+
+    @property
+    def healthy(self) -> bool:
+        return self.type == "none"
+
+    @property
+    def onset_time(self) -> float:
+        """The onset for the fault profiles: +inf when healthy (never reached)."""
+        return math.inf if self.onset is None else self.onset
+
+
+def fault_timing(rec: Mapping[str, Any], time: np.ndarray, fs: float) -> FaultTiming:
+    """The recording's fault, its onset defaulting to half the recording."""
+    n = time.shape[0]
+    fault = rec["fault"] or {"type": "none", "severity": 0.0, "onset": None, "ramp": 600.0}
+    ftype = fault["type"]
+    if ftype == "none":
+        return FaultTiming("none", float(fault["severity"]), float(fault["ramp"]), None, n)
+    onset = float(fault["onset"] if fault["onset"] is not None else round(time[-1] / 2.0, 6))
+    return FaultTiming(ftype, float(fault["severity"]), float(fault["ramp"]), onset, _faults.onset_index(onset, fs, n))
+
+
+def noise_fault_scales(
+    inputs: RecordingInputs, onset: float, lvdt_healthy: np.ndarray, u_healthy: np.ndarray,
+) -> tuple[float, float, str]:
+    """(position scale, command scale, basis) of the Figure 8 random errors.
+
+    The stds of the healthy measured LVDT and DMD (``u_healthy`` plus the DMD noise) over
+    the regime plateau the error starts in (faults.regime_span), from a healthy run.
+    """
+    time = inputs.time
+    name, a, b = _faults.regime_span(inputs.regimes, onset, float(time[-1]))
+    span = (time >= a) & (time <= b)
+    position_scale = float(np.std(lvdt_healthy[span]))
+    command_scale = float(np.std(u_healthy[span] + inputs.noise["DMD"][span]))
+    return position_scale, command_scale, f"regime:{name}"
+
+
+def recorded_frame(inputs: RecordingInputs, dmd: np.ndarray, lvdt: np.ndarray) -> pd.DataFrame:
+    """The recording as written: COLUMNS, float64."""
+    m = inputs.measured
+    return pd.DataFrame(
+        {"time": inputs.time, **{k: m[k] for k in ("N1", "N2", "PS3", "WFM")}, "DMD": dmd, "LVDT": lvdt,
+         "ALT": m["ALT"], "T_AMB": m["T_AMB"]},
+        columns=list(COLUMNS),
+    ).astype("float64")
+
+
+def recording_truth(
+    rec: Mapping[str, Any], inputs: RecordingInputs, timing: FaultTiming, *, fault_kinds: Mapping[str, Any],
+    position_scale: float, command_scale: float, scale_basis: str, fs: float, physical: Mapping[str, float],
+    physical_after: Mapping[str, float] | None, seed: int,
+) -> dict[str, Any]:
+    """The truth of one recording (specs/simulator.md, truth.json)."""
+    healthy = timing.healthy
+    return {
+        "kind": rec["kind"],
+        "engine": rec["engine"],
+        "cycle": int(rec["cycle"]),
+        "fault": timing.type,
+        "severity": timing.severity,
+        "onset_time": timing.onset,
+        "signal": None if healthy else fault_kinds[timing.type].signal,
+        "ramp": None if healthy else timing.ramp,
+        "error_scale": {"position": position_scale, "command": command_scale},
+        "error_scale_basis": scale_basis,
+        "regimes": [{"name": r["name"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"])}
+                    for r in inputs.regimes],
+        "sample_rate": fs,
+        "isa_offset": inputs.isa_offset,
+        "physical": dict(physical),
+        "physical_after_onset": None if physical_after is None else dict(physical_after),
+        "seed": seed,
+    }
+
+
+def refuse_unsupported_faults(
+    recordings: list[Mapping[str, Any]], supported: tuple[str, ...], simulator: str, error: Callable[[str], Exception],
+) -> None:
+    """Raise ``error(message)`` for the first recording whose fault this simulator lacks.
+
+    A normalised scenario names the fault types of its own ``simulator`` key; another
+    simulator reading it must refuse a type it does not model rather than ignore it.
+    """
+    for rec in recordings:
+        ftype = (rec["fault"] or {}).get("type", "none")
+        if ftype not in supported:
+            raise error(
+                f"recording {rec['name']!r}: fault.type: the {simulator} simulator does not model {ftype!r}; "
+                f"expected one of {', '.join(supported)}"
+            )

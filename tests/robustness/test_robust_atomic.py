@@ -45,11 +45,14 @@ def test_monitor_killed_midway_leaves_the_previous_complete_output(demo, tmp_pat
     # A previous, complete result in place.
     assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(demo.flight_csv)]) == 0
     previous = out.read_bytes()
+    coverage = out_dir / "records.coverage.csv"
+    previous_coverage = coverage.read_bytes()
     # Two recordings: the progress line after the first says the run is midway.
     kill_when(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(long_csv), str(long_csv)],
               "1/2 done")
     assert out.read_bytes() == previous
-    stray = _leftovers(out_dir, {"records.csv"})
+    assert coverage.read_bytes() == previous_coverage
+    stray = _leftovers(out_dir, {"records.csv", "records.coverage.csv"})
     assert all(n.startswith(".records.csv.") and n.endswith(".tmp") for n in stray), stray
 
 

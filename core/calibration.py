@@ -131,7 +131,10 @@ def calibrate(
     blocks = [b for r in recordings for b in r.blocks(min_length=2)]
     if not blocks:
         raise DataError("no usable samples in the calibration recordings (all gaps)")
-    detector = stages.regime_detector.fit(blocks)
+    try:
+        detector = stages.regime_detector.fit(blocks)
+    except DataError as exc:
+        raise DataError(f"no regime could be calibrated: {exc}") from None
     by_regime: dict[str, list[Segment]] = {}
     block_of: dict[tuple[str, int, int], SignalBlock] = {}
     found: list[Plateau] = []

@@ -33,7 +33,9 @@ def records(cal, flights):
 
 def test_calibration_covers_every_ground_test_regime_with_scores_learnt_on_ground_windows(cal):
     assert set(cal.regimes) == {"ground-idle", "take-off", "climb", "cruise", "descent", "approach"}
-    assert "reverse" in cal.skipped_regimes  # no reverse plateau on a ground test
+    # Regimes are learnt from the ground test, which holds no reverse plateau: no such
+    # regime is learnt (a flight's reverse plateau goes to the nearest calibrated level).
+    assert "reverse" not in cal.regime_detector.regimes_ and cal.skipped_regimes == {}
     for rc in cal.regimes.values():
         assert rc.scorer is not None and rc.alarm_rule is not None
         assert rc.orders.r0 >= 1 and rc.reference.noise_variance > 0

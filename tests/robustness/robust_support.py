@@ -39,17 +39,25 @@ def overlaps(i: int, window: int, hop: int, a: int, b: int) -> bool:
 
 
 def assert_only_stretch_differs(clean: list[dict], bad: list[dict], a: int, b: int, window: int, hop: int,
-                                settle_windows: int, reason_prefix: str, rtol: float = RTOL) -> None:
+                                settle_windows: int, reason_prefix: str, rtol: float = RTOL,
+                                lookahead: int = 0) -> None:
     """Windows touching samples [a, b) are skipped with ``reason_prefix``; every other window
     is identical to the clean run's (exact equality of every number), except at most
     ``settle_windows`` windows right after the stretch, skipped as "settling" (the regime
-    must be held ``settle`` seconds again after a gap: documented in specs/robustness.md)."""
+    must be held ``settle`` seconds again after a gap: documented in specs/robustness.md),
+    and, when the stretch breaks the regime signal or the time, the windows that end
+    within ``lookahead`` samples before it (their look-ahead holds the stretch)."""
     assert len(bad) == len(clean)
     resettled = 0
     for i, (c, r) in enumerate(zip(clean, bad)):
         if overlaps(i, window, hop, a, b):
             assert r["skipped"], f"window {i} over the bad stretch was scored"
             assert r["skip_reason"].startswith(reason_prefix), r["skip_reason"]
+            continue
+        if lookahead and a - lookahead < i * hop + window <= a:
+            # the stretch lies in the window's look-ahead: its stability cannot be judged
+            assert r["skipped"] and r["skip_reason"] == "transient: gap in the look-ahead after the window", (
+                i, r["skip_reason"])
             continue
         if same_record(c, r, rtol=rtol):
             continue

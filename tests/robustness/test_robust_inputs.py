@@ -171,9 +171,21 @@ def _registry():
 
 
 def test_ground_test_without_a_regime_reports_that_regime_not_calibrated(demo):
-    """The demo's ground test never holds the reverse plateau: calibration succeeds for the
-    others and names the missing one with its reason; monitoring skips it with that reason."""
-    assert demo.calibration.skipped_regimes == {"reverse": "no stable segment in the calibration recordings"}
+    """A configured regime the ground test never holds is named with its reason. With
+    learnt levels (the default) the demo's ground test simply has no reverse regime; with a
+    fixed table (learn_levels = false) the reverse entry is reported not calibrated."""
+    from loopwatch.calibration import calibrate
+    from loopwatch.config import parse_config
+    from loopwatch.recording import load_recording
+
+    assert demo.calibration.skipped_regimes == {}
+    assert "reverse" not in demo.calibration.regime_detector.regimes_
+    raw = dict(demo.config.raw)
+    pipeline = dict(raw["pipeline"])
+    pipeline["regime_detector"] = {**pipeline["regime_detector"], "learn_levels": False}
+    fixed = parse_config({**raw, "pipeline": pipeline}, source="fixed-table")
+    cal = calibrate(fixed, [load_recording(demo.ground_csv, fixed.signals)], _registry())
+    assert cal.skipped_regimes == {"reverse": "no stable segment in the calibration recordings"}
 
 
 def test_ground_test_with_no_stable_segment_at_all_raises_data_error(demo):

@@ -36,8 +36,9 @@ def test_non_finite_regime_signal_is_named_in_the_skip_reason(demo, monitor_fram
     frame = demo.flight.copy()
     frame.loc[a:b - 1, "N2"] = np.nan
     window, hop, settle_w = _geometry(demo)
+    lookahead = demo.calibration.regime_detector.lookahead_samples(demo.calibration.dt)
     assert_only_stretch_differs(demo.clean_records, monitor_frame(frame), a, b, window, hop, settle_w,
-                                "gap: non-finite value in N2")
+                                "gap: non-finite value in N2", lookahead=lookahead)
 
 
 def test_missing_samples_time_jump_skip_windows_across_the_jump_only(demo, monitor_frame):
@@ -47,11 +48,15 @@ def test_missing_samples_time_jump_skip_windows_across_the_jump_only(demo, monit
     window, hop, settle_w = _geometry(demo)
     clean = demo.clean_records
     shift = dropped // hop
+    lookahead = demo.calibration.regime_detector.lookahead_samples(demo.calibration.dt)
     resettled = 0
     for i, r in enumerate(records):
         start = i * hop
         if start < a < start + window:  # the window holds the jump
             assert r["skipped"] and r["skip_reason"] == "gap: time jump inside the window"
+            continue
+        if a - lookahead < start + window <= a:  # the jump lies in the window's look-ahead
+            assert r["skipped"] and r["skip_reason"] == "transient: gap in the look-ahead after the window"
             continue
         c = clean[i] if start + window <= a else clean[i + shift]
         if same_record(r, c):

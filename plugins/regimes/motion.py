@@ -9,11 +9,12 @@ scored phases (by default the strokes, ``up`` and ``down``) are the regimes.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, Sequence
 
 import numpy as np
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs
 
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
@@ -36,6 +37,16 @@ def _robust_sigma(values: np.ndarray) -> float:
     return _MAD_TO_SIGMA * float(np.median(np.abs(values - np.median(values))))
 
 
+@functools.lru_cache(maxsize=64)
+def _rate_weights(smoothing: int, dt: float) -> np.ndarray:
+    """(smoothing, smoothing): row i gives, dotted with ``smoothing`` samples, the slope
+    at their position i of the least-squares quadratic through them."""
+    rows = [savgol_coeffs(smoothing, 2, deriv=1, delta=dt, pos=i, use="dot") for i in range(smoothing)]
+    weights = np.array(rows)
+    weights.setflags(write=False)
+    return weights
+
+
 def smoothed_rate(signal: np.ndarray, smoothing: int, dt: float) -> np.ndarray:
     """Savitzky-Golay derivative of ``signal`` (units per second), shape (n,), n >= smoothing.
 
@@ -44,12 +55,21 @@ def smoothed_rate(signal: np.ndarray, smoothing: int, dt: float) -> np.ndarray:
     straight-line slope, r_t = sum_{k=-m..m} k y_{t+k} / (dt sum k^2),
     sum k^2 = m (m + 1) (2m + 1) / 3, so white noise of deviation s gives a rate noise
     s / (dt sqrt(sum k^2)), and a constant offset gives exactly no rate. The first and
-    last m samples use the quadratic through the block's first / last 2m + 1 samples
-    (``mode="interp"``), so a block is never padded with samples it does not have.
-    Linear in the signal: scaling it by c scales the rate by c.
+    last m samples take the slope, at their position, of the quadratic through the
+    block's first / last 2m + 1 samples, so a block is never padded with samples it does
+    not have. This is ``scipy.signal.savgol_filter(..., deriv=1, mode="interp")`` with
+    the edge weights computed once per (smoothing, dt) instead of two polynomial fits
+    per call (``classify`` runs on every monitoring window); equal to it within 1e-10,
+    tested. Linear in the signal: scaling it by c scales the rate by c.
     """
-    return savgol_filter(np.asarray(signal, dtype=float), window_length=smoothing, polyorder=2,
-                         deriv=1, delta=dt, mode="interp")
+    y = np.asarray(signal, dtype=float)
+    weights = _rate_weights(int(smoothing), float(dt))
+    m = smoothing // 2
+    rate = np.empty(y.shape[0])
+    rate[m: y.shape[0] - m] = np.correlate(y, weights[m], mode="valid")
+    rate[:m] = weights[:m] @ y[:smoothing]
+    rate[y.shape[0] - m:] = weights[m + 1:] @ y[y.shape[0] - smoothing:]
+    return rate
 
 
 def phase_runs(labels: np.ndarray) -> list[tuple[int, int, int]]:

@@ -96,6 +96,25 @@ def test_smoothed_rate_equals_the_local_least_squares_slope_inside_the_block():
     np.testing.assert_allclose(smoothed_rate(y, SMOOTHING, dt)[m:-m], slope, rtol=1e-10, atol=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(5, 400),
+    half=st.integers(2, 12),
+    dt=st.sampled_from([0.001, 0.05, 1.0, 3.0]),
+    seed=st.integers(0, 2**16),
+)
+def test_smoothed_rate_equals_scipy_savgol_filter_in_interp_mode(n, half, dt, seed):
+    from scipy.signal import savgol_filter
+
+    smoothing = 2 * half + 1
+    if n < smoothing:
+        n = smoothing
+    y = 50.0 * np.cumsum(np.random.default_rng(seed).standard_normal(n))
+    want = savgol_filter(y, smoothing, 2, deriv=1, delta=dt, mode="interp")
+    scale = np.max(np.abs(want)) + 1e-300
+    np.testing.assert_allclose(smoothed_rate(y, smoothing, dt) / scale, want / scale, rtol=0, atol=1e-10)
+
+
 def test_phase_runs_are_the_maximal_runs_of_one_label():
     labels = np.array([0, 0, 1, 1, 1, -1, 0, 0], dtype=np.int8)
     assert phase_runs(labels) == [(0, 2, 0), (2, 5, 1), (5, 6, -1), (6, 8, 0)]
@@ -259,11 +278,13 @@ def test_scaling_and_offsetting_the_signal_gives_the_same_phases(scale, offset, 
 @given(
     rate=st.floats(0.5, 20.0),
     move=st.integers(150, 600),
-    hold=st.integers(400, 900),
+    extra_hold=st.integers(0, 400),
     seed=st.integers(0, 2**16),
 )
-def test_strokes_well_above_the_noise_are_found_whatever_their_rate_and_length(rate, move, hold, seed):
-    y, spans = stroke_profile(rate=rate, move=move, hold=hold, seed=seed)
+def test_strokes_are_found_whatever_their_rate_and_length_while_holds_are_most_samples(
+        rate, move, extra_hold, seed):
+    # holds >= strokes: the median of the rate is a hold's (the documented condition)
+    y, spans = stroke_profile(rate=rate, move=move, hold=move + extra_hold, seed=seed)
     det, block = fitted(y)
     segs = det.segments(block)
     assert [s.regime for s in segs] == ["up", "down"]
@@ -271,6 +292,15 @@ def test_strokes_well_above_the_noise_are_found_whatever_their_rate_and_length(r
         assert abs(seg.start - a) <= EDGE_TOLERANCE and abs(seg.stop - b) <= EDGE_TOLERANCE
         # a window anywhere inside the stroke, clear of its blurred edges, is classified
         assert det.classify(block.slice(a + EDGE_TOLERANCE, b - EDGE_TOLERANCE)).regime == seg.regime
+
+
+def test_strokes_filling_most_of_the_calibration_samples_hide_from_the_threshold():
+    # The documented limit of the MAD: with strokes on more than half of the samples,
+    # the median rate is a stroke's, the "noise" is the motion and T exceeds the strokes.
+    y, _ = stroke_profile(move=900, hold=100, lead=100)
+    det, block = fitted(y)
+    assert det.threshold_ > RATE
+    assert det.segments(block) == []
 
 
 # --------------------------------------------------------------------------- refusals

@@ -904,6 +904,7 @@ SUMMARY_FAULT = (
     ("isolation_correct", "isolation correct (fraction of detected)"),
     ("isolation_majority", "isolated fault type, majority of alarms after onset"),
     ("isolation_majority_correct", "majority isolation correct"),
+    (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
 )
 
 

@@ -76,6 +76,7 @@ def test_metrics_summary_and_report_have_the_coverage_of_the_flights(in_process)
     mean = healthy["scored_fraction"].mean() * 100
     assert line.startswith(f"{row}{mean:.0f} ± ") and " % / " in line
     assert "coverage, worst flight (scored % of flight / of plateau time)" in (out / "summary.md").read_text()
+    assert tiny.count(row) == 3  # the healthy stretches and the two faults' tables
     assert "<td>coverage (scored % of flight / of plateau time)</td>" in (out / "report.html").read_text()
 
 

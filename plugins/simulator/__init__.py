@@ -28,10 +28,11 @@ from .acquisition import (
 )
 from .fadec import Controller, position_demand, run_loop
 from .jack import JackParameters, draw_parameters
+from .plant_b import PlantBSimulator
 from .profile import VSV_REGIMES, corrected_speed
 from .scenario import COLUMNS, expand_recordings, load_scenario, stable_int, validate_scenario, write_recordings
 
-__all__ = ["VsvSimulator", "load_scenario", "write_recordings", "COLUMNS"]
+__all__ = ["VsvSimulator", "PlantBSimulator", "load_scenario", "write_recordings", "COLUMNS"]
 
 
 class VsvSimulator:
@@ -138,4 +139,4 @@ class VsvSimulator:
 
 @hookimpl
 def loopwatch_register_stages():
-    return [VsvSimulator]
+    return [VsvSimulator, PlantBSimulator]

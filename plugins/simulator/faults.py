@@ -30,6 +30,12 @@ Two families:
 * Physical degradations, a step at the onset: parameter factors on the jack
   (``leakage``, ``gain-loss``, ``damping``, ``stiffness``), LVDT faults (``lvdt-bias``,
   ``lvdt-drift``, ``lvdt-noise``) and ``stuck`` (jack frozen at its onset position).
+
+* The vsv-b plant (plant_b.py) takes every type above, on its own parameters
+  (``PLANT_B_PARAMETER_FAULTS``), and four more (``PLANT_B_FAULT_KINDS``): ``friction``
+  (Coulomb friction force), ``command-gain`` (gain of the torque-motor driver),
+  ``command-bias`` (driver current offset, a step) and ``servo-valve-null-bias`` (the
+  valve's null current drifting over ``ramp`` seconds, silting or wear of the spool).
 """
 
 from __future__ import annotations
@@ -71,6 +77,26 @@ FAULT_TYPES = tuple(FAULT_KINDS)
 NOISE_FAULTS = ("position-noise", "command-noise", "both-noise")
 PARAMETER_FAULTS = {"leakage": ("L", 4.0), "gain-loss": ("b", -0.9), "damping": ("c", 4.0), "stiffness": ("K", 4.0)}
 
+# The vsv-b plant: the same types on its own parameters, and four of its own.
+PLANT_B_FAULT_KINDS: dict[str, FaultKind] = {
+    **FAULT_KINDS,
+    "leakage": FaultKind("leakage", 0.5, "flow-pressure coefficient Kc x (1 + 4 severity) (leakage across the piston)"),
+    "gain-loss": FaultKind("gain", 0.5, "servo-valve flow gain Kq x (1 - 0.9 severity)"),
+    "damping": FaultKind("damping", 0.5, "viscous damping c x (1 + 4 severity)"),
+    "stiffness": FaultKind("stiffness", 0.5, "linkage stiffness K x (1 + 4 severity)"),
+    "friction": FaultKind("friction", 0.5, "Coulomb friction Fc x (1 + 4 severity)"),
+    "command-gain": FaultKind("command", 0.5, "torque-motor driver gain x (1 - 0.5 severity)"),
+    "command-bias": FaultKind("command", 0.25, "torque-motor current offset step of severity x 2 mA"),
+    "servo-valve-null-bias": FaultKind(
+        "servo-valve", 0.25, "servo-valve null current drifting to severity x 2 mA over ramp seconds, held"),
+}
+PLANT_B_FAULT_TYPES = tuple(PLANT_B_FAULT_KINDS)
+PLANT_B_PARAMETER_FAULTS = {
+    "leakage": ("Kc", 4.0), "gain-loss": ("Kq", -0.9), "damping": ("c", 4.0), "stiffness": ("K", 4.0),
+    "friction": ("Fc", 4.0), "command-gain": ("command_gain", -0.5),
+}
+CURRENT_FAULT_MA = 2.0  # mA at severity 1 (rated current 10 mA) of command-bias and the null drift
+
 
 def parameter_factors(
     fault_type: str, severity: float, table: Mapping[str, tuple[str, float]] = PARAMETER_FAULTS,
@@ -80,6 +106,24 @@ def parameter_factors(
         return {}
     name, slope = table[fault_type]
     return {name: 1.0 + slope * severity}
+
+
+def current_faults(
+    fault_type: str, severity: float, time: np.ndarray, onset: float, ramp: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(driver offset, null shift) in mA per sample of a vsv-b current fault, zeros otherwise.
+
+    The driver offset adds to the torque-motor current ahead of the servo-valve lag
+    (``command-bias``, a step); the null shift moves the current of zero flow
+    (``servo-valve-null-bias``, a ramp to its final value held after ``ramp`` s).
+    Both are exactly 0.0 before the onset: the pre-onset run stays bitwise healthy.
+    """
+    zeros = np.zeros_like(time)
+    if fault_type == "command-bias":
+        return np.where(time >= onset, severity * CURRENT_FAULT_MA, 0.0), zeros
+    if fault_type == "servo-valve-null-bias":
+        return zeros, severity * CURRENT_FAULT_MA * ramp_profile(time, onset, ramp)
+    return zeros, zeros
 
 
 def regime_span(regimes: Sequence[Mapping[str, Any]], onset: float, t_last: float) -> tuple[str, float, float]:

@@ -115,6 +115,40 @@ VSV_REGIMES = RegimeCatalogue(
     ground_test_regimes=GROUND_TEST_REGIMES,
 )
 
+# The vsv-b plant's regimes (plant_b.py): none of its levels is a vsv level, and its
+# ground test holds idle, two part-load levels and take-off only, so its cruise, climb,
+# descent and approach plateaus lie between or near calibrated ground levels, never on
+# them. The part-load plateaus are held in the altitude cell at the approach entry
+# (1500 m) and at the cruise altitude.
+PLANT_B_LEVELS = {
+    "ground-idle": 58.0,
+    "take-off": 98.0,
+    "climb": 94.0,
+    "cruise": 86.0,
+    "descent": 70.0,
+    "approach": 77.0,
+    "reverse": 84.0,
+    "part-load-low": 75.0,
+    "part-load-high": 90.0,
+}
+PLANT_B_REGIMES = RegimeCatalogue(
+    levels=PLANT_B_LEVELS,
+    flight_regimes=FLIGHT_REGIMES,
+    flight_durations={
+        "ground-idle": 180.0,
+        "take-off": 60.0,
+        "climb": 420.0,
+        "cruise": 1200.0,
+        "descent": 360.0,
+        "approach": 240.0,
+        "reverse": 20.0,
+        "part-load-low": 600.0,
+        "part-load-high": 600.0,
+    },
+    ground_test_regimes=("ground-idle", "part-load-low", "part-load-high", "take-off"),
+    cell_altitudes={"part-load-low": 1500.0, "part-load-high": "cruise"},
+)
+
 
 def flight_altitudes(cruise_altitude: float) -> dict[str, tuple[float, float]]:
     """Altitude (m) at the start and end of each regime's plateau along a flight."""

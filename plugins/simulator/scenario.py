@@ -13,8 +13,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from loopwatch.errors import ConfigError
 
-from .faults import FAULT_KINDS, FaultKind
-from .profile import VSV_REGIMES, RegimeCatalogue
+from .faults import FAULT_KINDS, PLANT_B_FAULT_KINDS, FaultKind
+from .profile import PLANT_B_REGIMES, VSV_REGIMES, RegimeCatalogue
 
 KINDS = ("ground-test", "flight")
 SENSORS = ("N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
@@ -54,6 +54,7 @@ class ScenarioFormat:
 
 SCENARIO_FORMATS: dict[str, ScenarioFormat] = {
     "vsv": ScenarioFormat(VSV_REGIMES, FAULT_KINDS),
+    "vsv-b": ScenarioFormat(PLANT_B_REGIMES, PLANT_B_FAULT_KINDS),
 }
 
 

@@ -282,7 +282,7 @@ def test_bundled_scenarios_load_and_are_normalised_idempotently(path):
     from loopwatch.plugins.simulator.scenario import validate_scenario
 
     sc = load_scenario(path)
-    assert sc["scenario"]["simulator"] == "vsv" and sc["recordings"]
+    assert sc["scenario"]["simulator"] == ("vsv-b" if path.name.startswith("plant-b-") else "vsv") and sc["recordings"]
     assert validate_scenario(sc, path.name) == sc
 
 

@@ -65,7 +65,7 @@ LVDT errors (noise, the Figure 8 errors) are acquisition errors after it.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
@@ -151,8 +151,6 @@ class ServoJackParameters:
         """A Kq / Kc (N/mA): blocked force per mA of spool current."""
         return self.A * self.Kq / self.Kc
 
-
-PARAMETER_NAMES = tuple(f.name for f in fields(ServoJackParameters))
 
 
 def draw_parameters(nominal: ServoJackParameters, spread: float, rng: np.random.Generator) -> ServoJackParameters:

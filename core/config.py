@@ -12,6 +12,7 @@
     window = 2000                   # N samples per local model
     hop = 20                        # Delta t, in samples
     settle = 30.0                   # s a regime must have held before its windows count
+    domain_margin = 50.0            # skip a window as a unit error beyond this many spans
 
     [calibration]
     score_windows = "ground"        # learn the scorer on ground-test windows, or "online"
@@ -32,6 +33,7 @@ Every error names the key path (``pipeline.estimator.q: expected a positive numb
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,8 +52,15 @@ PIPELINE_STAGES: tuple[str, ...] = (
 
 _SECTIONS = ("signals", "monitor", "calibration", "pipeline")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
-_MONITOR_KEYS = ("window", "hop", "settle")
+_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
+
+# M of the skip rule "not a physical value" (loopwatch.monitor._domain_bounds): a sample
+# beyond the calibrated range by more than M spans. 50: a unit error (x1000, x100) lies
+# ~1000 or ~100 spans out and is caught; a loop pushed out of its range by a fault (a
+# command saturated at its rated current, ~20x its ground-idle level on the simulator)
+# is scored. Reasons: specs/method.md, "Calibration domain".
+DEFAULT_DOMAIN_MARGIN = 50.0
 
 
 @dataclass(frozen=True)
@@ -100,6 +109,7 @@ class PipelineConfig:
     stages: Mapping[str, Mapping[str, Any]]
     indicators: tuple[Mapping[str, Any], ...]
     settle: float = 0.0
+    domain_margin: float = DEFAULT_DOMAIN_MARGIN
     score_windows: str = "ground"
     online_windows: int = 100
     raw: Mapping[str, Any] = field(default_factory=dict)
@@ -182,6 +192,12 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
     settle = mon.get("settle", 0.0)
     if isinstance(settle, bool) or not isinstance(settle, (int, float)) or settle < 0:
         raise fail("monitor.settle", f"expected a number of seconds >= 0, got {settle!r}")
+    domain_margin = mon.get("domain_margin", DEFAULT_DOMAIN_MARGIN)
+    if isinstance(domain_margin, bool) or not isinstance(domain_margin, (int, float)) or math.isnan(
+            domain_margin) or domain_margin < 0:
+        raise fail("monitor.domain_margin",
+                   f"expected a number of calibration spans >= 0 (default {DEFAULT_DOMAIN_MARGIN:g}; "
+                   f"inf never skips), got {domain_margin!r}")
 
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
@@ -220,6 +236,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         window=window,
         hop=hop,
         settle=float(settle),
+        domain_margin=float(domain_margin),
         stages=stages,
         indicators=tuple(indicators),
         score_windows=score_windows,

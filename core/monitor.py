@@ -46,21 +46,24 @@ class _RegimeRuntime:
 class Monitor:
     """Monitor one recording with a calibration, fed by chunks of samples.
 
-    ``domain_margin``: a window holding any raw sample of the output or an input
-    outside the regime's calibration range (0.1 %-99.9 % quantiles) widened by
-    ``domain_margin`` times the signal's calibration magnitude on each side is skipped
-    as "out of calibration domain: <signal>" instead of being scored (a unit error or a
-    1e12 spike must not be scored as a fault, nor mask one).
+    ``domain_margin`` (M; default None: the config's ``monitor.domain_margin``, 50): a
+    window holding any raw sample of the output or an input that is not a physical
+    value, i.e. outside the regime's calibration range [low, high] (0.1 %-99.9 %
+    quantiles) widened by M spans w = max(high - low, |low|, |high|) on each side, is
+    skipped as "out of calibration domain: <signal>" instead of being scored (a unit
+    error or a 1e12 spike must not be scored as a fault, nor mask one). A window
+    moderately outside [low, high] is scored: a fault that pushes the loop out of its
+    range is evidence, measured by the ``domain-excursion`` indicator.
 
     Records are bitwise the same whatever the chunking of the samples fed (batched
     path: see ``_normalised_windows`` and the estimator's ``update_many``).
     """
 
-    def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float = 2.0):
+    def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float | None = None):
         self.calibration = calibration
         self.recording = recording
-        self.domain_margin = domain_margin
         cfg = calibration.config
+        self.domain_margin = cfg.domain_margin if domain_margin is None else float(domain_margin)
         self.window = cfg.window
         self.hop = cfg.hop
         self.dt = calibration.dt
@@ -679,22 +682,29 @@ class Monitor:
 
 
 def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """The regime's calibration range (0.1 %-99.9 % quantiles) widened by ``margin``
-    times the signal's calibration magnitude on each side.
+    """Bounds of a physical value: [low - M w, high + M w], M = ``margin``, per signal.
 
-    The margin is relative to the magnitude (max |quantile|), not to the plateau's
-    spread: a flight at altitude legitimately moves PS3 or WFM by tens of percent from
-    the ground test, while a unit error (x1000) moves it by orders of magnitude.
+    low, high: the regime's calibration 0.1 % / 99.9 % quantiles; the span
+    w = max(high - low, |low|, |high|) is the signal's calibration magnitude, or its
+    range when that is larger (a signal crossing 0, whose magnitude says little).
+    Why spans of magnitude, not of the plateau's spread: a flight at altitude
+    legitimately moves PS3 or WFM by tens of percent from the ground test. Why M = 50
+    (the default, ``monitor.domain_margin``): a unit error multiplies a signal by 1000
+    (an SI prefix) or 100 (percent, hPa), putting it ~1000 or ~100 spans out, caught
+    for any M < 99; a fault that pushes the loop out of its range (a command saturated
+    at its rated current against a stuck jack: ~20x the ground-idle command on the
+    simulator) stays within it and is scored, its excursion being the evidence.
     """
     low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
-    scale = np.maximum(np.maximum(np.abs(low), np.abs(high)), 1e-12)
-    return low - margin * scale, high + margin * scale
+    span = np.maximum(np.maximum(high - low, np.maximum(np.abs(low), np.abs(high))), 1e-12)
+    return low - margin * span, high + margin * span
 
 
 def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
-    """Signals (columns of raw: y, x_1..x_k) with ANY window sample outside the widened
-    calibration range (``_domain_bounds``): a unit error or a spike (1e12) is not a
-    physical value, so scoring the window would say nothing about the loop."""
+    """Signals (columns of raw: y, x_1..x_k) with ANY window sample outside the bounds
+    of a physical value (``_domain_bounds``): a unit error or a spike (1e12) is not a
+    physical value, so scoring the window would say nothing about the loop. Samples
+    moderately outside the calibration range are not flagged: the window is scored."""
     lo, hi = _domain_bounds(rc, margin)
     bad = (raw.min(axis=0) < lo) | (raw.max(axis=0) > hi)
     return [int(i) for i in np.flatnonzero(bad)]
@@ -817,7 +827,7 @@ def _window_sums(values: np.ndarray, starts: np.ndarray, window: int, first: int
 
 def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
     """``_outside_domain`` of every window raw[s : s + window], by exact counting: the
-    numbers of samples below / above the widened bounds are integer prefix sums, and a
+    numbers of samples below / above the physical bounds are integer prefix sums, and a
     window is outside for a signal when either count is non-zero."""
     lo, hi = _domain_bounds(rc, margin)
     n_win = len(starts)

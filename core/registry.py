@@ -41,6 +41,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.indicators.spectral",
     "loopwatch.plugins.indicators.roots",
     "loopwatch.plugins.indicators.recursive",
+    "loopwatch.plugins.indicators.excursion",
     "loopwatch.plugins.scores.mahalanobis",
     "loopwatch.plugins.alarms.threshold",
     "loopwatch.plugins.alarms.spc",

@@ -38,7 +38,7 @@ def _paper_raw():
         (lambda r: r["signals"].update(inputs="N1"), "signals.inputs: expected a list of column names"),
         (lambda r: r["monitor"].update(window=-5), "monitor.window: expected a positive integer, got -5"),
         (lambda r: r["monitor"].update(hopp=3), "monitor.hopp: unknown key (did you mean 'hop'?)"),
-        (lambda r: r["pipeline"]["indicators"].append({"use": "nope"}), "pipeline.indicators[2].use: unknown indicator 'nope'"),
+        (lambda r: r["pipeline"]["indicators"].insert(1, {"use": "nope"}), "pipeline.indicators[1].use: unknown indicator 'nope'"),
         (lambda r: r["signals"].update(output="N1"), "signals.output: 'N1' is also listed in signals.inputs"),
     ],
 )

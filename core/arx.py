@@ -285,6 +285,13 @@ class ArxModel:
     ``noise_variance`` is the residual variance (MSE of the fit), ``n_samples`` the number
     of rows used. ``covariance`` (d, d) and ``innovations`` are optional: recursive
     estimators hand back P_t and their innovation sequence.
+
+    ``dropped_inputs``: inputs present in ``orders`` (r_j >= 1) that the estimator left
+    out of this fit because they were constant over the data (a frozen command, a held
+    pressure: after centring their regressor columns are zero, so the data say nothing
+    of B_j). Their coefficients b_j are exactly 0 (fixed, not estimated; their rows and
+    columns of ``covariance`` are 0), the orders keep r_j, and indicators report what
+    depends on B_j as not available (NaN). Names in input order; () for a full fit.
     """
 
     orders: ArxOrders
@@ -294,6 +301,7 @@ class ArxModel:
     n_samples: int = 0
     covariance: np.ndarray | None = None
     innovations: np.ndarray | None = None
+    dropped_inputs: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.orders, ArxOrders):
@@ -332,6 +340,20 @@ class ArxModel:
             if innov.ndim != 1:
                 raise ValueError(f"innovations must be 1-D, got shape {innov.shape}")
             object.__setattr__(self, "innovations", _read_only(innov))
+        dropped = (self.dropped_inputs,) if isinstance(self.dropped_inputs, str) else tuple(self.dropped_inputs)
+        if dropped:
+            unknown = [name for name in dropped if name not in names]
+            if unknown or len(set(dropped)) != len(dropped):
+                raise ValueError(f"dropped_inputs must be distinct input names among {names}, got {dropped}")
+            absent = [name for name in dropped if self.orders.rb[names.index(name)] == 0]
+            if absent:
+                raise ValueError(f"dropped_inputs {absent} are absent from orders {self.orders} (r_j = 0): nothing to drop")
+            b = self.b
+            fitted = [name for name in dropped if np.any(b[names.index(name)] != 0.0)]
+            if fitted:
+                raise ValueError(f"dropped_inputs {fitted} have non-zero coefficients: a dropped input's b_j is fixed at 0")
+            dropped = tuple(name for name in names if name in dropped)  # input order
+        object.__setattr__(self, "dropped_inputs", dropped)
 
     # -- parameters
 
@@ -369,7 +391,8 @@ class ArxModel:
         self, theta: Any, noise_variance: float | None = None, covariance: np.ndarray | None = None
     ) -> "ArxModel":
         """Copy with new parameters. ``noise_variance=None`` keeps the current one; the
-        covariance and innovations are not carried over (they describe the old theta)."""
+        covariance, innovations and dropped inputs are not carried over (they describe
+        the old theta)."""
         return ArxModel(
             orders=self.orders,
             theta=theta,
@@ -565,6 +588,8 @@ class ArxModel:
             "noise_variance": self.noise_variance,
             "n_samples": self.n_samples,
         }
+        if self.dropped_inputs:  # only then: a full fit's meta is what it always was
+            meta["dropped_inputs"] = list(self.dropped_inputs)
         arrays = {"theta": np.array(self.theta)}
         if self.covariance is not None:
             arrays["covariance"] = np.array(self.covariance)
@@ -595,4 +620,5 @@ class ArxModel:
             n_samples=meta["n_samples"],
             covariance=arrays.get("covariance"),
             innovations=arrays.get("innovations"),
+            dropped_inputs=tuple(meta.get("dropped_inputs", ())),
         )

@@ -245,7 +245,10 @@ def _calibrate_regime(
                     first = True
                     continue
                 first = False
-                vectors.append(np.concatenate([np.asarray(ind.compute(model, reference, w), float) for ind in indicators]))
+                vector = np.concatenate([np.asarray(ind.compute(model, reference, w), float) for ind in indicators])
+                if model.dropped_inputs and np.isnan(vector).any():
+                    continue  # an input constant in this window: eq. (7)-(8) are learnt on complete vectors
+                vectors.append(vector)
                 qualities.append(seg.quality)
         if vectors:
             E = np.vstack(vectors)

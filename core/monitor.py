@@ -396,6 +396,7 @@ class Monitor:
         done: list[tuple[int, dict[str, Any]]] = []
         ok: list[int] = []  # positions in items with finite indicators
         values_rows: list[np.ndarray] | np.ndarray = []
+        dropped_any: list[bool] = []  # per entry of ok: the local model left out an input (constant in the window)
         update_many = getattr(rt.tracker, "update_many", None) if windows.mode != "window" else None
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
@@ -413,6 +414,9 @@ class Monitor:
                                    axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
+                held = getattr(models, "dropped", None)  # (W, k): inputs left out of each window's fit
+                dropped_any.extend(bool(np.any(held[p])) if held is not None else bool(models[p].dropped_inputs)
+                                   for p in valid)
         else:
             pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
             for p, (w, start, stop, match) in enumerate(items):
@@ -428,41 +432,66 @@ class Monitor:
                     continue
                 e = np.concatenate([np.asarray(ind.compute(model, rc.reference, windows[p]), float)
                                     for ind in rc.indicators])
-                if np.isfinite(e).all() and pend_left <= 0:
+                complete = bool(np.isfinite(e).all())
+                # NaN entries of a model that left an input out: not available, scored on the others
+                partial = not complete and bool(model.dropped_inputs) and not np.isinf(e).any()
+                if (complete or partial) and pend_left <= 0:
                     self._last_regime, self._last_end = regime, stop
                 else:
-                    pend_left -= int(np.isfinite(e).all())
+                    pend_left -= int(complete)
                     self._last_regime = None
                 ok.append(p)
                 values_rows.append(e)
+                dropped_any.append(bool(model.dropped_inputs))
         # Scores and alarms, in window order (the alarm rule counts consecutive exceedances).
         chain = (self._last_regime, self._last_end)  # _skip below must not break it again
         pending_rows: list[tuple[int, np.ndarray, dict[str, float]]] = []
         E_ok = values_rows if isinstance(values_rows, np.ndarray) else (
             np.vstack(values_rows) if values_rows else np.empty((0, len(rc.indicator_names))))
         finite_l = np.isfinite(E_ok).all(axis=1).tolist()
+        # A row with NaN is scored on its available indicators only when its model left an
+        # input out (those NaN are "not available"); inf, or NaN of a full model, is a skip.
+        partial_l = [not f and d and not np.isinf(e).any() for f, d, e in zip(finite_l, dropped_any, E_ok)]
         names_ind = rc.indicator_names
-        for p, e, row, finite in zip(ok, E_ok, E_ok.tolist(), finite_l):
+        for p, e, row, finite, partial in zip(ok, E_ok, E_ok.tolist(), finite_l, partial_l):
             w, start, stop, match = items[p]
             values = dict(zip(names_ind, row))  # tolist: the Python floats float(v) gives
-            if not finite:
+            if not finite and not partial:
                 bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
                 done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
                                            regime=regime, quality=match.quality)))
                 continue
             if rt.scorer is None:
-                reason = self._calibrate_online(regime, rt, e, match.quality)
+                if partial:  # online score calibration learns from complete vectors only
+                    missing = [n for n, v in values.items() if np.isnan(v)]
+                    reason = f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
+                else:
+                    reason = self._calibrate_online(regime, rt, e, match.quality)
                 done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
                 continue
             pending_rows.append((p, e, values))
         if pending_rows:
             score_many = getattr(rt.scorer, "score_many", None)
-            E = np.vstack([e for _, e, _ in pending_rows])
-            all_scores = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
+            whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
+            all_scores: list[Any] = [None] * len(pending_rows)
+            if whole:
+                E = np.vstack([pending_rows[r][1] for r in whole])
+                for r, scores in zip(whole, score_many(E) if score_many is not None else
+                                     [rt.scorer.score(e) for e in E]):
+                    all_scores[r] = scores
+            for r in sorted(set(range(len(pending_rows))) - set(whole)):
+                try:  # the marginal law of the available indicators (specs/method.md)
+                    all_scores[r] = rt.scorer.score(pending_rows[r][1])
+                except EstimationError as exc:
+                    all_scores[r] = exc
             local_keys = [f"local[{n}]" for n in names_ind]
             decide = rt.alarm_rule.decide
             for (p, _, values), scores in zip(pending_rows, all_scores):
                 w, start, stop, match = items[p]
+                if isinstance(scores, EstimationError):
+                    done.append((w, self._skip(start, stop, f"not scored: {scores}", regime=regime,
+                                               quality=match.quality, **values)))
+                    continue
                 decision = decide(scores, match.quality)
                 loc = scores.local
                 local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
@@ -586,14 +615,28 @@ class Monitor:
         self._last_end = stop
         e = np.concatenate([np.asarray(ind.compute(model, rc.reference, nblock), float) for ind in rc.indicators])
         values = dict(zip(rc.indicator_names, (float(v) for v in e)))
-        if not np.isfinite(e).all():
+        complete = bool(np.isfinite(e).all())
+        # NaN entries of a model that left an input out (constant in the window) are "not
+        # available": the window is scored on the other indicators. inf, or NaN of a full
+        # model, is a skip.
+        if not complete and (not model.dropped_inputs or np.isinf(e).any()):
             bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
             return self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
                               regime=match.regime, quality=match.quality)
         if rt.scorer is None:
-            reason = self._calibrate_online(match.regime, rt, e, match.quality)
+            if not complete:  # online score calibration learns from complete vectors only
+                missing = [n for n, v in values.items() if np.isnan(v)]
+                reason = f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
+            else:
+                reason = self._calibrate_online(match.regime, rt, e, match.quality)
             return self._skip(start, stop, reason, regime=match.regime, quality=match.quality, **values)
-        scores = rt.scorer.score(e)
+        try:
+            scores = rt.scorer.score(e)
+        except EstimationError as exc:
+            if complete:
+                raise
+            return self._skip(start, stop, f"not scored: {exc}", regime=match.regime, quality=match.quality,
+                              **values)
         decision = rt.alarm_rule.decide(scores, match.quality)
         local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
         return self._record(

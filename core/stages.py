@@ -162,7 +162,9 @@ class ModelTracker(Protocol):
 
     ``update`` is called once per window with the (normalised) window and the number
     of samples at its end that are new since the previous call (the whole window after
-    ``reset``); it returns the local ARX model at the window's end. A batch tracker
+    ``reset``); it returns the local ARX model at the window's end. A tracker may leave
+    out of a window's fit an input that is constant in that window, naming it in the
+    model's ``dropped_inputs`` (its b_j fixed at 0). A batch tracker
     refits on the window; a recursive one consumes only the new samples.
     ``get_state`` / ``set_state`` carry its state across a save / resume (arrays only).
     """
@@ -220,7 +222,9 @@ class Indicator(Protocol):
     ``fit`` learns per-regime state from the reference model and the regime's
     (normalised) calibration blocks, e.g. input spectra X_j (eq. 5). ``names`` then
     gives the names of the values it produces, e.g. ``spectral_energy[N2]``;
-    ``compute`` returns them, in that order, for one window's local model.
+    ``compute`` returns them, in that order, for one window's local model: finite
+    values, or NaN where a value is not available because the model left an input out
+    (``ArxModel.dropped_inputs``), e.g. the spectral energy of that input.
     """
 
     stage_kind: ClassVar[str]
@@ -238,7 +242,10 @@ class Scorer(Protocol):
     """Scores from indicator vectors (paper, eqs. 7-8).
 
     ``fit`` learns from calibration indicator vectors, shape (P, m); ``score`` maps one
-    vector (m,) to ``Scores`` (residuals z_j, local scores z~_j, Z^2, dof).
+    vector (m,) to ``Scores`` (residuals z_j, local scores z~_j, Z^2, dof). In ``score``
+    a NaN entry means "not available in this window" (e.g. the spectral energy of an
+    input constant there): the vector is scored on the available entries, with fewer
+    degrees of freedom, or EstimationError if none is left to score; inf is refused.
     """
 
     stage_kind: ClassVar[str]
@@ -254,7 +261,9 @@ class AlarmRule(Protocol):
     """Alarm decision (Figure 6, step 6): Q_FR x Z^2 against a threshold.
 
     ``fit`` sees the calibration scores (and their qualities) so a rule can learn an
-    empirical threshold; a rule with an expert threshold ignores them.
+    empirical threshold; a rule with an expert threshold ignores them. ``decide`` gets
+    Scores whose ``dof`` may be below the fitted one (indicators not available in that
+    window) and must compare them with a threshold for that dof.
     """
 
     stage_kind: ClassVar[str]

@@ -149,6 +149,8 @@ class Scores:
 
     ``z`` are the cross-projection residuals, ``local`` the normalised local scores
     z~_j, ``z2`` the global Mahalanobis score Z^2, ``dof`` its nominal chi^2 degrees.
+    A vector scored on part of its indicators (the others not available in that window,
+    NaN) has NaN in ``z`` and ``local`` for those, and ``dof`` below the scorer's fitted one.
     """
 
     z: np.ndarray

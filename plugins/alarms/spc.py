@@ -30,8 +30,12 @@ in the *calibration* scores themselves (a short baseline of 15 flights gives mea
 standard deviations off by ~25 %) is not corrected: ARL0 then holds only for the fitted
 distribution, and is typically shorter in practice.
 
+A score of fewer degrees of freedom than the fitted ``dof_`` (indicators not available
+for that flight) enters the chart as Q x Z^2 x dof_ / dof, the ratio of the chi^2 means,
+so that the chart's in-control mean holds.
+
 Reported ``AlarmDecision``: ``score`` = Q x Z^2 (the per-flight score, as every alarm
-rule) and ``threshold`` = the smallest score that would make the chart alarm *at this
+rule; rescaled as above for fewer degrees of freedom) and ``threshold`` = the smallest score that would make the chart alarm *at this
 flight*, given its state before the flight (EWMA: (UCL - (1 - lambda) W_{t-1}) / lambda;
 CUSUM: mu0 + sigma0 (h + k - S_{t-1})); so ``score > threshold`` iff the chart statistic
 crosses its limit, and the threshold falls as evidence accumulates. The chart statistic
@@ -154,6 +158,11 @@ class _SpcChart(StageBase):
             raise DataError(f"{self.stage_name} chart: Z^2 is not finite ({z2})")
         if not (math.isfinite(quality) and 0.0 <= quality <= 1.0):
             raise DataError(f"{self.stage_name} chart: quality must be in [0, 1], got {quality}")
+        dof = int(scores.dof)
+        if 1 <= dof < int(self.dof_):
+            # Fewer indicators available (some not available in this window): put Z^2 on
+            # the chart's scale by the ratio of the chi^2 means, dof_ / dof.
+            z2 = z2 * int(self.dof_) / dof
         return quality * z2
 
     @property

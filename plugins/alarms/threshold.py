@@ -77,6 +77,17 @@ class QualityWeightedAlarm(StageBase):
     Use "chi2" (or "quantile") with the cross-projection scorer, "k-sigma" (or
     "quantile", "expert") with the single-indicator (loss-ratio) scorer.
 
+    Fewer degrees of freedom. A window scored on part of its indicators (some not
+    available: an input constant in the window) has Scores.dof = p' below the fitted
+    ``dof_`` = p, and its Z^2 is compared with the threshold of p' degrees (specs/
+    method.md, "Windows with a frozen input"): "chi2" and "hotelling" recompute theirs
+    for p' (Hotelling with the same effective n); the empirical methods, which have no
+    law of their own, rescale theirs by what the same rule gives on chi^2(p') against
+    chi^2(p): "quantile" by chi2.ppf(quantile, p') / chi2.ppf(quantile, p), "k-sigma" by
+    (p' + k sqrt(2 p')) / (p + k sqrt(2 p)) (mean + k sd of chi^2), "expert" by
+    chi2.ppf(1 - alpha, p') / chi2.ppf(1 - alpha, p). A dof >= ``dof_`` uses
+    ``threshold_`` unchanged.
+
     With ``consecutive`` = n > 1 the rule is stateful: it alarms only once the score has
     exceeded the threshold on n consecutive calls of ``decide`` (each call one
     monitoring window of this rule's regime; a window below the threshold restarts the
@@ -92,7 +103,9 @@ class QualityWeightedAlarm(StageBase):
     method : "expert" | "chi2" | "hotelling" | "quantile" | "k-sigma", default "chi2"
         How the threshold is obtained (see above).
     alpha : float in (0, 1), default 1e-3
-        Nominal false-alarm probability per window of methods "chi2" and "hotelling".
+        Nominal false-alarm probability per window of methods "chi2" and "hotelling";
+        with "expert", the level at which the threshold is rescaled to fewer degrees of
+        freedom (see above).
     quantile : float in (0, 1), default 0.999
         Calibration quantile of method "quantile".
     k : float > 0, default 3.0
@@ -214,8 +227,10 @@ class QualityWeightedAlarm(StageBase):
             raise DataError(f"alarm rule: Z^2 is not finite ({z2})")
         if not (math.isfinite(quality) and 0.0 <= quality <= 1.0):
             raise DataError(f"alarm rule: quality must be in [0, 1], got {quality}")
+        dof = scores.dof
+        threshold = self.threshold_ if dof >= self.dof_ else self.threshold_for(dof)
         score = quality * z2  # Figure 6, step 6
-        exceeded = score > self.threshold_
+        exceeded = score > threshold
         if self.consecutive == 1:
             alarm = exceeded
         else:
@@ -223,7 +238,37 @@ class QualityWeightedAlarm(StageBase):
             run = run + 1 if exceeded else 0
             self._run = run
             alarm = run >= self.consecutive
-        return AlarmDecision(score=score, threshold=float(self.threshold_), alarm=bool(alarm))
+        return AlarmDecision(score=score, threshold=float(threshold), alarm=bool(alarm))
+
+    def threshold_for(self, dof: int) -> float:
+        """The threshold for a Z^2 of ``dof`` degrees of freedom (class doc, "Fewer degrees
+        of freedom"): ``threshold_`` for dof >= ``dof_``, else recomputed or rescaled."""
+        if not hasattr(self, "threshold_"):
+            raise EstimationError("alarm rule: threshold_for() called before fit()")
+        if isinstance(dof, bool) or not isinstance(dof, (int, np.integer)) or dof < 1:
+            raise DataError(f"alarm rule: Scores.dof must be an integer >= 1, got {dof!r}")
+        p, q = int(self.dof_), int(dof)
+        if q >= p:
+            return float(self.threshold_)
+        return self._reduced_threshold(p, q)
+
+    def _reduced_threshold(self, p: int, q: int) -> float:
+        """Threshold of a q-dof score, q < p = dof_."""
+        chi2 = stats.chi2
+        if self.method == "chi2":
+            return float(chi2.ppf(1.0 - self.alpha, q))
+        if self.method == "hotelling":
+            n_eff = float(self.n_effective_)
+            factor = q * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - q))
+            return float(factor * stats.f.ppf(1.0 - self.alpha, q, n_eff - q))
+        if self.method == "quantile":
+            ratio = chi2.ppf(self.quantile, q) / chi2.ppf(self.quantile, p)
+        elif self.method == "k-sigma":
+            k = float(self.k)
+            ratio = (q + k * math.sqrt(2.0 * q)) / (p + k * math.sqrt(2.0 * p))
+        else:  # expert
+            ratio = chi2.ppf(1.0 - self.alpha, q) / chi2.ppf(1.0 - self.alpha, p)
+        return float(self.threshold_ * ratio)
 
 
 @hookimpl

@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 import scipy.linalg
+import scipy.ndimage
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import DataError, EstimationError, ParamError
@@ -131,6 +132,61 @@ def _source_is_constant(source: int, blocks: Sequence[SignalBlock] | None) -> bo
 _geqrf = scipy.linalg.get_lapack_funcs("geqrf", dtype=np.float64)
 
 
+# ----------------------------------------------------------------------------- constant signals in a window
+
+# A signal counts as constant in a window when the samples its regressor columns read
+# vary by at most CONSTANT_RTOL x (their largest magnitude + the signal's calibration
+# standard deviation). See BatchArxEstimator for why 1e-9.
+CONSTANT_RTOL = 1e-9
+
+
+def regressor_spans(orders: ArxOrders, n: int) -> list[tuple[int, int] | None]:
+    """Sample ranges [a, b) of y, x_1..x_k read by the design rows of an n-sample window.
+
+    The rows are the targets t = max_lag..n-1 (``ArxOrders.design``): y is read on
+    [max_lag - r0, n) (AR columns and target), a present input x_j on
+    [max_lag - n_j - r_j + 1, n - n_j) (its taps x_j(t - n_j - i), i < r_j); None for an
+    absent input (r_j = 0) or a window with no row.
+    """
+    lag = orders.max_lag
+    if n <= lag:
+        return [None] * (1 + orders.k)
+    spans: list[tuple[int, int] | None] = [(lag - orders.r0, n)]
+    for r, delay in zip(orders.rb, orders.delays):
+        spans.append((lag - delay - r + 1, n - delay) if r > 0 else None)
+    return spans
+
+
+def constant_signals(y: np.ndarray, x: np.ndarray, orders: ArxOrders, scales: np.ndarray | None
+                     ) -> tuple[bool, tuple[int, ...]]:
+    """(output constant, indices of the present inputs constant) over a window's regressor samples.
+
+    Constant: max - min <= CONSTANT_RTOL x (max |value| + scale) on the samples of
+    ``regressor_spans``; ``scales`` (1 + k,) are the calibration standard deviations of
+    y, x_1..x_k (None: 0, the window's own magnitude only).
+    """
+    spans = regressor_spans(orders, y.shape[0])
+    signals = [y] + [x[:, j] for j in range(orders.k)]
+    flags = []
+    for i, (span, values) in enumerate(zip(spans, signals)):
+        if span is None:
+            flags.append(False)
+            continue
+        part = values[span[0]: span[1]]
+        high, low = float(np.max(part)), float(np.min(part))
+        scale = 0.0 if scales is None else float(scales[i])
+        flags.append(high - low <= CONSTANT_RTOL * (max(abs(high), abs(low)) + scale))
+    return flags[0], tuple(j for j in range(orders.k) if flags[1 + j])
+
+
+def _without_inputs(orders: ArxOrders, dropped: Sequence[int]) -> tuple[ArxOrders, np.ndarray]:
+    """(orders with r_j = 0 for the dropped inputs, theta entries kept) -- same delays."""
+    rb = tuple(0 if j in dropped else r for j, r in enumerate(orders.rb))
+    sources, _ = orders._columns()
+    keep = np.array([c for c, src in enumerate(sources.tolist()) if src - 1 not in dropped], dtype=np.intp)
+    return ArxOrders(orders.r0, rb, orders.delays), keep
+
+
 def _least_squares(
     phi: np.ndarray, target: np.ndarray, orders: ArxOrders, input_names: Sequence[str],
     rcond: float, min_rows: int, blocks: Sequence[SignalBlock] | None, n_samples_given: int,
@@ -198,6 +254,32 @@ class BatchArxEstimator(StageBase):
     The result's ``noise_variance`` is the residual MSE (sum of squares / m, m = rows,
     the MSE of eq. (11); the unbiased alternative divides by m - d), ``n_samples`` = m and
     ``covariance`` = noise_variance * (Phi'Phi)^-1.
+
+    ``fit`` (the reference model of a regime) refuses an input constant over the
+    calibration data: drop it from the regime. A monitoring window is different: an
+    input that holds still during one window (a frozen command, a pressure that holds)
+    says nothing of its own dynamics B_j there, but the other inputs still do. The
+    tracker's ``update`` (and ``update_many``) therefore fits such a window with that
+    input's coefficients fixed at 0 (its columns left out of the least squares; the
+    design rows stay those of the full orders, so the residuals and the MSE are over the
+    same rows) and names it in the model's ``dropped_inputs``. With per-window centring
+    its columns are zero, so the other coefficients and the MSE are exactly those of the
+    full problem's (then rank-deficient) least-squares solutions. A window whose output
+    is constant, or whose every present input is, raises ``EstimationError`` (nothing to
+    identify).
+
+    The constancy test, on the samples the signal's regressor columns read: max - min <=
+    1e-9 x (max |value| + s), s = the signal's standard deviation on the calibration
+    blocks, ``signal_scale_`` (y, x_1..x_k; learnt by ``learn_tracking``, 0 for a tracker
+    of an estimator that never learnt it). Why 1e-9: a held value read from a
+    quantised sensor is the same float in every sample, and stays one after an affine
+    normalisation and centring (spread exactly 0, whatever its level), so any
+    tolerance catches it; a moving input varies by far more than 1e-9 of its
+    calibration spread, and one that does not cannot be identified anyway (the standard
+    error of b_j grows as 1 / spread: at 1e-9 s it is 1e9 times the calibration one),
+    while the rank test cannot see it (the columns are equilibrated to unit norm). The
+    window's own magnitude in the sum makes the test relative for uncentred signals,
+    whose rounding scales with their level.
     """
 
     stage_kind = "estimator"
@@ -227,6 +309,16 @@ class BatchArxEstimator(StageBase):
             blocks, sum(len(b) for b in blocks),
         )
 
+    def learn_tracking(self, blocks: Sequence[SignalBlock], reference: ArxModel) -> "BatchArxEstimator":
+        """Learn ``signal_scale_`` (1 + k,): the standard deviation of y and of each x_j over
+        the pooled (normalised) calibration blocks, the scale of the window constancy test."""
+        if isinstance(blocks, SignalBlock):
+            blocks = [blocks]
+        _check_blocks(blocks, reference.orders)
+        pooled = np.concatenate([np.column_stack([b.y, b.x]) for b in blocks])
+        self.signal_scale_ = np.std(pooled, axis=0) if pooled.shape[0] else np.zeros(1 + reference.orders.k)
+        return self
+
     def tracker(self, reference: ArxModel) -> "BatchArxTracker":
         """A tracker refitting the reference's orders on each monitoring window."""
         return BatchArxTracker(self, reference)
@@ -240,9 +332,16 @@ class BatchArxTracker:
         self.reference = reference
         self._orders = reference.orders
         self._names = tuple(reference.input_names)
+        scale = getattr(estimator, "signal_scale_", None)
+        self._scales = None if scale is None or np.shape(scale) != (1 + self._orders.k,) else np.asarray(scale, float)
 
     def update(self, window: SignalBlock, new_samples: int) -> ArxModel:
-        """Local model of the window (the whole window is refitted; ``new_samples`` unused)."""
+        """Local model of the window (the whole window is refitted; ``new_samples`` unused).
+
+        Inputs constant in the window are left out of the fit (``dropped_inputs``, see
+        ``BatchArxEstimator``); a constant output or every input constant raises
+        ``EstimationError``.
+        """
         # Lean path: one input check, one design, one QR (the monitor calls this every hop).
         if tuple(window.input_names) != self._names:
             raise DataError(
@@ -250,11 +349,34 @@ class BatchArxTracker:
             )
         if not (np.all(np.isfinite(window.y)) and np.all(np.isfinite(window.x))):
             raise DataError(_non_finite_message(window, 0))
-        design = self._orders.design(window.y, window.x)
-        return _least_squares(
-            design.phi, design.target, self._orders, self._names, float(self.estimator.rcond),
-            int(self.estimator.min_rows_per_parameter), [window], len(window),
-        )
+        orders = self._orders
+        design = orders.design(window.y, window.x)
+        rcond, min_rows = float(self.estimator.rcond), int(self.estimator.min_rows_per_parameter)
+        output_constant, dropped = (False, ()) if orders.d == 0 else constant_signals(
+            window.y, window.x, orders, self._scales)
+        if output_constant:
+            raise EstimationError(
+                f"the output is constant in this window ({len(window)} samples): nothing to identify"
+            )
+        if not dropped:
+            return _least_squares(design.phi, design.target, orders, self._names, rcond, min_rows, [window],
+                                  len(window))
+        present = [j for j, r in enumerate(orders.rb) if r > 0]
+        names = [self._names[j] for j in dropped]
+        if len(dropped) == len(present):
+            raise EstimationError(
+                f"every input of the model is constant in this window ({', '.join(names)}): nothing to identify"
+            )
+        # Input j frozen: b_j fixed at 0, its columns left out; same rows as the full design.
+        reduced, keep = _without_inputs(orders, dropped)
+        part = _least_squares(np.ascontiguousarray(design.phi[:, keep]), design.target, reduced, self._names,
+                              rcond, min_rows, [window], len(window))
+        theta = np.zeros(orders.d)
+        theta[keep] = part.theta
+        covariance = np.zeros((orders.d, orders.d))
+        covariance[np.ix_(keep, keep)] = part.covariance
+        return ArxModel(orders, theta, part.noise_variance, self._names, n_samples=part.n_samples,
+                        covariance=covariance, dropped_inputs=tuple(names))
 
     def reset(self) -> None:
         """Nothing to forget: every update is an independent fit."""
@@ -283,12 +405,14 @@ class ModelStack(Sequence):
     (for least squares: the residual MSE, what ``model.mse(window)`` recomputes), or None.
     ``errors`` maps a window index to the EstimationError of a window with no model
     (its entry in ``thetas`` is NaN); ``indices`` are the windows that have a model.
+    ``dropped`` (W, k) bool: input j was left out of window i's fit (the model's
+    ``dropped_inputs``; its b_j entries in ``thetas`` are 0).
     """
 
     def __init__(self, orders: ArxOrders, input_names: tuple[str, ...], thetas: np.ndarray,
                  noise_variances: np.ndarray, n_samples: np.ndarray, covariances: Any = None,
                  window_mse: np.ndarray | None = None, errors: dict[int, EstimationError] | None = None,
-                 exact: dict[int, ArxModel] | None = None):
+                 exact: dict[int, ArxModel] | None = None, dropped: np.ndarray | None = None):
         self.orders = orders
         self.input_names = tuple(input_names)
         self.thetas = thetas
@@ -298,6 +422,7 @@ class ModelStack(Sequence):
         self.window_mse = window_mse
         self.errors = errors if errors is not None else {}
         self._exact = exact if exact is not None else {}
+        self.dropped = dropped if dropped is not None else np.zeros((thetas.shape[0], orders.k), dtype=bool)
 
     def __len__(self) -> int:
         return self.thetas.shape[0]
@@ -323,9 +448,12 @@ class ModelStack(Sequence):
     def from_models(cls, models: Sequence[ArxModel]) -> "ModelStack":
         """Stack models of the same orders (e.g. a recursive tracker's per-window models)."""
         first = models[0]
-        return cls(first.orders, tuple(first.input_names), np.stack([m.theta for m in models]),
+        names = tuple(first.input_names)
+        dropped = np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool)
+        return cls(first.orders, names, np.stack([m.theta for m in models]),
                    np.array([m.noise_variance for m in models], float),
-                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)))
+                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)),
+                   dropped=dropped.reshape(len(models), len(names)))
 
 
 def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0,
@@ -515,16 +643,22 @@ def windows_least_squares(
             model = tracker.update(window_block(i), window)
         except EstimationError as exc:
             errors[i] = exc
+            thetas[i] = np.nan
+            nv[i] = np.nan
             return
         exact[i] = model
         thetas[i] = model.theta
         nv[i] = model.noise_variance
         wmse[i] = model.noise_variance
+        stack.dropped[i] = [name in model.dropped_inputs for name in names]
 
     if d == 0 or m < max(d + 1, min_rows * d) or lag >= window or hop > m or hop < 4:
         for i in range(n_win):
             exact_fit(i)
         return stack
+    # Windows where a signal may be constant go to update (which drops the input or
+    # refuses the window): the normal equations would not see a constant column.
+    held = _maybe_constant(tracker, block, starts, window, hop, offsets)
     sources, _ = orders._columns()
     cols = np.concatenate([sources, [0]])  # signal of each augmented column (target = y)
     level, difference_target = _lag_differences(orders)
@@ -592,9 +726,44 @@ def windows_least_squares(
         return transform @ (nv[i] * cinv / np.outer(nrm, nrm)) @ transform.T
 
     stack._covariances = covariance
+    ok &= ~held
+    wmse[~ok] = np.nan
     for i in np.flatnonzero(~ok):
         exact_fit(int(i))
     return stack
+
+
+def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.ndarray, window: int, hop: int,
+                    offsets: np.ndarray | None) -> np.ndarray:
+    """(W,) bool: windows where ``constant_signals`` might find a constant signal.
+
+    The same test on the raw block samples, with a tolerance 1000 x looser and the
+    magnitude taken about the window's offset, on the whole hop blocks inside each
+    window's regressor samples (extrema per hop block, then sliding over q blocks): a
+    part of a constant range is constant and subtracting an offset moves max - min by
+    a few ulps at most, so it never misses a window ``update`` would find constant (it
+    may flag a few more, which ``update`` then fits exactly); and it flags a window from
+    its own samples only, so the choice does not depend on the call's other windows.
+    """
+    orders = tracker._orders
+    scales = tracker._scales
+    signals = [block.y] + [block.x[:, j] for j in range(orders.k)]
+    n_win = starts.shape[0]
+    held = np.zeros(n_win, dtype=bool)
+    for i, (span, values) in enumerate(zip(regressor_spans(orders, window), signals)):
+        if span is None:
+            continue
+        q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
+        base = int(starts[0]) + span[0]
+        blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
+        at = np.arange(n_win) + q // 2
+        high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
+        low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
+        if offsets is not None:
+            high, low = high - offsets[:, i], low - offsets[:, i]
+        scale = 0.0 if scales is None else float(scales[i])
+        held |= high - low <= 1e3 * CONSTANT_RTOL * (np.maximum(np.abs(high), np.abs(low)) + scale)
+    return held
 
 
 def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,

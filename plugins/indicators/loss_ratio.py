@@ -52,6 +52,21 @@ def finite(values: np.ndarray) -> np.ndarray:
     return np.clip(np.nan_to_num(values, nan=VALUE_CAP, posinf=VALUE_CAP, neginf=-VALUE_CAP), -VALUE_CAP, VALUE_CAP)
 
 
+def dropped_mask(models, names: Sequence[str]) -> np.ndarray:
+    """(W, len(names)) bool: input ``names[c]`` was left out of model i's fit (``dropped_inputs``).
+
+    A batch of models (``ModelStack``) carries the mask as ``dropped`` (W, k) in its own
+    input order; a plain sequence of ArxModel is read model by model.
+    """
+    names = tuple(names)
+    stacked = getattr(models, "dropped", None)
+    if stacked is not None:
+        cols = input_columns(names, models.input_names, "model")
+        return np.asarray(stacked, dtype=bool).reshape(len(models), -1)[:, cols]
+    return np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool).reshape(
+        len(models), len(names))
+
+
 def fitted_input_names(reference: ArxModel, blocks: Sequence[SignalBlock]) -> tuple[str, ...]:
     """The reference's input names, after checking every calibration block has them."""
     names = tuple(reference.input_names)
@@ -73,6 +88,12 @@ class LossRatio(StageBase):
 
     MSE0 is learnt at fit (``mse0_``); e0 near 1 in health, e0 < 1 is possible (a local
     model better adjusted than the reference), a high value means trouble.
+
+    A window whose local model left out a constant input (``dropped_inputs``) keeps a
+    meaningful e0: centred, that input is 0 in every row, so it adds nothing to the local
+    model's predictions nor to the reference's (b0_j x_j = 0), and the local fit on the
+    other columns is the full least-squares fit of the window. Its healthy mean moves by
+    r_j / m only (r_j fewer fitted parameters on m rows: 1/300 for one tap on 30 s).
 
     Parameters
     ----------

@@ -83,6 +83,11 @@ class ParameterDeviation(StageBase):
     ||Phi (theta_t - theta_0)||^2 / sigma^2 with Phi the window's regressor rows and
     sigma^2 the model's noise_variance: no matrix is inverted at all. No parameter.
     Name: ``parameter_deviation``.
+
+    A local model that left out an input constant in the window (``dropped_inputs``)
+    gives NaN, not available: that input's b_j was not estimated (fixed at 0), and a
+    quadratic form over the remaining parameters has another law (chi^2 of fewer
+    degrees) than the calibrated one, so it would read as a shift.
     """
 
     stage_kind = "indicator"
@@ -100,6 +105,8 @@ class ParameterDeviation(StageBase):
 
     def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray:
         _same_structure(model, reference)
+        if model.dropped_inputs:
+            return np.array([np.nan])
         delta = np.asarray(model.theta) - np.asarray(reference.theta)
         if model.covariance is None:
             design = model.orders.design(window.y, window.x)

@@ -13,7 +13,7 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import finite, fitted_input_names, input_columns
+from loopwatch.plugins.indicators.loss_ratio import dropped_mask, finite, fitted_input_names, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
@@ -74,7 +74,9 @@ class PolesZeros(StageBase):
     Each conjugate pair appears once (imag >= 0); roots are sorted by modulus
     descending (ties: imag then real descending); missing roots are padded with 0 and
     roots beyond the count dropped. Raw values: the scorer does the centring against the
-    calibration windows, so the reference's roots are not subtracted.
+    calibration windows, so the reference's roots are not subtracted. The zeros of an
+    input the local model left out (constant in the window, ``dropped_inputs``) are NaN,
+    not available; the poles (A is still identified from the window) are computed.
 
     Parameters
     ----------
@@ -125,7 +127,11 @@ class PolesZeros(StageBase):
         if self.zeros:
             for j in rows:
                 parts.append(charted_roots(polynomial_roots(model.b[int(j)]), self.n_zeros).ravel())
-        return finite(np.concatenate(parts))
+        out = finite(np.concatenate(parts))
+        if self.zeros and model.dropped_inputs:
+            zeros = out[2 * self.n_poles:].reshape(len(rows), 2 * self.n_zeros)  # a view: one row per input
+            zeros[dropped_mask([model], self.input_names_)[0]] = np.nan  # not available in this window
+        return out
 
 
 @hookimpl

@@ -32,7 +32,7 @@ from scipy import signal as sps
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import finite, fitted_input_names, input_columns
+from loopwatch.plugins.indicators.loss_ratio import dropped_mask, finite, fitted_input_names, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
@@ -168,7 +168,10 @@ class SpectralEnergy(StageBase):
       e_j = (1/pi) * sum over the n_peaks main peaks of X_j in its band of
       |F_j - F0_j|^2 X_j * (pi / (n_freq - 1)) (value at the peak bin times bin width).
 
-    An input absent from both models (r_j = 0: F_j = F0_j = 0) gives e_j = 0.
+    An input absent from both models (r_j = 0: F_j = F0_j = 0) gives e_j = 0. An input
+    the local model left out because it was constant in the window (``dropped_inputs``)
+    gives NaN, not available: the window says nothing of F_j (and X_j, its spectrum
+    there, is 0); the other inputs' e_j are unchanged (F_i depends on A and B_i only).
     Non-finite responses (a pole on the unit circle) are capped at +-1e12.
 
     Parameters
@@ -280,7 +283,9 @@ class SpectralEnergy(StageBase):
             # Outside the band the weight is 0: ignore whatever the integrand is there.
             integrand = np.where(self.weights_ > 0, integrand, 0.0)
             values = np.sum(self.weights_ * integrand, axis=-1)
-        return finite(values)
+        values = finite(values)
+        values[dropped_mask([model], names)[0]] = np.nan  # not available in this window
+        return values
 
     def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
         """(W, k): ``compute`` of many models of the same orders at once (optional batched method).
@@ -352,7 +357,9 @@ class SpectralEnergy(StageBase):
                         num -= f0_energy  # |F_j|^2 - |F0_j|^2
                     num *= kernel
                     out[a: min(b, n_win), out_col] = np.sum(num, axis=-1)[: max(0, min(b, n_win) - a)]
-        return finite(out)
+        out = finite(out)
+        out[dropped_mask(models, names)] = np.nan  # not available in those windows
+        return out
 
 
 _SPECTRAL_TILE_ELEMENTS = 1 << 16  # doubles per (tile, 4 n) product: 512 kB, within a core's L2

@@ -62,6 +62,7 @@ def _as_indicator_matrix(indicators: np.ndarray, names: Sequence[str]) -> tuple[
 
 
 def _as_indicator_vector(indicators: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
+    """(m,) indicator vector to score; NaN = not available in this window, +-inf refused."""
     try:
         e = np.array(indicators, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -71,15 +72,15 @@ def _as_indicator_vector(indicators: np.ndarray, names: tuple[str, ...]) -> np.n
             f"indicator vector must have shape ({len(names)},) for indicators "
             f"{', '.join(names)}; got shape {e.shape}"
         )
-    bad = np.flatnonzero(~np.isfinite(e))
+    bad = np.flatnonzero(np.isinf(e))
     if bad.size:
         j = bad[0]
-        raise DataError(f"indicator {names[j]!r} is not finite ({e[j]})")
+        raise DataError(f"indicator {names[j]!r} is not finite ({e[j]}); NaN means not available, inf is refused")
     return e
 
 
 def _as_indicator_rows(indicators: np.ndarray, names: tuple[str, ...]) -> np.ndarray:
-    """(W, m) indicator vectors for score_many; DataError naming a non-finite indicator."""
+    """(W, m) indicator vectors for score_many; NaN = not available, DataError naming an infinite one."""
     try:
         e = np.array(indicators, dtype=float)
     except (TypeError, ValueError) as exc:
@@ -87,10 +88,11 @@ def _as_indicator_rows(indicators: np.ndarray, names: tuple[str, ...]) -> np.nda
     if e.ndim != 2 or e.shape[1] != len(names):
         raise DataError(f"indicator vectors must have shape (W, {len(names)}) for indicators "
                         f"{', '.join(names)}; got shape {e.shape}")
-    bad = np.argwhere(~np.isfinite(e))
+    bad = np.argwhere(np.isinf(e))
     if bad.size:
         row, col = bad[0]
-        raise DataError(f"indicator {names[col]!r} is not finite ({e[row, col]}) in vector {row}")
+        raise DataError(f"indicator {names[col]!r} is not finite ({e[row, col]}) in vector {row}; "
+                        "NaN means not available, inf is refused")
     return e
 
 
@@ -134,6 +136,24 @@ class CrossProjectionScorer(StageBase):
     ||W (z - z_bar)||^2 with the whitening matrix ``whitening_``, nominally chi^2(dof_)
     for Gaussian indicators; local z~_j = (z_j - z_bar_j) / sigma_j, sigma_j =
     sqrt(Sigma_jj) (eq. 8's diagonal).
+
+    A vector with NaN entries (indicators not available in that window, e.g. the
+    spectral energy of an input constant there) is scored by the marginal of the
+    calibrated law on the available indicators (specs/method.md, "Windows with a frozen
+    input"). With d = e - e_bar (``e_mean_``: the mean of the transformed calibration
+    vectors kept) and G = W (I - C) restricted to the informative indicators, the
+    calibrated law is Z^2 = ||G d||^2; integrating the missing set B out of that
+    Gaussian gives Z^2_A = ||(I - P_B) G_A d_A||^2, P_B the projector on the range of
+    G_B (the least-squares residual of G_A d_A on the missing indicators' columns),
+    which equals d_A' Sigma_e,AA^{-1} d_A for the covariance Sigma_e of e implied by the
+    fit (the sub-covariance). Its degrees of freedom are dof_ - rank(G_B) (``dof`` of
+    the returned Scores): one fewer per missing informative indicator. Local scores
+    of the available indicators are re-projected: z~_j = (H'H d_A)_j / ||H_j|| with
+    H = (I - P_B) G_A, the residual of e_j on the other *available* indicators under
+    the same law, standardised (z_j = (H'H d_A)_j / ||H_j||^2); with
+    ``regression=False`` they stay (e_j - e_bar_j) / sigma_j. Missing indicators get z
+    and local score NaN. No informative indicator available (dof 0): EstimationError.
+    A complete vector never takes this path (its scores are bitwise those above).
 
     Parameters
     ----------
@@ -262,6 +282,10 @@ class CrossProjectionScorer(StageBase):
         self.dof_ = int(state["dof"])
         self.inliers_ = inliers
         self.n_calibration_ = int(inliers.sum())
+        # Mean of the transformed vectors the final fit used: the centre of the calibrated
+        # law in indicator space (z_bar = (I - C) e_bar - c0), for vectors with missing entries.
+        informative = np.array([n not in self.dropped_ for n in names], dtype=bool)
+        self.e_mean_ = np.where(informative, e[inliers].mean(axis=0), 0.0)
         return self
 
     def _fit_subset(self, e: np.ndarray, names: tuple[str, ...]) -> dict:
@@ -374,6 +398,8 @@ class CrossProjectionScorer(StageBase):
         if not hasattr(self, "whitening_"):
             raise EstimationError("cross-projection scorer: score() called before fit()")
         e = self._transformed(_as_indicator_vector(indicators, tuple(self.names_)))
+        if np.isnan(e).any():
+            return self._marginal_score(e)
         used = np.asarray(self.used_, dtype=int)
         z_all = e - self.intercepts_ - self.coefficients_ @ e
         z = np.zeros_like(e)
@@ -388,15 +414,70 @@ class CrossProjectionScorer(StageBase):
         w = self.whitening_ @ dev
         return Scores(z=z, local=local, z2=float(w @ w), dof=self.dof_)
 
+    def _marginal_score(self, e: np.ndarray) -> Scores:
+        """Scores of a transformed vector with NaN entries: the marginal law on the available ones."""
+        names = self.names_
+        m = e.shape[0]
+        missing = np.isnan(e)
+        informative = np.array([n not in self.dropped_ for n in names], dtype=bool)
+        idx = np.flatnonzero(informative)
+        used = np.asarray(self.used_, dtype=int)
+        gone = missing[idx]
+        # G = W (I - C)[used, informative]: Z^2 = ||G (e_I - e_bar_I)||^2 for a complete vector.
+        g = self.whitening_ @ (np.eye(m) - self.coefficients_)[np.ix_(used, idx)]
+        g_b = g[:, gone]
+        rank = 0
+        basis = np.zeros((g.shape[0], 0))
+        if g_b.shape[1]:
+            norms = np.sqrt(np.sum(g_b * g_b, axis=0))
+            u, sv, _ = np.linalg.svd(g_b / np.where(norms > 0, norms, 1.0), full_matrices=False)
+            # singular values of G are square roots of the precision's eigenvalues
+            rank = int(np.sum(sv > sv[0] / math.sqrt(self.max_condition))) if sv.size and sv[0] > 0 else 0
+            basis = u[:, :rank]
+        dof = int(self.dof_) - rank
+        if dof < 1:
+            raise EstimationError(
+                "cross-projection scorer: no calibrated indicator is available in this window "
+                f"(not available: {', '.join(names[j] for j in np.flatnonzero(missing))})"
+            )
+        g_a = g[:, ~gone]
+        h = g_a - basis @ (basis.T @ g_a)  # (I - P_B) G_A
+        d_a = e[idx[~gone]] - self.e_mean_[idx[~gone]]
+        w = h @ d_a
+        z = np.where(missing, np.nan, 0.0)
+        local = z.copy()
+        if self.regression:
+            # residual of e_j on the other available indicators under the marginal law
+            hh = np.sum(h * h, axis=0)
+            proj = h.T @ w
+            ok = hh > np.max(hh, initial=0.0) / self.max_condition
+            z[idx[~gone]] = np.where(ok, proj / np.where(ok, hh, 1.0), 0.0)
+            local[idx[~gone]] = np.where(ok, proj / np.sqrt(np.where(ok, hh, 1.0)), 0.0)
+        else:
+            avail = used[~missing[used]]
+            z[idx[~gone]] = e[idx[~gone]]
+            local[avail] = (e[avail] - self.z_mean_[avail]) / self.sigma_[avail]
+        return Scores(z=z, local=local, z2=float(w @ w), dof=dof)
+
     def score_many(self, indicators: np.ndarray) -> list[Scores]:
         """``score`` of each row of a (W, m) matrix at once (optional batched method).
 
         Row-wise products (``_rows_times``), not (W, m) @ (m, m) BLAS products: a row's
-        scores do not depend on the other rows of the call (bitwise reproducible).
+        scores do not depend on the other rows of the call (bitwise reproducible). Rows
+        with NaN entries (indicators not available) are scored by ``score``, one by one.
         """
         if not hasattr(self, "whitening_"):
             raise EstimationError("cross-projection scorer: score() called before fit()")
         e = _as_indicator_rows(indicators, tuple(self.names_))
+        incomplete = np.isnan(e).any(axis=1)
+        if incomplete.any():
+            out: list[Scores | None] = [None] * e.shape[0]
+            full = np.flatnonzero(~incomplete)
+            for i, scores in zip(full, self.score_many(e[full]) if full.size else []):
+                out[i] = scores
+            for i in np.flatnonzero(incomplete):
+                out[i] = self.score(e[i])
+            return out  # type: ignore[return-value]
         e = self._transformed(e)
         used = np.asarray(self.used_, dtype=int)
         z_all = e - self.intercepts_ - _rows_times(e, self.coefficients_.T)
@@ -430,7 +511,8 @@ class SingleIndicatorScorer(StageBase):
 
     ``score`` returns z = local = the indicator vector with every other indicator set to
     0 (so the vectors keep the length and order of the indicator names, as with the
-    cross-projection scorer), and Z^2 = e_j.
+    cross-projection scorer), and Z^2 = e_j. Other indicators not available (NaN) are
+    NaN in z and local; the scored indicator not available is an EstimationError.
 
     Parameters
     ----------
@@ -465,16 +547,24 @@ class SingleIndicatorScorer(StageBase):
         if not hasattr(self, "index_"):
             raise EstimationError("single-indicator scorer: score() called before fit()")
         e = _as_indicator_vector(indicators, tuple(self.names_))
-        z = np.zeros_like(e)
+        self._check_available(e[None, :])
+        z = np.where(np.isnan(e), np.nan, 0.0)
         z[self.index_] = e[self.index_]
         return Scores(z=z, local=z.copy(), z2=float(e[self.index_]), dof=1)
+
+    def _check_available(self, e: np.ndarray) -> None:
+        if np.isnan(e[:, self.index_]).any():
+            raise EstimationError(
+                f"single-indicator scorer: indicator {self.indicator!r} is not available in this window"
+            )
 
     def score_many(self, indicators: np.ndarray) -> list[Scores]:
         """``score`` of each row of a (W, m) matrix (optional batched method)."""
         if not hasattr(self, "index_"):
             raise EstimationError("single-indicator scorer: score() called before fit()")
         e = _as_indicator_rows(indicators, tuple(self.names_))
-        z = np.zeros_like(e)
+        self._check_available(e)
+        z = np.where(np.isnan(e), np.nan, 0.0)
         z[:, self.index_] = e[:, self.index_]
         return [Scores(z=z[i], local=z[i].copy(), z2=float(e[i, self.index_]), dof=1) for i in range(e.shape[0])]
 

@@ -218,6 +218,25 @@ def drop_input(block: SignalBlock) -> SignalBlock:
     return block.replace(x=np.array(block.x[:, :-1]), input_names=block.input_names[:-1])
 
 
+def freeze_input(block: SignalBlock, j: int = 1) -> SignalBlock:
+    """``block`` with input j held at 0 (a frozen input, centred) over the whole block."""
+    x = np.array(block.x, dtype=float, copy=True)
+    x[:, j] = 0.0
+    return block.replace(x=x)
+
+
+def model_without_input(window: SignalBlock, orders: ArxOrders, j: int = 1) -> ArxModel:
+    """Independent least squares of a window with input j left out: b_j = 0, ``dropped_inputs``."""
+    sources, _ = orders._columns()
+    design = orders.design(window.y, window.x)
+    keep = sources != j + 1
+    theta = np.zeros(orders.d)
+    theta[keep], *_ = np.linalg.lstsq(design.phi[:, keep], design.target, rcond=None)
+    resid = design.target - design.phi @ theta
+    return ArxModel(orders, theta, float(resid @ resid / resid.shape[0]), window.input_names,
+                    n_samples=int(resid.shape[0]), dropped_inputs=(window.input_names[j],))
+
+
 # ------------------------------------------------------------------ fit contract
 
 

@@ -117,6 +117,19 @@ def test_fit_refuses_rank_deficiency_naming_the_column(stage, calibration_blocks
     assert isinstance(exc, EstimationError), f"expected EstimationError, got {type(exc).__name__}"
 
 
+def test_tracker_update_of_a_window_with_a_frozen_input_gives_a_model(stage, calibration_blocks, recording):
+    """A window where input PS3 holds still: a model of the reference structure, never a
+    refusal; an estimator that leaves PS3 out says so (``dropped_inputs``) and fixes b = 0."""
+    reference = _reference(stage, calibration_blocks)
+    tracker = stage.tracker(reference)
+    w = cs.freeze_input(recording.slice(2800, 3600), 1)
+    model = tracker.update(w, len(w))
+    _check_model(model, reference.orders, reference.input_names)
+    assert model.dropped_inputs in ((), ("PS3",)), model.dropped_inputs
+    if model.dropped_inputs:
+        np.testing.assert_array_equal(model.b[1], 0.0)
+
+
 def test_tracker_update_refuses_a_window_with_a_missing_input(stage, calibration_blocks, window):
     tracker = stage.tracker(_reference(stage, calibration_blocks))
     bad = cs.drop_input(window)

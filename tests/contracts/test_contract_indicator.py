@@ -62,3 +62,17 @@ def test_compute_refuses_a_model_with_other_inputs_than_the_reference(stage, ref
     model = cs.least_squares_arx([narrow], ArxOrders(2, (2, 2), (1, 1)))
     cs.assert_refuses(lambda: stage.compute(model, reference, narrow), (*cs.COLUMN_WORDS, "order"),
                       "compute with a 2-input model against a 3-input reference")
+
+
+def test_compute_with_a_model_that_left_an_input_out_gives_finite_or_not_available_values(
+        stage, reference, calibration_blocks, window):
+    """A window where input PS3 does not move: its model left PS3 out (``dropped_inputs``).
+    Each value is finite or NaN (not available in this window), never inf."""
+    stage.fit(reference, calibration_blocks)
+    frozen = cs.freeze_input(window, 1)
+    values = stage.compute(cs.model_without_input(frozen, reference.orders, 1), reference, frozen)
+    assert isinstance(values, np.ndarray) and values.shape == (len(stage.names()),)
+    named = dict(zip(stage.names(), values))
+    assert not np.isinf(values).any(), named
+    # what does not depend on PS3 stays available
+    assert all(np.isfinite(v) for k, v in named.items() if "[" in k and "PS3" not in k), named

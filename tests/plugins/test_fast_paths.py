@@ -112,7 +112,7 @@ def test_batch_window_fits_with_large_offsets_fall_back_to_the_exact_fit(engine)
 
 
 @pytest.mark.parametrize("engine", ENGINES)
-def test_batch_window_fits_report_a_constant_input_like_the_exact_fit(engine):
+def test_batch_window_fits_drop_a_constant_input_like_the_exact_fit(engine):
     with solve_engine(engine):
         rng = np.random.default_rng(4)
         y, x = _arx_signals(rng, 1500, 2, constant_input=1)
@@ -120,7 +120,64 @@ def test_batch_window_fits_report_a_constant_input_like_the_exact_fit(engine):
         est = BatchArxEstimator()
         tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1500, 2))], ArxOrders(1, (2, 2))))
         stack = _check_same_fits(tracker, block, 400, 20, 400)
-        assert len(stack.errors) == len(stack) and "constant" in str(stack.errors[0])
+        assert not stack.errors and stack.dropped[:, 1].all() and not stack.dropped[:, 0].any()
+        assert all(stack[i].dropped_inputs == ("u1",) for i in range(len(stack)))
+        np.testing.assert_array_equal(stack.thetas[:, 3:], 0.0)  # b[u1] fixed at 0
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+@pytest.mark.parametrize("centred", [False, True])
+def test_batch_window_fits_of_an_input_frozen_for_a_while_equal_the_exact_fits(engine, centred):
+    """Input u0 holds still on samples 700-1300: the windows inside drop it, those
+    across it fit it, and every window's model is update()'s (the fast path refits the
+    windows that might be constant)."""
+    with solve_engine(engine):
+        rng = np.random.default_rng(8)
+        y, x = _arx_signals(rng, 2000, 2)
+        x[700:1300, 0] = x[700, 0]
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        calibration = _block(*_arx_signals(rng, 2000, 2))
+        reference = est.fit([calibration], ArxOrders(2, (1, 2), (1, 0)))
+        est.learn_tracking([calibration], reference)
+        tracker = est.tracker(reference)
+        window, hop = 300, 20
+        ends = np.arange(window, len(block) + 1, hop)
+        offsets = None
+        if centred:
+            sig = np.column_stack([y, x])
+            offsets = np.array([sig[e - window: e].mean(axis=0) for e in ends])
+            stack = tracker.update_many(block, window, hop, window, offsets)
+        else:
+            stack = _check_same_fits(tracker, block, window, hop, window)
+        for i, end in enumerate(ends):
+            w = block.slice(end - window, end)
+            if offsets is not None:
+                w = w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:])
+            ref = tracker.update(w, window)
+            assert stack[i].dropped_inputs == ref.dropped_inputs
+            if ref.dropped_inputs:
+                assert i in stack._exact  # refitted by update itself: bitwise its model
+                np.testing.assert_array_equal(stack.thetas[i], ref.theta)
+            else:
+                np.testing.assert_allclose(stack.thetas[i], ref.theta, rtol=1e-7, atol=1e-7 * np.max(np.abs(ref.theta)))
+        # u0's column x0(t - 1) reads window samples [1, window - 1): frozen iff inside [700, 1300)
+        inside = [(e - window + 1 >= 700 and e - 1 <= 1300) for e in ends]
+        assert [bool(v) for v in stack.dropped[:, 0]] == inside and any(inside)
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_batch_window_fits_refuse_every_input_constant_like_the_exact_fit(engine):
+    with solve_engine(engine):
+        rng = np.random.default_rng(4)
+        y, x = _arx_signals(rng, 1500, 2)
+        x[:, :] = 0.5
+        block = _block(y, x)
+        est = BatchArxEstimator()
+        tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 1500, 2))], ArxOrders(1, (2, 2))))
+        stack = _check_same_fits(tracker, block, 400, 20, 400)
+        assert len(stack.errors) == len(stack)
+        assert "every input of the model is constant in this window (u0, u1)" in str(stack.errors[0])
 
 
 @pytest.mark.parametrize("engine", ENGINES)

@@ -203,12 +203,15 @@ def test_outlier_removal_with_5_percent_contamination_stays_close_to_the_clean_f
 # ------------------------------------------------------------------------ input checks
 
 
-def test_score_rejects_a_wrong_shape_and_names_a_non_finite_indicator():
+def test_score_rejects_a_wrong_shape_and_names_an_infinite_indicator():
+    """NaN means "not available" (scored on the others, see the frozen-input tests); inf is refused."""
     scorer = raw_scorer().fit(gaussian_indicators(np.random.default_rng(0), 100, False), NAMES)
     with pytest.raises(DataError, match=r"shape \(4,\)"):
         scorer.score(np.zeros(3))
     with pytest.raises(DataError, match=r"spectral_energy\[PS3\]"):
-        scorer.score(np.array([1.0, 2.0, np.nan, 3.0]))
+        scorer.score(np.array([1.0, 2.0, np.inf, 3.0]))
+    with pytest.raises(DataError, match=r"spectral_energy\[DMD\].*vector 1"):
+        scorer.score_many(np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, -np.inf]]))
 
 
 def test_fit_names_the_non_finite_indicator_and_row():

@@ -3,9 +3,11 @@
 Scenario tests/cycles/small-degradation.toml: 80 short cycles, leakage growing
 exponentially from cycle 25 (a smaller degradation.toml whose ground test is held at
 the flights' cruise altitude). Baseline: the first 20 flights; ARL0 370 flights.
-Measured on seeds 0-4 (offline, same code): EWMA trend alarm at cycles 53 / 35 / 59 /
-58 / 59 vs the per-flight alarm at 59 / 35 / 62 / 66 / 61, and the cycles-left
-interval at the trend alarm covered the truth 5 / 5. The test runs seeds 0 and 1.
+Measured on seeds 0-4 (same code): EWMA trend alarm at cycles 42 / 47 / 49 / 48 / 57 vs
+the per-flight alarm at 42 / 47 / 52 / 55 / 61 (before the domain-excursion indicator
+and the wider calibration domain: 53 / 35 / 59 / 58 / 59 vs 59 / 35 / 62 / 66 / 61; the
+per-flight alarm now comes much earlier, so the trend's lead is smaller). The tests run
+seeds 0-4.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ def runs():
     from loopwatch.registry import get_registry
 
     reg = get_registry(autoload=False)
-    return {seed: _run(seed, reg) for seed in (0, 1)}
+    return {seed: _run(seed, reg) for seed in range(5)}
 
 
 def test_trend_alarm_fires_no_later_than_the_per_flight_alarm_and_earlier_on_some_seed(runs):

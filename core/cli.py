@@ -461,6 +461,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--signatures", default="auto", metavar="auto|FILE|none",
                    help="fault isolation in the report: auto (learn per job on the scenario simulated with "
                         "seed + 1000, default), a signature file, or none")
+    s.add_argument("--calibration-flights", type=int, default=0, metavar="N",
+                   help="calibrate on the ground tests and each engine's first N healthy flights "
+                        "(not scored); default 0: ground tests only")
     s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("signatures", help="learn fault signatures for isolation from a scenario's faulty flights")

@@ -511,6 +511,9 @@ class JobSpec:
     seed: int
     target_far_per_h: float = DEFAULT_TARGET_FAR
     signatures: str = "auto"  # "auto", "none" or the path of a signature file
+    # Each engine's first N healthy flights are calibrated on with the ground tests (and
+    # are neither monitored nor scored): see ``calibration_flights``.
+    calibration_flights: int = 0
 
 
 def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
@@ -597,7 +600,6 @@ def run_job(spec: JobSpec) -> dict[str, Any]:
 def _run_job(spec: JobSpec) -> dict[str, Any]:
     import traceback as _tb
 
-    from loopwatch.calibration import calibrate
     from loopwatch.config import load_config
     from loopwatch.coverage import plateau_spans, recording_coverage
     from loopwatch.monitor import Monitor, check_recording
@@ -616,15 +618,19 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         recs = scenario_recordings(scenario, spec.seed, registry, config.signals)
         groups = sorted({(str(t.get("fault")), float(t.get("severity") or 0.0), str(t.get("signal") or ""))
                          for _, t in recs if t.get("kind") == "flight" and str(t.get("fault")) != "none"})
-        ground = [r for r, t in recs if t.get("kind") == "ground-test"]
+        ground_t = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
+        ground = [r for r, _ in ground_t]
         flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
         if not ground:
             raise LoopwatchError("the scenario has no ground-test recording to calibrate on")
+        extra_t, flights = calibration_flights(flights, spec.calibration_flights)
+        extra = [r for r, _ in extra_t]
         if not flights:
             raise LoopwatchError("the scenario has no flight to monitor")
         stage = "calibration"
         c0 = time.process_time()
-        cal = calibrate(config, ground, registry)
+        cals = engine_calibrations(config, ground_t, extra_t, flights, registry)
+        cal = next(iter(cals.values()))
         cal_cpu = time.process_time() - c0
         stage = "fault signatures"
         s0 = time.process_time()
@@ -633,19 +639,20 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
         for rec, truth in flights:
-            check_recording(cal, rec, artifact=spec.config)
+            fcal = cals.get(str(truth.get("engine", "")), cals.get("", cal))
+            check_recording(fcal, rec, artifact=spec.config)
             m0 = time.process_time()
-            records = Monitor(cal, recording=rec.name).feed_recording(rec)
+            records = Monitor(fcal, recording=rec.name).feed_recording(rec)
             mon_cpu += time.process_time() - m0
             tr = trace_from_records(records, truth, rec.name, rec.duration)
-            tr.coverage = recording_coverage(records, rec.time, rec.dt, plateau_spans(cal, rec), recording=rec.name)
+            tr.coverage = recording_coverage(records, rec.time, rec.dt, plateau_spans(fcal, rec), recording=rec.name)
             if isolator is not None and tr.faulty:
                 tr.isolation, tr.isolation_confidence, tr.isolation_majority = flight_isolation(
                     records, tr.onset, isolator)
             traces.append(tr)
         stage = "scoring"
         hop_s = config.hop * cal.dt
-        cal_h = sum(r.duration for r in ground) / 3600.0
+        cal_h = sum(r.duration for r in ground + extra) / 3600.0
         mon_h = sum(t.duration_s for t in traces) / 3600.0
         cost = {
             "hop_s": hop_s, "calibration_h": cal_h, "calibration_cpu_s": cal_cpu,
@@ -659,6 +666,52 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
     except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
         message = f"{stage}: {type(exc).__name__}: {exc}"
         return failed_job(spec, message, _tb.format_exc(), groups)
+
+
+def engine_calibrations(config: Any, ground: Sequence[tuple[Any, Mapping[str, Any]]],
+                        extra: Sequence[tuple[Any, Mapping[str, Any]]],
+                        flights: Sequence[tuple[Any, Mapping[str, Any]]], registry: Any) -> dict[str, Any]:
+    """One calibration per engine, on its own ground tests (and calibration flights), when
+    every monitored flight's engine has a ground test, as an engine is calibrated on its
+    reception test; otherwise one calibration on every ground test, under the key "".
+    """
+    from loopwatch.calibration import calibrate
+
+    engine = lambda t: str(t.get("engine", ""))  # noqa: E731
+    by_engine: dict[str, list[Any]] = {}
+    for r, t in ground:
+        by_engine.setdefault(engine(t), []).append(r)
+    if len(by_engine) > 1 and all(engine(t) in by_engine for _, t in flights):
+        for r, t in extra:
+            by_engine.setdefault(engine(t), []).append(r)
+        return {e: calibrate(config, recs, registry) for e, recs in by_engine.items()}
+    return {"": calibrate(config, [r for r, _ in ground] + [r for r, _ in extra], registry)}
+
+
+def calibration_flights(flights: Sequence[tuple[Any, Mapping[str, Any]]], n: int
+                        ) -> tuple[list[tuple[Any, Mapping[str, Any]]], list[tuple[Any, Mapping[str, Any]]]]:
+    """(calibration recordings, flights left to monitor): each engine's first ``n``
+    healthy flights, in scenario order, go to calibration with the ground tests.
+
+    Why: a ground test need not hold every flight plateau (other levels, other
+    altitudes); the first flights of an engine known to be healthy (after a reception
+    test or a shop visit) then give the flight regimes their references and score laws.
+    They are not monitored, so no metric is computed on data the pipeline was fitted on.
+    The guard against learning a fault is the truth here (only flights without a fault
+    qualify); with real data it is the operator's knowledge of those flights.
+    """
+    if n <= 0:
+        return [], list(flights)
+    taken: dict[str, int] = {}
+    extra, rest = [], []
+    for rec, truth in flights:
+        engine = str(truth.get("engine", ""))
+        if str(truth.get("fault", "none")) == "none" and taken.get(engine, 0) < n:
+            taken[engine] = taken.get(engine, 0) + 1
+            extra.append((rec, truth))
+        else:
+            rest.append((rec, truth))
+    return extra, rest
 
 
 def failed_job(spec: JobSpec, message: str, traceback_text: str = "",
@@ -712,7 +765,8 @@ def check_signatures_option(signatures: str | Path | None) -> str:
 
 
 def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
-              target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto") -> list[JobSpec]:
+              target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
+              calibration_flights: int = 0) -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
@@ -731,6 +785,8 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
         raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
     sig = check_signatures_option(signatures)
+    if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
+        raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
     cfg_paths = [str(Path(p)) for p in configs]
     for p in cfg_paths:
         load_config(p)  # a missing or malformed file is the user's error: exit 2 now
@@ -748,7 +804,8 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     for cn, cp in zip(cfg_names, cfg_paths):
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
-                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig))
+                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
+                                     int(calibration_flights)))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
 
 
@@ -775,15 +832,18 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
 def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path,
              jobs: int | None = None, scheduler: str | None = None,
              target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
-             command_line: str | None = None, signatures: str | Path | None = "auto") -> EvaluationResult:
+             command_line: str | None = None, signatures: str | Path | None = "auto",
+             calibration_flights: int = 0) -> EvaluationResult:
     """Run the grid on the executor the options name and write every output into ``out``.
 
     ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file.
+    ``calibration_flights``: each engine's first N healthy flights join the ground tests
+    in calibration and are not scored (``calibration_flights``).
     """
     from loopwatch.executors import JobFailure, make_executor
     from loopwatch.progress import Progress
 
-    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures)
+    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights)
     out = Path(out)
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
@@ -799,13 +859,13 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     elapsed = time.perf_counter() - t0
     ordered = [results[i] for i in range(len(specs))]
     frame = metrics_frame(r for j in ordered for r in j["rows"])
-    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures)
+    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights)
     files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
     return EvaluationResult(frame, ordered, files, name, elapsed)
 
 
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
-                  signatures: str | Path | None = "auto") -> str:
+                  signatures: str | Path | None = "auto", calibration_flights: int = 0) -> str:
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -815,13 +875,16 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --scheduler {scheduler}"
     if signatures is not None and str(signatures) not in ("auto", ""):
         line += f" --signatures {signatures}"
+    if calibration_flights:
+        line += f" --calibration-flights {calibration_flights}"
     return line
 
 
 def run_evaluation(args: Any) -> EvaluationResult:
     """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
     result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                      scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"))
+                      scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"),
+                      calibration_flights=getattr(args, "calibration_flights", 0))
     _print_result(result, args.out)
     return result
 
@@ -847,7 +910,7 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     ev = raw.get("evaluation")
     if not isinstance(ev, Mapping):
         raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")
-    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far")
+    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far", "calibration_flights")
     unknown = sorted(set(ev) - set(allowed))
     if unknown:
         raise EvaluationError(f"{path}: evaluation: unknown key(s) {unknown}; valid keys: {list(allowed)}")
@@ -861,10 +924,14 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     far = ev.get("target_far", DEFAULT_TARGET_FAR)
     if not isinstance(far, (int, float)) or isinstance(far, bool) or not far > 0:
         raise EvaluationError(f"{path}: evaluation.target_far: expected a positive number, got {far!r}")
+    cflights = ev.get("calibration_flights", 0)
+    if not isinstance(cflights, int) or isinstance(cflights, bool) or cflights < 0:
+        raise EvaluationError(f"{path}: evaluation.calibration_flights: expected a whole number >= 0, got {cflights!r}")
     base = path.parent
     resolve = lambda p: os.path.normpath(Path(p) if Path(p).is_absolute() else base / p)  # noqa: E731
     return {"name": ev.get("name", path.stem), "configs": [resolve(p) for p in ev["configs"]],
-            "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far)}
+            "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far),
+            "calibration_flights": cflights}
 
 
 def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = None,
@@ -872,7 +939,8 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
     """Run the evaluation a plan file describes (e.g. specs/evaluations/paper.toml)."""
     plan = read_plan(path)
     result = evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, jobs=jobs, scheduler=scheduler,
-                      target_far_per_h=plan["target_far"], progress=progress)
+                      target_far_per_h=plan["target_far"], progress=progress,
+                      calibration_flights=plan["calibration_flights"])
     return result
 
 

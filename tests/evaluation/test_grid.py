@@ -241,3 +241,33 @@ def test_single_threaded_blas_restores_the_thread_count():
         with single_threaded_blas():  # re-entrant
             assert all(get() == 1 for _, get in libs)
     assert [get() for _, get in libs] == before
+
+
+def test_calibration_flights_are_calibrated_on_and_not_scored(tmp_path):
+    """--calibration-flights 1: the engine's first healthy flight joins the ground test in
+    calibration (its plateaus become regimes), and no metric is computed on it."""
+    result = evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, calibration_flights=1,
+                      signatures="none")
+    job = result.jobs[0]
+    assert job["error"] is None
+    assert [t.name for t in job["traces"]] == ["flight-leak", "flight-command"]
+    none = result.metrics.query("fault == 'none'")
+    assert (none["n_flights"] == 0).all()
+    assert "--calibration-flights 1" in (tmp_path / "summary.md").read_text()
+
+
+def test_calibration_flights_take_each_engines_first_healthy_flights_in_order():
+    from loopwatch.evaluation import calibration_flights
+
+    flights = [("a", {"engine": "E1", "fault": "none"}), ("b", {"engine": "E1", "fault": "leakage"}),
+               ("c", {"engine": "E2", "fault": "none"}), ("d", {"engine": "E1", "fault": "none"}),
+               ("e", {"engine": "E2", "fault": "none"})]
+    extra, rest = calibration_flights(flights, 1)
+    assert [r for r, _ in extra] == ["a", "c"] and [r for r, _ in rest] == ["b", "d", "e"]
+    extra, rest = calibration_flights(flights, 0)
+    assert extra == [] and [r for r, _ in rest] == ["a", "b", "c", "d", "e"]
+
+
+def test_a_negative_number_of_calibration_flights_is_refused():
+    with pytest.raises(LoopwatchError, match="calibration-flights"):
+        evaluate([CONFIG], [SCENARIO], 1, "unused", jobs=1, progress=False, calibration_flights=-1)

@@ -342,11 +342,11 @@ def _ordered(name: str, dt: float, ledger: dict[tuple[str, str], int],
 
 
 def plateau_spans(calibration: Any, recording: Any) -> list[tuple[int, int]]:
-    """[start, stop) sample spans of the recording's classified plateaus: the
-    calibration's regime detector's ``segments`` on each gap-free block (as
-    ``flight_indicators`` finds a flight's stable segments)."""
+    """[start, stop) sample spans of every plateau of the recording: the calibration's
+    regime detector's ``survey`` on each gap-free block, classified or not (a plateau near
+    no calibrated regime is plateau time that was not scored, not time out of plateaus)."""
     detector = calibration.regime_detector
-    return [(int(s.start), int(s.stop)) for b in recording.blocks(min_length=2) for s in detector.segments(b)]
+    return [(int(p.start), int(p.stop)) for b in recording.blocks(min_length=2) for p in detector.survey(b)]
 
 
 def recordings_coverage(calibration: Any, recordings: Sequence[Any], records: Sequence[Mapping[str, Any]]

@@ -8,19 +8,20 @@ profile of Figure 4 (profile.py), with the faults of Figure 8 and physical degra
 
 from __future__ import annotations
 
-import math
 from typing import Any, Mapping
 
 import numpy as np
 
-from loopwatch.errors import ConfigError, ParamError
+from loopwatch.errors import ConfigError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
 from .acquisition import (
+    check_ranges,
     draw_inputs,
     fault_timing,
+    loop_parameter_checks,
     noise_fault_scales,
     recorded_frame,
     recording_truth,
@@ -64,19 +65,7 @@ class VsvSimulator:
 
     def check_params(self) -> None:
         """Raise ParamError for the first parameter out of its domain."""
-        checks = (
-            ("sample_rate", self.sample_rate, 0.0, None, True, "a positive number"),
-            ("engine_spread", self.engine_spread, 0.0, 0.3, False, "a number in [0, 0.3]"),
-            ("excitation", self.excitation, 0.0, 0.01, False, "a number in [0, 0.01]"),
-            ("noise_scale", self.noise_scale, 0.0, None, False, "a number >= 0"),
-            ("kp", self.kp, 0.0, None, True, "a positive number"),
-            ("ki", self.ki, 0.0, None, False, "a number >= 0"),
-        )
-        for name, value, lo, hi, lo_open, what in checks:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            ok = ok and (value > lo if lo_open else value >= lo) and (hi is None or value <= hi)
-            if not ok:
-                raise ParamError(name, f"expected {what}, got {value!r}")
+        check_ranges(loop_parameter_checks(self))
 
     def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]:
         """Simulate every recording of a scenario (raw or normalised) with the given seed.

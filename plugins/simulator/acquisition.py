@@ -52,6 +52,30 @@ class RecordingInputs:
         return self.white[1 + len(SENSORS) + i]
 
 
+def loop_parameter_checks(sim: Any) -> tuple[tuple[str, Any, float, float | None, bool, str], ...]:
+    """The domain checks of the parameters every simulated loop has (name, value, low,
+    high, low bound open, what is expected)."""
+    return (
+        ("sample_rate", sim.sample_rate, 0.0, None, True, "a positive number"),
+        ("engine_spread", sim.engine_spread, 0.0, 0.3, False, "a number in [0, 0.3]"),
+        ("excitation", sim.excitation, 0.0, 0.01, False, "a number in [0, 0.01]"),
+        ("noise_scale", sim.noise_scale, 0.0, None, False, "a number >= 0"),
+        ("kp", sim.kp, 0.0, None, True, "a positive number"),
+        ("ki", sim.ki, 0.0, None, False, "a number >= 0"),
+    )
+
+
+def check_ranges(checks: Any) -> None:
+    """Raise ParamError for the first (name, value, low, high, low open, what) out of its domain."""
+    from loopwatch.errors import ParamError
+
+    for name, value, lo, hi, lo_open, what in checks:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        ok = ok and (value > lo if lo_open else value >= lo) and (hi is None or value <= hi)
+        if not ok:
+            raise ParamError(name, f"expected {what}, got {value!r}")
+
+
 def draw_inputs(
     rec: Mapping[str, Any], seed: int, fs: float, *, catalogue: RegimeCatalogue, excitation: float,
     noise_scale: float, salt: str = "",

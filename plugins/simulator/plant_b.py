@@ -76,8 +76,10 @@ from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
 from .acquisition import (
+    check_ranges,
     draw_inputs,
     fault_timing,
+    loop_parameter_checks,
     noise_fault_scales,
     recorded_frame,
     recording_truth,
@@ -397,21 +399,10 @@ class PlantBSimulator:
 
     def check_params(self) -> None:
         """Raise ParamError for the first parameter out of its domain."""
-        checks = (
-            ("sample_rate", self.sample_rate, 0.0, None, True, "a positive number"),
-            ("engine_spread", self.engine_spread, 0.0, 0.3, False, "a number in [0, 0.3]"),
-            ("excitation", self.excitation, 0.0, 0.01, False, "a number in [0, 0.01]"),
-            ("noise_scale", self.noise_scale, 0.0, None, False, "a number >= 0"),
-            ("kp", self.kp, 0.0, None, True, "a positive number"),
-            ("ki", self.ki, 0.0, None, False, "a number >= 0"),
+        check_ranges(loop_parameter_checks(self) + (
             ("lvdt_cutoff", self.lvdt_cutoff, 0.0, None, True, "a positive number"),
             ("lvdt_damping", self.lvdt_damping, 0.0, None, True, "a positive number"),
-        )
-        for name, value, lo, hi, lo_open, what in checks:
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            ok = ok and (value > lo if lo_open else value >= lo) and (hi is None or value <= hi)
-            if not ok:
-                raise ParamError(name, f"expected {what}, got {value!r}")
+        ))
         if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or not 1 <= self.substeps <= 64:
             raise ParamError("substeps", f"expected an integer in [1, 64], got {self.substeps!r}")
 

@@ -44,6 +44,9 @@ FAULT_SIGNALS: dict[str, str] = {
     "position-error": "position", "command-error": "command", "both-error": "both",
     "leakage": "leakage", "gain-loss": "gain", "damping": "damping", "stiffness": "stiffness",
     "lvdt-bias": "lvdt", "lvdt-drift": "lvdt", "lvdt-noise": "lvdt", "stuck": "position",
+    # vsv-b's own (specs/simulator.md, "vsv-b")
+    "friction": "friction", "command-bias": "command", "command-gain": "command",
+    "servo-valve-null-bias": "servo-valve",
 }
 
 #: Fault isolation hint: the local scores z~_j expected to be the largest at the first
@@ -60,6 +63,8 @@ ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
     "gain": ("spectral_energy[DMD]",),
     "damping": ("spectral_energy[DMD]",),
     "stiffness": ("spectral_energy[DMD]",),
+    "friction": ("spectral_energy[DMD]",),
+    "servo-valve": ("spectral_energy[DMD]",),
 }
 
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with

@@ -265,10 +265,6 @@ class Monitor:
             context_names=names.context, regime_signal=self._reg[i:j] if names.regime else None,
             start=start, t0=float(self._time[i]), dt=self.dt, recording=self.recording,
         )
-        return self._classify_block(start, stop, block)
-
-    def _classify_block(self, start: int, stop: int, block: SignalBlock) -> tuple[dict[str, Any] | None, Any]:
-        """Classify one window's raw block, then the settle and calibrated-regime checks."""
         return self._classify_match(start, stop, self.calibration.regime_detector.classify(block))
 
     def _classify_match(self, start: int, stop: int, match: Any) -> tuple[dict[str, Any] | None, Any]:
@@ -433,9 +429,7 @@ class Monitor:
                 e = np.concatenate([np.asarray(ind.compute(model, rc.reference, windows[p]), float)
                                     for ind in rc.indicators])
                 complete = bool(np.isfinite(e).all())
-                # NaN entries of a model that left an input out: not available, scored on the others
-                partial = not complete and bool(model.dropped_inputs) and not np.isinf(e).any()
-                if (complete or partial) and pend_left <= 0:
+                if (complete or _available_part(e, bool(model.dropped_inputs))) and pend_left <= 0:
                     self._last_regime, self._last_end = regime, stop
                 else:
                     pend_left -= int(complete)
@@ -449,9 +443,7 @@ class Monitor:
         E_ok = values_rows if isinstance(values_rows, np.ndarray) else (
             np.vstack(values_rows) if values_rows else np.empty((0, len(rc.indicator_names))))
         finite_l = np.isfinite(E_ok).all(axis=1).tolist()
-        # A row with NaN is scored on its available indicators only when its model left an
-        # input out (those NaN are "not available"); inf, or NaN of a full model, is a skip.
-        partial_l = [not f and d and not np.isinf(e).any() for f, d, e in zip(finite_l, dropped_any, E_ok)]
+        partial_l = [not f and _available_part(e, d) for f, d, e in zip(finite_l, dropped_any, E_ok)]
         names_ind = rc.indicator_names
         for p, e, row, finite, partial in zip(ok, E_ok, E_ok.tolist(), finite_l, partial_l):
             w, start, stop, match = items[p]
@@ -463,8 +455,7 @@ class Monitor:
                 continue
             if rt.scorer is None:
                 if partial:  # online score calibration learns from complete vectors only
-                    missing = [n for n, v in values.items() if np.isnan(v)]
-                    reason = f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
+                    reason = _not_buffered(values)
                 else:
                     reason = self._calibrate_online(regime, rt, e, match.quality)
                 done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
@@ -616,17 +607,13 @@ class Monitor:
         e = np.concatenate([np.asarray(ind.compute(model, rc.reference, nblock), float) for ind in rc.indicators])
         values = dict(zip(rc.indicator_names, (float(v) for v in e)))
         complete = bool(np.isfinite(e).all())
-        # NaN entries of a model that left an input out (constant in the window) are "not
-        # available": the window is scored on the other indicators. inf, or NaN of a full
-        # model, is a skip.
-        if not complete and (not model.dropped_inputs or np.isinf(e).any()):
+        if not complete and not _available_part(e, bool(model.dropped_inputs)):
             bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
             return self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
                               regime=match.regime, quality=match.quality)
         if rt.scorer is None:
             if not complete:  # online score calibration learns from complete vectors only
-                missing = [n for n, v in values.items() if np.isnan(v)]
-                reason = f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
+                reason = _not_buffered(values)
             else:
                 reason = self._calibrate_online(match.regime, rt, e, match.quality)
             return self._skip(start, stop, reason, regime=match.regime, quality=match.quality, **values)
@@ -722,6 +709,20 @@ class Monitor:
         rt.scorer = scorer
         rt.pending.clear()
         rt.pending_quality.clear()
+
+
+def _available_part(e: np.ndarray, dropped: bool) -> bool:
+    """An incomplete indicator vector that is scored on its available entries: its NaN
+    come from a local model that left an input out (constant in the window: "not
+    available"). inf, or NaN of a full model, is a skip ("non-finite indicator")."""
+    return dropped and not np.isinf(e).any()
+
+
+def _not_buffered(values: dict[str, float]) -> str:
+    """Skip reason of an incomplete vector while the scores calibrate online (they learn
+    from complete vectors only)."""
+    missing = [n for n, v in values.items() if np.isnan(v)]
+    return f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
 
 
 def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:

@@ -143,8 +143,7 @@ def calibrate(
             found.append(p)
             if p.regime is None:
                 continue
-            s = Segment(recording=p.recording, start=p.start, stop=p.stop, regime=p.regime,
-                        quality=p.quality, level=p.level)
+            s = p.segment()
             by_regime.setdefault(s.regime, []).append(s)
             block_of[(s.recording, s.start, s.stop)] = b.slice(s.start - b.start, s.stop - b.start)
     regimes: dict[str, RegimeCalibration] = {}

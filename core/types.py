@@ -130,6 +130,13 @@ class Plateau:
     def __len__(self) -> int:
         return self.stop - self.start
 
+    def segment(self) -> Segment:
+        """The classified plateau as a ``Segment`` (its regime must not be None)."""
+        if self.regime is None:
+            raise ValueError(f"plateau {self.start}-{self.stop} of {self.recording!r} was dropped: {self.reason}")
+        return Segment(recording=self.recording, start=self.start, stop=self.stop, regime=self.regime,
+                       quality=self.quality, level=self.level)
+
 
 @dataclass(frozen=True)
 class RegimeMatch:

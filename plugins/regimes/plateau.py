@@ -282,7 +282,9 @@ class PlateauDetector(StageBase):
     def fit(self, blocks: Sequence[SignalBlock]) -> "PlateauDetector":
         """Record the configured references, or learn them (``learn_levels``), and the look-ahead."""
         self.check_params()
-        self.lookahead_ = self._learn_lookahead(blocks)
+        found = [(block, plateaus(self._signal(block), self._length(block), self.tolerance)) for block in blocks
+                 if self.learn_levels or (self.lookahead is None and block.regime_signal is not None)]
+        self.lookahead_ = self._learn_lookahead(found)
         names, levels, tols = self._configured()
         if not self.learn_levels:
             order = np.argsort(levels, kind="stable")
@@ -291,10 +293,9 @@ class PlateauDetector(StageBase):
             self.tolerances_ = tols[order]
             return self
         found_levels, found_weights = [], []
-        for block in blocks:
-            signal = self._signal(block)
-            for a, b in plateaus(signal, self._length(block), self.tolerance):
-                found_levels.append(float(np.mean(signal[a:b])))
+        for block, spans in found:
+            for a, b in spans:
+                found_levels.append(float(np.mean(block.regime_signal[a:b])))
                 found_weights.append(float(b - a))
         if not found_levels:
             raise DataError(
@@ -336,17 +337,16 @@ class PlateauDetector(StageBase):
         self.tolerances_ = self._spacing_tolerances(centres)
         return self
 
-    def _learn_lookahead(self, blocks: Sequence[SignalBlock]) -> float:
+    def _learn_lookahead(self, found: Sequence[tuple[SignalBlock, list[tuple[int, int]]]]) -> float:
         """Seconds from a calibration plateau's end until the signal is 3 tolerances away
-        from its level (the longest seen), capped at ``min_duration``."""
+        from its level (the longest seen), capped at ``min_duration``; ``found``: each
+        calibration block with its plateaus."""
         if self.lookahead is not None:
             return float(self.lookahead)
         longest = None
-        for block in blocks:
-            if block.regime_signal is None:
-                continue
-            signal = self._signal(block)
-            for a, b in plateaus(signal, self._length(block), self.tolerance):
+        for block, spans in found:
+            signal = block.regime_signal
+            for a, b in spans:
                 level = float(np.mean(signal[a:b]))
                 away = np.flatnonzero(np.abs(signal[b:] - level) > 3.0 * self.tolerance)
                 if away.size:
@@ -435,9 +435,7 @@ class PlateauDetector(StageBase):
 
     def segments(self, block: SignalBlock) -> list[Segment]:
         """Classified stable plateaus of one block, absolute indices (block.start + i)."""
-        return [Segment(recording=p.recording, start=p.start, stop=p.stop, regime=p.regime,
-                        quality=p.quality, level=p.level)
-                for p in self.survey(block) if p.regime is not None]
+        return [p.segment() for p in self.survey(block) if p.regime is not None]
 
     def classify(self, block: SignalBlock) -> RegimeMatch | None:
         """RegimeMatch when the whole block is stable (its regime None when its level

@@ -18,6 +18,7 @@ from scipy.signal import savgol_coeffs
 
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.plugins.regimes.plateau import _number
 from loopwatch.stages import StageBase
 from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
 
@@ -26,10 +27,6 @@ _PHASE_OF_LABEL = {1: "up", -1: "down", 0: "hold"}
 # 1 / Phi^-1(3/4): the MAD of Gaussian noise times this is its standard deviation.
 _MAD_TO_SIGMA = 1.482602218505602
 _OUTLIER_CUT = 3.5  # robust z beyond which a rate is not hold noise (Iglewicz & Hoaglin, 1993)
-
-
-def _number(value: object) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _robust_sigma(values: np.ndarray) -> float:

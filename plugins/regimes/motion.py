@@ -175,7 +175,7 @@ class MotionRegimes(StageBase):
     def check_params(self) -> None:
         if self.signal not in ("output", "regime"):
             raise ParamError("signal", f"expected 'output' or 'regime', got {self.signal!r}")
-        if isinstance(self.phases, str) or not isinstance(self.phases, (tuple, list)) or not self.phases:
+        if not isinstance(self.phases, (tuple, list)) or not self.phases:  # a str is refused too
             raise ParamError("phases", f"expected a non-empty list of {list(PHASES)}, got {self.phases!r}")
         for phase in self.phases:
             if phase not in PHASES:

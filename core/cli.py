@@ -213,7 +213,10 @@ CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not giv
 
 def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
                 chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
-                checkpoint: str | None = None, resume: str | None = None) -> tuple[Any, Any]:
+                checkpoint: str | None = None, resume: str | None = None) -> tuple[Any, Any, dict[str, Any]]:
+    """Monitor ``files`` with a calibration: (calibration, records frame, coverage per
+    recording name). The coverages (``loopwatch.coverage.Coverage``, None for a name two
+    recordings share) are computed when they are written or printed, else {}."""
     import pandas as pd
 
     from loopwatch.calibration import load_calibration
@@ -323,7 +326,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             p = plot_control_chart(frame, rec.name, Path(plot_dir) / f"control-chart-{rec.name}.png")
             if not quiet:
                 print(f"  plot: {p}")
-    return cal, frame if isinstance(frame, pd.DataFrame) else frame
+    return cal, frame, coverage
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:

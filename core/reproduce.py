@@ -79,7 +79,7 @@ def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
     flights = _by_kind(recs, paths, "flight")
     cal_path = out / "figure8.lwcal"
     run_calibration(str(bundled("configs", "paper.toml")), ground, str(cal_path), quiet=True)
-    _, frame = run_monitor(str(cal_path), [str(p) for _, p in flights], None, quiet=True)
+    _, frame, _ = run_monitor(str(cal_path), [str(p) for _, p in flights], None, quiet=True)
 
     faulty = [r for r, _ in flights if r.truth.get("onset_time") is not None]
     onset = float(faulty[0].truth["onset_time"])
@@ -217,10 +217,7 @@ def reproduce(figure: str, out: str | Path, seed: int = 0) -> None:
 
 def demo(out: str | Path, seed: int = 0) -> None:
     """Simulate a ground test, a healthy and a leaking flight; calibrate; monitor; report."""
-    import pandas as pd
-
     from loopwatch.cli import coverage_table_path, print_coverage, run_calibration, run_monitor
-    from loopwatch.coverage import coverage_from_rows
     from loopwatch.monitor import summarise
 
     out = Path(out)
@@ -237,13 +234,11 @@ def demo(out: str | Path, seed: int = 0) -> None:
     for line in cal.summary_lines():
         print(line)
     print("3/4 monitoring the flights")
-    _, frame = run_monitor(str(out / "demo.lwcal"), [str(p) for _, p in flights], str(out / "records.csv"),
-                           plot_dir=str(out / "plots"), quiet=True)
+    _, frame, coverage = run_monitor(str(out / "demo.lwcal"), [str(p) for _, p in flights],
+                                     str(out / "records.csv"), plot_dir=str(out / "plots"), quiet=True)
     print("4/4 report")
     records = frame.to_dict("records")
     truth = {r.name: r.truth for r, _ in flights}
-    table = pd.read_csv(coverage_table_path(out / "records.csv"), keep_default_na=False, na_values=[""])
-    coverage = {c.recording: c for c in coverage_from_rows(table.to_dict("records"), cal.dt)}
     for s in summarise(records):
         t = truth.get(s.recording, {})
         fault = t.get("fault", "none")

@@ -22,6 +22,7 @@ entries are the parameters themselves, so a fault on one parameter changes one e
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields, replace
+from typing import Sequence, TypeVar
 
 import numpy as np
 from scipy.signal import cont2discrete
@@ -29,6 +30,8 @@ from scipy.signal import cont2discrete
 # Relative spread is applied to these parameters only; geometry (A, V) and fluid
 # properties vary too, but the load coefficient is a property of the vane design.
 VARIABLE_PARAMETERS = ("V", "A", "rho", "kappa", "m", "K", "c", "L", "b")
+
+P = TypeVar("P")
 
 
 @dataclass(frozen=True)
@@ -60,13 +63,17 @@ class JackParameters:
         return replace(self, **{k: getattr(self, k) * f for k, f in factors.items()})
 
 
-def draw_parameters(nominal: JackParameters, spread: float, rng: np.random.Generator) -> JackParameters:
-    """Engine-to-engine variability: each parameter times (1 + spread * N(0, 1)), clipped.
+def draw_parameters(
+    nominal: P, spread: float, rng: np.random.Generator, names: Sequence[str] = VARIABLE_PARAMETERS,
+) -> P:
+    """Engine-to-engine variability: each parameter of ``names`` times (1 + spread * N(0, 1)), clipped.
 
-    The clip at 3 spreads keeps every parameter positive whatever the draw.
+    The clip at 3 spreads keeps every parameter positive whatever the draw. ``nominal`` is
+    any plant's frozen parameter dataclass (vsv's JackParameters, vsv-b's
+    plant_b.ServoJackParameters with its own names).
     """
-    z = np.clip(rng.standard_normal(len(VARIABLE_PARAMETERS)), -3.0, 3.0)
-    changes = {name: getattr(nominal, name) * (1.0 + spread * float(zi)) for name, zi in zip(VARIABLE_PARAMETERS, z)}
+    z = np.clip(rng.standard_normal(len(names)), -3.0, 3.0)
+    changes = {name: getattr(nominal, name) * (1.0 + spread * float(zi)) for name, zi in zip(names, z)}
     return replace(nominal, **changes)
 
 

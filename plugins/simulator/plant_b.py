@@ -85,6 +85,7 @@ from .acquisition import (
     recording_truth,
     refuse_unsupported_faults,
 )
+from .jack import draw_parameters
 from .profile import PLANT_B_REGIMES, corrected_speed
 from .scenario import expand_recordings, stable_int, validate_scenario
 
@@ -152,13 +153,6 @@ class ServoJackParameters:
     def force_gain(self) -> float:
         """A Kq / Kc (N/mA): blocked force per mA of spool current."""
         return self.A * self.Kq / self.Kc
-
-
-
-def draw_parameters(nominal: ServoJackParameters, spread: float, rng: np.random.Generator) -> ServoJackParameters:
-    """Engine-to-engine variability, as vsv: each parameter times (1 + spread N(0, 1)), clipped at 3 spreads."""
-    z = np.clip(rng.standard_normal(len(VARIABLE_PARAMETERS)), -3.0, 3.0)
-    return replace(nominal, **{k: getattr(nominal, k) * (1.0 + spread * float(zi)) for k, zi in zip(VARIABLE_PARAMETERS, z)})
 
 
 def hydraulic_resonance_hz(p: ServoJackParameters, mass: float = MASS, volume: float = VOLUME,
@@ -423,7 +417,7 @@ class PlantBSimulator:
     def engine_parameters(self, engine: str, seed: int) -> ServoJackParameters:
         """The physical parameters of one engine's actuator for this seed."""
         rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int(SALT + "engine:" + engine)]))
-        return draw_parameters(ServoJackParameters(), float(self.engine_spread), rng)
+        return draw_parameters(ServoJackParameters(), float(self.engine_spread), rng, VARIABLE_PARAMETERS)
 
     def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
         dt = 1.0 / fs

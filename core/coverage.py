@@ -309,7 +309,7 @@ def recording_coverage(records: Sequence[Mapping[str, Any]], time: np.ndarray, d
     if (np.diff(ends) < 0).any():
         raise DataError(f"{name}: window records of different lengths (one window lies inside another): "
                         "coverage needs the monitor's windows, every one the same number of samples")
-    scored = np.array([labels[c][0] == SCORED for c in codes], dtype=bool)
+    scored = np.array([category == SCORED for category, _ in labels], dtype=bool)[codes]
 
     first_scored, in_scored = _covering(starts[scored], ends[scored], n)
     first_any, in_any = _covering(starts, ends, n)

@@ -40,6 +40,18 @@ def effective_sample_size(series: np.ndarray) -> float:
     return float(n / max(tau, 1.0))
 
 
+def _chi2_threshold(alpha: float, p: int) -> float:
+    """chi^2(p) upper quantile at 1 - alpha: the threshold of a Z^2 of known covariance."""
+    return float(stats.chi2.ppf(1.0 - alpha, p))
+
+
+def _hotelling_threshold(alpha: float, p: int, n_eff: float) -> float:
+    """1 - alpha quantile of Hotelling's prediction law of a new vector's T^2, with mean and
+    covariance estimated from n_eff windows: p (n + 1)(n - 1) / (n (n - p)) F(p, n - p)."""
+    factor = p * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - p))
+    return float(factor * stats.f.ppf(1.0 - alpha, p, n_eff - p))
+
+
 class QualityWeightedAlarm(StageBase):
     """Alarm when Q_FR x Z^2 exceeds a threshold (Figure 6, step 6; ALGORITHM.md §6).
 
@@ -183,14 +195,13 @@ class QualityWeightedAlarm(StageBase):
         elif self.method == "chi2":
             if int(dof) < 1:
                 raise EstimationError(f"alarm rule 'chi2' needs dof >= 1, got {dof}")
-            threshold = float(stats.chi2.ppf(1.0 - self.alpha, int(dof)))
+            threshold = _chi2_threshold(self.alpha, int(dof))
         elif self.method == "hotelling":
             p = int(dof)
             if p < 1:
                 raise EstimationError(f"alarm rule 'hotelling' needs dof >= 1, got {dof}")
             n_eff = max(effective_sample_size(z2), p + 2.0)
-            factor = p * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - p))
-            threshold = float(factor * stats.f.ppf(1.0 - self.alpha, p, n_eff - p))
+            threshold = _hotelling_threshold(self.alpha, p, n_eff)
             self.n_effective_ = float(n_eff)
         elif self.method == "quantile":
             need = math.ceil(1.0 / (1.0 - self.quantile) - 1e-9)
@@ -254,20 +265,16 @@ class QualityWeightedAlarm(StageBase):
 
     def _reduced_threshold(self, p: int, q: int) -> float:
         """Threshold of a q-dof score, q < p = dof_."""
-        chi2 = stats.chi2
         if self.method == "chi2":
-            return float(chi2.ppf(1.0 - self.alpha, q))
+            return _chi2_threshold(self.alpha, q)
         if self.method == "hotelling":
-            n_eff = float(self.n_effective_)
-            factor = q * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - q))
-            return float(factor * stats.f.ppf(1.0 - self.alpha, q, n_eff - q))
-        if self.method == "quantile":
-            ratio = chi2.ppf(self.quantile, q) / chi2.ppf(self.quantile, p)
-        elif self.method == "k-sigma":
+            return _hotelling_threshold(self.alpha, q, float(self.n_effective_))
+        if self.method == "k-sigma":
             k = float(self.k)
             ratio = (q + k * math.sqrt(2.0 * q)) / (p + k * math.sqrt(2.0 * p))
-        else:  # expert
-            ratio = chi2.ppf(1.0 - self.alpha, q) / chi2.ppf(1.0 - self.alpha, p)
+        else:  # quantile, expert: the same chi^2 quantile at q against p degrees
+            level = self.quantile if self.method == "quantile" else 1.0 - self.alpha
+            ratio = stats.chi2.ppf(level, q) / stats.chi2.ppf(level, p)
         return float(self.threshold_ * ratio)
 
 

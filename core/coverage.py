@@ -147,11 +147,6 @@ class Coverage:
         scored = sum(n for (c, _), n in self.in_plateau.items() if c == SCORED)
         return scored / total if total else float("nan")
 
-    def fraction(self, category: str, detail: str | None = None) -> float:
-        """Fraction of the duration in one category (or one of its details)."""
-        n = sum(v for (c, d), v in self.samples.items() if c == category and (detail is None or d == detail))
-        return n / self.periods
-
     # ------------------------------------------------------------------ text
 
     def summary_line(self) -> str:

@@ -21,10 +21,9 @@ from .acquisition import (
     check_ranges,
     draw_inputs,
     fault_timing,
+    finish_recording,
     loop_parameter_checks,
     noise_fault_scales,
-    recorded_frame,
-    recording_truth,
     refuse_unsupported_faults,
 )
 from .fadec import Controller, position_demand, run_loop
@@ -113,17 +112,11 @@ class VsvSimulator:
             params, params_after, k_on if factors else n, k_on if ftype == "stuck" else n,
             demand, inputs.context["PS3"], lvdt_add, dt, controller,
         )
-        if command_scale is None:
-            command_scale = float(np.std(u))
-        dmd = u + noise["DMD"] + _faults.command_fault(
-            ftype, severity, time, t_on, ramp, command_scale, inputs.spare_white(2)
-        )
-        truth = recording_truth(
-            rec, inputs, timing, fault_kinds=_faults.FAULT_KINDS, position_scale=position_scale,
+        return finish_recording(
+            rec, inputs, timing, u, lvdt, fault_kinds=_faults.FAULT_KINDS, position_scale=position_scale,
             command_scale=command_scale, scale_basis=scale_basis, fs=fs, physical=params.as_dict(),
             physical_after=params_after.as_dict() if factors else None, seed=seed,
         )
-        return SimulatedRecording(name=rec["name"], data=recorded_frame(inputs, dmd, lvdt), truth=truth)
 
 
 @hookimpl

@@ -1,6 +1,6 @@
 """What every simulated recording shares, whatever the plant: its random draws, the
-engine context as measured, the fault's timing, the error scales, the recorded frame
-and the truth. A simulator (vsv in __init__.py, vsv-b in plant_b.py) supplies only its
+engine context as measured, the fault's timing, the error scales, the recorded command,
+frame and truth (finish_recording). A simulator (vsv in __init__.py, vsv-b in plant_b.py) supplies only its
 jack, its FADEC loop and its fault mapping between these steps.
 
 Determinism: the recording's generator is ``SeedSequence([seed, sha256(salt +
@@ -17,6 +17,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 import pandas as pd
+
+from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
 from .profile import RegimeCatalogue, engine_context, flight_plateaus, ground_test_plateaus, profile_length
@@ -183,6 +185,29 @@ def recording_truth(
         "physical_after_onset": None if physical_after is None else dict(physical_after),
         "seed": seed,
     }
+
+
+def finish_recording(
+    rec: Mapping[str, Any], inputs: RecordingInputs, timing: FaultTiming, u: np.ndarray, lvdt: np.ndarray, *,
+    fault_kinds: Mapping[str, Any], position_scale: float, command_scale: float | None, scale_basis: str,
+    fs: float, physical: Mapping[str, float], physical_after: Mapping[str, float] | None, seed: int,
+) -> SimulatedRecording:
+    """The recording of a loop's run: recorded DMD, frame and truth.
+
+    DMD is the FADEC's command ``u`` plus its acquisition noise and the command fault
+    (faults.command_fault), scaled by ``command_scale``; None (no noise fault) takes the
+    std of this run's ``u``.
+    """
+    if command_scale is None:
+        command_scale = float(np.std(u))
+    dmd = u + inputs.noise["DMD"] + _faults.command_fault(
+        timing.type, timing.severity, inputs.time, timing.onset_time, timing.ramp, command_scale, inputs.spare_white(2)
+    )
+    truth = recording_truth(
+        rec, inputs, timing, fault_kinds=fault_kinds, position_scale=position_scale, command_scale=command_scale,
+        scale_basis=scale_basis, fs=fs, physical=physical, physical_after=physical_after, seed=seed,
+    )
+    return SimulatedRecording(name=rec["name"], data=recorded_frame(inputs, dmd, lvdt), truth=truth)
 
 
 def refuse_unsupported_faults(

@@ -140,6 +140,15 @@ _geqrf = scipy.linalg.get_lapack_funcs("geqrf", dtype=np.float64)
 CONSTANT_RTOL = 1e-9
 
 
+def _is_constant_range(high, low, scale, rtol: float = CONSTANT_RTOL):
+    """The constancy test on a signal's extrema: high - low <= rtol (max(|high|, |low|) + scale).
+
+    Scalars or arrays (one entry per window); the one rule of ``constant_signals`` and of
+    the batched pre-filter ``_maybe_constant`` (which passes a looser ``rtol``).
+    """
+    return high - low <= rtol * (np.maximum(np.abs(high), np.abs(low)) + scale)
+
+
 def regressor_spans(orders: ArxOrders, n: int) -> list[tuple[int, int] | None]:
     """Sample ranges [a, b) of y, x_1..x_k read by the design rows of an n-sample window.
 
@@ -175,7 +184,7 @@ def constant_signals(y: np.ndarray, x: np.ndarray, orders: ArxOrders, scales: np
         part = values[span[0]: span[1]]
         high, low = float(np.max(part)), float(np.min(part))
         scale = 0.0 if scales is None else float(scales[i])
-        flags.append(high - low <= CONSTANT_RTOL * (max(abs(high), abs(low)) + scale))
+        flags.append(bool(_is_constant_range(high, low, scale)))
     return flags[0], tuple(j for j in range(orders.k) if flags[1 + j])
 
 
@@ -762,7 +771,7 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
         if offsets is not None:
             high, low = high - offsets[:, i], low - offsets[:, i]
         scale = 0.0 if scales is None else float(scales[i])
-        held |= high - low <= 1e3 * CONSTANT_RTOL * (np.maximum(np.abs(high), np.abs(low)) + scale)
+        held |= _is_constant_range(high, low, scale, 1e3 * CONSTANT_RTOL)
     return held
 
 

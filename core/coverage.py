@@ -80,7 +80,7 @@ class Coverage:
 
     def count(self, category: str) -> int:
         """Periods dt of one category."""
-        return sum(n for (c, _), n in self.samples.items() if c == category)
+        return _periods_of(self.samples, category)
 
     @property
     def periods(self) -> int:
@@ -129,7 +129,7 @@ class Coverage:
     def plateau_scored_s(self) -> float | None:
         if self.in_plateau is None:
             return None
-        return sum(n for (c, _), n in self.in_plateau.items() if c == SCORED) * self.dt
+        return _periods_of(self.in_plateau, SCORED) * self.dt
 
     # ------------------------------------------------------------------ fractions
 
@@ -144,8 +144,7 @@ class Coverage:
         if self.in_plateau is None:
             return float("nan")
         total = sum(self.in_plateau.values())
-        scored = sum(n for (c, _), n in self.in_plateau.items() if c == SCORED)
-        return scored / total if total else float("nan")
+        return _periods_of(self.in_plateau, SCORED) / total if total else float("nan")
 
     # ------------------------------------------------------------------ text
 
@@ -181,6 +180,11 @@ class Coverage:
         what = "largest skip reason" if c == SKIPPED else "largest unscored part"
         return (f"WARNING: {self.recording}: only {_percent(self.scored_fraction)} of its "
                 f"{self.duration_s:,.0f} s scored; {what}: {d} ({_percent(n / self.periods)})")
+
+
+def _periods_of(ledger: Mapping[tuple[str, str], int], category: str) -> int:
+    """Periods dt of one category in a (category, detail) -> periods ledger."""
+    return sum(n for (c, _), n in ledger.items() if c == category)
 
 
 def _percent(fraction: float) -> str:

@@ -652,8 +652,6 @@ def windows_least_squares(
             model = tracker.update(window_block(i), window)
         except EstimationError as exc:
             errors[i] = exc
-            thetas[i] = np.nan
-            nv[i] = np.nan
             return
         exact[i] = model
         thetas[i] = model.theta
@@ -713,6 +711,7 @@ def windows_least_squares(
             part_anchors = anchors[fb // q - first_block // q:]
         theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
                                                    None if c is None else c[idx], part_anchors)
+        good &= ~held[idx]  # fitted by update instead (see above)
         # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
         theta = theta_p.copy()
         theta[:, diff - 1] -= theta_p[:, diff]
@@ -735,8 +734,6 @@ def windows_least_squares(
         return transform @ (nv[i] * cinv / np.outer(nrm, nrm)) @ transform.T
 
     stack._covariances = covariance
-    ok &= ~held
-    wmse[~ok] = np.nan
     for i in np.flatnonzero(~ok):
         exact_fit(int(i))
     return stack

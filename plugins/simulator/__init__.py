@@ -12,7 +12,6 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from loopwatch.errors import ConfigError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.types import SimulatedRecording
 
@@ -77,7 +76,7 @@ class VsvSimulator:
         sc = validate_scenario(scenario)
         fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
         recordings = expand_recordings(sc)
-        refuse_unsupported_faults(recordings, _faults.FAULT_TYPES, self.stage_name, ConfigError)
+        refuse_unsupported_faults(recordings, _faults.FAULT_TYPES, self.stage_name)
         return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
 
     def engine_parameters(self, engine: str, seed: int) -> JackParameters:

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 import pandas as pd
 
+from loopwatch.errors import ConfigError, ParamError
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
@@ -69,8 +70,6 @@ def loop_parameter_checks(sim: Any) -> tuple[tuple[str, Any, float, float | None
 
 def check_ranges(checks: Any) -> None:
     """Raise ParamError for the first (name, value, low, high, low open, what) out of its domain."""
-    from loopwatch.errors import ParamError
-
     for name, value, lo, hi, lo_open, what in checks:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         ok = ok and (value > lo if lo_open else value >= lo) and (hi is None or value <= hi)
@@ -211,9 +210,9 @@ def finish_recording(
 
 
 def refuse_unsupported_faults(
-    recordings: list[Mapping[str, Any]], supported: tuple[str, ...], simulator: str, error: Callable[[str], Exception],
+    recordings: list[Mapping[str, Any]], supported: tuple[str, ...], simulator: str,
 ) -> None:
-    """Raise ``error(message)`` for the first recording whose fault this simulator lacks.
+    """Raise ConfigError for the first recording whose fault this simulator lacks.
 
     A normalised scenario names the fault types of its own ``simulator`` key; another
     simulator reading it must refuse a type it does not model rather than ignore it.
@@ -221,7 +220,7 @@ def refuse_unsupported_faults(
     for rec in recordings:
         ftype = (rec["fault"] or {}).get("type", "none")
         if ftype not in supported:
-            raise error(
+            raise ConfigError(
                 f"recording {rec['name']!r}: fault.type: the {simulator} simulator does not model {ftype!r}; "
                 f"expected one of {', '.join(supported)}"
             )

@@ -71,7 +71,7 @@ from typing import Any, Mapping
 import numpy as np
 from scipy.linalg import expm
 
-from loopwatch.errors import ConfigError, ParamError
+from loopwatch.errors import ParamError
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
@@ -410,7 +410,7 @@ class PlantBSimulator:
         sc = validate_scenario(scenario)
         fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
         recordings = expand_recordings(sc)
-        refuse_unsupported_faults(recordings, _faults.PLANT_B_FAULT_TYPES, self.stage_name, ConfigError)
+        refuse_unsupported_faults(recordings, _faults.PLANT_B_FAULT_TYPES, self.stage_name)
         return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
 
     def engine_parameters(self, engine: str, seed: int) -> ServoJackParameters:

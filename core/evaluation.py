@@ -644,7 +644,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
         for rec, truth in flights:
-            fcal = cals.get(str(truth.get("engine", "")), cals.get("", cal))
+            fcal = cals.get(str(truth.get("engine", "")), cal)  # one calibration for all: cals == {"": cal}
             check_recording(fcal, rec, artifact=spec.config)
             m0 = time.process_time()
             records = Monitor(fcal, recording=rec.name).feed_recording(rec)

@@ -37,12 +37,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import fft as sfft
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.plugins.indicators.loss_ratio import finite, fitted_input_names, input_columns
+from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
@@ -78,14 +78,12 @@ def pooled_variogram(blocks: Sequence[np.ndarray]) -> np.ndarray:
     for b in blocks:
         n = b.shape[0]
         z = b - b.mean(axis=0)
-        n_fft = sfft.next_fast_len(2 * n - 1, real=True)
-        spec = sfft.rfft(z, n=n_fft, axis=0)
-        lag_products = sfft.irfft(spec * np.conj(spec), n=n_fft, axis=0)[:n]  # sum_t v_t v_{t+tau}
+        products = lag_products(z)  # sum_t v_t v_{t+tau}
         sq = z * z
         head = np.cumsum(sq, axis=0)  # head[m] = sum_{t<=m} v_t^2
         tail = head[-1] - np.vstack([np.zeros((1, k)), head[:-1]])  # tail[tau] = sum_{t>=tau} v_t^2
         lead = head[::-1]  # lead[tau] = sum_{t<n-tau} v_t^2
-        total[:n] += np.maximum(tail + lead - 2.0 * lag_products, 0.0)
+        total[:n] += np.maximum(tail + lead - 2.0 * products, 0.0)
         pairs[:n] += n - np.arange(n)
     out = np.zeros((n_max, k))
     np.divide(total, pairs[:, None], out=out, where=pairs[:, None] > 0)

@@ -36,12 +36,21 @@ from loopwatch.plugins.indicators.loss_ratio import dropped_mask, finite, fitted
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
-__all__ = ["input_spectra", "SpectralEnergy", "EnergyVariation"]
+__all__ = ["input_spectra", "lag_products", "SpectralEnergy", "EnergyVariation"]
 
 
 def frequency_grid(n_freq: int) -> np.ndarray:
     """omega_m = pi m / (n_freq - 1), m = 0..n_freq-1 (rad / sample), both ends included."""
     return np.linspace(0.0, np.pi, n_freq)
+
+
+def lag_products(z: np.ndarray) -> np.ndarray:
+    """sum_t z(t) z(t + tau), tau = 0..n-1, of each column of z (n, k), by a real FFT
+    zero-padded to >= 2 n - 1 samples (so the circular correlation is the linear one)."""
+    n = z.shape[0]
+    n_fft = sfft.next_fast_len(2 * n - 1, real=True)
+    spec = np.fft.rfft(z, n=n_fft, axis=0)
+    return np.fft.irfft(spec * np.conj(spec), n=n_fft, axis=0)[:n]
 
 
 def pooled_autocorrelation(blocks: Sequence[np.ndarray]) -> np.ndarray:
@@ -59,11 +68,7 @@ def pooled_autocorrelation(blocks: Sequence[np.ndarray]) -> np.ndarray:
     count = 0
     for b in blocks:
         n = b.shape[0]
-        z = b - b.mean(axis=0)
-        n_fft = sfft.next_fast_len(2 * n - 1, real=True)
-        spec = np.fft.rfft(z, n=n_fft, axis=0)
-        lag_products = np.fft.irfft(spec * np.conj(spec), n=n_fft, axis=0)[:n]  # = n_b R_b(tau)
-        total[:n] += lag_products
+        total[:n] += lag_products(b - b.mean(axis=0))  # = n_b R_b(tau)
         count += n
     return total / count
 

@@ -623,18 +623,16 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         recs = scenario_recordings(scenario, spec.seed, registry, config.signals)
         groups = sorted({(str(t.get("fault")), float(t.get("severity") or 0.0), str(t.get("signal") or ""))
                          for _, t in recs if t.get("kind") == "flight" and str(t.get("fault")) != "none"})
-        ground_t = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
-        ground = [r for r, _ in ground_t]
+        ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
         flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
         if not ground:
             raise LoopwatchError("the scenario has no ground-test recording to calibrate on")
-        extra_t, flights = calibration_flights(flights, spec.calibration_flights)
-        extra = [r for r, _ in extra_t]
+        extra, flights = calibration_flights(flights, spec.calibration_flights)
         if not flights:
             raise LoopwatchError("the scenario has no flight to monitor")
         stage = "calibration"
         c0 = time.process_time()
-        cals = engine_calibrations(config, ground_t, extra_t, flights, registry)
+        cals = engine_calibrations(config, ground, extra, flights, registry)
         cal = next(iter(cals.values()))
         cal_cpu = time.process_time() - c0
         stage = "fault signatures"
@@ -644,7 +642,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
         for rec, truth in flights:
-            fcal = cals.get(str(truth.get("engine", "")), cal)  # one calibration for all: cals == {"": cal}
+            fcal = cals.get(_engine(truth), cal)  # one calibration for all: cals == {"": cal}
             check_recording(fcal, rec, artifact=spec.config)
             m0 = time.process_time()
             records = Monitor(fcal, recording=rec.name).feed_recording(rec)
@@ -657,7 +655,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             traces.append(tr)
         stage = "scoring"
         hop_s = config.hop * cal.dt
-        cal_h = sum(r.duration for r in ground + extra) / 3600.0
+        cal_h = sum(r.duration for r, _ in ground + extra) / 3600.0
         mon_h = sum(t.duration_s for t in traces) / 3600.0
         cost = {
             "hop_s": hop_s, "calibration_h": cal_h, "calibration_cpu_s": cal_cpu,
@@ -673,6 +671,10 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         return failed_job(spec, message, _tb.format_exc(), groups)
 
 
+def _engine(truth: Mapping[str, Any]) -> str:
+    return str(truth.get("engine", ""))
+
+
 def engine_calibrations(config: Any, ground: Sequence[tuple[Any, Mapping[str, Any]]],
                         extra: Sequence[tuple[Any, Mapping[str, Any]]],
                         flights: Sequence[tuple[Any, Mapping[str, Any]]], registry: Any) -> dict[str, Any]:
@@ -682,13 +684,12 @@ def engine_calibrations(config: Any, ground: Sequence[tuple[Any, Mapping[str, An
     """
     from loopwatch.calibration import calibrate
 
-    engine = lambda t: str(t.get("engine", ""))  # noqa: E731
     by_engine: dict[str, list[Any]] = {}
     for r, t in ground:
-        by_engine.setdefault(engine(t), []).append(r)
-    if len(by_engine) > 1 and all(engine(t) in by_engine for _, t in flights):
+        by_engine.setdefault(_engine(t), []).append(r)
+    if len(by_engine) > 1 and all(_engine(t) in by_engine for _, t in flights):
         for r, t in extra:
-            by_engine.setdefault(engine(t), []).append(r)
+            by_engine.setdefault(_engine(t), []).append(r)
         return {e: calibrate(config, recs, registry) for e, recs in by_engine.items()}
     return {"": calibrate(config, [r for r, _ in ground] + [r for r, _ in extra], registry)}
 
@@ -710,7 +711,7 @@ def calibration_flights(flights: Sequence[tuple[Any, Mapping[str, Any]]], n: int
     taken: dict[str, int] = {}
     extra, rest = [], []
     for rec, truth in flights:
-        engine = str(truth.get("engine", ""))
+        engine = _engine(truth)
         if str(truth.get("fault", "none")) == "none" and taken.get(engine, 0) < n:
             taken[engine] = taken.get(engine, 0) + 1
             extra.append((rec, truth))

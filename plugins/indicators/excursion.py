@@ -41,7 +41,7 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import finite, fitted_input_names, input_columns
+from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
 from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
@@ -173,15 +173,9 @@ class DomainExcursion(StageBase):
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "DomainExcursion":
         self.check_params()
         blocks = list(blocks)
-        if not blocks:
-            raise DataError("domain-excursion: no calibration block to learn the signals' amplitudes from")
-        names = fitted_input_names(reference, blocks)
-        signals = []
-        for i, block in enumerate(blocks):
-            if len(block) < 2:
-                raise DataError(f"domain-excursion: calibration block {i} has {len(block)} sample(s), need >= 2")
-            cols = input_columns(names, block.input_names, f"calibration block {i}")
-            signals.append(np.column_stack([block.y, block.x[:, cols]]))
+        names, columns = calibration_input_columns("domain-excursion", reference, blocks,
+                                                   "learn the signals' amplitudes")
+        signals = [np.column_stack([block.y, block.x[:, cols]]) for block, cols in zip(blocks, columns)]
         labels = (self.output, *names)
         unknown = [s for s in self.signals if s not in labels]
         if unknown:

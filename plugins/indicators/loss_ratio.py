@@ -75,6 +75,23 @@ def fitted_input_names(reference: ArxModel, blocks: Sequence[SignalBlock]) -> tu
     return names
 
 
+def calibration_input_columns(stage: str, reference: ArxModel, blocks: Sequence[SignalBlock], purpose: str
+                              ) -> tuple[tuple[str, ...], list[np.ndarray]]:
+    """(fitted input names, per block the columns of those inputs) of an indicator that
+    learns from the calibration signals themselves, after its checks: at least one block
+    (else "<stage>: no calibration block to <purpose> from"), the reference's inputs in
+    every block (``fitted_input_names``) and at least 2 samples per block."""
+    if not blocks:
+        raise DataError(f"{stage}: no calibration block to {purpose} from")
+    names = fitted_input_names(reference, blocks)
+    columns = []
+    for i, block in enumerate(blocks):
+        if len(block) < 2:
+            raise DataError(f"{stage}: calibration block {i} has {len(block)} sample(s), need >= 2")
+        columns.append(input_columns(names, block.input_names, f"calibration block {i}"))
+    return names, columns
+
+
 def _window_signals(model: ArxModel, window: SignalBlock, fitted: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """(y, x) of the window with x's columns in ``model``'s input order."""
     input_columns(fitted, window.input_names, "window")

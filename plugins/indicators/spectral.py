@@ -30,9 +30,9 @@ from scipy import fft as sfft
 from scipy import signal as sps
 
 from loopwatch.arx import ArxModel
-from loopwatch.errors import DataError, ParamError
+from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import dropped_mask, finite, fitted_input_names, input_columns
+from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, dropped_mask, finite, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
@@ -240,14 +240,9 @@ class SpectralEnergy(StageBase):
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "SpectralEnergy":
         self.check_params()
         blocks = list(blocks)
-        if not blocks:
-            raise DataError("spectral-energy: no calibration block to estimate the input spectra (eq. 5) from")
-        names = fitted_input_names(reference, blocks)
-        xs = []
-        for i, block in enumerate(blocks):
-            if len(block) < 2:
-                raise DataError(f"spectral-energy: calibration block {i} has {len(block)} sample(s), need >= 2")
-            xs.append(block.x[:, input_columns(names, block.input_names, f"calibration block {i}")])
+        names, columns = calibration_input_columns("spectral-energy", reference, blocks,
+                                                   "estimate the input spectra (eq. 5)")
+        xs = [block.x[:, cols] for block, cols in zip(blocks, columns)]
         if not names:
             grid, spectra = frequency_grid(self.n_freq), np.zeros((0, self.n_freq))
         else:

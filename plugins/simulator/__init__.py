@@ -16,29 +16,21 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
-from .acquisition import (
-    check_ranges,
-    draw_inputs,
-    fault_timing,
-    finish_recording,
-    loop_parameter_checks,
-    noise_fault_scales,
-    refuse_unsupported_faults,
-)
+from .acquisition import LoopSimulator, draw_inputs, fault_timing, finish_recording, noise_fault_scales
 from .fadec import Controller, position_demand, run_loop
 from .jack import JackParameters, draw_parameters
 from .plant_b import PlantBSimulator
 from .profile import VSV_REGIMES, corrected_speed
-from .scenario import COLUMNS, expand_recordings, load_scenario, stable_int, validate_scenario, write_recordings
+from .scenario import COLUMNS, load_scenario, stable_int, write_recordings
 
 __all__ = ["VsvSimulator", "PlantBSimulator", "load_scenario", "write_recordings", "COLUMNS"]
 
 
-class VsvSimulator:
+class VsvSimulator(LoopSimulator):
     """Simulates VSV jack control-loop recordings (eq. 1 jack, PI loop, Figure 4 profile)."""
 
-    stage_kind = "simulator"
     stage_name = "vsv"
+    fault_types = _faults.FAULT_TYPES
 
     def __init__(
         self,
@@ -61,26 +53,12 @@ class VsvSimulator:
         self.kp = kp
         self.ki = ki
 
-    def check_params(self) -> None:
-        """Raise ParamError for the first parameter out of its domain."""
-        check_ranges(loop_parameter_checks(self))
-
-    def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]:
-        """Simulate every recording of a scenario (raw or normalised) with the given seed.
-
-        Bitwise reproducible: each engine's parameters come from SeedSequence([seed,
-        hash(engine)]) and each recording's noise from SeedSequence([seed, hash(name)]),
-        so a recording does not depend on which others the scenario holds.
-        """
-        self.check_params()
-        sc = validate_scenario(scenario)
-        fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
-        recordings = expand_recordings(sc)
-        refuse_unsupported_faults(recordings, _faults.FAULT_TYPES, self.stage_name)
-        return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
-
     def engine_parameters(self, engine: str, seed: int) -> JackParameters:
-        """The physical parameters of one engine's jack for this seed."""
+        """The physical parameters of one engine's jack for this seed.
+
+        Random streams unsalted: engine parameters from SeedSequence([seed, hash("engine:"
+        + engine)]), noise from SeedSequence([seed, hash("recording:" + name)]).
+        """
         rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int("engine:" + engine)]))
         return draw_parameters(JackParameters(), float(self.engine_spread), rng)
 

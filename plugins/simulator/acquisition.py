@@ -1,7 +1,9 @@
 """What every simulated recording shares, whatever the plant: its random draws, the
 engine context as measured, the fault's timing, the error scales, the recorded command,
-frame and truth (finish_recording). A simulator (vsv in __init__.py, vsv-b in plant_b.py) supplies only its
-jack, its FADEC loop and its fault mapping between these steps.
+frame and truth (finish_recording); and what every simulator stage shares
+(LoopSimulator: its parameter checks and ``simulate``). A simulator (vsv in
+__init__.py, vsv-b in plant_b.py) supplies only its jack, its FADEC loop and its fault
+mapping between these steps.
 
 Determinism: the recording's generator is ``SeedSequence([seed, sha256(salt +
 "recording:" + name)])`` and every random number is drawn in ``draw_inputs``, before
@@ -13,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import numpy as np
 import pandas as pd
@@ -23,7 +25,7 @@ from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
 from .profile import RegimeCatalogue, engine_context, flight_plateaus, ground_test_plateaus, profile_length
-from .scenario import COLUMNS, ISA_OFFSET_RANGE, SENSORS, stable_int
+from .scenario import COLUMNS, ISA_OFFSET_RANGE, SENSORS, expand_recordings, stable_int, validate_scenario
 
 MEASURED_CONTEXT = ("N1", "N2", "PS3", "WFM", "ALT", "T_AMB")
 
@@ -224,3 +226,40 @@ def refuse_unsupported_faults(
                 f"recording {rec['name']!r}: fault.type: the {simulator} simulator does not model {ftype!r}; "
                 f"expected one of {', '.join(supported)}"
             )
+
+
+class LoopSimulator:
+    """Base of the simulator stages: the parameter checks every loop has and ``simulate``.
+
+    A subclass sets ``stage_name`` and ``fault_types`` (the types it models), stores its
+    keyword parameters in ``__init__`` (at least those of loop_parameter_checks), and
+    defines ``engine_parameters(engine, seed)`` and ``_simulate_one(rec, seed, fs)``, one
+    recording of the normalised scenario at the sample rate fs.
+    """
+
+    stage_kind = "simulator"
+    stage_name: ClassVar[str]
+    fault_types: ClassVar[tuple[str, ...]]
+
+    def check_params(self) -> None:
+        """Raise ParamError for the first parameter out of its domain."""
+        check_ranges(loop_parameter_checks(self))
+
+    def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]:
+        """Simulate every recording of a scenario (raw or normalised) with the given seed.
+
+        Bitwise reproducible: each engine's parameters come from SeedSequence([seed,
+        hash(engine)]) and each recording's noise from SeedSequence([seed, hash(name)])
+        (each simulator salts the hashes with its own prefix, see its engine_parameters),
+        so a recording does not depend on which others the scenario holds. A fault type
+        the simulator does not model is refused (ConfigError).
+        """
+        self.check_params()
+        sc = validate_scenario(scenario)
+        fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
+        recordings = expand_recordings(sc)
+        refuse_unsupported_faults(recordings, self.fault_types, self.stage_name)
+        return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
+
+    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
+        raise NotImplementedError(f"{type(self).__qualname__} must define _simulate_one")

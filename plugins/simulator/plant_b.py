@@ -75,18 +75,10 @@ from loopwatch.errors import ParamError
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
-from .acquisition import (
-    check_ranges,
-    draw_inputs,
-    fault_timing,
-    finish_recording,
-    loop_parameter_checks,
-    noise_fault_scales,
-    refuse_unsupported_faults,
-)
+from .acquisition import LoopSimulator, check_ranges, draw_inputs, fault_timing, finish_recording, noise_fault_scales
 from .jack import draw_parameters
 from .profile import PLANT_B_REGIMES, corrected_speed
-from .scenario import expand_recordings, stable_int, validate_scenario
+from .scenario import stable_int
 
 STAGE_NAME = "vsv-b"
 SALT = STAGE_NAME + ":"  # random streams of its own: same names and seeds as vsv, other numbers
@@ -356,11 +348,11 @@ def run_servo_loop(
 PRE_FILTER_FAULTS = ("lvdt-bias", "lvdt-drift")
 
 
-class PlantBSimulator:
+class PlantBSimulator(LoopSimulator):
     """Simulates vsv-b recordings: servo-valve lag, friction jack, LVDT demodulator, its own FADEC."""
 
-    stage_kind = "simulator"
     stage_name = STAGE_NAME
+    fault_types = _faults.PLANT_B_FAULT_TYPES
 
     def __init__(
         self,
@@ -392,29 +384,21 @@ class PlantBSimulator:
 
     def check_params(self) -> None:
         """Raise ParamError for the first parameter out of its domain."""
-        check_ranges(loop_parameter_checks(self) + (
+        super().check_params()
+        check_ranges((
             ("lvdt_cutoff", self.lvdt_cutoff, 0.0, None, True, "a positive number"),
             ("lvdt_damping", self.lvdt_damping, 0.0, None, True, "a positive number"),
         ))
         if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or not 1 <= self.substeps <= 64:
             raise ParamError("substeps", f"expected an integer in [1, 64], got {self.substeps!r}")
 
-    def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]:
-        """Simulate every recording of a scenario (raw or normalised) with the given seed.
+    def engine_parameters(self, engine: str, seed: int) -> ServoJackParameters:
+        """The physical parameters of one engine's actuator for this seed.
 
-        Bitwise reproducible, as vsv: engine parameters from SeedSequence([seed,
+        Random streams salted with SALT: engine parameters from SeedSequence([seed,
         hash("vsv-b:engine:" + engine)]), noise from SeedSequence([seed,
         hash("vsv-b:recording:" + name)]).
         """
-        self.check_params()
-        sc = validate_scenario(scenario)
-        fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
-        recordings = expand_recordings(sc)
-        refuse_unsupported_faults(recordings, _faults.PLANT_B_FAULT_TYPES, self.stage_name)
-        return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
-
-    def engine_parameters(self, engine: str, seed: int) -> ServoJackParameters:
-        """The physical parameters of one engine's actuator for this seed."""
         rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int(SALT + "engine:" + engine)]))
         return draw_parameters(ServoJackParameters(), float(self.engine_spread), rng, VARIABLE_PARAMETERS)
 

@@ -284,9 +284,12 @@ class CrossProjectionScorer(StageBase):
         self.n_calibration_ = int(inliers.sum())
         # Mean of the transformed vectors the final fit used: the centre of the calibrated
         # law in indicator space (z_bar = (I - C) e_bar - c0), for vectors with missing entries.
-        informative = np.array([n not in self.dropped_ for n in names], dtype=bool)
-        self.e_mean_ = np.where(informative, e[inliers].mean(axis=0), 0.0)
+        self.e_mean_ = np.where(self._informative(), e[inliers].mean(axis=0), 0.0)
         return self
+
+    def _informative(self) -> np.ndarray:
+        """(m,) bool: the indicators not constant in calibration (not in ``dropped_``)."""
+        return np.array([n not in self.dropped_ for n in self.names_], dtype=bool)
 
     def _fit_subset(self, e: np.ndarray, names: tuple[str, ...]) -> dict:
         """Steps 1-4 of the class docstring on the rows ``e`` (h, m)."""
@@ -405,10 +408,8 @@ class CrossProjectionScorer(StageBase):
         z = np.zeros_like(e)
         local = np.zeros_like(e)
         dev = z_all[used] - self.z_mean_[used]
-        keep = np.zeros(e.shape[0], dtype=bool)
         # Dropped (constant) and degenerate indicators stay at 0.
-        informative = [j for j, n in enumerate(self.names_) if n not in self.dropped_]
-        keep[informative] = True
+        keep = self._informative()
         z[keep] = z_all[keep]
         local[used] = dev / self.sigma_[used]
         w = self.whitening_ @ dev
@@ -419,8 +420,7 @@ class CrossProjectionScorer(StageBase):
         names = self.names_
         m = e.shape[0]
         missing = np.isnan(e)
-        informative = np.array([n not in self.dropped_ for n in names], dtype=bool)
-        idx = np.flatnonzero(informative)
+        idx = np.flatnonzero(self._informative())
         used = np.asarray(self.used_, dtype=int)
         gone = missing[idx]
         # G = W (I - C)[used, informative]: Z^2 = ||G (e_I - e_bar_I)||^2 for a complete vector.
@@ -482,8 +482,7 @@ class CrossProjectionScorer(StageBase):
         used = np.asarray(self.used_, dtype=int)
         z_all = e - self.intercepts_ - _rows_times(e, self.coefficients_.T)
         dev = z_all[:, used] - self.z_mean_[used]
-        keep = np.array([n not in self.dropped_ for n in self.names_], dtype=bool)
-        z = np.where(keep, z_all, 0.0)
+        z = np.where(self._informative(), z_all, 0.0)
         local = np.zeros_like(e)
         local[:, used] = dev / self.sigma_[used]
         w = _rows_times(dev, self.whitening_.T)

@@ -401,9 +401,8 @@ class CrossProjectionScorer(StageBase):
         if not hasattr(self, "whitening_"):
             raise EstimationError("cross-projection scorer: score() called before fit()")
         e = self._transformed(_as_indicator_vector(indicators, tuple(self.names_)))
-        missing = np.isnan(e)
-        if missing.any():
-            return self._marginal_score(e, self._marginal_law(missing))
+        if np.isnan(e).any():
+            return self._marginal_score(e)
         used = np.asarray(self.used_, dtype=int)
         z_all = e - self.intercepts_ - self.coefficients_ @ e
         z = np.zeros_like(e)
@@ -416,11 +415,11 @@ class CrossProjectionScorer(StageBase):
         w = self.whitening_ @ dev
         return Scores(z=z, local=local, z2=float(w @ w), dof=self.dof_)
 
-    def _marginal_law(self, missing: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-        """(dof, available informative indicators A, H = (I - P_B) G_A): the marginal law on
-        the indicators not ``missing`` (class doc). Depends on the missing pattern only."""
+    def _marginal_score(self, e: np.ndarray) -> Scores:
+        """Scores of a transformed vector with NaN entries: the marginal law on the available ones."""
         names = self.names_
-        m = missing.shape[0]
+        m = e.shape[0]
+        missing = np.isnan(e)
         idx = np.flatnonzero(self._informative())
         used = np.asarray(self.used_, dtype=int)
         gone = missing[idx]
@@ -442,13 +441,8 @@ class CrossProjectionScorer(StageBase):
                 f"(not available: {', '.join(names[j] for j in np.flatnonzero(missing))})"
             )
         g_a = g[:, ~gone]
-        return dof, idx[~gone], g_a - basis @ (basis.T @ g_a)  # H = (I - P_B) G_A
-
-    def _marginal_score(self, e: np.ndarray, law: tuple[int, np.ndarray, np.ndarray]) -> Scores:
-        """Scores of a transformed vector with NaN entries under its ``_marginal_law``."""
-        dof, avail, h = law
-        missing = np.isnan(e)
-        d_a = e[avail] - self.e_mean_[avail]
+        h = g_a - basis @ (basis.T @ g_a)  # (I - P_B) G_A
+        d_a = e[idx[~gone]] - self.e_mean_[idx[~gone]]
         w = h @ d_a
         z = np.where(missing, np.nan, 0.0)
         local = z.copy()
@@ -457,13 +451,12 @@ class CrossProjectionScorer(StageBase):
             hh = np.sum(h * h, axis=0)
             proj = h.T @ w
             ok = hh > np.max(hh, initial=0.0) / self.max_condition
-            z[avail] = np.where(ok, proj / np.where(ok, hh, 1.0), 0.0)
-            local[avail] = np.where(ok, proj / np.sqrt(np.where(ok, hh, 1.0)), 0.0)
+            z[idx[~gone]] = np.where(ok, proj / np.where(ok, hh, 1.0), 0.0)
+            local[idx[~gone]] = np.where(ok, proj / np.sqrt(np.where(ok, hh, 1.0)), 0.0)
         else:
-            used = np.asarray(self.used_, dtype=int)
-            scored = used[~missing[used]]
-            z[avail] = e[avail]
-            local[scored] = (e[scored] - self.z_mean_[scored]) / self.sigma_[scored]
+            avail = used[~missing[used]]
+            z[idx[~gone]] = e[idx[~gone]]
+            local[avail] = (e[avail] - self.z_mean_[avail]) / self.sigma_[avail]
         return Scores(z=z, local=local, z2=float(w @ w), dof=dof)
 
     def score_many(self, indicators: np.ndarray) -> list[Scores]:
@@ -471,8 +464,7 @@ class CrossProjectionScorer(StageBase):
 
         Row-wise products (``_rows_times``), not (W, m) @ (m, m) BLAS products: a row's
         scores do not depend on the other rows of the call (bitwise reproducible). Rows
-        with NaN entries (indicators not available) are scored as by ``score``, one by one,
-        the marginal law computed once per missing pattern of the call.
+        with NaN entries (indicators not available) are scored by ``score``, one by one.
         """
         if not hasattr(self, "whitening_"):
             raise EstimationError("cross-projection scorer: score() called before fit()")
@@ -483,14 +475,8 @@ class CrossProjectionScorer(StageBase):
             full = np.flatnonzero(~incomplete)
             for i, scores in zip(full, self.score_many(e[full]) if full.size else []):
                 out[i] = scores
-            laws: dict[bytes, tuple[int, np.ndarray, np.ndarray]] = {}
             for i in np.flatnonzero(incomplete):
-                row = self._transformed(e[i])
-                missing = np.isnan(row)
-                key = missing.tobytes()
-                if key not in laws:
-                    laws[key] = self._marginal_law(missing)
-                out[i] = self._marginal_score(row, laws[key])
+                out[i] = self.score(e[i])
             return out  # type: ignore[return-value]
         e = self._transformed(e)
         used = np.asarray(self.used_, dtype=int)

@@ -1,20 +1,18 @@
 """Tests of the vsv-b plant (plugins/simulator/plant_b.py): its physics against closed
-forms and an ODE solver, its closed loop, faults, determinism, regimes and scenarios."""
+forms and an ODE solver, its faults, random streams, regimes and scenarios (what it
+shares with vsv is in test_both_simulators.py)."""
 
 from __future__ import annotations
 
-import hashlib
 import math
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
 from loopwatch.errors import ConfigError, ParamError
-from loopwatch.plugins.simulator import COLUMNS, PlantBSimulator, VsvSimulator, load_scenario, write_recordings
-from loopwatch.plugins.simulator.faults import PLANT_B_FAULT_TYPES
+from loopwatch.plugins.simulator import COLUMNS, PlantBSimulator, VsvSimulator, load_scenario
 from loopwatch.plugins.simulator.plant_b import (
     MASS,
     Controller,
@@ -22,34 +20,20 @@ from loopwatch.plugins.simulator.plant_b import (
     LoopDisturbances,
     ServoJackParameters,
     hydraulic_resonance_hz,
-    position_demand,
     run_servo_loop,
     steady_state,
 )
-from loopwatch.plugins.simulator.profile import DEFAULT_LEVELS, PLANT_B_REGIMES, corrected_speed
+from loopwatch.plugins.simulator.profile import DEFAULT_LEVELS, PLANT_B_REGIMES
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "specs" / "scenarios"
-SHORT = {"ground-idle": 40.0, "take-off": 30.0, "climb": 60.0, "cruise": 180.0, "descent": 60.0, "approach": 40.0,
-         "reverse": 20.0}
-ONSET = 200.0  # s, inside the cruise plateau of the SHORT flight (156 .. 326 s)
+from simulator_cases import ONSET, SCENARIOS, VSV_B, plateau_span
+
+short_flight = VSV_B.short_flight
 DT = 0.05
-
-
-def short_flight(fault=None, name="f"):
-    rec = {"name": name, "kind": "flight", "engine": "E1", "durations": SHORT, "cruise_altitude": 5000.0}
-    if fault is not None:
-        rec["fault"] = fault
-    return {"scenario": {"name": "t", "simulator": "vsv-b"}, "recordings": [rec]}
 
 
 @pytest.fixture(scope="module")
 def healthy():
     return PlantBSimulator().simulate(short_flight(), seed=3)[0]
-
-
-def _span(truth, name):
-    reg = next(r for r in truth["regimes"] if r["name"] == name)
-    return reg["t_start"], reg["t_end"]
 
 
 # --- physics, open loop ---------------------------------------------------------------
@@ -163,29 +147,7 @@ def test_two_substeps_agree_with_thirty_two():
     assert np.abs(a["DMD"] - b["DMD"]).max() < 1e-5
 
 
-# --- closed loop, regimes ------------------------------------------------------------------
-
-TRACKING_MEAN_BOUND = 0.02  # mm, mean error on a plateau (integral action removes bias)
-TRACKING_RMS_BOUND = 0.1  # mm, rms error on a plateau (LVDT noise 0.02 mm + excitation)
-
-
-@pytest.mark.parametrize("kind", ["flight", "ground-test"])
-def test_healthy_loop_tracks_its_own_schedule_on_plateaus(kind):
-    rec = {"name": "r", "kind": kind, "durations": SHORT} if kind == "flight" else {"name": "r", "kind": kind, "plateau": 60.0}
-    r = PlantBSimulator().simulate({"scenario": {"simulator": "vsv-b"}, "recordings": [rec]}, seed=5)[0]
-    d = r.data
-    demand = position_demand(corrected_speed(d["N2"].to_numpy(), d["T_AMB"].to_numpy()))
-    err = demand - d["LVDT"].to_numpy()
-    checked = 0
-    for reg in r.truth["regimes"]:
-        m = ((d["time"] >= reg["t_start"]) & (d["time"] <= reg["t_end"])).to_numpy()
-        if m.sum() < 100:
-            continue
-        checked += 1
-        assert abs(err[m].mean()) < TRACKING_MEAN_BOUND, reg
-        assert np.sqrt((err[m] ** 2).mean()) < TRACKING_RMS_BOUND, reg
-    assert checked >= (5 if kind == "flight" else 4)
-
+# --- regimes ---------------------------------------------------------------------------------
 
 def _plateau_levels(recording):
     d = recording.data
@@ -222,25 +184,7 @@ def test_columns_units_and_truth(healthy):
     assert t["fault"] == "none" and t["signal"] is None and set(t["physical"]) >= {"Kq", "Fc", "tau_sv", "i_null"}
 
 
-def test_engines_differ_and_an_engine_keeps_its_parameters():
-    sim = PlantBSimulator()
-    assert sim.engine_parameters("E1", 0) == sim.engine_parameters("E1", 0)
-    assert sim.engine_parameters("E1", 0) != sim.engine_parameters("E2", 0)
-    assert PlantBSimulator(engine_spread=0.0).engine_parameters("E2", 7) == ServoJackParameters()
-
-
-# --- determinism ----------------------------------------------------------------------------
-
-@pytest.mark.parametrize("fmt", ["csv", "parquet"])
-def test_same_seed_gives_same_bytes_and_other_seed_other_data(tmp_path, fmt):
-    scenario = short_flight({"type": "friction", "onset": 100.0})
-    sim = PlantBSimulator()
-    a = write_recordings(sim.simulate(scenario, 11), tmp_path / "a", fmt=fmt)
-    b = write_recordings(sim.simulate(scenario, 11), tmp_path / "b", fmt=fmt)
-    assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in a] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in b]
-    c = sim.simulate(scenario, 12)[0].data
-    assert not np.array_equal(c["LVDT"].to_numpy(), sim.simulate(scenario, 11)[0].data["LVDT"].to_numpy())
-
+# --- random streams ----------------------------------------------------------------------------
 
 def test_its_random_streams_are_not_the_vsv_simulators(healthy):
     vsv = VsvSimulator().simulate(short_flight(), seed=3)[0]  # the same scenario, name and seed
@@ -249,33 +193,6 @@ def test_its_random_streams_are_not_the_vsv_simulators(healthy):
 
 # --- faults ---------------------------------------------------------------------------------
 
-AFFECTED = {
-    "position-error": ["LVDT"], "command-error": ["DMD"], "both-error": ["LVDT", "DMD"],
-    "position-noise": ["LVDT", "DMD"], "command-noise": ["DMD"], "both-noise": ["LVDT", "DMD"],
-    "leakage": ["DMD"], "gain-loss": ["DMD"], "damping": ["DMD"], "stiffness": ["DMD"], "friction": ["LVDT", "DMD"],
-    "lvdt-bias": ["DMD"], "lvdt-drift": ["DMD"], "lvdt-noise": ["LVDT"], "stuck": ["LVDT", "DMD"],
-    "command-gain": ["DMD"], "command-bias": ["DMD"], "servo-valve-null-bias": ["DMD"],
-}
-CONTEXT = ["time", "N1", "N2", "PS3", "WFM", "ALT", "T_AMB"]
-
-
-def test_every_fault_type_is_tested():
-    assert set(AFFECTED) == set(PLANT_B_FAULT_TYPES) - {"none"}
-
-
-@pytest.mark.parametrize("fault_type", sorted(AFFECTED))
-def test_fault_leaves_the_run_bitwise_healthy_before_onset_and_changes_its_signal_after(healthy, fault_type):
-    r = PlantBSimulator().simulate(short_flight({"type": fault_type, "severity": 0.5, "onset": ONSET}), seed=3)[0]
-    d, h = r.data, healthy.data
-    before = (h["time"] < ONSET).to_numpy()
-    np.testing.assert_array_equal(d.to_numpy()[before], h.to_numpy()[before])
-    for col in CONTEXT:  # faults act on the loop only, never on the engine context
-        np.testing.assert_array_equal(d[col].to_numpy(), h[col].to_numpy())
-    for col in AFFECTED[fault_type]:
-        assert not np.array_equal(d[col].to_numpy()[~before], h[col].to_numpy()[~before]), col
-    assert r.truth["fault"] == fault_type and r.truth["onset_time"] == ONSET and r.truth["signal"]
-
-
 @pytest.mark.parametrize("fault_type, sign", [("command-bias", -1.0), ("servo-valve-null-bias", 1.0)])
 def test_current_faults_shift_the_recorded_command_by_their_size_once_the_integrator_settles(healthy, fault_type, sign):
     # The PI integrator cancels a driver offset b (u shifts by -b / gain) or a null shift
@@ -283,7 +200,7 @@ def test_current_faults_shift_the_recorded_command_by_their_size_once_the_integr
     ramp = 30.0
     r = PlantBSimulator().simulate(short_flight({"type": fault_type, "severity": 0.25, "onset": ONSET, "ramp": ramp}), 3)[0]
     t = r.data["time"].to_numpy()
-    _, end = _span(healthy.truth, "cruise")
+    _, end = plateau_span(healthy.truth, "cruise")
     held = (t >= ONSET + ramp + 30.0) & (t <= end)
     shift = (r.data["DMD"].to_numpy() - healthy.data["DMD"].to_numpy())[held]
     gain = r.truth["physical"]["command_gain"]
@@ -293,7 +210,7 @@ def test_current_faults_shift_the_recorded_command_by_their_size_once_the_integr
 def test_friction_increase_makes_the_loop_hunt(healthy):
     r = PlantBSimulator().simulate(short_flight({"type": "friction", "severity": 0.5, "onset": ONSET}), 3)[0]
     t = r.data["time"].to_numpy()
-    _, end = _span(healthy.truth, "cruise")
+    _, end = plateau_span(healthy.truth, "cruise")
     late = (t >= ONSET + 30.0) & (t <= end)
     assert np.std(r.data["DMD"].to_numpy()[late]) > 2 * np.std(healthy.data["DMD"].to_numpy()[late])
 
@@ -302,7 +219,7 @@ def test_lvdt_bias_is_a_transducer_fault_the_loop_cancels_on_the_reading(healthy
     r = PlantBSimulator(noise_scale=0.0).simulate(short_flight({"type": "lvdt-bias", "severity": 0.1, "onset": ONSET}), 3)[0]
     h = PlantBSimulator(noise_scale=0.0).simulate(short_flight(), 3)[0]
     t = r.data["time"].to_numpy()
-    late = (t >= ONSET + 30.0) & (t <= _span(healthy.truth, "cruise")[1])
+    late = (t >= ONSET + 30.0) & (t <= plateau_span(healthy.truth, "cruise")[1])
     # The reading tracks the demand again; the true jack (and so the command) moved.
     assert np.abs(r.data["LVDT"].to_numpy()[late] - h.data["LVDT"].to_numpy()[late]).mean() < 0.01
     assert np.abs(r.data["DMD"].to_numpy()[late] - h.data["DMD"].to_numpy()[late]).mean() > 0.02
@@ -354,7 +271,7 @@ def test_physical_faults_scenario_has_every_physical_fault_with_onset_in_cruise(
                 "stuck", "command-gain", "command-bias", "servo-valve-null-bias"}
     assert set(faults) == physical
     truth = PlantBSimulator().simulate({"scenario": {"simulator": "vsv-b"}, "recordings": [{"name": "f"}]}, 0)[0].truth
-    start, end = _span(truth, "cruise")
+    start, end = plateau_span(truth, "cruise")
     for ftype, rec in faults.items():
         assert rec["durations"] == dict(PLANT_B_REGIMES.flight_durations), ftype  # the default flight
         assert start < rec["fault"]["onset"] < end - 600.0, ftype  # the 600 s ramps end inside cruise

@@ -1,9 +1,7 @@
-"""Tests of the VSV loop simulator: physics, closed loop, faults, determinism, scenarios."""
+"""Tests of the VSV loop simulator: physics, profile, faults, scenarios (what it shares
+with vsv-b is in test_both_simulators.py)."""
 
 from __future__ import annotations
-
-import hashlib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,22 +9,12 @@ from hypothesis import given, settings, strategies as st
 from scipy.signal import lsim
 
 from loopwatch.errors import ConfigError, ParamError
-from loopwatch.plugins.simulator import COLUMNS, VsvSimulator, load_scenario, write_recordings
-from loopwatch.plugins.simulator.faults import FAULT_TYPES
-from loopwatch.plugins.simulator.fadec import position_demand
+from loopwatch.plugins.simulator import COLUMNS, VsvSimulator, load_scenario
 from loopwatch.plugins.simulator.jack import JackParameters, continuous_state_space, discretise, eq1_coefficients
-from loopwatch.plugins.simulator.profile import corrected_speed
 
-SCENARIOS = Path(__file__).resolve().parents[2] / "specs" / "scenarios"
-SHORT = {"ground-idle": 40.0, "take-off": 30.0, "climb": 60.0, "cruise": 120.0, "descent": 60.0, "approach": 40.0, "reverse": 20.0}
-ONSET = 200.0  # s, inside the climb plateau of the SHORT flight
+from simulator_cases import ONSET, SCENARIOS, VSV, plateau_span
 
-
-def short_flight(fault=None, name="f"):
-    rec = {"name": name, "kind": "flight", "engine": "E1", "durations": SHORT, "cruise_altitude": 5000.0}
-    if fault is not None:
-        rec["fault"] = fault
-    return {"scenario": {"name": "t"}, "recordings": [rec]}
+SHORT, short_flight = VSV.short, VSV.short_flight
 
 
 @pytest.fixture(scope="module")
@@ -78,32 +66,7 @@ def test_sample_rate_does_not_change_the_continuous_step_response():
     assert t_end == 80 / 20
 
 
-# --- closed loop and profile ------------------------------------------------------------
-
-TRACKING_MEAN_BOUND = 0.02  # mm, mean error on a plateau (integral action removes bias)
-TRACKING_RMS_BOUND = 0.1  # mm, rms error on a plateau (LVDT noise 0.02 mm + excitation)
-
-
-@pytest.mark.parametrize("kind", ["flight", "ground-test"])
-def test_healthy_loop_tracks_the_schedule_on_plateaus(kind):
-    rec = {"name": "r", "kind": kind, "durations": SHORT} if kind == "flight" else {"name": "r", "kind": kind, "plateau": 60.0}
-    r = VsvSimulator().simulate({"recordings": [rec]}, seed=5)[0]
-    d = r.data
-    demand = position_demand(corrected_speed(d["N2"].to_numpy(), d["T_AMB"].to_numpy()))
-    err = demand - d["LVDT"].to_numpy()
-    checked = 0
-    for reg in r.truth["regimes"]:
-        m = ((d["time"] >= reg["t_start"]) & (d["time"] <= reg["t_end"])).to_numpy()
-        if m.sum() < 100:
-            continue
-        checked += 1
-        assert abs(err[m].mean()) < TRACKING_MEAN_BOUND, reg
-        assert np.sqrt((err[m] ** 2).mean()) < TRACKING_RMS_BOUND, reg
-        n2 = d["N2"].to_numpy()[m]
-        level = n2.mean()
-        assert np.abs(n2 - level).max() < 0.005 * level  # plateau within +/-0.5 %
-    assert checked >= 5
-
+# --- profile ------------------------------------------------------------------------------
 
 def test_columns_units_and_time_axis(healthy):
     d = healthy.data
@@ -119,58 +82,7 @@ def test_columns_units_and_time_axis(healthy):
     assert [r["name"] for r in t["regimes"]][:4] == ["ground-idle", "take-off", "climb", "cruise"]
 
 
-def test_engines_differ_and_an_engine_keeps_its_parameters():
-    sim = VsvSimulator()
-    assert sim.engine_parameters("E1", 0) == sim.engine_parameters("E1", 0)
-    assert sim.engine_parameters("E1", 0) != sim.engine_parameters("E2", 0)
-    assert VsvSimulator(engine_spread=0.0).engine_parameters("E2", 7) == JackParameters()
-
-
-# --- determinism ------------------------------------------------------------------------
-
-def _digest(paths):
-    return [hashlib.sha256(p.read_bytes()).hexdigest() for p in paths]
-
-
-@pytest.mark.parametrize("fmt", ["csv", "parquet"])
-def test_same_seed_gives_same_bytes_and_other_seed_other_data(tmp_path, fmt):
-    scenario = short_flight({"type": "leakage", "onset": 100.0})
-    sim = VsvSimulator()
-    a = write_recordings(sim.simulate(scenario, 11), tmp_path / "a", fmt=fmt)
-    b = write_recordings(sim.simulate(scenario, 11), tmp_path / "b", fmt=fmt)
-    assert [p.name for p in a] == [f"f.{fmt}", "truth.json"]
-    assert _digest(a) == _digest(b)
-    c = sim.simulate(scenario, 12)[0].data
-    assert not np.array_equal(c["LVDT"].to_numpy(), sim.simulate(scenario, 11)[0].data["LVDT"].to_numpy())
-
-
 # --- faults -----------------------------------------------------------------------------
-
-AFFECTED = {
-    "position-error": ["LVDT"], "command-error": ["DMD"], "both-error": ["LVDT", "DMD"],
-    "leakage": ["DMD"], "gain-loss": ["DMD"], "damping": ["DMD"], "stiffness": ["DMD"],
-    "lvdt-bias": ["LVDT"], "lvdt-drift": ["LVDT"], "lvdt-noise": ["LVDT"], "stuck": ["LVDT", "DMD"],
-    "position-noise": ["LVDT", "DMD"], "command-noise": ["DMD"], "both-noise": ["LVDT", "DMD"],
-}
-CONTEXT = ["time", "N1", "N2", "PS3", "WFM", "ALT", "T_AMB"]
-
-
-def test_every_fault_type_is_tested():
-    assert set(AFFECTED) == set(FAULT_TYPES) - {"none"}
-
-
-@pytest.mark.parametrize("fault_type", sorted(AFFECTED))
-def test_fault_leaves_the_run_bitwise_healthy_before_onset_and_changes_its_signal_after(healthy, fault_type):
-    r = VsvSimulator().simulate(short_flight({"type": fault_type, "severity": 0.5, "onset": ONSET}), seed=3)[0]
-    d, h = r.data, healthy.data
-    before = (h["time"] < ONSET).to_numpy()
-    np.testing.assert_array_equal(d.to_numpy()[before], h.to_numpy()[before])
-    for col in CONTEXT:  # faults act on the loop only, never on the engine context
-        np.testing.assert_array_equal(d[col].to_numpy(), h[col].to_numpy())
-    for col in AFFECTED[fault_type]:
-        assert not np.array_equal(d[col].to_numpy()[~before], h[col].to_numpy()[~before]), col
-    assert r.truth["fault"] == fault_type and r.truth["onset_time"] == ONSET and r.truth["signal"]
-
 
 def test_command_error_is_a_recording_error_and_does_not_move_the_jack(healthy):
     r = VsvSimulator().simulate(short_flight({"type": "command-error", "severity": 0.1, "onset": ONSET, "ramp": 60.0}), 3)[0]
@@ -179,14 +91,9 @@ def test_command_error_is_a_recording_error_and_does_not_move_the_jack(healthy):
     np.testing.assert_allclose(diff[-1], 0.1 * r.truth["error_scale"]["command"], rtol=1e-9)
 
 
-def _span(truth, name):
-    reg = next(r for r in truth["regimes"] if r["name"] == name)
-    return reg["t_start"], reg["t_end"]
-
-
 def test_noise_faults_are_scaled_by_the_healthy_signal_std_over_the_onset_regime(healthy):
     t = healthy.data["time"].to_numpy()
-    a, b = _span(healthy.truth, "cruise")
+    a, b = plateau_span(healthy.truth, "cruise")
     assert a <= ONSET <= b  # ONSET lies inside the SHORT flight's cruise plateau
     span = (t >= a) & (t <= b)
     for fault_type in ("position-noise", "command-noise", "both-noise"):

@@ -31,6 +31,7 @@ class VsvSimulator(LoopSimulator):
 
     stage_name = "vsv"
     fault_types = _faults.FAULT_TYPES
+    regimes = VSV_REGIMES
 
     def __init__(
         self,
@@ -65,7 +66,7 @@ class VsvSimulator(LoopSimulator):
     def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
         dt = 1.0 / fs
         params = self.engine_parameters(rec["engine"], seed)
-        inputs = draw_inputs(rec, seed, fs, catalogue=VSV_REGIMES, excitation=float(self.excitation),
+        inputs = draw_inputs(rec, seed, fs, catalogue=self.regimes, excitation=float(self.excitation),
                              noise_scale=float(self.noise_scale))
         time, noise, n = inputs.time, inputs.noise, inputs.n
         # The FADEC schedules on its own (measured) N2 and temperature.

@@ -228,10 +228,31 @@ def refuse_unsupported_faults(
             )
 
 
+def refuse_unknown_regimes(recordings: list[Mapping[str, Any]], catalogue: RegimeCatalogue, simulator: str) -> None:
+    """Raise ConfigError for the first recording that needs a regime this simulator's
+    plant does not have (a ground-test plateau it cannot hold, a flight plateau it has no
+    level or duration for): another simulator's scenario must be refused by name, not
+    crash inside the profile."""
+    known = set(catalogue.names)
+    for rec in recordings:
+        if rec["kind"] == "ground-test":
+            needed = list(rec.get("regimes") or catalogue.ground_test_regimes)
+        else:
+            needed = list(catalogue.flight_regimes)
+        have = known if rec["kind"] == "ground-test" else set(rec["levels"]) & set(rec["durations"])
+        missing = [r for r in needed if r not in have]
+        if missing:
+            raise ConfigError(
+                f"recording {rec['name']!r}: the {simulator} simulator has no regime {missing[0]!r} "
+                f"(its regimes: {', '.join(catalogue.names)}); is the scenario's simulator key right?"
+            )
+
+
 class LoopSimulator:
     """Base of the simulator stages: the parameter checks every loop has and ``simulate``.
 
-    A subclass sets ``stage_name`` and ``fault_types`` (the types it models), stores its
+    A subclass sets ``stage_name``, ``fault_types`` (the types it models) and ``regimes``
+    (its plant's RegimeCatalogue), stores its
     keyword parameters in ``__init__`` (at least those of loop_parameter_checks), and
     defines ``engine_parameters(engine, seed)`` and ``_simulate_one(rec, seed, fs)``, one
     recording of the normalised scenario at the sample rate fs.
@@ -240,6 +261,7 @@ class LoopSimulator:
     stage_kind = "simulator"
     stage_name: ClassVar[str]
     fault_types: ClassVar[tuple[str, ...]]
+    regimes: ClassVar[RegimeCatalogue]
 
     def check_params(self) -> None:
         """Raise ParamError for the first parameter out of its domain."""
@@ -259,6 +281,7 @@ class LoopSimulator:
         fs = float(sc["scenario"]["sample_rate"] or self.sample_rate)
         recordings = expand_recordings(sc)
         refuse_unsupported_faults(recordings, self.fault_types, self.stage_name)
+        refuse_unknown_regimes(recordings, self.regimes, self.stage_name)
         return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
 
     def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:

@@ -353,6 +353,7 @@ class PlantBSimulator(LoopSimulator):
 
     stage_name = STAGE_NAME
     fault_types = _faults.PLANT_B_FAULT_TYPES
+    regimes = PLANT_B_REGIMES
 
     def __init__(
         self,
@@ -405,7 +406,7 @@ class PlantBSimulator(LoopSimulator):
     def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
         dt = 1.0 / fs
         params = self.engine_parameters(rec["engine"], seed)
-        inputs = draw_inputs(rec, seed, fs, catalogue=PLANT_B_REGIMES, excitation=float(self.excitation),
+        inputs = draw_inputs(rec, seed, fs, catalogue=self.regimes, excitation=float(self.excitation),
                              noise_scale=float(self.noise_scale), salt=SALT)
         time, noise, n, ps3 = inputs.time, inputs.noise, inputs.n, inputs.context["PS3"]
         demand = position_demand(corrected_speed(inputs.measured["N2"], inputs.measured["T_AMB"]))

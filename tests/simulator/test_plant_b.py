@@ -284,3 +284,12 @@ def test_the_scenario_key_selects_vsv_b_through_the_registry():
     recs = simulate_scenario(read_scenario(SCENARIOS / "plant-b-ground-test.toml"), None, get_registry())
     assert [r.name for r in recs] == ["ground-E1"]
     assert "Kq" in recs[0].truth["physical"]  # the vsv-b actuator, not vsv's jack
+
+
+def test_a_vsv_b_scenario_given_to_the_vsv_simulator_is_refused_naming_the_regime():
+    from loopwatch.errors import ConfigError
+    from loopwatch.plugins.simulator import VsvSimulator, load_scenario
+
+    scenario = load_scenario(SCENARIOS / "plant-b-ground-test.toml")
+    with pytest.raises(ConfigError, match=r"the vsv simulator has no regime 'part-load-low'"):
+        VsvSimulator().simulate(scenario, 0)

@@ -903,7 +903,7 @@ class _Windows(Sequence):
             return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
         w = self.span.slice(s, s + n)
         if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:])
+            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
         return w
 
 

@@ -19,6 +19,11 @@ class SignalBlock:
     ``y`` has shape (n,), ``x`` (n, k) in the order of ``input_names``, ``context``
     (n, c) in the order of ``context_names``. ``start`` is the index of the first sample
     in its recording, ``t0`` its time in seconds, ``dt`` the sampling period.
+
+    ``level`` (1 + k,) is what a centring normaliser subtracted from each signal (y, then
+    x_j in order) to centre the block: the block's operating point in normalised units,
+    so ``y + level[0]`` is the un-centred signal. None when nothing was subtracted (a raw
+    or a sample-wise normalised block); a slice keeps it (it is the block's constant).
     """
 
     y: np.ndarray
@@ -31,6 +36,7 @@ class SignalBlock:
     t0: float = 0.0
     dt: float = 1.0
     recording: str = ""
+    level: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         y = np.asarray(self.y, dtype=float)
@@ -61,6 +67,16 @@ class SignalBlock:
             if r.shape != y.shape:
                 raise ValueError(f"SignalBlock.regime_signal must have shape {y.shape}, got {r.shape}")
             object.__setattr__(self, "regime_signal", r)
+        if self.level is not None:
+            lv = np.asarray(self.level, dtype=float)
+            if lv.shape != (1 + x.shape[1],):
+                raise ValueError(f"SignalBlock.level must have shape ({1 + x.shape[1]},), got {lv.shape}")
+            object.__setattr__(self, "level", lv)
+
+    def uncentred(self) -> np.ndarray:
+        """(n, 1 + k) signals y, x_j with the centring constant ``level`` added back."""
+        out = np.column_stack([self.y, self.x])
+        return out if self.level is None else out + self.level
 
     def __len__(self) -> int:
         return self.y.shape[0]
@@ -82,6 +98,7 @@ class SignalBlock:
             t0=self.t0 + start * self.dt,
             dt=self.dt,
             recording=self.recording,
+            level=self.level,
         )
 
     def replace(self, **changes: Any) -> "SignalBlock":

@@ -194,15 +194,19 @@ class _AffineNormaliser(StageBase):
         ctx = self._context_columns(block, self.context_used_)
         out = (self._residuals(self._signals(block), ctx) - self.mean_) / self.scale_
         names = (OUTPUT_NAME,) + tuple(self.input_names_)
+        level = None
         if getattr(self, "center", False) and out.shape[0]:
             # Local models describe deviations around the block's operating point (the
             # paper's "stabilise the process around some stationary point"): the ARX has
             # no intercept, so a level offset between ground test and flight (altitude,
             # temperature, schedule) would otherwise be read as a change of dynamics.
-            out = out - out.mean(axis=0)
+            level = out.mean(axis=0)
+            out = out - level
         for sname in self.constant_:
             out[:, names.index(sname)] = 0.0
-        return block.replace(y=np.ascontiguousarray(out[:, 0]), x=np.ascontiguousarray(out[:, 1:]))
+            if level is not None:
+                level[names.index(sname)] = 0.0
+        return block.replace(y=np.ascontiguousarray(out[:, 0]), x=np.ascontiguousarray(out[:, 1:]), level=level)
 
 
 class ContextRegression(_AffineNormaliser):

@@ -41,6 +41,19 @@ def test_transform_is_sample_wise_up_to_one_offset_per_block_and_signal(stage, c
     np.testing.assert_allclose(dx, np.broadcast_to(dx[0], dx.shape), rtol=0, atol=1e-10)
 
 
+def test_uncentred_transform_is_sample_wise_so_the_level_is_the_constant_removed(stage, calibration_blocks, window):
+    # A normaliser that centres a block says what it subtracted (SignalBlock.level), so
+    # an indicator can read a window's operating point: with it added back, the transform
+    # of a slice is the slice of the transform, sample by sample.
+    stage.fit(calibration_blocks)
+    whole = stage.transform(window)
+    part = stage.transform(window.slice(137, 521))
+    for out in (whole, part):
+        assert out.level is None or out.level.shape == (1 + window.k,)
+    # Tolerance as above: a different summation order in the block means only.
+    np.testing.assert_allclose(part.uncentred(), whole.uncentred()[137:521], rtol=0, atol=1e-10)
+
+
 def test_transform_is_deterministic_and_clone_fits_identically(stage, calibration_blocks, window):
     twin = clone(stage)
     stage.fit(calibration_blocks)

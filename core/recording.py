@@ -129,11 +129,13 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
         return _read_mat(path, signals)
     try:
         if lower.endswith((".parquet", ".pq")):
-            try:
-                return pd.read_parquet(path)
-            except Exception as exc:  # pyarrow raises many types for damaged files
-                raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {exc}") from None
+            return _read_parquet(path)
         sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+        # The header as written: pandas renames a second 'LVDT' to 'LVDT.1', and the first
+        # copy would then be used silently.
+        header = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False,
+                             na_filter=False).iloc[0].tolist()
+        _refuse_duplicated_columns(path, [str(c) for c in header])
         # Read as text first so a bad cell can be reported with its row, not coerced.
         frame = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False)
     except DataError:
@@ -143,10 +145,48 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: file has no header and no data") from None
     except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV (truncated file?): {exc}") from None
+        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
     except (OSError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read: {exc}") from None
+        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
     return frame
+
+
+def excerpt(value: Any, limit: int = 40) -> str:
+    """``value`` as one short line for an error message: its repr for a string cell,
+    its text otherwise, cut to ``limit`` characters (a 1 GB cell or a multi-line
+    exception must not become the message)."""
+    text = repr(value) if isinstance(value, str) else " ".join(str(value).split())
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _refuse_duplicated_columns(label: Any, columns: list[str]) -> None:
+    """One DataError naming the first column written twice and where (columns from 1)."""
+    seen: dict[str, int] = {}
+    for i, c in enumerate(columns):
+        if c in seen:
+            count = columns.count(c)
+            raise DataError(f"{label}: column {excerpt(c)} appears {count} times in the header (columns "
+                            f"{seen[c] + 1} and {i + 1}); rename the copies: loopwatch does not guess which "
+                            "one holds the signal")
+        seen[c] = i
+
+
+def _read_parquet(path: Path) -> Any:
+    """A Parquet file as a DataFrame; duplicated column names are refused first (pyarrow
+    cannot select a column written twice, and says so in one line per column)."""
+    import pyarrow.parquet as pq
+
+    try:
+        names = list(pq.read_schema(path).names)
+    except Exception as exc:  # pyarrow raises many types for damaged files
+        raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {excerpt(exc, 200)}") from None
+    _refuse_duplicated_columns(path, [str(n) for n in names])
+    import pandas as pd
+
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:
+        raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {excerpt(exc, 200)}") from None
 
 
 def _read_mat(path: Path, signals: SignalsConfig) -> Any:
@@ -223,7 +263,7 @@ def _column_to_float(frame: Any, column: str, label: str) -> np.ndarray:
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{label}: column {column!r}, row {row + 1}: not a number: {series.iloc[row]!r}"
+            f"{label}: column {column!r}, row {row + 1}: not a number: {excerpt(series.iloc[row])}"
             + (f" ({int(bad.sum())} such cells)" if bad.sum() > 1 else "")
         )
     return values.to_numpy(dtype=float)
@@ -233,18 +273,18 @@ def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: 
     """Validate a DataFrame against the signals mapping and split it into usable parts."""
     label = source
     columns = [str(c) for c in frame.columns]
-    dup = sorted({c for c in columns if columns.count(c) > 1})
-    if dup:
-        raise DataError(f"{label}: duplicated column name(s) {', '.join(map(repr, dup))}")
+    _refuse_duplicated_columns(label, columns)
     missing = [c for c in signals.columns() if c not in columns]
     if missing:
         hints = []
         for c in missing:
             close = difflib.get_close_matches(c, columns, n=1, cutoff=0.5)
-            hints.append(f"{c!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-        raise DataError(
-            f"{label}: missing column(s) {', '.join(hints)}; the file has: {', '.join(columns)}"
-        )
+            hints.append(f"{c!r}" + (f" (did you mean {excerpt(close[0])}?)" if close else ""))
+        # Each name cut short, at most 30 of them: the header of a file that is not a
+        # recording must not be copied whole into the message (and from there into reports).
+        has = ", ".join(c if len(c) <= 40 else f"{c[:40]}..." for c in columns[:30])
+        more = f" ... ({len(columns)} columns)" if len(columns) > 30 else ""
+        raise DataError(f"{label}: missing column(s) {', '.join(hints)}; the file has: {has}{more}")
     n = len(frame)
     if n == 0:
         raise DataError(f"{label}: no data rows")

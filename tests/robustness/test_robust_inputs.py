@@ -220,3 +220,73 @@ def test_frozen_input_in_the_ground_test_is_calibrated_or_refused_with_a_named_e
         assert str(exc)
     else:
         assert cal.regimes
+
+
+# ------------------------------------------------------------------ issue 17, item 3: duplicated column names
+
+
+def _with_duplicated_column(demo, column="LVDT"):
+    frame = demo.flight.copy()
+    frame.insert(3, column, frame[column] * 0.0, allow_duplicates=True)  # a second, different copy
+    return frame
+
+
+def _duplicated_files(demo, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    frame = _with_duplicated_column(demo)
+    csv = tmp_path / "dup.csv"
+    frame.to_csv(csv, index=False, float_format="%.9g")
+    gz = tmp_path / "dup.csv.gz"
+    frame.to_csv(gz, index=False, float_format="%.9g")
+    parquet = tmp_path / "dup.parquet"  # pandas refuses to write it; pyarrow does not
+    pq.write_table(pa.Table.from_arrays([pa.array(frame.iloc[:, i].to_numpy()) for i in range(frame.shape[1])],
+                                        names=[str(c) for c in frame.columns]), parquet)
+    return {"csv": csv, "csv.gz": gz, "parquet": parquet}
+
+
+@pytest.mark.parametrize("kind", ["csv", "csv.gz", "parquet"])
+def test_duplicated_column_name_is_refused_naming_the_column_and_both_positions(demo, tmp_path, kind):
+    """pandas would rename the second CSV copy 'LVDT.1' and use the first: a healthy flight
+    then alarmed in 1257 windows. The header as written is checked instead."""
+    path = _duplicated_files(demo, tmp_path)[kind]
+    with pytest.raises(DataError) as info:
+        _load(demo, path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: column 'LVDT' appears 2 times") and "columns 4 and 8" in msg
+    assert "\n" not in msg
+
+
+@pytest.mark.parametrize("command", ["monitor", "calibrate"])
+@pytest.mark.parametrize("kind", ["csv", "parquet"])
+def test_duplicated_column_name_exits_2_with_one_line_and_writes_nothing(demo, tmp_path, capsys, kind, command):
+    path = _duplicated_files(demo, tmp_path)[kind]
+    run = _monitor_cli if command == "monitor" else _calibrate_cli
+    assert_one_line_error(capsys, run(demo, tmp_path, path), str(path), "'LVDT'", "appears 2 times")
+    assert not (tmp_path / "out.csv").exists() and not (tmp_path / "c.lwcal").exists()
+
+
+def test_a_column_really_named_like_a_pandas_copy_is_not_taken_for_a_duplicate(demo, tmp_path):
+    frame = demo.flight.copy()
+    frame["LVDT.1"] = 0.0
+    rec = _load(demo, _write(demo, tmp_path, frame))
+    np.testing.assert_array_equal(rec.y, demo.flight["LVDT"].to_numpy())
+
+
+def test_a_huge_bad_cell_is_quoted_as_a_short_excerpt(demo, tmp_path):
+    frame = demo.flight.astype({"PS3": object}).copy()
+    frame.loc[41, "PS3"] = "x" * 100_000
+    with pytest.raises(DataError) as info:
+        _load(demo, _write(demo, tmp_path, frame))
+    msg = str(info.value)
+    assert "row 42" in msg and "(100002 characters)" in msg and len(msg) < 300
+
+
+def test_a_file_that_is_not_a_recording_is_not_copied_into_the_missing_column_message(demo, tmp_path):
+    path = tmp_path / "secret.csv"
+    path.write_text(",".join(f"secret-{i}-{'s' * 60}" for i in range(100)) + "\n1\n")
+    with pytest.raises(DataError) as info:
+        _load(demo, path)
+    msg = str(info.value)
+    assert "missing column" in msg and "(100 columns)" in msg and "secret-30" not in msg and len(msg) < 2500

@@ -13,6 +13,7 @@
     hop = 20                        # Delta t, in samples
     settle = 30.0                   # s a regime must have held before its windows count
     domain_margin = 50.0            # skip a window as a unit error beyond this many spans
+    confirm = { windows = 3, of = 5 }   # alarm on 3 exceedances in 5 scored windows (default: none)
 
     [calibration]
     score_windows = "ground"        # learn the scorer on ground-test windows, or "online"
@@ -39,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from loopwatch.confirmation import AlarmConfirmation
 from loopwatch.errors import ConfigError, PluginError
 
 PIPELINE_STAGES: tuple[str, ...] = (
@@ -52,7 +54,8 @@ PIPELINE_STAGES: tuple[str, ...] = (
 
 _SECTIONS = ("signals", "monitor", "calibration", "pipeline")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
-_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin")
+_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm")
+_CONFIRM_KEYS = ("windows", "of")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
 
 # M of the skip rule "not a physical value" (loopwatch.monitor._domain_bounds): a sample
@@ -110,6 +113,8 @@ class PipelineConfig:
     indicators: tuple[Mapping[str, Any], ...]
     settle: float = 0.0
     domain_margin: float = DEFAULT_DOMAIN_MARGIN
+    #: s of n alarm confirmation (loopwatch.confirmation); None: every exceedance alarms.
+    confirm: AlarmConfirmation | None = None
     score_windows: str = "ground"
     online_windows: int = 100
     raw: Mapping[str, Any] = field(default_factory=dict)
@@ -199,11 +204,14 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"expected a number of calibration spans >= 0 (default {DEFAULT_DOMAIN_MARGIN:g}; "
                    f"inf never skips), got {domain_margin!r}")
 
+    confirm = _confirmation(mon, fail)
+
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
     score_windows = cal.get("score_windows", "ground")
-    if score_windows not in ("ground", "online"):
-        raise fail("calibration.score_windows", f"expected 'ground' or 'online', got {score_windows!r}")
+    if score_windows not in ("ground", "held-out", "online"):
+        raise fail("calibration.score_windows",
+                   f"expected 'ground', 'held-out' or 'online', got {score_windows!r}")
     online_windows = _positive_int(cal, "online_windows", "calibration", fail, default=100)
 
     pipe = raw["pipeline"]
@@ -237,6 +245,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         hop=hop,
         settle=float(settle),
         domain_margin=float(domain_margin),
+        confirm=confirm,
         stages=stages,
         indicators=tuple(indicators),
         score_windows=score_windows,
@@ -273,6 +282,26 @@ def build_stages(config: PipelineConfig, registry: Any) -> Stages:
     except PluginError as exc:
         raise ConfigError(f"{config.source}: {exc}") from None
     return Stages(indicators=indicators, **built)
+
+
+def _confirmation(mon: Mapping[str, Any], fail: Any) -> AlarmConfirmation | None:
+    """``monitor.confirm = { windows = s, of = n }``: s exceedances among n scored windows."""
+    if "confirm" not in mon:
+        return None
+    spec = mon["confirm"]
+    if not isinstance(spec, Mapping):
+        raise fail("monitor.confirm", f"expected a table {{ windows = s, of = n }} (alarm on s exceedances among "
+                                      f"n scored windows), got {spec!r}")
+    _refuse_unknown(spec, _CONFIRM_KEYS, "monitor.confirm", fail)
+    for key in _CONFIRM_KEYS:
+        if key not in spec:
+            raise fail(f"monitor.confirm.{key}", "missing (give both: { windows = s, of = n })")
+    s = _positive_int(spec, "windows", "monitor.confirm", fail, default=1)
+    n = _positive_int(spec, "of", "monitor.confirm", fail, default=1)
+    if s > n:
+        raise fail("monitor.confirm.windows", f"{s} exceedances cannot be found among of = {n} windows; "
+                                              f"expected windows <= of")
+    return AlarmConfirmation(s, n)
 
 
 def _refuse_unknown(table: Mapping[str, Any], valid: tuple[str, ...], where: str, fail: Any) -> None:

@@ -6,7 +6,10 @@ For each window [t-N+1, t]:
   3. calibration-domain check on the raw signals (a unit error is not scored);
   4. normalise with the regime's normaliser; local model from the regime's tracker;
   5. indicators vs the regime's reference; ``scorer.score`` -> z_j, z~_j, Z^2;
-  6. ``alarm_rule.decide(scores, Q_FR)``: Q_FR x Z^2 against the threshold.
+  6. ``alarm_rule.decide(scores, Q_FR)``: Q_FR x Z^2 against the threshold, the
+     window's ``exceedance``;
+  7. confirmation (``[monitor] confirm``, loopwatch.confirmation): ``alarm`` when s of
+     the regime's last n scored windows exceed (default: every exceedance).
 
 ``Monitor`` is stateful and streamable: feeding a recording whole or in chunks of any
 size gives the same records. Trackers restart (``reset``) when the regime changes, after
@@ -24,6 +27,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from loopwatch.calibration import Calibration
+from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
@@ -31,7 +35,7 @@ from loopwatch.stages import clone
 from loopwatch.types import SignalBlock
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
-TAIL_COLUMNS = ("z2", "score", "threshold", "alarm")
+TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
 
 
 @dataclass
@@ -57,9 +61,15 @@ class Monitor:
 
     Records are bitwise the same whatever the chunking of the samples fed (batched
     path: see ``_normalised_windows`` and the estimator's ``update_many``).
+
+    ``confirm`` (default None: the config's ``monitor.confirm``, or no confirmation):
+    a record's ``exceedance`` is its alarm rule's decision, its ``alarm`` the confirmed
+    alarm, s exceedances among the regime's last n scored windows of this recording
+    (``loopwatch.confirmation``; the count is part of ``get_state``).
     """
 
-    def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float | None = None):
+    def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float | None = None,
+                 confirm: AlarmConfirmation | None = None):
         self.calibration = calibration
         self.recording = recording
         cfg = calibration.config
@@ -76,6 +86,7 @@ class Monitor:
                             f"gave {lookahead!r}, expected a whole number of samples >= 0")
         self.lookahead = int(lookahead)
         self.indicator_columns = _indicator_columns(calibration)
+        self.confirmation = ConfirmationCounter(cfg.confirm if confirm is None else confirm)
         self._runtime: dict[str, _RegimeRuntime] = {}
         for name, rc in calibration.regimes.items():
             self._runtime[name] = _RegimeRuntime(
@@ -141,6 +152,7 @@ class Monitor:
             records = [self._process(stop - self.window, stop) for stop in ends]
         if ends:
             self._next_end = ends[-1] + self.hop
+        self._confirm(records)
         keep_from = self._next_end - self.window
         drop = keep_from - self._offset
         if drop > 0:
@@ -152,6 +164,13 @@ class Monitor:
             self._cont = self._cont[drop:]
             self._offset = keep_from
         return records
+
+    def _confirm(self, records: list[dict[str, Any]]) -> None:
+        """Step 7, in window order: each scored window's ``alarm`` from its exceedance."""
+        counter = self.confirmation
+        for rec in records:
+            if not rec["skipped"]:
+                rec["alarm"] = counter.decide(rec["exceedance"], rec["regime"])
 
     def feed_recording(self, recording: Recording, chunk: int | None = None) -> list[dict[str, Any]]:
         """Feed a whole loaded recording, optionally in chunks of ``chunk`` samples."""
@@ -492,7 +511,7 @@ class Monitor:
                 fields["z2"] = float(scores.z2)
                 fields["score"] = float(decision.score)
                 fields["threshold"] = float(decision.threshold)
-                fields["alarm"] = bool(decision.alarm)
+                fields["exceedance"] = bool(decision.alarm)
                 done.append((w, self._scored_record(start, stop, regime, float(match.quality), fields)))
         self._last_regime, self._last_end = chain
         if update_many is not None:
@@ -520,7 +539,8 @@ class Monitor:
         }
         for col in self.indicator_columns:
             rec[col] = float("nan")
-        rec.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "alarm": False})
+        rec.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
+                     "alarm": False})
         rec.update(values)
         return rec
 
@@ -531,7 +551,8 @@ class Monitor:
         blank = self.__dict__.get("_blank")
         if blank is None:
             blank = dict.fromkeys(self.indicator_columns, float("nan"))
-            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "alarm": False})
+            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
+                     "alarm": False})
             self._blank = blank
         time = self._time
         rec: dict[str, Any] = {
@@ -629,7 +650,7 @@ class Monitor:
         return self._record(
             start, stop, regime=match.regime, quality=float(match.quality), **values, **local,
             z2=float(scores.z2), score=float(decision.score), threshold=float(decision.threshold),
-            alarm=bool(decision.alarm),
+            exceedance=bool(decision.alarm),
         )
 
     # ------------------------------------------------------------------ state
@@ -641,8 +662,9 @@ class Monitor:
     def get_state(self) -> dict[str, Any]:
         """Everything needed to continue this monitor elsewhere: buffered samples,
         window counters, the settle / tracker-restart bookkeeping and, per regime, the
-        tracker's state, a scorer or alarm rule fitted online, alarm-rule counters and
-        the indicator vectors waiting for online calibration. Values are plain numbers,
+        tracker's state, a scorer or alarm rule fitted online, alarm-rule counters, the
+        indicator vectors waiting for online calibration and the confirmation memory
+        (``confirmation``: regime and last exceedance flags). Values are plain numbers,
         strings, arrays, lists and dicts (see ``loopwatch.artifact.encode``)."""
         regimes = {}
         for name, rt in self._runtime.items():
@@ -662,6 +684,7 @@ class Monitor:
             "scalars": {k: getattr(self, k) for k in self._SCALARS},
             "buffers": {k: getattr(self, k) for k in self._BUFFERS},
             "regimes": regimes,
+            "confirmation": self.confirmation.get_state(),
         }
 
     def set_state(self, state: dict[str, Any]) -> None:
@@ -670,6 +693,8 @@ class Monitor:
             setattr(self, k, state["scalars"][k])
         for k in self._BUFFERS:
             setattr(self, k, np.asarray(state["buffers"][k]))
+        if "confirmation" in state:  # absent from states saved before confirmation existed: none pending
+            self.confirmation.set_state(state["confirmation"])
         for name, entry in state["regimes"].items():
             if name not in self._runtime:
                 raise DataError(f"monitor state names regime {name!r}, which the calibration does not have")
@@ -802,7 +827,9 @@ def records_frame(records: Sequence[dict[str, Any]], calibration: Calibration) -
 
     cols = list(record_columns(calibration))
     frame = pd.DataFrame.from_records(list(records), columns=cols)
-    return frame.astype({"skipped": bool, "alarm": bool})
+    if frame["exceedance"].isna().any():  # records saved before confirmation: the alarm was the exceedance
+        frame["exceedance"] = frame["exceedance"].where(frame["exceedance"].notna(), frame["alarm"])
+    return frame.astype({"skipped": bool, "exceedance": bool, "alarm": bool})
 
 
 @dataclass
@@ -814,6 +841,7 @@ class RecordingSummary:
     first_alarm: float | None
     first_alarm_local: str | None
     max_score: float
+    exceedances: int = 0  # scored windows whose score exceeded (alarms: the confirmed ones)
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
@@ -835,6 +863,7 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
             recording=name, windows=len(rows), skipped=skipped, alarms=len(alarms),
             first_alarm=None if first is None else first["t_end"], first_alarm_local=local,
             max_score=max(scores) if scores else float("nan"),
+            exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))
     return out
 

@@ -12,6 +12,7 @@ from loopwatch.artifact import ArrayStore, decode, encode
 from loopwatch.calibration import load_calibration
 from loopwatch.checkpoint import load_checkpoint
 from loopwatch.cli import main
+from loopwatch.confirmation import AlarmConfirmation
 from loopwatch.errors import DataError
 from loopwatch.monitor import Monitor
 from loopwatch.recording import load_recording
@@ -24,16 +25,17 @@ def _feed(monitor, rec, a, b):
     return monitor.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b], rec.regime_signal[a:b])
 
 
+@pytest.mark.parametrize("confirm", [None, AlarmConfirmation(2, 4)], ids=["unconfirmed", "2-of-4"])
 @pytest.mark.parametrize("cut", [650, 9_001, 21_377])
-def test_a_monitor_saved_mid_recording_and_restored_gives_the_uninterrupted_records(demo, registry, cut):
+def test_a_monitor_saved_mid_recording_and_restored_gives_the_uninterrupted_records(demo, registry, cut, confirm):
     cal = load_calibration(demo.artifact, registry)
     rec = load_recording(demo.flight_csv, cal.config.signals)
-    whole = Monitor(cal, recording="r").feed_recording(rec)
-    first = Monitor(cal, recording="r")
+    whole = Monitor(cal, recording="r", confirm=confirm).feed_recording(rec)
+    first = Monitor(cal, recording="r", confirm=confirm)
     part1 = _feed(first, rec, 0, cut)
     store = ArrayStore()
     saved = json.loads(json.dumps(encode(first.get_state(), store, "state")))  # through JSON, as on disk
-    second = Monitor(cal, recording="r")
+    second = Monitor(cal, recording="r", confirm=confirm)
     second.set_state(decode(saved, store))
     part2 = _feed(second, rec, cut, len(rec))
     assert pd.DataFrame(part1 + part2).equals(pd.DataFrame(whole))

@@ -225,30 +225,15 @@ def _calibrate_regime(
     notes: list[str] = []
     scorer = alarm = None
     z2 = np.empty(0)
-    if config.score_windows == "ground":
-        vectors, qualities = [], []
-        tracker = estimator.tracker(reference)
-        settle = int(round(config.settle / seg_blocks[0].dt)) if seg_blocks else 0
-        for seg, raw in zip(segs, seg_blocks):
-            tracker.reset()
-            first = True
-            # As in monitoring: the first `settle` seconds of a plateau are not scored, and
-            # each window is normalised on its own (a centring normaliser subtracts the
-            # window's mean, not the segment's).
-            for a, b in sliding_windows(len(raw), config.window, config.hop, first_end=config.window + settle):
-                w = normaliser.transform(raw.slice(a, b))
-                try:
-                    model = tracker.update(w, config.window if first else config.hop)
-                except EstimationError:
-                    tracker.reset()
-                    first = True
-                    continue
-                first = False
-                vector = np.concatenate([np.asarray(ind.compute(model, reference, w), float) for ind in indicators])
-                if model.dropped_inputs and np.isnan(vector).any():
-                    continue  # an input constant in this window: eq. (7)-(8) are learnt on complete vectors
-                vectors.append(vector)
-                qualities.append(seg.quality)
+    if config.score_windows in ("ground", "held-out"):
+        folds = None
+        if config.score_windows == "held-out":
+            folds = _held_out_vectors(segs, seg_blocks, stages, orders, config, notes)
+        if folds is not None:
+            vectors, qualities = folds
+        else:
+            vectors, qualities = _window_vectors(segs, seg_blocks, normaliser, estimator, reference, indicators,
+                                                 config, settle_each=True)
         if vectors:
             E = np.vstack(vectors)
             try:
@@ -280,6 +265,98 @@ def _calibrate_regime(
         calibration_z2=z2,
         notes=tuple(notes),
     )
+
+
+def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], normaliser: Any, estimator: Any,
+                    reference: ArxModel, indicators: Sequence[Any], config: PipelineConfig, settle_each: bool,
+                    ) -> tuple[list[np.ndarray], list[float]]:
+    """Indicator vectors of the sliding monitoring windows over ``raw_blocks`` (one per
+    segment of ``segs``), each window normalised on its own and tracked as in monitoring.
+
+    As in monitoring: the first ``settle`` seconds of a plateau are not scored
+    (``settle_each``: every block starts a plateau; else only where a block starts its
+    segment), and a centring normaliser subtracts the window's mean, not the block's.
+    Windows whose vector is incomplete (an input constant in the window) are left out:
+    eqs. (7)-(8) are learnt on complete vectors.
+    """
+    vectors: list[np.ndarray] = []
+    qualities: list[float] = []
+    tracker = estimator.tracker(reference)
+    dt = raw_blocks[0].dt if raw_blocks else 1.0
+    settle = int(round(config.settle / dt))
+    for seg, raw in zip(segs, raw_blocks):
+        tracker.reset()
+        first = True
+        at_start = settle_each or raw.start == seg.start
+        for a, b in sliding_windows(len(raw), config.window, config.hop,
+                                    first_end=config.window + (settle if at_start else 0)):
+            w = normaliser.transform(raw.slice(a, b))
+            try:
+                model = tracker.update(w, config.window if first else config.hop)
+            except EstimationError:
+                tracker.reset()
+                first = True
+                continue
+            first = False
+            vector = np.concatenate([np.asarray(ind.compute(model, reference, w), float) for ind in indicators])
+            if model.dropped_inputs and np.isnan(vector).any():
+                continue
+            vectors.append(vector)
+            qualities.append(seg.quality)
+    return vectors, qualities
+
+
+def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], stages: Any, orders: ArxOrders,
+                      config: PipelineConfig, notes: list[str]) -> tuple[list[np.ndarray], list[float]] | None:
+    """Indicator vectors of windows that did not fit the reference they are scored
+    against: two-fold cross-fitting in time (``score_windows = "held-out"``).
+
+    Each calibration segment is cut at its middle sample. Fold 1 is every segment's
+    first half, fold 2 every second half. For each fold, the normaliser, the reference
+    model (at the ranks chosen on all the data) and the indicators are fitted on the
+    *other* fold, and the fold's windows are scored against them; the vectors of both
+    folds are pooled. The score law then sees the reference's estimation error and the
+    segment-to-segment change it would meet out of sample, which the in-sample law
+    ("ground") hides. A half must hold a window (after the settle time, for a first
+    half); a fold that cannot be fitted or holds no window makes the regime fall back
+    to the in-sample law, with a note saying why. The ranks are still chosen on every
+    window (forward cross-validation, eq. 12, is itself out of sample).
+    """
+    halves: list[list[tuple[Segment, SignalBlock]]] = [[], []]
+    for seg, b in zip(segs, seg_blocks):
+        mid = len(b) // 2
+        halves[0].append((seg, b.slice(0, mid)))
+        halves[1].append((seg, b.slice(mid, len(b))))
+    vectors: list[np.ndarray] = []
+    qualities: list[float] = []
+    for k in (0, 1):
+        fit_on = [b for _, b in halves[1 - k] if len(b) >= 2]
+        score_on = [(s, b) for s, b in halves[k] if len(b) >= config.window]
+        if not fit_on or not score_on:
+            notes.append("held-out score law not possible (a fold holds no window): learnt in sample")
+            return None
+        try:
+            normaliser = clone(stages.normaliser).fit(fit_on)
+            nb = [normaliser.transform(b) for b in fit_on]
+            estimator = clone(stages.estimator)
+            reference = estimator.fit(nb, orders)
+            learn = getattr(estimator, "learn_tracking", None)
+            if learn is not None:
+                learn(nb, reference)
+            indicators = [clone(ind).fit(reference, nb) for ind in stages.indicators]
+        except (EstimationError, DataError) as exc:
+            notes.append(f"held-out score law not possible (fold {k + 1}: {exc}): learnt in sample")
+            return None
+        v, q = _window_vectors([s for s, _ in score_on], [b for _, b in score_on], normaliser, estimator,
+                               reference, indicators, config, settle_each=False)
+        vectors += v
+        qualities += q
+    if not vectors:
+        notes.append("held-out score law not possible (no complete window in either fold): learnt in sample")
+        return None
+    notes.append(f"score law held out: {len(vectors)} windows, each scored against a reference fitted "
+                 "on the other half of the calibration data")
+    return vectors, qualities
 
 
 # ------------------------------------------------------------------ artifact
@@ -396,3 +473,172 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
         if str(exc).startswith(where):
             raise
         raise ArtifactError(f"{where}: {exc}") from None
+
+
+# ------------------------------------------------------------------ score law on flights
+
+
+@dataclass(frozen=True)
+class ScoreLawRefinement:
+    """What ``refine_score_law`` did for one regime: ``learnt`` (the score law now comes
+    from the flights' windows) or not, with the numbers behind the decision."""
+
+    regime: str
+    learnt: bool
+    windows: int
+    reason: str
+    drift_p_value: float = float("nan")
+
+    def line(self) -> str:
+        fate = "learnt on flights" if self.learnt else "kept from the ground test"
+        return f"  {self.regime:<14} score law {fate}: {self.reason}"
+
+
+def _drift_p_value(E: np.ndarray, n_eff: float) -> float:
+    """p-value of a two-sample Hotelling test of equal means, first half of the windows
+    (in time order) against the second half, with ``n_eff`` independent draws in all.
+
+    T^2 = (n1 n2 / (n1 + n2)) d' S^-1 d, d the difference of the halves' means, S their
+    pooled covariance; (n - m - 1) / (m (n - 2)) T^2 ~ F(m, n - m - 1) under equal means
+    (n = n1 + n2, m indicators). Overlapping windows are correlated, so n1, n2 are the
+    halves' shares of the effective sample size, not their window counts; the
+    covariance itself is estimated from every window (consistent whatever the
+    correlation). NaN when n_eff is too small for the test (n - m - 1 < 1).
+    """
+    from scipy import stats
+
+    P, m = E.shape
+    n = float(n_eff)
+    if n - m - 1 < 1 or P < 4:
+        return float("nan")
+    half = P // 2
+    a, b = E[:half], E[half:]
+    d = a.mean(axis=0) - b.mean(axis=0)
+    S = ((a - a.mean(axis=0)).T @ (a - a.mean(axis=0)) + (b - b.mean(axis=0)).T @ (b - b.mean(axis=0))) / (P - 2)
+    n1 = n * half / P
+    n2 = n - n1
+    t2 = (n1 * n2 / n) * float(d @ np.linalg.pinv(S, hermitian=True) @ d)
+    f = (n - m - 1) / (m * (n - 2)) * t2
+    return float(stats.f.sf(f, m, n - m - 1))
+
+
+def refine_score_law(
+    calibration: Calibration,
+    flights: Sequence[Recording],
+    ground: Sequence[Recording] = (),
+    drift_alpha: float = 1e-3,
+    progress: Progress | None = None,
+) -> tuple[Calibration, list[ScoreLawRefinement]]:
+    """The score law (eqs. 7-8 and the alarm threshold) of each regime learnt again on
+    the windows of healthy flights, the reference models unchanged: the paper's online
+    calibration, done on an engine's first flights known to be healthy.
+
+    Why: the ground-test score law is learnt on the very windows that fitted the
+    reference model (in-sample) and on a ground test, which does not reproduce a flight
+    (altitude, plateaus between the ground levels, the flight's own excitation). A
+    flight's windows did not fit the reference, and they are flights.
+
+    Each flight is monitored with ``calibration`` as it stands; every window classified
+    to a regime whose indicator vector is complete (every indicator available) joins
+    that regime's learning set, in time order. The windows of the ``ground``
+    recordings (the ground tests the calibration was fitted on, monitored the same
+    way) join it too: the windows of one flight share that flight's conditions
+    (altitude, temperature, excitation), so a law learnt on them alone misses the
+    flight-to-flight spread and is *tighter* than the truth (measured on the bundled
+    healthy-flights scenario: 0 -> 6 false-alarm windows on the engine's second
+    flight); pooled with the ground windows, the difference between the two conditions
+    enters the covariance. A regime's law is learnt anew when
+
+    * it has at least ``config.online_windows`` such windows (P of online calibration),
+    * and the guard against learning a fault passes: the mean indicator vector of the
+      first half of its flight windows equals that of the second half (two-sample
+      Hotelling test, ``_drift_p_value``, at level ``drift_alpha``, with the effective
+      number of windows). A fault that starts or grows during the calibration flights
+      shows as a change of mean; the regime then keeps its ground law and the
+      refinement says why. Where the windows are too few independent draws for the
+      test, the guard does not pass either (the ground law is kept).
+
+    The guard is weak against a step fault inside one plateau that the halves straddle
+    unevenly (measured: the bundled demo's seal leak from 700 s is not refused), so
+    it complements, not replaces, the operator's statement that the flights are healthy.
+
+    What the guard cannot see: a fault present, steady, from the first window of the
+    first calibration flight on. That one is learnt as normal; only the operator's
+    knowledge that the flights are healthy (and the ground law, for the flights before)
+    stands against it. Regimes without enough flight windows keep the ground law.
+
+    Returns the refined calibration (a new object; ``calibration`` is not changed) and
+    one ``ScoreLawRefinement`` per regime.
+    """
+    from loopwatch.monitor import monitor_recording  # the monitor imports this module
+
+    if not 0.0 < float(drift_alpha) < 1.0:
+        raise DataError(f"refine_score_law: drift_alpha must be in (0, 1), got {drift_alpha!r}")
+    vectors: dict[str, list[np.ndarray]] = {name: [] for name in calibration.regimes}
+    qualities: dict[str, list[float]] = {name: [] for name in calibration.regimes}
+    sources: dict[str, set[str]] = {name: set() for name in calibration.regimes}
+    pooled = [(r, False) for r in ground] + [(r, True) for r in flights]
+    flight_rows: dict[str, list[int]] = {name: [] for name in calibration.regimes}
+    for rec, is_flight in pooled:
+        _say(progress, f"score law: monitoring {rec.name}")
+        for r in monitor_recording(calibration, rec):
+            name = r.get("regime")
+            if name not in vectors:
+                continue
+            rc = calibration.regimes[name]
+            e = np.array([r.get(col, np.nan) for col in rc.indicator_names], dtype=float)
+            if not np.isfinite(e).all():
+                continue
+            if is_flight:
+                flight_rows[name].append(len(vectors[name]))
+                sources[name].add(rec.name)
+            vectors[name].append(e)
+            qualities[name].append(float(r["quality"]))
+    need = int(calibration.config.online_windows)
+    out: dict[str, RegimeCalibration] = {}
+    report: list[ScoreLawRefinement] = []
+    from dataclasses import replace as _replace
+
+    for name, rc in calibration.regimes.items():
+        P = len(flight_rows[name])
+        if P < need:
+            report.append(ScoreLawRefinement(name, False, P, f"{P} complete flight window(s), fewer than "
+                                             f"online_windows = {need}"))
+            out[name] = rc
+            continue
+        E = np.vstack(vectors[name])
+        try:
+            scorer = clone(calibration.scorer_template).fit(E, rc.indicator_names)
+            scores = [scorer.score(e) for e in E]
+            z2 = np.array([s.z2 for s in scores])
+            from loopwatch.plugins.alarms.threshold import effective_sample_size
+
+            F = E[flight_rows[name]]
+            p_drift = _drift_p_value(F, effective_sample_size(z2[flight_rows[name]]))
+            if not np.isfinite(p_drift):
+                report.append(ScoreLawRefinement(
+                    name, False, P, f"its {P} flight windows are too few independent draws for the drift "
+                    "test: a guard that cannot be run does not pass"))
+                out[name] = rc
+                continue
+            if p_drift < drift_alpha:
+                report.append(ScoreLawRefinement(
+                    name, False, P, f"the first and second halves of its {P} flight windows differ "
+                    f"(drift test p = {p_drift:.2g} < {drift_alpha:g}): a change during the calibration "
+                    "flights, maybe a fault, is not learnt as normal", p_drift))
+                out[name] = rc
+                continue
+            alarm = clone(calibration.alarm_template).fit(z2, np.asarray(qualities[name]), scores[0].dof)
+        except EstimationError as exc:
+            report.append(ScoreLawRefinement(name, False, P, f"could not be learnt on the flights: {exc}"))
+            out[name] = rc
+            continue
+        flights_used = ", ".join(sorted(sources[name]))
+        why = (f"{P} windows of {flights_used}" + (f" and {len(E) - P} of the ground test" if len(E) > P else "")
+               + f", drift test p = {p_drift:.2g}")
+        report.append(ScoreLawRefinement(name, True, P, why, p_drift))
+        out[name] = _replace(rc, scorer=scorer, alarm_rule=alarm, calibration_z2=z2,
+                             notes=rc.notes + (f"score law learnt on {why}",))
+    refined = _replace(calibration, regimes=out,
+                       recordings=calibration.recordings + tuple(f"{r.name} (score law)" for r in flights))
+    return refined, report

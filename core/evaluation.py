@@ -37,6 +37,8 @@ from loopwatch.paths import resolve_config_path
 
 #: Fair-threshold target: 1 false alarm per 10 flight hours.
 DEFAULT_TARGET_FAR = 0.1
+#: One-sided confidence level of the upper bound given with every false-alarm rate.
+FAR_BOUND_LEVEL = 0.95
 
 #: The simulator's truth ``signal`` per fault type (specs/simulator.md, "Faults"), used
 #: when a recorded scenario's truth names a fault type but no signal.
@@ -81,15 +83,19 @@ NOT_DETECTED = "(not detected)"
 KEY_COLUMNS = ("config", "scenario", "seed", "fault", "severity")
 METRIC_COLUMNS = KEY_COLUMNS + (
     "signal", "n_flights", "windows",
-    # healthy stretches (fault "none" rows)
-    "exposure_h", "false_alarms", "far_per_h", "flights_with_false_alarm", "arl0_flights",
-    # faulty flights (one row per fault type and severity)
-    "detected", "detection_rate", "delay_s", "delay_windows", "auc",
+    # alarm confirmation of the config ("none" or "s of n windows", loopwatch.confirmation)
+    "confirmation",
+    # healthy stretches (fault "none" rows): confirmed alarms, then the raw exceedances
+    "exposure_h", "false_alarms", "far_per_h", "far_per_h_upper95", "flights_with_false_alarm", "arl0_flights",
+    "exceedance_false_alarms", "exceedance_far_per_h", "exceedance_far_per_h_upper95",
+    # faulty flights (one row per fault type and severity): confirmed alarms, then exceedances
+    "detected", "detection_rate", "delay_s", "delay_windows",
+    "exceedance_detected", "exceedance_detection_rate", "exceedance_delay_s", "exceedance_delay_windows", "auc",
     "isolation_top", "isolation_expected", "isolation_match",
     # fault isolation by signatures (first alarm after onset)
     "isolation", "isolation_confidence", "isolation_correct", "isolation_majority", "isolation_majority_correct",
     # common false-alarm-rate threshold
-    "fair_threshold", "fair_far_per_h", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
+    "fair_threshold", "fair_false_alarms", "fair_far_per_h", "fair_far_per_h_upper95", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
     # coverage of the row's flights (loopwatch.coverage): mean and minimum over flights
     "scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min",
     # compute cost (measurements: not reproducible bit for bit)
@@ -174,6 +180,23 @@ def detection_delay(t_end: np.ndarray, alarm: np.ndarray, onset: float) -> tuple
         return False, float("nan"), float("nan")
     first_after = int(np.flatnonzero(after)[0])
     return True, float(t_end[hits[0]] - onset), float(hits[0] - first_after)
+
+
+def poisson_upper_bound(events: int, exposure_h: float, level: float = FAR_BOUND_LEVEL) -> float:
+    """One-sided ``level`` upper confidence bound of a Poisson rate, events per hour.
+
+    Exact (Garwood 1936): the rate lambda_U with P(X <= k; lambda_U T) = 1 - level, i.e.
+    lambda_U = chi2.ppf(level, 2 (k + 1)) / (2 T) for k events in T hours (k = 0 at 95 %:
+    2.996 / T, the "rule of three"). Chosen over a normal approximation, which gives 0
+    for k = 0: an evaluation with no false alarm must still say how little exposure
+    that means. NaN without exposure. False-alarm events are counted as maximal runs
+    of alarming windows, so they are close to independent, as the bound assumes.
+    """
+    from scipy import stats
+
+    if not exposure_h > 0:
+        return float("nan")
+    return float(stats.chi2.ppf(level, 2 * (int(events) + 1)) / (2.0 * exposure_h))
 
 
 def arl0_flights(healthy_flights: int, flights_with_false_alarm: int) -> float:
@@ -290,6 +313,7 @@ class FlightTrace:
     skipped: np.ndarray
     score: np.ndarray
     threshold: np.ndarray
+    #: The confirmed alarm of each window (records' ``alarm``, specs/config.md "confirm").
     alarm: np.ndarray
     local_names: tuple[str, ...] = ()
     local: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
@@ -303,6 +327,13 @@ class FlightTrace:
     isolation_majority: str | None = None
     #: What became of the flight's time (loopwatch.coverage.Coverage); None when not computed.
     coverage: Any = None
+    #: The alarm rule's own decision of each window (records' ``exceedance``); None: the
+    #: alarm (a trace built without confirmation).
+    exceedance: np.ndarray | None = None
+
+    @property
+    def exceedances(self) -> np.ndarray:
+        return self.alarm if self.exceedance is None else self.exceedance
 
     @property
     def faulty(self) -> bool:
@@ -339,6 +370,7 @@ def trace_from_records(records: Sequence[Mapping[str, Any]], truth: Mapping[str,
         score=col("score"), threshold=col("threshold"), alarm=col("alarm", bool),
         local_names=tuple(local_names), local=local.reshape(len(records), len(local_names)),
         duration_s=float(duration_s),
+        exceedance=np.array([r.get("exceedance", r["alarm"]) for r in records], dtype=bool),
     )
 
 
@@ -362,9 +394,15 @@ def _fault_groups(traces: Sequence[FlightTrace]) -> list[tuple[str, float]]:
     return sorted({(t.fault, t.severity) for t in traces if t.faulty})
 
 
-def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: float = DEFAULT_TARGET_FAR
-                ) -> list[dict[str, Any]]:
-    """Metric rows of one job: a "none" row (healthy stretches) and one per (fault, severity)."""
+def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: float = DEFAULT_TARGET_FAR,
+                confirmation: str = "none") -> list[dict[str, Any]]:
+    """Metric rows of one job: a "none" row (healthy stretches) and one per (fault, severity).
+
+    Alarm figures twice: of the confirmed alarms (``alarm``: false_alarms, detected,
+    delay_s, ...) and of the alarm rule's exceedances (``exceedance_*``); identical when
+    the config has no confirmation (``confirmation`` = "none", its label otherwise).
+    Every false-alarm rate has its exposure (``exposure_h``) and its 95 % upper bound.
+    """
     nan = float("nan")
     healthy_scores = np.concatenate([t.score[t.healthy_mask()] for t in traces]) if traces else np.empty(0)
     thr = fair_threshold(healthy_scores, target_far_per_h, hop_s)
@@ -373,21 +411,28 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
     exposure_windows = int(sum(int(t.healthy_mask().sum()) for t in traces))
     exposure_h = exposure_windows * hop_s / 3600.0
     false_alarms = sum(alarm_episodes(t.healthy_alarms(t.alarm)) for t in traces)
+    raw_false = sum(alarm_episodes(t.healthy_alarms(t.exceedances)) for t in traces)
     fair_false = sum(alarm_episodes(t.healthy_alarms(fair_alarm[t.name])) for t in traces)
     healthy_flights = [t for t in traces if not t.faulty]
     with_fa = sum(1 for t in healthy_flights if t.alarm.any())
+    rate = lambda k: k / exposure_h if exposure_h > 0 else nan  # noqa: E731
     rows = [{
-        "fault": "none", "severity": 0.0, "signal": "", "n_flights": len(healthy_flights),
-        "windows": exposure_windows, "exposure_h": exposure_h, "false_alarms": false_alarms,
-        "far_per_h": false_alarms / exposure_h if exposure_h > 0 else nan,
+        "fault": "none", "severity": 0.0, "signal": "", "confirmation": confirmation,
+        "n_flights": len(healthy_flights), "windows": exposure_windows, "exposure_h": exposure_h,
+        "false_alarms": false_alarms, "far_per_h": rate(false_alarms),
+        "far_per_h_upper95": poisson_upper_bound(false_alarms, exposure_h),
         "flights_with_false_alarm": with_fa, "arl0_flights": arl0_flights(len(healthy_flights), with_fa),
-        "fair_threshold": thr, "fair_far_per_h": fair_false / exposure_h if exposure_h > 0 else nan,
+        "exceedance_false_alarms": raw_false, "exceedance_far_per_h": rate(raw_false),
+        "exceedance_far_per_h_upper95": poisson_upper_bound(raw_false, exposure_h),
+        "fair_threshold": thr, "fair_false_alarms": fair_false, "fair_far_per_h": rate(fair_false),
+        "fair_far_per_h_upper95": poisson_upper_bound(fair_false, exposure_h),
         **coverage_metrics(healthy_flights),
     }]
     for fault, severity in _fault_groups(traces):
         group = [t for t in traces if t.faulty and t.fault == fault and t.severity == severity]
         faulty_scores = np.concatenate([t.score[t.faulty_mask()] for t in group])
         found = [detection_delay(t.t_end, t.alarm, t.onset) for t in group]
+        raw_found = [f for f in (detection_delay(t.t_end, t.exceedances, t.onset) for t in group) if f[0]]
         fair = [detection_delay(t.t_end, fair_alarm[t.name], t.onset) for t in group]
         signals = sorted({str(t.signal) for t in group if t.signal})
         expected = isolation_expected(signals[0]) if len(signals) == 1 else None
@@ -403,11 +448,14 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
         isolated = [t for t in group if t.isolation]
         preds = [t.isolation for t in isolated]
         rows.append({
-            "fault": fault, "severity": float(severity), "signal": ",".join(signals),
+            "fault": fault, "severity": float(severity), "signal": ",".join(signals), "confirmation": confirmation,
             "n_flights": len(group), "windows": int(faulty_scores.size),
             "detected": len(detected), "detection_rate": len(detected) / len(group),
             "delay_s": float(np.mean([f[1] for f in detected])) if detected else nan,
             "delay_windows": float(np.mean([f[2] for f in detected])) if detected else nan,
+            "exceedance_detected": len(raw_found), "exceedance_detection_rate": len(raw_found) / len(group),
+            "exceedance_delay_s": float(np.mean([f[1] for f in raw_found])) if raw_found else nan,
+            "exceedance_delay_windows": float(np.mean([f[2] for f in raw_found])) if raw_found else nan,
             "auc": mann_whitney_auc(healthy_scores, faulty_scores),
             "isolation_top": top or "n/a",
             "isolation_expected": "|".join(expected) if expected else "n/a",
@@ -664,7 +712,9 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             "monitoring_cpu_s_per_h": mon_cpu / mon_h if mon_h > 0 else float("nan"),
             "signatures_cpu_s": sig_cpu,
         }
-        rows = [{**key, **row, **cost, "error": ""} for row in job_metrics(traces, hop_s, spec.target_far_per_h)]
+        confirmation = "none" if config.confirm is None else f"{config.confirm.label} windows"
+        rows = [{**key, **row, **cost, "error": ""}
+                for row in job_metrics(traces, hop_s, spec.target_far_per_h, confirmation)]
         return {**key, "rows": rows, "traces": traces, "error": None, "traceback": "", "isolation": iso_note}
     except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
         message = f"{stage}: {type(exc).__name__}: {exc}"
@@ -820,14 +870,16 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
     import pandas as pd
 
     frame = pd.DataFrame.from_records(list(rows), columns=list(METRIC_COLUMNS))
-    for c in ("isolation_top", "isolation_expected", "isolation", "isolation_majority", "signal", "error", "fault", "config", "scenario"):
+    for c in ("isolation_top", "isolation_expected", "isolation", "isolation_majority", "signal", "error", "fault", "config", "scenario",
+              "confirmation"):
         frame[c] = frame[c].fillna("").astype(str)
-    for c in ("seed", "n_flights", "windows", "false_alarms", "flights_with_false_alarm", "detected"):
+    counts = ("seed", "n_flights", "windows", "false_alarms", "flights_with_false_alarm", "detected",
+              "exceedance_false_alarms", "fair_false_alarms", "exceedance_detected")
+    for c in counts:
         frame[c] = frame[c].astype("Int64") if frame[c].isna().any() else frame[c].astype("int64")
     num = [c for c in METRIC_COLUMNS if c not in ("config", "scenario", "fault", "signal", "isolation_top",
-                                                  "isolation_expected", "isolation", "isolation_majority", "error", "seed", "n_flights",
-                                                  "windows", "false_alarms", "flights_with_false_alarm",
-                                                  "detected")]
+                                                  "isolation_expected", "isolation", "isolation_majority", "error",
+                                                  "confirmation") + counts]
     for c in num:
         frame[c] = frame[c].astype(float)
     frame["_none_last"] = frame["fault"] != "none"
@@ -905,6 +957,12 @@ def _print_result(result: EvaluationResult, out: str | Path) -> None:
     for key in ("summary", "report", "metrics_csv"):
         if key in result.files:
             print(f"  {result.files[key]}")
+    order = list(dict.fromkeys(j["config"] for j in result.jobs))
+    for t in baseline_comparison(result.metrics, order):
+        for r in t["rows"]:
+            verdict = ("n/a" if r["beats"] is None else "beats it" if r["beats"] else "does not beat it")
+            print(f"  {t['scenario']}: {r['config']} mean AUC {_auc_text(r['auc'])} vs {t['baseline']} "
+                  f"{_auc_text(r['baseline_auc'])}: {verdict} ({r['seeds_above']}/{r['seeds']} seeds above)")
 
 
 def read_plan(path: str | Path) -> dict[str, Any]:
@@ -957,19 +1015,41 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "x"
 
 
+class PooledUpperBound:
+    """A summary cell: the 95 % Poisson upper bound of a false-alarm rate with the seeds
+    pooled (their events summed over their summed exposure), and that exposure."""
+
+    def __init__(self, events: str):
+        self.events = events
+
+    def __call__(self, part: Any) -> str:
+        k, h = int(part[self.events].sum()), float(part["exposure_h"].sum())
+        if not h > 0:
+            return "n/a"
+        return f"{_fmt(k / h)}, <= {_fmt(poisson_upper_bound(k, h))} ({k} in {_fmt(h)} h)"
+
+
 SUMMARY_HEALTHY = (
+    ("confirmation", "alarm confirmation (s of n scored windows)"),
     ("n_flights", "healthy flights"), ("exposure_h", "exposure (scored healthy h)"),
     (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
     (("scored_fraction_min", "plateau_scored_fraction_min"),
      "coverage, worst flight (scored % of flight / of plateau time)"),
-    ("far_per_h", "false alarms / flight h"), ("arl0_flights", "ARL0 (flights)"),
+    ("exceedance_far_per_h", "exceedances: false alarms / flight h"),
+    (PooledUpperBound("exceedance_false_alarms"), "exceedances: seeds pooled, 95 % upper bound (events in exposure)"),
+    ("far_per_h", "confirmed alarms: false alarms / flight h"),
+    (PooledUpperBound("false_alarms"), "confirmed alarms: seeds pooled, 95 % upper bound (events in exposure)"),
+    ("arl0_flights", "ARL0 (flights, confirmed alarms)"),
     ("fair_threshold", "fair threshold (score)"), ("fair_far_per_h", "fair-threshold false alarms / h"),
+    (PooledUpperBound("fair_false_alarms"), "fair threshold: seeds pooled, 95 % upper bound (events in exposure)"),
     ("calibration_cpu_s_per_h", "calibration CPU s / ground-test h"),
     ("monitoring_cpu_s_per_h", "monitoring CPU s / flight h"),
     ("signatures_cpu_s", "signature learning CPU s (per job)"),
 )
 SUMMARY_FAULT = (
-    ("detection_rate", "detection rate"), ("delay_s", "delay (s)"), ("delay_windows", "delay (windows)"),
+    ("exceedance_detection_rate", "exceedances: detection rate"), ("exceedance_delay_s", "exceedances: delay (s)"),
+    ("detection_rate", "confirmed alarms: detection rate"), ("delay_s", "confirmed alarms: delay (s)"),
+    ("delay_windows", "confirmed alarms: delay (windows)"),
     ("auc", "ROC AUC"), ("fair_detection_rate", "detection rate @ fair threshold"),
     ("fair_delay_s", "delay @ fair threshold (s)"), ("isolation_top", "largest local score at 1st alarm"),
     ("isolation_match", "isolation match (expected: see spec)"),
@@ -1019,8 +1099,11 @@ def aggregate_percent(values: Sequence[Any]) -> str:
     return f"{arr.mean():.0f} ± {std:.0f} %" if std >= 1 or std == 0 else f"{arr.mean():.0f} ± {std:.1f} %"
 
 
-def _summary_cell(part: Any, col: str | tuple[str, ...]) -> str:
-    """One metric's cell: ``aggregate_cell`` of a column, or of several fractions joined by " / "."""
+def _summary_cell(part: Any, col: Any) -> str:
+    """One metric's cell: ``aggregate_cell`` of a column, of several fractions joined by
+    " / ", or a callable's text of the config's rows (``PooledUpperBound``)."""
+    if callable(col):
+        return col(part)
     if isinstance(col, tuple):
         return " / ".join(aggregate_percent(part[c].tolist()) for c in col)
     return aggregate_cell(part[col].tolist())
@@ -1052,6 +1135,73 @@ def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, An
                  else f"{k['fault']} (severity {k['severity']:g}, signal {allsel['signal'].iloc[0] or 'n/a'})")
         tables.append({"scenario": k["scenario"], "title": title, "rows": rows, "seeds": nseeds})
     return tables
+
+
+#: File stem of the generic baseline pipeline (specs/configs/baseline.toml): when a config of
+#: that stem is evaluated, the report says whether each other config beats it.
+BASELINE_CONFIG = "baseline"
+
+BASELINE_INTRO = ("Against the generic baseline: mean ROC AUC of the window score over the scenario's fault "
+                  "types (the severities of a type averaged first), mean over the seeds both configs completed; "
+                  "a config beats the baseline when its mean is above the baseline's; 'seeds above': in how many "
+                  "of those seeds its own mean is above the baseline's.")
+
+
+def baseline_config(config_order: Sequence[str]) -> str | None:
+    """The first config whose file stem is ``BASELINE_CONFIG`` (names are stems, or paths when stems clash)."""
+    return next((c for c in config_order if Path(c).stem == BASELINE_CONFIG), None)
+
+
+def baseline_comparison(frame: Any, config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """Per scenario with faulty flights: every other config's mean AUC next to the baseline's.
+
+    Mean AUC of a job = the mean over its fault types of the AUC (a type's severities
+    averaged first, so each type weighs the same); compared on the seeds where both the
+    config and the baseline have one. Empty without a baseline config.
+    """
+    base = baseline_config(config_order)
+    if base is None:
+        return []
+    nan = float("nan")
+    ok = frame[(frame["error"] == "") & (frame["fault"] != "none")]
+    out = []
+    for sc in dict.fromkeys(frame["scenario"]):
+        part = ok[ok["scenario"] == sc]
+        if part.empty:
+            continue
+        per_seed: dict[str, dict[int, float]] = {}
+        for c in config_order:
+            by_type = part[part["config"] == c].groupby(["seed", "fault"])["auc"].mean()
+            per_seed[c] = {int(k): float(v) for k, v in by_type.groupby(level="seed").mean().dropna().items()}
+        rows = []
+        for c in config_order:
+            if c == base:
+                continue
+            seeds = sorted(set(per_seed[c]) & set(per_seed[base]))
+            mine = float(np.mean([per_seed[c][k] for k in seeds])) if seeds else nan
+            theirs = float(np.mean([per_seed[base][k] for k in seeds])) if seeds else nan
+            rows.append({"config": c, "auc": mine, "baseline_auc": theirs, "seeds": len(seeds),
+                         "seeds_above": sum(per_seed[c][k] > per_seed[base][k] for k in seeds),
+                         "beats": (mine > theirs) if seeds else None})
+        out.append({"scenario": sc, "baseline": base, "rows": rows})
+    return out
+
+
+def _auc_text(x: float) -> str:
+    """An AUC to 4 decimals (two means that agree to 3 still say which is above)."""
+    return f"{x:.4f}" if np.isfinite(x) else "n/a"
+
+
+def _baseline_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the baseline comparison as text cells."""
+    header = ["scenario", "config", "mean AUC", "baseline's mean AUC", "beats the baseline", "seeds above"]
+    rows = []
+    for t in comparison:
+        for r in t["rows"]:
+            verdict = "n/a" if r["beats"] is None else ("yes" if r["beats"] else "no")
+            rows.append([t["scenario"], r["config"], _auc_text(r["auc"]), _auc_text(r["baseline_auc"]), verdict,
+                         f"{r['seeds_above']}/{r['seeds']}"])
+    return header, rows
 
 
 def isolation_tables(jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str]) -> list[dict[str, Any]]:
@@ -1109,6 +1259,12 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
              f"{len(jobs)} job(s) on {executor} in {elapsed:.1f} s. Cells: mean ± sample std over seeds "
              f"(n/a: undefined, e.g. nothing detected). Fair threshold: the healthy-window score quantile "
              f"giving {target_far:g} false alarm(s) per flight hour. Definitions: specs/evaluation.md.", ""]
+    comparison = baseline_comparison(frame, config_order)
+    if comparison:
+        header, rows = _baseline_lines(comparison)
+        lines += [f"## Against the generic baseline ({comparison[0]['baseline']})", "", BASELINE_INTRO, "",
+                  "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
     scenario = None
     for t in summary_tables(frame, config_order):
         if t["scenario"] != scenario:
@@ -1243,6 +1399,10 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
         fair = next((r["fair_threshold"] for r in j["rows"] if r["fault"] == "none"), float("nan"))
         if np.isfinite(fair):
             ax.axhline(fair, color="C2", ls="--", lw=0.8, label="fair threshold")
+        unconfirmed = t.exceedances & ~t.alarm
+        if unconfirmed.any():
+            ax.plot(t.t_end[unconfirmed], t.score[unconfirmed], "+", color="C1", ms=3,
+                    label="exceedance, not confirmed")
         if t.alarm.any():
             ax.plot(t.t_end[t.alarm], t.score[t.alarm], "x", color="C3", ms=3, label="alarm")
         if t.onset is not None:
@@ -1263,7 +1423,8 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
 
 def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
                  jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str,
-                 isolation: Sequence[Mapping[str, Any]] = ()) -> str:
+                 isolation: Sequence[Mapping[str, Any]] = (),
+                 comparison: Sequence[Mapping[str, Any]] = ()) -> str:
     esc = html.escape
     parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
@@ -1280,6 +1441,13 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
                      + "".join(f"<th>{esc(c)} ({t['seeds'][c]} seed(s))</th>" for c in config_order) + "</tr>")
         for label, cells in t["rows"]:
             parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{esc(x)}</td>" for x in cells) + "</tr>")
+        parts.append("</table>")
+    if comparison:
+        header, rows = _baseline_lines(comparison)
+        parts.append(f"<h2>Against the generic baseline ({esc(comparison[0]['baseline'])})</h2>"
+                     f"<p>{esc(BASELINE_INTRO)}</p><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header)
+                     + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{esc(x)}</td>" for x in r) + "</tr>" for r in rows]
         parts.append("</table>")
     parts.append(f"<h2>Fault isolation</h2><p>{esc(ISOLATION_INTRO)}</p>")
     for t in isolation:
@@ -1348,7 +1516,7 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
             f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
             f"specs/evaluation.md.</p>")
     page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
-                        isolation_tables(jobs, config_order))
+                        isolation_tables(jobs, config_order), baseline_comparison(frame, config_order))
     files["report"] = out / "report.html"
     atomic_write_bytes(files["report"], page.encode("utf-8"))
     return files

@@ -56,7 +56,7 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
 
 
 def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
-    """Score (Q_FR x Z^2) against threshold over time, regimes shaded, alarms marked."""
+    """Score (Q_FR x Z^2) against threshold over time, regimes shaded, alarms (and unconfirmed exceedances) marked."""
     plt = _plt()
     rows = frame[frame["recording"] == recording]
     fig, ax = plt.subplots(figsize=(10, 4))
@@ -76,6 +76,10 @@ def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
     ax.plot(t[ok], score[ok], ".", ms=2.5, color="C0", label="score = Q_FR x Z^2")
     ax.plot(t[ok], rows["threshold"].to_numpy(float)[ok], "-", color="C3", lw=1, label="threshold")
     alarm = rows["alarm"].to_numpy(bool)
+    if "exceedance" in rows:  # the alarm rule's decisions that confirmation did not (yet) make alarms
+        unconfirmed = rows["exceedance"].to_numpy(bool) & ~alarm
+        if unconfirmed.any():
+            ax.plot(t[unconfirmed], score[unconfirmed], "+", color="C1", ms=5, label="exceedance, not confirmed")
     if alarm.any():
         ax.plot(t[alarm], score[alarm], "x", color="C3", ms=5, label="alarm")
     handles, labels = ax.get_legend_handles_labels()

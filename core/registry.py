@@ -43,6 +43,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.indicators.recursive",
     "loopwatch.plugins.indicators.excursion",
     "loopwatch.plugins.indicators.level",
+    "loopwatch.plugins.indicators.noise",
     "loopwatch.plugins.indicators.window_stats",
     "loopwatch.plugins.scores.mahalanobis",
     "loopwatch.plugins.alarms.threshold",

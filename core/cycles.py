@@ -30,6 +30,7 @@ from typing import Any, Literal, Mapping, Sequence
 import numpy as np
 from scipy import stats
 
+from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.stages import clone
@@ -237,8 +238,15 @@ def score_series(
     window: int = 20,
     level: float = 0.9,
     trend: Literal["exponential", "linear"] = "exponential",
+    confirm: AlarmConfirmation | None = None,
 ) -> SeriesScoring:
-    """Score one engine's flight series (sorted by cycle) and run the trend charts."""
+    """Score one engine's flight series (sorted by cycle) and run the trend charts.
+
+    ``confirm`` (s of n flights, default None: every exceedance alarms): ``alarm`` and
+    ``trend_alarm`` are the confirmed per-flight and trend alarms, s of the engine's
+    last n flights exceeding, in cycle order from its first flight (specs/cycles.md,
+    "Alarm confirmation"); ``exceedance`` and ``trend_exceedance`` keep the decisions.
+    """
     import pandas as pd
 
     rows = sorted(rows, key=lambda r: (r.cycle, r.flight))
@@ -288,15 +296,18 @@ def score_series(
         per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
     table: dict[str, list] = {k: [] for k in (
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
-        "z2", "score", "threshold", "alarm", "baseline",
+        "z2", "score", "threshold", "exceedance", "alarm", "baseline",
         "ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
-        "shewhart_alarm", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high")}
+        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high")}
     out_rows = []
+    flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
     score_list: list[float] = []
     cycles_list: list[float] = []
     for i, (r, s) in enumerate(zip(rows, sc)):
         d = per_flight.decide(s, r.quality)
         dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
+        alarm = flight_confirm.decide(bool(d.alarm))
+        trend_alarm = trend_confirm.decide(bool(dec[trend_chart].alarm))
         score_list.append(d.score)
         cycles_list.append(float(r.cycle))
         prog = cycles_left(np.array(cycles_list), np.array(score_list), d.threshold, window=window,
@@ -307,7 +318,8 @@ def score_series(
             "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
             "cusum_alarm": dec["cusum"].alarm,
             "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
-            "trend_alarm": dec[trend_chart].alarm,
+            "trend_exceedance": bool(dec[trend_chart].alarm), "trend_alarm": trend_alarm,
+            "exceedance": bool(d.alarm),
             "cycles_left": None if prog is None else prog.estimate,
             "cycles_left_low": None if prog is None else prog.low,
             "cycles_left_high": None if prog is None else prog.high,
@@ -315,12 +327,12 @@ def score_series(
         raw_extra = dict(extra)
         extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
         new = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
-                           "score": float(d.score), "threshold": float(d.threshold), "alarm": bool(d.alarm),
+                           "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
                            "extra": {**r.extra, **extra}})
         out_rows.append(new)
         base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime, "quality": r.quality,
                 "n_samples": r.n_samples, "z2": float(s.z2), "score": float(d.score),
-                "threshold": float(d.threshold), "alarm": bool(d.alarm)}
+                "threshold": float(d.threshold), "alarm": alarm}
         for n, v in zip(names, r.indicators):
             base[n] = v
         for n, v in zip(names, s.local):
@@ -361,8 +373,10 @@ def run_cycles(
     plot_dir: str | None = None,
     quiet: bool = False,
     registry: Any = None,
+    confirm: AlarmConfirmation | None = None,
 ) -> dict[str, SeriesScoring]:
-    """``loopwatch cycles``: add the flights to the history and score every engine touched."""
+    """``loopwatch cycles``: add the flights to the history and score every engine touched
+    (``confirm``: s of n flights on the per-flight and trend alarms, see ``score_series``)."""
     from loopwatch.calibration import load_calibration
     from loopwatch.monitor import check_recording
     from loopwatch.recording import load_recording
@@ -408,7 +422,7 @@ def run_cycles(
                 say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
                 continue
             res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                               trend_chart=trend_chart, window=window)
+                               trend_chart=trend_chart, window=window, confirm=confirm)
             store.put_many(res.rows)
             results[eng] = res
             t = res.table

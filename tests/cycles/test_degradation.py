@@ -108,3 +108,21 @@ def test_cli_cycles_writes_history_results_and_chart_and_is_idempotent(runs, tmp
         assert store.count("E1") == 24
         assert np.isfinite(store.flights("E1")[-1].score)
     assert (tmp_path / "plots" / "cycles-E1.png").stat().st_size > 1000
+
+
+def test_s_of_n_flights_confirms_the_per_flight_and_trend_alarms_and_keeps_the_exceedances(runs):
+    from loopwatch.confirmation import AlarmConfirmation, confirm_series
+    from loopwatch.registry import get_registry
+
+    cal, _, plain = runs[0]
+    rule = AlarmConfirmation(2, 3)
+    confirmed = score_series(plain.rows, cal, get_registry(autoload=False), baseline=BASELINE, confirm=rule).table
+    t = plain.table
+    np.testing.assert_array_equal(confirmed["exceedance"], t["alarm"])
+    np.testing.assert_array_equal(confirmed["trend_exceedance"], t["trend_alarm"])
+    np.testing.assert_array_equal(confirmed["alarm"], confirm_series(t["alarm"], rule))
+    np.testing.assert_array_equal(confirmed["trend_alarm"], confirm_series(t["trend_alarm"], rule))
+    np.testing.assert_array_equal(t["exceedance"], t["alarm"])  # no confirmation: the alarm is the exceedance
+    raw = first_alarm_cycle(t, "alarm", after=BASELINE)
+    late = first_alarm_cycle(confirmed, "alarm", after=BASELINE)
+    assert raw is not None and late is not None and late >= raw

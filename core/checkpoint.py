@@ -4,7 +4,8 @@ A state file (zip, the artifact machinery with format ``loopwatch-monitor-state`
 pickle) holds: the SHA-256 of the calibration file it was made with, the list of
 recording files being monitored (names and sizes), the position reached (file index and
 samples consumed in that file), every window record produced so far (column-wise) and
-the running monitor's state (``Monitor.get_state``). Resuming with the same calibration
+the running monitor's state (``Monitor.get_state``, the alarm-confirmation memory
+included). Resuming with the same calibration
 and files continues exactly where the checkpoint was taken: the final records are
 identical to an uninterrupted run's (tested, bitwise).
 """

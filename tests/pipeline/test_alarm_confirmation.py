@@ -225,3 +225,21 @@ def test_the_monitor_takes_its_confirmation_from_the_config(cal, leak):
     assert pd.DataFrame(by_config).equals(pd.DataFrame(by_argument))
     frame = records_frame(by_config, confirmed)
     assert frame["exceedance"].dtype == bool and frame["exceedance"].sum() > frame["alarm"].sum()
+
+
+def test_a_checkpoint_file_carries_the_confirmation_memory_and_the_exceedances(cal, leak, tmp_path):
+    from loopwatch.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+
+    rule = AlarmConfirmation(3, 5)
+    whole = Monitor(cal, recording="r", confirm=rule).feed_recording(leak)
+    cut = int(np.searchsorted(leak.time, 702.5))  # just after the leak's first exceedances
+    first = Monitor(cal, recording="r", confirm=rule)
+    part1 = first.feed(leak.time[:cut], leak.y[:cut], leak.x[:cut], leak.context[:cut], leak.regime_signal[:cut])
+    assert first.get_state()["confirmation"]["memory"][-1]  # an exceedance is pending in the memory
+    path = tmp_path / "run.lwstate"
+    save_checkpoint(path, Checkpoint("0" * 64, [], 0, cut, part1, first.get_state()))
+    cp = load_checkpoint(path)
+    second = Monitor(cal, recording="r", confirm=rule)
+    second.set_state(cp.monitor)
+    part2 = second.feed(leak.time[cut:], leak.y[cut:], leak.x[cut:], leak.context[cut:], leak.regime_signal[cut:])
+    assert pd.DataFrame(cp.records + part2).equals(pd.DataFrame(whole))

@@ -16,7 +16,7 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
-from .acquisition import LoopSimulator, draw_inputs, fault_timing, finish_recording, noise_fault_scales
+from .acquisition import LoopSimulator, draw_inputs, fault_timing, finish_recording, noise_fault_scales, second_lvdt
 from .fadec import Controller, position_demand, run_loop
 from .jack import JackParameters, draw_parameters
 from .plant_b import PlantBSimulator
@@ -63,7 +63,7 @@ class VsvSimulator(LoopSimulator):
         rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int("engine:" + engine)]))
         return draw_parameters(JackParameters(), float(self.engine_spread), rng)
 
-    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
+    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float, lvdt_channels: int) -> SimulatedRecording:
         dt = 1.0 / fs
         params = self.engine_parameters(rec["engine"], seed)
         inputs = draw_inputs(rec, seed, fs, catalogue=self.regimes, excitation=float(self.excitation),
@@ -86,14 +86,16 @@ class VsvSimulator(LoopSimulator):
             ftype, severity, time, t_on, ramp, position_scale, inputs.sigma["LVDT"], inputs.spare_white(0),
             inputs.spare_white(1),
         )
-        u, lvdt, _ = run_loop(
+        u, lvdt, y_true = run_loop(
             params, params_after, k_on if factors else n, k_on if ftype == "stuck" else n,
             demand, inputs.context["PS3"], lvdt_add, dt, controller,
         )
+        # The second channel's coil reads the same rod: the true position, its own noise.
+        lvdt_b = second_lvdt(inputs, y_true) if lvdt_channels == 2 else None
         return finish_recording(
             rec, inputs, timing, u, lvdt, fault_kinds=_faults.FAULT_KINDS, position_scale=position_scale,
             command_scale=command_scale, scale_basis=scale_basis, fs=fs, physical=params.as_dict(),
-            physical_after=params_after.as_dict() if factors else None, seed=seed,
+            physical_after=params_after.as_dict() if factors else None, seed=seed, lvdt_b=lvdt_b,
         )
 
 

@@ -28,15 +28,20 @@ from .profile import RegimeCatalogue, engine_context, flight_plateaus, ground_te
 from .scenario import COLUMNS, ISA_OFFSET_RANGE, SENSORS, expand_recordings, stable_int, validate_scenario
 
 MEASURED_CONTEXT = ("N1", "N2", "PS3", "WFM", "ALT", "T_AMB")
+# The second LVDT channel (scenario key lvdt_channels = 2): the coil of the FADEC channel
+# not in control, on the same rod, recorded after COLUMNS.
+SECOND_LVDT = "LVDT_B"
 
 
 @dataclass(frozen=True)
 class RecordingInputs:
     """The drawn inputs of one recording: engine context, sensor noise, spare white rows.
 
-    ``white`` rows: 0 engine context, 1..len(SENSORS) sensor noise, then lvdt-noise and
-    the Figure 8 random errors (position, command). Appending rows leaves the earlier
-    rows' values unchanged.
+    ``white`` rows: 0 engine context, 1..len(SENSORS) sensor noise, then lvdt-noise, the
+    Figure 8 random errors (position, command) and the second LVDT channel's noise.
+    Appending rows leaves the earlier rows' values unchanged (the generator fills the
+    array row by row), so the second channel's row, drawn whether or not it is recorded,
+    changes no other number.
     """
 
     time: np.ndarray
@@ -53,7 +58,8 @@ class RecordingInputs:
         return int(self.time.shape[0])
 
     def spare_white(self, i: int) -> np.ndarray:
-        """The i-th white row after the sensor rows (0 lvdt-noise, 1 position, 2 command)."""
+        """The i-th white row after the sensor rows (0 lvdt-noise, 1 position, 2 command,
+        3 second LVDT channel)."""
         return self.white[1 + len(SENSORS) + i]
 
 
@@ -94,7 +100,7 @@ def draw_inputs(
         )
     n = profile_length(plateaus, fs)
     isa_draw = float(rng.uniform(-ISA_OFFSET_RANGE, ISA_OFFSET_RANGE))
-    white = rng.standard_normal((4 + len(SENSORS), n))
+    white = rng.standard_normal((5 + len(SENSORS), n))
     isa_offset = isa_draw if rec["isa_offset"] is None else rec["isa_offset"]
     ctx, regimes = engine_context(plateaus, fs, isa_offset, white[0], float(excitation))
     sigma = {k: float(v) * float(noise_scale) for k, v in rec["sensor_noise"].items()}
@@ -150,14 +156,25 @@ def noise_fault_scales(
     return position_scale, command_scale, f"regime:{name}"
 
 
-def recorded_frame(inputs: RecordingInputs, dmd: np.ndarray, lvdt: np.ndarray) -> pd.DataFrame:
-    """The recording as written: COLUMNS, float64."""
+def second_lvdt(inputs: RecordingInputs, position: np.ndarray) -> np.ndarray:
+    """The second LVDT channel (mm): ``position`` (the true rod position as that coil's
+    electronics deliver it) plus white noise independent of the first channel's, of the
+    same std. No sensor fault acts on it: lvdt-bias, lvdt-drift, lvdt-noise and the
+    Figure 8 position errors are faults of the in-control channel LVDT."""
+    return position + inputs.sigma["LVDT"] * inputs.spare_white(3)
+
+
+def recorded_frame(
+    inputs: RecordingInputs, dmd: np.ndarray, lvdt: np.ndarray, lvdt_b: np.ndarray | None = None,
+) -> pd.DataFrame:
+    """The recording as written: COLUMNS, float64, then SECOND_LVDT when ``lvdt_b`` is given."""
     m = inputs.measured
-    return pd.DataFrame(
-        {"time": inputs.time, **{k: m[k] for k in ("N1", "N2", "PS3", "WFM")}, "DMD": dmd, "LVDT": lvdt,
-         "ALT": m["ALT"], "T_AMB": m["T_AMB"]},
-        columns=list(COLUMNS),
-    ).astype("float64")
+    columns = list(COLUMNS) + ([] if lvdt_b is None else [SECOND_LVDT])
+    data = {"time": inputs.time, **{k: m[k] for k in ("N1", "N2", "PS3", "WFM")}, "DMD": dmd, "LVDT": lvdt,
+            "ALT": m["ALT"], "T_AMB": m["T_AMB"]}
+    if lvdt_b is not None:
+        data[SECOND_LVDT] = lvdt_b
+    return pd.DataFrame(data, columns=columns).astype("float64")
 
 
 def recording_truth(
@@ -192,12 +209,14 @@ def finish_recording(
     rec: Mapping[str, Any], inputs: RecordingInputs, timing: FaultTiming, u: np.ndarray, lvdt: np.ndarray, *,
     fault_kinds: Mapping[str, Any], position_scale: float, command_scale: float | None, scale_basis: str,
     fs: float, physical: Mapping[str, float], physical_after: Mapping[str, float] | None, seed: int,
+    lvdt_b: np.ndarray | None = None,
 ) -> SimulatedRecording:
     """The recording of a loop's run: recorded DMD, frame and truth.
 
     DMD is the FADEC's command ``u`` plus its acquisition noise and the command fault
     (faults.command_fault), scaled by ``command_scale``; None (no noise fault) takes the
-    std of this run's ``u``.
+    std of this run's ``u``. ``lvdt_b``: the second LVDT channel (second_lvdt), recorded
+    when given.
     """
     if command_scale is None:
         command_scale = float(np.std(u))
@@ -208,7 +227,7 @@ def finish_recording(
         rec, inputs, timing, fault_kinds=fault_kinds, position_scale=position_scale, command_scale=command_scale,
         scale_basis=scale_basis, fs=fs, physical=physical, physical_after=physical_after, seed=seed,
     )
-    return SimulatedRecording(name=rec["name"], data=recorded_frame(inputs, dmd, lvdt), truth=truth)
+    return SimulatedRecording(name=rec["name"], data=recorded_frame(inputs, dmd, lvdt, lvdt_b), truth=truth)
 
 
 def refuse_unsupported_faults(
@@ -254,8 +273,9 @@ class LoopSimulator:
     A subclass sets ``stage_name``, ``fault_types`` (the types it models) and ``regimes``
     (its plant's RegimeCatalogue), stores its
     keyword parameters in ``__init__`` (at least those of loop_parameter_checks), and
-    defines ``engine_parameters(engine, seed)`` and ``_simulate_one(rec, seed, fs)``, one
-    recording of the normalised scenario at the sample rate fs.
+    defines ``engine_parameters(engine, seed)`` and ``_simulate_one(rec, seed, fs,
+    lvdt_channels)``, one recording of the normalised scenario at the sample rate fs, with
+    the second LVDT channel when ``lvdt_channels`` is 2 (scenario key, specs/simulator.md).
     """
 
     stage_kind = "simulator"
@@ -282,7 +302,8 @@ class LoopSimulator:
         recordings = expand_recordings(sc)
         refuse_unsupported_faults(recordings, self.fault_types, self.stage_name)
         refuse_unknown_regimes(recordings, self.regimes, self.stage_name)
-        return [self._simulate_one(rec, int(seed), fs) for rec in recordings]
+        channels = int(sc["scenario"]["lvdt_channels"])
+        return [self._simulate_one(rec, int(seed), fs, channels) for rec in recordings]
 
-    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
+    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float, lvdt_channels: int) -> SimulatedRecording:
         raise NotImplementedError(f"{type(self).__qualname__} must define _simulate_one")

@@ -75,7 +75,9 @@ from loopwatch.errors import ParamError
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
-from .acquisition import LoopSimulator, check_ranges, draw_inputs, fault_timing, finish_recording, noise_fault_scales
+from .acquisition import (
+    LoopSimulator, check_ranges, draw_inputs, fault_timing, finish_recording, noise_fault_scales, second_lvdt,
+)
 from .jack import draw_parameters
 from .profile import PLANT_B_REGIMES, corrected_speed
 from .scenario import stable_int
@@ -192,6 +194,27 @@ class DemodulatorFilter:
         # Derivatives at t = 0 of the Hermite cubic: w, d0, 2 (3 (w1 - w0) - 2 d0 - d1),
         # 6 (2 (w0 - w1) + d0 + d1).
         return (phi, e0 - 6.0 * e2 + 12.0 * e3, 6.0 * e2 - 12.0 * e3, e1 - 4.0 * e2 + 6.0 * e3, -2.0 * e2 + 6.0 * e3)
+
+    def held_response(self, values: np.ndarray, dt: float, substeps: int) -> np.ndarray:
+        """Output, at the start of each sample, of the filter run as run_servo_loop runs it
+        on an input held at ``values[k]`` over sample k (no slope), from rest at values[0].
+
+        The demodulator is linear: its output on the position plus a transducer error is
+        its output on the position plus this response to the error, which is how the
+        second LVDT channel (the same position, without the first coil's error) is read.
+        """
+        h = dt / int(substeps)
+        phi, gw0, gw1, _, _ = self.discretise(h)
+        p00, p01, p10, p11 = (float(v) for v in phi.ravel())
+        g0, g1 = (float(v) for v in gw0 + gw1)
+        held = values.tolist()
+        out = [0.0] * len(held)
+        z0, z1 = (float(held[0]) if held else 0.0), 0.0
+        for k, w in enumerate(held):
+            out[k] = z0
+            for _ in range(int(substeps)):
+                z0, z1 = p00 * z0 + p01 * z1 + g0 * w, p10 * z0 + p11 * z1 + g1 * w
+        return np.array(out)
 
     def dc_gain(self, h: float) -> float:
         """Steady-state gain of the discretised filter (1 up to rounding): w0 = w1, no slope."""
@@ -403,7 +426,7 @@ class PlantBSimulator(LoopSimulator):
         rng = np.random.default_rng(np.random.SeedSequence([seed, stable_int(SALT + "engine:" + engine)]))
         return draw_parameters(ServoJackParameters(), float(self.engine_spread), rng, VARIABLE_PARAMETERS)
 
-    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float) -> SimulatedRecording:
+    def _simulate_one(self, rec: Mapping[str, Any], seed: int, fs: float, lvdt_channels: int) -> SimulatedRecording:
         dt = 1.0 / fs
         params = self.engine_parameters(rec["engine"], seed)
         inputs = draw_inputs(rec, seed, fs, catalogue=self.regimes, excitation=float(self.excitation),
@@ -435,8 +458,14 @@ class PlantBSimulator(LoopSimulator):
         k_on = timing.onset_index
         u, lvdt, _ = loop(params_after, k_on if factors else n, k_on if ftype == "stuck" else n,
                           LoopDisturbances(pre, post, offset, shift))
+        lvdt_b = None
+        if lvdt_channels == 2:
+            # The second coil on the same rod through its own demodulator (the same filter):
+            # channel A's demodulated reading without channel A's transducer error.
+            error = lvdt_filter.held_response(pre, dt, self.substeps) if np.any(pre) else zeros
+            lvdt_b = second_lvdt(inputs, (lvdt - post) - error)
         return finish_recording(
             rec, inputs, timing, u, lvdt, fault_kinds=_faults.PLANT_B_FAULT_KINDS, position_scale=position_scale,
             command_scale=command_scale, scale_basis=scale_basis, fs=fs, physical=params.as_dict(),
-            physical_after=params_after.as_dict() if factors else None, seed=seed,
+            physical_after=params_after.as_dict() if factors else None, seed=seed, lvdt_b=lvdt_b,
         )

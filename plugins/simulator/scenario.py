@@ -22,7 +22,7 @@ SENSORS = ("N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
 DEFAULT_SENSOR_NOISE = {"N1": 0.05, "N2": 0.02, "PS3": 2.0, "WFM": 5.0, "DMD": 0.005, "LVDT": 0.02, "ALT": 2.0, "T_AMB": 0.1}
 COLUMNS = ("time", "N1", "N2", "PS3", "WFM", "DMD", "LVDT", "ALT", "T_AMB")
 
-SCENARIO_KEYS = ("name", "simulator", "sample_rate", "seed", "description")
+SCENARIO_KEYS = ("name", "simulator", "sample_rate", "seed", "description", "lvdt_channels")
 RECORDING_KEYS = (
     "name", "kind", "engine", "count", "cycles", "degradation", "fault", "durations", "levels",
     "regimes", "plateau", "cruise_altitude", "altitude", "test_cell", "isa_offset", "sensor_noise",
@@ -131,6 +131,7 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
         "sample_rate": None if sample_rate is None else ck.number(sample_rate, "scenario.sample_rate", 0, None, lo_open=True),
         "seed": ck.integer(head.get("seed", 0), "scenario.seed", 0),
         "description": str(head.get("description", "")),
+        "lvdt_channels": _lvdt_channels(ck, head.get("lvdt_channels", 1)),
     }
     recs = top.get("recordings")
     if not isinstance(recs, list) or not recs:
@@ -144,6 +145,13 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
             raise ck.fail("recordings", f"two recordings expand to the same name {name!r}")
         seen.add(name)
     return {"scenario": scenario, "recordings": recordings}
+
+
+def _lvdt_channels(ck: _Checker, value: Any) -> int:
+    """1 (the in-control LVDT only) or 2 (also the other FADEC channel's coil, LVDT_B)."""
+    if type(value) is not int or value not in (1, 2):
+        raise ck.fail("scenario.lvdt_channels", f"expected 1 or 2 (2 records the second channel LVDT_B), got {value!r}")
+    return value
 
 
 def _recording(ck: _Checker, raw: Any, path: str, fmt: ScenarioFormat) -> dict:

@@ -223,10 +223,22 @@ def read_artifact(path: str | Path, format: str = FORMAT) -> tuple[dict[str, Any
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Write ``data`` to ``path`` so that a crash leaves the old file or the new one.
+
+    An existing ``path`` that is not a regular file (a device node, a FIFO, a directory)
+    is refused, never replaced; a symbolic link is written through (its target is
+    replaced, the link stays, as a plain ``open`` would do). A folder that cannot be
+    written (read-only, full) is a PathError naming the file and the reason."""
+    from loopwatch.paths import PathError, check_replaceable
+
+    given = Path(path)
+    check_replaceable(given)
+    path = Path(os.path.realpath(given)) if given.is_symlink() else given
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise PathError(f"{given}: cannot write: {exc.strerror or exc}") from None
     try:
         # mkstemp creates 0600; give the file the mode a plain open() would have.
         umask = os.umask(0)
@@ -237,9 +249,11 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError):
+            raise PathError(f"{given}: cannot write: {exc.strerror or exc}") from None
         raise

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any, Sequence
 
 from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.paths import PathError, check_output_dir, check_outputs, safe_file_name
 
 
 class UsageError(LoopwatchError):
@@ -109,8 +111,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from loopwatch.scenario import read_scenario, simulate_scenario, write_recordings
 
     t0 = time.perf_counter()
+    check_output_dir("--out", args.out)
     scenario = read_scenario(args.scenario)
     recs = simulate_scenario(scenario, args.seed, _registry())
+    out = Path(args.out)
+    check_outputs([("SCENARIO", args.scenario)],
+                  [*(("--out", out / f"{safe_file_name(r.name, 'recording name')}.{args.format}") for r in recs),
+                   ("--out", out / "truth.json")])
     paths = write_recordings(recs, args.out, fmt=args.format)
     n = sum(len(r.data) for r in recs)
     print(f"simulated {len(recs)} recording(s), {n} samples, in {time.perf_counter() - t0:.1f}s -> {args.out}")
@@ -132,11 +139,100 @@ def load_recordings(files: Sequence[str], signals: Any) -> list[Any]:
     return [load_recording(f, signals) for f in files]
 
 
+def recording_name(path: str | Path) -> str:
+    """The name a recording file gets (``load_recording``'s default: the file's stem)."""
+    from loopwatch.recording import _stem
+
+    return _stem(Path(path))
+
+
+def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], what: str = "named") -> None:
+    """Refuse a file given twice, and two files that would get the same name: records,
+    summaries, charts (and the cycles history) are kept per name, so one would silently
+    replace or merge with the other."""
+    first: dict[object, str | Path] = {}
+    for f, name in zip(files, names):
+        if name in first:
+            other = first[name]
+            if os.path.exists(f) and os.path.exists(other) and os.path.samefile(f, other):
+                raise UsageError(f"FILE {f}: given twice (as {other}); a recording is monitored once per run")
+            label = name if isinstance(name, str) else " / ".join(map(str, name))  # type: ignore[arg-type]
+            raise UsageError(f"FILE {other} and FILE {f} would both be {what} {label!r}: results are kept per "
+                             "name, so one would replace or merge with the other; rename one of them, or run "
+                             "them separately")
+        first[name] = f
+
+
+def check_number(option: str, value: Any, kind: type, lowest: float | None = None,
+                 highest: float | None = None, lowest_open: bool = False) -> None:
+    """A numeric option, validated as a config key is: UsageError naming the option."""
+    import math
+
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (kind is float or isinstance(value, int))
+    ok = ok and math.isfinite(value)
+    ok = ok and (lowest is None or (value > lowest if lowest_open else value >= lowest))
+    ok = ok and (highest is None or value <= highest)
+    if not ok:
+        what = "a whole number" if kind is int else "a finite number"
+        if lowest is not None:
+            what += f" {'>' if lowest_open else '>='} {lowest:g}"
+        if highest is not None:
+            what += f"{' and' if lowest is not None else ''} <= {highest:g}"
+        raise UsageError(f"{option}: expected {what}, got {value!r}")
+
+
+#: Every numeric command-line option: argparse dest -> (option, type, lowest, highest,
+#: lowest excluded). Checked before the command runs (a negative --chunk fed the
+#: recording several times; --arl0 1e9 asks the SPC charts for 1e10-flight runs).
+NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] = {
+    "chunk": ("--chunk", int, 1, None, False),
+    "seed": ("--seed", int, 0, 2**63 - 1, False),
+    "seeds": ("--seeds", int, 1, 10_000, False),
+    "jobs": ("--jobs", int, 1, 1024, False),
+    "calibration_flights": ("--calibration-flights", int, 0, None, False),
+    "cycle_start": ("--cycle-start", int, 0, 2**62, False),
+    "baseline": ("--baseline", int, 2, None, False),
+    "arl0": ("--arl0", float, 2, 100_000, False),
+    "window": ("--window", int, 4, None, False),
+    "span": ("--span", float, 0, None, True),
+}
+
+
+def check_numeric_options(args: argparse.Namespace) -> None:
+    for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            check_number(option, value, kind, lowest, highest, lowest_open)
+
+
+def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:
+    """Refuse a signature file learnt on other indicators than the calibration's: a
+    missing indicator would read as 0 and the nearest signature be confident nonsense."""
+    from loopwatch.monitor import record_columns
+
+    monitored = [c[len("local["):-1] for c in record_columns(calibration) if c.startswith("local[")]
+    learnt = list(isolator.names_)
+    if sorted(learnt) != sorted(monitored):
+        missing = [n for n in learnt if n not in monitored]
+        extra = [n for n in monitored if n not in learnt]
+        raise UsageError(
+            f"--signatures {signatures}: learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
+            f"monitors {', '.join(monitored)}"
+            + (f" (not monitored: {', '.join(missing)})" if missing else "")
+            + (f" (no signature for: {', '.join(extra)})" if extra else "")
+            + "; learn the signatures with this calibration (loopwatch signatures)")
+
+
 def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
                     quiet: bool = False) -> Any:
     from loopwatch.calibration import calibrate, save_calibration
     from loopwatch.config import load_config
 
+    inputs = [("--config", config_path), *(("FILE", f) for f in files)]
+    check_outputs(inputs, [("--out", out)])
+    if plot_dir:
+        check_output_dir("--plot", plot_dir)
+    distinct_recordings(files, [recording_name(f) for f in files])
     reg = _registry()
     cfg = load_config(config_path)
     recs = load_recordings(files, cfg.signals)
@@ -147,6 +243,8 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
     say = None if quiet else (lambda m: _err(f"  {m}"))
     t0 = time.perf_counter()
     cal = calibrate(cfg, recs, reg, progress=say)
+    plots = {name: Path(plot_dir) / f"rank-selection-{name}.png" for name in cal.regimes} if plot_dir else {}
+    check_outputs(inputs, [("--out", out), *(("--plot", p) for p in plots.values())])
     save_calibration(cal, out)
     if not quiet:
         print(f"calibrated {len(cal.regimes)} regime(s) on {len(recs)} recording(s) in {time.perf_counter() - t0:.1f}s -> {out}")
@@ -160,7 +258,7 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
         from loopwatch.plots import plot_selection_trace
 
         for name, rc in cal.regimes.items():
-            p = plot_selection_trace(rc.selection, name, Path(plot_dir) / f"rank-selection-{name}.png")
+            p = plot_selection_trace(rc.selection, name, plots[name])
             if not quiet:
                 print(f"  plot: {p}")
     return cal
@@ -172,19 +270,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def write_table(frame: Any, path: str | Path) -> Path:
-    """CSV or Parquet by extension, written atomically."""
+    """CSV (``.csv``), gzip-compressed CSV (``.csv.gz``) or Parquet (``.parquet``,
+    ``.pq``) by extension, written atomically."""
     import io
 
     from loopwatch.artifact import atomic_write_bytes
 
     path = Path(path)
     buf = io.BytesIO()
-    if path.suffix.lower() in (".parquet", ".pq"):
+    name = path.name.lower()
+    if name.endswith((".parquet", ".pq")):
         frame.to_parquet(buf, index=False)
-    elif path.suffix.lower() in (".csv", ".gz") or path.name.lower().endswith(".csv.gz"):
+    elif name.endswith(".csv.gz"):  # gzip as the name says; mtime 0: the same rows give the same bytes
+        frame.to_csv(buf, index=False, lineterminator="\n", compression={"method": "gzip", "mtime": 0})
+    elif name.endswith(".csv"):
         frame.to_csv(buf, index=False, lineterminator="\n")
     else:
-        raise UsageError(f"{path}: output must end in .csv or .parquet")
+        raise UsageError(f"{path}: output must end in .csv, .csv.gz or .parquet")
     atomic_write_bytes(path, buf.getvalue())
     return path
 
@@ -224,7 +326,24 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     from loopwatch.progress import Progress
 
     if out is not None and Path(out).suffix.lower() not in (".csv", ".parquet", ".pq"):
-        raise UsageError(f"{out}: output must end in .csv or .parquet")
+        raise UsageError(f"--out {out}: output must end in .csv or .parquet")
+    if chunk is not None:
+        check_number("--chunk", chunk, int, 1)
+    names = [recording_name(f) for f in files]
+    inputs = [("--calibration", calibration_path), *(("FILE", f) for f in files)]
+    if signatures is not None:
+        inputs.append(("--signatures", signatures))
+    outputs = [] if out is None else [("--out", out), ("--out's coverage table", coverage_table_path(out))]
+    if plot_dir:
+        check_output_dir("--plot", plot_dir)
+        outputs += [("--plot", Path(plot_dir) / f"control-chart-{n}.png") for n in names]
+    state = checkpoint if checkpoint is not None else resume
+    # The state file is read (--resume) and rewritten (--checkpoint, by default the same
+    # file): an input of nothing else, an output of nothing else.
+    check_outputs(inputs, outputs + ([("--checkpoint" if checkpoint else "--resume", state)] if state else []))
+    if resume is not None:
+        check_outputs([("--resume", resume)], outputs)
+    distinct_recordings(files, names)
     reg = _registry()
     cal = load_calibration(calibration_path, reg)
     try:
@@ -240,6 +359,12 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     records: list[dict] = []
     for rec in recs:
         check_recording(cal, rec, artifact=str(calibration_path))
+    isolator = None
+    if signatures is not None:  # before any work: a mismatched file is refused up front
+        from loopwatch.cycles import load_signatures
+
+        isolator = load_signatures(signatures, reg)
+        check_signatures_match(isolator, cal, signatures, calibration_path)
     start_file, start_sample, start_state = 0, 0, None
     if resume is not None:
         from loopwatch.checkpoint import check_resumable, load_checkpoint
@@ -284,10 +409,12 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             save(fi + 1, 0, None)
         bar.advance(rec.name)
     frame = records_frame(records, cal)
+    sources = {rec.name: rec.source for rec in recs}
+    frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if signatures is not None:
         from loopwatch.cycles import add_isolation, load_signatures
 
-        isolated = add_isolation(records, load_signatures(signatures, reg))
+        isolated = add_isolation(records, isolator)
         frame["isolation"] = [r.get("isolation", "") for r in isolated]
         frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
     if out is not None:
@@ -336,7 +463,18 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_cycles(args: argparse.Namespace) -> int:
-    from loopwatch.cycles import run_cycles
+    from loopwatch.cycles import flight_identity, run_cycles
+
+    if args.out is not None and not args.out.lower().endswith((".csv", ".csv.gz", ".parquet", ".pq")):
+        raise UsageError(f"--out {args.out}: output must end in .csv, .csv.gz or .parquet")
+    identities = [flight_identity(f, args.engine) for f in args.files]
+    inputs = [("--calibration", args.calibration), *(("FILE", f) for f in args.files)]
+    outputs = [("--history", args.history)] + ([("--out", args.out)] if args.out else [])
+    if args.plot:
+        check_output_dir("--plot", args.plot)
+        outputs += [("--plot", Path(args.plot) / f"cycles-{eng}.png") for eng in dict.fromkeys(e for e, _ in identities)]
+    check_outputs(inputs, outputs)
+    distinct_recordings(args.files, identities, what="stored as engine / flight")
 
     run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
                cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
@@ -351,6 +489,7 @@ def cmd_signatures(args: argparse.Namespace) -> int:
     from loopwatch.calibration import load_calibration
     from loopwatch.cycles import learn_signatures, save_signatures
 
+    check_outputs([("--calibration", args.calibration), ("--scenario", args.scenario)], [("--out", args.out)])
     reg = _registry()
     cal = load_calibration(args.calibration, reg)
     t0 = time.perf_counter()
@@ -367,6 +506,7 @@ def cmd_signatures(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from loopwatch.reproduce import reproduce
 
+    check_output_dir("--out", args.out)
     reproduce(args.figure, args.out, seed=args.seed)
     return 0
 
@@ -374,8 +514,35 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from loopwatch.reproduce import demo
 
+    check_output_dir("--out", args.out)
     demo(args.out, seed=args.seed)
     return 0
+
+
+#: What ``evaluate`` writes in its --out folder (core/evaluation.py, write_outputs), plus plots/*.png.
+EVALUATION_OUTPUTS = ("metrics.csv", "metrics.parquet", "summary.md", "report.html")
+
+
+def check_evaluation_paths(args: argparse.Namespace) -> None:
+    """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
+    from loopwatch.evaluation import is_recorded, recorded_entries
+    from loopwatch.scenario import read_scenario
+
+    check_output_dir("--out", args.out)
+    inputs = [*(("--configs", c) for c in args.configs), *(("--scenarios", sc) for sc in args.scenarios)]
+    if args.signatures not in ("auto", "none"):
+        inputs.append(("--signatures", args.signatures))
+    for sc in args.scenarios:
+        if os.path.isfile(sc):
+            raw = read_scenario(sc)
+            if is_recorded(raw):
+                inputs += [(f"recording of {sc}", e["file"]) for e in recorded_entries(raw)]
+    out = Path(args.out)
+    check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
+    plots = os.path.realpath(out / "plots")
+    for label, p in inputs:
+        if os.path.dirname(os.path.realpath(p)) == plots and str(p).lower().endswith(".png"):
+            raise PathError(f"{label} {p} is in {out / 'plots'}, where evaluate writes its plots; move it")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -383,6 +550,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from loopwatch.evaluation import run_evaluation
     except ImportError:
         raise UsageError("evaluate is not available in this version of loopwatch") from None
+    check_evaluation_paths(args)
     run_evaluation(args)
     return 0
 
@@ -491,6 +659,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def one_line(message: str, limit: int = 2000) -> str:
+    """An error message as one line of at most ``limit`` characters (the CLI promises one
+    stderr line; a message quoting a multi-line library error or a huge cell is cut)."""
+    text = " | ".join(line.strip() for line in message.splitlines() if line.strip())
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -500,11 +675,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        check_numeric_options(args)
         return int(args.func(args) or 0)
     except LoopwatchError as exc:
         if args.debug:
             raise
-        _err(f"loopwatch {args.command}: error: {exc}")
+        _err(f"loopwatch {args.command}: error: {one_line(str(exc))}")
         return 2
     except KeyboardInterrupt:
         _err("interrupted")

@@ -1,24 +1,63 @@
-"""Paths written inside config and scenario files (specs/robustness.md, "Paths").
+"""Paths: the rule for paths written inside config and scenario files, and the checks
+every command makes on the paths it is given (specs/robustness.md, "Paths" and
+"Outputs never replace inputs").
 
-The rule: a relative path in a config or scenario is resolved against that file's
-folder; it may not climb above that folder with ``..``; absolute paths are taken as the
-user wrote them. The check is lexical (on the path as written, after collapsing ``.``
-and ``x/..``), so it does not depend on what exists on disk.
+Paths inside a file: a relative path is resolved against that file's folder and must
+stay inside it, *after following symbolic links* (a link in the folder pointing
+elsewhere is refused like ``..``); an absolute path is taken as the author wrote it
+(an explicit, reviewable choice in the file), but like every path it names must be a
+regular file with a recording file's extension, so ``/etc/passwd`` or ``/dev/zero`` is
+refused at its key before anything reads it.
+
+Outputs: a command refuses an output that is one of its inputs (the same file after
+resolving links, hard links included), two outputs that are the same file, and an
+existing output that is not a regular file (a device node, a FIFO, a directory).
 """
 
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path, PurePosixPath, PureWindowsPath
+from typing import Iterable, Sequence
 
-from loopwatch.errors import ConfigError
+from loopwatch.errors import ConfigError, LoopwatchError
+
+#: What a path inside a scenario may name: the recording formats load_recording reads.
+RECORDING_SUFFIXES = (".csv", ".csv.gz", ".tsv", ".tsv.gz", ".txt", ".txt.gz", ".parquet", ".pq", ".mat")
 
 
-def resolve_config_path(base_file: str | Path, value: object, key_path: str) -> Path:
+class PathError(LoopwatchError):
+    """A path given on the command line cannot be used: an output would replace an
+    input or something that is not a regular file, or a file cannot be written."""
+
+
+def _climbs(value: str) -> bool:
+    """Does the relative path ``value`` climb above its start with '..' (lexically)?"""
+    depth = 0
+    for part in PurePosixPath(value.replace("\\", "/")).parts:  # both separators
+        if part == "..":
+            depth -= 1
+            if depth < 0:
+                return True
+        elif part not in (".", ""):
+            depth += 1
+    return False
+
+
+def _inside(path: str, folder: str) -> bool:
+    return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def resolve_config_path(base_file: str | Path, value: object, key_path: str,
+                        suffixes: Sequence[str] | None = RECORDING_SUFFIXES) -> Path:
     """``value`` (a path written at ``key_path`` of ``base_file``) as a usable Path.
 
     Raises ConfigError naming the file and the key when ``value`` is not a non-empty
-    string, holds a NUL character, or is relative and climbs above ``base_file``'s folder.
+    string, holds a NUL character, is relative and climbs above ``base_file``'s folder
+    (lexically with '..', or through a symbolic link once resolved), or does not end
+    in one of ``suffixes`` or exists and is not a regular file. The only keys taking a
+    path today name recordings, hence the default; ``suffixes=None`` allows any name.
     """
     where = f"{base_file}: {key_path}"
     if not isinstance(value, str) or not value.strip():
@@ -26,19 +65,97 @@ def resolve_config_path(base_file: str | Path, value: object, key_path: str) -> 
     if "\0" in value:
         raise ConfigError(f"{where}: path {value!r} contains a NUL character")
     path = Path(value)
-    if path.is_absolute() or PureWindowsPath(value).is_absolute():
-        return path
-    # Both separators: a config written on Windows must not climb either.
-    parts = PurePosixPath(value.replace("\\", "/")).parts
-    depth = 0
-    for part in parts:
-        if part == "..":
-            depth -= 1
-            if depth < 0:
-                raise ConfigError(
-                    f"{where}: path {value!r} climbs above the folder of {base_file} with '..'; "
-                    "a relative path must stay inside that folder (give an absolute path to go elsewhere)"
-                )
-        elif part not in (".", ""):
-            depth += 1
-    return Path(os.path.normpath(Path(base_file).parent / value))
+    absolute = path.is_absolute() or PureWindowsPath(value).is_absolute()
+    if not absolute and _climbs(value):
+        raise ConfigError(
+            f"{where}: path {value!r} climbs above the folder of {base_file} with '..'; "
+            "a relative path must stay inside that folder (give an absolute path to go elsewhere)"
+        )
+    if suffixes is not None and not value.lower().endswith(tuple(suffixes)):
+        raise ConfigError(f"{where}: path {value!r} does not name a recording file "
+                          f"(expected a name ending in {', '.join(suffixes)})")
+    if absolute:
+        resolved = path
+    else:
+        resolved = Path(os.path.normpath(Path(base_file).parent / value))
+        folder = os.path.realpath(Path(base_file).parent)
+        real = os.path.realpath(resolved)
+        if not _inside(real, folder):
+            raise ConfigError(
+                f"{where}: path {value!r} leads outside the folder of {base_file} through a symbolic link "
+                f"(to {real}); a relative path must stay inside that folder (give an absolute path to go elsewhere)"
+            )
+    if suffixes is not None and os.path.exists(resolved) and not os.path.isfile(resolved):
+        raise ConfigError(f"{where}: path {value!r} is not a regular file ({_kind(resolved)})")
+    return resolved
+
+
+# ------------------------------------------------------------------ command-line paths
+
+
+def _kind(path: str | Path) -> str:
+    mode = os.stat(path).st_mode
+    for test, name in ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def check_replaceable(path: str | Path, label: str | None = None) -> None:
+    """Refuse to replace ``path`` if it exists (following links) and is not a regular file."""
+    if os.path.exists(path) and not os.path.isfile(path):
+        name = f"{label} {path}" if label else str(path)
+        raise PathError(f"{name}: exists and is {_kind(path)}; refusing to replace it with a file")
+
+
+def _identity(path: str | Path) -> tuple[int, int] | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
+
+
+def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tuple[str, str | Path]]) -> None:
+    """Refuse outputs that would replace an input, each other, or a non-regular file.
+
+    ``inputs`` and ``outputs`` are (label, path) pairs, the label being what the user
+    typed (``--out``, ``FILE``): each message names both labels and paths.
+    """
+    ins = [(label, p, _identity(p)) for label, p in inputs]
+    seen: dict[object, tuple[str, str | Path]] = {}
+    for label, out in outputs:
+        check_replaceable(out, label)
+        ident = _identity(out)
+        for in_label, inp, in_ident in ins:
+            if ident is not None and ident == in_ident:
+                raise PathError(f"{label} {out} is the same file as the input {in_label} {inp}; "
+                                "refusing to overwrite an input: choose another output path")
+        key = ident if ident is not None else os.path.normcase(os.path.realpath(out))
+        if key in seen:
+            other_label, other = seen[key]
+            raise PathError(f"{other_label} {other} and {label} {out} are the same file; "
+                            "two outputs of one command must differ")
+        seen[key] = (label, out)
+
+
+def check_output_dir(label: str, folder: str | Path) -> None:
+    """An output folder exists as a folder, or does not exist yet."""
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise PathError(f"{label} {folder}: exists and is not a directory")
+
+
+def safe_file_name(name: object, what: str) -> str:
+    """``name`` if it can be used as one file name inside an output folder, else ConfigError.
+
+    Refused: a non-string or empty name, a path separator (``/``, ``\\``), ``.`` /
+    ``..``, a leading dot (hidden, and the prefix of the atomic writes' temporaries),
+    NUL or another control character, a drive (``C:``)."""
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"{what}: expected a non-empty name, got {name!r}")
+    bad = [c for c in name if c in "/\\:" or ord(c) < 32 or ord(c) == 127]
+    if bad or name.startswith(".") or name != name.strip():
+        raise ConfigError(f"{what}: {name!r} cannot be a file name (no '/', '\\', ':', control character, "
+                          "leading dot or surrounding space): it names the recording's file in the output folder")
+    return name

@@ -34,6 +34,13 @@ def _simulate(scenario: str, out: Path, seed: int) -> tuple[list[Any], list[Path
     return recs, paths[:-1]
 
 
+def _write_csv(frame: Any, path: Path) -> None:
+    """A figure's table, atomically (and never over something that is not a regular file)."""
+    from loopwatch.artifact import atomic_write_bytes
+
+    atomic_write_bytes(path, frame.to_csv(index=False, float_format="%.9g", lineterminator="\n").encode())
+
+
 def _by_kind(recs: list[Any], paths: list[Path], kind: str) -> list[tuple[Any, Path]]:
     return [(r, p) for r, p in zip(recs, paths) if r.truth.get("kind") == kind]
 
@@ -123,9 +130,8 @@ def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
         summary.append(row)
         stats[f"{label}: mean e0 before onset"] = row["mean_e0_before_onset"]
         stats[f"{label}: mean e0 after ramp"] = row["mean_e0_after_ramp"]
-    out.mkdir(parents=True, exist_ok=True)
-    table.to_csv(out / "figure8.csv", index=False, float_format="%.9g")
-    pd.DataFrame(summary).to_csv(out / "figure8-summary.csv", index=False, float_format="%.9g")
+    _write_csv(table, out / "figure8.csv")
+    _write_csv(pd.DataFrame(summary), out / "figure8-summary.csv")
     after = {r["label"]: r["mean_e0_after_ramp"] for r in summary}
     ordered = all(after.get(a, np.nan) > after.get(b, np.nan) for a, b in zip(FIGURE8_ORDER, FIGURE8_ORDER[1:]))
     plot_series(series, out / "figure8.png",
@@ -170,9 +176,8 @@ def figure7(out: str | Path, seed: int = 0, regime: str = "cruise") -> list[dict
     everything = [r for rc in cal.regimes.values() for r in rows_of(rc)]
     rc = cal.regimes.get(regime) or next(iter(cal.regimes.values()))
     rows = [r for r in everything if r["regime"] == rc.regime]
-    pd.DataFrame(rows).to_csv(out / "figure7.csv", index=False, float_format="%.9g")
-    pd.DataFrame([r for r in everything if r["best"]]).to_csv(out / "figure7-steps.csv", index=False,
-                                                               float_format="%.9g")
+    _write_csv(pd.DataFrame(rows), out / "figure7.csv")
+    _write_csv(pd.DataFrame([r for r in everything if r["best"]]), out / "figure7-steps.csv")
     plot_selection_trace(rc.selection, rc.regime, out / "figure7.png")
     return rows
 

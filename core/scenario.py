@@ -13,9 +13,16 @@ from typing import Any, Iterable
 
 from loopwatch.artifact import atomic_write_bytes
 from loopwatch.errors import ConfigError
+from loopwatch.paths import check_output_dir, safe_file_name
 
 
 def read_scenario(path: str | Path) -> dict[str, Any]:
+    """The scenario file's TOML, with ``scenario.source`` set to ``path``.
+
+    ``source`` is where the scenario's relative paths are resolved from
+    (loopwatch.paths), so it is always the file actually read: a ``source`` key written
+    in the file is refused rather than trusted (it would move every relative path, the
+    folder rule with it, anywhere)."""
     from loopwatch.config import read_toml
 
     path = Path(path)
@@ -23,7 +30,10 @@ def read_scenario(path: str | Path) -> dict[str, Any]:
     sc = raw.get("scenario", {})
     if not isinstance(sc, dict):
         raise ConfigError(f"{path}: scenario: expected a table")
-    raw.setdefault("scenario", {}).setdefault("source", str(path))
+    if "source" in sc:
+        raise ConfigError(f"{path}: scenario.source: not a scenario key (loopwatch sets it to the scenario "
+                          "file's own path, which relative paths are resolved from); remove it")
+    raw.setdefault("scenario", {})["source"] = str(path)
     return raw
 
 
@@ -51,6 +61,8 @@ def simulate_scenario(scenario: dict[str, Any], seed: int | None, registry: Any)
         return sim.simulate(raw, seed)
     except ConfigError as exc:
         msg = str(exc)
+        if msg.startswith("<scenario>: "):  # the simulator validated it without the file name
+            msg = msg[len("<scenario>: "):]
         raise ConfigError(msg if msg.startswith(str(source)) else f"{source}: {msg}") from None
 
 
@@ -58,13 +70,21 @@ def write_recordings(recordings: Iterable[Any], out_dir: str | Path, fmt: str = 
     """Write ``<name>.csv`` / ``<name>.parquet`` per recording and ``truth.json`` (last).
 
     CSV floats use ``%.9g`` (9 significant digits: ample for sensor data, and byte-stable),
-    JSON keys are sorted. Each file is written atomically.
+    JSON keys are sorted. Each file is written atomically. A recording name that is not
+    a plain file name (``../x``, ``/abs``, a leading dot, a control character) is a
+    ConfigError: nothing is written outside ``out_dir``.
     """
     import io
 
     if fmt not in ("csv", "parquet"):
         raise ConfigError(f"format: expected one of csv, parquet, got {fmt!r}")
+    recordings = list(recordings)
     out = Path(out_dir)
+    check_output_dir("--out", out)
+    names = [safe_file_name(rec.name, "recording name") for rec in recordings]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"two recordings are named {twice[0]!r}: each needs its own file in {out}")
     out.mkdir(parents=True, exist_ok=True)
     paths, truth = [], {}
     for rec in recordings:

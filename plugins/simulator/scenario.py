@@ -95,6 +95,16 @@ class _Checker:
             raise self.fail(path, f"expected an integer >= {lo}, got {value!r}")
         return int(value)
 
+    def file_name(self, value: Any, path: str) -> str:
+        """A non-empty string usable in a file name: recording names (and the engine ids
+        appended to them) name the simulated files, which must stay inside ``--out``."""
+        from loopwatch.paths import safe_file_name
+
+        try:
+            return safe_file_name(self.string(value, path), "")
+        except ConfigError as exc:
+            raise self.fail(path, str(exc).lstrip(": ")) from None
+
     def string(self, value: Any, path: str, choices: Sequence[str] | None = None) -> str:
         if not isinstance(value, str) or not value or (choices is not None and value not in choices):
             what = f"one of {', '.join(choices)}" if choices is not None else "a non-empty string"
@@ -163,9 +173,9 @@ def _recording(ck: _Checker, raw: Any, path: str, fmt: ScenarioFormat) -> dict:
     engines = [engine] if isinstance(engine, str) else engine
     if not isinstance(engines, list) or not engines:
         raise ck.fail(f"{path}.engine", f"expected an engine id or a list of them, got {engine!r}")
-    engines = [ck.string(e, f"{path}.engine[{i}]" if not isinstance(engine, str) else f"{path}.engine") for i, e in enumerate(engines)]
+    engines = [ck.file_name(e, f"{path}.engine[{i}]" if not isinstance(engine, str) else f"{path}.engine") for i, e in enumerate(engines)]
     out: dict[str, Any] = {
-        "name": ck.string(r["name"], f"{path}.name"),
+        "name": ck.file_name(r["name"], f"{path}.name"),
         "kind": kind,
         "engine": engines,
         "count": ck.integer(r.get("count", 1), f"{path}.count", 1),

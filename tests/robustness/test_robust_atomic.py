@@ -13,6 +13,7 @@ import pytest
 
 from loopwatch import artifact as artifact_module
 from loopwatch.cli import main
+from loopwatch.paths import PathError
 
 from robust_support import kill_when
 
@@ -40,6 +41,8 @@ def test_monitor_killed_midway_leaves_the_previous_complete_output(demo, tmp_pat
     scenario.write_text(LONG_FLIGHT)
     assert main(["simulate", str(scenario), "--out", str(tmp_path / "data")]) == 0
     long_csv = tmp_path / "data" / "flight-long.csv"
+    second_csv = tmp_path / "data" / "flight-long-2.csv"  # a file is monitored once per run: a copy
+    second_csv.write_bytes(long_csv.read_bytes())
     out_dir = tmp_path / "results"
     out = out_dir / "records.csv"
     # A previous, complete result in place.
@@ -48,7 +51,7 @@ def test_monitor_killed_midway_leaves_the_previous_complete_output(demo, tmp_pat
     coverage = out_dir / "records.coverage.csv"
     previous_coverage = coverage.read_bytes()
     # Two recordings: the progress line after the first says the run is midway.
-    kill_when(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(long_csv), str(long_csv)],
+    kill_when(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(long_csv), str(second_csv)],
               "1/2 done")
     assert out.read_bytes() == previous
     assert coverage.read_bytes() == previous_coverage
@@ -64,7 +67,7 @@ def test_a_crash_while_writing_leaves_the_old_file_and_no_temporary(tmp_path, mo
         raise OSError("disk full")
 
     monkeypatch.setattr(artifact_module.os, "replace", crash)
-    with pytest.raises(OSError):
+    with pytest.raises(PathError, match=r"cal\.lwcal: cannot write: disk full"):
         artifact_module.atomic_write_bytes(target, b"new")
     assert target.read_bytes() == b"old complete content"
     assert _leftovers(tmp_path, {"cal.lwcal"}) == []
@@ -72,7 +75,7 @@ def test_a_crash_while_writing_leaves_the_old_file_and_no_temporary(tmp_path, mo
 
 def test_a_crash_before_the_first_write_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.setattr(artifact_module.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("I/O error")))
-    with pytest.raises(OSError):
+    with pytest.raises(PathError, match=r"new\.csv: cannot write: I/O error"):
         artifact_module.atomic_write_bytes(tmp_path / "new.csv", b"data")
     assert list(tmp_path.iterdir()) == []
 

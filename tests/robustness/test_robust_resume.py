@@ -46,7 +46,9 @@ def test_monitor_resume_after_a_kill_writes_the_same_records_as_an_uninterrupted
     scenario.write_text(LONG_FLIGHT)
     assert main(["simulate", str(scenario), "--out", str(tmp_path / "data")]) == 0
     long_csv = str(tmp_path / "data" / "flight-long.csv")
-    files = [long_csv, str(demo.flight_csv), long_csv]
+    again = tmp_path / "data" / "flight-long-again.csv"  # a file is monitored once per run: a copy
+    again.write_bytes((tmp_path / "data" / "flight-long.csv").read_bytes())
+    files = [long_csv, str(demo.flight_csv), str(again)]
     reference = tmp_path / "reference.csv"
     assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(reference), *files]) == 0
 

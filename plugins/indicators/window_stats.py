@@ -46,7 +46,7 @@ def _labels(value: object) -> bool:
 
 
 class WindowStatistics(StageBase):
-    """Window means and standard deviations of named signals and differences; ``mean[DMD]``, ``std[LVDT-DMD]``, ``dstd[LVDT]``.
+    """Per-window mean, std and first-difference std of signals; ``mean[DMD]``, ``std[LVDT-DMD]``, ``dstd[LVDT]``.
 
     Per window, on its un-centred signals (``SignalBlock.uncentred()``; module doc):
     ``mean[v]`` the mean, ``std[v]`` the standard deviation (ddof 0), ``dstd[v]`` the

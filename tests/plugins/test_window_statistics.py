@@ -247,3 +247,45 @@ def test_a_command_bias_moves_the_command_level_and_lvdt_noise_the_position_nois
     shift_noise = np.abs(noise.mean(axis=0) - healthy.mean(axis=0)) / spread
     assert shift_bias[0] > 10 and shift_bias[1] < 0.5, shift_bias
     assert shift_noise[1] > 10 and shift_noise[0] < 0.5, shift_noise
+
+
+# ----------------------------------------------------------------------------- in the monitor
+
+
+def test_the_baseline_config_monitors_batched_as_window_by_window():
+    """specs/configs/baseline.toml (window 400 for speed) calibrated on a short vsv ground
+    test: the monitor's batched windows (compute_many on centred span slices) give the
+    records of its window-by-window path (each window normalised and centred on its own)."""
+    import dataclasses
+
+    from loopwatch.calibration import calibrate
+    from loopwatch.config import load_config
+    from loopwatch.monitor import Monitor
+    from loopwatch.recording import recording_from_frame
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import simulate_scenario
+    from shared_paths import CONFIGS
+
+    cfg = load_config(CONFIGS / "baseline.toml")
+    cfg = dataclasses.replace(cfg, window=400, hop=20, settle=10.0)
+    registry = get_registry()
+
+    def simulated(plateau: float, seed: int, name: str):
+        scenario = {"scenario": {"name": name, "simulator": "vsv", "sample_rate": 20.0, "seed": seed},
+                    "recordings": [{"name": name, "kind": "ground-test", "engine": "E1", "plateau": plateau}]}
+        return recording_from_frame(simulate_scenario(scenario, seed, registry)[0].data, cfg.signals, name,
+                                    "simulator")
+
+    cal = calibrate(cfg, [simulated(150.0, 0, "ground")], registry)
+    flight = simulated(100.0, 1, "f")
+    slow = Monitor(cal, recording="f")
+    slow.batched = False
+    reference = slow.feed_recording(flight, chunk=2000)
+    fast = Monitor(cal, recording="f").feed_recording(flight, chunk=997)
+    names = ("mean[DMD]", "dstd[LVDT]", "std[LVDT-DMD]")
+    scored = [(a, b) for a, b in zip(fast, reference) if not b["skipped"]]
+    assert len(fast) == len(reference) and len(scored) > 50
+    for a, b in scored:
+        assert not a["skipped"]
+        for key in (*names, "z2", "score"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-9), (key, a[key], b[key])

@@ -139,6 +139,15 @@ def load_recordings(files: Sequence[str], signals: Any) -> list[Any]:
     return [load_recording(f, signals) for f in files]
 
 
+def load_validated_calibration(path: str | Path, registry: Any) -> Any:
+    """``load_calibration`` then ``loopwatch.validation.validate_calibration``: the
+    checksum proves the file is intact, not that an edited, re-signed one is sane."""
+    from loopwatch.calibration import load_calibration
+    from loopwatch.validation import validate_calibration
+
+    return validate_calibration(load_calibration(path, registry), str(path))
+
+
 def recording_name(path: str | Path) -> str:
     """The name a recording file gets (``load_recording``'s default: the file's stem)."""
     from loopwatch.recording import _stem
@@ -321,7 +330,6 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     recordings share) are computed when they are written or printed, else {}."""
     import pandas as pd
 
-    from loopwatch.calibration import load_calibration
     from loopwatch.monitor import check_recording, Monitor, records_frame, summarise
     from loopwatch.progress import Progress
 
@@ -345,7 +353,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         check_outputs([("--resume", resume)], outputs)
     distinct_recordings(files, names)
     reg = _registry()
-    cal = load_calibration(calibration_path, reg)
+    cal = load_validated_calibration(calibration_path, reg)
     try:
         recs = load_recordings(files, cal.config.signals)
     except DataError as exc:  # name the artifact whose signals mapping asks for the column
@@ -369,8 +377,11 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     if resume is not None:
         from loopwatch.checkpoint import check_resumable, load_checkpoint
 
+        from loopwatch.validation import validate_resume_position
+
         cp = load_checkpoint(resume)
         check_resumable(cp, resume, calibration_path, files)
+        validate_resume_position(cp.file_index, cp.consumed, [len(r) for r in recs], str(resume))
         records = list(cp.records)
         start_file, start_sample, start_state = cp.file_index, cp.consumed, cp.monitor
         if not quiet:
@@ -475,6 +486,7 @@ def cmd_cycles(args: argparse.Namespace) -> int:
         outputs += [("--plot", Path(args.plot) / f"cycles-{eng}.png") for eng in dict.fromkeys(e for e, _ in identities)]
     check_outputs(inputs, outputs)
     distinct_recordings(args.files, identities, what="stored as engine / flight")
+    load_validated_calibration(args.calibration, _registry())  # refused before the history is opened
 
     run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
                cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
@@ -486,12 +498,11 @@ def cmd_cycles(args: argparse.Namespace) -> int:
 
 
 def cmd_signatures(args: argparse.Namespace) -> int:
-    from loopwatch.calibration import load_calibration
     from loopwatch.cycles import learn_signatures, save_signatures
 
     check_outputs([("--calibration", args.calibration), ("--scenario", args.scenario)], [("--out", args.out)])
     reg = _registry()
-    cal = load_calibration(args.calibration, reg)
+    cal = load_validated_calibration(args.calibration, reg)
     t0 = time.perf_counter()
     isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span)
     path = save_signatures(isolator, args.out)

@@ -129,6 +129,7 @@ class HistoryStore:
 
     def __init__(self, path: str | Path, timeout_ms: int = BUSY_TIMEOUT_MS):
         self.path = Path(path)
+        self._refuse_foreign_file()
         try:
             self._db = sqlite3.connect(str(self.path), timeout=timeout_ms / 1000.0, isolation_level=None)
         except sqlite3.Error as exc:
@@ -144,6 +145,38 @@ class HistoryStore:
             raise DataError(f"history store {self.path}: not a loopwatch history database ({exc})") from None
 
     # ------------------------------------------------------------------ schema
+
+    def _refuse_foreign_file(self) -> None:
+        """Refuse an existing file that is not a loopwatch history *before* touching it:
+        switching another program's database to WAL, or creating our tables in it, would
+        change it even though we then refuse it. Read-only inspection (``mode=ro``)."""
+        if not self.path.exists():
+            return
+        if not self.path.is_file():
+            raise DataError(f"history store {self.path}: not a regular file")
+        if self.path.stat().st_size == 0:
+            return  # an empty file: SQLite treats it as a new database
+        with open(self.path, "rb") as fh:
+            magic = fh.read(16)
+        if magic != b"SQLite format 3\x00":
+            raise DataError(f"history store {self.path}: not a loopwatch history database (not an SQLite file)")
+        try:
+            db = sqlite3.connect(f"{self.path.resolve().as_uri()}?mode=ro", uri=True)
+        except sqlite3.Error as exc:
+            raise DataError(f"history store {self.path}: cannot open: {exc}") from None
+        try:
+            tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            version = None
+            if "meta" in tables:
+                row = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+                version = None if row is None else row[0]
+        except sqlite3.DatabaseError as exc:
+            raise DataError(f"history store {self.path}: not a loopwatch history database ({exc})") from None
+        finally:
+            db.close()
+        if tables and version is None:
+            raise ArtifactError(f"history store {self.path}: an SQLite file with tables {sorted(tables)} but no "
+                                "loopwatch schema_version: another program's database, left unchanged")
 
     def _init_schema(self) -> None:
         self._db.execute("BEGIN IMMEDIATE")

@@ -319,6 +319,32 @@ def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
         _err(f"{indent}{warning}")
 
 
+def files_content_identity(files: Sequence[str | Path]) -> list[dict[str, Any]]:
+    """What a checkpoint records of its recordings: name and size (``checkpoint.files_identity``)
+    and the SHA-256 of the content, so a resume with another file of the same name and
+    size is refused (the output matched neither file)."""
+    from loopwatch.checkpoint import file_digest, files_identity
+
+    return [{**entry, "sha256": file_digest(f)} for entry, f in zip(files_identity(files), files)]
+
+
+def check_resumed_files(cp: Any, state_path: str | Path, calibration_path: str | Path,
+                        files: Sequence[str | Path]) -> None:
+    """``checkpoint.check_resumable`` (same calibration, same names and sizes in order),
+    then the content hash of each file where the state recorded one (states written
+    before it was recorded carry names and sizes only)."""
+    import dataclasses
+
+    from loopwatch.checkpoint import check_resumable, file_digest
+
+    names_sizes = [{k: v for k, v in entry.items() if k != "sha256"} for entry in cp.files]
+    check_resumable(dataclasses.replace(cp, files=names_sizes), state_path, calibration_path, files)
+    for entry, f in zip(cp.files, files):
+        if "sha256" in entry and file_digest(f) != entry["sha256"]:
+            raise DataError(f"{state_path}: FILE {f} has the name and size of the file this monitoring state was "
+                            "made with, but other content; resume with exactly that file")
+
+
 CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
 
 
@@ -375,12 +401,12 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         check_signatures_match(isolator, cal, signatures, calibration_path)
     start_file, start_sample, start_state = 0, 0, None
     if resume is not None:
-        from loopwatch.checkpoint import check_resumable, load_checkpoint
+        from loopwatch.checkpoint import load_checkpoint
 
         from loopwatch.validation import validate_resume_position
 
         cp = load_checkpoint(resume)
-        check_resumable(cp, resume, calibration_path, files)
+        check_resumed_files(cp, resume, calibration_path, files)
         validate_resume_position(cp.file_index, cp.consumed, [len(r) for r in recs], str(resume))
         records = list(cp.records)
         start_file, start_sample, start_state = cp.file_index, cp.consumed, cp.monitor
@@ -391,9 +417,9 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             checkpoint = resume
     save = None
     if checkpoint is not None:
-        from loopwatch.checkpoint import Checkpoint, file_digest, files_identity, save_checkpoint
+        from loopwatch.checkpoint import Checkpoint, file_digest, save_checkpoint
 
-        cal_digest, identity = file_digest(calibration_path), files_identity(files)
+        cal_digest, identity = file_digest(calibration_path), files_content_identity(files)
 
         def save(file_index: int, consumed: int, state: Any) -> None:
             save_checkpoint(checkpoint, Checkpoint(cal_digest, identity, file_index, consumed, records, state))

@@ -78,3 +78,27 @@ def test_resume_refuses_other_files_than_the_checkpoints(demo, tmp_path, capsys)
         from loopwatch.checkpoint import check_resumable
 
         check_resumable(load_checkpoint(state), state, demo.artifact, [other])
+
+
+def test_resume_refuses_another_file_of_the_same_name_and_size(demo, tmp_path, capsys):
+    """Issue 17, item 7: files are identified by content hash, as the calibration is."""
+    data = tmp_path / "data"
+    data.mkdir()
+    flight = data / "flight.csv"
+    flight.write_bytes(demo.flight_csv.read_bytes())
+    state = tmp_path / "s.lwstate"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "a.csv"), "--chunk", "4000",
+                 "--checkpoint", str(state), str(flight)]) == 0
+    text = flight.read_text()
+    i = text.index("\n", 1000) + 1  # one digit changed in a data row: same name, same size
+    j = i + text[i:].index("\n") - 1  # the row's last digit (T_AMB), not its time
+    assert text[j].isdigit()
+    flight.write_text(text[:j] + ("1" if text[j] != "1" else "2") + text[j + 1:])
+    assert flight.stat().st_size == demo.flight_csv.stat().st_size
+    out = tmp_path / "b.csv"
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--resume", str(state),
+                 str(flight)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"FILE {flight} has the name and size" in err and "other content" in err
+    assert not out.exists()

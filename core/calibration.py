@@ -306,32 +306,48 @@ def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], 
     return vectors, qualities
 
 
+def _held_out_folds(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], max_folds: int = 5
+                    ) -> list[tuple[list[SignalBlock], list[tuple[Segment, SignalBlock]]]]:
+    """(blocks to fit on, (segment, block) to score) per fold of ``_held_out_vectors``.
+
+    Two segments or more: the segments are the folds (up to ``max_folds``, segment i
+    in fold i mod max_folds), so every window is scored against a reference fitted on
+    *other plateaus*: what a monitored plateau is to its reference. One segment: its
+    two halves in time, each fitted on the other.
+    """
+    pairs = list(zip(segs, seg_blocks))
+    if len(pairs) >= 2:
+        k = min(len(pairs), max_folds)
+        groups = [[p for i, p in enumerate(pairs) if i % k == f] for f in range(k)]
+    else:
+        seg, blk = pairs[0]
+        mid = len(blk) // 2
+        groups = [[(seg, blk.slice(0, mid))], [(seg, blk.slice(mid, len(blk)))]]
+    return [([b for g in groups[:f] + groups[f + 1:] for _, b in g], groups[f]) for f in range(len(groups))]
+
+
 def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], stages: Any, orders: ArxOrders,
                       config: PipelineConfig, notes: list[str]) -> tuple[list[np.ndarray], list[float]] | None:
     """Indicator vectors of windows that did not fit the reference they are scored
-    against: two-fold cross-fitting in time (``score_windows = "held-out"``).
+    against: cross-fitting (``score_windows = "held-out"``).
 
-    Each calibration segment is cut at its middle sample. Fold 1 is every segment's
-    first half, fold 2 every second half. For each fold, the normaliser, the reference
-    model (at the ranks chosen on all the data) and the indicators are fitted on the
-    *other* fold, and the fold's windows are scored against them; the vectors of both
-    folds are pooled. The score law then sees the reference's estimation error and the
-    segment-to-segment change it would meet out of sample, which the in-sample law
-    ("ground") hides. A half must hold a window (after the settle time, for a first
-    half); a fold that cannot be fitted or holds no window makes the regime fall back
-    to the in-sample law, with a note saying why. The ranks are still chosen on every
-    window (forward cross-validation, eq. 12, is itself out of sample).
+    The regime's calibration data is cut into folds (``_held_out_folds``: its
+    segments, or the two halves of a single segment). For each fold, the normaliser,
+    the reference model (at the ranks chosen on all the data) and the indicators are
+    fitted on the *other* folds, and the fold's windows are scored against them; the
+    vectors of every fold are pooled. The score law then sees the reference's
+    estimation error and the plateau-to-plateau change it meets out of sample, which
+    the in-sample law ("ground") hides. A fold that cannot be fitted or holds no window
+    makes the regime fall back to the in-sample law, with a note saying why. The ranks
+    are still chosen on all the data (forward cross-validation, eq. 12, is itself out of
+    sample).
     """
-    halves: list[list[tuple[Segment, SignalBlock]]] = [[], []]
-    for seg, b in zip(segs, seg_blocks):
-        mid = len(b) // 2
-        halves[0].append((seg, b.slice(0, mid)))
-        halves[1].append((seg, b.slice(mid, len(b))))
     vectors: list[np.ndarray] = []
     qualities: list[float] = []
-    for k in (0, 1):
-        fit_on = [b for _, b in halves[1 - k] if len(b) >= 2]
-        score_on = [(s, b) for s, b in halves[k] if len(b) >= config.window]
+    folds = _held_out_folds(segs, seg_blocks)
+    for k, (fit_blocks, score_pairs) in enumerate(folds):
+        fit_on = [b for b in fit_blocks if len(b) >= 2]
+        score_on = [(s, b) for s, b in score_pairs if len(b) >= config.window]
         if not fit_on or not score_on:
             notes.append("held-out score law not possible (a fold holds no window): learnt in sample")
             return None
@@ -352,12 +368,12 @@ def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock]
         vectors += v
         qualities += q
     if not vectors:
-        notes.append("held-out score law not possible (no complete window in either fold): learnt in sample")
+        notes.append("held-out score law not possible (no complete window in any fold): learnt in sample")
         return None
+    what = f"{len(folds)} segments" if len(segs) >= 2 else "the two halves of its segment"
     notes.append(f"score law held out: {len(vectors)} windows, each scored against a reference fitted "
-                 "on the other half of the calibration data")
+                 f"without it ({what} as folds)")
     return vectors, qualities
-
 
 # ------------------------------------------------------------------ artifact
 

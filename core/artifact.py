@@ -21,6 +21,7 @@ import io
 import json
 import math
 import os
+import re
 import tempfile
 import zipfile
 from dataclasses import fields, is_dataclass
@@ -185,6 +186,7 @@ def read_artifact(path: str | Path, format: str = FORMAT) -> tuple[dict[str, Any
             member = _document_member(format)
             if "manifest.json" not in names or member not in names:
                 raise ArtifactError(f"{path}: not a {format} file (missing manifest.json or {member})")
+            _check_members(path, zf.infolist(), format)
             members = {n: zf.read(n) for n in names if not n.endswith("/")}
     except ArtifactError:
         raise
@@ -216,10 +218,40 @@ def read_artifact(path: str | Path, format: str = FORMAT) -> tuple[dict[str, Any
     for name, data in members.items():
         if name.startswith("arrays/") and name.endswith(".npy"):
             try:
-                arrays[name[len("arrays/"):-len(".npy")]] = np.load(io.BytesIO(data), allow_pickle=False)
-            except ValueError as exc:
+                value = np.load(io.BytesIO(data), allow_pickle=False)
+            except (ValueError, OSError, EOFError) as exc:
                 raise ArtifactError(f"{path}: array {name} is not a plain numeric array: {exc}") from None
+            if not isinstance(value, np.ndarray):  # .npz bytes load as an archive, not an array
+                raise ArtifactError(f"{path}: array {name} is not a plain .npy array ({type(value).__name__})")
+            arrays[name[len("arrays/"):-len(".npy")]] = value
     return manifest, document, arrays
+
+
+#: The most a file of each format may hold once decompressed (its members' declared
+#: sizes, checked before anything is decompressed). A calibration is ~0.2 MB; a state
+#: file holds the records of a run so far (~24 MB for 10 M samples).
+MAX_UNCOMPRESSED = {FORMAT: 256 << 20, STATE_FORMAT: 2 << 30}
+_MEMBER_NAME = re.compile(r"^(manifest\.json|calibration\.json|state\.json|arrays/[^/\\]+\.npy)$")
+
+
+def _check_members(path: Path, infos: list[zipfile.ZipInfo], format: str) -> None:
+    """Refuse a zip whose member names or declared sizes are not an artifact's, before
+    decompressing anything (a 2 MB zip can declare 2 GiB of zeros). zipfile reads a
+    member no further than its declared size (and checks its CRC), so the cap holds."""
+    cap = MAX_UNCOMPRESSED.get(format, MAX_UNCOMPRESSED[FORMAT])
+    seen: set[str] = set()
+    total = 0
+    for info in infos:
+        if info.is_dir():
+            continue
+        if not _MEMBER_NAME.match(info.filename) or info.filename in seen:
+            what = "repeated" if info.filename in seen else "unexpected"
+            raise ArtifactError(f"{path}: {what} member {info.filename[:80]!r}: not a {format} file")
+        seen.add(info.filename)
+        total += info.file_size
+        if total > cap:
+            raise ArtifactError(f"{path}: members declare more than {cap >> 20} MiB once decompressed "
+                                f"(at {info.filename!r}); refusing to decompress it")
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

@@ -207,6 +207,50 @@ def test_artifact_holding_a_pickled_npy_is_refused_and_the_pickle_never_runs(dem
     assert not sentinel.exists()
 
 
+def test_npz_bytes_in_an_npy_member_are_refused(demo, tmp_path, capsys):
+    """np.load returns an archive object for them, which the loader then tripped over (exit 1)."""
+    members = _members(demo.artifact)
+    key = next(n for n in members if n.startswith("arrays/"))
+    buf = io.BytesIO()
+    np.savez(buf, x=np.zeros(3))
+    members[key] = buf.getvalue()
+    bad = tmp_path / "npz.lwcal"
+    _rewrite(bad, members)
+    _check_refused(demo, tmp_path, capsys, bad, "not a plain .npy array (NpzFile)")
+
+
+def test_a_zip_bomb_is_refused_from_its_declared_sizes_before_anything_is_decompressed(demo, tmp_path, capsys,
+                                                                                       monkeypatch):
+    """A 2.2 MB calibration holding 2 GiB of zeros reached 4.4 GB RSS before "checksum
+    mismatch": members were decompressed whole before any check. Here 260 MiB of zeros
+    (0.3 MB compressed); reading any member at all fails the test."""
+    import zipfile
+
+    bad = tmp_path / "bomb.lwcal"
+    with zipfile.ZipFile(demo.artifact) as src, zipfile.ZipFile(bad, "w", compression=zipfile.ZIP_DEFLATED) as dst:
+        for name in src.namelist():
+            dst.writestr(name, src.read(name))
+        with dst.open("arrays/bomb.npy", "w", force_zip64=True) as fh:
+            block = bytes(1 << 20)
+            for _ in range(260):
+                fh.write(block)
+    assert bad.stat().st_size < 2 << 20
+
+    def no_read(self, *args, **kwargs):
+        raise AssertionError("a member was decompressed")
+
+    monkeypatch.setattr(zipfile.ZipFile, "read", no_read)
+    _check_refused(demo, tmp_path, capsys, bad, "more than 256 MiB once decompressed", "refusing to decompress")
+
+
+def test_an_unexpected_member_name_is_refused(demo, tmp_path, capsys):
+    members = _members(demo.artifact)
+    members["../../etc/evil.npy"] = b"x"
+    bad = tmp_path / "member.lwcal"
+    _rewrite(bad, members)
+    _check_refused(demo, tmp_path, capsys, bad, "unexpected member '../../etc/evil.npy'")
+
+
 # ------------------------------------------------------------------ no pickle on any load path
 
 _FORBIDDEN = [

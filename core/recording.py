@@ -131,6 +131,7 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
         if lower.endswith((".parquet", ".pq")):
             return _read_parquet(path)
         sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+        _refuse_nul_bytes(path)
         # The header as written: pandas renames a second 'LVDT' to 'LVDT.1', and the first
         # copy would then be used silently.
         header = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False,
@@ -149,6 +150,24 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
     return frame
+
+
+def _refuse_nul_bytes(path: Path) -> None:
+    """A text recording holds no NUL byte; a sparse or preallocated file (all NULs, or a
+    NUL hole after a crash) is refused naming the first one, instead of being parsed as
+    one gigantic cell (a 256 MB sparse CSV took 3.9 GB). One streaming pass, 1 MiB at a
+    time (decompressed for .gz)."""
+    import gzip
+
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
+    offset = 0
+    with opener(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            at = block.find(b"\0")
+            if at >= 0:
+                raise DataError(f"{path}: NUL byte at byte {offset + at}: not a text CSV file "
+                                "(a sparse, preallocated or partly written file?)")
+            offset += len(block)
 
 
 def excerpt(value: Any, limit: int = 40) -> str:

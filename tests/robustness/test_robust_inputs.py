@@ -290,3 +290,26 @@ def test_a_file_that_is_not_a_recording_is_not_copied_into_the_missing_column_me
         _load(demo, path)
     msg = str(info.value)
     assert "missing column" in msg and "(100 columns)" in msg and "secret-30" not in msg and len(msg) < 2500
+
+
+# ------------------------------------------------------------------ issue 17, item 12: NUL-filled / sparse files
+
+
+@pytest.mark.parametrize("layout", ["sparse", "hole after the data", "gz"])
+def test_a_nul_filled_file_is_refused_naming_the_first_nul_byte(demo, tmp_path, capsys, layout):
+    """A 256 MB sparse CSV took 3.9 GB and printed a 1 GB error line. 64 MiB sparse here:
+    no disk space, one streaming pass, one short line."""
+    import gzip
+
+    path = tmp_path / ("nul.csv.gz" if layout == "gz" else "nul.csv")
+    head = demo.flight_csv.read_bytes()[:5000] if layout != "sparse" else b""
+    if layout == "gz":
+        path.write_bytes(gzip.compress(head + bytes(1 << 20), mtime=0))
+    else:
+        with open(path, "wb") as fh:
+            fh.write(head)
+            fh.truncate(64 << 20)  # a hole: reads as NUL bytes
+    with pytest.raises(DataError, match=rf"NUL byte at byte {len(head)}: not a text CSV file"):
+        _load(demo, path)
+    line = assert_one_line_error(capsys, _monitor_cli(demo, tmp_path, path), str(path), "NUL byte")
+    assert len(line) < 300

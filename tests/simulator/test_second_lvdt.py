@@ -142,9 +142,10 @@ def test_lvdt_channels_other_than_1_or_2_is_refused_by_name(value):
         CASES[0].simulator().simulate(scenario, 0)
 
 
-def test_dual_lvdt_scenario_records_the_second_channel():
-    sc = load_scenario(SCENARIOS / "dual-lvdt-faults.toml")
-    assert sc["scenario"]["lvdt_channels"] == 2 and sc["scenario"]["simulator"] == "vsv"
+@pytest.mark.parametrize("stem, simulator", [("dual-lvdt-faults", "vsv"), ("plant-b-dual-lvdt-faults", "vsv-b")])
+def test_dual_lvdt_scenarios_record_the_second_channel_and_the_lvdt_faults(stem, simulator):
+    sc = load_scenario(SCENARIOS / f"{stem}.toml")
+    assert sc["scenario"]["lvdt_channels"] == 2 and sc["scenario"]["simulator"] == simulator
     faults = {(r["fault"] or {}).get("type", "none") for r in sc["recordings"]}
     assert {"lvdt-bias", "lvdt-drift", "lvdt-noise", "none"} <= faults
     assert {r["kind"] for r in sc["recordings"]} == {"ground-test", "flight"}

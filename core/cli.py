@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 from pathlib import Path
@@ -214,6 +215,18 @@ def check_numeric_options(args: argparse.Namespace) -> None:
             check_number(option, value, kind, lowest, highest, lowest_open)
 
 
+def load_checked_signatures(path: str | Path, registry: Any) -> Any:
+    """``cycles.load_signatures``, with what it lets through as a bug (a binary file, a
+    version that is not a number: exit 1) answered as the bad file it is."""
+    from loopwatch.cycles import load_signatures
+    from loopwatch.errors import ArtifactError
+
+    try:
+        return load_signatures(path, registry)
+    except (UnicodeDecodeError, ValueError, TypeError, AttributeError) as exc:
+        raise ArtifactError(f"--signatures {path}: not a readable signature file ({type(exc).__name__})") from None
+
+
 def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:
     """Refuse a signature file learnt on other indicators than the calibration's: a
     missing indicator would read as 0 and the nearest signature be confident nonsense."""
@@ -395,9 +408,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         check_recording(cal, rec, artifact=str(calibration_path))
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
-        from loopwatch.cycles import load_signatures
-
-        isolator = load_signatures(signatures, reg)
+        isolator = load_checked_signatures(signatures, reg)
         check_signatures_match(isolator, cal, signatures, calibration_path)
     start_file, start_sample, start_state = 0, 0, None
     if resume is not None:
@@ -449,7 +460,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     sources = {rec.name: rec.source for rec in recs}
     frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if signatures is not None:
-        from loopwatch.cycles import add_isolation, load_signatures
+        from loopwatch.cycles import add_isolation
 
         isolated = add_isolation(records, isolator)
         frame["isolation"] = [r.get("isolation", "") for r in isolated]
@@ -560,6 +571,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
 EVALUATION_OUTPUTS = ("metrics.csv", "metrics.parquet", "summary.md", "report.html")
 
 
+_SCHEDULER = re.compile(r"^(local|((tcp|tls|inproc|ucx|ws|wss)://)?[A-Za-z0-9._\-\[\]:]+:\d{1,5})$")
+
+
+def check_scheduler_address(address: str | None) -> None:
+    """``--scheduler``: "local" or a Dask address (``[tcp://]host:port``); anything else
+    is refused here, not by distributed's parser (exit 1)."""
+    if address is not None and not _SCHEDULER.match(address):
+        raise UsageError(f"--scheduler {address!r}: expected \"local\" or a Dask scheduler address "
+                         "such as tcp://host:8786")
+
+
 def check_evaluation_paths(args: argparse.Namespace) -> None:
     """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
     from loopwatch.evaluation import is_recorded, recorded_entries
@@ -588,6 +610,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     except ImportError:
         raise UsageError("evaluate is not available in this version of loopwatch") from None
     check_evaluation_paths(args)
+    check_scheduler_address(args.scheduler)
     run_evaluation(args)
     return 0
 
@@ -713,7 +736,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         check_numeric_options(args)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # here, not at exit: a closed pipe is answered below
+        return code
+    except BrokenPipeError:
+        # stdout closed early (`loopwatch plugins | head -1`): stop quietly as the shell's
+        # tools do (128 + SIGPIPE); the outputs written so far are complete files.
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return 141
     except LoopwatchError as exc:
         if args.debug:
             raise

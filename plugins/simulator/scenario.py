@@ -36,6 +36,15 @@ DEFAULT_RAMP = 600.0  # s, duration of the Figure 8 error ramps (and drift time 
 DEFAULT_PLATEAU = 600.0
 DEFAULT_CRUISE_ALTITUDE = 10000.0  # m
 ISA_OFFSET_RANGE = 10.0  # K, a random day is ISA +/- this
+# Size limits, checked before anything is allocated (specs/robustness.md). The default
+# rate is the simulators' (their ``sample_rate`` parameter, 20 Hz); a scenario's wins.
+DEFAULT_SAMPLE_RATE = 20.0
+SAMPLE_RATE_RANGE = (1.0, 10_000.0)  # Hz: 1e-320 or 1e9 reached numpy's limits (exit 1, MemoryError)
+MAX_RECORDINGS = 100_000  # after expansion (engines x count x cycles)
+MAX_SAMPLES_PER_RECORDING = 5e7  # ~29 days at 20 Hz
+MAX_SAMPLES_PER_SCENARIO = 1e8
+BYTES_PER_SAMPLE = 200  # what simulating one sample holds at its peak (profile, states, noise, frame), about
+TRANSITION_ALLOWANCE = 60.0  # s per regime change, above the plateaus' own durations (the estimate's margin)
 
 
 @dataclass(frozen=True)
@@ -143,11 +152,15 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
         "description": str(head.get("description", "")),
         "lvdt_channels": _lvdt_channels(ck, head.get("lvdt_channels", 1)),
     }
+    if sample_rate is not None and not SAMPLE_RATE_RANGE[0] <= scenario["sample_rate"] <= SAMPLE_RATE_RANGE[1]:
+        raise ck.fail("scenario.sample_rate", f"expected a sampling rate in [{SAMPLE_RATE_RANGE[0]:g}, "
+                                              f"{SAMPLE_RATE_RANGE[1]:g}] Hz, got {sample_rate!r}")
     recs = top.get("recordings")
     if not isinstance(recs, list) or not recs:
         raise ck.fail("recordings", f"expected a non-empty array of tables ([[recordings]]), got {recs!r}")
     fmt = SCENARIO_FORMATS[scenario["simulator"]]
     recordings = [_recording(ck, r, f"recordings[{i}]", fmt) for i, r in enumerate(recs)]
+    _refuse_oversized(ck, recordings, scenario["sample_rate"] or DEFAULT_SAMPLE_RATE)
     names = [e["name"] for e in expand_recordings({"scenario": scenario, "recordings": recordings})]
     seen: set[str] = set()
     for name in names:
@@ -162,6 +175,30 @@ def _lvdt_channels(ck: _Checker, value: Any) -> int:
     if type(value) is not int or value not in (1, 2):
         raise ck.fail("scenario.lvdt_channels", f"expected 1 or 2 (2 records the second channel LVDT_B), got {value!r}")
     return value
+
+
+def _refuse_oversized(ck: _Checker, recordings: Sequence[Mapping[str, Any]], fs: float) -> None:
+    """Estimate what the scenario asks for before anything is allocated, and refuse it
+    with the figure when it cannot fit (count = 10**9 or a 1e9 s phase ran into
+    MemoryError): recordings after expansion, samples per recording and in total."""
+    n_recordings = sum(len(r["engine"]) * r["count"] * max(r["cycles"], 1) for r in recordings)
+    if n_recordings > MAX_RECORDINGS:
+        raise ck.fail("recordings", f"expands to {n_recordings} recordings (engines x count x cycles); "
+                                    f"at most {MAX_RECORDINGS} per scenario")
+    total = 0.0
+    for i, r in enumerate(recordings):
+        regimes = r["regimes"] if r["kind"] == "ground-test" else list(r["durations"])
+        seconds = sum(r["durations"][k] for k in regimes) + TRANSITION_ALLOWANCE * len(regimes)
+        samples = seconds * fs
+        copies = len(r["engine"]) * r["count"] * max(r["cycles"], 1)
+        total += samples * copies
+        if samples > MAX_SAMPLES_PER_RECORDING:
+            raise ck.fail(f"recordings[{i}]", f"asks for about {samples:.3g} samples per recording ({seconds:.3g} s "
+                                              f"at {fs:g} Hz, ~{samples * BYTES_PER_SAMPLE / 1e9:.3g} GB to simulate); "
+                                              f"at most {MAX_SAMPLES_PER_RECORDING:.0e}")
+    if total > MAX_SAMPLES_PER_SCENARIO:
+        raise ck.fail("recordings", f"asks for about {total:.3g} samples in all (~{total * BYTES_PER_SAMPLE / 1e9:.3g} "
+                                    f"GB to simulate and hold); at most {MAX_SAMPLES_PER_SCENARIO:.0e} per scenario")
 
 
 def _recording(ck: _Checker, raw: Any, path: str, fmt: ScenarioFormat) -> dict:

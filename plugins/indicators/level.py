@@ -17,8 +17,8 @@ another position or load than the ground test is not read as a fault:
     lvl_v(w) = m_v(w) - (c_v0 + sum_{l in on} c_vl m_l(w))
 
 with c learnt on the calibration blocks' level points (means of consecutive
-``span``-second chunks) by ridge least squares on the standardised regressors
-(``ridge``, module doc of ``OperatingLevel``). Without ``on`` it is the window's level
+``span``-second chunks) by ridge least squares, each regressor in units of its own
+within-block fluctuation (``ridge_regression``). Without ``on`` it is the window's level
 minus the calibration mean level of the regime.
 """
 
@@ -51,32 +51,41 @@ def chunk_means(signals: np.ndarray, length: int) -> np.ndarray:
     return signals[: count * length].reshape(count, length, -1).mean(axis=1)
 
 
-def ridge_regression(z: np.ndarray, v: np.ndarray, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+def ridge_regression(z: np.ndarray, v: np.ndarray, ridge: float, scale: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(intercepts (m,), slopes (p, m)) of v (c, m) on z (c, p) by ridge least squares.
 
-    The regressors are centred and scaled by their standard deviation over the points;
-    the penalty is ``ridge x c`` on the squared standardised slopes:
+    With zc = z - zbar over the c points and ``scale`` (p,) each regressor's own
+    fluctuation (its within-block standard deviation), the slopes minimise
 
-        beta = argmin ||V - 1 b0' - Zs B||^2 + ridge c ||B||^2,   Zs = (Z - zbar) / s_z
+        ||V - vbar - zc B||^2 + ridge c sum_l scale_l^2 ||B_l||^2
 
-    i.e. (R + ridge I) beta = r with R, r the correlations (times the spreads of v). A
-    regressor constant over the points (s_z = 0) gets slope 0. The slopes are returned
-    for the unscaled regressors, the intercepts so that v = b0 + z B at zbar.
+    i.e. (zc'zc / c + ridge diag(scale^2)) B = zc'(V - vbar) / c. For one regressor the
+    least-squares slope is shrunk by s_z^2 / (s_z^2 + ridge scale^2), s_z the spread of
+    its levels over the points: a slope learnt from levels that moved less than the
+    signal fluctuates within a block is mostly discarded, one learnt from levels spread
+    over many such units (several plateaus, a calibration flight) is kept. A regressor
+    constant over the points or with scale 0 gets slope 0. The intercepts make
+    v = b0 + z B at zbar. Invariant to the units of each regressor.
     """
     c, p = z.shape
     zbar = z.mean(axis=0)
     vbar = v.mean(axis=0)
-    if p == 0:
-        return vbar, np.zeros((0, v.shape[1]))
-    zc = z - zbar
-    s = np.sqrt((zc * zc).mean(axis=0))
-    live = s > 0
     slopes = np.zeros((p, v.shape[1]))
+    if p == 0:
+        return vbar, slopes
+    zc = z - zbar
+    live = (np.abs(zc).max(axis=0) > 0) & (np.asarray(scale, float) > 0)
     if live.any():
-        zs = zc[:, live] / s[live]
+        s = np.asarray(scale, float)[live]
+        zs = zc[:, live] / s  # in units of each regressor's own fluctuation
         gram = zs.T @ zs / c + ridge * np.eye(int(live.sum()))
-        beta = np.linalg.solve(gram, zs.T @ (v - vbar) / c)
-        slopes[live] = beta / s[live, None]
+        try:
+            beta = np.linalg.solve(gram, zs.T @ (v - vbar) / c)
+        except np.linalg.LinAlgError:
+            raise DataError("operating-level: the regressors' calibration levels are collinear; "
+                            "give ridge > 0 or fewer regressors (on)") from None
+        slopes[live] = beta / s[:, None]
     return vbar - zbar @ slopes, slopes
 
 
@@ -96,14 +105,15 @@ class OperatingLevel(StageBase):
     Calibration. The level points are the means of consecutive ``span``-second chunks
     of each calibration block (a block shorter than ``span`` is one point), un-centred
     with the block's ``level``. c is their ridge regression on the points' regressor
-    levels (``ridge_regression``): the regressors standardised by their spread over the
-    points, penalty ``ridge`` x (number of points) on the squared standardised slopes.
-    Why ridge: within one regime the regressor levels move only with the plateau's small
-    wander, often together (position and load both follow the schedule input), so the
-    least-squares slopes are ill-determined and would be extrapolated to flight plateaus
-    far from the calibration; the penalty keeps a slope only in proportion to the
-    correlation the calibration shows (ridge 1: a slope whose regressor explains all of
-    the level's variation is halved).
+    levels (``ridge_regression``), each regressor measured in units of its own
+    fluctuation within a block (its pooled within-block standard deviation), penalty
+    ``ridge`` x (number of points). A slope is thus shrunk by s^2 / (s^2 + ridge), s the
+    spread of that regressor's levels over the points in those units. Why: within one
+    ground plateau the regressor levels move only with the plateau's small wander, and
+    often together (position and load both follow the schedule input); a slope learnt
+    from that would be extrapolated to flight plateaus many units away. Levels spread
+    over several plateaus (a calibration flight, several ground points in one regime)
+    determine the slope, and it is kept.
 
     Parameters
     ----------
@@ -123,9 +133,9 @@ class OperatingLevel(StageBase):
         a steady state and not the loop's transient response; short enough for tens of
         points per calibration plateau.
     ridge : float, >= 0, default 1.0
-        Ridge penalty on the standardised slopes (see above); 0 is least squares (a
-        collinear pair of regressors then gets the minimum-norm solution's neighbour
-        and may be refused as singular).
+        Ridge penalty (see above): with 1, a slope learnt from levels that spread by
+        one within-block standard deviation of the regressor is halved. 0 is least
+        squares (collinear regressors are then refused, DataError).
 
     Learnt: ``input_names_``; ``selected_`` (indices of the measured signals among the
     output (0) and the inputs (1..k)); ``regressors_`` (indices of ``on``);
@@ -176,13 +186,18 @@ class OperatingLevel(StageBase):
                              and (not self.signals or label in self.signals)], dtype=np.intp)
         if selected.size == 0:
             raise DataError("operating-level: no signal left to measure: every signal is a regressor (on)")
-        points = []
+        points, squares, count = [], np.zeros(len(labels)), 0
         for block, cols in zip(blocks, columns):
             signals = block.uncentred()[:, np.concatenate([[0], 1 + cols])]
             length = max(1, int(round(self.span / block.dt)))
             points.append(chunk_means(signals, length))
+            dev = signals - signals.mean(axis=0)
+            squares += (dev * dev).sum(axis=0)
+            count += len(block) - 1
         points = np.vstack(points)
-        intercept, slopes = ridge_regression(points[:, regressors], points[:, selected], float(self.ridge))
+        fluctuation = np.sqrt(squares / count)  # within-block std, pooled: the regressors' own unit
+        intercept, slopes = ridge_regression(points[:, regressors], points[:, selected], float(self.ridge),
+                                             fluctuation[regressors])
         self.input_names_ = names
         self.selected_ = selected
         self.regressors_ = regressors

@@ -45,7 +45,7 @@ def test_ridge_zero_equals_statsmodels_ols_with_intercept(seed, c, p, m):
     rng = np.random.default_rng(seed)
     z = rng.standard_normal((c, p)) * rng.uniform(0.1, 10.0, p) + rng.uniform(-5, 5, p)
     v = z @ rng.standard_normal((p, m)) + rng.standard_normal((c, m))
-    intercept, slopes = ridge_regression(z, v, 0.0)
+    intercept, slopes = ridge_regression(z, v, 0.0, rng.uniform(0.1, 10.0, p))
     for j in range(m):
         fit = sm.OLS(v[:, j], sm.add_constant(z)).fit()
         np.testing.assert_allclose(intercept[j], fit.params[0], rtol=0, atol=1e-9)
@@ -55,14 +55,14 @@ def test_ridge_zero_equals_statsmodels_ols_with_intercept(seed, c, p, m):
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), c=st.integers(3, 60), p=st.integers(1, 3),
        ridge=st.floats(1e-3, 1e3))
-def test_ridge_equals_least_squares_of_the_augmented_standardised_system(seed, c, p, ridge):
-    # ridge on standardised regressors, penalty ridge x c: the least squares of
+def test_ridge_equals_least_squares_of_the_augmented_scaled_system(seed, c, p, ridge):
+    # regressors in units of their scale, penalty ridge x c: the least squares of
     # [Zs; sqrt(ridge c) I] beta = [v - vbar; 0], scaled back
     rng = np.random.default_rng(seed)
     z = rng.standard_normal((c, p)) * rng.uniform(0.1, 10.0, p)
     v = rng.standard_normal((c, 1)) + z[:, :1]
-    intercept, slopes = ridge_regression(z, v, ridge)
-    s = z.std(axis=0)
+    s = rng.uniform(0.1, 10.0, p)
+    intercept, slopes = ridge_regression(z, v, ridge, s)
     zs = (z - z.mean(axis=0)) / s
     a = np.vstack([zs, np.sqrt(ridge * c) * np.eye(p)])
     rhs = np.concatenate([v[:, 0] - v[:, 0].mean(), np.zeros(p)])
@@ -73,7 +73,7 @@ def test_ridge_equals_least_squares_of_the_augmented_standardised_system(seed, c
 
 def test_a_regressor_constant_over_the_points_gets_no_slope():
     z = np.column_stack([np.arange(10.0), np.full(10, 3.0)])
-    intercept, slopes = ridge_regression(z, 2.0 * z[:, :1] + 1.0, 0.0)
+    intercept, slopes = ridge_regression(z, 2.0 * z[:, :1] + 1.0, 0.0, np.ones(2))
     np.testing.assert_allclose(slopes[:, 0], [2.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(intercept, [1.0], atol=1e-12)
 
@@ -206,3 +206,12 @@ def test_the_command_level_moves_for_the_static_faults_and_not_for_the_others():
     for fault in ("damping", "friction", "lvdt-noise"):
         assert abs(moved[fault][0]) < 3.0, (fault, moved[fault])
     assert moved["command-bias"][0] < 0 < moved["servo-valve-null-bias"][0]  # the sign says which way
+
+
+def test_a_slope_is_shrunk_by_the_spread_of_its_levels_in_units_of_its_own_fluctuation():
+    # one regressor, v = 2 z exactly: the slope is 2 s^2 / (s^2 + ridge scale^2)
+    z = np.linspace(-1.0, 1.0, 21)[:, None]
+    spread2 = float(np.mean((z - z.mean()) ** 2))
+    for scale in (0.1, 0.58, 3.0):
+        _, slopes = ridge_regression(z, 2.0 * z, 1.0, np.array([scale]))
+        assert slopes[0, 0] == pytest.approx(2.0 * spread2 / (spread2 + scale**2), rel=1e-12)

@@ -204,8 +204,9 @@ def test_bundled_paper_plan_names_existing_files():
     from loopwatch.reproduce import bundled
 
     plan = read_plan(bundled("evaluations", "paper.toml"))
-    assert [Path(p).name for p in plan["configs"]] == ["paper.toml", "loss-ratio.toml", "kalman.toml"]
-    assert [Path(p).name for p in plan["scenarios"]] == ["paper-figure8.toml", "physical-faults.toml"]
+    assert [Path(p).name for p in plan["configs"]] == ["paper.toml", "loss-ratio.toml", "kalman.toml", "baseline.toml"]
+    assert [Path(p).name for p in plan["scenarios"]] == ["paper-figure8.toml", "physical-faults.toml",
+                                                         "plant-b-physical-faults.toml"]
     assert all(Path(p).exists() for p in plan["configs"] + plan["scenarios"])
     assert plan["seeds"] >= 1 and plan["target_far"] == 0.1
 

@@ -180,6 +180,8 @@ def read_artifact(path: str | Path, format: str = FORMAT) -> tuple[dict[str, Any
     path = Path(path)
     if not path.exists():
         raise ArtifactError(f"{path}: no such calibration file")
+    if not path.is_file():  # a FIFO would block the reader forever
+        raise ArtifactError(f"{path}: not a regular file")
     try:
         with zipfile.ZipFile(path) as zf:
             names = zf.namelist()

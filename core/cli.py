@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from loopwatch.errors import DataError, LoopwatchError
-from loopwatch.paths import PathError, check_output_dir, check_outputs, safe_file_name
+from loopwatch.paths import PathError, check_inputs, check_output_dir, check_outputs, safe_file_name
 
 
 class UsageError(LoopwatchError):
@@ -97,6 +97,7 @@ def cmd_plugins(args: argparse.Namespace) -> int:
 def cmd_config_check(args: argparse.Namespace) -> int:
     from loopwatch.config import load_config, parse_config
 
+    check_inputs([("FILE", f) for f in args.files])
     reg = _registry()
     for f in args.files:
         cfg = load_config(f)
@@ -112,6 +113,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from loopwatch.scenario import read_scenario, simulate_scenario, write_recordings
 
     t0 = time.perf_counter()
+    check_inputs([("SCENARIO", args.scenario)])
     check_output_dir("--out", args.out)
     scenario = read_scenario(args.scenario)
     recs = simulate_scenario(scenario, args.seed, _registry())
@@ -253,7 +255,7 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
     inputs = [("--config", config_path), *(("FILE", f) for f in files)]
     check_outputs(inputs, [("--out", out)])
     if plot_dir:
-        check_output_dir("--plot", plot_dir)
+        check_output_dir("--plot", plot_dir, [("--out", out)])
     distinct_recordings(files, [recording_name(f) for f in files])
     reg = _registry()
     cfg = load_config(config_path)
@@ -381,10 +383,10 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     if signatures is not None:
         inputs.append(("--signatures", signatures))
     outputs = [] if out is None else [("--out", out), ("--out's coverage table", coverage_table_path(out))]
-    if plot_dir:
-        check_output_dir("--plot", plot_dir)
-        outputs += [("--plot", Path(plot_dir) / f"control-chart-{n}.png") for n in names]
     state = checkpoint if checkpoint is not None else resume
+    if plot_dir:
+        check_output_dir("--plot", plot_dir, outputs + ([("--checkpoint", state)] if state else []))
+        outputs += [("--plot", Path(plot_dir) / f"control-chart-{n}.png") for n in names]
     # The state file is read (--resume) and rewritten (--checkpoint, by default the same
     # file): an input of nothing else, an output of nothing else.
     check_outputs(inputs, outputs + ([("--checkpoint" if checkpoint else "--resume", state)] if state else []))
@@ -519,7 +521,7 @@ def cmd_cycles(args: argparse.Namespace) -> int:
     inputs = [("--calibration", args.calibration), *(("FILE", f) for f in args.files)]
     outputs = [("--history", args.history)] + ([("--out", args.out)] if args.out else [])
     if args.plot:
-        check_output_dir("--plot", args.plot)
+        check_output_dir("--plot", args.plot, outputs)
         outputs += [("--plot", Path(args.plot) / f"cycles-{eng}.png") for eng in dict.fromkeys(e for e, _ in identities)]
     check_outputs(inputs, outputs)
     distinct_recordings(args.files, identities, what="stored as engine / flight")

@@ -117,12 +117,23 @@ def _identity(path: str | Path) -> tuple[int, int] | None:
     return st.st_dev, st.st_ino
 
 
+def check_inputs(inputs: Iterable[tuple[str, str | Path]]) -> None:
+    """Refuse an input that exists and is not a regular file: reading a FIFO blocks
+    forever, a device can be endless. A missing one is left to its reader's message."""
+    for label, p in inputs:
+        if os.path.exists(p) and not os.path.isfile(p):
+            raise PathError(f"{label} {p}: is {_kind(p)}, expected a regular file")
+
+
 def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tuple[str, str | Path]]) -> None:
-    """Refuse outputs that would replace an input, each other, or a non-regular file.
+    """Refuse inputs that are not regular files (``check_inputs``), and outputs that
+    would replace an input, each other, or a non-regular file.
 
     ``inputs`` and ``outputs`` are (label, path) pairs, the label being what the user
     typed (``--out``, ``FILE``): each message names both labels and paths.
     """
+    inputs = list(inputs)
+    check_inputs(inputs)
     ins = [(label, p, _identity(p)) for label, p in inputs]
     seen: dict[object, tuple[str, str | Path]] = {}
     for label, out in outputs:
@@ -140,10 +151,16 @@ def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tu
         seen[key] = (label, out)
 
 
-def check_output_dir(label: str, folder: str | Path) -> None:
-    """An output folder exists as a folder, or does not exist yet."""
+def check_output_dir(label: str, folder: str | Path, files: Iterable[tuple[str, str | Path]] = ()) -> None:
+    """An output folder exists as a folder, or does not exist yet; and it is not one of
+    the command's output ``files`` ((label, path) pairs) under another option
+    (``calibrate --out x --plot x`` wrote the calibration, then failed to make the folder)."""
     if os.path.exists(folder) and not os.path.isdir(folder):
         raise PathError(f"{label} {folder}: exists and is not a directory")
+    real = os.path.normcase(os.path.realpath(folder))
+    for other_label, other in files:
+        if os.path.normcase(os.path.realpath(other)) == real:
+            raise PathError(f"{label} {folder} is also {other_label} {other}: a folder cannot be a file too")
 
 
 def safe_file_name(name: object, what: str) -> str:

@@ -122,6 +122,8 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
         raise DataError(f"{path}: no such file")
     if path.is_dir():
         raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
+    if not path.is_file():  # a FIFO would block the reader forever, a device never end
+        raise DataError(f"{path}: not a regular file, expected a CSV or Parquet file")
     if path.stat().st_size == 0:
         raise DataError(f"{path}: file is empty")
     lower = path.name.lower()

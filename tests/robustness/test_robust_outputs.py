@@ -230,3 +230,56 @@ def test_csv_gz_output_is_gzip_compressed_and_byte_stable(tmp_path):
     assert write_table(frame, tmp_path / "r.csv.gz").read_bytes() == first
     with pytest.raises(Exception, match=r"r\.gz: output must end in \.csv, \.csv\.gz or \.parquet"):
         write_table(frame, tmp_path / "r.gz")
+
+
+@pytest.mark.parametrize("command", ["monitor FILE", "monitor --calibration", "monitor --signatures", "calibrate FILE",
+                                     "calibrate --config", "cycles FILE", "signatures --scenario", "simulate",
+                                     "config check"])
+def test_an_input_that_is_a_fifo_is_refused_instead_of_blocking(files, capsys, tmp_path, command):
+    """Found by the CLI fuzz test: reading a FIFO waits forever for a writer."""
+    fifo = _fifo(tmp_path, "pipe.csv")
+    cal, flight, out = str(files["cal"]), str(files["flight"]), str(tmp_path / "o.csv")
+    argv = {
+        "monitor FILE": ["monitor", "--calibration", cal, "--out", out, str(fifo)],
+        "monitor --calibration": ["monitor", "--calibration", str(fifo), "--out", out, flight],
+        "monitor --signatures": ["monitor", "--calibration", cal, "--out", out, "--signatures", str(fifo), flight],
+        "calibrate FILE": ["calibrate", "--config", str(files["config"]), "--out", str(tmp_path / "c.lwcal"), str(fifo)],
+        "calibrate --config": ["calibrate", "--config", str(fifo), "--out", str(tmp_path / "c.lwcal"),
+                               str(files["ground"])],
+        "cycles FILE": ["cycles", "--calibration", cal, "--history", str(tmp_path / "h.db"), str(fifo)],
+        "signatures --scenario": ["signatures", "--calibration", cal, "--scenario", str(fifo), "--out",
+                                  str(tmp_path / "s.json")],
+        "simulate": ["simulate", str(fifo), "--out", str(tmp_path / "sim")],
+        "config check": ["config", "check", str(fifo)],
+    }[command]
+    assert_one_line_error(capsys, main(argv), str(fifo), "is a FIFO, expected a regular file")
+
+
+def test_the_loaders_refuse_a_fifo_through_the_api_too(demo, tmp_path):
+    from loopwatch.artifact import read_artifact
+    from loopwatch.errors import ArtifactError, DataError
+    from loopwatch.recording import load_recording
+
+    fifo = _fifo(tmp_path, "pipe.csv")
+    with pytest.raises(DataError, match="not a regular file"):
+        load_recording(fifo, demo.config.signals)
+    with pytest.raises(ArtifactError, match="not a regular file"):
+        read_artifact(fifo)
+
+
+@pytest.mark.parametrize("command", ["calibrate", "monitor", "monitor --checkpoint", "cycles"])
+def test_a_plot_folder_that_is_also_an_output_file_is_refused_before_any_work(files, capsys, tmp_path, command):
+    """Found by the CLI fuzz test: `calibrate --out x --plot x` wrote the calibration, then
+    failed to make the folder (FileExistsError, exit 1)."""
+    same = str(tmp_path / "x.csv")
+    cal, flight = str(files["cal"]), str(files["flight"])
+    argv = {
+        "calibrate": ["calibrate", "--config", str(files["config"]), "--out", same, "--plot", same,
+                      str(files["ground"])],
+        "monitor": ["monitor", "--calibration", cal, "--out", same, "--plot", same, flight],
+        "monitor --checkpoint": ["monitor", "--calibration", cal, "--out", str(tmp_path / "o.csv"), "--checkpoint",
+                                 same, "--plot", same, flight],
+        "cycles": ["cycles", "--calibration", cal, "--history", same, "--plot", same, flight],
+    }[command]
+    assert_one_line_error(capsys, main(argv), f"--plot {same} is also", "a folder cannot be a file too")
+    assert not (tmp_path / "x.csv").exists() and not (tmp_path / "o.csv").exists()

@@ -7,13 +7,14 @@ Exit codes: 0 success, 2 user error (one line on stderr, no traceback unless
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import re
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from loopwatch.errors import DataError, LoopwatchError
 from loopwatch.paths import PathError, check_inputs, check_output_dir, check_outputs, safe_file_name
@@ -140,6 +141,16 @@ def load_recordings(files: Sequence[str], signals: Any) -> list[Any]:
     if not files:
         raise UsageError("no recording files given")
     return [load_recording(f, signals) for f in files]
+
+
+@contextlib.contextmanager
+def _writing(label: str, path: str | Path) -> Iterator[None]:
+    """A file written by a library (matplotlib) that cannot be written is the user's
+    folder, not a bug: PathError naming the option, the file and the reason."""
+    try:
+        yield
+    except OSError as exc:
+        raise PathError(f"{label} {path}: cannot write: {exc.strerror or exc}") from None
 
 
 def load_validated_calibration(path: str | Path, registry: Any) -> Any:
@@ -282,7 +293,8 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
         from loopwatch.plots import plot_selection_trace
 
         for name, rc in cal.regimes.items():
-            p = plot_selection_trace(rc.selection, name, plots[name])
+            with _writing("--plot", plots[name]):
+                p = plot_selection_trace(rc.selection, name, plots[name])
             if not quiet:
                 print(f"  plot: {p}")
     return cal
@@ -500,7 +512,9 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         from loopwatch.plots import plot_control_chart
 
         for rec in recs:
-            p = plot_control_chart(frame, rec.name, Path(plot_dir) / f"control-chart-{rec.name}.png")
+            chart = Path(plot_dir) / f"control-chart-{rec.name}.png"
+            with _writing("--plot", chart):
+                p = plot_control_chart(frame, rec.name, chart)
             if not quiet:
                 print(f"  plot: {p}")
     return cal, frame, coverage

@@ -144,8 +144,11 @@ def validate_scenario(raw: Mapping[str, Any], source: str = "<scenario>") -> dic
     top = ck.table(raw, "", ("scenario", "recordings"))
     head = ck.table(top.get("scenario", {}), "scenario", SCENARIO_KEYS)
     sample_rate = head.get("sample_rate")
+    name = ck.string(head.get("name", Path(source).stem), "scenario.name")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):  # it labels reports and their rows
+        raise ck.fail("scenario.name", f"expected a name without control characters, got {name!r}")
     scenario = {
-        "name": ck.string(head.get("name", Path(source).stem), "scenario.name"),
+        "name": name,
         "simulator": ck.string(head.get("simulator", "vsv"), "scenario.simulator", tuple(SCENARIO_FORMATS)),
         "sample_rate": None if sample_rate is None else ck.number(sample_rate, "scenario.sample_rate", 0, None, lo_open=True),
         "seed": ck.integer(head.get("seed", 0), "scenario.seed", 0),

@@ -91,3 +91,29 @@ def test_a_binary_or_badly_versioned_signature_file_exits_2_naming_it(demo, tmp_
                                         "--signatures", str(sigs), str(demo.flight_csv)]),
                           f"--signatures {sigs}", "not a readable signature file")
     assert not out.exists()
+
+
+def test_a_scenario_name_with_a_control_character_is_refused_at_its_key(tmp_path, capsys):
+    path = tmp_path / "nul.toml"
+    path.write_text('[scenario]\nname = "a\\u0000b"\n[[recordings]]\nname = "f"\n')
+    assert_one_line_error(capsys, main(["simulate", str(path), "--out", str(tmp_path / "out")]),
+                          "nul.toml: scenario.name: expected a name without control characters")
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_plot_that_cannot_be_written_names_the_file_and_the_reason(demo, tmp_path, capsys, monkeypatch):
+    """A full or read-only --plot folder (as root, permissions do not stop us: the
+    failure is injected where matplotlib writes)."""
+    import errno
+
+    import loopwatch.plots as plots
+
+    def full(frame, recording, path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(plots, "plot_control_chart", full)
+    chart = tmp_path / "plots" / "control-chart-flight-short.png"
+    assert_one_line_error(capsys, main(["monitor", "--calibration", str(demo.artifact), "--out",
+                                        str(tmp_path / "o.csv"), "--plot", str(tmp_path / "plots"),
+                                        str(demo.flight_csv)]),
+                          f"--plot {chart}: cannot write: No space left on device")

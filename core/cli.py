@@ -587,6 +587,26 @@ def cmd_demo(args: argparse.Namespace) -> int:
 EVALUATION_OUTPUTS = ("metrics.csv", "metrics.parquet", "summary.md", "report.html")
 
 
+def terminate_workers_on_sigterm() -> Any:
+    """SIGTERM to ``evaluate`` ends its pool workers with it (they stayed, ~350 MB each,
+    for minutes): the handler terminates this process's multiprocessing children, then
+    exits 128 + SIGTERM through the executor's cleanup. Main thread only; returns the
+    previous handler (None when none was installed)."""
+    import multiprocessing
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum: int, frame: Any) -> None:
+        for child in multiprocessing.active_children():
+            child.terminate()
+        raise SystemExit(128 + signum)
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 _SCHEDULER = re.compile(r"^(local|((tcp|tls|inproc|ucx|ws|wss)://)?[A-Za-z0-9._\-\[\]:]+:\d{1,5})$")
 
 
@@ -627,7 +647,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise UsageError("evaluate is not available in this version of loopwatch") from None
     check_evaluation_paths(args)
     check_scheduler_address(args.scheduler)
-    run_evaluation(args)
+    previous = terminate_workers_on_sigterm()
+    try:
+        run_evaluation(args)
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
     return 0
 
 

@@ -117,3 +117,52 @@ def test_a_plot_that_cannot_be_written_names_the_file_and_the_reason(demo, tmp_p
                                         str(tmp_path / "o.csv"), "--plot", str(tmp_path / "plots"),
                                         str(demo.flight_csv)]),
                           f"--plot {chart}: cannot write: No space left on device")
+
+
+def _children(pid: int) -> set[int]:
+    try:
+        text = open(f"/proc/{pid}/task/{pid}/children").read()
+    except OSError:
+        return set()
+    return {int(c) for c in text.split()}
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_sigterm_to_evaluate_ends_its_pool_workers_with_it(tmp_path):
+    """Item 16: the workers (~350 MB each) stayed orphaned for minutes."""
+    import signal
+    import time
+
+    from shared_paths import REPO
+
+    ev = REPO / "tests" / "evaluation"
+    proc = subprocess.Popen([sys.executable, "-m", "loopwatch", "evaluate", "--configs", str(ev / "tiny-config.toml"),
+                             "--scenarios", str(ev / "tiny-scenario.toml"), "--seeds", "4", "--jobs", "2",
+                             "--signatures", "none", "--out", str(tmp_path / "eval")],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        workers: set[int] = set()
+        while time.monotonic() < deadline and len(workers) < 2 and proc.poll() is None:
+            workers = _children(proc.pid)
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the pool never started"
+        time.sleep(1.0)  # the workers are busy with jobs
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.2)
+        assert not [w for w in workers if _alive(w)], "pool workers outlived evaluate"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

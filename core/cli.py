@@ -631,7 +631,11 @@ def check_evaluation_paths(args: argparse.Namespace) -> None:
         if os.path.isfile(sc):
             raw = read_scenario(sc)
             if is_recorded(raw):
-                inputs += [(f"recording of {sc}", e["file"]) for e in recorded_entries(raw)]
+                entries = recorded_entries(raw)
+                inputs += [(f"recording of {sc}", e["file"]) for e in entries]
+                # One name per recording (as for monitor): traces and reports are per name.
+                distinct_recordings([e["file"] for e in entries], [e["name"] for e in entries],
+                                    what=f"named (in {sc})")
     out = Path(args.out)
     check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
     plots = os.path.realpath(out / "plots")

@@ -161,3 +161,15 @@ def test_monitor_records_carry_the_source_path_of_each_recording(demo, tmp_path)
     assert dict(zip(frame["recording"], frame["source"])) == {"flight-short": str(demo.flight_csv),
                                                                "flight-other": str(other)}
     assert (frame["recording"] == "flight-short").sum() == (frame["recording"] == "flight-other").sum()
+
+
+def test_evaluate_refuses_a_recorded_scenario_naming_two_recordings_alike(demo, tmp_path, capsys, twins):
+    scenario = tmp_path / "rec.toml"
+    scenario.write_text('[scenario]\nname = "rec"\n'
+                        '[[recordings]]\nfile = "a/flight-E1-c001.csv"\ntruth = { kind = "flight" }\n'
+                        '[[recordings]]\nfile = "b/flight-E1-c001.csv"\ntruth = { kind = "flight" }\n')
+    out = tmp_path / "eval"
+    assert_one_line_error(capsys, main(["evaluate", "--configs", str(demo.config_path), "--scenarios", str(scenario),
+                                        "--out", str(out), "--signatures", "none"]),
+                          "a/flight-E1-c001.csv", "b/flight-E1-c001.csv", f"named (in {scenario})")
+    assert not out.exists()

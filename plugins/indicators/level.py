@@ -18,7 +18,7 @@ another position or load than the ground test is not read as a fault:
 
 with c learnt on the calibration blocks' level points (means of consecutive
 ``span``-second chunks) by ridge least squares, each regressor in units of its own
-within-block fluctuation (``ridge_regression``). Without ``on`` it is the window's level
+fluctuation about its level points (``ridge_regression``). Without ``on`` it is the window's level
 minus the calibration mean level of the regime.
 """
 
@@ -56,14 +56,14 @@ def ridge_regression(z: np.ndarray, v: np.ndarray, ridge: float, scale: np.ndarr
     """(intercepts (m,), slopes (p, m)) of v (c, m) on z (c, p) by ridge least squares.
 
     With zc = z - zbar over the c points and ``scale`` (p,) each regressor's own
-    fluctuation (its within-block standard deviation), the slopes minimise
+    fluctuation (its standard deviation about its level points), the slopes minimise
 
         ||V - vbar - zc B||^2 + ridge c sum_l scale_l^2 ||B_l||^2
 
     i.e. (zc'zc / c + ridge diag(scale^2)) B = zc'(V - vbar) / c. For one regressor the
     least-squares slope is shrunk by s_z^2 / (s_z^2 + ridge scale^2), s_z the spread of
     its levels over the points: a slope learnt from levels that moved less than the
-    signal fluctuates within a block is mostly discarded, one learnt from levels spread
+    signal fluctuates about them is mostly discarded, one learnt from levels spread
     over many such units (several plateaus, a calibration flight) is kept. A regressor
     constant over the points or with scale 0 gets slope 0. The intercepts make
     v = b0 + z B at zbar. Invariant to the units of each regressor.
@@ -106,14 +106,17 @@ class OperatingLevel(StageBase):
     of each calibration block (a block shorter than ``span`` is one point), un-centred
     with the block's ``level``. c is their ridge regression on the points' regressor
     levels (``ridge_regression``), each regressor measured in units of its own
-    fluctuation within a block (its pooled within-block standard deviation), penalty
+    fluctuation (its standard deviation about the level points, pooled), penalty
     ``ridge`` x (number of points). A slope is thus shrunk by s^2 / (s^2 + ridge), s the
     spread of that regressor's levels over the points in those units. Why: within one
     ground plateau the regressor levels move only with the plateau's small wander, and
     often together (position and load both follow the schedule input); a slope learnt
     from that would be extrapolated to flight plateaus many units away. Levels spread
-    over several plateaus (a calibration flight, several ground points in one regime)
-    determine the slope, and it is kept.
+    over several plateaus or along a ramp of the context (a calibration flight, several
+    ground points in one regime, a climb) determine the slope, and it is kept. The unit
+    is the fluctuation about the level points, not the block's whole spread, so a block
+    whose level moves (a climb plateau's position follows the falling temperature) does
+    not inflate it.
 
     Parameters
     ----------
@@ -134,7 +137,7 @@ class OperatingLevel(StageBase):
         points per calibration plateau.
     ridge : float, >= 0, default 1.0
         Ridge penalty (see above): with 1, a slope learnt from levels that spread by
-        one within-block standard deviation of the regressor is halved. 0 is least
+        one standard deviation of the regressor's fluctuation is halved. 0 is least
         squares (collinear regressors are then refused, DataError).
 
     Learnt: ``input_names_``; ``selected_`` (indices of the measured signals among the
@@ -190,12 +193,16 @@ class OperatingLevel(StageBase):
         for block, cols in zip(blocks, columns):
             signals = block.uncentred()[:, np.concatenate([[0], 1 + cols])]
             length = max(1, int(round(self.span / block.dt)))
-            points.append(chunk_means(signals, length))
-            dev = signals - signals.mean(axis=0)
+            means = chunk_means(signals, length)
+            points.append(means)
+            rows = length if len(block) >= length else len(block)  # rows per level point
+            used = rows * len(means)
+            dev = signals[:used] - np.repeat(means, rows, axis=0)
             squares += (dev * dev).sum(axis=0)
-            count += len(block) - 1
+            count += used - len(means)
         points = np.vstack(points)
-        fluctuation = np.sqrt(squares / count)  # within-block std, pooled: the regressors' own unit
+        # the fluctuation of each signal about its level points, pooled: the regressors' unit
+        fluctuation = np.sqrt(squares / max(count, 1))
         intercept, slopes = ridge_regression(points[:, regressors], points[:, selected], float(self.ridge),
                                              fluctuation[regressors])
         self.input_names_ = names

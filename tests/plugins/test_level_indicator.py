@@ -215,3 +215,19 @@ def test_a_slope_is_shrunk_by_the_spread_of_its_levels_in_units_of_its_own_fluct
     for scale in (0.1, 0.58, 3.0):
         _, slopes = ridge_regression(z, 2.0 * z, 1.0, np.array([scale]))
         assert slopes[0, 0] == pytest.approx(2.0 * spread2 / (spread2 + scale**2), rel=1e-12)
+
+
+def test_a_regressor_ramping_across_the_block_keeps_its_slope_and_a_wandering_one_loses_it():
+    # The unit of a regressor is its fluctuation about the level points, not the block's
+    # spread: u = 1 + 0.5 N2 with N2 ramping by 40 fluctuation units over the block (a
+    # climb) keeps ~the least-squares slope; N2 only wandering by a fraction of its
+    # fluctuation (a ground plateau) gets most of it shrunk away.
+    rng = np.random.default_rng(5)
+    n = 6000
+    for ramp, low, high in ((40.0, 0.49, 0.51), (0.0, 0.0, 0.1)):
+        n2 = np.linspace(0.0, ramp, n) + rng.standard_normal(n)
+        u = 1.0 + 0.5 * n2 + 0.01 * rng.standard_normal(n)
+        cal = [SignalBlock(y=rng.standard_normal(n), x=np.column_stack([n2, rng.standard_normal(n), u]),
+                           input_names=NAMES, dt=0.05)]
+        stage = OperatingLevel(signals=("u",), on=("N2",)).fit(REFERENCE, cal)
+        assert low < stage.slopes_[0, 0] < high, (ramp, stage.slopes_)

@@ -10,18 +10,19 @@ import argparse
 import contextlib
 import json
 import os
-import re
 import sys
 import time
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
+# NUMERIC_OPTIONS is re-exported: loopwatch.cli.NUMERIC_OPTIONS lists the options main() checks.
+from loopwatch.arguments import (NUMERIC_OPTIONS, UsageError, check_evaluation_paths, check_numeric_options,
+                                 check_resumed_files, check_scheduler_address, check_signatures_match,
+                                 check_number, distinct_recordings, files_content_identity,
+                                 load_checked_signatures, load_validated_calibration, one_line, recording_name,
+                                 terminate_workers_on_sigterm)
 from loopwatch.errors import DataError, LoopwatchError
 from loopwatch.paths import PathError, check_inputs, check_output_dir, check_outputs, safe_file_name
-
-
-class UsageError(LoopwatchError):
-    """A command-line argument is wrong."""
 
 
 def _registry():
@@ -153,111 +154,6 @@ def _writing(label: str, path: str | Path) -> Iterator[None]:
         raise PathError(f"{label} {path}: cannot write: {exc.strerror or exc}") from None
 
 
-def load_validated_calibration(path: str | Path, registry: Any) -> Any:
-    """``load_calibration`` then ``loopwatch.validation.validate_calibration``: the
-    checksum proves the file is intact, not that an edited, re-signed one is sane."""
-    from loopwatch.calibration import load_calibration
-    from loopwatch.validation import validate_calibration
-
-    return validate_calibration(load_calibration(path, registry), str(path))
-
-
-def recording_name(path: str | Path) -> str:
-    """The name a recording file gets (``load_recording``'s default: the file's stem)."""
-    from loopwatch.recording import _stem
-
-    return _stem(Path(path))
-
-
-def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], what: str = "named") -> None:
-    """Refuse a file given twice, and two files that would get the same name: records,
-    summaries, charts (and the cycles history) are kept per name, so one would silently
-    replace or merge with the other."""
-    first: dict[object, str | Path] = {}
-    for f, name in zip(files, names):
-        if name in first:
-            other = first[name]
-            if os.path.exists(f) and os.path.exists(other) and os.path.samefile(f, other):
-                raise UsageError(f"FILE {f}: given twice (as {other}); a recording is monitored once per run")
-            label = name if isinstance(name, str) else " / ".join(map(str, name))  # type: ignore[arg-type]
-            raise UsageError(f"FILE {other} and FILE {f} would both be {what} {label!r}: results are kept per "
-                             "name, so one would replace or merge with the other; rename one of them, or run "
-                             "them separately")
-        first[name] = f
-
-
-def check_number(option: str, value: Any, kind: type, lowest: float | None = None,
-                 highest: float | None = None, lowest_open: bool = False) -> None:
-    """A numeric option, validated as a config key is: UsageError naming the option."""
-    import math
-
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (kind is float or isinstance(value, int))
-    ok = ok and math.isfinite(value)
-    ok = ok and (lowest is None or (value > lowest if lowest_open else value >= lowest))
-    ok = ok and (highest is None or value <= highest)
-    if not ok:
-        what = "a whole number" if kind is int else "a finite number"
-        if lowest is not None:
-            what += f" {'>' if lowest_open else '>='} {lowest:g}"
-        if highest is not None:
-            what += f"{' and' if lowest is not None else ''} <= {highest:g}"
-        raise UsageError(f"{option}: expected {what}, got {value!r}")
-
-
-#: Every numeric command-line option: argparse dest -> (option, type, lowest, highest,
-#: lowest excluded). Checked before the command runs (a negative --chunk fed the
-#: recording several times; --arl0 1e9 asks the SPC charts for 1e10-flight runs).
-NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] = {
-    "chunk": ("--chunk", int, 1, None, False),
-    "seed": ("--seed", int, 0, 2**63 - 1, False),
-    "seeds": ("--seeds", int, 1, 10_000, False),
-    "jobs": ("--jobs", int, 1, 1024, False),
-    "calibration_flights": ("--calibration-flights", int, 0, None, False),
-    "cycle_start": ("--cycle-start", int, 0, 2**62, False),
-    "baseline": ("--baseline", int, 2, None, False),
-    "arl0": ("--arl0", float, 2, 100_000, False),
-    "window": ("--window", int, 4, None, False),
-    "span": ("--span", float, 0, None, True),
-}
-
-
-def check_numeric_options(args: argparse.Namespace) -> None:
-    for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
-        value = getattr(args, dest, None)
-        if value is not None:
-            check_number(option, value, kind, lowest, highest, lowest_open)
-
-
-def load_checked_signatures(path: str | Path, registry: Any) -> Any:
-    """``cycles.load_signatures``, with what it lets through as a bug (a binary file, a
-    version that is not a number: exit 1) answered as the bad file it is."""
-    from loopwatch.cycles import load_signatures
-    from loopwatch.errors import ArtifactError
-
-    try:
-        return load_signatures(path, registry)
-    except (UnicodeDecodeError, ValueError, TypeError, AttributeError) as exc:
-        raise ArtifactError(f"--signatures {path}: not a readable signature file ({type(exc).__name__})") from None
-
-
-def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:
-    """Refuse a signature file learnt on other indicators than the calibration's: a
-    missing indicator would read as 0 and the nearest signature be confident nonsense."""
-    from loopwatch.monitor import record_columns
-
-    monitored = [c[len("local["):-1] for c in record_columns(calibration) if c.startswith("local[")]
-    learnt = list(isolator.names_)
-    if sorted(learnt) != sorted(monitored):
-        missing = [n for n in learnt if n not in monitored]
-        extra = [n for n in monitored if n not in learnt]
-        raise UsageError(
-            f"--signatures {signatures}: learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
-            f"monitors {', '.join(monitored)}"
-            + (f" (not monitored: {', '.join(missing)})" if missing else "")
-            + (f" (no signature for: {', '.join(extra)})" if extra else "")
-            + "; learn the signatures with this calibration (loopwatch signatures)")
-
-
 def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
                     quiet: bool = False) -> Any:
     from loopwatch.calibration import calibrate, save_calibration
@@ -344,32 +240,6 @@ def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
     if warning is not None:
         sys.stdout.flush()  # the warning right after its recording's lines, also when stdout is a pipe
         _err(f"{indent}{warning}")
-
-
-def files_content_identity(files: Sequence[str | Path]) -> list[dict[str, Any]]:
-    """What a checkpoint records of its recordings: name and size (``checkpoint.files_identity``)
-    and the SHA-256 of the content, so a resume with another file of the same name and
-    size is refused (the output matched neither file)."""
-    from loopwatch.checkpoint import file_digest, files_identity
-
-    return [{**entry, "sha256": file_digest(f)} for entry, f in zip(files_identity(files), files)]
-
-
-def check_resumed_files(cp: Any, state_path: str | Path, calibration_path: str | Path,
-                        files: Sequence[str | Path]) -> None:
-    """``checkpoint.check_resumable`` (same calibration, same names and sizes in order),
-    then the content hash of each file where the state recorded one (states written
-    before it was recorded carry names and sizes only)."""
-    import dataclasses
-
-    from loopwatch.checkpoint import check_resumable, file_digest
-
-    names_sizes = [{k: v for k, v in entry.items() if k != "sha256"} for entry in cp.files]
-    check_resumable(dataclasses.replace(cp, files=names_sizes), state_path, calibration_path, files)
-    for entry, f in zip(cp.files, files):
-        if "sha256" in entry and file_digest(f) != entry["sha256"]:
-            raise DataError(f"{state_path}: FILE {f} has the name and size of the file this monitoring state was "
-                            "made with, but other content; resume with exactly that file")
 
 
 CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
@@ -583,67 +453,6 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-#: What ``evaluate`` writes in its --out folder (core/evaluation.py, write_outputs), plus plots/*.png.
-EVALUATION_OUTPUTS = ("metrics.csv", "metrics.parquet", "summary.md", "report.html")
-
-
-def terminate_workers_on_sigterm() -> Any:
-    """SIGTERM to ``evaluate`` ends its pool workers with it (they stayed, ~350 MB each,
-    for minutes): the handler terminates this process's multiprocessing children, then
-    exits 128 + SIGTERM through the executor's cleanup. Main thread only; returns the
-    previous handler (None when none was installed)."""
-    import multiprocessing
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def handler(signum: int, frame: Any) -> None:
-        for child in multiprocessing.active_children():
-            child.terminate()
-        raise SystemExit(128 + signum)
-
-    return signal.signal(signal.SIGTERM, handler)
-
-
-_SCHEDULER = re.compile(r"^(local|((tcp|tls|inproc|ucx|ws|wss)://)?[A-Za-z0-9._\-\[\]:]+:\d{1,5})$")
-
-
-def check_scheduler_address(address: str | None) -> None:
-    """``--scheduler``: "local" or a Dask address (``[tcp://]host:port``); anything else
-    is refused here, not by distributed's parser (exit 1)."""
-    if address is not None and not _SCHEDULER.match(address):
-        raise UsageError(f"--scheduler {address!r}: expected \"local\" or a Dask scheduler address "
-                         "such as tcp://host:8786")
-
-
-def check_evaluation_paths(args: argparse.Namespace) -> None:
-    """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
-    from loopwatch.evaluation import is_recorded, recorded_entries
-    from loopwatch.scenario import read_scenario
-
-    check_output_dir("--out", args.out)
-    inputs = [*(("--configs", c) for c in args.configs), *(("--scenarios", sc) for sc in args.scenarios)]
-    if args.signatures not in ("auto", "none"):
-        inputs.append(("--signatures", args.signatures))
-    for sc in args.scenarios:
-        if os.path.isfile(sc):
-            raw = read_scenario(sc)
-            if is_recorded(raw):
-                entries = recorded_entries(raw)
-                inputs += [(f"recording of {sc}", e["file"]) for e in entries]
-                # One name per recording (as for monitor): traces and reports are per name.
-                distinct_recordings([e["file"] for e in entries], [e["name"] for e in entries],
-                                    what=f"named (in {sc})")
-    out = Path(args.out)
-    check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
-    plots = os.path.realpath(out / "plots")
-    for label, p in inputs:
-        if os.path.dirname(os.path.realpath(p)) == plots and str(p).lower().endswith(".png"):
-            raise PathError(f"{label} {p} is in {out / 'plots'}, where evaluate writes its plots; move it")
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     try:
         from loopwatch.evaluation import run_evaluation
@@ -764,13 +573,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_demo)
     return p
-
-
-def one_line(message: str, limit: int = 2000) -> str:
-    """An error message as one line of at most ``limit`` characters (the CLI promises one
-    stderr line; a message quoting a multi-line library error or a huge cell is cut)."""
-    text = " | ".join(line.strip() for line in message.splitlines() if line.strip())
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

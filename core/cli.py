@@ -155,25 +155,32 @@ def _writing(label: str, path: str | Path) -> Iterator[None]:
 
 
 def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
-                    quiet: bool = False) -> Any:
-    from loopwatch.calibration import calibrate, save_calibration
+                    quiet: bool = False, score_flights: Sequence[str] = ()) -> Any:
+    from loopwatch.calibration import calibrate, refine_score_law, save_calibration
     from loopwatch.config import load_config
 
-    inputs = [("--config", config_path), *(("FILE", f) for f in files)]
+    score_flights = list(score_flights or ())
+    inputs = [("--config", config_path), *(("FILE", f) for f in files),
+              *(("--score-flights", f) for f in score_flights)]
     check_outputs(inputs, [("--out", out)])
     if plot_dir:
         check_output_dir("--plot", plot_dir, [("--out", out)])
-    distinct_recordings(files, [recording_name(f) for f in files])
+    every = [*files, *score_flights]
+    distinct_recordings(every, [recording_name(f) for f in every])
     reg = _registry()
     cfg = load_config(config_path)
     recs = load_recordings(files, cfg.signals)
-    for r in recs:
+    flights = load_recordings(score_flights, cfg.signals) if score_flights else []
+    for r in recs + flights:
         for g in r.gaps:
             if not quiet:
                 print(f"  {r.name}: samples {g.start}-{g.stop} not used: {g.reason}")
     say = None if quiet else (lambda m: _err(f"  {m}"))
     t0 = time.perf_counter()
     cal = calibrate(cfg, recs, reg, progress=say)
+    refinement = []
+    if flights:
+        cal, refinement = refine_score_law(cal, flights, ground=recs, progress=say)
     plots = {name: Path(plot_dir) / f"rank-selection-{name}.png" for name in cal.regimes} if plot_dir else {}
     check_outputs(inputs, [("--out", out), *(("--plot", p) for p in plots.values())])
     save_calibration(cal, out)
@@ -185,6 +192,12 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
         print("regimes:")
         for line in cal.summary_lines():
             print(line)
+        if refinement:
+            learnt = sum(r.learnt for r in refinement)
+            print(f"score law on the healthy flights ({learnt} of {len(refinement)} regime(s) learnt again, "
+                  "with the ground windows; the others keep the ground law):")
+            for r in refinement:
+                print(r.line())
     if plot_dir:
         from loopwatch.plots import plot_selection_trace
 
@@ -197,7 +210,7 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    run_calibration(args.config, args.files, args.out, args.plot)
+    run_calibration(args.config, args.files, args.out, args.plot, score_flights=args.score_flights)
     return 0
 
 
@@ -504,6 +517,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", required=True, metavar="CONFIG.toml")
     s.add_argument("--out", required=True, metavar="CAL", help="calibration artifact to write (.lwcal)")
     s.add_argument("--plot", metavar="DIR", help="write the rank-selection trace per regime (Figure 7)")
+    s.add_argument("--score-flights", nargs="+", default=[], metavar="FLIGHT",
+                   help="healthy flights of the engine: each regime's score law is learnt again on their windows "
+                        "pooled with the ground windows, references unchanged, where a drift test finds no change "
+                        "(specs/method.md, 'Where the score law is learnt')")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_calibrate)
 

@@ -90,6 +90,31 @@ def test_calibrate_then_monitor_write_the_artifact_records_and_charts(capsys, tm
     assert (tmp_path / "plots" / "control-chart-flight-leak.png").stat().st_size > 1000
 
 
+def test_calibrate_with_score_flights_learns_the_score_law_on_them_and_says_per_regime(capsys, tmp_path, demo_data):
+    from loopwatch.calibration import load_calibration
+    from loopwatch.registry import get_registry
+
+    paths = demo_data["paths"]
+    cal = tmp_path / "c.lwcal"
+    code, out, _ = run(capsys, "calibrate", "--config", str(CONFIGS / "paper.toml"), "--out", str(cal),
+                       "--score-flights", str(paths["flight-healthy"]), "--", str(paths["ground-E1"]))
+    assert code == 0
+    assert "score law on the healthy flights" in out
+    learnt = [line for line in out.splitlines() if "score law learnt on flights" in line]
+    kept = [line for line in out.splitlines() if "score law kept from the ground test" in line]
+    assert learnt and kept  # the demo flight has no take-off window: that regime keeps its ground law
+    loaded = load_calibration(cal, get_registry(autoload=False))
+    assert any("flight-healthy" in " ".join(rc.notes) for rc in loaded.regimes.values())
+    assert "flight-healthy (score law)" in loaded.recordings
+
+
+def test_calibrate_refuses_a_score_flight_that_is_also_a_ground_test(capsys, tmp_path, demo_data):
+    g = str(demo_data["paths"]["ground-E1"])
+    code, _, err = run(capsys, "calibrate", "--config", str(CONFIGS / "paper.toml"), "--out", str(tmp_path / "c.lwcal"),
+                       "--score-flights", g, "--", g)
+    assert code == 2 and "ground-E1" in err and not (tmp_path / "c.lwcal").exists()
+
+
 def test_monitor_refuses_an_output_that_is_neither_csv_nor_parquet(capsys, tmp_path, paper_calibration, demo_data):
     code, _, err = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(tmp_path / "r.txt"),
                        str(demo_data["paths"]["flight-healthy"]))

@@ -6,8 +6,10 @@ the flights' cruise altitude). Baseline: the first 20 flights; ARL0 370 flights.
 Measured on seeds 0-4 (same code): EWMA trend alarm at cycles 42 / 47 / 49 / 48 / 57 vs
 the per-flight alarm at 42 / 47 / 52 / 55 / 61 (before the domain-excursion indicator
 and the wider calibration domain: 53 / 35 / 59 / 58 / 59 vs 59 / 35 / 62 / 66 / 61; the
-per-flight alarm now comes much earlier, so the trend's lead is smaller). The tests run
-seeds 0-4.
+per-flight alarm now comes much earlier, so the trend's lead is smaller). With the
+operating-level indicator (the holding command's level given position and load) both
+come at cycle 26, the first degraded cycle (leak +0.8 %), on every seed, and the trend
+can then only tie. The tests run seeds 0-4.
 """
 
 from __future__ import annotations
@@ -65,7 +67,11 @@ def test_trend_alarm_fires_no_later_than_the_per_flight_alarm_and_earlier_on_som
         assert trend is not None and trend > 25, (seed, trend)  # not before the onset
         assert per_flight is None or trend <= per_flight, (seed, trend, per_flight)
         lead.append((per_flight or 81) - trend)
-    assert max(lead) > 0, lead
+    # earlier on some seed, unless the per-flight alarm already comes at the first degraded
+    # cycle on every seed (nothing can be earlier)
+    first_degraded = 26
+    assert max(lead) > 0 or all(first_alarm_cycle(r.table, "alarm", after=BASELINE) == first_degraded
+                                for _, _, r in runs.values()), lead
 
 
 def test_no_trend_alarm_in_the_healthy_cycles(runs):

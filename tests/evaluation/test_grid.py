@@ -206,7 +206,8 @@ def test_bundled_paper_plan_names_existing_files():
     plan = read_plan(bundled("evaluations", "paper.toml"))
     assert [Path(p).name for p in plan["configs"]] == ["paper.toml", "loss-ratio.toml", "kalman.toml", "baseline.toml"]
     assert [Path(p).name for p in plan["scenarios"]] == ["paper-figure8.toml", "physical-faults.toml",
-                                                         "plant-b-physical-faults.toml"]
+                                                         "plant-b-physical-faults.toml", "healthy-fleet.toml",
+                                                         "plant-b-healthy-fleet.toml"]
     assert all(Path(p).exists() for p in plan["configs"] + plan["scenarios"])
     assert plan["seeds"] >= 1 and plan["target_far"] == 0.1
 

@@ -32,9 +32,9 @@ PAPER = (CONFIGS / "paper.toml").read_text()
 CONFIG_CASES = {
     # name: (replace old -> new in paper.toml, key path the message must name)
     "unknown stage": (('{ use = "batch-arx" }', '{ use = "batch-arxx" }'), "pipeline.estimator.use"),
-    "unknown parameter": (('alpha = 1e-4 }', 'alpha = 1e-4, alhpa = 2 }'), "pipeline.alarm_rule.alhpa"),
-    "wrong type": (('alpha = 1e-4 }', 'alpha = "small" }'), "pipeline.alarm_rule.alpha"),
-    "out of range": (('alpha = 1e-4 }', 'alpha = 2.0 }'), "pipeline.alarm_rule.alpha"),
+    "unknown parameter": (('alpha = 2.8e-5 }', 'alpha = 1e-4, alhpa = 2 }'), "pipeline.alarm_rule.alhpa"),
+    "wrong type": (('alpha = 2.8e-5 }', 'alpha = "small" }'), "pipeline.alarm_rule.alpha"),
+    "out of range": (('alpha = 2.8e-5 }', 'alpha = 2.0 }'), "pipeline.alarm_rule.alpha"),
     "out of range window": (("window = 600", "window = -5"), "monitor.window"),
     "wrong type window": (("window = 600", 'window = "600"'), "monitor.window"),
     "unknown key": (("hop = 20", "hop = 20\nhopp = 3"), "monitor.hopp"),

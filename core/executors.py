@@ -23,14 +23,21 @@ OpenBLAS can be found (MKL, Accelerate), that call does nothing and the results 
 identical only between executors with the same BLAS thread count.
 
 Dask (``distributed``) is an optional extra, imported only when a scheduler is asked for.
+Connecting to a scheduler is bounded as a whole by ``DASK_CONNECT_TIMEOUT`` seconds (the
+``connect_timeout`` of ``DaskExecutor``): ``distributed.Client(address, timeout=...)``
+bounds the TCP connect but not the handshake read that follows it, so an address that
+accepts TCP and never answers hung ``evaluate`` forever; one that answers another
+protocol (HTTP) had its first bytes read as a frame length (3 EiB, MemoryError).
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import ctypes
 import os
 import threading
+import time
 import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
@@ -38,6 +45,9 @@ from typing import Any, Callable, Iterator, Sequence
 from loopwatch.errors import LoopwatchError
 
 DASK_HINT = "pip install 'loopwatch[dask]'"
+# Seconds allowed for the whole connection to a Dask scheduler: TCP connect, handshake
+# and the client's registration together (distributed's own default connect timeout is 30 s).
+DASK_CONNECT_TIMEOUT = 20.0
 
 
 class ExecutorError(LoopwatchError):
@@ -199,11 +209,15 @@ class DaskExecutor:
     often), no dashboard (no fixed port needed), and closes it afterwards.
     """
 
-    def __init__(self, address: str, workers: int | None = None):
+    def __init__(self, address: str, workers: int | None = None,
+                 connect_timeout: float = DASK_CONNECT_TIMEOUT):
         self.address = address
         self.workers = 2 if workers is None else int(workers)
         if self.workers < 1:
             raise ExecutorError(f"--jobs: expected a positive number of workers, got {workers}")
+        if not (isinstance(connect_timeout, (int, float)) and 0 < connect_timeout < float("inf")):
+            raise ExecutorError(f"connect_timeout: expected a finite number of seconds > 0, got {connect_timeout!r}")
+        self.connect_timeout = float(connect_timeout)
         self.name = (f"dask LocalCluster ({self.workers} workers)" if address == "local"
                      else f"dask scheduler {address}")
         self._client: Any = None
@@ -219,11 +233,56 @@ class DaskExecutor:
                 )
                 self._client = distributed.Client(self._cluster)
             else:
-                self._client = distributed.Client(self.address, timeout="20s")
+                self._client = self._connect(distributed)
         except (OSError, TimeoutError) as exc:
             self.__exit__()
             raise ExecutorError(f"--scheduler {self.address}: cannot connect: {exc}") from None
         return self
+
+    def _connect(self, distributed: Any) -> Any:
+        """``distributed.Client(address)`` with the whole connection bounded by ``connect_timeout``.
+
+        First a handshake of our own (``distributed.comm.connect``, the client's own
+        first step) under ``asyncio.wait_for``, on a private event loop in a daemon
+        thread: a silent or foreign server is refused here and nothing is left behind.
+        Then the client itself, in a daemon thread given the time left (a server that
+        answered the handshake and then hangs leaves that thread behind, not the command).
+        """
+        from distributed.comm import connect
+
+        deadline = time.monotonic() + self.connect_timeout
+        where = f"--scheduler {self.address}"
+        silent = (f"{where}: no Dask handshake within {self.connect_timeout:g} s (the address accepts "
+                  "connections but does not answer as a Dask scheduler; DASK_CONNECT_TIMEOUT / connect_timeout)")
+
+        async def handshake() -> dict:
+            comm = await asyncio.wait_for(connect(self.address, timeout=self.connect_timeout,
+                                                  **_connection_args()), self.connect_timeout)
+            try:
+                return dict(comm.remote_info)
+            finally:
+                comm.abort()
+
+        # The outer bound has slack, so that wait_for fires first and closes the socket.
+        ok, value = _run_bounded(lambda: asyncio.run(handshake()), self.connect_timeout + 2.0)
+        if not ok or isinstance(value, (asyncio.TimeoutError, TimeoutError)):
+            raise ExecutorError(silent)
+        if isinstance(value, OSError):
+            raise ExecutorError(f"{where}: cannot connect: {_short(value)}")
+        if isinstance(value, BaseException):
+            # e.g. an HTTP answer whose first 8 bytes were read as a frame length: 3 EiB
+            raise ExecutorError(f"{where}: the address answered, but not as a Dask scheduler "
+                                f"({type(value).__name__}: {_short(value)})")
+        left = max(deadline - time.monotonic(), 0.1)
+        ok, value = _run_bounded(lambda: distributed.Client(self.address, timeout=left), left)
+        if not ok:
+            raise ExecutorError(f"{where}: the scheduler answered the handshake but the client did not "
+                                f"connect within {self.connect_timeout:g} s (DASK_CONNECT_TIMEOUT / connect_timeout)")
+        if isinstance(value, (OSError, TimeoutError, asyncio.TimeoutError)):
+            raise ExecutorError(f"{where}: cannot connect: {_short(value)}")
+        if isinstance(value, BaseException):
+            raise ExecutorError(f"{where}: cannot connect ({type(value).__name__}: {_short(value)})")
+        return value
 
     def __exit__(self, *exc: Any) -> None:
         if self._client is not None:
@@ -243,6 +302,39 @@ class DaskExecutor:
             except Exception as exc:
                 result = _describe(exc)
             yield index[fut.key], result
+
+
+def _connection_args() -> dict:
+    from distributed.security import Security
+
+    # The security settings the client would use (TLS certificates from the Dask config).
+    return Security().get_connection_args("client")
+
+
+def _short(exc: BaseException, limit: int = 200) -> str:
+    text = str(exc) or type(exc).__name__
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def _run_bounded(fn: Callable[[], Any], timeout: float) -> tuple[bool, Any]:
+    """``(True, result or the exception fn raised)``, or ``(False, None)`` after ``timeout`` s.
+
+    A daemon thread, so that a call that never returns cannot keep the process alive.
+    """
+    box: list[Any] = []
+
+    def target() -> None:
+        try:
+            box.append(fn())
+        except BaseException as exc:  # returned to the caller, who names it
+            box.append(exc)
+
+    thread = threading.Thread(target=target, name="loopwatch-dask-connect", daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if not box:
+        return False, None
+    return True, box[0]
 
 
 def make_executor(jobs: int | None = None, scheduler: str | None = None) -> Any:

@@ -268,8 +268,11 @@ def _read_mat(path: Path, signals: SignalsConfig) -> Any:
 _MISSING = {"", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None"}
 
 
-def _column_to_float(frame: Any, column: str, label: str) -> np.ndarray:
-    """A column as float64; empty / NaN / inf cells become NaN / inf, text is an error."""
+def _column_to_float(frame: Any, column: str, label: str, first_row: int | None = None) -> np.ndarray:
+    """A column as float64; empty / NaN / inf cells become NaN / inf, text is an error.
+
+    ``first_row``: for a chunk of a streamed file, the data rows before it, so that the
+    error names the file's row (its count of bad cells is then the chunk's)."""
     import pandas as pd
 
     series = frame[column]
@@ -284,17 +287,14 @@ def _column_to_float(frame: Any, column: str, label: str) -> np.ndarray:
     if bad.any():
         row = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{label}: column {column!r}, row {row + 1}: not a number: {excerpt(series.iloc[row])}"
-            + (f" ({int(bad.sum())} such cells)" if bad.sum() > 1 else "")
+            f"{label}: column {column!r}, row {(first_row or 0) + row + 1}: not a number: {excerpt(series.iloc[row])}"
+            + (f" ({int(bad.sum())} such cells{'' if first_row is None else ' in this chunk'})" if bad.sum() > 1 else "")
         )
     return values.to_numpy(dtype=float)
 
 
-def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: str) -> Recording:
-    """Validate a DataFrame against the signals mapping and split it into usable parts."""
-    label = source
-    columns = [str(c) for c in frame.columns]
-    _refuse_duplicated_columns(label, columns)
+def refuse_missing_columns(label: str, columns: list[str], signals: SignalsConfig) -> None:
+    """DataError listing the signals' columns absent from ``columns``, with the nearest names."""
     missing = [c for c in signals.columns() if c not in columns]
     if missing:
         hints = []
@@ -306,45 +306,72 @@ def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: 
         has = ", ".join(c if len(c) <= 40 else f"{c[:40]}..." for c in columns[:30])
         more = f" ... ({len(columns)} columns)" if len(columns) > 30 else ""
         raise DataError(f"{label}: missing column(s) {', '.join(hints)}; the file has: {has}{more}")
-    n = len(frame)
-    if n == 0:
+
+
+def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: str) -> Recording:
+    """Validate a DataFrame against the signals mapping and split it into usable parts."""
+    label = source
+    columns = [str(c) for c in frame.columns]
+    _refuse_duplicated_columns(label, columns)
+    refuse_missing_columns(label, columns, signals)
+    if len(frame) == 0:
         raise DataError(f"{label}: no data rows")
     arrays = {c: _column_to_float(frame, c, label) for c in signals.columns()}
+    return recording_from_arrays(arrays, signals, name, source)
 
+
+def recording_from_arrays(arrays: dict[str, np.ndarray], signals: SignalsConfig, name: str, source: str,
+                          dt: float | None = None, first_row: int = 0,
+                          previous_time: float | None = None) -> Recording:
+    """Check the time axis of float columns and split them into usable parts.
+
+    A whole recording: ``dt`` None (the median period of its time column). A slice of a
+    streamed file (``loopwatch.streaming``): ``dt`` the whole file's median period,
+    ``first_row`` the data rows before the slice (messages name the file's row, indices
+    in the Recording are the slice's) and ``previous_time`` the time of the row before
+    it (the step across the boundary is checked like any other)."""
+    label = source
+    n = arrays[signals.columns()[0]].shape[0]
     breaks: list[tuple[int, str]] = []  # sample index where a new part must start, and why
     if signals.time is not None:
         time = arrays[signals.time]
         nonfinite = ~np.isfinite(time)
         if nonfinite.any():
             row = int(np.flatnonzero(nonfinite)[0])
-            raise DataError(f"{label}: column {signals.time!r}, row {row + 1}: time is not a finite number")
-        step = np.diff(time)
-        if n > 1:
+            raise DataError(f"{label}: column {signals.time!r}, row {first_row + row + 1}: time is not a finite number")
+        # With a previous row, ext[0] is that row and ext[r] is row first_row + r of the file.
+        shift = 0 if previous_time is None else 1
+        ext = time if previous_time is None else np.concatenate([[float(previous_time)], time])
+        step = np.diff(ext)
+        if step.size:
             bad = np.flatnonzero(step <= 0)
             if bad.size:
                 r = int(bad[0]) + 1
                 what = "duplicated" if step[bad[0]] == 0 else "decreasing"
                 raise DataError(
-                    f"{label}: column {signals.time!r}, row {r + 1}: time is {what} "
-                    f"({float(time[r])!r} after {float(time[r - 1])!r}); time must be strictly increasing"
+                    f"{label}: column {signals.time!r}, row {first_row + r - shift + 1}: time is {what} "
+                    f"({float(ext[r])!r} after {float(ext[r - 1])!r}); time must be strictly increasing"
                 )
-            dt = float(np.median(step))
+            if dt is None:
+                dt = float(np.median(step))
             tol = signals.time_tolerance
             short = np.flatnonzero(step < dt * (1 - tol))
             if short.size:
                 r = int(short[0]) + 1
                 raise DataError(
-                    f"{label}: column {signals.time!r}, row {r + 1}: sampling period {step[short[0]]:.6g} s "
-                    f"is shorter than the median {dt:.6g} s beyond the tolerance {tol:g}; "
+                    f"{label}: column {signals.time!r}, row {first_row + r - shift + 1}: sampling period "
+                    f"{step[short[0]]:.6g} s is shorter than the median {dt:.6g} s beyond the tolerance {tol:g}; "
                     "the recording must be uniformly sampled"
                 )
             for i in np.flatnonzero(step > dt * (1 + tol)):
-                breaks.append((int(i) + 1, f"time jump of {step[i]:.6g} s (period {dt:.6g} s)"))
-        else:
+                breaks.append((int(i) + 1 - shift, f"time jump of {step[i]:.6g} s (period {dt:.6g} s)"))
+        elif dt is None:
             dt = 1.0 / signals.sample_rate if signals.sample_rate else 1.0
     else:
-        dt = 1.0 / float(signals.sample_rate)
-        time = np.arange(n, dtype=float) * dt
+        if dt is None:
+            dt = 1.0 / float(signals.sample_rate)
+        # The file's sample times: row i at i * dt, whatever slice holds it.
+        time = np.arange(first_row, first_row + n, dtype=float) * dt if first_row else np.arange(n, dtype=float) * dt
 
     used = [signals.output, *signals.inputs] + ([signals.regime] if signals.regime else []) + list(
         signals.context

@@ -29,6 +29,14 @@
     alarm_rule = { use = "quality-weighted", method = "chi2", alpha = 1e-3 }
 
 Every error names the key path (``pipeline.estimator.q: expected a positive number``).
+
+``config check`` refuses what ``calibrate`` would refuse for the config's own sake:
+``build_stages`` (called by both) builds every stage and then checks the stages against
+the signals mapping: an indicator's signal labels (its ``output`` label, then the
+parameters named in ``SIGNAL_LABEL_PARAMS``) must be that label or one of
+``signals.inputs``; a normaliser's ``context`` must be among ``signals.context``; two
+indicators given the same table would produce the same names. These used to surface
+only at fit, as data errors naming no key.
 """
 
 from __future__ import annotations
@@ -38,7 +46,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from loopwatch.confirmation import AlarmConfirmation
 from loopwatch.errors import ConfigError, PluginError
@@ -64,6 +72,19 @@ _CALIBRATION_KEYS = ("score_windows", "online_windows")
 # command saturated at its rated current, ~20x its ground-idle level on the simulator)
 # is scored. Reasons: specs/method.md, "Calibration domain".
 DEFAULT_DOMAIN_MARGIN = 50.0
+
+# signals.sample_rate, Hz: a period from 1 us to 1000 s. Outside it the period is not a
+# usable number (1e-320 Hz gave dt = inf, then inf times).
+SAMPLE_RATE_RANGE = (1e-3, 1e6)
+
+# A TOML file nested deeper than this is refused before anything walks it (tomllib
+# itself recursed past Python's limit at a few hundred levels: RecursionError, exit 1).
+# The deepest bundled config is 5 levels deep.
+MAX_TOML_DEPTH = 64
+
+# Stage parameters that name signals by label (the indicators' convention: ``output``
+# labels the output, inputs are named as in signals.inputs); ``tracking`` holds pairs.
+SIGNAL_LABEL_PARAMS = ("signals", "on", "means", "stds", "difference_stds", "tracking")
 
 
 @dataclass(frozen=True)
@@ -132,9 +153,33 @@ def read_toml(path: str | Path, what: str, error: type[Exception] = ConfigError)
     except (OSError, UnicodeDecodeError) as exc:
         raise error(f"{path}: cannot read {what}: {exc}") from None
     try:
-        return tomllib.loads(text)
+        content = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise error(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise error(f"{path}: not a usable {what}: nested too deeply for the TOML parser "
+                    f"(at most {MAX_TOML_DEPTH} levels of tables and arrays)") from None
+    depth = _depth(content)
+    if depth > MAX_TOML_DEPTH:
+        raise error(f"{path}: not a usable {what}: tables and arrays nested {depth} levels deep "
+                    f"(at most {MAX_TOML_DEPTH})")
+    return content
+
+
+def _depth(value: Any) -> int:
+    """How deeply tables and arrays nest in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        item, level = stack.pop()
+        if isinstance(item, Mapping):
+            children = item.values()
+        elif isinstance(item, list):
+            children = item
+        else:
+            continue
+        deepest = max(deepest, level + 1)
+        stack.extend((child, level + 1) for child in children)
+    return deepest
 
 
 def load_config(path: str | Path) -> PipelineConfig:
@@ -144,10 +189,14 @@ def load_config(path: str | Path) -> PipelineConfig:
 
 def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any = None) -> PipelineConfig:
     """Validate a config mapping; with a registry, also build every stage to check it."""
-    raw = copy.deepcopy(dict(raw))
-
     def fail(key: str, message: str) -> ConfigError:
         return ConfigError(f"{source}: {key}: {message}")
+
+    depth = _depth(raw)
+    if depth > MAX_TOML_DEPTH:  # a mapping given through the API: deepcopy would recurse
+        raise ConfigError(f"{source}: not a usable config: tables and arrays nested {depth} levels deep "
+                          f"(at most {MAX_TOML_DEPTH})")
+    raw = copy.deepcopy(dict(raw))
 
     _refuse_unknown(raw, _SECTIONS, "", fail)
     for section in ("signals", "pipeline"):
@@ -170,8 +219,11 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
     time = _string(sig, "time", "signals", fail)
     sample_rate = sig.get("sample_rate")
     if sample_rate is not None:
-        if isinstance(sample_rate, bool) or not isinstance(sample_rate, (int, float)) or sample_rate <= 0:
-            raise fail("signals.sample_rate", f"expected a positive number, got {sample_rate!r}")
+        low, high = SAMPLE_RATE_RANGE
+        if isinstance(sample_rate, bool) or not isinstance(sample_rate, (int, float)) or not (
+                low <= sample_rate <= high):
+            raise fail("signals.sample_rate", f"expected a sampling rate in [{low:g}, {high:g}] Hz, "
+                                              f"got {sample_rate!r}")
         sample_rate = float(sample_rate)
     if time is None and sample_rate is None:
         time = "time"
@@ -195,8 +247,8 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
     window = _positive_int(mon, "window", "monitor", fail, default=2000)
     hop = _positive_int(mon, "hop", "monitor", fail, default=20)
     settle = mon.get("settle", 0.0)
-    if isinstance(settle, bool) or not isinstance(settle, (int, float)) or settle < 0:
-        raise fail("monitor.settle", f"expected a number of seconds >= 0, got {settle!r}")
+    if isinstance(settle, bool) or not isinstance(settle, (int, float)) or not (0 <= settle < math.inf):
+        raise fail("monitor.settle", f"expected a finite number of seconds >= 0, got {settle!r}")
     domain_margin = mon.get("domain_margin", DEFAULT_DOMAIN_MARGIN)
     if isinstance(domain_margin, bool) or not isinstance(domain_margin, (int, float)) or math.isnan(
             domain_margin) or domain_margin < 0:
@@ -281,7 +333,48 @@ def build_stages(config: PipelineConfig, registry: Any) -> Stages:
         ]
     except PluginError as exc:
         raise ConfigError(f"{config.source}: {exc}") from None
+    _check_against_signals(config, built["normaliser"], indicators)
     return Stages(indicators=indicators, **built)
+
+
+def _check_against_signals(config: PipelineConfig, normaliser: Any, indicators: Sequence[Any]) -> None:
+    """What fit would refuse for any recording: signals the config does not map, repeated indicators."""
+    signals = config.signals
+
+    def fail(key: str, message: str) -> ConfigError:
+        return ConfigError(f"{config.source}: {key}: {message}")
+
+    context = normaliser.get_params().get("context")
+    if isinstance(context, (list, tuple)):
+        missing = [c for c in context if c not in signals.context]
+        if missing:
+            raise fail("pipeline.normaliser.context",
+                       f"{missing} not among the context signals of signals.context "
+                       f"({', '.join(signals.context) or 'none'}); the recordings give only those")
+    seen: dict[str, int] = {}
+    for i, (spec, indicator) in enumerate(zip(config.indicators, indicators)):
+        key = f"pipeline.indicators[{i}]"
+        canonical = repr(sorted((k, repr(v)) for k, v in spec.items()))
+        if canonical in seen:
+            raise fail(key, f"the same indicator as pipeline.indicators[{seen[canonical]}]; it would produce "
+                            "the same names (give them distinct parameters, or drop one)")
+        seen[canonical] = i
+        params = indicator.get_params()
+        output = params.get("output")
+        if not isinstance(output, str):
+            continue
+        labels = (output, *signals.inputs)
+        for name in SIGNAL_LABEL_PARAMS:
+            value = params.get(name)
+            if not isinstance(value, (list, tuple)):
+                continue
+            flat = [s for item in value for s in (item if isinstance(item, (list, tuple)) else (item,))]
+            unknown = list(dict.fromkeys(s for s in flat if s not in labels))
+            if unknown:
+                hint = (f"; the output is labelled {output!r} here (set output = {signals.output!r}?)"
+                        if signals.output in unknown and output != signals.output else "")
+                raise fail(f"{key}.{name}", f"signals {unknown} are neither the output (labelled {output!r}) "
+                                            f"nor an input of signals.inputs ({', '.join(signals.inputs)}){hint}")
 
 
 def _confirmation(mon: Mapping[str, Any], fail: Any) -> AlarmConfirmation | None:

@@ -485,8 +485,13 @@ def plot_cycles(result: SeriesScoring, engine: str, path: str | Path, trend_char
 # ------------------------------------------------------------------ fault isolation
 
 
-def save_signatures(isolator: Any, path: str | Path) -> Path:
-    """Write a fitted signature isolator as JSON (format in specs/cycles.md)."""
+def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | None = None) -> Path:
+    """Write a fitted signature isolator as JSON (format in specs/cycles.md).
+
+    ``calibration``: the calibration file the signatures were learnt with; its name and
+    SHA-256 are stored, so that ``load_signatures`` can refuse the file for another
+    calibration (with the same indicators, missing nothing, it gave confident nonsense).
+    """
     from loopwatch.artifact import atomic_write_bytes
     from loopwatch.stages import get_params
 
@@ -499,13 +504,32 @@ def save_signatures(isolator: Any, path: str | Path) -> Path:
         "signatures": np.asarray(isolator.signatures_, float).tolist(),
         "counts": [int(v) for v in isolator.counts_],
     }
+    if calibration is not None:
+        doc["calibration"] = {"file": Path(calibration).name, "sha256": _calibration_digest(calibration)}
     path = Path(path)
     atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     return path
 
 
-def load_signatures(path: str | Path, registry: Any = None) -> Any:
-    """Read a signature file back into a fitted isolator."""
+def _calibration_digest(calibration: str | Path) -> str:
+    from loopwatch.checkpoint import file_digest
+    from loopwatch.errors import ArtifactError
+
+    try:
+        return file_digest(calibration)
+    except OSError as exc:
+        raise ArtifactError(f"{calibration}: cannot read the calibration: {exc.strerror or exc}") from None
+
+
+def load_signatures(path: str | Path, registry: Any = None, calibration: str | Path | None = None) -> Any:
+    """Read a signature file back into a fitted isolator.
+
+    ``calibration`` given: the file must have been learnt with that calibration file
+    (same SHA-256) when it records one; a file written without one (older files, or
+    ``save_signatures`` without ``calibration``) is accepted, and only the indicator
+    names can then be compared. ArtifactError naming the file for anything else that
+    is not a signature file: binary, not JSON, a version that is not a whole number.
+    """
     from loopwatch.errors import ArtifactError
 
     if registry is None:
@@ -513,25 +537,58 @@ def load_signatures(path: str | Path, registry: Any = None) -> Any:
 
         registry = get_registry()
     try:
-        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        text = Path(path).read_bytes().decode("utf-8")
+        doc = json.loads(text)
     except FileNotFoundError:
         raise ArtifactError(f"{path}: no such signature file") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ArtifactError(f"{path}: not a signature file: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ArtifactError(f"{path}: not a readable signature file (binary: byte {exc.start} is not UTF-8 text)") \
+            from None
+    except (OSError, ValueError, RecursionError) as exc:  # json.JSONDecodeError is a ValueError
+        raise ArtifactError(f"{path}: not a readable signature file (not JSON: {str(exc)[:200]})") from None
     if not isinstance(doc, dict) or doc.get("format") != SIGNATURE_FORMAT:
         raise ArtifactError(f"{path}: not a loopwatch fault-signature file")
-    if int(doc.get("version", 0)) > SIGNATURE_VERSION:
-        raise ArtifactError(f"{path}: signature format version {doc['version']} is newer than this loopwatch's "
+    version = doc.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ArtifactError(f"{path}: not a readable signature file (version {str(version)[:40]!s} "
+                            "is not a whole number >= 1)")
+    if version > SIGNATURE_VERSION:
+        raise ArtifactError(f"{path}: signature format version {version} is newer than this loopwatch's "
                             f"{SIGNATURE_VERSION}")
     try:
-        iso = registry.create("isolator", {"use": doc["isolator"], **doc.get("params", {})}, str(path))
+        params = doc.get("params", {})
+        if not isinstance(params, dict):
+            raise TypeError(f"params is a {type(params).__name__}, not a table")
+        iso = registry.create("isolator", {"use": doc["isolator"], **params}, str(path))
         iso.names_ = tuple(doc["names"])
         iso.labels_ = tuple(doc["labels"])
         iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(iso.labels_), len(iso.names_))
         iso.counts_ = np.asarray(doc.get("counts", [0] * len(iso.labels_)), int)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ArtifactError(f"{path}: malformed signature file ({exc!r})") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ArtifactError(f"{path}: malformed signature file ({str(exc)[:200]!r})") from None
+    except LoopwatchError as exc:  # an isolator that is not installed, a bad parameter
+        raise ArtifactError(f"{path}: malformed signature file ({exc})") from None
+    if calibration is not None:
+        _check_learnt_with(doc.get("calibration"), path, calibration)
     return iso
+
+
+def _check_learnt_with(recorded: Any, path: str | Path, calibration: str | Path) -> None:
+    """Refuse a signature file that records another calibration than ``calibration``."""
+    from loopwatch.errors import ArtifactError
+
+    if recorded is None:
+        return  # learnt without a calibration file recorded: nothing to compare
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("sha256"), str):
+        raise ArtifactError(f"{path}: malformed signature file (calibration: expected {{file, sha256}}, "
+                            f"got {str(recorded)[:80]})")
+    digest = _calibration_digest(calibration)
+    if recorded["sha256"] != digest:
+        name = str(recorded.get("file", "?"))[:200]
+        raise ArtifactError(
+            f"{path}: learnt with the calibration {name} (SHA-256 {recorded['sha256'][:12]}...), not with "
+            f"{calibration} (SHA-256 {digest[:12]}...); learn the signatures with this calibration "
+            "(loopwatch signatures)")
 
 
 def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str]) -> np.ndarray:

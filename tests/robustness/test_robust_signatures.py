@@ -1,0 +1,132 @@
+"""Fault-signature files that do not belong to the calibration, or are not signature
+files at all (issue 17, items 8 and 15; specs/robustness.md, "Learnt values are
+validated on load" and "Other inputs refused with exit 2").
+
+A signature file learnt for another calibration with the same indicator names passed
+every check and ranked faults on directions learnt elsewhere; it now records the
+SHA-256 of its calibration file and `load_signatures(..., calibration=)` compares it.
+A binary file or a version that is not a whole number raised UnicodeDecodeError /
+ValueError out of `load_signatures` (the CLI wrapped them); it is an ArtifactError now.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from loopwatch.calibration import save_calibration
+from loopwatch.checkpoint import file_digest
+from loopwatch.cli import main
+from loopwatch.cycles import SIGNATURE_FORMAT, load_signatures, save_signatures
+from loopwatch.errors import ArtifactError
+from loopwatch.registry import get_registry
+from robust_support import assert_one_line_error
+
+
+@pytest.fixture(scope="module")
+def registry():
+    return get_registry(autoload=False)
+
+
+@pytest.fixture
+def isolator(demo, registry):
+    """A fitted nearest-signature isolator on the demo calibration's own indicator names."""
+    names = list(demo.calibration.regimes.values())[0].indicator_names
+    rng = np.random.default_rng(0)
+    local = rng.normal(size=(12, len(names)))
+    labels = ["leak"] * 6 + ["friction"] * 6
+    return registry.create("isolator", {"use": "nearest-signature"}, "isolator").fit(local, names, labels)
+
+
+@pytest.fixture
+def other_calibration(demo, tmp_path):
+    """Another calibration with exactly the same indicators (only its creation time differs)."""
+    path = tmp_path / "other.lwcal"
+    save_calibration(dataclasses.replace(demo.calibration, created="2001-01-01T00:00:00+00:00"), path)
+    assert file_digest(path) != file_digest(demo.artifact)
+    return path
+
+
+def test_the_signature_file_records_the_name_and_sha256_of_its_calibration(demo, isolator, tmp_path):
+    path = save_signatures(isolator, tmp_path / "sigs.json", calibration=demo.artifact)
+    doc = json.loads(path.read_text())
+    assert doc["calibration"] == {"file": demo.artifact.name, "sha256": file_digest(demo.artifact)}
+
+
+def test_signatures_load_with_the_calibration_they_were_learnt_with(demo, isolator, registry, tmp_path):
+    path = save_signatures(isolator, tmp_path / "sigs.json", calibration=demo.artifact)
+    back = load_signatures(path, registry, calibration=demo.artifact)
+    assert back.names_ == isolator.names_ and np.array_equal(back.signatures_, isolator.signatures_)
+
+
+def test_signatures_for_another_calibration_with_the_same_indicators_are_refused_naming_both(
+        demo, isolator, registry, tmp_path, other_calibration):
+    path = save_signatures(isolator, tmp_path / "sigs.json", calibration=demo.artifact)
+    with pytest.raises(ArtifactError) as info:
+        load_signatures(path, registry, calibration=other_calibration)
+    message = str(info.value)
+    assert message.startswith(f"{path}: learnt with the calibration {demo.artifact.name} (SHA-256 "
+                              f"{file_digest(demo.artifact)[:12]}")
+    assert f"not with {other_calibration} (SHA-256 {file_digest(other_calibration)[:12]}" in message
+
+
+def test_without_a_calibration_to_compare_the_file_loads_as_before(demo, isolator, registry, tmp_path,
+                                                                   other_calibration):
+    recorded = save_signatures(isolator, tmp_path / "recorded.json", calibration=demo.artifact)
+    assert load_signatures(recorded, registry).labels_ == isolator.labels_
+    # a file that records no calibration (written before, or without one) cannot be compared
+    unrecorded = save_signatures(isolator, tmp_path / "unrecorded.json")
+    assert "calibration" not in json.loads(unrecorded.read_text())
+    assert load_signatures(unrecorded, registry, calibration=other_calibration).labels_ == isolator.labels_
+
+
+def test_a_calibration_record_that_is_not_a_file_and_digest_is_refused(demo, isolator, registry, tmp_path):
+    path = save_signatures(isolator, tmp_path / "sigs.json", calibration=demo.artifact)
+    doc = json.loads(path.read_text())
+    doc["calibration"] = "paper.lwcal"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ArtifactError, match=r"sigs\.json: malformed signature file \(calibration: expected"):
+        load_signatures(path, registry, calibration=demo.artifact)
+
+
+def _bad_files():
+    head = {"format": SIGNATURE_FORMAT}
+    return {
+        "binary": bytes(range(128, 256)) * 20,
+        "utf-16 text": json.dumps({**head, "version": 1}).encode("utf-16"),
+        "version text": json.dumps({**head, "version": "two"}).encode(),
+        "version list": json.dumps({**head, "version": [2]}).encode(),
+        "version fraction": json.dumps({**head, "version": 1.5}).encode(),
+        "version true": json.dumps({**head, "version": True}).encode(),
+        "version zero": json.dumps({**head, "version": 0}).encode(),
+        "version missing": json.dumps(head).encode(),
+        "deeply nested": b"[" * 100000 + b"]" * 100000,
+        "params not a table": json.dumps({**head, "version": 1, "isolator": "nearest-signature",
+                                          "params": [1], "names": [], "labels": [], "signatures": []}).encode(),
+        "unknown isolator": json.dumps({**head, "version": 1, "isolator": "nope", "names": [], "labels": [],
+                                        "signatures": []}).encode(),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_files()))
+def test_a_file_that_is_not_a_readable_signature_file_is_an_artifact_error_naming_it(registry, tmp_path, case):
+    path = tmp_path / "sigs.json"
+    path.write_bytes(_bad_files()[case])
+    with pytest.raises(ArtifactError) as info:
+        load_signatures(path, registry)
+    assert str(info.value).startswith(f"{path}: ")
+    assert len(str(info.value)) < 400
+
+
+@pytest.mark.parametrize("case", ["binary", "version fraction"])
+def test_the_monitor_command_still_exits_2_naming_the_file(demo, tmp_path, capsys, case):
+    sigs = tmp_path / "sigs.json"
+    sigs.write_bytes(_bad_files()[case])
+    out = tmp_path / "o.csv"
+    assert_one_line_error(capsys, main(["monitor", "--calibration", str(demo.artifact), "--out", str(out),
+                                        "--signatures", str(sigs), str(demo.flight_csv)]),
+                          f"{sigs}: not a readable signature file")
+    assert not out.exists()

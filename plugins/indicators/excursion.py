@@ -39,8 +39,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from loopwatch.arx import ArxModel
-from loopwatch.errors import DataError, ParamError
+from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.plugins.indicators.batched import batched_span, model_input_names, select_signals, window_tiles
 from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
 from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.stages import StageBase
@@ -58,7 +59,6 @@ _RATIO = 1.02
 # command held at its saturation) gets ex = log(1e-6) = -13.8, an unmistakable excursion
 # that stays finite.
 _RATIO_FLOOR = 1e-12
-_TILE = 64  # windows per stacked (tile, n, signals) array in compute_many
 
 
 def pooled_variogram(blocks: Sequence[np.ndarray]) -> np.ndarray:
@@ -176,13 +176,7 @@ class DomainExcursion(StageBase):
         names, columns = calibration_input_columns("domain-excursion", reference, blocks,
                                                    "learn the signals' amplitudes")
         signals = [np.column_stack([block.y, block.x[:, cols]]) for block, cols in zip(blocks, columns)]
-        labels = (self.output, *names)
-        unknown = [s for s in self.signals if s not in labels]
-        if unknown:
-            raise DataError(f"domain-excursion: signals {unknown} are neither the output (labelled "
-                            f"{self.output!r}) nor an input ({', '.join(names)})")
-        selected = np.array([i for i, label in enumerate(labels) if not self.signals or label in self.signals],
-                            dtype=np.intp)
+        selected = select_signals("domain-excursion", self.output, names, self.signals)
         signals = [s[:, selected] for s in signals]
         curve = window_variance_curve(pooled_variogram(signals))  # V(n), n = 0..L
         knots = _knots(curve.shape[0] - 1)
@@ -255,29 +249,17 @@ class DomainExcursion(StageBase):
         width = len(self.selected_)
         if n_win == 0:
             return np.zeros((0, width))
-        span = getattr(windows, "span", None)
-        starts = getattr(windows, "starts", None)
-        mode = getattr(windows, "mode", None)
-        offsets = getattr(windows, "offsets", None)
-        if span is None or starts is None or mode not in ("sample", "centred") or (
-                mode == "centred" and offsets is None):
+        batch = batched_span(windows)
+        if batch is None:
             return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
-        model_names = getattr(models, "input_names", None) or models[0].input_names
-        self._check_models(model_names, reference)
-        cols = input_columns(self.input_names_, span.input_names, "window")
-        signal = np.column_stack([span.y, span.x[:, cols]])[:, self.selected_].T  # (m, samples)
-        n = len(windows[0])
-        starts = np.asarray(starts, dtype=np.intp)
-        if mode == "centred":
-            # offsets are in the span's column order (y, then span.x's inputs)
-            shift = np.asarray(offsets, float)[:, np.concatenate([[0], 1 + cols])[self.selected_]]
+        self._check_models(model_input_names(models), reference)
+        cols = input_columns(self.input_names_, batch.span.input_names, "window")
+        pick = np.concatenate([[0], 1 + cols])[self.selected_]  # span columns of the measured signals
+        signal = np.column_stack([batch.span.y, batch.span.x])[:, pick].T  # (m, samples)
         out = np.empty((n_win, width))
-        steps = np.arange(n, dtype=np.intp)
-        for a in range(0, n_win, _TILE):
-            b = min(n_win, a + _TILE)
-            stack = signal[:, starts[a:b, None] + steps[None, :]].transpose(1, 0, 2)  # (tile, m, n)
-            if mode == "centred":
-                stack = stack - shift[a:b, :, None]
+        for a, b, stack in window_tiles(signal, batch.starts, batch.n):
+            if batch.mode == "centred":
+                stack = stack - batch.offsets[a:b, pick, None]
             out[a:b] = self._excursion(stack)
         return out
 

@@ -31,13 +31,13 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.plugins.indicators.batched import batched_span, model_input_names, select_signals, window_tiles
 from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
 __all__ = ["OperatingLevel", "chunk_means", "ridge_regression"]
 
-_TILE = 64  # windows per stacked (tile, signals, n) array in compute_many (un-centred windows)
 
 
 def chunk_means(signals: np.ndarray, length: int) -> np.ndarray:
@@ -180,10 +180,7 @@ class OperatingLevel(StageBase):
         blocks = list(blocks)
         names, columns = calibration_input_columns("operating-level", reference, blocks, "learn the levels")
         labels = (self.output, *names)
-        unknown = [s for s in (*self.signals, *self.on) if s not in labels]
-        if unknown:
-            raise DataError(f"operating-level: signals {unknown} are neither the output (labelled "
-                            f"{self.output!r}) nor an input ({', '.join(names)})")
+        select_signals("operating-level", self.output, names, (*self.signals, *self.on))  # refuses unknown labels
         regressors = np.array([i for i, label in enumerate(labels) if label in self.on], dtype=np.intp)
         selected = np.array([i for i, label in enumerate(labels) if label not in self.on
                              and (not self.signals or label in self.signals)], dtype=np.intp)
@@ -261,27 +258,18 @@ class OperatingLevel(StageBase):
         n_win = len(windows)
         if n_win == 0:
             return np.zeros((0, len(self.selected_)))
-        span = getattr(windows, "span", None)
-        starts = getattr(windows, "starts", None)
-        mode = getattr(windows, "mode", None)
-        offsets = getattr(windows, "offsets", None)
-        if span is None or starts is None or mode not in ("sample", "centred") or (
-                mode == "centred" and offsets is None):
+        batch = batched_span(windows)
+        if batch is None:
             return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
-        model_names = getattr(models, "input_names", None) or models[0].input_names
-        self._check_models(model_names, reference)
-        cols = input_columns(self.input_names_, span.input_names, "window")
+        self._check_models(model_input_names(models), reference)
+        cols = input_columns(self.input_names_, batch.span.input_names, "window")
         order = np.concatenate([[0], 1 + cols])
-        if mode == "centred":
-            return self._residual(np.asarray(offsets, float)[:, order])
-        signal = np.column_stack([span.y, span.x])[:, order].T  # (1 + k, samples)
-        n = len(windows[0])
-        starts = np.asarray(starts, dtype=np.intp)
-        steps = np.arange(n, dtype=np.intp)
+        if batch.mode == "centred":
+            return self._residual(batch.offsets[:, order])
+        signal = np.column_stack([batch.span.y, batch.span.x])[:, order].T  # (1 + k, samples)
         levels = np.empty((n_win, signal.shape[0]))
-        for a in range(0, n_win, _TILE):
-            b = min(n_win, a + _TILE)
-            levels[a:b] = self._means(signal[:, starts[a:b, None] + steps[None, :]].transpose(1, 0, 2))
+        for a, b, stack in window_tiles(signal, batch.starts, batch.n):
+            levels[a:b] = self._means(stack)
         return self._residual(levels)
 
 

@@ -31,6 +31,7 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.plugins.indicators.batched import batched_span, model_input_names, select_signals, window_tiles
 from loopwatch.plugins.indicators.loss_ratio import fitted_input_names, finite, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
@@ -38,7 +39,6 @@ from loopwatch.types import SignalBlock
 __all__ = ["WindowStatistics"]
 
 STATISTICS = ("mean", "std", "dstd")
-_TILE = 64  # windows per stacked (tile, signals, n) array in compute_many
 
 
 def _labels(value: object) -> bool:
@@ -164,10 +164,7 @@ class WindowStatistics(StageBase):
                             f"give the output another label")
         columns = self._columns()
         wanted = [s for _, a, b in columns for s in (a, b) if s is not None]
-        unknown = list(dict.fromkeys(s for s in wanted if s not in labels))
-        if unknown:
-            raise DataError(f"window-statistics: signals {unknown} are neither the output (labelled "
-                            f"{self.output!r}) nor an input ({', '.join(names)})")
+        select_signals("window-statistics", self.output, names, wanted)  # refuses unknown labels
         index = {label: i for i, label in enumerate(labels)}
         self.input_names_ = names
         self.names_ = tuple(f"{stat}[{a}]" if b is None else f"{stat}[{a}-{b}]" for stat, a, b in columns)
@@ -238,31 +235,20 @@ class WindowStatistics(StageBase):
         width = len(self.names_)
         if n_win == 0:
             return np.zeros((0, width))
-        span = getattr(windows, "span", None)
-        starts = getattr(windows, "starts", None)
-        mode = getattr(windows, "mode", None)
-        offsets = getattr(windows, "offsets", None)
-        if span is None or starts is None or mode not in ("sample", "centred") or (
-                mode == "centred" and offsets is None) or span.level is not None:
+        batch = batched_span(windows)
+        if batch is None or batch.span.level is not None:
             return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
-        model_names = getattr(models, "input_names", None) or models[0].input_names
-        self._check_models(model_names, reference)
-        n = len(windows[0])
-        if n == 0:
+        self._check_models(model_input_names(models), reference)
+        if batch.n == 0:
             raise DataError("window-statistics: empty window (0 samples)")
-        cols = input_columns(self.input_names_, span.input_names, "window")
+        cols = input_columns(self.input_names_, batch.span.input_names, "window")
         pick = np.concatenate([[0], 1 + cols])[self._used()]  # span columns of the used signals
-        signal = np.column_stack([span.y, span.x])[:, pick].T  # (u, samples)
-        starts = np.asarray(starts, dtype=np.intp)
-        if mode == "centred":
-            shift = np.asarray(offsets, float)[:, pick]  # offsets are in the span's column order
+        signal = np.column_stack([batch.span.y, batch.span.x])[:, pick].T  # (u, samples)
         out = np.empty((n_win, width))
-        steps = np.arange(n, dtype=np.intp)
-        for a in range(0, n_win, _TILE):
-            b = min(n_win, a + _TILE)
-            stack = signal[:, starts[a:b, None] + steps[None, :]].transpose(1, 0, 2)  # (tile, u, n)
-            if mode == "centred":
-                stack = (stack - shift[a:b, :, None]) + shift[a:b, :, None]
+        for a, b, stack in window_tiles(signal, batch.starts, batch.n):
+            if batch.mode == "centred":
+                shift = batch.offsets[a:b, pick, None]
+                stack = (stack - shift) + shift  # what uncentred() does to a centred window
             out[a:b] = self._statistics(stack)
         return out
 

@@ -1,0 +1,80 @@
+"""What the vectorised indicators share: the monitor's batched windows and signal labels.
+
+The monitor hands ``compute_many`` a sequence of windows that, on its fast path, are
+slices of one normalised span (``loopwatch.monitor._Windows``: attributes ``span``,
+``starts``, ``mode`` "sample" or "centred", and in mode "centred" the per-window
+``offsets`` each window's ``level`` holds). ``batched_span`` reads those attributes
+once, or says the windows must be taken one by one; ``window_tiles`` stacks the windows
+of a span, a tile at a time, as (tile, signals, n) arrays of exactly the samples each
+per-window block holds, so a reduction written once for a (W, m, n) stack gives every
+window bitwise the same value in ``compute`` and in ``compute_many``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from loopwatch.errors import DataError
+from loopwatch.types import SignalBlock
+
+__all__ = ["BatchedSpan", "batched_span", "model_input_names", "select_signals", "window_tiles"]
+
+TILE = 64  # windows per stacked (tile, signals, n) array: a few MB at most
+
+
+@dataclass(frozen=True)
+class BatchedSpan:
+    """The monitor's batched windows: window p is ``span`` samples
+    [starts[p], starts[p] + n), minus ``offsets[p]`` (span column order: y, then
+    span.x's inputs) in mode "centred"."""
+
+    span: SignalBlock
+    starts: np.ndarray
+    mode: str
+    offsets: np.ndarray | None
+    n: int
+
+
+def batched_span(windows: Sequence[SignalBlock]) -> BatchedSpan | None:
+    """The span behind ``windows``, or None when they must be computed one by one (not
+    the monitor's batched windows, or a mode whose per-window values are not a slice)."""
+    span = getattr(windows, "span", None)
+    starts = getattr(windows, "starts", None)
+    mode = getattr(windows, "mode", None)
+    offsets = getattr(windows, "offsets", None)
+    if span is None or starts is None or mode not in ("sample", "centred") or (mode == "centred" and offsets is None):
+        return None
+    return BatchedSpan(span, np.asarray(starts, dtype=np.intp), mode,
+                       np.asarray(offsets, float) if mode == "centred" else None, len(windows[0]))
+
+
+def model_input_names(models: Sequence[Any]) -> tuple[str, ...]:
+    """The input names of a batch of local models (a model stack names them once)."""
+    return tuple(getattr(models, "input_names", None) or models[0].input_names)
+
+
+def window_tiles(signal: np.ndarray, starts: np.ndarray, n: int, tile: int = TILE
+                 ) -> Iterator[tuple[int, int, np.ndarray]]:
+    """(a, b, stack) for windows a..b-1: ``stack[w, :, t] = signal[:, starts[a + w] + t]``
+    of ``signal`` (signals, samples), shape (b - a, signals, n)."""
+    steps = np.arange(n, dtype=np.intp)
+    for a in range(0, len(starts), tile):
+        b = min(len(starts), a + tile)
+        yield a, b, signal[:, starts[a:b, None] + steps[None, :]].transpose(1, 0, 2)
+
+
+def select_signals(stage: str, output: str, input_names: Sequence[str], wanted: Sequence[str],
+                   what: str = "signals") -> np.ndarray:
+    """Indices, among the output (0) and the inputs (1..k), of the signals labelled in
+    ``wanted`` (every signal when empty), in that order; a label that is neither the
+    output's (``output``) nor an input's is refused naming it."""
+    labels = (output, *input_names)
+    unknown = list(dict.fromkeys(s for s in wanted if s not in labels))
+    if unknown:
+        raise DataError(f"{stage}: {what} {unknown} are neither the output (labelled {output!r}) "
+                        f"nor an input ({', '.join(input_names)})")
+    return np.array([i for i, label in enumerate(labels) if not wanted or label in wanted], dtype=np.intp)

@@ -260,10 +260,15 @@ CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not giv
 
 def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
                 chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
-                checkpoint: str | None = None, resume: str | None = None) -> tuple[Any, Any, dict[str, Any]]:
+                checkpoint: str | None = None, resume: str | None = None,
+                stream: bool = False) -> tuple[Any, Any, dict[str, Any]]:
     """Monitor ``files`` with a calibration: (calibration, records frame, coverage per
     recording name). The coverages (``loopwatch.coverage.Coverage``, None for a name two
-    recordings share) are computed when they are written or printed, else {}."""
+    recordings share) are computed when they are written or printed, else {}.
+
+    ``stream`` (``loopwatch monitor``; not with a checkpoint, whose state file holds
+    every record): the files are read in slices and the records written as they come
+    (``loopwatch.streaming``), memory flat in the length; the frame returned is None."""
     import pandas as pd
 
     from loopwatch.monitor import check_recording, Monitor, records_frame, summarise
@@ -290,6 +295,8 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     distinct_recordings(files, names)
     reg = _registry()
     cal = load_validated_calibration(calibration_path, reg)
+    if stream and checkpoint is None and resume is None:
+        return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures)
     try:
         recs = load_recordings(files, cal.config.signals)
     except DataError as exc:  # name the artifact whose signals mapping asks for the column
@@ -403,9 +410,107 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     return cal, frame, coverage
 
 
+def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence[str], out: str | None,
+                      plot_dir: str | None, chunk: int | None, quiet: bool, signatures: str | None) -> dict[str, Any]:
+    """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts."""
+    import pandas as pd
+
+    from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
+    from loopwatch.monitor import check_recording, Monitor
+    from loopwatch.progress import Progress
+    from loopwatch.streaming import (FEED_SAMPLES, SLICE_SAMPLES, ChartColumns, RecordsWriter, SlicedCoverage, SummaryAccumulator,
+                                     iter_slices, records_piece, scan_recording)
+
+    signals = cal.config.signals
+    try:
+        scans = [scan_recording(f, signals) for f in files]
+    except DataError as exc:  # name the artifact whose signals mapping asks for the column
+        if "missing column" not in str(exc):
+            raise
+        raise DataError(f"{exc} (columns required by the signals mapping of {calibration_path})") from None
+    for scan in scans:  # refuse up front, before any work: nothing to monitor in such a file
+        if len(scan) < cal.config.window:
+            raise DataError(f"{scan.source}: {len(scan)} samples, shorter than one monitoring window of "
+                            f"{cal.config.window} samples (calibration {calibration_path})")
+    for scan in scans:
+        check_recording(cal, scan, artifact=str(calibration_path))
+    isolator = None
+    if signatures is not None:  # before any work: a mismatched file is refused up front
+        isolator = load_checked_signatures(signatures, reg)
+        check_signatures_match(isolator, cal, signatures, calibration_path)
+    sources = {scan.name: scan.source for scan in scans}
+    writer = None if out is None else RecordsWriter(out, records_piece([], cal, sources, isolator))
+    summary = SummaryAccumulator()
+    chart = ChartColumns() if plot_dir else None
+    coverage: dict[str, Any] = {}
+    bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
+    try:
+        for scan in scans:
+            mon = Monitor(cal, recording=scan.name)
+            # A window and its look-ahead overlap at most two slices (SlicedCoverage).
+            samples = max(SLICE_SAMPLES, 2 * (cal.config.window + mon.lookahead))
+            sliced = SlicedCoverage(cal, scan.name, scan.dt) if out is not None or not quiet else None
+            for _, rec in iter_slices(scan, signals, samples):
+                step = chunk or FEED_SAMPLES
+                reg_sig = rec.regime_signal
+                for a in range(0, len(rec), step):
+                    b = min(len(rec), a + step)
+                    new = mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
+                                   None if reg_sig is None else reg_sig[a:b])
+                    piece = records_piece(new, cal, sources, isolator)
+                    if writer is not None:
+                        writer.write(piece)
+                    summary.add(new, None if isolator is None else piece["isolation"].tolist())
+                    if chart is not None:
+                        chart.add(piece)
+                    if sliced is not None:
+                        sliced.add_records(new)
+                if sliced is not None:
+                    sliced.add_slice(rec)
+            if sliced is not None:
+                coverage[scan.name] = sliced.finish()
+            bar.advance(scan.name)
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    if out is not None:
+        rows = [row for c in coverage.values() for row in coverage_rows(c)]
+        write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
+    if not quiet:
+        for s in summary.summaries():
+            skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
+            print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
+            if s.alarms:
+                print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
+                      f"largest local score there: {s.first_alarm_local}")
+                if signatures is not None:
+                    top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
+                    if len(top):
+                        print("  likely fault (nearest signature, by alarm windows): "
+                              + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
+            else:
+                print(f"  no alarm (max score {s.max_score:.3g})")
+            print_coverage(coverage.get(s.recording), s.recording)
+        if out is not None:
+            print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
+    if chart is not None:
+        from loopwatch.plots import plot_control_chart
+
+        for scan in scans:
+            path = Path(plot_dir) / f"control-chart-{scan.name}.png"
+            with _writing("--plot", path):
+                p = plot_control_chart(chart.frame(scan.name), scan.name, path)
+            if not quiet:
+                print(f"  plot: {p}")
+    return coverage
+
+
 def cmd_monitor(args: argparse.Namespace) -> int:
     run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
-                checkpoint=args.checkpoint, resume=args.resume)
+                checkpoint=args.checkpoint, resume=args.resume, stream=True)
     return 0
 
 

@@ -1,0 +1,514 @@
+"""Monitoring a recording file without holding it: read in slices, records written as they come.
+
+``loopwatch monitor`` (specs/robustness.md, "Streaming from disk") uses this instead of
+``load_recording`` + a list of every record, so that its memory does not grow with the
+file (issue 17, item 10: 10 M rows took 5.2 GB):
+
+1. ``scan_recording``, a first cheap streaming pass over the header and the time column
+   only: row count, duplicated / missing columns, finite and strictly increasing time,
+   and the median sampling period, exact (the median of the distinct steps weighted by
+   their counts: the same number as ``np.median`` of every step). Every time-axis error
+   is thus reported before any record is written.
+2. ``iter_slices``: the used columns, read in chunks of ``READ_ROWS`` rows (pandas
+   ``read_csv(chunksize=...)`` as text, then the same cell conversion as
+   ``load_recording``; pyarrow's ``ParquetFile.iter_batches``), assembled into
+   ``Recording`` slices of ``SLICE_SAMPLES`` samples checked by
+   ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
+   found when its chunk is read; the error names the file, column and row.
+3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
+   over it when the run ends (removed if it fails). CSV: the bytes of writing the
+   whole table at once. Parquet: one row group per ``ROW_GROUP`` records; a table of
+   at most that many records is written as before, byte for byte.
+4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
+   per-recording summary and the control chart's few columns, built as records come.
+
+A ``.mat`` file (scipy reads it whole) is one slice.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from loopwatch.errors import DataError
+from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns,
+                                 _refuse_nul_bytes, _stem, excerpt, recording_from_arrays, recording_from_frame,
+                                 refuse_missing_columns)
+
+READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
+SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
+ROW_GROUP = 65_536  # records per Parquet row group
+FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records do not depend on it)
+
+
+# ------------------------------------------------------------------ reading
+
+
+@dataclass(frozen=True)
+class RecordingScan:
+    """What the first pass learnt of a recording file: enough to refuse it up front
+    (``len``, ``dt``, ``source`` as a ``Recording`` has them) and to read it again."""
+
+    name: str
+    source: str
+    path: Path
+    kind: str  # "csv", "parquet" or "mat"
+    sep: str
+    rows: int
+    dt: float
+
+    def __len__(self) -> int:
+        return self.rows
+
+
+def _kind(path: Path) -> tuple[str, str]:
+    lower = path.name.lower()
+    if lower.endswith(".mat"):
+        return "mat", ","
+    if lower.endswith((".parquet", ".pq")):
+        return "parquet", ","
+    return "csv", "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+
+
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
+    if not path.is_file():
+        raise DataError(f"{path}: not a regular file, expected a CSV or Parquet file")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: file is empty")
+
+
+def _column_frames(path: Path, kind: str, sep: str, columns: Sequence[str]) -> Iterator[Any]:
+    """DataFrames of ``columns``, ``READ_ROWS`` rows at a time, read errors as DataError."""
+    import pandas as pd
+
+    if kind == "parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            # Buffered reads of the column chunks, one thread: a batch at a time is decoded
+            # (a whole 1 M-row group read at once, with read-ahead, cost ~16 MB more at peak).
+            parquet = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+            for batch in parquet.iter_batches(batch_size=READ_ROWS, columns=list(columns), use_threads=False):
+                yield batch.to_pandas()
+        except Exception as exc:  # pyarrow raises many types for damaged files
+            raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
+                            f"{excerpt(exc, 200)}") from None
+        return
+    try:
+        reader = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False,
+                             usecols=list(columns), chunksize=READ_ROWS)
+        with reader:
+            yield from reader
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: file has no header and no data") from None
+    except pd.errors.ParserError as exc:
+        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
+
+
+def _header(path: Path, kind: str, sep: str) -> list[str]:
+    import pandas as pd
+
+    if kind == "parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            return [str(n) for n in pq.read_schema(path).names]
+        except Exception as exc:
+            raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
+                            f"{excerpt(exc, 200)}") from None
+    _refuse_nul_bytes(path)
+    try:
+        head = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False, na_filter=False)
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: file has no header and no data") from None
+    except pd.errors.ParserError as exc:
+        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
+    return [str(c) for c in head.iloc[0].tolist()]
+
+
+def _median_of_counts(values: np.ndarray, counts: np.ndarray) -> float:
+    """``np.median`` of the multiset {values[i] repeated counts[i] times}, values sorted:
+    the middle one, or the mean of the two middle ones (as np.median computes it)."""
+    total = int(counts.sum())
+    cum = np.cumsum(counts)
+    hi = values[int(np.searchsorted(cum, total // 2 + 1))]
+    if total % 2:
+        return float(np.mean(np.array([hi])))
+    lo = values[int(np.searchsorted(cum, total // 2))]
+    return float(np.mean(np.array([lo, hi])))
+
+
+def scan_recording(source: str | Path, signals: Any, name: str | None = None) -> RecordingScan:
+    """The first pass (module docstring, 1): DataError for a missing / duplicated column,
+    no data row, a text, non-finite, duplicated or decreasing time, naming the row.
+
+    Memory: one chunk of one column, and 16 bytes per distinct time step (a few for a
+    logged time axis; at worst, every step different, 16 bytes per row)."""
+    path = Path(source)
+    label = str(path)
+    _check_file(path)
+    kind, sep = _kind(path)
+    rec_name = name or _stem(path)
+    if kind == "mat":  # read whole: checked as load_recording checks it
+        rec = recording_from_frame(_read_frame(path, signals), signals, name=rec_name, source=label)
+        return RecordingScan(rec_name, label, path, kind, sep, len(rec), rec.dt)
+    columns = _header(path, kind, sep)
+    _refuse_duplicated_columns(path, columns)
+    refuse_missing_columns(label, columns, signals)
+    column = signals.time or signals.columns()[0]
+    rows = 0
+    previous: float | None = None
+    steps = np.empty(0)
+    counts = np.empty(0, dtype=np.int64)
+    for frame in _column_frames(path, kind, sep, [column]):
+        if signals.time is not None and len(frame):
+            time = _column_to_float(frame, column, label, first_row=rows)
+            nonfinite = ~np.isfinite(time)
+            if nonfinite.any():
+                row = rows + int(np.flatnonzero(nonfinite)[0])
+                raise DataError(f"{label}: column {column!r}, row {row + 1}: time is not a finite number")
+            ext = time if previous is None else np.concatenate([[previous], time])
+            step = np.diff(ext)
+            bad = np.flatnonzero(step <= 0)
+            if bad.size:
+                r = int(bad[0]) + 1  # index in ext; ext[0] is row `rows` (or the row before)
+                row = rows + r - (0 if previous is None else 1)
+                what = "duplicated" if step[bad[0]] == 0 else "decreasing"
+                raise DataError(f"{label}: column {column!r}, row {row + 1}: time is {what} ({float(ext[r])!r} "
+                                f"after {float(ext[r - 1])!r}); time must be strictly increasing")
+            if step.size:
+                both, inverse = np.unique(np.concatenate([steps, step]), return_inverse=True)
+                weights = np.concatenate([counts, np.ones(step.size, dtype=np.int64)])
+                steps, counts = both, np.bincount(inverse.reshape(-1), weights=weights,
+                                                  minlength=both.size).astype(np.int64)
+            previous = float(time[-1])
+        rows += len(frame)
+    if rows == 0:
+        raise DataError(f"{label}: no data rows")
+    if signals.time is None:
+        dt = 1.0 / float(signals.sample_rate)
+    elif steps.size:
+        dt = _median_of_counts(steps, counts)
+    else:
+        dt = 1.0 / signals.sample_rate if signals.sample_rate else 1.0
+    return RecordingScan(rec_name, label, path, kind, sep, rows, dt)
+
+
+def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES) -> Iterator[tuple[int, Recording]]:
+    """(first row, Recording) per slice of ``samples`` rows (module docstring, 2). A
+    slice's indices are its own; its times, and the rows in its messages, the file's."""
+    if scan.kind == "mat":
+        from loopwatch.recording import load_recording
+
+        yield 0, load_recording(scan.path, signals, name=scan.name)
+        return
+    columns = list(signals.columns())
+    pending: list[dict[str, np.ndarray]] = []
+    held = 0
+    first = 0
+    previous: float | None = None
+
+    def assemble() -> Recording:
+        arrays = {c: np.concatenate([p[c] for p in pending]) for c in columns}
+        return recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
+                                     previous_time=previous)
+
+    row = 0
+    for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
+        arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
+        row += len(frame)
+        at = 0
+        while at < len(frame):
+            take = min(samples - held, len(frame) - at)
+            pending.append({c: a[at:at + take] for c, a in arrays.items()})
+            held += take
+            at += take
+            if held == samples:
+                rec = assemble()
+                yield first, rec
+                first += held
+                previous = float(rec.time[-1]) if signals.time is not None else None
+                pending, held = [], 0
+    if held:
+        yield first, assemble()
+    if first + held != scan.rows:
+        raise DataError(f"{scan.source}: {first + held} rows read, {scan.rows} when the file was first read "
+                        "(is the file being written?)")
+
+
+# ------------------------------------------------------------------ writing
+
+
+_STRING_COLUMNS = ("recording", "regime", "skip_reason", "source", "isolation")
+_BOOL_COLUMNS = ("skipped", "exceedance", "alarm")
+
+
+def records_piece(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str],
+                  isolator: Any | None = None) -> Any:
+    """The records table of some records, as ``loopwatch monitor`` writes it: records_frame,
+    the source path and, with signatures, the isolation columns. A numeric column in which
+    these records have no value at all is float (NaN), as it is in a larger table."""
+    from loopwatch.monitor import records_frame
+
+    frame = records_frame(records, calibration)
+    frame["source"] = [sources.get(n, "") for n in frame["recording"]]
+    if isolator is not None:
+        from loopwatch.cycles import add_isolation
+
+        isolated = add_isolation(records, isolator)
+        frame["isolation"] = [r.get("isolation", "") for r in isolated]
+        frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
+    for c in frame.columns:
+        if c not in _STRING_COLUMNS and c not in _BOOL_COLUMNS and frame[c].dtype == object and len(frame):
+            frame[c] = frame[c].astype(float)
+    return frame
+
+
+class RecordsWriter:
+    """Append record tables to ``path`` (.csv or .parquet) through a temporary file in
+    its folder (``.name.*.tmp``, as ``atomic_write_bytes``), renamed over it by
+    ``close`` and removed by ``abort``: a run that fails or is killed never leaves a
+    partial file under the output's name."""
+
+    def __init__(self, path: str | Path, empty: Any):
+        from loopwatch.paths import PathError, check_replaceable
+
+        given = Path(path)
+        check_replaceable(given)
+        self.path = Path(os.path.realpath(given)) if given.is_symlink() else given
+        self.parquet = self.path.name.lower().endswith((".parquet", ".pq"))
+        self._empty = empty  # the table of no record: its header / schema
+        self._pieces: list[Any] = []
+        self._held = 0
+        self._writer: Any = None
+        self._written = False
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, self._tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+        except OSError as exc:
+            raise PathError(f"{given}: cannot write: {exc.strerror or exc}") from None
+        self._fh = os.fdopen(fd, "wb")
+
+    def write(self, frame: Any) -> None:
+        if not len(frame):
+            return
+        if not self.parquet:
+            self._fh.write(frame.to_csv(index=False, lineterminator="\n", header=not self._written).encode())
+            self._written = True
+            return
+        self._pieces.append(frame)
+        self._held += len(frame)
+        if self._held >= ROW_GROUP:
+            self._flush_groups(final=False)
+
+    def _flush_groups(self, final: bool) -> None:
+        import pandas as pd
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        table = pd.concat(self._pieces, ignore_index=True)
+        self._pieces, self._held = [], 0
+        if self._writer is None:
+            fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
+                               else pa.float64()) for c in table.columns]
+            self._schema = pa.schema(fields)
+            first = pa.Table.from_pandas(table.iloc[:0], schema=self._schema, preserve_index=False)
+            self._schema = first.schema  # with the pandas metadata
+            self._writer = pq.ParquetWriter(self._fh, self._schema)
+        cut = len(table) if final else len(table) - len(table) % ROW_GROUP
+        for a in range(0, cut, ROW_GROUP):
+            part = table.iloc[a:a + ROW_GROUP]
+            self._writer.write_table(pa.Table.from_pandas(part, schema=self._schema, preserve_index=False),
+                                     row_group_size=ROW_GROUP)
+        if cut < len(table):
+            self._pieces, self._held = [table.iloc[cut:]], len(table) - cut
+
+    def close(self) -> Path:
+        import pandas as pd
+
+        try:
+            if not self.parquet:
+                if not self._written:
+                    self._fh.write(self._empty.to_csv(index=False, lineterminator="\n").encode())
+            elif self._writer is None:  # at most one row group: the whole table, as before
+                table = pd.concat(self._pieces, ignore_index=True) if self._pieces else self._empty
+                table.to_parquet(self._fh, index=False)
+            else:
+                if self._pieces:
+                    self._flush_groups(final=True)
+                self._writer.close()
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+            self._fh.close()
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(self._tmp, 0o666 & ~umask)
+            os.replace(self._tmp, self.path)
+        except BaseException:
+            self.abort()
+            raise
+        return self.path
+
+    def abort(self) -> None:
+        try:
+            self._fh.close()
+        except Exception:
+            pass
+        try:
+            os.unlink(self._tmp)
+        except FileNotFoundError:
+            pass
+
+
+# ------------------------------------------------------------------ what is kept
+
+
+class SummaryAccumulator:
+    """``loopwatch.monitor.summarise`` of every record seen, from the summaries of its
+    pieces (counts add, the first alarm is the earliest piece's, the maximum score the
+    largest), and per recording the isolation labels of the alarm records."""
+
+    def __init__(self) -> None:
+        self._by: dict[str, Any] = {}
+        self.isolation: dict[str, list[str]] = {}  # the alarm records' labels, in order
+
+    def add(self, records: Sequence[dict[str, Any]], isolation: Sequence[str] | None = None) -> None:
+        from loopwatch.monitor import summarise
+
+        for s in summarise(records):
+            old = self._by.get(s.recording)
+            if old is None:
+                self._by[s.recording] = s
+                continue
+            old.windows += s.windows
+            old.skipped += s.skipped
+            if old.first_alarm is None and s.first_alarm is not None:
+                old.first_alarm, old.first_alarm_local = s.first_alarm, s.first_alarm_local
+            old.alarms += s.alarms
+            old.exceedances += s.exceedances
+            if np.isnan(old.max_score) or (np.isfinite(s.max_score) and s.max_score > old.max_score):
+                old.max_score = s.max_score
+        if isolation is not None:
+            for r, label in zip(records, isolation):
+                if r["alarm"]:
+                    self.isolation.setdefault(r["recording"], []).append(label)
+
+    def summaries(self) -> list[Any]:
+        return list(self._by.values())
+
+
+CHART_COLUMNS = ("recording", "t_end", "regime", "skipped", "score", "threshold", "exceedance", "alarm")
+
+
+class ChartColumns:
+    """The columns ``plot_control_chart`` draws, kept for every record (~30 bytes each)."""
+
+    def __init__(self) -> None:
+        self._parts: list[Any] = []
+
+    def add(self, frame: Any) -> None:
+        if len(frame):
+            self._parts.append(frame[list(CHART_COLUMNS)].copy())
+
+    def frame(self, recording: str) -> Any:
+        import pandas as pd
+
+        parts = [p[p["recording"] == recording] for p in self._parts]
+        parts = [p for p in parts if len(p)]
+        return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(CHART_COLUMNS))
+
+
+class SlicedCoverage:
+    """The coverage of one streamed recording, slice by slice (``recording_coverage`` on
+    each slice with the records of the windows overlapping it, cut at its ends).
+
+    Exact but for one thing: the plateau spans (``plateau_spans``, for
+    ``scored_fraction_of_plateaus``) are surveyed per slice, so a plateau crossing a
+    slice boundary (every ``SLICE_SAMPLES`` samples) is surveyed as two; a recording of
+    at most one slice has the coverage of ``recordings_coverage`` exactly. The
+    "after the last window" / "not in any window" split is settled at ``finish``.
+    """
+
+    def __init__(self, calibration: Any, name: str, dt: float):
+        self.calibration, self.name = calibration, name
+        self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
+        self._open: tuple[Recording, list[dict[str, Any]]] | None = None
+        self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
+        self._last_time: float | None = None
+        self._last_end: float | None = None
+        self._gap_periods = 0  # missing periods at the steps between slices
+        self._new: list[dict[str, Any]] = []
+
+    def add_records(self, records: Sequence[dict[str, Any]]) -> None:
+        """Records just produced (in window order): the few fields coverage reads are kept."""
+        self._new.extend({"recording": r["recording"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"]),
+                          "skipped": r["skipped"], "regime": r.get("regime"), "skip_reason": r.get("skip_reason")}
+                         for r in records)
+        if records:
+            self._last_end = float(records[-1]["t_end"])
+
+    def add_slice(self, rec: Recording) -> None:
+        """A slice, once fed: the records since the previous slice end windows in it or,
+        for the look-ahead, in the slice before; that one is then complete."""
+        new, self._new = self._new, []
+        if self._open is not None:
+            prev, kept = self._open
+            kept.extend(r for r in new if r["t_start"] <= prev.time[-1])
+            self._close(prev, kept)
+        self._open = (rec, [r for r in new if r["t_end"] >= rec.time[0]])
+
+    def _close(self, rec: Recording, records: list[dict[str, Any]]) -> None:
+        from loopwatch.coverage import missing_periods, plateau_spans, recording_coverage
+
+        t0, t1 = float(rec.time[0]), float(rec.time[-1])
+        cut = [{**r, "t_start": max(r["t_start"], t0), "t_end": min(r["t_end"], t1)} for r in records]
+        if self._last_time is not None:
+            self._gap_periods += missing_periods(np.array([self._last_time, t0]), self.dt)
+        self._last_time = t1
+        cov = recording_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
+        self._pieces.append((t0, t1, cov))
+
+    def finish(self) -> Any:
+        from loopwatch.coverage import (AFTER_LAST_WINDOW, MISSING, NOT_IN_ANY_WINDOW, TIME_GAP, UNATTRIBUTED,
+                                        _ordered)
+
+        if self._open is not None:
+            self._close(*self._open)
+            self._open = None
+        after, nowhere = (UNATTRIBUTED, AFTER_LAST_WINDOW), (UNATTRIBUTED, NOT_IN_ANY_WINDOW)
+        ledger: Counter = Counter()
+        plateau: Counter = Counter()
+        for t0, t1, cov in self._pieces:
+            samples, inside = Counter(cov.samples), Counter(cov.in_plateau or {})
+            # A slice's "after its last window" is the recording's only in the slice of the
+            # last window; before it, such samples are between windows; after it, all are.
+            move = None
+            if self._last_end is not None and t1 < self._last_end:
+                move = (after, nowhere)
+            elif self._last_end is not None and t0 > self._last_end:
+                move = (nowhere, after)
+            if move is not None:
+                for counts in (samples, inside):
+                    counts[move[1]] += counts.pop(move[0], 0)
+            ledger.update(samples)
+            plateau.update(inside)
+        ledger[(MISSING, TIME_GAP)] += self._gap_periods
+        return _ordered(self.name, self.dt, dict(ledger), dict(plateau))

@@ -1,0 +1,195 @@
+"""Issue 17, item 10: ``loopwatch monitor`` streams its files from disk (loopwatch.streaming).
+
+The streamed run must write what the in-memory run (``run_monitor`` without ``stream``)
+writes for the same input, byte for byte; a file is read in slices and chunks, which
+the tests make small so that the demo flights cross many of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+import loopwatch.streaming as streaming
+from loopwatch.cli import main, run_monitor
+from loopwatch.errors import DataError
+from loopwatch.recording import load_recording
+
+
+@pytest.fixture
+def small_slices(monkeypatch):
+    """Chunks of 1000 rows, slices of 5000 samples (the CLI raises a slice to two
+    windows and their look-ahead), Parquet row groups of 300 records."""
+    monkeypatch.setattr(streaming, "READ_ROWS", 1000)
+    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
+    monkeypatch.setattr(streaming, "ROW_GROUP", 300)
+
+
+def _flights(demo, tmp_path: Path, fmt: str) -> list[str]:
+    names = ("flight-healthy", "flight-leak")
+    if fmt == "csv":
+        return [str(demo.folder / f"{n}.csv") for n in names]
+    out = []
+    for n in names:
+        path = tmp_path / f"{n}.parquet"
+        pd.read_csv(demo.folder / f"{n}.csv").to_parquet(path)
+        out.append(str(path))
+    return out
+
+
+def _both(demo, files, tmp_path, ext, chunk=None):
+    """Records and coverage files and stdout of the in-memory run and of the streamed run."""
+    got = {}
+    for stream in (False, True):
+        out = tmp_path / f"{'new' if stream else 'old'}-{chunk}.{ext}"
+        text = io.StringIO()
+        with contextlib.redirect_stdout(text):
+            run_monitor(str(demo.artifact), files, str(out), chunk=chunk, stream=stream)
+        cover = out.with_name(f"{out.stem}.coverage.{ext}")
+        got[stream] = (out.read_bytes(), cover.read_bytes(), text.getvalue().replace(out.stem, "OUT"))
+    return got[False], got[True]
+
+
+@pytest.mark.parametrize("fmt, ext, chunk", [("csv", "csv", None), ("csv", "parquet", None), ("parquet", "csv", None),
+                                             ("parquet", "parquet", None), ("csv", "csv", 777), ("parquet", "parquet", 777)])
+def test_streamed_monitor_writes_the_bytes_of_the_in_memory_run(demo, tmp_path, fmt, ext, chunk):
+    files = _flights(demo, tmp_path, fmt)
+    old, new = _both(demo, files, tmp_path, ext, chunk)
+    assert new[0] == old[0]  # records
+    assert new[1] == old[1]  # coverage table
+    assert new[2] == old[2]  # summary lines
+
+
+@pytest.mark.parametrize("ext", ["csv", "parquet"])
+def test_records_across_many_chunks_slices_and_row_groups_are_the_in_memory_runs(demo, tmp_path, small_slices, ext):
+    import pyarrow.parquet as pq
+
+    files = _flights(demo, tmp_path, "csv")
+    old, new = _both(demo, files, tmp_path, ext)
+    if ext == "csv":
+        assert new[0] == old[0]
+    else:  # row groups of 300 records: the same table, not the same bytes
+        assert pq.ParquetFile(io.BytesIO(new[0])).metadata.num_row_groups > 10
+        pd.testing.assert_frame_equal(pd.read_parquet(io.BytesIO(new[0])), pd.read_parquet(io.BytesIO(old[0])))
+    read = pd.read_csv if ext == "csv" else pd.read_parquet
+    cov_old, cov_new = read(io.BytesIO(old[1])), read(io.BytesIO(new[1]))
+    # Every sample's status is exact; plateau spans are surveyed per slice (documented).
+    pd.testing.assert_frame_equal(cov_new[["recording", "category", "detail", "seconds", "fraction"]],
+                                  cov_old[["recording", "category", "detail", "seconds", "fraction"]])
+    assert np.allclose(cov_new["plateau_seconds"], cov_old["plateau_seconds"], rtol=0.05)
+
+
+def test_scan_median_period_is_numpy_median_of_every_step(tmp_path, demo, monkeypatch):
+    monkeypatch.setattr(streaming, "READ_ROWS", 97)
+    rng = np.random.default_rng(3)
+    for n in (1000, 1001):  # even and odd number of steps
+        frame = pd.read_csv(demo.flight_csv).iloc[:n].copy()
+        frame["time"] = np.cumsum(0.05 + rng.uniform(-1e-4, 1e-4, n))
+        path = tmp_path / f"jitter-{n}.csv"
+        frame.to_csv(path, index=False)
+        scan = streaming.scan_recording(path, demo.config.signals)
+        whole = load_recording(path, demo.config.signals)
+        assert scan.rows == n
+        assert scan.dt == whole.dt == float(np.median(np.diff(pd.read_csv(path)["time"].to_numpy())))
+
+
+def _streamed_error(path, signals) -> str:
+    with pytest.raises(DataError) as err:
+        scan = streaming.scan_recording(path, signals)
+        for _ in streaming.iter_slices(scan, signals, 500):
+            pass
+    return str(err.value)
+
+
+@pytest.mark.parametrize("damage", ["text cell", "decreasing time", "duplicated time", "short period",
+                                    "non-finite time", "text time"])
+def test_a_bad_row_in_a_late_chunk_gets_the_message_of_the_whole_file(demo, tmp_path, monkeypatch, damage):
+    monkeypatch.setattr(streaming, "READ_ROWS", 100)
+    frame = pd.read_csv(demo.flight_csv).astype({"PS3": object, "time": object})
+    row = 1234  # data row 1235 of the file, in chunk 13 and slice 3
+    if damage == "text cell":
+        frame.loc[row, "PS3"] = "abc"
+    elif damage == "decreasing time":
+        frame.loc[row, "time"] = float(frame.loc[row - 1, "time"]) - 1.0
+    elif damage == "duplicated time":
+        frame.loc[row, "time"] = frame.loc[row - 1, "time"]
+    elif damage == "short period":
+        frame.loc[row:, "time"] = frame.loc[row:, "time"].astype(float) - 0.03
+    elif damage == "non-finite time":
+        frame.loc[row, "time"] = "inf"
+    else:
+        frame.loc[row, "time"] = "12:00"
+    path = tmp_path / "bad.csv"
+    frame.to_csv(path, index=False)
+    with pytest.raises(DataError) as whole:
+        load_recording(path, demo.config.signals)
+    message = _streamed_error(path, demo.config.signals)
+    assert message == str(whole.value)
+    assert "row 1235" in message
+
+
+def test_a_bad_cell_found_mid_run_leaves_no_output_and_keeps_the_previous_one(demo, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(streaming, "READ_ROWS", 500)
+    frame = pd.read_csv(demo.full_flight_csv).astype({"N2": object})
+    frame.loc[30_000, "N2"] = "#REF!"
+    bad = tmp_path / "flight-bad.csv"
+    frame.to_csv(bad, index=False, float_format="%.9g")
+    out = tmp_path / "records.csv"
+    out.write_text("previous run\n")
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(demo.flight_csv), str(bad)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: column 'N2', row 30001: not a number: '#REF!'" in err
+    assert out.read_text() == "previous run\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["flight-bad.csv", "records.csv"]
+
+
+def test_a_failure_while_writing_removes_the_temporary_file(demo, tmp_path, monkeypatch):
+    from loopwatch import monitor
+
+    calls = {"n": 0}
+    feed = monitor.Monitor.feed
+
+    def failing(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return feed(self, *args, **kwargs)
+
+    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
+    monkeypatch.setattr(monitor.Monitor, "feed", failing)
+    out = tmp_path / "records.parquet"
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "3000",
+                 str(demo.full_flight_csv)])
+    assert code == 130
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_streamed_monitor_draws_the_control_chart_from_the_kept_columns(demo, tmp_path):
+    plots = tmp_path / "plots"
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "r.csv"),
+                 "--plot", str(plots), str(demo.flight_csv)])
+    assert code == 0
+    chart = plots / "control-chart-flight-short.png"
+    assert chart.stat().st_size > 10_000
+    records = pd.read_csv(tmp_path / "r.csv")
+    kept = streaming.ChartColumns()
+    kept.add(records)
+    assert len(kept.frame("flight-short")) == len(records) > 0
+
+
+def test_a_file_that_grows_between_the_passes_is_refused(demo, tmp_path):
+    path = tmp_path / "growing.csv"
+    frame = pd.read_csv(demo.flight_csv)
+    frame.to_csv(path, index=False)
+    scan = streaming.scan_recording(path, demo.config.signals)
+    frame.iloc[:10].assign(time=frame["time"].iloc[-1] + 0.05 * np.arange(1, 11)).to_csv(
+        path, mode="a", header=False, index=False)
+    with pytest.raises(DataError, match="rows read, .* when the file was first read"):
+        for _ in streaming.iter_slices(scan, demo.config.signals):
+            pass

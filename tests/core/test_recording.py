@@ -150,3 +150,41 @@ def test_sample_rate_mapping_without_time_column(tmp_path):
 def test_missing_file_is_a_data_error(tmp_path):
     with pytest.raises(DataError, match="no such file"):
         load_recording(tmp_path / "nope.csv", SIGNALS)
+
+
+@pytest.mark.parametrize("signals", [SIGNALS, SignalsConfig(output="y", inputs=("u", "w"), sample_rate=20.0,
+                                                            regime="w", context=("alt",))])
+def test_slices_checked_with_the_files_period_hold_the_whole_recordings_samples(signals):
+    from loopwatch.recording import recording_from_arrays, recording_from_frame
+
+    frame = _frame(n=1000, seed=2)
+    frame.loc[500:, "time"] += 0.2  # a time jump at row 501, the first row of the second slice
+    frame.loc[300, "y"] = np.nan
+    whole = recording_from_frame(frame, signals, name="r", source="r.csv")
+    arrays = {c: frame[c].to_numpy(float) for c in signals.columns()}
+    pieces = []
+    for a in range(0, 1000, 250):
+        previous = None if a == 0 or signals.time is None else float(whole.time[a - 1])
+        pieces.append(recording_from_arrays({c: v[a:a + 250] for c, v in arrays.items()}, signals, "r", "r.csv",
+                                            dt=whole.dt, first_row=a, previous_time=previous))
+    for field in ("time", "y", "x", "context", "regime_signal"):
+        assert np.array_equal(np.concatenate([getattr(p, field) for p in pieces]), getattr(whole, field),
+                              equal_nan=True)
+    # Parts are each slice's own: the whole recording's, cut at the slice boundaries.
+    cut = sorted({0, 250, 500, 750, 1000} | {i for part in whole.parts for i in part})
+    assert [(a + 250 * k, b + 250 * k) for k, p in enumerate(pieces) for a, b in p.parts] == [
+        (a, b) for a, b in zip(cut, cut[1:]) if (a, b) != (300, 301)]
+
+
+def test_a_slice_names_the_files_row_and_checks_the_step_from_the_row_before():
+    from loopwatch.recording import recording_from_arrays
+
+    t = 10.0 + np.arange(5) * 0.05
+    arrays = {"time": t, "y": np.zeros(5), "u": np.zeros(5), "w": np.zeros(5), "alt": np.zeros(5)}
+    with pytest.raises(DataError, match=r"row 101: time is duplicated \(10.0 after 10.0\)"):
+        recording_from_arrays(arrays, SIGNALS, "r", "r.csv", dt=0.05, first_row=100, previous_time=10.0)
+    with pytest.raises(DataError, match=r"row 101: sampling period 0.01 s is shorter"):
+        recording_from_arrays(arrays, SIGNALS, "r", "r.csv", dt=0.05, first_row=100, previous_time=9.99)
+    bad = dict(arrays, y=np.array([0.0, 0.0, np.inf, 0.0, 0.0]))
+    rec = recording_from_arrays(bad, SIGNALS, "r", "r.csv", dt=0.05, first_row=100, previous_time=9.5)
+    assert rec.parts == ((0, 2), (3, 5))  # the jump from 9.5 starts the slice's first part anyway

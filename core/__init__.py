@@ -10,3 +10,10 @@ try:
     __version__ = _version("loopwatch")
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
+
+# The Python API (specs/api.md): one import for calibrate, monitor, simulate, evaluate.
+from loopwatch.api import FittedPipeline, Pipeline, evaluate, simulate  # noqa: E402
+from loopwatch.errors import ConfigError, DataError, LoopwatchError  # noqa: E402
+
+__all__ = ["ConfigError", "DataError", "FittedPipeline", "LoopwatchError", "Pipeline", "__version__", "evaluate",
+           "simulate"]

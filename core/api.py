@@ -1,0 +1,381 @@
+"""The Python API: one import for calibrating, monitoring, simulating and evaluating.
+
+    import loopwatch as lw
+
+    data = lw.simulate("demo", seed=0)                   # {recording name: DataFrame}
+    fitted = lw.Pipeline.from_toml("paper").calibrate({"ground-E1": data["ground-E1"]})
+    records = fitted.monitor({k: data[k] for k in ("flight-healthy", "flight-leak")})
+    fitted.save("demo.lwcal")
+
+A thin layer over the functions the CLI calls (``loopwatch.config``,
+``loopwatch.calibration``, ``loopwatch.monitor``, ``loopwatch.coverage``,
+``loopwatch.scenario``, ``loopwatch.evaluation``): no algorithm lives here. What it adds
+is the boundary: the registry is built inside, and recordings may be given as paths,
+DataFrames, ``Recording``s, a sequence of them or a mapping name -> one of them; any
+other value is a ``DataError`` naming the argument, what was given and what is accepted.
+Reference: specs/api.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping, Sequence
+from os import PathLike
+from pathlib import Path
+from typing import Any, Callable
+
+from loopwatch.errors import ConfigError, DataError
+
+ACCEPTED = ("a path (str or pathlib.Path), a pandas DataFrame, a loopwatch Recording, "
+            "or a list or a {name: recording} mapping of them")
+
+
+def _registry() -> Any:
+    from loopwatch.registry import get_registry
+
+    return get_registry()
+
+
+def _bundled_or_path(value: Any, kind: str, argument: str) -> Path:
+    """``value`` as a path; a bare name with no suffix and no folder ("paper", "demo")
+    that is not a file names a bundled one (specs/configs/paper.toml)."""
+    if not isinstance(value, (str, PathLike)):
+        raise ConfigError(f"{argument}: expected a path (str or pathlib.Path), got {_describe(value)}")
+    path = Path(value)
+    if not path.is_file() and path.suffix == "" and len(path.parts) == 1:
+        from importlib import resources
+
+        bundled = Path(str(resources.files("loopwatch.specs").joinpath(kind, f"{path.name}.toml")))
+        if bundled.is_file():
+            return bundled
+    return path
+
+
+def _describe(value: Any) -> str:
+    """What a refused value is, briefly: its type, and a shape or length where it helps."""
+    kind = type(value)
+    name = kind.__name__ if kind.__module__ == "builtins" else f"{kind.__module__}.{kind.__qualname__}"
+    article = "an" if name[0].lower() in "aeiou" else "a"
+    if value is None:
+        return "None"
+    shape = getattr(value, "shape", None)
+    if isinstance(shape, tuple):
+        return f"{article} {name} of shape {shape}"
+    if isinstance(value, (Mapping, list, tuple)):
+        return f"{article} {name} of length {len(value)}"
+    if isinstance(value, (int, float)):
+        return f"{article} {name} ({value!r})"
+    return f"{article} {name}"
+
+
+# ------------------------------------------------------------------ recordings at the boundary
+
+
+def _recording_items(recordings: Any, names: str | Sequence[str] | None, argument: str
+                     ) -> list[tuple[str, str | None, Any]]:
+    """(label for messages, name or None, item) per recording given."""
+    import pandas as pd
+
+    from loopwatch.recording import Recording
+
+    single = (str, PathLike, pd.DataFrame, Recording)
+    if isinstance(recordings, single):
+        items: list[tuple[str, str | None, Any]] = [(argument, None, recordings)]
+    elif isinstance(recordings, Mapping):
+        if not recordings:
+            raise DataError(f"{argument}: an empty mapping; expected {ACCEPTED}")
+        for key, value in recordings.items():
+            if not isinstance(key, str):
+                raise DataError(f"{argument}: mapping key {key!r} is {_describe(key)}; keys are recording names (str)")
+        if all(not isinstance(v, single) for v in recordings.values()):
+            raise DataError(f"{argument}: {_describe(recordings)} whose values are not recordings (a dict of "
+                            f"columns? wrap it in pandas.DataFrame(...)); expected {ACCEPTED}")
+        if names is not None:
+            raise DataError("names: not used with a mapping, whose keys name the recordings")
+        items = [(f"{argument}[{k!r}]", k, v) for k, v in recordings.items()]
+    elif isinstance(recordings, (list, tuple)):
+        if not recordings:
+            raise DataError(f"{argument}: an empty {type(recordings).__name__}; expected {ACCEPTED}")
+        items = [(f"{argument}[{i}]", None, v) for i, v in enumerate(recordings)]
+    else:
+        raise DataError(f"{argument}: got {_describe(recordings)}; expected {ACCEPTED}")
+    if names is not None:
+        given = [names] if isinstance(names, str) else names
+        if not isinstance(given, (list, tuple)) or not all(isinstance(n, str) for n in given):
+            raise DataError(f"names: got {_describe(names)}; expected a str or a list of str, one per recording")
+        if len(given) != len(items):
+            raise DataError(f"names: {len(given)} name(s) for {len(items)} recording(s) in {argument}")
+        items = [(label, n, v) for (label, _, v), n in zip(items, given)]
+    for label, _, value in items:
+        if not isinstance(value, single):
+            raise DataError(f"{label}: got {_describe(value)}; expected a path (str or pathlib.Path), "
+                            "a pandas DataFrame or a loopwatch Recording")
+    return items
+
+
+def as_recordings(recordings: Any, signals: Any, names: str | Sequence[str] | None = None,
+                  argument: str = "recordings") -> list[Any]:
+    """Validated ``Recording``s from what the API accepts, read with ``signals``.
+
+    A path is read by ``load_recording`` (named by its stem), a DataFrame validated by
+    ``recording_from_frame`` (named by ``names``, its mapping key, or ``recording-<i>``),
+    a ``Recording`` checked against ``signals``. Errors are DataErrors that start with
+    the argument (``recordings[1]: ...``). Two recordings of one name are refused:
+    records, coverage and calibration segments are kept per name."""
+    import pandas as pd
+
+    from loopwatch.recording import Recording, load_recording, recording_from_frame
+
+    out = []
+    for i, (label, name, value) in enumerate(_recording_items(recordings, names, argument)):
+        try:
+            if isinstance(value, Recording):
+                _check_signals(value, signals)
+                if name is not None and name != value.name:
+                    value = dataclasses.replace(value, name=name)
+                out.append(value)
+            elif isinstance(value, pd.DataFrame):
+                name = name if name is not None else f"recording-{i}"
+                out.append(recording_from_frame(value, signals, name=name, source=f"DataFrame {name!r}"))
+            else:
+                out.append(load_recording(value, signals, name=name))
+        except DataError as exc:
+            raise DataError(f"{label}: {exc}") from None
+    seen: dict[str, int] = {}
+    for i, rec in enumerate(out):
+        if rec.name in seen:
+            raise DataError(f"{argument}: recordings {seen[rec.name]} and {i} are both named {rec.name!r}; "
+                            "records are kept per name: give each its own (names=, or a mapping)")
+        seen[rec.name] = i
+    return out
+
+
+def _check_signals(rec: Any, signals: Any) -> None:
+    """A Recording read with another signals mapping has other columns in its arrays."""
+    mine = (signals.output, tuple(signals.inputs), tuple(signals.context), signals.regime)
+    its = (rec.output_name, tuple(rec.input_names), tuple(rec.context_names), rec.regime_name)
+    if mine != its:
+        raise DataError(f"Recording {rec.name!r} ({rec.source}) was read with another signals mapping: "
+                        f"output, inputs, context, regime = {its}, the pipeline's are {mine}")
+
+
+# ------------------------------------------------------------------ the pipeline
+
+
+class Pipeline:
+    """A validated pipeline configuration (specs/config.md), ready to calibrate.
+
+    Build it with ``Pipeline.from_toml(path)`` or ``Pipeline.from_dict(mapping)``; every
+    stage and its parameters are checked against the registered plugins then, not at
+    calibration."""
+
+    def __init__(self, config: Any):
+        from loopwatch.config import PipelineConfig
+
+        if not isinstance(config, PipelineConfig):
+            raise ConfigError(f"config: got {_describe(config)}; expected a loopwatch.config.PipelineConfig "
+                              "(use Pipeline.from_toml or Pipeline.from_dict)")
+        self.config = config
+        self._registry = _registry()
+
+    @classmethod
+    def from_toml(cls, path: str | PathLike[str]) -> "Pipeline":
+        """Read a pipeline TOML file; a bare name ("paper") is a bundled config."""
+        from loopwatch.config import parse_config, read_toml
+
+        path = _bundled_or_path(path, "configs", "path")
+        pipeline = cls.__new__(cls)
+        pipeline._registry = _registry()
+        pipeline.config = parse_config(read_toml(path, "config"), source=str(path), registry=pipeline._registry)
+        return pipeline
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "<dict>") -> "Pipeline":
+        """A pipeline from the mapping a TOML file would hold; ``source`` names it in errors."""
+        from loopwatch.config import parse_config
+
+        if not isinstance(raw, Mapping):
+            raise ConfigError(f"raw: got {_describe(raw)}; expected a mapping with the config's tables "
+                              "(signals, pipeline, ...)")
+        pipeline = cls.__new__(cls)
+        pipeline._registry = _registry()
+        pipeline.config = parse_config(raw, source=source, registry=pipeline._registry)
+        return pipeline
+
+    def __repr__(self) -> str:
+        return f"Pipeline({self.config.source!r})"
+
+    def calibrate(self, recordings: Any, score_flights: Any = None, names: str | Sequence[str] | None = None,
+                  progress: Callable[[str], None] | None = None) -> "FittedPipeline":
+        """Calibrate on ground-test ``recordings`` (``loopwatch.calibration.calibrate``).
+
+        ``score_flights``: an engine's first healthy flights, on which each regime's score
+        law is learnt again (``refine_score_law``, the CLI's ``--score-flights``).
+        ``progress``: called with each progress line (e.g. ``print``)."""
+        from loopwatch.calibration import calibrate, refine_score_law
+
+        recs = as_recordings(recordings, self.config.signals, names, "recordings")
+        flights = [] if score_flights is None else as_recordings(score_flights, self.config.signals,
+                                                                  argument="score_flights")
+        both = [r.name for r in recs] + [r.name for r in flights]
+        twice = sorted({n for n in both if both.count(n) > 1})
+        if twice:
+            raise DataError(f"score_flights: {twice[0]!r} is also one of the calibration recordings")
+        cal = calibrate(self.config, recs, self._registry, progress=progress)
+        refinement: list[Any] = []
+        if flights:
+            cal, refinement = refine_score_law(cal, flights, ground=recs, progress=progress)
+        return FittedPipeline(cal, refinement, self._registry)
+
+
+class FittedPipeline:
+    """A calibrated pipeline: monitor recordings, summarise, save to / load from a file.
+
+    ``calibration`` is the ``loopwatch.calibration.Calibration`` the CLI saves;
+    ``refinement`` the per-regime outcome of ``score_flights`` (empty without)."""
+
+    def __init__(self, calibration: Any, refinement: Sequence[Any] = (), registry: Any = None):
+        self.calibration = calibration
+        self.refinement = tuple(refinement)
+        self._registry = registry if registry is not None else _registry()
+
+    @property
+    def config(self) -> Any:
+        return self.calibration.config
+
+    def __repr__(self) -> str:
+        return (f"FittedPipeline({self.config.source!r}, regimes={list(self.calibration.regimes)}, "
+                f"recordings={list(self.calibration.recordings)})")
+
+    def save(self, path: str | PathLike[str]) -> Path:
+        """Write the calibration file (specs/artifact.md), atomically; the path written."""
+        from loopwatch.calibration import save_calibration
+        from loopwatch.paths import check_replaceable
+
+        if not isinstance(path, (str, PathLike)):
+            raise ConfigError(f"path: expected a path (str or pathlib.Path), got {_describe(path)}")
+        check_replaceable(path, "path")
+        save_calibration(self.calibration, path)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | PathLike[str]) -> "FittedPipeline":
+        """Read a calibration file, checked as ``loopwatch monitor`` checks it."""
+        from loopwatch.calibration import load_calibration
+        from loopwatch.validation import validate_calibration
+
+        if not isinstance(path, (str, PathLike)):
+            raise ConfigError(f"path: expected a path (str or pathlib.Path), got {_describe(path)}")
+        registry = _registry()
+        return cls(validate_calibration(load_calibration(path, registry), str(path)), (), registry)
+
+    def summary(self) -> str:
+        """What ``loopwatch calibrate`` prints: the plateaus found and their fate, then
+        per regime its segments, ranks, MSE0 and score windows."""
+        cal = self.calibration
+        lines = [f"calibrated {len(cal.regimes)} regime(s) of {self.config.source} on {len(cal.recordings)} "
+                 f"recording(s): {', '.join(cal.recordings)}",
+                 f"plateaus found ({len(cal.plateaus)}), each with the regime it fed or why it was dropped:",
+                 *cal.plateau_lines(), "regimes:", *cal.summary_lines()]
+        if self.refinement:
+            learnt = sum(r.learnt for r in self.refinement)
+            lines.append(f"score law on the healthy flights ({learnt} of {len(self.refinement)} regime(s) learnt "
+                         "again, with the ground windows; the others keep the ground law):")
+            lines.extend(r.line() for r in self.refinement)
+        return "\n".join(lines)
+
+    def _recordings(self, recordings: Any, names: str | Sequence[str] | None) -> list[Any]:
+        from loopwatch.monitor import check_recording
+
+        recs = as_recordings(recordings, self.config.signals, names, "recordings")
+        for rec in recs:
+            if len(rec) < self.config.window:
+                raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
+                                f"{self.config.window} samples")
+            check_recording(self.calibration, rec)
+        return recs
+
+    def monitor(self, recordings: Any, names: str | Sequence[str] | None = None,
+                chunk: int | None = None) -> Any:
+        """The window records of every recording as a DataFrame, with the columns
+        ``loopwatch monitor --out`` writes (specs/config.md; ``source`` the file read or
+        ``DataFrame 'name'``). ``chunk``: feed the monitor that many samples at a time
+        (the same records)."""
+        from loopwatch.monitor import monitor_recording, records_frame
+
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
+            raise DataError(f"chunk: expected a whole number >= 1, got {chunk!r}")
+        recs = self._recordings(recordings, names)
+        records = [r for rec in recs for r in monitor_recording(self.calibration, rec, chunk=chunk)]
+        frame = records_frame(records, self.calibration)
+        sources = {rec.name: rec.source for rec in recs}
+        frame["source"] = [sources.get(n, "") for n in frame["recording"]]
+        return frame
+
+    def coverage(self, recordings: Any, records: Any = None, names: str | Sequence[str] | None = None) -> Any:
+        """The coverage table ``loopwatch monitor`` writes beside the records
+        (specs/coverage.md): per recording, the time scored per regime and skipped per
+        reason. ``records``: the frame ``monitor`` returned for these recordings (else
+        they are monitored here)."""
+        import pandas as pd
+
+        from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage
+
+        recs = self._recordings(recordings, names)
+        if records is None:
+            records = self.monitor(recs)
+        if not isinstance(records, pd.DataFrame):
+            raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
+        found = recordings_coverage(self.calibration, recs, records.to_dict("records"))
+        rows = [row for c in found if c is not None for row in coverage_rows(c)]
+        return pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
+
+
+# ------------------------------------------------------------------ simulate / evaluate
+
+
+def simulate(scenario: str | PathLike[str] | Mapping[str, Any], seed: int | None = 0) -> dict[str, Any]:
+    """Simulate a scenario (specs/simulator.md): {recording name: DataFrame}, in order.
+
+    ``scenario``: a scenario file, a bare bundled name ("demo", "paper-figure8") or the
+    mapping a scenario file holds. ``seed`` None: the scenario's own ``seed``."""
+    from loopwatch.scenario import read_scenario, simulate_scenario
+
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+        raise ConfigError(f"seed: expected a whole number or None, got {seed!r}")
+    if isinstance(scenario, Mapping):
+        table = scenario.get("scenario", {})
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"scenario.scenario: expected a table, got {_describe(table)}")
+        if "source" in table:
+            raise ConfigError("scenario.source: not a scenario key (loopwatch sets it); remove it")
+        raw = {**scenario, "scenario": {**table, "source": "<dict>"}}
+    else:
+        raw = read_scenario(_bundled_or_path(scenario, "scenarios", "scenario"))
+    return {rec.name: rec.data for rec in simulate_scenario(raw, seed, _registry())}
+
+
+def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
+             scenarios: str | PathLike[str] | Sequence[str | PathLike[str]], seeds: int, out: str | PathLike[str],
+             jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
+             progress: bool = True, signatures: str | PathLike[str] | None = "auto",
+             calibration_flights: int = 0) -> Any:
+    """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
+    outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
+    (``.metrics`` the metrics frame). One path is accepted where a list is;
+    ``target_far_per_h`` None is the CLI's default."""
+    from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
+
+    def paths(value: Any, argument: str) -> list[Any]:
+        given = [value] if isinstance(value, (str, PathLike)) else value
+        if not isinstance(given, (list, tuple)) or not given or \
+                not all(isinstance(p, (str, PathLike)) for p in given):
+            raise ConfigError(f"{argument}: got {_describe(value)}; expected a path or a non-empty list of paths")
+        return list(given)
+
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ConfigError(f"seeds: expected a whole number >= 1 (seeds 0 .. seeds-1), got {seeds!r}")
+    return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
+               scheduler=scheduler, progress=progress,
+               target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
+               signatures=signatures, calibration_flights=calibration_flights)

@@ -187,3 +187,27 @@ def test_evaluate_refuses_what_is_no_list_of_paths(tmp_path):
         lw.evaluate(3, SCENARIOS / "demo.toml", 1, tmp_path / "eval")
     with pytest.raises(lw.ConfigError, match=r"^seeds: expected a whole number >= 1"):
         lw.evaluate(CONFIGS / "paper.toml", SCENARIOS / "demo.toml", 0, tmp_path / "eval")
+
+
+def test_score_flights_give_the_score_law_refine_score_law_gives(frames):
+    from loopwatch.calibration import calibrate, refine_score_law
+    from loopwatch.recording import recording_from_frame
+    from loopwatch.registry import get_registry
+
+    bench = {"scenario": {"simulator": "vsv", "sample_rate": 20.0},
+             "recordings": [{"name": "bench", "kind": "ground-test", "regimes": ["ground-idle", "cruise"],
+                             "plateau": 300.0}]}
+    ground = lw.simulate(bench, seed=1)
+    pipeline = lw.Pipeline.from_toml("paper")
+    fitted = pipeline.calibrate(ground, score_flights={"flight": frames["flight-healthy"]})
+    assert [r.regime for r in fitted.refinement] == list(fitted.calibration.regimes)
+    assert "score law on the healthy flights" in fitted.summary()
+
+    signals = pipeline.config.signals
+    recs = [recording_from_frame(ground["bench"], signals, "bench", "bench")]
+    flights = [recording_from_frame(frames["flight-healthy"], signals, "flight", "flight")]
+    direct, _ = refine_score_law(calibrate(pipeline.config, recs, get_registry()), flights, ground=recs)
+    for name, rc in direct.regimes.items():
+        np.testing.assert_array_equal(fitted.calibration.regimes[name].calibration_z2, rc.calibration_z2)
+    with pytest.raises(lw.DataError, match=r"^score_flights: 'bench' is also one of the calibration recordings"):
+        pipeline.calibrate(ground, score_flights=ground)

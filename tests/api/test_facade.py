@@ -211,3 +211,35 @@ def test_score_flights_give_the_score_law_refine_score_law_gives(frames):
         np.testing.assert_array_equal(fitted.calibration.regimes[name].calibration_z2, rc.calibration_z2)
     with pytest.raises(lw.DataError, match=r"^score_flights: 'bench' is also one of the calibration recordings"):
         pipeline.calibrate(ground, score_flights=ground)
+
+
+def _python_section_code(text: str, heading: str) -> str:
+    """The indented code block of the section ``heading`` (a Markdown file's)."""
+    import textwrap
+
+    section = ("\n" + text).split(f"\n{heading}\n", 1)[1].split("\n## ", 1)[0]
+    lines, started = [], False
+    for line in section.splitlines():
+        if line.startswith("    ") or (started and not line.strip()):
+            started = True
+            lines.append(line)
+        elif started:
+            break
+    return textwrap.dedent("\n".join(lines)).strip() + "\n"
+
+
+def test_the_readme_python_snippet_runs_as_written(tmp_path, monkeypatch, capsys):
+    from shared_paths import REPO
+
+    code = _python_section_code((REPO / "README.md").read_text(encoding="utf-8"), "## Python")
+    assert code.startswith("import loopwatch as lw\n") and code.count("import ") == 1
+    spec = (REPO / "specs" / "api.md").read_text(encoding="utf-8")
+    assert _python_section_code(spec, "# The Python API") == code  # the spec shows the same snippet
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, "README.md (## Python)", "exec"), scope)
+    records = scope["records"]
+    alarms = records[records["alarm"]]
+    assert set(alarms["recording"]) == {"flight-leak"} and alarms["t_end"].min() > 700.0
+    assert "regimes:" in capsys.readouterr().out
+    assert lw.FittedPipeline.load(tmp_path / "demo.lwcal").calibration.recordings == ("ground-E1",)

@@ -235,6 +235,11 @@ class FittedPipeline:
     ``refinement`` the per-regime outcome of ``score_flights`` (empty without)."""
 
     def __init__(self, calibration: Any, refinement: Sequence[Any] = (), registry: Any = None):
+        from loopwatch.calibration import Calibration
+
+        if not isinstance(calibration, Calibration):
+            raise DataError(f"calibration: got {_describe(calibration)}; expected a loopwatch.calibration."
+                            "Calibration (use Pipeline.calibrate or FittedPipeline.load)")
         self.calibration = calibration
         self.refinement = tuple(refinement)
         self._registry = registry if registry is not None else _registry()

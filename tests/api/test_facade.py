@@ -59,6 +59,15 @@ def test_save_load_round_trip_gives_the_same_records_and_summary(fitted, frames,
     pd.testing.assert_frame_equal(loaded.monitor(flight), fitted.monitor(flight))
 
 
+def test_a_fitted_pipeline_is_made_of_a_calibration_only(tmp_path):
+    with pytest.raises(lw.DataError, match=r"^calibration: got a str"):
+        lw.FittedPipeline("demo.lwcal")
+    with pytest.raises(lw.ConfigError, match=r"^path: expected a path .* got None"):
+        lw.FittedPipeline.load(None)
+    with pytest.raises(lw.LoopwatchError, match="no-such.lwcal"):
+        lw.FittedPipeline.load(tmp_path / "no-such.lwcal")
+
+
 def test_summary_lists_every_regime_and_plateau(fitted):
     text = fitted.summary()
     for name in fitted.calibration.regimes:

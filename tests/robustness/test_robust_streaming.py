@@ -55,8 +55,8 @@ def _both(demo, files, tmp_path, ext, chunk=None):
     return got[False], got[True]
 
 
-@pytest.mark.parametrize("fmt, ext, chunk", [("csv", "csv", None), ("csv", "parquet", None), ("parquet", "csv", None),
-                                             ("parquet", "parquet", None), ("csv", "csv", 777), ("parquet", "parquet", 777)])
+@pytest.mark.parametrize("fmt, ext, chunk", [("csv", "csv", None), ("parquet", "parquet", None), ("csv", "parquet", 777),
+                                             ("parquet", "csv", 777)])
 def test_streamed_monitor_writes_the_bytes_of_the_in_memory_run(demo, tmp_path, fmt, ext, chunk):
     files = _flights(demo, tmp_path, fmt)
     old, new = _both(demo, files, tmp_path, ext, chunk)

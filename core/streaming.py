@@ -156,6 +156,16 @@ def _median_of_counts(values: np.ndarray, counts: np.ndarray) -> float:
     return float(np.mean(np.array([lo, hi])))
 
 
+def _merge_counts(values: np.ndarray, counts: np.ndarray, more: list[tuple[np.ndarray, np.ndarray]]
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted distinct values and their counts, of ``values`` / ``counts`` and ``more``."""
+    if not more:
+        return values, counts
+    both, inverse = np.unique(np.concatenate([values, *(v for v, _ in more)]), return_inverse=True)
+    weights = np.concatenate([counts, *(c for _, c in more)]).astype(float)  # exact below 2**53
+    return both, np.bincount(inverse.reshape(-1), weights=weights, minlength=both.size).astype(np.int64)
+
+
 def scan_recording(source: str | Path, signals: Any, name: str | None = None) -> RecordingScan:
     """The first pass (module docstring, 1): DataError for a missing / duplicated column,
     no data row, a text, non-finite, duplicated or decreasing time, naming the row.
@@ -178,6 +188,8 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     previous: float | None = None
     steps = np.empty(0)
     counts = np.empty(0, dtype=np.int64)
+    waiting: list[tuple[np.ndarray, np.ndarray]] = []  # distinct steps of recent chunks, not merged yet
+    held = 0
     for frame in _column_frames(path, kind, sep, [column]):
         if signals.time is not None and len(frame):
             time = _column_to_float(frame, column, label, first_row=rows)
@@ -195,14 +207,16 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
                 raise DataError(f"{label}: column {column!r}, row {row + 1}: time is {what} ({float(ext[r])!r} "
                                 f"after {float(ext[r - 1])!r}); time must be strictly increasing")
             if step.size:
-                both, inverse = np.unique(np.concatenate([steps, step]), return_inverse=True)
-                weights = np.concatenate([counts, np.ones(step.size, dtype=np.int64)])
-                steps, counts = both, np.bincount(inverse.reshape(-1), weights=weights,
-                                                  minlength=both.size).astype(np.int64)
+                waiting.append(np.unique(step, return_counts=True))
+                held += waiting[-1][0].size
+                if held > max(steps.size, READ_ROWS):  # merged when it doubles: O(n log n) for any clock
+                    steps, counts = _merge_counts(steps, counts, waiting)
+                    waiting, held = [], 0
             previous = float(time[-1])
         rows += len(frame)
     if rows == 0:
         raise DataError(f"{label}: no data rows")
+    steps, counts = _merge_counts(steps, counts, waiting)
     if signals.time is None:
         dt = 1.0 / float(signals.sample_rate)
     elif steps.size:

@@ -416,10 +416,9 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     import pandas as pd
 
     from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
-    from loopwatch.monitor import check_recording, Monitor
+    from loopwatch.monitor import check_recording
     from loopwatch.progress import Progress
-    from loopwatch.streaming import (FEED_SAMPLES, SLICE_SAMPLES, ChartColumns, RecordsWriter, SlicedCoverage, SummaryAccumulator,
-                                     iter_slices, records_piece, scan_recording)
+    from loopwatch.streaming import monitor_files, scan_recording
 
     signals = cal.config.signals
     try:
@@ -438,44 +437,10 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg)
         check_signatures_match(isolator, cal, signatures, calibration_path)
-    sources = {scan.name: scan.source for scan in scans}
-    writer = None if out is None else RecordsWriter(out, records_piece([], cal, sources, isolator))
-    summary = SummaryAccumulator()
-    chart = ChartColumns() if plot_dir else None
-    coverage: dict[str, Any] = {}
     bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
-    try:
-        for scan in scans:
-            mon = Monitor(cal, recording=scan.name)
-            # A window and its look-ahead overlap at most two slices (SlicedCoverage).
-            samples = max(SLICE_SAMPLES, 2 * (cal.config.window + mon.lookahead))
-            sliced = SlicedCoverage(cal, scan.name, scan.dt) if out is not None or not quiet else None
-            for _, rec in iter_slices(scan, signals, samples):
-                step = chunk or FEED_SAMPLES
-                reg_sig = rec.regime_signal
-                for a in range(0, len(rec), step):
-                    b = min(len(rec), a + step)
-                    new = mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
-                                   None if reg_sig is None else reg_sig[a:b])
-                    piece = records_piece(new, cal, sources, isolator)
-                    if writer is not None:
-                        writer.write(piece)
-                    summary.add(new, None if isolator is None else piece["isolation"].tolist())
-                    if chart is not None:
-                        chart.add(piece)
-                    if sliced is not None:
-                        sliced.add_records(new)
-                if sliced is not None:
-                    sliced.add_slice(rec)
-            if sliced is not None:
-                coverage[scan.name] = sliced.finish()
-            bar.advance(scan.name)
-        if writer is not None:
-            writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
+    run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
+                        chart=bool(plot_dir), progress=bar.advance)
+    summary, coverage, chart = run.summary, run.coverage, run.chart
     if out is not None:
         rows = [row for c in coverage.values() for row in coverage_rows(c)]
         write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))

@@ -22,6 +22,9 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
    per-recording summary and the control chart's few columns, built as records come.
 
+``monitor_files`` runs 2-4 over scanned files; ``loopwatch monitor`` scans, refuses,
+calls it and prints.
+
 A ``.mat`` file (scipy reads it whole) is one slice.
 """
 
@@ -526,3 +529,66 @@ class SlicedCoverage:
             plateau.update(inside)
         ledger[(MISSING, TIME_GAP)] += self._gap_periods
         return _ordered(self.name, self.dt, dict(ledger), dict(plateau))
+
+
+# ------------------------------------------------------------------ the run
+
+
+@dataclass
+class StreamedRun:
+    """What ``monitor_files`` kept: the summary, the coverage per recording name (when
+    asked) and the chart's columns (when asked); the records are in the output file."""
+
+    summary: SummaryAccumulator
+    coverage: dict[str, Any]
+    chart: ChartColumns | None
+
+
+def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | Path | None,
+                  chunk: int | None = None, isolator: Any | None = None, coverage: bool = True,
+                  chart: bool = False, progress: Any | None = None) -> StreamedRun:
+    """Monitor scanned files (``scan_recording``, already checked against the
+    calibration) slice by slice, appending the records to ``out`` (``RecordsWriter``:
+    nothing under that name unless the whole run succeeds). ``chunk``: samples per
+    ``Monitor.feed`` (default ``FEED_SAMPLES``; the records do not depend on it).
+    ``progress(name)`` is called after each file."""
+    from loopwatch.monitor import Monitor
+
+    signals = calibration.config.signals
+    sources = {scan.name: scan.source for scan in scans}
+    writer = None if out is None else RecordsWriter(out, records_piece([], calibration, sources, isolator))
+    run = StreamedRun(SummaryAccumulator(), {}, ChartColumns() if chart else None)
+    try:
+        for scan in scans:
+            mon = Monitor(calibration, recording=scan.name)
+            # A window and its look-ahead overlap at most two slices (SlicedCoverage).
+            samples = max(SLICE_SAMPLES, 2 * (calibration.config.window + mon.lookahead))
+            sliced = SlicedCoverage(calibration, scan.name, scan.dt) if coverage else None
+            for _, rec in iter_slices(scan, signals, samples):
+                step = chunk or FEED_SAMPLES
+                reg_sig = rec.regime_signal
+                for a in range(0, len(rec), step):
+                    b = min(len(rec), a + step)
+                    new = mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
+                                   None if reg_sig is None else reg_sig[a:b])
+                    piece = records_piece(new, calibration, sources, isolator)
+                    if writer is not None:
+                        writer.write(piece)
+                    run.summary.add(new, None if isolator is None else piece["isolation"].tolist())
+                    if run.chart is not None:
+                        run.chart.add(piece)
+                    if sliced is not None:
+                        sliced.add_records(new)
+                if sliced is not None:
+                    sliced.add_slice(rec)
+            if sliced is not None:
+                run.coverage[scan.name] = sliced.finish()
+            if progress is not None:
+                progress(scan.name)
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    return run

@@ -86,6 +86,8 @@ def run(mode: str, cal: Path, path: Path, folder: Path) -> dict:
     if proc.returncode != 0:
         raise SystemExit(f"{mode} run on {path.name} failed ({proc.returncode}): {proc.stderr[-2000:]}")
     result = json.loads(report.read_text())
+    if result["exit"] != 0:
+        raise SystemExit(f"{mode} run on {path.name} exited {result['exit']}: {proc.stderr[-2000:]}")
     with open(out) as fh:
         records = sum(1 for _ in fh) - 1
     out.unlink()

@@ -98,16 +98,17 @@ def check_numeric_options(args: argparse.Namespace) -> None:
             check_number(option, value, kind, lowest, highest, lowest_open)
 
 
-def load_checked_signatures(path: str | Path, registry: Any) -> Any:
-    """``cycles.load_signatures``, with what it lets through as a bug (a binary file, a
-    version that is not a number: exit 1) answered as the bad file it is."""
+def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:
+    """``cycles.load_signatures`` (a binary or badly versioned file, or one learnt with
+    another calibration than ``calibration_path``, is an ArtifactError naming it), with
+    the option named."""
     from loopwatch.cycles import load_signatures
     from loopwatch.errors import ArtifactError
 
     try:
-        return load_signatures(path, registry)
-    except (UnicodeDecodeError, ValueError, TypeError, AttributeError) as exc:
-        raise ArtifactError(f"--signatures {path}: not a readable signature file ({type(exc).__name__})") from None
+        return load_signatures(path, registry, calibration=calibration_path)
+    except ArtifactError as exc:
+        raise ArtifactError(f"--signatures {exc}") from None
 
 
 def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:

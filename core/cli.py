@@ -312,7 +312,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         check_recording(cal, rec, artifact=str(calibration_path))
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
-        isolator = load_checked_signatures(signatures, reg)
+        isolator = load_checked_signatures(signatures, reg, calibration_path)
         check_signatures_match(isolator, cal, signatures, calibration_path)
     start_file, start_sample, start_state = 0, 0, None
     if resume is not None:
@@ -435,7 +435,7 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
         check_recording(cal, scan, artifact=str(calibration_path))
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
-        isolator = load_checked_signatures(signatures, reg)
+        isolator = load_checked_signatures(signatures, reg, calibration_path)
         check_signatures_match(isolator, cal, signatures, calibration_path)
     bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
     run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
@@ -511,7 +511,7 @@ def cmd_signatures(args: argparse.Namespace) -> int:
     cal = load_validated_calibration(args.calibration, reg)
     t0 = time.perf_counter()
     isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span)
-    path = save_signatures(isolator, args.out)
+    path = save_signatures(isolator, args.out, calibration=args.calibration)
     labels = getattr(isolator, "labels_", ())
     counts = getattr(isolator, "counts_", [None] * len(labels))
     print(f"learnt {len(labels)} fault signature(s) in {time.perf_counter() - t0:.1f}s -> {path}")

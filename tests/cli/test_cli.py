@@ -157,7 +157,12 @@ def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tm
     alarms = frame[frame["alarm"].astype(str) == "True"]
     assert (alarms["isolation"] == "leakage").all() and len(alarms) > 100
     assert (frame.loc[frame["alarm"].astype(str) != "True", "isolation"] == "").all()
-
+    # the same indicators, another calibration (an edited copy: another digest): refused naming both
+    other = tmp_path / "other.lwcal"
+    other.write_bytes(paper_calibration.read_bytes() + b"\0")
+    code, _, err = run(capsys, "monitor", "--calibration", str(other), "--out", str(tmp_path / "r2.csv"),
+                       "--signatures", str(sig), str(demo_data["paths"]["flight-leak"]))
+    assert code == 2 and "--signatures" in err and str(sig) in err
 
 def test_monitor_prints_each_recordings_coverage_and_writes_the_coverage_table(capsys, tmp_path, paper_calibration,
                                                                                demo_data):

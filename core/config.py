@@ -334,6 +334,11 @@ def build_stages(config: PipelineConfig, registry: Any) -> Stages:
     except PluginError as exc:
         raise ConfigError(f"{config.source}: {exc}") from None
     _check_against_signals(config, built["normaliser"], indicators)
+    needs = getattr(built["regime_detector"], "needs_regime_signal", None)
+    if needs is not None and needs() and not config.signals.regime:
+        raise ConfigError(f"{config.source}: signals.regime: the regime detector "
+                          f"{built['regime_detector'].stage_name!r} reads a regime signal (e.g. N2), and "
+                          "the config names none; set signals.regime, or use a detector that needs none")
     return Stages(indicators=indicators, **built)
 
 

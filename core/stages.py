@@ -118,6 +118,9 @@ class RegimeDetector(Protocol):
     ``classify`` and ``segments`` may return to those regimes, and returns the detector.
     A ``RegimeMatch`` whose ``regime`` is None means "stable, but near no regime".
     After ``fit``, ``regimes_`` lists the regime names it can return.
+    ``needs_regime_signal()`` says whether the detector reads ``block.regime_signal``, so
+    that a config without ``signals.regime`` is refused when it is loaded (``config
+    check``), not at calibration; a detector that reads it refuses a block without it.
     """
 
     stage_kind: ClassVar[str]
@@ -135,6 +138,8 @@ class RegimeDetector(Protocol):
     def lookahead_samples(self, dt: float) -> int: ...
 
     def keep_regimes(self, names: Sequence[str]) -> "RegimeDetector": ...
+
+    def needs_regime_signal(self) -> bool: ...
 
 
 @runtime_checkable

@@ -321,6 +321,10 @@ class MotionRegimes(StageBase):
         """0: the window's own rate decides (every sample must be in the phase)."""
         return 0
 
+    def needs_regime_signal(self) -> bool:
+        """Only with ``signal = "regime"``; ``"output"`` reads ``block.y``."""
+        return self.signal == "regime"
+
     def keep_regimes(self, names: Sequence[str]) -> "MotionRegimes":
         """Score only the phases ``names`` (those calibration could calibrate); returns self.
 

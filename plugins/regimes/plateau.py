@@ -356,6 +356,10 @@ class PlateauDetector(StageBase):
             return float(self.min_duration)
         return float(min(longest, self.min_duration))
 
+    def needs_regime_signal(self) -> bool:
+        """Plateaus are found on ``block.regime_signal``: always needed."""
+        return True
+
     def keep_regimes(self, names: Sequence[str]) -> "PlateauDetector":
         """Keep only the regimes ``names`` (those calibration could calibrate): plateaus
         near a dropped level then go to the nearest kept one. Learnt tolerances are

@@ -72,6 +72,10 @@ class SingleRegime(StageBase):
         """No look-ahead: the one regime never ends."""
         return 0
 
+    def needs_regime_signal(self) -> bool:
+        """One regime for every sample: the regime signal is never read."""
+        return False
+
     def keep_regimes(self, names: Sequence[str]) -> "SingleRegime":
         """Nothing to restrict: the one regime is calibrated or calibration failed."""
         return self

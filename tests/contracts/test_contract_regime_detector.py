@@ -63,10 +63,14 @@ def test_segments_and_classify_are_deterministic_and_clone_fits_identically(stag
     cs.assert_identical(stage.regimes_, twin.regimes_, "regimes_")
 
 
-def test_segments_refuse_a_block_without_regime_signal(stage, plateau_blocks, recording):
+def test_a_detector_needing_a_regime_signal_refuses_a_block_without_it_and_one_that_does_not_segments_it(
+        stage, plateau_blocks, recording):
     _fitted(stage, plateau_blocks)
-    cs.assert_refuses(lambda: stage.segments(recording.replace(regime_signal=None)), ("regime",),
-                      "segments of a block without regime signal")
+    bare = recording.replace(regime_signal=None)
+    if stage.needs_regime_signal():
+        cs.assert_refuses(lambda: stage.segments(bare), ("regime",), "segments of a block without regime signal")
+    else:
+        assert isinstance(stage.segments(bare), list)
 
 
 def test_survey_lists_every_plateau_and_its_classified_part_is_segments(stage, plateau_blocks, recording):

@@ -21,8 +21,6 @@ CONTRACT_PARAMS: dict[tuple[str, str], dict[str, Any]] = {
 
 # (kind, stage_name, check function name) -> reason
 EXPECTED_FAILURES: dict[tuple[str, str, str], str] = {
-    ("regime_detector", "single", "test_segments_refuse_a_block_without_regime_signal"):
-        "the single-regime detector puts every sample in one regime and never reads the regime signal",
     ("scorer", "single-indicator", "test_fit_refuses_no_calibration_vectors"):
         "the expert single-indicator scorer uses the raw indicator value and learns nothing "
         "from calibration vectors (only the column index, from names)",

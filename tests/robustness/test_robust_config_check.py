@@ -22,6 +22,8 @@ EXCURSION = '{ use = "domain-excursion", signals = ["DMD"] }'
 
 BAD_CONFIGS = [
     # (case, text replaced, by, key named, words of the message)
+    ("plateau without a regime signal", 'regime = "N2"                                 # flight regimes from N2 plateaus',
+     "", "signals.regime", "reads a regime signal (e.g. N2), and the config names none"),
     ("settle nan", "settle = 30.0", "settle = nan", "monitor.settle", "finite number of seconds >= 0, got nan"),
     ("settle inf", "settle = 30.0", "settle = inf", "monitor.settle", "got inf"),
     ("settle -inf", "settle = 30.0", "settle = -inf", "monitor.settle", "got -inf"),

@@ -21,7 +21,8 @@ import numpy as np
 from loopwatch.errors import DataError
 from loopwatch.types import SignalBlock
 
-__all__ = ["BatchedSpan", "batched_span", "model_input_names", "select_signals", "window_tiles"]
+__all__ = ["BatchedSpan", "batched_span", "model_input_names", "select_signals", "selected_signals_many",
+           "window_tiles"]
 
 TILE = 64  # windows per stacked (tile, signals, n) array: a few MB at most
 
@@ -78,3 +79,31 @@ def select_signals(stage: str, output: str, input_names: Sequence[str], wanted: 
         raise DataError(f"{stage}: {what} {unknown} are neither the output (labelled {output!r}) "
                         f"nor an input ({', '.join(input_names)})")
     return np.array([i for i, label in enumerate(labels) if not wanted or label in wanted], dtype=np.intp)
+
+
+def selected_signals_many(stage: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock],
+                          reduce: Any) -> np.ndarray:
+    """``compute_many`` of an indicator whose values are ``reduce`` of a (W, m, n) stack
+    of its selected signals (``stage.selected_`` among the output and the inputs
+    ``stage.input_names_``), as the windows hold them: the span's tiles minus each
+    window's offsets in mode "centred", element by element as the per-window blocks
+    are; window by window (``stage.compute``) when the windows are not batched."""
+    from loopwatch.plugins.indicators.loss_ratio import input_columns
+
+    n_win = len(windows)
+    width = len(stage.selected_)
+    if n_win == 0:
+        return np.zeros((0, width))
+    batch = batched_span(windows)
+    if batch is None:
+        return np.vstack([stage.compute(models[i], reference, windows[i]) for i in range(n_win)])
+    stage._check_models(model_input_names(models), reference)
+    cols = input_columns(stage.input_names_, batch.span.input_names, "window")
+    pick = np.concatenate([[0], 1 + cols])[stage.selected_]  # span columns of the measured signals
+    signal = np.column_stack([batch.span.y, batch.span.x])[:, pick].T  # (m, samples)
+    out = np.empty((n_win, width))
+    for a, b, stack in window_tiles(signal, batch.starts, batch.n):
+        if batch.mode == "centred":
+            stack = stack - batch.offsets[a:b, pick, None]
+        out[a:b] = reduce(stack)
+    return out

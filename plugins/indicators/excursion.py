@@ -41,7 +41,7 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.batched import batched_span, model_input_names, select_signals, window_tiles
+from loopwatch.plugins.indicators.batched import select_signals, selected_signals_many
 from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
 from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.stages import StageBase
@@ -245,23 +245,7 @@ class DomainExcursion(StageBase):
         element-wise subtraction the per-window blocks get, and go through the same
         reduction as ``compute``; otherwise window by window.
         """
-        n_win = len(windows)
-        width = len(self.selected_)
-        if n_win == 0:
-            return np.zeros((0, width))
-        batch = batched_span(windows)
-        if batch is None:
-            return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
-        self._check_models(model_input_names(models), reference)
-        cols = input_columns(self.input_names_, batch.span.input_names, "window")
-        pick = np.concatenate([[0], 1 + cols])[self.selected_]  # span columns of the measured signals
-        signal = np.column_stack([batch.span.y, batch.span.x])[:, pick].T  # (m, samples)
-        out = np.empty((n_win, width))
-        for a, b, stack in window_tiles(signal, batch.starts, batch.n):
-            if batch.mode == "centred":
-                stack = stack - batch.offsets[a:b, pick, None]
-            out[a:b] = self._excursion(stack)
-        return out
+        return selected_signals_many(self, models, reference, windows, self._excursion)
 
 
 @hookimpl

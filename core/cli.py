@@ -258,6 +258,27 @@ def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
 CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
 
 
+def _monitored_recordings(load: Any, cal: Any, calibration_path: str | Path) -> list[Any]:
+    """``load()`` (recordings or streaming scans), each refused up front, before any work,
+    if it lacks a column the calibration's signals mapping needs (naming the artifact),
+    is shorter than one window, or does not fit the calibration (``check_recording``)."""
+    from loopwatch.monitor import check_recording
+
+    try:
+        recs = load()
+    except DataError as exc:  # name the artifact whose signals mapping asks for the column
+        if "missing column" not in str(exc):
+            raise
+        raise DataError(f"{exc} (columns required by the signals mapping of {calibration_path})") from None
+    for rec in recs:  # nothing to monitor in such a file
+        if len(rec) < cal.config.window:
+            raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
+                            f"{cal.config.window} samples (calibration {calibration_path})")
+    for rec in recs:
+        check_recording(cal, rec, artifact=str(calibration_path))
+    return recs
+
+
 def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
                 chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
                 checkpoint: str | None = None, resume: str | None = None,
@@ -271,7 +292,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     (``loopwatch.streaming``), memory flat in the length; the frame returned is None."""
     import pandas as pd
 
-    from loopwatch.monitor import check_recording, Monitor, records_frame, summarise
+    from loopwatch.monitor import Monitor, records_frame, summarise
     from loopwatch.progress import Progress
 
     if out is not None and Path(out).suffix.lower() not in (".csv", ".parquet", ".pq"):
@@ -297,19 +318,8 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     cal = load_validated_calibration(calibration_path, reg)
     if stream and checkpoint is None and resume is None:
         return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures)
-    try:
-        recs = load_recordings(files, cal.config.signals)
-    except DataError as exc:  # name the artifact whose signals mapping asks for the column
-        if "missing column" not in str(exc):
-            raise
-        raise DataError(f"{exc} (columns required by the signals mapping of {calibration_path})") from None
-    for rec in recs:  # refuse up front, before any work: nothing to monitor in such a file
-        if len(rec) < cal.config.window:
-            raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
-                            f"{cal.config.window} samples (calibration {calibration_path})")
+    recs = _monitored_recordings(lambda: load_recordings(files, cal.config.signals), cal, calibration_path)
     records: list[dict] = []
-    for rec in recs:
-        check_recording(cal, rec, artifact=str(calibration_path))
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg, calibration_path)
@@ -416,23 +426,11 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     import pandas as pd
 
     from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
-    from loopwatch.monitor import check_recording
     from loopwatch.progress import Progress
     from loopwatch.streaming import monitor_files, scan_recording
 
     signals = cal.config.signals
-    try:
-        scans = [scan_recording(f, signals) for f in files]
-    except DataError as exc:  # name the artifact whose signals mapping asks for the column
-        if "missing column" not in str(exc):
-            raise
-        raise DataError(f"{exc} (columns required by the signals mapping of {calibration_path})") from None
-    for scan in scans:  # refuse up front, before any work: nothing to monitor in such a file
-        if len(scan) < cal.config.window:
-            raise DataError(f"{scan.source}: {len(scan)} samples, shorter than one monitoring window of "
-                            f"{cal.config.window} samples (calibration {calibration_path})")
-    for scan in scans:
-        check_recording(cal, scan, artifact=str(calibration_path))
+    scans = _monitored_recordings(lambda: [scan_recording(f, signals) for f in files], cal, calibration_path)
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg, calibration_path)

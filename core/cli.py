@@ -480,6 +480,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 def cmd_cycles(args: argparse.Namespace) -> int:
     from loopwatch.cycles import flight_identity, run_cycles
 
+    confirm = flight_confirmation(args.confirm)  # a bad value is refused before any work
     if args.out is not None and not args.out.lower().endswith((".csv", ".csv.gz", ".parquet", ".pq")):
         raise UsageError(f"--out {args.out}: output must end in .csv, .csv.gz or .parquet")
     identities = [flight_identity(f, args.engine) for f in args.files]
@@ -494,8 +495,25 @@ def cmd_cycles(args: argparse.Namespace) -> int:
 
     run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
                cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
-               trend_chart=args.trend, window=args.window, plot_dir=args.plot)
+               trend_chart=args.trend, window=args.window, plot_dir=args.plot,
+               confirm=confirm)
     return 0
+
+
+def flight_confirmation(text: str | None) -> Any:
+    """``--confirm S/N`` of ``cycles``: an alarm needs S exceedances among the last N flights
+    (``loopwatch.confirmation.AlarmConfirmation``); None: every exceedance is an alarm."""
+    from loopwatch.confirmation import AlarmConfirmation
+
+    if text is None:
+        return None
+    parts = str(text).split("/")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise UsageError(f"--confirm {text!r}: expected S/N, two positive whole numbers, e.g. 3/5")
+    try:
+        return AlarmConfirmation(int(parts[0]), int(parts[1]))
+    except ValueError as exc:
+        raise UsageError(f"--confirm {text!r}: {exc}") from None
 
 
 # ------------------------------------------------------------------ reproduce / demo / evaluate
@@ -620,6 +638,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of trend_alarm")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
+    s.add_argument("--confirm", default=None, metavar="S/N",
+                   help="an alarm (per flight and trend) needs S exceedances among the last N flights (default: none)")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_cycles)
 

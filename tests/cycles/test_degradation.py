@@ -114,6 +114,21 @@ def test_cli_cycles_writes_history_results_and_chart_and_is_idempotent(runs, tmp
         assert store.count("E1") == 24
         assert np.isfinite(store.flights("E1")[-1].score)
     assert (tmp_path / "plots" / "cycles-E1.png").stat().st_size > 1000
+    # --confirm S/N: the same flights, alarms confirmed s of n, exceedances kept
+    from loopwatch.confirmation import AlarmConfirmation, confirm_series
+
+    confirmed_args = ["cycles", "--calibration", str(cal_path), "--history", str(tmp_path / "h2.db"), "--engine",
+                      "E1", "--confirm", "2/3", "--out", str(tmp_path / "cycles2.csv"), *map(str, paths)]
+    assert main(confirmed_args) == 0
+    t2 = pd.read_csv(tmp_path / "cycles2.csv")
+    np.testing.assert_array_equal(t2["exceedance"], table["alarm"])
+    np.testing.assert_array_equal(t2["alarm"], confirm_series(t2["exceedance"].to_numpy(), AlarmConfirmation(2, 3)))
+    for bad in ("3", "0/3", "4/3", "a/b"):
+        bad_args = list(confirmed_args)
+        bad_args[bad_args.index("2/3")] = bad
+        bad_args[bad_args.index(str(tmp_path / "h2.db"))] = str(tmp_path / "h3.db")
+        assert main(bad_args) == 2
+        assert not (tmp_path / "h3.db").exists()  # refused before the history is opened
 
 
 def test_s_of_n_flights_confirms_the_per_flight_and_trend_alarms_and_keeps_the_exceedances(runs):

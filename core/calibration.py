@@ -15,7 +15,7 @@ The core knows no algorithm: every step is a configured stage.
 from __future__ import annotations
 
 import datetime as _dt
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -28,6 +28,7 @@ from loopwatch.config import PipelineConfig, build_stages, parse_config
 from loopwatch.errors import ArtifactError, DataError, EstimationError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
+from loopwatch.statistics import effective_sample_size
 from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
 
 Progress = Callable[[str], None]
@@ -613,8 +614,6 @@ def refine_score_law(
     need = int(calibration.config.online_windows)
     out: dict[str, RegimeCalibration] = {}
     report: list[ScoreLawRefinement] = []
-    from dataclasses import replace as _replace
-
     for name, rc in calibration.regimes.items():
         P = len(flight_rows[name])
         if P < need:
@@ -627,8 +626,6 @@ def refine_score_law(
             scorer = clone(calibration.scorer_template).fit(E, rc.indicator_names)
             scores = [scorer.score(e) for e in E]
             z2 = np.array([s.z2 for s in scores])
-            from loopwatch.plugins.alarms.threshold import effective_sample_size
-
             F = E[flight_rows[name]]
             p_drift = _drift_p_value(F, effective_sample_size(z2[flight_rows[name]]))
             if not np.isfinite(p_drift):
@@ -653,8 +650,8 @@ def refine_score_law(
         why = (f"{P} windows of {flights_used}" + (f" and {len(E) - P} of the ground test" if len(E) > P else "")
                + f", drift test p = {p_drift:.2g}")
         report.append(ScoreLawRefinement(name, True, P, why, p_drift))
-        out[name] = _replace(rc, scorer=scorer, alarm_rule=alarm, calibration_z2=z2,
+        out[name] = replace(rc, scorer=scorer, alarm_rule=alarm, calibration_z2=z2,
                              notes=rc.notes + (f"score law learnt on {why}",))
-    refined = _replace(calibration, regimes=out,
+    refined = replace(calibration, regimes=out,
                        recordings=calibration.recordings + tuple(f"{r.name} (score law)" for r in flights))
     return refined, report

@@ -18,10 +18,11 @@ counted from 1 (the CSV line is the row number + 1, after the header).
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
@@ -129,10 +130,11 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     lower = path.name.lower()
     if lower.endswith(".mat"):
         return _read_mat(path, signals)
-    try:
-        if lower.endswith((".parquet", ".pq")):
+    if lower.endswith((".parquet", ".pq")):
+        with csv_read_errors(path):  # as before: an OSError reading it says "cannot read"
             return _read_parquet(path)
-        sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+    sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+    with csv_read_errors(path):
         _refuse_nul_bytes(path)
         # The header as written: pandas renames a second 'LVDT' to 'LVDT.1', and the first
         # copy would then be used silently.
@@ -141,6 +143,17 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
         _refuse_duplicated_columns(path, [str(c) for c in header])
         # Read as text first so a bad cell can be reported with its row, not coerced.
         frame = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False)
+    return frame
+
+
+@contextlib.contextmanager
+def csv_read_errors(path: Path) -> Iterator[None]:
+    """What pandas raises on a file that is not a readable CSV, as a DataError naming the
+    file (one line, a short excerpt of the parser's message); DataErrors pass through."""
+    import pandas as pd
+
+    try:
+        yield
     except DataError:
         raise
     except UnicodeDecodeError:
@@ -151,7 +164,6 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
         raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
-    return frame
 
 
 def _refuse_nul_bytes(path: Path) -> None:

@@ -41,7 +41,7 @@ import numpy as np
 
 from loopwatch.errors import DataError
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns,
-                                 _refuse_nul_bytes, _stem, excerpt, recording_from_arrays, recording_from_frame,
+                                 _refuse_nul_bytes, _stem, csv_read_errors, excerpt, recording_from_arrays, recording_from_frame,
                                  refuse_missing_columns)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
@@ -107,19 +107,11 @@ def _column_frames(path: Path, kind: str, sep: str, columns: Sequence[str]) -> I
             raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
                             f"{excerpt(exc, 200)}") from None
         return
-    try:
+    with csv_read_errors(path):
         reader = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False,
                              usecols=list(columns), chunksize=READ_ROWS)
         with reader:
             yield from reader
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{path}: file has no header and no data") from None
-    except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
-    except (OSError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
 
 
 def _header(path: Path, kind: str, sep: str) -> list[str]:
@@ -134,16 +126,8 @@ def _header(path: Path, kind: str, sep: str) -> list[str]:
             raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
                             f"{excerpt(exc, 200)}") from None
     _refuse_nul_bytes(path)
-    try:
+    with csv_read_errors(path):
         head = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False, na_filter=False)
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{path}: file has no header and no data") from None
-    except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
-    except (OSError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
     return [str(c) for c in head.iloc[0].tolist()]
 
 

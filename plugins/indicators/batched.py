@@ -18,10 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from loopwatch.errors import DataError
+from loopwatch.errors import DataError, ParamError
+from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, input_columns
+from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
-__all__ = ["BatchedSpan", "batched_span", "model_input_names", "select_signals", "selected_signals_many",
+__all__ = ["BatchedSpan", "SelectedSignalsIndicator", "batched_span", "model_input_names", "select_signals", "selected_signals_many",
            "window_tiles"]
 
 TILE = 64  # windows per stacked (tile, signals, n) array: a few MB at most
@@ -88,8 +90,6 @@ def selected_signals_many(stage: Any, models: Sequence[Any], reference: Any, win
     ``stage.input_names_``), as the windows hold them: the span's tiles minus each
     window's offsets in mode "centred", element by element as the per-window blocks
     are; window by window (``stage.compute``) when the windows are not batched."""
-    from loopwatch.plugins.indicators.loss_ratio import input_columns
-
     n_win = len(windows)
     width = len(stage.selected_)
     if n_win == 0:
@@ -107,3 +107,61 @@ def selected_signals_many(stage: Any, models: Sequence[Any], reference: Any, win
             stack = stack - batch.offsets[a:b, pick, None]
         out[a:b] = reduce(stack)
     return out
+
+
+class SelectedSignalsIndicator(StageBase):
+    """Shared by the indicators that measure each of some signals (the output, labelled
+    ``output``, and inputs by name; ``signals`` empty: all of them) on its own, one value
+    per signal named ``<value_prefix>[<label>]``, from a reduction ``_reduce`` of the
+    stacked windows (W, m, n) of those signals: parameter checks, the calibration
+    blocks' selected signals, ``names``, ``compute`` and ``compute_many``.
+
+    Learnt by ``_fit_signals``: ``input_names_`` and ``selected_`` (indices of the measured
+    signals among the output (0) and the inputs (1..k)).
+    """
+
+    value_prefix: str
+
+    def __init__(self, output: str = "y", signals: tuple[str, ...] = ()):
+        self.output = output
+        self.signals = signals
+
+    def check_params(self) -> None:
+        if not isinstance(self.output, str) or not self.output:
+            raise ParamError("output", f"expected a non-empty signal label, got {self.output!r}")
+        if not isinstance(self.signals, (list, tuple)) or not all(isinstance(s, str) and s for s in self.signals):
+            raise ParamError("signals", f"expected a list of signal labels, got {self.signals!r}")
+        if len(set(self.signals)) != len(self.signals):
+            raise ParamError("signals", f"duplicated signal in {list(self.signals)}")
+
+    def _fit_signals(self, reference: Any, blocks: Sequence[SignalBlock], purpose: str) -> list[np.ndarray]:
+        """Check the parameters and the blocks, set ``input_names_`` / ``selected_``, and
+        return each calibration block's measured signals (n_b, m)."""
+        self.check_params()
+        names, columns = calibration_input_columns(self.stage_name, reference, list(blocks), purpose)
+        selected = select_signals(self.stage_name, self.output, names, self.signals)
+        self.input_names_ = names
+        self.selected_ = selected
+        return [np.column_stack([block.y, block.x[:, cols]])[:, selected] for block, cols in zip(blocks, columns)]
+
+    def names(self) -> tuple[str, ...]:
+        labels = (self.output, *self.input_names_)
+        return tuple(f"{self.value_prefix}[{labels[i]}]" for i in self.selected_)
+
+    def _reduce(self, stack: np.ndarray) -> np.ndarray:
+        raise NotImplementedError(f"{type(self).__qualname__} must define _reduce")
+
+    def _check_models(self, model_names: Sequence[str], reference: Any) -> None:
+        input_columns(self.input_names_, model_names, "model")
+        input_columns(self.input_names_, reference.input_names, "reference model")
+
+    def compute(self, model: Any, reference: Any, window: SignalBlock) -> np.ndarray:
+        self._check_models(model.input_names, reference)
+        cols = input_columns(self.input_names_, window.input_names, "window")
+        stack = np.column_stack([window.y, window.x[:, cols]])[:, self.selected_].T[None]
+        return self._reduce(stack)[0]
+
+    def compute_many(self, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
+        """(W, m): ``compute`` of many windows, bitwise equal to it window by window
+        (``selected_signals_many``)."""
+        return selected_signals_many(self, models, reference, windows, self._reduce)

@@ -39,12 +39,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from loopwatch.arx import ArxModel
-from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.batched import select_signals, selected_signals_many
-from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
+from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator
+from loopwatch.plugins.indicators.loss_ratio import finite
 from loopwatch.plugins.indicators.spectral import lag_products
-from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
 __all__ = ["DomainExcursion", "pooled_variogram", "window_variance_curve"]
@@ -115,7 +113,7 @@ def _knots(longest: int) -> np.ndarray:
     return np.concatenate([dense, grid, [longest]])
 
 
-class DomainExcursion(StageBase):
+class DomainExcursion(SelectedSignalsIndicator):
     """Domain excursion: log RMS ratio of each signal's window to calibration; ``excursion[<signal>]``.
 
     One value per signal, the output first, then each input:
@@ -157,43 +155,20 @@ class DomainExcursion(StageBase):
 
     stage_kind = "indicator"
     stage_name = "domain-excursion"
-
-    def __init__(self, output: str = "y", signals: tuple[str, ...] = ()):
-        self.output = output
-        self.signals = signals
-
-    def check_params(self) -> None:
-        if not isinstance(self.output, str) or not self.output:
-            raise ParamError("output", f"expected a non-empty signal label, got {self.output!r}")
-        if not isinstance(self.signals, (list, tuple)) or not all(isinstance(s, str) and s for s in self.signals):
-            raise ParamError("signals", f"expected a list of signal labels, got {self.signals!r}")
-        if len(set(self.signals)) != len(self.signals):
-            raise ParamError("signals", f"duplicated signal in {list(self.signals)}")
+    value_prefix = "excursion"
 
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "DomainExcursion":
-        self.check_params()
-        blocks = list(blocks)
-        names, columns = calibration_input_columns("domain-excursion", reference, blocks,
-                                                   "learn the signals' amplitudes")
-        signals = [np.column_stack([block.y, block.x[:, cols]]) for block, cols in zip(blocks, columns)]
-        selected = select_signals("domain-excursion", self.output, names, self.signals)
-        signals = [s[:, selected] for s in signals]
+        signals = self._fit_signals(reference, blocks, "learn the signals' amplitudes")
         curve = window_variance_curve(pooled_variogram(signals))  # V(n), n = 0..L
         knots = _knots(curve.shape[0] - 1)
         v = curve[knots].T  # (signals, knots)
         constant = ~np.all(v > 0, axis=1)
         log_v = np.zeros(v.shape)
         np.log(v, out=log_v, where=~constant[:, None])
-        self.input_names_ = names
-        self.selected_ = selected
         self.knots_ = knots
         self.log_variance_ = log_v
         self.constant_ = constant
         return self
-
-    def names(self) -> tuple[str, ...]:
-        labels = (self.output, *self.input_names_)
-        return tuple(f"excursion[{labels[i]}]" for i in self.selected_)
 
     def expected_log_variance(self, n: int) -> np.ndarray:
         """log V_v(n) per measured signal (m,), interpolated linearly in log n between knots."""
@@ -226,26 +201,8 @@ class DomainExcursion(StageBase):
         ex[:, self.constant_] = 0.0
         return finite(ex)
 
-    def _check_models(self, model_names: Sequence[str], reference: ArxModel) -> None:
-        input_columns(self.input_names_, model_names, "model")
-        input_columns(self.input_names_, reference.input_names, "reference model")
-
-    def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray:
-        self._check_models(model.input_names, reference)
-        cols = input_columns(self.input_names_, window.input_names, "window")
-        stack = np.column_stack([window.y, window.x[:, cols]])[:, self.selected_].T[None]
-        return self._excursion(stack)[0]
-
-    def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
-        """(W, m): ``compute`` of many windows, bitwise equal to it window by window.
-
-        When ``windows`` are slices of one normalised span (the monitor's batched windows:
-        ``span``, ``starts`` and, in mode "centred", per-window ``offsets`` subtracted
-        sample by sample), the windows are stacked from the span in tiles, with the same
-        element-wise subtraction the per-window blocks get, and go through the same
-        reduction as ``compute``; otherwise window by window.
-        """
-        return selected_signals_many(self, models, reference, windows, self._excursion)
+    def _reduce(self, stack: np.ndarray) -> np.ndarray:
+        return self._excursion(stack)
 
 
 @hookimpl

@@ -24,11 +24,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from loopwatch.arx import ArxModel
-from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.batched import select_signals, selected_signals_many
-from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
-from loopwatch.stages import StageBase
+from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator
+from loopwatch.plugins.indicators.loss_ratio import finite
 from loopwatch.types import SignalBlock
 
 __all__ = ["DifferenceNoise", "pooled_lag1_variogram"]
@@ -50,7 +48,7 @@ def pooled_lag1_variogram(blocks: Sequence[np.ndarray]) -> np.ndarray:
     return total / pairs
 
 
-class DifferenceNoise(StageBase):
+class DifferenceNoise(SelectedSignalsIndicator):
     """Noise level: log RMS ratio of each signal's first difference to calibration; ``noise[<signal>]``.
 
     One value per measured signal, the output first, then each input:
@@ -76,39 +74,17 @@ class DifferenceNoise(StageBase):
 
     stage_kind = "indicator"
     stage_name = "difference-noise"
-
-    def __init__(self, output: str = "y", signals: tuple[str, ...] = ()):
-        self.output = output
-        self.signals = signals
-
-    def check_params(self) -> None:
-        if not isinstance(self.output, str) or not self.output:
-            raise ParamError("output", f"expected a non-empty signal label, got {self.output!r}")
-        if not isinstance(self.signals, (list, tuple)) or not all(isinstance(s, str) and s for s in self.signals):
-            raise ParamError("signals", f"expected a list of signal labels, got {self.signals!r}")
-        if len(set(self.signals)) != len(self.signals):
-            raise ParamError("signals", f"duplicated signal in {list(self.signals)}")
+    value_prefix = "noise"
 
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "DifferenceNoise":
-        self.check_params()
-        blocks = list(blocks)
-        names, columns = calibration_input_columns("difference-noise", reference, blocks,
-                                                   "learn the signals' noise")
-        selected = select_signals("difference-noise", self.output, names, self.signals)
-        signals = [np.column_stack([block.y, block.x[:, cols]])[:, selected] for block, cols in zip(blocks, columns)]
+        signals = self._fit_signals(reference, blocks, "learn the signals' noise")
         g = pooled_lag1_variogram(signals)
         constant = ~(g > 0)
         log_g = np.zeros(g.shape)
         np.log(g, out=log_g, where=~constant)
-        self.input_names_ = names
-        self.selected_ = selected
         self.log_variogram_ = log_g
         self.constant_ = constant
         return self
-
-    def names(self) -> tuple[str, ...]:
-        labels = (self.output, *self.input_names_)
-        return tuple(f"noise[{labels[i]}]" for i in self.selected_)
 
     def _noise(self, stack: np.ndarray) -> np.ndarray:
         """(W, m) noise levels of stacked windows (W, m, n); one code path for ``compute``
@@ -126,25 +102,8 @@ class DifferenceNoise(StageBase):
         nz[:, self.constant_] = 0.0
         return finite(nz)
 
-    def _check_models(self, model_names: Sequence[str], reference: ArxModel) -> None:
-        input_columns(self.input_names_, model_names, "model")
-        input_columns(self.input_names_, reference.input_names, "reference model")
-
-    def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray:
-        self._check_models(model.input_names, reference)
-        cols = input_columns(self.input_names_, window.input_names, "window")
-        stack = np.column_stack([window.y, window.x[:, cols]])[:, self.selected_].T[None]
-        return self._noise(stack)[0]
-
-    def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
-        """(W, m): ``compute`` of many windows, bitwise equal to it window by window.
-
-        With the monitor's batched windows (``span``, ``starts``, ``mode`` "sample" or
-        "centred" with per-window ``offsets``) the windows are stacked from the span in
-        tiles, minus their offsets element by element as the per-window blocks are, and
-        reduced as in ``compute``; otherwise window by window.
-        """
-        return selected_signals_many(self, models, reference, windows, self._noise)
+    def _reduce(self, stack: np.ndarray) -> np.ndarray:
+        return self._noise(stack)
 
 
 @hookimpl

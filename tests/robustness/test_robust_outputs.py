@@ -85,7 +85,8 @@ def _unchanged_and_refused(capsys, f, argv, needles):
 def test_an_output_naming_an_input_is_refused_and_the_input_kept(files, capsys, monkeypatch, tmp_path, case):
     monkeypatch.chdir(tmp_path)
     argv, keep, needles = _cases(files)[case]
-    _unchanged_and_refused(capsys, files, argv, [*needles, str(files[keep])])
+    line = _unchanged_and_refused(capsys, files, argv, [*needles, str(files[keep])])
+    assert str(files[keep]) in line and "same file" in line  # the input it would have replaced, named
 
 
 @pytest.mark.parametrize("link", ["symlink", "hardlink"])

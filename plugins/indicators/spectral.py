@@ -39,6 +39,12 @@ from loopwatch.types import SignalBlock
 __all__ = ["input_spectra", "lag_products", "SpectralEnergy", "EnergyVariation"]
 
 
+# Largest grid: the trapezoid rule on 2 (n_freq - 1) points is exact for lags below that
+# (module doc), 131,072 samples here (1.8 h at 20 Hz), and a larger grid only costs memory
+# (issue 17, item 14: n_freq = 10**9 asked for 74.5 GiB).
+MAX_N_FREQ = 65_537
+
+
 def frequency_grid(n_freq: int) -> np.ndarray:
     """omega_m = pi m / (n_freq - 1), m = 0..n_freq-1 (rad / sample), both ends included."""
     return np.linspace(0.0, np.pi, n_freq)
@@ -226,6 +232,11 @@ class SpectralEnergy(StageBase):
             raise ParamError("variant", f"expected one of {list(self._prefixes)}, got {self.variant!r}")
         if isinstance(self.n_freq, bool) or not isinstance(self.n_freq, int) or self.n_freq < 2:
             raise ParamError("n_freq", f"expected an int >= 2, got {self.n_freq!r}")
+        if self.n_freq > MAX_N_FREQ:
+            need = 2 * (self.n_freq - 1) * 8 / 1e9  # the lag sequence padded to 2 (n_freq - 1) doubles
+            raise ParamError("n_freq", f"{self.n_freq} grid points would need at least {need:.3g} GB per input; at most "
+                                       f"{MAX_N_FREQ}: the grid integral is already exact for every lag below "
+                                       f"{2 * (MAX_N_FREQ - 1)} samples, longer than any plateau")
         if self.max_lag is not None and (
             isinstance(self.max_lag, bool) or not isinstance(self.max_lag, int) or self.max_lag < 1
         ):

@@ -22,6 +22,8 @@ EXCURSION = '{ use = "domain-excursion", signals = ["DMD"] }'
 
 BAD_CONFIGS = [
     # (case, text replaced, by, key named, words of the message)
+    ("spectral grid too large", '{ use = "spectral-energy" }', '{ use = "spectral-energy", n_freq = 1000000000 }',
+     "pipeline.indicators[1].n_freq", "would need at least 16 GB per input; at most 65537"),
     ("plateau without a regime signal", 'regime = "N2"                                 # flight regimes from N2 plateaus',
      "", "signals.regime", "reads a regime signal (e.g. N2), and the config names none"),
     ("settle nan", "settle = 30.0", "settle = nan", "monitor.settle", "finite number of seconds >= 0, got nan"),

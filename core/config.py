@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from loopwatch.confirmation import AlarmConfirmation
+from loopwatch.confirmation import DISJOINT_WINDOWS, AlarmConfirmation, disjoint_windows
 from loopwatch.errors import ConfigError, PluginError
 
 PIPELINE_STAGES: tuple[str, ...] = (
@@ -256,7 +256,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"expected a number of calibration spans >= 0 (default {DEFAULT_DOMAIN_MARGIN:g}; "
                    f"inf never skips), got {domain_margin!r}")
 
-    confirm = _confirmation(mon, fail)
+    confirm = _confirmation(mon, window, hop, fail)
 
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
@@ -382,14 +382,17 @@ def _check_against_signals(config: PipelineConfig, normaliser: Any, indicators: 
                                             f"nor an input of signals.inputs ({', '.join(signals.inputs)}){hint}")
 
 
-def _confirmation(mon: Mapping[str, Any], fail: Any) -> AlarmConfirmation | None:
-    """``monitor.confirm = { windows = s, of = n }``: s exceedances among n scored windows."""
+def _confirmation(mon: Mapping[str, Any], window: int, hop: int, fail: Any) -> AlarmConfirmation | None:
+    """``monitor.confirm``: ``{ windows = s, of = n }`` (s exceedances among n scored windows) or
+    ``"disjoint-windows"`` (``disjoint_windows``: two exceeding windows with no sample in common)."""
     if "confirm" not in mon:
         return None
     spec = mon["confirm"]
+    if spec == DISJOINT_WINDOWS:
+        return disjoint_windows(window, hop)
     if not isinstance(spec, Mapping):
         raise fail("monitor.confirm", f"expected a table {{ windows = s, of = n }} (alarm on s exceedances among "
-                                      f"n scored windows), got {spec!r}")
+                                      f"n scored windows) or {DISJOINT_WINDOWS!r}, got {spec!r}")
     _refuse_unknown(spec, _CONFIRM_KEYS, "monitor.confirm", fail)
     for key in _CONFIRM_KEYS:
         if key not in spec:

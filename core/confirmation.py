@@ -62,6 +62,29 @@ class AlarmConfirmation:
 #: No confirmation: every exceedance is an alarm.
 NO_CONFIRMATION = AlarmConfirmation(1, 1)
 
+#: The ``monitor.confirm`` value that asks for ``disjoint_windows``.
+DISJOINT_WINDOWS = "disjoint-windows"
+
+
+def disjoint_windows(window: int, hop: int) -> AlarmConfirmation:
+    """s = k + 1 of n = 2k, k = ceil(window / hop): the rule that needs two exceeding windows
+    with no sample in common.
+
+    Windows i and i + k start k x hop >= window samples apart, so they share no sample.
+    Among s = k + 1 exceeding decisions of the last n = 2k, the first and the last are at
+    least k decisions apart: so a confirmed alarm always rests on two windows that saw
+    different data (skipped windows are no decisions, which only moves them further
+    apart), and it tolerates k - 1 non-exceeding decisions in between. Overlapping
+    windows share most of their samples, so one stretch of odd data (a gust, a
+    transient the settle time did not remove, a ground-to-flight mismatch that lasts a
+    few seconds) makes a burst of up to k exceedances, one event; this rule asks that
+    the anomaly outlast one window. Nothing in it is fitted: k is the window over the
+    hop. The price is a detection delay of about one window (k hops) after the first
+    exceedance; a plateau must hold one window longer (settle + 2 windows) to confirm.
+    """
+    k = -(-int(window) // int(hop))
+    return AlarmConfirmation(k + 1, 2 * k)
+
 
 class ConfirmationCounter:
     """Streaming s-of-n over decisions fed in order (one ``decide`` per decision).

@@ -17,7 +17,14 @@ from hypothesis import strategies as st
 from loopwatch.artifact import ArrayStore, decode, encode
 from loopwatch.calibration import load_calibration
 from loopwatch.config import parse_config
-from loopwatch.confirmation import NO_CONFIRMATION, AlarmConfirmation, ConfirmationCounter, confirm_series
+from loopwatch.confirmation import (
+    DISJOINT_WINDOWS,
+    NO_CONFIRMATION,
+    AlarmConfirmation,
+    ConfirmationCounter,
+    confirm_series,
+    disjoint_windows,
+)
 from loopwatch.errors import ConfigError
 from loopwatch.monitor import Monitor, records_frame
 from loopwatch.recording import load_recording
@@ -110,8 +117,38 @@ def test_monitor_confirm_is_read_and_absent_means_none():
     assert parse_config(_with_confirm({"windows": 3, "of": 5})).confirm == AlarmConfirmation(3, 5)
 
 
+def test_disjoint_windows_is_k_plus_one_of_two_k_with_k_the_window_over_the_hop():
+    assert disjoint_windows(600, 20) == AlarmConfirmation(31, 60)
+    assert disjoint_windows(610, 20) == AlarmConfirmation(32, 62)  # k = ceil(30.5)
+    assert disjoint_windows(10, 20) == AlarmConfirmation(2, 2)     # windows that never overlap
+    raw = _with_confirm(DISJOINT_WINDOWS)
+    raw["monitor"].update(window=600, hop=20)
+    assert parse_config(raw).confirm == AlarmConfirmation(31, 60)
+    raw["monitor"].update(window=250, hop=50)
+    assert parse_config(raw).confirm == AlarmConfirmation(6, 10)
+
+
+@settings(max_examples=200, deadline=None)
+@given(window=st.integers(1, 400), hop=st.integers(1, 60), flags=st.lists(st.booleans(), max_size=150))
+def test_a_disjoint_windows_alarm_rests_on_two_exceeding_windows_with_no_sample_in_common(window, hop, flags):
+    """Window i covers samples [i hop, i hop + window): every confirmed alarm has, among its last
+    n decisions, two exceedances whose windows do not overlap; a burst of exceedances that
+    all overlap one another (at most k of them) never confirms."""
+    rule = disjoint_windows(window, hop)
+    alarms = confirm_series(flags, rule)
+    for i in np.flatnonzero(alarms):
+        exceeding = [j for j in range(max(0, i - rule.of + 1), i + 1) if flags[j]]
+        assert (exceeding[-1] - exceeding[0]) * hop >= window
+    k = rule.of // 2
+    burst = [False] * 5 + [True] * k + [False] * (3 * k)
+    assert not confirm_series(burst, rule).any()
+    persistent = [True] * (k + 1)
+    assert confirm_series(persistent, rule).tolist() == [False] * k + [True]
+
+
 @pytest.mark.parametrize("value, key", [
     (3, "monitor.confirm"),
+    ("disjoint", "monitor.confirm"),
     ({"windows": 3}, "monitor.confirm.of"),
     ({"of": 5}, "monitor.confirm.windows"),
     ({"windows": 0, "of": 5}, "monitor.confirm.windows"),
@@ -146,7 +183,17 @@ def leak(demo_data, cal):
 
 @pytest.fixture(scope="module")
 def unconfirmed(cal, leak):
-    return Monitor(cal, recording="r").feed_recording(leak)
+    return Monitor(cal, recording="r", confirm=NO_CONFIRMATION).feed_recording(leak)
+
+
+def test_the_bundled_paper_config_confirms_on_two_disjoint_windows(cal, leak, unconfirmed):
+    assert cal.config.confirm == disjoint_windows(cal.config.window, cal.config.hop) == AlarmConfirmation(31, 60)
+    frame = pd.DataFrame(Monitor(cal, recording="r").feed_recording(leak))
+    raw = pd.DataFrame(unconfirmed)
+    assert frame["exceedance"].equals(raw["exceedance"])
+    first_exceedance = frame.loc[frame["exceedance"], "t_start"].min()
+    first_alarm = frame.loc[frame["alarm"], "t_start"].min()
+    assert first_alarm - first_exceedance >= 30.0  # one window (30 s) later: the second window shares no sample
 
 
 def test_without_confirm_the_alarm_is_the_exceedance(unconfirmed):

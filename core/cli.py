@@ -570,6 +570,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fleet(args: argparse.Namespace) -> int:
+    from loopwatch.fleet import run_fleet
+
+    check_scheduler_address(args.scheduler)
+    check_number("--retries", args.retries, int, 0, 100)
+    previous = terminate_workers_on_sigterm()
+    try:
+        run_fleet(args.input, args.out, calibration=args.calibration, calibrations=args.calibrations,
+                           history=args.history, jobs=args.jobs, scheduler=args.scheduler, regime=args.regime,
+                           baseline=args.baseline, arl0=args.arl0, trend_chart=args.trend, window=args.window,
+                           pattern=args.glob, retries=args.retries)
+    finally:
+        if previous is not None:
+            import signal
+
+            signal.signal(signal.SIGTERM, previous)
+    return 0  # failed flights are reported (terminal, failures.csv, report), as evaluate's failed jobs
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -657,6 +676,27 @@ def build_parser() -> argparse.ArgumentParser:
                    help="calibrate on the ground tests and each engine's first N healthy flights "
                         "(not scored); default 0: ground tests only")
     s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("fleet", help="many engines and flights on the evaluate executors: records, history, report")
+    s.add_argument("input", metavar="FOLDER",
+                   help="flights: a folder tree of recordings or a Parquet dataset engine=E/flight=F/ (specs/fleet.md)")
+    s.add_argument("--out", required=True, metavar="DIR",
+                   help="records/engine=E/<flight>.parquet, flights.parquet, failures.csv, report.html")
+    s.add_argument("--calibration", default=None, metavar="CAL", help="the calibration of every engine without its own")
+    s.add_argument("--calibrations", default=None, metavar="DIR",
+                   help="<engine>.lwcal files (or <type>.lwcal with engine-types.csv: engine,type)")
+    s.add_argument("--history", default=None, metavar="HIST", help="SQLite history store (default DIR/history.sqlite)")
+    s.add_argument("--jobs", type=int, default=None, help="workers (1: in-process; default os.cpu_count())")
+    s.add_argument("--scheduler", default=None, metavar="ADDRESS", help="Dask: 'local' (a LocalCluster) or an address")
+    s.add_argument("--glob", default=None, metavar="PATTERN", help="only the files whose name matches (e.g. 'cycle-*')")
+    s.add_argument("--regime", default=None, help="standard condition (default: the regime with most calibration samples)")
+    s.add_argument("--baseline", type=int, default=20, metavar="P", help="in-control baseline flights (default 20)")
+    s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
+    s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of the trend state")
+    s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
+    s.add_argument("--retries", type=int, default=2, metavar="N",
+                   help="times the flights lost with a dead worker are run again (default 2)")
+    s.set_defaults(func=cmd_fleet)
 
     s = sub.add_parser("signatures", help="learn fault signatures for isolation from a scenario's faulty flights")
     s.add_argument("--calibration", required=True, metavar="CAL")

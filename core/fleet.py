@@ -1,0 +1,635 @@
+"""Fleet runs: many engines, many flights, each flight a job on the executors of evaluate.
+
+``loopwatch fleet`` (specs/fleet.md). The client (this process):
+
+1. finds the flights under one input folder (``discover_flights``): a Parquet dataset
+   partitioned ``engine=E/flight=F/`` (Hive style), or a folder tree of recording files
+   (engine = the sub-folder under the input folder, else the engine token of the file
+   name as ``loopwatch cycles`` reads it);
+2. gives every engine its calibration (``engine_calibrations``: ``<engine>.lwcal`` in a
+   calibrations folder, else its type's file through ``engine-types.csv`` there, else one
+   ``--calibration`` for all), each loaded and validated once before any work;
+3. opens the history store, skips the flights it already holds (a rerun resumes a
+   crashed run; failed flights are not stored, so they are tried again) and numbers the
+   new ones (cycle = the engine's last stored cycle + 1, in flight-name order), so that
+   nothing a worker computes depends on the order flights finish in;
+4. runs ``run_flight`` per flight on ``make_executor(jobs, scheduler)``; a flight that
+   fails is a result, not an exception; flights lost with a worker (killed, out of
+   memory) are run again on a fresh executor, ``retries`` times;
+5. is the ONE writer of the history (a row per flight as its result arrives), then scores
+   each engine's series with ``loopwatch.cycles.score_series`` (the trend charts and the
+   cycles-left prognosis of ``loopwatch cycles``), writes ``flights.parquet``,
+   ``failures.csv`` and ``report.html`` (``loopwatch.fleet_report``).
+
+The worker writes its flight's window records itself, to
+``records/engine=E/<flight>.parquet`` (atomic rename): the records, the bulk of the
+output, never travel through the scheduler or collect in the client, whose memory is
+then flat in the number of flights; a worker killed mid-write leaves no file under that
+name, and a flight run twice writes the same bytes twice.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fnmatch
+import io
+import math
+import os
+import re
+import time
+import urllib.parse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.paths import PathError
+
+DATA_SUFFIXES = (".parquet", ".pq", ".csv.gz", ".csv")
+ENGINE_TYPES_FILE = "engine-types.csv"
+RECORDS_DIR = "records"
+DEFAULT_RETRIES = 2
+
+
+# ------------------------------------------------------------------ inputs
+
+
+@dataclass(frozen=True)
+class FlightInput:
+    """One flight found under the input folder: its engine, its id and its file(s)
+    (a ``flight=F`` partition folder may hold several Parquet parts, read in name order)."""
+
+    engine: str
+    flight: str
+    files: tuple[str, ...]
+
+    @property
+    def source(self) -> str:
+        return self.files[0] if len(self.files) == 1 else str(Path(self.files[0]).parent)
+
+
+def _data_file(name: str) -> bool:
+    return name.lower().endswith(DATA_SUFFIXES) and not name.startswith((".", "_"))
+
+
+def _natural(text: str) -> list[Any]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
+
+
+def _identity_value(value: str, what: str, where: Path) -> str:
+    from loopwatch.paths import safe_file_name
+    from loopwatch.errors import ConfigError
+
+    try:
+        return safe_file_name(value, what)
+    except ConfigError:
+        raise DataError(f"{where}: {what} {value!r} cannot name an output file (no '/', '\\', ':', control "
+                        "character, leading dot or surrounding space)") from None
+
+
+def discover_flights(root: str | Path, pattern: str | None = None) -> list[FlightInput]:
+    """The flights under ``root`` sorted by engine then flight (names compared with their
+    numbers as numbers). ``pattern``: a file-name glob (``cycle-*``) a file must match.
+
+    A path with ``key=value`` folders is a partitioned dataset and needs ``engine=``; a
+    ``flight=F`` folder is one flight (its data files), else the flight is the file's
+    name without extension. Without partitions the engine is the first folder under
+    ``root``, or, for a file directly in ``root``, ``loopwatch.cycles.flight_identity``'s.
+    """
+    from loopwatch.cycles import flight_identity
+
+    root = Path(root)
+    if not root.exists():
+        raise PathError(f"fleet input {root}: no such folder")
+    if not root.is_dir():
+        raise PathError(f"fleet input {root}: not a folder (give the folder that holds the flights)")
+    groups: dict[tuple[str, str], list[str]] = {}
+    firsts: dict[tuple[str, str], Path] = {}
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if not d.startswith((".", "_")))
+        for name in sorted(files):
+            if not _data_file(name) or (pattern is not None and not fnmatch.fnmatch(name, pattern)):
+                continue
+            path = Path(folder) / name
+            rel = path.relative_to(root)
+            parts = {}
+            for p in rel.parts[:-1]:
+                if "=" in p:
+                    k, v = p.split("=", 1)
+                    parts[k] = urllib.parse.unquote(v)
+            if parts:
+                if "engine" not in parts:
+                    raise DataError(f"{path}: partition path {rel.parent} has no engine=... folder "
+                                    f"(expected <input>/engine=E/flight=F/...; found {', '.join(sorted(parts))})")
+                engine = parts["engine"]
+                flight = parts.get("flight") or flight_identity(path)[1]
+            elif len(rel.parts) > 1:
+                engine, flight = rel.parts[0], flight_identity(path)[1]
+            else:
+                engine, flight = flight_identity(path)
+            key = (_identity_value(engine, "engine", path), _identity_value(flight, "flight", path))
+            if key in groups and "flight" not in parts:
+                raise DataError(f"{firsts[key]} and {path} are both flight {key[1]!r} of engine {key[0]!r}: "
+                                "one file per flight (rename one, or move it out of the input folder)")
+            groups.setdefault(key, []).append(str(path))
+            firsts.setdefault(key, path)
+    if not groups:
+        what = f" matching {pattern!r}" if pattern else ""
+        raise DataError(f"fleet input {root}: no recording file{what} (.parquet, .pq, .csv, .csv.gz) found")
+    keys = sorted(groups, key=lambda k: (_natural(k[0]), _natural(k[1])))
+    return [FlightInput(e, f, tuple(groups[(e, f)])) for e, f in keys]
+
+
+def read_flight(flight: FlightInput, signals: Any) -> Any:
+    """The flight as one ``Recording`` named by its flight id."""
+    from loopwatch.recording import load_recording, recording_from_frame
+
+    if len(flight.files) == 1:
+        return load_recording(flight.files[0], signals, name=flight.flight)
+    import pandas as pd
+
+    frames = []
+    for f in flight.files:
+        if not f.lower().endswith((".parquet", ".pq")):
+            raise DataError(f"{f}: a flight= partition folder holds Parquet parts only")
+        frames.append(pd.read_parquet(f))
+    return recording_from_frame(pd.concat(frames, ignore_index=True), signals, name=flight.flight,
+                                source=flight.source)
+
+
+def _columns_of(path: str) -> list[str]:
+    import pandas as pd
+
+    try:
+        if path.lower().endswith((".parquet", ".pq")):
+            import pyarrow.parquet as pq
+
+            return [str(c) for c in pq.read_schema(path).names]
+        return [str(c) for c in pd.read_csv(path, nrows=0).columns]
+    except Exception as exc:  # an unreadable file is that flight's failure, found by its worker
+        raise DataError(f"{path}: cannot read its header: {type(exc).__name__}: {exc}") from None
+
+
+# ------------------------------------------------------------------ calibrations
+
+
+@dataclass(frozen=True)
+class EngineCalibration:
+    """A calibration file, its SHA-256 (the workers' cache key), the loaded calibration
+    (client side only) and the standard regime of the cycle scores."""
+
+    path: str
+    digest: str
+    regime: str
+    calibration: Any = field(default=None, compare=False, repr=False)
+
+
+def _engine_types(folder: Path) -> dict[str, str]:
+    import csv
+
+    path = folder / ENGINE_TYPES_FILE
+    if not path.exists():
+        return {}
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or [c.strip() for c in rows[0][:2]] != ["engine", "type"]:
+        raise DataError(f"{path}: expected a header 'engine,type', got {','.join(rows[0]) if rows else 'nothing'}")
+    out = {}
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) < 2 or not row[0].strip() or not row[1].strip():
+            raise DataError(f"{path}, line {i}: expected 'engine,type', got {','.join(row)!r}")
+        out[row[0].strip()] = row[1].strip()
+    return out
+
+
+def engine_calibrations(flights: Sequence[FlightInput], registry: Any, calibration: str | Path | None = None,
+                        calibrations: str | Path | None = None, regime: str | None = None
+                        ) -> dict[str, EngineCalibration]:
+    """Each engine's calibration: ``calibrations/<engine>.lwcal``, else
+    ``calibrations/<type>.lwcal`` for the engine's type in ``calibrations/engine-types.csv``,
+    else ``calibration``. Every file is loaded and validated once; one flight of each is
+    checked for the columns its signals mapping needs (all of them lacking a column: the
+    wrong calibration for these recordings, refused before any work)."""
+    from loopwatch.arguments import load_validated_calibration
+    from loopwatch.checkpoint import file_digest
+    from loopwatch.cycles import default_regime
+    from loopwatch.recording import refuse_missing_columns
+
+    if calibration is None and calibrations is None:
+        raise LoopwatchError("fleet: give --calibration FILE (every engine) and/or --calibrations DIR "
+                             "(<engine>.lwcal files)")
+    folder = None if calibrations is None else Path(calibrations)
+    if folder is not None and not folder.is_dir():
+        raise PathError(f"--calibrations {folder}: no such folder")
+    if calibration is not None and not Path(calibration).is_file():
+        raise PathError(f"--calibration {calibration}: no such file")
+    types = _engine_types(folder) if folder is not None else {}
+    chosen: dict[str, str] = {}
+    for engine in dict.fromkeys(f.engine for f in flights):
+        candidates = []
+        if folder is not None:
+            candidates.append(folder / f"{engine}.lwcal")
+            if engine in types:
+                candidates.append(folder / f"{types[engine]}.lwcal")
+        if calibration is not None:
+            candidates.append(Path(calibration))
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            raise PathError(f"engine {engine}: no calibration (looked for {', '.join(map(str, candidates))}); "
+                            "add one, or give --calibration for the engines without their own")
+        chosen[engine] = str(found)
+    loaded: dict[str, EngineCalibration] = {}
+    for path in dict.fromkeys(chosen.values()):
+        cal = load_validated_calibration(path, registry)
+        reg = regime or default_regime(cal)
+        if reg not in cal.regimes:
+            raise LoopwatchError(f"--regime {reg!r} is not calibrated in {path} (calibrated: {', '.join(cal.regimes)})")
+        group = [f for f in flights if chosen[f.engine] == path]
+        problems = []
+        for f in group:
+            try:
+                refuse_missing_columns(f.files[0], _columns_of(f.files[0]), cal.config.signals)
+                break
+            except DataError as exc:
+                problems.append(str(exc))
+        else:
+            raise DataError(f"calibration {path}: no flight of its {len(group)} has the columns its signals mapping "
+                            f"needs (wrong calibration for these recordings?); first: {problems[0]}")
+        loaded[path] = EngineCalibration(path, file_digest(path), reg, cal)
+    return {engine: loaded[path] for engine, path in chosen.items()}
+
+
+# ------------------------------------------------------------------ one flight (the worker)
+
+
+@dataclass(frozen=True)
+class FlightTask:
+    """What a worker needs for one flight: plain values only (pickled to the worker)."""
+
+    engine: str
+    flight: str
+    files: tuple[str, ...]
+    cycle: int
+    calibration: str
+    digest: str
+    regime: str
+    records: str
+
+
+_CALIBRATIONS: dict[tuple[str, str], Any] = {}  # per worker process: (path, sha256) -> calibration
+
+
+def _worker_calibration(path: str, digest: str) -> Any:
+    from loopwatch.calibration import load_calibration
+    from loopwatch.checkpoint import file_digest
+    from loopwatch.errors import ArtifactError
+    from loopwatch.registry import get_registry
+
+    key = (path, digest)
+    if key not in _CALIBRATIONS:
+        if file_digest(path) != digest:
+            raise ArtifactError(f"{path}: changed since the fleet run started (SHA-256 differs)")
+        _CALIBRATIONS.clear()  # one engine type at a time in practice; never an unbounded cache
+        _CALIBRATIONS[key] = load_calibration(path, get_registry())
+    return _CALIBRATIONS[key]
+
+
+def _rss_mb() -> float:
+    """This process's resident set size now (Linux /proc), NaN elsewhere."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def run_flight(task: FlightTask) -> dict[str, Any]:
+    """Monitor one flight, fit its standard-condition model, write its window records;
+    never raises. Returns the history row's values, or ``error`` and the ``stage`` that
+    failed (then nothing is written). Single-threaded BLAS: the same bits on every executor."""
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting its threads)
+
+    from loopwatch.executors import single_threaded_blas
+
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {"engine": task.engine, "flight": task.flight, "pid": os.getpid()}
+    stage = "calibration"
+    try:
+        with single_threaded_blas():
+            from loopwatch.artifact import atomic_write_bytes
+            from loopwatch.coverage import plateau_spans, recording_coverage
+            from loopwatch.cycles import flight_indicators
+            from loopwatch.monitor import Monitor, check_recording
+            from loopwatch.streaming import records_piece
+
+            cal = _worker_calibration(task.calibration, task.digest)
+            stage = "reading"
+            rec = read_flight(FlightInput(task.engine, task.flight, task.files), cal.config.signals)
+            check_recording(cal, rec, artifact=task.calibration)
+            stage = "monitoring"
+            records = Monitor(cal, recording=task.flight).feed_recording(rec)
+            cov = recording_coverage(records, rec.time, rec.dt, plateau_spans(cal, rec), recording=task.flight)
+            stage = "flight indicators"
+            fi = flight_indicators(cal, rec, task.regime)
+            stage = "writing records"
+            frame = records_piece(records, cal, {task.flight: rec.source})
+            buf = io.BytesIO()
+            frame.to_parquet(buf, index=False)
+            atomic_write_bytes(task.records, buf.getvalue())
+        scored = [r for r in records if not r["skipped"]]
+        out.update(ok=True, regime=task.regime, cycle=task.cycle, quality=float(fi.quality), n_samples=fi.n_samples,
+                   names=tuple(fi.names), values=tuple(float(v) for v in fi.values), segments=fi.n_segments,
+                   windows=len(records), scored_windows=len(scored),
+                   window_alarms=sum(1 for r in records if r["alarm"]),
+                   coverage=float(cov.scored_fraction), source=rec.source)
+    except Exception as exc:  # the flight's failure is data; the other flights go on
+        out.update(ok=False, stage=stage, error=f"{type(exc).__name__}: {exc}",
+                   source=task.files[0] if len(task.files) == 1 else str(Path(task.files[0]).parent))
+    out["seconds"] = time.perf_counter() - t0
+    out["rss_mb"] = _rss_mb()
+    return out
+
+
+# ------------------------------------------------------------------ one engine's scores (a worker too)
+
+
+@dataclass(frozen=True)
+class EngineTask:
+    """One engine's stored flights to score (``loopwatch.cycles.score_series``)."""
+
+    engine: str
+    rows: tuple[Any, ...]
+    calibration: str
+    digest: str
+    baseline: int
+    arl0: float
+    trend_chart: str
+    window: int
+
+
+def score_engine(task: EngineTask) -> dict[str, Any]:
+    """``score_series`` on a worker (its trend charts' ARL0 calibration is a Monte Carlo
+    of ~1 s per engine, which the client would otherwise pay serially); never raises."""
+    import scipy.linalg  # noqa: F401
+
+    from loopwatch.executors import single_threaded_blas
+
+    out: dict[str, Any] = {"engine": task.engine, "pid": os.getpid()}
+    try:
+        with single_threaded_blas():
+            from loopwatch.cycles import score_series
+            from loopwatch.registry import get_registry
+
+            cal = _worker_calibration(task.calibration, task.digest)
+            res = score_series(list(task.rows), cal, get_registry(), baseline=task.baseline, arl0=task.arl0,
+                               trend_chart=task.trend_chart, window=task.window)
+        res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
+        out.update(ok=True, scoring=res)
+    except Exception as exc:
+        out.update(ok=False, error=f"{type(exc).__name__}: {exc}")
+    out["rss_mb"] = _rss_mb()
+    return out
+
+
+# ------------------------------------------------------------------ the run (the client)
+
+
+@dataclass
+class FleetResult:
+    """What a fleet run did: counts, failures (dicts: engine, flight, file, stage, error),
+    each engine's ``SeriesScoring`` (None while its baseline is incomplete), the output
+    files, per finished flight (completion order) the worker's pid and RSS, and the
+    seconds spent per phase (discover, flights, scoring, outputs)."""
+
+    total: int
+    skipped: int
+    done: int
+    failures: list[dict[str, Any]]
+    scoring: dict[str, Any]
+    files: dict[str, Path]
+    executor: str
+    elapsed_s: float
+    worker_samples: list[tuple[int, float]] = field(default_factory=list)
+    phases: dict[str, float] = field(default_factory=dict)
+
+
+class _Jobs:
+    """One executor for the whole run (started once: spawn costs ~1 s per worker), and
+    the rule for lost jobs: a job whose worker died (``JobFailure``) is run again on a
+    fresh executor, ``retries`` times; a job's own failure is a result, never retried."""
+
+    def __init__(self, jobs: int | None, scheduler: str | None, retries: int, say: Callable[[str], None]):
+        self.jobs, self.scheduler, self.retries, self.say = jobs, scheduler, retries, say
+        self.executor: Any = None
+        self.name = "none (nothing to run)"
+
+    def run(self, fn: Callable[[Any], Any], tasks: Sequence[Any], what: Callable[[Any], str]):
+        """Yields (task, result dict) as they finish, then (task, JobFailure) for the lost ones."""
+        from loopwatch.executors import JobFailure, make_executor
+
+        pending = list(tasks)
+        for attempt in range(self.retries + 1):
+            if not pending:
+                return
+            if self.executor is None:
+                self.executor = make_executor(self.jobs, self.scheduler).__enter__()
+                self.name = self.executor.name
+            lost = []
+            for i, res in self.executor.run(fn, pending):
+                if isinstance(res, JobFailure):  # the worker died or the job could not run
+                    lost.append((pending[i], res))
+                else:
+                    yield pending[i], res
+            if not lost:
+                return
+            self.close()
+            if attempt < self.retries:
+                self.say(f"fleet: {len(lost)} job(s) lost with a worker on {self.name} ({lost[0][1].error}); "
+                         f"running them again on a fresh executor (retry {attempt + 1} of {self.retries})")
+                pending = [t for t, _ in lost]
+            else:
+                for t, failure in lost:
+                    yield t, JobFailure(f"lost with its worker {self.retries + 1} times: {failure.error}",
+                                        failure.traceback)
+
+    def close(self) -> None:
+        if self.executor is not None:
+            executor, self.executor = self.executor, None
+            executor.__exit__(None, None, None)
+
+
+def check_fleet_paths(source: str | Path, out: str | Path, history: str | Path,
+                      calibrations: Sequence[str]) -> None:
+    """The outputs never go inside the input folder (a rerun would read them as flights)
+    nor over a calibration; the history is a file, the output a folder."""
+    from loopwatch.paths import check_output_dir, check_outputs
+
+    real_in = os.path.realpath(source).rstrip(os.sep) + os.sep
+    for label, path in (("--out", out), ("--history", history)):
+        real = os.path.realpath(path)
+        if real + os.sep == real_in or real.startswith(real_in):
+            raise PathError(f"{label} {path} is inside the fleet input {source}: the next run would read the "
+                            "outputs as flights; choose a path outside it")
+    check_output_dir("--out", out, [("--history", history)])
+    check_outputs([("--calibration", c) for c in calibrations], [("--history", history)])
+
+
+def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | None = None,
+              calibrations: str | Path | None = None, history: str | Path | None = None,
+              jobs: int | None = None, scheduler: str | None = None, regime: str | None = None,
+              baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma", window: int = 20,
+              pattern: str | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
+              on_result: Callable[[dict[str, Any]], None] | None = None, report: bool = True,
+              quiet: bool = False, registry: Any = None) -> FleetResult:
+    """A fleet run (module docstring; specs/fleet.md). ``on_result(result)`` is called on
+    the client for every flight result as it arrives (the benchmark samples worker RSS
+    there, a test kills a worker there)."""
+    from loopwatch.executors import JobFailure
+    from loopwatch.history import FlightRow, HistoryStore
+    from loopwatch.progress import Progress
+
+    t0 = time.perf_counter()
+    if registry is None:
+        from loopwatch.registry import get_registry
+
+        registry = get_registry()
+    out = Path(out)
+    history = Path(history) if history is not None else out / "history.sqlite"
+    if not Path(source).is_dir():
+        discover_flights(source)  # the missing / not-a-folder message
+    check_fleet_paths(source, out, history, [str(calibration)] if calibration is not None else [])
+    flights = discover_flights(source, pattern)
+    cals = engine_calibrations(flights, registry, calibration, calibrations, regime)
+    check_fleet_paths(source, out, history, sorted({c.path for c in cals.values()}))
+    say = (lambda m: None) if quiet else (lambda m: print(m, flush=True))
+    phases = {"discover": time.perf_counter() - t0}
+    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    failures: list[dict[str, Any]] = []
+    samples: list[tuple[int, float]] = []
+    files: dict[str, Path] = {}
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        history.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+    with HistoryStore(history) as store:
+        tasks: list[FlightTask] = []
+        next_cycle: dict[str, int] = {}
+        skipped = 0
+        for f in flights:
+            if store.get(f.engine, f.flight) is not None:
+                skipped += 1
+                continue
+            cycle = next_cycle.get(f.engine, (store.last_cycle(f.engine) or 0) + 1)
+            next_cycle[f.engine] = cycle + 1
+            c = cals[f.engine]
+            tasks.append(FlightTask(f.engine, f.flight, f.files, cycle, c.path, c.digest, c.regime,
+                                    str(out / RECORDS_DIR / f"engine={f.engine}" / f"{f.flight}.parquet")))
+        engines = list(dict.fromkeys(f.engine for f in flights))
+        say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
+            f"{skipped} already in {history}, {len(tasks)} to run")
+        bar = Progress(len(tasks), "fleet", enabled=progress and bool(tasks))
+        runner = _Jobs(jobs, scheduler, retries, bar.message)
+        done = 0
+        t1 = time.perf_counter()
+        try:
+            for task, res in runner.run(run_flight, tasks, lambda t: f"{t.engine}/{t.flight}"):
+                if isinstance(res, JobFailure):
+                    res = {"ok": False, "stage": "executor", "error": res.error, "source": task.files[0]}
+                else:
+                    samples.append((int(res["pid"]), float(res["rss_mb"])))
+                if res["ok"]:  # the one writer of the history: a row per flight as it arrives
+                    store.put(FlightRow(
+                        engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
+                        regime=res["regime"], quality=res["quality"], n_samples=res["n_samples"],
+                        indicator_names=res["names"], indicators=res["values"],
+                        extra={"source": res["source"], "segments": res["segments"], "windows": res["windows"],
+                               "scored_windows": res["scored_windows"], "window_alarms": res["window_alarms"],
+                               "coverage": res["coverage"], "calibration": task.calibration,
+                               "records": os.path.relpath(task.records, out)}))
+                    done += 1
+                else:
+                    failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
+                                     "stage": res["stage"], "error": res["error"]})
+                    bar.message(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
+                                f"{res['stage']}: {res['error']}")
+                elapsed = time.perf_counter() - t1
+                bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
+                            f"{(done + len(failures)) / max(elapsed, 1e-9):.1f} flights/s")
+                if on_result is not None:
+                    on_result(res)
+            phases["flights"] = time.perf_counter() - t1
+            t2 = time.perf_counter()
+            scoring: dict[str, Any] = {e: None for e in engines}
+            scored = []
+            for engine in engines:
+                c = cals[engine]
+                rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
+                if len(rows) >= baseline:
+                    scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window))
+            sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
+            for task, res in runner.run(score_engine, scored, lambda t: t.engine):
+                if isinstance(res, JobFailure) or not res["ok"]:
+                    error = res.error if isinstance(res, JobFailure) else res["error"]
+                    failures.append({"engine": task.engine, "flight": "", "file": "", "stage": "engine scores",
+                                     "error": error})
+                    sbar.message(f"fleet: FAILED scores of engine {task.engine}: {error}")
+                else:
+                    store.put_many(res["scoring"].rows)
+                    scoring[task.engine] = res["scoring"]
+                sbar.advance(task.engine)
+            phases["scoring"] = time.perf_counter() - t2
+        finally:
+            runner.close()
+        t3 = time.perf_counter()
+        tables = [scoring[e].table for e in engines if scoring[e] is not None]
+        files.update(_write_tables(out, tables, failures))
+        if report:
+            from loopwatch.fleet_report import write_fleet_report
+
+            files["report"] = write_fleet_report(out, store, engines, scoring, failures, baseline=baseline,
+                                                 trend_chart=trend_chart, executor=runner.name, history=history)
+        phases["outputs"] = time.perf_counter() - t3
+    elapsed = time.perf_counter() - t0
+    result = FleetResult(total=len(flights), skipped=skipped, done=done, failures=failures, scoring=scoring,
+                         files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases)
+    say(f"fleet: {done} flight(s) done, {skipped} skipped (already in the history), {len(failures)} failed, "
+        f"on {runner.name} in {elapsed:.1f}s -> {out}")
+    for f in failures:
+        where = f"{f['engine']}/{f['flight']} ({f['file']})" if f["flight"] else f"engine {f['engine']}"
+        say(f"  failed: {where}: {f['stage']}: {f['error']}")
+    for key in ("report", "flights", "failures"):
+        if key in files:
+            say(f"  {files[key]}")
+    return result
+
+
+def _write_tables(out: Path, tables: list[Any], failures: list[dict[str, Any]]) -> dict[str, Path]:
+    import pandas as pd
+
+    from loopwatch.artifact import atomic_write_bytes
+
+    files = {}
+    if tables:
+        buf = io.BytesIO()
+        pd.concat(tables, ignore_index=True).to_parquet(buf, index=False)
+        files["flights"] = out / "flights.parquet"
+        atomic_write_bytes(files["flights"], buf.getvalue())
+    frame = pd.DataFrame.from_records(failures, columns=["engine", "flight", "file", "stage", "error"])
+    buf = io.BytesIO()
+    frame.to_csv(buf, index=False, lineterminator="\n")
+    files["failures"] = out / "failures.csv"
+    atomic_write_bytes(files["failures"], buf.getvalue())
+    return files
+
+
+def finite_or_none(value: Any) -> float | None:
+    """A JSON-safe number: NaN / inf -> None."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None

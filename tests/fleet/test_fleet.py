@@ -1,0 +1,215 @@
+"""loopwatch fleet (specs/fleet.md): same results whatever the executor, a killed worker,
+reruns, failed flights, partitioned datasets, calibrations per engine, refused input."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+
+import pandas as pd
+import pytest
+
+from fleet_helpers import BASELINE, fleet_run, history_rows, record_files
+
+
+def _flight_count(tiny_fleet) -> int:
+    return len(list(tiny_fleet["flights"].glob("*.parquet")))
+
+
+def test_reference_run_stores_every_flight_once_and_scores_both_engines(tiny_fleet, reference_run):
+    result, out = reference_run
+    n = _flight_count(tiny_fleet)
+    assert n == 24 and result.done == n and result.skipped == 0 and result.failures == []
+    rows = history_rows(out / "history.sqlite")
+    assert len(rows) == n and len({(r[0], r[1]) for r in rows}) == n
+    assert sorted(record_files(out)) == sorted(f"engine={e}/cycle-{e}-c{c:03d}.parquet"
+                                               for e in ("E1", "E2") for c in range(1, 13))
+    flights = pd.read_parquet(out / "flights.parquet")
+    assert list(flights.groupby("engine")["cycle"].apply(list)) == [list(range(1, 13))] * 2
+    # E2 leaks from cycle 10 to severity 0.8 at cycle 12: its last flight alarms, E1's do not
+    last = flights.groupby("engine").tail(1).set_index("engine")
+    assert bool(last.loc["E2", "alarm"]) and not flights[flights["engine"] == "E1"]["alarm"].any()
+    records = pd.read_parquet(out / "records" / "engine=E2" / "cycle-E2-c012.parquet")
+    assert set(records["recording"]) == {"cycle-E2-c012"} and len(records) > 0
+
+
+def test_process_pool_of_two_gives_bitwise_the_records_and_history_of_the_in_process_run(
+        tiny_fleet, reference_run, tmp_path):
+    _, ref = reference_run
+    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2)
+    assert result.executor.startswith("process pool (2 workers")
+    assert len({pid for pid, _ in result.worker_samples}) == 2  # both workers did flights
+    assert record_files(tmp_path / "out") == record_files(ref)
+    assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert (tmp_path / "out" / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
+
+
+def test_dask_local_cluster_gives_bitwise_the_records_and_history_of_the_in_process_run(
+        tiny_fleet, reference_run, tmp_path):
+    pytest.importorskip("distributed", reason="distributed not installed: pip install 'loopwatch[dask]'")
+    _, ref = reference_run
+    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2, scheduler="local")
+    assert result.executor.startswith("dask LocalCluster (2 workers")
+    assert record_files(tmp_path / "out") == record_files(ref)
+    assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
+
+
+def test_a_worker_killed_mid_run_loses_no_flight_and_stores_each_exactly_once(
+        tiny_fleet, reference_run, tmp_path, capsys):
+    _, ref = reference_run
+    killed = []
+
+    def kill_once(res):
+        if not killed:  # the worker that returned the first flight dies; 23 flights are still to come
+            killed.append(res["pid"])
+            os.kill(res["pid"], signal.SIGKILL)
+
+    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2, on_result=kill_once)
+    assert killed and result.failures == []
+    assert "lost with a worker" in capsys.readouterr().err
+    assert result.done == _flight_count(tiny_fleet)
+    assert killed[0] not in {pid for pid, _ in result.worker_samples[1:]}  # it never came back
+    assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert record_files(tmp_path / "out") == record_files(ref)
+
+
+def test_a_rerun_skips_the_stored_flights_and_a_partial_run_resumes_to_the_same_results(
+        tiny_fleet, reference_run, tmp_path):
+    _, ref = reference_run
+    out = tmp_path / "out"
+    first = fleet_run(tiny_fleet, out, jobs=1, pattern="*-c00[1-5].parquet")  # a run "crashed" after 5 cycles
+    assert first.done == 10 and first.skipped == 0
+    second = fleet_run(tiny_fleet, out, jobs=1)
+    assert second.skipped == 10 and second.done == 14
+    assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert record_files(out) == record_files(ref)
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "records").rglob("*.parquet")}
+    third = fleet_run(tiny_fleet, out, jobs=1)
+    assert third.skipped == 24 and third.done == 0
+    assert {p: p.stat().st_mtime_ns for p in (out / "records").rglob("*.parquet")} == stamps
+    assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
+
+
+def test_a_bad_flight_file_is_reported_and_the_others_go_on(tiny_fleet, tmp_path):
+    flights = tmp_path / "flights"
+    shutil.copytree(tiny_fleet["flights"], flights)
+    bad = flights / "cycle-E1-c013.parquet"
+    bad.write_bytes(b"PAR1 this is not a parquet file")
+    out = tmp_path / "out"
+    result = fleet_run(tiny_fleet, out, source=flights, jobs=1)
+    assert result.done == 24
+    assert [(f["engine"], f["flight"], f["file"], f["stage"]) for f in result.failures] == \
+        [("E1", "cycle-E1-c013", str(bad), "reading")]
+    table = pd.read_csv(out / "failures.csv")
+    assert table["file"].tolist() == [str(bad)] and "cycle-E1-c013" in table["flight"].tolist()
+    assert str(bad) in (out / "report.html").read_text()
+    assert not (out / "records" / "engine=E1" / "cycle-E1-c013.parquet").exists()
+    again = fleet_run(tiny_fleet, out, source=flights, jobs=1)  # a failed flight is not stored: tried again
+    assert again.skipped == 24 and [f["flight"] for f in again.failures] == ["cycle-E1-c013"]
+
+
+def test_a_partitioned_dataset_gives_the_history_of_the_flat_folder(tiny_fleet, reference_run, tmp_path):
+    _, ref = reference_run
+    dataset = tmp_path / "dataset"
+    for f in sorted(tiny_fleet["flights"].glob("*.parquet")):
+        engine = f.stem.split("-")[1]
+        frame = pd.read_parquet(f)
+        half = len(frame) // 2  # a flight in two parts, read in name order
+        part = dataset / f"engine={engine}" / f"flight={f.stem}"
+        part.mkdir(parents=True)
+        frame.iloc[:half].to_parquet(part / "part-0.parquet", index=False)
+        frame.iloc[half:].to_parquet(part / "part-1.parquet", index=False)
+    out = tmp_path / "out"
+    result = fleet_run(tiny_fleet, out, source=dataset, jobs=1)
+    assert result.done == 24 and result.failures == []
+    # every stored value the same; only the source named in `extra` is the partition folder
+    assert history_rows(out / "history.sqlite", drop=("recorded", "extra")) == \
+        history_rows(ref / "history.sqlite", drop=("recorded", "extra"))
+    flights = pd.read_parquet(out / "flights.parquet")
+    assert flights.equals(pd.read_parquet(ref / "flights.parquet"))
+
+
+def test_calibrations_folder_gives_each_engine_its_own_file_or_its_types(tiny_fleet, tmp_path, registry):
+    from loopwatch.fleet import discover_flights, engine_calibrations
+
+    cals = tmp_path / "cals"
+    cals.mkdir()
+    shutil.copy(tiny_fleet["calibration"], cals / "E1.lwcal")
+    shutil.copy(tiny_fleet["calibration"], cals / "T1.lwcal")
+    (cals / "engine-types.csv").write_text("engine,type\nE2,T1\n")
+    flights = discover_flights(tiny_fleet["flights"])
+    chosen = engine_calibrations(flights, registry, calibrations=cals)
+    assert chosen["E1"].path == str(cals / "E1.lwcal") and chosen["E2"].path == str(cals / "T1.lwcal")
+    assert chosen["E1"].regime == chosen["E2"].regime
+    (cals / "engine-types.csv").write_text("engine,type\n")
+    with pytest.raises(Exception, match="engine E2: no calibration"):
+        engine_calibrations(flights, registry, calibrations=cals)
+
+
+# ------------------------------------------------------------------ refused input (CLI, exit 2)
+
+
+def _cli(args, capsys):
+    from loopwatch.cli import main
+
+    code = main(args)
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return code, err
+
+
+def test_a_missing_input_folder_is_refused_naming_it(tiny_fleet, tmp_path, capsys):
+    missing = tmp_path / "no-such-folder"
+    code, err = _cli(["fleet", str(missing), "--calibration", str(tiny_fleet["calibration"]),
+                      "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and f"loopwatch fleet: error: fleet input {missing}: no such folder" in err
+
+
+def test_a_calibration_for_other_signals_is_refused_naming_it_and_a_flight(tiny_fleet, tmp_path, capsys):
+    flights = tmp_path / "flights"
+    flights.mkdir()
+    for f in sorted(tiny_fleet["flights"].glob("cycle-E1-*.parquet"))[:2]:
+        pd.read_parquet(f).rename(columns={"LVDT": "POSITION"}).to_parquet(flights / f.name, index=False)
+    code, err = _cli(["fleet", str(flights), "--calibration", str(tiny_fleet["calibration"]),
+                      "--out", str(tmp_path / "out")], capsys)
+    assert code == 2
+    assert f"calibration {tiny_fleet['calibration']}: no flight of its 2 has the columns" in err
+    assert "missing column(s) 'LVDT'" in err and str(flights / "cycle-E1-c001.parquet") in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_partition_path_without_engine_is_refused_naming_it(tiny_fleet, tmp_path, capsys):
+    part = tmp_path / "dataset" / "flight=F1"
+    part.mkdir(parents=True)
+    shutil.copy(next(tiny_fleet["flights"].glob("*.parquet")), part / "part-0.parquet")
+    code, err = _cli(["fleet", str(tmp_path / "dataset"), "--calibration", str(tiny_fleet["calibration"]),
+                      "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and f"{part / 'part-0.parquet'}: partition path flight=F1 has no engine=" in err
+
+
+def test_an_output_folder_inside_the_input_is_refused(tiny_fleet, tmp_path, capsys):
+    flights = tmp_path / "flights"
+    shutil.copytree(tiny_fleet["flights"], flights)
+    code, err = _cli(["fleet", str(flights), "--calibration", str(tiny_fleet["calibration"]),
+                      "--out", str(flights / "results")], capsys)
+    assert code == 2 and f"--out {flights / 'results'} is inside the fleet input {flights}" in err
+    assert sorted(p.name for p in flights.iterdir()) == sorted(p.name for p in tiny_fleet["flights"].iterdir())
+
+
+def test_a_missing_calibration_file_is_refused_naming_it(tiny_fleet, tmp_path, capsys):
+    code, err = _cli(["fleet", str(tiny_fleet["flights"]), "--calibration", str(tmp_path / "none.lwcal"),
+                      "--out", str(tmp_path / "out")], capsys)
+    assert code == 2 and f"--calibration {tmp_path / 'none.lwcal'}: no such file" in err
+
+
+def test_the_command_prints_progress_and_the_outputs(tiny_fleet, tmp_path, capsys):
+    from loopwatch.cli import main
+
+    out = tmp_path / "out"
+    code = main(["fleet", str(tiny_fleet["flights"]), "--calibration", str(tiny_fleet["calibration"]),
+                 "--out", str(out), "--jobs", "1", "--baseline", str(BASELINE), "--glob", "cycle-E2-*"])
+    cap = capsys.readouterr()
+    assert code == 0
+    assert "fleet: 12/12 done" in cap.err and "0 failed" in cap.err and "flights/s" in cap.err
+    assert "fleet: 12 flight(s) done, 0 skipped" in cap.out and str(out / "report.html") in cap.out

@@ -34,17 +34,6 @@ def test_reference_run_stores_every_flight_once_and_scores_both_engines(tiny_fle
     assert set(records["recording"]) == {"cycle-E2-c012"} and len(records) > 0
 
 
-def test_process_pool_of_two_gives_bitwise_the_records_and_history_of_the_in_process_run(
-        tiny_fleet, reference_run, tmp_path):
-    _, ref = reference_run
-    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2)
-    assert result.executor.startswith("process pool (2 workers")
-    assert len({pid for pid, _ in result.worker_samples}) == 2  # both workers did flights
-    assert record_files(tmp_path / "out") == record_files(ref)
-    assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
-    assert (tmp_path / "out" / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
-
-
 def test_dask_local_cluster_gives_bitwise_the_records_and_history_of_the_in_process_run(
         tiny_fleet, reference_run, tmp_path):
     pytest.importorskip("distributed", reason="distributed not installed: pip install 'loopwatch[dask]'")
@@ -55,8 +44,12 @@ def test_dask_local_cluster_gives_bitwise_the_records_and_history_of_the_in_proc
     assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
 
 
-def test_a_worker_killed_mid_run_loses_no_flight_and_stores_each_exactly_once(
+def test_a_process_pool_of_two_with_a_worker_killed_mid_run_gives_bitwise_the_in_process_results(
         tiny_fleet, reference_run, tmp_path, capsys):
+    """One run for two properties (a pool costs seconds to spawn): the records, history
+    and flight table of a 2-process pool are the in-process run's, byte for byte, and a
+    worker killed mid-run loses no flight and stores none twice (its lost flights are run
+    again on a fresh pool)."""
     _, ref = reference_run
     killed = []
 
@@ -66,12 +59,15 @@ def test_a_worker_killed_mid_run_loses_no_flight_and_stores_each_exactly_once(
             os.kill(res["pid"], signal.SIGKILL)
 
     result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2, on_result=kill_once)
+    assert result.executor.startswith("process pool (2 workers")
+    assert len({pid for pid, _ in result.worker_samples}) >= 2  # flights done by more than one worker
     assert killed and result.failures == []
     assert "lost with a worker" in capsys.readouterr().err
     assert result.done == _flight_count(tiny_fleet)
     assert killed[0] not in {pid for pid, _ in result.worker_samples[1:]}  # it never came back
     assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
     assert record_files(tmp_path / "out") == record_files(ref)
+    assert (tmp_path / "out" / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
 
 
 def test_a_rerun_skips_the_stored_flights_and_a_partial_run_resumes_to_the_same_results(

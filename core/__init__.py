@@ -11,9 +11,9 @@ try:
 except PackageNotFoundError:  # running from a source tree without install
     __version__ = "0.0.0+unknown"
 
-# The Python API (specs/api.md): one import for calibrate, monitor, simulate, evaluate.
-from loopwatch.api import FittedPipeline, Pipeline, evaluate, simulate  # noqa: E402
+# The Python API (specs/api.md): one import for calibrate, monitor, simulate, evaluate, fleet.
+from loopwatch.api import FittedPipeline, Pipeline, evaluate, fleet, simulate  # noqa: E402
 from loopwatch.errors import ConfigError, DataError, LoopwatchError  # noqa: E402
 
 __all__ = ["ConfigError", "DataError", "FittedPipeline", "LoopwatchError", "Pipeline", "__version__", "evaluate",
-           "simulate"]
+           "fleet", "simulate"]

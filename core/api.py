@@ -9,7 +9,7 @@
 
 A thin layer over the functions the CLI calls (``loopwatch.config``,
 ``loopwatch.calibration``, ``loopwatch.monitor``, ``loopwatch.coverage``,
-``loopwatch.scenario``, ``loopwatch.evaluation``): no algorithm lives here. What it adds
+``loopwatch.scenario``, ``loopwatch.evaluation``, ``loopwatch.fleet_run``): no algorithm lives here. What it adds
 is the boundary: the registry is built inside, and recordings may be given as paths,
 DataFrames, ``Recording``s, a sequence of them or a mapping name -> one of them; any
 other value is a ``DataError`` naming the argument, what was given and what is accepted.
@@ -384,3 +384,24 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
                signatures=signatures, calibration_flights=calibration_flights)
+
+
+def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: str | PathLike[str] | None = None,
+          calibrations: str | PathLike[str] | None = None, history: str | PathLike[str] | None = None,
+          jobs: int | None = None, scheduler: str | None = None, pattern: str | None = None,
+          baseline: int = 20, progress: bool = True, **options: Any) -> Any:
+    """``loopwatch fleet`` (specs/fleet.md): every flight under ``source`` on the executor
+    ``jobs`` / ``scheduler`` name, the records, history, tables and ``report.html``
+    written into ``out``; returns ``loopwatch.fleet_run.FleetResult``. ``options``: the
+    other keyword arguments of ``loopwatch.fleet_run.run_fleet`` (``regime``, ``arl0``,
+    ``trend_chart``, ``window``, ``retries``, ``on_result``, ``report``, ``quiet``)."""
+    from loopwatch.fleet_run import run_fleet
+
+    for name, value in (("source", source), ("out", out)):
+        if not isinstance(value, (str, PathLike)):
+            raise ConfigError(f"{name}: got {_describe(value)}; expected a path")
+    if isinstance(baseline, bool) or not isinstance(baseline, int) or baseline < 2:
+        raise ConfigError(f"baseline: expected a whole number >= 2 of flights, got {baseline!r}")
+    return run_fleet(source, out, calibration=calibration, calibrations=calibrations, history=history,
+                     jobs=jobs, scheduler=scheduler, pattern=pattern, baseline=baseline, progress=progress,
+                     registry=_registry(), **options)

@@ -127,7 +127,7 @@ def test_a_partitioned_dataset_gives_the_history_of_the_flat_folder(tiny_fleet, 
 
 
 def test_calibrations_folder_gives_each_engine_its_own_file_or_its_types(tiny_fleet, tmp_path, registry):
-    from loopwatch.fleet import discover_flights, engine_calibrations
+    from loopwatch.fleet_run import discover_flights, engine_calibrations
 
     cals = tmp_path / "cals"
     cals.mkdir()
@@ -209,3 +209,16 @@ def test_the_command_prints_progress_and_the_outputs(tiny_fleet, tmp_path, capsy
     assert code == 0
     assert "fleet: 12/12 done" in cap.err and "0 failed" in cap.err and "flights/s" in cap.err
     assert "fleet: 12 flight(s) done, 0 skipped" in cap.out and str(out / "report.html") in cap.out
+
+
+def test_the_api_facade_runs_the_fleet_as_the_cli_does(tiny_fleet, reference_run, tmp_path):
+    import loopwatch as lw
+
+    _, ref = reference_run
+    result = lw.fleet(tiny_fleet["flights"], tmp_path / "out", calibration=tiny_fleet["calibration"], jobs=1,
+                      pattern="cycle-E1-*", baseline=BASELINE, progress=False, quiet=True)
+    assert result.done == 12 and result.failures == [] and result.scoring["E1"] is not None
+    assert history_rows(tmp_path / "out" / "history.sqlite") == \
+        [r for r in history_rows(ref / "history.sqlite") if r[0] == "E1"]
+    with pytest.raises(lw.ConfigError, match="baseline: expected a whole number >= 2"):
+        lw.fleet(tiny_fleet["flights"], tmp_path / "out2", calibration=tiny_fleet["calibration"], baseline=1)

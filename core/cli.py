@@ -571,7 +571,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_fleet(args: argparse.Namespace) -> int:
-    from loopwatch.fleet import run_fleet
+    from loopwatch.fleet_run import run_fleet
 
     check_scheduler_address(args.scheduler)
     check_number("--retries", args.retries, int, 0, 100)

@@ -12,7 +12,7 @@ BASELINE = 9  # > 8: the cross-projection scorer of 6 indicators needs 8 leave-o
 
 
 def fleet_run(tiny_fleet, out, **kw):
-    from loopwatch.fleet import run_fleet
+    from loopwatch.fleet_run import run_fleet
     from loopwatch.registry import get_registry
 
     kw.setdefault("calibration", tiny_fleet["calibration"])

@@ -4,8 +4,6 @@ tiny pipeline, and one reference run in-process that the other runs are compared
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from fleet_helpers import CONFIG, SCENARIO, fleet_run

@@ -127,7 +127,7 @@ def test_a_partitioned_dataset_gives_the_history_of_the_flat_folder(tiny_fleet, 
 
 
 def test_calibrations_folder_gives_each_engine_its_own_file_or_its_types(tiny_fleet, tmp_path, registry):
-    from loopwatch.fleet_run import discover_flights, engine_calibrations
+    from loopwatch.fleet_inputs import discover_flights, engine_calibrations
 
     cals = tmp_path / "cals"
     cals.mkdir()

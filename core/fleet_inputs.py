@@ -1,0 +1,226 @@
+"""The inputs of a fleet run (specs/fleet.md, "Inputs"): the flights found under one
+folder (a Parquet dataset partitioned ``engine=E/flight=F/`` or a folder tree of
+recording files) and each engine's calibration."""
+
+from __future__ import annotations
+
+import csv
+import fnmatch
+import os
+import re
+import urllib.parse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.paths import PathError
+
+DATA_SUFFIXES = (".parquet", ".pq", ".csv.gz", ".csv")
+ENGINE_TYPES_FILE = "engine-types.csv"
+
+
+# ------------------------------------------------------------------ inputs
+
+
+@dataclass(frozen=True)
+class FlightInput:
+    """One flight found under the input folder: its engine, its id and its file(s)
+    (a ``flight=F`` partition folder may hold several Parquet parts, read in name order)."""
+
+    engine: str
+    flight: str
+    files: tuple[str, ...]
+
+    @property
+    def source(self) -> str:
+        return self.files[0] if len(self.files) == 1 else str(Path(self.files[0]).parent)
+
+
+def _data_file(name: str) -> bool:
+    return name.lower().endswith(DATA_SUFFIXES) and not name.startswith((".", "_"))
+
+
+def _natural(text: str) -> list[Any]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", text)]
+
+
+def _identity_value(value: str, what: str, where: Path) -> str:
+    from loopwatch.paths import safe_file_name
+    from loopwatch.errors import ConfigError
+
+    try:
+        return safe_file_name(value, what)
+    except ConfigError:
+        raise DataError(f"{where}: {what} {value!r} cannot name an output file (no '/', '\\', ':', control "
+                        "character, leading dot or surrounding space)") from None
+
+
+def discover_flights(root: str | Path, pattern: str | None = None) -> list[FlightInput]:
+    """The flights under ``root`` sorted by engine then flight (names compared with their
+    numbers as numbers). ``pattern``: a file-name glob (``cycle-*``) a file must match.
+
+    A path with ``key=value`` folders is a partitioned dataset and needs ``engine=``; a
+    ``flight=F`` folder is one flight (its data files), else the flight is the file's
+    name without extension. Without partitions the engine is the first folder under
+    ``root``, or, for a file directly in ``root``, ``loopwatch.cycles.flight_identity``'s.
+    """
+    from loopwatch.cycles import flight_identity
+
+    root = Path(root)
+    if not root.exists():
+        raise PathError(f"fleet input {root}: no such folder")
+    if not root.is_dir():
+        raise PathError(f"fleet input {root}: not a folder (give the folder that holds the flights)")
+    groups: dict[tuple[str, str], list[str]] = {}
+    firsts: dict[tuple[str, str], Path] = {}
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if not d.startswith((".", "_")))
+        for name in sorted(files):
+            if not _data_file(name) or (pattern is not None and not fnmatch.fnmatch(name, pattern)):
+                continue
+            path = Path(folder) / name
+            rel = path.relative_to(root)
+            parts = {}
+            for p in rel.parts[:-1]:
+                if "=" in p:
+                    k, v = p.split("=", 1)
+                    parts[k] = urllib.parse.unquote(v)
+            if parts:
+                if "engine" not in parts:
+                    raise DataError(f"{path}: partition path {rel.parent} has no engine=... folder "
+                                    f"(expected <input>/engine=E/flight=F/...; found {', '.join(sorted(parts))})")
+                engine = parts["engine"]
+                flight = parts.get("flight") or flight_identity(path)[1]
+            elif len(rel.parts) > 1:
+                engine, flight = rel.parts[0], flight_identity(path)[1]
+            else:
+                engine, flight = flight_identity(path)
+            key = (_identity_value(engine, "engine", path), _identity_value(flight, "flight", path))
+            if key in groups and "flight" not in parts:
+                raise DataError(f"{firsts[key]} and {path} are both flight {key[1]!r} of engine {key[0]!r}: "
+                                "one file per flight (rename one, or move it out of the input folder)")
+            groups.setdefault(key, []).append(str(path))
+            firsts.setdefault(key, path)
+    if not groups:
+        what = f" matching {pattern!r}" if pattern else ""
+        raise DataError(f"fleet input {root}: no recording file{what} (.parquet, .pq, .csv, .csv.gz) found")
+    keys = sorted(groups, key=lambda k: (_natural(k[0]), _natural(k[1])))
+    return [FlightInput(e, f, tuple(groups[(e, f)])) for e, f in keys]
+
+
+def read_flight(flight: FlightInput, signals: Any) -> Any:
+    """The flight as one ``Recording`` named by its flight id."""
+    from loopwatch.recording import load_recording, recording_from_frame
+
+    if len(flight.files) == 1:
+        return load_recording(flight.files[0], signals, name=flight.flight)
+    import pandas as pd
+
+    frames = []
+    for f in flight.files:
+        if not f.lower().endswith((".parquet", ".pq")):
+            raise DataError(f"{f}: a flight= partition folder holds Parquet parts only")
+        frames.append(pd.read_parquet(f))
+    return recording_from_frame(pd.concat(frames, ignore_index=True), signals, name=flight.flight,
+                                source=flight.source)
+
+
+def _columns_of(path: str) -> list[str]:
+    import pandas as pd
+
+    try:
+        if path.lower().endswith((".parquet", ".pq")):
+            import pyarrow.parquet as pq
+
+            return [str(c) for c in pq.read_schema(path).names]
+        return [str(c) for c in pd.read_csv(path, nrows=0).columns]
+    except Exception as exc:  # an unreadable file is that flight's failure, found by its worker
+        raise DataError(f"{path}: cannot read its header: {type(exc).__name__}: {exc}") from None
+
+
+# ------------------------------------------------------------------ calibrations
+
+
+@dataclass(frozen=True)
+class EngineCalibration:
+    """A calibration file, its SHA-256 (the workers' cache key), the loaded calibration
+    (client side only) and the standard regime of the cycle scores."""
+
+    path: str
+    digest: str
+    regime: str
+    calibration: Any = field(default=None, compare=False, repr=False)
+
+
+def _engine_types(folder: Path) -> dict[str, str]:
+    path = folder / ENGINE_TYPES_FILE
+    if not path.exists():
+        return {}
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or [c.strip() for c in rows[0][:2]] != ["engine", "type"]:
+        raise DataError(f"{path}: expected a header 'engine,type', got {','.join(rows[0]) if rows else 'nothing'}")
+    out = {}
+    for i, row in enumerate(rows[1:], start=2):
+        if len(row) < 2 or not row[0].strip() or not row[1].strip():
+            raise DataError(f"{path}, line {i}: expected 'engine,type', got {','.join(row)!r}")
+        out[row[0].strip()] = row[1].strip()
+    return out
+
+
+def engine_calibrations(flights: Sequence[FlightInput], registry: Any, calibration: str | Path | None = None,
+                        calibrations: str | Path | None = None, regime: str | None = None
+                        ) -> dict[str, EngineCalibration]:
+    """Each engine's calibration: ``calibrations/<engine>.lwcal``, else
+    ``calibrations/<type>.lwcal`` for the engine's type in ``calibrations/engine-types.csv``,
+    else ``calibration``. Every file is loaded and validated once; one flight of each is
+    checked for the columns its signals mapping needs (all of them lacking a column: the
+    wrong calibration for these recordings, refused before any work)."""
+    from loopwatch.arguments import load_validated_calibration
+    from loopwatch.checkpoint import file_digest
+    from loopwatch.cycles import default_regime
+    from loopwatch.recording import refuse_missing_columns
+
+    if calibration is None and calibrations is None:
+        raise LoopwatchError("fleet: give --calibration FILE (every engine) and/or --calibrations DIR "
+                             "(<engine>.lwcal files)")
+    folder = None if calibrations is None else Path(calibrations)
+    if folder is not None and not folder.is_dir():
+        raise PathError(f"--calibrations {folder}: no such folder")
+    if calibration is not None and not Path(calibration).is_file():
+        raise PathError(f"--calibration {calibration}: no such file")
+    types = _engine_types(folder) if folder is not None else {}
+    chosen: dict[str, str] = {}
+    for engine in dict.fromkeys(f.engine for f in flights):
+        candidates = []
+        if folder is not None:
+            candidates.append(folder / f"{engine}.lwcal")
+            if engine in types:
+                candidates.append(folder / f"{types[engine]}.lwcal")
+        if calibration is not None:
+            candidates.append(Path(calibration))
+        found = next((c for c in candidates if c.is_file()), None)
+        if found is None:
+            raise PathError(f"engine {engine}: no calibration (looked for {', '.join(map(str, candidates))}); "
+                            "add one, or give --calibration for the engines without their own")
+        chosen[engine] = str(found)
+    loaded: dict[str, EngineCalibration] = {}
+    for path in dict.fromkeys(chosen.values()):
+        cal = load_validated_calibration(path, registry)
+        reg = regime or default_regime(cal)
+        if reg not in cal.regimes:
+            raise LoopwatchError(f"--regime {reg!r} is not calibrated in {path} (calibrated: {', '.join(cal.regimes)})")
+        group = [f for f in flights if chosen[f.engine] == path]
+        problems = []
+        for f in group:
+            try:
+                refuse_missing_columns(f.files[0], _columns_of(f.files[0]), cal.config.signals)
+                break
+            except DataError as exc:
+                problems.append(str(exc))
+        else:
+            raise DataError(f"calibration {path}: no flight of its {len(group)} has the columns its signals mapping "
+                            f"needs (wrong calibration for these recordings?); first: {problems[0]}")
+        loaded[path] = EngineCalibration(path, file_digest(path), reg, cal)
+    return {engine: loaded[path] for engine, path in chosen.items()}

@@ -574,7 +574,6 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     from loopwatch.fleet_run import run_fleet
 
     check_scheduler_address(args.scheduler)
-    check_number("--retries", args.retries, int, 0, 100)
     previous = terminate_workers_on_sigterm()
     try:
         run_fleet(args.input, args.out, calibration=args.calibration, calibrations=args.calibrations,

@@ -33,11 +33,13 @@ from __future__ import annotations
 import datetime as _dt
 import io
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+from loopwatch.errors import LoopwatchError
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
 from loopwatch.paths import PathError
 
@@ -212,7 +214,7 @@ class _Jobs:
         self.executor: Any = None
         self.name = "none (nothing to run)"
 
-    def run(self, fn: Callable[[Any], Any], tasks: Sequence[Any], what: Callable[[Any], str]):
+    def run(self, fn: Callable[[Any], Any], tasks: Sequence[Any]):
         """Yields (task, result dict) as they finish, then (task, JobFailure) for the lost ones."""
         from loopwatch.executors import JobFailure, make_executor
 
@@ -277,7 +279,16 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     from loopwatch.history import FlightRow, HistoryStore
     from loopwatch.progress import Progress
 
+    from loopwatch.arguments import check_number
+    from loopwatch.cycles import CHARTS
+
     t0 = time.perf_counter()
+    check_number("--baseline", baseline, int, 2)
+    check_number("--arl0", arl0, float, 2, 100_000)
+    check_number("--window", window, int, 4)
+    check_number("--retries", retries, int, 0, 100)
+    if trend_chart not in CHARTS:
+        raise LoopwatchError(f"--trend: expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
     if registry is None:
         from loopwatch.registry import get_registry
 
@@ -318,11 +329,18 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
         say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
             f"{skipped} already in {history}, {len(tasks)} to run")
         bar = Progress(len(tasks), "fleet", enabled=progress and bool(tasks))
-        runner = _Jobs(jobs, scheduler, retries, bar.message)
+
+        def note(text: str) -> None:  # a failure or a lost worker: on stderr as it happens
+            if bar.enabled:
+                bar.message(text)
+            elif not quiet:
+                print(text, file=sys.stderr, flush=True)
+
+        runner = _Jobs(jobs, scheduler, retries, note)
         done = 0
         t1 = time.perf_counter()
         try:
-            for task, res in runner.run(run_flight, tasks, lambda t: f"{t.engine}/{t.flight}"):
+            for task, res in runner.run(run_flight, tasks):
                 if isinstance(res, JobFailure):
                     res = {"ok": False, "stage": "executor", "error": res.error, "source": task.files[0]}
                 else:
@@ -340,7 +358,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                 else:
                     failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
                                      "stage": res["stage"], "error": res["error"]})
-                    bar.message(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
+                    note(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
                                 f"{res['stage']}: {res['error']}")
                 elapsed = time.perf_counter() - t1
                 bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
@@ -357,12 +375,12 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                 if len(rows) >= baseline:
                     scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window))
             sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
-            for task, res in runner.run(score_engine, scored, lambda t: t.engine):
+            for task, res in runner.run(score_engine, scored):
                 if isinstance(res, JobFailure) or not res["ok"]:
                     error = res.error if isinstance(res, JobFailure) else res["error"]
                     failures.append({"engine": task.engine, "flight": "", "file": "", "stage": "engine scores",
                                      "error": error})
-                    sbar.message(f"fleet: FAILED scores of engine {task.engine}: {error}")
+                    note(f"fleet: FAILED scores of engine {task.engine}: {error}")
                 else:
                     store.put_many(res["scoring"].rows)
                     scoring[task.engine] = res["scoring"]

@@ -222,3 +222,10 @@ def test_the_api_facade_runs_the_fleet_as_the_cli_does(tiny_fleet, reference_run
         [r for r in history_rows(ref / "history.sqlite") if r[0] == "E1"]
     with pytest.raises(lw.ConfigError, match="baseline: expected a whole number >= 2"):
         lw.fleet(tiny_fleet["flights"], tmp_path / "out2", calibration=tiny_fleet["calibration"], baseline=1)
+
+
+def test_a_negative_retry_count_is_refused_before_any_work(tiny_fleet, tmp_path, capsys):
+    code, err = _cli(["fleet", str(tiny_fleet["flights"]), "--calibration", str(tiny_fleet["calibration"]),
+                      "--out", str(tmp_path / "out"), "--retries", "-1"], capsys)
+    assert code == 2 and "--retries: expected a whole number >= 0 and <= 100, got -1" in err
+    assert not (tmp_path / "out").exists()

@@ -4,7 +4,7 @@ No network: the CSS and the few lines of JavaScript are inline, the charts are i
 SVG drawn here from the numbers (a polyline per series: small, crisp, and ~1 ms per
 chart where a matplotlib PNG costs ~0.3 s, which a thousand-flight run would pay
 serially on the client). The engine table's rows are built by the script from a JSON
-block (sortable by any column); the per-engine trend charts and the per-alarm sections
+block (sortable by clicking any column, or opened sorted: ``report.html?sort=-score``); the per-engine trend charts and the per-alarm sections
 (anchors ``#engine-E``, ``#alarm-E-F``) are plain HTML. Everything shown comes from the
 history store (``loopwatch.cycles.score_series``' rows: scores, trend charts,
 cycles-left) and the flights' record files; nothing is recomputed here.
@@ -73,7 +73,9 @@ _JS = """
   document.querySelectorAll('#engines th').forEach(function(th){
     th.addEventListener('click', function(){ sortBy(th.getAttribute('data-key')); });
   });
-  draw();
+  // report.html?sort=-score: a link to the table sorted by a column ('-': descending)
+  var m = /[?&]sort=(-?)([a-z_]+)/.exec(location.search);
+  if (m && cols.some(function(c){ return c.key === m[2]; })) { sortBy(m[2]); if (m[1]) sortBy(m[2]); } else draw();
 })();
 """
 

@@ -16,11 +16,11 @@ needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="Chromium not found
                                                              "the report is not rendered")
 
 
-def render(page, profile) -> tuple[str, list[str]]:
+def render(page, profile, query: str = "") -> tuple[str, list[str]]:
     """(the DOM after the page's scripts ran, the console lines Chromium logged)."""
     proc = subprocess.run([CHROMIUM, "--headless", "--disable-gpu", "--no-sandbox", "--no-first-run",
                            f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
-                           "--dump-dom", page.resolve().as_uri()],
+                           "--dump-dom", page.resolve().as_uri() + query],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     console = [line for line in proc.stderr.splitlines() if ":CONSOLE" in line or "Uncaught" in line]
@@ -58,3 +58,13 @@ def test_the_report_renders_a_row_per_engine_and_its_charts_without_console_erro
     alarm = re.findall(r'<section id="(alarm-E2-[^"]+)" class="alarm-section">', dom)
     assert alarm and f'href="#{alarm[0]}"' in dom  # the engine row links its first alarm
     assert "<polyline" in dom and "<circle" in dom
+
+
+@needs_chromium
+def test_the_report_opened_with_sort_orders_the_engine_rows_by_that_column(reference_run, tmp_path):
+    result, out = reference_run
+    last = {e: s.table["score"].iloc[-1] for e, s in result.scoring.items()}
+    dom, console = render(out / "report.html", tmp_path / "profile", "?sort=-score")
+    assert console == []
+    rows = re.findall(r'<tr class="engine-row[^"]*" data-engine="([^"]+)">', dom)
+    assert rows == sorted(last, key=lambda e: -last[e]) == ["E2", "E1"]  # not the default order

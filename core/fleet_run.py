@@ -102,7 +102,7 @@ def run_flight(task: FlightTask) -> dict[str, Any]:
 
     from loopwatch.executors import single_threaded_blas
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     out: dict[str, Any] = {"engine": task.engine, "flight": task.flight, "pid": os.getpid()}
     stage = "calibration"
     try:
@@ -136,7 +136,7 @@ def run_flight(task: FlightTask) -> dict[str, Any]:
     except Exception as exc:  # the flight's failure is data; the other flights go on
         out.update(ok=False, stage=stage, error=f"{type(exc).__name__}: {exc}",
                    source=task.files[0] if len(task.files) == 1 else str(Path(task.files[0]).parent))
-    out["seconds"] = time.perf_counter() - t0
+    out["seconds"], out["cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     out["rss_mb"] = _rss_mb()
     return out
 
@@ -165,6 +165,7 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
 
     from loopwatch.executors import single_threaded_blas
 
+    c0 = time.process_time()
     out: dict[str, Any] = {"engine": task.engine, "pid": os.getpid()}
     try:
         with single_threaded_blas():
@@ -178,6 +179,7 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
         out.update(ok=True, scoring=res)
     except Exception as exc:
         out.update(ok=False, error=f"{type(exc).__name__}: {exc}")
+    out["cpu_s"] = time.process_time() - c0
     out["rss_mb"] = _rss_mb()
     return out
 
@@ -190,7 +192,8 @@ class FleetResult:
     """What a fleet run did: counts, failures (dicts: engine, flight, file, stage, error),
     each engine's ``SeriesScoring`` (None while its baseline is incomplete), the output
     files, per finished flight (completion order) the worker's pid and RSS, and the
-    seconds spent per phase (discover, flights, scoring, outputs)."""
+    seconds spent per phase (discover, flights, scoring, outputs), and the CPU seconds
+    the jobs used on the workers (``worker_cpu_s``)."""
 
     total: int
     skipped: int
@@ -202,6 +205,7 @@ class FleetResult:
     elapsed_s: float
     worker_samples: list[tuple[int, float]] = field(default_factory=list)
     phases: dict[str, float] = field(default_factory=dict)
+    worker_cpu_s: float = 0.0
 
 
 class _Jobs:
@@ -337,7 +341,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                 print(text, file=sys.stderr, flush=True)
 
         runner = _Jobs(jobs, scheduler, retries, note)
-        done = 0
+        done, worker_cpu = 0, 0.0
         t1 = time.perf_counter()
         try:
             for task, res in runner.run(run_flight, tasks):
@@ -345,6 +349,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                     res = {"ok": False, "stage": "executor", "error": res.error, "source": task.files[0]}
                 else:
                     samples.append((int(res["pid"]), float(res["rss_mb"])))
+                    worker_cpu += float(res["cpu_s"])
                 if res["ok"]:  # the one writer of the history: a row per flight as it arrives
                     store.put(FlightRow(
                         engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
@@ -382,6 +387,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                                      "error": error})
                     note(f"fleet: FAILED scores of engine {task.engine}: {error}")
                 else:
+                    worker_cpu += float(res["cpu_s"])
                     store.put_many(res["scoring"].rows)
                     scoring[task.engine] = res["scoring"]
                 sbar.advance(task.engine)
@@ -399,7 +405,8 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
         phases["outputs"] = time.perf_counter() - t3
     elapsed = time.perf_counter() - t0
     result = FleetResult(total=len(flights), skipped=skipped, done=done, failures=failures, scoring=scoring,
-                         files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases)
+                         files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases,
+                         worker_cpu_s=worker_cpu)
     say(f"fleet: {done} flight(s) done, {skipped} skipped (already in the history), {len(failures)} failed, "
         f"on {runner.name} in {elapsed:.1f}s -> {out}")
     for f in failures:

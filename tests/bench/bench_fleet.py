@@ -67,9 +67,9 @@ def monitor_baseline(cal: Path, files: list[Path], work: Path) -> float:
     from loopwatch.cli import run_monitor
 
     run_monitor(str(cal), [str(files[0])], str(work / "warm.parquet"), quiet=True, stream=True)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run_monitor(str(cal), [str(f) for f in files], str(work / "monitor-records.parquet"), quiet=True, stream=True)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
 def _warm() -> None:
@@ -89,10 +89,10 @@ def fleet(workers: int, flights: Path, cal: Path, out: Path) -> dict:
     client = Client(cluster)
     try:
         client.run(_warm)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         result = run_fleet(flights, out, calibration=cal, scheduler=cluster.scheduler_address, progress=False,
                            quiet=True)
-        elapsed = time.perf_counter() - t0
+        elapsed, client_cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         client.close()
         cluster.close()
@@ -104,6 +104,7 @@ def fleet(workers: int, flights: Path, cal: Path, out: Path) -> dict:
             seen = [r for p, r in upto if p == pid]
             rss.setdefault(pid, {})[f"{int(share * 100)}%"] = seen[-1] if seen else float("nan")
     return {"workers": workers, "seconds": elapsed, "done": result.done, "failures": len(result.failures),
+            "worker_cpu_s": result.worker_cpu_s, "client_cpu_s": client_cpu,
             "phases": result.phases, "worker_rss_mb": list(rss.values())}
 
 
@@ -119,8 +120,8 @@ def main(argv=None) -> int:
         cal = calibrate(ground, work / "type.lwcal")
         print(f"simulated and calibrated {len(files)} flights in {time.perf_counter() - t0:.0f} s (not timed below)",
               flush=True)
-        mon = monitor_baseline(cal, files, work)
-        print(f"single-process monitor: {mon:.1f} s, {len(files) / mon:.2f} flights/s", flush=True)
+        mon, mon_cpu = monitor_baseline(cal, files, work)
+        print(f"single-process monitor: {mon:.1f} s ({mon_cpu:.1f} CPU s), {len(files) / mon:.2f} flights/s", flush=True)
         one = fleet(1, work / "flights", cal, work / "fleet-1")
         print(f"fleet, 1 worker: {one['seconds']:.1f} s {json.dumps({k: round(v, 1) for k, v in one['phases'].items()})}",
               flush=True)
@@ -131,7 +132,9 @@ def main(argv=None) -> int:
     ratio = two["seconds"] / one["seconds"]
     per_core = (n / two["seconds"] / 2) / (n / mon)
     flights_only = (n / two["phases"]["flights"] / 2) / (n / mon)
-    result = {"flights": n, "monitor_seconds": mon, "one_worker": one, "two_workers": two, "time_ratio": ratio,
+    cpu_two = two["worker_cpu_s"] + two["client_cpu_s"]
+    cpu_ratio = mon_cpu / cpu_two
+    result = {"flights": n, "monitor_seconds": mon, "monitor_cpu_s": mon_cpu, "cpu_efficiency_vs_monitor": cpu_ratio, "one_worker": one, "two_workers": two, "time_ratio": ratio,
               "per_core_throughput_vs_monitor": per_core, "per_core_flight_phase_vs_monitor": flights_only,
               "targets": {"time_ratio": 0.6, "per_core_throughput_vs_monitor": 0.8}}
     print(f"fleet, {n} flights: 2 workers {two['seconds']:.1f} s vs 1 worker {one['seconds']:.1f} s -> ratio "
@@ -139,6 +142,9 @@ def main(argv=None) -> int:
     print(f"per-core throughput, 2 workers: {n / two['seconds'] / 2:.2f} flights/s/core vs single-process monitor "
           f"{n / mon:.2f} flights/s -> {per_core:.2f}x (target >= 0.8: {'met' if per_core >= 0.8 else 'NOT met'}); "
           f"flight phase alone {flights_only:.2f}x")
+    print(f"CPU time, 2 workers: {two['worker_cpu_s']:.1f} s in the jobs + {two['client_cpu_s']:.1f} s in the client "
+          f"vs single-process monitor {mon_cpu:.1f} s -> the monitor's CPU time is {cpu_ratio:.2f}x the fleet's "
+          "(load-independent: what a flight costs, not what the machine gave)")
     for label, run in (("1 worker", one), ("2 workers", two)):
         for i, r in enumerate(run["worker_rss_mb"]):
             print(f"worker RSS, {label}, worker {i + 1}: " + ", ".join(f"{k} {v:.0f} MB" for k, v in r.items()))

@@ -102,7 +102,7 @@ def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylab
     ``label``, ``color`` and ``style`` ("line", "dashed" or "points")."""
     pts = [(float(x), float(y)) for s in series for x, y in zip(s["x"], s["y"])
            if _num(x) is not None and _num(y) is not None and (not log or float(y) > 0)]
-    left, right, top, bottom = 60, 10, 22, 34
+    left, right, top, bottom = 60, 26, 22, 34
     head = (f'<svg xmlns="http://www.w3.org/2000/svg" class="chart" width="{width}" height="{height}" '
             f'viewBox="0 0 {width} {height}" role="img"><title>{html.escape(title)}</title>'
             f'<text x="{left}" y="14" font-size="12">{html.escape(title)}</text>')
@@ -242,13 +242,15 @@ def _alarm_section(out: Path, engine: str, row: Any) -> str:
     else:
         return head + chart + "<p><small>no scored window</small></p></section>"
     part = frame.iloc[max(centre - AROUND, 0):centre + AROUND + 1]
-    cols = [c for c in ("t_start", "t_end", "regime", "quality", "score", "threshold", "alarm") if c in part]
+    cols = [c for c in ("t_start", "t_end", "regime", "skip_reason", "quality", "score", "threshold", "alarm")
+            if c in part]
     local = [c for c in part.columns if c.startswith("local[")]
     table = ["<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols + ["largest local score"]) + "</tr>"]
     for _, r in part.iterrows():
         loc = {c: r[c] for c in local if _num(r[c]) is not None}
         top = max(loc, key=lambda k: abs(loc[k]))[len("local["):-1] if loc else ""
-        cells = [f"{r[c]:.4g}" if isinstance(r[c], float) else html.escape(str(r[c])) for c in cols] + [top]
+        cells = [("" if _num(r[c]) is None else f"{r[c]:.4g}") if isinstance(r[c], float) else html.escape(str(r[c]))
+                 for c in cols] + [top]
         cls = ' class="alarm"' if bool(r["alarm"]) else ""
         table.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
     table.append("</table>")

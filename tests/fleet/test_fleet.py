@@ -229,3 +229,30 @@ def test_a_negative_retry_count_is_refused_before_any_work(tiny_fleet, tmp_path,
                       "--out", str(tmp_path / "out"), "--retries", "-1"], capsys)
     assert code == 2 and "--retries: expected a whole number >= 0 and <= 100, got -1" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_fleet_command_killed_mid_run_resumes_to_the_results_of_an_uninterrupted_run(
+        tiny_fleet, reference_run, tmp_path):
+    import subprocess
+    import sys
+
+    _, ref = reference_run
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "loopwatch", "fleet", str(tiny_fleet["flights"]), "--calibration",
+                             str(tiny_fleet["calibration"]), "--out", str(out), "--jobs", "1", "--baseline",
+                             str(BASELINE)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:  # one progress line per flight (not a TTY)
+            if line.startswith("fleet: 5/24 done"):
+                proc.kill()  # SIGKILL: no clean-up of any kind
+                break
+    finally:
+        proc.kill()
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    stored = len(history_rows(out / "history.sqlite"))
+    assert 5 <= stored < 24
+    resumed = fleet_run(tiny_fleet, out, jobs=1)
+    assert resumed.skipped == stored and resumed.done == 24 - stored and resumed.failures == []
+    assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert record_files(out) == record_files(ref)  # a temporary a kill mid-write leaves is a dot-file: ignored

@@ -88,6 +88,7 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
     "arl0": ("--arl0", float, 2, 100_000, False),
     "window": ("--window", int, 4, None, False),
     "span": ("--span", float, 0, None, True),
+    "retries": ("--retries", int, 0, 100, False),
 }
 
 

@@ -51,6 +51,7 @@ def _argv(demo, tmp_path, command):
                      str(tmp_path / "eval")],
         "reproduce": ["reproduce", "figure7", "--out", str(tmp_path / "fig")],
         "demo": ["demo", "--out", str(tmp_path / "demo")],
+        "fleet": ["fleet", str(tmp_path / "flights"), "--calibration", cal, "--out", str(tmp_path / "fleet")],
     }[command]
 
 
@@ -62,7 +63,7 @@ BAD = [
     ("simulate", "--seed", "-1"), ("signatures", "--seed", "-1"), ("signatures", "--span", "0"),
     ("signatures", "--span", "-10"), ("signatures", "--span", "nan"), ("evaluate", "--seeds", "0"),
     ("evaluate", "--jobs", "0"), ("evaluate", "--calibration-flights", "-1"), ("reproduce", "--seed", "-1"),
-    ("demo", "--seed", "-1"),
+    ("demo", "--seed", "-1"), ("fleet", "--retries", "-1"), ("fleet", "--baseline", "1"),
 ]
 
 

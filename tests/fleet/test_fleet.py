@@ -256,3 +256,15 @@ def test_a_fleet_command_killed_mid_run_resumes_to_the_results_of_an_uninterrupt
     assert resumed.skipped == stored and resumed.done == 24 - stored and resumed.failures == []
     assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
     assert record_files(out) == record_files(ref)  # a temporary a kill mid-write leaves is a dot-file: ignored
+
+
+def test_the_records_read_as_one_dataset_partitioned_by_engine(reference_run):
+    import pyarrow.dataset as ds
+
+    _, out = reference_run
+    table = ds.dataset(out / "records", format="parquet", partitioning="hive").to_table().to_pandas()
+    per_file = {name: pd.read_parquet(out / "records" / name) for name in record_files(out)}
+    assert len(table) == sum(len(f) for f in per_file.values())
+    engines = table.groupby("recording")["engine"].unique()
+    assert all(list(engines[f.split("/")[1][:-len(".parquet")]]) == [f.split("/")[0][len("engine="):]]
+               for f in per_file)

@@ -1,249 +1,35 @@
 """Batch least-squares ARX estimation (paper, eq. 2; ALGORITHM.md sections 2 and 3.4).
 
 The regressor rows of eq. (2) are built per block with ``ArxOrders.design`` and stacked,
-so a row never straddles a block boundary. The least-squares problem is solved through
-a QR factorisation of the column-equilibrated augmented matrix ``[Phi, y]`` (never the
-normal equations, whose condition number is the square of Phi's), followed by an SVD of
-the small triangular factor, which gives the numerical rank, the solution and
-``(Phi'Phi)^-1`` at once.
+so a row never straddles a block boundary, and solved by the core's one least-squares
+implementation (``loopwatch.least_squares``: QR of the column-equilibrated ``[Phi, y]``
+and an SVD of its triangle). The tracker refits every monitoring window; its batched
+twin ``update_many`` fits every window of a span at once (``batch_windows``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
-import scipy.linalg
-import scipy.ndimage
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.least_squares import RANK_RCOND, least_squares, pooled_design
+from loopwatch.plugins.estimators.batch_windows import ModelStack, sliding_block_sums, windows_least_squares
+from loopwatch.plugins.estimators.window_fit import (
+    check_blocks,
+    constant_signals,
+    non_finite_message,
+    without_inputs,
+)
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
-__all__ = ["BatchArxEstimator", "BatchArxTracker", "ModelStack", "pooled_design", "sliding_block_sums", "windows_least_squares"]
-
-
-# ----------------------------------------------------------------------------- helpers
-
-
-def _check_blocks(blocks: Sequence[SignalBlock], orders: ArxOrders | None) -> tuple[str, ...]:
-    """Common input names of the blocks; DataError naming the block at fault."""
-    if isinstance(blocks, SignalBlock):
-        blocks = [blocks]
-    if len(blocks) == 0:
-        raise DataError("no signal block given: nothing to estimate from")
-    names = tuple(blocks[0].input_names)
-    for i, block in enumerate(blocks):
-        if tuple(block.input_names) != names:
-            raise DataError(
-                f"block {i} ({block.recording!r} at {block.start}) has inputs {tuple(block.input_names)}, "
-                f"block 0 has {names}: every block must have the same inputs in the same order"
-            )
-        if not (np.all(np.isfinite(block.y)) and np.all(np.isfinite(block.x))):
-            raise DataError(_non_finite_message(block, i))
-    if orders is not None and orders.k != len(names):
-        raise DataError(
-            f"orders {orders} describe {orders.k} input(s) but the blocks have {len(names)}: {names}"
-        )
-    return names
-
-
-def _non_finite_message(block: SignalBlock, i: int) -> str:
-    bad = [] if np.all(np.isfinite(block.y)) else ["the output y"]
-    bad += [f"input {name!r}" for j, name in enumerate(block.input_names) if not np.all(np.isfinite(block.x[:, j]))]
-    return (
-        f"block {i} ({block.recording!r} at {block.start}) has non-finite values in {', '.join(bad)}; "
-        "blocks handed to an estimator must be gap-free and finite"
-    )
-
-
-def pooled_design(blocks: Sequence[SignalBlock], orders: ArxOrders) -> tuple[np.ndarray, np.ndarray]:
-    """(Phi, target) of eq. (2) stacked over blocks; rows never cross a block boundary."""
-    designs = [orders.design(block.y, block.x) for block in blocks]
-    if len(designs) == 1:
-        return designs[0].phi, designs[0].target
-    return (
-        np.concatenate([dsg.phi for dsg in designs], axis=0),
-        np.concatenate([dsg.target for dsg in designs]),
-    )
-
-
-def _source_label(orders: ArxOrders, input_names: Sequence[str], source: int) -> str:
-    return "the output (AR part)" if source == 0 else f"input {input_names[source - 1]!r}"
-
-
-def _rank_deficiency_message(
-    phi: np.ndarray, scaled: np.ndarray, orders: ArxOrders, input_names: Sequence[str],
-    rcond: float, blocks: Sequence[SignalBlock] | None,
-) -> str:
-    """Name the columns a pivoted QR puts beyond the numerical rank, in domain terms."""
-    names = orders.parameter_names(input_names)
-    sources, _ = orders._columns()  # (source per theta entry: 0 = y, j = x_j)
-    _, r, piv = scipy.linalg.qr(scaled, mode="economic", pivoting=True)
-    diag = np.abs(np.diag(r))
-    rank = int(np.sum(diag > rcond * max(diag[0], np.finfo(float).tiny))) if diag.size else 0
-    independent, dependent = piv[:rank], piv[rank:]
-    problems = []
-    for col in dependent:
-        src = int(sources[col])
-        if rank:
-            coef, *_ = np.linalg.lstsq(scaled[:, independent], scaled[:, col], rcond=None)
-            big = np.abs(coef) > 1e-6 * max(np.max(np.abs(coef)), np.finfo(float).tiny)
-            partners = [int(c) for c in independent[big]]
-        else:
-            partners = []
-        constant = _source_is_constant(src, blocks) or not np.any(phi[:, col])
-        others = ", ".join(
-            _source_label(orders, input_names, s).replace("input ", "")
-            for s in sorted({int(sources[c]) for c in partners} - {src})
-        )
-        what = _source_label(orders, input_names, src)
-        if constant and others:
-            desc = f"{what} is constant or collinear with {others} in this regime"
-        elif constant:
-            desc = f"{what} is constant in this regime"
-        elif others:
-            desc = f"{what} is collinear with {others} in this regime"
-        else:
-            desc = f"{what} has collinear lags in this regime"
-        cols = ", ".join(names[c] for c in [int(col)] + partners)
-        problems.append(f"{desc} (columns {cols})")
-    return (
-        f"rank-deficient regressors for orders {orders} (numerical rank {rank} < d = {orders.d}, "
-        f"rcond = {rcond:g}): " + "; ".join(dict.fromkeys(problems))
-        + ". Drop the input from this regime (rank 0) or lower its rank."
-    )
-
-
-def _source_is_constant(source: int, blocks: Sequence[SignalBlock] | None) -> bool:
-    if not blocks:
-        return False
-    values = [block.y if source == 0 else block.x[:, source - 1] for block in blocks]
-    joined = np.concatenate(values)
-    if joined.size == 0:
-        return False
-    scale = max(float(np.max(np.abs(joined))), 1.0)
-    return float(np.ptp(joined)) <= 1e-12 * scale
-
-
-_geqrf = scipy.linalg.get_lapack_funcs("geqrf", dtype=np.float64)
-
-
-# ----------------------------------------------------------------------------- constant signals in a window
-
-# A signal counts as constant in a window when the samples its regressor columns read
-# vary by at most CONSTANT_RTOL x (their largest magnitude + the signal's calibration
-# standard deviation). See BatchArxEstimator for why 1e-9.
-CONSTANT_RTOL = 1e-9
-
-
-def _is_constant_range(high, low, scale, rtol: float = CONSTANT_RTOL):
-    """The constancy test on a signal's extrema: high - low <= rtol (max(|high|, |low|) + scale).
-
-    Scalars or arrays (one entry per window); the one rule of ``constant_signals`` and of
-    the batched pre-filter ``_maybe_constant`` (which passes a looser ``rtol``).
-    """
-    return high - low <= rtol * (np.maximum(np.abs(high), np.abs(low)) + scale)
-
-
-def regressor_spans(orders: ArxOrders, n: int) -> list[tuple[int, int] | None]:
-    """Sample ranges [a, b) of y, x_1..x_k read by the design rows of an n-sample window.
-
-    The rows are the targets t = max_lag..n-1 (``ArxOrders.design``): y is read on
-    [max_lag - r0, n) (AR columns and target), a present input x_j on
-    [max_lag - n_j - r_j + 1, n - n_j) (its taps x_j(t - n_j - i), i < r_j); None for an
-    absent input (r_j = 0) or a window with no row.
-    """
-    lag = orders.max_lag
-    if n <= lag:
-        return [None] * (1 + orders.k)
-    spans: list[tuple[int, int] | None] = [(lag - orders.r0, n)]
-    for r, delay in zip(orders.rb, orders.delays):
-        spans.append((lag - delay - r + 1, n - delay) if r > 0 else None)
-    return spans
-
-
-def constant_signals(y: np.ndarray, x: np.ndarray, orders: ArxOrders, scales: np.ndarray | None
-                     ) -> tuple[bool, tuple[int, ...]]:
-    """(output constant, indices of the present inputs constant) over a window's regressor samples.
-
-    Constant: max - min <= CONSTANT_RTOL x (max |value| + scale) on the samples of
-    ``regressor_spans``; ``scales`` (1 + k,) are the calibration standard deviations of
-    y, x_1..x_k (None: 0, the window's own magnitude only).
-    """
-    spans = regressor_spans(orders, y.shape[0])
-    signals = [y] + [x[:, j] for j in range(orders.k)]
-    flags = []
-    for i, (span, values) in enumerate(zip(spans, signals)):
-        if span is None:
-            flags.append(False)
-            continue
-        part = values[span[0]: span[1]]
-        high, low = float(np.max(part)), float(np.min(part))
-        scale = 0.0 if scales is None else float(scales[i])
-        flags.append(bool(_is_constant_range(high, low, scale)))
-    return flags[0], tuple(j for j in range(orders.k) if flags[1 + j])
-
-
-def _without_inputs(orders: ArxOrders, dropped: Sequence[int]) -> tuple[ArxOrders, np.ndarray]:
-    """(orders with r_j = 0 for the dropped inputs, theta entries kept) -- same delays."""
-    rb = tuple(0 if j in dropped else r for j, r in enumerate(orders.rb))
-    sources, _ = orders._columns()
-    keep = np.array([c for c, src in enumerate(sources.tolist()) if src - 1 not in dropped], dtype=np.intp)
-    return ArxOrders(orders.r0, rb, orders.delays), keep
-
-
-def _least_squares(
-    phi: np.ndarray, target: np.ndarray, orders: ArxOrders, input_names: Sequence[str],
-    rcond: float, min_rows: int, blocks: Sequence[SignalBlock] | None, n_samples_given: int,
-) -> ArxModel:
-    """theta = argmin ||target - Phi theta||^2 (eq. 2), with MSE and covariance.
-
-    QR of [Phi C^-1, y] (C = column norms, equilibration so ``rcond`` is scale-free):
-    R = [[R11, z], [0, rho]]; the SVD R11 = U S V' gives the rank (S_i > rcond S_0),
-    theta = C^-1 V S^-1 U' z and (Phi'Phi)^-1 = C^-1 V S^-2 V' C^-1.
-    """
-    m, d = phi.shape
-    needed = max(d + 1, min_rows * d)
-    if m < needed:
-        raise EstimationError(
-            f"too few samples for orders {orders} (d = {d} parameters, max_lag = {orders.max_lag}): "
-            f"{m} regressor rows from {n_samples_given} samples, need at least {needed} rows "
-            f"(about {needed + orders.max_lag} samples in one block)"
-        )
-    if d == 0:
-        mse = float(np.mean(target**2))
-        return ArxModel(orders, np.zeros(0), mse, tuple(input_names), n_samples=m, covariance=np.zeros((0, 0)))
-    norms = np.sqrt(np.einsum("ij,ij->j", phi, phi))
-    if np.any(norms == 0.0):
-        raise EstimationError(_rank_deficiency_message(phi, phi, orders, input_names, rcond, blocks))
-    # Fortran-ordered augmented matrix and LAPACK geqrf directly: scipy.linalg.qr would
-    # copy a C-ordered array and query the workspace size on every call (x2-3 slower).
-    augmented = np.empty((m, d + 1), order="F")
-    np.divide(phi, norms, out=augmented[:, :d])
-    augmented[:, d] = target
-    factored, _tau, _work, info = _geqrf(augmented, lwork=64 * (d + 1), overwrite_a=True)
-    if info != 0:  # pragma: no cover - LAPACK argument error, a bug here
-        raise EstimationError(f"QR factorisation failed (LAPACK geqrf info = {info}) for orders {orders}")
-    r = np.triu(factored[: d + 1])
-    u, s, vt = np.linalg.svd(r[:d, :d])
-    if s[-1] <= rcond * s[0]:
-        raise EstimationError(_rank_deficiency_message(phi, phi / norms, orders, input_names, rcond, blocks))
-    v_over_s = vt.T / s
-    theta = (v_over_s @ (u.T @ r[:d, d])) / norms
-    residual = target - phi @ theta
-    # Eq. (11) uses the MSE: divide by m (the maximum-likelihood variance). The unbiased
-    # estimate would divide by m - d; for m >= 5 d the two differ by < 20 %, and the
-    # loss ratio e0 = MSE / MSE0 (eq. 4) compares windows fitted the same way.
-    mse = float(residual @ residual) / m
-    covariance = mse * ((v_over_s @ v_over_s.T) / np.outer(norms, norms))
-    return ArxModel(orders, theta, mse, tuple(input_names), n_samples=m, covariance=covariance)
-
-
-# ----------------------------------------------------------------------------- stages
+__all__ = ["BatchArxEstimator", "BatchArxTracker", "ModelStack", "pooled_design", "sliding_block_sums",
+           "windows_least_squares"]
 
 
 class BatchArxEstimator(StageBase):
@@ -294,7 +80,7 @@ class BatchArxEstimator(StageBase):
     stage_kind = "estimator"
     stage_name = "batch-arx"
 
-    def __init__(self, rcond: float = 1e-10, min_rows_per_parameter: int = 5):
+    def __init__(self, rcond: float = RANK_RCOND, min_rows_per_parameter: int = 5):
         self.rcond = rcond
         self.min_rows_per_parameter = min_rows_per_parameter
 
@@ -311,9 +97,9 @@ class BatchArxEstimator(StageBase):
             raise TypeError(f"orders must be an ArxOrders, got {type(orders).__name__}")
         if isinstance(blocks, SignalBlock):
             blocks = [blocks]
-        names = _check_blocks(blocks, orders)
+        names = check_blocks(blocks, orders)
         phi, target = pooled_design(blocks, orders)
-        return _least_squares(
+        return least_squares(
             phi, target, orders, names, float(self.rcond), int(self.min_rows_per_parameter),
             blocks, sum(len(b) for b in blocks),
         )
@@ -323,7 +109,7 @@ class BatchArxEstimator(StageBase):
         the pooled (normalised) calibration blocks, the scale of the window constancy test."""
         if isinstance(blocks, SignalBlock):
             blocks = [blocks]
-        _check_blocks(blocks, reference.orders)
+        check_blocks(blocks, reference.orders)
         pooled = np.concatenate([np.column_stack([b.y, b.x]) for b in blocks])
         self.signal_scale_ = np.std(pooled, axis=0) if pooled.shape[0] else np.zeros(1 + reference.orders.k)
         return self
@@ -357,7 +143,7 @@ class BatchArxTracker:
                 f"window has inputs {tuple(window.input_names)}, the reference model has {self._names}"
             )
         if not (np.all(np.isfinite(window.y)) and np.all(np.isfinite(window.x))):
-            raise DataError(_non_finite_message(window, 0))
+            raise DataError(non_finite_message(window, 0))
         orders = self._orders
         design = orders.design(window.y, window.x)
         rcond, min_rows = float(self.estimator.rcond), int(self.estimator.min_rows_per_parameter)
@@ -368,7 +154,7 @@ class BatchArxTracker:
                 f"the output is constant in this window ({len(window)} samples): nothing to identify"
             )
         if not dropped:
-            return _least_squares(design.phi, design.target, orders, self._names, rcond, min_rows, [window],
+            return least_squares(design.phi, design.target, orders, self._names, rcond, min_rows, [window],
                                   len(window))
         present = [j for j, r in enumerate(orders.rb) if r > 0]
         names = [self._names[j] for j in dropped]
@@ -377,8 +163,8 @@ class BatchArxTracker:
                 f"every input of the model is constant in this window ({', '.join(names)}): nothing to identify"
             )
         # Input j frozen: b_j fixed at 0, its columns left out; same rows as the full design.
-        reduced, keep = _without_inputs(orders, dropped)
-        part = _least_squares(np.ascontiguousarray(design.phi[:, keep]), design.target, reduced, self._names,
+        reduced, keep = without_inputs(orders, dropped)
+        part = least_squares(np.ascontiguousarray(design.phi[:, keep]), design.target, reduced, self._names,
                               rcond, min_rows, [window], len(window))
         theta = np.zeros(orders.d)
         theta[keep] = part.theta
@@ -386,6 +172,22 @@ class BatchArxTracker:
         covariance[np.ix_(keep, keep)] = part.covariance
         return ArxModel(orders, theta, part.noise_variance, self._names, n_samples=part.n_samples,
                         covariance=covariance, dropped_inputs=tuple(names))
+
+    def update_many(self, block: SignalBlock, window: int, hop: int, first_end: int,
+                    offsets: np.ndarray | None = None) -> ModelStack:
+        """Local models of every window [e - window, e), e = first_end + j hop <= len(block), at once.
+
+        The batched twin of ``update`` (``loopwatch.stages.BatchedTracker``): same models
+        as ``update`` on each window (theta within 1e-8 relative, see
+        ``batch_windows._FastWindows``); a window ``update`` would refuse has its
+        EstimationError in ``stack.errors``. Cost ~ len(block) d^2 + W d^3 instead of
+        W (window d^2).
+        """
+        if tuple(block.input_names) != self._names:
+            raise DataError(f"block has inputs {tuple(block.input_names)}, the reference model has {self._names}")
+        if not (np.all(np.isfinite(block.y)) and np.all(np.isfinite(block.x))):
+            raise DataError(non_finite_message(block, 0))
+        return windows_least_squares(self, block, window, hop, first_end, offsets)
 
     def reset(self) -> None:
         """Nothing to forget: every update is an independent fit."""
@@ -400,631 +202,3 @@ class BatchArxTracker:
 @hookimpl
 def loopwatch_register_stages():
     return [BatchArxEstimator]
-
-
-# ----------------------------------------------------------------------------- fast sliding windows
-
-
-class ModelStack(Sequence):
-    """Local models of consecutive windows, stacked: ``thetas`` (W, d), ``noise_variances`` (W,).
-
-    A read-only sequence of ArxModel (built lazily by ``stack[i]``), so any consumer of
-    a list of models accepts it; batched indicators read the arrays directly.
-    ``window_mse`` (W,) is each model's one-step prediction MSE on its own window's rows
-    (for least squares: the residual MSE, what ``model.mse(window)`` recomputes), or None.
-    ``errors`` maps a window index to the EstimationError of a window with no model
-    (its entry in ``thetas`` is NaN); ``indices`` are the windows that have a model.
-    ``dropped`` (W, k) bool: input j was left out of window i's fit (the model's
-    ``dropped_inputs``; its b_j entries in ``thetas`` are 0).
-    """
-
-    def __init__(self, orders: ArxOrders, input_names: tuple[str, ...], thetas: np.ndarray,
-                 noise_variances: np.ndarray, n_samples: np.ndarray, covariances: Any = None,
-                 window_mse: np.ndarray | None = None, errors: dict[int, EstimationError] | None = None,
-                 exact: dict[int, ArxModel] | None = None, dropped: np.ndarray | None = None):
-        self.orders = orders
-        self.input_names = tuple(input_names)
-        self.thetas = thetas
-        self.noise_variances = noise_variances
-        self.n_samples = n_samples
-        self._covariances = covariances  # callable i -> (d, d), or None
-        self.window_mse = window_mse
-        self.errors = errors if errors is not None else {}
-        self._exact = exact if exact is not None else {}
-        self.dropped = dropped if dropped is not None else np.zeros((thetas.shape[0], orders.k), dtype=bool)
-
-    def __len__(self) -> int:
-        return self.thetas.shape[0]
-
-    def __getitem__(self, i):  # type: ignore[override]
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        if i < 0:
-            i += len(self)
-        if i in self.errors:
-            raise self.errors[i]
-        if i in self._exact:
-            return self._exact[i]
-        cov = None if self._covariances is None else self._covariances(i)
-        return ArxModel(self.orders, self.thetas[i], float(self.noise_variances[i]), self.input_names,
-                        n_samples=int(self.n_samples[i]), covariance=cov)
-
-    @property
-    def indices(self) -> np.ndarray:
-        return np.array([i for i in range(len(self)) if i not in self.errors], dtype=np.intp)
-
-    @classmethod
-    def from_models(cls, models: Sequence[ArxModel]) -> "ModelStack":
-        """Stack models of the same orders (e.g. a recursive tracker's per-window models)."""
-        first = models[0]
-        names = tuple(first.input_names)
-        dropped = np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool)
-        return cls(first.orders, names, np.stack([m.theta for m in models]),
-                   np.array([m.noise_variance for m in models], float),
-                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)),
-                   dropped=dropped.reshape(len(models), len(names)))
-
-
-def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0,
-                       prefix_blocks: np.ndarray | None = None) -> np.ndarray:
-    """sum(blocks[s : s + q]) for each s in ``starts``, without long running sums.
-
-    Blocks are grouped in chunks of q; a window of q consecutive blocks spans at most
-    two chunks, so its sum is a suffix sum of one chunk plus a prefix sum of the next:
-    every value is a sum of at most q terms (no prefix-sum differences, hence no
-    cancellation however long the recording; van Herk / Gil-Werman scheme).
-
-    ``first_block``: index of ``blocks[0]`` on an absolute block grid (e.g. the
-    recording's hop blocks). Chunks start at absolute multiples of q (the stack is
-    padded at the front with ``first_block % q`` zero blocks; x + 0 == x exactly), so
-    a window's sum is the same floating-point number whichever stack it is taken from:
-    it depends only on its own blocks and its absolute position (bitwise reproducible).
-
-    ``prefix_blocks`` (same shape as ``blocks``), optional: a window's sum is then the
-    suffix part from ``blocks`` plus the prefix part from ``prefix_blocks`` (two
-    versions of each block, e.g. taken about two different anchors).
-    """
-    lead = int(first_block) % q
-    suffix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
-    flat[lead: lead + blocks.shape[0]] = blocks
-    prefix = None
-    if prefix_blocks is not None:
-        prefix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
-        flat[lead: lead + blocks.shape[0]] = prefix_blocks
-    return _chunk_window_sums(suffix, prefix, q, np.asarray(starts, dtype=np.intp) + lead)
-
-
-def _chunk_grid(n: int, q: int, lead: int, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Zeros (n_chunks, q, *tail) for n blocks after ``lead`` padding blocks, and its flat view."""
-    n_chunks = -(-(lead + n) // q)
-    grid = np.zeros((n_chunks, q) + tuple(tail))
-    return grid, grid.reshape((n_chunks * q,) + tuple(tail))
-
-
-def _chunk_window_sums(suffix: np.ndarray, prefix: np.ndarray | None, q: int, starts: np.ndarray) -> np.ndarray:
-    """Window sums from chunked blocks (``_chunk_grid``; consumed: the cumulative sums are in place).
-
-    ``starts``: window starts on the padded grid. ``prefix`` None: the prefix part from
-    ``suffix``'s blocks.
-    """
-    # sequential sums: each entry's order is fixed
-    prefix = np.cumsum(suffix, axis=1) if prefix is None else np.cumsum(prefix, axis=1, out=prefix)
-    # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
-    # Computed as a reversed cumulative sum (no subtraction).
-    rev = suffix[:, ::-1]
-    np.cumsum(rev, axis=1, out=rev)
-    prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
-    tail = suffix.shape[2:]
-    flat_p = prefix.reshape((-1,) + tail)
-    flat_s = suffix.reshape((-1,) + tail)
-    if starts.size and np.all(np.diff(starts) == 1):
-        a, w = int(starts[0]), starts.size
-        return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
-    return flat_s[starts] + flat_p[starts + q - 1]
-
-
-def _row_sums(rows: np.ndarray) -> np.ndarray:
-    """rows (B, r, c) -> (B, c): sum over r in a fixed sequential order (bitwise the same
-    for a block whatever stack it is in; numpy's reductions may pick their order by shape)."""
-    out = rows[:, 0].copy()
-    for i in range(1, rows.shape[1]):
-        out += rows[:, i]
-    return out
-
-
-def _rows_gram(a: np.ndarray) -> np.ndarray:
-    """a (..., r, c) -> (..., c, c) = a' a per leading index."""
-    return np.matmul(np.swapaxes(a, -1, -2), a)
-
-
-class _FastWindows:
-    """Normal-equation fits of sliding windows from hop-block Gram matrices (eq. 2).
-
-    The fits are made in the lag-difference parametrisation (``_lag_differences``),
-    which has the same least-squares residuals and far better conditioned normal
-    equations for smooth signals (on the reference workload's plateau transitions,
-    cond 7e7 -> 4e5 and y'y / RSS 1.5e6 -> 28). The fast answer is taken when, with
-    C = L L' the equilibrated Gram matrix of the differenced regressors and
-    kappa = ||C||_F ||L^-1||_F^2 >= cond_2(C) (lambda_max <= ||C||_F,
-    ||C^-1||_2 <= trace(C^-1) = ||L^-1||_F^2):
-
-    - kappa <= ``max_condition``: the relative error of theta (to its largest entry)
-      is ~ kappa eps <= 2e-9;
-    - kappa t't / RSS <= ``max_rss_loss`` (t the differenced target; RSS = t't - b'C^-1 b
-      loses digits both to the cancellation t't / RSS and to the solve, kappa):
-      relative error of the RSS <= ~ 1e9 eps = 2e-7 as a bound, 1e-8 as measured (the
-      bound held with a factor 13 to spare over 2,000 windows of the reference workload);
-    - with per-window offsets (the centring identity on anchored Gram matrices), both
-      figures are multiplied by the identity's own loss, max_i G_ii / Gc_ii (anchored over
-      centred sum of squares of column i).
-
-    Otherwise the window is refitted by the exact QR path ``_least_squares`` (same
-    model or same EstimationError as ``update``).
-    """
-
-    max_condition = 1e7
-    max_rss_loss = 1e9
-    batch_groups = 4  # window groups (q windows each) per vectorised batch: arrays stay in cache
-
-
-def _lag_differences(orders: ArxOrders) -> tuple[np.ndarray, bool]:
-    """(level (d + 1,) bool, difference_target) of the lag-difference parametrisation.
-
-    Within each signal's run of consecutive lags (columns c_1..c_r of eq. 2) the
-    regressors u_1 = c_1, u_l = c_l - c_(l-1) span the same space, and when the model
-    has an AR part (r0 >= 1, c_1 = y(t - 1)) the target is y(t) - y(t - 1): the residuals
-    are those of eq. (2) exactly, with theta_i = theta'_i - theta'_(i+1) within a run
-    (theta'_r for the last lag) and the first AR coefficient + 1. ``level`` marks the
-    columns that keep the signal's offset (u_1 per signal, and the target when it is
-    not differenced): the only ones a per-window centring changes.
-    """
-    sources, _ = orders._columns()
-    level = np.ones(orders.d + 1, dtype=bool)
-    level[1: orders.d] = sources[1:] != sources[:-1]
-    difference_target = orders.r0 >= 1
-    level[orders.d] = not difference_target
-    return level, difference_target
-
-
-def _differenced_rows(orders: ArxOrders, block: SignalBlock, a: int, b: int, level: np.ndarray,
-                      difference_target: bool, aug: np.ndarray) -> None:
-    """Rows [u, t] of eq. (2) on samples [a, b) in the lag-difference parametrisation, into ``aug``.
-
-    Column by column from shifted slices of the signals (the same numbers as
-    ``orders.design`` then differences of its columns, without the gather).
-    """
-    sources, lags = orders._columns()
-    lag = orders.max_lag
-    signals = [block.y] + [block.x[:, j] for j in range(block.x.shape[1])]
-    for col, (src, l) in enumerate(zip(sources, lags)):
-        s = signals[src]
-        current = s[a + lag - l: b - l]  # c_l = signal(t - l)
-        if level[col]:
-            aug[:, col] = current
-        else:
-            np.subtract(current, s[a + lag - l + 1: b - l + 1], out=aug[:, col])  # c_l - c_(l-1)
-    target = block.y[a + lag: b]
-    if difference_target:
-        np.subtract(target, block.y[a + lag - 1: b - 1], out=aug[:, orders.d])
-    else:
-        aug[:, orders.d] = target
-
-
-def windows_least_squares(
-    tracker: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,
-    offsets: np.ndarray | None = None,
-) -> ModelStack:
-    """Least-squares fits of the windows [e - window, e), e = first_end, first_end + hop, ... <= len(block).
-
-    ``offsets`` (W, 1 + k), optional: window w's signals are (y, x) - offsets[w] (a
-    normaliser that centres each window), applied through the Gram identity
-    sum (phi - c)(phi - c)' = G - c s' - s c' + m c c' (s = column sums, m = rows) on
-    Gram matrices of the signals minus an anchor inside the window (see
-    ``_normal_fits``), so that the identity cancels few digits however large the
-    signals' offsets are.
-    """
-    orders, names = tracker._orders, tracker._names
-    est = tracker.estimator
-    min_rows = int(est.min_rows_per_parameter)  # rcond applies in the exact QR refit (tracker.update)
-    n = len(block)
-    ends = np.arange(first_end, n + 1, hop, dtype=np.intp)
-    n_win = ends.shape[0]
-    d, lag = orders.d, orders.max_lag
-    m = window - lag  # rows per window
-    thetas = np.full((n_win, d), np.nan)
-    nv = np.full(n_win, np.nan)
-    wmse = np.full(n_win, np.nan)
-    errors: dict[int, EstimationError] = {}
-    exact: dict[int, ArxModel] = {}
-    stack = ModelStack(orders, names, thetas, nv, np.full(n_win, max(m, 0)), None, wmse, errors, exact)
-    if n_win == 0:
-        return stack
-    starts = ends - window
-
-    def window_block(i: int) -> SignalBlock:
-        w = block.slice(int(starts[i]), int(ends[i]))
-        if offsets is not None:
-            w = w.replace(y=w.y - offsets[i, 0], x=w.x - offsets[i, 1:])
-        return w
-
-    def exact_fit(i: int) -> None:
-        try:
-            model = tracker.update(window_block(i), window)
-        except EstimationError as exc:
-            errors[i] = exc
-            return
-        exact[i] = model
-        thetas[i] = model.theta
-        nv[i] = model.noise_variance
-        wmse[i] = model.noise_variance
-        stack.dropped[i] = [name in model.dropped_inputs for name in names]
-
-    if d == 0 or m < max(d + 1, min_rows * d) or lag >= window or hop > m or hop < 4:
-        for i in range(n_win):
-            exact_fit(i)
-        return stack
-    # Windows where a signal may be constant go to update (which drops the input or
-    # refuses the window): the normal equations would not see a constant column.
-    held = _maybe_constant(tracker, block, starts, window, hop, offsets)
-    sources, _ = orders._columns()
-    cols = np.concatenate([sources, [0]])  # signal of each augmented column (target = y)
-    level, difference_target = _lag_differences(orders)
-    q, rem = m // hop, m % hop
-    # Absolute hop-block index of every window start (starts are hop apart, so they all lie
-    # on one block grid): chunks of sliding_block_sums are anchored on it.
-    first_block = (int(block.start) + int(starts[0])) // hop
-    phase = (int(block.start) + int(starts[0])) % hop
-    diff = np.flatnonzero(~level[:d])
-    anchors = c = None
-    if offsets is not None:
-        # Anchor of the absolute chunk group g (windows whose start block is in
-        # [g q, (g + 1) q)): the sample where the group's last window starts, inside every
-        # window of the group (a fixed absolute sample, whatever the call's span). Groups
-        # with no window here (the one before the first, the one after the last) are
-        # never read through their anchor: 0. Difference columns carry no offset.
-        g0 = first_block // q - 1
-        n_groups = (first_block + n_win - 1 + q - 1) // q - g0 + 1
-        anchors = np.zeros((n_groups, d + 1))
-        for g in range(n_groups):
-            t = ((g0 + g + 1) * q - 1) * hop + phase - int(block.start)
-            if 0 <= t < n:
-                sample = np.concatenate([[block.y[t]], block.x[t]])
-                anchors[g] = sample[cols] * level
-        c = np.asarray(offsets, float)[:, cols] * level
-    # Windows in batches of whole groups (absolute, so a window's batch-mates never change
-    # its numbers: every step is per window or per absolute chunk).
-    group_of = (first_block + np.arange(n_win)) // q
-    per_batch = _FastWindows.batch_groups
-    cuts = np.flatnonzero(np.diff(group_of // per_batch)) + 1
-    ok = np.zeros(n_win, dtype=bool)
-    batches = np.split(np.arange(n_win), cuts)
-    kept: list[tuple[np.ndarray, np.ndarray]] = []  # per batch (cmat, norms), for covariances on demand
-    for idx in batches:
-        a = int(starts[idx[0]])
-        n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
-        rows = np.zeros((n_blocks * hop, d + 1))
-        b = min(n, a + lag + n_blocks * hop)
-        _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
-        fb = first_block + int(idx[0])
-        part_anchors = None
-        if anchors is not None:
-            part_anchors = anchors[fb // q - first_block // q:]
-        theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
-                                                   None if c is None else c[idx], part_anchors)
-        good &= ~held[idx]  # fitted by update instead (see above)
-        # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
-        theta = theta_p.copy()
-        theta[:, diff - 1] -= theta_p[:, diff]
-        if difference_target:
-            theta[:, 0] += 1.0
-        thetas[idx[good]] = theta[good]
-        nv[idx[good]] = rss[good] / m
-        ok[idx] = good
-        kept.append((cm, nrm))
-    wmse[ok] = nv[ok]
-    transform = np.eye(d)
-    transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
-
-    firsts = np.array([int(idx[0]) for idx in batches])
-
-    def covariance(i: int) -> np.ndarray:
-        k = int(np.searchsorted(firsts, i, side="right")) - 1
-        cm, nrm = kept[k][0][i - firsts[k]], kept[k][1][i - firsts[k]]
-        cinv = np.linalg.inv(cm)  # on demand: the fits themselves need no inverse
-        return transform @ (nv[i] * cinv / np.outer(nrm, nrm)) @ transform.T
-
-    stack._covariances = covariance
-    for i in np.flatnonzero(~ok):
-        exact_fit(int(i))
-    return stack
-
-
-def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.ndarray, window: int, hop: int,
-                    offsets: np.ndarray | None) -> np.ndarray:
-    """(W,) bool: windows where ``constant_signals`` might find a constant signal.
-
-    The same test on the raw block samples, with a tolerance 1000 x looser and the
-    magnitude taken about the window's offset, on the whole hop blocks inside each
-    window's regressor samples (extrema per hop block, then sliding over q blocks): a
-    part of a constant range is constant and subtracting an offset moves max - min by
-    a few ulps at most, so it never misses a window ``update`` would find constant (it
-    may flag a few more, which ``update`` then fits exactly); and it flags a window from
-    its own samples only, so the choice does not depend on the call's other windows.
-    """
-    orders = tracker._orders
-    scales = tracker._scales
-    signals = [block.y] + [block.x[:, j] for j in range(orders.k)]
-    n_win = starts.shape[0]
-    held = np.zeros(n_win, dtype=bool)
-    for i, (span, values) in enumerate(zip(regressor_spans(orders, window), signals)):
-        if span is None:
-            continue
-        q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
-        base = int(starts[0]) + span[0]
-        blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
-        at = np.arange(n_win) + q // 2
-        high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
-        low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
-        if offsets is not None:
-            high, low = high - offsets[:, i], low - offsets[:, i]
-        scale = 0.0 if scales is None else float(scales[i])
-        held |= _is_constant_range(high, low, scale, 1e3 * CONSTANT_RTOL)
-    return held
-
-
-def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,
-                 c: np.ndarray | None, anchors: np.ndarray | None) -> tuple[np.ndarray, ...]:
-    """Normal-equation fits of consecutive windows from their hop blocks of rows (n_blocks, hop, d + 1).
-
-    Window i = blocks i .. i + q - 1 + the first ``rem`` rows of block i + q (so
-    n_blocks = W - 1 + q + (rem > 0)). ``first_block``: absolute block index of block 0
-    (chunks of the sliding sums are anchored on it). ``c`` (W, d + 1): per-window
-    column offsets, applied through the Gram identity. ``anchors`` (G, d + 1), with
-    ``c``: column anchors of the absolute chunk groups g0 = first_block // q - 1, g0 + 1,
-    ...; the rows of a window of group g are taken minus anchors[g - g0] before any
-    product, so the identity only removes c - anchor (small: the anchor is a sample of
-    the window). A window spans the suffix of its group's chunk and the prefix of the
-    next: each block has two Gram matrices, one on its own chunk's anchor (suffix role)
-    and one on the previous chunk's (prefix role). Every per-window step is a per-slice
-    BLAS / LAPACK call, an einsum within a slice or an elementwise / last-axis operation
-    (or, with numba, ``_solve_windows_loop``): a window's result is the same
-    floating-point number whichever windows share the call. Returns (theta', rss, norms,
-    cmat, ok) in the lag-difference parametrisation: ``cmat`` the equilibrated Gram
-    matrices (for covariances on demand), ``ok`` the windows passing the checks of
-    ``_FastWindows``.
-    """
-    n_blocks = rows.shape[0]
-    n_win = n_blocks - q + 1 - (1 if rem else 0)
-    n_full = n_win - 1 + q
-    lead = first_block % q
-    rel = np.arange(n_win)
-    tail = rows[q: q + n_win, :rem] if rem else None
-    full = rows[:n_full]
-    amplification = None
-
-    def gram_grid(values: np.ndarray) -> np.ndarray:
-        grid, flat = _chunk_grid(n_full, q, lead, (d + 1, d + 1))
-        np.matmul(np.swapaxes(values, 1, 2), values, out=flat[lead: lead + n_full])
-        return grid
-
-    if c is None:
-        grams = _chunk_window_sums(gram_grid(full), None, q, rel + lead)
-        if rem:
-            grams += _rows_gram(tail)
-    else:
-        g0 = first_block // q - 1
-        chunk = (first_block + np.arange(n_full)) // q - g0  # >= 1
-        own = full - anchors[chunk][:, None, :]
-        prev = full - anchors[chunk - 1][:, None, :]
-        group = (first_block + rel) // q - g0
-        grams = _chunk_window_sums(gram_grid(own), gram_grid(prev), q, rel + lead)
-        sums = sliding_block_sums(_row_sums(own), q, rel, first_block, _row_sums(prev))  # (W, d+1)
-        if rem:
-            tail = tail - anchors[group][:, None, :]
-            grams += _rows_gram(tail)
-            sums += _row_sums(tail)
-        c = c - anchors[group]
-        # G - c s' - s c' + m c c' = G - c u' - u c' with u = s - (m / 2) c
-        u = sums - (0.5 * m) * c
-        cu = c[:, :, None] * u[:, None, :]
-        raw_diag = np.diagonal(grams, axis1=1, axis2=2).copy()
-        grams -= cu
-        grams -= np.swapaxes(cu, 1, 2)
-        centred_diag = np.diagonal(grams, axis1=1, axis2=2)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            amplification = np.where(centred_diag > 0, raw_diag / centred_diag, np.inf)
-    loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
-    target_loss = np.ones(n_win) if amplification is None else amplification[:, d]
-    if _solve_compiled is not None:
-        theta_s = np.empty((n_win, d))
-        rss = np.empty(n_win)
-        norms = np.empty((n_win, d))
-        cmat = np.empty((n_win, d, d))
-        ok = np.empty(n_win, dtype=np.bool_)
-        # contiguous float arrays always: one compiled signature (numba caches per signature)
-        _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
-                        np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
-                        _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
-        return theta_s / norms, rss, norms, cmat, ok
-    xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
-    diag = np.diagonal(xx, axis1=1, axis2=2)
-    ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
-    norms = np.sqrt(np.where(ok[:, None], diag, 1.0))
-    cmat = xx / (norms[:, :, None] * norms[:, None, :])
-    cmat[~ok] = np.eye(d)
-    b = xy / norms
-    yy_loss = yy * target_loss  # for the RSS test only
-    # C = L L' (per-slice LAPACK potrf; not positive definite: refit), M = L^-1. Then
-    # theta = M' M b, b' C^-1 b = |M b|^2 (a sum of squares) and, as lambda_max <= ||C||_F
-    # and ||C^-1||_2 <= trace(C^-1) = ||M||_F^2, kappa = ||C||_F ||M||_F^2 >= cond_2(C).
-    chol, factored = _cholesky_where_possible(cmat, ok)
-    ok &= factored
-    if not np.all(ok):
-        chol[~ok] = np.eye(d)
-    inv_chol = _lower_triangular_inverse(chol)
-    # einsum sums within each slice in a fixed order (each window's own numbers)
-    z = np.einsum("wij,wj->wi", inv_chol, b)  # M b
-    theta_s = np.einsum("wji,wj->wi", inv_chol, z)  # M' (M b)
-    kappa = np.sqrt(np.einsum("wij,wij->w", cmat, cmat)) * np.einsum("wij,wij->w", inv_chol, inv_chol) * loss
-    rss = yy - np.einsum("wi,wi->w", z, z)
-    ok &= np.isfinite(kappa) & (kappa <= _FastWindows.max_condition) & (rss > 0)
-    ok &= kappa * yy_loss <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
-    return theta_s / norms, rss, norms, cmat, ok
-
-
-def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
-                        theta, rss, norms, cmat, ok):  # pragma: no cover - compiled by numba
-    """The numpy path of ``_normal_fits`` after the Gram matrices, window by window in loops.
-
-    Same steps and tests (equilibration, Cholesky, M = L^-1, theta = M'M b,
-    RSS = t't - |M b|^2, kappa = ||C||_F ||M||_F^2 * loss); each window's numbers
-    depend on its Gram matrix alone (sums in a fixed order). In place on the outputs.
-    """
-    n_win = grams.shape[0]
-    d = grams.shape[1] - 1
-    chol = np.zeros((d, d))
-    inv = np.zeros((d, d))
-    b = np.empty(d)
-    z = np.empty(d)
-    for w in range(n_win):
-        good = True
-        for i in range(d + 1):
-            for j in range(d + 1):
-                if not np.isfinite(grams[w, i, j]):
-                    good = False
-        for i in range(d):
-            if not grams[w, i, i] > 0.0:
-                good = False
-        theta[w, :] = np.nan
-        rss[w] = np.nan
-        if not good:
-            norms[w, :] = 1.0
-            cmat[w, :, :] = 0.0
-            for i in range(d):
-                cmat[w, i, i] = 1.0
-            ok[w] = False
-            continue
-        for i in range(d):
-            norms[w, i] = np.sqrt(grams[w, i, i])
-        frob = 0.0
-        for i in range(d):
-            b[i] = grams[w, i, d] / norms[w, i]
-            for j in range(d):
-                cij = grams[w, i, j] / (norms[w, i] * norms[w, j])
-                cmat[w, i, j] = cij
-                frob += cij * cij
-        for j in range(d):  # Cholesky C = L L'
-            s = cmat[w, j, j]
-            for k in range(j):
-                s -= chol[j, k] * chol[j, k]
-            if not s > 0.0:
-                good = False
-                break
-            chol[j, j] = np.sqrt(s)
-            for i in range(j + 1, d):
-                s = cmat[w, i, j]
-                for k in range(j):
-                    s -= chol[i, k] * chol[j, k]
-                chol[i, j] = s / chol[j, j]
-        if not good:
-            ok[w] = False
-            continue
-        inv_frob = 0.0
-        for i in range(d):  # M = L^-1, row by row
-            inv[i, i] = 1.0 / chol[i, i]
-            for j in range(i):
-                s = 0.0
-                for k in range(j, i):
-                    s += chol[i, k] * inv[k, j]
-                inv[i, j] = -s * inv[i, i]
-            for j in range(i + 1):
-                inv_frob += inv[i, j] * inv[i, j]
-        zz = 0.0
-        for i in range(d):
-            s = 0.0
-            for j in range(i + 1):
-                s += inv[i, j] * b[j]
-            z[i] = s
-            zz += s * s
-        for i in range(d):
-            s = 0.0
-            for j in range(i, d):
-                s += inv[j, i] * z[j]
-            theta[w, i] = s
-        yy = grams[w, d, d]
-        r = yy - zz
-        rss[w] = r
-        kappa = np.sqrt(frob) * inv_frob * loss[w]
-        ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
-                 and kappa * yy * target_loss[w] <= max_rss_loss * r)
-
-
-try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
-    import numba as _numba
-
-    _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
-except ImportError:  # pragma: no cover - depends on the installation
-    _solve_compiled = None
-
-
-def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:
-    """M = L^-1 per slice (L lower triangular, non-zero diagonal), by forward substitution
-    vectorised over the slices: row i of M is (e_i - sum_(k<i) L_ik M_k) / L_ii (einsum's
-    sum over k within each slice: each slice's own numbers, whatever the batch)."""
-    n, d, _ = chol.shape
-    inv = np.zeros_like(chol)
-    inv_diag = 1.0 / np.diagonal(chol, axis1=1, axis2=2)
-    inv[:, 0, 0] = inv_diag[:, 0]
-    for i in range(1, d):
-        acc = np.einsum("wk,wkj->wj", chol[:, i, :i], inv[:, :i, :i])
-        inv[:, i, :i] = -acc * inv_diag[:, i, None]
-        inv[:, i, i] = inv_diag[:, i]
-    return inv
-
-
-def _cholesky_where_possible(a: np.ndarray, wanted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(L, ok): lower Cholesky factors of the slices ``wanted``, and which were positive definite.
-
-    One batched LAPACK potrf per slice; a batch with a failing slice is split in halves
-    until the failures are isolated (the factor of a slice is its own, whatever batch).
-    Slices not wanted or not positive definite get NaN.
-    """
-    if np.all(wanted):
-        try:
-            return np.linalg.cholesky(a), np.ones(a.shape[0], dtype=bool)
-        except np.linalg.LinAlgError:
-            pass
-    out = np.full(a.shape, np.nan)
-    ok = np.zeros(a.shape[0], dtype=bool)
-
-    def factor(idx: np.ndarray) -> None:
-        if idx.size == 0:
-            return
-        try:
-            out[idx] = np.linalg.cholesky(a[idx])
-            ok[idx] = True
-        except np.linalg.LinAlgError:
-            if idx.size > 1:
-                factor(idx[: idx.size // 2])
-                factor(idx[idx.size // 2:])
-
-    factor(np.flatnonzero(wanted))
-    return out, ok
-
-
-def _update_many(self: "BatchArxTracker", block: SignalBlock, window: int, hop: int, first_end: int,
-                 offsets: np.ndarray | None = None) -> ModelStack:
-    """Local models of every window [e - window, e), e = first_end + j hop <= len(block), at once.
-
-    Same models as ``update`` on each window (theta within 1e-8 relative, see
-    ``_FastWindows``); a window ``update`` would refuse has its EstimationError in
-    ``stack.errors``. Cost ~ len(block) d^2 + W d^3 instead of W (window d^2).
-    """
-    if tuple(block.input_names) != self._names:
-        raise DataError(f"block has inputs {tuple(block.input_names)}, the reference model has {self._names}")
-    if not (np.all(np.isfinite(block.y)) and np.all(np.isfinite(block.x))):
-        raise DataError(_non_finite_message(block, 0))
-    return windows_least_squares(self, block, window, hop, first_end, offsets)
-
-
-BatchArxTracker.update_many = _update_many  # type: ignore[attr-defined]

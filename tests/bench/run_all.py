@@ -32,7 +32,7 @@ import workload as W  # noqa: E402
 def _numpy_window_solve():
     """batch-arx's per-window solve without numba (what an installation without the
     ``fast`` extra runs), for the benchmarks' numpy-path figures."""
-    from loopwatch.plugins.estimators import batch
+    from loopwatch.plugins.estimators import batch_windows as batch
 
     compiled, batch._solve_compiled = batch._solve_compiled, None
     try:
@@ -96,7 +96,7 @@ def bench_batch_estimation(quick: bool) -> dict:
     t_qr, _ = _best(lambda: [tracker.update(centred(e), W.WINDOW) for e in sample], repeat=1)
     t_qr *= len(ends) / len(sample)
     err = max(float(np.max(np.abs(stack.thetas[ends.index(e)] - p)) / np.max(np.abs(p))) for e, p in zip(sample, params))
-    from loopwatch.plugins.estimators.batch import _solve_compiled
+    from loopwatch.plugins.estimators.batch_windows import _solve_compiled
 
     return {"samples": n, "windows": len(ends), "numba_solve": _solve_compiled is not None,
             "fast_s": t_fast, "fast_samples_per_s": n / t_fast,

@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from loopwatch.arx import ArxOrders
 from loopwatch.errors import EstimationError
-from loopwatch.plugins.estimators import batch
+from loopwatch.plugins.estimators import batch_windows as batch
 from loopwatch.plugins.estimators.batch import BatchArxEstimator, sliding_block_sums
 from loopwatch.plugins.estimators.kalman import KalmanArx, kalman_fast_steps
 from loopwatch.types import SignalBlock

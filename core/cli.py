@@ -23,6 +23,7 @@ from loopwatch.arguments import (NUMERIC_OPTIONS, UsageError, check_evaluation_p
                                  terminate_workers_on_sigterm)
 from loopwatch.errors import DataError, LoopwatchError
 from loopwatch.paths import PathError, check_inputs, check_output_dir, check_outputs, safe_file_name
+from loopwatch.stages import batched_capabilities
 
 
 def _registry():
@@ -53,6 +54,9 @@ def plugins_markdown(reg: Any) -> str:
         lines += [f"## {kind}", ""]
         for i in kinfos:
             lines += [f"### `{i.name}`", "", f"`{i.cls.__module__}.{i.cls.__qualname__}`", ""]
+            batched = batched_capabilities(i.cls, i.kind)
+            if batched:
+                lines += ["Batched: " + ", ".join(f"`{m}`" for m in batched), ""]
             params = i.parameters()
             if params:
                 lines += ["| parameter | type | default |", "| --- | --- | --- |"]
@@ -74,7 +78,8 @@ def cmd_plugins(args: argparse.Namespace) -> int:
     if args.json:
         out = [
             {"kind": i.kind, "name": i.name, "summary": i.summary, "source": i.source,
-             "class": f"{i.cls.__module__}.{i.cls.__qualname__}", "parameters": i.parameters()}
+             "class": f"{i.cls.__module__}.{i.cls.__qualname__}", "parameters": i.parameters(),
+             "batched": list(batched_capabilities(i.cls, i.kind))}
             for i in infos
         ]
         print(json.dumps(out, indent=1, default=repr))
@@ -91,6 +96,9 @@ def cmd_plugins(args: argparse.Namespace) -> int:
             )
             if params:
                 print(f"  {'':<22}   ({params})")
+            batched = batched_capabilities(i.cls, i.kind)
+            if batched:
+                print(f"  {'':<22}   batched: {', '.join(batched)}")
             if i.source.split(".")[0] != "loopwatch":
                 print(f"  {'':<22}   from plugin {i.source}")
     return 0

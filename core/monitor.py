@@ -31,7 +31,7 @@ from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
-from loopwatch.stages import clone
+from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
@@ -197,9 +197,10 @@ class Monitor:
     # same values within rounding): a cheap sequential pass does the gap, regime and
     # settle checks; the consecutive windows of one calibrated regime then go through
     # the domain check, normalisation, estimation, indicators and scores together.
-    # Optional batched plugin methods are used when present (``update_many`` on a
-    # stateless tracker, ``compute_many`` on indicators, ``score_many`` on scorers);
-    # otherwise the per-window methods are called, in window order.
+    # The declared batched twins (loopwatch.stages.BATCHED_TWINS) are used when a stage
+    # offers them (``batched_method``: ``classify_many``, ``update_many`` on a stateless
+    # tracker, ``compute_many`` on indicators, ``score_many`` on scorers); otherwise the
+    # per-window methods are called, in window order.
 
     batched = True  # False: the reference path, window by window (``_process``)
     max_batch = 2048  # windows evaluated together (bounds the memory of one batch)
@@ -230,7 +231,7 @@ class Monitor:
                 ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
             gap = gap | ahead
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
-        classify_many = getattr(cal.regime_detector, "classify_many", None)
+        classify_many = batched_method(cal.regime_detector, "classify", "classify_many")
         matches: dict[int, Any] = {}
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
@@ -350,52 +351,34 @@ class Monitor:
     def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "_Windows":
         """Normalised windows [a + s, a + s + N) of the buffer span [a, b), with one transform.
 
-        The normaliser is applied once to the span and checked on the first and last
-        window against its own per-window transform: sample-wise (``transform(w)`` is
-        the span's slice) or sample-wise then centred per window (the slice minus its
-        mean). A centring normaliser with a ``center`` switch (context-regression,
-        standardise) is applied to the span with ``center`` off, so the span's samples
-        are its per-sample values, the same whatever span they are in; window means
-        are window sums on the absolute sample grid (``_window_sums``). A window's
-        numbers therefore do not depend on the windows sharing its batch (bitwise
-        reproducible across chunkings). A normaliser that is neither is applied window
-        by window.
+        A normaliser that declares its form (``loopwatch.stages.WindowNormaliser``) is
+        applied once to the span, uncentred (``uncentred()``), so the span's samples are
+        its per-sample values, the same whatever span they are in; when it
+        ``centres_windows()``, each window is then centred on its window mean, a window
+        sum on the absolute sample grid (``_window_sums``). A window's numbers therefore
+        do not depend on the windows sharing its batch (bitwise reproducible across
+        chunkings). A normaliser that does not declare it is applied window by window.
         """
-        base = self._sample_wise_normaliser(rc)
-        span = base.transform(self._span_block(a, b))
+        norm = rc.normaliser
+        if not declares_window_normaliser(type(norm)):
+            return _Windows(self, rc, None, a, starts, "window", None)
+        centred = bool(norm.centres_windows())
+        span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
+        if not centred:
+            return _Windows(self, rc, span, a, starts, "sample", None)
         sig = np.column_stack([span.y, span.x])
-        offsets = _window_sums(sig, starts, self.window, first=a + self._offset) / self.window
-        modes = []
-        for p in {0, len(starts) - 1}:
-            s = int(starts[p])
-            ref = rc.normaliser.transform(self._span_block(a + s, a + s + self.window))
-            got = np.column_stack([ref.y, ref.x])
-            piece = sig[s: s + self.window]
-            scale = max(float(np.max(np.abs(got))), 1.0) if got.size else 1.0
-            # A de-centred copy is tried as "centred" first (a window whose mean is ~0
-            # would also pass as "sample" and flip the batch's mode).
-            if base is not rc.normaliser and np.allclose(got, piece - offsets[p], rtol=0.0, atol=1e-10 * scale):
-                modes.append("centred")
-            elif base is rc.normaliser and np.allclose(got, piece, rtol=0.0, atol=1e-10 * scale):
-                modes.append("sample")
-            else:
-                modes.append("window")
-        mode = modes[0] if len(set(modes)) == 1 else "window"
         # No re-anchoring on the batch (that would make the values batch-dependent): the
         # normalised signals are near zero by construction, and the estimator refits
         # exactly any window whose centring identity would cancel too many digits.
-        return _Windows(self, rc, span, a, starts, mode, offsets if mode == "centred" else None)
+        offsets = _window_sums(sig, starts, self.window, first=a + self._offset) / self.window
+        return _Windows(self, rc, span, a, starts, "centred", offsets)
 
-    def _sample_wise_normaliser(self, rc: Any) -> Any:
-        """The regime's normaliser, or a copy with ``center = False`` if it centres each block."""
-        cache = self.__dict__.setdefault("_sample_wise", {})
+    def _uncentred_normaliser(self, rc: Any) -> Any:
+        """The regime's normaliser without its per-window centring (``uncentred()``), made once."""
+        cache = self.__dict__.setdefault("_uncentred", {})
         key = id(rc.normaliser)
         if key not in cache:
-            norm = rc.normaliser
-            if getattr(norm, "center", False) is True:
-                norm = copy.copy(norm)
-                norm.center = False
-            cache[key] = (rc.normaliser, norm)  # keep the original alive: its id stays unique
+            cache[key] = (rc.normaliser, rc.normaliser.uncentred())  # keep the original alive: its id stays unique
         return cache[key][1]
 
     def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
@@ -412,7 +395,7 @@ class Monitor:
         ok: list[int] = []  # positions in items with finite indicators
         values_rows: list[np.ndarray] | np.ndarray = []
         dropped_any: list[bool] = []  # per entry of ok: the local model left out an input (constant in the window)
-        update_many = getattr(rt.tracker, "update_many", None) if windows.mode != "window" else None
+        update_many = batched_method(rt.tracker, "update", "update_many") if windows.mode != "window" else None
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
             models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
@@ -481,7 +464,7 @@ class Monitor:
                 continue
             pending_rows.append((p, e, values))
         if pending_rows:
-            score_many = getattr(rt.scorer, "score_many", None)
+            score_many = batched_method(rt.scorer, "score", "score_many")
             whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
             all_scores: list[Any] = [None] * len(pending_rows)
             if whole:
@@ -959,7 +942,7 @@ class _Subset(Sequence):
 
 def _indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
     """(W, m_i) values of one indicator: its ``compute_many`` when it has one, else ``compute`` per window."""
-    many = getattr(indicator, "compute_many", None)
+    many = batched_method(indicator, "compute", "compute_many")
     if many is not None:
         return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
     return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)

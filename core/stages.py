@@ -11,12 +11,24 @@ numbers, strings, arrays, lists / dicts of those, ARX values, or None.
 An optional ``check_params(self) -> None`` raises ``loopwatch.errors.ParamError`` for a
 bad parameter value; the registry calls it when a config is loaded and prefixes the key
 path. ``StageBase`` provides that plumbing; plugins may use it or not.
+
+Batched twins. Four per-item methods the monitor calls once per window have an optional
+batched twin, declared here (``BATCHED_TWINS``, protocols ``Batched*``) and contract
+checked against its per-item method (``loopwatch.testing``): ``classify_many`` of a
+regime detector, ``update_many`` of an estimator's tracker, ``compute_many`` of an
+indicator, ``score_many`` of a scorer. The core looks them up with ``batched_method``
+only, which refuses a twin that is less derived than its per-item method (a subclass
+that overrides ``classify`` but inherits ``classify_many`` gets the per-item path).
+A normaliser declares whether its transform is sample-wise, optionally centred per
+window (``centres_windows`` / ``uncentred``, protocol ``WindowNormaliser``), so the
+monitor can transform a whole span once.
 """
 
 from __future__ import annotations
 
 import inspect
-from typing import Any, ClassVar, Mapping, Protocol, Sequence, runtime_checkable
+import typing
+from typing import Any, Callable, ClassVar, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
@@ -318,3 +330,161 @@ PROTOCOLS: dict[str, type] = {
     "simulator": Simulator,
     "isolator": Isolator,
 }
+
+
+# --------------------------------------------------------------------------- batched twins
+
+
+@runtime_checkable
+class BatchedRegimeDetector(Protocol):
+    """Optional twin of ``RegimeDetector.classify``.
+
+    ``classify_many(regime_signal, starts, window)``: the matches ``classify`` gives on
+    each block whose regime signal is ``regime_signal[s : s + window]``, s in ``starts``
+    (absolute positions in that array), in order; bitwise the same values. It sees only
+    the regime signal: a detector that reads another signal must not have it.
+    """
+
+    def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
+                      ) -> list[RegimeMatch | None]: ...
+
+
+@runtime_checkable
+class BatchedTracker(Protocol):
+    """Optional twin of ``ModelTracker.update``, for a stateless tracker (each window an
+    independent fit, ``reset`` and ``new_samples`` unused).
+
+    ``update_many(block, window, hop, first_end, offsets=None)``: the local models of
+    every window ``[e - window, e)`` of ``block``, e = first_end + j hop <= len(block),
+    as a sequence of ``ArxModel`` (``update`` of each window, within the estimator's
+    documented tolerance) with ``errors`` (window index -> the EstimationError
+    ``update`` raises there) and ``dropped`` ((W, k) bool, the models'
+    ``dropped_inputs``). ``offsets`` (W, 1 + k): window p is ``block``'s samples minus
+    ``offsets[p]`` (y, then the inputs), the per-window centring of a normaliser.
+    """
+
+    def update_many(self, block: SignalBlock, window: int, hop: int, first_end: int,
+                    offsets: np.ndarray | None = None) -> Sequence[ArxModel]: ...
+
+
+@runtime_checkable
+class BatchedIndicator(Protocol):
+    """Optional twin of ``Indicator.compute``: ``compute_many(models, reference,
+    windows)`` is the (W, m) matrix whose row p is ``compute(models[p], reference,
+    windows[p])``, bitwise or within the indicator's documented tolerance."""
+
+    def compute_many(self, models: Sequence[ArxModel], reference: ArxModel, windows: Sequence[SignalBlock]
+                     ) -> np.ndarray: ...
+
+
+@runtime_checkable
+class BatchedScorer(Protocol):
+    """Optional twin of ``Scorer.score``: ``score_many(indicators)`` scores each row of
+    a (W, m) matrix, the list of ``score(row)``."""
+
+    def score_many(self, indicators: np.ndarray) -> list[Scores]: ...
+
+
+@runtime_checkable
+class WindowNormaliser(Protocol):
+    """Optional declaration of a ``Normaliser``: its transform is sample-wise, then
+    (when ``centres_windows()``) centred on the block's own mean.
+
+    ``centres_windows()``: True when ``transform`` subtracts each block's mean after
+    the sample-wise map (``SignalBlock.level`` holds what it subtracted).
+    ``uncentred()``: the same fitted normaliser without the centring (a copy; ``self``
+    when it does not centre), strictly sample-wise. With them the monitor transforms a
+    whole span once, uncentred, and centres each window by its window mean; a
+    normaliser that does not declare both (at least as derived as its ``transform``,
+    ``batched_twin_of``) is applied window by window. Contract checked (within 1e-10 on
+    normalised signals): ``uncentred().transform(span)`` sliced, minus the slice's mean
+    when centring, is ``transform(slice)``.
+    """
+
+    def centres_windows(self) -> bool: ...
+
+    def uncentred(self) -> "Normaliser": ...
+
+
+# (owner, per-item method, batched twin, protocol of the twin). The owner is a stage
+# kind, or "tracker" for what ``ModelEstimator.tracker`` returns.
+BATCHED_TWINS: tuple[tuple[str, str, str, type], ...] = (
+    ("regime_detector", "classify", "classify_many", BatchedRegimeDetector),
+    ("tracker", "update", "update_many", BatchedTracker),
+    ("indicator", "compute", "compute_many", BatchedIndicator),
+    ("scorer", "score", "score_many", BatchedScorer),
+)
+
+
+def twins_of(owner: str) -> list[tuple[str, str, type]]:
+    """(per-item method, batched twin, protocol) declared for a kind (or "tracker")."""
+    return [(item, many, proto) for o, item, many, proto in BATCHED_TWINS if o == owner]
+
+
+def defining_class(cls: type, name: str) -> type | None:
+    """The class of ``cls``'s MRO whose body defines ``name`` (None: nowhere)."""
+    for base in cls.__mro__:
+        if name in vars(base):
+            return base
+    return None
+
+
+def batched_twin_of(cls: type, per_item: str, batched: str) -> bool:
+    """Whether ``cls`` has a usable batched twin ``batched`` of ``per_item``.
+
+    Usable: defined, not None, and at least as derived as the per-item method, i.e. the
+    class defining ``batched`` is the class defining ``per_item`` or a subclass of it.
+    A subclass that overrides ``classify`` but inherits its parent's ``classify_many``
+    fails this test: the inherited twin computes the parent's ``classify``, so the
+    per-item method is used instead (never the twin of another algorithm).
+    """
+    many_owner = defining_class(cls, batched)
+    item_owner = defining_class(cls, per_item)
+    if many_owner is None or item_owner is None or vars(many_owner)[batched] is None:
+        return False
+    return issubclass(many_owner, item_owner)
+
+
+def batched_method(stage: Any, per_item: str, batched: str) -> Callable[..., Any] | None:
+    """The bound batched twin the core may call for ``stage``, or None (use ``per_item``).
+
+    The one place the core looks a batched twin up (``batched_twin_of`` on the stage's
+    class; an instance attribute set to None also disables it)."""
+    if not batched_twin_of(type(stage), per_item, batched):
+        return None
+    return getattr(stage, batched, None)
+
+
+def tracker_class(cls: type) -> type | None:
+    """The class an estimator's ``tracker`` returns, from its return annotation (None
+    when it is not annotated with a class)."""
+    fn = getattr(cls, "tracker", None)
+    if fn is None:
+        return None
+    try:
+        hint = typing.get_type_hints(fn).get("return")
+    except Exception:  # an annotation that does not resolve: unknown, not an error
+        return None
+    return hint if isinstance(hint, type) else None
+
+
+def declares_window_normaliser(cls: type) -> bool:
+    """Whether a normaliser class declares ``centres_windows`` and ``uncentred``, both at
+    least as derived as its ``transform`` (a subclass overriding ``transform`` alone
+    is applied window by window)."""
+    return batched_twin_of(cls, "transform", "centres_windows") and batched_twin_of(cls, "transform", "uncentred")
+
+
+def batched_capabilities(cls: type, kind: str) -> tuple[str, ...]:
+    """What a stage class offers the monitor's batched path (``loopwatch plugins``):
+    its usable batched twins, its tracker's (``tracker.update_many``), a normaliser's
+    span transform (``span transform``)."""
+    if kind == "estimator":
+        tracker = tracker_class(cls)
+        if tracker is None:
+            return ()
+        return tuple(f"tracker.{many}" for item, many, _ in twins_of("tracker")
+                     if batched_twin_of(tracker, item, many))
+    if kind == "normaliser":
+        return ("span transform",) if declares_window_normaliser(cls) else ()
+    return tuple(many for item, many, _ in twins_of(kind) if batched_twin_of(cls, item, many))

@@ -9,6 +9,8 @@ product whose rounding could depend on the array length).
 
 from __future__ import annotations
 
+import copy
+
 from typing import Sequence
 
 import numpy as np
@@ -186,6 +188,20 @@ class _AffineNormaliser(StageBase):
         self.constant_ = tuple(constant)
         return self
 
+    def centres_windows(self) -> bool:
+        """Whether ``transform`` centres each block on its own mean (``center``); the
+        rest of the map is sample-wise (``loopwatch.stages.WindowNormaliser``)."""
+        return bool(getattr(self, "center", False))
+
+    def uncentred(self) -> "_AffineNormaliser":
+        """This fitted normaliser without the per-block centring: a copy with ``center``
+        off (self when it does not centre); strictly sample-wise."""
+        if not self.centres_windows():
+            return self
+        twin = copy.copy(self)
+        twin.center = False
+        return twin
+
     def transform(self, block: SignalBlock) -> SignalBlock:
         """A new block whose y and x are normalised sample by sample."""
         if not hasattr(self, "coef_"):
@@ -320,6 +336,14 @@ class Identity(StageBase):
         for b in blocks[1:]:
             _AffineNormaliser._check_inputs(b, self.input_names_)
         _AffineNormaliser._check_finite(blocks, self.stage_name)
+        return self
+
+    def centres_windows(self) -> bool:
+        """Never: blocks pass unchanged (sample-wise, ``loopwatch.stages.WindowNormaliser``)."""
+        return False
+
+    def uncentred(self) -> "Identity":
+        """Itself: nothing to switch off."""
         return self
 
     def transform(self, block: SignalBlock) -> SignalBlock:

@@ -68,6 +68,17 @@ def test_auc_equals_brute_force_pairwise_comparison_with_many_ties(seed, n_neg, 
     assert mann_whitney_auc(neg, pos) == pytest.approx(pairwise_auc(neg, pos), abs=1e-12)
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 40), st.integers(1, 40))
+def test_auc_equals_scipy_mannwhitneyu_u_over_the_pairs(seed, n_neg, n_pos):
+    from scipy.stats import mannwhitneyu
+
+    rng = np.random.default_rng(seed)
+    neg, pos = rng.normal(0.0, 1.0, n_neg).round(1), rng.normal(0.5, 1.0, n_pos).round(1)  # ties
+    u = mannwhitneyu(pos, neg, alternative="two-sided").statistic  # U of the positives
+    assert mann_whitney_auc(neg, pos) == pytest.approx(u / (n_pos * n_neg), abs=1e-12)
+
+
 def test_auc_is_one_for_separated_scores_and_half_for_identical_ones():
     assert mann_whitney_auc([1, 2, 3], [4, 5]) == 1.0
     assert mann_whitney_auc([4, 5], [1, 2, 3]) == 0.0

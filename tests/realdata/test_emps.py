@@ -13,8 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.io as sio
+from scipy.stats import mannwhitneyu
 
-from auc import mann_whitney_auc
+from loopwatch.evaluation import mann_whitney_auc
+
 from shared_paths import CONFIGS
 
 pytestmark = pytest.mark.realdata
@@ -66,7 +68,7 @@ def test_emps_pulse_windows_score_above_pulse_free_windows_auc(shared_data, emps
     z2 = np.array([r["z2"] for r in records])
     pulse, free = z2[on > 0.5], z2[on == 0.0]
     assert pulse.size > 200 and free.size > 100
-    auc = mann_whitney_auc(pulse, free)
+    auc = mann_whitney_auc(negatives=free, positives=pulse)
     assert auc > AUC_BOUND, f"AUC {auc:.3f}"
 
 
@@ -81,8 +83,9 @@ def test_emps_alarm_rule_flags_pulse_windows_and_keeps_calibration_rate(shared_d
     assert np.mean(rc.calibration_z2 > threshold) == pytest.approx(0.01, abs=0.005)
 
 
-def test_mann_whitney_auc_matches_the_pairwise_definition():
+def test_mann_whitney_auc_matches_scipy_mannwhitneyu():
+    # The one implementation (loopwatch.evaluation) against scipy's U statistic, with ties.
     rng = np.random.default_rng(7)
     pos, neg = rng.normal(1.0, 1.0, 40).round(1), rng.normal(0.0, 1.0, 30).round(1)
-    pairwise = np.mean([(p > n) + 0.5 * (p == n) for p in pos for n in neg])
-    assert mann_whitney_auc(pos, neg) == pytest.approx(pairwise, abs=1e-12)
+    u = mannwhitneyu(pos, neg, alternative="two-sided").statistic  # U of the first sample
+    assert mann_whitney_auc(negatives=neg, positives=pos) == pytest.approx(u / (pos.size * neg.size), abs=1e-12)

@@ -20,7 +20,8 @@ import time
 import numpy as np
 import pytest
 
-from auc import mann_whitney_auc
+from loopwatch.evaluation import mann_whitney_auc
+
 from shared_paths import CONFIGS
 
 pytestmark = pytest.mark.realdata
@@ -112,14 +113,14 @@ def test_hydraulic_only_windows_inside_a_stroke_are_scored_each_stroke_in_one_di
 
 
 def test_hydraulic_leak_strokes_score_above_held_out_healthy_strokes_auc(shared_data, hydraulic_run):
-    auc = mann_whitney_auc(_stroke_scores(hydraulic_run["leak"], np.mean),
-                           _stroke_scores(hydraulic_run["held_out"], np.mean))
+    auc = mann_whitney_auc(negatives=_stroke_scores(hydraulic_run["held_out"], np.mean),
+                           positives=_stroke_scores(hydraulic_run["leak"], np.mean))
     assert auc > AUC_BOUND, f"AUC {auc:.3f}"
 
 
 def test_hydraulic_per_stroke_max_score_also_separates_the_leak(shared_data, hydraulic_run):
-    auc = mann_whitney_auc(_stroke_scores(hydraulic_run["leak"], np.max),
-                           _stroke_scores(hydraulic_run["held_out"], np.max))
+    auc = mann_whitney_auc(negatives=_stroke_scores(hydraulic_run["held_out"], np.max),
+                           positives=_stroke_scores(hydraulic_run["leak"], np.max))
     assert auc > AUC_BOUND, f"AUC {auc:.3f}"
 
 

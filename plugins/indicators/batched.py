@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from loopwatch.errors import DataError, ParamError
-from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, input_columns
+from loopwatch.indicator_support import calibration_input_columns, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 

@@ -40,8 +40,8 @@ import numpy as np
 
 from loopwatch.arx import ArxModel
 from loopwatch.hookspecs import hookimpl
+from loopwatch.indicator_support import finite
 from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator
-from loopwatch.plugins.indicators.loss_ratio import finite
 from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.types import SignalBlock
 

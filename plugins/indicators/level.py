@@ -31,8 +31,8 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.indicator_support import calibration_input_columns, finite, input_columns
 from loopwatch.plugins.indicators.batched import batched_span, model_input_names, select_signals, window_tiles
-from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, finite, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 

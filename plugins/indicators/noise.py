@@ -25,8 +25,8 @@ import numpy as np
 
 from loopwatch.arx import ArxModel
 from loopwatch.hookspecs import hookimpl
+from loopwatch.indicator_support import finite
 from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator
-from loopwatch.plugins.indicators.loss_ratio import finite
 from loopwatch.types import SignalBlock
 
 __all__ = ["DifferenceNoise", "pooled_lag1_variogram"]

@@ -13,7 +13,7 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import dropped_mask, finite, fitted_input_names, input_columns
+from loopwatch.indicator_support import dropped_mask, finite, fitted_input_names, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 

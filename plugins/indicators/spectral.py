@@ -32,7 +32,7 @@ from scipy import signal as sps
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.plugins.indicators.loss_ratio import calibration_input_columns, dropped_mask, finite, input_columns
+from loopwatch.indicator_support import calibration_input_columns, dropped_mask, finite, input_columns
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 

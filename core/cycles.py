@@ -438,7 +438,7 @@ def run_cycles(
     if out is not None and results:
         import pandas as pd
 
-        from loopwatch.cli import write_table
+        from loopwatch.jobs import write_table
 
         write_table(pd.concat([r.table for r in results.values()], ignore_index=True), out)
         say(f"per-flight rows -> {out}")

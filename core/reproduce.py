@@ -76,7 +76,7 @@ def figure8(out: str | Path, seed: int = 0) -> dict[str, float]:
     """
     import pandas as pd
 
-    from loopwatch.cli import run_calibration, run_monitor
+    from loopwatch.jobs import run_calibration, run_monitor
     from loopwatch.plots import plot_series
 
     out = Path(out)
@@ -154,7 +154,7 @@ def figure7(out: str | Path, seed: int = 0, regime: str = "cruise") -> list[dict
     """
     import pandas as pd
 
-    from loopwatch.cli import run_calibration
+    from loopwatch.jobs import run_calibration
     from loopwatch.plots import plot_selection_trace
 
     out = Path(out)
@@ -222,7 +222,7 @@ def reproduce(figure: str, out: str | Path, seed: int = 0) -> None:
 
 def demo(out: str | Path, seed: int = 0) -> None:
     """Simulate a ground test, a healthy and a leaking flight; calibrate; monitor; report."""
-    from loopwatch.cli import coverage_table_path, print_coverage, run_calibration, run_monitor
+    from loopwatch.jobs import coverage_table_path, print_coverage, run_calibration, run_monitor
     from loopwatch.monitor import summarise
 
     out = Path(out)

@@ -1,0 +1,366 @@
+"""The calibrate and monitor jobs the command line runs, as library functions.
+
+``run_calibration`` and ``run_monitor`` check the paths given (an output never replaces
+an input), load the recordings, run the job and write its outputs, printing what
+``loopwatch calibrate`` / ``loopwatch monitor`` print unless ``quiet``; ``write_table``
+writes a frame as CSV, CSV.gz or Parquet by extension. ``loopwatch.cli``,
+``loopwatch.cycles``, ``loopwatch.reproduce`` and ``loopwatch.api`` call them from
+here; no core module imports the CLI (``loopwatch.cli`` re-exports them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+from loopwatch.arguments import (UsageError, check_number, check_resumed_files, check_signatures_match,
+                                 distinct_recordings, files_content_identity, load_checked_signatures,
+                                 load_validated_calibration, recording_name)
+from loopwatch.errors import DataError
+from loopwatch.paths import PathError, check_output_dir, check_outputs
+
+__all__ = ["CHECKPOINT_CHUNK", "coverage_table_path", "load_recordings", "print_coverage", "run_calibration",
+           "run_monitor", "write_table"]
+
+
+def _registry():
+    from loopwatch.registry import get_registry
+
+    return get_registry()
+
+
+def _err(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def load_recordings(files: Sequence[str], signals: Any) -> list[Any]:
+    from loopwatch.recording import load_recording
+
+    if not files:
+        raise UsageError("no recording files given")
+    return [load_recording(f, signals) for f in files]
+
+
+@contextlib.contextmanager
+def _writing(label: str, path: str | Path) -> Iterator[None]:
+    """A file written by a library (matplotlib) that cannot be written is the user's
+    folder, not a bug: PathError naming the option, the file and the reason."""
+    try:
+        yield
+    except OSError as exc:
+        raise PathError(f"{label} {path}: cannot write: {exc.strerror or exc}") from None
+
+
+def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
+                    quiet: bool = False, score_flights: Sequence[str] = ()) -> Any:
+    from loopwatch.calibration import calibrate, refine_score_law, save_calibration
+    from loopwatch.config import load_config
+
+    score_flights = list(score_flights or ())
+    inputs = [("--config", config_path), *(("FILE", f) for f in files),
+              *(("--score-flights", f) for f in score_flights)]
+    check_outputs(inputs, [("--out", out)])
+    if plot_dir:
+        check_output_dir("--plot", plot_dir, [("--out", out)])
+    every = [*files, *score_flights]
+    distinct_recordings(every, [recording_name(f) for f in every])
+    reg = _registry()
+    cfg = load_config(config_path)
+    recs = load_recordings(files, cfg.signals)
+    flights = load_recordings(score_flights, cfg.signals) if score_flights else []
+    for r in recs + flights:
+        for g in r.gaps:
+            if not quiet:
+                print(f"  {r.name}: samples {g.start}-{g.stop} not used: {g.reason}")
+    say = None if quiet else (lambda m: _err(f"  {m}"))
+    t0 = time.perf_counter()
+    cal = calibrate(cfg, recs, reg, progress=say)
+    refinement = []
+    if flights:
+        cal, refinement = refine_score_law(cal, flights, ground=recs, progress=say)
+    plots = {name: Path(plot_dir) / f"rank-selection-{name}.png" for name in cal.regimes} if plot_dir else {}
+    check_outputs(inputs, [("--out", out), *(("--plot", p) for p in plots.values())])
+    save_calibration(cal, out)
+    if not quiet:
+        print(f"calibrated {len(cal.regimes)} regime(s) on {len(recs)} recording(s) in {time.perf_counter() - t0:.1f}s -> {out}")
+        print(f"plateaus found ({len(cal.plateaus)}), each with the regime it fed or why it was dropped:")
+        for line in cal.plateau_lines():
+            print(line)
+        print("regimes:")
+        for line in cal.summary_lines():
+            print(line)
+        if refinement:
+            learnt = sum(r.learnt for r in refinement)
+            print(f"score law on the healthy flights ({learnt} of {len(refinement)} regime(s) learnt again, "
+                  "with the ground windows; the others keep the ground law):")
+            for r in refinement:
+                print(r.line())
+    if plot_dir:
+        from loopwatch.plots import plot_selection_trace
+
+        for name, rc in cal.regimes.items():
+            with _writing("--plot", plots[name]):
+                p = plot_selection_trace(rc.selection, name, plots[name])
+            if not quiet:
+                print(f"  plot: {p}")
+    return cal
+
+
+def write_table(frame: Any, path: str | Path) -> Path:
+    """CSV (``.csv``), gzip-compressed CSV (``.csv.gz``) or Parquet (``.parquet``,
+    ``.pq``) by extension, written atomically."""
+    import io
+
+    from loopwatch.artifact import atomic_write_bytes
+
+    path = Path(path)
+    buf = io.BytesIO()
+    name = path.name.lower()
+    if name.endswith((".parquet", ".pq")):
+        frame.to_parquet(buf, index=False)
+    elif name.endswith(".csv.gz"):  # gzip as the name says; mtime 0: the same rows give the same bytes
+        frame.to_csv(buf, index=False, lineterminator="\n", compression={"method": "gzip", "mtime": 0})
+    elif name.endswith(".csv"):
+        frame.to_csv(buf, index=False, lineterminator="\n")
+    else:
+        raise UsageError(f"{path}: output must end in .csv, .csv.gz or .parquet")
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
+def coverage_table_path(records_path: str | Path) -> Path:
+    """Where the coverage table goes: beside the records, same format
+    (records.csv -> records.coverage.csv, records.parquet -> records.coverage.parquet)."""
+    path = Path(records_path)
+    return path.with_name(f"{path.stem}.coverage{path.suffix}")
+
+
+def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
+    """A recording's coverage line; its warning (less than half scored) on stderr."""
+    if coverage is None:
+        print(f"{indent}coverage: not computed (several recordings are named {recording!r})")
+        return
+    print(f"{indent}{coverage.summary_line()}")
+    warning = coverage.warning()
+    if warning is not None:
+        sys.stdout.flush()  # the warning right after its recording's lines, also when stdout is a pipe
+        _err(f"{indent}{warning}")
+
+
+CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
+
+
+def _monitored_recordings(load: Any, cal: Any, calibration_path: str | Path) -> list[Any]:
+    """``load()`` (recordings or streaming scans), each refused up front, before any work,
+    if it lacks a column the calibration's signals mapping needs (naming the artifact),
+    is shorter than one window, or does not fit the calibration (``check_recording``)."""
+    from loopwatch.monitor import check_recording
+
+    try:
+        recs = load()
+    except DataError as exc:  # name the artifact whose signals mapping asks for the column
+        if "missing column" not in str(exc):
+            raise
+        raise DataError(f"{exc} (columns required by the signals mapping of {calibration_path})") from None
+    for rec in recs:  # nothing to monitor in such a file
+        if len(rec) < cal.config.window:
+            raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
+                            f"{cal.config.window} samples (calibration {calibration_path})")
+    for rec in recs:
+        check_recording(cal, rec, artifact=str(calibration_path))
+    return recs
+
+
+def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
+                chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
+                checkpoint: str | None = None, resume: str | None = None,
+                stream: bool = False) -> tuple[Any, Any, dict[str, Any]]:
+    """Monitor ``files`` with a calibration: (calibration, records frame, coverage per
+    recording name). The coverages (``loopwatch.coverage.Coverage``, None for a name two
+    recordings share) are computed when they are written or printed, else {}.
+
+    ``stream`` (``loopwatch monitor``; not with a checkpoint, whose state file holds
+    every record): the files are read in slices and the records written as they come
+    (``loopwatch.streaming``), memory flat in the length; the frame returned is None."""
+    import pandas as pd
+
+    from loopwatch.monitor import Monitor, records_frame, summarise
+    from loopwatch.progress import Progress
+
+    if out is not None and Path(out).suffix.lower() not in (".csv", ".parquet", ".pq"):
+        raise UsageError(f"--out {out}: output must end in .csv or .parquet")
+    if chunk is not None:
+        check_number("--chunk", chunk, int, 1)
+    names = [recording_name(f) for f in files]
+    inputs = [("--calibration", calibration_path), *(("FILE", f) for f in files)]
+    if signatures is not None:
+        inputs.append(("--signatures", signatures))
+    outputs = [] if out is None else [("--out", out), ("--out's coverage table", coverage_table_path(out))]
+    state = checkpoint if checkpoint is not None else resume
+    if plot_dir:
+        check_output_dir("--plot", plot_dir, outputs + ([("--checkpoint", state)] if state else []))
+        outputs += [("--plot", Path(plot_dir) / f"control-chart-{n}.png") for n in names]
+    # The state file is read (--resume) and rewritten (--checkpoint, by default the same
+    # file): an input of nothing else, an output of nothing else.
+    check_outputs(inputs, outputs + ([("--checkpoint" if checkpoint else "--resume", state)] if state else []))
+    if resume is not None:
+        check_outputs([("--resume", resume)], outputs)
+    distinct_recordings(files, names)
+    reg = _registry()
+    cal = load_validated_calibration(calibration_path, reg)
+    if stream and checkpoint is None and resume is None:
+        return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures)
+    recs = _monitored_recordings(lambda: load_recordings(files, cal.config.signals), cal, calibration_path)
+    records: list[dict] = []
+    isolator = None
+    if signatures is not None:  # before any work: a mismatched file is refused up front
+        isolator = load_checked_signatures(signatures, reg, calibration_path)
+        check_signatures_match(isolator, cal, signatures, calibration_path)
+    start_file, start_sample, start_state = 0, 0, None
+    if resume is not None:
+        from loopwatch.checkpoint import load_checkpoint
+
+        from loopwatch.validation import validate_resume_position
+
+        cp = load_checkpoint(resume)
+        check_resumed_files(cp, resume, calibration_path, files)
+        validate_resume_position(cp.file_index, cp.consumed, [len(r) for r in recs], str(resume))
+        records = list(cp.records)
+        start_file, start_sample, start_state = cp.file_index, cp.consumed, cp.monitor
+        if not quiet:
+            _err(f"resuming from {resume}: file {start_file + 1}/{len(recs)}, sample {start_sample}, "
+                 f"{len(records)} window record(s) kept")
+        if checkpoint is None:
+            checkpoint = resume
+    save = None
+    if checkpoint is not None:
+        from loopwatch.checkpoint import Checkpoint, file_digest, save_checkpoint
+
+        cal_digest, identity = file_digest(calibration_path), files_content_identity(files)
+
+        def save(file_index: int, consumed: int, state: Any) -> None:
+            save_checkpoint(checkpoint, Checkpoint(cal_digest, identity, file_index, consumed, records, state))
+
+    bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
+    for fi, rec in enumerate(recs):
+        if fi < start_file:
+            bar.advance(rec.name)
+            continue
+        mon = Monitor(cal, recording=rec.name)
+        a0 = 0
+        if fi == start_file and start_state is not None:
+            mon.set_state(start_state)
+            a0 = start_sample
+        step = chunk or (CHECKPOINT_CHUNK if save else len(rec))
+        reg_sig = rec.regime_signal
+        for a in range(a0, len(rec), max(step, 1)):
+            b = min(len(rec), a + step)
+            records.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
+                                    None if reg_sig is None else reg_sig[a:b]))
+            if save is not None and b < len(rec):
+                save(fi, b, mon.get_state())
+        if save is not None:
+            save(fi + 1, 0, None)
+        bar.advance(rec.name)
+    frame = records_frame(records, cal)
+    sources = {rec.name: rec.source for rec in recs}
+    frame["source"] = [sources.get(n, "") for n in frame["recording"]]
+    if signatures is not None:
+        from loopwatch.cycles import add_isolation
+
+        isolated = add_isolation(records, isolator)
+        frame["isolation"] = [r.get("isolation", "") for r in isolated]
+        frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
+    if out is not None:
+        write_table(frame, out)
+    coverage: dict[str, Any] = {}
+    if out is not None or not quiet:
+        from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage
+
+        found = recordings_coverage(cal, recs, records)
+        coverage = {rec.name: c for rec, c in zip(recs, found)}
+        if out is not None:
+            rows = [row for c in found if c is not None for row in coverage_rows(c)]
+            write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
+    if not quiet:
+        for s in summarise(records):
+            skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
+            print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
+            if s.alarms:
+                print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
+                      f"largest local score there: {s.first_alarm_local}")
+                if signatures is not None:
+                    rows = frame[(frame["recording"] == s.recording) & frame["alarm"]]
+                    top = rows["isolation"].value_counts()
+                    if len(top):
+                        print("  likely fault (nearest signature, by alarm windows): "
+                              + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
+            else:
+                print(f"  no alarm (max score {s.max_score:.3g})")
+            print_coverage(coverage.get(s.recording), s.recording)
+        if out is not None:
+            print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
+    if plot_dir:
+        from loopwatch.plots import plot_control_chart
+
+        for rec in recs:
+            chart = Path(plot_dir) / f"control-chart-{rec.name}.png"
+            with _writing("--plot", chart):
+                p = plot_control_chart(frame, rec.name, chart)
+            if not quiet:
+                print(f"  plot: {p}")
+    return cal, frame, coverage
+
+
+def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence[str], out: str | None,
+                      plot_dir: str | None, chunk: int | None, quiet: bool, signatures: str | None) -> dict[str, Any]:
+    """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts."""
+    import pandas as pd
+
+    from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
+    from loopwatch.progress import Progress
+    from loopwatch.streaming import monitor_files, scan_recording
+
+    signals = cal.config.signals
+    scans = _monitored_recordings(lambda: [scan_recording(f, signals) for f in files], cal, calibration_path)
+    isolator = None
+    if signatures is not None:  # before any work: a mismatched file is refused up front
+        isolator = load_checked_signatures(signatures, reg, calibration_path)
+        check_signatures_match(isolator, cal, signatures, calibration_path)
+    bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
+    run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
+                        chart=bool(plot_dir), progress=bar.advance)
+    summary, coverage, chart = run.summary, run.coverage, run.chart
+    if out is not None:
+        rows = [row for c in coverage.values() for row in coverage_rows(c)]
+        write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
+    if not quiet:
+        for s in summary.summaries():
+            skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
+            print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
+            if s.alarms:
+                print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
+                      f"largest local score there: {s.first_alarm_local}")
+                if signatures is not None:
+                    top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
+                    if len(top):
+                        print("  likely fault (nearest signature, by alarm windows): "
+                              + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
+            else:
+                print(f"  no alarm (max score {s.max_score:.3g})")
+            print_coverage(coverage.get(s.recording), s.recording)
+        if out is not None:
+            print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
+    if chart is not None:
+        from loopwatch.plots import plot_control_chart
+
+        for scan in scans:
+            path = Path(plot_dir) / f"control-chart-{scan.name}.png"
+            with _writing("--plot", path):
+                p = plot_control_chart(chart.frame(scan.name), scan.name, path)
+            if not quiet:
+                print(f"  plot: {p}")
+    return coverage

@@ -150,6 +150,14 @@ class StageRegistry:
             )
         self._stages[key] = StageInfo(kind, name, cls, source)
 
+    def with_stage(self, cls: type, source: str) -> "StageRegistry":
+        """A new registry over the same plugins plus ``cls`` (replacing a registered stage
+        of its kind and name): ``loopwatch.testing`` checks a class not installed yet."""
+        other = StageRegistry(self.pm)
+        other._stages.pop((getattr(cls, "stage_kind", None), getattr(cls, "stage_name", None)), None)
+        other._add(cls, source)
+        return other
+
     # ------------------------------------------------------------------ lookup
 
     def kinds(self) -> tuple[str, ...]:

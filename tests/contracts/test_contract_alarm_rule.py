@@ -1,69 +1,17 @@
-"""Contract suite of the ``alarm_rule`` kind, over every registered rule."""
+"""Contract suite of the ``alarm_rule`` kind, over every registered alarm rule.
+
+The checks are ``loopwatch.testing.checks_alarm_rule`` (shipped with the package); conftest.py
+parametrises ``test_contract`` over (stage, check).
+"""
 
 from __future__ import annotations
 
-import math
+from loopwatch.testing import run_check
 
-import numpy as np
-import pytest
-
-from loopwatch.stages import clone
-from loopwatch.types import AlarmDecision, Scores
-
-import contract_support as cs
+from conftest import subject
 
 KIND = "alarm_rule"
-DOF = 4
 
 
-@pytest.fixture(scope="module")
-def calibration():
-    """500 calibration Z^2 ~ chi2(4) with qualities in [0.5, 1]."""
-    rng = np.random.default_rng(11)
-    return rng.chisquare(DOF, 500), rng.uniform(0.5, 1.0, 500)
-
-
-def _scores(z2: float) -> Scores:
-    return Scores(z=np.zeros(DOF), local=np.zeros(DOF), z2=float(z2), dof=DOF)
-
-
-def test_fit_returns_self_sets_storable_underscore_attributes(stage, calibration):
-    z2, q = calibration
-    assert cs.assert_fit_contract(stage, lambda: stage.fit(z2, q, DOF)) is stage
-
-
-@pytest.mark.parametrize("quality", [0.0, 0.5, 1.0])
-def test_decision_score_is_quality_times_z2(stage, calibration, quality):
-    stage.fit(*calibration, DOF)
-    d = stage.decide(_scores(7.3), quality)
-    assert isinstance(d, AlarmDecision)
-    assert math.isclose(d.score, quality * 7.3, rel_tol=1e-12, abs_tol=1e-300), d
-    assert math.isfinite(d.threshold) and d.threshold > 0, d
-
-
-def test_alarm_raised_far_above_threshold_and_never_at_zero_quality(stage, calibration):
-    stage.fit(*calibration, DOF)
-    threshold = stage.decide(_scores(1.0), 1.0).threshold
-    assert stage.decide(_scores(0.25 * threshold), 1.0).alarm is False
-    assert stage.decide(_scores(1e3 * threshold), 0.0).alarm is False
-    assert stage.decide(_scores(1e3 * threshold), 1.0).alarm is True
-
-
-def test_decide_is_deterministic_and_clone_fits_identically(stage, calibration):
-    twin = clone(stage)
-    stage.fit(*calibration, DOF)
-    twin.fit(*calibration, DOF)
-    for z2, q in ((3.0, 0.7), (50.0, 1.0)):
-        cs.assert_identical(stage.decide(_scores(z2), q), twin.decide(_scores(z2), q), f"decision z2={z2}")
-
-
-@pytest.mark.parametrize("quality", [-0.1, 1.5, float("nan")])
-def test_decide_refuses_a_quality_outside_the_unit_interval(stage, calibration, quality):
-    stage.fit(*calibration, DOF)
-    cs.assert_refuses(lambda: stage.decide(_scores(3.0), quality), ("quality",), f"decide(quality={quality})")
-
-
-def test_fit_refuses_qualities_not_matching_the_scores(stage, calibration):
-    z2, q = calibration
-    cs.assert_refuses(lambda: stage.fit(z2, q[:-1], DOF), ("length", "shape", "qualit", "z2"),
-                      "fit with 500 scores and 499 qualities")
+def test_contract(stage_info, check):
+    run_check(check, subject(stage_info))

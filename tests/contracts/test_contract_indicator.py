@@ -1,78 +1,17 @@
-"""Contract suite of the ``indicator`` kind, over every registered indicator family.
+"""Contract suite of the ``indicator`` kind, over every registered indicator.
 
-References and local models come from an independent least-squares fit
-(contract_support.least_squares_arx), so an indicator is judged on its own.
+The checks are ``loopwatch.testing.checks_indicator`` (shipped with the package); conftest.py
+parametrises ``test_contract`` over (stage, check).
 """
 
 from __future__ import annotations
 
-import numpy as np
+from loopwatch.testing import run_check
 
-from loopwatch.arx import ArxOrders
-from loopwatch.stages import clone
-
-import contract_support as cs
+from conftest import subject
 
 KIND = "indicator"
 
 
-def test_fit_returns_self_sets_storable_underscore_attributes(stage, reference, calibration_blocks):
-    assert cs.assert_fit_contract(stage, lambda: stage.fit(reference, calibration_blocks)) is stage
-
-
-def test_names_are_unique_strings_and_stable(stage, reference, calibration_blocks):
-    stage.fit(reference, calibration_blocks)
-    names = stage.names()
-    assert isinstance(names, tuple) and names, f"names() = {names!r}"
-    assert all(isinstance(n, str) and n for n in names)
-    assert len(set(names)) == len(names), f"duplicated names: {names}"
-    assert stage.names() == names
-
-
-def test_names_do_not_depend_on_the_regime_orders(stage, reference, calibration_blocks):
-    stage.fit(reference, calibration_blocks)
-    other_orders = ArxOrders(1, (1, 3, 2), (1, 2, 1))
-    other = clone(stage).fit(cs.least_squares_arx(calibration_blocks, other_orders), calibration_blocks)
-    assert other.names() == stage.names()
-
-
-def test_compute_gives_one_finite_float_per_name(stage, reference, calibration_blocks, window):
-    stage.fit(reference, calibration_blocks)
-    local = cs.least_squares_arx([window], reference.orders)
-    for model, what in ((local, "window model"), (reference, "reference itself")):
-        values = stage.compute(model, reference, window)
-        assert isinstance(values, np.ndarray) and values.dtype.kind == "f", f"{what}: {values!r}"
-        assert values.shape == (len(stage.names()),), f"{what}: shape {values.shape}"
-        assert np.all(np.isfinite(values)), f"{what}: {dict(zip(stage.names(), values))}"
-
-
-def test_compute_is_deterministic_and_clone_fits_identically(stage, reference, calibration_blocks, window):
-    twin = clone(stage)
-    stage.fit(reference, calibration_blocks)
-    twin.fit(reference, calibration_blocks)
-    local = cs.least_squares_arx([window], reference.orders)
-    first = stage.compute(local, reference, window)
-    cs.assert_identical(first, stage.compute(local, reference, window), "compute (twice)")
-    cs.assert_identical(first, twin.compute(local, reference, window), "compute (clone)")
-
-
-def test_compute_refuses_a_model_with_other_inputs_than_the_reference(stage, reference, calibration_blocks, window):
-    stage.fit(reference, calibration_blocks)
-    narrow = cs.drop_input(window)
-    model = cs.least_squares_arx([narrow], ArxOrders(2, (2, 2), (1, 1)))
-    cs.assert_refuses(lambda: stage.compute(model, reference, narrow), (*cs.COLUMN_WORDS, "order"),
-                      "compute with a 2-input model against a 3-input reference")
-
-
-def test_compute_with_a_model_that_left_an_input_out_gives_finite_or_not_available_values(
-        stage, reference, calibration_blocks, window):
-    """A window where input PS3 does not move: its model left PS3 out (``dropped_inputs``).
-    Each value is finite or NaN (not available in this window), never inf."""
-    stage.fit(reference, calibration_blocks)
-    frozen = cs.freeze_input(window, 1)
-    values = stage.compute(cs.model_without_input(frozen, reference.orders, 1), reference, frozen)
-    assert isinstance(values, np.ndarray) and values.shape == (len(stage.names()),)
-    named = dict(zip(stage.names(), values))
-    assert not np.isinf(values).any(), named
-    # what does not depend on PS3 stays available
-    assert all(np.isfinite(v) for k, v in named.items() if "[" in k and "PS3" not in k), named
+def test_contract(stage_info, check):
+    run_check(check, subject(stage_info))

@@ -1,79 +1,17 @@
-"""Contract suite of the ``normaliser`` kind, over every registered normaliser."""
+"""Contract suite of the ``normaliser`` kind, over every registered normaliser.
+
+The checks are ``loopwatch.testing.checks_normaliser`` (shipped with the package); conftest.py
+parametrises ``test_contract`` over (stage, check).
+"""
 
 from __future__ import annotations
 
-import numpy as np
+from loopwatch.testing import run_check
 
-from loopwatch.stages import clone
-from loopwatch.types import SignalBlock
-
-import contract_support as cs
+from conftest import subject
 
 KIND = "normaliser"
 
 
-def test_fit_returns_self_sets_storable_underscore_attributes(stage, calibration_blocks):
-    assert cs.assert_fit_contract(stage, lambda: stage.fit(calibration_blocks)) is stage
-
-
-def test_transform_keeps_shapes_names_and_position(stage, calibration_blocks, window):
-    stage.fit(calibration_blocks)
-    out = stage.transform(window)
-    assert isinstance(out, SignalBlock)
-    assert out.y.shape == window.y.shape and out.x.shape == window.x.shape
-    assert out.input_names == window.input_names
-    assert (out.start, out.t0, out.dt, out.recording) == (window.start, window.t0, window.dt, window.recording)
-    assert np.all(np.isfinite(out.y)) and np.all(np.isfinite(out.x))
-
-
-def test_transform_is_sample_wise_up_to_one_offset_per_block_and_signal(stage, calibration_blocks, window):
-    # The protocol allows a normaliser to centre each block on its own mean, so the
-    # transform of a slice equals the slice of the transform up to one constant per
-    # signal; everything else must be sample by sample.
-    stage.fit(calibration_blocks)
-    whole = stage.transform(window)
-    part = stage.transform(window.slice(137, 521))
-    dy = part.y - whole.y[137:521]
-    dx = part.x - whole.x[137:521]
-    # Tolerance: 1e-10 absolute on normalised (unit-variance) signals, room for a
-    # different summation order in the block means only.
-    np.testing.assert_allclose(dy, dy[0], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(dx, np.broadcast_to(dx[0], dx.shape), rtol=0, atol=1e-10)
-
-
-def test_uncentred_transform_is_sample_wise_so_the_level_is_the_constant_removed(stage, calibration_blocks, window):
-    # A normaliser that centres a block says what it subtracted (SignalBlock.level), so
-    # an indicator can read a window's operating point: with it added back, the transform
-    # of a slice is the slice of the transform, sample by sample.
-    stage.fit(calibration_blocks)
-    whole = stage.transform(window)
-    part = stage.transform(window.slice(137, 521))
-    for out in (whole, part):
-        assert out.level is None or out.level.shape == (1 + window.k,)
-    # Tolerance as above: a different summation order in the block means only.
-    np.testing.assert_allclose(part.uncentred(), whole.uncentred()[137:521], rtol=0, atol=1e-10)
-
-
-def test_transform_is_deterministic_and_clone_fits_identically(stage, calibration_blocks, window):
-    twin = clone(stage)
-    stage.fit(calibration_blocks)
-    twin.fit(calibration_blocks)
-    first = stage.transform(window)
-    for other, what in ((stage.transform(window), "twice"), (twin.transform(window), "clone")):
-        cs.assert_identical(first.y, other.y, f"y ({what})")
-        cs.assert_identical(first.x, other.x, f"x ({what})")
-
-
-def test_fit_refuses_no_blocks(stage):
-    cs.assert_refuses(lambda: stage.fit([]), cs.EMPTY_WORDS, "fit([])")
-
-
-def test_fit_refuses_nan_inputs(stage, calibration_blocks):
-    bad = [cs.with_nan(calibration_blocks[0]), calibration_blocks[1]]
-    cs.assert_refuses(lambda: stage.fit(bad), cs.NAN_WORDS, "fit with a NaN input")
-
-
-def test_transform_refuses_a_block_with_a_missing_input(stage, calibration_blocks, window):
-    stage.fit(calibration_blocks)
-    cs.assert_refuses(lambda: stage.transform(cs.drop_input(window)), cs.COLUMN_WORDS,
-                      "transform of a block with 2 inputs after fit on 3")
+def test_contract(stage_info, check):
+    run_check(check, subject(stage_info))

@@ -1,60 +1,17 @@
-"""Contract suite of the ``simulator`` kind, on the smallest bundled scenario."""
+"""Contract suite of the ``simulator`` kind, over every registered simulator.
+
+The checks are ``loopwatch.testing.checks_simulator`` (shipped with the package); conftest.py
+parametrises ``test_contract`` over (stage, check).
+"""
 
 from __future__ import annotations
 
-import copy
-from pathlib import Path
+from loopwatch.testing import run_check
 
-import numpy as np
-import pytest
-
-from loopwatch.stages import clone
-from loopwatch.types import SimulatedRecording
-
-import contract_support as cs
+from conftest import subject
 
 KIND = "simulator"
-SCENARIOS = Path(__file__).resolve().parents[2] / "specs" / "scenarios"
 
 
-@pytest.fixture(scope="module")
-def scenario():
-    files = sorted(SCENARIOS.glob("*.toml"), key=lambda p: p.stat().st_size) if SCENARIOS.is_dir() else []
-    if not files:
-        pytest.skip(f"no bundled scenario in {SCENARIOS}")
-    scenario_mod = pytest.importorskip("loopwatch.plugins.simulator.scenario")
-    return scenario_mod.load_scenario(files[0])
-
-
-def test_simulate_returns_named_recordings_with_finite_samples(stage, scenario):
-    recordings = stage.simulate(scenario, 3)
-    assert isinstance(recordings, list) and recordings
-    assert all(isinstance(r, SimulatedRecording) for r in recordings)
-    names = [r.name for r in recordings]
-    assert len(set(names)) == len(names), names
-    for r in recordings:
-        values = r.data.to_numpy(dtype=float)
-        assert values.shape[0] > 0 and np.all(np.isfinite(values)), r.name
-        assert isinstance(r.truth, dict)
-
-
-def test_simulate_is_bitwise_deterministic_per_seed_and_clone(stage, scenario):
-    first = stage.simulate(scenario, 3)
-    for other, what in ((stage.simulate(scenario, 3), "twice"), (clone(stage).simulate(scenario, 3), "clone")):
-        assert [r.name for r in other] == [r.name for r in first]
-        for a, b in zip(first, other):
-            cs.assert_identical(a.data, b.data, f"{a.name}.data ({what})")
-    different = stage.simulate(scenario, 4)
-    assert not first[0].data.equals(different[0].data), "seed 4 gave the same data as seed 3"
-
-
-def test_simulate_does_not_modify_the_scenario(stage, scenario):
-    before = copy.deepcopy(scenario)
-    stage.simulate(scenario, 0)
-    assert scenario == before
-
-
-def test_simulate_refuses_an_invalid_scenario_naming_the_key(stage, scenario):
-    bad = copy.deepcopy(scenario)
-    bad["recordings"][0]["kind"] = "no-such-kind"
-    cs.assert_refuses(lambda: stage.simulate(bad, 0), ("kind",), "recording kind 'no-such-kind'")
+def test_contract(stage_info, check):
+    run_check(check, subject(stage_info))

@@ -19,9 +19,9 @@ CONTRACT_PARAMS: dict[tuple[str, str], dict[str, Any]] = {
     ("regime_detector", "motion"): {"signal": "regime", "phases": ["up", "down", "hold"]},
 }
 
-# (kind, stage_name, check function name) -> reason
+# (kind, stage_name, check name in loopwatch.testing) -> reason
 EXPECTED_FAILURES: dict[tuple[str, str, str], str] = {
-    ("scorer", "single-indicator", "test_fit_refuses_no_calibration_vectors"):
+    ("scorer", "single-indicator", "check_fit_refuses_no_calibration_vectors"):
         "the expert single-indicator scorer uses the raw indicator value and learns nothing "
         "from calibration vectors (only the column index, from names)",
 }

@@ -1,7 +1,7 @@
-"""Helpers shared by the contract suites: synthetic data, an independent least-squares
-ARX fit, recursive equality / storability checks and the bad-input assertion.
+"""What the contract checks share: synthetic data, an independent least-squares ARX
+fit, recursive equality / storability checks and the bad-input assertion.
 
-Nothing here names a stage class: the suites are parametrised over the registry.
+Nothing here names a stage class. No pytest needed: the checks run from a plain script.
 """
 
 from __future__ import annotations
@@ -11,22 +11,9 @@ import math
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import pytest
-
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import LoopwatchError
-from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
-
-from xfails import CONTRACT_PARAMS
-
-# One registry for the whole session (built-ins and entry points), read at collection.
-REGISTRY = get_registry()
-
-
-def make_stage(kind: str, name: str):
-    """A stage built by the registry with default parameters (plus CONTRACT_PARAMS)."""
-    return REGISTRY.create(kind, {"use": name, **CONTRACT_PARAMS.get((kind, name), {})}, f"contract.{kind}")
 
 INPUT_NAMES = ("N2", "PS3", "DMD")
 CONTEXT_NAMES = ("ALT", "T_AMB")
@@ -193,9 +180,12 @@ EMPTY_WORDS = ("empty", "no ", "none", "at least", "sample", "block", "length")
 
 def assert_refuses(call: Callable[[], Any], words: Sequence[str], what: str) -> BaseException:
     """``call()`` must raise a LoopwatchError (or ValueError, not LinAlgError) naming the problem."""
-    with pytest.raises(Exception) as info:
+    try:
         call()
-    exc = info.value
+    except Exception as raised:  # any exception is inspected below; no exception fails
+        exc = raised
+    else:
+        raise AssertionError(f"{what}: no exception raised (expected a loopwatch.errors error naming the problem)")
     assert isinstance(exc, (LoopwatchError, ValueError)) and not isinstance(exc, np.linalg.LinAlgError), (
         f"{what}: raised {type(exc).__module__}.{type(exc).__name__}: {exc} "
         "(expected a loopwatch.errors error or ValueError naming the problem)")
@@ -256,3 +246,40 @@ def assert_fit_contract(stage: Any, fit: Callable[[], Any]) -> Any:
     problems = [p for k, v in learned_attributes(stage).items() for p in storability_problems(v, k)]
     assert not problems, f"learned attributes not storable in the artifact: {problems}"
     return out
+
+
+# ------------------------------------------------------------------ batched twins
+
+
+class SpanWindows(Sequence):
+    """Windows of one span as the monitor's batched path hands them to ``compute_many``:
+    window p is ``span`` samples [starts[p], starts[p] + n), minus ``offsets[p]`` (y, then
+    the inputs; its ``level``) in mode "centred", or as they are in mode "sample".
+    Attributes ``span``, ``starts``, ``mode``, ``offsets`` (loopwatch.plugins.indicators.batched)."""
+
+    def __init__(self, span: SignalBlock, starts: Sequence[int], n: int, centred: bool):
+        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), int(n)
+        self.mode = "centred" if centred else "sample"
+        sig = np.column_stack([span.y, span.x])
+        self.offsets = np.stack([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, p):  # type: ignore[override]
+        s = int(self.starts[p])
+        w = self.span.slice(s, s + self._n)
+        if self.offsets is not None:
+            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
+        return w
+
+
+def assert_rows_close(batched: np.ndarray, rows: np.ndarray, what: str, rtol: float = 1e-9) -> None:
+    """A batched twin's (W, m) values against the per-item rows: same shape, NaN where
+    the rows have NaN, else within ``rtol`` of max(|value|, 1) (bitwise twins pass too)."""
+    batched, rows = np.asarray(batched, dtype=float), np.asarray(rows, dtype=float)
+    assert batched.shape == rows.shape, f"{what}: shape {batched.shape}, per item {rows.shape}"
+    assert np.array_equal(np.isnan(batched), np.isnan(rows)), f"{what}: NaN at other places than per item"
+    ok = ~np.isnan(rows)
+    err = np.abs(batched[ok] - rows[ok]) / np.maximum(np.abs(rows[ok]), 1.0)
+    assert not err.size or float(err.max()) <= rtol, f"{what}: differs from the per-item values by {err.max():.3g}"

@@ -1,0 +1,69 @@
+"""Contract checks of the ``alarm_rule`` kind, over every registered rule."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from loopwatch.stages import clone
+from loopwatch.types import AlarmDecision, Scores
+
+from loopwatch.testing import support as cs
+from loopwatch.testing.runner import fixture, parametrize
+
+KIND = "alarm_rule"
+DOF = 4
+
+
+@fixture
+def calibration():
+    """500 calibration Z^2 ~ chi2(4) with qualities in [0.5, 1]."""
+    rng = np.random.default_rng(11)
+    return rng.chisquare(DOF, 500), rng.uniform(0.5, 1.0, 500)
+
+
+def _scores(z2: float) -> Scores:
+    return Scores(z=np.zeros(DOF), local=np.zeros(DOF), z2=float(z2), dof=DOF)
+
+
+def check_fit_returns_self_sets_storable_underscore_attributes(stage, calibration):
+    z2, q = calibration
+    assert cs.assert_fit_contract(stage, lambda: stage.fit(z2, q, DOF)) is stage
+
+
+@parametrize("quality", [0.0, 0.5, 1.0])
+def check_decision_score_is_quality_times_z2(stage, calibration, quality):
+    stage.fit(*calibration, DOF)
+    d = stage.decide(_scores(7.3), quality)
+    assert isinstance(d, AlarmDecision)
+    assert math.isclose(d.score, quality * 7.3, rel_tol=1e-12, abs_tol=1e-300), d
+    assert math.isfinite(d.threshold) and d.threshold > 0, d
+
+
+def check_alarm_raised_far_above_threshold_and_never_at_zero_quality(stage, calibration):
+    stage.fit(*calibration, DOF)
+    threshold = stage.decide(_scores(1.0), 1.0).threshold
+    assert stage.decide(_scores(0.25 * threshold), 1.0).alarm is False
+    assert stage.decide(_scores(1e3 * threshold), 0.0).alarm is False
+    assert stage.decide(_scores(1e3 * threshold), 1.0).alarm is True
+
+
+def check_decide_is_deterministic_and_clone_fits_identically(stage, calibration):
+    twin = clone(stage)
+    stage.fit(*calibration, DOF)
+    twin.fit(*calibration, DOF)
+    for z2, q in ((3.0, 0.7), (50.0, 1.0)):
+        cs.assert_identical(stage.decide(_scores(z2), q), twin.decide(_scores(z2), q), f"decision z2={z2}")
+
+
+@parametrize("quality", [-0.1, 1.5, float("nan")])
+def check_decide_refuses_a_quality_outside_the_unit_interval(stage, calibration, quality):
+    stage.fit(*calibration, DOF)
+    cs.assert_refuses(lambda: stage.decide(_scores(3.0), quality), ("quality",), f"decide(quality={quality})")
+
+
+def check_fit_refuses_qualities_not_matching_the_scores(stage, calibration):
+    z2, q = calibration
+    cs.assert_refuses(lambda: stage.fit(z2, q[:-1], DOF), ("length", "shape", "qualit", "z2"),
+                      "fit with 500 scores and 499 qualities")

@@ -34,11 +34,12 @@ from abc import ABC, abstractmethod
 from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
-import scipy.linalg
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import ArtifactError, DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
+from loopwatch.least_squares import RANK_RCOND, least_squares
+from loopwatch.least_squares import pooled_design as stacked_design
 from loopwatch.stages import StageBase
 from loopwatch.types import SignalBlock
 
@@ -58,14 +59,15 @@ __all__ = [
 
 
 def pooled_design(blocks: Sequence[SignalBlock], orders: ArxOrders) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """Stacked regressor rows (phi, target) of eq. (2) over blocks; rows never cross blocks."""
+    """Stacked regressor rows (phi, target) of eq. (2) over blocks and their input names,
+    after the checks of the recursive estimators' reference fit (rows never cross blocks:
+    ``loopwatch.least_squares.pooled_design``)."""
     if not isinstance(orders, ArxOrders):
         raise EstimationError(f"orders must be an ArxOrders, got {type(orders).__name__}")
     blocks = list(blocks)
     if not blocks:
         raise EstimationError("no calibration block given: nothing to estimate from")
     names = tuple(blocks[0].input_names)
-    phis, targets = [], []
     for i, block in enumerate(blocks):
         if tuple(block.input_names) != names:
             raise DataError(
@@ -74,55 +76,27 @@ def pooled_design(blocks: Sequence[SignalBlock], orders: ArxOrders) -> tuple[np.
             )
         if block.k != orders.k:
             raise DataError(f"block {i} has {block.k} inputs {names} but orders {orders} expect {orders.k}")
-        design = orders.design(block.y, block.x)
-        phis.append(design.phi)
-        targets.append(design.target)
-    return np.vstack(phis), np.concatenate(targets), names
+    phi, target = stacked_design(blocks, orders)
+    return phi, target, names
 
 
 def pooled_least_squares(blocks: Sequence[SignalBlock], orders: ArxOrders) -> ArxModel:
     """Batch reference model: least squares of eq. (2) on the stacked rows of all blocks.
 
-    theta = argmin ||target - Phi theta||^2 (``scipy.linalg.lstsq``), noise_variance = MSE
-    of the fit (mean squared residual, divided by m rows, as eq. (11) uses it), covariance
-    = MSE (Phi'Phi)^-1 from the triangular factor of a QR decomposition (no explicit
-    inverse of Phi'Phi). Raises EstimationError naming the parameter at fault on rank
-    deficiency, or when there are fewer rows than parameters.
+    The core's one least-squares fit (``loopwatch.least_squares.least_squares``: QR of
+    the equilibrated [Phi, y], SVD of its triangle, rank tolerance ``RANK_RCOND``), as
+    batch-arx's; noise_variance = MSE of the fit (divided by m rows, as eq. (11) uses
+    it), covariance = MSE (Phi'Phi)^-1. At least d + 1 rows (the recursive estimators'
+    reference needs no more). Raises EstimationError naming the parameters at fault on
+    rank deficiency, or when there are too few rows or no parameter.
     """
     phi, target, names = pooled_design(blocks, orders)
     d = orders.d
     if d == 0:
         raise EstimationError(f"orders {orders} have no parameter (d = 0): nothing to estimate")
-    m = phi.shape[0]
-    if m < d + 1:
-        raise EstimationError(
-            f"too few samples: {m} regressor rows for d = {d} parameters of orders {orders} "
-            f"(need at least {d + 1}; each block loses its first max_lag = {orders.max_lag} samples)"
-        )
     if not (np.all(np.isfinite(phi)) and np.all(np.isfinite(target))):
         raise DataError("calibration blocks contain non-finite values (NaN or inf)")
-    # Rank test by pivoted QR: the pivot order names the column that adds nothing.
-    _, r_factor, piv = scipy.linalg.qr(phi, mode="economic", pivoting=True)
-    diag = np.abs(np.diag(r_factor))
-    tol = max(m, d) * np.finfo(float).eps * (diag[0] if diag.size else 0.0)
-    rank = int(np.sum(diag > tol))
-    if rank < d:
-        params = orders.parameter_names(names)
-        bad = ", ".join(params[j] for j in piv[rank:])
-        raise EstimationError(
-            f"rank-deficient regressors for orders {orders}: rank {rank} < d = {d}; "
-            f"column(s) {bad} are linear combinations of the others (constant or duplicated input?)"
-        )
-    theta, _, _, _ = scipy.linalg.lstsq(phi, target)
-    residual = target - phi @ theta
-    mse = float(np.mean(residual**2))
-    # (Phi'Phi)^-1 = (R'R)^-1 in pivoted coordinates: solve with the triangle, then unpivot.
-    r_inv = scipy.linalg.solve_triangular(r_factor, np.eye(d))
-    cov_piv = r_inv @ r_inv.T
-    cov = np.empty_like(cov_piv)
-    cov[np.ix_(piv, piv)] = cov_piv
-    cov = 0.5 * (cov + cov.T) * mse
-    return ArxModel(orders, theta, mse, names, n_samples=m, covariance=cov)
+    return least_squares(phi, target, orders, names, RANK_RCOND, 1, blocks)
 
 
 def window_rows(window: SignalBlock, new_samples: int, orders: ArxOrders) -> tuple[np.ndarray, np.ndarray]:

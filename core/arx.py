@@ -58,8 +58,11 @@ def _format_counts(values: tuple[int, ...]) -> str:
     return f"({inner},)" if len(values) == 1 else f"({inner})"
 
 
-def _roots(coefficients: np.ndarray) -> np.ndarray:
+def polynomial_roots(coefficients: np.ndarray) -> np.ndarray:
     """Roots of a polynomial (highest power first), robust to negligible leading terms.
+
+    The one root finder of the project (``ArxModel.poles`` / ``zeros``, the poles-zeros
+    indicator).
 
     np.roots divides by the leading coefficient: one of 1e-300 overflows its companion
     matrix to inf and eigvals raises. Leading terms below 1e-12 of the largest are roots
@@ -538,14 +541,14 @@ class ArxModel:
         the reciprocals of the roots of A(w) (plus z = 0 for each vanishing trailing a).
         This convention is chosen so that stable <=> every |pole| < 1.
         """
-        return _roots(np.concatenate([[1.0], -self.a]))
+        return polynomial_roots(np.concatenate([[1.0], -self.a]))
 
     def zeros(self, j: int) -> np.ndarray:
         """z-plane zeros of input j (0-based, as in ``b``): roots of
         b_{j,0} z^(r_j-1) + ... + b_{j,r_j-1}. The delay z^-n_j adds poles at 0, not zeros;
         leading zero coefficients lower the count (zeros at infinity)."""
         j = self._input_index(j)
-        return _roots(self.b[j])
+        return polynomial_roots(self.b[j])
 
     def is_stable(self) -> bool:
         """True when every pole lies strictly inside the unit circle (FIR models are stable)."""

@@ -40,28 +40,6 @@ def charted_roots(roots: np.ndarray, count: int) -> np.ndarray:
     return out
 
 
-def polynomial_roots(coefficients: np.ndarray) -> np.ndarray:
-    """Roots of c_0 z^(m-1) + ... + c_(m-1), robust to a negligible leading coefficient.
-
-    Leading coefficients below 1e-12 x max |c| are dropped (roots at infinity: the
-    polynomial's degree is really lower); ``np.roots`` would otherwise divide by a
-    subnormal and raise LinAlgError on the overflowed companion matrix (ArxModel.zeros
-    does exactly that for b = [1e-313, 1]). Non-finite coefficients (a diverged
-    estimator) give nan roots, which the indicator caps like any exploded value.
-    """
-    c = np.asarray(coefficients, dtype=float)
-    if c.size == 0:
-        return np.zeros(0, dtype=complex)
-    if not np.all(np.isfinite(c)):
-        return np.full(c.size - 1, np.nan, dtype=complex)
-    scale = np.max(np.abs(c))
-    if scale == 0.0:
-        return np.zeros(0, dtype=complex)
-    significant = np.flatnonzero(np.abs(c) > 1e-12 * scale)
-    c = c[significant[0]:]
-    return np.roots(c).astype(complex)
-
-
 class PolesZeros(StageBase):
     """Poles and zeros of the local model, real part and non-negative imaginary part.
 
@@ -121,12 +99,12 @@ class PolesZeros(StageBase):
     def compute(self, model: ArxModel, reference: ArxModel, window: SignalBlock) -> np.ndarray:
         input_columns(self.input_names_, window.input_names, "window")
         rows = input_columns(self.input_names_, model.input_names, "model")
-        # Same conventions as ArxModel.poles / zeros (z-plane roots), computed here with
-        # a guard against negligible leading coefficients (see polynomial_roots).
-        parts = [charted_roots(polynomial_roots(np.concatenate([[1.0], -model.a])), self.n_poles).ravel()]
+        # ArxModel.poles / zeros: z-plane roots, negligible leading coefficients dropped
+        # (loopwatch.arx.polynomial_roots).
+        parts = [charted_roots(model.poles(), self.n_poles).ravel()]
         if self.zeros:
             for j in rows:
-                parts.append(charted_roots(polynomial_roots(model.b[int(j)]), self.n_zeros).ravel())
+                parts.append(charted_roots(model.zeros(int(j)), self.n_zeros).ravel())
         out = finite(np.concatenate(parts))
         if self.zeros and model.dropped_inputs:
             zeros = out[2 * self.n_poles:].reshape(len(rows), 2 * self.n_zeros)  # a view: one row per input

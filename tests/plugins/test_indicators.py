@@ -474,18 +474,20 @@ def test_learned_state_round_trips_through_the_artifact_encoding(stage):
     )
 
 
-def test_charted_roots_agree_with_arx_model_roots_and_survive_a_subnormal_leading_tap():
-    from loopwatch.plugins.indicators.roots import charted_roots, polynomial_roots
+def test_poles_zeros_charts_the_arx_models_roots_and_survives_a_subnormal_leading_tap():
+    from loopwatch.arx import polynomial_roots
+    from loopwatch.plugins.indicators.roots import charted_roots
 
     model = ArxModel.from_polynomials([0.5, -0.3, 0.1], [[1.0, 0.4, 0.2], [0.7, -0.2]], NAMES)
-    np.testing.assert_allclose(
-        charted_roots(polynomial_roots(np.concatenate([[1.0], -model.a])), 3),
-        charted_roots(model.poles(), 3),
-        atol=1e-12,
-    )
-    np.testing.assert_allclose(charted_roots(polynomial_roots(model.b[0]), 2), charted_roots(model.zeros(0), 2), atol=1e-12)
-    # b = [2.2e-313, 1]: np.roots (hence ArxModel.zeros) overflows; the degree is really 0.
-    odd = ArxModel.from_polynomials([0.0], [[], [2.22507386e-313, 1.0]], NAMES)
+    # The one root finder against an independent one (companion matrix of numpy.polynomial).
+    for coefficients in (np.concatenate([[1.0], -model.a]), model.b[0]):
+        independent = np.polynomial.polynomial.polyroots(coefficients[::-1])
+        np.testing.assert_allclose(np.sort_complex(polynomial_roots(coefficients)), np.sort_complex(independent),
+                                   atol=1e-12)
     stage = PolesZeros().fit(REFERENCE, [calibration_block()])
+    values = stage.compute(model, REFERENCE, calibration_block())
+    np.testing.assert_array_equal(values[: 2 * stage.n_poles], charted_roots(model.poles(), stage.n_poles).ravel())
+    # b = [2.2e-313, 1]: np.roots alone overflows; the degree is really 0.
+    odd = ArxModel.from_polynomials([0.0], [[], [2.22507386e-313, 1.0]], NAMES)
     values = stage.compute(odd, REFERENCE, calibration_block())
     assert np.all(np.isfinite(values)) and np.all(values[8:] == 0.0)

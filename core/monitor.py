@@ -33,6 +33,7 @@ from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
+from loopwatch.window_sums import sliding_block_sums
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
@@ -355,7 +356,7 @@ class Monitor:
         applied once to the span, uncentred (``uncentred()``), so the span's samples are
         its per-sample values, the same whatever span they are in; when it
         ``centres_windows()``, each window is then centred on its window mean, a window
-        sum on the absolute sample grid (``_window_sums``). A window's numbers therefore
+        sum on the absolute sample grid (``loopwatch.window_sums``). A window's numbers therefore
         do not depend on the windows sharing its batch (bitwise reproducible across
         chunkings). A normaliser that does not declare it is applied window by window.
         """
@@ -370,7 +371,7 @@ class Monitor:
         # No re-anchoring on the batch (that would make the values batch-dependent): the
         # normalised signals are near zero by construction, and the estimator refits
         # exactly any window whose centring identity would cancel too many digits.
-        offsets = _window_sums(sig, starts, self.window, first=a + self._offset) / self.window
+        offsets = sliding_block_sums(sig, self.window, starts, first_block=a + self._offset) / self.window
         return _Windows(self, rc, span, a, starts, "centred", offsets)
 
     def _uncentred_normaliser(self, rc: Any) -> Any:
@@ -852,33 +853,6 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
 
 
 # ------------------------------------------------------------------ batched helpers
-
-
-def _window_sums(values: np.ndarray, starts: np.ndarray, window: int, first: int = 0) -> np.ndarray:
-    """sum(values[s : s + window]) per start, each a sum of at most ``window`` terms.
-
-    Samples are grouped in chunks of ``window`` aligned on the ABSOLUTE sample grid
-    (``first`` is the absolute index of values[0]; the chunk stack is padded at the
-    front with ``first % window`` zeros, x + 0 == x exactly); a window spans at most two
-    chunks and its sum is a suffix sum of one plus a prefix sum of the next (no long
-    running sum differenced, so no cancellation however long the buffer). Every sum is
-    sequential in a fixed order: a window's sum is the same number whatever span holds it.
-    """
-    n = values.shape[0]
-    q = window
-    lead = int(first) % q
-    n_chunks = -(-(lead + n) // q)
-    shape = (n_chunks, q) + values.shape[1:]
-    suffix = np.zeros(shape)
-    suffix.reshape((n_chunks * q,) + values.shape[1:])[lead: lead + n] = values
-    prefix = np.cumsum(suffix, axis=1)
-    rev = suffix[:, ::-1]
-    np.cumsum(rev, axis=1, out=rev)
-    prefix[:, -1] = 0.0
-    flat_p = prefix.reshape((n_chunks * q,) + values.shape[1:])
-    flat_s = suffix.reshape(flat_p.shape)
-    starts = np.asarray(starts, dtype=np.intp) + lead
-    return flat_s[starts] + flat_p[starts + q - 1]
 
 
 def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:

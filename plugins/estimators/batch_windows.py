@@ -20,6 +20,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
 from loopwatch.plugins.estimators.window_fit import CONSTANT_RTOL, is_constant_range, regressor_spans
 from loopwatch.types import SignalBlock
+from loopwatch.window_sums import chunk_grid, chunk_window_sums, sliding_block_sums
 
 if TYPE_CHECKING:
     from loopwatch.plugins.estimators.batch import BatchArxTracker
@@ -86,64 +87,6 @@ class ModelStack(Sequence):
                    np.array([m.noise_variance for m in models], float),
                    np.array([m.n_samples for m in models]), exact=dict(enumerate(models)),
                    dropped=dropped.reshape(len(models), len(names)))
-
-
-def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0,
-                       prefix_blocks: np.ndarray | None = None) -> np.ndarray:
-    """sum(blocks[s : s + q]) for each s in ``starts``, without long running sums.
-
-    Blocks are grouped in chunks of q; a window of q consecutive blocks spans at most
-    two chunks, so its sum is a suffix sum of one chunk plus a prefix sum of the next:
-    every value is a sum of at most q terms (no prefix-sum differences, hence no
-    cancellation however long the recording; van Herk / Gil-Werman scheme).
-
-    ``first_block``: index of ``blocks[0]`` on an absolute block grid (e.g. the
-    recording's hop blocks). Chunks start at absolute multiples of q (the stack is
-    padded at the front with ``first_block % q`` zero blocks; x + 0 == x exactly), so
-    a window's sum is the same floating-point number whichever stack it is taken from:
-    it depends only on its own blocks and its absolute position (bitwise reproducible).
-
-    ``prefix_blocks`` (same shape as ``blocks``), optional: a window's sum is then the
-    suffix part from ``blocks`` plus the prefix part from ``prefix_blocks`` (two
-    versions of each block, e.g. taken about two different anchors).
-    """
-    lead = int(first_block) % q
-    suffix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
-    flat[lead: lead + blocks.shape[0]] = blocks
-    prefix = None
-    if prefix_blocks is not None:
-        prefix, flat = _chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
-        flat[lead: lead + blocks.shape[0]] = prefix_blocks
-    return _chunk_window_sums(suffix, prefix, q, np.asarray(starts, dtype=np.intp) + lead)
-
-
-def _chunk_grid(n: int, q: int, lead: int, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """Zeros (n_chunks, q, *tail) for n blocks after ``lead`` padding blocks, and its flat view."""
-    n_chunks = -(-(lead + n) // q)
-    grid = np.zeros((n_chunks, q) + tuple(tail))
-    return grid, grid.reshape((n_chunks * q,) + tuple(tail))
-
-
-def _chunk_window_sums(suffix: np.ndarray, prefix: np.ndarray | None, q: int, starts: np.ndarray) -> np.ndarray:
-    """Window sums from chunked blocks (``_chunk_grid``; consumed: the cumulative sums are in place).
-
-    ``starts``: window starts on the padded grid. ``prefix`` None: the prefix part from
-    ``suffix``'s blocks.
-    """
-    # sequential sums: each entry's order is fixed
-    prefix = np.cumsum(suffix, axis=1) if prefix is None else np.cumsum(prefix, axis=1, out=prefix)
-    # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
-    # Computed as a reversed cumulative sum (no subtraction).
-    rev = suffix[:, ::-1]
-    np.cumsum(rev, axis=1, out=rev)
-    prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
-    tail = suffix.shape[2:]
-    flat_p = prefix.reshape((-1,) + tail)
-    flat_s = suffix.reshape((-1,) + tail)
-    if starts.size and np.all(np.diff(starts) == 1):
-        a, w = int(starts[0]), starts.size
-        return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
-    return flat_s[starts] + flat_p[starts + q - 1]
 
 
 def _row_sums(rows: np.ndarray) -> np.ndarray:
@@ -426,12 +369,12 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     amplification = None
 
     def gram_grid(values: np.ndarray) -> np.ndarray:
-        grid, flat = _chunk_grid(n_full, q, lead, (d + 1, d + 1))
+        grid, flat = chunk_grid(n_full, q, lead, (d + 1, d + 1))
         np.matmul(np.swapaxes(values, 1, 2), values, out=flat[lead: lead + n_full])
         return grid
 
     if c is None:
-        grams = _chunk_window_sums(gram_grid(full), None, q, rel + lead)
+        grams = chunk_window_sums(gram_grid(full), None, q, rel + lead)
         if rem:
             grams += _rows_gram(tail)
     else:
@@ -440,7 +383,7 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         own = full - anchors[chunk][:, None, :]
         prev = full - anchors[chunk - 1][:, None, :]
         group = (first_block + rel) // q - g0
-        grams = _chunk_window_sums(gram_grid(own), gram_grid(prev), q, rel + lead)
+        grams = chunk_window_sums(gram_grid(own), gram_grid(prev), q, rel + lead)
         sums = sliding_block_sums(_row_sums(own), q, rel, first_block, _row_sums(prev))  # (W, d+1)
         if rem:
             tail = tail - anchors[group][:, None, :]

@@ -287,20 +287,10 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
     if not quiet:
         for s in summarise(records):
-            skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
-            print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
-            if s.alarms:
-                print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
-                      f"largest local score there: {s.first_alarm_local}")
-                if signatures is not None:
-                    rows = frame[(frame["recording"] == s.recording) & frame["alarm"]]
-                    top = rows["isolation"].value_counts()
-                    if len(top):
-                        print("  likely fault (nearest signature, by alarm windows): "
-                              + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
-            else:
-                print(f"  no alarm (max score {s.max_score:.3g})")
-            print_coverage(coverage.get(s.recording), s.recording)
+            top = None
+            if signatures is not None and s.alarms:
+                top = frame[(frame["recording"] == s.recording) & frame["alarm"]]["isolation"].value_counts()
+            _print_summary(s, top, coverage.get(s.recording))
         if out is not None:
             print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
     if plot_dir:
@@ -313,6 +303,23 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             if not quiet:
                 print(f"  plot: {p}")
     return cal, frame, coverage
+
+
+def _print_summary(s: Any, top: Any, coverage: Any) -> None:
+    """What ``loopwatch monitor`` prints for one recording: windows and skips, the first
+    alarm (and, with signatures, the likely faults: ``top``, counts by fault type) or
+    the largest score, and the coverage line."""
+    skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
+    print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
+    if s.alarms:
+        print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
+              f"largest local score there: {s.first_alarm_local}")
+        if top is not None and len(top):
+            print("  likely fault (nearest signature, by alarm windows): "
+                  + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
+    else:
+        print(f"  no alarm (max score {s.max_score:.3g})")
+    print_coverage(coverage, s.recording)
 
 
 def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence[str], out: str | None,
@@ -339,19 +346,10 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
         write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
     if not quiet:
         for s in summary.summaries():
-            skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
-            print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
-            if s.alarms:
-                print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
-                      f"largest local score there: {s.first_alarm_local}")
-                if signatures is not None:
-                    top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
-                    if len(top):
-                        print("  likely fault (nearest signature, by alarm windows): "
-                              + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
-            else:
-                print(f"  no alarm (max score {s.max_score:.3g})")
-            print_coverage(coverage.get(s.recording), s.recording)
+            top = None
+            if signatures is not None and s.alarms:
+                top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
+            _print_summary(s, top, coverage.get(s.recording))
         if out is not None:
             print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
     if chart is not None:

@@ -147,10 +147,7 @@ class Monitor:
         self._cont = np.concatenate([self._cont, cont])
         self._seen += n
         ends = list(range(self._next_end, self._seen + 1 - self.lookahead, self.hop))
-        if self.batched:
-            records = self._process_many(ends) if ends else []
-        else:
-            records = [self._process(stop - self.window, stop) for stop in ends]
+        records = self._process_many(ends) if ends else []
         if ends:
             self._next_end = ends[-1] + self.hop
         self._confirm(records)
@@ -192,18 +189,19 @@ class Monitor:
             )
         return records
 
-    # ------------------------------------------------------------------ many windows
+    # ------------------------------------------------------------------ the engine
     #
-    # The batched path gives the records of ``_process`` window by window (same skips,
-    # same values within rounding): a cheap sequential pass does the gap, regime and
-    # settle checks; the consecutive windows of one calibrated regime then go through
-    # the domain check, normalisation, estimation, indicators and scores together.
-    # The declared batched twins (loopwatch.stages.BATCHED_TWINS) are used when a stage
-    # offers them (``batched_method``: ``classify_many``, ``update_many`` on a stateless
-    # tracker, ``compute_many`` on indicators, ``score_many`` on scorers); otherwise the
-    # per-window methods are called, in window order.
+    # One engine, one path per step: a cheap sequential pass does the gap, regime and
+    # settle checks of every window of a feed; the consecutive windows of one calibrated
+    # regime then go through the domain check, normalisation, estimation, indicators and
+    # scores together, and the alarm rule decides window by window, in order. Each step
+    # uses the stage's declared batched twin when it offers one
+    # (loopwatch.stages.BATCHED_TWINS through ``batched_method``: ``classify_many``,
+    # ``update_many`` on a stateless tracker, ``compute_many`` on indicators,
+    # ``score_many`` on scorers; a normaliser's declared form for one span transform),
+    # else the per-item method, window by window.
 
-    batched = True  # False: the reference path, window by window (``_process``)
+    batched = True  # False: every step through the per-item methods (the reference for the twins)
     max_batch = 2048  # windows evaluated together (bounds the memory of one batch)
 
     def _process_many(self, ends: list[int]) -> list[dict[str, Any]]:
@@ -232,7 +230,7 @@ class Monitor:
                 ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
             gap = gap | ahead
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
-        classify_many = batched_method(cal.regime_detector, "classify", "classify_many")
+        classify_many = batched_method(cal.regime_detector, "classify", "classify_many") if self.batched else None
         matches: dict[int, Any] = {}
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
@@ -244,9 +242,12 @@ class Monitor:
         for w, stop in enumerate(ends):
             start = stop - self.window
             if gap_l[w]:
-                out[w] = self._process(start, stop)  # gap: the per-window path words it
-                continue
-            if classify_many is not None:
+                rec = self._gap_record(start, stop)
+                if rec is not None:
+                    out[w] = rec
+                    continue
+                matches.pop(w, None)  # not a gap after all (cannot happen: the counts are exact)
+            if w in matches:
                 rec, match = self._classify_match(start, stop, matches[w])
             else:
                 rec, match = self._classify(start, stop)
@@ -278,7 +279,8 @@ class Monitor:
             self._last_regime = None
 
     def _classify(self, start: int, stop: int) -> tuple[dict[str, Any] | None, Any]:
-        """Steps 2 and the settle / calibrated checks of ``_process``: (skip record, None) or (None, match)."""
+        """Step 2 of one window (``classify`` on it and its look-ahead) and the settle /
+        calibrated checks: (skip record, None) or (None, match)."""
         i, j = start - self._offset, stop - self._offset + self.lookahead
         names = self.calibration.config.signals
         block = SignalBlock(
@@ -361,7 +363,7 @@ class Monitor:
         chunkings). A normaliser that does not declare it is applied window by window.
         """
         norm = rc.normaliser
-        if not declares_window_normaliser(type(norm)):
+        if not self.batched or not declares_window_normaliser(type(norm)):
             return _Windows(self, rc, None, a, starts, "window", None)
         centred = bool(norm.centres_windows())
         span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
@@ -465,7 +467,7 @@ class Monitor:
                 continue
             pending_rows.append((p, e, values))
         if pending_rows:
-            score_many = batched_method(rt.scorer, "score", "score_many")
+            score_many = batched_method(rt.scorer, "score", "score_many") if self.batched else None
             whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
             all_scores: list[Any] = [None] * len(pending_rows)
             if whole:
@@ -567,10 +569,11 @@ class Monitor:
         self._last_regime = None
         return self._record(start, stop, skipped=True, skip_reason=reason, **values)
 
-    def _process(self, start: int, stop: int) -> dict[str, Any]:
+    def _gap_record(self, start: int, stop: int) -> dict[str, Any] | None:
+        """Step 1 of one window: its skip record when it holds a gap (a non-finite value,
+        naming the signals; a time jump; a gap in the look-ahead), else None."""
         i, j = start - self._offset, stop - self._offset
-        cal = self.calibration
-        names = cal.config.signals
+        names = self.calibration.config.signals
         y, x, ctx, reg = self._y[i:j], self._x[i:j], self._ctx[i:j], self._reg[i:j]
         bad = [names.output] if not np.isfinite(y).all() else []
         bad += [n for n, col in zip(names.inputs, x.T) if not np.isfinite(col).all()]
@@ -584,58 +587,7 @@ class Monitor:
         if self._ahead_gap(j):
             self._held_regime = None
             return self._skip(start, stop, "transient: gap in the look-ahead after the window")
-        block = SignalBlock(
-            y=y, x=x, input_names=names.inputs, context=ctx, context_names=names.context,
-            regime_signal=reg if names.regime else None, start=start,
-            t0=float(self._time[i]), dt=self.dt, recording=self.recording,
-        )
-        skipped, match = self._classify(start, stop)
-        if skipped is not None:
-            return skipped
-        rc = cal.regimes[match.regime]
-        out = _outside_domain(np.column_stack([y, x]), rc, self.domain_margin)
-        if out:
-            names_all = (names.output, *names.inputs)
-            return self._skip(start, stop, f"out of calibration domain: {', '.join(names_all[i] for i in out)}",
-                              regime=match.regime, quality=match.quality)
-        rt = self._runtime[match.regime]
-        fresh = self._last_regime != match.regime or self._last_end != stop - self.hop
-        if fresh:
-            rt.tracker.reset()
-        nblock = rc.normaliser.transform(block)
-        try:
-            model = rt.tracker.update(nblock, self.window if fresh else self.hop)
-        except EstimationError as exc:
-            return self._skip(start, stop, f"estimation failed: {exc}", regime=match.regime, quality=match.quality)
-        self._last_regime = match.regime
-        self._last_end = stop
-        e = np.concatenate([np.asarray(ind.compute(model, rc.reference, nblock), float) for ind in rc.indicators])
-        values = dict(zip(rc.indicator_names, (float(v) for v in e)))
-        complete = bool(np.isfinite(e).all())
-        if not complete and not _available_part(e, bool(model.dropped_inputs)):
-            bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
-            return self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
-                              regime=match.regime, quality=match.quality)
-        if rt.scorer is None:
-            if not complete:  # online score calibration learns from complete vectors only
-                reason = _not_buffered(values)
-            else:
-                reason = self._calibrate_online(match.regime, rt, e, match.quality)
-            return self._skip(start, stop, reason, regime=match.regime, quality=match.quality, **values)
-        try:
-            scores = rt.scorer.score(e)
-        except EstimationError as exc:
-            if complete:
-                raise
-            return self._skip(start, stop, f"not scored: {exc}", regime=match.regime, quality=match.quality,
-                              **values)
-        decision = rt.alarm_rule.decide(scores, match.quality)
-        local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
-        return self._record(
-            start, stop, regime=match.regime, quality=float(match.quality), **values, **local,
-            z2=float(scores.z2), score=float(decision.score), threshold=float(decision.threshold),
-            exceedance=bool(decision.alarm),
-        )
+        return None
 
     # ------------------------------------------------------------------ state
 
@@ -753,16 +705,6 @@ def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
     return low - margin * span, high + margin * span
 
 
-def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
-    """Signals (columns of raw: y, x_1..x_k) with ANY window sample outside the bounds
-    of a physical value (``_domain_bounds``): a unit error or a spike (1e12) is not a
-    physical value, so scoring the window would say nothing about the loop. Samples
-    moderately outside the calibration range are not flagged: the window is scored."""
-    lo, hi = _domain_bounds(rc, margin)
-    bad = (raw.min(axis=0) < lo) | (raw.max(axis=0) > hi)
-    return [int(i) for i in np.flatnonzero(bad)]
-
-
 def _stage_state(stage: Any) -> dict[str, Any]:
     """A fitted, possibly stateful stage's attributes other than its parameters (what
     ``fit`` learnt and any running counter, e.g. an alarm rule's consecutive count)."""
@@ -856,9 +798,13 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
 
 
 def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
-    """``_outside_domain`` of every window raw[s : s + window], by exact counting: the
-    numbers of samples below / above the physical bounds are integer prefix sums, and a
-    window is outside for a signal when either count is non-zero."""
+    """Signals (columns of raw: y, x_1..x_k) with ANY sample of window raw[s : s + window]
+    outside the bounds of a physical value (``_domain_bounds``), for every window, by
+    exact counting: the numbers of samples below / above the bounds are integer prefix
+    sums, and a window is outside for a signal when either count is non-zero. A unit
+    error or a spike (1e12) is not a physical value, so scoring the window would say
+    nothing about the loop; samples moderately outside the calibration range are not
+    flagged: the window is scored."""
     lo, hi = _domain_bounds(rc, margin)
     n_win = len(starts)
     out: list[list[int]] = [[] for _ in range(n_win)]

@@ -16,11 +16,18 @@ import pytest
 
 from loopwatch.config import DEFAULT_DOMAIN_MARGIN, parse_config, read_toml
 from loopwatch.errors import ConfigError
-from loopwatch.monitor import Monitor, _domain_bounds, _outside_domain, _outside_domain_many
+from loopwatch.monitor import Monitor, _domain_bounds, _outside_domain_many
 from shared_paths import CONFIGS
 
 ONSET = 700.0
 EXCURSION = "excursion[DMD]"
+
+
+def _outside_domain(raw, rc, margin):
+    """Independent oracle of one window's domain check: the signals whose min or max is
+    beyond the bounds of a physical value (the monitor counts samples instead)."""
+    lo, hi = _domain_bounds(rc, margin)
+    return [int(i) for i in np.flatnonzero((raw.min(axis=0) < lo) | (raw.max(axis=0) > hi))]
 
 
 @pytest.fixture(scope="module")

@@ -137,3 +137,20 @@ def test_a_plateau_subclass_overriding_classify_scores_the_per_window_paths_wind
     assert sum(m is not None for m in inherited) > sum(m is not None for m in own)  # the twin is wrong here
     assert batched == per_window
     assert 0 < len(batched) < len(_scored(calibration, flight, True))  # stricter: fewer scored windows
+
+
+def test_loopwatch_plugins_marks_each_stage_with_its_batched_twins(capsys):
+    import json
+
+    from loopwatch.cli import main
+
+    assert main(["plugins"]) == 0
+    text = capsys.readouterr().out
+    plateau = text[text.index("  plateau "):]
+    assert plateau.splitlines()[2].strip() == "batched: classify_many"
+    motion = text[text.index("  motion "):text.index("  plateau ")]
+    assert "batched:" not in motion
+    assert main(["plugins", "--json"]) == 0
+    rows = {(r["kind"], r["name"]): r["batched"] for r in json.loads(capsys.readouterr().out)}
+    assert rows[("estimator", "batch-arx")] == ["tracker.update_many"]
+    assert rows[("normaliser", "context-regression")] == ["span transform"]

@@ -425,13 +425,14 @@ class Monitor:
                 if fresh:
                     rt.tracker.reset()
                 try:
-                    model = rt.tracker.update(windows[p], self.window if fresh else self.hop)
+                    window = windows[p]  # built once: in "window" mode each access transforms again
+                    model = rt.tracker.update(window, self.window if fresh else self.hop)
                 except EstimationError as exc:
                     self._last_regime = None
                     done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
                                                quality=match.quality)))
                     continue
-                e = np.concatenate([np.asarray(ind.compute(model, rc.reference, windows[p]), float)
+                e = np.concatenate([np.asarray(ind.compute(model, rc.reference, window), float)
                                     for ind in rc.indicators])
                 complete = bool(np.isfinite(e).all())
                 if (complete or _available_part(e, bool(model.dropped_inputs))) and pend_left <= 0:

@@ -1,6 +1,6 @@
 """Checks every stage of every kind must pass: protocol, parameters, docstring, round trips.
 
-Parametrised over every registered stage (see conftest.py); no class is named here.
+Run for every stage, whatever its kind (tests/contracts parametrises them over every registered stage); no class is named here.
 """
 
 from __future__ import annotations

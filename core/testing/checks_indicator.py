@@ -1,7 +1,7 @@
 """Contract checks of the ``indicator`` kind, over every registered indicator family.
 
 References and local models come from an independent least-squares fit
-(contract_support.least_squares_arx), so an indicator is judged on its own.
+(support.least_squares_arx), so an indicator is judged on its own.
 """
 
 from __future__ import annotations

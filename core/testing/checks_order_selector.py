@@ -1,7 +1,7 @@
 """Contract checks of the ``order_selector`` kind, over every registered selector.
 
 The estimator handed to ``select`` is an inline least-squares double
-(contract_support.LeastSquaresEstimator) so a selector is judged on its own.
+(support.LeastSquaresEstimator) so a selector is judged on its own.
 """
 
 from __future__ import annotations

@@ -464,8 +464,10 @@ class PlateauDetector(StageBase):
 
         Bitwise the same matches as ``classify`` on each block (``window_reductions``
         gives the same range and mean; the nearest-reference choice and the quality are
-        computed as in ``match``). A subclass overriding ``classify`` or ``match`` must
-        override this too.
+        computed as in ``match``). A subclass overriding ``classify`` alone is classified
+        window by window (``loopwatch.stages.batched_method`` ignores this twin for it); one
+        overriding ``match`` but not ``classify`` must override this too (the twin inlines
+        ``match``, and only ``classify`` is its declared per-item method).
         """
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None:

@@ -103,6 +103,17 @@ def test_pooled_least_squares_equals_lstsq_on_rows_that_never_cross_blocks():
     np.testing.assert_allclose(model.covariance, model.noise_variance * np.linalg.inv(phi.T @ phi), rtol=1e-9)
 
 
+def test_the_recursive_estimators_reference_is_batch_arx_fit_bitwise():
+    # One least-squares implementation (loopwatch.least_squares) with one rank tolerance.
+    from loopwatch.plugins.estimators.batch import BatchArxEstimator
+
+    blocks = [arx_block(300, 1), arx_block(200, 2, start=400)]
+    ours, batch = pooled_least_squares(blocks, TRUE.orders), BatchArxEstimator().fit(blocks, TRUE.orders)
+    assert ours.theta.tobytes() == batch.theta.tobytes()
+    assert ours.covariance.tobytes() == batch.covariance.tobytes()
+    assert (ours.noise_variance, ours.n_samples) == (batch.noise_variance, batch.n_samples)
+
+
 def test_pooled_least_squares_names_the_column_of_a_rank_deficiency():
     block = arx_block(300, 3)
     dead = block.replace(x=np.column_stack([block.x[:, 0], np.zeros(300)]))

@@ -66,7 +66,7 @@ _MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm")
 _CONFIRM_KEYS = ("windows", "of")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
 
-# M of the skip rule "not a physical value" (loopwatch.monitor._domain_bounds): a sample
+# M of the skip rule "not a physical value" (loopwatch.monitor_windows.domain_bounds): a sample
 # beyond the calibrated range by more than M spans. 50: a unit error (x1000, x100) lies
 # ~1000 or ~100 spans out and is caught; a loop pushed out of its range by a fault (a
 # command saturated at its rated current, ~20x its ground-idle level on the simulator)

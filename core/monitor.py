@@ -33,6 +33,7 @@ from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
+from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
 from loopwatch.window_sums import sliding_block_sums
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
@@ -325,7 +326,7 @@ class Monitor:
         b0 = run[-1][2] - self._offset
         starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
         raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
-        outside = _outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
+        outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
@@ -351,7 +352,7 @@ class Monitor:
             start=a + self._offset, t0=float(self._time[a]), dt=self.dt, recording=self.recording,
         )
 
-    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "_Windows":
+    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "RunWindows":
         """Normalised windows [a + s, a + s + N) of the buffer span [a, b), with one transform.
 
         A normaliser that declares its form (``loopwatch.stages.WindowNormaliser``) is
@@ -364,17 +365,17 @@ class Monitor:
         """
         norm = rc.normaliser
         if not self.batched or not declares_window_normaliser(type(norm)):
-            return _Windows(self, rc, None, a, starts, "window", None)
+            return RunWindows(self, rc, None, a, starts, "window", None)
         centred = bool(norm.centres_windows())
         span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
         if not centred:
-            return _Windows(self, rc, span, a, starts, "sample", None)
+            return RunWindows(self, rc, span, a, starts, "sample", None)
         sig = np.column_stack([span.y, span.x])
         # No re-anchoring on the batch (that would make the values batch-dependent): the
         # normalised signals are near zero by construction, and the estimator refits
         # exactly any window whose centring identity would cancel too many digits.
         offsets = sliding_block_sums(sig, self.window, starts, first_block=a + self._offset) / self.window
-        return _Windows(self, rc, span, a, starts, "centred", offsets)
+        return RunWindows(self, rc, span, a, starts, "centred", offsets)
 
     def _uncentred_normaliser(self, rc: Any) -> Any:
         """The regime's normaliser without its per-window centring (``uncentred()``), made once."""
@@ -409,9 +410,9 @@ class Monitor:
                 done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
                                            quality=match.quality)))
             if valid:
-                sel = _Subset(models, valid)
-                wins = _Subset(windows, valid)
-                E = np.concatenate([_indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
+                sel = WindowSubset(models, valid)
+                wins = WindowSubset(windows, valid)
+                E = np.concatenate([indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
                                    axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
@@ -687,25 +688,6 @@ def _not_buffered(values: dict[str, float]) -> str:
     return f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
 
 
-def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of a physical value: [low - M w, high + M w], M = ``margin``, per signal.
-
-    low, high: the regime's calibration 0.1 % / 99.9 % quantiles; the span
-    w = max(high - low, |low|, |high|) is the signal's calibration magnitude, or its
-    range when that is larger (a signal crossing 0, whose magnitude says little).
-    Why spans of magnitude, not of the plateau's spread: a flight at altitude
-    legitimately moves PS3 or WFM by tens of percent from the ground test. Why M = 50
-    (the default, ``monitor.domain_margin``): a unit error multiplies a signal by 1000
-    (an SI prefix) or 100 (percent, hPa), putting it ~1000 or ~100 spans out, caught
-    for any M < 99; a fault that pushes the loop out of its range (a command saturated
-    at its rated current against a stuck jack: ~20x the ground-idle command on the
-    simulator) stays within it and is scored, its excursion being the evidence.
-    """
-    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
-    span = np.maximum(np.maximum(high - low, np.maximum(np.abs(low), np.abs(high))), 1e-12)
-    return low - margin * span, high + margin * span
-
-
 def _stage_state(stage: Any) -> dict[str, Any]:
     """A fitted, possibly stateful stage's attributes other than its parameters (what
     ``fit`` learnt and any running counter, e.g. an alarm rule's consecutive count)."""
@@ -793,78 +775,3 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
             exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))
     return out
-
-
-# ------------------------------------------------------------------ batched helpers
-
-
-def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
-    """Signals (columns of raw: y, x_1..x_k) with ANY sample of window raw[s : s + window]
-    outside the bounds of a physical value (``_domain_bounds``), for every window, by
-    exact counting: the numbers of samples below / above the bounds are integer prefix
-    sums, and a window is outside for a signal when either count is non-zero. A unit
-    error or a spike (1e12) is not a physical value, so scoring the window would say
-    nothing about the loop; samples moderately outside the calibration range are not
-    flagged: the window is scored."""
-    lo, hi = _domain_bounds(rc, margin)
-    n_win = len(starts)
-    out: list[list[int]] = [[] for _ in range(n_win)]
-    flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
-    for mask in (raw < lo, raw > hi):
-        counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
-        flagged |= (counts[starts + window] - counts[starts]) > 0
-    for p in np.flatnonzero(flagged.any(axis=1)):
-        out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
-    return out
-
-
-class _Windows(Sequence):
-    """Normalised windows of a span, built on demand (see ``Monitor._normalised_windows``)."""
-
-    def __init__(self, monitor: Monitor, rc: Any, span: SignalBlock, a: int, starts: np.ndarray, mode: str,
-                 offsets: np.ndarray | None):
-        self._monitor, self._rc, self.span, self._a = monitor, rc, span, a
-        self.starts, self.mode, self.offsets = starts, mode, offsets
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):  # type: ignore[override]
-        s = int(self.starts[p])
-        n = self._monitor.window
-        if self.mode == "window":
-            return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
-        w = self.span.slice(s, s + n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
-
-
-class _Subset(Sequence):
-    """Entries ``idx`` of a sequence; per-window array attributes (W, ...) are subset too."""
-
-    def __init__(self, base: Sequence, idx: list[int]):
-        self._base, self._idx = base, np.asarray(idx, dtype=np.intp)
-
-    def __len__(self) -> int:
-        return len(self._idx)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        return self._base[int(self._idx[i])]
-
-    def __getattr__(self, name: str) -> Any:
-        if name.startswith("_"):
-            raise AttributeError(name)
-        value = getattr(self._base, name)
-        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(self._base):
-            return value[self._idx]
-        return value
-
-
-def _indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
-    """(W, m_i) values of one indicator: its ``compute_many`` when it has one, else ``compute`` per window."""
-    many = batched_method(indicator, "compute", "compute_many")
-    if many is not None:
-        return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
-    return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)
-                      for i in range(len(models))])

@@ -16,7 +16,9 @@ import pytest
 
 from loopwatch.config import DEFAULT_DOMAIN_MARGIN, parse_config, read_toml
 from loopwatch.errors import ConfigError
-from loopwatch.monitor import Monitor, _domain_bounds, _outside_domain_many
+from loopwatch.monitor import Monitor
+from loopwatch.monitor_windows import domain_bounds as _domain_bounds
+from loopwatch.monitor_windows import outside_domain_many as _outside_domain_many
 from shared_paths import CONFIGS
 
 ONSET = 700.0

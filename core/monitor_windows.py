@@ -1,0 +1,112 @@
+"""The windows of one regime's run as the monitor's steps see them: the calibration
+domain check of every window at once (exact counts), the normalised windows of a run
+(``RunWindows``: one span transform when the normaliser declares its form), subsets of
+them, and the indicator values through ``compute_many`` or ``compute``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from loopwatch.stages import batched_method
+from loopwatch.types import SignalBlock
+
+if TYPE_CHECKING:
+    from loopwatch.monitor import Monitor
+
+__all__ = ["RunWindows", "WindowSubset", "domain_bounds", "indicator_values", "outside_domain_many"]
+
+
+def domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of a physical value: [low - M w, high + M w], M = ``margin``, per signal.
+
+    low, high: the regime's calibration 0.1 % / 99.9 % quantiles; the span
+    w = max(high - low, |low|, |high|) is the signal's calibration magnitude, or its
+    range when that is larger (a signal crossing 0, whose magnitude says little).
+    Why spans of magnitude, not of the plateau's spread: a flight at altitude
+    legitimately moves PS3 or WFM by tens of percent from the ground test. Why M = 50
+    (the default, ``monitor.domain_margin``): a unit error multiplies a signal by 1000
+    (an SI prefix) or 100 (percent, hPa), putting it ~1000 or ~100 spans out, caught
+    for any M < 99; a fault that pushes the loop out of its range (a command saturated
+    at its rated current against a stuck jack: ~20x the ground-idle command on the
+    simulator) stays within it and is scored, its excursion being the evidence.
+    """
+    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
+    span = np.maximum(np.maximum(high - low, np.maximum(np.abs(low), np.abs(high))), 1e-12)
+    return low - margin * span, high + margin * span
+
+
+def outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
+    """Signals (columns of raw: y, x_1..x_k) with ANY sample of window raw[s : s + window]
+    outside the bounds of a physical value (``domain_bounds``), for every window, by
+    exact counting: the numbers of samples below / above the bounds are integer prefix
+    sums, and a window is outside for a signal when either count is non-zero. A unit
+    error or a spike (1e12) is not a physical value, so scoring the window would say
+    nothing about the loop; samples moderately outside the calibration range are not
+    flagged: the window is scored."""
+    lo, hi = domain_bounds(rc, margin)
+    n_win = len(starts)
+    out: list[list[int]] = [[] for _ in range(n_win)]
+    flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
+    for mask in (raw < lo, raw > hi):
+        counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
+        flagged |= (counts[starts + window] - counts[starts]) > 0
+    for p in np.flatnonzero(flagged.any(axis=1)):
+        out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
+    return out
+
+
+class RunWindows(Sequence):
+    """Normalised windows of a run, built on demand (see ``Monitor._normalised_windows``):
+    mode "window" (each transformed alone), "sample" (slices of the span transformed once) or
+    "centred" (those slices minus ``offsets``, each window's mean, held as its ``level``)."""
+
+    def __init__(self, monitor: "Monitor", rc: Any, span: SignalBlock, a: int, starts: np.ndarray, mode: str,
+                 offsets: np.ndarray | None):
+        self._monitor, self._rc, self.span, self._a = monitor, rc, span, a
+        self.starts, self.mode, self.offsets = starts, mode, offsets
+
+    def __len__(self) -> int:
+        return len(self.starts)
+
+    def __getitem__(self, p):  # type: ignore[override]
+        s = int(self.starts[p])
+        n = self._monitor.window
+        if self.mode == "window":
+            return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
+        w = self.span.slice(s, s + n)
+        if self.offsets is not None:
+            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
+        return w
+
+
+class WindowSubset(Sequence):
+    """Entries ``idx`` of a sequence; per-window array attributes (W, ...) are subset too."""
+
+    def __init__(self, base: Sequence, idx: list[int]):
+        self._base, self._idx = base, np.asarray(idx, dtype=np.intp)
+
+    def __len__(self) -> int:
+        return len(self._idx)
+
+    def __getitem__(self, i):  # type: ignore[override]
+        return self._base[int(self._idx[i])]
+
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        value = getattr(self._base, name)
+        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(self._base):
+            return value[self._idx]
+        return value
+
+
+def indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
+    """(W, m_i) values of one indicator: its ``compute_many`` when it has one, else ``compute`` per window."""
+    many = batched_method(indicator, "compute", "compute_many")
+    if many is not None:
+        return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
+    return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)
+                      for i in range(len(models))])

@@ -31,8 +31,10 @@ from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
 from loopwatch.recording import Recording
-from loopwatch.stages import clone
+from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
+from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
+from loopwatch.window_sums import sliding_block_sums
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
@@ -146,10 +148,7 @@ class Monitor:
         self._cont = np.concatenate([self._cont, cont])
         self._seen += n
         ends = list(range(self._next_end, self._seen + 1 - self.lookahead, self.hop))
-        if self.batched:
-            records = self._process_many(ends) if ends else []
-        else:
-            records = [self._process(stop - self.window, stop) for stop in ends]
+        records = self._process_many(ends) if ends else []
         if ends:
             self._next_end = ends[-1] + self.hop
         self._confirm(records)
@@ -191,17 +190,19 @@ class Monitor:
             )
         return records
 
-    # ------------------------------------------------------------------ many windows
+    # ------------------------------------------------------------------ the engine
     #
-    # The batched path gives the records of ``_process`` window by window (same skips,
-    # same values within rounding): a cheap sequential pass does the gap, regime and
-    # settle checks; the consecutive windows of one calibrated regime then go through
-    # the domain check, normalisation, estimation, indicators and scores together.
-    # Optional batched plugin methods are used when present (``update_many`` on a
-    # stateless tracker, ``compute_many`` on indicators, ``score_many`` on scorers);
-    # otherwise the per-window methods are called, in window order.
+    # One engine, one path per step: a cheap sequential pass does the gap, regime and
+    # settle checks of every window of a feed; the consecutive windows of one calibrated
+    # regime then go through the domain check, normalisation, estimation, indicators and
+    # scores together, and the alarm rule decides window by window, in order. Each step
+    # uses the stage's declared batched twin when it offers one
+    # (loopwatch.stages.BATCHED_TWINS through ``batched_method``: ``classify_many``,
+    # ``update_many`` on a stateless tracker, ``compute_many`` on indicators,
+    # ``score_many`` on scorers; a normaliser's declared form for one span transform),
+    # else the per-item method, window by window.
 
-    batched = True  # False: the reference path, window by window (``_process``)
+    batched = True  # False: every step through the per-item methods (the reference for the twins)
     max_batch = 2048  # windows evaluated together (bounds the memory of one batch)
 
     def _process_many(self, ends: list[int]) -> list[dict[str, Any]]:
@@ -230,7 +231,7 @@ class Monitor:
                 ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
             gap = gap | ahead
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
-        classify_many = getattr(cal.regime_detector, "classify_many", None)
+        classify_many = batched_method(cal.regime_detector, "classify", "classify_many") if self.batched else None
         matches: dict[int, Any] = {}
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
@@ -242,9 +243,12 @@ class Monitor:
         for w, stop in enumerate(ends):
             start = stop - self.window
             if gap_l[w]:
-                out[w] = self._process(start, stop)  # gap: the per-window path words it
-                continue
-            if classify_many is not None:
+                rec = self._gap_record(start, stop)
+                if rec is not None:
+                    out[w] = rec
+                    continue
+                matches.pop(w, None)  # not a gap after all (cannot happen: the counts are exact)
+            if w in matches:
                 rec, match = self._classify_match(start, stop, matches[w])
             else:
                 rec, match = self._classify(start, stop)
@@ -276,7 +280,8 @@ class Monitor:
             self._last_regime = None
 
     def _classify(self, start: int, stop: int) -> tuple[dict[str, Any] | None, Any]:
-        """Steps 2 and the settle / calibrated checks of ``_process``: (skip record, None) or (None, match)."""
+        """Step 2 of one window (``classify`` on it and its look-ahead) and the settle /
+        calibrated checks: (skip record, None) or (None, match)."""
         i, j = start - self._offset, stop - self._offset + self.lookahead
         names = self.calibration.config.signals
         block = SignalBlock(
@@ -321,7 +326,7 @@ class Monitor:
         b0 = run[-1][2] - self._offset
         starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
         raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
-        outside = _outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
+        outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
@@ -347,55 +352,37 @@ class Monitor:
             start=a + self._offset, t0=float(self._time[a]), dt=self.dt, recording=self.recording,
         )
 
-    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "_Windows":
+    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "RunWindows":
         """Normalised windows [a + s, a + s + N) of the buffer span [a, b), with one transform.
 
-        The normaliser is applied once to the span and checked on the first and last
-        window against its own per-window transform: sample-wise (``transform(w)`` is
-        the span's slice) or sample-wise then centred per window (the slice minus its
-        mean). A centring normaliser with a ``center`` switch (context-regression,
-        standardise) is applied to the span with ``center`` off, so the span's samples
-        are its per-sample values, the same whatever span they are in; window means
-        are window sums on the absolute sample grid (``_window_sums``). A window's
-        numbers therefore do not depend on the windows sharing its batch (bitwise
-        reproducible across chunkings). A normaliser that is neither is applied window
-        by window.
+        A normaliser that declares its form (``loopwatch.stages.WindowNormaliser``) is
+        applied once to the span, uncentred (``uncentred()``), so the span's samples are
+        its per-sample values, the same whatever span they are in; when it
+        ``centres_windows()``, each window is then centred on its window mean, a window
+        sum on the absolute sample grid (``loopwatch.window_sums``). A window's numbers therefore
+        do not depend on the windows sharing its batch (bitwise reproducible across
+        chunkings). A normaliser that does not declare it is applied window by window.
         """
-        base = self._sample_wise_normaliser(rc)
-        span = base.transform(self._span_block(a, b))
+        norm = rc.normaliser
+        if not self.batched or not declares_window_normaliser(type(norm)):
+            return RunWindows(self, rc, None, a, starts, "window", None)
+        centred = bool(norm.centres_windows())
+        span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
+        if not centred:
+            return RunWindows(self, rc, span, a, starts, "sample", None)
         sig = np.column_stack([span.y, span.x])
-        offsets = _window_sums(sig, starts, self.window, first=a + self._offset) / self.window
-        modes = []
-        for p in {0, len(starts) - 1}:
-            s = int(starts[p])
-            ref = rc.normaliser.transform(self._span_block(a + s, a + s + self.window))
-            got = np.column_stack([ref.y, ref.x])
-            piece = sig[s: s + self.window]
-            scale = max(float(np.max(np.abs(got))), 1.0) if got.size else 1.0
-            # A de-centred copy is tried as "centred" first (a window whose mean is ~0
-            # would also pass as "sample" and flip the batch's mode).
-            if base is not rc.normaliser and np.allclose(got, piece - offsets[p], rtol=0.0, atol=1e-10 * scale):
-                modes.append("centred")
-            elif base is rc.normaliser and np.allclose(got, piece, rtol=0.0, atol=1e-10 * scale):
-                modes.append("sample")
-            else:
-                modes.append("window")
-        mode = modes[0] if len(set(modes)) == 1 else "window"
         # No re-anchoring on the batch (that would make the values batch-dependent): the
         # normalised signals are near zero by construction, and the estimator refits
         # exactly any window whose centring identity would cancel too many digits.
-        return _Windows(self, rc, span, a, starts, mode, offsets if mode == "centred" else None)
+        offsets = sliding_block_sums(sig, self.window, starts, first_block=a + self._offset) / self.window
+        return RunWindows(self, rc, span, a, starts, "centred", offsets)
 
-    def _sample_wise_normaliser(self, rc: Any) -> Any:
-        """The regime's normaliser, or a copy with ``center = False`` if it centres each block."""
-        cache = self.__dict__.setdefault("_sample_wise", {})
+    def _uncentred_normaliser(self, rc: Any) -> Any:
+        """The regime's normaliser without its per-window centring (``uncentred()``), made once."""
+        cache = self.__dict__.setdefault("_uncentred", {})
         key = id(rc.normaliser)
         if key not in cache:
-            norm = rc.normaliser
-            if getattr(norm, "center", False) is True:
-                norm = copy.copy(norm)
-                norm.center = False
-            cache[key] = (rc.normaliser, norm)  # keep the original alive: its id stays unique
+            cache[key] = (rc.normaliser, rc.normaliser.uncentred())  # keep the original alive: its id stays unique
         return cache[key][1]
 
     def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
@@ -412,7 +399,7 @@ class Monitor:
         ok: list[int] = []  # positions in items with finite indicators
         values_rows: list[np.ndarray] | np.ndarray = []
         dropped_any: list[bool] = []  # per entry of ok: the local model left out an input (constant in the window)
-        update_many = getattr(rt.tracker, "update_many", None) if windows.mode != "window" else None
+        update_many = batched_method(rt.tracker, "update", "update_many") if windows.mode != "window" else None
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
             models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
@@ -423,9 +410,9 @@ class Monitor:
                 done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
                                            quality=match.quality)))
             if valid:
-                sel = _Subset(models, valid)
-                wins = _Subset(windows, valid)
-                E = np.concatenate([_indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
+                sel = WindowSubset(models, valid)
+                wins = WindowSubset(windows, valid)
+                E = np.concatenate([indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
                                    axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
@@ -439,13 +426,14 @@ class Monitor:
                 if fresh:
                     rt.tracker.reset()
                 try:
-                    model = rt.tracker.update(windows[p], self.window if fresh else self.hop)
+                    window = windows[p]  # built once: in "window" mode each access transforms again
+                    model = rt.tracker.update(window, self.window if fresh else self.hop)
                 except EstimationError as exc:
                     self._last_regime = None
                     done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
                                                quality=match.quality)))
                     continue
-                e = np.concatenate([np.asarray(ind.compute(model, rc.reference, windows[p]), float)
+                e = np.concatenate([np.asarray(ind.compute(model, rc.reference, window), float)
                                     for ind in rc.indicators])
                 complete = bool(np.isfinite(e).all())
                 if (complete or _available_part(e, bool(model.dropped_inputs))) and pend_left <= 0:
@@ -481,7 +469,7 @@ class Monitor:
                 continue
             pending_rows.append((p, e, values))
         if pending_rows:
-            score_many = getattr(rt.scorer, "score_many", None)
+            score_many = batched_method(rt.scorer, "score", "score_many") if self.batched else None
             whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
             all_scores: list[Any] = [None] * len(pending_rows)
             if whole:
@@ -583,10 +571,11 @@ class Monitor:
         self._last_regime = None
         return self._record(start, stop, skipped=True, skip_reason=reason, **values)
 
-    def _process(self, start: int, stop: int) -> dict[str, Any]:
+    def _gap_record(self, start: int, stop: int) -> dict[str, Any] | None:
+        """Step 1 of one window: its skip record when it holds a gap (a non-finite value,
+        naming the signals; a time jump; a gap in the look-ahead), else None."""
         i, j = start - self._offset, stop - self._offset
-        cal = self.calibration
-        names = cal.config.signals
+        names = self.calibration.config.signals
         y, x, ctx, reg = self._y[i:j], self._x[i:j], self._ctx[i:j], self._reg[i:j]
         bad = [names.output] if not np.isfinite(y).all() else []
         bad += [n for n, col in zip(names.inputs, x.T) if not np.isfinite(col).all()]
@@ -600,58 +589,7 @@ class Monitor:
         if self._ahead_gap(j):
             self._held_regime = None
             return self._skip(start, stop, "transient: gap in the look-ahead after the window")
-        block = SignalBlock(
-            y=y, x=x, input_names=names.inputs, context=ctx, context_names=names.context,
-            regime_signal=reg if names.regime else None, start=start,
-            t0=float(self._time[i]), dt=self.dt, recording=self.recording,
-        )
-        skipped, match = self._classify(start, stop)
-        if skipped is not None:
-            return skipped
-        rc = cal.regimes[match.regime]
-        out = _outside_domain(np.column_stack([y, x]), rc, self.domain_margin)
-        if out:
-            names_all = (names.output, *names.inputs)
-            return self._skip(start, stop, f"out of calibration domain: {', '.join(names_all[i] for i in out)}",
-                              regime=match.regime, quality=match.quality)
-        rt = self._runtime[match.regime]
-        fresh = self._last_regime != match.regime or self._last_end != stop - self.hop
-        if fresh:
-            rt.tracker.reset()
-        nblock = rc.normaliser.transform(block)
-        try:
-            model = rt.tracker.update(nblock, self.window if fresh else self.hop)
-        except EstimationError as exc:
-            return self._skip(start, stop, f"estimation failed: {exc}", regime=match.regime, quality=match.quality)
-        self._last_regime = match.regime
-        self._last_end = stop
-        e = np.concatenate([np.asarray(ind.compute(model, rc.reference, nblock), float) for ind in rc.indicators])
-        values = dict(zip(rc.indicator_names, (float(v) for v in e)))
-        complete = bool(np.isfinite(e).all())
-        if not complete and not _available_part(e, bool(model.dropped_inputs)):
-            bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
-            return self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
-                              regime=match.regime, quality=match.quality)
-        if rt.scorer is None:
-            if not complete:  # online score calibration learns from complete vectors only
-                reason = _not_buffered(values)
-            else:
-                reason = self._calibrate_online(match.regime, rt, e, match.quality)
-            return self._skip(start, stop, reason, regime=match.regime, quality=match.quality, **values)
-        try:
-            scores = rt.scorer.score(e)
-        except EstimationError as exc:
-            if complete:
-                raise
-            return self._skip(start, stop, f"not scored: {exc}", regime=match.regime, quality=match.quality,
-                              **values)
-        decision = rt.alarm_rule.decide(scores, match.quality)
-        local = {f"local[{n}]": float(v) for n, v in zip(rc.indicator_names, scores.local)}
-        return self._record(
-            start, stop, regime=match.regime, quality=float(match.quality), **values, **local,
-            z2=float(scores.z2), score=float(decision.score), threshold=float(decision.threshold),
-            exceedance=bool(decision.alarm),
-        )
+        return None
 
     # ------------------------------------------------------------------ state
 
@@ -750,35 +688,6 @@ def _not_buffered(values: dict[str, float]) -> str:
     return f"calibrating scores online: window not buffered (not available: {', '.join(missing)})"
 
 
-def _domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds of a physical value: [low - M w, high + M w], M = ``margin``, per signal.
-
-    low, high: the regime's calibration 0.1 % / 99.9 % quantiles; the span
-    w = max(high - low, |low|, |high|) is the signal's calibration magnitude, or its
-    range when that is larger (a signal crossing 0, whose magnitude says little).
-    Why spans of magnitude, not of the plateau's spread: a flight at altitude
-    legitimately moves PS3 or WFM by tens of percent from the ground test. Why M = 50
-    (the default, ``monitor.domain_margin``): a unit error multiplies a signal by 1000
-    (an SI prefix) or 100 (percent, hPa), putting it ~1000 or ~100 spans out, caught
-    for any M < 99; a fault that pushes the loop out of its range (a command saturated
-    at its rated current against a stuck jack: ~20x the ground-idle command on the
-    simulator) stays within it and is scored, its excursion being the evidence.
-    """
-    low, high = np.asarray(rc.domain_low, float), np.asarray(rc.domain_high, float)
-    span = np.maximum(np.maximum(high - low, np.maximum(np.abs(low), np.abs(high))), 1e-12)
-    return low - margin * span, high + margin * span
-
-
-def _outside_domain(raw: np.ndarray, rc: Any, margin: float) -> list[int]:
-    """Signals (columns of raw: y, x_1..x_k) with ANY window sample outside the bounds
-    of a physical value (``_domain_bounds``): a unit error or a spike (1e12) is not a
-    physical value, so scoring the window would say nothing about the loop. Samples
-    moderately outside the calibration range are not flagged: the window is scored."""
-    lo, hi = _domain_bounds(rc, margin)
-    bad = (raw.min(axis=0) < lo) | (raw.max(axis=0) > hi)
-    return [int(i) for i in np.flatnonzero(bad)]
-
-
 def _stage_state(stage: Any) -> dict[str, Any]:
     """A fitted, possibly stateful stage's attributes other than its parameters (what
     ``fit`` learnt and any running counter, e.g. an alarm rule's consecutive count)."""
@@ -866,101 +775,3 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
             exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))
     return out
-
-
-# ------------------------------------------------------------------ batched helpers
-
-
-def _window_sums(values: np.ndarray, starts: np.ndarray, window: int, first: int = 0) -> np.ndarray:
-    """sum(values[s : s + window]) per start, each a sum of at most ``window`` terms.
-
-    Samples are grouped in chunks of ``window`` aligned on the ABSOLUTE sample grid
-    (``first`` is the absolute index of values[0]; the chunk stack is padded at the
-    front with ``first % window`` zeros, x + 0 == x exactly); a window spans at most two
-    chunks and its sum is a suffix sum of one plus a prefix sum of the next (no long
-    running sum differenced, so no cancellation however long the buffer). Every sum is
-    sequential in a fixed order: a window's sum is the same number whatever span holds it.
-    """
-    n = values.shape[0]
-    q = window
-    lead = int(first) % q
-    n_chunks = -(-(lead + n) // q)
-    shape = (n_chunks, q) + values.shape[1:]
-    suffix = np.zeros(shape)
-    suffix.reshape((n_chunks * q,) + values.shape[1:])[lead: lead + n] = values
-    prefix = np.cumsum(suffix, axis=1)
-    rev = suffix[:, ::-1]
-    np.cumsum(rev, axis=1, out=rev)
-    prefix[:, -1] = 0.0
-    flat_p = prefix.reshape((n_chunks * q,) + values.shape[1:])
-    flat_s = suffix.reshape(flat_p.shape)
-    starts = np.asarray(starts, dtype=np.intp) + lead
-    return flat_s[starts] + flat_p[starts + q - 1]
-
-
-def _outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: Any, margin: float) -> list[list[int]]:
-    """``_outside_domain`` of every window raw[s : s + window], by exact counting: the
-    numbers of samples below / above the physical bounds are integer prefix sums, and a
-    window is outside for a signal when either count is non-zero."""
-    lo, hi = _domain_bounds(rc, margin)
-    n_win = len(starts)
-    out: list[list[int]] = [[] for _ in range(n_win)]
-    flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
-    for mask in (raw < lo, raw > hi):
-        counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
-        flagged |= (counts[starts + window] - counts[starts]) > 0
-    for p in np.flatnonzero(flagged.any(axis=1)):
-        out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
-    return out
-
-
-class _Windows(Sequence):
-    """Normalised windows of a span, built on demand (see ``Monitor._normalised_windows``)."""
-
-    def __init__(self, monitor: Monitor, rc: Any, span: SignalBlock, a: int, starts: np.ndarray, mode: str,
-                 offsets: np.ndarray | None):
-        self._monitor, self._rc, self.span, self._a = monitor, rc, span, a
-        self.starts, self.mode, self.offsets = starts, mode, offsets
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):  # type: ignore[override]
-        s = int(self.starts[p])
-        n = self._monitor.window
-        if self.mode == "window":
-            return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
-        w = self.span.slice(s, s + n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
-
-
-class _Subset(Sequence):
-    """Entries ``idx`` of a sequence; per-window array attributes (W, ...) are subset too."""
-
-    def __init__(self, base: Sequence, idx: list[int]):
-        self._base, self._idx = base, np.asarray(idx, dtype=np.intp)
-
-    def __len__(self) -> int:
-        return len(self._idx)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        return self._base[int(self._idx[i])]
-
-    def __getattr__(self, name: str) -> Any:
-        if name.startswith("_"):
-            raise AttributeError(name)
-        value = getattr(self._base, name)
-        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(self._base):
-            return value[self._idx]
-        return value
-
-
-def _indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:
-    """(W, m_i) values of one indicator: its ``compute_many`` when it has one, else ``compute`` per window."""
-    many = getattr(indicator, "compute_many", None)
-    if many is not None:
-        return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
-    return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)
-                      for i in range(len(models))])

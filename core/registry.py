@@ -49,6 +49,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.alarms.threshold",
     "loopwatch.plugins.alarms.spc",
     "loopwatch.plugins.isolators.signatures",
+    "loopwatch.plugins.isolators.gaussian",
 )
 
 DISABLE_AUTOLOAD_ENV = "LOOPWATCH_DISABLE_PLUGIN_AUTOLOAD"

@@ -295,16 +295,24 @@ class Isolator(Protocol):
 
     ``fit`` learns fault signatures from labelled local-score vectors (rows of
     ``local``, shape (n, m), indicator ``names``, one fault type per row in
-    ``labels``); ``rank`` maps one alarm's local scores (m,) to (fault type,
-    confidence in [0, 1]) pairs, most likely first, confidences summing to 1.
+    ``labels``), with each row's flight regime (``regimes``; None: not known) and
+    learning replicate (``groups``, e.g. the simulation seed or the engine; None: one
+    replicate), which an isolator may use (per-regime signatures, held-out calibration)
+    or ignore. ``rank`` maps one alarm's local scores (m,) at ``regime`` (None: not
+    known) to (fault type, confidence in [0, 1]) pairs, most likely first, confidences
+    summing to 1; the type "unknown" (loopwatch.plugins.isolators.gaussian.UNKNOWN) is
+    the answer "no learnt fault type fits", which an isolator may give. Every learnt
+    attribute (``*_``) must be storable (arrays, numbers, strings, tuples, dicts):
+    signature files save them generically (specs/isolation.md).
     """
 
     stage_kind: ClassVar[str]
     stage_name: ClassVar[str]
 
-    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str]) -> "Isolator": ...
+    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str],
+            regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "Isolator": ...
 
-    def rank(self, local: np.ndarray) -> list[tuple[str, float]]: ...
+    def rank(self, local: np.ndarray, regime: str | None = None) -> list[tuple[str, float]]: ...
 
 
 PROTOCOLS: dict[str, type] = {

@@ -61,7 +61,9 @@ class NearestSignature(StageBase):
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
                 raise ParamError(name, f"expected a positive number, got {v!r}")
 
-    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str]) -> "NearestSignature":
+    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str],
+            regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "NearestSignature":
+        """``regimes`` and ``groups`` are accepted and not used: one direction per type."""
         self.check_params()
         x = np.asarray(local, dtype=float)
         names = tuple(str(n) for n in names)
@@ -73,9 +75,13 @@ class NearestSignature(StageBase):
             raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(labels)} labels")
         if x.shape[0] == 0:
             raise EstimationError("isolator: no labelled local-score vector to learn from")
-        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+        bad = np.argwhere(~np.isfinite(x))
         if bad.size:
-            raise DataError(f"isolator: local-score row {bad[0]} is not finite")
+            i, j = bad[0]
+            raise DataError(f"isolator: local score local[{names[j]}] of learning row {i} is not finite ({x[i, j]})")
+        if len(regimes if regimes is not None else labels) != len(labels) or \
+                len(groups if groups is not None else labels) != len(labels):
+            raise DataError(f"isolator: {len(labels)} labels but regimes or groups of another length")
         types = sorted(set(labels))
         lab = np.array(labels)
         unit = _unit_rows(x, self.min_norm)
@@ -94,14 +100,16 @@ class NearestSignature(StageBase):
         if z.shape != (len(self.names_),):
             raise DataError(f"isolator: expected {len(self.names_)} local scores ({', '.join(self.names_)}), "
                             f"got shape {z.shape}")
-        if not np.isfinite(z).all():
-            raise DataError("isolator: local scores are not finite")
+        bad = np.flatnonzero(~np.isfinite(z))
+        if bad.size:
+            raise DataError(f"isolator: local score local[{self.names_[bad[0]]}] is not finite ({z[bad[0]]})")
         norm = float(np.linalg.norm(z))
         if norm < self.min_norm:
             return np.zeros(len(self.labels_))
         return self.signatures_ @ (z / norm)
 
-    def rank(self, local: np.ndarray) -> list[tuple[str, float]]:
+    def rank(self, local: np.ndarray, regime: str | None = None) -> list[tuple[str, float]]:
+        """``regime`` is not used (one signature per type, whatever the regime)."""
         cos = self.similarities(local)
         logits = cos / float(self.temperature)
         p = np.exp(logits - logits.max())

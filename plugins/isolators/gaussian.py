@@ -1,0 +1,335 @@
+"""Fault isolation by a Gaussian discriminant on the local scores, with calibrated
+posteriors and an "unknown fault" answer (issue 18; ALGORITHM.md §6, last paragraph).
+
+``nearest-signature`` keeps one mean direction per fault type. What separates two fault
+types is also how much their windows spread around it, which differs per indicator and
+per flight regime: a discriminant with the within-class covariance weighs a direction
+difference by how often the learning windows show it. It also says when a window is
+unlike every learnt type (a fault nobody learnt), which a softmax of similarities cannot.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+from scipy.optimize import minimize_scalar
+from scipy.special import logsumexp
+
+from loopwatch.errors import DataError, EstimationError, ParamError
+from loopwatch.hookspecs import hookimpl
+from loopwatch.stages import StageBase
+
+#: The answer when an alarm matches no learnt fault type (a reserved label).
+UNKNOWN = "unknown"
+FEATURES = ("direction", "direction+log-norm")
+#: Temperature search range of the held-out calibration (log-uniform bounds).
+TEMPERATURE_BOUNDS = (1e-2, 1e4)
+
+
+def ledoit_wolf(residuals: np.ndarray, shrinkage: float | None = None) -> tuple[np.ndarray, float]:
+    """Ledoit-Wolf shrunk covariance of centred rows (n, p), and its shrinkage in [0, 1].
+
+    Ledoit & Wolf (2004), "A well-conditioned estimator for large-dimensional covariance
+    matrices", lemma 3.3 - 3.4: S = X'X / n, mu = tr S / p, d^2 = ||S - mu I||_F^2,
+    b^2 = min(d^2, (1/n^2) sum_k ||x_k x_k' - S||_F^2), Sigma = (b^2/d^2) mu I + (1 - b^2/d^2) S.
+    sum_k ||x_k x_k' - S||^2 = sum_k |x_k|^4 - n ||S||^2 (expand; sum_k x_k' S x_k = n tr S^2),
+    which avoids n outer products. Why shrink: the unit directions lie on a sphere (S is
+    singular) and indicators that never move (a constant input's spectral energy) have
+    zero variance; the shrunk matrix is positive definite whenever mu > 0. ``shrinkage``
+    given: that weight instead of the estimated one.
+    """
+    x = np.asarray(residuals, float)
+    n, p = x.shape
+    s = x.T @ x / n
+    mu = float(np.trace(s)) / p
+    d2 = float(((s - mu * np.eye(p)) ** 2).sum())
+    b2_bar = (float((np.einsum("ij,ij->i", x, x) ** 2).sum()) - n * float((s ** 2).sum())) / n ** 2
+    if shrinkage is None:
+        shrinkage = 1.0 if d2 <= 0.0 else min(max(b2_bar, 0.0), d2) / d2
+    return shrinkage * mu * np.eye(p) + (1.0 - shrinkage) * s, float(shrinkage)
+
+
+class GaussianDiscriminant(StageBase):
+    """Rank fault types by a Gaussian discriminant (LDA, shared shrunk covariance) on the
+    directions of the local scores, per flight regime, with an "unknown" answer.
+
+    Features, one alarm window's local scores z~ (m,): x = z~ / |z~| ("direction", the
+    default: invariant to a positive rescaling of z~, so to the fault's severity as far
+    as severity only scales the local scores), or that direction and log |z~|
+    ("direction+log-norm": the severity counts, learnt at the learning severities only).
+
+    Fit, on labelled windows (rows of ``local``, fault type ``labels``, flight regime
+    ``regimes``, learning replicate ``groups``):
+    - means mu_{c,k}: per fault type c, ``components`` k-means centres of its windows'
+      features (a mixture discriminant, Hastie & Tibshirani 1996: a type whose windows
+      move from the alarm's first transient to a steady state is more than one point),
+      weights w_{c,k} = their shares; once over all regimes and again per regime that
+      has at least ``min_windows`` windows of c (rank uses the regime's own when learnt);
+    - Sigma: the Ledoit-Wolf shrunk covariance of every window's residual from its
+      centre (``ledoit_wolf``), shared by the types (LDA);
+    - log-likelihood of type c, l_c(x) = log sum_k w_{c,k} exp(-d2_{c,k}(x) / 2),
+      d2 = (x - mu)' Sigma^-1 (x - mu) (the Gaussian's constant is shared and cancels);
+    - gate d2*: the ``unknown_quantile`` quantile of the learning windows' squared
+      distance to their own type (min over its components), held out: with >= 2
+      ``groups`` every group is scored by the model fitted on the others, so the gate
+      sees another engine's spread, not the fit's own; in-sample otherwise. The
+      "unknown" hypothesis has log-likelihood -d2*/2: it wins exactly when every type is
+      farther than the gate;
+    - temperature T: minimises the held-out (same cross-fitting) negative log-posterior
+      of the true type; T = 1 (the Gaussian's own posterior) without >= 2 groups.
+
+    Rank: p_h = exp(l_h / T) / sum_g exp(l_g / T) over the types and "unknown" (equal
+    priors), most likely first; the confidences sum to 1.
+
+    Parameters
+    ----------
+    features : "direction" (default) or "direction+log-norm"
+    components : int >= 1, default 1
+        Mixture components per fault type (and regime).
+    min_windows : int >= 1, default 20
+        Learning windows of a type needed in a regime for that regime's own centres.
+    unknown_quantile : float in (0, 1], default 0.95
+        Quantile of the held-out own-type distances that sets the gate; 1 = the largest.
+    min_norm : float > 0, default 1e-9
+        |z~| below this has no direction (features: the zero vector).
+    seed : int, default 0
+        Seed of the k-means initialisation.
+
+    Learnt: ``labels_``, ``names_``, ``counts_`` (windows per type), ``regimes_``,
+    ``means_`` (K, p), ``component_label_`` (K,), ``component_regime_`` (K,; "" = all
+    regimes), ``log_weights_`` (K,), ``covariance_``, ``precision_``, ``shrinkage_``,
+    ``gate_`` (d2*), ``temperature_``, ``held_out_`` (True when gate and T are held out).
+    """
+
+    stage_kind = "isolator"
+    stage_name = "gaussian-discriminant"
+
+    def __init__(self, features: str = "direction", components: int = 1, min_windows: int = 20,
+                 unknown_quantile: float = 0.95, shrinkage: str | float = "ledoit-wolf", min_norm: float = 1e-9,
+                 seed: int = 0):
+        self.features = features
+        self.shrinkage = shrinkage
+        self.components = components
+        self.min_windows = min_windows
+        self.unknown_quantile = unknown_quantile
+        self.min_norm = min_norm
+        self.seed = seed
+
+    def check_params(self) -> None:
+        if self.features not in FEATURES:
+            raise ParamError("features", f"expected one of {', '.join(FEATURES)}, got {self.features!r}")
+        for name in ("components", "min_windows"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ParamError(name, f"expected a whole number >= 1, got {v!r}")
+        q = self.unknown_quantile
+        if isinstance(q, bool) or not isinstance(q, (int, float)) or not (0.0 < q <= 1.0):
+            raise ParamError("unknown_quantile", f"expected a number in (0, 1], got {q!r}")
+        sh = self.shrinkage
+        if sh != "ledoit-wolf" and (isinstance(sh, bool) or not isinstance(sh, (int, float)) or not (0.0 <= sh <= 1.0)):
+            raise ParamError("shrinkage", f"expected \"ledoit-wolf\" or a number in [0, 1], got {sh!r}")
+        m = self.min_norm
+        if isinstance(m, bool) or not isinstance(m, (int, float)) or not (math.isfinite(m) and m > 0):
+            raise ParamError("min_norm", f"expected a positive number, got {m!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise ParamError("seed", f"expected a whole number, got {self.seed!r}")
+
+    # ------------------------------------------------------------------ features
+
+    def _features(self, z: np.ndarray) -> np.ndarray:
+        norm = np.linalg.norm(z, axis=-1, keepdims=True)
+        direction = np.where(norm >= self.min_norm, z / np.maximum(norm, self.min_norm), 0.0)
+        if self.features == "direction":
+            return direction
+        return np.concatenate([direction, np.log(np.maximum(norm, self.min_norm))], axis=-1)
+
+    # ------------------------------------------------------------------ fit
+
+    def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str],
+            regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "GaussianDiscriminant":
+        self.check_params()
+        x, names, lab, reg, grp = _checked_learning_set(local, names, labels, regimes, groups)
+        feats = self._features(x)
+        types = tuple(sorted(set(lab.tolist())))
+        model = self._fit_model(feats, lab, reg, types)
+        distinct = sorted(set(grp.tolist()))
+        if len(distinct) >= 2:
+            own, logits_true, logits_all = [], [], []
+            for g in distinct:
+                test = grp == g
+                fold_types = tuple(sorted(set(lab[~test].tolist())))
+                fold = self._fit_model(feats[~test], lab[~test], reg[~test], fold_types)
+                keep = test & np.isin(lab, fold_types)
+                if not keep.any():
+                    continue
+                ll, d2_own = _log_likelihoods(fold, feats[keep], reg[keep], lab[keep])
+                own.append(d2_own)
+                logits_true.append(ll[np.arange(len(ll)), [fold_types.index(t) for t in lab[keep]]])
+                logits_all.append(ll)
+            held_out = bool(own)
+        else:
+            held_out = False
+        if not held_out:
+            ll, d2_own = _log_likelihoods(model, feats, reg, lab)
+            own, logits_true, logits_all = [d2_own], [ll[np.arange(len(ll)), [types.index(t) for t in lab]]], [ll]
+        d2 = np.concatenate(own)
+        gate = float(np.quantile(d2, float(self.unknown_quantile)))
+        temperature = _held_out_temperature(logits_true, logits_all, -0.5 * gate) if held_out else 1.0
+        self.__dict__.pop("_log_weights_by_regime", None)  # a previous fit's cache
+        for k, v in model.items():
+            setattr(self, k, v)
+        self.names_ = names
+        self.labels_ = types
+        self.counts_ = np.array([int((lab == t).sum()) for t in types])
+        self.regimes_ = tuple(sorted(set(reg.tolist()) - {""}))
+        self.gate_ = gate
+        self.temperature_ = float(temperature)
+        self.held_out_ = held_out
+        return self
+
+    def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...]) -> dict:
+        rng = np.random.default_rng(self.seed)
+        means, comp_label, comp_regime, log_w, residuals = [], [], [], [], []
+        cells = [(t, "") for t in types]
+        cells += [(t, r) for t in types for r in sorted(set(reg.tolist()) - {""})
+                  if int(((lab == t) & (reg == r)).sum()) >= int(self.min_windows)]
+        for t, r in cells:
+            rows = feats[(lab == t) & ((reg == r) if r else True)]
+            k = max(1, min(int(self.components), len(rows) // max(int(self.min_windows), 1)))
+            if k == 1:
+                centres, member = rows.mean(axis=0, keepdims=True), np.zeros(len(rows), int)
+            else:
+                centres, member = kmeans2(rows, k, minit="++", seed=rng)
+            for j in range(len(centres)):
+                n_j = int((member == j).sum())
+                if n_j == 0:
+                    continue
+                means.append(centres[j])
+                comp_label.append(t)
+                comp_regime.append(r)
+                log_w.append(math.log(n_j / len(rows)))
+            if not r:  # the covariance: residuals from the all-regime centres (each window once)
+                residuals.append(rows - centres[member])
+        cov, shrinkage = ledoit_wolf(np.vstack(residuals), None if self.shrinkage == "ledoit-wolf" else
+                                     float(self.shrinkage))
+        if not np.all(np.isfinite(cov)) or np.trace(cov) <= 0.0:
+            raise EstimationError("isolator: the learning windows have no spread around their fault types' "
+                                  "centres (every local-score direction identical): nothing to weigh distances by")
+        return {"means_": np.vstack(means), "component_label_": np.array(comp_label, dtype=str),
+                "component_regime_": np.array(comp_regime, dtype=str), "log_weights_": np.array(log_w),
+                "covariance_": cov, "precision_": np.linalg.inv(cov), "shrinkage_": shrinkage,
+                "fit_labels_": types}
+
+    # ------------------------------------------------------------------ rank
+
+    def log_likelihoods(self, local: np.ndarray, regime: str | None = None) -> np.ndarray:
+        """l_c of one window's local scores, one per type (``labels_`` order), at ``regime``."""
+        if not hasattr(self, "means_"):
+            raise EstimationError("isolator: rank() called before fit()")
+        z = _checked_window(local, self.names_)
+        ll, _ = _log_likelihoods(self.__dict__, self._features(z)[None, :], np.array([regime or ""], dtype=str))
+        return ll[0]
+
+    def rank(self, local: np.ndarray, regime: str | None = None) -> list[tuple[str, float]]:
+        ll = self.log_likelihoods(local, regime)
+        logits = np.append(ll, -0.5 * float(self.gate_)) / float(self.temperature_)
+        p = np.exp(logits - logsumexp(logits))
+        p /= p.sum()
+        hypotheses = self.labels_ + (UNKNOWN,)
+        order = np.argsort(-p, kind="stable")
+        return [(hypotheses[i], float(p[i])) for i in order]
+
+
+def _log_likelihoods(model: dict, feats: np.ndarray, reg: np.ndarray, own: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(l (n, F) per type of ``model["fit_labels_"]``, d2 to the own type (n,) or empty).
+
+    A window at regime r uses the type's centres learnt at r when it has any, else its
+    all-regime centres (a regime the type was not learnt at, or none given)."""
+    types = tuple(model["fit_labels_"])
+    means, prec = model["means_"], model["precision_"]
+    cache = model.setdefault("_log_weights_by_regime", {})
+    diff = feats[:, None, :] - means[None, :, :]
+    d2 = np.einsum("nkp,pq,nkq->nk", diff, prec, diff)
+    ll = np.empty((len(feats), len(types)))
+    d2_own = np.empty(len(feats)) if own is not None else np.empty(0)
+    own_index = None if own is None else np.array([types.index(t) if t in types else -1 for t in own])
+    for r in set(reg.tolist()):
+        rows = np.flatnonzero(reg == r)
+        if r not in cache:
+            cache[r] = _component_log_weights(model, types, r)
+        log_w = cache[r]  # (F, K), -inf off the type's centres
+        ll[rows] = logsumexp(log_w[None, :, :] - 0.5 * d2[rows, None, :], axis=2)
+        if own_index is not None:
+            on = np.isfinite(log_w)[own_index[rows]]  # (rows, K): the own type's centres
+            d2_own[rows] = np.where(on, d2[rows], np.inf).min(axis=1)
+    return ll, d2_own
+
+
+def _component_log_weights(model: dict, types: Sequence[str], regime: str) -> np.ndarray:
+    """(F, K) log w_{c,k} of the centres a window at ``regime`` is compared with, -inf elsewhere."""
+    comp_label, comp_regime, log_w = model["component_label_"], model["component_regime_"], model["log_weights_"]
+    out = np.full((len(types), len(log_w)), -np.inf)
+    for c, t in enumerate(types):
+        of_type = comp_label == t
+        use = regime if regime and bool(np.any(of_type & (comp_regime == regime))) else ""
+        cols = of_type & (comp_regime == use)
+        out[c, cols] = log_w[cols]
+    return out
+
+
+def _held_out_temperature(logits_true: list[np.ndarray], logits_all: list[np.ndarray], unknown: float) -> float:
+    """T minimising the mean held-out -log p(true type) (posterior over types and unknown)."""
+    true = np.concatenate(logits_true)
+    alls = [np.column_stack([a, np.full(len(a), unknown)]) for a in logits_all]
+
+    def nll(log_t: float) -> float:
+        t = math.exp(log_t)
+        return float(sum((logsumexp(a / t, axis=1) - b / t).sum() for a, b in zip(alls, logits_true))) / len(true)
+
+    lo, hi = (math.log(b) for b in TEMPERATURE_BOUNDS)
+    return math.exp(minimize_scalar(nll, bounds=(lo, hi), method="bounded").x)
+
+
+def _checked_learning_set(local, names, labels, regimes, groups):
+    x = np.asarray(local, dtype=float)
+    names = tuple(str(n) for n in names)
+    lab = np.array([str(v) for v in labels], dtype=str)
+    if x.ndim != 2 or x.shape[1] != len(names):
+        raise DataError(f"isolator: local scores must have shape (n, {len(names)}) for {len(names)} names, "
+                        f"got {x.shape}")
+    if len(lab) != x.shape[0]:
+        raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(lab)} labels")
+    if x.shape[0] == 0:
+        raise EstimationError("isolator: no labelled local-score vector to learn from")
+    if UNKNOWN in set(lab.tolist()):
+        raise DataError(f"isolator: {UNKNOWN!r} is the answer for no learnt fault type, not a fault type label")
+    bad = np.argwhere(~np.isfinite(x))
+    if bad.size:
+        i, j = bad[0]
+        raise DataError(f"isolator: local score local[{names[j]}] of learning row {i} is not finite ({x[i, j]})")
+    out = []
+    for what, v in (("regimes", regimes), ("groups", groups)):
+        arr = np.full(x.shape[0], "", dtype=object) if v is None else np.array([str(s) for s in v], dtype=object)
+        if len(arr) != x.shape[0]:
+            raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(arr)} {what}")
+        out.append(arr.astype(str))
+    return x, names, lab, out[0], out[1]
+
+
+def _checked_window(local: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    z = np.asarray(local, dtype=float)
+    if z.shape != (len(names),):
+        raise DataError(f"isolator: expected {len(names)} local scores ({', '.join(names)}), got shape {z.shape}")
+    bad = np.flatnonzero(~np.isfinite(z))
+    if bad.size:
+        raise DataError(f"isolator: local score local[{names[bad[0]]}] is not finite ({z[bad[0]]})")
+    return z
+
+
+@hookimpl
+def loopwatch_register_stages():
+    return [GaussianDiscriminant]

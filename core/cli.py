@@ -374,11 +374,11 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     sources = {rec.name: rec.source for rec in recs}
     frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if signatures is not None:
-        from loopwatch.cycles import add_isolation
+        from loopwatch.cycles import add_isolation, isolation_column_names
 
         isolated = add_isolation(records, isolator)
-        frame["isolation"] = [r.get("isolation", "") for r in isolated]
-        frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
+        for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
+            frame[c] = [r[c] for r in isolated]
     if out is not None:
         write_table(frame, out)
     coverage: dict[str, Any] = {}

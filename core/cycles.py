@@ -36,7 +36,7 @@ from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.stages import clone
 
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
-SIGNATURE_VERSION = 1
+SIGNATURE_VERSION = 2
 CHARTS = ("ewma", "cusum", "shewhart")
 
 _ENGINE_TOKEN = re.compile(r"^[A-Za-z]{1,4}\d+$")
@@ -495,20 +495,56 @@ def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | N
     from loopwatch.artifact import atomic_write_bytes
     from loopwatch.stages import get_params
 
-    if not hasattr(isolator, "signatures_"):
+    from loopwatch.stages import learned_attributes
+
+    if not hasattr(isolator, "labels_") or not hasattr(isolator, "names_"):
         raise LoopwatchError("save_signatures: the isolator is not fitted")
     doc = {
         "format": SIGNATURE_FORMAT, "version": SIGNATURE_VERSION,
         "isolator": isolator.stage_name, "params": get_params(isolator),
         "names": list(isolator.names_), "labels": list(isolator.labels_),
-        "signatures": np.asarray(isolator.signatures_, float).tolist(),
-        "counts": [int(v) for v in isolator.counts_],
+        "counts": [int(v) for v in getattr(isolator, "counts_", [0] * len(isolator.labels_))],
+        # version 2: every learnt attribute (*_), whatever the isolator (specs/isolation.md)
+        "learnt": {k: _encode_learnt(v, k) for k, v in sorted(learned_attributes(isolator).items())},
     }
     if calibration is not None:
         doc["calibration"] = {"file": Path(calibration).name, "sha256": _calibration_digest(calibration)}
     path = Path(path)
     atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     return path
+
+
+def _encode_learnt(value: Any, path: str) -> Any:
+    """A learnt attribute as JSON: arrays and tuples tagged, so that they load back as such."""
+    if isinstance(value, np.ndarray):
+        return {"array": value.tolist(), "dtype": value.dtype.kind, "shape": list(value.shape)}
+    if isinstance(value, tuple):
+        return {"tuple": [_encode_learnt(v, f"{path}[{i}]") for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [_encode_learnt(v, f"{path}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        return {"table": {str(k): _encode_learnt(v, f"{path}[{k!r}]") for k, v in value.items()}}
+    if isinstance(value, (np.generic,)):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise LoopwatchError(f"save_signatures: learnt attribute {path} ({type(value).__name__}) cannot be saved")
+
+
+def _decode_learnt(value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"array", "dtype", "shape"}:
+            dtype = {"b": bool, "i": int, "u": int, "f": float, "U": str}[value["dtype"]]
+            arr = np.array(value["array"], dtype=dtype)
+            return arr.reshape([int(n) for n in value["shape"]])
+        if set(value) == {"tuple"}:
+            return tuple(_decode_learnt(v) for v in value["tuple"])
+        if set(value) == {"table"}:
+            return {k: _decode_learnt(v) for k, v in value["table"].items()}
+        raise ValueError(f"learnt value with keys {sorted(value)[:5]} is not an encoded array, tuple or table")
+    if isinstance(value, list):
+        return [_decode_learnt(v) for v in value]
+    return value
 
 
 def _calibration_digest(calibration: str | Path) -> str:
@@ -560,10 +596,19 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
         if not isinstance(params, dict):
             raise TypeError(f"params is a {type(params).__name__}, not a table")
         iso = registry.create("isolator", {"use": doc["isolator"], **params}, str(path))
-        iso.names_ = tuple(doc["names"])
-        iso.labels_ = tuple(doc["labels"])
-        iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(iso.labels_), len(iso.names_))
-        iso.counts_ = np.asarray(doc.get("counts", [0] * len(iso.labels_)), int)
+        if version >= 2:
+            learnt = doc["learnt"]
+            if not isinstance(learnt, dict):
+                raise TypeError(f"learnt is a {type(learnt).__name__}, not a table")
+            for k, v in learnt.items():
+                if not (isinstance(k, str) and k.endswith("_") and not k.startswith("_")):
+                    raise ValueError(f"learnt attribute {str(k)[:40]!r} does not end in '_'")
+                setattr(iso, k, _decode_learnt(v))
+        else:  # version 1: nearest-signature's attributes at the top level
+            iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(doc["labels"]), len(doc["names"]))
+            iso.counts_ = np.asarray(doc.get("counts", [0] * len(doc["labels"])), int)
+        iso.names_ = tuple(str(n) for n in doc["names"])
+        iso.labels_ = tuple(str(n) for n in doc["labels"])
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ArtifactError(f"{path}: malformed signature file ({str(exc)[:200]!r})") from None
     except LoopwatchError as exc:  # an isolator that is not installed, a bad parameter
@@ -598,20 +643,53 @@ def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str
     return np.where(np.isfinite(out), out, 0.0).reshape(len(records), len(names))
 
 
+#: Ranked fault types written with each alarm record: isolation_1 .. isolation_{RANKED}
+#: and their confidences isolation_1_p ..; ``isolation`` / ``isolation_confidence`` are
+#: the first of them (read by the summaries).
+RANKED = 3
+
+
+def isolation_columns(ranking: Sequence[tuple[str, float]] | None) -> dict[str, Any]:
+    """The isolation columns of one record from a ranking (None: not an alarm: "" / NaN)."""
+    ranking = list(ranking or [])
+    out: dict[str, Any] = {"isolation": ranking[0][0] if ranking else "",
+                           "isolation_confidence": float(ranking[0][1]) if ranking else float("nan")}
+    for i in range(RANKED):
+        out[f"isolation_{i + 1}"] = str(ranking[i][0]) if i < len(ranking) else ""
+        out[f"isolation_{i + 1}_p"] = float(ranking[i][1]) if i < len(ranking) else float("nan")
+    return out
+
+
+def isolation_column_names() -> list[str]:
+    return list(isolation_columns(None))
+
+
 def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict[str, Any]]:
-    """Copies of monitoring records with ``isolation`` (most likely fault type) and
-    ``isolation_confidence`` at alarm rows; "" and NaN on the other rows."""
+    """Copies of monitoring records with the isolation columns (``isolation_columns``):
+    at alarm rows the isolator's ranking of that window's local scores at its regime,
+    "" and NaN on the other rows."""
     out = []
     names = tuple(isolator.names_)
     for r in records:
         r = dict(r)
+        ranking = None
         if r.get("alarm"):
-            ranking = isolator.rank(alarm_local_scores([r], names)[0])
-            r["isolation"], r["isolation_confidence"] = ranking[0][0], float(ranking[0][1])
-        else:
-            r["isolation"], r["isolation_confidence"] = "", float("nan")
+            ranking = isolator.rank(alarm_local_scores([r], names)[0], regime=str(r.get("regime") or "") or None)
+        r.update(isolation_columns(ranking))
         out.append(r)
     return out
+
+
+def mean_ranking(rankings: Sequence[Sequence[tuple[str, float]]]) -> list[tuple[str, float]]:
+    """The ranking by mean confidence over several rankings (e.g. a flight's alarm
+    windows): a type missing from a ranking counts 0 there; ties by name."""
+    if not rankings:
+        return []
+    total: dict[str, float] = {}
+    for rk in rankings:
+        for label, p in rk:
+            total[str(label)] = total.get(str(label), 0.0) + float(p)
+    return sorted(((k, v / len(rankings)) for k, v in total.items()), key=lambda kv: (-kv[1], kv[0]))
 
 
 def collect_alarm_signatures(

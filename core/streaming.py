@@ -258,7 +258,8 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
 # ------------------------------------------------------------------ writing
 
 
-_STRING_COLUMNS = ("recording", "regime", "skip_reason", "source", "isolation")
+_STRING_COLUMNS = ("recording", "regime", "skip_reason", "source", "isolation", "isolation_1", "isolation_2",
+                   "isolation_3")
 _BOOL_COLUMNS = ("skipped", "exceedance", "alarm")
 
 
@@ -272,11 +273,11 @@ def records_piece(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     frame = records_frame(records, calibration)
     frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if isolator is not None:
-        from loopwatch.cycles import add_isolation
+        from loopwatch.cycles import add_isolation, isolation_column_names
 
         isolated = add_isolation(records, isolator)
-        frame["isolation"] = [r.get("isolation", "") for r in isolated]
-        frame["isolation_confidence"] = [r.get("isolation_confidence", float("nan")) for r in isolated]
+        for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
+            frame[c] = [r[c] for r in isolated]
     for c in frame.columns:
         if c not in _STRING_COLUMNS and c not in _BOOL_COLUMNS and frame[c].dtype == object and len(frame):
             frame[c] = frame[c].astype(float)

@@ -93,6 +93,8 @@ class GaussianDiscriminant(StageBase):
         Learning windows of a type needed in a regime for that regime's own centres.
     unknown_quantile : float in (0, 1], default 0.95
         Quantile of the held-out own-type distances that sets the gate; 1 = the largest.
+    shrinkage : "ledoit-wolf" (default) or a number in [0, 1]
+        Weight of the scaled identity in Sigma: estimated (``ledoit_wolf``), or this one.
     min_norm : float > 0, default 1e-9
         |z~| below this has no direction (features: the zero vector).
     seed : int, default 0

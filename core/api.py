@@ -364,11 +364,12 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              scenarios: str | PathLike[str] | Sequence[str | PathLike[str]], seeds: int, out: str | PathLike[str],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
-             calibration_flights: int = 0) -> Any:
+             calibration_flights: int = 0, isolator: Any = None) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
     (``.metrics`` the metrics frame). One path is accepted where a list is;
-    ``target_far_per_h`` None is the CLI's default."""
+    ``target_far_per_h`` None is the CLI's default; ``isolator``: what ``signatures="auto"``
+    learns (a name or a table; None: gaussian-discriminant)."""
     from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
@@ -383,4 +384,4 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
-               signatures=signatures, calibration_flights=calibration_flights)
+               signatures=signatures, calibration_flights=calibration_flights, isolator=isolator)

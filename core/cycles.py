@@ -692,23 +692,63 @@ def mean_ranking(rankings: Sequence[Sequence[tuple[str, float]]]) -> list[tuple[
     return sorted(((k, v / len(rankings)) for k, v in total.items()), key=lambda kv: (-kv[1], kv[0]))
 
 
-def collect_alarm_signatures(
-    calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any, span: float | None = None,
-) -> tuple[np.ndarray, list[str], list[str], tuple[str, ...]]:
-    """Simulate ``scenario``'s faulty flights, monitor them, and return the local scores
-    of the alarm windows after each fault's onset: (local (n, m), labels, flights, names).
+@dataclass
+class AlarmWindows:
+    """Labelled alarm windows an isolator learns from: local scores (n, m) by indicator
+    ``names``, and per row the fault type, the flight, the flight regime and the
+    learning replicate (group: the simulation seed, the engine)."""
+
+    local: np.ndarray
+    names: tuple[str, ...]
+    labels: list[str] = field(default_factory=list)
+    flights: list[str] = field(default_factory=list)
+    regimes: list[str] = field(default_factory=list)
+    groups: list[str] = field(default_factory=list)
+
+    @staticmethod
+    def concatenate(parts: Sequence["AlarmWindows"]) -> "AlarmWindows":
+        """One set from several (the first part's names; a part's missing names read 0)."""
+        parts = [p for p in parts if p.labels]
+        if not parts:
+            return AlarmWindows(np.zeros((0, 0)), ())
+        names = parts[0].names
+        local = np.vstack([p.local if p.names == names else
+                           np.column_stack([p.local[:, p.names.index(n)] if n in p.names else np.zeros(len(p.labels))
+                                            for n in names]) for p in parts])
+        return AlarmWindows(local, names, [v for p in parts for v in p.labels], [v for p in parts for v in p.flights],
+                            [v for p in parts for v in p.regimes], [v for p in parts for v in p.groups])
+
+
+def alarm_windows(records: Sequence[Mapping[str, Any]], calibration: Any, fault: str, onset: float,
+                  group: str = "") -> AlarmWindows:
+    """The alarm windows of one monitored faulty flight ending at or after ``onset``
+    (the earlier ones are false alarms, not the fault's signature), labelled ``fault``."""
+    from loopwatch.monitor import _indicator_columns
+
+    names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
+    rows = [r for r in records if r["alarm"] and r["t_end"] >= onset]
+    return AlarmWindows(alarm_local_scores(rows, names), names, [str(fault)] * len(rows),
+                        [str(r.get("recording", "")) for r in rows], [str(r.get("regime") or "") for r in rows],
+                        [str(group)] * len(rows))
+
+
+def collect_alarm_windows(calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any,
+                          span: float | None = None) -> AlarmWindows:
+    """Simulate ``scenario``'s faulty flights at ``seed``, monitor them with
+    ``calibration``, and return the alarm windows after each fault's onset (group: the seed).
 
     ``span`` (s): monitor only [onset - window - settle - 10 s, onset + span] of each
     flight (None: the whole flight) to save time; the alarms before the onset are never
-    used (they are false alarms, not the fault's signature).
+    used (they are false alarms, not the fault's signature). The calibration must be of
+    the simulated engine (the scenario's ground test at the same seed): another engine's
+    calibration reads the jacks' difference as a fault.
     """
-    from loopwatch.monitor import Monitor, _indicator_columns
+    from loopwatch.monitor import Monitor
     from loopwatch.recording import recording_from_frame
     from loopwatch.scenario import simulate_scenario
 
-    names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
     lead = calibration.config.window * calibration.dt + calibration.config.settle + 10.0
-    local, labels, flights = [], [], []
+    parts = []
     for sim in simulate_scenario(dict(scenario), seed, registry):
         fault = sim.truth.get("fault")
         onset = sim.truth.get("onset_time")
@@ -719,26 +759,30 @@ def collect_alarm_signatures(
             t = frame[calibration.config.signals.time]
             frame = frame[(t >= onset - lead) & (t <= onset + span)].reset_index(drop=True)
         rec = recording_from_frame(frame, calibration.config.signals, name=sim.name, source=sim.name)
-        rows = [r for r in Monitor(calibration, recording=sim.name).feed_recording(rec)
-                if r["alarm"] and r["t_end"] >= onset]
-        if rows:
-            local.append(alarm_local_scores(rows, names))
-            labels.extend([str(fault)] * len(rows))
-            flights.extend([sim.name] * len(rows))
-    if not labels:
+        records = Monitor(calibration, recording=sim.name).feed_recording(rec)
+        parts.append(alarm_windows(records, calibration, str(fault), float(onset), group=str(seed)))
+    out = AlarmWindows.concatenate(parts)
+    if not out.labels:
         raise EstimationError("no alarm after any fault onset: nothing to learn signatures from")
-    return np.vstack(local), labels, flights, names
+    return out
+
+
+def collect_alarm_signatures(
+    calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any, span: float | None = None,
+) -> tuple[np.ndarray, list[str], list[str], tuple[str, ...]]:
+    """``collect_alarm_windows`` as (local (n, m), labels, flights, names)."""
+    w = collect_alarm_windows(calibration, scenario, seed, registry, span=span)
+    return w.local, w.labels, w.flights, w.names
 
 
 def learn_signatures(calibration: Any, scenario_path: str | Path, seed: int, registry: Any,
                      span: float | None = None, isolator: Any = None) -> Any:
     """Learn fault signatures from a simulated scenario's faulty flights (see
-    ``collect_alarm_signatures``); returns the fitted isolator (default
-    ``nearest-signature`` with default parameters)."""
+    ``collect_alarm_windows``: the windows' regimes are given to the isolator); returns
+    the fitted isolator (default ``nearest-signature`` with default parameters)."""
     from loopwatch.scenario import read_scenario
 
-    local, labels, _, names = collect_alarm_signatures(calibration, read_scenario(scenario_path), seed, registry,
-                                                       span=span)
+    w = collect_alarm_windows(calibration, read_scenario(scenario_path), seed, registry, span=span)
     if isolator is None:
         isolator = registry.create("isolator", {"use": "nearest-signature"}, "isolator")
-    return isolator.fit(local, names, labels)
+    return isolator.fit(w.local, w.names, w.labels, w.regimes, w.groups)

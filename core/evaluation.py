@@ -7,10 +7,12 @@ plain data (metric rows and per-window arrays), never a Calibration. The metric
 definitions are in specs/evaluation.md; the functions computing them are at the top of
 this module and are tested on hand-built sequences.
 
-Fault isolation (``--signatures auto|FILE|none``): each job ranks the fault types at the
-first alarm after each fault's onset with a ``nearest-signature`` isolator (loopwatch.cycles),
-either learnt inside the job on the same scenario simulated with seed + 1000 or read from a
-signature file; the report has a confusion matrix per config (``confusion_matrix``).
+Fault isolation (``--signatures auto|FILE|none``, ``--isolator``): each job ranks the fault
+types at every alarm after each fault's onset with an isolator (plugins/isolators), either
+learnt inside the job on the same scenario simulated with seeds + 1000 and + 2000 (other
+engines, each calibrated on its own ground test) or read from a signature file; the report
+has, per config, confusion matrices at the first alarm and over the alarm windows, the
+"unknown" fraction and a reliability table of the confidences (specs/isolation.md).
 
 Outputs in the output folder: ``metrics.csv``, ``metrics.parquet`` (one row per config x
 scenario x seed x fault), ``summary.md``, ``plots/*.png`` and a self-contained
@@ -70,9 +72,17 @@ ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
 }
 
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
-#: seed + SIGNATURE_SEED_OFFSET (another realisation of the same flights), never on the
-#: realisation that is scored.
+#: seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
+#: each seed draws its own jack, calibrated on its own ground test), never on the
+#: realisation that is scored; test seeds are < SIGNATURE_SEED_OFFSET (plan_jobs), so the
+#: learning and test flights are disjoint. Two learning seeds: the isolator's gate and
+#: temperature are then held out (each seed scored by the model fitted on the other).
 SIGNATURE_SEED_OFFSET = 1000
+SIGNATURE_LEARNING_SEEDS = 2
+#: The isolator ``--signatures auto`` learns (``--isolator``, plan key ``isolator``).
+DEFAULT_ISOLATOR = "gaussian-discriminant"
+#: Confidence bins of the reliability table (top-ranked confidence vs observed accuracy).
+RELIABILITY_EDGES = (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0)
 #: ``--signatures auto``: each faulty flight of the learning run is monitored only from
 #: just before its onset to SIGNATURE_SPAN_S after it (the simulator's default ramp
 #: length, so slow faults reach full severity within it), see cycles.collect_alarm_signatures.
@@ -281,6 +291,42 @@ class ConfusionMatrix:
         r = [v for v in self.recall().values() if np.isfinite(v)]
         return float(np.mean(r)) if r else float("nan")
 
+    @property
+    def unknown_fraction(self) -> float:
+        """Fraction of the isolated ones answered "unknown" (no learnt type fits); NaN when none."""
+        from loopwatch.plugins.isolators.gaussian import UNKNOWN
+
+        if not self.isolated:
+            return float("nan")
+        return float(self.counts[:, self.columns.index(UNKNOWN)].sum()) / self.isolated \
+            if UNKNOWN in self.columns else 0.0
+
+
+def reliability_table(confidence: Sequence[float], correct: Sequence[bool],
+                      edges: Sequence[float] = RELIABILITY_EDGES) -> list[dict[str, Any]]:
+    """Per confidence bin (lo, hi] (the first [lo, hi]): answers, mean confidence and the
+    observed accuracy; a calibrated isolator has accuracy ~ confidence in every bin.
+    ``expected_calibration_error`` sums |accuracy - confidence| weighted by the bins' shares."""
+    c = np.asarray(confidence, float)
+    ok = np.asarray(correct, bool)
+    if c.shape != ok.shape:
+        raise DataError(f"reliability_table: {c.size} confidences but {ok.size} outcomes")
+    out = []
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        inside = (c > lo) & (c <= hi) if i else (c >= lo) & (c <= hi)
+        n = int(inside.sum())
+        out.append({"lo": float(lo), "hi": float(hi), "n": n,
+                    "confidence": float(c[inside].mean()) if n else float("nan"),
+                    "accuracy": float(ok[inside].mean()) if n else float("nan")})
+    return out
+
+
+def expected_calibration_error(table: Sequence[Mapping[str, Any]]) -> float:
+    n = sum(b["n"] for b in table)
+    if not n:
+        return float("nan")
+    return float(sum(b["n"] * abs(b["accuracy"] - b["confidence"]) for b in table if b["n"]) / n)
+
 
 def confusion_matrix(true: Sequence[str], predicted: Sequence[str]) -> ConfusionMatrix:
     """Confusion matrix of (true, predicted) fault types; predicted "" = not detected."""
@@ -325,6 +371,11 @@ class FlightTrace:
     #: Most frequent first-ranked type over every alarm window ending at or after the
     #: onset, to the end of the flight (a post-flight diagnosis; ties: alphabetical first).
     isolation_majority: str | None = None
+    #: The first alarm's ranking (top ``cycles.RANKED``: (type, confidence)), and per
+    #: alarm window ending at or after the onset its top type and confidence.
+    isolation_ranking: list = field(default_factory=list)
+    isolation_windows: list = field(default_factory=list)
+    isolation_windows_p: list = field(default_factory=list)
     #: What became of the flight's time (loopwatch.coverage.Coverage); None when not computed.
     coverage: Any = None
     #: The alarm rule's own decision of each window (records' ``exceedance``); None: the
@@ -567,6 +618,7 @@ class JobSpec:
     # Each engine's first N healthy flights are calibrated on with the ground tests (and
     # are neither monitored nor scored): see ``calibration_flights``.
     calibration_flights: int = 0
+    isolator: str = DEFAULT_ISOLATOR  # ``--signatures auto``'s isolator: a name or a TOML inline table
 
 
 def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
@@ -582,18 +634,73 @@ def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
     return {**scenario, "recordings": keep}
 
 
+def isolator_table(text: str) -> dict[str, Any]:
+    """``--isolator``: a registered isolator name, or a TOML inline table
+    (``{use = "gaussian-discriminant", components = 4}``) as in a config's stage tables."""
+    import tomllib
+
+    text = str(text).strip()
+    if not text.startswith("{"):
+        return {"use": text}
+    try:
+        table = tomllib.loads(f"isolator = {text}")["isolator"]
+    except tomllib.TOMLDecodeError as exc:
+        raise EvaluationError(f"--isolator {text!r}: not a TOML inline table ({exc})") from None
+    if not isinstance(table, dict) or not isinstance(table.get("use"), str):
+        raise EvaluationError(f"--isolator {text!r}: expected a table with use = \"<isolator name>\"")
+    return table
+
+
+def learning_seeds(seed: int) -> list[int]:
+    """The seeds ``--signatures auto`` learns on for the job of test seed ``seed``."""
+    return [int(seed) + k * SIGNATURE_SEED_OFFSET for k in range(1, SIGNATURE_LEARNING_SEEDS + 1)]
+
+
+def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[int], registry: Any,
+                     calibration_flights_n: int = 0) -> Any:
+    """The labelled alarm windows an isolator learns from: the scenario simulated at each
+    of ``seeds`` (another engine each), calibrated as a job calibrates (its ground tests
+    and calibration flights, per engine), its faulty flights monitored, the alarm
+    windows ending at or after each onset kept (``cycles.AlarmWindows``; groups = seeds).
+
+    Each learning engine has its own calibration: monitoring one engine's flights with
+    another's calibration reads the jacks' difference as a fault (measured on
+    physical-faults: every learning flight alarmed before its onset, level[DMD] ~ 24).
+    """
+    from loopwatch.cycles import AlarmWindows, alarm_windows
+    from loopwatch.monitor import Monitor
+
+    parts = []
+    for seed in seeds:
+        recs = scenario_recordings(scenario, int(seed), registry, config.signals)
+        ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
+        flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
+        extra, flights = calibration_flights(flights, calibration_flights_n)
+        faulty = [(r, t) for r, t in flights
+                  if str(t.get("fault", "none")) != "none" and t.get("onset_time") is not None]
+        if not ground or not faulty:
+            continue
+        cals = engine_calibrations(config, ground, extra, faulty, registry)
+        for rec, truth in faulty:
+            cal = cals.get(_engine(truth), next(iter(cals.values())))
+            records = Monitor(cal, recording=rec.name).feed_recording(rec)
+            parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
+                                       group=str(seed)))
+    return AlarmWindows.concatenate(parts)
+
+
 def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequence[str], calibration: Any,
-                 registry: Any) -> tuple[Any, str]:
+                 registry: Any, config: Any = None) -> tuple[Any, str]:
     """(fitted isolator or None, one-line note) for one job's ``--signatures`` choice.
 
-    ``auto``: learn nearest-signature on the scenario's faulty flights simulated with
-    seed + SIGNATURE_SEED_OFFSET, each monitored over [onset - window - settle - 10 s,
-    onset + SIGNATURE_SPAN_S], when the scenario has faulty flights of >= 2 fault types
-    and is simulated (a recorded scenario has one realisation only). A learning failure
-    (e.g. no alarm after any onset) gives None and says why: isolation is then n/a, the
-    detection metrics stand.
+    ``auto``: learn ``spec.isolator`` on ``learning_windows`` at ``learning_seeds`` (the
+    scenario simulated at seed + 1000 and seed + 2000: other engines, each calibrated on
+    its own ground tests, never the scored flights), when the scenario has faulty flights
+    of >= 2 fault types and is simulated (a recorded scenario has one realisation only).
+    A learning failure (e.g. no alarm after any onset) gives None and says why: isolation
+    is then n/a, the detection metrics stand.
     """
-    from loopwatch.cycles import collect_alarm_signatures, load_signatures
+    from loopwatch.cycles import load_signatures
 
     choice = str(spec.signatures)
     if choice == "none":
@@ -602,7 +709,7 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
         iso = load_signatures(choice, registry)
         known = {n for rc in calibration.regimes.values() for n in rc.indicator_names}
         common = [n for n in iso.names_ if n in known]
-        note = f"file {Path(choice).name}: {len(iso.labels_)} type(s)"
+        note = f"file {Path(choice).name}: {iso.stage_name}, {len(iso.labels_)} type(s)"
         if len(common) < len(iso.names_):
             note += f"; {len(iso.names_) - len(common)} of its {len(iso.names_)} indicator(s) not in this config"
         return iso, note
@@ -610,29 +717,40 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
         return None, "none (recorded scenario: nothing to simulate; give --signatures FILE)"
     if len(set(fault_types)) < 2:
         return None, f"none (auto: {len(set(fault_types))} fault type(s) in the scenario, 2 needed)"
-    seed = int(spec.seed) + SIGNATURE_SEED_OFFSET
+    seeds = learning_seeds(spec.seed)
+    seeds_text = ", ".join(str(s) for s in seeds)
     try:
-        local, labels, _, names = collect_alarm_signatures(calibration, faulty_simulation(scenario), seed, registry,
-                                                           span=SIGNATURE_SPAN_S)
-        iso = registry.create("isolator", {"use": "nearest-signature"}, "isolator").fit(local, names, labels)
+        if config is None:
+            config = calibration.config
+        windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights)
+        if not windows.labels:
+            raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
+        iso = registry.create("isolator", isolator_table(spec.isolator), "--isolator")
+        iso.fit(windows.local, windows.names, windows.labels, windows.regimes, windows.groups)
     except LoopwatchError as exc:
-        return None, f"none (auto, seed {seed}: {type(exc).__name__}: {exc})"
+        return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
     counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
-    return iso, f"auto: learnt on seed {seed} ({counts} alarm window(s))"
+    return iso, f"auto: {iso.stage_name} learnt on seeds {seeds_text} ({counts} alarm window(s))"
 
 
-def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolator: Any) -> tuple[str, float, str]:
-    """(type ranked first, its confidence) at the first alarm of a window ending at or
-    after ``onset`` (the window ``detection_delay`` counts), and the majority of the
-    first-ranked types over all those alarm windows; ("", NaN, "") without an alarm."""
-    from loopwatch.cycles import alarm_local_scores
+def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolator: Any
+                     ) -> tuple[str, float, str, list, list, list]:
+    """At the first alarm of a window ending at or after ``onset`` (the window
+    ``detection_delay`` counts): the type ranked first and its confidence; the majority of
+    the first-ranked types over all those alarm windows; the first alarm's ranking (top
+    ``cycles.RANKED``); each of those windows' top type and confidence. ("", NaN, "", [],
+    [], []) without an alarm."""
+    from loopwatch.cycles import RANKED, alarm_local_scores
 
     after = [r for r in records if r.get("alarm") and float(r["t_end"]) >= onset]
     if not after:
-        return "", float("nan"), ""
-    rankings = [isolator.rank(v) for v in alarm_local_scores(after, tuple(isolator.names_))]
+        return "", float("nan"), "", [], [], []
+    local = alarm_local_scores(after, tuple(isolator.names_))
+    rankings = [isolator.rank(v, regime=str(r.get("regime") or "") or None) for v, r in zip(local, after)]
     tops = [str(rk[0][0]) for rk in rankings]
-    return tops[0], float(rankings[0][0][1]), max(sorted(set(tops)), key=tops.count)
+    first = [(str(k), float(p)) for k, p in rankings[0][:RANKED]]
+    return (tops[0], float(rankings[0][0][1]), max(sorted(set(tops)), key=tops.count), first, tops,
+            [float(rk[0][1]) for rk in rankings])
 
 
 def run_job(spec: JobSpec) -> dict[str, Any]:
@@ -685,7 +803,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         cal_cpu = time.process_time() - c0
         stage = "fault signatures"
         s0 = time.process_time()
-        isolator, iso_note = job_isolator(spec, scenario, [g[0] for g in groups], cal, registry)
+        isolator, iso_note = job_isolator(spec, scenario, [g[0] for g in groups], cal, registry, config)
         sig_cpu = time.process_time() - s0
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
@@ -698,8 +816,8 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             tr = trace_from_records(records, truth, rec.name, rec.duration)
             tr.coverage = recording_coverage(records, rec.time, rec.dt, plateau_spans(fcal, rec), recording=rec.name)
             if isolator is not None and tr.faulty:
-                tr.isolation, tr.isolation_confidence, tr.isolation_majority = flight_isolation(
-                    records, tr.onset, isolator)
+                (tr.isolation, tr.isolation_confidence, tr.isolation_majority, tr.isolation_ranking,
+                 tr.isolation_windows, tr.isolation_windows_p) = flight_isolation(records, tr.onset, isolator)
             traces.append(tr)
         stage = "scoring"
         hop_s = config.hop * cal.dt
@@ -822,12 +940,13 @@ def check_signatures_option(signatures: str | Path | None) -> str:
 
 def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
               target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
-              calibration_flights: int = 0) -> list[JobSpec]:
+              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR) -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
     per config, under seed 0. ``signatures``: "auto", "none" or a signature file (see
-    ``job_isolator``).
+    ``job_isolator``); ``isolator``: what ``auto`` learns (a name, a TOML inline table or
+    a table), built here once so that a bad name or parameter is refused before any job.
     """
     from loopwatch.config import load_config
     from loopwatch.scenario import read_scenario
@@ -841,6 +960,11 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
         raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
     sig = check_signatures_option(signatures)
+    iso_text = check_isolator_option(isolator)
+    if sig == "auto" and int(seeds) > SIGNATURE_SEED_OFFSET:
+        raise EvaluationError(f"--seeds {seeds}: with --signatures auto the test seeds must stay below "
+                              f"{SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test flights "
+                              "disjoint)")
     if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
         raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
     cfg_paths = [str(Path(p)) for p in configs]
@@ -861,8 +985,32 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
                 specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
-                                     int(calibration_flights)))
+                                     int(calibration_flights), iso_text))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
+
+
+def check_isolator_option(isolator: str | Mapping[str, Any] | None) -> str:
+    """``--isolator`` as the text a JobSpec carries (a name or a TOML inline table), after
+    building it once with the registry (an unknown name or a bad parameter: EvaluationError)."""
+    import json
+
+    from loopwatch.registry import get_registry
+
+    if isolator is None:
+        isolator = DEFAULT_ISOLATOR
+    if isinstance(isolator, Mapping):
+        table = dict(isolator)
+        text = "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in table.items()) + "}"
+    else:
+        text = str(isolator)
+        table = isolator_table(text)
+    try:
+        get_registry().create("isolator", table, "--isolator")
+    except LoopwatchError as exc:
+        raise EvaluationError(f"--isolator {text}: {exc}") from None
+    if isolator_table(text) != table:
+        raise EvaluationError(f"--isolator: {table!r} cannot be written as a TOML inline table")
+    return text
 
 
 def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
@@ -891,17 +1039,18 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
              jobs: int | None = None, scheduler: str | None = None,
              target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
              command_line: str | None = None, signatures: str | Path | None = "auto",
-             calibration_flights: int = 0) -> EvaluationResult:
+             calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR) -> EvaluationResult:
     """Run the grid on the executor the options name and write every output into ``out``.
 
-    ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file.
+    ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file;
+    ``isolator``: the isolator ``auto`` learns (``check_isolator_option``).
     ``calibration_flights``: each engine's first N healthy flights join the ground tests
     in calibration and are not scored (``calibration_flights``).
     """
     from loopwatch.executors import JobFailure, make_executor
     from loopwatch.progress import Progress
 
-    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights)
+    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights, isolator)
     out = Path(out)
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
@@ -917,13 +1066,15 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     elapsed = time.perf_counter() - t0
     ordered = [results[i] for i in range(len(specs))]
     frame = metrics_frame(r for j in ordered for r in j["rows"])
-    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights)
+    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
+                                          specs[0].isolator if specs else DEFAULT_ISOLATOR)
     files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
     return EvaluationResult(frame, ordered, files, name, elapsed)
 
 
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
-                  signatures: str | Path | None = "auto", calibration_flights: int = 0) -> str:
+                  signatures: str | Path | None = "auto", calibration_flights: int = 0,
+                  isolator: str = DEFAULT_ISOLATOR) -> str:
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -935,6 +1086,8 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --signatures {signatures}"
     if calibration_flights:
         line += f" --calibration-flights {calibration_flights}"
+    if isolator != DEFAULT_ISOLATOR and (signatures is None or str(signatures) in ("auto", "")):
+        line += f" --isolator '{isolator}'"
     return line
 
 
@@ -942,7 +1095,8 @@ def run_evaluation(args: Any) -> EvaluationResult:
     """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
     result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
                       scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"),
-                      calibration_flights=getattr(args, "calibration_flights", 0))
+                      calibration_flights=getattr(args, "calibration_flights", 0),
+                      isolator=getattr(args, "isolator", None) or DEFAULT_ISOLATOR)
     _print_result(result, args.out)
     return result
 
@@ -974,7 +1128,7 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     ev = raw.get("evaluation")
     if not isinstance(ev, Mapping):
         raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")
-    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far", "calibration_flights")
+    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far", "calibration_flights", "isolator")
     unknown = sorted(set(ev) - set(allowed))
     if unknown:
         raise EvaluationError(f"{path}: evaluation: unknown key(s) {unknown}; valid keys: {list(allowed)}")
@@ -995,7 +1149,7 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     resolve = lambda p: os.path.normpath(Path(p) if Path(p).is_absolute() else base / p)  # noqa: E731
     return {"name": ev.get("name", path.stem), "configs": [resolve(p) for p in ev["configs"]],
             "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far),
-            "calibration_flights": cflights}
+            "calibration_flights": cflights, "isolator": ev.get("isolator", DEFAULT_ISOLATOR)}
 
 
 def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = None,
@@ -1004,7 +1158,7 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
     plan = read_plan(path)
     result = evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, jobs=jobs, scheduler=scheduler,
                       target_far_per_h=plan["target_far"], progress=progress,
-                      calibration_flights=plan["calibration_flights"])
+                      calibration_flights=plan["calibration_flights"], isolator=plan["isolator"])
     return result
 
 
@@ -1205,11 +1359,14 @@ def _baseline_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str],
 
 
 def isolation_tables(jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str]) -> list[dict[str, Any]]:
-    """Per config: the confusion matrix of its faulty flights over every scenario x seed
-    whose job had an isolator, the flights without one, and the jobs' isolation notes."""
+    """Per config: the confusion matrices of its faulty flights over every scenario x seed
+    whose job had an isolator (first alarm, majority, every alarm window after onset), the
+    reliability tables of the top-ranked confidences (first alarms, alarm windows), the
+    flights without an isolator, and the jobs' isolation notes."""
     out = []
     for c in config_order:
         true, pred, pred_maj, without, notes = [], [], [], 0, []
+        conf_first, ok_first, true_w, pred_w, conf_w = [], [], [], [], []
         for j in jobs:
             if j["config"] != c or j["error"]:
                 continue
@@ -1219,37 +1376,68 @@ def isolation_tables(jobs: Sequence[Mapping[str, Any]], config_order: Sequence[s
                     continue
                 if t.isolation is None:
                     without += 1
-                else:
-                    true.append(t.fault)
-                    pred.append(t.isolation)
-                    pred_maj.append(t.isolation_majority or "")
+                    continue
+                true.append(t.fault)
+                pred.append(t.isolation)
+                pred_maj.append(t.isolation_majority or "")
+                if t.isolation:
+                    conf_first.append(t.isolation_confidence)
+                    ok_first.append(t.isolation == t.fault)
+                windows = list(getattr(t, "isolation_windows", []) or [])
+                true_w += [t.fault] * len(windows)
+                pred_w += windows
+                conf_w += list(getattr(t, "isolation_windows_p", []) or [])
         out.append({"config": c, "matrix": confusion_matrix(true, pred) if true else None,
                     "majority": confusion_matrix(true, pred_maj) if true else None,
+                    "windows": confusion_matrix(true_w, pred_w) if true_w else None,
+                    "reliability_first": reliability_table(conf_first, ok_first),
+                    "reliability_windows": reliability_table(conf_w, [a == b for a, b in zip(true_w, pred_w)]),
                     "without": without, "notes": notes})
     return out
 
 
+_ISOLATION_CAPTIONS = {"matrix": "At the first alarm after onset", "majority": "Majority over the alarms after onset",
+                       "windows": "Over every alarm window after onset"}
+
+
 def _isolation_lines(t: Mapping[str, Any], which: str = "matrix") -> tuple[list[str], list[list[str]], str]:
     """(header, rows, caption) of one config's confusion matrix ("matrix": first alarm,
-    "majority": majority over the alarms after onset), as text cells."""
+    "majority": majority over the alarms after onset, "windows": every such alarm window),
+    as text cells."""
     m: ConfusionMatrix = t[which]
     header = ["true / isolated"] + list(m.columns) + ["recall"]
     recall = m.recall()
     rows = [[r] + [str(int(v)) for v in m.counts[i]] + [_fmt(recall[r])] for i, r in enumerate(m.rows)]
     n = int(m.counts.sum())
-    caption = (f"{'At the first alarm after onset' if which == 'matrix' else 'Majority over the alarms after onset'}"
-               f": {n} faulty flight(s), {m.isolated} isolated (detected): accuracy {_fmt(m.accuracy)} "
-               f"({m.correct}/{m.isolated}), balanced accuracy {_fmt(m.balanced_accuracy)}")
+    unit = "alarm window(s)" if which == "windows" else "faulty flight(s)"
+    caption = (f"{_ISOLATION_CAPTIONS[which]}: {n} {unit}, {m.isolated} isolated"
+               f"{'' if which == 'windows' else ' (detected)'}: accuracy {_fmt(m.accuracy)} "
+               f"({m.correct}/{m.isolated}), balanced accuracy {_fmt(m.balanced_accuracy)}, "
+               f"answered unknown {_fmt(m.unknown_fraction)}")
     if t["without"]:
         caption += f"; {t['without']} flight(s) of jobs without signatures not counted"
     return header, rows, caption
 
 
-ISOLATION_INTRO = ("Fault isolation: the fault type the nearest-signature isolator ranks first at the first "
-                   "alarm after each onset, against the true type; counts summed over scenarios x seeds. "
-                   "Accuracy and balanced accuracy (mean per-type recall) over detected flights. "
-                   "Signatures per job (--signatures auto: learnt on the same scenario simulated with seed + "
-                   f"{SIGNATURE_SEED_OFFSET}):")
+def _reliability_lines(t: Mapping[str, Any], which: str) -> tuple[list[str], list[list[str]], str]:
+    """(header, rows, caption) of a reliability table ("first" alarms or alarm "windows")."""
+    table = t[f"reliability_{which}"]
+    header = ["confidence bin", "answers", "mean confidence", "observed accuracy"]
+    rows = [[f"{'[' if i == 0 else '('}{b['lo']:g}, {b['hi']:g}]", str(b["n"]), _fmt(b["confidence"]),
+             _fmt(b["accuracy"])] for i, b in enumerate(table)]
+    caption = (f"Reliability of the top-ranked confidence, {'first alarms' if which == 'first' else 'alarm windows'}"
+               f" after onset (\"unknown\" answers count as wrong): expected calibration error "
+               f"{_fmt(expected_calibration_error(table))}")
+    return header, rows, caption
+
+
+ISOLATION_INTRO = ("Fault isolation: the fault type the job's isolator ranks first at the first alarm after "
+                   "each onset, at the majority of its alarm windows, and at every alarm window after the onset, "
+                   "against the true type; counts summed over scenarios x seeds. Accuracy and balanced accuracy "
+                   "(mean per-type recall) over detected flights; \"unknown\" = no learnt type fits (a wrong "
+                   "answer for a learnt type). Signatures per job (--signatures auto: learnt on the same scenario "
+                   f"simulated with seed + {SIGNATURE_SEED_OFFSET} and + {2 * SIGNATURE_SEED_OFFSET}, other engines "
+                   "calibrated on their own ground tests):")
 
 
 def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
@@ -1282,8 +1470,13 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
         if t["matrix"] is None:
             lines += ["no isolated flight (no signatures or no faulty flight)", ""]
             continue
-        for which in ("matrix", "majority"):
-            header, rows, caption = _isolation_lines(t, which)
+        for which in ("matrix", "majority", "windows", "first", "reliability"):
+            if which in ("first", "reliability"):
+                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
+            elif t[which] is None:
+                continue
+            else:
+                header, rows, caption = _isolation_lines(t, which)
             lines += [caption, "", "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
             lines += ["| " + " | ".join(r) + " |" for r in rows]
             lines.append("")
@@ -1455,8 +1648,13 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
         if t["matrix"] is None:
             parts.append("<p>no isolated flight (no signatures or no faulty flight)</p>")
             continue
-        for which in ("matrix", "majority"):
-            header, rows, caption = _isolation_lines(t, which)
+        for which in ("matrix", "majority", "windows", "first", "reliability"):
+            if which in ("first", "reliability"):
+                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
+            elif t[which] is None:
+                continue
+            else:
+                header, rows, caption = _isolation_lines(t, which)
             parts.append(f"<p>{esc(caption)}</p><table class='confusion'><tr>"
                          + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
             for r in rows:

@@ -122,14 +122,18 @@ def test_auto_signatures_fill_isolation_columns_consistent_with_the_summary_matr
     faulty = m[m["fault"] != "none"]
     assert set(faulty["fault"]) == {"command-error", "lvdt-bias"}
     note = result.jobs[0]["isolation"]
-    assert note.startswith(f"auto: learnt on seed {SIGNATURE_SEED_OFFSET}")
+    assert note.startswith(f"auto: gaussian-discriminant learnt on seeds {SIGNATURE_SEED_OFFSET}, "
+                           f"{2 * SIGNATURE_SEED_OFFSET}")
     traces = [t for t in result.jobs[0]["traces"] if t.faulty]
     assert len(traces) == 4 and all(t.isolation is not None for t in traces)
     for t in traces:  # a prediction exactly when the flight alarmed after its onset
         detected = bool((t.alarm & (t.t_end >= t.onset)).any())
         assert bool(t.isolation) == detected
         if detected:
-            assert t.isolation in {"command-error", "lvdt-bias"} and 0.5 <= t.isolation_confidence <= 1.0
+            # two learnt types and "unknown": the top confidence is at least 1/3
+            assert t.isolation in {"command-error", "lvdt-bias", "unknown"} and 1 / 3 <= t.isolation_confidence <= 1
+            assert [k for k, _ in t.isolation_ranking][0] == t.isolation and len(t.isolation_ranking) == 3
+            assert len(t.isolation_windows) == int((t.alarm & (t.t_end >= t.onset)).sum())
     for _, row in faulty.iterrows():
         group = [t for t in traces if t.fault == row["fault"] and t.isolation]
         if group:
@@ -158,25 +162,25 @@ def test_auto_signatures_fill_isolation_columns_consistent_with_the_summary_matr
     assert m["signatures_cpu_s"].gt(0).all()
 
 
-def test_signature_file_learnt_on_the_same_realisation_gives_the_same_isolation(grid, tmp_path):
-    """Auto learns on the faulty flights alone: they simulate bit for bit like the whole
-    scenario's, so a file learnt on the whole scenario at seed 1000 isolates the same."""
-    from loopwatch.calibration import calibrate
+def test_signature_file_learnt_on_the_learning_seeds_gives_the_same_isolation(grid, tmp_path):
+    """Auto learns on the scenario at seeds + 1000 and + 2000, each engine calibrated on
+    its own ground test (``learning_windows``): a file learnt the same way isolates the same."""
     from loopwatch.config import load_config
-    from loopwatch.cycles import learn_signatures, save_signatures
-    from loopwatch.evaluation import scenario_recordings
+    from loopwatch.cycles import save_signatures
+    from loopwatch.evaluation import learning_seeds, learning_windows
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario
 
     result, _ = grid
     reg = get_registry()
-    config = load_config(CONFIG)
-    recs = scenario_recordings(read_scenario(SCENARIO), 0, reg, config.signals)
-    cal = calibrate(config, [r for r, t in recs if t["kind"] == "ground-test"], reg)
-    path = save_signatures(learn_signatures(cal, SCENARIO, SIGNATURE_SEED_OFFSET, reg, span=SIGNATURE_SPAN_S),
-                           tmp_path / "sig.json")
+    assert learning_seeds(0) == [SIGNATURE_SEED_OFFSET, 2 * SIGNATURE_SEED_OFFSET]
+    w = learning_windows(load_config(CONFIG), read_scenario(SCENARIO), learning_seeds(0), reg)
+    assert set(w.groups) == {"1000", "2000"} and len(w.labels) == len(w.regimes) == w.local.shape[0]
+    iso = reg.create("isolator", {"use": "gaussian-discriminant"}, "t").fit(w.local, w.names, w.labels, w.regimes,
+                                                                            w.groups)
+    path = save_signatures(iso, tmp_path / "sig.json")
     from_file = evaluate([CONFIG], [SCENARIO], 1, tmp_path / "out", jobs=1, progress=False, signatures=path)
-    assert from_file.jobs[0]["isolation"].startswith("file sig.json: 2 type(s)")
+    assert from_file.jobs[0]["isolation"].startswith("file sig.json: gaussian-discriminant, 2 type(s)")
     cols = ["fault", "isolation", "isolation_confidence", "isolation_correct", "isolation_majority"]
     pd.testing.assert_frame_equal(from_file.metrics[cols], result.metrics[cols], check_exact=True)
 

@@ -485,18 +485,24 @@ def cmd_cycles(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {args.out}: output must end in .csv, .csv.gz or .parquet")
     identities = [flight_identity(f, args.engine) for f in args.files]
     inputs = [("--calibration", args.calibration), *(("FILE", f) for f in args.files)]
+    if getattr(args, "signatures", None) is not None:
+        inputs.append(("--signatures", args.signatures))
     outputs = [("--history", args.history)] + ([("--out", args.out)] if args.out else [])
     if args.plot:
         check_output_dir("--plot", args.plot, outputs)
         outputs += [("--plot", Path(args.plot) / f"cycles-{eng}.png") for eng in dict.fromkeys(e for e, _ in identities)]
     check_outputs(inputs, outputs)
     distinct_recordings(args.files, identities, what="stored as engine / flight")
-    load_validated_calibration(args.calibration, _registry())  # refused before the history is opened
+    cal = load_validated_calibration(args.calibration, _registry())  # refused before the history is opened
+    isolator = None
+    if getattr(args, "signatures", None) is not None:  # a mismatched file is refused up front as well
+        isolator = load_checked_signatures(args.signatures, _registry(), args.calibration)
+        check_signatures_match(isolator, cal, args.signatures, args.calibration)
 
     run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
                cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
                trend_chart=args.trend, window=args.window, plot_dir=args.plot,
-               confirm=confirm)
+               confirm=confirm, isolator=isolator)
     return 0
 
 
@@ -640,6 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--confirm", default=None, metavar="S/N",
                    help="an alarm (per flight and trend) needs S exceedances among the last N flights (default: none)")
+    s.add_argument("--signatures", metavar="FILE", default=None,
+                   help="fault signatures (JSON, specs/isolation.md): rank the likely fault of each alarmed flight")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_cycles)
 

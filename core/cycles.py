@@ -239,8 +239,16 @@ def score_series(
     level: float = 0.9,
     trend: Literal["exponential", "linear"] = "exponential",
     confirm: AlarmConfirmation | None = None,
+    isolator: Any = None,
 ) -> SeriesScoring:
     """Score one engine's flight series (sorted by cycle) and run the trend charts.
+
+    ``isolator`` (a fitted isolator, e.g. ``load_signatures``): every flight whose
+    per-flight or trend alarm is on gets the isolation columns (``isolation_columns``):
+    the isolator's ranking of the flight's local-score vector at the standard regime.
+    The flight's local scores come from the flight-level scorer, not the window scorer
+    the signatures were learnt with: their scale differs, their direction is what a
+    direction-based isolator (``gaussian-discriminant``, ``nearest-signature``) reads.
 
     ``confirm`` (s of n flights, default None: every exceedance alarms): ``alarm`` and
     ``trend_alarm`` are the confirmed per-flight and trend alarms, s of the engine's
@@ -341,6 +349,13 @@ def score_series(
             base[k] = float("nan") if v is None else v
         for k in table:
             table[k].append(base[k])
+        if isolator is not None:
+            ranking = None
+            if alarm or trend_alarm:
+                by_name = dict(zip(names, (float(v) for v in s.local)))
+                ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
+            for k, v in isolation_columns(ranking).items():
+                table.setdefault(k, []).append(v)
     frame = pd.DataFrame(table)
     threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
     return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
@@ -374,9 +389,11 @@ def run_cycles(
     quiet: bool = False,
     registry: Any = None,
     confirm: AlarmConfirmation | None = None,
+    isolator: Any = None,
 ) -> dict[str, SeriesScoring]:
     """``loopwatch cycles``: add the flights to the history and score every engine touched
-    (``confirm``: s of n flights on the per-flight and trend alarms, see ``score_series``)."""
+    (``confirm``: s of n flights on the per-flight and trend alarms; ``isolator``: the
+    isolation columns at alarmed flights; see ``score_series``)."""
     from loopwatch.calibration import load_calibration
     from loopwatch.monitor import check_recording
     from loopwatch.recording import load_recording
@@ -422,7 +439,7 @@ def run_cycles(
                 say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
                 continue
             res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                               trend_chart=trend_chart, window=window, confirm=confirm)
+                               trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator)
             store.put_many(res.rows)
             results[eng] = res
             t = res.table

@@ -198,8 +198,12 @@ class GaussianDiscriminant(StageBase):
         cells = [(t, "") for t in types]
         cells += [(t, r) for t in types for r in sorted(set(reg.tolist()) - {""})
                   if int(((lab == t) & (reg == r)).sum()) >= int(self.min_windows)]
+        index = np.arange(len(feats))
+        residual = np.zeros_like(feats)
+        specific = np.zeros(len(feats), bool)  # residual taken from the window's regime centres
         for t, r in cells:
-            rows = feats[(lab == t) & ((reg == r) if r else True)]
+            mask = (lab == t) & ((reg == r) if r else True)
+            rows = feats[mask]
             k = max(1, min(int(self.components), len(rows) // max(int(self.min_windows), 1)))
             if k == 1:
                 centres, member = rows.mean(axis=0, keepdims=True), np.zeros(len(rows), int)
@@ -213,8 +217,13 @@ class GaussianDiscriminant(StageBase):
                 comp_label.append(t)
                 comp_regime.append(r)
                 log_w.append(math.log(n_j / len(rows)))
-            if not r:  # the covariance: residuals from the all-regime centres (each window once)
-                residuals.append(rows - centres[member])
+            # Sigma: each window's residual from the centres it is ranked against (its
+            # regime's when learnt there, else its type's all-regime ones), once.
+            take = index[mask] if r else index[mask & ~specific]
+            residual[take] = (rows - centres[member])[np.isin(index[mask], take)]
+            if r:
+                specific[index[mask]] = True
+        residuals.append(residual)
         cov, shrinkage = ledoit_wolf(np.vstack(residuals), None if self.shrinkage == "ledoit-wolf" else
                                      float(self.shrinkage))
         if not np.all(np.isfinite(cov)) or np.trace(cov) <= 0.0:

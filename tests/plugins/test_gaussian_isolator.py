@@ -1,0 +1,194 @@
+"""gaussian-discriminant: its posterior against an independent computation, its invariance
+to the severity, the "unknown" answer for a type left out of the learning set, and the
+report helpers (reliability table, mean ranking, isolation columns)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import multivariate_normal
+
+from loopwatch.cycles import isolation_columns, mean_ranking
+from loopwatch.errors import DataError
+from loopwatch.evaluation import confusion_matrix, expected_calibration_error, reliability_table
+from loopwatch.plugins.isolators.gaussian import UNKNOWN, GaussianDiscriminant, ledoit_wolf
+
+NAMES = ("a", "b", "c", "d")
+
+
+def _classes(seed: int, n: int = 60, spread: float = 0.2, types: int = 3, m: int = 4):
+    rng = np.random.default_rng(seed)
+    centres = rng.standard_normal((types, m))
+    local, labels = [], []
+    for c in range(types):
+        sev = rng.uniform(1.0, 20.0, size=(n, 1))
+        local.append(sev * (centres[c] + spread * rng.standard_normal((n, m))))
+        labels += [f"type-{c}"] * n
+    return np.vstack(local), labels, centres
+
+
+def _naive_ledoit_wolf(x: np.ndarray) -> np.ndarray:
+    """Ledoit & Wolf (2004) lemma 3.3 - 3.4 with the n outer products written out."""
+    n, p = x.shape
+    s = x.T @ x / n
+    mu = np.trace(s) / p
+    d2 = np.sum((s - mu * np.eye(p)) ** 2)
+    b2 = min(sum(np.sum((np.outer(r, r) - s) ** 2) for r in x) / n ** 2, d2)
+    return b2 / d2 * mu * np.eye(p) + (1 - b2 / d2) * s
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(5, 40), p=st.integers(2, 6))
+def test_ledoit_wolf_equals_the_formula_with_every_outer_product(seed, n, p):
+    x = np.random.default_rng(seed).standard_normal((n, p)) * np.arange(1, p + 1)
+    x -= x.mean(axis=0)
+    cov, shrinkage = ledoit_wolf(x)
+    np.testing.assert_allclose(cov, _naive_ledoit_wolf(x), rtol=1e-10, atol=1e-12)
+    assert 0.0 <= shrinkage <= 1.0
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.5, 50.0))
+def test_posterior_equals_scipy_multivariate_normal_densities_with_the_gate_as_unknown(seed, scale):
+    """One component, no groups (T = 1): p_c = N(x; mu_c, Sigma) / (sum_g N(x; mu_g, Sigma)
+    + N at the gate's distance), mu_c the mean unit direction, Sigma the Ledoit-Wolf
+    covariance of the residuals, each computed here independently; rtol 1e-9."""
+    local, labels, centres = _classes(seed)
+    iso = GaussianDiscriminant().fit(local, NAMES, labels)
+    unit = local / np.linalg.norm(local, axis=1, keepdims=True)
+    lab = np.array(labels)
+    types = sorted(set(labels))
+    means = {t: unit[lab == t].mean(axis=0) for t in types}
+    cov = _naive_ledoit_wolf(unit - np.vstack([means[t] for t in labels]))
+    d2_own = [float((u - means[t]) @ np.linalg.solve(cov, u - means[t])) for u, t in zip(unit, labels)]
+    gate = float(np.quantile(d2_own, 0.95))
+    z = scale * (centres[1] + 0.3)
+    u = z / np.linalg.norm(z)
+    logpdf = [multivariate_normal(means[t], cov).logpdf(u) for t in types]
+    unknown = multivariate_normal(np.zeros(4), cov).logpdf(np.zeros(4)) - 0.5 * gate
+    logs = np.array(logpdf + [unknown])
+    expected = dict(zip(types + [UNKNOWN], np.exp(logs - logs.max()) / np.exp(logs - logs.max()).sum()))
+    got = dict(iso.rank(z))
+    assert iso.temperature_ == 1.0 and not iso.held_out_
+    assert iso.gate_ == pytest.approx(gate, rel=1e-9)
+    for k, v in expected.items():
+        assert got[k] == pytest.approx(v, rel=1e-9, abs=1e-300)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), components=st.integers(1, 3), held_out=st.booleans())
+def test_posteriors_sum_to_one_for_any_window(seed, components, held_out):
+    local, labels, _ = _classes(seed, n=40)
+    groups = [str(i % 2) for i in range(len(labels))] if held_out else None
+    iso = GaussianDiscriminant(components=components).fit(local, NAMES, labels, groups=groups)
+    rng = np.random.default_rng(seed + 1)
+    for z in rng.standard_normal((5, 4)) * 10:
+        p = np.array([v for _, v in iso.rank(z)])
+        assert abs(p.sum() - 1.0) < 1e-12 and np.all(p >= 0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), factor=st.floats(1e-3, 1e3))
+def test_direction_ranking_is_invariant_to_a_positive_rescaling_of_the_local_scores(seed, factor):
+    local, labels, _ = _classes(seed)
+    iso = GaussianDiscriminant().fit(local, NAMES, labels, groups=[str(i % 2) for i in range(len(labels))])
+    z = np.random.default_rng(seed).standard_normal(4) * 5
+    a, b = iso.rank(z), iso.rank(factor * z)
+    assert [k for k, _ in a] == [k for k, _ in b]
+    np.testing.assert_allclose([p for _, p in a], [p for _, p in b], rtol=1e-9, atol=1e-15)
+
+
+def test_a_type_left_out_of_the_learning_set_is_answered_unknown():
+    """Three well separated Gaussian types; learn two (two learning groups: the gate is
+    held out), test fresh windows of all three: the left-out type is "unknown" for at
+    least 90 % of its windows, a learnt one for at most 15 % (gate at the 95 % quantile)."""
+    local, labels, _ = _classes(3, n=200, spread=0.08)
+    lab = np.array(labels)
+    keep = lab != "type-2"
+    groups = [str(i % 2) for i in range(int(keep.sum()))]
+    iso = GaussianDiscriminant().fit(local[keep], NAMES, lab[keep], groups=groups)
+    fresh, fresh_labels, _ = _classes(3, n=200, spread=0.08)  # same centres, new draws below
+    rng = np.random.default_rng(99)
+    fresh = fresh * (1.0 + 0.05 * rng.standard_normal(fresh.shape))
+    answers = np.array([iso.rank(z)[0][0] for z in fresh])
+    fl = np.array(fresh_labels)
+    assert np.mean(answers[fl == "type-2"] == UNKNOWN) >= 0.9
+    for t in ("type-0", "type-1"):
+        assert np.mean(answers[fl == t] == UNKNOWN) <= 0.15
+        assert np.mean(answers[fl == t] == t) >= 0.8
+
+
+def test_held_out_temperature_and_gate_are_learnt_from_the_groups():
+    local, labels, _ = _classes(5)
+    groups = [str(i % 3) for i in range(len(labels))]
+    iso = GaussianDiscriminant().fit(local, NAMES, labels, groups=groups)
+    assert iso.held_out_ and 1e-2 <= iso.temperature_ <= 1e4 and iso.gate_ > 0
+
+
+def test_per_regime_centres_are_used_at_their_regime():
+    """Type x points one way in cruise and another in climb; learnt per regime, a climb
+    window of x's climb direction is x at climb, not at cruise."""
+    rng = np.random.default_rng(1)
+    d = {("x", "cruise"): [1, 0, 0, 0], ("x", "climb"): [0, 0, 1, 0], ("y", "cruise"): [0, 0, 1, 0.2],
+         ("y", "climb"): [1, 0, 0, 0.2]}
+    local, labels, regimes = [], [], []
+    for (t, r), v in d.items():
+        local.append(np.array(v, float) + 0.05 * rng.standard_normal((50, 4)))
+        labels += [t] * 50
+        regimes += [r] * 50
+    iso = GaussianDiscriminant().fit(np.vstack(local), NAMES, labels, regimes)
+    z = np.array([0, 0, 1.0, 0.1])  # between x at climb and y at cruise
+    climb, cruise = iso.log_likelihoods(z, "climb"), iso.log_likelihoods(z, "cruise")
+    assert iso.labels_ == ("x", "y") and climb[0] > climb[1] + 50 and cruise[1] > cruise[0] + 50
+    assert iso.rank(np.array([0, 0, 1.0, 0.0]), regime="climb")[0][0] == "x"
+    assert iso.rank(np.array([0, 0, 1.0, 0.2]), regime="cruise")[0][0] == "y"
+
+
+def test_unknown_is_a_reserved_label():
+    local, labels, _ = _classes(0)
+    with pytest.raises(DataError, match="'unknown' is the answer"):
+        GaussianDiscriminant().fit(local, NAMES, [UNKNOWN] + labels[1:])
+
+
+def test_bad_parameters_are_refused_naming_the_parameter():
+    from loopwatch.errors import ParamError
+
+    for kw, word in (({"features": "raw"}, "features"), ({"components": 0}, "components"),
+                     ({"unknown_quantile": 1.5}, "unknown_quantile"), ({"shrinkage": 2.0}, "shrinkage")):
+        with pytest.raises(ParamError, match=word):
+            GaussianDiscriminant(**kw).check_params()
+
+
+# ---------------------------------------------------------------- report helpers
+
+
+def test_reliability_table_counts_hand_built_answers_per_bin():
+    conf = [0.1, 0.3, 0.35, 0.95, 1.0, 0.85]
+    ok = [False, True, False, True, True, False]
+    table = reliability_table(conf, ok, edges=(0.0, 0.2, 0.4, 0.9, 1.0))
+    assert [b["n"] for b in table] == [1, 2, 1, 2]
+    assert table[1]["accuracy"] == 0.5 and table[1]["confidence"] == pytest.approx(0.325)
+    assert table[3]["accuracy"] == 1.0 and math.isnan(reliability_table([], [], (0.0, 1.0))[0]["accuracy"])
+    ece = (1 * 0.1 + 2 * abs(0.5 - 0.325) + 1 * 0.85 + 2 * abs(1 - 0.975)) / 6
+    assert expected_calibration_error(table) == pytest.approx(ece, abs=1e-12)
+
+
+def test_confusion_matrix_counts_unknown_answers():
+    m = confusion_matrix(["a", "a", "b", "b"], ["a", UNKNOWN, UNKNOWN, ""])
+    assert m.isolated == 3 and m.unknown_fraction == pytest.approx(2 / 3)
+    assert m.balanced_accuracy == pytest.approx((0.5 + 0.0) / 2)
+
+
+def test_mean_ranking_averages_confidences_and_isolation_columns_write_the_top_three():
+    rk = mean_ranking([[("a", 0.6), ("b", 0.4)], [("b", 0.9), ("c", 0.1)]])
+    assert rk == [("b", 0.65), ("a", 0.3), ("c", 0.05)]
+    cols = isolation_columns(rk)
+    assert (cols["isolation"], cols["isolation_1"], cols["isolation_2"], cols["isolation_3"]) == ("b", "b", "a", "c")
+    assert cols["isolation_confidence"] == cols["isolation_1_p"] == 0.65 and cols["isolation_3_p"] == 0.05
+    empty = isolation_columns(None)
+    assert empty["isolation_1"] == "" and math.isnan(empty["isolation_2_p"])

@@ -78,8 +78,9 @@ class GaussianDiscriminant(StageBase):
       sees another engine's spread, not the fit's own; in-sample otherwise. The
       "unknown" hypothesis has log-likelihood -d2*/2: it wins exactly when every type is
       farther than the gate;
-    - temperature T: minimises the held-out (same cross-fitting) negative log-posterior
-      of the true type; T = 1 (the Gaussian's own posterior) without >= 2 groups.
+    - temperature T: minimises the held-out (same cross-fitting) Brier score of the
+      posterior (``_held_out_temperature``); T = 1 (the Gaussian's own posterior)
+      without >= 2 groups.
 
     Rank: p_h = exp(l_h / T) / sum_g exp(l_g / T) over the types and "unknown" (equal
     priors), most likely first; the confidences sum to 1.
@@ -293,16 +294,28 @@ def _component_log_weights(model: dict, types: Sequence[str], regime: str) -> np
 
 
 def _held_out_temperature(logits_true: list[np.ndarray], logits_all: list[np.ndarray], unknown: float) -> float:
-    """T minimising the mean held-out -log p(true type) (posterior over types and unknown)."""
-    true = np.concatenate(logits_true)
-    alls = [np.column_stack([a, np.full(len(a), unknown)]) for a in logits_all]
+    """T minimising the held-out Brier score of the posterior over types and unknown,
+    mean over windows of sum_h (p_h - [h = true type])^2.
 
-    def nll(log_t: float) -> float:
+    Why the Brier score and not the log-loss: held-out windows of another engine can sit
+    hundreds of d2 units from their own type; the log-loss of those few is unbounded and
+    drives T up until every answer is flat (measured on physical-faults: top confidence
+    0.19 for an accuracy of 0.34). The Brier score is bounded per window, so T follows
+    the bulk: a confidence near the accuracy it comes with."""
+    alls = [np.column_stack([a, np.full(len(a), unknown)]) for a in logits_all]
+    n = sum(len(a) for a in alls)
+
+    def brier(log_t: float) -> float:
         t = math.exp(log_t)
-        return float(sum((logsumexp(a / t, axis=1) - b / t).sum() for a, b in zip(alls, logits_true))) / len(true)
+        total = 0.0
+        for a, b in zip(alls, logits_true):
+            p = np.exp(a / t - logsumexp(a / t, axis=1, keepdims=True))
+            p_true = np.exp(b / t - logsumexp(a / t, axis=1))
+            total += float((p ** 2).sum() - 2.0 * p_true.sum() + len(a))
+        return total / n
 
     lo, hi = (math.log(b) for b in TEMPERATURE_BOUNDS)
-    return math.exp(minimize_scalar(nll, bounds=(lo, hi), method="bounded").x)
+    return math.exp(minimize_scalar(brier, bounds=(lo, hi), method="bounded").x)
 
 
 def _checked_learning_set(local, names, labels, regimes, groups):

@@ -306,7 +306,8 @@ def score_series(
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
         "z2", "score", "threshold", "exceedance", "alarm", "baseline",
         "ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
-        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high")}
+        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high",
+        *(isolation_column_names() if isolator is not None else ()))}
     out_rows = []
     flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
     score_list: list[float] = []
@@ -347,15 +348,14 @@ def score_series(
             base[f"local[{n}]"] = float(v)
         for k, v in raw_extra.items():
             base[k] = float("nan") if v is None else v
-        for k in table:
-            table[k].append(base[k])
         if isolator is not None:
             ranking = None
             if alarm or trend_alarm:
                 by_name = dict(zip(names, (float(v) for v in s.local)))
                 ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
-            for k, v in isolation_columns(ranking).items():
-                table.setdefault(k, []).append(v)
+            base.update(isolation_columns(ranking))
+        for k in table:
+            table[k].append(base[k])
     frame = pd.DataFrame(table)
     threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
     return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,

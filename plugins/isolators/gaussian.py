@@ -27,6 +27,8 @@ UNKNOWN = "unknown"
 FEATURES = ("direction", "direction+log-norm")
 #: Temperature search range of the held-out calibration (log-uniform bounds).
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
+#: Candidates of ``components = "auto"``.
+AUTO_COMPONENTS = (1, 2, 4, 8)
 
 
 def ledoit_wolf(residuals: np.ndarray, shrinkage: float | None = None) -> tuple[np.ndarray, float]:
@@ -88,8 +90,9 @@ class GaussianDiscriminant(StageBase):
     Parameters
     ----------
     features : "direction" (default) or "direction+log-norm"
-    components : int >= 1, default 1
-        Mixture components per fault type (and regime).
+    components : int >= 1 or "auto" (default)
+        Mixture centres per fault type (and regime); "auto": the one of 1, 2, 4, 8 with
+        the lowest held-out Brier score (1 without >= 2 groups), learnt in ``components_``.
     min_windows : int >= 1, default 20
         Learning windows of a type needed in a regime for that regime's own centres.
     unknown_quantile : float in (0, 1], default 0.95
@@ -104,13 +107,14 @@ class GaussianDiscriminant(StageBase):
     Learnt: ``labels_``, ``names_``, ``counts_`` (windows per type), ``regimes_``,
     ``means_`` (K, p), ``component_label_`` (K,), ``component_regime_`` (K,; "" = all
     regimes), ``log_weights_`` (K,), ``covariance_``, ``precision_``, ``shrinkage_``,
-    ``gate_`` (d2*), ``temperature_``, ``held_out_`` (True when gate and T are held out).
+    ``gate_`` (d2*), ``temperature_``, ``held_out_`` (True when gate and T are held out),
+    ``components_``.
     """
 
     stage_kind = "isolator"
     stage_name = "gaussian-discriminant"
 
-    def __init__(self, features: str = "direction", components: int = 1, min_windows: int = 20,
+    def __init__(self, features: str = "direction", components: int | str = "auto", min_windows: int = 20,
                  unknown_quantile: float = 0.95, shrinkage: str | float = "ledoit-wolf", min_norm: float = 1e-9,
                  seed: int = 0):
         self.features = features
@@ -126,8 +130,11 @@ class GaussianDiscriminant(StageBase):
             raise ParamError("features", f"expected one of {', '.join(FEATURES)}, got {self.features!r}")
         for name in ("components", "min_windows"):
             v = getattr(self, name)
+            if name == "components" and v == "auto":
+                continue
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ParamError(name, f"expected a whole number >= 1, got {v!r}")
+                extra = ' or "auto"' if name == "components" else ""
+                raise ParamError(name, f"expected a whole number >= 1{extra}, got {v!r}")
         q = self.unknown_quantile
         if isinstance(q, bool) or not isinstance(q, (int, float)) or not (0.0 < q <= 1.0):
             raise ParamError("unknown_quantile", f"expected a number in (0, 1], got {q!r}")
@@ -157,43 +164,68 @@ class GaussianDiscriminant(StageBase):
         x, names, lab, reg, grp = _checked_learning_set(local, names, labels, regimes, groups)
         feats = self._features(x)
         types = tuple(sorted(set(lab.tolist())))
-        model = self._fit_model(feats, lab, reg, types)
-        distinct = sorted(set(grp.tolist()))
-        if len(distinct) >= 2:
-            own, logits_true, logits_all = [], [], []
-            for g in distinct:
-                test = grp == g
-                fold_types = tuple(sorted(set(lab[~test].tolist())))
-                fold = self._fit_model(feats[~test], lab[~test], reg[~test], fold_types)
-                keep = test & np.isin(lab, fold_types)
-                if not keep.any():
-                    continue
-                ll, d2_own = _log_likelihoods(fold, feats[keep], reg[keep], lab[keep])
-                own.append(d2_own)
-                logits_true.append(ll[np.arange(len(ll)), [fold_types.index(t) for t in lab[keep]]])
-                logits_all.append(ll)
-            held_out = bool(own)
+        if self.components == "auto":
+            # The number of centres per type with the lowest held-out Brier score (each
+            # at its own held-out T); one without >= 2 groups (nothing held out).
+            scored = []
+            for k in AUTO_COMPONENTS:
+                held = self._held_out(feats, lab, reg, grp, k)
+                if held is None:
+                    break
+                own, logits_true, logits_all = held
+                gate = float(np.quantile(np.concatenate(own), float(self.unknown_quantile)))
+                t = _held_out_temperature(logits_true, logits_all, -0.5 * gate)
+                scored.append((_brier(logits_true, logits_all, -0.5 * gate, t), k))
+            k = min(scored)[1] if scored else 1
         else:
-            held_out = False
-        if not held_out:
+            k = int(self.components)
+        model = self._fit_model(feats, lab, reg, types, k)
+        held = self._held_out(feats, lab, reg, grp, k)
+        held_out = held is not None
+        if held_out:
+            own, logits_true, logits_all = held
+        else:
             ll, d2_own = _log_likelihoods(model, feats, reg, lab)
             own, logits_true, logits_all = [d2_own], [ll[np.arange(len(ll)), [types.index(t) for t in lab]]], [ll]
         d2 = np.concatenate(own)
         gate = float(np.quantile(d2, float(self.unknown_quantile)))
         temperature = _held_out_temperature(logits_true, logits_all, -0.5 * gate) if held_out else 1.0
         self.__dict__.pop("_log_weights_by_regime", None)  # a previous fit's cache
-        for k, v in model.items():
-            setattr(self, k, v)
+        for key, v in model.items():
+            setattr(self, key, v)
         self.names_ = names
         self.labels_ = types
         self.counts_ = np.array([int((lab == t).sum()) for t in types])
         self.regimes_ = tuple(sorted(set(reg.tolist()) - {""}))
+        self.components_ = int(k)
         self.gate_ = gate
         self.temperature_ = float(temperature)
         self.held_out_ = held_out
         return self
 
-    def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...]) -> dict:
+    def _held_out(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, grp: np.ndarray, k: int):
+        """Cross-fitting over the groups: per group, the model fitted on the others scores
+        its windows of the types learnt there: (own-type d2, true-type l, all l) lists,
+        or None with fewer than two groups (or nothing scorable)."""
+        distinct = sorted(set(grp.tolist()))
+        if len(distinct) < 2:
+            return None
+        own, logits_true, logits_all = [], [], []
+        for g in distinct:
+            test = grp == g
+            fold_types = tuple(sorted(set(lab[~test].tolist())))
+            fold = self._fit_model(feats[~test], lab[~test], reg[~test], fold_types, k)
+            keep = test & np.isin(lab, fold_types)
+            if not keep.any():
+                continue
+            ll, d2_own = _log_likelihoods(fold, feats[keep], reg[keep], lab[keep])
+            own.append(d2_own)
+            logits_true.append(ll[np.arange(len(ll)), [fold_types.index(t) for t in lab[keep]]])
+            logits_all.append(ll)
+        return (own, logits_true, logits_all) if own else None
+
+    def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...],
+                   components: int) -> dict:
         rng = np.random.default_rng(self.seed)
         means, comp_label, comp_regime, log_w, residuals = [], [], [], [], []
         cells = [(t, "") for t in types]
@@ -205,7 +237,7 @@ class GaussianDiscriminant(StageBase):
         for t, r in cells:
             mask = (lab == t) & ((reg == r) if r else True)
             rows = feats[mask]
-            k = max(1, min(int(self.components), len(rows) // max(int(self.min_windows), 1)))
+            k = max(1, min(int(components), len(rows) // max(int(self.min_windows), 1)))
             if k == 1:
                 centres, member = rows.mean(axis=0, keepdims=True), np.zeros(len(rows), int)
             else:
@@ -293,29 +325,32 @@ def _component_log_weights(model: dict, types: Sequence[str], regime: str) -> np
     return out
 
 
+def _brier(logits_true: list[np.ndarray], logits_all: list[np.ndarray], unknown: float, t: float) -> float:
+    """Mean over windows of sum_h (p_h - [h = true type])^2, p at temperature t over the
+    types and "unknown" (logit ``unknown``)."""
+    total, n = 0.0, 0
+    for a, b in zip(logits_all, logits_true):
+        a = np.column_stack([a, np.full(len(a), unknown)]) / t
+        norm = logsumexp(a, axis=1)
+        p = np.exp(a - norm[:, None])
+        total += float((p ** 2).sum() - 2.0 * np.exp(b / t - norm).sum() + len(a))
+        n += len(a)
+    return total / n
+
+
 def _held_out_temperature(logits_true: list[np.ndarray], logits_all: list[np.ndarray], unknown: float) -> float:
-    """T minimising the held-out Brier score of the posterior over types and unknown,
-    mean over windows of sum_h (p_h - [h = true type])^2.
+    """T minimising the held-out Brier score (``_brier``) of the posterior over types and
+    unknown.
 
     Why the Brier score and not the log-loss: held-out windows of another engine can sit
     hundreds of d2 units from their own type; the log-loss of those few is unbounded and
     drives T up until every answer is flat (measured on physical-faults: top confidence
     0.19 for an accuracy of 0.34). The Brier score is bounded per window, so T follows
     the bulk: a confidence near the accuracy it comes with."""
-    alls = [np.column_stack([a, np.full(len(a), unknown)]) for a in logits_all]
-    n = sum(len(a) for a in alls)
-
-    def brier(log_t: float) -> float:
-        t = math.exp(log_t)
-        total = 0.0
-        for a, b in zip(alls, logits_true):
-            p = np.exp(a / t - logsumexp(a / t, axis=1, keepdims=True))
-            p_true = np.exp(b / t - logsumexp(a / t, axis=1))
-            total += float((p ** 2).sum() - 2.0 * p_true.sum() + len(a))
-        return total / n
-
     lo, hi = (math.log(b) for b in TEMPERATURE_BOUNDS)
-    return math.exp(minimize_scalar(brier, bounds=(lo, hi), method="bounded").x)
+    res = minimize_scalar(lambda log_t: _brier(logits_true, logits_all, unknown, math.exp(log_t)),
+                          bounds=(lo, hi), method="bounded")
+    return math.exp(res.x)
 
 
 def _checked_learning_set(local, names, labels, regimes, groups):

@@ -31,9 +31,9 @@ PLANTS = (  # (label, scenario, calibration flights: vsv-b's ground test lacks i
 )
 ISOLATORS = (
     {"use": "nearest-signature"},
-    {"use": "gaussian-discriminant"},
-    {"use": "gaussian-discriminant", "components": 4},
-    {"use": "gaussian-discriminant", "features": "direction+log-norm", "components": 4},
+    {"use": "gaussian-discriminant", "components": 1},
+    {"use": "gaussian-discriminant"},  # components = "auto"
+    {"use": "gaussian-discriminant", "features": "direction+log-norm"},
 )
 
 

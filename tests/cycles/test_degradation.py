@@ -147,3 +147,30 @@ def test_s_of_n_flights_confirms_the_per_flight_and_trend_alarms_and_keeps_the_e
     raw = first_alarm_cycle(t, "alarm", after=BASELINE)
     late = first_alarm_cycle(confirmed, "alarm", after=BASELINE)
     assert raw is not None and late is not None and late >= raw
+
+
+def test_alarmed_flights_get_the_isolator_ranking_of_their_local_scores_and_the_others_none(runs):
+    """Isolation of per-flight and trend alarms: a learnt type along the alarmed flights'
+    mean local-score direction, another against it; every alarmed flight is ranked, the
+    first type first with the three ranked columns written, the other flights get ""."""
+    from loopwatch.registry import get_registry
+
+    reg = get_registry(autoload=False)
+    cal, _, plain = runs[0]
+    t = plain.table
+    names = plain.rows[0].indicator_names
+    local = t[[f"local[{n}]" for n in names]].to_numpy(float)
+    alarmed = (t["alarm"] | t["trend_alarm"]).to_numpy(bool)
+    assert alarmed.any() and (~alarmed).any()
+    d = local[alarmed].mean(axis=0)
+    rng = np.random.default_rng(0)
+    learn = np.vstack([d + 0.05 * np.abs(d).max() * rng.standard_normal((40, len(names))),
+                       -d + 0.05 * np.abs(d).max() * rng.standard_normal((40, len(names)))])
+    iso = reg.create("isolator", {"use": "nearest-signature"}, "t").fit(learn, names, ["wear"] * 40 + ["other"] * 40)
+    table = score_series(plain.rows, cal, reg, baseline=BASELINE, isolator=iso).table
+    np.testing.assert_array_equal(table["alarm"], t["alarm"])  # detection unchanged
+    assert (table.loc[~alarmed, "isolation"] == "").all() and table.loc[~alarmed, "isolation_1_p"].isna().all()
+    ranked = table.loc[alarmed]
+    assert (ranked["isolation_1"] != "").all() and set(ranked["isolation_2"]) <= {"wear", "other"}
+    expected = [iso.rank(v)[0][0] for v in local[alarmed]]
+    assert list(ranked["isolation"]) == expected and expected.count("wear") > len(expected) / 2

@@ -54,9 +54,9 @@ def test_confusion_matrix_accuracy_is_far_above_chance_on_another_seed(learnt, c
     with capsys.disabled():
         print("\nconfusion (rows truth, columns predicted):", types)
         print(matrix, f"balanced accuracy {balanced:.2f}, chance {1 / len(types):.2f}")
-    # Measured, learn on seed 0 / test on seed 1: balanced accuracy 0.31 with paper.toml's
-    # plateau tolerance 0.5 % (0.68 with 1 %, whose extra end-of-plateau windows cost
-    # false alarms). Chance is 1/8; the margin asserted is +0.15.
+    # Measured, learn on seed 0 / test on seed 1, paper.toml (plateau tolerance 0.5 %):
+    # balanced accuracy 0.41 (specs/cycles.md, "Measured"; 0.68 was with a 1 % tolerance).
+    # Chance is 1/8; the margin asserted is +0.15.
     assert balanced >= 1 / len(types) + 0.15, matrix
 
 

@@ -130,3 +130,68 @@ def test_the_monitor_command_still_exits_2_naming_the_file(demo, tmp_path, capsy
                                         "--signatures", str(sigs), str(demo.flight_csv)]),
                           f"{sigs}: not a readable signature file")
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- version 2 files (issue 18)
+
+
+def _gaussian(names, registry):
+    rng = np.random.default_rng(1)
+    local = np.vstack([rng.normal(size=(30, len(names))) + 3.0, rng.normal(size=(30, len(names))) - 3.0])
+    return registry.create("isolator", {"use": "gaussian-discriminant"}, "isolator").fit(
+        local, names, ["leak"] * 30 + ["friction"] * 30)
+
+
+def _v2(**learnt):
+    return json.dumps({"format": SIGNATURE_FORMAT, "version": 2, "isolator": "gaussian-discriminant", "params": {},
+                       "names": ["a"], "labels": ["x"], "counts": [1], "learnt": learnt}).encode()
+
+
+@pytest.mark.parametrize("case, content", [
+    ("learnt not a table", json.dumps({"format": SIGNATURE_FORMAT, "version": 2, "isolator": "nearest-signature",
+                                       "names": [], "labels": [], "learnt": [1, 2]}).encode()),
+    ("learnt missing", json.dumps({"format": SIGNATURE_FORMAT, "version": 2, "isolator": "nearest-signature",
+                                   "names": [], "labels": []}).encode()),
+    ("attribute without _", _v2(means={"array": [1.0], "dtype": "f", "shape": [1]})),
+    ("array of an unknown dtype", _v2(means_={"array": [1.0], "dtype": "O", "shape": [1]})),
+    ("array of another shape", _v2(means_={"array": [1.0, 2.0], "dtype": "f", "shape": [3]})),
+    ("encoded value of unknown keys", _v2(means_={"matrix": [1.0]})),
+])
+def test_a_version_2_file_with_bad_learnt_values_is_an_artifact_error_naming_it(registry, tmp_path, case, content):
+    path = tmp_path / "sigs.json"
+    path.write_bytes(content)
+    with pytest.raises(ArtifactError) as info:
+        load_signatures(path, registry)
+    assert str(info.value).startswith(f"{path}: malformed signature file"), (case, str(info.value))
+
+
+def test_a_gaussian_signature_file_for_another_indicator_set_is_refused_naming_the_file(demo, registry, tmp_path,
+                                                                                       capsys):
+    names = list(list(demo.calibration.regimes.values())[0].indicator_names)
+    sigs = save_signatures(_gaussian(names[:-1] + ["spectral_energy[XYZ]"], registry), tmp_path / "sigs.json")
+    out = tmp_path / "o.csv"
+    assert_one_line_error(capsys, main(["monitor", "--calibration", str(demo.artifact), "--out", str(out),
+                                        "--signatures", str(sigs), str(demo.flight_csv)]),
+                          f"--signatures {sigs}: learnt on the indicators", "spectral_energy[XYZ]")
+    assert not out.exists()
+
+
+def test_monitor_with_a_gaussian_signature_file_writes_the_ranked_isolation_columns(demo, registry, tmp_path):
+    import pandas as pd
+
+    names = list(list(demo.calibration.regimes.values())[0].indicator_names)
+    iso = _gaussian(names, registry)
+    sigs = save_signatures(iso, tmp_path / "sigs.json", calibration=demo.artifact)
+    back = load_signatures(sigs, registry, calibration=demo.artifact)
+    z = np.full(len(names), 3.0)
+    assert back.rank(z, regime="cruise") == iso.rank(z, regime="cruise")
+    out = tmp_path / "o.csv"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--signatures", str(sigs),
+                 str(demo.flight_csv)]) == 0
+    frame = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    for c in ("isolation", "isolation_confidence", "isolation_1", "isolation_1_p", "isolation_2", "isolation_2_p",
+              "isolation_3", "isolation_3_p"):
+        assert c in frame.columns, c
+    alarm = frame["alarm"].astype(str).str.lower() == "true"
+    assert (frame.loc[~alarm, "isolation_1"].isna() | (frame.loc[~alarm, "isolation_1"] == "")).all()
+    assert frame.loc[alarm, "isolation_1"].isin(["leak", "friction", "unknown"]).all()

@@ -532,7 +532,13 @@ def cmd_signatures(args: argparse.Namespace) -> int:
     reg = _registry()
     cal = load_validated_calibration(args.calibration, reg)
     t0 = time.perf_counter()
-    isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span)
+    isolator = None
+    if getattr(args, "isolator", None):
+        from loopwatch.evaluation import check_isolator_option, isolator_table
+
+        table = isolator_table(check_isolator_option(args.isolator))
+        isolator = reg.create("isolator", table, "--isolator")
+    isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span, isolator=isolator)
     path = save_signatures(isolator, args.out, calibration=args.calibration)
     labels = getattr(isolator, "labels_", ())
     counts = getattr(isolator, "counts_", [None] * len(labels))
@@ -675,6 +681,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--span", type=float, default=None, metavar="SECONDS",
                    help="monitor only from just before each onset to this long after it (faster)")
+    s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
+                   help="the isolator to learn: a name or a TOML inline table (default nearest-signature; "
+                        "specs/isolation.md)")
     s.add_argument("--out", required=True, metavar="FILE.json")
     s.set_defaults(func=cmd_signatures)
 

@@ -101,9 +101,12 @@ def run(seeds: int, cache: Path) -> str:
                 tw += tw_s.labels
                 pw += top
                 cw += [r[0][1] for r in rk]
-                for left in sorted(set(lw.labels)):  # leave one type out of the learning set
+                # leave one type out of the learning set; components = "auto" keeps the
+                # number chosen on the whole set (choosing it again costs 4 fits per type)
+                sub_spec = dict(spec, components=iso.components_) if hasattr(iso, "components_") else dict(spec)
+                for left in sorted(set(lw.labels)):
                     keep = np.array([lab != left for lab in lw.labels])
-                    sub = reg.create("isolator", dict(spec), "bench").fit(
+                    sub = reg.create("isolator", sub_spec, "bench").fit(
                         lw.local[keep], lw.names, [v for v, k in zip(lw.labels, keep) if k],
                         [v for v, k in zip(lw.regimes, keep) if k], [v for v, k in zip(lw.groups, keep) if k])
                     mine = np.array([lab == left for lab in tw_s.labels])

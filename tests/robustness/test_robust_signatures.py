@@ -195,3 +195,13 @@ def test_monitor_with_a_gaussian_signature_file_writes_the_ranked_isolation_colu
     alarm = frame["alarm"].astype(str).str.lower() == "true"
     assert (frame.loc[~alarm, "isolation_1"].isna() | (frame.loc[~alarm, "isolation_1"] == "")).all()
     assert frame.loc[alarm, "isolation_1"].isin(["leak", "friction", "unknown"]).all()
+
+
+def test_signatures_command_refuses_an_unknown_isolator_before_any_work(demo, tmp_path, capsys):
+    from shared_paths import SCENARIOS
+
+    out = tmp_path / "s.json"
+    assert_one_line_error(capsys, main(["signatures", "--calibration", str(demo.artifact), "--scenario",
+                                        str(SCENARIOS / "physical-faults.toml"), "--isolator", "nope",
+                                        "--out", str(out)]), "--isolator nope:")
+    assert not out.exists()

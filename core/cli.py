@@ -401,7 +401,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
                     rows = frame[(frame["recording"] == s.recording) & frame["alarm"]]
                     top = rows["isolation"].value_counts()
                     if len(top):
-                        print("  likely fault (nearest signature, by alarm windows): "
+                        print("  likely fault (signatures, by alarm windows): "
                               + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
             else:
                 print(f"  no alarm (max score {s.max_score:.3g})")
@@ -452,7 +452,7 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
                 if signatures is not None:
                     top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
                     if len(top):
-                        print("  likely fault (nearest signature, by alarm windows): "
+                        print("  likely fault (signatures, by alarm windows): "
                               + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
             else:
                 print(f"  no alarm (max score {s.max_score:.3g})")

@@ -16,7 +16,6 @@ from typing import Sequence
 import numpy as np
 from scipy.cluster.vq import kmeans2
 from scipy.optimize import minimize_scalar
-from scipy.special import logsumexp
 
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
@@ -29,6 +28,18 @@ FEATURES = ("direction", "direction+log-norm")
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
 #: Candidates of ``components = "auto"``.
 AUTO_COMPONENTS = (1, 2, 4, 8)
+
+
+def logsumexp(a: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
+    """log sum exp along ``axis``, max-shifted; -inf where every term is -inf. (scipy's
+    is the same maths behind array-API dispatch costing ~1 ms a call: rank calls it per
+    alarm window.)"""
+    a = np.asarray(a, float)
+    top = np.max(a, axis=axis, keepdims=True)
+    top = np.where(np.isfinite(top), top, 0.0)
+    with np.errstate(divide="ignore"):
+        out = np.log(np.sum(np.exp(a - top), axis=axis, keepdims=True)) + top
+    return out if keepdims else np.squeeze(out, axis=axis)
 
 
 def ledoit_wolf(residuals: np.ndarray, shrinkage: float | None = None) -> tuple[np.ndarray, float]:
@@ -190,7 +201,8 @@ class GaussianDiscriminant(StageBase):
         d2 = np.concatenate(own)
         gate = float(np.quantile(d2, float(self.unknown_quantile)))
         temperature = _held_out_temperature(logits_true, logits_all, -0.5 * gate) if held_out else 1.0
-        self.__dict__.pop("_log_weights_by_regime", None)  # a previous fit's cache
+        for cache in ("_log_weights_by_regime", "_whitened_means"):  # a previous fit's caches
+            self.__dict__.pop(cache, None)
         for key, v in model.items():
             setattr(self, key, v)
         self.names_ = names
@@ -296,8 +308,15 @@ def _log_likelihoods(model: dict, feats: np.ndarray, reg: np.ndarray, own: np.nd
     types = tuple(model["fit_labels_"])
     means, prec = model["means_"], model["precision_"]
     cache = model.setdefault("_log_weights_by_regime", {})
-    diff = feats[:, None, :] - means[None, :, :]
-    d2 = np.einsum("nkp,pq,nkq->nk", diff, prec, diff)
+    # d2_{n,k} = |W'(x_n - mu_k)|^2 with Sigma^-1 = W W' (Cholesky), expanded into
+    # |W'x|^2 + |W'mu|^2 - 2 (W'x).(W'mu): one matrix product instead of an (n, K, p)
+    # array (n ~ 5e4 windows, K ~ 300 centres); clipped at 0 against rounding.
+    if "_whitened_means" not in model:
+        w = np.linalg.cholesky(prec)
+        model["_whitened_means"] = (w, means @ w, ((means @ w) ** 2).sum(axis=1))
+    w, m, m2 = model["_whitened_means"]
+    y = feats @ w
+    d2 = np.maximum((y ** 2).sum(axis=1)[:, None] + m2[None, :] - 2.0 * (y @ m.T), 0.0)
     ll = np.empty((len(feats), len(types)))
     d2_own = np.empty(len(feats)) if own is not None else np.empty(0)
     own_index = None if own is None else np.array([types.index(t) if t in types else -1 for t in own])

@@ -20,6 +20,7 @@ import pickle
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -71,7 +72,7 @@ def ranks(iso, w):
     return [iso.rank(z, regime=r or None) for z, r in zip(w.local, w.regimes)]
 
 
-def run(seeds: int, cache: Path) -> str:
+def run(seeds: int, cache: Path, plants: Sequence[int] | None = None) -> str:
     from loopwatch.cycles import AlarmWindows
     from loopwatch.evaluation import expected_calibration_error, learning_seeds, reliability_table
     from loopwatch.plugins.isolators.gaussian import UNKNOWN
@@ -80,7 +81,7 @@ def run(seeds: int, cache: Path) -> str:
     reg = get_registry()
     lines = ["| plant | isolator | BA first alarm | BA alarm windows | unknown (windows) | ECE windows | "
              "left-out type answered unknown: first alarms | : windows |", "|---|---|---|---|---|---|---|---|"]
-    for label, scenario, n_cal in PLANTS:
+    for label, scenario, n_cal in [p for i, p in enumerate(PLANTS) if plants is None or i in plants]:
         t0 = time.perf_counter()
         tests = {s: windows_of(scenario, s, n_cal, cache) for s in range(seeds)}
         learns = {s: AlarmWindows.concatenate([windows_of(scenario, x, n_cal, cache) for x in learning_seeds(s)])
@@ -132,10 +133,12 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="test seeds 0 .. N-1")
     ap.add_argument("--cache", default="/tmp/loopwatch-isolation-bench", help="alarm windows per seed (pickle)")
     ap.add_argument("--out", default=None, help="write the table here (markdown) as well")
+    ap.add_argument("--plants", type=int, nargs="*", default=None,
+                    help="indices into PLANTS (default: all): " + "; ".join(f"{i} {p[0]}" for i, p in enumerate(PLANTS)))
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
-    table = run(args.seeds, cache)
+    table = run(args.seeds, cache, args.plants)
     print(table)
     if args.out:
         Path(args.out).write_text(table)

@@ -192,3 +192,18 @@ def test_mean_ranking_averages_confidences_and_isolation_columns_write_the_top_t
     assert cols["isolation_confidence"] == cols["isolation_1_p"] == 0.65 and cols["isolation_3_p"] == 0.05
     empty = isolation_columns(None)
     assert empty["isolation_1"] == "" and math.isnan(empty["isolation_2_p"])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), minus_inf=st.booleans())
+def test_logsumexp_equals_scipy_s(seed, minus_inf):
+    from scipy.special import logsumexp as scipy_logsumexp
+
+    from loopwatch.plugins.isolators.gaussian import logsumexp
+
+    a = np.random.default_rng(seed).standard_normal((4, 5)) * 300
+    if minus_inf:
+        a[1, :] = -np.inf
+        a[2, 3] = -np.inf
+    for axis in (0, 1):
+        np.testing.assert_allclose(logsumexp(a, axis=axis), scipy_logsumexp(a, axis=axis), rtol=1e-12)

@@ -613,7 +613,7 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
         if not isinstance(params, dict):
             raise TypeError(f"params is a {type(params).__name__}, not a table")
         iso = registry.create("isolator", {"use": doc["isolator"], **params}, str(path))
-        if version >= 2:
+        if version >= 2 and "learnt" in doc:
             learnt = doc["learnt"]
             if not isinstance(learnt, dict):
                 raise TypeError(f"learnt is a {type(learnt).__name__}, not a table")
@@ -621,7 +621,7 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
                 if not (isinstance(k, str) and k.endswith("_") and not k.startswith("_")):
                     raise ValueError(f"learnt attribute {str(k)[:40]!r} does not end in '_'")
                 setattr(iso, k, _decode_learnt(v))
-        else:  # version 1: nearest-signature's attributes at the top level
+        else:  # version 1 layout: nearest-signature's attributes at the top level
             iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(doc["labels"]), len(doc["names"]))
             iso.counts_ = np.asarray(doc.get("counts", [0] * len(doc["labels"])), int)
         iso.names_ = tuple(str(n) for n in doc["names"])

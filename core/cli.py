@@ -164,18 +164,24 @@ def cmd_cycles(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {args.out}: output must end in .csv, .csv.gz or .parquet")
     identities = [flight_identity(f, args.engine) for f in args.files]
     inputs = [("--calibration", args.calibration), *(("FILE", f) for f in args.files)]
+    if getattr(args, "signatures", None) is not None:
+        inputs.append(("--signatures", args.signatures))
     outputs = [("--history", args.history)] + ([("--out", args.out)] if args.out else [])
     if args.plot:
         check_output_dir("--plot", args.plot, outputs)
         outputs += [("--plot", Path(args.plot) / f"cycles-{eng}.png") for eng in dict.fromkeys(e for e, _ in identities)]
     check_outputs(inputs, outputs)
     distinct_recordings(args.files, identities, what="stored as engine / flight")
-    load_validated_calibration(args.calibration, _registry())  # refused before the history is opened
+    cal = load_validated_calibration(args.calibration, _registry())  # refused before the history is opened
+    isolator = None
+    if getattr(args, "signatures", None) is not None:  # a mismatched file is refused up front as well
+        isolator = load_checked_signatures(args.signatures, _registry(), args.calibration)
+        check_signatures_match(isolator, cal, args.signatures, args.calibration)
 
     run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
                cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
                trend_chart=args.trend, window=args.window, plot_dir=args.plot,
-               confirm=confirm)
+               confirm=confirm, isolator=isolator)
     return 0
 
 
@@ -205,7 +211,13 @@ def cmd_signatures(args: argparse.Namespace) -> int:
     reg = _registry()
     cal = load_validated_calibration(args.calibration, reg)
     t0 = time.perf_counter()
-    isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span)
+    isolator = None
+    if getattr(args, "isolator", None):
+        from loopwatch.evaluation import check_isolator_option, isolator_table
+
+        table = isolator_table(check_isolator_option(args.isolator))
+        isolator = reg.create("isolator", table, "--isolator")
+    isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span, isolator=isolator)
     path = save_signatures(isolator, args.out, calibration=args.calibration)
     labels = getattr(isolator, "labels_", ())
     counts = getattr(isolator, "counts_", [None] * len(labels))
@@ -337,6 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--confirm", default=None, metavar="S/N",
                    help="an alarm (per flight and trend) needs S exceedances among the last N flights (default: none)")
+    s.add_argument("--signatures", metavar="FILE", default=None,
+                   help="fault signatures (JSON, specs/isolation.md): rank the likely fault of each alarmed flight")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_cycles)
 
@@ -349,7 +363,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scheduler", default=None, metavar="ADDRESS")
     s.add_argument("--signatures", default="auto", metavar="auto|FILE|none",
                    help="fault isolation in the report: auto (learn per job on the scenario simulated with "
-                        "seed + 1000, default), a signature file, or none")
+                        "seeds + 1000 and + 2000, default), a signature file, or none")
+    s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
+                   help="the isolator --signatures auto learns: a name or a TOML inline table, e.g. "
+                        "'{use = \"gaussian-discriminant\", components = 4}' (default gaussian-discriminant)")
     s.add_argument("--calibration-flights", type=int, default=0, metavar="N",
                    help="calibrate on the ground tests and each engine's first N healthy flights "
                         "(not scored); default 0: ground tests only")
@@ -382,6 +399,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--span", type=float, default=None, metavar="SECONDS",
                    help="monitor only from just before each onset to this long after it (faster)")
+    s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
+                   help="the isolator to learn: a name or a TOML inline table (default nearest-signature; "
+                        "specs/isolation.md)")
     s.add_argument("--out", required=True, metavar="FILE.json")
     s.set_defaults(func=cmd_signatures)
 

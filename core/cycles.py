@@ -36,7 +36,7 @@ from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.stages import clone
 
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
-SIGNATURE_VERSION = 1
+SIGNATURE_VERSION = 2
 CHARTS = ("ewma", "cusum", "shewhart")
 
 _ENGINE_TOKEN = re.compile(r"^[A-Za-z]{1,4}\d+$")
@@ -239,8 +239,16 @@ def score_series(
     level: float = 0.9,
     trend: Literal["exponential", "linear"] = "exponential",
     confirm: AlarmConfirmation | None = None,
+    isolator: Any = None,
 ) -> SeriesScoring:
     """Score one engine's flight series (sorted by cycle) and run the trend charts.
+
+    ``isolator`` (a fitted isolator, e.g. ``load_signatures``): every flight whose
+    per-flight or trend alarm is on gets the isolation columns (``isolation_columns``):
+    the isolator's ranking of the flight's local-score vector at the standard regime.
+    The flight's local scores come from the flight-level scorer, not the window scorer
+    the signatures were learnt with: their scale differs, their direction is what a
+    direction-based isolator (``gaussian-discriminant``, ``nearest-signature``) reads.
 
     ``confirm`` (s of n flights, default None: every exceedance alarms): ``alarm`` and
     ``trend_alarm`` are the confirmed per-flight and trend alarms, s of the engine's
@@ -298,7 +306,8 @@ def score_series(
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
         "z2", "score", "threshold", "exceedance", "alarm", "baseline",
         "ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
-        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high")}
+        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high",
+        *(isolation_column_names() if isolator is not None else ()))}
     out_rows = []
     flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
     score_list: list[float] = []
@@ -339,6 +348,12 @@ def score_series(
             base[f"local[{n}]"] = float(v)
         for k, v in raw_extra.items():
             base[k] = float("nan") if v is None else v
+        if isolator is not None:
+            ranking = None
+            if alarm or trend_alarm:
+                by_name = dict(zip(names, (float(v) for v in s.local)))
+                ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
+            base.update(isolation_columns(ranking))
         for k in table:
             table[k].append(base[k])
     frame = pd.DataFrame(table)
@@ -374,9 +389,11 @@ def run_cycles(
     quiet: bool = False,
     registry: Any = None,
     confirm: AlarmConfirmation | None = None,
+    isolator: Any = None,
 ) -> dict[str, SeriesScoring]:
     """``loopwatch cycles``: add the flights to the history and score every engine touched
-    (``confirm``: s of n flights on the per-flight and trend alarms, see ``score_series``)."""
+    (``confirm``: s of n flights on the per-flight and trend alarms; ``isolator``: the
+    isolation columns at alarmed flights; see ``score_series``)."""
     from loopwatch.calibration import load_calibration
     from loopwatch.monitor import check_recording
     from loopwatch.recording import load_recording
@@ -422,7 +439,7 @@ def run_cycles(
                 say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
                 continue
             res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                               trend_chart=trend_chart, window=window, confirm=confirm)
+                               trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator)
             store.put_many(res.rows)
             results[eng] = res
             t = res.table
@@ -495,20 +512,56 @@ def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | N
     from loopwatch.artifact import atomic_write_bytes
     from loopwatch.stages import get_params
 
-    if not hasattr(isolator, "signatures_"):
+    from loopwatch.stages import learned_attributes
+
+    if not hasattr(isolator, "labels_") or not hasattr(isolator, "names_"):
         raise LoopwatchError("save_signatures: the isolator is not fitted")
     doc = {
         "format": SIGNATURE_FORMAT, "version": SIGNATURE_VERSION,
         "isolator": isolator.stage_name, "params": get_params(isolator),
         "names": list(isolator.names_), "labels": list(isolator.labels_),
-        "signatures": np.asarray(isolator.signatures_, float).tolist(),
-        "counts": [int(v) for v in isolator.counts_],
+        "counts": [int(v) for v in getattr(isolator, "counts_", [0] * len(isolator.labels_))],
+        # version 2: every learnt attribute (*_), whatever the isolator (specs/isolation.md)
+        "learnt": {k: _encode_learnt(v, k) for k, v in sorted(learned_attributes(isolator).items())},
     }
     if calibration is not None:
         doc["calibration"] = {"file": Path(calibration).name, "sha256": _calibration_digest(calibration)}
     path = Path(path)
     atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
     return path
+
+
+def _encode_learnt(value: Any, path: str) -> Any:
+    """A learnt attribute as JSON: arrays and tuples tagged, so that they load back as such."""
+    if isinstance(value, np.ndarray):
+        return {"array": value.tolist(), "dtype": value.dtype.kind, "shape": list(value.shape)}
+    if isinstance(value, tuple):
+        return {"tuple": [_encode_learnt(v, f"{path}[{i}]") for i, v in enumerate(value)]}
+    if isinstance(value, list):
+        return [_encode_learnt(v, f"{path}[{i}]") for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        return {"table": {str(k): _encode_learnt(v, f"{path}[{k!r}]") for k, v in value.items()}}
+    if isinstance(value, (np.generic,)):
+        return value.item()
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    raise LoopwatchError(f"save_signatures: learnt attribute {path} ({type(value).__name__}) cannot be saved")
+
+
+def _decode_learnt(value: Any) -> Any:
+    if isinstance(value, dict):
+        if set(value) == {"array", "dtype", "shape"}:
+            dtype = {"b": bool, "i": int, "u": int, "f": float, "U": str}[value["dtype"]]
+            arr = np.array(value["array"], dtype=dtype)
+            return arr.reshape([int(n) for n in value["shape"]])
+        if set(value) == {"tuple"}:
+            return tuple(_decode_learnt(v) for v in value["tuple"])
+        if set(value) == {"table"}:
+            return {k: _decode_learnt(v) for k, v in value["table"].items()}
+        raise ValueError(f"learnt value with keys {sorted(value)[:5]} is not an encoded array, tuple or table")
+    if isinstance(value, list):
+        return [_decode_learnt(v) for v in value]
+    return value
 
 
 def _calibration_digest(calibration: str | Path) -> str:
@@ -560,10 +613,19 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
         if not isinstance(params, dict):
             raise TypeError(f"params is a {type(params).__name__}, not a table")
         iso = registry.create("isolator", {"use": doc["isolator"], **params}, str(path))
-        iso.names_ = tuple(doc["names"])
-        iso.labels_ = tuple(doc["labels"])
-        iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(iso.labels_), len(iso.names_))
-        iso.counts_ = np.asarray(doc.get("counts", [0] * len(iso.labels_)), int)
+        if version >= 2 and "learnt" in doc:
+            learnt = doc["learnt"]
+            if not isinstance(learnt, dict):
+                raise TypeError(f"learnt is a {type(learnt).__name__}, not a table")
+            for k, v in learnt.items():
+                if not (isinstance(k, str) and k.endswith("_") and not k.startswith("_")):
+                    raise ValueError(f"learnt attribute {str(k)[:40]!r} does not end in '_'")
+                setattr(iso, k, _decode_learnt(v))
+        else:  # version 1 layout: nearest-signature's attributes at the top level
+            iso.signatures_ = np.asarray(doc["signatures"], float).reshape(len(doc["labels"]), len(doc["names"]))
+            iso.counts_ = np.asarray(doc.get("counts", [0] * len(doc["labels"])), int)
+        iso.names_ = tuple(str(n) for n in doc["names"])
+        iso.labels_ = tuple(str(n) for n in doc["labels"])
     except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise ArtifactError(f"{path}: malformed signature file ({str(exc)[:200]!r})") from None
     except LoopwatchError as exc:  # an isolator that is not installed, a bad parameter
@@ -598,39 +660,112 @@ def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str
     return np.where(np.isfinite(out), out, 0.0).reshape(len(records), len(names))
 
 
+#: Ranked fault types written with each alarm record: isolation_1 .. isolation_{RANKED}
+#: and their confidences isolation_1_p ..; ``isolation`` / ``isolation_confidence`` are
+#: the first of them (read by the summaries).
+RANKED = 3
+
+
+def isolation_columns(ranking: Sequence[tuple[str, float]] | None) -> dict[str, Any]:
+    """The isolation columns of one record from a ranking (None: not an alarm: "" / NaN)."""
+    ranking = list(ranking or [])
+    out: dict[str, Any] = {"isolation": ranking[0][0] if ranking else "",
+                           "isolation_confidence": float(ranking[0][1]) if ranking else float("nan")}
+    for i in range(RANKED):
+        out[f"isolation_{i + 1}"] = str(ranking[i][0]) if i < len(ranking) else ""
+        out[f"isolation_{i + 1}_p"] = float(ranking[i][1]) if i < len(ranking) else float("nan")
+    return out
+
+
+def isolation_column_names() -> list[str]:
+    return list(isolation_columns(None))
+
+
 def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict[str, Any]]:
-    """Copies of monitoring records with ``isolation`` (most likely fault type) and
-    ``isolation_confidence`` at alarm rows; "" and NaN on the other rows."""
+    """Copies of monitoring records with the isolation columns (``isolation_columns``):
+    at alarm rows the isolator's ranking of that window's local scores at its regime,
+    "" and NaN on the other rows."""
     out = []
     names = tuple(isolator.names_)
     for r in records:
         r = dict(r)
+        ranking = None
         if r.get("alarm"):
-            ranking = isolator.rank(alarm_local_scores([r], names)[0])
-            r["isolation"], r["isolation_confidence"] = ranking[0][0], float(ranking[0][1])
-        else:
-            r["isolation"], r["isolation_confidence"] = "", float("nan")
+            ranking = isolator.rank(alarm_local_scores([r], names)[0], regime=str(r.get("regime") or "") or None)
+        r.update(isolation_columns(ranking))
         out.append(r)
     return out
 
 
-def collect_alarm_signatures(
-    calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any, span: float | None = None,
-) -> tuple[np.ndarray, list[str], list[str], tuple[str, ...]]:
-    """Simulate ``scenario``'s faulty flights, monitor them, and return the local scores
-    of the alarm windows after each fault's onset: (local (n, m), labels, flights, names).
+def mean_ranking(rankings: Sequence[Sequence[tuple[str, float]]]) -> list[tuple[str, float]]:
+    """The ranking by mean confidence over several rankings (e.g. a flight's alarm
+    windows): a type missing from a ranking counts 0 there; ties by name."""
+    if not rankings:
+        return []
+    total: dict[str, float] = {}
+    for rk in rankings:
+        for label, p in rk:
+            total[str(label)] = total.get(str(label), 0.0) + float(p)
+    return sorted(((k, v / len(rankings)) for k, v in total.items()), key=lambda kv: (-kv[1], kv[0]))
+
+
+@dataclass
+class AlarmWindows:
+    """Labelled alarm windows an isolator learns from: local scores (n, m) by indicator
+    ``names``, and per row the fault type, the flight, the flight regime and the
+    learning replicate (group: the simulation seed, the engine)."""
+
+    local: np.ndarray
+    names: tuple[str, ...]
+    labels: list[str] = field(default_factory=list)
+    flights: list[str] = field(default_factory=list)
+    regimes: list[str] = field(default_factory=list)
+    groups: list[str] = field(default_factory=list)
+
+    @staticmethod
+    def concatenate(parts: Sequence["AlarmWindows"]) -> "AlarmWindows":
+        """One set from several (the first part's names; a part's missing names read 0)."""
+        parts = [p for p in parts if p.labels]
+        if not parts:
+            return AlarmWindows(np.zeros((0, 0)), ())
+        names = parts[0].names
+        local = np.vstack([p.local if p.names == names else
+                           np.column_stack([p.local[:, p.names.index(n)] if n in p.names else np.zeros(len(p.labels))
+                                            for n in names]) for p in parts])
+        return AlarmWindows(local, names, [v for p in parts for v in p.labels], [v for p in parts for v in p.flights],
+                            [v for p in parts for v in p.regimes], [v for p in parts for v in p.groups])
+
+
+def alarm_windows(records: Sequence[Mapping[str, Any]], calibration: Any, fault: str, onset: float,
+                  group: str = "") -> AlarmWindows:
+    """The alarm windows of one monitored faulty flight ending at or after ``onset``
+    (the earlier ones are false alarms, not the fault's signature), labelled ``fault``."""
+    from loopwatch.monitor import _indicator_columns
+
+    names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
+    rows = [r for r in records if r["alarm"] and r["t_end"] >= onset]
+    return AlarmWindows(alarm_local_scores(rows, names), names, [str(fault)] * len(rows),
+                        [str(r.get("recording", "")) for r in rows], [str(r.get("regime") or "") for r in rows],
+                        [str(group)] * len(rows))
+
+
+def collect_alarm_windows(calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any,
+                          span: float | None = None) -> AlarmWindows:
+    """Simulate ``scenario``'s faulty flights at ``seed``, monitor them with
+    ``calibration``, and return the alarm windows after each fault's onset (group: the seed).
 
     ``span`` (s): monitor only [onset - window - settle - 10 s, onset + span] of each
     flight (None: the whole flight) to save time; the alarms before the onset are never
-    used (they are false alarms, not the fault's signature).
+    used (they are false alarms, not the fault's signature). The calibration must be of
+    the simulated engine (the scenario's ground test at the same seed): another engine's
+    calibration reads the jacks' difference as a fault.
     """
-    from loopwatch.monitor import Monitor, _indicator_columns
+    from loopwatch.monitor import Monitor
     from loopwatch.recording import recording_from_frame
     from loopwatch.scenario import simulate_scenario
 
-    names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
     lead = calibration.config.window * calibration.dt + calibration.config.settle + 10.0
-    local, labels, flights = [], [], []
+    parts = []
     for sim in simulate_scenario(dict(scenario), seed, registry):
         fault = sim.truth.get("fault")
         onset = sim.truth.get("onset_time")
@@ -641,26 +776,30 @@ def collect_alarm_signatures(
             t = frame[calibration.config.signals.time]
             frame = frame[(t >= onset - lead) & (t <= onset + span)].reset_index(drop=True)
         rec = recording_from_frame(frame, calibration.config.signals, name=sim.name, source=sim.name)
-        rows = [r for r in Monitor(calibration, recording=sim.name).feed_recording(rec)
-                if r["alarm"] and r["t_end"] >= onset]
-        if rows:
-            local.append(alarm_local_scores(rows, names))
-            labels.extend([str(fault)] * len(rows))
-            flights.extend([sim.name] * len(rows))
-    if not labels:
+        records = Monitor(calibration, recording=sim.name).feed_recording(rec)
+        parts.append(alarm_windows(records, calibration, str(fault), float(onset), group=str(seed)))
+    out = AlarmWindows.concatenate(parts)
+    if not out.labels:
         raise EstimationError("no alarm after any fault onset: nothing to learn signatures from")
-    return np.vstack(local), labels, flights, names
+    return out
+
+
+def collect_alarm_signatures(
+    calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any, span: float | None = None,
+) -> tuple[np.ndarray, list[str], list[str], tuple[str, ...]]:
+    """``collect_alarm_windows`` as (local (n, m), labels, flights, names)."""
+    w = collect_alarm_windows(calibration, scenario, seed, registry, span=span)
+    return w.local, w.labels, w.flights, w.names
 
 
 def learn_signatures(calibration: Any, scenario_path: str | Path, seed: int, registry: Any,
                      span: float | None = None, isolator: Any = None) -> Any:
     """Learn fault signatures from a simulated scenario's faulty flights (see
-    ``collect_alarm_signatures``); returns the fitted isolator (default
-    ``nearest-signature`` with default parameters)."""
+    ``collect_alarm_windows``: the windows' regimes are given to the isolator); returns
+    the fitted isolator (default ``nearest-signature`` with default parameters)."""
     from loopwatch.scenario import read_scenario
 
-    local, labels, _, names = collect_alarm_signatures(calibration, read_scenario(scenario_path), seed, registry,
-                                                       span=span)
+    w = collect_alarm_windows(calibration, read_scenario(scenario_path), seed, registry, span=span)
     if isolator is None:
         isolator = registry.create("isolator", {"use": "nearest-signature"}, "isolator")
-    return isolator.fit(local, names, labels)
+    return isolator.fit(w.local, w.names, w.labels, w.regimes, w.groups)

@@ -24,7 +24,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 from loopwatch.stages import STAGE_KINDS
 
-CHECK_MODULES = ("common",) + tuple(k for k in STAGE_KINDS if k != "isolator")
+CHECK_MODULES = ("common",) + tuple(STAGE_KINDS)
 
 
 def fixture(fn: Callable[[], Any]) -> Callable[[], Any]:

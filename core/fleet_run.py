@@ -13,10 +13,13 @@
    crashed run; failed flights are not stored, so they are tried again) and numbers the
    new ones (cycle = the engine's last stored cycle + 1, in flight-name order), so that
    nothing a worker computes depends on the order flights finish in;
-4. runs ``run_flight`` per flight on ``make_executor(jobs, scheduler)``; a flight that
-   fails is a result, not an exception; flights lost with a worker (killed, out of
-   memory) are run again on a fresh executor, ``retries`` times;
-5. is the ONE writer of the history (a row per flight as its result arrives), then scores
+4. runs ``run_flight`` per flight on ``make_executor(jobs, scheduler)``, several
+   consecutive flights per job (``run_flights``, ``flight_batches``: the executor's
+   per-job cost is paid once for them); a flight that fails is a result, not an
+   exception; flights lost with a worker (killed, out of memory) are run again on a
+   fresh executor, ``retries`` times;
+5. is the ONE writer of the history (a job's rows in one transaction as its results
+   arrive), then scores
    each engine's series with ``loopwatch.cycles.score_series`` (the trend charts and the
    cycles-left prognosis of ``loopwatch cycles``), writes ``flights.parquet``,
    ``failures.csv`` and ``report.html`` (``loopwatch.fleet_report``).
@@ -139,6 +142,40 @@ def run_flight(task: FlightTask) -> dict[str, Any]:
     out["seconds"], out["cpu_s"] = time.perf_counter() - t0, time.process_time() - c0
     out["rss_mb"] = _rss_mb()
     return out
+
+
+# Flights per job: a flight costs ~30-60 ms, and each job pays the executor's round
+# trip (scheduling, pickling the result, the client's fetch: ~5-10 ms on Dask) and the
+# BLAS thread switch (~2-3 ms: /proc/self/maps is read); k flights per job pay them once.
+# At least MIN_JOBS jobs, so that the last ones do not leave a worker idle for long;
+# a small fleet keeps one flight per job (a lost worker then loses one flight).
+MAX_FLIGHTS_PER_JOB = 16
+MIN_JOBS = 32
+
+
+@dataclass(frozen=True)
+class FlightBatch:
+    """Consecutive flights run by one job (``run_flights``); each has its own result."""
+
+    flights: tuple[FlightTask, ...]
+
+
+def flight_batches(tasks: Sequence[FlightTask], per_job: int | None = None) -> list[FlightBatch]:
+    """``tasks`` in order, ``per_job`` at a time (default: as many as keep ``MIN_JOBS``
+    jobs, at most ``MAX_FLIGHTS_PER_JOB``, at least 1)."""
+    k = per_job if per_job is not None else max(1, min(MAX_FLIGHTS_PER_JOB, len(tasks) // MIN_JOBS))
+    return [FlightBatch(tuple(tasks[i:i + k])) for i in range(0, len(tasks), k)]
+
+
+def run_flights(batch: FlightBatch) -> list[dict[str, Any]]:
+    """``run_flight`` on each flight of the batch, in order, under one BLAS thread switch
+    (``single_threaded_blas`` is re-entrant: the inner ones cost nothing); never raises."""
+    import scipy.linalg  # noqa: F401
+
+    from loopwatch.executors import single_threaded_blas
+
+    with single_threaded_blas():
+        return [run_flight(task) for task in batch.flights]
 
 
 # ------------------------------------------------------------------ one engine's scores (a worker too)
@@ -275,10 +312,11 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
               baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma", window: int = 20,
               pattern: str | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
               on_result: Callable[[dict[str, Any]], None] | None = None, report: bool = True,
-              quiet: bool = False, registry: Any = None) -> FleetResult:
+              quiet: bool = False, registry: Any = None, flights_per_job: int | None = None) -> FleetResult:
     """A fleet run (module docstring; specs/fleet.md). ``on_result(result)`` is called on
     the client for every flight result as it arrives (the benchmark samples worker RSS
-    there, a test kills a worker there)."""
+    there, a test kills a worker there). ``flights_per_job``: flights per executor job
+    (default: ``flight_batches``'s choice; the results do not depend on it)."""
     from loopwatch.executors import JobFailure
     from loopwatch.history import FlightRow, HistoryStore
     from loopwatch.progress import Progress
@@ -291,6 +329,8 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     check_number("--arl0", arl0, float, 2, 100_000)
     check_number("--window", window, int, 4)
     check_number("--retries", retries, int, 0, 100)
+    if flights_per_job is not None:
+        check_number("flights_per_job", flights_per_job, int, 1)
     if trend_chart not in CHARTS:
         raise LoopwatchError(f"--trend: expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
     if registry is None:
@@ -344,32 +384,38 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
         done, worker_cpu = 0, 0.0
         t1 = time.perf_counter()
         try:
-            for task, res in runner.run(run_flight, tasks):
-                if isinstance(res, JobFailure):
-                    res = {"ok": False, "stage": "executor", "error": res.error, "source": task.files[0]}
-                else:
-                    samples.append((int(res["pid"]), float(res["rss_mb"])))
-                    worker_cpu += float(res["cpu_s"])
-                if res["ok"]:  # the one writer of the history: a row per flight as it arrives
-                    store.put(FlightRow(
-                        engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
-                        regime=res["regime"], quality=res["quality"], n_samples=res["n_samples"],
-                        indicator_names=res["names"], indicators=res["values"],
-                        extra={"source": res["source"], "segments": res["segments"], "windows": res["windows"],
-                               "scored_windows": res["scored_windows"], "window_alarms": res["window_alarms"],
-                               "coverage": res["coverage"], "calibration": task.calibration,
-                               "records": os.path.relpath(task.records, out)}))
-                    done += 1
-                else:
-                    failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
-                                     "stage": res["stage"], "error": res["error"]})
-                    note(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
-                                f"{res['stage']}: {res['error']}")
-                elapsed = time.perf_counter() - t1
-                bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
-                            f"{(done + len(failures)) / max(elapsed, 1e-9):.1f} flights/s")
-                if on_result is not None:
-                    on_result(res)
+            for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job)):
+                if isinstance(results, JobFailure):  # the job's worker died: every flight of it failed
+                    results = [{"ok": False, "stage": "executor", "error": results.error, "source": task.files[0]}
+                               for task in batch.flights]
+                rows = []
+                for task, res in zip(batch.flights, results):
+                    if "pid" in res:
+                        samples.append((int(res["pid"]), float(res["rss_mb"])))
+                        worker_cpu += float(res["cpu_s"])
+                    if res["ok"]:
+                        rows.append(FlightRow(
+                            engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
+                            regime=res["regime"], quality=res["quality"], n_samples=res["n_samples"],
+                            indicator_names=res["names"], indicators=res["values"],
+                            extra={"source": res["source"], "segments": res["segments"], "windows": res["windows"],
+                                   "scored_windows": res["scored_windows"], "window_alarms": res["window_alarms"],
+                                   "coverage": res["coverage"], "calibration": task.calibration,
+                                   "records": os.path.relpath(task.records, out)}))
+                # the one writer of the history: the rows of a job in one transaction, as it arrives
+                store.put_many(rows)
+                done += len(rows)
+                for task, res in zip(batch.flights, results):
+                    if not res["ok"]:
+                        failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
+                                         "stage": res["stage"], "error": res["error"]})
+                        note(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
+                             f"{res['stage']}: {res['error']}")
+                    elapsed = time.perf_counter() - t1
+                    bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
+                                f"{(done + len(failures)) / max(elapsed, 1e-9):.1f} flights/s")
+                    if on_result is not None:
+                        on_result(res)
             phases["flights"] = time.perf_counter() - t1
             t2 = time.perf_counter()
             scoring: dict[str, Any] = {e: None for e in engines}

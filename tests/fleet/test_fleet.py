@@ -105,6 +105,34 @@ def test_a_bad_flight_file_is_reported_and_the_others_go_on(tiny_fleet, tmp_path
     assert again.skipped == 24 and [f["flight"] for f in again.failures] == ["cycle-E1-c013"]
 
 
+def test_several_flights_per_job_give_bitwise_the_one_flight_per_job_results(tiny_fleet, reference_run, tmp_path):
+    _, ref = reference_run
+    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=1, flights_per_job=5)  # 24 = 4 x 5 + 4
+    assert result.done == 24 and result.failures == [] and len(result.worker_samples) == 24
+    assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert record_files(tmp_path / "out") == record_files(ref)
+    assert (tmp_path / "out" / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
+
+
+def test_a_bad_flight_inside_a_job_of_several_fails_alone(tiny_fleet, tmp_path):
+    flights = tmp_path / "flights"
+    shutil.copytree(tiny_fleet["flights"], flights)
+    bad = flights / "cycle-E1-c003.parquet"
+    bad.write_bytes(b"PAR1 this is not a parquet file")
+    result = fleet_run(tiny_fleet, tmp_path / "out", source=flights, jobs=1, flights_per_job=5)
+    assert result.done == 23
+    assert [(f["flight"], f["stage"]) for f in result.failures] == [("cycle-E1-c003", "reading")]
+
+
+def test_the_default_job_size_keeps_small_fleets_at_one_flight_per_job_and_bounds_large_ones():
+    from loopwatch.fleet_run import MAX_FLIGHTS_PER_JOB, MIN_JOBS, flight_batches
+
+    assert [len(b.flights) for b in flight_batches(list(range(24)))] == [1] * 24
+    sizes = [len(b.flights) for b in flight_batches(list(range(400)))]
+    assert sum(sizes) == 400 and len(sizes) >= MIN_JOBS and max(sizes) <= MAX_FLIGHTS_PER_JOB
+    assert max(len(b.flights) for b in flight_batches(list(range(100_000)))) == MAX_FLIGHTS_PER_JOB
+
+
 def test_a_partitioned_dataset_gives_the_history_of_the_flat_folder(tiny_fleet, reference_run, tmp_path):
     _, ref = reference_run
     dataset = tmp_path / "dataset"

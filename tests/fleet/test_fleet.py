@@ -44,8 +44,9 @@ def test_dask_local_cluster_gives_bitwise_the_records_and_history_of_the_in_proc
     assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
 
 
+@pytest.mark.parametrize("per_job", [1, 2], ids=["one-flight-per-job", "two-flights-per-job"])
 def test_a_process_pool_of_two_with_a_worker_killed_mid_run_gives_bitwise_the_in_process_results(
-        tiny_fleet, reference_run, tmp_path, capsys):
+        tiny_fleet, reference_run, tmp_path, capsys, per_job):
     """One run for two properties (a pool costs seconds to spawn): the records, history
     and flight table of a 2-process pool are the in-process run's, byte for byte, and a
     worker killed mid-run loses no flight and stores none twice (its lost flights are run
@@ -54,17 +55,17 @@ def test_a_process_pool_of_two_with_a_worker_killed_mid_run_gives_bitwise_the_in
     killed = []
 
     def kill_once(res):
-        if not killed:  # the worker that returned the first flight dies; 23 flights are still to come
+        if not killed:  # the worker that returned the first job dies; 22 or more flights are still to come
             killed.append(res["pid"])
             os.kill(res["pid"], signal.SIGKILL)
 
-    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2, on_result=kill_once)
+    result = fleet_run(tiny_fleet, tmp_path / "out", jobs=2, on_result=kill_once, flights_per_job=per_job)
     assert result.executor.startswith("process pool (2 workers")
     assert len({pid for pid, _ in result.worker_samples}) >= 2  # flights done by more than one worker
     assert killed and result.failures == []
     assert "lost with a worker" in capsys.readouterr().err
     assert result.done == _flight_count(tiny_fleet)
-    assert killed[0] not in {pid for pid, _ in result.worker_samples[1:]}  # it never came back
+    assert killed[0] not in {pid for pid, _ in result.worker_samples[per_job:]}  # it never came back
     assert history_rows(tmp_path / "out" / "history.sqlite") == history_rows(ref / "history.sqlite")
     assert record_files(tmp_path / "out") == record_files(ref)
     assert (tmp_path / "out" / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()

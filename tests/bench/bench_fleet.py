@@ -73,7 +73,16 @@ def monitor_baseline(cal: Path, files: list[Path], work: Path) -> float:
 
 
 def _warm() -> None:
+    # The modules a flight job and an engine-score job import on first use (scipy.stats
+    # through loopwatch.cycles alone is ~1 s): "the workers' first import of loopwatch".
+    import scipy.linalg  # noqa: F401
+
+    import loopwatch.artifact  # noqa: F401
+    import loopwatch.coverage  # noqa: F401
+    import loopwatch.cycles  # noqa: F401
     import loopwatch.fleet_run  # noqa: F401
+    import loopwatch.monitor  # noqa: F401
+    import loopwatch.streaming  # noqa: F401
     from loopwatch.registry import get_registry
 
     get_registry()

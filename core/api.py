@@ -317,6 +317,30 @@ class FittedPipeline:
         frame["source"] = [sources.get(n, "") for n in frame["recording"]]
         return frame
 
+    def plot(self, records: Any, folder: str | PathLike[str] = ".") -> list[Path]:
+        """One control chart per recording of ``records`` (the frame ``monitor`` returned):
+        score Q_FR x Z^2 against its threshold over time, regimes shaded, confirmed alarms
+        and unconfirmed exceedances marked; PNG files ``control-chart-<recording>.png`` in
+        ``folder`` (created), as ``loopwatch monitor --plot`` writes them. Returns the paths."""
+        import pandas as pd
+
+        from loopwatch.plots import plot_control_chart
+
+        if not isinstance(records, pd.DataFrame):
+            raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
+        missing = [c for c in ("recording", "t_end", "regime", "score", "threshold", "alarm") if c not in records]
+        if missing:
+            raise DataError(f"records: no column {', '.join(repr(c) for c in missing)}; expected the DataFrame "
+                            f"monitor() returned")
+        if not isinstance(folder, (str, PathLike)):
+            raise DataError(f"folder: got {_describe(folder)}; expected a path")
+        out = Path(folder)
+        if out.exists() and not out.is_dir():
+            raise DataError(f"folder: {out} is a file, not a folder")
+        out.mkdir(parents=True, exist_ok=True)
+        return [plot_control_chart(records, name, out / f"control-chart-{name}.png")
+                for name in dict.fromkeys(records["recording"])]
+
     def coverage(self, recordings: Any, records: Any = None, names: str | Sequence[str] | None = None) -> Any:
         """The coverage table ``loopwatch monitor`` writes beside the records
         (specs/coverage.md): per recording, the time scored per regime and skipped per

@@ -250,5 +250,20 @@ def test_the_readme_python_snippet_runs_as_written(tmp_path, monkeypatch, capsys
     records = scope["records"]
     alarms = records[records["alarm"]]
     assert set(alarms["recording"]) == {"flight-leak"} and alarms["t_end"].min() > 700.0
-    assert "regimes:" in capsys.readouterr().out
+    assert len([line for line in code.splitlines() if line.strip()]) <= 6  # issue 15: at most 6 lines, one import
+    for name in ("flight-healthy", "flight-leak"):
+        assert (tmp_path / "charts" / f"control-chart-{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert lw.FittedPipeline.load(tmp_path / "demo.lwcal").calibration.recordings == ("ground-E1",)
+
+
+def test_plot_refuses_what_is_not_the_monitor_frame_naming_the_argument(fitted, frames, tmp_path):
+    records = fitted.monitor({"flight-healthy": frames["flight-healthy"]})
+    with pytest.raises(lw.DataError, match=r"^records: got a list"):
+        fitted.plot(records.to_dict("records"), tmp_path)
+    with pytest.raises(lw.DataError, match=r"^records: no column 'score'"):
+        fitted.plot(records.drop(columns="score"), tmp_path)
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(lw.DataError, match=r"^folder: .* is a file"):
+        fitted.plot(records, tmp_path / "file")
+    paths = fitted.plot(records, tmp_path / "new" / "charts")
+    assert [p.name for p in paths] == ["control-chart-flight-healthy.png"] and paths[0].stat().st_size > 1000

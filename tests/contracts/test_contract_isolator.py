@@ -11,13 +11,20 @@ import pytest
 
 from loopwatch.cycles import load_signatures, save_signatures
 from loopwatch.stages import clone
+from loopwatch.testing import support as cs
 
-import contract_support as cs
+from conftest import _REGISTRY, subject
 
 KIND = "isolator"
 NAMES = ("loss_ratio", "spectral_energy[N2]", "spectral_energy[DMD]", "excursion[DMD]", "level[DMD]")
 TYPES = ("leak", "bias", "stuck")
 DIRECTIONS = np.array([[1.0, 0.2, 0.8, 0.0, 0.5], [0.9, 0.0, -0.3, 0.4, -1.0], [0.1, -0.6, 0.2, 1.0, 0.0]])
+
+
+@pytest.fixture(params=list(_REGISTRY.infos(KIND)), ids=lambda info: f"{info.kind}:{info.name}")
+def stage(request):
+    """A fresh instance of each registered isolator, built by the registry (CONTRACT_PARAMS applied)."""
+    return subject(request.param).make()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,553 @@
+"""Evaluation jobs: planning the grid and running one (config, scenario, seed) job.
+
+``plan_jobs`` validates the inputs and lists the ``JobSpec`` s; ``run_job`` (a picklable
+function of plain values) simulates or reads the scenario, calibrates on its ground tests
+(and ``calibration_flights``), learns or reads the fault signatures, monitors the flights
+and scores them with ``loopwatch.evaluation_metrics``. Also the recorded scenarios'
+entries and the evaluation plan files (``read_plan``). Pure move out of
+core/evaluation.py (issue 15).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from loopwatch.errors import ConfigError, LoopwatchError
+from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, trace_from_records
+from loopwatch.paths import resolve_config_path
+
+#: The simulator's truth ``signal`` per fault type (specs/simulator.md, "Faults"), used
+#: when a recorded scenario's truth names a fault type but no signal.
+FAULT_SIGNALS: dict[str, str] = {
+    "position-error": "position", "command-error": "command", "both-error": "both",
+    "leakage": "leakage", "gain-loss": "gain", "damping": "damping", "stiffness": "stiffness",
+    "lvdt-bias": "lvdt", "lvdt-drift": "lvdt", "lvdt-noise": "lvdt", "stuck": "position",
+    # vsv-b's own (specs/simulator.md, "vsv-b")
+    "friction": "friction", "command-bias": "command", "command-gain": "command",
+    "servo-valve-null-bias": "servo-valve",
+}
+
+#: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
+#: seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
+#: each seed draws its own jack, calibrated on its own ground test), never on the
+#: realisation that is scored; test seeds are < SIGNATURE_SEED_OFFSET (plan_jobs), so the
+#: learning and test flights are disjoint. Two learning seeds: the isolator's gate and
+#: temperature are then held out (each seed scored by the model fitted on the other).
+SIGNATURE_SEED_OFFSET = 1000
+SIGNATURE_LEARNING_SEEDS = 2
+#: The isolator ``--signatures auto`` learns (``--isolator``, plan key ``isolator``).
+DEFAULT_ISOLATOR = "gaussian-discriminant"
+#: ``--signatures auto``: each faulty flight of the learning run is monitored only from
+#: just before its onset to SIGNATURE_SPAN_S after it (the simulator's default ramp
+#: length, so slow faults reach full severity within it), see cycles.collect_alarm_signatures.
+SIGNATURE_SPAN_S = 600.0
+
+
+class EvaluationError(LoopwatchError):
+    """An evaluation cannot start: a missing file, a bad plan or recorded scenario."""
+
+
+# ====================================================================== scenarios
+
+
+_RECORDED_KEYS = ("file", "name", "truth")
+_TRUTH_KEYS = ("kind", "fault", "severity", "onset_time", "ramp", "signal", "engine")
+
+
+def is_recorded(scenario: Mapping[str, Any]) -> bool:
+    recs = scenario.get("recordings", [])
+    return isinstance(recs, list) and any(isinstance(r, Mapping) and "file" in r for r in recs)
+
+
+def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved."""
+    source = str(scenario.get("scenario", {}).get("source", "<scenario>"))
+    recs = scenario.get("recordings")
+    if not isinstance(recs, list) or not recs:
+        raise ConfigError(f"{source}: recordings: expected at least one [[recordings]] table")
+    out = []
+    for i, r in enumerate(recs):
+        where = f"{source}: recordings[{i}]"
+        if not isinstance(r, Mapping) or "file" not in r:
+            raise ConfigError(f"{where}: a recorded scenario needs file = \"...\" in every recording")
+        unknown = sorted(set(r) - set(_RECORDED_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {list(_RECORDED_KEYS)}")
+        truth = r.get("truth", {})
+        if not isinstance(truth, Mapping):
+            raise ConfigError(f"{where}.truth: expected a table")
+        unknown = sorted(set(truth) - set(_TRUTH_KEYS))
+        if unknown:
+            raise ConfigError(f"{where}.truth: unknown key(s) {unknown}; valid keys: {list(_TRUTH_KEYS)}")
+        # Data paths follow loopwatch.paths' rule (specs/robustness.md): relative to the
+        # scenario file, never climbing above its folder.
+        path = resolve_config_path(source, r["file"], f"recordings[{i}].file")
+        kind = truth.get("kind", "flight")
+        if kind not in ("flight", "ground-test"):
+            raise ConfigError(f"{where}.truth.kind: expected \"flight\" or \"ground-test\", got {kind!r}")
+        fault = str(truth.get("fault", "none"))
+        onset = truth.get("onset_time")
+        if fault != "none" and not isinstance(onset, (int, float)):
+            raise ConfigError(f"{where}.truth.onset_time: a faulty recording needs its onset time in s")
+        name = str(r.get("name") or _stem(path))
+        out.append({"file": str(path), "name": name, "truth": {
+            "kind": kind, "fault": fault, "severity": float(truth.get("severity", 0.0)),
+            "onset_time": None if onset is None else float(onset), "ramp": truth.get("ramp"),
+            "signal": truth.get("signal", FAULT_SIGNALS.get(fault)), "engine": truth.get("engine", ""),
+        }})
+    return out
+
+
+def _stem(path: Path) -> str:
+    n = path.name
+    for ext in (".csv.gz", ".parquet", ".csv", ".pq"):
+        if n.lower().endswith(ext):
+            return n[: -len(ext)]
+    return path.stem
+
+
+def scenario_recordings(scenario: Mapping[str, Any], seed: int, registry: Any, signals: Any
+                        ) -> list[tuple[Any, dict[str, Any]]]:
+    """(Recording, truth) of every recording of a scenario: simulated, or read from its files."""
+    from loopwatch.recording import load_recording, recording_from_frame
+
+    if is_recorded(scenario):
+        return [(load_recording(e["file"], signals, name=e["name"]), e["truth"]) for e in recorded_entries(scenario)]
+    from loopwatch.scenario import simulate_scenario
+
+    return [(recording_from_frame(s.data, signals, name=s.name, source=s.name), dict(s.truth))
+            for s in simulate_scenario(dict(scenario), seed, registry)]
+
+
+# ====================================================================== one job
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """One (config, scenario, seed) job: plain values only, so it pickles anywhere."""
+
+    config: str
+    config_path: str
+    scenario: str
+    scenario_path: str
+    seed: int
+    target_far_per_h: float = DEFAULT_TARGET_FAR
+    signatures: str = "auto"  # "auto", "none" or the path of a signature file
+    # Each engine's first N healthy flights are calibrated on with the ground tests (and
+    # are neither monitored nor scored): see ``calibration_flights``.
+    calibration_flights: int = 0
+    isolator: str = DEFAULT_ISOLATOR  # ``--signatures auto``'s isolator: a name or a TOML inline table
+
+
+def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
+    """The scenario restricted to its faulty flights (the signature learning run).
+
+    The simulator draws each recording's noise from (seed, recording name) and each
+    engine's jack from (seed, engine), so a faulty flight simulates bit for bit the same
+    whether or not the ground test and the healthy flights are simulated with it.
+    """
+    keep = [r for r in scenario.get("recordings", [])
+            if isinstance(r, Mapping) and r.get("kind", "flight") == "flight"
+            and ("fault" in r or "degradation" in r)]
+    return {**scenario, "recordings": keep}
+
+
+def isolator_table(text: str) -> dict[str, Any]:
+    """``--isolator``: a registered isolator name, or a TOML inline table
+    (``{use = "gaussian-discriminant", components = 4}``) as in a config's stage tables."""
+    import tomllib
+
+    text = str(text).strip()
+    if not text.startswith("{"):
+        return {"use": text}
+    try:
+        table = tomllib.loads(f"isolator = {text}")["isolator"]
+    except tomllib.TOMLDecodeError as exc:
+        raise EvaluationError(f"--isolator {text!r}: not a TOML inline table ({exc})") from None
+    if not isinstance(table, dict) or not isinstance(table.get("use"), str):
+        raise EvaluationError(f"--isolator {text!r}: expected a table with use = \"<isolator name>\"")
+    return table
+
+
+def learning_seeds(seed: int) -> list[int]:
+    """The seeds ``--signatures auto`` learns on for the job of test seed ``seed``."""
+    return [int(seed) + k * SIGNATURE_SEED_OFFSET for k in range(1, SIGNATURE_LEARNING_SEEDS + 1)]
+
+
+def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[int], registry: Any,
+                     calibration_flights_n: int = 0) -> Any:
+    """The labelled alarm windows an isolator learns from: the scenario simulated at each
+    of ``seeds`` (another engine each), calibrated as a job calibrates (its ground tests
+    and calibration flights, per engine), its faulty flights monitored, the alarm
+    windows ending at or after each onset kept (``cycles.AlarmWindows``; groups = seeds).
+
+    Each learning engine has its own calibration: monitoring one engine's flights with
+    another's calibration reads the jacks' difference as a fault (measured on
+    physical-faults: every learning flight alarmed before its onset, level[DMD] ~ 24).
+    """
+    from loopwatch.cycles import AlarmWindows, alarm_windows
+    from loopwatch.monitor import Monitor
+
+    parts = []
+    for seed in seeds:
+        recs = scenario_recordings(scenario, int(seed), registry, config.signals)
+        ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
+        flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
+        extra, flights = calibration_flights(flights, calibration_flights_n)
+        faulty = [(r, t) for r, t in flights
+                  if str(t.get("fault", "none")) != "none" and t.get("onset_time") is not None]
+        if not ground or not faulty:
+            continue
+        cals = engine_calibrations(config, ground, extra, faulty, registry)
+        for rec, truth in faulty:
+            cal = cals.get(_engine(truth), next(iter(cals.values())))
+            records = Monitor(cal, recording=rec.name).feed_recording(rec)
+            parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
+                                       group=str(seed)))
+    return AlarmWindows.concatenate(parts)
+
+
+def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequence[str], calibration: Any,
+                 registry: Any, config: Any = None) -> tuple[Any, str]:
+    """(fitted isolator or None, one-line note) for one job's ``--signatures`` choice.
+
+    ``auto``: learn ``spec.isolator`` on ``learning_windows`` at ``learning_seeds`` (the
+    scenario simulated at seed + 1000 and seed + 2000: other engines, each calibrated on
+    its own ground tests, never the scored flights), when the scenario has faulty flights
+    of >= 2 fault types and is simulated (a recorded scenario has one realisation only).
+    A learning failure (e.g. no alarm after any onset) gives None and says why: isolation
+    is then n/a, the detection metrics stand.
+    """
+    from loopwatch.cycles import load_signatures
+
+    choice = str(spec.signatures)
+    if choice == "none":
+        return None, "none (--signatures none)"
+    if choice != "auto":
+        iso = load_signatures(choice, registry)
+        known = {n for rc in calibration.regimes.values() for n in rc.indicator_names}
+        common = [n for n in iso.names_ if n in known]
+        note = f"file {Path(choice).name}: {iso.stage_name}, {len(iso.labels_)} type(s)"
+        if len(common) < len(iso.names_):
+            note += f"; {len(iso.names_) - len(common)} of its {len(iso.names_)} indicator(s) not in this config"
+        return iso, note
+    if is_recorded(scenario):
+        return None, "none (recorded scenario: nothing to simulate; give --signatures FILE)"
+    if len(set(fault_types)) < 2:
+        return None, f"none (auto: {len(set(fault_types))} fault type(s) in the scenario, 2 needed)"
+    seeds = learning_seeds(spec.seed)
+    seeds_text = ", ".join(str(s) for s in seeds)
+    try:
+        if config is None:
+            config = calibration.config
+        windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights)
+        if not windows.labels:
+            raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
+        iso = registry.create("isolator", isolator_table(spec.isolator), "--isolator")
+        iso.fit(windows.local, windows.names, windows.labels, windows.regimes, windows.groups)
+    except LoopwatchError as exc:
+        return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
+    counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
+    return iso, f"auto: {iso.stage_name} learnt on seeds {seeds_text} ({counts} alarm window(s))"
+
+
+def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolator: Any
+                     ) -> tuple[str, float, str, list, list, list]:
+    """At the first alarm of a window ending at or after ``onset`` (the window
+    ``detection_delay`` counts): the type ranked first and its confidence; the majority of
+    the first-ranked types over all those alarm windows; the first alarm's ranking (top
+    ``cycles.RANKED``); each of those windows' top type and confidence. ("", NaN, "", [],
+    [], []) without an alarm."""
+    from loopwatch.cycles import RANKED, alarm_local_scores
+
+    after = [r for r in records if r.get("alarm") and float(r["t_end"]) >= onset]
+    if not after:
+        return "", float("nan"), "", [], [], []
+    local = alarm_local_scores(after, tuple(isolator.names_))
+    rankings = [isolator.rank(v, regime=str(r.get("regime") or "") or None) for v, r in zip(local, after)]
+    tops = [str(rk[0][0]) for rk in rankings]
+    first = [(str(k), float(p)) for k, p in rankings[0][:RANKED]]
+    return (tops[0], float(rankings[0][0][1]), max(sorted(set(tops)), key=tops.count), first, tops,
+            [float(rk[0][1]) for rk in rankings])
+
+
+def run_job(spec: JobSpec) -> dict[str, Any]:
+    """Simulate / read, calibrate, monitor and score one job; never raises.
+
+    Returns ``{"rows": [...], "traces": [FlightTrace...], "error": str | None, ...}``;
+    a failure in any step gives rows carrying the ``error`` text instead of metrics.
+    Runs with single-threaded BLAS (loopwatch.executors: same bits on every executor).
+    """
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting its threads)
+
+    from loopwatch.executors import single_threaded_blas
+
+    with single_threaded_blas():
+        return _run_job(spec)
+
+
+def _run_job(spec: JobSpec) -> dict[str, Any]:
+    import traceback as _tb
+
+    from loopwatch.config import load_config
+    from loopwatch.coverage import plateau_spans, recording_coverage
+    from loopwatch.monitor import Monitor, check_recording
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario
+
+    key = {"config": spec.config, "scenario": spec.scenario, "seed": int(spec.seed)}
+    groups: list[tuple[str, float, str]] = []
+    stage = "loading"
+    cost = {"hop_s": float("nan")}
+    try:
+        registry = get_registry()
+        config = load_config(spec.config_path)
+        scenario = read_scenario(spec.scenario_path)
+        stage = "reading the scenario's recordings"
+        recs = scenario_recordings(scenario, spec.seed, registry, config.signals)
+        groups = sorted({(str(t.get("fault")), float(t.get("severity") or 0.0), str(t.get("signal") or ""))
+                         for _, t in recs if t.get("kind") == "flight" and str(t.get("fault")) != "none"})
+        ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
+        flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
+        if not ground:
+            raise LoopwatchError("the scenario has no ground-test recording to calibrate on")
+        extra, flights = calibration_flights(flights, spec.calibration_flights)
+        if not flights:
+            raise LoopwatchError("the scenario has no flight to monitor")
+        stage = "calibration"
+        c0 = time.process_time()
+        cals = engine_calibrations(config, ground, extra, flights, registry)
+        cal = next(iter(cals.values()))
+        cal_cpu = time.process_time() - c0
+        stage = "fault signatures"
+        s0 = time.process_time()
+        isolator, iso_note = job_isolator(spec, scenario, [g[0] for g in groups], cal, registry, config)
+        sig_cpu = time.process_time() - s0
+        stage = "monitoring"
+        traces, mon_cpu = [], 0.0
+        for rec, truth in flights:
+            fcal = cals.get(_engine(truth), cal)  # one calibration for all: cals == {"": cal}
+            check_recording(fcal, rec, artifact=spec.config)
+            m0 = time.process_time()
+            records = Monitor(fcal, recording=rec.name).feed_recording(rec)
+            mon_cpu += time.process_time() - m0
+            tr = trace_from_records(records, truth, rec.name, rec.duration)
+            tr.coverage = recording_coverage(records, rec.time, rec.dt, plateau_spans(fcal, rec), recording=rec.name)
+            if isolator is not None and tr.faulty:
+                (tr.isolation, tr.isolation_confidence, tr.isolation_majority, tr.isolation_ranking,
+                 tr.isolation_windows, tr.isolation_windows_p) = flight_isolation(records, tr.onset, isolator)
+            traces.append(tr)
+        stage = "scoring"
+        hop_s = config.hop * cal.dt
+        cal_h = sum(r.duration for r, _ in ground + extra) / 3600.0
+        mon_h = sum(t.duration_s for t in traces) / 3600.0
+        cost = {
+            "hop_s": hop_s, "calibration_h": cal_h, "calibration_cpu_s": cal_cpu,
+            "calibration_cpu_s_per_h": cal_cpu / cal_h if cal_h > 0 else float("nan"),
+            "monitoring_h": mon_h, "monitoring_cpu_s": mon_cpu,
+            "monitoring_cpu_s_per_h": mon_cpu / mon_h if mon_h > 0 else float("nan"),
+            "signatures_cpu_s": sig_cpu,
+        }
+        confirmation = "none" if config.confirm is None else f"{config.confirm.label} windows"
+        rows = [{**key, **row, **cost, "error": ""}
+                for row in job_metrics(traces, hop_s, spec.target_far_per_h, confirmation)]
+        return {**key, "rows": rows, "traces": traces, "error": None, "traceback": "", "isolation": iso_note}
+    except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
+        message = f"{stage}: {type(exc).__name__}: {exc}"
+        return failed_job(spec, message, _tb.format_exc(), groups)
+
+
+def _engine(truth: Mapping[str, Any]) -> str:
+    return str(truth.get("engine", ""))
+
+
+def engine_calibrations(config: Any, ground: Sequence[tuple[Any, Mapping[str, Any]]],
+                        extra: Sequence[tuple[Any, Mapping[str, Any]]],
+                        flights: Sequence[tuple[Any, Mapping[str, Any]]], registry: Any) -> dict[str, Any]:
+    """One calibration per engine, on its own ground tests (and calibration flights), when
+    every monitored flight's engine has a ground test, as an engine is calibrated on its
+    reception test; otherwise one calibration on every ground test, under the key "".
+    """
+    from loopwatch.calibration import calibrate
+
+    by_engine: dict[str, list[Any]] = {}
+    for r, t in ground:
+        by_engine.setdefault(_engine(t), []).append(r)
+    if len(by_engine) > 1 and all(_engine(t) in by_engine for _, t in flights):
+        for r, t in extra:
+            by_engine.setdefault(_engine(t), []).append(r)
+        return {e: calibrate(config, recs, registry) for e, recs in by_engine.items()}
+    return {"": calibrate(config, [r for r, _ in ground] + [r for r, _ in extra], registry)}
+
+
+def calibration_flights(flights: Sequence[tuple[Any, Mapping[str, Any]]], n: int
+                        ) -> tuple[list[tuple[Any, Mapping[str, Any]]], list[tuple[Any, Mapping[str, Any]]]]:
+    """(calibration recordings, flights left to monitor): each engine's first ``n``
+    healthy flights, in scenario order, go to calibration with the ground tests.
+
+    Why: a ground test need not hold every flight plateau (other levels, other
+    altitudes); the first flights of an engine known to be healthy (after a reception
+    test or a shop visit) then give the flight regimes their references and score laws.
+    They are not monitored, so no metric is computed on data the pipeline was fitted on.
+    The guard against learning a fault is the truth here (only flights without a fault
+    qualify); with real data it is the operator's knowledge of those flights.
+    """
+    if n <= 0:
+        return [], list(flights)
+    taken: dict[str, int] = {}
+    extra, rest = [], []
+    for rec, truth in flights:
+        engine = _engine(truth)
+        if str(truth.get("fault", "none")) == "none" and taken.get(engine, 0) < n:
+            taken[engine] = taken.get(engine, 0) + 1
+            extra.append((rec, truth))
+        else:
+            rest.append((rec, truth))
+    return extra, rest
+
+
+def failed_job(spec: JobSpec, message: str, traceback_text: str = "",
+               groups: Sequence[tuple[str, float, str]] = ()) -> dict[str, Any]:
+    key = {"config": spec.config, "scenario": spec.scenario, "seed": int(spec.seed)}
+    rows = [{**key, "fault": "none", "severity": 0.0, "signal": "", "error": message}]
+    rows += [{**key, "fault": f, "severity": s, "signal": sig, "error": message} for f, s, sig in groups]
+    return {**key, "rows": rows, "traces": [], "error": message, "traceback": traceback_text, "isolation": ""}
+
+# ====================================================================== planning
+
+
+def _unique_names(paths: Sequence[str], names: Sequence[str]) -> list[str]:
+    if len(set(names)) == len(names):
+        return list(names)
+    return [str(p) for p in paths]
+
+
+def check_signatures_option(signatures: str | Path | None) -> str:
+    """``--signatures``: "auto", "none" or an existing, readable signature file (made absolute)."""
+    from loopwatch.cycles import load_signatures
+
+    if signatures is None or str(signatures) in ("auto", ""):
+        return "auto"
+    if str(signatures) == "none":
+        return "none"
+    path = Path(signatures)
+    if not path.exists():
+        raise EvaluationError(f"--signatures: {path}: no such signature file (or give auto / none)")
+    try:
+        load_signatures(path)
+    except LoopwatchError as exc:
+        raise EvaluationError(f"--signatures: {exc}") from None
+    return str(path.resolve())
+
+
+def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
+              target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
+              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR) -> list[JobSpec]:
+    """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
+
+    Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
+    per config, under seed 0. ``signatures``: "auto", "none" or a signature file (see
+    ``job_isolator``); ``isolator``: what ``auto`` learns (a name, a TOML inline table or
+    a table), built here once so that a bad name or parameter is refused before any job.
+    """
+    from loopwatch.config import load_config
+    from loopwatch.scenario import read_scenario
+
+    if not configs:
+        raise EvaluationError("--configs: give at least one config file")
+    if not scenarios:
+        raise EvaluationError("--scenarios: give at least one scenario file")
+    if int(seeds) < 1:
+        raise EvaluationError(f"--seeds: expected a positive number of seeds, got {seeds}")
+    if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
+        raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
+    sig = check_signatures_option(signatures)
+    iso_text = check_isolator_option(isolator)
+    if sig == "auto" and int(seeds) > SIGNATURE_SEED_OFFSET:
+        raise EvaluationError(f"--seeds {seeds}: with --signatures auto the test seeds must stay below "
+                              f"{SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test flights "
+                              "disjoint)")
+    if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
+        raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
+    cfg_paths = [str(Path(p)) for p in configs]
+    for p in cfg_paths:
+        load_config(p)  # a missing or malformed file is the user's error: exit 2 now
+    sc_paths = [str(Path(p)) for p in scenarios]
+    sc_raw = [read_scenario(p) for p in sc_paths]
+    for raw in sc_raw:
+        if is_recorded(raw):
+            for e in recorded_entries(raw):
+                if not Path(e["file"]).exists():
+                    raise EvaluationError(f"{raw['scenario']['source']}: {e['file']}: no such recording file")
+    cfg_names = _unique_names(cfg_paths, [Path(p).stem for p in cfg_paths])
+    sc_names = _unique_names(sc_paths, [str(r["scenario"].get("name") or Path(p).stem)
+                                        for p, r in zip(sc_paths, sc_raw)])
+    specs = []
+    for cn, cp in zip(cfg_names, cfg_paths):
+        for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
+            for seed in ([0] if is_recorded(raw) else range(int(seeds))):
+                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
+                                     int(calibration_flights), iso_text))
+    return specs  # in the order given: the summary's columns; the metrics rows are sorted
+
+
+def check_isolator_option(isolator: str | Mapping[str, Any] | None) -> str:
+    """``--isolator`` as the text a JobSpec carries (a name or a TOML inline table), after
+    building it once with the registry (an unknown name or a bad parameter: EvaluationError)."""
+    import json
+
+    from loopwatch.registry import get_registry
+
+    if isolator is None:
+        isolator = DEFAULT_ISOLATOR
+    if isinstance(isolator, Mapping):
+        table = dict(isolator)
+        text = "{" + ", ".join(f"{k} = {json.dumps(v)}" for k, v in table.items()) + "}"
+    else:
+        text = str(isolator)
+        table = isolator_table(text)
+    try:
+        get_registry().create("isolator", table, "--isolator")
+    except LoopwatchError as exc:
+        raise EvaluationError(f"--isolator {text}: {exc}") from None
+    if isolator_table(text) != table:
+        raise EvaluationError(f"--isolator: {table!r} cannot be written as a TOML inline table")
+    return text
+
+
+def read_plan(path: str | Path) -> dict[str, Any]:
+    """An evaluation plan (specs/evaluation.md): configs, scenarios (relative to the plan), seeds."""
+    from loopwatch.config import read_toml
+
+    path = Path(path)
+    raw = read_toml(path, "evaluation plan", EvaluationError)
+    ev = raw.get("evaluation")
+    if not isinstance(ev, Mapping):
+        raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")
+    allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far", "calibration_flights", "isolator")
+    unknown = sorted(set(ev) - set(allowed))
+    if unknown:
+        raise EvaluationError(f"{path}: evaluation: unknown key(s) {unknown}; valid keys: {list(allowed)}")
+    for key in ("configs", "scenarios"):
+        v = ev.get(key)
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+            raise EvaluationError(f"{path}: evaluation.{key}: expected a non-empty list of file paths")
+    seeds = ev.get("seeds", 1)
+    if not isinstance(seeds, int) or isinstance(seeds, bool) or seeds < 1:
+        raise EvaluationError(f"{path}: evaluation.seeds: expected a positive integer, got {seeds!r}")
+    far = ev.get("target_far", DEFAULT_TARGET_FAR)
+    if not isinstance(far, (int, float)) or isinstance(far, bool) or not far > 0:
+        raise EvaluationError(f"{path}: evaluation.target_far: expected a positive number, got {far!r}")
+    cflights = ev.get("calibration_flights", 0)
+    if not isinstance(cflights, int) or isinstance(cflights, bool) or cflights < 0:
+        raise EvaluationError(f"{path}: evaluation.calibration_flights: expected a whole number >= 0, got {cflights!r}")
+    base = path.parent
+    resolve = lambda p: os.path.normpath(Path(p) if Path(p).is_absolute() else base / p)  # noqa: E731
+    return {"name": ev.get("name", path.stem), "configs": [resolve(p) for p in ev["configs"]],
+            "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far),
+            "calibration_flights": cflights, "isolator": ev.get("isolator", DEFAULT_ISOLATOR)}

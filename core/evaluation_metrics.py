@@ -1,0 +1,453 @@
+"""Evaluation metrics: pure functions of per-window scores, alarms and truth.
+
+ROC AUC (Mann-Whitney), false-alarm episodes and their Poisson upper bound, detection and
+delay, the fair threshold, ARL0, the isolation hint and the isolation confusion /
+reliability helpers, the per-flight arrays they read (``FlightTrace``) and one job's
+metric rows (``job_metrics``). Definitions in specs/evaluation.md; each function is
+tested on hand-built sequences. Pure move out of core/evaluation.py (issue 15).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from loopwatch.errors import DataError
+
+#: Fair-threshold target: 1 false alarm per 10 flight hours.
+DEFAULT_TARGET_FAR = 0.1
+#: One-sided confidence level of the upper bound given with every false-alarm rate.
+FAR_BOUND_LEVEL = 0.95
+
+#: Fault isolation hint: the local scores z~_j expected to be the largest at the first
+#: alarm, per truth signal (specs/evaluation.md). Sensor errors on the output (position,
+#: LVDT) break the model's prediction of y: loss ratio. A command acquisition error and
+#: the physical jack faults change the transfer u -> y: the spectral energy of the
+#: command input DMD.
+ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
+    "position": ("loss_ratio",),
+    "lvdt": ("loss_ratio",),
+    "command": ("spectral_energy[DMD]",),
+    "both": ("loss_ratio", "spectral_energy[DMD]"),
+    "leakage": ("spectral_energy[DMD]",),
+    "gain": ("spectral_energy[DMD]",),
+    "damping": ("spectral_energy[DMD]",),
+    "stiffness": ("spectral_energy[DMD]",),
+    "friction": ("spectral_energy[DMD]",),
+    "servo-valve": ("spectral_energy[DMD]",),
+}
+
+#: Confidence bins of the reliability table (top-ranked confidence vs observed accuracy).
+RELIABILITY_EDGES = (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0)
+#: Column of the confusion matrix counting faulty flights with no alarm after the onset.
+NOT_DETECTED = "(not detected)"
+
+
+# ====================================================================== metrics
+
+
+def midranks(values: np.ndarray) -> np.ndarray:
+    """Ranks 1..n of ``values``, tied values sharing the mean of their ranks."""
+    v = np.asarray(values, dtype=float)
+    order = np.argsort(v, kind="mergesort")
+    sorted_v = v[order]
+    ranks = np.empty(v.shape[0], dtype=float)
+    n = v.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and sorted_v[j] == sorted_v[i]:
+            j += 1
+        ranks[order[i:j]] = 0.5 * (i + 1 + j)  # mean of ranks i+1 .. j
+        i = j
+    return ranks
+
+
+def mann_whitney_auc(negatives: Sequence[float], positives: Sequence[float]) -> float:
+    """ROC AUC = P(score_pos > score_neg) + 0.5 P(equal), by the Mann-Whitney U statistic.
+
+    U = R_pos - n_pos (n_pos + 1) / 2 with R_pos the sum of the positives' midranks in the
+    pooled sample (ties count one half); AUC = U / (n_pos n_neg). NaN when a class is empty.
+    """
+    neg = np.asarray(negatives, dtype=float)
+    pos = np.asarray(positives, dtype=float)
+    if neg.size == 0 or pos.size == 0:
+        return float("nan")
+    ranks = midranks(np.concatenate([neg, pos]))
+    u = ranks[neg.size:].sum() - pos.size * (pos.size + 1) / 2.0
+    return float(u / (pos.size * neg.size))
+
+
+def roc_curve(negatives: Sequence[float], positives: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(false positive rate, true positive rate) for "alarm when score >= c", every c."""
+    neg = np.sort(np.asarray(negatives, float))
+    pos = np.sort(np.asarray(positives, float))
+    cuts = np.unique(np.concatenate([neg, pos]))[::-1]
+    fpr = (neg.size - np.searchsorted(neg, cuts, side="left")) / max(neg.size, 1)
+    tpr = (pos.size - np.searchsorted(pos, cuts, side="left")) / max(pos.size, 1)
+    return np.concatenate([[0.0], fpr]), np.concatenate([[0.0], tpr])
+
+
+def alarm_episodes(alarm: Sequence[bool]) -> int:
+    """Number of false-alarm events: maximal runs of consecutive alarming windows."""
+    a = np.asarray(alarm, dtype=bool)
+    if a.size == 0:
+        return 0
+    return int(a[0]) + int(np.count_nonzero(a[1:] & ~a[:-1]))
+
+
+def detection_delay(t_end: np.ndarray, alarm: np.ndarray, onset: float) -> tuple[bool, float, float]:
+    """(detected, delay in s, delay in windows) of the first alarm of a window ending at or after onset.
+
+    Delay in s = t_end(first such alarm) - onset; in windows = its index minus the index
+    of the first window ending at or after onset (0 = the first possible window).
+    NaN delays when nothing is detected.
+    """
+    t_end = np.asarray(t_end, float)
+    alarm = np.asarray(alarm, bool)
+    after = t_end >= onset
+    hits = np.flatnonzero(alarm & after)
+    if hits.size == 0:
+        return False, float("nan"), float("nan")
+    first_after = int(np.flatnonzero(after)[0])
+    return True, float(t_end[hits[0]] - onset), float(hits[0] - first_after)
+
+
+def poisson_upper_bound(events: int, exposure_h: float, level: float = FAR_BOUND_LEVEL) -> float:
+    """One-sided ``level`` upper confidence bound of a Poisson rate, events per hour.
+
+    Exact (Garwood 1936): the rate lambda_U with P(X <= k; lambda_U T) = 1 - level, i.e.
+    lambda_U = chi2.ppf(level, 2 (k + 1)) / (2 T) for k events in T hours (k = 0 at 95 %:
+    2.996 / T, the "rule of three"). Chosen over a normal approximation, which gives 0
+    for k = 0: an evaluation with no false alarm must still say how little exposure
+    that means. NaN without exposure. False-alarm events are counted as maximal runs
+    of alarming windows, so they are close to independent, as the bound assumes.
+    """
+    from scipy import stats
+
+    if not exposure_h > 0:
+        return float("nan")
+    return float(stats.chi2.ppf(level, 2 * (int(events) + 1)) / (2.0 * exposure_h))
+
+
+def arl0_flights(healthy_flights: int, flights_with_false_alarm: int) -> float:
+    """Average run length in flights between false alarms: inf when none, NaN without healthy flights."""
+    if healthy_flights == 0:
+        return float("nan")
+    if flights_with_false_alarm == 0:
+        return float("inf")
+    return healthy_flights / flights_with_false_alarm
+
+
+def fair_threshold(healthy_scores: Sequence[float], target_far_per_h: float, hop_s: float) -> float:
+    """Score threshold letting ``target_far_per_h`` alarming windows per hour of healthy windows.
+
+    One window is decided every ``hop_s`` seconds, so the target is an exceedance
+    probability p = target x hop_s / 3600 per window: of the n healthy scores, k =
+    floor(p n) may exceed the threshold, which is the (k+1)-th largest score (an empirical
+    1 - p quantile; alarm when ``score > threshold``). With n < 1/p, k = 0: the maximum.
+    """
+    s = np.asarray(healthy_scores, float)
+    s = np.sort(s[np.isfinite(s)])
+    if s.size == 0:
+        return float("nan")
+    p = min(max(target_far_per_h * hop_s / 3600.0, 0.0), 1.0)
+    k = min(int(math.floor(p * s.size + 1e-9)), s.size - 1)
+    return float(s[s.size - 1 - k])
+
+
+def isolation_hint(local_names: Sequence[str], local: np.ndarray) -> str:
+    """Name of the local score z~_j of largest |value| in one window ("" when none is finite)."""
+    v = np.abs(np.asarray(local, float))
+    if v.size == 0 or not np.isfinite(v).any():
+        return ""
+    return str(local_names[int(np.nanargmax(np.where(np.isfinite(v), v, -np.inf)))])
+
+
+def isolation_expected(signal: str | None) -> tuple[str, ...] | None:
+    """The local scores ISOLATION_EXPECTED maps the truth signal to; None when unknown."""
+    if not signal:
+        return None
+    return ISOLATION_EXPECTED.get(str(signal))
+
+
+@dataclass(frozen=True)
+class ConfusionMatrix:
+    """Counts of faulty flights by true fault type (rows) and isolated type (columns).
+
+    ``columns`` are the sorted union of the true and predicted types, then NOT_DETECTED
+    (flights without an alarm after the onset: nothing to isolate). ``counts[i, j]`` =
+    flights of true type ``rows[i]`` ranked ``columns[j]`` first.
+    """
+
+    rows: tuple[str, ...]
+    columns: tuple[str, ...]
+    counts: np.ndarray
+
+    @property
+    def isolated(self) -> int:
+        """Flights with a prediction (every column but NOT_DETECTED)."""
+        return int(self.counts[:, :-1].sum()) if self.counts.size else 0
+
+    @property
+    def correct(self) -> int:
+        return int(sum(self.counts[i, self.columns.index(r)] for i, r in enumerate(self.rows)))
+
+    def recall(self) -> dict[str, float]:
+        """Per true type: correct / isolated flights of that type (NaN when none was isolated)."""
+        out = {}
+        for i, r in enumerate(self.rows):
+            n = int(self.counts[i, :-1].sum())
+            out[r] = self.counts[i, self.columns.index(r)] / n if n else float("nan")
+        return out
+
+    @property
+    def accuracy(self) -> float:
+        """correct / isolated flights (detected flights only); NaN when none was isolated."""
+        return self.correct / self.isolated if self.isolated else float("nan")
+
+    @property
+    def balanced_accuracy(self) -> float:
+        """Mean of the per-type recalls over the true types with at least one isolated flight."""
+        r = [v for v in self.recall().values() if np.isfinite(v)]
+        return float(np.mean(r)) if r else float("nan")
+
+    @property
+    def unknown_fraction(self) -> float:
+        """Fraction of the isolated ones answered "unknown" (no learnt type fits); NaN when none."""
+        from loopwatch.plugins.isolators.gaussian import UNKNOWN
+
+        if not self.isolated:
+            return float("nan")
+        return float(self.counts[:, self.columns.index(UNKNOWN)].sum()) / self.isolated \
+            if UNKNOWN in self.columns else 0.0
+
+
+def reliability_table(confidence: Sequence[float], correct: Sequence[bool],
+                      edges: Sequence[float] = RELIABILITY_EDGES) -> list[dict[str, Any]]:
+    """Per confidence bin (lo, hi] (the first [lo, hi]): answers, mean confidence and the
+    observed accuracy; a calibrated isolator has accuracy ~ confidence in every bin.
+    ``expected_calibration_error`` sums |accuracy - confidence| weighted by the bins' shares."""
+    c = np.asarray(confidence, float)
+    ok = np.asarray(correct, bool)
+    if c.shape != ok.shape:
+        raise DataError(f"reliability_table: {c.size} confidences but {ok.size} outcomes")
+    out = []
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        inside = (c > lo) & (c <= hi) if i else (c >= lo) & (c <= hi)
+        n = int(inside.sum())
+        out.append({"lo": float(lo), "hi": float(hi), "n": n,
+                    "confidence": float(c[inside].mean()) if n else float("nan"),
+                    "accuracy": float(ok[inside].mean()) if n else float("nan")})
+    return out
+
+
+def expected_calibration_error(table: Sequence[Mapping[str, Any]]) -> float:
+    n = sum(b["n"] for b in table)
+    if not n:
+        return float("nan")
+    return float(sum(b["n"] * abs(b["accuracy"] - b["confidence"]) for b in table if b["n"]) / n)
+
+
+def confusion_matrix(true: Sequence[str], predicted: Sequence[str]) -> ConfusionMatrix:
+    """Confusion matrix of (true, predicted) fault types; predicted "" = not detected."""
+    true = [str(t) for t in true]
+    predicted = [str(p) for p in predicted]
+    if len(true) != len(predicted):
+        raise DataError(f"confusion_matrix: {len(true)} true labels but {len(predicted)} predictions")
+    rows = tuple(sorted(set(true)))
+    columns = tuple(sorted(set(true) | {p for p in predicted if p})) + (NOT_DETECTED,)
+    counts = np.zeros((len(rows), len(columns)), dtype=int)
+    for t, p in zip(true, predicted):
+        counts[rows.index(t), columns.index(p or NOT_DETECTED)] += 1
+    return ConfusionMatrix(rows, columns, counts)
+
+
+# ====================================================================== per-flight data
+
+
+@dataclass
+class FlightTrace:
+    """One monitored flight as arrays (one entry per window) plus its truth."""
+
+    name: str
+    fault: str
+    severity: float
+    onset: float | None
+    signal: str | None
+    t_start: np.ndarray
+    t_end: np.ndarray
+    skipped: np.ndarray
+    score: np.ndarray
+    threshold: np.ndarray
+    #: The confirmed alarm of each window (records' ``alarm``, specs/config.md "confirm").
+    alarm: np.ndarray
+    local_names: tuple[str, ...] = ()
+    local: np.ndarray = field(default_factory=lambda: np.empty((0, 0)))
+    duration_s: float = 0.0
+    #: Fault type ranked first at the first alarm after the onset: None = the job had no
+    #: isolator (or the flight is healthy), "" = no alarm after the onset.
+    isolation: str | None = None
+    isolation_confidence: float = float("nan")
+    #: Most frequent first-ranked type over every alarm window ending at or after the
+    #: onset, to the end of the flight (a post-flight diagnosis; ties: alphabetical first).
+    isolation_majority: str | None = None
+    #: The first alarm's ranking (top ``cycles.RANKED``: (type, confidence)), and per
+    #: alarm window ending at or after the onset its top type and confidence.
+    isolation_ranking: list = field(default_factory=list)
+    isolation_windows: list = field(default_factory=list)
+    isolation_windows_p: list = field(default_factory=list)
+    #: What became of the flight's time (loopwatch.coverage.Coverage); None when not computed.
+    coverage: Any = None
+    #: The alarm rule's own decision of each window (records' ``exceedance``); None: the
+    #: alarm (a trace built without confirmation).
+    exceedance: np.ndarray | None = None
+
+    @property
+    def exceedances(self) -> np.ndarray:
+        return self.alarm if self.exceedance is None else self.exceedance
+
+    @property
+    def faulty(self) -> bool:
+        return self.fault not in ("", "none") and self.onset is not None
+
+    def healthy_mask(self) -> np.ndarray:
+        """Scored windows containing no faulty sample (all of a healthy flight, t_end < onset)."""
+        ok = ~self.skipped & np.isfinite(self.score)
+        return ok if not self.faulty else ok & (self.t_end < self.onset)
+
+    def faulty_mask(self) -> np.ndarray:
+        """Scored windows wholly after the onset (t_start >= onset, the ramp included)."""
+        if not self.faulty:
+            return np.zeros(self.t_end.shape[0], dtype=bool)
+        return ~self.skipped & np.isfinite(self.score) & (self.t_start >= self.onset)
+
+    def healthy_alarms(self, alarm: np.ndarray) -> np.ndarray:
+        return alarm & (np.ones_like(alarm) if not self.faulty else self.t_end < self.onset)
+
+
+def trace_from_records(records: Sequence[Mapping[str, Any]], truth: Mapping[str, Any], name: str,
+                       duration_s: float) -> FlightTrace:
+    local_names: list[str] = []
+    for r in records[:1]:
+        local_names = [k[len("local["):-1] for k in r if k.startswith("local[")]
+    col = lambda key, dtype=float: np.array([r[key] for r in records], dtype=dtype)  # noqa: E731
+    local = np.array([[r.get(f"local[{n}]", np.nan) for n in local_names] for r in records], float)
+    fault = str(truth.get("fault") or "none")
+    onset = truth.get("onset_time")
+    return FlightTrace(
+        name=name, fault=fault, severity=float(truth.get("severity") or 0.0),
+        onset=None if onset is None else float(onset), signal=truth.get("signal"),
+        t_start=col("t_start"), t_end=col("t_end"), skipped=col("skipped", bool),
+        score=col("score"), threshold=col("threshold"), alarm=col("alarm", bool),
+        local_names=tuple(local_names), local=local.reshape(len(records), len(local_names)),
+        duration_s=float(duration_s),
+        exceedance=np.array([r.get("exceedance", r["alarm"]) for r in records], dtype=bool),
+    )
+
+
+def coverage_metrics(traces: Sequence[FlightTrace]) -> dict[str, float]:
+    """Scored fraction of the flights' time and of their plateau time: mean and minimum
+    over the flights whose coverage is known (NaN when none; a flight without plateau
+    time does not count in the plateau figures)."""
+    nan = float("nan")
+    covs = [t.coverage for t in traces if t.coverage is not None]
+    whole = [c.scored_fraction for c in covs]
+    plateau = [p for p in (c.scored_fraction_of_plateaus for c in covs) if np.isfinite(p)]
+    return {
+        "scored_fraction": float(np.mean(whole)) if whole else nan,
+        "scored_fraction_min": float(np.min(whole)) if whole else nan,
+        "plateau_scored_fraction": float(np.mean(plateau)) if plateau else nan,
+        "plateau_scored_fraction_min": float(np.min(plateau)) if plateau else nan,
+    }
+
+
+def _fault_groups(traces: Sequence[FlightTrace]) -> list[tuple[str, float]]:
+    return sorted({(t.fault, t.severity) for t in traces if t.faulty})
+
+
+def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: float = DEFAULT_TARGET_FAR,
+                confirmation: str = "none") -> list[dict[str, Any]]:
+    """Metric rows of one job: a "none" row (healthy stretches) and one per (fault, severity).
+
+    Alarm figures twice: of the confirmed alarms (``alarm``: false_alarms, detected,
+    delay_s, ...) and of the alarm rule's exceedances (``exceedance_*``); identical when
+    the config has no confirmation (``confirmation`` = "none", its label otherwise).
+    Every false-alarm rate has its exposure (``exposure_h``) and its 95 % upper bound.
+    """
+    nan = float("nan")
+    healthy_scores = np.concatenate([t.score[t.healthy_mask()] for t in traces]) if traces else np.empty(0)
+    thr = fair_threshold(healthy_scores, target_far_per_h, hop_s)
+    fair_alarm = {t.name: ~t.skipped & (t.score > thr) for t in traces}
+
+    exposure_windows = int(sum(int(t.healthy_mask().sum()) for t in traces))
+    exposure_h = exposure_windows * hop_s / 3600.0
+    false_alarms = sum(alarm_episodes(t.healthy_alarms(t.alarm)) for t in traces)
+    raw_false = sum(alarm_episodes(t.healthy_alarms(t.exceedances)) for t in traces)
+    fair_false = sum(alarm_episodes(t.healthy_alarms(fair_alarm[t.name])) for t in traces)
+    healthy_flights = [t for t in traces if not t.faulty]
+    with_fa = sum(1 for t in healthy_flights if t.alarm.any())
+    rate = lambda k: k / exposure_h if exposure_h > 0 else nan  # noqa: E731
+    rows = [{
+        "fault": "none", "severity": 0.0, "signal": "", "confirmation": confirmation,
+        "n_flights": len(healthy_flights), "windows": exposure_windows, "exposure_h": exposure_h,
+        "false_alarms": false_alarms, "far_per_h": rate(false_alarms),
+        "far_per_h_upper95": poisson_upper_bound(false_alarms, exposure_h),
+        "flights_with_false_alarm": with_fa, "arl0_flights": arl0_flights(len(healthy_flights), with_fa),
+        "exceedance_false_alarms": raw_false, "exceedance_far_per_h": rate(raw_false),
+        "exceedance_far_per_h_upper95": poisson_upper_bound(raw_false, exposure_h),
+        "fair_threshold": thr, "fair_false_alarms": fair_false, "fair_far_per_h": rate(fair_false),
+        "fair_far_per_h_upper95": poisson_upper_bound(fair_false, exposure_h),
+        **coverage_metrics(healthy_flights),
+    }]
+    for fault, severity in _fault_groups(traces):
+        group = [t for t in traces if t.faulty and t.fault == fault and t.severity == severity]
+        faulty_scores = np.concatenate([t.score[t.faulty_mask()] for t in group])
+        found = [detection_delay(t.t_end, t.alarm, t.onset) for t in group]
+        raw_found = [f for f in (detection_delay(t.t_end, t.exceedances, t.onset) for t in group) if f[0]]
+        fair = [detection_delay(t.t_end, fair_alarm[t.name], t.onset) for t in group]
+        signals = sorted({str(t.signal) for t in group if t.signal})
+        expected = isolation_expected(signals[0]) if len(signals) == 1 else None
+        hints = []
+        for t, (hit, _, _) in zip(group, found):
+            if hit and t.local_names:
+                i = int(np.flatnonzero(t.alarm & (t.t_end >= t.onset))[0])
+                hints.append(isolation_hint(t.local_names, t.local[i]))
+        hints = [h for h in hints if h]
+        top = max(sorted(set(hints)), key=hints.count) if hints else ""
+        detected = [f for f in found if f[0]]
+        fair_detected = [f for f in fair if f[0]]
+        isolated = [t for t in group if t.isolation]
+        preds = [t.isolation for t in isolated]
+        rows.append({
+            "fault": fault, "severity": float(severity), "signal": ",".join(signals), "confirmation": confirmation,
+            "n_flights": len(group), "windows": int(faulty_scores.size),
+            "detected": len(detected), "detection_rate": len(detected) / len(group),
+            "delay_s": float(np.mean([f[1] for f in detected])) if detected else nan,
+            "delay_windows": float(np.mean([f[2] for f in detected])) if detected else nan,
+            "exceedance_detected": len(raw_found), "exceedance_detection_rate": len(raw_found) / len(group),
+            "exceedance_delay_s": float(np.mean([f[1] for f in raw_found])) if raw_found else nan,
+            "exceedance_delay_windows": float(np.mean([f[2] for f in raw_found])) if raw_found else nan,
+            "auc": mann_whitney_auc(healthy_scores, faulty_scores),
+            "isolation_top": top or "n/a",
+            "isolation_expected": "|".join(expected) if expected else "n/a",
+            "isolation_match": (float(np.mean([h in expected for h in hints]))
+                                if expected and hints else nan),
+            "isolation": max(sorted(set(preds)), key=preds.count) if preds else "n/a",
+            "isolation_confidence": (float(np.mean([t.isolation_confidence for t in isolated]))
+                                     if isolated else nan),
+            "isolation_correct": float(np.mean([p == fault for p in preds])) if preds else nan,
+            "isolation_majority": (max(sorted(set(maj)), key=maj.count)
+                                   if (maj := [t.isolation_majority for t in isolated if t.isolation_majority])
+                                   else "n/a"),
+            "isolation_majority_correct": float(np.mean([p == fault for p in maj])) if maj else nan,
+            "fair_threshold": thr,
+            "fair_detection_rate": len(fair_detected) / len(group) if np.isfinite(thr) else nan,
+            "fair_delay_s": float(np.mean([f[1] for f in fair_detected])) if fair_detected else nan,
+            "fair_delay_windows": float(np.mean([f[2] for f in fair_detected])) if fair_detected else nan,
+            **coverage_metrics(group),
+        })
+    return rows

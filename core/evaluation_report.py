@@ -1,0 +1,583 @@
+"""Evaluation outputs: summary.md tables, plots and the self-contained report.html.
+
+``write_outputs`` writes metrics.csv, metrics.parquet, summary.md, plots/*.png and
+report.html into the output folder, each atomically. Pure move out of
+core/evaluation.py (issue 15).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+import re
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
+from loopwatch.evaluation_metrics import (
+    ConfusionMatrix,
+    confusion_matrix,
+    expected_calibration_error,
+    mann_whitney_auc,
+    poisson_upper_bound,
+    reliability_table,
+    roc_curve,
+)
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "x"
+
+
+class PooledUpperBound:
+    """A summary cell: the 95 % Poisson upper bound of a false-alarm rate with the seeds
+    pooled (their events summed over their summed exposure), and that exposure."""
+
+    def __init__(self, events: str):
+        self.events = events
+
+    def __call__(self, part: Any) -> str:
+        k, h = int(part[self.events].sum()), float(part["exposure_h"].sum())
+        if not h > 0:
+            return "n/a"
+        return f"{_fmt(k / h)}, <= {_fmt(poisson_upper_bound(k, h))} ({k} in {_fmt(h)} h)"
+
+
+SUMMARY_HEALTHY = (
+    ("confirmation", "alarm confirmation (s of n scored windows)"),
+    ("n_flights", "healthy flights"), ("exposure_h", "exposure (scored healthy h)"),
+    (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
+    (("scored_fraction_min", "plateau_scored_fraction_min"),
+     "coverage, worst flight (scored % of flight / of plateau time)"),
+    ("exceedance_far_per_h", "exceedances (before confirmation): false alarms / flight h"),
+    (PooledUpperBound("exceedance_false_alarms"), "exceedances: seeds pooled, 95 % upper bound (events in exposure)"),
+    ("far_per_h", "false alarms / flight h"),
+    (PooledUpperBound("false_alarms"), "false alarms: seeds pooled, 95 % upper bound (events in exposure)"),
+    ("arl0_flights", "ARL0 (flights)"),
+    ("fair_threshold", "fair threshold (score)"), ("fair_far_per_h", "fair-threshold false alarms / h"),
+    (PooledUpperBound("fair_false_alarms"), "fair threshold: seeds pooled, 95 % upper bound (events in exposure)"),
+    ("calibration_cpu_s_per_h", "calibration CPU s / ground-test h"),
+    ("monitoring_cpu_s_per_h", "monitoring CPU s / flight h"),
+    ("signatures_cpu_s", "signature learning CPU s (per job)"),
+)
+SUMMARY_FAULT = (
+    ("exceedance_detection_rate", "exceedances (before confirmation): detection rate"),
+    ("exceedance_delay_s", "exceedances (before confirmation): delay (s)"),
+    ("detection_rate", "detection rate"), ("delay_s", "delay (s)"), ("delay_windows", "delay (windows)"),
+    ("auc", "ROC AUC"), ("fair_detection_rate", "detection rate @ fair threshold"),
+    ("fair_delay_s", "delay @ fair threshold (s)"), ("isolation_top", "largest local score at 1st alarm"),
+    ("isolation_match", "isolation match (expected: see spec)"),
+    ("isolation", "isolated fault type at 1st alarm (signatures)"),
+    ("isolation_confidence", "isolation confidence"),
+    ("isolation_correct", "isolation correct (fraction of detected)"),
+    ("isolation_majority", "isolated fault type, majority of alarms after onset"),
+    ("isolation_majority_correct", "majority isolation correct"),
+    (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
+)
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "inf" if x == np.inf else ("-inf" if x == -np.inf else "n/a")
+    a = abs(x)
+    if a != 0 and (a >= 1e4 or a < 1e-3):
+        return f"{x:.3g}"
+    return f"{x:.3f}" if a < 10 else f"{x:.1f}"
+
+
+def aggregate_cell(values: Sequence[Any]) -> str:
+    """mean ± std (sample std, over seeds) of the finite numbers; 'inf' if any is inf; mode for text."""
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not vals:
+        return "n/a"
+    if isinstance(vals[0], str):
+        vals = [v for v in vals if v and v != "n/a"]
+        return max(sorted(set(vals)), key=vals.count) if vals else "n/a"
+    arr = np.asarray(vals, float)
+    if np.isinf(arr).any():
+        return "inf" if (arr == np.inf).all() else f"{_fmt(float(np.mean(arr[np.isfinite(arr)]))) if np.isfinite(arr).any() else ''} (some inf)".strip()
+    if arr.size == 1:
+        return _fmt(float(arr[0]))
+    return f"{_fmt(float(arr.mean()))} ± {_fmt(float(arr.std(ddof=1)))}"
+
+
+def aggregate_percent(values: Sequence[Any]) -> str:
+    """A fraction's mean ± std over seeds, in percent ("82 %", "82 ± 3 %"); n/a when none is finite."""
+    arr = np.asarray([v for v in values if v is not None], float)
+    arr = arr[np.isfinite(arr)] * 100.0
+    if arr.size == 0:
+        return "n/a"
+    if arr.size == 1:
+        return f"{arr[0]:.0f} %"
+    std = float(arr.std(ddof=1))
+    return f"{arr.mean():.0f} ± {std:.0f} %" if std >= 1 or std == 0 else f"{arr.mean():.0f} ± {std:.1f} %"
+
+
+def _summary_cell(part: Any, col: Any) -> str:
+    """One metric's cell: ``aggregate_cell`` of a column, of several fractions joined by
+    " / ", or a callable's text of the config's rows (``PooledUpperBound``)."""
+    if callable(col):
+        return col(part)
+    if isinstance(col, tuple):
+        return " / ".join(aggregate_percent(part[c].tolist()) for c in col)
+    return aggregate_cell(part[col].tolist())
+
+
+def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """One table per (scenario, fault, severity): rows = metrics, columns = configs."""
+    tables = []
+    ok = frame[frame["error"] == ""]
+    keys = frame[["scenario", "fault", "severity"]].drop_duplicates()
+    keys = keys.assign(_n=keys["fault"] != "none").sort_values(["scenario", "_n", "fault", "severity"])
+    for _, k in keys.iterrows():
+        sel = ok[(ok["scenario"] == k["scenario"]) & (ok["fault"] == k["fault"]) & (ok["severity"] == k["severity"])]
+        allsel = frame[(frame["scenario"] == k["scenario"]) & (frame["fault"] == k["fault"])
+                       & (frame["severity"] == k["severity"])]
+        spec = SUMMARY_HEALTHY if k["fault"] == "none" else SUMMARY_FAULT
+        rows = []
+        for col, label in spec:
+            cells = []
+            for c in config_order:
+                part = sel[sel["config"] == c]
+                if part.empty:
+                    cells.append("failed" if not allsel[allsel["config"] == c].empty else "")
+                else:
+                    cells.append(_summary_cell(part, col))
+            rows.append((label, cells))
+        nseeds = {c: int(sel[sel["config"] == c]["seed"].nunique()) for c in config_order}
+        title = ("healthy stretches" if k["fault"] == "none"
+                 else f"{k['fault']} (severity {k['severity']:g}, signal {allsel['signal'].iloc[0] or 'n/a'})")
+        tables.append({"scenario": k["scenario"], "title": title, "rows": rows, "seeds": nseeds})
+    return tables
+
+
+#: File stem of the generic baseline pipeline (specs/configs/baseline.toml): when a config of
+#: that stem is evaluated, the report says whether each other config beats it.
+BASELINE_CONFIG = "baseline"
+
+BASELINE_INTRO = ("Against the generic baseline: mean ROC AUC of the window score over the scenario's fault "
+                  "types (the severities of a type averaged first), mean over the seeds both configs completed; "
+                  "a config beats the baseline when its mean is above the baseline's; 'seeds above': in how many "
+                  "of those seeds its own mean is above the baseline's.")
+
+
+def baseline_config(config_order: Sequence[str]) -> str | None:
+    """The first config whose file stem is ``BASELINE_CONFIG`` (names are stems, or paths when stems clash)."""
+    return next((c for c in config_order if Path(c).stem == BASELINE_CONFIG), None)
+
+
+def baseline_comparison(frame: Any, config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """Per scenario with faulty flights: every other config's mean AUC next to the baseline's.
+
+    Mean AUC of a job = the mean over its fault types of the AUC (a type's severities
+    averaged first, so each type weighs the same); compared on the seeds where both the
+    config and the baseline have one. Empty without a baseline config.
+    """
+    base = baseline_config(config_order)
+    if base is None:
+        return []
+    nan = float("nan")
+    ok = frame[(frame["error"] == "") & (frame["fault"] != "none")]
+    out = []
+    for sc in dict.fromkeys(frame["scenario"]):
+        part = ok[ok["scenario"] == sc]
+        if part.empty:
+            continue
+        per_seed: dict[str, dict[int, float]] = {}
+        for c in config_order:
+            by_type = part[part["config"] == c].groupby(["seed", "fault"])["auc"].mean()
+            per_seed[c] = {int(k): float(v) for k, v in by_type.groupby(level="seed").mean().dropna().items()}
+        rows = []
+        for c in config_order:
+            if c == base:
+                continue
+            seeds = sorted(set(per_seed[c]) & set(per_seed[base]))
+            mine = float(np.mean([per_seed[c][k] for k in seeds])) if seeds else nan
+            theirs = float(np.mean([per_seed[base][k] for k in seeds])) if seeds else nan
+            rows.append({"config": c, "auc": mine, "baseline_auc": theirs, "seeds": len(seeds),
+                         "seeds_above": sum(per_seed[c][k] > per_seed[base][k] for k in seeds),
+                         "beats": (mine > theirs) if seeds else None})
+        out.append({"scenario": sc, "baseline": base, "rows": rows})
+    return out
+
+
+def _auc_text(x: float) -> str:
+    """An AUC to 4 decimals (two means that agree to 3 still say which is above)."""
+    return f"{x:.4f}" if np.isfinite(x) else "n/a"
+
+
+def _baseline_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the baseline comparison as text cells."""
+    header = ["scenario", "config", "mean AUC", "baseline's mean AUC", "beats the baseline", "seeds above"]
+    rows = []
+    for t in comparison:
+        for r in t["rows"]:
+            verdict = "n/a" if r["beats"] is None else ("yes" if r["beats"] else "no")
+            rows.append([t["scenario"], r["config"], _auc_text(r["auc"]), _auc_text(r["baseline_auc"]), verdict,
+                         f"{r['seeds_above']}/{r['seeds']}"])
+    return header, rows
+
+
+def isolation_tables(jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str]) -> list[dict[str, Any]]:
+    """Per config: the confusion matrices of its faulty flights over every scenario x seed
+    whose job had an isolator (first alarm, majority, every alarm window after onset), the
+    reliability tables of the top-ranked confidences (first alarms, alarm windows), the
+    flights without an isolator, and the jobs' isolation notes."""
+    out = []
+    for c in config_order:
+        true, pred, pred_maj, without, notes = [], [], [], 0, []
+        conf_first, ok_first, true_w, pred_w, conf_w = [], [], [], [], []
+        for j in jobs:
+            if j["config"] != c or j["error"]:
+                continue
+            notes.append(f"{j['scenario']} seed {j['seed']}: {j.get('isolation') or 'n/a'}")
+            for t in j["traces"]:
+                if not t.faulty:
+                    continue
+                if t.isolation is None:
+                    without += 1
+                    continue
+                true.append(t.fault)
+                pred.append(t.isolation)
+                pred_maj.append(t.isolation_majority or "")
+                if t.isolation:
+                    conf_first.append(t.isolation_confidence)
+                    ok_first.append(t.isolation == t.fault)
+                windows = list(getattr(t, "isolation_windows", []) or [])
+                true_w += [t.fault] * len(windows)
+                pred_w += windows
+                conf_w += list(getattr(t, "isolation_windows_p", []) or [])
+        out.append({"config": c, "matrix": confusion_matrix(true, pred) if true else None,
+                    "majority": confusion_matrix(true, pred_maj) if true else None,
+                    "windows": confusion_matrix(true_w, pred_w) if true_w else None,
+                    "reliability_first": reliability_table(conf_first, ok_first),
+                    "reliability_windows": reliability_table(conf_w, [a == b for a, b in zip(true_w, pred_w)]),
+                    "without": without, "notes": notes})
+    return out
+
+
+_ISOLATION_CAPTIONS = {"matrix": "At the first alarm after onset", "majority": "Majority over the alarms after onset",
+                       "windows": "Over every alarm window after onset"}
+
+
+def _isolation_lines(t: Mapping[str, Any], which: str = "matrix") -> tuple[list[str], list[list[str]], str]:
+    """(header, rows, caption) of one config's confusion matrix ("matrix": first alarm,
+    "majority": majority over the alarms after onset, "windows": every such alarm window),
+    as text cells."""
+    m: ConfusionMatrix = t[which]
+    header = ["true / isolated"] + list(m.columns) + ["recall"]
+    recall = m.recall()
+    rows = [[r] + [str(int(v)) for v in m.counts[i]] + [_fmt(recall[r])] for i, r in enumerate(m.rows)]
+    n = int(m.counts.sum())
+    unit = "alarm window(s)" if which == "windows" else "faulty flight(s)"
+    caption = (f"{_ISOLATION_CAPTIONS[which]}: {n} {unit}, {m.isolated} isolated"
+               f"{'' if which == 'windows' else ' (detected)'}: accuracy {_fmt(m.accuracy)} "
+               f"({m.correct}/{m.isolated}), balanced accuracy {_fmt(m.balanced_accuracy)}, "
+               f"answered unknown {_fmt(m.unknown_fraction)}")
+    if t["without"]:
+        caption += f"; {t['without']} flight(s) of jobs without signatures not counted"
+    return header, rows, caption
+
+
+def _reliability_lines(t: Mapping[str, Any], which: str) -> tuple[list[str], list[list[str]], str]:
+    """(header, rows, caption) of a reliability table ("first" alarms or alarm "windows")."""
+    table = t[f"reliability_{which}"]
+    header = ["confidence bin", "answers", "mean confidence", "observed accuracy"]
+    rows = [[f"{'[' if i == 0 else '('}{b['lo']:g}, {b['hi']:g}]", str(b["n"]), _fmt(b["confidence"]),
+             _fmt(b["accuracy"])] for i, b in enumerate(table)]
+    caption = (f"Reliability of the top-ranked confidence, {'first alarms' if which == 'first' else 'alarm windows'}"
+               f" after onset (\"unknown\" answers count as wrong): expected calibration error "
+               f"{_fmt(expected_calibration_error(table))}")
+    return header, rows, caption
+
+
+ISOLATION_INTRO = ("Fault isolation: the fault type the job's isolator ranks first at the first alarm after "
+                   "each onset, at the majority of its alarm windows, and at every alarm window after the onset, "
+                   "against the true type; counts summed over scenarios x seeds. Accuracy and balanced accuracy "
+                   "(mean per-type recall) over detected flights; \"unknown\" = no learnt type fits (a wrong "
+                   "answer for a learnt type). Signatures per job (--signatures auto: learnt on the same scenario "
+                   f"simulated with seed + {SIGNATURE_SEED_OFFSET} and + {2 * SIGNATURE_SEED_OFFSET}, other engines "
+                   "calibrated on their own ground tests):")
+
+
+def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
+                     target_far: float, command_line: str, executor: str, elapsed: float) -> str:
+    lines = ["# loopwatch evaluation", "",
+             f"`{command_line}`", "",
+             f"{len(jobs)} job(s) on {executor} in {elapsed:.1f} s. Cells: mean ± sample std over seeds "
+             f"(n/a: undefined, e.g. nothing detected). Fair threshold: the healthy-window score quantile "
+             f"giving {target_far:g} false alarm(s) per flight hour. Definitions: specs/evaluation.md.", ""]
+    comparison = baseline_comparison(frame, config_order)
+    if comparison:
+        header, rows = _baseline_lines(comparison)
+        lines += [f"## Against the generic baseline ({comparison[0]['baseline']})", "", BASELINE_INTRO, "",
+                  "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
+    scenario = None
+    for t in summary_tables(frame, config_order):
+        if t["scenario"] != scenario:
+            scenario = t["scenario"]
+            lines += [f"## {scenario}", ""]
+        lines += [f"### {t['title']}", "",
+                  "| metric | " + " | ".join(f"{c} ({t['seeds'][c]} seed(s))" for c in config_order) + " |",
+                  "|---|" + "---|" * len(config_order)]
+        lines += [f"| {label} | " + " | ".join(cells) + " |" for label, cells in t["rows"]]
+        lines.append("")
+    lines += ["## Fault isolation", "", ISOLATION_INTRO, ""]
+    for t in isolation_tables(jobs, config_order):
+        lines += [f"### {t['config']}", ""]
+        lines += [f"- {n}" for n in t["notes"]] + [""]
+        if t["matrix"] is None:
+            lines += ["no isolated flight (no signatures or no faulty flight)", ""]
+            continue
+        for which in ("matrix", "majority", "windows", "first", "reliability"):
+            if which in ("first", "reliability"):
+                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
+            elif t[which] is None:
+                continue
+            else:
+                header, rows, caption = _isolation_lines(t, which)
+            lines += [caption, "", "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+            lines += ["| " + " | ".join(r) + " |" for r in rows]
+            lines.append("")
+    failed = [j for j in jobs if j["error"]]
+    lines += ["## Failed jobs", ""]
+    if failed:
+        lines += ["| config | scenario | seed | error |", "|---|---|---|---|"]
+        lines += [f"| {j['config']} | {j['scenario']} | {j['seed']} | {str(j['error']).replace('|', '/')} |"
+                  for j in failed]
+    else:
+        lines.append("none")
+    lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- plots
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    _plt().close(fig)
+    return buf.getvalue()
+
+
+def _label_of(fault: str, severity: float) -> str:
+    return f"{fault} {severity:g}"
+
+
+def roc_plot(jobs: Sequence[Mapping[str, Any]], config: str) -> bytes:
+    """ROC curves of one config: one per (scenario, fault, severity), windows pooled over seeds."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 5))
+    pools: dict[tuple[str, str, float], list[list[np.ndarray]]] = {}
+    for j in jobs:
+        if j["config"] != config or j["error"]:
+            continue
+        healthy = np.concatenate([t.score[t.healthy_mask()] for t in j["traces"]] or [np.empty(0)])
+        for t in j["traces"]:
+            if t.faulty:
+                p = pools.setdefault((j["scenario"], t.fault, t.severity), [[], []])
+                p[0].append(healthy)
+                p[1].append(t.score[t.faulty_mask()])
+    for (sc, fault, sev), (negs, poss) in sorted(pools.items()):
+        neg, pos = np.concatenate(negs), np.concatenate(poss)
+        if neg.size and pos.size:
+            fpr, tpr = roc_curve(neg, pos)
+            ax.plot(fpr, tpr, lw=1.2, label=f"{sc}: {_label_of(fault, sev)} (AUC {mann_whitney_auc(neg, pos):.2f})")
+    ax.plot([0, 1], [0, 1], ":", color="0.6")
+    ax.set_xlabel("false positive rate (healthy windows)")
+    ax.set_ylabel("true positive rate (windows after onset)")
+    ax.set_title(f"ROC of the score, config {config}")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.01)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, loc="lower right")
+    fig.tight_layout()
+    return _png(fig)
+
+
+def delay_plot(frame: Any, config_order: Sequence[str]) -> bytes:
+    """Mean detection delay (own alarm rule) against severity; a colour per config, a marker per fault."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    faulty = frame[(frame["fault"] != "none") & (frame["error"] == "")]
+    faults = sorted(faulty["fault"].unique())
+    markers = "osD^v<>pP*Xh"
+    for ci, c in enumerate(config_order):
+        part = faulty[faulty["config"] == c]
+        for fi, f in enumerate(faults):
+            g = part[part["fault"] == f].groupby("severity")["delay_s"].mean().dropna()
+            if not g.empty:
+                ax.plot(g.index, g.values, marker=markers[fi % len(markers)], color=f"C{ci % 10}", ls="-", lw=0.8,
+                        label=f"{c}: {f}")
+    ax.set_xlabel("severity")
+    ax.set_ylabel("mean detection delay after onset (s)")
+    ax.set_title("Detection delay vs severity (undetected faults not shown)")
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    return _png(fig)
+
+
+def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequence[str]) -> bytes | None:
+    """Example control chart for one fault type: the first such flight (lowest seed), one panel per config."""
+    plt = _plt()
+    picks = []
+    for c in config_order:
+        for j in jobs:
+            if j["config"] == c and not j["error"]:
+                t = next((t for t in j["traces"] if t.fault == fault), None)
+                if t is not None:
+                    picks.append((c, j, t))
+                    break
+    if not picks:
+        return None
+    fig, axes = plt.subplots(len(picks), 1, figsize=(9, 2.6 * len(picks)), squeeze=False, sharex=True)
+    for ax, (c, j, t) in zip(axes[:, 0], picks):
+        ok = ~t.skipped & np.isfinite(t.score)
+        ax.plot(t.t_end[ok], t.score[ok], ".", ms=2, color="C0", label="score")
+        ax.plot(t.t_end[ok], t.threshold[ok], "-", color="C3", lw=0.8, label="own threshold")
+        fair = next((r["fair_threshold"] for r in j["rows"] if r["fault"] == "none"), float("nan"))
+        if np.isfinite(fair):
+            ax.axhline(fair, color="C2", ls="--", lw=0.8, label="fair threshold")
+        unconfirmed = t.exceedances & ~t.alarm
+        if unconfirmed.any():
+            ax.plot(t.t_end[unconfirmed], t.score[unconfirmed], "+", color="C1", ms=3,
+                    label="exceedance, not confirmed")
+        if t.alarm.any():
+            ax.plot(t.t_end[t.alarm], t.score[t.alarm], "x", color="C3", ms=3, label="alarm")
+        if t.onset is not None:
+            ax.axvline(t.onset, color="k", ls=":", lw=1, label="onset")
+        if ok.any() and np.nanmin(t.score[ok]) > 0:
+            ax.set_yscale("log")
+        ax.set_title(f"{c}: {j['scenario']} seed {j['seed']}, {t.name} ({_label_of(t.fault, t.severity)})", fontsize=9)
+        ax.set_ylabel("Q_FR x Z^2")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="upper left")
+    axes[-1, 0].set_xlabel("window end time (s)")
+    fig.tight_layout()
+    return _png(fig)
+
+
+# ---------------------------------------------------------------------- writing
+
+
+def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
+                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str,
+                 isolation: Sequence[Mapping[str, Any]] = (),
+                 comparison: Sequence[Mapping[str, Any]] = ()) -> str:
+    esc = html.escape
+    parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
+             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #bbb;padding:3px 8px;"
+             "font-size:13px}th{background:#eee}td:first-child{text-align:left}td{text-align:right}"
+             "img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}code{background:#f4f4f4}</style></head><body>",
+             "<h1>loopwatch evaluation</h1>", head]
+    scenario = None
+    for t in summary_tables_:
+        if t["scenario"] != scenario:
+            scenario = t["scenario"]
+            parts.append(f"<h2>{esc(scenario)}</h2>")
+        parts.append(f"<h3>{esc(t['title'])}</h3><table><tr><th>metric</th>"
+                     + "".join(f"<th>{esc(c)} ({t['seeds'][c]} seed(s))</th>" for c in config_order) + "</tr>")
+        for label, cells in t["rows"]:
+            parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{esc(x)}</td>" for x in cells) + "</tr>")
+        parts.append("</table>")
+    if comparison:
+        header, rows = _baseline_lines(comparison)
+        parts.append(f"<h2>Against the generic baseline ({esc(comparison[0]['baseline'])})</h2>"
+                     f"<p>{esc(BASELINE_INTRO)}</p><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header)
+                     + "</tr>")
+        parts += ["<tr>" + "".join(f"<td>{esc(x)}</td>" for x in r) + "</tr>" for r in rows]
+        parts.append("</table>")
+    parts.append(f"<h2>Fault isolation</h2><p>{esc(ISOLATION_INTRO)}</p>")
+    for t in isolation:
+        parts.append(f"<h3>{esc(t['config'])}</h3><ul>" + "".join(f"<li>{esc(n)}</li>" for n in t["notes"]) + "</ul>")
+        if t["matrix"] is None:
+            parts.append("<p>no isolated flight (no signatures or no faulty flight)</p>")
+            continue
+        for which in ("matrix", "majority", "windows", "first", "reliability"):
+            if which in ("first", "reliability"):
+                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
+            elif t[which] is None:
+                continue
+            else:
+                header, rows, caption = _isolation_lines(t, which)
+            parts.append(f"<p>{esc(caption)}</p><table class='confusion'><tr>"
+                         + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
+            for r in rows:
+                parts.append(f"<tr><td>{esc(r[0])}</td>" + "".join(f"<td>{esc(x)}</td>" for x in r[1:]) + "</tr>")
+            parts.append("</table>")
+    failed = [j for j in jobs if j["error"]]
+    parts.append("<h2>Failed jobs</h2>")
+    if failed:
+        parts.append("<table><tr><th>config</th><th>scenario</th><th>seed</th><th>error</th></tr>")
+        parts += [f"<tr><td>{esc(j['config'])}</td><td>{esc(j['scenario'])}</td><td>{j['seed']}</td>"
+                  f"<td style='text-align:left'>{esc(str(j['error']))}</td></tr>" for j in failed]
+        parts.append("</table>")
+    else:
+        parts.append("<p>none</p>")
+    parts.append("<h2>Plots</h2>")
+    for name, png in images:
+        data = base64.b64encode(png).decode("ascii")
+        parts.append(f"<h3>{esc(name)}</h3><img alt='{esc(name)}' src='data:image/png;base64,{data}'>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], specs: Sequence[JobSpec],
+                  target_far: float, command_line: str, executor: str, elapsed: float) -> dict[str, Path]:
+    from loopwatch.artifact import atomic_write_bytes
+
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    buf = io.BytesIO()
+    frame.to_csv(buf, index=False, lineterminator="\n")
+    files["metrics_csv"] = out / "metrics.csv"
+    atomic_write_bytes(files["metrics_csv"], buf.getvalue())
+    buf = io.BytesIO()
+    frame.to_parquet(buf, index=False)
+    files["metrics_parquet"] = out / "metrics.parquet"
+    atomic_write_bytes(files["metrics_parquet"], buf.getvalue())
+
+    config_order = list(dict.fromkeys(s.config for s in specs))
+    md = summary_markdown(frame, jobs, config_order, target_far, command_line, executor, elapsed)
+    files["summary"] = out / "summary.md"
+    atomic_write_bytes(files["summary"], md.encode("utf-8"))
+
+    images: list[tuple[str, bytes]] = []
+    for c in config_order:
+        images.append((f"roc-{_safe(c)}.png", roc_plot(jobs, c)))
+    images.append(("delay-vs-severity.png", delay_plot(frame, config_order)))
+    faults = sorted({t.fault for j in jobs for t in j["traces"] if t.faulty})
+    for f in faults:
+        png = chart_plot(jobs, f, config_order)
+        if png is not None:
+            images.append((f"chart-{_safe(f)}.png", png))
+    for name, png in images:
+        files[name] = out / "plots" / name
+        atomic_write_bytes(files[name], png)
+    head = (f"<p><code>{html.escape(command_line)}</code></p><p>{len(jobs)} job(s) on {html.escape(executor)} "
+            f"in {elapsed:.1f} s. Cells: mean ± sample std over seeds. Fair threshold: the healthy-window "
+            f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
+            f"specs/evaluation.md.</p>")
+    page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
+                        isolation_tables(jobs, config_order), baseline_comparison(frame, config_order))
+    files["report"] = out / "report.html"
+    atomic_write_bytes(files["report"], page.encode("utf-8"))
+    return files

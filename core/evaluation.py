@@ -33,7 +33,6 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
     DEFAULT_ISOLATOR,
-    FAULT_SIGNALS,
     SIGNATURE_LEARNING_SEEDS,
     SIGNATURE_SEED_OFFSET,
     SIGNATURE_SPAN_S,
@@ -60,7 +59,6 @@ from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.e
 from loopwatch.evaluation_metrics import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
     DEFAULT_TARGET_FAR,
     FAR_BOUND_LEVEL,
-    ISOLATION_EXPECTED,
     NOT_DETECTED,
     RELIABILITY_EDGES,
     ConfusionMatrix,
@@ -129,6 +127,21 @@ METRIC_COLUMNS = KEY_COLUMNS + (
 #: Columns that are timings, excluded when comparing runs for identity.
 TIMING_COLUMNS = ("calibration_cpu_s", "calibration_cpu_s_per_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h",
                   "signatures_cpu_s")
+
+
+#: The simulator's fault metadata, still importable from here (``__getattr__``).
+_SIMULATOR_METADATA = ("FAULT_SIGNALS", "ISOLATION_EXPECTED")
+
+
+def __getattr__(name: str) -> Any:
+    """``FAULT_SIGNALS`` and ``ISOLATION_EXPECTED``: the simulator plugin's fault metadata
+    (plugins/simulator/metadata.py), imported on first use so that importing the core
+    does not import the plugin."""
+    if name in _SIMULATOR_METADATA:
+        from loopwatch.plugins.simulator import metadata
+
+        return getattr(metadata, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # ====================================================================== the grid

@@ -21,17 +21,6 @@ from loopwatch.errors import ConfigError, LoopwatchError
 from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, trace_from_records
 from loopwatch.paths import resolve_config_path
 
-#: The simulator's truth ``signal`` per fault type (specs/simulator.md, "Faults"), used
-#: when a recorded scenario's truth names a fault type but no signal.
-FAULT_SIGNALS: dict[str, str] = {
-    "position-error": "position", "command-error": "command", "both-error": "both",
-    "leakage": "leakage", "gain-loss": "gain", "damping": "damping", "stiffness": "stiffness",
-    "lvdt-bias": "lvdt", "lvdt-drift": "lvdt", "lvdt-noise": "lvdt", "stuck": "position",
-    # vsv-b's own (specs/simulator.md, "vsv-b")
-    "friction": "friction", "command-bias": "command", "command-gain": "command",
-    "servo-valve-null-bias": "servo-valve",
-}
-
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
 #: seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
 #: each seed draws its own jack, calibrated on its own ground test), never on the
@@ -65,7 +54,16 @@ def is_recorded(scenario: Mapping[str, Any]) -> bool:
 
 
 def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved."""
+    """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved.
+
+    A truth naming a fault type but no signal gets the simulator's signal of that type
+    (``FAULT_SIGNALS``, the simulator plugin's metadata: plugins/simulator/metadata.py).
+    The core imports it lazily from the plugin, as ``ConfusionMatrix`` reads the gaussian
+    isolator's ``UNKNOWN``: no hook or stage protocol declares fault metadata yet, and
+    this was the cleanest honest option within issue 15 (a follow-up would declare it).
+    """
+    from loopwatch.plugins.simulator.metadata import FAULT_SIGNALS
+
     source = str(scenario.get("scenario", {}).get("source", "<scenario>"))
     recs = scenario.get("recordings")
     if not isinstance(recs, list) or not recs:

@@ -22,24 +22,6 @@ DEFAULT_TARGET_FAR = 0.1
 #: One-sided confidence level of the upper bound given with every false-alarm rate.
 FAR_BOUND_LEVEL = 0.95
 
-#: Fault isolation hint: the local scores z~_j expected to be the largest at the first
-#: alarm, per truth signal (specs/evaluation.md). Sensor errors on the output (position,
-#: LVDT) break the model's prediction of y: loss ratio. A command acquisition error and
-#: the physical jack faults change the transfer u -> y: the spectral energy of the
-#: command input DMD.
-ISOLATION_EXPECTED: dict[str, tuple[str, ...]] = {
-    "position": ("loss_ratio",),
-    "lvdt": ("loss_ratio",),
-    "command": ("spectral_energy[DMD]",),
-    "both": ("loss_ratio", "spectral_energy[DMD]"),
-    "leakage": ("spectral_energy[DMD]",),
-    "gain": ("spectral_energy[DMD]",),
-    "damping": ("spectral_energy[DMD]",),
-    "stiffness": ("spectral_energy[DMD]",),
-    "friction": ("spectral_energy[DMD]",),
-    "servo-valve": ("spectral_energy[DMD]",),
-}
-
 #: Confidence bins of the reliability table (top-ranked confidence vs observed accuracy).
 RELIABILITY_EDGES = (0.0, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0)
 #: Column of the confusion matrix counting faulty flights with no alarm after the onset.
@@ -168,7 +150,14 @@ def isolation_hint(local_names: Sequence[str], local: np.ndarray) -> str:
 
 
 def isolation_expected(signal: str | None) -> tuple[str, ...] | None:
-    """The local scores ISOLATION_EXPECTED maps the truth signal to; None when unknown."""
+    """The local scores ISOLATION_EXPECTED maps the truth signal to; None when unknown.
+
+    ``ISOLATION_EXPECTED`` is the simulator plugin's metadata (plugins/simulator/metadata.py),
+    imported lazily: no hook or stage protocol declares fault metadata yet (issue 15 moved
+    it out of the core; declaring it is the follow-up).
+    """
+    from loopwatch.plugins.simulator.metadata import ISOLATION_EXPECTED
+
     if not signal:
         return None
     return ISOLATION_EXPECTED.get(str(signal))

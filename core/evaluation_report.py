@@ -282,6 +282,17 @@ def _isolation_lines(t: Mapping[str, Any], which: str = "matrix") -> tuple[list[
     return header, rows, caption
 
 
+def _isolation_tables(t: dict[str, Any]):
+    """(header, rows, caption) of each isolation table of one config, in report order: the
+    confusion matrices (first alarm, majority, every alarm window, where present), then the
+    reliability tables (first alarm, alarm windows); summary.md and report.html render them."""
+    for which in ("matrix", "majority", "windows"):
+        if t[which] is not None:
+            yield _isolation_lines(t, which)
+    yield _reliability_lines(t, "first")
+    yield _reliability_lines(t, "windows")
+
+
 def _reliability_lines(t: Mapping[str, Any], which: str) -> tuple[list[str], list[list[str]], str]:
     """(header, rows, caption) of a reliability table ("first" alarms or alarm "windows")."""
     table = t[f"reliability_{which}"]
@@ -333,13 +344,7 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
         if t["matrix"] is None:
             lines += ["no isolated flight (no signatures or no faulty flight)", ""]
             continue
-        for which in ("matrix", "majority", "windows", "first", "reliability"):
-            if which in ("first", "reliability"):
-                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
-            elif t[which] is None:
-                continue
-            else:
-                header, rows, caption = _isolation_lines(t, which)
+        for header, rows, caption in _isolation_tables(t):
             lines += [caption, "", "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
             lines += ["| " + " | ".join(r) + " |" for r in rows]
             lines.append("")
@@ -511,13 +516,7 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
         if t["matrix"] is None:
             parts.append("<p>no isolated flight (no signatures or no faulty flight)</p>")
             continue
-        for which in ("matrix", "majority", "windows", "first", "reliability"):
-            if which in ("first", "reliability"):
-                header, rows, caption = _reliability_lines(t, "first" if which == "first" else "windows")
-            elif t[which] is None:
-                continue
-            else:
-                header, rows, caption = _isolation_lines(t, which)
+        for header, rows, caption in _isolation_tables(t):
             parts.append(f"<p>{esc(caption)}</p><table class='confusion'><tr>"
                          + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
             for r in rows:

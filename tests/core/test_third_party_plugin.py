@@ -165,3 +165,19 @@ def test_plugin_gets_the_indicator_contract_suite_for_free(tmp_path):
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-2000:]
     last = run.stdout.strip().splitlines()[-1]
     assert " passed" in last and "failed" not in last, last
+
+
+def test_the_example_package_runs_its_own_contract_tests_outside_the_repository(tmp_path):
+    """Issue 15: a plugin package checks itself with loopwatch.testing, from its own test
+    file, with no file of this repository's tests folder (a copy of the package, its
+    module installed as pip would, pytest run from the copy)."""
+    site = _fake_install(tmp_path / "site")
+    package = tmp_path / "loopwatch-example-indicator"
+    package.mkdir()
+    for name in ("pyproject.toml", "test_example_indicator.py"):
+        shutil.copy(EXAMPLE / name, package / name)
+    done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "test_example_indicator.py"],
+                          cwd=package, env=_env(site), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "2 passed" in done.stdout
+    assert f"rootdir: {package}" in done.stdout  # no conftest of this repository took part

@@ -20,9 +20,9 @@ from scipy.optimize import minimize_scalar
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
+from loopwatch.plugins.isolators.signatures import UNKNOWN, checked_learning_set
 
 #: The answer when an alarm matches no learnt fault type (a reserved label).
-UNKNOWN = "unknown"
 FEATURES = ("direction", "direction+log-norm")
 #: Temperature search range of the held-out calibration (log-uniform bounds).
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
@@ -172,7 +172,7 @@ class GaussianDiscriminant(StageBase):
     def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str],
             regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "GaussianDiscriminant":
         self.check_params()
-        x, names, lab, reg, grp = _checked_learning_set(local, names, labels, regimes, groups)
+        x, names, lab, reg, grp = checked_learning_set(local, names, labels, regimes, groups)
         feats = self._features(x)
         types = tuple(sorted(set(lab.tolist())))
         if self.components == "auto":
@@ -370,32 +370,6 @@ def _held_out_temperature(logits_true: list[np.ndarray], logits_all: list[np.nda
     res = minimize_scalar(lambda log_t: _brier(logits_true, logits_all, unknown, math.exp(log_t)),
                           bounds=(lo, hi), method="bounded")
     return math.exp(res.x)
-
-
-def _checked_learning_set(local, names, labels, regimes, groups):
-    x = np.asarray(local, dtype=float)
-    names = tuple(str(n) for n in names)
-    lab = np.array([str(v) for v in labels], dtype=str)
-    if x.ndim != 2 or x.shape[1] != len(names):
-        raise DataError(f"isolator: local scores must have shape (n, {len(names)}) for {len(names)} names, "
-                        f"got {x.shape}")
-    if len(lab) != x.shape[0]:
-        raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(lab)} labels")
-    if x.shape[0] == 0:
-        raise EstimationError("isolator: no labelled local-score vector to learn from")
-    if UNKNOWN in set(lab.tolist()):
-        raise DataError(f"isolator: {UNKNOWN!r} is the answer for no learnt fault type, not a fault type label")
-    bad = np.argwhere(~np.isfinite(x))
-    if bad.size:
-        i, j = bad[0]
-        raise DataError(f"isolator: local score local[{names[j]}] of learning row {i} is not finite ({x[i, j]})")
-    out = []
-    for what, v in (("regimes", regimes), ("groups", groups)):
-        arr = np.full(x.shape[0], "", dtype=object) if v is None else np.array([str(s) for s in v], dtype=object)
-        if len(arr) != x.shape[0]:
-            raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(arr)} {what}")
-        out.append(arr.astype(str))
-    return x, names, lab, out[0], out[1]
 
 
 def _checked_window(local: np.ndarray, names: Sequence[str]) -> np.ndarray:

@@ -22,6 +22,41 @@ def _unit_rows(x: np.ndarray, floor: float) -> np.ndarray:
     return x / np.maximum(norm, floor)
 
 
+#: The answer of an isolator when no learnt fault type fits (never a learnt label).
+UNKNOWN = "unknown"
+
+
+def checked_learning_set(local, names, labels, regimes=None, groups=None):
+    """An isolator's learning set, checked: (x (n, m) floats, names, labels, regimes, groups as
+    str arrays, "" where not given); a DataError naming what is wrong (shape, lengths, a
+    non-finite local score by its column and row, the reserved label UNKNOWN),
+    EstimationError for no row. Shared by every isolator's ``fit``."""
+    x = np.asarray(local, dtype=float)
+    names = tuple(str(n) for n in names)
+    lab = np.array([str(v) for v in labels], dtype=str)
+    if x.ndim != 2 or x.shape[1] != len(names):
+        raise DataError(f"isolator: local scores must have shape (n, {len(names)}) for {len(names)} names, "
+                        f"got {x.shape}")
+    if len(lab) != x.shape[0]:
+        raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(lab)} labels")
+    if x.shape[0] == 0:
+        raise EstimationError("isolator: no labelled local-score vector to learn from")
+    if UNKNOWN in set(lab.tolist()):
+        raise DataError(f"isolator: {UNKNOWN!r} is the answer for no learnt fault type, not a fault type label")
+    bad = np.argwhere(~np.isfinite(x))
+    if bad.size:
+        i, j = bad[0]
+        raise DataError(f"isolator: local score local[{names[j]}] of learning row {i} is not finite ({x[i, j]})")
+    out = []
+    for what, v in (("regimes", regimes), ("groups", groups)):
+        arr = np.full(x.shape[0], "", dtype=object) if v is None else np.array([str(s) for s in v], dtype=object)
+        if len(arr) != x.shape[0]:
+            raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(arr)} {what}")
+        out.append(arr.astype(str))
+    return x, names, lab, out[0], out[1]
+
+
+
 class NearestSignature(StageBase):
     """Rank fault types by the cosine similarity of the local scores to learnt signatures.
 
@@ -65,25 +100,9 @@ class NearestSignature(StageBase):
             regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "NearestSignature":
         """``regimes`` and ``groups`` are accepted and not used: one direction per type."""
         self.check_params()
-        x = np.asarray(local, dtype=float)
-        names = tuple(str(n) for n in names)
-        labels = [str(v) for v in labels]
-        if x.ndim != 2 or x.shape[1] != len(names):
-            raise DataError(f"isolator: local scores must have shape (n, {len(names)}) for {len(names)} names, "
-                            f"got {x.shape}")
-        if len(labels) != x.shape[0]:
-            raise DataError(f"isolator: {x.shape[0]} local-score rows but {len(labels)} labels")
-        if x.shape[0] == 0:
-            raise EstimationError("isolator: no labelled local-score vector to learn from")
-        bad = np.argwhere(~np.isfinite(x))
-        if bad.size:
-            i, j = bad[0]
-            raise DataError(f"isolator: local score local[{names[j]}] of learning row {i} is not finite ({x[i, j]})")
-        if len(regimes if regimes is not None else labels) != len(labels) or \
-                len(groups if groups is not None else labels) != len(labels):
-            raise DataError(f"isolator: {len(labels)} labels but regimes or groups of another length")
+        x, names, lab, _, _ = checked_learning_set(local, names, labels, regimes, groups)
+        labels = lab.tolist()
         types = sorted(set(labels))
-        lab = np.array(labels)
         unit = _unit_rows(x, self.min_norm)
         sig = np.vstack([unit[lab == t].mean(axis=0) for t in types])
         self.signatures_ = _unit_rows(sig, self.min_norm)

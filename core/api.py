@@ -324,7 +324,7 @@ class FittedPipeline:
         ``folder`` (created), as ``loopwatch monitor --plot`` writes them. Returns the paths."""
         import pandas as pd
 
-        from loopwatch.plots import plot_control_chart
+        from loopwatch.plots import control_chart_path, plot_control_chart
 
         if not isinstance(records, pd.DataFrame):
             raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
@@ -338,7 +338,7 @@ class FittedPipeline:
         if out.exists() and not out.is_dir():
             raise DataError(f"folder: {out} is a file, not a folder")
         out.mkdir(parents=True, exist_ok=True)
-        return [plot_control_chart(records, name, out / f"control-chart-{name}.png")
+        return [plot_control_chart(records, name, control_chart_path(out, name))
                 for name in dict.fromkeys(records["recording"])]
 
     def coverage(self, recordings: Any, records: Any = None, names: str | Sequence[str] | None = None) -> Any:

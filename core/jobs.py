@@ -202,7 +202,9 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     state = checkpoint if checkpoint is not None else resume
     if plot_dir:
         check_output_dir("--plot", plot_dir, outputs + ([("--checkpoint", state)] if state else []))
-        outputs += [("--plot", Path(plot_dir) / f"control-chart-{n}.png") for n in names]
+        from loopwatch.plots import control_chart_path
+
+        outputs += [("--plot", control_chart_path(plot_dir, n)) for n in names]
     # The state file is read (--resume) and rewritten (--checkpoint, by default the same
     # file): an input of nothing else, an output of nothing else.
     check_outputs(inputs, outputs + ([("--checkpoint" if checkpoint else "--resume", state)] if state else []))
@@ -294,10 +296,10 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         if out is not None:
             print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
     if plot_dir:
-        from loopwatch.plots import plot_control_chart
+        from loopwatch.plots import control_chart_path, plot_control_chart
 
         for rec in recs:
-            chart = Path(plot_dir) / f"control-chart-{rec.name}.png"
+            chart = control_chart_path(plot_dir, rec.name)
             with _writing("--plot", chart):
                 p = plot_control_chart(frame, rec.name, chart)
             if not quiet:
@@ -353,10 +355,10 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
         if out is not None:
             print(f"records -> {out}; coverage -> {coverage_table_path(out)}")
     if chart is not None:
-        from loopwatch.plots import plot_control_chart
+        from loopwatch.plots import control_chart_path, plot_control_chart
 
         for scan in scans:
-            path = Path(plot_dir) / f"control-chart-{scan.name}.png"
+            path = control_chart_path(plot_dir, scan.name)
             with _writing("--plot", path):
                 p = plot_control_chart(chart.frame(scan.name), scan.name, path)
             if not quiet:

@@ -55,6 +55,12 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
     return _save(plt, fig, path)
 
 
+def control_chart_path(folder: str | Path, recording: str) -> Path:
+    """Where a recording's control chart goes: ``<folder>/control-chart-<recording>.png``
+    (``loopwatch monitor --plot`` and ``FittedPipeline.plot`` alike)."""
+    return Path(folder) / f"control-chart-{recording}.png"
+
+
 def plot_control_chart(frame: Any, recording: str, path: str | Path) -> Path:
     """Score (Q_FR x Z^2) against threshold over time, regimes shaded, alarms (and unconfirmed exceedances) marked."""
     plt = _plt()

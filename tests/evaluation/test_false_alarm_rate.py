@@ -17,11 +17,11 @@ its bound (specs/evaluations/paper-summary.md).
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from scipy import stats
 
 import loopwatch as lw
+from loopwatch.evaluation import alarm_episodes
 
 REQUIRED_PER_H = 0.1  # issue 14, the fleet requirement the bundled alpha is derived from
 
@@ -32,12 +32,6 @@ SCENARIO = {
         {"name": "flight", "kind": "flight", "engine": "E2", "count": 4},
     ],
 }
-
-
-def episodes(flags: np.ndarray) -> int:
-    """Maximal runs of True."""
-    flags = np.asarray(flags, dtype=bool)
-    return int(flags[:1].sum() + np.sum(flags[1:] & ~flags[:-1]))
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +45,8 @@ def test_paper_confirmed_false_alarms_lie_in_the_poisson_band_of_the_requirement
     scored = healthy_records[~healthy_records["skipped"]]
     hours = len(scored) * 1.0 / 3600.0  # hop 1 s: one scored window per second
     assert hours > 1.2, f"exposure {hours:.2f} h is too short for the check"
-    confirmed = sum(episodes(g["alarm"].to_numpy()) for _, g in scored.groupby("recording"))
-    exceeded = sum(episodes(g["exceedance"].to_numpy()) for _, g in scored.groupby("recording"))
+    confirmed = sum(alarm_episodes(g["alarm"].to_numpy()) for _, g in scored.groupby("recording"))
+    exceeded = sum(alarm_episodes(g["exceedance"].to_numpy()) for _, g in scored.groupby("recording"))
     allowed = int(stats.poisson.ppf(0.99, REQUIRED_PER_H * hours))
     assert confirmed <= allowed, (f"{confirmed} confirmed false-alarm episodes in {hours:.2f} healthy hours: "
                                   f"above the 99 % Poisson quantile ({allowed}) of {REQUIRED_PER_H} / h")

@@ -8,7 +8,16 @@
 runs every check of the stage's kind (``contract_checks(kind)``: the checks of
 ``checks_common.py`` and of ``checks_<kind>.py``) on synthetic data and raises
 ``ContractFailure`` listing the checks that failed, each with its message; it returns
-the names of the checks run. The repository's own suites (``tests/contracts/``) run
+the names of the checks run. Under pytest, one test per (stage, check), as
+scikit-learn's ``parametrize_with_checks``:
+
+    from loopwatch.testing import parametrize_with_checks, run_check
+
+    @parametrize_with_checks([MyIndicator, MyIndicator(weights={"DMD": 2.0})])
+    def test_contract(stage, check):
+        run_check(check, stage)
+
+The repository's own suites (``tests/contracts/``) run
 the same checks, one pytest test per (stage, check), through ``run_check``.
 
 What is checked: the protocol and its signatures (batched twins included), keyword
@@ -27,7 +36,7 @@ from typing import Any, Iterable
 
 from loopwatch.testing.runner import Check, Subject, contract_checks, subject_of
 
-__all__ = ["Check", "ContractFailure", "check_stage", "contract_checks", "run_check"]
+__all__ = ["Check", "ContractFailure", "check_stage", "contract_checks", "parametrize_with_checks", "run_check"]
 
 
 class ContractFailure(AssertionError):
@@ -90,3 +99,17 @@ def check_stage(stage: Any, kind: str | None = None, params: dict[str, Any] | No
     if failures:
         raise ContractFailure(f"{subject.info.kind} {subject.info.name!r}", failures)
     return ran
+
+
+def parametrize_with_checks(stages: Iterable[Any], kind: str | None = None, registry: Any = None) -> Any:
+    """A ``pytest.mark.parametrize`` over (stage, check): every contract check of each
+    stage (a class or an instance, as ``check_stage`` takes them), ids
+    ``<stage name>-<check>``; the test body is ``run_check(check, stage)``."""
+    import pytest
+
+    params = []
+    for stage in stages:
+        subject = subject_of(stage, kind, None, registry)
+        for check in contract_checks(subject.info.kind):
+            params.append(pytest.param(subject, check, id=f"{subject.info.name}-{check.name[len('check_'):]}"))
+    return pytest.mark.parametrize(("stage", "check"), params)

@@ -179,5 +179,8 @@ def test_the_example_package_runs_its_own_contract_tests_outside_the_repository(
     done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "test_example_indicator.py"],
                           cwd=package, env=_env(site), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "2 passed" in done.stdout
+    from loopwatch.testing import contract_checks
+
+    # the two check_stage tests and parametrize_with_checks' one test per (stage, check), two stages
+    assert f"{2 + 2 * len(contract_checks('indicator'))} passed" in done.stdout
     assert f"rootdir: {package}" in done.stdout  # no conftest of this repository took part

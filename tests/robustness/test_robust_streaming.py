@@ -193,3 +193,24 @@ def test_a_file_that_grows_between_the_passes_is_refused(demo, tmp_path):
     with pytest.raises(DataError, match="rows read, .* when the file was first read"):
         for _ in streaming.iter_slices(scan, demo.config.signals):
             pass
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda m, d: m.feed(d["time"], d["y"], d["x"]), r"^context: none given, but the calibration's signals have 2 context signal\(s\) \(ALT, T_AMB\)"),
+    (lambda m, d: m.feed(d["time"], d["y"], d["x"][:, :3], d["ctx"]), r"^x \(N1, N2, PS3, WFM, DMD\): shape \(50, 3\), expected \(50, 5\)"),
+    (lambda m, d: m.feed(d["time"], d["y"][:-1], d["x"], d["ctx"]), r"^y \(LVDT\): shape \(49,\), expected \(50,\)"),
+    (lambda m, d: m.feed(d["time"], d["y"], d["x"], d["ctx"], ["a"] * 50), r"^regime_signal \(N2\): not numeric"),
+    (lambda m, d: m.feed(3.0, d["y"], d["x"], d["ctx"]), r"^time: shape \(\), expected \(n,\)"),
+])
+def test_feeding_the_monitor_arrays_that_do_not_fit_names_the_argument(paper_calibration, call, message):
+    """Issue 15: feeding without context (or any argument of the wrong shape) was a raw numpy ValueError."""
+    from loopwatch.calibration import load_calibration
+    from loopwatch.monitor import Monitor
+    from loopwatch.registry import get_registry
+
+    cal = load_calibration(paper_calibration, get_registry(autoload=False))
+    rng = np.random.default_rng(0)
+    d = {"time": np.arange(50) / 20.0, "y": rng.standard_normal(50), "x": rng.standard_normal((50, 5)),
+         "ctx": rng.standard_normal((50, 2))}
+    with pytest.raises(DataError, match=message):
+        call(Monitor(cal, recording="r"), d)

@@ -132,16 +132,16 @@ class Monitor:
         only when the config has none), ``regime_signal`` (n,) or None: anything else is a
         DataError naming the argument and the shape the calibration's signals ask for."""
         sig = self.calibration.config.signals
-        time = _feed_array("time", time, None, ())
+        time = _feed_array("time", time, None, None)
         n = time.shape[0]
-        y = _feed_array("y", y, n, (), sig.output)
+        y = _feed_array("y", y, n, None, sig.output)
         x = _feed_array("x", x, n, sig.inputs)
         if context is None and sig.context:
             raise DataError(f"context: none given, but the calibration's signals have {len(sig.context)} context "
                             f"signal(s) ({', '.join(sig.context)}): pass an (n, {len(sig.context)}) array")
         context = np.empty((n, 0)) if context is None else _feed_array("context", context, n, sig.context)
         regime_signal = np.full(n, np.nan) if regime_signal is None else _feed_array("regime_signal", regime_signal,
-                                                                                     n, (), sig.regime)
+                                                                                     n, None, sig.regime)
         if n == 0:
             return []
         prev = self._time[-1:] if self._time.size else np.empty(0)
@@ -712,19 +712,22 @@ def _restore_stage_state(stage: Any, state: dict[str, Any]) -> Any:
     return stage
 
 
-def _feed_array(name: str, value: Any, n: int | None, columns: Sequence[str], label: str | None = None) -> np.ndarray:
-    """``Monitor.feed``'s argument ``name`` as floats: (n,) when ``columns`` is empty, else
+def _feed_array(name: str, value: Any, n: int | None, columns: Sequence[str] | None,
+                label: str | None = None) -> np.ndarray:
+    """``Monitor.feed``'s argument ``name`` as floats: (n,) when ``columns`` is None, else
     (n, len(columns)); a DataError naming the argument, what it holds and what was expected."""
-    want = f"({'n' if n is None else n},)" if not columns else f"({'n' if n is None else n}, {len(columns)})"
+    rows = "n" if n is None else n
+    want = f"({rows},)" if columns is None else f"({rows}, {len(columns)})"
     what = f" ({label})" if label else (f" ({', '.join(columns)})" if columns else "")
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise DataError(f"{name}{what}: not numeric ({exc}); expected a {want} array of numbers") from None
-    if not columns and arr.ndim == 2 and arr.shape[1] == 1:
+    if columns is None and arr.ndim == 2 and arr.shape[1] == 1:
         arr = arr[:, 0]
-    ndim = 1 if not columns else 2
-    if arr.ndim != ndim or (columns and arr.shape[1] != len(columns)) or (n is not None and arr.shape[0] != n):
+    ndim = 1 if columns is None else 2
+    wrong_width = columns is not None and arr.ndim == 2 and arr.shape[1] != len(columns)
+    if arr.ndim != ndim or wrong_width or (n is not None and arr.shape[0] != n):
         raise DataError(f"{name}{what}: shape {arr.shape}, expected {want}"
                         + ("" if n is None else " (one row per time sample)"))
     return arr

@@ -216,15 +216,10 @@ def test_feeding_the_monitor_arrays_that_do_not_fit_names_the_argument(paper_cal
         call(Monitor(cal, recording="r"), d)
 
 
-def test_a_config_without_context_signals_is_fed_without_context_or_with_zero_columns(paper_calibration):
-    """context None and context of shape (n, 0) are the same when the signals have no context."""
-    import dataclasses
-
-    from loopwatch.calibration import load_calibration
+def test_a_config_without_context_signals_is_fed_without_context_or_with_zero_columns():
+    """context None and context of shape (n, 0) are the same when the signals have no context;
+    a (n, 1) column is a vector where one is expected."""
     from loopwatch.monitor import _feed_array
-    from loopwatch.registry import get_registry
 
-    cal = load_calibration(paper_calibration, get_registry(autoload=False))
     assert _feed_array("context", np.empty((7, 0)), 7, ()).shape == (7, 0)
     assert _feed_array("y", np.ones((7, 1)), 7, None).shape == (7,)
-    assert dataclasses.is_dataclass(cal.config)

@@ -20,6 +20,7 @@ fault far better than a standardised e_j would.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Literal, Sequence
 
@@ -34,6 +35,15 @@ from loopwatch.types import Scores
 # Relative spread below which a calibration column counts as constant: its values then
 # carry only rounding noise (e.g. spectral_energy of an input absent from the model).
 _CONSTANT_RTOL = 1e-12
+
+
+@functools.lru_cache(maxsize=256)
+def _consistency_factor(q: float, dof: int) -> float:
+    """Croux & Haesbroeck's (1999) c(q, dof) = q / F_{dof+2}(F_dof^-1(q)): a trimmed
+    covariance keeping the fraction q of Gaussian vectors is c^-1 times the true one.
+    Cached: scipy.stats costs ~0.2 ms a call, and a fleet's leave-one-out fits ask for the
+    same (q, dof) hundreds of times."""
+    return float(q / stats.chi2.cdf(stats.chi2.ppf(q, dof), dof + 2))
 
 
 def _as_indicator_matrix(indicators: np.ndarray, names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -259,14 +269,19 @@ class CrossProjectionScorer(StageBase):
                 z2 = self._z2_rows(state, e)
                 n_t = max(h, int(round(p - (p - h) * t / self.outlier_iterations)))
                 order = np.argsort(z2, kind="stable")
-                inliers = np.zeros(p, dtype=bool)
-                inliers[order[:n_t]] = True
+                kept = np.zeros(p, dtype=bool)
+                kept[order[:n_t]] = True
+                if np.array_equal(kept, inliers):
+                    # The same rows as the last fit: _fit_subset is a deterministic function
+                    # of them, so its state is that fit's, bit for bit (a short series, e.g.
+                    # the leave-one-out fits of a 20-flight baseline, keeps every row for
+                    # the first iterations and has converged before the last).
+                    continue
+                inliers = kept
                 state = self._fit_subset(e[inliers], names)
             if self.consistency_correction:
                 # Croux & Haesbroeck (1999): E[trimmed Sigma] = c^-1 Sigma for Gaussian data.
-                q = h / p
-                dof = state["dof"]
-                c = q / stats.chi2.cdf(stats.chi2.ppf(q, dof), dof + 2)
+                c = _consistency_factor(h / p, int(state["dof"]))
                 state["whitening"] = state["whitening"] / math.sqrt(c)
                 state["sigma"] = state["sigma"] * math.sqrt(c)
 

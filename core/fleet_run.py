@@ -68,20 +68,31 @@ class FlightTask:
 
 
 _CALIBRATIONS: dict[tuple[str, str], Any] = {}  # per worker process: (path, sha256) -> calibration
+_REGISTRY: list[Any] = []  # per worker process: the one stage registry (a new one costs ~15 ms)
+
+
+def _worker_registry() -> Any:
+    """This worker process's stage registry, built on first use: the plugins a worker
+    sees do not change while it runs, and ``get_registry`` re-discovers them each call
+    (~15 ms, paid per engine by ``score_engine`` before)."""
+    if not _REGISTRY:
+        from loopwatch.registry import get_registry
+
+        _REGISTRY.append(get_registry())
+    return _REGISTRY[0]
 
 
 def _worker_calibration(path: str, digest: str) -> Any:
     from loopwatch.calibration import load_calibration
     from loopwatch.checkpoint import file_digest
     from loopwatch.errors import ArtifactError
-    from loopwatch.registry import get_registry
 
     key = (path, digest)
     if key not in _CALIBRATIONS:
         if file_digest(path) != digest:
             raise ArtifactError(f"{path}: changed since the fleet run started (SHA-256 differs)")
         _CALIBRATIONS.clear()  # one engine type at a time in practice; never an unbounded cache
-        _CALIBRATIONS[key] = load_calibration(path, get_registry())
+        _CALIBRATIONS[key] = load_calibration(path, _worker_registry())
     return _CALIBRATIONS[key]
 
 
@@ -114,12 +125,14 @@ def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = No
     stage = "calibration"
     try:
         with single_threaded_blas():
+            import pyarrow.parquet as pq
+
             from loopwatch.artifact import staged_write
             from loopwatch.coverage import plateau_spans, recording_coverage
             from loopwatch.cycles import flight_indicators
             from loopwatch.jobs import transition_summary
             from loopwatch.monitor import Monitor, check_recording
-            from loopwatch.streaming import records_piece
+            from loopwatch.streaming import records_table
 
             cal = _worker_calibration(task.calibration, task.digest)
             stage = "reading"
@@ -132,9 +145,9 @@ def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = No
             stage = "flight indicators"
             fi = flight_indicators(cal, rec, task.regime)
             stage = "writing records"
-            frame = records_piece(records, cal, {task.flight: rec.source})
+            # the table loopwatch monitor writes for these records, built without pandas
             buf = io.BytesIO()
-            frame.to_parquet(buf, index=False)
+            pq.write_table(records_table(records, cal, {task.flight: rec.source}), buf)
             staged = staged_write(task.records, buf.getvalue())
             if defer_commit is None:
                 staged.commit()
@@ -248,10 +261,9 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
     try:
         with single_threaded_blas():
             from loopwatch.cycles import score_series
-            from loopwatch.registry import get_registry
 
             cal = _worker_calibration(task.calibration, task.digest)
-            res = score_series(list(task.rows), cal, get_registry(), baseline=task.baseline, arl0=task.arl0,
+            res = score_series(list(task.rows), cal, _worker_registry(), baseline=task.baseline, arl0=task.arl0,
                                trend_chart=task.trend_chart, window=task.window)
         res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
         out.update(ok=True, scoring=res)

@@ -284,6 +284,60 @@ def records_piece(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     return frame
 
 
+def records_schema(columns: Sequence[str]) -> Any:
+    """The Arrow schema of a records table (``RecordsWriter``'s): string, bool and
+    float64 columns, with the pandas metadata ``pyarrow.Table.from_pandas`` gives a
+    records frame (so a reader gets the frame ``records_piece`` builds)."""
+    return _records_schema(tuple(columns))
+
+
+_SCHEMAS: dict[tuple[str, ...], Any] = {}
+
+
+def _records_schema(columns: tuple[str, ...]) -> Any:
+    import pandas as pd
+    import pyarrow as pa
+
+    if columns not in _SCHEMAS:
+        fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
+                           else pa.float64()) for c in columns]
+        empty = pd.DataFrame({c: pd.Series([], dtype="str" if c in _STRING_COLUMNS else bool if c in _BOOL_COLUMNS
+                                           else float) for c in columns})
+        if len(_SCHEMAS) > 64:  # one per configuration in practice
+            _SCHEMAS.clear()
+        _SCHEMAS[columns] = pa.Table.from_pandas(empty, schema=pa.schema(fields), preserve_index=False).schema
+    return _SCHEMAS[columns]
+
+
+def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str]) -> Any:
+    """``records_piece(records, calibration, sources)`` (no isolator) as the Arrow table
+    ``RecordsWriter`` writes, built from the record dicts column by column: no pandas frame
+    in between (for one flight's records, ~5x cheaper; a fleet worker writes a file per
+    flight). Same values: a missing key or None is null (NaN, once read into pandas), an
+    exceedance saved before confirmation is the alarm, strings stay strings."""
+    import pyarrow as pa
+
+    from loopwatch.monitor import record_columns
+
+    columns = (*record_columns(calibration), "source")
+    schema = _records_schema(columns)
+    arrays = []
+    for f in schema:
+        c = f.name
+        if c == "source":
+            values = [sources.get(r.get("recording"), "") for r in records]
+        elif c == "exceedance":
+            values = [r.get("alarm") if r.get(c) is None else r.get(c) for r in records]
+        else:
+            values = [r.get(c) for r in records]
+        if c in _BOOL_COLUMNS:
+            values = [bool(v) for v in values]
+        elif c not in _STRING_COLUMNS:
+            values = np.array([np.nan if v is None else v for v in values], dtype=float)
+        arrays.append(pa.array(values, type=f.type, from_pandas=True))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
 class RecordsWriter:
     """Append record tables to ``path`` (.csv or .parquet) through a temporary file in
     its folder (``.name.*.tmp``, as ``atomic_write_bytes``), renamed over it by

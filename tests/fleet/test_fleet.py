@@ -387,3 +387,17 @@ def test_every_flight_row_says_what_the_transition_test_did(reference_run, tmp_p
     leaking = [r.extra["transition_alarms"] for r in rows if r.flight.startswith("leak-")]
     assert len(healthy) == 2 and not any(r.extra["transition_alarms"] for r in healthy)
     assert leaking and all(lines and all(" (z -" in line for line in lines) for lines in leaking), leaking
+
+
+def test_each_flights_records_are_those_loopwatch_monitor_writes_for_its_file(tiny_fleet, reference_run, tmp_path):
+    # The worker builds its records table without pandas (streaming.records_table): the
+    # same columns, types and values as `loopwatch monitor` on the same files.
+    from loopwatch.cli import run_monitor
+
+    _, out = reference_run
+    files = sorted(tiny_fleet["flights"].glob("cycle-E2-*.parquet"))[:3]
+    run_monitor(str(tiny_fleet["calibration"]), [str(f) for f in files], str(tmp_path / "m.parquet"), quiet=True,
+                stream=True)
+    monitored = pd.read_parquet(tmp_path / "m.parquet")
+    fleet = pd.concat([pd.read_parquet(out / "records" / "engine=E2" / f.name) for f in files], ignore_index=True)
+    pd.testing.assert_frame_equal(fleet, monitored)

@@ -1,0 +1,76 @@
+"""streaming.records_table: the records table built from the record dicts, against the
+pandas path (records_piece, then pyarrow.Table.from_pandas with the writer's schema)."""
+
+from __future__ import annotations
+
+import math
+
+import pandas as pd
+import pyarrow as pa
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from loopwatch.streaming import records_piece, records_schema, records_table
+
+
+class _Regime:
+    def __init__(self, names):
+        self.indicator_names = names
+
+
+class _Calibration:
+    """What record_columns reads of a calibration: each regime's indicator names."""
+
+    def __init__(self):
+        self.regimes = {"cruise": _Regime(("loss_ratio", "spectral[u]")), "climb": _Regime(("loss_ratio", "noise"))}
+
+
+@pytest.fixture(scope="module")
+def calibration():
+    return _Calibration()
+
+
+def _pandas_path(records, cal, sources):
+    frame = records_piece(records, cal, sources)
+    return pa.Table.from_pandas(frame, schema=records_schema(frame.columns), preserve_index=False), frame
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+value = st.one_of(st.none(), finite, st.just(math.nan), st.integers(-5, 5).map(float))
+
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_the_table_equals_the_pandas_paths_with_missing_keys_none_and_nan(calibration, data):
+    from loopwatch.monitor import record_columns
+
+    cols = record_columns(calibration)
+    n = data.draw(st.integers(0, 6))
+    records = []
+    for i in range(n):
+        r = {"recording": data.draw(st.sampled_from(["a", "b"])), "t_start": float(i), "t_end": float(i + 1),
+             "regime": data.draw(st.sampled_from([None, "cruise"])), "skipped": data.draw(st.booleans()),
+             "skip_reason": data.draw(st.sampled_from([None, "gap: 3 samples"])), "alarm": data.draw(st.booleans()),
+             "exceedance": data.draw(st.sampled_from([None, True, False]))}
+        for c in cols:
+            if c not in r and data.draw(st.booleans()):  # a key left out is a missing value
+                r[c] = data.draw(value)
+        records.append(r)
+    sources = {"a": "/data/a.parquet"}
+    ref, frame = _pandas_path(records, calibration, sources)
+    table = records_table(records, calibration, sources)
+    # Values and Arrow types are the writer's exactly. The pandas metadata is not compared:
+    # through pandas it depends on the data (a string column of None only is "object").
+    assert table.schema.equals(ref.schema, check_metadata=False)
+    assert table.equals(ref)
+    if n:
+        pd.testing.assert_frame_equal(_plain(table.to_pandas()), _plain(frame))
+
+
+def _plain(frame: pd.DataFrame) -> pd.DataFrame:
+    """String columns as objects, a missing string None: how the two paths may differ in pandas."""
+    out = frame.copy()
+    for c in out.columns:
+        if out[c].dtype == object or isinstance(out[c].dtype, pd.StringDtype):
+            out[c] = pd.Series([None if not isinstance(v, str) else v for v in out[c]], dtype=object)
+    return out

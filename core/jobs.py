@@ -131,6 +131,28 @@ def write_table(frame: Any, path: str | Path) -> Path:
     return path
 
 
+def write_records(frame: Any, path: str | Path) -> Path:
+    """``write_table`` for a records frame: Parquet of ``streaming.records_schema`` (the
+    streamed writer's: the same rows give the same bytes on both paths), else as
+    ``write_table``."""
+    path = Path(path)
+    if not path.name.lower().endswith((".parquet", ".pq")):
+        return write_table(frame, path)
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from loopwatch.artifact import atomic_write_bytes
+    from loopwatch.streaming import records_schema
+
+    schema = records_schema(tuple(frame.columns))
+    buf = io.BytesIO()
+    pq.write_table(pa.Table.from_pandas(frame, schema=schema, preserve_index=False).cast(schema), buf)
+    atomic_write_bytes(path, buf.getvalue())
+    return path
+
+
 def coverage_table_path(records_path: str | Path) -> Path:
     """Where the coverage table goes: beside the records, same format
     (records.csv -> records.coverage.csv, records.parquet -> records.coverage.parquet)."""
@@ -328,7 +350,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
             frame[c] = [r[c] for r in isolated]
     if out is not None:
-        write_table(frame, out)
+        write_records(frame, out)
     coverage: dict[str, Any] = {}
     if out is not None or not quiet:
         from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage

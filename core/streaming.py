@@ -17,8 +17,9 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
    found when its chunk is read; the error names the file, column and row.
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
    over it when the run ends (removed if it fails). CSV: the bytes of writing the
-   whole table at once. Parquet: one row group per ``ROW_GROUP`` records; a table of
-   at most that many records is written as before, byte for byte.
+   whole table at once. Parquet: one row group per ``ROW_GROUP`` records, of the schema
+   ``records_schema`` (string, bool, float64 columns); the tables come straight from the
+   records (``records_table``) where no pandas frame is needed for anything else.
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
    per-recording summary and the control chart's few columns, built as records come.
 
@@ -364,49 +365,59 @@ class RecordsWriter:
         self._fh = os.fdopen(fd, "wb")
 
     def write(self, frame: Any) -> None:
+        """Append a records frame (``records_piece``)."""
         if not len(frame):
             return
         if not self.parquet:
             self._fh.write(frame.to_csv(index=False, lineterminator="\n", header=not self._written).encode())
             self._written = True
             return
-        self._pieces.append(frame)
-        self._held += len(frame)
+        import pyarrow as pa
+
+        self.write_table(pa.Table.from_pandas(frame, schema=self._schema(), preserve_index=False))
+
+    def write_table(self, table: Any) -> None:
+        """Append a records table (``records_table``, an Arrow table of the writer's
+        schema): Parquet only; a CSV output takes frames (``write``)."""
+        if not self.parquet:
+            self.write(table.to_pandas())
+            return
+        if not table.num_rows:
+            return
+        self._pieces.append(table.cast(self._schema()))
+        self._held += table.num_rows
         if self._held >= ROW_GROUP:
             self._flush_groups(final=False)
 
+    def _schema(self) -> Any:
+        """The Arrow schema of the output: ``records_schema`` of the empty table's columns."""
+        return records_schema(tuple(self._empty.columns))
+
     def _flush_groups(self, final: bool) -> None:
-        import pandas as pd
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        table = pd.concat(self._pieces, ignore_index=True)
+        table = pa.concat_tables(self._pieces)
         self._pieces, self._held = [], 0
         if self._writer is None:
-            fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
-                               else pa.float64()) for c in table.columns]
-            self._schema = pa.schema(fields)
-            first = pa.Table.from_pandas(table.iloc[:0], schema=self._schema, preserve_index=False)
-            self._schema = first.schema  # with the pandas metadata
-            self._writer = pq.ParquetWriter(self._fh, self._schema)
-        cut = len(table) if final else len(table) - len(table) % ROW_GROUP
+            self._writer = pq.ParquetWriter(self._fh, self._schema())
+        cut = table.num_rows if final else table.num_rows - table.num_rows % ROW_GROUP
         for a in range(0, cut, ROW_GROUP):
-            part = table.iloc[a:a + ROW_GROUP]
-            self._writer.write_table(pa.Table.from_pandas(part, schema=self._schema, preserve_index=False),
-                                     row_group_size=ROW_GROUP)
-        if cut < len(table):
-            self._pieces, self._held = [table.iloc[cut:]], len(table) - cut
+            self._writer.write_table(table.slice(a, ROW_GROUP), row_group_size=ROW_GROUP)
+        if cut < table.num_rows:
+            self._pieces, self._held = [table.slice(cut)], table.num_rows - cut
 
     def close(self) -> Path:
-        import pandas as pd
-
         try:
             if not self.parquet:
                 if not self._written:
                     self._fh.write(self._empty.to_csv(index=False, lineterminator="\n").encode())
-            elif self._writer is None:  # at most one row group: the whole table, as before
-                table = pd.concat(self._pieces, ignore_index=True) if self._pieces else self._empty
-                table.to_parquet(self._fh, index=False)
+            elif self._writer is None:  # at most one row group: the whole table at once
+                import pyarrow as pa
+                import pyarrow.parquet as pq
+
+                table = pa.concat_tables(self._pieces) if self._pieces else self._schema().empty_table()
+                pq.write_table(table, self._fh)
             else:
                 if self._pieces:
                     self._flush_groups(final=True)
@@ -607,9 +618,16 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
                     b = min(len(rec), a + step)
                     new = mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
                                    None if reg_sig is None else reg_sig[a:b])
-                    piece = records_piece(new, calibration, sources, isolator)
+                    # Parquet without signatures or a chart: the Arrow table straight from the
+                    # records (records_table, the same table); else through the pandas frame.
+                    piece = None
+                    if isolator is not None or run.chart is not None or (writer is not None and not writer.parquet):
+                        piece = records_piece(new, calibration, sources, isolator)
                     if writer is not None:
-                        writer.write(piece)
+                        if piece is None:
+                            writer.write_table(records_table(new, calibration, sources))
+                        else:
+                            writer.write(piece)
                     run.summary.add(new, None if isolator is None else piece["isolation"].tolist())
                     if run.chart is not None:
                         run.chart.add(piece)

@@ -48,9 +48,19 @@ DASK_HINT = "pip install 'loopwatch[dask]'"
 # Seconds allowed for the whole connection to a Dask scheduler: TCP connect, handshake
 # and the client's registration together (distributed's own default connect timeout is 30 s).
 DASK_CONNECT_TIMEOUT = 20.0
-# Dask configuration of the workers of ``--scheduler local`` (DaskExecutor): no
-# statistical profiler, whose samples only the dashboard (not started) would show.
-LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False}
+# Dask configuration of ``--scheduler local`` (DaskExecutor: its scheduler, client and
+# workers), for what only the dashboard (not started) or a diagnosis would read: no
+# statistical profiler (its samples; ~4 ms of CPU per ~25 ms flight); the event loops'
+# stall check every 1 s instead of 20 ms (it only logs) and the system monitor's CPU /
+# memory series every 5 s instead of 0.5 s. Idle, those two cost the client + scheduler
+# 5 % of a core and each worker 2.3 %, against 0.9 % and 0.3 % with these intervals
+# (10 s idle, 2 workers): a fleet run's 2 cores keep that for the flights. The workers'
+# memory limits are checked at Dask's default interval.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
 
 
 class ExecutorError(LoopwatchError):
@@ -236,12 +246,13 @@ class DaskExecutor:
             if self.address == "local":
                 import dask
 
-                with dask.config.set(LOCAL_CLUSTER_CONFIG):  # handed to the workers by their nannies
+                # the scheduler and client read it here, the workers from their nannies
+                with dask.config.set(LOCAL_CLUSTER_CONFIG):
                     self._cluster = distributed.LocalCluster(
                         n_workers=self.workers, threads_per_worker=1, processes=True,
                         dashboard_address=None, silence_logs=40,
                     )
-                self._client = distributed.Client(self._cluster)
+                    self._client = distributed.Client(self._cluster)
             else:
                 self._client = self._connect(distributed)
         except (OSError, TimeoutError) as exc:

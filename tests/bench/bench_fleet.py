@@ -1,6 +1,6 @@
 """Dask scaling of `loopwatch fleet`: N short simulated flights on a 2-worker LocalCluster.
 
-    OPENBLAS_NUM_THREADS=1 python tests/bench/bench_fleet.py [--flights 1000] [--out bench-fleet.json]
+    OPENBLAS_NUM_THREADS=1 python tests/bench/bench_fleet.py [--flights 1000] [--repeats 3] [--out bench-fleet.json]
 
 Targets (issue 16):
 - time: the 2-worker run takes at most 0.6x the time of the 1-worker run;
@@ -12,14 +12,16 @@ Targets (issue 16):
   100 % of the flights.
 
 Every figure is printed beside its baseline measured in the same run (the machine is
-shared: absolute times vary). The flights: ``--flights`` flights of the bundled fleet
+shared: absolute times vary, by 3x within minutes on the benchmark machine): each repeat
+runs the monitor, the 1-worker and the 2-worker fleet, in an order rotated from repeat to
+repeat, and the figures are the medians of the per-repeat ratios, with their range. The flights: ``--flights`` flights of the bundled fleet
 scenario's short cycle (specs/scenarios/fleet.toml, 20 per engine, healthy), simulated
 once into a temporary folder (not timed), the engine type calibrated once on its ground
 test with specs/configs/paper.toml. Cluster start-up and the workers' first import of
 loopwatch are excluded from the fleet times, as in bench_dask.py; the monitor baseline
-is warmed up on one flight likewise. The cluster's workers run without Dask's
-statistical profiler, as those of ``loopwatch fleet --scheduler local`` do
-(``--dask-profiler``: Dask's default, profiler on).
+is warmed up on one flight likewise. The cluster runs with the Dask configuration of
+``loopwatch fleet --scheduler local`` (``executors.LOCAL_CLUSTER_CONFIG``: no statistical
+profiler, slower diagnostic ticks; ``--dask-profiler``: Dask's defaults).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -103,7 +106,7 @@ def fleet(workers: int, flights: Path, cal: Path, out: Path, profiler: bool = Fa
     with dask.config.set(config):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                silence_logs=40)
-    client = Client(cluster)
+        client = Client(cluster)
     try:
         client.run(_warm)
         t0, c0 = time.perf_counter(), time.process_time()
@@ -125,49 +128,84 @@ def fleet(workers: int, flights: Path, cal: Path, out: Path, profiler: bool = Fa
             "phases": result.phases, "worker_rss_mb": list(rss.values())}
 
 
+def _order(repeat: int) -> list[str]:
+    """The runs of one repeat, rotated from repeat to repeat: a slow spell of the shared
+    machine then falls on a different run each time, not always on the same one."""
+    runs = ["monitor", "fleet-1", "fleet-2"]
+    k = repeat % len(runs)
+    return runs[k:] + runs[:k]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--flights", type=int, default=1000)
+    p.add_argument("--repeats", type=int, default=3,
+                   help="measure monitor, 1 worker and 2 workers this many times, in rotating order; "
+                        "the figures are the medians of the per-repeat ratios (default 3)")
     p.add_argument("--out", default=None)
     p.add_argument("--dask-profiler", action="store_true",
                    help="keep the Dask workers' statistical profiler on (Dask's default; loopwatch's "
                         "--scheduler local turns it off)")
     args = p.parse_args(argv)
+    repeats = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         t0 = time.perf_counter()
         ground, files = simulate(work, args.flights)
         cal = calibrate(ground, work / "type.lwcal")
-        print(f"simulated and calibrated {len(files)} flights in {time.perf_counter() - t0:.0f} s (not timed below)",
+        n = len(files)
+        print(f"simulated and calibrated {n} flights in {time.perf_counter() - t0:.0f} s (not timed below)",
               flush=True)
-        mon, mon_cpu = monitor_baseline(cal, files, work)
-        print(f"single-process monitor: {mon:.1f} s ({mon_cpu:.1f} CPU s), {len(files) / mon:.2f} flights/s", flush=True)
-        one = fleet(1, work / "flights", cal, work / "fleet-1", args.dask_profiler)
-        print(f"fleet, 1 worker: {one['seconds']:.1f} s {json.dumps({k: round(v, 1) for k, v in one['phases'].items()})}",
-              flush=True)
-        two = fleet(2, work / "flights", cal, work / "fleet-2", args.dask_profiler)
-        print(f"fleet, 2 workers: {two['seconds']:.1f} s {json.dumps({k: round(v, 1) for k, v in two['phases'].items()})}",
-              flush=True)
-    n = len(files)
-    ratio = two["seconds"] / one["seconds"]
-    per_core = (n / two["seconds"] / 2) / (n / mon)
-    flights_only = (n / two["phases"]["flights"] / 2) / (n / mon)
-    cpu_two = two["worker_cpu_s"] + two["client_cpu_s"]
-    cpu_ratio = mon_cpu / cpu_two
-    result = {"dask_profiler": args.dask_profiler, "flights": n, "monitor_seconds": mon, "monitor_cpu_s": mon_cpu, "cpu_efficiency_vs_monitor": cpu_ratio, "one_worker": one, "two_workers": two, "time_ratio": ratio,
+        for r in range(args.repeats):
+            got: dict = {}
+            for run in _order(r):
+                if run == "monitor":
+                    got["mon"], got["mon_cpu"] = monitor_baseline(cal, files, work)
+                    print(f"[{r + 1}] single-process monitor: {got['mon']:.1f} s ({got['mon_cpu']:.1f} CPU s), "
+                          f"{n / got['mon']:.2f} flights/s", flush=True)
+                else:
+                    w = int(run[-1])
+                    res = fleet(w, work / "flights", cal, work / f"fleet-{w}-{r}", args.dask_profiler)
+                    got[run] = res
+                    print(f"[{r + 1}] fleet, {w} worker(s): {res['seconds']:.1f} s "
+                          f"{json.dumps({k: round(v, 1) for k, v in res['phases'].items()})}", flush=True)
+            one, two, mon = got["fleet-1"], got["fleet-2"], got["mon"]
+            got["time_ratio"] = two["seconds"] / one["seconds"]
+            got["per_core"] = (n / two["seconds"] / 2) / (n / mon)
+            got["flights_only"] = (n / two["phases"]["flights"] / 2) / (n / mon)
+            got["cpu_ratio"] = got["mon_cpu"] / (two["worker_cpu_s"] + two["client_cpu_s"])
+            print(f"[{r + 1}] 2 vs 1 worker {got['time_ratio']:.2f}; per-core vs monitor {got['per_core']:.2f}x "
+                  f"(flight phase alone {got['flights_only']:.2f}x); monitor CPU / fleet CPU {got['cpu_ratio']:.2f}",
+                  flush=True)
+            repeats.append(got)
+
+    def med(key: str) -> float:
+        return float(statistics.median(g[key] for g in repeats))
+
+    ratio, per_core, flights_only, cpu_ratio = med("time_ratio"), med("per_core"), med("flights_only"), med("cpu_ratio")
+    last = repeats[-1]
+    one, two = last["fleet-1"], last["fleet-2"]
+    result = {"dask_profiler": args.dask_profiler, "flights": n, "repeats": len(repeats),
+              "per_repeat": [{k: g[k] for k in ("mon", "mon_cpu", "time_ratio", "per_core", "flights_only",
+                                                "cpu_ratio")} | {"one_worker_s": g["fleet-1"]["seconds"],
+                                                                 "two_workers_s": g["fleet-2"]["seconds"]}
+                             for g in repeats],
+              "one_worker": one, "two_workers": two, "time_ratio": ratio,
               "per_core_throughput_vs_monitor": per_core, "per_core_flight_phase_vs_monitor": flights_only,
+              "cpu_efficiency_vs_monitor": cpu_ratio,
               "targets": {"time_ratio": 0.6, "per_core_throughput_vs_monitor": 0.8}}
-    print(f"fleet, {n} flights: 2 workers {two['seconds']:.1f} s vs 1 worker {one['seconds']:.1f} s -> ratio "
-          f"{ratio:.2f} (target <= 0.6: {'met' if ratio <= 0.6 else 'NOT met'})")
-    print(f"per-core throughput, 2 workers: {n / two['seconds'] / 2:.2f} flights/s/core vs single-process monitor "
-          f"{n / mon:.2f} flights/s -> {per_core:.2f}x (target >= 0.8: {'met' if per_core >= 0.8 else 'NOT met'}); "
+    spread = lambda key: f"{min(g[key] for g in repeats):.2f}-{max(g[key] for g in repeats):.2f}"  # noqa: E731
+    print(f"fleet, {n} flights, median of {len(repeats)} repeats:")
+    print(f"  2 workers vs 1 worker: time ratio {ratio:.2f} (range {spread('time_ratio')}; target <= 0.6: "
+          f"{'met' if ratio <= 0.6 else 'NOT met'})")
+    print(f"  per-core throughput, 2 workers, vs single-process monitor: {per_core:.2f}x (range "
+          f"{spread('per_core')}; target >= 0.8: {'met' if per_core >= 0.8 else 'NOT met'}); "
           f"flight phase alone {flights_only:.2f}x")
-    print(f"CPU time, 2 workers: {two['worker_cpu_s']:.1f} s in the jobs + {two['client_cpu_s']:.1f} s in the client "
-          f"vs single-process monitor {mon_cpu:.1f} s -> the monitor's CPU time is {cpu_ratio:.2f}x the fleet's "
-          "(load-independent: what a flight costs, not what the machine gave)")
+    print(f"  CPU time: the monitor's is {cpu_ratio:.2f}x the 2-worker fleet's, jobs + client (range "
+          f"{spread('cpu_ratio')}; what a flight costs, not what the machine gave)")
     for label, run in (("1 worker", one), ("2 workers", two)):
         for i, r in enumerate(run["worker_rss_mb"]):
-            print(f"worker RSS, {label}, worker {i + 1}: " + ", ".join(f"{k} {v:.0f} MB" for k, v in r.items()))
+            print(f"  worker RSS, {label}, worker {i + 1}: " + ", ".join(f"{k} {v:.0f} MB" for k, v in r.items()))
     if args.out:
         Path(args.out).write_text(json.dumps(result, indent=1))
     return 0

@@ -231,22 +231,26 @@ def test_scheduler_without_distributed_says_how_to_install_it(monkeypatch, tmp_p
             pass
 
 
-def _worker_profiler_enabled() -> bool:
+def _worker_config() -> tuple:
     import dask
 
-    return bool(dask.config.get("distributed.worker.profile.enabled"))
+    return tuple(dask.config.get(k) for k in ("distributed.worker.profile.enabled", "distributed.admin.tick.interval",
+                                              "distributed.admin.system-monitor.interval"))
 
 
-def test_the_local_clusters_workers_run_without_the_statistical_profiler_and_the_callers_config_is_kept():
+def test_the_local_cluster_runs_without_the_statistical_profiler_and_slow_ticks_and_the_callers_config_is_kept():
     import dask
     import distributed  # noqa: F401  (registers its configuration defaults)
 
     from loopwatch.executors import DaskExecutor
 
-    before = dask.config.get("distributed.worker.profile.enabled")
+    before = _worker_config()
     with DaskExecutor("local", workers=1) as executor:
-        assert list(executor._client.run(_worker_profiler_enabled).values()) == [False]
-    assert dask.config.get("distributed.worker.profile.enabled") == before
+        assert list(executor._client.run(_worker_config).values()) == [(False, "1s", "5s")]
+        # the scheduler runs in this process: its periodic callbacks were made under it (ms)
+        callbacks = executor._cluster.scheduler.periodic_callbacks
+        assert (callbacks["tick"].callback_time, callbacks["monitor"].callback_time) == (1000, 5000)
+    assert _worker_config() == before
 
 
 def test_single_threaded_blas_restores_the_thread_count():

@@ -11,6 +11,10 @@ Targets (issue 16):
 - worker memory flat in the number of flights: each worker's RSS after 25 %, 50 % and
   100 % of the flights.
 
+Also printed, not a target: the per-core throughput against ``loopwatch monitor`` then
+``loopwatch cycles`` on the same flights, the two single-process commands whose outputs
+(window records; flight-cycle history and engine scores) one fleet run produces.
+
 Every figure is printed beside its baseline measured in the same run (the machine is
 shared: absolute times vary, by 3x within minutes on the benchmark machine): each repeat
 runs the monitor, the 1-worker and the 2-worker fleet, in an order rotated from repeat to
@@ -77,6 +81,19 @@ def monitor_baseline(cal: Path, files: list[Path], work: Path) -> float:
     return time.perf_counter() - t0, time.process_time() - c0
 
 
+def serial_baseline(cal: Path, files: list[Path], work: Path, tag: str) -> tuple[float, float]:
+    """What the fleet run replaces on one machine: ``loopwatch monitor`` on the flights
+    (the window records), then ``loopwatch cycles`` on them (the flight-cycle model, the
+    history, the engine scores); wall and CPU seconds of both."""
+    from loopwatch.cli import run_monitor
+    from loopwatch.cycles import run_cycles
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    run_monitor(str(cal), [str(f) for f in files], str(work / f"serial-{tag}.parquet"), quiet=True, stream=True)
+    run_cycles(str(cal), str(work / f"serial-{tag}.sqlite"), [str(f) for f in files], quiet=True)
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
 def _warm() -> None:
     # The modules a flight job and an engine-score job import on first use (scipy.stats
     # through loopwatch.cycles alone is ~1 s): "the workers' first import of loopwatch".
@@ -131,7 +148,7 @@ def fleet(workers: int, flights: Path, cal: Path, out: Path, profiler: bool = Fa
 def _order(repeat: int) -> list[str]:
     """The runs of one repeat, rotated from repeat to repeat: a slow spell of the shared
     machine then falls on a different run each time, not always on the same one."""
-    runs = ["monitor", "fleet-1", "fleet-2"]
+    runs = ["monitor", "fleet-1", "fleet-2", "serial"]
     k = repeat % len(runs)
     return runs[k:] + runs[:k]
 
@@ -159,7 +176,11 @@ def main(argv=None) -> int:
         for r in range(args.repeats):
             got: dict = {}
             for run in _order(r):
-                if run == "monitor":
+                if run == "serial":
+                    got["serial"], got["serial_cpu"] = serial_baseline(cal, files, work, str(r))
+                    print(f"[{r + 1}] single-process monitor + cycles: {got['serial']:.1f} s "
+                          f"({got['serial_cpu']:.1f} CPU s)", flush=True)
+                elif run == "monitor":
                     got["mon"], got["mon_cpu"] = monitor_baseline(cal, files, work)
                     print(f"[{r + 1}] single-process monitor: {got['mon']:.1f} s ({got['mon_cpu']:.1f} CPU s), "
                           f"{n / got['mon']:.2f} flights/s", flush=True)
@@ -174,8 +195,10 @@ def main(argv=None) -> int:
             got["per_core"] = (n / two["seconds"] / 2) / (n / mon)
             got["flights_only"] = (n / two["phases"]["flights"] / 2) / (n / mon)
             got["cpu_ratio"] = got["mon_cpu"] / (two["worker_cpu_s"] + two["client_cpu_s"])
+            got["per_core_serial"] = (n / two["seconds"] / 2) / (n / got["serial"])
             print(f"[{r + 1}] 2 vs 1 worker {got['time_ratio']:.2f}; per-core vs monitor {got['per_core']:.2f}x "
-                  f"(flight phase alone {got['flights_only']:.2f}x); monitor CPU / fleet CPU {got['cpu_ratio']:.2f}",
+                  f"(flight phase alone {got['flights_only']:.2f}x); monitor CPU / fleet CPU {got['cpu_ratio']:.2f}; "
+                  f"per-core vs monitor + cycles {got['per_core_serial']:.2f}x",
                   flush=True)
             repeats.append(got)
 
@@ -183,16 +206,17 @@ def main(argv=None) -> int:
         return float(statistics.median(g[key] for g in repeats))
 
     ratio, per_core, flights_only, cpu_ratio = med("time_ratio"), med("per_core"), med("flights_only"), med("cpu_ratio")
+    per_core_serial = med("per_core_serial")
     last = repeats[-1]
     one, two = last["fleet-1"], last["fleet-2"]
     result = {"dask_profiler": args.dask_profiler, "flights": n, "repeats": len(repeats),
               "per_repeat": [{k: g[k] for k in ("mon", "mon_cpu", "time_ratio", "per_core", "flights_only",
-                                                "cpu_ratio")} | {"one_worker_s": g["fleet-1"]["seconds"],
+                                                "cpu_ratio", "serial", "per_core_serial")} | {"one_worker_s": g["fleet-1"]["seconds"],
                                                                  "two_workers_s": g["fleet-2"]["seconds"]}
                              for g in repeats],
               "one_worker": one, "two_workers": two, "time_ratio": ratio,
               "per_core_throughput_vs_monitor": per_core, "per_core_flight_phase_vs_monitor": flights_only,
-              "cpu_efficiency_vs_monitor": cpu_ratio,
+              "cpu_efficiency_vs_monitor": cpu_ratio, "per_core_throughput_vs_monitor_and_cycles": per_core_serial,
               "targets": {"time_ratio": 0.6, "per_core_throughput_vs_monitor": 0.8}}
     spread = lambda key: f"{min(g[key] for g in repeats):.2f}-{max(g[key] for g in repeats):.2f}"  # noqa: E731
     print(f"fleet, {n} flights, median of {len(repeats)} repeats:")
@@ -201,6 +225,8 @@ def main(argv=None) -> int:
     print(f"  per-core throughput, 2 workers, vs single-process monitor: {per_core:.2f}x (range "
           f"{spread('per_core')}; target >= 0.8: {'met' if per_core >= 0.8 else 'NOT met'}); "
           f"flight phase alone {flights_only:.2f}x")
+    print(f"  per-core throughput, 2 workers, vs single-process monitor + cycles (the two commands the fleet run "
+          f"replaces): {per_core_serial:.2f}x (range {spread('per_core_serial')})")
     print(f"  CPU time: the monitor's is {cpu_ratio:.2f}x the 2-worker fleet's, jobs + client (range "
           f"{spread('cpu_ratio')}; what a flight costs, not what the machine gave)")
     for label, run in (("1 worker", one), ("2 workers", two)):

@@ -351,7 +351,8 @@ def score_series(
         if isolator is not None:
             ranking = None
             if alarm or trend_alarm:
-                by_name = dict(zip(names, (float(v) for v in s.local)))
+                by_name = dict(zip(names, (float(v) for v in (s.local if isolator.evidence == "local-scores"
+                                                              else r.indicators))))
                 ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
             base.update(isolation_columns(ranking))
         for k in table:
@@ -662,8 +663,29 @@ def _check_learnt_with(recorded: Any, path: str | Path, calibration: str | Path)
 def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str]) -> np.ndarray:
     """Local-score vectors (n, m) of records, by indicator name (NaN -> 0: a regime
     without that indicator column contributes nothing to the direction)."""
-    out = np.array([[float(r.get(f"local[{n}]", float("nan"))) for n in names] for r in records], float)
+    return isolation_vectors(records, names, "local-scores")
+
+
+#: What an isolator's vectors are (its ``evidence``, core/stages.py ``Isolator``): the
+#: local scores ``local[name]`` or the indicator values ``name`` of each record.
+EVIDENCE = ("local-scores", "indicators")
+
+
+def isolation_vectors(records: Sequence[Mapping[str, Any]], names: Sequence[str], evidence: str) -> np.ndarray:
+    """The (n, m) vectors an isolator of ``evidence`` reads from records, by indicator
+    name: the local scores (``local[name]``) or the indicator values (``name``). NaN or
+    absent -> 0: no change (an indicator missing in a window, e.g. the spectral energy
+    of an input constant there, says nothing; 0 is every indicator's healthy value
+    except the loss ratio's 1, which it only meets when the window has no model)."""
+    if evidence not in EVIDENCE:
+        raise DataError(f"isolator evidence: expected one of {', '.join(EVIDENCE)}, got {evidence!r}")
+    fmt = "local[{}]" if evidence == "local-scores" else "{}"
+    out = np.array([[_number(r.get(fmt.format(n))) for n in names] for r in records], float)
     return np.where(np.isfinite(out), out, 0.0).reshape(len(records), len(names))
+
+
+def _number(v: Any) -> float:
+    return float("nan") if v is None else float(v)
 
 
 #: Ranked fault types written with each alarm record: isolation_1 .. isolation_{RANKED}
@@ -689,7 +711,8 @@ def isolation_column_names() -> list[str]:
 
 def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict[str, Any]]:
     """Copies of monitoring records with the isolation columns (``isolation_columns``):
-    at alarm rows the isolator's ranking of that window's local scores at its regime,
+    at alarm rows the isolator's ranking of that window's vector (``isolation_vectors``
+    of its ``evidence``) at its regime,
     "" and NaN on the other rows."""
     out = []
     names = tuple(isolator.names_)
@@ -697,7 +720,8 @@ def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict
         r = dict(r)
         ranking = None
         if r.get("alarm"):
-            ranking = isolator.rank(alarm_local_scores([r], names)[0], regime=str(r.get("regime") or "") or None)
+            ranking = isolator.rank(isolation_vectors([r], names, isolator.evidence)[0],
+                                    regime=str(r.get("regime") or "") or None)
         r.update(isolation_columns(ranking))
         out.append(r)
     return out
@@ -756,32 +780,90 @@ class AlarmWindows:
     flights: list[str] = field(default_factory=list)
     regimes: list[str] = field(default_factory=list)
     groups: list[str] = field(default_factory=list)
+    #: The windows' indicator values (n, m), same names (``isolation_vectors``); None: not kept.
+    indicators: np.ndarray | None = None
+
+    def vectors(self, evidence: str) -> np.ndarray:
+        """The rows an isolator of ``evidence`` learns from (``isolation_vectors``)."""
+        if evidence not in EVIDENCE:
+            raise DataError(f"isolator evidence: expected one of {', '.join(EVIDENCE)}, got {evidence!r}")
+        if evidence == "local-scores":
+            return self.local
+        if self.indicators is None:
+            raise DataError("isolator evidence 'indicators': these alarm windows kept only their local scores")
+        return self.indicators
+
+    def first_alarms(self) -> "AlarmWindows":
+        """Each flight's first row (per group and flight; rows are in time order per
+        flight): the window an isolation at the first confirmed alarm answers on.
+
+        Why that window can be the better signature: with ``disjoint-windows``
+        confirmation the first alarm comes ~31 s after the first exceedance, so its
+        window still holds the fault's onset transient (loss ratio, excursion, spectral
+        energies up), while the plateau's later windows hold only the new steady state
+        (mostly the holding command's level): a flight's hundreds of steady windows would
+        outweigh its one onset window (specs/isolation.md, "First-alarm signatures")."""
+        seen: set[tuple[str, str]] = set()
+        keep = np.zeros(len(self.labels), bool)
+        for i, key in enumerate(zip(self.groups, self.flights)):
+            if key not in seen:
+                seen.add(key)
+                keep[i] = True
+        return self.subset(keep)
+
+    def subset(self, keep: np.ndarray) -> "AlarmWindows":
+        """The rows where ``keep`` (a boolean mask) is true."""
+        keep = np.asarray(keep, bool)
+        pick = lambda v: [x for x, k in zip(v, keep) if k]  # noqa: E731
+        return AlarmWindows(self.local[keep], self.names, pick(self.labels), pick(self.flights), pick(self.regimes),
+                            pick(self.groups), None if self.indicators is None else self.indicators[keep])
 
     @staticmethod
     def concatenate(parts: Sequence["AlarmWindows"]) -> "AlarmWindows":
-        """One set from several (the first part's names; a part's missing names read 0)."""
+        """One set from several (the first part's names; a part's missing names read 0;
+        indicators kept when every part has them)."""
         parts = [p for p in parts if p.labels]
         if not parts:
             return AlarmWindows(np.zeros((0, 0)), ())
         names = parts[0].names
-        local = np.vstack([p.local if p.names == names else
-                           np.column_stack([p.local[:, p.names.index(n)] if n in p.names else np.zeros(len(p.labels))
-                                            for n in names]) for p in parts])
-        return AlarmWindows(local, names, [v for p in parts for v in p.labels], [v for p in parts for v in p.flights],
-                            [v for p in parts for v in p.regimes], [v for p in parts for v in p.groups])
+
+        def stacked(arrays: Sequence[np.ndarray]) -> np.ndarray:
+            return np.vstack([a if p.names == names else
+                              np.column_stack([a[:, p.names.index(n)] if n in p.names else np.zeros(len(p.labels))
+                                               for n in names]) for a, p in zip(arrays, parts)])
+
+        indicators = None if any(p.indicators is None for p in parts) else stacked([p.indicators for p in parts])
+        return AlarmWindows(stacked([p.local for p in parts]), names, [v for p in parts for v in p.labels],
+                            [v for p in parts for v in p.flights], [v for p in parts for v in p.regimes],
+                            [v for p in parts for v in p.groups], indicators)
 
 
 def alarm_windows(records: Sequence[Mapping[str, Any]], calibration: Any, fault: str, onset: float,
                   group: str = "") -> AlarmWindows:
     """The alarm windows of one monitored faulty flight ending at or after ``onset``
-    (the earlier ones are false alarms, not the fault's signature), labelled ``fault``."""
+    (the earlier ones are false alarms, not the fault's signature), labelled ``fault``,
+    with their local scores and indicator values, in time order."""
     from loopwatch.monitor import _indicator_columns
 
     names = tuple(c for c in _indicator_columns(calibration) if not c.startswith("local["))
     rows = [r for r in records if r["alarm"] and r["t_end"] >= onset]
     return AlarmWindows(alarm_local_scores(rows, names), names, [str(fault)] * len(rows),
                         [str(r.get("recording", "")) for r in rows], [str(r.get("regime") or "") for r in rows],
-                        [str(group)] * len(rows))
+                        [str(group)] * len(rows), isolation_vectors(rows, names, "indicators"))
+
+
+#: Which of the labelled alarm windows an isolator learns from (its ``learn_on``).
+LEARN_ON = ("alarms", "first-alarm")
+
+
+def fit_isolator(isolator: Any, windows: AlarmWindows) -> Any:
+    """``isolator`` fitted on ``windows``: the rows its ``learn_on`` names (every alarm
+    window, or each flight's first: ``AlarmWindows.first_alarms``), the vectors its
+    ``evidence`` names (``AlarmWindows.vectors``), with their regimes and groups."""
+    if isolator.learn_on not in LEARN_ON:
+        raise DataError(f"isolator learn_on: expected one of {', '.join(LEARN_ON)}, got {isolator.learn_on!r}")
+    w = windows if isolator.learn_on == "alarms" else windows.first_alarms()
+    return isolator.fit(w.vectors(isolator.evidence), w.names, w.labels, w.regimes, w.groups)
 
 
 def collect_alarm_windows(calibration: Any, scenario: Mapping[str, Any], seed: int, registry: Any,
@@ -837,4 +919,4 @@ def learn_signatures(calibration: Any, scenario_path: str | Path, seed: int, reg
     w = collect_alarm_windows(calibration, read_scenario(scenario_path), seed, registry, span=span)
     if isolator is None:
         isolator = registry.create("isolator", {"use": "nearest-signature"}, "isolator")
-    return isolator.fit(w.local, w.names, w.labels, w.regimes, w.groups)
+    return fit_isolator(isolator, w)

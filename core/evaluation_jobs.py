@@ -231,7 +231,7 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
     A learning failure (e.g. no alarm after any onset) gives None and says why: isolation
     is then n/a, the detection metrics stand.
     """
-    from loopwatch.cycles import load_signatures
+    from loopwatch.cycles import fit_isolator, load_signatures
 
     choice = str(spec.signatures)
     if choice == "none":
@@ -257,7 +257,7 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
         if not windows.labels:
             raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
         iso = registry.create("isolator", isolator_table(spec.isolator), "--isolator")
-        iso.fit(windows.local, windows.names, windows.labels, windows.regimes, windows.groups)
+        fit_isolator(iso, windows)
     except LoopwatchError as exc:
         return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
     counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
@@ -271,12 +271,12 @@ def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolato
     the first-ranked types over all those alarm windows; the first alarm's ranking (top
     ``cycles.RANKED``); each of those windows' top type and confidence. ("", NaN, "", [],
     [], []) without an alarm."""
-    from loopwatch.cycles import RANKED, alarm_local_scores
+    from loopwatch.cycles import RANKED, isolation_vectors
 
     after = [r for r in records if r.get("alarm") and float(r["t_end"]) >= onset]
     if not after:
         return "", float("nan"), "", [], [], []
-    local = alarm_local_scores(after, tuple(isolator.names_))
+    local = isolation_vectors(after, tuple(isolator.names_), isolator.evidence)
     rankings = [isolator.rank(v, regime=str(r.get("regime") or "") or None) for v, r in zip(local, after)]
     tops = [str(rk[0][0]) for rk in rankings]
     first = [(str(k), float(p)) for k, p in rankings[0][:RANKED]]

@@ -322,10 +322,20 @@ class Isolator(Protocol):
     the answer "no learnt fault type fits", which an isolator may give. Every learnt
     attribute (``*_``) must be storable (arrays, numbers, strings, tuples, dicts):
     signature files save them generically (specs/isolation.md).
+
+    ``evidence`` says what a window's vector is, so what callers read from the records
+    (``cycles.isolation_vectors``): "local-scores", the ``local[name]`` columns (z~, eq.
+    8), or "indicators", the indicator columns ``name`` (e, each relative to its
+    engine's calibration by construction). ``fit`` and ``rank`` take that vector.
+    ``learn_on`` says which labelled alarm windows the learning set gives ``fit``
+    (``cycles.fit_isolator``): "alarms", every alarm window after each onset, or
+    "first-alarm", each learning flight's first one.
     """
 
     stage_kind: ClassVar[str]
     stage_name: ClassVar[str]
+    evidence: str
+    learn_on: str
 
     def fit(self, local: np.ndarray, names: Sequence[str], labels: Sequence[str],
             regimes: Sequence[str] | None = None, groups: Sequence[str] | None = None) -> "Isolator": ...

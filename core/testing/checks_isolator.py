@@ -126,3 +126,10 @@ def check_rank_refuses_another_number_of_local_scores(stage, learning):
 
 def check_rank_before_fit_is_refused(stage):
     cs.assert_refuses(lambda: stage.rank(np.ones(len(NAMES))), ("fit",), "rank before fit")
+
+
+def check_declares_the_evidence_it_reads_and_the_windows_it_learns_on(stage):
+    from loopwatch.cycles import EVIDENCE, LEARN_ON
+
+    assert getattr(stage, "evidence", None) in EVIDENCE, f"evidence {getattr(stage, 'evidence', None)!r}"
+    assert getattr(stage, "learn_on", None) in LEARN_ON, f"learn_on {getattr(stage, 'learn_on', None)!r}"

@@ -22,8 +22,18 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
 from loopwatch.plugins.isolators.signatures import UNKNOWN, checked_learning_set
 
-#: The answer when an alarm matches no learnt fault type (a reserved label).
 FEATURES = ("direction", "direction+log-norm")
+#: What a window's vector is (``evidence``): its local scores z~ (the ``local[...]``
+#: columns) or its indicator values e (the indicator columns; ``cycles.EVIDENCE``).
+EVIDENCE = ("local-scores", "indicators")
+#: Elementwise map of the evidence before the features (``transform``).
+TRANSFORMS = ("none", "asinh")
+#: Covariance of a type's windows about its centres (``covariance``).
+COVARIANCES = ("shared", "per-type-scale")
+#: How the "unknown" gate is learnt (``gate``).
+GATES = ("quantile", "leave-one-type-out")
+#: Which learning windows ``fit`` is given (``learn_on``; ``cycles.fit_isolator``).
+LEARN_ON = ("alarms", "first-alarm")
 #: Temperature search range of the held-out calibration (log-uniform bounds).
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
 #: Candidates of ``components = "auto"``.
@@ -74,6 +84,19 @@ class GaussianDiscriminant(StageBase):
     as severity only scales the local scores), or that direction and log |z~|
     ("direction+log-norm": the severity counts, learnt at the learning severities only).
 
+    Evidence (``evidence``): "local-scores" (default), the window's z~; or "indicators",
+    its indicator values e. Each indicator already compares the window with its engine's
+    own calibration (loss ratio ~1, spectral energy, excursion and level ~0 on a healthy
+    window: every one is a ratio to, or a difference from, the calibrated reference),
+    in the same physical units on every engine; z~ is that change after the engine's own
+    cross-projection and whitening (eqs. 7-8), learnt from a few ground-test windows, so
+    one fault's z~ changes sign and size from engine to engine (specs/isolation.md,
+    "Indicator evidence") while its e does not. ``transform = "asinh"`` maps each entry
+    x to asinh(x) = sign(x) log(|x| + sqrt(x^2 + 1)) first: linear near 0, a signed log
+    beyond 1, because a fault moves the indicators by 0.01 to 100 (a loss ratio of 30
+    and a spectral energy of 0.3 in the same window): a Gaussian on the raw values would
+    be ruled by the largest one alone.
+
     Fit, on labelled windows (rows of ``local``, fault type ``labels``, flight regime
     ``regimes``, learning replicate ``groups``):
     - means mu_{c,k}: per fault type c, ``components`` k-means centres of its windows'
@@ -90,7 +113,16 @@ class GaussianDiscriminant(StageBase):
       ``groups`` every group is scored by the model fitted on the others, so the gate
       sees another engine's spread, not the fit's own; in-sample otherwise. The
       "unknown" hypothesis has log-likelihood -d2*/2: it wins exactly when every type is
-      farther than the gate;
+      farther than the gate; or (``gate = "leave-one-type-out"``) the open-set gate
+      ``open_set_gate`` of held-out windows of learnt types against held-out windows of
+      a type the model never saw: per group g and per type c, the model fitted on the
+      other groups without c scores g's windows of c (the novel ones), the model fitted
+      on the other groups with every type scores g's windows (the known ones), each by
+      s = -2 max_c l_c (unknown wins exactly when s > d2*); d2* maximises the mean of
+      the known windows' acceptance and the novel ones' rejection rates, each averaged
+      over the types (equal weight to naming a learnt fault and to refusing a new one:
+      stated, not fitted). Needs >= 2 groups and >= 3 types, else the quantile
+      (``gate_method_`` says which);
     - temperature T: minimises the held-out (same cross-fitting) Brier score of the
       posterior (``_held_out_temperature``); T = 1 (the Gaussian's own posterior)
       without >= 2 groups.
@@ -100,12 +132,28 @@ class GaussianDiscriminant(StageBase):
 
     Parameters
     ----------
+    evidence : "local-scores" (default) or "indicators"
+        Which record columns a window's vector is read from (``cycles.isolation_vectors``).
+    transform : "none" (default) or "asinh"
+        Elementwise map of the evidence before the features.
+    learn_on : "alarms" (default) or "first-alarm"
+        Which labelled alarm windows the learning set gives ``fit``: every one after
+        each onset, or each learning flight's first (``AlarmWindows.first_alarms``: the
+        window an isolation at the first confirmed alarm answers on). Read by the caller
+        (``cycles.fit_isolator``); ``fit`` learns on what it is given.
     features : "direction" (default) or "direction+log-norm"
     components : int >= 1 or "auto" (default)
         Mixture centres per fault type (and regime); "auto": the one of 1, 2, 4, 8 with
         the lowest held-out Brier score (1 without >= 2 groups), learnt in ``components_``.
     min_windows : int >= 1, default 20
         Learning windows of a type needed in a regime for that regime's own centres.
+    gate : "quantile" (default) or "leave-one-type-out"
+        How d2* is learnt (above).
+    covariance : "shared" (default) or "per-type-scale"
+        Sigma shared by the types (LDA), or Sigma_c = s_c Sigma, s_c the mean of
+        r' Sigma^-1 r / p over type c's residuals: a stuck jack's windows spread far
+        more than an LVDT bias's; d2 becomes d2 / s_c + p log s_c (-2 log-density up to
+        a shared constant), in l_c and in the gate's distances alike.
     unknown_quantile : float in (0, 1], default 0.95
         Quantile of the held-out own-type distances that sets the gate; 1 = the largest.
     shrinkage : "ledoit-wolf" (default) or a number in [0, 1]
@@ -118,7 +166,7 @@ class GaussianDiscriminant(StageBase):
     Learnt: ``labels_``, ``names_``, ``counts_`` (windows per type), ``regimes_``,
     ``means_`` (K, p), ``component_label_`` (K,), ``component_regime_`` (K,; "" = all
     regimes), ``log_weights_`` (K,), ``covariance_``, ``precision_``, ``shrinkage_``,
-    ``gate_`` (d2*), ``temperature_``, ``held_out_`` (True when gate and T are held out),
+    ``gate_`` (d2*), ``gate_method_``, ``temperature_``, ``held_out_`` (True when gate and T are held out),
     ``components_``.
     """
 
@@ -127,8 +175,14 @@ class GaussianDiscriminant(StageBase):
 
     def __init__(self, features: str = "direction", components: int | str = "auto", min_windows: int = 20,
                  unknown_quantile: float = 0.95, shrinkage: str | float = "ledoit-wolf", min_norm: float = 1e-9,
-                 seed: int = 0):
+                 seed: int = 0, evidence: str = "local-scores", transform: str = "none", learn_on: str = "alarms",
+                 gate: str = "quantile", covariance: str = "shared"):
         self.features = features
+        self.gate = gate
+        self.covariance = covariance
+        self.evidence = evidence
+        self.transform = transform
+        self.learn_on = learn_on
         self.shrinkage = shrinkage
         self.components = components
         self.min_windows = min_windows
@@ -139,6 +193,16 @@ class GaussianDiscriminant(StageBase):
     def check_params(self) -> None:
         if self.features not in FEATURES:
             raise ParamError("features", f"expected one of {', '.join(FEATURES)}, got {self.features!r}")
+        if self.evidence not in EVIDENCE:
+            raise ParamError("evidence", f"expected one of {', '.join(EVIDENCE)}, got {self.evidence!r}")
+        if self.transform not in TRANSFORMS:
+            raise ParamError("transform", f"expected one of {', '.join(TRANSFORMS)}, got {self.transform!r}")
+        if self.covariance not in COVARIANCES:
+            raise ParamError("covariance", f"expected one of {', '.join(COVARIANCES)}, got {self.covariance!r}")
+        if self.gate not in GATES:
+            raise ParamError("gate", f"expected one of {', '.join(GATES)}, got {self.gate!r}")
+        if self.learn_on not in LEARN_ON:
+            raise ParamError("learn_on", f"expected one of {', '.join(LEARN_ON)}, got {self.learn_on!r}")
         for name in ("components", "min_windows"):
             v = getattr(self, name)
             if name == "components" and v == "auto":
@@ -161,6 +225,8 @@ class GaussianDiscriminant(StageBase):
     # ------------------------------------------------------------------ features
 
     def _features(self, z: np.ndarray) -> np.ndarray:
+        if self.transform == "asinh":
+            z = np.arcsinh(z)
         norm = np.linalg.norm(z, axis=-1, keepdims=True)
         direction = np.where(norm >= self.min_norm, z / np.maximum(norm, self.min_norm), 0.0)
         if self.features == "direction":
@@ -200,6 +266,10 @@ class GaussianDiscriminant(StageBase):
             own, logits_true, logits_all = [d2_own], [ll[np.arange(len(ll)), [types.index(t) for t in lab]]], [ll]
         d2 = np.concatenate(own)
         gate = float(np.quantile(d2, float(self.unknown_quantile)))
+        gate_method = "quantile"
+        if self.gate == "leave-one-type-out" and held_out and len(types) >= 3:
+            gate = open_set_gate(*self._novelty_scores(feats, lab, reg, grp, k))
+            gate_method = "leave-one-type-out"
         temperature = _held_out_temperature(logits_true, logits_all, -0.5 * gate) if held_out else 1.0
         for cache in ("_log_weights_by_regime", "_whitened_means"):  # a previous fit's caches
             self.__dict__.pop(cache, None)
@@ -211,6 +281,7 @@ class GaussianDiscriminant(StageBase):
         self.regimes_ = tuple(sorted(set(reg.tolist()) - {""}))
         self.components_ = int(k)
         self.gate_ = gate
+        self.gate_method_ = gate_method
         self.temperature_ = float(temperature)
         self.held_out_ = held_out
         return self
@@ -235,6 +306,34 @@ class GaussianDiscriminant(StageBase):
             logits_true.append(ll[np.arange(len(ll)), [fold_types.index(t) for t in lab[keep]]])
             logits_all.append(ll)
         return (own, logits_true, logits_all) if own else None
+
+    def _novelty_scores(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, grp: np.ndarray, k: int
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(known s, their types, novel s, their types), s = -2 max_c l_c, held out by
+        group; novel: also without the window's own type (``gate = "leave-one-type-out"``)."""
+        known, known_lab, novel, novel_lab = [], [], [], []
+        for g in sorted(set(grp.tolist())):
+            test, rest = grp == g, grp != g
+            rest_types = tuple(sorted(set(lab[rest].tolist())))
+            fold = self._fit_model(feats[rest], lab[rest], reg[rest], rest_types, k)
+            keep = test & np.isin(lab, rest_types)
+            if keep.any():
+                ll, _ = _log_likelihoods(fold, feats[keep], reg[keep])
+                known.append(-2.0 * ll.max(axis=1))
+                known_lab.append(lab[keep])
+            for c in rest_types:
+                mine = test & (lab == c)
+                train = rest & (lab != c)
+                others = tuple(t for t in rest_types if t != c)
+                if not mine.any() or len(others) < 2:
+                    continue
+                fold = self._fit_model(feats[train], lab[train], reg[train], others, k)
+                ll, _ = _log_likelihoods(fold, feats[mine], reg[mine])
+                novel.append(-2.0 * ll.max(axis=1))
+                novel_lab.append(lab[mine])
+        if not known or not novel:
+            raise EstimationError("isolator: gate = \"leave-one-type-out\" found no held-out window to calibrate on")
+        return np.concatenate(known), np.concatenate(known_lab), np.concatenate(novel), np.concatenate(novel_lab)
 
     def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...],
                    components: int) -> dict:
@@ -274,10 +373,19 @@ class GaussianDiscriminant(StageBase):
         if not np.all(np.isfinite(cov)) or np.trace(cov) <= 0.0:
             raise EstimationError("isolator: the learning windows have no spread around their fault types' "
                                   "centres (every local-score direction identical): nothing to weigh distances by")
+        precision = np.linalg.inv(cov)
+        scale = np.ones(len(comp_label))
+        if self.covariance == "per-type-scale":
+            # s_c = mean over c's windows of r' Sigma^-1 r / p: Sigma_c = s_c Sigma, the
+            # one extra number per type a handful of windows per type can estimate
+            # (a full per-type covariance cannot: measured worse, specs/isolation.md).
+            quad = np.einsum("ij,jk,ik->i", residual, precision, residual) / feats.shape[1]
+            per_type = {t: max(float(quad[lab == t].mean()), 1e-6) for t in types}
+            scale = np.array([per_type[t] for t in comp_label])
         return {"means_": np.vstack(means), "component_label_": np.array(comp_label, dtype=str),
                 "component_regime_": np.array(comp_regime, dtype=str), "log_weights_": np.array(log_w),
-                "covariance_": cov, "precision_": np.linalg.inv(cov), "shrinkage_": shrinkage,
-                "fit_labels_": types}
+                "covariance_": cov, "precision_": precision, "shrinkage_": shrinkage,
+                "component_scale_": scale, "fit_labels_": types}
 
     # ------------------------------------------------------------------ rank
 
@@ -317,6 +425,11 @@ def _log_likelihoods(model: dict, feats: np.ndarray, reg: np.ndarray, own: np.nd
     w, m, m2 = model["_whitened_means"]
     y = feats @ w
     d2 = np.maximum((y ** 2).sum(axis=1)[:, None] + m2[None, :] - 2.0 * (y @ m.T), 0.0)
+    # Sigma_k = s_k Sigma (``covariance = "per-type-scale"``; s = 1 when shared or in a
+    # file saved before it): -2 log N = d2 / s + p log s + const.
+    scale = np.asarray(model.get("component_scale_", np.ones(len(means))), float)
+    if np.any(scale != 1.0):
+        d2 = d2 / scale[None, :] + means.shape[1] * np.log(scale)[None, :]
     ll = np.empty((len(feats), len(types)))
     d2_own = np.empty(len(feats)) if own is not None else np.empty(0)
     own_index = None if own is None else np.array([types.index(t) if t in types else -1 for t in own])
@@ -330,6 +443,38 @@ def _log_likelihoods(model: dict, feats: np.ndarray, reg: np.ndarray, own: np.nd
             on = np.isfinite(log_w)[own_index[rows]]  # (rows, K): the own type's centres
             d2_own[rows] = np.where(on, d2[rows], np.inf).min(axis=1)
     return ll, d2_own
+
+
+def open_set_gate(known: np.ndarray, known_labels: np.ndarray, novel: np.ndarray, novel_labels: np.ndarray
+                  ) -> float:
+    """The gate g (accept a window when its score s <= g) maximising
+
+        J(g) = (1/2) [mean_c P(s_known <= g | c) + mean_c P(s_novel > g | c)],
+
+    the balanced accuracy of the accept / "unknown" decision over the types (each type's
+    windows weigh 1 / its count, so a type with many windows does not set the gate
+    alone). J is a step function changing only at the scores; the maximum holds on an
+    interval [u_i, u_j+1) between sorted distinct scores, and g is its midpoint (its
+    lower end when it is unbounded above)."""
+    known, novel = np.asarray(known, float), np.asarray(novel, float)
+    known_labels, novel_labels = np.asarray(known_labels), np.asarray(novel_labels)
+    if known.size == 0 or novel.size == 0:
+        raise EstimationError("open-set gate: needs known and novel scores")
+    if not (np.all(np.isfinite(known)) and np.all(np.isfinite(novel))):
+        raise DataError("open-set gate: the scores must be finite")
+    u = np.unique(np.concatenate([known, novel]))
+
+    def rate(s: np.ndarray, labels: np.ndarray) -> np.ndarray:  # mean_c P(s <= u_i | c), per i
+        return np.mean([np.searchsorted(np.sort(s[labels == c]), u, side="right") / np.sum(labels == c)
+                        for c in np.unique(labels)], axis=0)
+
+    j = 0.5 * (rate(known, known_labels) + 1.0 - rate(novel, novel_labels))
+    top = j >= j.max() - 1e-12
+    lo = int(np.argmax(top))
+    hi = lo
+    while hi + 1 < u.size and top[hi + 1]:
+        hi += 1
+    return float(u[lo]) if hi + 1 >= u.size else float(0.5 * (u[lo] + u[hi + 1]))
 
 
 def _component_log_weights(model: dict, types: Sequence[str], regime: str) -> np.ndarray:

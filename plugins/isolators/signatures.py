@@ -85,6 +85,10 @@ class NearestSignature(StageBase):
 
     stage_kind = "isolator"
     stage_name = "nearest-signature"
+    #: Reads the local scores and learns on every alarm window (the Isolator protocol's
+    #: ``evidence`` and ``learn_on``).
+    evidence = "local-scores"
+    learn_on = "alarms"
 
     def __init__(self, temperature: float = 0.1, min_norm: float = 1e-9):
         self.temperature = temperature

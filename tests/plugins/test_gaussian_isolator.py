@@ -253,3 +253,130 @@ def test_answer_set_summary_counts_hand_built_answers():
     assert s["single_accuracy"] == pytest.approx(2 / 3)
     assert s["counts"] == {("leak",): (1, 1), ("stiff", "leak"): (1, 1), ("leak", "stiff"): (1, 1),
                            ("bias",): (1, 1), ("stuck",): (1, 0)}
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), features=st.sampled_from(["direction", "direction+log-norm"]))
+def test_asinh_transform_ranks_as_the_untransformed_isolator_on_asinh_mapped_vectors(seed, features):
+    """transform = "asinh" is asinh(x) before the features and nothing else: the same
+    ranking as transform = "none" fitted and ranked on asinh(x) (the same arithmetic in
+    the same order: rtol 1e-12)."""
+    local, labels, centres = _classes(seed)
+    groups = [str(i % 2) for i in range(len(labels))]
+    a = GaussianDiscriminant(features=features, transform="asinh", components=1).fit(local, NAMES, labels,
+                                                                                       groups=groups)
+    b = GaussianDiscriminant(features=features, components=1).fit(np.arcsinh(local), NAMES, labels, groups=groups)
+    for z in (local[0], local[-1], 3.0 * centres[1]):
+        ra, rb = a.rank(z), b.rank(np.arcsinh(z))
+        assert [k for k, _ in ra] == [k for k, _ in rb]
+        np.testing.assert_allclose([p for _, p in ra], [p for _, p in rb], rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("key, value", [("evidence", "raw"), ("transform", "log"), ("learn_on", "every"),
+                                        ("gate", "youden"), ("covariance", "full")])
+def test_unknown_evidence_transform_or_learn_on_is_refused_naming_the_parameter(key, value):
+    from loopwatch.errors import ParamError
+
+    local, labels, _ = _classes(0)
+    with pytest.raises(ParamError, match=key):
+        GaussianDiscriminant(**{key: value}).fit(local, NAMES, labels)
+
+
+def _balanced_open_set_accuracy(g, known, kl, novel, nl):
+    acc = np.mean([np.mean(known[kl == c] <= g) for c in np.unique(kl)])
+    rej = np.mean([np.mean(novel[nl == c] > g) for c in np.unique(nl)])
+    return 0.5 * (acc + rej)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), shift=st.floats(0.0, 5.0))
+def test_open_set_gate_reaches_the_best_balanced_accuracy_of_any_threshold(seed, shift):
+    """Oracle: J evaluated at every score and below the smallest (every threshold that
+    changes a decision); the gate's J equals the best of them (exact: same counts)."""
+    from loopwatch.plugins.isolators.gaussian import open_set_gate
+
+    rng = np.random.default_rng(seed)
+    known = rng.gamma(2.0, 2.0, 30)
+    novel = rng.gamma(2.0, 2.0, 20) + shift
+    kl = np.array(["a", "b", "c"])[rng.integers(0, 3, 30)]
+    nl = np.array(["a", "b"])[rng.integers(0, 2, 20)]
+    g = open_set_gate(known, kl, novel, nl)
+    candidates = np.concatenate([[-1.0], known, novel])
+    best = max(_balanced_open_set_accuracy(t, known, kl, novel, nl) for t in candidates)
+    assert _balanced_open_set_accuracy(g, known, kl, novel, nl) == pytest.approx(best, abs=1e-12)
+
+
+def test_open_set_gate_separates_separated_scores_at_the_midpoint_of_the_gap():
+    from loopwatch.plugins.isolators.gaussian import open_set_gate
+
+    g = open_set_gate(np.array([1.0, 2.0, 3.0]), np.array(["a", "a", "b"]), np.array([7.0, 9.0]), np.array(["c", "c"]))
+    assert g == 5.0
+
+
+def test_open_set_gate_refuses_empty_or_non_finite_scores():
+    from loopwatch.errors import EstimationError
+    from loopwatch.plugins.isolators.gaussian import open_set_gate
+
+    with pytest.raises(EstimationError, match="known and novel"):
+        open_set_gate(np.array([]), np.array([]), np.array([1.0]), np.array(["a"]))
+    with pytest.raises(DataError, match="finite"):
+        open_set_gate(np.array([np.nan]), np.array(["a"]), np.array([1.0]), np.array(["b"]))
+
+
+def test_leave_one_type_out_gate_answers_a_left_out_type_unknown():
+    """As the quantile-gate test above, with the gate learnt leave-one-type-out on the
+    learning set (four types, three learnt; two groups): the left-out fourth is
+    "unknown" for >= 90 % of its windows, a learnt one for <= 15 %. Seed 6: the four
+    random centre directions are at cosines <= 0.3 of each other (seed 3's fourth is at
+    0.89 of another: not a separated type)."""
+    local, labels, _ = _classes(6, n=200, spread=0.08, types=4)
+    lab = np.array(labels)
+    keep = lab != "type-3"
+    groups = [str(i % 2) for i in range(int(keep.sum()))]
+    iso = GaussianDiscriminant(gate="leave-one-type-out", components=1).fit(local[keep], NAMES, lab[keep],
+                                                                             groups=groups)
+    assert iso.gate_method_ == "leave-one-type-out"
+    rng = np.random.default_rng(99)
+    fresh = local * (1.0 + 0.05 * rng.standard_normal(local.shape))
+    answers = np.array([iso.rank(z)[0][0] for z in fresh])
+    assert np.mean(answers[lab == "type-3"] == UNKNOWN) >= 0.9
+    for t in ("type-0", "type-1", "type-2"):
+        assert np.mean(answers[lab == t] == UNKNOWN) <= 0.15
+
+
+def test_leave_one_type_out_gate_without_groups_falls_back_to_the_quantile():
+    local, labels, _ = _classes(4)
+    iso = GaussianDiscriminant(gate="leave-one-type-out", components=1).fit(local, NAMES, labels)
+    assert iso.gate_method_ == "quantile"
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.5, 50.0))
+def test_per_type_scale_posterior_equals_scipy_densities_with_each_type_s_scaled_covariance(seed, scale):
+    """covariance = "per-type-scale", one component, no groups (T = 1): p_c is
+    N(x; mu_c, s_c Sigma) normalised with the gate's hypothesis, s_c = mean of
+    r' Sigma^-1 r / p over c's residuals, the gate the 0.95 quantile of the own-type
+    d2 / s_c + p log s_c; computed here independently with scipy; rtol 1e-9."""
+    local, labels, centres = _classes(seed)
+    iso = GaussianDiscriminant(covariance="per-type-scale", components=1).fit(local, NAMES, labels)
+    unit = local / np.linalg.norm(local, axis=1, keepdims=True)
+    lab = np.array(labels)
+    types = sorted(set(labels))
+    means = {t: unit[lab == t].mean(axis=0) for t in types}
+    resid = unit - np.vstack([means[t] for t in labels])
+    cov = _naive_ledoit_wolf(resid)
+    quad = np.einsum("ij,ij->i", resid, np.linalg.solve(cov, resid.T).T) / 4
+    s_c = {t: quad[lab == t].mean() for t in types}
+    own = [float(r @ np.linalg.solve(cov, r)) / s_c[t] + 4 * np.log(s_c[t]) for r, t in zip(resid, labels)]
+    gate = float(np.quantile(own, 0.95))
+    z = scale * (centres[1] + 0.3)
+    u = z / np.linalg.norm(z)
+    logs = np.array([multivariate_normal(means[t], s_c[t] * cov).logpdf(u) for t in types]
+                    + [multivariate_normal(np.zeros(4), cov).logpdf(np.zeros(4)) - 0.5 * gate])
+    expected = dict(zip(types + [UNKNOWN], np.exp(logs - logs.max()) / np.exp(logs - logs.max()).sum()))
+    got = dict(iso.rank(z))
+    assert iso.gate_ == pytest.approx(gate, rel=1e-9)
+    for k, v in expected.items():
+        assert got[k] == pytest.approx(v, rel=1e-9, abs=1e-300)
+    shared = GaussianDiscriminant(components=1).fit(local, NAMES, labels)
+    np.testing.assert_array_equal(shared.component_scale_, 1.0)

@@ -91,7 +91,7 @@ class GaussianDiscriminant(StageBase):
     in the same physical units on every engine; z~ is that change after the engine's own
     cross-projection and whitening (eqs. 7-8), learnt from a few ground-test windows, so
     one fault's z~ changes sign and size from engine to engine (specs/isolation.md,
-    "Indicator evidence") while its e does not. ``transform = "asinh"`` maps each entry
+    "First-alarm signatures on the indicators") while its e does not. ``transform = "asinh"`` maps each entry
     x to asinh(x) = sign(x) log(|x| + sqrt(x^2 + 1)) first: linear near 0, a signed log
     beyond 1, because a fault moves the indicators by 0.01 to 100 (a loss ratio of 30
     and a spectral energy of 0.3 in the same window): a Gaussian on the raw values would
@@ -166,7 +166,8 @@ class GaussianDiscriminant(StageBase):
     Learnt: ``labels_``, ``names_``, ``counts_`` (windows per type), ``regimes_``,
     ``means_`` (K, p), ``component_label_`` (K,), ``component_regime_`` (K,; "" = all
     regimes), ``log_weights_`` (K,), ``covariance_``, ``precision_``, ``shrinkage_``,
-    ``gate_`` (d2*), ``gate_method_``, ``temperature_``, ``held_out_`` (True when gate and T are held out),
+    ``component_scale_`` (K,; s_c, 1 when shared), ``gate_`` (d2*), ``gate_method_``, ``temperature_``,
+    ``held_out_`` (True when gate and T are held out),
     ``components_``.
     """
 

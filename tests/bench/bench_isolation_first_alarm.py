@@ -23,38 +23,22 @@ turn (the same isolator, refitted without it): the share of its first alarms ans
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
 PLANTS = {"vsv": ("physical-faults.toml", 0), "vsv-b": ("plant-b-physical-faults.toml", 1)}
 ISOLATOR = ('{use = "gaussian-discriminant", evidence = "indicators", transform = "asinh", '
             'features = "direction+log-norm", learn_on = "first-alarm"}')
 
 
 def windows_of(plant: str, seed: int, cache: Path):
-    """The alarm windows of ``plant``'s faulty flights at ``seed`` (cached)."""
-    from loopwatch.config import load_config
-    from loopwatch.evaluation_jobs import learning_windows
-    from loopwatch.registry import get_registry
-    from loopwatch.scenario import read_scenario
+    """The alarm windows of ``plant``'s faulty flights at ``seed`` (cached; bench_isolation's)."""
+    from bench_isolation import windows_of as cached_windows
 
     scenario, n_cal = PLANTS[plant]
-    path = cache / f"{Path(scenario).stem}-c{n_cal}-s{seed}.pkl"
-    if path.exists():
-        return pickle.loads(path.read_bytes())
-    w = learning_windows(load_config(ROOT / "specs/configs/paper.toml"),
-                         read_scenario(ROOT / "specs/scenarios" / scenario), [seed], get_registry(), n_cal)
-    path.write_bytes(pickle.dumps(w))
-    return w
-
-
-def balanced(true, pred) -> float:
-    true, pred = np.asarray(true), np.asarray(pred)
-    return float(np.mean([np.mean(pred[true == t] == t) for t in sorted(set(true.tolist()))]))
+    return cached_windows(scenario, seed, n_cal, cache)
 
 
 def top(iso, w) -> list[list[tuple[str, float]]]:
@@ -62,6 +46,8 @@ def top(iso, w) -> list[list[tuple[str, float]]]:
 
 
 def main() -> None:
+    from bench_isolation import balanced
+
     from loopwatch.cycles import AlarmWindows, answer_set, fit_isolator
     from loopwatch.evaluation_jobs import isolator_table, learning_seeds
     from loopwatch.plugins.isolators.gaussian import UNKNOWN

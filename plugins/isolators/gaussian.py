@@ -192,18 +192,11 @@ class GaussianDiscriminant(StageBase):
         self.seed = seed
 
     def check_params(self) -> None:
-        if self.features not in FEATURES:
-            raise ParamError("features", f"expected one of {', '.join(FEATURES)}, got {self.features!r}")
-        if self.evidence not in EVIDENCE:
-            raise ParamError("evidence", f"expected one of {', '.join(EVIDENCE)}, got {self.evidence!r}")
-        if self.transform not in TRANSFORMS:
-            raise ParamError("transform", f"expected one of {', '.join(TRANSFORMS)}, got {self.transform!r}")
-        if self.covariance not in COVARIANCES:
-            raise ParamError("covariance", f"expected one of {', '.join(COVARIANCES)}, got {self.covariance!r}")
-        if self.gate not in GATES:
-            raise ParamError("gate", f"expected one of {', '.join(GATES)}, got {self.gate!r}")
-        if self.learn_on not in LEARN_ON:
-            raise ParamError("learn_on", f"expected one of {', '.join(LEARN_ON)}, got {self.learn_on!r}")
+        for name, allowed in (("features", FEATURES), ("evidence", EVIDENCE), ("transform", TRANSFORMS),
+                              ("covariance", COVARIANCES), ("gate", GATES), ("learn_on", LEARN_ON)):
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ParamError(name, f"expected one of {', '.join(allowed)}, got {value!r}")
         for name in ("components", "min_windows"):
             v = getattr(self, name)
             if name == "components" and v == "auto":

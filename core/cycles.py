@@ -33,7 +33,7 @@ from scipy import stats
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
 from loopwatch.history import FlightRow, HistoryStore
-from loopwatch.stages import clone
+from loopwatch.stages import ISOLATOR_EVIDENCE, ISOLATOR_LEARN_ON, clone
 
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
 SIGNATURE_VERSION = 2
@@ -668,7 +668,12 @@ def alarm_local_scores(records: Sequence[Mapping[str, Any]], names: Sequence[str
 
 #: What an isolator's vectors are (its ``evidence``, core/stages.py ``Isolator``): the
 #: local scores ``local[name]`` or the indicator values ``name`` of each record.
-EVIDENCE = ("local-scores", "indicators")
+EVIDENCE = ISOLATOR_EVIDENCE
+
+
+def _check_evidence(evidence: str) -> None:
+    if evidence not in EVIDENCE:
+        raise DataError(f"isolator evidence: expected one of {', '.join(EVIDENCE)}, got {evidence!r}")
 
 
 def isolation_vectors(records: Sequence[Mapping[str, Any]], names: Sequence[str], evidence: str) -> np.ndarray:
@@ -677,8 +682,7 @@ def isolation_vectors(records: Sequence[Mapping[str, Any]], names: Sequence[str]
     absent -> 0: no change (an indicator missing in a window, e.g. the spectral energy
     of an input constant there, says nothing; 0 is every indicator's healthy value
     except the loss ratio's 1, which it only meets when the window has no model)."""
-    if evidence not in EVIDENCE:
-        raise DataError(f"isolator evidence: expected one of {', '.join(EVIDENCE)}, got {evidence!r}")
+    _check_evidence(evidence)
     fmt = "local[{}]" if evidence == "local-scores" else "{}"
     out = np.array([[_number(r.get(fmt.format(n))) for n in names] for r in records], float)
     return np.where(np.isfinite(out), out, 0.0).reshape(len(records), len(names))
@@ -785,8 +789,7 @@ class AlarmWindows:
 
     def vectors(self, evidence: str) -> np.ndarray:
         """The rows an isolator of ``evidence`` learns from (``isolation_vectors``)."""
-        if evidence not in EVIDENCE:
-            raise DataError(f"isolator evidence: expected one of {', '.join(EVIDENCE)}, got {evidence!r}")
+        _check_evidence(evidence)
         if evidence == "local-scores":
             return self.local
         if self.indicators is None:
@@ -853,7 +856,7 @@ def alarm_windows(records: Sequence[Mapping[str, Any]], calibration: Any, fault:
 
 
 #: Which of the labelled alarm windows an isolator learns from (its ``learn_on``).
-LEARN_ON = ("alarms", "first-alarm")
+LEARN_ON = ISOLATOR_LEARN_ON
 
 
 def fit_isolator(isolator: Any, windows: AlarmWindows) -> Any:

@@ -34,6 +34,7 @@ name, and a flight run twice writes the same bytes twice.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import io
 import os
 import sys
@@ -68,18 +69,14 @@ class FlightTask:
 
 
 _CALIBRATIONS: dict[tuple[str, str], Any] = {}  # per worker process: (path, sha256) -> calibration
-_REGISTRY: list[Any] = []  # per worker process: the one stage registry (a new one costs ~15 ms)
-
-
+@functools.lru_cache(maxsize=1)
 def _worker_registry() -> Any:
     """This worker process's stage registry, built on first use: the plugins a worker
     sees do not change while it runs, and ``get_registry`` re-discovers them each call
     (~15 ms, paid per engine by ``score_engine`` before)."""
-    if not _REGISTRY:
-        from loopwatch.registry import get_registry
+    from loopwatch.registry import get_registry
 
-        _REGISTRY.append(get_registry())
-    return _REGISTRY[0]
+    return get_registry()
 
 
 def _worker_calibration(path: str, digest: str) -> Any:

@@ -307,6 +307,12 @@ class Simulator(Protocol):
     def simulate(self, scenario: Mapping[str, Any], seed: int) -> list[SimulatedRecording]: ...
 
 
+#: An isolator's ``evidence`` (``Isolator``): what a window's vector is read from.
+ISOLATOR_EVIDENCE = ("local-scores", "indicators")
+#: An isolator's ``learn_on`` (``Isolator``): which labelled alarm windows it learns on.
+ISOLATOR_LEARN_ON = ("alarms", "first-alarm")
+
+
 @runtime_checkable
 class Isolator(Protocol):
     """Fault isolation (ALGORITHM.md §6, last step): rank likely fault types at an alarm.

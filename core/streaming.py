@@ -31,6 +31,7 @@ A ``.mat`` file (scipy reads it whole) is one slice.
 
 from __future__ import annotations
 
+import functools
 import os
 import tempfile
 from collections import Counter
@@ -292,22 +293,16 @@ def records_schema(columns: Sequence[str]) -> Any:
     return _records_schema(tuple(columns))
 
 
-_SCHEMAS: dict[tuple[str, ...], Any] = {}
-
-
+@functools.lru_cache(maxsize=64)  # one per configuration in practice
 def _records_schema(columns: tuple[str, ...]) -> Any:
     import pandas as pd
     import pyarrow as pa
 
-    if columns not in _SCHEMAS:
-        fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
-                           else pa.float64()) for c in columns]
-        empty = pd.DataFrame({c: pd.Series([], dtype="str" if c in _STRING_COLUMNS else bool if c in _BOOL_COLUMNS
-                                           else float) for c in columns})
-        if len(_SCHEMAS) > 64:  # one per configuration in practice
-            _SCHEMAS.clear()
-        _SCHEMAS[columns] = pa.Table.from_pandas(empty, schema=pa.schema(fields), preserve_index=False).schema
-    return _SCHEMAS[columns]
+    fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
+                       else pa.float64()) for c in columns]
+    empty = pd.DataFrame({c: pd.Series([], dtype="str" if c in _STRING_COLUMNS else bool if c in _BOOL_COLUMNS
+                                       else float) for c in columns})
+    return pa.Table.from_pandas(empty, schema=pa.schema(fields), preserve_index=False).schema
 
 
 def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str]) -> Any:
@@ -380,8 +375,7 @@ class RecordsWriter:
         """Append a records table (``records_table``, an Arrow table of the writer's
         schema): Parquet only; a CSV output takes frames (``write``)."""
         if not self.parquet:
-            self.write(table.to_pandas())
-            return
+            raise ValueError(f"{self.path}: a CSV records output takes frames (RecordsWriter.write)")
         if not table.num_rows:
             return
         self._pieces.append(table.cast(self._schema()))

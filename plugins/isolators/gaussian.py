@@ -19,13 +19,13 @@ from scipy.optimize import minimize_scalar
 
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.stages import StageBase
+from loopwatch.stages import ISOLATOR_EVIDENCE, ISOLATOR_LEARN_ON, StageBase
 from loopwatch.plugins.isolators.signatures import UNKNOWN, checked_learning_set
 
 FEATURES = ("direction", "direction+log-norm")
 #: What a window's vector is (``evidence``): its local scores z~ (the ``local[...]``
-#: columns) or its indicator values e (the indicator columns; ``cycles.EVIDENCE``).
-EVIDENCE = ("local-scores", "indicators")
+#: columns) or its indicator values e (the indicator columns; the Isolator protocol's).
+EVIDENCE = ISOLATOR_EVIDENCE
 #: Elementwise map of the evidence before the features (``transform``).
 TRANSFORMS = ("none", "asinh")
 #: Covariance of a type's windows about its centres (``covariance``).
@@ -33,7 +33,7 @@ COVARIANCES = ("shared", "per-type-scale")
 #: How the "unknown" gate is learnt (``gate``).
 GATES = ("quantile", "leave-one-type-out")
 #: Which learning windows ``fit`` is given (``learn_on``; ``cycles.fit_isolator``).
-LEARN_ON = ("alarms", "first-alarm")
+LEARN_ON = ISOLATOR_LEARN_ON
 #: Temperature search range of the held-out calibration (log-uniform bounds).
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
 #: Candidates of ``components = "auto"``.

@@ -713,6 +713,17 @@ def isolation_column_names() -> list[str]:
     return list(isolation_columns(None))
 
 
+def ranking_of(row: Mapping[str, Any]) -> list[tuple[str, float]]:
+    """The ranking a record's isolation columns hold (``isolation_columns``'s inverse:
+    its first ``RANKED`` pairs; [] on a row without isolation)."""
+    out = []
+    for i in range(RANKED):
+        label = row.get(f"isolation_{i + 1}", "")
+        if isinstance(label, str) and label:
+            out.append((label, float(row[f"isolation_{i + 1}_p"])))
+    return out
+
+
 def add_isolation(records: Sequence[dict[str, Any]], isolator: Any) -> list[dict[str, Any]]:
     """Copies of monitoring records with the isolation columns (``isolation_columns``):
     at alarm rows the isolator's ranking of that window's vector (``isolation_vectors``

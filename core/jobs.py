@@ -364,10 +364,13 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         write_table(transitions_frame(transitions), transitions_table_path(out))
     if not quiet:
         for s in summarise(records):
-            top = None
+            top, first = None, None
             if signatures is not None and s.alarms:
-                top = frame[(frame["recording"] == s.recording) & frame["alarm"]]["isolation"].value_counts()
-            _print_summary(s, top, coverage.get(s.recording))
+                from loopwatch.cycles import ranking_of
+
+                alarms = frame[(frame["recording"] == s.recording) & frame["alarm"]]
+                top, first = alarms["isolation"].value_counts(), ranking_of(alarms.iloc[0])
+            _print_summary(s, top, coverage.get(s.recording), first, isolator)
             if cal.transition_test is not None:
                 print_transitions(transitions, s.recording)
         if out is not None:
@@ -384,16 +387,23 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     return cal, frame, coverage
 
 
-def _print_summary(s: Any, top: Any, coverage: Any) -> None:
+def _print_summary(s: Any, top: Any, coverage: Any, first: Any = None, isolator: Any = None) -> None:
     """What ``loopwatch monitor`` prints for one recording: windows and skips, the first
-    alarm (and, with signatures, the likely faults: ``top``, counts by fault type) or
-    the largest score, and the coverage line."""
+    alarm or the largest score, and the coverage line. With signatures: the isolator's
+    ranking at the first alarm (``first``: (type, confidence) pairs), and, for an
+    isolator learnt on every alarm window, the likely faults by alarm windows (``top``,
+    counts by fault type). One learnt on first alarms (``learn_on = "first-alarm"``)
+    answers the onset: its later steady windows are "unknown" by construction
+    (specs/isolation.md), so their counts would say nothing."""
     skipped = ", ".join(f"{k}: {v}" for k, v in s.skipped.most_common()) or "none"
     print(f"{s.recording}: {s.windows} windows, skipped {sum(s.skipped.values())} ({skipped})")
     if s.alarms:
         print(f"  ALARM: {s.alarms} window(s), first at t={s.first_alarm:.1f}s; "
               f"largest local score there: {s.first_alarm_local}")
-        if top is not None and len(top):
+        if first:
+            print("  likely fault at the first alarm (signatures): "
+                  + ", ".join(f"{k} ({p:.2f})" for k, p in first))
+        if top is not None and len(top) and getattr(isolator, "learn_on", "alarms") != "first-alarm":
             print("  likely fault (signatures, by alarm windows): "
                   + ", ".join(f"{k} {v}" for k, v in top.head(3).items()))
     else:
@@ -427,10 +437,11 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
             write_table(transitions_frame(run.transitions), transitions_table_path(out))
     if not quiet:
         for s in summary.summaries():
-            top = None
+            top, first = None, None
             if signatures is not None and s.alarms:
                 top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
-            _print_summary(s, top, coverage.get(s.recording))
+                first = summary.first_ranking.get(s.recording)
+            _print_summary(s, top, coverage.get(s.recording), first, isolator)
             if cal.transition_test is not None:
                 print_transitions(run.transitions, s.recording)
         if out is not None:

@@ -440,13 +440,17 @@ class RecordsWriter:
 class SummaryAccumulator:
     """``loopwatch.monitor.summarise`` of every record seen, from the summaries of its
     pieces (counts add, the first alarm is the earliest piece's, the maximum score the
-    largest), and per recording the isolation labels of the alarm records."""
+    largest), and per recording the isolation labels of the alarm records and the
+    ranking at its first alarm record (``first_ranking``: up to ``cycles.RANKED``
+    (type, confidence) pairs, from ``piece``'s isolation columns)."""
 
     def __init__(self) -> None:
         self._by: dict[str, Any] = {}
         self.isolation: dict[str, list[str]] = {}  # the alarm records' labels, in order
+        self.first_ranking: dict[str, list[tuple[str, float]]] = {}
 
-    def add(self, records: Sequence[dict[str, Any]], isolation: Sequence[str] | None = None) -> None:
+    def add(self, records: Sequence[dict[str, Any]], piece: Any | None = None) -> None:
+        """Count ``records``; ``piece``: their frame with the isolation columns (signatures)."""
         from loopwatch.monitor import summarise
 
         for s in summarise(records):
@@ -462,10 +466,14 @@ class SummaryAccumulator:
             old.exceedances += s.exceedances
             if np.isnan(old.max_score) or (np.isfinite(s.max_score) and s.max_score > old.max_score):
                 old.max_score = s.max_score
-        if isolation is not None:
-            for r, label in zip(records, isolation):
+        if piece is not None:
+            from loopwatch.cycles import ranking_of
+
+            for i, (r, label) in enumerate(zip(records, piece["isolation"].tolist())):
                 if r["alarm"]:
                     self.isolation.setdefault(r["recording"], []).append(label)
+                    if r["recording"] not in self.first_ranking:
+                        self.first_ranking[r["recording"]] = ranking_of(piece.iloc[i])
 
     def summaries(self) -> list[Any]:
         return list(self._by.values())
@@ -622,7 +630,7 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
                             writer.write_table(records_table(new, calibration, sources))
                         else:
                             writer.write(piece)
-                    run.summary.add(new, None if isolator is None else piece["isolation"].tolist())
+                    run.summary.add(new, None if isolator is None else piece)
                     if run.chart is not None:
                         run.chart.add(piece)
                     if sliced is not None:

@@ -152,10 +152,15 @@ def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tm
     res = tmp_path / "r.csv"
     code, out, _ = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(res),
                        "--signatures", str(sig), str(demo_data["paths"]["flight-leak"]))
-    assert code == 0 and "likely fault" in out
+    assert code == 0 and "likely fault (signatures, by alarm windows): leakage" in out
     frame = pd.read_csv(res, keep_default_na=False)
     alarms = frame[frame["alarm"].astype(str) == "True"]
     assert (alarms["isolation"] == "leakage").all() and len(alarms) > 100
+    # the ranking at the first alarm, as its record holds it
+    first = alarms.iloc[0]
+    shown = ", ".join(f"{first[f'isolation_{i}']} ({float(first[f'isolation_{i}_p']):.2f})"
+                      for i in (1, 2, 3) if first[f"isolation_{i}"])
+    assert f"likely fault at the first alarm (signatures): {shown}\n" in out
     assert (frame.loc[frame["alarm"].astype(str) != "True", "isolation"] == "").all()
     # the same indicators, another calibration (an edited copy: another digest): refused naming both
     other = tmp_path / "other.lwcal"

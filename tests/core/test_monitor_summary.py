@@ -1,0 +1,71 @@
+"""What `loopwatch monitor` prints of the isolation: the ranking at the first alarm, the
+same on the streamed path (pieces) as in its record; the counts by alarm windows only
+for an isolator learnt on every alarm window (specs/isolation.md, "Records")."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pandas as pd
+from hypothesis import given
+from hypothesis import strategies as st
+
+from loopwatch.cycles import RANKED, isolation_columns, ranking_of
+from loopwatch.jobs import _print_summary
+from loopwatch.monitor import summarise
+from loopwatch.streaming import SummaryAccumulator
+
+labels = st.text(alphabet="abcdefghijklmnop-", min_size=1, max_size=12)
+rankings = st.lists(st.tuples(labels, st.floats(0.0, 1.0)), max_size=RANKED + 2)
+
+
+@given(rankings)
+def test_ranking_of_reads_back_the_first_ranked_pairs_of_the_isolation_columns(ranking):
+    assert ranking_of(isolation_columns(ranking)) == [(k, float(p)) for k, p in ranking[:RANKED]]
+
+
+def test_ranking_of_a_row_without_isolation_is_empty():
+    assert ranking_of(isolation_columns(None)) == []
+
+
+def _record(rec: str, t: float, alarm: bool) -> dict:
+    return {"recording": rec, "t_end": t, "skipped": False, "skip_reason": "", "alarm": alarm, "score": 1.0,
+            "exceedance": alarm, "local[a]": 2.0}
+
+
+def _piece(records: list[dict], rankings: list[list[tuple[str, float]] | None]) -> pd.DataFrame:
+    return pd.DataFrame([{**r, **isolation_columns(k)} for r, k in zip(records, rankings)])
+
+
+def test_the_streamed_summary_keeps_the_ranking_of_each_recordings_first_alarm_across_pieces():
+    first = [("leakage", 0.8), ("stiffness", 0.15), ("unknown", 0.05)]
+    later = [("unknown", 0.99), ("leakage", 0.01)]
+    pieces = [
+        ([_record("f1", 1.0, False), _record("f2", 1.0, True)], [None, later]),
+        ([_record("f1", 2.0, True), _record("f1", 3.0, True)], [first, later]),
+        ([_record("f1", 4.0, True)], [later]),
+    ]
+    acc = SummaryAccumulator()
+    for records, ranks in pieces:
+        acc.add(records, _piece(records, ranks))
+    assert acc.first_ranking == {"f1": first, "f2": later}
+    assert acc.isolation == {"f2": ["unknown"], "f1": ["leakage", "unknown", "unknown"]}
+    # the same first alarm as the summary of all the records at once
+    (f1,) = [s for s in acc.summaries() if s.recording == "f1"]
+    assert f1.first_alarm == 2.0 and f1.alarms == 3
+    assert [s.first_alarm for s in summarise([r for rs, _ in pieces for r in rs]) if s.recording == "f1"] == [2.0]
+
+
+def test_the_summary_prints_the_first_alarms_ranking_and_counts_windows_only_for_an_every_window_isolator(capsys):
+    records = [_record("f1", 2.0, True), _record("f1", 3.0, True)]
+    (s,) = summarise(records)
+    top = pd.Series(["leakage", "unknown"]).value_counts()
+    first = [("leakage", 0.8), ("stiffness", 0.15), ("unknown", 0.05)]
+    _print_summary(s, top, None, first, SimpleNamespace(learn_on="first-alarm"))
+    out = capsys.readouterr().out
+    assert "likely fault at the first alarm (signatures): leakage (0.80), stiffness (0.15), unknown (0.05)\n" in out
+    assert "by alarm windows" not in out
+    _print_summary(s, top, None, first, SimpleNamespace(learn_on="alarms"))
+    out = capsys.readouterr().out
+    assert "likely fault at the first alarm (signatures): leakage (0.80)" in out
+    assert "likely fault (signatures, by alarm windows): leakage 1, unknown 1" in out

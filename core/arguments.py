@@ -101,10 +101,10 @@ def check_numeric_options(args: argparse.Namespace) -> None:
 
 
 def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:
-    """``cycles.load_signatures`` (a binary or badly versioned file, or one learnt with
+    """``isolation.load_signatures`` (a binary or badly versioned file, or one learnt with
     another calibration than ``calibration_path``, is an ArtifactError naming it), with
     the option named."""
-    from loopwatch.cycles import load_signatures
+    from loopwatch.isolation import load_signatures
     from loopwatch.errors import ArtifactError
 
     try:

@@ -207,7 +207,7 @@ def flight_confirmation(text: str | None) -> Any:
 
 
 def cmd_signatures(args: argparse.Namespace) -> int:
-    from loopwatch.cycles import learn_signatures, save_signatures
+    from loopwatch.isolation import learn_signatures, save_signatures
 
     check_outputs([("--calibration", args.calibration), ("--scenario", args.scenario)], [("--out", args.out)])
     reg = _registry()

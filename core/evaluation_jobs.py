@@ -40,7 +40,7 @@ MAX_LEARNING_SEEDS = 50
 DEFAULT_ISOLATOR = "gaussian-discriminant"
 #: ``--signatures auto``: each faulty flight of the learning run is monitored only from
 #: just before its onset to SIGNATURE_SPAN_S after it (the simulator's default ramp
-#: length, so slow faults reach full severity within it), see cycles.collect_alarm_signatures.
+#: length, so slow faults reach full severity within it), see isolation.collect_alarm_signatures.
 SIGNATURE_SPAN_S = 600.0
 
 
@@ -191,13 +191,13 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     """The labelled alarm windows an isolator learns from: the scenario simulated at each
     of ``seeds`` (another engine each), calibrated as a job calibrates (its ground tests
     and calibration flights, per engine), its faulty flights monitored, the alarm
-    windows ending at or after each onset kept (``cycles.AlarmWindows``; groups = seeds).
+    windows ending at or after each onset kept (``isolation.AlarmWindows``; groups = seeds).
 
     Each learning engine has its own calibration: monitoring one engine's flights with
     another's calibration reads the jacks' difference as a fault (measured on
     physical-faults: every learning flight alarmed before its onset, level[DMD] ~ 24).
     """
-    from loopwatch.cycles import AlarmWindows, alarm_windows
+    from loopwatch.isolation import AlarmWindows, alarm_windows
     from loopwatch.monitor import Monitor
 
     parts = []
@@ -231,7 +231,7 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
     A learning failure (e.g. no alarm after any onset) gives None and says why: isolation
     is then n/a, the detection metrics stand.
     """
-    from loopwatch.cycles import fit_isolator, load_signatures
+    from loopwatch.isolation import fit_isolator, load_signatures
 
     choice = str(spec.signatures)
     if choice == "none":
@@ -269,9 +269,9 @@ def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolato
     """At the first alarm of a window ending at or after ``onset`` (the window
     ``detection_delay`` counts): the type ranked first and its confidence; the majority of
     the first-ranked types over all those alarm windows; the first alarm's ranking (top
-    ``cycles.RANKED``); each of those windows' top type and confidence. ("", NaN, "", [],
+    ``isolation.RANKED``); each of those windows' top type and confidence. ("", NaN, "", [],
     [], []) without an alarm."""
-    from loopwatch.cycles import RANKED, isolation_vectors
+    from loopwatch.isolation import RANKED, isolation_vectors
 
     after = [r for r in records if r.get("alarm") and float(r["t_end"]) >= onset]
     if not after:
@@ -442,7 +442,7 @@ def _unique_names(paths: Sequence[str], names: Sequence[str]) -> list[str]:
 
 def check_signatures_option(signatures: str | Path | None) -> str:
     """``--signatures``: "auto", "none" or an existing, readable signature file (made absolute)."""
-    from loopwatch.cycles import load_signatures
+    from loopwatch.isolation import load_signatures
 
     if signatures is None or str(signatures) in ("auto", ""):
         return "auto"

@@ -242,7 +242,7 @@ def expected_calibration_error(table: Sequence[Mapping[str, Any]]) -> float:
 
 
 def answer_set_summary(true: Sequence[str], sets: Sequence[Sequence[str]]) -> dict[str, Any]:
-    """How the ambiguity-group answers (``cycles.answer_set``) of isolated flights score:
+    """How the ambiguity-group answers (``isolation.answer_set``) of isolated flights score:
     ``answers``, ``groups`` (fraction with more than one type), ``mean_size``,
     ``accuracy`` (fraction whose set holds the true type), ``balanced_accuracy`` (its
     mean over the true types), ``single_accuracy`` (that fraction among one-type answers)
@@ -309,7 +309,7 @@ class FlightTrace:
     #: Most frequent first-ranked type over every alarm window ending at or after the
     #: onset, to the end of the flight (a post-flight diagnosis; ties: alphabetical first).
     isolation_majority: str | None = None
-    #: The first alarm's ranking (top ``cycles.RANKED``: (type, confidence)), and per
+    #: The first alarm's ranking (top ``isolation.RANKED``: (type, confidence)), and per
     #: alarm window ending at or after the onset its top type and confidence.
     isolation_ranking: list = field(default_factory=list)
     isolation_windows: list = field(default_factory=list)

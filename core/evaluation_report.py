@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from loopwatch.cycles import ANSWER_SET_LEVEL, RANKED, answer_set
+from loopwatch.isolation import ANSWER_SET_LEVEL, RANKED, answer_set
 from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
 from loopwatch.evaluation_metrics import (
     ConfusionMatrix,

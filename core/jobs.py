@@ -344,7 +344,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     sources = {rec.name: rec.source for rec in recs}
     frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if signatures is not None:
-        from loopwatch.cycles import add_isolation, isolation_column_names
+        from loopwatch.isolation import add_isolation, isolation_column_names
 
         isolated = add_isolation(records, isolator)
         for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
@@ -366,7 +366,7 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         for s in summarise(records):
             top, first = None, None
             if signatures is not None and s.alarms:
-                from loopwatch.cycles import ranking_of
+                from loopwatch.isolation import ranking_of
 
                 alarms = frame[(frame["recording"] == s.recording) & frame["alarm"]]
                 top, first = alarms["isolation"].value_counts(), ranking_of(alarms.iloc[0])

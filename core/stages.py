@@ -330,11 +330,11 @@ class Isolator(Protocol):
     signature files save them generically (specs/isolation.md).
 
     ``evidence`` says what a window's vector is, so what callers read from the records
-    (``cycles.isolation_vectors``): "local-scores", the ``local[name]`` columns (z~, eq.
+    (``isolation.isolation_vectors``): "local-scores", the ``local[name]`` columns (z~, eq.
     8), or "indicators", the indicator columns ``name`` (e, each relative to its
     engine's calibration by construction). ``fit`` and ``rank`` take that vector.
     ``learn_on`` says which labelled alarm windows the learning set gives ``fit``
-    (``cycles.fit_isolator``): "alarms", every alarm window after each onset, or
+    (``isolation.fit_isolator``): "alarms", every alarm window after each onset, or
     "first-alarm", each learning flight's first one.
     """
 

@@ -275,7 +275,7 @@ def records_piece(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     frame = records_frame(records, calibration)
     frame["source"] = [sources.get(n, "") for n in frame["recording"]]
     if isolator is not None:
-        from loopwatch.cycles import add_isolation, isolation_column_names
+        from loopwatch.isolation import add_isolation, isolation_column_names
 
         isolated = add_isolation(records, isolator)
         for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
@@ -441,7 +441,7 @@ class SummaryAccumulator:
     """``loopwatch.monitor.summarise`` of every record seen, from the summaries of its
     pieces (counts add, the first alarm is the earliest piece's, the maximum score the
     largest), and per recording the isolation labels of the alarm records and the
-    ranking at its first alarm record (``first_ranking``: up to ``cycles.RANKED``
+    ranking at its first alarm record (``first_ranking``: up to ``isolation.RANKED``
     (type, confidence) pairs, from ``piece``'s isolation columns)."""
 
     def __init__(self) -> None:
@@ -467,7 +467,7 @@ class SummaryAccumulator:
             if np.isnan(old.max_score) or (np.isfinite(s.max_score) and s.max_score > old.max_score):
                 old.max_score = s.max_score
         if piece is not None:
-            from loopwatch.cycles import ranking_of
+            from loopwatch.isolation import ranking_of
 
             for i, (r, label) in enumerate(zip(records, piece["isolation"].tolist())):
                 if r["alarm"]:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from loopwatch.cycles import load_signatures, save_signatures
+from loopwatch.isolation import load_signatures, save_signatures
 from loopwatch.stages import clone
 
 from loopwatch.testing import support as cs
@@ -129,7 +129,7 @@ def check_rank_before_fit_is_refused(stage):
 
 
 def check_declares_the_evidence_it_reads_and_the_windows_it_learns_on(stage):
-    from loopwatch.cycles import EVIDENCE, LEARN_ON
+    from loopwatch.isolation import EVIDENCE, LEARN_ON
 
     assert getattr(stage, "evidence", None) in EVIDENCE, f"evidence {getattr(stage, 'evidence', None)!r}"
     assert getattr(stage, "learn_on", None) in LEARN_ON, f"learn_on {getattr(stage, 'learn_on', None)!r}"

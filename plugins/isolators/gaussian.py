@@ -32,7 +32,7 @@ TRANSFORMS = ("none", "asinh")
 COVARIANCES = ("shared", "per-type-scale")
 #: How the "unknown" gate is learnt (``gate``).
 GATES = ("quantile", "leave-one-type-out")
-#: Which learning windows ``fit`` is given (``learn_on``; ``cycles.fit_isolator``).
+#: Which learning windows ``fit`` is given (``learn_on``; ``isolation.fit_isolator``).
 LEARN_ON = ISOLATOR_LEARN_ON
 #: Temperature search range of the held-out calibration (log-uniform bounds).
 TEMPERATURE_BOUNDS = (1e-2, 1e4)
@@ -133,14 +133,14 @@ class GaussianDiscriminant(StageBase):
     Parameters
     ----------
     evidence : "local-scores" (default) or "indicators"
-        Which record columns a window's vector is read from (``cycles.isolation_vectors``).
+        Which record columns a window's vector is read from (``isolation.isolation_vectors``).
     transform : "none" (default) or "asinh"
         Elementwise map of the evidence before the features.
     learn_on : "alarms" (default) or "first-alarm"
         Which labelled alarm windows the learning set gives ``fit``: every one after
         each onset, or each learning flight's first (``AlarmWindows.first_alarms``: the
         window an isolation at the first confirmed alarm answers on). Read by the caller
-        (``cycles.fit_isolator``); ``fit`` learns on what it is given.
+        (``isolation.fit_isolator``); ``fit`` learns on what it is given.
     features : "direction" (default) or "direction+log-norm"
     components : int >= 1 or "auto" (default)
         Mixture centres per fault type (and regime); "auto": the one of 1, 2, 4, 8 with

@@ -1,6 +1,6 @@
 """What an isolator reads from the records (``evidence``) and which learning windows it
-is given (``learn_on``): ``cycles.isolation_vectors``, ``AlarmWindows.first_alarms`` /
-``subset`` / ``concatenate`` / ``vectors``, ``cycles.fit_isolator``."""
+is given (``learn_on``): ``isolation.isolation_vectors``, ``AlarmWindows.first_alarms`` /
+``subset`` / ``concatenate`` / ``vectors``, ``isolation.fit_isolator``."""
 
 from __future__ import annotations
 

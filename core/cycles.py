@@ -21,6 +21,7 @@ Scores at flight-cycle scale (``score_series``): see specs/cycles.md, "Scores".
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -28,7 +29,7 @@ from pathlib import Path
 from typing import Any, Literal, Sequence
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
@@ -214,11 +215,14 @@ def cycles_left(
     resid = y - (intercept + slope * c)
     s = math.sqrt(float(resid @ resid) / (n - 2)) if n > 2 else 0.0
     se_slope = s / math.sqrt(sxx) if s > 0 else 0.0
-    p = float(stats.t.sf(slope / se_slope, n - 2)) if se_slope > 0 else (0.0 if slope > 0 else 1.0)
+    # Student's t by its special functions (sf(x) = stdtr(df, -x), ppf(q) = stdtrit(df, q),
+    # what scipy.stats.t evaluates): the same numbers without the distribution
+    # framework's argument handling, ~0.3 ms a call, once per flight of a long history.
+    p = float(special.stdtr(n - 2, -(slope / se_slope))) if se_slope > 0 else (0.0 if slope > 0 else 1.0)
     now = float(c[-1])
     future = now + np.arange(0, horizon + 1, dtype=float)
     fit = intercept + slope * future
-    half = stats.t.ppf(0.5 + level / 2.0, n - 2) * s * np.sqrt(1.0 + 1.0 / n + (future - cbar) ** 2 / sxx)
+    half = float(special.stdtrit(n - 2, 0.5 + level / 2.0)) * s * np.sqrt(1.0 + 1.0 / n + (future - cbar) ** 2 / sxx)
 
     def first(mask: np.ndarray) -> float:
         idx = np.flatnonzero(mask)
@@ -238,7 +242,11 @@ def cycles_left(
 
 @dataclass
 class SeriesScoring:
-    """What ``score_series`` learnt from the baseline flights and the per-flight results."""
+    """What ``score_series`` learnt from the baseline flights and the per-flight results.
+
+    ``rows``: the flights scored by this call, to store (all of them unless it resumed a
+    stored series); ``table``: every flight of the series; ``resumed``: how many leading
+    flights were kept as stored (0: the whole series was scored)."""
 
     rows: list[FlightRow]
     table: Any  # pandas.DataFrame, one row per flight
@@ -246,6 +254,7 @@ class SeriesScoring:
     baseline: int
     charts: dict[str, Any] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    resumed: int = 0
 
 
 def _chart(registry: Any, name: str, arl0: float) -> Any:
@@ -265,6 +274,7 @@ def score_series(
     trend: Literal["exponential", "linear"] = "exponential",
     confirm: AlarmConfirmation | None = None,
     isolator: Any = None,
+    calibration_digest: str | None = None,
 ) -> SeriesScoring:
     """Score one engine's flight series (sorted by cycle) and run the trend charts.
 
@@ -279,6 +289,19 @@ def score_series(
     ``trend_alarm`` are the confirmed per-flight and trend alarms, s of the engine's
     last n flights exceeding, in cycle order from its first flight (specs/cycles.md,
     "Alarm confirmation"); ``exceedance`` and ``trend_exceedance`` keep the decisions.
+
+    ``calibration_digest`` (the SHA-256 of the calibration file; ``scores = "baseline"``):
+    the series resumes. Each scored row stores the key of its scoring (``scoring_key``:
+    this digest, the parameters, the baseline flights) and the flight before it; the
+    leading rows stored under the current key, one after the other and covering the
+    baseline, are kept as they are (their table rows rebuilt from what they hold, their
+    isolation ranked again), and the later flights are scored from the state the last
+    of them left: the charts' statistics, the s-of-n memories, the last ``window``
+    scores. The result is the whole series' scoring, bit for bit (tested), at the cost
+    of one scorer fit and the charts' fits plus the new flights, instead of the
+    baseline's ``baseline`` + 1 fits and every flight: a daily fleet run no longer grows
+    with the engines' histories (specs/cycles.md, "Resuming a scored series"). Only
+    ``rows[resumed:]`` are returned in ``rows`` (what changed, to store).
     """
     import pandas as pd
 
@@ -298,6 +321,13 @@ def score_series(
     rc = calibration.regimes[regime]
     notes: list[str] = []
     P = min(int(baseline), len(rows))
+    # A resumable series (``calibration_digest``): the leading flights stored by an
+    # earlier scoring under the same key are kept, the later ones scored from their state.
+    key, start = None, 0
+    if calibration_digest is not None and scores == "baseline" and len(rows) >= baseline:
+        key = scoring_key(rows[:P], str(calibration_digest), baseline=int(baseline), arl0=arl0,
+                          trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm)
+        start = _stored_prefix(rows, key, P)
     if scores == "calibration":
         if rc.scorer is None or rc.alarm_rule is None:
             raise EstimationError(f"regime {regime!r} has no calibrated scorer (online calibration); use scores = baseline")
@@ -305,23 +335,31 @@ def score_series(
         per_flight = clone(rc.alarm_rule)
         sc = [scorer.score(e) for e in E]
         base_z2 = np.array([s.z2 for s in sc[:P]])
-        per_flight.fit(base_z2, Q[:P], sc[0].dof)
+        dof = sc[0].dof
+        per_flight.fit(base_z2, Q[:P], dof)
     else:
         if len(rows) < baseline:
             raise EstimationError(f"scores need {baseline} baseline flights, the history has {len(rows)}")
         scorer = clone(calibration.scorer_template).fit(E[:P], names)
-        sc = [scorer.score(e) for e in E]
-        # Leave-one-out Z^2 of the baseline flights: in-sample scores would be too small
-        # and make the charts' limits too tight.
-        loo = []
-        for i in range(P):
-            keep = np.arange(P) != i
-            loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
-            loo.append(loo_scorer.score(E[i]))
-        sc[:P] = loo
-        base_z2 = np.array([s.z2 for s in loo])
+        if start:
+            # The baseline's leave-one-out Z^2 and dof as that scoring stored them (the
+            # same floats: SQLite REAL and JSON keep every bit), not 20 refits.
+            sc = [None] * start + [scorer.score(e) for e in E[start:]]
+            base_z2 = np.array([r.z2 for r in rows[:P]], float)
+            dof = int(rows[0].extra[_KEY_DOF])
+        else:
+            sc = [scorer.score(e) for e in E]
+            # Leave-one-out Z^2 of the baseline flights: in-sample scores would be too small
+            # and make the charts' limits too tight.
+            loo = []
+            for i in range(P):
+                keep = np.arange(P) != i
+                loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
+                loo.append(loo_scorer.score(E[i]))
+            sc[:P] = loo
+            base_z2 = np.array([s.z2 for s in loo])
+            dof = sc[0].dof
         per_flight = None  # the Shewhart chart, below
-    dof = sc[0].dof
     charts = {name: _chart(registry, name, arl0).fit(base_z2, Q[:P], dof) for name in CHARTS}
     if per_flight is None:
         # Per-flight alarm at the same in-control false-alarm rate as the trend charts
@@ -329,54 +367,73 @@ def score_series(
         per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
     table: dict[str, list] = {k: [] for k in (
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
-        "z2", "score", "threshold", "exceedance", "alarm", "baseline",
-        "ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
-        "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low", "cycles_left_high",
+        "z2", "score", "threshold", "exceedance", "alarm", "baseline", *_EXTRA_COLUMNS,
         *(isolation_column_names() if isolator is not None else ()))}
     out_rows = []
     flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
     score_list: list[float] = []
     cycles_list: list[float] = []
+    if start:
+        # the state after the last stored flight: the charts' statistics, the s-of-n
+        # memories (the last n decisions), the scores cycles_left regresses
+        last = rows[start - 1].extra
+        for name in ("ewma", "cusum"):
+            charts[name].resume(float(last[name]))
+        n = flight_confirm.rule.of
+        flight_confirm.set_state({"regime": None, "memory": [bool(r.extra["exceedance"]) for r in rows[:start][-n:]]})
+        trend_confirm.set_state({"regime": None,
+                                 "memory": [bool(r.extra["trend_exceedance"]) for r in rows[:start][-n:]]})
+        score_list = [float(r.score) for r in rows[:start][-window:]]
+        cycles_list = [float(r.cycle) for r in rows[:start][-window:]]
     for i, (r, s) in enumerate(zip(rows, sc)):
-        d = per_flight.decide(s, r.quality)
-        dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
-        alarm = flight_confirm.decide(bool(d.alarm))
-        trend_alarm = trend_confirm.decide(bool(dec[trend_chart].alarm))
-        score_list.append(d.score)
-        cycles_list.append(float(r.cycle))
-        prog = cycles_left(np.array(cycles_list), np.array(score_list), d.threshold, window=window,
-                           level=level, trend=trend) if i >= P else None
-        extra = {
-            "baseline": i < P,
-            "ewma": charts["ewma"].statistic, "ewma_limit": charts["ewma"].limit_, "ewma_alarm": dec["ewma"].alarm,
-            "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
-            "cusum_alarm": dec["cusum"].alarm,
-            "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
-            "trend_exceedance": bool(dec[trend_chart].alarm), "trend_alarm": trend_alarm,
-            "exceedance": bool(d.alarm),
-            "cycles_left": None if prog is None else prog.estimate,
-            "cycles_left_low": None if prog is None else prog.low,
-            "cycles_left_high": None if prog is None else prog.high,
-        }
-        raw_extra = dict(extra)
-        extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
-        new = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
-                           "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
-                           "extra": {**r.extra, **extra}})
-        out_rows.append(new)
-        base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime, "quality": r.quality,
-                "n_samples": r.n_samples, "z2": float(s.z2), "score": float(d.score),
-                "threshold": float(d.threshold), "alarm": alarm}
-        for n, v in zip(names, r.indicators):
-            base[n] = v
-        for n, v in zip(names, s.local):
-            base[f"local[{n}]"] = float(v)
-        for k, v in raw_extra.items():
-            base[k] = float("nan") if v is None else v
+        if i < start:
+            base = _stored_table_row(r, names, i < P)
+            alarm, trend_alarm, local = bool(r.alarm), bool(r.extra["trend_alarm"]), r.local
+        else:
+            d = per_flight.decide(s, r.quality)
+            dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
+            alarm = flight_confirm.decide(bool(d.alarm))
+            trend_alarm = trend_confirm.decide(bool(dec[trend_chart].alarm))
+            score_list.append(d.score)
+            cycles_list.append(float(r.cycle))
+            # the last ``window`` flights, all cycles_left reads (not the whole series each time)
+            prog = cycles_left(np.array(cycles_list[-window:]), np.array(score_list[-window:]), d.threshold,
+                               window=window, level=level, trend=trend) if i >= P else None
+            extra = {
+                "baseline": i < P,
+                "ewma": charts["ewma"].statistic, "ewma_limit": charts["ewma"].limit_,
+                "ewma_alarm": dec["ewma"].alarm,
+                "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
+                "cusum_alarm": dec["cusum"].alarm,
+                "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
+                "trend_exceedance": bool(dec[trend_chart].alarm), "trend_alarm": trend_alarm,
+                "exceedance": bool(d.alarm),
+                "cycles_left": None if prog is None else prog.estimate,
+                "cycles_left_low": None if prog is None else prog.low,
+                "cycles_left_high": None if prog is None else prog.high,
+            }
+            raw_extra = dict(extra)
+            extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
+            if key is not None:
+                extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
+            local = tuple(float(v) for v in s.local)
+            new = FlightRow(**{**r.__dict__, "local": local, "z2": float(s.z2),
+                               "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
+                               "extra": {**r.extra, **extra}})
+            out_rows.append(new)
+            base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime,
+                    "quality": r.quality, "n_samples": r.n_samples, "z2": float(s.z2), "score": float(d.score),
+                    "threshold": float(d.threshold), "alarm": alarm}
+            for n, v in zip(names, r.indicators):
+                base[n] = v
+            for n, v in zip(names, s.local):
+                base[f"local[{n}]"] = float(v)
+            for k, v in raw_extra.items():
+                base[k] = float("nan") if v is None else v
         if isolator is not None:
             ranking = None
             if alarm or trend_alarm:
-                by_name = dict(zip(names, (float(v) for v in (s.local if isolator.evidence == "local-scores"
+                by_name = dict(zip(names, (float(v) for v in (local if isolator.evidence == "local-scores"
                                                               else r.indicators))))
                 ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
             base.update(isolation_columns(ranking))
@@ -385,7 +442,75 @@ def score_series(
     frame = pd.DataFrame(table)
     threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
     return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
-                         notes=tuple(notes))
+                         notes=tuple(notes), resumed=start)
+
+
+#: The table's columns after ``baseline``, each a key of a scored row's ``extra``.
+_EXTRA_COLUMNS = ("ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "cusum_alarm", "shewhart_limit",
+                  "shewhart_alarm", "trend_exceedance", "trend_alarm", "cycles_left", "cycles_left_low",
+                  "cycles_left_high")
+_PROGNOSIS = ("cycles_left", "cycles_left_low", "cycles_left_high")
+#: Bumped whenever ``score_series`` would score a stored series otherwise: rows stored
+#: under another version are rescored, not resumed.
+SCORING_VERSION = 1
+_KEY, _KEY_PREV, _KEY_DOF = "scoring_key", "scoring_previous", "scoring_dof"
+
+
+def scoring_key(baseline_rows: Sequence[FlightRow], calibration_digest: str, **params: Any) -> str:
+    """What a stored row's scores depend on beyond the flights before it: the scoring
+    version, the calibration file (its SHA-256), the parameters, and the baseline flights'
+    identities, qualities and indicators, every bit (``repr`` of the floats)."""
+    import hashlib
+
+    confirm = params.pop("confirm", None)
+    doc = {
+        "version": SCORING_VERSION, "calibration": calibration_digest,
+        "params": {k: repr(v) for k, v in sorted(params.items())},
+        "confirm": None if confirm is None else [confirm.windows, confirm.of],
+        "baseline": [[r.engine, r.flight, int(r.cycle), r.regime, repr(float(r.quality)), list(r.indicator_names),
+                      [repr(float(v)) for v in r.indicators]] for r in baseline_rows],
+    }
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
+
+
+def _stored_prefix(rows: Sequence[FlightRow], key: str, baseline: int) -> int:
+    """How many leading rows a scoring under ``key`` stored, each after the row before it
+    (``scoring_previous``), with every value its table row needs (a non-finite value but
+    for the prognosis is stored as None: NaN or infinity, which cannot be told apart);
+    0 if that does not cover the baseline (they are all scored again)."""
+    k = 0
+    for i, r in enumerate(rows):
+        x = r.extra
+        if x.get(_KEY) != key or x.get(_KEY_PREV) != (rows[i - 1].flight if i else ""):
+            break
+        if not all(math.isfinite(float(v)) for v in (r.z2, r.score, r.threshold)):
+            break
+        if any(x.get(c) is None for c in _EXTRA_COLUMNS if c not in _PROGNOSIS):
+            break
+        if not isinstance(x.get(_KEY_DOF), int):
+            break
+        k = i + 1
+    return k if k >= baseline else 0
+
+
+def _stored_table_row(r: FlightRow, names: Sequence[str], in_baseline: bool) -> dict[str, Any]:
+    """The table row ``score_series`` made for a stored row (``_stored_prefix``): a stored
+    None prognosis is NaN in the baseline (no prognosis there) and infinity after it (no
+    rising trend or beyond the horizon: ``cycles_left``'s only non-finite answer)."""
+    base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime, "quality": r.quality,
+            "n_samples": r.n_samples, "z2": float(r.z2), "score": float(r.score), "threshold": float(r.threshold),
+            "alarm": bool(r.alarm), "baseline": bool(r.extra["baseline"])}
+    for n, v in zip(names, r.indicators):
+        base[n] = v
+    for n, v in zip(names, r.local):
+        base[f"local[{n}]"] = float(v)
+    for c in _EXTRA_COLUMNS:
+        v = r.extra[c]
+        if v is None:
+            v = float("nan") if in_baseline else float("inf")
+        base[c] = v
+    base["exceedance"] = bool(r.extra["exceedance"])
+    return base
 
 
 def first_alarm_cycle(table: Any, column: str, after: int | None = None) -> int | None:
@@ -465,13 +590,19 @@ def run_cycles(
             if eng not in touched:
                 touched.append(eng)
         results: dict[str, SeriesScoring] = {}
+        from loopwatch.checkpoint import file_digest
+
+        # the key of resumable scores (score_series); a Calibration object given in
+        # memory has no file to name: its series are scored whole
+        digest = file_digest(calibration_path) if isinstance(calibration_path, (str, Path)) else None
         for eng in touched:
             rows = [r for r in store.flights(eng) if r.regime == regime]
             if len(rows) < baseline and scores == "baseline":
                 say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
                 continue
             res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                               trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator)
+                               trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator,
+                               calibration_digest=digest)
             store.put_many(res.rows)
             results[eng] = res
             t = res.table

@@ -260,8 +260,9 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
             from loopwatch.cycles import score_series
 
             cal = _worker_calibration(task.calibration, task.digest)
+            # resumable: the flights a previous run scored under this key are kept, not refitted
             res = score_series(list(task.rows), cal, _worker_registry(), baseline=task.baseline, arl0=task.arl0,
-                               trend_chart=task.trend_chart, window=task.window)
+                               trend_chart=task.trend_chart, window=task.window, calibration_digest=task.digest)
         res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
         out.update(ok=True, scoring=res)
     except Exception as exc:

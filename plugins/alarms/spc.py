@@ -161,6 +161,14 @@ class _SpcChart(StageBase):
         """The chart statistic after the last ``decide`` (NaN before fit)."""
         return float(getattr(self, "_stat", float("nan")))
 
+    def resume(self, statistic: float) -> None:
+        """Continue a fitted chart from ``statistic``, the ``statistic`` it had after the
+        last decision of a series scored earlier (``cycles.score_series`` resuming a
+        stored series): the next ``decide`` is then the one that series would make."""
+        if not hasattr(self, "limit_"):
+            raise EstimationError(f"{self.stage_name} chart: resume() called before fit()")
+        self._stat = float(statistic)
+
 
 class EwmaChart(_SpcChart):
     """EWMA control chart of the per-flight score, ARL0-calibrated (ALGORITHM.md §7).

@@ -84,3 +84,25 @@ def test_bad_parameters_are_refused_naming_them(registry, params, word):
 
     with pytest.raises((LoopwatchError, ValueError), match=word):
         registry.create("alarm_rule", {"use": "ewma", **params}, "t")
+
+
+@pytest.mark.parametrize("name", ["ewma", "cusum", "shewhart"])
+def test_a_chart_resumed_from_a_stored_statistic_decides_as_the_chart_that_went_on(registry, name):
+    rng = np.random.default_rng(5)
+    base = rng.chisquare(DOF, 60)
+    stream = np.concatenate([rng.chisquare(DOF, 30), rng.chisquare(DOF, 30) * 2.5])
+    on = registry.create("alarm_rule", {"use": name, "arl0": 200.0}).fit(base, np.ones(60), DOF)
+    for z2 in stream[:25]:
+        on.decide(_s(z2), 1.0)
+    resumed = registry.create("alarm_rule", {"use": name, "arl0": 200.0}).fit(base, np.ones(60), DOF)
+    resumed.resume(on.statistic)
+    for z2 in stream[25:]:
+        assert resumed.decide(_s(z2), 0.9) == on.decide(_s(z2), 0.9)
+        assert resumed.statistic == on.statistic or (np.isnan(on.statistic) and np.isnan(resumed.statistic))
+
+
+def test_resume_before_fit_is_refused(registry):
+    from loopwatch.errors import EstimationError
+
+    with pytest.raises(EstimationError, match="before fit"):
+        registry.create("alarm_rule", {"use": "ewma", "arl0": 200.0}).resume(0.0)

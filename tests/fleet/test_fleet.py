@@ -89,6 +89,42 @@ def test_a_rerun_skips_the_stored_flights_and_a_partial_run_resumes_to_the_same_
     assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
 
 
+def test_a_run_after_a_scored_run_resumes_the_engine_scores_to_the_results_of_one_run(
+        tiny_fleet, reference_run, tmp_path):
+    # cycles 1-9 first: the baseline of 9, so each engine is scored and its rows keyed
+    _, ref = reference_run
+    out = tmp_path / "out"
+    first = fleet_run(tiny_fleet, out, jobs=1, pattern="*-c00[1-9].parquet")
+    assert first.done == 18 and all(s is not None and s.resumed == 0 for s in first.scoring.values())
+    second = fleet_run(tiny_fleet, out, jobs=1)
+    assert second.done == 6
+    # the nine stored flights of each engine kept, the three new ones scored from their state
+    assert {e: (s.resumed, len(s.rows)) for e, s in second.scoring.items()} == {"E1": (9, 3), "E2": (9, 3)}
+    assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert (out / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
+    third = fleet_run(tiny_fleet, out, jobs=1)  # nothing new: every flight kept, nothing rewritten
+    assert {e: (s.resumed, len(s.rows)) for e, s in third.scoring.items()} == {"E1": (12, 0), "E2": (12, 0)}
+    assert history_rows(out / "history.sqlite") == history_rows(ref / "history.sqlite")
+    assert (out / "flights.parquet").read_bytes() == (ref / "flights.parquet").read_bytes()
+
+
+def test_loopwatch_cycles_run_in_two_parts_resumes_to_the_history_of_one_run(tiny_fleet, tmp_path):
+    from loopwatch.cycles import run_cycles
+    from loopwatch.registry import get_registry
+
+    files = sorted(str(p) for p in tiny_fleet["flights"].glob("*.parquet"))
+    cal, reg = str(tiny_fleet["calibration"]), get_registry(autoload=False)
+    one = run_cycles(cal, str(tmp_path / "one.sqlite"), files, baseline=BASELINE, quiet=True, registry=reg)
+    early = [f for f in files if int(f[-11:-8]) <= 10]
+    run_cycles(cal, str(tmp_path / "two.sqlite"), early, baseline=BASELINE, quiet=True, registry=reg)
+    two = run_cycles(cal, str(tmp_path / "two.sqlite"), [f for f in files if f not in early], baseline=BASELINE,
+                     quiet=True, registry=reg)
+    assert {e: s.resumed for e, s in two.items()} == {"E1": 10, "E2": 10}
+    assert history_rows(tmp_path / "two.sqlite") == history_rows(tmp_path / "one.sqlite")
+    for e in one:
+        pd.testing.assert_frame_equal(two[e].table, one[e].table, check_exact=True)
+
+
 def test_a_bad_flight_file_is_reported_and_the_others_go_on(tiny_fleet, tmp_path):
     flights = tmp_path / "flights"
     shutil.copytree(tiny_fleet["flights"], flights)

@@ -3,6 +3,7 @@
 
     python tests/bench/bench_isolation_first_alarm.py --plant vsv|vsv-b [--tests 0 1 2]
         [--engines 12] [--learning pool|evaluate] [--isolator TABLE] [--cache DIR]
+        [--test-scenario PATH]
 
 Per seed, ``evaluation.learning_windows`` (the code ``evaluate --signatures auto`` learns
 with): the scenario simulated at that seed, each engine calibrated on its own ground test
@@ -18,6 +19,13 @@ onset. Prints: balanced accuracy (BA) at the first alarm, the share of those ans
 every alarm window after the onset; then each fault type left out of the learning set in
 turn (the same isolator, refitted without it): the share of its first alarms answered
 "unknown", per type and the mean over types.
+
+``--test-scenario PATH``: the test seeds' flights are simulated from this scenario file
+instead of the plant's own (same simulator, refused otherwise; cached under the file's
+stem), the learning engines still from the plant's own: e.g. a copy with every fault's
+severity scaled (specs/isolation.md, "Blind holdout and severity"). The simulator's
+random streams depend on the seed, the engine and the recording's name only, so a copy
+that keeps the recording names gives the same engines and noise at another severity.
 """
 
 from __future__ import annotations
@@ -33,12 +41,13 @@ ISOLATOR = ('{use = "gaussian-discriminant", evidence = "indicators", transform 
             'features = "direction+log-norm", learn_on = "first-alarm"}')
 
 
-def windows_of(plant: str, seed: int, cache: Path):
-    """The alarm windows of ``plant``'s faulty flights at ``seed`` (cached; bench_isolation's)."""
+def windows_of(plant: str, seed: int, cache: Path, scenario: str | None = None):
+    """The alarm windows of ``plant``'s faulty flights at ``seed`` (cached; bench_isolation's),
+    from ``scenario`` (a path) instead of the plant's own scenario file when given."""
     from bench_isolation import windows_of as cached_windows
 
-    scenario, n_cal = PLANTS[plant]
-    return cached_windows(scenario, seed, n_cal, cache)
+    own, n_cal = PLANTS[plant]
+    return cached_windows(scenario or own, seed, n_cal, cache)
 
 
 def top(iso, w) -> list[list[tuple[str, float]]]:
@@ -60,11 +69,21 @@ def main() -> None:
     ap.add_argument("--learning", choices=("pool", "evaluate"), default="pool")
     ap.add_argument("--isolator", default=ISOLATOR, help="a name or a TOML inline table, as evaluate --isolator")
     ap.add_argument("--cache", default="/tmp/loopwatch-isolation-first-alarm")
+    ap.add_argument("--test-scenario", default=None,
+                    help="simulate the test seeds from this scenario file (same simulator as --plant)")
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     if any(s >= 1000 for s in args.tests):
         sys.exit("--tests: test seeds must be below 1000 (the learning engines are 1000 and above)")
+    test_scenario = None
+    if args.test_scenario:
+        from loopwatch.scenario import read_scenario, simulator_name
+
+        test_scenario = str(Path(args.test_scenario).resolve())
+        if simulator_name(read_scenario(test_scenario)) != args.plant:
+            sys.exit(f"--test-scenario {args.test_scenario}: simulator "
+                     f"{simulator_name(read_scenario(test_scenario))!r}, not --plant {args.plant!r}")
     reg = get_registry()
     spec = isolator_table(args.isolator)
     pool = list(range(1000, 1000 + args.engines))
@@ -72,7 +91,7 @@ def main() -> None:
     for s in args.tests:
         seeds = pool if args.learning == "pool" else learning_seeds(s, args.engines)
         learn = AlarmWindows.concatenate([windows_of(args.plant, x, cache) for x in seeds])
-        test = windows_of(args.plant, s, cache)
+        test = windows_of(args.plant, s, cache, test_scenario)
         iso = fit_isolator(reg.create("isolator", dict(spec), "bench"), learn)
         first = test.first_alarms()
         rk = top(iso, first)
@@ -89,7 +108,7 @@ def main() -> None:
     per_type = {k: float(np.mean(v)) for k, v in sorted(left_unknown.items())}
     print(f"{args.plant}, test seeds {args.tests}, learning engines "
           f"{'1000-' + str(999 + args.engines) if args.learning == 'pool' else f'seed + 1000 k, k = 1..{args.engines}'}"
-          f", isolator {args.isolator}")
+          f", isolator {args.isolator}" + (f", test flights from {args.test_scenario}" if test_scenario else ""))
     print(f"  first alarm: BA {balanced(tf, pf):.3f} ({len(tf)} flights), answered unknown "
           f"{np.mean([p == UNKNOWN for p in pf]):.3f}; answer sets: truth in it "
           f"{np.mean([t in a for t, a in zip(tf, sets)]):.3f}, groups {np.mean([len(a) > 1 for a in sets]):.3f}")

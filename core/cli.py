@@ -16,8 +16,9 @@ from typing import Any, Sequence
 
 # NUMERIC_OPTIONS is re-exported: loopwatch.cli.NUMERIC_OPTIONS lists the options main() checks.
 from loopwatch.arguments import (NUMERIC_OPTIONS, UsageError, check_evaluation_paths,  # noqa: F401
-                                 check_numeric_options, check_scheduler_address, distinct_recordings,
-                                 load_validated_calibration, one_line, terminate_workers_on_sigterm)
+                                 check_numeric_options, check_scheduler_address, check_signatures_match,
+                                 distinct_recordings, load_checked_signatures, load_validated_calibration,
+                                 one_line, terminate_workers_on_sigterm)
 from loopwatch.errors import LoopwatchError
 # The calibrate / monitor jobs live in loopwatch.jobs; re-exported (``from loopwatch.cli
 # import run_calibration, run_monitor, write_table`` keeps working).

@@ -162,6 +162,10 @@ def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tm
                       for i in (1, 2, 3) if first[f"isolation_{i}"])
     assert f"likely fault at the first alarm (signatures): {shown}\n" in out
     assert (frame.loc[frame["alarm"].astype(str) != "True", "isolation"] == "").all()
+    # cycles takes the same file (it ranks the alarmed flights once a baseline is stored)
+    code, out, _ = run(capsys, "cycles", "--calibration", str(paper_calibration), "--history",
+                       str(tmp_path / "h.sqlite"), "--signatures", str(sig), str(demo_data["paths"]["flight-leak"]))
+    assert code == 0 and "baseline flights exist" in out
     # the same indicators, another calibration (an edited copy: another digest): refused naming both
     other = tmp_path / "other.lwcal"
     other.write_bytes(paper_calibration.read_bytes() + b"\0")

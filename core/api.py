@@ -409,13 +409,15 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              scenarios: str | PathLike[str] | Sequence[str | PathLike[str]], seeds: int, out: str | PathLike[str],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
-             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 2) -> Any:
+             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 2,
+             learning_severities: Sequence[float] = (1.0,)) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
     (``.metrics`` the metrics frame). One path is accepted where a list is;
     ``target_far_per_h`` None is the CLI's default; ``isolator``: what ``signatures="auto"``
     learns (a name or a table; None: gaussian-discriminant), on ``learning_seeds`` other
-    engines (seeds + 1000, + 2000, ...)."""
+    engines (seeds + 1000, + 2000, ...), each at every one of ``learning_severities``
+    (multiples of the scenario's fault severities; 1 = as written)."""
     from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
@@ -431,7 +433,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
                signatures=signatures, calibration_flights=calibration_flights, isolator=isolator,
-               learning_seeds=learning_seeds)
+               learning_seeds=learning_seeds, learning_severities=learning_severities)
 
 
 def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: str | PathLike[str] | None = None,

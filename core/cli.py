@@ -373,6 +373,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--learning-seeds", type=int, default=2, metavar="N",
                    help="--signatures auto learns on N other engines, the scenario simulated with seeds + 1000, "
                         "+ 2000, ..., + N x 1000 (default 2)")
+    s.add_argument("--learning-severities", type=float, nargs="+", default=None, metavar="K",
+                   help="--signatures auto simulates each learning engine with the scenario's fault severities "
+                        "multiplied by each K (e.g. 0.5 1 2; default 1: as written)")
     s.add_argument("--calibration-flights", type=int, default=0, metavar="N",
                    help="calibrate on the ground tests and each engine's first N healthy flights "
                         "(not scored); default 0: ground tests only")

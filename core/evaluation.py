@@ -196,12 +196,14 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
              target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
              command_line: str | None = None, signatures: str | Path | None = "auto",
              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
-             learning_seeds: int = SIGNATURE_LEARNING_SEEDS) -> EvaluationResult:
+             learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
+             learning_severities: Sequence[float] = (1.0,)) -> EvaluationResult:
     """Run the grid on the executor the options name and write every output into ``out``.
 
     ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file;
     ``isolator``: the isolator ``auto`` learns (``check_isolator_option``), on
-    ``learning_seeds`` other engines (``learning_seeds``).
+    ``learning_seeds`` other engines (``learning_seeds``), each simulated at every one of
+    ``learning_severities`` (multiples of the scenario's fault severities).
     ``calibration_flights``: each engine's first N healthy flights join the ground tests
     in calibration and are not scored (``calibration_flights``).
     """
@@ -209,7 +211,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     from loopwatch.progress import Progress
 
     specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights, isolator,
-                      learning_seeds)
+                      learning_seeds, learning_severities)
     out = Path(out)
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
@@ -226,14 +228,16 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     ordered = [results[i] for i in range(len(specs))]
     frame = metrics_frame(r for j in ordered for r in j["rows"])
     cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
-                                          specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds)
+                                          specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
+                                          specs[0].learning_severities if specs else (1.0,))
     files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
     return EvaluationResult(frame, ordered, files, name, elapsed)
 
 
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
                   signatures: str | Path | None = "auto", calibration_flights: int = 0,
-                  isolator: str = DEFAULT_ISOLATOR, learning_seeds: int = SIGNATURE_LEARNING_SEEDS) -> str:
+                  isolator: str = DEFAULT_ISOLATOR, learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
+                  learning_severities: Sequence[float] = (1.0,)) -> str:
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -249,6 +253,8 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --isolator '{isolator}'"
     if learning_seeds != SIGNATURE_LEARNING_SEEDS and (signatures is None or str(signatures) in ("auto", "")):
         line += f" --learning-seeds {learning_seeds}"
+    if tuple(learning_severities) != (1.0,) and (signatures is None or str(signatures) in ("auto", "")):
+        line += " --learning-severities " + " ".join(f"{k:g}" for k in learning_severities)
     return line
 
 
@@ -258,7 +264,8 @@ def run_evaluation(args: Any) -> EvaluationResult:
                       scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"),
                       calibration_flights=getattr(args, "calibration_flights", 0),
                       isolator=getattr(args, "isolator", None) or DEFAULT_ISOLATOR,
-                      learning_seeds=getattr(args, "learning_seeds", SIGNATURE_LEARNING_SEEDS))
+                      learning_seeds=getattr(args, "learning_seeds", SIGNATURE_LEARNING_SEEDS),
+                      learning_severities=tuple(getattr(args, "learning_severities", None) or (1.0,)))
     _print_result(result, args.out)
     return result
 
@@ -288,5 +295,5 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
     result = evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, jobs=jobs, scheduler=scheduler,
                       target_far_per_h=plan["target_far"], progress=progress,
                       calibration_flights=plan["calibration_flights"], isolator=plan["isolator"],
-                      learning_seeds=plan["learning_seeds"])
+                      learning_seeds=plan["learning_seeds"], learning_severities=plan["learning_severities"])
     return result

@@ -148,6 +148,9 @@ class JobSpec:
     calibration_flights: int = 0
     isolator: str = DEFAULT_ISOLATOR  # ``--signatures auto``'s isolator: a name or a TOML inline table
     learning_seeds: int = SIGNATURE_LEARNING_SEEDS  # ``--signatures auto``: learning engines (``learning_seeds``)
+    # ``--signatures auto``: the learning engines simulated at each of these multiples of
+    # the scenario's fault severities (``learning_windows``)
+    learning_severities: tuple[float, ...] = (1.0,)
 
 
 def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
@@ -187,11 +190,18 @@ def learning_seeds(seed: int, n: int = SIGNATURE_LEARNING_SEEDS) -> list[int]:
 
 
 def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[int], registry: Any,
-                     calibration_flights_n: int = 0) -> Any:
+                     calibration_flights_n: int = 0, severities: Sequence[float] = (1.0,)) -> Any:
     """The labelled alarm windows an isolator learns from: the scenario simulated at each
     of ``seeds`` (another engine each), calibrated as a job calibrates (its ground tests
     and calibration flights, per engine), its faulty flights monitored, the alarm
     windows ending at or after each onset kept (``isolation.AlarmWindows``; groups = seeds).
+
+    ``severities``: the scenario simulated at each of these multiples of its fault
+    severities (``scenario.scale_severities``; 1 = as written): the same engines, each
+    fault at every severity, so that the signatures span the sizes a fault is met at
+    (specs/isolation.md, "Learning across severities"). An engine's windows at every
+    severity form one group (its jack is the same): the isolator's held-out fits hold
+    the whole engine out.
 
     Each learning engine has its own calibration: monitoring one engine's flights with
     another's calibration reads the jacks' difference as a fault (measured on
@@ -200,9 +210,12 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     from loopwatch.isolation import AlarmWindows, alarm_windows
     from loopwatch.monitor import Monitor
 
+    from loopwatch.scenario import scale_severities
+
     parts = []
-    for seed in seeds:
-        recs = scenario_recordings(scenario, int(seed), registry, config.signals)
+    variants = [scenario if float(k) == 1.0 else scale_severities(dict(scenario), float(k)) for k in severities]
+    for seed, variant in ((seed, v) for seed in seeds for v in variants):
+        recs = scenario_recordings(variant, int(seed), registry, config.signals)
         ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
         flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
         extra, flights = calibration_flights(flights, calibration_flights_n)
@@ -250,10 +263,13 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
         return None, f"none (auto: {len(set(fault_types))} fault type(s) in the scenario, 2 needed)"
     seeds = learning_seeds(spec.seed, spec.learning_seeds)
     seeds_text = ", ".join(str(s) for s in seeds)
+    if tuple(spec.learning_severities) != (1.0,):
+        seeds_text += " at fault severities x " + ", ".join(f"{k:g}" for k in spec.learning_severities)
     try:
         if config is None:
             config = calibration.config
-        windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights)
+        windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights,
+                                   spec.learning_severities)
         if not windows.labels:
             raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
         iso = registry.create("isolator", isolator_table(spec.isolator), "--isolator")
@@ -461,14 +477,17 @@ def check_signatures_option(signatures: str | Path | None) -> str:
 def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
               target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
               calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
-              learning_seeds: int = SIGNATURE_LEARNING_SEEDS) -> list[JobSpec]:
+              learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
+              learning_severities: Sequence[float] = (1.0,)) -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
     per config, under seed 0. ``signatures``: "auto", "none" or a signature file (see
     ``job_isolator``); ``isolator``: what ``auto`` learns (a name, a TOML inline table or
     a table), built here once so that a bad name or parameter is refused before any job;
-    ``learning_seeds``: how many learning engines ``auto`` simulates per job (``learning_seeds``).
+    ``learning_seeds``: how many learning engines ``auto`` simulates per job (``learning_seeds``);
+    ``learning_severities``: at which multiples of the fault severities (``learning_windows``;
+    each scaled severity must stay in [0, 1], checked here on every scenario).
     """
     from loopwatch.config import load_config
     from loopwatch.scenario import read_scenario
@@ -490,11 +509,22 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
         raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
     check_learning_seeds(learning_seeds, "--learning-seeds")
+    severities = check_learning_severities(learning_severities, "--learning-severities")
     cfg_paths = [str(Path(p)) for p in configs]
     for p in cfg_paths:
         load_config(p)  # a missing or malformed file is the user's error: exit 2 now
     sc_paths = [str(Path(p)) for p in scenarios]
     sc_raw = [read_scenario(p) for p in sc_paths]
+    if sig == "auto" and severities != (1.0,):
+        from loopwatch.scenario import scale_severities
+
+        for raw in sc_raw:  # a severity scaled out of range: refused before any job
+            for k in severities:
+                if not is_recorded(raw):
+                    try:
+                        scale_severities(raw, k)
+                    except ConfigError as exc:
+                        raise EvaluationError(f"--learning-severities {k:g}: {exc}") from None
     for raw in sc_raw:
         if is_recorded(raw):
             for e in recorded_entries(raw):
@@ -508,8 +538,27 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
                 specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
-                                     int(calibration_flights), iso_text, int(learning_seeds)))
+                                     int(calibration_flights), iso_text, int(learning_seeds), severities))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
+
+
+def check_learning_severities(values: Any, where: str) -> tuple[float, ...]:
+    """The severity multiples of the learning engines: positive finite numbers, each once
+    (EvaluationError naming ``where``)."""
+    try:
+        items = list(values)
+    except TypeError:
+        items = [values]
+    out: list[float] = []
+    for v in items:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            raise EvaluationError(f"{where}: expected positive numbers (multiples of the fault severities), got {v!r}")
+        if float(v) in out:
+            raise EvaluationError(f"{where}: {v:g} given twice")
+        out.append(float(v))
+    if not out:
+        raise EvaluationError(f"{where}: give at least one severity multiple (1 = the scenario's own)")
+    return tuple(out)
 
 
 def check_learning_seeds(n: Any, where: str) -> int:
@@ -553,7 +602,7 @@ def read_plan(path: str | Path) -> dict[str, Any]:
     if not isinstance(ev, Mapping):
         raise EvaluationError(f"{path}: evaluation: missing [evaluation] table")
     allowed = ("name", "description", "configs", "scenarios", "seeds", "target_far", "calibration_flights", "isolator",
-               "learning_seeds")
+               "learning_seeds", "learning_severities")
     unknown = sorted(set(ev) - set(allowed))
     if unknown:
         raise EvaluationError(f"{path}: evaluation: unknown key(s) {unknown}; valid keys: {list(allowed)}")
@@ -572,9 +621,10 @@ def read_plan(path: str | Path) -> dict[str, Any]:
         raise EvaluationError(f"{path}: evaluation.calibration_flights: expected a whole number >= 0, got {cflights!r}")
     nlearn = check_learning_seeds(ev.get("learning_seeds", SIGNATURE_LEARNING_SEEDS),
                                   f"{path}: evaluation.learning_seeds")
+    severities = check_learning_severities(ev.get("learning_severities", [1.0]), f"{path}: evaluation.learning_severities")
     base = path.parent
     resolve = lambda p: os.path.normpath(Path(p) if Path(p).is_absolute() else base / p)  # noqa: E731
     return {"name": ev.get("name", path.stem), "configs": [resolve(p) for p in ev["configs"]],
             "scenarios": [resolve(p) for p in ev["scenarios"]], "seeds": seeds, "target_far": float(far),
             "calibration_flights": cflights, "isolator": ev.get("isolator", DEFAULT_ISOLATOR),
-            "learning_seeds": nlearn}
+            "learning_seeds": nlearn, "learning_severities": severities}

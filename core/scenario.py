@@ -101,3 +101,38 @@ def write_recordings(recordings: Iterable[Any], out_dir: str | Path, fmt: str = 
     atomic_write_bytes(truth_path, (json.dumps(truth, sort_keys=True, indent=2) + "\n").encode())
     paths.append(truth_path)
     return paths
+
+
+def scale_severities(scenario: dict[str, Any], factor: float) -> dict[str, Any]:
+    """The scenario with every fault severity it states multiplied by ``factor``: each
+    flight's ``fault.severity`` and each degradation's ``final_severity`` (a fault that
+    states none keeps its type's default: e.g. a stuck jack, which has no size). The
+    recordings, engines, onsets and names are unchanged, so the simulator draws the same
+    jacks and the same noise (its streams are keyed by seed, engine and recording name):
+    the same engines, at another severity. A scaled severity outside [0, 1] is refused,
+    naming the scenario file, the recording and the key (ConfigError).
+    """
+    import copy
+    import math
+
+    factor = float(factor)
+    if not (math.isfinite(factor) and factor > 0):
+        raise ConfigError(f"severity factor: expected a positive number, got {factor!r}")
+    out = copy.deepcopy({k: v for k, v in scenario.items()})
+    source = out.get("scenario", {}).get("source", "<scenario>")
+    for i, rec in enumerate(out.get("recordings", [])):
+        if not isinstance(rec, dict):
+            continue
+        for table, key in (("fault", "severity"), ("degradation", "final_severity")):
+            spec = rec.get(table)
+            if not isinstance(spec, dict) or key not in spec:
+                continue
+            value = spec[key]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue  # the simulator names a malformed value when it validates the scenario
+            scaled = float(value) * factor
+            if not 0.0 <= scaled <= 1.0:
+                raise ConfigError(f"{source}: recordings[{i}] ({rec.get('name', '?')}).{table}.{key}: {value:g} x "
+                                  f"{factor:g} = {scaled:g} is outside [0, 1]")
+            spec[key] = scaled
+    return out

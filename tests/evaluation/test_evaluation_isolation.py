@@ -278,3 +278,59 @@ def test_summary_reports_the_ambiguity_group_answers_of_the_first_alarms(grid):
     section = (out / "summary.md").read_text().split("## Fault isolation", 1)[1]
     assert "Ambiguity-group answers at the first alarm after onset" in section
     assert f"{s['answers']} answer(s)" in section
+
+
+def test_learning_severities_simulate_the_same_engines_at_each_multiple_of_the_fault_severities(tmp_path):
+    """``--learning-severities``: each learning engine at every multiple; one group per
+    engine (the same jack at every severity), windows labelled by fault type."""
+    from loopwatch.config import load_config
+    from loopwatch.evaluation import learning_seeds, learning_windows
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario, scale_severities
+
+    reg, cfg, sc = get_registry(autoload=False), load_config(CONFIG), read_scenario(SCENARIO)
+    seeds = learning_seeds(0, 1)
+    one = learning_windows(cfg, sc, seeds, reg)
+    both = learning_windows(cfg, sc, seeds, reg, severities=(1.0, 2.0))
+    twice = learning_windows(cfg, scale_severities(sc, 2.0), seeds, reg)
+    assert set(both.groups) == set(one.groups) == {str(seeds[0])}
+    assert len(both.labels) == len(one.labels) + len(twice.labels)
+    assert both.labels == one.labels + twice.labels
+    np.testing.assert_array_equal(both.local, np.vstack([one.local, twice.local]))
+
+
+def test_learning_severities_are_in_the_command_line_and_the_learning_note(tmp_path):
+    from loopwatch.cli import main
+
+    rc = main(["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1",
+               "--out", str(tmp_path), "--jobs", "1", "--learning-seeds", "1", "--learning-severities", "1", "1.5"])
+    assert rc == 0
+    summary = (tmp_path / "summary.md").read_text()
+    assert "--learning-severities 1 1.5" in summary
+    assert f"learnt on seeds {SIGNATURE_SEED_OFFSET} at fault severities x 1, 1.5 (" in summary
+
+
+@pytest.mark.parametrize("bad, message", [
+    ((0.0,), "expected positive numbers"), ((1.0, -2.0), "expected positive numbers"), ((), "at least one"),
+    ((1.0, 1.0), "1 given twice"), ((True,), "expected positive numbers"),
+    ((3.0,), r"--learning-severities 3: .*tiny-isolation.toml: recordings\[\d\] \(.*\)\.fault\.severity: "
+             r"0.5 x 3 = 1.5 is outside \[0, 1\]"),
+])
+def test_bad_learning_severities_are_user_errors_before_any_job(bad, message, tmp_path):
+    with pytest.raises(LoopwatchError, match=message):
+        evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, learning_severities=bad)
+    assert not any(tmp_path.iterdir())
+
+
+def test_plan_file_takes_learning_severities(tmp_path):
+    from loopwatch.evaluation import read_plan
+
+    plan = tmp_path / "plan.toml"
+    plan.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\n'
+                    'learning_severities = [0.5, 1, 2]\n')
+    assert read_plan(plan)["learning_severities"] == (0.5, 1.0, 2.0)
+    plan.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\n')
+    assert read_plan(plan)["learning_severities"] == (1.0,)
+    plan.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\nlearning_severities = [0]\n')
+    with pytest.raises(LoopwatchError, match="evaluation.learning_severities: expected positive numbers"):
+        read_plan(plan)

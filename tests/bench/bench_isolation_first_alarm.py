@@ -3,7 +3,7 @@
 
     python tests/bench/bench_isolation_first_alarm.py --plant vsv|vsv-b [--tests 0 1 2]
         [--engines 12] [--learning pool|evaluate] [--isolator TABLE] [--cache DIR]
-        [--test-scenario PATH]
+        [--test-scenario PATH] [--learn-scenario PATH ...]
 
 Per seed, ``evaluation.learning_windows`` (the code ``evaluate --signatures auto`` learns
 with): the scenario simulated at that seed, each engine calibrated on its own ground test
@@ -26,6 +26,15 @@ stem), the learning engines still from the plant's own: e.g. a copy with every f
 severity scaled (specs/isolation.md, "Blind holdout and severity"). The simulator's
 random streams depend on the seed, the engine and the recording's name only, so a copy
 that keeps the recording names gives the same engines and noise at another severity.
+
+``--learn-scenario PATH`` (repeatable): the learning engines' seeds are simulated from
+this scenario file as well (same simulator, refused otherwise; cached under the file's
+stem) and pooled with the plant's own, each (file, seed) a group of its own (group
+``STEM:SEED``; the plant's own keep ``SEED``): the same engine at another severity is
+another learning replicate for the isolator's held-out fits, and ``first_alarms`` (per
+group and flight) keeps each copy's first alarm, the recording names being the same.
+E.g. the x0.5 and x2 copies with the nominal: 36 learning engines spanning three
+severities (specs/isolation.md, "Learning across severities").
 """
 
 from __future__ import annotations
@@ -50,6 +59,23 @@ def windows_of(plant: str, seed: int, cache: Path, scenario: str | None = None):
     return cached_windows(scenario or own, seed, n_cal, cache)
 
 
+def regrouped(w, prefix: str):
+    """``w`` with each group renamed ``prefix:group`` (a learning engine of another scenario file)."""
+    from dataclasses import replace
+
+    return replace(w, groups=[f"{prefix}:{g}" for g in w.groups])
+
+
+def checked_scenario(path: str, plant: str, option: str) -> str:
+    """``path`` resolved, refused unless its simulator is ``plant``."""
+    from loopwatch.scenario import read_scenario, simulator_name
+
+    full = str(Path(path).resolve())
+    if simulator_name(read_scenario(full)) != plant:
+        sys.exit(f"{option} {path}: simulator {simulator_name(read_scenario(full))!r}, not --plant {plant!r}")
+    return full
+
+
 def top(iso, w) -> list[list[tuple[str, float]]]:
     return [iso.rank(v, regime=r or None) for v, r in zip(w.vectors(iso.evidence), w.regimes)]
 
@@ -71,26 +97,24 @@ def main() -> None:
     ap.add_argument("--cache", default="/tmp/loopwatch-isolation-first-alarm")
     ap.add_argument("--test-scenario", default=None,
                     help="simulate the test seeds from this scenario file (same simulator as --plant)")
+    ap.add_argument("--learn-scenario", action="append", default=[],
+                    help="also simulate the learning engines from this scenario file, as groups of their own (repeatable)")
     args = ap.parse_args()
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     if any(s >= 1000 for s in args.tests):
         sys.exit("--tests: test seeds must be below 1000 (the learning engines are 1000 and above)")
-    test_scenario = None
-    if args.test_scenario:
-        from loopwatch.scenario import read_scenario, simulator_name
-
-        test_scenario = str(Path(args.test_scenario).resolve())
-        if simulator_name(read_scenario(test_scenario)) != args.plant:
-            sys.exit(f"--test-scenario {args.test_scenario}: simulator "
-                     f"{simulator_name(read_scenario(test_scenario))!r}, not --plant {args.plant!r}")
+    test_scenario = checked_scenario(args.test_scenario, args.plant, "--test-scenario") if args.test_scenario else None
+    learn_scenarios = [checked_scenario(p, args.plant, "--learn-scenario") for p in args.learn_scenario]
     reg = get_registry()
     spec = isolator_table(args.isolator)
     pool = list(range(1000, 1000 + args.engines))
     tf, pf, sets, tw, pw, left_unknown = [], [], [], [], [], {}
     for s in args.tests:
         seeds = pool if args.learning == "pool" else learning_seeds(s, args.engines)
-        learn = AlarmWindows.concatenate([windows_of(args.plant, x, cache) for x in seeds])
+        learn = AlarmWindows.concatenate([windows_of(args.plant, x, cache) for x in seeds]
+                                         + [regrouped(windows_of(args.plant, x, cache, p), Path(p).stem)
+                                            for p in learn_scenarios for x in seeds])
         test = windows_of(args.plant, s, cache, test_scenario)
         iso = fit_isolator(reg.create("isolator", dict(spec), "bench"), learn)
         first = test.first_alarms()
@@ -108,7 +132,8 @@ def main() -> None:
     per_type = {k: float(np.mean(v)) for k, v in sorted(left_unknown.items())}
     print(f"{args.plant}, test seeds {args.tests}, learning engines "
           f"{'1000-' + str(999 + args.engines) if args.learning == 'pool' else f'seed + 1000 k, k = 1..{args.engines}'}"
-          f", isolator {args.isolator}" + (f", test flights from {args.test_scenario}" if test_scenario else ""))
+          f", isolator {args.isolator}" + (f", test flights from {args.test_scenario}" if test_scenario else "")
+          + (f", learning engines also from {', '.join(args.learn_scenario)}" if learn_scenarios else ""))
     print(f"  first alarm: BA {balanced(tf, pf):.3f} ({len(tf)} flights), answered unknown "
           f"{np.mean([p == UNKNOWN for p in pf]):.3f}; answer sets: truth in it "
           f"{np.mean([t in a for t, a in zip(tf, sets)]):.3f}, groups {np.mean([len(a) > 1 for a in sets]):.3f}")

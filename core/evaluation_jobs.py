@@ -213,8 +213,9 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     from loopwatch.scenario import scale_severities
 
     parts = []
-    variants = [scenario if float(k) == 1.0 else scale_severities(dict(scenario), float(k)) for k in severities]
-    for seed, variant in ((seed, v) for seed in seeds for v in variants):
+    variants = [(float(k), scenario if float(k) == 1.0 else scale_severities(dict(scenario), float(k)))
+                for k in severities]
+    for seed, (k, variant) in ((seed, v) for seed in seeds for v in variants):
         recs = scenario_recordings(variant, int(seed), registry, config.signals)
         ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
         flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
@@ -226,7 +227,9 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
         cals = engine_calibrations(config, ground, extra, faulty, registry)
         for rec, truth in faulty:
             cal = cals.get(_engine(truth), next(iter(cals.values())))
-            records = Monitor(cal, recording=rec.name).feed_recording(rec)
+            # a flight at another severity is another flight of the group (its own first alarm)
+            name = rec.name if k == 1.0 else f"{rec.name}@x{k:g}"
+            records = Monitor(cal, recording=name).feed_recording(rec)
             parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
                                        group=str(seed)))
     return AlarmWindows.concatenate(parts)

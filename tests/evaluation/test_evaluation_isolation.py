@@ -297,6 +297,9 @@ def test_learning_severities_simulate_the_same_engines_at_each_multiple_of_the_f
     assert len(both.labels) == len(one.labels) + len(twice.labels)
     assert both.labels == one.labels + twice.labels
     np.testing.assert_array_equal(both.local, np.vstack([one.local, twice.local]))
+    # each flight at each severity keeps its own first alarm (learn_on = "first-alarm")
+    assert set(both.flights) == set(one.flights) | {f"{f}@x2" for f in twice.flights}
+    assert len(both.first_alarms().labels) == len(one.first_alarms().labels) + len(twice.first_alarms().labels)
 
 
 def test_learning_severities_are_in_the_command_line_and_the_learning_note(tmp_path):

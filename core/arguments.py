@@ -84,6 +84,7 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
     "jobs": ("--jobs", int, 1, 1024, False),
     "calibration_flights": ("--calibration-flights", int, 0, None, False),
     "learning_seeds": ("--learning-seeds", int, 1, 50, False),  # evaluation_jobs.MAX_LEARNING_SEEDS
+    "learning_severities": ("--learning-severities", float, 0, None, True),  # each value (nargs +)
     "cycle_start": ("--cycle-start", int, 0, 2**62, False),
     "baseline": ("--baseline", int, 2, None, False),
     "arl0": ("--arl0", float, 2, 100_000, False),
@@ -96,8 +97,8 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
 def check_numeric_options(args: argparse.Namespace) -> None:
     for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
         value = getattr(args, dest, None)
-        if value is not None:
-            check_number(option, value, kind, lowest, highest, lowest_open)
+        for v in (value if isinstance(value, list) else [] if value is None else [value]):
+            check_number(option, v, kind, lowest, highest, lowest_open)
 
 
 def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:

@@ -63,7 +63,8 @@ BAD = [
     ("simulate", "--seed", "-1"), ("signatures", "--seed", "-1"), ("signatures", "--span", "0"),
     ("signatures", "--span", "-10"), ("signatures", "--span", "nan"), ("evaluate", "--seeds", "0"),
     ("evaluate", "--jobs", "0"), ("evaluate", "--calibration-flights", "-1"),
-    ("evaluate", "--learning-seeds", "0"), ("reproduce", "--seed", "-1"),
+    ("evaluate", "--learning-seeds", "0"), ("evaluate", "--learning-severities", "0"),
+    ("evaluate", "--learning-severities", "nan"), ("reproduce", "--seed", "-1"),
     ("demo", "--seed", "-1"), ("fleet", "--retries", "-1"), ("fleet", "--baseline", "1"),
 ]
 

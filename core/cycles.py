@@ -26,7 +26,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Sequence
+from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
 from scipy import special
@@ -387,8 +387,7 @@ def score_series(
         cycles_list = [float(r.cycle) for r in rows[:start][-window:]]
     for i, (r, s) in enumerate(zip(rows, sc)):
         if i < start:
-            base = _stored_table_row(r, names, i < P)
-            alarm, trend_alarm, local = bool(r.alarm), bool(r.extra["trend_alarm"]), r.local
+            row, raw_extra = r, _stored_raw_extra(r, i < P)
         else:
             d = per_flight.decide(s, r.quality)
             dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
@@ -416,24 +415,15 @@ def score_series(
             extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
             if key is not None:
                 extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
-            local = tuple(float(v) for v in s.local)
-            new = FlightRow(**{**r.__dict__, "local": local, "z2": float(s.z2),
+            row = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
                                "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
                                "extra": {**r.extra, **extra}})
-            out_rows.append(new)
-            base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime,
-                    "quality": r.quality, "n_samples": r.n_samples, "z2": float(s.z2), "score": float(d.score),
-                    "threshold": float(d.threshold), "alarm": alarm}
-            for n, v in zip(names, r.indicators):
-                base[n] = v
-            for n, v in zip(names, s.local):
-                base[f"local[{n}]"] = float(v)
-            for k, v in raw_extra.items():
-                base[k] = float("nan") if v is None else v
+            out_rows.append(row)
+        base = _table_row(row, names, raw_extra)
         if isolator is not None:
             ranking = None
-            if alarm or trend_alarm:
-                by_name = dict(zip(names, (float(v) for v in (local if isolator.evidence == "local-scores"
+            if row.alarm or row.extra["trend_alarm"]:
+                by_name = dict(zip(names, (float(v) for v in (row.local if isolator.evidence == "local-scores"
                                                               else r.indicators))))
                 ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
             base.update(isolation_columns(ranking))
@@ -493,24 +483,30 @@ def _stored_prefix(rows: Sequence[FlightRow], key: str, baseline: int) -> int:
     return k if k >= baseline else 0
 
 
-def _stored_table_row(r: FlightRow, names: Sequence[str], in_baseline: bool) -> dict[str, Any]:
-    """The table row ``score_series`` made for a stored row (``_stored_prefix``): a stored
-    None prognosis is NaN in the baseline (no prognosis there) and infinity after it (no
-    rising trend or beyond the horizon: ``cycles_left``'s only non-finite answer)."""
+def _table_row(r: FlightRow, names: Sequence[str], raw_extra: Mapping[str, Any]) -> dict[str, Any]:
+    """One flight's table row: the scored row's values and ``raw_extra``, its chart and
+    prognosis values before the history's None for non-finite (a None left is NaN)."""
     base = {"engine": r.engine, "flight": r.flight, "cycle": r.cycle, "regime": r.regime, "quality": r.quality,
             "n_samples": r.n_samples, "z2": float(r.z2), "score": float(r.score), "threshold": float(r.threshold),
-            "alarm": bool(r.alarm), "baseline": bool(r.extra["baseline"])}
+            "alarm": bool(r.alarm)}
     for n, v in zip(names, r.indicators):
         base[n] = v
     for n, v in zip(names, r.local):
         base[f"local[{n}]"] = float(v)
-    for c in _EXTRA_COLUMNS:
-        v = r.extra[c]
-        if v is None:
-            v = float("nan") if in_baseline else float("inf")
-        base[c] = v
-    base["exceedance"] = bool(r.extra["exceedance"])
+    for c in ("baseline", "exceedance", *_EXTRA_COLUMNS):
+        v = raw_extra[c]
+        base[c] = float("nan") if v is None else v
     return base
+
+
+def _stored_raw_extra(r: FlightRow, in_baseline: bool) -> Mapping[str, Any]:
+    """A stored row's ``extra`` as ``score_series`` had it before storing (``_stored_prefix``
+    keeps only rows whose None are prognoses): a None prognosis is no prognosis in the
+    baseline and infinity after it (no rising trend or beyond the horizon:
+    ``cycles_left``'s only non-finite answer)."""
+    if in_baseline:
+        return r.extra
+    return {**r.extra, **{c: float("inf") for c in _PROGNOSIS if r.extra[c] is None}}
 
 
 def first_alarm_cycle(table: Any, column: str, after: int | None = None) -> int | None:

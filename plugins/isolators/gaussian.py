@@ -243,7 +243,7 @@ class GaussianDiscriminant(StageBase):
                 held = self._held_out(feats, lab, reg, grp, k)
                 if held is None:
                     break
-                own, logits_true, logits_all = held
+                own, logits_true, logits_all, _ = held
                 gate = float(np.quantile(np.concatenate(own), float(self.unknown_quantile)))
                 t = _held_out_temperature(logits_true, logits_all, -0.5 * gate)
                 scored.append((_brier(logits_true, logits_all, -0.5 * gate, t), k))
@@ -254,7 +254,7 @@ class GaussianDiscriminant(StageBase):
         held = self._held_out(feats, lab, reg, grp, k)
         held_out = held is not None
         if held_out:
-            own, logits_true, logits_all = held
+            own, logits_true, logits_all, held_labels = held
         else:
             ll, d2_own = _log_likelihoods(model, feats, reg, lab)
             own, logits_true, logits_all = [d2_own], [ll[np.arange(len(ll)), [types.index(t) for t in lab]]], [ll]
@@ -262,7 +262,9 @@ class GaussianDiscriminant(StageBase):
         gate = float(np.quantile(d2, float(self.unknown_quantile)))
         gate_method = "quantile"
         if self.gate == "leave-one-type-out" and held_out and len(types) >= 3:
-            gate = open_set_gate(*self._novelty_scores(feats, lab, reg, grp, k))
+            # the known windows' scores are the held-out fits' above: s = -2 max_c l_c
+            known = np.concatenate([-2.0 * ll.max(axis=1) for ll in logits_all])
+            gate = open_set_gate(known, np.concatenate(held_labels), *self._novelty_scores(feats, lab, reg, grp, k))
             gate_method = "leave-one-type-out"
         temperature = _held_out_temperature(logits_true, logits_all, -0.5 * gate) if held_out else 1.0
         for cache in ("_log_weights_by_regime", "_whitened_means"):  # a previous fit's caches
@@ -282,12 +284,12 @@ class GaussianDiscriminant(StageBase):
 
     def _held_out(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, grp: np.ndarray, k: int):
         """Cross-fitting over the groups: per group, the model fitted on the others scores
-        its windows of the types learnt there: (own-type d2, true-type l, all l) lists,
-        or None with fewer than two groups (or nothing scorable)."""
+        its windows of the types learnt there: (own-type d2, true-type l, all l, their
+        types) lists, or None with fewer than two groups (or nothing scorable)."""
         distinct = sorted(set(grp.tolist()))
         if len(distinct) < 2:
             return None
-        own, logits_true, logits_all = [], [], []
+        own, logits_true, logits_all, labels = [], [], [], []
         for g in distinct:
             test = grp == g
             fold_types = tuple(sorted(set(lab[~test].tolist())))
@@ -299,22 +301,18 @@ class GaussianDiscriminant(StageBase):
             own.append(d2_own)
             logits_true.append(ll[np.arange(len(ll)), [fold_types.index(t) for t in lab[keep]]])
             logits_all.append(ll)
-        return (own, logits_true, logits_all) if own else None
+            labels.append(lab[keep])
+        return (own, logits_true, logits_all, labels) if own else None
 
     def _novelty_scores(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, grp: np.ndarray, k: int
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(known s, their types, novel s, their types), s = -2 max_c l_c, held out by
-        group; novel: also without the window's own type (``gate = "leave-one-type-out"``)."""
-        known, known_lab, novel, novel_lab = [], [], [], []
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """(novel s, their types), s = -2 max_c l_c, held out by group and without the
+        window's own type (``gate = "leave-one-type-out"``; the known windows' s are the
+        held-out fits' of ``_held_out``)."""
+        novel, novel_lab = [], []
         for g in sorted(set(grp.tolist())):
             test, rest = grp == g, grp != g
             rest_types = tuple(sorted(set(lab[rest].tolist())))
-            fold = self._fit_model(feats[rest], lab[rest], reg[rest], rest_types, k)
-            keep = test & np.isin(lab, rest_types)
-            if keep.any():
-                ll, _ = _log_likelihoods(fold, feats[keep], reg[keep])
-                known.append(-2.0 * ll.max(axis=1))
-                known_lab.append(lab[keep])
             for c in rest_types:
                 mine = test & (lab == c)
                 train = rest & (lab != c)
@@ -325,9 +323,9 @@ class GaussianDiscriminant(StageBase):
                 ll, _ = _log_likelihoods(fold, feats[mine], reg[mine])
                 novel.append(-2.0 * ll.max(axis=1))
                 novel_lab.append(lab[mine])
-        if not known or not novel:
+        if not novel:
             raise EstimationError("isolator: gate = \"leave-one-type-out\" found no held-out window to calibrate on")
-        return np.concatenate(known), np.concatenate(known_lab), np.concatenate(novel), np.concatenate(novel_lab)
+        return np.concatenate(novel), np.concatenate(novel_lab)
 
     def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...],
                    components: int) -> dict:

@@ -209,11 +209,10 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     """
     from loopwatch.isolation import AlarmWindows, alarm_windows
     from loopwatch.monitor import Monitor
-
     from loopwatch.scenario import scale_severities
 
     parts = []
-    variants = [(float(k), scenario if float(k) == 1.0 else scale_severities(dict(scenario), float(k)))
+    variants = [(float(k), scenario if float(k) == 1.0 else scale_severities(scenario, float(k)))
                 for k in severities]
     for seed, (k, variant) in ((seed, v) for seed in seeds for v in variants):
         recs = scenario_recordings(variant, int(seed), registry, config.signals)
@@ -521,13 +520,11 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     if sig == "auto" and severities != (1.0,):
         from loopwatch.scenario import scale_severities
 
-        for raw in sc_raw:  # a severity scaled out of range: refused before any job
-            for k in severities:
-                if not is_recorded(raw):
-                    try:
-                        scale_severities(raw, k)
-                    except ConfigError as exc:
-                        raise EvaluationError(f"--learning-severities {k:g}: {exc}") from None
+        for raw, k in ((raw, k) for raw in sc_raw if not is_recorded(raw) for k in severities):
+            try:  # a severity scaled out of range: refused before any job
+                scale_severities(raw, k)
+            except ConfigError as exc:
+                raise EvaluationError(f"--learning-severities {k:g}: {exc}") from None
     for raw in sc_raw:
         if is_recorded(raw):
             for e in recorded_entries(raw):

@@ -69,6 +69,8 @@ class FlightTask:
 
 
 _CALIBRATIONS: dict[tuple[str, str], Any] = {}  # per worker process: (path, sha256) -> calibration
+
+
 @functools.lru_cache(maxsize=1)
 def _worker_registry() -> Any:
     """This worker process's stage registry, built on first use: the plugins a worker

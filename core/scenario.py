@@ -118,7 +118,7 @@ def scale_severities(scenario: dict[str, Any], factor: float) -> dict[str, Any]:
     factor = float(factor)
     if not (math.isfinite(factor) and factor > 0):
         raise ConfigError(f"severity factor: expected a positive number, got {factor!r}")
-    out = copy.deepcopy({k: v for k, v in scenario.items()})
+    out = copy.deepcopy(scenario)
     source = out.get("scenario", {}).get("source", "<scenario>")
     for i, rec in enumerate(out.get("recordings", [])):
         if not isinstance(rec, dict):

@@ -8,7 +8,6 @@ core/evaluation.py (issue 15).
 from __future__ import annotations
 
 import base64
-import html
 import io
 import math
 import re
@@ -513,60 +512,25 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
 
 
 def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
-                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str,
+                 jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: Mapping[str, Any],
                  isolation: Sequence[Mapping[str, Any]] = (),
                  comparison: Sequence[Mapping[str, Any]] = ()) -> str:
-    esc = html.escape
-    parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
-             "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
-             "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #bbb;padding:3px 8px;"
-             "font-size:13px}th{background:#eee}td:first-child{text-align:left}td{text-align:right}"
-             "img{max-width:100%;border:1px solid #ddd;margin:0.5em 0}code{background:#f4f4f4}</style></head><body>",
-             "<h1>loopwatch evaluation</h1>", head]
-    scenario = None
-    for t in summary_tables_:
-        if t["scenario"] != scenario:
-            scenario = t["scenario"]
-            parts.append(f"<h2>{esc(scenario)}</h2>")
-        parts.append(f"<h3>{esc(t['title'])}</h3><table><tr><th>metric</th>"
-                     + "".join(f"<th>{esc(c)} ({t['seeds'][c]} seed(s))</th>" for c in config_order) + "</tr>")
-        for label, cells in t["rows"]:
-            parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{esc(x)}</td>" for x in cells) + "</tr>")
-        parts.append("</table>")
+    """report.html from the template ``evaluation_report.html.j2`` (autoescaped:
+    ``loopwatch.report_pages``); ``head``: command_line, n_jobs, executor, elapsed, target_far."""
+    from loopwatch.report_pages import render
+
+    base = None
     if comparison:
         header, rows = _baseline_lines(comparison)
-        parts.append(f"<h2>Against the generic baseline ({esc(comparison[0]['baseline'])})</h2>"
-                     f"<p>{esc(BASELINE_INTRO)}</p><table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header)
-                     + "</tr>")
-        parts += ["<tr>" + "".join(f"<td>{esc(x)}</td>" for x in r) + "</tr>" for r in rows]
-        parts.append("</table>")
-    parts.append(f"<h2>Fault isolation</h2><p>{esc(ISOLATION_INTRO)}</p>")
-    for t in isolation:
-        parts.append(f"<h3>{esc(t['config'])}</h3><ul>" + "".join(f"<li>{esc(n)}</li>" for n in t["notes"]) + "</ul>")
-        if t["matrix"] is None:
-            parts.append("<p>no isolated flight (no signatures or no faulty flight)</p>")
-            continue
-        for header, rows, caption in _isolation_tables(t):
-            parts.append(f"<p>{esc(caption)}</p><table class='confusion'><tr>"
-                         + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>")
-            for r in rows:
-                parts.append(f"<tr><td>{esc(r[0])}</td>" + "".join(f"<td>{esc(x)}</td>" for x in r[1:]) + "</tr>")
-            parts.append("</table>")
-    failed = [j for j in jobs if j["error"]]
-    parts.append("<h2>Failed jobs</h2>")
-    if failed:
-        parts.append("<table><tr><th>config</th><th>scenario</th><th>seed</th><th>error</th></tr>")
-        parts += [f"<tr><td>{esc(j['config'])}</td><td>{esc(j['scenario'])}</td><td>{j['seed']}</td>"
-                  f"<td style='text-align:left'>{esc(str(j['error']))}</td></tr>" for j in failed]
-        parts.append("</table>")
-    else:
-        parts.append("<p>none</p>")
-    parts.append("<h2>Plots</h2>")
-    for name, png in images:
-        data = base64.b64encode(png).decode("ascii")
-        parts.append(f"<h3>{esc(name)}</h3><img alt='{esc(name)}' src='data:image/png;base64,{data}'>")
-    parts.append("</body></html>")
-    return "\n".join(parts)
+        base = {"baseline": comparison[0]["baseline"], "intro": BASELINE_INTRO, "header": header, "rows": rows}
+    return render(
+        "evaluation_report.html.j2", **head, summary=summary_tables_, configs=list(config_order), comparison=base,
+        isolation_intro=ISOLATION_INTRO,
+        isolation=[{"config": t["config"], "notes": t["notes"],
+                    "tables": None if t["matrix"] is None else list(_isolation_tables(t))} for t in isolation],
+        failed=[{"config": j["config"], "scenario": j["scenario"], "seed": j["seed"], "error": str(j["error"])}
+                for j in jobs if j["error"]],
+        images=[(name, base64.b64encode(png).decode("ascii")) for name, png in images])
 
 
 def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], specs: Sequence[JobSpec],
@@ -601,10 +565,8 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
     for name, png in images:
         files[name] = out / "plots" / name
         atomic_write_bytes(files[name], png)
-    head = (f"<p><code>{html.escape(command_line)}</code></p><p>{len(jobs)} job(s) on {html.escape(executor)} "
-            f"in {elapsed:.1f} s. Cells: mean ± sample std over seeds. Fair threshold: the healthy-window "
-            f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
-            f"specs/evaluation.md.</p>")
+    head = {"command_line": command_line, "n_jobs": len(jobs), "executor": executor, "elapsed": f"{elapsed:.1f}",
+            "target_far": f"{target_far:g}"}
     page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
                         isolation_tables(jobs, config_order), baseline_comparison(frame, config_order))
     files["report"] = out / "report.html"

@@ -8,76 +8,26 @@ block (sortable by clicking any column, or opened sorted: ``report.html?sort=-sc
 (anchors ``#engine-E``, ``#alarm-E-F``) are plain HTML. Everything shown comes from the
 history store (``loopwatch.cycles.score_series``' rows: scores, trend charts,
 cycles-left) and the flights' record files; nothing is recomputed here.
+
+The page is the Jinja2 template ``core/templates/fleet_report.html.j2`` (and
+``chart.svg.j2`` per chart) rendered with autoescaping by ``loopwatch.report_pages``:
+engine, flight, file and signal names are data anyone can choose, so they are escaped in
+text and attributes, quoted in links, and reach the script as a ``json_script`` block
+that it inserts as text only.
 """
 
 from __future__ import annotations
 
-import html
-import json
 import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from markupsafe import Markup
+
+from loopwatch.report_pages import render
+
 MAX_ALARM_SECTIONS = 200  # the report of a large fleet stays a page, not a book; the rest are listed
 AROUND = 5  # window records shown on each side of an alarm's first window
-
-_CSS = """
-body{font-family:system-ui,sans-serif;margin:1.5em;color:#222;max-width:1200px}
-table{border-collapse:collapse;margin:.5em 0;font-size:.9em}
-th,td{border:1px solid #ccc;padding:.25em .5em;text-align:right}
-th{background:#eee;cursor:pointer;user-select:none}
-td.t,th.t{text-align:left}
-tr.alarm td{background:#fde8e8}
-.state-alarm{color:#b00;font-weight:bold}.state-ok{color:#070}.state-baseline{color:#777}
-section{border-top:1px solid #ddd;margin-top:1em;padding-top:.5em}
-svg{background:#fff;border:1px solid #ddd}
-small{color:#666}
-"""
-
-_JS = """
-(function(){
-  var data = JSON.parse(document.getElementById('fleet-data').textContent);
-  var cols = data.columns, rows = data.rows, body = document.getElementById('engine-rows');
-  var sortKey = null, asc = true;
-  function cell(r, c){
-    var v = r[c.key];
-    if (c.key === 'engine') return '<a href="#engine-' + encodeURIComponent(v) + '">' + esc(v) + '</a>';
-    if (c.key === 'alarms' && r.first_alarm) return '<a href="#' + r.first_alarm + '">' + v + '</a>';
-    if (v === null || v === undefined) return '';
-    if (typeof v === 'number') return c.digits === undefined ? String(v) : v.toFixed(c.digits);
-    return esc(String(v));
-  }
-  function esc(s){ return s.replace(/[&<>"]/g, function(ch){
-    return {'&':'&amp;','<':'&lt;','>':'&gt;','"':'&quot;'}[ch]; }); }
-  function draw(){
-    var out = [];
-    rows.forEach(function(r){
-      var cls = 'engine-row' + (r.state === 'trend alarm' ? ' alarm' : '');
-      out.push('<tr class="' + cls + '" data-engine="' + esc(r.engine) + '">' + cols.map(function(c){
-        var k = c.key === 'state' ? ' class="t state-' + r.state_class + '"' : (c.key === 'engine' ? ' class="t"' : '');
-        return '<td' + k + '>' + cell(r, c) + '</td>'; }).join('') + '</tr>');
-    });
-    body.innerHTML = out.join('');
-  }
-  function sortBy(key){
-    asc = sortKey === key ? !asc : true; sortKey = key;
-    rows.sort(function(a, b){
-      var x = a[key], y = b[key];
-      if (x === null || x === undefined) return 1;
-      if (y === null || y === undefined) return -1;
-      var d = (typeof x === 'number' && typeof y === 'number') ? x - y : String(x).localeCompare(String(y), undefined, {numeric: true});
-      return asc ? d : -d;
-    });
-    draw();
-  }
-  document.querySelectorAll('#engines th').forEach(function(th){
-    th.addEventListener('click', function(){ sortBy(th.getAttribute('data-key')); });
-  });
-  // report.html?sort=-score: a link to the table sorted by a column ('-': descending)
-  var m = /[?&]sort=(-?)([a-z_]+)/.exec(location.search);
-  if (m && cols.some(function(c){ return c.key === m[2]; })) { sortBy(m[2]); if (m[1]) sortBy(m[2]); } else draw();
-})();
-"""
 
 COLUMNS = (
     ("engine", "engine", None), ("flights", "flights", None), ("last_cycle", "last cycle", None),
@@ -98,17 +48,18 @@ def _num(v: Any) -> float | None:
 
 
 def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylabel: str, log: bool = False,
-              width: int = 640, height: int = 220) -> str:
-    """An inline SVG line / point chart. ``series``: dicts with ``x``, ``y`` (sequences),
-    ``label``, ``color`` and ``style`` ("line", "dashed" or "points")."""
-    pts = [(float(x), float(y)) for s in series for x, y in zip(s["x"], s["y"])
-           if _num(x) is not None and _num(y) is not None and (not log or float(y) > 0)]
+              width: int = 640, height: int = 220) -> Markup:
+    """An inline SVG line / point chart (template ``chart.svg.j2``). ``series``: dicts with
+    ``x``, ``y`` (sequences), ``label``, ``color`` and ``style`` ("line", "dashed" or "points")."""
+    def finite(x: Any, y: Any) -> bool:
+        return _num(x) is not None and _num(y) is not None and (not log or float(y) > 0)
+
+    pts = [(float(x), float(y)) for s in series for x, y in zip(s["x"], s["y"]) if finite(x, y)]
     left, right, top, bottom = 60, 26, 22, 34
-    head = (f'<svg xmlns="http://www.w3.org/2000/svg" class="chart" width="{width}" height="{height}" '
-            f'viewBox="0 0 {width} {height}" role="img"><title>{html.escape(title)}</title>'
-            f'<text x="{left}" y="14" font-size="12">{html.escape(title)}</text>')
+    frame = {"title": title, "xlabel": xlabel, "ylabel": ylabel, "width": width, "height": height,
+             "left": left, "top": top, "plot": None}
     if not pts:
-        return head + f'<text x="{left}" y="{height // 2}" font-size="12">no data</text></svg>'
+        return render("chart.svg.j2", **frame)
     f = math.log10 if log else (lambda v: v)
     xs, ys = [p[0] for p in pts], [f(p[1]) for p in pts]
     x0, x1 = min(xs), max(xs)
@@ -124,38 +75,24 @@ def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylab
     def py(y: float) -> float:
         return top + (1.0 - (f(y) - y0) / (y1 - y0)) * h
 
-    parts = [head, f'<rect x="{left}" y="{top}" width="{w}" height="{h}" fill="none" stroke="#999"/>']
+    ticks = []
     for k in range(5):  # ticks: 5 on each axis
         yv = y0 + (y1 - y0) * k / 4
-        label = f"{10 ** yv:.3g}" if log else f"{yv:.3g}"
-        yy = top + (1.0 - k / 4) * h
-        parts.append(f'<text x="{left - 4}" y="{yy + 4:.1f}" font-size="10" text-anchor="end">{label}</text>')
-        xv = x0 + (x1 - x0) * k / 4
-        parts.append(f'<text x="{left + w * k / 4:.1f}" y="{top + h + 14}" font-size="10" '
-                     f'text-anchor="middle">{xv:.4g}</text>')
-    parts.append(f'<text x="{left + w / 2:.0f}" y="{height - 4}" font-size="11" text-anchor="middle">'
-                 f'{html.escape(xlabel)}</text>')
-    parts.append(f'<text x="12" y="{top + h / 2:.0f}" font-size="11" text-anchor="middle" '
-                 f'transform="rotate(-90 12 {top + h / 2:.0f})">{html.escape(ylabel)}</text>')
-    lx = left + 8
+        ticks.append({"y": f"{top + (1.0 - k / 4) * h + 4:.1f}", "ylabel": f"{10 ** yv:.3g}" if log else f"{yv:.3g}",
+                      "x": f"{left + w * k / 4:.1f}", "xlabel": f"{x0 + (x1 - x0) * k / 4:.4g}"})
+    drawn, lx = [], left + 8
     for s in series:
-        xy = [(px(float(x)), py(float(y))) for x, y in zip(s["x"], s["y"])
-              if _num(x) is not None and _num(y) is not None and (not log or float(y) > 0)]
-        color = s.get("color", "#1f77b4")
-        style = s.get("style", "line")
-        if style == "points":
-            parts.extend(f'<circle cx="{a:.1f}" cy="{b:.1f}" r="3" fill="{color}"/>' for a, b in xy)
-        elif xy:
-            dash = ' stroke-dasharray="5,3"' if style == "dashed" else ""
-            coords = " ".join(f"{a:.1f},{b:.1f}" for a, b in xy)
-            parts.append(f'<polyline fill="none" stroke="{color}" stroke-width="1.2"{dash} points="{coords}"/>')
-        parts.append(f'<text x="{lx}" y="{top + 12}" font-size="10" fill="{color}">{html.escape(s["label"])}</text>')
+        xy = [(f"{px(float(x)):.1f}", f"{py(float(y)):.1f}") for x, y in zip(s["x"], s["y"]) if finite(x, y)]
+        drawn.append({"xy": xy, "points": " ".join(f"{a},{b}" for a, b in xy), "label": s["label"],
+                      "color": s.get("color", "#1f77b4"), "style": s.get("style", "line"), "legend_x": lx})
         lx += 7 * len(s["label"]) + 16
-    parts.append("</svg>")
-    return "".join(parts)
+    frame["plot"] = {"w": w, "h": h, "ticks": ticks, "xtick_y": top + h + 14,
+                     "xlabel_x": f"{left + w / 2:.0f}", "ylabel_y": f"{top + h / 2:.0f}", "series": drawn}
+    return render("chart.svg.j2", **frame)
 
 
 def _engine_row(engine: str, rows: Sequence[Any], scoring: Any, baseline: int, trend_chart: str) -> dict[str, Any]:
+    """The engine's row of the table (the JSON block the page's script draws)."""
     last = rows[-1] if rows else None
     ex = last.extra if last is not None else {}
     scored = scoring is not None
@@ -188,9 +125,10 @@ def _alarm_id(engine: str, flight: str) -> str:
     return f"alarm-{safe}"
 
 
-def _engine_chart(engine: str, rows: Sequence[Any], trend_chart: str) -> str:
+def _engine_charts(engine: str, rows: Sequence[Any], trend_chart: str) -> list[Markup]:
+    """The engine's two trend charts (none before its baseline is scored)."""
     if not rows or "ewma" not in rows[-1].extra:
-        return "<p><small>no scores yet: the engine's baseline flights are not all in the history</small></p>"
+        return []
     c = [r.cycle for r in rows]
     first = svg_chart([
         {"x": c, "y": [r.score for r in rows], "label": "per-flight score", "color": "#1f77b4"},
@@ -208,10 +146,13 @@ def _engine_chart(engine: str, rows: Sequence[Any], trend_chart: str) -> str:
         {"x": [r.cycle for r in ta], "y": [r.score if stat == "score" else r.extra.get(stat) for r in ta],
          "label": "trend alarm", "color": "#d62728", "style": "points"},
     ], f"engine {engine}: trend ({trend_chart})", "flight cycle", trend_chart)
-    return first + "<br>" + second
+    return [first, second]
 
 
-def _alarm_section(out: Path, engine: str, row: Any) -> str:
+def _alarm_section(out: Path, engine: str, row: Any) -> dict[str, Any]:
+    """One alarm section's values (template ``fleet_report.html.j2``): its head, and when
+    the flight's records file is there its window chart and the records around the first
+    alarm window (``chart`` None: no records file; ``records`` None: no scored window)."""
     import pandas as pd
 
     what = []
@@ -219,96 +160,64 @@ def _alarm_section(out: Path, engine: str, row: Any) -> str:
         what.append("per-flight alarm")
     if row.extra.get("trend_alarm"):
         what.append("trend alarm")
-    head = (f'<section id="{_alarm_id(engine, row.flight)}" class="alarm-section"><h3>{html.escape(engine)} / '
-            f'{html.escape(row.flight)}: {", ".join(what)} at cycle {row.cycle}</h3>'
-            f'<p>score {row.score:.4g}, threshold {row.threshold:.4g}; source <code>'
-            f'{html.escape(str(row.extra.get("source", "")))}</code>; <a href="#engine-{html.escape(engine)}">'
-            f'engine {html.escape(engine)}</a></p>')
+    section = {"id": _alarm_id(engine, row.flight), "engine": engine, "flight": row.flight, "what": ", ".join(what),
+               "cycle": row.cycle, "score": f"{row.score:.4g}", "threshold": f"{row.threshold:.4g}",
+               "source": str(row.extra.get("source", "")), "chart": None, "records": None, "note": ""}
     rel = row.extra.get("records")
     path = out / rel if rel else None
     if path is None or not path.is_file():
-        return head + "<p><small>window records not found</small></p></section>"
+        return section
     frame = pd.read_parquet(path)
     scored = frame[~frame["skipped"]]
     t = scored["t_end"].tolist()
-    chart = svg_chart([
+    section["chart"] = svg_chart([
         {"x": t, "y": scored["score"].tolist(), "label": "window score", "color": "#1f77b4"},
         {"x": t, "y": scored["threshold"].tolist(), "label": "threshold", "color": "#d62728", "style": "dashed"},
         {"x": scored.loc[scored["alarm"], "t_end"].tolist(), "y": scored.loc[scored["alarm"], "score"].tolist(),
          "label": "window alarm", "color": "#d62728", "style": "points"},
     ], f"{row.flight}: control chart of the windows", "t (s)", "score", log=True)
     if frame["alarm"].any():
-        centre, note = int(frame.index[frame["alarm"]][0]), "around the first alarm window"
+        centre, section["note"] = int(frame.index[frame["alarm"]][0]), "around the first alarm window"
     elif len(scored):
-        centre, note = int(scored["score"].idxmax()), "around the highest-scoring window (no window alarm)"
+        centre, section["note"] = int(scored["score"].idxmax()), "around the highest-scoring window (no window alarm)"
     else:
-        return head + chart + "<p><small>no scored window</small></p></section>"
+        return section
     part = frame.iloc[max(centre - AROUND, 0):centre + AROUND + 1]
     cols = [c for c in ("t_start", "t_end", "regime", "skip_reason", "quality", "score", "threshold", "alarm")
             if c in part]
     local = [c for c in part.columns if c.startswith("local[")]
-    table = ["<table><tr>" + "".join(f"<th>{html.escape(c)}</th>" for c in cols + ["largest local score"]) + "</tr>"]
+    rows = []
     for _, r in part.iterrows():
         loc = {c: r[c] for c in local if _num(r[c]) is not None}
         top = max(loc, key=lambda k: abs(loc[k]))[len("local["):-1] if loc else ""
-        cells = [("" if _num(r[c]) is None else f"{r[c]:.4g}") if isinstance(r[c], float) else html.escape(str(r[c]))
+        cells = [("" if _num(r[c]) is None else f"{r[c]:.4g}") if isinstance(r[c], float) else str(r[c])
                  for c in cols] + [top]
-        cls = ' class="alarm"' if bool(r["alarm"]) else ""
-        table.append(f"<tr{cls}>" + "".join(f"<td>{c}</td>" for c in cells) + "</tr>")
-    table.append("</table>")
-    return head + chart + f"<p>Window records {note}:</p>" + "".join(table) + "</section>"
+        rows.append((bool(r["alarm"]), cells))
+    section["records"] = {"columns": cols + ["largest local score"], "rows": rows}
+    return section
 
 
 def fleet_report_html(out: Path, store: Any, engines: Sequence[str], scoring: Mapping[str, Any],
                       failures: Sequence[Mapping[str, Any]], baseline: int, trend_chart: str, executor: str,
                       history: Path) -> str:
-    """The report page (module docstring)."""
+    """The report page (module docstring), rendered from ``fleet_report.html.j2``."""
     table_rows, engine_sections, alarms = [], [], []
     for engine in engines:
         rows = store.flights(engine)
         table_rows.append(_engine_row(engine, rows, scoring.get(engine), baseline, trend_chart))
-        engine_sections.append(f'<section id="engine-{html.escape(engine)}" class="engine-section"><h3>engine '
-                               f'{html.escape(engine)}</h3>{_engine_chart(engine, rows, trend_chart)}</section>')
+        engine_sections.append({"engine": engine, "charts": _engine_charts(engine, rows, trend_chart)})
         if scoring.get(engine) is not None:
             alarms.extend((engine, r) for r in rows
                           if not r.extra.get("baseline", True) and (r.alarm or r.extra.get("trend_alarm")))
-    data = {"columns": [{"key": k, "label": label, **({} if d is None else {"digits": d})} for k, label, d in COLUMNS],
-            "rows": table_rows}
-    # "</" cannot end the script block early: JSON allows "<\/"
-    blob = json.dumps(data, allow_nan=False).replace("</", "<\\/")
-    head = "".join(f'<th data-key="{k}" class="{"t" if k in ("engine", "state") else ""}">{html.escape(label)}</th>'
-                   for k, label, _ in COLUMNS)
-    fail = ["<h2>Failures</h2>"]
-    if failures:
-        fail.append("<table id=\"failures\"><tr><th class=\"t\">engine</th><th class=\"t\">flight</th>"
-                    "<th class=\"t\">file</th><th class=\"t\">stage</th><th class=\"t\">error</th></tr>")
-        for f in failures:
-            fail.append("<tr class=\"failure\">" + "".join(f'<td class="t">{html.escape(str(f[k]))}</td>'
-                                                          for k in ("engine", "flight", "file", "stage", "error"))
-                        + "</tr>")
-        fail.append("</table>")
-    else:
-        fail.append("<p>none</p>")
+    columns = [{"key": k, "label": label, **({} if d is None else {"digits": d})} for k, label, d in COLUMNS]
     shown = alarms[:MAX_ALARM_SECTIONS]
-    alarm_html = [_alarm_section(out, e, r) for e, r in shown]
-    if len(alarms) > len(shown):
-        alarm_html.append(f"<p>{len(alarms) - len(shown)} more alarmed flight(s) not shown: "
-                          + ", ".join(html.escape(f"{e}/{r.flight}") for e, r in alarms[len(shown):]) + "</p>")
-    n_flights = sum(r["flights"] for r in table_rows)
-    return (
-        "<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>loopwatch fleet report</title>"
-        f"<style>{_CSS}</style></head><body><h1>loopwatch fleet report</h1>"
-        f"<p>{len(engines)} engine(s), {n_flights} flight(s) in the history <code>{html.escape(str(history))}</code>; "
-        f"this run on {html.escape(executor)}; {len(failures)} failed flight(s). Scores: the first {baseline} "
-        f"flights of each engine are its baseline; trend chart {html.escape(trend_chart)}; cycles left: the "
-        "prognosis of specs/cycles.md. Click a column to sort.</p>"
-        f"<h2>Engines</h2><table id=\"engines\"><thead><tr>{head}</tr></thead><tbody id=\"engine-rows\"></tbody></table>"
-        f"<script type=\"application/json\" id=\"fleet-data\">{blob}</script>"
-        + "".join(fail)
-        + f"<h2>Alarms ({len(alarms)})</h2>" + ("".join(alarm_html) if alarm_html else "<p>none</p>")
-        + "<h2>Trend per engine</h2>" + "".join(engine_sections)
-        + f"<script>{_JS}</script></body></html>"
-    )
+    return render(
+        "fleet_report.html.j2", n_engines=len(engines), n_flights=sum(r["flights"] for r in table_rows),
+        history=str(history), executor=executor, baseline=baseline, trend_chart=trend_chart, columns=columns,
+        table={"columns": columns, "rows": table_rows},
+        failures=[{k: str(f[k]) for k in ("engine", "flight", "file", "stage", "error")} for f in failures],
+        n_alarms=len(alarms), alarm_sections=[_alarm_section(out, e, r) for e, r in shown],
+        more_alarms=[f"{e}/{r.flight}" for e, r in alarms[len(shown):]], engine_sections=engine_sections)
 
 
 def write_fleet_report(out: Path, store: Any, engines: Sequence[str], scoring: Mapping[str, Any],

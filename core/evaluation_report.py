@@ -17,6 +17,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from loopwatch.isolation import ANSWER_SET_LEVEL, RANKED, answer_set
+from loopwatch.plots import plain_text
 from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
 from loopwatch.evaluation_metrics import (
     ConfusionMatrix,
@@ -430,11 +431,11 @@ def roc_plot(jobs: Sequence[Mapping[str, Any]], config: str) -> bytes:
         neg, pos = np.concatenate(negs), np.concatenate(poss)
         if neg.size and pos.size:
             fpr, tpr = roc_curve(neg, pos)
-            ax.plot(fpr, tpr, lw=1.2, label=f"{sc}: {_label_of(fault, sev)} (AUC {mann_whitney_auc(neg, pos):.2f})")
+            ax.plot(fpr, tpr, lw=1.2, label=plain_text(f"{sc}: {_label_of(fault, sev)} (AUC {mann_whitney_auc(neg, pos):.2f})"))
     ax.plot([0, 1], [0, 1], ":", color="0.6")
     ax.set_xlabel("false positive rate (healthy windows)")
     ax.set_ylabel("true positive rate (windows after onset)")
-    ax.set_title(f"ROC of the score, config {config}")
+    ax.set_title(plain_text(f"ROC of the score, config {config}"))
     ax.set_xlim(0, 1)
     ax.set_ylim(0, 1.01)
     ax.grid(alpha=0.3)
@@ -457,7 +458,7 @@ def delay_plot(frame: Any, config_order: Sequence[str]) -> bytes:
             g = part[part["fault"] == f].groupby("severity")["delay_s"].mean().dropna()
             if not g.empty:
                 ax.plot(g.index, g.values, marker=markers[fi % len(markers)], color=f"C{ci % 10}", ls="-", lw=0.8,
-                        label=f"{c}: {f}")
+                        label=plain_text(f"{c}: {f}"))
     ax.set_xlabel("severity")
     ax.set_ylabel("mean detection delay after onset (s)")
     ax.set_title("Detection delay vs severity (undetected faults not shown)")
@@ -499,7 +500,8 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
             ax.axvline(t.onset, color="k", ls=":", lw=1, label="onset")
         if ok.any() and np.nanmin(t.score[ok]) > 0:
             ax.set_yscale("log")
-        ax.set_title(f"{c}: {j['scenario']} seed {j['seed']}, {t.name} ({_label_of(t.fault, t.severity)})", fontsize=9)
+        ax.set_title(plain_text(f"{c}: {j['scenario']} seed {j['seed']}, {t.name} ({_label_of(t.fault, t.severity)})"),
+                     fontsize=9)
         ax.set_ylabel("Q_FR x Z^2")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6, loc="upper left")

@@ -17,6 +17,12 @@ def _plt():
     return plt
 
 
+def plain_text(text: str) -> str:
+    """``text`` shown as typed by matplotlib: a name with two ``$`` (a config file
+    ``$\\frac$.toml``) would otherwise be parsed as mathtext, and raise."""
+    return str(text).replace("$", r"\$")
+
+
 def _save(plt, fig, path: str | Path) -> Path:
     """Lay out, write as PNG (folders created) and close a figure."""
     fig.tight_layout()
@@ -49,7 +55,7 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
                 mfc="none", label="accepted")
     ax.set_xlabel("forward step p")
     ax.set_ylabel(r"$\alpha_\lambda(r)$ = log MSE$_{test}$ + $\lambda d$")
-    ax.set_title(f"Rank selection, regime {regime}: {selection.orders}")
+    ax.set_title(plain_text(f"Rank selection, regime {regime}: {selection.orders}"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return _save(plt, fig, path)
@@ -107,7 +113,7 @@ def plot_control_chart(frame: Any, recording: str, path: str | Path,
     ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("score")
-    ax.set_title(f"Control chart: {recording}")
+    ax.set_title(plain_text(f"Control chart: {recording}"))
     ax.legend(handles, labels, fontsize=7, ncol=3, loc="upper left")
     ax.grid(alpha=0.3)
     return _save(plt, fig, path)

@@ -6,25 +6,8 @@ script never logs, so any console line is an error). Skipped where Chromium is a
 from __future__ import annotations
 
 import re
-import shutil
-import subprocess
 
-import pytest
-
-CHROMIUM = next((p for p in map(shutil.which, ("chromium", "chromium-browser", "google-chrome")) if p), None)
-needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="Chromium not found (Debian: apt-get install chromium): "
-                                                             "the report is not rendered")
-
-
-def render(page, profile, query: str = "") -> tuple[str, list[str]]:
-    """(the DOM after the page's scripts ran, the console lines Chromium logged)."""
-    proc = subprocess.run([CHROMIUM, "--headless", "--disable-gpu", "--no-sandbox", "--no-first-run",
-                           f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
-                           "--dump-dom", page.resolve().as_uri() + query],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    console = [line for line in proc.stderr.splitlines() if ":CONSOLE" in line or "Uncaught" in line]
-    return proc.stdout, console
+from headless_browser import needs_chromium, render
 
 
 @needs_chromium

@@ -51,6 +51,7 @@ def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylab
               width: int = 640, height: int = 220) -> Markup:
     """An inline SVG line / point chart (template ``chart.svg.j2``). ``series``: dicts with
     ``x``, ``y`` (sequences), ``label``, ``color`` and ``style`` ("line", "dashed" or "points")."""
+
     def finite(x: Any, y: Any) -> bool:
         return _num(x) is not None and _num(y) is not None and (not log or float(y) > 0)
 

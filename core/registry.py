@@ -38,6 +38,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.estimators.statespace",
     "loopwatch.plugins.order_selection.forward",
     "loopwatch.plugins.indicators.loss_ratio",
+    "loopwatch.plugins.indicators.output_error",
     "loopwatch.plugins.indicators.spectral",
     "loopwatch.plugins.indicators.roots",
     "loopwatch.plugins.indicators.recursive",

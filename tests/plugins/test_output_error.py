@@ -81,10 +81,9 @@ def test_oe_ratio_times_mse0_is_the_reference_simulation_mse_of_the_window():
 
 
 def test_oe_ratio_has_mean_one_on_calibration_windows():
-    """MSE0_oe(m) is the mean window MSE over the calibration windows of that length: the
-    windows cut at the same starts give exactly mean 1 for n = 200 (the seeds' grid is
-    every sample here: 7500 x 200 pairs are within the work budget only per block of
-    3000 rows when q = 1; checked on the blocks' own windows at their grid, rtol 1e-9)."""
+    """MSE0_oe(m) is the mean window MSE over the calibration windows of that length: on
+    blocks this short (rows x horizon < 2e6) the windows start at every sample, so every
+    200-sample window of the blocks, scored, has mean oe_ratio 1 (rtol 1e-9)."""
     cal = calibration(0, lengths=(700, 500))
     stage = OutputError().fit(REFERENCE, cal)
     n = 200
@@ -230,6 +229,19 @@ def test_compute_many_equals_compute_on_batched_windows_within_1e_10():
             rows = np.vstack([stage.compute(ref, ref, windows[p]) for p in range(len(windows))])
             cs.assert_rows_close(stage.compute_many([ref] * len(windows), ref, windows), rows,
                                  f"levels={levels} centred={centred}", rtol=1e-10)
+
+
+def test_compute_many_equals_compute_for_an_unstable_reference_on_its_horizon_fallback():
+    """The H-step fallback (rho = 1.05, H = 20) through the same batched path, centred
+    windows: rows within 1e-10 of max(|value|, 1)."""
+    ref = ArxModel.from_polynomials([1.55, -0.525], [[0.5], [0.2]], NAMES, noise_variance=0.01)
+    rng = np.random.default_rng(2)
+    span = SignalBlock(y=rng.standard_normal(1500), x=rng.standard_normal((1500, 2)), input_names=NAMES)
+    stage = OutputError().fit(ref, [span.slice(0, 700)])
+    assert stage.horizon_ == 20
+    windows = cs.SpanWindows(span, list(range(0, 1500 - 250 + 1, 31)), 250, centred=True)
+    rows = np.vstack([stage.compute(ref, ref, windows[p]) for p in range(len(windows))])
+    cs.assert_rows_close(stage.compute_many([ref] * len(windows), ref, windows), rows, "fallback", rtol=1e-10)
 
 
 def test_refuses_bad_parameters_short_windows_and_a_noiseless_calibration():

@@ -28,6 +28,15 @@ Connecting to a scheduler is bounded as a whole by ``DASK_CONNECT_TIMEOUT`` seco
 bounds the TCP connect but not the handshake read that follows it, so an address that
 accepts TCP and never answers hung ``evaluate`` forever; one that answers another
 protocol (HTTP) had its first bytes read as a frame length (3 EiB, MemoryError).
+
+Pool workers die with their parent. A SIGKILLed ``fleet`` / ``evaluate`` runs no
+cleanup, and its spawned workers (~300 MB each) were reparented to PID 1 and lived on.
+Each worker's initializer (``_init_worker``) therefore asks Linux for a parent-death
+signal (``prctl(PR_SET_PDEATHSIG, SIGKILL)``), then checks that the parent it was started
+by is still its parent (it may have died before the prctl); where prctl is not available
+(macOS, Windows, no libc) a daemon thread polls the parent every
+``PARENT_POLL_INTERVAL`` s and ends the worker when it has gone. Dask's nanny does the same
+for ``--scheduler local``.
 """
 
 from __future__ import annotations
@@ -36,6 +45,8 @@ import asyncio
 import contextlib
 import ctypes
 import os
+import signal
+import sys
 import threading
 import time
 import traceback
@@ -43,6 +54,10 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
 from loopwatch.errors import LoopwatchError
+
+#: Seconds between two checks of the parent by a worker without prctl (the fallback).
+PARENT_POLL_INTERVAL = 1.0
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 DASK_HINT = "pip install 'loopwatch[dask]'"
 # Seconds allowed for the whole connection to a Dask scheduler: TCP connect, handshake
@@ -179,7 +194,7 @@ class ProcessPoolJobExecutor:
 
         self._pool = ProcessPoolExecutor(max_workers=self.workers,
                                          mp_context=multiprocessing.get_context(self.start_method),
-                                         initializer=_limit_worker_threads)
+                                         initializer=_init_worker, initargs=(os.getpid(),))
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -199,11 +214,51 @@ class ProcessPoolJobExecutor:
             yield futures[fut], result
 
 
+def _init_worker(parent_pid: int) -> None:
+    """Runs first in each spawned worker: die with ``parent_pid``, one BLAS thread."""
+    _die_with_parent(parent_pid)
+    _limit_worker_threads()
+
+
 def _limit_worker_threads() -> None:
-    # Runs first in each spawned worker; OpenBLAS reads these when it is loaded (the
-    # jobs also call single_threaded_blas(), which covers a library loaded earlier).
+    # OpenBLAS reads these when it is loaded (the jobs also call single_threaded_blas(),
+    # which covers a library loaded earlier).
     for var in _BLAS_THREAD_VARS:
         os.environ[var] = "1"
+
+
+def _die_with_parent(parent_pid: int) -> str:
+    """End this process when ``parent_pid`` dies (module docstring); the means used:
+    ``"prctl"`` or ``"poll"``."""
+    means = "prctl" if _set_parent_death_signal() else "poll"
+    # After the prctl (or before the first poll): a parent that died in between has
+    # already left us with another parent, and no signal will come.
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    if means == "poll":
+        threading.Thread(target=_watch_parent, args=(parent_pid,), name="loopwatch-parent-watch",
+                         daemon=True).start()
+    return means
+
+
+def _set_parent_death_signal() -> bool:
+    """``prctl(PR_SET_PDEATHSIG, SIGKILL)`` on Linux; False where it is not available."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        prctl = libc.prctl
+    except (OSError, AttributeError):
+        return False
+    prctl.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    prctl.restype = ctypes.c_int
+    return prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(PARENT_POLL_INTERVAL)
+    os._exit(1)
 
 
 def _import_distributed() -> Any:

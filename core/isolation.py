@@ -157,9 +157,29 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
         raise ArtifactError(f"{path}: malformed signature file ({str(exc)[:200]!r})") from None
     except LoopwatchError as exc:  # an isolator that is not installed, a bad parameter
         raise ArtifactError(f"{path}: malformed signature file ({exc})") from None
+    _validate_isolator(iso, path)
     if calibration is not None:
         _check_learnt_with(doc.get("calibration"), path, calibration)
     return iso
+
+
+def _validate_isolator(iso: Any, path: str | Path) -> None:
+    """What the file says was learnt, validated as a calibration's stages are
+    (loopwatch.validation): every number finite, one count per label, and the
+    isolator's own ``check_learned`` (its arrays' shapes agree with the labels and
+    names). A NaN signature gave a confident wrong answer ("gain-loss" for a leak)."""
+    from loopwatch.errors import ArtifactError
+    from loopwatch.validation import validate_stage
+
+    if len(set(iso.labels_)) != len(iso.labels_) or not iso.labels_:
+        raise ArtifactError(f"{path}: isolator.labels_: expected distinct fault types, got {list(iso.labels_)[:10]}")
+    if len(set(iso.names_)) != len(iso.names_) or not iso.names_:
+        raise ArtifactError(f"{path}: isolator.names_: expected distinct indicator names, got {list(iso.names_)[:10]}")
+    counts = np.asarray(getattr(iso, "counts_", np.zeros(len(iso.labels_))))
+    if counts.shape != (len(iso.labels_),):
+        raise ArtifactError(f"{path}: isolator.counts_: expected {len(iso.labels_)} counts (one per label), "
+                            f"got shape {counts.shape}")
+    validate_stage(iso, "isolator", str(path), text_arrays=True)
 
 
 def _check_learnt_with(recorded: Any, path: str | Path, calibration: str | Path) -> None:

@@ -19,7 +19,9 @@ What is checked:
 * an alarm threshold learnt at calibration (``threshold_``) is positive and within
   ``THRESHOLD_SPAN`` times the largest calibration Z^2 (with 1 as the floor): a
   threshold of 1e30 silences every alarm and is refused;
-* a monitoring state (``--resume``) points inside the recordings it is for.
+* a monitoring state (``--resume``) points inside the recordings it is for;
+* a signature file's isolator (``loopwatch.isolation.load_signatures``): the same
+  finite rule and its ``check_learned`` hook (``validate_stage``).
 
 Range rules that only a stage knows (a forgetting factor in (0, 1], a covariance
 positive definite) are the stage's: the protocol has no ``check_learned`` hook yet.
@@ -57,10 +59,13 @@ def _numbers(value: Any, path: str) -> Iterator[tuple[str, Any]]:
             yield from _numbers(v, f"{path}[{i}]")
 
 
-def check_finite(value: Any, path: str, where: str) -> None:
-    """Every number inside ``value`` finite; a non-numeric array refused."""
+def check_finite(value: Any, path: str, where: str, text_arrays: bool = False) -> None:
+    """Every number inside ``value`` finite; a non-numeric array refused (a text array
+    accepted with ``text_arrays``: an isolator's per-centre labels)."""
     for p, v in _numbers(value, path):
         if isinstance(v, np.ndarray):
+            if text_arrays and v.dtype.kind == "U":
+                continue
             if v.dtype.kind not in "biufc":
                 raise ArtifactError(f"{where}: {p}: expected a numeric array, got dtype {v.dtype}")
             if v.dtype.kind in "fc" and not np.isfinite(v).all():
@@ -90,6 +95,23 @@ def _stages(calibration: Any) -> Iterator[tuple[str, Any]]:
         yield "transition_test", calibration.transition_test
 
 
+def validate_stage(stage: Any, path: str, where: str, text_arrays: bool = False) -> Any:
+    """``stage`` if every number it learnt is finite and its own optional ``check_learned()``
+    hook (loopwatch.stages: shapes that agree, ranges only the stage knows) accepts what the
+    file holds; else ArtifactError naming ``where`` (the file) and ``path.attribute``. What
+    a calibration's stages and a signature file's isolator are both validated with."""
+    from loopwatch.stages import learned_attributes
+
+    check_finite(learned_attributes(stage), path, where, text_arrays)
+    hook = getattr(stage, "check_learned", None)
+    if callable(hook):
+        try:
+            hook()
+        except (ValueError, TypeError, IndexError, LoopwatchError) as exc:
+            raise ArtifactError(f"{where}: {path}: {exc}") from None
+    return stage
+
+
 def validate_calibration(calibration: Any, where: str) -> Any:
     """``calibration`` if every value it learnt is sane (module docstring), else ArtifactError."""
     from loopwatch.stages import learned_attributes
@@ -98,15 +120,7 @@ def validate_calibration(calibration: Any, where: str) -> Any:
     if not (isinstance(dt, float) and math.isfinite(dt) and dt > 0):
         raise ArtifactError(f"{where}: dt: expected a positive sampling period in s, got {dt!r}")
     for path, stage in _stages(calibration):
-        check_finite(learned_attributes(stage), path, where)
-        # A range only the stage knows: its own optional check_learned() hook
-        # (loopwatch.stages), called on what the file holds.
-        hook = getattr(stage, "check_learned", None)
-        if callable(hook):
-            try:
-                hook()
-            except (ValueError, LoopwatchError) as exc:
-                raise ArtifactError(f"{where}: {path}: {exc}") from None
+        validate_stage(stage, path, where)
     n_signals = 1 + len(calibration.config.signals.inputs)
     for name, rc in calibration.regimes.items():
         p = f"regimes.{name}"

@@ -92,6 +92,33 @@ def check_signature_file_round_trip_ranks_identically(stage, learning, registry)
         cs.assert_identical(back.rank(z, regime="climb"), stage.rank(z, regime="climb"), "ranking (file)")
 
 
+def check_check_learned_if_any_accepts_what_fit_learnt(stage, learning, registry):
+    """The optional ``check_learned`` hook (loopwatch.stages) passes on a fitted stage and on
+    its signature file read back, and a file with a NaN learnt number is refused naming it."""
+    import json
+
+    from loopwatch.errors import ArtifactError
+
+    _fit(stage, learning)
+    hook = getattr(stage, "check_learned", None)
+    if callable(hook):
+        hook()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = save_signatures(stage, Path(tmp) / "sig.json")
+        load_signatures(path, registry)
+        doc = json.loads(path.read_text())
+        arrays = [k for k, v in sorted(doc["learnt"].items())
+                  if isinstance(v, dict) and v.get("dtype") == "f" and np.size(v["array"])]
+        assert arrays, "the isolator learns no float array"
+        first = doc["learnt"][arrays[0]]
+        flat = np.asarray(first["array"], float).reshape(-1)
+        flat[0] = np.nan
+        first["array"] = flat.reshape(np.shape(first["array"])).tolist()
+        path.write_text(json.dumps(doc))
+        exc = cs.assert_refuses(lambda: load_signatures(path, registry), cs.NAN_WORDS, "a NaN learnt number")
+        assert isinstance(exc, ArtifactError) and arrays[0] in str(exc), str(exc)
+
+
 def check_fit_refuses_no_learning_vectors(stage):
     cs.assert_refuses(lambda: stage.fit(np.zeros((0, len(NAMES))), NAMES, []), cs.EMPTY_WORDS, "fit on (0, m)")
 

@@ -381,6 +381,43 @@ class GaussianDiscriminant(StageBase):
 
     # ------------------------------------------------------------------ rank
 
+    def check_learned(self) -> None:
+        """Shapes and ranges that agree (a signature file's loader calls it, core/validation.py):
+        K centres of p features (p = the indicators, + 1 with ``features = "direction+norm"``),
+        one label, regime, log weight and scale per centre, every centre's label learnt,
+        a p x p covariance and its positive definite inverse, a positive temperature."""
+        if not hasattr(self, "means_"):
+            return
+        means = np.asarray(self.means_)
+        p = len(self.names_) + (0 if self.features == "direction" else 1)
+        if means.ndim != 2 or means.shape[1] != p or means.shape[0] < 1 or means.dtype.kind != "f":
+            raise ValueError(f"means_: expected K x {p} floats (centres x features), got shape {means.shape}")
+        k = means.shape[0]
+        for name in ("component_label_", "component_regime_", "log_weights_", "component_scale_"):
+            if name == "component_scale_" and not hasattr(self, name):
+                continue  # saved before per-type scales: 1
+            arr = np.asarray(getattr(self, name))
+            if arr.shape != (k,):
+                raise ValueError(f"{name}: expected {k} values (one per centre of means_), got shape {arr.shape}")
+        unknown = sorted(set(np.asarray(self.component_label_).tolist()) - set(self.fit_labels_))
+        if unknown or tuple(self.fit_labels_) != tuple(self.labels_):
+            raise ValueError(f"component_label_ / fit_labels_: labels {unknown or list(self.fit_labels_)} "
+                             f"are not the learnt labels {list(self.labels_)}")
+        if np.any(np.asarray(self.log_weights_) > 1e-9):
+            raise ValueError("log_weights_: a log weight is never above 0")
+        if hasattr(self, "component_scale_") and not np.all(np.asarray(self.component_scale_) > 0):
+            raise ValueError("component_scale_: expected positive scales")
+        for name in ("covariance_", "precision_"):
+            arr = np.asarray(getattr(self, name))
+            if arr.shape != (p, p):
+                raise ValueError(f"{name}: expected a {p} x {p} matrix, got shape {arr.shape}")
+        try:
+            np.linalg.cholesky(np.asarray(self.precision_, float))
+        except np.linalg.LinAlgError:
+            raise ValueError("precision_ is not positive definite") from None
+        if not float(self.temperature_) > 0:
+            raise ValueError(f"temperature_: expected a positive number, got {self.temperature_!r}")
+
     def log_likelihoods(self, local: np.ndarray, regime: str | None = None) -> np.ndarray:
         """l_c of one window's local scores, one per type (``labels_`` order), at ``regime``."""
         if not hasattr(self, "means_"):

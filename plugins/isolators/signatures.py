@@ -115,6 +115,18 @@ class NearestSignature(StageBase):
         self.counts_ = np.array([int((lab == t).sum()) for t in types])
         return self
 
+    def check_learned(self) -> None:
+        """Shapes that agree (a signature file's loader calls it, core/validation.py):
+        one signature row per label, one column per indicator name (three rows for seven
+        labels gave a confident answer)."""
+        if not hasattr(self, "signatures_"):
+            return
+        sig = np.asarray(self.signatures_)
+        want = (len(self.labels_), len(self.names_))
+        if sig.dtype.kind not in "iuf" or sig.shape != want:
+            raise ValueError(f"signatures_: expected {want[0]} x {want[1]} numbers (labels x indicator names), "
+                             f"got shape {sig.shape} of {sig.dtype}")
+
     def similarities(self, local: np.ndarray) -> np.ndarray:
         """Cosine similarity of one local-score vector to each signature (labels_ order)."""
         if not hasattr(self, "signatures_"):

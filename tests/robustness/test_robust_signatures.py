@@ -205,3 +205,69 @@ def test_signatures_command_refuses_an_unknown_isolator_before_any_work(demo, tm
                                         str(SCENARIOS / "physical-faults.toml"), "--isolator", "nope",
                                         "--out", str(out)]), "--isolator nope:")
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ learnt arrays (issue 28, class 9)
+
+
+def _edited(path, edit):
+    """The signature file with ``edit(doc)`` applied; its calibration record (hash) intact."""
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))  # NaN written as JSON's NaN literal, which json reads back
+    return path
+
+
+def _nan_at(key, index=0):
+    def edit(doc):
+        flat = np.asarray(doc["learnt"][key]["array"], float)
+        flat.reshape(-1)[index] = np.nan
+        doc["learnt"][key]["array"] = flat.tolist()
+    return edit
+
+
+def _seven_labels_three_rows(doc):
+    doc["labels"] = [f"fault-{i}" for i in range(7)]
+    doc["counts"] = [6] * 7
+    doc["learnt"]["labels_"] = {"tuple": doc["labels"]}
+    doc["learnt"]["counts_"] = {"array": doc["counts"], "dtype": "i", "shape": [7]}
+    sig = doc["learnt"]["signatures_"]
+    sig["array"] = (sig["array"] * 2)[:3]
+    sig["shape"] = [3, len(doc["names"])]
+
+
+def _means_of_another_width(doc):
+    m = doc["learnt"]["means_"]
+    m["array"] = [row[:-1] for row in m["array"]]
+    m["shape"] = [m["shape"][0], m["shape"][1] - 1]
+
+
+def _counts_for_another_number_of_labels(doc):
+    doc["learnt"]["counts_"] = {"array": [6], "dtype": "i", "shape": [1]}
+
+
+@pytest.mark.parametrize("isolator_name, edit, needles", [
+    ("nearest-signature", _nan_at("signatures_", 3), ("isolator.signatures_", "non-finite", "nan")),
+    ("nearest-signature", _seven_labels_three_rows, ("isolator: signatures_", "expected 7 x", "(3, ")),
+    ("nearest-signature", _counts_for_another_number_of_labels, ("isolator.counts_", "expected 2 counts")),
+    ("gaussian-discriminant", _nan_at("means_"), ("isolator.means_", "non-finite")),
+    ("gaussian-discriminant", _nan_at("precision_", 1), ("isolator.precision_", "non-finite")),
+    ("gaussian-discriminant", _means_of_another_width, ("isolator: means_", "expected K x")),
+])
+def test_a_signature_file_with_non_finite_or_disagreeing_learnt_arrays_is_refused_naming_file_and_array(
+        demo, isolator, registry, tmp_path, capsys, isolator_name, edit, needles):
+    """NaN signatures (the calibration hash intact) gave "gain-loss" for a leak; three
+    signature rows for seven labels a confident answer too. Validated on load as a
+    calibration's learnt values are (loopwatch.validation.validate_stage)."""
+    names = list(list(demo.calibration.regimes.values())[0].indicator_names)
+    fitted = isolator if isolator_name == "nearest-signature" else _gaussian(names, registry)
+    path = _edited(save_signatures(fitted, tmp_path / "sigs.json", calibration=demo.artifact), edit)
+    with pytest.raises(ArtifactError) as info:
+        load_signatures(path, registry, calibration=demo.artifact)
+    message = str(info.value)
+    assert message.startswith(f"{path}: ") and all(n in message for n in needles), message
+    out = tmp_path / "o.csv"
+    assert_one_line_error(capsys, main(["monitor", "--calibration", str(demo.artifact), "--out", str(out),
+                                        "--signatures", str(path), str(demo.flight_csv)]),
+                          f"--signatures {path}", needles[0])
+    assert not out.exists()

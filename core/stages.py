@@ -247,7 +247,9 @@ class Indicator(Protocol):
     gives the names of the values it produces, e.g. ``spectral_energy[N2]``;
     ``compute`` returns them, in that order, for one window's local model: finite
     values, or NaN where a value is not available because the model left an input out
-    (``ArxModel.dropped_inputs``), e.g. the spectral energy of that input.
+    (``ArxModel.dropped_inputs``), e.g. the spectral energy of that input. A window with
+    a NaN sample gives finite or NaN values or a ``loopwatch.errors`` error (DataError),
+    never a bare ValueError (contract-checked).
     """
 
     stage_kind: ClassVar[str]

@@ -95,3 +95,33 @@ def check_compute_many_equals_compute_on_the_same_windows(stage, reference, cali
         models = [cs.least_squares_arx([windows[p]], reference.orders) for p in range(len(windows))]
         rows = np.vstack([stage.compute(models[p], reference, windows[p]) for p in range(len(windows))])
         cs.assert_rows_close(many(models, reference, windows), rows, f"compute_many vs compute ({what})")
+
+
+def check_compute_of_a_window_with_nan_gives_nan_or_a_loopwatch_error(stage, reference, calibration_blocks, window):
+    """A window with a NaN sample (in y, then in an input), its model fitted on the clean
+    window: each value is finite or NaN (not available), never inf, or the call raises a
+    ``loopwatch.errors`` error (``DataError`` naming the signal). Never a bare ValueError
+    or numpy error: the monitor maps only loopwatch errors to a clear message, so a bare
+    one ended a run with an internal error. Same rule for the batched twin."""
+    from loopwatch.errors import LoopwatchError
+
+    stage.fit(reference, calibration_blocks)
+    model = cs.least_squares_arx([window], reference.orders)
+    many = batched_method(stage, "compute", "compute_many")
+    for where in ("y", "x"):
+        bad = cs.with_nan(window, where)
+        calls = [("compute", lambda: stage.compute(model, reference, bad))]
+        if many is not None:
+            calls.append(("compute_many", lambda: many([model, model], reference, [window, bad])[1]))
+        for what, call in calls:
+            try:
+                values = call()
+            except LoopwatchError:
+                continue
+            except Exception as exc:  # inspected: only loopwatch errors are allowed out
+                raise AssertionError(f"{what} of a window with a NaN in {where}: raised "
+                                     f"{type(exc).__module__}.{type(exc).__name__}: {exc} (expected NaN values "
+                                     "or a loopwatch.errors error)") from None
+            values = np.asarray(values)
+            assert values.shape == (len(stage.names()),) and values.dtype.kind == "f", (what, where, values)
+            assert not np.isinf(values).any(), f"{what}, NaN in {where}: {dict(zip(stage.names(), values))}"

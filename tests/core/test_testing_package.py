@@ -85,6 +85,25 @@ def test_a_batched_twin_differing_from_its_per_item_method_fails_naming_the_chec
     assert list(info.value.failures) == ["check_compute_many_equals_compute_on_the_same_windows"]
 
 
+class NanValueErrorLossRatio(LossRatio):
+    __doc__ = "Loss ratio raising a bare ValueError on a window with NaN (issue 28: the planted bug\n" \
+              "check_stage missed).\n\n" + (LossRatio.__doc__ or "")
+
+    stage_name = "nan-value-error-loss-ratio"
+
+    def compute(self, model, reference, window):
+        if np.isnan(window.y).any() or np.isnan(window.x).any():
+            raise ValueError("array must not contain infs or NaNs")
+        return super().compute(model, reference, window)
+
+
+def test_an_indicator_raising_a_bare_value_error_on_a_nan_window_fails_naming_the_check():
+    with pytest.raises(ContractFailure) as info:
+        check_stage(NanValueErrorLossRatio)
+    assert list(info.value.failures) == ["check_compute_of_a_window_with_nan_gives_nan_or_a_loopwatch_error"]
+    assert "ValueError" in str(info.value)
+
+
 def test_a_subclass_overriding_classify_alone_falls_back_and_passes():
     assert "check_classify_many_equals_classify_on_every_window" in check_stage(StricterPlateau)
 

@@ -184,7 +184,7 @@ def calibrate(
         transition_test = fit_transition_test(stages.transition_test, recordings, detector, config, float(dt))
         _say(progress, f"transition test {transition_test.stage_name!r}: "
                        f"{len(getattr(transition_test, 'references_', {}))} transition(s) learnt")
-    return Calibration(
+    return _usable(Calibration(
         transition_test=transition_test,
         config=config,
         regime_detector=detector,
@@ -197,7 +197,21 @@ def calibrate(
         dt=float(dt),
         created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         plateaus=tuple(found),
-    )
+    ))
+
+
+def _usable(calibration: Calibration) -> Calibration:
+    """The calibration if its loader would accept it (loopwatch.validation), else
+    EstimationError naming the learnt value: a parameter whose product only fit computes
+    (an alpha giving threshold_ = inf, a k-sigma threshold of 1e300) made a calibration
+    that every ``monitor`` refused; now ``calibrate`` refuses it and writes nothing."""
+    from loopwatch.validation import validate_calibration
+
+    try:
+        return validate_calibration(calibration, f"{calibration.config.source}: calibrate")
+    except ArtifactError as exc:
+        raise EstimationError(f"{str(exc).removesuffix('; recalibrate')}; every monitor would refuse this "
+                              "calibration: check that stage's parameters in the config") from None
 
 
 def transition_series(recording: Recording, command: str, signals: Any) -> tuple[np.ndarray, ...]:

@@ -17,6 +17,11 @@ from loopwatch.types import AlarmDecision, Scores
 _METHODS = ("expert", "chi2", "hotelling", "quantile", "k-sigma")
 
 
+#: The smallest alpha whose 1 - alpha quantile is finite (1 - alpha < 1 in double
+#: precision needs alpha > 2^-53 / 2 = 1.1e-16): a numerical limit, not a tuning.
+ALPHA_MIN = 2.0 ** -53
+
+
 def _chi2_threshold(alpha: float, p: int) -> float:
     """chi^2(p) upper quantile at 1 - alpha: the threshold of a Z^2 of known covariance."""
     return float(stats.chi2.ppf(1.0 - alpha, p))
@@ -87,11 +92,11 @@ class QualityWeightedAlarm(StageBase):
 
     Parameters
     ----------
-    threshold : float >= 0 or None, default None
+    threshold : float > 0 or None, default None
         Expert threshold on Q x Z^2; required by, and only allowed with, method "expert".
     method : "expert" | "chi2" | "hotelling" | "quantile" | "k-sigma", default "chi2"
         How the threshold is obtained (see above).
-    alpha : float in (0, 1), default 1e-3
+    alpha : float in [2^-53, 1), default 1e-3
         Nominal false-alarm probability per window of methods "chi2" and "hotelling";
         with "expert", the level at which the threshold is rescaled to fewer degrees of
         freedom (see above).
@@ -137,11 +142,19 @@ class QualityWeightedAlarm(StageBase):
             )
         if self.threshold is not None and not (
             isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold)
-            and self.threshold >= 0
+            and self.threshold > 0
         ):
-            raise ParamError("threshold", f"expected a finite number >= 0, got {self.threshold!r}")
+            # > 0, as a loaded calibration's threshold_ must be (loopwatch.validation)
+            raise ParamError("threshold", f"expected a finite number > 0, got {self.threshold!r}")
         if not (isinstance(self.alpha, (int, float)) and 0.0 < self.alpha < 1.0):
             raise ParamError("alpha", f"expected a probability in (0, 1), got {self.alpha!r}")
+        # What fit and threshold_for derive from alpha, computed here so that config check
+        # refuses it: the 1 - alpha quantile needs 1 - alpha < 1 in double precision
+        # (alpha = 1e-320 gave threshold_ = inf, a calibration every monitor refused).
+        if not math.isfinite(_chi2_threshold(float(self.alpha), 1)):
+            raise ParamError("alpha", f"{self.alpha!r} is too small to compute a threshold with: 1 - alpha rounds "
+                                      f"to 1 in double precision (the 1 - alpha quantile is inf); use alpha >= "
+                                      f"{ALPHA_MIN:g}")
         if not (isinstance(self.quantile, (int, float)) and 0.0 < self.quantile < 1.0):
             raise ParamError("quantile", f"expected a probability in (0, 1), got {self.quantile!r}")
         if not (isinstance(self.k, (int, float)) and math.isfinite(self.k) and self.k > 0):

@@ -50,6 +50,13 @@ BAD_CONFIGS = [
      'normaliser = { use = "context-regression", context = ["ALT", "MACH"] }', "pipeline.normaliser.context",
      "['MACH'] not among the context signals of signals.context (ALT, T_AMB)"),
     ("stage parameter out of range", "alpha = 2.8e-5", "alpha = 2.0", "pipeline.alarm_rule.alpha", ""),
+    # issue 28, class 17: what fit derives from a parameter is computed at config check
+    # (threshold_ = inf, then every monitor refused the calibration)
+    ("alpha denormal", "alpha = 2.8e-5", "alpha = 1e-320", "pipeline.alarm_rule.alpha",
+     "1e-320 is too small to compute a threshold with: 1 - alpha rounds to 1"),
+    ("alpha below 2^-53", "alpha = 2.8e-5", "alpha = 1e-17", "pipeline.alarm_rule.alpha", "use alpha >= 1.11022e-16"),
+    ("expert threshold 0", 'method = "hotelling", alpha = 2.8e-5', 'method = "expert", threshold = 0.0',
+     "pipeline.alarm_rule.threshold", "expected a finite number > 0, got 0.0"),
 ]
 
 
@@ -117,3 +124,18 @@ def test_a_sample_rate_inside_the_range_is_accepted(tmp_path, rate):
 
     path = _write(tmp_path, PAPER.replace('time = "time"', f"sample_rate = {rate!r}"))
     assert load_config(path).signals.sample_rate == rate
+
+
+def test_a_calibration_every_monitor_would_refuse_is_refused_by_calibrate_naming_the_value(demo, tmp_path, capsys):
+    """What only the data decides (an expert threshold 1e12, 10^4 x beyond the calibration
+    Z^2; a Hotelling threshold of 2e6 with every signal measured): calibrate wrote it and
+    every monitor refused the file (issue 28, class 17); calibrate validates what it learnt
+    as the loader will, and writes nothing."""
+    path = _write(tmp_path, PAPER.replace('method = "hotelling", alpha = 2.8e-5', 'method = "expert", threshold = 1e12'))
+    assert main(["config", "check", str(path)]) == 0
+    capsys.readouterr()
+    out = tmp_path / "c.lwcal"
+    assert_one_line_error(capsys, main(["calibrate", "--config", str(path), str(demo.ground_csv), "--out", str(out)]),
+                          f"{path}: calibrate: regimes.", ".alarm_rule.threshold_: 1000000000000.0 is outside (0, ",
+                          "every monitor would refuse this calibration")
+    assert not out.exists()

@@ -101,6 +101,25 @@ def check_numeric_options(args: argparse.Namespace) -> None:
             check_number(option, v, kind, lowest, highest, lowest_open)
 
 
+def check_option_effects(args: argparse.Namespace) -> None:
+    """Refuse an option that has no effect with the others given, naming both: it was
+    silently ignored (``--learning-severities`` with ``--signatures none``), and the
+    summary then showed a run the user had not asked for. Options given are those not at
+    their parser default (None)."""
+    command = getattr(args, "command", None)
+    if command == "evaluate" and str(getattr(args, "signatures", "auto")) != "auto":
+        for dest, option in (("isolator", "--isolator"), ("learning_seeds", "--learning-seeds"),
+                             ("learning_severities", "--learning-severities")):
+            if getattr(args, dest, None) is not None:
+                raise UsageError(f"{option} has no effect with --signatures {args.signatures}: only --signatures "
+                                 "auto learns signatures; drop one of the two")
+    if command in ("evaluate", "fleet"):
+        scheduler = getattr(args, "scheduler", None)
+        if scheduler and scheduler != "local" and getattr(args, "jobs", None) is not None:
+            raise UsageError(f"--jobs has no effect with --scheduler {scheduler}: the cluster's own workers run "
+                             "the jobs (--jobs sizes --scheduler local or the process pool); drop one of the two")
+
+
 def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:
     """``isolation.load_signatures`` (a binary or badly versioned file, or one learnt with
     another calibration than ``calibration_path``, is an ArtifactError naming it), with

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -16,7 +17,7 @@ from typing import Any, Sequence
 
 # NUMERIC_OPTIONS is re-exported: loopwatch.cli.NUMERIC_OPTIONS lists the options main() checks.
 from loopwatch.arguments import (NUMERIC_OPTIONS, UsageError, check_evaluation_paths,  # noqa: F401
-                                 check_numeric_options, check_scheduler_address, check_signatures_match,
+                                 check_numeric_options, check_option_effects, check_scheduler_address, check_signatures_match,
                                  distinct_recordings, load_checked_signatures, load_validated_calibration,
                                  one_line, terminate_workers_on_sigterm)
 from loopwatch.errors import LoopwatchError
@@ -370,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
                    help="the isolator --signatures auto learns: a name or a TOML inline table, e.g. "
                         "'{use = \"gaussian-discriminant\", components = 4}' (default gaussian-discriminant)")
-    s.add_argument("--learning-seeds", type=int, default=2, metavar="N",
+    s.add_argument("--learning-seeds", type=int, default=None, metavar="N",
                    help="--signatures auto learns on N other engines, the scenario simulated with seeds + 1000, "
                         "+ 2000, ..., + N x 1000 (default 2)")
     s.add_argument("--learning-severities", type=float, nargs="+", default=None, metavar="K",
@@ -429,7 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    # what a summary echoes: the command as given, every option (shell-quoted)
+    args.command_line = "loopwatch " + shlex.join(str(a) for a in argv)
     if getattr(args, "func", None) is None:
         if args.command == "config":
             parser.parse_args(["config", "--help"])
@@ -437,6 +441,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         check_numeric_options(args)
+        check_option_effects(args)
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # here, not at exit: a closed pipe is answered below
         return code

@@ -249,23 +249,26 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --signatures {signatures}"
     if calibration_flights:
         line += f" --calibration-flights {calibration_flights}"
-    if isolator != DEFAULT_ISOLATOR and (signatures is None or str(signatures) in ("auto", "")):
+    if isolator != DEFAULT_ISOLATOR:
         line += f" --isolator '{isolator}'"
-    if learning_seeds != SIGNATURE_LEARNING_SEEDS and (signatures is None or str(signatures) in ("auto", "")):
+    if learning_seeds != SIGNATURE_LEARNING_SEEDS:
         line += f" --learning-seeds {learning_seeds}"
-    if tuple(learning_severities) != (1.0,) and (signatures is None or str(signatures) in ("auto", "")):
+    if tuple(learning_severities) != (1.0,):
         line += " --learning-severities " + " ".join(f"{k:g}" for k in learning_severities)
     return line
 
 
 def run_evaluation(args: Any) -> EvaluationResult:
     """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
+    seeds = getattr(args, "learning_seeds", None)
     result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
                       scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"),
                       calibration_flights=getattr(args, "calibration_flights", 0),
                       isolator=getattr(args, "isolator", None) or DEFAULT_ISOLATOR,
-                      learning_seeds=getattr(args, "learning_seeds", SIGNATURE_LEARNING_SEEDS),
-                      learning_severities=tuple(getattr(args, "learning_severities", None) or (1.0,)))
+                      learning_seeds=SIGNATURE_LEARNING_SEEDS if seeds is None else seeds,
+                      learning_severities=tuple(getattr(args, "learning_severities", None) or (1.0,)),
+                      # the summary echoes the command as typed: every option given, none dropped
+                      command_line=getattr(args, "command_line", None))
     _print_result(result, args.out)
     return result
 

@@ -512,6 +512,13 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
     check_learning_seeds(learning_seeds, "--learning-seeds")
     severities = check_learning_severities(learning_severities, "--learning-severities")
+    if sig != "auto":  # what only --signatures auto uses would be silently ignored (issue 28, class 19)
+        for option, given, default in (("--isolator", isolator, DEFAULT_ISOLATOR),
+                                       ("--learning-seeds", learning_seeds, SIGNATURE_LEARNING_SEEDS),
+                                       ("--learning-severities", tuple(severities), (1.0,))):
+            if given is not None and given != default:
+                raise EvaluationError(f"{option} has no effect with --signatures {signatures}: only --signatures "
+                                      "auto learns signatures; drop one of the two")
     cfg_paths = [str(Path(p)) for p in configs]
     for p in cfg_paths:
         load_config(p)  # a missing or malformed file is the user's error: exit 2 now

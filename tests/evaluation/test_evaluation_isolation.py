@@ -305,11 +305,15 @@ def test_learning_severities_simulate_the_same_engines_at_each_multiple_of_the_f
 def test_learning_severities_are_in_the_command_line_and_the_learning_note(tmp_path):
     from loopwatch.cli import main
 
-    rc = main(["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1",
-               "--out", str(tmp_path), "--jobs", "1", "--learning-seeds", "1", "--learning-severities", "1", "1.5"])
-    assert rc == 0
+    import shlex
+
+    argv = ["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1",
+            "--out", str(tmp_path), "--jobs", "1", "--learning-seeds", "1", "--learning-severities", "1", "1.5"]
+    assert main(argv) == 0
     summary = (tmp_path / "summary.md").read_text()
     assert "--learning-severities 1 1.5" in summary
+    # the command as given, every option echoed (issue 28, class 19: options were dropped)
+    assert f"`loopwatch {shlex.join(argv)}`" in summary
     assert f"learnt on seeds {SIGNATURE_SEED_OFFSET} at fault severities x 1, 1.5 (" in summary
 
 

@@ -176,3 +176,50 @@ def test_evaluate_refuses_a_recorded_scenario_naming_two_recordings_alike(demo, 
                                         "--out", str(out), "--signatures", "none"]),
                           "a/flight-E1-c001.csv", "b/flight-E1-c001.csv", f"named (in {scenario})")
     assert not out.exists()
+
+
+# ------------------------------------------------------------------ options without effect (issue 28, class 19)
+
+_NO_EFFECT = [
+    # (extra arguments, the option without effect, the option that makes it so)
+    (["--signatures", "none", "--learning-severities", "2"], "--learning-severities", "--signatures none"),
+    (["--signatures", "none", "--learning-seeds", "3"], "--learning-seeds", "--signatures none"),
+    (["--signatures", "none", "--learning-seeds", "2"], "--learning-seeds", "--signatures none"),  # the default, given
+    (["--signatures", "none", "--isolator", "nearest-signature"], "--isolator", "--signatures none"),
+    (["--jobs", "2", "--scheduler", "tcp://127.0.0.1:8786"], "--jobs", "--scheduler tcp://127.0.0.1:8786"),
+]
+
+
+@pytest.mark.parametrize("extra, option, because", _NO_EFFECT, ids=[" ".join(c[0]) for c in _NO_EFFECT])
+def test_evaluate_refuses_an_option_without_effect_naming_both_before_any_work(demo, tmp_path, capsys, extra, option,
+                                                                               because):
+    """``--learning-severities`` with ``--signatures none`` was silently ignored (and the
+    summary's command line dropped it)."""
+    from shared_paths import CONFIGS, SCENARIOS
+
+    out = tmp_path / "eval"
+    assert_one_line_error(capsys, main(["evaluate", "--configs", str(CONFIGS / "paper.toml"), "--scenarios",
+                                        str(SCENARIOS / "demo.toml"), "--out", str(out), *extra]),
+                          f"{option} has no effect with {because}", "drop one of the two")
+    assert not out.exists()
+
+
+def test_fleet_refuses_jobs_with_a_scheduler_address(demo, tmp_path, capsys):
+    out = tmp_path / "fleet"
+    assert_one_line_error(capsys, main(["fleet", str(demo.folder), "--out", str(out), "--calibration",
+                                        str(demo.artifact), "--jobs", "2", "--scheduler", "tcp://127.0.0.1:8786"]),
+                          "--jobs has no effect with --scheduler tcp://127.0.0.1:8786")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("keyword, value", [("learning_severities", (2.0,)), ("learning_seeds", 3),
+                                            ("isolator", "nearest-signature")])
+def test_the_api_evaluate_refuses_a_learning_argument_with_signatures_none(tmp_path, keyword, value):
+    import loopwatch as lw
+    from loopwatch.errors import LoopwatchError
+    from shared_paths import CONFIGS, SCENARIOS
+
+    with pytest.raises(LoopwatchError, match="has no effect with --signatures none"):
+        lw.evaluate([CONFIGS / "paper.toml"], [SCENARIOS / "demo.toml"], seeds=1, out=tmp_path / "e",
+                    signatures="none", jobs=1, **{keyword: value})
+    assert not (tmp_path / "e").exists()

@@ -68,6 +68,52 @@ def _describe(value: Any) -> str:
     return f"{article} {name}"
 
 
+def _check_path(value: Any, argument: str, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if not isinstance(value, (str, PathLike)):
+        raise ConfigError(f"{argument}: got {_describe(value)}; expected a path (str or pathlib.Path)"
+                          + (" or None" if none_ok else ""))
+
+
+def _check_out_folder(value: Any, argument: str) -> None:
+    """An output folder: a path that is not an existing file (it was FileExistsError)."""
+    _check_path(value, argument)
+    if Path(value).exists() and not Path(value).is_dir():
+        raise ConfigError(f"{argument}: {value} is a file, not a folder; give a folder to write into")
+
+
+def _check_whole(value: Any, argument: str, lowest: int, highest: int | None = None, none_ok: bool = False) -> None:
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, int) or value < lowest or \
+            (highest is not None and value > highest):
+        bound = f">= {lowest}" if highest is None else f"from {lowest} to {highest}"
+        raise ConfigError(f"{argument}: expected a whole number {bound}{' or None' if none_ok else ''}, "
+                          f"got {value!r}")
+
+
+def _check_text(value: Any, argument: str, none_ok: bool = True) -> None:
+    if value is None and none_ok:
+        return
+    if not isinstance(value, str):
+        raise ConfigError(f"{argument}: got {_describe(value)}; expected a str{' or None' if none_ok else ''}")
+
+
+def _check_flag(value: Any, argument: str) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{argument}: expected True or False, got {_describe(value)}")
+
+
+def _check_callable(value: Any, argument: str) -> None:
+    if value is not None and not callable(value):
+        raise ConfigError(f"{argument}: got {_describe(value)}; expected a function or None")
+
+
+#: The largest worker count accepted (the CLI's --jobs bound, loopwatch.arguments).
+MAX_JOBS = 1024
+
+
 # ------------------------------------------------------------------ recordings at the boundary
 
 
@@ -197,6 +243,7 @@ class Pipeline:
         if not isinstance(raw, Mapping):
             raise ConfigError(f"raw: got {_describe(raw)}; expected a mapping with the config's tables "
                               "(signals, pipeline, ...)")
+        _check_text(source, "source", none_ok=False)
         pipeline = cls.__new__(cls)
         pipeline._registry = _registry()
         pipeline.config = parse_config(raw, source=source, registry=pipeline._registry)
@@ -214,6 +261,7 @@ class Pipeline:
         ``progress``: called with each progress line (e.g. ``print``)."""
         from loopwatch.calibration import calibrate, refine_score_law
 
+        _check_callable(progress, "progress")
         recs = as_recordings(recordings, self.config.signals, names, "recordings")
         flights = [] if score_flights is None else as_recordings(score_flights, self.config.signals,
                                                                   argument="score_flights")
@@ -240,6 +288,14 @@ class FittedPipeline:
         if not isinstance(calibration, Calibration):
             raise DataError(f"calibration: got {_describe(calibration)}; expected a loopwatch.calibration."
                             "Calibration (use Pipeline.calibrate or FittedPipeline.load)")
+        if not isinstance(refinement, (list, tuple)):
+            raise DataError(f"refinement: got {_describe(refinement)}; expected a list (what "
+                            "Pipeline.calibrate's score_flights gave)")
+        from loopwatch.registry import StageRegistry
+
+        if registry is not None and not isinstance(registry, StageRegistry):
+            raise DataError(f"registry: got {_describe(registry)}; expected a loopwatch.registry.StageRegistry "
+                            "(get_registry()) or None")
         self.calibration = calibration
         self.refinement = tuple(refinement)
         self._registry = registry if registry is not None else _registry()
@@ -376,6 +432,16 @@ class FittedPipeline:
             records = self.monitor(recs)
         if not isinstance(records, pd.DataFrame):
             raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
+        missing = [c for c in ("recording", "t_start", "t_end", "skipped", "regime", "skip_reason")
+                   if c not in records]
+        if missing:
+            raise DataError(f"records: no column {', '.join(repr(c) for c in missing)}; expected the DataFrame "
+                            "monitor() returned")
+        given = {rec.name for rec in recs}
+        other = sorted({str(n) for n in records["recording"]} - given)
+        if other:  # their time would be counted nowhere, the recordings' own as never scored
+            raise DataError(f"records: windows of recording(s) {other[:5]} that are not among the recordings given "
+                            f"({', '.join(sorted(given))}); give the records monitor() returned for these recordings")
         found = recordings_coverage(self.calibration, recs, records.to_dict("records"))
         rows = [row for c in found if c is not None for row in coverage_rows(c)]
         return pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
@@ -391,8 +457,7 @@ def simulate(scenario: str | PathLike[str] | Mapping[str, Any], seed: int | None
     mapping a scenario file holds. ``seed`` None: the scenario's own ``seed``."""
     from loopwatch.scenario import read_scenario, simulate_scenario
 
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
-        raise ConfigError(f"seed: expected a whole number or None, got {seed!r}")
+    _check_whole(seed, "seed", 0, 2**63 - 1, none_ok=True)  # numpy's seeds: >= 0 (it raised ValueError)
     if isinstance(scenario, Mapping):
         table = scenario.get("scenario", {})
         if not isinstance(table, Mapping):
@@ -427,8 +492,28 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
             raise ConfigError(f"{argument}: got {_describe(value)}; expected a path or a non-empty list of paths")
         return list(given)
 
+    from loopwatch.evaluation_jobs import check_learning_seeds, check_learning_severities
+
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"seeds: expected a whole number >= 1 (seeds 0 .. seeds-1), got {seeds!r}")
+    _check_out_folder(out, "out")
+    _check_whole(jobs, "jobs", 1, MAX_JOBS, none_ok=True)
+    _check_text(scheduler, "scheduler")
+    if target_far_per_h is not None and (isinstance(target_far_per_h, bool) or not isinstance(
+            target_far_per_h, (int, float)) or not (0 < target_far_per_h < float("inf"))):
+        raise ConfigError(f"target_far_per_h: expected a positive number of false alarms per flight hour or None, "
+                          f"got {target_far_per_h!r}")
+    _check_flag(progress, "progress")
+    _check_path(signatures, "signatures", none_ok=True)  # "auto" / "none" are str
+    _check_whole(calibration_flights, "calibration_flights", 0)
+    if isolator is not None and not isinstance(isolator, (str, Mapping)):
+        raise ConfigError(f"isolator: got {_describe(isolator)}; expected a name, a TOML inline table, a mapping "
+                          "or None")
+    check_learning_seeds(learning_seeds, "learning_seeds")
+    if isinstance(learning_severities, (str, bytes)):
+        raise ConfigError(f"learning_severities: got {_describe(learning_severities)}; expected a list of "
+                          "positive numbers")
+    check_learning_severities(learning_severities, "learning_severities")
     return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
@@ -447,11 +532,33 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
     ``trend_chart``, ``window``, ``retries``, ``on_result``, ``report``, ``quiet``)."""
     from loopwatch.fleet_run import run_fleet
 
-    for name, value in (("source", source), ("out", out)):
-        if not isinstance(value, (str, PathLike)):
-            raise ConfigError(f"{name}: got {_describe(value)}; expected a path")
+    import inspect
+
+    from loopwatch.cycles import CHARTS
+
+    _check_path(source, "source")
+    _check_out_folder(out, "out")
+    for name, value in (("calibration", calibration), ("calibrations", calibrations), ("history", history)):
+        _check_path(value, name, none_ok=True)
+    _check_whole(jobs, "jobs", 1, MAX_JOBS, none_ok=True)
+    _check_text(scheduler, "scheduler")
+    _check_text(pattern, "pattern")
     if isinstance(baseline, bool) or not isinstance(baseline, int) or baseline < 2:
         raise ConfigError(f"baseline: expected a whole number >= 2 of flights, got {baseline!r}")
+    _check_flag(progress, "progress")
+    known = set(inspect.signature(run_fleet).parameters) - {"source", "out", "calibration", "calibrations",
+                                                             "history", "jobs", "scheduler", "pattern", "baseline",
+                                                             "progress", "registry"}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: not an argument of fleet(); the others are {', '.join(sorted(known))}")
+    _check_text(options.get("regime"), "regime")
+    _check_callable(options.get("on_result"), "on_result")
+    for name in ("report", "quiet"):
+        if name in options:
+            _check_flag(options[name], name)
+    if "trend_chart" in options and options["trend_chart"] not in CHARTS:
+        raise ConfigError(f"trend_chart: expected one of {', '.join(CHARTS)}, got {options['trend_chart']!r}")
     return run_fleet(source, out, calibration=calibration, calibrations=calibrations, history=history,
                      jobs=jobs, scheduler=scheduler, pattern=pattern, baseline=baseline, progress=progress,
                      registry=_registry(), **options)

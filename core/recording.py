@@ -290,6 +290,8 @@ def _column_to_float(frame: Any, column: str, label: str, first_row: int | None 
     series = frame[column]
     if pd.api.types.is_bool_dtype(series):
         raise DataError(f"{label}: column {column!r} is boolean, expected numbers")
+    if pd.api.types.is_complex_dtype(series):  # to float would drop the imaginary part silently
+        raise DataError(f"{label}: column {column!r} is complex, expected real numbers")
     if pd.api.types.is_numeric_dtype(series):
         return series.to_numpy(dtype=float, na_value=np.nan)
     text = series.astype(str).str.strip()

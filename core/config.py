@@ -48,7 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from loopwatch.confirmation import DISJOINT_WINDOWS, AlarmConfirmation, disjoint_windows
+from loopwatch.confirmation import DISJOINT_WINDOWS, EVIDENCE_RULES, AlarmConfirmation, disjoint_windows
 from loopwatch.errors import ConfigError, PluginError
 
 PIPELINE_STAGES: tuple[str, ...] = (
@@ -62,7 +62,7 @@ PIPELINE_STAGES: tuple[str, ...] = (
 
 _SECTIONS = ("signals", "monitor", "calibration", "pipeline")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
-_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm")
+_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm", "evidence")
 _CONFIRM_KEYS = ("windows", "of")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
 
@@ -136,6 +136,9 @@ class PipelineConfig:
     domain_margin: float = DEFAULT_DOMAIN_MARGIN
     #: s of n alarm confirmation (loopwatch.confirmation); None: every exceedance alarms.
     confirm: AlarmConfirmation | None = None
+    #: ``monitor.evidence``: "fisher" also confirms an exceedance on pooled evidence
+    #: (loopwatch.confirmation), "none" counts exceedances only.
+    evidence: str = "fisher"
     score_windows: str = "ground"
     online_windows: int = 100
     #: The optional ramp test between regimes ({ use = ..., ... }; None: no transition test).
@@ -259,6 +262,10 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"inf never skips), got {domain_margin!r}")
 
     confirm = _confirmation(mon, window, hop, fail)
+    evidence = mon.get("evidence", "fisher")
+    if evidence not in EVIDENCE_RULES:
+        raise fail("monitor.evidence", f"expected one of {', '.join(map(repr, EVIDENCE_RULES))} (pool the windows' "
+                                       f"evidence by Fisher's method, or count exceedances only), got {evidence!r}")
 
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
@@ -307,6 +314,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         settle=float(settle),
         domain_margin=float(domain_margin),
         confirm=confirm,
+        evidence=evidence,
         stages=stages,
         indicators=tuple(indicators),
         score_windows=score_windows,

@@ -28,15 +28,39 @@ with the next), so their exceedances are strongly correlated and s of n does not
 the false-alarm rate by the binomial factor of independent decisions; with n hops
 spanning less than one window it mostly asks an exceedance to last s hops. The
 evaluation (specs/evaluation.md) reports both, exceedances and confirmed alarms.
+
+Overwhelming evidence (``[monitor] evidence = "fisher"``, the default; specs/method.md,
+"Alarm confirmation: overwhelming evidence"). Counting exceedances throws away how far
+beyond the threshold they lie: a plateau too short to hold two disjoint windows never
+confirms, however large its scores. Where the alarm rule knows the healthy law of its
+score (``evidence(score, dof)`` = -ln P(healthy score >= score), ``AlarmRule`` protocol),
+an exceedance is also confirmed when the evidence of the memory's windows, pooled by
+Fisher's method over their *effective* number of windows, is at least the evidence s of
+n asks for, two independent windows at the threshold:
+
+    n_eff = max(1, |union of the memory's window spans| / window length)
+    T     = 2 n_eff mean_i(e_i),    e_i = -ln p_i
+    p_pool = P(chi^2(2 n_eff) >= T),   confirmed when p_pool <= alpha_c
+    alpha_c = P(chi^2(4) >= 4 e_thr) = alpha^2 (1 + 2 ln(1 / alpha)),  e_thr = -ln alpha
+
+(alpha: the threshold's own p-value, the evidence of a window at the threshold). m
+copies of one window give n_eff = 1 and T = 2 e ~ chi^2(2); m disjoint windows give
+n_eff = m and Fisher's exact statistic; overlapping windows lie between. One window alone
+(n_eff = 1) confirms when p <= alpha_c: as much evidence as two independent windows at
+the threshold. Nothing in it is fitted; it needs the current window to exceed, and the
+memory it pools is the s-of-n memory (cleared at a regime change), so evidence never
+accumulates beyond n decisions.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Any, Iterable
+from typing import Any, Iterable, Sequence
 
 import numpy as np
+from scipy import special
 
 
 @dataclass(frozen=True)
@@ -86,33 +110,112 @@ def disjoint_windows(window: int, hop: int) -> AlarmConfirmation:
     return AlarmConfirmation(k + 1, 2 * k)
 
 
+#: The ``monitor.evidence`` values: pool the windows' evidence (Fisher), or count only.
+EVIDENCE_RULES = ("fisher", "none")
+
+
+def _chi2_log_sf(t: float, dof: float) -> float:
+    """ln P(chi^2(dof) >= t), exact in the far tail (no underflow to log 0 before t ~ 1e308)."""
+    if not math.isfinite(t):
+        return -math.inf if t > 0 else 0.0
+    sf = float(special.gammaincc(dof / 2.0, t / 2.0))
+    if sf > 1e-300:
+        return math.log(sf)
+    # Far tail: ln Gamma(a, x) = (a - 1) ln x - x - ln Gamma(a) + ln(1 + (a-1)/x + ...)
+    a, x = dof / 2.0, t / 2.0
+    return (a - 1.0) * math.log(x) - x - math.lgamma(a) + math.log1p((a - 1.0) / x)
+
+
+def confirmation_evidence(threshold_evidence: float) -> float:
+    """-ln alpha_c: the evidence of two independent windows at the threshold, combined by
+    Fisher's method (T = 4 e_thr against chi^2(4))."""
+    return -_chi2_log_sf(4.0 * float(threshold_evidence), 4.0)
+
+
+def pooled_evidence(evidence: Sequence[float], spans: Sequence[tuple[int, int]], window: int) -> float:
+    """-ln p_pool of windows with evidence e_i = -ln p_i and sample spans [start, stop)
+    (module doc): Fisher's combination over the effective number of windows, the union
+    of their spans over the window length (at least 1)."""
+    e = np.asarray(evidence, dtype=float)
+    if e.size == 0:
+        return 0.0
+    covered, end = 0, None
+    for a, b in sorted((int(a), int(b)) for a, b in spans):
+        if end is None or a >= end:
+            covered += b - a
+            end = b
+        elif b > end:
+            covered += b - end
+            end = b
+    n_eff = max(1.0, covered / float(window))
+    mean = float(e.mean())
+    if mean <= 0.0:
+        return 0.0
+    return -_chi2_log_sf(2.0 * n_eff * mean, 2.0 * n_eff)
+
+
 class ConfirmationCounter:
     """Streaming s-of-n over decisions fed in order (one ``decide`` per decision).
 
     The memory holds the last n exceedance flags since the last regime change; its state
     (``get_state`` / ``set_state``: plain lists and strings) continues it elsewhere, so
     a recording fed in chunks or resumed from a checkpoint gives the same alarms.
+
+    With ``window`` (samples) given and ``evidence = "fisher"``, a decision that carries its
+    evidence (-ln p), its threshold's evidence and its sample span is also confirmed by
+    pooled evidence (module doc); decisions without evidence (NaN) are left out of the pool.
     """
 
-    def __init__(self, rule: AlarmConfirmation | None = None):
+    def __init__(self, rule: AlarmConfirmation | None = None, window: int | None = None,
+                 evidence: str = "fisher"):
+        if evidence not in EVIDENCE_RULES:
+            raise ValueError(f"evidence: expected one of {', '.join(map(repr, EVIDENCE_RULES))}, got {evidence!r}")
         self.rule = rule or NO_CONFIRMATION
+        self.window = None if window is None else int(window)
+        self.pool = evidence == "fisher" and self.window is not None and self.rule.windows > 1
         self._memory: deque[bool] = deque(maxlen=self.rule.of)
+        self._evidence: deque[float] = deque(maxlen=self.rule.of)
+        self._spans: deque[tuple[int, int]] = deque(maxlen=self.rule.of)
         self._regime: str | None = None
 
-    def decide(self, exceedance: bool, regime: str | None = None) -> bool:
+    def decide(self, exceedance: bool, regime: str | None = None, evidence: float = math.nan,
+               threshold_evidence: float = math.nan, span: tuple[int, int] | None = None) -> bool:
         """The confirmed alarm of one decision (a scored window of ``regime``)."""
         if regime != self._regime:
             self._memory.clear()
+            self._evidence.clear()
+            self._spans.clear()
             self._regime = regime
         self._memory.append(bool(exceedance))
-        return sum(self._memory) >= self.rule.windows
+        self._evidence.append(float(evidence))
+        self._spans.append((0, 0) if span is None else (int(span[0]), int(span[1])))
+        if sum(self._memory) >= self.rule.windows:
+            return True
+        if not (self.pool and exceedance and span is not None and math.isfinite(threshold_evidence)
+                and not math.isnan(evidence)):
+            return False
+        level = confirmation_evidence(threshold_evidence)
+        if evidence >= level:  # one window alone (n_eff = 1: p <= alpha_c)
+            return True
+        keep = [i for i, v in enumerate(self._evidence) if not math.isnan(v)]
+        return pooled_evidence([self._evidence[i] for i in keep], [self._spans[i] for i in keep],
+                               self.window) >= level
 
     def get_state(self) -> dict[str, Any]:
-        return {"regime": self._regime, "memory": [bool(v) for v in self._memory]}
+        state: dict[str, Any] = {"regime": self._regime, "memory": [bool(v) for v in self._memory]}
+        if self.pool:
+            state["evidence"] = [float(v) for v in self._evidence]
+            state["spans"] = [[int(a), int(b)] for a, b in self._spans]
+        return state
 
     def set_state(self, state: dict[str, Any]) -> None:
         self._regime = state["regime"]
         self._memory = deque((bool(v) for v in state["memory"]), maxlen=self.rule.of)
+        m = len(self._memory)
+        ev = state.get("evidence") or [math.nan] * m  # states saved before evidence pooling: none pooled
+        spans = state.get("spans") or [(0, 0)] * m
+        self._evidence = deque((float(v) for v in ev), maxlen=self.rule.of)
+        self._spans = deque((tuple(map(int, s)) for s in spans), maxlen=self.rule.of)
 
 
 def confirm_series(exceedances: Iterable[bool], rule: AlarmConfirmation | None,

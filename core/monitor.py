@@ -67,11 +67,13 @@ class Monitor:
     ``confirm`` (default None: the config's ``monitor.confirm``, or no confirmation):
     a record's ``exceedance`` is its alarm rule's decision, its ``alarm`` the confirmed
     alarm, s exceedances among the regime's last n scored windows of this recording
-    (``loopwatch.confirmation``; the count is part of ``get_state``).
+    (``loopwatch.confirmation``; the count is part of ``get_state``); ``evidence``
+    (default None: the config's ``monitor.evidence``, "fisher") also confirms an
+    exceedance whose pooled evidence is overwhelming ("none": count only).
     """
 
     def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float | None = None,
-                 confirm: AlarmConfirmation | None = None):
+                 confirm: AlarmConfirmation | None = None, evidence: str | None = None):
         self.calibration = calibration
         self.recording = recording
         cfg = calibration.config
@@ -88,7 +90,9 @@ class Monitor:
                             f"gave {lookahead!r}, expected a whole number of samples >= 0")
         self.lookahead = int(lookahead)
         self.indicator_columns = _indicator_columns(calibration)
-        self.confirmation = ConfirmationCounter(cfg.confirm if confirm is None else confirm)
+        self.confirmation = ConfirmationCounter(cfg.confirm if confirm is None else confirm, window=cfg.window,
+                                                evidence=cfg.evidence if evidence is None else evidence)
+        self._pool_evidence = self.confirmation.pool
         self._runtime: dict[str, _RegimeRuntime] = {}
         for name, rc in calibration.regimes.items():
             self._runtime[name] = _RegimeRuntime(
@@ -203,11 +207,37 @@ class Monitor:
             self._tt_reg = self._tt_reg[keep:]
 
     def _confirm(self, records: list[dict[str, Any]]) -> None:
-        """Step 7, in window order: each scored window's ``alarm`` from its exceedance."""
+        """Step 7, in window order: each scored window's ``alarm`` from its exceedance (and,
+        with evidence pooling, from its evidence: loopwatch.confirmation)."""
         counter = self.confirmation
         for rec in records:
             if not rec["skipped"]:
-                rec["alarm"] = counter.decide(rec["exceedance"], rec["regime"])
+                pool = rec.pop("_pool", None)
+                if pool is None:
+                    rec["alarm"] = counter.decide(rec["exceedance"], rec["regime"])
+                else:
+                    rec["alarm"] = counter.decide(rec["exceedance"], rec["regime"], evidence=pool[0],
+                                                  threshold_evidence=pool[1], span=pool[2])
+
+    @staticmethod
+    def _attach_evidence(rule: Any, fields: list[dict[str, Any]]) -> None:
+        """Each scored window's evidence -ln p of its score and of its threshold under the
+        alarm rule's healthy law (one vectorised call per block; NaN where the rule has no
+        law), kept in ``_pool`` until ``_confirm`` takes it out of the record."""
+        n = len(fields)
+        evidence_of = getattr(rule, "evidence", None)
+        if evidence_of is None:
+            ev = np.full(2 * n, np.nan)
+        else:
+            values = np.array([f["score"] for f in fields] + [f["threshold"] for f in fields])
+            dofs = np.array([f["_pool"][2] for f in fields] * 2)
+            ev = np.asarray(evidence_of(values, dofs), dtype=float).reshape(-1)
+            if ev.shape != (2 * n,):
+                raise DataError(f"alarm rule {getattr(rule, 'stage_name', type(rule).__name__)!r}: evidence() "
+                                f"gave shape {ev.shape} for {2 * n} scores")
+        for i, f in enumerate(fields):
+            start, stop, _ = f["_pool"]
+            f["_pool"] = (float(ev[i]), float(ev[n + i]), (start, stop))
 
     def feed_recording(self, recording: Recording, chunk: int | None = None) -> list[dict[str, Any]]:
         """Feed a whole loaded recording, optionally in chunks of ``chunk`` samples."""
@@ -522,6 +552,7 @@ class Monitor:
                     all_scores[r] = exc
             local_keys = [f"local[{n}]" for n in names_ind]
             decide = rt.alarm_rule.decide
+            scored_fields: list[dict[str, Any]] = []
             for (p, _, values), scores in zip(pending_rows, all_scores):
                 w, start, stop, match = items[p]
                 if isinstance(scores, EstimationError):
@@ -538,7 +569,13 @@ class Monitor:
                 fields["score"] = float(decision.score)
                 fields["threshold"] = float(decision.threshold)
                 fields["exceedance"] = bool(decision.alarm)
-                done.append((w, self._scored_record(start, stop, regime, float(match.quality), fields)))
+                rec = self._scored_record(start, stop, regime, float(match.quality), fields)
+                if self._pool_evidence:
+                    rec["_pool"] = (start, stop, int(scores.dof))
+                    scored_fields.append(rec)
+                done.append((w, rec))
+            if scored_fields:
+                self._attach_evidence(rt.alarm_rule, scored_fields)
         self._last_regime, self._last_end = chain
         if update_many is not None:
             last = next(rec for w, rec in done if w == items[-1][0])

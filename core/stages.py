@@ -287,6 +287,12 @@ class AlarmRule(Protocol):
     empirical threshold; a rule with an expert threshold ignores them. ``decide`` gets
     Scores whose ``dof`` may be below the fitted one (indicators not available in that
     window) and must compare them with a threshold for that dof.
+
+    Optional: ``evidence(score, dof) -> ndarray``, -ln P(healthy score >= score) under
+    the law the threshold was set from, elementwise on arrays of decision scores and
+    their dof (-ln alpha at the threshold). A rule that has it lets alarm confirmation
+    pool the windows' evidence (``[monitor] evidence``, loopwatch.confirmation); NaN
+    where it has no law.
     """
 
     stage_kind: ClassVar[str]

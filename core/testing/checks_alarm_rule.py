@@ -67,3 +67,23 @@ def check_fit_refuses_qualities_not_matching_the_scores(stage, calibration):
     z2, q = calibration
     cs.assert_refuses(lambda: stage.fit(z2, q[:-1], DOF), ("length", "shape", "qualit", "z2"),
                       "fit with 500 scores and 499 qualities")
+
+
+def check_evidence_if_given_is_minus_log_alpha_at_the_threshold_and_grows_with_the_score(stage, calibration):
+    """The optional ``evidence(score, dof)`` (alarm confirmation pools it): same shape as its
+    input, -ln p in [0, inf] or NaN (no law), nondecreasing in the score, and at the
+    decision's threshold the evidence of every score that reaches it is at least it."""
+    evidence = getattr(stage, "evidence", None)
+    if evidence is None:
+        return
+    stage.fit(*calibration, DOF)
+    threshold = stage.decide(_scores(1.0), 1.0).threshold
+    grid = np.array([0.0, 0.5 * threshold, threshold, 2.0 * threshold, 1e3 * threshold])
+    e = np.asarray(evidence(grid, np.full(grid.size, DOF)), dtype=float)
+    assert e.shape == grid.shape, f"evidence() gave shape {e.shape} for {grid.size} scores"
+    if np.isnan(e).all():
+        return
+    assert not np.isnan(e).any(), f"evidence() is NaN for some scores only: {e}"
+    assert (e >= 0).all(), f"evidence() is -ln p, never negative: {e}"
+    assert (np.diff(e) >= -1e-12 * np.maximum(1.0, np.abs(e[1:]))).all(), f"evidence() decreases: {e}"
+    assert e[3] > e[2] > 0, f"evidence() does not grow past the threshold: {e}"

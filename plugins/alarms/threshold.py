@@ -228,6 +228,28 @@ class QualityWeightedAlarm(StageBase):
             alarm = run >= self.consecutive
         return AlarmDecision(score=score, threshold=float(threshold), alarm=bool(alarm))
 
+    def evidence(self, score: np.ndarray, dof: np.ndarray) -> np.ndarray:
+        """-ln P(healthy score >= ``score``) under the law the threshold was set from, for
+        scores of ``dof`` degrees of freedom (arrays of one shape): the evidence that
+        alarm confirmation pools (loopwatch.confirmation). "chi2": chi^2(dof);
+        "hotelling": Hotelling's prediction law with the fitted effective n (the score
+        over p (n + 1)(n - 1) / (n (n - p)) against F(p, n - p)); Q_FR <= 1 only lowers
+        the score, so the evidence is conservative. The empirical methods ("quantile",
+        "k-sigma", "expert") have no law: NaN (their exceedances are counted only).
+        At the threshold it is -ln alpha (dof >= ``dof_``, or the rule's recomputed
+        threshold for fewer)."""
+        if not hasattr(self, "threshold_"):
+            raise EstimationError("alarm rule: evidence() called before fit()")
+        score = np.asarray(score, dtype=float)
+        q = np.minimum(np.asarray(dof, dtype=float), float(self.dof_))
+        if self.method == "chi2":
+            return -stats.chi2.logsf(score, q)
+        if self.method == "hotelling":
+            n = float(self.n_effective_)
+            factor = q * (n + 1.0) * (n - 1.0) / (n * (n - q))
+            return -stats.f.logsf(score / factor, q, n - q)
+        return np.full(np.broadcast(score, q).shape, np.nan)
+
     def threshold_for(self, dof: int) -> float:
         """The threshold for a Z^2 of ``dof`` degrees of freedom (class doc, "Fewer degrees
         of freedom"): ``threshold_`` for dof >= ``dof_``, else recomputed or rescaled."""

@@ -137,8 +137,8 @@ class PipelineConfig:
     #: s of n alarm confirmation (loopwatch.confirmation); None: every exceedance alarms.
     confirm: AlarmConfirmation | None = None
     #: ``monitor.evidence``: "fisher" also confirms an exceedance on pooled evidence
-    #: (loopwatch.confirmation), "none" counts exceedances only.
-    evidence: str = "fisher"
+    #: (loopwatch.confirmation), "none" (default) counts exceedances only.
+    evidence: str = "none"
     score_windows: str = "ground"
     online_windows: int = 100
     #: The optional ramp test between regimes ({ use = ..., ... }; None: no transition test).
@@ -262,7 +262,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"inf never skips), got {domain_margin!r}")
 
     confirm = _confirmation(mon, window, hop, fail)
-    evidence = mon.get("evidence", "fisher")
+    evidence = mon.get("evidence", "none")
     if evidence not in EVIDENCE_RULES:
         raise fail("monitor.evidence", f"expected one of {', '.join(map(repr, EVIDENCE_RULES))} (pool the windows' "
                                        f"evidence by Fisher's method, or count exceedances only), got {evidence!r}")

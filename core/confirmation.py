@@ -29,7 +29,7 @@ the false-alarm rate by the binomial factor of independent decisions; with n hop
 spanning less than one window it mostly asks an exceedance to last s hops. The
 evaluation (specs/evaluation.md) reports both, exceedances and confirmed alarms.
 
-Overwhelming evidence (``[monitor] evidence = "fisher"``, the default; specs/method.md,
+Overwhelming evidence (``[monitor] evidence = "fisher"``; opt-in, default "none"; specs/method.md,
 "Alarm confirmation: overwhelming evidence"). Counting exceedances throws away how far
 beyond the threshold they lie: a plateau too short to hold two disjoint windows never
 confirms, however large its scores. Where the alarm rule knows the healthy law of its

@@ -68,8 +68,8 @@ class Monitor:
     a record's ``exceedance`` is its alarm rule's decision, its ``alarm`` the confirmed
     alarm, s exceedances among the regime's last n scored windows of this recording
     (``loopwatch.confirmation``; the count is part of ``get_state``); ``evidence``
-    (default None: the config's ``monitor.evidence``, "fisher") also confirms an
-    exceedance whose pooled evidence is overwhelming ("none": count only).
+    (default None: the config's ``monitor.evidence``, "none": count only; "fisher" also
+    confirms an exceedance whose pooled evidence is overwhelming).
     """
 
     def __init__(self, calibration: Calibration, recording: str = "", domain_margin: float | None = None,

@@ -188,7 +188,7 @@ def unconfirmed(cal, leak):
 
 def test_the_bundled_paper_config_confirms_on_two_disjoint_windows(cal, leak, unconfirmed):
     assert cal.config.confirm == disjoint_windows(cal.config.window, cal.config.hop) == AlarmConfirmation(31, 60)
-    frame = pd.DataFrame(Monitor(cal, recording="r", evidence="none").feed_recording(leak))
+    frame = pd.DataFrame(Monitor(cal, recording="r").feed_recording(leak))
     raw = pd.DataFrame(unconfirmed)
     assert frame["exceedance"].equals(raw["exceedance"])
     first_exceedance = frame.loc[frame["exceedance"], "t_start"].min()
@@ -207,7 +207,7 @@ def test_without_confirm_the_alarm_is_the_exceedance(unconfirmed):
 def test_confirmed_records_keep_the_exceedance_and_confirm_over_the_regimes_scored_windows(cal, leak, unconfirmed,
                                                                                          s, n):
     rule = AlarmConfirmation(s, n)
-    records = Monitor(cal, recording="r", confirm=rule, evidence="none").feed_recording(leak)
+    records = Monitor(cal, recording="r", confirm=rule).feed_recording(leak)
     frame, raw = pd.DataFrame(records), pd.DataFrame(unconfirmed)
     # everything but the alarm is the unconfirmed run's; the exceedance is its alarm
     assert frame.drop(columns="alarm").equals(raw.drop(columns="alarm"))
@@ -227,7 +227,7 @@ def test_a_skipped_window_neither_counts_nor_clears_the_memory(cal, leak):
     cut = dataclasses.replace(leak, y=leak.y.copy())
     i = int(np.searchsorted(leak.time, onset + 300.0))
     cut.y[i] = np.nan  # one bad sample: the 30 windows holding it are skipped ("gap")
-    records = Monitor(cal, recording="r", confirm=rule, evidence="none").feed_recording(cut)
+    records = Monitor(cal, recording="r", confirm=rule).feed_recording(cut)
     frame = pd.DataFrame(records)
     gap = frame["skip_reason"].str.startswith("gap")
     assert gap.sum() >= 20
@@ -266,9 +266,9 @@ def test_confirmed_records_are_the_same_in_chunks_and_across_a_saved_state(cal, 
 
 def test_the_monitor_takes_its_confirmation_from_the_config(cal, leak):
     confirmed = copy.copy(cal)
-    confirmed.config = dataclasses.replace(cal.config, confirm=AlarmConfirmation(10, 10), evidence="none")
+    confirmed.config = dataclasses.replace(cal.config, confirm=AlarmConfirmation(10, 10))
     by_config = Monitor(confirmed, recording="r").feed_recording(leak)
-    by_argument = Monitor(cal, recording="r", confirm=AlarmConfirmation(10, 10), evidence="none").feed_recording(leak)
+    by_argument = Monitor(cal, recording="r", confirm=AlarmConfirmation(10, 10)).feed_recording(leak)
     assert pd.DataFrame(by_config).equals(pd.DataFrame(by_argument))
     frame = records_frame(by_config, confirmed)
     assert frame["exceedance"].dtype == bool and frame["exceedance"].sum() > frame["alarm"].sum()

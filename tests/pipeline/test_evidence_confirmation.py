@@ -211,7 +211,8 @@ def test_the_config_key_is_read_and_a_bad_value_names_it():
     from test_alarm_confirmation import _BASE  # the minimal config of the confirmation tests
 
     raw = {**_BASE, "monitor": {"confirm": "disjoint-windows"}}
-    assert parse_config(raw).evidence == "fisher"  # the default
+    assert parse_config(raw).evidence == "none"  # the default (specs/method.md: measured)
+    assert parse_config({**_BASE, "monitor": {"confirm": "disjoint-windows", "evidence": "fisher"}}).evidence == "fisher"
     assert parse_config({**_BASE, "monitor": {"confirm": "disjoint-windows", "evidence": "none"}}).evidence == "none"
     with pytest.raises(ConfigError, match=r"<config>: monitor[.]evidence: expected one of 'fisher', 'none'"):
         parse_config({**_BASE, "monitor": {"evidence": "stouffer"}})
@@ -235,8 +236,8 @@ def leak(demo_data, cal):
 
 
 def test_pooling_only_adds_alarms_to_exceedances_and_keeps_every_counted_one(cal, leak):
-    counted = pd.DataFrame(Monitor(cal, recording="r", evidence="none").feed_recording(leak))
-    pooled = pd.DataFrame(Monitor(cal, recording="r").feed_recording(leak))
+    counted = pd.DataFrame(Monitor(cal, recording="r").feed_recording(leak))  # the default counts only
+    pooled = pd.DataFrame(Monitor(cal, recording="r", evidence="fisher").feed_recording(leak))
     assert pooled.drop(columns="alarm").equals(counted.drop(columns="alarm"))
     assert (pooled["alarm"] | ~counted["alarm"]).all()          # every counted alarm is kept
     assert not (pooled["alarm"] & ~pooled["exceedance"] & ~counted["alarm"]).any()
@@ -248,13 +249,13 @@ def test_pooling_only_adds_alarms_to_exceedances_and_keeps_every_counted_one(cal
 
 def test_the_healthy_demo_flight_gets_no_alarm_from_pooling(cal, demo_data):
     rec = load_recording(demo_data["paths"]["flight-healthy"], cal.config.signals)
-    frame = pd.DataFrame(Monitor(cal, recording="h").feed_recording(rec))
+    frame = pd.DataFrame(Monitor(cal, recording="h", evidence="fisher").feed_recording(rec))
     assert not frame["alarm"].any()
 
 
 @pytest.mark.parametrize("chunk", [137, 3001])
 def test_pooled_records_are_the_same_in_chunks(cal, leak, chunk):
-    whole = Monitor(cal, recording="r").feed_recording(leak)
-    chunked = Monitor(cal, recording="r").feed_recording(leak, chunk=chunk)
+    whole = Monitor(cal, recording="r", evidence="fisher").feed_recording(leak)
+    chunked = Monitor(cal, recording="r", evidence="fisher").feed_recording(leak, chunk=chunk)
     assert pd.DataFrame(chunked).equals(pd.DataFrame(whole))
     assert not any(k.startswith("_") for rec in whole for k in rec)  # the evidence stays inside the monitor

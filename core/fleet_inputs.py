@@ -117,6 +117,7 @@ def read_flight(flight: FlightInput, signals: Any) -> Any:
     (tests/fleet/test_fleet_inputs.py), for about two thirds of its CPU on a short flight
     (the used columns only, no DataFrame of every column)."""
     from loopwatch.recording import recording_from_frame
+    from loopwatch.recording_files import read_parquet_frame
     from loopwatch.streaming import iter_slices, scan_recording
 
     if len(flight.files) == 1:
@@ -129,20 +130,19 @@ def read_flight(flight: FlightInput, signals: Any) -> Any:
     for f in flight.files:
         if not f.lower().endswith((".parquet", ".pq")):
             raise DataError(f"{f}: a flight= partition folder holds Parquet parts only")
-        frames.append(pd.read_parquet(f))
+        frames.append(read_parquet_frame(Path(f)))  # the reader's: a stored index is a column
     return recording_from_frame(pd.concat(frames, ignore_index=True), signals, name=flight.flight,
                                 source=flight.source)
 
 
 def _columns_of(path: str) -> list[str]:
-    import pandas as pd
+    from loopwatch.recording_files import file_kind, parquet_columns, read_header
 
-    try:
-        if path.lower().endswith((".parquet", ".pq")):
-            import pyarrow.parquet as pq
-
-            return [str(c) for c in pq.read_schema(path).names]
-        return [str(c) for c in pd.read_csv(path, nrows=0).columns]
+    kind, sep = file_kind(Path(path))
+    try:  # the reader's header (bounded, the index as a column): its verdict
+        return parquet_columns(Path(path))[0] if kind == "parquet" else read_header(Path(path), sep)
+    except DataError:
+        raise
     except Exception as exc:  # an unreadable file is that flight's failure, found by its worker
         raise DataError(f"{path}: cannot read its header: {type(exc).__name__}: {exc}") from None
 

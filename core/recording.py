@@ -11,6 +11,11 @@ What is checked, and what is done about it:
   a gap boundary;
 * at least one sample.
 
+The file is read by ``loopwatch.recording_files``, as the streamed monitor reads it: a
+header of at most ``MAX_COLUMNS`` columns; a row longer than the header is an error
+naming the row, a shorter one is padded (its missing cells are a gap); a Parquet file's
+(or a DataFrame's) named index is a column of that name.
+
 Nothing is interpolated or altered: gaps split the recording into usable ``parts``,
 each reported in ``gaps`` with its reason. Row numbers in messages are data rows
 counted from 1 (the CSV line is the row number + 1, after the header).
@@ -18,16 +23,17 @@ counted from 1 (the CSV line is the row number + 1, after the header).
 
 from __future__ import annotations
 
-import contextlib
 import difflib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from loopwatch.config import SignalsConfig
 from loopwatch.errors import DataError
+from loopwatch.recording_files import (check_file, check_row_fields, csv_frames, excerpt, file_kind,
+                                       parquet_columns, parquet_frames, read_header, refuse_nul_bytes)
 from loopwatch.types import Gap, SignalBlock
 
 
@@ -117,79 +123,28 @@ def _stem(path: Path) -> str:
 
 
 def _read_frame(path: Path, signals: SignalsConfig) -> Any:
-    import pandas as pd
-
-    if not path.exists():
-        raise DataError(f"{path}: no such file")
-    if path.is_dir():
-        raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
-    if not path.is_file():  # a FIFO would block the reader forever, a device never end
-        raise DataError(f"{path}: not a regular file, expected a CSV or Parquet file")
-    if path.stat().st_size == 0:
-        raise DataError(f"{path}: file is empty")
-    lower = path.name.lower()
-    if lower.endswith(".mat"):
+    """A recording file as a DataFrame of its used columns (``loopwatch.recording_files``:
+    the reader of the streamed monitor too); a missing column is refused naming the file's."""
+    check_file(path)
+    kind, sep = file_kind(path)
+    if kind == "mat":
         return _read_mat(path, signals)
-    if lower.endswith((".parquet", ".pq")):
-        with csv_read_errors(path):  # as before: an OSError reading it says "cannot read"
-            return _read_parquet(path)
-    sep = "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
-    with csv_read_errors(path):
-        _refuse_nul_bytes(path)
-        # The header as written: pandas renames a second 'LVDT' to 'LVDT.1', and the first
-        # copy would then be used silently.
-        header = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False,
-                             na_filter=False).iloc[0].tolist()
-        _refuse_duplicated_columns(path, [str(c) for c in header])
-        # Read as text first so a bad cell can be reported with its row, not coerced.
-        frame = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False)
-    return frame
-
-
-@contextlib.contextmanager
-def csv_read_errors(path: Path) -> Iterator[None]:
-    """What pandas raises on a file that is not a readable CSV, as a DataError naming the
-    file (one line, a short excerpt of the parser's message); DataErrors pass through."""
-    import pandas as pd
-
-    try:
-        yield
-    except DataError:
-        raise
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{path}: file has no header and no data") from None
-    except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
-    except (OSError, EOFError) as exc:
-        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
-
-
-def _refuse_nul_bytes(path: Path) -> None:
-    """A text recording holds no NUL byte; a sparse or preallocated file (all NULs, or a
-    NUL hole after a crash) is refused naming the first one, instead of being parsed as
-    one gigantic cell (a 256 MB sparse CSV took 3.9 GB). One streaming pass, 1 MiB at a
-    time (decompressed for .gz)."""
-    import gzip
-
-    opener = gzip.open if path.name.lower().endswith(".gz") else open
-    offset = 0
-    with opener(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            at = block.find(b"\0")
-            if at >= 0:
-                raise DataError(f"{path}: NUL byte at byte {offset + at}: not a text CSV file "
-                                "(a sparse, preallocated or partly written file?)")
-            offset += len(block)
-
-
-def excerpt(value: Any, limit: int = 40) -> str:
-    """``value`` as one short line for an error message: its repr for a string cell,
-    its text otherwise, cut to ``limit`` characters (a 1 GB cell or a multi-line
-    exception must not become the message)."""
-    text = repr(value) if isinstance(value, str) else " ".join(str(value).split())
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+    used = list(dict.fromkeys(signals.columns()))
+    if kind == "parquet":
+        names, _ = parquet_columns(path)
+        _refuse_duplicated_columns(path, names)
+        refuse_missing_columns(str(path), names, signals)
+        return next(parquet_frames(path, used, rows=None))
+    refuse_nul_bytes(path)
+    # The header as written: pandas renames a second 'LVDT' to 'LVDT.1', and the first
+    # copy would then be used silently.
+    header = read_header(path, sep)
+    _refuse_duplicated_columns(path, header)
+    refuse_missing_columns(str(path), header, signals)
+    check_row_fields(path, sep, header)
+    # Read as text so that a bad cell can be reported with its row, not coerced.
+    frame = next(csv_frames(path, sep, header, rows=None))
+    return frame[used]
 
 
 def _refuse_duplicated_columns(label: Any, columns: list[str]) -> None:
@@ -202,24 +157,6 @@ def _refuse_duplicated_columns(label: Any, columns: list[str]) -> None:
                             f"{seen[c] + 1} and {i + 1}); rename the copies: loopwatch does not guess which "
                             "one holds the signal")
         seen[c] = i
-
-
-def _read_parquet(path: Path) -> Any:
-    """A Parquet file as a DataFrame; duplicated column names are refused first (pyarrow
-    cannot select a column written twice, and says so in one line per column)."""
-    import pyarrow.parquet as pq
-
-    try:
-        names = list(pq.read_schema(path).names)
-    except Exception as exc:  # pyarrow raises many types for damaged files
-        raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {excerpt(exc, 200)}") from None
-    _refuse_duplicated_columns(path, [str(n) for n in names])
-    import pandas as pd
-
-    try:
-        return pd.read_parquet(path)
-    except Exception as exc:
-        raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {excerpt(exc, 200)}") from None
 
 
 def _read_mat(path: Path, signals: SignalsConfig) -> Any:
@@ -324,6 +261,13 @@ def recording_from_frame(frame: Any, signals: SignalsConfig, name: str, source: 
     """Validate a DataFrame against the signals mapping and split it into usable parts."""
     label = source
     columns = [str(c) for c in frame.columns]
+    # The time (or any signal) kept as the frame's named index is that column, as a
+    # Parquet file's stored index is (``recording_files.parquet_columns``).
+    indexed = [n for n in frame.index.names if n is not None and str(n) in signals.columns() and str(n) not in columns]
+    if indexed:
+        frame = frame.reset_index(level=indexed)
+        frame.columns = [str(c) for c in frame.columns]
+        columns = list(frame.columns)
     _refuse_duplicated_columns(label, columns)
     refuse_missing_columns(label, columns, signals)
     if len(frame) == 0:

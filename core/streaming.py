@@ -5,7 +5,9 @@
 file (issue 17, item 10: 10 M rows took 5.2 GB):
 
 1. ``scan_recording``, a first cheap streaming pass over the header and the time column
-   only: row count, duplicated / missing columns, finite and strictly increasing time,
+   only (``loopwatch.recording_files``, the reader of ``load_recording``: a header of at
+   most ``MAX_COLUMNS`` columns, no row longer than the header, ``check_row_fields``):
+   row count, duplicated / missing columns, finite and strictly increasing time,
    and the median sampling period, exact (the median of the distinct steps weighted by
    their counts: the same number as ``np.median`` of every step). Every time-axis error
    is thus reported before any record is written.
@@ -42,9 +44,10 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from loopwatch.errors import DataError
-from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns,
-                                 _refuse_nul_bytes, _stem, csv_read_errors, excerpt, recording_from_arrays, recording_from_frame,
-                                 refuse_missing_columns)
+from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
+                                 recording_from_arrays, recording_from_frame, refuse_missing_columns)
+from loopwatch.recording_files import (check_file, check_row_fields, chunk_rows, csv_frames, file_kind,
+                                       parquet_columns, parquet_frames, read_header, refuse_nul_bytes)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
@@ -72,65 +75,22 @@ class RecordingScan:
         return self.rows
 
 
-def _kind(path: Path) -> tuple[str, str]:
-    lower = path.name.lower()
-    if lower.endswith(".mat"):
-        return "mat", ","
-    if lower.endswith((".parquet", ".pq")):
-        return "parquet", ","
-    return "csv", "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
-
-
-def _check_file(path: Path) -> None:
-    if not path.exists():
-        raise DataError(f"{path}: no such file")
-    if path.is_dir():
-        raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
-    if not path.is_file():
-        raise DataError(f"{path}: not a regular file, expected a CSV or Parquet file")
-    if path.stat().st_size == 0:
-        raise DataError(f"{path}: file is empty")
-
-
 def _column_frames(path: Path, kind: str, sep: str, columns: Sequence[str]) -> Iterator[Any]:
-    """DataFrames of ``columns``, ``READ_ROWS`` rows at a time, read errors as DataError."""
-    import pandas as pd
-
+    """DataFrames of ``columns``, ``READ_ROWS`` rows at a time (fewer for a wide file),
+    read by ``load_recording``'s reader (``loopwatch.recording_files``: every row's field
+    count checked by the parser), read errors as DataError."""
     if kind == "parquet":
-        import pyarrow.parquet as pq
-
-        try:
-            # Buffered reads of the column chunks, one thread: a batch at a time is decoded
-            # (a whole 1 M-row group read at once, with read-ahead, cost ~16 MB more at peak).
-            parquet = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
-            for batch in parquet.iter_batches(batch_size=READ_ROWS, columns=list(columns), use_threads=False):
-                yield batch.to_pandas()
-        except Exception as exc:  # pyarrow raises many types for damaged files
-            raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
-                            f"{excerpt(exc, 200)}") from None
+        yield from parquet_frames(path, columns, READ_ROWS)
         return
-    with csv_read_errors(path):
-        reader = pd.read_csv(path, sep=sep, dtype=str, keep_default_na=False, na_filter=False,
-                             usecols=list(columns), chunksize=READ_ROWS)
-        with reader:
-            yield from reader
+    header = read_header(path, sep)
+    yield from csv_frames(path, sep, header, chunk_rows(len(header), READ_ROWS), columns=columns)
 
 
 def _header(path: Path, kind: str, sep: str) -> list[str]:
-    import pandas as pd
-
     if kind == "parquet":
-        import pyarrow.parquet as pq
-
-        try:
-            return [str(n) for n in pq.read_schema(path).names]
-        except Exception as exc:
-            raise DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): "
-                            f"{excerpt(exc, 200)}") from None
-    _refuse_nul_bytes(path)
-    with csv_read_errors(path):
-        head = pd.read_csv(path, sep=sep, header=None, nrows=1, dtype=str, keep_default_na=False, na_filter=False)
-    return [str(c) for c in head.iloc[0].tolist()]
+        return parquet_columns(path)[0]
+    refuse_nul_bytes(path)
+    return read_header(path, sep)
 
 
 def _median_of_counts(values: np.ndarray, counts: np.ndarray) -> float:
@@ -163,8 +123,8 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     logged time axis; at worst, every step different, 16 bytes per row)."""
     path = Path(source)
     label = str(path)
-    _check_file(path)
-    kind, sep = _kind(path)
+    check_file(path)
+    kind, sep = file_kind(path)
     rec_name = name or _stem(path)
     if kind == "mat":  # read whole: checked as load_recording checks it
         rec = recording_from_frame(_read_frame(path, signals), signals, name=rec_name, source=label)
@@ -172,6 +132,8 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     columns = _header(path, kind, sep)
     _refuse_duplicated_columns(path, columns)
     refuse_missing_columns(label, columns, signals)
+    if kind == "csv":  # a row longer than the header, before any is read (recording_files)
+        check_row_fields(path, sep, columns)
     column = signals.time or signals.columns()[0]
     rows = 0
     previous: float | None = None

@@ -1,0 +1,362 @@
+"""Reading recording files: the one CSV reader and the one Parquet reader behind
+``load_recording`` (whole files) and ``loopwatch.streaming`` (chunks), so that a file
+gets one verdict on every path (issue 28, classes 5, 14, 16).
+
+CSV (pandas' C parser, every column as text, the header as written):
+
+* the header is read first from at most ``MAX_HEADER_BYTES`` bytes, and a header of more
+  than ``MAX_COLUMNS`` columns is refused before pandas allocates anything (a million
+  columns, 8 MB of header, ended in ``std::bad_alloc``);
+* a data row with more fields than the header (a stray separator, one at the end of the
+  row, the first data row included: pandas would otherwise take a first column as the
+  index and shift every other) is a DataError naming the file, the row (data rows from
+  1) and both counts, before any value is read (``check_row_fields``: pyarrow's parser,
+  which counts every row's fields without converting a cell, the rows at fault handed
+  to its ``invalid_row_handler``: no Python loop per row). pandas' own count is off when
+  it reads some columns only (``usecols``): the streamed monitor read shifted columns;
+* a row with fewer fields than the header (a file cut inside its last line) is padded
+  by the parser with empty cells: a gap (specs/robustness.md);
+* a quoted field may hold the separator or a line break; one left open at the end of
+  the file is a DataError naming the row.
+
+Parquet (pyarrow, the pandas metadata ignored but for the index): a column stored as the
+pandas index (``df.set_index("time").to_parquet(...)``) is a column of that name; a
+named ``RangeIndex`` (kept as metadata only) too; an unnamed index is not a column.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import gzip
+import io
+import json
+import re
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from loopwatch.errors import DataError
+
+#: Columns a recording file may have. A flight data recorder or an engine monitoring unit
+#: logs a few hundred to a few thousand parameters (a wide-body quick access recorder:
+#: about 3,000); 10,000 is beyond any of them, and parsing a chunk of a file that wide
+#: stays within ~100 MB.
+MAX_COLUMNS = 10_000
+#: Bytes the header line may take: 100 bytes per column at the column limit.
+MAX_HEADER_BYTES = 1 << 20
+#: Cells parsed per chunk at most: the rows of a chunk are fewer for a wide file, so the
+#: parser's memory is bounded by the cells, not the rows (8,192 rows of 16 columns).
+CHUNK_CELLS = 8_192 * 16
+
+_QUOTE_OR_END = re.compile(rb'["\r\n]')
+_EXPECTED = re.compile(r"Expected (\d+) fields in line (\d+), saw (\d+)")
+_OPEN_QUOTE = re.compile(r"EOF inside string starting at row (\d+)")
+_INDEX_LEVEL = re.compile(r"__index_level_\d+__")
+
+
+def excerpt(value: Any, limit: int = 40) -> str:
+    """``value`` as one short line for an error message: its repr for a string cell,
+    its text otherwise, cut to ``limit`` characters (a 1 GB cell or a multi-line
+    exception must not become the message)."""
+    text = repr(value) if isinstance(value, str) else " ".join(str(value).split())
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def file_kind(path: Path) -> tuple[str, str]:
+    """("csv" | "parquet" | "mat", separator) from the file name."""
+    lower = path.name.lower()
+    if lower.endswith(".mat"):
+        return "mat", ","
+    if lower.endswith((".parquet", ".pq")):
+        return "parquet", ","
+    return "csv", "\t" if lower.endswith((".tsv", ".tsv.gz", ".txt", ".txt.gz")) else ","
+
+
+def check_file(path: Path) -> None:
+    """DataError unless ``path`` is a non-empty regular file."""
+    if not path.exists():
+        raise DataError(f"{path}: no such file")
+    if path.is_dir():
+        raise DataError(f"{path}: is a directory, expected a CSV or Parquet file")
+    if not path.is_file():  # a FIFO would block the reader forever, a device never end
+        raise DataError(f"{path}: not a regular file, expected a CSV or Parquet file")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: file is empty")
+
+
+def _open_bytes(path: Path) -> Any:
+    return gzip.open(path, "rb") if path.name.lower().endswith(".gz") else open(path, "rb")
+
+
+# ------------------------------------------------------------------ CSV
+
+
+@contextlib.contextmanager
+def csv_read_errors(path: Path) -> Iterator[None]:
+    """What pandas raises on a file that is not a readable CSV, as a DataError naming the
+    file (one line, a short excerpt of the parser's message); DataErrors pass through."""
+    import pandas as pd
+
+    try:
+        yield
+    except DataError:
+        raise
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: not a text CSV file (binary content?)") from None
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: file has no header and no data") from None
+    except pd.errors.ParserError as exc:
+        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
+    except (OSError, EOFError) as exc:
+        raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
+
+
+def refuse_nul_bytes(path: Path) -> None:
+    """A text recording holds no NUL byte; a sparse or preallocated file (all NULs, or a
+    NUL hole after a crash) is refused naming the first one, instead of being parsed as
+    one gigantic cell (a 256 MB sparse CSV took 3.9 GB). One streaming pass, 1 MiB at a
+    time (decompressed for .gz)."""
+    offset = 0
+    with csv_read_errors(path), _open_bytes(path) as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            at = block.find(b"\0")
+            if at >= 0:
+                raise DataError(f"{path}: NUL byte at byte {offset + at}: not a text CSV file "
+                                "(a sparse, preallocated or partly written file?)")
+            offset += len(block)
+
+
+def _header_end(head: bytes) -> int | None:
+    """The offset just past the first non-blank line of ``head`` (a line break inside
+    quotes does not end it), None if it does not end within ``head``."""
+    at = 0
+    while at < len(head) and head[at] in b"\r\n":  # pandas skips blank lines before the header
+        at += 1
+    quoted = False
+    for m in _QUOTE_OR_END.finditer(head, at):
+        if m.group() == b'"':
+            quoted = not quoted  # a doubled quote toggles twice
+        elif not quoted:
+            return m.end()
+    return None
+
+
+def _field_count(line: bytes, sep: str) -> int:
+    """The fields of one CSV line (separators inside quotes do not count)."""
+    s = sep.encode()
+    if b'"' not in line:
+        return line.count(s) + 1
+    count, quoted = 1, False
+    for m in re.finditer(b'"|' + re.escape(s), line):
+        if m.group() == b'"':
+            quoted = not quoted
+        elif not quoted:
+            count += 1
+    return count
+
+
+def read_header(path: Path, sep: str) -> list[str]:
+    """The header's names as written (pandas would rename a second ``LVDT`` to ``LVDT.1``),
+    read from at most ``MAX_HEADER_BYTES`` bytes; DataError for a longer first line or more
+    than ``MAX_COLUMNS`` columns, before the parser sees them."""
+    import pandas as pd
+
+    with csv_read_errors(path), _open_bytes(path) as fh:
+        head = fh.read(MAX_HEADER_BYTES + 1)
+    end = _header_end(head)
+    if end is None:
+        if len(head) > MAX_HEADER_BYTES:
+            raise DataError(f"{path}: the first line (the header) is longer than {MAX_HEADER_BYTES:,} bytes: not a "
+                            f"recording (at most {MAX_COLUMNS:,} columns are read)")
+        end = len(head)
+    count = _field_count(head[:end], sep)
+    if count > MAX_COLUMNS:
+        raise DataError(f"{path}: the header has {count:,} columns, more than the {MAX_COLUMNS:,} a recording may "
+                        "have; keep the signals used (and a few more) in the file")
+    with csv_read_errors(path):
+        first = pd.read_csv(io.BytesIO(head[:end]), sep=sep, header=None, nrows=1, dtype=str,
+                            keep_default_na=False, na_filter=False)
+    return [str(c) for c in first.iloc[0].tolist()]
+
+
+def chunk_rows(columns: int, rows: int) -> int:
+    """Rows per chunk: ``rows``, fewer for a file of many columns (``CHUNK_CELLS``)."""
+    return max(1, min(rows, CHUNK_CELLS // max(1, columns)))
+
+
+def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
+    """DataError for the first data row with more fields than the header (module
+    docstring), found by pyarrow's CSV parser in one streaming pass that converts no
+    cell (its ``invalid_row_handler`` is called for the bad rows only): ~0.2 s per
+    million rows. A shorter row is left to the reader, which pads it (a gap)."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    names = [f"f{i}" for i in range(len(header))]
+    long_rows: list[int | None] = []
+
+    def bad_row(row: Any) -> str:
+        if row.actual_columns < row.expected_columns:
+            return "skip"
+        long_rows.append(row.number)
+        return "error"
+
+    try:
+        reader = pacsv.open_csv(
+            pa.input_stream(str(path), compression="detect"),
+            read_options=pacsv.ReadOptions(use_threads=False, block_size=1 << 20, column_names=names),
+            parse_options=pacsv.ParseOptions(delimiter=sep, newlines_in_values=True, invalid_row_handler=bad_row),
+            convert_options=pacsv.ConvertOptions(include_columns=names[:1], column_types={names[0]: pa.string()},
+                                                 strings_can_be_null=False))
+        for _ in reader:
+            pass
+    except (pa.ArrowInvalid, OSError):
+        # Anything but a long row (an open quote, bad UTF-8) is the reader's to word.
+        if long_rows:
+            raise _long_row_error(path, sep, len(header), line=long_rows[0]) from None
+
+
+def csv_frames(path: Path, sep: str, header: Sequence[str], rows: int | None,
+               columns: Sequence[str] | None = None) -> Iterator[Any]:
+    """The CSV's ``columns`` (default: all) as text (names as written), ``rows`` rows at
+    a time (None: the whole file in one frame); read errors as DataErrors naming the file
+    and, for a malformed row, the row. Long rows are ``check_row_fields``'s to find; the
+    parser finds them too when it reads every column."""
+    import pandas as pd
+
+    names = list(header)
+    with _csv_structure_errors(path, sep, len(names)):
+        reader = pd.read_csv(path, sep=sep, header=0, names=names, dtype=str, keep_default_na=False,
+                             na_filter=False, engine="c", chunksize=rows,
+                             usecols=None if columns is None else list(columns))
+        frames = [reader] if rows is None else reader
+        with contextlib.ExitStack() as stack:
+            if rows is not None:
+                stack.enter_context(reader)
+            for frame in frames:
+                # A first data row longer than the header: pandas took its first cells as an
+                # index (then the row shifted every column); any later one is a ParserError.
+                if not isinstance(frame.index, pd.RangeIndex):
+                    raise _long_row_error(path, sep, len(names), line=None)
+                yield frame
+
+
+@contextlib.contextmanager
+def _csv_structure_errors(path: Path, sep: str, fields: int) -> Iterator[None]:
+    """A row longer than the header, or a quote left open, as a DataError naming the
+    data row; other read errors as ``csv_read_errors`` words them."""
+    import pandas as pd
+
+    with csv_read_errors(path):
+        try:
+            yield
+        except pd.errors.ParserError as exc:
+            text = str(exc)
+            if _EXPECTED.search(text):
+                raise _long_row_error(path, sep, fields, line=int(_EXPECTED.search(text).group(2))) from None
+            if _OPEN_QUOTE.search(text):
+                row = int(_OPEN_QUOTE.search(text).group(1))
+                raise DataError(f"{path}: row {row}: a quoted field is not closed before the end of the file "
+                                "(truncated file?)") from None
+            raise
+
+
+def _long_row_error(path: Path, sep: str, fields: int, line: int | None) -> DataError:
+    """The DataError for the first data row with more than ``fields`` fields. The row is
+    found again with the csv module (this runs on the error path only): pandas names a
+    line counted with the blank lines, not a data row."""
+    row, seen = None, None
+    try:
+        with _open_bytes(path) as raw:
+            text = io.TextIOWrapper(raw, encoding="utf-8-sig", newline="")
+            records = (r for r in csv.reader(text, delimiter=sep) if r)
+            next(records, None)  # the header
+            for i, record in enumerate(records, start=1):
+                if len(record) > fields:
+                    row, seen = i, len(record)
+                    break
+    except (csv.Error, UnicodeDecodeError, OSError, EOFError):
+        pass
+    if row is None:  # the csv module did not see it: pandas' count, lines after the header
+        where = "row 1" if line is None else f"line {line}"
+        return DataError(f"{path}: {where}: more fields than the header's {fields} (a stray separator, or one at "
+                         "the end of the row?); the columns after it cannot be placed")
+    return DataError(f"{path}: row {row}: {seen} fields, the header has {fields} (a stray separator, or one at the "
+                     "end of the row?); the columns after it cannot be placed")
+
+
+# ------------------------------------------------------------------ Parquet
+
+
+def _parquet_error(path: Path, exc: BaseException) -> DataError:
+    return DataError(f"{path}: not a readable Parquet file (truncated or corrupted?): {excerpt(exc, 200)}")
+
+
+def _range_indexes(schema: Any) -> dict[str, tuple[int, int]]:
+    """Named pandas RangeIndexes kept as metadata only: name -> (start, step)."""
+    meta = schema.metadata or {}
+    try:
+        pandas_meta = json.loads(meta.get(b"pandas", b"{}"))
+        found = {}
+        for index in pandas_meta.get("index_columns", []):
+            if isinstance(index, dict) and index.get("kind") == "range" and index.get("name") is not None:
+                found[str(index["name"])] = (int(index["start"]), int(index["step"]))
+        return found
+    except (ValueError, TypeError, KeyError, AttributeError):
+        return {}  # metadata another writer made: no index read from it
+
+
+def parquet_columns(path: Path) -> tuple[list[str], dict[str, tuple[int, int]]]:
+    """The columns of a Parquet file, as a recording has them: its stored columns (a
+    pandas index stored as a column under its name counts, an unnamed one's
+    ``__index_level_0__`` does not), and its named RangeIndexes (name -> (start, step));
+    DataError beyond ``MAX_COLUMNS``."""
+    import pyarrow.parquet as pq
+
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises many types for damaged files
+        raise _parquet_error(path, exc) from None
+    stored = [str(n) for n in schema.names if not _INDEX_LEVEL.fullmatch(str(n))]
+    if len(stored) > MAX_COLUMNS:
+        raise DataError(f"{path}: {len(stored):,} columns, more than the {MAX_COLUMNS:,} a recording may have")
+    ranges = {k: v for k, v in _range_indexes(schema).items() if k not in stored}
+    return stored + list(ranges), ranges
+
+
+def parquet_frames(path: Path, columns: Sequence[str], rows: int | None) -> Iterator[Any]:
+    """DataFrames of ``columns`` (checked to exist: ``parquet_columns``), ``rows`` at a
+    time (None: the whole file in one frame); a named RangeIndex is filled in."""
+    import pandas as pd
+    import pyarrow.parquet as pq
+
+    names, ranges = parquet_columns(path)
+    stored = [c for c in columns if c not in ranges]
+    read = stored or names[:1]  # a RangeIndex alone: some column, for the row counts
+    try:
+        if rows is None:
+            batches: Any = [pq.read_table(path, columns=read, use_threads=False, use_pandas_metadata=False)]
+        else:
+            # Buffered reads of the column chunks, one thread: a batch at a time is decoded
+            # (a whole 1 M-row group read at once, with read-ahead, cost ~16 MB more at peak).
+            parquet = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+            batches = parquet.iter_batches(batch_size=rows, columns=read, use_threads=False)
+        first = 0
+        for batch in batches:
+            frame = batch.to_pandas(ignore_metadata=True) if stored else pd.DataFrame(index=range(batch.num_rows))
+            for name, (start, step) in ranges.items():
+                if name in columns:
+                    frame[name] = start + step * np.arange(first, first + batch.num_rows, dtype=np.int64)
+            first += batch.num_rows
+            yield frame[list(columns)]
+    except DataError:
+        raise
+    except Exception as exc:
+        raise _parquet_error(path, exc) from None
+
+
+def read_parquet_frame(path: Path) -> Any:
+    """Every column of a Parquet file as a recording has them (``parquet_columns``)."""
+    return next(parquet_frames(path, parquet_columns(path)[0], rows=None))

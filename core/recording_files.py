@@ -41,8 +41,8 @@ from loopwatch.errors import DataError
 
 #: Columns a recording file may have. A flight data recorder or an engine monitoring unit
 #: logs a few hundred to a few thousand parameters (a wide-body quick access recorder:
-#: about 3,000); 10,000 is beyond any of them, and parsing a chunk of a file that wide
-#: stays within ~100 MB.
+#: about 3,000); 10,000 is beyond any of them. A chunk of a file that wide is 13 rows
+#: (``CHUNK_CELLS``), and the header's names stay a small fraction of the memory.
 MAX_COLUMNS = 10_000
 #: Bytes the header line may take: 100 bytes per column at the column limit.
 MAX_HEADER_BYTES = 1 << 20
@@ -189,7 +189,7 @@ def chunk_rows(columns: int, rows: int) -> int:
 def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
     """DataError for the first data row with more fields than the header (module
     docstring), found by pyarrow's CSV parser in one streaming pass that converts no
-    cell (its ``invalid_row_handler`` is called for the bad rows only): ~0.2 s per
+    cell (its ``invalid_row_handler`` is called for the bad rows only): ~0.5 s of CPU per
     million rows. A shorter row is left to the reader, which pads it (a gap)."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
@@ -208,12 +208,13 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
             pa.input_stream(str(path), compression="detect"),
             read_options=pacsv.ReadOptions(use_threads=False, block_size=1 << 20, column_names=names),
             parse_options=pacsv.ParseOptions(delimiter=sep, newlines_in_values=True, invalid_row_handler=bad_row),
-            convert_options=pacsv.ConvertOptions(include_columns=names[:1], column_types={names[0]: pa.string()},
+            # bytes: no UTF-8 check, which is the reader's (pandas) to make and to word
+            convert_options=pacsv.ConvertOptions(include_columns=names[:1], column_types={names[0]: pa.binary()},
                                                  strings_can_be_null=False))
         for _ in reader:
             pass
-    except (pa.ArrowInvalid, OSError):
-        # Anything but a long row (an open quote, bad UTF-8) is the reader's to word.
+    except (pa.ArrowException, OSError, ValueError):
+        # Anything but a long row (a quote left open, a damaged .gz) is the reader's to word.
         if long_rows:
             raise _long_row_error(path, sep, len(header), line=long_rows[0]) from None
 
@@ -270,7 +271,7 @@ def _long_row_error(path: Path, sep: str, fields: int, line: int | None) -> Data
     row, seen = None, None
     try:
         with _open_bytes(path) as raw:
-            text = io.TextIOWrapper(raw, encoding="utf-8-sig", newline="")
+            text = io.TextIOWrapper(raw, encoding="utf-8-sig", errors="replace", newline="")
             records = (r for r in csv.reader(text, delimiter=sep) if r)
             next(records, None)  # the header
             for i, record in enumerate(records, start=1):

@@ -322,3 +322,29 @@ def test_a_parquet_beyond_the_column_limit_is_refused(tmp_path):
     for read in (load_recording, streaming.scan_recording):
         with pytest.raises(DataError, match=rf"{MAX_COLUMNS + 1:,} columns, more than the {MAX_COLUMNS:,}"):
             read(path, signals)
+
+
+@pytest.mark.parametrize("damage", ["blank lines before it", "bad UTF-8 before it", "gzip"])
+def test_a_long_row_is_named_by_its_data_row_whatever_precedes_it(demo, tmp_path, damage):
+    """pandas names a line counted with the blank lines; the message names the data row
+    (the csv module counts them again on the error path), the same for both readers."""
+    lines = _lines(demo)
+    lines[300] += ",9"  # data row 300
+    if damage == "blank lines before it":
+        lines[100:100] = ["", ""]
+    elif damage == "bad UTF-8 before it":
+        lines[50] = lines[50].replace(",", ",\udcff", 1)  # a cell that is not text
+    data = "\n".join(lines).encode("utf-8", "surrogateescape") + b"\n"
+    file = tmp_path / ("flight.csv.gz" if damage == "gzip" else "flight.csv")
+    if damage == "gzip":
+        import gzip
+
+        data = gzip.compress(data)
+    file.write_bytes(data)
+    messages = set()
+    for read in (load_recording, streaming.scan_recording):
+        with pytest.raises(DataError) as err:
+            read(file, demo.config.signals)
+        messages.add(str(err.value))
+    assert messages == {f"{file}: row 300: 10 fields, the header has 9 (a stray separator, or one at the end of the "
+                        "row?); the columns after it cannot be placed"}

@@ -124,10 +124,14 @@ def as_recordings(recordings: Any, signals: Any, names: str | Sequence[str] | No
     records, coverage and calibration segments are kept per name."""
     import pandas as pd
 
+    from loopwatch.paths import check_name
     from loopwatch.recording import Recording, load_recording, recording_from_frame
 
     out = []
     for i, (label, name, value) in enumerate(_recording_items(recordings, names, argument)):
+        if name is not None:  # a mapping key or names=: the CLI's rule for names, before reading
+            given = f"{argument}: mapping key" if isinstance(recordings, Mapping) else f"names[{i}]"
+            check_name(name, given, DataError)
         try:
             if isinstance(value, Recording):
                 _check_signals(value, signals)
@@ -141,6 +145,7 @@ def as_recordings(recordings: Any, signals: Any, names: str | Sequence[str] | No
                 out.append(load_recording(value, signals, name=name))
         except DataError as exc:
             raise DataError(f"{label}: {exc}") from None
+        check_name(out[-1].name, f"{label}: recording name", DataError)  # a Recording's own, a file's stem
     seen: dict[str, int] = {}
     for i, rec in enumerate(out):
         if rec.name in seen:
@@ -338,6 +343,7 @@ class FittedPipeline:
         marked, as the CLI draws them. Returns the paths."""
         import pandas as pd
 
+        from loopwatch.paths import check_name
         from loopwatch.plots import control_chart_path, plot_control_chart
 
         if not isinstance(records, pd.DataFrame):
@@ -348,6 +354,9 @@ class FittedPipeline:
                             f"monitor() returned")
         if not isinstance(folder, (str, PathLike)):
             raise DataError(f"folder: got {_describe(folder)}; expected a path")
+        names = list(dict.fromkeys(records["recording"]))
+        for name in names:  # a chart is named after its recording: a name stays one file name in folder
+            check_name(name, "records: recording", DataError)
         out = Path(folder)
         if out.exists() and not out.is_dir():
             raise DataError(f"folder: {out} is a file, not a folder")
@@ -360,7 +369,7 @@ class FittedPipeline:
                                 "transitions() returned")
             ramps = transitions.fillna({"skip_reason": ""}).to_dict("records")
         return [plot_control_chart(records, name, control_chart_path(out, name), transitions=ramps)
-                for name in dict.fromkeys(records["recording"])]
+                for name in names]
 
     def coverage(self, recordings: Any, records: Any = None, names: str | Sequence[str] | None = None) -> Any:
         """The coverage table ``loopwatch monitor`` writes beside the records

@@ -33,18 +33,26 @@ def load_validated_calibration(path: str | Path, registry: Any) -> Any:
 
 
 def recording_name(path: str | Path) -> str:
-    """The name a recording file gets (``load_recording``'s default: the file's stem)."""
+    """The name a recording file gets (``load_recording``'s default: the file's stem),
+    which must be a name (``loopwatch.paths.check_name``): UsageError naming the file."""
+    from loopwatch.paths import check_name
     from loopwatch.recording import _stem
 
-    return _stem(Path(path))
+    return check_name(_stem(Path(path)), f"FILE {path}: recording name", UsageError)
 
 
 def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], what: str = "named") -> None:
     """Refuse a file given twice, and two files that would get the same name: records,
     summaries, charts (and the cycles history) are kept per name, so one would silently
-    replace or merge with the other."""
+    replace or merge with the other. Each name (or each part of an (engine, flight)
+    identity) must be a name (``loopwatch.paths.check_name``)."""
+    from loopwatch.paths import check_name
+
     first: dict[object, str | Path] = {}
     for f, name in zip(files, names):
+        parts = zip(("engine", "flight"), name) if isinstance(name, tuple) else [("recording name", name)]
+        for label, part in parts:
+            check_name(part, f"FILE {f}: {label}", UsageError)
         if name in first:
             other = first[name]
             if os.path.exists(f) and os.path.exists(other) and os.path.samefile(f, other):

@@ -24,7 +24,7 @@ from loopwatch.errors import LoopwatchError
 # import run_calibration, run_monitor, write_table`` keeps working).
 from loopwatch.jobs import (CHECKPOINT_CHUNK, coverage_table_path, load_recordings,  # noqa: F401
                             print_coverage, run_calibration, run_monitor, write_table)
-from loopwatch.paths import check_inputs, check_output_dir, check_outputs, safe_file_name
+from loopwatch.paths import check_inputs, check_name, check_output_dir, check_outputs
 from loopwatch.stages import batched_capabilities
 
 
@@ -133,7 +133,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     recs = simulate_scenario(scenario, args.seed, _registry())
     out = Path(args.out)
     check_outputs([("SCENARIO", args.scenario)],
-                  [*(("--out", out / f"{safe_file_name(r.name, 'recording name')}.{args.format}") for r in recs),
+                  [*(("--out", out / f"{check_name(r.name, 'recording name')}.{args.format}") for r in recs),
                    ("--out", out / "truth.json")])
     paths = write_recordings(recs, args.out, fmt=args.format)
     n = sum(len(r.data) for r in recs)

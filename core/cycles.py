@@ -544,6 +544,7 @@ def run_cycles(
     from loopwatch.calibration import load_calibration, scan_transitions
     from loopwatch.jobs import transition_summary
     from loopwatch.monitor import check_recording
+    from loopwatch.paths import check_name
     from loopwatch.recording import load_recording
 
     if registry is None:
@@ -552,6 +553,9 @@ def run_cycles(
         registry = get_registry()
     if not files:
         raise LoopwatchError("no flight recording given")
+    for path in files:  # the history and the charts are kept per name: refused before anything is stored
+        for label, name in zip(("engine", "flight"), flight_identity(path, engine)):
+            check_name(name, "--engine" if engine and label == "engine" else f"FILE {path}: {label}", DataError)
     cal = load_calibration(calibration_path, registry) if isinstance(calibration_path, (str, Path)) else calibration_path
     regime = regime or default_regime(cal)
     if regime not in cal.regimes:

@@ -21,7 +21,7 @@ import numpy as np
 
 from loopwatch.errors import ConfigError, LoopwatchError
 from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, trace_from_records
-from loopwatch.paths import resolve_config_path
+from loopwatch.paths import check_name, resolve_config_path
 
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
 #: seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
@@ -99,7 +99,7 @@ def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
         onset = truth.get("onset_time")
         if fault != "none" and not isinstance(onset, (int, float)):
             raise ConfigError(f"{where}.truth.onset_time: a faulty recording needs its onset time in s")
-        name = str(r.get("name") or _stem(path))
+        name = check_name(str(r.get("name") or _stem(path)), f"{where}.name")  # names its traces and rows
         out.append({"file": str(path), "name": name, "truth": {
             "kind": kind, "fault": fault, "severity": float(truth.get("severity", 0.0)),
             "onset_time": None if onset is None else float(onset), "ramp": truth.get("ramp"),

@@ -51,6 +51,13 @@ RECORDS_DIR = "records"
 DEFAULT_RETRIES = 2
 
 
+def records_file(out: str | Path, engine: str, flight: str) -> Path:
+    """Where a flight's window records go: ``<out>/records/engine=<engine>/<flight>.parquet``,
+    a Hive partition that reads back as ``engine`` because engine and flight are names
+    (``loopwatch.paths.check_name``: no ``%``, ``=``, separator or leading ``_`` / ``.``)."""
+    return Path(out) / RECORDS_DIR / f"engine={engine}" / f"{flight}.parquet"
+
+
 # ------------------------------------------------------------------ one flight (the worker)
 
 
@@ -395,13 +402,15 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     if not Path(source).is_dir():
         discover_flights(source)  # the missing / not-a-folder message
     check_fleet_paths(source, out, history, [str(calibration)] if calibration is not None else [])
-    flights = discover_flights(source, pattern)
+    refused: list[Any] = []  # files and folders not read (a name, a link outside, not a file): failures
+    flights = discover_flights(source, pattern, refused)
     cals = engine_calibrations(flights, registry, calibration, calibrations, regime)
     check_fleet_paths(source, out, history, sorted({c.path for c in cals.values()}))
     say = (lambda m: None) if quiet else (lambda m: print(m, flush=True))
     phases = {"discover": time.perf_counter() - t0}
     stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    failures: list[dict[str, Any]] = []
+    failures: list[dict[str, Any]] = [{"engine": r.engine, "flight": r.flight, "file": r.path, "stage": "inputs",
+                                       "error": r.error} for r in refused]
     samples: list[tuple[int, float]] = []
     files: dict[str, Path] = {}
     try:
@@ -421,7 +430,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
             next_cycle[f.engine] = cycle + 1
             c = cals[f.engine]
             tasks.append(FlightTask(f.engine, f.flight, f.files, cycle, c.path, c.digest, c.regime,
-                                    str(out / RECORDS_DIR / f"engine={f.engine}" / f"{f.flight}.parquet")))
+                                    str(records_file(out, f.engine, f.flight))))
         engines = list(dict.fromkeys(f.engine for f in flights))
         say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
             f"{skipped} already in {history}, {len(tasks)} to run")

@@ -163,16 +163,50 @@ def check_output_dir(label: str, folder: str | Path, files: Iterable[tuple[str, 
             raise PathError(f"{label} {folder} is also {other_label} {other}: a folder cannot be a file too")
 
 
-def safe_file_name(name: object, what: str) -> str:
-    """``name`` if it can be used as one file name inside an output folder, else ConfigError.
+#: The characters a name may hold besides letters and digits (``check_name``).
+NAME_PUNCTUATION = " -_.+()"
+#: The longest name, in bytes of UTF-8: a file name is at most 255 bytes on the usual
+#: file systems, and a name is written with a prefix or suffix (``control-chart-<name>.png``).
+NAME_MAX_BYTES = 200
+NAME_RULE = ("a name holds letters, digits, spaces and '-', '_', '.', '+', '(', ')' only, does not start with "
+             "'.', '_' or a space nor end with '.' or a space, and is at most "
+             f"{NAME_MAX_BYTES} bytes long (UTF-8)")
 
-    Refused: a non-string or empty name, a path separator (``/``, ``\\``), ``.`` /
-    ``..``, a leading dot (hidden, and the prefix of the atomic writes' temporaries),
-    NUL or another control character, a drive (``C:``)."""
-    if not isinstance(name, str) or not name.strip():
-        raise ConfigError(f"{what}: expected a non-empty name, got {name!r}")
-    bad = [c for c in name if c in "/\\:" or ord(c) < 32 or ord(c) == 127]
-    if bad or name.startswith(".") or name != name.strip():
-        raise ConfigError(f"{what}: {name!r} cannot be a file name (no '/', '\\', ':', control character, "
-                          "leading dot or surrounding space): it names the recording's file in the output folder")
-    return name
+
+def name_problem(name: object) -> str | None:
+    """Why ``name`` cannot be a name (``check_name``), or None when it can."""
+    if not isinstance(name, str):
+        return f"is not a string ({type(name).__name__})"
+    if not name:
+        return "is empty"
+    bad = sorted({c for c in name if not (c.isalnum() or c in NAME_PUNCTUATION)})
+    if bad:
+        shown = ", ".join(repr(c) if c.isascii() and c.isprintable() else f"U+{ord(c):04X}" for c in bad)
+        return f"holds {shown}"
+    if name[0] in "._ ":
+        return f"starts with {name[0]!r}"
+    if name[-1] in ". ":
+        return f"ends with {name[-1]!r}"
+    if len(name.encode("utf-8")) > NAME_MAX_BYTES:
+        return f"is {len(name.encode('utf-8'))} bytes long"
+    return None
+
+
+def check_name(name: object, what: str, error: type[LoopwatchError] = ConfigError) -> str:
+    """``name`` if it can be a name of a recording, a flight, an engine or an engine type,
+    else ``error`` whose message starts with ``what`` (where the name came from: the
+    file, key or argument) and says what is wrong and what a name may hold.
+
+    The one rule for names (specs/fleet.md, "Names"): letters and digits of any script,
+    spaces and ``- _ . + ( )``; not starting with ``.`` (hidden files, ``..``, the atomic
+    writes' temporaries) or ``_`` (files pyarrow's datasets and the fleet's discovery
+    skip), not starting or ending with a space nor ending with ``.``; at most
+    ``NAME_MAX_BYTES`` bytes. A name is then one file-name component on every common file
+    system, so a name can never write outside its folder; it is never URL-decoded (``%``),
+    split (``=``) or skipped when a Hive-partitioned dataset is read back, so it reads
+    back as written; and it holds none of HTML's, URLs', globs' or shells' special
+    characters. Names are refused, never rewritten: nothing a user gave is altered."""
+    problem = name_problem(name)
+    if problem is not None:
+        raise error(f"{what} {name!r} cannot be a name: it {problem}; {NAME_RULE}")
+    return name  # type: ignore[return-value]

@@ -57,8 +57,12 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
 
 def control_chart_path(folder: str | Path, recording: str) -> Path:
     """Where a recording's control chart goes: ``<folder>/control-chart-<recording>.png``
-    (``loopwatch monitor --plot`` and ``FittedPipeline.plot`` alike)."""
-    return Path(folder) / f"control-chart-{recording}.png"
+    (``loopwatch monitor --plot`` and ``FittedPipeline.plot`` alike); ``recording`` must be
+    a name (``loopwatch.paths.check_name``), so the chart stays inside ``folder``."""
+    from loopwatch.errors import DataError
+    from loopwatch.paths import check_name
+
+    return Path(folder) / f"control-chart-{check_name(recording, 'recording', DataError)}.png"
 
 
 def plot_control_chart(frame: Any, recording: str, path: str | Path,

@@ -13,7 +13,7 @@ from typing import Any, Iterable
 
 from loopwatch.artifact import atomic_write_bytes
 from loopwatch.errors import ConfigError
-from loopwatch.paths import check_output_dir, safe_file_name
+from loopwatch.paths import check_name, check_output_dir
 
 
 def read_scenario(path: str | Path) -> dict[str, Any]:
@@ -81,7 +81,7 @@ def write_recordings(recordings: Iterable[Any], out_dir: str | Path, fmt: str = 
     recordings = list(recordings)
     out = Path(out_dir)
     check_output_dir("--out", out)
-    names = [safe_file_name(rec.name, "recording name") for rec in recordings]
+    names = [check_name(rec.name, "recording name") for rec in recordings]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
         raise ConfigError(f"two recordings are named {twice[0]!r}: each needs its own file in {out}")

@@ -105,14 +105,12 @@ class _Checker:
         return int(value)
 
     def file_name(self, value: Any, path: str) -> str:
-        """A non-empty string usable in a file name: recording names (and the engine ids
+        """A name (``loopwatch.paths.check_name``): recording names (and the engine ids
         appended to them) name the simulated files, which must stay inside ``--out``."""
-        from loopwatch.paths import safe_file_name
+        from loopwatch.paths import check_name
 
-        try:
-            return safe_file_name(self.string(value, path), "")
-        except ConfigError as exc:
-            raise self.fail(path, str(exc).lstrip(": ")) from None
+        where = f"{self.source}: {path}:" if path else f"{self.source}:"
+        return check_name(self.string(value, path), where)
 
     def string(self, value: Any, path: str, choices: Sequence[str] | None = None) -> str:
         if not isinstance(value, str) or not value or (choices is not None and value not in choices):

@@ -125,7 +125,7 @@ def test_simulate_refuses_a_recording_name_that_would_write_outside_out(tmp_path
     scenario = _scenario(tmp_path, name, engine)
     out = tmp_path / "deep" / "out"
     assert_one_line_error(capsys, main(["simulate", str(scenario), "--out", str(out)]), f"s.toml: {key}: ",
-                          "cannot be a file name")
+                          "cannot be a name")
     assert sorted(p.name for p in tmp_path.rglob("*")) == ["s.toml"]  # nothing written anywhere
 
 
@@ -137,7 +137,7 @@ def test_write_recordings_refuses_an_unsafe_name_even_from_the_api(tmp_path):
         data = None
         truth: dict = {}
 
-    with pytest.raises(ConfigError, match="cannot be a file name"):
+    with pytest.raises(ConfigError, match="cannot be a name"):
         write_recordings([_Rec()], tmp_path / "out")
     assert list(tmp_path.iterdir()) == []
 

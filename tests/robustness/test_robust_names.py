@@ -113,15 +113,23 @@ def test_with_partitioning_hive_accepted_names_read_back_as_written_when_one_eng
 
 
 def test_the_refused_characters_are_those_that_do_not_read_back(tmp_path):
-    """Why '%', '=' and a leading '_' are refused: pyarrow URL-decodes, splits and skips."""
+    """Why '%' and a leading '_' are refused: pyarrow URL-decodes a partition value (two
+    engines merge) and skips '_' files (a flight vanishes). And '=': a folder ``a=b`` is
+    a partition ``a`` to every Hive reader, the fleet's discovery included."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    for engine, flight in (("E%41", "c1"), ("EA", "c2"), ("a=b", "c3"), ("E2", "_c4")):
+    from loopwatch.fleet_inputs import discover_flights
+
+    for engine, flight in (("E%41", "c1"), ("EA", "c2"), ("E2", "_c4")):
         folder = tmp_path / "records" / f"engine={engine}"
         folder.mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.table({"recording": [flight]}), folder / f"{flight}.parquet")
-    assert _read_back(tmp_path, "hive") == [("EA", "c1"), ("EA", "c2"), ("a=b", "c3")]  # merged, and _c4 skipped
+    assert _read_back(tmp_path, "hive") == [("EA", "c1"), ("EA", "c2")]  # merged, and _c4 skipped
+    (tmp_path / "tree" / "a=b").mkdir(parents=True)
+    pq.write_table(pa.table({"t": [0.0]}), tmp_path / "tree" / "a=b" / "c1.parquet")
+    with pytest.raises(DataError, match=r"partition path a=b has no engine="):
+        discover_flights(tmp_path / "tree")  # the engine folder 'a=b' is read as partition a
     for name in ("E%41", "a=b", "_c4"):
         assert name_problem(name) is not None
 

@@ -278,18 +278,34 @@ class StagedWrite:
         self.given, self.path, self._tmp, self._fh = given, path, tmp, fh
 
     def commit(self) -> Path:
+        self.sync()
+        self.rename()
+        return self.path
+
+    def sync(self) -> None:
+        """The data durable (fsync) and the file closed, still under its temporary name
+        (``loopwatch.outputs.OutputSet`` syncs every member before renaming any)."""
         try:
+            self._fh.flush()
             os.fsync(self._fh.fileno())
             self._fh.close()
+        except BaseException as exc:
+            self._failed(exc)
+
+    def rename(self) -> None:
+        """The synced temporary renamed over ``path``."""
+        try:
             os.replace(self._tmp, self.path)
         except BaseException as exc:
-            self.abort()
-            if isinstance(exc, OSError):
-                from loopwatch.paths import PathError
+            self._failed(exc)
 
-                raise PathError(f"{self.given}: cannot write: {exc.strerror or exc}") from None
-            raise
-        return self.path
+    def _failed(self, exc: BaseException) -> None:
+        self.abort()
+        if isinstance(exc, OSError):
+            from loopwatch.paths import PathError
+
+            raise PathError(f"{self.given}: cannot write: {exc.strerror or exc}") from None
+        raise exc
 
     def abort(self) -> None:
         discard_temporary(self._fh, self._tmp)

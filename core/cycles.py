@@ -34,6 +34,7 @@ from scipy import special
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
 from loopwatch.history import FlightRow, HistoryStore
+from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
 
 # Fault isolation lived here until it got its own module: its names stay importable
@@ -557,11 +558,19 @@ def run_cycles(
     if regime not in cal.regimes:
         raise LoopwatchError(f"--regime {regime!r} is not calibrated (calibrated: {', '.join(cal.regimes)})")
     say = (lambda m: None) if quiet else print
-    touched: list[str] = []
-    with HistoryStore(history_path) as store:
+    identities = [flight_identity(path, engine) for path in files]
+    engines = list(dict.fromkeys(eng for eng, _ in identities))
+    plots = {eng: Path(plot_dir) / f"cycles-{eng}.png" for eng in engines} if plot_dir else {}
+    members = ([Path(out)] if out is not None else []) + list(plots.values())
+    # One run at a time writes these outputs and the history (a second is refused: two
+    # runs numbering cycles from the same last cycle gave two flights one cycle). Every
+    # row is computed, and the engines scored, before anything is written; the rows are
+    # then stored in one transaction and the tables renamed in (nothing on an error).
+    with OutputSet(out if out is not None else (plot_dir or None), "--out" if out is not None else "--plot",
+                   members) as outs, HistoryStore(history_path, exclusive=True) as store:
+        new: dict[tuple[str, str], FlightRow] = {}
         next_cycle: dict[str, int] = {}
-        for path in files:
-            eng, flight = flight_identity(path, engine)
+        for path, (eng, flight) in zip(files, identities):
             existing = store.get(eng, flight)
             if cycle_start is not None:
                 cycle = next_cycle.get(eng, int(cycle_start))
@@ -579,49 +588,62 @@ def run_cycles(
                 for line in extra["transition_alarms"]:
                     say(f"{eng}/{flight}: transition-test alarm {line}")
             stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-            store.put(FlightRow(engine=eng, flight=flight, cycle=cycle, recorded=stamp, regime=regime,
-                                quality=fi.quality, n_samples=fi.n_samples, indicator_names=fi.names,
-                                indicators=tuple(float(v) for v in fi.values), extra=extra))
+            new[(eng, flight)] = FlightRow(engine=eng, flight=flight, cycle=cycle, recorded=stamp, regime=regime,
+                                           quality=fi.quality, n_samples=fi.n_samples, indicator_names=fi.names,
+                                           indicators=tuple(float(v) for v in fi.values), extra=extra)
             next_cycle[eng] = max(cycle + 1, next_cycle.get(eng, 0))
-            if eng not in touched:
-                touched.append(eng)
         results: dict[str, SeriesScoring] = {}
+        lines: list[str] = []
         from loopwatch.checkpoint import file_digest
 
         # the key of resumable scores (score_series); a Calibration object given in
         # memory has no file to name: its series are scored whole
         digest = file_digest(calibration_path) if isinstance(calibration_path, (str, Path)) else None
-        for eng in touched:
-            rows = [r for r in store.flights(eng) if r.regime == regime]
+        for eng in engines:
+            series = {r.flight: r for r in store.flights(eng)}
+            series.update({f: r for (e, f), r in new.items() if e == eng})
+            rows = [r for r in series.values() if r.regime == regime]
             if len(rows) < baseline and scores == "baseline":
-                say(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights exist")
+                lines.append(f"{eng}: {len(rows)} flight(s) stored, scores start once {baseline} baseline flights "
+                             "exist")
                 continue
-            res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                               trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator,
-                               calibration_digest=digest)
-            store.put_many(res.rows)
+            try:
+                res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
+                                   trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator,
+                                   calibration_digest=digest)
+            except EstimationError as exc:  # e.g. too few baseline flights for the scorer: nothing is stored
+                raise EstimationError(f"engine {eng}: scores with --baseline {baseline} ({scores}) cannot be "
+                                      f"computed: {exc}; nothing was stored") from None
+            new.update({(r.engine, r.flight): r for r in res.rows})
             results[eng] = res
             t = res.table
             fa = first_alarm_cycle(t, "alarm", after=int(t["cycle"].iloc[res.baseline - 1]))
             ta = first_alarm_cycle(t, "trend_alarm", after=int(t["cycle"].iloc[res.baseline - 1]))
-            say(f"{eng}: {len(t)} flights in {regime!r}; baseline {res.baseline}; per-flight threshold "
-                f"{res.threshold:.3g}; first trend alarm ({trend_chart}): {ta or 'none'}; first per-flight alarm: "
-                f"{fa or 'none'}")
+            lines.append(f"{eng}: {len(t)} flights in {regime!r}; baseline {res.baseline}; per-flight threshold "
+                         f"{res.threshold:.3g}; first trend alarm ({trend_chart}): {ta or 'none'}; first per-flight "
+                         f"alarm: {fa or 'none'}")
             last = t.iloc[-1]
             if math.isfinite(last["cycles_left"]):
-                say(f"  cycles left from cycle {int(last['cycle'])}: {last['cycles_left']:.0f} "
-                    f"[{last['cycles_left_low']:.0f}, {last['cycles_left_high']:.0f}]")
-    if out is not None and results:
-        import pandas as pd
+                lines.append(f"  cycles left from cycle {int(last['cycle'])}: {last['cycles_left']:.0f} "
+                             f"[{last['cycles_left_low']:.0f}, {last['cycles_left_high']:.0f}]")
+        if out is not None and results:
+            import pandas as pd
 
-        from loopwatch.jobs import write_table
+            from loopwatch.jobs import table_bytes
 
-        write_table(pd.concat([r.table for r in results.values()], ignore_index=True), out)
-        say(f"per-flight rows -> {out}")
-    if plot_dir:
+            outs.write(out, table_bytes(pd.concat([r.table for r in results.values()], ignore_index=True), out))
         for eng, res in results.items():
-            p = plot_cycles(res, eng, Path(plot_dir) / f"cycles-{eng}.png", trend_chart=trend_chart)
-            say(f"  plot: {p}")
+            if plot_dir:
+                outs.produce(plots[eng], lambda tmp, r=res, e=eng: plot_cycles(r, e, tmp, trend_chart=trend_chart))
+        store.put_many(new.values())
+        outs.commit()
+    for line in lines:
+        say(line)
+    if out is not None and results:
+        say(f"per-flight rows -> {out}")
+    for eng in results:
+        if plot_dir:
+            say(f"  plot: {plots[eng]}")
     return results
 
 
@@ -653,6 +675,6 @@ def plot_cycles(result: SeriesScoring, engine: str, path: str | Path, trend_char
     a2.legend(fontsize=8)
     fig.suptitle(f"engine {engine}: flight-cycle trend ({t['regime'].iloc[0]})")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")  # the format given: an output set's temporary ends in .tmp
     plt.close(fig)
     return path

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from loopwatch.outputs import OutputSet
 from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
     DEFAULT_ISOLATOR,
     SIGNATURE_LEARNING_SEEDS,
@@ -216,22 +217,37 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
     results: dict[int, dict[str, Any]] = {}
-    with make_executor(jobs, scheduler) as executor:
-        for i, res in executor.run(run_job, specs):
-            if isinstance(res, JobFailure):  # the worker itself died or could not run the job
-                res = failed_job(specs[i], f"executor: {res.error}", res.traceback)
-            results[i] = res
-            s = specs[i]
-            bar.advance(f"{s.config} x {s.scenario} seed {s.seed}" + (" FAILED" if res["error"] else ""))
-        name = executor.name
-    elapsed = time.perf_counter() - t0
-    ordered = [results[i] for i in range(len(specs))]
-    frame = metrics_frame(r for j in ordered for r in j["rows"])
-    cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
-                                          specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
-                                          specs[0].learning_severities if specs else (1.0,))
-    files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
+    # The output folder is one output set (loopwatch.outputs): one run at a time, every
+    # file renamed in together, the plots of an earlier run that this one does not draw removed.
+    with OutputSet(out, "--out", evaluation_members(out)) as outs:
+        with make_executor(jobs, scheduler) as executor:
+            for i, res in executor.run(run_job, specs):
+                if isinstance(res, JobFailure):  # the worker itself died or could not run the job
+                    res = failed_job(specs[i], f"executor: {res.error}", res.traceback)
+                results[i] = res
+                s = specs[i]
+                bar.advance(f"{s.config} x {s.scenario} seed {s.seed}" + (" FAILED" if res["error"] else ""))
+            name = executor.name
+        elapsed = time.perf_counter() - t0
+        ordered = [results[i] for i in range(len(specs))]
+        frame = metrics_frame(r for j in ordered for r in j["rows"])
+        cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
+                                              specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
+                                              specs[0].learning_severities if specs else (1.0,))
+        files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed, write=outs.write)
+        outs.commit()
     return EvaluationResult(frame, ordered, files, name, elapsed)
+
+
+#: The files of an evaluation folder besides its plots.
+EVALUATION_FILES = ("metrics.csv", "metrics.parquet", "summary.md", "report.html")
+
+
+def evaluation_members(out: Path) -> list[Path]:
+    """What an evaluation output set may hold: its files and every PNG in ``plots/``
+    (evaluate's own folder), so that a plot this run does not draw is removed."""
+    plots = sorted((out / "plots").glob("*.png")) if (out / "plots").is_dir() else []
+    return [out / n for n in EVALUATION_FILES] + plots
 
 
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,

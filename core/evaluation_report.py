@@ -570,24 +570,28 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
 
 
 def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], specs: Sequence[JobSpec],
-                  target_far: float, command_line: str, executor: str, elapsed: float) -> dict[str, Path]:
+                  target_far: float, command_line: str, executor: str, elapsed: float,
+                  write: Any = None) -> dict[str, Path]:
+    """Every output file, each through ``write(path, bytes)`` (default: atomically, one
+    by one; ``evaluate`` passes its output set's, so they are renamed in together)."""
     from loopwatch.artifact import atomic_write_bytes
 
+    write = write or atomic_write_bytes
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     buf = io.BytesIO()
     frame.to_csv(buf, index=False, lineterminator="\n")
     files["metrics_csv"] = out / "metrics.csv"
-    atomic_write_bytes(files["metrics_csv"], buf.getvalue())
+    write(files["metrics_csv"], buf.getvalue())
     buf = io.BytesIO()
     frame.to_parquet(buf, index=False)
     files["metrics_parquet"] = out / "metrics.parquet"
-    atomic_write_bytes(files["metrics_parquet"], buf.getvalue())
+    write(files["metrics_parquet"], buf.getvalue())
 
     config_order = list(dict.fromkeys(s.config for s in specs))
     md = summary_markdown(frame, jobs, config_order, target_far, command_line, executor, elapsed)
     files["summary"] = out / "summary.md"
-    atomic_write_bytes(files["summary"], md.encode("utf-8"))
+    write(files["summary"], md.encode("utf-8"))
 
     images: list[tuple[str, bytes]] = []
     for c in config_order:
@@ -600,7 +604,7 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
             images.append((f"chart-{_safe(f)}.png", png))
     for name, png in images:
         files[name] = out / "plots" / name
-        atomic_write_bytes(files[name], png)
+        write(files[name], png)
     head = (f"<p><code>{html.escape(command_line)}</code></p><p>{len(jobs)} job(s) on {html.escape(executor)} "
             f"in {elapsed:.1f} s. Cells: mean ± sample std over seeds. Fair threshold: the healthy-window "
             f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
@@ -608,5 +612,5 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
     page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
                         isolation_tables(jobs, config_order), baseline_comparison(frame, config_order))
     files["report"] = out / "report.html"
-    atomic_write_bytes(files["report"], page.encode("utf-8"))
+    write(files["report"], page.encode("utf-8"))
     return files

@@ -41,7 +41,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from loopwatch.errors import LoopwatchError
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
@@ -370,11 +370,9 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     the client for every flight result as it arrives (the benchmark samples worker RSS
     there, a test kills a worker there). ``flights_per_job``: flights per executor job
     (default: ``flight_batches``'s choice; the results do not depend on it)."""
-    from loopwatch.executors import JobFailure
-    from loopwatch.history import FlightRow, HistoryStore
-    from loopwatch.progress import Progress
-
     from loopwatch.arguments import check_number
+    from loopwatch.history import HistoryStore
+    from loopwatch.outputs import OutputSet
     from loopwatch.cycles import CHARTS
 
     t0 = time.perf_counter()
@@ -382,6 +380,8 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     check_number("--arl0", arl0, float, 2, 100_000)
     check_number("--window", window, int, 4)
     check_number("--retries", retries, int, 0, 100)
+    if jobs is not None:  # before anything is written (an executor refused later left an empty history)
+        check_number("--jobs", jobs, int, 1, 1024)
     if flights_per_job is not None:
         check_number("flights_per_job", flights_per_job, int, 1)
     if trend_chart not in CHARTS:
@@ -400,117 +400,23 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     check_fleet_paths(source, out, history, sorted({c.path for c in cals.values()}))
     say = (lambda m: None) if quiet else (lambda m: print(m, flush=True))
     phases = {"discover": time.perf_counter() - t0}
-    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
-    failures: list[dict[str, Any]] = []
-    samples: list[tuple[int, float]] = []
-    files: dict[str, Path] = {}
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        history.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
-    with HistoryStore(history) as store:
-        tasks: list[FlightTask] = []
-        next_cycle: dict[str, int] = {}
-        skipped = 0
-        for f in flights:
-            if store.get(f.engine, f.flight) is not None:
-                skipped += 1
-                continue
-            cycle = next_cycle.get(f.engine, (store.last_cycle(f.engine) or 0) + 1)
-            next_cycle[f.engine] = cycle + 1
-            c = cals[f.engine]
-            tasks.append(FlightTask(f.engine, f.flight, f.files, cycle, c.path, c.digest, c.regime,
-                                    str(out / RECORDS_DIR / f"engine={f.engine}" / f"{f.flight}.parquet")))
-        engines = list(dict.fromkeys(f.engine for f in flights))
-        say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
-            f"{skipped} already in {history}, {len(tasks)} to run")
-        bar = Progress(len(tasks), "fleet", enabled=progress and bool(tasks))
-
-        def note(text: str) -> None:  # a failure or a lost worker: on stderr as it happens
-            if bar.enabled:
-                bar.message(text)
-            elif not quiet:
-                print(text, file=sys.stderr, flush=True)
-
-        runner = _Jobs(jobs, scheduler, retries, note)
-        done, worker_cpu = 0, 0.0
-        t1 = time.perf_counter()
+    # One run at a time writes the output folder and the history (refused, not mixed);
+    # the tables and the report are one output set, the records are written per flight.
+    with OutputSet(out, "--out", [out / n for n in FLEET_TABLES]) as outs:
         try:
-            for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job)):
-                if isinstance(results, JobFailure):  # the job's worker died: every flight of it failed
-                    results = [{"ok": False, "stage": "executor", "error": results.error, "source": task.files[0]}
-                               for task in batch.flights]
-                rows = []
-                for task, res in zip(batch.flights, results):
-                    if "pid" in res:
-                        samples.append((int(res["pid"]), float(res["rss_mb"])))
-                        worker_cpu += float(res["cpu_s"])
-                    if res["ok"]:
-                        rows.append(FlightRow(
-                            engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
-                            regime=res["regime"], quality=res["quality"], n_samples=res["n_samples"],
-                            indicator_names=res["names"], indicators=res["values"],
-                            extra={"source": res["source"], "segments": res["segments"], "windows": res["windows"],
-                                   "scored_windows": res["scored_windows"], "window_alarms": res["window_alarms"],
-                                   "transition_tests": res["transition_tests"],
-                                   "transition_alarms": res["transition_alarms"],
-                                   "coverage": res["coverage"], "calibration": task.calibration,
-                                   "records": os.path.relpath(task.records, out)}))
-                # the one writer of the history: the rows of a job in one transaction, as it arrives
-                store.put_many(rows)
-                done += len(rows)
-                for task, res in zip(batch.flights, results):
-                    if not res["ok"]:
-                        failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
-                                         "stage": res["stage"], "error": res["error"]})
-                        note(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
-                             f"{res['stage']}: {res['error']}")
-                    elapsed = time.perf_counter() - t1
-                    bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
-                                f"{(done + len(failures)) / max(elapsed, 1e-9):.1f} flights/s")
-                    if on_result is not None:
-                        on_result(res)
-            phases["flights"] = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            scoring: dict[str, Any] = {e: None for e in engines}
-            scored = []
-            for engine in engines:
-                c = cals[engine]
-                rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
-                if len(rows) >= baseline:
-                    scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window))
-            sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
-            for task, res in runner.run(score_engine, scored):
-                if isinstance(res, JobFailure) or not res["ok"]:
-                    error = res.error if isinstance(res, JobFailure) else res["error"]
-                    failures.append({"engine": task.engine, "flight": "", "file": "", "stage": "engine scores",
-                                     "error": error})
-                    note(f"fleet: FAILED scores of engine {task.engine}: {error}")
-                else:
-                    worker_cpu += float(res["cpu_s"])
-                    store.put_many(res["scoring"].rows)
-                    scoring[task.engine] = res["scoring"]
-                sbar.advance(task.engine)
-            phases["scoring"] = time.perf_counter() - t2
-        finally:
-            runner.close()
-        t3 = time.perf_counter()
-        tables = [scoring[e].table for e in engines if scoring[e] is not None]
-        files.update(_write_tables(out, tables, failures))
-        if report:
-            from loopwatch.fleet_report import write_fleet_report
-
-            files["report"] = write_fleet_report(out, store, engines, scoring, failures, baseline=baseline,
-                                                 trend_chart=trend_chart, executor=runner.name, history=history)
-        phases["outputs"] = time.perf_counter() - t3
-    elapsed = time.perf_counter() - t0
-    result = FleetResult(total=len(flights), skipped=skipped, done=done, failures=failures, scoring=scoring,
-                         files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases,
-                         worker_cpu_s=worker_cpu)
-    say(f"fleet: {done} flight(s) done, {skipped} skipped (already in the history), {len(failures)} failed, "
-        f"on {runner.name} in {elapsed:.1f}s -> {out}")
-    for f in failures:
+            out.mkdir(parents=True, exist_ok=True)
+            history.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+        with HistoryStore(history, exclusive=True) as store:
+            result = _run_fleet_with(store, outs, flights, cals, source, out, history, jobs, scheduler, baseline,
+                                     arl0, trend_chart, window, retries, progress, on_result, report, quiet,
+                                     flights_per_job, say, t0, phases)
+        outs.commit()
+    files = result.files
+    say(f"fleet: {result.done} flight(s) done, {result.skipped} skipped (already in the history), "
+        f"{len(result.failures)} failed, on {result.executor} in {result.elapsed_s:.1f}s -> {out}")
+    for f in result.failures:
         where = f"{f['engine']}/{f['flight']} ({f['file']})" if f["flight"] else f"engine {f['engine']}"
         say(f"  failed: {where}: {f['stage']}: {f['error']}")
     for key in ("report", "flights", "failures"):
@@ -519,20 +425,137 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     return result
 
 
-def _write_tables(out: Path, tables: list[Any], failures: list[dict[str, Any]]) -> dict[str, Path]:
-    import pandas as pd
+#: The fleet's output set in --out, besides the records: written, or removed, as a whole.
+FLEET_TABLES = ("flights.parquet", "failures.csv", "report.html")
 
-    from loopwatch.artifact import atomic_write_bytes
+
+def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping[str, Any], source: str | Path,
+                    out: Path, history: Path, jobs: int | None, scheduler: str | None, baseline: int, arl0: float,
+                    trend_chart: str, window: int, retries: int, progress: bool,
+                    on_result: Callable[[dict[str, Any]], None] | None, report: bool, quiet: bool,
+                    flights_per_job: int | None, say: Callable[[str], None], t0: float,
+                    phases: dict[str, float]) -> FleetResult:
+    """``run_fleet`` once its paths, calibrations, output set and history are held."""
+    from loopwatch.executors import JobFailure
+    from loopwatch.history import FlightRow
+    from loopwatch.progress import Progress
+
+    stamp = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    failures: list[dict[str, Any]] = []
+    samples: list[tuple[int, float]] = []
+    files: dict[str, Path] = {}
+    tasks: list[FlightTask] = []
+    next_cycle: dict[str, int] = {}
+    skipped = 0
+    for f in flights:
+        if store.get(f.engine, f.flight) is not None:
+            skipped += 1
+            continue
+        cycle = next_cycle.get(f.engine, (store.last_cycle(f.engine) or 0) + 1)
+        next_cycle[f.engine] = cycle + 1
+        c = cals[f.engine]
+        tasks.append(FlightTask(f.engine, f.flight, f.files, cycle, c.path, c.digest, c.regime,
+                                str(out / RECORDS_DIR / f"engine={f.engine}" / f"{f.flight}.parquet")))
+    engines = list(dict.fromkeys(f.engine for f in flights))
+    say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
+        f"{skipped} already in {history}, {len(tasks)} to run")
+    bar = Progress(len(tasks), "fleet", enabled=progress and bool(tasks))
+
+    def note(text: str) -> None:  # a failure or a lost worker: on stderr as it happens
+        if bar.enabled:
+            bar.message(text)
+        elif not quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    runner = _Jobs(jobs, scheduler, retries, note)
+    done, worker_cpu = 0, 0.0
+    t1 = time.perf_counter()
+    try:
+        for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job)):
+            if isinstance(results, JobFailure):  # the job's worker died: every flight of it failed
+                results = [{"ok": False, "stage": "executor", "error": results.error, "source": task.files[0]}
+                           for task in batch.flights]
+            rows = []
+            for task, res in zip(batch.flights, results):
+                if "pid" in res:
+                    samples.append((int(res["pid"]), float(res["rss_mb"])))
+                    worker_cpu += float(res["cpu_s"])
+                if res["ok"]:
+                    rows.append(FlightRow(
+                        engine=task.engine, flight=task.flight, cycle=task.cycle, recorded=stamp,
+                        regime=res["regime"], quality=res["quality"], n_samples=res["n_samples"],
+                        indicator_names=res["names"], indicators=res["values"],
+                        extra={"source": res["source"], "segments": res["segments"], "windows": res["windows"],
+                               "scored_windows": res["scored_windows"], "window_alarms": res["window_alarms"],
+                               "transition_tests": res["transition_tests"],
+                               "transition_alarms": res["transition_alarms"],
+                               "coverage": res["coverage"], "calibration": task.calibration,
+                               "records": os.path.relpath(task.records, out)}))
+            # the one writer of the history: the rows of a job in one transaction, as it arrives
+            store.put_many(rows)
+            done += len(rows)
+            for task, res in zip(batch.flights, results):
+                if not res["ok"]:
+                    failures.append({"engine": task.engine, "flight": task.flight, "file": res["source"],
+                                     "stage": res["stage"], "error": res["error"]})
+                    note(f"fleet: FAILED {task.engine}/{task.flight} ({res['source']}): "
+                         f"{res['stage']}: {res['error']}")
+                elapsed = time.perf_counter() - t1
+                bar.advance(f"{task.engine}/{task.flight}, {len(failures)} failed, "
+                            f"{(done + len(failures)) / max(elapsed, 1e-9):.1f} flights/s")
+                if on_result is not None:
+                    on_result(res)
+        phases["flights"] = time.perf_counter() - t1
+        t2 = time.perf_counter()
+        scoring: dict[str, Any] = {e: None for e in engines}
+        scored = []
+        for engine in engines:
+            c = cals[engine]
+            rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
+            if len(rows) >= baseline:
+                scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window))
+        sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
+        for task, res in runner.run(score_engine, scored):
+            if isinstance(res, JobFailure) or not res["ok"]:
+                error = res.error if isinstance(res, JobFailure) else res["error"]
+                failures.append({"engine": task.engine, "flight": "", "file": "", "stage": "engine scores",
+                                 "error": error})
+                note(f"fleet: FAILED scores of engine {task.engine}: {error}")
+            else:
+                worker_cpu += float(res["cpu_s"])
+                store.put_many(res["scoring"].rows)
+                scoring[task.engine] = res["scoring"]
+            sbar.advance(task.engine)
+        phases["scoring"] = time.perf_counter() - t2
+    finally:
+        runner.close()
+    t3 = time.perf_counter()
+    tables = [scoring[e].table for e in engines if scoring[e] is not None]
+    files.update(_write_tables(outs, out, tables, failures))
+    if report:
+        from loopwatch.fleet_report import fleet_report_html
+
+        page = fleet_report_html(out, store, engines, scoring, failures, baseline, trend_chart, runner.name,
+                                 history)
+        files["report"] = outs.write(out / "report.html", page.encode("utf-8"))
+    phases["outputs"] = time.perf_counter() - t3
+    elapsed = time.perf_counter() - t0
+    return FleetResult(total=len(flights), skipped=skipped, done=done, failures=failures, scoring=scoring,
+                       files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases,
+                       worker_cpu_s=worker_cpu)
+
+
+def _write_tables(outs: Any, out: Path, tables: list[Any], failures: list[dict[str, Any]]) -> dict[str, Path]:
+    """``flights.parquet`` (when an engine was scored) and ``failures.csv``, staged in ``outs``."""
+    import pandas as pd
 
     files = {}
     if tables:
         buf = io.BytesIO()
         pd.concat(tables, ignore_index=True).to_parquet(buf, index=False)
-        files["flights"] = out / "flights.parquet"
-        atomic_write_bytes(files["flights"], buf.getvalue())
+        files["flights"] = outs.write(out / "flights.parquet", buf.getvalue())
     frame = pd.DataFrame.from_records(failures, columns=["engine", "flight", "file", "stage", "error"])
     buf = io.BytesIO()
     frame.to_csv(buf, index=False, lineterminator="\n")
-    files["failures"] = out / "failures.csv"
-    atomic_write_bytes(files["failures"], buf.getvalue())
+    files["failures"] = outs.write(out / "failures.csv", buf.getvalue())
     return files

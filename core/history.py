@@ -32,12 +32,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from loopwatch.errors import ArtifactError, DataError
+from loopwatch.errors import ArtifactError, DataError, LoopwatchError
 
 SCHEMA_VERSION = 1
 BUSY_TIMEOUT_MS = 60_000
@@ -119,6 +120,38 @@ def _clean_extra(extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+#: The keys of a row's ``extra`` that loopwatch reads back, and the type each must have
+#: (None is allowed: a NaN is stored as null).
+_EXTRA_TYPES: dict[str, tuple[Any, str]] = {
+    **{k: (_is_count, "a whole number >= 0") for k in (
+        "segments", "windows", "scored_windows", "window_alarms", "transition_tests")},
+    **{k: (_is_number, "a number") for k in (
+        "coverage", "ewma", "ewma_limit", "cusum", "cusum_limit", "shewhart_limit", "cycles_left",
+        "cycles_left_low", "cycles_left_high")},
+    **{k: (lambda v: isinstance(v, bool), "true or false") for k in (
+        "baseline", "ewma_alarm", "cusum_alarm", "shewhart_alarm", "trend_exceedance", "trend_alarm",
+        "exceedance")},
+    **{k: (lambda v: isinstance(v, str), "text") for k in (
+        "source", "calibration", "records", "scoring_key", "scoring_previous")},
+    "scoring_dof": (_is_count, "a whole number >= 0"),
+    "transition_alarms": (lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+                          "a list of texts"),
+}
+
+
 class HistoryStore:
     """The flight-cycle history of one or more engines in one SQLite file.
 
@@ -127,8 +160,30 @@ class HistoryStore:
     transaction per call), ``flights(engine)`` reads an engine's rows by cycle.
     """
 
-    def __init__(self, path: str | Path, timeout_ms: int = BUSY_TIMEOUT_MS):
+    def __init__(self, path: str | Path, timeout_ms: int = BUSY_TIMEOUT_MS, exclusive: bool = False):
         self.path = Path(path)
+        self._lock = None
+        self.created = not self.path.exists()  # by this open: removed again if a failure leaves it empty
+        if exclusive:
+            from loopwatch.outputs import OutputLock
+
+            self._lock = OutputLock(self.path, "--history", what="history store").acquire()
+        try:
+            self._open(timeout_ms)
+        except BaseException:
+            if self.created:  # nothing of it is usable: a failed open leaves no new file
+                self._remove_files()
+            self._release()
+            raise
+
+    def _remove_files(self) -> None:
+        for suffix in ("", "-wal", "-shm", "-journal"):
+            try:
+                os.unlink(f"{self.path}{suffix}")
+            except OSError:
+                pass
+
+    def _open(self, timeout_ms: int) -> None:
         self._refuse_foreign_file()
         try:
             self._db = sqlite3.connect(str(self.path), timeout=timeout_ms / 1000.0, isolation_level=None)
@@ -142,7 +197,19 @@ class HistoryStore:
             self._init_schema()
         except sqlite3.DatabaseError as exc:
             self._db.close()
-            raise DataError(f"history store {self.path}: not a loopwatch history database ({exc})") from None
+            raise self._error(exc, "not a loopwatch history database") from None
+
+    def _error(self, exc: sqlite3.Error, otherwise: str) -> DataError:
+        """An SQLite error as the user's problem: a write that the disk refused (full, a
+        file-size limit, I/O, read-only) says so, naming the store; anything else is
+        ``otherwise`` (what the caller was doing)."""
+        name = str(getattr(exc, "sqlite_errorname", "") or "")
+        text = str(exc)
+        if name.startswith(("SQLITE_IOERR", "SQLITE_FULL", "SQLITE_READONLY", "SQLITE_CANTOPEN")) or any(
+                t in text for t in ("disk I/O error", "disk is full", "readonly database", "unable to open")):
+            return DataError(f"history store {self.path}: cannot write: {text} (disk full, a file-size limit or "
+                             "no write permission where it lives?); nothing of this write was stored")
+        return DataError(f"history store {self.path}: {otherwise} ({text})")
 
     # ------------------------------------------------------------------ schema
 
@@ -171,12 +238,21 @@ class HistoryStore:
                 row = db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
                 version = None if row is None else row[0]
         except sqlite3.DatabaseError as exc:
-            raise DataError(f"history store {self.path}: not a loopwatch history database ({exc})") from None
+            raise self._error(exc, "not a loopwatch history database") from None
         finally:
             db.close()
         if tables and version is None:
             raise ArtifactError(f"history store {self.path}: an SQLite file with tables {sorted(tables)} but no "
                                 "loopwatch schema_version: another program's database, left unchanged")
+
+    def _rollback(self) -> None:
+        """Roll back the open transaction, if SQLite has not already (it does on a full
+        disk or an I/O error: "cannot rollback - no transaction is active" hid the cause)."""
+        if self._db.in_transaction:
+            try:
+                self._db.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
 
     def _init_schema(self) -> None:
         self._db.execute("BEGIN IMMEDIATE")
@@ -207,7 +283,7 @@ class HistoryStore:
                 self._db.execute("INSERT OR REPLACE INTO meta VALUES ('created_by', ?)", (f"loopwatch {__version__}",))
             self._db.execute("COMMIT")
         except BaseException:
-            self._db.execute("ROLLBACK")
+            self._rollback()
             raise
 
     @property
@@ -232,10 +308,10 @@ class HistoryStore:
                 self._db.executemany(f"INSERT OR REPLACE INTO flights ({', '.join(_COLUMNS)}) VALUES ({marks})", values)
                 self._db.execute("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                self._rollback()
                 raise
-        except sqlite3.OperationalError as exc:
-            raise DataError(f"history store {self.path}: write failed: {exc}") from None
+        except sqlite3.DatabaseError as exc:
+            raise self._error(exc, "write failed") from None
         return len(values)
 
     @staticmethod
@@ -252,51 +328,119 @@ class HistoryStore:
 
     # ------------------------------------------------------------------ reading
 
+    def _query(self, sql: str, args: Sequence[Any] = ()) -> list[Any]:
+        try:
+            return self._db.execute(sql, tuple(args)).fetchall()
+        except sqlite3.DatabaseError as exc:
+            raise self._error(exc, "cannot be read") from None
+
     def engines(self) -> list[str]:
-        return [r[0] for r in self._db.execute("SELECT DISTINCT engine FROM flights ORDER BY engine")]
+        return [r[0] for r in self._query("SELECT DISTINCT engine FROM flights ORDER BY engine")]
 
     def count(self, engine: str | None = None) -> int:
         if engine is None:
-            return int(self._db.execute("SELECT COUNT(*) FROM flights").fetchone()[0])
-        return int(self._db.execute("SELECT COUNT(*) FROM flights WHERE engine = ?", (engine,)).fetchone()[0])
+            return int(self._query("SELECT COUNT(*) FROM flights")[0][0])
+        return int(self._query("SELECT COUNT(*) FROM flights WHERE engine = ?", (engine,))[0][0])
 
     def get(self, engine: str, flight: str) -> FlightRow | None:
-        row = self._db.execute(f"SELECT {', '.join(_COLUMNS)} FROM flights WHERE engine = ? AND flight = ?",
-                               (engine, flight)).fetchone()
-        return None if row is None else self._row(row)
+        rows = self._query(f"SELECT rowid, {', '.join(_COLUMNS)} FROM flights WHERE engine = ? AND flight = ?",
+                           (engine, flight))
+        return self._row(rows[0]) if rows else None
 
     def flights(self, engine: str) -> list[FlightRow]:
         """An engine's flights by cycle index (then flight id)."""
-        rows = self._db.execute(
-            f"SELECT {', '.join(_COLUMNS)} FROM flights WHERE engine = ? ORDER BY cycle, flight", (engine,))
+        rows = self._query(
+            f"SELECT rowid, {', '.join(_COLUMNS)} FROM flights WHERE engine = ? ORDER BY cycle, flight", (engine,))
         return [self._row(r) for r in rows]
 
     def last_cycle(self, engine: str) -> int | None:
-        v = self._db.execute("SELECT MAX(cycle) FROM flights WHERE engine = ?", (engine,)).fetchone()[0]
+        bad = self._query(f"SELECT rowid, {', '.join(_COLUMNS)} FROM flights WHERE engine = ? "
+                          "AND typeof(cycle) <> 'integer' LIMIT 1", (engine,))
+        if bad:
+            self._row(bad[0])  # names the row and its cycle
+        v = self._query("SELECT MAX(cycle) FROM flights WHERE engine = ?", (engine,))[0][0]
         return None if v is None else int(v)
 
-    @staticmethod
-    def _row(r: Sequence[Any]) -> FlightRow:
-        d = dict(zip(_COLUMNS, r))
+    def _row(self, r: Sequence[Any]) -> FlightRow:
+        """A stored row, validated: each column of its SQL type, the JSON columns decoded
+        to what they hold, the extra keys of known meaning of their type; anything else is
+        a DataError naming the store, the row (rowid, engine, flight) and the column."""
+        rowid, d = r[0], dict(zip(_COLUMNS, r[1:]))
+        where = f"history store {self.path}: row {rowid} (engine {d['engine']!r}, flight {d['flight']!r})"
+
+        def bad(column: str, expected: str, value: Any) -> DataError:
+            return DataError(f"{where}: {column}: expected {expected}, got {_short(value)}; the store was changed "
+                             "outside loopwatch or is damaged (delete the row, or the store, and run again)")
+
+        for c in ("engine", "flight", "recorded", "regime"):
+            if not isinstance(d[c], str):
+                raise bad(c, "text", d[c])
+        for c in ("cycle", "n_samples", "alarm"):
+            if not (d[c] is None and c == "n_samples") and (not isinstance(d[c], int) or isinstance(d[c], bool)):
+                raise bad(c, "an integer", d[c])
+        for c in ("quality", "z2", "score", "threshold"):
+            if d[c] is not None and not isinstance(d[c], (int, float)):
+                raise bad(c, "a number", d[c])
+
+        def decoded(column: str) -> Any:
+            try:
+                return json.loads(d[column])
+            except (TypeError, ValueError):
+                raise bad(column, "JSON", d[column]) from None
+
+        names = decoded("indicator_names")
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise bad("indicator_names", "a JSON list of names", d["indicator_names"])
+        lists = {}
+        for c in ("indicators", "local"):
+            v = decoded(c)
+            if not isinstance(v, list) or not all(x is None or _is_number(x) for x in v):
+                raise bad(c, "a JSON list of numbers", d[c])
+            lists[c] = tuple(float("nan") if x is None else float(x) for x in v)
+        if len(lists["indicators"]) != len(names):
+            raise bad("indicators", f"{len(names)} values (one per indicator name)", d["indicators"])
+        extra = decoded("extra")
+        if not isinstance(extra, dict):
+            raise bad("extra", "a JSON object", d["extra"])
+        for key, (check, expected) in _EXTRA_TYPES.items():
+            if key in extra and extra[key] is not None and not check(extra[key]):
+                raise bad(f"extra.{key}", expected, extra[key])
         nan = float("nan")
         return FlightRow(
-            engine=d["engine"], flight=d["flight"], cycle=int(d["cycle"]), recorded=d["recorded"],
+            engine=d["engine"], flight=d["flight"], cycle=d["cycle"], recorded=d["recorded"],
             regime=d["regime"], quality=nan if d["quality"] is None else float(d["quality"]),
-            n_samples=int(d["n_samples"] or 0), indicator_names=tuple(json.loads(d["indicator_names"])),
-            indicators=_floats(d["indicators"]), local=_floats(d["local"]),
+            n_samples=int(d["n_samples"] or 0), indicator_names=tuple(names),
+            indicators=lists["indicators"], local=lists["local"],
             z2=nan if d["z2"] is None else float(d["z2"]),
             score=nan if d["score"] is None else float(d["score"]),
             threshold=nan if d["threshold"] is None else float(d["threshold"]),
-            alarm=bool(d["alarm"]), extra=json.loads(d["extra"]),
+            alarm=bool(d["alarm"]), extra=extra,
         )
 
     # ------------------------------------------------------------------ lifetime
 
     def close(self) -> None:
-        self._db.close()
+        try:
+            self._db.close()
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        if self._lock is not None:
+            lock, self._lock = self._lock, None
+            lock.release()
 
     def __enter__(self) -> "HistoryStore":
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+        empty = False
+        if exc_type is not None and self.created:
+            try:
+                empty = self.count() == 0
+            except LoopwatchError:
+                pass
+        if empty:  # a command that failed leaves no new, empty store behind (removed under its lock)
+            self._db.close()
+            self._remove_files()
         self.close()

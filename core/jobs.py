@@ -112,9 +112,15 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
 def write_table(frame: Any, path: str | Path) -> Path:
     """CSV (``.csv``), gzip-compressed CSV (``.csv.gz``) or Parquet (``.parquet``,
     ``.pq``) by extension, written atomically."""
-    import io
-
     from loopwatch.artifact import atomic_write_bytes
+
+    atomic_write_bytes(path, table_bytes(frame, path))
+    return Path(path)
+
+
+def table_bytes(frame: Any, path: str | Path) -> bytes:
+    """The bytes ``write_table`` writes for ``frame`` at ``path`` (its format by extension)."""
+    import io
 
     path = Path(path)
     buf = io.BytesIO()
@@ -127,30 +133,53 @@ def write_table(frame: Any, path: str | Path) -> Path:
         frame.to_csv(buf, index=False, lineterminator="\n")
     else:
         raise UsageError(f"{path}: output must end in .csv, .csv.gz or .parquet")
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return buf.getvalue()
 
 
 def write_records(frame: Any, path: str | Path) -> Path:
     """``write_table`` for a records frame: Parquet of ``streaming.records_schema`` (the
     streamed writer's: the same rows give the same bytes on both paths), else as
     ``write_table``."""
+    from loopwatch.artifact import atomic_write_bytes
+
+    atomic_write_bytes(path, records_bytes(frame, path))
+    return Path(path)
+
+
+def records_bytes(frame: Any, path: str | Path) -> bytes:
+    """The bytes ``write_records`` writes for a records frame at ``path``."""
     path = Path(path)
     if not path.name.lower().endswith((".parquet", ".pq")):
-        return write_table(frame, path)
+        return table_bytes(frame, path)
     import io
 
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from loopwatch.artifact import atomic_write_bytes
     from loopwatch.streaming import records_schema
 
     schema = records_schema(tuple(frame.columns))
     buf = io.BytesIO()
     pq.write_table(pa.Table.from_pandas(frame, schema=schema, preserve_index=False).cast(schema), buf)
-    atomic_write_bytes(path, buf.getvalue())
-    return path
+    return buf.getvalue()
+
+
+def monitor_outputs(out: str | Path | None, plot_dir: str | Path | None, names: Sequence[str]) -> Any:
+    """The output set of a monitor run (``loopwatch.outputs.OutputSet``): the records,
+    their coverage and transitions tables, the charts; locked by the records (else by
+    the chart folder). The tables a run does not write (no transition test) are removed."""
+    from loopwatch.outputs import OutputSet
+
+    members: list[Path] = []
+    if out is not None:
+        members += [Path(out), coverage_table_path(out), transitions_table_path(out)]
+    if plot_dir:
+        from loopwatch.plots import control_chart_path
+
+        members += [control_chart_path(plot_dir, n) for n in names]
+    if out is not None:
+        return OutputSet(out, "--out", members)
+    return OutputSet(plot_dir or None, "--plot", members)
 
 
 def coverage_table_path(records_path: str | Path) -> Path:
@@ -318,73 +347,94 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
             save_checkpoint(checkpoint, Checkpoint(cal_digest, identity, file_index, consumed, records, state,
                                                    transitions))
 
-    bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
-    for fi, rec in enumerate(recs):
-        if fi < start_file:
+    with monitor_outputs(out, plot_dir, [rec.name for rec in recs]) as outs:  # refused now if another run writes it
+        bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
+        for fi, rec in enumerate(recs):
+            if fi < start_file:
+                bar.advance(rec.name)
+                continue
+            mon = Monitor(cal, recording=rec.name)
+            a0 = 0
+            if fi == start_file and start_state is not None:
+                mon.set_state(start_state)
+                a0 = start_sample
+            step = chunk or (CHECKPOINT_CHUNK if save else len(rec))
+            reg_sig = rec.regime_signal
+            for a in range(a0, len(rec), max(step, 1)):
+                b = min(len(rec), a + step)
+                records.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
+                                        None if reg_sig is None else reg_sig[a:b]))
+                if save is not None and b < len(rec):
+                    save(fi, b, mon.get_state())
+            transitions.extend(mon.transitions)
+            if save is not None:
+                save(fi + 1, 0, None)
             bar.advance(rec.name)
-            continue
-        mon = Monitor(cal, recording=rec.name)
-        a0 = 0
-        if fi == start_file and start_state is not None:
-            mon.set_state(start_state)
-            a0 = start_sample
-        step = chunk or (CHECKPOINT_CHUNK if save else len(rec))
-        reg_sig = rec.regime_signal
-        for a in range(a0, len(rec), max(step, 1)):
-            b = min(len(rec), a + step)
-            records.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
-                                    None if reg_sig is None else reg_sig[a:b]))
-            if save is not None and b < len(rec):
-                save(fi, b, mon.get_state())
-        transitions.extend(mon.transitions)
-        if save is not None:
-            save(fi + 1, 0, None)
-        bar.advance(rec.name)
-    frame = records_frame(records, cal)
-    sources = {rec.name: rec.source for rec in recs}
-    frame["source"] = [sources.get(n, "") for n in frame["recording"]]
-    if signatures is not None:
-        from loopwatch.isolation import add_isolation, isolation_column_names
+        frame = records_frame(records, cal)
+        sources = {rec.name: rec.source for rec in recs}
+        frame["source"] = [sources.get(n, "") for n in frame["recording"]]
+        if signatures is not None:
+            from loopwatch.isolation import add_isolation, isolation_column_names
 
-        isolated = add_isolation(records, isolator)
-        for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
-            frame[c] = [r[c] for r in isolated]
-    if out is not None:
-        write_records(frame, out)
-    coverage: dict[str, Any] = {}
-    if out is not None or not quiet:
-        from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage
-
-        found = recordings_coverage(cal, recs, records)
-        coverage = {rec.name: c for rec, c in zip(recs, found)}
+            isolated = add_isolation(records, isolator)
+            for c in isolation_column_names():  # isolation, isolation_confidence, isolation_1, isolation_1_p, ...
+                frame[c] = [r[c] for r in isolated]
         if out is not None:
-            rows = [row for c in found if c is not None for row in coverage_rows(c)]
-            write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
-    if out is not None and cal.transition_test is not None:
-        write_table(transitions_frame(transitions), transitions_table_path(out))
-    if not quiet:
-        for s in summarise(records):
-            top, first = None, None
-            if signatures is not None and s.alarms:
-                from loopwatch.isolation import ranking_of
+            outs.write(out, records_bytes(frame, out))
+        coverage: dict[str, Any] = {}
+        if out is not None or not quiet:
+            from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows, recordings_coverage
 
-                alarms = frame[(frame["recording"] == s.recording) & frame["alarm"]]
-                top, first = alarms["isolation"].value_counts(), ranking_of(alarms.iloc[0])
-            _print_summary(s, top, coverage.get(s.recording), first, isolator)
-            if cal.transition_test is not None:
-                print_transitions(transitions, s.recording)
-        if out is not None:
-            print(_outputs_line(cal, out))
-    if plot_dir:
-        from loopwatch.plots import control_chart_path, plot_control_chart
+            found = recordings_coverage(cal, recs, records)
+            coverage = {rec.name: c for rec, c in zip(recs, found)}
+            if out is not None:
+                rows = [row for c in found if c is not None for row in coverage_rows(c)]
+                table = pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
+                outs.write(coverage_table_path(out), table_bytes(table, coverage_table_path(out)))
+        if out is not None and cal.transition_test is not None:
+            outs.write(transitions_table_path(out), table_bytes(transitions_frame(transitions),
+                                                                transitions_table_path(out)))
+        if not quiet:
+            for s in summarise(records):
+                top, first = None, None
+                if signatures is not None and s.alarms:
+                    from loopwatch.isolation import ranking_of
 
-        for rec in recs:
-            chart = control_chart_path(plot_dir, rec.name)
-            with _writing("--plot", chart):
-                p = plot_control_chart(frame, rec.name, chart, transitions=transitions)
-            if not quiet:
-                print(f"  plot: {p}")
+                    alarms = frame[(frame["recording"] == s.recording) & frame["alarm"]]
+                    top, first = alarms["isolation"].value_counts(), ranking_of(alarms.iloc[0])
+                _print_summary(s, top, coverage.get(s.recording), first, isolator)
+                if cal.transition_test is not None:
+                    print_transitions(transitions, s.recording)
+        charts = _stage_charts(outs, plot_dir, [(rec.name, frame) for rec in recs], transitions)
+        outs.commit()
+    _print_outputs(cal, out, charts, quiet)
     return cal, frame, coverage
+
+
+def _stage_charts(outs: Any, plot_dir: str | None, frames: Sequence[tuple[str, Any]],
+                  transitions: Sequence[dict]) -> list[Path]:
+    """Each recording's control chart (``frames``: (name, its records frame)) staged in
+    the output set ``outs``; the charts' paths."""
+    if not plot_dir:
+        return []
+    from loopwatch.plots import control_chart_path, plot_control_chart
+
+    charts = []
+    for name, frame in frames:
+        chart = control_chart_path(plot_dir, name)
+        outs.produce(chart, lambda tmp, f=frame, n=name: plot_control_chart(f, n, tmp, transitions=transitions))
+        charts.append(chart)
+    return charts
+
+
+def _print_outputs(cal: Any, out: str | None, charts: Sequence[Path], quiet: bool) -> None:
+    """The lines naming what a monitor run wrote, once its output set is committed."""
+    if quiet:
+        return
+    if out is not None:
+        print(_outputs_line(cal, out))
+    for p in charts:
+        print(f"  plot: {p}")
 
 
 def _print_summary(s: Any, top: Any, coverage: Any, first: Any = None, isolator: Any = None) -> None:
@@ -426,33 +476,29 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg, calibration_path)
         check_signatures_match(isolator, cal, signatures, calibration_path)
-    bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
-    run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
-                        chart=bool(plot_dir), progress=bar.advance)
-    summary, coverage, chart = run.summary, run.coverage, run.chart
-    if out is not None:
-        rows = [row for c in coverage.values() for row in coverage_rows(c)]
-        write_table(pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), coverage_table_path(out))
-        if cal.transition_test is not None:
-            write_table(transitions_frame(run.transitions), transitions_table_path(out))
-    if not quiet:
-        for s in summary.summaries():
-            top, first = None, None
-            if signatures is not None and s.alarms:
-                top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
-                first = summary.first_ranking.get(s.recording)
-            _print_summary(s, top, coverage.get(s.recording), first, isolator)
-            if cal.transition_test is not None:
-                print_transitions(run.transitions, s.recording)
+    with monitor_outputs(out, plot_dir, [scan.name for scan in scans]) as outs:  # refused now if another run writes it
+        bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
+        run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
+                            chart=bool(plot_dir), progress=bar.advance, outputs=outs)
+        summary, coverage, chart = run.summary, run.coverage, run.chart
         if out is not None:
-            print(_outputs_line(cal, out))
-    if chart is not None:
-        from loopwatch.plots import control_chart_path, plot_control_chart
-
-        for scan in scans:
-            path = control_chart_path(plot_dir, scan.name)
-            with _writing("--plot", path):
-                p = plot_control_chart(chart.frame(scan.name), scan.name, path, transitions=run.transitions)
-            if not quiet:
-                print(f"  plot: {p}")
+            rows = [row for c in coverage.values() for row in coverage_rows(c)]
+            table = pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
+            outs.write(coverage_table_path(out), table_bytes(table, coverage_table_path(out)))
+            if cal.transition_test is not None:
+                outs.write(transitions_table_path(out), table_bytes(transitions_frame(run.transitions),
+                                                                    transitions_table_path(out)))
+        if not quiet:
+            for s in summary.summaries():
+                top, first = None, None
+                if signatures is not None and s.alarms:
+                    top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
+                    first = summary.first_ranking.get(s.recording)
+                _print_summary(s, top, coverage.get(s.recording), first, isolator)
+                if cal.transition_test is not None:
+                    print_transitions(run.transitions, s.recording)
+        charts = [] if chart is None else _stage_charts(
+            outs, plot_dir, [(scan.name, chart.frame(scan.name)) for scan in scans], run.transitions)
+        outs.commit()
+    _print_outputs(cal, out, charts, quiet)
     return coverage

@@ -31,6 +31,7 @@ A ``.mat`` file (scipy reads it whole) is one slice.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 import tempfile
@@ -345,6 +346,7 @@ class RecordsWriter:
 
         given = Path(path)
         check_replaceable(given)
+        self.given = given
         self.path = Path(os.path.realpath(given)) if given.is_symlink() else given
         self.parquet = self.path.name.lower().endswith((".parquet", ".pq"))
         self._empty = empty  # the table of no record: its header / schema
@@ -363,6 +365,22 @@ class RecordsWriter:
         """Append a records frame (``records_piece``)."""
         if not len(frame):
             return
+        with self._writing():
+            self._write(frame)
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """A write that fails (disk full, a file-size limit) is a PathError naming the
+        output; the temporary file is removed."""
+        try:
+            yield
+        except OSError as exc:
+            from loopwatch.paths import PathError
+
+            self.abort()
+            raise PathError(f"{self.given}: cannot write: {exc.strerror or exc}") from None
+
+    def _write(self, frame: Any) -> None:
         if not self.parquet:
             self._fh.write(frame.to_csv(index=False, lineterminator="\n", header=not self._written).encode())
             self._written = True
@@ -381,7 +399,8 @@ class RecordsWriter:
         self._pieces.append(table.cast(self._schema()))
         self._held += table.num_rows
         if self._held >= ROW_GROUP:
-            self._flush_groups(final=False)
+            with self._writing():
+                self._flush_groups(final=False)
 
     def _schema(self) -> Any:
         """The Arrow schema of the output: ``records_schema`` of the empty table's columns."""
@@ -402,6 +421,14 @@ class RecordsWriter:
             self._pieces, self._held = [table.slice(cut)], table.num_rows - cut
 
     def close(self) -> Path:
+        return self.finish().commit()
+
+    def finish(self) -> Any:
+        """The records complete in the temporary file, not yet durable nor under the
+        output's name: a ``StagedWrite`` to commit (``close``) or to hand to an output
+        set (``loopwatch.outputs.OutputSet.adopt``: renamed in with the tables beside it)."""
+        from loopwatch.artifact import StagedWrite
+
         try:
             if not self.parquet:
                 if not self._written:
@@ -417,16 +444,17 @@ class RecordsWriter:
                     self._flush_groups(final=True)
                 self._writer.close()
             self._fh.flush()
-            os.fsync(self._fh.fileno())
-            self._fh.close()
             umask = os.umask(0)
             os.umask(umask)
             os.chmod(self._tmp, 0o666 & ~umask)
-            os.replace(self._tmp, self.path)
-        except BaseException:
+        except BaseException as exc:
             self.abort()
+            if isinstance(exc, OSError):
+                from loopwatch.paths import PathError
+
+                raise PathError(f"{self.given}: cannot write: {exc.strerror or exc}") from None
             raise
-        return self.path
+        return StagedWrite(self.given, self.path, self._tmp, self._fh)
 
     def abort(self) -> None:
         from loopwatch.artifact import discard_temporary
@@ -595,12 +623,14 @@ class StreamedRun:
 
 def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | Path | None,
                   chunk: int | None = None, isolator: Any | None = None, coverage: bool = True,
-                  chart: bool = False, progress: Any | None = None) -> StreamedRun:
+                  chart: bool = False, progress: Any | None = None, outputs: Any | None = None) -> StreamedRun:
     """Monitor scanned files (``scan_recording``, already checked against the
     calibration) slice by slice, appending the records to ``out`` (``RecordsWriter``:
     nothing under that name unless the whole run succeeds). ``chunk``: samples per
     ``Monitor.feed`` (default ``FEED_SAMPLES``; the records do not depend on it).
-    ``progress(name)`` is called after each file."""
+    ``progress(name)`` is called after each file. ``outputs`` (a
+    ``loopwatch.outputs.OutputSet``): the records join it, renamed in at its commit with
+    the tables beside them, instead of being committed here."""
     from loopwatch.monitor import Monitor
 
     signals = calibration.config.signals
@@ -643,7 +673,10 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
             if progress is not None:
                 progress(scan.name)
         if writer is not None:
-            writer.close()
+            if outputs is None:
+                writer.close()
+            else:
+                outputs.adopt(writer.finish())
     except BaseException:
         if writer is not None:
             writer.abort()

@@ -58,8 +58,12 @@ def test_monitor_killed_midway_leaves_the_previous_complete_output(demo, tmp_pat
     assert out.read_bytes() == previous
     assert coverage.read_bytes() == previous_coverage
     assert transitions.read_bytes() == previous_transitions
-    stray = _leftovers(out_dir, {"records.csv", "records.coverage.csv", "records.transitions.csv"})
+    # the lock file of the output set stays (its lock died with the process: the next run takes it)
+    stray = _leftovers(out_dir, {"records.csv", "records.coverage.csv", "records.transitions.csv",
+                                 ".records.csv.lock"})
     assert all(n.startswith(".records.csv.") and n.endswith(".tmp") for n in stray), stray
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), str(demo.flight_csv)]) == 0
+    assert out.read_bytes() == previous
 
 
 def test_a_crash_while_writing_leaves_the_old_file_and_no_temporary(tmp_path, monkeypatch):

@@ -7,6 +7,7 @@ Exit codes: 0 success, 2 user error (one line on stderr, no traceback unless
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import sys
@@ -427,6 +428,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+#: errno values of a full disk, a file-size limit (RLIMIT_FSIZE) and a full quota.
+_DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -459,6 +464,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as exc:  # a bug: say so plainly
         if args.debug:
             raise
+        if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
+            # the user's disk, met by a writer that does not name its file itself (output sets do)
+            where = f" {exc.filename}" if exc.filename else ""
+            _err(f"loopwatch {args.command}: error: cannot write{where}: {exc.strerror or exc}")
+            return 2
         _err(f"loopwatch {args.command}: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)")
         return 1
 

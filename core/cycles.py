@@ -634,7 +634,8 @@ def run_cycles(
             outs.write(out, table_bytes(pd.concat([r.table for r in results.values()], ignore_index=True), out))
         for eng, res in results.items():
             if plot_dir:
-                outs.produce(plots[eng], lambda tmp, r=res, e=eng: plot_cycles(r, e, tmp, trend_chart=trend_chart))
+                outs.produce(plots[eng], lambda tmp, r=res, e=eng: plot_cycles(r, e, tmp, trend_chart=trend_chart),
+                             "--plot")
         store.put_many(new.values())
         outs.commit()
     for line in lines:

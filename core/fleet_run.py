@@ -404,11 +404,14 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     # the tables and the report are one output set, the records are written per flight.
     with OutputSet(out, "--out", [out / n for n in FLEET_TABLES]) as outs:
         try:
-            out.mkdir(parents=True, exist_ok=True)
             history.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
-        with HistoryStore(history, exclusive=True) as store:
+            raise PathError(f"--history {history}: cannot create its folder: {exc.strerror or exc}") from None
+        with HistoryStore(history, exclusive=True) as store:  # refused here if another run writes it
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
             result = _run_fleet_with(store, outs, flights, cals, source, out, history, jobs, scheduler, baseline,
                                      arl0, trend_chart, window, retries, progress, on_result, report, quiet,
                                      flights_per_job, say, t0, phases)

@@ -422,7 +422,8 @@ def _stage_charts(outs: Any, plot_dir: str | None, frames: Sequence[tuple[str, A
     charts = []
     for name, frame in frames:
         chart = control_chart_path(plot_dir, name)
-        outs.produce(chart, lambda tmp, f=frame, n=name: plot_control_chart(f, n, tmp, transitions=transitions))
+        outs.produce(chart, lambda tmp, f=frame, n=name: plot_control_chart(f, n, tmp, transitions=transitions),
+                     "--plot")
         charts.append(chart)
     return charts
 

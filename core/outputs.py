@@ -201,13 +201,14 @@ class OutputSet:
         """A ``StagedWrite`` made elsewhere (the streamed records: ``RecordsWriter.finish``)."""
         return self._add(staged.given, staged)
 
-    def produce(self, path: str | Path, make: Callable[[Path], Any]) -> Path:
+    def produce(self, path: str | Path, make: Callable[[Path], Any], label: str | None = None) -> Path:
         """The member ``path`` written by ``make(temporary)`` (a library that writes
         files itself: matplotlib's ``savefig``, with its format given, not guessed
-        from the temporary's name)."""
+        from the temporary's name). ``label``: the option naming it, in a write error."""
         from loopwatch.paths import check_replaceable
 
         given = Path(path)
+        name = f"{label} {given}" if label else str(given)
         check_replaceable(given)
         real = Path(os.path.realpath(given)) if given.is_symlink() else given
         try:
@@ -215,7 +216,7 @@ class OutputSet:
             fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
             os.close(fd)
         except OSError as exc:
-            raise PathError(f"{given}: cannot write: {exc.strerror or exc}") from None
+            raise PathError(f"{name}: cannot write: {exc.strerror or exc}") from None
         staged = _ProducedFile(given, real, tmp)
         try:
             make(Path(tmp))
@@ -225,7 +226,7 @@ class OutputSet:
         except BaseException as exc:
             staged.abort()
             if isinstance(exc, OSError):
-                raise PathError(f"{given}: cannot write: {exc.strerror or exc}") from None
+                raise PathError(f"{name}: cannot write: {exc.strerror or exc}") from None
             raise
         return self._add(given, staged)
 

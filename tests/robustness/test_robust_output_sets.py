@@ -253,29 +253,35 @@ import resource, signal, sys
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.errors import LoopwatchError
-path, limit = sys.argv[1], int(sys.argv[2])
+path, limit, n = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 row = FlightRow(engine="E1", flight="c002", cycle=2, recorded="t", regime="cruise", quality=0.9, n_samples=1,
-                indicator_names=("a",) * 2000, indicators=(1.0,) * 2000)
+                indicator_names=("a",) * n, indicators=(1.0,) * n)
 try:
     with HistoryStore(path, exclusive=True) as store:
+        print("opened", flush=True)
         store.put(row)
 except LoopwatchError as exc:
     print(exc)
 """
 
 
-@pytest.mark.parametrize("existing", [False, True], ids=["new store", "existing store"])
-def test_a_full_disk_under_the_history_store_is_a_clear_error_naming_it(tmp_path, existing):
+# A new store cannot even be created under a limit of 0 bytes; an existing one opens
+# under 60 kB (its 32 kB -shm file and a few WAL frames) and its write of a ~200 kB row fails
+# (SQLite has rolled the transaction back itself: "cannot rollback" hid the cause).
+@pytest.mark.parametrize("existing, limit, indicators", [(False, 0, 2), (True, 60_000, 20_000)],
+                         ids=["new store", "existing store"])
+def test_a_full_disk_under_the_history_store_is_a_clear_error_naming_it(tmp_path, existing, limit, indicators):
     path = tmp_path / "h.sqlite"
     if existing:
         with HistoryStore(path) as store:
             store.put(_row("c001", 1))
-    limit = 0 if not existing else path.stat().st_size
-    done = subprocess.run([sys.executable, "-c", _HISTORY_UNDER_LIMIT, str(path), str(limit)], capture_output=True,
-                          text=True, timeout=TIMEOUT)
+    done = subprocess.run([sys.executable, "-c", _HISTORY_UNDER_LIMIT, str(path), str(limit), str(indicators)],
+                          capture_output=True, text=True, timeout=TIMEOUT)
     assert done.returncode == 0, done.stderr
-    message = done.stdout.strip()
+    lines = done.stdout.strip().splitlines()
+    assert lines[:-1] == (["opened"] if existing else []), lines
+    message = lines[-1]
     assert message.startswith(f"history store {path}: cannot write: "), message
     assert "not a loopwatch history database" not in message and "cannot rollback" not in message
     if existing:

@@ -9,7 +9,8 @@
 2. gives every engine its calibration (``engine_calibrations``: ``<engine>.lwcal`` in a
    calibrations folder, else its type's file through ``engine-types.csv`` there, else one
    ``--calibration`` for all), each loaded and validated once before any work;
-3. opens the history store, skips the flights it already holds (a rerun resumes a
+3. takes the lock of the output folder and the history's writer lock (a second run on
+   either is refused, ``loopwatch.outputs``), opens the history store, skips the flights it already holds (a rerun resumes a
    crashed run; failed flights are not stored, so they are tried again) and numbers the
    new ones (cycle = the engine's last stored cycle + 1, in flight-name order), so that
    nothing a worker computes depends on the order flights finish in;
@@ -22,7 +23,8 @@
    arrive), then scores
    each engine's series with ``loopwatch.cycles.score_series`` (the trend charts and the
    cycles-left prognosis of ``loopwatch cycles``), writes ``flights.parquet``,
-   ``failures.csv`` and ``report.html`` (``loopwatch.fleet_report``).
+   ``failures.csv`` and ``report.html`` (``loopwatch.fleet_report``) as one output set
+   (renamed in together; one the run does not write is removed).
 
 The worker writes its flight's window records itself, to
 ``records/engine=E/<flight>.parquet`` (atomic rename): the records, the bulk of the

@@ -22,6 +22,13 @@ A real embedded database (the standard library's ``sqlite3``), so several proces
   Indicator values are stored as JSON lists with their names beside them on each row,
   so a history survives a change of the indicator set (rows keep the names they were
   computed with).
+* One writer per run: ``HistoryStore(path, exclusive=True)`` (``loopwatch cycles`` and
+  ``fleet``) holds the lock file ``.name.lock`` beside the store for its lifetime
+  (``loopwatch.outputs.OutputLock``); a second such writer is refused naming the first's
+  pid (two runs numbering cycles from one last cycle gave two flights one cycle).
+* Rows read back are validated (``_row``: SQL types, JSON shapes, the ``extra`` keys
+  loopwatch reads), a bad one a DataError naming the store, the row and the column; an
+  SQLite error of the disk (full, I/O, a file-size limit) is "cannot write", naming it.
 * Idempotence: the key is (engine, flight) and ``put`` is ``INSERT OR REPLACE``: adding
   the same flight again *replaces* its row (latest computation wins: re-running
   ``loopwatch cycles`` on the same files after a recalibration updates their values

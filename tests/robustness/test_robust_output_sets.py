@@ -16,7 +16,6 @@ import os
 import sqlite3
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -156,7 +155,7 @@ def test_two_monitor_processes_on_one_output_never_mix_their_outputs(demo, tmp_p
     coverage = set(pd.read_csv(tmp_path / "r.coverage.csv")["recording"])
     transitions = set(pd.read_csv(tmp_path / "r.transitions.csv")["recording"])
     assert records == coverage == transitions
-    assert [n for n in _hidden(tmp_path)] == []
+    assert _hidden(tmp_path) == []
 
 
 def test_monitor_without_a_transition_test_removes_the_previous_runs_transitions_table(demo, tmp_path):

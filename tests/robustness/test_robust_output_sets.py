@@ -363,3 +363,33 @@ def test_a_failed_evaluate_leaves_no_metrics_nor_plots(tmp_path, monkeypatch):
                             [REPO / "tests/evaluation/tiny-scenario.toml"], 1, out, jobs=1, progress=False,
                             signatures="none")
     assert not out.exists() or list(out.rglob("*.*")) == []
+
+
+def test_a_full_disk_met_outside_an_output_set_is_exit_2_naming_the_file(tmp_path, capsys, monkeypatch):
+    """A writer that does not name its file itself (a library's OSError with errno ENOSPC):
+    the user's disk, exit 2, not an "internal error" (exit 1)."""
+    import errno
+
+    import loopwatch.cli as cli
+
+    def full(args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "figure.png"))
+
+    monkeypatch.setattr(cli, "build_parser", _parser_with(cli, "reproduce", full))
+    code = main(["reproduce", "figure7", "--out", str(tmp_path / "fig")])
+    err = capsys.readouterr().err
+    assert code == 2 and "internal error" not in err
+    assert f"loopwatch reproduce: error: cannot write {tmp_path / 'figure.png'}: No space left on device" in err
+
+
+def _parser_with(cli, command, func):
+    """``cli.build_parser`` with ``command`` bound to ``func`` (set_defaults captured the original)."""
+    real = cli.build_parser
+
+    def build():
+        parser = real()
+        for action in parser._subparsers._group_actions:
+            action.choices[command].set_defaults(func=func)
+        return parser
+
+    return build

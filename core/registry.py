@@ -46,6 +46,7 @@ BUILTIN_PLUGINS: tuple[str, ...] = (
     "loopwatch.plugins.indicators.noise",
     "loopwatch.plugins.indicators.window_stats",
     "loopwatch.plugins.scores.mahalanobis",
+    "loopwatch.plugins.scores.pyod_peers",
     "loopwatch.plugins.alarms.threshold",
     "loopwatch.plugins.alarms.spc",
     "loopwatch.plugins.isolators.signatures",

@@ -8,10 +8,14 @@ every kind must pass) and defines ``test_contract(stage_info, check)``;
 ``get_registry()`` (built-ins and entry points alike, so a new plugin gets the suite by
 registering) and every check of the kind. ``EXPECTED_FAILURES`` of xfails.py is applied
 as ``xfail(strict=True)`` by (kind, stage name, check name); ``CONTRACT_PARAMS`` gives
-a stage its parameters for the synthetic data.
+a stage its parameters for the synthetic data. A stage whose class names optional
+modules in ``requires`` (e.g. the PyOD peers: ``("pyod",)``) has its checks skipped,
+with the install hint, where one of them is not installed.
 """
 
 from __future__ import annotations
+
+import importlib.util
 
 import pytest
 
@@ -40,14 +44,31 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     kind = getattr(metafunc.module, "KIND", None)
     params = []
     for info in _REGISTRY.infos(kind):
+        absent = _absent_modules(info.cls)
         for check in contract_checks(info.kind):
             if check.kind != kind:
                 continue
             reason = EXPECTED_FAILURES.get((info.kind, info.name, check.name))
             marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
+            if absent:
+                marks.append(pytest.mark.skip(reason=f"{info.kind} {info.name!r} needs {', '.join(absent)}, "
+                                                     "not installed (pip install 'loopwatch[peers]')"))
             params.append(pytest.param(info, check, id=f"{info.kind}:{info.name}-{check.name[len('check_'):]}",
                                        marks=marks))
     metafunc.parametrize(("stage_info", "check"), params)
+
+
+def _absent_modules(cls: type) -> list[str]:
+    """The modules of ``cls.requires`` that cannot be imported here."""
+    absent = []
+    for name in getattr(cls, "requires", ()):
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            found = False
+        if not found:
+            absent.append(name)
+    return absent
 
 
 @pytest.fixture(scope="session")

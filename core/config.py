@@ -60,11 +60,12 @@ PIPELINE_STAGES: tuple[str, ...] = (
     "alarm_rule",
 )
 
-_SECTIONS = ("signals", "monitor", "calibration", "pipeline")
+_SECTIONS = ("signals", "monitor", "calibration", "pipeline", "evaluation")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
 _MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm")
 _CONFIRM_KEYS = ("windows", "of")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
+_EVALUATION_KEYS = ("peer",)
 
 # M of the skip rule "not a physical value" (loopwatch.monitor_windows.domain_bounds): a sample
 # beyond the calibrated range by more than M spans. 50: a unit error (x1000, x100) lies
@@ -140,6 +141,9 @@ class PipelineConfig:
     online_windows: int = 100
     #: The optional ramp test between regimes ({ use = ..., ... }; None: no transition test).
     transition_test: Mapping[str, Any] | None = None
+    #: ``[evaluation] peer = true``: a detector ``loopwatch evaluate`` compares the loopwatch
+    #: configs with ("Against the peers", specs/evaluation.md), not one of them.
+    peer: bool = False
     raw: Mapping[str, Any] = field(default_factory=dict)
     source: str = "<config>"
 
@@ -268,6 +272,12 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"expected 'ground', 'held-out' or 'online', got {score_windows!r}")
     online_windows = _positive_int(cal, "online_windows", "calibration", fail, default=100)
 
+    evaluation = raw.get("evaluation", {})
+    _refuse_unknown(evaluation, _EVALUATION_KEYS, "evaluation", fail)
+    peer = evaluation.get("peer", False)
+    if not isinstance(peer, bool):
+        raise fail("evaluation.peer", f"expected true or false, got {peer!r}")
+
     pipe = raw["pipeline"]
     _refuse_unknown(pipe, PIPELINE_STAGES + ("indicators", "transition_test"), "pipeline", fail)
     stages: dict[str, Mapping[str, Any]] = {}
@@ -311,6 +321,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         indicators=tuple(indicators),
         score_windows=score_windows,
         online_windows=online_windows,
+        peer=peer,
         raw=raw,
         source=source,
     )

@@ -87,6 +87,7 @@ from loopwatch.evaluation_report import (  # noqa: F401  (re-exported: loopwatch
     BASELINE_CONFIG,
     BASELINE_INTRO,
     ISOLATION_INTRO,
+    PEERS_INTRO,
     SUMMARY_FAULT,
     SUMMARY_HEALTHY,
     PooledUpperBound,
@@ -97,6 +98,8 @@ from loopwatch.evaluation_report import (  # noqa: F401  (re-exported: loopwatch
     chart_plot,
     delay_plot,
     isolation_tables,
+    peer_comparison,
+    peer_lines,
     roc_plot,
     summary_markdown,
     summary_tables,
@@ -162,6 +165,8 @@ class EvaluationResult:
     files: dict[str, Path]
     executor: str
     elapsed_s: float
+    #: The configs marked ``[evaluation] peer = true`` ("Against the peers").
+    peers: tuple[str, ...] = ()
 
     @property
     def failures(self) -> list[dict[str, Any]]:
@@ -231,7 +236,8 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
                                           specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
                                           specs[0].learning_severities if specs else (1.0,))
     files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed)
-    return EvaluationResult(frame, ordered, files, name, elapsed)
+    peers = tuple(dict.fromkeys(s.config for s in specs if s.peer))
+    return EvaluationResult(frame, ordered, files, name, elapsed, peers)
 
 
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
@@ -286,6 +292,21 @@ def _print_result(result: EvaluationResult, out: str | Path) -> None:
             verdict = ("n/a" if r["beats"] is None else "beats it" if r["beats"] else "does not beat it")
             print(f"  {t['scenario']}: {r['config']} mean AUC {_auc_text(r['auc'])} vs {t['baseline']} "
                   f"{_auc_text(r['baseline_auc'])}: {verdict} ({r['seeds_above']}/{r['seeds']} seeds above)")
+    for t in peer_comparison(result.metrics, order, result.peers):
+        for r in t["rows"]:
+            far = r["far"]
+            low = r["best_far_peer"]
+            print(f"  {t['scenario']}: {r['config']} against the peers ({', '.join(t['peers'])}): mean AUC "
+                  f"{_auc_text(r['auc'])}, best peer {r['best_auc_peer'] or 'n/a'} "
+                  f"{_auc_text(r['peer_auc'].get(r['best_auc_peer'], float('nan')))}: beats every peer on AUC "
+                  f"{_verdict(r['beats_auc'])}; false alarms {far['events']} in {far['exposure_h']:.3g} h, lowest "
+                  f"peer {low or 'n/a'} "
+                  + (f"{r['peer_far'][low]['events']} in {r['peer_far'][low]['exposure_h']:.3g} h" if low else "")
+                  + f": {_verdict(r['beats_far'])}")
+
+
+def _verdict(v: Any) -> str:
+    return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
 
 
 def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = None,

@@ -151,6 +151,9 @@ class JobSpec:
     # ``--signatures auto``: the learning engines simulated at each of these multiples of
     # the scenario's fault severities (``learning_windows``)
     learning_severities: tuple[float, ...] = (1.0,)
+    # ``[evaluation] peer = true`` in the config: compared with, not a loopwatch config
+    # ("Against the peers", specs/evaluation.md)
+    peer: bool = False
 
 
 def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
@@ -513,8 +516,8 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     check_learning_seeds(learning_seeds, "--learning-seeds")
     severities = check_learning_severities(learning_severities, "--learning-severities")
     cfg_paths = [str(Path(p)) for p in configs]
-    for p in cfg_paths:
-        load_config(p)  # a missing or malformed file is the user's error: exit 2 now
+    # a missing or malformed file is the user's error: exit 2 now
+    cfg_peer = [load_config(p).peer for p in cfg_paths]
     sc_paths = [str(Path(p)) for p in scenarios]
     sc_raw = [read_scenario(p) for p in sc_paths]
     if sig == "auto" and severities != (1.0,):
@@ -534,11 +537,11 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     sc_names = _unique_names(sc_paths, [str(r["scenario"].get("name") or Path(p).stem)
                                         for p, r in zip(sc_paths, sc_raw)])
     specs = []
-    for cn, cp in zip(cfg_names, cfg_paths):
+    for cn, cp, peer in zip(cfg_names, cfg_paths, cfg_peer):
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
                 specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
-                                     int(calibration_flights), iso_text, int(learning_seeds), severities))
+                                     int(calibration_flights), iso_text, int(learning_seeds), severities, peer))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
 
 

@@ -195,10 +195,7 @@ def baseline_comparison(frame: Any, config_order: Sequence[str]) -> list[dict[st
         part = ok[ok["scenario"] == sc]
         if part.empty:
             continue
-        per_seed: dict[str, dict[int, float]] = {}
-        for c in config_order:
-            by_type = part[part["config"] == c].groupby(["seed", "fault"])["auc"].mean()
-            per_seed[c] = {int(k): float(v) for k, v in by_type.groupby(level="seed").mean().dropna().items()}
+        per_seed = {c: _mean_auc_by_seed(part, c) for c in config_order}
         rows = []
         for c in config_order:
             if c == base:
@@ -211,6 +208,141 @@ def baseline_comparison(frame: Any, config_order: Sequence[str]) -> list[dict[st
                          "beats": (mine > theirs) if seeds else None})
         out.append({"scenario": sc, "baseline": base, "rows": rows})
     return out
+
+
+def _mean_auc_by_seed(faulty: Any, config: str) -> dict[int, float]:
+    """seed -> a job's mean AUC: the mean over its fault types of ``auc``, a type's
+    severities averaged first (``faulty``: the completed fault rows of one scenario)."""
+    by_type = faulty[faulty["config"] == config].groupby(["seed", "fault"])["auc"].mean()
+    return {int(k): float(v) for k, v in by_type.groupby(level="seed").mean().dropna().items()}
+
+
+PEERS_INTRO = ("Against the peers: each loopwatch config (every config without `[evaluation] peer = true`) "
+               "against every peer of the run (the configs with it: the generic baseline, PyOD's MCD and "
+               "IForest on the same window features), per scenario, on the seeds the config and every peer "
+               "completed. Mean AUC as above (mean over fault types, severities averaged first, then over "
+               "the seeds); it beats every peer on AUC when above the best peer's. False alarms: confirmed "
+               "false-alarm events per scored healthy hour, each config at its own threshold (the same rule "
+               "for all: the 1 - alpha quantile of its score's law on healthy windows it was not fitted on, "
+               "alpha the same; specs/evaluation.md), seeds pooled, with the exact 95 % Poisson upper bound "
+               "and the events in the exposure; it beats every peer on false alarms when its rate is below "
+               "the lowest peer's ('tie': equal to it, e.g. none on either side). Margins: the config's "
+               "figure minus the best peer's. 'beats every peer': higher AUC and false alarms no higher "
+               "(n/a without faulty flights or when a peer has no completed seed).")
+
+
+def peer_comparison(frame: Any, config_order: Sequence[str], peers: Sequence[str]) -> list[dict[str, Any]]:
+    """Per scenario: every loopwatch config (not in ``peers``) against every peer.
+
+    For each (scenario, config): the seeds the config and every peer completed (a peer
+    with none: ``missing``, verdicts n/a); the mean AUC of each on those seeds
+    (``_mean_auc_by_seed``, NaN without faulty flights); the confirmed false alarms
+    (``false_alarms`` of the healthy rows) and ``exposure_h`` summed over those seeds,
+    the rate and its 95 % upper bound (``poisson_upper_bound``). ``beats_auc``: the
+    config's mean AUC above every peer's; ``beats_far``: "yes" below every peer's rate,
+    "tie" equal to the lowest, "no" above it; ``beats``: both (a tie counts). Empty
+    without a peer or without a loopwatch config.
+    """
+    peer_set = [c for c in config_order if c in set(peers)]
+    mine_set = [c for c in config_order if c not in set(peers)]
+    if not peer_set or not mine_set:
+        return []
+    nan = float("nan")
+    ok = frame[frame["error"] == ""]
+    out = []
+    for sc in dict.fromkeys(frame["scenario"]):
+        part = ok[ok["scenario"] == sc]
+        healthy = part[part["fault"] == "none"]
+        faulty = part[part["fault"] != "none"]
+        done = {c: set(int(x) for x in healthy.loc[healthy["config"] == c, "seed"]) for c in config_order}
+        aucs = {c: _mean_auc_by_seed(faulty, c) for c in config_order}
+        rows = []
+        for c in mine_set:
+            missing = [q for q in peer_set if not done[q] & done[c]]
+            seeds = sorted(done[c].intersection(*(done[q] for q in peer_set if q not in missing)))
+
+            def auc(x: str) -> float:
+                vals = [aucs[x][k] for k in seeds if k in aucs[x]]
+                return float(np.mean(vals)) if vals and len(vals) == len(seeds) else nan
+
+            def far(x: str) -> dict[str, float]:
+                h = healthy[(healthy["config"] == x) & healthy["seed"].isin(seeds)]
+                k, t = int(h["false_alarms"].sum()), float(h["exposure_h"].sum())
+                rate = k / t if t > 0 else nan
+                return {"events": k, "exposure_h": t, "rate": rate,
+                        "upper95": poisson_upper_bound(k, t) if t > 0 else nan}
+
+            peer_auc = {q: auc(q) for q in peer_set if q not in missing}
+            peer_far = {q: far(q) for q in peer_set if q not in missing}
+            mine_auc, mine_far = auc(c), far(c)
+            row: dict[str, Any] = {"config": c, "seeds": len(seeds), "missing": missing, "auc": mine_auc,
+                                   "peer_auc": peer_auc, "far": mine_far, "peer_far": peer_far,
+                                   "auc_margin": nan, "best_auc_peer": None, "beats_auc": None,
+                                   "far_margin": nan, "best_far_peer": None, "beats_far": None, "beats": None}
+            if seeds and not missing:
+                if np.isfinite(mine_auc) and all(np.isfinite(v) for v in peer_auc.values()):
+                    best = max(peer_auc, key=lambda q: peer_auc[q])
+                    row.update(best_auc_peer=best, auc_margin=mine_auc - peer_auc[best],
+                               beats_auc=bool(mine_auc > peer_auc[best]))
+                if np.isfinite(mine_far["rate"]) and all(np.isfinite(v["rate"]) for v in peer_far.values()):
+                    low = min(peer_far, key=lambda q: peer_far[q]["rate"])
+                    margin = mine_far["rate"] - peer_far[low]["rate"]
+                    row.update(best_far_peer=low, far_margin=margin,
+                               beats_far="yes" if margin < 0 else ("tie" if margin == 0 else "no"))
+                if row["beats_auc"] is not None and row["beats_far"] is not None:
+                    row["beats"] = bool(row["beats_auc"] and row["beats_far"] != "no")
+            rows.append(row)
+        out.append({"scenario": sc, "peers": peer_set, "rows": rows})
+    return out
+
+
+def _far_text(f: Mapping[str, float]) -> str:
+    """A pooled false-alarm rate: "0.300, <= 0.775 (3 in 10.0 h)"."""
+    if not f["exposure_h"] > 0:
+        return "n/a"
+    return f"{_fmt(f['rate'])}, <= {_fmt(f['upper95'])} ({f['events']} in {_fmt(f['exposure_h'])} h)"
+
+
+def peer_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
+    """(header, rows) of the peer comparison as text cells: the one table summary.md and
+    report.html show under "Against the peers"."""
+    header = ["scenario", "config", "seeds", "mean AUC", "peers' mean AUC", "AUC margin over the best peer",
+              "beats every peer on AUC", "false alarms / h (95 % upper bound; events in exposure)",
+              "peers' false alarms / h", "false-alarm margin over the best peer (/ h)",
+              "beats every peer on false alarms", "beats every peer"]
+
+    def verdict(v: Any) -> str:
+        return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
+
+    def signed(x: float, best: str | None, digits: str) -> str:
+        return "n/a" if best is None or not np.isfinite(x) else f"{x:+{digits}} ({best})"
+
+    rows = []
+    for t in comparison:
+        for r in t["rows"]:
+            peers_auc = "; ".join(f"{q} {_auc_text(v)}" for q, v in r["peer_auc"].items())
+            peers_far = "; ".join(f"{q} {_far_text(v)}" for q, v in r["peer_far"].items())
+            if r["missing"]:
+                missing = "no completed seed: " + ", ".join(r["missing"])
+                peers_auc = f"{peers_auc}; {missing}" if peers_auc else missing
+            rows.append([t["scenario"], r["config"], str(r["seeds"]), _auc_text(r["auc"]), peers_auc or "n/a",
+                         signed(r["auc_margin"], r["best_auc_peer"], ".4f"), verdict(r["beats_auc"]),
+                         _far_text(r["far"]), peers_far or "n/a",
+                         signed(r["far_margin"], r["best_far_peer"], ".3f"), verdict(r["beats_far"]),
+                         verdict(r["beats"])])
+    return header, rows
+
+
+def peer_section_html(comparison: Sequence[Mapping[str, Any]]) -> str:
+    """The "Against the peers" section of report.html (empty without peers): a heading,
+    ``PEERS_INTRO`` and ``peer_lines``' table."""
+    if not comparison:
+        return ""
+    esc = html.escape
+    header, rows = peer_lines(comparison)
+    return (f"<h2>Against the peers ({esc(', '.join(comparison[0]['peers']))})</h2><p>{esc(PEERS_INTRO)}</p>"
+            "<table><tr>" + "".join(f"<th>{esc(h)}</th>" for h in header) + "</tr>"
+            + "".join("<tr>" + "".join(f"<td>{esc(x)}</td>" for x in r) + "</tr>" for r in rows) + "</table>")
 
 
 def _auc_text(x: float) -> str:
@@ -345,7 +477,8 @@ ISOLATION_INTRO = ("Fault isolation: the fault type the job's isolator ranks fir
 
 
 def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
-                     target_far: float, command_line: str, executor: str, elapsed: float) -> str:
+                     target_far: float, command_line: str, executor: str, elapsed: float,
+                     peers: Sequence[str] = ()) -> str:
     lines = ["# loopwatch evaluation", "",
              f"`{command_line}`", "",
              f"{len(jobs)} job(s) on {executor} in {elapsed:.1f} s. Cells: mean ± sample std over seeds "
@@ -355,6 +488,12 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
     if comparison:
         header, rows = _baseline_lines(comparison)
         lines += [f"## Against the generic baseline ({comparison[0]['baseline']})", "", BASELINE_INTRO, "",
+                  "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
+        lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
+    against = peer_comparison(frame, config_order, peers)
+    if against:
+        header, rows = peer_lines(against)
+        lines += [f"## Against the peers ({', '.join(against[0]['peers'])})", "", PEERS_INTRO, "",
                   "| " + " | ".join(header) + " |", "|---|" + "---|" * (len(header) - 1)]
         lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
     scenario = None
@@ -515,7 +654,8 @@ def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequ
 def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Sequence[str],
                  jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: str,
                  isolation: Sequence[Mapping[str, Any]] = (),
-                 comparison: Sequence[Mapping[str, Any]] = ()) -> str:
+                 comparison: Sequence[Mapping[str, Any]] = (),
+                 against_peers: Sequence[Mapping[str, Any]] = ()) -> str:
     esc = html.escape
     parts = ["<!DOCTYPE html><html><head><meta charset='utf-8'><title>loopwatch evaluation</title>",
              "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;padding:0 1em}"
@@ -540,6 +680,8 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
                      + "</tr>")
         parts += ["<tr>" + "".join(f"<td>{esc(x)}</td>" for x in r) + "</tr>" for r in rows]
         parts.append("</table>")
+    if against_peers:
+        parts.append(peer_section_html(against_peers))
     parts.append(f"<h2>Fault isolation</h2><p>{esc(ISOLATION_INTRO)}</p>")
     for t in isolation:
         parts.append(f"<h3>{esc(t['config'])}</h3><ul>" + "".join(f"<li>{esc(n)}</li>" for n in t["notes"]) + "</ul>")
@@ -585,7 +727,8 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
     atomic_write_bytes(files["metrics_parquet"], buf.getvalue())
 
     config_order = list(dict.fromkeys(s.config for s in specs))
-    md = summary_markdown(frame, jobs, config_order, target_far, command_line, executor, elapsed)
+    peers = list(dict.fromkeys(s.config for s in specs if s.peer))
+    md = summary_markdown(frame, jobs, config_order, target_far, command_line, executor, elapsed, peers)
     files["summary"] = out / "summary.md"
     atomic_write_bytes(files["summary"], md.encode("utf-8"))
 
@@ -606,7 +749,8 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
             f"score quantile giving {target_far:g} false alarm(s) per flight hour. Definitions: "
             f"specs/evaluation.md.</p>")
     page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
-                        isolation_tables(jobs, config_order), baseline_comparison(frame, config_order))
+                        isolation_tables(jobs, config_order), baseline_comparison(frame, config_order),
+                        peer_comparison(frame, config_order, peers))
     files["report"] = out / "report.html"
     atomic_write_bytes(files["report"], page.encode("utf-8"))
     return files

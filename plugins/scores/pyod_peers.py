@@ -117,6 +117,21 @@ def _average_path_length(n: np.ndarray) -> np.ndarray:
     return out
 
 
+def _node_depths(tree: Any) -> np.ndarray:
+    """Depth of each node of a fitted scikit-learn tree, the root 0 (its
+    ``compute_node_depths`` counts the root as 1; a loop over the nodes without it:
+    children have larger indices than their parent, the tree being built depth first)."""
+    compute = getattr(tree, "compute_node_depths", None)
+    if compute is not None:
+        return np.asarray(compute(), dtype=float) - 1.0
+    depth = np.zeros(tree.node_count)
+    for i in range(tree.node_count):
+        for c in (tree.children_left[i], tree.children_right[i]):
+            if c >= 0:
+                depth[c] = depth[i] + 1.0
+    return depth
+
+
 class _PyodPeer(StageBase):
     """Shared fit / score of the PyOD peers (module doc); subclasses fit and evaluate a model."""
 
@@ -391,11 +406,7 @@ class PyodIForestScorer(_PyodPeer):
         for est, cols in zip(forest.estimators_, forest.estimators_features_):
             t = est.tree_
             n = t.node_count
-            depth = np.zeros(n)
-            for i in range(n):  # children have larger indices than their parent (depth-first build)
-                for c in (t.children_left[i], t.children_right[i]):
-                    if c >= 0:
-                        depth[c] = depth[i] + 1.0
+            depth = _node_depths(t)
             leaf = t.children_left == -1
             cols = np.asarray(cols, dtype=int)
             feature.append(np.where(leaf, 0, cols[np.maximum(t.feature, 0)]))

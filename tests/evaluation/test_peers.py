@@ -155,3 +155,30 @@ def test_the_peers_own_threshold_is_the_chi2_two_rule_at_the_same_alpha(against_
     (job,) = [j for j in result.jobs if j["config"] == "mcd"]
     thresholds = np.concatenate([t.threshold[~t.skipped] for t in job["traces"]])
     assert thresholds.size and np.allclose(thresholds, -2 * math.log(1e-3), rtol=1e-12)
+
+
+@pytest.mark.parametrize("scorer", ["pyod-mcd", "pyod-iforest"])
+def test_a_peer_calibration_saves_and_loads_with_the_same_scores(tmp_path, scorer):
+    """What a peer learns is arrays and numbers (no pickled model): the calibration
+    artifact stores it, and the loaded scorer scores bitwise the same."""
+    pytest.importorskip("pyod", reason="PyOD is not installed (pip install 'loopwatch[peers]')")
+    from loopwatch.calibration import calibrate, load_calibration, save_calibration
+    from loopwatch.config import load_config
+    from loopwatch.evaluation_jobs import scenario_recordings
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario
+
+    path = tmp_path / "peer.toml"
+    path.write_text(_peer(f'{{ use = "{scorer}" }}', '{ use = "quality-weighted", method = "chi2", alpha = 1e-3 }'))
+    cfg, reg = load_config(path), get_registry()
+    recs = scenario_recordings(read_scenario(HERE / "tiny-scenario.toml"), 0, reg, cfg.signals)
+    cal = calibrate(cfg, [r for r, t in recs if t.get("kind") == "ground-test"], reg)
+    save_calibration(cal, tmp_path / "cal.lwcal")
+    back = load_calibration(tmp_path / "cal.lwcal", reg)
+    fitted = {n: rc for n, rc in cal.regimes.items() if rc.scorer is not None}
+    assert fitted
+    for name, rc in fitted.items():
+        again = back.regimes[name].scorer
+        e = np.asarray(rc.scorer.mean_) + 0.5 * np.asarray(rc.scorer.sd_)
+        assert again.score(e).z2 == rc.scorer.score(e).z2
+        assert back.regimes[name].alarm_rule.threshold_ == pytest.approx(-2 * math.log(1e-3), rel=1e-12)

@@ -236,3 +236,15 @@ def test_the_peer_configs_load_and_build_with_only_the_scorer_changed_from_basel
         assert (cfg.window, cfg.hop, cfg.settle, cfg.confirm) == (base.window, base.hop, base.settle, base.confirm)
         assert cfg.score_windows == base.score_windows
         build_stages(cfg, get_registry())
+
+
+def test_node_depths_agree_with_a_walk_from_the_root():
+    """scikit-learn's compute_node_depths (root 1) minus 1 against the loop fallback."""
+    from sklearn.ensemble import IsolationForest
+
+    tree = IsolationForest(n_estimators=3, random_state=0).fit(healthy(300)).estimators_[0].tree_
+
+    class NoMethod:
+        node_count, children_left, children_right = tree.node_count, tree.children_left, tree.children_right
+
+    np.testing.assert_array_equal(pyod_peers._node_depths(tree), pyod_peers._node_depths(NoMethod()))

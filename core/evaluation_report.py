@@ -228,7 +228,9 @@ PEERS_INTRO = ("Against the peers: each loopwatch config (every config without `
                "and the events in the exposure; it beats every peer on false alarms when its rate is below "
                "the lowest peer's ('tie': equal to it, e.g. none on either side). Margins: the config's "
                "figure minus the best peer's. 'beats every peer': higher AUC and false alarms no higher "
-               "(n/a without faulty flights or when a peer has no completed seed).")
+               "(n/a without faulty flights or when a peer has no completed seed). Last column, not part of the "
+               "verdict: the faulty flights each detected at its own threshold (a detector that never alarms "
+               "has no false alarm either).")
 
 
 def peer_comparison(frame: Any, config_order: Sequence[str], peers: Sequence[str]) -> list[dict[str, Any]]:
@@ -238,7 +240,8 @@ def peer_comparison(frame: Any, config_order: Sequence[str], peers: Sequence[str
     with none: ``missing``, verdicts n/a); the mean AUC of each on those seeds
     (``_mean_auc_by_seed``, NaN without faulty flights); the confirmed false alarms
     (``false_alarms`` of the healthy rows) and ``exposure_h`` summed over those seeds,
-    the rate and its 95 % upper bound (``poisson_upper_bound``). ``beats_auc``: the
+    the rate and its 95 % upper bound (``poisson_upper_bound``), and the faulty flights
+    detected (``detected``, ``n_flights``: context, not a verdict). ``beats_auc``: the
     config's mean AUC above every peer's; ``beats_far``: "yes" below every peer's rate,
     "tie" equal to the lowest, "no" above it; ``beats``: both (a tie counts). Empty
     without a peer or without a loopwatch config.
@@ -269,8 +272,10 @@ def peer_comparison(frame: Any, config_order: Sequence[str], peers: Sequence[str
                 h = healthy[(healthy["config"] == x) & healthy["seed"].isin(seeds)]
                 k, t = int(h["false_alarms"].sum()), float(h["exposure_h"].sum())
                 rate = k / t if t > 0 else nan
+                f = faulty[(faulty["config"] == x) & faulty["seed"].isin(seeds)]
                 return {"events": k, "exposure_h": t, "rate": rate,
-                        "upper95": poisson_upper_bound(k, t) if t > 0 else nan}
+                        "upper95": poisson_upper_bound(k, t) if t > 0 else nan,
+                        "detected": int(f["detected"].sum()), "faulty_flights": int(f["n_flights"].sum())}
 
             peer_auc = {q: auc(q) for q in peer_set if q not in missing}
             peer_far = {q: far(q) for q in peer_set if q not in missing}
@@ -303,13 +308,18 @@ def _far_text(f: Mapping[str, float]) -> str:
     return f"{_fmt(f['rate'])}, <= {_fmt(f['upper95'])} ({f['events']} in {_fmt(f['exposure_h'])} h)"
 
 
+def _detected_text(f: Mapping[str, Any]) -> str:
+    return f"{f['detected']}/{f['faulty_flights']}" if f["faulty_flights"] else "n/a"
+
+
 def peer_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the peer comparison as text cells: the one table summary.md and
     report.html show under "Against the peers"."""
     header = ["scenario", "config", "seeds", "mean AUC", "peers' mean AUC", "AUC margin over the best peer",
               "beats every peer on AUC", "false alarms / h (95 % upper bound; events in exposure)",
               "peers' false alarms / h", "false-alarm margin over the best peer (/ h)",
-              "beats every peer on false alarms", "beats every peer"]
+              "beats every peer on false alarms", "beats every peer",
+              "faulty flights detected, config / peers (confirmed alarms, own threshold)"]
 
     def verdict(v: Any) -> str:
         return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
@@ -329,7 +339,9 @@ def peer_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list
                          signed(r["auc_margin"], r["best_auc_peer"], ".4f"), verdict(r["beats_auc"]),
                          _far_text(r["far"]), peers_far or "n/a",
                          signed(r["far_margin"], r["best_far_peer"], ".3f"), verdict(r["beats_far"]),
-                         verdict(r["beats"])])
+                         verdict(r["beats"]),
+                         "; ".join([_detected_text(r["far"])]
+                                   + [f"{q} {_detected_text(v)}" for q, v in r["peer_far"].items()])])
     return header, rows
 
 

@@ -46,7 +46,8 @@ def test_the_peer_key_is_a_boolean_of_the_evaluation_section():
 
 def _frame(rows):
     cols = ["config", "scenario", "seed", "fault", "severity", "auc", "false_alarms", "exposure_h", "error"]
-    return pd.DataFrame(rows, columns=cols)
+    frame = pd.DataFrame(rows, columns=cols)
+    return frame.assign(detected=0, n_flights=0)
 
 
 def test_the_comparison_uses_the_seeds_every_peer_completed_and_says_tie_and_n_a():
@@ -74,7 +75,8 @@ def test_the_comparison_uses_the_seeds_every_peer_completed_and_says_tie_and_n_a
     # seed 0: lw = mean(0.9, mean(0.7, 0.9)) = 0.85; base 0.8; mcd 0.725
     assert row["auc"] == pytest.approx(0.85) and row["peer_auc"] == pytest.approx({"base": 0.8, "mcd": 0.725})
     assert row["best_auc_peer"] == "base" and row["auc_margin"] == pytest.approx(0.05) and row["beats_auc"]
-    assert row["far"] == {"events": 0, "exposure_h": 2.0, "rate": 0.0, "upper95": poisson_upper_bound(0, 2.0)}
+    assert row["far"] == {"events": 0, "exposure_h": 2.0, "rate": 0.0, "upper95": poisson_upper_bound(0, 2.0),
+                          "detected": 0, "faulty_flights": 0}
     assert row["beats_far"] == "tie" and row["far_margin"] == 0.0 and row["beats"] is True
     (hrow,) = h["rows"]
     assert hrow["missing"] == ["mcd"] and hrow["beats_far"] is None and hrow["beats"] is None
@@ -136,6 +138,8 @@ def test_the_peer_rows_are_the_metrics_csv_figures(against_peers, capsys):
     assert row["far_margin"] == pytest.approx(margin, abs=1e-12)
     assert row["beats_far"] == ("yes" if margin < 0 else "tie" if margin == 0 else "no")
     assert row["beats"] == (row["beats_auc"] and row["beats_far"] != "no")
+    faulty = csv[(csv["config"] == "model") & (csv["fault"] != "none")]
+    assert (row["far"]["detected"], row["far"]["faulty_flights"]) == (faulty["detected"].sum(), 2)
 
     md = (out / "summary.md").read_text()
     assert "## Against the peers (generic, mcd)" in md

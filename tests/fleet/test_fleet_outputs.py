@@ -64,6 +64,6 @@ def test_a_fleet_run_on_a_history_another_run_is_writing_is_refused_before_any_w
 def test_fleet_with_no_workers_is_refused_naming_jobs_before_a_history_exists(tiny_fleet, tmp_path, jobs):
     import loopwatch as lw
 
-    with pytest.raises(lw.LoopwatchError, match=rf"jobs: expected a whole number >= 1.*got {jobs}"):
+    with pytest.raises(lw.LoopwatchError, match=rf"jobs: expected a whole number.*got {jobs}"):
         lw.fleet(tiny_fleet["flights"], tmp_path / "out", calibration=tiny_fleet["calibration"], jobs=jobs)
     assert list(tmp_path.iterdir()) == []

@@ -269,10 +269,13 @@ def _calibrate_regime(
     notes: list[str] = []
     scorer = alarm = None
     z2 = np.empty(0)
-    if config.score_windows in ("ground", "held-out"):
+    if config.score_windows in ("ground", "held-out", "cross-fitted"):
         folds = None
         if config.score_windows == "held-out":
             folds = _held_out_vectors(segs, seg_blocks, stages, orders, config, notes)
+        elif config.score_windows == "cross-fitted":
+            folds = _cross_fitted_vectors(segs, seg_blocks, stages, orders, config, notes,
+                                          (normaliser, estimator, reference, indicators))
         if folds is not None:
             vectors, qualities = folds
         else:
@@ -418,6 +421,123 @@ def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock]
     notes.append(f"score law held out: {len(vectors)} windows, each scored against a reference fitted "
                  f"without it ({what} as folds)")
     return vectors, qualities
+
+def _fold_reference(fit_on: Sequence[SignalBlock], stages: Any, orders: ArxOrders) -> tuple[Any, Any, ArxModel, list]:
+    """(normaliser, estimator, reference, indicators) fitted on ``fit_on`` only, at ``orders``."""
+    normaliser = clone(stages.normaliser).fit(fit_on)
+    nb = [normaliser.transform(b) for b in fit_on]
+    estimator = clone(stages.estimator)
+    reference = estimator.fit(nb, orders)
+    learn = getattr(estimator, "learn_tracking", None)
+    if learn is not None:
+        learn(nb, reference)
+    return normaliser, estimator, reference, [clone(ind).fit(reference, nb) for ind in stages.indicators]
+
+
+def _recentring_maps(scorer: Any) -> tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], np.ndarray]]:
+    """(phi, phi^-1) of the scorer's own transform of positive indicators (its
+    ``transform`` parameter: cube root, log or none), in which ``_cross_fitted_vectors``
+    recentres: the space where the scorer's law is Gaussian-like and deviations add."""
+    transform = getattr(scorer, "transform", "none")
+    if transform == "cube-root":
+        return np.cbrt, lambda g: g ** 3
+    if transform == "log":
+        return np.log, np.exp
+    return (lambda e: e), (lambda g: g)
+
+
+def recentre_folds(held_out: Sequence[np.ndarray], in_sample: Sequence[np.ndarray],
+                   phi: Callable[[np.ndarray], np.ndarray] | None = None,
+                   phi_inv: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """The cross-fitted learning set of ``score_windows = "cross-fitted"`` (specs/method.md,
+    "The cross-fitted law"): per fold k, the held-out vectors (the fold's windows scored
+    against the fold's reference, fitted without them) moved to the centre the *full*
+    reference gives the same windows::
+
+        phi(e'_i) = phi(e^ho_i) - mean_{j in k} phi(e^ho_j) + mean_{j in k} phi(e^in_j)
+
+    so the pooled set has the in-sample centre and the out-of-sample spread (each
+    window's deviation from its own fold's centre). ``phi`` is applied to the columns
+    strictly positive in every vector of both sets (the scorer's transform of positive
+    indicators, ``_recentring_maps``), identity elsewhere; a recentred positive entry
+    that ``phi^-1`` would take to <= 0 (possible for the cube root) is floored at the
+    column's smallest observed value, so the column stays positive for the scorer.
+    ``held_out[k]`` and ``in_sample[k]`` are (n_k, m) and (n'_k, m) arrays of fold k
+    (the window counts may differ: a window incomplete under one reference only).
+    """
+    phi = phi or (lambda e: e)
+    phi_inv = phi_inv or (lambda g: g)
+    if len(held_out) != len(in_sample) or not held_out:
+        raise DataError("recentre_folds: one held-out and one in-sample array per fold, at least one fold")
+    H = [np.atleast_2d(np.asarray(h, float)) for h in held_out]
+    S = [np.atleast_2d(np.asarray(s, float)) for s in in_sample]
+    allv = np.vstack(H + S)
+    positive = np.all(allv > 0.0, axis=0)
+    floor = np.where(positive, np.min(np.where(allv > 0, allv, np.inf), axis=0), -np.inf)
+
+    def fwd(e):
+        g = e.copy()
+        g[:, positive] = phi(e[:, positive])
+        return g
+
+    out = []
+    for h, s in zip(H, S):
+        g = fwd(h) - fwd(h).mean(axis=0) + fwd(s).mean(axis=0)
+        e = g.copy()
+        back = phi_inv(g[:, positive])
+        e[:, positive] = np.where(back > 0.0, back, floor[positive])
+        out.append(e)
+    return np.vstack(out)
+
+
+def _cross_fitted_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], stages: Any, orders: ArxOrders,
+                          config: PipelineConfig, notes: list[str], full: tuple[Any, Any, ArxModel, list],
+                          ) -> tuple[list[np.ndarray], list[float]] | None:
+    """Indicator vectors of ``score_windows = "cross-fitted"``: the spread of windows the
+    reference did not fit, the centre of the reference monitoring uses.
+
+    Folds as ``_held_out_folds``. For each fold, its windows are scored twice: against a
+    normaliser, reference and indicators fitted on the *other* folds (out of sample), and
+    against the full ``full`` = (normaliser, estimator, reference, indicators) that
+    monitoring uses (in sample). ``recentre_folds`` moves each fold's out-of-sample
+    vectors to the fold's in-sample centre: the held-out law's spread without its bias
+    (the fold references, fitted on less data, put the windows elsewhere than the full
+    reference does: specs/method.md). Falls back to the in-sample law, with a note, as
+    ``_held_out_vectors`` does.
+    """
+    held: list[np.ndarray] = []
+    ins: list[np.ndarray] = []
+    qualities: list[float] = []
+    folds = _held_out_folds(segs, seg_blocks)
+    for k, (fit_blocks, score_pairs) in enumerate(folds):
+        fit_on = [b for b in fit_blocks if len(b) >= 2]
+        score_on = [(s, b) for s, b in score_pairs if len(b) >= config.window]
+        if not fit_on or not score_on:
+            notes.append("cross-fitted score law not possible (a fold holds no window): learnt in sample")
+            return None
+        try:
+            normaliser, estimator, reference, indicators = _fold_reference(fit_on, stages, orders)
+        except (EstimationError, DataError) as exc:
+            notes.append(f"cross-fitted score law not possible (fold {k + 1}: {exc}): learnt in sample")
+            return None
+        fold_segs, fold_blocks = [s for s, _ in score_on], [b for _, b in score_on]
+        v, q = _window_vectors(fold_segs, fold_blocks, normaliser, estimator, reference, indicators,
+                               config, settle_each=False)
+        w, _ = _window_vectors(fold_segs, fold_blocks, *full, config, settle_each=False)
+        if not v or not w:
+            continue
+        held.append(np.vstack(v))
+        ins.append(np.vstack(w))
+        qualities += q
+    if not held:
+        notes.append("cross-fitted score law not possible (no complete window in any fold): learnt in sample")
+        return None
+    E = recentre_folds(held, ins, *_recentring_maps(stages.scorer))
+    what = f"{len(folds)} folds of segments" if len(segs) >= 2 else "the two halves of its segment"
+    notes.append(f"score law cross-fitted: {len(E)} windows, each scored against a reference fitted without it "
+                 f"({what}), each fold recentred on its in-sample centre")
+    return list(E), qualities
+
 
 # ------------------------------------------------------------------ artifact
 

@@ -263,9 +263,9 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
     score_windows = cal.get("score_windows", "ground")
-    if score_windows not in ("ground", "held-out", "online"):
+    if score_windows not in ("ground", "held-out", "cross-fitted", "online"):
         raise fail("calibration.score_windows",
-                   f"expected 'ground', 'held-out' or 'online', got {score_windows!r}")
+                   f"expected 'ground', 'held-out', 'cross-fitted' or 'online', got {score_windows!r}")
     online_windows = _positive_int(cal, "online_windows", "calibration", fail, default=100)
 
     pipe = raw["pipeline"]

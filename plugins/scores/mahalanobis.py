@@ -30,6 +30,7 @@ from scipy import linalg, stats
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
+from loopwatch.statistics import ledoit_wolf
 from loopwatch.types import Scores
 
 # Relative spread below which a calibration column counts as constant: its values then
@@ -176,10 +177,15 @@ class CrossProjectionScorer(StageBase):
         Refits of the outlier removal; 0 (or keep = 1) disables it.
     consistency_correction : bool, default True
         Rescale the trimmed covariance so Z^2 stays chi^2 for Gaussian data.
-    ridge : float in [0, 1), default 0.0
+    ridge : float in [0, 1) or "ledoit-wolf", default 0.0
         Shrinkage of the residuals' correlation matrix toward the identity,
         R <- (1 - ridge) R + ridge I (variances unchanged, so local scores are too;
-        Z^2 is then no longer exactly chi^2). For short calibrations.
+        Z^2 is then no longer exactly chi^2). For short calibrations. "ledoit-wolf":
+        the intensity learnt from the calibration vectors, Ledoit & Wolf's (2004)
+        optimal one for the standardised residuals (``loopwatch.statistics.ledoit_wolf``,
+        target mu I = I on a correlation matrix), recorded in ``ridge_``: near 0 when the
+        windows are many relative to the dimension, larger when they are few (specs/
+        method.md, "The cross-fitted law").
     max_condition : float > 1, default 1e12
         Largest condition number accepted for a Cholesky inverse (see step 4), and
         the variance ratio that marks a degenerate residual (step 3).
@@ -208,7 +214,7 @@ class CrossProjectionScorer(StageBase):
         keep: float = 0.9,
         outlier_iterations: int = 5,
         consistency_correction: bool = True,
-        ridge: float = 0.0,
+        ridge: float | Literal["ledoit-wolf"] = 0.0,
         max_condition: float = 1e12,
         transform: Literal["cube-root", "log", "none"] = "cube-root",
     ):
@@ -229,8 +235,9 @@ class CrossProjectionScorer(StageBase):
             raise ParamError(
                 "outlier_iterations", f"expected an integer >= 0, got {self.outlier_iterations!r}"
             )
-        if not (isinstance(self.ridge, (int, float)) and 0.0 <= self.ridge < 1.0):
-            raise ParamError("ridge", f"expected a number in [0, 1), got {self.ridge!r}")
+        if self.ridge != "ledoit-wolf" and not (isinstance(self.ridge, (int, float))
+                                                 and not isinstance(self.ridge, bool) and 0.0 <= self.ridge < 1.0):
+            raise ParamError("ridge", f"expected a number in [0, 1) or 'ledoit-wolf', got {self.ridge!r}")
         if not (isinstance(self.max_condition, (int, float)) and self.max_condition > 1.0
                 and math.isfinite(self.max_condition)):
             raise ParamError(
@@ -295,6 +302,7 @@ class CrossProjectionScorer(StageBase):
         self.sigma_ = state["sigma"]
         self.whitening_ = state["whitening"]
         self.dof_ = int(state["dof"])
+        self.ridge_ = float(state["ridge"])
         self.inliers_ = inliers
         self.n_calibration_ = int(inliers.sum())
         # Mean of the transformed vectors the final fit used: the centre of the calibrated
@@ -377,7 +385,11 @@ class CrossProjectionScorer(StageBase):
         cov = np.atleast_2d(np.cov(zu, rowvar=False, ddof=1))
         sd = np.sqrt(np.diag(cov))
         corr = cov / np.outer(sd, sd)
-        corr = (1.0 - self.ridge) * corr + self.ridge * np.eye(used.size)
+        if self.ridge == "ledoit-wolf":
+            ridge = ledoit_wolf((zu - zu.mean(axis=0)) / sd)[1] if zu.shape[0] >= 2 else 0.0
+        else:
+            ridge = float(self.ridge)
+        corr = (1.0 - ridge) * corr + ridge * np.eye(used.size)
         corr = 0.5 * (corr + corr.T)
         inv_root = self._inverse_root(corr)
         sigma = np.zeros(m)
@@ -395,6 +407,7 @@ class CrossProjectionScorer(StageBase):
             # Z^2 = ||W (z_used - z_bar_used)||^2, W = R^{-1/2} D^{-1/2} (R = correlation of z)
             "whitening": inv_root / sd[None, :],
             "dof": inv_root.shape[0],
+            "ridge": ridge,
         }
 
     def _inverse_root(self, corr: np.ndarray) -> np.ndarray:

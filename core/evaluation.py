@@ -125,6 +125,8 @@ METRIC_COLUMNS = KEY_COLUMNS + (
     "fair_threshold", "fair_false_alarms", "fair_far_per_h", "fair_far_per_h_upper95", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
     # coverage of the row's flights (loopwatch.coverage): mean and minimum over flights
     "scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min",
+    # the alarm rule's nominal per-window rate against the healthy windows' observed one
+    "window_alarm_nominal", "window_alarms", "window_alarm_observed", "window_alarm_n_eff", "window_alarm_upper95",
     # compute cost (measurements: not reproducible bit for bit)
     "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
     "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h", "signatures_cpu_s",

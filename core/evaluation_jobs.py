@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from loopwatch.errors import ConfigError, LoopwatchError
-from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, trace_from_records
+from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, nominal_window_rate, trace_from_records
 from loopwatch.paths import resolve_config_path
 
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
@@ -386,7 +386,8 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         }
         confirmation = "none" if config.confirm is None else f"{config.confirm.label} windows"
         rows = [{**key, **row, **cost, "error": ""}
-                for row in job_metrics(traces, hop_s, spec.target_far_per_h, confirmation)]
+                for row in job_metrics(traces, hop_s, spec.target_far_per_h, confirmation,
+                                       nominal_window_rate([rc.alarm_rule for rc in cal.regimes.values()]))]
         return {**key, "rows": rows, "traces": traces, "error": None, "traceback": "", "isolation": iso_note}
     except Exception as exc:  # a plugin's failure is a result of the evaluation, not its end
         message = f"{stage}: {type(exc).__name__}: {exc}"

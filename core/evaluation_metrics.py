@@ -115,6 +115,67 @@ def poisson_upper_bound(events: int, exposure_h: float, level: float = FAR_BOUND
     return float(stats.chi2.ppf(level, 2 * (int(events) + 1)) / (2.0 * exposure_h))
 
 
+def nominal_window_rate(alarm_rules: Sequence[Any]) -> float:
+    """The nominal per-window false-alarm probability of the alarm rules of a
+    calibration's regimes (None entries, regimes calibrated online, are ignored):
+    ``alpha`` for the chi2 and hotelling methods (an upper bound once weighted by
+    Q_FR <= 1), ``1 - quantile`` for the quantile method; NaN for expert and k-sigma
+    thresholds (no stated rate), for a rule without ``method``, or when the regimes'
+    rates differ."""
+    rates = set()
+    for rule in alarm_rules:
+        if rule is None:
+            continue
+        method = getattr(rule, "method", None)
+        if method in ("chi2", "hotelling"):
+            rates.add(float(rule.alpha))
+        elif method == "quantile":
+            rates.add(1.0 - float(rule.quantile))
+        else:
+            return float("nan")
+    return rates.pop() if len(rates) == 1 else float("nan")
+
+
+def window_rate_upper_bound(exceedances: float, n: float, level: float = FAR_BOUND_LEVEL) -> float:
+    """One-sided ``level`` Clopper-Pearson upper bound of a per-window exceedance
+    probability: the p with P(X <= k; n, p) = 1 - level, i.e. beta.ppf(level, k + 1, n - k)
+    (1 when k = n). ``n`` may be an effective number of windows and ``k`` the observed
+    fraction times it (the bound on the fraction of n_eff independent draws; specs/
+    evaluation.md). NaN without windows."""
+    from scipy import stats
+
+    n, k = float(n), float(exceedances)
+    if not n > 0:
+        return float("nan")
+    if k >= n:
+        return 1.0
+    return float(stats.beta.ppf(level, k + 1.0, n - k))
+
+
+def window_rate_metrics(traces: Sequence["FlightTrace"], nominal: float) -> dict[str, float]:
+    """Nominal against observed per-window rate of the alarm rule on the healthy scored
+    windows: exceedances (before confirmation) over windows, and the Clopper-Pearson 95 %
+    upper bound on ``window_alarm_n_eff`` windows, the sum over flights of the effective
+    sample size of their healthy scores (overlapping windows are not independent draws:
+    a bound on the raw count would be too narrow)."""
+    from loopwatch.statistics import effective_sample_size
+
+    k = n = n_eff = 0.0
+    for t in traces:
+        mask = t.healthy_mask()
+        if not mask.any():
+            continue
+        k += float(np.count_nonzero(t.exceedances[mask]))
+        n += float(mask.sum())
+        n_eff += effective_sample_size(t.score[mask])
+    observed = k / n if n else float("nan")
+    return {
+        "window_alarm_nominal": float(nominal), "window_alarms": int(k), "window_alarm_observed": observed,
+        "window_alarm_n_eff": n_eff,
+        "window_alarm_upper95": window_rate_upper_bound(observed * n_eff, n_eff) if n else float("nan"),
+    }
+
+
 def arl0_flights(healthy_flights: int, flights_with_false_alarm: int) -> float:
     """Average run length in flights between false alarms: inf when none, NaN without healthy flights."""
     if healthy_flights == 0:
@@ -411,13 +472,15 @@ def _fault_groups(traces: Sequence[FlightTrace]) -> list[tuple[str, float]]:
 
 
 def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: float = DEFAULT_TARGET_FAR,
-                confirmation: str = "none") -> list[dict[str, Any]]:
+                confirmation: str = "none", nominal_rate: float = float("nan")) -> list[dict[str, Any]]:
     """Metric rows of one job: a "none" row (healthy stretches) and one per (fault, severity).
 
     Alarm figures twice: of the confirmed alarms (``alarm``: false_alarms, detected,
     delay_s, ...) and of the alarm rule's exceedances (``exceedance_*``); identical when
     the config has no confirmation (``confirmation`` = "none", its label otherwise).
     Every false-alarm rate has its exposure (``exposure_h``) and its 95 % upper bound.
+    ``nominal_rate``: the alarm rule's nominal per-window rate (``nominal_window_rate``),
+    set against the observed one in the healthy row (``window_rate_metrics``).
     """
     nan = float("nan")
     healthy_scores = np.concatenate([t.score[t.healthy_mask()] for t in traces]) if traces else np.empty(0)
@@ -450,6 +513,7 @@ def job_metrics(traces: Sequence[FlightTrace], hop_s: float, target_far_per_h: f
         "fair_threshold": thr, "fair_false_alarms": fair_false, "fair_far_per_h": rate(fair_false),
         "fair_far_per_h_upper95": poisson_upper_bound(fair_false, exposure_h),
         **coverage_metrics(healthy_flights),
+        **window_rate_metrics(traces, nominal_rate),
     }]
     for fault, severity in _fault_groups(traces):
         group = [t for t in traces if t.faulty and t.fault == fault and t.severity == severity]

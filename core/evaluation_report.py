@@ -26,6 +26,7 @@ from loopwatch.evaluation_metrics import (
     expected_calibration_error,
     mann_whitney_auc,
     poisson_upper_bound,
+    window_rate_upper_bound,
     reliability_table,
     roc_curve,
 )
@@ -48,6 +49,22 @@ class PooledUpperBound:
         return f"{_fmt(k / h)}, <= {_fmt(poisson_upper_bound(k, h))} ({k} in {_fmt(h)} h)"
 
 
+class WindowRate:
+    """A summary cell: the alarm rule's nominal per-window false-alarm probability
+    against the observed fraction of healthy scored windows exceeding (seeds pooled),
+    with the Clopper-Pearson 95 % upper bound on the effective number of windows."""
+
+    def __call__(self, part: Any) -> str:
+        n, n_eff = float(part["windows"].sum()), float(part["window_alarm_n_eff"].sum())
+        if not n > 0:
+            return "n/a"
+        k = int(part["window_alarms"].sum())
+        nominal = part["window_alarm_nominal"].dropna()
+        nom = _fmt(float(nominal.iloc[0])) if len(nominal) else "n/a"
+        bound = window_rate_upper_bound(k / n * n_eff, n_eff)
+        return f"{nom} vs {_fmt(k / n)}, <= {_fmt(bound)} ({k} of {int(n)} windows, n_eff {_fmt(n_eff)})"
+
+
 SUMMARY_HEALTHY = (
     ("confirmation", "alarm confirmation (s of n scored windows)"),
     ("n_flights", "healthy flights"), ("exposure_h", "exposure (scored healthy h)"),
@@ -56,6 +73,7 @@ SUMMARY_HEALTHY = (
      "coverage, worst flight (scored % of flight / of plateau time)"),
     ("exceedance_far_per_h", "exceedances (before confirmation): false alarms / flight h"),
     (PooledUpperBound("exceedance_false_alarms"), "exceedances: seeds pooled, 95 % upper bound (events in exposure)"),
+    (WindowRate(), "alarm rule per window: nominal vs observed, seeds pooled, 95 % upper bound (effective n)"),
     ("transition_tests", "transition test: ramps tested"),
     ("transition_z_sd", "transition test: sd of the healthy ramps' z (its null law N(0, 1): 1)"),
     ("transition_z_max_abs", "transition test: largest |z| of the healthy ramps"),

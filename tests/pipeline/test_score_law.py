@@ -44,12 +44,16 @@ def _spy_calibration(monkeypatch, cfg, reg, recording):
     windows were scored against which reference."""
     fitted: dict[int, list[tuple[int, int]]] = {}
     scored: list[tuple[int, list[tuple[int, int]]]] = []
+    # Keep every model alive: a fold reference freed after its fold could hand its id()
+    # to the next fold's, and the spy would then mix their fitting data.
+    alive: list[object] = []
     real_fit = BatchArxEstimator.fit
     real_vectors = calibration_module._window_vectors
 
     def fit(self, blocks, orders):
         model = real_fit(self, blocks, orders)
         fitted[id(model)] = [(b.start, b.start + len(b)) for b in blocks]
+        alive.append(model)
         return model
 
     def vectors(segs, raw_blocks, normaliser, estimator, reference, indicators, config, settle_each):
@@ -77,6 +81,26 @@ def test_held_out_score_law_scores_every_window_against_a_reference_fitted_witho
     for rc in cal.regimes.values():
         assert rc.alarm_rule is not None and len(rc.calibration_z2) > 0
         assert any("held out" in n for n in rc.notes), rc.notes
+
+
+def test_cross_fitted_score_law_takes_its_spread_from_references_fitted_without_the_windows(demo, monkeypatch):
+    # "cross-fitted": each fold's windows are scored against a fold reference that did
+    # not see them (the spread) and against the full reference (only the fold's centre).
+    cfg, reg, recs = demo
+    cal, fitted, scored = _spy_calibration(monkeypatch, _with_score_windows(cfg, "cross-fitted"), reg,
+                                           recs["ground-E1"])
+    full = {id(rc.reference) for rc in cal.regimes.values()}
+    folds = [(ref, ranges) for ref, ranges in scored if ref not in full]
+    assert folds, "no window was scored against a fold reference"
+    for ref_id, ranges in folds:
+        assert ref_id in fitted
+        assert _overlap(ranges, fitted[ref_id]) == 0
+    centres = [ranges for ref, ranges in scored if ref in full]
+    # the full reference scores exactly the windows the fold references scored, fold by fold
+    assert sorted(map(sorted, centres)) == sorted(sorted(r) for _, r in folds)
+    for rc in cal.regimes.values():
+        assert rc.alarm_rule is not None and len(rc.calibration_z2) > 0
+        assert any("cross-fitted" in n for n in rc.notes), rc.notes
 
 
 def test_in_sample_score_law_scores_the_windows_that_fitted_the_reference(demo, monkeypatch):

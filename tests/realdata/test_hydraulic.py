@@ -8,7 +8,8 @@ down strokes the regimes and leaves the holds unscored; 200-sample windows, one 
 50, per-window centring. A stroke's score is the mean (or max) Z^2 of its scored
 windows. Measured (specs/examples.md): AUC 0.989 over strokes (per-stroke max: 0.983),
 3 to 5 windows scored per stroke, all inside the moving phase; 0 % of held-out healthy
-windows and 61 % of leak windows alarm; loading the 209 gzip files takes ~3 s.
+windows and 61 % of leak windows alarm (62 % with the bundled cross-fitted score law);
+loading the 209 gzip files takes ~3 s.
 Limitation of the data: fault and unit identity coincide, so this AUC separates
 "actuator 4" from "actuator 1" as much as "leak" from "healthy".
 """
@@ -129,4 +130,4 @@ def test_hydraulic_alarms_on_leak_windows_not_on_held_out_healthy_windows(shared
         return float(np.mean([bool(r["alarm"]) for s in hydraulic_run[key] for r in _scored(s)]))
 
     assert alarm_rate("held_out") <= 0.05  # measured 0 %; the alarm rule's quantile is 1 %
-    assert alarm_rate("leak") >= 0.4  # measured 61 %
+    assert alarm_rate("leak") >= 0.4  # measured 61 % (in-sample law), 62 % (cross-fitted)

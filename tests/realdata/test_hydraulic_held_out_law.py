@@ -42,7 +42,8 @@ def strokes():
     healthy = sorted((folder / "act1-baseline-butterfly").glob("*.txt.gz"), key=_stroke_number)
     leak = sorted((folder / "act4-seal-leak-butterfly").glob("*.txt.gz"), key=_stroke_number)
     assert len(healthy) == N_STROKES
-    return config, [load_recording(p, config.signals) for p in healthy], [load_recording(p, config.signals) for p in leak]
+    load = lambda paths: [load_recording(p, config.signals) for p in paths]  # noqa: E731
+    return config, load(healthy), load(leak)
 
 
 def _run(strokes, score_windows):

@@ -30,6 +30,8 @@ from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
 from loopwatch.statistics import effective_sample_size
 from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
+from loopwatch.validity import (ContextDomain, exogenous_signals, learn_context_domain, signal_source, window_means,
+                                within_window_spread)
 
 Progress = Callable[[str], None]
 
@@ -53,6 +55,9 @@ class RegimeCalibration:
     domain_high: np.ndarray  # 99.9 % quantile
     calibration_z2: np.ndarray = field(default_factory=lambda: np.empty(0))
     notes: tuple[str, ...] = ()
+    #: Where the reference is valid in the exogenous signals (loopwatch.validity); None:
+    #: no exogenous signal (``[monitor] exogenous = []``), or an artifact made before.
+    context_domain: ContextDomain | None = None
 
     @property
     def mse0(self) -> float:
@@ -83,6 +88,9 @@ class Calibration:
     plateaus: tuple[Plateau, ...] = ()
     #: The fitted transition test (config ``[pipeline] transition_test``), or None.
     transition_test: Any = None
+    #: Names of the recordings that are healthy flights calibrated on beside the ground
+    #: tests (``calibrate(..., flights=...)``; ``loopwatch calibrate --flights``).
+    flights: tuple[str, ...] = ()
 
     def plateau_lines(self) -> list[str]:
         """One line per plateau found: recording, span (s from the recording's first
@@ -104,6 +112,10 @@ class Calibration:
                 f"ranks: {rc.orders}  MSE0={rc.mse0:.4g}  scores: {scorer}"
             )
             lines.extend(f"      note: {n}" for n in rc.notes)
+            dom = rc.context_domain
+            if dom is not None:
+                lines.append(f"      calibrated context ({dom.windows} windows, margin from {dom.groups}): "
+                             + "; ".join(dom.lines()))
         for name, why in self.skipped_regimes.items():
             lines.append(f"  {name:<14} not calibrated: {why}")
         test = self.transition_test
@@ -126,10 +138,20 @@ def calibrate(
     recordings: Sequence[Recording],
     registry: Any,
     progress: Progress | None = None,
+    flights: Sequence[Recording] = (),
 ) -> Calibration:
-    """Calibrate ``config``'s pipeline on ground-test ``recordings``."""
+    """Calibrate ``config``'s pipeline on ground-test ``recordings`` and, optionally, an
+    engine's first healthy ``flights``.
+
+    The flights are calibration data like the ground tests: their plateaus give regimes
+    (levels the ground test does not hold), references, score laws and validity domains
+    (specs/method.md, "Validity domain"), so the context they were flown in (altitude,
+    temperature, the flight levels) is calibrated. They must be known healthy: what they
+    hold is learnt as normal. ``Calibration.flights`` names them."""
     if not recordings:
         raise DataError("calibration needs at least one recording")
+    flight_names = tuple(r.name for r in flights)
+    recordings = list(recordings) + list(flights)
     stages = build_stages(config, registry)
     dt = recordings[0].dt
     for r in recordings:
@@ -197,6 +219,7 @@ def calibrate(
         dt=float(dt),
         created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         plateaus=tuple(found),
+        flights=flight_names,
     )
 
 
@@ -265,6 +288,7 @@ def _calibrate_regime(
 
     raw = np.concatenate([np.column_stack([b.y, b.x]) for b in seg_blocks])
     low, high = np.quantile(raw, [0.001, 0.999], axis=0)
+    context_domain = regime_context_domain(seg_blocks, config)
 
     notes: list[str] = []
     scorer = alarm = None
@@ -308,7 +332,40 @@ def _calibrate_regime(
         domain_high=high,
         calibration_z2=z2,
         notes=tuple(notes),
+        context_domain=context_domain,
     )
+
+
+def exogenous_columns(block: SignalBlock, config: PipelineConfig, names: Sequence[str]) -> np.ndarray:
+    """(n, s) raw values of the exogenous signals ``names`` in one block."""
+    cols = []
+    for name in names:
+        where, i = signal_source(config, name)
+        cols.append(block.regime_signal if where == "regime" else
+                    block.context[:, i] if where == "context" else block.x[:, i])
+    return np.column_stack(cols) if cols else np.empty((len(block), 0))
+
+
+def regime_context_domain(seg_blocks: Sequence[SignalBlock], config: PipelineConfig) -> ContextDomain | None:
+    """The regime's validity domain (loopwatch.validity, specs/method.md "Validity
+    domain") on the monitoring windows of its calibration segments: the windows the
+    score law is learnt on (``sliding_windows`` after ``settle`` from each segment's
+    start), their exogenous means on the recording's absolute sample grid, one group
+    per segment."""
+    names = exogenous_signals(config)
+    if not names:
+        return None
+    settle = int(round(config.settle / seg_blocks[0].dt)) if seg_blocks else 0
+    groups, series, starts_all = [], [], []
+    for b in seg_blocks:
+        starts = np.array([a for a, _ in sliding_windows(len(b), config.window, config.hop,
+                                                         first_end=config.window + settle)], dtype=np.intp)
+        cols = exogenous_columns(b, config, names)
+        groups.append(window_means(cols, starts, config.window, b.start))
+        series.append(cols)
+        starts_all.append(starts)
+    within = within_window_spread(series, starts_all, config.window)
+    return learn_context_domain(names, groups, within if within.size else None)
 
 
 def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], normaliser: Any, estimator: Any,
@@ -467,6 +524,8 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
             "domain_high": encode(rc.domain_high, store, f"{p}.domain_high"),
             "calibration_z2": encode(rc.calibration_z2, store, f"{p}.calibration_z2"),
             "notes": list(rc.notes),
+            "context_domain": (None if rc.context_domain is None
+                               else encode(rc.context_domain.to_dict(), store, f"{p}.context_domain")),
         }
     document = {
         "config": encode(dict(calibration.config.raw), store, "config"),
@@ -484,8 +543,18 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
         "plateaus": encode(list(calibration.plateaus), store, "plateaus"),
         "transition_test": (None if calibration.transition_test is None
                             else _stage_doc(calibration.transition_test, store, "transition_test")),
+        "flights": list(calibration.flights),
     }
     write_artifact(path, document, store.arrays)
+
+
+def _restore_domain(doc: Any, store: ArrayStore, where: str) -> ContextDomain | None:
+    if doc is None:
+        return None
+    try:
+        return ContextDomain.from_dict(decode(doc, store))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ArtifactError(f"{where}.context_domain: malformed ({exc})") from None
 
 
 def load_calibration(path: str | Path, registry: Any) -> Calibration:
@@ -514,6 +583,8 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
                 domain_high=decode(r["domain_high"], store),
                 calibration_z2=decode(r["calibration_z2"], store),
                 notes=tuple(r["notes"]),
+                # absent from artifacts made before validity domains: no context check
+                context_domain=_restore_domain(r.get("context_domain"), store, f"{where}: regimes.{name}"),
             )
         return Calibration(
             config=config,
@@ -530,6 +601,7 @@ def load_calibration(path: str | Path, registry: Any) -> Calibration:
             package_version=str(manifest.get("package_version")),
             created=str(doc.get("created", "")),
             plateaus=tuple(decode(doc.get("plateaus", []), store)),
+            flights=tuple(str(f) for f in doc.get("flights", [])),  # absent before calibration flights
         )
     except (KeyError, TypeError) as exc:
         raise ArtifactError(f"{where}: calibration content is incomplete or malformed ({exc!r})") from None

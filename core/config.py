@@ -13,6 +13,7 @@
     hop = 20                        # Delta t, in samples
     settle = 30.0                   # s a regime must have held before its windows count
     domain_margin = 50.0            # skip a window as a unit error beyond this many spans
+    exogenous = ["N2", "ALT", "T_AMB"]   # validity domain signals (default: regime + context)
     confirm = { windows = 3, of = 5 }   # alarm on 3 exceedances in 5 scored windows (default: none)
 
     [calibration]
@@ -62,7 +63,7 @@ PIPELINE_STAGES: tuple[str, ...] = (
 
 _SECTIONS = ("signals", "monitor", "calibration", "pipeline")
 _SIGNAL_KEYS = ("time", "sample_rate", "output", "inputs", "regime", "context", "time_tolerance")
-_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "confirm")
+_MONITOR_KEYS = ("window", "hop", "settle", "domain_margin", "exogenous", "confirm")
 _CONFIRM_KEYS = ("windows", "of")
 _CALIBRATION_KEYS = ("score_windows", "online_windows")
 
@@ -138,6 +139,9 @@ class PipelineConfig:
     confirm: AlarmConfirmation | None = None
     score_windows: str = "ground"
     online_windows: int = 100
+    #: ``[monitor] exogenous``: the signals of each regime's validity domain
+    #: (loopwatch.validity); None: the regime signal and the context signals.
+    exogenous: tuple[str, ...] | None = None
     #: The optional ramp test between regimes ({ use = ..., ... }; None: no transition test).
     transition_test: Mapping[str, Any] | None = None
     raw: Mapping[str, Any] = field(default_factory=dict)
@@ -259,6 +263,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
                    f"inf never skips), got {domain_margin!r}")
 
     confirm = _confirmation(mon, window, hop, fail)
+    exogenous = _exogenous(mon, signals, fail)
 
     cal = raw.get("calibration", {})
     _refuse_unknown(cal, _CALIBRATION_KEYS, "calibration", fail)
@@ -311,6 +316,7 @@ def parse_config(raw: Mapping[str, Any], source: str = "<config>", registry: Any
         indicators=tuple(indicators),
         score_windows=score_windows,
         online_windows=online_windows,
+        exogenous=exogenous,
         raw=raw,
         source=source,
     )
@@ -447,6 +453,25 @@ def _string(table: Mapping[str, Any], key: str, where: str, fail: Any, required:
     if not isinstance(value, str) or not value:
         raise fail(f"{where}.{key}", f"expected a column name (string), got {value!r}")
     return value
+
+
+def _exogenous(mon: Mapping[str, Any], signals: SignalsConfig, fail: Any) -> tuple[str, ...] | None:
+    """``monitor.exogenous``: signals the actuator does not drive, each the regime signal,
+    a context signal or an input (a load); never the output, which the loop drives."""
+    names = _string_list(mon, "exogenous", "monitor", fail)
+    if names is None:
+        return None
+    known = ([signals.regime] if signals.regime else []) + list(signals.context) + list(signals.inputs)
+    for name in names:
+        if name == signals.output:
+            raise fail("monitor.exogenous", f"{name!r} is the output, which the loop drives (endogenous): "
+                                            "list the regime signal, context signals or loads")
+        if name not in known:
+            raise fail("monitor.exogenous", f"{name!r} is not a signal of [signals] (regime, context or inputs: "
+                                            f"{', '.join(dict.fromkeys(known))})")
+    if len(set(names)) != len(names):
+        raise fail("monitor.exogenous", f"{sorted({n for n in names if names.count(n) > 1})[0]!r} given twice")
+    return tuple(names)
 
 
 def _string_list(table: Mapping[str, Any], key: str, where: str, fail: Any, required: bool = False) -> list[str] | None:

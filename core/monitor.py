@@ -3,7 +3,9 @@
 For each window [t-N+1, t]:
   1. gap check (non-finite sample or time jump inside the window -> skipped);
   2. ``regime_detector.classify``: stable and classified, else skipped ("transient");
-  3. calibration-domain check on the raw signals (a unit error is not scored);
+  3. calibration-domain check on the raw signals (a unit error is not scored), then the
+     validity domain of the regime in its exogenous signals (loopwatch.validity): a
+     window outside the context its reference was learnt in is not scored;
   4. normalise with the regime's normaliser; local model from the regime's tracker;
   5. indicators vs the regime's reference; ``scorer.score`` -> z_j, z~_j, Z^2;
   6. ``alarm_rule.decide(scores, Q_FR)``: Q_FR x Z^2 against the threshold, the
@@ -34,6 +36,7 @@ from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
 from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
+from loopwatch.validity import signal_source, window_means
 from loopwatch.window_sums import sliding_block_sums
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
@@ -365,22 +368,44 @@ class Monitor:
         starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
         raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
         outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
+        context = self._outside_context(rc, a0, b0, starts)
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
         for p, (w, start, stop, match) in enumerate(run):
+            reason = ""
             if outside[p]:
+                reason = f"out of calibration domain: {', '.join(names_all[i] for i in outside[p])}"
+            elif context is not None and context[1][p].any():
+                reason = rc.context_domain.reason(context[0][p], context[1][p])
+            if reason:
                 if sub:
                     done.extend(self._evaluate(run, sub, rc, rt))
                     sub = []
-                done.append((w, self._skip(start, stop, "out of calibration domain: "
-                                           f"{', '.join(names_all[i] for i in outside[p])}",
-                                           regime=regime, quality=match.quality)))
+                done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality)))
             else:
                 sub.append(p)
         if sub:
             done.extend(self._evaluate(run, sub, rc, rt))
         return done
+
+    def _outside_context(self, rc: Any, a0: int, b0: int, starts: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(window means (W, s), outside flags (W, s)) of the run's windows in the
+        regime's exogenous signals (loopwatch.validity), None without a context domain.
+        The means are window sums on the recording's absolute sample grid, so a window's
+        verdict does not depend on the batch or chunk it comes in."""
+        dom = rc.context_domain
+        if dom is None:
+            return None
+        cfg = self.calibration.config
+        cols = []
+        for name in dom.signals:
+            where, i = signal_source(cfg, name)
+            cols.append(self._reg[a0:b0] if where == "regime" else
+                        self._ctx[a0:b0, i] if where == "context" else self._x[a0:b0, i])
+        means = window_means(np.column_stack(cols), starts, self.window, a0 + self._offset)
+        return means, dom.outside(means)
 
     def _span_block(self, a: int, b: int) -> SignalBlock:
         names = self.calibration.config.signals

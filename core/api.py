@@ -206,8 +206,13 @@ class Pipeline:
         return f"Pipeline({self.config.source!r})"
 
     def calibrate(self, recordings: Any, score_flights: Any = None, names: str | Sequence[str] | None = None,
-                  progress: Callable[[str], None] | None = None) -> "FittedPipeline":
+                  progress: Callable[[str], None] | None = None, flights: Any = None) -> "FittedPipeline":
         """Calibrate on ground-test ``recordings`` (``loopwatch.calibration.calibrate``).
+
+        ``flights``: an engine's first healthy flights, calibrated on beside the ground
+        tests (the CLI's ``calibrate --flights``): their plateaus give regimes,
+        references, score laws and the calibrated context (specs/method.md, "Validity
+        domain").
 
         ``score_flights``: an engine's first healthy flights, on which each regime's score
         law is learnt again (``refine_score_law``, the CLI's ``--score-flights``).
@@ -215,16 +220,19 @@ class Pipeline:
         from loopwatch.calibration import calibrate, refine_score_law
 
         recs = as_recordings(recordings, self.config.signals, names, "recordings")
+        extra = [] if flights is None else as_recordings(flights, self.config.signals, argument="flights")
         flights = [] if score_flights is None else as_recordings(score_flights, self.config.signals,
                                                                   argument="score_flights")
-        both = [r.name for r in recs] + [r.name for r in flights]
-        twice = sorted({n for n in both if both.count(n) > 1})
-        if twice:
-            raise DataError(f"score_flights: {twice[0]!r} is also one of the calibration recordings")
-        cal = calibrate(self.config, recs, self._registry, progress=progress)
+        seen: set[str] = set()
+        for argument, group in (("recordings", recs), ("flights", extra), ("score_flights", flights)):
+            for r in group:
+                if r.name in seen:
+                    raise DataError(f"{argument}: {r.name!r} is also one of the calibration recordings")
+                seen.add(r.name)
+        cal = calibrate(self.config, recs, self._registry, progress=progress, flights=extra)
         refinement: list[Any] = []
         if flights:
-            cal, refinement = refine_score_law(cal, flights, ground=recs, progress=progress)
+            cal, refinement = refine_score_law(cal, flights, ground=recs + extra, progress=progress)
         return FittedPipeline(cal, refinement, self._registry)
 
 

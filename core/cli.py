@@ -149,7 +149,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    run_calibration(args.config, args.files, args.out, args.plot, score_flights=args.score_flights)
+    run_calibration(args.config, args.files, args.out, args.plot, score_flights=args.score_flights,
+                    flights=args.flights)
     return 0
 
 
@@ -315,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", required=True, metavar="CONFIG.toml")
     s.add_argument("--out", required=True, metavar="CAL", help="calibration artifact to write (.lwcal)")
     s.add_argument("--plot", metavar="DIR", help="write the rank-selection trace per regime (Figure 7)")
+    s.add_argument("--flights", nargs="+", default=[], metavar="FLIGHT",
+                   help="an engine's first healthy flights, calibrated on beside the ground tests: their plateaus "
+                        "give regimes, references, score laws and the calibrated context (specs/method.md, "
+                        "'Validity domain'); without them, flight windows outside the ground test's context are "
+                        "not scored")
     s.add_argument("--score-flights", nargs="+", default=[], metavar="FLIGHT",
                    help="healthy flights of the engine: each regime's score law is learnt again on their windows "
                         "pooled with the ground windows, references unchanged, where a drift test finds no change "

@@ -410,10 +410,11 @@ def engine_calibrations(config: Any, ground: Sequence[tuple[Any, Mapping[str, An
     for r, t in ground:
         by_engine.setdefault(_engine(t), []).append(r)
     if len(by_engine) > 1 and all(_engine(t) in by_engine for _, t in flights):
+        extra_of: dict[str, list[Any]] = {}
         for r, t in extra:
-            by_engine.setdefault(_engine(t), []).append(r)
-        return {e: calibrate(config, recs, registry) for e, recs in by_engine.items()}
-    return {"": calibrate(config, [r for r, _ in ground] + [r for r, _ in extra], registry)}
+            extra_of.setdefault(_engine(t), []).append(r)
+        return {e: calibrate(config, recs, registry, flights=extra_of.get(e, ())) for e, recs in by_engine.items()}
+    return {"": calibrate(config, [r for r, _ in ground], registry, flights=[r for r, _ in extra])}
 
 
 def calibration_flights(flights: Sequence[tuple[Any, Mapping[str, Any]]], n: int

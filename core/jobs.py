@@ -55,37 +55,41 @@ def _writing(label: str, path: str | Path) -> Iterator[None]:
 
 
 def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
-                    quiet: bool = False, score_flights: Sequence[str] = ()) -> Any:
+                    quiet: bool = False, score_flights: Sequence[str] = (), flights: Sequence[str] = ()) -> Any:
     from loopwatch.calibration import calibrate, refine_score_law, save_calibration
     from loopwatch.config import load_config
 
     score_flights = list(score_flights or ())
-    inputs = [("--config", config_path), *(("FILE", f) for f in files),
+    cal_flights = list(flights or ())
+    inputs = [("--config", config_path), *(("FILE", f) for f in files), *(("--flights", f) for f in cal_flights),
               *(("--score-flights", f) for f in score_flights)]
     check_outputs(inputs, [("--out", out)])
     if plot_dir:
         check_output_dir("--plot", plot_dir, [("--out", out)])
-    every = [*files, *score_flights]
+    every = [*files, *cal_flights, *score_flights]
     distinct_recordings(every, [recording_name(f) for f in every])
     reg = _registry()
     cfg = load_config(config_path)
     recs = load_recordings(files, cfg.signals)
+    extra = load_recordings(cal_flights, cfg.signals) if cal_flights else []
     flights = load_recordings(score_flights, cfg.signals) if score_flights else []
-    for r in recs + flights:
+    for r in recs + extra + flights:
         for g in r.gaps:
             if not quiet:
                 print(f"  {r.name}: samples {g.start}-{g.stop} not used: {g.reason}")
     say = None if quiet else (lambda m: _err(f"  {m}"))
     t0 = time.perf_counter()
-    cal = calibrate(cfg, recs, reg, progress=say)
+    cal = calibrate(cfg, recs, reg, progress=say, flights=extra)
     refinement = []
     if flights:
-        cal, refinement = refine_score_law(cal, flights, ground=recs, progress=say)
+        cal, refinement = refine_score_law(cal, flights, ground=recs + extra, progress=say)
     plots = {name: Path(plot_dir) / f"rank-selection-{name}.png" for name in cal.regimes} if plot_dir else {}
     check_outputs(inputs, [("--out", out), *(("--plot", p) for p in plots.values())])
     save_calibration(cal, out)
     if not quiet:
-        print(f"calibrated {len(cal.regimes)} regime(s) on {len(recs)} recording(s) in {time.perf_counter() - t0:.1f}s -> {out}")
+        also = f" and {len(extra)} healthy flight(s)" if extra else ""
+        print(f"calibrated {len(cal.regimes)} regime(s) on {len(recs)} recording(s){also} in "
+              f"{time.perf_counter() - t0:.1f}s -> {out}")
         print(f"plateaus found ({len(cal.plateaus)}), each with the regime it fed or why it was dropped:")
         for line in cal.plateau_lines():
             print(line)

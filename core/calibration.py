@@ -365,7 +365,11 @@ def regime_context_domain(seg_blocks: Sequence[SignalBlock], config: PipelineCon
         series.append(cols)
         starts_all.append(starts)
     within = within_window_spread(series, starts_all, config.window)
-    return learn_context_domain(names, groups, within if within.size else None)
+    if not within.size:  # no segment holds a window: the range of its samples (no margin)
+        dom = learn_context_domain(names, [np.vstack(series)])
+        return None if dom is None else replace(dom, margin=np.zeros(len(names)),
+                                                groups="no window: the range of the segments' samples")
+    return learn_context_domain(names, groups, within)
 
 
 def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], normaliser: Any, estimator: Any,

@@ -114,8 +114,7 @@ class Calibration:
             lines.extend(f"      note: {n}" for n in rc.notes)
             dom = rc.context_domain
             if dom is not None:
-                lines.append(f"      calibrated context ({dom.windows} windows, margin from {dom.groups}): "
-                             + "; ".join(dom.lines()))
+                lines.append(f"      calibrated context: {dom.summary()}")
         for name, why in self.skipped_regimes.items():
             lines.append(f"  {name:<14} not calibrated: {why}")
         test = self.transition_test

@@ -158,6 +158,14 @@ class ContextDomain:
             parts.append(f"{self.signals[i]} = {v:{f}} (calibrated {lo:{f}}..{hi:{f}})")
         return f"{OUTSIDE_CONTEXT}: " + ", ".join(parts)
 
+    def summary(self) -> str:
+        """One line: each signal's interval, then how the margin was learnt."""
+        parts = []
+        for n, lo, hi in zip(self.signals, self.lower, self.upper):
+            f = _number_format(float(lo), float(lo), float(hi))
+            parts.append(f"{n} {lo:{f}}..{hi:{f}}")
+        return ", ".join(parts) + f" (margin from {self.groups})"
+
     def lines(self) -> list[str]:
         """One line per signal, for the calibration summary."""
         out = []

@@ -32,6 +32,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from loopwatch.errors import DataError
+from loopwatch.validity import OUTSIDE_CONTEXT
 
 SCORED = "scored"
 SKIPPED = "skipped"
@@ -178,8 +179,12 @@ class Coverage:
         skips = [u for u in unscored if u[1] == SKIPPED]
         n, c, d = max(skips or unscored, key=lambda u: u[0])
         what = "largest skip reason" if c == SKIPPED else "largest unscored part"
+        hint = ""
+        if c == SKIPPED and d == OUTSIDE_CONTEXT:
+            hint = ("; the calibration did not see this context: add healthy flights of the engine to it "
+                    "(loopwatch calibrate GROUND --flights FLIGHT...)")
         return (f"WARNING: {self.recording}: only {_percent(self.scored_fraction)} of its "
-                f"{self.duration_s:,.0f} s scored; {what}: {d} ({_percent(n / self.periods)})")
+                f"{self.duration_s:,.0f} s scored; {what}: {d} ({_percent(n / self.periods)}){hint}")
 
 
 def _periods_of(ledger: Mapping[tuple[str, str], int], category: str) -> int:

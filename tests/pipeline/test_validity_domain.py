@@ -145,3 +145,15 @@ def test_cli_calibrate_with_flights_calibrates_on_them(bench, tmp_path, capsys):
     cal = load_calibration(out, bench.reg)
     assert cal.flights == ("flight-01",) and "cruise" in cal.regimes
     assert cal.regimes["cruise"].context_domain.upper[1] > 5000.0  # ALT: the flight's cruise at 10 km
+
+
+def test_the_coverage_warning_says_to_calibrate_with_flights_when_the_context_is_what_is_missing():
+    from loopwatch.coverage import Coverage
+
+    cov = Coverage("f", 1.0, {("scored", "cruise"): 10, ("skipped", OUTSIDE_CONTEXT): 80, ("skipped", "transient"): 10})
+    warning = cov.warning()
+    assert warning.startswith("WARNING: f: only 10 % of its 100 s scored; largest skip reason: "
+                              f"{OUTSIDE_CONTEXT} (80 %)")
+    assert "--flights" in warning
+    other = Coverage("f", 1.0, {("scored", "cruise"): 10, ("skipped", "transient"): 90})
+    assert "--flights" not in other.warning()

@@ -393,16 +393,22 @@ def trace_from_records(records: Sequence[Mapping[str, Any]], truth: Mapping[str,
 def coverage_metrics(traces: Sequence[FlightTrace]) -> dict[str, float]:
     """Scored fraction of the flights' time and of their plateau time: mean and minimum
     over the flights whose coverage is known (NaN when none; a flight without plateau
-    time does not count in the plateau figures)."""
+    time does not count in the plateau figures); the mean fraction of their time
+    skipped outside the calibrated context."""
     nan = float("nan")
+    from loopwatch.validity import OUTSIDE_CONTEXT
+
     covs = [t.coverage for t in traces if t.coverage is not None]
     whole = [c.scored_fraction for c in covs]
+    outside = [c.skipped_by_reason.get(OUTSIDE_CONTEXT, 0.0) / c.duration_s for c in covs if c.duration_s > 0]
     plateau = [p for p in (c.scored_fraction_of_plateaus for c in covs) if np.isfinite(p)]
     return {
         "scored_fraction": float(np.mean(whole)) if whole else nan,
         "scored_fraction_min": float(np.min(whole)) if whole else nan,
         "plateau_scored_fraction": float(np.mean(plateau)) if plateau else nan,
         "plateau_scored_fraction_min": float(np.min(plateau)) if plateau else nan,
+        # skipped outside the regimes' validity domains (specs/method.md, "Validity domain")
+        "outside_context_fraction": float(np.mean(outside)) if outside else nan,
     }
 
 

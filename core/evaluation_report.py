@@ -54,6 +54,7 @@ SUMMARY_HEALTHY = (
     (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
     (("scored_fraction_min", "plateau_scored_fraction_min"),
      "coverage, worst flight (scored % of flight / of plateau time)"),
+    (("outside_context_fraction",), "outside the calibrated context (% of flight, not scored)"),
     ("exceedance_far_per_h", "exceedances (before confirmation): false alarms / flight h"),
     (PooledUpperBound("exceedance_false_alarms"), "exceedances: seeds pooled, 95 % upper bound (events in exposure)"),
     ("transition_tests", "transition test: ramps tested"),

@@ -246,3 +246,16 @@ def test_coverage_metrics_are_nan_without_coverage():
     none = job_metrics([trace("h", t, np.ones(t.size), np.zeros(t.size, bool))], hop_s=1.0)[0]
     assert all(math.isnan(none[c]) for c in ("scored_fraction", "scored_fraction_min", "plateau_scored_fraction",
                                              "plateau_scored_fraction_min"))
+
+
+def test_job_metrics_give_the_mean_share_of_flight_time_outside_the_calibrated_context():
+    from loopwatch.coverage import Coverage
+    from loopwatch.validity import OUTSIDE_CONTEXT
+
+    t = np.arange(10.0, 30.0)
+    flights = [trace("h1", t, np.ones(t.size), np.zeros(t.size, bool)),
+               trace("h2", t, np.ones(t.size), np.zeros(t.size, bool))]
+    flights[0].coverage = Coverage("h1", 1.0, {("scored", "cruise"): 30, ("skipped", OUTSIDE_CONTEXT): 70})
+    flights[1].coverage = Coverage("h2", 1.0, {("scored", "cruise"): 90, ("skipped", "transient"): 10})
+    none = job_metrics(flights, hop_s=1.0)[0]
+    assert none["outside_context_fraction"] == pytest.approx(0.35, abs=1e-15)  # mean of 0.7 and 0

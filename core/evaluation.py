@@ -125,6 +125,7 @@ METRIC_COLUMNS = KEY_COLUMNS + (
     "fair_threshold", "fair_false_alarms", "fair_far_per_h", "fair_far_per_h_upper95", "fair_detection_rate", "fair_delay_s", "fair_delay_windows",
     # coverage of the row's flights (loopwatch.coverage): mean and minimum over flights
     "scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min",
+    "outside_context_fraction",  # skipped outside the calibrated context (specs/method.md, "Validity domain")
     # compute cost (measurements: not reproducible bit for bit)
     "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
     "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h", "signatures_cpu_s",

@@ -157,3 +157,17 @@ def test_the_coverage_warning_says_to_calibrate_with_flights_when_the_context_is
     assert "--flights" in warning
     other = Coverage("f", 1.0, {("scored", "cruise"): 10, ("skipped", "transient"): 90})
     assert "--flights" not in other.warning()
+
+
+def test_the_api_calibrates_with_flights_as_the_function_does(bench):
+    import loopwatch as lw
+
+    fitted = lw.Pipeline.from_toml(CONFIGS / "paper.toml").calibrate([bench.ground], flights=[bench.first])
+    cal = fitted.calibration
+    assert cal.flights == ("flight-01",) and cal.recordings == ("ground", "flight-01")
+    assert sorted(cal.regimes) == sorted(bench.with_flight.regimes)
+    for name, rc in cal.regimes.items():
+        want = bench.with_flight.regimes[name].context_domain
+        assert np.array_equal(rc.context_domain.lower, want.lower) and np.array_equal(rc.context_domain.upper, want.upper)
+    with pytest.raises(lw.DataError, match=r"^flights: 'ground' is also one of the calibration recordings"):
+        lw.Pipeline.from_toml(CONFIGS / "paper.toml").calibrate([bench.ground], flights=[bench.ground])

@@ -131,6 +131,7 @@ METRIC_COLUMNS = KEY_COLUMNS + (
     "scored_fraction", "scored_fraction_min", "plateau_scored_fraction", "plateau_scored_fraction_min",
     # the alarm rule's nominal per-window rate against the healthy windows' observed one
     "window_alarm_nominal", "window_alarms", "window_alarm_observed", "window_alarm_n_eff", "window_alarm_upper95",
+    "outside_context_fraction",  # skipped outside the calibrated context (specs/method.md, "Validity domain")
     # compute cost (measurements: not reproducible bit for bit)
     "hop_s", "calibration_h", "calibration_cpu_s", "calibration_cpu_s_per_h",
     "monitoring_h", "monitoring_cpu_s", "monitoring_cpu_s_per_h", "signatures_cpu_s",

@@ -37,8 +37,11 @@ def test_ledoit_wolf_intensity_in_unit_interval_and_shrunk_covariance_positive_d
     cov, s = ledoit_wolf(X)
     assert 0.0 <= s <= 1.0
     np.testing.assert_allclose(cov, cov.T, rtol=0, atol=0)
-    if s > 0:  # (1 - s) S + s mu I, S PSD and mu > 0: positive definite
-        assert np.linalg.eigvalsh(cov).min() > 0
+    # (1 - s) S + s mu I with S PSD: every eigenvalue is at least s mu (positive definite
+    # when s > 0), up to the rounding of S's eigenvalues (~1e-16 of the largest; n = 2 gives
+    # b^2 = 0 in exact arithmetic, s ~ 1e-16 in floating point)
+    mu = np.trace(cov) / p
+    assert np.linalg.eigvalsh(cov).min() >= s * mu - 1e-12 * np.abs(cov).max()
     # agrees with the term-by-term formula; the tolerance is rounding of sums of n p^2 terms
     ref_cov, ref_s = _ledoit_wolf_by_hand(X)
     assert s == pytest.approx(ref_s, rel=1e-9, abs=1e-12)

@@ -108,6 +108,8 @@ BAD = [
      lambda c: lw.Pipeline.from_toml(PAPER).calibrate({"g": _complex(c.flight, "DMD")})),
     ("Pipeline.calibrate", "score_flights", "5",
      lambda c: lw.Pipeline.from_toml(PAPER).calibrate({"g": c.flight}, score_flights=5)),
+    ("Pipeline.calibrate", "flights", "5",
+     lambda c: lw.Pipeline.from_toml(PAPER).calibrate({"g": c.flight}, flights=5)),
     ("Pipeline.calibrate", "names", "5", lambda c: lw.Pipeline.from_toml(PAPER).calibrate([c.flight], names=5)),
     ("Pipeline.calibrate", "progress", "5",
      lambda c: lw.Pipeline.from_toml(PAPER).calibrate({"g": c.flight}, progress=5)),

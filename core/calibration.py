@@ -473,14 +473,7 @@ def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock]
             notes.append("held-out score law not possible (a fold holds no window): learnt in sample")
             return None
         try:
-            normaliser = clone(stages.normaliser).fit(fit_on)
-            nb = [normaliser.transform(b) for b in fit_on]
-            estimator = clone(stages.estimator)
-            reference = estimator.fit(nb, orders)
-            learn = getattr(estimator, "learn_tracking", None)
-            if learn is not None:
-                learn(nb, reference)
-            indicators = [clone(ind).fit(reference, nb) for ind in stages.indicators]
+            normaliser, estimator, reference, indicators = _fold_reference(fit_on, stages, orders)
         except (EstimationError, DataError) as exc:
             notes.append(f"held-out score law not possible (fold {k + 1}: {exc}): learnt in sample")
             return None

@@ -223,17 +223,41 @@ def calibrate(
 
 
 def _usable(calibration: Calibration) -> Calibration:
-    """The calibration if its loader would accept it (loopwatch.validation), else
-    EstimationError naming the learnt value: a parameter whose product only fit computes
-    (an alpha giving threshold_ = inf, a k-sigma threshold of 1e300) made a calibration
-    that every ``monitor`` refused; now ``calibrate`` refuses it and writes nothing."""
+    """The calibration if its loader would accept it (loopwatch.validation). A regime whose
+    own learnt values the loader would refuse (a Hotelling threshold beyond its span, from
+    a plateau with too few effective windows for alpha) is not calibrated: it moves to
+    ``skipped_regimes`` with the reason, and monitoring skips its windows saying so, as for
+    a regime the calibration data had no stable segment for. Anything else the loader
+    refuses (a shared stage, every regime) is an EstimationError naming the learnt value:
+    a parameter whose product only fit computes (an alpha giving threshold_ = inf) made a
+    calibration that every ``monitor`` refused; now ``calibrate`` refuses it and writes
+    nothing."""
     from loopwatch.validation import validate_calibration
 
+    where = f"{calibration.config.source}: calibrate"
+
+    def refused(exc: ArtifactError) -> EstimationError:
+        return EstimationError(f"{str(exc).removesuffix('; recalibrate')}; every monitor would refuse this "
+                               "calibration: check that stage's parameters in the config")
+
     try:
-        return validate_calibration(calibration, f"{calibration.config.source}: calibrate")
+        return validate_calibration(calibration, where)
     except ArtifactError as exc:
-        raise EstimationError(f"{str(exc).removesuffix('; recalibrate')}; every monitor would refuse this "
-                              "calibration: check that stage's parameters in the config") from None
+        first = exc
+    kept, skipped = {}, dict(calibration.skipped_regimes)
+    for name, rc in calibration.regimes.items():
+        try:
+            validate_calibration(replace(calibration, regimes={name: rc}), where)
+            kept[name] = rc
+        except ArtifactError as exc:
+            skipped[name] = str(exc).removeprefix(f"{where}: ").removesuffix("; recalibrate")
+    if not kept or len(kept) == len(calibration.regimes):
+        raise refused(first) from None
+    reduced = replace(calibration, regimes=kept, skipped_regimes=skipped)
+    try:
+        return validate_calibration(reduced, where)
+    except ArtifactError as exc:
+        raise refused(exc) from None
 
 
 def transition_series(recording: Recording, command: str, signals: Any) -> tuple[np.ndarray, ...]:

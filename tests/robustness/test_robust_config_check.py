@@ -139,3 +139,28 @@ def test_a_calibration_every_monitor_would_refuse_is_refused_by_calibrate_naming
                           f"{path}: calibrate: regimes.", ".alarm_rule.threshold_: 1000000000000.0 is outside (0, ",
                           "every monitor would refuse this calibration")
     assert not out.exists()
+
+
+def test_a_regime_whose_learnt_threshold_the_loader_refuses_is_not_calibrated_the_others_are(paper_calibration):
+    """A Hotelling threshold beyond the loader's span in one regime (a short plateau: too few
+    effective windows for alpha) makes that regime 'not calibrated', with the reason, in
+    skipped_regimes; the others are kept and monitoring skips its windows saying so. When
+    every regime is refused, calibrate still refuses the calibration."""
+    import copy
+
+    from loopwatch.calibration import _usable, load_calibration
+    from loopwatch.errors import EstimationError
+    from loopwatch.registry import get_registry
+
+    cal = load_calibration(paper_calibration, get_registry(autoload=False))
+    bad = copy.deepcopy(cal)
+    name = sorted(bad.regimes)[0]
+    bad.regimes[name].alarm_rule.threshold_ = 1e12
+    kept = _usable(bad)
+    assert name not in kept.regimes and set(kept.regimes) == set(cal.regimes) - {name}
+    assert f"regimes.{name}.alarm_rule.threshold_: 1000000000000.0 is outside (0, " in kept.skipped_regimes[name]
+    assert "not calibrated" not in kept.skipped_regimes[name]  # the monitor adds that: "regime X not calibrated (...)"
+    for rc in bad.regimes.values():
+        rc.alarm_rule.threshold_ = 1e12
+    with pytest.raises(EstimationError, match="every monitor would refuse this calibration"):
+        _usable(bad)

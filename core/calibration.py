@@ -489,20 +489,11 @@ def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock]
     """
     vectors: list[np.ndarray] = []
     qualities: list[float] = []
-    folds = _held_out_folds(segs, seg_blocks)
-    for k, (fit_blocks, score_pairs) in enumerate(folds):
-        fit_on = [b for b in fit_blocks if len(b) >= 2]
-        score_on = [(s, b) for s, b in score_pairs if len(b) >= config.window]
-        if not fit_on or not score_on:
-            notes.append("held-out score law not possible (a fold holds no window): learnt in sample")
-            return None
-        try:
-            normaliser, estimator, reference, indicators = _fold_reference(fit_on, stages, orders)
-        except (EstimationError, DataError) as exc:
-            notes.append(f"held-out score law not possible (fold {k + 1}: {exc}): learnt in sample")
-            return None
-        v, q = _window_vectors([s for s, _ in score_on], [b for _, b in score_on], normaliser, estimator,
-                               reference, indicators, config, settle_each=False)
+    folds = _fold_fits(segs, seg_blocks, stages, orders, config, notes, "held-out")
+    if folds is None:
+        return None
+    for fold_segs, fold_blocks, fitted in folds:
+        v, q = _window_vectors(fold_segs, fold_blocks, *fitted, config, settle_each=False)
         vectors += v
         qualities += q
     if not vectors:
@@ -512,6 +503,28 @@ def _held_out_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock]
     notes.append(f"score law held out: {len(vectors)} windows, each scored against a reference fitted "
                  f"without it ({what} as folds)")
     return vectors, qualities
+
+def _fold_fits(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], stages: Any, orders: ArxOrders,
+               config: PipelineConfig, notes: list[str], law: str) -> list[tuple[list, list, tuple]] | None:
+    """Per fold of ``_held_out_folds``: (its segments, its blocks, the (normaliser,
+    estimator, reference, indicators) fitted on the *other* folds). None, with a note
+    naming the ``law``, when a fold holds no window or cannot be fitted: the regime then
+    keeps the in-sample law."""
+    out = []
+    for k, (fit_blocks, score_pairs) in enumerate(_held_out_folds(segs, seg_blocks)):
+        fit_on = [b for b in fit_blocks if len(b) >= 2]
+        score_on = [(s, b) for s, b in score_pairs if len(b) >= config.window]
+        if not fit_on or not score_on:
+            notes.append(f"{law} score law not possible (a fold holds no window): learnt in sample")
+            return None
+        try:
+            fitted = _fold_reference(fit_on, stages, orders)
+        except (EstimationError, DataError) as exc:
+            notes.append(f"{law} score law not possible (fold {k + 1}: {exc}): learnt in sample")
+            return None
+        out.append(([s for s, _ in score_on], [b for _, b in score_on], fitted))
+    return out
+
 
 def _fold_reference(fit_on: Sequence[SignalBlock], stages: Any, orders: ArxOrders) -> tuple[Any, Any, ArxModel, list]:
     """(normaliser, estimator, reference, indicators) fitted on ``fit_on`` only, at ``orders``."""
@@ -573,7 +586,8 @@ def recentre_folds(held_out: Sequence[np.ndarray], in_sample: Sequence[np.ndarra
 
     out = []
     for h, s in zip(H, S):
-        g = fwd(h) - fwd(h).mean(axis=0) + fwd(s).mean(axis=0)
+        gh = fwd(h)
+        g = gh - gh.mean(axis=0) + fwd(s).mean(axis=0)
         e = g.copy()
         back = phi_inv(g[:, positive])
         e[:, positive] = np.where(back > 0.0, back, floor[positive])
@@ -599,21 +613,11 @@ def _cross_fitted_vectors(segs: Sequence[Segment], seg_blocks: Sequence[SignalBl
     held: list[np.ndarray] = []
     ins: list[np.ndarray] = []
     qualities: list[float] = []
-    folds = _held_out_folds(segs, seg_blocks)
-    for k, (fit_blocks, score_pairs) in enumerate(folds):
-        fit_on = [b for b in fit_blocks if len(b) >= 2]
-        score_on = [(s, b) for s, b in score_pairs if len(b) >= config.window]
-        if not fit_on or not score_on:
-            notes.append("cross-fitted score law not possible (a fold holds no window): learnt in sample")
-            return None
-        try:
-            normaliser, estimator, reference, indicators = _fold_reference(fit_on, stages, orders)
-        except (EstimationError, DataError) as exc:
-            notes.append(f"cross-fitted score law not possible (fold {k + 1}: {exc}): learnt in sample")
-            return None
-        fold_segs, fold_blocks = [s for s, _ in score_on], [b for _, b in score_on]
-        v, q = _window_vectors(fold_segs, fold_blocks, normaliser, estimator, reference, indicators,
-                               config, settle_each=False)
+    folds = _fold_fits(segs, seg_blocks, stages, orders, config, notes, "cross-fitted")
+    if folds is None:
+        return None
+    for fold_segs, fold_blocks, fitted in folds:
+        v, q = _window_vectors(fold_segs, fold_blocks, *fitted, config, settle_each=False)
         w, _ = _window_vectors(fold_segs, fold_blocks, *full, config, settle_each=False)
         if not v or not w:
             continue

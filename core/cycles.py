@@ -554,15 +554,15 @@ def run_cycles(
         registry = get_registry()
     if not files:
         raise LoopwatchError("no flight recording given")
-    for path in files:  # the history and the charts are kept per name: refused before anything is stored
-        for label, name in zip(("engine", "flight"), flight_identity(path, engine)):
+    identities = [flight_identity(path, engine) for path in files]
+    for path, identity in zip(files, identities):  # the history and the charts are kept per name: refused first
+        for label, name in zip(("engine", "flight"), identity):
             check_name(name, "--engine" if engine and label == "engine" else f"FILE {path}: {label}", DataError)
     cal = load_calibration(calibration_path, registry) if isinstance(calibration_path, (str, Path)) else calibration_path
     regime = regime or default_regime(cal)
     if regime not in cal.regimes:
         raise LoopwatchError(f"--regime {regime!r} is not calibrated (calibrated: {', '.join(cal.regimes)})")
     say = (lambda m: None) if quiet else print
-    identities = [flight_identity(path, engine) for path in files]
     engines = list(dict.fromkeys(eng for eng, _ in identities))
     plots = {eng: Path(plot_dir) / f"cycles-{eng}.png" for eng in engines} if plot_dir else {}
     members = ([Path(out)] if out is not None else []) + list(plots.values())

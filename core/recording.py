@@ -142,8 +142,10 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     _refuse_duplicated_columns(path, header)
     refuse_missing_columns(str(path), header, signals)
     check_row_fields(path, sep, header)
-    # Read as text so that a bad cell can be reported with its row, not coerced.
-    frame = next(csv_frames(path, sep, header, rows=None))
+    # Read as text so that a bad cell can be reported with its row, not coerced; only the
+    # used columns (check_row_fields has already refused a row with extra fields, which
+    # pandas' usecols would not see).
+    frame = next(csv_frames(path, sep, header, rows=None, columns=used))
     return frame[used]
 
 

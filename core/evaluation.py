@@ -106,7 +106,7 @@ from loopwatch.evaluation_report import (  # noqa: F401  (re-exported: loopwatch
     summary_tables,
     write_outputs,
 )
-from loopwatch.evaluation_report import _auc_text
+from loopwatch.evaluation_report import _auc_text, _verdict
 
 KEY_COLUMNS = ("config", "scenario", "seed", "fault", "severity")
 METRIC_COLUMNS = KEY_COLUMNS + (
@@ -325,10 +325,6 @@ def _print_result(result: EvaluationResult, out: str | Path) -> None:
                   f"peer {low or 'n/a'} "
                   + (f"{r['peer_far'][low]['events']} in {r['peer_far'][low]['exposure_h']:.3g} h" if low else "")
                   + f": {_verdict(r['beats_far'])}")
-
-
-def _verdict(v: Any) -> str:
-    return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
 
 
 def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = None,

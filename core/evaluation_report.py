@@ -340,9 +340,6 @@ def peer_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list
               "beats every peer on false alarms", "beats every peer",
               "faulty flights detected, config / peers (confirmed alarms, own threshold)"]
 
-    def verdict(v: Any) -> str:
-        return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
-
     def signed(x: float, best: str | None, digits: str) -> str:
         return "n/a" if best is None or not np.isfinite(x) else f"{x:+{digits}} ({best})"
 
@@ -355,13 +352,18 @@ def peer_lines(comparison: Sequence[Mapping[str, Any]]) -> tuple[list[str], list
                 missing = "no completed seed: " + ", ".join(r["missing"])
                 peers_auc = f"{peers_auc}; {missing}" if peers_auc else missing
             rows.append([t["scenario"], r["config"], str(r["seeds"]), _auc_text(r["auc"]), peers_auc or "n/a",
-                         signed(r["auc_margin"], r["best_auc_peer"], ".4f"), verdict(r["beats_auc"]),
+                         signed(r["auc_margin"], r["best_auc_peer"], ".4f"), _verdict(r["beats_auc"]),
                          _far_text(r["far"]), peers_far or "n/a",
-                         signed(r["far_margin"], r["best_far_peer"], ".3f"), verdict(r["beats_far"]),
-                         verdict(r["beats"]),
+                         signed(r["far_margin"], r["best_far_peer"], ".3f"), _verdict(r["beats_far"]),
+                         _verdict(r["beats"]),
                          "; ".join([_detected_text(r["far"])]
                                    + [f"{q} {_detected_text(v)}" for q, v in r["peer_far"].items()])])
     return header, rows
+
+
+def _verdict(v: Any) -> str:
+    """A comparison's verdict as text: yes / no / its own words / n/a."""
+    return "n/a" if v is None else (v if isinstance(v, str) else ("yes" if v else "no"))
 
 
 def _auc_text(x: float) -> str:

@@ -95,7 +95,6 @@ class Monitor:
         self.indicator_columns = _indicator_columns(calibration)
         self.confirmation = ConfirmationCounter(cfg.confirm if confirm is None else confirm, window=cfg.window,
                                                 evidence=cfg.evidence if evidence is None else evidence)
-        self._pool_evidence = self.confirmation.pool
         self._runtime: dict[str, _RegimeRuntime] = {}
         for name, rc in calibration.regimes.items():
             self._runtime[name] = _RegimeRuntime(
@@ -595,7 +594,7 @@ class Monitor:
                 fields["threshold"] = float(decision.threshold)
                 fields["exceedance"] = bool(decision.alarm)
                 rec = self._scored_record(start, stop, regime, float(match.quality), fields)
-                if self._pool_evidence:
+                if self.confirmation.pool:
                     rec["_pool"] = (start, stop, int(scores.dof))
                     scored_fields.append(rec)
                 done.append((w, rec))

@@ -166,16 +166,6 @@ class ContextDomain:
             parts.append(f"{n} {lo:{f}}..{hi:{f}}")
         return ", ".join(parts) + f" (margin from {self.groups})"
 
-    def lines(self) -> list[str]:
-        """One line per signal, for the calibration summary."""
-        out = []
-        for i, name in enumerate(self.signals):
-            s = float(self.spread[i])
-            k = f" = {self.margin[i] / s:.2g} spreads" if s > 0 else ""
-            out.append(f"{name} {self.lower[i]:.4g}..{self.upper[i]:.4g} (windows {self.low[i]:.4g}..{self.high[i]:.4g}"
-                       f", margin {self.margin[i]:.3g}{k}, floor {self.within[i]:.3g})")
-        return out
-
     def to_dict(self) -> dict[str, Any]:
         return {"signals": list(self.signals), "low": np.asarray(self.low, float),
                 "high": np.asarray(self.high, float), "margin": np.asarray(self.margin, float),

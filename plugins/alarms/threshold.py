@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy import stats
@@ -27,11 +27,16 @@ def _chi2_threshold(alpha: float, p: int) -> float:
     return float(stats.chi2.ppf(1.0 - alpha, p))
 
 
+def _hotelling_factor(p: Any, n_eff: float) -> Any:
+    """p (n + 1)(n - 1) / (n (n - p)): Hotelling's prediction law of a new vector's T^2 is
+    this factor times F(p, n - p), mean and covariance estimated from n_eff windows
+    (p: a number or an array of dof)."""
+    return p * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - p))
+
+
 def _hotelling_threshold(alpha: float, p: int, n_eff: float) -> float:
-    """1 - alpha quantile of Hotelling's prediction law of a new vector's T^2, with mean and
-    covariance estimated from n_eff windows: p (n + 1)(n - 1) / (n (n - p)) F(p, n - p)."""
-    factor = p * (n_eff + 1.0) * (n_eff - 1.0) / (n_eff * (n_eff - p))
-    return float(factor * stats.f.ppf(1.0 - alpha, p, n_eff - p))
+    """1 - alpha quantile of Hotelling's prediction law (``_hotelling_factor``)."""
+    return float(_hotelling_factor(p, n_eff) * stats.f.ppf(1.0 - alpha, p, n_eff - p))
 
 
 class QualityWeightedAlarm(StageBase):
@@ -259,8 +264,7 @@ class QualityWeightedAlarm(StageBase):
             return -stats.chi2.logsf(score, q)
         if self.method == "hotelling":
             n = float(self.n_effective_)
-            factor = q * (n + 1.0) * (n - 1.0) / (n * (n - q))
-            return -stats.f.logsf(score / factor, q, n - q)
+            return -stats.f.logsf(score / _hotelling_factor(q, n), q, n - q)
         return np.full(np.broadcast(score, q).shape, np.nan)
 
     def threshold_for(self, dof: int) -> float:

@@ -30,7 +30,7 @@ from loopwatch.recording import Recording
 from loopwatch.stages import clone, get_params, learned_attributes
 from loopwatch.statistics import effective_sample_size
 from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
-from loopwatch.validity import (ContextDomain, exogenous_signals, learn_context_domain, signal_source, window_means,
+from loopwatch.validity import (ContextDomain, exogenous_columns, exogenous_signals, learn_context_domain, window_means,
                                 within_window_spread)
 
 Progress = Callable[[str], None]
@@ -374,16 +374,6 @@ def _calibrate_regime(
         notes=tuple(notes),
         context_domain=context_domain,
     )
-
-
-def exogenous_columns(block: SignalBlock, config: PipelineConfig, names: Sequence[str]) -> np.ndarray:
-    """(n, s) raw values of the exogenous signals ``names`` in one block."""
-    cols = []
-    for name in names:
-        where, i = signal_source(config, name)
-        cols.append(block.regime_signal if where == "regime" else
-                    block.context[:, i] if where == "context" else block.x[:, i])
-    return np.column_stack(cols) if cols else np.empty((len(block), 0))
 
 
 def regime_context_domain(seg_blocks: Sequence[SignalBlock], config: PipelineConfig) -> ContextDomain | None:

@@ -36,7 +36,7 @@ from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import SignalBlock
 from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
-from loopwatch.validity import signal_source, window_means
+from loopwatch.validity import exogenous_columns, window_means
 from loopwatch.window_sums import sliding_block_sums
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
@@ -398,6 +398,7 @@ class Monitor:
         raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
         outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
         context = self._outside_context(rc, a0, b0, starts)
+        off_context = None if context is None else context[1].any(axis=1)  # per window, for the whole run
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
@@ -405,7 +406,7 @@ class Monitor:
             reason = ""
             if outside[p]:
                 reason = f"out of calibration domain: {', '.join(names_all[i] for i in outside[p])}"
-            elif context is not None and context[1][p].any():
+            elif off_context is not None and off_context[p]:
                 reason = rc.context_domain.reason(context[0][p], context[1][p])
             if reason:
                 if sub:
@@ -427,13 +428,8 @@ class Monitor:
         dom = rc.context_domain
         if dom is None:
             return None
-        cfg = self.calibration.config
-        cols = []
-        for name in dom.signals:
-            where, i = signal_source(cfg, name)
-            cols.append(self._reg[a0:b0] if where == "regime" else
-                        self._ctx[a0:b0, i] if where == "context" else self._x[a0:b0, i])
-        means = window_means(np.column_stack(cols), starts, self.window, a0 + self._offset)
+        cols = exogenous_columns(self._span_block(a0, b0), self.calibration.config, dom.signals)
+        means = window_means(cols, starts, self.window, a0 + self._offset)
         return means, dom.outside(means)
 
     def _span_block(self, a: int, b: int) -> SignalBlock:

@@ -47,7 +47,7 @@ import numpy as np
 
 from loopwatch.window_sums import sliding_block_sums
 
-__all__ = ["ContextDomain", "exogenous_signals", "learn_context_domain", "leave_one_group_out_margin",
+__all__ = ["ContextDomain", "exogenous_columns", "exogenous_signals", "learn_context_domain", "leave_one_group_out_margin",
            "window_means", "within_window_spread"]
 
 #: Reason kind of a window outside its regime's context domain (loopwatch.coverage.reason_kind).
@@ -62,6 +62,16 @@ def _number_format(value: float, low: float, high: float) -> str:
     width = high - low
     step = min(s for s in (gap, width, scale) if s > 0) if max(gap, width) > 0 else scale
     return f".{int(np.clip(np.ceil(np.log10(scale / step)) + 2, 4, 12))}g"
+
+
+def exogenous_columns(block: Any, config: Any, names: Sequence[str]) -> np.ndarray:
+    """(n, s) raw values of the exogenous signals ``names`` in one block."""
+    cols = []
+    for name in names:
+        where, i = signal_source(config, name)
+        cols.append(block.regime_signal if where == "regime" else
+                    block.context[:, i] if where == "context" else block.x[:, i])
+    return np.column_stack(cols) if cols else np.empty((len(block), 0))
 
 
 def exogenous_signals(config: Any) -> tuple[str, ...]:

@@ -386,6 +386,22 @@ class FittedPipeline:
         frame["source"] = [sources.get(n, "") for n in frame["recording"]]
         return frame
 
+    def learn_online(self, recordings: Any, names: str | Sequence[str] | None = None) -> "FittedPipeline":
+        """A new fitted pipeline whose score laws left to online learning
+        (``score_windows = "online"``) are learnt on ``recordings``, one loop's in time
+        order: each such regime's first P windows (``online_windows``; outliers trimmed by
+        the scorer), then frozen, the later recordings scored with it (the CLI's
+        ``loopwatch monitor --save-calibration``). Save it to score the next flights from
+        their first window. A regime with fewer than P windows is left to learn."""
+        from loopwatch.monitor import learn_online
+
+        recs = self._recordings(recordings, names)
+        if all(rc.scorer is not None for rc in self.calibration.regimes.values()):
+            raise ConfigError(f"learn_online: every regime has its score law (score_windows = "
+                              f"{self.config.score_windows!r}); none is left to learn online")
+        cal, _ = learn_online(self.calibration, recs)
+        return FittedPipeline(cal, self.refinement, self._registry)
+
     def transitions(self, recordings: Any, names: str | Sequence[str] | None = None) -> Any:
         """The transition test's result for every ramp of every recording as a DataFrame,
         the rows ``loopwatch monitor`` writes to ``<out>.transitions.csv`` (recording,

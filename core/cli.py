@@ -158,7 +158,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
-                checkpoint=args.checkpoint, resume=args.resume, stream=True)
+                checkpoint=args.checkpoint, resume=args.resume, stream=True,
+                save_calibration=args.save_calibration)
     return 0
 
 
@@ -341,6 +342,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue an interrupted run from its state file (same calibration and files)")
     s.add_argument("--signatures", metavar="FILE", default=None,
                    help="fault signatures (JSON, see specs/cycles.md): rank the likely fault at each alarm")
+    s.add_argument("--save-calibration", metavar="CAL", default=None,
+                   help="the FILEs are one loop's recordings in time order: score laws left to online learning "
+                        "(score_windows = \"online\") are learnt on each regime's first P windows, frozen for the "
+                        "next FILEs, and the calibration holding them is written to CAL")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_monitor)
 

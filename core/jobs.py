@@ -278,14 +278,20 @@ def _monitored_recordings(load: Any, cal: Any, calibration_path: str | Path) -> 
 def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, plot_dir: str | None = None,
                 chunk: int | None = None, quiet: bool = False, signatures: str | None = None,
                 checkpoint: str | None = None, resume: str | None = None,
-                stream: bool = False) -> tuple[Any, Any, dict[str, Any]]:
+                stream: bool = False, save_calibration: str | None = None) -> tuple[Any, Any, dict[str, Any]]:
     """Monitor ``files`` with a calibration: (calibration, records frame, coverage per
     recording name). The coverages (``loopwatch.coverage.Coverage``, None for a name two
     recordings share) are computed when they are written or printed, else {}.
 
     ``stream`` (``loopwatch monitor``; not with a checkpoint, whose state file holds
     every record): the files are read in slices and the records written as they come
-    (``loopwatch.streaming``), memory flat in the length; the frame returned is None."""
+    (``loopwatch.streaming``), memory flat in the length; the frame returned is None.
+
+    ``save_calibration`` (``--save-calibration``, with ``stream``): the files are one
+    loop's recordings in time order; a regime whose score law the calibration leaves to
+    online learning (``score_windows = "online"``) learns it on its first P windows, and
+    that law, frozen, scores the next files from their first window. The calibration with
+    every law so learnt is written there (decision 13 of issue 26)."""
     import pandas as pd
 
     from loopwatch.monitor import Monitor, records_frame, summarise
@@ -302,6 +308,13 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     outputs = [] if out is None else [("--out", out), ("--out's coverage table", coverage_table_path(out)),
                                       ("--out's transitions table", transitions_table_path(out))]
     state = checkpoint if checkpoint is not None else resume
+    if save_calibration is not None:
+        if state is not None:
+            raise UsageError(f"--save-calibration {save_calibration}: not with --checkpoint / --resume (a state "
+                             "file holds one recording's monitor, not the laws learnt in the recordings before)")
+        if not stream:
+            raise UsageError("--save-calibration: only on the streaming path (loopwatch monitor)")
+        outputs.append(("--save-calibration", save_calibration))
     if plot_dir:
         check_output_dir("--plot", plot_dir, outputs + ([("--checkpoint", state)] if state else []))
         from loopwatch.plots import control_chart_path
@@ -315,8 +328,13 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     distinct_recordings(files, names)
     reg = _registry()
     cal = load_validated_calibration(calibration_path, reg)
+    if save_calibration is not None and all(rc.scorer is not None for rc in cal.regimes.values()):
+        raise UsageError(f"--save-calibration {save_calibration}: every regime of {calibration_path} has its "
+                         f"score law (score_windows = {cal.config.score_windows!r}): none is left to learn online; "
+                         "calibrate with [calibration] score_windows = \"online\"")
     if stream and checkpoint is None and resume is None:
-        return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures)
+        return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures,
+                                            save_calibration)
     recs = _monitored_recordings(lambda: load_recordings(files, cal.config.signals), cal, calibration_path)
     records: list[dict] = []
     isolator = None
@@ -467,7 +485,8 @@ def _print_summary(s: Any, top: Any, coverage: Any, first: Any = None, isolator:
 
 
 def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence[str], out: str | None,
-                      plot_dir: str | None, chunk: int | None, quiet: bool, signatures: str | None) -> dict[str, Any]:
+                      plot_dir: str | None, chunk: int | None, quiet: bool, signatures: str | None,
+                      save_calibration: str | None = None) -> dict[str, Any]:
     """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts."""
     import pandas as pd
 
@@ -484,8 +503,11 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     with monitor_outputs(out, plot_dir, [scan.name for scan in scans]) as outs:  # refused now if another run writes it
         bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
         run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
-                            chart=bool(plot_dir), progress=bar.advance, outputs=outs)
+                            chart=bool(plot_dir), progress=bar.advance, outputs=outs,
+                            carry_laws=save_calibration is not None)
         summary, coverage, chart = run.summary, run.coverage, run.chart
+        if save_calibration is not None:
+            outs.write(save_calibration, _calibration_bytes(run.calibration, save_calibration))
         if out is not None:
             rows = [row for c in coverage.values() for row in coverage_rows(c)]
             table = pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
@@ -506,4 +528,31 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
             outs, plot_dir, [(scan.name, chart.frame(scan.name)) for scan in scans], run.transitions)
         outs.commit()
     _print_outputs(cal, out, charts, quiet)
+    if save_calibration is not None and not quiet:
+        for line in _learnt_lines(cal, run.calibration, save_calibration):
+            print(line)
     return coverage
+
+
+def _calibration_bytes(calibration: Any, path: str) -> bytes:
+    """The artifact ``save_calibration`` writes, as bytes for an output set (written to a
+    private temporary folder and read back: the artifact writer takes a path)."""
+    import tempfile
+
+    from loopwatch.calibration import save_calibration
+
+    with tempfile.TemporaryDirectory(prefix=".loopwatch-cal-", dir=Path(path).resolve().parent) as tmp:
+        staged = Path(tmp) / "calibration.lwcal"
+        save_calibration(calibration, staged)
+        return staged.read_bytes()
+
+
+def _learnt_lines(before: Any, after: Any, path: str) -> list[str]:
+    """What ``--save-calibration`` wrote: per regime left to online learning, the law
+    learnt in this run (its note: windows, recording) or that it is still to learn."""
+    lines = [f"score laws learnt online and frozen -> {path}:"]
+    for name, rc in after.regimes.items():
+        if before.regimes[name].scorer is None:
+            lines.append(f"  {name}: " + ("still learnt online (fewer than online_windows windows)"
+                                          if rc.scorer is None else rc.notes[-1]))
+    return lines

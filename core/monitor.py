@@ -50,6 +50,9 @@ class _RegimeRuntime:
     alarm_rule: Any | None
     pending: list[np.ndarray] = field(default_factory=list)
     pending_quality: list[float] = field(default_factory=list)
+    #: What an online fit learnt on (Z^2 of its vectors, their Q_FR, the dof):
+    #: ``Monitor.learnt_calibration`` refits a fresh alarm rule from it.
+    online_law: dict[str, Any] | None = None
 
 
 class Monitor:
@@ -709,6 +712,8 @@ class Monitor:
             }
             if rt.scorer is not None and rc.scorer is None:  # fitted online
                 entry["scorer"] = _stage_state(rt.scorer)
+                if rt.online_law is not None:
+                    entry["online_law"] = dict(rt.online_law)
             if rt.alarm_rule is not None:
                 entry["alarm_rule"] = _stage_state(rt.alarm_rule)
                 entry["alarm_online"] = rc.alarm_rule is None
@@ -745,9 +750,40 @@ class Monitor:
             rt.pending_quality = list(entry["pending_quality"])
             if "scorer" in entry:
                 rt.scorer = _restore_stage_state(clone(self.calibration.scorer_template), entry["scorer"])
+                law = entry.get("online_law")  # absent from states saved before learnt_calibration
+                rt.online_law = None if law is None else {"z2": np.asarray(law["z2"], float),
+                                                          "quality": np.asarray(law["quality"], float),
+                                                          "dof": int(law["dof"])}
             if "alarm_rule" in entry:
                 base = self.calibration.alarm_template if entry["alarm_online"] else rc.alarm_rule
                 rt.alarm_rule = _restore_stage_state(clone(base), entry["alarm_rule"])
+
+    def learnt_calibration(self) -> Any | None:
+        """The calibration with the score laws this monitor learnt online frozen in
+        (decision 13 of issue 26: the first P windows of each regime in operation, outliers
+        trimmed by the scorer, then frozen): each regime whose law was left for online
+        calibration and has been fitted here gets that scorer and a fresh alarm rule fitted
+        on the same Z^2 (no running counter carried over), its ``calibration_z2`` and a
+        note. Monitoring with the result scores every regime so learnt from its first
+        window; the other regimes still calibrate online. None when no law was learnt."""
+        from dataclasses import replace
+
+        regimes, learnt = dict(self.calibration.regimes), []
+        for name, rt in self._runtime.items():
+            rc = regimes[name]
+            if rc.scorer is not None or rt.scorer is None or rt.online_law is None:
+                continue
+            law = rt.online_law
+            alarm = clone(self.calibration.alarm_template).fit(law["z2"], law["quality"], law["dof"])
+            regimes[name] = replace(rc, scorer=copy.deepcopy(rt.scorer), alarm_rule=alarm,
+                                    calibration_z2=np.array(law["z2"], float),
+                                    notes=rc.notes + (f"score law learnt online on the first {len(law['z2'])} "
+                                                      f"windows of {self.recording}",))
+            learnt.append(name)
+        if not learnt:
+            return None
+        return replace(self.calibration, regimes=regimes,
+                       recordings=self.calibration.recordings + (f"{self.recording} (score law online)",))
 
     def _calibrate_online(self, regime: str, rt: _RegimeRuntime, e: np.ndarray, quality: float) -> str:
         """Buffer one indicator vector for online score calibration (§6: the first P
@@ -770,8 +806,10 @@ class Monitor:
         scorer = clone(self.calibration.scorer_template).fit(E, rc.indicator_names)
         scores = [scorer.score(e) for e in E]
         z2 = np.array([s.z2 for s in scores])
-        rt.alarm_rule = clone(self.calibration.alarm_template).fit(z2, np.asarray(rt.pending_quality), scores[0].dof)
+        quality = np.asarray(rt.pending_quality, float)
+        rt.alarm_rule = clone(self.calibration.alarm_template).fit(z2, quality, scores[0].dof)
         rt.scorer = scorer
+        rt.online_law = {"z2": z2, "quality": quality, "dof": int(scores[0].dof)}
         rt.pending.clear()
         rt.pending_quality.clear()
 
@@ -797,6 +835,19 @@ def _stage_state(stage: Any) -> dict[str, Any]:
 
     params = set(param_names(type(stage)))
     return {k: v for k, v in vars(stage).items() if k not in params}
+
+
+def learn_online(calibration: Any, recordings: Sequence[Any], chunk: int | None = None
+                 ) -> tuple[Any, list[dict[str, Any]]]:
+    """Monitor ``recordings``, one loop's in time order, carrying the score laws learnt
+    online from one to the next (``Monitor.learnt_calibration``): (the calibration with
+    every law so learnt, the window records). ``loopwatch monitor --save-calibration``."""
+    records: list[dict[str, Any]] = []
+    for rec in recordings:
+        mon = Monitor(calibration, recording=rec.name)
+        records.extend(mon.feed_recording(rec, chunk=chunk))
+        calibration = mon.learnt_calibration() or calibration
+    return calibration, records
 
 
 def _restore_stage_state(stage: Any, state: dict[str, Any]) -> Any:

@@ -581,27 +581,33 @@ class StreamedRun:
     chart: ChartColumns | None
     #: The transition test's results, every recording in order (config ``transition_test``).
     transitions: list = field(default_factory=list)
+    #: With ``carry_laws``: the calibration holding every score law learnt online in the
+    #: run (``Monitor.learnt_calibration``), else the calibration monitored with.
+    calibration: Any = None
 
 
 def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | Path | None,
                   chunk: int | None = None, isolator: Any | None = None, coverage: bool = True,
-                  chart: bool = False, progress: Any | None = None, outputs: Any | None = None) -> StreamedRun:
+                  chart: bool = False, progress: Any | None = None, outputs: Any | None = None,
+                  carry_laws: bool = False) -> StreamedRun:
     """Monitor scanned files (``scan_recording``, already checked against the
     calibration) slice by slice, appending the records to ``out`` (``RecordsWriter``:
     nothing under that name unless the whole run succeeds). ``chunk``: samples per
     ``Monitor.feed`` (default ``FEED_SAMPLES``; the records do not depend on it).
     ``progress(name)`` is called after each file. ``outputs`` (a
     ``loopwatch.outputs.OutputSet``): the records join it, renamed in at its commit with
-    the tables beside them, instead of being committed here."""
+    the tables beside them, instead of being committed here. ``carry_laws``: the files are
+    one loop's recordings in time order, and a score law learnt online in one is frozen
+    and scores the next files from their first window (``run.calibration`` holds them)."""
     from loopwatch.monitor import Monitor
 
     signals = calibration.config.signals
     sources = {scan.name: scan.source for scan in scans}
     writer = None if out is None else RecordsWriter(out, records_piece([], calibration, sources, isolator))
-    run = StreamedRun(SummaryAccumulator(), {}, ChartColumns() if chart else None)
+    run = StreamedRun(SummaryAccumulator(), {}, ChartColumns() if chart else None, calibration=calibration)
     try:
         for scan in scans:
-            mon = Monitor(calibration, recording=scan.name)
+            mon = Monitor(run.calibration, recording=scan.name)
             # A window and its look-ahead overlap at most two slices (SlicedCoverage).
             samples = max(SLICE_SAMPLES, 2 * (calibration.config.window + mon.lookahead))
             sliced = SlicedCoverage(calibration, scan.name, scan.dt) if coverage else None
@@ -632,6 +638,8 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
             if sliced is not None:
                 run.coverage[scan.name] = sliced.finish()
             run.transitions.extend(mon.transitions)
+            if carry_laws:
+                run.calibration = mon.learnt_calibration() or run.calibration
             if progress is not None:
                 progress(scan.name)
         if writer is not None:

@@ -127,6 +127,8 @@ BAD = [
                                                                                                        "time")})),
     ("FittedPipeline.monitor", "names", "[5]", lambda c: c.fitted.monitor([c.flight], names=[5])),
     ("FittedPipeline.monitor", "chunk", "0", lambda c: c.fitted.monitor({"f": c.flight}, chunk=0)),
+    ("FittedPipeline.learn_online", "recordings", "5", lambda c: c.fitted.learn_online(5)),
+    ("FittedPipeline.learn_online", "names", "[5]", lambda c: c.fitted.learn_online([c.flight], names=[5])),
     ("FittedPipeline.transitions", "recordings", "5", lambda c: c.fitted.transitions(5)),
     ("FittedPipeline.transitions", "names", "5", lambda c: c.fitted.transitions([c.flight], names=5)),
     ("FittedPipeline.plot", "records", "another frame", lambda c: c.fitted.plot(pd.DataFrame({"a": [1]}), c.tmp)),

@@ -151,6 +151,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
+    if args.per_engine is not None:
+        from loopwatch.engine_calibration import run_engine_calibrations
+
+        for option, given in (("--flights", args.flights), ("--score-flights", args.score_flights),
+                              ("--plot", args.plot)):
+            if given:
+                raise UsageError(f"{option}: not with --per-engine (each engine's flights come from its folder)")
+        run_engine_calibrations(args.config, args.files, args.out, args.per_engine,
+                                1 if args.first_flights is None else args.first_flights, glob=args.glob)
+        return 0
+    for option, given in (("--first-flights", args.first_flights), ("--glob", args.glob)):
+        if given is not None:
+            raise UsageError(f"{option}: only with --per-engine FOLDER")
     run_calibration(args.config, args.files, args.out, args.plot, score_flights=args.score_flights,
                     flights=args.flights)
     return 0
@@ -317,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("calibrate", help="calibrate a pipeline on ground-test recordings")
     s.add_argument("--config", required=True, metavar="CONFIG.toml")
-    s.add_argument("--out", required=True, metavar="CAL", help="calibration artifact to write (.lwcal)")
+    s.add_argument("--out", required=True, metavar="CAL", help="calibration artifact to write (.lwcal); with --per-engine, a folder")
     s.add_argument("--plot", metavar="DIR", help="write the rank-selection trace per regime (Figure 7)")
     s.add_argument("--flights", nargs="+", default=[], metavar="FLIGHT",
                    help="an engine's first healthy flights, calibrated on beside the ground tests: their plateaus "
@@ -328,6 +341,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="healthy flights of the engine: each regime's score law is learnt again on their windows "
                         "pooled with the ground windows, references unchanged, where a drift test finds no change "
                         "(specs/method.md, 'Where the score law is learnt')")
+    s.add_argument("--per-engine", metavar="FOLDER", default=None,
+                   help="one calibration per engine of FOLDER (a fleet folder, as loopwatch fleet reads it): the "
+                        "ground tests FILE... and the engine's first --first-flights healthy flights; --out is then "
+                        "a folder of <engine>.lwcal files, the --calibrations of loopwatch fleet")
+    s.add_argument("--first-flights", type=int, default=None, metavar="N",
+                   help="with --per-engine: how many of each engine's first flights calibrate it (default 1)")
+    s.add_argument("--glob", default=None, metavar="PATTERN",
+                   help="with --per-engine: only flight files matching PATTERN (as loopwatch fleet --glob)")
     s.add_argument("files", nargs="+", metavar="FILE")
     s.set_defaults(func=cmd_calibrate)
 

@@ -318,8 +318,18 @@ class FittedPipeline:
         return self.calibration.config
 
     def __repr__(self) -> str:
-        return (f"FittedPipeline({self.config.source!r}, regimes={list(self.calibration.regimes)}, "
-                f"recordings={list(self.calibration.recordings)})")
+        cal = self.calibration
+        skipped = f", not calibrated={list(cal.skipped_regimes)}" if cal.skipped_regimes else ""
+        return (f"FittedPipeline({Path(self.config.source).name!r}, regimes={list(cal.regimes)}{skipped}, "
+                f"recordings={list(cal.recordings)})")
+
+    def _repr_html_(self) -> str:
+        """The notebook display (scikit-learn's estimator HTML repr is the model): per
+        regime its ranks, score law and validity domain, the transition references, and
+        what calibration left out and why (``loopwatch.calibration_display``)."""
+        from loopwatch.calibration_display import calibration_html
+
+        return calibration_html(self.calibration, self.refinement)
 
     def save(self, path: str | PathLike[str]) -> Path:
         """Write the calibration file (specs/artifact.md), atomically; the path written."""
@@ -398,33 +408,54 @@ class FittedPipeline:
         recs = self._recordings(recordings, names)
         return transitions_frame([r for rec in recs for r in scan_transitions(self.calibration, rec)])
 
-    def plot(self, records: Any, folder: str | PathLike[str] = ".", transitions: Any = None) -> list[Path]:
-        """One control chart per recording of ``records`` (the frame ``monitor`` returned):
-        score Q_FR x Z^2 against its threshold over time, regimes shaded, confirmed alarms
-        and unconfirmed exceedances marked; PNG files ``control-chart-<recording>.png`` in
-        ``folder`` (created), as ``loopwatch monitor --plot`` writes them. ``transitions``
-        (the frame ``transitions()`` returned): its tested ramps shaded and ramp alarms
-        marked, as the CLI draws them. Returns the paths."""
+    def plot(self, records: Any = None, folder: str | PathLike[str] | None = None, transitions: Any = None,
+             kind: str = "scores") -> dict[str, Any]:
+        """The figures of one ``kind`` as ``{name: matplotlib.figure.Figure}``, in order;
+        with ``folder``, each also written there as ``<name>.png`` (folder created).
+
+        ``kind`` (``loopwatch.calibration_display.PLOT_KINDS``): "scores", one control
+        chart per recording of ``records`` (the frame ``monitor`` returned; score
+        Q_FR x Z^2 against its threshold over time, regimes shaded, confirmed alarms and
+        unconfirmed exceedances marked; named ``control-chart-<recording>``, as
+        ``loopwatch monitor --plot`` writes them), with ``transitions`` (the frame
+        ``transitions()`` returned) its tested ramps shaded and ramp alarms marked;
+        "ranks", each regime's rank selection trace (Figure 7, ``rank-selection-<regime>``,
+        as ``loopwatch calibrate --plot``); "plateaus", the plateaus found in the
+        calibration recordings, with the regime each fed (one figure, ``plateaus``).
+        The figures are made without pyplot: display them (``display(fig)`` in a
+        notebook) or save them; nothing is shown or switched behind the caller's back."""
         import pandas as pd
 
+        from loopwatch.calibration_display import PLOT_KINDS, PLOT_KINDS_HELP, figures
         from loopwatch.paths import check_name
-        from loopwatch.plots import control_chart_path, plot_control_chart
 
-        if not isinstance(records, pd.DataFrame):
-            raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
-        missing = [c for c in ("recording", "t_end", "regime", "score", "threshold", "alarm") if c not in records]
-        if missing:
-            raise DataError(f"records: no column {', '.join(repr(c) for c in missing)}; expected the DataFrame "
-                            f"monitor() returned")
-        if not isinstance(folder, (str, PathLike)):
-            raise DataError(f"folder: got {_describe(folder)}; expected a path")
-        names = list(dict.fromkeys(records["recording"]))
-        for name in names:  # a chart is named after its recording: a name stays one file name in folder
-            check_name(name, "records: recording", DataError)
-        out = Path(folder)
-        if out.exists() and not out.is_dir():
-            raise DataError(f"folder: {out} is a file, not a folder")
-        out.mkdir(parents=True, exist_ok=True)
+        if not isinstance(kind, str) or kind not in PLOT_KINDS:
+            raise ConfigError(f"kind: got {kind!r}; expected one of: "
+                              + "; ".join(f"{k!r} ({PLOT_KINDS_HELP[k]})" for k in PLOT_KINDS))
+        if kind == "scores":
+            if records is None:
+                raise DataError("records: kind 'scores' draws the records monitor() returned; give them "
+                                "(fitted.plot(records))")
+            if not isinstance(records, pd.DataFrame):
+                raise DataError(f"records: got {_describe(records)}; expected the DataFrame monitor() returned")
+            missing = [c for c in ("recording", "t_end", "regime", "score", "threshold", "alarm") if c not in records]
+            if missing:
+                raise DataError(f"records: no column {', '.join(repr(c) for c in missing)}; expected the DataFrame "
+                                f"monitor() returned")
+        else:
+            for name, value in (("records", records), ("transitions", transitions)):
+                if value is not None:
+                    raise DataError(f"{name}: not used by kind {kind!r} (only by kind 'scores'); leave it None")
+        if folder is not None and not isinstance(folder, (str, PathLike)):
+            raise DataError(f"folder: got {_describe(folder)}; expected a path or None")
+        stems = list(dict.fromkeys(records["recording"])) if kind == "scores" else \
+            list(self.calibration.regimes) if kind == "ranks" else []
+        if folder is not None:  # a file is named after its recording or regime: a name stays one file in folder
+            for name in stems:
+                check_name(name, "records: recording" if kind == "scores" else "regime", DataError)
+            out = Path(folder)
+            if out.exists() and not out.is_dir():
+                raise DataError(f"folder: {out} is a file, not a folder")
         ramps = None
         if transitions is not None:
             if not isinstance(transitions, pd.DataFrame) or not {"recording", "t_start", "t_end", "alarm",
@@ -432,8 +463,14 @@ class FittedPipeline:
                 raise DataError(f"transitions: got {_describe(transitions)}; expected the DataFrame "
                                 "transitions() returned")
             ramps = transitions.fillna({"skip_reason": ""}).to_dict("records")
-        return [plot_control_chart(records, name, control_chart_path(out, name), transitions=ramps)
-                for name in names]
+        drawn = figures(self.calibration, kind, records, ramps)
+        if folder is not None:
+            from loopwatch.plots import save_png
+
+            Path(folder).mkdir(parents=True, exist_ok=True)
+            for name, fig in drawn.items():
+                save_png(fig, Path(folder) / f"{name}.png")
+        return drawn
 
     def coverage(self, recordings: Any, records: Any = None, names: str | Sequence[str] | None = None) -> Any:
         """The coverage table ``loopwatch monitor`` writes beside the records

@@ -1,4 +1,10 @@
-"""Charts the CLI writes (matplotlib, PNG, no display needed)."""
+"""Charts the CLI writes (matplotlib, PNG, no display needed) and the figures
+``FittedPipeline.plot`` returns.
+
+Each chart is built by a ``*_figure`` function as a ``matplotlib.figure.Figure`` made
+without pyplot: no backend is chosen or switched (a notebook keeps its inline backend),
+no figure is registered in pyplot's global list (nothing to close, no leak over
+thousands of flights); ``plot_*`` writes the same figure as a PNG file."""
 
 from __future__ import annotations
 
@@ -8,13 +14,10 @@ from typing import Any, Sequence
 import numpy as np
 
 
-def _plt():
-    import matplotlib
+def _figure(figsize: tuple[float, float]) -> Any:
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure(figsize=figsize)
 
 
 def plain_text(text: str) -> str:
@@ -23,20 +26,23 @@ def plain_text(text: str) -> str:
     return str(text).replace("$", r"\$")
 
 
-def _save(plt, fig, path: str | Path) -> Path:
-    """Lay out, write as PNG (folders created) and close a figure."""
-    fig.tight_layout()
+def save_png(fig: Any, path: str | Path) -> Path:
+    """Write a laid-out figure as PNG (folders created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, format="png")  # the format given: an output set's temporary ends in .tmp
-    plt.close(fig)
     return path
 
 
 def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
+    """Figure 7 as a PNG file (``selection_trace_figure``)."""
+    return save_png(selection_trace_figure(selection, regime), path)
+
+
+def selection_trace_figure(selection: Any, regime: str) -> Any:
     """Figure 7: the criterion alpha of every candidate per step, the kept one joined."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = _figure((7, 4))
+    ax = fig.subplots()
     steps = [s.step for s in selection.trace]
     crit = [s.criterion for s in selection.trace]
     finite = [(s, c) for s, c in zip(steps, crit) if np.isfinite(c)]
@@ -58,7 +64,8 @@ def plot_selection_trace(selection: Any, regime: str, path: str | Path) -> Path:
     ax.set_title(plain_text(f"Rank selection, regime {regime}: {selection.orders}"))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    fig.tight_layout()
+    return fig
 
 
 def control_chart_path(folder: str | Path, recording: str) -> Path:
@@ -73,15 +80,23 @@ def control_chart_path(folder: str | Path, recording: str) -> Path:
 
 def plot_control_chart(frame: Any, recording: str, path: str | Path,
                        transitions: Sequence[Any] | None = None) -> Path:
+    """A recording's control chart as a PNG file (``control_chart_figure``)."""
+    return save_png(control_chart_figure(frame, recording, transitions), path)
+
+
+def control_chart_figure(frame: Any, recording: str, transitions: Sequence[Any] | None = None) -> Any:
     """Score (Q_FR x Z^2) against threshold over time, regimes shaded, alarms (and
     unconfirmed exceedances) marked; with ``transitions`` (the transition test's result
     dicts), each tested ramp of the recording as a grey band and each ramp alarm as a red
     dashed line with its z."""
-    plt = _plt()
+    from matplotlib import colormaps
+    from matplotlib.patches import Rectangle
+
     rows = frame[frame["recording"] == recording]
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig = _figure((10, 4))
+    ax = fig.subplots()
     regimes = [r for r in dict.fromkeys(rows["regime"]) if r]
-    colours = {r: plt.cm.tab10(i % 10) for i, r in enumerate(regimes)}
+    colours = {r: colormaps["tab10"](i % 10) for i, r in enumerate(regimes)}
     t = rows["t_end"].to_numpy()
     reg = rows["regime"].to_numpy()
     if len(t):
@@ -112,22 +127,23 @@ def plot_control_chart(frame: Any, recording: str, path: str | Path,
                     color="C3", ha="right", va="top", rotation=90)
     handles, labels = ax.get_legend_handles_labels()
     for r in regimes:
-        handles.append(plt.Rectangle((0, 0), 1, 1, color=colours[r], alpha=0.3))
-        labels.append(r)
+        handles.append(Rectangle((0, 0), 1, 1, color=colours[r], alpha=0.3))
+        labels.append(plain_text(r))
     ax.set_yscale("symlog", linthresh=1.0)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("score")
     ax.set_title(plain_text(f"Control chart: {recording}"))
     ax.legend(handles, labels, fontsize=7, ncol=3, loc="upper left")
     ax.grid(alpha=0.3)
-    return _save(plt, fig, path)
+    fig.tight_layout()
+    return fig
 
 
 def plot_series(series: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str | Path, *, title: str,
                 xlabel: str, ylabel: str, marker: float | None = None) -> Path:
     """Several labelled (x, y) curves on one axis, with an optional vertical marker."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig = _figure((8, 4))
+    ax = fig.subplots()
     for label, x, y in series:
         ax.plot(x, y, label=label, lw=1.2)
     if marker is not None:
@@ -138,4 +154,5 @@ def plot_series(series: Sequence[tuple[str, np.ndarray, np.ndarray]], path: str 
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    return _save(plt, fig, path)
+    fig.tight_layout()
+    return save_png(fig, path)

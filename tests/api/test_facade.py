@@ -57,9 +57,10 @@ def test_transitions_equal_the_cli_table_and_alarm_only_after_the_leak(fitted, f
 def test_plot_marks_the_tested_ramps_and_ramp_alarms_and_refuses_another_frame(fitted, demo_data, tmp_path):
     leak = demo_data["paths"]["flight-leak"]
     records, ramps = fitted.monitor(leak), fitted.transitions(leak)
-    plain = fitted.plot(records, tmp_path / "plain")[0]
-    marked = fitted.plot(records, tmp_path / "marked", transitions=ramps)[0]
-    assert plain.name == marked.name and plain.read_bytes() != marked.read_bytes()
+    assert list(fitted.plot(records, tmp_path / "plain")) == ["control-chart-flight-leak"]
+    fitted.plot(records, tmp_path / "marked", transitions=ramps)
+    plain, marked = (tmp_path / f / "control-chart-flight-leak.png" for f in ("plain", "marked"))
+    assert plain.read_bytes() != marked.read_bytes()
     with pytest.raises(lw.DataError, match="transitions"):
         fitted.plot(records, tmp_path / "bad", transitions=records)
 
@@ -291,5 +292,7 @@ def test_plot_refuses_what_is_not_the_monitor_frame_naming_the_argument(fitted, 
     (tmp_path / "file").write_text("x")
     with pytest.raises(lw.DataError, match=r"^folder: .* is a file"):
         fitted.plot(records, tmp_path / "file")
-    paths = fitted.plot(records, tmp_path / "new" / "charts")
-    assert [p.name for p in paths] == ["control-chart-flight-healthy.png"] and paths[0].stat().st_size > 1000
+    figures = fitted.plot(records, tmp_path / "new" / "charts")
+    assert list(figures) == ["control-chart-flight-healthy"]
+    assert [p.name for p in (tmp_path / "new" / "charts").iterdir()] == ["control-chart-flight-healthy.png"]
+    assert (tmp_path / "new" / "charts" / "control-chart-flight-healthy.png").stat().st_size > 1000

@@ -133,6 +133,8 @@ BAD = [
     ("FittedPipeline.plot", "folder", "a file", lambda c: c.fitted.plot(c.records(), c.file)),
     ("FittedPipeline.plot", "transitions", "another frame",
      lambda c: c.fitted.plot(c.records(), c.tmp / "charts", transitions=pd.DataFrame({"a": [1]}))),
+    ("FittedPipeline.plot", "kind", "'pie'", lambda c: c.fitted.plot(kind="pie")),
+    ("FittedPipeline.plot", "folder", "5", lambda c: c.fitted.plot(kind="ranks", folder=5)),
     ("FittedPipeline.coverage", "recordings", "5", lambda c: c.fitted.coverage(5)),
     ("FittedPipeline.coverage", "records", "another frame",
      lambda c: c.fitted.coverage({"flight": c.flight}, records=pd.DataFrame({"a": [1.0]}))),

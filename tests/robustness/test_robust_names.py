@@ -178,8 +178,8 @@ def test_plot_never_writes_outside_its_folder(fitted, demo, tmp_path, monkeypatc
     with pytest.raises(DataError, match=r"^records: recording 'x/\.\./\.\./\.\./b' cannot be a name: it holds '/'"):
         fitted.plot(hostile, "charts")
     assert _tree(tmp_path) == ["a", "a/b", "a/b/c"]
-    written = fitted.plot(records, "charts")
-    assert [p.resolve().parent for p in written] == [(work / "charts").resolve()]
+    assert list(fitted.plot(records, "charts")) == ["control-chart-flight"]
+    assert _tree(tmp_path) == ["a", "a/b", "a/b/c", "a/b/c/charts", "a/b/c/charts/control-chart-flight.png"]
 
 
 def test_control_chart_path_refuses_a_name_that_would_leave_its_folder(tmp_path):

@@ -150,13 +150,12 @@ def _plateaus_figure(calibration: Any) -> Any:
     """Each calibration recording's plateaus: level against time, one colour per regime,
     the dropped ones grey and dashed (their reasons are in the HTML display)."""
     from matplotlib import colormaps
-    from matplotlib.figure import Figure
 
-    from loopwatch.plots import plain_text
+    from loopwatch.plots import _figure, plain_text
 
     cal = calibration
     recordings = list(dict.fromkeys(p.recording for p in cal.plateaus)) or list(cal.recordings)
-    fig = Figure(figsize=(10, 2.2 + 1.6 * len(recordings)))
+    fig = _figure((10, 2.2 + 1.6 * len(recordings)))
     axes = fig.subplots(len(recordings), 1, squeeze=False, sharex=False)[:, 0]
     colours = {r: colormaps["tab10"](i % 10) for i, r in enumerate(cal.regimes)}
     for ax, recording in zip(axes, recordings):

@@ -8,16 +8,39 @@ thousands of flights); ``plot_*`` writes the same figure as a PNG file."""
 
 from __future__ import annotations
 
+import functools
+import io
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 
-def _figure(figsize: tuple[float, float]) -> Any:
+@functools.cache
+def _chart_figure() -> type:
+    """``ChartFigure``: a matplotlib Figure that shows itself as a PNG wherever IPython
+    displays it (``_repr_png_``), whatever the backend and whether pyplot was ever
+    imported. Made on first use: importing this module does not import matplotlib."""
     from matplotlib.figure import Figure
 
-    return Figure(figsize=figsize)
+    class ChartFigure(Figure):
+        def _repr_png_(self) -> bytes:
+            buffer = io.BytesIO()
+            self.savefig(buffer, format="png", dpi=90)
+            return buffer.getvalue()
+
+    ChartFigure.__module__, ChartFigure.__qualname__ = __name__, "ChartFigure"  # pickled by name: see __getattr__
+    return ChartFigure
+
+
+def __getattr__(name: str) -> Any:
+    if name == "ChartFigure":
+        return _chart_figure()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _figure(figsize: tuple[float, float]) -> Any:
+    return _chart_figure()(figsize=figsize)
 
 
 def plain_text(text: str) -> str:

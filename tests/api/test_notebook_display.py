@@ -165,6 +165,8 @@ def test_plot_returns_figures_by_kind_and_writes_only_into_a_folder_given(fitted
     records = fitted.monitor(demo_data["paths"]["flight-leak"])
     charts = fitted.plot(records)
     assert list(charts) == ["control-chart-flight-leak"] and isinstance(charts["control-chart-flight-leak"], Figure)
+    # shown as a PNG by IPython's display() whatever the backend, pyplot never imported
+    assert charts["control-chart-flight-leak"]._repr_png_()[:8] == b"\x89PNG\r\n\x1a\n"
     ranks = fitted.plot(kind="ranks")
     assert list(ranks) == [f"rank-selection-{n}" for n in fitted.calibration.regimes]
     plateaus = fitted.plot(kind="plateaus")["plateaus"]

@@ -59,7 +59,8 @@ def _score_law(rc: Any, config: Any, refined: Any) -> dict[str, Any]:
     if rc.scorer is None or rc.alarm_rule is None:
         return {"scorer": "online", "dof": "", "rule": "", "threshold": "",
                 "windows": f"the first {config.online_windows} scored monitoring windows",
-                "source": "online (no calibration window: the law is learnt while monitoring)"}
+                "source": "online, as the config asks (score_windows = 'online')" if config.score_windows == "online"
+                else "online: the calibration gave no usable window (see the regime's note)"}
     scorer = learned_attributes(rc.scorer)
     rule = learned_attributes(rc.alarm_rule)
     threshold = rule.get("threshold_", rule.get("limit_"))

@@ -119,6 +119,28 @@ def test_the_html_display_is_one_well_formed_fragment_with_the_calibrations_numb
     assert len(plateaus) - 1 == len(cal.plateaus)
 
 
+def _regime_rows(page: str) -> dict[str, dict[str, str]]:
+    header, *rows = WellFormed(page).tables[0]
+    return {row[0]: dict(zip(header, row)) for row in rows}
+
+
+def test_the_display_says_which_score_laws_the_healthy_flights_learnt_and_why_the_others_were_kept(fitted):
+    from loopwatch.calibration import ScoreLawRefinement
+
+    refinement = [ScoreLawRefinement("cruise", True, 1200, "1200 flight windows, no drift (p = 0.41)"),
+                  ScoreLawRefinement("climb", False, 12, "12 flight windows, fewer than the 40 needed")]
+    page = lw.FittedPipeline(fitted.calibration, refinement)._repr_html_()
+    rows = _regime_rows(page)
+    assert rows["cruise"]["score windows from"] == ("healthy flights' windows, with the ground windows: "
+                                                   "1200 flight windows, no drift (p = 0.41)")
+    assert rows["climb"]["score windows from"] == ("ground-test windows; kept, not learnt on the healthy flights: "
+                                                  "12 flight windows, fewer than the 40 needed")
+    assert rows["descent"]["score windows from"] == "ground-test windows"
+    text = " ".join(ParsedPage(page).text)
+    assert "regime cruise: score law learnt again on 1200 healthy-flight window(s)" in text
+    assert "regime climb: score law kept from the ground test: 12 flight windows" in text
+
+
 def test_every_user_given_name_in_the_display_is_text_not_markup(hostile):
     cal = hostile.calibration
     assert HOSTILE in cal.regimes and HOSTILE in cal.config.signals.context  # the config allows such names
@@ -137,6 +159,10 @@ def test_every_user_given_name_in_the_display_is_text_not_markup(hostile):
                   f"dropped: too short {HOSTILE}", f"{HOSTILE}>regime-1", f"regime {HOSTILE}: "):
         assert shown in text, shown
     assert "scores calibrate online" in text  # the short plateau's regime: its note
+    online = _regime_rows(page)["regime-1"]  # too short for one window: its law is learnt while monitoring
+    assert (online["scorer"], online["threshold"]) == ("online", "")
+    assert online["windows learnt on"] == "the first 100 scored monitoring windows"
+    assert _regime_rows(page)[HOSTILE]["scorer"] == "cross-projection"
 
 
 @needs_chromium

@@ -138,9 +138,6 @@ def indicator_configs(dataset: str) -> dict[str, dict]:
             f"{dataset}, output-error alone": with_indicators(data_raw, [{"use": "output-error"}])}
 
 
-#: Indicator values ranked alone in the "+ output-error" run.
-INDICATOR_VALUES = ("loss_ratio", "oe_ratio", "oe_bias")
-
 
 # --------------------------------------------------------------------------- data
 
@@ -216,7 +213,7 @@ class Row:
     stroke_nominal: float = float("nan")
     faulty: int = 0  # leak strokes (hydraulic) or pulse windows (EMPS)
     detected: int = 0
-    indicator_auc: dict = field(default_factory=dict)  # indicator value alone: AUC
+    indicator_auc: dict = field(default_factory=dict)  # {indicator: AUC of its value alone}
 
     @property
     def observed(self) -> float:
@@ -271,9 +268,13 @@ def _indicator_aucs(names, negatives: list[dict], positives: list[dict]) -> dict
                                 positives=np.array([r[k] for r in positives])) for k in names}
 
 
-def run_hydraulic(data: Hydraulic, label: str, raw: dict, indicators=()) -> Row:
-    """One config on the hydraulic split. ``indicators``: names whose value alone (mean
-    over a stroke's scored windows) is also ranked, healthy against leak strokes."""
+def _indicator_names(cal) -> tuple[str, ...]:
+    return next(iter(cal.regimes.values())).indicator_names
+
+
+def run_hydraulic(data: Hydraulic, label: str, raw: dict) -> Row:
+    """One config on the hydraulic split; each indicator's value alone (mean over a
+    stroke's scored windows) is also ranked, held-out healthy against leak strokes."""
     from loopwatch.evaluation import mann_whitney_auc
     from loopwatch.evaluation_metrics import window_rate_upper_bound
 
@@ -282,23 +283,23 @@ def run_hydraulic(data: Hydraulic, label: str, raw: dict, indicators=()) -> Row:
     held, leak = scored(data.held_out), scored(data.leak)
     if any(not s for s in held + leak):
         raise RuntimeError(f"{label}: a stroke has no scored window")
-    mean_z2 = lambda S: np.array([np.mean([r["z2"] for r in s]) for s in S])  # noqa: E731
+    stroke_mean = lambda S, key: np.array([np.mean([r[key] for r in s]) for s in S])  # noqa: E731
     alpha = calibrated_alpha(cal)
     n, k, n_eff, upper = _rate([np.array([r["z2"] for r in s]) for s in held],
                                [np.array([bool(r["exceedance"]) for r in s]) for s in held])
     alarming = sum(any(r["exceedance"] for r in s) for s in held)
     per_stroke = float(np.mean([len(s) for s in held]))
-    stroke_mean = lambda S, key: np.array([np.mean([r[key] for r in s]) for s in S])  # noqa: E731
     ind = {key: mann_whitney_auc(negatives=stroke_mean(held, key), positives=stroke_mean(leak, key))
-           for key in indicators}
-    return Row(config=label, auc=mann_whitney_auc(negatives=mean_z2(held), positives=mean_z2(leak)), alpha=alpha,
+           for key in _indicator_names(cal)}
+    return Row(config=label, auc=mann_whitney_auc(negatives=stroke_mean(held, "z2"), positives=stroke_mean(leak, "z2")),
+               alpha=alpha,
                windows=n, exceedances=k, n_eff=n_eff, upper95=upper, strokes=len(held), strokes_alarming=alarming,
                strokes_upper95=window_rate_upper_bound(alarming, len(held)),
                stroke_nominal=1.0 - (1.0 - alpha) ** per_stroke, faulty=len(leak),
                detected=sum(any(r["exceedance"] for r in s) for s in leak), indicator_auc=ind)
 
 
-def run_emps(data: Emps, label: str, raw: dict, root: Path, indicators=()) -> Row:
+def run_emps(data: Emps, label: str, raw: dict, root: Path) -> Row:
     """One config on EMPS: pulse windows against pulse-free ones (module doc)."""
     from loopwatch.evaluation import mann_whitney_auc
 
@@ -316,9 +317,10 @@ def run_emps(data: Emps, label: str, raw: dict, root: Path, indicators=()) -> Ro
     n, k, n_eff, upper = _rate([z2[r] for r in runs], [exceed[r] for r in runs])
     rec_free = [records[i] for i in np.flatnonzero(free)]
     rec_pulse = [records[i] for i in np.flatnonzero(pulse)]
-    return Row(config=label, auc=mann_whitney_auc(negatives=z2[free], positives=z2[pulse]), alpha=calibrated_alpha(cal),
-               windows=n, exceedances=k, n_eff=n_eff, upper95=upper, faulty=int(pulse.sum()),
-               detected=int(exceed[pulse].sum()), indicator_auc=_indicator_aucs(indicators, rec_free, rec_pulse))
+    return Row(config=label, auc=mann_whitney_auc(negatives=z2[free], positives=z2[pulse]),
+               alpha=calibrated_alpha(cal), windows=n, exceedances=k, n_eff=n_eff, upper95=upper,
+               faulty=int(pulse.sum()), detected=int(exceed[pulse].sum()),
+               indicator_auc=_indicator_aucs(_indicator_names(cal), rec_free, rec_pulse))
 
 
 # --------------------------------------------------------------------------- tables
@@ -347,10 +349,15 @@ def peer_table(rows: list[Row], dataset: str) -> str:
     return "\n".join([head, *lines])
 
 
-def run_config(dataset: str, data, root: Path, label: str, raw: dict, indicators=()) -> Row:
-    if dataset == "hydraulic":
-        return run_hydraulic(data, label, raw, indicators)
-    return run_emps(data, label, raw, root, indicators)
+def run_config(dataset: str, data, root: Path, label: str, raw: dict) -> Row:
+    return run_hydraulic(data, label, raw) if dataset == "hydraulic" else run_emps(data, label, raw, root)
+
+
+def indicator_lines(rows: list[Row]) -> str:
+    """Each indicator's value alone, AUC (below 0.5: the value falls on the faulty side).
+    The PyOD peers read the baseline's features: one line for the three."""
+    return "\n".join(f"- {r.config}: " + ", ".join(f"{k} {v:.3f}" for k, v in r.indicator_auc.items())
+                     for r in rows)
 
 
 def main(argv=None) -> int:
@@ -368,12 +375,9 @@ def main(argv=None) -> int:
         rows = [run_config(dataset, data, root, label, raw) for label, raw in configs(dataset).items()]
         rows += [run_config(dataset, data, root, label, raw) for label, raw in bundled_alpha_configs(dataset).items()]
         print(f"### {dataset}: against the peers\n\n{peer_table(rows, dataset)}\n")
-        oe = [run_config(dataset, data, root, label, raw,
-                         INDICATOR_VALUES if label.endswith("+ output-error") else ())
-              for label, raw in indicator_configs(dataset).items()]
+        oe = [run_config(dataset, data, root, label, raw) for label, raw in indicator_configs(dataset).items()]
         print(f"### {dataset}: output error against the loss ratio\n\n{peer_table(oe, dataset)}\n")
-        print(f"{oe[0].config}: each indicator's value alone, AUC "
-              + ", ".join(f"{k} {v:.3f}" for k, v in oe[0].indicator_auc.items()) + "\n")
+        print(f"Each indicator's value alone, AUC:\n{indicator_lines(rows[:2] + oe[:1])}\n")
     return 0
 
 

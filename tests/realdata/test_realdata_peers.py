@@ -26,7 +26,7 @@ import pytest
 
 from shared_paths import SPECS
 
-pytestmark = pytest.mark.realdata
+realdata = pytest.mark.realdata  # the tests that read ../shared/data; the others need none
 
 SCRIPT = SPECS / "examples" / "realdata_peers.py"
 ALPHA = 0.01  # hydraulic.toml's and emps.toml's quantile 0.99
@@ -90,6 +90,30 @@ def test_a_peer_on_the_data_changes_only_signals_windows_regimes_names_and_alpha
                                tracking=[[out, command]])
 
 
+def test_the_script_without_the_data_prints_one_line_naming_the_folder_and_exits_2(tmp_path, capsys):
+    missing = tmp_path / "no-data"
+    assert _script().main(["--data", str(missing)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(missing) in err and "LOOPWATCH_DATA" in err
+
+
+def test_held_out_rate_bound_uses_the_effective_number_of_windows():
+    # Groups of fewer than 4 windows count as independent draws (effective_sample_size);
+    # the bound is then Clopper-Pearson's on the raw count: 0 of 60 -> 1 - 0.05^(1/60).
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    groups = [rng.normal(size=3) for _ in range(20)]
+    n, k, n_eff, upper = _script()._rate(groups, [np.zeros(3, bool)] * 20)
+    assert (n, k, n_eff) == (60, 0, 60.0)
+    assert upper == pytest.approx(1.0 - 0.05 ** (1.0 / 60.0), rel=1e-9)
+    # one strongly correlated group (a slow ramp) is worth far fewer draws: a wider bound
+    ramp = [np.linspace(0.0, 1.0, 60) + 1e-3 * rng.normal(size=60)]
+    _, _, n_eff_ramp, upper_ramp = _script()._rate(ramp, [np.zeros(60, bool)])
+    assert n_eff_ramp < 10 and upper_ramp > upper
+
+
+@realdata
 def test_hydraulic_config_held_out_strokes_alarm_at_most_5_percent_and_the_leak_is_detected(shared_data,
                                                                                             hydraulic_data):
     rp = _script()
@@ -105,6 +129,7 @@ def test_hydraulic_config_held_out_strokes_alarm_at_most_5_percent_and_the_leak_
     assert row.auc > 0.95, row  # measured 0.988
 
 
+@realdata
 @pytest.mark.parametrize("peer", ["baseline", "peer-mcd", "peer-iforest"])
 def test_hydraulic_peers_are_measured_at_the_same_threshold_rule(shared_data, hydraulic_data, peer):
     rp = _script()
@@ -115,6 +140,7 @@ def test_hydraulic_peers_are_measured_at_the_same_threshold_rule(shared_data, hy
     assert 0.0 <= row.auc <= 1.0 and math.isfinite(row.upper95) and math.isfinite(row.strokes_upper95), row
 
 
+@realdata
 @pytest.mark.parametrize("config", ["emps", "baseline", "peer-mcd", "peer-iforest"])
 def test_emps_pulse_window_auc_is_reported_for_each_config_at_the_same_threshold_rule(shared_data, emps_data,
                                                                                       config):

@@ -19,32 +19,19 @@ that it inserts as text only.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from markupsafe import Markup
 
+from loopwatch.confirmation import NO_CONFIRMATION, AlarmConfirmation, disjoint_windows
+from loopwatch.fleet_overview import COLUMNS, FleetOverview, _num, alarm_id, fleet_overview, is_alarm, trend_value
 from loopwatch.report_pages import render
 
-MAX_ALARM_SECTIONS = 200  # the report of a large fleet stays a page, not a book; the rest are listed
+MAX_ALARM_SECTIONS = 200  # engines whose first alarm is shown in full; the rest are listed
+MAX_ALARM_ROWS = 2000  # later alarms shown as a table row each (their records read); the rest are listed
 AROUND = 5  # window records shown on each side of an alarm's first window
-
-COLUMNS = (
-    ("engine", "engine", None), ("flights", "flights", None), ("last_cycle", "last cycle", None),
-    ("score", "latest score", 3), ("threshold", "threshold", 3), ("state", "trend state", None),
-    ("cycles_left", "cycles left", 0), ("cycles_left_low", "low", 0), ("cycles_left_high", "high", 0),
-    ("alarms", "alarms", None), ("trend_alarms", "trend alarms", None), ("window_alarms", "window alarms", None),
-    ("transition_alarms", "transition alarms", None),
-    ("coverage", "coverage %", 1),
-)
-
-
-def _num(v: Any) -> float | None:
-    try:
-        f = float(v)
-    except (TypeError, ValueError):
-        return None
-    return f if math.isfinite(f) else None
 
 
 def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylabel: str, log: bool = False,
@@ -92,41 +79,7 @@ def svg_chart(series: Sequence[Mapping[str, Any]], title: str, xlabel: str, ylab
     return render("chart.svg.j2", **frame)
 
 
-def _engine_row(engine: str, rows: Sequence[Any], scoring: Any, baseline: int, trend_chart: str) -> dict[str, Any]:
-    """The engine's row of the table (the JSON block the page's script draws)."""
-    last = rows[-1] if rows else None
-    ex = last.extra if last is not None else {}
-    scored = scoring is not None
-    alarm_rows = [r for r in rows if not r.extra.get("baseline", True) and (r.alarm or r.extra.get("trend_alarm"))]
-    if not scored:
-        state, cls = f"baseline ({len(rows)} of {baseline} flights)", "baseline"
-    elif ex.get("trend_alarm"):
-        state, cls = "trend alarm", "alarm"
-    else:
-        state, cls = "in control", "ok"
-    cov = [c for c in (_num(r.extra.get("coverage")) for r in rows) if c is not None]
-    return {
-        "engine": engine, "flights": len(rows), "last_cycle": None if last is None else int(last.cycle),
-        "score": _num(last.score) if scored else None, "threshold": _num(last.threshold) if scored else None,
-        "state": state, "state_class": cls,
-        "cycles_left": _num(ex.get("cycles_left")) if scored else None,
-        "cycles_left_low": _num(ex.get("cycles_left_low")) if scored else None,
-        "cycles_left_high": _num(ex.get("cycles_left_high")) if scored else None,
-        "alarms": sum(1 for r in rows if r.alarm and not r.extra.get("baseline", True)) if scored else 0,
-        "trend_alarms": sum(1 for r in rows if r.extra.get("trend_alarm")) if scored else 0,
-        "window_alarms": int(sum(int(r.extra.get("window_alarms") or 0) for r in rows)),
-        "transition_alarms": int(sum(len(r.extra.get("transition_alarms") or ()) for r in rows)),
-        "coverage": 100.0 * sum(cov) / len(cov) if cov else None,
-        "first_alarm": _alarm_id(engine, alarm_rows[0].flight) if alarm_rows else None,
-    }
-
-
-def _alarm_id(engine: str, flight: str) -> str:
-    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in f"{engine}-{flight}")
-    return f"alarm-{safe}"
-
-
-def _engine_charts(engine: str, rows: Sequence[Any], trend_chart: str) -> list[Markup]:
+def _engine_charts(engine: str, rows: Sequence[Any], trend_chart: str, width: int = 640) -> list[Markup]:
     """The engine's two trend charts (none before its baseline is scored)."""
     if not rows or "ewma" not in rows[-1].extra:
         return []
@@ -136,7 +89,7 @@ def _engine_charts(engine: str, rows: Sequence[Any], trend_chart: str) -> list[M
         {"x": c, "y": [r.threshold for r in rows], "label": "threshold", "color": "#d62728", "style": "dashed"},
         {"x": [r.cycle for r in rows if r.alarm], "y": [r.score for r in rows if r.alarm],
          "label": "alarm", "color": "#d62728", "style": "points"},
-    ], f"engine {engine}: per-flight score", "flight cycle", "score", log=True)
+    ], f"engine {engine}: per-flight score", "flight cycle", "score", log=True, width=width)
     stat = "score" if trend_chart == "shewhart" else trend_chart
     values = [r.score if stat == "score" else r.extra.get(stat) for r in rows]
     ta = [r for r, v in zip(rows, values) if r.extra.get(f"{trend_chart}_alarm")]
@@ -146,29 +99,162 @@ def _engine_charts(engine: str, rows: Sequence[Any], trend_chart: str) -> list[M
          "color": "#d62728", "style": "dashed"},
         {"x": [r.cycle for r in ta], "y": [r.score if stat == "score" else r.extra.get(stat) for r in ta],
          "label": "trend alarm", "color": "#d62728", "style": "points"},
-    ], f"engine {engine}: trend ({trend_chart})", "flight cycle", trend_chart)
+    ], f"engine {engine}: trend ({trend_chart})", "flight cycle", trend_chart, width=width)
     return [first, second]
 
 
-def _alarm_section(out: Path, engine: str, row: Any) -> dict[str, Any]:
-    """One alarm section's values (template ``fleet_report.html.j2``): its head, and when
-    the flight's records file is there its window chart and the records around the first
-    alarm window (``chart`` None: no records file; ``records`` None: no scored window)."""
+# ------------------------------------------------------------ why exceedances raised no window alarm
+
+
+@dataclass(frozen=True)
+class WindowConfirmation:
+    """What the report needs of a calibration's monitor to explain an unconfirmed stretch:
+    the s-of-n ``rule`` (``loopwatch.confirmation``), the window and hop in seconds, whether
+    the rule is ``disjoint-windows``, the evidence rule and the settle time."""
+
+    rule: AlarmConfirmation
+    window_s: float
+    hop_s: float
+    disjoint: bool
+    evidence: str
+    settle_s: float
+
+    @classmethod
+    def of(cls, calibration: Any) -> "WindowConfirmation":
+        cfg = calibration.config
+        rule = cfg.confirm or NO_CONFIRMATION
+        return cls(rule, cfg.window * calibration.dt, cfg.hop * calibration.dt,
+                   rule.windows > 1 and rule == disjoint_windows(cfg.window, cfg.hop), cfg.evidence, cfg.settle)
+
+
+def unconfirmed_stretches(frame: Any, confirmation: WindowConfirmation | None) -> list[dict[str, Any]]:
+    """Every stretch of a flight's records where windows exceeded their threshold and none
+    alarmed, with the reason in words (``text``).
+
+    A stretch is what the confirmation memory counts over (loopwatch.confirmation): the
+    consecutive scored windows of one regime, skipped windows neither counting nor breaking
+    it. Within it, the most exceedances among any ``of`` consecutive decisions (``most``)
+    is what s of n compares with s, and the exceeding windows that share no sample
+    (``disjoint``: the greedy count, which is the largest for windows of one length) is
+    what ``disjoint-windows`` asks two of."""
+    import numpy as np
+
+    if "exceedance" not in frame:
+        return []
+    scored = frame[~frame["skipped"].astype(bool)]
+    if not len(scored):
+        return []
+    regimes = scored["regime"].astype(str).to_numpy()
+    exceed = scored["exceedance"].fillna(scored["alarm"]).astype(bool).to_numpy()
+    alarm = scored["alarm"].astype(bool).to_numpy()
+    starts = np.flatnonzero(np.r_[True, regimes[1:] != regimes[:-1]])
+    out = []
+    for a, b in zip(starts, np.r_[starts[1:], len(scored)]):
+        e = exceed[a:b]
+        if not e.any() or alarm[a:b].any():
+            continue
+        part = scored.iloc[a:b]
+        n = confirmation.rule.of if confirmation is not None else len(e)
+        run = np.cumsum(np.r_[0, e.astype(int)])
+        most = int(max(run[i + 1] - run[max(0, i + 1 - n)] for i in range(len(e))))
+        ex = part[e]
+        disjoint, end = 0, -math.inf
+        for t0, t1 in zip(ex["t_start"].astype(float), ex["t_end"].astype(float)):
+            if t0 > end:
+                disjoint, end = disjoint + 1, t1
+        ratio = (ex["score"].astype(float) / ex["threshold"].astype(float)).max()
+        st = {"regime": regimes[a], "t0": float(part["t_start"].iloc[0]), "t1": float(part["t_end"].iloc[-1]),
+              "scored": int(b - a), "exceeding": int(e.sum()), "most": most, "disjoint": disjoint,
+              "ratio": float(ratio) if math.isfinite(ratio) else None}
+        st["text"] = _stretch_text(st, confirmation)
+        out.append(st)
+    return out
+
+
+def _stretch_text(st: Mapping[str, Any], c: WindowConfirmation | None) -> str:
+    span = st["t1"] - st["t0"]
+    ratio = "" if st["ratio"] is None else f" (up to {st['ratio']:.3g}x)"
+    head = (f"{st['regime'] or 'no regime'}, t = {st['t0']:.0f}-{st['t1']:.0f} s: {st['exceeding']} of "
+            f"{st['scored']} scored window(s) exceeded the threshold{ratio}, no window alarm. ")
+    if c is None:
+        return head + "The confirmation rule of the monitor is not known here (no calibration given to the report)."
+    s, n = c.rule.windows, c.rule.of
+    if s <= st["most"]:
+        return head + (f"Yet {st['most']} exceedances among {n} consecutive windows meet the confirmation rule "
+                       f"({c.rule.label}) of this calibration: these records were written under another one.")
+    settle = (f" (scoring starts {c.settle_s:g} s into a plateau, monitor.settle)" if c.settle_s > 0 else "")
+    if c.disjoint:
+        if st["disjoint"] < 2:
+            why = (f"Why: the {span:.0f} s of scored {st['regime']} windows{settle} hold {st['disjoint']} "
+                   f"disjoint {c.window_s:g} s window{'s' if st['disjoint'] != 1 else ''}; confirmation "
+                   f"(disjoint-windows: {s} exceeding among the last {n} scored windows of one regime, i.e. two "
+                   f"exceeding windows that share no sample) needs 2.")
+        else:
+            why = (f"Why: its exceeding windows hold {st['disjoint']} disjoint {c.window_s:g} s windows, but no {n} "
+                   f"consecutive scored windows hold {s} exceedances (at most {st['most']}): confirmation "
+                   f"(disjoint-windows, {c.rule.label}) needs the exceedance to persist.")
+    else:
+        within = f" of its {st['scored']}" if st["scored"] < n else f" among any {n} consecutive"
+        why = (f"Why: confirmation ({c.rule.label} scored windows of one regime) needs {s} exceedances among {n} "
+               f"consecutive scored windows; this {span:.0f} s stretch{settle} had at most {st['most']}{within}.")
+    if c.evidence == "fisher":
+        why += (" Nor did the pooled evidence of its windows (monitor.evidence = \"fisher\") reach that of two "
+                "independent windows at the threshold.")
+    return head + why
+
+
+# ------------------------------------------------------------ alarms, grouped per engine
+
+
+def _what(row: Any) -> str:
+    return ", ".join(w for w, on in (("per-flight alarm", row.alarm), ("trend alarm", row.extra.get("trend_alarm")))
+                     if on)
+
+
+def _records(out: Path, row: Any) -> Any:
+    """The flight's window records (None: no records file)."""
     import pandas as pd
 
-    what = []
-    if row.alarm:
-        what.append("per-flight alarm")
-    if row.extra.get("trend_alarm"):
-        what.append("trend alarm")
-    section = {"id": _alarm_id(engine, row.flight), "engine": engine, "flight": row.flight, "what": ", ".join(what),
-               "cycle": row.cycle, "score": f"{row.score:.4g}", "threshold": f"{row.threshold:.4g}",
-               "source": str(row.extra.get("source", "")), "chart": None, "records": None, "note": ""}
     rel = row.extra.get("records")
     path = out / rel if rel else None
     if path is None or not path.is_file():
+        return None
+    return pd.read_parquet(path)
+
+
+def _window_summary(frame: Any, stretches: Sequence[Mapping[str, Any]]) -> str:
+    """One line on the flight's windows: scored, exceeding, alarms."""
+    if frame is None:
+        return "window records not found"
+    scored = frame[~frame["skipped"].astype(bool)]
+    exc = int(scored["exceedance"].fillna(scored["alarm"]).astype(bool).sum()) if "exceedance" in frame else None
+    alarms = int(scored["alarm"].astype(bool).sum())
+    text = f"{len(scored)} scored window(s)" + ("" if exc is None else f", {exc} exceeding") + f", {alarms} alarm(s)"
+    if exc == 0 and len(scored):
+        text += ("; no window exceeded its threshold: the alarm is the flight-cycle score's (the flight's model "
+                 "against the engine's baseline flights)")
+    return text
+
+
+def _alarm_section(out: Path, engine: str, row: Any, trend_chart: str,
+                   confirmation: WindowConfirmation | None) -> dict[str, Any]:
+    """An engine's first alarm in full (template ``fleet_report.html.j2``): its head, and when
+    the flight's records file is there its window chart, the records around the first alarm
+    window and every exceeded-but-unconfirmed stretch explained (``chart`` None: no records
+    file; ``records`` None: no scored window)."""
+    stat, limit = trend_value(row, trend_chart)
+    section = {"id": alarm_id(engine, row.flight), "engine": engine, "flight": row.flight, "what": _what(row),
+               "cycle": row.cycle, "score": f"{row.score:.4g}", "threshold": f"{row.threshold:.4g}",
+               "trend": "" if stat is None or limit is None else f"{trend_chart} {stat:.4g}, limit {limit:.4g}",
+               "source": str(row.extra.get("source", "")), "chart": None, "records": None, "note": "",
+               "stretches": [], "windows": ""}
+    frame = _records(out, row)
+    if frame is None:
+        section["windows"] = _window_summary(None, [])
         return section
-    frame = pd.read_parquet(path)
+    stretches = unconfirmed_stretches(frame, confirmation)
+    section["stretches"] = [s["text"] for s in stretches]
+    section["windows"] = _window_summary(frame, stretches)
     scored = frame[~frame["skipped"]]
     t = scored["t_end"].tolist()
     section["chart"] = svg_chart([
@@ -184,8 +270,8 @@ def _alarm_section(out: Path, engine: str, row: Any) -> dict[str, Any]:
     else:
         return section
     part = frame.iloc[max(centre - AROUND, 0):centre + AROUND + 1]
-    cols = [c for c in ("t_start", "t_end", "regime", "skip_reason", "quality", "score", "threshold", "alarm")
-            if c in part]
+    cols = [c for c in ("t_start", "t_end", "regime", "skip_reason", "quality", "score", "threshold", "exceedance",
+                        "alarm") if c in part]
     local = [c for c in part.columns if c.startswith("local[")]
     rows = []
     for _, r in part.iterrows():
@@ -198,36 +284,78 @@ def _alarm_section(out: Path, engine: str, row: Any) -> dict[str, Any]:
     return section
 
 
+def _later_alarm(out: Path, engine: str, row: Any, trend_chart: str,
+                 confirmation: WindowConfirmation | None) -> dict[str, Any]:
+    """A later alarm of an engine as one table row: its values, its windows in one line and
+    each unconfirmed stretch's reason."""
+    stat, limit = trend_value(row, trend_chart)
+    frame = _records(out, row)
+    stretches = [] if frame is None else unconfirmed_stretches(frame, confirmation)
+    return {"id": alarm_id(engine, row.flight), "flight": row.flight, "cycle": row.cycle, "what": _what(row),
+            "score": f"{row.score:.4g}", "threshold": f"{row.threshold:.4g}",
+            "trend": "" if stat is None or limit is None else f"{stat:.4g} / {limit:.4g}",
+            "windows": _window_summary(frame, stretches), "stretches": [s["text"] for s in stretches]}
+
+
 def fleet_report_html(out: Path, store: Any, engines: Sequence[str], scoring: Mapping[str, Any],
                       failures: Sequence[Mapping[str, Any]], baseline: int, trend_chart: str, executor: str,
-                      history: Path) -> str:
-    """The report page (module docstring), rendered from ``fleet_report.html.j2``."""
-    table_rows, engine_sections, alarms = [], [], []
-    for engine in engines:
-        rows = store.flights(engine)
-        table_rows.append(_engine_row(engine, rows, scoring.get(engine), baseline, trend_chart))
-        engine_sections.append({"engine": engine, "charts": _engine_charts(engine, rows, trend_chart)})
-        if scoring.get(engine) is not None:
-            alarms.extend((engine, r) for r in rows
-                          if not r.extra.get("baseline", True) and (r.alarm or r.extra.get("trend_alarm")))
+                      history: Path, calibrations: Mapping[str, Any] | None = None,
+                      overview: tuple[FleetOverview, Mapping[str, Sequence[Any]]] | None = None) -> str:
+    """The report page (module docstring), rendered from ``fleet_report.html.j2``.
+    ``calibrations``: each engine's ``Calibration`` (the monitor's confirmation rule, to say
+    why exceeding windows raised no window alarm); ``overview``: ``fleet_overview``'s
+    result when the caller has it."""
+    view, flights = overview or fleet_overview(store, engines, scoring, baseline, trend_chart)
+    rules: dict[int, WindowConfirmation] = {}
+
+    def confirmation(engine: str) -> WindowConfirmation | None:
+        cal = (calibrations or {}).get(engine)
+        if cal is None:
+            return None
+        if id(cal) not in rules:
+            rules[id(cal)] = WindowConfirmation.of(cal)
+        return rules[id(cal)]
+
     columns = [{"key": k, "label": label, **({} if d is None else {"digits": d})} for k, label, d in COLUMNS]
-    shown = alarms[:MAX_ALARM_SECTIONS]
+    alarming = set(view.alarming)
+    groups, listed, n_alarms, n_rows = [], [], 0, 0
+    for engine in view.alarming:
+        alarms = [r for r in flights[engine] if is_alarm(r)]
+        n_alarms += len(alarms)
+        if len(groups) >= MAX_ALARM_SECTIONS:
+            listed.extend(f"{engine}/{r.flight}" for r in alarms)
+            continue
+        later, more = [], []
+        for r in alarms[1:]:
+            if n_rows < MAX_ALARM_ROWS:
+                later.append(_later_alarm(out, engine, r, trend_chart, confirmation(engine)))
+                n_rows += 1
+            else:
+                more.append(f"{engine}/{r.flight}")
+        listed.extend(more)
+        groups.append({"engine": engine, "n": len(alarms), "first_cycle": alarms[0].cycle,
+                       "last_cycle": alarms[-1].cycle,
+                       "first": _alarm_section(out, engine, alarms[0], trend_chart, confirmation(engine)),
+                       "later": later, "more": more})
+    top = [{"engine": e, "charts": _engine_charts(e, flights[e], trend_chart, width=580)} for e in view.alarming]
+    others = [{"engine": e, "charts": _engine_charts(e, flights[e], trend_chart)} for e in engines
+              if e not in alarming]
     return render(
-        "fleet_report.html.j2", n_engines=len(engines), n_flights=sum(r["flights"] for r in table_rows),
+        "fleet_report.html.j2", n_engines=len(engines), n_flights=sum(r["flights"] for r in view.rows),
         history=str(history), executor=executor, baseline=baseline, trend_chart=trend_chart, columns=columns,
-        table={"columns": columns, "rows": table_rows},
+        table={"columns": columns, "rows": view.rows}, heatmap=view.heatmap,
         failures=[{k: str(f[k]) for k in ("engine", "flight", "file", "stage", "error")} for f in failures],
-        n_alarms=len(alarms), alarm_sections=[_alarm_section(out, e, r) for e, r in shown],
-        more_alarms=[f"{e}/{r.flight}" for e, r in alarms[len(shown):]], engine_sections=engine_sections)
+        n_alarms=n_alarms, alarm_groups=groups, more_alarms=listed, alarming_sections=top, other_sections=others)
 
 
 def write_fleet_report(out: Path, store: Any, engines: Sequence[str], scoring: Mapping[str, Any],
                        failures: Sequence[Mapping[str, Any]], baseline: int, trend_chart: str, executor: str,
-                       history: Path) -> Path:
+                       history: Path, calibrations: Mapping[str, Any] | None = None) -> Path:
     """``out/report.html`` (atomic write)."""
     from loopwatch.artifact import atomic_write_bytes
 
-    page = fleet_report_html(out, store, engines, scoring, failures, baseline, trend_chart, executor, history)
+    page = fleet_report_html(out, store, engines, scoring, failures, baseline, trend_chart, executor, history,
+                             calibrations)
     path = out / "report.html"
     atomic_write_bytes(path, page.encode("utf-8"))
     return path

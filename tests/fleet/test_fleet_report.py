@@ -31,7 +31,7 @@ def test_the_report_renders_a_row_per_engine_and_its_charts_without_console_erro
     assert console == []
     rows = re.findall(r'<tr class="engine-row[^"]*" data-engine="([^"]+)">', dom)
     assert rows == ["E1", "E2"]
-    e2 = dom[dom.index('data-engine="E2"'):]
+    e2 = dom[dom.index('data-engine="E2"', dom.index('id="engine-rows"')):]  # its table row
     e2 = e2[:e2.index("</tr>")]
     assert "trend alarm" in e2 and "state-alarm" in e2  # E2 leaks: its last flight is in trend alarm
     charts = re.findall(r'<svg[^>]*class="chart"', dom)

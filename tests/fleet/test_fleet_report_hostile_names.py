@@ -32,7 +32,7 @@ ENGINES = (COMMENT, QUOTES, SCRIPT, IMG)  # the reference run's E1, E2, E1, E2 u
 SIGNALS = (SCRIPT, IMG, COMMENT, QUOTES)  # appended to each engine's local-score and flight names
 PAGE_TAGS = {"html", "head", "meta", "title", "style", "body", "h1", "h2", "h3", "p", "code", "table", "thead",
              "tbody", "tr", "th", "td", "script", "section", "a", "small", "br", "svg", "text", "rect", "polyline",
-             "circle"}
+             "circle", "details", "summary", "div", "g", "ul", "li"}
 
 
 def hostile_report(reference_run, folder: Path, max_sections: int | None = None, monkeypatch=None) -> Path:
@@ -80,7 +80,8 @@ def check_names_are_text(page: str, *, drawn: bool, in_order: bool = True) -> Pa
     tags = {t for t, _ in m.tags}
     assert tags <= PAGE_TAGS, tags - PAGE_TAGS  # no <img>, no comment, no second document
     assert not [(t, k) for t, a in m.tags for k in a if k.startswith("on")]
-    assert all(a.get("class") == "chart" for t, a in m.tags if t == "svg")
+    assert [a.get("class") for t, a in m.tags if t == "svg"][0] == "chart heatmap"
+    assert all(a.get("class") in ("chart", "chart heatmap") for t, a in m.tags if t == "svg")
     assert [a for a, _ in m.scripts] == [{"type": "application/json", "id": "fleet-data"}, {}]
     blob = m.scripts[0][1]
     assert not set("<>&\u2028\u2029") & set(blob)

@@ -30,7 +30,7 @@ from loopwatch.fleet_overview import COLUMNS, FleetOverview, _num, alarm_id, fle
 from loopwatch.report_pages import render
 
 MAX_ALARM_SECTIONS = 200  # engines whose first alarm is shown in full; the rest are listed
-MAX_ALARM_ROWS = 2000  # later alarms shown as a table row each (their records read); the rest are listed
+MAX_ALARM_ROWS = 1000  # later alarms shown as a table row each (their records read); the rest are listed
 AROUND = 5  # window records shown on each side of an alarm's first window
 
 
@@ -139,36 +139,46 @@ def unconfirmed_stretches(frame: Any, confirmation: WindowConfirmation | None) -
     what ``disjoint-windows`` asks two of."""
     import numpy as np
 
-    if "exceedance" not in frame:
+    if "exceedance" not in frame or not len(frame):
         return []
-    scored = frame[~frame["skipped"].astype(bool)]
-    if not len(scored):
+    keep = ~np.asarray(frame["skipped"], dtype=bool)
+    if not keep.any():
         return []
-    regimes = scored["regime"].astype(str).to_numpy()
-    exceed = scored["exceedance"].fillna(scored["alarm"]).astype(bool).to_numpy()
-    alarm = scored["alarm"].astype(bool).to_numpy()
+    regimes = np.asarray(frame["regime"], dtype=object)[keep].astype(str)
+    alarm = np.asarray(frame["alarm"], dtype=bool)[keep]
+    exceed = _exceedances(frame, keep, alarm)
+    t0s, t1s = np.asarray(frame["t_start"], dtype=float)[keep], np.asarray(frame["t_end"], dtype=float)[keep]
+    ratios = np.asarray(frame["score"], dtype=float)[keep] / np.asarray(frame["threshold"], dtype=float)[keep]
     starts = np.flatnonzero(np.r_[True, regimes[1:] != regimes[:-1]])
     out = []
-    for a, b in zip(starts, np.r_[starts[1:], len(scored)]):
+    for a, b in zip(starts, np.r_[starts[1:], len(regimes)]):
         e = exceed[a:b]
         if not e.any() or alarm[a:b].any():
             continue
-        part = scored.iloc[a:b]
         n = confirmation.rule.of if confirmation is not None else len(e)
-        run = np.cumsum(np.r_[0, e.astype(int)])
+        run = np.cumsum(np.r_[0, e.astype(int)])  # the exceedances among the last n decisions at each one
         most = int(max(run[i + 1] - run[max(0, i + 1 - n)] for i in range(len(e))))
-        ex = part[e]
         disjoint, end = 0, -math.inf
-        for t0, t1 in zip(ex["t_start"].astype(float), ex["t_end"].astype(float)):
+        for t0, t1 in zip(t0s[a:b][e], t1s[a:b][e]):
             if t0 > end:
                 disjoint, end = disjoint + 1, t1
-        ratio = (ex["score"].astype(float) / ex["threshold"].astype(float)).max()
-        st = {"regime": regimes[a], "t0": float(part["t_start"].iloc[0]), "t1": float(part["t_end"].iloc[-1]),
-              "scored": int(b - a), "exceeding": int(e.sum()), "most": most, "disjoint": disjoint,
-              "ratio": float(ratio) if math.isfinite(ratio) else None}
+        r = ratios[a:b][e]
+        r = r[np.isfinite(r)]
+        st = {"regime": str(regimes[a]), "t0": float(t0s[a]), "t1": float(t1s[b - 1]), "scored": int(b - a),
+              "exceeding": int(e.sum()), "most": most, "disjoint": disjoint,
+              "ratio": float(r.max()) if r.size else None}
         st["text"] = _stretch_text(st, confirmation)
         out.append(st)
     return out
+
+
+def _exceedances(frame: Any, keep: Any, alarm: Any) -> Any:
+    """The scored windows' exceedance flags; a missing one (records written before
+    confirmation existed, NaN or None) is its alarm, as ``loopwatch.monitor`` reads them."""
+    import numpy as np
+
+    raw = np.asarray(frame["exceedance"], dtype=object)[keep]
+    return np.array([bool(a) if v is None or v != v else bool(v) for v, a in zip(raw, alarm)], dtype=bool)
 
 
 def _stretch_text(st: Mapping[str, Any], c: WindowConfirmation | None) -> str:
@@ -211,26 +221,39 @@ def _what(row: Any) -> str:
                      if on)
 
 
-def _records(out: Path, row: Any) -> Any:
-    """The flight's window records (None: no records file)."""
+#: the records' columns a later alarm's row needs (the stretches and the window counts)
+STRETCH_COLUMNS = ("t_start", "t_end", "regime", "skipped", "score", "threshold", "exceedance", "alarm")
+
+
+def _records(out: Path, row: Any, columns: Sequence[str] | None = None) -> Any:
+    """The flight's window records (None: no records file): a DataFrame, or with ``columns``
+    those of them present as numpy arrays (a dict; no frame for a table row)."""
     import pandas as pd
+    import pyarrow.parquet as pq
 
     rel = row.extra.get("records")
     path = out / rel if rel else None
     if path is None or not path.is_file():
         return None
-    return pd.read_parquet(path)
+    if columns is None:
+        return pd.read_parquet(path)
+    names = set(pq.read_schema(path).names)
+    table = pq.read_table(path, columns=[c for c in columns if c in names])
+    return {c: table.column(c).to_numpy(zero_copy_only=False) for c in table.column_names}
 
 
 def _window_summary(frame: Any, stretches: Sequence[Mapping[str, Any]]) -> str:
     """One line on the flight's windows: scored, exceeding, alarms."""
     if frame is None:
         return "window records not found"
-    scored = frame[~frame["skipped"].astype(bool)]
-    exc = int(scored["exceedance"].fillna(scored["alarm"]).astype(bool).sum()) if "exceedance" in frame else None
-    alarms = int(scored["alarm"].astype(bool).sum())
-    text = f"{len(scored)} scored window(s)" + ("" if exc is None else f", {exc} exceeding") + f", {alarms} alarm(s)"
-    if exc == 0 and len(scored):
+    import numpy as np
+
+    keep = ~np.asarray(frame["skipped"], dtype=bool)
+    alarm = np.asarray(frame["alarm"], dtype=bool)[keep]
+    exc = int(_exceedances(frame, keep, alarm).sum()) if "exceedance" in frame else None
+    n = int(keep.sum())
+    text = f"{n} scored window(s)" + ("" if exc is None else f", {exc} exceeding") + f", {int(alarm.sum())} alarm(s)"
+    if exc == 0 and n:
         text += ("; no window exceeded its threshold: the alarm is the flight-cycle score's (the flight's model "
                  "against the engine's baseline flights)")
     return text
@@ -289,7 +312,7 @@ def _later_alarm(out: Path, engine: str, row: Any, trend_chart: str,
     """A later alarm of an engine as one table row: its values, its windows in one line and
     each unconfirmed stretch's reason."""
     stat, limit = trend_value(row, trend_chart)
-    frame = _records(out, row)
+    frame = _records(out, row, STRETCH_COLUMNS)
     stretches = [] if frame is None else unconfirmed_stretches(frame, confirmation)
     return {"id": alarm_id(engine, row.flight), "flight": row.flight, "cycle": row.cycle, "what": _what(row),
             "score": f"{row.score:.4g}", "threshold": f"{row.threshold:.4g}",

@@ -4,10 +4,15 @@ No network: the CSS and the few lines of JavaScript are inline, the charts are i
 SVG drawn here from the numbers (a polyline per series: small, crisp, and ~1 ms per
 chart where a matplotlib PNG costs ~0.3 s, which a thousand-flight run would pay
 serially on the client). The engine table's rows are built by the script from a JSON
-block (sortable by clicking any column, or opened sorted: ``report.html?sort=-score``); the per-engine trend charts and the per-alarm sections
-(anchors ``#engine-E``, ``#alarm-E-F``) are plain HTML. Everything shown comes from the
-history store (``loopwatch.cycles.score_series``' rows: scores, trend charts,
-cycles-left) and the flights' record files; nothing is recomputed here.
+block (sortable by clicking any column, or opened sorted: ``report.html?sort=-score``).
+The picture comes first: the engine x cycle heatmap (``loopwatch.fleet_overview``) and
+the trend charts of the engines in alarm; then the table, the failures, the alarms
+grouped per engine (the first in full, ``#alarm-E-F``; the later ones one row each in a
+folded ``details``) and, folded, the other engines' charts (``#engine-E``). Everything
+shown comes from the history store (``loopwatch.cycles.score_series``' rows: scores,
+trend charts, cycles-left), the flights' record files and, to say why exceeding windows
+raised no window alarm (``unconfirmed_stretches``), the calibration's confirmation rule;
+no score is recomputed here.
 
 The page is the Jinja2 template ``core/templates/fleet_report.html.j2`` (and
 ``chart.svg.j2`` per chart) rendered with autoescaping by ``loopwatch.report_pages``:

@@ -223,3 +223,34 @@ def test_the_bundled_fleet_report_marks_the_four_degrading_engines_and_is_half_a
     assert closed <= MAIN_HEIGHT_1280 / 2, (closed, MAIN_HEIGHT_1280)
     page = (out / "report.html").read_text()
     assert "hold 1 disjoint 30 s window; confirmation (disjoint-windows: 31 exceeding among the last 60" in page
+
+
+def test_later_alarms_are_one_folded_row_each_and_the_heatmap_marks_them_all(reference_run, tmp_path):
+    """The reference run's history with E2's last three flights in per-flight alarm: its
+    first alarm is the section, the two others rows of its folded table, three alarm cells."""
+    import dataclasses
+
+    from headless_browser import ParsedPage
+    from loopwatch.fleet_overview import alarm_id
+    from loopwatch.fleet_report import fleet_report_html
+    from loopwatch.history import HistoryStore
+
+    result, out = reference_run
+    with HistoryStore(out / "history.sqlite") as ref, HistoryStore(tmp_path / "history.sqlite") as store:
+        for engine in ("E1", "E2"):
+            rows = ref.flights(engine)
+            if engine == "E2":
+                rows = [dataclasses.replace(r, alarm=True) if r.cycle >= 10 else r for r in rows]
+            store.put_many(rows)
+        later = [r.flight for r in store.flights("E2") if r.cycle >= 10]
+        page = fleet_report_html(out, store, ["E1", "E2"], result.scoring, [], baseline=9, trend_chart="ewma",
+                                 executor="in-process", history=tmp_path / "history.sqlite")
+    assert alarm_cells(page) == {("E2", 10), ("E2", 11), ("E2", 12)}
+    m = ParsedPage(page)
+    assert m.attributes("section", "id").count(alarm_id("E2", later[0])) == 1
+    rows = [a["id"] for t, a in m.tags if t == "tr" and a.get("class") == "later-alarm"]
+    assert rows == [alarm_id("E2", f) for f in later[1:]]
+    folded = page[page.index('<details class="later-alarms">'):]
+    folded = folded[:folded.index("</details>")]
+    assert all(f'id="{alarm_id("E2", f)}"' in folded for f in later[1:])
+    assert "2 later alarm(s) of engine E2" in m.text

@@ -204,6 +204,7 @@ def fleet_overview(store: Any, engines: Sequence[str], scoring: Mapping[str, Any
     rows = [engine_row(e, flights[e], scoring.get(e), baseline) for e in engines]
     order = engine_order(rows)
     scored = {e: scoring.get(e) is not None for e in engines}
-    alarming = [e for e in order if next(r for r in rows if r["engine"] == e)["first_alarm"] is not None]
+    first = {r["engine"]: r["first_alarm"] for r in rows}
+    alarming = [e for e in order if first[e] is not None]
     return (FleetOverview(rows, heatmap_layout(order, flights, scored, trend_chart), alarming, trend_chart, baseline),
             flights)

@@ -305,7 +305,8 @@ class FleetResult:
     worker_samples: list[tuple[int, float]] = field(default_factory=list)
     phases: dict[str, float] = field(default_factory=dict)
     worker_cpu_s: float = 0.0
-    #: the engine table and the heatmap (``loopwatch.fleet_overview.FleetOverview``), for display
+    #: the engine table and the heatmap (``loopwatch.fleet_overview.FleetOverview``) of the
+    #: report, for display; None when the run wrote no report (``report=False``)
     overview: Any = field(default=None, repr=False)
 
     def _repr_html_(self) -> str:
@@ -317,13 +318,11 @@ class FleetResult:
         summary = (f"{self.done} of {self.total} flight(s) run, {self.skipped} already in the history, "
                    f"{len(self.failures)} failed, on {self.executor} in {self.elapsed_s:.1f} s")
         columns = [{"key": k, "label": label} for k, label, _ in COLUMNS]
-        if self.overview is None:
-            return str(render("fleet_overview.html.j2", overview={"heatmap": None}, summary=summary, columns=columns,
-                              rows=[], failures=self.failures))
-        rows = [dict(r, cells=[cell_text(r, k, d) for k, _, d in COLUMNS]) for r in self.overview.rows]
-        return str(render("fleet_overview.html.j2", overview=self.overview, summary=summary, columns=columns,
-                          rows=rows, failures=[{k: str(f.get(k, "")) for k in ("engine", "flight", "stage", "error")}
-                                               for f in self.failures]))
+        view = self.overview
+        rows = [] if view is None else [dict(r, cells=[cell_text(r, k, d) for k, _, d in COLUMNS]) for r in view.rows]
+        failures = [{k: str(f.get(k, "")) for k in ("engine", "flight", "stage", "error")} for f in self.failures]
+        return str(render("fleet_overview.html.j2", overview=view or {"heatmap": None}, summary=summary,
+                          columns=columns, rows=rows, failures=failures))
 
 
 class _Jobs:
@@ -565,12 +564,12 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
     t3 = time.perf_counter()
     tables = [scoring[e].table for e in engines if scoring[e] is not None]
     files.update(_write_tables(outs, out, tables, failures))
-    from loopwatch.fleet_overview import fleet_overview
-
-    overview = fleet_overview(store, engines, scoring, baseline, trend_chart)
-    if report:
+    overview = None
+    if report:  # without it the history is not read back (overview None: the display shows the counts)
+        from loopwatch.fleet_overview import fleet_overview
         from loopwatch.fleet_report import fleet_report_html
 
+        overview = fleet_overview(store, engines, scoring, baseline, trend_chart)
         page = fleet_report_html(out, store, engines, scoring, failures, baseline, trend_chart, runner.name,
                                  history, calibrations={e: cals[e].calibration for e in engines}, overview=overview)
         files["report"] = outs.write(out / "report.html", page.encode("utf-8"))
@@ -578,7 +577,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
     elapsed = time.perf_counter() - t0
     return FleetResult(total=len(flights), skipped=skipped, done=done, failures=failures, scoring=scoring,
                        files=files, executor=runner.name, elapsed_s=elapsed, worker_samples=samples, phases=phases,
-                       worker_cpu_s=worker_cpu, overview=overview[0])
+                       worker_cpu_s=worker_cpu, overview=None if overview is None else overview[0])
 
 
 def _write_tables(outs: Any, out: Path, tables: list[Any], failures: list[dict[str, Any]]) -> dict[str, Path]:

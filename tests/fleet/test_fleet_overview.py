@@ -254,3 +254,24 @@ def test_later_alarms_are_one_folded_row_each_and_the_heatmap_marks_them_all(ref
     folded = folded[:folded.index("</details>")]
     assert all(f'id="{alarm_id("E2", f)}"' in folded for f in later[1:])
     assert "2 later alarm(s) of engine E2" in m.text
+
+
+def test_the_heatmap_of_a_large_fleet_keeps_the_latest_cycles_and_says_what_it_left_out(monkeypatch):
+    from types import SimpleNamespace
+
+    from loopwatch import fleet_overview as fo
+
+    monkeypatch.setattr(fo, "MAX_HEATMAP_CELLS", 100)
+    monkeypatch.setattr(fo, "MAX_HEATMAP_ENGINES", 3)
+
+    def flight(c, alarm=False):
+        return SimpleNamespace(cycle=c, flight=f"c{c}", alarm=alarm, score=1.0,
+                               extra={"baseline": c <= 5, "ewma": 2.0 * c, "ewma_limit": 10.0, "trend_alarm": alarm})
+
+    flights = {f"E{i}": [flight(c, alarm=(i == 2 and c >= 70)) for c in range(1, 81)] for i in range(1, 6)}
+    layout = fo.heatmap_layout(["E2", "E1", "E3", "E4", "E5"], flights, {e: True for e in flights}, "ewma")
+    assert [r["engine"] for r in layout["rows"]] == ["E2", "E1", "E3"] and layout["engines_left_out"] == 2
+    assert (layout["first_cycle"], layout["last_cycle"], layout["cycles_left_out"]) == (48, 80, 47)  # 100 // 3 = 33
+    assert {c["cycle"] for r in layout["rows"] for c in r["cells"] if c["alarm"]} == set(range(70, 81))
+    # the colour is the statistic over its limit on viridis: 0.1x and below its first colour, 100x and above its last
+    assert fo.ratio_colour(-5.0) == fo.VIRIDIS[0] and fo.ratio_colour(9.0) == fo.VIRIDIS[-1]

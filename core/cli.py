@@ -159,7 +159,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             if given:
                 raise UsageError(f"{option}: not with --per-engine (each engine's flights come from its folder)")
         run_engine_calibrations(args.config, args.files, args.out, args.per_engine,
-                                1 if args.first_flights is None else args.first_flights, glob=args.glob)
+                                3 if args.first_flights is None else args.first_flights, glob=args.glob)
         return 0
     for option, given in (("--first-flights", args.first_flights), ("--glob", args.glob)):
         if given is not None:
@@ -346,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "ground tests FILE... and the engine's first --first-flights healthy flights; --out is then "
                         "a folder of <engine>.lwcal files, the --calibrations of loopwatch fleet")
     s.add_argument("--first-flights", type=int, default=None, metavar="N",
-                   help="with --per-engine: how many of each engine's first flights calibrate it (default 1)")
+                   help="with --per-engine: how many of each engine's first flights calibrate it (default 3: three flights give each flight regime three segments, so its cross-fitted law holds the flight-to-flight spread; one flight gives none)")
     s.add_argument("--glob", default=None, metavar="PATTERN",
                    help="with --per-engine: only flight files matching PATTERN (as loopwatch fleet --glob)")
     s.add_argument("files", nargs="+", metavar="FILE")

@@ -93,7 +93,7 @@ def _write_manifest(path: Path, done: Sequence[EngineCalibrated]) -> None:
     write_table(pd.DataFrame.from_records([d.row() for d in done], columns=list(MANIFEST_COLUMNS)), path)
 
 
-def run_engine_calibrations(config_path: str, files: Sequence[str], out: str, folder: str, n: int = 1,
+def run_engine_calibrations(config_path: str, files: Sequence[str], out: str, folder: str, n: int = 3,
                             glob: str | None = None, quiet: bool = False) -> list[EngineCalibrated]:
     """``loopwatch calibrate --per-engine FOLDER --first-flights N``: the checks, the work,
     the lines printed. Exit status 2 (a LoopwatchError) when no engine could be calibrated."""

@@ -317,10 +317,23 @@ def score_series(
                             f"from the first flight's ({list(names)}, {regime!r}); score one configuration at a time")
     if trend_chart not in CHARTS:
         raise LoopwatchError(f"trend chart: expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
+    notes: list[str] = []
+    # The flights the calibration was fitted on (``calibrate --flights`` / ``--per-engine``)
+    # are no part of the series: against a reference fitted on them their indicators are
+    # in-sample, smaller than any later healthy flight's, and in the baseline they would
+    # pull the charts' limits down (measured: trend false alarms on healthy engines).
+    calibrated_on = set(getattr(calibration, "flights", ()) or ())
+    if calibrated_on:
+        kept = [r for r in rows if r.flight not in calibrated_on]
+        if len(kept) < len(rows):
+            notes.append(f"{len(rows) - len(kept)} flight(s) the calibration was fitted on left out of the series "
+                         f"(in-sample): {', '.join(r.flight for r in rows if r.flight in calibrated_on)}")
+            rows = kept
+        if not rows:
+            raise EstimationError("every flight of the series is one the calibration was fitted on: none to score")
     E = np.array([r.indicators for r in rows], float)
     Q = np.array([r.quality for r in rows], float)
     rc = calibration.regimes[regime]
-    notes: list[str] = []
     P = min(int(baseline), len(rows))
     # A resumable series (``calibration_digest``): the leading flights stored by an
     # earlier scoring under the same key are kept, the later ones scored from their state.

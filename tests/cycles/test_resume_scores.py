@@ -129,3 +129,20 @@ def test_what_the_stored_scores_depend_on_changing_scores_the_series_again(setti
     # a row missing from the stored chain (scoring_previous no longer the row before it)
     res = score_series(keyed[:BASELINE + 4] + keyed[BASELINE + 5:], cal, reg, **kw)
     assert res.resumed == BASELINE + 4
+
+
+def test_the_flights_the_calibration_was_fitted_on_are_left_out_of_the_series(setting):
+    """A per-engine calibration (``calibrate --flights`` / ``--per-engine``) names the
+    flights it was fitted on; against its reference they are in-sample, so they are no
+    part of the series: the scoring equals the scoring of the other flights alone, and
+    a note names them."""
+    cal, reg, regime, names = setting
+    rows = series(names, regime, BASELINE + 8, 3, BASELINE + 4)
+    with_flights = dataclasses.replace(cal, flights=(rows[0].flight, rows[1].flight))
+    got = score_series(rows, with_flights, reg, baseline=BASELINE)
+    want = score_series(rows[2:], cal, reg, baseline=BASELINE)
+    assert same_rows(got.rows, want.rows)
+    pd.testing.assert_frame_equal(got.table, want.table)
+    assert any("left out of the series" in n and "c0001, c0002" in n for n in got.notes)
+    with pytest.raises(Exception, match="none to score"):
+        score_series(rows[:2], with_flights, reg, baseline=BASELINE)

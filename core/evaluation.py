@@ -22,7 +22,9 @@ has, per config, confusion matrices at the first alarm and over the alarm window
 
 Outputs in the output folder: ``metrics.csv``, ``metrics.parquet`` (one row per config x
 scenario x seed x fault), ``summary.md``, ``plots/*.png`` and a self-contained
-``report.html``, each written atomically.
+``report.html``, each written atomically; summary.md and report.html open on the overview
+(``loopwatch.evaluation_overview``: per scenario, fault types x configs), which is also the
+notebook display of an ``EvaluationResult``.
 """
 
 from __future__ import annotations
@@ -175,6 +177,17 @@ class EvaluationResult:
     @property
     def failures(self) -> list[dict[str, Any]]:
         return [j for j in self.jobs if j["error"]]
+
+    def _repr_html_(self) -> str:
+        """The notebook display: report.html's overview matrices (one per scenario, the
+        same template fragment), without the figures; valid HTML on its own."""
+        from loopwatch.evaluation_overview import overview_html, overview_matrices
+
+        order = list(dict.fromkeys(j["config"] for j in self.jobs))
+        return str(overview_html(overview_matrices(self.metrics, order, self.peers), heading="h4",
+                                 caption=f"loopwatch evaluation: {len(self.jobs)} job(s), {len(self.failures)} "
+                                         f"failed, on {self.executor} in {self.elapsed_s:.1f} s; report: "
+                                         f"{self.files.get('report', 'not written')}"))
 
 
 def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:

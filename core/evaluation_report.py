@@ -19,6 +19,14 @@ import numpy as np
 from loopwatch.isolation import ANSWER_SET_LEVEL, RANKED, answer_set
 from loopwatch.plots import plain_text
 from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
+from loopwatch.evaluation_overview import (
+    delay_overlay_plot,
+    overview_html,
+    overview_markdown,
+    overview_matrices,
+    pooled_rate,
+    roc_overlay_plot,
+)
 from loopwatch.evaluation_metrics import (
     ConfusionMatrix,
     answer_set_summary,
@@ -35,6 +43,17 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip("_") or "x"
 
 
+def _unique(stem: str, taken: set[str]) -> str:
+    """``stem``.png, or ``stem``-2.png, -3, ... when another scenario's name made the same
+    file name (names are reduced to safe characters)."""
+    name, i = f"{stem}.png", 1
+    while name in taken:
+        i += 1
+        name = f"{stem}-{i}.png"
+    taken.add(name)
+    return name
+
+
 class PooledUpperBound:
     """A summary cell: the 95 % Poisson upper bound of a false-alarm rate with the seeds
     pooled (their events summed over their summed exposure), and that exposure."""
@@ -43,10 +62,11 @@ class PooledUpperBound:
         self.events = events
 
     def __call__(self, part: Any) -> str:
-        k, h = int(part[self.events].sum()), float(part["exposure_h"].sum())
-        if not h > 0:
+        pooled = pooled_rate(part, self.events)
+        if pooled is None:
             return "n/a"
-        return f"{_fmt(k / h)}, <= {_fmt(poisson_upper_bound(k, h))} ({k} in {_fmt(h)} h)"
+        return (f"{_fmt(pooled['rate'])}, <= {_fmt(pooled['upper95'])} "
+                f"({pooled['events']} in {_fmt(pooled['exposure_h'])} h)")
 
 
 class WindowRate:
@@ -165,13 +185,17 @@ def summary_tables(frame: Any, config_order: Sequence[str]) -> list[dict[str, An
         allsel = frame[(frame["scenario"] == k["scenario"]) & (frame["fault"] == k["fault"])
                        & (frame["severity"] == k["severity"])]
         spec = SUMMARY_HEALTHY if k["fault"] == "none" else SUMMARY_FAULT
+        # each config's rows selected once per table, not once per metric (a selection
+        # copies every column: this was most of the summary's time)
+        parts = {c: sel[sel["config"] == c] for c in config_order}
+        tried = set(allsel["config"])
         rows = []
         for col, label in spec:
             cells = []
             for c in config_order:
-                part = sel[sel["config"] == c]
+                part = parts[c]
                 if part.empty:
-                    cells.append("failed" if not allsel[allsel["config"] == c].empty else "")
+                    cells.append("failed" if c in tried else "")
                 else:
                     cells.append(_summary_cell(part, col))
             rows.append((label, cells))
@@ -500,8 +524,9 @@ ISOLATION_INTRO = ("Fault isolation: the fault type the job's isolator ranks fir
 def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],
                      target_far: float, command_line: str, executor: str, elapsed: float,
                      peers: Sequence[str] = ()) -> str:
-    lines = ["# loopwatch evaluation", "",
-             f"`{command_line}`", "",
+    lines = ["# loopwatch evaluation", ""]
+    lines += overview_markdown(overview_matrices(frame, config_order, peers))
+    lines += ["## Run", "", f"`{command_line}`", "",
              f"{len(jobs)} job(s) on {executor} in {elapsed:.1f} s. Cells: mean ± sample std over seeds "
              f"(n/a: undefined, e.g. nothing detected). Fair threshold: the healthy-window score quantile "
              f"giving {target_far:g} false alarm(s) per flight hour. Definitions: specs/evaluation.md.", ""]
@@ -677,9 +702,13 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
                  jobs: Sequence[Mapping[str, Any]], images: Sequence[tuple[str, bytes]], head: Mapping[str, Any],
                  isolation: Sequence[Mapping[str, Any]] = (),
                  comparison: Sequence[Mapping[str, Any]] = (),
-                 against_peers: Sequence[Mapping[str, Any]] = ()) -> str:
+                 against_peers: Sequence[Mapping[str, Any]] = (),
+                 overview: Sequence[Mapping[str, Any]] = (),
+                 overview_images: Mapping[str, Sequence[tuple[str, bytes]]] | None = None) -> str:
     """report.html from the template ``evaluation_report.html.j2`` (autoescaped:
-    ``loopwatch.report_pages``); ``head``: command_line, n_jobs, executor, elapsed, target_far."""
+    ``loopwatch.report_pages``); ``head``: command_line, n_jobs, executor, elapsed, target_far;
+    ``overview``: ``overview_matrices``, first on the page, each with its scenario's
+    ``overview_images`` [(name, PNG)] under it."""
     from loopwatch.report_pages import render
 
     base = None
@@ -691,7 +720,9 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
         header, rows = peer_lines(against_peers)
         peers = {"peers": ", ".join(against_peers[0]["peers"]), "intro": PEERS_INTRO, "header": header, "rows": rows}
     return render(
-        "evaluation_report.html.j2", **head, summary=summary_tables_, configs=list(config_order), comparison=base,
+        "evaluation_report.html.j2", **head, summary=summary_tables_,
+        overview=overview_html(overview, {sc: [(n, base64.b64encode(p).decode("ascii")) for n, p in pngs]
+                                          for sc, pngs in (overview_images or {}).items()}), configs=list(config_order), comparison=base,
         peers=peers,
         isolation_intro=ISOLATION_INTRO,
         isolation=[{"config": t["config"], "notes": t["notes"],
@@ -726,6 +757,16 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
     files["summary"] = out / "summary.md"
     write(files["summary"], md.encode("utf-8"))
 
+    matrices = overview_matrices(frame, config_order, peers)
+    overview_images: dict[str, list[tuple[str, bytes]]] = {}
+    taken: set[str] = set()
+    for m in matrices:
+        for kind, png in (("roc", roc_overlay_plot(jobs, m)), ("delay", delay_overlay_plot(frame, m))):
+            if png is not None:
+                name = _unique(f"overview-{kind}-{_safe(str(m['scenario']))}", taken)
+                overview_images.setdefault(m["scenario"], []).append((name, png))
+                files[name] = out / "plots" / name
+                write(files[name], png)
     images: list[tuple[str, bytes]] = []
     for c in config_order:
         images.append((f"roc-{_safe(c)}.png", roc_plot(jobs, c)))
@@ -742,7 +783,7 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
             "target_far": f"{target_far:g}"}
     page = _html_report(summary_tables(frame, config_order), config_order, jobs, images, head,
                         isolation_tables(jobs, config_order), baseline_comparison(frame, config_order),
-                        peer_comparison(frame, config_order, peers))
+                        peer_comparison(frame, config_order, peers), matrices, overview_images)
     files["report"] = out / "report.html"
     write(files["report"], page.encode("utf-8"))
     return files

@@ -49,7 +49,8 @@ def test_every_report_template_escapes_what_it_is_given():
                    top=5, plot=None)
     assert hostile not in chart and "&#34;&#39;&gt;&lt;img" in chart
     templates = sorted(p.name for p in (ROOT / "core" / "templates").iterdir())
-    assert templates == ["chart.svg.j2", "evaluation_report.html.j2", "fleet_report.html.j2"]
+    assert templates == ["chart.svg.j2", "evaluation_overview.html.j2", "evaluation_report.html.j2",
+                         "fleet_report.html.j2"]
     assert sorted(env.list_templates()) == templates  # what the package loader ships
 
 

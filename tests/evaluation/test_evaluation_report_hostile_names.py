@@ -19,7 +19,9 @@ SCENARIO_NAME = "</script><script>document.title='XSS4'</script>"
 BROKEN_NAME = "<!--<script>"
 SIMULATOR = "<img src=x onerror=document.title='XSS2'>"
 PAGE_TAGS = {"html", "head", "meta", "title", "style", "body", "h1", "h2", "h3", "p", "code", "table", "tbody",
-             "tr", "th", "td", "ul", "li", "img"}  # tbody: the browser's, in the DOM
+             "tr", "th", "td", "ul", "li", "img",
+             # the overview (issue 30) and the folded sections
+             "div", "span", "b", "br", "caption", "details", "summary"}  # tbody: the browser's, in the DOM
 
 
 @pytest.fixture(scope="module")

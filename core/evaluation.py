@@ -99,7 +99,7 @@ from loopwatch.evaluation_report import (  # noqa: F401  (re-exported: loopwatch
     baseline_comparison,
     baseline_config,
     chart_plot,
-    delay_plot,
+    delay_overlay_plot,
     isolation_tables,
     peer_comparison,
     peer_lines,

@@ -52,7 +52,7 @@ OVERVIEW_INTRO = (
     "Best: the highest mean AUC of the row at 3 decimals (ties: all of them). Bottom row: confirmed false "
     "alarms on the healthy stretches per scored flight hour, seeds pooled (events summed over the summed "
     "exposure), with the exact 95 % Poisson upper bound and the events in the exposure (healthy hours). "
-    "Peers (configs with [evaluation] peer = true, the generic baseline) are the columns on the right. "
+    "The peers (configs with [evaluation] peer = true) and a config named baseline are the columns on the right. "
     "Every figure is metrics.csv's; definitions: specs/evaluation.md.")
 
 
@@ -149,7 +149,8 @@ def overview_matrices(frame: Any, config_order: Sequence[str], peers: Sequence[s
         for i, c in enumerate(order):
             mine = every[every["config"] == c]
             done = part[part["config"] == c]
-            columns.append({"config": c, "peer": c in reference, "first_peer": c in reference and (
+            role = "peer" if c in set(peers) else ("baseline" if c in reference else "")
+            columns.append({"config": c, "peer": c in reference, "role": role, "first_peer": c in reference and (
                 i == 0 or order[i - 1] not in reference), "colour": CONFIG_COLOURS[i % len(CONFIG_COLOURS)],
                 "seeds": int(done["seed"].nunique()),
                 "failed": int(mine.loc[mine["error"] != "", "seed"].nunique())})
@@ -181,15 +182,19 @@ def overview_matrices(frame: Any, config_order: Sequence[str], peers: Sequence[s
                 healthy.append({"state": "ok", **pooled, "seeds": int(h["seed"].nunique()),
                                 "lines": [f"{_fmt(pooled['rate'])} / h, <= {_fmt(pooled['upper95'])}",
                                           f"{pooled['events']} in {_fmt(pooled['exposure_h'])} h"]})
+        roles = sorted({c["role"] for c in columns if c["peer"]})
         out.append({"scenario": sc, "columns": columns, "rows": rows, "healthy": healthy,
-                    "has_peers": bool(reference) and len(reference) < len(order)})
+                    "has_peers": bool(reference) and len(reference) < len(order),
+                    "reference_head": {"baseline": "generic baseline", "peer": "peers"}.get(
+                        roles[0], "") if len(roles) == 1 else "generic baseline and peers"})
     return out
 
 
 def column_head(col: Mapping[str, Any]) -> str:
-    """A column's head: the config, "(peer)" for a reference config, its seeds."""
+    """A column's head: the config, "(peer)" for a peer, its seeds (completed, failed)."""
     failed = f", {col['failed']} failed" if col["failed"] else ""
-    return f"{col['config']}{' (peer)' if col['peer'] else ''}, {col['seeds']} seed(s){failed}"
+    role = " (peer)" if col["role"] == "peer" else ""  # a baseline is named so
+    return f"{col['config']}{role}, {col['seeds']} seed(s){failed}"
 
 
 #: The bottom row's head (two lines in report.html, one in summary.md).
@@ -266,7 +271,7 @@ def _legend(fig: Any, columns: Sequence[Mapping[str, Any]]) -> None:
     from matplotlib.lines import Line2D
 
     handles = [Line2D([], [], color=c["colour"], ls="--" if c["peer"] else "-", marker="o", ms=3,
-                      label=plain_text(c["config"] + (" (peer)" if c["peer"] else ""))) for c in columns]
+                      label=plain_text(c["config"] + (" (peer)" if c["role"] == "peer" else ""))) for c in columns]
     fig.legend(handles=handles, loc="lower center", ncol=min(4, len(handles)), fontsize=7, frameon=False)
 
 

@@ -630,30 +630,6 @@ def roc_plot(jobs: Sequence[Mapping[str, Any]], config: str) -> bytes:
     return _png(fig)
 
 
-def delay_plot(frame: Any, config_order: Sequence[str]) -> bytes:
-    """Mean detection delay (own alarm rule) against severity; a colour per config, a marker per fault."""
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    faulty = frame[(frame["fault"] != "none") & (frame["error"] == "")]
-    faults = sorted(faulty["fault"].unique())
-    markers = "osD^v<>pP*Xh"
-    for ci, c in enumerate(config_order):
-        part = faulty[faulty["config"] == c]
-        for fi, f in enumerate(faults):
-            g = part[part["fault"] == f].groupby("severity")["delay_s"].mean().dropna()
-            if not g.empty:
-                ax.plot(g.index, g.values, marker=markers[fi % len(markers)], color=f"C{ci % 10}", ls="-", lw=0.8,
-                        label=plain_text(f"{c}: {f}"))
-    ax.set_xlabel("severity")
-    ax.set_ylabel("mean detection delay after onset (s)")
-    ax.set_title("Detection delay vs severity (undetected faults not shown)")
-    ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    return _png(fig)
-
-
 def chart_plot(jobs: Sequence[Mapping[str, Any]], fault: str, config_order: Sequence[str]) -> bytes | None:
     """Example control chart for one fault type: the first such flight (lowest seed), one panel per config."""
     plt = _plt()
@@ -770,7 +746,6 @@ def write_outputs(out: Path, frame: Any, jobs: Sequence[Mapping[str, Any]], spec
     images: list[tuple[str, bytes]] = []
     for c in config_order:
         images.append((f"roc-{_safe(c)}.png", roc_plot(jobs, c)))
-    images.append(("delay-vs-severity.png", delay_plot(frame, config_order)))
     faults = sorted({t.fault for j in jobs for t in j["traces"] if t.faulty})
     for f in faults:
         png = chart_plot(jobs, f, config_order)

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import math
 import re
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -23,12 +21,9 @@ from loopwatch.evaluation import (
     PooledUpperBound,
     _print_result,
     baseline_comparison,
-    evaluate,
     job_metrics,
     poisson_upper_bound,
 )
-
-HERE = Path(__file__).parent
 
 
 # ---------------------------------------------------------------- the upper bound
@@ -125,25 +120,17 @@ def test_baseline_comparison_averages_severities_then_fault_types_on_common_seed
 
 
 @pytest.fixture(scope="module")
-def with_baseline(tmp_path_factory):
+def with_baseline(two_configs_two_scenarios):
     """The tiny config with a 2-of-3 confirmation, and the tiny config (loss ratio only)
-    copied under the name baseline.toml in a temporary folder; one seed."""
-    folder = tmp_path_factory.mktemp("eval-baseline")
-    text = (HERE / "tiny-config.toml").read_text()
-    confirmed = folder / "confirmed.toml"
-    confirmed.write_text(text.replace("hop = 10\n", "hop = 10\nconfirm = { windows = 2, of = 3 }\n"))
-    baseline = folder / "baseline.toml"
-    baseline.write_text(text.replace('indicators = [{ use = "loss-ratio" }, { use = "spectral-energy" }]',
-                                     'indicators = [{ use = "loss-ratio" }]'))
-    shutil.copy(HERE / "tiny-scenario.toml", folder / "tiny-scenario.toml")
-    out = folder / "out"
-    result = evaluate([confirmed, baseline], [folder / "tiny-scenario.toml"], 1, out, jobs=1, progress=False)
-    return result, out
+    under the name baseline.toml, one seed, on the tiny scenario (the shared run of
+    tests/evaluation/conftest.py, whose second scenario the tests here leave out)."""
+    result, out = two_configs_two_scenarios
+    tiny = result.metrics[result.metrics["scenario"] == "tiny"].reset_index(drop=True)
+    return result, out, tiny
 
 
 def test_evaluate_reports_confirmation_and_exceedances_separately(with_baseline):
-    result, out = with_baseline
-    m = result.metrics
+    result, out, m = with_baseline
     assert (m["error"] == "").all()
     assert set(m.loc[m["config"] == "confirmed", "confirmation"]) == {"2 of 3 windows"}
     assert set(m.loc[m["config"] == "baseline", "confirmation"]) == {"none"}
@@ -164,10 +151,10 @@ def test_evaluate_reports_confirmation_and_exceedances_separately(with_baseline)
 
 
 def test_the_summary_and_the_printout_state_each_configs_mean_auc_next_to_the_baselines(with_baseline, capsys):
-    result, out = with_baseline
-    (table,) = baseline_comparison(result.metrics, ["confirmed", "baseline"])
+    result, out, tiny = with_baseline
+    (table,) = baseline_comparison(tiny, ["confirmed", "baseline"])
     (row,) = table["rows"]
-    faulty = result.metrics[result.metrics["fault"] != "none"]
+    faulty = tiny[tiny["fault"] != "none"]
     mine = faulty[faulty["config"] == "confirmed"].groupby("fault")["auc"].mean().mean()
     theirs = faulty[faulty["config"] == "baseline"].groupby("fault")["auc"].mean().mean()
     assert row["auc"] == pytest.approx(mine) and row["baseline_auc"] == pytest.approx(theirs)
@@ -177,7 +164,7 @@ def test_the_summary_and_the_printout_state_each_configs_mean_auc_next_to_the_ba
     assert re.search(rf"\| tiny \| confirmed \| {mine:.4f} \| {theirs:.4f} \| {verdict} \| [01]/1 \|", md)
     assert "Against the generic baseline" in (out / "report.html").read_text()
     # every false-alarm rate of the healthy table comes with its pooled bound and exposure
-    assert md.count("95 % upper bound (events in exposure)") == 3
+    assert md.count("95 % upper bound (events in exposure)") == 3 * 2  # the healthy table of each scenario
     _print_result(result, out)
     printed = capsys.readouterr().out
     assert f"tiny: confirmed mean AUC {mine:.4f} vs baseline {theirs:.4f}: " in printed

@@ -15,18 +15,11 @@ import pandas as pd
 import pytest
 
 from headless_browser import CHROMIUM, ParsedPage, needs_chromium, render
-from loopwatch.evaluation import PooledUpperBound, evaluate
+from loopwatch.evaluation import PooledUpperBound
 from loopwatch.evaluation_metrics import poisson_upper_bound
 from loopwatch.evaluation_overview import AUC_STEPS, auc_colour, overview_matrices
 from loopwatch.evaluation_report import _fmt
 
-HERE = Path(__file__).parent
-TINY = (HERE / "tiny-config.toml").read_text()
-WINDOW_STATS = 'indicators = [{ use = "window-statistics", output = "LVDT", means = ["DMD"] }]'
-GENERIC = ("[evaluation]\npeer = true\n\n" + TINY
-           .replace('indicators = [{ use = "loss-ratio" }, { use = "spectral-energy" }]', WINDOW_STATS)
-           .replace('scorer = { use = "cross-projection" }', 'scorer = { use = "cross-projection", transform = "none" }')
-           .replace('method = "chi2"', 'method = "hotelling"'))
 VOID = {"br", "img", "meta", "hr", "input", "col", "wbr", "link"}
 
 
@@ -112,22 +105,11 @@ def test_the_colour_steps_follow_the_auc_and_keep_the_text_legible():
 # ---------------------------------------------------------------- a 2-config x 2-scenario evaluation
 
 
-@pytest.fixture(scope="module")
-def two_by_two(tmp_path_factory):
-    """The tiny config and a window-statistics + Hotelling peer on the tiny scenario and
-    on a copy with other severities, one seed, no isolation: the result and its folder."""
-    folder = tmp_path_factory.mktemp("eval-overview")
-    (folder / "model.toml").write_text(TINY)
-    (folder / "generic.toml").write_text(GENERIC)
-    tiny = (HERE / "tiny-scenario.toml").read_text()
-    (folder / "tiny.toml").write_text(tiny)
-    other = tiny.replace('name = "tiny"', 'name = "tiny-mild"').replace("severity = 0.8", "severity = 0.4")
-    (folder / "mild.toml").write_text(other.replace("severity = 0.5", "severity = 0.25"))
-    out = folder / "out"
-    result = evaluate([folder / "model.toml", folder / "generic.toml"], [folder / "tiny.toml", folder / "mild.toml"],
-                      1, out, jobs=1, progress=False, signatures="none")
-    assert not result.failures
-    return result, out
+@pytest.fixture
+def two_by_two(two_configs_two_scenarios):
+    """2 configs (``confirmed``; ``baseline``, a reference column by its file stem) x 2
+    scenarios (``tiny``, ``tiny-mild``) x 1 seed: tests/evaluation/conftest.py."""
+    return two_configs_two_scenarios
 
 
 class Cells(HTMLParser):
@@ -173,7 +155,7 @@ def _check_cells(tables, csv: pd.DataFrame) -> None:
         faults = sorted(set(rows["fault"]) - {"none"})
         assert len(table["cells"]) == len(faults) * 2  # one cell per (fault, config)
         assert [(a["data-fault"], a["data-config"]) for a, _ in table["cells"]] == [
-            (f, c) for f in faults for c in ("model", "generic")]
+            (f, c) for f in faults for c in ("confirmed", "baseline")]
         for attrs, lines in table["cells"]:
             (row,) = rows[(rows["config"] == attrs["data-config"]) & (rows["fault"] == attrs["data-fault"])].itertuples()
             assert float(attrs["data-auc"]) == row.auc
@@ -191,7 +173,7 @@ def _check_cells(tables, csv: pd.DataFrame) -> None:
         for fault, marks in best.items():
             top = max(a for a, _, _ in marks)
             assert [(b, s) for _, b, s in marks] == [(a == top, a == top) for a, _, _ in marks], fault
-        assert [a["data-config"] for a, _ in table["healthy"]] == ["model", "generic"]
+        assert [a["data-config"] for a, _ in table["healthy"]] == ["confirmed", "baseline"]
         for attrs, lines in table["healthy"]:
             (row,) = rows[(rows["config"] == attrs["data-config"]) & (rows["fault"] == "none")].itertuples()
             assert int(attrs["data-false-alarms"]) == row.false_alarms
@@ -206,7 +188,7 @@ def test_the_report_matrix_holds_the_metrics_csv_figures(two_by_two):
     _, out = two_by_two
     page = (out / "report.html").read_text()
     _check_cells(Cells(page).tables, _csv(out))
-    # the peer is a column of its own, set apart
+    # the baseline is a column of its own, set apart
     assert re.search(r"<th class=\"config peer\" style=\"[^\"]*border-left:4px double", page)
     # the per-fault tables are still there, folded; the overview figures under each matrix
     assert page.count("<details class=\"per-fault\">") == 2
@@ -227,7 +209,7 @@ def test_the_summary_matrix_holds_the_metrics_csv_figures(two_by_two):
     for sc in ("tiny", "tiny-mild"):
         block = overview.split(f"\n### {sc}\n", 1)[1].split("\n### ", 1)[0]
         table = [line for line in block.splitlines() if line.startswith("| ")]
-        assert table[0] == "| fault type | model, 1 seed(s) | generic (peer), 1 seed(s) |"
+        assert table[0] == "| fault type | confirmed, 1 seed(s) | baseline, 1 seed(s) |"
         rows = csv[csv["scenario"] == sc]
         faults = sorted(set(rows["fault"]) - {"none"})
         assert len(table) == 1 + len(faults) + 1
@@ -235,7 +217,7 @@ def test_the_summary_matrix_holds_the_metrics_csv_figures(two_by_two):
             cells = [c.strip() for c in line.strip("|").split(" | ")]
             severity = rows.loc[rows["fault"] == fault, "severity"].iloc[0]
             assert cells[0] == f"{fault} (severity {severity:g})"
-            for text, config in zip(cells[1:], ("model", "generic")):
+            for text, config in zip(cells[1:], ("confirmed", "baseline")):
                 (row,) = rows[(rows["config"] == config) & (rows["fault"] == fault)].itertuples()
                 parts = text.split("; ")
                 assert parts[0] == f"AUC {_fmt(row.auc)}"
@@ -243,7 +225,7 @@ def test_the_summary_matrix_holds_the_metrics_csv_figures(two_by_two):
         cells = [c.strip() for c in table[-1].strip("|").split(" | ")]
         assert cells[0] == ("healthy stretches: confirmed false alarms / flight h, <= its 95 % upper bound; "
                             "events in exposure (scored healthy h)")
-        for text, config in zip(cells[1:], ("model", "generic")):
+        for text, config in zip(cells[1:], ("confirmed", "baseline")):
             (row,) = rows[(rows["config"] == config) & (rows["fault"] == "none")].itertuples()
             assert text == (f"{_fmt(row.far_per_h)} / h, <= {_fmt(row.far_per_h_upper95)}; "
                             f"{int(row.false_alarms)} in {_fmt(row.exposure_h)} h")

@@ -104,8 +104,8 @@ def test_outputs_exist_and_agree_with_the_metrics(in_process):
     np.testing.assert_allclose(csv["auc"].to_numpy(float), parquet["auc"].to_numpy(float), rtol=1e-12)
     assert list(csv["fault"]) == list(parquet["fault"])
     pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
-    assert pngs == ["chart-command-error.png", "chart-leakage.png", "delay-vs-severity.png",
-                    "overview-delay-tiny.png", "overview-roc-tiny.png", "roc-tiny-config.png"]
+    assert pngs == ["chart-command-error.png", "chart-leakage.png", "overview-delay-tiny.png",
+                    "overview-roc-tiny.png", "roc-tiny-config.png"]
     for p in (out / "plots").glob("*.png"):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     page = (out / "report.html").read_text()

@@ -150,8 +150,8 @@ def overview_matrices(frame: Any, config_order: Sequence[str], peers: Sequence[s
             mine = every[every["config"] == c]
             done = part[part["config"] == c]
             role = "peer" if c in set(peers) else ("baseline" if c in reference else "")
-            columns.append({"config": c, "peer": c in reference, "role": role, "first_peer": c in reference and (
-                i == 0 or order[i - 1] not in reference), "colour": CONFIG_COLOURS[i % len(CONFIG_COLOURS)],
+            columns.append({"config": c, "peer": c in reference, "role": role, "first_peer": c in reference and i > 0 and (
+                order[i - 1] not in reference), "colour": CONFIG_COLOURS[i % len(CONFIG_COLOURS)],
                 "seeds": int(done["seed"].nunique()),
                 "failed": int(mine.loc[mine["error"] != "", "seed"].nunique())})
         rows = []

@@ -315,3 +315,20 @@ def test_in_chromium_the_matrix_is_the_first_thing_with_a_cell_per_fault_and_con
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     print(f"screenshot of the evaluation report: {shot}")
+
+
+def test_names_in_the_overview_fragment_are_text_never_markup():
+    hostile = "\"'><img src=x onerror=alert(1)>|"
+    frame = HAND.replace({"config": {"lw": hostile}, "scenario": {"s": "</table><script>x</script>"},
+                          "fault": {"leak": "<b>leak</b>"}})
+    from loopwatch.evaluation_overview import overview_html, overview_markdown
+
+    matrices = overview_matrices(frame, [hostile, "base", "gone"], peers=["base"])
+    page = str(overview_html(matrices))
+    m = ParsedPage(page)
+    assert m.scripts == [] and "img" not in {t for t, _ in m.tags} and Balanced(page).problems == []
+    text = "".join(m.text)
+    assert hostile in text and "</table><script>x</script>" in text and "<b>leak</b>" in text
+    assert m.attributes("td", "data-config")[0] == hostile  # an attribute value, quoted and escaped
+    md = "\n".join(overview_markdown(matrices))
+    assert "\"'><img src=x onerror=alert(1)>\\|, 2 seed(s)" in md  # a "|" cannot split a Markdown cell

@@ -49,7 +49,8 @@ OVERVIEW_INTRO = (
     "rule (confirmed alarms) for that fault type; per seed the type's severities averaged (the delay over the "
     "severities detected), then over the seeds: AUC and detection rate the mean, the delay the median, each "
     "with its min-max over the seeds in brackets (none with one seed). Colour: the mean AUC (legend below). "
-    "Best: the highest mean AUC of the row at 3 decimals (ties: all of them). Bottom row: confirmed false "
+    "Best: the highest mean AUC of the row at 3 decimals (ties: all of them; none with a single AUC "
+    "in the row). Bottom row: confirmed false "
     "alarms on the healthy stretches per scored flight hour, seeds pooled (events summed over the summed "
     "exposure), with the exact 95 % Poisson upper bound and the events in the exposure (healthy hours). "
     "The peers (configs with [evaluation] peer = true) and a config named baseline are the columns on the right. "
@@ -167,8 +168,8 @@ def overview_matrices(frame: Any, config_order: Sequence[str], peers: Sequence[s
                 else:
                     cells.append(_missing_cell("failed" if col["failed"] and not col["seeds"] else "absent"))
             scores = [round(x["auc"], AUC_DECIMALS) for x in cells if np.isfinite(x["auc"])]
-            for x in cells:
-                x["best"] = bool(scores) and np.isfinite(x["auc"]) and round(x["auc"], AUC_DECIMALS) == max(scores)
+            for x in cells:  # a best among one is no comparison: marked with two AUCs or more
+                x["best"] = len(scores) > 1 and np.isfinite(x["auc"]) and round(x["auc"], AUC_DECIMALS) == max(scores)
             rows.append({"fault": fault, "severities": severities, "signal": ", ".join(signals) or "n/a",
                          "label": f"{fault} (severity {', '.join(f'{s:g}' for s in severities)})", "cells": cells})
         healthy = []

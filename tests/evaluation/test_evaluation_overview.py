@@ -69,8 +69,8 @@ def test_a_cell_averages_the_severities_per_seed_then_the_seeds_with_the_min_max
     assert lw["best"] and base["best"] and not gone["best"]  # 0.800 and 0.800 at 3 decimals: both marked
     assert base["lines"] == ["AUC 0.800", "detected 100 %", "delay 5.0 s"]  # one seed: no spread
     bias = m["rows"][0]["cells"]
-    assert [x["state"] for x in bias] == ["absent", "failed", "ok"] and [x["best"] for x in bias] == [
-        False, False, True]
+    # one AUC in the row: nothing to compare, no best marked
+    assert [x["state"] for x in bias] == ["absent", "failed", "ok"] and not any(x["best"] for x in bias)
 
 
 def test_the_false_alarm_row_pools_the_seeds_as_the_summary_does():

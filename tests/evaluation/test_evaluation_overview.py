@@ -332,3 +332,28 @@ def test_names_in_the_overview_fragment_are_text_never_markup():
     assert m.attributes("td", "data-config")[0] == hostile  # an attribute value, quoted and escaped
     md = "\n".join(overview_markdown(matrices))
     assert "\"'><img src=x onerror=alert(1)>\\|, 2 seed(s)" in md  # a "|" cannot split a Markdown cell
+
+
+@needs_chromium
+def test_printed_the_folded_sections_are_open(two_by_two, tmp_path):
+    """Chromium's print of the report against the same page without the print rule that
+    opens ``<details>``: the folded tables and plots add pages (a PDF page is one
+    ``/Type /Page`` object)."""
+    _, out = two_by_two
+    page = (out / "report.html").read_text()
+    rule = "details::details-content{content-visibility:visible;display:contents}"
+    assert rule in page
+    folded = tmp_path / "folded.html"
+    folded.write_text(page.replace(rule, ""))
+
+    def pages(html: Path) -> int:
+        pdf = tmp_path / f"{html.stem}.pdf"
+        proc = subprocess.run([CHROMIUM, "--headless", "--disable-gpu", "--no-sandbox", "--no-first-run",
+                               f"--user-data-dir={tmp_path / 'profile'}", "--no-pdf-header-footer",
+                               f"--print-to-pdf={pdf}", html.resolve().as_uri()],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return len(re.findall(rb"/Type\s*/Page\b(?!s)", pdf.read_bytes()))
+
+    opened, closed = pages(out / "report.html"), pages(folded)
+    assert closed >= 1 and opened > closed, (opened, closed)

@@ -151,10 +151,10 @@ def overview_matrices(frame: Any, config_order: Sequence[str], peers: Sequence[s
             mine = every[every["config"] == c]
             done = part[part["config"] == c]
             role = "peer" if c in set(peers) else ("baseline" if c in reference else "")
-            columns.append({"config": c, "peer": c in reference, "role": role, "first_peer": c in reference and i > 0 and (
-                order[i - 1] not in reference), "colour": CONFIG_COLOURS[i % len(CONFIG_COLOURS)],
-                "seeds": int(done["seed"].nunique()),
-                "failed": int(mine.loc[mine["error"] != "", "seed"].nunique())})
+            first_peer = c in reference and i > 0 and order[i - 1] not in reference
+            columns.append({"config": c, "peer": c in reference, "role": role, "first_peer": first_peer,
+                            "colour": CONFIG_COLOURS[i % len(CONFIG_COLOURS)], "seeds": int(done["seed"].nunique()),
+                            "failed": int(mine.loc[mine["error"] != "", "seed"].nunique())})
         rows = []
         for fault in sorted(set(every["fault"]) - {"none", ""}):
             kind = every[every["fault"] == fault]
@@ -228,7 +228,8 @@ def overview_markdown(matrices: Sequence[Mapping[str, Any]]) -> list[str]:
         for r in m["rows"]:
             lines.append(f"| {cell(r['label'])} | " + " | ".join(
                 cell("; ".join(x["lines"]) + ("; **best**" if x["best"] else "")) for x in r["cells"]) + " |")
-        lines.append(f"| {'; '.join(HEALTHY_LABEL)} | " + " | ".join(cell("; ".join(x["lines"])) for x in m["healthy"]) + " |")
+        lines.append(f"| {'; '.join(HEALTHY_LABEL)} | "
+                     + " | ".join(cell("; ".join(x["lines"])) for x in m["healthy"]) + " |")
         lines.append("")
     return lines
 

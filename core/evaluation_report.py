@@ -695,11 +695,11 @@ def _html_report(summary_tables_: Sequence[Mapping[str, Any]], config_order: Seq
     if against_peers:
         header, rows = peer_lines(against_peers)
         peers = {"peers": ", ".join(against_peers[0]["peers"]), "intro": PEERS_INTRO, "header": header, "rows": rows}
+    inline = {sc: [(n, base64.b64encode(png).decode("ascii")) for n, png in pngs]
+              for sc, pngs in (overview_images or {}).items()}
     return render(
-        "evaluation_report.html.j2", **head, summary=summary_tables_,
-        overview=overview_html(overview, {sc: [(n, base64.b64encode(p).decode("ascii")) for n, p in pngs]
-                                          for sc, pngs in (overview_images or {}).items()}), configs=list(config_order), comparison=base,
-        peers=peers,
+        "evaluation_report.html.j2", **head, summary=summary_tables_, overview=overview_html(overview, inline),
+        configs=list(config_order), comparison=base, peers=peers,
         isolation_intro=ISOLATION_INTRO,
         isolation=[{"config": t["config"], "notes": t["notes"],
                     "tables": None if t["matrix"] is None else list(_isolation_tables(t))} for t in isolation],

@@ -64,7 +64,8 @@ def test_a_cell_averages_the_severities_per_seed_then_the_seeds_with_the_min_max
     assert lw["detection_rate"] == pytest.approx(0.625)
     assert (lw["detection_min"], lw["detection_max"]) == pytest.approx((0.5, 0.75))
     assert lw["delay_s"] == pytest.approx(30.0) and (lw["delay_min"], lw["delay_max"]) == (20.0, 40.0)
-    assert lw["lines"] == ["AUC 0.800 (0.700\u20130.900)", "detected 62 % (50\u201375)", "delay 30.0 s (20.0\u201340.0)"]
+    assert lw["lines"] == ["AUC 0.800 (0.700\u20130.900)", "detected 62 % (50\u201375)",
+                           "delay 30.0 s (20.0\u201340.0)"]
     assert gone["state"] == "failed" and gone["lines"] == ["failed"]
     assert lw["best"] and base["best"] and not gone["best"]  # 0.800 and 0.800 at 3 decimals: both marked
     assert base["lines"] == ["AUC 0.800", "detected 100 %", "delay 5.0 s"]  # one seed: no spread
@@ -157,7 +158,8 @@ def _check_cells(tables, csv: pd.DataFrame) -> None:
         assert [(a["data-fault"], a["data-config"]) for a, _ in table["cells"]] == [
             (f, c) for f in faults for c in ("confirmed", "baseline")]
         for attrs, lines in table["cells"]:
-            (row,) = rows[(rows["config"] == attrs["data-config"]) & (rows["fault"] == attrs["data-fault"])].itertuples()
+            mine = (rows["config"] == attrs["data-config"]) & (rows["fault"] == attrs["data-fault"])
+            (row,) = rows[mine].itertuples()
             assert float(attrs["data-auc"]) == row.auc
             assert float(attrs["data-detection-rate"]) == row.detection_rate
             assert float(attrs["data-delay-s"]) == row.delay_s or (math.isnan(row.delay_s)
@@ -168,8 +170,8 @@ def _check_cells(tables, csv: pd.DataFrame) -> None:
                                 else "delay n/a (not detected)")
         best = {}
         for attrs, lines in table["cells"]:
-            best.setdefault(attrs["data-fault"], []).append((round(float(attrs["data-auc"]), 3),
-                                                             "best" in attrs["class"].split(), lines[-1] == "\u2605 best"))
+            marked = ("best" in attrs["class"].split(), lines[-1] == "\u2605 best")
+            best.setdefault(attrs["data-fault"], []).append((round(float(attrs["data-auc"]), 3), *marked))
         for fault, marks in best.items():
             top = max(a for a, _, _ in marks)
             assert [(b, s) for _, b, s in marks] == [(a == top, a == top) for a, _, _ in marks], fault

@@ -32,6 +32,9 @@ def records(cal, flights):
 
 
 def test_calibration_covers_every_ground_test_regime_with_scores_learnt_on_ground_windows(cal):
+    # paper.toml's law is cross-fitted: each ground window scored by a reference fitted
+    # without its fold (a one-segment regime: its two halves), so a regime's law holds the
+    # windows that fit in its folds, fewer than the whole segment's in-sample windows.
     assert set(cal.regimes) == {"ground-idle", "take-off", "climb", "cruise", "descent", "approach"}
     # Regimes are learnt from the ground test, which holds no reverse plateau: no such
     # regime is learnt (a flight's reverse plateau goes to the nearest calibrated level).
@@ -39,7 +42,8 @@ def test_calibration_covers_every_ground_test_regime_with_scores_learnt_on_groun
     for rc in cal.regimes.values():
         assert rc.scorer is not None and rc.alarm_rule is not None
         assert rc.orders.r0 >= 1 and rc.reference.noise_variance > 0
-        assert len(rc.calibration_z2) > 100
+        assert len(rc.calibration_z2) > 50
+        assert any("cross-fitted" in n for n in rc.notes), rc.notes
 
 
 def test_every_window_is_recorded_and_unscored_windows_say_why(records):

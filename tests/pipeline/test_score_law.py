@@ -104,10 +104,10 @@ def test_cross_fitted_score_law_takes_its_spread_from_references_fitted_without_
 
 
 def test_in_sample_score_law_scores_the_windows_that_fitted_the_reference(demo, monkeypatch):
-    # The check above can fail: on the default ("ground") path every scored window lies
-    # in the reference's own fitting data (the in-sample reuse that "held-out" removes).
+    # The check above can fail: on the "ground" path every scored window lies in the
+    # reference's own fitting data (the in-sample reuse that "held-out" removes).
     cfg, reg, recs = demo
-    _, fitted, scored = _spy_calibration(monkeypatch, cfg, reg, recs["ground-E1"])
+    _, fitted, scored = _spy_calibration(monkeypatch, _with_score_windows(cfg, "ground"), reg, recs["ground-E1"])
     assert scored and all(_overlap(ranges, fitted[ref]) > 0 for ref, ranges in scored)
 
 

@@ -157,6 +157,9 @@ class Monitor:
             raise DataError(f"context: none given, but the calibration's signals have {len(sig.context)} context "
                             f"signal(s) ({', '.join(sig.context)}): pass an (n, {len(sig.context)}) array")
         context = np.empty((n, 0)) if context is None else _feed_array("context", context, n, sig.context)
+        prof = self.profile
+        if prof is not None:
+            prof.start()
         regime_signal = np.full(n, np.nan) if regime_signal is None else _feed_array("regime_signal", regime_signal,
                                                                                      n, None, sig.regime)
         if n == 0:
@@ -173,13 +176,19 @@ class Monitor:
         self._reg = np.concatenate([self._reg, regime_signal])
         self._cont = np.concatenate([self._cont, cont])
         self._seen += n
+        if prof is not None:
+            prof.lap("input checks and buffers")
         ends = list(range(self._next_end, self._seen + 1 - self.lookahead, self.hop))
         records = self._process_many(ends) if ends else []
         if ends:
             self._next_end = ends[-1] + self.hop
         self._confirm(records)
+        if prof is not None:
+            prof.lap("confirmation")
         if self.transition_test is not None:
             self._test_transitions(time, y, x[:, self._tt_u], regime_signal)
+            if prof is not None:
+                prof.lap("transitions")
         keep_from = self._next_end - self.window
         drop = keep_from - self._offset
         if drop > 0:
@@ -190,6 +199,8 @@ class Monitor:
             self._reg = self._reg[drop:]
             self._cont = self._cont[drop:]
             self._offset = keep_from
+        if prof is not None:
+            prof.lap("input checks and buffers")
         return records
 
     def _test_transitions(self, time: np.ndarray, y: np.ndarray, u: np.ndarray, r: np.ndarray) -> None:
@@ -274,9 +285,13 @@ class Monitor:
 
     batched = True  # False: every step through the per-item methods (the reference for the twins)
     max_batch = 2048  # windows evaluated together (bounds the memory of one batch)
+    # A loopwatch.stage_timing.StageTimes to time each step of every feed (the benchmark's
+    # per-stage profile); None: not timed (laps are per feed and per run, never per window).
+    profile: Any = None
 
     def _process_many(self, ends: list[int]) -> list[dict[str, Any]]:
         cal = self.calibration
+        prof = self.profile
         names = cal.config.signals
         n_buf = self._y.shape[0]
         bad = ~np.isfinite(self._y)
@@ -300,6 +315,8 @@ class Monitor:
             if reg_bad is not None:
                 ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
             gap = gap | ahead
+        if prof is not None:
+            prof.lap("gap check")
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
         classify_many = batched_method(cal.regime_detector, "classify", "classify_many") if self.batched else None
         matches: dict[int, Any] = {}
@@ -309,6 +326,8 @@ class Monitor:
                 found = classify_many(self._reg if names.regime else None, begins[clean],
                                       self.window + self.lookahead)
                 matches = dict(zip(clean.tolist(), found))
+        if prof is not None:
+            prof.lap("regime detection")
         gap_l = gap.tolist()
         for w, stop in enumerate(ends):
             start = stop - self.window
@@ -326,6 +345,8 @@ class Monitor:
                 out[w] = rec
             else:
                 candidates.append((w, start, stop, match))
+        if prof is not None:
+            prof.lap("settle and regime skips")
         # The sequential pass's skips set _last_regime; the runs below replay the chain in order.
         self._last_regime, self._last_end = entry
         # Runs of consecutive windows of one regime, evaluated together, in order.
@@ -399,6 +420,7 @@ class Monitor:
         outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
         context = self._outside_context(rc, a0, b0, starts)
         off_context = None if context is None else context[1].any(axis=1)  # per window, for the whole run
+        prof = self.profile
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
@@ -410,11 +432,15 @@ class Monitor:
                 reason = rc.context_domain.reason(context[0][p], context[1][p])
             if reason:
                 if sub:
+                    if prof is not None:
+                        prof.lap("domain checks")
                     done.extend(self._evaluate(run, sub, rc, rt))
                     sub = []
                 done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality)))
             else:
                 sub.append(p)
+        if prof is not None:
+            prof.lap("domain checks")
         if sub:
             done.extend(self._evaluate(run, sub, rc, rt))
         return done
@@ -482,7 +508,10 @@ class Monitor:
         a = items[0][1] - self._offset
         b = items[-1][2] - self._offset
         starts = np.array([start - self._offset - a for _, start, _, _ in items], dtype=np.intp)
+        prof = self.profile
         windows = self._normalised_windows(rc, a, b, starts)
+        if prof is not None:
+            prof.lap("normalisation")
         done: list[tuple[int, dict[str, Any]]] = []
         ok: list[int] = []  # positions in items with finite indicators
         values_rows: list[np.ndarray] | np.ndarray = []
@@ -491,6 +520,8 @@ class Monitor:
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
             models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
+            if prof is not None:
+                prof.lap("fits")
             errors = getattr(models, "errors", {})
             valid = [p for p in range(len(items)) if p not in errors]
             for p, exc in sorted(errors.items()):
@@ -500,8 +531,15 @@ class Monitor:
             if valid:
                 sel = WindowSubset(models, valid)
                 wins = WindowSubset(windows, valid)
-                E = np.concatenate([indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
-                                   axis=1)
+                if prof is None:
+                    E = np.concatenate([indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
+                                       axis=1)
+                else:
+                    parts = []
+                    for ind in rc.indicators:
+                        parts.append(indicator_values(ind, sel, rc.reference, wins))
+                        prof.lap(f"indicator {getattr(ind, 'stage_name', type(ind).__name__)}")
+                    E = np.concatenate(parts, axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
                 held = getattr(models, "dropped", None)  # (W, k): inputs left out of each window's fit
@@ -532,6 +570,8 @@ class Monitor:
                 ok.append(p)
                 values_rows.append(e)
                 dropped_any.append(bool(model.dropped_inputs))
+            if prof is not None:
+                prof.lap("fits and indicators, window by window")
         # Scores and alarms, in window order (the alarm rule counts consecutive exceedances).
         chain = (self._last_regime, self._last_end)  # _skip below must not break it again
         pending_rows: list[tuple[int, np.ndarray, dict[str, float]]] = []
@@ -556,6 +596,8 @@ class Monitor:
                 done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
                 continue
             pending_rows.append((p, e, values))
+        if prof is not None:
+            prof.lap("record assembly")
         if pending_rows:
             score_many = batched_method(rt.scorer, "score", "score_many") if self.batched else None
             whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
@@ -570,16 +612,22 @@ class Monitor:
                     all_scores[r] = rt.scorer.score(pending_rows[r][1])
                 except EstimationError as exc:
                     all_scores[r] = exc
-            local_keys = [f"local[{n}]" for n in names_ind]
+            if prof is not None:
+                prof.lap("score")
             decide = rt.alarm_rule.decide
+            # In window order (a rule may count consecutive exceedances).
+            decisions = [None if isinstance(scores, EstimationError) else decide(scores, items[p][3].quality)
+                         for (p, _, _), scores in zip(pending_rows, all_scores)]
+            if prof is not None:
+                prof.lap("alarm")
+            local_keys = [f"local[{n}]" for n in names_ind]
             scored_fields: list[dict[str, Any]] = []
-            for (p, _, values), scores in zip(pending_rows, all_scores):
+            for (p, _, values), scores, decision in zip(pending_rows, all_scores, decisions):
                 w, start, stop, match = items[p]
                 if isinstance(scores, EstimationError):
                     done.append((w, self._skip(start, stop, f"not scored: {scores}", regime=regime,
                                                quality=match.quality, **values)))
                     continue
-                decision = decide(scores, match.quality)
                 loc = scores.local
                 local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
                     [float(v) for v in loc]
@@ -594,8 +642,12 @@ class Monitor:
                     rec["_pool"] = (start, stop, int(scores.dof))
                     scored_fields.append(rec)
                 done.append((w, rec))
+            if prof is not None:
+                prof.lap("record assembly")
             if scored_fields:
                 self._attach_evidence(rt.alarm_rule, scored_fields)
+                if prof is not None:
+                    prof.lap("confirmation")
         self._last_regime, self._last_end = chain
         if update_many is not None:
             last = next(rec for w, rec in done if w == items[-1][0])

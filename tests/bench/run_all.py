@@ -1,6 +1,12 @@
 """Run every performance benchmark; print each figure beside its baseline; write a JSON.
 
-    OPENBLAS_NUM_THREADS=1 python tests/bench/run_all.py --out bench.json [--quick]
+    OPENBLAS_NUM_THREADS=1 python tests/bench/run_all.py --json bench.json [--quick] [--only monitor ...]
+        [--compare tests/bench/reference.json [--tolerance 0.2]]
+
+``--compare`` prints each figure's ratio to a stored run and flags drops over 20 %
+(compare.py); the exit status is then 1 when a figure is flagged, 2 when the stored run
+cannot be read. The monitor benchmark also prints its per-stage profile (Monitor.profile,
+loopwatch.stage_timing).
 
 Each benchmark measures the fast path and its baseline in the same run (ratios are the
 figures that matter: the machine is shared and noisy). BLAS is pinned to one thread
@@ -139,15 +145,85 @@ def bench_kalman(quick: bool) -> dict:
             "max_rel_theta_error_vs_filterpy": float(np.max(np.abs(theta_short - x_fp)) / np.max(np.abs(x_fp)))}
 
 
-def bench_monitor(quick: bool) -> dict:
+def _median(values):
+    return float(np.median(np.asarray(values, dtype=float)))
+
+
+def stream_pass(cal, rec, profile=None):
+    """The pass ``loopwatch monitor`` runs on a loaded flight, reading aside
+    (``loopwatch.streaming.monitor_files``' loop): ``Monitor.feed`` in FEED_SAMPLES feeds over
+    SLICE_SAMPLES slices; each feed's records to the Arrow table the writer writes
+    (``records_table``), the summary and the sliced coverage. ``profile``: a StageTimes,
+    which the monitor's stages and the three output stages lap into. Returns the records."""
     from loopwatch.monitor import Monitor
+    from loopwatch.streaming import FEED_SAMPLES, SLICE_SAMPLES, SlicedCoverage, SummaryAccumulator, records_table
+
+    mon = Monitor(cal, "flight")
+    mon.profile = profile
+    summary, sliced, sources = SummaryAccumulator(), SlicedCoverage(cal, "flight", rec.dt), {"flight": "bench"}
+    out = []
+    n = len(rec)
+    for s0 in range(0, n, SLICE_SAMPLES):
+        part = W.piece(rec, s0, min(n, s0 + SLICE_SAMPLES))
+        for a in range(0, len(part), FEED_SAMPLES):
+            b = min(len(part), a + FEED_SAMPLES)
+            new = mon.feed(part.time[a:b], part.y[a:b], part.x[a:b], part.context[a:b], part.regime_signal[a:b])
+            records_table(new, cal, sources)
+            if profile is not None:
+                profile.lap("records table (Arrow)")
+            summary.add(new)
+            if profile is not None:
+                profile.lap("summary")
+            sliced.add_records(new)
+            if profile is not None:
+                profile.lap("coverage")
+            out.extend(new)
+        sliced.add_slice(part)
+        if profile is not None:
+            profile.lap("coverage")
+    sliced.finish()
+    if profile is not None:
+        profile.lap("coverage")
+    return out
+
+
+def bench_monitor(quick: bool) -> dict:
+    """The whole monitoring pass (paper.toml's stages, reference workload), batched, beside
+    the per-window path; its per-stage profile; profiling's own cost (on vs off)."""
+    from loopwatch.monitor import Monitor
+    from loopwatch.stage_timing import StageTimes
 
     cal = W.reference_calibration()
     rec = W.reference_flight(40_000 if quick else 200_000)
     n = len(rec)
-    t_fast, records = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
+    repeat = 3 if quick else 5
+
+    def engine(profile=None):
+        mon = Monitor(cal, "flight")
+        mon.profile = profile
+        return mon.feed_recording(rec, chunk=20_000)
+
+    records = engine()  # warm-up (numba cache, lazy imports) outside the timings
+    # Interleaved repeats (the machine is shared): engine with profiling off and on, the
+    # stream pass (engine + outputs) off and profiled; medians.
+    t_off, t_on, t_stream, t_stream_prof, profiles = [], [], [], [], []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        engine()
+        t_off.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        engine(StageTimes())
+        t_on.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        streamed = stream_pass(cal, rec)
+        t_stream.append(time.perf_counter() - t)
+        prof = StageTimes()
+        t = time.perf_counter()
+        stream_pass(cal, rec, prof)
+        t_stream_prof.append(time.perf_counter() - t)
+        profiles.append(prof)
     with _numpy_window_solve():
-        t_numpy, records_numpy = _best(lambda: Monitor(cal, "flight").feed_recording(rec, chunk=20_000), repeat=2)
+        t_numpy, records_numpy = _best(engine, repeat=2)
     short = W.cut(rec, 30_000)
 
     def per_window():
@@ -156,12 +232,43 @@ def bench_monitor(quick: bool) -> dict:
         return mon.feed_recording(short, chunk=20_000)
 
     t_slow, _ = _best(per_window, repeat=1)
+    t_fast = _median(t_off)
     rate_fast, rate_slow = n / t_fast, len(short) / t_slow
     scored = sum(not r["skipped"] for r in records)
-    return {"samples": n, "windows": len(records), "scored_windows": scored, "batched_samples_per_s": rate_fast,
+    windows = len(streamed)
+    stages = list(profiles[0].seconds)
+    seconds = {s: _median([p.seconds.get(s, 0.0) for p in profiles]) for s in stages}
+    whole = sum(seconds.values())
+    profile = [{"stage": s, "share": seconds[s] / whole, "us_per_window": 1e6 * seconds[s] / windows}
+               for s in stages]
+    return {"samples": n, "windows": len(records), "scored_windows": scored, "repeats": repeat,
+            "batched_samples_per_s": rate_fast,
             "numpy_path_samples_per_s": n / t_numpy,
             "same_alarms_both_paths": [r["alarm"] for r in records] == [r["alarm"] for r in records_numpy],
-            "per_window_samples_per_s": rate_slow, "speedup": rate_fast / rate_slow}
+            "per_window_samples_per_s": rate_slow, "speedup": rate_fast / rate_slow,
+            "profiling_on_over_off": _median(t_on) / t_fast,
+            "stream_samples_per_s": n / _median(t_stream),
+            "stream_over_engine": _median(t_stream) / t_fast,
+            "profiled_stream_over_stream": _median(t_stream_prof) / _median(t_stream),
+            "same_records_stream": repr(streamed) == repr(records),  # repr: NaN fields compare equal
+            "profile_us_per_window": 1e6 * whole / windows,
+            "profile": profile}
+
+
+def print_profile(result: dict) -> None:
+    """The monitor benchmark's per-stage profile as a Markdown table."""
+    rows = result.get("profile") or []
+    if not rows:
+        return
+    print(f"per-stage profile of the stream pass ({result['windows']} windows, {result['samples']} samples, "
+          f"medians of {result['repeats']}; whole pass {result['stream_samples_per_s'] / 1e6:.3f} M samples/s, "
+          f"engine alone {result['batched_samples_per_s'] / 1e6:.3f} M samples/s = "
+          f"{result['speedup']:.1f}x the per-window path):")
+    print("| stage | share | µs / window |")
+    print("| --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['stage']} | {100 * r['share']:.1f} % | {r['us_per_window']:.2f} |")
+    print(f"| **whole** | 100 % | {result['profile_us_per_window']:.2f} |", flush=True)
 
 
 def bench_calibration(quick: bool) -> dict:
@@ -213,19 +320,48 @@ BENCHES = {"batch_estimation": bench_batch_estimation, "kalman": bench_kalman, "
 
 
 def main(argv=None) -> int:
+    """Exit status: 0, or 1 when ``--compare`` flags a figure (compare.py: a drop of more
+    than the tolerance, or a figure missing from a benchmark that ran)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="bench.json")
+    ap.add_argument("--out", "--json", dest="out", default="bench.json", help="where to write this run's JSON")
     ap.add_argument("--quick", action="store_true", help="smaller workloads (a smoke run)")
-    ap.add_argument("--only", nargs="*", default=list(BENCHES))
+    ap.add_argument("--only", nargs="*", default=list(BENCHES), choices=list(BENCHES))
+    ap.add_argument("--compare", metavar="OLD.json",
+                    help="a stored run (e.g. tests/bench/reference.json): print each figure's ratio to it, "
+                         "flag drops over the tolerance, exit 1 when any is flagged")
+    ap.add_argument("--tolerance", type=float, default=None, help="flagged drop, a fraction (default 0.20)")
     args = ap.parse_args(argv)
-    results = {"environment": W.single_thread()}
+    old = None
+    if args.compare:  # read before the run: a bad path fails now, not after minutes of benchmarks
+        try:
+            old = json.loads(Path(args.compare).read_text())
+        except (OSError, ValueError) as exc:
+            print(f"--compare {args.compare}: cannot read a run's JSON ({exc})", file=sys.stderr)
+            return 2
+    results = {"environment": W.single_thread(), "load_average_before": list(os.getloadavg()),
+               "quick": args.quick}
     for name in args.only:
         t = time.perf_counter()
         results[name] = BENCHES[name](args.quick)
         print(f"{name} ({time.perf_counter() - t:.0f} s): {json.dumps(results[name], default=str)}", flush=True)
+        if name == "monitor":
+            print_profile(results[name])
+    results["load_average_after"] = list(os.getloadavg())
     results["peak_rss_mb_of_runner"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     Path(args.out).write_text(json.dumps(results, indent=2, default=str))
-    return 0
+    print(f"load average (1, 5, 15 min) before {results['load_average_before']}, "
+          f"after {results['load_average_after']}", flush=True)
+    if old is None:
+        return 0
+    import compare
+
+    if old.get("quick", False) != args.quick:
+        print(f"note: comparing a {'quick' if args.quick else 'full'} run with a "
+              f"{'quick' if old.get('quick') else 'full'} stored run (workload sizes differ)")
+    tolerance = compare.TOLERANCE if args.tolerance is None else args.tolerance
+    comparison = compare.compare_runs(results, old, tolerance)
+    print(compare.format_comparison(comparison), flush=True)
+    return 1 if comparison.flagged else 0
 
 
 if __name__ == "__main__":

@@ -95,5 +95,18 @@ def cut(rec, n: int):
     return dataclasses.replace(rec, **fields)
 
 
+def piece(rec, a: int, b: int):
+    """Samples [a, b) of a gap-free Recording, as a Recording (a slice as
+    ``loopwatch.streaming.iter_slices`` gives it: indices its own, times the recording's)."""
+    fields = {f.name: getattr(rec, f.name) for f in dataclasses.fields(rec)}
+    for key in ("time", "y", "x", "context", "regime_signal"):
+        if fields.get(key) is not None:
+            fields[key] = fields[key][a:b]
+    if rec.gaps or rec.parts != ((0, len(rec)),):
+        raise ValueError("workload.piece: the recording has gaps")
+    fields["parts"] = ((0, b - a),)
+    return dataclasses.replace(rec, **fields)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(0)

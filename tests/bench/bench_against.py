@@ -1,0 +1,148 @@
+"""The whole monitoring pass of this tree against a git commit's, in the same run.
+
+    OPENBLAS_NUM_THREADS=1 python tests/bench/bench_against.py --ref main [--samples 100000] [--rounds 3]
+    python tests/bench/bench_against.py --ref main --demo     # the demo's records, byte for byte
+
+The commit's package is extracted with ``git archive`` into a temporary folder (laid out
+as the installed package: core/ as loopwatch, plugins/ as loopwatch.plugins) and put
+first on PYTHONPATH of its child processes; nothing in the repository changes. Each
+round runs one child per tree, alternating which goes first; each child makes the
+reference calibration with its own code (tests/bench/workload.py), feeds the reference
+flight once outside the timing, then times ``repeat`` passes (Monitor.feed_recording,
+profiling off) and reports their median. Printed: the medians per tree, the ratio of
+this tree's time to the commit's per round, and their median (< 1: this tree is
+faster), with the load average.
+
+``--demo`` runs ``loopwatch demo`` with each tree and compares records.csv (and the
+coverage and transition tables) byte for byte.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parents[1]
+
+
+def extract(ref: str, folder: Path) -> Path:
+    """``ref``'s package as an importable folder: folder/loopwatch (core), .../plugins, .../specs."""
+    tar = folder / "ref.tar"
+    with open(tar, "wb") as fh:
+        subprocess.run(["git", "-C", str(REPO), "archive", ref, "core", "plugins", "specs"], stdout=fh, check=True)
+    src = folder / "src"
+    src.mkdir()
+    subprocess.run(["tar", "-xf", str(tar), "-C", str(src)], check=True)
+    pkg = folder / "pkg"
+    pkg.mkdir()
+    (src / "core").rename(pkg / "loopwatch")
+    (src / "plugins").rename(pkg / "loopwatch" / "plugins")
+    (src / "specs").rename(pkg / "loopwatch" / "specs")
+    return pkg
+
+
+def _env(pythonpath: Path | None) -> dict:
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", PYTHONDONTWRITEBYTECODE="1")
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    else:
+        env.pop("PYTHONPATH", None)
+    return env
+
+
+def child(samples: int, repeat: int) -> dict:
+    """Run inside a child: the median seconds of ``repeat`` engine passes."""
+    import time
+
+    import numpy as np
+
+    sys.path.insert(0, str(HERE))
+    import workload as W
+    import loopwatch
+    from loopwatch.monitor import Monitor
+
+    W.single_thread()
+    cal = W.reference_calibration()
+    rec = W.reference_flight(samples)
+    Monitor(cal, "flight").feed_recording(rec, chunk=20_000)
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        Monitor(cal, "flight").feed_recording(rec, chunk=20_000)
+        times.append(time.perf_counter() - t)
+    return {"package": str(Path(loopwatch.__file__).parent), "median_s": float(np.median(times)),
+            "times": times, "samples": len(rec)}
+
+
+def _run_child(pythonpath: Path | None, samples: int, repeat: int) -> dict:
+    code = (f"import sys, json; sys.path.insert(0, {str(HERE)!r}); import bench_against as B; "
+            f"print(json.dumps(B.child({samples}, {repeat})))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(pythonpath),
+                         cwd=tempfile.gettempdir())
+    if res.returncode:
+        raise SystemExit(f"child failed ({'ref' if pythonpath else 'this tree'}):\n{res.stderr[-3000:]}")
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def _demo(pythonpath: Path | None, out: Path) -> None:
+    code = "import sys; from loopwatch.cli import main; sys.exit(main(sys.argv[1:]))"
+    res = subprocess.run([sys.executable, "-c", code, "demo", "--out", str(out)], capture_output=True, text=True,
+                         env=_env(pythonpath), cwd=tempfile.gettempdir())
+    if res.returncode:
+        raise SystemExit(f"demo failed:\n{res.stderr[-3000:]}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ref", default="main", help="git commit to compare with (default: main)")
+    ap.add_argument("--samples", type=int, default=100_000)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--demo", action="store_true", help="compare the demo's output tables byte for byte instead")
+    ap.add_argument("--json", dest="out", default=None, help="write the result here")
+    args = ap.parse_args(argv)
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as tmp:
+        pkg = extract(args.ref, Path(tmp))
+        if args.demo:
+            same = {}
+            for label, path in (("ref", pkg), ("tree", None)):
+                _demo(path, Path(tmp) / f"demo-{label}")
+            for table in ("records.csv", "records.coverage.csv", "records.transitions.csv"):
+                a, b = Path(tmp) / "demo-ref" / table, Path(tmp) / "demo-tree" / table
+                same[table] = (a.read_bytes() == b.read_bytes()) if a.is_file() and b.is_file() else \
+                    f"absent (ref: {a.is_file()}, tree: {b.is_file()})"
+            print(json.dumps({"ref": args.ref, "byte_identical": same}))
+            ok = all(v is True for v in same.values() if not isinstance(v, str))
+            return 0 if ok else 1
+        load0 = os.getloadavg()
+        rounds = []
+        for r in range(args.rounds):
+            order = [("ref", pkg), ("tree", None)] if r % 2 == 0 else [("tree", None), ("ref", pkg)]
+            got = {label: _run_child(path, args.samples, args.repeat) for label, path in order}
+            rounds.append(got)
+            print(f"round {r + 1}: ref {got['ref']['median_s']:.3f} s, tree {got['tree']['median_s']:.3f} s, "
+                  f"tree / ref {got['tree']['median_s'] / got['ref']['median_s']:.3f}", flush=True)
+        ratios = [g["tree"]["median_s"] / g["ref"]["median_s"] for g in rounds]
+        result = {"ref": args.ref, "samples": rounds[0]["tree"]["samples"], "rounds": args.rounds,
+                  "repeat": args.repeat, "ref_package": rounds[0]["ref"]["package"],
+                  "tree_package": rounds[0]["tree"]["package"],
+                  "ref_median_s": float(np.median([g["ref"]["median_s"] for g in rounds])),
+                  "tree_median_s": float(np.median([g["tree"]["median_s"] for g in rounds])),
+                  "tree_over_ref": float(np.median(ratios)), "ratios": ratios,
+                  "load_average_before": list(load0), "load_average_after": list(os.getloadavg())}
+        print(json.dumps(result), flush=True)
+        if args.out:
+            Path(args.out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -41,7 +41,8 @@ import numpy as np
 from loopwatch.arx import ArxModel
 from loopwatch.hookspecs import hookimpl
 from loopwatch.indicator_support import finite
-from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator
+from loopwatch.indicator_support import input_columns
+from loopwatch.plugins.indicators.batched import SelectedSignalsIndicator, batched_span, model_input_names
 from loopwatch.plugins.indicators.spectral import lag_products
 from loopwatch.types import SignalBlock
 
@@ -101,6 +102,84 @@ def window_variance_curve(variogram: np.ndarray) -> np.ndarray:
     n = np.arange(1, variogram.shape[0] + 1, dtype=float)[:, None]
     v = np.maximum(n * s0 - s1, 0.0) / (n * n)  # row m is V(m + 1)
     return np.vstack([np.zeros((1, variogram.shape[1])), v])
+
+
+def _window_variances(stack: np.ndarray) -> np.ndarray:
+    """s^2 (W, m) of stacked windows (W, m, n), n >= 2: the mean and the mean squared
+    deviation as sequential sums (the last term of a cumulative sum along the last axis),
+    so they do not depend on how many windows are stacked, nor on the memory layout
+    numpy's pairwise summation would adapt to. ``_window_variance_loop`` (numba) sums in
+    the same order: the same numbers to the bit."""
+    n = stack.shape[-1]
+    mean = np.cumsum(stack, axis=-1)[..., -1] / n
+    dev = stack - mean[..., None]
+    dev *= dev
+    return np.cumsum(dev, axis=-1)[..., -1] / n
+
+
+def _window_variance_loop(signal, starts, offsets, n, out):  # pragma: no cover - compiled by numba
+    """out[w, j] = s^2 of window w of signal j: x_t = signal[j, starts[w] + t] - offsets[w, j],
+    t = 0..n-1 (n >= 2), summed as ``_window_variances`` does: x_0 + x_1 + ... left to right,
+    mean = sum / n, then (x_0 - mean)^2 + (x_1 - mean)^2 + ... left to right, / n. Four
+    windows at a time, each with its own accumulator (four independent chains of additions
+    keep the pipeline busy; each chain's order, hence its rounding, is unchanged)."""
+    m = signal.shape[0]
+    W = starts.shape[0]
+    for j in range(m):
+        w = 0
+        while w + 4 <= W:
+            s0, s1, s2, s3 = starts[w], starts[w + 1], starts[w + 2], starts[w + 3]
+            o0, o1, o2, o3 = offsets[w, j], offsets[w + 1, j], offsets[w + 2, j], offsets[w + 3, j]
+            a0 = signal[j, s0] - o0
+            a1 = signal[j, s1] - o1
+            a2 = signal[j, s2] - o2
+            a3 = signal[j, s3] - o3
+            for t in range(1, n):
+                a0 += signal[j, s0 + t] - o0
+                a1 += signal[j, s1 + t] - o1
+                a2 += signal[j, s2 + t] - o2
+                a3 += signal[j, s3 + t] - o3
+            m0, m1, m2, m3 = a0 / n, a1 / n, a2 / n, a3 / n
+            d0 = (signal[j, s0] - o0) - m0
+            d1 = (signal[j, s1] - o1) - m1
+            d2 = (signal[j, s2] - o2) - m2
+            d3 = (signal[j, s3] - o3) - m3
+            a0, a1, a2, a3 = d0 * d0, d1 * d1, d2 * d2, d3 * d3
+            for t in range(1, n):
+                d0 = (signal[j, s0 + t] - o0) - m0
+                d1 = (signal[j, s1 + t] - o1) - m1
+                d2 = (signal[j, s2 + t] - o2) - m2
+                d3 = (signal[j, s3 + t] - o3) - m3
+                a0 += d0 * d0
+                a1 += d1 * d1
+                a2 += d2 * d2
+                a3 += d3 * d3
+            out[w, j] = a0 / n
+            out[w + 1, j] = a1 / n
+            out[w + 2, j] = a2 / n
+            out[w + 3, j] = a3 / n
+            w += 4
+        while w < W:
+            s, o = starts[w], offsets[w, j]
+            a = signal[j, s] - o
+            for t in range(1, n):
+                a += signal[j, s + t] - o
+            mean = a / n
+            d = (signal[j, s] - o) - mean
+            a = d * d
+            for t in range(1, n):
+                d = (signal[j, s + t] - o) - mean
+                a += d * d
+            out[w, j] = a / n
+            w += 1
+
+
+try:  # optional extra `loopwatch[fast]`: the window variances of a batch without stacking them
+    import numba as _numba
+
+    _window_variance_compiled = _numba.njit(cache=True, nogil=True)(_window_variance_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _window_variance_compiled = None
 
 
 def _knots(longest: int) -> np.ndarray:
@@ -183,17 +262,16 @@ class DomainExcursion(SelectedSignalsIndicator):
 
     def _excursion(self, stack: np.ndarray) -> np.ndarray:
         """(W, m) excursions of stacked windows (W, m, n); one code path for ``compute``
-        (W = 1) and ``compute_many``. The sums over a window's n samples are sequential
-        (the last term of a cumulative sum along the last axis), so they do not depend on
-        how many windows are stacked, nor on the memory layout numpy's pairwise
-        summation would adapt to: a window's values are bitwise the same in any batch."""
+        (W = 1) and ``compute_many``'s numpy path. The sums over a window's n samples are
+        sequential (``_window_variances``): a window's values are bitwise the same in any
+        batch."""
         n = stack.shape[-1]
         if n < 2:
             return np.zeros(stack.shape[:2])
-        mean = np.cumsum(stack, axis=-1)[..., -1] / n
-        dev = stack - mean[..., None]
-        dev *= dev
-        s2 = np.cumsum(dev, axis=-1)[..., -1] / n
+        return self._excursion_of_variances(_window_variances(stack), n)
+
+    def _excursion_of_variances(self, s2: np.ndarray, n: int) -> np.ndarray:
+        """ex = (1/2) log(max(s^2 / V(n), floor)) of window variances s2 (W, m), n >= 2."""
         log_v = self.expected_log_variance(n)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             ratio = np.maximum(s2 / np.exp(log_v), _RATIO_FLOOR)
@@ -203,6 +281,28 @@ class DomainExcursion(SelectedSignalsIndicator):
 
     def _reduce(self, stack: np.ndarray) -> np.ndarray:
         return self._excursion(stack)
+
+    def compute_many(self, models: Sequence[ArxModel], reference: ArxModel, windows: Sequence[SignalBlock]
+                     ) -> np.ndarray:
+        """(W, m): ``compute`` of many windows, bitwise equal to it window by window. On the
+        monitor's batched windows with numba installed, the window variances are summed
+        straight from the span (``_window_variance_loop``: the same sums in the same
+        order as the stacked path, none of the (W, m, n) stacks built); else the shared
+        stacked path (``selected_signals_many``)."""
+        batch = batched_span(windows) if len(windows) else None
+        if _window_variance_compiled is None or batch is None or batch.n < 2:
+            return super().compute_many(models, reference, windows)
+        self._check_models(model_input_names(models), reference)
+        cols = input_columns(self.input_names_, batch.span.input_names, "window")
+        pick = np.concatenate([[0], 1 + cols])[self.selected_]  # span columns of the measured signals
+        signal = np.ascontiguousarray(np.column_stack([batch.span.y, batch.span.x])[:, pick].T)  # (m, samples)
+        if batch.mode == "centred":
+            offsets = np.ascontiguousarray(batch.offsets[:, pick])
+        else:  # x - 0.0 is x, bit for bit
+            offsets = np.zeros((len(batch.starts), len(pick)))
+        s2 = np.empty((len(batch.starts), len(pick)))
+        _window_variance_compiled(signal, np.ascontiguousarray(batch.starts, dtype=np.int64), offsets, batch.n, s2)
+        return self._excursion_of_variances(s2, batch.n)
 
 
 @hookimpl

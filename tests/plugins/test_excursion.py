@@ -17,6 +17,7 @@ from scipy import signal as sps
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, ParamError
+from loopwatch.plugins.indicators import excursion
 from loopwatch.plugins.indicators.excursion import DomainExcursion, pooled_variogram, window_variance_curve
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
@@ -225,3 +226,34 @@ def test_compute_many_is_bitwise_compute_window_by_window_in_any_batching(centre
         assert np.array_equal(stage.compute_many(models[a:b], REFERENCE, part), whole[a:b]), (a, b)
     # a plain list of blocks goes window by window
     assert np.array_equal(stage.compute_many(models[:5], REFERENCE, [windows[p] for p in range(5)]), whole[:5])
+
+
+@pytest.mark.skipif(excursion._window_variance_compiled is None, reason="numba not installed (the `fast` extra)")
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 700), windows=st.integers(1, 13),
+       level=st.floats(-1e6, 1e6), scale=st.floats(1e-6, 1e6), centred=st.booleans())
+def test_compiled_window_variances_are_the_stacked_sequential_sums_to_the_bit(seed, n, windows, level, scale,
+                                                                              centred):
+    # The compiled loop (four windows at a time, then the rest one by one) must sum in
+    # the order of the numpy path (cumulative sums along the window): equal bits, any
+    # window count (multiple of 4 or not), length, level and scale.
+    rng = np.random.default_rng(seed)
+    signal = np.ascontiguousarray(level + scale * rng.standard_normal((2, n + 20 * windows)))
+    starts = np.sort(rng.integers(0, 20 * windows + 1, size=windows)).astype(np.int64)
+    offsets = (level + scale * rng.standard_normal((windows, 2))) if centred else np.zeros((windows, 2))
+    stack = signal[:, starts[:, None] + np.arange(n)[None, :]].transpose(1, 0, 2)
+    if centred:
+        stack = stack - offsets[:, :, None]
+    out = np.empty((windows, 2))
+    excursion._window_variance_compiled(signal, starts, np.ascontiguousarray(offsets), n, out)
+    assert np.array_equal(out, excursion._window_variances(stack))
+
+
+def test_compute_many_without_numba_takes_the_stacked_path_with_the_same_bits(monkeypatch):
+    stage = fitted(signals=("u",))
+    span = blocks(seed=5, lengths=(5000,))[0]
+    windows = SpanWindows(span, np.arange(0, 5000 - 600 + 1, 20), 600, centred=True)
+    models = [REFERENCE] * len(windows)
+    fast = stage.compute_many(models, REFERENCE, windows)
+    monkeypatch.setattr(excursion, "_window_variance_compiled", None)
+    assert np.array_equal(stage.compute_many(models, REFERENCE, windows), fast)

@@ -1,6 +1,6 @@
 """The whole monitoring pass of this tree against a git commit's, in the same run.
 
-    OPENBLAS_NUM_THREADS=1 python tests/bench/bench_against.py --ref main [--samples 100000] [--rounds 3]
+    OPENBLAS_NUM_THREADS=1 python tests/bench/bench_against.py --ref main [--tree COMMIT] [--samples 100000] [--rounds 3]
     python tests/bench/bench_against.py --ref main --demo     # the demo's records, byte for byte
 
 The commit's package is extracted with ``git archive`` into a temporary folder (laid out
@@ -9,9 +9,11 @@ first on PYTHONPATH of its child processes; nothing in the repository changes. E
 round runs one child per tree, alternating which goes first; each child makes the
 reference calibration with its own code (tests/bench/workload.py), feeds the reference
 flight once outside the timing, then times ``repeat`` passes (Monitor.feed_recording,
-profiling off) and reports their median. Printed: the medians per tree, the ratio of
-this tree's time to the commit's per round, and their median (< 1: this tree is
-faster), with the load average.
+profiling off) and reports their median, in wall time and in the process's CPU time
+(the figure to read on a loaded machine: waiting for a core is not counted). Printed:
+the medians per tree, the ratio of this tree's time to the commit's per round, and
+their median (< 1: this tree is faster), with the load average. ``--tree COMMIT``
+measures that commit instead of the working tree (both extracted the same way).
 
 ``--demo`` runs ``loopwatch demo`` with each tree and compares records.csv (and the
 coverage and transition tables) byte for byte.
@@ -33,6 +35,7 @@ REPO = HERE.parents[1]
 
 def extract(ref: str, folder: Path) -> Path:
     """``ref``'s package as an importable folder: folder/loopwatch (core), .../plugins, .../specs."""
+    folder.mkdir()
     tar = folder / "ref.tar"
     with open(tar, "wb") as fh:
         subprocess.run(["git", "-C", str(REPO), "archive", ref, "core", "plugins", "specs"], stdout=fh, check=True)
@@ -56,8 +59,10 @@ def _env(pythonpath: Path | None) -> dict:
     return env
 
 
-def child(samples: int, repeat: int) -> dict:
-    """Run inside a child: the median seconds of ``repeat`` engine passes."""
+def child(samples: int, repeat: int, profile: bool = False) -> dict:
+    """Run inside a child: the median seconds of ``repeat`` engine passes; with
+    ``profile`` (and a tree that has loopwatch.stage_timing), after them, µs per window
+    per stage of one more pass, profiled."""
     import time
 
     import numpy as np
@@ -71,18 +76,29 @@ def child(samples: int, repeat: int) -> dict:
     cal = W.reference_calibration()
     rec = W.reference_flight(samples)
     Monitor(cal, "flight").feed_recording(rec, chunk=20_000)
-    times = []
+    times, cpu = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         Monitor(cal, "flight").feed_recording(rec, chunk=20_000)
         times.append(time.perf_counter() - t)
-    return {"package": str(Path(loopwatch.__file__).parent), "median_s": float(np.median(times)),
-            "times": times, "samples": len(rec)}
+        cpu.append(time.process_time() - c)
+    out = {"package": str(Path(loopwatch.__file__).parent), "median_s": float(np.median(times)),
+           "median_cpu_s": float(np.median(cpu)), "times": times, "cpu_times": cpu, "samples": len(rec)}
+    if profile:
+        try:
+            from loopwatch.stage_timing import StageTimes
+        except ImportError:
+            return out
+        mon = Monitor(cal, "flight")
+        mon.profile = StageTimes()
+        records = mon.feed_recording(rec, chunk=20_000)
+        out["profile_us_per_window"] = {k: 1e6 * v / len(records) for k, v in mon.profile.seconds.items()}
+    return out
 
 
-def _run_child(pythonpath: Path | None, samples: int, repeat: int) -> dict:
+def _run_child(pythonpath: Path | None, samples: int, repeat: int, profile: bool = False) -> dict:
     code = (f"import sys, json; sys.path.insert(0, {str(HERE)!r}); import bench_against as B; "
-            f"print(json.dumps(B.child({samples}, {repeat})))")
+            f"print(json.dumps(B.child({samples}, {repeat}, {profile})))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(pythonpath),
                          cwd=tempfile.gettempdir())
     if res.returncode:
@@ -101,19 +117,25 @@ def _demo(pythonpath: Path | None, out: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ref", default="main", help="git commit to compare with (default: main)")
+    ap.add_argument("--tree", default=None, help="a git commit to measure instead of the working tree")
     ap.add_argument("--samples", type=int, default=100_000)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile one pass per child (trees with loopwatch.stage_timing): µs per window per stage")
     ap.add_argument("--demo", action="store_true", help="compare the demo's output tables byte for byte instead")
     ap.add_argument("--json", dest="out", default=None, help="write the result here")
     args = ap.parse_args(argv)
     import numpy as np
 
     with tempfile.TemporaryDirectory() as tmp:
-        pkg = extract(args.ref, Path(tmp))
+        pkg = extract(args.ref, Path(tmp) / "ref")
+        tree = None
+        if args.tree:
+            tree = extract(args.tree, Path(tmp) / "tree")
         if args.demo:
             same = {}
-            for label, path in (("ref", pkg), ("tree", None)):
+            for label, path in (("ref", pkg), ("tree", tree)):
                 _demo(path, Path(tmp) / f"demo-{label}")
             for table in ("records.csv", "records.coverage.csv", "records.transitions.csv"):
                 a, b = Path(tmp) / "demo-ref" / table, Path(tmp) / "demo-tree" / table
@@ -125,19 +147,35 @@ def main(argv=None) -> int:
         load0 = os.getloadavg()
         rounds = []
         for r in range(args.rounds):
-            order = [("ref", pkg), ("tree", None)] if r % 2 == 0 else [("tree", None), ("ref", pkg)]
-            got = {label: _run_child(path, args.samples, args.repeat) for label, path in order}
+            order = [("ref", pkg), ("tree", tree)] if r % 2 == 0 else [("tree", tree), ("ref", pkg)]
+            got = {label: _run_child(path, args.samples, args.repeat, args.profile) for label, path in order}
             rounds.append(got)
-            print(f"round {r + 1}: ref {got['ref']['median_s']:.3f} s, tree {got['tree']['median_s']:.3f} s, "
-                  f"tree / ref {got['tree']['median_s'] / got['ref']['median_s']:.3f}", flush=True)
+            print(f"round {r + 1}: ref {got['ref']['median_s']:.3f} s ({got['ref']['median_cpu_s']:.3f} s CPU), "
+                  f"tree {got['tree']['median_s']:.3f} s ({got['tree']['median_cpu_s']:.3f} s CPU), tree / ref "
+                  f"{got['tree']['median_s'] / got['ref']['median_s']:.3f} "
+                  f"({got['tree']['median_cpu_s'] / got['ref']['median_cpu_s']:.3f} CPU)", flush=True)
         ratios = [g["tree"]["median_s"] / g["ref"]["median_s"] for g in rounds]
-        result = {"ref": args.ref, "samples": rounds[0]["tree"]["samples"], "rounds": args.rounds,
+        cpu_ratios = [g["tree"]["median_cpu_s"] / g["ref"]["median_cpu_s"] for g in rounds]
+        result = {"ref": args.ref, "tree": args.tree or "working tree", "samples": rounds[0]["tree"]["samples"],
+                  "rounds": args.rounds,
                   "repeat": args.repeat, "ref_package": rounds[0]["ref"]["package"],
                   "tree_package": rounds[0]["tree"]["package"],
                   "ref_median_s": float(np.median([g["ref"]["median_s"] for g in rounds])),
                   "tree_median_s": float(np.median([g["tree"]["median_s"] for g in rounds])),
                   "tree_over_ref": float(np.median(ratios)), "ratios": ratios,
+                  "tree_over_ref_cpu": float(np.median(cpu_ratios)), "cpu_ratios": cpu_ratios,
                   "load_average_before": list(load0), "load_average_after": list(os.getloadavg())}
+        if args.profile:
+            for label in ("ref", "tree"):
+                rows = [g[label].get("profile_us_per_window") for g in rounds]
+                if all(rows):
+                    result[f"{label}_profile_us_per_window"] = {
+                        k: float(np.median([r.get(k, 0.0) for r in rows])) for k in rows[0]}
+            a, b = result.get("ref_profile_us_per_window"), result.get("tree_profile_us_per_window")
+            if a and b:
+                print("stage: ref / tree µs per window (medians over rounds)")
+                for k in dict.fromkeys([*a, *b]):
+                    print(f"  {k}: {a.get(k, 0.0):.2f} / {b.get(k, 0.0):.2f}")
         print(json.dumps(result), flush=True)
         if args.out:
             Path(args.out).write_text(json.dumps(result, indent=2))

@@ -16,7 +16,8 @@ their median (< 1: this tree is faster), with the load average. ``--tree COMMIT`
 measures that commit instead of the working tree (both extracted the same way).
 
 ``--demo`` runs ``loopwatch demo`` with each tree and compares records.csv (and the
-coverage and transition tables) byte for byte.
+coverage and transition tables) byte for byte, but for the output folder's path in the
+records' ``source`` column.
 """
 
 from __future__ import annotations
@@ -139,8 +140,12 @@ def main(argv=None) -> int:
                 _demo(path, Path(tmp) / f"demo-{label}")
             for table in ("records.csv", "records.coverage.csv", "records.transitions.csv"):
                 a, b = Path(tmp) / "demo-ref" / table, Path(tmp) / "demo-tree" / table
-                same[table] = (a.read_bytes() == b.read_bytes()) if a.is_file() and b.is_file() else \
-                    f"absent (ref: {a.is_file()}, tree: {b.is_file()})"
+                if not (a.is_file() and b.is_file()):
+                    same[table] = f"absent (ref: {a.is_file()}, tree: {b.is_file()})"
+                    continue
+                # the records' source column names the flight files, under each run's own folder
+                same[table] = (a.read_bytes().replace(str(a.parent).encode(), b"<out>")
+                               == b.read_bytes().replace(str(b.parent).encode(), b"<out>"))
             print(json.dumps({"ref": args.ref, "byte_identical": same}))
             ok = all(v is True for v in same.values() if not isinstance(v, str))
             return 0 if ok else 1

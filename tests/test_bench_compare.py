@@ -93,3 +93,15 @@ def test_the_tolerance_is_a_fraction_and_is_applied():
     assert _status(c, "monitor", "speedup").flagged
     with pytest.raises(ValueError, match="tolerance"):
         compare_runs(_run(), _run(), tolerance=1.5)
+
+
+def test_the_committed_reference_run_holds_every_figure_of_the_benchmarks_it_ran():
+    import json
+    from pathlib import Path
+
+    ref = json.loads((Path(__file__).parent / "bench" / "reference.json").read_text())
+    c = compare_runs(ref, ref)
+    statuses = {f"{f.benchmark}.{f.key}": f.status for f in c.figures}
+    assert statuses and set(statuses.values()) == {"ok"}, statuses
+    assert {"monitor.speedup", "batch_estimation.speedup_vs_statsmodels"} <= set(statuses)
+    assert [s for s, _, _ in c.stages][:2] == ["input checks and buffers", "gap check"]

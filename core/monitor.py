@@ -148,6 +148,9 @@ class Monitor:
         ``time`` and ``y`` (n,), ``x`` (n, inputs), ``context`` (n, context signals; None
         only when the config has none), ``regime_signal`` (n,) or None: anything else is a
         DataError naming the argument and the shape the calibration's signals ask for."""
+        prof = self.profile
+        if prof is not None:
+            prof.start()
         sig = self.calibration.config.signals
         time = _feed_array("time", time, None, None)
         n = time.shape[0]
@@ -157,9 +160,6 @@ class Monitor:
             raise DataError(f"context: none given, but the calibration's signals have {len(sig.context)} context "
                             f"signal(s) ({', '.join(sig.context)}): pass an (n, {len(sig.context)}) array")
         context = np.empty((n, 0)) if context is None else _feed_array("context", context, n, sig.context)
-        prof = self.profile
-        if prof is not None:
-            prof.start()
         regime_signal = np.full(n, np.nan) if regime_signal is None else _feed_array("regime_signal", regime_signal,
                                                                                      n, None, sig.regime)
         if n == 0:

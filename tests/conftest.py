@@ -9,6 +9,11 @@ import pytest
 from shared_paths import shared_data_dir
 
 
+def pytest_addoption(parser):
+    parser.addoption("--update-golden", action="store_true", default=False,
+                     help="rewrite tests/golden/data from this run and print what changed (tests/golden/README.md)")
+
+
 @pytest.fixture
 def registry():
     from loopwatch.registry import get_registry

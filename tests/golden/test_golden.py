@@ -1,0 +1,61 @@
+"""Behaviour pinned by golden files (tests/golden/README.md): the demo's records, coverage
+and transition tests through ``loopwatch monitor``, the calibration's summary, a tiny
+``cycles`` history and a tiny evaluation's metrics, compared with the files in data/
+(same text, or floats within runs.RTOL / runs.ATOL). ``--update-golden`` rewrites them
+and prints what changed."""
+
+from __future__ import annotations
+
+import pytest
+
+import golden_runs as runs
+
+
+@pytest.fixture(scope="module")
+def produced(request, demo_data, paper_calibration, tmp_path_factory):
+    """name -> a callable giving {golden file: text}, each run once per module."""
+    cache: dict[str, dict[str, str]] = {}
+    flights = [demo_data["paths"]["flight-healthy"], demo_data["paths"]["flight-leak"]]
+    makers = {
+        "monitor": lambda: runs.monitor_run(paper_calibration, flights, tmp_path_factory.mktemp("golden-monitor")),
+        "calibration": lambda: runs.calibration_summary(paper_calibration),
+        "cycles": lambda: runs.cycles_run(tmp_path_factory.mktemp("golden-cycles")),
+        "evaluation": lambda: runs.evaluation_run(tmp_path_factory.mktemp("golden-evaluation")),
+    }
+
+    def get(name: str) -> dict[str, str]:
+        if name not in cache:
+            cache[name] = makers[name]()
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("run", sorted(runs.RUNS))
+def test_the_run_gives_the_golden_outputs(run, produced, request):
+    update = request.config.getoption("--update-golden")
+    failures = []
+    for name, text in produced(run).items():
+        actual = runs.read_text_table(text)
+        path = runs.golden_path(name)
+        diff = runs.compare(runs.read_golden(name), actual) if path.exists() else ["new golden file"]
+        if update:
+            runs.write_golden(name, text)
+            request.config.stash.setdefault(runs.SUMMARY_KEY, []).append(
+                (name, diff or ["identical"]))
+        elif diff and not diff[0].startswith("(within tolerance"):
+            failures.append(f"{name}: " + "; ".join(diff))
+    assert not failures, ("outputs differ from tests/golden/data (if the change is intended, rerun with "
+                          "--update-golden and commit the files):\n" + "\n".join(failures))
+
+
+def test_compare_accepts_last_bit_noise_and_names_the_first_changed_cell():
+    base = runs.read_text_table("name,value,alarm\na,0.1,False\nb,2.5,True\n")
+    noisy = runs.read_text_table("name,value,alarm\na,0.10000000000000002,False\nb,2.5,True\n")
+    changed = runs.read_text_table("name,value,alarm\na,0.1,False\nb,2.5000001,False\n")
+    assert runs.compare(base, base) == []
+    assert runs.compare(base, noisy)[0].startswith("(within tolerance: 1 cell(s)")
+    assert runs.compare(base, changed) == ["column 'value': 1 cell(s) differ, first at row 1: '2.5' -> '2.5000001'",
+                                           "column 'alarm': 1 cell(s) differ, first at row 1: 'True' -> 'False'"]
+    assert runs.compare(base, base.drop(columns=["alarm"])) == ["columns differ: removed ['alarm'], added []"]
+    assert runs.compare(base, base.iloc[:1]) == ["rows: 2 expected, 1 now"]

@@ -495,7 +495,8 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              learning_severities: Sequence[float] = (1.0,)) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
-    (``.metrics`` the metrics frame). One path is accepted where a list is;
+    (``.metrics`` the metrics frame). One path is accepted where a list is; a bare name
+    ("paper", "tiny") is a bundled config or scenario, as for ``Pipeline.from_toml``;
     ``target_far_per_h`` None is the CLI's default; ``isolator``: what ``signatures="auto"``
     learns (a name or a table; None: gaussian-discriminant), on ``learning_seeds`` other
     engines (seeds + 1000, + 2000, ...), each at every one of ``learning_severities``
@@ -503,11 +504,13 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
+        """A path or a list of them; a bare name is a bundled file, as for
+        ``Pipeline.from_toml`` ("paper": specs/configs/paper.toml; one resolver)."""
         given = [value] if isinstance(value, (str, PathLike)) else value
         if not isinstance(given, (list, tuple)) or not given or \
                 not all(isinstance(p, (str, PathLike)) for p in given):
             raise ConfigError(f"{argument}: got {_describe(value)}; expected a path or a non-empty list of paths")
-        return list(given)
+        return [_bundled_or_path(p, argument, argument) for p in given]
 
     from loopwatch.evaluation_jobs import check_learning_seeds, check_learning_severities
 

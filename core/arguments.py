@@ -15,12 +15,19 @@ import re
 from pathlib import Path
 from typing import Any, Sequence
 
-from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.errors import DataError, LoopwatchError, Param, ParamError
 from loopwatch.paths import PathError, check_output_dir, check_outputs
 
 
 class UsageError(LoopwatchError):
-    """A command-line argument is wrong."""
+    """A command-line argument is wrong: raised by the command line only (cli.py and the
+    checks below that read its Namespace); the library raises ParamError naming the
+    parameter, which the CLI shows with its option's name (``loopwatch.cli.OPTION_NAMES``)."""
+
+
+#: The recordings a command reads, the positional FILE of the command line.
+FILES = Param("files")
+
 
 
 def load_validated_calibration(path: str | Path, registry: Any) -> Any:
@@ -34,11 +41,12 @@ def load_validated_calibration(path: str | Path, registry: Any) -> Any:
 
 def recording_name(path: str | Path) -> str:
     """The name a recording file gets (``load_recording``'s default: the file's stem),
-    which must be a name (``loopwatch.paths.check_name``): UsageError naming the file."""
+    which must be a name (``loopwatch.paths.check_name``): ParamError naming the file
+    (parameter ``files``, the CLI's FILE)."""
     from loopwatch.paths import check_name
     from loopwatch.recording import _stem
 
-    return check_name(_stem(Path(path)), f"FILE {path}: recording name", UsageError)
+    return check_name(_stem(Path(path)), (Param("files"), f" {path}: recording name"), ParamError.from_parts)
 
 
 def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], what: str = "named") -> None:
@@ -52,34 +60,28 @@ def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], wh
     for f, name in zip(files, names):
         parts = zip(("engine", "flight"), name) if isinstance(name, tuple) else [("recording name", name)]
         for label, part in parts:
-            check_name(part, f"FILE {f}: {label}", UsageError)
+            check_name(part, (FILES, f" {f}: {label}"), ParamError.from_parts)
         if name in first:
             other = first[name]
             if os.path.exists(f) and os.path.exists(other) and os.path.samefile(f, other):
-                raise UsageError(f"FILE {f}: given twice (as {other}); a recording is monitored once per run")
+                raise ParamError("files", f"given twice (as {other}); a recording is monitored once per run", f)
             label = name if isinstance(name, str) else " / ".join(map(str, name))  # type: ignore[arg-type]
-            raise UsageError(f"FILE {other} and FILE {f} would both be {what} {label!r}: results are kept per "
-                             "name, so one would replace or merge with the other; rename one of them, or run "
-                             "them separately")
+            raise ParamError.from_parts(
+                FILES, f" {other} and ", FILES, f" {f} would both be {what} {label!r}: results are kept per "
+                "name, so one would replace or merge with the other; rename one of them, or run them separately")
         first[name] = f
 
 
 def check_number(option: str, value: Any, kind: type, lowest: float | None = None,
                  highest: float | None = None, lowest_open: bool = False) -> None:
-    """A numeric option, validated as a config key is: UsageError naming the option."""
-    import math
+    """A numeric option, validated as a config key is (``loopwatch.errors.check_number``):
+    UsageError naming the option."""
+    from loopwatch.errors import ParamError, check_number as check_param
 
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (kind is float or isinstance(value, int))
-    ok = ok and math.isfinite(value)
-    ok = ok and (lowest is None or (value > lowest if lowest_open else value >= lowest))
-    ok = ok and (highest is None or value <= highest)
-    if not ok:
-        what = "a whole number" if kind is int else "a finite number"
-        if lowest is not None:
-            what += f" {'>' if lowest_open else '>='} {lowest:g}"
-        if highest is not None:
-            what += f"{' and' if lowest is not None else ''} <= {highest:g}"
-        raise UsageError(f"{option}: expected {what}, got {value!r}")
+    try:
+        check_param(option, value, kind, lowest, highest, lowest_open)
+    except ParamError as exc:
+        raise UsageError(str(exc)) from None
 
 
 #: Every numeric command-line option: argparse dest -> (option, type, lowest, highest,
@@ -138,7 +140,7 @@ def load_checked_signatures(path: str | Path, registry: Any, calibration_path: s
     try:
         return load_signatures(path, registry, calibration=calibration_path)
     except ArtifactError as exc:
-        raise ArtifactError(f"--signatures {exc}") from None
+        raise ArtifactError(Param("signatures"), f" {exc}") from None
 
 
 def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:
@@ -151,12 +153,12 @@ def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Pa
     if sorted(learnt) != sorted(monitored):
         missing = [n for n in learnt if n not in monitored]
         extra = [n for n in monitored if n not in learnt]
-        raise UsageError(
-            f"--signatures {signatures}: learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
+        raise ParamError(
+            "signatures", f"learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
             f"monitors {', '.join(monitored)}"
             + (f" (not monitored: {', '.join(missing)})" if missing else "")
             + (f" (no signature for: {', '.join(extra)})" if extra else "")
-            + "; learn the signatures with this calibration (loopwatch signatures)")
+            + "; learn the signatures with this calibration (loopwatch signatures)", signatures)
 
 
 def files_content_identity(files: Sequence[str | Path]) -> list[dict[str, Any]]:
@@ -181,8 +183,8 @@ def check_resumed_files(cp: Any, state_path: str | Path, calibration_path: str |
     check_resumable(dataclasses.replace(cp, files=names_sizes), state_path, calibration_path, files)
     for entry, f in zip(cp.files, files):
         if "sha256" in entry and file_digest(f) != entry["sha256"]:
-            raise DataError(f"{state_path}: FILE {f} has the name and size of the file this monitoring state was "
-                            "made with, but other content; resume with exactly that file")
+            raise DataError(f"{state_path}: ", FILES, f" {f} has the name and size of the file this monitoring "
+                            "state was made with, but other content; resume with exactly that file")
 
 
 #: What ``evaluate`` writes in its --out folder (core/evaluation.py, write_outputs), plus plots/*.png.

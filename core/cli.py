@@ -258,7 +258,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     check_scheduler_address(args.scheduler)
     previous = terminate_workers_on_sigterm()
     try:
-        run_evaluation(args)
+        run_evaluation(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs, scheduler=args.scheduler,
+                       signatures=args.signatures, calibration_flights=args.calibration_flights,
+                       isolator=args.isolator, learning_seeds=args.learning_seeds,
+                       learning_severities=args.learning_severities, command_line=args.command_line)
     finally:
         if previous is not None:
             import signal
@@ -439,6 +442,51 @@ def build_parser() -> argparse.ArgumentParser:
 _DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
 
 
+#: The one mapping from the library's parameter names to the command line's options:
+#: the CLI shows an error's ``Param``s through it (``LoopwatchError.render``).
+OPTION_NAMES: dict[str, str] = {
+    "files": "FILE",
+    "out": "--out",
+    "out_dir": "--out",
+    "plot_dir": "--plot",
+    "config_path": "--config",
+    "calibration_path": "--calibration",
+    "calibration": "--calibration",
+    "calibrations": "--calibrations",
+    "flights": "--flights",
+    "score_flights": "--score-flights",
+    "signatures": "--signatures",
+    "checkpoint": "--checkpoint",
+    "resume": "--resume",
+    "chunk": "--chunk",
+    "history": "--history",
+    "history_path": "--history",
+    "baseline": "--baseline",
+    "arl0": "--arl0",
+    "window": "--window",
+    "retries": "--retries",
+    "jobs": "--jobs",
+    "scheduler": "--scheduler",
+    "trend_chart": "--trend",
+    "regime": "--regime",
+    "engine": "--engine",
+    "cycle_start": "--cycle-start",
+    "configs": "--configs",
+    "scenarios": "--scenarios",
+    "seeds": "--seeds",
+    "calibration_flights": "--calibration-flights",
+    "isolator": "--isolator",
+    "learning_seeds": "--learning-seeds",
+    "learning_severities": "--learning-severities",
+}
+
+
+def cli_message(exc: LoopwatchError) -> str:
+    """An error's message as the command line shows it: each parameter it names by its
+    option (``OPTION_NAMES``), then on one line (``one_line``)."""
+    return one_line(exc.render(OPTION_NAMES))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -467,7 +515,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LoopwatchError as exc:
         if args.debug:
             raise
-        _err(f"loopwatch {args.command}: error: {one_line(str(exc))}")
+        _err(f"loopwatch {args.command}: error: {cli_message(exc)}")
         return 2
     except KeyboardInterrupt:
         _err("interrupted")

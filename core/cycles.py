@@ -32,7 +32,7 @@ import numpy as np
 from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
-from loopwatch.errors import DataError, EstimationError, LoopwatchError
+from loopwatch.errors import DataError, EstimationError, LoopwatchError, Param, ParamError
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
@@ -557,11 +557,13 @@ def run_cycles(
     identities = [flight_identity(path, engine) for path in files]
     for path, identity in zip(files, identities):  # the history and the charts are kept per name: refused first
         for label, name in zip(("engine", "flight"), identity):
-            check_name(name, "--engine" if engine and label == "engine" else f"FILE {path}: {label}", DataError)
+            check_name(name, Param("engine") if engine and label == "engine" else (Param("files"), f" {path}: {label}"),
+                       DataError)
     cal = load_calibration(calibration_path, registry) if isinstance(calibration_path, (str, Path)) else calibration_path
     regime = regime or default_regime(cal)
     if regime not in cal.regimes:
-        raise LoopwatchError(f"--regime {regime!r} is not calibrated (calibrated: {', '.join(cal.regimes)})")
+        raise ParamError.from_parts(Param("regime"), f" {regime!r} is not calibrated (calibrated: "
+                                    f"{', '.join(cal.regimes)})")
     say = (lambda m: None) if quiet else print
     engines = list(dict.fromkeys(eng for eng, _ in identities))
     plots = {eng: Path(plot_dir) / f"cycles-{eng}.png" for eng in engines} if plot_dir else {}
@@ -570,7 +572,7 @@ def run_cycles(
     # runs numbering cycles from the same last cycle gave two flights one cycle). Every
     # row is computed, and the engines scored, before anything is written; the rows are
     # then stored in one transaction and the tables renamed in (nothing on an error).
-    with OutputSet(out if out is not None else (plot_dir or None), "--out" if out is not None else "--plot",
+    with OutputSet(out if out is not None else (plot_dir or None), Param("out" if out is not None else "plot_dir"),
                    members) as outs, HistoryStore(history_path, exclusive=True) as store:
         new: dict[tuple[str, str], FlightRow] = {}
         next_cycle: dict[str, int] = {}
@@ -616,8 +618,8 @@ def run_cycles(
                                    trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator,
                                    calibration_digest=digest)
             except EstimationError as exc:  # e.g. too few baseline flights for the scorer: nothing is stored
-                raise EstimationError(f"engine {eng}: scores with --baseline {baseline} ({scores}) cannot be "
-                                      f"computed: {exc}; nothing was stored") from None
+                raise EstimationError(f"engine {eng}: scores with ", Param("baseline"), f" {baseline} ({scores}) "
+                                      f"cannot be computed: {exc}; nothing was stored") from None
             new.update({(r.engine, r.flight): r for r in res.rows})
             results[eng] = res
             t = res.table
@@ -639,7 +641,7 @@ def run_cycles(
         for eng, res in results.items():
             if plot_dir:
                 outs.produce(plots[eng], lambda tmp, r=res, e=eng: plot_cycles(r, e, tmp, trend_chart=trend_chart),
-                             "--plot")
+                             Param("plot_dir"))
         store.put_many(new.values())
         outs.commit()
     for line in lines:

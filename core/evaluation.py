@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
+from loopwatch.errors import Param
 from loopwatch.outputs import OutputSet
 from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
     DEFAULT_ISOLATOR,
@@ -227,7 +228,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     results: dict[int, dict[str, Any]] = {}
     # The output folder is one output set (loopwatch.outputs): one run at a time, every
     # file renamed in together, the plots of an earlier run that this one does not draw removed.
-    with OutputSet(out, "--out", evaluation_members(out)) as outs:
+    with OutputSet(out, Param("out"), evaluation_members(out)) as outs:
         with make_executor(jobs, scheduler) as executor:
             for i, res in executor.run(run_job, specs):
                 if isinstance(res, JobFailure):  # the worker itself died or could not run the job
@@ -283,18 +284,22 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
     return line
 
 
-def run_evaluation(args: Any) -> EvaluationResult:
-    """The ``loopwatch evaluate`` command (an argparse Namespace from core/cli.py)."""
-    seeds = getattr(args, "learning_seeds", None)
-    result = evaluate(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs,
-                      scheduler=args.scheduler, signatures=getattr(args, "signatures", "auto"),
-                      calibration_flights=getattr(args, "calibration_flights", 0),
-                      isolator=getattr(args, "isolator", None) or DEFAULT_ISOLATOR,
-                      learning_seeds=SIGNATURE_LEARNING_SEEDS if seeds is None else seeds,
-                      learning_severities=tuple(getattr(args, "learning_severities", None) or (1.0,)),
-                      # the summary echoes the command as typed: every option given, none dropped
-                      command_line=getattr(args, "command_line", None))
-    _print_result(result, args.out)
+def run_evaluation(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path, *,
+                   jobs: int | None = None, scheduler: str | None = None, signatures: str | Path | None = "auto",
+                   calibration_flights: int = 0, isolator: str | Mapping[str, Any] | None = None,
+                   learning_seeds: int | None = None, learning_severities: Sequence[float] | None = None,
+                   command_line: str | None = None) -> EvaluationResult:
+    """The ``loopwatch evaluate`` command: ``evaluate`` (None for an option not given: its
+    default), then the lines naming the outputs. ``command_line``: the command as typed,
+    echoed by the summary (every option given, none dropped)."""
+    result = evaluate(configs, scenarios, seeds, out, jobs=jobs, scheduler=scheduler,
+                      signatures="auto" if signatures is None else signatures,
+                      calibration_flights=calibration_flights or 0,
+                      isolator=isolator or DEFAULT_ISOLATOR,
+                      learning_seeds=SIGNATURE_LEARNING_SEEDS if learning_seeds is None else learning_seeds,
+                      learning_severities=tuple(learning_severities or (1.0,)),
+                      command_line=command_line)
+    _print_result(result, out)
     return result
 
 

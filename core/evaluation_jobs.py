@@ -19,7 +19,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from loopwatch.errors import ConfigError, LoopwatchError
+from loopwatch.errors import ConfigError, LoopwatchError, Param
 from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, nominal_window_rate, trace_from_records
 from loopwatch.paths import check_name, resolve_config_path
 
@@ -45,7 +45,12 @@ SIGNATURE_SPAN_S = 600.0
 
 
 class EvaluationError(LoopwatchError):
-    """An evaluation cannot start: a missing file, a bad plan or recorded scenario."""
+    """An evaluation cannot start: a missing file, a bad plan or recorded scenario, a bad
+    argument (named by its parameter, ``loopwatch.errors.Param``)."""
+
+
+ISOLATOR = Param("isolator")
+SIGNATURES = Param("signatures")
 
 
 # ====================================================================== scenarios
@@ -180,9 +185,9 @@ def isolator_table(text: str) -> dict[str, Any]:
     try:
         table = tomllib.loads(f"isolator = {text}")["isolator"]
     except tomllib.TOMLDecodeError as exc:
-        raise EvaluationError(f"--isolator {text!r}: not a TOML inline table ({exc})") from None
+        raise EvaluationError(ISOLATOR, f" {text!r}: not a TOML inline table ({exc})") from None
     if not isinstance(table, dict) or not isinstance(table.get("use"), str):
-        raise EvaluationError(f"--isolator {text!r}: expected a table with use = \"<isolator name>\"")
+        raise EvaluationError(ISOLATOR, f" {text!r}: expected a table with use = \"<isolator name>\"")
     return table
 
 
@@ -277,7 +282,7 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
                                    spec.learning_severities)
         if not windows.labels:
             raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
-        iso = registry.create("isolator", isolator_table(spec.isolator), "--isolator")
+        iso = registry.create("isolator", isolator_table(spec.isolator), "isolator")
         fit_isolator(iso, windows)
     except LoopwatchError as exc:
         return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
@@ -473,11 +478,11 @@ def check_signatures_option(signatures: str | Path | None) -> str:
         return "none"
     path = Path(signatures)
     if not path.exists():
-        raise EvaluationError(f"--signatures: {path}: no such signature file (or give auto / none)")
+        raise EvaluationError(SIGNATURES, f": {path}: no such signature file (or give auto / none)")
     try:
         load_signatures(path)
     except LoopwatchError as exc:
-        raise EvaluationError(f"--signatures: {exc}") from None
+        raise EvaluationError(SIGNATURES, f": {exc}") from None
     return str(path.resolve())
 
 
@@ -500,30 +505,30 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     from loopwatch.scenario import read_scenario
 
     if not configs:
-        raise EvaluationError("--configs: give at least one config file")
+        raise EvaluationError(Param("configs"), ": give at least one config file")
     if not scenarios:
-        raise EvaluationError("--scenarios: give at least one scenario file")
+        raise EvaluationError(Param("scenarios"), ": give at least one scenario file")
     if int(seeds) < 1:
-        raise EvaluationError(f"--seeds: expected a positive number of seeds, got {seeds}")
+        raise EvaluationError(Param("seeds"), f": expected a positive number of seeds, got {seeds}")
     if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
         raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
     sig = check_signatures_option(signatures)
     iso_text = check_isolator_option(isolator)
     if sig == "auto" and int(seeds) > SIGNATURE_SEED_OFFSET:
-        raise EvaluationError(f"--seeds {seeds}: with --signatures auto the test seeds must stay below "
-                              f"{SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test flights "
-                              "disjoint)")
+        raise EvaluationError(Param("seeds"), f" {seeds}: with ", SIGNATURES, " auto the test seeds must stay "
+                              f"below {SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test "
+                              "flights disjoint)")
     if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
-        raise EvaluationError(f"--calibration-flights: expected a whole number >= 0, got {calibration_flights!r}")
-    check_learning_seeds(learning_seeds, "--learning-seeds")
-    severities = check_learning_severities(learning_severities, "--learning-severities")
-    if sig != "auto":  # what only --signatures auto uses would be silently ignored (issue 28, class 19)
-        for option, given, default in (("--isolator", isolator, DEFAULT_ISOLATOR),
-                                       ("--learning-seeds", learning_seeds, SIGNATURE_LEARNING_SEEDS),
-                                       ("--learning-severities", tuple(severities), (1.0,))):
+        raise EvaluationError(Param("calibration_flights"), f": expected a whole number >= 0, got {calibration_flights!r}")
+    check_learning_seeds(learning_seeds, Param("learning_seeds"))
+    severities = check_learning_severities(learning_severities, Param("learning_severities"))
+    if sig != "auto":  # what only signatures = auto uses would be silently ignored (issue 28, class 19)
+        for option, given, default in ((ISOLATOR, isolator, DEFAULT_ISOLATOR),
+                                       (Param("learning_seeds"), learning_seeds, SIGNATURE_LEARNING_SEEDS),
+                                       (Param("learning_severities"), tuple(severities), (1.0,))):
             if given is not None and given != default:
-                raise EvaluationError(f"{option} has no effect with --signatures {signatures}: only --signatures "
-                                      "auto learns signatures; drop one of the two")
+                raise EvaluationError(option, " has no effect with ", SIGNATURES, f" {signatures}: only ",
+                                      SIGNATURES, " auto learns signatures; drop one of the two")
     cfg_paths = [str(Path(p)) for p in configs]
     # a missing or malformed file is the user's error: exit 2 now
     cfg_peer = [load_config(p).peer for p in cfg_paths]
@@ -536,7 +541,7 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
             try:  # a severity scaled out of range: refused before any job
                 scale_severities(raw, k)
             except ConfigError as exc:
-                raise EvaluationError(f"--learning-severities {k:g}: {exc}") from None
+                raise EvaluationError(Param("learning_severities"), f" {k:g}: {exc}") from None
     for raw in sc_raw:
         if is_recorded(raw):
             for e in recorded_entries(raw):
@@ -564,19 +569,19 @@ def check_learning_severities(values: Any, where: str) -> tuple[float, ...]:
     out: list[float] = []
     for v in items:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
-            raise EvaluationError(f"{where}: expected positive numbers (multiples of the fault severities), got {v!r}")
+            raise EvaluationError(where, f": expected positive numbers (multiples of the fault severities), got {v!r}")
         if float(v) in out:
-            raise EvaluationError(f"{where}: {v:g} given twice")
+            raise EvaluationError(where, f": {v:g} given twice")
         out.append(float(v))
     if not out:
-        raise EvaluationError(f"{where}: give at least one severity multiple (1 = the scenario's own)")
+        raise EvaluationError(where, ": give at least one severity multiple (1 = the scenario's own)")
     return tuple(out)
 
 
 def check_learning_seeds(n: Any, where: str) -> int:
     """The number of learning seeds, 1 .. MAX_LEARNING_SEEDS (EvaluationError naming ``where``)."""
     if isinstance(n, bool) or not isinstance(n, int) or not (1 <= n <= MAX_LEARNING_SEEDS):
-        raise EvaluationError(f"{where}: expected a whole number from 1 to {MAX_LEARNING_SEEDS}, got {n!r}")
+        raise EvaluationError(where, f": expected a whole number from 1 to {MAX_LEARNING_SEEDS}, got {n!r}")
     return n
 
 
@@ -596,11 +601,11 @@ def check_isolator_option(isolator: str | Mapping[str, Any] | None) -> str:
         text = str(isolator)
         table = isolator_table(text)
     try:
-        get_registry().create("isolator", table, "--isolator")
+        get_registry().create("isolator", table, "isolator")
     except LoopwatchError as exc:
-        raise EvaluationError(f"--isolator {text}: {exc}") from None
+        raise EvaluationError(ISOLATOR, f" {text}: {exc}") from None
     if isolator_table(text) != table:
-        raise EvaluationError(f"--isolator: {table!r} cannot be written as a TOML inline table")
+        raise EvaluationError(ISOLATOR, f": {table!r} cannot be written as a TOML inline table")
     return text
 
 

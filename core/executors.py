@@ -53,7 +53,7 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
-from loopwatch.errors import LoopwatchError
+from loopwatch.errors import LoopwatchError, Param
 
 #: Seconds between two checks of the parent by a worker without prctl (the fallback).
 PARENT_POLL_INTERVAL = 1.0
@@ -182,7 +182,7 @@ class ProcessPoolJobExecutor:
 
     def __init__(self, workers: int, start_method: str = "spawn"):
         if workers < 1:
-            raise ExecutorError(f"--jobs: expected a positive number of workers, got {workers}")
+            raise ExecutorError(Param("jobs"), f": expected a positive number of workers, got {workers}")
         self.workers = int(workers)
         self.start_method = start_method
         self.name = f"process pool ({self.workers} workers, {start_method})"
@@ -265,7 +265,7 @@ def _import_distributed() -> Any:
     try:
         import distributed
     except ImportError:
-        raise ExecutorError(f"--scheduler needs the optional dependency 'distributed': {DASK_HINT}") from None
+        raise ExecutorError(Param("scheduler"), f" needs the optional dependency 'distributed': {DASK_HINT}") from None
     return distributed
 
 
@@ -286,7 +286,7 @@ class DaskExecutor:
         self.address = address
         self.workers = 2 if workers is None else int(workers)
         if self.workers < 1:
-            raise ExecutorError(f"--jobs: expected a positive number of workers, got {workers}")
+            raise ExecutorError(Param("jobs"), f": expected a positive number of workers, got {workers}")
         if not (isinstance(connect_timeout, (int, float)) and 0 < connect_timeout < float("inf")):
             raise ExecutorError(f"connect_timeout: expected a finite number of seconds > 0, got {connect_timeout!r}")
         self.connect_timeout = float(connect_timeout)
@@ -312,7 +312,7 @@ class DaskExecutor:
                 self._client = self._connect(distributed)
         except (OSError, TimeoutError) as exc:
             self.__exit__()
-            raise ExecutorError(f"--scheduler {self.address}: cannot connect: {exc}") from None
+            raise ExecutorError(Param("scheduler"), f" {self.address}: cannot connect: {exc}") from None
         return self
 
     def _connect(self, distributed: Any) -> Any:
@@ -327,8 +327,8 @@ class DaskExecutor:
         from distributed.comm import connect
 
         deadline = time.monotonic() + self.connect_timeout
-        where = f"--scheduler {self.address}"
-        silent = (f"{where}: no Dask handshake within {self.connect_timeout:g} s (the address accepts "
+        where = (Param("scheduler"), f" {self.address}")
+        silent = (*where, f": no Dask handshake within {self.connect_timeout:g} s (the address accepts "
                   "connections but does not answer as a Dask scheduler; DASK_CONNECT_TIMEOUT / connect_timeout)")
 
         async def handshake() -> dict:
@@ -342,22 +342,22 @@ class DaskExecutor:
         # The outer bound has slack, so that wait_for fires first and closes the socket.
         ok, value = _run_bounded(lambda: asyncio.run(handshake()), self.connect_timeout + 2.0)
         if not ok or isinstance(value, (asyncio.TimeoutError, TimeoutError)):
-            raise ExecutorError(silent)
+            raise ExecutorError(*silent)
         if isinstance(value, OSError):
-            raise ExecutorError(f"{where}: cannot connect: {_short(value)}")
+            raise ExecutorError(*where, f": cannot connect: {_short(value)}")
         if isinstance(value, BaseException):
             # e.g. an HTTP answer whose first 8 bytes were read as a frame length: 3 EiB
-            raise ExecutorError(f"{where}: the address answered, but not as a Dask scheduler "
+            raise ExecutorError(*where, f": the address answered, but not as a Dask scheduler "
                                 f"({type(value).__name__}: {_short(value)})")
         left = max(deadline - time.monotonic(), 0.1)
         ok, value = _run_bounded(lambda: distributed.Client(self.address, timeout=left), left)
         if not ok:
-            raise ExecutorError(f"{where}: the scheduler answered the handshake but the client did not "
+            raise ExecutorError(*where, f": the scheduler answered the handshake but the client did not "
                                 f"connect within {self.connect_timeout:g} s (DASK_CONNECT_TIMEOUT / connect_timeout)")
         if isinstance(value, (OSError, TimeoutError, asyncio.TimeoutError)):
-            raise ExecutorError(f"{where}: cannot connect: {_short(value)}")
+            raise ExecutorError(*where, f": cannot connect: {_short(value)}")
         if isinstance(value, BaseException):
-            raise ExecutorError(f"{where}: cannot connect ({type(value).__name__}: {_short(value)})")
+            raise ExecutorError(*where, f": cannot connect ({type(value).__name__}: {_short(value)})")
         return value
 
     def __exit__(self, *exc: Any) -> None:
@@ -420,7 +420,7 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None) -> Any:
     else ``jobs`` 1 in-process, ``jobs`` > 1 (default ``os.cpu_count()``) a process pool.
     """
     if jobs is not None and jobs < 1:
-        raise ExecutorError(f"--jobs: expected a positive number of workers, got {jobs}")
+        raise ExecutorError(Param("jobs"), f": expected a positive number of workers, got {jobs}")
     if scheduler:
         return DaskExecutor(scheduler, jobs)
     n = jobs if jobs is not None else (os.cpu_count() or 1)

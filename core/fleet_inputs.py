@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-from loopwatch.errors import DataError, LoopwatchError
+from loopwatch.errors import DataError, LoopwatchError, Param, ParamError
 from loopwatch.paths import NAME_RULE, PathError
 
 DATA_SUFFIXES = (".parquet", ".pq", ".csv.gz", ".csv")
@@ -266,8 +266,9 @@ def _in_calibrations(folder: Path, path: Path) -> Path:
 
     real = os.path.realpath(path)
     if not _inside(real, os.path.realpath(folder)):
-        raise PathError(f"{path}: a symbolic link to {real}, outside --calibrations {folder}; the calibrations of "
-                        "a fleet are the files inside that folder (copy the file in, or give it with --calibration)")
+        raise PathError(f"{path}: a symbolic link to {real}, outside ", Param("calibrations"),
+                        f" {folder}; the calibrations of a fleet are the files inside that folder (copy the file in, "
+                        "or give it with ", Param("calibration"), ")")
     return path
 
 
@@ -281,7 +282,7 @@ def _engine_types(folder: Path) -> dict[str, str]:
     if not path.exists():
         return {}
     _in_calibrations(folder, path)
-    check_inputs([("--calibrations", path)])
+    check_inputs([(Param("calibrations"), path)])
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
     if not rows or [c.strip() for c in rows[0][:2]] != ["engine", "type"]:
@@ -314,13 +315,13 @@ def engine_calibrations(flights: Sequence[FlightInput], registry: Any, calibrati
     from loopwatch.recording import refuse_missing_columns
 
     if calibration is None and calibrations is None:
-        raise LoopwatchError("fleet: give --calibration FILE (every engine) and/or --calibrations DIR "
-                             "(<engine>.lwcal files)")
+        raise ParamError.from_parts("fleet: give ", Param("calibration"), " FILE (every engine) and/or ",
+                                    Param("calibrations"), " DIR (<engine>.lwcal files)")
     folder = None if calibrations is None else Path(calibrations)
     if folder is not None and not folder.is_dir():
-        raise PathError(f"--calibrations {folder}: no such folder")
+        raise PathError(Param("calibrations"), f" {folder}: no such folder")
     if calibration is not None and not Path(calibration).is_file():
-        raise PathError(f"--calibration {calibration}: no such file")
+        raise PathError(Param("calibration"), f" {calibration}: no such file")
     types = _engine_types(folder) if folder is not None else {}
     calibration_path = None if calibration is None else Path(calibration)
     chosen: dict[str, str] = {}
@@ -337,14 +338,15 @@ def engine_calibrations(flights: Sequence[FlightInput], registry: Any, calibrati
             _in_calibrations(folder, found)  # a file of CALDIR stays inside CALDIR
         if found is None:
             raise PathError(f"engine {engine}: no calibration (looked for {', '.join(map(str, candidates))}); "
-                            "add one, or give --calibration for the engines without their own")
+                            "add one, or give ", Param("calibration"), " for the engines without their own")
         chosen[engine] = str(found)
     loaded: dict[str, EngineCalibration] = {}
     for path in dict.fromkeys(chosen.values()):
         cal = load_validated_calibration(path, registry)
         reg = regime or default_regime(cal)
         if reg not in cal.regimes:
-            raise LoopwatchError(f"--regime {reg!r} is not calibrated in {path} (calibrated: {', '.join(cal.regimes)})")
+            raise ParamError.from_parts(Param("regime"), f" {reg!r} is not calibrated in {path} "
+                                        f"(calibrated: {', '.join(cal.regimes)})")
         group = [f for f in flights if chosen[f.engine] == path]
         problems = []
         for f in group:

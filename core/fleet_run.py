@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from loopwatch.errors import LoopwatchError
+from loopwatch.errors import LoopwatchError, Param, ParamError
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
 from loopwatch.paths import PathError
 
@@ -359,13 +359,13 @@ def check_fleet_paths(source: str | Path, out: str | Path, history: str | Path,
     from loopwatch.paths import check_output_dir, check_outputs
 
     real_in = os.path.realpath(source).rstrip(os.sep) + os.sep
-    for label, path in (("--out", out), ("--history", history)):
+    for label, path in ((Param("out"), out), (Param("history"), history)):
         real = os.path.realpath(path)
         if real + os.sep == real_in or real.startswith(real_in):
-            raise PathError(f"{label} {path} is inside the fleet input {source}: the next run would read the "
+            raise PathError(label, f" {path} is inside the fleet input {source}: the next run would read the "
                             "outputs as flights; choose a path outside it")
-    check_output_dir("--out", out, [("--history", history)])
-    check_outputs([("--calibration", c) for c in calibrations], [("--history", history)])
+    check_output_dir(Param("out"), out, [(Param("history"), history)])
+    check_outputs([(Param("calibration"), c) for c in calibrations], [(Param("history"), history)])
 
 
 def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | None = None,
@@ -379,22 +379,22 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     the client for every flight result as it arrives (the benchmark samples worker RSS
     there, a test kills a worker there). ``flights_per_job``: flights per executor job
     (default: ``flight_batches``'s choice; the results do not depend on it)."""
-    from loopwatch.arguments import check_number
+    from loopwatch.errors import check_number
     from loopwatch.history import HistoryStore
     from loopwatch.outputs import OutputSet
     from loopwatch.cycles import CHARTS
 
     t0 = time.perf_counter()
-    check_number("--baseline", baseline, int, 2)
-    check_number("--arl0", arl0, float, 2, 100_000)
-    check_number("--window", window, int, 4)
-    check_number("--retries", retries, int, 0, 100)
+    check_number("baseline", baseline, int, 2)
+    check_number("arl0", arl0, float, 2, 100_000)
+    check_number("window", window, int, 4)
+    check_number("retries", retries, int, 0, 100)
     if jobs is not None:  # before anything is written (an executor refused later left an empty history)
-        check_number("--jobs", jobs, int, 1, 1024)
+        check_number("jobs", jobs, int, 1, 1024)
     if flights_per_job is not None:
         check_number("flights_per_job", flights_per_job, int, 1)
     if trend_chart not in CHARTS:
-        raise LoopwatchError(f"--trend: expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
+        raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
     if registry is None:
         from loopwatch.registry import get_registry
 
@@ -412,16 +412,16 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
     phases = {"discover": time.perf_counter() - t0}
     # One run at a time writes the output folder and the history (refused, not mixed);
     # the tables and the report are one output set, the records are written per flight.
-    with OutputSet(out, "--out", [out / n for n in FLEET_TABLES]) as outs:
+    with OutputSet(out, Param("out"), [out / n for n in FLEET_TABLES]) as outs:
         try:
             history.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise PathError(f"--history {history}: cannot create its folder: {exc.strerror or exc}") from None
+            raise PathError(Param("history"), f" {history}: cannot create its folder: {exc.strerror or exc}") from None
         with HistoryStore(history, exclusive=True) as store:  # refused here if another run writes it
             try:
                 out.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
-                raise PathError(f"--out {out}: cannot create: {exc.strerror or exc}") from None
+                raise PathError(Param("out"), f" {out}: cannot create: {exc.strerror or exc}") from None
             result = _run_fleet_with(store, outs, flights, cals, source, out, history, jobs, scheduler, baseline,
                                      arl0, trend_chart, window, retries, progress, on_result, report, quiet,
                                      flights_per_job, say, t0, phases, refused)

@@ -45,7 +45,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
-from loopwatch.errors import ArtifactError, DataError, LoopwatchError
+from loopwatch.errors import ArtifactError, DataError, LoopwatchError, Param
 
 SCHEMA_VERSION = 1
 BUSY_TIMEOUT_MS = 60_000
@@ -174,7 +174,7 @@ class HistoryStore:
         if exclusive:
             from loopwatch.outputs import OutputLock
 
-            self._lock = OutputLock(self.path, "--history", what="history store").acquire()
+            self._lock = OutputLock(self.path, Param("history"), what="history store").acquire()
         try:
             self._open(timeout_ms)
         except BaseException:

@@ -16,14 +16,19 @@ import time
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
-from loopwatch.arguments import (UsageError, check_number, check_resumed_files, check_signatures_match,
-                                 distinct_recordings, files_content_identity, load_checked_signatures,
-                                 load_validated_calibration, recording_name)
-from loopwatch.errors import DataError
+from loopwatch.arguments import (FILES, check_resumed_files, check_signatures_match, distinct_recordings,
+                                 files_content_identity, load_checked_signatures, load_validated_calibration,
+                                 recording_name)
+from loopwatch.errors import DataError, Param, ParamError, check_number, message_parts
 from loopwatch.paths import PathError, check_output_dir, check_outputs
 
 __all__ = ["CHECKPOINT_CHUNK", "coverage_table_path", "load_recordings", "print_coverage", "run_calibration",
            "run_monitor", "write_table"]
+
+
+#: The parameters naming the outputs (the CLI's --out and --plot), in error messages.
+OUT = Param("out")
+PLOT = Param("plot_dir")
 
 
 def _registry():
@@ -40,18 +45,18 @@ def load_recordings(files: Sequence[str], signals: Any) -> list[Any]:
     from loopwatch.recording import load_recording
 
     if not files:
-        raise UsageError("no recording files given")
+        raise ParamError("files", "no recording files given")
     return [load_recording(f, signals) for f in files]
 
 
 @contextlib.contextmanager
-def _writing(label: str, path: str | Path) -> Iterator[None]:
+def _writing(label: Any, path: str | Path) -> Iterator[None]:
     """A file written by a library (matplotlib) that cannot be written is the user's
-    folder, not a bug: PathError naming the option, the file and the reason."""
+    folder, not a bug: PathError naming the parameter, the file and the reason."""
     try:
         yield
     except OSError as exc:
-        raise PathError(f"{label} {path}: cannot write: {exc.strerror or exc}") from None
+        raise PathError(*message_parts(label, f" {path}: cannot write: {exc.strerror or exc}")) from None
 
 
 def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: str | None = None,
@@ -61,11 +66,11 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
 
     score_flights = list(score_flights or ())
     cal_flights = list(flights or ())
-    inputs = [("--config", config_path), *(("FILE", f) for f in files), *(("--flights", f) for f in cal_flights),
-              *(("--score-flights", f) for f in score_flights)]
-    check_outputs(inputs, [("--out", out)])
+    inputs = [(Param("config_path"), config_path), *((FILES, f) for f in files),
+              *((Param("flights"), f) for f in cal_flights), *((Param("score_flights"), f) for f in score_flights)]
+    check_outputs(inputs, [(OUT, out)])
     if plot_dir:
-        check_output_dir("--plot", plot_dir, [("--out", out)])
+        check_output_dir(PLOT, plot_dir, [(OUT, out)])
     every = [*files, *cal_flights, *score_flights]
     distinct_recordings(every, [recording_name(f) for f in every])
     reg = _registry()
@@ -84,7 +89,7 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
     if flights:
         cal, refinement = refine_score_law(cal, flights, ground=recs + extra, progress=say)
     plots = {name: Path(plot_dir) / f"rank-selection-{name}.png" for name in cal.regimes} if plot_dir else {}
-    check_outputs(inputs, [("--out", out), *(("--plot", p) for p in plots.values())])
+    check_outputs(inputs, [(OUT, out), *((PLOT, p) for p in plots.values())])
     save_calibration(cal, out)
     if not quiet:
         also = f" and {len(extra)} healthy flight(s)" if extra else ""
@@ -106,7 +111,7 @@ def run_calibration(config_path: str, files: Sequence[str], out: str, plot_dir: 
         from loopwatch.plots import plot_selection_trace
 
         for name, rc in cal.regimes.items():
-            with _writing("--plot", plots[name]):
+            with _writing(PLOT, plots[name]):
                 p = plot_selection_trace(rc.selection, name, plots[name])
             if not quiet:
                 print(f"  plot: {p}")
@@ -136,7 +141,7 @@ def table_bytes(frame: Any, path: str | Path) -> bytes:
     elif name.endswith(".csv"):
         frame.to_csv(buf, index=False, lineterminator="\n")
     else:
-        raise UsageError(f"{path}: output must end in .csv, .csv.gz or .parquet")
+        raise PathError(f"{path}: output must end in .csv, .csv.gz or .parquet")
     return buf.getvalue()
 
 
@@ -182,8 +187,8 @@ def monitor_outputs(out: str | Path | None, plot_dir: str | Path | None, names: 
 
         members += [control_chart_path(plot_dir, n) for n in names]
     if out is not None:
-        return OutputSet(out, "--out", members)
-    return OutputSet(plot_dir or None, "--plot", members)
+        return OutputSet(out, OUT, members)
+    return OutputSet(plot_dir or None, PLOT, members)
 
 
 def coverage_table_path(records_path: str | Path) -> Path:
@@ -292,26 +297,26 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     from loopwatch.progress import Progress
 
     if out is not None and Path(out).suffix.lower() not in (".csv", ".parquet", ".pq"):
-        raise UsageError(f"--out {out}: output must end in .csv or .parquet")
+        raise ParamError("out", "output must end in .csv or .parquet", out)
     if chunk is not None:
-        check_number("--chunk", chunk, int, 1)
+        check_number("chunk", chunk, int, 1)
     names = [recording_name(f) for f in files]
-    inputs = [("--calibration", calibration_path), *(("FILE", f) for f in files)]
+    inputs = [(Param("calibration_path"), calibration_path), *((FILES, f) for f in files)]
     if signatures is not None:
-        inputs.append(("--signatures", signatures))
-    outputs = [] if out is None else [("--out", out), ("--out's coverage table", coverage_table_path(out)),
-                                      ("--out's transitions table", transitions_table_path(out))]
+        inputs.append((Param("signatures"), signatures))
+    outputs = [] if out is None else [(OUT, out), ((OUT, "'s coverage table"), coverage_table_path(out)),
+                                      ((OUT, "'s transitions table"), transitions_table_path(out))]
     state = checkpoint if checkpoint is not None else resume
     if plot_dir:
-        check_output_dir("--plot", plot_dir, outputs + ([("--checkpoint", state)] if state else []))
+        check_output_dir(PLOT, plot_dir, outputs + ([(Param("checkpoint"), state)] if state else []))
         from loopwatch.plots import control_chart_path
 
-        outputs += [("--plot", control_chart_path(plot_dir, n)) for n in names]
-    # The state file is read (--resume) and rewritten (--checkpoint, by default the same
+        outputs += [(PLOT, control_chart_path(plot_dir, n)) for n in names]
+    # The state file is read (resume) and rewritten (checkpoint, by default the same
     # file): an input of nothing else, an output of nothing else.
-    check_outputs(inputs, outputs + ([("--checkpoint" if checkpoint else "--resume", state)] if state else []))
+    check_outputs(inputs, outputs + ([(Param("checkpoint" if checkpoint else "resume"), state)] if state else []))
     if resume is not None:
-        check_outputs([("--resume", resume)], outputs)
+        check_outputs([(Param("resume"), resume)], outputs)
     distinct_recordings(files, names)
     reg = _registry()
     cal = load_validated_calibration(calibration_path, reg)
@@ -427,7 +432,7 @@ def _stage_charts(outs: Any, plot_dir: str | None, frames: Sequence[tuple[str, A
     for name, frame in frames:
         chart = control_chart_path(plot_dir, name)
         outs.produce(chart, lambda tmp, f=frame, n=name: plot_control_chart(f, n, tmp, transitions=transitions),
-                     "--plot")
+                     PLOT)
         charts.append(chart)
     return charts
 

@@ -29,6 +29,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+from loopwatch.errors import message_parts
 from loopwatch.paths import PathError
 
 __all__ = ["OutputBusyError", "OutputLock", "OutputSet", "lock_path"]
@@ -63,21 +64,21 @@ class OutputLock:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise PathError(f"{self.label} {self.target}: cannot write: {exc.strerror or exc}") from None
+            raise PathError(*message_parts(self.label, f" {self.target}: cannot write: {exc.strerror or exc}")) from None
         while True:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             except OSError as exc:
-                raise PathError(f"{self.label} {self.target}: cannot create its lock file {self.path}: "
-                                f"{exc.strerror or exc}") from None
+                raise PathError(*message_parts(self.label, f" {self.target}: cannot create its lock file {self.path}: "
+                                               f"{exc.strerror or exc}")) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
                 pid = _read_pid(fd)
                 os.close(fd)
-                raise OutputBusyError(
+                raise OutputBusyError(*message_parts(
                     f"{self.what} {self.target} is being written by another loopwatch run (pid {pid}); "
-                    f"wait for it to end or choose another {self.label}") from None
+                    "wait for it to end or choose another ", self.label)) from None
             try:  # the file locked may be one its last holder removed on release: lock the new one
                 same = os.fstat(fd).st_ino == os.stat(self.path).st_ino
             except FileNotFoundError:
@@ -208,7 +209,7 @@ class OutputSet:
         from loopwatch.paths import check_replaceable
 
         given = Path(path)
-        name = f"{label} {given}" if label else str(given)
+        name = message_parts(label, f" {given}") if label else (str(given),)
         check_replaceable(given)
         real = Path(os.path.realpath(given)) if given.is_symlink() else given
         try:
@@ -216,7 +217,7 @@ class OutputSet:
             fd, tmp = tempfile.mkstemp(prefix=f".{real.name}.", suffix=".tmp", dir=real.parent)
             os.close(fd)
         except OSError as exc:
-            raise PathError(f"{name}: cannot write: {exc.strerror or exc}") from None
+            raise PathError(*name, f": cannot write: {exc.strerror or exc}") from None
         staged = _ProducedFile(given, real, tmp)
         try:
             make(Path(tmp))
@@ -226,7 +227,7 @@ class OutputSet:
         except BaseException as exc:
             staged.abort()
             if isinstance(exc, OSError):
-                raise PathError(f"{name}: cannot write: {exc.strerror or exc}") from None
+                raise PathError(*name, f": cannot write: {exc.strerror or exc}") from None
             raise
         return self._add(given, staged)
 

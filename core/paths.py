@@ -21,7 +21,7 @@ import stat
 from pathlib import Path, PurePosixPath, PureWindowsPath
 from typing import Iterable, Sequence
 
-from loopwatch.errors import ConfigError, LoopwatchError
+from loopwatch.errors import ConfigError, LoopwatchError, message_parts
 
 #: What a path inside a scenario may name: the recording formats load_recording reads.
 RECORDING_SUFFIXES = (".csv", ".csv.gz", ".tsv", ".tsv.gz", ".txt", ".txt.gz", ".parquet", ".pq", ".mat")
@@ -105,8 +105,8 @@ def _kind(path: str | Path) -> str:
 def check_replaceable(path: str | Path, label: str | None = None) -> None:
     """Refuse to replace ``path`` if it exists (following links) and is not a regular file."""
     if os.path.exists(path) and not os.path.isfile(path):
-        name = f"{label} {path}" if label else str(path)
-        raise PathError(f"{name}: exists and is {_kind(path)}; refusing to replace it with a file")
+        raise PathError(*message_parts(*((label, " ") if label else ()), f"{path}: exists and is {_kind(path)}; "
+                                       "refusing to replace it with a file"))
 
 
 def _identity(path: str | Path) -> tuple[int, int] | None:
@@ -122,7 +122,7 @@ def check_inputs(inputs: Iterable[tuple[str, str | Path]]) -> None:
     forever, a device can be endless. A missing one is left to its reader's message."""
     for label, p in inputs:
         if os.path.exists(p) and not os.path.isfile(p):
-            raise PathError(f"{label} {p}: is {_kind(p)}, expected a regular file")
+            raise PathError(*message_parts(label, f" {p}: is {_kind(p)}, expected a regular file"))
 
 
 def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tuple[str, str | Path]]) -> None:
@@ -130,7 +130,9 @@ def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tu
     would replace an input, each other, or a non-regular file.
 
     ``inputs`` and ``outputs`` are (label, path) pairs, the label being what the user
-    typed (``--out``, ``FILE``): each message names both labels and paths.
+    typed (``--out``, ``FILE``) or, from the library, the parameter (``Param("out")``,
+    ``loopwatch.errors``; a tuple of parts for a label such as "out's coverage table"):
+    each message names both labels and paths.
     """
     inputs = list(inputs)
     check_inputs(inputs)
@@ -141,13 +143,13 @@ def check_outputs(inputs: Iterable[tuple[str, str | Path]], outputs: Iterable[tu
         ident = _identity(out)
         for in_label, inp, in_ident in ins:
             if ident is not None and ident == in_ident:
-                raise PathError(f"{label} {out} is the same file as the input {in_label} {inp}; "
-                                "refusing to overwrite an input: choose another output path")
+                raise PathError(*message_parts(label, f" {out} is the same file as the input ", in_label,
+                                               f" {inp}; refusing to overwrite an input: choose another output path"))
         key = ident if ident is not None else os.path.normcase(os.path.realpath(out))
         if key in seen:
             other_label, other = seen[key]
-            raise PathError(f"{other_label} {other} and {label} {out} are the same file; "
-                            "two outputs of one command must differ")
+            raise PathError(*message_parts(other_label, f" {other} and ", label, f" {out} are the same file; "
+                                           "two outputs of one command must differ"))
         seen[key] = (label, out)
 
 
@@ -156,11 +158,12 @@ def check_output_dir(label: str, folder: str | Path, files: Iterable[tuple[str, 
     the command's output ``files`` ((label, path) pairs) under another option
     (``calibrate --out x --plot x`` wrote the calibration, then failed to make the folder)."""
     if os.path.exists(folder) and not os.path.isdir(folder):
-        raise PathError(f"{label} {folder}: exists and is not a directory")
+        raise PathError(*message_parts(label, f" {folder}: exists and is not a directory"))
     real = os.path.normcase(os.path.realpath(folder))
     for other_label, other in files:
         if os.path.normcase(os.path.realpath(other)) == real:
-            raise PathError(f"{label} {folder} is also {other_label} {other}: a folder cannot be a file too")
+            raise PathError(*message_parts(label, f" {folder} is also ", other_label,
+                                           f" {other}: a folder cannot be a file too"))
 
 
 #: The characters a name may hold besides letters and digits (``check_name``).
@@ -208,5 +211,5 @@ def check_name(name: object, what: str, error: type[LoopwatchError] = ConfigErro
     characters. Names are refused, never rewritten: nothing a user gave is altered."""
     problem = name_problem(name)
     if problem is not None:
-        raise error(f"{what} {name!r} cannot be a name: it {problem}; {NAME_RULE}")
+        raise error(*message_parts(what, f" {name!r} cannot be a name: it {problem}; {NAME_RULE}"))
     return name  # type: ignore[return-value]

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 from loopwatch.artifact import atomic_write_bytes
-from loopwatch.errors import ConfigError
+from loopwatch.errors import ConfigError, Param
 from loopwatch.paths import check_name, check_output_dir
 
 
@@ -80,7 +80,7 @@ def write_recordings(recordings: Iterable[Any], out_dir: str | Path, fmt: str = 
         raise ConfigError(f"format: expected one of csv, parquet, got {fmt!r}")
     recordings = list(recordings)
     out = Path(out_dir)
-    check_output_dir("--out", out)
+    check_output_dir(Param("out_dir"), out)
     names = [check_name(rec.name, "recording name") for rec in recordings]
     twice = sorted({n for n in names if names.count(n) > 1})
     if twice:
@@ -136,3 +136,4 @@ def scale_severities(scenario: dict[str, Any], factor: float) -> dict[str, Any]:
                                   f"{factor:g} = {scaled:g} is outside [0, 1]")
             spec[key] = scaled
     return out
+

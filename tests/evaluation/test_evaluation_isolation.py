@@ -195,7 +195,7 @@ def test_signatures_none_leaves_isolation_not_applicable_and_keeps_detection(gri
 
 
 def test_missing_signature_file_is_a_user_error_before_any_job(tmp_path):
-    with pytest.raises(LoopwatchError, match="--signatures: .*no such signature file"):
+    with pytest.raises(LoopwatchError, match="^signatures: .*no such signature file"):
         evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, signatures=tmp_path / "nope.json")
 
 
@@ -236,7 +236,7 @@ def test_the_cli_bound_of_learning_seeds_is_the_evaluation_s():
 
 @pytest.mark.parametrize("bad", [0, -1, 51, True, 2.0, "6"])
 def test_a_bad_number_of_learning_seeds_is_a_user_error_before_any_job(bad, tmp_path):
-    with pytest.raises(LoopwatchError, match="--learning-seeds: expected a whole number from 1 to 50"):
+    with pytest.raises(LoopwatchError, match="^learning_seeds: expected a whole number from 1 to 50"):
         evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=1, progress=False, learning_seeds=bad)
 
 
@@ -320,7 +320,7 @@ def test_learning_severities_are_in_the_command_line_and_the_learning_note(tmp_p
 @pytest.mark.parametrize("bad, message", [
     ((0.0,), "expected positive numbers"), ((1.0, -2.0), "expected positive numbers"), ((), "at least one"),
     ((1.0, 1.0), "1 given twice"), ((True,), "expected positive numbers"),
-    ((3.0,), r"--learning-severities 3: .*tiny-isolation.toml: recordings\[\d\] \(.*\)\.fault\.severity: "
+    ((3.0,), r"^learning_severities 3: .*tiny-isolation.toml: recordings\[\d\] \(.*\)\.fault\.severity: "
              r"0.5 x 3 = 1.5 is outside \[0, 1\]"),
 ])
 def test_bad_learning_severities_are_user_errors_before_any_job(bad, message, tmp_path):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import base64
 import re
 from pathlib import Path
@@ -175,9 +174,9 @@ def test_recorded_scenario_with_unknown_truth_key_is_refused(tmp_path):
 def test_user_errors_raise_loopwatch_errors(tmp_path):
     with pytest.raises(LoopwatchError, match="no such config"):
         evaluate([tmp_path / "missing.toml"], [SCENARIO], 1, tmp_path, jobs=1, progress=False)
-    with pytest.raises(LoopwatchError, match="--seeds"):
+    with pytest.raises(LoopwatchError, match="^seeds: "):
         evaluate([CONFIG], [SCENARIO], 0, tmp_path, jobs=1, progress=False)
-    with pytest.raises(LoopwatchError, match="--jobs"):
+    with pytest.raises(LoopwatchError, match="^jobs: "):
         evaluate([CONFIG], [SCENARIO], 1, tmp_path, jobs=0, progress=False)
 
 
@@ -193,10 +192,9 @@ def test_cli_evaluate_writes_outputs_and_prints_progress_lines(tmp_path, capsys)
     assert (tmp_path / "metrics.parquet").exists() and (tmp_path / "report.html").exists()
 
 
-def test_run_evaluation_takes_the_cli_namespace(tmp_path):
-    args = argparse.Namespace(configs=[str(CONFIG)], scenarios=[str(SCENARIO)], seeds=1, out=str(tmp_path),
-                              jobs=1, scheduler=None)
-    result = run_evaluation(args)
+def test_run_evaluation_takes_values_not_a_namespace(tmp_path):
+    result = run_evaluation([str(CONFIG)], [str(SCENARIO)], 1, str(tmp_path), jobs=1, signatures=None,
+                            isolator=None, learning_seeds=None, learning_severities=None)
     assert set(result.metrics["fault"]) == {"none", "command-error", "leakage"}
 
 
@@ -293,5 +291,5 @@ def test_calibration_flights_take_each_engines_first_healthy_flights_in_order():
 
 
 def test_a_negative_number_of_calibration_flights_is_refused():
-    with pytest.raises(LoopwatchError, match="calibration-flights"):
+    with pytest.raises(LoopwatchError, match="^calibration_flights: expected a whole number >= 0, got -1$"):
         evaluate([CONFIG], [SCENARIO], 1, "unused", jobs=1, progress=False, calibration_flights=-1)

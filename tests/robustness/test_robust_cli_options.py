@@ -82,9 +82,12 @@ def test_every_numeric_option_has_a_bad_value_probed():
     assert probed == {NUMERIC_OPTIONS[d][0] for d in NUMERIC_OPTIONS}
 
 
-def test_run_monitor_refuses_a_negative_chunk_through_the_api_too(demo, tmp_path):
-    with pytest.raises(UsageError, match=r"--chunk: expected a whole number >= 1, got -5"):
+def test_run_monitor_refuses_a_negative_chunk_through_the_api_too_naming_the_parameter(demo, tmp_path):
+    from loopwatch.errors import ParamError
+
+    with pytest.raises(ParamError, match=r"^chunk: expected a whole number >= 1, got -5$") as info:
         run_monitor(str(demo.artifact), [str(demo.flight_csv)], str(tmp_path / "o.csv"), chunk=-5, quiet=True)
+    assert info.value.param == "chunk" and not isinstance(info.value, UsageError)
     assert not (tmp_path / "o.csv").exists()
 
 
@@ -219,7 +222,8 @@ def test_the_api_evaluate_refuses_a_learning_argument_with_signatures_none(tmp_p
     from loopwatch.errors import LoopwatchError
     from shared_paths import CONFIGS, SCENARIOS
 
-    with pytest.raises(LoopwatchError, match="has no effect with --signatures none"):
+    # the Python API names its parameters, not the command line's options
+    with pytest.raises(LoopwatchError, match=f"^{keyword} has no effect with signatures none: only signatures auto"):
         lw.evaluate([CONFIGS / "paper.toml"], [SCENARIOS / "demo.toml"], seeds=1, out=tmp_path / "e",
                     signatures="none", jobs=1, **{keyword: value})
     assert not (tmp_path / "e").exists()

@@ -85,7 +85,7 @@ def test_an_address_that_accepts_tcp_and_never_answers_is_an_executor_error_with
     assert silent_server.accepted >= 1  # it did get past the TCP connect
     assert elapsed < 1.0 + 4.0
     message = str(info.value)
-    assert message.startswith(f"--scheduler {silent_server.address}: no Dask handshake within 1 s")
+    assert message.startswith(f"scheduler {silent_server.address}: no Dask handshake within 1 s")
     assert "DASK_CONNECT_TIMEOUT" in message
     assert isinstance(info.value, LoopwatchError)
 
@@ -97,7 +97,7 @@ def test_an_address_that_answers_http_is_an_executor_error_not_a_memory_error(ht
             pass
     assert time.monotonic() - start < DASK_CONNECT_TIMEOUT
     message = str(info.value)
-    assert message.startswith(f"--scheduler {http_server.address}: the address answered, but not as a Dask scheduler")
+    assert message.startswith(f"scheduler {http_server.address}: the address answered, but not as a Dask scheduler")
     assert len(message) < 400
 
 
@@ -106,7 +106,7 @@ def test_a_closed_port_is_a_cannot_connect_error():
     sock.bind(("127.0.0.1", 0))
     address = f"tcp://127.0.0.1:{sock.getsockname()[1]}"
     sock.close()  # nothing listens there now
-    with pytest.raises(ExecutorError, match=r"^--scheduler tcp://127\.0\.0\.1:\d+: (cannot connect|no Dask handshake)"):
+    with pytest.raises(ExecutorError, match=r"^scheduler tcp://127\.0\.0\.1:\d+: (cannot connect|no Dask handshake)"):
         with DaskExecutor(address, connect_timeout=1.0):
             pass
 

@@ -216,7 +216,7 @@ def test_cycles_refuses_an_engine_option_that_is_not_a_name_before_creating_the_
     assert not history.exists()
     from loopwatch.cycles import run_cycles
 
-    with pytest.raises(DataError, match=r"^--engine '<E1>' cannot be a name"):
+    with pytest.raises(DataError, match=r"^engine '<E1>' cannot be a name"):
         run_cycles(demo.artifact, str(history), [str(demo.flight_csv)], engine="<E1>", quiet=True)
     assert not history.exists()
 

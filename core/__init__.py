@@ -4,12 +4,7 @@ The core defines the stage interfaces and orchestrates them; algorithms live in
 ``loopwatch.plugins`` and third-party packages registered through pluggy.
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("loopwatch")
-except PackageNotFoundError:  # running from a source tree without install
-    __version__ = "0.0.0+unknown"
+from loopwatch.version import __version__
 
 # The Python API (specs/api.md): one import for calibrate, monitor, simulate, evaluate, fleet.
 from loopwatch.api import FittedPipeline, Pipeline, evaluate, fleet, simulate  # noqa: E402

@@ -146,7 +146,7 @@ def _checksum(members: Mapping[str, bytes]) -> str:
 def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mapping[str, np.ndarray],
                    format: str = FORMAT) -> None:
     """Write the zip atomically (temporary file in the same folder, then rename)."""
-    from loopwatch import __version__
+    from loopwatch.version import __version__
 
     members: dict[str, bytes] = {
         _document_member(format): json.dumps(document, sort_keys=True, indent=1, allow_nan=False).encode()

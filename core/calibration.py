@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from loopwatch import __version__
+from loopwatch.version import __version__
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.artifact import ArrayStore, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
@@ -854,7 +854,7 @@ def refine_score_law(
     Returns the refined calibration (a new object; ``calibration`` is not changed) and
     one ``ScoreLawRefinement`` per regime.
     """
-    from loopwatch.monitor import monitor_recording  # the monitor imports this module
+    from loopwatch.monitor import monitor_recording
 
     if not 0.0 < float(drift_alpha) < 1.0:
         raise DataError(f"refine_score_law: drift_alpha must be in (0, 1), got {drift_alpha!r}")

@@ -292,7 +292,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from loopwatch import __version__
+    from loopwatch.version import __version__
 
     p = argparse.ArgumentParser(prog="loopwatch", description="Model-based fault detection for actuator control loops.")
     p.add_argument("--version", action="version", version=f"loopwatch {__version__}")

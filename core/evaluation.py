@@ -148,13 +148,13 @@ _SIMULATOR_METADATA = ("FAULT_SIGNALS", "ISOLATION_EXPECTED")
 
 
 def __getattr__(name: str) -> Any:
-    """``FAULT_SIGNALS`` and ``ISOLATION_EXPECTED``: the simulator plugin's fault metadata
-    (plugins/simulator/metadata.py), imported on first use so that importing the core
-    does not import the plugin."""
+    """``FAULT_SIGNALS`` and ``ISOLATION_EXPECTED``: the registered simulators' fault
+    metadata (``loopwatch.scenario.fault_metadata``, through the registry: the core
+    imports no plugin)."""
     if name in _SIMULATOR_METADATA:
-        from loopwatch.plugins.simulator import metadata
+        from loopwatch.scenario import fault_metadata
 
-        return getattr(metadata, name)
+        return dict(fault_metadata()[_SIMULATOR_METADATA.index(name)])
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 

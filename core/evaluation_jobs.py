@@ -68,13 +68,12 @@ def is_recorded(scenario: Mapping[str, Any]) -> bool:
 def recorded_entries(scenario: Mapping[str, Any]) -> list[dict[str, Any]]:
     """The ``[[recordings]] file = ... truth = {...}`` entries, validated, paths resolved.
 
-    A truth naming a fault type but no signal gets the simulator's signal of that type
-    (``FAULT_SIGNALS``, the simulator plugin's metadata: plugins/simulator/metadata.py).
-    The core imports it lazily from the plugin, as ``ConfusionMatrix`` reads the gaussian
-    isolator's ``UNKNOWN``: no hook or stage protocol declares fault metadata yet, and
-    this was the cleanest honest option within issue 15 (a follow-up would declare it).
+    A truth naming a fault type but no signal gets the simulators' signal of that type
+    (their ``fault_signals``, read through the registry: ``scenario.fault_metadata``).
     """
-    from loopwatch.plugins.simulator.metadata import FAULT_SIGNALS
+    from loopwatch.scenario import fault_metadata
+
+    FAULT_SIGNALS = fault_metadata()[0]
 
     source = str(scenario.get("scenario", {}).get("source", "<scenario>"))
     recs = scenario.get("recordings")

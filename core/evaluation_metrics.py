@@ -213,11 +213,12 @@ def isolation_hint(local_names: Sequence[str], local: np.ndarray) -> str:
 def isolation_expected(signal: str | None) -> tuple[str, ...] | None:
     """The local scores ISOLATION_EXPECTED maps the truth signal to; None when unknown.
 
-    ``ISOLATION_EXPECTED`` is the simulator plugin's metadata (plugins/simulator/metadata.py),
-    imported lazily: no hook or stage protocol declares fault metadata yet (issue 15 moved
-    it out of the core; declaring it is the follow-up).
+    ``ISOLATION_EXPECTED``: what the registered simulators declare (their
+    ``isolation_expected``, read through the registry: ``scenario.fault_metadata``).
     """
-    from loopwatch.plugins.simulator.metadata import ISOLATION_EXPECTED
+    from loopwatch.scenario import fault_metadata
+
+    ISOLATION_EXPECTED = fault_metadata()[1]
 
     if not signal:
         return None
@@ -268,7 +269,7 @@ class ConfusionMatrix:
     @property
     def unknown_fraction(self) -> float:
         """Fraction of the isolated ones answered "unknown" (no learnt type fits); NaN when none."""
-        from loopwatch.plugins.isolators.gaussian import UNKNOWN
+        from loopwatch.isolation import UNKNOWN
 
         if not self.isolated:
             return float("nan")

@@ -285,7 +285,7 @@ class HistoryStore:
                     if stmt.strip():
                         self._db.execute(stmt)
                 self._db.execute("INSERT OR REPLACE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-                from loopwatch import __version__
+                from loopwatch.version import __version__
 
                 self._db.execute("INSERT OR REPLACE INTO meta VALUES ('created_by', ?)", (f"loopwatch {__version__}",))
             self._db.execute("COMMIT")

@@ -25,6 +25,9 @@ import numpy as np
 from loopwatch.errors import DataError, EstimationError, LoopwatchError
 from loopwatch.stages import ISOLATOR_EVIDENCE, ISOLATOR_LEARN_ON
 
+#: The answer of an isolator when no learnt fault type fits (never a learnt label): the
+#: core's, so that the evaluation's confusion tables read it without importing a plugin.
+UNKNOWN = "unknown"
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
 SIGNATURE_VERSION = 2
 

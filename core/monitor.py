@@ -24,11 +24,10 @@ import copy
 from collections import Counter
 from dataclasses import dataclass, field
 from collections.abc import Sequence
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from loopwatch.calibration import Calibration
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
@@ -38,6 +37,9 @@ from loopwatch.types import SignalBlock
 from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
 from loopwatch.validity import exogenous_columns, window_means
 from loopwatch.window_sums import sliding_block_sums
+
+if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine_score_law)
+    from loopwatch.calibration import Calibration
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")

@@ -7,9 +7,10 @@ file per recording plus ``truth.json``, the same bytes for the same recordings.
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 from loopwatch.artifact import atomic_write_bytes
 from loopwatch.errors import ConfigError, Param
@@ -136,4 +137,23 @@ def scale_severities(scenario: dict[str, Any], factor: float) -> dict[str, Any]:
                                   f"{factor:g} = {scaled:g} is outside [0, 1]")
             spec[key] = scaled
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def fault_metadata() -> tuple[Mapping[str, str], Mapping[str, tuple[str, ...]]]:
+    """(truth signal per fault type, local scores expected largest at the first alarm per
+    truth signal): what every registered simulator declares (its ``fault_signals`` and
+    ``isolation_expected`` class attributes, specs/plugins.md), the first declaration of a
+    key winning; read through the registry, so that the core imports no plugin. Built once
+    per process (a registry loads every plugin)."""
+    from loopwatch.registry import get_registry
+
+    signals: dict[str, str] = {}
+    expected: dict[str, tuple[str, ...]] = {}
+    for info in get_registry().infos("simulator"):
+        for key, value in dict(getattr(info.cls, "fault_signals", None) or {}).items():
+            signals.setdefault(str(key), str(value))
+        for key, value in dict(getattr(info.cls, "isolation_expected", None) or {}).items():
+            expected.setdefault(str(key), tuple(value))
+    return signals, expected
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from loopwatch.testing import support as cs
-from loopwatch.testing.runner import fixture
+from loopwatch.testing.support import fixture
 
 
 @fixture

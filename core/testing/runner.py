@@ -23,15 +23,11 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 from loopwatch.stages import STAGE_KINDS
+# ``fixture`` lives in support.py (data.py, which this module reads, uses it: no import
+# cycle); the check modules import it from here.
+from loopwatch.testing.support import fixture  # noqa: F401
 
 CHECK_MODULES = ("common",) + tuple(STAGE_KINDS)
-
-
-def fixture(fn: Callable[[], Any]) -> Callable[[], Any]:
-    """A check module's data, computed once (it must not depend on the stage)."""
-    cached = functools.cache(fn)
-    cached._contract_fixture = True  # type: ignore[attr-defined]
-    return cached
 
 
 def parametrize(name: str, values: Sequence[Any]) -> Callable[[Callable], Callable]:

@@ -15,6 +15,15 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import LoopwatchError
 from loopwatch.types import SignalBlock
 
+
+def fixture(fn: Callable[[], Any]) -> Callable[[], Any]:
+    """A check module's data, computed once (it must not depend on the stage)."""
+    import functools
+
+    cached = functools.cache(fn)
+    cached._contract_fixture = True  # type: ignore[attr-defined]
+    return cached
+
 INPUT_NAMES = ("N2", "PS3", "DMD")
 CONTEXT_NAMES = ("ALT", "T_AMB")
 N_SAMPLES = 4000

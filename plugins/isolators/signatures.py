@@ -14,6 +14,9 @@ import numpy as np
 
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
+# UNKNOWN: the answer of an isolator when no learnt fault type fits (never a learnt label);
+# the core's, re-exported here.
+from loopwatch.isolation import UNKNOWN  # noqa: F401
 from loopwatch.stages import StageBase
 
 
@@ -21,9 +24,6 @@ def _unit_rows(x: np.ndarray, floor: float) -> np.ndarray:
     norm = np.linalg.norm(x, axis=-1, keepdims=True)
     return x / np.maximum(norm, floor)
 
-
-#: The answer of an isolator when no learnt fault type fits (never a learnt label).
-UNKNOWN = "unknown"
 
 
 def checked_learning_set(local, names, labels, regimes=None, groups=None):

@@ -24,6 +24,7 @@ from loopwatch.errors import ConfigError, ParamError
 from loopwatch.types import SimulatedRecording
 
 from . import faults as _faults
+from .metadata import FAULT_SIGNALS, ISOLATION_EXPECTED
 from .profile import RegimeCatalogue, engine_context, flight_plateaus, ground_test_plateaus, profile_length
 from .scenario import COLUMNS, ISA_OFFSET_RANGE, SENSORS, expand_recordings, stable_int, validate_scenario
 
@@ -282,6 +283,11 @@ class LoopSimulator:
     stage_name: ClassVar[str]
     fault_types: ClassVar[tuple[str, ...]]
     regimes: ClassVar[RegimeCatalogue]
+    #: The fault metadata ``loopwatch evaluate`` reads through the registry
+    #: (``loopwatch.scenario.fault_metadata``; metadata.py): the truth signal per fault
+    #: type, the local scores expected largest at the first alarm per truth signal.
+    fault_signals: ClassVar[Mapping[str, str]] = FAULT_SIGNALS
+    isolation_expected: ClassVar[Mapping[str, tuple[str, ...]]] = ISOLATION_EXPECTED
 
     def check_params(self) -> None:
         """Raise ParamError for the first parameter out of its domain."""

@@ -47,7 +47,6 @@ from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.e
     check_signatures_option,
     engine_calibrations,
     failed_job,
-    faulty_simulation,
     flight_isolation,
     is_recorded,
     isolator_table,

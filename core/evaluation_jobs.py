@@ -160,19 +160,6 @@ class JobSpec:
     peer: bool = False
 
 
-def faulty_simulation(scenario: Mapping[str, Any]) -> dict[str, Any]:
-    """The scenario restricted to its faulty flights (the signature learning run).
-
-    The simulator draws each recording's noise from (seed, recording name) and each
-    engine's jack from (seed, engine), so a faulty flight simulates bit for bit the same
-    whether or not the ground test and the healthy flights are simulated with it.
-    """
-    keep = [r for r in scenario.get("recordings", [])
-            if isinstance(r, Mapping) and r.get("kind", "flight") == "flight"
-            and ("fault" in r or "degradation" in r)]
-    return {**scenario, "recordings": keep}
-
-
 def isolator_table(text: str) -> dict[str, Any]:
     """``--isolator``: a registered isolator name, or a TOML inline table
     (``{use = "gaussian-discriminant", components = 4}``) as in a config's stage tables."""

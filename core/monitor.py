@@ -280,7 +280,6 @@ class Monitor:
     def _process_many(self, ends: list[int]) -> list[dict[str, Any]]:
         cal = self.calibration
         names = cal.config.signals
-        n_buf = self._y.shape[0]
         bad = ~np.isfinite(self._y)
         bad |= ~np.isfinite(self._x).all(axis=1) if self._x.shape[1] else False
         bad |= ~np.isfinite(self._ctx).all(axis=1) if self._ctx.shape[1] else False
@@ -288,7 +287,6 @@ class Monitor:
             bad |= ~np.isfinite(self._reg)
         bad_count = np.concatenate([[0], np.cumsum(bad)])  # integers: exact window counts
         jump_count = np.concatenate([[0], np.cumsum(~self._cont)])
-        del n_buf
         out: list[Any] = [None] * len(ends)
         entry = (self._last_regime, self._last_end)
         candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
@@ -315,11 +313,10 @@ class Monitor:
         for w, stop in enumerate(ends):
             start = stop - self.window
             if gap_l[w]:
-                rec = self._gap_record(start, stop)
-                if rec is not None:
-                    out[w] = rec
-                    continue
-                matches.pop(w, None)  # not a gap after all (cannot happen: the counts are exact)
+                # Never None: ``gap`` flags exactly the windows _gap_record names (the same
+                # non-finite samples, time jumps and look-ahead, counted exactly above).
+                out[w] = self._gap_record(start, stop)
+                continue
             if w in matches:
                 rec, match = self._classify_match(start, stop, matches[w])
             else:

@@ -193,10 +193,6 @@ class RampGainTest(StageBase):
             return max(int(round(seconds / dt)), least)
         return n(1.0, 1), n(self.before, 0), n(self.after, 1), n(self.hac_lags, 1)
 
-    def min_history(self, dt: float) -> int:
-        m, before, _, _ = self._samples(dt)
-        return m + before
-
     def _level_regime(self, detector: Any, level: float) -> str | None:
         match = detector.match(float(level))
         return None if match is None or match.regime is None else str(match.regime)

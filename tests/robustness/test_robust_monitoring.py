@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from robust_support import STRETCH, assert_only_stretch_differs, same_record, window_numbers_are_finite_unless_skipped
 
@@ -159,3 +161,47 @@ def test_chunked_feeding_is_bit_identical_to_whole_feeding(demo):
     whole = Monitor(demo.calibration, recording="flight").feed_recording(rec)
     chunked = Monitor(demo.calibration, recording="flight").feed_recording(rec, chunk=777)
     assert len(whole) == len(chunked) and all(same_record(a, b, rtol=0.0) for a, b in zip(whole, chunked))
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_window_is_a_gap_record_exactly_when_its_samples_or_look_ahead_hold_a_gap(demo, data):
+    """Monitor's step 1 flags gap windows by exact counts over the buffer and names them with
+    _gap_record (the branch for a flagged window _gap_record finds clean is gone: it cannot
+    happen). Random non-finite samples in any signal and time jumps, fed straight to Monitor,
+    batched and per-item: every window has a record, skipped for a gap exactly when an
+    independent per-window check finds one in its samples or its look-ahead."""
+    from loopwatch.monitor import Monitor
+    from loopwatch.recording import load_recording
+
+    cal = demo.calibration
+    rec = load_recording(demo.flight.iloc[9000:13000].reset_index(drop=True), demo.config.signals, name="f")
+    n = len(rec)
+    time, y, x, ctx = rec.time.copy(), rec.y.copy(), rec.x.copy(), rec.context.copy()
+    reg = rec.regime_signal.copy() if rec.regime_signal is not None else None
+    cols = [y] + [x[:, j] for j in range(x.shape[1])] + [ctx[:, j] for j in range(ctx.shape[1])]
+    for _ in range(data.draw(st.integers(0, 4), label="non-finite samples")):
+        col = data.draw(st.integers(0, len(cols) - 1 + (reg is not None)), label="signal")
+        i = data.draw(st.integers(0, n - 1), label="sample")
+        (reg if col == len(cols) else cols[col])[i] = np.nan
+    for _ in range(data.draw(st.integers(0, 2), label="time jumps")):
+        time[data.draw(st.integers(1, n - 1), label="jump at"):] += 5 * cal.dt
+    N, hop = cal.config.window, cal.config.hop
+    L = cal.regime_detector.lookahead_samples(cal.dt)
+    row_bad = ~np.isfinite(y) | ~np.isfinite(x).all(axis=1) | ~np.isfinite(ctx).all(axis=1)
+    if reg is not None and cal.config.signals.regime:
+        row_bad |= ~np.isfinite(reg)
+    cont = np.concatenate([[True], np.abs(np.diff(time) - cal.dt) <= cal.config.signals.time_tolerance * cal.dt])
+    reg_bad = ~np.isfinite(reg) if reg is not None and cal.config.signals.regime else np.zeros(n, bool)
+    for batched in (True, False):
+        monitor = Monitor(cal, "f")
+        monitor.batched = batched
+        records = monitor.feed(time, y, x, ctx, reg)
+        starts = range(0, n - N - L + 1, hop)
+        assert len(records) == len(starts) and all(isinstance(r, dict) for r in records)
+        for s, r in zip(starts, records):
+            gap = row_bad[s:s + N].any() or not cont[s + 1:s + N].all()
+            ahead = L and (not cont[s + N:s + N + L].all() or reg_bad[s + N:s + N + L].any())
+            reason = r["skip_reason"]
+            assert (gap or ahead) == (reason.startswith("gap:") or reason.startswith("transient: gap")), \
+                (batched, s, reason)

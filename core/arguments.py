@@ -1,7 +1,10 @@
 """What the command line checks before a command runs (specs/robustness.md): numeric
 options validated like config keys, one name per recording, a loaded calibration's
 learnt values and a signature file that matches it, a resumed run's files by content,
-evaluate's paths and scheduler address, and the one-line form of error messages.
+evaluate's scheduler address, and the one-line form of error messages. The checks that
+read the command line's Namespace (every numeric option, options without effect,
+evaluate's paths) are in loopwatch.cli; the ones here take values, and those the
+library shares name its parameters (``ParamError``).
 
 The path rules themselves (outputs never replace inputs, folders, file names) live in
 ``loopwatch.paths``; this module applies them to each command's options.
@@ -9,14 +12,13 @@ The path rules themselves (outputs never replace inputs, folders, file names) li
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 from pathlib import Path
 from typing import Any, Sequence
 
 from loopwatch.errors import DataError, LoopwatchError, Param, ParamError
-from loopwatch.paths import PathError, check_output_dir, check_outputs
+from loopwatch.paths import PathError
 
 
 class UsageError(LoopwatchError):
@@ -84,7 +86,7 @@ def check_number(option: str, value: Any, kind: type, lowest: float | None = Non
         raise UsageError(str(exc)) from None
 
 
-#: Every numeric command-line option: argparse dest -> (option, type, lowest, highest,
+#: Every numeric command-line option: its parser dest -> (option, type, lowest, highest,
 #: lowest excluded). Checked before the command runs (a negative --chunk fed the
 #: recording several times; --arl0 1e9 asks the SPC charts for 1e10-flight runs).
 NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] = {
@@ -102,32 +104,6 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
     "span": ("--span", float, 0, None, True),
     "retries": ("--retries", int, 0, 100, False),
 }
-
-
-def check_numeric_options(args: argparse.Namespace) -> None:
-    for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
-        value = getattr(args, dest, None)
-        for v in (value if isinstance(value, list) else [] if value is None else [value]):
-            check_number(option, v, kind, lowest, highest, lowest_open)
-
-
-def check_option_effects(args: argparse.Namespace) -> None:
-    """Refuse an option that has no effect with the others given, naming both: it was
-    silently ignored (``--learning-severities`` with ``--signatures none``), and the
-    summary then showed a run the user had not asked for. Options given are those not at
-    their parser default (None)."""
-    command = getattr(args, "command", None)
-    if command == "evaluate" and str(getattr(args, "signatures", "auto")) != "auto":
-        for dest, option in (("isolator", "--isolator"), ("learning_seeds", "--learning-seeds"),
-                             ("learning_severities", "--learning-severities")):
-            if getattr(args, dest, None) is not None:
-                raise UsageError(f"{option} has no effect with --signatures {args.signatures}: only --signatures "
-                                 "auto learns signatures; drop one of the two")
-    if command in ("evaluate", "fleet"):
-        scheduler = getattr(args, "scheduler", None)
-        if scheduler and scheduler != "local" and getattr(args, "jobs", None) is not None:
-            raise UsageError(f"--jobs has no effect with --scheduler {scheduler}: the cluster's own workers run "
-                             "the jobs (--jobs sizes --scheduler local or the process pool); drop one of the two")
 
 
 def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:
@@ -220,32 +196,6 @@ def check_scheduler_address(address: str | None) -> None:
     if address is not None and not _SCHEDULER.match(address):
         raise UsageError(f"--scheduler {address!r}: expected \"local\" or a Dask scheduler address "
                          "such as tcp://host:8786")
-
-
-def check_evaluation_paths(args: argparse.Namespace) -> None:
-    """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
-    from loopwatch.evaluation import is_recorded, recorded_entries
-    from loopwatch.scenario import read_scenario
-
-    check_output_dir("--out", args.out)
-    inputs = [*(("--configs", c) for c in args.configs), *(("--scenarios", sc) for sc in args.scenarios)]
-    if args.signatures not in ("auto", "none"):
-        inputs.append(("--signatures", args.signatures))
-    for sc in args.scenarios:
-        if os.path.isfile(sc):
-            raw = read_scenario(sc)
-            if is_recorded(raw):
-                entries = recorded_entries(raw)
-                inputs += [(f"recording of {sc}", e["file"]) for e in entries]
-                # One name per recording (as for monitor): traces and reports are per name.
-                distinct_recordings([e["file"] for e in entries], [e["name"] for e in entries],
-                                    what=f"named (in {sc})")
-    out = Path(args.out)
-    check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
-    plots = os.path.realpath(out / "plots")
-    for label, p in inputs:
-        if os.path.dirname(os.path.realpath(p)) == plots and str(p).lower().endswith(".png"):
-            raise PathError(f"{label} {p} is in {out / 'plots'}, where evaluate writes its plots; move it")
 
 
 def one_line(message: str, limit: int = 2000) -> str:

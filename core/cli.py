@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 # NUMERIC_OPTIONS is re-exported: loopwatch.cli.NUMERIC_OPTIONS lists the options main() checks.
-from loopwatch.arguments import (NUMERIC_OPTIONS, UsageError, check_evaluation_paths,  # noqa: F401
-                                 check_numeric_options, check_option_effects, check_scheduler_address, check_signatures_match,
+from loopwatch.arguments import (EVALUATION_OUTPUTS, NUMERIC_OPTIONS, UsageError,  # noqa: F401
+                                 check_number, check_scheduler_address, check_signatures_match,
                                  distinct_recordings, load_checked_signatures, load_validated_calibration,
                                  one_line, terminate_workers_on_sigterm)
 from loopwatch.errors import LoopwatchError
@@ -26,7 +26,7 @@ from loopwatch.errors import LoopwatchError
 # import run_calibration, run_monitor, write_table`` keeps working).
 from loopwatch.jobs import (CHECKPOINT_CHUNK, coverage_table_path, load_recordings,  # noqa: F401
                             print_coverage, run_calibration, run_monitor, write_table)
-from loopwatch.paths import check_inputs, check_name, check_output_dir, check_outputs
+from loopwatch.paths import PathError, check_inputs, check_name, check_output_dir, check_outputs
 from loopwatch.stages import batched_capabilities
 
 
@@ -440,6 +440,61 @@ def build_parser() -> argparse.ArgumentParser:
 
 #: errno values of a full disk, a file-size limit (RLIMIT_FSIZE) and a full quota.
 _DISK_FULL = (errno.ENOSPC, errno.EFBIG, errno.EDQUOT)
+
+
+# ------------------------------------------------------------------ checks of the Namespace
+
+
+def check_numeric_options(args: argparse.Namespace) -> None:
+    for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
+        value = getattr(args, dest, None)
+        for v in (value if isinstance(value, list) else [] if value is None else [value]):
+            check_number(option, v, kind, lowest, highest, lowest_open)
+
+
+def check_option_effects(args: argparse.Namespace) -> None:
+    """Refuse an option that has no effect with the others given, naming both: it was
+    silently ignored (``--learning-severities`` with ``--signatures none``), and the
+    summary then showed a run the user had not asked for. Options given are those not at
+    their parser default (None)."""
+    command = getattr(args, "command", None)
+    if command == "evaluate" and str(getattr(args, "signatures", "auto")) != "auto":
+        for dest, option in (("isolator", "--isolator"), ("learning_seeds", "--learning-seeds"),
+                             ("learning_severities", "--learning-severities")):
+            if getattr(args, dest, None) is not None:
+                raise UsageError(f"{option} has no effect with --signatures {args.signatures}: only --signatures "
+                                 "auto learns signatures; drop one of the two")
+    if command in ("evaluate", "fleet"):
+        scheduler = getattr(args, "scheduler", None)
+        if scheduler and scheduler != "local" and getattr(args, "jobs", None) is not None:
+            raise UsageError(f"--jobs has no effect with --scheduler {scheduler}: the cluster's own workers run "
+                             "the jobs (--jobs sizes --scheduler local or the process pool); drop one of the two")
+
+
+def check_evaluation_paths(args: argparse.Namespace) -> None:
+    """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
+    from loopwatch.evaluation import is_recorded, recorded_entries
+    from loopwatch.scenario import read_scenario
+
+    check_output_dir("--out", args.out)
+    inputs = [*(("--configs", c) for c in args.configs), *(("--scenarios", sc) for sc in args.scenarios)]
+    if args.signatures not in ("auto", "none"):
+        inputs.append(("--signatures", args.signatures))
+    for sc in args.scenarios:
+        if os.path.isfile(sc):
+            raw = read_scenario(sc)
+            if is_recorded(raw):
+                entries = recorded_entries(raw)
+                inputs += [(f"recording of {sc}", e["file"]) for e in entries]
+                # One name per recording (as for monitor): traces and reports are per name.
+                distinct_recordings([e["file"] for e in entries], [e["name"] for e in entries],
+                                    what=f"named (in {sc})")
+    out = Path(args.out)
+    check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
+    plots = os.path.realpath(out / "plots")
+    for label, p in inputs:
+        if os.path.dirname(os.path.realpath(p)) == plots and str(p).lower().endswith(".png"):
+            raise PathError(f"{label} {p} is in {out / 'plots'}, where evaluate writes its plots; move it")
 
 
 #: The one mapping from the library's parameter names to the command line's options:

@@ -89,6 +89,12 @@ def test_no_library_module_raises_the_cli_usage_error_or_names_an_option_in_an_e
     assert not offenders, offenders
 
 
+def test_only_the_cli_reads_an_argparse_namespace():
+    readers = [p.name for p in sorted(CORE.rglob("*.py"))
+               if p.name not in ("cli.py", "__main__.py") and re.search(r"\bargparse\b", p.read_text())]
+    assert readers == []
+
+
 def test_lw_evaluate_resolves_bundled_names_as_pipeline_from_toml_does(monkeypatch, tmp_path):
     import loopwatch as lw
     import loopwatch.evaluation as evaluation

@@ -1,7 +1,10 @@
 """What the command line checks before a command runs (specs/robustness.md): numeric
 options validated like config keys, one name per recording, a loaded calibration's
 learnt values and a signature file that matches it, a resumed run's files by content,
-evaluate's paths and scheduler address, and the one-line form of error messages.
+evaluate's scheduler address, and the one-line form of error messages. The checks that
+read the command line's Namespace (every numeric option, options without effect,
+evaluate's paths) are in loopwatch.cli; the ones here take values, and those the
+library shares name its parameters (``ParamError``).
 
 The path rules themselves (outputs never replace inputs, folders, file names) live in
 ``loopwatch.paths``; this module applies them to each command's options.
@@ -9,18 +12,24 @@ The path rules themselves (outputs never replace inputs, folders, file names) li
 
 from __future__ import annotations
 
-import argparse
 import os
 import re
 from pathlib import Path
 from typing import Any, Sequence
 
-from loopwatch.errors import DataError, LoopwatchError
-from loopwatch.paths import PathError, check_output_dir, check_outputs
+from loopwatch.errors import DataError, LoopwatchError, Param, ParamError
+from loopwatch.paths import PathError
 
 
 class UsageError(LoopwatchError):
-    """A command-line argument is wrong."""
+    """A command-line argument is wrong: raised by the command line only (cli.py and the
+    checks below that read its Namespace); the library raises ParamError naming the
+    parameter, which the CLI shows with its option's name (``loopwatch.cli.OPTION_NAMES``)."""
+
+
+#: The recordings a command reads, the positional FILE of the command line.
+FILES = Param("files")
+
 
 
 def load_validated_calibration(path: str | Path, registry: Any) -> Any:
@@ -34,11 +43,12 @@ def load_validated_calibration(path: str | Path, registry: Any) -> Any:
 
 def recording_name(path: str | Path) -> str:
     """The name a recording file gets (``load_recording``'s default: the file's stem),
-    which must be a name (``loopwatch.paths.check_name``): UsageError naming the file."""
+    which must be a name (``loopwatch.paths.check_name``): ParamError naming the file
+    (parameter ``files``, the CLI's FILE)."""
     from loopwatch.paths import check_name
     from loopwatch.recording import _stem
 
-    return check_name(_stem(Path(path)), f"FILE {path}: recording name", UsageError)
+    return check_name(_stem(Path(path)), (Param("files"), f" {path}: recording name"), ParamError.from_parts)
 
 
 def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], what: str = "named") -> None:
@@ -52,37 +62,31 @@ def distinct_recordings(files: Sequence[str | Path], names: Sequence[object], wh
     for f, name in zip(files, names):
         parts = zip(("engine", "flight"), name) if isinstance(name, tuple) else [("recording name", name)]
         for label, part in parts:
-            check_name(part, f"FILE {f}: {label}", UsageError)
+            check_name(part, (FILES, f" {f}: {label}"), ParamError.from_parts)
         if name in first:
             other = first[name]
             if os.path.exists(f) and os.path.exists(other) and os.path.samefile(f, other):
-                raise UsageError(f"FILE {f}: given twice (as {other}); a recording is monitored once per run")
+                raise ParamError("files", f"given twice (as {other}); a recording is monitored once per run", f)
             label = name if isinstance(name, str) else " / ".join(map(str, name))  # type: ignore[arg-type]
-            raise UsageError(f"FILE {other} and FILE {f} would both be {what} {label!r}: results are kept per "
-                             "name, so one would replace or merge with the other; rename one of them, or run "
-                             "them separately")
+            raise ParamError.from_parts(
+                FILES, f" {other} and ", FILES, f" {f} would both be {what} {label!r}: results are kept per "
+                "name, so one would replace or merge with the other; rename one of them, or run them separately")
         first[name] = f
 
 
 def check_number(option: str, value: Any, kind: type, lowest: float | None = None,
                  highest: float | None = None, lowest_open: bool = False) -> None:
-    """A numeric option, validated as a config key is: UsageError naming the option."""
-    import math
+    """A numeric option, validated as a config key is (``loopwatch.errors.check_number``):
+    UsageError naming the option."""
+    from loopwatch.errors import ParamError, check_number as check_param
 
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (kind is float or isinstance(value, int))
-    ok = ok and math.isfinite(value)
-    ok = ok and (lowest is None or (value > lowest if lowest_open else value >= lowest))
-    ok = ok and (highest is None or value <= highest)
-    if not ok:
-        what = "a whole number" if kind is int else "a finite number"
-        if lowest is not None:
-            what += f" {'>' if lowest_open else '>='} {lowest:g}"
-        if highest is not None:
-            what += f"{' and' if lowest is not None else ''} <= {highest:g}"
-        raise UsageError(f"{option}: expected {what}, got {value!r}")
+    try:
+        check_param(option, value, kind, lowest, highest, lowest_open)
+    except ParamError as exc:
+        raise UsageError(str(exc)) from None
 
 
-#: Every numeric command-line option: argparse dest -> (option, type, lowest, highest,
+#: Every numeric command-line option: its parser dest -> (option, type, lowest, highest,
 #: lowest excluded). Checked before the command runs (a negative --chunk fed the
 #: recording several times; --arl0 1e9 asks the SPC charts for 1e10-flight runs).
 NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] = {
@@ -102,32 +106,6 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
 }
 
 
-def check_numeric_options(args: argparse.Namespace) -> None:
-    for dest, (option, kind, lowest, highest, lowest_open) in NUMERIC_OPTIONS.items():
-        value = getattr(args, dest, None)
-        for v in (value if isinstance(value, list) else [] if value is None else [value]):
-            check_number(option, v, kind, lowest, highest, lowest_open)
-
-
-def check_option_effects(args: argparse.Namespace) -> None:
-    """Refuse an option that has no effect with the others given, naming both: it was
-    silently ignored (``--learning-severities`` with ``--signatures none``), and the
-    summary then showed a run the user had not asked for. Options given are those not at
-    their parser default (None)."""
-    command = getattr(args, "command", None)
-    if command == "evaluate" and str(getattr(args, "signatures", "auto")) != "auto":
-        for dest, option in (("isolator", "--isolator"), ("learning_seeds", "--learning-seeds"),
-                             ("learning_severities", "--learning-severities")):
-            if getattr(args, dest, None) is not None:
-                raise UsageError(f"{option} has no effect with --signatures {args.signatures}: only --signatures "
-                                 "auto learns signatures; drop one of the two")
-    if command in ("evaluate", "fleet"):
-        scheduler = getattr(args, "scheduler", None)
-        if scheduler and scheduler != "local" and getattr(args, "jobs", None) is not None:
-            raise UsageError(f"--jobs has no effect with --scheduler {scheduler}: the cluster's own workers run "
-                             "the jobs (--jobs sizes --scheduler local or the process pool); drop one of the two")
-
-
 def load_checked_signatures(path: str | Path, registry: Any, calibration_path: str | Path | None = None) -> Any:
     """``isolation.load_signatures`` (a binary or badly versioned file, or one learnt with
     another calibration than ``calibration_path``, is an ArtifactError naming it), with
@@ -138,7 +116,7 @@ def load_checked_signatures(path: str | Path, registry: Any, calibration_path: s
     try:
         return load_signatures(path, registry, calibration=calibration_path)
     except ArtifactError as exc:
-        raise ArtifactError(f"--signatures {exc}") from None
+        raise ArtifactError(Param("signatures"), f" {exc}") from None
 
 
 def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Path, calibration_path: str | Path) -> None:
@@ -151,12 +129,12 @@ def check_signatures_match(isolator: Any, calibration: Any, signatures: str | Pa
     if sorted(learnt) != sorted(monitored):
         missing = [n for n in learnt if n not in monitored]
         extra = [n for n in monitored if n not in learnt]
-        raise UsageError(
-            f"--signatures {signatures}: learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
+        raise ParamError(
+            "signatures", f"learnt on the indicators {', '.join(learnt)}, but {calibration_path} "
             f"monitors {', '.join(monitored)}"
             + (f" (not monitored: {', '.join(missing)})" if missing else "")
             + (f" (no signature for: {', '.join(extra)})" if extra else "")
-            + "; learn the signatures with this calibration (loopwatch signatures)")
+            + "; learn the signatures with this calibration (loopwatch signatures)", signatures)
 
 
 def files_content_identity(files: Sequence[str | Path]) -> list[dict[str, Any]]:
@@ -181,8 +159,8 @@ def check_resumed_files(cp: Any, state_path: str | Path, calibration_path: str |
     check_resumable(dataclasses.replace(cp, files=names_sizes), state_path, calibration_path, files)
     for entry, f in zip(cp.files, files):
         if "sha256" in entry and file_digest(f) != entry["sha256"]:
-            raise DataError(f"{state_path}: FILE {f} has the name and size of the file this monitoring state was "
-                            "made with, but other content; resume with exactly that file")
+            raise DataError(f"{state_path}: ", FILES, f" {f} has the name and size of the file this monitoring "
+                            "state was made with, but other content; resume with exactly that file")
 
 
 #: What ``evaluate`` writes in its --out folder (core/evaluation.py, write_outputs), plus plots/*.png.
@@ -218,32 +196,6 @@ def check_scheduler_address(address: str | None) -> None:
     if address is not None and not _SCHEDULER.match(address):
         raise UsageError(f"--scheduler {address!r}: expected \"local\" or a Dask scheduler address "
                          "such as tcp://host:8786")
-
-
-def check_evaluation_paths(args: argparse.Namespace) -> None:
-    """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
-    from loopwatch.evaluation import is_recorded, recorded_entries
-    from loopwatch.scenario import read_scenario
-
-    check_output_dir("--out", args.out)
-    inputs = [*(("--configs", c) for c in args.configs), *(("--scenarios", sc) for sc in args.scenarios)]
-    if args.signatures not in ("auto", "none"):
-        inputs.append(("--signatures", args.signatures))
-    for sc in args.scenarios:
-        if os.path.isfile(sc):
-            raw = read_scenario(sc)
-            if is_recorded(raw):
-                entries = recorded_entries(raw)
-                inputs += [(f"recording of {sc}", e["file"]) for e in entries]
-                # One name per recording (as for monitor): traces and reports are per name.
-                distinct_recordings([e["file"] for e in entries], [e["name"] for e in entries],
-                                    what=f"named (in {sc})")
-    out = Path(args.out)
-    check_outputs(inputs, [("--out", out / name) for name in EVALUATION_OUTPUTS])
-    plots = os.path.realpath(out / "plots")
-    for label, p in inputs:
-        if os.path.dirname(os.path.realpath(p)) == plots and str(p).lower().endswith(".png"):
-            raise PathError(f"{label} {p} is in {out / 'plots'}, where evaluate writes its plots; move it")
 
 
 def one_line(message: str, limit: int = 2000) -> str:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-from loopwatch.errors import LoopwatchError
+from loopwatch.errors import LoopwatchError, Param
 
 MANIFEST = "engines.csv"
 MANIFEST_COLUMNS = ("engine", "status", "flights", "regimes", "calibration", "reason")
@@ -69,7 +69,7 @@ def calibrate_engines(config: Any, ground: Sequence[Any], flights: Sequence[Any]
         names = tuple(f.flight for f in chosen)
         if len(chosen) < n:
             done.append(EngineCalibrated(engine, "not calibrated", names,
-                                         reason=f"{len(chosen)} flight(s), fewer than --first-flights {n}"))
+                                         reason=f"{len(chosen)} flight(s), fewer than the {n} asked for"))
         else:
             try:
                 recs = [read_flight(f, config.signals) for f in chosen]
@@ -97,18 +97,18 @@ def run_engine_calibrations(config_path: str, files: Sequence[str], out: str, fo
                             glob: str | None = None, quiet: bool = False) -> list[EngineCalibrated]:
     """``loopwatch calibrate --per-engine FOLDER --first-flights N``: the checks, the work,
     the lines printed. Exit status 2 (a LoopwatchError) when no engine could be calibrated."""
-    from loopwatch.arguments import UsageError, check_number
     from loopwatch.config import load_config
+    from loopwatch.errors import ParamError, check_number
     from loopwatch.fleet_inputs import discover_flights
     from loopwatch.jobs import _registry, load_recordings
     from loopwatch.paths import check_output_dir
     from loopwatch.progress import Progress
 
-    check_number("--first-flights", n, int, 1)
-    check_output_dir("--out", out)
+    check_number("first_flights", n, int, 1)
+    check_output_dir(Param("out"), out)
     flights = discover_flights(folder, glob)
     if not flights:
-        raise UsageError(f"--per-engine {folder}: no flight found" + (f" matching --glob {glob!r}" if glob else ""))
+        raise ParamError("per_engine", "no flight found" + (f" matching glob {glob!r}" if glob else ""), folder)
     reg = _registry()
     cfg = load_config(config_path)
     ground = load_recordings(files, cfg.signals)
@@ -123,8 +123,9 @@ def run_engine_calibrations(config_path: str, files: Sequence[str], out: str, fo
         for d in done:
             what = f"{', '.join(d.flights)} -> {d.path} (regimes: {', '.join(d.regimes)})" if d.path else d.reason
             print(f"  {d.engine}: {what}")
-        print(f"  table: {Path(out) / MANIFEST}; use: loopwatch fleet {folder} --calibrations {out} ...")
+        print(f"  table: {Path(out) / MANIFEST}; use it as the fleet's calibrations folder (loopwatch fleet "
+              f"{folder} --calibrations {out} ...)")
     if not good:
-        raise LoopwatchError(f"--per-engine {folder}: no engine could be calibrated; first: "
-                             f"{done[0].engine}: {done[0].reason}")
+        raise ParamError("per_engine", f"no engine could be calibrated; first: {done[0].engine}: {done[0].reason}",
+                         folder)
     return done

@@ -24,11 +24,10 @@ import copy
 from collections import Counter
 from dataclasses import dataclass, field
 from collections.abc import Sequence
-from typing import Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable
 
 import numpy as np
 
-from loopwatch.calibration import Calibration
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError
@@ -38,6 +37,9 @@ from loopwatch.types import SignalBlock
 from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
 from loopwatch.validity import exogenous_columns, window_means
 from loopwatch.window_sums import sliding_block_sums
+
+if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine_score_law)
+    from loopwatch.calibration import Calibration
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
@@ -296,7 +298,6 @@ class Monitor:
         cal = self.calibration
         prof = self.profile
         names = cal.config.signals
-        n_buf = self._y.shape[0]
         bad = ~np.isfinite(self._y)
         bad |= ~np.isfinite(self._x).all(axis=1) if self._x.shape[1] else False
         bad |= ~np.isfinite(self._ctx).all(axis=1) if self._ctx.shape[1] else False
@@ -304,7 +305,6 @@ class Monitor:
             bad |= ~np.isfinite(self._reg)
         bad_count = np.concatenate([[0], np.cumsum(bad)])  # integers: exact window counts
         jump_count = np.concatenate([[0], np.cumsum(~self._cont)])
-        del n_buf
         out: list[Any] = [None] * len(ends)
         entry = (self._last_regime, self._last_end)
         candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
@@ -335,11 +335,10 @@ class Monitor:
         for w, stop in enumerate(ends):
             start = stop - self.window
             if gap_l[w]:
-                rec = self._gap_record(start, stop)
-                if rec is not None:
-                    out[w] = rec
-                    continue
-                matches.pop(w, None)  # not a gap after all (cannot happen: the counts are exact)
+                # Never None: ``gap`` flags exactly the windows _gap_record names (the same
+                # non-finite samples, time jumps and look-ahead, counted exactly above).
+                out[w] = self._gap_record(start, stop)
+                continue
             if w in matches:
                 rec, match = self._classify_match(start, stop, matches[w])
             else:

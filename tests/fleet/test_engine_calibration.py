@@ -77,7 +77,7 @@ def test_an_engine_with_too_few_flights_is_reported_and_the_others_go_on(tiny_fl
     done = calibrate_engines(cfg, [load_recording(tiny_fleet["ground"], cfg.signals)], e1 + e2, tmp_path / "c", 2,
                              get_registry(autoload=False))
     by = {d.engine: d for d in done}
-    assert by["E1"].status == "not calibrated" and "fewer than --first-flights 2" in by["E1"].reason
+    assert by["E1"].status == "not calibrated" and "fewer than the 2 asked for" in by["E1"].reason
     assert by["E2"].status == "calibrated" and len(by["E2"].flights) == 2
     assert not (tmp_path / "c" / "E1.lwcal").exists() and (tmp_path / "c" / "E2.lwcal").is_file()
 

@@ -81,9 +81,31 @@ def pooled_rate(part: Any, events: str) -> dict[str, float] | None:
 
 
 def _fmt(x: float) -> str:
-    from loopwatch.evaluation_report import _fmt as fmt
+    """A figure as the evaluation's tables print it (also evaluation_report's)."""
+    if not np.isfinite(x):
+        return "inf" if x == np.inf else ("-inf" if x == -np.inf else "n/a")
+    a = abs(x)
+    if a != 0 and (a >= 1e4 or a < 1e-3):
+        return f"{x:.3g}"
+    return f"{x:.3f}" if a < 10 else f"{x:.1f}"
 
-    return fmt(x)
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig: Any) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    _plt().close(fig)
+    return buf.getvalue()
 
 
 def _spread(lo: float, hi: float, text: Any) -> str:
@@ -281,8 +303,6 @@ def roc_overlay_plot(jobs: Sequence[Mapping[str, Any]], matrix: Mapping[str, Any
     """ROC curves of every config, one panel per fault type of the scenario: the job's
     healthy windows against the type's faulty windows, pooled over seeds and severities
     (as ``roc_plot``). None without a fault type."""
-    from loopwatch.evaluation_report import _plt, _png
-
     faults = [r["fault"] for r in matrix["rows"]]
     if not faults:
         return None
@@ -323,8 +343,6 @@ def delay_overlay_plot(frame: Any, matrix: Mapping[str, Any]) -> bytes | None:
     per config: per severity the median over seeds of ``delay_s`` with its min-max as a bar
     (undetected seeds left out; a severity nobody detected has no point). None without a
     fault type."""
-    from loopwatch.evaluation_report import _plt, _png
-
     if not matrix["rows"]:
         return None
     plt = _plt()

@@ -19,6 +19,7 @@ import numpy as np
 from loopwatch.isolation import ANSWER_SET_LEVEL, RANKED, answer_set
 from loopwatch.plots import plain_text
 from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
+from loopwatch.evaluation_overview import _fmt, _plt, _png  # noqa: F401  (shared with the overview)
 from loopwatch.evaluation_overview import (
     delay_overlay_plot,
     overview_html,
@@ -125,15 +126,6 @@ SUMMARY_FAULT = (
     ("isolation_majority_correct", "majority isolation correct"),
     (("scored_fraction", "plateau_scored_fraction"), "coverage (scored % of flight / of plateau time)"),
 )
-
-
-def _fmt(x: float) -> str:
-    if not np.isfinite(x):
-        return "inf" if x == np.inf else ("-inf" if x == -np.inf else "n/a")
-    a = abs(x)
-    if a != 0 and (a >= 1e4 or a < 1e-3):
-        return f"{x:.3g}"
-    return f"{x:.3f}" if a < 10 else f"{x:.1f}"
 
 
 def aggregate_cell(values: Sequence[Any]) -> str:
@@ -576,22 +568,6 @@ def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order
 
 
 # ---------------------------------------------------------------------- plots
-
-
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _png(fig: Any) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
-    _plt().close(fig)
-    return buf.getvalue()
 
 
 def _label_of(fault: str, severity: float) -> str:

@@ -23,7 +23,11 @@ checked against its per-item method (``loopwatch.testing``): ``classify_many`` o
 regime detector, ``update_many`` of an estimator's tracker, ``compute_many`` of an
 indicator, ``score_many`` of a scorer. The core looks them up with ``batched_method``
 only, which refuses a twin that is less derived than its per-item method (a subclass
-that overrides ``classify`` but inherits ``classify_many`` gets the per-item path).
+that overrides ``classify`` but inherits ``classify_many`` gets the per-item path), and a
+twin whose inlined helpers the stage's class overrides: a twin declares the methods of
+its class it computes inline instead of calling them (``@inlines("match")``), and a
+subclass that overrides one of them (a ``PlateauDetector`` subclass overriding ``match``
+only) gets the per-item path too (``overridden_helpers``).
 A normaliser declares whether its transform is sample-wise, optionally centred per
 window (``centres_windows`` / ``uncentred``, protocol ``WindowNormaliser``), so the
 monitor can transform a whole span once.
@@ -31,6 +35,7 @@ monitor can transform a whole span once.
 
 from __future__ import annotations
 
+import copy
 import inspect
 import typing
 from typing import Any, Callable, ClassVar, Mapping, Protocol, Sequence, runtime_checkable
@@ -38,6 +43,7 @@ from typing import Any, Callable, ClassVar, Mapping, Protocol, Sequence, runtime
 import numpy as np
 
 from loopwatch.arx import ArxModel, ArxOrders
+from loopwatch.errors import PluginError
 from loopwatch.types import (
     AlarmDecision,
     OrderSelection,
@@ -101,8 +107,12 @@ def get_params(stage: Any) -> dict[str, Any]:
 
 
 def clone(stage: Any) -> Any:
-    """A new, unfitted instance with the same parameters (scikit-learn's ``clone``)."""
-    return type(stage)(**get_params(stage))
+    """A new, unfitted instance with the same parameters (scikit-learn's ``clone``).
+
+    Deep: a container parameter (a plateau detector's ``regimes`` table, a list of
+    signals) is copied (``copy.deepcopy``), so the core's per-regime clones share no
+    mutable configuration with each other or with the template."""
+    return type(stage)(**copy.deepcopy(get_params(stage)))
 
 
 def learned_attributes(stage: Any) -> dict[str, Any]:
@@ -493,28 +503,92 @@ def defining_class(cls: type, name: str) -> type | None:
     return None
 
 
+#: The attribute ``inlines`` sets on a batched twin's function: the helper names.
+INLINES_ATTRIBUTE = "__loopwatch_inlines__"
+
+_F = typing.TypeVar("_F")
+
+
+def inlines(*helpers: str) -> Callable[[_F], _F]:
+    """Declare the methods of its class that a batched twin computes inline.
+
+    A twin (``classify_many``) may compute what a helper of the per-item path does
+    (``classify`` calls ``self.match``) without calling it, for speed. Declared, a
+    subclass overriding such a helper is run on the per-item path, which calls its
+    override (``batched_twin_of``), instead of the twin silently computing the parent's
+    helper::
+
+        @inlines("match")
+        def classify_many(self, regime_signal, starts, window): ...
+    """
+    for name in helpers:
+        if not isinstance(name, str) or not name.isidentifier():
+            raise TypeError(f"inlines(): expected method names, got {name!r}")
+
+    def mark(fn: _F) -> _F:
+        setattr(getattr(fn, "__func__", fn), INLINES_ATTRIBUTE, tuple(helpers))
+        return fn
+
+    return mark
+
+
+def _definition(cls: type, name: str) -> Any:
+    """The object ``cls``'s MRO binds to ``name`` (the function, not a bound method), or None."""
+    owner = defining_class(cls, name)
+    return None if owner is None else vars(owner)[name]
+
+
+def inlined_helpers(cls: type, batched: str) -> tuple[str, ...]:
+    """The helpers ``cls``'s twin ``batched`` declares it inlines (``inlines``)."""
+    fn = _definition(cls, batched)
+    return tuple(getattr(getattr(fn, "__func__", fn), INLINES_ATTRIBUTE, ()))
+
+
+def overridden_helpers(cls: type, batched: str) -> tuple[str, ...]:
+    """The inlined helpers of the twin ``batched`` that ``cls`` binds to another function
+    than the class the twin was written for (the class whose body defines it)."""
+    owner = defining_class(cls, batched)
+    if owner is None:
+        return ()
+    return tuple(name for name in inlined_helpers(cls, batched) if _definition(cls, name) is not _definition(owner, name))
+
+
 def batched_twin_of(cls: type, per_item: str, batched: str) -> bool:
     """Whether ``cls`` has a usable batched twin ``batched`` of ``per_item``.
 
-    Usable: defined, not None, and at least as derived as the per-item method, i.e. the
-    class defining ``batched`` is the class defining ``per_item`` or a subclass of it.
-    A subclass that overrides ``classify`` but inherits its parent's ``classify_many``
-    fails this test: the inherited twin computes the parent's ``classify``, so the
-    per-item method is used instead (never the twin of another algorithm).
+    Usable: defined, not None, at least as derived as the per-item method (the class
+    defining ``batched`` is the class defining ``per_item`` or a subclass of it), and
+    none of the helpers it declares it inlines (``inlines``) overridden below the class
+    it was written for. A subclass that overrides ``classify`` but inherits its parent's
+    ``classify_many`` fails this test: the inherited twin computes the parent's
+    ``classify``; so does one that overrides only ``match``, which the parent's
+    ``classify_many`` inlines. The per-item method is used instead (never the twin of
+    another algorithm).
     """
     many_owner = defining_class(cls, batched)
     item_owner = defining_class(cls, per_item)
     if many_owner is None or item_owner is None or vars(many_owner)[batched] is None:
         return False
-    return issubclass(many_owner, item_owner)
+    return issubclass(many_owner, item_owner) and not overridden_helpers(cls, batched)
 
 
 def batched_method(stage: Any, per_item: str, batched: str) -> Callable[..., Any] | None:
     """The bound batched twin the core may call for ``stage``, or None (use ``per_item``).
 
     The one place the core looks a batched twin up (``batched_twin_of`` on the stage's
-    class; an instance attribute set to None also disables it)."""
-    if not batched_twin_of(type(stage), per_item, batched):
+    class; an instance attribute set to None also disables it, and one that replaces the
+    per-item method or an inlined helper on the instance takes the per-item path).
+    A stage with a twin but no per-item method has no path to fall back to: PluginError."""
+    cls = type(stage)
+    if not callable(getattr(stage, per_item, None)):
+        if defining_class(cls, batched) is not None:
+            raise PluginError(f"{cls.__module__}.{cls.__qualname__} defines {batched} but not its per-item "
+                              f"method {per_item}, which the core needs where the twin does not apply")
+        return None
+    if not batched_twin_of(cls, per_item, batched):
+        return None
+    own = getattr(stage, "__dict__", None)
+    if own and (per_item in own or any(name in own for name in inlined_helpers(cls, batched))):
         return None
     return getattr(stage, batched, None)
 

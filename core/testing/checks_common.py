@@ -9,7 +9,18 @@ import inspect
 import re
 import typing
 
-from loopwatch.stages import PROTOCOLS, batched_twin_of, clone, get_params, param_names, tracker_class, twins_of
+from loopwatch.stages import (
+    PROTOCOLS,
+    batched_twin_of,
+    clone,
+    defining_class,
+    get_params,
+    inlined_helpers,
+    overridden_helpers,
+    param_names,
+    tracker_class,
+    twins_of,
+)
 
 KIND = None  # every kind
 
@@ -97,6 +108,29 @@ def check_clone_gives_a_new_instance_with_equal_params(stage):
     assert get_params(twin) == get_params(stage)
 
 
+def _mutable_parts(value, path="params"):
+    """(path, object) of every mutable container reachable from a parameter value."""
+    import numpy as np
+
+    if isinstance(value, (dict, list, set, bytearray, np.ndarray)):
+        yield path, value
+    if isinstance(value, dict):
+        for key, item in value.items():
+            yield from _mutable_parts(item, f"{path}[{key!r}]")
+    elif isinstance(value, (list, tuple, set, frozenset)):
+        for i, item in enumerate(value):
+            yield from _mutable_parts(item, f"{path}[{i}]")
+
+
+def check_clone_shares_no_mutable_parameter(stage):
+    """``clone`` is deep: no dict, list, set or array of the clone's parameters is one of
+    the original's (mutating a clone's configuration never changes the original)."""
+    twin = clone(stage)
+    mine = dict(_mutable_parts(get_params(stage)))
+    shared = [path for path, obj in _mutable_parts(get_params(twin)) if path in mine and mine[path] is obj]
+    assert not shared, f"clone shares these mutable parameter values with the original: {shared}"
+
+
 def check_spec_of_round_trips_through_registry_create(stage_info, stage, registry):
     spec = registry.spec_of(stage)
     assert spec["use"] == stage_info.name
@@ -141,3 +175,26 @@ def check_batched_twins_have_the_declared_signatures(stage_info):
             f"{many}{inspect.signature(getattr(protocol, many))}")
         extra = [p.name for p in have[len(want):] if p.default is inspect.Parameter.empty]
         assert not extra, f"{many}: extra parameters without default: {extra}"
+
+
+def check_batched_twins_inline_no_helper_the_class_overrides(stage_info):
+    """A batched twin's declared inlined helpers (``loopwatch.stages.inlines``) exist on
+    the class, and the class does not override one below the class the twin was written
+    for: the core would then take the per-item path (the twin computes the parent's
+    helper), so the stage runs unbatched; override the twin too."""
+    owner, cls = stage_info.kind, stage_info.cls
+    if stage_info.kind == "estimator":
+        owner, cls = "tracker", tracker_class(stage_info.cls)
+        if cls is None:
+            return
+    for item, many, _ in twins_of(owner):
+        written_for = defining_class(cls, many)
+        if written_for is None or vars(written_for)[many] is None:
+            continue
+        missing = [name for name in inlined_helpers(cls, many) if defining_class(cls, name) is None]
+        assert not missing, f"{many} declares it inlines {missing}, which {cls.__qualname__} does not define"
+        overridden = overridden_helpers(cls, many)
+        assert not overridden, (
+            f"{many} (written for {written_for.__qualname__}) inlines {', '.join(overridden)}, which "
+            f"{cls.__qualname__} overrides: the core takes the per-item path ({item}) for this class and the "
+            f"twin is never used; override {many} too")

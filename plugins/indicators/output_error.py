@@ -54,7 +54,7 @@ from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.indicator_support import calibration_input_columns, finite, input_columns
 from loopwatch.plugins.indicators.batched import batched_span, model_input_names, window_tiles
-from loopwatch.stages import StageBase
+from loopwatch.stages import StageBase, inlines
 from loopwatch.types import SignalBlock
 
 __all__ = ["OutputError", "simulation_residuals"]
@@ -252,12 +252,14 @@ class OutputError(StageBase):
         eps = _one_step_residuals(reference, *self._signals(window, cols))
         return self._values(reference, eps[None, :])[0]
 
+    @inlines("_signals")
     def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
-        """(W, 2): ``compute`` of many windows. On the monitor's batched windows the
-        one-step residuals are computed once over the span, each window's rows taken from
-        them (minus its centring constant c when the windows are centred and ``levels`` is
-        false) and all windows filtered by one ``lfilter`` call per tile; equal to
-        ``compute`` to rounding (tests: 1e-9 relative)."""
+        """(W, 2): ``compute`` of many windows (it inlines ``_signals``, declared). On
+        the monitor's batched windows the one-step residuals are computed once over the
+        span, each window's rows taken from them (minus its centring constant c when the
+        windows are centred and ``levels`` is false) and all windows filtered by one
+        ``lfilter`` call per tile; equal to ``compute`` to rounding (tests: 1e-9
+        relative)."""
         n_win = len(windows)
         if n_win == 0:
             return np.zeros((0, 2))

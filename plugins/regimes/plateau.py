@@ -16,7 +16,7 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
-from loopwatch.stages import StageBase
+from loopwatch.stages import StageBase, inlines
 from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
 
 _CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
@@ -458,16 +458,16 @@ class PlateauDetector(StageBase):
             seconds = self.min_duration if self.lookahead is None else self.lookahead
         return int(math.ceil(float(seconds) / dt - 1e-9))
 
+    @inlines("match", "_signal")
     def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
                       ) -> list[RegimeMatch | None]:
         """``classify`` of every block regime_signal[s : s + window], s in ``starts``, at once.
 
         Bitwise the same matches as ``classify`` on each block (``window_reductions``
         gives the same range and mean; the nearest-reference choice and the quality are
-        computed as in ``match``). A subclass overriding ``classify`` alone is classified
-        window by window (``loopwatch.stages.batched_method`` ignores this twin for it); one
-        overriding ``match`` but not ``classify`` must override this too (the twin inlines
-        ``match``, and only ``classify`` is its declared per-item method).
+        computed as in ``match``). It inlines ``match`` and ``_signal`` (declared: a
+        subclass overriding either, or ``classify``, is classified window by window by
+        the core, ``loopwatch.stages.batched_method``, unless it overrides this too).
         """
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None:

@@ -9,7 +9,7 @@ import numpy as np
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.plugins.regimes.plateau import window_reductions
-from loopwatch.stages import StageBase
+from loopwatch.stages import StageBase, inlines
 from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
 
 
@@ -83,9 +83,11 @@ class SingleRegime(StageBase):
     def classify(self, block: SignalBlock) -> RegimeMatch:
         return RegimeMatch(regime=self.name, quality=1.0, level=self._level(block))
 
+    @inlines("_level")
     def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int) -> list[RegimeMatch]:
         """``classify`` of every window regime_signal[s : s + window], s in ``starts``
-        (bitwise the same levels: ``window_reductions``' means are ``np.mean``'s)."""
+        (bitwise the same levels: ``window_reductions``' means are ``np.mean``'s; it
+        inlines ``_level``, declared)."""
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None or window < 1:
             levels = [0.0] * starts.shape[0]

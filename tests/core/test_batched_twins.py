@@ -154,3 +154,93 @@ def test_loopwatch_plugins_marks_each_stage_with_its_batched_twins(capsys):
     rows = {(r["kind"], r["name"]): r["batched"] for r in json.loads(capsys.readouterr().out)}
     assert rows[("estimator", "batch-arx")] == ["tracker.update_many"]
     assert rows[("normaliser", "context-regression")] == ["span transform"]
+
+
+class HalfQualityPlateau(PlateauDetector):
+    """The helper trap of issue 27: a subclass overriding only ``match``, a helper the
+    parent's ``classify_many`` inlines (declared with ``loopwatch.stages.inlines``)."""
+
+    stage_name = "half-quality-plateau"
+
+    def match(self, level):
+        found = super().match(level)
+        if found is None or found.regime is None:
+            return found
+        return type(found)(regime=found.regime, quality=found.quality / 2, level=found.level)
+
+
+def _bitwise(records: list[dict]) -> list[dict]:
+    """Records with each float as its bit pattern (NaN == NaN)."""
+    return [{k: (np.float64(v).tobytes() if isinstance(v, float) else v) for k, v in r.items()} for r in records]
+
+
+def _regime_fields(records: list[dict]) -> list[dict]:
+    keys = ("t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
+    return [{k: r[k] for k in keys} for r in records]
+
+
+def _records(calibration, flight, batched: bool) -> list[dict]:
+    monitor = Monitor(calibration, "flight-healthy")
+    monitor.batched = batched
+    return monitor.feed_recording(flight)
+
+
+def test_a_plateau_subclass_overriding_only_match_gets_the_same_records_on_both_paths(demo_calibration):
+    calibration, flight = demo_calibration
+    parent = calibration.regime_detector
+    half = HalfQualityPlateau(**parent.get_params())
+    half.__dict__.update(vars(parent))  # the same learnt levels
+    assert PlateauDetector.classify_many.__loopwatch_inlines__ == ("match", "_signal")
+    assert batched_twin_of(PlateauDetector, "classify", "classify_many")
+    assert not batched_twin_of(HalfQualityPlateau, "classify", "classify_many")
+    assert batched_method(half, "classify", "classify_many") is None
+    calibration.regime_detector = half
+    try:
+        default, per_item = _records(calibration, flight, True), _records(calibration, flight, False)
+    finally:
+        calibration.regime_detector = parent
+    parents = _records(calibration, flight, True)
+    # The regime step, bit for bit (before: the default path ignored the override); the
+    # rest within the batched estimator's documented tolerance (theta 1e-8 relative).
+    assert _bitwise(_regime_fields(default)) == _bitwise(_regime_fields(per_item))
+    assert [r["alarm"] for r in default] == [r["alarm"] for r in per_item]
+    np.testing.assert_allclose([r["z2"] for r in default], [r["z2"] for r in per_item], rtol=1e-6)
+    q_half = np.mean([r["quality"] for r in default if not r["skipped"]])
+    q_parent = np.mean([r["quality"] for r in parents if not r["skipped"]])
+    assert q_parent > 0.99
+    assert q_half == pytest.approx(q_parent / 2, rel=1e-12)  # the override's qualities, every window
+
+
+def test_an_instance_replacing_an_inlined_helper_takes_the_per_item_path(demo_calibration):
+    calibration, _ = demo_calibration
+    detector = PlateauDetector(**calibration.regime_detector.get_params())
+    assert batched_method(detector, "classify", "classify_many") is not None
+    detector.match = lambda level: None
+    assert batched_method(detector, "classify", "classify_many") is None
+
+
+def test_a_twin_without_its_per_item_method_is_a_plugin_error():
+    class TwinOnly:
+        def classify_many(self, signal, starts, window):
+            return [None] * len(starts)
+
+    with pytest.raises(lw.errors.PluginError, match="classify_many but not its per-item method classify"):
+        batched_method(TwinOnly(), "classify", "classify_many")
+
+
+def test_check_stage_reports_a_subclass_overriding_an_inlined_helper():
+    from loopwatch.testing import ContractFailure, check_stage
+
+    with pytest.raises(ContractFailure) as failure:
+        # (its docstring does not restate the parent's parameters: a known, unrelated failure)
+        check_stage(HalfQualityPlateau, expected_failures=["check_docstring_has_summary_line_and_mentions_every_parameter"])
+    assert list(failure.value.failures) == ["check_batched_twins_inline_no_helper_the_class_overrides"]
+    message = failure.value.failures["check_batched_twins_inline_no_helper_the_class_overrides"]
+    assert "classify_many (written for PlateauDetector) inlines match" in message
+
+
+def test_inlines_refuses_what_is_not_a_method_name():
+    from loopwatch.stages import inlines
+
+    with pytest.raises(TypeError, match="expected method names"):
+        inlines("not a name")

@@ -18,8 +18,13 @@ hookimpl = pluggy.HookimplMarker(PROJECT_NAME)
 
 
 @hookspec
-def loopwatch_register_stages() -> list[type]:
+def loopwatch_register_stages(stage_kinds: tuple[str, ...]) -> list[type]:
     """Return the stage classes this plugin provides.
+
+    ``stage_kinds``: the stage kinds this core accepts (``loopwatch.stages.STAGE_KINDS``),
+    so a plugin written for a newer core can leave out a class of a kind this one does
+    not know. An implementation names only the arguments it uses (pluggy passes those):
+    ``def loopwatch_register_stages():`` is what most plugins write.
 
     Each class has the class attributes ``stage_kind`` (one of
     ``loopwatch.stages.STAGE_KINDS``) and ``stage_name`` (the name configs use with

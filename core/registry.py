@@ -117,9 +117,7 @@ class StageRegistry:
     def __init__(self, pm: pluggy.PluginManager | None = None):
         self.pm = pm if pm is not None else get_plugin_manager()
         self._stages: dict[tuple[str, str], StageInfo] = {}
-        for impl in self.pm.hook.loopwatch_register_stages.get_hookimpls():
-            source = self.pm.get_name(impl.plugin) or repr(impl.plugin)
-            result = impl.function()
+        for source, result in _register_stages(self.pm):
             if result is None:
                 continue
             if not isinstance(result, (list, tuple)):
@@ -236,6 +234,23 @@ class StageRegistry:
         from loopwatch.stages import get_params
 
         return {"use": stage.stage_name, **_jsonable_params(get_params(stage))}
+
+
+def _register_stages(pm: pluggy.PluginManager) -> list[tuple[str, Any]]:
+    """(plugin name, what its ``loopwatch_register_stages`` returned), plugin by plugin in
+    registration order, each called through pluggy's hook caller with keyword arguments
+    (so an implementation that names fewer arguments than the spec gets only those: a
+    hook can grow an argument). One caller per plugin (``subset_hook_caller`` leaving the
+    others out, wrappers kept) keeps each result with the plugin that returned it, for
+    the messages."""
+    hook = "loopwatch_register_stages"
+    plugins = [impl.plugin for impl in getattr(pm.hook, hook).get_hookimpls() if not (impl.wrapper or impl.hookwrapper)]
+    out = []
+    for plugin in plugins:
+        caller = pm.subset_hook_caller(hook, remove_plugins=[p for p in plugins if p is not plugin])
+        results = caller(stage_kinds=STAGE_KINDS)  # pluggy leaves a None result out
+        out.append((pm.get_name(plugin) or repr(plugin), results[0] if results else None))
+    return out
 
 
 def get_registry(**kwargs: Any) -> StageRegistry:

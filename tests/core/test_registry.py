@@ -144,3 +144,45 @@ def test_a_stage_with_an_unknown_kind_is_refused_naming_the_plugin():
     bad = type("Bad", (), {"stage_kind": "predictor", "stage_name": "bad", "__init__": lambda self: None})
     with pytest.raises(PluginError, match=r"'Bad' has stage_kind 'predictor'; expected one of regime_detector"):
         _registry(_Plugin(bad))
+
+
+def test_a_hookimpl_naming_fewer_arguments_than_the_spec_is_called_through_pluggy():
+    """specs/hooks.md: a hook may grow an argument. The spec of loopwatch_register_stages
+    has one (stage_kinds); an implementation naming none, or only it, works."""
+    import inspect
+
+    from loopwatch.stages import STAGE_KINDS
+
+    assert list(inspect.signature(hookspecs.loopwatch_register_stages).parameters) == ["stage_kinds"]
+    seen = []
+
+    class Aware:
+        @hookimpl
+        def loopwatch_register_stages(self, stage_kinds):
+            seen.append(stage_kinds)
+            return [GainEstimator] if "estimator" in stage_kinds else []
+
+    old_style = _Plugin(type("Other", (GainEstimator,), {"stage_name": "test-other", "__doc__": "x."}))
+    assert list(inspect.signature(old_style.loopwatch_register_stages).parameters) == []  # fewer than the spec
+    registry = _registry(Aware(), old_style)
+    assert seen == [STAGE_KINDS]
+    assert registry.get("estimator", "test-gain").cls is GainEstimator
+    assert registry.get("estimator", "test-other").cls.__name__ == "Other"
+
+
+def test_the_registry_calls_the_hook_through_its_hook_caller():
+    """A wrapper around the hook sees every plugin's call (impl.function() would bypass it)."""
+    calls = []
+
+    class Wrapper:
+        @hookimpl(wrapper=True)
+        def loopwatch_register_stages(self, stage_kinds):
+            result = yield
+            calls.append(len(result))
+            return result
+
+    pm = get_plugin_manager(autoload=False, extra_plugins=[Wrapper(), _Plugin(GainEstimator)])
+    registry = StageRegistry(pm)
+    assert len(calls) == len(BUILTIN_PLUGINS) + 1  # one call per plugin, each one result
+    assert set(calls) == {1}
+    assert registry.get("estimator", "test-gain").source != registry.get("indicator", "loss-ratio").source

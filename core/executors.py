@@ -15,12 +15,15 @@ macOS and Windows, and is also what Dask's workers use by default.
 Same numbers everywhere: OpenBLAS splits a product differently with 1 or 2 threads, and
 the last bits of a least-squares fit then differ (measured: a borderline window alarmed
 under one thread count and not the other). Dask's nanny starts workers with
-``OPENBLAS_NUM_THREADS=1``; a pool worker or this process would use every core. So every
-job runs under ``single_threaded_blas()``, which sets the loaded OpenBLAS libraries to
-one thread for its duration (and the process pool's workers are started with the
-``*_NUM_THREADS=1`` variables, so they do not oversubscribe the cores either). Where no
-OpenBLAS can be found (MKL, Accelerate), that call does nothing and the results are
-identical only between executors with the same BLAS thread count.
+``OPENBLAS_NUM_THREADS=1``; a pool worker or this process would use every core. So a
+process pool's worker sets its BLAS to one thread once, when it starts (the
+``*_NUM_THREADS=1`` variables and the loaded OpenBLAS libraries, ``_limit_worker_threads``:
+the process is the pool's), and every job runs under ``single_threaded_blas()``, which
+in this process (``--jobs 1``, the API) sets the loaded OpenBLAS libraries not at one
+thread already to one thread for the job's duration and puts the counts it found back
+after it (a no-op in a pool worker). Where no OpenBLAS can be found (MKL, Accelerate),
+that call does nothing and the results are identical only between executors with the
+same BLAS thread count.
 
 Dask (``distributed``) is an optional extra, imported only when a scheduler is asked for.
 Connecting to a scheduler is bounded as a whole by ``DASK_CONNECT_TIMEOUT`` seconds (the
@@ -100,6 +103,7 @@ _OPENBLAS_SYMBOLS = (
 _blas_lock = threading.Lock()
 _blas_depth = 0
 _blas_saved: list[tuple[Any, Any, int]] = []
+_blas_worker = False  # this process is a pool worker: its BLAS was set to one thread for good
 
 
 def _loaded_openblas() -> list[tuple[Any, Any]]:
@@ -128,18 +132,31 @@ def _loaded_openblas() -> list[tuple[Any, Any]]:
 
 @contextlib.contextmanager
 def single_threaded_blas() -> Iterator[None]:
-    """Run the block with every loaded OpenBLAS at one thread, restoring the counts after.
+    """Run the block with every loaded OpenBLAS at one thread.
 
-    Re-entrant and thread-safe (the outermost block sets and restores); import numpy and
-    scipy.linalg before entering, so their libraries are loaded and found.
+    In a pool worker (``_init_worker`` set its BLAS to one thread once, the process being
+    the pool's) this does nothing. In any other process (``--jobs 1``, the API) the count
+    is process-wide, so the block is scoped: only a library not at one thread already is
+    changed, and the outermost block puts back the count it found, unless something else
+    changed it meanwhile (that value is left). Other threads of the process run at one
+    BLAS thread while a block is open; that is what makes an in-process job's numbers
+    those of a pool worker (module docstring). Re-entrant and thread-safe; import numpy
+    and scipy.linalg before entering, so their libraries are loaded and found. Not
+    threadpoolctl (not a dependency): the same ctypes calls for OpenBLAS, which is what
+    numpy / scipy wheels ship.
     """
     global _blas_depth
+    if _blas_worker:
+        yield
+        return
     with _blas_lock:
         if _blas_depth == 0:
             _blas_saved.clear()
             for setter, getter in _loaded_openblas():
-                _blas_saved.append((setter, getter, int(getter())))
-                setter(1)
+                n = int(getter())
+                if n != 1:
+                    _blas_saved.append((setter, getter, n))
+                    setter(1)
         _blas_depth += 1
     try:
         yield
@@ -147,8 +164,9 @@ def single_threaded_blas() -> Iterator[None]:
         with _blas_lock:
             _blas_depth -= 1
             if _blas_depth == 0:
-                for setter, _, n in _blas_saved:
-                    setter(n)
+                for setter, getter, n in _blas_saved:
+                    if int(getter()) == 1:  # still ours: restore
+                        setter(n)
                 _blas_saved.clear()
 
 
@@ -221,10 +239,21 @@ def _init_worker(parent_pid: int) -> None:
 
 
 def _limit_worker_threads() -> None:
-    # OpenBLAS reads these when it is loaded (the jobs also call single_threaded_blas(),
-    # which covers a library loaded earlier).
+    """One BLAS thread for the worker's lifetime: the variables for a library loaded
+    later (OpenBLAS reads them when it loads), the ctypes call for one loaded already
+    (importing loopwatch to unpickle the initializer loads numpy's). The process is the
+    pool's, so this is not hidden state for anyone; ``single_threaded_blas`` is then a
+    no-op in it."""
+    global _blas_worker
     for var in _BLAS_THREAD_VARS:
         os.environ[var] = "1"
+    try:
+        import scipy.linalg  # noqa: F401  (load scipy's BLAS too, before limiting it)
+    except ImportError:  # scipy is a dependency; without it numpy's BLAS alone is limited
+        pass
+    for setter, _ in _loaded_openblas():
+        setter(1)
+    _blas_worker = True
 
 
 def _die_with_parent(parent_pid: int) -> str:

@@ -466,12 +466,18 @@ class Monitor:
         return RunWindows(self, rc, span, a, starts, "centred", offsets)
 
     def _uncentred_normaliser(self, rc: Any) -> Any:
-        """The regime's normaliser without its per-window centring (``uncentred()``), made once."""
-        cache = self.__dict__.setdefault("_uncentred", {})
-        key = id(rc.normaliser)
-        if key not in cache:
-            cache[key] = (rc.normaliser, rc.normaliser.uncentred())  # keep the original alive: its id stays unique
-        return cache[key][1]
+        """The regime's normaliser without its per-window centring (``uncentred()``), made
+        once per normaliser object: (normaliser, uncentred) pairs found by identity (``is``),
+        the normaliser held, so no key can be a collected object's reused ``id()`` and a
+        normaliser need not be hashable (a few regimes: a short list)."""
+        cache = self.__dict__.setdefault("_uncentred", [])
+        norm = rc.normaliser
+        for held, uncentred in cache:
+            if held is norm:
+                return uncentred
+        uncentred = norm.uncentred()
+        cache.append((norm, uncentred))
+        return uncentred
 
     def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
                   ) -> list[tuple[int, dict[str, Any]]]:

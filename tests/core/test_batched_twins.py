@@ -244,3 +244,30 @@ def test_inlines_refuses_what_is_not_a_method_name():
 
     with pytest.raises(TypeError, match="expected method names"):
         inlines("not a name")
+
+
+def test_the_monitor_keeps_each_normalisers_uncentred_form_by_identity_not_by_id(demo_calibration):
+    """Monitor's cache of ``uncentred()`` holds the normaliser and compares with ``is``: a
+    normaliser replaced by another (which may get the collected one's id()) gets its own."""
+    calibration, flight = demo_calibration
+    regime, rc = next(iter(calibration.regimes.items()))
+    monitor = Monitor(calibration, "flight-healthy")
+    first = monitor._uncentred_normaliser(rc)
+    assert monitor._uncentred_normaliser(rc) is first  # made once
+    original = rc.normaliser
+    calls = []
+
+    class Counting(type(original)):
+        def uncentred(self):
+            calls.append(self)
+            return super().uncentred()
+
+    other = Counting(**original.get_params())
+    other.__dict__.update(vars(original))
+    rc.normaliser = other
+    try:
+        second = monitor._uncentred_normaliser(rc)
+    finally:
+        rc.normaliser = original
+    assert calls == [other] and second is not first
+    assert all(held is not None for held, _ in monitor._uncentred)  # the normalisers are held alive

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import base64
+import os
 import re
 from pathlib import Path
 
@@ -295,3 +296,48 @@ def test_calibration_flights_take_each_engines_first_healthy_flights_in_order():
 def test_a_negative_number_of_calibration_flights_is_refused():
     with pytest.raises(LoopwatchError, match="calibration-flights"):
         evaluate([CONFIG], [SCENARIO], 1, "unused", jobs=1, progress=False, calibration_flights=-1)
+
+
+class _FakeBlas:
+    """A stand-in for one loaded OpenBLAS: its thread count and every set call."""
+
+    def __init__(self, n: int):
+        self.n, self.calls = n, []
+
+    def set(self, n: int) -> None:
+        self.calls.append(n)
+        self.n = n
+
+    def get(self) -> int:
+        return self.n
+
+
+def test_single_threaded_blas_changes_only_what_is_not_one_thread_and_puts_back_what_it_found(monkeypatch):
+    from loopwatch import executors
+
+    busy, idle = _FakeBlas(4), _FakeBlas(1)
+    monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(busy.set, busy.get), (idle.set, idle.get)])
+    with pytest.raises(RuntimeError):
+        with executors.single_threaded_blas():
+            assert (busy.n, idle.n) == (1, 1)
+            raise RuntimeError("a job that fails")
+    assert (busy.n, busy.calls, idle.calls) == (4, [1, 4], [])  # restored on the way out; 1 never touched
+    with executors.single_threaded_blas():
+        busy.set(2)  # someone else's change inside the block is left as it is
+    assert busy.n == 2
+
+
+def test_a_pool_worker_sets_one_blas_thread_once_and_jobs_leave_it(monkeypatch):
+    from loopwatch import executors
+
+    blas = _FakeBlas(4)
+    monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(blas.set, blas.get)])
+    monkeypatch.setattr(executors, "_blas_worker", False)
+    for var in executors._BLAS_THREAD_VARS:
+        monkeypatch.setenv(var, "8")
+    executors._limit_worker_threads()
+    assert executors._blas_worker and blas.calls == [1]
+    assert all(os.environ[var] == "1" for var in executors._BLAS_THREAD_VARS)
+    with executors.single_threaded_blas():
+        pass
+    assert blas.calls == [1] and blas.n == 1  # the worker's count, for its lifetime

@@ -14,7 +14,7 @@ import numpy as np
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock
 
 __all__ = ["VALUE_CAP", "calibration_input_columns", "dropped_mask", "finite", "fitted_input_names",
            "input_columns"]
@@ -56,14 +56,13 @@ def finite(values: np.ndarray) -> np.ndarray:
 def dropped_mask(models, names: Sequence[str]) -> np.ndarray:
     """(W, len(names)) bool: input ``names[c]`` was left out of model i's fit (``dropped_inputs``).
 
-    A batch of models (``ModelStack``) carries the mask as ``dropped`` (W, k) in its own
+    A ``loopwatch.types.ModelBatch`` carries the mask as ``dropped`` (W, k) in its own
     input order; a plain sequence of ArxModel is read model by model.
     """
     names = tuple(names)
-    stacked = getattr(models, "dropped", None)
-    if stacked is not None:
+    if isinstance(models, ModelBatch):
         cols = input_columns(names, models.input_names, "model")
-        return np.asarray(stacked, dtype=bool).reshape(len(models), -1)[:, cols]
+        return np.asarray(models.dropped, dtype=bool).reshape(len(models), -1)[:, cols]
     return np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool).reshape(
         len(models), len(names))
 

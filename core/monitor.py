@@ -31,11 +31,11 @@ import numpy as np
 from loopwatch.calibration import Calibration
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
-from loopwatch.errors import DataError, EstimationError
+from loopwatch.errors import DataError, EstimationError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
-from loopwatch.types import SignalBlock
-from loopwatch.monitor_windows import RunWindows, WindowSubset, indicator_values, outside_domain_many
+from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
+from loopwatch.monitor_windows import RunWindows, indicator_values, outside_domain_many
 from loopwatch.validity import exogenous_columns, window_means
 from loopwatch.window_sums import sliding_block_sums
 
@@ -440,7 +440,7 @@ class Monitor:
             start=a + self._offset, t0=float(self._time[a]), dt=self.dt, recording=self.recording,
         )
 
-    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "RunWindows":
+    def _normalised_windows(self, rc: Any, a: int, b: int, starts: np.ndarray) -> "WindowBatch | RunWindows":
         """Normalised windows [a + s, a + s + N) of the buffer span [a, b), with one transform.
 
         A normaliser that declares its form (``loopwatch.stages.WindowNormaliser``) is
@@ -449,21 +449,22 @@ class Monitor:
         ``centres_windows()``, each window is then centred on its window mean, a window
         sum on the absolute sample grid (``loopwatch.window_sums``). A window's numbers therefore
         do not depend on the windows sharing its batch (bitwise reproducible across
-        chunkings). A normaliser that does not declare it is applied window by window.
+        chunkings). That is a ``WindowBatch`` (mode "sample" or "centred"); a normaliser
+        that does not declare its form is applied window by window (``RunWindows``).
         """
         norm = rc.normaliser
         if not self.batched or not declares_window_normaliser(type(norm)):
-            return RunWindows(self, rc, None, a, starts, "window", None)
+            return RunWindows(self, rc, a, starts)
         centred = bool(norm.centres_windows())
         span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
         if not centred:
-            return RunWindows(self, rc, span, a, starts, "sample", None)
+            return WindowBatch(span, starts, self.window, "sample")
         sig = np.column_stack([span.y, span.x])
         # No re-anchoring on the batch (that would make the values batch-dependent): the
         # normalised signals are near zero by construction, and the estimator refits
         # exactly any window whose centring identity would cancel too many digits.
         offsets = sliding_block_sums(sig, self.window, starts, first_block=a + self._offset) / self.window
-        return RunWindows(self, rc, span, a, starts, "centred", offsets)
+        return WindowBatch(span, starts, self.window, "centred", offsets)
 
     def _uncentred_normaliser(self, rc: Any) -> Any:
         """The regime's normaliser without its per-window centring (``uncentred()``), made
@@ -493,26 +494,29 @@ class Monitor:
         ok: list[int] = []  # positions in items with finite indicators
         values_rows: list[np.ndarray] | np.ndarray = []
         dropped_any: list[bool] = []  # per entry of ok: the local model left out an input (constant in the window)
-        update_many = batched_method(rt.tracker, "update", "update_many") if windows.mode != "window" else None
+        update_many = batched_method(rt.tracker, "update", "update_many") if isinstance(windows, WindowBatch) else None
         if update_many is not None:
             # Stateless tracker: every window is an independent fit, reset / new_samples unused.
             models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
-            errors = getattr(models, "errors", {})
+            if not isinstance(models, ModelBatch) or len(models) != len(items):
+                raise PluginError(f"{type(rt.tracker).__qualname__}.update_many returned {type(models).__name__} "
+                                  f"of {len(models)} for {len(items)} windows; expected a loopwatch.types.ModelBatch "
+                                  "of one entry per window (specs/plugins.md, batched twins)")
+            errors = models.errors
             valid = [p for p in range(len(items)) if p not in errors]
             for p, exc in sorted(errors.items()):
                 w, start, stop, match = items[p]
                 done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
                                            quality=match.quality)))
             if valid:
-                sel = WindowSubset(models, valid)
-                wins = WindowSubset(windows, valid)
+                sel = models.subset(valid) if errors else models
+                wins = windows.subset(valid) if errors else windows
                 E = np.concatenate([indicator_values(ind, sel, rc.reference, wins) for ind in rc.indicators],
                                    axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
-                held = getattr(models, "dropped", None)  # (W, k): inputs left out of each window's fit
-                dropped_any.extend(bool(np.any(held[p])) if held is not None else bool(models[p].dropped_inputs)
-                                   for p in valid)
+                held = models.dropped  # (W, k): inputs left out of each window's fit
+                dropped_any.extend(bool(np.any(held[p])) for p in valid)
         else:
             pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
             for p, (w, start, stop, match) in enumerate(items):

@@ -1,7 +1,8 @@
 """The windows of one regime's run as the monitor's steps see them: the calibration
 domain check of every window at once (exact counts), the normalised windows of a run
-(``RunWindows``: one span transform when the normaliser declares its form), subsets of
-them, and the indicator values through ``compute_many`` or ``compute``."""
+(a ``loopwatch.types.WindowBatch`` of one span transform when the normaliser declares its
+form, else ``RunWindows``, window by window), and the indicator values through
+``compute_many`` or ``compute``."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from loopwatch.types import SignalBlock
 if TYPE_CHECKING:
     from loopwatch.monitor import Monitor
 
-__all__ = ["RunWindows", "WindowSubset", "domain_bounds", "indicator_values", "outside_domain_many"]
+__all__ = ["RunWindows", "domain_bounds", "indicator_values", "outside_domain_many"]
 
 
 def domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -59,48 +60,19 @@ def outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: An
 
 
 class RunWindows(Sequence):
-    """Normalised windows of a run, built on demand (see ``Monitor._normalised_windows``):
-    mode "window" (each transformed alone), "sample" (slices of the span transformed once) or
-    "centred" (those slices minus ``offsets``, each window's mean, held as its ``level``)."""
+    """Normalised windows of a run, each transformed alone when asked for (the per-item
+    path, for a normaliser that does not declare its sample-wise form; see
+    ``Monitor._normalised_windows``, which otherwise gives a ``loopwatch.types.WindowBatch``)."""
 
-    def __init__(self, monitor: "Monitor", rc: Any, span: SignalBlock, a: int, starts: np.ndarray, mode: str,
-                 offsets: np.ndarray | None):
-        self._monitor, self._rc, self.span, self._a = monitor, rc, span, a
-        self.starts, self.mode, self.offsets = starts, mode, offsets
+    def __init__(self, monitor: "Monitor", rc: Any, a: int, starts: np.ndarray):
+        self._monitor, self._rc, self._a, self.starts = monitor, rc, a, starts
 
     def __len__(self) -> int:
         return len(self.starts)
 
     def __getitem__(self, p):  # type: ignore[override]
-        s = int(self.starts[p])
-        n = self._monitor.window
-        if self.mode == "window":
-            return self._rc.normaliser.transform(self._monitor._span_block(self._a + s, self._a + s + n))
-        w = self.span.slice(s, s + n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
-
-
-class WindowSubset(Sequence):
-    """Entries ``idx`` of a sequence; per-window array attributes (W, ...) are subset too."""
-
-    def __init__(self, base: Sequence, idx: list[int]):
-        self._base, self._idx = base, np.asarray(idx, dtype=np.intp)
-
-    def __len__(self) -> int:
-        return len(self._idx)
-
-    def __getitem__(self, i):  # type: ignore[override]
-        return self._base[int(self._idx[i])]
-
-    def __getattr__(self, name: str) -> Any:
-        if name.startswith("_"):
-            raise AttributeError(name)
-        value = getattr(self._base, name)
-        if isinstance(value, np.ndarray) and value.ndim and value.shape[0] == len(self._base):
-            return value[self._idx]
-        return value
+        s = self._a + int(self.starts[p])
+        return self._rc.normaliser.transform(self._monitor._span_block(s, s + self._monitor.window))
 
 
 def indicator_values(indicator: Any, models: Sequence[Any], reference: Any, windows: Sequence[SignalBlock]) -> np.ndarray:

@@ -46,6 +46,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import PluginError
 from loopwatch.types import (
     AlarmDecision,
+    ModelBatch,
     OrderSelection,
     Plateau,
     RegimeMatch,
@@ -430,22 +431,27 @@ class BatchedTracker(Protocol):
 
     ``update_many(block, window, hop, first_end, offsets=None)``: the local models of
     every window ``[e - window, e)`` of ``block``, e = first_end + j hop <= len(block),
-    as a sequence of ``ArxModel`` (``update`` of each window, within the estimator's
-    documented tolerance) with ``errors`` (window index -> the EstimationError
-    ``update`` raises there) and ``dropped`` ((W, k) bool, the models'
-    ``dropped_inputs``). ``offsets`` (W, 1 + k): window p is ``block``'s samples minus
-    ``offsets[p]`` (y, then the inputs), the per-window centring of a normaliser.
+    as a ``loopwatch.types.ModelBatch`` (``update`` of each window, within the
+    estimator's documented tolerance; ``errors``: window index -> the EstimationError
+    ``update`` raises there; ``dropped``: (W, k) bool, the models' ``dropped_inputs``;
+    ``window_mse`` or None). The monitor refuses anything else (PluginError).
+    ``offsets`` (W, 1 + k): window p is ``block``'s samples minus ``offsets[p]`` (y,
+    then the inputs), the per-window centring of a normaliser.
     """
 
     def update_many(self, block: SignalBlock, window: int, hop: int, first_end: int,
-                    offsets: np.ndarray | None = None) -> Sequence[ArxModel]: ...
+                    offsets: np.ndarray | None = None) -> ModelBatch: ...
 
 
 @runtime_checkable
 class BatchedIndicator(Protocol):
     """Optional twin of ``Indicator.compute``: ``compute_many(models, reference,
     windows)`` is the (W, m) matrix whose row p is ``compute(models[p], reference,
-    windows[p])``, bitwise or within the indicator's documented tolerance."""
+    windows[p])``, bitwise or within the indicator's documented tolerance, for any
+    sequences. What the monitor passes on its batched path is typed: ``windows`` a
+    ``loopwatch.types.WindowBatch`` (the span, the window starts, the mode and the
+    per-window offsets), ``models`` a ``loopwatch.types.ModelBatch``; a twin may use
+    them (``isinstance``) and must compute window by window from anything else."""
 
     def compute_many(self, models: Sequence[ArxModel], reference: ArxModel, windows: Sequence[SignalBlock]
                      ) -> np.ndarray: ...

@@ -6,10 +6,14 @@ modify an array they were given (they copy first).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from loopwatch.arx import ArxModel, ArxOrders
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,3 +235,152 @@ class OrderSelection:
 
     orders: Any  # loopwatch.arx.ArxOrders
     trace: tuple[SelectionStep, ...] = ()
+
+
+# --------------------------------------------------------------------------- batched values
+#
+# What the batched twins exchange besides plain sequences (loopwatch.stages, "Batched
+# twins"; specs/plugins.md section 4): the windows of a span (``WindowBatch``, what the
+# monitor hands ``compute_many``) and the models of a batch of windows (``ModelBatch``,
+# what ``update_many`` returns). A twin tells them from plain sequences with
+# ``isinstance``; what they carry is typed here, not read with ``getattr`` defaults.
+
+WINDOW_BATCH_MODES = ("sample", "centred")
+
+
+class WindowBatch(Sequence):
+    """Windows of one normalised span, as the monitor's batched path hands them to
+    ``compute_many``: a read-only sequence of ``SignalBlock`` (``batch[p]``, built on
+    demand) that also says how each window is made, so a twin can work on the span.
+
+    ``span``: the normalised span (the normaliser's sample-wise form applied once,
+    ``Normaliser`` / ``WindowNormaliser``); ``starts`` (W,) intp: window p is samples
+    [starts[p], starts[p] + n) of ``span``; ``n``: samples per window; ``mode``:
+    "sample" (each window is the slice as it is) or "centred" (the slice minus
+    ``offsets[p]``, each window's own mean, y then the span's inputs in ``span.x``'s
+    order, kept as the window's ``level``); ``offsets`` (W, 1 + k) in mode "centred",
+    None in mode "sample". ``subset(idx)`` keeps windows ``idx`` (and their offsets).
+    """
+
+    def __init__(self, span: SignalBlock, starts: Any, n: int, mode: str, offsets: np.ndarray | None = None):
+        if not isinstance(span, SignalBlock):
+            raise TypeError(f"WindowBatch.span must be a SignalBlock, got {type(span).__name__}")
+        if mode not in WINDOW_BATCH_MODES:
+            raise ValueError(f"WindowBatch.mode must be one of {WINDOW_BATCH_MODES}, got {mode!r}")
+        starts = np.asarray(starts, dtype=np.intp).reshape(-1)
+        n = int(n)
+        if starts.size and (n < 0 or starts.min() < 0 or starts.max() + n > len(span)):
+            raise ValueError(f"WindowBatch: windows of {n} samples at starts {starts.min()}..{starts.max()} "
+                             f"do not fit in a span of {len(span)}")
+        if mode == "centred":
+            if offsets is None:
+                raise ValueError("WindowBatch: mode 'centred' needs the per-window offsets")
+            offsets = np.asarray(offsets, dtype=float)
+            if offsets.shape != (starts.size, 1 + span.k):
+                raise ValueError(f"WindowBatch.offsets must have shape ({starts.size}, {1 + span.k}), "
+                                 f"got {offsets.shape}")
+        elif offsets is not None:
+            raise ValueError("WindowBatch: offsets are for mode 'centred' only")
+        self.span, self.starts, self.n, self.mode, self.offsets = span, starts, n, mode, offsets
+
+    def __len__(self) -> int:
+        return self.starts.shape[0]
+
+    def __getitem__(self, p):  # type: ignore[override]
+        if isinstance(p, slice):
+            return [self[i] for i in range(*p.indices(len(self)))]
+        s = int(self.starts[p])
+        w = self.span.slice(s, s + self.n)
+        if self.offsets is not None:
+            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
+        return w
+
+    def subset(self, idx: Any) -> "WindowBatch":
+        """Windows ``idx`` (positions in this batch), in that order."""
+        idx = np.asarray(idx, dtype=np.intp)
+        return WindowBatch(self.span, self.starts[idx], self.n, self.mode,
+                           None if self.offsets is None else self.offsets[idx])
+
+
+class ModelBatch(Sequence):
+    """Local models of consecutive windows, stacked: what ``update_many`` returns
+    (``loopwatch.stages.BatchedTracker``), and what a batched indicator may read at once.
+
+    A read-only sequence of ``ArxModel`` (``batch[i]`` built on demand; it raises the
+    window's error for a window without a model), with, for W windows and d = the
+    orders' number of parameters, k inputs:
+
+    - ``orders`` (``ArxOrders``) and ``input_names`` (k,), shared by every model;
+    - ``thetas`` (W, d): each model's parameters (NaN for a window without a model; the
+      b_j entries of a dropped input are 0), ``noise_variances`` (W,), ``n_samples`` (W,);
+    - ``window_mse`` (W,) or None: each model's one-step prediction MSE on its own
+      window's rows (for least squares, the residual MSE ``model.mse(window)``
+      recomputes), None when the tracker does not know it;
+    - ``errors``: window index -> the ``EstimationError`` ``update`` raises there (those
+      windows have no model); ``indices``: the windows that have one;
+    - ``dropped`` (W, k) bool: input j was left out of window i's fit (the model's
+      ``dropped_inputs``; a window with a dropped input is held as its exact model,
+      ``exact``, which names them: ``batch[i]`` of the other windows names none).
+
+    ``from_models`` stacks per-window models; ``subset(idx)`` keeps windows ``idx``.
+    """
+
+    def __init__(self, orders: "ArxOrders", input_names: Sequence[str], thetas: np.ndarray,
+                 noise_variances: np.ndarray, n_samples: np.ndarray, covariances: Any = None,
+                 window_mse: np.ndarray | None = None, errors: dict[int, Exception] | None = None,
+                 exact: dict[int, "ArxModel"] | None = None, dropped: np.ndarray | None = None):
+        self.orders = orders
+        self.input_names = tuple(input_names)
+        self.thetas = thetas
+        self.noise_variances = noise_variances
+        self.n_samples = n_samples
+        self._covariances = covariances  # callable i -> (d, d), or None
+        self.window_mse = window_mse
+        self.errors = errors if errors is not None else {}
+        self._exact = exact if exact is not None else {}
+        self.dropped = dropped if dropped is not None else np.zeros((thetas.shape[0], orders.k), dtype=bool)
+
+    def __len__(self) -> int:
+        return self.thetas.shape[0]
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if i in self.errors:
+            raise self.errors[i]
+        if i in self._exact:
+            return self._exact[i]
+        from loopwatch.arx import ArxModel
+
+        cov = None if self._covariances is None else self._covariances(i)
+        return ArxModel(self.orders, self.thetas[i], float(self.noise_variances[i]), self.input_names,
+                        n_samples=int(self.n_samples[i]), covariance=cov)
+
+    @property
+    def indices(self) -> np.ndarray:
+        return np.array([i for i in range(len(self)) if i not in self.errors], dtype=np.intp)
+
+    def subset(self, idx: Any) -> "ModelBatch":
+        """Windows ``idx`` (positions in this batch), in that order (errors and exact
+        models renumbered with them)."""
+        idx = np.asarray(idx, dtype=np.intp)
+        where = {int(i): r for r, i in enumerate(idx.tolist())}
+        covariances = None if self._covariances is None else (lambda r, f=self._covariances: f(int(idx[r])))
+        return ModelBatch(self.orders, self.input_names, self.thetas[idx], self.noise_variances[idx],
+                          np.asarray(self.n_samples)[idx], covariances,
+                          None if self.window_mse is None else np.asarray(self.window_mse)[idx],
+                          {where[i]: e for i, e in self.errors.items() if i in where},
+                          {where[i]: m for i, m in self._exact.items() if i in where}, self.dropped[idx])
+
+    @classmethod
+    def from_models(cls, models: Sequence["ArxModel"]) -> "ModelBatch":
+        """Stack models of the same orders (e.g. a recursive tracker's per-window models)."""
+        first = models[0]
+        names = tuple(first.input_names)
+        dropped = np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool)
+        return cls(first.orders, names, np.stack([m.theta for m in models]),
+                   np.array([m.noise_variance for m in models], float),
+                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)),
+                   dropped=dropped.reshape(len(models), len(names)))

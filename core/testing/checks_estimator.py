@@ -7,6 +7,7 @@ import numpy as np
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
 from loopwatch.stages import ModelTracker, batched_method, clone
+from loopwatch.types import ModelBatch
 
 from loopwatch.testing import support as cs
 
@@ -150,8 +151,10 @@ def check_tracker_update_many_equals_update_on_every_window(stage, calibration_b
     sig = np.column_stack([span.y, span.x])
     for offsets in (None, np.stack([sig[e - n: e].mean(axis=0) for e in ends])):
         stack = many(span, n, HOP, n, offsets)
+        assert isinstance(stack, ModelBatch), (
+            f"update_many gave a {type(stack).__name__}, expected a loopwatch.types.ModelBatch")
         assert len(stack) == len(ends), f"update_many gave {len(stack)} models for {len(ends)} windows"
-        errors = getattr(stack, "errors", {})
+        errors = stack.errors
         for i, e in enumerate(ends):
             w = span.slice(e - n, e)
             if offsets is not None:
@@ -169,3 +172,5 @@ def check_tracker_update_many_equals_update_on_every_window(stage, calibration_b
                 f"window {i}: theta differs by {np.max(np.abs(got.theta - want.theta)):.3g}")
             assert abs(got.noise_variance - want.noise_variance) <= 1e-7 * want.noise_variance, f"window {i}"
             assert tuple(got.dropped_inputs) == tuple(want.dropped_inputs), f"window {i}"
+            mask = [name in want.dropped_inputs for name in stack.input_names]
+            assert list(stack.dropped[i]) == mask, f"window {i}: dropped {list(stack.dropped[i])}, update {mask}"

@@ -13,7 +13,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import LoopwatchError
-from loopwatch.types import SignalBlock
+from loopwatch.types import SignalBlock, WindowBatch
 
 INPUT_NAMES = ("N2", "PS3", "DMD")
 CONTEXT_NAMES = ("ALT", "T_AMB")
@@ -251,27 +251,18 @@ def assert_fit_contract(stage: Any, fit: Callable[[], Any]) -> Any:
 # ------------------------------------------------------------------ batched twins
 
 
-class SpanWindows(Sequence):
-    """Windows of one span as the monitor's batched path hands them to ``compute_many``:
-    window p is ``span`` samples [starts[p], starts[p] + n), minus ``offsets[p]`` (y, then
-    the inputs; its ``level``) in mode "centred", or as they are in mode "sample".
-    Attributes ``span``, ``starts``, ``mode``, ``offsets`` (loopwatch.plugins.indicators.batched)."""
+class SpanWindows(WindowBatch):
+    """Windows of one span as the monitor's batched path hands them to ``compute_many``
+    (a ``loopwatch.types.WindowBatch``): window p is ``span`` samples [starts[p],
+    starts[p] + n), minus its own mean (``offsets[p]``: y, then the inputs; its
+    ``level``) when ``centred``, as they are otherwise."""
 
     def __init__(self, span: SignalBlock, starts: Sequence[int], n: int, centred: bool):
-        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), int(n)
-        self.mode = "centred" if centred else "sample"
+        starts = np.asarray(starts, dtype=np.intp)
         sig = np.column_stack([span.y, span.x])
-        self.offsets = np.stack([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):  # type: ignore[override]
-        s = int(self.starts[p])
-        w = self.span.slice(s, s + self._n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
+        offsets = np.array([sig[s: s + n].mean(axis=0) for s in starts]).reshape(len(starts), sig.shape[1]) \
+            if centred else None
+        super().__init__(span, starts, n, "centred" if centred else "sample", offsets)
 
 
 def assert_rows_close(batched: np.ndarray, rows: np.ndarray, what: str, rtol: float = 1e-9) -> None:

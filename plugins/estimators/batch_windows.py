@@ -10,7 +10,6 @@ window the bound does not clear is refitted by the tracker's exact ``update``
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,7 +18,7 @@ import scipy.ndimage
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
 from loopwatch.plugins.estimators.window_fit import CONSTANT_RTOL, is_constant_range, regressor_spans
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock
 from loopwatch.window_sums import chunk_grid, chunk_window_sums, sliding_block_sums
 
 if TYPE_CHECKING:
@@ -29,64 +28,9 @@ __all__ = ["ModelStack", "sliding_block_sums", "windows_least_squares"]
 
 
 
-class ModelStack(Sequence):
-    """Local models of consecutive windows, stacked: ``thetas`` (W, d), ``noise_variances`` (W,).
-
-    A read-only sequence of ArxModel (built lazily by ``stack[i]``), so any consumer of
-    a list of models accepts it; batched indicators read the arrays directly.
-    ``window_mse`` (W,) is each model's one-step prediction MSE on its own window's rows
-    (for least squares: the residual MSE, what ``model.mse(window)`` recomputes), or None.
-    ``errors`` maps a window index to the EstimationError of a window with no model
-    (its entry in ``thetas`` is NaN); ``indices`` are the windows that have a model.
-    ``dropped`` (W, k) bool: input j was left out of window i's fit (the model's
-    ``dropped_inputs``; its b_j entries in ``thetas`` are 0).
-    """
-
-    def __init__(self, orders: ArxOrders, input_names: tuple[str, ...], thetas: np.ndarray,
-                 noise_variances: np.ndarray, n_samples: np.ndarray, covariances: Any = None,
-                 window_mse: np.ndarray | None = None, errors: dict[int, EstimationError] | None = None,
-                 exact: dict[int, ArxModel] | None = None, dropped: np.ndarray | None = None):
-        self.orders = orders
-        self.input_names = tuple(input_names)
-        self.thetas = thetas
-        self.noise_variances = noise_variances
-        self.n_samples = n_samples
-        self._covariances = covariances  # callable i -> (d, d), or None
-        self.window_mse = window_mse
-        self.errors = errors if errors is not None else {}
-        self._exact = exact if exact is not None else {}
-        self.dropped = dropped if dropped is not None else np.zeros((thetas.shape[0], orders.k), dtype=bool)
-
-    def __len__(self) -> int:
-        return self.thetas.shape[0]
-
-    def __getitem__(self, i):  # type: ignore[override]
-        if isinstance(i, slice):
-            return [self[j] for j in range(*i.indices(len(self)))]
-        if i < 0:
-            i += len(self)
-        if i in self.errors:
-            raise self.errors[i]
-        if i in self._exact:
-            return self._exact[i]
-        cov = None if self._covariances is None else self._covariances(i)
-        return ArxModel(self.orders, self.thetas[i], float(self.noise_variances[i]), self.input_names,
-                        n_samples=int(self.n_samples[i]), covariance=cov)
-
-    @property
-    def indices(self) -> np.ndarray:
-        return np.array([i for i in range(len(self)) if i not in self.errors], dtype=np.intp)
-
-    @classmethod
-    def from_models(cls, models: Sequence[ArxModel]) -> "ModelStack":
-        """Stack models of the same orders (e.g. a recursive tracker's per-window models)."""
-        first = models[0]
-        names = tuple(first.input_names)
-        dropped = np.array([[name in m.dropped_inputs for name in names] for m in models], dtype=bool)
-        return cls(first.orders, names, np.stack([m.theta for m in models]),
-                   np.array([m.noise_variance for m in models], float),
-                   np.array([m.n_samples for m in models]), exact=dict(enumerate(models)),
-                   dropped=dropped.reshape(len(models), len(names)))
+#: The core's batch of local models (``loopwatch.types.ModelBatch``), under the name this
+#: module has always exported (pickles and imports name it).
+ModelStack = ModelBatch
 
 
 def _row_sums(rows: np.ndarray) -> np.ndarray:

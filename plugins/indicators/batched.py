@@ -1,10 +1,10 @@
 """What the vectorised indicators share: the monitor's batched windows and signal labels.
 
 The monitor hands ``compute_many`` a sequence of windows that, on its fast path, are
-slices of one normalised span (``loopwatch.monitor._Windows``: attributes ``span``,
-``starts``, ``mode`` "sample" or "centred", and in mode "centred" the per-window
-``offsets`` each window's ``level`` holds). ``batched_span`` reads those attributes
-once, or says the windows must be taken one by one; ``window_tiles`` stacks the windows
+slices of one normalised span: a ``loopwatch.types.WindowBatch`` (``span``, ``starts``,
+``n``, ``mode`` "sample" or "centred", and in mode "centred" the per-window ``offsets``
+each window's ``level`` holds). ``batched_span`` gives it, or says the windows must be
+taken one by one (any other sequence); ``window_tiles`` stacks the windows
 of a span, a tile at a time, as (tile, signals, n) arrays of exactly the samples each
 per-window block holds, so a reduction written once for a (W, m, n) stack gives every
 window bitwise the same value in ``compute`` and in ``compute_many``.
@@ -13,7 +13,6 @@ window bitwise the same value in ``compute`` and in ``compute_many``.
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ import numpy as np
 from loopwatch.errors import DataError, ParamError
 from loopwatch.indicator_support import calibration_input_columns, input_columns
 from loopwatch.stages import StageBase
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
 
 __all__ = ["BatchedSpan", "SelectedSignalsIndicator", "batched_span", "model_input_names", "select_signals", "selected_signals_many",
            "window_tiles"]
@@ -29,35 +28,20 @@ __all__ = ["BatchedSpan", "SelectedSignalsIndicator", "batched_span", "model_inp
 TILE = 64  # windows per stacked (tile, signals, n) array: a few MB at most
 
 
-@dataclass(frozen=True)
-class BatchedSpan:
-    """The monitor's batched windows: window p is ``span`` samples
-    [starts[p], starts[p] + n), minus ``offsets[p]`` (span column order: y, then
-    span.x's inputs) in mode "centred"."""
-
-    span: SignalBlock
-    starts: np.ndarray
-    mode: str
-    offsets: np.ndarray | None
-    n: int
+#: The monitor's batched windows (the name this module exported before the type moved
+#: to the core): ``span``, ``starts``, ``n``, ``mode``, ``offsets``.
+BatchedSpan = WindowBatch
 
 
-def batched_span(windows: Sequence[SignalBlock]) -> BatchedSpan | None:
-    """The span behind ``windows``, or None when they must be computed one by one (not
-    the monitor's batched windows, or a mode whose per-window values are not a slice)."""
-    span = getattr(windows, "span", None)
-    starts = getattr(windows, "starts", None)
-    mode = getattr(windows, "mode", None)
-    offsets = getattr(windows, "offsets", None)
-    if span is None or starts is None or mode not in ("sample", "centred") or (mode == "centred" and offsets is None):
-        return None
-    return BatchedSpan(span, np.asarray(starts, dtype=np.intp), mode,
-                       np.asarray(offsets, float) if mode == "centred" else None, len(windows[0]))
+def batched_span(windows: Sequence[SignalBlock]) -> WindowBatch | None:
+    """The span behind ``windows`` (the windows themselves, a ``loopwatch.types.WindowBatch``),
+    or None when they must be computed one by one (any other sequence of windows)."""
+    return windows if isinstance(windows, WindowBatch) else None
 
 
 def model_input_names(models: Sequence[Any]) -> tuple[str, ...]:
-    """The input names of a batch of local models (a model stack names them once)."""
-    return tuple(getattr(models, "input_names", None) or models[0].input_names)
+    """The input names of a batch of local models (a ``ModelBatch`` names them once)."""
+    return models.input_names if isinstance(models, ModelBatch) else tuple(models[0].input_names)
 
 
 def window_tiles(signal: np.ndarray, starts: np.ndarray, n: int, tile: int = TILE

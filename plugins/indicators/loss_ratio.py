@@ -16,7 +16,7 @@ from loopwatch.errors import EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.indicator_support import VALUE_CAP, finite, fitted_input_names, input_columns  # noqa: F401 (VALUE_CAP re-exported)
 from loopwatch.stages import StageBase
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock
 
 def _window_signals(model: ArxModel, window: SignalBlock, fitted: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
     """(y, x) of the window with x's columns in ``model``'s input order."""
@@ -118,12 +118,13 @@ class LossRatio(StageBase):
     def compute_many(self, models, reference: ArxModel, windows) -> np.ndarray:
         """(W, 1): ``compute`` of many windows (optional batched method the monitor uses).
 
-        With ``mse="local"``, ``mode="prediction"`` and models that carry their own
-        window's prediction MSE (``window_mse``, the batch estimator's residual MSE on
-        exactly the window's rows), e0 is read from it instead of recomputing the
-        residuals (same value within 1e-10 relative); otherwise window by window.
+        With ``mse="local"``, ``mode="prediction"`` and a ``loopwatch.types.ModelBatch``
+        that carries each window's prediction MSE (``window_mse``, the batch estimator's
+        residual MSE on exactly the window's rows), e0 is read from it instead of
+        recomputing the residuals (same value within 1e-10 relative); otherwise window
+        by window.
         """
-        wmse = getattr(models, "window_mse", None)
+        wmse = models.window_mse if isinstance(models, ModelBatch) else None
         if len(models) and self.mse == "local" and self.mode == "prediction" and wmse is not None:
             wmse = np.asarray(wmse, float)
             if wmse.shape == (len(models),) and np.all(np.isfinite(wmse)):

@@ -34,7 +34,7 @@ from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.indicator_support import calibration_input_columns, dropped_mask, finite, input_columns
 from loopwatch.stages import StageBase
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock
 
 __all__ = ["input_spectra", "lag_products", "SpectralEnergy", "EnergyVariation"]
 
@@ -316,13 +316,14 @@ class SpectralEnergy(StageBase):
         names = self.input_names_
         if n_win == 0:
             return np.zeros((0, len(names)))
-        orders = getattr(models, "orders", None) or models[0].orders
-        thetas = getattr(models, "thetas", None)
-        if thetas is None:
+        if isinstance(models, ModelBatch):  # one orders, the parameters stacked (W, d)
+            orders, thetas, model_names = models.orders, models.thetas, models.input_names
+        else:
+            orders = models[0].orders
             if any(m.orders != orders for m in models):
                 return np.vstack([self.compute(models[i], reference, windows[i]) for i in range(n_win)])
             thetas = np.stack([np.asarray(m.theta, float) for m in models])
-        model_names = getattr(models, "input_names", None) or models[0].input_names
+            model_names = models[0].input_names
         input_columns(names, windows[0].input_names, "window")
         rows = input_columns(names, model_names, "model")
         rows0 = input_columns(names, reference.input_names, "reference model")

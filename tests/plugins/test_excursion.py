@@ -20,6 +20,7 @@ from loopwatch.errors import DataError, ParamError
 from loopwatch.plugins.indicators.excursion import DomainExcursion, pooled_variogram, window_variance_curve
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
+from loopwatch.testing.support import SpanWindows  # the monitor's batched windows (a loopwatch.types.WindowBatch)
 
 NAMES = ("N2", "u")
 REFERENCE = ArxModel.from_polynomials([0.6], [[0.3], [0.5, 0.2]], NAMES, noise_variance=0.04)
@@ -185,28 +186,6 @@ def test_the_registry_builds_it_from_a_config_table():
 
 
 # ----------------------------------------------------------------------------- batched twin
-
-
-class SpanWindows(Sequence):
-    """Windows of one normalised span, as the monitor hands them to ``compute_many``:
-    ``span``, ``starts``, ``mode`` and, when "centred", per-window ``offsets`` (y, x)
-    subtracted sample by sample from the span's slice."""
-
-    def __init__(self, span: SignalBlock, starts: np.ndarray, n: int, centred: bool):
-        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), n
-        self.mode = "centred" if centred else "sample"
-        sig = signals_of(span)
-        self.offsets = np.array([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):
-        s = int(self.starts[p])
-        w = self.span.slice(s, s + self._n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:])
-        return w
 
 
 @pytest.mark.parametrize("centred", [False, True])

@@ -21,6 +21,7 @@ from loopwatch.errors import DataError, ParamError
 from loopwatch.plugins.indicators.level import OperatingLevel, chunk_means, ridge_regression
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
+from loopwatch.testing.support import SpanWindows  # the monitor's batched windows (a loopwatch.types.WindowBatch)
 
 import fault_windows as fw
 
@@ -150,28 +151,6 @@ def test_the_registry_builds_it_from_a_config_table():
 
 
 # ----------------------------------------------------------------------------- batched twin
-
-
-class SpanWindows(Sequence):
-    """Windows of one span as the monitor hands them to ``compute_many``: ``span``,
-    ``starts``, ``mode`` and, when "centred", per-window ``offsets`` subtracted sample by
-    sample and set as the window's ``level``."""
-
-    def __init__(self, span: SignalBlock, starts: np.ndarray, n: int, centred: bool):
-        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), n
-        self.mode = "centred" if centred else "sample"
-        sig = np.column_stack([span.y, span.x])
-        self.offsets = np.array([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):
-        s = int(self.starts[p])
-        w = self.span.slice(s, s + self._n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
 
 
 @pytest.mark.parametrize("centred", [False, True])

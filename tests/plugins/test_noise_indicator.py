@@ -20,6 +20,7 @@ from loopwatch.plugins.indicators.excursion import pooled_variogram
 from loopwatch.plugins.indicators.noise import DifferenceNoise, pooled_lag1_variogram
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
+from loopwatch.testing.support import SpanWindows  # the monitor's batched windows (a loopwatch.types.WindowBatch)
 
 import fault_windows as fw
 
@@ -114,27 +115,6 @@ def test_names_and_bad_signals():
 def test_the_registry_builds_it_from_a_config_table():
     stage = get_registry(autoload=False).create("indicator", {"use": "difference-noise", "signals": ["u"]}, "x")
     assert isinstance(stage, DifferenceNoise) and tuple(stage.signals) == ("u",)
-
-
-class SpanWindows(Sequence):
-    """Windows of one span as the monitor hands them to ``compute_many`` (see
-    test_level_indicator.SpanWindows)."""
-
-    def __init__(self, span: SignalBlock, starts: np.ndarray, n: int, centred: bool):
-        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), n
-        self.mode = "centred" if centred else "sample"
-        sig = signals_of(span)
-        self.offsets = np.array([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):
-        s = int(self.starts[p])
-        w = self.span.slice(s, s + self._n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
 
 
 @pytest.mark.parametrize("centred", [False, True])

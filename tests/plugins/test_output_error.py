@@ -21,7 +21,7 @@ from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.plugins.indicators.loss_ratio import LossRatio
 from loopwatch.plugins.indicators.output_error import OutputError, simulation_residuals
 from loopwatch.testing import support as cs
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock
 
 NAMES = ("u", "v")
 # A stable second-order reference (poles 0.8 +- 0.3i, |p| = 0.854), two inputs, delay 1 on u.
@@ -276,13 +276,13 @@ def test_benchmark_compute_many_against_loss_ratio(capsys):
             best = min(best, time.perf_counter() - t0)
         return len(windows) / best
 
-    class Stack(list):  # the batch estimator's models carry each window's one-step MSE
-        input_names = ref.input_names
-        window_mse = np.full(len(windows), 1.0)
+    # the batch estimator's models (a loopwatch.types.ModelBatch) carry each window's one-step MSE
+    stack = ModelBatch.from_models(models)
+    stack.window_mse = np.full(len(windows), 1.0)
 
     oe_many = rate(lambda: oe.compute_many(models, ref, windows))
     lr_many = rate(lambda: lr.compute_many(models, ref, windows))
-    lr_read = rate(lambda: lr.compute_many(Stack(models), ref, windows))
+    lr_read = rate(lambda: lr.compute_many(stack, ref, windows))
     oe_one = rate(lambda: [oe.compute(ref, ref, windows[p]) for p in range(len(windows))], reps=1)
     with capsys.disabled():
         print(f"\n{len(windows)} windows of {n}: output-error compute_many {oe_many:,.0f}/s, "

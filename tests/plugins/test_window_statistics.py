@@ -26,6 +26,7 @@ from loopwatch.plugins.indicators.window_stats import WindowStatistics
 from loopwatch.plugins.normalisers.context import Standardise
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
+from loopwatch.testing.support import SpanWindows  # the monitor's batched windows (a loopwatch.types.WindowBatch)
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "simulator"))
 from simulator_cases import ONSET, VSV_B  # noqa: E402
@@ -178,28 +179,6 @@ def test_the_registry_builds_it_from_a_config_table_and_round_trips():
 
 
 # ----------------------------------------------------------------------------- batched twin
-
-
-class SpanWindows(Sequence):
-    """Windows of one normalised span as the monitor's ``_Windows`` hands them to
-    ``compute_many``: ``span``, ``starts``, ``mode`` and, when "centred", per-window
-    ``offsets`` (y, x) subtracted sample by sample and kept as the window's ``level``."""
-
-    def __init__(self, span: SignalBlock, starts: np.ndarray, n: int, centred: bool):
-        self.span, self.starts, self._n = span, np.asarray(starts, dtype=np.intp), n
-        self.mode = "centred" if centred else "sample"
-        sig = np.column_stack([span.y, span.x])
-        self.offsets = np.array([sig[s: s + n].mean(axis=0) for s in self.starts]) if centred else None
-
-    def __len__(self) -> int:
-        return len(self.starts)
-
-    def __getitem__(self, p):
-        s = int(self.starts[p])
-        w = self.span.slice(s, s + self._n)
-        if self.offsets is not None:
-            w = w.replace(y=w.y - self.offsets[p, 0], x=w.x - self.offsets[p, 1:], level=self.offsets[p])
-        return w
 
 
 @pytest.mark.parametrize("centred", [False, True])

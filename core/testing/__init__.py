@@ -22,7 +22,8 @@ the same checks, one pytest test per (stage, check), through ``run_check``.
 
 What is checked: the protocol and its signatures (batched twins included), keyword
 parameters with defaults, ``__init__`` storing them unchanged, ``get_params`` / ``clone``
-/ registry round trips, the docstring; ``fit`` returning self and learning only
+(deep: no mutable parameter shared) / registry round trips, the docstring, no batched
+twin whose declared inlined helpers (``loopwatch.stages.inlines``) the class overrides; ``fit`` returning self and learning only
 storable ``*_`` attributes; the shape of outputs, bitwise determinism (also of a fitted
 clone); refusal of bad input (no data, NaN, a missing input, too few samples) with a
 loopwatch error naming it; and every usable batched twin (``classify_many``,

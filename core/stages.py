@@ -538,25 +538,26 @@ def inlines(*helpers: str) -> Callable[[_F], _F]:
     return mark
 
 
-def _definition(cls: type, name: str) -> Any:
-    """The object ``cls``'s MRO binds to ``name`` (the function, not a bound method), or None."""
-    owner = defining_class(cls, name)
-    return None if owner is None else vars(owner)[name]
+def _function(cls: type, name: str) -> Any:
+    """The function ``cls`` binds to ``name`` (a classmethod's function, not a new bound
+    method), or None: what two classes are compared by."""
+    value = getattr(cls, name, None)
+    return getattr(value, "__func__", value)
 
 
 def inlined_helpers(cls: type, batched: str) -> tuple[str, ...]:
     """The helpers ``cls``'s twin ``batched`` declares it inlines (``inlines``)."""
-    fn = _definition(cls, batched)
-    return tuple(getattr(getattr(fn, "__func__", fn), INLINES_ATTRIBUTE, ()))
+    return getattr(_function(cls, batched), INLINES_ATTRIBUTE, ())
 
 
 def overridden_helpers(cls: type, batched: str) -> tuple[str, ...]:
     """The inlined helpers of the twin ``batched`` that ``cls`` binds to another function
     than the class the twin was written for (the class whose body defines it)."""
-    owner = defining_class(cls, batched)
-    if owner is None:
+    helpers = inlined_helpers(cls, batched)
+    if not helpers:
         return ()
-    return tuple(name for name in inlined_helpers(cls, batched) if _definition(cls, name) is not _definition(owner, name))
+    owner = defining_class(cls, batched)
+    return tuple(name for name in helpers if _function(cls, name) is not _function(owner, name))
 
 
 def batched_twin_of(cls: type, per_item: str, batched: str) -> bool:

@@ -329,13 +329,18 @@ def roc_overlay_plot(jobs: Sequence[Mapping[str, Any]], matrix: Mapping[str, Any
         ax.set_ylim(0, 1.01)
         ax.set_xticks([0, 0.5, 1])  # few ticks: drawing them is most of a figure's time
         ax.set_yticks([0, 0.5, 1])
-        ax.set_title(plain_text(fault), fontsize=8)
-        ax.set_xlabel("false positive rate", fontsize=7)
-        ax.set_ylabel("true positive rate", fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.grid(alpha=0.3)
+        _panel(ax, fault, "false positive rate", "true positive rate")
     _legend(fig, matrix["columns"])
     return _png(fig)
+
+
+def _panel(ax: Any, title: str, xlabel: str, ylabel: str) -> None:
+    """One overview panel's title, axis labels, tick size and grid."""
+    ax.set_title(plain_text(title), fontsize=8)
+    ax.set_xlabel(xlabel, fontsize=7)
+    ax.set_ylabel(ylabel, fontsize=7)
+    ax.tick_params(labelsize=6)
+    ax.grid(alpha=0.3)
 
 
 def delay_overlay_plot(frame: Any, matrix: Mapping[str, Any]) -> bytes | None:
@@ -370,10 +375,6 @@ def delay_overlay_plot(frame: Any, matrix: Mapping[str, Any]) -> bytes | None:
         else:
             ax.xaxis.set_major_locator(MaxNLocator(5))
         ax.yaxis.set_major_locator(MaxNLocator(4))
-        ax.set_title(plain_text(fault), fontsize=8)
-        ax.set_xlabel("severity", fontsize=7)
-        ax.set_ylabel("delay after onset (s)", fontsize=7)
-        ax.tick_params(labelsize=6)
-        ax.grid(alpha=0.3)
+        _panel(ax, fault, "severity", "delay after onset (s)")
     _legend(fig, matrix["columns"])
     return _png(fig)

@@ -32,8 +32,9 @@ import numpy as np
 
 from loopwatch.config import SignalsConfig
 from loopwatch.errors import DataError
-from loopwatch.recording_files import (check_file, check_row_fields, csv_frames, excerpt, file_kind,
-                                       parquet_columns, parquet_frames, read_header, refuse_nul_bytes)
+from loopwatch.recording_files import (MISSING_CELLS, NotPlain, check_file, check_row_fields, csv_float_table,
+                                       csv_frames, excerpt, file_kind, parquet_columns, parquet_frames, read_header,
+                                       refuse_nul_bytes)
 from loopwatch.types import Gap, SignalBlock
 
 
@@ -141,6 +142,12 @@ def _read_frame(path: Path, signals: SignalsConfig) -> Any:
     header = read_header(path, sep)
     _refuse_duplicated_columns(path, header)
     refuse_missing_columns(str(path), header, signals)
+    try:  # the typed reader: float columns, the text reader's values (recording_files)
+        import pandas as pd
+
+        return pd.DataFrame(csv_float_table(path, sep, header, used), columns=used)
+    except NotPlain:
+        pass
     check_row_fields(path, sep, header)
     # Read as text so that a bad cell can be reported with its row, not coerced; only the
     # used columns (check_row_fields has already refused a row with extra fields, which
@@ -216,7 +223,7 @@ def _read_mat(path: Path, signals: SignalsConfig) -> Any:
     return pd.DataFrame(vectors) if vectors else pd.DataFrame({k: [] for k in variables})
 
 
-_MISSING = {"", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None"}
+_MISSING = set(MISSING_CELLS)
 
 
 def _column_to_float(frame: Any, column: str, label: str, first_row: int | None = None) -> np.ndarray:

@@ -19,6 +19,19 @@ CSV (pandas' C parser, every column as text, the header as written):
 * a quoted field may hold the separator or a line break; one left open at the end of
   the file is a DataError naming the row.
 
+The typed reader (issue 29, item 2): a plain CSV (a header without quotes, no blank
+line before it) is first read by pyarrow's CSV reader, multithreaded, only the used
+columns, each parsed straight to float64 (``csv_float_batches``, ``csv_float_table``).
+It stands in for the text reader only where it gives the same values and the same
+verdict: the cells pyarrow converts are converted to the same doubles (both parsers
+round correctly; a missing cell is one of ``MISSING_CELLS`` as written), and anything
+else raises ``NotPlain`` and the caller reads the file (or the rest of a streamed file)
+with the text reader above, whose errors are the messages users see: a cell pyarrow
+refuses (text, a padded or spaced missing marker, a short or long row, a quote left
+open), a NaN not written as a missing cell (``nAn``: the text reader refuses it), a
+negative zero (the text reader gives ``-0`` as +0.0 in a chunk of integers, -0.0
+otherwise). ``FAST_CSV = False`` turns it off (the benchmark's baseline).
+
 Parquet (pyarrow, the pandas metadata ignored but for the index): a column stored as the
 pandas index (``df.set_index("time").to_parquet(...)``) is a column of that name; a
 named ``RangeIndex`` (kept as metadata only) too; an unnamed index is not a column.
@@ -49,6 +62,14 @@ MAX_HEADER_BYTES = 1 << 20
 #: Cells parsed per chunk at most: the rows of a chunk are fewer for a wide file, so the
 #: parser's memory is bounded by the cells, not the rows (8,192 rows of 16 columns).
 CHUNK_CELLS = 8_192 * 16
+
+#: Read a plain CSV with the typed reader first (module docstring); False: the text reader only.
+FAST_CSV = True
+#: Bytes of CSV text per block of the typed reader: its threads parse blocks in parallel;
+#: 4 MiB of text is ~45,000 rows of 10 columns, ~3.5 MB of float64 per block.
+CSV_BLOCK_BYTES = 4 << 20
+#: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
+MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
 
 _QUOTE_OR_END = re.compile(rb'["\r\n]')
 _EXPECTED = re.compile(r"Expected (\d+) fields in line (\d+), saw (\d+)")
@@ -217,6 +238,91 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
         # Anything but a long row (a quote left open, a damaged .gz) is the reader's to word.
         if long_rows:
             raise _long_row_error(path, sep, len(header), line=long_rows[0]) from None
+
+
+class NotPlain(Exception):
+    """The typed CSV reader cannot vouch for giving the text reader's values and verdict
+    here (module docstring): the caller reads with the text reader instead."""
+
+
+def _plain_header(path: Path) -> bool:
+    """A header the typed reader skips as the text reader reads it: the first line,
+    without quotes (a quoted name may hold a line break), no blank line before it."""
+    with csv_read_errors(path), _open_bytes(path) as fh:
+        head = fh.read(MAX_HEADER_BYTES + 1)
+    end = _header_end(head)
+    return bool(head) and head[:1] not in (b"\r", b"\n") and end is not None and b'"' not in head[:end]
+
+
+def _plain_floats(values: Any) -> np.ndarray:
+    """A float64 column of the typed reader as a numpy array (a null, a missing cell: NaN);
+    NotPlain for a NaN or a negative zero written otherwise (module docstring)."""
+    # A null is NaN (the bits of np.nan); without nulls a read-only view of Arrow's buffer,
+    # copied (the text reader's arrays are writable, and a slice must not pin a block).
+    out = values.to_numpy(zero_copy_only=False)
+    if not out.flags.writeable:
+        out = out.copy()
+    if int(np.count_nonzero(np.isnan(out))) != values.null_count:
+        raise NotPlain
+    zero = out == 0
+    if zero.any() and np.signbit(out[zero]).any():
+        raise NotPlain
+    return out
+
+
+def _typed_options(sep: str, header: Sequence[str], columns: Sequence[str], threads: bool) -> tuple[Any, ...]:
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not FAST_CSV:
+        raise NotPlain
+    names = [f"f{i}" for i in range(len(header))]  # the header is refused before if names repeat
+    index = {c: i for i, c in enumerate(header)}
+    picked = {c: names[index[c]] for c in dict.fromkeys(columns)}
+    return (pacsv.ReadOptions(use_threads=threads, block_size=CSV_BLOCK_BYTES, column_names=names, skip_rows=1),
+            pacsv.ParseOptions(delimiter=sep, newlines_in_values=True),
+            pacsv.ConvertOptions(include_columns=list(picked.values()),
+                                 column_types={n: pa.float64() for n in picked.values()},
+                                 null_values=list(MISSING_CELLS), strings_can_be_null=False,
+                                 quoted_strings_can_be_null=True),
+            picked)
+
+
+def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+    """The CSV's ``columns`` as float64 arrays, one dict per block of the typed reader
+    (``CSV_BLOCK_BYTES`` of text: the block count follows the file, not the rows); the
+    values the text reader + ``_column_to_float`` give. NotPlain (module docstring) for
+    anything else, possibly after some blocks: the caller goes on with the text reader."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not _plain_header(path):
+        raise NotPlain
+    read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
+    try:
+        reader = pacsv.open_csv(pa.input_stream(str(path), compression="detect"), read_options=read,
+                                parse_options=parse, convert_options=convert)
+        for batch in reader:
+            yield {c: _plain_floats(batch.column(n)) for c, n in picked.items()}
+    except (pa.ArrowException, OSError, ValueError, EOFError):
+        raise NotPlain from None
+
+
+def csv_float_table(path: Path, sep: str, header: Sequence[str], columns: Sequence[str]) -> dict[str, np.ndarray]:
+    """The whole CSV's ``columns`` as float64 arrays (``csv_float_batches``, read at once:
+    pyarrow's threads parse the blocks in parallel); NotPlain as there."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not _plain_header(path):
+        raise NotPlain
+    read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
+    try:
+        table = pacsv.read_csv(pa.input_stream(str(path), compression="detect"), read_options=read,
+                               parse_options=parse, convert_options=convert)
+    except (pa.ArrowException, OSError, ValueError, EOFError):
+        raise NotPlain from None
+    return {c: _plain_floats(table.column(n)) for c, n in picked.items()}
 
 
 def csv_frames(path: Path, sep: str, header: Sequence[str], rows: int | None,

@@ -47,8 +47,9 @@ import numpy as np
 from loopwatch.errors import DataError
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
-from loopwatch.recording_files import (check_file, check_row_fields, chunk_rows, csv_frames, file_kind,
-                                       parquet_columns, parquet_frames, read_header, refuse_nul_bytes)
+from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
+                                       csv_frames, file_kind, parquet_columns, parquet_frames, read_header,
+                                       refuse_nul_bytes)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
@@ -133,18 +134,48 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     columns = _header(path, kind, sep)
     _refuse_duplicated_columns(path, columns)
     refuse_missing_columns(label, columns, signals)
-    if kind == "csv":  # a row longer than the header, before any is read (recording_files)
-        check_row_fields(path, sep, columns)
     column = signals.time or signals.columns()[0]
+    timed = signals.time is not None
+    if kind != "csv":
+        rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
+    else:
+        try:  # the typed reader; its verdict stands only for a plain file (recording_files)
+            rows, dt = _scan_time(label, column, signals, _typed_time(path, sep, columns, column, timed))
+        except (NotPlain, DataError):
+            # The text reader's verdict, in its order: a row longer than the header first.
+            check_row_fields(path, sep, columns)
+            rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
+    return RecordingScan(rec_name, label, path, kind, sep, rows, dt)
+
+
+def _text_time(path: Path, kind: str, sep: str, column: str, label: str, timed: bool
+               ) -> Iterator[tuple[int, np.ndarray | None]]:
+    """(rows, time as floats or None if untimed) per chunk of the text reader."""
+    rows = 0
+    for frame in _column_frames(path, kind, sep, [column]):
+        yield len(frame), (_column_to_float(frame, column, label, first_row=rows) if timed and len(frame) else None)
+        rows += len(frame)
+
+
+def _typed_time(path: Path, sep: str, header: list[str], column: str, timed: bool
+                ) -> Iterator[tuple[int, np.ndarray | None]]:
+    """(rows, time as floats or None if untimed) per block of the typed reader (NotPlain:
+    see it; untimed, the first signal is read, and a NotPlain is the text reader's to word)."""
+    for arrays in csv_float_batches(path, sep, header, [column]):
+        yield len(arrays[column]), arrays[column] if timed else None
+
+
+def _scan_time(label: str, column: str, signals: Any, chunks: Iterator[tuple[int, np.ndarray | None]]
+               ) -> tuple[int, float]:
+    """Rows and median period of the time chunks (``scan_recording``'s checks)."""
     rows = 0
     previous: float | None = None
     steps = np.empty(0)
     counts = np.empty(0, dtype=np.int64)
     waiting: list[tuple[np.ndarray, np.ndarray]] = []  # distinct steps of recent chunks, not merged yet
     held = 0
-    for frame in _column_frames(path, kind, sep, [column]):
-        if signals.time is not None and len(frame):
-            time = _column_to_float(frame, column, label, first_row=rows)
+    for n, time in chunks:
+        if time is not None and n:
             nonfinite = ~np.isfinite(time)
             if nonfinite.any():
                 row = rows + int(np.flatnonzero(nonfinite)[0])
@@ -165,7 +196,7 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
                     steps, counts = _merge_counts(steps, counts, waiting)
                     waiting, held = [], 0
             previous = float(time[-1])
-        rows += len(frame)
+        rows += n
     if rows == 0:
         raise DataError(f"{label}: no data rows")
     steps, counts = _merge_counts(steps, counts, waiting)
@@ -175,7 +206,31 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
         dt = _median_of_counts(steps, counts)
     else:
         dt = 1.0 / signals.sample_rate if signals.sample_rate else 1.0
-    return RecordingScan(rec_name, label, path, kind, sep, rows, dt)
+    return rows, dt
+
+
+def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str, np.ndarray]]:
+    """The used columns as floats, chunk by chunk: a CSV by the typed reader
+    (``csv_float_batches``) and, from where it cannot vouch for the text reader's values
+    or verdict (``NotPlain``), by the text reader, from the start of its chunk holding
+    the first row not yet given (a bad cell's message counts the bad cells of its chunk,
+    as it always has); a Parquet file by the text reader's Parquet path."""
+    done = 0
+    if scan.kind == "csv":
+        try:
+            for arrays in csv_float_batches(scan.path, scan.sep, read_header(scan.path, scan.sep), columns):
+                yield arrays
+                done += len(arrays[columns[0]])
+            return
+        except NotPlain:
+            pass
+    row = 0
+    for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
+        n = len(frame)
+        if row + n > done:  # rows before `done` were given by the typed reader, the same values
+            arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
+            yield {c: a[max(0, done - row):] for c, a in arrays.items()}
+        row += n
 
 
 def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES) -> Iterator[tuple[int, Recording]]:
@@ -197,13 +252,11 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
         return recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
                                      previous_time=previous)
 
-    row = 0
-    for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
-        arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
-        row += len(frame)
+    for arrays in _float_chunks(scan, columns):
+        n = len(arrays[columns[0]])
         at = 0
-        while at < len(frame):
-            take = min(samples - held, len(frame) - at)
+        while at < n:
+            take = min(samples - held, n - at)
             pending.append({c: a[at:at + take] for c, a in arrays.items()})
             held += take
             at += take

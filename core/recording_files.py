@@ -63,13 +63,17 @@ MAX_HEADER_BYTES = 1 << 20
 #: parser's memory is bounded by the cells, not the rows (8,192 rows of 16 columns).
 CHUNK_CELLS = 8_192 * 16
 
-#: Read a plain CSV with the typed reader first (module docstring); False: the text reader only.
+#: Read a plain CSV (and a Parquet file of numeric columns) with the typed readers first
+#: (module docstring); False: the text reader (and ``parquet_frames``) only.
 FAST_CSV = True
 #: Bytes of CSV text per block of the typed reader: its threads parse blocks in parallel;
 #: 4 MiB of text is ~45,000 rows of 10 columns, ~3.5 MB of float64 per block.
 CSV_BLOCK_BYTES = 4 << 20
 #: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
 MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
+
+#: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.
+PARQUET_BATCH_ROWS = 65_536
 
 _QUOTE_OR_END = re.compile(rb'["\r\n]')
 _EXPECTED = re.compile(r"Expected (\d+) fields in line (\d+), saw (\d+)")
@@ -462,6 +466,54 @@ def parquet_frames(path: Path, columns: Sequence[str], rows: int | None) -> Iter
         raise
     except Exception as exc:
         raise _parquet_error(path, exc) from None
+
+
+def _plain_parquet_type(kind: Any) -> bool:
+    """A stored type whose values the typed read converts as pandas does: floats wider
+    than half precision, integers (their nulls checked per batch)."""
+    import pyarrow as pa
+
+    return pa.types.is_float32(kind) or pa.types.is_float64(kind) or pa.types.is_integer(kind)
+
+
+def parquet_float_batches(path: Path, columns: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+    """A Parquet file's ``columns`` as float64 arrays, ``PARQUET_BATCH_ROWS`` rows at a time
+    (row groups decoded a batch at a time, one thread, no pandas frame): the values
+    ``parquet_frames`` + ``_column_to_float`` give. NotPlain for a column of another type
+    (text, booleans: the text path words them), an integer column with nulls, a read
+    error (possibly after some batches: the caller goes on with ``parquet_frames``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not FAST_CSV:
+        raise NotPlain
+    names, ranges = parquet_columns(path)
+    used = list(dict.fromkeys(columns))
+    stored = [c for c in used if c not in ranges]
+    try:
+        schema = pq.read_schema(path)
+        if not stored or not all(_plain_parquet_type(schema.field(c).type) for c in stored):
+            raise NotPlain
+        parquet = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+        first = 0
+        for batch in parquet.iter_batches(batch_size=PARQUET_BATCH_ROWS, columns=stored, use_threads=False):
+            out = {}
+            for c in used:
+                if c in ranges:
+                    start, step = ranges[c]
+                    out[c] = (start + step * np.arange(first, first + batch.num_rows, dtype=np.int64)).astype(float)
+                    continue
+                values = batch.column(c)
+                if values.null_count and not pa.types.is_floating(values.type):
+                    raise NotPlain
+                array = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64)
+                out[c] = array if array.flags.writeable else array.copy()
+            first += batch.num_rows
+            yield out
+    except NotPlain:
+        raise
+    except Exception:  # pyarrow raises many types for damaged files: parquet_frames words them
+        raise NotPlain from None
 
 
 def read_parquet_frame(path: Path) -> Any:

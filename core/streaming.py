@@ -48,8 +48,8 @@ from loopwatch.errors import DataError
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
 from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
-                                       csv_frames, file_kind, parquet_columns, parquet_frames, read_header,
-                                       refuse_nul_bytes)
+                                       csv_frames, file_kind, parquet_columns, parquet_float_batches,
+                                       parquet_frames, read_header, refuse_nul_bytes)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
@@ -136,15 +136,12 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     refuse_missing_columns(label, columns, signals)
     column = signals.time or signals.columns()[0]
     timed = signals.time is not None
-    if kind != "csv":
-        rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
-    else:
-        try:  # the typed reader; its verdict stands only for a plain file (recording_files)
-            rows, dt = _scan_time(label, column, signals, _typed_time(path, sep, columns, column, timed))
-        except (NotPlain, DataError):
-            # The text reader's verdict, in its order: a row longer than the header first.
+    try:  # the typed reader; its verdict stands only for a plain file (recording_files)
+        rows, dt = _scan_time(label, column, signals, _typed_time(path, kind, sep, columns, column, timed))
+    except (NotPlain, DataError):
+        if kind == "csv":  # the text reader's verdict, in its order: a row longer than the header first
             check_row_fields(path, sep, columns)
-            rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
+        rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
     return RecordingScan(rec_name, label, path, kind, sep, rows, dt)
 
 
@@ -157,12 +154,20 @@ def _text_time(path: Path, kind: str, sep: str, column: str, label: str, timed: 
         rows += len(frame)
 
 
-def _typed_time(path: Path, sep: str, header: list[str], column: str, timed: bool
+def _typed_time(path: Path, kind: str, sep: str, header: list[str], column: str, timed: bool
                 ) -> Iterator[tuple[int, np.ndarray | None]]:
     """(rows, time as floats or None if untimed) per block of the typed reader (NotPlain:
     see it; untimed, the first signal is read, and a NotPlain is the text reader's to word)."""
-    for arrays in csv_float_batches(path, sep, header, [column]):
+    for arrays in _typed_chunks(path, kind, sep, header, [column]):
         yield len(arrays[column]), arrays[column] if timed else None
+
+
+def _typed_chunks(path: Path, kind: str, sep: str, header: list[str], columns: Sequence[str]
+                  ) -> Iterator[dict[str, np.ndarray]]:
+    """The typed reader of the file's kind (``csv_float_batches``, ``parquet_float_batches``)."""
+    if kind == "csv":
+        return csv_float_batches(path, sep, header, columns)
+    return parquet_float_batches(path, columns)
 
 
 def _scan_time(label: str, column: str, signals: Any, chunks: Iterator[tuple[int, np.ndarray | None]]
@@ -216,14 +221,14 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     the first row not yet given (a bad cell's message counts the bad cells of its chunk,
     as it always has); a Parquet file by the text reader's Parquet path."""
     done = 0
-    if scan.kind == "csv":
-        try:
-            for arrays in csv_float_batches(scan.path, scan.sep, read_header(scan.path, scan.sep), columns):
-                yield arrays
-                done += len(arrays[columns[0]])
-            return
-        except NotPlain:
-            pass
+    try:
+        header = read_header(scan.path, scan.sep) if scan.kind == "csv" else []
+        for arrays in _typed_chunks(scan.path, scan.kind, scan.sep, header, columns):
+            yield arrays
+            done += len(arrays[columns[0]])
+        return
+    except NotPlain:
+        pass
     row = 0
     for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
         n = len(frame)

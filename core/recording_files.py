@@ -66,9 +66,13 @@ CHUNK_CELLS = 8_192 * 16
 #: Read a plain CSV (and a Parquet file of numeric columns) with the typed readers first
 #: (module docstring); False: the text reader (and ``parquet_frames``) only.
 FAST_CSV = True
-#: Bytes of CSV text per block of the typed reader: its threads parse blocks in parallel;
-#: 4 MiB of text is ~45,000 rows of 10 columns, ~3.5 MB of float64 per block.
-CSV_BLOCK_BYTES = 4 << 20
+#: Bytes of CSV text per block of the typed reader (its threads parse blocks in parallel):
+#: 512 KiB is ~5,700 rows of the demo's 9 columns. Measured on 2 M rows (reading alone):
+#: the same CPU from 256 KiB to 16 MiB, the peak RSS 309 MB at 256-512 KiB, 340 MB at
+#: 1 MiB, 458 MB at 4 MiB, 560 MB at 16 MiB (pyarrow's pool keeps what the blocks took).
+CSV_BLOCK_BYTES = 1 << 19
+#: The streamed typed read parses on pyarrow's thread pool (False: in the calling thread).
+CSV_THREADS = True
 #: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
 MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
 
@@ -302,7 +306,7 @@ def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequ
 
     if not _plain_header(path):
         raise NotPlain
-    read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
+    read, parse, convert, picked = _typed_options(sep, header, columns, threads=CSV_THREADS)
     try:
         reader = pacsv.open_csv(pa.input_stream(str(path), compression="detect"), read_options=read,
                                 parse_options=parse, convert_options=convert)

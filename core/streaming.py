@@ -6,14 +6,19 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
 
 1. ``scan_recording``, a first cheap streaming pass over the header and the time column
    only (``loopwatch.recording_files``, the reader of ``load_recording``: a header of at
-   most ``MAX_COLUMNS`` columns, no row longer than the header, ``check_row_fields``):
+   most ``MAX_COLUMNS`` columns, no row longer than the header; the typed reader finds a
+   long row itself, and any error it meets reruns the pass with the text reader and
+   ``check_row_fields``, so that the verdicts come in the text reader's order):
    row count, duplicated / missing columns, finite and strictly increasing time,
    and the median sampling period, exact (the median of the distinct steps weighted by
    their counts: the same number as ``np.median`` of every step). Every time-axis error
    is thus reported before any record is written.
-2. ``iter_slices``: the used columns, read in chunks of ``READ_ROWS`` rows (pandas
-   ``read_csv(chunksize=...)`` as text, then the same cell conversion as
-   ``load_recording``; pyarrow's ``ParquetFile.iter_batches``), assembled into
+2. ``iter_slices``: the used columns as floats, by the typed readers (pyarrow's CSV
+   reader, blocks of ``CSV_BLOCK_BYTES``; Parquet batches of ``PARQUET_BATCH_ROWS``)
+   and, from where they cannot vouch for the text reader's values or verdict
+   (``recording_files.NotPlain``), in chunks of ``READ_ROWS`` rows by the text reader
+   (pandas ``read_csv(chunksize=...)`` as text, then the same cell conversion as
+   ``load_recording``; ``ParquetFile.iter_batches`` to pandas), assembled into
    ``Recording`` slices of ``SLICE_SAMPLES`` samples checked by
    ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
    found when its chunk is read; the error names the file, column and row.

@@ -208,8 +208,16 @@ def bench_dask(quick: bool) -> dict:
             "ratio": ratio, "target": 0.65, "met": ratio <= 0.65}
 
 
+def bench_cli_speed(quick: bool) -> dict:
+    """`loopwatch monitor` end to end on a 2 M-row CSV, typed vs text readers (bench_cli_speed.py)."""
+    import bench_cli_speed
+
+    return bench_cli_speed.run(200_000 if quick else 2_000_000, read_only=False)
+
+
 BENCHES = {"batch_estimation": bench_batch_estimation, "kalman": bench_kalman, "monitor": bench_monitor,
-           "calibration": bench_calibration, "memory": bench_memory, "dask": bench_dask}
+           "calibration": bench_calibration, "memory": bench_memory, "dask": bench_dask,
+           "cli_speed": bench_cli_speed}
 
 
 def main(argv=None) -> int:

@@ -234,7 +234,7 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
 
     try:
         reader = pacsv.open_csv(
-            pa.input_stream(str(path), compression="detect"),
+            _arrow_stream(path),  # by the name as _open_bytes: "detect" missed FLIGHT.CSV.GZ
             read_options=pacsv.ReadOptions(use_threads=False, block_size=1 << 20, column_names=names),
             parse_options=pacsv.ParseOptions(delimiter=sep, newlines_in_values=True, invalid_row_handler=bad_row),
             # bytes: no UTF-8 check, which is the reader's (pandas) to make and to word
@@ -260,6 +260,13 @@ def _plain_header(path: Path) -> bool:
         head = fh.read(MAX_HEADER_BYTES + 1)
     end = _header_end(head)
     return bool(head) and head[:1] not in (b"\r", b"\n") and end is not None and b'"' not in head[:end]
+
+
+def _arrow_stream(path: Path) -> Any:
+    """The file's bytes for pyarrow, decompressed as ``_open_bytes`` decides (by the name)."""
+    import pyarrow as pa
+
+    return pa.input_stream(str(path), compression="gzip" if path.name.lower().endswith(".gz") else None)
 
 
 def _plain_floats(values: Any) -> np.ndarray:
@@ -308,7 +315,7 @@ def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequ
         raise NotPlain
     read, parse, convert, picked = _typed_options(sep, header, columns, threads=CSV_THREADS)
     try:
-        reader = pacsv.open_csv(pa.input_stream(str(path), compression="detect"), read_options=read,
+        reader = pacsv.open_csv(_arrow_stream(path), read_options=read,
                                 parse_options=parse, convert_options=convert)
         for batch in reader:
             yield {c: _plain_floats(batch.column(n)) for c, n in picked.items()}
@@ -326,7 +333,7 @@ def csv_float_table(path: Path, sep: str, header: Sequence[str], columns: Sequen
         raise NotPlain
     read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
     try:
-        table = pacsv.read_csv(pa.input_stream(str(path), compression="detect"), read_options=read,
+        table = pacsv.read_csv(_arrow_stream(path), read_options=read,
                                parse_options=parse, convert_options=convert)
     except (pa.ArrowException, OSError, ValueError, EOFError):
         raise NotPlain from None

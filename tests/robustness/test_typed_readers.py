@@ -181,7 +181,8 @@ def test_a_hostile_csv_gets_the_text_readers_values_or_message(demo, monkeypatch
 
 
 @pytest.mark.parametrize("streamed", [False, True])
-@pytest.mark.parametrize("variant", ["quoted header", "blank line before the header", "bom", "gzip", "tsv",
+@pytest.mark.parametrize("variant", ["quoted header", "blank line before the header", "bom", "gzip",
+                                     "gzip, upper-case name", "tsv",
                                      "header only", "unused columns before"])
 def test_a_csv_variant_gets_the_text_readers_values_or_message(demo, monkeypatch, small_blocks, tmp_path, variant,
                                                                streamed):
@@ -195,6 +196,8 @@ def test_a_csv_variant_gets_the_text_readers_values_or_message(demo, monkeypatch
         header = "\ufeff" + HEADER
     elif variant == "gzip":
         name, opener = "flight.csv.gz", gzip.open
+    elif variant == "gzip, upper-case name":
+        name, opener = "FLIGHT.CSV.GZ", gzip.open
     elif variant == "tsv":
         name, header, lines = "flight.tsv", HEADER.replace(",", "\t"), [line.replace(",", "\t") for line in lines]
     elif variant == "header only":

@@ -258,3 +258,19 @@ def test_monitor_records_of_the_demo_flights_are_the_same_bytes_through_either_r
             assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), *files]) == 0
         got.append((out.read_bytes(), out.with_name(f"{out.stem}.coverage.parquet").read_bytes()))
     assert got[1] == got[0]
+
+
+@pytest.mark.parametrize("streamed", [False, True])
+@pytest.mark.parametrize("fast", [False, True])
+def test_a_long_row_in_an_upper_case_gz_is_refused(demo, monkeypatch, tmp_path, fast, streamed):
+    """pyarrow's compression "detect" did not see FLIGHT.CSV.GZ as gzip: the field-count
+    check read the compressed bytes and found nothing."""
+    lines = _flight_lines(demo, 300)
+    lines[200] += ",7"
+    path = tmp_path / "FLIGHT.CSV.GZ"
+    with gzip.open(path, "wt", encoding="utf-8") as fh:
+        fh.write("\n".join([HEADER, *lines]) + "\n")
+    monkeypatch.setattr(recording_files, "FAST_CSV", fast)
+    got = _outcome(path, demo.config.signals, streamed)
+    assert got == f"DataError: {path}: row 201: 10 fields, the header has 9 (a stray separator, or one at the end " \
+                  "of the row?); the columns after it cannot be placed"

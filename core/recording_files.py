@@ -19,6 +19,19 @@ CSV (pandas' C parser, every column as text, the header as written):
 * a quoted field may hold the separator or a line break; one left open at the end of
   the file is a DataError naming the row.
 
+The typed reader (issue 29, item 2): a plain CSV (a header without quotes, no blank
+line before it) is first read by pyarrow's CSV reader, multithreaded, only the used
+columns, each parsed straight to float64 (``csv_float_batches``, ``csv_float_table``).
+It stands in for the text reader only where it gives the same values and the same
+verdict: the cells pyarrow converts are converted to the same doubles (both parsers
+round correctly; a missing cell is one of ``MISSING_CELLS`` as written), and anything
+else raises ``NotPlain`` and the caller reads the file (or the rest of a streamed file)
+with the text reader above, whose errors are the messages users see: a cell pyarrow
+refuses (text, a padded or spaced missing marker, a short or long row, a quote left
+open), a NaN not written as a missing cell (``nAn``: the text reader refuses it), a
+negative zero (the text reader gives ``-0`` as +0.0 in a chunk of integers, -0.0
+otherwise). ``FAST_CSV = False`` turns it off (the benchmark's baseline).
+
 Parquet (pyarrow, the pandas metadata ignored but for the index): a column stored as the
 pandas index (``df.set_index("time").to_parquet(...)``) is a column of that name; a
 named ``RangeIndex`` (kept as metadata only) too; an unnamed index is not a column.
@@ -49,6 +62,22 @@ MAX_HEADER_BYTES = 1 << 20
 #: Cells parsed per chunk at most: the rows of a chunk are fewer for a wide file, so the
 #: parser's memory is bounded by the cells, not the rows (8,192 rows of 16 columns).
 CHUNK_CELLS = 8_192 * 16
+
+#: Read a plain CSV (and a Parquet file of numeric columns) with the typed readers first
+#: (module docstring); False: the text reader (and ``parquet_frames``) only.
+FAST_CSV = True
+#: Bytes of CSV text per block of the typed reader (its threads parse blocks in parallel):
+#: 512 KiB is ~5,700 rows of the demo's 9 columns. Measured on 2 M rows (reading alone):
+#: the same CPU from 256 KiB to 16 MiB, the peak RSS 309 MB at 256-512 KiB, 340 MB at
+#: 1 MiB, 458 MB at 4 MiB, 560 MB at 16 MiB (pyarrow's pool keeps what the blocks took).
+CSV_BLOCK_BYTES = 1 << 19
+#: The streamed typed read parses on pyarrow's thread pool (False: in the calling thread).
+CSV_THREADS = True
+#: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
+MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
+
+#: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.
+PARQUET_BATCH_ROWS = 65_536
 
 _QUOTE_OR_END = re.compile(rb'["\r\n]')
 _EXPECTED = re.compile(r"Expected (\d+) fields in line (\d+), saw (\d+)")
@@ -205,7 +234,7 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
 
     try:
         reader = pacsv.open_csv(
-            pa.input_stream(str(path), compression="detect"),
+            _arrow_stream(path),  # by the name as _open_bytes: "detect" missed FLIGHT.CSV.GZ
             read_options=pacsv.ReadOptions(use_threads=False, block_size=1 << 20, column_names=names),
             parse_options=pacsv.ParseOptions(delimiter=sep, newlines_in_values=True, invalid_row_handler=bad_row),
             # bytes: no UTF-8 check, which is the reader's (pandas) to make and to word
@@ -217,6 +246,98 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
         # Anything but a long row (a quote left open, a damaged .gz) is the reader's to word.
         if long_rows:
             raise _long_row_error(path, sep, len(header), line=long_rows[0]) from None
+
+
+class NotPlain(Exception):
+    """The typed CSV reader cannot vouch for giving the text reader's values and verdict
+    here (module docstring): the caller reads with the text reader instead."""
+
+
+def _plain_header(path: Path) -> bool:
+    """A header the typed reader skips as the text reader reads it: the first line,
+    without quotes (a quoted name may hold a line break), no blank line before it."""
+    with csv_read_errors(path), _open_bytes(path) as fh:
+        head = fh.read(MAX_HEADER_BYTES + 1)
+    end = _header_end(head)
+    return bool(head) and head[:1] not in (b"\r", b"\n") and end is not None and b'"' not in head[:end]
+
+
+def _arrow_stream(path: Path) -> Any:
+    """The file's bytes for pyarrow, decompressed as ``_open_bytes`` decides (by the name)."""
+    import pyarrow as pa
+
+    return pa.input_stream(str(path), compression="gzip" if path.name.lower().endswith(".gz") else None)
+
+
+def _plain_floats(values: Any) -> np.ndarray:
+    """A float64 column of the typed reader as a numpy array (a null, a missing cell: NaN);
+    NotPlain for a NaN or a negative zero written otherwise (module docstring)."""
+    # A null is NaN (the bits of np.nan); without nulls a read-only view of Arrow's buffer,
+    # copied (the text reader's arrays are writable, and a slice must not pin a block).
+    out = values.to_numpy(zero_copy_only=False)
+    if not out.flags.writeable:
+        out = out.copy()
+    if int(np.count_nonzero(np.isnan(out))) != values.null_count:
+        raise NotPlain
+    zero = out == 0
+    if zero.any() and np.signbit(out[zero]).any():
+        raise NotPlain
+    return out
+
+
+def _typed_options(sep: str, header: Sequence[str], columns: Sequence[str], threads: bool) -> tuple[Any, ...]:
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not FAST_CSV:
+        raise NotPlain
+    names = [f"f{i}" for i in range(len(header))]  # the header is refused before if names repeat
+    index = {c: i for i, c in enumerate(header)}
+    picked = {c: names[index[c]] for c in dict.fromkeys(columns)}
+    return (pacsv.ReadOptions(use_threads=threads, block_size=CSV_BLOCK_BYTES, column_names=names, skip_rows=1),
+            pacsv.ParseOptions(delimiter=sep, newlines_in_values=True),
+            pacsv.ConvertOptions(include_columns=list(picked.values()),
+                                 column_types={n: pa.float64() for n in picked.values()},
+                                 null_values=list(MISSING_CELLS), strings_can_be_null=False,
+                                 quoted_strings_can_be_null=True),
+            picked)
+
+
+def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+    """The CSV's ``columns`` as float64 arrays, one dict per block of the typed reader
+    (``CSV_BLOCK_BYTES`` of text: the block count follows the file, not the rows); the
+    values the text reader + ``_column_to_float`` give. NotPlain (module docstring) for
+    anything else, possibly after some blocks: the caller goes on with the text reader."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not _plain_header(path):
+        raise NotPlain
+    read, parse, convert, picked = _typed_options(sep, header, columns, threads=CSV_THREADS)
+    try:
+        reader = pacsv.open_csv(_arrow_stream(path), read_options=read,
+                                parse_options=parse, convert_options=convert)
+        for batch in reader:
+            yield {c: _plain_floats(batch.column(n)) for c, n in picked.items()}
+    except (pa.ArrowException, OSError, ValueError, EOFError):
+        raise NotPlain from None
+
+
+def csv_float_table(path: Path, sep: str, header: Sequence[str], columns: Sequence[str]) -> dict[str, np.ndarray]:
+    """The whole CSV's ``columns`` as float64 arrays (``csv_float_batches``, read at once:
+    pyarrow's threads parse the blocks in parallel); NotPlain as there."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    if not _plain_header(path):
+        raise NotPlain
+    read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
+    try:
+        table = pacsv.read_csv(_arrow_stream(path), read_options=read,
+                               parse_options=parse, convert_options=convert)
+    except (pa.ArrowException, OSError, ValueError, EOFError):
+        raise NotPlain from None
+    return {c: _plain_floats(table.column(n)) for c, n in picked.items()}
 
 
 def csv_frames(path: Path, sep: str, header: Sequence[str], rows: int | None,
@@ -356,6 +477,54 @@ def parquet_frames(path: Path, columns: Sequence[str], rows: int | None) -> Iter
         raise
     except Exception as exc:
         raise _parquet_error(path, exc) from None
+
+
+def _plain_parquet_type(kind: Any) -> bool:
+    """A stored type whose values the typed read converts as pandas does: floats wider
+    than half precision, integers (their nulls checked per batch)."""
+    import pyarrow as pa
+
+    return pa.types.is_float32(kind) or pa.types.is_float64(kind) or pa.types.is_integer(kind)
+
+
+def parquet_float_batches(path: Path, columns: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
+    """A Parquet file's ``columns`` as float64 arrays, ``PARQUET_BATCH_ROWS`` rows at a time
+    (row groups decoded a batch at a time, one thread, no pandas frame): the values
+    ``parquet_frames`` + ``_column_to_float`` give. NotPlain for a column of another type
+    (text, booleans: the text path words them), an integer column with nulls, a read
+    error (possibly after some batches: the caller goes on with ``parquet_frames``)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if not FAST_CSV:
+        raise NotPlain
+    names, ranges = parquet_columns(path)
+    used = list(dict.fromkeys(columns))
+    stored = [c for c in used if c not in ranges]
+    try:
+        schema = pq.read_schema(path)
+        if not stored or not all(_plain_parquet_type(schema.field(c).type) for c in stored):
+            raise NotPlain
+        parquet = pq.ParquetFile(path, buffer_size=1 << 20, pre_buffer=False)
+        first = 0
+        for batch in parquet.iter_batches(batch_size=PARQUET_BATCH_ROWS, columns=stored, use_threads=False):
+            out = {}
+            for c in used:
+                if c in ranges:
+                    start, step = ranges[c]
+                    out[c] = (start + step * np.arange(first, first + batch.num_rows, dtype=np.int64)).astype(float)
+                    continue
+                values = batch.column(c)
+                if values.null_count and not pa.types.is_floating(values.type):
+                    raise NotPlain
+                array = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64)
+                out[c] = array if array.flags.writeable else array.copy()
+            first += batch.num_rows
+            yield out
+    except NotPlain:
+        raise
+    except Exception:  # pyarrow raises many types for damaged files: parquet_frames words them
+        raise NotPlain from None
 
 
 def read_parquet_frame(path: Path) -> Any:

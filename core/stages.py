@@ -379,7 +379,7 @@ class TransitionTest(Protocol):
     given and returns (results, keep): one dict per ramp (t_start, t_end, from, to, z,
     alarm, skip_reason and the test's own figures) and the first sample a later call on
     the same stream still needs; the results must not depend on how a stream is cut
-    into calls. ``min_history(dt)``: samples a call must keep before a ramp's start.
+    into calls.
     """
 
     stage_kind: ClassVar[str]

@@ -95,6 +95,7 @@ NUMERIC_OPTIONS: dict[str, tuple[str, type, float | None, float | None, bool]] =
     "seeds": ("--seeds", int, 1, 10_000, False),
     "jobs": ("--jobs", int, 1, 1024, False),
     "calibration_flights": ("--calibration-flights", int, 0, None, False),
+    "first_flights": ("--first-flights", int, 1, None, False),
     "learning_seeds": ("--learning-seeds", int, 1, 50, False),  # evaluation_jobs.MAX_LEARNING_SEEDS
     "learning_severities": ("--learning-severities", float, 0, None, True),  # each value (nargs +)
     "cycle_start": ("--cycle-start", int, 0, 2**62, False),

@@ -106,7 +106,7 @@ def test_the_html_display_is_one_well_formed_fragment_with_the_calibrations_numb
         assert row[column["dof"]] == str(rc.scorer.dof_)
         assert row[column["alarm rule"]] == "quality-weighted (method hotelling, alpha 2.8e-05)"
         assert row[column["windows learnt on"]].startswith(f"{len(rc.calibration_z2)} (effectively ")
-        assert row[column["score windows from"]] == "ground-test windows"
+        assert row[column["score windows from"]] == "cross-fitted ground-test windows"  # paper.toml's law
     # one validity-domain row per regime and exogenous signal, its interval the domain's own
     assert len(domains) - 1 == sum(len(rc.context_domain.signals) for rc in cal.regimes.values())
     cruise = {r[1]: r for r in domains[1:] if r[0] == "cruise"}
@@ -133,9 +133,9 @@ def test_the_display_says_which_score_laws_the_healthy_flights_learnt_and_why_th
     rows = _regime_rows(page)
     assert rows["cruise"]["score windows from"] == ("healthy flights' windows, with the ground windows: "
                                                    "1200 flight windows, no drift (p = 0.41)")
-    assert rows["climb"]["score windows from"] == ("ground-test windows; kept, not learnt on the healthy flights: "
+    assert rows["climb"]["score windows from"] == ("cross-fitted ground-test windows; kept, not learnt on the healthy flights: "
                                                   "12 flight windows, fewer than the 40 needed")
-    assert rows["descent"]["score windows from"] == "ground-test windows"
+    assert rows["descent"]["score windows from"] == "cross-fitted ground-test windows"
     text = " ".join(ParsedPage(page).text)
     assert "regime cruise: score law learnt again on 1200 healthy-flight window(s)" in text
     assert "regime climb: score law kept from the ground test: 12 flight windows" in text

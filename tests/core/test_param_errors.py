@@ -104,7 +104,10 @@ def test_lw_evaluate_resolves_bundled_names_as_pipeline_from_toml_does(monkeypat
     monkeypatch.setattr(evaluation, "evaluate", lambda configs, scenarios, *a, **k: seen.update(
         configs=configs, scenarios=scenarios))
     lw.evaluate("paper", ["demo", SCENARIOS / "fleet.toml"], 1, tmp_path / "e", signatures="none")
-    assert [Path(p).resolve() for p in seen["configs"]] == [(CONFIGS / "paper.toml").resolve()]
-    assert [Path(p).resolve() for p in seen["scenarios"]] == [(SCENARIOS / "demo.toml").resolve(),
-                                                              (SCENARIOS / "fleet.toml").resolve()]
+    # a bundled name is the installed package's copy (site-packages in CI, the repo when
+    # editable): the same file by name and content as the repo's
+    (config,), (demo, fleet) = seen["configs"], seen["scenarios"]
+    assert Path(config).name == "paper.toml" and Path(config).read_bytes() == (CONFIGS / "paper.toml").read_bytes()
+    assert Path(demo).name == "demo.toml" and Path(demo).read_bytes() == (SCENARIOS / "demo.toml").read_bytes()
+    assert Path(fleet).resolve() == (SCENARIOS / "fleet.toml").resolve()  # a path is taken as given
     assert lw.Pipeline.from_toml("paper").config.source == str(seen["configs"][0])

@@ -52,6 +52,8 @@ def _argv(demo, tmp_path, command):
         "reproduce": ["reproduce", "figure7", "--out", str(tmp_path / "fig")],
         "demo": ["demo", "--out", str(tmp_path / "demo")],
         "fleet": ["fleet", str(tmp_path / "flights"), "--calibration", cal, "--out", str(tmp_path / "fleet")],
+        "calibrate": ["calibrate", "--config", str(demo.config_path), "--out", str(tmp_path / "cals"),
+                      "--per-engine", str(tmp_path / "flights"), flight],
     }[command]
 
 
@@ -66,6 +68,7 @@ BAD = [
     ("evaluate", "--learning-seeds", "0"), ("evaluate", "--learning-severities", "0"),
     ("evaluate", "--learning-severities", "nan"), ("reproduce", "--seed", "-1"),
     ("demo", "--seed", "-1"), ("fleet", "--retries", "-1"), ("fleet", "--baseline", "1"),
+    ("calibrate", "--first-flights", "0"),
 ]
 
 

@@ -19,11 +19,13 @@ def test_every_fault_signal_has_an_expected_isolation():
 
 
 def test_loopwatch_evaluation_still_exports_the_simulator_metadata():
+    # The core no longer imports the simulator plugin (specs/layout.md, layers): it
+    # collects what the registered simulators declare, the same mappings by value.
     from loopwatch.evaluation import FAULT_SIGNALS, ISOLATION_EXPECTED
 
-    assert FAULT_SIGNALS is metadata.FAULT_SIGNALS
-    assert ISOLATION_EXPECTED is metadata.ISOLATION_EXPECTED
-    assert evaluation.ISOLATION_EXPECTED is metadata.ISOLATION_EXPECTED
+    assert FAULT_SIGNALS == metadata.FAULT_SIGNALS
+    assert ISOLATION_EXPECTED == metadata.ISOLATION_EXPECTED
+    assert evaluation.ISOLATION_EXPECTED == metadata.ISOLATION_EXPECTED
 
 
 def test_isolation_expected_reads_the_simulator_metadata():

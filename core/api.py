@@ -545,7 +545,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
              calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 2,
-             learning_severities: Sequence[float] = (1.0,)) -> Any:
+             learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
     (``.metrics`` the metrics frame). One path is accepted where a list is; a bare name
@@ -553,7 +553,9 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     ``target_far_per_h`` None is the CLI's default; ``isolator``: what ``signatures="auto"``
     learns (a name or a table; None: gaussian-discriminant), on ``learning_seeds`` other
     engines (seeds + 1000, + 2000, ...), each at every one of ``learning_severities``
-    (multiples of the scenario's fault severities; 1 = as written)."""
+    (multiples of the scenario's fault severities; 1 = as written); ``cache``: the folder
+    of the learning engines' cache (None: a folder inside ``out``; False: none; the
+    results are the same either way: specs/evaluation.md, "The learning engines' cache")."""
     from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
@@ -587,11 +589,13 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
         raise ConfigError(f"learning_severities: got {_describe(learning_severities)}; expected a list of "
                           "positive numbers")
     check_learning_severities(learning_severities, "learning_severities")
+    if cache is not False:
+        _check_path(cache, "cache", none_ok=True)
     return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
                signatures=signatures, calibration_flights=calibration_flights, isolator=isolator,
-               learning_seeds=learning_seeds, learning_severities=learning_severities)
+               learning_seeds=learning_seeds, learning_severities=learning_severities, cache=cache)
 
 
 def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: str | PathLike[str] | None = None,

@@ -275,7 +275,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         run_evaluation(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs, scheduler=args.scheduler,
                        signatures=args.signatures, calibration_flights=args.calibration_flights,
                        isolator=args.isolator, learning_seeds=args.learning_seeds,
-                       learning_severities=args.learning_severities, command_line=args.command_line)
+                       learning_severities=args.learning_severities, command_line=args.command_line,
+                       cache=None if args.cache is None else False if args.cache == "none" else args.cache)
     finally:
         if previous is not None:
             import signal
@@ -416,6 +417,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration-flights", type=int, default=0, metavar="N",
                    help="calibrate on the ground tests and each engine's first N healthy flights "
                         "(not scored); default 0: ground tests only")
+    s.add_argument("--cache", default=None, metavar="DIR|none",
+                   help="--signatures auto keeps each learning engine's alarm windows in DIR, keyed by the config, "
+                        "scenario, seed and code, and reuses them (default: DIR/learning-cache inside --out; none: "
+                        "no cache); the results are the same either way")
     s.set_defaults(func=cmd_evaluate)
 
     s = sub.add_parser("fleet", help="many engines and flights on the evaluate executors: records, history, report")
@@ -486,7 +491,7 @@ def check_option_effects(args: argparse.Namespace) -> None:
     command = getattr(args, "command", None)
     if command == "evaluate" and str(getattr(args, "signatures", "auto")) != "auto":
         for dest, option in (("isolator", "--isolator"), ("learning_seeds", "--learning-seeds"),
-                             ("learning_severities", "--learning-severities")):
+                             ("learning_severities", "--learning-severities"), ("cache", "--cache")):
             if getattr(args, dest, None) is not None:
                 raise UsageError(f"{option} has no effect with --signatures {args.signatures}: only --signatures "
                                  "auto learns signatures; drop one of the two")
@@ -562,6 +567,7 @@ OPTION_NAMES: dict[str, str] = {
     "isolator": "--isolator",
     "learning_seeds": "--learning-seeds",
     "learning_severities": "--learning-severities",
+    "cache": "--cache",
 }
 
 

@@ -29,6 +29,7 @@ notebook display of an ``EvaluationResult``.
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -219,7 +220,8 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
              command_line: str | None = None, signatures: str | Path | None = "auto",
              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
              learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-             learning_severities: Sequence[float] = (1.0,)) -> EvaluationResult:
+             learning_severities: Sequence[float] = (1.0,),
+             cache: str | Path | bool | None = None) -> EvaluationResult:
     """Run the grid on the executor the options name and write every output into ``out``.
 
     ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file;
@@ -228,13 +230,20 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     ``learning_severities`` (multiples of the scenario's fault severities).
     ``calibration_flights``: each engine's first N healthy flights join the ground tests
     in calibration and are not scored (``calibration_flights``).
+    ``cache``: the learning engines' cache folder of ``signatures="auto"``
+    (``loopwatch.learning_cache``; None: ``out``/learning-cache, so a rerun into the same
+    ``out`` reuses it; False: no cache); the results are the same with or without it.
     """
+    from dataclasses import replace
+
     from loopwatch.executors import JobFailure, make_executor
     from loopwatch.progress import Progress
 
     specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights, isolator,
                       learning_seeds, learning_severities)
     out = Path(out)
+    folder = learning_cache_folder(cache, out, specs[0].signatures if specs else "auto")
+    specs = [replace(s, learning_cache=folder) for s in specs]
     t0 = time.perf_counter()
     bar = Progress(len(specs), "evaluate", enabled=progress)
     results: dict[int, dict[str, Any]] = {}
@@ -259,6 +268,28 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
         outs.commit()
     peers = tuple(dict.fromkeys(s.config for s in specs if s.peer))
     return EvaluationResult(frame, ordered, files, name, elapsed, peers)
+
+
+def learning_cache_folder(cache: str | Path | bool | None, out: Path, signatures: str) -> str | None:
+    """The ``cache`` argument of ``evaluate`` as ``JobSpec.learning_cache``: an absolute
+    folder (None: ``out``/learning-cache), or None for False (no cache). Refused: a
+    ``cache`` given with ``signatures`` other than auto (it would have no effect), a
+    path that is an existing file."""
+    from loopwatch.errors import ParamError
+    from loopwatch.learning_cache import DEFAULT_FOLDER
+
+    if cache is not None and str(signatures) != "auto":
+        raise EvaluationError(Param("cache"), " has no effect with ", Param("signatures"), f" {signatures}: only ",
+                              Param("signatures"), " auto learns signatures (on cached learning engines); drop one "
+                              "of the two")
+    if cache is False:
+        return None
+    if cache is True or (cache is not None and not isinstance(cache, (str, os.PathLike))):
+        raise ParamError("cache", f"expected a folder, None (a folder inside out) or False (no cache), got {cache!r}")
+    folder = out / DEFAULT_FOLDER if cache is None else Path(cache)
+    if folder.exists() and not folder.is_dir():
+        raise ParamError("cache", "is a file, not a folder; give a folder to keep the learning engines in", folder)
+    return str(folder.resolve())
 
 
 #: The files of an evaluation folder besides its plots.
@@ -300,7 +331,7 @@ def run_evaluation(configs: Sequence[str | Path], scenarios: Sequence[str | Path
                    jobs: int | None = None, scheduler: str | None = None, signatures: str | Path | None = "auto",
                    calibration_flights: int = 0, isolator: str | Mapping[str, Any] | None = None,
                    learning_seeds: int | None = None, learning_severities: Sequence[float] | None = None,
-                   command_line: str | None = None) -> EvaluationResult:
+                   command_line: str | None = None, cache: str | Path | bool | None = None) -> EvaluationResult:
     """The ``loopwatch evaluate`` command: ``evaluate`` (None for an option not given: its
     default), then the lines naming the outputs. ``command_line``: the command as typed,
     echoed by the summary (every option given, none dropped)."""
@@ -310,7 +341,7 @@ def run_evaluation(configs: Sequence[str | Path], scenarios: Sequence[str | Path
                       isolator=isolator or DEFAULT_ISOLATOR,
                       learning_seeds=SIGNATURE_LEARNING_SEEDS if learning_seeds is None else learning_seeds,
                       learning_severities=tuple(learning_severities or (1.0,)),
-                      command_line=command_line)
+                      command_line=command_line, cache=cache)
     _print_result(result, out)
     return result
 

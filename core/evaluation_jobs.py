@@ -158,6 +158,9 @@ class JobSpec:
     # ``[evaluation] peer = true`` in the config: compared with, not a loopwatch config
     # ("Against the peers", specs/evaluation.md)
     peer: bool = False
+    # ``--signatures auto``: the learning engines' cache (``loopwatch.learning_cache``): a
+    # folder, "" (this process's memory only) or None (no cache)
+    learning_cache: str | None = ""
 
 
 def isolator_table(text: str) -> dict[str, Any]:
@@ -184,7 +187,8 @@ def learning_seeds(seed: int, n: int = SIGNATURE_LEARNING_SEEDS) -> list[int]:
 
 
 def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[int], registry: Any,
-                     calibration_flights_n: int = 0, severities: Sequence[float] = (1.0,)) -> Any:
+                     calibration_flights_n: int = 0, severities: Sequence[float] = (1.0,),
+                     config_path: str | Path | None = None, cache: str | Path | None = None) -> Any:
     """The labelled alarm windows an isolator learns from: the scenario simulated at each
     of ``seeds`` (another engine each), calibrated as a job calibrates (its ground tests
     and calibration flights, per engine), its faulty flights monitored, the alarm
@@ -200,32 +204,56 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     Each learning engine has its own calibration: monitoring one engine's flights with
     another's calibration reads the jacks' difference as a fault (measured on
     physical-faults: every learning flight alarmed before its onset, level[DMD] ~ 24).
+
+    ``config_path`` given: each engine's windows are looked up, and kept, in the learning
+    cache (``loopwatch.learning_cache``: in memory, and in the folder ``cache`` when given),
+    keyed by the config file's bytes, the scenario, the seed, the severity multiple, the
+    calibration flights and the code; the same windows, so the same result, either way.
     """
-    from loopwatch.isolation import AlarmWindows, alarm_windows
-    from loopwatch.monitor import Monitor
+    from loopwatch import learning_cache
+    from loopwatch.isolation import AlarmWindows
     from loopwatch.scenario import scale_severities
 
     parts = []
     variants = [(float(k), scenario if float(k) == 1.0 else scale_severities(scenario, float(k)))
                 for k in severities]
     for seed, (k, variant) in ((seed, v) for seed in seeds for v in variants):
-        recs = scenario_recordings(variant, int(seed), registry, config.signals)
-        ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
-        flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
-        extra, flights = calibration_flights(flights, calibration_flights_n)
-        faulty = [(r, t) for r, t in flights
-                  if str(t.get("fault", "none")) != "none" and t.get("onset_time") is not None]
-        if not ground or not faulty:
-            continue
-        cals = engine_calibrations(config, ground, extra, faulty, registry)
-        for rec, truth in faulty:
-            cal = cals.get(_engine(truth), next(iter(cals.values())))
-            # a flight at another severity is another flight of the group (its own first alarm)
-            name = rec.name if k == 1.0 else f"{rec.name}@x{k:g}"
-            records = Monitor(cal, recording=name).feed_recording(rec)
-            parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
-                                       group=str(seed)))
+        key = None if config_path is None else learning_cache.engine_key(config_path, scenario, int(seed), k,
+                                                                         calibration_flights_n)
+        cached = None if key is None else learning_cache.lookup(cache, key)
+        if cached is None:
+            cached = _engine_windows(config, variant, int(seed), k, registry, calibration_flights_n)
+            if key is not None:
+                learning_cache.store(cache, key, cached)
+        parts.extend(cached)
     return AlarmWindows.concatenate(parts)
+
+
+def _engine_windows(config: Any, variant: Mapping[str, Any], seed: int, k: float, registry: Any,
+                    calibration_flights_n: int) -> list[Any]:
+    """One learning engine's alarm windows, one ``AlarmWindows`` per faulty flight
+    (``learning_windows``): simulated, calibrated, monitored."""
+    from loopwatch.isolation import alarm_windows
+    from loopwatch.monitor import Monitor
+
+    parts: list[Any] = []
+    recs = scenario_recordings(variant, int(seed), registry, config.signals)
+    ground = [(r, t) for r, t in recs if t.get("kind") == "ground-test"]
+    flights = [(r, t) for r, t in recs if t.get("kind", "flight") == "flight"]
+    extra, flights = calibration_flights(flights, calibration_flights_n)
+    faulty = [(r, t) for r, t in flights
+              if str(t.get("fault", "none")) != "none" and t.get("onset_time") is not None]
+    if not ground or not faulty:
+        return parts
+    cals = engine_calibrations(config, ground, extra, faulty, registry)
+    for rec, truth in faulty:
+        cal = cals.get(_engine(truth), next(iter(cals.values())))
+        # a flight at another severity is another flight of the group (its own first alarm)
+        name = rec.name if k == 1.0 else f"{rec.name}@x{k:g}"
+        records = Monitor(cal, recording=name).feed_recording(rec)
+        parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
+                                   group=str(seed)))
+    return parts
 
 
 def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequence[str], calibration: Any,
@@ -264,8 +292,10 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
     try:
         if config is None:
             config = calibration.config
+        cached = spec.learning_cache is not None
         windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights,
-                                   spec.learning_severities)
+                                   spec.learning_severities, config_path=spec.config_path if cached else None,
+                                   cache=spec.learning_cache or None)
         if not windows.labels:
             raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
         iso = registry.create("isolator", isolator_table(spec.isolator), "isolator")

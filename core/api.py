@@ -589,8 +589,9 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
         raise ConfigError(f"learning_severities: got {_describe(learning_severities)}; expected a list of "
                           "positive numbers")
     check_learning_severities(learning_severities, "learning_severities")
-    if cache is not False:
-        _check_path(cache, "cache", none_ok=True)
+    if cache is not None and cache is not False and not isinstance(cache, (str, PathLike)):
+        raise ConfigError(f"cache: got {_describe(cache)}; expected a folder (str or pathlib.Path), None (a folder "
+                          "inside out) or False (no cache)")
     return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,

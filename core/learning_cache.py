@@ -42,8 +42,10 @@ import numpy as np
 FORMAT = 1
 #: The default cache folder, inside the evaluation's output folder (reruns reuse it).
 DEFAULT_FOLDER = "learning-cache"
-#: Entries kept in memory per process (learning engines' windows: small arrays).
-MEMORY_ENTRIES = 512
+#: Bytes of windows kept in memory per process, oldest entry dropped first (a
+#: physical-faults engine under paper.toml is ~1.2 MB; within one run the jobs' keys
+#: differ, so memory serves repeated runs in one process, the folder the rest).
+MEMORY_BYTES = 128 * 2**20
 
 _MEMORY: dict[str, list[Any]] = {}
 #: Counters since the process started (``stats``): memory / disk hits, misses, entries
@@ -156,10 +158,15 @@ def lookup(folder: str | Path | None, key: str) -> list[Any] | None:
     return None
 
 
+def _nbytes(parts: Sequence[Any]) -> int:
+    return sum(p.local.nbytes + (0 if p.indicators is None else p.indicators.nbytes) for p in parts)
+
+
 def _remember(key: str, parts: Sequence[Any]) -> None:
-    if len(_MEMORY) >= MEMORY_ENTRIES:
-        _MEMORY.pop(next(iter(_MEMORY)))
+    _MEMORY.pop(key, None)
     _MEMORY[key] = list(parts)
+    while len(_MEMORY) > 1 and sum(_nbytes(v) for v in _MEMORY.values()) > MEMORY_BYTES:
+        _MEMORY.pop(next(iter(_MEMORY)))
 
 
 def store(folder: str | Path | None, key: str, parts: Sequence[Any]) -> None:

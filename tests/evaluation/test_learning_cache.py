@@ -157,3 +157,16 @@ def test_cli_cache_option_none_and_its_refusal(tmp_path, capsys):
     a_file.write_text("x")
     assert main(argv + ["--out", str(tmp_path / "o"), "--cache", str(a_file)]) == 2
     assert "--cache" in capsys.readouterr().err
+
+
+def test_memory_keeps_at_most_its_byte_budget_oldest_dropped_first(monkeypatch):
+    from loopwatch.isolation import AlarmWindows
+
+    learning_cache.clear_memory()
+    monkeypatch.setattr(learning_cache, "MEMORY_BYTES", 3 * 8 * 10 * 2)  # three entries of 2 x (10,) float64
+    w = AlarmWindows(np.ones((10, 1)), ("a",), ["f"] * 10, ["x"] * 10, [""] * 10, ["1"] * 10, np.ones((10, 1)))
+    for k in "abcd":
+        learning_cache.store(None, k * 64, [w])
+    assert learning_cache.lookup(None, "a" * 64) is None  # the oldest, dropped
+    assert all(learning_cache.lookup(None, k * 64) is not None for k in "bcd")
+    learning_cache.clear_memory()

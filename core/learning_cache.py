@@ -66,17 +66,15 @@ def clear_memory() -> None:
 @lru_cache(maxsize=1)
 def code_fingerprint() -> str:
     """SHA-256 of loopwatch's version and every ``.py`` file of the package (path and bytes)."""
-    import loopwatch
+    import importlib.util
+
     from loopwatch.version import __version__
 
     h = hashlib.sha256(f"loopwatch {__version__}\n".encode())
-    roots = [Path(p) for p in loopwatch.__path__]
-    try:
-        import loopwatch.plugins as plugins
-
-        roots += [Path(p) for p in plugins.__path__]
-    except ImportError:  # pragma: no cover - plugins ship with the package
-        pass
+    roots = [Path(__file__).resolve().parent]  # the package (core/)
+    # the built-in plugins' folder, found without importing them (the core imports no plugin)
+    spec = importlib.util.find_spec("loopwatch.plugins")
+    roots += [Path(p) for p in (spec.submodule_search_locations or [])] if spec is not None else []
     for root in dict.fromkeys(r.resolve() for r in roots):
         for f in sorted(root.rglob("*.py")):
             h.update(f.relative_to(root).as_posix().encode() + b"\0")

@@ -263,7 +263,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
         frame = metrics_frame(r for j in ordered for r in j["rows"])
         cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
                                               specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
-                                              specs[0].learning_severities if specs else (1.0,))
+                                              specs[0].learning_severities if specs else (1.0,), cache)
         files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed, write=outs.write)
         outs.commit()
     peers = tuple(dict.fromkeys(s.config for s in specs if s.peer))
@@ -306,7 +306,7 @@ def evaluation_members(out: Path) -> list[Path]:
 def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
                   signatures: str | Path | None = "auto", calibration_flights: int = 0,
                   isolator: str = DEFAULT_ISOLATOR, learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-                  learning_severities: Sequence[float] = (1.0,)) -> str:
+                  learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> str:
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -324,6 +324,8 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
         line += f" --learning-seeds {learning_seeds}"
     if tuple(learning_severities) != (1.0,):
         line += " --learning-severities " + " ".join(f"{k:g}" for k in learning_severities)
+    if cache is not None:
+        line += " --cache none" if cache is False else f" --cache {cache}"
     return line
 
 

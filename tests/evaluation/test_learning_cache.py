@@ -170,3 +170,17 @@ def test_memory_keeps_at_most_its_byte_budget_oldest_dropped_first(monkeypatch):
     assert learning_cache.lookup(None, "a" * 64) is None  # the oldest, dropped
     assert all(learning_cache.lookup(None, k * 64) is not None for k in "bcd")
     learning_cache.clear_memory()
+
+
+def test_cli_cache_folder_holds_the_engines_and_the_api_echoes_it(tmp_path, capsys):
+    from loopwatch.cli import main
+
+    folder = tmp_path / "shared"
+    argv = ["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1", "--jobs", "1",
+            "--out", str(tmp_path / "o"), "--cache", str(folder)]
+    assert main(argv) == 0
+    assert len(list(folder.rglob("*.npz"))) == 2
+    assert not (tmp_path / "o" / learning_cache.DEFAULT_FOLDER).exists()
+    capsys.readouterr()
+    evaluate([CONFIG], [SCENARIO], 1, tmp_path / "p", jobs=1, progress=False, cache=False)
+    assert "--cache none" in (tmp_path / "p" / "summary.md").read_text()

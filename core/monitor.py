@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 from collections import Counter
 from dataclasses import dataclass, field
+from itertools import repeat
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Iterable
 
@@ -555,8 +556,9 @@ class Monitor:
                     E = np.concatenate(parts, axis=1)
                 ok.extend(valid)
                 values_rows = E  # (len(valid), m): row r is window valid[r]
-                held = models.dropped  # (W, k): inputs left out of each window's fit
-                dropped_any.extend(bool(np.any(held[p])) for p in valid)
+                held = np.asarray(models.dropped)  # (W, k): inputs left out of each window's fit
+                dropped_any.extend(held[valid].any(axis=1).tolist() if held.ndim == 2 else
+                                   [bool(np.any(held[p])) for p in valid])
         else:
             pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
             for p, (w, start, stop, match) in enumerate(items):
@@ -586,74 +588,61 @@ class Monitor:
                 prof.lap("fits and indicators, window by window")
         # Scores and alarms, in window order (the alarm rule counts consecutive exceedances).
         chain = (self._last_regime, self._last_end)  # _skip below must not break it again
-        pending_rows: list[tuple[int, np.ndarray, dict[str, float]]] = []
         E_ok = values_rows if isinstance(values_rows, np.ndarray) else (
             np.vstack(values_rows) if values_rows else np.empty((0, len(rc.indicator_names))))
-        finite_l = np.isfinite(E_ok).all(axis=1).tolist()
-        partial_l = [not f and _available_part(e, d) for f, d, e in zip(finite_l, dropped_any, E_ok)]
         names_ind = rc.indicator_names
-        for p, e, row, finite, partial in zip(ok, E_ok, E_ok.tolist(), finite_l, partial_l):
-            w, start, stop, match = items[p]
-            values = dict(zip(names_ind, row))  # tolist: the Python floats float(v) gives
-            if not finite and not partial:
-                bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
-                done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
-                                           regime=regime, quality=match.quality)))
-                continue
-            if rt.scorer is None:
-                if partial:  # online score calibration learns from complete vectors only
-                    reason = _not_buffered(values)
-                else:
-                    reason = self._calibrate_online(regime, rt, e, match.quality)
-                done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
-                continue
-            pending_rows.append((p, e, values))
+        finite_a = np.isfinite(E_ok).all(axis=1)
+        if rt.scorer is not None and bool(finite_a.all()):
+            pending = list(range(len(ok)))  # rows of E_ok to score: all of them (the usual block)
+        else:
+            pending = []
+            for r, (p, e, finite, dropped) in enumerate(zip(ok, E_ok, finite_a.tolist(), dropped_any)):
+                partial = not finite and _available_part(e, dropped)
+                if finite and rt.scorer is not None:
+                    pending.append(r)
+                    continue
+                w, start, stop, match = items[p]
+                values = dict(zip(names_ind, e.tolist()))  # tolist: the Python floats float(v) gives
+                if not finite and not partial:
+                    bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
+                    done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
+                                               regime=regime, quality=match.quality)))
+                    continue
+                if rt.scorer is None:
+                    if partial:  # online score calibration learns from complete vectors only
+                        reason = _not_buffered(values)
+                    else:
+                        reason = self._calibrate_online(regime, rt, e, match.quality)
+                    done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
+                    continue
+                pending.append(r)
         if prof is not None:
             prof.lap("record assembly")
-        if pending_rows:
+        if pending:
             score_many = batched_method(rt.scorer, "score", "score_many") if self.batched else None
-            whole = [r for r, (_, e, _) in enumerate(pending_rows) if not np.isnan(e).any()]
-            all_scores: list[Any] = [None] * len(pending_rows)
+            E_p = E_ok[pending] if len(pending) < len(E_ok) else E_ok
+            incomplete = np.isnan(E_p).any(axis=1)
+            whole = np.flatnonzero(~incomplete).tolist()
+            all_scores: list[Any] = [None] * len(pending)
             if whole:
-                E = np.vstack([pending_rows[r][1] for r in whole])
+                E = E_p[whole]  # a copy: the scorer cannot alter the rows the records are built from
                 for r, scores in zip(whole, score_many(E) if score_many is not None else
                                      [rt.scorer.score(e) for e in E]):
                     all_scores[r] = scores
-            for r in sorted(set(range(len(pending_rows))) - set(whole)):
+            for r in np.flatnonzero(incomplete).tolist():
                 try:  # the marginal law of the available indicators (specs/method.md)
-                    all_scores[r] = rt.scorer.score(pending_rows[r][1])
+                    all_scores[r] = rt.scorer.score(E_p[r])
                 except EstimationError as exc:
                     all_scores[r] = exc
             if prof is not None:
                 prof.lap("score")
             decide = rt.alarm_rule.decide
             # In window order (a rule may count consecutive exceedances).
-            decisions = [None if isinstance(scores, EstimationError) else decide(scores, items[p][3].quality)
-                         for (p, _, _), scores in zip(pending_rows, all_scores)]
+            decisions = [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3].quality)
+                         for r, scores in zip(pending, all_scores)]
             if prof is not None:
                 prof.lap("alarm")
-            local_keys = [f"local[{n}]" for n in names_ind]
-            scored_fields: list[dict[str, Any]] = []
-            for (p, _, values), scores, decision in zip(pending_rows, all_scores, decisions):
-                w, start, stop, match = items[p]
-                if isinstance(scores, EstimationError):
-                    done.append((w, self._skip(start, stop, f"not scored: {scores}", regime=regime,
-                                               quality=match.quality, **values)))
-                    continue
-                loc = scores.local
-                local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
-                    [float(v) for v in loc]
-                fields = values
-                fields.update(zip(local_keys, local_v))
-                fields["z2"] = float(scores.z2)
-                fields["score"] = float(decision.score)
-                fields["threshold"] = float(decision.threshold)
-                fields["exceedance"] = bool(decision.alarm)
-                rec = self._scored_record(start, stop, regime, float(match.quality), fields)
-                if self.confirmation.pool:
-                    rec["_pool"] = (start, stop, int(scores.dof))
-                    scored_fields.append(rec)
-                done.append((w, rec))
+            scored_fields = self._scored_records(rc, items, ok, E_p, pending, all_scores, decisions, regime, done)
             if prof is not None:
                 prof.lap("record assembly")
             if scored_fields:
@@ -670,6 +659,99 @@ class Monitor:
         done.sort(key=lambda item: item[0])
         return done
 
+
+    def _scored_records(self, rc: Any, items: list[tuple[int, int, int, Any]], ok: list[int], E_p: np.ndarray,
+                        pending: list[int], all_scores: list[Any], decisions: list[Any], regime: str,
+                        done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
+        """The records of a block's scored windows (and the skip records of those whose
+        scoring failed) appended to ``done``; returns the records whose evidence is to be
+        pooled. Built by columns: each record is one ``dict(zip(columns, row))`` over the
+        block's columns (lists from ``tolist``: the Python floats ``float(v)`` gives; NaN
+        for the indicators the regime does not have), the same keys in the same order and
+        the same values as ``_scored_record`` of each window's fields. A scorer whose local
+        scores are not float64 arrays of one per indicator takes the window-by-window
+        assembly (``_scored_record``)."""
+        names_ind = rc.indicator_names
+        pool = self.confirmation.pool
+        failed = [r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
+        for r in failed:
+            w, start, stop, match = items[ok[pending[r]]]
+            values = dict(zip(names_ind, E_p[r].tolist()))
+            done.append((w, self._skip(start, stop, f"not scored: {all_scores[r]}", regime=regime,
+                                       quality=match.quality, **values)))
+        rows = [r for r in range(len(pending)) if not isinstance(all_scores[r], EstimationError)] if failed else \
+            list(range(len(pending)))
+        if not rows:
+            return []
+        scores_l = [all_scores[r] for r in rows]
+        decisions_l = [decisions[r] for r in rows]
+        its = [items[ok[pending[r]]] for r in rows]
+        m = len(names_ind)
+        locs = [s.local for s in scores_l]
+        columnar = all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (m,) for v in locs)
+        if not columnar:
+            return self._scored_records_by_window(names_ind, E_p, rows, scores_l, decisions_l, its, regime, pool, done)
+        E_s = E_p[rows] if len(rows) < len(E_p) else E_p
+        L_s = np.vstack(locs) if locs else np.empty((0, m))
+        n = len(rows)
+        at = {name: j for j, name in enumerate(names_ind)}  # a repeated name: its last column, as dict(zip()) keeps
+        nan = float("nan")
+        starts = np.fromiter((it[1] for it in its), dtype=np.intp, count=n) - self._offset
+        stops = np.fromiter((it[2] for it in its), dtype=np.intp, count=n) - self._offset
+        columns: list[Any] = [repeat(self.recording), self._time[starts].tolist(), self._time[stops - 1].tolist(),
+                              repeat(regime), [float(it[3].quality) for it in its], repeat(False), repeat("")]
+        E_cols = E_s.T.tolist()
+        L_cols = L_s.T.tolist()
+        for col in self.indicator_columns:
+            if col.startswith("local[") and col.endswith("]") and col[6:-1] in at:
+                columns.append(L_cols[at[col[6:-1]]])
+            elif col in at:
+                columns.append(E_cols[at[col]])
+            else:
+                columns.append(repeat(nan))
+        columns.append([float(s.z2) for s in scores_l])
+        columns.append([float(d.score) for d in decisions_l])
+        columns.append([float(d.threshold) for d in decisions_l])
+        columns.append([bool(d.alarm) for d in decisions_l])
+        columns.append(repeat(False))
+        keys = self._record_keys()
+        recs = [dict(zip(keys, row)) for row in zip(*columns)]
+        done.extend(zip([it[0] for it in its], recs))
+        if not pool:
+            return []
+        for rec, it, s in zip(recs, its, scores_l):
+            rec["_pool"] = (it[1], it[2], int(s.dof))
+        return recs
+
+    def _record_keys(self) -> tuple[str, ...]:
+        """A record's keys in order: the base columns, the indicator columns, the tail."""
+        keys = self.__dict__.get("_keys")
+        if keys is None:
+            keys = self._keys = BASE_COLUMNS + tuple(self.indicator_columns) + TAIL_COLUMNS
+        return keys
+
+    def _scored_records_by_window(self, names_ind: tuple[str, ...], E_p: np.ndarray, rows: list[int],
+                                  scores_l: list[Any], decisions_l: list[Any], its: list[Any], regime: str,
+                                  pool: bool, done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
+        """``_scored_records`` window by window (any scorer's local scores)."""
+        local_keys = [f"local[{n}]" for n in names_ind]
+        scored_fields: list[dict[str, Any]] = []
+        for r, scores, decision, (w, start, stop, match) in zip(rows, scores_l, decisions_l, its):
+            loc = scores.local
+            local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
+                [float(v) for v in loc]
+            fields = dict(zip(names_ind, E_p[r].tolist()))
+            fields.update(zip(local_keys, local_v))
+            fields["z2"] = float(scores.z2)
+            fields["score"] = float(decision.score)
+            fields["threshold"] = float(decision.threshold)
+            fields["exceedance"] = bool(decision.alarm)
+            rec = self._scored_record(start, stop, regime, float(match.quality), fields)
+            if pool:
+                rec["_pool"] = (start, stop, int(scores.dof))
+                scored_fields.append(rec)
+            done.append((w, rec))
+        return scored_fields
 
     # ------------------------------------------------------------------ one window
 

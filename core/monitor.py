@@ -665,12 +665,12 @@ class Monitor:
                         done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
-        pooled. Built by columns: each record is one ``dict(zip(columns, row))`` over the
-        block's columns (lists from ``tolist``: the Python floats ``float(v)`` gives; NaN
-        for the indicators the regime does not have), the same keys in the same order and
-        the same values as ``_scored_record`` of each window's fields. A scorer whose local
-        scores are not float64 arrays of one per indicator takes the window-by-window
-        assembly (``_scored_record``)."""
+        pooled. Built by columns: the block's columns (lists from ``tolist``: the Python
+        floats ``float(v)`` gives; NaN for the indicators the regime does not have) set into
+        copies of one template, the same keys in the same order and the same values as
+        ``_scored_record`` of each window's fields. A scorer whose local scores are not
+        float64 arrays of one per indicator (or an indicator named like a base or tail
+        column) takes the window-by-window assembly (``_scored_record``)."""
         names_ind = rc.indicator_names
         pool = self.confirmation.pool
         failed = [r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
@@ -689,7 +689,8 @@ class Monitor:
         m = len(names_ind)
         locs = [s.local for s in scores_l]
         columnar = all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (m,) for v in locs)
-        if not columnar:
+        keys = self._record_keys()
+        if not columnar or keys is None:
             return self._scored_records_by_window(names_ind, E_p, rows, scores_l, decisions_l, its, regime, pool, done)
         E_s = E_p[rows] if len(rows) < len(E_p) else E_p
         L_s = np.vstack(locs) if locs else np.empty((0, m))
@@ -714,8 +715,15 @@ class Monitor:
         columns.append([float(d.threshold) for d in decisions_l])
         columns.append([bool(d.alarm) for d in decisions_l])
         columns.append(repeat(False))
-        keys = self._record_keys()
-        recs = [dict(zip(keys, row)) for row in zip(*columns)]
+        # Each record a copy of the block's template (every key in order, the constants
+        # set), then filled column by column: setting a key keeps its place.
+        template = dict(zip(keys, (next(c) if type(c) is repeat else None for c in columns)))
+        copy_template = template.copy
+        recs = [copy_template() for _ in range(n)]
+        for key, col in zip(template, columns):
+            if type(col) is not repeat:
+                for rec, v in zip(recs, col):
+                    rec[key] = v
         done.extend(zip([it[0] for it in its], recs))
         if not pool:
             return []
@@ -723,12 +731,13 @@ class Monitor:
             rec["_pool"] = (it[1], it[2], int(s.dof))
         return recs
 
-    def _record_keys(self) -> tuple[str, ...]:
-        """A record's keys in order: the base columns, the indicator columns, the tail."""
-        keys = self.__dict__.get("_keys")
-        if keys is None:
-            keys = self._keys = BASE_COLUMNS + tuple(self.indicator_columns) + TAIL_COLUMNS
-        return keys
+    def _record_keys(self) -> tuple[str, ...] | None:
+        """A record's keys in order (the base columns, the indicator columns, the tail);
+        None when a name repeats (an indicator named like a base or tail column)."""
+        if "_keys" not in self.__dict__:
+            keys = BASE_COLUMNS + tuple(self.indicator_columns) + TAIL_COLUMNS
+            self._keys = keys if len(set(keys)) == len(keys) else None
+        return self._keys
 
     def _scored_records_by_window(self, names_ind: tuple[str, ...], E_p: np.ndarray, rows: list[int],
                                   scores_l: list[Any], decisions_l: list[Any], its: list[Any], regime: str,

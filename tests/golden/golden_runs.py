@@ -78,6 +78,32 @@ def _float(s: str) -> float | None:
         return None
 
 
+def _close(x: object, y: object, rtol: float, atol: float) -> bool:
+    """Two parsed values equal within the tolerance: numbers (NaN equal to NaN), and lists
+    and dicts of them element by element (a history row's ``extra`` is a JSON object whose
+    numbers carry the same last-bit noise as a plain cell's); anything else exactly."""
+    if isinstance(x, bool) or isinstance(y, bool):
+        return x == y
+    if isinstance(x, (int, float)) and isinstance(y, (int, float)):
+        return (math.isnan(x) and math.isnan(y)) or math.isclose(x, y, rel_tol=rtol, abs_tol=atol)
+    if isinstance(x, dict) and isinstance(y, dict):
+        return x.keys() == y.keys() and all(_close(x[k], y[k], rtol, atol) for k in x)
+    if isinstance(x, list) and isinstance(y, list):
+        return len(x) == len(y) and all(_close(u, v, rtol, atol) for u, v in zip(x, y))
+    return x == y
+
+
+def _json(s: object) -> object | None:
+    import json
+
+    if not isinstance(s, str) or not s.startswith(("{", "[")):
+        return None
+    try:
+        return json.loads(s)
+    except ValueError:
+        return None
+
+
 def compare(expected: pd.DataFrame, actual: pd.DataFrame, rtol: float = RTOL, atol: float = ATOL) -> list[str]:
     """The differences of two string tables, one line each (empty: the same within the
     tolerance). Also says how many cells differ in their bits but agree within it."""
@@ -103,6 +129,10 @@ def compare(expected: pd.DataFrame, actual: pd.DataFrame, rtol: float = RTOL, at
                 inexact += 1
                 if x != y:
                     worst = max(worst, abs(x - y) / max(abs(x), abs(y)))
+                continue
+            u, v = _json(a[i]), _json(b[i])
+            if u is not None and v is not None and _close(u, v, rtol, atol):
+                inexact += 1
                 continue
             bad.append(i)
         if bad:

@@ -59,3 +59,20 @@ def test_compare_accepts_last_bit_noise_and_names_the_first_changed_cell():
                                            "column 'alarm': 1 cell(s) differ, first at row 1: 'True' -> 'False'"]
     assert runs.compare(base, base.drop(columns=["alarm"])) == ["columns differ: removed ['alarm'], added []"]
     assert runs.compare(base, base.iloc[:1]) == ["rows: 2 expected, 1 now"]
+
+
+def test_compare_looks_inside_json_cells_with_the_same_tolerance():
+    """A history row's ``extra`` is a JSON object: its numbers get the plain cells'
+    tolerance (BLAS threads move a CUSUM limit's last bits), its keys and flags none."""
+    import pandas as pd
+
+    def table(extra: str) -> pd.DataFrame:
+        return pd.DataFrame({"extra": [extra]}, dtype=object)
+
+    base = table('{"cusum_limit": 4.6194643741014705, "alarm": false}')
+    assert runs.compare(base, table('{"cusum_limit": 4.619464374101458, "alarm": false}'))[0].startswith(
+        "(within tolerance: 1 cell(s)")
+    assert runs.compare(base, table('{"cusum_limit": 4.62, "alarm": false}'))[0].startswith("column 'extra'")
+    assert runs.compare(base, table('{"cusum_limit": 4.6194643741014705, "alarm": true}'))[0].startswith(
+        "column 'extra'")
+    assert runs.compare(base, table('{"cusum": 4.6194643741014705, "alarm": false}'))[0].startswith("column 'extra'")

@@ -56,6 +56,9 @@ class _RegimeRuntime:
     #: What an online fit learnt on (Z^2 of its vectors, their Q_FR, the dof):
     #: ``Monitor.learnt_calibration`` refits a fresh alarm rule from it.
     online_law: dict[str, Any] | None = None
+    #: The last online fit's failure and the buffer size at which it is tried again.
+    online_error: str | None = None
+    online_retry: int = 0
 
 
 class Monitor:
@@ -862,6 +865,8 @@ class Monitor:
                 "pending": [np.asarray(v) for v in rt.pending],
                 "pending_quality": [float(q) for q in rt.pending_quality],
             }
+            if rt.online_error is not None:
+                entry["online_retry"] = {"error": rt.online_error, "at": int(rt.online_retry)}
             if rt.scorer is not None and rc.scorer is None:  # fitted online
                 entry["scorer"] = _stage_state(rt.scorer)
                 if rt.online_law is not None:
@@ -900,6 +905,8 @@ class Monitor:
             rt.tracker.set_state(entry["tracker"])
             rt.pending = [np.asarray(v) for v in entry["pending"]]
             rt.pending_quality = list(entry["pending_quality"])
+            retry = entry.get("online_retry")  # absent from states saved before the retry spacing
+            rt.online_error, rt.online_retry = (None, 0) if retry is None else (str(retry["error"]), int(retry["at"]))
             if "scorer" in entry:
                 rt.scorer = _restore_stage_state(clone(self.calibration.scorer_template), entry["scorer"])
                 law = entry.get("online_law")  # absent from states saved before learnt_calibration
@@ -946,10 +953,17 @@ class Monitor:
         need = self.calibration.config.online_windows
         if len(rt.pending) < need:
             return f"calibrating scores online ({len(rt.pending)}/{need})"
+        if rt.online_error is not None and len(rt.pending) < rt.online_retry:
+            return f"scores not calibrated online: {rt.online_error}"
         try:
             self._fit_online(regime, rt)
         except EstimationError as exc:
+            # Retried once P more windows are buffered, not at every window: each try
+            # fits the scorer on the whole buffer (a try per window made a regime that
+            # never fits cost O(windows^2) fits).
+            rt.online_error, rt.online_retry = str(exc), len(rt.pending) + need
             return f"scores not calibrated online: {exc}"
+        rt.online_error = None
         return f"calibrating scores online ({need}/{need})"
 
     def _fit_online(self, regime: str, rt: _RegimeRuntime) -> None:

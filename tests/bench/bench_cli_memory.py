@@ -76,11 +76,12 @@ def write_long_recording(template: Path, rows: int, path: Path) -> None:
         fh.close()
 
 
-def run(mode: str, cal: Path, path: Path, folder: Path) -> dict:
-    out = folder / f"records-{mode}.csv"
+def run_script(script: str, mode: str, cal: Path, path: Path, out: Path, folder: Path) -> tuple[dict, float]:
+    """``script`` in a fresh process with (mode, cal, path, out, report): the JSON it wrote
+    to the report and the process's wall seconds; SystemExit naming the run on a failure."""
     report = folder / "report.json"
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", _RUN, mode, str(cal), str(path), str(out), str(report)],
+    proc = subprocess.run([sys.executable, "-c", script, mode, str(cal), str(path), str(out), str(report)],
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
@@ -88,6 +89,12 @@ def run(mode: str, cal: Path, path: Path, folder: Path) -> dict:
     result = json.loads(report.read_text())
     if result["exit"] != 0:
         raise SystemExit(f"{mode} run on {path.name} exited {result['exit']}: {proc.stderr[-2000:]}")
+    return result, wall
+
+
+def run(mode: str, cal: Path, path: Path, folder: Path) -> dict:
+    out = folder / f"records-{mode}.csv"
+    result, wall = run_script(_RUN, mode, cal, path, out, folder)
     with open(out) as fh:
         records = sum(1 for _ in fh) - 1
     out.unlink()

@@ -28,7 +28,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -67,17 +66,7 @@ with open(report, "w") as fh:
 
 
 def run_one(mode: str, cal: Path, path: Path, folder: Path) -> dict:
-    out = folder / f"records-{mode}.parquet"
-    report = folder / "report.json"
-    t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", _RUN, mode, str(cal), str(path), str(out), str(report)],
-                          capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"{mode} on {path.name} failed ({proc.returncode}): {proc.stderr[-2000:]}")
-    result = json.loads(report.read_text())
-    if result["exit"] != 0:
-        raise SystemExit(f"{mode} on {path.name} exited {result['exit']}: {proc.stderr[-2000:]}")
+    result, wall = bench_cli_memory.run_script(_RUN, mode, cal, path, folder / f"records-{mode}.parquet", folder)
     return {**result, "wall_s": round(wall, 2)}
 
 

@@ -146,6 +146,11 @@ def _checksum(members: Mapping[str, bytes]) -> str:
 def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mapping[str, np.ndarray],
                    format: str = FORMAT) -> None:
     """Write the zip atomically (temporary file in the same folder, then rename)."""
+    atomic_write_bytes(path, artifact_bytes(document, arrays, format))
+
+
+def artifact_bytes(document: Mapping[str, Any], arrays: Mapping[str, np.ndarray], format: str = FORMAT) -> bytes:
+    """The zip ``write_artifact`` writes, as bytes (for an output set that stages it)."""
     from loopwatch.version import __version__
 
     members: dict[str, bytes] = {
@@ -162,7 +167,7 @@ def write_artifact(path: str | Path, document: Mapping[str, Any], arrays: Mappin
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "checksum": _checksum(members),
     }
-    atomic_write_bytes(path, _zip_bytes({"manifest.json": json.dumps(manifest, indent=1).encode(), **members}))
+    return _zip_bytes({"manifest.json": json.dumps(manifest, indent=1).encode(), **members})
 
 
 def _zip_bytes(members: Mapping[str, bytes]) -> bytes:

@@ -513,7 +513,9 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
                             carry_laws=save_calibration is not None)
         summary, coverage, chart = run.summary, run.coverage, run.chart
         if save_calibration is not None:
-            outs.write(save_calibration, _calibration_bytes(run.calibration, save_calibration))
+            from loopwatch.calibration import calibration_bytes
+
+            outs.write(save_calibration, calibration_bytes(run.calibration))
         if out is not None:
             rows = [row for c in coverage.values() for row in coverage_rows(c)]
             table = pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
@@ -538,19 +540,6 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
         for line in _learnt_lines(cal, run.calibration, save_calibration):
             print(line)
     return coverage
-
-
-def _calibration_bytes(calibration: Any, path: str) -> bytes:
-    """The artifact ``save_calibration`` writes, as bytes for an output set (written to a
-    private temporary folder and read back: the artifact writer takes a path)."""
-    import tempfile
-
-    from loopwatch.calibration import save_calibration
-
-    with tempfile.TemporaryDirectory(prefix=".loopwatch-cal-", dir=Path(path).resolve().parent) as tmp:
-        staged = Path(tmp) / "calibration.lwcal"
-        save_calibration(calibration, staged)
-        return staged.read_bytes()
 
 
 def _learnt_lines(before: Any, after: Any, path: str) -> list[str]:

@@ -322,7 +322,7 @@ def score_series(
     # are no part of the series: against a reference fitted on them their indicators are
     # in-sample, smaller than any later healthy flight's, and in the baseline they would
     # pull the charts' limits down (measured: trend false alarms on healthy engines).
-    calibrated_on = set(getattr(calibration, "flights", ()) or ())
+    calibrated_on = set(calibration.flights)
     if calibrated_on:
         kept = [r for r in rows if r.flight not in calibrated_on]
         if len(kept) < len(rows):

@@ -155,10 +155,10 @@ class _PyodPeer(StageBase):
     # ------------------------------------------------------------------ model (subclasses)
 
     def _fit_model(self, u: np.ndarray) -> dict[str, Any]:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__qualname__} must define _fit_model")
 
     def _raw(self, state: dict[str, Any], u: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
+        raise NotImplementedError(f"{type(self).__qualname__} must define _raw")
 
     def _min_windows(self, m: int) -> int:
         """Fewest calibration windows: K folds with enough rows each, and the tail's."""

@@ -23,7 +23,7 @@ import numpy as np
 
 from loopwatch.version import __version__
 from loopwatch.arx import ArxModel, ArxOrders
-from loopwatch.artifact import ArrayStore, artifact_bytes, atomic_write_bytes, decode, encode, read_artifact
+from loopwatch.artifact import ArrayStore, artifact_bytes, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
 from loopwatch.errors import ArtifactError, DataError, EstimationError, ParamError, PluginError
 from loopwatch.recording import Recording
@@ -653,11 +653,16 @@ def _restore_stage(doc: dict[str, Any], store: ArrayStore, registry: Any, where:
 
 def save_calibration(calibration: Calibration, path: str | Path) -> None:
     """Write the calibration artifact (see ``loopwatch.artifact``), atomically."""
-    atomic_write_bytes(path, calibration_bytes(calibration))
+    write_artifact(path, *_calibration_document(calibration))
 
 
 def calibration_bytes(calibration: Calibration) -> bytes:
     """The calibration artifact's bytes, as ``save_calibration`` writes them."""
+    return artifact_bytes(*_calibration_document(calibration))
+
+
+def _calibration_document(calibration: Calibration) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """(document, arrays) of the calibration artifact."""
     store = ArrayStore()
     regimes = {}
     for name, rc in calibration.regimes.items():
@@ -698,7 +703,7 @@ def calibration_bytes(calibration: Calibration) -> bytes:
                             else _stage_doc(calibration.transition_test, store, "transition_test")),
         "flights": list(calibration.flights),
     }
-    return artifact_bytes(document, store.arrays)
+    return document, store.arrays
 
 
 def _restore_domain(doc: Any, store: ArrayStore, where: str) -> ContextDomain | None:

@@ -21,11 +21,8 @@ from loopwatch.arguments import (EVALUATION_OUTPUTS, NUMERIC_OPTIONS, UsageError
                                  check_number, check_scheduler_address, check_signatures_match,
                                  distinct_recordings, load_checked_signatures, load_validated_calibration,
                                  one_line, terminate_workers_on_sigterm)
-from loopwatch.errors import LoopwatchError
-# The calibrate / monitor jobs live in loopwatch.jobs; re-exported (``from loopwatch.cli
-# import run_calibration, run_monitor, write_table`` keeps working).
-from loopwatch.jobs import (CHECKPOINT_CHUNK, coverage_table_path, load_recordings,  # noqa: F401
-                            print_coverage, run_calibration, run_monitor, write_table)
+from loopwatch.errors import LoopwatchError, moved_names
+from loopwatch.jobs import run_calibration, run_monitor
 from loopwatch.paths import PathError, check_inputs, check_name, check_output_dir, check_outputs
 from loopwatch.stages import batched_capabilities
 
@@ -233,7 +230,7 @@ def cmd_signatures(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     isolator = None
     if getattr(args, "isolator", None):
-        from loopwatch.evaluation import check_isolator_option, isolator_table
+        from loopwatch.evaluation_jobs import check_isolator_option, isolator_table
 
         table = isolator_table(check_isolator_option(args.isolator))
         isolator = reg.create("isolator", table, "--isolator")
@@ -504,7 +501,7 @@ def check_option_effects(args: argparse.Namespace) -> None:
 
 def check_evaluation_paths(args: argparse.Namespace) -> None:
     """Refuse an evaluate --out folder whose outputs would replace one of its inputs."""
-    from loopwatch.evaluation import is_recorded, recorded_entries
+    from loopwatch.evaluation_jobs import is_recorded, recorded_entries
     from loopwatch.scenario import read_scenario
 
     check_output_dir("--out", args.out)
@@ -620,6 +617,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         _err(f"loopwatch {args.command}: internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)")
         return 1
+
+
+# The calibrate / monitor jobs' helpers live in loopwatch.jobs; ``from loopwatch.cli import
+# write_table`` still works, with a LoopwatchDeprecationWarning naming their home.
+__getattr__ = moved_names("loopwatch.cli", {
+    "loopwatch.jobs": (
+        "CHECKPOINT_CHUNK", "coverage_table_path", "load_recordings", "print_coverage",
+        "write_table",
+    ),
+})
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -3,8 +3,8 @@
 ALGORITHM.md §7 (one model per flight cycle in a standard condition; indicators form a
 series over cycles; the same scores and control charts at that time scale, with EWMA
 and the like to see trends early, toward prognostics). The full specification is
-specs/cycles.md; fault isolation (§6's last paragraph) is ``loopwatch.isolation``, whose
-names this module re-exports.
+specs/cycles.md; fault isolation (§6's last paragraph) is ``loopwatch.isolation`` (its
+names still import from here, deprecated).
 
 Per flight (``flight_indicators``): the calibration's regime detector finds the stable
 segments of the standard regime in every gap-free block; the first ``settle`` seconds
@@ -32,37 +32,12 @@ import numpy as np
 from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
-from loopwatch.errors import DataError, EstimationError, LoopwatchError, Param, ParamError
+from loopwatch.errors import DataError, EstimationError, LoopwatchError, Param, ParamError, moved_names
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
 
-# Fault isolation lived here until it got its own module: its names stay importable
-# from loopwatch.cycles (signature files and pickled learning windows name them).
-from loopwatch.isolation import (  # noqa: F401  (re-exports)
-    ANSWER_SET_LEVEL,
-    EVIDENCE,
-    LEARN_ON,
-    RANKED,
-    SIGNATURE_FORMAT,
-    SIGNATURE_VERSION,
-    AlarmWindows,
-    add_isolation,
-    alarm_local_scores,
-    alarm_windows,
-    answer_set,
-    collect_alarm_signatures,
-    collect_alarm_windows,
-    fit_isolator,
-    isolation_column_names,
-    isolation_columns,
-    isolation_vectors,
-    learn_signatures,
-    load_signatures,
-    mean_ranking,
-    ranking_of,
-    save_signatures,
-)
+from loopwatch.isolation import isolation_column_names, isolation_columns
 
 CHARTS = ("ewma", "cusum", "shewhart")
 
@@ -698,3 +673,17 @@ def plot_cycles(result: SeriesScoring, engine: str, path: str | Path, trend_char
     fig.savefig(path, dpi=110, format="png")  # the format given: an output set's temporary ends in .tmp
     plt.close(fig)
     return path
+
+
+# Fault isolation lived here until it got its own module: its names stay importable
+# from loopwatch.cycles (old pickles of learning windows name them), with a
+# LoopwatchDeprecationWarning naming their home.
+__getattr__ = moved_names("loopwatch.cycles", {
+    "loopwatch.isolation": (
+        "ANSWER_SET_LEVEL", "EVIDENCE", "LEARN_ON", "RANKED", "SIGNATURE_FORMAT",
+        "SIGNATURE_VERSION", "AlarmWindows", "add_isolation", "alarm_local_scores",
+        "alarm_windows", "answer_set", "collect_alarm_signatures", "collect_alarm_windows",
+        "fit_isolator", "isolation_vectors", "learn_signatures", "load_signatures", "mean_ranking",
+        "ranking_of", "save_signatures",
+    ),
+})

@@ -6,7 +6,9 @@ one-line message; anything else is a bug in loopwatch.
 """
 
 
-from typing import Mapping
+import importlib
+import warnings
+from typing import Any, Callable, Mapping, Sequence
 
 
 class Param(str):
@@ -129,3 +131,29 @@ def check_number(param: str, value: object, kind: type, lowest: float | None = N
         if highest is not None:
             what += f"{' and' if lowest is not None else ''} <= {highest:g}"
         raise ParamError(param, f"expected {what}, got {value!r}")
+
+
+class LoopwatchDeprecationWarning(DeprecationWarning):
+    """An old import path that still works, and will be removed: the warning names where
+    the name lives now. loopwatch's own code and tests never use one (pytest turns this
+    category into an error)."""
+
+
+def moved_names(module: str, homes: Mapping[str, Sequence[str]]) -> Callable[[str], Any]:
+    """A module-level ``__getattr__`` (PEP 562) for names that moved out of ``module``:
+    ``homes`` maps each new module to the names it now holds. Reading one from the old
+    module (``from loopwatch.cycles import AlarmWindows``, or a pickle naming it) warns
+    with ``LoopwatchDeprecationWarning`` and gives the object from its new module; any
+    other missing name is the usual AttributeError."""
+    where = {name: home for home, names in homes.items() for name in names}
+
+    def __getattr__(name: str) -> Any:
+        home = where.get(name)
+        if home is None:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        warnings.warn(f"{module}.{name} has moved to {home}.{name}: import it from there "
+                      f"(the old path will be removed)", LoopwatchDeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(home), name)
+
+    __getattr__.moved = dict(where)  # type: ignore[attr-defined]  (what the tests check)
+    return __getattr__

@@ -7,8 +7,8 @@ plain data (metric rows and per-window arrays), never a Calibration. The metric
 definitions are in specs/evaluation.md.
 
 The module is the public entry (``evaluate``, ``EvaluationResult``, ``run_evaluation``,
-``run_evaluation_plan``) and re-exports the names of the modules it is split into,
-one job each: ``loopwatch.evaluation_metrics`` (the metric functions, tested on
+``run_evaluation_plan``); the modules it is split into, one job each, hold the rest
+(their names still import from here, deprecated): ``loopwatch.evaluation_metrics`` (the metric functions, tested on
 hand-built sequences), ``loopwatch.evaluation_jobs`` (planning and running one job,
 plan files) and ``loopwatch.evaluation_report`` (summary.md, plots, report.html).
 
@@ -35,80 +35,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
-from loopwatch.errors import Param
+from loopwatch.errors import Param, moved_names
 from loopwatch.outputs import OutputSet
-from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
+from loopwatch.evaluation_jobs import (
     DEFAULT_ISOLATOR,
     SIGNATURE_LEARNING_SEEDS,
-    SIGNATURE_SEED_OFFSET,
-    SIGNATURE_SPAN_S,
-    MAX_LEARNING_SEEDS,
     EvaluationError,
     JobSpec,
     calibration_flights,
-    check_isolator_option,
-    check_signatures_option,
-    engine_calibrations,
     failed_job,
-    flight_isolation,
-    is_recorded,
-    isolator_table,
-    job_isolator,
     learning_seeds,
-    learning_windows,
     plan_jobs,
     read_plan,
-    recorded_entries,
     run_job,
-    scenario_recordings,
 )
-from loopwatch.evaluation_metrics import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
-    DEFAULT_TARGET_FAR,
-    FAR_BOUND_LEVEL,
-    NOT_DETECTED,
-    RELIABILITY_EDGES,
-    ConfusionMatrix,
-    FlightTrace,
-    alarm_episodes,
-    answer_set_summary,
-    arl0_flights,
-    confusion_matrix,
-    coverage_metrics,
-    detection_delay,
-    expected_calibration_error,
-    fair_threshold,
-    isolation_expected,
-    isolation_hint,
-    job_metrics,
-    mann_whitney_auc,
-    midranks,
-    poisson_upper_bound,
-    reliability_table,
-    roc_curve,
-    trace_from_records,
-)
-from loopwatch.evaluation_report import (  # noqa: F401  (re-exported: loopwatch.evaluation's names)
-    BASELINE_CONFIG,
-    BASELINE_INTRO,
-    ISOLATION_INTRO,
-    PEERS_INTRO,
-    SUMMARY_FAULT,
-    SUMMARY_HEALTHY,
-    PooledUpperBound,
-    aggregate_cell,
-    aggregate_percent,
-    baseline_comparison,
-    baseline_config,
-    chart_plot,
-    delay_overlay_plot,
-    isolation_tables,
-    peer_comparison,
-    peer_lines,
-    roc_plot,
-    summary_markdown,
-    summary_tables,
-    write_outputs,
-)
+from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR
+from loopwatch.evaluation_report import baseline_comparison, peer_comparison, write_outputs
 from loopwatch.evaluation_report import _auc_text, _verdict
 
 KEY_COLUMNS = ("config", "scenario", "seed", "fault", "severity")
@@ -386,3 +328,28 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
                       calibration_flights=plan["calibration_flights"], isolator=plan["isolator"],
                       learning_seeds=plan["learning_seeds"], learning_severities=plan["learning_severities"])
     return result
+
+
+# Names that lived here before the module was split: still importable from
+# loopwatch.evaluation, with a LoopwatchDeprecationWarning naming their home.
+__getattr__ = moved_names("loopwatch.evaluation", {
+    "loopwatch.evaluation_jobs": (
+        "SIGNATURE_SEED_OFFSET", "SIGNATURE_SPAN_S", "MAX_LEARNING_SEEDS", "check_isolator_option",
+        "check_signatures_option", "engine_calibrations", "flight_isolation", "is_recorded",
+        "isolator_table", "job_isolator", "learning_windows", "recorded_entries",
+        "scenario_recordings",
+    ),
+    "loopwatch.evaluation_metrics": (
+        "FAR_BOUND_LEVEL", "NOT_DETECTED", "RELIABILITY_EDGES", "ConfusionMatrix", "FlightTrace",
+        "alarm_episodes", "answer_set_summary", "arl0_flights", "confusion_matrix",
+        "coverage_metrics", "detection_delay", "expected_calibration_error", "fair_threshold",
+        "isolation_expected", "isolation_hint", "job_metrics", "mann_whitney_auc", "midranks",
+        "poisson_upper_bound", "reliability_table", "roc_curve", "trace_from_records",
+    ),
+    "loopwatch.evaluation_report": (
+        "BASELINE_CONFIG", "BASELINE_INTRO", "ISOLATION_INTRO", "PEERS_INTRO", "SUMMARY_FAULT",
+        "SUMMARY_HEALTHY", "PooledUpperBound", "aggregate_cell", "aggregate_percent",
+        "baseline_config", "chart_plot", "delay_overlay_plot", "isolation_tables", "peer_lines",
+        "roc_plot", "summary_markdown", "summary_tables",
+    ),
+})

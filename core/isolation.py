@@ -8,8 +8,8 @@ the isolation columns of the records (``isolation_columns``, ``add_isolation``,
 ``ranking_of``), rankings and ambiguity-group answers (``mean_ranking``, ``answer_set``),
 the labelled learning windows (``AlarmWindows``, ``collect_alarm_windows``,
 ``fit_isolator``, ``learn_signatures``) and the signature files (``save_signatures``,
-``load_signatures``). The full specification is specs/isolation.md; ``loopwatch.cycles``
-re-exports these names (the module they lived in until the split).
+``load_signatures``). The full specification is specs/isolation.md; the names still
+import from ``loopwatch.cycles`` (the module they lived in until the split), deprecated.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ an input), load the recordings, run the job and write its outputs, printing what
 ``loopwatch calibrate`` / ``loopwatch monitor`` print unless ``quiet``; ``write_table``
 writes a frame as CSV, CSV.gz or Parquet by extension. ``loopwatch.cli``,
 ``loopwatch.cycles``, ``loopwatch.reproduce`` and ``loopwatch.api`` call them from
-here; no core module imports the CLI (``loopwatch.cli`` re-exports them).
+here; no core module imports the CLI.
 """
 
 from __future__ import annotations

@@ -262,7 +262,7 @@ def _rate(groups: list[np.ndarray], exceed: list[np.ndarray]) -> tuple[int, int,
 
 
 def _indicator_aucs(names, negatives: list[dict], positives: list[dict]) -> dict[str, float]:
-    from loopwatch.evaluation import mann_whitney_auc
+    from loopwatch.evaluation_metrics import mann_whitney_auc
 
     return {k: mann_whitney_auc(negatives=np.array([r[k] for r in negatives]),
                                 positives=np.array([r[k] for r in positives])) for k in names}
@@ -275,7 +275,7 @@ def _indicator_names(cal) -> tuple[str, ...]:
 def run_hydraulic(data: Hydraulic, label: str, raw: dict) -> Row:
     """One config on the hydraulic split; each indicator's value alone (mean over a
     stroke's scored windows) is also ranked, held-out healthy against leak strokes."""
-    from loopwatch.evaluation import mann_whitney_auc
+    from loopwatch.evaluation_metrics import mann_whitney_auc
     from loopwatch.evaluation_metrics import window_rate_upper_bound
 
     _, cal = _calibrate(raw, label, data.calibration)
@@ -301,7 +301,7 @@ def run_hydraulic(data: Hydraulic, label: str, raw: dict) -> Row:
 
 def run_emps(data: Emps, label: str, raw: dict, root: Path) -> Row:
     """One config on EMPS: pulse windows against pulse-free ones (module doc)."""
-    from loopwatch.evaluation import mann_whitney_auc
+    from loopwatch.evaluation_metrics import mann_whitney_auc
 
     config, cal = _calibrate(raw, label, data.calibration)
     records = _monitor(cal, data.monitored)

@@ -42,7 +42,7 @@ ISOLATORS = (
 
 def windows_of(scenario_file: str, seed: int, n_cal: int, cache: Path):
     from loopwatch.config import load_config
-    from loopwatch.evaluation import learning_windows
+    from loopwatch.evaluation_jobs import learning_windows
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario
 
@@ -76,8 +76,9 @@ def ranks(iso, w):
 
 def run(seeds: int, cache: Path, plants: Sequence[int] | None = None, learning: int = 2,
         isolators: Sequence[int] | None = None) -> str:
-    from loopwatch.cycles import AlarmWindows, answer_set
-    from loopwatch.evaluation import expected_calibration_error, learning_seeds, reliability_table
+    from loopwatch.isolation import AlarmWindows, answer_set
+    from loopwatch.evaluation_metrics import expected_calibration_error, reliability_table
+    from loopwatch.evaluation import learning_seeds
     from loopwatch.plugins.isolators.gaussian import UNKNOWN
     from loopwatch.registry import get_registry
 

@@ -106,7 +106,7 @@ def balanced(true, pred) -> float:
 
 def main() -> None:
     from loopwatch.config import load_config
-    from loopwatch.cycles import mean_ranking
+    from loopwatch.isolation import mean_ranking
     from loopwatch.registry import get_registry
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

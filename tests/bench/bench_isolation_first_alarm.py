@@ -83,7 +83,7 @@ def top(iso, w) -> list[list[tuple[str, float]]]:
 def main() -> None:
     from bench_isolation import balanced
 
-    from loopwatch.cycles import AlarmWindows, answer_set, fit_isolator
+    from loopwatch.isolation import AlarmWindows, answer_set, fit_isolator
     from loopwatch.evaluation_jobs import isolator_table, learning_seeds
     from loopwatch.plugins.isolators.gaussian import UNKNOWN
     from loopwatch.registry import get_registry

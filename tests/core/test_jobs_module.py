@@ -11,11 +11,8 @@ import loopwatch.jobs as jobs
 CORE = Path(jobs.__file__).resolve().parent
 
 
-def test_the_cli_re_exports_the_jobs_other_branches_import_from_it():
-    from loopwatch.cli import run_calibration, run_monitor, write_table
-
-    assert (run_calibration, run_monitor, write_table) == (jobs.run_calibration, jobs.run_monitor, jobs.write_table)
-    assert cli.coverage_table_path is jobs.coverage_table_path
+def test_the_cli_runs_the_library_jobs():
+    assert (cli.run_calibration, cli.run_monitor) == (jobs.run_calibration, jobs.run_monitor)
 
 
 def test_no_core_module_but_the_entry_point_imports_the_cli():

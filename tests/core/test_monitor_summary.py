@@ -10,7 +10,8 @@ import pandas as pd
 from hypothesis import given
 from hypothesis import strategies as st
 
-from loopwatch.cycles import RANKED, isolation_columns, ranking_of
+from loopwatch.isolation import RANKED, ranking_of
+from loopwatch.cycles import isolation_columns
 from loopwatch.jobs import _print_summary
 from loopwatch.monitor import summarise
 from loopwatch.streaming import SummaryAccumulator

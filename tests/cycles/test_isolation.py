@@ -12,7 +12,7 @@ import pytest
 
 from loopwatch.calibration import calibrate
 from loopwatch.config import load_config
-from loopwatch.cycles import add_isolation, collect_alarm_signatures, load_signatures, save_signatures
+from loopwatch.isolation import add_isolation, collect_alarm_signatures, load_signatures, save_signatures
 from loopwatch.recording import recording_from_frame
 from loopwatch.scenario import read_scenario, simulate_scenario
 

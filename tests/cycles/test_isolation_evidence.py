@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from loopwatch.cycles import AlarmWindows, add_isolation, fit_isolator, isolation_vectors
+from loopwatch.isolation import AlarmWindows, add_isolation, fit_isolator, isolation_vectors
 from loopwatch.errors import DataError
 from loopwatch.plugins.isolators.gaussian import GaussianDiscriminant
 

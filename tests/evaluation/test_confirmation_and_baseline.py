@@ -14,16 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from loopwatch.evaluation import (
-    METRIC_COLUMNS,
-    SUMMARY_HEALTHY,
-    FlightTrace,
-    PooledUpperBound,
-    _print_result,
-    baseline_comparison,
-    job_metrics,
-    poisson_upper_bound,
-)
+from loopwatch.evaluation import METRIC_COLUMNS, _print_result, baseline_comparison
+from loopwatch.evaluation_report import SUMMARY_HEALTHY, PooledUpperBound
+from loopwatch.evaluation_metrics import FlightTrace, job_metrics, poisson_upper_bound
 
 
 # ---------------------------------------------------------------- the upper bound

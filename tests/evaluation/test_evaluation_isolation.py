@@ -10,16 +10,10 @@ import pandas as pd
 import pytest
 
 from loopwatch.errors import DataError, LoopwatchError
-from loopwatch.evaluation import (
-    NOT_DETECTED,
-    SIGNATURE_SEED_OFFSET,
-    SIGNATURE_SPAN_S,
-    FlightTrace,
-    confusion_matrix,
-    evaluate,
-    isolation_tables,
-    job_metrics,
-)
+from loopwatch.evaluation_metrics import NOT_DETECTED, FlightTrace, confusion_matrix, job_metrics
+from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, SIGNATURE_SPAN_S
+from loopwatch.evaluation import evaluate
+from loopwatch.evaluation_report import isolation_tables
 
 HERE = Path(__file__).parent
 CONFIG = HERE / "tiny-config.toml"
@@ -166,8 +160,9 @@ def test_signature_file_learnt_on_the_learning_seeds_gives_the_same_isolation(gr
     """Auto learns on the scenario at seeds + 1000 and + 2000, each engine calibrated on
     its own ground test (``learning_windows``): a file learnt the same way isolates the same."""
     from loopwatch.config import load_config
-    from loopwatch.cycles import save_signatures
-    from loopwatch.evaluation import learning_seeds, learning_windows
+    from loopwatch.isolation import save_signatures
+    from loopwatch.evaluation import learning_seeds
+    from loopwatch.evaluation_jobs import learning_windows
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario
 
@@ -213,7 +208,8 @@ def test_cli_evaluate_takes_the_signatures_option(tmp_path, capsys):
 
 
 def test_learning_seeds_are_n_distinct_seeds_none_of_them_a_test_seed():
-    from loopwatch.evaluation import MAX_LEARNING_SEEDS, learning_seeds
+    from loopwatch.evaluation_jobs import MAX_LEARNING_SEEDS
+    from loopwatch.evaluation import learning_seeds
 
     tests = range(SIGNATURE_SEED_OFFSET)
     learnt = [x for s in (0, 1, SIGNATURE_SEED_OFFSET - 1) for x in learning_seeds(s, MAX_LEARNING_SEEDS)]
@@ -228,7 +224,8 @@ def test_learning_seeds_are_n_distinct_seeds_none_of_them_a_test_seed():
 
 def test_the_cli_bound_of_learning_seeds_is_the_evaluation_s():
     from loopwatch.cli import NUMERIC_OPTIONS
-    from loopwatch.evaluation import MAX_LEARNING_SEEDS, SIGNATURE_LEARNING_SEEDS
+    from loopwatch.evaluation_jobs import MAX_LEARNING_SEEDS
+    from loopwatch.evaluation import SIGNATURE_LEARNING_SEEDS
 
     assert NUMERIC_OPTIONS["learning_seeds"][2:4] == (1, MAX_LEARNING_SEEDS)
     assert SIGNATURE_LEARNING_SEEDS == 2
@@ -266,7 +263,7 @@ def test_plan_file_takes_learning_seeds_and_refuses_a_bad_one(tmp_path):
 
 
 def test_summary_reports_the_ambiguity_group_answers_of_the_first_alarms(grid):
-    from loopwatch.cycles import answer_set
+    from loopwatch.isolation import answer_set
 
     result, out = grid
     traces = [t for t in result.jobs[0]["traces"] if t.faulty and t.isolation]
@@ -284,7 +281,8 @@ def test_learning_severities_simulate_the_same_engines_at_each_multiple_of_the_f
     """``--learning-severities``: each learning engine at every multiple; one group per
     engine (the same jack at every severity), windows labelled by fault type."""
     from loopwatch.config import load_config
-    from loopwatch.evaluation import learning_seeds, learning_windows
+    from loopwatch.evaluation import learning_seeds
+    from loopwatch.evaluation_jobs import learning_windows
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario, scale_severities
 

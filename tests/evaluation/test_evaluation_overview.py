@@ -15,7 +15,7 @@ import pandas as pd
 import pytest
 
 from headless_browser import CHROMIUM, ParsedPage, needs_chromium, render
-from loopwatch.evaluation import PooledUpperBound
+from loopwatch.evaluation_report import PooledUpperBound
 from loopwatch.evaluation_metrics import poisson_upper_bound
 from loopwatch.evaluation_overview import AUC_STEPS, auc_colour, overview_matrices
 from loopwatch.evaluation_report import _fmt

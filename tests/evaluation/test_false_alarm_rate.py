@@ -21,7 +21,7 @@ import pytest
 from scipy import stats
 
 import loopwatch as lw
-from loopwatch.evaluation import alarm_episodes
+from loopwatch.evaluation_metrics import alarm_episodes
 
 REQUIRED_PER_H = 0.1  # issue 14, the fleet requirement the bundled alpha is derived from
 

@@ -16,10 +16,10 @@ from loopwatch.evaluation import (
     TIMING_COLUMNS,
     evaluate,
     read_plan,
-    recorded_entries,
     run_evaluation,
     run_evaluation_plan,
 )
+from loopwatch.evaluation_jobs import recorded_entries
 from loopwatch.errors import LoopwatchError
 
 HERE = Path(__file__).parent

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from loopwatch.evaluation import (
+from loopwatch.evaluation_metrics import (
     FlightTrace,
     alarm_episodes,
     arl0_flights,

@@ -14,7 +14,9 @@ import pytest
 
 from loopwatch.config import parse_config, read_toml
 from loopwatch.errors import ConfigError
-from loopwatch.evaluation import _print_result, evaluate, peer_comparison, peer_lines, poisson_upper_bound
+from loopwatch.evaluation import _print_result, evaluate, peer_comparison
+from loopwatch.evaluation_report import peer_lines
+from loopwatch.evaluation_metrics import poisson_upper_bound
 
 HERE = Path(__file__).parent
 TINY = (HERE / "tiny-config.toml").read_text()

@@ -12,9 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import multivariate_normal
 
-from loopwatch.cycles import isolation_columns, mean_ranking
+from loopwatch.cycles import isolation_columns
+from loopwatch.isolation import mean_ranking
 from loopwatch.errors import DataError
-from loopwatch.evaluation import confusion_matrix, expected_calibration_error, reliability_table
+from loopwatch.evaluation_metrics import confusion_matrix, expected_calibration_error, reliability_table
 from loopwatch.plugins.isolators.gaussian import UNKNOWN, GaussianDiscriminant, ledoit_wolf
 
 NAMES = ("a", "b", "c", "d")
@@ -217,7 +218,7 @@ def test_logsumexp_equals_scipy_s(seed, minus_inf):
 def test_answer_set_is_the_shortest_top_prefix_reaching_the_level(p, level):
     """The set is a prefix of the ranking; it reaches ``level`` unless it has RANKED types;
     no shorter prefix reaches it; its confidence is the prefix's sum (exact: same order of sums)."""
-    from loopwatch.cycles import RANKED, answer_set
+    from loopwatch.isolation import RANKED, answer_set
 
     w = np.array(p) + 1e-3
     w = np.sort(w / w.sum())[::-1]
@@ -231,7 +232,7 @@ def test_answer_set_is_the_shortest_top_prefix_reaching_the_level(p, level):
 
 
 def test_answer_set_answers_one_type_when_it_is_confident_else_the_group():
-    from loopwatch.cycles import answer_set
+    from loopwatch.isolation import answer_set
 
     assert answer_set([("leakage", 0.93), ("stiffness", 0.05), (UNKNOWN, 0.02)]) == (("leakage",), 0.93)
     labels, total = answer_set([("leakage", 0.5), ("stiffness", 0.42), ("gain-loss", 0.08)])
@@ -242,7 +243,7 @@ def test_answer_set_answers_one_type_when_it_is_confident_else_the_group():
 
 
 def test_answer_set_summary_counts_hand_built_answers():
-    from loopwatch.evaluation import answer_set_summary
+    from loopwatch.evaluation_metrics import answer_set_summary
 
     true = ["leak", "leak", "stiff", "bias", "bias"]
     sets = [("leak",), ("stiff", "leak"), ("leak", "stiff"), ("bias",), ("stuck",)]

@@ -15,7 +15,7 @@ import pytest
 import scipy.io as sio
 from scipy.stats import mannwhitneyu
 
-from loopwatch.evaluation import mann_whitney_auc
+from loopwatch.evaluation_metrics import mann_whitney_auc
 
 from shared_paths import CONFIGS
 

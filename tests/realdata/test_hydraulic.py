@@ -21,7 +21,7 @@ import time
 import numpy as np
 import pytest
 
-from loopwatch.evaluation import mann_whitney_auc
+from loopwatch.evaluation_metrics import mann_whitney_auc
 
 from shared_paths import CONFIGS
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from loopwatch.evaluation import mann_whitney_auc
+from loopwatch.evaluation_metrics import mann_whitney_auc
 from loopwatch.evaluation_metrics import window_rate_upper_bound
 
 from shared_paths import CONFIGS

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import scipy.io as sio
 
-from loopwatch.evaluation import mann_whitney_auc
+from loopwatch.evaluation_metrics import mann_whitney_auc
 
 from shared_paths import CONFIGS
 

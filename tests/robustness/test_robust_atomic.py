@@ -102,7 +102,7 @@ def test_artifacts_records_and_simulated_files_are_all_written_atomically(demo, 
     from loopwatch.calibration import save_calibration
     from loopwatch.scenario import write_recordings
     from loopwatch.monitor import records_frame
-    from loopwatch.cli import write_table
+    from loopwatch.jobs import write_table
 
     save_calibration(demo.calibration, tmp_path / "a.lwcal")
     frame = records_frame(demo.clean_records[:5], demo.calibration)

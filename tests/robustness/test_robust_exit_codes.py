@@ -78,7 +78,7 @@ def test_a_well_formed_scheduler_address_passes_the_check(address):
 
 @pytest.mark.parametrize("content", ["binary", "version text", "version list"])
 def test_a_binary_or_badly_versioned_signature_file_exits_2_naming_it(demo, tmp_path, capsys, content):
-    from loopwatch.cycles import SIGNATURE_FORMAT
+    from loopwatch.isolation import SIGNATURE_FORMAT
 
     sigs = tmp_path / "sigs.json"
     if content == "binary":

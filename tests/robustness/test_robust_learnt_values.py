@@ -141,7 +141,7 @@ def test_a_resigned_state_with_a_negative_position_is_refused(demo, tmp_path, ca
 
 def test_a_signature_file_learnt_on_other_indicators_is_refused_naming_the_mismatch(demo, tmp_path, capsys):
     """Missing indicators read as 0 and the nearest signature was confident nonsense."""
-    from loopwatch.cycles import SIGNATURE_FORMAT, SIGNATURE_VERSION
+    from loopwatch.isolation import SIGNATURE_FORMAT, SIGNATURE_VERSION
     from loopwatch.monitor import record_columns
 
     names = [c[len("local["):-1] for c in record_columns(demo.calibration) if c.startswith("local[")]

@@ -18,7 +18,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from loopwatch.cli import main, write_table
+from loopwatch.cli import main
+from loopwatch.jobs import write_table
 from loopwatch.paths import PathError
 from robust_support import assert_one_line_error
 

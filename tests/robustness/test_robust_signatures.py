@@ -20,7 +20,7 @@ import pytest
 from loopwatch.calibration import save_calibration
 from loopwatch.checkpoint import file_digest
 from loopwatch.cli import main
-from loopwatch.cycles import SIGNATURE_FORMAT, load_signatures, save_signatures
+from loopwatch.isolation import SIGNATURE_FORMAT, load_signatures, save_signatures
 from loopwatch.errors import ArtifactError
 from loopwatch.registry import get_registry
 from robust_support import assert_one_line_error

@@ -75,6 +75,14 @@ class StageBase:
 
     stage_kind: ClassVar[str]
     stage_name: ClassVar[str]
+    #: The contract suites' tags (``loopwatch.testing``; scikit-learn's ``_xfail_checks``
+    #: idea), on the class so that a stage carries them wherever it is checked:
+    #: ``contract_params``, the parameters the suites' synthetic data needs beyond the
+    #: defaults; ``contract_xfails``, check name -> reason for a check the stage is known
+    #: to fail (run, and it must fail: a strict xfail). Plugins not built on StageBase
+    #: may set the same attributes.
+    contract_params: ClassVar[Mapping[str, Any]] = {}
+    contract_xfails: ClassVar[Mapping[str, str]] = {}
 
     @classmethod
     def param_names(cls) -> tuple[str, ...]:

@@ -35,9 +35,10 @@ from __future__ import annotations
 
 from typing import Any, Iterable
 
-from loopwatch.testing.runner import Check, Subject, contract_checks, subject_of
+from loopwatch.testing.runner import Check, Subject, contract_checks, contract_params, contract_xfails, subject_of
 
-__all__ = ["Check", "ContractFailure", "check_stage", "contract_checks", "parametrize_with_checks", "run_check"]
+__all__ = ["Check", "ContractFailure", "check_stage", "contract_checks", "contract_params", "contract_xfails",
+           "parametrize_with_checks", "run_check"]
 
 
 class ContractFailure(AssertionError):
@@ -75,13 +76,14 @@ def check_stage(stage: Any, kind: str | None = None, params: dict[str, Any] | No
     """Run every contract check of ``stage``'s kind on a class or an instance.
 
     ``kind``: default the class's ``stage_kind``. ``params``: the stage's parameters for
-    the checks (default: an instance's own, a class's defaults). ``expected_failures``:
-    names of checks the stage is known to fail (they are run and must fail, as pytest's
-    strict xfail). Returns the names of the checks run; raises ``ContractFailure``
-    naming every failed check and every expected failure that passed.
+    the checks (default: an instance's own, a class's defaults and its ``contract_params``
+    tag). ``expected_failures``: names of checks the stage is known to fail, on top of the
+    class's ``contract_xfails`` tag (they are run and must fail, as pytest's strict xfail).
+    Returns the names of the checks run; raises ``ContractFailure`` naming every failed
+    check and every expected failure that passed.
     """
     subject = subject_of(stage, kind, params, registry)
-    expected = set(expected_failures)
+    expected = set(expected_failures) | set(contract_xfails(subject.info.cls))
     failures: dict[str, str] = {}
     ran = []
     for check in contract_checks(subject.info.kind):
@@ -93,10 +95,10 @@ def check_stage(stage: Any, kind: str | None = None, params: dict[str, Any] | No
                 failures[check.name] = _message(exc)
         else:
             if check.name in expected:
-                failures[check.name] = "passed, but listed in expected_failures"
+                failures[check.name] = "passed, but listed in expected_failures / contract_xfails"
     unknown = expected - set(ran)
     for name in sorted(unknown):
-        failures[name] = "listed in expected_failures, but there is no such check"
+        failures[name] = "listed in expected_failures / contract_xfails, but there is no such check"
     if failures:
         raise ContractFailure(f"{subject.info.kind} {subject.info.name!r}", failures)
     return ran
@@ -111,6 +113,9 @@ def parametrize_with_checks(stages: Iterable[Any], kind: str | None = None, regi
     params = []
     for stage in stages:
         subject = subject_of(stage, kind, None, registry)
+        xfails = contract_xfails(subject.info.cls)
         for check in contract_checks(subject.info.kind):
-            params.append(pytest.param(subject, check, id=f"{subject.info.name}-{check.name[len('check_'):]}"))
+            marks = [pytest.mark.xfail(reason=xfails[check.name], strict=True)] if check.name in xfails else []
+            params.append(pytest.param(subject, check, id=f"{subject.info.name}-{check.name[len('check_'):]}",
+                                       marks=marks))
     return pytest.mark.parametrize(("stage", "check"), params)

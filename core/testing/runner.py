@@ -140,5 +140,18 @@ def subject_of(stage: Any, kind: str | None = None, params: dict[str, Any] | Non
         reg = reg.with_stage(cls, "loopwatch.testing")
     info = reg.get(kind, name)
     if params is None:
-        params = {} if isinstance(stage, type) else {k: v for k, v in reg.spec_of(stage).items() if k != "use"}
+        params = (contract_params(cls) if isinstance(stage, type)
+                  else {k: v for k, v in reg.spec_of(stage).items() if k != "use"})
     return Subject(info, reg, params)
+
+
+def contract_params(cls: type) -> dict[str, Any]:
+    """The parameters the contract suites give a stage class beyond its defaults: its
+    ``contract_params`` tag (default none)."""
+    return dict(getattr(cls, "contract_params", None) or {})
+
+
+def contract_xfails(cls: type) -> dict[str, str]:
+    """The contract checks a stage class is known to fail, name -> reason: its
+    ``contract_xfails`` tag (default none)."""
+    return dict(getattr(cls, "contract_xfails", None) or {})

@@ -150,6 +150,10 @@ class MotionRegimes(StageBase):
 
     stage_kind = "regime_detector"
     stage_name = "motion"
+    # The contract suites' synthetic recording is ARX noise with no strokes; its motion is
+    # in the regime signal (plateaus joined by ramps), and a suite classifies a plateau
+    # window, which is a hold.
+    contract_params = {"signal": "regime", "phases": ["up", "down", "hold"]}
 
     # The monitor's batched classification passes only the regime signal; see above.
     classify_many = None

@@ -574,6 +574,11 @@ class SingleIndicatorScorer(StageBase):
 
     stage_kind = "scorer"
     stage_name = "single-indicator"
+    contract_xfails = {
+        "check_fit_refuses_no_calibration_vectors":
+            "the expert single-indicator scorer uses the raw indicator value and learns nothing "
+            "from calibration vectors (only the column index, from names)",
+    }
 
     def __init__(self, indicator: str = "loss_ratio"):
         self.indicator = indicator

@@ -159,6 +159,8 @@ class RampGainTest(StageBase):
 
     stage_kind = "transition_test"
     stage_name = "ramp-gain"
+    # The command is the config's input of that name: the suites' synthetic loop calls it u.
+    contract_params = {"command": "u"}
 
     def __init__(self, command: str = "", alpha: float = 5e-4, tolerance: float | None = None,
                  before: float = 2.0, after: float = 10.0, hac_lags: float = 1.0):

@@ -6,9 +6,10 @@ author runs with ``check_stage``); this folder runs them under pytest, one test 
 every kind must pass) and defines ``test_contract(stage_info, check)``;
 ``pytest_generate_tests`` parametrises it over every stage of that kind in
 ``get_registry()`` (built-ins and entry points alike, so a new plugin gets the suite by
-registering) and every check of the kind. ``EXPECTED_FAILURES`` of xfails.py is applied
-as ``xfail(strict=True)`` by (kind, stage name, check name); ``CONTRACT_PARAMS`` gives
-a stage its parameters for the synthetic data. A stage whose class names optional
+registering) and every check of the kind. A stage class's ``contract_xfails`` tag is
+applied as ``xfail(strict=True)`` (check name -> reason); its ``contract_params`` tag
+gives it its parameters for the synthetic data (scikit-learn's ``_xfail_checks`` idea:
+the tags live on the class, so a plugin author's ``check_stage`` sees them too). A stage whose class names optional
 modules in ``requires`` (e.g. the PyOD peers: ``("pyod",)``) has its checks skipped,
 with the install hint, where one of them is not installed.
 """
@@ -20,10 +21,8 @@ import importlib.util
 import pytest
 
 from loopwatch.registry import get_registry
-from loopwatch.testing import contract_checks
+from loopwatch.testing import contract_checks, contract_xfails
 from loopwatch.testing.runner import subject_of
-
-from xfails import CONTRACT_PARAMS, EXPECTED_FAILURES
 
 # One registry for the whole session (built-ins and entry points), read at collection.
 _REGISTRY = get_registry()
@@ -31,10 +30,10 @@ _SUBJECTS: dict[tuple[str, str], object] = {}
 
 
 def subject(info):
-    """The stage under test, as ``loopwatch.testing`` runs it (CONTRACT_PARAMS applied)."""
+    """The stage under test, as ``loopwatch.testing`` runs it (its ``contract_params`` applied)."""
     key = (info.kind, info.name)
     if key not in _SUBJECTS:
-        _SUBJECTS[key] = subject_of(info.cls, info.kind, CONTRACT_PARAMS.get(key, {}), _REGISTRY)
+        _SUBJECTS[key] = subject_of(info.cls, info.kind, None, _REGISTRY)
     return _SUBJECTS[key]
 
 
@@ -45,10 +44,11 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     params = []
     for info in _REGISTRY.infos(kind):
         absent = _absent_modules(info.cls)
+        xfails = contract_xfails(info.cls)
         for check in contract_checks(info.kind):
             if check.kind != kind:
                 continue
-            reason = EXPECTED_FAILURES.get((info.kind, info.name, check.name))
+            reason = xfails.get(check.name)
             marks = [pytest.mark.xfail(reason=reason, strict=True)] if reason else []
             if absent:
                 marks.append(pytest.mark.skip(reason=f"{info.kind} {info.name!r} needs {', '.join(absent)}, "

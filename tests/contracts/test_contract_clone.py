@@ -22,9 +22,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loopwatch.stages import clone, get_params, param_names
+from loopwatch.testing import contract_params
 
 from conftest import _REGISTRY
-from xfails import CONTRACT_PARAMS
 
 _LEAVES = st.one_of(st.integers(-5, 5), st.floats(-1e3, 1e3, allow_nan=False), st.text(max_size=4), st.booleans())
 _NESTED = st.recursive(_LEAVES, lambda inner: st.one_of(st.lists(inner, max_size=3),
@@ -83,7 +83,7 @@ def test_some_registered_stage_takes_a_container_parameter():
 @given(data=st.data())
 def test_mutating_a_clones_configuration_never_changes_the_original(info, data):
     params = {**{n: inspect.signature(info.cls.__init__).parameters[n].default for n in param_names(info.cls)},
-              **CONTRACT_PARAMS.get((info.kind, info.name), {})}
+              **contract_params(info.cls)}
     for name, shape in _container_params(info.cls).items():
         params[name] = data.draw(_TABLES if shape == "dict" else _LISTS, label=name)
     original = info.cls(**params)

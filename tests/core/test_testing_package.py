@@ -11,7 +11,7 @@ import pytest
 from loopwatch.errors import ParamError
 from loopwatch.plugins.indicators.loss_ratio import LossRatio
 from loopwatch.plugins.regimes.plateau import PlateauDetector
-from loopwatch.testing import ContractFailure, check_stage, contract_checks, run_check
+from loopwatch.testing import ContractFailure, check_stage, contract_checks, parametrize_with_checks, run_check
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "example_plugin" / "loopwatch_example_indicator.py"
 
@@ -114,6 +114,29 @@ def test_expected_failures_must_fail_and_name_existing_checks():
         check_stage(StricterPlateau, expected_failures=["check_classify_many_equals_classify_on_every_window"])
     with pytest.raises(ContractFailure, match="no such check"):
         check_stage(StricterPlateau, expected_failures=["check_no_such_thing"])
+
+
+def test_the_class_tags_are_what_check_stage_and_parametrize_read():
+    class TaggedWrongTwin(WrongTwinPlateau):
+        contract_xfails = {"check_classify_many_equals_classify_on_every_window": "a known divergence"}
+
+    class TaggedStricter(StricterPlateau):
+        contract_xfails = {"check_classify_many_equals_classify_on_every_window": "stale tag"}
+
+    assert check_stage(TaggedWrongTwin)
+    with pytest.raises(ContractFailure, match="passed, but listed in expected_failures / contract_xfails"):
+        check_stage(TaggedStricter)
+    mark = parametrize_with_checks([TaggedWrongTwin])
+    tagged = [p for p in mark.args[1] if p.id.endswith("classify_many_equals_classify_on_every_window")]
+    assert [m.kwargs for m in tagged[0].marks] == [{"reason": "a known divergence", "strict": True}]
+
+
+def test_contract_params_tag_is_the_default_parameters_of_a_class_and_a_call_replaces_them():
+    from loopwatch.plugins.regimes.motion import MotionRegimes
+    from loopwatch.testing.runner import subject_of
+
+    assert subject_of(MotionRegimes).params == dict(MotionRegimes.contract_params)
+    assert subject_of(MotionRegimes, params={"signal": "u"}).params == {"signal": "u"}
 
 
 def test_run_check_runs_one_named_check_and_lets_its_assertion_through():

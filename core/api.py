@@ -30,10 +30,12 @@ ACCEPTED = ("a path (str or pathlib.Path), a pandas DataFrame, a loopwatch Recor
             "or a list or a {name: recording} mapping of them")
 
 
-def _registry() -> Any:
-    from loopwatch.registry import get_registry
+def _registry(plugins: Any = None) -> Any:
+    """The registry of a ``plugins=`` argument (``loopwatch.registry.registry_from``):
+    None, the registered plugins; a list of stage classes, those besides; a registry."""
+    from loopwatch.registry import registry_from
 
-    return get_registry()
+    return registry_from(plugins, "plugins")
 
 
 def _bundled_or_path(value: Any, kind: str, argument: str) -> Path:
@@ -218,31 +220,39 @@ class Pipeline:
 
     Build it with ``Pipeline.from_toml(path)`` or ``Pipeline.from_dict(mapping)``; every
     stage and its parameters are checked against the registered plugins then, not at
-    calibration."""
+    calibration. ``plugins``: stage classes to use besides the registered plugins (each
+    under its ``stage_kind`` and ``stage_name``, so a config names it with
+    ``use = "..."``), or a ``loopwatch.registry.StageRegistry``; the fitted pipeline
+    keeps that registry (monitoring, saving)."""
 
-    def __init__(self, config: Any):
-        from loopwatch.config import PipelineConfig
+    def __init__(self, config: Any, plugins: Any = None):
+        from loopwatch.config import PipelineConfig, build_stages
 
         if not isinstance(config, PipelineConfig):
             raise ConfigError(f"config: got {_describe(config)}; expected a loopwatch.config.PipelineConfig "
                               "(use Pipeline.from_toml or Pipeline.from_dict)")
+        self._registry = _registry(plugins)
+        if plugins is not None:  # a config parsed against other plugins: its stages built against these
+            build_stages(config, self._registry)
         self.config = config
-        self._registry = _registry()
 
     @classmethod
-    def from_toml(cls, path: str | PathLike[str]) -> "Pipeline":
-        """Read a pipeline TOML file; a bare name ("paper") is a bundled config."""
+    def from_toml(cls, path: str | PathLike[str], plugins: Any = None) -> "Pipeline":
+        """Read a pipeline TOML file; a bare name ("paper") is a bundled config.
+        ``plugins``: as for ``Pipeline``."""
         from loopwatch.config import parse_config, read_toml
 
+        registry = _registry(plugins)
         path = _bundled_or_path(path, "configs", "path")
         pipeline = cls.__new__(cls)
-        pipeline._registry = _registry()
+        pipeline._registry = registry
         pipeline.config = parse_config(read_toml(path, "config"), source=str(path), registry=pipeline._registry)
         return pipeline
 
     @classmethod
-    def from_dict(cls, raw: Mapping[str, Any], source: str = "<dict>") -> "Pipeline":
-        """A pipeline from the mapping a TOML file would hold; ``source`` names it in errors."""
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "<dict>", plugins: Any = None) -> "Pipeline":
+        """A pipeline from the mapping a TOML file would hold; ``source`` names it in errors.
+        ``plugins``: as for ``Pipeline``."""
         from loopwatch.config import parse_config
 
         if not isinstance(raw, Mapping):
@@ -250,7 +260,7 @@ class Pipeline:
                               "(signals, pipeline, ...)")
         _check_text(source, "source", none_ok=False)
         pipeline = cls.__new__(cls)
-        pipeline._registry = _registry()
+        pipeline._registry = _registry(plugins)
         pipeline.config = parse_config(raw, source=source, registry=pipeline._registry)
         return pipeline
 
@@ -343,14 +353,16 @@ class FittedPipeline:
         return Path(path)
 
     @classmethod
-    def load(cls, path: str | PathLike[str]) -> "FittedPipeline":
-        """Read a calibration file, checked as ``loopwatch monitor`` checks it."""
+    def load(cls, path: str | PathLike[str], plugins: Any = None) -> "FittedPipeline":
+        """Read a calibration file, checked as ``loopwatch monitor`` checks it; its stages
+        are rebuilt with ``plugins`` (as for ``Pipeline``: the classes a calibration
+        made with ``plugins=`` names)."""
         from loopwatch.calibration import load_calibration
         from loopwatch.validation import validate_calibration
 
+        registry = _registry(plugins)
         if not isinstance(path, (str, PathLike)):
             raise ConfigError(f"path: expected a path (str or pathlib.Path), got {_describe(path)}")
-        registry = _registry()
         return cls(validate_calibration(load_calibration(path, registry), str(path)), (), registry)
 
     def summary(self) -> str:
@@ -520,13 +532,16 @@ class FittedPipeline:
 # ------------------------------------------------------------------ simulate / evaluate
 
 
-def simulate(scenario: str | PathLike[str] | Mapping[str, Any], seed: int | None = 0) -> dict[str, Any]:
+def simulate(scenario: str | PathLike[str] | Mapping[str, Any], seed: int | None = 0,
+             plugins: Any = None) -> dict[str, Any]:
     """Simulate a scenario (specs/simulator.md): {recording name: DataFrame}, in order.
 
     ``scenario``: a scenario file, a bare bundled name ("demo", "paper-figure8") or the
-    mapping a scenario file holds. ``seed`` None: the scenario's own ``seed``."""
+    mapping a scenario file holds. ``seed`` None: the scenario's own ``seed``.
+    ``plugins``: as for ``Pipeline`` (a simulator class among them)."""
     from loopwatch.scenario import read_scenario, simulate_scenario
 
+    registry = _registry(plugins)
     _check_whole(seed, "seed", 0, 2**63 - 1, none_ok=True)  # numpy's seeds: >= 0 (it raised ValueError)
     if isinstance(scenario, Mapping):
         table = scenario.get("scenario", {})
@@ -537,7 +552,7 @@ def simulate(scenario: str | PathLike[str] | Mapping[str, Any], seed: int | None
         raw = {**scenario, "scenario": {**table, "source": "<dict>"}}
     else:
         raw = read_scenario(_bundled_or_path(scenario, "scenarios", "scenario"))
-    return {rec.name: rec.data for rec in simulate_scenario(raw, seed, _registry())}
+    return {rec.name: rec.data for rec in simulate_scenario(raw, seed, registry)}
 
 
 def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
@@ -545,7 +560,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
              calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 2,
-             learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> Any:
+             learning_severities: Sequence[float] = (1.0,), cache: Any = None, plugins: Any = None) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
     (``.metrics`` the metrics frame). One path is accepted where a list is; a bare name
@@ -555,7 +570,11 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     engines (seeds + 1000, + 2000, ...), each at every one of ``learning_severities``
     (multiples of the scenario's fault severities; 1 = as written); ``cache``: the folder
     of the learning engines' cache (None: a folder inside ``out``; False: none; the
-    results are the same either way: specs/evaluation.md, "The learning engines' cache")."""
+    results are the same either way: specs/evaluation.md, "The learning engines' cache");
+    ``plugins``: as for ``Pipeline``: the configs may name those stages, and every job
+    (in this process, on a process pool or a Dask cluster) builds its stages with that
+    registry (a class a worker cannot import, defined in ``__main__`` or a function, is a
+    PluginError naming it unless ``jobs=1``)."""
     from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
@@ -569,6 +588,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
 
     from loopwatch.evaluation_jobs import check_learning_seeds, check_learning_severities
 
+    registry = _registry(plugins)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ConfigError(f"seeds: expected a whole number >= 1 (seeds 0 .. seeds-1), got {seeds!r}")
     _check_out_folder(out, "out")
@@ -596,24 +616,29 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
                scheduler=scheduler, progress=progress,
                target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
                signatures=signatures, calibration_flights=calibration_flights, isolator=isolator,
-               learning_seeds=learning_seeds, learning_severities=learning_severities, cache=cache)
+               learning_seeds=learning_seeds, learning_severities=learning_severities, cache=cache,
+               registry=registry)
 
 
 def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: str | PathLike[str] | None = None,
           calibrations: str | PathLike[str] | None = None, history: str | PathLike[str] | None = None,
           jobs: int | None = None, scheduler: str | None = None, pattern: str | None = None,
-          baseline: int = 20, progress: bool = True, **options: Any) -> Any:
+          baseline: int = 20, progress: bool = True, plugins: Any = None, **options: Any) -> Any:
     """``loopwatch fleet`` (specs/fleet.md): every flight under ``source`` on the executor
     ``jobs`` / ``scheduler`` name, the records, history, tables and ``report.html``
     written into ``out``; returns ``loopwatch.fleet_run.FleetResult``. ``options``: the
     other keyword arguments of ``loopwatch.fleet_run.run_fleet`` (``regime``, ``arl0``,
-    ``trend_chart``, ``window``, ``retries``, ``on_result``, ``report``, ``quiet``)."""
+    ``trend_chart``, ``window``, ``retries``, ``on_result``, ``report``, ``quiet``);
+    ``plugins``: as for ``Pipeline`` (the stages the calibrations name): the workers load
+    the calibrations with that registry (a class they cannot import is a PluginError
+    naming it unless ``jobs=1``)."""
     from loopwatch.fleet_run import run_fleet
 
     import inspect
 
     from loopwatch.cycles import CHARTS
 
+    registry = _registry(plugins)
     _check_path(source, "source")
     _check_out_folder(out, "out")
     for name, value in (("calibration", calibration), ("calibrations", calibrations), ("history", history)):
@@ -626,7 +651,7 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
     _check_flag(progress, "progress")
     known = set(inspect.signature(run_fleet).parameters) - {"source", "out", "calibration", "calibrations",
                                                              "history", "jobs", "scheduler", "pattern", "baseline",
-                                                             "progress", "registry"}
+                                                             "progress", "registry", "plugins"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"{unknown[0]}: not an argument of fleet(); the others are {', '.join(sorted(known))}")
@@ -639,4 +664,4 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
         raise ConfigError(f"trend_chart: expected one of {', '.join(CHARTS)}, got {options['trend_chart']!r}")
     return run_fleet(source, out, calibration=calibration, calibrations=calibrations, history=history,
                      jobs=jobs, scheduler=scheduler, pattern=pattern, baseline=baseline, progress=progress,
-                     registry=_registry(), **options)
+                     registry=registry, **options)

@@ -221,7 +221,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
              learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
              learning_severities: Sequence[float] = (1.0,),
-             cache: str | Path | bool | None = None) -> EvaluationResult:
+             cache: str | Path | bool | None = None, registry: Any = None) -> EvaluationResult:
     """Run the grid on the executor the options name and write every output into ``out``.
 
     ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file;
@@ -233,14 +233,18 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     ``cache``: the learning engines' cache folder of ``signatures="auto"``
     (``loopwatch.learning_cache``; None: ``out``/learning-cache, so a rerun into the same
     ``out`` reuses it; False: no cache); the results are the same with or without it.
+    ``registry``: the stages the configs name (``plugins=`` of ``lw.evaluate``; None: the
+    registered plugins, found again where each job runs), carried by every job.
     """
     from dataclasses import replace
 
-    from loopwatch.executors import JobFailure, make_executor
+    from loopwatch.executors import JobFailure, make_executor, runs_in_process
     from loopwatch.progress import Progress
 
+    if registry is not None and not runs_in_process(jobs, scheduler):
+        registry.check_shippable()  # before any work: every job would fail on its worker
     specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights, isolator,
-                      learning_seeds, learning_severities)
+                      learning_seeds, learning_severities, registry=registry)
     out = Path(out)
     folder = learning_cache_folder(cache, out, specs[0].signatures if specs else "auto")
     specs = [replace(s, learning_cache=folder) for s in specs]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -161,6 +161,10 @@ class JobSpec:
     # ``--signatures auto``: the learning engines' cache (``loopwatch.learning_cache``): a
     # folder, "" (this process's memory only) or None (no cache)
     learning_cache: str | None = ""
+    # The stage registry the plan was validated with (``plugins=`` of ``lw.evaluate``),
+    # pickled to a worker as its stage classes (``StageRegistry.__reduce__``); None: the
+    # registered plugins (``get_registry()``) where the job runs
+    registry: Any = field(default=None, compare=False, repr=False)
 
 
 def isolator_table(text: str) -> dict[str, Any]:
@@ -355,7 +359,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
     stage = "loading"
     cost = {"hop_s": float("nan")}
     try:
-        registry = get_registry()
+        registry = spec.registry if spec.registry is not None else get_registry()
         config = load_config(spec.config_path)
         scenario = read_scenario(spec.scenario_path)
         stage = "reading the scenario's recordings"
@@ -506,7 +510,7 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
               target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
               calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
               learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-              learning_severities: Sequence[float] = (1.0,)) -> list[JobSpec]:
+              learning_severities: Sequence[float] = (1.0,), registry: Any = None) -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
@@ -515,7 +519,9 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     a table), built here once so that a bad name or parameter is refused before any job;
     ``learning_seeds``: how many learning engines ``auto`` simulates per job (``learning_seeds``);
     ``learning_severities``: at which multiples of the fault severities (``learning_windows``;
-    each scaled severity must stay in [0, 1], checked here on every scenario).
+    each scaled severity must stay in [0, 1], checked here on every scenario);
+    ``registry``: the stages the configs and ``isolator`` name (None: ``get_registry()``),
+    carried by every job to where it runs.
     """
     from loopwatch.config import load_config
     from loopwatch.scenario import read_scenario
@@ -529,7 +535,7 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
         raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
     sig = check_signatures_option(signatures)
-    iso_text = check_isolator_option(isolator)
+    iso_text = check_isolator_option(isolator, registry)
     if sig == "auto" and int(seeds) > SIGNATURE_SEED_OFFSET:
         raise EvaluationError(Param("seeds"), f" {seeds}: with ", SIGNATURES, " auto the test seeds must stay "
                               f"below {SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test "
@@ -571,7 +577,8 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
                 specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
-                                     int(calibration_flights), iso_text, int(learning_seeds), severities, peer))
+                                     int(calibration_flights), iso_text, int(learning_seeds), severities, peer,
+                                     registry=registry))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
 
 
@@ -601,7 +608,7 @@ def check_learning_seeds(n: Any, where: str) -> int:
     return n
 
 
-def check_isolator_option(isolator: str | Mapping[str, Any] | None) -> str:
+def check_isolator_option(isolator: str | Mapping[str, Any] | None, registry: Any = None) -> str:
     """``--isolator`` as the text a JobSpec carries (a name or a TOML inline table), after
     building it once with the registry (an unknown name or a bad parameter: EvaluationError)."""
     import json
@@ -617,7 +624,7 @@ def check_isolator_option(isolator: str | Mapping[str, Any] | None) -> str:
         text = str(isolator)
         table = isolator_table(text)
     try:
-        get_registry().create("isolator", table, "isolator")
+        (registry if registry is not None else get_registry()).create("isolator", table, "isolator")
     except LoopwatchError as exc:
         raise EvaluationError(ISOLATOR, f" {text}: {exc}") from None
     if isolator_table(text) != table:

@@ -442,6 +442,12 @@ def _run_bounded(fn: Callable[[], Any], timeout: float) -> tuple[bool, Any]:
     return True, box[0]
 
 
+def runs_in_process(jobs: int | None = None, scheduler: str | None = None) -> bool:
+    """Whether ``make_executor(jobs, scheduler)`` runs the jobs in this process (no
+    pickling of their arguments to another interpreter)."""
+    return not scheduler and (jobs if jobs is not None else (os.cpu_count() or 1)) == 1
+
+
 def make_executor(jobs: int | None = None, scheduler: str | None = None) -> Any:
     """The executor the CLI options ask for (a context manager with ``run``).
 
@@ -452,7 +458,6 @@ def make_executor(jobs: int | None = None, scheduler: str | None = None) -> Any:
         raise ExecutorError(Param("jobs"), f": expected a positive number of workers, got {jobs}")
     if scheduler:
         return DaskExecutor(scheduler, jobs)
-    n = jobs if jobs is not None else (os.cpu_count() or 1)
-    if n == 1:
+    if runs_in_process(jobs, scheduler):
         return InProcessExecutor()
-    return ProcessPoolJobExecutor(n)
+    return ProcessPoolJobExecutor(jobs if jobs is not None else (os.cpu_count() or 1))

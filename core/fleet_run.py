@@ -36,7 +36,6 @@ name, and a flight run twice writes the same bytes twice.
 from __future__ import annotations
 
 import datetime as _dt
-import functools
 import io
 import os
 import sys
@@ -77,30 +76,23 @@ class FlightTask:
     records: str
 
 
-_CALIBRATIONS: dict[tuple[str, str], Any] = {}  # per worker process: (path, sha256) -> calibration
+# per worker process: (path, sha256, registry) -> calibration; the registry is the one the
+# job carried (``run_fleet``'s, the one the calibrations were validated with), rebuilt once
+# per worker for the same stages (``loopwatch.registry._rebuild_registry``)
+_CALIBRATIONS: dict[tuple[str, str, Any], Any] = {}
 
 
-@functools.lru_cache(maxsize=1)
-def _worker_registry() -> Any:
-    """This worker process's stage registry, built on first use: the plugins a worker
-    sees do not change while it runs, and ``get_registry`` re-discovers them each call
-    (~15 ms, paid per engine by ``score_engine`` before)."""
-    from loopwatch.registry import get_registry
-
-    return get_registry()
-
-
-def _worker_calibration(path: str, digest: str) -> Any:
+def _worker_calibration(path: str, digest: str, registry: Any) -> Any:
     from loopwatch.calibration import load_calibration
     from loopwatch.checkpoint import file_digest
     from loopwatch.errors import ArtifactError
 
-    key = (path, digest)
+    key = (path, digest, registry)
     if key not in _CALIBRATIONS:
         if file_digest(path) != digest:
             raise ArtifactError(f"{path}: changed since the fleet run started (SHA-256 differs)")
         _CALIBRATIONS.clear()  # one engine type at a time in practice; never an unbounded cache
-        _CALIBRATIONS[key] = load_calibration(path, _worker_registry())
+        _CALIBRATIONS[key] = load_calibration(path, registry)
     return _CALIBRATIONS[key]
 
 
@@ -116,14 +108,16 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = None) -> dict[str, Any]:
+def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = None,
+               registry: Any = None) -> dict[str, Any]:
     """Monitor one flight, fit its standard-condition model, write its window records;
     never raises. Returns the history row's values, or ``error`` and the ``stage`` that
     failed (then nothing is written). Single-threaded BLAS: the same bits on every executor.
 
     ``defer_commit`` (``run_flights``): the records file is staged (written to its
     temporary file) and handed to it, to be made durable and renamed before the job
-    returns; without it the write is committed here."""
+    returns; without it the write is committed here. ``registry``: the stages the
+    calibration names (the job's, ``FlightBatch.registry``; None: ``get_registry()``)."""
     import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting its threads)
 
     from loopwatch.executors import single_threaded_blas
@@ -142,7 +136,7 @@ def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = No
             from loopwatch.monitor import Monitor, check_recording
             from loopwatch.streaming import records_table
 
-            cal = _worker_calibration(task.calibration, task.digest)
+            cal = _worker_calibration(task.calibration, task.digest, _or_registered(registry))
             stage = "reading"
             rec = read_flight(FlightInput(task.engine, task.flight, task.files), cal.config.signals)
             check_recording(cal, rec, artifact=task.calibration)
@@ -195,16 +189,35 @@ MIN_JOBS = 32
 
 @dataclass(frozen=True)
 class FlightBatch:
-    """Consecutive flights run by one job (``run_flights``); each has its own result."""
+    """Consecutive flights run by one job (``run_flights``); each has its own result.
+    ``registry``: the stage registry ``run_fleet`` validated the calibrations with,
+    pickled to the worker as its stage classes (None: ``get_registry()`` there)."""
 
     flights: tuple[FlightTask, ...]
+    registry: Any = field(default=None, compare=False, repr=False)
 
 
-def flight_batches(tasks: Sequence[FlightTask], per_job: int | None = None) -> list[FlightBatch]:
+def flight_batches(tasks: Sequence[FlightTask], per_job: int | None = None,
+                   registry: Any = None) -> list[FlightBatch]:
     """``tasks`` in order, ``per_job`` at a time (default: as many as keep ``MIN_JOBS``
-    jobs, at most ``MAX_FLIGHTS_PER_JOB``, at least 1)."""
+    jobs, at most ``MAX_FLIGHTS_PER_JOB``, at least 1), each batch carrying ``registry``."""
     k = per_job if per_job is not None else max(1, min(MAX_FLIGHTS_PER_JOB, len(tasks) // MIN_JOBS))
-    return [FlightBatch(tuple(tasks[i:i + k])) for i in range(0, len(tasks), k)]
+    return [FlightBatch(tuple(tasks[i:i + k]), registry) for i in range(0, len(tasks), k)]
+
+
+def _or_registered(registry: Any) -> Any:
+    """``registry``, or (None) the registered plugins, built once per process."""
+    if registry is not None:
+        return registry
+    from loopwatch.registry import get_registry
+
+    global _REGISTERED
+    if _REGISTERED is None:
+        _REGISTERED = get_registry()
+    return _REGISTERED
+
+
+_REGISTERED: Any = None  # get_registry() of a job that carried no registry (~15 ms each: built once)
 
 
 def run_flights(batch: FlightBatch) -> list[dict[str, Any]]:
@@ -227,7 +240,7 @@ def run_flights(batch: FlightBatch) -> list[dict[str, Any]]:
         commits = []
         for task in batch.flights:
             staged: list[Any] = []
-            results.append(run_flight(task, defer_commit=staged.append))
+            results.append(run_flight(task, defer_commit=staged.append, registry=batch.registry))
             if staged and results[-1]["ok"]:
                 commits.append((task, results[-1], pool.submit(staged[0].commit)))
             elif staged:  # failed after its records were staged: it writes nothing
@@ -255,6 +268,7 @@ class EngineTask:
     arl0: float
     trend_chart: str
     window: int
+    registry: Any = field(default=None, compare=False, repr=False)  # as FlightBatch.registry
 
 
 def score_engine(task: EngineTask) -> dict[str, Any]:
@@ -270,9 +284,10 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
         with single_threaded_blas():
             from loopwatch.cycles import score_series
 
-            cal = _worker_calibration(task.calibration, task.digest)
+            registry = _or_registered(task.registry)
+            cal = _worker_calibration(task.calibration, task.digest, registry)
             # resumable: the flights a previous run scored under this key are kept, not refitted
-            res = score_series(list(task.rows), cal, _worker_registry(), baseline=task.baseline, arl0=task.arl0,
+            res = score_series(list(task.rows), cal, registry, baseline=task.baseline, arl0=task.arl0,
                                trend_chart=task.trend_chart, window=task.window, calibration_digest=task.digest)
         res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
         out.update(ok=True, scoring=res)
@@ -417,6 +432,10 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
         from loopwatch.registry import get_registry
 
         registry = get_registry()
+    from loopwatch.executors import runs_in_process
+
+    if not runs_in_process(jobs, scheduler):  # the workers rebuild it from its classes
+        registry.check_shippable()
     out = Path(out)
     history = Path(history) if history is not None else out / "history.sqlite"
     if not Path(source).is_dir():
@@ -442,7 +461,7 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                 raise PathError(Param("out"), f" {out}: cannot create: {exc.strerror or exc}") from None
             result = _run_fleet_with(store, outs, flights, cals, source, out, history, jobs, scheduler, baseline,
                                      arl0, trend_chart, window, retries, progress, on_result, report, quiet,
-                                     flights_per_job, say, t0, phases, refused)
+                                     flights_per_job, say, t0, phases, refused, registry)
         outs.commit()
     files = result.files
     say(f"fleet: {result.done} flight(s) done, {result.skipped} skipped (already in the history), "
@@ -465,7 +484,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
                     trend_chart: str, window: int, retries: int, progress: bool,
                     on_result: Callable[[dict[str, Any]], None] | None, report: bool, quiet: bool,
                     flights_per_job: int | None, say: Callable[[str], None], t0: float,
-                    phases: dict[str, float], refused: Sequence[Any] = ()) -> FleetResult:
+                    phases: dict[str, float], refused: Sequence[Any] = (), registry: Any = None) -> FleetResult:
     """``run_fleet`` once its paths, calibrations, output set and history are held."""
     from loopwatch.executors import JobFailure
     from loopwatch.history import FlightRow
@@ -503,7 +522,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
     done, worker_cpu = 0, 0.0
     t1 = time.perf_counter()
     try:
-        for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job)):
+        for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job, registry)):
             if isinstance(results, JobFailure):  # the job's worker died: every flight of it failed
                 results = [{"ok": False, "stage": "executor", "error": results.error, "source": task.files[0]}
                            for task in batch.flights]
@@ -545,7 +564,8 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
             c = cals[engine]
             rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
             if len(rows) >= baseline:
-                scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window))
+                scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window,
+                                          registry))
         sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
         for task, res in runner.run(score_engine, scored):
             if isinstance(res, JobFailure) or not res["ok"]:

@@ -22,7 +22,7 @@ from typing import Any, Iterable, Mapping
 import pluggy
 
 from loopwatch import hookspecs
-from loopwatch.errors import ParamError, PluginError
+from loopwatch.errors import Param, ParamError, PluginError
 from loopwatch.stages import STAGE_KINDS, param_names
 
 # Module names, not imports: the core does not import plugin code at import time.
@@ -155,10 +155,64 @@ class StageRegistry:
     def with_stage(self, cls: type, source: str) -> "StageRegistry":
         """A new registry over the same plugins plus ``cls`` (replacing a registered stage
         of its kind and name): ``loopwatch.testing`` checks a class not installed yet."""
-        other = StageRegistry(self.pm)
-        other._stages.pop((getattr(cls, "stage_kind", None), getattr(cls, "stage_name", None)), None)
-        other._add(cls, source)
+        return self.with_stages([cls], source)
+
+    def with_stages(self, classes: Iterable[type], source: str) -> "StageRegistry":
+        """A new registry holding this one's stages plus ``classes``, each registered
+        under its own ``stage_kind`` and ``stage_name`` (replacing a registered stage of
+        that kind and name, as ``with_stage``), checked as a plugin's classes are."""
+        other = StageRegistry.__new__(StageRegistry)
+        other.pm = self.pm
+        other._stages = dict(self._stages)
+        for cls in classes:
+            other._stages.pop((getattr(cls, "stage_kind", None), getattr(cls, "stage_name", None)), None)
+            other._add(cls, source)
         return other
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Pickled as its stage classes (by reference: module and name), so that a job
+        carries the registry it was validated with to a worker process, which rebuilds
+        it without discovering plugins (``unshippable`` says which classes a worker
+        cannot import). The rebuilt registry has no plugin manager (``pm`` None)."""
+        return _rebuild_registry, (tuple(self._stages.values()),)
+
+    def unshippable(self) -> list[StageInfo]:
+        """The stages whose class a worker process cannot import by its module and name:
+        defined in ``__main__`` (a notebook, a script run as a program) or inside a
+        function, or not found under its name in its module. A job sent to a process
+        pool or a Dask cluster unpickles its registry there; these would fail."""
+        out = []
+        for info in self._stages.values():
+            cls = info.cls
+            module, qualname = getattr(cls, "__module__", None), getattr(cls, "__qualname__", "")
+            found: Any = None
+            if module and module != "__main__" and "<locals>" not in qualname:
+                try:
+                    found = importlib.import_module(module)
+                    for part in qualname.split("."):
+                        found = getattr(found, part)
+                except Exception:  # not importable as named: the worker would fail the same way
+                    found = None
+            if found is not cls:
+                out.append(info)
+        return out
+
+    def check_shippable(self, argument: str = "plugins") -> None:
+        """Refuse, naming ``argument`` and the class, a registry a worker process could not
+        rebuild (``unshippable``): the jobs would all fail on the worker with a pickling
+        error. In this process (``jobs=1``) every class works."""
+        bad = self.unshippable()
+        if bad:
+            info = bad[0]
+            where = ("defined in __main__ (a notebook, or a script run as a program)"
+                     if info.cls.__module__ == "__main__" else
+                     "defined inside a function" if "<locals>" in info.cls.__qualname__ else
+                     f"not importable as {info.cls.__module__}.{info.cls.__qualname__}")
+            others = f" (and {len(bad) - 1} other stage class(es))" if len(bad) > 1 else ""
+            raise PluginError(Param(argument), f": {info.kind} {info.name!r} ({info.cls.__qualname__}) is {where}"
+                              f"{others}: a worker process imports a stage class by its module and name, and "
+                              "cannot import this one; define it in a module the workers can import, or run the "
+                              "jobs in this process (jobs=1)")
 
     # ------------------------------------------------------------------ lookup
 
@@ -256,6 +310,54 @@ def _register_stages(pm: pluggy.PluginManager) -> list[tuple[str, Any]]:
 def get_registry(**kwargs: Any) -> StageRegistry:
     """A registry over a new plugin manager (see ``get_plugin_manager``)."""
     return StageRegistry(get_plugin_manager(**kwargs))
+
+
+#: The source ``registry_from`` registers the classes of a ``plugins=`` argument under.
+PLUGINS_SOURCE = "plugins="
+
+
+def registry_from(plugins: Any = None, argument: str = "plugins") -> StageRegistry:
+    """The registry a ``plugins=`` argument of the API names: None, the registered
+    plugins (``get_registry()``); a ``StageRegistry``, itself; a list or tuple of stage
+    classes, the registered plugins plus those (``with_stages``: each under its own
+    ``stage_kind`` and ``stage_name``, replacing a registered stage of that kind and
+    name). Anything else is a PluginError naming ``argument`` (and the item)."""
+    if plugins is None:
+        return get_registry()
+    if isinstance(plugins, StageRegistry):
+        return plugins
+    if not isinstance(plugins, (list, tuple)):
+        raise PluginError(Param(argument), f": got {type(plugins).__name__}; expected a list of stage classes, "
+                          "a loopwatch.registry.StageRegistry or None")
+    for i, cls in enumerate(plugins):
+        if not isinstance(cls, type):
+            hint = " (give the class, not an instance)" if hasattr(type(cls), "stage_kind") else ""
+            raise PluginError(Param(argument), f"[{i}]: got {type(cls).__name__}; expected a stage class{hint}")
+        if getattr(cls, "stage_kind", None) not in STAGE_KINDS:
+            raise PluginError(Param(argument), f"[{i}]: {cls.__qualname__} has stage_kind "
+                              f"{getattr(cls, 'stage_kind', None)!r}; expected one of {', '.join(STAGE_KINDS)}")
+    try:
+        return get_registry().with_stages(plugins, PLUGINS_SOURCE)
+    except PluginError as exc:
+        raise PluginError(Param(argument), f": {exc}") from None
+
+
+_REBUILT: dict[tuple[StageInfo, ...], StageRegistry] = {}
+
+
+def _rebuild_registry(infos: tuple[StageInfo, ...]) -> StageRegistry:
+    """A pickled registry in a worker: its stages, checked when it was built; the same
+    object for the same stages while the worker lives (its calibrations are cached per
+    registry), at most a few kept."""
+    found = _REBUILT.get(infos)
+    if found is None:
+        found = StageRegistry.__new__(StageRegistry)
+        found.pm = None
+        found._stages = {(i.kind, i.name): i for i in infos}
+        if len(_REBUILT) >= 4:
+            _REBUILT.clear()
+        _REBUILT[infos] = found
+    return found
 
 
 # ------------------------------------------------------------------ helpers

@@ -15,7 +15,7 @@ from loopwatch.errors import check_number
 
 CORE = Path(__file__).resolve().parents[2] / "core"
 #: The command line's own modules: they may raise UsageError and name options.
-CLI_MODULES = {"cli.py", "arguments.py", "reproduce.py", "__main__.py"}
+CLI_MODULES = {"cli.py", "arguments.py", "__main__.py"}
 
 
 def test_param_error_is_a_loopwatch_error_and_a_value_error_naming_the_parameter():
@@ -111,3 +111,35 @@ def test_lw_evaluate_resolves_bundled_names_as_pipeline_from_toml_does(monkeypat
     assert Path(demo).name == "demo.toml" and Path(demo).read_bytes() == (SCENARIOS / "demo.toml").read_bytes()
     assert Path(fleet).resolve() == (SCENARIOS / "fleet.toml").resolve()  # a path is taken as given
     assert lw.Pipeline.from_toml("paper").config.source == str(seen["configs"][0])
+
+
+def test_run_evaluation_takes_values_not_a_namespace():
+    """It took the argparse Namespace before (issue 27): every parameter is a value."""
+    import inspect
+
+    from loopwatch.evaluation import run_evaluation
+
+    params = inspect.signature(run_evaluation).parameters
+    assert "args" not in params and {"configs", "scenarios", "seeds", "out"} <= set(params)
+
+
+def test_no_library_function_takes_a_parameter_named_args():
+    """A Namespace travels as ``args``: no function outside the command line's modules takes one."""
+    offenders = []
+    for path in sorted(CORE.rglob("*.py")):
+        if path.name in CLI_MODULES:
+            continue
+        for m in re.finditer(r"^\s*def (\w+)\((?:self, )?args\b", path.read_text(), re.M):
+            offenders.append(f"{path.name}: {m.group(1)}")
+    assert not offenders, offenders
+
+
+def test_the_cli_shows_the_option_for_a_fleet_parameter(tmp_path):
+    """The fleet run names the parameter; the command line shows its flag for the same error."""
+    from loopwatch.cli import cli_message
+    from loopwatch.fleet_run import run_fleet
+
+    with pytest.raises(ParamError) as info:
+        run_fleet(tmp_path / "flights", tmp_path / "out", calibration=tmp_path / "c.lwcal", trend_chart="x")
+    assert str(info.value) == "trend_chart: expected one of ewma, cusum, shewhart, got 'x'"
+    assert cli_message(info.value) == "--trend: expected one of ewma, cusum, shewhart, got 'x'"

@@ -575,7 +575,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     (in this process, on a process pool or a Dask cluster) builds its stages with that
     registry (a class a worker cannot import, defined in ``__main__`` or a function, is a
     PluginError naming it unless ``jobs=1``)."""
-    from loopwatch.evaluation import DEFAULT_TARGET_FAR, evaluate as run
+    from loopwatch.evaluation import EvaluateOptions, evaluate as run
 
     def paths(value: Any, argument: str) -> list[Any]:
         """A path or a list of them; a bare name is a bundled file, as for
@@ -585,8 +585,6 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
                 not all(isinstance(p, (str, PathLike)) for p in given):
             raise ConfigError(f"{argument}: got {_describe(value)}; expected a path or a non-empty list of paths")
         return [_bundled_or_path(p, argument, argument) for p in given]
-
-    from loopwatch.evaluation_jobs import check_learning_seeds, check_learning_severities
 
     registry = _registry(plugins)
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
@@ -604,20 +602,19 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
     if isolator is not None and not isinstance(isolator, (str, Mapping)):
         raise ConfigError(f"isolator: got {_describe(isolator)}; expected a name, a TOML inline table, a mapping "
                           "or None")
-    check_learning_seeds(learning_seeds, "learning_seeds")
     if isinstance(learning_severities, (str, bytes)):
         raise ConfigError(f"learning_severities: got {_describe(learning_severities)}; expected a list of "
                           "positive numbers")
-    check_learning_severities(learning_severities, "learning_severities")
     if cache is not None and cache is not False and not isinstance(cache, (str, PathLike)):
         raise ConfigError(f"cache: got {_describe(cache)}; expected a folder (str or pathlib.Path), None (a folder "
                           "inside out) or False (no cache)")
-    return run(paths(configs, "configs"), paths(scenarios, "scenarios"), seeds, out, jobs=jobs,
-               scheduler=scheduler, progress=progress,
-               target_far_per_h=DEFAULT_TARGET_FAR if target_far_per_h is None else target_far_per_h,
-               signatures=signatures, calibration_flights=calibration_flights, isolator=isolator,
-               learning_seeds=learning_seeds, learning_severities=learning_severities, cache=cache,
-               registry=registry)
+    configs, scenarios = paths(configs, "configs"), paths(scenarios, "scenarios")
+    options = EvaluateOptions.given(jobs=jobs, scheduler=scheduler, progress=progress,
+                                    target_far_per_h=target_far_per_h,  # None: the CLI's default
+                                    signatures=signatures, calibration_flights=calibration_flights,
+                                    isolator=isolator, learning_seeds=learning_seeds,
+                                    learning_severities=learning_severities, cache=cache)
+    return run(configs, scenarios, seeds, out, options, registry=registry)
 
 
 def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: str | PathLike[str] | None = None,
@@ -627,16 +624,14 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
     """``loopwatch fleet`` (specs/fleet.md): every flight under ``source`` on the executor
     ``jobs`` / ``scheduler`` name, the records, history, tables and ``report.html``
     written into ``out``; returns ``loopwatch.fleet_run.FleetResult``. ``options``: the
-    other keyword arguments of ``loopwatch.fleet_run.run_fleet`` (``regime``, ``arl0``,
-    ``trend_chart``, ``window``, ``retries``, ``on_result``, ``report``, ``quiet``);
+    other fields of ``loopwatch.fleet_run.FleetOptions`` (``regime``, ``arl0``,
+    ``trend_chart``, ``window``, ``retries``, ``report``, ``quiet``, ``flights_per_job``;
+    one ``FleetOptions`` is built and passed whole) and ``on_result``;
     ``plugins``: as for ``Pipeline`` (the stages the calibrations name): the workers load
     the calibrations with that registry (a class they cannot import is a PluginError
     naming it unless ``jobs=1``)."""
-    from loopwatch.fleet_run import run_fleet
-
-    import inspect
-
     from loopwatch.cycles import CHARTS
+    from loopwatch.fleet_run import FleetOptions, run_fleet
 
     registry = _registry(plugins)
     _check_path(source, "source")
@@ -649,9 +644,8 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
     if isinstance(baseline, bool) or not isinstance(baseline, int) or baseline < 2:
         raise ConfigError(f"baseline: expected a whole number >= 2 of flights, got {baseline!r}")
     _check_flag(progress, "progress")
-    known = set(inspect.signature(run_fleet).parameters) - {"source", "out", "calibration", "calibrations",
-                                                             "history", "jobs", "scheduler", "pattern", "baseline",
-                                                             "progress", "registry", "plugins"}
+    known = {f.name for f in dataclasses.fields(FleetOptions)} | {"on_result"}
+    known -= {"calibration", "calibrations", "history", "jobs", "scheduler", "pattern", "baseline", "progress"}
     unknown = sorted(set(options) - known)
     if unknown:
         raise ConfigError(f"{unknown[0]}: not an argument of fleet(); the others are {', '.join(sorted(known))}")
@@ -662,6 +656,7 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
             _check_flag(options[name], name)
     if "trend_chart" in options and options["trend_chart"] not in CHARTS:
         raise ConfigError(f"trend_chart: expected one of {', '.join(CHARTS)}, got {options['trend_chart']!r}")
-    return run_fleet(source, out, calibration=calibration, calibrations=calibrations, history=history,
-                     jobs=jobs, scheduler=scheduler, pattern=pattern, baseline=baseline, progress=progress,
-                     registry=registry, **options)
+    on_result = options.pop("on_result", None)
+    settings = FleetOptions(calibration=calibration, calibrations=calibrations, history=history, jobs=jobs,
+                            scheduler=scheduler, pattern=pattern, baseline=baseline, progress=progress, **options)
+    return run_fleet(source, out, settings, registry=registry, on_result=on_result)

@@ -177,7 +177,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
 
 
 def cmd_cycles(args: argparse.Namespace) -> int:
-    from loopwatch.cycles import flight_identity, run_cycles
+    from loopwatch.cycles import CyclesOptions, flight_identity, run_cycles
 
     confirm = flight_confirmation(args.confirm)  # a bad value is refused before any work
     if args.out is not None and not args.out.lower().endswith((".csv", ".csv.gz", ".parquet", ".pq")):
@@ -198,10 +198,10 @@ def cmd_cycles(args: argparse.Namespace) -> int:
         isolator = load_checked_signatures(args.signatures, _registry(), args.calibration)
         check_signatures_match(isolator, cal, args.signatures, args.calibration)
 
-    run_cycles(args.calibration, args.history, args.files, out=args.out, regime=args.regime, engine=args.engine,
-               cycle_start=args.cycle_start, baseline=args.baseline, scores=args.scores, arl0=args.arl0,
-               trend_chart=args.trend, window=args.window, plot_dir=args.plot,
-               confirm=confirm, isolator=isolator)
+    options = CyclesOptions(out=args.out, regime=args.regime, engine=args.engine, cycle_start=args.cycle_start,
+                            baseline=args.baseline, scores=args.scores, arl0=args.arl0, trend_chart=args.trend,
+                            window=args.window, plot_dir=args.plot, confirm=confirm)
+    run_cycles(args.calibration, args.history, args.files, options, isolator=isolator)
     return 0
 
 
@@ -272,11 +272,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     check_scheduler_address(args.scheduler)
     previous = terminate_workers_on_sigterm()
     try:
-        run_evaluation(args.configs, args.scenarios, args.seeds, args.out, jobs=args.jobs, scheduler=args.scheduler,
-                       signatures=args.signatures, calibration_flights=args.calibration_flights,
-                       isolator=args.isolator, learning_seeds=args.learning_seeds,
-                       learning_severities=args.learning_severities, command_line=args.command_line,
-                       cache=None if args.cache is None else False if args.cache == "none" else args.cache)
+        run_evaluation(args.configs, args.scenarios, args.seeds, args.out, evaluate_options(args))
     finally:
         if previous is not None:
             import signal
@@ -285,16 +281,29 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def evaluate_options(args: argparse.Namespace) -> Any:
+    """``loopwatch evaluate``'s options from its Namespace (``EvaluateOptions.given``: an
+    option not given is its default); ``--cache none`` is no cache (False)."""
+    from loopwatch.evaluation import EvaluateOptions
+
+    return EvaluateOptions.given(jobs=args.jobs, scheduler=args.scheduler, signatures=args.signatures,
+                                 calibration_flights=args.calibration_flights, isolator=args.isolator or None,
+                                 learning_seeds=args.learning_seeds, learning_severities=args.learning_severities,
+                                 command_line=args.command_line,
+                                 cache=None if args.cache is None else False if args.cache == "none" else args.cache)
+
+
 def cmd_fleet(args: argparse.Namespace) -> int:
-    from loopwatch.fleet_run import run_fleet
+    from loopwatch.fleet_run import FleetOptions, run_fleet
 
     check_scheduler_address(args.scheduler)
+    options = FleetOptions(calibration=args.calibration, calibrations=args.calibrations, history=args.history,
+                           jobs=args.jobs, scheduler=args.scheduler, regime=args.regime, baseline=args.baseline,
+                           arl0=args.arl0, trend_chart=args.trend, window=args.window, pattern=args.glob,
+                           retries=args.retries)
     previous = terminate_workers_on_sigterm()
     try:
-        run_fleet(args.input, args.out, calibration=args.calibration, calibrations=args.calibrations,
-                           history=args.history, jobs=args.jobs, scheduler=args.scheduler, regime=args.regime,
-                           baseline=args.baseline, arl0=args.arl0, trend_chart=args.trend, window=args.window,
-                           pattern=args.glob, retries=args.retries)
+        run_fleet(args.input, args.out, options)
     finally:
         if previous is not None:
             import signal
@@ -557,6 +566,8 @@ OPTION_NAMES: dict[str, str] = {
     "regime": "--regime",
     "engine": "--engine",
     "cycle_start": "--cycle-start",
+    "scores": "--scores",
+    "confirm": "--confirm",
     "configs": "--configs",
     "scenarios": "--scenarios",
     "seeds": "--seeds",

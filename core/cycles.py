@@ -32,7 +32,7 @@ import numpy as np
 from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
-from loopwatch.errors import DataError, EstimationError, LoopwatchError, Param, ParamError
+from loopwatch.errors import ConfigError, DataError, EstimationError, LoopwatchError, Param, ParamError
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
@@ -533,34 +533,75 @@ def first_alarm_cycle(table: Any, column: str, after: int | None = None) -> int 
 # ------------------------------------------------------------------ the command
 
 
-def run_cycles(
-    calibration_path: str,
-    history_path: str,
-    files: Sequence[str],
-    out: str | None = None,
-    regime: str | None = None,
-    engine: str | None = None,
-    cycle_start: int | None = None,
-    baseline: int = 20,
-    scores: str = "baseline",
-    arl0: float = 370.0,
-    trend_chart: str = "ewma",
-    window: int = 20,
-    plot_dir: str | None = None,
-    quiet: bool = False,
-    registry: Any = None,
-    confirm: AlarmConfirmation | None = None,
-    isolator: Any = None,
-) -> dict[str, SeriesScoring]:
-    """``loopwatch cycles``: add the flights to the history and score every engine touched
-    (``confirm``: s of n flights on the per-flight and trend alarms; ``isolator``: the
-    isolation columns at alarmed flights; see ``score_series``)."""
+SCORES = ("baseline", "calibration")
+
+
+@dataclass(frozen=True)
+class CyclesOptions:
+    """The options of ``loopwatch cycles`` (``run_cycles``; specs/cycles.md), checked once,
+    when built: a bad value is a ``ParamError`` naming its field (the CLI shows the
+    option, ``loopwatch.cli.OPTION_NAMES``).
+
+    ``out``: the per-flight table (.csv, .csv.gz, .parquet); ``regime``: the standard
+    condition (None: ``default_regime``); ``engine``: the engine of every file (None:
+    from the file names, ``flight_identity``); ``cycle_start``: the first file's cycle
+    (None: after the engine's last stored one); ``baseline``, ``scores``, ``arl0``,
+    ``trend_chart``, ``window``, ``confirm``: the scores (``score_series``); ``plot_dir``:
+    one chart per engine there; ``quiet``: print nothing."""
+
+    out: str | None = None
+    regime: str | None = None
+    engine: str | None = None
+    cycle_start: int | None = None
+    baseline: int = 20
+    scores: str = "baseline"
+    arl0: float = 370.0
+    trend_chart: str = "ewma"
+    window: int = 20
+    plot_dir: str | None = None
+    quiet: bool = False
+    confirm: AlarmConfirmation | None = None
+
+    def __post_init__(self) -> None:
+        from loopwatch.errors import check_number
+
+        if self.cycle_start is not None:
+            check_number("cycle_start", self.cycle_start, int, 0, 2**62)
+        check_number("baseline", self.baseline, int, 2)
+        check_number("arl0", self.arl0, float, 2, 100_000)
+        check_number("window", self.window, int, 4)
+        if self.scores not in SCORES:
+            raise ParamError("scores", f"expected one of {', '.join(SCORES)}, got {self.scores!r}")
+        if self.trend_chart not in CHARTS:
+            raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {self.trend_chart!r}")
+        if self.confirm is not None and not isinstance(self.confirm, AlarmConfirmation):
+            raise ParamError("confirm", f"expected a loopwatch.confirmation.AlarmConfirmation or None, "
+                             f"got {self.confirm!r}")
+
+
+def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], options: CyclesOptions | None = None,
+               *, registry: Any = None, isolator: Any = None, **fields: Any) -> dict[str, SeriesScoring]:
+    """``loopwatch cycles``: add the flights to the history and score every engine touched,
+    with ``options`` (a ``CyclesOptions``; ``fields``: keyword values of its fields,
+    replacing those of ``options``). ``calibration_path``: the calibration file (or a
+    ``Calibration``); ``isolator``: the isolation columns at alarmed flights (see
+    ``score_series``)."""
+    import dataclasses
+
     from loopwatch.calibration import load_calibration, scan_transitions
     from loopwatch.jobs import transition_summary
     from loopwatch.monitor import check_recording
     from loopwatch.paths import check_name
     from loopwatch.recording import load_recording
 
+    if options is not None and not isinstance(options, CyclesOptions):
+        raise ConfigError(f"options: expected a loopwatch.cycles.CyclesOptions or None, got {options!r}")
+    if fields:
+        options = dataclasses.replace(options, **fields) if options is not None else CyclesOptions(**fields)
+    elif options is None:
+        options = CyclesOptions()
+    out, regime, engine, cycle_start = options.out, options.regime, options.engine, options.cycle_start
+    baseline, scores, trend_chart, plot_dir = options.baseline, options.scores, options.trend_chart, options.plot_dir
     if registry is None:
         from loopwatch.registry import get_registry
 
@@ -577,7 +618,7 @@ def run_cycles(
     if regime not in cal.regimes:
         raise ParamError.from_parts(Param("regime"), f" {regime!r} is not calibrated (calibrated: "
                                     f"{', '.join(cal.regimes)})")
-    say = (lambda m: None) if quiet else print
+    say = (lambda m: None) if options.quiet else print
     engines = list(dict.fromkeys(eng for eng, _ in identities))
     plots = {eng: Path(plot_dir) / f"cycles-{eng}.png" for eng in engines} if plot_dir else {}
     members = ([Path(out)] if out is not None else []) + list(plots.values())
@@ -627,9 +668,9 @@ def run_cycles(
                              "exist")
                 continue
             try:
-                res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=arl0,
-                                   trend_chart=trend_chart, window=window, confirm=confirm, isolator=isolator,
-                                   calibration_digest=digest)
+                res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=options.arl0,
+                                   trend_chart=trend_chart, window=options.window, confirm=options.confirm,
+                                   isolator=isolator, calibration_digest=digest)
             except EstimationError as exc:  # e.g. too few baseline flights for the scorer: nothing is stored
                 raise EstimationError(f"engine {eng}: scores with ", Param("baseline"), f" {baseline} ({scores}) "
                                       f"cannot be computed: {exc}; nothing was stored") from None

@@ -43,7 +43,9 @@ from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.e
     SIGNATURE_SEED_OFFSET,
     SIGNATURE_SPAN_S,
     MAX_LEARNING_SEEDS,
+    EvaluateOptions,
     EvaluationError,
+    EvaluationParamError,
     JobSpec,
     calibration_flights,
     check_isolator_option,
@@ -215,18 +217,14 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
 
 
 def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path,
-             jobs: int | None = None, scheduler: str | None = None,
-             target_far_per_h: float = DEFAULT_TARGET_FAR, progress: bool = True,
-             command_line: str | None = None, signatures: str | Path | None = "auto",
-             calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
-             learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-             learning_severities: Sequence[float] = (1.0,),
-             cache: str | Path | bool | None = None, registry: Any = None) -> EvaluationResult:
-    """Run the grid on the executor the options name and write every output into ``out``.
+             options: EvaluateOptions | None = None, *, registry: Any = None, **fields: Any) -> EvaluationResult:
+    """Run the grid (configs x scenarios x seeds 0 .. seeds-1) with ``options`` (an
+    ``EvaluateOptions``; ``fields``: keyword values of its fields, replacing those of
+    ``options``) and write every output into ``out``.
 
-    ``signatures``: fault isolation, "auto" (learnt per job), "none" or a signature file;
-    ``isolator``: the isolator ``auto`` learns (``check_isolator_option``), on
-    ``learning_seeds`` other engines (``learning_seeds``), each simulated at every one of
+    ``options.signatures``: fault isolation, "auto" (learnt per job), "none" or a
+    signature file; ``isolator``: the isolator ``auto`` learns (``check_isolator_option``),
+    on ``learning_seeds`` other engines, each simulated at every one of
     ``learning_severities`` (multiples of the scenario's fault severities).
     ``calibration_flights``: each engine's first N healthy flights join the ground tests
     in calibration and are not scored (``calibration_flights``).
@@ -241,15 +239,21 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     from loopwatch.executors import JobFailure, make_executor, runs_in_process
     from loopwatch.progress import Progress
 
+    if options is not None and not isinstance(options, EvaluateOptions):
+        raise EvaluationError(f"options: expected a loopwatch.evaluation.EvaluateOptions or None, got {options!r}")
+    if fields:
+        options = replace(options, **fields) if options is not None else EvaluateOptions(**fields)
+    elif options is None:
+        options = EvaluateOptions()
+    jobs, scheduler = options.jobs, options.scheduler
     if registry is not None and not runs_in_process(jobs, scheduler):
         registry.check_shippable()  # before any work: every job would fail on its worker
-    specs = plan_jobs(configs, scenarios, seeds, target_far_per_h, signatures, calibration_flights, isolator,
-                      learning_seeds, learning_severities, registry=registry)
+    specs = plan_jobs(configs, scenarios, seeds, options, registry=registry)
     out = Path(out)
-    folder = learning_cache_folder(cache, out, specs[0].signatures if specs else "auto")
+    folder = learning_cache_folder(options.cache, out, specs[0].signatures if specs else "auto")
     specs = [replace(s, learning_cache=folder) for s in specs]
     t0 = time.perf_counter()
-    bar = Progress(len(specs), "evaluate", enabled=progress)
+    bar = Progress(len(specs), "evaluate", enabled=options.progress)
     results: dict[int, dict[str, Any]] = {}
     # The output folder is one output set (loopwatch.outputs): one run at a time, every
     # file renamed in together, the plots of an earlier run that this one does not draw removed.
@@ -265,10 +269,9 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
         elapsed = time.perf_counter() - t0
         ordered = [results[i] for i in range(len(specs))]
         frame = metrics_frame(r for j in ordered for r in j["rows"])
-        cline = command_line or _command_line(specs, seeds, out, jobs, scheduler, signatures, calibration_flights,
-                                              specs[0].isolator if specs else DEFAULT_ISOLATOR, learning_seeds,
-                                              specs[0].learning_severities if specs else (1.0,), cache)
-        files = write_outputs(out, frame, ordered, specs, target_far_per_h, cline, name, elapsed, write=outs.write)
+        cline = options.command_line or _command_line(specs, seeds, out, options)
+        files = write_outputs(out, frame, ordered, specs, options.target_far_per_h, cline, name, elapsed,
+                              write=outs.write)
         outs.commit()
     peers = tuple(dict.fromkeys(s.config for s in specs if s.peer))
     return EvaluationResult(frame, ordered, files, name, elapsed, peers)
@@ -307,10 +310,13 @@ def evaluation_members(out: Path) -> list[Path]:
     return [out / n for n in EVALUATION_FILES] + plots
 
 
-def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | None, scheduler: str | None,
-                  signatures: str | Path | None = "auto", calibration_flights: int = 0,
-                  isolator: str = DEFAULT_ISOLATOR, learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-                  learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> str:
+def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, options: EvaluateOptions) -> str:
+    """The ``loopwatch evaluate`` command of this run (every option not at its default)."""
+    jobs, scheduler, signatures, cache = options.jobs, options.scheduler, options.signatures, options.cache
+    calibration_flights, learning_seeds = options.calibration_flights, options.learning_seeds
+    # the isolator as the jobs carry it (a table written as TOML text)
+    isolator = specs[0].isolator if specs else DEFAULT_ISOLATOR
+    learning_severities = specs[0].learning_severities if specs else (1.0,)
     cfgs = list(dict.fromkeys(s.config_path for s in specs))
     scs = list(dict.fromkeys(s.scenario_path for s in specs))
     line = f"loopwatch evaluate --configs {' '.join(cfgs)} --scenarios {' '.join(scs)} --seeds {seeds} --out {out}"
@@ -333,21 +339,18 @@ def _command_line(specs: Sequence[JobSpec], seeds: int, out: Path, jobs: int | N
     return line
 
 
-def run_evaluation(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path, *,
-                   jobs: int | None = None, scheduler: str | None = None, signatures: str | Path | None = "auto",
-                   calibration_flights: int = 0, isolator: str | Mapping[str, Any] | None = None,
-                   learning_seeds: int | None = None, learning_severities: Sequence[float] | None = None,
-                   command_line: str | None = None, cache: str | Path | bool | None = None) -> EvaluationResult:
-    """The ``loopwatch evaluate`` command: ``evaluate`` (None for an option not given: its
-    default), then the lines naming the outputs. ``command_line``: the command as typed,
-    echoed by the summary (every option given, none dropped)."""
-    result = evaluate(configs, scenarios, seeds, out, jobs=jobs, scheduler=scheduler,
-                      signatures="auto" if signatures is None else signatures,
-                      calibration_flights=calibration_flights or 0,
-                      isolator=isolator or DEFAULT_ISOLATOR,
-                      learning_seeds=SIGNATURE_LEARNING_SEEDS if learning_seeds is None else learning_seeds,
-                      learning_severities=tuple(learning_severities or (1.0,)),
-                      command_line=command_line, cache=cache)
+def run_evaluation(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int, out: str | Path,
+                   options: EvaluateOptions | None = None, *, registry: Any = None, **given: Any) -> EvaluationResult:
+    """The ``loopwatch evaluate`` command: ``evaluate`` with ``options`` (else the
+    options ``given`` as the command line gives them: None for an option not given, its
+    default, ``EvaluateOptions.given``), then the lines naming the outputs. The options'
+    ``command_line``: the command as typed, echoed by the summary (every option given,
+    none dropped)."""
+    if options is None:
+        options = EvaluateOptions.given(**given)
+    elif given:
+        raise EvaluationError(f"run_evaluation: give options or keyword options, not both ({', '.join(given)})")
+    result = evaluate(configs, scenarios, seeds, out, options, registry=registry)
     _print_result(result, out)
     return result
 
@@ -385,8 +388,7 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
                         scheduler: str | None = None, progress: bool = True) -> EvaluationResult:
     """Run the evaluation a plan file describes (e.g. specs/evaluations/paper.toml)."""
     plan = read_plan(path)
-    result = evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, jobs=jobs, scheduler=scheduler,
-                      target_far_per_h=plan["target_far"], progress=progress,
-                      calibration_flights=plan["calibration_flights"], isolator=plan["isolator"],
-                      learning_seeds=plan["learning_seeds"], learning_severities=plan["learning_severities"])
-    return result
+    options = EvaluateOptions(jobs=jobs, scheduler=scheduler, target_far_per_h=plan["target_far"], progress=progress,
+                              calibration_flights=plan["calibration_flights"], isolator=plan["isolator"],
+                              learning_seeds=plan["learning_seeds"], learning_severities=plan["learning_severities"])
+    return evaluate(plan["configs"], plan["scenarios"], plan["seeds"], out, options)

@@ -19,7 +19,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from loopwatch.errors import ConfigError, LoopwatchError, Param
+from loopwatch.errors import ConfigError, LoopwatchError, Param, ParamError
 from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, nominal_window_rate, trace_from_records
 from loopwatch.paths import check_name, resolve_config_path
 
@@ -49,8 +49,69 @@ class EvaluationError(LoopwatchError):
     argument (named by its parameter, ``loopwatch.errors.Param``)."""
 
 
+class EvaluationParamError(EvaluationError, ParamError):
+    """One option of an evaluation is wrong (``EvaluateOptions``): an ``EvaluationError``
+    and a ``ParamError`` naming the option's field."""
+
+
 ISOLATOR = Param("isolator")
 SIGNATURES = Param("signatures")
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """How an evaluation runs (``loopwatch evaluate``, ``lw.evaluate``,
+    ``loopwatch.evaluation.evaluate``; specs/evaluation.md), the grid itself (configs x
+    scenarios x seeds) aside. Checked once, when built: a bad value is an
+    ``EvaluationParamError`` (a ``ParamError``) naming its field (the CLI shows the
+    option, ``loopwatch.cli.OPTION_NAMES``). What needs the files or the registry
+    (a signature file, the isolator's stage, the severities scaled on each scenario) is
+    checked by ``plan_jobs``.
+
+    ``jobs`` / ``scheduler``: the executor (``loopwatch.executors.make_executor``);
+    ``target_far_per_h``: the false-alarm rate of the fair threshold; ``progress``: the
+    progress bar; ``signatures``: "auto", "none" or a signature file (``job_isolator``);
+    ``calibration_flights``: each engine's first N healthy flights calibrated on
+    (``calibration_flights``); ``isolator``, ``learning_seeds``, ``learning_severities``:
+    what ``signatures="auto"`` learns, on how many learning engines, at which multiples of
+    the fault severities (a tuple once built); ``cache``: the learning engines' cache
+    (``learning_cache_folder``); ``command_line``: the command as typed, echoed by the
+    summary (None: rebuilt from these options)."""
+
+    jobs: int | None = None
+    scheduler: str | None = None
+    target_far_per_h: float = DEFAULT_TARGET_FAR
+    progress: bool = True
+    signatures: str | Path | None = "auto"
+    calibration_flights: int = 0
+    isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR
+    learning_seeds: int = SIGNATURE_LEARNING_SEEDS
+    learning_severities: tuple[float, ...] = (1.0,)
+    cache: str | Path | bool | None = None
+    command_line: str | None = None
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.target_far_per_h, (int, float)) and not isinstance(self.target_far_per_h, bool)
+                and self.target_far_per_h > 0 and math.isfinite(self.target_far_per_h)):
+            err = EvaluationParamError.from_parts(
+                f"target_far: expected a positive rate per flight hour, got {self.target_far_per_h}")
+            err.param = "target_far_per_h"
+            raise err
+        cflights = self.calibration_flights
+        if isinstance(cflights, bool) or not isinstance(cflights, int) or cflights < 0:
+            raise EvaluationParamError("calibration_flights", f"expected a whole number >= 0, got {cflights!r}")
+        try:
+            check_learning_seeds(self.learning_seeds, Param("learning_seeds"))
+            severities = check_learning_severities(self.learning_severities, Param("learning_severities"))
+        except EvaluationError as exc:
+            raise EvaluationParamError.from_parts(*exc.args) from None
+        object.__setattr__(self, "learning_severities", severities)
+
+    @classmethod
+    def given(cls, **options: Any) -> "EvaluateOptions":
+        """The options of ``loopwatch evaluate`` as the command line gives them: None
+        (an option not given) is its default."""
+        return cls(**{k: v for k, v in options.items() if v is not None})
 
 
 # ====================================================================== scenarios
@@ -507,19 +568,15 @@ def check_signatures_option(signatures: str | Path | None) -> str:
 
 
 def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], seeds: int,
-              target_far_per_h: float = DEFAULT_TARGET_FAR, signatures: str | Path | None = "auto",
-              calibration_flights: int = 0, isolator: str | Mapping[str, Any] = DEFAULT_ISOLATOR,
-              learning_seeds: int = SIGNATURE_LEARNING_SEEDS,
-              learning_severities: Sequence[float] = (1.0,), registry: Any = None) -> list[JobSpec]:
+              options: EvaluateOptions | None = None, registry: Any = None) -> list[JobSpec]:
     """Validate the inputs (user errors raise) and list the jobs, configs x scenarios x seeds.
 
     Seeds are 0 .. seeds-1. A recorded scenario does not depend on the seed: it is one job
-    per config, under seed 0. ``signatures``: "auto", "none" or a signature file (see
-    ``job_isolator``); ``isolator``: what ``auto`` learns (a name, a TOML inline table or
-    a table), built here once so that a bad name or parameter is refused before any job;
-    ``learning_seeds``: how many learning engines ``auto`` simulates per job (``learning_seeds``);
-    ``learning_severities``: at which multiples of the fault severities (``learning_windows``;
-    each scaled severity must stay in [0, 1], checked here on every scenario);
+    per config, under seed 0. ``options`` (``EvaluateOptions``, checked when built; the
+    default ones for None): ``signatures``, "auto", "none" or a signature file (checked
+    here, see ``job_isolator``); ``isolator``, what ``auto`` learns, built here once so
+    that a bad name or parameter is refused before any job; ``learning_severities``, each
+    scaled severity must stay in [0, 1], checked here on every scenario.
     ``registry``: the stages the configs and ``isolator`` name (None: ``get_registry()``),
     carried by every job to where it runs.
     """
@@ -532,22 +589,18 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
         raise EvaluationError(Param("scenarios"), ": give at least one scenario file")
     if int(seeds) < 1:
         raise EvaluationError(Param("seeds"), f": expected a positive number of seeds, got {seeds}")
-    if not (target_far_per_h > 0 and math.isfinite(target_far_per_h)):
-        raise EvaluationError(f"target_far: expected a positive rate per flight hour, got {target_far_per_h}")
+    options = EvaluateOptions() if options is None else options
+    signatures, isolator, severities = options.signatures, options.isolator, options.learning_severities
     sig = check_signatures_option(signatures)
     iso_text = check_isolator_option(isolator, registry)
     if sig == "auto" and int(seeds) > SIGNATURE_SEED_OFFSET:
         raise EvaluationError(Param("seeds"), f" {seeds}: with ", SIGNATURES, " auto the test seeds must stay "
                               f"below {SIGNATURE_SEED_OFFSET}, the first learning seed offset (learning and test "
                               "flights disjoint)")
-    if isinstance(calibration_flights, bool) or not isinstance(calibration_flights, int) or calibration_flights < 0:
-        raise EvaluationError(Param("calibration_flights"), f": expected a whole number >= 0, got {calibration_flights!r}")
-    check_learning_seeds(learning_seeds, Param("learning_seeds"))
-    severities = check_learning_severities(learning_severities, Param("learning_severities"))
     if sig != "auto":  # what only signatures = auto uses would be silently ignored (issue 28, class 19)
         for option, given, default in ((ISOLATOR, isolator, DEFAULT_ISOLATOR),
-                                       (Param("learning_seeds"), learning_seeds, SIGNATURE_LEARNING_SEEDS),
-                                       (Param("learning_severities"), tuple(severities), (1.0,))):
+                                       (Param("learning_seeds"), options.learning_seeds, SIGNATURE_LEARNING_SEEDS),
+                                       (Param("learning_severities"), severities, (1.0,))):
             if given is not None and given != default:
                 raise EvaluationError(option, " has no effect with ", SIGNATURES, f" {signatures}: only ",
                                       SIGNATURES, " auto learns signatures; drop one of the two")
@@ -576,9 +629,9 @@ def plan_jobs(configs: Sequence[str | Path], scenarios: Sequence[str | Path], se
     for cn, cp, peer in zip(cfg_names, cfg_paths, cfg_peer):
         for sn, sp, raw in zip(sc_names, sc_paths, sc_raw):
             for seed in ([0] if is_recorded(raw) else range(int(seeds))):
-                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(target_far_per_h), sig,
-                                     int(calibration_flights), iso_text, int(learning_seeds), severities, peer,
-                                     registry=registry))
+                specs.append(JobSpec(cn, cp, sn, sp, int(seed), float(options.target_far_per_h), sig,
+                                     int(options.calibration_flights), iso_text, int(options.learning_seeds),
+                                     severities, peer, registry=registry))
     return specs  # in the order given: the summary's columns; the metrics rows are sorted
 
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-from loopwatch.errors import LoopwatchError, Param, ParamError
+from loopwatch.errors import ConfigError, LoopwatchError, Param, ParamError
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
 from loopwatch.paths import PathError
 
@@ -401,51 +401,96 @@ def check_fleet_paths(source: str | Path, out: str | Path, history: str | Path,
     check_outputs([(Param("calibration"), c) for c in calibrations], [(Param("history"), history)])
 
 
-def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | None = None,
-              calibrations: str | Path | None = None, history: str | Path | None = None,
-              jobs: int | None = None, scheduler: str | None = None, regime: str | None = None,
-              baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma", window: int = 20,
-              pattern: str | None = None, retries: int = DEFAULT_RETRIES, progress: bool = True,
-              on_result: Callable[[dict[str, Any]], None] | None = None, report: bool = True,
-              quiet: bool = False, registry: Any = None, flights_per_job: int | None = None) -> FleetResult:
-    """A fleet run (module docstring; specs/fleet.md). ``on_result(result)`` is called on
-    the client for every flight result as it arrives (the benchmark samples worker RSS
-    there, a test kills a worker there). ``flights_per_job``: flights per executor job
-    (default: ``flight_batches``'s choice; the results do not depend on it)."""
-    from loopwatch.errors import check_number
+@dataclass(frozen=True)
+class FleetOptions:
+    """The options of a fleet run (``loopwatch fleet``, ``lw.fleet``; specs/fleet.md),
+    checked once, when built: a bad value is a ``ParamError`` naming its field (the CLI
+    shows the option, ``loopwatch.cli.OPTION_NAMES``: ``trend_chart`` is ``--trend``).
+
+    ``calibration`` / ``calibrations`` / ``history`` / ``pattern`` / ``regime``: what
+    ``run_fleet`` reads (see its docstring); ``baseline``, ``arl0``, ``trend_chart``,
+    ``window``: the engines' scores (``loopwatch.cycles.score_series``); ``jobs`` /
+    ``scheduler``: the executor (``loopwatch.executors.make_executor``); ``retries``: runs
+    of the jobs lost with a worker; ``progress`` / ``quiet``: the terminal; ``report``:
+    write ``report.html``; ``flights_per_job``: flights per executor job (default:
+    ``flight_batches``'s choice; the results do not depend on it)."""
+
+    calibration: str | Path | None = None
+    calibrations: str | Path | None = None
+    history: str | Path | None = None
+    jobs: int | None = None
+    scheduler: str | None = None
+    regime: str | None = None
+    baseline: int = 20
+    arl0: float = 370.0
+    trend_chart: str = "ewma"
+    window: int = 20
+    pattern: str | None = None
+    retries: int = DEFAULT_RETRIES
+    progress: bool = True
+    report: bool = True
+    quiet: bool = False
+    flights_per_job: int | None = None
+
+    def __post_init__(self) -> None:
+        from loopwatch.cycles import CHARTS
+        from loopwatch.errors import check_number
+
+        check_number("baseline", self.baseline, int, 2)
+        check_number("arl0", self.arl0, float, 2, 100_000)
+        check_number("window", self.window, int, 4)
+        check_number("retries", self.retries, int, 0, 100)
+        if self.jobs is not None:  # before anything is written (an executor refused later left an empty history)
+            check_number("jobs", self.jobs, int, 1, 1024)
+        if self.flights_per_job is not None:
+            check_number("flights_per_job", self.flights_per_job, int, 1)
+        if self.trend_chart not in CHARTS:
+            raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {self.trend_chart!r}")
+
+
+def fleet_options(options: FleetOptions | None = None, **fields: Any) -> FleetOptions:
+    """``options`` (default ``FleetOptions()``) with ``fields`` replaced, checked again."""
+    import dataclasses
+
+    if options is not None and not isinstance(options, FleetOptions):
+        raise ConfigError(f"options: expected a loopwatch.fleet_run.FleetOptions or None, got {options!r}")
+    if not fields:
+        return options if options is not None else FleetOptions()
+    return dataclasses.replace(options, **fields) if options is not None else FleetOptions(**fields)
+
+
+def run_fleet(source: str | Path, out: str | Path, options: FleetOptions | None = None, *, registry: Any = None,
+              on_result: Callable[[dict[str, Any]], None] | None = None, **fields: Any) -> FleetResult:
+    """A fleet run (module docstring; specs/fleet.md) with ``options`` (a
+    ``FleetOptions``; ``fields``: keyword values of its fields, replacing those of
+    ``options``). ``registry``: the stages the calibrations name (None: the registered
+    plugins), carried by every job to its worker. ``on_result(result)`` is called on the
+    client for every flight result as it arrives (the benchmark samples worker RSS there,
+    a test kills a worker there)."""
     from loopwatch.history import HistoryStore
     from loopwatch.outputs import OutputSet
-    from loopwatch.cycles import CHARTS
 
     t0 = time.perf_counter()
-    check_number("baseline", baseline, int, 2)
-    check_number("arl0", arl0, float, 2, 100_000)
-    check_number("window", window, int, 4)
-    check_number("retries", retries, int, 0, 100)
-    if jobs is not None:  # before anything is written (an executor refused later left an empty history)
-        check_number("jobs", jobs, int, 1, 1024)
-    if flights_per_job is not None:
-        check_number("flights_per_job", flights_per_job, int, 1)
-    if trend_chart not in CHARTS:
-        raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
+    options = fleet_options(options, **fields)
+    calibration, calibrations = options.calibration, options.calibrations
     if registry is None:
         from loopwatch.registry import get_registry
 
         registry = get_registry()
     from loopwatch.executors import runs_in_process
 
-    if not runs_in_process(jobs, scheduler):  # the workers rebuild it from its classes
+    if not runs_in_process(options.jobs, options.scheduler):  # the workers rebuild it from its classes
         registry.check_shippable()
     out = Path(out)
-    history = Path(history) if history is not None else out / "history.sqlite"
+    history = Path(options.history) if options.history is not None else out / "history.sqlite"
     if not Path(source).is_dir():
         discover_flights(source)  # the missing / not-a-folder message
     check_fleet_paths(source, out, history, [str(calibration)] if calibration is not None else [])
     refused: list[Any] = []  # files and folders not read (a name, a link outside, not a file): failures
-    flights = discover_flights(source, pattern, refused)
-    cals = engine_calibrations(flights, registry, calibration, calibrations, regime)
+    flights = discover_flights(source, options.pattern, refused)
+    cals = engine_calibrations(flights, registry, calibration, calibrations, options.regime)
     check_fleet_paths(source, out, history, sorted({c.path for c in cals.values()}))
-    say = (lambda m: None) if quiet else (lambda m: print(m, flush=True))
+    say = (lambda m: None) if options.quiet else (lambda m: print(m, flush=True))
     phases = {"discover": time.perf_counter() - t0}
     # One run at a time writes the output folder and the history (refused, not mixed);
     # the tables and the report are one output set, the records are written per flight.
@@ -459,9 +504,8 @@ def run_fleet(source: str | Path, out: str | Path, calibration: str | Path | Non
                 out.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
                 raise PathError(Param("out"), f" {out}: cannot create: {exc.strerror or exc}") from None
-            result = _run_fleet_with(store, outs, flights, cals, source, out, history, jobs, scheduler, baseline,
-                                     arl0, trend_chart, window, retries, progress, on_result, report, quiet,
-                                     flights_per_job, say, t0, phases, refused, registry)
+            result = _run_fleet_with(store, outs, flights, cals, source, out, history, options, on_result, say, t0,
+                                     phases, refused, registry)
         outs.commit()
     files = result.files
     say(f"fleet: {result.done} flight(s) done, {result.skipped} skipped (already in the history), "
@@ -480,10 +524,8 @@ FLEET_TABLES = ("flights.parquet", "failures.csv", "report.html")
 
 
 def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping[str, Any], source: str | Path,
-                    out: Path, history: Path, jobs: int | None, scheduler: str | None, baseline: int, arl0: float,
-                    trend_chart: str, window: int, retries: int, progress: bool,
-                    on_result: Callable[[dict[str, Any]], None] | None, report: bool, quiet: bool,
-                    flights_per_job: int | None, say: Callable[[str], None], t0: float,
+                    out: Path, history: Path, options: FleetOptions,
+                    on_result: Callable[[dict[str, Any]], None] | None, say: Callable[[str], None], t0: float,
                     phases: dict[str, float], refused: Sequence[Any] = (), registry: Any = None) -> FleetResult:
     """``run_fleet`` once its paths, calibrations, output set and history are held."""
     from loopwatch.executors import JobFailure
@@ -510,19 +552,20 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
     engines = list(dict.fromkeys(f.engine for f in flights))
     say(f"fleet: {len(flights)} flight(s) of {len(engines)} engine(s) in {source}; "
         f"{skipped} already in {history}, {len(tasks)} to run")
+    progress, baseline, trend_chart = options.progress, options.baseline, options.trend_chart
     bar = Progress(len(tasks), "fleet", enabled=progress and bool(tasks))
 
     def note(text: str) -> None:  # a failure or a lost worker: on stderr as it happens
         if bar.enabled:
             bar.message(text)
-        elif not quiet:
+        elif not options.quiet:
             print(text, file=sys.stderr, flush=True)
 
-    runner = _Jobs(jobs, scheduler, retries, note)
+    runner = _Jobs(options.jobs, options.scheduler, options.retries, note)
     done, worker_cpu = 0, 0.0
     t1 = time.perf_counter()
     try:
-        for batch, results in runner.run(run_flights, flight_batches(tasks, flights_per_job, registry)):
+        for batch, results in runner.run(run_flights, flight_batches(tasks, options.flights_per_job, registry)):
             if isinstance(results, JobFailure):  # the job's worker died: every flight of it failed
                 results = [{"ok": False, "stage": "executor", "error": results.error, "source": task.files[0]}
                            for task in batch.flights]
@@ -564,8 +607,8 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
             c = cals[engine]
             rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
             if len(rows) >= baseline:
-                scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, arl0, trend_chart, window,
-                                          registry))
+                scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, options.arl0, trend_chart,
+                                          options.window, registry))
         sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
         for task, res in runner.run(score_engine, scored):
             if isinstance(res, JobFailure) or not res["ok"]:
@@ -585,7 +628,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
     tables = [scoring[e].table for e in engines if scoring[e] is not None]
     files.update(_write_tables(outs, out, tables, failures))
     overview = None
-    if report:  # without it the history is not read back (overview None: the display shows the counts)
+    if options.report:  # without it the history is not read back (overview None: the display shows the counts)
         from loopwatch.fleet_overview import fleet_overview
         from loopwatch.fleet_report import fleet_report_html
 

@@ -83,6 +83,14 @@ def test_evaluate_runs_the_plugin_on_a_process_pool_as_in_process(config_file, t
     assert bare.failures and all("tp-variance-ratio" in j["error"] for j in bare.failures)
 
 
+def test_evaluate_runs_the_plugin_on_a_dask_local_cluster(config_file, tmp_path):
+    pytest.importorskip("distributed", reason="distributed not installed: pip install 'loopwatch[dask]'")
+    result = lw.evaluate(config_file, TINY_SCENARIO, 1, tmp_path / "dask", jobs=1, scheduler="local",
+                         signatures="none", progress=False, plugins=[ResidualVarianceRatio])
+    assert result.executor.startswith("dask LocalCluster")
+    assert not result.failures, [j["error"] for j in result.failures]
+
+
 def test_fleet_workers_load_the_calibration_with_the_runs_registry(config_file, tmp_path):
     from loopwatch.scenario import read_scenario, simulate_scenario, write_recordings
 

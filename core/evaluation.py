@@ -140,7 +140,8 @@ def metrics_frame(rows: Iterable[Mapping[str, Any]]) -> Any:
     frame = pd.DataFrame.from_records(list(rows), columns=list(METRIC_COLUMNS))
     for c in ("isolation_top", "isolation_expected", "isolation", "isolation_majority", "signal", "error", "fault", "config", "scenario",
               "confirmation"):
-        frame[c] = frame[c].fillna("").astype(str)
+        # to object first: an all-NaN column is float64, whose fillna("") pandas deprecates
+        frame[c] = frame[c].astype(object).fillna("").astype(str)
     counts = ("seed", "n_flights", "windows", "false_alarms", "flights_with_false_alarm", "detected",
               "exceedance_false_alarms", "fair_false_alarms", "exceedance_detected", "transition_tests",
               "transition_false_alarms", "transition_detected")

@@ -281,6 +281,70 @@ def score_series(
     """
     import pandas as pd
 
+    rows, notes = _series_rows(rows, calibration, trend_chart)
+    names, regime = rows[0].indicator_names, rows[0].regime
+    E = np.array([r.indicators for r in rows], float)
+    Q = np.array([r.quality for r in rows], float)
+    P = min(int(baseline), len(rows))
+    # A resumable series (``calibration_digest``): the leading flights stored by an
+    # earlier scoring under the same key are kept, the later ones scored from their state.
+    key, start = None, 0
+    if calibration_digest is not None and scores == "baseline" and len(rows) >= baseline:
+        key = scoring_key(rows[:P], str(calibration_digest), baseline=int(baseline), arl0=arl0,
+                          trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm)
+        start = _stored_prefix(rows, key, P)
+    sc, base_z2, dof, per_flight = _baseline_scores(rows, E, Q, P, calibration, scores, baseline, start)
+    charts = {name: _chart(registry, name, arl0).fit(base_z2, Q[:P], dof) for name in CHARTS}
+    if per_flight is None:
+        # Per-flight alarm at the same in-control false-alarm rate as the trend charts
+        # (1 / arl0 per flight): each flight's score against the Shewhart limit.
+        per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
+    table: dict[str, list] = {k: [] for k in (
+        "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
+        "z2", "score", "threshold", "exceedance", "alarm", "baseline", *_EXTRA_COLUMNS,
+        *(isolation_column_names() if isolator is not None else ()))}
+    out_rows = []
+    flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
+    score_list: list[float] = []
+    cycles_list: list[float] = []
+    if start:
+        score_list, cycles_list = _resume_series(rows[:start], charts, flight_confirm, trend_confirm, window)
+    for i, (r, s) in enumerate(zip(rows, sc)):
+        if i < start:
+            row, raw_extra = r, _stored_raw_extra(r, i < P)
+        else:
+            d = per_flight.decide(s, r.quality)
+            dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
+            alarm = flight_confirm.decide(bool(d.alarm))
+            trend_alarm = trend_confirm.decide(bool(dec[trend_chart].alarm))
+            score_list.append(d.score)
+            cycles_list.append(float(r.cycle))
+            # the last ``window`` flights, all cycles_left reads (not the whole series each time)
+            prog = cycles_left(np.array(cycles_list[-window:]), np.array(score_list[-window:]), d.threshold,
+                               window=window, level=level, trend=trend) if i >= P else None
+            raw_extra = _flight_extra(i < P, charts, dec, trend_chart, trend_alarm, d, prog)
+            extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in raw_extra.items()}
+            if key is not None:
+                extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
+            row = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
+                               "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
+                               "extra": {**r.extra, **extra}})
+            out_rows.append(row)
+        base = _table_row(row, names, raw_extra)
+        if isolator is not None:
+            base.update(isolation_columns(_flight_ranking(isolator, row, r, names, regime)))
+        for k in table:
+            table[k].append(base[k])
+    frame = pd.DataFrame(table)
+    threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
+    return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
+                         notes=tuple(notes), resumed=start)
+
+
+def _series_rows(rows: Sequence[FlightRow], calibration: Any, trend_chart: str) -> tuple[list[FlightRow], list[str]]:
+    """The series ``score_series`` scores, sorted by cycle, and its notes: one regime and
+    one set of indicators (else DataError), the calibration's own flights left out; a
+    trend chart ``score_series`` knows."""
     rows = sorted(rows, key=lambda r: (r.cycle, r.flight))
     if not rows:
         raise DataError("no flight in the history for this engine")
@@ -306,122 +370,83 @@ def score_series(
             rows = kept
         if not rows:
             raise EstimationError("every flight of the series is one the calibration was fitted on: none to score")
-    E = np.array([r.indicators for r in rows], float)
-    Q = np.array([r.quality for r in rows], float)
+    return rows, notes
+
+
+def _baseline_scores(rows: Sequence[FlightRow], E: np.ndarray, Q: np.ndarray, P: int, calibration: Any,
+                     scores: str, baseline: int, start: int) -> tuple[list[Any], np.ndarray, int, Any]:
+    """Every flight's ``Scores`` (None for the ``start`` stored ones), the baseline's Z^2
+    the charts are fitted on, their dof, and the per-flight alarm rule (None: the
+    Shewhart chart ``score_series`` fits)."""
+    regime, names = rows[0].regime, rows[0].indicator_names
     rc = calibration.regimes[regime]
-    P = min(int(baseline), len(rows))
-    # A resumable series (``calibration_digest``): the leading flights stored by an
-    # earlier scoring under the same key are kept, the later ones scored from their state.
-    key, start = None, 0
-    if calibration_digest is not None and scores == "baseline" and len(rows) >= baseline:
-        key = scoring_key(rows[:P], str(calibration_digest), baseline=int(baseline), arl0=arl0,
-                          trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm)
-        start = _stored_prefix(rows, key, P)
     if scores == "calibration":
         if rc.scorer is None or rc.alarm_rule is None:
             raise EstimationError(f"regime {regime!r} has no calibrated scorer (online calibration); use scores = baseline")
-        scorer = rc.scorer
         per_flight = clone(rc.alarm_rule)
-        sc = [scorer.score(e) for e in E]
+        sc = [rc.scorer.score(e) for e in E]
         base_z2 = np.array([s.z2 for s in sc[:P]])
         dof = sc[0].dof
         per_flight.fit(base_z2, Q[:P], dof)
-    else:
-        if len(rows) < baseline:
-            raise EstimationError(f"scores need {baseline} baseline flights, the history has {len(rows)}")
-        scorer = clone(calibration.scorer_template).fit(E[:P], names)
-        if start:
-            # The baseline's leave-one-out Z^2 and dof as that scoring stored them (the
-            # same floats: SQLite REAL and JSON keep every bit), not 20 refits.
-            sc = [None] * start + [scorer.score(e) for e in E[start:]]
-            base_z2 = np.array([r.z2 for r in rows[:P]], float)
-            dof = int(rows[0].extra[_KEY_DOF])
-        else:
-            sc = [scorer.score(e) for e in E]
-            # Leave-one-out Z^2 of the baseline flights: in-sample scores would be too small
-            # and make the charts' limits too tight.
-            loo = []
-            for i in range(P):
-                keep = np.arange(P) != i
-                loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
-                loo.append(loo_scorer.score(E[i]))
-            sc[:P] = loo
-            base_z2 = np.array([s.z2 for s in loo])
-            dof = sc[0].dof
-        per_flight = None  # the Shewhart chart, below
-    charts = {name: _chart(registry, name, arl0).fit(base_z2, Q[:P], dof) for name in CHARTS}
-    if per_flight is None:
-        # Per-flight alarm at the same in-control false-alarm rate as the trend charts
-        # (1 / arl0 per flight): each flight's score against the Shewhart limit.
-        per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
-    table: dict[str, list] = {k: [] for k in (
-        "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
-        "z2", "score", "threshold", "exceedance", "alarm", "baseline", *_EXTRA_COLUMNS,
-        *(isolation_column_names() if isolator is not None else ()))}
-    out_rows = []
-    flight_confirm, trend_confirm = ConfirmationCounter(confirm), ConfirmationCounter(confirm)
-    score_list: list[float] = []
-    cycles_list: list[float] = []
+        return sc, base_z2, dof, per_flight
+    if len(rows) < baseline:
+        raise EstimationError(f"scores need {baseline} baseline flights, the history has {len(rows)}")
+    scorer = clone(calibration.scorer_template).fit(E[:P], names)
     if start:
-        # the state after the last stored flight: the charts' statistics, the s-of-n
-        # memories (the last n decisions), the scores cycles_left regresses
-        last = rows[start - 1].extra
-        for name in ("ewma", "cusum"):
-            charts[name].resume(float(last[name]))
-        n = flight_confirm.rule.of
-        flight_confirm.set_state({"regime": None, "memory": [bool(r.extra["exceedance"]) for r in rows[:start][-n:]]})
-        trend_confirm.set_state({"regime": None,
-                                 "memory": [bool(r.extra["trend_exceedance"]) for r in rows[:start][-n:]]})
-        score_list = [float(r.score) for r in rows[:start][-window:]]
-        cycles_list = [float(r.cycle) for r in rows[:start][-window:]]
-    for i, (r, s) in enumerate(zip(rows, sc)):
-        if i < start:
-            row, raw_extra = r, _stored_raw_extra(r, i < P)
-        else:
-            d = per_flight.decide(s, r.quality)
-            dec = {name: ch.decide(s, r.quality) for name, ch in charts.items()}
-            alarm = flight_confirm.decide(bool(d.alarm))
-            trend_alarm = trend_confirm.decide(bool(dec[trend_chart].alarm))
-            score_list.append(d.score)
-            cycles_list.append(float(r.cycle))
-            # the last ``window`` flights, all cycles_left reads (not the whole series each time)
-            prog = cycles_left(np.array(cycles_list[-window:]), np.array(score_list[-window:]), d.threshold,
-                               window=window, level=level, trend=trend) if i >= P else None
-            extra = {
-                "baseline": i < P,
-                "ewma": charts["ewma"].statistic, "ewma_limit": charts["ewma"].limit_,
-                "ewma_alarm": dec["ewma"].alarm,
-                "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
-                "cusum_alarm": dec["cusum"].alarm,
-                "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
-                "trend_exceedance": bool(dec[trend_chart].alarm), "trend_alarm": trend_alarm,
-                "exceedance": bool(d.alarm),
-                "cycles_left": None if prog is None else prog.estimate,
-                "cycles_left_low": None if prog is None else prog.low,
-                "cycles_left_high": None if prog is None else prog.high,
-            }
-            raw_extra = dict(extra)
-            extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in extra.items()}
-            if key is not None:
-                extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
-            row = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
-                               "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
-                               "extra": {**r.extra, **extra}})
-            out_rows.append(row)
-        base = _table_row(row, names, raw_extra)
-        if isolator is not None:
-            ranking = None
-            if row.alarm or row.extra["trend_alarm"]:
-                by_name = dict(zip(names, (float(v) for v in (row.local if isolator.evidence == "local-scores"
-                                                              else r.indicators))))
-                ranking = isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
-            base.update(isolation_columns(ranking))
-        for k in table:
-            table[k].append(base[k])
-    frame = pd.DataFrame(table)
-    threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
-    return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
-                         notes=tuple(notes), resumed=start)
+        # The baseline's leave-one-out Z^2 and dof as that scoring stored them (the
+        # same floats: SQLite REAL and JSON keep every bit), not 20 refits.
+        sc = [None] * start + [scorer.score(e) for e in E[start:]]
+        return sc, np.array([r.z2 for r in rows[:P]], float), int(rows[0].extra[_KEY_DOF]), None
+    sc = [scorer.score(e) for e in E]
+    # Leave-one-out Z^2 of the baseline flights: in-sample scores would be too small
+    # and make the charts' limits too tight.
+    loo = []
+    for i in range(P):
+        keep = np.arange(P) != i
+        loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
+        loo.append(loo_scorer.score(E[i]))
+    sc[:P] = loo
+    return sc, np.array([s.z2 for s in loo]), sc[0].dof, None
+
+
+def _resume_series(stored: Sequence[FlightRow], charts: dict[str, Any], flight_confirm: ConfirmationCounter,
+                   trend_confirm: ConfirmationCounter, window: int) -> tuple[list[float], list[float]]:
+    """The state after the last stored flight, set on the charts and the s-of-n memories
+    (the last n decisions); returns the scores and cycles ``cycles_left`` regresses."""
+    last = stored[-1].extra
+    for name in ("ewma", "cusum"):
+        charts[name].resume(float(last[name]))
+    n = flight_confirm.rule.of
+    flight_confirm.set_state({"regime": None, "memory": [bool(r.extra["exceedance"]) for r in stored[-n:]]})
+    trend_confirm.set_state({"regime": None, "memory": [bool(r.extra["trend_exceedance"]) for r in stored[-n:]]})
+    return [float(r.score) for r in stored[-window:]], [float(r.cycle) for r in stored[-window:]]
+
+
+def _flight_extra(in_baseline: bool, charts: dict[str, Any], dec: dict[str, Any], trend_chart: str,
+                  trend_alarm: bool, d: Any, prog: Any) -> dict[str, Any]:
+    """A scored flight's chart statistics, limits, decisions and prognosis (a row's ``extra``)."""
+    return {
+        "baseline": in_baseline,
+        "ewma": charts["ewma"].statistic, "ewma_limit": charts["ewma"].limit_,
+        "ewma_alarm": dec["ewma"].alarm,
+        "cusum": charts["cusum"].statistic, "cusum_limit": charts["cusum"].limit_,
+        "cusum_alarm": dec["cusum"].alarm,
+        "shewhart_limit": charts["shewhart"].limit_, "shewhart_alarm": dec["shewhart"].alarm,
+        "trend_exceedance": bool(dec[trend_chart].alarm), "trend_alarm": trend_alarm,
+        "exceedance": bool(d.alarm),
+        "cycles_left": None if prog is None else prog.estimate,
+        "cycles_left_low": None if prog is None else prog.low,
+        "cycles_left_high": None if prog is None else prog.high,
+    }
+
+
+def _flight_ranking(isolator: Any, row: FlightRow, r: FlightRow, names: Sequence[str], regime: str) -> Any:
+    """The isolator's ranking of an alarmed flight (per-flight or trend alarm), else None."""
+    if not (row.alarm or row.extra["trend_alarm"]):
+        return None
+    by_name = dict(zip(names, (float(v) for v in (row.local if isolator.evidence == "local-scores"
+                                                  else r.indicators))))
+    return isolator.rank(np.array([by_name.get(n, 0.0) for n in isolator.names_]), regime=regime)
 
 
 #: The table's columns after ``baseline``, each a key of a scored row's ``extra``.

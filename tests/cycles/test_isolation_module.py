@@ -1,16 +1,20 @@
 """Fault isolation has its own module (loopwatch.isolation); loopwatch.cycles, where it
-lived, still names the same objects: signature files, pickled learning windows
-(``AlarmWindows``) and users' code import them from there."""
+lived, still answers the names it held then, as the same objects and with a
+LoopwatchDeprecationWarning: pickled learning windows (``AlarmWindows``) and users' code
+name them there. Names isolation gained since have no old path."""
 
 from __future__ import annotations
 
 import pickle
 
 import numpy as np
+import pytest
 
 import loopwatch.cycles as cycles
 import loopwatch.isolation as isolation
+from loopwatch.errors import LoopwatchDeprecationWarning
 
+#: What loopwatch.cycles re-exported when isolation left it (the old import paths kept).
 MOVED = ("ANSWER_SET_LEVEL", "EVIDENCE", "LEARN_ON", "RANKED", "SIGNATURE_FORMAT", "SIGNATURE_VERSION",
          "AlarmWindows", "add_isolation", "alarm_local_scores", "alarm_windows", "answer_set",
          "collect_alarm_signatures", "collect_alarm_windows", "fit_isolator", "isolation_column_names",
@@ -18,13 +22,13 @@ MOVED = ("ANSWER_SET_LEVEL", "EVIDENCE", "LEARN_ON", "RANKED", "SIGNATURE_FORMAT
          "ranking_of", "save_signatures")
 
 
-def test_cycles_re_exports_every_public_name_of_the_isolation_module_as_the_same_object():
-    # every function and class the module defines (its constants are listed in MOVED)
-    public = {n for n, v in vars(isolation).items()
-              if not n.startswith("_") and callable(v) and getattr(v, "__module__", "") == "loopwatch.isolation"}
-    assert public <= set(MOVED), sorted(public - set(MOVED))
+def test_cycles_still_answers_every_name_it_re_exported_as_the_same_object():
     for name in MOVED:
-        assert getattr(cycles, name) is getattr(isolation, name), name
+        if name in vars(cycles):  # cycles itself uses it (imported for its own code)
+            assert vars(cycles)[name] is getattr(isolation, name), name
+            continue
+        with pytest.warns(LoopwatchDeprecationWarning, match=f"loopwatch.isolation.{name}"):
+            assert getattr(cycles, name) is getattr(isolation, name), name
 
 
 def test_a_learning_set_pickled_under_the_old_module_name_loads():
@@ -32,5 +36,6 @@ def test_a_learning_set_pickled_under_the_old_module_name_loads():
                                groups=["s0"], flights=["f"])
     data = pickle.dumps(w, protocol=0).replace(b"loopwatch.isolation", b"loopwatch.cycles")
     assert b"loopwatch.cycles" in data
-    back = pickle.loads(data)
+    with pytest.warns(LoopwatchDeprecationWarning):
+        back = pickle.loads(data)
     assert type(back) is isolation.AlarmWindows and back.labels == ["leakage"]

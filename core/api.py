@@ -385,7 +385,8 @@ class FittedPipeline:
         ``loopwatch monitor --out`` writes (specs/config.md; ``source`` the file read or
         ``DataFrame 'name'``). ``chunk``: feed the monitor that many samples at a time
         (the same records)."""
-        from loopwatch.monitor import monitor_recording, records_frame
+        from loopwatch.monitor import records_frame
+        from loopwatch.session import monitor_recording
 
         if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1):
             raise DataError(f"chunk: expected a whole number >= 1, got {chunk!r}")
@@ -403,7 +404,7 @@ class FittedPipeline:
         the scorer), then frozen, the later recordings scored with it (the CLI's
         ``loopwatch monitor --save-calibration``). Save it to score the next flights from
         their first window. A regime with fewer than P windows is left to learn."""
-        from loopwatch.monitor import learn_online
+        from loopwatch.session import learn_online
 
         recs = self._recordings(recordings, names)
         if all(rc.scorer is not None for rc in self.calibration.regimes.values()):

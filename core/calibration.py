@@ -864,7 +864,7 @@ def refine_score_law(
     Returns the refined calibration (a new object; ``calibration`` is not changed) and
     one ``ScoreLawRefinement`` per regime.
     """
-    from loopwatch.monitor import monitor_recording
+    from loopwatch.session import monitor_recording
 
     if not 0.0 < float(drift_alpha) < 1.0:
         raise DataError(f"refine_score_law: drift_alpha must be in (0, 1), got {drift_alpha!r}")

@@ -234,7 +234,7 @@ def _engine_windows(config: Any, variant: Mapping[str, Any], seed: int, k: float
     """One learning engine's alarm windows, one ``AlarmWindows`` per faulty flight
     (``learning_windows``): simulated, calibrated, monitored."""
     from loopwatch.isolation import alarm_windows
-    from loopwatch.monitor import Monitor
+    from loopwatch.session import session_records
 
     parts: list[Any] = []
     recs = scenario_recordings(variant, int(seed), registry, config.signals)
@@ -250,7 +250,7 @@ def _engine_windows(config: Any, variant: Mapping[str, Any], seed: int, k: float
         cal = cals.get(_engine(truth), next(iter(cals.values())))
         # a flight at another severity is another flight of the group (its own first alarm)
         name = rec.name if k == 1.0 else f"{rec.name}@x{k:g}"
-        records = Monitor(cal, recording=name).feed_recording(rec)
+        records, _ = session_records(cal, rec, name)
         parts.append(alarm_windows(records, cal, str(truth["fault"]), float(truth["onset_time"]),
                                    group=str(seed)))
     return parts
@@ -346,7 +346,8 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
 
     from loopwatch.config import load_config
     from loopwatch.coverage import plateau_spans, recording_coverage
-    from loopwatch.monitor import Monitor, check_recording
+    from loopwatch.monitor import check_recording
+    from loopwatch.session import session_records
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario
 
@@ -384,8 +385,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
             fcal = cals.get(_engine(truth), cal)  # one calibration for all: cals == {"": cal}
             check_recording(fcal, rec, artifact=spec.config)
             m0 = time.process_time()
-            monitor = Monitor(fcal, recording=rec.name)
-            records = monitor.feed_recording(rec)
+            records, monitor = session_records(fcal, rec, rec.name)
             mon_cpu += time.process_time() - m0
             tr = trace_from_records(records, truth, rec.name, rec.duration)
             tr.transition_alarm_t = np.array([r["t_end"] for r in monitor.transitions if r["alarm"]], float)

@@ -139,7 +139,8 @@ def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = No
             from loopwatch.coverage import plateau_spans, recording_coverage
             from loopwatch.cycles import flight_indicators
             from loopwatch.jobs import transition_summary
-            from loopwatch.monitor import Monitor, check_recording
+            from loopwatch.monitor import check_recording
+            from loopwatch.session import session_records
             from loopwatch.streaming import records_table
 
             cal = _worker_calibration(task.calibration, task.digest)
@@ -147,8 +148,7 @@ def run_flight(task: FlightTask, defer_commit: Callable[[Any], None] | None = No
             rec = read_flight(FlightInput(task.engine, task.flight, task.files), cal.config.signals)
             check_recording(cal, rec, artifact=task.calibration)
             stage = "monitoring"
-            monitor = Monitor(cal, recording=task.flight)
-            records = monitor.feed_recording(rec)
+            records, monitor = session_records(cal, rec, task.flight)
             cov = recording_coverage(records, rec.time, rec.dt, plateau_spans(cal, rec), recording=task.flight)
             stage = "flight indicators"
             fi = flight_indicators(cal, rec, task.regime)

@@ -434,9 +434,9 @@ def collect_alarm_windows(calibration: Any, scenario: Mapping[str, Any], seed: i
     the simulated engine (the scenario's ground test at the same seed): another engine's
     calibration reads the jacks' difference as a fault.
     """
-    from loopwatch.monitor import Monitor
     from loopwatch.recording import recording_from_frame
     from loopwatch.scenario import simulate_scenario
+    from loopwatch.session import session_records
 
     lead = calibration.config.window * calibration.dt + calibration.config.settle + 10.0
     parts = []
@@ -450,7 +450,7 @@ def collect_alarm_windows(calibration: Any, scenario: Mapping[str, Any], seed: i
             t = frame[calibration.config.signals.time]
             frame = frame[(t >= onset - lead) & (t <= onset + span)].reset_index(drop=True)
         rec = recording_from_frame(frame, calibration.config.signals, name=sim.name, source=sim.name)
-        records = Monitor(calibration, recording=sim.name).feed_recording(rec)
+        records, _ = session_records(calibration, rec, sim.name)
         parts.append(alarm_windows(records, calibration, str(fault), float(onset), group=str(seed)))
     out = AlarmWindows.concatenate(parts)
     if not out.labels:

@@ -1003,19 +1003,6 @@ def _stage_state(stage: Any) -> dict[str, Any]:
     return {k: v for k, v in vars(stage).items() if k not in params}
 
 
-def learn_online(calibration: Any, recordings: Sequence[Any], chunk: int | None = None
-                 ) -> tuple[Any, list[dict[str, Any]]]:
-    """Monitor ``recordings``, one loop's in time order, carrying the score laws learnt
-    online from one to the next (``Monitor.learnt_calibration``): (the calibration with
-    every law so learnt, the window records). ``loopwatch monitor --save-calibration``."""
-    records: list[dict[str, Any]] = []
-    for rec in recordings:
-        mon = Monitor(calibration, recording=rec.name)
-        records.extend(mon.feed_recording(rec, chunk=chunk))
-        calibration = mon.learnt_calibration() or calibration
-    return calibration, records
-
-
 def _restore_stage_state(stage: Any, state: dict[str, Any]) -> Any:
     for k, v in state.items():
         setattr(stage, k, v)
@@ -1063,12 +1050,6 @@ def check_recording(calibration: Calibration, recording: Recording, artifact: st
             f"{recording.source}: sampled every {recording.dt:g} s, but {artifact} was made at "
             f"{calibration.dt:g} s per sample"
         )
-
-
-def monitor_recording(calibration: Calibration, recording: Recording, chunk: int | None = None) -> list[dict[str, Any]]:
-    """All window records of one recording."""
-    check_recording(calibration, recording)
-    return Monitor(calibration, recording=recording.name).feed_recording(recording, chunk=chunk)
 
 
 def records_frame(records: Sequence[dict[str, Any]], calibration: Calibration) -> Any:

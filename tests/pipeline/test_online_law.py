@@ -1,5 +1,5 @@
 """The score law learnt online by the monitor, frozen and persisted (issue 26, decision 13
-on issue 13): ``Monitor.learnt_calibration``, ``loopwatch.monitor.learn_online``,
+on issue 13): ``Monitor.learnt_calibration``, ``loopwatch.session.learn_online``,
 ``FittedPipeline.learn_online`` and ``loopwatch monitor --save-calibration``."""
 
 from __future__ import annotations
@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from loopwatch.calibration import load_calibration, save_calibration
-from loopwatch.monitor import Monitor, learn_online, monitor_recording, records_frame
+from loopwatch.monitor import Monitor, records_frame
+from loopwatch.session import learn_online, monitor_recording
 from loopwatch.recording import load_recording
 
 P = 50  # online_windows: small enough for the demo flights' shorter regimes

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 
 from loopwatch.calibration import load_calibration
-from loopwatch.monitor import Monitor, monitor_recording, records_frame
+from loopwatch.monitor import Monitor, records_frame
+from loopwatch.session import monitor_recording
 from loopwatch.recording import load_recording
 
 

@@ -8,7 +8,7 @@ import pytest
 from loopwatch.calibration import calibrate
 from loopwatch.config import load_config
 from loopwatch.coverage import plateau_spans, recording_coverage
-from loopwatch.monitor import monitor_recording
+from loopwatch.session import monitor_recording
 from loopwatch.recording import recording_from_frame
 from loopwatch.scenario import read_scenario, simulate_scenario
 from loopwatch.validity import OUTSIDE_CONTEXT

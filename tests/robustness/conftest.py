@@ -35,7 +35,7 @@ class DemoData:
 def demo(tmp_path_factory) -> DemoData:
     from loopwatch.calibration import calibrate, load_calibration, save_calibration
     from loopwatch.config import load_config
-    from loopwatch.monitor import monitor_recording
+    from loopwatch.session import monitor_recording
     from loopwatch.recording import load_recording
     from loopwatch.registry import get_registry
     from loopwatch.scenario import read_scenario, simulate_scenario, write_recordings
@@ -61,7 +61,7 @@ def demo(tmp_path_factory) -> DemoData:
 @pytest.fixture
 def monitor_frame(demo):
     """Monitor a DataFrame through the Python API, named like the clean run."""
-    from loopwatch.monitor import monitor_recording
+    from loopwatch.session import monitor_recording
     from loopwatch.recording import load_recording
 
     def run(frame):

@@ -22,6 +22,9 @@ import numpy as np
 from loopwatch.artifact import STATE_FORMAT, ArrayStore, decode, encode, read_artifact, write_artifact
 from loopwatch.errors import ArtifactError, DataError
 
+#: Samples between two checkpoints when ``--chunk`` is not given (30 min at 20 Hz).
+CHECKPOINT_CHUNK = 36_000
+
 
 def file_digest(path: str | Path) -> str:
     h = hashlib.sha256()
@@ -45,6 +48,9 @@ class Checkpoint:
     monitor: dict[str, Any] | None
     #: The transition test's results of the files done (the current file's are in ``monitor``).
     transitions: list[dict[str, Any]] = field(default_factory=list)
+    #: What the run's sinks keep besides the records (``loopwatch.streaming.StreamCheckpoint``):
+    #: the summary and coverage so far, and the number of records pieces beside the state.
+    sinks: dict[str, Any] = field(default_factory=dict)
 
 
 def _columns(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -90,6 +96,7 @@ def save_checkpoint(path: str | Path, cp: Checkpoint) -> None:
         "records": encode(_columns(cp.records), store, "records"),
         "monitor": None if cp.monitor is None else encode(cp.monitor, store, "monitor"),
         "transitions": encode(list(cp.transitions), store, "transitions"),
+        "sinks": encode(dict(cp.sinks), store, "sinks"),
     }
     write_artifact(path, document, store.arrays, format=STATE_FORMAT)
 
@@ -107,6 +114,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             monitor=None if doc["monitor"] is None else decode(doc["monitor"], store),
             # absent from states saved before transition tests: none
             transitions=list(decode(doc.get("transitions", []), store)),
+            sinks=dict(decode(doc.get("sinks", {"__dict__": {}}), store)),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"{path}: monitor state is incomplete or malformed ({exc!r})") from None

@@ -256,7 +256,7 @@ def print_coverage(coverage: Any, recording: str, indent: str = "  ") -> None:
         _err(f"{indent}{warning}")
 
 
-CHECKPOINT_CHUNK = 36_000  # samples between checkpoints when --chunk is not given (30 min at 20 Hz)
+from loopwatch.checkpoint import CHECKPOINT_CHUNK  # noqa: E402  (samples between checkpoints without --chunk)
 
 
 def _monitored_recordings(load: Any, cal: Any, calibration_path: str | Path) -> list[Any]:
@@ -299,8 +299,9 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     every law so learnt is written there (decision 13 of issue 26)."""
     import pandas as pd
 
-    from loopwatch.monitor import Monitor, records_frame, summarise
+    from loopwatch.monitor import records_frame, summarise
     from loopwatch.progress import Progress
+    from loopwatch.session import session_records
 
     if out is not None and Path(out).suffix.lower() not in (".csv", ".parquet", ".pq"):
         raise ParamError("out", "output must end in .csv or .parquet", out)
@@ -338,65 +339,25 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
         raise ParamError("save_calibration", f"every regime of {calibration_path} has its score law (score_windows = "
                          f"{cal.config.score_windows!r}): none is left to learn online; calibrate with "
                          "[calibration] score_windows = \"online\"", save_calibration)
-    if stream and checkpoint is None and resume is None:
+    if (checkpoint is not None or resume is not None) and not stream:
+        raise ParamError.from_parts(Param("checkpoint" if checkpoint is not None else "resume"),
+                                    f" {state}: only on the streaming path (stream=True, loopwatch monitor)")
+    if stream:
         return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures,
-                                            save_calibration)
+                                            save_calibration, checkpoint, resume)
     recs = _monitored_recordings(lambda: load_recordings(files, cal.config.signals), cal, calibration_path)
     records: list[dict] = []
     isolator = None
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg, calibration_path)
         check_signatures_match(isolator, cal, signatures, calibration_path)
-    start_file, start_sample, start_state = 0, 0, None
     transitions: list[dict] = []  # the transition test's results of the files done
-    if resume is not None:
-        from loopwatch.checkpoint import load_checkpoint
-
-        from loopwatch.validation import validate_resume_position
-
-        cp = load_checkpoint(resume)
-        check_resumed_files(cp, resume, calibration_path, files)
-        validate_resume_position(cp.file_index, cp.consumed, [len(r) for r in recs], str(resume))
-        records = list(cp.records)
-        transitions = list(cp.transitions)
-        start_file, start_sample, start_state = cp.file_index, cp.consumed, cp.monitor
-        if not quiet:
-            _err(f"resuming from {resume}: file {start_file + 1}/{len(recs)}, sample {start_sample}, "
-                 f"{len(records)} window record(s) kept")
-        if checkpoint is None:
-            checkpoint = resume
-    save = None
-    if checkpoint is not None:
-        from loopwatch.checkpoint import Checkpoint, file_digest, save_checkpoint
-
-        cal_digest, identity = file_digest(calibration_path), files_content_identity(files)
-
-        def save(file_index: int, consumed: int, state: Any) -> None:
-            save_checkpoint(checkpoint, Checkpoint(cal_digest, identity, file_index, consumed, records, state,
-                                                   transitions))
-
     with monitor_outputs(out, plot_dir, [rec.name for rec in recs]) as outs:  # refused now if another run writes it
         bar = Progress(len(recs), "monitor", enabled=not quiet and len(recs) > 1)
-        for fi, rec in enumerate(recs):
-            if fi < start_file:
-                bar.advance(rec.name)
-                continue
-            mon = Monitor(cal, recording=rec.name)
-            a0 = 0
-            if fi == start_file and start_state is not None:
-                mon.set_state(start_state)
-                a0 = start_sample
-            step = chunk or (CHECKPOINT_CHUNK if save else len(rec))
-            reg_sig = rec.regime_signal
-            for a in range(a0, len(rec), max(step, 1)):
-                b = min(len(rec), a + step)
-                records.extend(mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
-                                        None if reg_sig is None else reg_sig[a:b]))
-                if save is not None and b < len(rec):
-                    save(fi, b, mon.get_state())
-            transitions.extend(mon.transitions)
-            if save is not None:
-                save(fi + 1, 0, None)
+        for rec in recs:
+            found, session = session_records(cal, rec, rec.name, chunk=chunk)
+            records.extend(found)
+            transitions.extend(session.transitions)
             bar.advance(rec.name)
         frame = records_frame(records, cal)
         sources = {rec.name: rec.source for rec in recs}
@@ -492,8 +453,11 @@ def _print_summary(s: Any, top: Any, coverage: Any, first: Any = None, isolator:
 
 def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence[str], out: str | None,
                       plot_dir: str | None, chunk: int | None, quiet: bool, signatures: str | None,
-                      save_calibration: str | None = None) -> dict[str, Any]:
-    """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts."""
+                      save_calibration: str | None = None, checkpoint: str | None = None,
+                      resume: str | None = None) -> dict[str, Any]:
+    """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts.
+    ``checkpoint`` / ``resume``: the run's state saved there after every chunk / the run
+    continued from that state (``loopwatch.streaming.StreamCheckpoint``)."""
     import pandas as pd
 
     from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
@@ -506,11 +470,12 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     if signatures is not None:  # before any work: a mismatched file is refused up front
         isolator = load_checked_signatures(signatures, reg, calibration_path)
         check_signatures_match(isolator, cal, signatures, calibration_path)
+    saving = _stream_checkpoint(calibration_path, files, scans, checkpoint, resume, quiet)
     with monitor_outputs(out, plot_dir, [scan.name for scan in scans]) as outs:  # refused now if another run writes it
         bar = Progress(len(scans), "monitor", enabled=not quiet and len(scans) > 1)
         run = monitor_files(cal, scans, out, chunk=chunk, isolator=isolator, coverage=out is not None or not quiet,
                             chart=bool(plot_dir), progress=bar.advance, outputs=outs,
-                            carry_laws=save_calibration is not None)
+                            carry_laws=save_calibration is not None, checkpoint=saving)
         summary, coverage, chart = run.summary, run.coverage, run.chart
         if save_calibration is not None:
             from loopwatch.calibration import calibration_bytes
@@ -535,11 +500,38 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
         charts = [] if chart is None else _stage_charts(
             outs, plot_dir, [(scan.name, chart.frame(scan.name)) for scan in scans], run.transitions)
         outs.commit()
+    if saving is not None:  # the records are in the output: the state (complete) keeps no pieces
+        saving.finished()
     _print_outputs(cal, out, charts, quiet)
     if save_calibration is not None and not quiet:
         for line in _learnt_lines(cal, run.calibration, save_calibration):
             print(line)
     return coverage
+
+
+def _stream_checkpoint(calibration_path: str, files: Sequence[str], scans: Sequence[Any], checkpoint: str | None,
+                       resume: str | None, quiet: bool) -> Any:
+    """The ``StreamCheckpoint`` of a run with ``checkpoint`` / ``resume`` (None without):
+    a resumed state checked against the calibration, the files and their lengths."""
+    if checkpoint is None and resume is None:
+        return None
+    from loopwatch.checkpoint import file_digest, load_checkpoint
+    from loopwatch.streaming import StreamCheckpoint
+    from loopwatch.validation import validate_resume_position
+
+    cp = None
+    if resume is not None:
+        cp = load_checkpoint(resume)
+        check_resumed_files(cp, resume, calibration_path, files)
+        validate_resume_position(cp.file_index, cp.consumed, [len(s) for s in scans], str(resume))
+        if cp.records:
+            raise DataError(f"{resume}: a monitoring state of an earlier loopwatch (it holds the records, this one "
+                            "resumes from records written beside the state); monitor again with --checkpoint")
+        if not quiet:
+            _err(f"resuming from {resume}: file {cp.file_index + 1}/{len(scans)}, sample {cp.consumed}")
+    path = checkpoint if checkpoint is not None else resume
+    return StreamCheckpoint(Path(path), file_digest(calibration_path), files_content_identity(files), cp,
+                            None if resume is None else Path(resume))
 
 
 def _learnt_lines(before: Any, after: Any, path: str) -> list[str]:

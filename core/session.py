@@ -39,7 +39,6 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from loopwatch.errors import DataError
-from loopwatch.monitor import Monitor, check_recording
 from loopwatch.recording import Recording
 
 __all__ = ["Collect", "MonitorSession", "Sink", "learn_online", "monitor_recording", "session_records"]
@@ -90,6 +89,8 @@ class MonitorSession:
         self.calibration = calibration
         self.recording = recording
         self.chunk = None if chunk is None else int(chunk)
+        from loopwatch.monitor import Monitor
+
         self.monitor = Monitor(calibration, recording=recording, domain_margin=domain_margin, confirm=confirm,
                                evidence=evidence)
         #: Samples of the source fed so far (a resumed session starts where its state was taken).
@@ -174,6 +175,8 @@ def session_records(calibration: Any, source: Any, recording: str = "", chunk: i
 
 def monitor_recording(calibration: Any, recording: Recording, chunk: int | None = None) -> list[dict[str, Any]]:
     """All window records of one recording (refused if sampled differently from the calibration)."""
+    from loopwatch.monitor import check_recording
+
     check_recording(calibration, recording)
     return session_records(calibration, recording, recording.name, chunk=chunk)[0]
 

@@ -49,7 +49,9 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from loopwatch.checkpoint import CHECKPOINT_CHUNK
 from loopwatch.errors import DataError
+from loopwatch.session import Sink
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
 from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
@@ -414,6 +416,15 @@ class RecordsWriter:
 
         self.write_table(pa.Table.from_pandas(frame, schema=self._schema(), preserve_index=False))
 
+    def append_csv(self, data: bytes) -> None:
+        """Append CSV bytes as ``write`` writes them (``RecordsSpool``'s pieces, the header in the first)."""
+        if self.parquet:
+            raise ValueError(f"{self.path}: a Parquet records output takes tables (RecordsWriter.write_table)")
+        if data:
+            with self._writing():
+                self._fh.write(data)
+            self._written = True
+
     def write_table(self, table: Any) -> None:
         """Append a records table (``records_table``, an Arrow table of the writer's
         schema): Parquet only; a CSV output takes frames (``write``)."""
@@ -531,6 +542,19 @@ class SummaryAccumulator:
     def summaries(self) -> list[Any]:
         return list(self._by.values())
 
+    def get_state(self) -> dict[str, Any]:
+        """What was counted so far, as plain values (a checkpoint's)."""
+        by = [{**vars(s), "skipped": dict(s.skipped)} for s in self._by.values()]
+        return {"by": by, "isolation": [[k, list(v)] for k, v in self.isolation.items()],
+                "first_ranking": [[k, [[t, float(p)] for t, p in v]] for k, v in self.first_ranking.items()]}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        from loopwatch.monitor import RecordingSummary
+
+        self._by = {s["recording"]: RecordingSummary(**{**s, "skipped": Counter(s["skipped"])}) for s in state["by"]}
+        self.isolation = {k: list(v) for k, v in state["isolation"]}
+        self.first_ranking = {k: [(str(t), float(p)) for t, p in v] for k, v in state["first_ranking"]}
+
 
 CHART_COLUMNS = ("recording", "t_end", "regime", "skipped", "score", "threshold", "exceedance", "alarm")
 
@@ -553,7 +577,7 @@ class ChartColumns:
         return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(CHART_COLUMNS))
 
 
-class SlicedCoverage:
+class SlicedCoverage(Sink):
     """The coverage of one streamed recording, slice by slice (``recording_coverage`` on
     each slice with the records of the windows overlapping it, cut at its ends).
 
@@ -573,6 +597,7 @@ class SlicedCoverage:
         self._last_end: float | None = None
         self._gap_periods = 0  # missing periods at the steps between slices
         self._new: list[dict[str, Any]] = []
+        self._open_kept: list[dict[str, Any]] | None = None  # restored: the open slice's records
 
     def add_records(self, records: Sequence[dict[str, Any]]) -> None:
         """Records just produced (in window order): the few fields coverage reads are kept."""
@@ -581,6 +606,31 @@ class SlicedCoverage:
                          for r in records)
         if records:
             self._last_end = float(records[-1]["t_end"])
+
+    # as a session's sink (loopwatch.session): records as they come, a slice once fed
+    def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
+        self.add_records(records)
+
+    def on_block(self, block: Recording, session: Any) -> None:
+        self.add_slice(block)
+
+    def on_replay(self, block: Recording, session: Any) -> None:
+        """Resumed: the slices fed before the checkpoint come again; the last is the open one."""
+        if self._open_kept is not None:
+            self._open = (block, self._open_kept)
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
+        return {"pieces": [[t0, t1, _coverage_state(c)] for t0, t1, c in self._pieces],
+                "open": None if self._open is None else _plain(self._open[1]), "last_time": self._last_time,
+                "last_end": self._last_end, "gap_periods": int(self._gap_periods), "new": _plain(self._new)}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        self._pieces = [(float(t0), float(t1), _coverage_of(c)) for t0, t1, c in state["pieces"]]
+        self._open_kept = None if state["open"] is None else [dict(r) for r in state["open"]]
+        self._last_time, self._last_end = state["last_time"], state["last_end"]
+        self._gap_periods = int(state["gap_periods"])
+        self._new = [dict(r) for r in state["new"]]
 
     def add_slice(self, rec: Recording) -> None:
         """A slice, once fed: the records since the previous slice end windows in it or,
@@ -649,62 +699,89 @@ class StreamedRun:
     calibration: Any = None
 
 
+class _RecordsSink(Sink):
+    """A streamed run's records: to the output (a ``RecordsWriter`` or, checkpointed, a
+    ``RecordsSpool``), the summary and the chart's columns, feed by feed."""
+
+    def __init__(self, run: StreamedRun, writer: Any, calibration: Any, sources: dict[str, str],
+                 isolator: Any | None, chart: ChartColumns | None):
+        self.run, self.writer, self.calibration, self.sources, self.isolator = run, writer, calibration, sources, isolator
+        self.chart = chart
+
+    def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
+        run, writer, isolator = self.run, self.writer, self.isolator
+        # Parquet without signatures or a chart: the Arrow table straight from the
+        # records (records_table, the same table); else through the pandas frame.
+        piece = None
+        if isolator is not None or self.chart is not None or (writer is not None and not writer.parquet):
+            piece = records_piece(records, self.calibration, self.sources, isolator)
+        if writer is not None:
+            if piece is None:
+                writer.write_table(records_table(records, self.calibration, self.sources))
+            else:
+                writer.write(piece)
+        run.summary.add(records, None if isolator is None else piece)
+        if self.chart is not None:
+            self.chart.add(piece)
+
+
 def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | Path | None,
                   chunk: int | None = None, isolator: Any | None = None, coverage: bool = True,
                   chart: bool = False, progress: Any | None = None, outputs: Any | None = None,
-                  carry_laws: bool = False) -> StreamedRun:
+                  carry_laws: bool = False, checkpoint: Any | None = None) -> StreamedRun:
     """Monitor scanned files (``scan_recording``, already checked against the
-    calibration) slice by slice, appending the records to ``out`` (``RecordsWriter``:
-    nothing under that name unless the whole run succeeds). ``chunk``: samples per
-    ``Monitor.feed`` (default ``FEED_SAMPLES``; the records do not depend on it).
-    ``progress(name)`` is called after each file. ``outputs`` (a
+    calibration) slice by slice, one ``loopwatch.session.MonitorSession`` per file,
+    appending the records to ``out`` (``RecordsWriter``: nothing under that name unless
+    the whole run succeeds). ``chunk``: samples per ``Monitor.feed`` (default
+    ``FEED_SAMPLES``, with a checkpoint ``CHECKPOINT_CHUNK``; the records do not depend
+    on it). ``progress(name)`` is called after each file. ``outputs`` (a
     ``loopwatch.outputs.OutputSet``): the records join it, renamed in at its commit with
     the tables beside them, instead of being committed here. ``carry_laws``: the files are
     one loop's recordings in time order, and a score law learnt online in one is frozen
-    and scores the next files from their first window (``run.calibration`` holds them)."""
-    from loopwatch.monitor import Monitor
+    and scores the next files from their first window (``run.calibration`` holds them).
+    ``checkpoint`` (a ``StreamCheckpoint``): the state saved after every feed, the run
+    resumed from ``checkpoint.resumed`` (``loopwatch monitor --checkpoint / --resume``)."""
+    from loopwatch.session import MonitorSession
 
     signals = calibration.config.signals
     sources = {scan.name: scan.source for scan in scans}
-    writer = None if out is None else RecordsWriter(out, records_piece([], calibration, sources, isolator))
+    empty = records_piece([], calibration, sources, isolator)
+    writer = None if out is None else RecordsWriter(out, empty)
     run = StreamedRun(SummaryAccumulator(), {}, ChartColumns() if chart else None, calibration=calibration)
+    spool = None
+    start_file = 0
     try:
-        for scan in scans:
-            mon = Monitor(run.calibration, recording=scan.name)
+        if checkpoint is not None:  # the records (for the output, the chart) kept in pieces beside the state
+            spool = checkpoint.open_spool(empty, writer is None or writer.parquet, out is not None or chart)
+            start_file = checkpoint.restore(run)
+        sink = _RecordsSink(run, writer if spool is None else spool, calibration, sources, isolator,
+                            run.chart if spool is None else None)
+        for fi, scan in enumerate(scans):
+            if fi < start_file:
+                if progress is not None:
+                    progress(scan.name)
+                continue
+            step = chunk or (FEED_SAMPLES if checkpoint is None else CHECKPOINT_CHUNK)
+            session = MonitorSession(run.calibration, scan.name, chunk=step)
             # A window and its look-ahead overlap at most two slices (SlicedCoverage).
-            samples = max(SLICE_SAMPLES, 2 * (calibration.config.window + mon.lookahead))
+            samples = max(SLICE_SAMPLES, 2 * (calibration.config.window + session.monitor.lookahead))
             sliced = SlicedCoverage(calibration, scan.name, scan.dt) if coverage else None
-            for _, rec in iter_slices(scan, signals, samples):
-                step = chunk or FEED_SAMPLES
-                reg_sig = rec.regime_signal
-                for a in range(0, len(rec), step):
-                    b = min(len(rec), a + step)
-                    new = mon.feed(rec.time[a:b], rec.y[a:b], rec.x[a:b], rec.context[a:b],
-                                   None if reg_sig is None else reg_sig[a:b])
-                    # Parquet without signatures or a chart: the Arrow table straight from the
-                    # records (records_table, the same table); else through the pandas frame.
-                    piece = None
-                    if isolator is not None or run.chart is not None or (writer is not None and not writer.parquet):
-                        piece = records_piece(new, calibration, sources, isolator)
-                    if writer is not None:
-                        if piece is None:
-                            writer.write_table(records_table(new, calibration, sources))
-                        else:
-                            writer.write(piece)
-                    run.summary.add(new, None if isolator is None else piece)
-                    if run.chart is not None:
-                        run.chart.add(piece)
-                    if sliced is not None:
-                        sliced.add_records(new)
-                if sliced is not None:
-                    sliced.add_slice(rec)
+            sinks: list[Any] = [sink] + ([sliced] if sliced is not None else [])
+            if checkpoint is not None:
+                checkpoint.resume_file(fi, session, sliced)
+                sinks.append(checkpoint.saver(fi, len(scan), run, sliced, spool))
+            session.run((rec for _, rec in iter_slices(scan, signals, samples)), sinks)
             if sliced is not None:
                 run.coverage[scan.name] = sliced.finish()
-            run.transitions.extend(mon.transitions)
+            run.transitions.extend(session.transitions)
             if carry_laws:
-                run.calibration = mon.learnt_calibration() or run.calibration
+                run.calibration = session.monitor.learnt_calibration() or run.calibration
+            if checkpoint is not None:
+                checkpoint.save(fi + 1, None, run, None, spool)
             if progress is not None:
                 progress(scan.name)
+        if spool is not None:
+            spool.assemble(writer, run.chart)
         if writer is not None:
             if outputs is None:
                 writer.close()
@@ -715,3 +792,240 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
             writer.abort()
         raise
     return run
+
+
+# ------------------------------------------------------------------ checkpoints
+
+
+
+
+def spool_folder(state: str | Path) -> Path:
+    """Where a checkpointed run keeps the records written so far: ``<state>.records/`` beside the state file."""
+    state = Path(state)
+    return state.with_name(state.name + ".records")
+
+
+class RecordsSpool:
+    """The records of a checkpointed run, in durable pieces beside the state file
+    (``spool_folder``), one piece per checkpoint that has new records: each piece is the
+    bytes ``RecordsWriter`` would have appended for them (CSV, the header in the first
+    piece) or their Arrow table (a Parquet file of ``records_schema``). The state file
+    counts the pieces; a piece written after the last state (a run killed between the
+    two) is not counted, and removed on resume. At the end the pieces, in order, go to
+    the output's ``RecordsWriter`` (``assemble``): the same bytes as an uninterrupted,
+    unchecked run (tests/robustness/test_robust_resume.py)."""
+
+    def __init__(self, folder: Path, parquet: bool, empty: Any, pieces: int = 0, keep: bool = True):
+        self.folder, self.parquet, self._empty, self.pieces, self.keep = folder, parquet, empty, pieces, keep
+        self._buffer: list[Any] = []
+        self._written = pieces > 0  # CSV: the header is in the first piece
+
+    def _piece(self, k: int) -> Path:
+        return self.folder / f"{k:06d}.{'parquet' if self.parquet else 'csv'}"
+
+    def prepare(self, copy_from: Path | None = None) -> None:
+        """The folder holding exactly the pieces counted, copied from ``copy_from`` (the
+        folder of the state resumed, when it is another): a missing piece is a DataError."""
+        import shutil
+
+        from loopwatch.paths import PathError
+
+        source = self.folder if copy_from is None else copy_from
+        missing = [self._piece(k).name for k in range(self.pieces) if not (source / self._piece(k).name).is_file()]
+        if missing:
+            raise DataError(f"{source}: the records of this monitoring state are incomplete (missing "
+                            f"{', '.join(missing[:3])}): was its run completed (its outputs written), or the "
+                            "folder changed? Monitor again with --checkpoint")
+        try:
+            if source.resolve() != self.folder.resolve():
+                if self.folder.exists():
+                    shutil.rmtree(self.folder)
+                self.folder.mkdir(parents=True)
+                for k in range(self.pieces):
+                    shutil.copyfile(source / self._piece(k).name, self._piece(k))
+            self.folder.mkdir(parents=True, exist_ok=True)
+            for path in self.folder.iterdir():  # pieces written after the last state, a fresh run's leftovers
+                stem = path.name.split(".")[0]
+                if not (stem.isdigit() and int(stem) < self.pieces and path == self._piece(int(stem))):
+                    if path.is_dir() and not path.is_symlink():
+                        shutil.rmtree(path)
+                    else:
+                        path.unlink()
+        except OSError as exc:
+            raise PathError(f"{self.folder}: cannot write: {exc.strerror or exc}") from None
+
+    def write(self, frame: Any) -> None:
+        """``RecordsWriter.write``, held until the next ``flush``."""
+        if not len(frame):
+            return
+        if not self.parquet:
+            self._buffer.append(frame.to_csv(index=False, lineterminator="\n", header=not self._written).encode())
+            self._written = True
+            return
+        import pyarrow as pa
+
+        self.write_table(pa.Table.from_pandas(frame, schema=records_schema(tuple(self._empty.columns)),
+                                              preserve_index=False))
+
+    def write_table(self, table: Any) -> None:
+        """``RecordsWriter.write_table``, held until the next ``flush``."""
+        if not self.parquet:
+            raise ValueError(f"{self.folder}: a CSV records output takes frames (RecordsSpool.write)")
+        if table.num_rows:
+            self._buffer.append(table.cast(records_schema(tuple(self._empty.columns))))
+
+    def flush(self) -> None:
+        """The records held made a durable piece (before the state that counts it is saved)."""
+        if not self._buffer:
+            return
+        import io
+
+        from loopwatch.artifact import atomic_write_bytes
+
+        if self.parquet:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            buf = io.BytesIO()
+            pq.write_table(pa.concat_tables(self._buffer), buf)
+            data = buf.getvalue()
+        else:
+            data = b"".join(self._buffer)
+        atomic_write_bytes(self._piece(self.pieces), data)
+        self._buffer = []
+        self.pieces += 1
+
+    def frames(self) -> Iterator[Any]:
+        """Each piece as a records frame (the chart's columns, read back)."""
+        import io
+
+        import pandas as pd
+
+        header = self._empty.to_csv(index=False, lineterminator="\n").encode()
+        for k in range(self.pieces):
+            if self.parquet:
+                import pyarrow.parquet as pq
+
+                yield pq.read_table(self._piece(k)).to_pandas()
+            else:
+                data = self._piece(k).read_bytes()
+                yield pd.read_csv(io.BytesIO(data if k == 0 else header + data))
+
+    def assemble(self, writer: "RecordsWriter | None", chart: Any | None = None) -> None:
+        """Every piece, in order, to ``writer`` (and, with ``chart``, its columns)."""
+        self.flush()
+        if chart is not None:
+            for frame in self.frames():
+                chart.add(frame)
+        for k in range(self.pieces if writer is not None else 0):
+            if self.parquet:
+                import pyarrow.parquet as pq
+
+                writer.write_table(pq.read_table(self._piece(k)))
+            else:
+                writer.append_csv(self._piece(k).read_bytes())
+
+    def remove(self) -> None:
+        import shutil
+
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _plain(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The few fields ``SlicedCoverage`` keeps of records, as plain values (a checkpoint's)."""
+    return [{"recording": str(r["recording"]), "t_start": float(r["t_start"]), "t_end": float(r["t_end"]),
+             "skipped": bool(r["skipped"]), "regime": None if r["regime"] is None else str(r["regime"]),
+             "skip_reason": None if r["skip_reason"] is None else str(r["skip_reason"])} for r in records]
+
+
+def _coverage_state(cov: Any) -> dict[str, Any]:
+    return {"recording": cov.recording, "dt": cov.dt, "samples": [[c, d, int(n)] for (c, d), n in cov.samples.items()],
+            "in_plateau": None if cov.in_plateau is None else [[c, d, int(n)] for (c, d), n in cov.in_plateau.items()]}
+
+
+def _coverage_of(state: dict[str, Any]) -> Any:
+    from loopwatch.coverage import Coverage
+
+    plateau = state["in_plateau"]
+    return Coverage(str(state["recording"]), float(state["dt"]), {(c, d): int(n) for c, d, n in state["samples"]},
+                    None if plateau is None else {(c, d): int(n) for c, d, n in plateau})
+
+
+@dataclass
+class StreamCheckpoint:
+    """A streamed run's checkpoint (``loopwatch.checkpoint``): written to ``path`` after
+    every feed and after every file; ``resumed``: the ``Checkpoint`` a resumed run starts
+    from. The state holds the position, the running monitor's state, the transitions of
+    the files done, the summary and coverage so far (the current file's sliced coverage
+    with the few fields of the records of its open slice), and the number of records
+    pieces (``RecordsSpool``), never the records."""
+
+    path: Path
+    calibration_sha256: str
+    files: list[dict[str, Any]]
+    resumed: Any = None
+    #: The state file ``resumed`` was read from (its records pieces are beside it).
+    resumed_path: Path | None = None
+    spool: "RecordsSpool | None" = None
+
+    def open_spool(self, empty: Any, parquet: bool, records: bool) -> RecordsSpool | None:
+        if not records:
+            return None
+        pieces = 0 if self.resumed is None else int(self.resumed.sinks.get("pieces", 0))
+        spool = RecordsSpool(spool_folder(self.path), parquet, empty, pieces)
+        spool.prepare(None if self.resumed is None else spool_folder(self.resumed_path))
+        self.spool = spool
+        return spool
+
+    def finished(self) -> None:
+        """The run's outputs are committed: its records pieces are removed (the state,
+        complete, stays: resuming it is refused, its pieces gone)."""
+        if self.spool is not None:
+            self.spool.remove()
+
+    def restore(self, run: StreamedRun) -> int:
+        """The run's summary, coverage and transitions of the files done; the index of the file to continue."""
+        cp = self.resumed
+        if cp is None:
+            return 0
+        state = cp.sinks
+        if "summary" in state:
+            run.summary.set_state(state["summary"])
+        run.coverage.update({name: _coverage_of(c) for name, c in state.get("coverage", [])})
+        run.transitions.extend(cp.transitions)
+        return cp.file_index
+
+    def resume_file(self, fi: int, session: Any, sliced: SlicedCoverage | None) -> None:
+        cp = self.resumed
+        if cp is None or fi != cp.file_index or cp.monitor is None:
+            return
+        session.monitor.set_state(cp.monitor)
+        session.consumed = cp.consumed
+        if sliced is not None and cp.sinks.get("sliced") is not None:
+            sliced.set_state(cp.sinks["sliced"])
+
+    def saver(self, fi: int, rows: int, run: StreamedRun, sliced: SlicedCoverage | None,
+              spool: RecordsSpool | None) -> Sink:
+        outer = self
+
+        class _Save(Sink):
+            def on_feed(self, session: Any) -> None:
+                if session.consumed < rows:  # the file's end is saved by monitor_files, its coverage done
+                    outer.save(fi, session, run, sliced, spool)
+
+        return _Save()
+
+    def save(self, fi: int, session: Any, run: StreamedRun, sliced: SlicedCoverage | None,
+             spool: RecordsSpool | None) -> None:
+        from loopwatch.checkpoint import Checkpoint, save_checkpoint
+
+        if spool is not None:
+            spool.flush()
+        sinks = {"pieces": 0 if spool is None else spool.pieces, "summary": run.summary.get_state(),
+                 "coverage": [[name, _coverage_state(c)] for name, c in run.coverage.items()],
+                 "sliced": None if sliced is None or session is None else sliced.get_state()}
+        transitions = list(run.transitions)
+        save_checkpoint(self.path, Checkpoint(self.calibration_sha256, self.files, fi,
+                                              0 if session is None else session.consumed, [],
+                                              None if session is None else session.monitor.get_state(), transitions,
+                                              sinks))

@@ -16,6 +16,7 @@ from loopwatch.confirmation import AlarmConfirmation
 from loopwatch.errors import DataError
 from loopwatch.monitor import Monitor
 from loopwatch.recording import load_recording
+from loopwatch.streaming import spool_folder
 
 from robust_support import kill_when
 from test_robust_atomic import LONG_FLIGHT
@@ -62,9 +63,12 @@ def test_monitor_resume_after_a_kill_writes_the_same_records_as_an_uninterrupted
                "--chunk", "3000", *files], "1/3 done", delay=0.2)
     assert not out.exists()  # the killed run never presented a partial result
     cp = load_checkpoint(state)
-    assert 1 <= cp.file_index < 3 and len(cp.records) > 0
+    # the state holds no record: the records written so far are in pieces beside it
+    assert 1 <= cp.file_index < 3 and not cp.records and cp.sinks["pieces"] > 0
+    assert len(list(spool_folder(state).iterdir())) >= cp.sinks["pieces"]
     assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--resume", str(state), *files]) == 0
     assert out.read_bytes() == reference.read_bytes()
+    assert not spool_folder(state).exists()  # the records are in the output: the pieces are gone
     # the transition test's table too: the files done before the kill are in the checkpoint
     assert (tmp_path / "records.transitions.csv").read_bytes() == (tmp_path / "reference.transitions.csv").read_bytes()
 
@@ -108,3 +112,85 @@ def test_resume_refuses_another_file_of_the_same_name_and_size(demo, tmp_path, c
     err = capsys.readouterr().err
     assert f"FILE {flight} has the name and size" in err and "other content" in err
     assert not out.exists()
+
+
+class _Killed(BaseException):
+    """A crash of the run (a BaseException: no handler of the run's code takes it)."""
+
+
+def _streamed(demo, files, out, **options):
+    from loopwatch.jobs import run_monitor
+
+    return run_monitor(str(demo.artifact), files, str(out), quiet=True, stream=True, **options)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".parquet"])
+def test_a_streamed_run_killed_at_any_checkpoint_and_resumed_writes_an_uninterrupted_runs_files(
+        demo, tmp_path, monkeypatch, suffix):
+    """The streaming path with --checkpoint: killed right after its k-th state (k = 1,
+    2, ... every one), resumed: records, coverage and transitions byte for byte those of
+    a run without checkpoint. Slices of 5,000 samples (the file is read again up to the
+    position: the open slice of the coverage is replayed) and chunks of 1,700."""
+    import loopwatch.streaming as streaming
+
+    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5_000)
+    half = tmp_path / "half.csv"  # a second file: a kill in it resumes past a finished one
+    pd.read_csv(demo.flight_csv).iloc[:9_000].to_csv(half, index=False, float_format="%.9g")
+    files = [str(demo.flight_csv), str(half)]
+    reference = tmp_path / f"reference{suffix}"
+    _streamed(demo, files, reference, chunk=1_700)
+    tables = [reference, reference.with_name(f"reference.coverage{suffix}"),
+              reference.with_name(f"reference.transitions{suffix}")]
+    saves = []
+    real_save = streaming.StreamCheckpoint.save
+
+    def counting(self, *args):
+        real_save(self, *args)
+        saves.append(args[0])
+
+    monkeypatch.setattr(streaming.StreamCheckpoint, "save", counting)
+    out, state = tmp_path / f"out{suffix}", tmp_path / "run.lwstate"
+    _streamed(demo, files, out, chunk=1_700, checkpoint=str(state))
+    total = len(saves)
+    assert total > 8 and [out.read_bytes()] == [reference.read_bytes()]
+    for k in [1, 2, total // 2, total - 1, total]:  # total: killed once every file is done, before the outputs
+        out.unlink()
+        calls = []
+
+        def killing(self, *args):
+            real_save(self, *args)
+            calls.append(1)
+            if len(calls) == k:
+                raise _Killed
+
+        monkeypatch.setattr(streaming.StreamCheckpoint, "save", killing)
+        with pytest.raises(_Killed):
+            _streamed(demo, files, out, chunk=1_700, checkpoint=str(state))
+        assert not out.exists() and not load_checkpoint(state).records
+        monkeypatch.setattr(streaming.StreamCheckpoint, "save", real_save)
+        _streamed(demo, files, out, chunk=1_700, resume=str(state))
+        for ref in tables:
+            got = out.with_name(ref.name.replace("reference", "out"))
+            assert got.read_bytes() == ref.read_bytes(), (k, got.name)
+        assert not streaming.spool_folder(state).exists()
+
+
+def test_a_completed_state_or_one_whose_records_are_gone_is_refused(demo, tmp_path, capsys):
+    state, out = tmp_path / "s.lwstate", tmp_path / "a.csv"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "4000",
+                 "--checkpoint", str(state), str(demo.flight_csv)]) == 0
+    capsys.readouterr()
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "b.csv"), "--resume",
+                 str(state), str(demo.flight_csv)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "records of this monitoring state are incomplete" in err and str(state) in err
+    assert not (tmp_path / "b.csv").exists()
+
+
+def test_a_plot_of_a_checkpointed_run_is_drawn_from_its_records_pieces(demo, tmp_path):
+    plots = tmp_path / "plots"
+    assert main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "a.parquet"),
+                 "--chunk", "4000", "--checkpoint", str(tmp_path / "s.lwstate"), "--plot", str(plots),
+                 str(demo.flight_csv)]) == 0
+    assert [p.name for p in plots.iterdir()] == ["control-chart-flight-short.png"]

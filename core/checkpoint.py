@@ -2,12 +2,16 @@
 
 A state file (zip, the artifact machinery with format ``loopwatch-monitor-state``, no
 pickle) holds: the SHA-256 of the calibration file it was made with, the list of
-recording files being monitored (names and sizes), the position reached (file index and
-samples consumed in that file), every window record produced so far (column-wise) and
-the running monitor's state (``Monitor.get_state``, the alarm-confirmation memory
-included). Resuming with the same calibration
-and files continues exactly where the checkpoint was taken: the final records are
-identical to an uninterrupted run's (tested, bitwise).
+recording files being monitored (names, sizes, content hashes), the position reached
+(file index and samples consumed in that file), the running monitor's state
+(``Monitor.get_state``, the alarm-confirmation memory included), the transition results
+of the files done and what the run's sinks keep (``sinks``: the summary and coverage so
+far, the number of records pieces; ``loopwatch.streaming.StreamCheckpoint``). The
+records are not in it: they are in pieces beside it (``streaming.RecordsSpool``), and
+``records`` is empty (states of earlier versions held every record there; they are
+refused). Resuming with the same calibration and files continues exactly where the
+checkpoint was taken: the final outputs are identical to an uninterrupted run's
+(tested, bitwise: tests/robustness/test_robust_resume.py).
 """
 
 from __future__ import annotations

@@ -288,9 +288,11 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     recording name). The coverages (``loopwatch.coverage.Coverage``, None for a name two
     recordings share) are computed when they are written or printed, else {}.
 
-    ``stream`` (``loopwatch monitor``; not with a checkpoint, whose state file holds
-    every record): the files are read in slices and the records written as they come
-    (``loopwatch.streaming``), memory flat in the length; the frame returned is None.
+    ``stream`` (``loopwatch monitor``): the files are read in slices and the records
+    written as they come (``loopwatch.streaming``), memory flat in the length; the frame
+    returned is None. ``checkpoint`` / ``resume`` (streaming only): the run's state saved
+    there after every chunk, the records kept in pieces beside it / the run continued
+    from that state (specs/method.md, "The monitoring session").
 
     ``save_calibration`` (``--save-calibration``, with ``stream``): the files are one
     loop's recordings in time order; a regime whose score law the calibration leaves to

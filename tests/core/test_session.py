@@ -182,3 +182,13 @@ def test_the_window_loop_is_in_one_place_no_module_but_the_session_feeds_a_monit
         built += [f"{path.name}:{n.lineno}" for n in ast.walk(tree) if isinstance(n, ast.Call)
                   and isinstance(n.func, ast.Name) and n.func.id == "Monitor"]
     assert built == []
+
+
+def test_the_transition_scan_of_a_whole_recording_is_the_sessions(demo, flight):
+    """``calibration.scan_transitions`` (FittedPipeline.transitions, loopwatch cycles) runs
+    the test's scan once on the recording; the session's monitor scans as it is fed."""
+    from loopwatch.calibration import scan_transitions
+
+    assert demo.calibration.transition_test is not None
+    _, session = session_records(demo.calibration, _slices(flight, 3_001), "flight", chunk=1_234)
+    assert session.transitions and scan_transitions(demo.calibration, flight) == session.transitions

@@ -627,10 +627,10 @@ class SlicedCoverage(Sink):
 
     def set_state(self, state: dict[str, Any]) -> None:
         self._pieces = [(float(t0), float(t1), _coverage_of(c)) for t0, t1, c in state["pieces"]]
-        self._open_kept = None if state["open"] is None else [dict(r) for r in state["open"]]
+        self._open_kept = None if state["open"] is None else _unplain(state["open"])
         self._last_time, self._last_end = state["last_time"], state["last_end"]
         self._gap_periods = int(state["gap_periods"])
-        self._new = [dict(r) for r in state["new"]]
+        self._new = _unplain(state["new"])
 
     def add_slice(self, rec: Recording) -> None:
         """A slice, once fed: the records since the previous slice end windows in it or,
@@ -931,11 +931,30 @@ class RecordsSpool:
         shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def _plain(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The few fields ``SlicedCoverage`` keeps of records, as plain values (a checkpoint's)."""
-    return [{"recording": str(r["recording"]), "t_start": float(r["t_start"]), "t_end": float(r["t_end"]),
-             "skipped": bool(r["skipped"]), "regime": None if r["regime"] is None else str(r["regime"]),
-             "skip_reason": None if r["skip_reason"] is None else str(r["skip_reason"])} for r in records]
+def _plain(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The few fields ``SlicedCoverage`` keeps of records, column-wise (a checkpoint's:
+    the numbers as arrays, the strings as codes into their distinct values; a slice's
+    thousands of records encode in milliseconds)."""
+    labels: dict[Any, int] = {}
+
+    def codes(key: str) -> np.ndarray:
+        return np.array([labels.setdefault(r[key], len(labels)) for r in records], dtype=np.int64)
+
+    out = {"t_start": np.array([float(r["t_start"]) for r in records], dtype=float),
+           "t_end": np.array([float(r["t_end"]) for r in records], dtype=float),
+           "skipped": np.array([bool(r["skipped"]) for r in records], dtype=bool),
+           "recording": codes("recording"), "regime": codes("regime"), "skip_reason": codes("skip_reason")}
+    out["labels"] = [None if v is None else str(v) for v in labels]
+    return out
+
+
+def _unplain(state: dict[str, Any]) -> list[dict[str, Any]]:
+    """``_plain``'s records again (the same values)."""
+    labels = list(state["labels"])
+    columns = {k: [labels[int(i)] for i in state[k]] for k in ("recording", "regime", "skip_reason")}
+    return [{"recording": columns["recording"][i], "t_start": float(a), "t_end": float(b), "skipped": bool(sk),
+             "regime": columns["regime"][i], "skip_reason": columns["skip_reason"][i]}
+            for i, (a, b, sk) in enumerate(zip(state["t_start"], state["t_end"], state["skipped"]))]
 
 
 def _coverage_state(cov: Any) -> dict[str, Any]:

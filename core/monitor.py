@@ -262,7 +262,9 @@ class Monitor:
             f["_pool"] = (float(ev[i]), float(ev[n + i]), (start, stop))
 
     def feed_recording(self, recording: Recording, chunk: int | None = None) -> list[dict[str, Any]]:
-        """Feed a whole loaded recording, optionally in chunks of ``chunk`` samples."""
+        """Feed a whole loaded recording, optionally in chunks of ``chunk`` samples: a
+        ``loopwatch.session.MonitorSession`` without sinks, kept for scripts and tests;
+        the library's paths monitor through the session (its sources, sinks, resume)."""
         n = len(recording)
         step = n if not chunk else chunk
         records = []

@@ -30,8 +30,14 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
    per-recording summary and the control chart's few columns, built as records come.
 
-``monitor_files`` runs 2-4 over scanned files; ``loopwatch monitor`` scans, refuses,
-calls it and prints.
+``monitor_files`` runs 2-4 over scanned files, one ``loopwatch.session.MonitorSession``
+per file (the file's slices its source; the records, the coverage and a checkpoint its
+sinks); ``loopwatch monitor`` scans, refuses, calls it and prints.
+
+5. ``StreamCheckpoint`` / ``RecordsSpool`` (``--checkpoint`` / ``--resume``): the state
+   after every chunk (position, monitor, summary, coverage, pieces counted), the records
+   in durable pieces beside it, assembled into the output at the end (specs/method.md,
+   "The monitoring session").
 
 A ``.mat`` file (scipy reads it whole) is one slice.
 """

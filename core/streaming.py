@@ -829,6 +829,28 @@ class RecordsSpool:
     def _piece(self, k: int) -> Path:
         return self.folder / f"{k:06d}.{'parquet' if self.parquet else 'csv'}"
 
+    def _ours(self, path: Path) -> bool:
+        """A file this spool writes: a piece (``NNNNNN.csv`` / ``.parquet``) or its temporary."""
+        import re
+
+        return path.is_file() and not path.is_symlink() and re.fullmatch(
+            r"\.?\d{6}\.(csv|parquet)(\..*\.tmp)?", path.name) is not None
+
+    def _clear(self, keep: int) -> None:
+        """Remove the pieces from ``keep`` on and any temporary; refuse a folder holding
+        anything else (nothing a user put there is removed)."""
+        if not self.folder.exists():
+            return
+        if not self.folder.is_dir() or self.folder.is_symlink():
+            raise DataError(f"{self.folder}: is not a folder; a checkpointed run keeps its records there")
+        others = [p.name for p in self.folder.iterdir() if not self._ours(p)]
+        if others:
+            raise DataError(f"{self.folder}: holds files loopwatch did not write ({', '.join(sorted(others)[:3])}); "
+                            "a checkpointed run keeps its records there: move them, or name another state file")
+        for path in self.folder.iterdir():
+            if not (path.name[0].isdigit() and int(path.name[:6]) < keep and path == self._piece(int(path.name[:6]))):
+                path.unlink()
+
     def prepare(self, copy_from: Path | None = None) -> None:
         """The folder holding exactly the pieces counted, copied from ``copy_from`` (the
         folder of the state resumed, when it is another): a missing piece is a DataError."""
@@ -843,20 +865,12 @@ class RecordsSpool:
                             f"{', '.join(missing[:3])}): was its run completed (its outputs written), or the "
                             "folder changed? Monitor again with --checkpoint")
         try:
-            if source.resolve() != self.folder.resolve():
-                if self.folder.exists():
-                    shutil.rmtree(self.folder)
-                self.folder.mkdir(parents=True)
+            same = self.folder.exists() and source.resolve() == self.folder.resolve()
+            self._clear(self.pieces if same else 0)  # pieces written after the last state, an older run's
+            self.folder.mkdir(parents=True, exist_ok=True)
+            if not same:
                 for k in range(self.pieces):
                     shutil.copyfile(source / self._piece(k).name, self._piece(k))
-            self.folder.mkdir(parents=True, exist_ok=True)
-            for path in self.folder.iterdir():  # pieces written after the last state, a fresh run's leftovers
-                stem = path.name.split(".")[0]
-                if not (stem.isdigit() and int(stem) < self.pieces and path == self._piece(int(stem))):
-                    if path.is_dir() and not path.is_symlink():
-                        shutil.rmtree(path)
-                    else:
-                        path.unlink()
         except OSError as exc:
             raise PathError(f"{self.folder}: cannot write: {exc.strerror or exc}") from None
 
@@ -932,9 +946,12 @@ class RecordsSpool:
                 writer.append_csv(self._piece(k).read_bytes())
 
     def remove(self) -> None:
-        import shutil
-
-        shutil.rmtree(self.folder, ignore_errors=True)
+        """The pieces and the folder removed (the run's outputs are committed)."""
+        try:
+            self._clear(0)
+            self.folder.rmdir()
+        except (OSError, DataError):  # what is left is named by the next run that needs the folder
+            pass
 
 
 def _plain(records: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -194,3 +194,16 @@ def test_a_plot_of_a_checkpointed_run_is_drawn_from_its_records_pieces(demo, tmp
                  "--chunk", "4000", "--checkpoint", str(tmp_path / "s.lwstate"), "--plot", str(plots),
                  str(demo.flight_csv)]) == 0
     assert [p.name for p in plots.iterdir()] == ["control-chart-flight-short.png"]
+
+
+def test_a_records_folder_holding_a_users_file_is_refused_and_the_file_kept(demo, tmp_path, capsys):
+    state = tmp_path / "s.lwstate"
+    mine = spool_folder(state) / "notes.txt"
+    mine.parent.mkdir()
+    mine.write_text("mine")
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / "a.csv"),
+                 "--checkpoint", str(state), str(demo.flight_csv)])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "holds files loopwatch did not write (notes.txt)" in err and str(mine.parent) in err
+    assert mine.read_text() == "mine" and not (tmp_path / "a.csv").exists()

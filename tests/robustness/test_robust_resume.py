@@ -207,3 +207,13 @@ def test_a_records_folder_holding_a_users_file_is_refused_and_the_file_kept(demo
     err = capsys.readouterr().err
     assert "holds files loopwatch did not write (notes.txt)" in err and str(mine.parent) in err
     assert mine.read_text() == "mine" and not (tmp_path / "a.csv").exists()
+
+
+def test_the_in_memory_path_takes_no_checkpoint(demo, tmp_path):
+    from loopwatch.errors import ParamError
+    from loopwatch.jobs import run_monitor
+
+    with pytest.raises(ParamError, match="only on the streaming path"):
+        run_monitor(str(demo.artifact), [str(demo.flight_csv)], None, quiet=True,
+                    checkpoint=str(tmp_path / "s.lwstate"))
+    assert not (tmp_path / "s.lwstate").exists()

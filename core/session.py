@@ -116,11 +116,9 @@ class MonitorSession:
         if isinstance(source, Recording):
             yield source
             return
-        try:
-            import pandas as pd
-        except ImportError:  # pragma: no cover - pandas is a dependency
-            pd = None
-        if pd is not None and isinstance(source, pd.DataFrame):
+        import pandas as pd
+
+        if isinstance(source, pd.DataFrame):
             from loopwatch.recording import recording_from_frame
 
             yield recording_from_frame(source, self.calibration.config.signals, name=self.recording,

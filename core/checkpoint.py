@@ -2,12 +2,16 @@
 
 A state file (zip, the artifact machinery with format ``loopwatch-monitor-state``, no
 pickle) holds: the SHA-256 of the calibration file it was made with, the list of
-recording files being monitored (names and sizes), the position reached (file index and
-samples consumed in that file), every window record produced so far (column-wise) and
-the running monitor's state (``Monitor.get_state``, the alarm-confirmation memory
-included). Resuming with the same calibration
-and files continues exactly where the checkpoint was taken: the final records are
-identical to an uninterrupted run's (tested, bitwise).
+recording files being monitored (names, sizes, content hashes), the position reached
+(file index and samples consumed in that file), the running monitor's state
+(``Monitor.get_state``, the alarm-confirmation memory included), the transition results
+of the files done and what the run's sinks keep (``sinks``: the summary and coverage so
+far, the number of records pieces; ``loopwatch.streaming.StreamCheckpoint``). The
+records are not in it: they are in pieces beside it (``streaming.RecordsSpool``), and
+``records`` is empty (states of earlier versions held every record there; they are
+refused). Resuming with the same calibration and files continues exactly where the
+checkpoint was taken: the final outputs are identical to an uninterrupted run's
+(tested, bitwise: tests/robustness/test_robust_resume.py).
 """
 
 from __future__ import annotations
@@ -21,6 +25,9 @@ import numpy as np
 
 from loopwatch.artifact import STATE_FORMAT, ArrayStore, decode, encode, read_artifact, write_artifact
 from loopwatch.errors import ArtifactError, DataError
+
+#: Samples between two checkpoints when ``--chunk`` is not given (30 min at 20 Hz).
+CHECKPOINT_CHUNK = 36_000
 
 
 def file_digest(path: str | Path) -> str:
@@ -45,6 +52,9 @@ class Checkpoint:
     monitor: dict[str, Any] | None
     #: The transition test's results of the files done (the current file's are in ``monitor``).
     transitions: list[dict[str, Any]] = field(default_factory=list)
+    #: What the run's sinks keep besides the records (``loopwatch.streaming.StreamCheckpoint``):
+    #: the summary and coverage so far, and the number of records pieces beside the state.
+    sinks: dict[str, Any] = field(default_factory=dict)
 
 
 def _columns(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -90,6 +100,7 @@ def save_checkpoint(path: str | Path, cp: Checkpoint) -> None:
         "records": encode(_columns(cp.records), store, "records"),
         "monitor": None if cp.monitor is None else encode(cp.monitor, store, "monitor"),
         "transitions": encode(list(cp.transitions), store, "transitions"),
+        "sinks": encode(dict(cp.sinks), store, "sinks"),
     }
     write_artifact(path, document, store.arrays, format=STATE_FORMAT)
 
@@ -107,6 +118,7 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             monitor=None if doc["monitor"] is None else decode(doc["monitor"], store),
             # absent from states saved before transition tests: none
             transitions=list(decode(doc.get("transitions", []), store)),
+            sinks=dict(decode(doc.get("sinks", {"__dict__": {}}), store)),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise ArtifactError(f"{path}: monitor state is incomplete or malformed ({exc!r})") from None

@@ -31,7 +31,7 @@ import numpy as np
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
-from loopwatch.errors import DataError, EstimationError, PluginError
+from loopwatch.errors import DataError, EstimationError, PluginError, moved_names
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
@@ -1098,3 +1098,8 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
             exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))
     return out
+
+
+# ``monitor_recording`` and ``learn_online`` moved to loopwatch.session (the one loop
+# around a Monitor); their old path still works, with a LoopwatchDeprecationWarning.
+__getattr__ = moved_names("loopwatch.monitor", {"loopwatch.session": ("monitor_recording", "learn_online")})

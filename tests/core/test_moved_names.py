@@ -14,7 +14,7 @@ import pytest
 
 from loopwatch.errors import LoopwatchDeprecationWarning
 
-OLD_MODULES = ("loopwatch.evaluation", "loopwatch.cli", "loopwatch.cycles")
+OLD_MODULES = ("loopwatch.evaluation", "loopwatch.cli", "loopwatch.cycles", "loopwatch.monitor")
 
 
 def _moved(module: str) -> dict[str, str]:

@@ -1,7 +1,7 @@
 """Issue 28, classes 5, 14, 16: one reader of recording files, one verdict on every path.
 
 The streamed ``loopwatch monitor`` (``loopwatch.streaming``) and the whole-file loader
-(``load_recording``: ``--checkpoint``, the API, ``calibrate``, ``cycles``) read a file
+(``load_recording``: the API, ``calibrate``, ``cycles``) read a file
 with the same reader (``loopwatch.recording_files``). A malformed row (a stray or
 trailing separator, a separator inside a quoted number, a quote left open) is refused by
 every path with the same message naming the file and the data row; a row the reader

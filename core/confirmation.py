@@ -201,6 +201,40 @@ class ConfirmationCounter:
         return pooled_evidence([self._evidence[i] for i in keep], [self._spans[i] for i in keep],
                                self.window) >= level
 
+    def decide_many(self, exceedances: Sequence[bool], regimes: Sequence[str | None]) -> list[bool]:
+        """The confirmed alarms of decisions without evidence, in order: ``decide(e, r)``
+        of each in turn, the memory left as those calls leave it (state included). The
+        s-of-n count of each decision is an integer window sum over the regime's memory
+        followed by its flags (exact); a regime change starts the memory again."""
+        flags = [bool(v) for v in exceedances]
+        regs = list(regimes)
+        if len(regs) != len(flags):
+            raise ValueError(f"{len(flags)} exceedances but {len(regs)} regimes")
+        out: list[bool] = []
+        n_of, need = self.rule.of, self.rule.windows
+        i = 0
+        while i < len(flags):
+            regime = regs[i]
+            j = i + 1
+            while j < len(flags) and regs[j] == regime:
+                j += 1
+            if regime != self._regime:
+                self._memory.clear()
+                self._evidence.clear()
+                self._spans.clear()
+                self._regime = regime
+            held = len(self._memory)
+            run = np.concatenate([np.fromiter(self._memory, dtype=np.int64, count=held),
+                                  np.array(flags[i:j], dtype=np.int64)])
+            counts = np.concatenate([[0], np.cumsum(run)])
+            ends = np.arange(held + 1, held + 1 + (j - i))
+            out.extend(((counts[ends] - counts[np.maximum(ends - n_of, 0)]) >= need).tolist())
+            self._memory.extend(flags[i:j])
+            self._evidence.extend([math.nan] * min(j - i, n_of))
+            self._spans.extend([(0, 0)] * min(j - i, n_of))
+            i = j
+        return out
+
     def get_state(self) -> dict[str, Any]:
         state: dict[str, Any] = {"regime": self._regime, "memory": [bool(v) for v in self._memory]}
         if self.pool:

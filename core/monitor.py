@@ -34,7 +34,7 @@ from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError, PluginError
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
-from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
+from loopwatch.types import AlarmDecisions, ModelBatch, SignalBlock, WindowBatch
 from loopwatch.monitor_windows import RunWindows, indicator_values, outside_domain_many
 from loopwatch.validity import exogenous_columns, window_means
 from loopwatch.window_sums import sliding_block_sums
@@ -232,6 +232,13 @@ class Monitor:
         """Step 7, in window order: each scored window's ``alarm`` from its exceedance (and,
         with evidence pooling, from its evidence: loopwatch.confirmation)."""
         counter = self.confirmation
+        if not counter.pool:  # counts only: the block's scored windows at once, the same alarms
+            scored = [rec for rec in records if not rec["skipped"]]
+            if scored:  # (no "_pool" to take out: evidence is attached only when pooling)
+                alarms = counter.decide_many([rec["exceedance"] for rec in scored], [rec["regime"] for rec in scored])
+                for rec, alarm in zip(scored, alarms):
+                    rec["alarm"] = alarm
+            return
         for rec in records:
             if not rec["skipped"]:
                 pool = rec.pop("_pool", None)
@@ -639,10 +646,8 @@ class Monitor:
                     all_scores[r] = exc
             if prof is not None:
                 prof.lap("score")
-            decide = rt.alarm_rule.decide
             # In window order (a rule may count consecutive exceedances).
-            decisions = [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3].quality)
-                         for r, scores in zip(pending, all_scores)]
+            decisions = self._decisions(rt.alarm_rule, items, ok, pending, all_scores)
             if prof is not None:
                 prof.lap("alarm")
             scored_fields = self._scored_records(rc, items, ok, E_p, pending, all_scores, decisions, regime, done)
@@ -663,8 +668,32 @@ class Monitor:
         return done
 
 
+    def _decisions(self, rule: Any, items: list[tuple[int, int, int, Any]], ok: list[int], pending: list[int],
+                   all_scores: list[Any]) -> "list[Any] | AlarmDecisions":
+        """Step 6 of a block's scored windows, in window order: the alarm rule's declared
+        batched twin ``decide_many`` on the block (``AlarmDecisions``, the same bits as
+        ``decide`` window by window) when it has a usable one and every window has its
+        scores with an integer dof; else ``decide`` per window (None where scoring failed)."""
+        decide_many = batched_method(rule, "decide", "decide_many") if self.batched else None
+        n = len(pending)
+        if decide_many is not None and not any(isinstance(s, EstimationError) for s in all_scores):
+            dofs = [s.dof for s in all_scores]
+            if all(type(d) is int or (isinstance(d, np.integer) and not isinstance(d, np.bool_)) for d in dofs):
+                z2 = np.fromiter((s.z2 for s in all_scores), dtype=float, count=n)
+                quality = np.fromiter((items[ok[r]][3].quality for r in pending), dtype=float, count=n)
+                got = decide_many(z2, np.array(dofs, dtype=np.int64), quality)
+                if not isinstance(got, AlarmDecisions) or len(got) != n:
+                    raise PluginError(f"{type(rule).__qualname__}.decide_many returned {type(got).__name__} for {n} "
+                                      "windows; expected loopwatch.types.AlarmDecisions of one entry per window "
+                                      "(specs/plugins.md, batched twins)")
+                return got
+        decide = rule.decide
+        return [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3].quality)
+                for r, scores in zip(pending, all_scores)]
+
     def _scored_records(self, rc: Any, items: list[tuple[int, int, int, Any]], ok: list[int], E_p: np.ndarray,
-                        pending: list[int], all_scores: list[Any], decisions: list[Any], regime: str,
+                        pending: list[int], all_scores: list[Any], decisions: "list[Any] | AlarmDecisions",
+                        regime: str,
                         done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
@@ -687,7 +716,8 @@ class Monitor:
         if not rows:
             return []
         scores_l = [all_scores[r] for r in rows]
-        decisions_l = [decisions[r] for r in rows]
+        batch = decisions if isinstance(decisions, AlarmDecisions) and not failed else None
+        decisions_l = decisions if batch is not None else [decisions[r] for r in rows]
         its = [items[ok[pending[r]]] for r in rows]
         m = len(names_ind)
         locs = [s.local for s in scores_l]
@@ -714,9 +744,12 @@ class Monitor:
             else:
                 columns.append(repeat(nan))
         columns.append([float(s.z2) for s in scores_l])
-        columns.append([float(d.score) for d in decisions_l])
-        columns.append([float(d.threshold) for d in decisions_l])
-        columns.append([bool(d.alarm) for d in decisions_l])
+        if batch is not None:  # tolist: the Python floats and bools float() / bool() give
+            columns.extend([batch.score.tolist(), batch.threshold.tolist(), batch.alarm.tolist()])
+        else:
+            columns.append([float(d.score) for d in decisions_l])
+            columns.append([float(d.threshold) for d in decisions_l])
+            columns.append([bool(d.alarm) for d in decisions_l])
         columns.append(repeat(False))
         # Each record a copy of the block's template (every key in order, the constants
         # set), then filled column by column: setting a key keeps its place.

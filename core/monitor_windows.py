@@ -52,6 +52,8 @@ def outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: An
     out: list[list[int]] = [[] for _ in range(n_win)]
     flagged = np.zeros((n_win, raw.shape[1]), dtype=bool)
     for mask in (raw < lo, raw > hi):
+        if not mask.any():  # the usual run: no sample out, no window flagged (no counts needed)
+            continue
         counts = np.concatenate([np.zeros((1, raw.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
         flagged |= (counts[starts + window] - counts[starts]) > 0
     for p in np.flatnonzero(flagged.any(axis=1)):

@@ -17,12 +17,12 @@ learnt state ``fit`` cannot have produced, a range only the stage knows (a posit
 definite inverse covariance, a positive error); the calibration loader calls it on what
 the file holds (``loopwatch.validation.validate_calibration``) and names the stage's path.
 
-Batched twins. Four per-item methods the monitor calls once per window have an optional
+Batched twins. Five per-item methods the monitor calls once per window have an optional
 batched twin, declared here (``BATCHED_TWINS``, protocols ``Batched*``) and contract
 checked against its per-item method (``loopwatch.testing``): ``classify_many`` of a
 regime detector, ``update_many`` of an estimator's tracker, ``compute_many`` of an
-indicator, ``score_many`` of a scorer. The core looks them up with ``batched_method``
-only, which refuses a twin that is less derived than its per-item method (a subclass
+indicator, ``score_many`` of a scorer, ``decide_many`` of an alarm rule. The core looks
+them up with ``batched_method`` only, which refuses a twin that is less derived than its per-item method (a subclass
 that overrides ``classify`` but inherits ``classify_many`` gets the per-item path), and a
 twin whose inlined helpers the stage's class overrides: a twin declares the methods of
 its class it computes inline instead of calling them (``@inlines("match")``), and a
@@ -46,6 +46,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import PluginError
 from loopwatch.types import (
     AlarmDecision,
+    AlarmDecisions,
     ModelBatch,
     OrderSelection,
     Plateau,
@@ -466,6 +467,17 @@ class BatchedScorer(Protocol):
 
 
 @runtime_checkable
+class BatchedAlarmRule(Protocol):
+    """Optional twin of ``AlarmRule.decide``: ``decide_many(z2, dof, quality)`` decides
+    windows (W,) in order (Z^2, the scores' dof, Q_FR), as ``decide`` called on each in
+    turn would (a counting rule carries its count through), and returns their
+    ``loopwatch.types.AlarmDecisions``; the same scores, thresholds and alarms as
+    ``decide``, to the bit. The monitor uses it on a block of scored windows."""
+
+    def decide_many(self, z2: np.ndarray, dof: np.ndarray, quality: np.ndarray) -> AlarmDecisions: ...
+
+
+@runtime_checkable
 class WindowNormaliser(Protocol):
     """Optional declaration of a ``Normaliser``: its transform is sample-wise, then
     (when ``centres_windows()``) centred on the block's own mean.
@@ -493,6 +505,7 @@ BATCHED_TWINS: tuple[tuple[str, str, str, type], ...] = (
     ("tracker", "update", "update_many", BatchedTracker),
     ("indicator", "compute", "compute_many", BatchedIndicator),
     ("scorer", "score", "score_many", BatchedScorer),
+    ("alarm_rule", "decide", "decide_many", BatchedAlarmRule),
 )
 
 

@@ -197,6 +197,35 @@ class AlarmDecision:
 
 
 @dataclass(frozen=True, eq=False)
+class AlarmDecisions(Sequence):
+    """The decisions of many windows, in order, as an alarm rule's batched twin
+    ``decide_many`` gives them (loopwatch.stages.BatchedAlarmRule): (W,) arrays
+    ``score`` (float64), ``threshold`` (float64), ``alarm`` (bool). As a sequence,
+    item i is the ``AlarmDecision`` of window i (Python floats and bool)."""
+
+    score: np.ndarray
+    threshold: np.ndarray
+    alarm: np.ndarray
+
+    @classmethod
+    def of(cls, decisions: Sequence[AlarmDecision]) -> "AlarmDecisions":
+        """The arrays of a list of per-window decisions (the same values)."""
+        n = len(decisions)
+        return cls(score=np.fromiter((float(d.score) for d in decisions), dtype=float, count=n),
+                   threshold=np.fromiter((float(d.threshold) for d in decisions), dtype=float, count=n),
+                   alarm=np.fromiter((bool(d.alarm) for d in decisions), dtype=bool, count=n))
+
+    def __len__(self) -> int:
+        return int(np.shape(self.score)[0])
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        return AlarmDecision(score=float(self.score[i]), threshold=float(self.threshold[i]),
+                             alarm=bool(self.alarm[i]))
+
+
+@dataclass(frozen=True, eq=False)
 class SimulatedRecording:
     """One simulated recording: its samples (a pandas DataFrame) and its ground truth."""
 

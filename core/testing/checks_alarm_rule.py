@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from loopwatch.stages import clone
-from loopwatch.types import AlarmDecision, Scores
+from loopwatch.stages import batched_method, clone
+from loopwatch.types import AlarmDecision, AlarmDecisions, Scores
 
 from loopwatch.testing import support as cs
 from loopwatch.testing.runner import fixture, parametrize
@@ -87,3 +87,39 @@ def check_evidence_if_given_is_minus_log_alpha_at_the_threshold_and_grows_with_t
     assert (e >= 0).all(), f"evidence() is -ln p, never negative: {e}"
     assert (np.diff(e) >= -1e-12 * np.maximum(1.0, np.abs(e[1:]))).all(), f"evidence() decreases: {e}"
     assert e[3] > e[2] > 0, f"evidence() does not grow past the threshold: {e}"
+
+
+def check_decide_many_equals_decide_in_order_to_the_bit(stage, calibration):
+    """The batched twin, when the rule has a usable one: ``decide_many(z2, dof, q)`` is
+    ``decide`` of each window in turn on a fresh fit (a counting rule's count carried
+    through), score, threshold and alarm to the bit, fewer degrees of freedom and
+    zero quality included, over two calls (the count continues); a Z^2 ``decide``
+    refuses is refused."""
+    stage.fit(*calibration, DOF)
+    many = batched_method(stage, "decide", "decide_many")
+    if many is None:
+        return  # no batched twin: the monitor calls decide per window
+    probe, one = clone(stage), clone(stage)
+    probe.fit(*calibration, DOF)
+    one.fit(*calibration, DOF)
+    threshold = probe.decide(_scores(1.0), 1.0).threshold
+    rng = np.random.default_rng(5)
+    z2 = threshold * rng.uniform(0.0, 3.0, 60)
+    z2[10:16] = 2.0 * threshold  # a run of exceedances
+    quality = rng.uniform(0.0, 1.0, 60)
+    quality[[3, 20]] = (0.0, 1.0)
+    dof = np.full(60, DOF, dtype=np.int64)
+    dof[[7, 30, 31]] = (1, 2, DOF - 1)
+    got = []
+    for a, b in ((0, 25), (25, 60)):
+        batch = many(z2[a:b], dof[a:b], quality[a:b])
+        assert isinstance(batch, AlarmDecisions) and len(batch) == b - a, f"decide_many gave {batch!r}"
+        got += list(batch)
+    want = [one.decide(Scores(z=np.zeros(DOF), local=np.zeros(DOF), z2=float(v), dof=int(d)), float(q))
+            for v, d, q in zip(z2, dof, quality)]
+    for i, (g, w) in enumerate(zip(got, want)):
+        assert isinstance(g, AlarmDecision), f"window {i}: {g!r}"
+        assert (np.float64(g.score).tobytes(), np.float64(g.threshold).tobytes(), g.alarm) == (
+            np.float64(w.score).tobytes(), np.float64(w.threshold).tobytes(), w.alarm), f"window {i}: {g} vs {w}"
+    cs.assert_refuses(lambda: many(np.array([1.0, np.inf]), np.array([DOF, DOF]), np.array([1.0, 1.0])),
+                      ("z^2", "z2", "finite"), "decide_many of a non-finite Z^2")

@@ -12,7 +12,7 @@ from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.statistics import effective_sample_size  # noqa: F401 (re-exported: used here and by callers)
 from loopwatch.stages import StageBase
-from loopwatch.types import AlarmDecision, Scores
+from loopwatch.types import AlarmDecision, AlarmDecisions, Scores
 
 _METHODS = ("expert", "chi2", "hotelling", "quantile", "k-sigma")
 
@@ -245,6 +245,47 @@ class QualityWeightedAlarm(StageBase):
             self._run = run
             alarm = run >= self.consecutive
         return AlarmDecision(score=score, threshold=float(threshold), alarm=bool(alarm))
+
+    def decide_many(self, z2: np.ndarray, dof: np.ndarray, quality: np.ndarray) -> AlarmDecisions:
+        """The batched twin of ``decide`` (loopwatch.stages.BatchedAlarmRule): the decisions
+        of windows (W,) in order, as ``decide(Scores(z2=z2[i], dof=dof[i]), quality[i])``
+        one after the other would give them (the consecutive-exceedance count carried
+        through), to the bit: score = quality x Z^2 is the same IEEE product, the
+        thresholds the same floats. Any row ``decide`` would refuse: the rows one by
+        one through ``decide`` (the same error, at the same row)."""
+        if not hasattr(self, "threshold_"):
+            raise EstimationError("alarm rule: decide() called before fit()")
+        z2 = np.asarray(z2, dtype=float).reshape(-1)
+        quality = np.asarray(quality, dtype=float).reshape(-1)
+        dof = np.asarray(dof).reshape(-1)
+        n = z2.shape[0]
+        if quality.shape != (n,) or dof.shape != (n,):
+            raise DataError(f"alarm rule: decide_many needs z2, dof and quality of one length, got {n}, "
+                            f"{dof.shape[0]} and {quality.shape[0]}")
+        valid = bool(np.isfinite(z2).all()) and bool(((quality >= 0.0) & (quality <= 1.0)).all()) and (
+            dof.dtype.kind in "iu" and (n == 0 or int(dof.min()) >= 1))
+        if not valid:
+            return AlarmDecisions.of([self.decide(Scores(z=np.zeros(0), local=np.zeros(0), z2=float(v),
+                                                         dof=int(d) if dof.dtype.kind in "iu" else d), q)
+                                      for v, d, q in zip(z2.tolist(), dof.tolist(), quality.tolist())])
+        threshold = np.full(n, float(self.threshold_))
+        low = dof < self.dof_
+        if low.any():
+            for d in np.unique(dof[low]).tolist():
+                threshold[dof == d] = self.threshold_for(int(d))
+        score = quality * z2  # Figure 6, step 6
+        exceeded = score > threshold
+        if self.consecutive == 1:
+            alarm = exceeded
+        else:
+            run = getattr(self, "_run", 0)
+            flags = []
+            for e in exceeded.tolist():
+                run = run + 1 if e else 0
+                flags.append(run >= self.consecutive)
+            self._run = run
+            alarm = np.array(flags, dtype=bool)
+        return AlarmDecisions(score=score, threshold=threshold, alarm=alarm)
 
     def evidence(self, score: np.ndarray, dof: np.ndarray) -> np.ndarray:
         """-ln P(healthy score >= ``score``) under the law the threshold was set from, for

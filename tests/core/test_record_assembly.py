@@ -86,3 +86,22 @@ def test_batched_and_per_window_paths_build_the_same_records_from_their_numbers(
     assert [list(r) for r in batched] == [list(r) for r in per_window]
     keys = ("t_start", "t_end", "regime", "skipped", "skip_reason", "exceedance", "alarm")
     assert [[r[k] for k in keys] for r in batched] == [[r[k] for k in keys] for r in per_window]
+
+
+@pytest.mark.parametrize("chunk", [None, 997])
+def test_alarm_decisions_by_the_rules_twin_give_the_records_of_decide_per_window(demo, chunk):
+    """decide_many on each block (the alarm rule's batched twin) and the block form of the
+    confirmation count give every record of ``decide`` and ``ConfirmationCounter.decide``
+    window by window, bit for bit (the twin turned off on the monitor's rule copies;
+    the count taken window by window through a counter without the block form)."""
+    calibration, flight = demo
+    twin = _run(calibration, flight, chunk=chunk)
+    mon = Monitor(calibration, "flight-healthy")
+    for rt in mon._runtime.values():
+        if rt.alarm_rule is not None:
+            rt.alarm_rule.decide_many = None  # an instance attribute set to None turns the twin off
+    counter = mon.confirmation
+    counter.decide_many = lambda flags, regimes: [counter.decide(e, r) for e, r in zip(flags, regimes)]
+    per_window = mon.feed_recording(flight, chunk=chunk)
+    assert sum(not r["skipped"] for r in twin) > 100
+    assert _bits(twin) == _bits(per_window)

@@ -80,6 +80,28 @@ def test_a_counter_continued_from_its_state_gives_the_alarms_of_one_pass(rule, i
     np.testing.assert_array_equal(np.asarray(got, dtype=bool), whole)
 
 
+@settings(max_examples=200, deadline=None)
+@given(rule=rules, items=series, cuts=st.lists(st.integers(0, 120), max_size=4), evidence=st.booleans())
+def test_decide_many_is_decide_one_after_the_other_alarms_and_state(rule, items, cuts, evidence):
+    """The monitor's block form (ConfirmationCounter.decide_many, used when evidence is
+    not pooled) gives the alarms and leaves the state ``decide`` in turn gives, over any
+    cutting of the series into blocks, and agrees with the independent moving sum."""
+    s, n = rule
+    flags = [e for e, _ in items]
+    regimes = [r for _, r in items]
+    kw = {"window": 600, "evidence": "fisher"} if evidence else {}
+    one, many = ConfirmationCounter(AlarmConfirmation(s, n), **kw), ConfirmationCounter(AlarmConfirmation(s, n), **kw)
+    bounds = sorted({0, len(items), *[min(c, len(items)) for c in cuts]})
+    got, want = [], []
+    for a, b in zip(bounds, bounds[1:]):
+        got += many.decide_many(flags[a:b], regimes[a:b])
+        want += [one.decide(e, r) for e, r in items[a:b]]
+        assert many.get_state() == one.get_state() or (  # NaN evidence: compare as text
+            repr(many.get_state()) == repr(one.get_state()))
+    assert got == want and all(type(v) is bool for v in got)
+    np.testing.assert_array_equal(np.asarray(got, dtype=bool), _sliding_oracle(flags, regimes, s, n))
+
+
 @settings(max_examples=100, deadline=None)
 @given(rule=rules, flags=st.lists(st.booleans(), max_size=80))
 def test_a_confirmed_alarm_has_at_least_s_exceedances_in_its_last_n_decisions_and_starts_on_one(rule, flags):

@@ -176,3 +176,35 @@ def test_hotelling_threshold_holds_alpha_when_the_covariance_is_estimated_from_f
     se = np.sqrt(alpha * (1 - alpha) / total) * 5  # calibrations share draws: inflate
     assert abs(hits_h / total - alpha) < 3 * se
     assert hits_c / total > 3 * alpha
+
+
+@pytest.mark.parametrize("params", [{"method": "hotelling", "alpha": 1e-3, "consecutive": 3},
+                                    {"method": "k-sigma", "k": 2.0, "consecutive": 2},
+                                    {"method": "quantile", "quantile": 0.9}])
+def test_decide_many_is_decide_window_after_window_counts_included(params):
+    """The batched twin on a rule counting consecutive exceedances and on empirical
+    thresholds: the same scores, thresholds (fewer dof: recomputed) and alarms, to the
+    bit, in blocks of any length (the count runs on across blocks)."""
+    rng = np.random.default_rng(3)
+    z2, q = rng.chisquare(4, 400), rng.uniform(0.5, 1.0, 400)
+    one, many = QualityWeightedAlarm(**params).fit(z2, q, 4), QualityWeightedAlarm(**params).fit(z2, q, 4)
+    x = one.threshold_ * rng.uniform(0.0, 2.0, 90)
+    x[40:47] = 3.0 * one.threshold_
+    qual = rng.uniform(0.0, 1.0, 90)
+    dof = rng.integers(1, 6, 90)
+    want = [one.decide(Scores(z=np.zeros(4), local=np.zeros(4), z2=float(v), dof=int(d)), float(w))
+            for v, d, w in zip(x, dof, qual)]
+    got = []
+    for a, b in ((0, 1), (1, 44), (44, 44), (44, 90)):
+        got += list(many.decide_many(x[a:b], dof[a:b], qual[a:b]))
+    assert [(g.score, g.threshold, g.alarm) for g in got] == [(w.score, w.threshold, w.alarm) for w in want]
+    assert sum(w.alarm for w in want) >= 2  # the counted run was exercised
+    assert many._run == one._run
+
+
+def test_decide_many_refuses_what_decide_refuses_naming_the_quality():
+    rule = QualityWeightedAlarm(method="chi2", alpha=1e-3).fit(np.ones(10), np.ones(10), 4)
+    with pytest.raises(DataError, match="quality"):
+        rule.decide_many(np.array([1.0, 2.0]), np.array([4, 4]), np.array([0.5, 1.5]))
+    with pytest.raises(DataError, match="one length"):
+        rule.decide_many(np.array([1.0, 2.0]), np.array([4]), np.array([0.5, 1.0]))

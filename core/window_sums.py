@@ -58,11 +58,10 @@ def chunk_window_sums(suffix: np.ndarray, prefix: np.ndarray | None, q: int, sta
     ``suffix``'s blocks.
     """
     # sequential sums: each entry's order is fixed
-    prefix = np.cumsum(suffix, axis=1) if prefix is None else np.cumsum(prefix, axis=1, out=prefix)
+    prefix = _running_sums(suffix.copy() if prefix is None else prefix, reverse=False)
     # suffix[c, j] = sum of chunk c from j to its end = chunk total - prefix[c, j - 1].
     # Computed as a reversed cumulative sum (no subtraction).
-    rev = suffix[:, ::-1]
-    np.cumsum(rev, axis=1, out=rev)
+    _running_sums(suffix, reverse=True)
     prefix[:, -1] = 0.0  # a window starting on a chunk boundary is that chunk's suffix alone
     tail = suffix.shape[2:]
     flat_p = prefix.reshape((-1,) + tail)
@@ -71,3 +70,41 @@ def chunk_window_sums(suffix: np.ndarray, prefix: np.ndarray | None, q: int, sta
         a, w = int(starts[0]), starts.size
         return flat_s[a: a + w] + flat_p[a + q - 1: a + q - 1 + w]
     return flat_s[starts] + flat_p[starts + q - 1]
+
+
+def _running_sums(grid: np.ndarray, reverse: bool) -> np.ndarray:
+    """In place along axis 1 of ``grid`` (n_chunks, q, *tail): running sums from the
+    start of each chunk (``reverse``: from its end), np.cumsum's recurrence
+    out[j] = out[j -+ 1] + in[j], one addition per entry in the same order whichever
+    way runs: with numba (the ``fast`` extra) a compiled loop over the chunk
+    positions (np.cumsum along a middle axis steps through few values at a time: ~25 %
+    of batch-arx's window fits went there), else np.cumsum. Same bits (IEEE addition
+    commutes exactly; nothing is reassociated)."""
+    if (_running_sums_compiled is not None and grid.dtype == np.float64 and grid.flags.c_contiguous
+            and grid.ndim >= 2 and grid.size):
+        _running_sums_compiled(grid.reshape(grid.shape[0], grid.shape[1], -1), reverse)
+        return grid
+    view = grid[:, ::-1] if reverse else grid
+    np.cumsum(view, axis=1, out=view)
+    return grid
+
+
+def _running_sums_loop(grid, reverse):  # pragma: no cover - compiled by numba
+    n_chunks, q, tail = grid.shape
+    for c in range(n_chunks):
+        if reverse:
+            for j in range(q - 2, -1, -1):
+                for i in range(tail):
+                    grid[c, j, i] += grid[c, j + 1, i]
+        else:
+            for j in range(1, q):
+                for i in range(tail):
+                    grid[c, j, i] += grid[c, j - 1, i]
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _running_sums_compiled = _numba.njit(cache=True, nogil=True)(_running_sums_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _running_sums_compiled = None

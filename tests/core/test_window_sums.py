@@ -1,0 +1,51 @@
+"""loopwatch.window_sums: the compiled running sums (numba, the ``fast`` extra) give
+np.cumsum's bits, and the window sums are the same numbers with or without them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loopwatch import window_sums as ws
+
+needs_numba = pytest.mark.skipif(ws._running_sums_compiled is None, reason="numba not installed (loopwatch[fast])")
+
+shapes = st.tuples(st.integers(1, 6), st.integers(1, 40), st.sampled_from([(), (1,), (3,), (4, 4)]))
+
+
+def _values(shape, seed):
+    rng = np.random.default_rng(seed)
+    # magnitudes over 16 decades: every addition rounds, so any reordering would show
+    return rng.standard_normal(shape) * 10.0 ** rng.uniform(-8, 8, shape)
+
+
+@needs_numba
+@settings(max_examples=150, deadline=None)
+@given(shape=shapes, reverse=st.booleans(), seed=st.integers(0, 2**32 - 1))
+def test_compiled_running_sums_are_np_cumsum_bit_for_bit(shape, reverse, seed):
+    n, q, tail = shape
+    a = _values((n, q) + tail, seed)
+    got = ws._running_sums(a.copy(), reverse)
+    want = a.copy()
+    view = want[:, ::-1] if reverse else want
+    np.cumsum(view, axis=1, out=view)
+    assert got.tobytes() == want.tobytes()
+
+
+@needs_numba
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 300), q=st.integers(1, 30), first=st.integers(0, 100), seed=st.integers(0, 2**32 - 1),
+       cols=st.integers(1, 3))
+def test_window_sums_are_the_same_numbers_without_numba(n, q, first, seed, cols):
+    blocks = _values((n, cols), seed)
+    starts = np.arange(0, max(1, n - q + 1))
+    starts = starts[starts + q <= n] if n >= q else np.zeros(0, dtype=np.intp)
+    fast = ws.sliding_block_sums(blocks, q, starts, first_block=first)
+    compiled, ws._running_sums_compiled = ws._running_sums_compiled, None
+    try:
+        plain = ws.sliding_block_sums(blocks, q, starts, first_block=first)
+    finally:
+        ws._running_sums_compiled = compiled
+    assert fast.tobytes() == plain.tobytes()

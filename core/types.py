@@ -186,6 +186,19 @@ class Scores:
     z2: float
     dof: int
 
+    @classmethod
+    def many(cls, z: np.ndarray, local: np.ndarray, z2: np.ndarray, dof: int) -> list["Scores"]:
+        """``[Scores(z[i], local[i], float(z2[i]), dof) for i]`` of (W, m) rows, built
+        without the frozen dataclass's per-field ``object.__setattr__`` (the same
+        objects: the fields in the instance dict; a batched scorer's rows, one per window)."""
+        new = object.__new__
+        out = []
+        for zr, lr, v in zip(z, local, np.asarray(z2, dtype=float).tolist()):
+            s = new(cls)
+            s.__dict__.update(z=zr, local=lr, z2=v, dof=dof)
+            out.append(s)
+        return out
+
 
 @dataclass(frozen=True)
 class AlarmDecision:

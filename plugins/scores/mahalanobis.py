@@ -540,7 +540,7 @@ class CrossProjectionScorer(StageBase):
         local[:, used] = dev / self.sigma_[used]
         w = _rows_times(dev, self.whitening_.T)
         z2 = np.sum(w * w, axis=1)
-        return [Scores(z=z[i], local=local[i], z2=float(z2[i]), dof=self.dof_) for i in range(e.shape[0])]
+        return Scores.many(z, local, z2, self.dof_)
 
 
 def _rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:

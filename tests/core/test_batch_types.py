@@ -88,3 +88,20 @@ def test_the_monitor_refuses_an_update_many_that_does_not_return_a_model_batch(m
                         list(original(self, block, window, hop, first_end, offsets)))
     with pytest.raises(PluginError, match="update_many returned list .* expected a loopwatch.types.ModelBatch"):
         Monitor(fitted.calibration, "flight-healthy").feed_recording(flight)
+
+
+def test_scores_many_are_the_scores_of_each_row_frozen_like_them():
+    import dataclasses
+
+    from loopwatch.types import Scores
+
+    rng = np.random.default_rng(0)
+    z, local, z2 = rng.standard_normal((5, 3)), rng.standard_normal((5, 3)), rng.chisquare(3, 5)
+    many = Scores.many(z, local, z2, 3)
+    one = [Scores(z=z[i], local=local[i], z2=float(z2[i]), dof=3) for i in range(5)]
+    for a, b in zip(many, one):
+        assert type(a) is Scores and type(a.z2) is float and a.dof == 3
+        assert (a.z.tobytes(), a.local.tobytes(), a.z2) == (b.z.tobytes(), b.local.tobytes(), b.z2)
+        assert dataclasses.astuple(a)[2:] == dataclasses.astuple(b)[2:]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        many[0].z2 = 1.0

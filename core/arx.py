@@ -177,6 +177,15 @@ class ArxOrders:
         pieces = [np.arange(start + lag_max, stop, dtype=np.intp) for start, stop in spans if stop - start > lag_max]
         index = np.concatenate(pieces) if pieces else np.zeros(0, dtype=np.intp)
         sources, lags = self._columns()
+        if len(pieces) == 1:
+            # One part (a window): each column is a slice of its signal, copied (the values
+            # of the gather below, without its (m, d) index arrays).
+            start, m = int(index[0]) if index.size else 0, index.shape[0]
+            phi = np.empty((m, self.d))
+            for col, (src, lag) in enumerate(zip(sources.tolist(), lags.tolist())):
+                signal = y if src == 0 else x[:, src - 1]
+                phi[:, col] = signal[start - lag: start - lag + m]
+            return ArxDesign(phi=phi, target=y[index], index=index)
         # One gather over the stacked signals [y, x_1..x_k]: entry (row, col) is
         # signal[source_col](t_row - lag_col). Vectorised; no loop over rows.
         stacked = np.column_stack([y, x])

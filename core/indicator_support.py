@@ -50,6 +50,8 @@ def input_columns(expected: Sequence[str], got: Sequence[str], what: str) -> np.
 def finite(values: np.ndarray) -> np.ndarray:
     """Values with nan / +-inf replaced by +-VALUE_CAP (nan counts as exploded: +cap)."""
     values = np.asarray(values, dtype=float)
+    if bool((np.abs(values) <= VALUE_CAP).all()):  # the usual case (NaN compares False): a copy
+        return values.copy()
     return np.clip(np.nan_to_num(values, nan=VALUE_CAP, posinf=VALUE_CAP, neginf=-VALUE_CAP), -VALUE_CAP, VALUE_CAP)
 
 

@@ -75,6 +75,8 @@ def test_builtin_capabilities_are_what_loopwatch_plugins_shows():
     assert caps[("estimator", "kalman-arx")] == ()
     assert caps[("indicator", "spectral-energy")] == ("compute_many",)
     assert caps[("scorer", "cross-projection")] == ("score_many",)
+    assert caps[("alarm_rule", "quality-weighted")] == ("decide_many",)
+    assert caps[("alarm_rule", "ewma")] == ()  # the SPC charts decide window by window
     assert caps[("normaliser", "context-regression")] == ("span transform",)
     assert caps[("normaliser", "identity")] == ("span transform",)
 

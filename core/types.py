@@ -186,6 +186,19 @@ class Scores:
     z2: float
     dof: int
 
+    @classmethod
+    def many(cls, z: np.ndarray, local: np.ndarray, z2: np.ndarray, dof: int) -> list["Scores"]:
+        """``[Scores(z[i], local[i], float(z2[i]), dof) for i]`` of (W, m) rows, built
+        without the frozen dataclass's per-field ``object.__setattr__`` (the same
+        objects: the fields in the instance dict; a batched scorer's rows, one per window)."""
+        new = object.__new__
+        out = []
+        for zr, lr, v in zip(z, local, np.asarray(z2, dtype=float).tolist()):
+            s = new(cls)
+            s.__dict__.update(z=zr, local=lr, z2=v, dof=dof)
+            out.append(s)
+        return out
+
 
 @dataclass(frozen=True)
 class AlarmDecision:
@@ -194,6 +207,35 @@ class AlarmDecision:
     score: float
     threshold: float
     alarm: bool
+
+
+@dataclass(frozen=True, eq=False)
+class AlarmDecisions(Sequence):
+    """The decisions of many windows, in order, as an alarm rule's batched twin
+    ``decide_many`` gives them (loopwatch.stages.BatchedAlarmRule): (W,) arrays
+    ``score`` (float64), ``threshold`` (float64), ``alarm`` (bool). As a sequence,
+    item i is the ``AlarmDecision`` of window i (Python floats and bool)."""
+
+    score: np.ndarray
+    threshold: np.ndarray
+    alarm: np.ndarray
+
+    @classmethod
+    def of(cls, decisions: Sequence[AlarmDecision]) -> "AlarmDecisions":
+        """The arrays of a list of per-window decisions (the same values)."""
+        n = len(decisions)
+        return cls(score=np.fromiter((float(d.score) for d in decisions), dtype=float, count=n),
+                   threshold=np.fromiter((float(d.threshold) for d in decisions), dtype=float, count=n),
+                   alarm=np.fromiter((bool(d.alarm) for d in decisions), dtype=bool, count=n))
+
+    def __len__(self) -> int:
+        return int(np.shape(self.score)[0])
+
+    def __getitem__(self, i):  # type: ignore[override]
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        return AlarmDecision(score=float(self.score[i]), threshold=float(self.threshold[i]),
+                             alarm=bool(self.alarm[i]))
 
 
 @dataclass(frozen=True, eq=False)

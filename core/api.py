@@ -544,15 +544,16 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              scenarios: str | PathLike[str] | Sequence[str | PathLike[str]], seeds: int, out: str | PathLike[str],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
-             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 2,
+             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 24,
              learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``
     (``.metrics`` the metrics frame). One path is accepted where a list is; a bare name
     ("paper", "tiny") is a bundled config or scenario, as for ``Pipeline.from_toml``;
     ``target_far_per_h`` None is the CLI's default; ``isolator``: what ``signatures="auto"``
-    learns (a name or a table; None: gaussian-discriminant), on ``learning_seeds`` other
-    engines (seeds + 1000, + 2000, ...), each at every one of ``learning_severities``
+    learns (a name or a table; None: ``loopwatch.isolation.DEFAULT_ISOLATOR``), on
+    ``learning_seeds`` other engines (seeds 1000, 2000, ...: the default
+    ``evaluation.SIGNATURE_LEARNING_SEEDS``), each at every one of ``learning_severities``
     (multiples of the scenario's fault severities; 1 = as written); ``cache``: the folder
     of the learning engines' cache (None: a folder inside ``out``; False: none; the
     results are the same either way: specs/evaluation.md, "The learning engines' cache")."""

@@ -225,23 +225,37 @@ def flight_confirmation(text: str | None) -> Any:
 
 
 def cmd_signatures(args: argparse.Namespace) -> int:
+    from loopwatch.evaluation import (SIGNATURE_LEARNING_SEEDS, check_isolator_option, isolator_table,
+                                      learn_on_engines, learning_seeds)
     from loopwatch.isolation import learn_signatures, save_signatures
 
     check_outputs([("--calibration", args.calibration), ("--scenario", args.scenario)], [("--out", args.out)])
+    if args.on_calibration:
+        for dest, option in (("learning_seeds", "--learning-seeds"), ("calibration_flights", "--calibration-flights")):
+            if getattr(args, dest, None) is not None:
+                raise UsageError(f"{option} has no effect with --on-calibration: the flights are monitored with "
+                                 "--calibration itself; drop one of the two")
+    elif args.span is not None:
+        raise UsageError("--span has no effect without --on-calibration: each learning engine's flights are "
+                         "monitored whole; drop it or add --on-calibration")
     reg = _registry()
     cal = load_validated_calibration(args.calibration, reg)
     t0 = time.perf_counter()
-    isolator = None
-    if getattr(args, "isolator", None):
-        from loopwatch.evaluation import check_isolator_option, isolator_table
-
-        table = isolator_table(check_isolator_option(args.isolator))
-        isolator = reg.create("isolator", table, "--isolator")
-    isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span, isolator=isolator)
+    # the isolator spec evaluate's --signatures auto learns too (one default: isolation.DEFAULT_ISOLATOR)
+    isolator = reg.create("isolator", isolator_table(check_isolator_option(args.isolator)), "--isolator")
+    if args.on_calibration:
+        isolator = learn_signatures(cal, args.scenario, args.seed, reg, span=args.span, isolator=isolator)
+        where = f"seed {args.seed}, monitored with {args.calibration}"
+    else:
+        n = SIGNATURE_LEARNING_SEEDS if args.learning_seeds is None else args.learning_seeds
+        seeds = [args.seed + s for s in learning_seeds(0, n)]
+        isolator = learn_on_engines(cal.config, args.scenario, seeds, reg, isolator, args.calibration_flights or 0)
+        where = f"{n} engine(s), seeds {seeds[0]} .. {seeds[-1]}, each calibrated on its own ground test"
     path = save_signatures(isolator, args.out, calibration=args.calibration)
     labels = getattr(isolator, "labels_", ())
     counts = getattr(isolator, "counts_", [None] * len(labels))
-    print(f"learnt {len(labels)} fault signature(s) in {time.perf_counter() - t0:.1f}s -> {path}")
+    print(f"learnt {len(labels)} fault signature(s) ({isolator.stage_name}; {where}) in "
+          f"{time.perf_counter() - t0:.1f}s -> {path}")
     for label, n in zip(labels, counts):
         print(f"  {label:<16} {n} alarm window(s)")
     return 0
@@ -307,6 +321,7 @@ def cmd_fleet(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from loopwatch.evaluation_jobs import SIGNATURE_LEARNING_SEEDS
     from loopwatch.version import __version__
 
     p = argparse.ArgumentParser(prog="loopwatch", description="Model-based fault detection for actuator control loops.")
@@ -403,14 +418,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jobs", type=int, default=None)
     s.add_argument("--scheduler", default=None, metavar="ADDRESS")
     s.add_argument("--signatures", default="auto", metavar="auto|FILE|none",
-                   help="fault isolation in the report: auto (learn per job on the scenario simulated with "
-                        "seeds + 1000, + 2000, ... (--learning-seeds), default), a signature file, or none")
+                   help="fault isolation in the report: auto (learnt once per config and scenario on the "
+                        "scenario simulated with seeds 1000, 2000, ... (--learning-seeds), default), a signature "
+                        "file, or none")
     s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
                    help="the isolator --signatures auto learns: a name or a TOML inline table, e.g. "
-                        "'{use = \"gaussian-discriminant\", components = 4}' (default gaussian-discriminant)")
+                        "'{use = \"gaussian-discriminant\", components = 4}' (default: the one of loopwatch "
+                        "signatures, specs/isolation.md)")
     s.add_argument("--learning-seeds", type=int, default=None, metavar="N",
-                   help="--signatures auto learns on N other engines, the scenario simulated with seeds + 1000, "
-                        "+ 2000, ..., + N x 1000 (default 2)")
+                   help="--signatures auto learns on N other engines, the scenario simulated with seeds 1000, "
+                        "2000, ..., N x 1000, the same for every test seed (default %d)" % SIGNATURE_LEARNING_SEEDS)
     s.add_argument("--learning-severities", type=float, nargs="+", default=None, metavar="K",
                    help="--signatures auto simulates each learning engine with the scenario's fault severities "
                         "multiplied by each K (e.g. 0.5 1 2; default 1: as written)")
@@ -445,14 +462,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_fleet)
 
     s = sub.add_parser("signatures", help="learn fault signatures for isolation from a scenario's faulty flights")
-    s.add_argument("--calibration", required=True, metavar="CAL")
+    s.add_argument("--calibration", required=True, metavar="CAL",
+                   help="its config calibrates each learning engine; the file is recorded in the signatures")
     s.add_argument("--scenario", required=True, metavar="SCENARIO.toml", help="flights with known faults (truth)")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=int, default=0,
+                   help="the learning engines are the scenario simulated with seeds SEED + 1000, + 2000, ... "
+                        "(default 0: the engines evaluate --signatures auto learns on)")
+    s.add_argument("--learning-seeds", type=int, default=None, metavar="N",
+                   help="learn on N engines, each calibrated on its own ground test (default %d, as evaluate)"
+                        % SIGNATURE_LEARNING_SEEDS)
+    s.add_argument("--calibration-flights", type=int, default=None, metavar="N",
+                   help="each learning engine is calibrated on its ground tests and its first N healthy flights "
+                        "(default 0)")
+    s.add_argument("--on-calibration", action="store_true",
+                   help="instead: monitor the scenario simulated at --seed with --calibration itself (which must be "
+                        "that simulated engine's)")
     s.add_argument("--span", type=float, default=None, metavar="SECONDS",
-                   help="monitor only from just before each onset to this long after it (faster)")
+                   help="with --on-calibration: monitor only from just before each onset to this long after it")
     s.add_argument("--isolator", default=None, metavar="NAME|TABLE",
-                   help="the isolator to learn: a name or a TOML inline table (default nearest-signature; "
-                        "specs/isolation.md)")
+                   help="the isolator to learn: a name or a TOML inline table (default: the one of loopwatch "
+                        "evaluate, specs/isolation.md)")
     s.add_argument("--out", required=True, metavar="FILE.json")
     s.set_defaults(func=cmd_signatures)
 

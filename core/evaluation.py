@@ -14,9 +14,10 @@ plan files) and ``loopwatch.evaluation_report`` (summary.md, plots, report.html)
 
 Fault isolation (``--signatures auto|FILE|none``, ``--isolator``): each job ranks the fault
 types at every alarm after each fault's onset with an isolator (plugins/isolators), either
-learnt inside the job on the same scenario simulated with seeds + 1000, + 2000, ...
-(``--learning-seeds``, default 2; other engines, each calibrated on its own ground test)
-or read from a signature file; the report
+learnt on the same scenario simulated with seeds 1000, 2000, ... (``--learning-seeds``,
+default ``SIGNATURE_LEARNING_SEEDS``; other engines, each calibrated on its own ground
+test; computed once per run and fitted once per config and scenario, shared by the
+jobs: ``learn_shared_isolators``) or read from a signature file; the report
 has, per config, confusion matrices at the first alarm and over the alarm windows, the
 "unknown" fraction and a reliability table of the confidences (specs/isolation.md).
 
@@ -54,6 +55,7 @@ from loopwatch.evaluation_jobs import (  # noqa: F401  (re-exported: loopwatch.e
     is_recorded,
     isolator_table,
     job_isolator,
+    learn_on_engines,
     learning_seeds,
     learning_windows,
     plan_jobs,
@@ -251,6 +253,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     # file renamed in together, the plots of an earlier run that this one does not draw removed.
     with OutputSet(out, Param("out"), evaluation_members(out)) as outs:
         with make_executor(jobs, scheduler) as executor:
+            specs = learn_shared_isolators(executor, specs, progress)
             for i, res in executor.run(run_job, specs):
                 if isinstance(res, JobFailure):  # the worker itself died or could not run the job
                     res = failed_job(specs[i], f"executor: {res.error}", res.traceback)
@@ -268,6 +271,30 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
         outs.commit()
     peers = tuple(dict.fromkeys(s.config for s in specs if s.peer))
     return EvaluationResult(frame, ordered, files, name, elapsed, peers)
+
+
+def learn_shared_isolators(executor: Any, specs: Sequence[JobSpec], progress: bool = True) -> list[JobSpec]:
+    """``--signatures auto``: every learning engine of the run computed once, on the
+    run's executor (one task per engine: ``learning_tasks``, ``run_learning_task``;
+    through the learning cache), then each (config, scenario)'s isolator fitted once on
+    them and given to its jobs (``shared_isolators``, ``JobSpec.learnt``): the jobs of a
+    run, on any worker, share the engines and the fit instead of each computing them."""
+    from loopwatch.evaluation_jobs import learning_tasks, run_learning_task, shared_isolators
+    from loopwatch.executors import JobFailure
+    from loopwatch.progress import Progress
+
+    tasks = learning_tasks(specs)
+    if not tasks:
+        return list(specs)
+    bar = Progress(len(tasks), "learning engines", enabled=progress)
+    results: dict[int, tuple[list[Any], float]] = {}
+    for i, res in executor.run(run_learning_task, tasks):
+        if not isinstance(res, JobFailure):  # a failed engine: its jobs learn by themselves and report it
+            results[i] = res
+        t = tasks[i]
+        bar.advance(f"{Path(t.config_path).stem} x {Path(t.scenario_path).stem} seed {t.seed}"
+                    + (f" x{t.severity:g}" if t.severity != 1.0 else "") + ("" if i in results else " FAILED"))
+    return shared_isolators(specs, tasks, results)
 
 
 def learning_cache_folder(cache: str | Path | bool | None, out: Path, signatures: str) -> str | None:

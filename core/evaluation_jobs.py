@@ -21,23 +21,26 @@ import numpy as np
 
 from loopwatch.errors import ConfigError, LoopwatchError, Param
 from loopwatch.evaluation_metrics import DEFAULT_TARGET_FAR, job_metrics, nominal_window_rate, trace_from_records
+from loopwatch.isolation import DEFAULT_ISOLATOR as _DEFAULT_ISOLATOR
 from loopwatch.paths import check_name, resolve_config_path
 
 #: ``--signatures auto``: the signatures are learnt on the job's scenario simulated with
-#: seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
+#: seeds k * SIGNATURE_SEED_OFFSET, k = 1 .. SIGNATURE_LEARNING_SEEDS (other engines:
 #: each seed draws its own jack, calibrated on its own ground test), never on the
 #: realisation that is scored; test seeds are < SIGNATURE_SEED_OFFSET (plan_jobs), so the
-#: learning and test flights are disjoint. Two learning seeds by default (``--learning-seeds``):
-#: the isolator's gate and temperature are then held out (each seed scored by the model
-#: fitted on the others). More learning engines show the isolator more of the
-#: engine-to-engine spread of a fault's local scores, which is what a new engine differs
-#: by (specs/isolation.md, "Learning engines").
+#: learning and test flights are disjoint. The same learning engines for every test seed
+#: (a pool, issue 29): a run computes each once, for all its jobs (``learning_tasks``,
+#: ``shared_isolators``), and a test seed's answers do not depend on which other seeds
+#: ran. More learning engines show the isolator more of the engine-to-engine spread of a
+#: fault's signature, which is what a new engine differs by (specs/isolation.md,
+#: "The default isolator": the number is a cost/accuracy choice measured there).
 SIGNATURE_SEED_OFFSET = 1000
-SIGNATURE_LEARNING_SEEDS = 2
-#: The most learning seeds: seed + k * SIGNATURE_SEED_OFFSET stays distinct for k <= this.
+SIGNATURE_LEARNING_SEEDS = 24
+#: The most learning seeds: k * SIGNATURE_SEED_OFFSET stays distinct for k <= this.
 MAX_LEARNING_SEEDS = 50
-#: The isolator ``--signatures auto`` learns (``--isolator``, plan key ``isolator``).
-DEFAULT_ISOLATOR = "gaussian-discriminant"
+#: The isolator ``--signatures auto`` learns (``--isolator``, plan key ``isolator``): the
+#: one default of ``evaluate`` and ``loopwatch signatures`` (``isolation.DEFAULT_ISOLATOR``).
+DEFAULT_ISOLATOR = _DEFAULT_ISOLATOR
 #: ``--signatures auto``: each faulty flight of the learning run is monitored only from
 #: just before its onset to SIGNATURE_SPAN_S after it (the simulator's default ramp
 #: length, so slow faults reach full severity within it), see isolation.collect_alarm_signatures.
@@ -161,6 +164,10 @@ class JobSpec:
     # ``--signatures auto``: the learning engines' cache (``loopwatch.learning_cache``): a
     # folder, "" (this process's memory only) or None (no cache)
     learning_cache: str | None = ""
+    # ``--signatures auto``: the isolator ``evaluate`` fitted once for this (config,
+    # scenario) on the run's shared learning engines (``shared_isolators``), as JSON
+    # {"note", "signatures": a signature document or null}; "" : the job learns it itself
+    learnt: str = ""
 
 
 def isolator_table(text: str) -> dict[str, Any]:
@@ -180,10 +187,11 @@ def isolator_table(text: str) -> dict[str, Any]:
     return table
 
 
-def learning_seeds(seed: int, n: int = SIGNATURE_LEARNING_SEEDS) -> list[int]:
-    """The ``n`` seeds ``--signatures auto`` learns on for the job of test seed ``seed``:
-    seed + k * SIGNATURE_SEED_OFFSET, k = 1 .. n (never a test seed: those are below the offset)."""
-    return [int(seed) + k * SIGNATURE_SEED_OFFSET for k in range(1, int(n) + 1)]
+def learning_seeds(seed: int = 0, n: int = SIGNATURE_LEARNING_SEEDS) -> list[int]:
+    """The ``n`` seeds ``--signatures auto`` learns on: k * SIGNATURE_SEED_OFFSET, k = 1 .. n,
+    the same for every test seed ``seed`` (a test seed is below the offset, so never one
+    of them): the run's jobs share these engines (module constants)."""
+    return [k * SIGNATURE_SEED_OFFSET for k in range(1, int(n) + 1)]
 
 
 def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[int], registry: Any,
@@ -218,15 +226,183 @@ def learning_windows(config: Any, scenario: Mapping[str, Any], seeds: Sequence[i
     variants = [(float(k), scenario if float(k) == 1.0 else scale_severities(scenario, float(k)))
                 for k in severities]
     for seed, (k, variant) in ((seed, v) for seed in seeds for v in variants):
-        key = None if config_path is None else learning_cache.engine_key(config_path, scenario, int(seed), k,
-                                                                         calibration_flights_n)
-        cached = None if key is None else learning_cache.lookup(cache, key)
-        if cached is None:
-            cached = _engine_windows(config, variant, int(seed), k, registry, calibration_flights_n)
-            if key is not None:
-                learning_cache.store(cache, key, cached)
-        parts.extend(cached)
+        parts.extend(engine_windows(config, scenario, variant, int(seed), k, registry, calibration_flights_n,
+                                    config_path, cache))
     return AlarmWindows.concatenate(parts)
+
+
+#: Learning engines computed (simulated, calibrated, monitored) by this process since it
+#: started, cache hits excepted: what the tests count to see that a run's jobs share them.
+ENGINE_COMPUTATIONS = {"count": 0}
+
+
+def engine_windows(config: Any, scenario: Mapping[str, Any], variant: Mapping[str, Any], seed: int, k: float,
+                   registry: Any, calibration_flights_n: int = 0, config_path: str | Path | None = None,
+                   cache: str | Path | None = None) -> list[Any]:
+    """One learning engine's alarm windows (``learning_windows``), from the learning cache
+    when ``config_path`` is given and the entry is there, else computed (and stored)."""
+    from loopwatch import learning_cache
+
+    key = None if config_path is None else learning_cache.engine_key(config_path, scenario, int(seed), k,
+                                                                     calibration_flights_n)
+    cached = None if key is None else learning_cache.lookup(cache, key)
+    if cached is None:
+        ENGINE_COMPUTATIONS["count"] += 1
+        cached = _engine_windows(config, variant, int(seed), k, registry, calibration_flights_n)
+        if key is not None:
+            learning_cache.store(cache, key, cached)
+    return cached
+
+
+@dataclass(frozen=True)
+class LearningTask:
+    """One learning engine of a run (plain values: it pickles to any executor)."""
+
+    config_path: str
+    scenario_path: str
+    seed: int
+    severity: float = 1.0
+    calibration_flights: int = 0
+    learning_cache: str | None = ""
+
+
+def _auto_learns(spec: JobSpec, scenario: Mapping[str, Any]) -> bool:
+    """Whether ``job_isolator`` would learn on simulated engines for this job."""
+    types = {str((r.get("fault") or {}).get("type", "none")) if isinstance(r.get("fault"), Mapping) else
+             str(r.get("fault") or "none") for r in scenario.get("recordings", []) if isinstance(r, Mapping)}
+    return (str(spec.signatures) == "auto" and not spec.learnt and not is_recorded(scenario)
+            and len(types - {"none"}) >= 2)
+
+
+def learning_tasks(specs: Sequence[JobSpec]) -> list[LearningTask]:
+    """The learning engines the jobs of a grid learn on, each once (every job of a
+    (config, scenario) learns on the same engines: ``learning_seeds``), in the order
+    ``learning_windows`` reads them."""
+    from loopwatch.scenario import read_scenario
+
+    out: dict[tuple, LearningTask] = {}
+    scenarios: dict[str, Mapping[str, Any]] = {}
+    for s in specs:
+        sc = scenarios.setdefault(s.scenario_path, read_scenario(s.scenario_path))
+        if not _auto_learns(s, sc):
+            continue
+        for seed in learning_seeds(s.seed, s.learning_seeds):
+            for k in s.learning_severities:
+                key = (s.config_path, s.scenario_path, int(seed), float(k), int(s.calibration_flights),
+                       s.learning_cache)
+                out.setdefault(key, LearningTask(*key))
+    return list(out.values())
+
+
+def run_learning_task(task: LearningTask) -> tuple[list[Any], float]:
+    """One learning engine's alarm windows (``engine_windows``, kept in the learning cache
+    when the run has one) and the CPU seconds they took, with single-threaded BLAS as a
+    job (same bits anywhere)."""
+    import scipy.linalg  # noqa: F401  (load scipy's BLAS before limiting its threads)
+
+    from loopwatch.config import load_config
+    from loopwatch.executors import single_threaded_blas
+    from loopwatch.registry import get_registry
+    from loopwatch.scenario import read_scenario, scale_severities
+
+    t0 = time.process_time()
+    with single_threaded_blas():
+        config = load_config(task.config_path)
+        scenario = read_scenario(task.scenario_path)
+        k = float(task.severity)
+        variant = scenario if k == 1.0 else scale_severities(scenario, k)
+        cached = task.learning_cache is not None
+        parts = engine_windows(config, scenario, variant, task.seed, k, get_registry(), task.calibration_flights,
+                               task.config_path if cached else None, task.learning_cache or None)
+    return parts, time.process_time() - t0
+
+
+def shared_isolators(specs: Sequence[JobSpec], tasks: Sequence[LearningTask],
+                     results: Mapping[int, tuple[list[Any], float]]) -> list[JobSpec]:
+    """The jobs with the isolator of their (config, scenario) fitted once on the run's
+    learning engines (``results[i]``: task i's windows and CPU seconds, ``run_learning_task``;
+    a task missing there failed, and the jobs of its (config, scenario) then learn by
+    themselves, which reports the failure as a job reports it). ``JobSpec.learnt``
+    carries it (a signature document), with each job's share of the learning's CPU
+    seconds (the engines' and the fit's over the jobs that share them: the job's
+    ``signatures_cpu_s``)."""
+    import json
+    from dataclasses import replace
+
+    from loopwatch.executors import single_threaded_blas
+    from loopwatch.isolation import AlarmWindows, signatures_document
+    from loopwatch.registry import get_registry
+
+    index = {(t.config_path, t.scenario_path, t.seed, t.severity, t.calibration_flights, t.learning_cache): i
+             for i, t in enumerate(tasks)}
+    registry = get_registry()
+    groups: dict[tuple, list[int]] = {}
+    for j, s in enumerate(specs):
+        keys = tuple((s.config_path, s.scenario_path, int(seed), float(k), int(s.calibration_flights),
+                      s.learning_cache) for seed in learning_seeds(s.seed, s.learning_seeds)
+                     for k in s.learning_severities)
+        if (str(s.signatures) == "auto" and not s.learnt and keys and all(key in index for key in keys)
+                and all(index[key] in results for key in keys)):
+            groups.setdefault((s.config_path, s.scenario_path, s.isolator, keys), []).append(j)
+    out = list(specs)
+    for (_, _, _, keys), members in groups.items():
+        s = specs[members[0]]
+        t0 = time.process_time()
+        windows = AlarmWindows.concatenate([p for key in keys for p in results[index[key]][0]])
+        with single_threaded_blas():
+            iso, note = fit_auto_isolator(s, windows, registry)
+            doc = None if iso is None else signatures_document(iso)
+        cpu = sum(results[index[key]][1] for key in keys) + time.process_time() - t0
+        learnt = json.dumps({"note": note, "signatures": doc, "cpu_s": cpu / len(members)})
+        for j in members:
+            out[j] = replace(specs[j], learnt=learnt)
+    return out
+
+
+def fit_auto_isolator(spec: JobSpec, windows: Any, registry: Any, scenario: Mapping[str, Any] | None = None
+                      ) -> tuple[Any, str]:
+    """(``spec.isolator`` fitted on ``windows``, its note), or (None, why) on a learning
+    failure (no alarm after any onset, too few windows): isolation is then n/a."""
+    from loopwatch.isolation import fit_isolator
+
+    seeds_text = _seeds_text(spec)
+    try:
+        if not windows.labels:
+            raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
+        iso = registry.create("isolator", isolator_table(spec.isolator), "isolator")
+        fit_isolator(iso, windows)
+    except LoopwatchError as exc:
+        return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
+    counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
+    return iso, f"auto: {iso.stage_name} learnt on seeds {seeds_text} ({counts} alarm window(s))"
+
+
+def learn_on_engines(config: Any, scenario_path: str | Path, seeds: Sequence[int], registry: Any, isolator: Any,
+                     calibration_flights_n: int = 0) -> Any:
+    """``isolator`` fitted on the learning engines ``seeds`` of a simulated scenario, each
+    calibrated on its own ground tests (and first ``calibration_flights_n`` healthy
+    flights) with ``config``, as ``--signatures auto`` learns (``learning_windows``):
+    ``loopwatch signatures``' default. EstimationError when no flight alarmed after its onset."""
+    from loopwatch.errors import EstimationError
+    from loopwatch.isolation import fit_isolator
+    from loopwatch.scenario import read_scenario
+
+    scenario = read_scenario(scenario_path)
+    if is_recorded(scenario):
+        raise ConfigError(f"{scenario_path}: a recorded scenario has one realisation only: signatures are learnt on "
+                          "a simulated scenario's engines")
+    windows = learning_windows(config, scenario, seeds, registry, calibration_flights_n)
+    if not windows.labels:
+        raise EstimationError("no alarm after any fault onset: nothing to learn signatures from")
+    return fit_isolator(isolator, windows)
+
+
+def _seeds_text(spec: JobSpec) -> str:
+    seeds = learning_seeds(spec.seed, spec.learning_seeds)
+    text = ", ".join(str(s) for s in seeds)
+    if tuple(spec.learning_severities) != (1.0,):
+        text += " at fault severities x " + ", ".join(f"{k:g}" for k in spec.learning_severities)
+    return text
 
 
 def _engine_windows(config: Any, variant: Mapping[str, Any], seed: int, k: float, registry: Any,
@@ -261,14 +437,15 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
     """(fitted isolator or None, one-line note) for one job's ``--signatures`` choice.
 
     ``auto``: learn ``spec.isolator`` on ``learning_windows`` at ``learning_seeds`` (the
-    scenario simulated at seed + 1000, seed + 2000, ... (``spec.learning_seeds`` of them):
-    other engines, each calibrated on its own ground tests, never the scored flights),
-    when the scenario has faulty flights of >= 2 fault types and is simulated (a recorded
-    scenario has one realisation only).
+    scenario simulated at seeds 1000, 2000, ... (``spec.learning_seeds`` of them): other
+    engines, each calibrated on its own ground tests, never the scored flights), when the
+    scenario has faulty flights of >= 2 fault types and is simulated (a recorded scenario
+    has one realisation only); or take the isolator ``evaluate`` fitted once for the run
+    on those engines (``spec.learnt``, ``shared_isolators``): the same fit.
     A learning failure (e.g. no alarm after any onset) gives None and says why: isolation
     is then n/a, the detection metrics stand.
     """
-    from loopwatch.isolation import fit_isolator, load_signatures
+    from loopwatch.isolation import load_signatures
 
     choice = str(spec.signatures)
     if choice == "none":
@@ -285,25 +462,34 @@ def job_isolator(spec: JobSpec, scenario: Mapping[str, Any], fault_types: Sequen
         return None, "none (recorded scenario: nothing to simulate; give --signatures FILE)"
     if len(set(fault_types)) < 2:
         return None, f"none (auto: {len(set(fault_types))} fault type(s) in the scenario, 2 needed)"
-    seeds = learning_seeds(spec.seed, spec.learning_seeds)
-    seeds_text = ", ".join(str(s) for s in seeds)
-    if tuple(spec.learning_severities) != (1.0,):
-        seeds_text += " at fault severities x " + ", ".join(f"{k:g}" for k in spec.learning_severities)
+    if spec.learnt:  # fitted once for the run's jobs on its shared learning engines (``shared_isolators``)
+        import json
+
+        from loopwatch.isolation import isolator_from_document
+
+        shared = json.loads(spec.learnt)
+        doc = shared.get("signatures")
+        return (None if doc is None else isolator_from_document(doc, registry, "<shared learning engines>"),
+                str(shared["note"]))
+    if config is None:
+        config = calibration.config
+    cached = spec.learning_cache is not None
     try:
-        if config is None:
-            config = calibration.config
-        cached = spec.learning_cache is not None
-        windows = learning_windows(config, scenario, seeds, registry, spec.calibration_flights,
-                                   spec.learning_severities, config_path=spec.config_path if cached else None,
+        windows = learning_windows(config, scenario, learning_seeds(spec.seed, spec.learning_seeds), registry,
+                                   spec.calibration_flights, spec.learning_severities,
+                                   config_path=spec.config_path if cached else None,
                                    cache=spec.learning_cache or None)
-        if not windows.labels:
-            raise LoopwatchError("no alarm after any fault onset: nothing to learn signatures from")
-        iso = registry.create("isolator", isolator_table(spec.isolator), "isolator")
-        fit_isolator(iso, windows)
     except LoopwatchError as exc:
-        return None, f"none (auto, seeds {seeds_text}: {type(exc).__name__}: {exc})"
-    counts = ", ".join(f"{lab} {int(n)}" for lab, n in zip(iso.labels_, iso.counts_))
-    return iso, f"auto: {iso.stage_name} learnt on seeds {seeds_text} ({counts} alarm window(s))"
+        return None, f"none (auto, seeds {_seeds_text(spec)}: {type(exc).__name__}: {exc})"
+    return fit_auto_isolator(spec, windows, registry)
+
+
+def shared_learning_cpu(spec: JobSpec) -> float:
+    """This job's share of the CPU seconds of the learning done for the run's jobs before
+    them (``shared_isolators``; 0 when the job learnt by itself)."""
+    import json
+
+    return float(json.loads(spec.learnt).get("cpu_s", 0.0)) if spec.learnt else 0.0
 
 
 def flight_isolation(records: Sequence[Mapping[str, Any]], onset: float, isolator: Any
@@ -377,7 +563,7 @@ def _run_job(spec: JobSpec) -> dict[str, Any]:
         stage = "fault signatures"
         s0 = time.process_time()
         isolator, iso_note = job_isolator(spec, scenario, [g[0] for g in groups], cal, registry, config)
-        sig_cpu = time.process_time() - s0
+        sig_cpu = time.process_time() - s0 + shared_learning_cpu(spec)
         stage = "monitoring"
         traces, mon_cpu = [], 0.0
         for rec, truth in flights:

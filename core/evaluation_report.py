@@ -18,7 +18,7 @@ import numpy as np
 
 from loopwatch.isolation import ANSWER_SET_LEVEL, RANKED, answer_set
 from loopwatch.plots import plain_text
-from loopwatch.evaluation_jobs import SIGNATURE_SEED_OFFSET, JobSpec
+from loopwatch.evaluation_jobs import SIGNATURE_LEARNING_SEEDS, SIGNATURE_SEED_OFFSET, JobSpec
 from loopwatch.evaluation_overview import _fmt, _plt, _png  # noqa: F401  (shared with the overview)
 from loopwatch.evaluation_overview import (
     delay_overlay_plot,
@@ -507,10 +507,10 @@ ISOLATION_INTRO = ("Fault isolation: the fault type the job's isolator ranks fir
                    "each onset, at the majority of its alarm windows, and at every alarm window after the onset, "
                    "against the true type; counts summed over scenarios x seeds. Accuracy and balanced accuracy "
                    "(mean per-type recall) over detected flights; \"unknown\" = no learnt type fits (a wrong "
-                   "answer for a learnt type). Signatures per job (--signatures auto: learnt on the same scenario "
-                   f"simulated with seed + {SIGNATURE_SEED_OFFSET}, + {2 * SIGNATURE_SEED_OFFSET}, ... "
-                   "(--learning-seeds, default 2), other engines calibrated on their own ground tests; the job's "
-                   "isolation note names them):")
+                   "answer for a learnt type). Signatures (--signatures auto: learnt once per config and scenario "
+                   f"on the same scenario simulated with seeds {SIGNATURE_SEED_OFFSET}, {2 * SIGNATURE_SEED_OFFSET}, "
+                   f"... (--learning-seeds, default {SIGNATURE_LEARNING_SEEDS}), other engines calibrated on their "
+                   "own ground tests, the same for every test seed; the job's isolation note names them):")
 
 
 def summary_markdown(frame: Any, jobs: Sequence[Mapping[str, Any]], config_order: Sequence[str],

@@ -30,6 +30,17 @@ from loopwatch.stages import ISOLATOR_EVIDENCE, ISOLATOR_LEARN_ON
 UNKNOWN = "unknown"
 SIGNATURE_FORMAT = "loopwatch-fault-signatures"
 SIGNATURE_VERSION = 2
+#: The isolator ``loopwatch evaluate --signatures auto`` and ``loopwatch signatures``
+#: learn unless told (``--isolator``): one default for both (issue 29). Isolator "A" of
+#: specs/isolation.md: the Gaussian discriminant on the indicator values (each already a
+#: ratio to or a difference from the engine's own calibration, so comparable across
+#: engines), asinh, direction and log-norm, learnt on each learning flight's first alarm
+#: window (the window an isolation at the first confirmed alarm answers on). Chosen on
+#: simulated figures (physical-faults and plant-b-physical-faults, specs/isolation.md,
+#: "The default isolator"); its parameters are the plugin's stated ones, none fitted to
+#: a simulator. A TOML inline table, as ``--isolator`` takes it.
+DEFAULT_ISOLATOR = ('{use = "gaussian-discriminant", evidence = "indicators", transform = "asinh", '
+                    'features = "direction+log-norm", learn_on = "first-alarm"}')
 
 
 def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | None = None) -> Path:
@@ -40,9 +51,18 @@ def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | N
     calibration (with the same indicators, missing nothing, it gave confident nonsense).
     """
     from loopwatch.artifact import atomic_write_bytes
-    from loopwatch.stages import get_params
 
-    from loopwatch.stages import learned_attributes
+    doc = signatures_document(isolator, calibration)
+    path = Path(path)
+    atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
+    return path
+
+
+def signatures_document(isolator: Any, calibration: str | Path | None = None) -> dict[str, Any]:
+    """The JSON document ``save_signatures`` writes (plain values; ``isolator_from_document``
+    reads it back): how ``evaluate`` hands the isolator it fitted once per (config,
+    scenario) to its jobs."""
+    from loopwatch.stages import get_params, learned_attributes
 
     if not hasattr(isolator, "labels_") or not hasattr(isolator, "names_"):
         raise LoopwatchError("save_signatures: the isolator is not fitted")
@@ -56,9 +76,7 @@ def save_signatures(isolator: Any, path: str | Path, calibration: str | Path | N
     }
     if calibration is not None:
         doc["calibration"] = {"file": Path(calibration).name, "sha256": _calibration_digest(calibration)}
-    path = Path(path)
-    atomic_write_bytes(path, (json.dumps(doc, indent=1, sort_keys=True) + "\n").encode())
-    return path
+    return doc
 
 
 def _encode_learnt(value: Any, path: str) -> Any:
@@ -129,6 +147,17 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
             from None
     except (OSError, ValueError, RecursionError) as exc:  # json.JSONDecodeError is a ValueError
         raise ArtifactError(f"{path}: not a readable signature file (not JSON: {str(exc)[:200]})") from None
+    iso = isolator_from_document(doc, registry, path)
+    if calibration is not None:
+        _check_learnt_with(doc.get("calibration"), path, calibration)
+    return iso
+
+
+def isolator_from_document(doc: Any, registry: Any, path: str | Path) -> Any:
+    """The fitted isolator a signature document holds (``signatures_document``; what
+    ``load_signatures`` reads from a file), validated; ArtifactError naming ``path``."""
+    from loopwatch.errors import ArtifactError
+
     if not isinstance(doc, dict) or doc.get("format") != SIGNATURE_FORMAT:
         raise ArtifactError(f"{path}: not a loopwatch fault-signature file")
     version = doc.get("version")
@@ -161,9 +190,14 @@ def load_signatures(path: str | Path, registry: Any = None, calibration: str | P
     except LoopwatchError as exc:  # an isolator that is not installed, a bad parameter
         raise ArtifactError(f"{path}: malformed signature file ({exc})") from None
     _validate_isolator(iso, path)
-    if calibration is not None:
-        _check_learnt_with(doc.get("calibration"), path, calibration)
     return iso
+
+
+def default_isolator_table() -> dict[str, Any]:
+    """``DEFAULT_ISOLATOR`` as a stage table (``{"use": ..., parameter: value}``)."""
+    import tomllib
+
+    return dict(tomllib.loads(f"isolator = {DEFAULT_ISOLATOR}")["isolator"])
 
 
 def _validate_isolator(iso: Any, path: str | Path) -> None:
@@ -470,10 +504,10 @@ def learn_signatures(calibration: Any, scenario_path: str | Path, seed: int, reg
                      span: float | None = None, isolator: Any = None) -> Any:
     """Learn fault signatures from a simulated scenario's faulty flights (see
     ``collect_alarm_windows``: the windows' regimes are given to the isolator); returns
-    the fitted isolator (default ``nearest-signature`` with default parameters)."""
+    the fitted isolator (default ``DEFAULT_ISOLATOR``, the default of ``evaluate`` too)."""
     from loopwatch.scenario import read_scenario
 
     w = collect_alarm_windows(calibration, read_scenario(scenario_path), seed, registry, span=span)
     if isolator is None:
-        isolator = registry.create("isolator", {"use": "nearest-signature"}, "isolator")
+        isolator = registry.create("isolator", default_isolator_table(), "isolator")
     return fit_isolator(isolator, w)

@@ -146,8 +146,11 @@ def test_no_command_prints_help_and_exits_2(capsys):
 
 def test_signatures_then_monitor_ranks_the_likely_fault_at_each_alarm(capsys, tmp_path, paper_calibration, demo_data):
     sig = tmp_path / "sig.json"
+    # an isolator learnt on every alarm window, on the flights monitored with this calibration
+    # (the default learns on its own engines: test_signatures_default_is_evaluate_s_isolator_on_learning_engines)
     code, out, _ = run(capsys, "signatures", "--calibration", str(paper_calibration),
-                       "--scenario", str(SCENARIOS / "demo.toml"), "--seed", "1", "--span", "300", "--out", str(sig))
+                       "--scenario", str(SCENARIOS / "demo.toml"), "--seed", "1", "--span", "300", "--out", str(sig),
+                       "--on-calibration", "--isolator", "nearest-signature")
     assert code == 0 and sig.exists() and "leakage" in out
     res = tmp_path / "r.csv"
     code, out, _ = run(capsys, "monitor", "--calibration", str(paper_calibration), "--out", str(res),

@@ -112,7 +112,8 @@ def test_isolation_tables_sum_the_flights_of_every_job_of_a_config():
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval-isolation")
-    return evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False), out
+    # two learning engines: the mechanics, not the default's count (test_shared_learning.py)
+    return evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False, learning_seeds=2), out
 
 
 def test_auto_signatures_fill_isolation_columns_consistent_with_the_summary_matrix(grid):
@@ -163,8 +164,9 @@ def test_auto_signatures_fill_isolation_columns_consistent_with_the_summary_matr
 
 
 def test_signature_file_learnt_on_the_learning_seeds_gives_the_same_isolation(grid, tmp_path):
-    """Auto learns on the scenario at seeds + 1000 and + 2000, each engine calibrated on
-    its own ground test (``learning_windows``): a file learnt the same way isolates the same."""
+    """Auto learns on the scenario at seeds 1000 and 2000 (``learning_seeds=2``), each
+    engine calibrated on its own ground test (``learning_windows``): a file learnt the same
+    way isolates the same."""
     from loopwatch.config import load_config
     from loopwatch.cycles import save_signatures
     from loopwatch.evaluation import learning_seeds, learning_windows
@@ -173,11 +175,12 @@ def test_signature_file_learnt_on_the_learning_seeds_gives_the_same_isolation(gr
 
     result, _ = grid
     reg = get_registry()
-    assert learning_seeds(0) == [SIGNATURE_SEED_OFFSET, 2 * SIGNATURE_SEED_OFFSET]
-    w = learning_windows(load_config(CONFIG), read_scenario(SCENARIO), learning_seeds(0), reg)
+    assert learning_seeds(0, 2) == [SIGNATURE_SEED_OFFSET, 2 * SIGNATURE_SEED_OFFSET]
+    w = learning_windows(load_config(CONFIG), read_scenario(SCENARIO), learning_seeds(0, 2), reg)
     assert set(w.groups) == {"1000", "2000"} and len(w.labels) == len(w.regimes) == w.local.shape[0]
-    iso = reg.create("isolator", {"use": "gaussian-discriminant"}, "t").fit(w.local, w.names, w.labels, w.regimes,
-                                                                            w.groups)
+    from loopwatch.isolation import default_isolator_table, fit_isolator
+
+    iso = fit_isolator(reg.create("isolator", default_isolator_table(), "t"), w)
     path = save_signatures(iso, tmp_path / "sig.json")
     from_file = evaluate([CONFIG], [SCENARIO], 1, tmp_path / "out", jobs=1, progress=False, signatures=path)
     assert from_file.jobs[0]["isolation"].startswith("file sig.json: gaussian-discriminant, 2 type(s)")
@@ -212,18 +215,20 @@ def test_cli_evaluate_takes_the_signatures_option(tmp_path, capsys):
 # ---------------------------------------------------------------- learning engines
 
 
-def test_learning_seeds_are_n_distinct_seeds_none_of_them_a_test_seed():
-    from loopwatch.evaluation import MAX_LEARNING_SEEDS, learning_seeds
+def test_learning_seeds_are_one_pool_of_n_distinct_seeds_none_of_them_a_test_seed():
+    """Every test seed learns on the same engines k * 1000 (issue 29: a run computes them
+    once), none of them a test seed (those are below the offset); more engines extend
+    the pool (the first ones are the same, so the cache serves them)."""
+    from loopwatch.evaluation import MAX_LEARNING_SEEDS, SIGNATURE_LEARNING_SEEDS, learning_seeds
 
     tests = range(SIGNATURE_SEED_OFFSET)
-    learnt = [x for s in (0, 1, SIGNATURE_SEED_OFFSET - 1) for x in learning_seeds(s, MAX_LEARNING_SEEDS)]
     for s in (0, 7, SIGNATURE_SEED_OFFSET - 1):
         for n in (1, 2, 6, MAX_LEARNING_SEEDS):
             seeds = learning_seeds(s, n)
             assert len(seeds) == len(set(seeds)) == n and not set(seeds) & set(tests)
-            assert seeds == [s + k * SIGNATURE_SEED_OFFSET for k in range(1, n + 1)]
-    assert len(learnt) == len(set(learnt))  # two test seeds never share a learning engine
-    assert learning_seeds(3) == learning_seeds(3, 2)  # the default is unchanged
+            assert seeds == [k * SIGNATURE_SEED_OFFSET for k in range(1, n + 1)] == learning_seeds(0, n)
+            assert seeds == learning_seeds(s, MAX_LEARNING_SEEDS)[:n]
+    assert learning_seeds(3) == learning_seeds(3, SIGNATURE_LEARNING_SEEDS)
 
 
 def test_the_cli_bound_of_learning_seeds_is_the_evaluation_s():
@@ -231,7 +236,7 @@ def test_the_cli_bound_of_learning_seeds_is_the_evaluation_s():
     from loopwatch.evaluation import MAX_LEARNING_SEEDS, SIGNATURE_LEARNING_SEEDS
 
     assert NUMERIC_OPTIONS["learning_seeds"][2:4] == (1, MAX_LEARNING_SEEDS)
-    assert SIGNATURE_LEARNING_SEEDS == 2
+    assert 1 <= SIGNATURE_LEARNING_SEEDS <= MAX_LEARNING_SEEDS
 
 
 @pytest.mark.parametrize("bad", [0, -1, 51, True, 2.0, "6"])
@@ -259,7 +264,9 @@ def test_plan_file_takes_learning_seeds_and_refuses_a_bad_one(tmp_path):
     good.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\nlearning_seeds = 4\n')
     assert read_plan(good)["learning_seeds"] == 4
     good.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\n')
-    assert read_plan(good)["learning_seeds"] == 2
+    from loopwatch.evaluation import SIGNATURE_LEARNING_SEEDS
+
+    assert read_plan(good)["learning_seeds"] == SIGNATURE_LEARNING_SEEDS
     good.write_text(f'[evaluation]\nconfigs = ["{CONFIG}"]\nscenarios = ["{SCENARIO}"]\nlearning_seeds = 0\n')
     with pytest.raises(LoopwatchError, match="evaluation.learning_seeds: expected a whole number from 1 to 50"):
         read_plan(good)

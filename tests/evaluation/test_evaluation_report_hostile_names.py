@@ -42,7 +42,7 @@ def hostile_evaluation(tmp_path_factory):
     (folder / "broken.toml").write_text(broken.replace('name = "broken"', f'name = "{BROKEN_NAME}"')
                                         .replace('"no-such-simulator"', f'"{SIMULATOR}"'))
     out = folder / "out"
-    result = evaluate([config], [scenario, folder / "broken.toml"], 1, out, jobs=1, progress=False)
+    result = evaluate([config], [scenario, folder / "broken.toml"], 1, out, jobs=1, progress=False, learning_seeds=2)
     assert len(result.failures) == 1 and SIMULATOR in str(result.failures[0]["error"])
     return out
 

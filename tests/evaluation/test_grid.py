@@ -35,7 +35,7 @@ def comparable(frame: pd.DataFrame) -> pd.DataFrame:
 @pytest.fixture(scope="module")
 def in_process(tmp_path_factory):
     out = tmp_path_factory.mktemp("eval-inprocess")
-    return evaluate([CONFIG], [SCENARIO, BROKEN], 2, out, jobs=1, progress=False), out
+    return evaluate([CONFIG], [SCENARIO, BROKEN], 2, out, jobs=1, progress=False, learning_seeds=2), out
 
 
 def test_grid_has_one_row_per_config_scenario_seed_fault_sorted(in_process):
@@ -123,7 +123,7 @@ def test_outputs_exist_and_agree_with_the_metrics(in_process):
 
 def test_process_pool_gives_identical_metrics(in_process, tmp_path):
     result, _ = in_process
-    pool = evaluate([CONFIG], [SCENARIO, BROKEN], 2, tmp_path, jobs=2, progress=False)
+    pool = evaluate([CONFIG], [SCENARIO, BROKEN], 2, tmp_path, jobs=2, progress=False, learning_seeds=2)
     assert pool.executor.startswith("process pool")
     pd.testing.assert_frame_equal(comparable(pool.metrics), comparable(result.metrics), check_exact=True)
 
@@ -131,7 +131,8 @@ def test_process_pool_gives_identical_metrics(in_process, tmp_path):
 def test_dask_local_cluster_gives_identical_metrics(in_process, tmp_path):
     pytest.importorskip("distributed", reason="distributed not installed: pip install 'loopwatch[dask]'")
     result, _ = in_process
-    dask = evaluate([CONFIG], [SCENARIO, BROKEN], 2, tmp_path, jobs=2, scheduler="local", progress=False)
+    dask = evaluate([CONFIG], [SCENARIO, BROKEN], 2, tmp_path, jobs=2, scheduler="local", progress=False,
+                    learning_seeds=2)
     assert dask.executor.startswith("dask LocalCluster")
     pd.testing.assert_frame_equal(comparable(dask.metrics), comparable(result.metrics), check_exact=True)
 
@@ -156,7 +157,7 @@ def test_recorded_scenario_reads_files_with_their_truth(tmp_path):
     entries = recorded_entries(read_scenario(sc))
     assert [e["name"] for e in entries] == [r.name for r in recs]
     assert entries[2]["truth"]["signal"] == "leakage"  # from the fault type
-    res = evaluate([CONFIG], [sc, SCENARIO], 3, tmp_path / "out", jobs=1, progress=False)
+    res = evaluate([CONFIG], [sc, SCENARIO], 3, tmp_path / "out", jobs=1, progress=False, learning_seeds=2)
     m = res.metrics
     rec = m[m["scenario"] == "tiny-recorded"]
     assert set(rec["seed"]) == {0}  # recorded data does not depend on the seed: one job
@@ -186,7 +187,7 @@ def test_cli_evaluate_writes_outputs_and_prints_progress_lines(tmp_path, capsys)
     from loopwatch.cli import main
 
     rc = main(["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1",
-               "--out", str(tmp_path), "--jobs", "1"])
+               "--out", str(tmp_path), "--jobs", "1", "--learning-seeds", "2"])
     assert rc == 0
     captured = capsys.readouterr()
     assert "evaluate: 1/1 done" in captured.err

@@ -32,21 +32,21 @@ def test_a_rerun_reads_every_learning_engine_from_the_cache_and_gives_the_same_m
     learning_cache.clear_memory()
     out = tmp_path / "run"
     before = learning_cache.stats()
-    first = evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False)  # default: out/learning-cache
+    first = evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False, learning_seeds=2)  # out/learning-cache
     d1 = _delta(before)
     cold = _metrics(out)
     assert d1["misses"] == 2 and d1["written"] == 2 and d1["disk_hits"] == 0  # seeds 1000, 2000
     assert len(list((out / learning_cache.DEFAULT_FOLDER).rglob("*.npz"))) == 2
     learning_cache.clear_memory()  # as another process would: only the folder is shared
     before = learning_cache.stats()
-    second = evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False)
+    second = evaluate([CONFIG], [SCENARIO], 1, out, jobs=1, progress=False, learning_seeds=2)
     d2 = _delta(before)
     assert d2["disk_hits"] == 2 and d2["misses"] == 0 and d2["written"] == 0
     assert second.jobs[0]["isolation"] == first.jobs[0]["isolation"]
     pd.testing.assert_frame_equal(_metrics(out), cold, check_exact=True)
     bare = tmp_path / "bare"
     before = learning_cache.stats()
-    evaluate([CONFIG], [SCENARIO], 1, bare, jobs=1, progress=False, cache=False)
+    evaluate([CONFIG], [SCENARIO], 1, bare, jobs=1, progress=False, cache=False, learning_seeds=2)
     d3 = _delta(before)
     assert d3 == {k: 0 for k in d3}  # no lookup at all
     assert not (bare / learning_cache.DEFAULT_FOLDER).exists()
@@ -177,10 +177,10 @@ def test_cli_cache_folder_holds_the_engines_and_the_api_echoes_it(tmp_path, caps
 
     folder = tmp_path / "shared"
     argv = ["evaluate", "--configs", str(CONFIG), "--scenarios", str(SCENARIO), "--seeds", "1", "--jobs", "1",
-            "--out", str(tmp_path / "o"), "--cache", str(folder)]
+            "--out", str(tmp_path / "o"), "--cache", str(folder), "--learning-seeds", "2"]
     assert main(argv) == 0
     assert len(list(folder.rglob("*.npz"))) == 2
     assert not (tmp_path / "o" / learning_cache.DEFAULT_FOLDER).exists()
     capsys.readouterr()
-    evaluate([CONFIG], [SCENARIO], 1, tmp_path / "p", jobs=1, progress=False, cache=False)
+    evaluate([CONFIG], [SCENARIO], 1, tmp_path / "p", jobs=1, progress=False, cache=False, learning_seeds=1)
     assert "--cache none" in (tmp_path / "p" / "summary.md").read_text()

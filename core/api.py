@@ -544,7 +544,7 @@ def evaluate(configs: str | PathLike[str] | Sequence[str | PathLike[str]],
              scenarios: str | PathLike[str] | Sequence[str | PathLike[str]], seeds: int, out: str | PathLike[str],
              jobs: int | None = None, scheduler: str | None = None, target_far_per_h: float | None = None,
              progress: bool = True, signatures: str | PathLike[str] | None = "auto",
-             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 24,
+             calibration_flights: int = 0, isolator: Any = None, learning_seeds: int = 12,
              learning_severities: Sequence[float] = (1.0,), cache: Any = None) -> Any:
     """``loopwatch evaluate`` (specs/evaluation.md): every config x scenario x seed, the
     outputs written into ``out``; returns ``loopwatch.evaluation.EvaluationResult``

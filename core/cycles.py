@@ -53,7 +53,9 @@ from loopwatch.isolation import (  # noqa: F401  (re-exports)
     answer_set,
     collect_alarm_signatures,
     collect_alarm_windows,
+    default_isolator_table,
     fit_isolator,
+    isolator_from_document,
     isolation_column_names,
     isolation_columns,
     isolation_vectors,
@@ -62,6 +64,7 @@ from loopwatch.isolation import (  # noqa: F401  (re-exports)
     mean_ranking,
     ranking_of,
     save_signatures,
+    signatures_document,
 )
 
 CHARTS = ("ewma", "cusum", "shewhart")

@@ -35,7 +35,7 @@ from loopwatch.paths import check_name, resolve_config_path
 #: fault's signature, which is what a new engine differs by (specs/isolation.md,
 #: "The default isolator": the number is a cost/accuracy choice measured there).
 SIGNATURE_SEED_OFFSET = 1000
-SIGNATURE_LEARNING_SEEDS = 24
+SIGNATURE_LEARNING_SEEDS = 12
 #: The most learning seeds: k * SIGNATURE_SEED_OFFSET stays distinct for k <= this.
 MAX_LEARNING_SEEDS = 50
 #: The isolator ``--signatures auto`` learns (``--isolator``, plan key ``isolator``): the
@@ -283,8 +283,9 @@ def learning_tasks(specs: Sequence[JobSpec]) -> list[LearningTask]:
     out: dict[tuple, LearningTask] = {}
     scenarios: dict[str, Mapping[str, Any]] = {}
     for s in specs:
-        sc = scenarios.setdefault(s.scenario_path, read_scenario(s.scenario_path))
-        if not _auto_learns(s, sc):
+        if s.scenario_path not in scenarios:
+            scenarios[s.scenario_path] = read_scenario(s.scenario_path)
+        if not _auto_learns(s, scenarios[s.scenario_path]):
             continue
         for seed in learning_seeds(s.seed, s.learning_seeds):
             for k in s.learning_severities:

@@ -15,7 +15,8 @@ MOVED = ("ANSWER_SET_LEVEL", "EVIDENCE", "LEARN_ON", "RANKED", "SIGNATURE_FORMAT
          "AlarmWindows", "add_isolation", "alarm_local_scores", "alarm_windows", "answer_set",
          "collect_alarm_signatures", "collect_alarm_windows", "fit_isolator", "isolation_column_names",
          "isolation_columns", "isolation_vectors", "learn_signatures", "load_signatures", "mean_ranking",
-         "ranking_of", "save_signatures")
+         "ranking_of", "save_signatures", "default_isolator_table", "isolator_from_document",
+         "signatures_document")
 
 
 def test_cycles_re_exports_every_public_name_of_the_isolation_module_as_the_same_object():

@@ -139,16 +139,20 @@ class LoopwatchDeprecationWarning(DeprecationWarning):
     category into an error)."""
 
 
-def moved_names(module: str, homes: Mapping[str, Sequence[str]]) -> Callable[[str], Any]:
+def moved_names(module: str, homes: Mapping[str, Sequence[str]],
+                fallback: Callable[[str], Any] | None = None) -> Callable[[str], Any]:
     """A module-level ``__getattr__`` (PEP 562) for names that moved out of ``module``:
     ``homes`` maps each new module to the names it now holds. Reading one from the old
     module (``from loopwatch.cycles import AlarmWindows``, or a pickle naming it) warns
     with ``LoopwatchDeprecationWarning`` and gives the object from its new module; any
-    other missing name is the usual AttributeError."""
+    other missing name goes to ``fallback`` (a module's own ``__getattr__``) or is the
+    usual AttributeError."""
     where = {name: home for home, names in homes.items() for name in names}
 
     def __getattr__(name: str) -> Any:
         home = where.get(name)
+        if home is None and fallback is not None:
+            return fallback(name)
         if home is None:
             raise AttributeError(f"module {module!r} has no attribute {name!r}")
         warnings.warn(f"{module}.{name} has moved to {home}.{name}: import it from there "

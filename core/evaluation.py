@@ -92,8 +92,9 @@ TIMING_COLUMNS = ("calibration_cpu_s", "calibration_cpu_s_per_h", "monitoring_cp
 _SIMULATOR_METADATA = ("FAULT_SIGNALS", "ISOLATION_EXPECTED")
 
 
-def __getattr__(name: str) -> Any:
-    """``FAULT_SIGNALS`` and ``ISOLATION_EXPECTED``: the registered simulators' fault
+def _simulator_metadata(name: str) -> Any:
+    """``FAULT_SIGNALS`` and ``ISOLATION_EXPECTED`` (the module's ``__getattr__``, below):
+    the registered simulators' fault
     metadata (``loopwatch.scenario.fault_metadata``, through the registry: the core
     imports no plugin)."""
     if name in _SIMULATOR_METADATA:
@@ -364,9 +365,10 @@ def run_evaluation_plan(path: str | Path, out: str | Path, jobs: int | None = No
 
 # Names that lived here before the module was split: still importable from
 # loopwatch.evaluation, with a LoopwatchDeprecationWarning naming their home.
-__getattr__ = moved_names("loopwatch.evaluation", {
+__getattr__ = moved_names("loopwatch.evaluation", fallback=_simulator_metadata, homes={
     "loopwatch.evaluation_jobs": (
-        "EvaluationParamError", "SIGNATURE_SEED_OFFSET", "SIGNATURE_SPAN_S", "MAX_LEARNING_SEEDS", "check_isolator_option",
+        "EvaluationParamError", "SIGNATURE_SEED_OFFSET", "SIGNATURE_SPAN_S", "MAX_LEARNING_SEEDS",
+        "check_isolator_option",
         "check_signatures_option", "engine_calibrations", "flight_isolation", "is_recorded",
         "isolator_table", "job_isolator", "learning_windows", "recorded_entries",
         "scenario_recordings",

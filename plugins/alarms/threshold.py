@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Literal
+from typing import Any, Literal, Sequence
 
 import numpy as np
 from scipy import stats
@@ -237,14 +237,19 @@ class QualityWeightedAlarm(StageBase):
         threshold = self.threshold_ if dof >= self.dof_ else self.threshold_for(dof)
         score = quality * z2  # Figure 6, step 6
         exceeded = score > threshold
-        if self.consecutive == 1:
-            alarm = exceeded
-        else:
-            run = getattr(self, "_run", 0)
-            run = run + 1 if exceeded else 0
-            self._run = run
-            alarm = run >= self.consecutive
+        alarm = exceeded if self.consecutive == 1 else self._consecutive([exceeded])[0]
         return AlarmDecision(score=score, threshold=float(threshold), alarm=bool(alarm))
+
+    def _consecutive(self, exceeded: Sequence[bool]) -> list[bool]:
+        """The alarms of successive exceedance flags under ``consecutive`` (the run of
+        exceedances carried across calls, ``reset`` clears it)."""
+        run = getattr(self, "_run", 0)
+        flags = []
+        for e in exceeded:
+            run = run + 1 if e else 0
+            flags.append(run >= self.consecutive)
+        self._run = run
+        return flags
 
     def decide_many(self, z2: np.ndarray, dof: np.ndarray, quality: np.ndarray) -> AlarmDecisions:
         """The batched twin of ``decide`` (loopwatch.stages.BatchedAlarmRule): the decisions
@@ -275,16 +280,7 @@ class QualityWeightedAlarm(StageBase):
                 threshold[dof == d] = self.threshold_for(int(d))
         score = quality * z2  # Figure 6, step 6
         exceeded = score > threshold
-        if self.consecutive == 1:
-            alarm = exceeded
-        else:
-            run = getattr(self, "_run", 0)
-            flags = []
-            for e in exceeded.tolist():
-                run = run + 1 if e else 0
-                flags.append(run >= self.consecutive)
-            self._run = run
-            alarm = np.array(flags, dtype=bool)
+        alarm = exceeded if self.consecutive == 1 else np.array(self._consecutive(exceeded.tolist()), dtype=bool)
         return AlarmDecisions(score=score, threshold=threshold, alarm=alarm)
 
     def evidence(self, score: np.ndarray, dof: np.ndarray) -> np.ndarray:

@@ -19,8 +19,7 @@ MOVED = ("ANSWER_SET_LEVEL", "EVIDENCE", "LEARN_ON", "RANKED", "SIGNATURE_FORMAT
          "AlarmWindows", "add_isolation", "alarm_local_scores", "alarm_windows", "answer_set",
          "collect_alarm_signatures", "collect_alarm_windows", "fit_isolator", "isolation_column_names",
          "isolation_columns", "isolation_vectors", "learn_signatures", "load_signatures", "mean_ranking",
-         "ranking_of", "save_signatures", "default_isolator_table", "isolator_from_document",
-         "signatures_document")
+         "ranking_of", "save_signatures")
 
 
 def test_cycles_still_answers_every_name_it_re_exported_as_the_same_object():

@@ -31,8 +31,8 @@ def test_evaluate_and_signatures_resolve_the_same_default_isolator():
 
     assert ev.DEFAULT_ISOLATOR == evaluation_jobs.DEFAULT_ISOLATOR == DEFAULT_ISOLATOR
     assert evaluation_jobs.check_isolator_option(None) == DEFAULT_ISOLATOR
-    assert inspect.signature(ev.evaluate).parameters["isolator"].default == DEFAULT_ISOLATOR
-    assert inspect.signature(ev.evaluate).parameters["learning_seeds"].default == ev.SIGNATURE_LEARNING_SEEDS
+    assert evaluation_jobs.EvaluateOptions().isolator == DEFAULT_ISOLATOR
+    assert evaluation_jobs.EvaluateOptions().learning_seeds == ev.SIGNATURE_LEARNING_SEEDS
     assert inspect.signature(api.evaluate).parameters["learning_seeds"].default == ev.SIGNATURE_LEARNING_SEEDS
     (spec,) = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 1)
     assert spec.isolator == DEFAULT_ISOLATOR and spec.learning_seeds == ev.SIGNATURE_LEARNING_SEEDS
@@ -95,7 +95,7 @@ def test_a_run_computes_each_learning_engine_once_for_all_its_jobs(tmp_path, mon
     m = shared.metrics
     assert m.loc[m["fault"] != "none", "signatures_cpu_s"].gt(0).all()  # each job's share of the learning
     # each job learning by itself (run_job without JobSpec.learnt): the same answers, bit for bit
-    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 3, learning_seeds=2)
+    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 3, evaluation_jobs.EvaluateOptions(learning_seeds=2))
     alone = [evaluation_jobs.run_job(s) for s in specs]
     assert {j["isolation"] for j in alone} == notes
     from loopwatch.evaluation import metrics_frame
@@ -125,7 +125,7 @@ def test_process_pool_workers_share_the_learning_engines(tmp_path, monkeypatch):
 def test_shared_isolators_give_each_job_its_share_of_the_learning_and_skip_failed_engines():
     """A failed learning task (missing from the results): its (config, scenario)'s jobs are
     left to learn by themselves (``learnt`` empty), which reports the failure as before."""
-    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 2, learning_seeds=2)
+    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 2, evaluation_jobs.EvaluateOptions(learning_seeds=2))
     tasks = evaluation_jobs.learning_tasks(specs)
     assert [t.seed for t in tasks] == [1000, 2000]
     assert evaluation_jobs.shared_isolators(specs, tasks, {0: ([], 1.0)}) == specs  # task 1 failed
@@ -162,7 +162,7 @@ def test_signatures_default_is_evaluate_s_isolator_on_the_same_learning_engines(
     doc = json.loads(out.read_text())
     table = default_isolator_table()
     assert doc["isolator"] == table.pop("use") and all(doc["params"][k] == v for k, v in table.items())
-    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 1, learning_seeds=2)
+    specs = evaluation_jobs.plan_jobs([CONFIG], [SCENARIO], 1, evaluation_jobs.EvaluateOptions(learning_seeds=2))
     tasks = evaluation_jobs.learning_tasks(specs)
     done = {i: evaluation_jobs.run_learning_task(t) for i, t in enumerate(tasks)}
     (spec,) = evaluation_jobs.shared_isolators(specs, tasks, done)

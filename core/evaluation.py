@@ -201,7 +201,7 @@ def evaluate(configs: Sequence[str | Path], scenarios: Sequence[str | Path], see
     # file renamed in together, the plots of an earlier run that this one does not draw removed.
     with OutputSet(out, Param("out"), evaluation_members(out)) as outs:
         with make_executor(jobs, scheduler) as executor:
-            specs = learn_shared_isolators(executor, specs, progress)
+            specs = learn_shared_isolators(executor, specs, options.progress)
             for i, res in executor.run(run_job, specs):
                 if isinstance(res, JobFailure):  # the worker itself died or could not run the job
                     res = failed_job(specs[i], f"executor: {res.error}", res.traceback)

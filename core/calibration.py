@@ -26,12 +26,14 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.artifact import ArrayStore, artifact_bytes, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
 from loopwatch.errors import ArtifactError, DataError, EstimationError, ParamError, PluginError
+from loopwatch.monitor_windows import indicator_values
 from loopwatch.recording import Recording
-from loopwatch.stages import clone, get_params, learned_attributes
+from loopwatch.stages import batched_method, clone, declares_window_normaliser, get_params, learned_attributes
 from loopwatch.statistics import effective_sample_size
-from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
+from loopwatch.types import ModelBatch, OrderSelection, Plateau, Segment, SignalBlock, WindowBatch
 from loopwatch.validity import (ContextDomain, exogenous_columns, exogenous_signals, learn_context_domain, window_means,
                                 within_window_spread)
+from loopwatch.window_sums import sliding_block_sums
 
 Progress = Callable[[str], None]
 
@@ -404,7 +406,7 @@ def regime_context_domain(seg_blocks: Sequence[SignalBlock], config: PipelineCon
 
 def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], normaliser: Any, estimator: Any,
                     reference: ArxModel, indicators: Sequence[Any], config: PipelineConfig, settle_each: bool,
-                    ) -> tuple[list[np.ndarray], list[float]]:
+                    batched: bool = True) -> tuple[list[np.ndarray], list[float]]:
     """Indicator vectors of the sliding monitoring windows over ``raw_blocks`` (one per
     segment of ``segs``), each window normalised on its own and tracked as in monitoring.
 
@@ -413,18 +415,34 @@ def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], 
     segment), and a centring normaliser subtracts the window's mean, not the block's.
     Windows whose vector is incomplete (an input constant in the window) are left out:
     eqs. (7)-(8) are learnt on complete vectors.
+
+    ``batched`` (default): each segment goes through the stages' batched twins as the
+    monitor's batched path does (``_window_vectors_batched``) when the tracker has a
+    usable ``update_many`` (``loopwatch.stages.batched_method``: a subclass overriding
+    ``update`` or an inlined helper has none) and the normaliser declares its form; the
+    same windows, vectors within the twins' tolerances (summation order: ~1e-9
+    relative). Otherwise, and with ``batched=False``, window by window.
     """
     vectors: list[np.ndarray] = []
     qualities: list[float] = []
     tracker = estimator.tracker(reference)
     dt = raw_blocks[0].dt if raw_blocks else 1.0
     settle = int(round(config.settle / dt))
+    update_many = batched_method(tracker, "update", "update_many") if batched else None
+    if update_many is not None and not declares_window_normaliser(type(normaliser)):
+        update_many = None  # windows normalised one by one: the per-item path, as in monitoring
     for seg, raw in zip(segs, raw_blocks):
+        at_start = settle_each or raw.start == seg.start
+        first_end = config.window + (settle if at_start else 0)
+        if update_many is not None:
+            got = _window_vectors_batched(raw, normaliser, update_many, reference, indicators, config, first_end)
+            if got is not None:
+                vectors.extend(got)
+                qualities.extend([seg.quality] * len(got))
+                continue
         tracker.reset()
         first = True
-        at_start = settle_each or raw.start == seg.start
-        for a, b in sliding_windows(len(raw), config.window, config.hop,
-                                    first_end=config.window + (settle if at_start else 0)):
+        for a, b in sliding_windows(len(raw), config.window, config.hop, first_end=first_end):
             w = normaliser.transform(raw.slice(a, b))
             try:
                 model = tracker.update(w, config.window if first else config.hop)
@@ -439,6 +457,46 @@ def _window_vectors(segs: Sequence[Segment], raw_blocks: Sequence[SignalBlock], 
             vectors.append(vector)
             qualities.append(seg.quality)
     return vectors, qualities
+
+
+def _window_vectors_batched(raw: SignalBlock, normaliser: Any, update_many: Callable[..., Any], reference: ArxModel,
+                            indicators: Sequence[Any], config: PipelineConfig, first_end: int
+                            ) -> list[np.ndarray] | None:
+    """``_window_vectors``' vectors of one segment's windows (ends first_end + j hop), through
+    the twins as ``Monitor._normalised_windows`` / ``Monitor._evaluate`` use them: the
+    normaliser's sample-wise form on the whole segment, each window centred on its own
+    mean (a window sum on the recording's sample grid) when the normaliser centres, the
+    tracker's ``update_many`` (a stateless tracker: the per-item path's resets change
+    nothing), ``indicator_values`` (``compute_many`` or ``compute`` per window). The
+    windows refused (an EstimationError) and those whose model left an input out with an
+    incomplete vector are dropped, as window by window. None (take the per-item path)
+    when the segment holds no window or a non-finite sample (the per-item path says
+    which window)."""
+    n, hop = config.window, config.hop
+    starts = np.array([a for a, _ in sliding_windows(len(raw), n, hop, first_end=first_end)], dtype=np.intp)
+    if not starts.size or not (np.isfinite(raw.y).all() and np.isfinite(raw.x).all()):
+        return None
+    span = normaliser.uncentred().transform(raw)
+    if normaliser.centres_windows():
+        offsets = sliding_block_sums(np.column_stack([span.y, span.x]), n, starts, first_block=raw.start) / n
+        windows = WindowBatch(span, starts, n, "centred", offsets)
+    else:
+        windows = WindowBatch(span, starts, n, "sample")
+    models = update_many(span, n, hop, int(starts[0]) + n, windows.offsets)
+    if not isinstance(models, ModelBatch) or len(models) != len(starts):
+        raise PluginError(f"{type(update_many.__self__).__qualname__}.update_many returned {type(models).__name__} "
+                          f"of {len(models)} for {len(starts)} windows; expected a loopwatch.types.ModelBatch "
+                          "of one entry per window (specs/plugins.md, batched twins)")
+    valid = [p for p in range(len(starts)) if p not in models.errors]
+    if not valid:
+        return []
+    sel = models.subset(valid) if models.errors else models
+    wins = windows.subset(valid) if models.errors else windows
+    E = np.concatenate([indicator_values(ind, sel, reference, wins) for ind in indicators], axis=1)
+    held = np.asarray(models.dropped)
+    dropped = held[valid].any(axis=1) if held.ndim == 2 else np.array([bool(np.any(held[p])) for p in valid])
+    keep = ~(dropped & np.isnan(E).any(axis=1))
+    return [row.copy() for row in E[keep]]
 
 
 def _held_out_folds(segs: Sequence[Segment], seg_blocks: Sequence[SignalBlock], max_folds: int = 5

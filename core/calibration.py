@@ -26,14 +26,13 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.artifact import ArrayStore, artifact_bytes, decode, encode, read_artifact, write_artifact
 from loopwatch.config import PipelineConfig, build_stages, parse_config
 from loopwatch.errors import ArtifactError, DataError, EstimationError, ParamError, PluginError
-from loopwatch.monitor_windows import indicator_values
+from loopwatch.monitor_windows import checked_models, indicator_values, span_windows
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser, get_params, learned_attributes
 from loopwatch.statistics import effective_sample_size
-from loopwatch.types import ModelBatch, OrderSelection, Plateau, Segment, SignalBlock, WindowBatch
+from loopwatch.types import OrderSelection, Plateau, Segment, SignalBlock
 from loopwatch.validity import (ContextDomain, exogenous_columns, exogenous_signals, learn_context_domain, window_means,
                                 within_window_spread)
-from loopwatch.window_sums import sliding_block_sums
 
 Progress = Callable[[str], None]
 
@@ -463,11 +462,12 @@ def _window_vectors_batched(raw: SignalBlock, normaliser: Any, update_many: Call
                             indicators: Sequence[Any], config: PipelineConfig, first_end: int
                             ) -> list[np.ndarray] | None:
     """``_window_vectors``' vectors of one segment's windows (ends first_end + j hop), through
-    the twins as ``Monitor._normalised_windows`` / ``Monitor._evaluate`` use them: the
-    normaliser's sample-wise form on the whole segment, each window centred on its own
-    mean (a window sum on the recording's sample grid) when the normaliser centres, the
-    tracker's ``update_many`` (a stateless tracker: the per-item path's resets change
-    nothing), ``indicator_values`` (``compute_many`` or ``compute`` per window). The
+    the twins and the helpers ``Monitor._normalised_windows`` / ``Monitor._evaluate`` use
+    (``loopwatch.monitor_windows``): the normaliser's sample-wise form on the whole
+    segment, each window centred on its own mean (a window sum on the recording's sample
+    grid) when the normaliser centres (``span_windows``), the tracker's ``update_many``
+    (a stateless tracker: the per-item path's resets change nothing; ``checked_models``),
+    ``indicator_values`` (``compute_many``, or ``compute`` per window). The
     windows refused (an EstimationError) and those whose model left an input out with an
     incomplete vector are dropped, as window by window. None (take the per-item path)
     when the segment holds no window or a non-finite sample (the per-item path says
@@ -477,16 +477,9 @@ def _window_vectors_batched(raw: SignalBlock, normaliser: Any, update_many: Call
     if not starts.size or not (np.isfinite(raw.y).all() and np.isfinite(raw.x).all()):
         return None
     span = normaliser.uncentred().transform(raw)
-    if normaliser.centres_windows():
-        offsets = sliding_block_sums(np.column_stack([span.y, span.x]), n, starts, first_block=raw.start) / n
-        windows = WindowBatch(span, starts, n, "centred", offsets)
-    else:
-        windows = WindowBatch(span, starts, n, "sample")
-    models = update_many(span, n, hop, int(starts[0]) + n, windows.offsets)
-    if not isinstance(models, ModelBatch) or len(models) != len(starts):
-        raise PluginError(f"{type(update_many.__self__).__qualname__}.update_many returned {type(models).__name__} "
-                          f"of {len(models)} for {len(starts)} windows; expected a loopwatch.types.ModelBatch "
-                          "of one entry per window (specs/plugins.md, batched twins)")
+    windows = span_windows(span, starts, n, bool(normaliser.centres_windows()), raw.start)
+    models = checked_models(getattr(update_many, "__self__", None),
+                            update_many(span, n, hop, int(starts[0]) + n, windows.offsets), len(starts))
     valid = [p for p in range(len(starts)) if p not in models.errors]
     if not valid:
         return []

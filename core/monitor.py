@@ -34,10 +34,9 @@ from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError, PluginError, moved_names
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
-from loopwatch.types import AlarmDecisions, ModelBatch, SignalBlock, WindowBatch
-from loopwatch.monitor_windows import RunWindows, indicator_values, outside_domain_many
+from loopwatch.types import AlarmDecisions, SignalBlock, WindowBatch
+from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_many, span_windows
 from loopwatch.validity import exogenous_columns, window_means
-from loopwatch.window_sums import sliding_block_sums
 
 if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine_score_law)
     from loopwatch.calibration import Calibration
@@ -496,16 +495,8 @@ class Monitor:
         norm = rc.normaliser
         if not self.batched or not declares_window_normaliser(type(norm)):
             return RunWindows(self, rc, a, starts)
-        centred = bool(norm.centres_windows())
         span = self._uncentred_normaliser(rc).transform(self._span_block(a, b))
-        if not centred:
-            return WindowBatch(span, starts, self.window, "sample")
-        sig = np.column_stack([span.y, span.x])
-        # No re-anchoring on the batch (that would make the values batch-dependent): the
-        # normalised signals are near zero by construction, and the estimator refits
-        # exactly any window whose centring identity would cancel too many digits.
-        offsets = sliding_block_sums(sig, self.window, starts, first_block=a + self._offset) / self.window
-        return WindowBatch(span, starts, self.window, "centred", offsets)
+        return span_windows(span, starts, self.window, bool(norm.centres_windows()), a + self._offset)
 
     def _uncentred_normaliser(self, rc: Any) -> Any:
         """The regime's normaliser without its per-window centring (``uncentred()``), made
@@ -544,10 +535,7 @@ class Monitor:
             models = update_many(windows.span, self.window, self.hop, int(starts[0]) + self.window, windows.offsets)
             if prof is not None:
                 prof.lap("fits")
-            if not isinstance(models, ModelBatch) or len(models) != len(items):
-                raise PluginError(f"{type(rt.tracker).__qualname__}.update_many returned {type(models).__name__} "
-                                  f"of {len(models)} for {len(items)} windows; expected a loopwatch.types.ModelBatch "
-                                  "of one entry per window (specs/plugins.md, batched twins)")
+            models = checked_models(rt.tracker, models, len(items))
             errors = models.errors
             valid = [p for p in range(len(items)) if p not in errors]
             for p, exc in sorted(errors.items()):

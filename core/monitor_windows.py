@@ -1,8 +1,9 @@
 """The windows of one regime's run as the monitor's steps see them: the calibration
 domain check of every window at once (exact counts), the normalised windows of a run
 (a ``loopwatch.types.WindowBatch`` of one span transform when the normaliser declares its
-form, else ``RunWindows``, window by window), and the indicator values through
-``compute_many`` or ``compute``."""
+form, else ``RunWindows``, window by window), the models of ``update_many`` checked, and
+the indicator values through ``compute_many`` or ``compute``. Calibration's window
+vectors (``loopwatch.calibration._window_vectors``) use the same helpers per segment."""
 
 from __future__ import annotations
 
@@ -11,13 +12,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from loopwatch.errors import PluginError
 from loopwatch.stages import batched_method
-from loopwatch.types import SignalBlock
+from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
+from loopwatch.window_sums import sliding_block_sums
 
 if TYPE_CHECKING:
     from loopwatch.monitor import Monitor
 
-__all__ = ["RunWindows", "domain_bounds", "indicator_values", "outside_domain_many"]
+__all__ = ["RunWindows", "checked_models", "domain_bounds", "indicator_values", "outside_domain_many",
+           "span_windows"]
 
 
 def domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -84,3 +88,28 @@ def indicator_values(indicator: Any, models: Sequence[Any], reference: Any, wind
         return np.asarray(many(models, reference, windows), float).reshape(len(models), -1)
     return np.vstack([np.asarray(indicator.compute(models[i], reference, windows[i]), float)
                       for i in range(len(models))])
+
+
+def span_windows(span: SignalBlock, starts: np.ndarray, window: int, centred: bool, first_block: int) -> WindowBatch:
+    """Windows [s, s + window) of a span the normaliser's sample-wise form (``uncentred()``)
+    was applied to: as they are (mode "sample"), or, when the normaliser ``centres_windows()``,
+    each minus its own mean (mode "centred"), a window sum on the absolute sample grid
+    (``first_block``: the span's first sample there; ``loopwatch.window_sums``), so a
+    window's numbers do not depend on the span it is taken from."""
+    if not centred:
+        return WindowBatch(span, starts, window, "sample")
+    sig = np.column_stack([span.y, span.x])
+    # No re-anchoring on the span (that would make the values span-dependent): the
+    # normalised signals are near zero by construction, and the estimator refits
+    # exactly any window whose centring identity would cancel too many digits.
+    offsets = sliding_block_sums(sig, window, starts, first_block=first_block) / window
+    return WindowBatch(span, starts, window, "centred", offsets)
+
+
+def checked_models(tracker: Any, models: Any, n_windows: int) -> ModelBatch:
+    """What ``update_many`` returned, refused (PluginError) unless a ModelBatch of one entry per window."""
+    if not isinstance(models, ModelBatch) or len(models) != n_windows:
+        raise PluginError(f"{type(tracker).__qualname__}.update_many returned {type(models).__name__} "
+                          f"of {len(models)} for {n_windows} windows; expected a loopwatch.types.ModelBatch "
+                          "of one entry per window (specs/plugins.md, batched twins)")
+    return models

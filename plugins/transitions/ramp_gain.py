@@ -73,7 +73,8 @@ def ramp_spans(r: np.ndarray, rate_samples: int, tolerance: float, before: int, 
     if n <= m:
         return [], 0
     moving = np.zeros(n, dtype=bool)
-    moving[m:] = np.abs(r[m:] - r[:-m]) > tolerance
+    with np.errstate(invalid="ignore"):  # inf - inf (a corrupted sample): NaN, "not moving"
+        moving[m:] = np.abs(r[m:] - r[:-m]) > tolerance
     edges = np.flatnonzero(np.diff(np.concatenate(([0], moving.view(np.int8), [0]))))
     runs = [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])]
     merged: list[list[int]] = []

@@ -309,7 +309,7 @@ def engine_windows(config: Any, scenario: Mapping[str, Any], variant: Mapping[st
     from loopwatch import learning_cache
 
     key = None if config_path is None else learning_cache.engine_key(config_path, scenario, int(seed), k,
-                                                                     calibration_flights_n)
+                                                                     calibration_flights_n, registry)
     cached = None if key is None else learning_cache.lookup(cache, key)
     if cached is None:
         ENGINE_COMPUTATIONS["count"] += 1

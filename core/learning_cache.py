@@ -11,6 +11,8 @@ windows are a pure function of
 - the learning seed, the severity multiple, the number of calibration flights,
 - the code: ``loopwatch.__version__`` and the bytes of every ``.py`` file of the
   ``loopwatch`` package (simulator, calibration, monitoring, stages: any edit invalidates),
+- the stages from outside the package the run's registry holds (entry points, ``plugins=``
+  classes): their names and their source files' bytes (``plugins_fingerprint``),
 
 so they are cached under the SHA-256 of all of these (``engine_key``), per learning
 engine: the isolator (cheap) is then fitted on the cached windows, so a rerun with
@@ -22,8 +24,9 @@ Storage: one ``.npz`` per engine (no pickle) in the cache folder, written to a
 temporary and renamed in (atomic); an entry that cannot be read, or whose stored key is
 not the key asked for, is ignored and recomputed (and rewritten). Within one process the
 entries are also kept in memory (``_MEMORY``), shared by the jobs that process runs.
-Not covered by the key (document it, do not guess): a plugin loaded from outside the
-package (entry points) that the config uses; clear the folder after changing one.
+Not covered by the key (document it, do not guess): what a third-party stage's module
+imports from other files (only the file defining the class is read); clear the folder
+after changing such a dependency.
 """
 
 from __future__ import annotations
@@ -82,13 +85,43 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
+def plugins_fingerprint(registry: Any) -> str:
+    """SHA-256 of the registry's stages that are not loopwatch's own (a third-party
+    package's, or ``plugins=`` classes): each one's kind, name, module, qualified name and
+    the bytes of its source file, so that an engine learnt with one version of a plugin
+    is not read back for another (loopwatch's own files are ``code_fingerprint``'s). A
+    class without a readable source file counts by its names alone. "" for none."""
+    import inspect
+
+    own = Path(__file__).resolve().parent
+    spec = __import__("importlib.util").util.find_spec("loopwatch.plugins")
+    roots = [own, *(Path(p).resolve() for p in (spec.submodule_search_locations or []))] if spec else [own]
+    h = hashlib.sha256()
+    n = 0
+    for info in registry.infos():
+        cls = info.cls
+        try:
+            source = Path(inspect.getsourcefile(cls) or "").resolve()
+        except (TypeError, OSError):
+            source = None
+        if source is not None and any(source.is_relative_to(r) for r in roots):
+            continue  # loopwatch's own stage: in code_fingerprint
+        n += 1
+        h.update(f"{info.kind}\0{info.name}\0{cls.__module__}\0{cls.__qualname__}\0".encode())
+        if source is not None and source.is_file():
+            h.update(source.read_bytes() + b"\0")
+    return h.hexdigest() if n else ""
+
+
 def _canonical(value: Any) -> str:
     return json.dumps(value, sort_keys=True, separators=(",", ":"), default=repr)
 
 
 def engine_key(config_path: str | Path, scenario: Mapping[str, Any], seed: int, severity: float,
-               calibration_flights: int) -> str:
-    """The content address of one learning engine's alarm windows (module docstring)."""
+               calibration_flights: int, registry: Any = None) -> str:
+    """The content address of one learning engine's alarm windows (module docstring);
+    ``registry``: the stages it is learnt with, whose third-party ones count
+    (``plugins_fingerprint``)."""
     config_bytes = Path(config_path).read_bytes()
     parts = {
         "format": FORMAT,
@@ -99,6 +132,9 @@ def engine_key(config_path: str | Path, scenario: Mapping[str, Any], seed: int, 
         "severity": float(severity).hex(),
         "calibration_flights": int(calibration_flights),
     }
+    plugins = "" if registry is None else plugins_fingerprint(registry)
+    if plugins:  # absent when every stage is loopwatch's: the keys of earlier caches hold
+        parts["plugins"] = plugins
     return hashlib.sha256(_canonical(parts).encode()).hexdigest()
 
 

@@ -184,3 +184,40 @@ def test_cli_cache_folder_holds_the_engines_and_the_api_echoes_it(tmp_path, caps
     capsys.readouterr()
     evaluate([CONFIG], [SCENARIO], 1, tmp_path / "p", jobs=1, progress=False, cache=False, learning_seeds=1)
     assert "--cache none" in (tmp_path / "p" / "summary.md").read_text()
+
+
+def test_a_third_party_stage_is_in_the_key_by_its_source_and_loopwatch_s_own_are_not(tmp_path):
+    """An engine learnt with one version of a plugin is not read back for another:
+    the key holds the registry's stages from outside loopwatch by their source bytes."""
+    import importlib.util
+    import sys
+
+    from loopwatch import learning_cache
+    from loopwatch.registry import get_registry
+
+    reg = get_registry(autoload=False)
+    assert learning_cache.plugins_fingerprint(reg) == ""  # built-ins only: the keys of earlier caches hold
+
+    def plugin(version: int):
+        path = tmp_path / f"lw_cache_plugin_v{version}.py"
+        path.write_text(
+            "from loopwatch.stages import StageBase\n"
+            "class Flat(StageBase):\n"
+            "    stage_kind = 'indicator'\n"
+            f"    stage_name = 'flat-cache-probe'\n"
+            "    def __init__(self):\n"
+            f"        self.version = {version}\n", encoding="utf-8")
+        spec = importlib.util.spec_from_file_location(path.stem, path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[path.stem] = module
+        spec.loader.exec_module(module)
+        return module.Flat
+
+    one = learning_cache.plugins_fingerprint(reg.with_stages([plugin(1)], "test"))
+    two = learning_cache.plugins_fingerprint(reg.with_stages([plugin(2)], "test"))
+    assert one and two and one != two
+    config = tmp_path / "c.toml"
+    config.write_text("x = 1\n", encoding="utf-8")
+    keys = {learning_cache.engine_key(config, {"a": 1}, 1000, 1.0, 0, r)
+            for r in (None, reg, reg.with_stages([plugin(1)], "test"), reg.with_stages([plugin(2)], "test"))}
+    assert len(keys) == 3  # None and the built-ins alone give the same key

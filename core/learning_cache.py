@@ -67,18 +67,24 @@ def clear_memory() -> None:
 
 
 @lru_cache(maxsize=1)
-def code_fingerprint() -> str:
-    """SHA-256 of loopwatch's version and every ``.py`` file of the package (path and bytes)."""
+def _package_roots() -> tuple[Path, ...]:
+    """The folders of loopwatch's own code: the package (core/) and the built-in plugins'
+    folder, found without importing them (the core imports no plugin)."""
     import importlib.util
 
+    roots = [Path(__file__).resolve().parent]
+    spec = importlib.util.find_spec("loopwatch.plugins")
+    roots += [Path(p) for p in (spec.submodule_search_locations or [])] if spec is not None else []
+    return tuple(dict.fromkeys(r.resolve() for r in roots))
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """SHA-256 of loopwatch's version and every ``.py`` file of the package (path and bytes)."""
     from loopwatch.version import __version__
 
     h = hashlib.sha256(f"loopwatch {__version__}\n".encode())
-    roots = [Path(__file__).resolve().parent]  # the package (core/)
-    # the built-in plugins' folder, found without importing them (the core imports no plugin)
-    spec = importlib.util.find_spec("loopwatch.plugins")
-    roots += [Path(p) for p in (spec.submodule_search_locations or [])] if spec is not None else []
-    for root in dict.fromkeys(r.resolve() for r in roots):
+    for root in _package_roots():
         for f in sorted(root.rglob("*.py")):
             h.update(f.relative_to(root).as_posix().encode() + b"\0")
             h.update(f.read_bytes() + b"\0")
@@ -93,9 +99,7 @@ def plugins_fingerprint(registry: Any) -> str:
     class without a readable source file counts by its names alone. "" for none."""
     import inspect
 
-    own = Path(__file__).resolve().parent
-    spec = __import__("importlib.util").util.find_spec("loopwatch.plugins")
-    roots = [own, *(Path(p).resolve() for p in (spec.submodule_search_locations or []))] if spec else [own]
+    roots = _package_roots()
     h = hashlib.sha256()
     n = 0
     for info in registry.infos():

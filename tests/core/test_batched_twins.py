@@ -108,14 +108,6 @@ class StricterPlateau(PlateauDetector):
         return self.match(float(np.mean(signal)))
 
 
-@pytest.fixture(scope="module")
-def demo_calibration():
-    data = lw.simulate("demo", seed=0)
-    fitted = lw.Pipeline.from_toml("paper").calibrate({"ground-E1": data["ground-E1"]})
-    flight = fitted._recordings({"flight-healthy": data["flight-healthy"]}, None)[0]
-    return fitted.calibration, flight
-
-
 def _scored(calibration, flight, batched: bool) -> list[tuple[float, str]]:
     monitor = Monitor(calibration, "flight-healthy")
     monitor.batched = batched

@@ -144,13 +144,12 @@ def test_a_normaliser_without_a_declared_form_takes_the_per_item_path(captured, 
     args, kwargs = captured[0]
     segs, blocks, normaliser, estimator, reference, indicators, config, settle = args
 
-    def refuse(*a, **k):
-        raise AssertionError("update_many called for a normaliser without a declared form")
-
-    monkeypatch.setattr(BatchArxTracker, "update_many", refuse)
+    batched_calls = []
+    monkeypatch.setattr(BatchArxTracker, "update_many", lambda *a, **k: batched_calls.append(a))
     got = calibration_module._window_vectors(segs, blocks, _FormlessNormaliser(normaliser), estimator, reference,
                                              indicators, config, settle)
     monkeypatch.undo()
+    assert batched_calls == [], "update_many called for a normaliser without a declared form"
     _bitwise_same(got, calibration_module._window_vectors(*args, batched=False))
 
 

@@ -11,17 +11,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import loopwatch as lw
 from loopwatch.monitor import BASE_COLUMNS, TAIL_COLUMNS, Monitor, record_columns
 from loopwatch.types import Scores
 
 
 @pytest.fixture(scope="module")
-def demo():
-    data = lw.simulate("demo", seed=0)
-    fitted = lw.Pipeline.from_toml("paper").calibrate({"ground-E1": data["ground-E1"]})
-    flight = fitted._recordings({"flight-healthy": data["flight-healthy"]}, None)[0]
-    return fitted.calibration, flight
+def demo(demo_calibration):
+    return demo_calibration
 
 
 class _ListLocals:

@@ -92,8 +92,10 @@ def cusum_arl(cdf: Cdf, reference: float, limit: float, states: int) -> float:
     return float(_mean_run_lengths(transitions)[0])  # S_0 = 0 is the midpoint of state 0
 
 
-def solve_limit(arl: Callable[[float], float], target: float, low: float, high: float) -> tuple[float, float]:
-    """The limit constant c with arl(c) = ``target`` (arl increasing in c), and arl there.
+def solve_limit(arl: Callable[[float], float], target: float, low: float, high: float,
+                xtol: float = 1e-12) -> tuple[float, float]:
+    """The limit constant c with arl(c) = ``target`` (arl increasing in c), and arl there,
+    to ``xtol`` in c.
 
     Brent's method on log arl(c) - log target, which is close to linear in c (the ARL
     grows about exponentially with the limit); ``high`` is raised by half until it
@@ -120,5 +122,5 @@ def solve_limit(arl: Callable[[float], float], target: float, low: float, high: 
         if high > 1e3:
             raise EstimationError(f"no limit below {high:g} reaches an in-control ARL of {target:g}")
         high *= 1.5
-    c = float(brentq(gap, low, high, xtol=1e-12, rtol=4 * np.finfo(float).eps, maxiter=200))
+    c = float(brentq(gap, low, high, xtol=xtol, rtol=4 * np.finfo(float).eps, maxiter=200))
     return c, run_length(c)

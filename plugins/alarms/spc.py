@@ -29,8 +29,11 @@ h = 4 and 5) and against a Monte Carlo of the chart at the fitted limit for each
 the observed ARL0 on fresh chi^2(4) series is within a factor 1.3 of the target for all
 three charts (tests/cycles/test_spc.py). Uncertainty in the *calibration* scores
 themselves (a short baseline of 15 flights gives means and standard deviations off by
-~25 %) is not corrected: ARL0 then holds only for the fitted distribution, and is
-typically shorter in practice.
+~25 %) is not corrected by ``fit``: ARL0 then holds only for the fitted distribution, and
+is typically shorter in practice. ``limit_under(scores)`` gives the limit at which a fitted
+chart has ARL0 under another law (an empirical one), and ``set_limit`` replaces the
+limit: ``cycles.score_series`` corrects the fitted limits with them for a baseline's
+estimation error (loopwatch.estimation_error; specs/cycles.md).
 
 A score of fewer degrees of freedom than the fitted ``dof_`` (indicators not available
 for that flight) enters the chart as Q x Z^2 x dof_ / dof, the ratio of the chi^2 means,
@@ -64,6 +67,9 @@ _DISTRIBUTIONS = ("gamma", "normal", "empirical")
 # there with probability ~1e-9 per flight for a Gaussian score, less for a gamma one.
 _EWMA_FLOOR_SIGMAS = 6.0
 _MAX_STATES = 2000
+# ``limit_under``'s tolerance on the limit constant (L or h, ~3-5): the ARL grows about
+# exponentially with it, so 1e-4 is ~0.05 % of the ARL, below the law's sampling error.
+_UNDER_XTOL = 1e-4
 
 
 def _positive(value: object) -> bool:
@@ -156,6 +162,61 @@ class _SpcChart(StageBase):
             z2 = z2 * int(self.dof_) / dof
         return quality * z2
 
+    def _checked_sample(self, scores: np.ndarray) -> np.ndarray:
+        """``limit_under``'s scores: a 1-D finite sample of at least ``arl0`` values, sorted."""
+        if not hasattr(self, "limit_"):
+            raise EstimationError(f"{self.stage_name} chart: limit_under() called before fit()")
+        s = np.asarray(scores, dtype=float)
+        if s.ndim != 1 or s.size < max(3.0, float(self.arl0)):
+            raise DataError(f"{self.stage_name} chart: limit_under needs a 1-D sample of at least "
+                            f"{math.ceil(max(3.0, float(self.arl0)))} scores, got shape {s.shape}")
+        bad = np.flatnonzero(~np.isfinite(s))
+        if bad.size:
+            raise DataError(f"{self.stage_name} chart: limit_under score {bad[0]} is not finite")
+        return np.sort(s)
+
+    @staticmethod
+    def _empirical_cdf(ordered: np.ndarray) -> Cdf:
+        return lambda x: np.searchsorted(ordered, x, side="right") / ordered.size
+
+    @staticmethod
+    def _unbounded(arl):
+        """``arl`` where a limit the statistic can never pass (beyond an empirical law's
+        largest score: the chain is singular) counts as an endless run (1e300 flights)."""
+        def run_length(c: float) -> float:
+            try:
+                value = arl(c)
+            except EstimationError:
+                return 1e300
+            return value if math.isfinite(value) and value >= 1.0 else 1e300
+
+        return run_length
+
+    def limit_under(self, scores: np.ndarray) -> float:
+        """The limit at which this fitted chart (its in-control mean and spread, its start)
+        has the in-control average run length ``arl0`` when the flights' scores are
+        independent draws of the empirical law of ``scores`` rather than of the law it
+        was fitted on: what the limit should have been if that law is the true one.
+        ``cycles`` reads it on simulated fresh flights to correct the limit for the
+        baseline's estimation error (``loopwatch.estimation_error``). The fitted limit
+        is not changed (``set_limit`` changes it)."""
+        raise NotImplementedError
+
+    def set_limit(self, limit: float) -> None:
+        """Replace the fitted limit (``limit_``, its constant and ``arl0_estimate_``, the
+        fitted model's ARL at the new limit); the chart's state is kept. An infinite
+        limit turns the chart off (it never alarms; every figure infinite)."""
+        raise NotImplementedError
+
+    def _set_endless(self, limit: float) -> bool:
+        limit = float(limit)
+        if math.isnan(limit) or limit <= 0:
+            raise DataError(f"{self.stage_name} chart: a limit must be a positive number, got {limit!r}")
+        if math.isinf(limit):
+            self.limit_ = self.limit_constant_ = self.arl0_estimate_ = math.inf
+            return True
+        return False
+
     @property
     def statistic(self) -> float:
         """The chart statistic after the last ``decide`` (NaN before fit)."""
@@ -222,19 +283,39 @@ class EwmaChart(_SpcChart):
         self.check_params()
         s = self._calibration_scores(z2, qualities)
         self._fit_distribution(s)
+        self.limit_constant_, self.arl0_estimate_ = solve_limit(self._arl(self._cdf(), self._support_minimum()),
+                                                                float(self.arl0), 0.0, 4.0)
+        self.limit_ = float(self.mean_ + self.limit_constant_ * self._sigma_w())
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def _sigma_w(self) -> float:
         lam = float(self.smoothing)
-        sigma_w = self.std_ * math.sqrt(lam / (2.0 - lam))
-        cdf = self._cdf()
-        floor = max(self._support_minimum(), self.mean_ - _EWMA_FLOOR_SIGMAS * sigma_w)
+        return self.std_ * math.sqrt(lam / (2.0 - lam))
+
+    def _arl(self, cdf: Cdf, support_minimum: float):
+        """ARL as a function of the limit constant L, scores of CDF ``cdf``."""
+        lam, sigma_w = float(self.smoothing), self._sigma_w()
+        floor = max(support_minimum, self.mean_ - _EWMA_FLOOR_SIGMAS * sigma_w)
 
         def arl(c: float) -> float:
             return ewma_arl(cdf, lam, self.mean_ + c * sigma_w, self.mean_, floor, self.states)
 
-        self.limit_constant_, self.arl0_estimate_ = solve_limit(arl, float(self.arl0), 0.0, 4.0)
-        self.limit_ = float(self.mean_ + self.limit_constant_ * sigma_w)
-        self.dof_ = int(dof)
-        self.reset()
-        return self
+        return arl
+
+    def limit_under(self, scores: np.ndarray) -> float:
+        ordered = self._checked_sample(scores)
+        c, _ = solve_limit(self._unbounded(self._arl(self._empirical_cdf(ordered), float(ordered[0]))),
+                           float(self.arl0), 0.0, 4.0, xtol=_UNDER_XTOL)
+        return float(self.mean_ + c * self._sigma_w())
+
+    def set_limit(self, limit: float) -> None:
+        if self._set_endless(limit):
+            return
+        self.limit_constant_ = (float(limit) - self.mean_) / self._sigma_w()
+        self.limit_ = float(limit)
+        self.arl0_estimate_ = self._arl(self._cdf(), self._support_minimum())(self.limit_constant_)
 
     def reset(self) -> None:
         """Restart the chart at the in-control mean (start of a series, after maintenance)."""
@@ -299,17 +380,32 @@ class CusumChart(_SpcChart):
         self.check_params()
         s = self._calibration_scores(z2, qualities)
         self._fit_distribution(s)
-        score_cdf, mean, std = self._cdf(), self.mean_, self.std_
+        self.limit_constant_, self.arl0_estimate_ = solve_limit(self._arl(self._cdf()), float(self.arl0), 0.0, 4.0)
+        self.limit_ = float(self.limit_constant_)
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def _arl(self, score_cdf: Cdf):
+        """ARL as a function of h, scores of CDF ``score_cdf``."""
+        mean, std = self.mean_, self.std_
 
         def arl(h: float) -> float:
             # x = (s - mu0) / sigma0 has CDF F_s(mu0 + sigma0 x)
             return cusum_arl(lambda x: score_cdf(mean + std * x), float(self.reference), h, self.states)
 
-        self.limit_constant_, self.arl0_estimate_ = solve_limit(arl, float(self.arl0), 0.0, 4.0)
-        self.limit_ = float(self.limit_constant_)
-        self.dof_ = int(dof)
-        self.reset()
-        return self
+        return arl
+
+    def limit_under(self, scores: np.ndarray) -> float:
+        h, _ = solve_limit(self._unbounded(self._arl(self._empirical_cdf(self._checked_sample(scores)))),
+                           float(self.arl0), 0.0, 4.0, xtol=_UNDER_XTOL)
+        return float(h)
+
+    def set_limit(self, limit: float) -> None:
+        if self._set_endless(limit):
+            return
+        self.limit_constant_ = self.limit_ = float(limit)
+        self.arl0_estimate_ = self._arl(self._cdf())(self.limit_)
 
     def reset(self) -> None:
         """Restart the cumulative sum at 0."""
@@ -385,17 +481,30 @@ class ShewhartChart(_SpcChart):
             limit = float(np.quantile(s, 1.0 - p))
         if not limit > 0:
             raise EstimationError(f"shewhart chart: calibrated limit {limit:g} is not positive")
+        self.set_limit(limit)
+        self.dof_ = int(dof)
+        self.reset()
+        return self
+
+    def limit_under(self, scores: np.ndarray) -> float:
+        """The 1 - 1/``arl0`` quantile of ``scores`` (an expert ``limit``: that limit)."""
+        ordered = self._checked_sample(scores)
+        if self.limit is not None:
+            return float(self.limit)
+        return float(np.quantile(ordered, 1.0 - 1.0 / float(self.arl0)))
+
+    def set_limit(self, limit: float) -> None:
+        if self._set_endless(limit):
+            return
+        limit = float(limit)
         self.limit_ = limit
         if self.distribution == "gamma":
             tail = stats.gamma.sf(limit, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_)
         elif self.distribution == "normal":
             tail = stats.norm.sf((limit - self.mean_) / self.std_)
         else:
-            tail = float(np.mean(s > limit))
+            tail = float(np.mean(self.calibration_scores_ > limit))
         self.arl0_estimate_ = float(1.0 / tail) if tail > 1e-300 else 1e300
-        self.dof_ = int(dof)
-        self.reset()
-        return self
 
     def reset(self) -> None:
         """Stateless chart: nothing to forget."""

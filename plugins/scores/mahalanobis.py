@@ -30,6 +30,7 @@ from scipy import linalg, stats
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
+from loopwatch.stages import clone as clone_of
 from loopwatch.statistics import ledoit_wolf
 from loopwatch.types import Scores
 
@@ -207,6 +208,11 @@ class CrossProjectionScorer(StageBase):
 
     stage_kind = "scorer"
     stage_name = "cross-projection"
+    #: Set when the scorer is fitted on an engine's baseline flights (``cycles``): those
+    #: flights are the engine's in-control reference by definition, and 20 points in 8
+    #: dimensions cannot support a consistent trimmed covariance (trimming them made the
+    #: per-flight false-alarm rate 8x its nominal; specs/cycles.md).
+    baseline_params = {"keep": 1.0, "outlier_iterations": 0}
 
     def __init__(
         self,
@@ -225,6 +231,14 @@ class CrossProjectionScorer(StageBase):
         self.consistency_correction = consistency_correction
         self.ridge = ridge
         self.max_condition = max_condition
+
+    def affine_invariant(self) -> bool:
+        """Whether Z^2 is invariant to affine maps of the transformed indicators: true
+        unless the correlation is shrunk (``ridge``), which pulls toward the identity of
+        the indicators' own axes. Trimming selects by Z^2 and is invariant too. Then the
+        law of the fitted Z^2 under a Gaussian law of the transformed indicators does
+        not depend on its mean or covariance (``loopwatch.estimation_error``)."""
+        return not isinstance(self.ridge, str) and float(self.ridge) == 0.0
 
     def check_params(self) -> None:
         if self.transform not in ("cube-root", "log", "none"):
@@ -511,6 +525,59 @@ class CrossProjectionScorer(StageBase):
             z[idx[~gone]] = e[idx[~gone]]
             local[avail] = (e[avail] - self.z_mean_[avail]) / self.sigma_[avail]
         return Scores(z=z, local=local, z2=float(w @ w), dof=dof)
+
+    def leave_one_out_z2(self, indicators: np.ndarray, names: Sequence[str]) -> np.ndarray:
+        """Z^2 of each row of ``indicators`` (P, m) under this scorer fitted on the other
+        rows: ``clone(self).fit(np.delete(e, i, 0), names).score(e[i]).z2`` for each i
+        (optional method: the limits' bootstrap asks it for ~10^4 rows,
+        loopwatch.estimation_error). Untrimmed, unshrunk, with a well-conditioned
+        covariance and every indicator informative, Z^2 is the classical Mahalanobis
+        distance of the transformed vectors, and the P refits have a closed form: with
+        d_i^2 the in-sample distance (covariance with ddof 1) and b = P / (P - 1),
+        Z^2_(i) = b^2 (P - 2) a_i / (1 - b a_i), a_i = d_i^2 / (P - 1) (Sherman-Morrison
+        on the covariance without row i). Equal to the refits to ~1e-10 relative
+        (tested); anywhere else the refits themselves."""
+        e = _as_indicator_matrix(np.asarray(indicators, dtype=float), names)[0]
+        p, m = e.shape
+        closed = (self.transform != "log" and (self.keep >= 1.0 or self.outlier_iterations == 0)
+                  and self.affine_invariant() and p > m + 2 and np.isfinite(e).all())
+        if closed and self.transform == "cube-root":
+            positive = np.sum(e > 0, axis=0)
+            # the cube root is learnt per fit on the columns positive on all its rows
+            closed = bool(np.all((positive == p) | (positive <= p - 2)))
+        if closed:
+            fitted = clone_of(self).fit(e, names)
+            closed = not fitted.dropped_ and not fitted.degenerate_ and fitted.dof_ == m
+        if not closed:
+            out = np.empty(p)
+            for i in range(p):
+                out[i] = clone_of(self).fit(np.delete(e, i, axis=0), names).score(e[i]).z2
+            return out
+        t = fitted._transformed(e)
+        u = t - t.mean(axis=0)
+        cov = u.T @ u / (p - 1)
+        chol = np.linalg.cholesky(cov)
+        w = linalg.solve_triangular(chol, u.T, lower=True)
+        d2 = np.sum(w * w, axis=0)
+        b = p / (p - 1)
+        a = d2 / (p - 1)
+        return b * b * (p - 2) * a / (1.0 - b * a)
+
+    def z2_many(self, indicators: np.ndarray) -> np.ndarray:
+        """Z^2 alone of each row of a (W, m) matrix: ``[s.z2 for s in score_many(rows)]``
+        to rounding (BLAS products: a row's last bits may depend on the others'), without
+        building the rows' Scores (optional batched method; the limits' bootstrap scores
+        ~10^6 simulated flights, loopwatch.estimation_error)."""
+        if not hasattr(self, "whitening_"):
+            raise EstimationError("cross-projection scorer: score() called before fit()")
+        e = _as_indicator_rows(indicators, tuple(self.names_))
+        if np.isnan(e).any():
+            return np.fromiter((s.z2 for s in self.score_many(e)), float, e.shape[0])
+        e = self._transformed(e)
+        used = np.asarray(self.used_, dtype=int)
+        z_all = e - self.intercepts_ - e @ self.coefficients_.T
+        w = (z_all[:, used] - self.z_mean_[used]) @ self.whitening_.T
+        return np.einsum("ij,ij->i", w, w)
 
     def score_many(self, indicators: np.ndarray) -> list[Scores]:
         """``score`` of each row of a (W, m) matrix at once (optional batched method).

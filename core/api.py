@@ -627,7 +627,7 @@ def fleet(source: str | PathLike[str], out: str | PathLike[str], calibration: st
     ``jobs`` / ``scheduler`` name, the records, history, tables and ``report.html``
     written into ``out``; returns ``loopwatch.fleet_run.FleetResult``. ``options``: the
     other fields of ``loopwatch.fleet_run.FleetOptions`` (``regime``, ``arl0``,
-    ``trend_chart``, ``window``, ``retries``, ``report``, ``quiet``, ``flights_per_job``;
+    ``trend_chart``, ``window``, ``guarantee``, ``retries``, ``report``, ``quiet``, ``flights_per_job``;
     one ``FleetOptions`` is built and passed whole) and ``on_result``;
     ``plugins``: as for ``Pipeline`` (the stages the calibrations name): the workers load
     the calibrations with that registry (a class they cannot import is a PluginError

@@ -197,9 +197,23 @@ def cmd_cycles(args: argparse.Namespace) -> int:
 
     options = CyclesOptions(out=args.out, regime=args.regime, engine=args.engine, cycle_start=args.cycle_start,
                             baseline=args.baseline, scores=args.scores, arl0=args.arl0, trend_chart=args.trend,
-                            window=args.window, plot_dir=args.plot, confirm=confirm)
+                            window=args.window, plot_dir=args.plot, confirm=confirm,
+                            guarantee=guarantee_option(args.guarantee))
     run_cycles(args.calibration, args.history, args.files, options, isolator=isolator)
     return 0
+
+
+def guarantee_option(text: str | None) -> float | None:
+    """``--guarantee``: a probability in (0, 1), or 'none' (the limits not corrected)."""
+    if text is None or str(text).strip().lower() == "none":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}")
+    return value
 
 
 def flight_confirmation(text: str | None) -> Any:
@@ -310,7 +324,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     check_scheduler_address(args.scheduler)
     options = FleetOptions(calibration=args.calibration, calibrations=args.calibrations, history=args.history,
                            jobs=args.jobs, scheduler=args.scheduler, regime=args.regime, baseline=args.baseline,
-                           arl0=args.arl0, trend_chart=args.trend, window=args.window, pattern=args.glob,
+                           arl0=args.arl0, trend_chart=args.trend, window=args.window,
+                           guarantee=guarantee_option(args.guarantee), pattern=args.glob,
                            retries=args.retries)
     previous = terminate_workers_on_sigterm()
     try:
@@ -407,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--baseline", type=int, default=20, metavar="P", help="in-control baseline flights (default 20)")
     s.add_argument("--scores", choices=("baseline", "calibration"), default="baseline")
     s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
+    s.add_argument("--guarantee", default="0.9", metavar="P",
+                   help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
+                        "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of trend_alarm")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--confirm", default=None, metavar="S/N",
@@ -461,6 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--regime", default=None, help="standard condition (default: the regime with most calibration samples)")
     s.add_argument("--baseline", type=int, default=20, metavar="P", help="in-control baseline flights (default 20)")
     s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
+    s.add_argument("--guarantee", default="0.9", metavar="P",
+                   help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
+                        "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of the trend state")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--retries", type=int, default=2, metavar="N",
@@ -584,6 +605,7 @@ OPTION_NAMES: dict[str, str] = {
     "history_path": "--history",
     "baseline": "--baseline",
     "arl0": "--arl0",
+    "guarantee": "--guarantee",
     "window": "--window",
     "retries": "--retries",
     "jobs": "--jobs",

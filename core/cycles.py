@@ -33,6 +33,7 @@ from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import ConfigError, DataError, EstimationError, LoopwatchError, Param, ParamError, moved_names
+from loopwatch.estimation_error import GUARANTEE, check_guarantee, correct_limits
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
@@ -231,6 +232,7 @@ class SeriesScoring:
     charts: dict[str, Any] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
     resumed: int = 0
+    correction: Any = None  # loopwatch.estimation_error.LimitCorrection, or None (not corrected)
 
 
 def _chart(registry: Any, name: str, arl0: float) -> Any:
@@ -251,6 +253,7 @@ def score_series(
     confirm: AlarmConfirmation | None = None,
     isolator: Any = None,
     calibration_digest: str | None = None,
+    guarantee: float | None = GUARANTEE,
 ) -> SeriesScoring:
     """Score one engine's flight series (sorted by cycle) and run the trend charts.
 
@@ -265,6 +268,14 @@ def score_series(
     ``trend_alarm`` are the confirmed per-flight and trend alarms, s of the engine's
     last n flights exceeding, in cycle order from its first flight (specs/cycles.md,
     "Alarm confirmation"); ``exceedance`` and ``trend_exceedance`` keep the decisions.
+
+    ``guarantee`` (``scores = "baseline"``; default 0.9, None: not corrected): every
+    chart's limit is corrected for the baseline's estimation error so that, with this
+    probability over the baseline flights an engine happens to have, its in-control ARL
+    is at least ``arl0`` (its per-flight false-alarm rate at most 1 / ``arl0``):
+    ``loopwatch.estimation_error``, Gandy & Kvaløy's bootstrap; the factors are in
+    ``correction``. The flight-level scorer is the calibration's with the scorer's
+    ``baseline_params`` (the cross-projection scorer: no trimming).
 
     ``calibration_digest`` (the SHA-256 of the calibration file; ``scores = "baseline"``):
     the series resumes. Each scored row stores the key of its scoring (``scoring_key``:
@@ -281,6 +292,7 @@ def score_series(
     """
     import pandas as pd
 
+    guarantee = check_guarantee(guarantee)
     rows, notes = _series_rows(rows, calibration, trend_chart)
     names, regime = rows[0].indicator_names, rows[0].regime
     E = np.array([r.indicators for r in rows], float)
@@ -291,14 +303,22 @@ def score_series(
     key, start = None, 0
     if calibration_digest is not None and scores == "baseline" and len(rows) >= baseline:
         key = scoring_key(rows[:P], str(calibration_digest), baseline=int(baseline), arl0=arl0,
-                          trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm)
+                          trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm,
+                          guarantee=guarantee)
         start = _stored_prefix(rows, key, P)
-    sc, base_z2, dof, per_flight = _baseline_scores(rows, E, Q, P, calibration, scores, baseline, start)
+    template = baseline_scorer(calibration.scorer_template)
+    sc, base_z2, dof, per_flight = _baseline_scores(rows, E, Q, P, calibration, template, scores, baseline, start)
     charts = {name: _chart(registry, name, arl0).fit(base_z2, Q[:P], dof) for name in CHARTS}
+    correction = None
     if per_flight is None:
         # Per-flight alarm at the same in-control false-alarm rate as the trend charts
         # (1 / arl0 per flight): each flight's score against the Shewhart limit.
         per_flight = _chart(registry, "shewhart", arl0).fit(base_z2, Q[:P], dof)
+        if guarantee is not None:
+            stored = rows[0].extra.get(_KEY_FACTORS) if start else None
+            correction = correct_limits({**charts, "flight": per_flight}, template, E[:P], names, dof, guarantee,
+                                        factors=stored)
+            notes.append(correction.note())
     table: dict[str, list] = {k: [] for k in (
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
         "z2", "score", "threshold", "exceedance", "alarm", "baseline", *_EXTRA_COLUMNS,
@@ -326,6 +346,8 @@ def score_series(
             extra = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in raw_extra.items()}
             if key is not None:
                 extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
+                if correction is not None:
+                    extra[_KEY_FACTORS] = dict(correction.factors)
             row = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
                                "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
                                "extra": {**r.extra, **extra}})
@@ -338,7 +360,7 @@ def score_series(
     frame = pd.DataFrame(table)
     threshold = getattr(per_flight, "threshold_", getattr(per_flight, "limit_", float("nan")))
     return SeriesScoring(rows=out_rows, table=frame, threshold=float(threshold), baseline=P, charts=charts,
-                         notes=tuple(notes), resumed=start)
+                         notes=tuple(notes), resumed=start, correction=correction)
 
 
 def _series_rows(rows: Sequence[FlightRow], calibration: Any, trend_chart: str) -> tuple[list[FlightRow], list[str]]:
@@ -373,11 +395,19 @@ def _series_rows(rows: Sequence[FlightRow], calibration: Any, trend_chart: str) 
     return rows, notes
 
 
+def baseline_scorer(template: Any) -> Any:
+    """The flight-level scorer fitted on an engine's baseline flights: ``template``'s
+    class and parameters with its class's ``baseline_params`` (a dict of parameters,
+    e.g. the cross-projection scorer's "no trimming"), unfitted."""
+    params = {**template.get_params(), **dict(getattr(type(template), "baseline_params", None) or {})}
+    return type(template)(**params)
+
+
 def _baseline_scores(rows: Sequence[FlightRow], E: np.ndarray, Q: np.ndarray, P: int, calibration: Any,
-                     scores: str, baseline: int, start: int) -> tuple[list[Any], np.ndarray, int, Any]:
+                     template: Any, scores: str, baseline: int, start: int) -> tuple[list[Any], np.ndarray, int, Any]:
     """Every flight's ``Scores`` (None for the ``start`` stored ones), the baseline's Z^2
     the charts are fitted on, their dof, and the per-flight alarm rule (None: the
-    Shewhart chart ``score_series`` fits)."""
+    Shewhart chart ``score_series`` fits); ``template``: the flight-level scorer."""
     regime, names = rows[0].regime, rows[0].indicator_names
     rc = calibration.regimes[regime]
     if scores == "calibration":
@@ -391,7 +421,7 @@ def _baseline_scores(rows: Sequence[FlightRow], E: np.ndarray, Q: np.ndarray, P:
         return sc, base_z2, dof, per_flight
     if len(rows) < baseline:
         raise EstimationError(f"scores need {baseline} baseline flights, the history has {len(rows)}")
-    scorer = clone(calibration.scorer_template).fit(E[:P], names)
+    scorer = clone(template).fit(E[:P], names)
     if start:
         # The baseline's leave-one-out Z^2 and dof as that scoring stored them (the
         # same floats: SQLite REAL and JSON keep every bit), not 20 refits.
@@ -403,7 +433,7 @@ def _baseline_scores(rows: Sequence[FlightRow], E: np.ndarray, Q: np.ndarray, P:
     loo = []
     for i in range(P):
         keep = np.arange(P) != i
-        loo_scorer = clone(calibration.scorer_template).fit(E[:P][keep], names)
+        loo_scorer = clone(template).fit(E[:P][keep], names)
         loo.append(loo_scorer.score(E[i]))
     sc[:P] = loo
     return sc, np.array([s.z2 for s in loo]), sc[0].dof, None
@@ -456,8 +486,9 @@ _EXTRA_COLUMNS = ("ewma", "ewma_limit", "ewma_alarm", "cusum", "cusum_limit", "c
 _PROGNOSIS = ("cycles_left", "cycles_left_low", "cycles_left_high")
 #: Bumped whenever ``score_series`` would score a stored series otherwise: rows stored
 #: under another version are rescored, not resumed.
-SCORING_VERSION = 1
+SCORING_VERSION = 2  # 2: untrimmed flight-level scorer, limits corrected for the baseline's estimation error
 _KEY, _KEY_PREV, _KEY_DOF = "scoring_key", "scoring_previous", "scoring_dof"
+_KEY_FACTORS = "scoring_limit_factors"
 
 
 def scoring_key(baseline_rows: Sequence[FlightRow], calibration_digest: str, **params: Any) -> str:
@@ -546,7 +577,7 @@ class CyclesOptions:
     condition (None: ``default_regime``); ``engine``: the engine of every file (None:
     from the file names, ``flight_identity``); ``cycle_start``: the first file's cycle
     (None: after the engine's last stored one); ``baseline``, ``scores``, ``arl0``,
-    ``trend_chart``, ``window``, ``confirm``: the scores (``score_series``); ``plot_dir``:
+    ``trend_chart``, ``window``, ``confirm``, ``guarantee``: the scores (``score_series``); ``plot_dir``:
     one chart per engine there; ``quiet``: print nothing."""
 
     out: str | None = None
@@ -561,9 +592,12 @@ class CyclesOptions:
     plot_dir: str | None = None
     quiet: bool = False
     confirm: AlarmConfirmation | None = None
+    guarantee: float | None = GUARANTEE
 
     def __post_init__(self) -> None:
         from loopwatch.errors import check_number
+
+        check_guarantee(self.guarantee)
 
         if self.cycle_start is not None:
             check_number("cycle_start", self.cycle_start, int, 0, 2**62)
@@ -670,7 +704,7 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
             try:
                 res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=options.arl0,
                                    trend_chart=trend_chart, window=options.window, confirm=options.confirm,
-                                   isolator=isolator, calibration_digest=digest)
+                                   isolator=isolator, calibration_digest=digest, guarantee=options.guarantee)
             except EstimationError as exc:  # e.g. too few baseline flights for the scorer: nothing is stored
                 raise EstimationError(f"engine {eng}: scores with ", Param("baseline"), f" {baseline} ({scores}) "
                                       f"cannot be computed: {exc}; nothing was stored") from None

@@ -269,6 +269,7 @@ class EngineTask:
     trend_chart: str
     window: int
     registry: Any = field(default=None, compare=False, repr=False)  # as FlightBatch.registry
+    guarantee: float | None = 0.9  # score_series' guarantee
 
 
 def score_engine(task: EngineTask) -> dict[str, Any]:
@@ -288,7 +289,8 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
             cal = _worker_calibration(task.calibration, task.digest, registry)
             # resumable: the flights a previous run scored under this key are kept, not refitted
             res = score_series(list(task.rows), cal, registry, baseline=task.baseline, arl0=task.arl0,
-                               trend_chart=task.trend_chart, window=task.window, calibration_digest=task.digest)
+                               trend_chart=task.trend_chart, window=task.window, calibration_digest=task.digest,
+                               guarantee=task.guarantee)
         res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
         out.update(ok=True, scoring=res)
     except Exception as exc:
@@ -409,7 +411,7 @@ class FleetOptions:
 
     ``calibration`` / ``calibrations`` / ``history`` / ``pattern`` / ``regime``: what
     ``run_fleet`` reads (see its docstring); ``baseline``, ``arl0``, ``trend_chart``,
-    ``window``: the engines' scores (``loopwatch.cycles.score_series``); ``jobs`` /
+    ``window``, ``guarantee``: the engines' scores (``loopwatch.cycles.score_series``); ``jobs`` /
     ``scheduler``: the executor (``loopwatch.executors.make_executor``); ``retries``: runs
     of the jobs lost with a worker; ``progress`` / ``quiet``: the terminal; ``report``:
     write ``report.html``; ``flights_per_job``: flights per executor job (default:
@@ -425,6 +427,7 @@ class FleetOptions:
     arl0: float = 370.0
     trend_chart: str = "ewma"
     window: int = 20
+    guarantee: float | None = 0.9
     pattern: str | None = None
     retries: int = DEFAULT_RETRIES
     progress: bool = True
@@ -440,6 +443,9 @@ class FleetOptions:
         check_number("arl0", self.arl0, float, 2, 100_000)
         check_number("window", self.window, int, 4)
         check_number("retries", self.retries, int, 0, 100)
+        from loopwatch.estimation_error import check_guarantee
+
+        check_guarantee(self.guarantee)
         if self.jobs is not None:  # before anything is written (an executor refused later left an empty history)
             check_number("jobs", self.jobs, int, 1, 1024)
         if self.flights_per_job is not None:
@@ -608,7 +614,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
             rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
             if len(rows) >= baseline:
                 scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, options.arl0, trend_chart,
-                                          options.window, registry))
+                                          options.window, registry, options.guarantee))
         sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
         for task, res in runner.run(score_engine, scored):
             if isinstance(res, JobFailure) or not res["ok"]:

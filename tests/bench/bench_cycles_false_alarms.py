@@ -1,37 +1,44 @@
-"""The flight-cycle level's per-flight false-alarm rate on healthy engines, against its
-nominal 1 / ARL0: does ``score_series`` hold its in-control rate out of sample?
+"""The flight-cycle level's in-control performance on healthy engines, against its nominal
+1 / ARL0: does ``score_series`` hold it out of sample, engine by engine?
 
 Each simulated engine is a stationary healthy series: every flight's indicators are
-independent draws of one Gaussian law (mean 1, standard deviation 0.1 per indicator; the
-names, regime and flight-level scorer of a real calibration), so any exceedance after
-the baseline is a false alarm. ``score_series`` scores each engine as ``loopwatch
-cycles`` / ``fleet`` do (its default baseline of 20 flights, ARL0 370); the script counts
-the post-baseline flights exceeding the per-flight (Shewhart) limit, for:
+independent draws of one law of the engine's own (a mean and a covariance drawn per
+engine: scales 0.05-0.2, a random correlation), so any exceedance after the baseline is
+a false alarm. ``score_series`` scores each engine as ``loopwatch cycles`` / ``fleet``
+do (the names, regime and flight-level scorer of a real calibration; the default
+baseline of 20 flights, ARL0 370), with and without the estimation-error correction of
+the limits (``guarantee``: 0.9, the default, and None). For each engine the script
+measures
 
-- the flight-level scorer as the calibration gives it (the window scorer's settings) and
-  the same scorer without trimming (keep = 1, no outlier iterations);
-- the limit ``score_series`` fits (a moments-matched gamma on the baseline's
-  leave-one-out scores) and, for comparison, the exact predictive limit of a classical
-  Mahalanobis distance whose mean and covariance are estimated from the n baseline
-  flights, (n + 1)(n - 1) d / (n (n - d)) F^-1(1 - 1/ARL0; d, n - d) (Hotelling).
+- the post-baseline flights above the per-flight (Shewhart) limit (pooled rate, its 95 %
+  upper bound, and the largest count on one engine), and the post-baseline flights in
+  trend (EWMA) exceedance;
+- the engine's *conditional* in-control performance, what the guarantee is about: its
+  fitted scorer and charts applied to 20,000 fresh draws of its law give its true
+  per-flight false-alarm rate at its Shewhart limit, and (each chart's ``limit_under``)
+  the limit at which its EWMA / CUSUM would have ARL0; the engine holds if its rate is
+  at most 1 / ARL0, and its trend limit at least that limit. The guarantee is that a
+  fraction ``guarantee`` of engines hold.
 
-    python tests/bench/bench_cycles_false_alarms.py [--engines 60] [--baseline 20]
-        --calibration CAL.lwcal   (a calibration with a flight regime, e.g. paper.toml's)
+``--law skewed`` draws positive, right-skewed indicators (gamma, shape 9: the scorer's
+cube root makes them nearly Gaussian), to see the correction off its Gaussian model.
+``--law heavy`` draws multivariate t with 5 degrees of freedom (heavier tails than the
+model: where it does not hold).
 
-Figures (specs/cycles.md, "The baseline's estimation error"): rates, each beside the
-nominal rate, from one run; a rate's 95 % upper bound is printed with it (Poisson on
-the exceedance count, the flights of one engine sharing one fit: the bound is optimistic).
+    python tests/bench/bench_cycles_false_alarms.py --calibration CAL.lwcal [--regime R]
+        [--engines 60] [--baseline 20] [--law gaussian|skewed|heavy]
+
+Figures: specs/cycles.md, "The baseline's estimation error". The bootstrap that the
+correction runs once per process is timed separately (first engine).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 
 import numpy as np
-from scipy import stats
 
 
 def _calibration(path: str):
@@ -41,11 +48,36 @@ def _calibration(path: str):
     return load_calibration(path, get_registry())
 
 
+def _engine_law(rng: np.random.Generator, m: int, law: str):
+    """A draw(k) function of one engine's in-control law of its m indicators."""
+    scales = rng.uniform(0.05, 0.2, m)
+    a = rng.standard_normal((m, m))
+    c = a @ a.T + m * np.eye(m)
+    d = np.sqrt(np.diag(c))
+    root = np.linalg.cholesky(c / np.outer(d, d)) * scales[:, None]
+    mean = 1.0 + 0.2 * rng.standard_normal(m)
+
+    def draw(r: np.random.Generator, k: int) -> np.ndarray:
+        z = r.standard_normal((k, m)) @ root.T
+        if law == "heavy":
+            z = z / np.sqrt(r.chisquare(5, size=(k, 1)) / 5 * 5 / 3)  # t5, unit variance
+        if law == "skewed":
+            # gamma(shape 9) per indicator, correlated through a Gaussian copula
+            from scipy import special, stats
+
+            u = special.ndtr(z / scales)
+            return mean * stats.gamma.ppf(u, 9.0, scale=1.0 / 9.0)
+        return mean + z
+
+    return draw
+
+
 def main(argv: list[str] | None = None) -> int:
-    from loopwatch.cycles import score_series
+    from loopwatch.cycles import baseline_scorer, score_series
     from loopwatch.evaluation_metrics import poisson_upper_bound
     from loopwatch.history import FlightRow
     from loopwatch.registry import get_registry
+    from loopwatch.stages import clone
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calibration", required=True)
@@ -54,46 +86,64 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", type=int, default=20)
     ap.add_argument("--after", type=int, default=40, help="flights scored after the baseline per engine")
     ap.add_argument("--arl0", type=float, default=370.0)
+    ap.add_argument("--law", choices=("gaussian", "skewed", "heavy"), default="gaussian")
+    ap.add_argument("--fresh", type=int, default=20_000, help="fresh draws per engine for its conditional law")
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args(argv)
     reg = get_registry()
     cal = _calibration(a.calibration)
     regime = a.regime or sorted(cal.regimes)[0]
     names = tuple(cal.regimes[regime].indicator_names)
-    tmpl = cal.scorer_template
-    variants = {"as calibrated": tmpl}
-    params = tmpl.get_params()
-    if "keep" in params and "outlier_iterations" in params:
-        variants["untrimmed"] = type(tmpl)(**{**params, "keep": 1.0, "outlier_iterations": 0})
+    m = len(names)
     q = 1.0 / a.arl0
     n = a.baseline
-    print(f"regime {regime!r}, {len(names)} indicators, scorer {tmpl!r}")
-    print(f"{a.engines} healthy engines x {a.after} flights after a baseline of {n}; nominal per-flight rate "
-          f"1/ARL0 = {q:.4f}")
-    for label, scorer in variants.items():
-        c = dataclasses.replace(cal, scorer_template=scorer)
+    print(f"regime {regime!r}, {m} indicators, flight-level scorer {baseline_scorer(cal.scorer_template)!r}")
+    print(f"{a.engines} healthy engines ({a.law} law of their own) x {a.after} flights after a baseline of {n}; "
+          f"nominal per-flight rate 1/ARL0 = {q:.4f}")
+    for guarantee in (0.9, None):
         rng = np.random.default_rng(a.seed)
-        fitted = hotelling = flights = 0
+        exceed = trend = flights = worst = 0
+        holds = {"flight": 0, "ewma": 0, "cusum": 0}
+        rates = []
         t0 = time.perf_counter()
+        first = None
         for e in range(a.engines):
-            X = 1.0 + 0.1 * rng.standard_normal((n + a.after, len(names)))
+            draw = _engine_law(rng, m, a.law)
+            X = draw(rng, n + a.after)
             rows = [FlightRow(engine=f"E{e}", flight=f"E{e}-{k}", cycle=k, recorded="", regime=regime, quality=1.0,
                               n_samples=1000, indicator_names=names, indicators=tuple(map(float, X[k])))
                     for k in range(len(X))]
-            res = score_series(rows, c, reg, baseline=n, arl0=a.arl0)
+            res = score_series(rows, cal, reg, baseline=n, arl0=a.arl0, guarantee=guarantee)
+            if first is None:
+                first = time.perf_counter() - t0
             t = res.table
             after = ~t["baseline"].astype(bool).to_numpy()
-            s = t["score"].to_numpy()[after]
-            d = res.charts["shewhart"].dof_
-            exact = (n + 1) * (n - 1) * d / (n * (n - d)) * stats.f.isf(q, d, n - d) if n > d else np.inf
-            fitted += int((s > t["threshold"].to_numpy()[after]).sum())
-            hotelling += int((s > exact).sum())
-            flights += int(s.size)
+            k = int(t["exceedance"].to_numpy()[after].astype(bool).sum())
+            exceed += k
+            worst = max(worst, k)
+            trend += int(t["ewma_alarm"].to_numpy()[after].astype(bool).sum())
+            flights += int(after.sum())
+            # the engine's conditional law: its own fit, fresh draws of its law
+            scorer = clone(baseline_scorer(cal.scorer_template)).fit(X[:n], names)
+            fresh = np.array([s.z2 for s in scorer.score_many(draw(rng, a.fresh))])
+            rate = float(np.mean(fresh > res.threshold))
+            rates.append(rate)
+            holds["flight"] += rate <= q
+            for c in ("ewma", "cusum"):
+                holds[c] += res.charts[c].limit_ >= res.charts[c].limit_under(fresh)
         dt = time.perf_counter() - t0
-        for lim, k in (("fitted gamma limit (score_series)", fitted), ("exact Hotelling limit", hotelling)):
-            print(f"  {label:13s} {lim:34s}: {k:4d} of {flights} flights, rate {k / flights:.4f} "
-                  f"(95 % bound {poisson_upper_bound(k, flights):.4f}), {k / flights / q:5.1f}x nominal")
-        print(f"  ({dt:.1f} s)")
+        label = f"guarantee {guarantee}" if guarantee is not None else "not corrected"
+        print(f"\n{label}:")
+        print(f"  post-baseline exceedances: {exceed} of {flights} flights, rate {exceed / flights:.4f} "
+              f"(95 % bound {poisson_upper_bound(exceed, flights):.4f}), {exceed / flights / q:.2f}x nominal; "
+              f"most on one engine: {worst} of {a.after}")
+        print(f"  post-baseline flights in EWMA trend alarm: {trend} ({trend / flights:.4f})")
+        r = np.array(rates)
+        print(f"  conditional per-flight rate over engines: median {np.median(r):.4f}, mean {r.mean():.4f}, "
+              f"90th percentile {np.quantile(r, 0.9):.4f} ({np.quantile(r, 0.9) / q:.2f}x nominal)")
+        print("  engines whose conditional in-control performance holds (rate <= 1/ARL0, ARL >= ARL0): "
+              + ", ".join(f"{c} {v} of {a.engines} ({v / a.engines:.2f})" for c, v in holds.items()))
+        print(f"  ({dt:.1f} s; first engine {first:.1f} s, the bootstrap included when corrected)")
     return 0
 
 

@@ -1,0 +1,231 @@
+"""Flight-cycle control limits corrected for the baseline's estimation error.
+
+An engine's flight-cycle charts (``cycles.score_series``) are fitted on its first
+``baseline`` flights: the flight-level scorer's mean and covariance, then each chart's
+in-control law of the scores. With 20 flights and 8 indicators those estimates are far
+from the true law, and a chart whose limit treats them as exact raises false alarms
+several times more often than its nominal 1 / ARL0 on later healthy flights
+(specs/cycles.md, "The baseline's estimation error": 8.3x measured). Each engine lives
+with its own baseline's error, so what is guaranteed here is the *conditional*
+in-control performance (Gandy & Kvaløy 2013, "Guaranteed conditional performance of
+control charts via bootstrap methods", Scand. J. Statist. 40): the limits are set so
+that, with probability ``guarantee`` over the baseline flights an engine happened to
+have, the engine's in-control average run length is at least ARL0 (for the per-flight
+Shewhart chart: its false-alarm rate per healthy flight is at most 1 / ARL0).
+
+The bootstrap, for each chart (``limit_factors``):
+
+1. Draw B pseudo-baselines of n flights from an in-control law P (below) and, on each,
+   run the same procedure as ``score_series``: fit the flight-level scorer on the n
+   flights, score each of them left out (n refits), fit the chart on those scores.
+   That gives the pseudo-baseline's fitted limit l_b.
+2. Score M fresh flights of P with the pseudo-baseline's scorer: their empirical law is
+   that pseudo-engine's true in-control law of the score, given its fit. The chart's
+   ``limit_under`` gives h_b, the limit at which that fitted chart has ARL0 under it.
+3. The factor is the ``guarantee`` quantile of h_b / l_b over the B pseudo-baselines;
+   the engine's limit is its fitted limit times the factor.
+
+P. For a scorer whose Z^2 is invariant to affine maps of its (transformed) indicators
+(``scorer.affine_invariant()``: a classical Mahalanobis distance, trimmed or not, whose
+covariance is not shrunk) and a Gaussian in-control law of those indicators, the joint
+law of (l_b, h_b) does not depend on the law's mean or covariance: P is then the
+standard Gaussian in the scorer's dimension, the correction is exact (up to the
+bootstrap's Monte Carlo error) and the same for every engine, and it is computed once
+per process for each (scorer, chart, n, dimension) and kept. For any other scorer P is
+the Gaussian fitted to the engine's baseline flights (mean and covariance of the
+indicators), as Gandy & Kvaløy's parametric bootstrap; it is then computed for each
+engine. The future flights' qualities are taken as 1 (a lower quality lowers the
+score: the rate is then lower still).
+
+What this does not correct: in-control flights that are not independent draws of one
+law (a drifting engine, a seasonal operating pattern), and a law of the transformed
+indicators far from Gaussian (the transform, e.g. the scorer's cube root, is there to
+make it close).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from loopwatch.errors import EstimationError, ParamError
+from loopwatch.stages import clone
+
+#: Default probability that an engine's in-control ARL is at least ARL0 (Gandy & Kvaløy's 0.9).
+GUARANTEE = 0.9
+#: Pseudo-baselines of the bootstrap: at B = 200 the factor for a 0.9 guarantee is the
+#: 188th of the 200 ordered ratios (an upper 95 % bound of their 0.9 quantile; its
+#: expected coverage 188 / 201 = 0.935).
+PSEUDO_BASELINES = 200
+#: Fresh flights scored per pseudo-baseline: its true in-control law of the score (at
+#: 20,000 the 1 - 1/370 quantile has ~54 draws beyond it).
+FRESH_FLIGHTS = 20_000
+#: Confidence of the factor as an upper bound of the ratios' ``guarantee`` quantile
+#: (``guaranteed_quantile``): the bootstrap's own Monte Carlo error is covered too.
+CONFIDENCE = 0.95
+_SEED = 20130101  # fixed: the same flights give the same limits, run after run
+
+_cache: dict[str, dict[str, float]] = {}
+
+
+@dataclass(frozen=True)
+class LimitCorrection:
+    """What ``correct_limits`` did: each chart's factor on its fitted limit, the
+    guarantee, and the in-control law of the bootstrap ("standard" or "baseline")."""
+
+    factors: Mapping[str, float]
+    guarantee: float
+    law: str
+    pseudo_baselines: int
+
+    def note(self) -> str:
+        """One line for the run's notes."""
+        shown = ", ".join(f"{k} x{v:.3f}" if math.isfinite(v) else f"{k} off (no limit holds it: lengthen the "
+                          "baseline)" for k, v in sorted(self.factors.items()))
+        how = {"standard": "the standard law (affine-invariant scorer)", "baseline": "the baseline's Gaussian fit",
+               "stored": "as stored with the series"}[self.law]
+        return (f"limits corrected for the baseline's estimation error (in-control ARL >= ARL0 with probability "
+                f"{self.guarantee:g}; {self.pseudo_baselines} pseudo-baselines from {how}): {shown}")
+
+
+def check_guarantee(value: Any, key: str = "guarantee") -> float | None:
+    """``value`` as a probability in (0, 1), or None (no correction); else ParamError."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) < 1.0:
+        raise ParamError(key, f"expected a probability in (0, 1) or none, got {value!r}")
+    return float(value)
+
+
+def _z2(scorer: Any, rows: np.ndarray) -> np.ndarray:
+    z2_many = getattr(scorer, "z2_many", None)
+    if z2_many is not None:
+        return np.asarray(z2_many(rows), dtype=float)
+    many = getattr(scorer, "score_many", None)
+    scores = many(rows) if many is not None else [scorer.score(r) for r in rows]
+    return np.fromiter((s.z2 for s in scores), float, len(rows))
+
+
+def _loo_z2(template: Any, X: np.ndarray, names: Sequence[str]) -> np.ndarray:
+    """Each row's Z^2 under the scorer fitted on the other rows (``score_series``'s
+    baseline scores): the scorer's ``leave_one_out_z2`` if it has one, else n refits."""
+    loo = getattr(template, "leave_one_out_z2", None)
+    if loo is not None:
+        return np.asarray(loo(X, names), dtype=float)
+    n = X.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        keep = np.arange(n) != i
+        out[i] = clone(template).fit(X[keep], names).score(X[i]).z2
+    return out
+
+
+def limit_factors(template: Any, charts: Mapping[str, Any], n: int, dof: int, names: Sequence[str],
+                  guarantee: float, draw: Any, pseudo_baselines: int = PSEUDO_BASELINES,
+                  fresh: int = FRESH_FLIGHTS) -> dict[str, float]:
+    """Each chart's factor (steps 1-3 of the module docstring); ``draw(rng, k)`` gives k
+    in-control indicator vectors, ``charts`` are unfitted prototypes (cloned here)."""
+    ratios = bootstrap_ratios(template, charts, n, dof, names, draw, pseudo_baselines, fresh)
+    return {name: guaranteed_quantile(r, guarantee) for name, r in ratios.items()}
+
+
+def guaranteed_quantile(ratios: np.ndarray, guarantee: float, confidence: float = CONFIDENCE) -> float:
+    """An upper ``confidence`` bound of the ``guarantee`` quantile of the ratios' law, from
+    B draws of it: the k-th smallest, k the least with P(Binomial(B, guarantee) <= k - 1)
+    >= ``confidence`` (the order statistic's distribution-free bound). A plain sample
+    quantile would fall short about half the time, and the fault would be shared: with a
+    standard law every engine gets the same factor (measured: the 0.9 sample quantile of
+    100 ratios realised a guarantee of 0.86-0.88 for the three charts)."""
+    from scipy import stats
+
+    r = np.sort(np.asarray(ratios, dtype=float))
+    k = int(stats.binom.ppf(confidence, r.size, guarantee)) + 1
+    if k > r.size:
+        raise EstimationError(f"{r.size} pseudo-baselines cannot bound the {guarantee:g} quantile at {confidence:g} "
+                              "confidence")
+    return float(r[k - 1])
+
+
+def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int, names: Sequence[str], draw: Any,
+                     pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
+                     seed: int = _SEED) -> dict[str, np.ndarray]:
+    """Steps 1-2 of the module docstring: each chart's ratios h_b / l_b over the
+    pseudo-baselines that could be fitted."""
+    rng = np.random.default_rng(seed)
+    ratios: dict[str, list[float]] = {name: [] for name in charts}
+    ones = np.ones(n)
+    for _ in range(pseudo_baselines):
+        X = draw(rng, n)
+        try:
+            scorer = clone(template).fit(X, names)
+            loo = _loo_z2(template, X, names)
+        except EstimationError:
+            continue  # a degenerate pseudo-baseline: score_series would refuse it too
+        Y = _z2(scorer, draw(rng, fresh))
+        for name, proto in charts.items():
+            chart = clone(proto).fit(loo, ones, dof)
+            try:
+                ratios[name].append(chart.limit_under(Y) / chart.limit_)
+            except EstimationError:
+                # no limit gives this pseudo-engine ARL0 (a CUSUM standardised by a far
+                # too small spread): an endless ratio, which the guarantee may not need
+                ratios[name].append(math.inf)
+    kept = min(len(r) for r in ratios.values())
+    if kept < pseudo_baselines // 2:
+        raise EstimationError(f"the limits' bootstrap could fit the scorer on only {kept} of {pseudo_baselines} "
+                              f"pseudo-baselines of {n} flights: the baseline is too short for {dof} indicators")
+    return {name: np.asarray(r, dtype=float) for name, r in ratios.items()}
+
+
+def _standard_key(template: Any, charts: Mapping[str, Any], n: int, dof: int, guarantee: float,
+                  pseudo_baselines: int, fresh: int) -> str:
+    def ident(stage: Any) -> str:
+        params = {k: v for k, v in stage.get_params().items()}
+        return f"{type(stage).__module__}.{type(stage).__qualname__}{sorted(params.items())!r}"
+
+    return repr((ident(template), sorted((k, ident(c)) for k, c in charts.items()), n, dof, guarantee,
+                 pseudo_baselines, fresh))
+
+
+def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarray, names: Sequence[str], dof: int,
+                   guarantee: float, pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
+                   factors: Mapping[str, Any] | None = None) -> LimitCorrection:
+    """Multiply each fitted chart's limit (``set_limit``) by its bootstrap factor for the
+    baseline's indicator vectors ``baseline`` (n, m) and the flight-level scorer
+    ``template`` (unfitted); charts without ``limit_under`` / ``set_limit`` are left
+    as fitted (their factor is not in the result). ``factors``: the factors stored
+    with a scored series (a resumed scoring), used instead of the bootstrap when they
+    name every chart."""
+    charts = {k: c for k, c in charts.items() if hasattr(c, "limit_under") and hasattr(c, "set_limit")}
+    n = int(baseline.shape[0])
+    invariant = bool(getattr(template, "affine_invariant", lambda: False)())
+    protos = {k: clone(c) for k, c in charts.items()}
+    if isinstance(factors, Mapping) and all(isinstance(factors.get(k), float) for k in charts):
+        factors = {k: float(factors[k]) for k in charts}
+        law = "stored"
+    elif invariant:
+        key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh)
+        if key not in _cache:
+            sim_names = [f"x{j}" for j in range(dof)]
+            _cache[key] = limit_factors(template, protos, n, dof, sim_names, guarantee,
+                                        lambda rng, k: rng.standard_normal((k, dof)), pseudo_baselines, fresh)
+        factors = _cache[key]
+        law = "standard"
+    else:
+        mean = baseline.mean(axis=0)
+        cov = np.atleast_2d(np.cov(baseline, rowvar=False))
+        w, v = np.linalg.eigh(0.5 * (cov + cov.T))
+        root = v * np.sqrt(np.clip(w, 0.0, None))
+        factors = limit_factors(template, protos, n, dof, names, guarantee,
+                                lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
+                                pseudo_baselines, fresh)
+        law = "baseline"
+    for k, c in charts.items():
+        if not factors[k] > 0:
+            raise EstimationError(f"the {k} chart's limit correction is not a positive number ({factors[k]!r})")
+        c.set_limit(c.limit_ * factors[k])  # an infinite factor: no limit holds the guarantee, the chart is off
+    return LimitCorrection(factors=dict(factors), guarantee=float(guarantee), law=law,
+                           pseudo_baselines=int(pseudo_baselines))

@@ -1,0 +1,218 @@
+"""Flight-cycle limits corrected for the baseline's estimation error (loopwatch.estimation_error,
+specs/cycles.md "The baseline's estimation error"): the guarantee holds on engines the
+bootstrap never saw, the correction does not depend on the indicators' units, and its
+pieces agree with the procedures they stand for (the scorer's closed-form leave-one-out
+with its refits, ``z2_many`` with ``score_many``, a chart's ``limit_under`` with its own fit
+on the same law)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from loopwatch.calibration import load_calibration
+from loopwatch.cli import main
+from loopwatch.cycles import CyclesOptions, baseline_scorer, default_regime, score_series
+from loopwatch.errors import ParamError
+from loopwatch.estimation_error import check_guarantee
+from loopwatch.history import FlightRow
+from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
+from loopwatch.registry import get_registry
+from loopwatch.stages import clone
+
+BASELINE = 20
+ARL0 = 370.0
+
+
+@pytest.fixture(scope="module")
+def setting(paper_calibration):
+    reg = get_registry(autoload=False)
+    cal = load_calibration(paper_calibration, reg)
+    regime = default_regime(cal)
+    return cal, reg, regime, tuple(cal.regimes[regime].indicator_names)
+
+
+def _law(rng: np.random.Generator, m: int):
+    """One engine's in-control law: its own means (near 1), scales (0.05-0.2) and correlation."""
+    a = rng.standard_normal((m, m))
+    c = a @ a.T + m * np.eye(m)
+    d = np.sqrt(np.diag(c))
+    root = np.linalg.cholesky(c / np.outer(d, d)) * rng.uniform(0.05, 0.2, m)[:, None]
+    mean = 1.0 + 0.2 * rng.standard_normal(m)
+    return lambda k: mean + rng.standard_normal((k, m)) @ root.T
+
+
+def _rows(X: np.ndarray, names, regime, engine="E1") -> list[FlightRow]:
+    return [FlightRow(engine=engine, flight=f"{engine}-{k:03d}", cycle=k + 1, recorded="", regime=regime, quality=1.0,
+                      n_samples=1000, indicator_names=names, indicators=tuple(map(float, x)))
+            for k, x in enumerate(X)]
+
+
+def test_the_guarantee_holds_on_engines_the_bootstrap_never_saw(setting):
+    # 60 engines, each with a law of its own (the bootstrap draws from the standard law
+    # only): an engine holds if its true per-flight false-alarm rate at its corrected
+    # limit (20,000 fresh draws of its law through its own fitted scorer) is at most
+    # 1 / ARL0, and if its EWMA limit is at least the one that gives ARL0 under its
+    # true law. Guarantee 0.9: the count of holding engines is Binomial(60, >= 0.9),
+    # mean >= 54, sd 2.3; the test asks >= 48 (2.6 sd below: a false failure < 0.5 %).
+    # Measured (seed 5): 56 and 56 of 60 corrected, against 28 and 33 uncorrected.
+    cal, reg, regime, names = setting
+    rng = np.random.default_rng(5)
+    holds = {0.9: [0, 0], None: [0, 0]}
+    for e in range(60):
+        draw = _law(rng, len(names))
+        X = draw(BASELINE + 5)
+        fresh_rows = draw(20_000)
+        scorer = clone(baseline_scorer(cal.scorer_template)).fit(X[:BASELINE], names)
+        fresh = np.array([s.z2 for s in scorer.score_many(fresh_rows)])
+        for g in holds:
+            res = score_series(_rows(X, names, regime, f"E{e}"), cal, reg, baseline=BASELINE, arl0=ARL0, guarantee=g)
+            holds[g][0] += float(np.mean(fresh > res.threshold)) <= 1.0 / ARL0
+            holds[g][1] += res.charts["ewma"].limit_ >= res.charts["ewma"].limit_under(fresh)
+    assert holds[0.9][0] >= 48 and holds[0.9][1] >= 48, holds
+    # the correction is what makes it hold: uncorrected, far fewer engines do
+    assert holds[None][0] < holds[0.9][0] - 6 and holds[None][1] < holds[0.9][1] - 4, holds
+
+
+def test_correction_is_reported_and_stored_with_each_scored_row(setting, tmp_path):
+    cal, reg, regime, names = setting
+    X = _law(np.random.default_rng(1), len(names))(BASELINE + 10)
+    res = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE, calibration_digest="d" * 64)
+    c = res.correction
+    assert c.law == "standard" and c.guarantee == 0.9 and set(c.factors) == {"ewma", "cusum", "shewhart", "flight"}
+    # a short baseline's estimated law is too narrow: every limit is raised
+    assert all(f > 1.0 for f in c.factors.values()), c.factors
+    assert any("estimation error" in n for n in res.notes)
+    assert res.threshold == pytest.approx(res.charts["shewhart"].limit_, rel=1e-12)
+    for r in res.rows:
+        assert r.extra["scoring_limit_factors"] == dict(c.factors)
+    # resumed: the stored factors, no bootstrap, the same limits to the bit
+    again = score_series(res.rows + _rows(draw_more(X, 3), names, regime)[BASELINE + 10:], cal, reg,
+                         baseline=BASELINE, calibration_digest="d" * 64)
+    assert again.resumed == BASELINE + 10 and again.correction.law == "stored"
+    assert again.threshold == res.threshold
+
+
+def draw_more(X: np.ndarray, k: int) -> np.ndarray:
+    """X and k more flights like its last ones."""
+    return np.vstack([X, X[-k:] * 1.001])
+
+
+def test_not_corrected_with_guarantee_none_gives_the_fitted_limits(setting):
+    cal, reg, regime, names = setting
+    X = _law(np.random.default_rng(2), len(names))(BASELINE + 5)
+    plain = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE, guarantee=None)
+    corrected = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE)
+    assert plain.correction is None
+    for name in ("ewma", "cusum", "shewhart"):
+        assert corrected.charts[name].limit_ == pytest.approx(
+            plain.charts[name].limit_ * corrected.correction.factors[name], rel=1e-12)
+    # the scores themselves are the same: only the limits move
+    assert np.array_equal(plain.table["z2"].to_numpy(), corrected.table["z2"].to_numpy())
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), data=st.data())
+def test_limits_do_not_depend_on_the_indicators_units_or_order(setting, seed, data):
+    # Z^2 is invariant to a positive rescaling of each indicator (the cube root maps it to
+    # a rescaling) and to their order, so every baseline score, fitted chart and corrected
+    # limit is too. Tolerance 1e-8 relative: the rescaled fits round differently.
+    cal, reg, regime, names = setting
+    m = len(names)
+    X = _law(np.random.default_rng(seed), m)(BASELINE + 3)
+    scale = np.array(data.draw(st.lists(st.floats(0.01, 100.0), min_size=m, max_size=m)))
+    order = np.array(data.draw(st.permutations(range(m))))
+    a = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE)
+    b = score_series(_rows((X * scale)[:, order], tuple(names[j] for j in order), regime), cal, reg, baseline=BASELINE)
+    for name in ("ewma", "cusum", "shewhart"):
+        assert b.charts[name].limit_ == pytest.approx(a.charts[name].limit_, rel=1e-8)
+    assert b.correction.factors == a.correction.factors
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(11, 40), transform=st.sampled_from(["cube-root", "none"]))
+def test_closed_form_leave_one_out_equals_the_refits(seed, n, transform):
+    # Sherman-Morrison against n refits; tolerance 1e-8 relative: the refits' regressions
+    # and Cholesky round differently from the closed form (measured <= 3e-12 at n = 20).
+    rng = np.random.default_rng(seed)
+    m = 6
+    X = 1.0 + 0.1 * rng.standard_normal((n, m)) @ rng.standard_normal((m, m))
+    names = [f"e{j}" for j in range(m)]
+    scorer = CrossProjectionScorer(keep=1.0, outlier_iterations=0, transform=transform)
+    refits = [clone(scorer).fit(np.delete(X, i, 0), names).score(X[i]).z2 for i in range(n)]
+    np.testing.assert_allclose(scorer.leave_one_out_z2(X, names), refits, rtol=1e-8)
+
+
+def test_leave_one_out_falls_back_to_refits_where_no_closed_form_holds():
+    rng = np.random.default_rng(3)
+    X = 1.0 + 0.1 * rng.standard_normal((20, 4))
+    names = ["a", "b", "c", "d"]
+    for scorer in (CrossProjectionScorer(), CrossProjectionScorer(keep=1.0, outlier_iterations=0, ridge=0.1),
+                   CrossProjectionScorer(keep=1.0, outlier_iterations=0, transform="log")):
+        refits = [clone(scorer).fit(np.delete(X, i, 0), names).score(X[i]).z2 for i in range(20)]
+        assert np.array_equal(scorer.leave_one_out_z2(X, names), refits)
+
+
+def test_z2_many_agrees_with_score_many():
+    rng = np.random.default_rng(4)
+    X = np.exp(0.1 * rng.standard_normal((30, 5)))
+    names = list("abcde")
+    scorer = CrossProjectionScorer().fit(X, names)
+    rows = np.exp(0.1 * rng.standard_normal((500, 5)))
+    rows[7, 2] = np.nan  # an indicator not available: the marginal law, through score_many
+    # BLAS products against row-wise ones: rounding only
+    np.testing.assert_allclose(scorer.z2_many(rows), [s.z2 for s in scorer.score_many(rows)], rtol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["ewma", "cusum", "shewhart"])
+def test_limit_under_the_fitted_law_is_the_fitted_limit(registry, name):
+    # A chart fitted on 200,000 chi^2(4) scores (its moments-matched gamma law is then
+    # chi^2(4) = gamma(2, 2) to 0.5 %), asked for its limit under 200,000 other chi^2(4)
+    # draws: the fitted limit, to the sampling error of the draws' tail (~540 beyond the
+    # Shewhart limit: ~1.5 % in the quantile) and the empirical law's steps; 3 % allowed.
+    rng = np.random.default_rng(11)
+    cal = rng.chisquare(4, 200_000)
+    chart = registry.create("alarm_rule", {"use": name, "arl0": ARL0}, "t").fit(cal, np.ones_like(cal), 4)
+    assert chart.limit_under(rng.chisquare(4, 200_000)) == pytest.approx(chart.limit_, rel=0.03)
+    # and a wider law asks for a higher limit
+    assert chart.limit_under(1.5 * rng.chisquare(4, 200_000)) > 1.1 * chart.limit_
+
+
+def test_limit_under_refuses_a_short_or_non_finite_sample(registry):
+    chart = registry.create("alarm_rule", {"use": "ewma"}, "t").fit(np.random.default_rng(0).chisquare(4, 100),
+                                                                     np.ones(100), 4)
+    with pytest.raises(Exception, match="at least 370"):
+        chart.limit_under(np.ones(10))
+    with pytest.raises(Exception, match="score 3 is not finite"):
+        chart.limit_under(np.r_[np.ones(3), np.nan, np.ones(400)])
+
+
+def test_a_scorer_that_is_not_affine_invariant_is_corrected_on_the_baseline_law(setting):
+    cal, reg, regime, names = setting
+    shrunk = dataclasses.replace(cal, scorer_template=CrossProjectionScorer(ridge=0.2))
+    X = _law(np.random.default_rng(6), len(names))(BASELINE + 2)
+    res = score_series(_rows(X, names, regime), shrunk, reg, baseline=BASELINE)
+    assert res.correction.law == "baseline" and all(f > 0 for f in res.correction.factors.values())
+
+
+def test_guarantee_values_are_checked():
+    assert check_guarantee(None) is None and check_guarantee(0.5) == 0.5
+    for bad in (0, 1, 1.5, -0.1, True, "0.9"):
+        with pytest.raises(ParamError, match="guarantee"):
+            check_guarantee(bad)
+    with pytest.raises(ParamError, match="guarantee"):
+        CyclesOptions(guarantee=1.0)
+
+
+@pytest.mark.parametrize("value", ["1", "0", "abc", "nan"])
+def test_cli_refuses_a_bad_guarantee_naming_the_option(paper_calibration, demo_data, tmp_path, capsys, value):
+    flight = next(p for name, p in demo_data["paths"].items() if name.startswith("flight"))
+    code = main(["cycles", "--calibration", str(paper_calibration), "--history", str(tmp_path / "h.db"),
+                 "--guarantee", value, str(flight)])
+    assert code == 2
+    assert "--guarantee" in capsys.readouterr().err
+    assert not (tmp_path / "h.db").exists()

@@ -123,3 +123,32 @@ def check_decide_many_equals_decide_in_order_to_the_bit(stage, calibration):
             np.float64(w.score).tobytes(), np.float64(w.threshold).tobytes(), w.alarm), f"window {i}: {g} vs {w}"
     cs.assert_refuses(lambda: many(np.array([1.0, np.inf]), np.array([DOF, DOF]), np.array([1.0, 1.0])),
                       ("z^2", "z2", "finite"), "decide_many of a non-finite Z^2")
+
+
+def check_limit_under_if_given_follows_the_law_it_is_given(stage, calibration):
+    """The optional ``limit_under(scores)`` / ``set_limit(limit)`` (the flight-cycle limits'
+    correction, loopwatch.estimation_error): under 100,000 fresh draws of the calibration
+    scores' own law (Q x Z^2) the limit is the fitted one within 15 % (500 calibration scores: the fitted
+    law's own error); under a law 1.5 times as wide it is higher; a sample shorter than
+    the rule's ARL0 or with a non-finite score is refused; ``set_limit`` sets ``limit_``,
+    and an infinite limit never alarms. A rule with no ``limit_`` is not a chart: skipped."""
+    under = getattr(stage, "limit_under", None)
+    if under is None:
+        return
+    stage.fit(*calibration, DOF)
+    if not hasattr(stage, "limit_"):
+        return
+    rng = np.random.default_rng(3)
+    fresh = rng.chisquare(DOF, 100_000) * rng.uniform(0.5, 1.0, 100_000)  # the calibration's Q x Z^2
+    limit = stage.limit_under(fresh)
+    assert math.isfinite(limit) and abs(limit / stage.limit_ - 1.0) < 0.15, (limit, stage.limit_)
+    assert stage.limit_under(1.5 * fresh) > limit
+    cs.assert_refuses(lambda: stage.limit_under(fresh[:2]), ("at least", "sample", "short"), "limit_under of 2 scores")
+    bad = fresh.copy()
+    bad[4] = np.nan
+    cs.assert_refuses(lambda: stage.limit_under(bad), ("finite", "nan"), "limit_under with a NaN score")
+    stage.set_limit(2.0 * stage.limit_)
+    assert stage.limit_ == 2.0 * clone(stage).fit(*calibration, DOF).limit_
+    stage.set_limit(math.inf)
+    assert not any(stage.decide(_scores(1e12), 1.0).alarm for _ in range(3))
+    cs.assert_refuses(lambda: stage.set_limit(float("nan")), ("limit", "positive"), "set_limit(nan)")

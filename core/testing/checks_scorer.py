@@ -95,6 +95,53 @@ def check_score_many_equals_score_row_by_row(stage, indicators):
                                  f"score_many vs score, row {i}, {field}")
 
 
+def check_z2_many_if_given_agrees_with_score_many(stage, indicators):
+    """The optional ``z2_many`` (Z^2 alone, for the flight-cycle limits' bootstrap,
+    loopwatch.estimation_error): the Z^2 of ``score_many`` / ``score`` of each row, a row
+    with a NaN entry included, within 1e-9 relative (BLAS products round otherwise)."""
+    z2_many = getattr(stage, "z2_many", None)
+    if z2_many is None:
+        return
+    stage.fit(indicators, NAMES)
+    rows = np.array(indicators[:40], dtype=float, copy=True)
+    rows[5] += 1.0
+    rows[7, 2] = np.nan
+    got = np.asarray(z2_many(rows), dtype=float)
+    want = np.array([stage.score(r).z2 for r in rows])
+    assert got.shape == want.shape, f"z2_many gave shape {got.shape}"
+    assert np.allclose(got, want, rtol=1e-9, atol=0.0), f"z2_many vs score: {got[:5]} vs {want[:5]}"
+
+
+def check_leave_one_out_z2_if_given_equals_the_refits(stage, indicators):
+    """The optional ``leave_one_out_z2(E, names)``: each row's Z^2 under the scorer fitted
+    on the other rows, the refits' within 1e-8 relative (a closed form rounds otherwise)."""
+    loo = getattr(stage, "leave_one_out_z2", None)
+    if loo is None:
+        return
+    e = np.array(indicators[:30], dtype=float)
+    got = np.asarray(loo(e, NAMES), dtype=float)
+    want = np.array([clone(stage).fit(np.delete(e, i, axis=0), NAMES).score(e[i]).z2 for i in range(e.shape[0])])
+    assert np.allclose(got, want, rtol=1e-8, atol=0.0), f"leave_one_out_z2 vs refits: {got[:5]} vs {want[:5]}"
+
+
+def check_an_affine_invariant_scorer_gives_the_same_z2_in_other_units_and_order(stage, indicators):
+    """A scorer whose ``affine_invariant()`` is true (the flight-cycle limits' bootstrap
+    then runs once on a standard law for every engine): Z^2 is unchanged, within 1e-8
+    relative, when every indicator is multiplied by its own positive constant and the
+    indicators are reordered, in calibration and in scoring alike."""
+    invariant = getattr(stage, "affine_invariant", None)
+    if invariant is None or not invariant():
+        return
+    scale = np.array([0.01, 3.0, 250.0, 0.5])
+    order = np.array([2, 0, 3, 1])
+    twin = clone(stage)
+    stage.fit(indicators, NAMES)
+    twin.fit((indicators * scale)[:, order], tuple(NAMES[j] for j in order))
+    for e in (indicators[0], indicators[9] + 0.3):
+        a, b = stage.score(e).z2, twin.score((e * scale)[order]).z2
+        assert np.isclose(a, b, rtol=1e-8, atol=0.0), f"Z^2 {a} in the calibration's units, {b} rescaled"
+
+
 def check_check_learned_if_any_accepts_what_fit_learnt(stage, indicators):
     """The optional ``check_learned`` hook (loopwatch.stages) must pass on a fitted stage."""
     hook = getattr(stage, "check_learned", None)

@@ -250,6 +250,7 @@ class SpectralEnergy(StageBase):
 
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "SpectralEnergy":
         self.check_params()
+        self.__dict__.pop("_band_terms_cache", None)  # terms of the former fit's spectra
         blocks = list(blocks)
         names, columns = calibration_input_columns("spectral-energy", reference, blocks,
                                                    "estimate the input spectra (eq. 5)")
@@ -336,23 +337,17 @@ class SpectralEnergy(StageBase):
         r0 = orders.r0
         offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)])
         energy_variation = self.variant == "energy-variation"
+        terms = self._band_terms(reference, orders, rows, rows0)
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            f0_grid = reference.frequency_response(self.grid_)  # every reference input, once
-            for out_col, (j, j0) in enumerate(zip(rows, rows0)):
-                band = np.flatnonzero(self.weights_[out_col] > 0)
-                if band.size == 0:
+            for out_col, (j, term) in enumerate(zip(rows, terms)):
+                if term is None:
                     continue
-                omega = self.grid_[band]
-                kernel = self.weights_[out_col, band] * self.spectra_[out_col, band]
-                f0 = f0_grid[j0, band]
-                r, delay = orders.rb[j], orders.delays[j]
+                n, kernel, f0_energy, basis = term
+                r = orders.rb[j]
                 coefs = np.empty((thetas.shape[0], r0 + r + 1))
                 coefs[:, :r0] = thetas[:, :r0]
                 coefs[:, r0: r0 + r] = thetas[:, offsets[j]: offsets[j] + r]
                 coefs[:, -1] = 1.0
-                basis = _response_basis(omega, r0, delay, r, None if energy_variation else f0)
-                f0_energy = f0.real**2 + f0.imag**2
-                n = band.size
                 # Tiles of windows keep the (tile, 4 n) products in cache; a tile of one row
                 # would take the gemv kernel, so the last tile is never shorter than two.
                 tile = max(2, _SPECTRAL_TILE_ELEMENTS // (4 * n))
@@ -361,20 +356,175 @@ class SpectralEnergy(StageBase):
                     cuts.pop()
                 for a, b in zip(cuts, cuts[1:] + [coefs.shape[0]]):
                     parts = coefs[a:b] @ basis  # (tile, 4 n): Re P, Im P, Re A, Im A
-                    np.square(parts, out=parts)
-                    num = parts[:, :n] + parts[:, n: 2 * n]  # |P_j|^2
-                    den = parts[:, 2 * n: 3 * n] + parts[:, 3 * n:]  # |A|^2
-                    np.divide(num, den, out=num)
-                    if energy_variation:
-                        num -= f0_energy  # |F_j|^2 - |F0_j|^2
-                    num *= kernel
-                    out[a: min(b, n_win), out_col] = np.sum(num, axis=-1)[: max(0, min(b, n_win) - a)]
+                    rows_out = max(0, min(b, n_win) - a)
+                    out[a: a + rows_out, out_col] = _band_energies(parts, n, kernel, f0_energy,
+                                                                   energy_variation)[:rows_out]
         out = finite(out)
         out[dropped_mask(models, names)] = np.nan  # not available in those windows
         return out
 
+    def _band_terms(self, reference: ArxModel, orders, rows, rows0) -> list:
+        """Per input (None where its band is empty): the band's size n, the kernel w X_j,
+        |F0_j|^2 and ``_response_basis`` on the band, for ``compute_many``.
+
+        They depend on the reference model and the local models' orders only, not on the
+        windows: kept for the last (reference, orders, rows) asked (a per-regime clone
+        sees one reference), so a batch after the first skips F0's evaluation on the
+        grid and the bases' cosines. The same arrays as computed afresh: the same bits.
+        ``fit`` forgets them; they are not pickled (``__getstate__``)."""
+        key = (orders, tuple(rows), tuple(rows0))
+        cached = self.__dict__.get("_band_terms_cache")
+        if cached is not None and cached[0] is reference and cached[1] == key:
+            return cached[2]
+        energy_variation = self.variant == "energy-variation"
+        terms = []
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            f0_grid = reference.frequency_response(self.grid_)  # every reference input, once
+            for out_col, (j, j0) in enumerate(zip(rows, rows0)):
+                band = np.flatnonzero(self.weights_[out_col] > 0)
+                if band.size == 0:
+                    terms.append(None)
+                    continue
+                omega = self.grid_[band]
+                kernel = self.weights_[out_col, band] * self.spectra_[out_col, band]
+                f0 = f0_grid[j0, band]
+                basis = _response_basis(omega, orders.r0, orders.delays[j], orders.rb[j],
+                                        None if energy_variation else f0)
+                f0_energy = f0.real**2 + f0.imag**2
+                for arr in (kernel, f0_energy, basis):
+                    arr.flags.writeable = False
+                terms.append((band.size, kernel, f0_energy, basis))
+        self._band_terms_cache = (reference, key, terms)
+        return terms
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_band_terms_cache", None)  # derived from the reference: recomputed on use
+        return state
+
 
 _SPECTRAL_TILE_ELEMENTS = 1 << 16  # doubles per (tile, 4 n) product: 512 kB, within a core's L2
+
+
+def _band_energies(parts: np.ndarray, n: int, kernel: np.ndarray, f0_energy: np.ndarray,
+                   energy_variation: bool) -> np.ndarray:
+    """(tile,): sum over the band of (|P_j|^2 / |A|^2 [- |F0_j|^2]) * kernel, row by row,
+    from ``parts`` (tile, 4 n) = Re P, Im P, Re A, Im A. With numba (the ``fast`` extra)
+    one compiled pass, ``_band_energy_loop``, without the numpy form's five temporaries;
+    the same operations in the same order (squares, the two sums, the quotient, the
+    difference, the product, then numpy's pairwise summation of each row, replicated
+    by ``_pairwise_sum``): the same numbers to the bit."""
+    if _band_energy_compiled is not None and parts.dtype == np.float64 and parts.flags.c_contiguous:
+        out = np.empty(parts.shape[0])
+        _band_energy_compiled(parts, n, kernel, f0_energy, energy_variation, out)
+        return out
+    np.square(parts, out=parts)
+    num = parts[:, :n] + parts[:, n: 2 * n]  # |P_j|^2
+    den = parts[:, 2 * n: 3 * n] + parts[:, 3 * n:]  # |A|^2
+    np.divide(num, den, out=num)
+    if energy_variation:
+        num -= f0_energy  # |F_j|^2 - |F0_j|^2
+    num *= kernel
+    return np.sum(num, axis=-1)
+
+
+def _block_sum(a, lo, n):  # pragma: no cover - compiled by numba
+    """sum(a[lo: lo + n]), n <= 128, in numpy's order (its ``pairwise_sum`` on a block:
+    below 8 terms left to right; else eight running sums over the multiples of 8,
+    combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), then the rest left to right)."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    end = n - n % 8
+    while i < end:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+def _pairwise_sum(a, n, stack_lo, stack_n, stack_left, stack_state):  # pragma: no cover - compiled by numba
+    """sum(a[:n]) in the order of numpy's add reduction of a contiguous row (its
+    ``pairwise_sum``): a block of at most 128 terms as ``_block_sum``; a longer run split
+    in two at half its length rounded down to a multiple of 8, left sum + right sum.
+    The recursion unrolled on explicit stacks (scratch arrays of >= 64 entries; the
+    depth is log2(n / 128) + 1): numba's cache does not reload recursive functions."""
+    if n <= 128:
+        return _block_sum(a, 0, n)
+    top = 0
+    stack_lo[0], stack_n[0], stack_state[0] = 0, n, 0
+    while True:
+        lo, m = stack_lo[top], stack_n[top]
+        if m > 128:  # a split not yet entered: its left half next
+            half = m // 2
+            half -= half % 8
+            stack_state[top] = 1
+            top += 1
+            stack_lo[top], stack_n[top], stack_state[top] = lo, half, 0
+            continue
+        value = _block_sum(a, lo, m)
+        top -= 1
+        while top >= 0 and stack_state[top] == 2:  # right halves done: close their splits
+            value = stack_left[top] + value
+            top -= 1
+        if top < 0:
+            return value
+        # a left half done: keep it, then the right half
+        stack_left[top] = value
+        stack_state[top] = 2
+        half = stack_n[top] // 2
+        half -= half % 8
+        lo, m = stack_lo[top] + half, stack_n[top] - half
+        top += 1
+        stack_lo[top], stack_n[top], stack_state[top] = lo, m, 0
+
+
+def _band_energy_loop(parts, n, kernel, f0_energy, energy_variation, out):  # pragma: no cover - compiled by numba
+    """out[w] = _pairwise_sum of ((pr^2 + pi^2) / (ar^2 + ai^2) [- f0_energy]) * kernel over
+    the n band points of row w of ``parts`` (Re P, Im P, Re A, Im A side by side), each
+    operation as ``_band_energies``' numpy form does it (IEEE: a quotient by 0 is inf or
+    nan, as numpy's, with numba's numpy error model)."""
+    values = np.empty(n)
+    stack_lo = np.empty(64, np.int64)
+    stack_n = np.empty(64, np.int64)
+    stack_left = np.empty(64)
+    stack_state = np.empty(64, np.int64)
+    for w in range(parts.shape[0]):
+        for i in range(n):
+            pr = parts[w, i]
+            pim = parts[w, n + i]
+            ar = parts[w, 2 * n + i]
+            aim = parts[w, 3 * n + i]
+            v = (pr * pr + pim * pim) / (ar * ar + aim * aim)
+            if energy_variation:
+                v = v - f0_energy[i]
+            values[i] = v * kernel[i]
+        out[w] = _pairwise_sum(values, n, stack_lo, stack_n, stack_left, stack_state)
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _block_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_block_sum)
+    _pairwise_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_pairwise_sum)
+    _band_energy_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_band_energy_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _band_energy_compiled = None
 
 
 def _response_basis(omega: np.ndarray, r0: int, delay: int, r: int, f0: np.ndarray | None) -> np.ndarray:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import functools
+import pickle
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
 from loopwatch.plugins.indicators.loss_ratio import VALUE_CAP, LossRatio
+from loopwatch.plugins.indicators import spectral
 from loopwatch.plugins.indicators.roots import PolesZeros
 from loopwatch.plugins.indicators.spectral import EnergyVariation, SpectralEnergy, input_spectra
 
@@ -322,6 +324,58 @@ def test_batched_spectral_energy_of_a_pole_on_the_unit_circle_is_capped_finite()
     assert np.all(np.isfinite(values)) and np.all(values <= VALUE_CAP)
     np.testing.assert_allclose(values[1], 0.0, atol=1e-25)  # P = B - F0 A to rounding (~1e-31)
     np.testing.assert_array_equal(values[0], stage.compute(integrator, REFERENCE, calibration_block()))
+
+
+@pytest.mark.skipif(spectral._band_energy_compiled is None, reason="numba not installed (the `fast` extra)")
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 2100), rows=st.integers(1, 9),
+       energy_variation=st.booleans(), zeros=st.booleans())
+def test_compiled_band_energies_are_the_numpy_forms_to_the_bit(seed, n, rows, energy_variation, zeros):
+    # The compiled pass must do the numpy form's operations in its order, numpy's pairwise
+    # summation of each row included (blocks of 8 running sums up to 128 terms, halves
+    # beyond: n up to 2100 crosses four levels); a zero |A|^2 gives inf / nan in both.
+    rng = np.random.default_rng(seed)
+    parts = rng.standard_normal((rows, 4 * n)) * 10.0 ** rng.integers(-6, 7, size=(rows, 4 * n))
+    if zeros:
+        parts[:, 2 * n: 4 * n][rng.random((rows, 2 * n)) < 0.05] = 0.0
+    kernel, f0_energy = rng.random(n), rng.random(n)
+    fast = spectral._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
+    compiled = spectral._band_energy_compiled
+    try:
+        spectral._band_energy_compiled = None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            plain = spectral._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
+    finally:
+        spectral._band_energy_compiled = compiled
+    assert fast.tobytes() == plain.tobytes()
+
+
+def test_batched_spectral_energy_without_numba_gives_the_same_bits(monkeypatch):
+    stage = fitted_spectral("difference")
+    models = _perturbed(REFERENCE, 40, 5)
+    windows = [calibration_block()] * len(models)
+    fast = stage.compute_many(models, REFERENCE, windows)
+    monkeypatch.setattr(spectral, "_band_energy_compiled", None)
+    assert stage.compute_many(models, REFERENCE, windows).tobytes() == fast.tobytes()
+
+
+def test_batched_spectral_energy_keeps_the_reference_terms_for_its_reference_only():
+    # The band terms (F0 on the grid, the bases) are kept for the last reference: another
+    # reference, or the same stage refitted, must not reuse them.
+    other = REFERENCE.with_theta(REFERENCE.theta * 0.9)
+    models = _perturbed(REFERENCE, 6, 8)
+    windows = [calibration_block()] * len(models)
+    stage = SpectralEnergy(max_lag=64).fit(REFERENCE, [calibration_block()])
+    first = stage.compute_many(models, REFERENCE, windows)
+    against_other = stage.compute_many(models, other, windows)
+    fresh = SpectralEnergy(max_lag=64).fit(REFERENCE, [calibration_block()])
+    assert against_other.tobytes() == fresh.compute_many(models, other, windows).tobytes()
+    assert stage.compute_many(models, REFERENCE, windows).tobytes() == first.tobytes()
+    stage.fit(REFERENCE, [calibration_block(seed=2)])  # another spectrum: other kernels
+    refitted = SpectralEnergy(max_lag=64).fit(REFERENCE, [calibration_block(seed=2)])
+    assert stage.compute_many(models, REFERENCE, windows).tobytes() == \
+        refitted.compute_many(models, REFERENCE, windows).tobytes()
+    assert "_band_terms_cache" not in pickle.loads(pickle.dumps(stage)).__dict__
 
 
 def test_window_with_permuted_inputs_is_matched_by_name():

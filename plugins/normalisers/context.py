@@ -208,10 +208,32 @@ class _AffineNormaliser(StageBase):
             raise EstimationError(f"{self.stage_name}: transform() called before fit()")
         self._check_inputs(block, self.input_names_)
         ctx = self._context_columns(block, self.context_used_)
-        out = (self._residuals(self._signals(block), ctx) - self.mean_) / self.scale_
         names = (OUTPUT_NAME,) + tuple(self.input_names_)
+        centre = bool(getattr(self, "center", False))
+        if _affine_compiled is not None and block.x.shape[0]:
+            # One compiled pass, the numpy form's operations in its order (_affine_loop).
+            n, k = block.x.shape
+            used = np.array([block.context_names.index(c) for c in self.context_used_], dtype=np.intp)
+            context = block.context if used.size else np.zeros((n, 0))
+            if centre:  # the centring's means are taken on the (n, 1 + k) array, as below
+                out = np.empty((n, 1 + k))
+                y_out, x_out = out[:, 0], out[:, 1:]
+            else:
+                y_out, x_out = np.empty(n), np.empty((n, k))
+            _affine_compiled(block.y, block.x, context, used, np.ascontiguousarray(self.coef_, dtype=float),
+                             np.asarray(self.mean_, float), np.asarray(self.scale_, float), y_out, x_out)
+            if not centre:
+                for sname in self.constant_:
+                    i = names.index(sname)
+                    if i == 0:
+                        y_out[:] = 0.0
+                    else:
+                        x_out[:, i - 1] = 0.0
+                return block.replace(y=y_out, x=x_out, level=None)
+        else:
+            out = (self._residuals(self._signals(block), ctx) - self.mean_) / self.scale_
         level = None
-        if getattr(self, "center", False) and out.shape[0]:
+        if centre and out.shape[0]:
             # Local models describe deviations around the block's operating point (the
             # paper's "stabilise the process around some stationary point"): the ARX has
             # no intercept, so a level offset between ground test and flight (altitude,
@@ -223,6 +245,45 @@ class _AffineNormaliser(StageBase):
             if level is not None:
                 level[names.index(sname)] = 0.0
         return block.replace(y=np.ascontiguousarray(out[:, 0]), x=np.ascontiguousarray(out[:, 1:]), level=level)
+
+
+def _affine_loop(y, x, context, used, coef, mean, scale, y_out, x_out):  # pragma: no cover - compiled by numba
+    """(signal_i - c_i0 - sum_j ctx_j c_ij - m_i) / s_i of every sample, signal 0 = y, then
+    x_1..x_k: ``_AffineNormaliser.transform``'s numpy form (``_residuals``, then the mean and
+    the scale) operation by operation, in its order: the same numbers to the bit. One
+    signal at a time through a buffer (loops along the samples, which the compiler
+    vectorises). ``used``: the columns of ``context`` in the regression, in ``coef_``'s
+    row order."""
+    n, k = x.shape
+    buf = np.empty(n)
+    for i in range(k + 1):
+        c0 = coef[0, i]
+        if i == 0:
+            for t in range(n):
+                buf[t] = y[t] - c0
+        else:
+            for t in range(n):
+                buf[t] = x[t, i - 1] - c0
+        for j in range(used.shape[0]):
+            cj = coef[j + 1, i]
+            col = used[j]
+            for t in range(n):
+                buf[t] = buf[t] - context[t, col] * cj
+        m, s = mean[i], scale[i]
+        if i == 0:
+            for t in range(n):
+                y_out[t] = (buf[t] - m) / s
+        else:
+            for t in range(n):
+                x_out[t, i - 1] = (buf[t] - m) / s
+
+
+try:  # optional extra `loopwatch[fast]`: one pass instead of numpy's temporaries
+    import numba as _numba
+
+    _affine_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_affine_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _affine_compiled = None
 
 
 class ContextRegression(_AffineNormaliser):

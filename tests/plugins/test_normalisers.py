@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loopwatch.errors import DataError, EstimationError, PluginError
+from loopwatch.plugins.normalisers import context as context_module
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
 
@@ -256,3 +257,36 @@ def test_centred_transform_has_zero_mean_per_block_and_differs_from_the_affine_m
     d = a.x - b.x
     np.testing.assert_allclose(d, np.broadcast_to(d[0], d.shape), atol=1e-12)
     np.testing.assert_allclose(a.y - b.y, (a.y - b.y)[0], atol=1e-12)
+
+
+@pytest.mark.skipif(context_module._affine_compiled is None, reason="numba not installed (the `fast` extra)")
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 700), center=st.booleans(),
+       name=st.sampled_from(["context-regression", "standardise"]), strided=st.booleans(),
+       constant=st.booleans())
+def test_compiled_transform_gives_the_numpy_forms_bits(seed, n, center, name, strided, constant):
+    # The compiled affine map (one pass per signal) must do the numpy form's operations in
+    # its order: the same bits, centred or not, with a constant signal, on strided inputs.
+    calibration = make_block(seed, n=400)
+    if constant:
+        x = calibration.x.copy()
+        x[:, 1] = 71.5
+        calibration = calibration.replace(x=x)
+    norm = create(name, center=center).fit([calibration])
+    block = make_block(seed + 1, n=n)
+    if strided:  # x and context as views with gaps between columns
+        wide = np.repeat(block.x, 2, axis=1)
+        ctx = np.repeat(block.context, 2, axis=1)
+        block = block.replace(x=wide[:, ::2], context=ctx[:, ::2])
+    fast = norm.transform(block)
+    compiled = context_module._affine_compiled
+    try:
+        context_module._affine_compiled = None
+        plain = norm.transform(block)
+    finally:
+        context_module._affine_compiled = compiled
+    assert fast.y.tobytes() == plain.y.tobytes() and fast.x.tobytes() == plain.x.tobytes()
+    assert (fast.level is None) == (plain.level is None)
+    if fast.level is not None:
+        assert fast.level.tobytes() == plain.level.tobytes()
+    assert fast.x.flags.c_contiguous and fast.y.flags.c_contiguous

@@ -43,6 +43,7 @@ if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine
 
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
+_UNMATCHED = object()  # a window classify_many was not asked about (None is a match: not stable)
 
 
 @dataclass
@@ -334,25 +335,30 @@ class Monitor:
             prof.lap("gap check")
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
         classify_many = batched_method(cal.regime_detector, "classify", "classify_many") if self.batched else None
-        matches: dict[int, Any] = {}
+        # matches[w]: window w's match from classify_many, _UNMATCHED where it was not asked.
+        matches: list[Any] = [_UNMATCHED] * len(ends)
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
             if clean.size:
                 found = classify_many(self._reg if names.regime else None, begins[clean],
                                       self.window + self.lookahead)
-                matches = dict(zip(clean.tolist(), found))
+                for w, match in zip(clean.tolist(), found):
+                    matches[w] = match
         if prof is not None:
             prof.lap("regime detection")
         gap_l = gap.tolist()
+        t_ends = self._time[stops - 1].tolist()  # each window's last time, as float(self._time[j - 1])
+        window = self.window
         for w, stop in enumerate(ends):
-            start = stop - self.window
+            start = stop - window
             if gap_l[w]:
                 # Never None: ``gap`` flags exactly the windows _gap_record names (the same
                 # non-finite samples, time jumps and look-ahead, counted exactly above).
                 out[w] = self._gap_record(start, stop)
                 continue
-            if w in matches:
-                rec, match = self._classify_match(start, stop, matches[w])
+            match = matches[w]
+            if match is not _UNMATCHED:
+                rec, match = self._classify_match(start, stop, match, t_ends[w])
             else:
                 rec, match = self._classify(start, stop)
             if rec is not None:
@@ -396,10 +402,11 @@ class Monitor:
         )
         return self._classify_match(start, stop, self.calibration.regime_detector.classify(block))
 
-    def _classify_match(self, start: int, stop: int, match: Any) -> tuple[dict[str, Any] | None, Any]:
-        """The settle and calibrated-regime checks of one window's match (None: not stable)."""
+    def _classify_match(self, start: int, stop: int, match: Any, t_end: float | None = None
+                        ) -> tuple[dict[str, Any] | None, Any]:
+        """The settle and calibrated-regime checks of one window's match (None: not stable);
+        ``t_end``: the window's last sample time when the caller has it (else read here)."""
         cal = self.calibration
-        j = stop - self._offset
         if match is None:
             self._held_regime = None
             return self._skip(start, stop, "transient: regime signal not stable"), None
@@ -407,7 +414,8 @@ class Monitor:
             self._held_regime = None
             return self._skip(start, stop, f"no calibrated regime near this level ({match.level:.4g})",
                               quality=0.0), None
-        t_end = float(self._time[j - 1])
+        if t_end is None:
+            t_end = float(self._time[stop - self._offset - 1])
         if match.regime != self._held_regime or self._held_end != start + self.window - self.hop:
             self._held_regime, self._held_since = match.regime, t_end
         self._held_end = stop

@@ -47,11 +47,13 @@ def window_reductions(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(max, min, mean) of every window signal[s : s + window], s in ``starts``.
 
-    Each is bitwise what ``np.max`` / ``np.min`` / ``np.mean`` give on the window alone:
-    the reductions run along the last axis of a sliding-window view, one window per
-    row, so every row is reduced with the same (pairwise) summation as a lone 1-D
-    window, and the mean is that sum / window, as ``np.mean`` divides. Equally spaced
-    starts are a strided view (no copy); others are gathered ``_CHUNK`` windows at a time.
+    Each is what ``np.max`` / ``np.min`` / ``np.mean`` give on the window alone: the sums
+    run along the last axis of a sliding-window view, one window per row, so every row is
+    reduced with the same (pairwise) summation as a lone 1-D window, and the mean is that
+    sum / window, as ``np.mean`` divides. Equally spaced starts are a strided view (no
+    copy); others are gathered ``_CHUNK`` windows at a time. The extrema likewise, or,
+    with numba (the ``fast`` extra), by running extrema per chunk (``_window_extrema_loop``:
+    O(1) per window; a maximum is the same number in any order of comparison).
     """
     signal = np.asarray(signal, dtype=float)
     starts = np.asarray(starts, dtype=np.intp)
@@ -68,10 +70,76 @@ def window_reductions(
         pieces = [view[int(starts[0]):: step][:n_win]]
     else:
         pieces = [view[starts[c: c + _CHUNK]] for c in range(0, n_win, _CHUNK)]
-    hi = np.concatenate([np.maximum.reduce(v, axis=-1) for v in pieces])
-    lo = np.concatenate([np.minimum.reduce(v, axis=-1) for v in pieces])
+    if _window_extrema_compiled is not None and signal.flags.c_contiguous:
+        hi, lo = np.empty(n_win), np.empty(n_win)
+        _window_extrema_compiled(signal, starts.astype(np.int64), window, hi, lo)
+    else:
+        hi = np.concatenate([np.maximum.reduce(v, axis=-1) for v in pieces])
+        lo = np.concatenate([np.minimum.reduce(v, axis=-1) for v in pieces])
     mean = np.concatenate([np.add.reduce(v, axis=-1) for v in pieces]) / window
     return hi, lo, mean
+
+
+def _window_extrema_loop(signal, starts, window, hi, lo):  # pragma: no cover - compiled by numba
+    """hi[w], lo[w] = max, min of signal[starts[w]: starts[w] + window], by running extrema
+    (van Herk / Gil-Werman): the samples from the first start on are cut in chunks of
+    ``window``; a window spans at most two chunks, so its maximum is the larger of the
+    first chunk's suffix maximum from the window's start and the next chunk's prefix
+    maximum up to the window's end (a window on a chunk's start: that suffix alone).
+    O(samples) for any window length and count. NaN propagates as in np.maximum (a
+    window holding a NaN gets NaN, as np.max gives); a tie of -0.0 and 0.0 may give
+    either zero (equal values: their range is 0 either way)."""
+    first = starts.min()
+    last = starts.max() + window
+    length = last - first
+    n_chunks = (length + window - 1) // window
+    suf_hi = np.empty(length)
+    suf_lo = np.empty(length)
+    pre_hi = np.empty(length)
+    pre_lo = np.empty(length)
+    for c in range(n_chunks):
+        a = c * window
+        b = min(a + window, length)
+        m_hi = signal[first + a]
+        m_lo = m_hi
+        for i in range(a, b):  # prefix extrema within the chunk
+            v = signal[first + i]
+            if not (m_hi >= v) and m_hi == m_hi:  # v larger, or v NaN: NaN sticks as in np.maximum
+                m_hi = v
+            if not (m_lo <= v) and m_lo == m_lo:
+                m_lo = v
+            pre_hi[i] = m_hi
+            pre_lo[i] = m_lo
+        m_hi = signal[first + b - 1]
+        m_lo = m_hi
+        for i in range(b - 1, a - 1, -1):  # suffix extrema within the chunk
+            v = signal[first + i]
+            if not (m_hi >= v) and m_hi == m_hi:
+                m_hi = v
+            if not (m_lo <= v) and m_lo == m_lo:
+                m_lo = v
+            suf_hi[i] = m_hi
+            suf_lo[i] = m_lo
+    for w in range(starts.shape[0]):
+        p = starts[w] - first
+        e = p + window - 1
+        h, g = suf_hi[p], suf_lo[p]
+        if p % window != 0:  # the window reaches into the next chunk
+            v, u = pre_hi[e], pre_lo[e]
+            if not (h >= v) and h == h:
+                h = v
+            if not (g <= u) and g == g:
+                g = u
+        hi[w] = h
+        lo[w] = g
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _window_extrema_compiled = _numba.njit(cache=True, nogil=True)(_window_extrema_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _window_extrema_compiled = None
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

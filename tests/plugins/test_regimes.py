@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from loopwatch.errors import DataError, PluginError
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
+from loopwatch.plugins.regimes import plateau as plateau_module
 from loopwatch.plugins.regimes.plateau import PlateauDetector, plateaus, stable_window_starts
 
 RATE = 10.0  # Hz
@@ -433,3 +434,32 @@ def test_no_window_straddling_a_plateau_end_is_admitted(seed, ramp_rate, faster,
         assert m is None or m.regime is None, (s, e, L)
     # and a window well inside the plateau is admitted
     assert det.classify(block_of(flight[b - window - L - 20: b - L - 20])).regime == "regime-2"
+
+
+@pytest.mark.skipif(plateau_module._window_extrema_compiled is None, reason="numba not installed (the `fast` extra)")
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 400), window=st.integers(1, 60),
+       spacing=st.sampled_from(["every", "hop", "random"]), nans=st.booleans(), ties=st.booleans())
+def test_running_window_extrema_equal_the_per_window_reductions(seed, n, window, spacing, nans, ties):
+    # The compiled running extrema (two chunks per window) must give each window's
+    # np.max / np.min: NaN where the window holds one, ties (rounded values) included.
+    if n < window:
+        return
+    rng = np.random.default_rng(seed)
+    signal = rng.standard_normal(n) * 10.0 ** rng.uniform(-3, 3)
+    if ties:
+        signal = np.round(signal)
+    if nans:
+        signal[rng.random(n) < 0.02] = np.nan
+    if spacing == "every":
+        starts = np.arange(0, n - window + 1)
+    elif spacing == "hop":
+        starts = np.arange(int(rng.integers(0, n - window + 1)), n - window + 1, int(rng.integers(1, 25)))
+    else:
+        starts = rng.integers(0, n - window + 1, size=int(rng.integers(1, 30)))
+    hi, lo, mean = plateau_module.window_reductions(signal, starts, window)
+    for w, s in enumerate(starts):
+        block = signal[s: s + window]
+        assert np.array_equal(hi[w], np.max(block), equal_nan=True)
+        assert np.array_equal(lo[w], np.min(block), equal_nan=True)
+        assert np.array_equal(mean[w], np.mean(block), equal_nan=True)

@@ -302,7 +302,10 @@ class DomainExcursion(SelectedSignalsIndicator):
         self._check_models(model_input_names(models), reference)
         cols = input_columns(self.input_names_, batch.span.input_names, "window")
         pick = np.concatenate([[0], 1 + cols])[self.selected_]  # span columns of the measured signals
-        signal = np.ascontiguousarray(np.column_stack([batch.span.y, batch.span.x])[:, pick].T)  # (m, samples)
+        span = batch.span
+        signal = np.empty((len(pick), span.y.shape[0]))  # (m, samples): the measured signals only
+        for row, col in enumerate(pick.tolist()):
+            signal[row] = span.y if col == 0 else span.x[:, col - 1]
         if batch.mode == "centred":
             offsets = np.ascontiguousarray(batch.offsets[:, pick])
         else:  # x - 0.0 is x, bit for bit

@@ -526,15 +526,15 @@ class PlateauDetector(StageBase):
             seconds = self.min_duration if self.lookahead is None else self.lookahead
         return int(math.ceil(float(seconds) / dt - 1e-9))
 
-    @inlines("match", "_signal")
+    @inlines("match", "_signal", "_quality")
     def classify_many(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
                       ) -> list[RegimeMatch | None]:
         """``classify`` of every block regime_signal[s : s + window], s in ``starts``, at once.
 
         Bitwise the same matches as ``classify`` on each block (``window_reductions``
         gives the same range and mean; the nearest-reference choice and the quality are
-        computed as in ``match``). It inlines ``match`` and ``_signal`` (declared: a
-        subclass overriding either, or ``classify``, is classified window by window by
+        computed as in ``match``). It inlines ``match``, ``_signal`` and ``_quality`` (declared: a
+        subclass overriding one of them, or ``classify``, is classified window by window by
         the core, ``loopwatch.stages.batched_method``, unless it overrides this too).
         """
         starts = np.asarray(starts, dtype=np.intp)
@@ -561,11 +561,17 @@ class PlateauDetector(StageBase):
         has = (dist_best <= tols[best]).tolist()
         rows_l, best_l, mean_l = rows.tolist(), best.tolist(), mean[rows].tolist()
         tols_l = tols.tolist()
+        # _quality inline, the same operations: linear max(0, 1 - d / tol); gaussian
+        # exp(-0.5 (d / sigma)^2), sigma = tol / 3
+        linear = self.quality == "linear"
+        sigmas_l = [t / 3.0 for t in tols_l]
+        exp = math.exp
         for r, b, h, lv, d in zip(rows_l, best_l, has, mean_l, dist_best.tolist()):
             if h:
-                out[r] = RegimeMatch(regime=names[b], quality=self._quality(d, tols_l[b]), level=lv)
+                q = float(max(0.0, 1.0 - d / tols_l[b])) if linear else float(exp(-0.5 * (d / sigmas_l[b]) ** 2))
+                out[r] = RegimeMatch(names[b], q, lv)
             else:
-                out[r] = RegimeMatch(regime=None, quality=0.0, level=lv)
+                out[r] = RegimeMatch(None, 0.0, lv)
         return out
 
 

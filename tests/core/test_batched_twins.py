@@ -184,7 +184,7 @@ def test_a_plateau_subclass_overriding_only_match_gets_the_same_records_on_both_
     parent = calibration.regime_detector
     half = HalfQualityPlateau(**parent.get_params())
     half.__dict__.update(vars(parent))  # the same learnt levels
-    assert PlateauDetector.classify_many.__loopwatch_inlines__ == ("match", "_signal")
+    assert PlateauDetector.classify_many.__loopwatch_inlines__ == ("match", "_signal", "_quality")
     assert batched_twin_of(PlateauDetector, "classify", "classify_many")
     assert not batched_twin_of(HalfQualityPlateau, "classify", "classify_many")
     assert batched_method(half, "classify", "classify_many") is None

@@ -131,24 +131,31 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
     n, width = blocks.shape
     n_win = starts.shape[0]
     acc = np.empty(width)
-    w = n_win - 1  # reversed sums: windows from the last start backwards
-    c = starts[n_win - 1] // q
+    w = n_win - 1  # reversed sums: per chunk, from its end down to its first window's start
     while w >= 0:
-        c = starts[w] // q
-        base = c * q
-        for i in range(width):
-            acc[i] = 0.0
-        for j in range(q - 1, -1, -1):
-            k = base + j - lead
+        base = (starts[w] // q) * q
+        j = q - 1
+        pos = base + j - lead
+        if 0 <= pos < n:
             for i in range(width):
-                g = blocks[k, i] if 0 <= k < n else 0.0
-                acc[i] = g if j == q - 1 else g + acc[i]
-            while w >= 0 and starts[w] == base + j:
-                for i in range(width):
-                    out[w, i] = acc[i]
-                w -= 1
-            if w < 0 or starts[w] < base:
-                break
+                acc[i] = blocks[pos, i]
+        else:
+            for i in range(width):
+                acc[i] = 0.0
+        while w >= 0 and starts[w] >= base:
+            target = starts[w] - base
+            while j > target:
+                j -= 1
+                pos = base + j - lead
+                if 0 <= pos < n:
+                    for i in range(width):
+                        acc[i] = blocks[pos, i] + acc[i]
+                else:
+                    for i in range(width):
+                        acc[i] = 0.0 + acc[i]
+            for i in range(width):
+                out[w, i] = acc[i]
+            w -= 1
     w = 0  # running sums: the chunk after each window's first, up to the window's end
     while w < n_win:
         if starts[w] % q == 0:
@@ -156,19 +163,29 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
                 out[w, i] = out[w, i] + 0.0
             w += 1
             continue
-        c = starts[w] // q + 1
-        base = c * q
-        for j in range(q - 1):
-            k = base + j - lead
+        base = (starts[w] // q + 1) * q
+        j = 0
+        pos = base - lead
+        if 0 <= pos < n:
             for i in range(width):
-                g = blocks[k, i] if 0 <= k < n else 0.0
-                acc[i] = g if j == 0 else acc[i] + g
-            while w < n_win and starts[w] % q != 0 and starts[w] // q + 1 == c and starts[w] % q - 1 == j:
-                for i in range(width):
-                    out[w, i] = out[w, i] + acc[i]
-                w += 1
-            if w >= n_win or starts[w] % q == 0 or starts[w] // q + 1 != c:
-                break
+                acc[i] = blocks[pos, i]
+        else:
+            for i in range(width):
+                acc[i] = 0.0
+        while w < n_win and starts[w] % q != 0 and (starts[w] // q + 1) * q == base:
+            target = starts[w] % q - 1
+            while j < target:
+                j += 1
+                pos = base + j - lead
+                if 0 <= pos < n:
+                    for i in range(width):
+                        acc[i] = acc[i] + blocks[pos, i]
+                else:
+                    for i in range(width):
+                        acc[i] = acc[i] + 0.0
+            for i in range(width):
+                out[w, i] = out[w, i] + acc[i]
+            w += 1
 
 
 try:  # optional extra `loopwatch[fast]`

@@ -466,6 +466,10 @@ def _pairwise_sum(a, n, stack_lo, stack_n, stack_left, stack_state):  # pragma: 
     depth is log2(n / 128) + 1): numba's cache does not reload recursive functions."""
     if n <= 128:
         return _block_sum(a, 0, n)
+    half = n // 2
+    half -= half % 8
+    if n - half <= 128:  # one split (n <= 256 or so, the usual band): no stack
+        return _block_sum(a, 0, half) + _block_sum(a, half, n - half)
     top = 0
     stack_lo[0], stack_n[0], stack_state[0] = 0, n, 0
     while True:

@@ -70,7 +70,9 @@ def window_reductions(
         pieces = [view[int(starts[0]):: step][:n_win]]
     else:
         pieces = [view[starts[c: c + _CHUNK]] for c in range(0, n_win, _CHUNK)]
-    if _window_extrema_compiled is not None and signal.flags.c_contiguous:
+    span = int(starts.max()) + window - int(starts.min())
+    if _window_extrema_compiled is not None and signal.flags.c_contiguous and span <= n_win * window:
+        # (running extrema over the windows' span: no more samples than the windows hold)
         hi, lo = np.empty(n_win), np.empty(n_win)
         _window_extrema_compiled(signal, starts.astype(np.int64), window, hi, lo)
     else:

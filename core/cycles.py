@@ -317,7 +317,7 @@ def score_series(
         if guarantee is not None:
             stored = rows[0].extra.get(_KEY_FACTORS) if start else None
             correction = correct_limits({**charts, "flight": per_flight}, template, E[:P], names, dof, guarantee,
-                                        factors=stored)
+                                        factors=stored, loo_z2=base_z2)
             notes.append(correction.note())
     table: dict[str, list] = {k: [] for k in (
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
@@ -347,7 +347,7 @@ def score_series(
             if key is not None:
                 extra.update({_KEY: key, _KEY_PREV: rows[i - 1].flight if i else "", _KEY_DOF: int(dof)})
                 if correction is not None:
-                    extra[_KEY_FACTORS] = dict(correction.factors)
+                    extra[_KEY_FACTORS] = correction.stored()
             row = FlightRow(**{**r.__dict__, "local": tuple(float(v) for v in s.local), "z2": float(s.z2),
                                "score": float(d.score), "threshold": float(d.threshold), "alarm": alarm,
                                "extra": {**r.extra, **extra}})
@@ -716,6 +716,7 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
             lines.append(f"{eng}: {len(t)} flights in {regime!r}; baseline {res.baseline}; per-flight threshold "
                          f"{res.threshold:.3g}; first trend alarm ({trend_chart}): {ta or 'none'}; first per-flight "
                          f"alarm: {fa or 'none'}")
+            lines.extend(f"  note: {n}" for n in res.notes)
             last = t.iloc[-1]
             if math.isfinite(last["cycles_left"]):
                 lines.append(f"  cycles left from cycle {int(last['cycle'])}: {last['cycles_left']:.0f} "

@@ -66,6 +66,10 @@ FRESH_FLIGHTS = 20_000
 #: Confidence of the factor as an upper bound of the ratios' ``guarantee`` quantile
 #: (``guaranteed_quantile``): the bootstrap's own Monte Carlo error is covered too.
 CONFIDENCE = 0.95
+#: The model check's level: below it the run's notes warn that the baseline's flights look
+#: heavier-tailed than the Gaussian model (with 200 pseudo-baselines the smallest p is 1/201).
+MODEL_ALPHA = 0.01
+MODEL_KEY = "model_check_p"
 _SEED = 20130101  # fixed: the same flights give the same limits, run after run
 
 _cache: dict[str, dict[str, float]] = {}
@@ -80,6 +84,12 @@ class LimitCorrection:
     guarantee: float
     law: str
     pseudo_baselines: int
+    model_p: float | None = None  # the Gaussian model's check on the baseline (``model_check``)
+
+    def stored(self) -> dict[str, float]:
+        """What a scored row stores (``extra["scoring_limit_factors"]``): the factors and,
+        if it was made, the model check's p-value."""
+        return {**self.factors, **({MODEL_KEY: self.model_p} if self.model_p is not None else {})}
 
     def note(self) -> str:
         """One line for the run's notes."""
@@ -87,8 +97,14 @@ class LimitCorrection:
                           "baseline)" for k, v in sorted(self.factors.items()))
         how = {"standard": "the standard law (affine-invariant scorer)", "baseline": "the baseline's Gaussian fit",
                "stored": "as stored with the series"}[self.law]
-        return (f"limits corrected for the baseline's estimation error (in-control ARL >= ARL0 with probability "
+        line = (f"limits corrected for the baseline's estimation error (in-control ARL >= ARL0 with probability "
                 f"{self.guarantee:g}; {self.pseudo_baselines} pseudo-baselines from {how}): {shown}")
+        if self.model_p is not None and self.model_p < MODEL_ALPHA:
+            line += (f"; WARNING: the baseline's largest leave-one-out score is further out than in all but "
+                     f"{self.model_p:.1%} of Gaussian baselines: its flights look heavier-tailed than the "
+                     "correction's model, and the guarantee may not hold for this engine (check its baseline "
+                     "flights)")
+        return line
 
 
 def check_guarantee(value: Any, key: str = "guarantee") -> float | None:
@@ -125,11 +141,28 @@ def _loo_z2(template: Any, X: np.ndarray, names: Sequence[str]) -> np.ndarray:
 
 def limit_factors(template: Any, charts: Mapping[str, Any], n: int, dof: int, names: Sequence[str],
                   guarantee: float, draw: Any, pseudo_baselines: int = PSEUDO_BASELINES,
-                  fresh: int = FRESH_FLIGHTS) -> dict[str, float]:
-    """Each chart's factor (steps 1-3 of the module docstring); ``draw(rng, k)`` gives k
-    in-control indicator vectors, ``charts`` are unfitted prototypes (cloned here)."""
-    ratios = bootstrap_ratios(template, charts, n, dof, names, draw, pseudo_baselines, fresh)
-    return {name: guaranteed_quantile(r, guarantee) for name, r in ratios.items()}
+                  fresh: int = FRESH_FLIGHTS) -> tuple[dict[str, float], np.ndarray]:
+    """Each chart's factor (steps 1-3 of the module docstring) and the pseudo-baselines'
+    tail statistics (``model_check``'s null law); ``draw(rng, k)`` gives k in-control
+    indicator vectors, ``charts`` are unfitted prototypes (cloned here)."""
+    ratios, tails = bootstrap_ratios(template, charts, n, dof, names, draw, pseudo_baselines, fresh)
+    return {name: guaranteed_quantile(r, guarantee) for name, r in ratios.items()}, tails
+
+
+def tail_statistic(loo_z2: np.ndarray) -> float:
+    """The baseline's largest leave-one-out score over their median: scale-free, and large
+    when one flight lies far out, as heavy-tailed flights do."""
+    z = np.asarray(loo_z2, dtype=float)
+    return float(np.max(z) / np.median(z))
+
+
+def model_check(loo_z2: np.ndarray, null: np.ndarray) -> float:
+    """The p-value of the baseline's ``tail_statistic`` against its law over the bootstrap's
+    Gaussian pseudo-baselines, (1 + #{null >= observed}) / (B + 1): exact under the model
+    for an affine-invariant scorer (the statistic's law is then the same for every
+    Gaussian law), a parametric-bootstrap p-value otherwise."""
+    t = tail_statistic(loo_z2)
+    return float((1 + np.count_nonzero(np.asarray(null) >= t)) / (len(null) + 1))
 
 
 def guaranteed_quantile(ratios: np.ndarray, guarantee: float, confidence: float = CONFIDENCE) -> float:
@@ -151,11 +184,12 @@ def guaranteed_quantile(ratios: np.ndarray, guarantee: float, confidence: float 
 
 def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int, names: Sequence[str], draw: Any,
                      pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
-                     seed: int = _SEED) -> dict[str, np.ndarray]:
+                     seed: int = _SEED) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Steps 1-2 of the module docstring: each chart's ratios h_b / l_b over the
-    pseudo-baselines that could be fitted."""
+    pseudo-baselines that could be fitted, and their ``tail_statistic``."""
     rng = np.random.default_rng(seed)
     ratios: dict[str, list[float]] = {name: [] for name in charts}
+    tails: list[float] = []
     ones = np.ones(n)
     for _ in range(pseudo_baselines):
         X = draw(rng, n)
@@ -165,6 +199,7 @@ def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int,
         except EstimationError:
             continue  # a degenerate pseudo-baseline: score_series would refuse it too
         Y = _z2(scorer, draw(rng, fresh))
+        tails.append(tail_statistic(loo))
         for name, proto in charts.items():
             chart = clone(proto).fit(loo, ones, dof)
             try:
@@ -177,7 +212,7 @@ def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int,
     if kept < pseudo_baselines // 2:
         raise EstimationError(f"the limits' bootstrap could fit the scorer on only {kept} of {pseudo_baselines} "
                               f"pseudo-baselines of {n} flights: the baseline is too short for {dof} indicators")
-    return {name: np.asarray(r, dtype=float) for name, r in ratios.items()}
+    return {name: np.asarray(r, dtype=float) for name, r in ratios.items()}, np.asarray(tails, dtype=float)
 
 
 def _standard_key(template: Any, charts: Mapping[str, Any], n: int, dof: int, guarantee: float,
@@ -192,18 +227,23 @@ def _standard_key(template: Any, charts: Mapping[str, Any], n: int, dof: int, gu
 
 def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarray, names: Sequence[str], dof: int,
                    guarantee: float, pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
-                   factors: Mapping[str, Any] | None = None) -> LimitCorrection:
+                   factors: Mapping[str, Any] | None = None, loo_z2: np.ndarray | None = None) -> LimitCorrection:
     """Multiply each fitted chart's limit (``set_limit``) by its bootstrap factor for the
     baseline's indicator vectors ``baseline`` (n, m) and the flight-level scorer
     ``template`` (unfitted); charts without ``limit_under`` / ``set_limit`` are left
     as fitted (their factor is not in the result). ``factors``: the factors stored
     with a scored series (a resumed scoring), used instead of the bootstrap when they
-    name every chart."""
+    name every chart (their ``model_p`` too). ``loo_z2``: the baseline's leave-one-out
+    Z^2, checked against the Gaussian model (``model_check``; ``model_p``)."""
     charts = {k: c for k, c in charts.items() if hasattr(c, "limit_under") and hasattr(c, "set_limit")}
     n = int(baseline.shape[0])
     invariant = bool(getattr(template, "affine_invariant", lambda: False)())
     protos = {k: clone(c) for k, c in charts.items()}
+    model_p: float | None = None
+    null: np.ndarray | None = None
     if isinstance(factors, Mapping) and all(isinstance(factors.get(k), float) for k in charts):
+        stored_p = factors.get(MODEL_KEY)
+        model_p = float(stored_p) if isinstance(stored_p, float) else None
         factors = {k: float(factors[k]) for k in charts}
         law = "stored"
     elif invariant:
@@ -212,20 +252,22 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
             sim_names = [f"x{j}" for j in range(dof)]
             _cache[key] = limit_factors(template, protos, n, dof, sim_names, guarantee,
                                         lambda rng, k: rng.standard_normal((k, dof)), pseudo_baselines, fresh)
-        factors = _cache[key]
+        factors, null = _cache[key]
         law = "standard"
     else:
         mean = baseline.mean(axis=0)
         cov = np.atleast_2d(np.cov(baseline, rowvar=False))
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
         root = v * np.sqrt(np.clip(w, 0.0, None))
-        factors = limit_factors(template, protos, n, dof, names, guarantee,
-                                lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
-                                pseudo_baselines, fresh)
+        factors, null = limit_factors(template, protos, n, dof, names, guarantee,
+                                      lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
+                                      pseudo_baselines, fresh)
         law = "baseline"
+    if null is not None and loo_z2 is not None and len(null):
+        model_p = model_check(loo_z2, null)
     for k, c in charts.items():
         if not factors[k] > 0:
             raise EstimationError(f"the {k} chart's limit correction is not a positive number ({factors[k]!r})")
         c.set_limit(c.limit_ * factors[k])  # an infinite factor: no limit holds the guarantee, the chart is off
     return LimitCorrection(factors=dict(factors), guarantee=float(guarantee), law=law,
-                           pseudo_baselines=int(pseudo_baselines))
+                           pseudo_baselines=int(pseudo_baselines), model_p=model_p)

@@ -105,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         exceed = trend = flights = worst = 0
         holds = {"flight": 0, "ewma": 0, "cusum": 0}
         rates = []
+        flagged = [0, 0]
         t0 = time.perf_counter()
         first = None
         for e in range(a.engines):
@@ -128,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
             fresh = np.array([s.z2 for s in scorer.score_many(draw(rng, a.fresh))])
             rate = float(np.mean(fresh > res.threshold))
             rates.append(rate)
+            if res.correction is not None and res.correction.model_p is not None:
+                flagged[0] += res.correction.model_p < 0.01
+                flagged[1] += res.correction.model_p < 0.05
             holds["flight"] += rate <= q
             for c in ("ewma", "cusum"):
                 holds[c] += res.charts[c].limit_ >= res.charts[c].limit_under(fresh)
@@ -143,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
               f"90th percentile {np.quantile(r, 0.9):.4f} ({np.quantile(r, 0.9) / q:.2f}x nominal)")
         print("  engines whose conditional in-control performance holds (rate <= 1/ARL0, ARL >= ARL0): "
               + ", ".join(f"{c} {v} of {a.engines} ({v / a.engines:.2f})" for c, v in holds.items()))
+        if guarantee is not None:
+            print(f"  engines whose baseline the Gaussian model check flags: {flagged[0]} at p < 0.01, "
+                  f"{flagged[1]} at p < 0.05 (of {a.engines})")
         print(f"  ({dt:.1f} s; first engine {first:.1f} s, the bootstrap included when corrected)")
     return 0
 

@@ -89,12 +89,12 @@ def test_correction_is_reported_and_stored_with_each_scored_row(setting, tmp_pat
     assert any("estimation error" in n for n in res.notes)
     assert res.threshold == pytest.approx(res.charts["shewhart"].limit_, rel=1e-12)
     for r in res.rows:
-        assert r.extra["scoring_limit_factors"] == dict(c.factors)
+        assert r.extra["scoring_limit_factors"] == c.stored() == {**c.factors, "model_check_p": c.model_p}
     # resumed: the stored factors, no bootstrap, the same limits to the bit
     again = score_series(res.rows + _rows(draw_more(X, 3), names, regime)[BASELINE + 10:], cal, reg,
                          baseline=BASELINE, calibration_digest="d" * 64)
     assert again.resumed == BASELINE + 10 and again.correction.law == "stored"
-    assert again.threshold == res.threshold
+    assert again.threshold == res.threshold and again.correction.model_p == c.model_p
 
 
 def draw_more(X: np.ndarray, k: int) -> np.ndarray:
@@ -216,3 +216,22 @@ def test_cli_refuses_a_bad_guarantee_naming_the_option(paper_calibration, demo_d
     assert code == 2
     assert "--guarantee" in capsys.readouterr().err
     assert not (tmp_path / "h.db").exists()
+
+
+def test_the_model_check_flags_a_baseline_with_a_flight_far_out_and_not_a_gaussian_one(setting):
+    # The p-value of the largest leave-one-out score over the median, against the same
+    # statistic over the bootstrap's Gaussian pseudo-baselines: uniform on Gaussian
+    # baselines (its level holds), small when one baseline flight lies far out.
+    cal, reg, regime, names = setting
+    rng = np.random.default_rng(9)
+    ps = []
+    for e in range(40):
+        X = _law(rng, len(names))(BASELINE)
+        ps.append(score_series(_rows(X, names, regime, f"E{e}"), cal, reg, baseline=BASELINE).correction.model_p)
+    ps = np.array(ps)
+    # 40 Gaussian baselines: P(p <= 0.05) = 0.05 each; 6 or more of 40 has probability 1.4 %
+    assert np.all((ps > 0) & (ps <= 1)) and np.sum(ps <= 0.05) <= 5, np.sort(ps)[:8]
+    X = _law(rng, len(names))(BASELINE)
+    X[4] = X.mean(axis=0) + 8.0 * (X[4] - X.mean(axis=0))  # one flight eight times as far out
+    res = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE)
+    assert res.correction.model_p < 0.01 and "WARNING" in res.correction.note()

@@ -22,8 +22,14 @@ The bootstrap, for each chart (``limit_factors``):
 2. Score M fresh flights of P with the pseudo-baseline's scorer: their empirical law is
    that pseudo-engine's true in-control law of the score, given its fit. The chart's
    ``limit_under`` gives h_b, the limit at which that fitted chart has ARL0 under it.
-3. The factor is the ``guarantee`` quantile of h_b / l_b over the B pseudo-baselines;
-   the engine's limit is its fitted limit times the factor.
+3. The factor is an upper 95 % confidence bound of the ``guarantee`` quantile of h_b / l_b
+   over the B pseudo-baselines (``guaranteed_quantile``: the bootstrap's own Monte Carlo
+   error is covered); the engine's limit is its fitted limit times the factor. A
+   pseudo-baseline for which no limit gives ARL0 has an infinite ratio, and a chart
+   whose factor is infinite is turned off (``set_limit(inf)``).
+
+The model is checked on each baseline (``model_check``): the largest of its leave-one-out
+scores over their median, against the same statistic over the pseudo-baselines.
 
 P. For a scorer whose Z^2 is invariant to affine maps of its (transformed) indicators
 (``scorer.affine_invariant()``: a classical Mahalanobis distance, trimmed or not, whose
@@ -72,7 +78,7 @@ MODEL_ALPHA = 0.01
 MODEL_KEY = "model_check_p"
 _SEED = 20130101  # fixed: the same flights give the same limits, run after run
 
-_cache: dict[str, dict[str, float]] = {}
+_cache: dict[str, tuple[dict[str, float], np.ndarray]] = {}  # the standard law's factors and tails, by key
 
 
 @dataclass(frozen=True)
@@ -87,9 +93,11 @@ class LimitCorrection:
     model_p: float | None = None  # the Gaussian model's check on the baseline (``model_check``)
 
     def stored(self) -> dict[str, float]:
-        """What a scored row stores (``extra["scoring_limit_factors"]``): the factors and,
-        if it was made, the model check's p-value."""
-        return {**self.factors, **({MODEL_KEY: self.model_p} if self.model_p is not None else {})}
+        """What a scored row stores (``extra["scoring_limit_factors"]``): the factors (an
+        infinite one, a chart turned off, as None: the history's JSON has no infinity)
+        and, if it was made, the model check's p-value."""
+        factors = {k: (v if math.isfinite(v) else None) for k, v in self.factors.items()}
+        return {**factors, **({MODEL_KEY: self.model_p} if self.model_p is not None else {})}
 
     def note(self) -> str:
         """One line for the run's notes."""
@@ -241,10 +249,11 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
     protos = {k: clone(c) for k, c in charts.items()}
     model_p: float | None = None
     null: np.ndarray | None = None
-    if isinstance(factors, Mapping) and all(isinstance(factors.get(k), float) for k in charts):
+    if isinstance(factors, Mapping) and all(k in factors and (factors[k] is None or isinstance(factors[k], float))
+                                            for k in charts):
         stored_p = factors.get(MODEL_KEY)
         model_p = float(stored_p) if isinstance(stored_p, float) else None
-        factors = {k: float(factors[k]) for k in charts}
+        factors = {k: math.inf if factors[k] is None else float(factors[k]) for k in charts}
         law = "stored"
     elif invariant:
         key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh)

@@ -18,7 +18,7 @@ from loopwatch.calibration import load_calibration
 from loopwatch.cli import main
 from loopwatch.cycles import CyclesOptions, baseline_scorer, default_regime, score_series
 from loopwatch.errors import ParamError
-from loopwatch.estimation_error import check_guarantee
+from loopwatch.estimation_error import check_guarantee, correct_limits, guaranteed_quantile
 from loopwatch.history import FlightRow
 from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
 from loopwatch.registry import get_registry
@@ -235,3 +235,24 @@ def test_the_model_check_flags_a_baseline_with_a_flight_far_out_and_not_a_gaussi
     X[4] = X.mean(axis=0) + 8.0 * (X[4] - X.mean(axis=0))  # one flight eight times as far out
     res = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE)
     assert res.correction.model_p < 0.01 and "WARNING" in res.correction.note()
+
+
+def test_a_chart_no_limit_can_hold_is_turned_off_stored_as_none_and_read_back_off(setting):
+    # When more than B - k of the pseudo-baselines admit no limit (an endless ratio), the
+    # factor is infinite: the chart is off, stored as None (the history's JSON has no
+    # infinity) and read back as off.
+    ratios = np.r_[np.linspace(1.0, 2.0, 180), np.full(20, np.inf)]
+    assert guaranteed_quantile(ratios, 0.9) == np.inf
+    # 10 endless of 200: the 188th ratio is still a finite one
+    assert np.isfinite(guaranteed_quantile(np.r_[np.linspace(1.0, 2.0, 190), np.full(10, np.inf)], 0.9))
+    cal, reg, regime, names = setting
+    X = _law(np.random.default_rng(8), len(names))(BASELINE + 2)
+    res = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE)
+    charts = {k: res.charts[k] for k in ("ewma", "cusum", "shewhart")}
+    stored = {**res.correction.stored(), "cusum": None}
+    again = correct_limits({k: clone(c).fit(res.table["z2"].to_numpy()[:BASELINE], np.ones(BASELINE),
+                                            c.dof_) for k, c in charts.items()},
+                           baseline_scorer(cal.scorer_template), X[:BASELINE], names, 8, 0.9, factors=stored)
+    assert again.law == "stored" and again.factors["cusum"] == np.inf
+    assert "cusum off (no limit holds it" in again.note()
+    assert again.stored()["cusum"] is None

@@ -14,26 +14,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from loopwatch.calibration import load_calibration
 from loopwatch.cli import main
-from loopwatch.cycles import CyclesOptions, baseline_scorer, default_regime, score_series
+from loopwatch.cycles import CyclesOptions, baseline_scorer, score_series
 from loopwatch.errors import ParamError
 from loopwatch.estimation_error import check_guarantee, correct_limits, guaranteed_quantile
 from loopwatch.history import FlightRow
 from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
-from loopwatch.registry import get_registry
 from loopwatch.stages import clone
 
 BASELINE = 20
 ARL0 = 370.0
-
-
-@pytest.fixture(scope="module")
-def setting(paper_calibration):
-    reg = get_registry(autoload=False)
-    cal = load_calibration(paper_calibration, reg)
-    regime = default_regime(cal)
-    return cal, reg, regime, tuple(cal.regimes[regime].indicator_names)
 
 
 def _law(rng: np.random.Generator, m: int):

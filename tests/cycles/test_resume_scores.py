@@ -14,21 +14,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from loopwatch.calibration import load_calibration
 from loopwatch.confirmation import AlarmConfirmation
-from loopwatch.cycles import default_regime, score_series
+from loopwatch.cycles import score_series
 from loopwatch.history import FlightRow, HistoryStore
-from loopwatch.registry import get_registry
 
 BASELINE = 20
-
-
-@pytest.fixture(scope="module")
-def setting(paper_calibration):
-    reg = get_registry(autoload=False)
-    cal = load_calibration(paper_calibration, reg)
-    regime = default_regime(cal)
-    return cal, reg, regime, tuple(cal.regimes[regime].indicator_names)
 
 
 def series(names, regime, n: int, seed: int, drift_from: int) -> list[FlightRow]:

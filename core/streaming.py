@@ -344,28 +344,56 @@ def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     ``RecordsWriter`` writes, built from the record dicts column by column: no pandas frame
     in between (for one flight's records, ~5x cheaper; a fleet worker writes a file per
     flight). Same values: a missing key or None is null (NaN, once read into pandas), an
-    exceedance saved before confirmation is the alarm, strings stay strings."""
+    exceedance saved before confirmation is the alarm, strings stay strings.
+
+    The columns are taken out of the records at C speed (``operator.itemgetter`` over
+    the records, transposed by ``zip``) when every record has every column, as the
+    monitor's do; records missing one go through ``dict.get``, column by column."""
     import pyarrow as pa
 
     from loopwatch.monitor import record_columns
 
     columns = (*record_columns(calibration), "source")
     schema = _records_schema(columns)
+    cols = _record_value_columns(records, columns[:-1])
     arrays = []
     for f in schema:
         c = f.name
         if c == "source":
-            values = [sources.get(r.get("recording"), "") for r in records]
+            names = cols["recording"]
+            distinct = set(names)  # one flight per feed: one look-up
+            if len(distinct) == 1:
+                values: Any = [sources.get(next(iter(distinct)), "")] * len(names)
+            else:
+                values = [sources.get(n, "") for n in names]
         elif c == "exceedance":
-            values = [r.get("alarm") if r.get(c) is None else r.get(c) for r in records]
+            values = cols[c]
+            if None in values:
+                values = [a if v is None else v for v, a in zip(values, cols["alarm"])]
         else:
-            values = [r.get(c) for r in records]
+            values = cols[c]
         if c in _BOOL_COLUMNS:
-            values = [bool(v) for v in values]
+            if set(map(type, values)) - {bool}:  # bool(v) of anything else (None: False)
+                values = [bool(v) for v in values]
         elif c not in _STRING_COLUMNS:
-            values = np.array([np.nan if v is None else v for v in values], dtype=float)
+            values = np.array(values, dtype=float)  # None -> NaN, as np.nan for None did
         arrays.append(pa.array(values, type=f.type, from_pandas=True))
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _record_value_columns(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, Sequence[Any]]:
+    """Each key's values over the records (None where a record lacks it), by column."""
+    from operator import itemgetter
+
+    if not records:
+        return {k: [] for k in keys}
+    try:
+        rows = list(map(itemgetter(*keys), records))
+    except KeyError:  # a record without some column: its value is None, as dict.get gives
+        return {k: [r.get(k) for r in records] for k in keys}
+    if len(keys) == 1:
+        return {keys[0]: rows}
+    return dict(zip(keys, zip(*rows)))
 
 
 class RecordsWriter:

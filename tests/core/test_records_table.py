@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pytest
@@ -74,3 +75,33 @@ def _plain(frame: pd.DataFrame) -> pd.DataFrame:
         if out[c].dtype == object or isinstance(out[c].dtype, pd.StringDtype):
             out[c] = pd.Series([None if not isinstance(v, str) else v for v in out[c]], dtype=object)
     return out
+
+
+bools = st.one_of(st.booleans(), st.booleans().map(np.bool_))
+
+
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_the_table_of_records_with_every_column_equals_the_pandas_path(calibration, data):
+    """Every record holding every column (as the monitor's do: the columns are taken out
+    by itemgetter): the same table as the pandas path, None and NaN values, numpy bools
+    and an exceedance of None (a record saved before confirmation) included."""
+    from loopwatch.monitor import record_columns
+
+    cols = record_columns(calibration)
+    n = data.draw(st.integers(1, 6))
+    names = data.draw(st.sampled_from([["a"], ["a", "b"], ["c"]]))  # "c": no source given
+    records = []
+    for i in range(n):
+        r = {c: data.draw(value) for c in cols}
+        r.update({"recording": data.draw(st.sampled_from(names)), "t_start": float(i), "t_end": float(i + 1),
+                  "regime": data.draw(st.sampled_from([None, "cruise", ""])), "skipped": data.draw(bools),
+                  "skip_reason": data.draw(st.sampled_from([None, "", "gap: 3 samples"])),
+                  "alarm": data.draw(bools), "exceedance": data.draw(st.one_of(st.none(), bools))})
+        records.append({c: r[c] for c in cols})  # the record's keys in the column order, as the monitor's
+    sources = {"a": "/data/a.parquet", "b": "/data/b.csv"}
+    ref, frame = _pandas_path(records, calibration, sources)
+    table = records_table(records, calibration, sources)
+    assert table.schema.equals(ref.schema, check_metadata=False)
+    assert table.equals(ref)
+    pd.testing.assert_frame_equal(_plain(table.to_pandas()), _plain(frame))

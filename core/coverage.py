@@ -27,6 +27,7 @@ after the sample", and the only unattributed samples are those after the last wi
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import itemgetter, methodcaller
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
@@ -206,10 +207,72 @@ def _percent(fraction: float) -> str:
     return f"{p:.2g} %"
 
 
-def _window_status(record: Mapping[str, Any]) -> tuple[str, str]:
-    if not bool(record["skipped"]):
-        return SCORED, str(record.get("regime") or "")
-    return SKIPPED, reason_kind(str(record.get("skip_reason") or "")) or UNSPECIFIED
+def _status(skipped: bool, regime: Any, skip_reason: Any) -> tuple[str, str]:
+    """A window's (category, detail): its regime if scored, else its skip-reason kind."""
+    if not skipped:
+        return SCORED, str(regime or "")
+    return SKIPPED, reason_kind(str(skip_reason or "")) or UNSPECIFIED
+
+
+_ABSENT = object()  # a record without a "recording" key (it names no recording)
+
+
+@dataclass(frozen=True)
+class WindowColumns:
+    """The fields of window records that coverage reads, one sequence per field, in
+    record order (a block of records as columns: ``of`` takes them out of record dicts;
+    ``loopwatch.streaming.SlicedCoverage`` keeps them so). ``recording`` holds
+    ``_ABSENT`` for a record without one; ``regime`` / ``skip_reason`` None where a
+    record has none."""
+
+    recording: Sequence[Any]
+    t_start: Sequence[Any]
+    t_end: Sequence[Any]
+    skipped: Sequence[Any]
+    regime: Sequence[Any]
+    skip_reason: Sequence[Any]
+
+    @classmethod
+    def of(cls, records: Sequence[Mapping[str, Any]]) -> "WindowColumns":
+        """The columns of record dicts (``t_start``, ``t_end``, ``skipped`` required)."""
+        if not records:
+            return cls((), (), (), (), (), ())
+        times = list(zip(*map(itemgetter("t_start", "t_end", "skipped"), records)))
+        return cls(list(map(methodcaller("get", "recording", _ABSENT), records)), times[0], times[1], times[2],
+                   list(map(methodcaller("get", "regime"), records)),
+                   list(map(methodcaller("get", "skip_reason"), records)))
+
+    def __len__(self) -> int:
+        return len(self.t_start)
+
+    def names(self) -> set[str]:
+        """The recordings the records name (as ``str``)."""
+        try:
+            distinct: Iterable[Any] = set(self.recording)
+        except TypeError:  # an unhashable name: str() of each
+            distinct = self.recording
+        return {str(v) for v in distinct if v is not _ABSENT}
+
+    def statuses(self) -> tuple[np.ndarray, list[tuple[str, str]]]:
+        """(code of each window's status, the distinct statuses in order of first
+        appearance): ``_status`` once per distinct (skipped, regime, reason)."""
+        keys = list(zip(map(bool, self.skipped), self.regime, self.skip_reason))
+        try:
+            status_of = {k: _status(*k) for k in dict.fromkeys(keys)}
+        except TypeError:  # an unhashable regime or reason: window by window
+            statuses = [_status(*k) for k in keys]
+        else:
+            statuses = list(map(status_of.__getitem__, keys))
+        labels = list(dict.fromkeys(statuses))
+        code_of = {lab: k for k, lab in enumerate(labels)}
+        return np.fromiter(map(code_of.__getitem__, statuses), np.intp, len(statuses)), labels
+
+
+def _floats(values: Sequence[Any], m: int) -> np.ndarray:
+    """``float(v)`` of each value, as an array (a float array as it is)."""
+    if isinstance(values, np.ndarray) and values.dtype == np.float64:
+        return values
+    return np.fromiter(map(float, values), float, m)
 
 
 def _sample_indices(times: np.ndarray, values: np.ndarray, what: str, recording: str) -> np.ndarray:
@@ -277,10 +340,16 @@ def recording_coverage(records: Sequence[Mapping[str, Any]], time: np.ndarray, d
     ``dt`` its sampling period. ``plateaus``: optional [start, stop) sample-index spans
     (e.g. ``plateau_spans``) for ``scored_fraction_of_plateaus``. O(samples + windows).
     """
+    return window_coverage(WindowColumns.of(list(records)), time, dt, plateaus, recording)
+
+
+def window_coverage(windows: WindowColumns, time: np.ndarray, dt: float,
+                    plateaus: Iterable[tuple[int, int]] | None = None, recording: str | None = None) -> Coverage:
+    """``recording_coverage`` of records given as columns (``WindowColumns``): computed
+    on the block, the same Coverage."""
     time = np.asarray(time, dtype=float)
     n = time.shape[0]
-    rows = list(records)
-    names = sorted({str(r["recording"]) for r in rows if "recording" in r})
+    names = sorted(windows.names())
     if recording is None:
         if len(names) > 1:
             raise DataError(f"coverage of one recording, but the records name {len(names)}: {', '.join(names)}")
@@ -298,16 +367,13 @@ def recording_coverage(records: Sequence[Mapping[str, Any]], time: np.ndarray, d
     # noise of the time column (0.049999999999954525 for 20 Hz), not a property of the data.
     dt = float(f"{float(dt):.12g}")
 
-    m = len(rows)
-    starts = _sample_indices(time, np.fromiter((float(r["t_start"]) for r in rows), float, m), "t_start", name)
-    ends = _sample_indices(time, np.fromiter((float(r["t_end"]) for r in rows), float, m), "t_end", name)
+    m = len(windows)
+    starts = _sample_indices(time, _floats(windows.t_start, m), "t_start", name)
+    ends = _sample_indices(time, _floats(windows.t_end, m), "t_end", name)
     if (ends < starts).any():
         i = int(np.flatnonzero(ends < starts)[0])
-        raise DataError(f"{name}: window record {i} ends (t_end = {rows[i]['t_end']!r}) before it starts")
-    statuses = [_window_status(r) for r in rows]
-    labels = list(dict.fromkeys(statuses))
-    code_of = {s: k for k, s in enumerate(labels)}
-    codes = np.fromiter((code_of[s] for s in statuses), np.intp, m)
+        raise DataError(f"{name}: window record {i} ends (t_end = {windows.t_end[i]!r}) before it starts")
+    codes, labels = windows.statuses()
     order = np.argsort(starts, kind="stable")  # "first" window = earliest start, then record order
     starts, ends, codes = starts[order], ends[order], codes[order]
     if (np.diff(ends) < 0).any():

@@ -625,20 +625,19 @@ class SlicedCoverage(Sink):
     def __init__(self, calibration: Any, name: str, dt: float):
         self.calibration, self.name = calibration, name
         self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
-        self._open: tuple[Recording, list[dict[str, Any]]] | None = None
+        self._open: tuple[Recording, Any] | None = None  # (slice, its records' WindowColumns)
         self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
         self._last_time: float | None = None
         self._last_end: float | None = None
         self._gap_periods = 0  # missing periods at the steps between slices
-        self._new: list[dict[str, Any]] = []
-        self._open_kept: list[dict[str, Any]] | None = None  # restored: the open slice's records
+        self._new: list[Any] = []  # WindowColumns of the feeds since the last slice
+        self._open_kept: Any | None = None  # restored: the open slice's records (WindowColumns)
 
     def add_records(self, records: Sequence[dict[str, Any]]) -> None:
-        """Records just produced (in window order): the few fields coverage reads are kept."""
-        self._new.extend({"recording": r["recording"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"]),
-                          "skipped": r["skipped"], "regime": r.get("regime"), "skip_reason": r.get("skip_reason")}
-                         for r in records)
+        """Records just produced (in window order): the few fields coverage reads are
+        kept, as columns (``_window_columns``)."""
         if records:
+            self._new.append(_window_columns(records))
             self._last_end = float(records[-1]["t_end"])
 
     # as a session's sink (loopwatch.session): records as they come, a slice once fed
@@ -657,34 +656,37 @@ class SlicedCoverage(Sink):
         """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
         return {"pieces": [[t0, t1, _coverage_state(c)] for t0, t1, c in self._pieces],
                 "open": None if self._open is None else _plain(self._open[1]), "last_time": self._last_time,
-                "last_end": self._last_end, "gap_periods": int(self._gap_periods), "new": _plain(self._new)}
+                "last_end": self._last_end, "gap_periods": int(self._gap_periods),
+                "new": _plain(_joined(self._new))}
 
     def set_state(self, state: dict[str, Any]) -> None:
         self._pieces = [(float(t0), float(t1), _coverage_of(c)) for t0, t1, c in state["pieces"]]
         self._open_kept = None if state["open"] is None else _unplain(state["open"])
         self._last_time, self._last_end = state["last_time"], state["last_end"]
         self._gap_periods = int(state["gap_periods"])
-        self._new = _unplain(state["new"])
+        new = _unplain(state["new"])
+        self._new = [new] if len(new) else []
 
     def add_slice(self, rec: Recording) -> None:
         """A slice, once fed: the records since the previous slice end windows in it or,
         for the look-ahead, in the slice before; that one is then complete."""
-        new, self._new = self._new, []
+        new, self._new = _joined(self._new), []
         if self._open is not None:
             prev, kept = self._open
-            kept.extend(r for r in new if r["t_start"] <= prev.time[-1])
-            self._close(prev, kept)
-        self._open = (rec, [r for r in new if r["t_end"] >= rec.time[0]])
+            self._close(prev, _joined([kept, _select(new, new.t_start <= prev.time[-1])]))
+        self._open = (rec, _select(new, new.t_end >= rec.time[0]))
 
-    def _close(self, rec: Recording, records: list[dict[str, Any]]) -> None:
-        from loopwatch.coverage import missing_periods, plateau_spans, recording_coverage
+    def _close(self, rec: Recording, records: Any) -> None:
+        from dataclasses import replace
+
+        from loopwatch.coverage import missing_periods, plateau_spans, window_coverage
 
         t0, t1 = float(rec.time[0]), float(rec.time[-1])
-        cut = [{**r, "t_start": max(r["t_start"], t0), "t_end": min(r["t_end"], t1)} for r in records]
+        cut = replace(records, t_start=np.maximum(records.t_start, t0), t_end=np.minimum(records.t_end, t1))
         if self._last_time is not None:
             self._gap_periods += missing_periods(np.array([self._last_time, t0]), self.dt)
         self._last_time = t1
-        cov = recording_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
+        cov = window_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
         self._pieces.append((t0, t1, cov))
 
     def finish(self) -> Any:
@@ -982,30 +984,82 @@ class RecordsSpool:
             pass
 
 
-def _plain(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The few fields ``SlicedCoverage`` keeps of records, column-wise (a checkpoint's:
-    the numbers as arrays, the strings as codes into their distinct values; a slice's
-    thousands of records encode in milliseconds)."""
+def _window_columns(records: Sequence[dict[str, Any]]) -> Any:
+    """The fields ``SlicedCoverage`` keeps of records (``loopwatch.coverage.WindowColumns``):
+    the times as float arrays, ``skipped`` as given, ``regime`` / ``skip_reason`` None
+    where absent; taken out of the dicts by ``itemgetter`` / ``methodcaller``, no Python
+    per record."""
+    from operator import itemgetter, methodcaller
+
+    from loopwatch.coverage import WindowColumns
+
+    n = len(records)
+    try:  # the monitor's records have every field
+        cols = list(zip(*map(itemgetter("recording", "t_start", "t_end", "skipped", "regime", "skip_reason"),
+                             records)))
+    except KeyError:
+        cols = list(zip(*map(itemgetter("recording", "t_start", "t_end", "skipped"), records)))
+        cols += [list(map(methodcaller("get", "regime"), records)),
+                 list(map(methodcaller("get", "skip_reason"), records))]
+    return WindowColumns(cols[0], np.fromiter(map(float, cols[1]), float, n),
+                         np.fromiter(map(float, cols[2]), float, n),
+                         cols[3], cols[4], cols[5])
+
+
+def _select(windows: Any, mask: np.ndarray) -> Any:
+    """The windows where ``mask`` holds (WindowColumns; the times stay arrays)."""
+    from itertools import compress
+
+    from loopwatch.coverage import WindowColumns
+
+    keep = mask.tolist()
+    return WindowColumns(list(compress(windows.recording, keep)), windows.t_start[mask], windows.t_end[mask],
+                         list(compress(windows.skipped, keep)), list(compress(windows.regime, keep)),
+                         list(compress(windows.skip_reason, keep)))
+
+
+def _joined(parts: Sequence[Any]) -> Any:
+    """WindowColumns one after the other, as one."""
+    from itertools import chain
+
+    from loopwatch.coverage import WindowColumns
+
+    if len(parts) == 1:
+        return parts[0]
+    lists = {k: list(chain.from_iterable(getattr(p, k) for p in parts))
+             for k in ("recording", "skipped", "regime", "skip_reason")}
+    times = {k: np.concatenate([np.asarray(getattr(p, k), dtype=float) for p in parts]) if parts else np.empty(0)
+             for k in ("t_start", "t_end")}
+    return WindowColumns(**lists, **times)
+
+
+def _plain(windows: Any) -> dict[str, Any]:
+    """The fields ``SlicedCoverage`` keeps of records (WindowColumns), as a checkpoint
+    holds them: the numbers as arrays, the strings as codes into their distinct values
+    (in order of first appearance: the recordings, then the regimes, then the reasons);
+    a slice's thousands of records encode in milliseconds."""
     labels: dict[Any, int] = {}
 
-    def codes(key: str) -> np.ndarray:
-        return np.array([labels.setdefault(r[key], len(labels)) for r in records], dtype=np.int64)
+    def codes(values: Sequence[Any]) -> np.ndarray:
+        return np.array([labels.setdefault(v, len(labels)) for v in values], dtype=np.int64)
 
-    out = {"t_start": np.array([float(r["t_start"]) for r in records], dtype=float),
-           "t_end": np.array([float(r["t_end"]) for r in records], dtype=float),
-           "skipped": np.array([bool(r["skipped"]) for r in records], dtype=bool),
-           "recording": codes("recording"), "regime": codes("regime"), "skip_reason": codes("skip_reason")}
+    out = {"t_start": np.array(windows.t_start, dtype=float), "t_end": np.array(windows.t_end, dtype=float),
+           "skipped": np.array([bool(v) for v in windows.skipped], dtype=bool),
+           "recording": codes(windows.recording), "regime": codes(windows.regime),
+           "skip_reason": codes(windows.skip_reason)}
     out["labels"] = [None if v is None else str(v) for v in labels]
     return out
 
 
-def _unplain(state: dict[str, Any]) -> list[dict[str, Any]]:
-    """``_plain``'s records again (the same values)."""
+def _unplain(state: dict[str, Any]) -> Any:
+    """``_plain``'s WindowColumns again (the same values, the labels as the state holds them)."""
+    from loopwatch.coverage import WindowColumns
+
     labels = list(state["labels"])
     columns = {k: [labels[int(i)] for i in state[k]] for k in ("recording", "regime", "skip_reason")}
-    return [{"recording": columns["recording"][i], "t_start": float(a), "t_end": float(b), "skipped": bool(sk),
-             "regime": columns["regime"][i], "skip_reason": columns["skip_reason"][i]}
-            for i, (a, b, sk) in enumerate(zip(state["t_start"], state["t_end"], state["skipped"]))]
+    return WindowColumns(columns["recording"], np.array([float(a) for a in state["t_start"]], dtype=float),
+                         np.array([float(b) for b in state["t_end"]], dtype=float),
+                         [bool(v) for v in state["skipped"]], columns["regime"], columns["skip_reason"])
 
 
 def _coverage_state(cov: Any) -> dict[str, Any]:

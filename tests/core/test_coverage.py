@@ -235,3 +235,76 @@ def test_two_hundred_thousand_samples_and_ten_thousand_windows_take_milliseconds
     elapsed = _time.perf_counter() - t0
     assert cov.periods == n + 60
     assert elapsed < 1.0, f"coverage of 200,000 samples took {elapsed:.3f} s"
+
+
+class _NoPlateaus:
+    """A calibration whose regime detector finds no plateau (plateau_spans: none)."""
+
+    class regime_detector:  # noqa: N801 (stands for the calibration's attribute)
+        @staticmethod
+        def survey(block):
+            return []
+
+
+def _slice(time, a, b):
+    from loopwatch.recording import Recording
+
+    t = time[a:b]
+    return Recording(name="rec", source="rec.csv", time=t, y=np.zeros(t.size), x=np.zeros((t.size, 0)),
+                     output_name="y", input_names=(), context=np.zeros((t.size, 0)), context_names=(),
+                     regime_signal=None, regime_name=None, dt=0.05, parts=((0, t.size),), gaps=())
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(40, 300), length=st.integers(2, 30), hop=st.integers(1, 30), slice_len=st.integers(35, 120),
+       feeds=st.integers(1, 4), statuses=st.lists(status_st, min_size=1, max_size=6), save_at=st.integers(0, 20))
+def test_the_sliced_coverage_on_columns_is_the_records_coverage_and_survives_its_state(
+        n, length, hop, slice_len, feeds, statuses, save_at):
+    """SlicedCoverage (records kept as columns, slice by slice): one slice, the coverage
+    of recording_coverage exactly; saved (get_state) and restored (set_state, the slices
+    before the open one replayed) at any feed, the coverage of the run not interrupted."""
+    import copy
+
+    from loopwatch.streaming import SlicedCoverage
+
+    hop = min(hop, length)
+    time = sample_times(n, 0.05)
+    records = windows(time, length, hop, statuses)
+    if slice_len >= n:
+        whole = SlicedCoverage(_NoPlateaus, "rec", 0.05)
+        whole.add_records(records)
+        whole.add_slice(_slice(time, 0, n))
+        assert whole.finish() == recording_coverage(records, time, 0.05, [], recording="rec")
+
+    def run(state_after=None):
+        cov = SlicedCoverage(_NoPlateaus, "rec", 0.05)
+        saved, step = None, 0
+        for a in range(0, n, slice_len):
+            b = min(n, a + slice_len)
+            mine = [r for r in records if time[a] <= r["t_end"] <= time[b - 1]]
+            size = max(1, -(-len(mine) // feeds))
+            for k in range(0, max(len(mine), 1), size):
+                cov.add_records(mine[k:k + size])
+                if step == state_after:
+                    saved = (copy.deepcopy(cov.get_state()), a)
+                step += 1
+            cov.add_slice(_slice(time, a, b))
+        return cov.finish(), saved
+
+    expected, saved = run(save_at)
+    if saved is None:
+        return
+    state, first = saved
+    resumed = SlicedCoverage(_NoPlateaus, "rec", 0.05)
+    resumed.set_state(state)
+    for a in range(0, first, slice_len):  # the slices fed whole before the checkpoint; the last is the open one
+        resumed.on_replay(_slice(time, a, min(n, a + slice_len)), None)
+    b = min(n, first + slice_len)
+    rest = [r for r in records if time[first] <= r["t_end"] <= time[b - 1]]
+    done = sum(1 for r in rest if r["t_end"] <= state["last_end"]) if state["last_end"] is not None else 0
+    resumed.add_records(rest[done:])
+    resumed.add_slice(_slice(time, first, b))
+    for a in range(b, n, slice_len):
+        resumed.add_records([r for r in records if time[a] <= r["t_end"] <= time[min(n, a + slice_len) - 1]])
+        resumed.add_slice(_slice(time, a, min(n, a + slice_len)))
+    assert resumed.finish() == expected

@@ -23,7 +23,8 @@ from __future__ import annotations
 import copy
 from collections import Counter
 from dataclasses import dataclass, field
-from itertools import repeat
+from itertools import compress, repeat
+from operator import attrgetter, itemgetter, not_
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Iterable
 
@@ -1098,6 +1099,78 @@ class RecordingSummary:
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
+    """Per recording (in order of first appearance): its windows, skip-reason kinds,
+    alarms, first alarm, largest finite score of a scored window and exceedances.
+
+    Computed on the block's columns (``_summary_columns``) when every record has the
+    columns read and its scores are plain numbers, as the monitor's records are; else
+    record by record (``_summarise_by_record``, the reference: the same summaries)."""
+    rows = records if isinstance(records, list) else list(records)
+    try:
+        return _summarise_by_columns(rows)
+    except (KeyError, TypeError, OverflowError, _NotPlainScores):
+        return _summarise_by_record(rows)
+
+
+class _NotPlainScores(Exception):
+    """A scored window's score is not a plain number: summarised record by record."""
+
+
+_SUMMARY_KEYS = ("recording", "skipped", "skip_reason", "alarm", "score", "exceedance")
+_PLAIN_SCORES = frozenset({float, np.float64, int})
+
+
+def _summarise_by_columns(rows: list[dict[str, Any]]) -> list[RecordingSummary]:
+    if not rows:
+        return []
+    cols = list(zip(*map(itemgetter(*_SUMMARY_KEYS), rows)))
+    names = cols[0]
+    distinct = list(dict.fromkeys(names))
+    if len(distinct) == 1:
+        groups = [(distinct[0], rows, cols)]
+    else:
+        where: dict[Any, list[int]] = {}
+        for i, n in enumerate(names):
+            where.setdefault(n, []).append(i)
+        groups = []
+        for name, idx in where.items():
+            pick = itemgetter(*idx) if len(idx) > 1 else (lambda seq, i=idx[0]: (seq[i],))
+            groups.append((name, list(pick(rows)), [pick(c) for c in cols]))
+    out = []
+    for name, group, (_, skipped, reasons, alarm, score, exceedance) in groups:
+        raw = Counter(compress(reasons, skipped))  # distinct reasons in order of first appearance
+        kinds: Counter = Counter()
+        for reason, count in raw.items():  # their kinds then come in order of first appearance too
+            kinds[reason_kind(reason)] += count
+        n = len(group)
+        alarm_at = list(compress(range(n), alarm))
+        scores = list(compress(score, map(not_, skipped)))
+        if set(map(type, scores)) - _PLAIN_SCORES:
+            raise _NotPlainScores
+        max_score: Any = float("nan")
+        if scores:
+            values = np.array(scores, dtype=float)
+            finite = np.isfinite(values)
+            if finite.any():  # the first largest finite score, the element max() gives
+                max_score = scores[int(np.argmax(np.where(finite, values, -np.inf)))]
+        first = group[alarm_at[0]] if alarm_at else None
+        out.append(RecordingSummary(
+            recording=name, windows=n, skipped=kinds, alarms=len(alarm_at),
+            first_alarm=None if first is None else first["t_end"], first_alarm_local=_largest_local(first),
+            max_score=max_score, exceedances=sum(map(bool, exceedance)),
+        ))
+    return out
+
+
+def _largest_local(first: dict[str, Any] | None) -> str | None:
+    """The indicator of the largest finite local score of a record (the first alarm's)."""
+    if first is None:
+        return None
+    loc = {k: v for k, v in first.items() if k.startswith("local[") and np.isfinite(v)}
+    return max(loc, key=lambda k: abs(loc[k]))[len("local["):-1] if loc else None
+
+
+def _summarise_by_record(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
     by: dict[str, list[dict[str, Any]]] = {}
     for r in records:
         by.setdefault(r["recording"], []).append(r)
@@ -1106,15 +1179,10 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
         skipped = Counter(reason_kind(r["skip_reason"]) for r in rows if r["skipped"])
         alarms = [r for r in rows if r["alarm"]]
         first = alarms[0] if alarms else None
-        local = None
-        if first is not None:
-            loc = {k: v for k, v in first.items() if k.startswith("local[") and np.isfinite(v)}
-            if loc:
-                local = max(loc, key=lambda k: abs(loc[k]))[len("local["):-1]
         scores = [r["score"] for r in rows if not r["skipped"] and np.isfinite(r["score"])]
         out.append(RecordingSummary(
             recording=name, windows=len(rows), skipped=skipped, alarms=len(alarms),
-            first_alarm=None if first is None else first["t_end"], first_alarm_local=local,
+            first_alarm=None if first is None else first["t_end"], first_alarm_local=_largest_local(first),
             max_score=max(scores) if scores else float("nan"),
             exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))

@@ -7,7 +7,7 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import pandas as pd
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from loopwatch.isolation import RANKED, ranking_of
@@ -70,3 +70,49 @@ def test_the_summary_prints_the_first_alarms_ranking_and_counts_windows_only_for
     out = capsys.readouterr().out
     assert "likely fault at the first alarm (signatures): leakage (0.80)" in out
     assert "likely fault (signatures, by alarm windows): leakage 1, unknown 1" in out
+
+
+score_values = st.one_of(st.floats(allow_nan=True, width=64), st.integers(-3, 3), st.just(-0.0), st.just(0.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_the_summary_on_the_blocks_columns_equals_the_summary_record_by_record(data):
+    """summarise by columns (the monitor's records: every key, plain scores) against the
+    reference loop over the records: the same summaries, the skip-reason kinds' counts in
+    the same order, the largest score the same object (ties of 0.0 and -0.0: the first)."""
+    from loopwatch.monitor import _summarise_by_columns, _summarise_by_record
+
+    n = data.draw(st.integers(0, 12))
+    names = data.draw(st.sampled_from([["f1"], ["f1", "f2"], ["f2", "f1", "f3"]]))
+    reasons = ["gap: time jump", "gap: non-finite value in y", "settling: regime 'a' held 3 s", "transient", ""]
+    records = []
+    for i in range(n):
+        skipped = data.draw(st.booleans())
+        alarm = not skipped and data.draw(st.booleans())
+        records.append({"recording": data.draw(st.sampled_from(names)), "t_end": float(i), "skipped": skipped,
+                        "skip_reason": data.draw(st.sampled_from(reasons)) if skipped else "",
+                        "alarm": alarm, "score": data.draw(score_values),
+                        "exceedance": data.draw(st.booleans()) or alarm,
+                        "local[a]": data.draw(st.floats(width=64)), "local[b]": data.draw(st.floats(-2, 2))})
+    fast, ref = _summarise_by_columns(records), _summarise_by_record(records)
+    assert len(fast) == len(ref)
+    for a, b in zip(fast, ref):
+        assert _same_summary(a, b)
+        assert list(a.skipped.items()) == list(b.skipped.items())
+        assert type(a.max_score) is type(b.max_score) and repr(a.max_score) == repr(b.max_score)
+
+
+def _same_summary(a, b) -> bool:
+    """Field by field, NaN equal to NaN."""
+    va, vb = vars(a), vars(b)
+    return va.keys() == vb.keys() and all(repr(va[k]) == repr(vb[k]) for k in va)
+
+
+def test_records_without_an_exceedance_are_summarised_record_by_record():
+    """A record of before confirmation (no exceedance key): the alarm counts as its exceedance."""
+    records = [_record("f1", 1.0, True), _record("f1", 2.0, False)]
+    for r in records:
+        del r["exceedance"]
+    (s,) = summarise(records)
+    assert s.exceedances == 1 and s.alarms == 1 and s.first_alarm == 1.0

@@ -57,6 +57,8 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
+from itertools import compress
+from operator import ne
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -206,18 +208,18 @@ class ConfirmationCounter:
         of each in turn, the memory left as those calls leave it (state included). The
         s-of-n count of each decision is an integer window sum over the regime's memory
         followed by its flags (exact); a regime change starts the memory again."""
-        flags = [bool(v) for v in exceedances]
+        flags = list(map(bool, exceedances))
         regs = list(regimes)
         if len(regs) != len(flags):
             raise ValueError(f"{len(flags)} exceedances but {len(regs)} regimes")
         out: list[bool] = []
         n_of, need = self.rule.of, self.rule.windows
-        i = 0
-        while i < len(flags):
+        # The runs of one regime: a run ends where the next decision's regime differs.
+        changes = [k + 1 for k in compress(range(len(regs) - 1), map(ne, regs[1:], regs[:-1]))]
+        for i, j in zip([0, *changes], [*changes, len(flags)]):
+            if i == j:  # no decision at all
+                break
             regime = regs[i]
-            j = i + 1
-            while j < len(flags) and regs[j] == regime:
-                j += 1
             if regime != self._regime:
                 self._memory.clear()
                 self._evidence.clear()
@@ -232,7 +234,6 @@ class ConfirmationCounter:
             self._memory.extend(flags[i:j])
             self._evidence.extend([math.nan] * min(j - i, n_of))
             self._spans.extend([(0, 0)] * min(j - i, n_of))
-            i = j
         return out
 
     def get_state(self) -> dict[str, Any]:

@@ -233,9 +233,10 @@ class Monitor:
         with evidence pooling, from its evidence: loopwatch.confirmation)."""
         counter = self.confirmation
         if not counter.pool:  # counts only: the block's scored windows at once, the same alarms
-            scored = [rec for rec in records if not rec["skipped"]]
+            scored = list(compress(records, map(not_, map(itemgetter("skipped"), records))))
             if scored:  # (no "_pool" to take out: evidence is attached only when pooling)
-                alarms = counter.decide_many([rec["exceedance"] for rec in scored], [rec["regime"] for rec in scored])
+                alarms = counter.decide_many(list(map(itemgetter("exceedance"), scored)),
+                                             list(map(itemgetter("regime"), scored)))
                 for rec, alarm in zip(scored, alarms):
                     rec["alarm"] = alarm
             return
@@ -689,9 +690,9 @@ class Monitor:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
         pooled. Built by columns: the block's columns (lists from ``tolist``: the Python
-        floats ``float(v)`` gives; NaN for the indicators the regime does not have) set into
-        copies of one template, the same keys in the same order and the same values as
-        ``_scored_record`` of each window's fields. A scorer whose local scores are not
+        floats ``float(v)`` gives; NaN for the indicators the regime does not have), each
+        set into copies of one template, the same keys in the same order and the same
+        values as ``_scored_record`` of each window's fields. A scorer whose local scores are not
         float64 arrays of one per indicator (or an indicator named like a base or tail
         column) takes the window-by-window assembly (``_scored_record``)."""
         names_ind = rc.indicator_names
@@ -706,25 +707,26 @@ class Monitor:
             list(range(len(pending)))
         if not rows:
             return []
-        scores_l = [all_scores[r] for r in rows]
+        scores_l = [all_scores[r] for r in rows] if failed else all_scores
         batch = decisions if isinstance(decisions, AlarmDecisions) and not failed else None
         decisions_l = decisions if batch is not None else [decisions[r] for r in rows]
-        its = [items[ok[pending[r]]] for r in rows]
+        # rows, pending and ok are increasing index lists, each inside the next: of
+        # items' length, they are every window of the block, in order.
+        its = items if len(rows) == len(items) else [items[ok[pending[r]]] for r in rows]
         m = len(names_ind)
-        locs = [s.local for s in scores_l]
-        columnar = all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (m,) for v in locs)
         keys = self._record_keys()
-        if not columnar or keys is None:
+        L_s = _local_matrix(scores_l, m)
+        if L_s is None or keys is None:
             return self._scored_records_by_window(names_ind, E_p, rows, scores_l, decisions_l, its, regime, pool, done)
         E_s = E_p[rows] if len(rows) < len(E_p) else E_p
-        L_s = np.vstack(locs) if locs else np.empty((0, m))
         n = len(rows)
         at = {name: j for j, name in enumerate(names_ind)}  # a repeated name: its last column, as dict(zip()) keeps
         nan = float("nan")
-        starts = np.fromiter((it[1] for it in its), dtype=np.intp, count=n) - self._offset
-        stops = np.fromiter((it[2] for it in its), dtype=np.intp, count=n) - self._offset
+        starts = np.fromiter(map(itemgetter(1), its), dtype=np.intp, count=n) - self._offset
+        stops = np.fromiter(map(itemgetter(2), its), dtype=np.intp, count=n) - self._offset
+        quality = list(map(float, map(attrgetter("quality"), map(itemgetter(3), its))))
         columns: list[Any] = [repeat(self.recording), self._time[starts].tolist(), self._time[stops - 1].tolist(),
-                              repeat(regime), [float(it[3].quality) for it in its], repeat(False), repeat("")]
+                              repeat(regime), quality, repeat(False), repeat("")]
         E_cols = E_s.T.tolist()
         L_cols = L_s.T.tolist()
         for col in self.indicator_columns:
@@ -734,7 +736,7 @@ class Monitor:
                 columns.append(E_cols[at[col]])
             else:
                 columns.append(repeat(nan))
-        columns.append([float(s.z2) for s in scores_l])
+        columns.append(list(map(float, map(attrgetter("z2"), scores_l))))
         if batch is not None:  # tolist: the Python floats and bools float() / bool() give
             columns.extend([batch.score.tolist(), batch.threshold.tolist(), batch.alarm.tolist()])
         else:
@@ -743,7 +745,8 @@ class Monitor:
             columns.append([bool(d.alarm) for d in decisions_l])
         columns.append(repeat(False))
         # Each record a copy of the block's template (every key in order, the constants
-        # set), then filled column by column: setting a key keeps its place.
+        # set), then filled column by column: setting a key keeps its place (and copying a
+        # dict of the final size, then setting, is ~2x cheaper than dict(zip(keys, row))).
         template = dict(zip(keys, (next(c) if type(c) is repeat else None for c in columns)))
         copy_template = template.copy
         recs = [copy_template() for _ in range(n)]
@@ -751,7 +754,7 @@ class Monitor:
             if type(col) is not repeat:
                 for rec, v in zip(recs, col):
                     rec[key] = v
-        done.extend(zip([it[0] for it in its], recs))
+        done.extend(zip(map(itemgetter(0), its), recs))
         if not pool:
             return []
         for rec, it, s in zip(recs, its, scores_l):
@@ -1052,6 +1055,18 @@ def _feed_array(name: str, value: Any, n: int | None, columns: Sequence[str] | N
         raise DataError(f"{name}{what}: shape {arr.shape}, expected {want}"
                         + ("" if n is None else " (one row per time sample)"))
     return arr
+
+
+def _local_matrix(scores: Sequence[Any], m: int) -> np.ndarray | None:
+    """The windows' local scores as an (n, m) float64 matrix, when each is a float64
+    array of shape (m,); None otherwise (the records are then built window by window)."""
+    locs = list(map(attrgetter("local"), scores))
+    if not locs:
+        return np.empty((0, m))
+    if set(map(type, locs)) != {np.ndarray} or set(map(attrgetter("dtype"), locs)) != {np.dtype(np.float64)} \
+            or set(map(attrgetter("shape"), locs)) != {(m,)}:
+        return None
+    return np.vstack(locs)
 
 
 def _indicator_columns(calibration: Calibration) -> tuple[str, ...]:

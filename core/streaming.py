@@ -396,6 +396,69 @@ def _record_value_columns(records: Sequence[dict[str, Any]], keys: Sequence[str]
     return dict(zip(keys, zip(*rows)))
 
 
+def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str], header: bool
+                ) -> bytes | None:
+    """The bytes ``records_piece(records, calibration, sources).to_csv(index=False,
+    lineterminator="\n", header=header)`` writes, written from the records' columns by
+    the csv module (the writer pandas uses) with no pandas frame: ~1.7x cheaper (the
+    shortest round-trip text of each float, by repr, is most of what is left). None when the records are not plain enough to
+    be sure of the same bytes (a missing column; a number column holding anything but
+    floats, a flag column anything but bools, a text column anything but strings): the
+    caller then writes the frame.
+
+    Why the bytes are the same: pandas writes a float64 column as ``values.astype(str)``
+    with NaN as "" (na_rep) and the csv module stringifies a Python float by ``repr``,
+    the same shortest round-trip digits as numpy's ``str`` (tests/core/test_records_table.py
+    checks both on random bit patterns); bools and strings go to the csv module as
+    they are in both."""
+    import csv
+    import io
+    from operator import itemgetter
+
+    from loopwatch.monitor import record_columns
+
+    if not records:
+        return b""
+    keys = record_columns(calibration)
+    try:
+        rows = list(map(itemgetter(*keys), records))
+    except KeyError:
+        return None
+    columns = dict(zip(keys, zip(*rows)))
+    out: list[Any] = []
+    for c in keys:
+        values = columns[c]
+        kinds = set(map(type, values))
+        if c in _STRING_COLUMNS:
+            if kinds != {str}:
+                return None
+        elif c in _BOOL_COLUMNS:
+            if kinds != {bool}:
+                return None
+        else:
+            if kinds != {float}:
+                return None
+            nan = np.flatnonzero(np.isnan(np.array(values, dtype=float)))
+            if nan.size:  # NaN is written as "" (pandas' na_rep)
+                values = list(values)
+                for i in nan.tolist():
+                    values[i] = ""
+        out.append(values)
+    names = columns["recording"]
+    distinct = set(names)
+    source = ([sources.get(next(iter(distinct)), "")] * len(names) if len(distinct) == 1 else
+              [sources.get(n, "") for n in names])
+    if set(map(type, source)) != {str}:
+        return None
+    out.append(source)
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    if header:
+        writer.writerow([*keys, "source"])
+    writer.writerows(zip(*out))
+    return text.getvalue().encode()
+
+
 class RecordsWriter:
     """Append record tables to ``path`` (.csv or .parquet) through a temporary file in
     its folder (``.name.*.tmp``, as ``atomic_write_bytes``), renamed over it by
@@ -450,8 +513,14 @@ class RecordsWriter:
 
         self.write_table(pa.Table.from_pandas(frame, schema=self._schema(), preserve_index=False))
 
+    @property
+    def needs_header(self) -> bool:
+        """A CSV output: no row written yet (the next piece starts with the header)."""
+        return not self._written
+
     def append_csv(self, data: bytes) -> None:
-        """Append CSV bytes as ``write`` writes them (``RecordsSpool``'s pieces, the header in the first)."""
+        """Append CSV bytes as ``write`` writes them (``RecordsSpool``'s pieces, the header
+        in the first; ``records_csv``' bytes)."""
         if self.parquet:
             raise ValueError(f"{self.path}: a Parquet records output takes tables (RecordsWriter.write_table)")
         if data:
@@ -746,10 +815,19 @@ class _RecordsSink(Sink):
 
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
         run, writer, isolator = self.run, self.writer, self.isolator
-        # Parquet without signatures or a chart: the Arrow table straight from the
-        # records (records_table, the same table); else through the pandas frame.
+        # Without signatures or a chart: the Arrow table (Parquet) or the CSV bytes
+        # straight from the records (records_table, records_csv: the same table, the same
+        # bytes); else, or for records records_csv cannot vouch for, the pandas frame.
         piece = None
-        if isolator is not None or self.chart is not None or (writer is not None and not writer.parquet):
+        plain = isolator is None and self.chart is None
+        if plain and writer is not None and not writer.parquet:
+            data = records_csv(records, self.calibration, self.sources, header=writer.needs_header)
+            if data is not None:
+                writer.append_csv(data)
+                writer = None  # written
+            else:
+                plain = False
+        if not plain:
             piece = records_piece(records, self.calibration, self.sources, isolator)
         if writer is not None:
             if piece is None:
@@ -916,6 +994,19 @@ class RecordsSpool:
 
         self.write_table(pa.Table.from_pandas(frame, schema=records_schema(tuple(self._empty.columns)),
                                               preserve_index=False))
+
+    @property
+    def needs_header(self) -> bool:
+        """``RecordsWriter.needs_header``."""
+        return not self._written
+
+    def append_csv(self, data: bytes) -> None:
+        """``RecordsWriter.append_csv`` (``records_csv``' bytes), held until the next ``flush``."""
+        if self.parquet:
+            raise ValueError(f"{self.folder}: a Parquet records spool takes tables (RecordsSpool.write_table)")
+        if data:
+            self._buffer.append(data)
+            self._written = True
 
     def write_table(self, table: Any) -> None:
         """``RecordsWriter.write_table``, held until the next ``flush``."""

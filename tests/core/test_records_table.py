@@ -105,3 +105,52 @@ def test_the_table_of_records_with_every_column_equals_the_pandas_path(calibrati
     assert table.schema.equals(ref.schema, check_metadata=False)
     assert table.equals(ref)
     pd.testing.assert_frame_equal(_plain(table.to_pandas()), _plain(frame))
+
+
+text = st.one_of(st.sampled_from(["", "cruise", "gap: non-finite value in y, x1", 'say "no"', "two\nlines",
+                                  "regime 'a' not calibrated (no stable segment)", " lead", "é ü"]),
+                 st.text(max_size=8))
+bit_floats = st.integers(0, 2**64 - 1).map(lambda b: float(np.array([b], dtype=np.uint64).view(np.float64)[0]))
+csv_value = st.one_of(finite, bit_floats, st.just(math.nan), st.just(math.inf), st.just(-math.inf), st.just(-0.0),
+                      st.just(1e16), st.just(1e-5))
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), header=st.booleans())
+def test_the_csv_bytes_from_the_records_are_the_pandas_frames_bytes(calibration, data, header):
+    """records_csv against records_piece(...).to_csv (what RecordsWriter.write writes):
+    the same bytes for any floats (random bit patterns, NaN, infinities, -0.0), texts
+    needing quotes, both flags and a missing source; None (the frame is written instead)
+    for records it cannot vouch for."""
+    from loopwatch.monitor import record_columns
+    from loopwatch.streaming import _BOOL_COLUMNS, _STRING_COLUMNS, records_csv
+
+    cols = record_columns(calibration)
+    n = data.draw(st.integers(1, 5))
+    records = []
+    for _ in range(n):
+        r = {}
+        for c in cols:
+            r[c] = data.draw(text if c in _STRING_COLUMNS else st.booleans() if c in _BOOL_COLUMNS else csv_value)
+        records.append(r)
+    sources = {"cruise": "/data/a b,c.csv"}
+    expected = records_piece(records, calibration, sources).to_csv(index=False, lineterminator="\n",
+                                                                   header=header).encode()
+    assert records_csv(records, calibration, sources, header) == expected
+    # not plain: an int in a number column (pandas writes "1", not "1.0"), a None flag, a missing column
+    for c, v in (("t_start", 1), ("alarm", None), ("regime", None)):
+        odd = [dict(r) for r in records]
+        odd[-1][c] = v
+        assert records_csv(odd, calibration, sources, header) is None
+    del records[0]["score"]
+    assert records_csv(records, calibration, sources, header) is None
+
+
+def test_numpy_str_of_float64_is_pythons_repr_on_random_bit_patterns():
+    """The premise of records_csv: pandas writes float64 by numpy's str, the csv module
+    a Python float by repr; the two are the same shortest round-trip text."""
+    rng = np.random.default_rng(0)
+    values = rng.integers(0, 2**64, size=200_000, dtype=np.uint64).view(np.float64)
+    values = np.concatenate([values[np.isfinite(values)], rng.standard_normal(50_000) * 10.0 ** rng.integers(
+        -30, 30, 50_000), [0.0, -0.0, 1e16, 1e15, 9999999999999998.0, 1e-4, 1e-5, 5e-324, np.inf, -np.inf]])
+    assert values.astype(str).tolist() == list(map(repr, values.tolist()))

@@ -805,23 +805,26 @@ class Monitor:
             "skipped": values.pop("skipped", False),
             "skip_reason": values.pop("skip_reason", ""),
         }
-        for col in self.indicator_columns:
-            rec[col] = float("nan")
-        rec.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
-                     "alarm": False})
+        rec.update(self._blank_fields())
         rec.update(values)
         return rec
+
+    def _blank_fields(self) -> dict[str, Any]:
+        """A record's fields after the base columns, unset: NaN indicators, local scores,
+        z2, score and threshold; no exceedance, no alarm (made once per monitor)."""
+        blank = self.__dict__.get("_blank")
+        if blank is None:
+            blank = dict.fromkeys(self.indicator_columns, float("nan"))
+            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
+                          "alarm": False})
+            self._blank = blank
+        return blank
 
     def _scored_record(self, start: int, stop: int, regime: str, quality: float, fields: dict[str, Any]
                        ) -> dict[str, Any]:
         """``_record(start, stop, regime=regime, quality=quality, **fields)`` of a scored
         window, without the keyword plumbing (same keys in the same order, same values)."""
-        blank = self.__dict__.get("_blank")
-        if blank is None:
-            blank = dict.fromkeys(self.indicator_columns, float("nan"))
-            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
-                     "alarm": False})
-            self._blank = blank
+        blank = self._blank_fields()
         time = self._time
         rec: dict[str, Any] = {
             "recording": self.recording,

@@ -25,10 +25,12 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
    over it when the run ends (removed if it fails). CSV: the bytes of writing the
    whole table at once. Parquet: one row group per ``ROW_GROUP`` records, of the schema
-   ``records_schema`` (string, bool, float64 columns); the tables come straight from the
-   records (``records_table``) where no pandas frame is needed for anything else.
+   ``records_schema`` (string, bool, float64 columns); the tables (``records_table``) and
+   the CSV bytes (``records_csv``) come straight from the records' columns where no pandas
+   frame is needed for anything else (no signatures, no chart).
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
-   per-recording summary and the control chart's few columns, built as records come.
+   per-recording summary and the control chart's few columns, built as records come
+   (the coverage and the summary on each feed's columns, not record by record).
 
 ``monitor_files`` runs 2-4 over scanned files, one ``loopwatch.session.MonitorSession``
 per file (the file's slices its source; the records, the coverage and a checkpoint its

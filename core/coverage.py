@@ -215,6 +215,7 @@ def _status(skipped: bool, regime: Any, skip_reason: Any) -> tuple[str, str]:
 
 
 _ABSENT = object()  # a record without a "recording" key (it names no recording)
+_TEXT = frozenset({str, type(None)})
 
 
 @dataclass(frozen=True)
@@ -247,22 +248,20 @@ class WindowColumns:
 
     def names(self) -> set[str]:
         """The recordings the records name (as ``str``)."""
-        try:
-            distinct: Iterable[Any] = set(self.recording)
-        except TypeError:  # an unhashable name: str() of each
-            distinct = self.recording
-        return {str(v) for v in distinct if v is not _ABSENT}
+        if set(map(type, self.recording)) <= {str}:  # names (the usual): each distinct one once
+            return set(self.recording)
+        return {str(v) for v in self.recording if v is not _ABSENT}
 
     def statuses(self) -> tuple[np.ndarray, list[tuple[str, str]]]:
         """(code of each window's status, the distinct statuses in order of first
         appearance): ``_status`` once per distinct (skipped, regime, reason)."""
         keys = list(zip(map(bool, self.skipped), self.regime, self.skip_reason))
-        try:
+        if set(map(type, self.regime)) | set(map(type, self.skip_reason)) <= _TEXT:
+            # texts: equal keys have the same status (not so for 1 and 1.0, say)
             status_of = {k: _status(*k) for k in dict.fromkeys(keys)}
-        except TypeError:  # an unhashable regime or reason: window by window
-            statuses = [_status(*k) for k in keys]
-        else:
             statuses = list(map(status_of.__getitem__, keys))
+        else:
+            statuses = [_status(*k) for k in keys]
         labels = list(dict.fromkeys(statuses))
         code_of = {lab: k for k, lab in enumerate(labels)}
         return np.fromiter(map(code_of.__getitem__, statuses), np.intp, len(statuses)), labels

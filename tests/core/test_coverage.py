@@ -308,3 +308,12 @@ def test_the_sliced_coverage_on_columns_is_the_records_coverage_and_survives_its
         resumed.add_records([r for r in records if time[a] <= r["t_end"] <= time[min(n, a + slice_len) - 1]])
         resumed.add_slice(_slice(time, a, min(n, a + slice_len)))
     assert resumed.finish() == expected
+
+
+def test_regimes_that_compare_equal_but_print_differently_keep_their_own_text():
+    """Statuses are worked out once per distinct (skipped, regime, reason) only for texts:
+    regimes 1 and 1.0 (equal keys) are two details, "1" and "1.0", as window by window."""
+    time = sample_times(40, 1.0)
+    records = windows(time, 10, 10, [(False, "", 1), (False, "", 1.0)])
+    cov = recording_coverage(records, time, 1.0)
+    assert dict(cov.samples) == {(SCORED, "1"): 20, (SCORED, "1.0"): 20}

@@ -401,12 +401,12 @@ def _record_value_columns(records: Sequence[dict[str, Any]], keys: Sequence[str]
 def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str], header: bool
                 ) -> bytes | None:
     """The bytes ``records_piece(records, calibration, sources).to_csv(index=False,
-    lineterminator="\n", header=header)`` writes, written from the records' columns by
+    lineterminator="\\n", header=header)`` writes, written from the records' columns by
     the csv module (the writer pandas uses) with no pandas frame: ~1.7x cheaper (the
-    shortest round-trip text of each float, by repr, is most of what is left). None when the records are not plain enough to
-    be sure of the same bytes (a missing column; a number column holding anything but
-    floats, a flag column anything but bools, a text column anything but strings): the
-    caller then writes the frame.
+    shortest round-trip text of each float, by repr, is most of what is left). None when
+    the records are not plain enough to be sure of the same bytes (a missing column; a
+    number column holding anything but floats, a flag column anything but bools, a text
+    column anything but strings): the caller then writes the frame.
 
     Why the bytes are the same: pandas writes a float64 column as ``values.astype(str)``
     with NaN as "" (na_rep) and the csv module stringifies a Python float by ``repr``,

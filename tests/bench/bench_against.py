@@ -15,6 +15,11 @@ the medians per tree, the ratio of this tree's time to the commit's per round, a
 their median (< 1: this tree is faster), with the load average. ``--tree COMMIT``
 measures that commit instead of the working tree (both extracted the same way).
 
+``--profile --stream`` profiles, instead of one engine pass, ``--repeat`` stream passes
+(``run_all.stream_pass``: the engine and the outputs' records table, summary and
+coverage, as ``loopwatch monitor`` runs them) with the lap clock on the process's CPU
+time, and reports each stage's median.
+
 ``--demo`` runs ``loopwatch demo`` with each tree and compares records.csv (and the
 coverage and transition tables) byte for byte, but for the output folder's path in the
 records' ``source`` column.
@@ -60,10 +65,12 @@ def _env(pythonpath: Path | None) -> dict:
     return env
 
 
-def child(samples: int, repeat: int, profile: bool = False) -> dict:
+def child(samples: int, repeat: int, profile: bool = False, stream: bool = False) -> dict:
     """Run inside a child: the median seconds of ``repeat`` engine passes; with
     ``profile`` (and a tree that has loopwatch.stage_timing), after them, µs per window
-    per stage of one more pass, profiled."""
+    per stage of one more pass, profiled; with ``stream`` too, instead, the median over
+    ``repeat`` profiled stream passes (run_all.stream_pass: the engine and the outputs'
+    records table, summary and coverage) with the lap clock on the process's CPU time."""
     import time
 
     import numpy as np
@@ -90,6 +97,19 @@ def child(samples: int, repeat: int, profile: bool = False) -> dict:
             from loopwatch.stage_timing import StageTimes
         except ImportError:
             return out
+        if stream:
+            import loopwatch.stage_timing as stage_timing
+            import run_all
+
+            stage_timing.perf_counter = time.process_time  # CPU time: waiting for a core is not counted
+            passes = []
+            for _ in range(repeat):
+                prof = StageTimes()
+                records = run_all.stream_pass(cal, rec, prof)
+                passes.append(prof.seconds)
+            out["profile_us_per_window"] = {k: 1e6 * float(np.median([p.get(k, 0.0) for p in passes])) / len(records)
+                                            for k in passes[0]}
+            return out
         mon = Monitor(cal, "flight")
         mon.profile = StageTimes()
         records = mon.feed_recording(rec, chunk=20_000)
@@ -97,9 +117,10 @@ def child(samples: int, repeat: int, profile: bool = False) -> dict:
     return out
 
 
-def _run_child(pythonpath: Path | None, samples: int, repeat: int, profile: bool = False) -> dict:
+def _run_child(pythonpath: Path | None, samples: int, repeat: int, profile: bool = False, stream: bool = False
+               ) -> dict:
     code = (f"import sys, json; sys.path.insert(0, {str(HERE)!r}); import bench_against as B; "
-            f"print(json.dumps(B.child({samples}, {repeat}, {profile})))")
+            f"print(json.dumps(B.child({samples}, {repeat}, {profile}, {stream})))")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=_env(pythonpath),
                          cwd=tempfile.gettempdir())
     if res.returncode:
@@ -124,6 +145,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--profile", action="store_true",
                     help="also profile one pass per child (trees with loopwatch.stage_timing): µs per window per stage")
+    ap.add_argument("--stream", action="store_true",
+                    help="with --profile: profile the stream pass (engine + records table, summary, coverage; "
+                         "run_all.stream_pass) in CPU time, median of --repeat passes")
     ap.add_argument("--demo", action="store_true", help="compare the demo's output tables byte for byte instead")
     ap.add_argument("--json", dest="out", default=None, help="write the result here")
     args = ap.parse_args(argv)
@@ -153,7 +177,8 @@ def main(argv=None) -> int:
         rounds = []
         for r in range(args.rounds):
             order = [("ref", pkg), ("tree", tree)] if r % 2 == 0 else [("tree", tree), ("ref", pkg)]
-            got = {label: _run_child(path, args.samples, args.repeat, args.profile) for label, path in order}
+            got = {label: _run_child(path, args.samples, args.repeat, args.profile, args.stream)
+                   for label, path in order}
             rounds.append(got)
             print(f"round {r + 1}: ref {got['ref']['median_s']:.3f} s ({got['ref']['median_cpu_s']:.3f} s CPU), "
                   f"tree {got['tree']['median_s']:.3f} s ({got['tree']['median_cpu_s']:.3f} s CPU), tree / ref "

@@ -1134,7 +1134,9 @@ def _plain(windows: Any) -> dict[str, Any]:
     labels: dict[Any, int] = {}
 
     def codes(values: Sequence[Any]) -> np.ndarray:
-        return np.array([labels.setdefault(v, len(labels)) for v in values], dtype=np.int64)
+        for v in dict.fromkeys(values):  # the distinct values, in order of first appearance
+            labels.setdefault(v, len(labels))
+        return np.fromiter(map(labels.__getitem__, values), np.int64, len(values))
 
     out = {"t_start": np.array(windows.t_start, dtype=float), "t_end": np.array(windows.t_end, dtype=float),
            "skipped": np.array([bool(v) for v in windows.skipped], dtype=bool),

@@ -23,7 +23,8 @@ from __future__ import annotations
 import copy
 from collections import Counter
 from dataclasses import dataclass, field
-from itertools import repeat
+from itertools import compress, repeat
+from operator import attrgetter, itemgetter, not_
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Iterable
 
@@ -233,9 +234,10 @@ class Monitor:
         with evidence pooling, from its evidence: loopwatch.confirmation)."""
         counter = self.confirmation
         if not counter.pool:  # counts only: the block's scored windows at once, the same alarms
-            scored = [rec for rec in records if not rec["skipped"]]
+            scored = list(compress(records, map(not_, map(itemgetter("skipped"), records))))
             if scored:  # (no "_pool" to take out: evidence is attached only when pooling)
-                alarms = counter.decide_many([rec["exceedance"] for rec in scored], [rec["regime"] for rec in scored])
+                alarms = counter.decide_many(list(map(itemgetter("exceedance"), scored)),
+                                             list(map(itemgetter("regime"), scored)))
                 for rec, alarm in zip(scored, alarms):
                     rec["alarm"] = alarm
             return
@@ -662,7 +664,7 @@ class Monitor:
                 self._last_regime = None
             else:
                 self._last_regime, self._last_end = regime, items[-1][2]
-        done.sort(key=lambda item: item[0])
+        done.sort(key=itemgetter(0))
         return done
 
 
@@ -696,9 +698,9 @@ class Monitor:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
         pooled. Built by columns: the block's columns (lists from ``tolist``: the Python
-        floats ``float(v)`` gives; NaN for the indicators the regime does not have) set into
-        copies of one template, the same keys in the same order and the same values as
-        ``_scored_record`` of each window's fields. A scorer whose local scores are not
+        floats ``float(v)`` gives; NaN for the indicators the regime does not have), each
+        set into copies of one template, the same keys in the same order and the same
+        values as ``_scored_record`` of each window's fields. A scorer whose local scores are not
         float64 arrays of one per indicator (or an indicator named like a base or tail
         column) takes the window-by-window assembly (``_scored_record``)."""
         names_ind = rc.indicator_names
@@ -713,25 +715,26 @@ class Monitor:
             list(range(len(pending)))
         if not rows:
             return []
-        scores_l = [all_scores[r] for r in rows]
+        scores_l = [all_scores[r] for r in rows] if failed else all_scores
         batch = decisions if isinstance(decisions, AlarmDecisions) and not failed else None
         decisions_l = decisions if batch is not None else [decisions[r] for r in rows]
-        its = [items[ok[pending[r]]] for r in rows]
+        # rows, pending and ok are increasing index lists, each inside the next: of
+        # items' length, they are every window of the block, in order.
+        its = items if len(rows) == len(items) else [items[ok[pending[r]]] for r in rows]
         m = len(names_ind)
-        locs = [s.local for s in scores_l]
-        columnar = all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (m,) for v in locs)
         keys = self._record_keys()
-        if not columnar or keys is None:
+        L_s = _local_matrix(scores_l, m)
+        if L_s is None or keys is None:
             return self._scored_records_by_window(names_ind, E_p, rows, scores_l, decisions_l, its, regime, pool, done)
         E_s = E_p[rows] if len(rows) < len(E_p) else E_p
-        L_s = np.vstack(locs) if locs else np.empty((0, m))
         n = len(rows)
         at = {name: j for j, name in enumerate(names_ind)}  # a repeated name: its last column, as dict(zip()) keeps
         nan = float("nan")
-        starts = np.fromiter((it[1] for it in its), dtype=np.intp, count=n) - self._offset
-        stops = np.fromiter((it[2] for it in its), dtype=np.intp, count=n) - self._offset
+        starts = np.fromiter(map(itemgetter(1), its), dtype=np.intp, count=n) - self._offset
+        stops = np.fromiter(map(itemgetter(2), its), dtype=np.intp, count=n) - self._offset
+        quality = list(map(float, map(attrgetter("quality"), map(itemgetter(3), its))))
         columns: list[Any] = [repeat(self.recording), self._time[starts].tolist(), self._time[stops - 1].tolist(),
-                              repeat(regime), [float(it[3].quality) for it in its], repeat(False), repeat("")]
+                              repeat(regime), quality, repeat(False), repeat("")]
         E_cols = E_s.T.tolist()
         L_cols = L_s.T.tolist()
         for col in self.indicator_columns:
@@ -741,7 +744,7 @@ class Monitor:
                 columns.append(E_cols[at[col]])
             else:
                 columns.append(repeat(nan))
-        columns.append([float(s.z2) for s in scores_l])
+        columns.append(list(map(float, map(attrgetter("z2"), scores_l))))
         if batch is not None:  # tolist: the Python floats and bools float() / bool() give
             columns.extend([batch.score.tolist(), batch.threshold.tolist(), batch.alarm.tolist()])
         else:
@@ -750,7 +753,8 @@ class Monitor:
             columns.append([bool(d.alarm) for d in decisions_l])
         columns.append(repeat(False))
         # Each record a copy of the block's template (every key in order, the constants
-        # set), then filled column by column: setting a key keeps its place.
+        # set), then filled column by column: setting a key keeps its place (and copying a
+        # dict of the final size, then setting, is ~2x cheaper than dict(zip(keys, row))).
         template = dict(zip(keys, (next(c) if type(c) is repeat else None for c in columns)))
         copy_template = template.copy
         recs = [copy_template() for _ in range(n)]
@@ -758,7 +762,7 @@ class Monitor:
             if type(col) is not repeat:
                 for rec, v in zip(recs, col):
                     rec[key] = v
-        done.extend(zip([it[0] for it in its], recs))
+        done.extend(zip(map(itemgetter(0), its), recs))
         if not pool:
             return []
         for rec, it, s in zip(recs, its, scores_l):
@@ -809,23 +813,26 @@ class Monitor:
             "skipped": values.pop("skipped", False),
             "skip_reason": values.pop("skip_reason", ""),
         }
-        for col in self.indicator_columns:
-            rec[col] = float("nan")
-        rec.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
-                     "alarm": False})
+        rec.update(self._blank_fields())
         rec.update(values)
         return rec
+
+    def _blank_fields(self) -> dict[str, Any]:
+        """A record's fields after the base columns, unset: NaN indicators, local scores,
+        z2, score and threshold; no exceedance, no alarm (made once per monitor)."""
+        blank = self.__dict__.get("_blank")
+        if blank is None:
+            blank = dict.fromkeys(self.indicator_columns, float("nan"))
+            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
+                          "alarm": False})
+            self._blank = blank
+        return blank
 
     def _scored_record(self, start: int, stop: int, regime: str, quality: float, fields: dict[str, Any]
                        ) -> dict[str, Any]:
         """``_record(start, stop, regime=regime, quality=quality, **fields)`` of a scored
         window, without the keyword plumbing (same keys in the same order, same values)."""
-        blank = self.__dict__.get("_blank")
-        if blank is None:
-            blank = dict.fromkeys(self.indicator_columns, float("nan"))
-            blank.update({"z2": float("nan"), "score": float("nan"), "threshold": float("nan"), "exceedance": False,
-                     "alarm": False})
-            self._blank = blank
+        blank = self._blank_fields()
         time = self._time
         rec: dict[str, Any] = {
             "recording": self.recording,
@@ -1061,6 +1068,18 @@ def _feed_array(name: str, value: Any, n: int | None, columns: Sequence[str] | N
     return arr
 
 
+def _local_matrix(scores: Sequence[Any], m: int) -> np.ndarray | None:
+    """The windows' local scores as an (n, m) float64 matrix, when each is a float64
+    array of shape (m,); None otherwise (the records are then built window by window)."""
+    locs = list(map(attrgetter("local"), scores))
+    if not locs:
+        return np.empty((0, m))
+    if set(map(type, locs)) != {np.ndarray} or set(map(attrgetter("dtype"), locs)) != {np.dtype(np.float64)} \
+            or set(map(attrgetter("shape"), locs)) != {(m,)}:
+        return None
+    return np.concatenate(locs).reshape(len(locs), m)  # = np.vstack(locs), ~4x cheaper for many short rows
+
+
 def _indicator_columns(calibration: Calibration) -> tuple[str, ...]:
     names: list[str] = []
     for rc in calibration.regimes.values():
@@ -1106,6 +1125,78 @@ class RecordingSummary:
 
 
 def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
+    """Per recording (in order of first appearance): its windows, skip-reason kinds,
+    alarms, first alarm, largest finite score of a scored window and exceedances.
+
+    Computed on the block's columns (``_summary_columns``) when every record has the
+    columns read and its scores are plain numbers, as the monitor's records are; else
+    record by record (``_summarise_by_record``, the reference: the same summaries)."""
+    rows = records if isinstance(records, list) else list(records)
+    try:
+        return _summarise_by_columns(rows)
+    except (KeyError, TypeError, OverflowError, _NotPlainScores):
+        return _summarise_by_record(rows)
+
+
+class _NotPlainScores(Exception):
+    """A scored window's score is not a plain number: summarised record by record."""
+
+
+_SUMMARY_KEYS = ("recording", "skipped", "skip_reason", "alarm", "score", "exceedance")
+_PLAIN_SCORES = frozenset({float, np.float64, int})
+
+
+def _summarise_by_columns(rows: list[dict[str, Any]]) -> list[RecordingSummary]:
+    if not rows:
+        return []
+    cols = list(zip(*map(itemgetter(*_SUMMARY_KEYS), rows)))
+    names = cols[0]
+    distinct = list(dict.fromkeys(names))
+    if len(distinct) == 1:
+        groups = [(distinct[0], rows, cols)]
+    else:
+        where: dict[Any, list[int]] = {}
+        for i, n in enumerate(names):
+            where.setdefault(n, []).append(i)
+        groups = []
+        for name, idx in where.items():
+            pick = itemgetter(*idx) if len(idx) > 1 else (lambda seq, i=idx[0]: (seq[i],))
+            groups.append((name, list(pick(rows)), [pick(c) for c in cols]))
+    out = []
+    for name, group, (_, skipped, reasons, alarm, score, exceedance) in groups:
+        raw = Counter(compress(reasons, skipped))  # distinct reasons in order of first appearance
+        kinds: Counter = Counter()
+        for reason, count in raw.items():  # their kinds then come in order of first appearance too
+            kinds[reason_kind(reason)] += count
+        n = len(group)
+        alarm_at = list(compress(range(n), alarm))
+        scores = list(compress(score, map(not_, skipped)))
+        if set(map(type, scores)) - _PLAIN_SCORES:
+            raise _NotPlainScores
+        max_score: Any = float("nan")
+        if scores:
+            values = np.array(scores, dtype=float)
+            finite = np.isfinite(values)
+            if finite.any():  # the first largest finite score, the element max() gives
+                max_score = scores[int(np.argmax(np.where(finite, values, -np.inf)))]
+        first = group[alarm_at[0]] if alarm_at else None
+        out.append(RecordingSummary(
+            recording=name, windows=n, skipped=kinds, alarms=len(alarm_at),
+            first_alarm=None if first is None else first["t_end"], first_alarm_local=_largest_local(first),
+            max_score=max_score, exceedances=sum(map(bool, exceedance)),
+        ))
+    return out
+
+
+def _largest_local(first: dict[str, Any] | None) -> str | None:
+    """The indicator of the largest finite local score of a record (the first alarm's)."""
+    if first is None:
+        return None
+    loc = {k: v for k, v in first.items() if k.startswith("local[") and np.isfinite(v)}
+    return max(loc, key=lambda k: abs(loc[k]))[len("local["):-1] if loc else None
+
+
+def _summarise_by_record(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
     by: dict[str, list[dict[str, Any]]] = {}
     for r in records:
         by.setdefault(r["recording"], []).append(r)
@@ -1114,15 +1205,10 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
         skipped = Counter(reason_kind(r["skip_reason"]) for r in rows if r["skipped"])
         alarms = [r for r in rows if r["alarm"]]
         first = alarms[0] if alarms else None
-        local = None
-        if first is not None:
-            loc = {k: v for k, v in first.items() if k.startswith("local[") and np.isfinite(v)}
-            if loc:
-                local = max(loc, key=lambda k: abs(loc[k]))[len("local["):-1]
         scores = [r["score"] for r in rows if not r["skipped"] and np.isfinite(r["score"])]
         out.append(RecordingSummary(
             recording=name, windows=len(rows), skipped=skipped, alarms=len(alarms),
-            first_alarm=None if first is None else first["t_end"], first_alarm_local=local,
+            first_alarm=None if first is None else first["t_end"], first_alarm_local=_largest_local(first),
             max_score=max(scores) if scores else float("nan"),
             exceedances=sum(1 for r in rows if r.get("exceedance", r["alarm"])),
         ))

@@ -25,10 +25,12 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
    over it when the run ends (removed if it fails). CSV: the bytes of writing the
    whole table at once. Parquet: one row group per ``ROW_GROUP`` records, of the schema
-   ``records_schema`` (string, bool, float64 columns); the tables come straight from the
-   records (``records_table``) where no pandas frame is needed for anything else.
+   ``records_schema`` (string, bool, float64 columns); the tables (``records_table``) and
+   the CSV bytes (``records_csv``) come straight from the records' columns where no pandas
+   frame is needed for anything else (no signatures, no chart).
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
-   per-recording summary and the control chart's few columns, built as records come.
+   per-recording summary and the control chart's few columns, built as records come
+   (the coverage and the summary on each feed's columns, not record by record).
 
 ``monitor_files`` runs 2-4 over scanned files, one ``loopwatch.session.MonitorSession``
 per file (the file's slices its source; the records, the coverage and a checkpoint its
@@ -344,28 +346,119 @@ def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     ``RecordsWriter`` writes, built from the record dicts column by column: no pandas frame
     in between (for one flight's records, ~5x cheaper; a fleet worker writes a file per
     flight). Same values: a missing key or None is null (NaN, once read into pandas), an
-    exceedance saved before confirmation is the alarm, strings stay strings."""
+    exceedance saved before confirmation is the alarm, strings stay strings.
+
+    The columns are taken out of the records at C speed (``operator.itemgetter`` over
+    the records, transposed by ``zip``) when every record has every column, as the
+    monitor's do; records missing one go through ``dict.get``, column by column."""
     import pyarrow as pa
 
     from loopwatch.monitor import record_columns
 
     columns = (*record_columns(calibration), "source")
     schema = _records_schema(columns)
+    cols = _record_value_columns(records, columns[:-1])
     arrays = []
     for f in schema:
         c = f.name
         if c == "source":
-            values = [sources.get(r.get("recording"), "") for r in records]
+            names = cols["recording"]
+            distinct = set(names)  # one flight per feed: one look-up
+            if len(distinct) == 1:
+                values: Any = [sources.get(next(iter(distinct)), "")] * len(names)
+            else:
+                values = [sources.get(n, "") for n in names]
         elif c == "exceedance":
-            values = [r.get("alarm") if r.get(c) is None else r.get(c) for r in records]
+            values = cols[c]
+            if None in values:
+                values = [a if v is None else v for v, a in zip(values, cols["alarm"])]
         else:
-            values = [r.get(c) for r in records]
+            values = cols[c]
         if c in _BOOL_COLUMNS:
-            values = [bool(v) for v in values]
+            if set(map(type, values)) - {bool}:  # bool(v) of anything else (None: False)
+                values = [bool(v) for v in values]
         elif c not in _STRING_COLUMNS:
-            values = np.array([np.nan if v is None else v for v in values], dtype=float)
+            values = np.array(values, dtype=float)  # None -> NaN, as np.nan for None did
         arrays.append(pa.array(values, type=f.type, from_pandas=True))
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _record_value_columns(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, Sequence[Any]]:
+    """Each key's values over the records (None where a record lacks it), by column."""
+    from operator import itemgetter
+
+    if not records:
+        return {k: [] for k in keys}
+    try:
+        rows = list(map(itemgetter(*keys), records))
+    except KeyError:  # a record without some column: its value is None, as dict.get gives
+        return {k: [r.get(k) for r in records] for k in keys}
+    if len(keys) == 1:
+        return {keys[0]: rows}
+    return dict(zip(keys, zip(*rows)))
+
+
+def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str], header: bool
+                ) -> bytes | None:
+    """The bytes ``records_piece(records, calibration, sources).to_csv(index=False,
+    lineterminator="\\n", header=header)`` writes, written from the records' columns by
+    the csv module (the writer pandas uses) with no pandas frame: ~1.7x cheaper (the
+    shortest round-trip text of each float, by repr, is most of what is left). None when
+    the records are not plain enough to be sure of the same bytes (a missing column; a
+    number column holding anything but floats, a flag column anything but bools, a text
+    column anything but strings): the caller then writes the frame.
+
+    Why the bytes are the same: pandas writes a float64 column as ``values.astype(str)``
+    with NaN as "" (na_rep) and the csv module stringifies a Python float by ``repr``,
+    the same shortest round-trip digits as numpy's ``str`` (tests/core/test_records_table.py
+    checks both on random bit patterns); bools and strings go to the csv module as
+    they are in both."""
+    import csv
+    import io
+    from operator import itemgetter
+
+    from loopwatch.monitor import record_columns
+
+    if not records:
+        return b""
+    keys = record_columns(calibration)
+    try:
+        rows = list(map(itemgetter(*keys), records))
+    except KeyError:
+        return None
+    columns = dict(zip(keys, zip(*rows)))
+    out: list[Any] = []
+    for c in keys:
+        values = columns[c]
+        kinds = set(map(type, values))
+        if c in _STRING_COLUMNS:
+            if kinds != {str}:
+                return None
+        elif c in _BOOL_COLUMNS:
+            if kinds != {bool}:
+                return None
+        else:
+            if kinds != {float}:
+                return None
+            nan = np.flatnonzero(np.isnan(np.array(values, dtype=float)))
+            if nan.size:  # NaN is written as "" (pandas' na_rep)
+                values = list(values)
+                for i in nan.tolist():
+                    values[i] = ""
+        out.append(values)
+    names = columns["recording"]
+    distinct = set(names)
+    source = ([sources.get(next(iter(distinct)), "")] * len(names) if len(distinct) == 1 else
+              [sources.get(n, "") for n in names])
+    if set(map(type, source)) != {str}:
+        return None
+    out.append(source)
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    if header:
+        writer.writerow([*keys, "source"])
+    writer.writerows(zip(*out))
+    return text.getvalue().encode()
 
 
 class RecordsWriter:
@@ -422,8 +515,14 @@ class RecordsWriter:
 
         self.write_table(pa.Table.from_pandas(frame, schema=self._schema(), preserve_index=False))
 
+    @property
+    def needs_header(self) -> bool:
+        """A CSV output: no row written yet (the next piece starts with the header)."""
+        return not self._written
+
     def append_csv(self, data: bytes) -> None:
-        """Append CSV bytes as ``write`` writes them (``RecordsSpool``'s pieces, the header in the first)."""
+        """Append CSV bytes as ``write`` writes them (``RecordsSpool``'s pieces, the header
+        in the first; ``records_csv``' bytes)."""
         if self.parquet:
             raise ValueError(f"{self.path}: a Parquet records output takes tables (RecordsWriter.write_table)")
         if data:
@@ -597,20 +696,19 @@ class SlicedCoverage(Sink):
     def __init__(self, calibration: Any, name: str, dt: float):
         self.calibration, self.name = calibration, name
         self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
-        self._open: tuple[Recording, list[dict[str, Any]]] | None = None
+        self._open: tuple[Recording, Any] | None = None  # (slice, its records' WindowColumns)
         self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
         self._last_time: float | None = None
         self._last_end: float | None = None
         self._gap_periods = 0  # missing periods at the steps between slices
-        self._new: list[dict[str, Any]] = []
-        self._open_kept: list[dict[str, Any]] | None = None  # restored: the open slice's records
+        self._new: list[Any] = []  # WindowColumns of the feeds since the last slice
+        self._open_kept: Any | None = None  # restored: the open slice's records (WindowColumns)
 
     def add_records(self, records: Sequence[dict[str, Any]]) -> None:
-        """Records just produced (in window order): the few fields coverage reads are kept."""
-        self._new.extend({"recording": r["recording"], "t_start": float(r["t_start"]), "t_end": float(r["t_end"]),
-                          "skipped": r["skipped"], "regime": r.get("regime"), "skip_reason": r.get("skip_reason")}
-                         for r in records)
+        """Records just produced (in window order): the few fields coverage reads are
+        kept, as columns (``_window_columns``)."""
         if records:
+            self._new.append(_window_columns(records))
             self._last_end = float(records[-1]["t_end"])
 
     # as a session's sink (loopwatch.session): records as they come, a slice once fed
@@ -629,34 +727,37 @@ class SlicedCoverage(Sink):
         """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
         return {"pieces": [[t0, t1, _coverage_state(c)] for t0, t1, c in self._pieces],
                 "open": None if self._open is None else _plain(self._open[1]), "last_time": self._last_time,
-                "last_end": self._last_end, "gap_periods": int(self._gap_periods), "new": _plain(self._new)}
+                "last_end": self._last_end, "gap_periods": int(self._gap_periods),
+                "new": _plain(_joined(self._new))}
 
     def set_state(self, state: dict[str, Any]) -> None:
         self._pieces = [(float(t0), float(t1), _coverage_of(c)) for t0, t1, c in state["pieces"]]
         self._open_kept = None if state["open"] is None else _unplain(state["open"])
         self._last_time, self._last_end = state["last_time"], state["last_end"]
         self._gap_periods = int(state["gap_periods"])
-        self._new = _unplain(state["new"])
+        new = _unplain(state["new"])
+        self._new = [new] if len(new) else []
 
     def add_slice(self, rec: Recording) -> None:
         """A slice, once fed: the records since the previous slice end windows in it or,
         for the look-ahead, in the slice before; that one is then complete."""
-        new, self._new = self._new, []
+        new, self._new = _joined(self._new), []
         if self._open is not None:
             prev, kept = self._open
-            kept.extend(r for r in new if r["t_start"] <= prev.time[-1])
-            self._close(prev, kept)
-        self._open = (rec, [r for r in new if r["t_end"] >= rec.time[0]])
+            self._close(prev, _joined([kept, _select(new, new.t_start <= prev.time[-1])]))
+        self._open = (rec, _select(new, new.t_end >= rec.time[0]))
 
-    def _close(self, rec: Recording, records: list[dict[str, Any]]) -> None:
-        from loopwatch.coverage import missing_periods, plateau_spans, recording_coverage
+    def _close(self, rec: Recording, records: Any) -> None:
+        from dataclasses import replace
+
+        from loopwatch.coverage import missing_periods, plateau_spans, window_coverage
 
         t0, t1 = float(rec.time[0]), float(rec.time[-1])
-        cut = [{**r, "t_start": max(r["t_start"], t0), "t_end": min(r["t_end"], t1)} for r in records]
+        cut = replace(records, t_start=np.maximum(records.t_start, t0), t_end=np.minimum(records.t_end, t1))
         if self._last_time is not None:
             self._gap_periods += missing_periods(np.array([self._last_time, t0]), self.dt)
         self._last_time = t1
-        cov = recording_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
+        cov = window_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
         self._pieces.append((t0, t1, cov))
 
     def finish(self) -> Any:
@@ -716,10 +817,19 @@ class _RecordsSink(Sink):
 
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
         run, writer, isolator = self.run, self.writer, self.isolator
-        # Parquet without signatures or a chart: the Arrow table straight from the
-        # records (records_table, the same table); else through the pandas frame.
+        # Without signatures or a chart: the Arrow table (Parquet) or the CSV bytes
+        # straight from the records (records_table, records_csv: the same table, the same
+        # bytes); else, or for records records_csv cannot vouch for, the pandas frame.
         piece = None
-        if isolator is not None or self.chart is not None or (writer is not None and not writer.parquet):
+        plain = isolator is None and self.chart is None
+        if plain and writer is not None and not writer.parquet:
+            data = records_csv(records, self.calibration, self.sources, header=writer.needs_header)
+            if data is not None:
+                writer.append_csv(data)
+                writer = None  # written
+            else:
+                plain = False
+        if not plain:
             piece = records_piece(records, self.calibration, self.sources, isolator)
         if writer is not None:
             if piece is None:
@@ -887,6 +997,19 @@ class RecordsSpool:
         self.write_table(pa.Table.from_pandas(frame, schema=records_schema(tuple(self._empty.columns)),
                                               preserve_index=False))
 
+    @property
+    def needs_header(self) -> bool:
+        """``RecordsWriter.needs_header``."""
+        return not self._written
+
+    def append_csv(self, data: bytes) -> None:
+        """``RecordsWriter.append_csv`` (``records_csv``' bytes), held until the next ``flush``."""
+        if self.parquet:
+            raise ValueError(f"{self.folder}: a Parquet records spool takes tables (RecordsSpool.write_table)")
+        if data:
+            self._buffer.append(data)
+            self._written = True
+
     def write_table(self, table: Any) -> None:
         """``RecordsWriter.write_table``, held until the next ``flush``."""
         if not self.parquet:
@@ -954,30 +1077,84 @@ class RecordsSpool:
             pass
 
 
-def _plain(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The few fields ``SlicedCoverage`` keeps of records, column-wise (a checkpoint's:
-    the numbers as arrays, the strings as codes into their distinct values; a slice's
-    thousands of records encode in milliseconds)."""
+def _window_columns(records: Sequence[dict[str, Any]]) -> Any:
+    """The fields ``SlicedCoverage`` keeps of records (``loopwatch.coverage.WindowColumns``):
+    the times as float arrays, ``skipped`` as given, ``regime`` / ``skip_reason`` None
+    where absent; taken out of the dicts by ``itemgetter`` / ``methodcaller``, no Python
+    per record."""
+    from operator import itemgetter, methodcaller
+
+    from loopwatch.coverage import WindowColumns
+
+    n = len(records)
+    try:  # the monitor's records have every field
+        cols = list(zip(*map(itemgetter("recording", "t_start", "t_end", "skipped", "regime", "skip_reason"),
+                             records)))
+    except KeyError:
+        cols = list(zip(*map(itemgetter("recording", "t_start", "t_end", "skipped"), records)))
+        cols += [list(map(methodcaller("get", "regime"), records)),
+                 list(map(methodcaller("get", "skip_reason"), records))]
+    return WindowColumns(cols[0], np.fromiter(map(float, cols[1]), float, n),
+                         np.fromiter(map(float, cols[2]), float, n),
+                         cols[3], cols[4], cols[5])
+
+
+def _select(windows: Any, mask: np.ndarray) -> Any:
+    """The windows where ``mask`` holds (WindowColumns; the times stay arrays)."""
+    from itertools import compress
+
+    from loopwatch.coverage import WindowColumns
+
+    keep = mask.tolist()
+    return WindowColumns(list(compress(windows.recording, keep)), windows.t_start[mask], windows.t_end[mask],
+                         list(compress(windows.skipped, keep)), list(compress(windows.regime, keep)),
+                         list(compress(windows.skip_reason, keep)))
+
+
+def _joined(parts: Sequence[Any]) -> Any:
+    """WindowColumns one after the other, as one."""
+    from itertools import chain
+
+    from loopwatch.coverage import WindowColumns
+
+    if len(parts) == 1:
+        return parts[0]
+    lists = {k: list(chain.from_iterable(getattr(p, k) for p in parts))
+             for k in ("recording", "skipped", "regime", "skip_reason")}
+    times = {k: np.concatenate([np.asarray(getattr(p, k), dtype=float) for p in parts]) if parts else np.empty(0)
+             for k in ("t_start", "t_end")}
+    return WindowColumns(**lists, **times)
+
+
+def _plain(windows: Any) -> dict[str, Any]:
+    """The fields ``SlicedCoverage`` keeps of records (WindowColumns), as a checkpoint
+    holds them: the numbers as arrays, the strings as codes into their distinct values
+    (in order of first appearance: the recordings, then the regimes, then the reasons);
+    a slice's thousands of records encode in milliseconds."""
     labels: dict[Any, int] = {}
 
-    def codes(key: str) -> np.ndarray:
-        return np.array([labels.setdefault(r[key], len(labels)) for r in records], dtype=np.int64)
+    def codes(values: Sequence[Any]) -> np.ndarray:
+        for v in dict.fromkeys(values):  # the distinct values, in order of first appearance
+            labels.setdefault(v, len(labels))
+        return np.fromiter(map(labels.__getitem__, values), np.int64, len(values))
 
-    out = {"t_start": np.array([float(r["t_start"]) for r in records], dtype=float),
-           "t_end": np.array([float(r["t_end"]) for r in records], dtype=float),
-           "skipped": np.array([bool(r["skipped"]) for r in records], dtype=bool),
-           "recording": codes("recording"), "regime": codes("regime"), "skip_reason": codes("skip_reason")}
+    out = {"t_start": np.array(windows.t_start, dtype=float), "t_end": np.array(windows.t_end, dtype=float),
+           "skipped": np.array([bool(v) for v in windows.skipped], dtype=bool),
+           "recording": codes(windows.recording), "regime": codes(windows.regime),
+           "skip_reason": codes(windows.skip_reason)}
     out["labels"] = [None if v is None else str(v) for v in labels]
     return out
 
 
-def _unplain(state: dict[str, Any]) -> list[dict[str, Any]]:
-    """``_plain``'s records again (the same values)."""
+def _unplain(state: dict[str, Any]) -> Any:
+    """``_plain``'s WindowColumns again (the same values, the labels as the state holds them)."""
+    from loopwatch.coverage import WindowColumns
+
     labels = list(state["labels"])
     columns = {k: [labels[int(i)] for i in state[k]] for k in ("recording", "regime", "skip_reason")}
-    return [{"recording": columns["recording"][i], "t_start": float(a), "t_end": float(b), "skipped": bool(sk),
-             "regime": columns["regime"][i], "skip_reason": columns["skip_reason"][i]}
-            for i, (a, b, sk) in enumerate(zip(state["t_start"], state["t_end"], state["skipped"]))]
+    return WindowColumns(columns["recording"], np.array([float(a) for a in state["t_start"]], dtype=float),
+                         np.array([float(b) for b in state["t_end"]], dtype=float),
+                         [bool(v) for v in state["skipped"]], columns["regime"], columns["skip_reason"])
 
 
 def _coverage_state(cov: Any) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from os import PathLike
 from pathlib import Path
 from typing import Any, Callable
 
-from loopwatch.errors import ConfigError, DataError
+from loopwatch.errors import ConfigError, DataError, EstimationError, ParamError
 
 ACCEPTED = ("a path (str or pathlib.Path), a pandas DataFrame, a loopwatch Recording, "
             "or a list or a {name: recording} mapping of them")
@@ -424,6 +424,57 @@ class FittedPipeline:
                               f"{self.config.score_windows!r}); none is left to learn online")
         cal, _ = learn_online(self.calibration, recs)
         return FittedPipeline(cal, self.refinement, self._registry)
+
+    def cycles(self, flights: Any, names: str | Sequence[str] | None = None, *, engine: str = "engine",
+               regime: str | None = None, baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma",
+               window: int = 20, confirm: Any = None, guarantee: float | None = 0.9) -> Any:
+        """One engine's flight-cycle scores (``loopwatch cycles``, specs/cycles.md) as a
+        DataFrame, one row per flight, the columns ``cycles --out`` writes: ``flights`` in
+        cycle order (a mapping name -> DataFrame / path, or a sequence; cycle 1, 2, ...),
+        each reduced to its flight-level indicators at the standard condition ``regime``
+        (default: the calibrated regime with the most calibration samples), the first
+        ``baseline`` of them the engine's in-control reference, the charts' limits
+        corrected for its estimation error (``guarantee``; None: not). Nothing is stored
+        (``loopwatch cycles`` keeps a history). The frame's ``attrs``: ``notes`` (the
+        scoring's notes, the limit correction's among them), ``limit_factors`` and
+        ``model_check_p``. A flight without a long enough stable segment of ``regime`` is
+        a DataError naming it; too few flights for the baseline an EstimationError naming
+        ``baseline``."""
+        from loopwatch.confirmation import AlarmConfirmation
+        from loopwatch.cycles import CHARTS, default_regime, flight_indicators, score_series
+        from loopwatch.estimation_error import check_guarantee
+        from loopwatch.history import FlightRow
+
+        _check_text(engine, "engine", none_ok=False)
+        _check_text(regime, "regime")
+        _check_whole(baseline, "baseline", 2)
+        _check_whole(window, "window", 4)
+        if isinstance(arl0, bool) or not isinstance(arl0, (int, float)) or not 2 <= float(arl0) <= 100_000:
+            raise ParamError("arl0", f"expected a number of flights in [2, 100000], got {arl0!r}")
+        if trend_chart not in CHARTS:
+            raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
+        if confirm is not None and not isinstance(confirm, AlarmConfirmation):
+            raise ParamError("confirm", f"expected a loopwatch.confirmation.AlarmConfirmation or None, got {confirm!r}")
+        check_guarantee(guarantee)
+        regime = regime or default_regime(self.calibration)
+        if regime not in self.calibration.regimes:
+            raise ParamError("regime", f"{regime!r} is not calibrated (calibrated: {', '.join(self.calibration.regimes)})")
+        recs = self._recordings(flights, names)
+        if len(recs) < baseline:
+            raise EstimationError(f"baseline: {baseline} baseline flights needed, {len(recs)} given")
+        rows = []
+        for cycle, rec in enumerate(recs, start=1):
+            fi = flight_indicators(self.calibration, rec, regime)
+            rows.append(FlightRow(engine=str(engine), flight=rec.name, cycle=cycle, recorded="", regime=regime,
+                                  quality=fi.quality, n_samples=fi.n_samples, indicator_names=fi.names,
+                                  indicators=tuple(float(v) for v in fi.values), extra={"source": rec.source}))
+        res = score_series(rows, self.calibration, self._registry, baseline=baseline, arl0=float(arl0),
+                           trend_chart=trend_chart, window=window, confirm=confirm, guarantee=guarantee)
+        table = res.table
+        table.attrs["notes"] = list(res.notes)
+        table.attrs["limit_factors"] = dict(res.correction.factors) if res.correction is not None else {}
+        table.attrs["model_check_p"] = res.correction.model_p if res.correction is not None else None
+        return table
 
     def transitions(self, recordings: Any, names: str | Sequence[str] | None = None) -> Any:
         """The transition test's result for every ramp of every recording as a DataFrame,

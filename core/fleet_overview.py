@@ -24,6 +24,7 @@ COLUMNS = (
     ("alarms", "alarms", None), ("trend_alarms", "trend alarms", None), ("window_alarms", "window alarms", None),
     ("transition_alarms", "transition alarms", None),
     ("coverage", "coverage %", 1),
+    ("model_check", "baseline check p", 3),
 )
 
 #: The heatmap of a large fleet stays a picture: at most this many cells (the latest
@@ -84,6 +85,8 @@ def engine_row(engine: str, rows: Sequence[Any], scoring: Any, baseline: int) ->
         "window_alarms": int(sum(int(r.extra.get("window_alarms") or 0) for r in rows)),
         "transition_alarms": int(sum(len(r.extra.get("transition_alarms") or ()) for r in rows)),
         "coverage": 100.0 * sum(cov) / len(cov) if cov else None,
+        # the limits' Gaussian model checked on the baseline (specs/cycles.md): small = heavy tails
+        "model_check": _num((ex.get("scoring_limit_factors") or {}).get("model_check_p")) if scored else None,
         "first_alarm": alarm_id(engine, alarm_rows[0].flight) if alarm_rows and scored else None,
         "first_alarm_cycle": int(alarm_rows[0].cycle) if alarm_rows and scored else None,
     }

@@ -519,6 +519,15 @@ def run_fleet(source: str | Path, out: str | Path, options: FleetOptions | None 
     for f in result.failures:
         where = f"{f['engine']}/{f['flight']} ({f['file']})" if f["flight"] else f"engine {f['engine']}"
         say(f"  failed: {where}: {f['stage']}: {f['error']}")
+    from loopwatch.estimation_error import MODEL_ALPHA
+
+    doubtful = {e: s.correction.model_p for e, s in result.scoring.items()
+                if s is not None and s.correction is not None and s.correction.model_p is not None
+                and s.correction.model_p < MODEL_ALPHA}
+    if doubtful:
+        say(f"  limits' model check: the baseline flights of {', '.join(f'{e} (p {p:.3f})' for e, p in doubtful.items())} "
+            "look heavier-tailed than the Gaussian model of the limits' correction: their guarantee may not hold "
+            "(specs/cycles.md, \"The baseline's estimation error\")")
     for key in ("report", "flights", "failures"):
         if key in files:
             say(f"  {files[key]}")

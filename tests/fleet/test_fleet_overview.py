@@ -275,3 +275,23 @@ def test_the_heatmap_of_a_large_fleet_keeps_the_latest_cycles_and_says_what_it_l
     assert {c["cycle"] for r in layout["rows"] for c in r["cells"] if c["alarm"]} == set(range(70, 81))
     # the colour is the statistic over its limit on viridis: 0.1x and below its first colour, 100x and above its last
     assert fo.ratio_colour(-5.0) == fo.VIRIDIS[0] and fo.ratio_colour(9.0) == fo.VIRIDIS[-1]
+
+
+def test_the_engine_table_shows_each_engines_limit_model_check_and_the_run_names_doubtful_ones(
+        reference_run, tiny_fleet, tmp_path, monkeypatch, capsys):
+    # Each scored engine's row holds its baseline's model-check p-value (specs/cycles.md),
+    # the value stored with its scores; the run's summary names the engines below the level
+    # (here the level raised to 1.01, so every scored engine is named).
+    result, out = reference_run
+    for row in result.overview.rows:
+        stored = result.scoring[row["engine"]].correction.model_p
+        assert row["model_check"] == pytest.approx(stored) and 0 < stored <= 1
+    import loopwatch.estimation_error as ee
+    from loopwatch.fleet_run import run_fleet
+    from loopwatch.registry import get_registry
+
+    monkeypatch.setattr(ee, "MODEL_ALPHA", 1.01)
+    run_fleet(tiny_fleet["flights"], tmp_path / "out", calibration=tiny_fleet["calibration"], baseline=9,
+              progress=False, registry=get_registry(autoload=False), report=False)
+    said = capsys.readouterr().out
+    assert "limits' model check: the baseline flights of E1 (p " in said and "E2 (p " in said

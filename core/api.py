@@ -380,10 +380,11 @@ class FittedPipeline:
             lines.extend(r.line() for r in self.refinement)
         return "\n".join(lines)
 
-    def _recordings(self, recordings: Any, names: str | Sequence[str] | None) -> list[Any]:
+    def _recordings(self, recordings: Any, names: str | Sequence[str] | None,
+                    argument: str = "recordings") -> list[Any]:
         from loopwatch.monitor import check_recording
 
-        recs = as_recordings(recordings, self.config.signals, names, "recordings")
+        recs = as_recordings(recordings, self.config.signals, names, argument)
         for rec in recs:
             if len(rec) < self.config.window:
                 raise DataError(f"{rec.source}: {len(rec)} samples, shorter than one monitoring window of "
@@ -459,7 +460,7 @@ class FittedPipeline:
         regime = regime or default_regime(self.calibration)
         if regime not in self.calibration.regimes:
             raise ParamError("regime", f"{regime!r} is not calibrated (calibrated: {', '.join(self.calibration.regimes)})")
-        recs = self._recordings(flights, names)
+        recs = self._recordings(flights, names, "flights")
         if len(recs) < baseline:
             raise EstimationError(f"baseline: {baseline} baseline flights needed, {len(recs)} given")
         rows = []

@@ -57,6 +57,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from loopwatch.blas import single_threaded_blas
 from loopwatch.errors import EstimationError, ParamError
 from loopwatch.stages import clone
 
@@ -247,6 +248,8 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
     n = int(baseline.shape[0])
     invariant = bool(getattr(template, "affine_invariant", lambda: False)())
     protos = {k: clone(c) for k, c in charts.items()}
+    import scipy.linalg  # noqa: F401  (loaded before single_threaded_blas looks for its BLAS)
+
     model_p: float | None = None
     null: np.ndarray | None = None
     if isinstance(factors, Mapping) and all(k in factors and (factors[k] is None or isinstance(factors[k], float))
@@ -259,8 +262,9 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
         key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh)
         if key not in _cache:
             sim_names = [f"x{j}" for j in range(dof)]
-            _cache[key] = limit_factors(template, protos, n, dof, sim_names, guarantee,
-                                        lambda rng, k: rng.standard_normal((k, dof)), pseudo_baselines, fresh)
+            with single_threaded_blas():  # the same bits in any process, worker or not: they are kept
+                _cache[key] = limit_factors(template, protos, n, dof, sim_names, guarantee,
+                                            lambda rng, k: rng.standard_normal((k, dof)), pseudo_baselines, fresh)
         factors, null = _cache[key]
         law = "standard"
     else:
@@ -268,9 +272,10 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
         cov = np.atleast_2d(np.cov(baseline, rowvar=False))
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
         root = v * np.sqrt(np.clip(w, 0.0, None))
-        factors, null = limit_factors(template, protos, n, dof, names, guarantee,
-                                      lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
-                                      pseudo_baselines, fresh)
+        with single_threaded_blas():
+            factors, null = limit_factors(template, protos, n, dof, names, guarantee,
+                                          lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
+                                          pseudo_baselines, fresh)
         law = "baseline"
     if null is not None and loo_z2 is not None and len(null):
         model_p = model_check(loo_z2, null)

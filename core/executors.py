@@ -17,7 +17,7 @@ the last bits of a least-squares fit then differ (measured: a borderline window 
 under one thread count and not the other). Dask's nanny starts workers with
 ``OPENBLAS_NUM_THREADS=1``; a pool worker or this process would use every core. So a
 process pool's worker sets its BLAS to one thread once, when it starts (the
-``*_NUM_THREADS=1`` variables and the loaded OpenBLAS libraries, ``_limit_worker_threads``:
+``*_NUM_THREADS=1`` variables and the loaded OpenBLAS libraries, ``blas.limit_worker_threads``:
 the process is the pool's), and every job runs under ``single_threaded_blas()``, which
 in this process (``--jobs 1``, the API) sets the loaded OpenBLAS libraries not at one
 thread already to one thread for the job's duration and puts the counts it found back
@@ -45,7 +45,6 @@ for ``--scheduler local``.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import ctypes
 import os
 import signal
@@ -56,6 +55,8 @@ import traceback
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
+from loopwatch.blas import (_BLAS_THREAD_VARS, _loaded_openblas, limit_worker_threads,  # noqa: F401
+                            single_threaded_blas)
 from loopwatch.errors import LoopwatchError, Param
 
 #: Seconds between two checks of the parent by a worker without prctl (the fallback).
@@ -91,83 +92,6 @@ class JobFailure:
 
     error: str
     traceback: str = ""
-
-
-_BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
-# (set, get) symbol names of the OpenBLAS builds numpy / scipy wheels ship.
-_OPENBLAS_SYMBOLS = (
-    ("openblas_set_num_threads", "openblas_get_num_threads"),
-    ("scipy_openblas_set_num_threads64_", "scipy_openblas_get_num_threads64_"),
-    ("scipy_openblas_set_num_threads", "scipy_openblas_get_num_threads"),
-)
-_blas_lock = threading.Lock()
-_blas_depth = 0
-_blas_saved: list[tuple[Any, Any, int]] = []
-_blas_worker = False  # this process is a pool worker: its BLAS was set to one thread for good
-
-
-def _loaded_openblas() -> list[tuple[Any, Any]]:
-    """(set, get) functions of every OpenBLAS shared library loaded in this process (Linux)."""
-    try:
-        with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:
-            paths = sorted({line.split()[-1] for line in fh
-                            if "openblas" in line.rsplit("/", 1)[-1].lower() and ".so" in line})
-    except OSError:
-        return []
-    found = []
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for set_name, get_name in _OPENBLAS_SYMBOLS:
-            if hasattr(lib, set_name) and hasattr(lib, get_name):
-                setter, getter = getattr(lib, set_name), getattr(lib, get_name)
-                setter.argtypes, setter.restype = [ctypes.c_int], None
-                getter.argtypes, getter.restype = [], ctypes.c_int
-                found.append((setter, getter))
-                break
-    return found
-
-
-@contextlib.contextmanager
-def single_threaded_blas() -> Iterator[None]:
-    """Run the block with every loaded OpenBLAS at one thread.
-
-    In a pool worker (``_init_worker`` set its BLAS to one thread once, the process being
-    the pool's) this does nothing. In any other process (``--jobs 1``, the API) the count
-    is process-wide, so the block is scoped: only a library not at one thread already is
-    changed, and the outermost block puts back the count it found, unless something else
-    changed it meanwhile (that value is left). Other threads of the process run at one
-    BLAS thread while a block is open; that is what makes an in-process job's numbers
-    those of a pool worker (module docstring). Re-entrant and thread-safe; import numpy
-    and scipy.linalg before entering, so their libraries are loaded and found. Not
-    threadpoolctl (not a dependency): the same ctypes calls for OpenBLAS, which is what
-    numpy / scipy wheels ship.
-    """
-    global _blas_depth
-    if _blas_worker:
-        yield
-        return
-    with _blas_lock:
-        if _blas_depth == 0:
-            _blas_saved.clear()
-            for setter, getter in _loaded_openblas():
-                n = int(getter())
-                if n != 1:
-                    _blas_saved.append((setter, getter, n))
-                    setter(1)
-        _blas_depth += 1
-    try:
-        yield
-    finally:
-        with _blas_lock:
-            _blas_depth -= 1
-            if _blas_depth == 0:
-                for setter, getter, n in _blas_saved:
-                    if int(getter()) == 1:  # still ours: restore
-                        setter(n)
-                _blas_saved.clear()
 
 
 def _describe(exc: BaseException) -> JobFailure:
@@ -235,25 +159,7 @@ class ProcessPoolJobExecutor:
 def _init_worker(parent_pid: int) -> None:
     """Runs first in each spawned worker: die with ``parent_pid``, one BLAS thread."""
     _die_with_parent(parent_pid)
-    _limit_worker_threads()
-
-
-def _limit_worker_threads() -> None:
-    """One BLAS thread for the worker's lifetime: the variables for a library loaded
-    later (OpenBLAS reads them when it loads), the ctypes call for one loaded already
-    (importing loopwatch to unpickle the initializer loads numpy's). The process is the
-    pool's, so this is not hidden state for anyone; ``single_threaded_blas`` is then a
-    no-op in it."""
-    global _blas_worker
-    for var in _BLAS_THREAD_VARS:
-        os.environ[var] = "1"
-    try:
-        import scipy.linalg  # noqa: F401  (load scipy's BLAS too, before limiting it)
-    except ImportError:  # scipy is a dependency; without it numpy's BLAS alone is limited
-        pass
-    for setter, _ in _loaded_openblas():
-        setter(1)
-    _blas_worker = True
+    limit_worker_threads()
 
 
 def _die_with_parent(parent_pid: int) -> str:

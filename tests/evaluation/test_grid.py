@@ -313,7 +313,7 @@ class _FakeBlas:
 
 
 def test_single_threaded_blas_changes_only_what_is_not_one_thread_and_puts_back_what_it_found(monkeypatch):
-    from loopwatch import executors
+    from loopwatch import blas as executors  # loopwatch.executors re-exports it
 
     busy, idle = _FakeBlas(4), _FakeBlas(1)
     monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(busy.set, busy.get), (idle.set, idle.get)])
@@ -328,14 +328,14 @@ def test_single_threaded_blas_changes_only_what_is_not_one_thread_and_puts_back_
 
 
 def test_a_pool_worker_sets_one_blas_thread_once_and_jobs_leave_it(monkeypatch):
-    from loopwatch import executors
+    from loopwatch import blas as executors
 
     blas = _FakeBlas(4)
     monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(blas.set, blas.get)])
     monkeypatch.setattr(executors, "_blas_worker", False)
     for var in executors._BLAS_THREAD_VARS:
         monkeypatch.setenv(var, "8")
-    executors._limit_worker_threads()
+    executors.limit_worker_threads()
     assert executors._blas_worker and blas.calls == [1]
     assert all(os.environ[var] == "1" for var in executors._BLAS_THREAD_VARS)
     with executors.single_threaded_blas():

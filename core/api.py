@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from loopwatch.errors import ConfigError, DataError, EstimationError, ParamError
+from loopwatch.estimation_error import GUARANTEE
 
 ACCEPTED = ("a path (str or pathlib.Path), a pandas DataFrame, a loopwatch Recording, "
             "or a list or a {name: recording} mapping of them")
@@ -428,7 +429,7 @@ class FittedPipeline:
 
     def cycles(self, flights: Any, names: str | Sequence[str] | None = None, *, engine: str = "engine",
                regime: str | None = None, baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma",
-               window: int = 20, confirm: Any = None, guarantee: float | None = 0.9) -> Any:
+               window: int = 20, confirm: Any = None, guarantee: float | None = GUARANTEE) -> Any:
         """One engine's flight-cycle scores (``loopwatch cycles``, specs/cycles.md) as a
         DataFrame, one row per flight, the columns ``cycles --out`` writes: ``flights`` in
         cycle order (a mapping name -> DataFrame / path, or a sequence; cycle 1, 2, ...),
@@ -441,22 +442,14 @@ class FittedPipeline:
         ``model_check_p``. A flight without a long enough stable segment of ``regime`` is
         a DataError naming it; too few flights for the baseline an EstimationError naming
         ``baseline``."""
-        from loopwatch.confirmation import AlarmConfirmation
-        from loopwatch.cycles import CHARTS, default_regime, flight_indicators, score_series
-        from loopwatch.estimation_error import check_guarantee
+        from loopwatch.cycles import CyclesOptions, default_regime, flight_indicators, score_series
         from loopwatch.history import FlightRow
 
         _check_text(engine, "engine", none_ok=False)
         _check_text(regime, "regime")
-        _check_whole(baseline, "baseline", 2)
-        _check_whole(window, "window", 4)
-        if isinstance(arl0, bool) or not isinstance(arl0, (int, float)) or not 2 <= float(arl0) <= 100_000:
-            raise ParamError("arl0", f"expected a number of flights in [2, 100000], got {arl0!r}")
-        if trend_chart not in CHARTS:
-            raise ParamError("trend_chart", f"expected one of {', '.join(CHARTS)}, got {trend_chart!r}")
-        if confirm is not None and not isinstance(confirm, AlarmConfirmation):
-            raise ParamError("confirm", f"expected a loopwatch.confirmation.AlarmConfirmation or None, got {confirm!r}")
-        check_guarantee(guarantee)
+        # the checks of loopwatch cycles' options, each a ParamError naming its field
+        CyclesOptions(baseline=baseline, arl0=arl0, trend_chart=trend_chart, window=window, confirm=confirm,
+                      guarantee=guarantee)
         regime = regime or default_regime(self.calibration)
         if regime not in self.calibration.regimes:
             raise ParamError("regime", f"{regime!r} is not calibrated (calibrated: {', '.join(self.calibration.regimes)})")

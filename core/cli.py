@@ -204,16 +204,14 @@ def cmd_cycles(args: argparse.Namespace) -> int:
 
 
 def guarantee_option(text: str | None) -> float | None:
-    """``--guarantee``: a probability in (0, 1), or 'none' (the limits not corrected)."""
+    """``--guarantee``: a number or 'none' (the limits not corrected); its range is the
+    options' check (``estimation_error.check_guarantee``, shown as ``--guarantee``)."""
     if text is None or str(text).strip().lower() == "none":
         return None
     try:
-        value = float(text)
+        return float(text)
     except ValueError:
         raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}")
-    return value
 
 
 def flight_confirmation(text: str | None) -> Any:

@@ -195,9 +195,13 @@ def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int,
                      pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
                      seed: int = _SEED) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Steps 1-2 of the module docstring: each chart's ratios h_b / l_b over the
-    pseudo-baselines that could be fitted, and their ``tail_statistic``."""
+    pseudo-baselines that could be fitted, and their ``tail_statistic``. Charts of one
+    class and parameters (the per-flight chart beside the Shewhart trend chart) share
+    one computation."""
     rng = np.random.default_rng(seed)
-    ratios: dict[str, list[float]] = {name: [] for name in charts}
+    same = {name: _ident(proto) for name, proto in charts.items()}
+    distinct = {same[name]: proto for name, proto in charts.items()}
+    ratios: dict[str, list[float]] = {key: [] for key in distinct}
     tails: list[float] = []
     ones = np.ones(n)
     for _ in range(pseudo_baselines):
@@ -209,28 +213,29 @@ def bootstrap_ratios(template: Any, charts: Mapping[str, Any], n: int, dof: int,
             continue  # a degenerate pseudo-baseline: score_series would refuse it too
         Y = _z2(scorer, draw(rng, fresh))
         tails.append(tail_statistic(loo))
-        for name, proto in charts.items():
+        for key, proto in distinct.items():
             chart = clone(proto).fit(loo, ones, dof)
             try:
-                ratios[name].append(chart.limit_under(Y) / chart.limit_)
+                ratios[key].append(chart.limit_under(Y) / chart.limit_)
             except EstimationError:
                 # no limit gives this pseudo-engine ARL0 (a CUSUM standardised by a far
                 # too small spread): an endless ratio, which the guarantee may not need
-                ratios[name].append(math.inf)
+                ratios[key].append(math.inf)
     kept = min(len(r) for r in ratios.values())
     if kept < pseudo_baselines // 2:
         raise EstimationError(f"the limits' bootstrap could fit the scorer on only {kept} of {pseudo_baselines} "
                               f"pseudo-baselines of {n} flights: the baseline is too short for {dof} indicators")
-    return {name: np.asarray(r, dtype=float) for name, r in ratios.items()}, np.asarray(tails, dtype=float)
+    return {name: np.asarray(ratios[same[name]], dtype=float) for name in charts}, np.asarray(tails, dtype=float)
+
+
+def _ident(stage: Any) -> str:
+    """A stage's class and parameters, as text."""
+    return f"{type(stage).__module__}.{type(stage).__qualname__}{sorted(stage.get_params().items())!r}"
 
 
 def _standard_key(template: Any, charts: Mapping[str, Any], n: int, dof: int, guarantee: float,
                   pseudo_baselines: int, fresh: int) -> str:
-    def ident(stage: Any) -> str:
-        params = {k: v for k, v in stage.get_params().items()}
-        return f"{type(stage).__module__}.{type(stage).__qualname__}{sorted(params.items())!r}"
-
-    return repr((ident(template), sorted((k, ident(c)) for k, c in charts.items()), n, dof, guarantee,
+    return repr((_ident(template), sorted((k, _ident(c)) for k, c in charts.items()), n, dof, guarantee,
                  pseudo_baselines, fresh))
 
 
@@ -244,12 +249,11 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
     with a scored series (a resumed scoring), used instead of the bootstrap when they
     name every chart (their ``model_p`` too). ``loo_z2``: the baseline's leave-one-out
     Z^2, checked against the Gaussian model (``model_check``; ``model_p``)."""
-    charts = {k: c for k, c in charts.items() if hasattr(c, "limit_under") and hasattr(c, "set_limit")}
-    n = int(baseline.shape[0])
-    invariant = bool(getattr(template, "affine_invariant", lambda: False)())
-    protos = {k: clone(c) for k, c in charts.items()}
     import scipy.linalg  # noqa: F401  (loaded before single_threaded_blas looks for its BLAS)
 
+    charts = {k: c for k, c in charts.items() if hasattr(c, "limit_under") and hasattr(c, "set_limit")}
+    n = int(baseline.shape[0])
+    protos = {k: clone(c) for k, c in charts.items()}
     model_p: float | None = None
     null: np.ndarray | None = None
     if isinstance(factors, Mapping) and all(k in factors and (factors[k] is None or isinstance(factors[k], float))
@@ -258,7 +262,7 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
         model_p = float(stored_p) if isinstance(stored_p, float) else None
         factors = {k: math.inf if factors[k] is None else float(factors[k]) for k in charts}
         law = "stored"
-    elif invariant:
+    elif getattr(template, "affine_invariant", lambda: False)():
         key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh)
         if key not in _cache:
             sim_names = [f"x{j}" for j in range(dof)]

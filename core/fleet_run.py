@@ -44,7 +44,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+from loopwatch import estimation_error
 from loopwatch.errors import ConfigError, LoopwatchError, Param, ParamError
+from loopwatch.estimation_error import GUARANTEE, check_guarantee
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
 from loopwatch.paths import PathError
 
@@ -269,7 +271,7 @@ class EngineTask:
     trend_chart: str
     window: int
     registry: Any = field(default=None, compare=False, repr=False)  # as FlightBatch.registry
-    guarantee: float | None = 0.9  # score_series' guarantee
+    guarantee: float | None = GUARANTEE  # score_series' guarantee
 
 
 def score_engine(task: EngineTask) -> dict[str, Any]:
@@ -427,7 +429,7 @@ class FleetOptions:
     arl0: float = 370.0
     trend_chart: str = "ewma"
     window: int = 20
-    guarantee: float | None = 0.9
+    guarantee: float | None = GUARANTEE
     pattern: str | None = None
     retries: int = DEFAULT_RETRIES
     progress: bool = True
@@ -443,8 +445,6 @@ class FleetOptions:
         check_number("arl0", self.arl0, float, 2, 100_000)
         check_number("window", self.window, int, 4)
         check_number("retries", self.retries, int, 0, 100)
-        from loopwatch.estimation_error import check_guarantee
-
         check_guarantee(self.guarantee)
         if self.jobs is not None:  # before anything is written (an executor refused later left an empty history)
             check_number("jobs", self.jobs, int, 1, 1024)
@@ -519,11 +519,9 @@ def run_fleet(source: str | Path, out: str | Path, options: FleetOptions | None 
     for f in result.failures:
         where = f"{f['engine']}/{f['flight']} ({f['file']})" if f["flight"] else f"engine {f['engine']}"
         say(f"  failed: {where}: {f['stage']}: {f['error']}")
-    from loopwatch.estimation_error import MODEL_ALPHA
-
     doubtful = {e: s.correction.model_p for e, s in result.scoring.items()
                 if s is not None and s.correction is not None and s.correction.model_p is not None
-                and s.correction.model_p < MODEL_ALPHA}
+                and s.correction.model_p < estimation_error.MODEL_ALPHA}
     if doubtful:
         say(f"  limits' model check: the baseline flights of {', '.join(f'{e} (p {p:.3f})' for e, p in doubtful.items())} "
             "look heavier-tailed than the Gaussian model of the limits' correction: their guarantee may not hold "

@@ -31,9 +31,12 @@ three charts (tests/cycles/test_spc.py). Uncertainty in the *calibration* scores
 themselves (a short baseline of 15 flights gives means and standard deviations off by
 ~25 %) is not corrected by ``fit``: ARL0 then holds only for the fitted distribution, and
 is typically shorter in practice. ``limit_under(scores)`` gives the limit at which a fitted
-chart has ARL0 under another law (an empirical one), and ``set_limit`` replaces the
-limit: ``cycles.score_series`` corrects the fitted limits with them for a baseline's
-estimation error (loopwatch.estimation_error; specs/cycles.md).
+chart (its in-control mean and spread, its start) would have ARL0 if the flights' scores
+were independent draws of the empirical law of ``scores`` (at least ``arl0`` of them)
+rather than of the law it was fitted on; ``set_limit`` replaces the limit (``limit_``, its
+constant and ``arl0_estimate_``, the fitted model's ARL there), the chart's state kept, an
+infinite limit turning the chart off. ``cycles.score_series`` corrects the fitted limits
+with them for a baseline's estimation error (loopwatch.estimation_error; specs/cycles.md).
 
 A score of fewer degrees of freedom than the fitted ``dof_`` (indicators not available
 for that flight) enters the chart as Q x Z^2 x dof_ / dof, the ratio of the chi^2 means,
@@ -134,8 +137,7 @@ class _SpcChart(StageBase):
         if self.distribution == "normal":
             mean, std = self.mean_, self.std_
             return lambda x: special.ndtr((x - mean) / std)
-        ordered = self.calibration_scores_
-        return lambda x: np.searchsorted(ordered, x, side="right") / ordered.size
+        return self._empirical_cdf(self.calibration_scores_)
 
     def _support_minimum(self) -> float:
         if self.distribution == "gamma":
@@ -191,22 +193,6 @@ class _SpcChart(StageBase):
             return value if math.isfinite(value) and value >= 1.0 else 1e300
 
         return run_length
-
-    def limit_under(self, scores: np.ndarray) -> float:
-        """The limit at which this fitted chart (its in-control mean and spread, its start)
-        has the in-control average run length ``arl0`` when the flights' scores are
-        independent draws of the empirical law of ``scores`` rather than of the law it
-        was fitted on: what the limit should have been if that law is the true one.
-        ``cycles`` reads it on simulated fresh flights to correct the limit for the
-        baseline's estimation error (``loopwatch.estimation_error``). The fitted limit
-        is not changed (``set_limit`` changes it)."""
-        raise NotImplementedError
-
-    def set_limit(self, limit: float) -> None:
-        """Replace the fitted limit (``limit_``, its constant and ``arl0_estimate_``, the
-        fitted model's ARL at the new limit); the chart's state is kept. An infinite
-        limit turns the chart off (it never alarms; every figure infinite)."""
-        raise NotImplementedError
 
     def _set_endless(self, limit: float) -> bool:
         limit = float(limit)
@@ -305,12 +291,14 @@ class EwmaChart(_SpcChart):
         return arl
 
     def limit_under(self, scores: np.ndarray) -> float:
+        """The limit giving ARL0 under the empirical law of ``scores`` (module docstring)."""
         ordered = self._checked_sample(scores)
         c, _ = solve_limit(self._unbounded(self._arl(self._empirical_cdf(ordered), float(ordered[0]))),
                            float(self.arl0), 0.0, 4.0, xtol=_UNDER_XTOL)
         return float(self.mean_ + c * self._sigma_w())
 
     def set_limit(self, limit: float) -> None:
+        """Replace the fitted limit (module docstring)."""
         if self._set_endless(limit):
             return
         self.limit_constant_ = (float(limit) - self.mean_) / self._sigma_w()
@@ -397,11 +385,13 @@ class CusumChart(_SpcChart):
         return arl
 
     def limit_under(self, scores: np.ndarray) -> float:
+        """The limit giving ARL0 under the empirical law of ``scores`` (module docstring)."""
         h, _ = solve_limit(self._unbounded(self._arl(self._empirical_cdf(self._checked_sample(scores)))),
                            float(self.arl0), 0.0, 4.0, xtol=_UNDER_XTOL)
         return float(h)
 
     def set_limit(self, limit: float) -> None:
+        """Replace the fitted limit (module docstring)."""
         if self._set_endless(limit):
             return
         self.limit_constant_ = self.limit_ = float(limit)
@@ -494,6 +484,7 @@ class ShewhartChart(_SpcChart):
         return float(np.quantile(ordered, 1.0 - 1.0 / float(self.arl0)))
 
     def set_limit(self, limit: float) -> None:
+        """Replace the fitted limit (module docstring)."""
         if self._set_endless(limit):
             return
         limit = float(limit)

@@ -29,7 +29,6 @@ from typing import Any
 
 import numpy as np
 from numpy.polynomial import polynomial as npoly
-from scipy import signal
 
 from loopwatch.errors import ArtifactError, DataError
 
@@ -454,6 +453,7 @@ class ArxModel:
         u(t) = sum_j B_j(z^-1) x_j(t) is an FIR filter over the history-prefixed inputs,
         then y = u / A(z^-1) with lfiltic setting the recursion's initial conditions.
         """
+        from scipy import signal  # here: scipy.signal costs ~1 s to import, and few processes simulate
         orders = self.orders
         x = _check_inputs(orders, x, None, "x")
         n = x.shape[0]

@@ -28,7 +28,6 @@ import math
 from typing import Callable
 
 import numpy as np
-from scipy.optimize import brentq
 
 from loopwatch.errors import EstimationError
 
@@ -102,6 +101,7 @@ def solve_limit(arl: Callable[[float], float], target: float, low: float, high: 
     brackets the target. If even ``low`` gives at least the target (a target of a very
     few flights), ``low`` is returned.
     """
+    from scipy.optimize import brentq  # here: scipy.optimize is not needed by monitoring
     log_target = math.log(float(target))
     known: dict[float, float] = {}  # arl(c) by c: brentq asks again for the bracket's ends
 

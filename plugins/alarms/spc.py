@@ -56,8 +56,9 @@ import math
 from typing import Literal
 
 import numpy as np
-from scipy import special, stats
+from scipy import special
 
+from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.plugins.alarms.run_length import Cdf, cusum_arl, ewma_arl, solve_limit
@@ -461,9 +462,9 @@ class ShewhartChart(_SpcChart):
         if self.limit is not None:
             limit = float(self.limit)
         elif self.distribution == "gamma":
-            limit = float(stats.gamma.isf(p, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_))
+            limit = float(distributions.gamma_isf(p, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_))
         elif self.distribution == "normal":
-            limit = float(self.mean_ + self.std_ * stats.norm.isf(p))
+            limit = float(self.mean_ + self.std_ * distributions.norm_isf(p))
         else:
             if s.size < self.arl0:
                 raise EstimationError(f"shewhart chart: an empirical 1 - 1/{self.arl0:g} quantile needs at least "
@@ -490,9 +491,9 @@ class ShewhartChart(_SpcChart):
         limit = float(limit)
         self.limit_ = limit
         if self.distribution == "gamma":
-            tail = stats.gamma.sf(limit, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_)
+            tail = distributions.gamma_sf(limit, self.gamma_shape_, scale=self.mean_ / self.gamma_shape_)
         elif self.distribution == "normal":
-            tail = stats.norm.sf((limit - self.mean_) / self.std_)
+            tail = distributions.norm_sf((limit - self.mean_) / self.std_)
         else:
             tail = float(np.mean(self.calibration_scores_ > limit))
         self.arl0_estimate_ = float(1.0 / tail) if tail > 1e-300 else 1e300

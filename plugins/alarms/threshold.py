@@ -6,8 +6,8 @@ import math
 from typing import Any, Literal, Sequence
 
 import numpy as np
-from scipy import stats
 
+from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.statistics import effective_sample_size  # noqa: F401 (re-exported: used here and by callers)
@@ -24,7 +24,7 @@ ALPHA_MIN = 2.0 ** -53
 
 def _chi2_threshold(alpha: float, p: int) -> float:
     """chi^2(p) upper quantile at 1 - alpha: the threshold of a Z^2 of known covariance."""
-    return float(stats.chi2.ppf(1.0 - alpha, p))
+    return float(distributions.chi2_ppf(1.0 - alpha, p))
 
 
 def _hotelling_factor(p: Any, n_eff: float) -> Any:
@@ -36,7 +36,7 @@ def _hotelling_factor(p: Any, n_eff: float) -> Any:
 
 def _hotelling_threshold(alpha: float, p: int, n_eff: float) -> float:
     """1 - alpha quantile of Hotelling's prediction law (``_hotelling_factor``)."""
-    return float(_hotelling_factor(p, n_eff) * stats.f.ppf(1.0 - alpha, p, n_eff - p))
+    return float(_hotelling_factor(p, n_eff) * distributions.f_ppf(1.0 - alpha, p, n_eff - p))
 
 
 class QualityWeightedAlarm(StageBase):
@@ -47,7 +47,7 @@ class QualityWeightedAlarm(StageBase):
 
     - ``"expert"``: the given ``threshold``, used as is (the paper's "expert-given").
     - ``"chi2"`` (default): the chi^2(dof) upper quantile at 1 - ``alpha``
-      (``scipy.stats.chi2.ppf``), dof from the scorer. Exact for the cross-projection
+      (``scipy.stats.chi2.ppf``, evaluated by ``loopwatch.distributions``), dof from the scorer. Exact for the cross-projection
       scorer on Gaussian indicators; since Q_FR <= 1 the weighting only lowers the score,
       so the false-alarm rate is at most alpha. The paper's "3-sigma / 6-sigma
       equivalents" of a chi^2 score are this method with alpha = norm.sf(3) = 1.35e-3
@@ -298,10 +298,10 @@ class QualityWeightedAlarm(StageBase):
         score = np.asarray(score, dtype=float)
         q = np.minimum(np.asarray(dof, dtype=float), float(self.dof_))
         if self.method == "chi2":
-            return -stats.chi2.logsf(score, q)
+            return -distributions.chi2_logsf(score, q)
         if self.method == "hotelling":
             n = float(self.n_effective_)
-            return -stats.f.logsf(score / _hotelling_factor(q, n), q, n - q)
+            return -distributions.f_logsf(score / _hotelling_factor(q, n), q, n - q)
         return np.full(np.broadcast(score, q).shape, np.nan)
 
     def threshold_for(self, dof: int) -> float:
@@ -327,7 +327,7 @@ class QualityWeightedAlarm(StageBase):
             ratio = (q + k * math.sqrt(2.0 * q)) / (p + k * math.sqrt(2.0 * p))
         else:  # quantile, expert: the same chi^2 quantile at q against p degrees
             level = self.quantile if self.method == "quantile" else 1.0 - self.alpha
-            ratio = stats.chi2.ppf(level, q) / stats.chi2.ppf(level, p)
+            ratio = distributions.chi2_ppf(level, q) / distributions.chi2_ppf(level, p)
         return float(self.threshold_ * ratio)
 
 

@@ -47,7 +47,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy import signal
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError, EstimationError, ParamError
@@ -72,6 +71,7 @@ _FALLBACK_CAP = 1_000_000
 def _filter_coefficients(reference: ArxModel, horizon: int, m: int) -> tuple[np.ndarray, np.ndarray]:
     """(b, a) of the filter eps -> e for m scored samples: 1 / A(z^-1) (horizon 0), or the
     first min(horizon, m) taps of its impulse response (the H-step prediction error)."""
+    from scipy import signal  # here: scipy.signal costs ~1 s to import (the plugin is registered in every process)
     a_poly = np.concatenate([[1.0], -reference.a])
     if horizon == 0:
         return np.ones(1), a_poly
@@ -87,6 +87,7 @@ def simulation_residuals(reference: ArxModel, eps: np.ndarray, horizon: int = 0)
     eps = np.atleast_2d(np.asarray(eps, dtype=float))
     if eps.shape[1] == 0:
         return eps.copy()
+    from scipy import signal
     b, a = _filter_coefficients(reference, horizon, eps.shape[1])
     with np.errstate(over="ignore", invalid="ignore"):
         return signal.lfilter(b, a, eps, axis=1)

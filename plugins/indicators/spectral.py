@@ -25,9 +25,7 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from scipy import integrate
 from scipy import fft as sfft
-from scipy import signal as sps
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
@@ -131,6 +129,7 @@ def main_band(grid: np.ndarray, spectra: np.ndarray, fraction: float) -> tuple[n
     fraction x total (a grid point, so the band is slightly conservative). An input with
     no energy (constant in calibration) gets the whole grid (its X_j = 0 makes e_j = 0).
     """
+    from scipy import integrate  # here, as scipy.signal: a calibration step; not imported by monitoring
     cumulative = integrate.cumulative_trapezoid(spectra, grid, axis=-1, initial=0.0)
     total = cumulative[:, -1:]
     # The relative slack absorbs round-off when fraction = 1.
@@ -154,6 +153,7 @@ def main_peaks(spectra: np.ndarray, mask: np.ndarray, n_peaks: int) -> np.ndarra
         if xj.shape[0] < 2 or not np.any(xj > 0):
             continue
         mirrored = np.concatenate([[xj[1]], xj, [xj[-2]]])
+        from scipy import signal as sps  # here: scipy.signal costs ~1 s to import
         peaks, _ = sps.find_peaks(mirrored)
         peaks = peaks - 1
         peaks = peaks[mask[j, peaks] & (xj[peaks] > 0)]

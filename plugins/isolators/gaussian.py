@@ -14,8 +14,6 @@ import math
 from typing import Sequence
 
 import numpy as np
-from scipy.cluster.vq import kmeans2
-from scipy.optimize import minimize_scalar
 
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
@@ -329,6 +327,7 @@ class GaussianDiscriminant(StageBase):
 
     def _fit_model(self, feats: np.ndarray, lab: np.ndarray, reg: np.ndarray, types: tuple[str, ...],
                    components: int) -> dict:
+        from scipy.cluster.vq import kmeans2  # here: the plugin is registered in every process
         rng = np.random.default_rng(self.seed)
         means, comp_label, comp_regime, log_w, residuals = [], [], [], [], []
         cells = [(t, "") for t in types]
@@ -541,6 +540,7 @@ def _held_out_temperature(logits_true: list[np.ndarray], logits_all: list[np.nda
     0.19 for an accuracy of 0.34). The Brier score is bounded per window, so T follows
     the bulk: a confidence near the accuracy it comes with."""
     lo, hi = (math.log(b) for b in TEMPERATURE_BOUNDS)
+    from scipy.optimize import minimize_scalar
     res = minimize_scalar(lambda log_t: _brier(logits_true, logits_all, unknown, math.exp(log_t)),
                           bounds=(lo, hi), method="bounded")
     return math.exp(res.x)

@@ -14,7 +14,6 @@ import math
 from typing import Literal, Sequence
 
 import numpy as np
-from scipy.signal import savgol_coeffs
 
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
@@ -38,6 +37,7 @@ def _robust_sigma(values: np.ndarray) -> float:
 def _rate_weights(smoothing: int, dt: float) -> np.ndarray:
     """(smoothing, smoothing): row i gives, dotted with ``smoothing`` samples, the slope
     at their position i of the least-squares quadratic through them."""
+    from scipy.signal import savgol_coeffs  # here: scipy.signal costs ~1 s to import
     rows = [savgol_coeffs(smoothing, 2, deriv=1, delta=dt, pos=i, use="dot") for i in range(smoothing)]
     weights = np.array(rows)
     weights.setflags(write=False)

@@ -25,8 +25,9 @@ import math
 from typing import Literal, Sequence
 
 import numpy as np
-from scipy import linalg, stats
+from scipy import linalg
 
+from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
@@ -43,9 +44,9 @@ _CONSTANT_RTOL = 1e-12
 def _consistency_factor(q: float, dof: int) -> float:
     """Croux & Haesbroeck's (1999) c(q, dof) = q / F_{dof+2}(F_dof^-1(q)): a trimmed
     covariance keeping the fraction q of Gaussian vectors is c^-1 times the true one.
-    Cached: scipy.stats costs ~0.2 ms a call, and a fleet's leave-one-out fits ask for the
+    Cached: the two laws cost ~0.2 ms a call, and a fleet's leave-one-out fits ask for the
     same (q, dof) hundreds of times."""
-    return float(q / stats.chi2.cdf(stats.chi2.ppf(q, dof), dof + 2))
+    return float(q / distributions.chi2_cdf(distributions.chi2_ppf(q, dof), dof + 2))
 
 
 def _as_indicator_matrix(indicators: np.ndarray, names: Sequence[str]) -> tuple[np.ndarray, tuple[str, ...]]:

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
 import numpy as np
-import pandas as pd
 
 from loopwatch.errors import ConfigError, ParamError
 from loopwatch.types import SimulatedRecording
@@ -175,6 +174,7 @@ def recorded_frame(
             "ALT": m["ALT"], "T_AMB": m["T_AMB"]}
     if lvdt_b is not None:
         data[SECOND_LVDT] = lvdt_b
+    import pandas as pd  # here: the simulator is registered in every process; pandas costs ~0.5 s
     return pd.DataFrame(data, columns=columns).astype("float64")
 
 

@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Sequence, TypeVar
 
 import numpy as np
-from scipy.signal import cont2discrete
 
 # Relative spread is applied to these parameters only; geometry (A, V) and fluid
 # properties vary too, but the load coefficient is a property of the vane design.
@@ -118,6 +117,7 @@ def discretise(p: JackParameters, dt: float) -> tuple[np.ndarray, np.ndarray]:
     digital output does; Euler would make the response depend on the sample rate.
     """
     a, b, c, d = continuous_state_space(p)
+    from scipy.signal import cont2discrete  # here: scipy.signal costs ~1 s to import
     ad, bd, _, _, _ = cont2discrete((a, b, c, d), dt, method="zoh")
     return np.asarray(ad), np.asarray(bd)
 

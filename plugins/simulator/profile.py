@@ -19,7 +19,6 @@ from dataclasses import dataclass, field
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.signal import lfilter
 
 T_ISA = 288.15  # K, sea-level ISA temperature
 P_ISA = 101.325  # kPa, sea-level ISA pressure
@@ -222,6 +221,7 @@ def profile_length(plateaus: Sequence[Plateau], sample_rate: float) -> int:
 def lag(x: np.ndarray, tau: float, dt: float) -> np.ndarray:
     """First-order lag, exact for a held input, starting at rest on x[0]."""
     a = np.exp(-dt / tau)
+    from scipy.signal import lfilter  # here: scipy.signal costs ~1 s to import
     y, _ = lfilter([1.0 - a], [1.0, -a], x, zi=[a * x[0]])
     return y
 
@@ -275,6 +275,7 @@ def engine_context(
     alt = np.interp(time, knot_t, knot_alt)
     a = np.exp(-dt / TAU_FLUCTUATION)
     # AR(1) of unit stationary variance: the discrete image of an Ornstein-Uhlenbeck process.
+    from scipy.signal import lfilter
     colour = lfilter([np.sqrt(1.0 - a * a)], [1.0, -a], fluctuation_white[:n])
     fluct = FLUCTUATION_BOUND * np.tanh(excitation * colour / FLUCTUATION_BOUND)
     fuel = lag(target, TAU_FUEL, dt) * (1.0 + fluct)

@@ -12,7 +12,7 @@ squares,
     y_t = c + a y_{t-1} + b u_{t-1} + e_t,
 
 with the Newey-West (HAC, Bartlett kernel, ``hac_lags`` s of lags) standard error of b
-(statsmodels), as e_t is coloured on a ramp. Calibration keeps, per transition (from
+(statsmodels' estimator, ``ramp_gain``), as e_t is coloured on a ramp. Calibration keeps, per transition (from
 regime, to regime), the inverse-variance weighted mean of b over the calibration ramps
 and its standard error. A monitored ramp of a calibrated transition gives
 
@@ -33,8 +33,8 @@ import math
 from typing import Any, Sequence
 
 import numpy as np
-from scipy import stats
 
+from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
@@ -47,13 +47,42 @@ def _positive(name: str, value: Any, allow_zero: bool = False) -> None:
 
 
 def ramp_gain(y: np.ndarray, u: np.ndarray, lags: int) -> tuple[float, float]:
-    """(b, HAC standard error of b) of y_t = c + a y_{t-1} + b u_{t-1} + e_t."""
-    import statsmodels.api as sm
+    """(b, HAC standard error of b) of y_t = c + a y_{t-1} + b u_{t-1} + e_t.
 
+    The least-squares fit and Newey-West covariance of statsmodels'
+    ``OLS(...).fit(cov_type="HAC", cov_kwds={"maxlags": lags, "use_correction": True})``,
+    step for step (its pseudo-inverse, ``S_hac_simple`` with Bartlett weights and
+    ``cov_hac_simple``'s sandwich), without importing statsmodels (~0.6 s and ~45 MB a
+    monitoring process paid for this one fit). tests/plugins/test_ramp_gain.py checks it
+    against statsmodels. ``use_correction``: the small-sample factor n / (n - k)
+    (conservative; not statsmodels' default).
+    """
     X = np.column_stack([np.ones(y.size - 1), y[:-1], u[:-1]])
-    # use_correction: the small-sample factor n / (n - k) (conservative; not statsmodels' default)
-    fit = sm.OLS(y[1:], X).fit(cov_type="HAC", cov_kwds={"maxlags": int(lags), "use_correction": True})
-    return float(fit.params[2]), float(fit.bse[2])
+    target = np.asarray(y[1:], dtype=float)
+    pinv = _pinv(X)
+    bread = np.dot(pinv, np.transpose(pinv))  # (X'X)^-1
+    params = np.dot(pinv, target)
+    scores = X * (target - np.dot(X, params))[:, None]
+    weights = 1 - np.arange(int(lags) + 1) / (int(lags) + 1.0)  # Bartlett
+    meat = weights[0] * np.dot(scores.T, scores)
+    for lag in range(1, int(lags) + 1):
+        s = np.dot(scores[lag:].T, scores[:-lag])
+        meat += weights[lag] * (s + s.T)
+    cov = np.dot(np.dot(bread, meat), bread.T)
+    n, k = scores.shape
+    cov *= n / float(n - k)
+    with np.errstate(invalid="ignore"):
+        se = np.sqrt(np.diag(cov))
+    return float(params[2]), float(se[2])
+
+
+def _pinv(x: np.ndarray, rcond: float = 1e-15) -> np.ndarray:
+    """Moore-Penrose pseudo-inverse by the SVD, singular values below rcond x the largest
+    set to zero (statsmodels' ``pinv_extended``, its OLS default)."""
+    u, s, vt = np.linalg.svd(x, False)
+    cutoff = rcond * np.maximum.reduce(s)
+    s = np.where(s > cutoff, 1.0 / np.where(s > cutoff, s, 1.0), 0.0)
+    return np.dot(np.transpose(vt), np.multiply(s[:, np.newaxis], np.transpose(u)))
 
 
 def ramp_spans(r: np.ndarray, rate_samples: int, tolerance: float, before: int, after: int, final: bool
@@ -292,7 +321,7 @@ class RampGainTest(StageBase):
         if tol is None:
             raise ParamError("tolerance", "the regime detector has no tolerance: give the transition test one")
         self.tolerance_ = float(tol)
-        self.z_crit_ = float(stats.norm.isf(self.alpha / 2.0))
+        self.z_crit_ = float(distributions.norm_isf(self.alpha / 2.0))
         self.references_ = {}
         found: dict[str, list[tuple[float, float]]] = {}
         for k, (t, y, u, r) in enumerate(series):

@@ -48,6 +48,38 @@ def test_gain_and_its_hac_error_match_least_squares_and_a_hand_written_newey_wes
     assert se == pytest.approx(newey_west_se(X, y[1:], lags)[2], rel=1e-8)
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(20, 600), lags=st.integers(0, 30),
+       b=st.floats(0.05, 2.0), a=st.floats(0.0, 0.99), offset=st.sampled_from([0.0, 1e3, -7.5]))
+def test_gain_and_its_hac_error_are_statsmodels_ols_hac(seed, n, lags, b, a, offset):
+    # ramp_gain is statsmodels' OLS + HAC (use_correction) step for step without importing
+    # it: equal to 1e-12 relative (to the bit with the statsmodels this was written against;
+    # the margin is for a later statsmodels that rearranges a product).
+    import statsmodels.api as sm
+
+    rng = np.random.default_rng(seed)
+    u = np.cumsum(rng.standard_normal(n)) * 0.1 + rng.standard_normal(n) + offset
+    y = np.zeros(n) + offset
+    for t in range(1, n):
+        y[t] = a * y[t - 1] + b * u[t - 1] + 0.1 * rng.standard_normal()
+    X = np.column_stack([np.ones(n - 1), y[:-1], u[:-1]])
+    fit = sm.OLS(y[1:], X).fit(cov_type="HAC", cov_kwds={"maxlags": lags, "use_correction": True})
+    gain, se = ramp_gain(y, u, lags)
+    assert gain == pytest.approx(float(fit.params[2]), rel=1e-12, abs=0.0)
+    assert se == pytest.approx(float(fit.bse[2]), rel=1e-12, abs=0.0)
+
+
+def test_ramp_gain_does_not_import_statsmodels():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from loopwatch.plugins.transitions.ramp_gain import ramp_gain; "
+            "y = np.sin(np.arange(50.0)); ramp_gain(y, np.cos(np.arange(50.0)), 3); "
+            "print('statsmodels' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
+
+
 def _fitted(seed: int = 1, **params) -> RampGainTest:
     return RampGainTest(command="u", **params).fit([simulate(seed)], LevelDetector(), DT)
 

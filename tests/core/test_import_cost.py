@@ -1,0 +1,37 @@
+"""What a monitoring process imports: not the libraries it does not need.
+
+scipy.stats and scipy.signal cost a process ~1.4 s and ~70 MB to import, statsmodels ~2 s
+and ~170 MB with what it pulls (specs/performance.md, "Start-up and memory"). The
+command line, the plugin registry and `loopwatch monitor` on a paper.toml calibration
+(its transition test included) need none of them; these tests keep it so. Each runs a
+fresh interpreter (the test process itself has imported them all).
+"""
+
+import json
+import subprocess
+import sys
+
+NOT_NEEDED = ("scipy.stats", "scipy.signal", "scipy.optimize", "scipy.interpolate", "scipy.integrate",
+              "statsmodels", "matplotlib", "dask", "jinja2")
+
+
+def _imported_after(code: str) -> list[str]:
+    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in {NOT_NEEDED!r} if m in sys.modules)))"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_the_command_line_and_the_plugins_import_none_of_the_heavy_libraries():
+    code = "import loopwatch.cli\nfrom loopwatch.registry import get_registry\nget_registry().names('indicator')"
+    assert _imported_after(code) == []
+
+
+def test_monitoring_a_flight_imports_none_of_the_heavy_libraries(paper_calibration, demo_data, tmp_path):
+    flight = demo_data["paths"]["flight-healthy"]
+    out = tmp_path / "records.csv"
+    code = ("from loopwatch.cli import main\n"
+            f"assert main(['monitor', '--calibration', {str(paper_calibration)!r}, '--out', {str(out)!r}, "
+            f"{str(flight)!r}]) == 0")
+    assert _imported_after(code) == []
+    assert out.stat().st_size > 0

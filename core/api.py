@@ -429,14 +429,16 @@ class FittedPipeline:
 
     def cycles(self, flights: Any, names: str | Sequence[str] | None = None, *, engine: str = "engine",
                regime: str | None = None, baseline: int = 20, arl0: float = 370.0, trend_chart: str = "ewma",
-               window: int = 20, confirm: Any = None, guarantee: float | None = GUARANTEE) -> Any:
+               window: int = 20, confirm: Any = None, guarantee: float | None = GUARANTEE,
+               tail_dof: float | None = None) -> Any:
         """One engine's flight-cycle scores (``loopwatch cycles``, specs/cycles.md) as a
         DataFrame, one row per flight, the columns ``cycles --out`` writes: ``flights`` in
         cycle order (a mapping name -> DataFrame / path, or a sequence; cycle 1, 2, ...),
         each reduced to its flight-level indicators at the standard condition ``regime``
         (default: the calibrated regime with the most calibration samples), the first
         ``baseline`` of them the engine's in-control reference, the charts' limits
-        corrected for its estimation error (``guarantee``; None: not). Nothing is stored
+        corrected for its estimation error (``guarantee``; None: not; ``tail_dof``: under a
+        multivariate t in-control law of these degrees of freedom, None: Gaussian). Nothing is stored
         (``loopwatch cycles`` keeps a history). The frame's ``attrs``: ``notes`` (the
         scoring's notes, the limit correction's among them), ``limit_factors`` and
         ``model_check_p``. A flight without a long enough stable segment of ``regime`` is
@@ -449,7 +451,7 @@ class FittedPipeline:
         _check_text(regime, "regime")
         # the checks of loopwatch cycles' options, each a ParamError naming its field
         CyclesOptions(baseline=baseline, arl0=arl0, trend_chart=trend_chart, window=window, confirm=confirm,
-                      guarantee=guarantee)
+                      guarantee=guarantee, tail_dof=tail_dof)
         regime = regime or default_regime(self.calibration)
         if regime not in self.calibration.regimes:
             raise ParamError("regime", f"{regime!r} is not calibrated (calibrated: {', '.join(self.calibration.regimes)})")
@@ -463,11 +465,13 @@ class FittedPipeline:
                                   quality=fi.quality, n_samples=fi.n_samples, indicator_names=fi.names,
                                   indicators=tuple(float(v) for v in fi.values), extra={"source": rec.source}))
         res = score_series(rows, self.calibration, self._registry, baseline=baseline, arl0=float(arl0),
-                           trend_chart=trend_chart, window=window, confirm=confirm, guarantee=guarantee)
+                           trend_chart=trend_chart, window=window, confirm=confirm, guarantee=guarantee,
+                           tail_dof=tail_dof)
         table = res.table
         table.attrs["notes"] = list(res.notes)
         table.attrs["limit_factors"] = dict(res.correction.factors) if res.correction is not None else {}
         table.attrs["model_check_p"] = res.correction.model_p if res.correction is not None else None
+        table.attrs["tail_statistic"] = res.correction.statistic if res.correction is not None else None
         return table
 
     def transitions(self, recordings: Any, names: str | Sequence[str] | None = None) -> Any:

@@ -198,7 +198,7 @@ def cmd_cycles(args: argparse.Namespace) -> int:
     options = CyclesOptions(out=args.out, regime=args.regime, engine=args.engine, cycle_start=args.cycle_start,
                             baseline=args.baseline, scores=args.scores, arl0=args.arl0, trend_chart=args.trend,
                             window=args.window, plot_dir=args.plot, confirm=confirm,
-                            guarantee=guarantee_option(args.guarantee))
+                            guarantee=guarantee_option(args.guarantee), tail_dof=tail_dof_option(args.tail_dof))
     run_cycles(args.calibration, args.history, args.files, options, isolator=isolator)
     return 0
 
@@ -212,6 +212,17 @@ def guarantee_option(text: str | None) -> float | None:
         return float(text)
     except ValueError:
         raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}") from None
+
+
+def tail_dof_option(text: str | None) -> float | None:
+    """``--tail-dof``: a number or 'none' (Gaussian); its range is the options' check
+    (``estimation_error.check_tail_dof``, shown as ``--tail-dof``)."""
+    if text is None or str(text).strip().lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise UsageError(f"--tail-dof: expected degrees of freedom > 2 or 'none', got {text!r}") from None
 
 
 def flight_confirmation(text: str | None) -> Any:
@@ -323,7 +334,8 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     options = FleetOptions(calibration=args.calibration, calibrations=args.calibrations, history=args.history,
                            jobs=args.jobs, scheduler=args.scheduler, regime=args.regime, baseline=args.baseline,
                            arl0=args.arl0, trend_chart=args.trend, window=args.window,
-                           guarantee=guarantee_option(args.guarantee), pattern=args.glob,
+                           guarantee=guarantee_option(args.guarantee), tail_dof=tail_dof_option(args.tail_dof),
+                           pattern=args.glob,
                            retries=args.retries)
     previous = terminate_workers_on_sigterm()
     try:
@@ -423,6 +435,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guarantee", default="0.9", metavar="P",
                    help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
                         "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
+    s.add_argument("--tail-dof", default="none", metavar="NU",
+                   help="the correction's in-control law is a multivariate t with NU > 2 degrees of freedom "
+                        "(default 'none': Gaussian; a run of 10 or more engines says when its baselines call for "
+                        "it; specs/cycles.md)")
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of trend_alarm")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--confirm", default=None, metavar="S/N",
@@ -480,6 +496,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guarantee", default="0.9", metavar="P",
                    help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
                         "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
+    s.add_argument("--tail-dof", default="none", metavar="NU",
+                   help="the correction's in-control law is a multivariate t with NU > 2 degrees of freedom "
+                        "(default 'none': Gaussian; a run of 10 or more engines says when its baselines call for "
+                        "it; specs/cycles.md)")
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of the trend state")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--retries", type=int, default=2, metavar="N",
@@ -604,6 +624,7 @@ OPTION_NAMES: dict[str, str] = {
     "baseline": "--baseline",
     "arl0": "--arl0",
     "guarantee": "--guarantee",
+    "tail_dof": "--tail-dof",
     "window": "--window",
     "retries": "--retries",
     "jobs": "--jobs",

@@ -33,7 +33,7 @@ from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import ConfigError, DataError, EstimationError, LoopwatchError, Param, ParamError, moved_names
-from loopwatch.estimation_error import GUARANTEE, check_guarantee, correct_limits
+from loopwatch.estimation_error import GUARANTEE, check_guarantee, check_tail_dof, correct_limits
 from loopwatch.history import FlightRow, HistoryStore
 from loopwatch.outputs import OutputSet
 from loopwatch.stages import clone
@@ -254,6 +254,7 @@ def score_series(
     isolator: Any = None,
     calibration_digest: str | None = None,
     guarantee: float | None = GUARANTEE,
+    tail_dof: float | None = None,
 ) -> SeriesScoring:
     """Score one engine's flight series (sorted by cycle) and run the trend charts.
 
@@ -275,7 +276,11 @@ def score_series(
     is at least ``arl0`` (its per-flight false-alarm rate at most 1 / ``arl0``):
     ``loopwatch.estimation_error``, Gandy & Kvaløy's bootstrap; the factors are in
     ``correction``. The flight-level scorer is the calibration's with the scorer's
-    ``baseline_params`` (the cross-projection scorer: no trimming).
+    ``baseline_params`` (the cross-projection scorer: no trimming). ``tail_dof`` (None:
+    Gaussian): the correction's in-control law of the transformed indicators is a
+    multivariate t with these degrees of freedom (> 2), for a fleet whose baselines are
+    heavier-tailed than Gaussian (``suggest_tail_dof``; specs/cycles.md, "The in-control
+    law's tails").
 
     ``calibration_digest`` (the SHA-256 of the calibration file; ``scores = "baseline"``):
     the series resumes. Each scored row stores the key of its scoring (``scoring_key``:
@@ -293,6 +298,7 @@ def score_series(
     import pandas as pd
 
     guarantee = check_guarantee(guarantee)
+    tail_dof = check_tail_dof(tail_dof)
     rows, notes = _series_rows(rows, calibration, trend_chart)
     names, regime = rows[0].indicator_names, rows[0].regime
     E = np.array([r.indicators for r in rows], float)
@@ -304,7 +310,7 @@ def score_series(
     if calibration_digest is not None and scores == "baseline" and len(rows) >= baseline:
         key = scoring_key(rows[:P], str(calibration_digest), baseline=int(baseline), arl0=arl0,
                           trend_chart=trend_chart, window=window, level=level, trend=trend, confirm=confirm,
-                          guarantee=guarantee)
+                          guarantee=guarantee, **({"tail_dof": tail_dof} if tail_dof is not None else {}))
         start = _stored_prefix(rows, key, P)
     template = baseline_scorer(calibration.scorer_template)
     sc, base_z2, dof, per_flight = _baseline_scores(rows, E, Q, P, calibration, template, scores, baseline, start)
@@ -317,7 +323,7 @@ def score_series(
         if guarantee is not None:
             stored = rows[0].extra.get(_KEY_FACTORS) if start else None
             correction = correct_limits({**charts, "flight": per_flight}, template, E[:P], names, dof, guarantee,
-                                        factors=stored, loo_z2=base_z2)
+                                        factors=stored, loo_z2=base_z2, tail_dof=tail_dof)
             notes.append(correction.note())
     table: dict[str, list] = {k: [] for k in (
         "engine", "flight", "cycle", "regime", "quality", "n_samples", *names, *[f"local[{n}]" for n in names],
@@ -577,7 +583,7 @@ class CyclesOptions:
     condition (None: ``default_regime``); ``engine``: the engine of every file (None:
     from the file names, ``flight_identity``); ``cycle_start``: the first file's cycle
     (None: after the engine's last stored one); ``baseline``, ``scores``, ``arl0``,
-    ``trend_chart``, ``window``, ``confirm``, ``guarantee``: the scores (``score_series``); ``plot_dir``:
+    ``trend_chart``, ``window``, ``confirm``, ``guarantee``, ``tail_dof``: the scores (``score_series``); ``plot_dir``:
     one chart per engine there; ``quiet``: print nothing."""
 
     out: str | None = None
@@ -593,11 +599,13 @@ class CyclesOptions:
     quiet: bool = False
     confirm: AlarmConfirmation | None = None
     guarantee: float | None = GUARANTEE
+    tail_dof: float | None = None
 
     def __post_init__(self) -> None:
         from loopwatch.errors import check_number
 
         check_guarantee(self.guarantee)
+        check_tail_dof(self.tail_dof)
 
         if self.cycle_start is not None:
             check_number("cycle_start", self.cycle_start, int, 0, 2**62)
@@ -704,7 +712,8 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
             try:
                 res = score_series(rows, cal, registry, baseline=baseline, scores=scores, arl0=options.arl0,
                                    trend_chart=trend_chart, window=options.window, confirm=options.confirm,
-                                   isolator=isolator, calibration_digest=digest, guarantee=options.guarantee)
+                                   isolator=isolator, calibration_digest=digest, guarantee=options.guarantee,
+                                   tail_dof=options.tail_dof)
             except EstimationError as exc:  # e.g. too few baseline flights for the scorer: nothing is stored
                 raise EstimationError(f"engine {eng}: scores with ", Param("baseline"), f" {baseline} ({scores}) "
                                       f"cannot be computed: {exc}; nothing was stored") from None
@@ -721,6 +730,9 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
             if math.isfinite(last["cycles_left"]):
                 lines.append(f"  cycles left from cycle {int(last['cycle'])}: {last['cycles_left']:.0f} "
                              f"[{last['cycles_left_low']:.0f}, {last['cycles_left_high']:.0f}]")
+        suggestion = tail_suggestion(results, cal)
+        if suggestion is not None:
+            lines.append(f"limits' in-control law: {suggestion.line()}")
         if out is not None and results:
             import pandas as pd
 
@@ -741,6 +753,22 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
         if plot_dir:
             say(f"  plot: {plots[eng]}")
     return results
+
+
+def tail_suggestion(results: Mapping[str, SeriesScoring | None], calibration: Any) -> Any:
+    """``estimation_error.suggest_tail_dof`` over the engines whose limits were corrected
+    (the largest group sharing one baseline length and one number of indicators), or None."""
+    from loopwatch.estimation_error import suggest_tail_dof
+
+    groups: dict[tuple[int, int], list[float]] = {}
+    for res in results.values():
+        c = None if res is None else res.correction
+        if c is not None and c.statistic is not None:
+            groups.setdefault((c.n, c.dof), []).append(c.statistic)
+    if not groups:
+        return None
+    (n, dof), statistics = max(groups.items(), key=lambda kv: len(kv[1]))
+    return suggest_tail_dof(statistics, baseline_scorer(calibration.scorer_template), n, dof)
 
 
 def plot_cycles(result: SeriesScoring, engine: str, path: str | Path, trend_chart: str = "ewma") -> Path:

@@ -77,42 +77,62 @@ CONFIDENCE = 0.95
 #: heavier-tailed than the Gaussian model (with 200 pseudo-baselines the smallest p is 1/201).
 MODEL_ALPHA = 0.01
 MODEL_KEY = "model_check_p"
+#: Stored with the factors: the in-control law's declared tail (``tail_dof``) and the
+#: baseline's ``tail_statistic`` (what ``suggest_tail_dof`` pools over a fleet's engines).
+TAIL_KEY = "tail_dof"
+STATISTIC_KEY = "tail_statistic"
+#: The multivariate t laws ``suggest_tail_dof`` compares a fleet's baselines with.
+TAIL_DOFS = (30.0, 15.0, 10.0, 7.0, 5.0, 4.0, 3.0)
+#: Fewest engines whose baselines ``suggest_tail_dof`` pools: below, a two-sample test of
+#: their tail statistics against the Gaussian law's has next to no power.
+SUGGEST_MIN_ENGINES = 10
 _SEED = 20130101  # fixed: the same flights give the same limits, run after run
 
-_cache: dict[str, tuple[dict[str, float], np.ndarray]] = {}  # the standard law's factors and tails, by key
+_cache: dict[str, tuple[dict[str, float], np.ndarray]] = {}  # the standard laws' factors and tails, by key
+_null_cache: dict[str, np.ndarray] = {}  # the standard laws' tail statistics alone, by key
 
 
 @dataclass(frozen=True)
 class LimitCorrection:
     """What ``correct_limits`` did: each chart's factor on its fitted limit, the
-    guarantee, and the in-control law of the bootstrap ("standard" or "baseline")."""
+    guarantee, the in-control law of the bootstrap ("standard", "baseline" or "stored"),
+    its tail (``tail_dof``: a multivariate t's degrees of freedom, None: Gaussian), and the
+    model's check on the baseline (its statistic and p-value)."""
 
     factors: Mapping[str, float]
     guarantee: float
     law: str
     pseudo_baselines: int
-    model_p: float | None = None  # the Gaussian model's check on the baseline (``model_check``)
+    model_p: float | None = None  # the model's check on the baseline (``model_check``)
+    tail_dof: float | None = None
+    statistic: float | None = None  # the baseline's ``tail_statistic``
+    n: int = 0  # baseline flights
+    dof: int = 0  # the scorer's dimension
 
     def stored(self) -> dict[str, float]:
         """What a scored row stores (``extra["scoring_limit_factors"]``): the factors (an
         infinite one, a chart turned off, as None: the history's JSON has no infinity)
         and, if it was made, the model check's p-value."""
-        factors = {k: (v if math.isfinite(v) else None) for k, v in self.factors.items()}
-        return {**factors, **({MODEL_KEY: self.model_p} if self.model_p is not None else {})}
+        factors: dict[str, Any] = {k: (v if math.isfinite(v) else None) for k, v in self.factors.items()}
+        for key, value in ((MODEL_KEY, self.model_p), (TAIL_KEY, self.tail_dof), (STATISTIC_KEY, self.statistic)):
+            if value is not None:
+                factors[key] = value
+        return factors
 
     def note(self) -> str:
         """One line for the run's notes."""
         shown = ", ".join(f"{k} x{v:.3f}" if math.isfinite(v) else f"{k} off (no limit holds it: lengthen the "
                           "baseline)" for k, v in sorted(self.factors.items()))
-        how = {"standard": "the standard law (affine-invariant scorer)", "baseline": "the baseline's Gaussian fit",
-               "stored": "as stored with the series"}[self.law]
+        model = "Gaussian" if self.tail_dof is None else f"multivariate t ({self.tail_dof:g} degrees of freedom)"
+        how = {"standard": f"the standard {model} (affine-invariant scorer)",
+               "baseline": f"the baseline's {model} fit", "stored": "as stored with the series"}[self.law]
         line = (f"limits corrected for the baseline's estimation error (in-control ARL >= ARL0 with probability "
                 f"{self.guarantee:g}; {self.pseudo_baselines} pseudo-baselines from {how}): {shown}")
         if self.model_p is not None and self.model_p < MODEL_ALPHA:
             line += (f"; WARNING: the baseline's largest leave-one-out score is further out than in all but "
-                     f"{self.model_p:.1%} of Gaussian baselines: its flights look heavier-tailed than the "
+                     f"{self.model_p:.1%} of {model} baselines: its flights look heavier-tailed than the "
                      "correction's model, and the guarantee may not hold for this engine (check its baseline "
-                     "flights)")
+                     "flights; with many engines, `suggest_tail_dof`: specs/cycles.md)")
         return line
 
 
@@ -123,6 +143,26 @@ def check_guarantee(value: Any, key: str = "guarantee") -> float | None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 < float(value) < 1.0:
         raise ParamError(key, f"expected a probability in (0, 1) or none, got {value!r}")
     return float(value)
+
+
+def check_tail_dof(value: Any, key: str = "tail_dof") -> float | None:
+    """``value`` as a multivariate t's degrees of freedom, a number > 2 (a finite covariance:
+    the baseline's fit has one), or None (Gaussian); else ParamError."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 2.0 < float(value) < math.inf:
+        raise ParamError(key, f"expected degrees of freedom > 2 (a multivariate t) or none (Gaussian), got {value!r}")
+    return float(value)
+
+
+def _student(nu: float, dof: int) -> Any:
+    """draw(rng, k): k standard multivariate t vectors of ``dof`` coordinates with ``nu``
+    degrees of freedom (a Gaussian vector over an independent sqrt(chi^2_nu / nu))."""
+    return lambda rng, k: rng.standard_normal((k, dof)) / np.sqrt(rng.chisquare(nu, k) / nu)[:, None]
+
+
+def _standard_draw(nu: float | None, dof: int) -> Any:
+    return (lambda rng, k: rng.standard_normal((k, dof))) if nu is None else _student(nu, dof)
 
 
 def _z2(scorer: Any, rows: np.ndarray) -> np.ndarray:
@@ -234,41 +274,47 @@ def _ident(stage: Any) -> str:
 
 
 def _standard_key(template: Any, charts: Mapping[str, Any], n: int, dof: int, guarantee: float,
-                  pseudo_baselines: int, fresh: int) -> str:
-    return repr((_ident(template), sorted((k, _ident(c)) for k, c in charts.items()), n, dof, guarantee,
-                 pseudo_baselines, fresh))
+                  pseudo_baselines: int, fresh: int, tail_dof: float | None = None) -> str:
+    key = (_ident(template), sorted((k, _ident(c)) for k, c in charts.items()), n, dof, guarantee, pseudo_baselines,
+           fresh)
+    return repr(key if tail_dof is None else (*key, tail_dof))
 
 
 def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarray, names: Sequence[str], dof: int,
                    guarantee: float, pseudo_baselines: int = PSEUDO_BASELINES, fresh: int = FRESH_FLIGHTS,
-                   factors: Mapping[str, Any] | None = None, loo_z2: np.ndarray | None = None) -> LimitCorrection:
+                   factors: Mapping[str, Any] | None = None, loo_z2: np.ndarray | None = None,
+                   tail_dof: float | None = None) -> LimitCorrection:
     """Multiply each fitted chart's limit (``set_limit``) by its bootstrap factor for the
     baseline's indicator vectors ``baseline`` (n, m) and the flight-level scorer
     ``template`` (unfitted); charts without ``limit_under`` / ``set_limit`` are left
-    as fitted (their factor is not in the result). ``factors``: the factors stored
-    with a scored series (a resumed scoring), used instead of the bootstrap when they
-    name every chart (their ``model_p`` too). ``loo_z2``: the baseline's leave-one-out
-    Z^2, checked against the Gaussian model (``model_check``; ``model_p``)."""
+    as fitted (their factor is not in the result). ``tail_dof``: the in-control law is a
+    multivariate t with these degrees of freedom (None: Gaussian). ``factors``: the
+    factors stored with a scored series (a resumed scoring), used instead of the
+    bootstrap when they name every chart (their model check and tail too). ``loo_z2``:
+    the baseline's leave-one-out Z^2, checked against the model (``model_check``)."""
     import scipy.linalg  # noqa: F401  (loaded before single_threaded_blas looks for its BLAS)
 
+    tail_dof = check_tail_dof(tail_dof)
     charts = {k: c for k, c in charts.items() if hasattr(c, "limit_under") and hasattr(c, "set_limit")}
     n = int(baseline.shape[0])
     protos = {k: clone(c) for k, c in charts.items()}
     model_p: float | None = None
     null: np.ndarray | None = None
+    statistic = None if loo_z2 is None else tail_statistic(loo_z2)
     if isinstance(factors, Mapping) and all(k in factors and (factors[k] is None or isinstance(factors[k], float))
                                             for k in charts):
-        stored_p = factors.get(MODEL_KEY)
+        stored_p, stored_t = factors.get(MODEL_KEY), factors.get(STATISTIC_KEY)
         model_p = float(stored_p) if isinstance(stored_p, float) else None
+        statistic = float(stored_t) if isinstance(stored_t, float) else statistic
         factors = {k: math.inf if factors[k] is None else float(factors[k]) for k in charts}
         law = "stored"
     elif getattr(template, "affine_invariant", lambda: False)():
-        key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh)
+        key = _standard_key(template, protos, n, dof, guarantee, pseudo_baselines, fresh, tail_dof)
         if key not in _cache:
             sim_names = [f"x{j}" for j in range(dof)]
             with single_threaded_blas():  # the same bits in any process, worker or not: they are kept
                 _cache[key] = limit_factors(template, protos, n, dof, sim_names, guarantee,
-                                            lambda rng, k: rng.standard_normal((k, dof)), pseudo_baselines, fresh)
+                                            _standard_draw(tail_dof, dof), pseudo_baselines, fresh)
         factors, null = _cache[key]
         law = "standard"
     else:
@@ -276,10 +322,13 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
         cov = np.atleast_2d(np.cov(baseline, rowvar=False))
         w, v = np.linalg.eigh(0.5 * (cov + cov.T))
         root = v * np.sqrt(np.clip(w, 0.0, None))
+        if tail_dof is None:
+            draw = lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T  # noqa: E731
+        else:  # the t of the baseline's mean and covariance
+            t, scale = _student(tail_dof, mean.size), math.sqrt((tail_dof - 2.0) / tail_dof)
+            draw = lambda rng, k: mean + scale * t(rng, k) @ root.T  # noqa: E731
         with single_threaded_blas():
-            factors, null = limit_factors(template, protos, n, dof, names, guarantee,
-                                          lambda rng, k: mean + rng.standard_normal((k, mean.size)) @ root.T,
-                                          pseudo_baselines, fresh)
+            factors, null = limit_factors(template, protos, n, dof, names, guarantee, draw, pseudo_baselines, fresh)
         law = "baseline"
     if null is not None and loo_z2 is not None and len(null):
         model_p = model_check(loo_z2, null)
@@ -288,4 +337,72 @@ def correct_limits(charts: Mapping[str, Any], template: Any, baseline: np.ndarra
             raise EstimationError(f"the {k} chart's limit correction is not a positive number ({factors[k]!r})")
         c.set_limit(c.limit_ * factors[k])  # an infinite factor: no limit holds the guarantee, the chart is off
     return LimitCorrection(factors=dict(factors), guarantee=float(guarantee), law=law,
-                           pseudo_baselines=int(pseudo_baselines), model_p=model_p)
+                           pseudo_baselines=int(pseudo_baselines), model_p=model_p, tail_dof=tail_dof,
+                           statistic=statistic, n=n, dof=int(dof))
+
+
+def tail_nulls(template: Any, n: int, dof: int, tail_dof: float | None, pseudo_baselines: int = 2 * PSEUDO_BASELINES,
+               seed: int = _SEED) -> np.ndarray:
+    """The ``tail_statistic`` of pseudo-baselines of n standard vectors (Gaussian, or
+    multivariate t with ``tail_dof``): its law for an affine-invariant scorer under that
+    in-control law, whatever the mean and covariance. Kept per process."""
+    key = repr((_ident(template), n, dof, tail_dof, pseudo_baselines, seed))
+    if key not in _null_cache:
+        rng = np.random.default_rng(seed)
+        draw, names = _standard_draw(tail_dof, dof), [f"x{j}" for j in range(dof)]
+        out: list[float] = []
+        with single_threaded_blas():
+            for _ in range(pseudo_baselines):
+                try:
+                    out.append(tail_statistic(_loo_z2(template, draw(rng, n), names)))
+                except EstimationError:
+                    continue
+        _null_cache[key] = np.asarray(out, dtype=float)
+    return _null_cache[key]
+
+
+@dataclass(frozen=True)
+class TailSuggestion:
+    """``suggest_tail_dof``'s answer: the law whose tail statistics are closest to the
+    engines' (``tail_dof``, None: Gaussian), the Kolmogorov-Smirnov p-value of the
+    engines' statistics against the Gaussian law's, and how many engines were pooled."""
+
+    tail_dof: float | None
+    gaussian_p: float
+    engines: int
+
+    @property
+    def rejects_gaussian(self) -> bool:
+        return self.gaussian_p < MODEL_ALPHA
+
+    def line(self) -> str:
+        """One line for a run's summary."""
+        head = (f"the {self.engines} engines' baselines against Gaussian ones (two-sample Kolmogorov-Smirnov on "
+                f"the model check's statistic): p {self.gaussian_p:.2g}")
+        if not self.rejects_gaussian:
+            return head + ": consistent with the Gaussian model of the limits' correction"
+        return (head + f": heavier-tailed; closest law multivariate t with {self.tail_dof:g} degrees of freedom: "
+                f"rescore with --tail-dof {self.tail_dof:g} for limits that hold their guarantee under it "
+                "(specs/cycles.md, \"The in-control law's tails\")")
+
+
+def suggest_tail_dof(statistics: Sequence[float], template: Any, n: int, dof: int) -> TailSuggestion | None:
+    """Pool the ``tail_statistic`` of many engines' baselines (n flights, ``dof``
+    indicators, one affine-invariant flight-level scorer) to tell the in-control law's
+    tails, which one engine's 20 flights cannot: the Kolmogorov-Smirnov p-value of the
+    engines' statistics against the Gaussian law's (``tail_nulls``), and the law of
+    {Gaussian} + ``TAIL_DOFS`` whose statistics are closest to them (the smallest KS
+    distance). None for fewer than ``SUGGEST_MIN_ENGINES`` engines or a scorer that is
+    not affine-invariant (the statistic's law would depend on each engine's law)."""
+    from scipy import stats
+
+    t = np.asarray([v for v in statistics if v is not None and math.isfinite(v)], dtype=float)
+    if t.size < SUGGEST_MIN_ENGINES or not getattr(template, "affine_invariant", lambda: False)():
+        return None
+    gaussian = stats.ks_2samp(t, tail_nulls(template, n, dof, None))
+    best, distance = None, float(gaussian.statistic)
+    for nu in TAIL_DOFS:
+        d = float(stats.ks_2samp(t, tail_nulls(template, n, dof, nu)).statistic)
+        if d < distance:
+            best, distance = nu, d
+    return TailSuggestion(tail_dof=best, gaussian_p=float(gaussian.pvalue), engines=int(t.size))

@@ -46,7 +46,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 from loopwatch import estimation_error
 from loopwatch.errors import ConfigError, LoopwatchError, Param, ParamError
-from loopwatch.estimation_error import GUARANTEE, check_guarantee
+from loopwatch.estimation_error import GUARANTEE, check_guarantee, check_tail_dof
 from loopwatch.fleet_inputs import FlightInput, discover_flights, engine_calibrations, read_flight
 from loopwatch.paths import PathError
 
@@ -272,6 +272,7 @@ class EngineTask:
     window: int
     registry: Any = field(default=None, compare=False, repr=False)  # as FlightBatch.registry
     guarantee: float | None = GUARANTEE  # score_series' guarantee
+    tail_dof: float | None = None  # score_series' tail_dof
 
 
 def score_engine(task: EngineTask) -> dict[str, Any]:
@@ -292,7 +293,7 @@ def score_engine(task: EngineTask) -> dict[str, Any]:
             # resumable: the flights a previous run scored under this key are kept, not refitted
             res = score_series(list(task.rows), cal, registry, baseline=task.baseline, arl0=task.arl0,
                                trend_chart=task.trend_chart, window=task.window, calibration_digest=task.digest,
-                               guarantee=task.guarantee)
+                               guarantee=task.guarantee, tail_dof=task.tail_dof)
         res.charts = {}  # fitted charts stay on the worker: the rows and the table say what they decided
         out.update(ok=True, scoring=res)
     except Exception as exc:
@@ -413,7 +414,7 @@ class FleetOptions:
 
     ``calibration`` / ``calibrations`` / ``history`` / ``pattern`` / ``regime``: what
     ``run_fleet`` reads (see its docstring); ``baseline``, ``arl0``, ``trend_chart``,
-    ``window``, ``guarantee``: the engines' scores (``loopwatch.cycles.score_series``); ``jobs`` /
+    ``window``, ``guarantee``, ``tail_dof``: the engines' scores (``loopwatch.cycles.score_series``); ``jobs`` /
     ``scheduler``: the executor (``loopwatch.executors.make_executor``); ``retries``: runs
     of the jobs lost with a worker; ``progress`` / ``quiet``: the terminal; ``report``:
     write ``report.html``; ``flights_per_job``: flights per executor job (default:
@@ -430,6 +431,7 @@ class FleetOptions:
     trend_chart: str = "ewma"
     window: int = 20
     guarantee: float | None = GUARANTEE
+    tail_dof: float | None = None
     pattern: str | None = None
     retries: int = DEFAULT_RETRIES
     progress: bool = True
@@ -446,6 +448,7 @@ class FleetOptions:
         check_number("window", self.window, int, 4)
         check_number("retries", self.retries, int, 0, 100)
         check_guarantee(self.guarantee)
+        check_tail_dof(self.tail_dof)
         if self.jobs is not None:  # before anything is written (an executor refused later left an empty history)
             check_number("jobs", self.jobs, int, 1, 1024)
         if self.flights_per_job is not None:
@@ -524,8 +527,19 @@ def run_fleet(source: str | Path, out: str | Path, options: FleetOptions | None 
                 and s.correction.model_p < estimation_error.MODEL_ALPHA}
     if doubtful:
         say(f"  limits' model check: the baseline flights of {', '.join(f'{e} (p {p:.3f})' for e, p in doubtful.items())} "
-            "look heavier-tailed than the Gaussian model of the limits' correction: their guarantee may not hold "
+            "look heavier-tailed than the model of the limits' correction: their guarantee may not hold "
             "(specs/cycles.md, \"The baseline's estimation error\")")
+    by_calibration: dict[str, dict[str, Any]] = {}
+    for e, s in result.scoring.items():
+        if s is not None and s.correction is not None and s.correction.statistic is not None:
+            by_calibration.setdefault(cals[e].digest, {})[e] = s
+    if by_calibration:
+        from loopwatch.cycles import tail_suggestion
+
+        members = max(by_calibration.values(), key=len)
+        suggestion = tail_suggestion(members, cals[next(iter(members))].calibration)
+        if suggestion is not None:
+            say(f"  limits' in-control law: {suggestion.line()}")
     for key in ("report", "flights", "failures"):
         if key in files:
             say(f"  {files[key]}")
@@ -621,7 +635,7 @@ def _run_fleet_with(store: Any, outs: Any, flights: Sequence[Any], cals: Mapping
             rows = tuple(r for r in store.flights(engine) if r.regime == c.regime)
             if len(rows) >= baseline:
                 scored.append(EngineTask(engine, rows, c.path, c.digest, baseline, options.arl0, trend_chart,
-                                          options.window, registry, options.guarantee))
+                                          options.window, registry, options.guarantee, options.tail_dof))
         sbar = Progress(len(scored), "fleet scores", enabled=progress and bool(scored))
         for task, res in runner.run(score_engine, scored):
             if isinstance(res, JobFailure) or not res["ok"]:

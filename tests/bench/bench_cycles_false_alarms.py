@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--law", choices=("gaussian", "skewed", "heavy"), default="gaussian")
     ap.add_argument("--fresh", type=int, default=20_000, help="fresh draws per engine for its conditional law")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--tail-dof", type=float, default=None,
+                    help="the correction's in-control law: multivariate t with these degrees of freedom")
     a = ap.parse_args(argv)
     reg = get_registry()
     cal = _calibration(a.calibration)
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         holds = {"flight": 0, "ewma": 0, "cusum": 0}
         rates = []
         flagged = [0, 0]
+        statistics: list[float] = []
         t0 = time.perf_counter()
         first = None
         for e in range(a.engines):
@@ -114,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
             rows = [FlightRow(engine=f"E{e}", flight=f"E{e}-{k}", cycle=k, recorded="", regime=regime, quality=1.0,
                               n_samples=1000, indicator_names=names, indicators=tuple(map(float, X[k])))
                     for k in range(len(X))]
-            res = score_series(rows, cal, reg, baseline=n, arl0=a.arl0, guarantee=guarantee)
+            res = score_series(rows, cal, reg, baseline=n, arl0=a.arl0, guarantee=guarantee,
+                               tail_dof=a.tail_dof if guarantee is not None else None)
+            if res.correction is not None:
+                statistics.append(res.correction.statistic)
             if first is None:
                 first = time.perf_counter() - t0
             t = res.table
@@ -148,8 +154,14 @@ def main(argv: list[str] | None = None) -> int:
         print("  engines whose conditional in-control performance holds (rate <= 1/ARL0, ARL >= ARL0): "
               + ", ".join(f"{c} {v} of {a.engines} ({v / a.engines:.2f})" for c, v in holds.items()))
         if guarantee is not None:
-            print(f"  engines whose baseline the Gaussian model check flags: {flagged[0]} at p < 0.01, "
-                  f"{flagged[1]} at p < 0.05 (of {a.engines})")
+            print(f"  engines whose baseline the model check flags: {flagged[0]} at p < 0.01, "
+                  f"{flagged[1]} at p < 0.05 (of {a.engines}; model: "
+                  f"{'Gaussian' if a.tail_dof is None else f'multivariate t, {a.tail_dof:g} dof'})")
+            from loopwatch.estimation_error import suggest_tail_dof
+
+            suggestion = suggest_tail_dof(statistics, baseline_scorer(cal.scorer_template), n, m)
+            if suggestion is not None:
+                print(f"  pooled over the engines: {suggestion.line()}")
         print(f"  ({dt:.1f} s; first engine {first:.1f} s, the bootstrap included when corrected)")
     return 0
 

@@ -79,7 +79,8 @@ def test_correction_is_reported_and_stored_with_each_scored_row(setting, tmp_pat
     assert any("estimation error" in n for n in res.notes)
     assert res.threshold == pytest.approx(res.charts["shewhart"].limit_, rel=1e-12)
     for r in res.rows:
-        assert r.extra["scoring_limit_factors"] == c.stored() == {**c.factors, "model_check_p": c.model_p}
+        assert r.extra["scoring_limit_factors"] == c.stored() == {**c.factors, "model_check_p": c.model_p,
+                                                                  "tail_statistic": c.statistic}
     # resumed: the stored factors, no bootstrap, the same limits to the bit
     again = score_series(res.rows + _rows(draw_more(X, 3), names, regime)[BASELINE + 10:], cal, reg,
                          baseline=BASELINE, calibration_digest="d" * 64)
@@ -246,3 +247,109 @@ def test_a_chart_no_limit_can_hold_is_turned_off_stored_as_none_and_read_back_of
     assert again.law == "stored" and again.factors["cusum"] == np.inf
     assert "cusum off (no limit holds it" in again.note()
     assert again.stored()["cusum"] is None
+
+
+def _small_correction(cal, reg, X, names, **kw):
+    """correct_limits on X's baseline with a small bootstrap (120 pseudo-baselines, 2,000
+    fresh flights: a test's cost, the factors coarse, the logic the same; at least 100
+    pseudo-baselines, or no p-value could fall below the check's 0.01)."""
+    from loopwatch.cycles import CHARTS, _chart
+    from loopwatch.estimation_error import _loo_z2
+
+    template = baseline_scorer(cal.scorer_template)
+    loo = _loo_z2(template, X, names)
+    charts = {name: _chart(reg, name, ARL0).fit(loo, np.ones(len(X)), len(names)) for name in CHARTS}
+    charts["flight"] = _chart(reg, "shewhart", ARL0).fit(loo, np.ones(len(X)), len(names))
+    return correct_limits(charts, template, X, names, len(names), 0.9, pseudo_baselines=120, fresh=2000,
+                          loo_z2=loo, **kw)
+
+
+def test_a_declared_heavier_tailed_law_widens_the_limits_and_is_stored_with_them(setting):
+    from loopwatch.estimation_error import STATISTIC_KEY, TAIL_KEY, tail_statistic
+
+    cal, reg, regime, names = setting
+    X = _law(np.random.default_rng(3), len(names))(BASELINE)
+    gaussian = _small_correction(cal, reg, X, names)
+    heavy = _small_correction(cal, reg, X, names, tail_dof=5)
+    assert gaussian.tail_dof is None and heavy.tail_dof == 5.0 and heavy.law == "standard"
+    # heavier tails: every limit is raised further (the same pseudo-baselines' seed)
+    assert all(heavy.factors[k] > gaussian.factors[k] for k in ("flight", "ewma", "shewhart")), (heavy, gaussian)
+    assert "multivariate t (5 degrees of freedom)" in heavy.note() and "Gaussian" in gaussian.note()
+    stored = heavy.stored()
+    assert stored[TAIL_KEY] == 5.0 and TAIL_KEY not in gaussian.stored()
+    assert stored[STATISTIC_KEY] == heavy.statistic == gaussian.statistic
+    from loopwatch.estimation_error import _loo_z2
+    assert heavy.statistic == tail_statistic(_loo_z2(baseline_scorer(cal.scorer_template), X, names))
+    again = _small_correction(cal, reg, X, names, tail_dof=5, factors=stored)
+    assert again.law == "stored" and again.factors == heavy.factors and again.model_p == heavy.model_p
+
+
+@pytest.mark.parametrize("bad", [2, 1.5, -3, float("inf"), float("nan"), "5", True])
+def test_a_bad_tail_dof_is_refused_naming_it(bad):
+    from loopwatch.estimation_error import check_tail_dof
+
+    with pytest.raises(ParamError, match="tail_dof"):
+        check_tail_dof(bad)
+    with pytest.raises(ParamError, match="tail_dof"):
+        CyclesOptions(tail_dof=bad)
+
+
+@pytest.mark.parametrize("value", ["2", "x", "inf"])
+def test_cli_refuses_a_bad_tail_dof_naming_the_option(paper_calibration, demo_data, tmp_path, capsys, value):
+    flight = next(p for name, p in demo_data["paths"].items() if name.startswith("flight"))
+    code = main(["cycles", "--calibration", str(paper_calibration), "--history", str(tmp_path / "h.db"),
+                 "--tail-dof", value, str(flight)])
+    assert code == 2
+    assert "--tail-dof" in capsys.readouterr().err
+    assert not (tmp_path / "h.db").exists()
+
+
+def test_a_series_scored_under_another_tail_law_is_scored_again(setting, monkeypatch):
+    import functools
+
+    import loopwatch.cycles as cycles
+
+    monkeypatch.setattr(cycles, "correct_limits", functools.partial(correct_limits, pseudo_baselines=120, fresh=2000))
+    cal, reg, regime, names = setting
+    X = _law(np.random.default_rng(6), len(names))(BASELINE + 3)
+    first = score_series(_rows(X, names, regime), cal, reg, baseline=BASELINE, calibration_digest="e" * 64)
+    same = score_series(first.rows, cal, reg, baseline=BASELINE, calibration_digest="e" * 64)
+    other = score_series(first.rows, cal, reg, baseline=BASELINE, calibration_digest="e" * 64, tail_dof=7)
+    assert same.resumed == BASELINE + 3 and other.resumed == 0
+    assert other.correction.tail_dof == 7.0 and other.threshold > first.threshold
+
+
+def test_the_pooled_suggestion_tells_heavy_tailed_baselines_from_gaussian_ones(setting):
+    # Many engines' baselines pooled tell what one engine's 20 flights cannot: 40 engines'
+    # statistics drawn under multivariate t with 4 degrees of freedom are told from
+    # Gaussian ones (KS p < 0.01) and matched to a heavy-tailed law of the ladder; 40
+    # drawn under the Gaussian are not (p >= 0.01 but for a 1 % chance).
+    from loopwatch.estimation_error import suggest_tail_dof, tail_nulls
+
+    cal, _, _, names = setting
+    template, m = baseline_scorer(cal.scorer_template), len(names)
+    heavy = tail_nulls(template, BASELINE, m, 4.0, pseudo_baselines=40, seed=77)
+    s = suggest_tail_dof(heavy, template, BASELINE, m)
+    assert s.rejects_gaussian and s.tail_dof is not None and s.tail_dof <= 7.0, s
+    assert f"--tail-dof {s.tail_dof:g}" in s.line()
+    gaussian = tail_nulls(template, BASELINE, m, None, pseudo_baselines=40, seed=78)
+    g = suggest_tail_dof(gaussian, template, BASELINE, m)
+    assert not g.rejects_gaussian and "consistent with the Gaussian model" in g.line(), g
+    assert suggest_tail_dof(gaussian[:9], template, BASELINE, m) is None  # too few engines to tell
+
+
+def test_tail_suggestion_pools_the_largest_group_of_corrected_engines(setting, monkeypatch):
+    import types
+
+    import loopwatch.estimation_error as ee
+    from loopwatch.cycles import tail_suggestion
+
+    cal = setting[0]
+    seen = {}
+    monkeypatch.setattr(ee, "suggest_tail_dof", lambda t, template, n, dof: seen.update(t=list(t), n=n, dof=dof))
+    fake = lambda stat, n, dof: types.SimpleNamespace(  # noqa: E731
+        correction=ee.LimitCorrection({}, 0.9, "standard", 200, statistic=stat, n=n, dof=dof))
+    results = {"A": fake(2.0, 20, 8), "B": fake(3.0, 20, 8), "C": fake(9.0, 30, 8), "D": None,
+               "E": types.SimpleNamespace(correction=None)}
+    tail_suggestion(results, cal)
+    assert seen == {"t": [2.0, 3.0], "n": 20, "dof": 8}

@@ -19,7 +19,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
 from loopwatch.plugins.estimators.window_fit import CONSTANT_RTOL, is_constant_range, regressor_spans
 from loopwatch.types import ModelBatch, SignalBlock
-from loopwatch.window_sums import chunk_grid, chunk_window_sums, sliding_block_sums
+from loopwatch.window_sums import _window_extrema_compiled, chunk_grid, chunk_window_sums, sliding_block_sums
 
 if TYPE_CHECKING:
     from loopwatch.plugins.estimators.batch import BatchArxTracker
@@ -105,6 +105,10 @@ def _differenced_rows(orders: ArxOrders, block: SignalBlock, a: int, b: int, lev
     """
     sources, lags = orders._columns()
     lag = orders.max_lag
+    if _rows_compiled is not None:  # the same numbers, row by row (no strided column writes)
+        _rows_compiled(block.y, block.x, sources.astype(np.int64), lags.astype(np.int64), level, difference_target,
+                       a + lag, b - a - lag, aug)
+        return
     signals = [block.y] + [block.x[:, j] for j in range(block.x.shape[1])]
     for col, (src, l) in enumerate(zip(sources, lags)):
         s = signals[src]
@@ -255,7 +259,8 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
 
     The same test on the raw block samples, with a tolerance 1000 x looser and the
     magnitude taken about the window's offset, on the whole hop blocks inside each
-    window's regressor samples (extrema per hop block, then sliding over q blocks): a
+    window's regressor samples (extrema per hop block, then sliding over q blocks; with
+    numba, running extrema over the same samples: the same numbers): a
     part of a constant range is constant and subtracting an offset moves max - min by
     a few ulps at most, so it never misses a window ``update`` would find constant (it
     may flag a few more, which ``update`` then fits exactly); and it flags a window from
@@ -271,10 +276,15 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
             continue
         q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
         base = int(starts[0]) + span[0]
-        blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
-        at = np.arange(n_win) + q // 2
-        high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
-        low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
+        if _window_extrema_compiled is not None:  # the same extrema by running extrema (numba)
+            high, low = np.empty(n_win), np.empty(n_win)
+            _window_extrema_compiled(values[base: base + (n_win - 1 + q) * hop], np.arange(n_win) * hop,
+                                     q * hop, high, low)
+        else:
+            blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
+            at = np.arange(n_win) + q // 2
+            high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
+            low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
         if offsets is not None:
             high, low = high - offsets[:, i], low - offsets[:, i]
         scale = 0.0 if scales is None else float(scales[i])
@@ -308,6 +318,43 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     n_full = n_win - 1 + q
     lead = first_block % q
     rel = np.arange(n_win)
+    if _grams_compiled is not None and _solve_compiled is not None:
+        # the block Gram matrices by BLAS as below, then the sums, the tails and the centring
+        # in one compiled pass (_window_grams_loop: the same numbers without the chunk grids
+        # and the identity's temporaries)
+        full = rows[:n_full]
+        centred = c is not None
+        tail = np.empty((0, d + 1, d + 1))
+        if centred:
+            # each role's Gram matrices only where a window reads them: the own-anchor ones up
+            # to the end of the last window's chunk, the previous-anchor ones from the end of
+            # the first window's chunk
+            hop = rows.shape[1]
+            anchors = np.ascontiguousarray(anchors, dtype=float)
+            own_end = min(n_full, ((lead + n_win - 1) // q + 1) * q - lead)
+            prev_start = (lead // q + 1) * q - lead
+            flat_rows = rows.reshape(-1, d + 1)
+            own_rows = np.empty((own_end, hop, d + 1))
+            _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
+            prev_rows = np.empty((n_full - prev_start, hop, d + 1))
+            _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
+            own, prev = _rows_gram(own_rows), _rows_gram(prev_rows)
+            if rem:
+                tail = _rows_gram(rows[q: q + n_win, :rem] - anchors[(lead + rel) // q + 1][:, None, :])
+        else:
+            own = prev = _rows_gram(full)
+            prev_start = 0
+            if rem:
+                tail = _rows_gram(rows[q: q + n_win, :rem])
+            anchors = np.zeros(((lead + n_win - 1) // q + 2, d + 1))  # read, unused: no offsets
+            c = anchors[:1]
+        grams = np.empty((n_win, d + 1, d + 1))
+        loss, target_loss = np.empty(n_win), np.empty(n_win)
+        flat = (d + 1) ** 2
+        _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat), np.ascontiguousarray(rows.reshape(-1, d + 1)), rows.shape[1], q, rem,
+                        lead, centred, np.ascontiguousarray(anchors, dtype=float),
+                        np.ascontiguousarray(c, dtype=float), m, grams.reshape(n_win, flat), loss, target_loss)
+        return _compiled_solve(grams, loss, target_loss, d)
     tail = rows[q: q + n_win, :rem] if rem else None
     full = rows[:n_full]
     amplification = None
@@ -346,16 +393,7 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
     target_loss = np.ones(n_win) if amplification is None else amplification[:, d]
     if _solve_compiled is not None:
-        theta_s = np.empty((n_win, d))
-        rss = np.empty(n_win)
-        norms = np.empty((n_win, d))
-        cmat = np.empty((n_win, d, d))
-        ok = np.empty(n_win, dtype=np.bool_)
-        # contiguous float arrays always: one compiled signature (numba caches per signature)
-        _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
-                        np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
-                        _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
-        return theta_s / norms, rss, norms, cmat, ok
+        return _compiled_solve(grams, loss, target_loss, d)
     xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
     diag = np.diagonal(xx, axis1=1, axis2=2)
     ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
@@ -379,6 +417,21 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     rss = yy - np.einsum("wi,wi->w", z, z)
     ok &= np.isfinite(kappa) & (kappa <= _FastWindows.max_condition) & (rss > 0)
     ok &= kappa * yy_loss <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
+    return theta_s / norms, rss, norms, cmat, ok
+
+
+def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
+    """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)."""
+    n_win = grams.shape[0]
+    theta_s = np.empty((n_win, d))
+    rss = np.empty(n_win)
+    norms = np.empty((n_win, d))
+    cmat = np.empty((n_win, d, d))
+    ok = np.empty(n_win, dtype=np.bool_)
+    # contiguous float arrays always: one compiled signature (numba caches per signature)
+    _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
+                    np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
+                    _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
     return theta_s / norms, rss, norms, cmat, ok
 
 
@@ -469,12 +522,181 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                  and kappa * yy * target_loss[w] <= max_rss_loss * r)
 
 
+def _differenced_rows_loop(y, x, sources, lags, level, difference_target, first, n_rows, aug):  # pragma: no cover
+    """``_differenced_rows``' rows, target t = first .. first + n_rows - 1, row by row (compiled):
+    c_l = signal(t - l) for a level column, else signal(t - l) - signal(t - l + 1); the target
+    y(t), or y(t) - y(t - 1). Each entry the same single subtraction or copy."""
+    d = sources.shape[0]
+    for r in range(n_rows):
+        t = first + r
+        for col in range(d):
+            src = sources[col]
+            i = t - lags[col]
+            if src == 0:
+                v = y[i] if level[col] else y[i] - y[i + 1]
+            else:
+                v = x[i, src - 1] if level[col] else x[i, src - 1] - x[i + 1, src - 1]
+            aug[r, col] = v
+        aug[r, d] = y[t] - y[t - 1] if difference_target else y[t]
+
+
+def _anchored_blocks_loop(rows, hop, q, lead, anchors, first_block, shift, out):  # pragma: no cover
+    """out[b, k] = rows[(first_block + b) hop + k] - anchors[(lead + first_block + b) // q + 1 - shift]
+    (the hop blocks minus their chunk group's anchor, shift 0, or the previous group's, shift 1):
+    numpy's ``full - anchors[chunk][:, None, :]`` without the gathered anchors."""
+    n_blocks, _, width = out.shape
+    for b in range(n_blocks):
+        anchor = anchors[(lead + first_block + b) // q + 1 - shift]
+        r0 = (first_block + b) * hop
+        for k in range(hop):
+            for i in range(width):
+                out[b, k, i] = rows[r0 + k, i] - anchor[i]
+
+
+def _block_row_sums(rows, r0, nrows, anchor, out):  # pragma: no cover - compiled by numba
+    """out[i] = sum_k (rows[r0 + k, i] - anchor[i]), k = 0..nrows - 1 in row order (``_row_sums``
+    of the rows minus the anchor)."""
+    width = rows.shape[1]
+    for i in range(width):
+        out[i] = rows[r0, i] - anchor[i]
+    for k in range(1, nrows):
+        for i in range(width):
+            out[i] += rows[r0 + k, i] - anchor[i]
+
+
+def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, offsets, anchors, c, m, grams, loss,
+                       target_loss):  # pragma: no cover - compiled by numba
+    """``_normal_fits``' window Gram matrices (centred when ``offsets``), ``loss`` and
+    ``target_loss`` from the hop blocks' Gram matrices (``own``: about their own chunk
+    group's anchor, ``prev``: the previous group's, from block ``prev_start`` on; the same
+    when not ``offsets``) and the
+    tail rows' (``tail``, for rem > 0), all flattened to (n, (d + 1)^2), in one compiled
+    pass: the same numbers as the numpy steps (``chunk_window_sums`` / ``sliding_block_sums``'
+    suffix + prefix sums on the absolute chunk grid, the centring identity), each added in
+    the same order, without the chunk grids and the identity's temporaries.
+
+    Window w (padded start p = lead + w, chunk p // q, position j = p % q) is the suffix of
+    its chunk's blocks from j (reversed running sums S[j] = g[j] + S[j + 1]) plus, for
+    j > 0, the prefix P[j - 1] of the next chunk's (P[t] = P[t - 1] + g[t]), else + 0.0;
+    then + its tail Gram. Its blocks are about the anchor ``anchors[p // q + 1]``; the
+    column sums s likewise (rows minus the anchor, summed in row order). Then centred as
+    numpy does it: G_ij - c_i u_j - c_j u_i, u = s - (m / 2) c.
+    """
+    n_win = grams.shape[0]
+    width = rows.shape[1]
+    size = width * width
+    d = width - 1
+    acc = np.empty(size)
+    vs = np.empty(width)
+    vacc = np.empty(width)
+    sums = np.zeros((n_win if offsets else 0, width))
+    half_m = 0.5 * m
+    for ch in range(lead // q, (lead + n_win - 1) // q + 1):
+        w_lo = max(0, ch * q - lead)
+        w_hi = min(n_win - 1, (ch + 1) * q - 1 - lead)
+        anchor = anchors[ch + 1]
+        # suffix sums of this chunk, from its last block down to its first window's start
+        top = (ch + 1) * q - 1 - lead
+        for b in range(top, w_lo - 1, -1):
+            if b == top:
+                for e in range(size):
+                    acc[e] = own[b, e]
+            else:
+                for e in range(size):
+                    acc[e] = own[b, e] + acc[e]
+            if offsets:
+                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                if b == top:
+                    for i in range(width):
+                        vacc[i] = vs[i]
+                else:
+                    for i in range(width):
+                        vacc[i] = vs[i] + vacc[i]
+            if b <= w_hi:
+                for e in range(size):
+                    grams[b, e] = acc[e]
+                if offsets:
+                    for i in range(width):
+                        sums[b, i] = vacc[i]
+        # + prefix sums of the next chunk (windows not on the chunk's start), + 0.0 (on it)
+        w_first = w_lo if (lead + w_lo) % q != 0 else w_lo + 1
+        for w in range(w_lo, min(w_first, w_hi + 1)):
+            for e in range(size):
+                grams[w, e] = grams[w, e] + 0.0
+            if offsets:
+                for i in range(width):
+                    sums[w, i] = sums[w, i] + 0.0
+        base = (ch + 1) * q - lead  # first block of the next chunk
+        for t in range(0, w_hi + q - base if w_first <= w_hi else 0):
+            b = base + t
+            if t == 0:
+                for e in range(size):
+                    acc[e] = prev[b - prev_start, e]
+            else:
+                for e in range(size):
+                    acc[e] = acc[e] + prev[b - prev_start, e]
+            if offsets:
+                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                if t == 0:
+                    for i in range(width):
+                        vacc[i] = vs[i]
+                else:
+                    for i in range(width):
+                        vacc[i] = vacc[i] + vs[i]
+            w = b + 1 - q  # the window whose prefix ends at this block
+            if w >= w_first:
+                for e in range(size):
+                    grams[w, e] = grams[w, e] + acc[e]
+                if offsets:
+                    for i in range(width):
+                        sums[w, i] = sums[w, i] + vacc[i]
+    cc = np.empty(width)
+    u = np.empty(width)
+    raw = np.empty(width)
+    for w in range(n_win):
+        anchor = anchors[(lead + w) // q + 1]
+        if rem:
+            for e in range(size):
+                grams[w, e] = grams[w, e] + tail[w, e]
+            if offsets:
+                _block_row_sums_compiled(rows, (q + w) * hop, rem, anchor, vs)
+                for i in range(width):
+                    sums[w, i] = sums[w, i] + vs[i]
+        if not offsets:
+            loss[w] = 1.0
+            target_loss[w] = 1.0
+            continue
+        for i in range(width):
+            cc[i] = c[w, i] - anchor[i]
+            u[i] = sums[w, i] - half_m * cc[i]
+            raw[i] = grams[w, i * width + i]
+        for i in range(width):
+            for j in range(width):
+                grams[w, i * width + j] = (grams[w, i * width + j] - cc[i] * u[j]) - cc[j] * u[i]
+        worst = -np.inf  # np.max of the column losses (NaN propagates)
+        for i in range(width):
+            cd = grams[w, i * width + i]
+            amp = raw[i] / cd if cd > 0 else np.inf
+            if i < d:
+                if amp != amp or worst != worst:
+                    worst = np.nan
+                elif amp > worst:
+                    worst = amp
+            else:
+                target_loss[w] = amp
+        loss[w] = worst
+
+
 try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
+    _block_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_block_row_sums)
+    _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
+    _anchored_compiled = _numba.njit(cache=True, nogil=True)(_anchored_blocks_loop)
+    _grams_compiled = _numba.njit(cache=True, nogil=True)(_window_grams_loop)
 except ImportError:  # pragma: no cover - depends on the installation
-    _solve_compiled = None
+    _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

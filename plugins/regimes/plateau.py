@@ -18,6 +18,7 @@ from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase, inlines
 from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
+from loopwatch.window_sums import _window_extrema_compiled  # the running extrema (van Herk), compiled with numba
 
 _CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
 
@@ -80,68 +81,6 @@ def window_reductions(
         lo = np.concatenate([np.minimum.reduce(v, axis=-1) for v in pieces])
     mean = np.concatenate([np.add.reduce(v, axis=-1) for v in pieces]) / window
     return hi, lo, mean
-
-
-def _window_extrema_loop(signal, starts, window, hi, lo):  # pragma: no cover - compiled by numba
-    """hi[w], lo[w] = max, min of signal[starts[w]: starts[w] + window], by running extrema
-    (van Herk / Gil-Werman): the samples from the first start on are cut in chunks of
-    ``window``; a window spans at most two chunks, so its maximum is the larger of the
-    first chunk's suffix maximum from the window's start and the next chunk's prefix
-    maximum up to the window's end (a window on a chunk's start: that suffix alone).
-    O(samples) for any window length and count. NaN propagates as in np.maximum (a
-    window holding a NaN gets NaN, as np.max gives); a tie of -0.0 and 0.0 may give
-    either zero (equal values: their range is 0 either way)."""
-    first = starts.min()
-    last = starts.max() + window
-    length = last - first
-    n_chunks = (length + window - 1) // window
-    suf_hi = np.empty(length)
-    suf_lo = np.empty(length)
-    pre_hi = np.empty(length)
-    pre_lo = np.empty(length)
-    for c in range(n_chunks):
-        a = c * window
-        b = min(a + window, length)
-        m_hi = signal[first + a]
-        m_lo = m_hi
-        for i in range(a, b):  # prefix extrema within the chunk
-            v = signal[first + i]
-            if not (m_hi >= v) and m_hi == m_hi:  # v larger, or v NaN: NaN sticks as in np.maximum
-                m_hi = v
-            if not (m_lo <= v) and m_lo == m_lo:
-                m_lo = v
-            pre_hi[i] = m_hi
-            pre_lo[i] = m_lo
-        m_hi = signal[first + b - 1]
-        m_lo = m_hi
-        for i in range(b - 1, a - 1, -1):  # suffix extrema within the chunk
-            v = signal[first + i]
-            if not (m_hi >= v) and m_hi == m_hi:
-                m_hi = v
-            if not (m_lo <= v) and m_lo == m_lo:
-                m_lo = v
-            suf_hi[i] = m_hi
-            suf_lo[i] = m_lo
-    for w in range(starts.shape[0]):
-        p = starts[w] - first
-        e = p + window - 1
-        h, g = suf_hi[p], suf_lo[p]
-        if p % window != 0:  # the window reaches into the next chunk
-            v, u = pre_hi[e], pre_lo[e]
-            if not (h >= v) and h == h:
-                h = v
-            if not (g <= u) and g == g:
-                g = u
-        hi[w] = h
-        lo[w] = g
-
-
-try:  # optional extra `loopwatch[fast]`
-    import numba as _numba
-
-    _window_extrema_compiled = _numba.njit(cache=True, nogil=True)(_window_extrema_loop)
-except ImportError:  # pragma: no cover - depends on the installation
-    _window_extrema_compiled = None
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:

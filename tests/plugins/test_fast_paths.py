@@ -501,3 +501,70 @@ def test_monitor_records_are_bit_identical_in_any_chunks_with_either_window_solv
         whole = _feed_in(cal, short, [len(short.time)])
         for sizes in ([997], [1, 2, 3, 500], [4096, 7], [20]):
             assert _bit_identical(_feed_in(cal, short, sizes), whole), sizes
+
+
+needs_numba = pytest.mark.skipif(batch._grams_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+
+
+@needs_numba
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(80, 400), hop=st.integers(4, 30),
+       start=st.integers(0, 500), centred=st.booleans(), level=st.sampled_from([0.0, 30.0, 1e4]),
+       r0=st.sampled_from([0, 1, 2]))
+def test_compiled_window_grams_give_the_bits_of_the_numpy_gram_steps(seed, window, hop, start, centred, level, r0):
+    """The compiled pass (``_window_grams_loop``: the block Gram matrices' suffix + prefix
+    sums, the tail rows and the centring identity in one loop) gives the numpy steps'
+    numbers to the bit (tolerance 0), then the same compiled solve: the same thetas, noise
+    variances, refits and errors, for any window, hop (rem = 0 or not), absolute start
+    (chunk phase), centred or not, far from zero or not."""
+    rng = np.random.default_rng(seed)
+    n = 3 * window + int(rng.integers(0, 4 * hop))
+    y, x = _plateau_signals(rng, n, 2, level) if seed % 2 else _arx_signals(rng, n, 2, offset=level)
+    block = _block(y, x, start=start)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, n, 2))], ArxOrders(r0, (2, 1))))
+    first_end = window + int(rng.integers(0, hop))
+    ends = np.arange(first_end, n + 1, hop)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends]) if centred else None
+    compiled = batch._grams_compiled
+    fast = tracker.update_many(block, window, hop, first_end, offsets)
+    try:
+        batch._grams_compiled = None
+        steps = tracker.update_many(block, window, hop, first_end, offsets)
+    finally:
+        batch._grams_compiled = compiled
+    assert np.array_equal(fast.thetas, steps.thetas, equal_nan=True)
+    assert np.array_equal(fast.noise_variances, steps.noise_variances, equal_nan=True)
+    assert np.array_equal(fast.window_mse, steps.window_mse, equal_nan=True)
+    assert set(fast._exact) == set(steps._exact)
+    assert {i: str(e) for i, e in fast.errors.items()} == {i: str(e) for i, e in steps.errors.items()}
+    for i in range(0, len(ends), max(1, len(ends) // 5)):
+        if i not in fast.errors:
+            assert np.array_equal(fast[i].covariance, steps[i].covariance)
+
+
+@pytest.mark.skipif(batch._window_extrema_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+@pytest.mark.parametrize("centred", [False, True])
+def test_constant_screen_by_running_extrema_flags_the_windows_of_the_block_filters(centred):
+    """``_maybe_constant`` with the compiled running extrema flags the same windows as with
+    the per-block extrema and scipy's sliding filters (the extrema are the same numbers)."""
+    rng = np.random.default_rng(21)
+    y, x = _arx_signals(rng, 2400, 2)
+    x[700:1300, 0] = 0.25  # frozen for a while: some windows flagged, some not
+    x[1500:1620, 1] = -1.0
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2400, 2))], ArxOrders(1, (2, 2))))
+    window, hop = 300, 20
+    starts = np.arange(0, 2400 - window + 1, hop)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[s:s + window].mean(axis=0) for s in starts]) if centred else None
+    held = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
+    compiled, batch._window_extrema_compiled = batch._window_extrema_compiled, None
+    try:
+        reference = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
+    finally:
+        batch._window_extrema_compiled = compiled
+    assert held.any() and not held.all()
+    assert np.array_equal(held, reference)

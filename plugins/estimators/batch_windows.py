@@ -10,6 +10,7 @@ window the bound does not clear is refitted by the tracker's exact ``update``
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -42,9 +43,55 @@ def _row_sums(rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rows_gram(a: np.ndarray) -> np.ndarray:
-    """a (..., r, c) -> (..., c, c) = a' a per leading index."""
-    return np.matmul(np.swapaxes(a, -1, -2), a)
+def _rows_gram(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """a (..., r, c) -> (..., c, c) = a' a per leading index (into ``out`` if given: the same numbers)."""
+    return np.matmul(np.swapaxes(a, -1, -2), a, out=out)
+
+
+class _Workspace:
+    """Scratch arrays of one ``windows_least_squares`` call, reused by its batches: a fresh
+    megabyte-sized array per batch and step costs page faults (~3 per window, ~2 µs per
+    window on the project machine) for no arithmetic. ``take(name, shape)`` is an
+    uninitialised C-contiguous array of that shape, a view of the name's buffer (grown
+    when too small); each name holds one live array at a time."""
+
+    #: a thread keeps its workspace between calls up to this size (the reference workload's,
+    #: d = 17 and window 2000, is ~10 MB; longer windows grow it in proportion)
+    keep_bytes = 32 * 2**20
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(b.nbytes for b in self._buffers.values())
+
+    def take(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        size = int(np.prod(shape))
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < size:
+            buf = self._buffers[name] = np.empty(max(size, 1))
+        return buf[:size].reshape(shape)
+
+
+_workspaces = threading.local()
+
+
+def _workspace() -> _Workspace:
+    """This thread's ``_Workspace``, kept between calls (the monitor calls the fits once per
+    feed: a new workspace per call would fault its pages in again, ~5 MB a call at the
+    reference workload's sizes), up to ``_Workspace.keep_bytes`` (``_release``). Its arrays
+    never leave a call (results are copies)."""
+    work = getattr(_workspaces, "work", None)
+    if work is None:
+        work = _workspaces.work = _Workspace()
+    return work
+
+
+def _release(work: _Workspace | None) -> None:
+    """After a call: forget this thread's workspace if it grew beyond ``keep_bytes``."""
+    if work is not None and work.nbytes > _Workspace.keep_bytes:
+        _workspaces.work = None
 
 
 class _FastWindows:
@@ -213,18 +260,23 @@ def windows_least_squares(
     ok = np.zeros(n_win, dtype=bool)
     batches = np.split(np.arange(n_win), cuts)
     kept: list[tuple[np.ndarray, np.ndarray]] = []  # per batch (cmat, norms), for covariances on demand
+    work = _workspace() if _grams_compiled is not None and _solve_compiled is not None else None
     for idx in batches:
         a = int(starts[idx[0]])
         n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
-        rows = np.zeros((n_blocks * hop, d + 1))
         b = min(n, a + lag + n_blocks * hop)
+        if work is None:
+            rows = np.zeros((n_blocks * hop, d + 1))
+        else:
+            rows = work.take("rows", (n_blocks * hop, d + 1))
+            rows[b - a - lag:] = 0.0
         _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
         fb = first_block + int(idx[0])
         part_anchors = None
         if anchors is not None:
             part_anchors = anchors[fb // q - first_block // q:]
         theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
-                                                   None if c is None else c[idx], part_anchors)
+                                                   None if c is None else c[idx], part_anchors, work)
         good &= ~held[idx]  # fitted by update instead (see above)
         # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
         theta = theta_p.copy()
@@ -235,6 +287,7 @@ def windows_least_squares(
         nv[idx[good]] = rss[good] / m
         ok[idx] = good
         kept.append((cm, nrm))
+    _release(work)
     wmse[ok] = nv[ok]
     transform = np.eye(d)
     transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
@@ -260,7 +313,7 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
     The same test on the raw block samples, with a tolerance 1000 x looser and the
     magnitude taken about the window's offset, on the whole hop blocks inside each
     window's regressor samples (extrema per hop block, then sliding over q blocks; with
-    numba, running extrema over the same samples: the same numbers): a
+    numba, the running extrema of ``loopwatch.window_sums``: the same numbers): a
     part of a constant range is constant and subtracting an offset moves max - min by
     a few ulps at most, so it never misses a window ``update`` would find constant (it
     may flag a few more, which ``update`` then fits exactly); and it flags a window from
@@ -276,10 +329,15 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
             continue
         q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
         base = int(starts[0]) + span[0]
-        if _window_extrema_compiled is not None:  # the same extrema by running extrema (numba)
-            high, low = np.empty(n_win), np.empty(n_win)
-            _window_extrema_compiled(values[base: base + (n_win - 1 + q) * hop], np.arange(n_win) * hop,
-                                     q * hop, high, low)
+        if _block_extrema_compiled is not None:
+            # the same extrema (numba): per hop block, then running extrema over q blocks
+            n_blocks = n_win - 1 + q
+            block_max, block_min = np.empty(n_blocks), np.empty(n_blocks)
+            _block_extrema_compiled(values[base: base + n_blocks * hop], hop, block_max, block_min)
+            high, low, spare = np.empty(n_win), np.empty(n_win), np.empty(n_win)
+            at = np.arange(n_win)
+            _window_extrema_compiled(block_max, at, q, high, spare)
+            _window_extrema_compiled(block_min, at, q, spare, low)
         else:
             blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
             at = np.arange(n_win) + q // 2
@@ -293,7 +351,8 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
 
 
 def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,
-                 c: np.ndarray | None, anchors: np.ndarray | None) -> tuple[np.ndarray, ...]:
+                 c: np.ndarray | None, anchors: np.ndarray | None,
+                 work: _Workspace | None = None) -> tuple[np.ndarray, ...]:
     """Normal-equation fits of consecutive windows from their hop blocks of rows (n_blocks, hop, d + 1).
 
     Window i = blocks i .. i + q - 1 + the first ``rem`` rows of block i + q (so
@@ -322,37 +381,42 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         # the block Gram matrices by BLAS as below, then the sums, the tails and the centring
         # in one compiled pass (_window_grams_loop: the same numbers without the chunk grids
         # and the identity's temporaries)
+        work = _Workspace() if work is None else work
         full = rows[:n_full]
         centred = c is not None
-        tail = np.empty((0, d + 1, d + 1))
+        width = d + 1
+        hop = rows.shape[1]
+        tail = work.take("tail", (n_win if rem else 0, width, width))
         if centred:
             # each role's Gram matrices only where a window reads them: the own-anchor ones up
             # to the end of the last window's chunk, the previous-anchor ones from the end of
             # the first window's chunk
-            hop = rows.shape[1]
             anchors = np.ascontiguousarray(anchors, dtype=float)
             own_end = min(n_full, ((lead + n_win - 1) // q + 1) * q - lead)
             prev_start = (lead // q + 1) * q - lead
-            flat_rows = rows.reshape(-1, d + 1)
-            own_rows = np.empty((own_end, hop, d + 1))
+            flat_rows = rows.reshape(-1, width)
+            own_rows = work.take("own rows", (own_end, hop, width))
             _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
-            prev_rows = np.empty((n_full - prev_start, hop, d + 1))
+            own = _rows_gram(own_rows, work.take("own", (own_end, width, width)))
+            prev_rows = work.take("prev rows", (n_full - prev_start, hop, width))
             _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
-            own, prev = _rows_gram(own_rows), _rows_gram(prev_rows)
+            prev = _rows_gram(prev_rows, work.take("prev", (n_full - prev_start, width, width)))
             if rem:
-                tail = _rows_gram(rows[q: q + n_win, :rem] - anchors[(lead + rel) // q + 1][:, None, :])
+                tail_rows = work.take("tail rows", (n_win, rem, width))
+                np.subtract(rows[q: q + n_win, :rem], anchors[(lead + rel) // q + 1][:, None, :], out=tail_rows)
+                _rows_gram(tail_rows, tail)
         else:
-            own = prev = _rows_gram(full)
+            own = prev = _rows_gram(full, work.take("own", (n_full, width, width)))
             prev_start = 0
             if rem:
-                tail = _rows_gram(rows[q: q + n_win, :rem])
-            anchors = np.zeros(((lead + n_win - 1) // q + 2, d + 1))  # read, unused: no offsets
+                _rows_gram(rows[q: q + n_win, :rem], tail)
+            anchors = np.zeros(((lead + n_win - 1) // q + 2, width))  # read, unused: no offsets
             c = anchors[:1]
-        grams = np.empty((n_win, d + 1, d + 1))
+        grams = work.take("grams", (n_win, width, width))
         loss, target_loss = np.empty(n_win), np.empty(n_win)
-        flat = (d + 1) ** 2
-        _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat), np.ascontiguousarray(rows.reshape(-1, d + 1)), rows.shape[1], q, rem,
-                        lead, centred, np.ascontiguousarray(anchors, dtype=float),
+        flat = width * width
+        _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat),
+                        np.ascontiguousarray(rows.reshape(-1, width)), hop, q, rem, lead, centred, anchors,
                         np.ascontiguousarray(c, dtype=float), m, grams.reshape(n_win, flat), loss, target_loss)
         return _compiled_solve(grams, loss, target_loss, d)
     tail = rows[q: q + n_win, :rem] if rem else None
@@ -520,6 +584,21 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         kappa = np.sqrt(frob) * inv_frob * loss[w]
         ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
                  and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+def _block_extrema_loop(values, hop, block_max, block_min):  # pragma: no cover - compiled by numba
+    """block_max[i], block_min[i] = max, min of values[i hop: (i + 1) hop] (finite values)."""
+    for i in range(block_max.shape[0]):
+        hi = values[i * hop]
+        lo = hi
+        for k in range(i * hop + 1, (i + 1) * hop):
+            v = values[k]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        block_max[i] = hi
+        block_min[i] = lo
 
 
 def _differenced_rows_loop(y, x, sources, lags, level, difference_target, first, n_rows, aug):  # pragma: no cover
@@ -694,9 +773,10 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
     _block_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_block_row_sums)
     _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
     _anchored_compiled = _numba.njit(cache=True, nogil=True)(_anchored_blocks_loop)
+    _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
     _grams_compiled = _numba.njit(cache=True, nogil=True)(_window_grams_loop)
 except ImportError:  # pragma: no cover - depends on the installation
-    _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = None
+    _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = _block_extrema_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

@@ -544,10 +544,10 @@ def test_compiled_window_grams_give_the_bits_of_the_numpy_gram_steps(seed, windo
             assert np.array_equal(fast[i].covariance, steps[i].covariance)
 
 
-@pytest.mark.skipif(batch._window_extrema_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+@pytest.mark.skipif(batch._block_extrema_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
 @pytest.mark.parametrize("centred", [False, True])
 def test_constant_screen_by_running_extrema_flags_the_windows_of_the_block_filters(centred):
-    """``_maybe_constant`` with the compiled running extrema flags the same windows as with
+    """``_maybe_constant`` with the compiled extrema (per hop block, then running) flags the same windows as with
     the per-block extrema and scipy's sliding filters (the extrema are the same numbers)."""
     rng = np.random.default_rng(21)
     y, x = _arx_signals(rng, 2400, 2)
@@ -561,10 +561,54 @@ def test_constant_screen_by_running_extrema_flags_the_windows_of_the_block_filte
     sig = np.column_stack([y, x])
     offsets = np.stack([sig[s:s + window].mean(axis=0) for s in starts]) if centred else None
     held = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
-    compiled, batch._window_extrema_compiled = batch._window_extrema_compiled, None
+    compiled, batch._block_extrema_compiled = batch._block_extrema_compiled, None
     try:
         reference = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
     finally:
-        batch._window_extrema_compiled = compiled
+        batch._block_extrema_compiled = compiled
     assert held.any() and not held.all()
     assert np.array_equal(held, reference)
+
+
+@needs_numba
+def test_window_fits_in_concurrent_threads_equal_the_fits_in_one_thread(monkeypatch):
+    """The compiled path's scratch arrays are per thread (kept between calls up to
+    ``_Workspace.keep_bytes``): fits running at once in two threads, on blocks of different
+    sizes, give each block's fits of one thread to the bit; a workspace grown past the cap
+    is dropped after its call."""
+    import threading
+
+    rng = np.random.default_rng(31)
+    blocks = []
+    for n in (1400, 2600, 1900):
+        y, x = _arx_signals(rng, n, 2, offset=5.0)
+        blocks.append(_block(y, x))
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([blocks[0]], ArxOrders(2, (2, 1))))
+    window, hop = 300, 20
+
+    def offsets_of(block):
+        sig = np.column_stack([block.y, block.x])
+        return np.stack([sig[e - window:e].mean(axis=0) for e in range(window, len(block) + 1, hop)])
+
+    expected = [tracker.update_many(b, window, hop, window, offsets_of(b)).thetas for b in blocks]
+    results: dict[tuple[int, int, int], np.ndarray] = {}
+
+    def work(t):
+        for r in range(4):
+            for i in ((0, 1, 2) if t == 0 else (2, 0, 1)):
+                results[(t, r, i)] = tracker.update_many(blocks[i], window, hop, window, offsets_of(blocks[i])).thetas
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(results) == 24
+    for (t, r, i), thetas in results.items():
+        assert np.array_equal(thetas, expected[i], equal_nan=True)
+    assert batch._workspaces.work is not None  # kept: the reference sizes are under the cap
+    monkeypatch.setattr(batch._Workspace, "keep_bytes", 1)
+    again = tracker.update_many(blocks[1], window, hop, window, offsets_of(blocks[1]))
+    assert batch._workspaces.work is None  # over the cap: dropped after the call
+    assert np.array_equal(again.thetas, expected[1], equal_nan=True)

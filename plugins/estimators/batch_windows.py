@@ -403,7 +403,8 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
             prev = _rows_gram(prev_rows, work.take("prev", (n_full - prev_start, width, width)))
             if rem:
                 tail_rows = work.take("tail rows", (n_win, rem, width))
-                np.subtract(rows[q: q + n_win, :rem], anchors[(lead + rel) // q + 1][:, None, :], out=tail_rows)
+                # block q + w about window w's anchor, (lead + w) // q + 1 = (lead + q + w) // q + 1 - 1
+                _anchored_compiled(flat_rows, hop, q, lead, anchors, q, 1, tail_rows)
                 _rows_gram(tail_rows, tail)
         else:
             own = prev = _rows_gram(full, work.take("own", (n_full, width, width)))
@@ -620,14 +621,15 @@ def _differenced_rows_loop(y, x, sources, lags, level, difference_target, first,
 
 
 def _anchored_blocks_loop(rows, hop, q, lead, anchors, first_block, shift, out):  # pragma: no cover
-    """out[b, k] = rows[(first_block + b) hop + k] - anchors[(lead + first_block + b) // q + 1 - shift]
-    (the hop blocks minus their chunk group's anchor, shift 0, or the previous group's, shift 1):
-    numpy's ``full - anchors[chunk][:, None, :]`` without the gathered anchors."""
-    n_blocks, _, width = out.shape
+    """out[b, k] = rows[(first_block + b) hop + k] - anchors[(lead + first_block + b) // q + 1 - shift],
+    k < out.shape[1] (the hop blocks, or their first rows, minus their chunk group's anchor,
+    shift 0, or the previous group's, shift 1): numpy's ``full - anchors[chunk][:, None, :]``
+    without the gathered anchors."""
+    n_blocks, n_rows, width = out.shape
     for b in range(n_blocks):
         anchor = anchors[(lead + first_block + b) // q + 1 - shift]
         r0 = (first_block + b) * hop
-        for k in range(hop):
+        for k in range(n_rows):
             for i in range(width):
                 out[b, k, i] = rows[r0 + k, i] - anchor[i]
 

@@ -549,7 +549,20 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                 good = False
                 break
             chol[j, j] = np.sqrt(s)
-            for i in range(j + 1, d):
+            # below the diagonal, two rows at a time: two independent sums, each in the order
+            # of the one-row loop (the same numbers, twice the instruction-level parallelism)
+            i = j + 1
+            while i + 1 < d:
+                s1 = cmat[w, i, j]
+                s2 = cmat[w, i + 1, j]
+                for k in range(j):
+                    cjk = chol[j, k]
+                    s1 -= chol[i, k] * cjk
+                    s2 -= chol[i + 1, k] * cjk
+                chol[i, j] = s1 / chol[j, j]
+                chol[i + 1, j] = s2 / chol[j, j]
+                i += 2
+            if i < d:
                 s = cmat[w, i, j]
                 for k in range(j):
                     s -= chol[i, k] * chol[j, k]
@@ -560,7 +573,20 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         inv_frob = 0.0
         for i in range(d):  # M = L^-1, row by row
             inv[i, i] = 1.0 / chol[i, i]
-            for j in range(i):
+            # inv[i, j] = -(sum_(k = j)^(i - 1) L_ik M_kj) / L_ii, from 0.0 in k order; two
+            # entries at a time (the sums of j and j + 1 share k >= j + 1)
+            j = 0
+            while j + 1 < i:
+                s1 = 0.0 + chol[i, j] * inv[j, j]
+                s2 = 0.0
+                for k in range(j + 1, i):
+                    cik = chol[i, k]
+                    s1 += cik * inv[k, j]
+                    s2 += cik * inv[k, j + 1]
+                inv[i, j] = -s1 * inv[i, i]
+                inv[i, j + 1] = -s2 * inv[i, i]
+                j += 2
+            if j < i:
                 s = 0.0
                 for k in range(j, i):
                     s += chol[i, k] * inv[k, j]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -612,3 +613,129 @@ def test_window_fits_in_concurrent_threads_equal_the_fits_in_one_thread(monkeypa
     again = tracker.update_many(blocks[1], window, hop, window, offsets_of(blocks[1]))
     assert batch._workspaces.work is None  # over the cap: dropped after the call
     assert np.array_equal(again.thetas, expected[1], equal_nan=True)
+
+
+def _one_row_solve(grams, loss, target_loss, max_condition, max_rss_loss, theta, rss, norms, cmat, ok):
+    """The compiled solve's steps written one sum at a time (Cholesky row by row, L^-1 entry
+    by entry): the reference for the two-rows-at-a-time loops of ``_solve_windows_loop``."""
+    n_win = grams.shape[0]
+    d = grams.shape[1] - 1
+    chol = np.zeros((d, d))
+    inv = np.zeros((d, d))
+    b = np.empty(d)
+    z = np.empty(d)
+    for w in range(n_win):
+        good = True
+        for i in range(d + 1):
+            for j in range(d + 1):
+                if not np.isfinite(grams[w, i, j]):
+                    good = False
+        for i in range(d):
+            if not grams[w, i, i] > 0.0:
+                good = False
+        theta[w, :] = np.nan
+        rss[w] = np.nan
+        if not good:
+            norms[w, :] = 1.0
+            cmat[w, :, :] = 0.0
+            for i in range(d):
+                cmat[w, i, i] = 1.0
+            ok[w] = False
+            continue
+        for i in range(d):
+            norms[w, i] = np.sqrt(grams[w, i, i])
+        frob = 0.0
+        for i in range(d):
+            b[i] = grams[w, i, d] / norms[w, i]
+            for j in range(d):
+                cij = grams[w, i, j] / (norms[w, i] * norms[w, j])
+                cmat[w, i, j] = cij
+                frob += cij * cij
+        for j in range(d):
+            s = cmat[w, j, j]
+            for k in range(j):
+                s -= chol[j, k] * chol[j, k]
+            if not s > 0.0:
+                good = False
+                break
+            chol[j, j] = np.sqrt(s)
+            for i in range(j + 1, d):
+                s = cmat[w, i, j]
+                for k in range(j):
+                    s -= chol[i, k] * chol[j, k]
+                chol[i, j] = s / chol[j, j]
+        if not good:
+            ok[w] = False
+            continue
+        inv_frob = 0.0
+        for i in range(d):
+            inv[i, i] = 1.0 / chol[i, i]
+            for j in range(i):
+                s = 0.0
+                for k in range(j, i):
+                    s += chol[i, k] * inv[k, j]
+                inv[i, j] = -s * inv[i, i]
+            for j in range(i + 1):
+                inv_frob += inv[i, j] * inv[i, j]
+        zz = 0.0
+        for i in range(d):
+            s = 0.0
+            for j in range(i + 1):
+                s += inv[i, j] * b[j]
+            z[i] = s
+            zz += s * s
+        for i in range(d):
+            s = 0.0
+            for j in range(i, d):
+                s += inv[j, i] * z[j]
+            theta[w, i] = s
+        yy = grams[w, d, d]
+        r = yy - zz
+        rss[w] = r
+        kappa = np.sqrt(frob) * inv_frob * loss[w]
+        ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
+                 and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+@functools.cache
+def _compiled_reference():
+    import numba
+
+    return numba.njit(_one_row_solve)
+
+
+@needs_numba
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), d=st.integers(1, 20), n_win=st.integers(1, 40))
+def test_compiled_solve_gives_the_bits_of_the_one_sum_at_a_time_loops(seed, d, n_win):
+    """``_solve_windows_loop`` compiled (its Cholesky and L^-1 sums two at a time) equals the
+    same steps one sum at a time, compiled alike, to the bit (tolerance 0): well- and
+    ill-conditioned Gram matrices, nearly collinear columns, non-finite entries and
+    matrices that are not positive definite (refits), with centring losses."""
+    rng = np.random.default_rng(seed)
+    grams = np.empty((n_win, d + 1, d + 1))
+    for w in range(n_win):
+        a = rng.standard_normal((3 * d + 5, d + 1)) * rng.uniform(0.01, 100.0, d + 1)
+        kind = w % 5
+        if kind == 1 and d > 1:
+            a[:, 1] = a[:, 0] + 1e-7 * rng.standard_normal(a.shape[0])  # nearly collinear
+        g = a.T @ a
+        if kind == 2:
+            g[rng.integers(0, d + 1), rng.integers(0, d + 1)] = np.nan
+        if kind == 3:
+            g[d - 1, d - 1] = -1.0
+        if kind == 4 and d > 1:
+            g[0, 1] = g[1, 0] = 2.0 * np.sqrt(g[0, 0] * g[1, 1])  # not positive definite
+        grams[w] = g
+    loss = rng.uniform(1.0, 50.0, n_win)
+    target_loss = rng.uniform(1.0, 50.0, n_win)
+
+    def solve(f):
+        out = (np.empty((n_win, d)), np.empty(n_win), np.empty((n_win, d)), np.empty((n_win, d, d)),
+               np.empty(n_win, dtype=np.bool_))
+        f(grams, loss, target_loss, 1e7, 1e9, *out)
+        return out
+
+    reference = _compiled_reference()
+    for got, want in zip(solve(batch._solve_compiled), solve(reference)):
+        assert np.array_equal(got, want, equal_nan=True)

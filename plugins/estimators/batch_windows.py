@@ -5,7 +5,10 @@ Hop-block Gram matrices summed into window Gram matrices without long running su
 (``sliding_block_sums``), a lag-difference parametrisation, per-window centring by the
 Gram identity, and a per-window Cholesky solve with a rigorous conditioning bound; a
 window the bound does not clear is refitted by the tracker's exact ``update``
-(specs/performance.md, "Accuracy of the fast paths").
+(specs/performance.md, "Accuracy of the fast paths"). With numba (the ``fast`` extra)
+the steps after the BLAS block Gram matrices run as compiled loops adding the same
+terms in the same order (the same numbers to the bit; specs/performance.md, "fits
+(helper, 24 December, afternoon)").
 """
 
 from __future__ import annotations
@@ -49,14 +52,15 @@ def _rows_gram(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
 
 class _Workspace:
-    """Scratch arrays of one ``windows_least_squares`` call, reused by its batches: a fresh
-    megabyte-sized array per batch and step costs page faults (~3 per window, ~2 µs per
-    window on the project machine) for no arithmetic. ``take(name, shape)`` is an
+    """Scratch arrays of the compiled window fits, reused by a call's batches and, per
+    thread, across calls (``_workspace``): a fresh megabyte-sized array per batch and step
+    costs page faults (~3 per window, ~2 µs per window on the project machine) for no
+    arithmetic. ``take(name, shape)`` is an
     uninitialised C-contiguous array of that shape, a view of the name's buffer (grown
     when too small); each name holds one live array at a time."""
 
     #: a thread keeps its workspace between calls up to this size (the reference workload's,
-    #: d = 17 and window 2000, is ~10 MB; longer windows grow it in proportion)
+    #: d = 17 and window 2000, is ~8 MB; longer windows grow it in proportion)
     keep_bytes = 32 * 2**20
 
     def __init__(self) -> None:
@@ -366,8 +370,10 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     next: each block has two Gram matrices, one on its own chunk's anchor (suffix role)
     and one on the previous chunk's (prefix role). Every per-window step is a per-slice
     BLAS / LAPACK call, an einsum within a slice or an elementwise / last-axis operation
-    (or, with numba, ``_solve_windows_loop``): a window's result is the same
-    floating-point number whichever windows share the call. Returns (theta', rss, norms,
+    (or, with numba, the same sums in ``_window_grams_loop`` and the solve in
+    ``_solve_windows_loop``): a window's result is the same floating-point number
+    whichever windows share the call. ``work``: the compiled path's scratch arrays
+    (``_Workspace``). Returns (theta', rss, norms,
     cmat, ok) in the lag-difference parametrisation: ``cmat`` the equilibrated Gram
     matrices (for covariances on demand), ``ok`` the windows passing the checks of
     ``_FastWindows``.

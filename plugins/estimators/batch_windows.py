@@ -5,11 +5,15 @@ Hop-block Gram matrices summed into window Gram matrices without long running su
 (``sliding_block_sums``), a lag-difference parametrisation, per-window centring by the
 Gram identity, and a per-window Cholesky solve with a rigorous conditioning bound; a
 window the bound does not clear is refitted by the tracker's exact ``update``
-(specs/performance.md, "Accuracy of the fast paths").
+(specs/performance.md, "Accuracy of the fast paths"). With numba (the ``fast`` extra)
+the steps after the BLAS block Gram matrices run as compiled loops adding the same
+terms in the same order (the same numbers to the bit; specs/performance.md, "fits
+(helper, 24 December, afternoon)").
 """
 
 from __future__ import annotations
 
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,7 +23,7 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
 from loopwatch.plugins.estimators.window_fit import CONSTANT_RTOL, is_constant_range, regressor_spans
 from loopwatch.types import ModelBatch, SignalBlock
-from loopwatch.window_sums import chunk_grid, chunk_window_sums, sliding_block_sums
+from loopwatch.window_sums import _window_extrema_compiled, chunk_grid, chunk_window_sums, sliding_block_sums
 
 if TYPE_CHECKING:
     from loopwatch.plugins.estimators.batch import BatchArxTracker
@@ -42,9 +46,56 @@ def _row_sums(rows: np.ndarray) -> np.ndarray:
     return out
 
 
-def _rows_gram(a: np.ndarray) -> np.ndarray:
-    """a (..., r, c) -> (..., c, c) = a' a per leading index."""
-    return np.matmul(np.swapaxes(a, -1, -2), a)
+def _rows_gram(a: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """a (..., r, c) -> (..., c, c) = a' a per leading index (into ``out`` if given: the same numbers)."""
+    return np.matmul(np.swapaxes(a, -1, -2), a, out=out)
+
+
+class _Workspace:
+    """Scratch arrays of the compiled window fits, reused by a call's batches and, per
+    thread, across calls (``_workspace``): a fresh megabyte-sized array per batch and step
+    costs page faults (~3 per window, ~2 µs per window on the project machine) for no
+    arithmetic. ``take(name, shape)`` is an
+    uninitialised C-contiguous array of that shape, a view of the name's buffer (grown
+    when too small); each name holds one live array at a time."""
+
+    #: a thread keeps its workspace between calls up to this size (the reference workload's,
+    #: d = 17 and window 2000, is ~8 MB; longer windows grow it in proportion)
+    keep_bytes = 32 * 2**20
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    @property
+    def nbytes(self) -> int:
+        return sum(b.nbytes for b in self._buffers.values())
+
+    def take(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        size = int(np.prod(shape))
+        buf = self._buffers.get(name)
+        if buf is None or buf.size < size:
+            buf = self._buffers[name] = np.empty(max(size, 1))
+        return buf[:size].reshape(shape)
+
+
+_workspaces = threading.local()
+
+
+def _workspace() -> _Workspace:
+    """This thread's ``_Workspace``, kept between calls (the monitor calls the fits once per
+    feed: a new workspace per call would fault its pages in again, ~5 MB a call at the
+    reference workload's sizes), up to ``_Workspace.keep_bytes`` (``_release``). Its arrays
+    never leave a call (results are copies)."""
+    work = getattr(_workspaces, "work", None)
+    if work is None:
+        work = _workspaces.work = _Workspace()
+    return work
+
+
+def _release(work: _Workspace | None) -> None:
+    """After a call: forget this thread's workspace if it grew beyond ``keep_bytes``."""
+    if work is not None and work.nbytes > _Workspace.keep_bytes:
+        _workspaces.work = None
 
 
 class _FastWindows:
@@ -105,6 +156,10 @@ def _differenced_rows(orders: ArxOrders, block: SignalBlock, a: int, b: int, lev
     """
     sources, lags = orders._columns()
     lag = orders.max_lag
+    if _rows_compiled is not None:  # the same numbers, row by row (no strided column writes)
+        _rows_compiled(block.y, block.x, sources.astype(np.int64), lags.astype(np.int64), level, difference_target,
+                       a + lag, b - a - lag, aug)
+        return
     signals = [block.y] + [block.x[:, j] for j in range(block.x.shape[1])]
     for col, (src, l) in enumerate(zip(sources, lags)):
         s = signals[src]
@@ -209,18 +264,23 @@ def windows_least_squares(
     ok = np.zeros(n_win, dtype=bool)
     batches = np.split(np.arange(n_win), cuts)
     kept: list[tuple[np.ndarray, np.ndarray]] = []  # per batch (cmat, norms), for covariances on demand
+    work = _workspace() if _grams_compiled is not None and _solve_compiled is not None else None
     for idx in batches:
         a = int(starts[idx[0]])
         n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
-        rows = np.zeros((n_blocks * hop, d + 1))
         b = min(n, a + lag + n_blocks * hop)
+        if work is None:
+            rows = np.zeros((n_blocks * hop, d + 1))
+        else:
+            rows = work.take("rows", (n_blocks * hop, d + 1))
+            rows[b - a - lag:] = 0.0
         _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
         fb = first_block + int(idx[0])
         part_anchors = None
         if anchors is not None:
             part_anchors = anchors[fb // q - first_block // q:]
         theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
-                                                   None if c is None else c[idx], part_anchors)
+                                                   None if c is None else c[idx], part_anchors, work)
         good &= ~held[idx]  # fitted by update instead (see above)
         # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
         theta = theta_p.copy()
@@ -231,6 +291,7 @@ def windows_least_squares(
         nv[idx[good]] = rss[good] / m
         ok[idx] = good
         kept.append((cm, nrm))
+    _release(work)
     wmse[ok] = nv[ok]
     transform = np.eye(d)
     transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
@@ -255,7 +316,8 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
 
     The same test on the raw block samples, with a tolerance 1000 x looser and the
     magnitude taken about the window's offset, on the whole hop blocks inside each
-    window's regressor samples (extrema per hop block, then sliding over q blocks): a
+    window's regressor samples (extrema per hop block, then sliding over q blocks; with
+    numba, the running extrema of ``loopwatch.window_sums``: the same numbers): a
     part of a constant range is constant and subtracting an offset moves max - min by
     a few ulps at most, so it never misses a window ``update`` would find constant (it
     may flag a few more, which ``update`` then fits exactly); and it flags a window from
@@ -271,10 +333,20 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
             continue
         q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
         base = int(starts[0]) + span[0]
-        blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
-        at = np.arange(n_win) + q // 2
-        high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
-        low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
+        if _block_extrema_compiled is not None:
+            # the same extrema (numba): per hop block, then running extrema over q blocks
+            n_blocks = n_win - 1 + q
+            block_max, block_min = np.empty(n_blocks), np.empty(n_blocks)
+            _block_extrema_compiled(values[base: base + n_blocks * hop], hop, block_max, block_min)
+            high, low, spare = np.empty(n_win), np.empty(n_win), np.empty(n_win)
+            at = np.arange(n_win)
+            _window_extrema_compiled(block_max, at, q, high, spare)
+            _window_extrema_compiled(block_min, at, q, spare, low)
+        else:
+            blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
+            at = np.arange(n_win) + q // 2
+            high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]
+            low = scipy.ndimage.minimum_filter1d(blocks.min(axis=1), q)[at]
         if offsets is not None:
             high, low = high - offsets[:, i], low - offsets[:, i]
         scale = 0.0 if scales is None else float(scales[i])
@@ -283,7 +355,8 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
 
 
 def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,
-                 c: np.ndarray | None, anchors: np.ndarray | None) -> tuple[np.ndarray, ...]:
+                 c: np.ndarray | None, anchors: np.ndarray | None,
+                 work: _Workspace | None = None) -> tuple[np.ndarray, ...]:
     """Normal-equation fits of consecutive windows from their hop blocks of rows (n_blocks, hop, d + 1).
 
     Window i = blocks i .. i + q - 1 + the first ``rem`` rows of block i + q (so
@@ -297,8 +370,10 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     next: each block has two Gram matrices, one on its own chunk's anchor (suffix role)
     and one on the previous chunk's (prefix role). Every per-window step is a per-slice
     BLAS / LAPACK call, an einsum within a slice or an elementwise / last-axis operation
-    (or, with numba, ``_solve_windows_loop``): a window's result is the same
-    floating-point number whichever windows share the call. Returns (theta', rss, norms,
+    (or, with numba, the same sums in ``_window_grams_loop`` and the solve in
+    ``_solve_windows_loop``): a window's result is the same floating-point number
+    whichever windows share the call. ``work``: the compiled path's scratch arrays
+    (``_Workspace``). Returns (theta', rss, norms,
     cmat, ok) in the lag-difference parametrisation: ``cmat`` the equilibrated Gram
     matrices (for covariances on demand), ``ok`` the windows passing the checks of
     ``_FastWindows``.
@@ -308,6 +383,49 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     n_full = n_win - 1 + q
     lead = first_block % q
     rel = np.arange(n_win)
+    if _grams_compiled is not None and _solve_compiled is not None:
+        # the block Gram matrices by BLAS as below, then the sums, the tails and the centring
+        # in one compiled pass (_window_grams_loop: the same numbers without the chunk grids
+        # and the identity's temporaries)
+        work = _Workspace() if work is None else work
+        full = rows[:n_full]
+        centred = c is not None
+        width = d + 1
+        hop = rows.shape[1]
+        tail = work.take("tail", (n_win if rem else 0, width, width))
+        if centred:
+            # each role's Gram matrices only where a window reads them: the own-anchor ones up
+            # to the end of the last window's chunk, the previous-anchor ones from the end of
+            # the first window's chunk
+            anchors = np.ascontiguousarray(anchors, dtype=float)
+            own_end = min(n_full, ((lead + n_win - 1) // q + 1) * q - lead)
+            prev_start = (lead // q + 1) * q - lead
+            flat_rows = rows.reshape(-1, width)
+            own_rows = work.take("own rows", (own_end, hop, width))
+            _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
+            own = _rows_gram(own_rows, work.take("own", (own_end, width, width)))
+            prev_rows = work.take("prev rows", (n_full - prev_start, hop, width))
+            _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
+            prev = _rows_gram(prev_rows, work.take("prev", (n_full - prev_start, width, width)))
+            if rem:
+                tail_rows = work.take("tail rows", (n_win, rem, width))
+                # block q + w about window w's anchor, (lead + w) // q + 1 = (lead + q + w) // q + 1 - 1
+                _anchored_compiled(flat_rows, hop, q, lead, anchors, q, 1, tail_rows)
+                _rows_gram(tail_rows, tail)
+        else:
+            own = prev = _rows_gram(full, work.take("own", (n_full, width, width)))
+            prev_start = 0
+            if rem:
+                _rows_gram(rows[q: q + n_win, :rem], tail)
+            anchors = np.zeros(((lead + n_win - 1) // q + 2, width))  # read, unused: no offsets
+            c = anchors[:1]
+        grams = work.take("grams", (n_win, width, width))
+        loss, target_loss = np.empty(n_win), np.empty(n_win)
+        flat = width * width
+        _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat),
+                        np.ascontiguousarray(rows.reshape(-1, width)), hop, q, rem, lead, centred, anchors,
+                        np.ascontiguousarray(c, dtype=float), m, grams.reshape(n_win, flat), loss, target_loss)
+        return _compiled_solve(grams, loss, target_loss, d)
     tail = rows[q: q + n_win, :rem] if rem else None
     full = rows[:n_full]
     amplification = None
@@ -346,16 +464,7 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     loss = np.ones(n_win) if amplification is None else np.max(amplification[:, :d], axis=1)
     target_loss = np.ones(n_win) if amplification is None else amplification[:, d]
     if _solve_compiled is not None:
-        theta_s = np.empty((n_win, d))
-        rss = np.empty(n_win)
-        norms = np.empty((n_win, d))
-        cmat = np.empty((n_win, d, d))
-        ok = np.empty(n_win, dtype=np.bool_)
-        # contiguous float arrays always: one compiled signature (numba caches per signature)
-        _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
-                        np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
-                        _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
-        return theta_s / norms, rss, norms, cmat, ok
+        return _compiled_solve(grams, loss, target_loss, d)
     xx, xy, yy = grams[:, :d, :d], grams[:, :d, d], grams[:, d, d]
     diag = np.diagonal(xx, axis1=1, axis2=2)
     ok = np.all(diag > 0, axis=1) & np.all(np.isfinite(grams.reshape(n_win, -1)), axis=1)
@@ -379,6 +488,21 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     rss = yy - np.einsum("wi,wi->w", z, z)
     ok &= np.isfinite(kappa) & (kappa <= _FastWindows.max_condition) & (rss > 0)
     ok &= kappa * yy_loss <= _FastWindows.max_rss_loss * np.where(rss > 0, rss, np.inf)
+    return theta_s / norms, rss, norms, cmat, ok
+
+
+def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
+    """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)."""
+    n_win = grams.shape[0]
+    theta_s = np.empty((n_win, d))
+    rss = np.empty(n_win)
+    norms = np.empty((n_win, d))
+    cmat = np.empty((n_win, d, d))
+    ok = np.empty(n_win, dtype=np.bool_)
+    # contiguous float arrays always: one compiled signature (numba caches per signature)
+    _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
+                    np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
+                    _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
     return theta_s / norms, rss, norms, cmat, ok
 
 
@@ -431,7 +555,20 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                 good = False
                 break
             chol[j, j] = np.sqrt(s)
-            for i in range(j + 1, d):
+            # below the diagonal, two rows at a time: two independent sums, each in the order
+            # of the one-row loop (the same numbers, twice the instruction-level parallelism)
+            i = j + 1
+            while i + 1 < d:
+                s1 = cmat[w, i, j]
+                s2 = cmat[w, i + 1, j]
+                for k in range(j):
+                    cjk = chol[j, k]
+                    s1 -= chol[i, k] * cjk
+                    s2 -= chol[i + 1, k] * cjk
+                chol[i, j] = s1 / chol[j, j]
+                chol[i + 1, j] = s2 / chol[j, j]
+                i += 2
+            if i < d:
                 s = cmat[w, i, j]
                 for k in range(j):
                     s -= chol[i, k] * chol[j, k]
@@ -442,7 +579,20 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         inv_frob = 0.0
         for i in range(d):  # M = L^-1, row by row
             inv[i, i] = 1.0 / chol[i, i]
-            for j in range(i):
+            # inv[i, j] = -(sum_(k = j)^(i - 1) L_ik M_kj) / L_ii, from 0.0 in k order; two
+            # entries at a time (the sums of j and j + 1 share k >= j + 1)
+            j = 0
+            while j + 1 < i:
+                s1 = 0.0 + chol[i, j] * inv[j, j]
+                s2 = 0.0
+                for k in range(j + 1, i):
+                    cik = chol[i, k]
+                    s1 += cik * inv[k, j]
+                    s2 += cik * inv[k, j + 1]
+                inv[i, j] = -s1 * inv[i, i]
+                inv[i, j + 1] = -s2 * inv[i, i]
+                j += 2
+            if j < i:
                 s = 0.0
                 for k in range(j, i):
                     s += chol[i, k] * inv[k, j]
@@ -469,12 +619,198 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                  and kappa * yy * target_loss[w] <= max_rss_loss * r)
 
 
+def _block_extrema_loop(values, hop, block_max, block_min):  # pragma: no cover - compiled by numba
+    """block_max[i], block_min[i] = max, min of values[i hop: (i + 1) hop] (finite values)."""
+    for i in range(block_max.shape[0]):
+        hi = values[i * hop]
+        lo = hi
+        for k in range(i * hop + 1, (i + 1) * hop):
+            v = values[k]
+            if v > hi:
+                hi = v
+            if v < lo:
+                lo = v
+        block_max[i] = hi
+        block_min[i] = lo
+
+
+def _differenced_rows_loop(y, x, sources, lags, level, difference_target, first, n_rows, aug):  # pragma: no cover
+    """``_differenced_rows``' rows, target t = first .. first + n_rows - 1, row by row (compiled):
+    c_l = signal(t - l) for a level column, else signal(t - l) - signal(t - l + 1); the target
+    y(t), or y(t) - y(t - 1). Each entry the same single subtraction or copy."""
+    d = sources.shape[0]
+    for r in range(n_rows):
+        t = first + r
+        for col in range(d):
+            src = sources[col]
+            i = t - lags[col]
+            if src == 0:
+                v = y[i] if level[col] else y[i] - y[i + 1]
+            else:
+                v = x[i, src - 1] if level[col] else x[i, src - 1] - x[i + 1, src - 1]
+            aug[r, col] = v
+        aug[r, d] = y[t] - y[t - 1] if difference_target else y[t]
+
+
+def _anchored_blocks_loop(rows, hop, q, lead, anchors, first_block, shift, out):  # pragma: no cover
+    """out[b, k] = rows[(first_block + b) hop + k] - anchors[(lead + first_block + b) // q + 1 - shift],
+    k < out.shape[1] (the hop blocks, or their first rows, minus their chunk group's anchor,
+    shift 0, or the previous group's, shift 1): numpy's ``full - anchors[chunk][:, None, :]``
+    without the gathered anchors."""
+    n_blocks, n_rows, width = out.shape
+    for b in range(n_blocks):
+        anchor = anchors[(lead + first_block + b) // q + 1 - shift]
+        r0 = (first_block + b) * hop
+        for k in range(n_rows):
+            for i in range(width):
+                out[b, k, i] = rows[r0 + k, i] - anchor[i]
+
+
+def _block_row_sums(rows, r0, nrows, anchor, out):  # pragma: no cover - compiled by numba
+    """out[i] = sum_k (rows[r0 + k, i] - anchor[i]), k = 0..nrows - 1 in row order (``_row_sums``
+    of the rows minus the anchor)."""
+    width = rows.shape[1]
+    for i in range(width):
+        out[i] = rows[r0, i] - anchor[i]
+    for k in range(1, nrows):
+        for i in range(width):
+            out[i] += rows[r0 + k, i] - anchor[i]
+
+
+def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, offsets, anchors, c, m, grams, loss,
+                       target_loss):  # pragma: no cover - compiled by numba
+    """``_normal_fits``' window Gram matrices (centred when ``offsets``), ``loss`` and
+    ``target_loss`` from the hop blocks' Gram matrices (``own``: about their own chunk
+    group's anchor, ``prev``: the previous group's, from block ``prev_start`` on; the same
+    when not ``offsets``) and the
+    tail rows' (``tail``, for rem > 0), all flattened to (n, (d + 1)^2), in one compiled
+    pass: the same numbers as the numpy steps (``chunk_window_sums`` / ``sliding_block_sums``'
+    suffix + prefix sums on the absolute chunk grid, the centring identity), each added in
+    the same order, without the chunk grids and the identity's temporaries.
+
+    Window w (padded start p = lead + w, chunk p // q, position j = p % q) is the suffix of
+    its chunk's blocks from j (reversed running sums S[j] = g[j] + S[j + 1]) plus, for
+    j > 0, the prefix P[j - 1] of the next chunk's (P[t] = P[t - 1] + g[t]), else + 0.0;
+    then + its tail Gram. Its blocks are about the anchor ``anchors[p // q + 1]``; the
+    column sums s likewise (rows minus the anchor, summed in row order). Then centred as
+    numpy does it: G_ij - c_i u_j - c_j u_i, u = s - (m / 2) c.
+    """
+    n_win = grams.shape[0]
+    width = rows.shape[1]
+    size = width * width
+    d = width - 1
+    acc = np.empty(size)
+    vs = np.empty(width)
+    vacc = np.empty(width)
+    sums = np.zeros((n_win if offsets else 0, width))
+    half_m = 0.5 * m
+    for ch in range(lead // q, (lead + n_win - 1) // q + 1):
+        w_lo = max(0, ch * q - lead)
+        w_hi = min(n_win - 1, (ch + 1) * q - 1 - lead)
+        anchor = anchors[ch + 1]
+        # suffix sums of this chunk, from its last block down to its first window's start
+        top = (ch + 1) * q - 1 - lead
+        for b in range(top, w_lo - 1, -1):
+            if b == top:
+                for e in range(size):
+                    acc[e] = own[b, e]
+            else:
+                for e in range(size):
+                    acc[e] = own[b, e] + acc[e]
+            if offsets:
+                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                if b == top:
+                    for i in range(width):
+                        vacc[i] = vs[i]
+                else:
+                    for i in range(width):
+                        vacc[i] = vs[i] + vacc[i]
+            if b <= w_hi:
+                for e in range(size):
+                    grams[b, e] = acc[e]
+                if offsets:
+                    for i in range(width):
+                        sums[b, i] = vacc[i]
+        # + prefix sums of the next chunk (windows not on the chunk's start), + 0.0 (on it)
+        w_first = w_lo if (lead + w_lo) % q != 0 else w_lo + 1
+        for w in range(w_lo, min(w_first, w_hi + 1)):
+            for e in range(size):
+                grams[w, e] = grams[w, e] + 0.0
+            if offsets:
+                for i in range(width):
+                    sums[w, i] = sums[w, i] + 0.0
+        base = (ch + 1) * q - lead  # first block of the next chunk
+        for t in range(0, w_hi + q - base if w_first <= w_hi else 0):
+            b = base + t
+            if t == 0:
+                for e in range(size):
+                    acc[e] = prev[b - prev_start, e]
+            else:
+                for e in range(size):
+                    acc[e] = acc[e] + prev[b - prev_start, e]
+            if offsets:
+                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                if t == 0:
+                    for i in range(width):
+                        vacc[i] = vs[i]
+                else:
+                    for i in range(width):
+                        vacc[i] = vacc[i] + vs[i]
+            w = b + 1 - q  # the window whose prefix ends at this block
+            if w >= w_first:
+                for e in range(size):
+                    grams[w, e] = grams[w, e] + acc[e]
+                if offsets:
+                    for i in range(width):
+                        sums[w, i] = sums[w, i] + vacc[i]
+    cc = np.empty(width)
+    u = np.empty(width)
+    raw = np.empty(width)
+    for w in range(n_win):
+        anchor = anchors[(lead + w) // q + 1]
+        if rem:
+            for e in range(size):
+                grams[w, e] = grams[w, e] + tail[w, e]
+            if offsets:
+                _block_row_sums_compiled(rows, (q + w) * hop, rem, anchor, vs)
+                for i in range(width):
+                    sums[w, i] = sums[w, i] + vs[i]
+        if not offsets:
+            loss[w] = 1.0
+            target_loss[w] = 1.0
+            continue
+        for i in range(width):
+            cc[i] = c[w, i] - anchor[i]
+            u[i] = sums[w, i] - half_m * cc[i]
+            raw[i] = grams[w, i * width + i]
+        for i in range(width):
+            for j in range(width):
+                grams[w, i * width + j] = (grams[w, i * width + j] - cc[i] * u[j]) - cc[j] * u[i]
+        worst = -np.inf  # np.max of the column losses (NaN propagates)
+        for i in range(width):
+            cd = grams[w, i * width + i]
+            amp = raw[i] / cd if cd > 0 else np.inf
+            if i < d:
+                if amp != amp or worst != worst:
+                    worst = np.nan
+                elif amp > worst:
+                    worst = amp
+            else:
+                target_loss[w] = amp
+        loss[w] = worst
+
+
 try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
+    _block_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_block_row_sums)
+    _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
+    _anchored_compiled = _numba.njit(cache=True, nogil=True)(_anchored_blocks_loop)
+    _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
+    _grams_compiled = _numba.njit(cache=True, nogil=True)(_window_grams_loop)
 except ImportError:  # pragma: no cover - depends on the installation
-    _solve_compiled = None
+    _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = _block_extrema_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -501,3 +502,240 @@ def test_monitor_records_are_bit_identical_in_any_chunks_with_either_window_solv
         whole = _feed_in(cal, short, [len(short.time)])
         for sizes in ([997], [1, 2, 3, 500], [4096, 7], [20]):
             assert _bit_identical(_feed_in(cal, short, sizes), whole), sizes
+
+
+needs_numba = pytest.mark.skipif(batch._grams_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+
+
+@needs_numba
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(80, 400), hop=st.integers(4, 30),
+       start=st.integers(0, 500), centred=st.booleans(), level=st.sampled_from([0.0, 30.0, 1e4]),
+       r0=st.sampled_from([0, 1, 2]))
+def test_compiled_window_grams_give_the_bits_of_the_numpy_gram_steps(seed, window, hop, start, centred, level, r0):
+    """The compiled pass (``_window_grams_loop``: the block Gram matrices' suffix + prefix
+    sums, the tail rows and the centring identity in one loop) gives the numpy steps'
+    numbers to the bit (tolerance 0), then the same compiled solve: the same thetas, noise
+    variances, refits and errors, for any window, hop (rem = 0 or not), absolute start
+    (chunk phase), centred or not, far from zero or not."""
+    rng = np.random.default_rng(seed)
+    n = 3 * window + int(rng.integers(0, 4 * hop))
+    y, x = _plateau_signals(rng, n, 2, level) if seed % 2 else _arx_signals(rng, n, 2, offset=level)
+    block = _block(y, x, start=start)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, n, 2))], ArxOrders(r0, (2, 1))))
+    first_end = window + int(rng.integers(0, hop))
+    ends = np.arange(first_end, n + 1, hop)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[e - window:e].mean(axis=0) for e in ends]) if centred else None
+    compiled = batch._grams_compiled
+    fast = tracker.update_many(block, window, hop, first_end, offsets)
+    try:
+        batch._grams_compiled = None
+        steps = tracker.update_many(block, window, hop, first_end, offsets)
+    finally:
+        batch._grams_compiled = compiled
+    assert np.array_equal(fast.thetas, steps.thetas, equal_nan=True)
+    assert np.array_equal(fast.noise_variances, steps.noise_variances, equal_nan=True)
+    assert np.array_equal(fast.window_mse, steps.window_mse, equal_nan=True)
+    assert set(fast._exact) == set(steps._exact)
+    assert {i: str(e) for i, e in fast.errors.items()} == {i: str(e) for i, e in steps.errors.items()}
+    for i in range(0, len(ends), max(1, len(ends) // 5)):
+        if i not in fast.errors:
+            assert np.array_equal(fast[i].covariance, steps[i].covariance)
+
+
+@pytest.mark.skipif(batch._block_extrema_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+@pytest.mark.parametrize("centred", [False, True])
+def test_constant_screen_by_running_extrema_flags_the_windows_of_the_block_filters(centred):
+    """``_maybe_constant`` with the compiled extrema (per hop block, then running) flags the same windows as with
+    the per-block extrema and scipy's sliding filters (the extrema are the same numbers)."""
+    rng = np.random.default_rng(21)
+    y, x = _arx_signals(rng, 2400, 2)
+    x[700:1300, 0] = 0.25  # frozen for a while: some windows flagged, some not
+    x[1500:1620, 1] = -1.0
+    block = _block(y, x)
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([_block(*_arx_signals(rng, 2400, 2))], ArxOrders(1, (2, 2))))
+    window, hop = 300, 20
+    starts = np.arange(0, 2400 - window + 1, hop)
+    sig = np.column_stack([y, x])
+    offsets = np.stack([sig[s:s + window].mean(axis=0) for s in starts]) if centred else None
+    held = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
+    compiled, batch._block_extrema_compiled = batch._block_extrema_compiled, None
+    try:
+        reference = batch._maybe_constant(tracker, block, starts, window, hop, offsets)
+    finally:
+        batch._block_extrema_compiled = compiled
+    assert held.any() and not held.all()
+    assert np.array_equal(held, reference)
+
+
+@needs_numba
+def test_window_fits_in_concurrent_threads_equal_the_fits_in_one_thread(monkeypatch):
+    """The compiled path's scratch arrays are per thread (kept between calls up to
+    ``_Workspace.keep_bytes``): fits running at once in two threads, on blocks of different
+    sizes, give each block's fits of one thread to the bit; a workspace grown past the cap
+    is dropped after its call."""
+    import threading
+
+    rng = np.random.default_rng(31)
+    blocks = []
+    for n in (1400, 2600, 1900):
+        y, x = _arx_signals(rng, n, 2, offset=5.0)
+        blocks.append(_block(y, x))
+    est = BatchArxEstimator()
+    tracker = est.tracker(est.fit([blocks[0]], ArxOrders(2, (2, 1))))
+    window, hop = 300, 20
+
+    def offsets_of(block):
+        sig = np.column_stack([block.y, block.x])
+        return np.stack([sig[e - window:e].mean(axis=0) for e in range(window, len(block) + 1, hop)])
+
+    expected = [tracker.update_many(b, window, hop, window, offsets_of(b)).thetas for b in blocks]
+    results: dict[tuple[int, int, int], np.ndarray] = {}
+
+    def work(t):
+        for r in range(4):
+            for i in ((0, 1, 2) if t == 0 else (2, 0, 1)):
+                results[(t, r, i)] = tracker.update_many(blocks[i], window, hop, window, offsets_of(blocks[i])).thetas
+
+    threads = [threading.Thread(target=work, args=(t,)) for t in range(2)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    assert len(results) == 24
+    for (t, r, i), thetas in results.items():
+        assert np.array_equal(thetas, expected[i], equal_nan=True)
+    assert batch._workspaces.work is not None  # kept: the reference sizes are under the cap
+    monkeypatch.setattr(batch._Workspace, "keep_bytes", 1)
+    again = tracker.update_many(blocks[1], window, hop, window, offsets_of(blocks[1]))
+    assert batch._workspaces.work is None  # over the cap: dropped after the call
+    assert np.array_equal(again.thetas, expected[1], equal_nan=True)
+
+
+def _one_row_solve(grams, loss, target_loss, max_condition, max_rss_loss, theta, rss, norms, cmat, ok):
+    """The compiled solve's steps written one sum at a time (Cholesky row by row, L^-1 entry
+    by entry): the reference for the two-rows-at-a-time loops of ``_solve_windows_loop``."""
+    n_win = grams.shape[0]
+    d = grams.shape[1] - 1
+    chol = np.zeros((d, d))
+    inv = np.zeros((d, d))
+    b = np.empty(d)
+    z = np.empty(d)
+    for w in range(n_win):
+        good = True
+        for i in range(d + 1):
+            for j in range(d + 1):
+                if not np.isfinite(grams[w, i, j]):
+                    good = False
+        for i in range(d):
+            if not grams[w, i, i] > 0.0:
+                good = False
+        theta[w, :] = np.nan
+        rss[w] = np.nan
+        if not good:
+            norms[w, :] = 1.0
+            cmat[w, :, :] = 0.0
+            for i in range(d):
+                cmat[w, i, i] = 1.0
+            ok[w] = False
+            continue
+        for i in range(d):
+            norms[w, i] = np.sqrt(grams[w, i, i])
+        frob = 0.0
+        for i in range(d):
+            b[i] = grams[w, i, d] / norms[w, i]
+            for j in range(d):
+                cij = grams[w, i, j] / (norms[w, i] * norms[w, j])
+                cmat[w, i, j] = cij
+                frob += cij * cij
+        for j in range(d):
+            s = cmat[w, j, j]
+            for k in range(j):
+                s -= chol[j, k] * chol[j, k]
+            if not s > 0.0:
+                good = False
+                break
+            chol[j, j] = np.sqrt(s)
+            for i in range(j + 1, d):
+                s = cmat[w, i, j]
+                for k in range(j):
+                    s -= chol[i, k] * chol[j, k]
+                chol[i, j] = s / chol[j, j]
+        if not good:
+            ok[w] = False
+            continue
+        inv_frob = 0.0
+        for i in range(d):
+            inv[i, i] = 1.0 / chol[i, i]
+            for j in range(i):
+                s = 0.0
+                for k in range(j, i):
+                    s += chol[i, k] * inv[k, j]
+                inv[i, j] = -s * inv[i, i]
+            for j in range(i + 1):
+                inv_frob += inv[i, j] * inv[i, j]
+        zz = 0.0
+        for i in range(d):
+            s = 0.0
+            for j in range(i + 1):
+                s += inv[i, j] * b[j]
+            z[i] = s
+            zz += s * s
+        for i in range(d):
+            s = 0.0
+            for j in range(i, d):
+                s += inv[j, i] * z[j]
+            theta[w, i] = s
+        yy = grams[w, d, d]
+        r = yy - zz
+        rss[w] = r
+        kappa = np.sqrt(frob) * inv_frob * loss[w]
+        ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
+                 and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+@functools.cache
+def _compiled_reference():
+    import numba
+
+    return numba.njit(_one_row_solve)
+
+
+@needs_numba
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), d=st.integers(1, 20), n_win=st.integers(1, 40))
+def test_compiled_solve_gives_the_bits_of_the_one_sum_at_a_time_loops(seed, d, n_win):
+    """``_solve_windows_loop`` compiled (its Cholesky and L^-1 sums two at a time) equals the
+    same steps one sum at a time, compiled alike, to the bit (tolerance 0): well- and
+    ill-conditioned Gram matrices, nearly collinear columns, non-finite entries and
+    matrices that are not positive definite (refits), with centring losses."""
+    rng = np.random.default_rng(seed)
+    grams = np.empty((n_win, d + 1, d + 1))
+    for w in range(n_win):
+        a = rng.standard_normal((3 * d + 5, d + 1)) * rng.uniform(0.01, 100.0, d + 1)
+        kind = w % 5
+        if kind == 1 and d > 1:
+            a[:, 1] = a[:, 0] + 1e-7 * rng.standard_normal(a.shape[0])  # nearly collinear
+        g = a.T @ a
+        if kind == 2:
+            g[rng.integers(0, d + 1), rng.integers(0, d + 1)] = np.nan
+        if kind == 3:
+            g[d - 1, d - 1] = -1.0
+        if kind == 4 and d > 1:
+            g[0, 1] = g[1, 0] = 2.0 * np.sqrt(g[0, 0] * g[1, 1])  # not positive definite
+        grams[w] = g
+    loss = rng.uniform(1.0, 50.0, n_win)
+    target_loss = rng.uniform(1.0, 50.0, n_win)
+
+    def solve(f):
+        out = (np.empty((n_win, d)), np.empty(n_win), np.empty((n_win, d)), np.empty((n_win, d, d)),
+               np.empty(n_win, dtype=np.bool_))
+        f(grams, loss, target_loss, 1e7, 1e9, *out)
+        return out
+
+    reference = _compiled_reference()
+    for got, want in zip(solve(batch._solve_compiled), solve(reference)):
+        assert np.array_equal(got, want, equal_nan=True)

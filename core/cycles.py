@@ -732,7 +732,7 @@ def run_cycles(calibration_path: str, history_path: str, files: Sequence[str], o
                              f"[{last['cycles_left_low']:.0f}, {last['cycles_left_high']:.0f}]")
         suggestion = tail_suggestion(results, cal)
         if suggestion is not None:
-            lines.append(f"limits' in-control law: {suggestion.line()}")
+            lines.append(f"limits' in-control law: {suggestion.line(options.tail_dof)}")
         if out is not None and results:
             import pandas as pd
 

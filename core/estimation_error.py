@@ -375,14 +375,22 @@ class TailSuggestion:
     def rejects_gaussian(self) -> bool:
         return self.gaussian_p < MODEL_ALPHA
 
-    def line(self) -> str:
-        """One line for a run's summary."""
+    def line(self, current: float | None = None) -> str:
+        """One line for a run's summary; ``current``: the ``tail_dof`` the run's limits used."""
         head = (f"the {self.engines} engines' baselines against Gaussian ones (two-sample Kolmogorov-Smirnov on "
                 f"the model check's statistic): p {self.gaussian_p:.2g}")
         if not self.rejects_gaussian:
-            return head + ": consistent with the Gaussian model of the limits' correction"
-        return (head + f": heavier-tailed; closest law multivariate t with {self.tail_dof:g} degrees of freedom: "
-                f"rescore with --tail-dof {self.tail_dof:g} for limits that hold their guarantee under it "
+            line = head + ": consistent with the Gaussian model of the limits' correction"
+            if current is not None:
+                line += f" (this run's limits assume t with {current:g} degrees of freedom: --tail-dof none narrows them)"
+            return line
+        if self.tail_dof is None:
+            return (head + ": they differ from Gaussian baselines, but no heavier-tailed law of the ladder is closer "
+                    "(lighter tails, or flights that are not independent draws of one law: check the baselines)")
+        line = head + f": heavier-tailed; closest law multivariate t with {self.tail_dof:g} degrees of freedom"
+        if current == self.tail_dof:
+            return line + ": the law this run's limits use"
+        return (line + f": rescore with --tail-dof {self.tail_dof:g} for limits that hold their guarantee under it "
                 "(specs/cycles.md, \"The in-control law's tails\")")
 
 

@@ -539,7 +539,7 @@ def run_fleet(source: str | Path, out: str | Path, options: FleetOptions | None 
         members = max(by_calibration.values(), key=len)
         suggestion = tail_suggestion(members, cals[next(iter(members))].calibration)
         if suggestion is not None:
-            say(f"  limits' in-control law: {suggestion.line()}")
+            say(f"  limits' in-control law: {suggestion.line(options.tail_dof)}")
     for key in ("report", "flights", "failures"):
         if key in files:
             say(f"  {files[key]}")

@@ -324,6 +324,7 @@ def test_the_pooled_suggestion_tells_heavy_tailed_baselines_from_gaussian_ones(s
     # statistics drawn under multivariate t with 4 degrees of freedom are told from
     # Gaussian ones (KS p < 0.01) and matched to a heavy-tailed law of the ladder; 40
     # drawn under the Gaussian are not (p >= 0.01 but for a 1 % chance).
+    import loopwatch.estimation_error as ee
     from loopwatch.estimation_error import suggest_tail_dof, tail_nulls
 
     cal, _, _, names = setting
@@ -331,11 +332,16 @@ def test_the_pooled_suggestion_tells_heavy_tailed_baselines_from_gaussian_ones(s
     heavy = tail_nulls(template, BASELINE, m, 4.0, pseudo_baselines=40, seed=77)
     s = suggest_tail_dof(heavy, template, BASELINE, m)
     assert s.rejects_gaussian and s.tail_dof is not None and s.tail_dof <= 7.0, s
-    assert f"--tail-dof {s.tail_dof:g}" in s.line()
+    assert f"--tail-dof {s.tail_dof:g}" in s.line() and f"--tail-dof {s.tail_dof:g}" in s.line(current=30.0)
+    assert s.line(current=s.tail_dof).endswith("the law this run's limits use")
     gaussian = tail_nulls(template, BASELINE, m, None, pseudo_baselines=40, seed=78)
     g = suggest_tail_dof(gaussian, template, BASELINE, m)
     assert not g.rejects_gaussian and "consistent with the Gaussian model" in g.line(), g
+    assert "--tail-dof none narrows them" in g.line(current=5.0)
     assert suggest_tail_dof(gaussian[:9], template, BASELINE, m) is None  # too few engines to tell
+    # rejected, yet no heavier tail is closer (statistics all near the smallest possible)
+    light = ee.TailSuggestion(tail_dof=None, gaussian_p=1e-5, engines=40)
+    assert light.rejects_gaussian and "no heavier-tailed law of the ladder is closer" in light.line()
 
 
 def test_tail_suggestion_pools_the_largest_group_of_corrected_engines(setting, monkeypatch):

@@ -291,7 +291,9 @@ def test_the_engine_table_shows_each_engines_limit_model_check_and_the_run_names
     from loopwatch.registry import get_registry
 
     monkeypatch.setattr(ee, "MODEL_ALPHA", 1.01)
+    monkeypatch.setattr(ee, "SUGGEST_MIN_ENGINES", 2)  # the pooled test of the baselines, on this fleet's two
     run_fleet(tiny_fleet["flights"], tmp_path / "out", calibration=tiny_fleet["calibration"], baseline=9,
               progress=False, registry=get_registry(autoload=False), report=False)
     said = capsys.readouterr().out
     assert "limits' model check: the baseline flights of E1 (p " in said and "E2 (p " in said
+    assert "limits' in-control law: the 2 engines' baselines against Gaussian ones" in said

@@ -257,11 +257,14 @@ class WindowColumns:
         appearance): ``_status`` once per distinct (skipped, regime, reason)."""
         keys = list(zip(map(bool, self.skipped), self.regime, self.skip_reason))
         if set(map(type, self.regime)) | set(map(type, self.skip_reason)) <= _TEXT:
-            # texts: equal keys have the same status (not so for 1 and 1.0, say)
+            # texts: equal keys have the same status (not so for 1 and 1.0, say); the
+            # statuses in order of first appearance are those of the distinct keys in theirs
             status_of = {k: _status(*k) for k in dict.fromkeys(keys)}
-            statuses = list(map(status_of.__getitem__, keys))
-        else:
-            statuses = [_status(*k) for k in keys]
+            labels = list(dict.fromkeys(status_of.values()))
+            code_of = {lab: k for k, lab in enumerate(labels)}
+            key_code = {k: code_of[st] for k, st in status_of.items()}
+            return np.fromiter(map(key_code.__getitem__, keys), np.intp, len(keys)), labels
+        statuses = [_status(*k) for k in keys]
         labels = list(dict.fromkeys(statuses))
         code_of = {lab: k for k, lab in enumerate(labels)}
         return np.fromiter(map(code_of.__getitem__, statuses), np.intp, len(statuses)), labels

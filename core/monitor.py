@@ -23,7 +23,7 @@ from __future__ import annotations
 import copy
 from collections import Counter
 from dataclasses import dataclass, field
-from itertools import compress, repeat
+from itertools import chain, compress
 from operator import attrgetter, itemgetter, not_
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Iterable
@@ -33,6 +33,7 @@ import numpy as np
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.coverage import reason_kind
 from loopwatch.errors import DataError, EstimationError, PluginError, moved_names
+from loopwatch.record_block import Const, RecordBlock, Rows
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import AlarmDecisions, SignalBlock, WindowBatch
@@ -157,7 +158,26 @@ class Monitor:
 
         ``time`` and ``y`` (n,), ``x`` (n, inputs), ``context`` (n, context signals; None
         only when the config has none), ``regime_signal`` (n,) or None: anything else is a
-        DataError naming the argument and the shape the calibration's signals ask for."""
+        DataError naming the argument and the shape the calibration's signals ask for.
+        The records are ``feed_block(...).records()``: one dict per window, the keys of
+        ``record_columns`` in order."""
+        block = self.feed_block(time, y, x, context, regime_signal)
+        records = block.records()
+        if self.profile is not None and block.has_columns:
+            self.profile.lap("record assembly")
+        return records
+
+    def feed_block(
+        self,
+        time: np.ndarray,
+        y: np.ndarray,
+        x: np.ndarray,
+        context: np.ndarray | None = None,
+        regime_signal: np.ndarray | None = None,
+    ) -> RecordBlock:
+        """``feed``, the records as a ``loopwatch.record_block.RecordBlock``: the scored
+        windows as columns, no dict per record until one is asked for (``records()``: the
+        list ``feed`` returns). What ``loopwatch.session.MonitorSession`` feeds by."""
         prof = self.profile
         if prof is not None:
             prof.start()
@@ -173,7 +193,7 @@ class Monitor:
         regime_signal = np.full(n, np.nan) if regime_signal is None else _feed_array("regime_signal", regime_signal,
                                                                                      n, None, sig.regime)
         if n == 0:
-            return []
+            return RecordBlock(())
         prev = self._time[-1:] if self._time.size else np.empty(0)
         steps = np.diff(np.concatenate([prev, time]))
         cont = np.abs(steps - self.dt) <= self.tolerance * self.dt
@@ -189,10 +209,11 @@ class Monitor:
         if prof is not None:
             prof.lap("input checks and buffers")
         ends = list(range(self._next_end, self._seen + 1 - self.lookahead, self.hop))
-        records = self._process_many(ends) if ends else []
+        parts = _record_parts(self._process_many(ends)) if ends else []
         if ends:
             self._next_end = ends[-1] + self.hop
-        self._confirm(records)
+        self._confirm(parts)
+        records = RecordBlock(self._record_keys() or (), parts)
         if prof is not None:
             prof.lap("confirmation")
         if self.transition_test is not None:
@@ -229,18 +250,38 @@ class Monitor:
             self._tt_ux = self._tt_ux[keep:]
             self._tt_reg = self._tt_reg[keep:]
 
-    def _confirm(self, records: list[dict[str, Any]]) -> None:
+    def _confirm(self, parts: list[Any]) -> None:
         """Step 7, in window order: each scored window's ``alarm`` from its exceedance (and,
-        with evidence pooling, from its evidence: loopwatch.confirmation)."""
+        with evidence pooling, from its evidence: loopwatch.confirmation). ``parts``: the
+        feed's records, lists of dicts and ``Rows`` (scored windows as columns), in order."""
         counter = self.confirmation
         if not counter.pool:  # counts only: the block's scored windows at once, the same alarms
-            scored = list(compress(records, map(not_, map(itemgetter("skipped"), records))))
-            if scored:  # (no "_pool" to take out: evidence is attached only when pooling)
-                alarms = counter.decide_many(list(map(itemgetter("exceedance"), scored)),
-                                             list(map(itemgetter("regime"), scored)))
-                for rec, alarm in zip(scored, alarms):
-                    rec["alarm"] = alarm
+            exceedances: list[Any] = []
+            regimes: list[Any] = []
+            targets: list[Any] = []  # per scored record a dict, per Rows the part
+            for part in parts:
+                if type(part) is Rows:
+                    exceedances.extend(part.column("exceedance"))
+                    regimes.extend(part.column("regime"))
+                    targets.append(part)
+                    continue
+                scored = list(compress(part, map(not_, map(itemgetter("skipped"), part))))
+                exceedances.extend(map(itemgetter("exceedance"), scored))
+                regimes.extend(map(itemgetter("regime"), scored))
+                targets.extend(scored)
+            if targets:  # (no "_pool" to take out: evidence is attached only when pooling)
+                alarms = counter.decide_many(exceedances, regimes)
+                k = 0
+                for t in targets:
+                    if type(t) is Rows:
+                        t.columns["alarm"] = alarms[k:k + t.n]
+                        k += t.n
+                    else:
+                        t["alarm"] = alarms[k]
+                        k += 1
             return
+        # Pooling: the scored records are dicts (``_scored_records`` makes no Rows then).
+        records = list(chain.from_iterable(parts))
         for rec in records:
             if not rec["skipped"]:
                 pool = rec.pop("_pool", None)
@@ -658,13 +699,15 @@ class Monitor:
                 if prof is not None:
                     prof.lap("confirmation")
         self._last_regime, self._last_end = chain
+        done.sort(key=itemgetter(0))
         if update_many is not None:
-            last = next(rec for w, rec in done if w == items[-1][0])
-            if last["skipped"]:
+            last_w = items[-1][0]
+            last = next(rec for w, rec in reversed(done)
+                        if (w == last_w if type(rec) is not Rows else w <= last_w < w + rec.n))
+            if type(last) is not Rows and last["skipped"]:
                 self._last_regime = None
             else:
                 self._last_regime, self._last_end = regime, items[-1][2]
-        done.sort(key=itemgetter(0))
         return done
 
 
@@ -697,10 +740,12 @@ class Monitor:
                         done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
-        pooled. Built by columns: the block's columns (lists from ``tolist``: the Python
-        floats ``float(v)`` gives; NaN for the indicators the regime does not have), each
-        set into copies of one template, the same keys in the same order and the same
-        values as ``_scored_record`` of each window's fields. A scorer whose local scores are not
+        pooled. Built by columns: the block's columns (arrays and lists whose ``tolist``
+        are the Python floats ``float(v)`` gives; NaN for the indicators the regime does
+        not have), kept as columns (``Rows``, one per stretch of consecutive windows, at
+        its first window in ``done``) unless evidence is pooled, when they are set into
+        dicts (``Rows.dicts``): the same keys in the same order and the same values as
+        ``_scored_record`` of each window's fields. A scorer whose local scores are not
         float64 arrays of one per indicator (or an indicator named like a base or tail
         column) takes the window-by-window assembly (``_scored_record``)."""
         names_ind = rc.indicator_names
@@ -729,42 +774,41 @@ class Monitor:
         E_s = E_p[rows] if len(rows) < len(E_p) else E_p
         n = len(rows)
         at = {name: j for j, name in enumerate(names_ind)}  # a repeated name: its last column, as dict(zip()) keeps
-        nan = float("nan")
+        nan = Const(float("nan"))
         starts = np.fromiter(map(itemgetter(1), its), dtype=np.intp, count=n) - self._offset
         stops = np.fromiter(map(itemgetter(2), its), dtype=np.intp, count=n) - self._offset
-        quality = list(map(float, map(attrgetter("quality"), map(itemgetter(3), its))))
-        columns: list[Any] = [repeat(self.recording), self._time[starts].tolist(), self._time[stops - 1].tolist(),
-                              repeat(regime), quality, repeat(False), repeat("")]
-        E_cols = E_s.T.tolist()
-        L_cols = L_s.T.tolist()
+        # Columns whose tolist() (or values) are the records' values: the Python floats and
+        # bools float() / bool() give (numpy arrays, lists; Const: one value for all).
+        columns: dict[str, Any] = {
+            "recording": Const(self.recording), "t_start": self._time[starts], "t_end": self._time[stops - 1],
+            "regime": Const(regime),
+            "quality": np.fromiter(map(float, map(attrgetter("quality"), map(itemgetter(3), its))), float, n),
+            "skipped": Const(False), "skip_reason": Const("")}
         for col in self.indicator_columns:
             if col.startswith("local[") and col.endswith("]") and col[6:-1] in at:
-                columns.append(L_cols[at[col[6:-1]]])
+                columns[col] = L_s[:, at[col[6:-1]]]
             elif col in at:
-                columns.append(E_cols[at[col]])
+                columns[col] = E_s[:, at[col]]
             else:
-                columns.append(repeat(nan))
-        columns.append(list(map(float, map(attrgetter("z2"), scores_l))))
-        if batch is not None:  # tolist: the Python floats and bools float() / bool() give
-            columns.extend([batch.score.tolist(), batch.threshold.tolist(), batch.alarm.tolist()])
+                columns[col] = nan
+        columns["z2"] = np.fromiter(map(float, map(attrgetter("z2"), scores_l)), float, n)
+        if batch is not None:
+            columns.update(score=batch.score, threshold=batch.threshold, exceedance=batch.alarm)
         else:
-            columns.append([float(d.score) for d in decisions_l])
-            columns.append([float(d.threshold) for d in decisions_l])
-            columns.append([bool(d.alarm) for d in decisions_l])
-        columns.append(repeat(False))
-        # Each record a copy of the block's template (every key in order, the constants
-        # set), then filled column by column: setting a key keeps its place (and copying a
-        # dict of the final size, then setting, is ~2x cheaper than dict(zip(keys, row))).
-        template = dict(zip(keys, (next(c) if type(c) is repeat else None for c in columns)))
-        copy_template = template.copy
-        recs = [copy_template() for _ in range(n)]
-        for key, col in zip(template, columns):
-            if type(col) is not repeat:
-                for rec, v in zip(recs, col):
-                    rec[key] = v
-        done.extend(zip(map(itemgetter(0), its), recs))
-        if not pool:
+            columns.update(score=[float(d.score) for d in decisions_l],
+                           threshold=[float(d.threshold) for d in decisions_l],
+                           exceedance=[bool(d.alarm) for d in decisions_l])
+        columns["alarm"] = Const(False)  # set by _confirm
+        ws = list(map(itemgetter(0), its))
+        if not pool:  # the block's records stay columns: one Rows per stretch of consecutive windows
+            cuts = [0, *(np.flatnonzero(np.diff(ws) != 1) + 1).tolist(), n] if ws[-1] - ws[0] != n - 1 else [0, n]
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                part = columns if (a, b) == (0, n) else {
+                    k: c if type(c) is Const else c[a:b] for k, c in columns.items()}
+                done.append((ws[a], Rows(ws[a], b - a, part)))
             return []
+        recs = Rows(ws[0], n, columns).dicts()
+        done.extend(zip(ws, recs))
         for rec, it, s in zip(recs, its, scores_l):
             rec["_pool"] = (it[1], it[2], int(s.dof))
         return recs
@@ -1018,6 +1062,26 @@ class Monitor:
         rt.pending_quality.clear()
 
 
+def _record_parts(out: list[Any]) -> list[Any]:
+    """A feed's records in window order (``_process_many``'s: a dict per window, or a
+    ``Rows`` at its first window and None for the others it holds) as the parts of a
+    ``RecordBlock``: each ``Rows``, and lists of the dicts between them."""
+    parts: list[Any] = []
+    run: list[dict[str, Any]] | None = None
+    for rec in out:
+        if rec is None:
+            continue
+        if type(rec) is Rows:
+            parts.append(rec)
+            run = None
+        else:
+            if run is None:
+                run = []
+                parts.append(run)
+            run.append(rec)
+    return parts
+
+
 def _available_part(e: np.ndarray, dropped: bool) -> bool:
     """An incomplete indicator vector that is scored on its available entries: its NaN
     come from a local model that left an input out (constant in the window: "not
@@ -1128,9 +1192,18 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
     """Per recording (in order of first appearance): its windows, skip-reason kinds,
     alarms, first alarm, largest finite score of a scored window and exceedances.
 
-    Computed on the block's columns (``_summary_columns``) when every record has the
+    Computed on the block's columns (``_summarise_by_columns``) when every record has the
     columns read and its scores are plain numbers, as the monitor's records are; else
-    record by record (``_summarise_by_record``, the reference: the same summaries)."""
+    record by record (``_summarise_by_record``, the reference: the same summaries).
+    ``records`` may be a ``loopwatch.record_block.RecordBlock``: its columns are read as
+    they are, one dict built (the first alarm's)."""
+    if isinstance(records, RecordBlock):
+        if records.has_columns:
+            try:
+                return _summarise_columns([records.column(k) for k in _SUMMARY_KEYS], records.record)
+            except (KeyError, TypeError, OverflowError, _NotPlainScores):
+                pass
+        records = records.records()
     rows = records if isinstance(records, list) else list(records)
     try:
         return _summarise_by_columns(rows)
@@ -1149,11 +1222,18 @@ _PLAIN_SCORES = frozenset({float, np.float64, int})
 def _summarise_by_columns(rows: list[dict[str, Any]]) -> list[RecordingSummary]:
     if not rows:
         return []
-    cols = list(zip(*map(itemgetter(*_SUMMARY_KEYS), rows)))
+    return _summarise_columns(list(zip(*map(itemgetter(*_SUMMARY_KEYS), rows))), rows.__getitem__)
+
+
+def _summarise_columns(cols: list[Sequence[Any]], record_at: Any) -> list[RecordingSummary]:
+    """``summarise`` of records given as the columns ``_SUMMARY_KEYS``; ``record_at(i)``:
+    record i (a dict), asked for the first alarm of each recording only."""
     names = cols[0]
+    if not len(names):
+        return []
     distinct = list(dict.fromkeys(names))
     if len(distinct) == 1:
-        groups = [(distinct[0], rows, cols)]
+        groups: list[Any] = [(distinct[0], None, cols)]
     else:
         where: dict[Any, list[int]] = {}
         for i, n in enumerate(names):
@@ -1161,14 +1241,14 @@ def _summarise_by_columns(rows: list[dict[str, Any]]) -> list[RecordingSummary]:
         groups = []
         for name, idx in where.items():
             pick = itemgetter(*idx) if len(idx) > 1 else (lambda seq, i=idx[0]: (seq[i],))
-            groups.append((name, list(pick(rows)), [pick(c) for c in cols]))
+            groups.append((name, idx, [pick(c) for c in cols]))
     out = []
-    for name, group, (_, skipped, reasons, alarm, score, exceedance) in groups:
+    for name, idx, (_, skipped, reasons, alarm, score, exceedance) in groups:
         raw = Counter(compress(reasons, skipped))  # distinct reasons in order of first appearance
         kinds: Counter = Counter()
         for reason, count in raw.items():  # their kinds then come in order of first appearance too
             kinds[reason_kind(reason)] += count
-        n = len(group)
+        n = len(skipped)
         alarm_at = list(compress(range(n), alarm))
         scores = list(compress(score, map(not_, skipped)))
         if set(map(type, scores)) - _PLAIN_SCORES:
@@ -1179,7 +1259,7 @@ def _summarise_by_columns(rows: list[dict[str, Any]]) -> list[RecordingSummary]:
             finite = np.isfinite(values)
             if finite.any():  # the first largest finite score, the element max() gives
                 max_score = scores[int(np.argmax(np.where(finite, values, -np.inf)))]
-        first = group[alarm_at[0]] if alarm_at else None
+        first = (record_at(alarm_at[0] if idx is None else idx[alarm_at[0]])) if alarm_at else None
         out.append(RecordingSummary(
             recording=name, windows=n, skipped=kinds, alarms=len(alarm_at),
             first_alarm=None if first is None else first["t_end"], first_alarm_local=_largest_local(first),

@@ -19,11 +19,15 @@ around it, in one place:
   Recordings in time order (``loopwatch.streaming`` gives a file's slices:
   ``iter_slices``). Each block is fed in chunks of ``chunk`` samples (default: the block
   whole); the records do not depend on the blocks nor on the chunks (``Monitor``);
-* a **sink** (``Sink``) receives, in order: the records of each feed (``on_records``),
-  the end of each block (``on_block``), the state after each feed (``on_feed``: a
+* a **sink** (``Sink``) receives, in order: the records of each feed (``on_record_block``:
+  a ``loopwatch.record_block.RecordBlock``, the records as columns; by default it hands
+  their dicts to ``on_records``, so a sink written for dicts overrides ``on_records``
+  only), the end of each block (``on_block``), the state after each feed (``on_feed``: a
   checkpoint) and the end of the recording (``on_end``). On a resumed session the
   blocks fed before the checkpoint are read again but not fed: the sinks see them
   through ``on_replay`` (a sliced coverage needs the block its state refers to).
+  The session feeds by ``Monitor.feed_block``: no record dict is built unless a sink
+  asks for the dicts (built once per feed, the same list for every sink that asks).
 
 Resuming: ``get_state`` is the monitor's state and the number of samples fed
 (``consumed``); a new session given it by ``set_state`` continues the same source from
@@ -39,6 +43,7 @@ from typing import Any, Iterable, Iterator, Sequence
 import numpy as np
 
 from loopwatch.errors import DataError
+from loopwatch.record_block import RecordBlock
 from loopwatch.recording import Recording
 
 __all__ = ["Collect", "MonitorSession", "Sink", "learn_online", "monitor_recording", "session_records"]
@@ -48,8 +53,16 @@ class Sink:
     """What a session hands its results to. Every hook is optional (these do nothing);
     ``session`` is the running ``MonitorSession`` (its ``monitor``, ``consumed``)."""
 
+    def on_record_block(self, block: RecordBlock, session: "MonitorSession") -> None:
+        """The records of one feed as columns (``RecordBlock``: ``column``, ``array``,
+        ``records()``; read-only), in window order (possibly none). By default:
+        ``on_records(block.records(), session)``. A sink that reads columns overrides
+        this one; a sink that reads dicts, ``on_records``."""
+        self.on_records(block.records(), session)
+
     def on_records(self, records: list[dict[str, Any]], session: "MonitorSession") -> None:
-        """The records of one feed, in window order (possibly none)."""
+        """The records of one feed, in window order (possibly none), as dicts (the list
+        ``Monitor.feed`` returns; shared by the feed's sinks: not to be altered)."""
 
     def on_block(self, block: Recording, session: "MonitorSession") -> None:
         """``block`` has been fed whole (after its last feed's ``on_records``)."""
@@ -147,11 +160,11 @@ class MonitorSession:
             reg = block.regime_signal
             for a in range(max(0, start - first), n, step):
                 b = min(n, a + step)
-                new = monitor.feed(block.time[a:b], block.y[a:b], block.x[a:b], block.context[a:b],
-                                   None if reg is None else reg[a:b])
+                new = monitor.feed_block(block.time[a:b], block.y[a:b], block.x[a:b], block.context[a:b],
+                                         None if reg is None else reg[a:b])
                 self.consumed = first + b
                 for sink in sinks:
-                    sink.on_records(new, self)
+                    sink.on_record_block(new, self)
                 if b == n:
                     for sink in sinks:
                         sink.on_block(block, self)

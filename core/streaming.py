@@ -58,6 +58,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from loopwatch.checkpoint import CHECKPOINT_CHUNK
+from loopwatch.record_block import RecordBlock
 from loopwatch.errors import DataError
 from loopwatch.session import Sink
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
@@ -350,13 +351,23 @@ def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: 
 
     The columns are taken out of the records at C speed (``operator.itemgetter`` over
     the records, transposed by ``zip``) when every record has every column, as the
-    monitor's do; records missing one go through ``dict.get``, column by column."""
+    monitor's do; records missing one go through ``dict.get``, column by column.
+    ``records`` may be a ``loopwatch.record_block.RecordBlock`` (``Monitor.feed_block``):
+    its columns are read as they are, the number columns as float64 arrays, no dict
+    (the same table: tests/core/test_record_block.py)."""
     import pyarrow as pa
 
     from loopwatch.monitor import record_columns
 
     columns = (*record_columns(calibration), "source")
     schema = _records_schema(columns)
+    if isinstance(records, RecordBlock):
+        if records.has_columns:
+            try:
+                return _block_table(records, schema, sources)
+            except KeyError:  # a record without some column: the dicts' path below
+                pass
+        records = records.records()
     cols = _record_value_columns(records, columns[:-1])
     arrays = []
     for f in schema:
@@ -381,6 +392,75 @@ def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: 
             values = np.array(values, dtype=float)  # None -> NaN, as np.nan for None did
         arrays.append(pa.array(values, type=f.type, from_pandas=True))
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _block_source(block: RecordBlock, sources: dict[str, str]) -> list[Any]:
+    """The ``source`` column of a block: each record's recording's source ("" if unknown)."""
+    one, name = block.constant("recording")
+    if one:
+        return [sources.get(name, "")] * len(block)
+    names = block.column("recording")
+    distinct = set(names)
+    if len(distinct) == 1:
+        return [sources.get(next(iter(distinct)), "")] * len(names)
+    return [sources.get(n, "") for n in names]
+
+
+def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> Any:
+    """``records_table`` of a block held as columns (the same values as of its dicts)."""
+    import pyarrow as pa
+
+    arrays = []
+    for f in schema:
+        c = f.name
+        if c == "source":
+            one, name = block.constant("recording")
+            source = sources.get(name, "") if one else None
+            if type(source) is str:
+                arrays.append(pa.repeat(pa.scalar(source, f.type), len(block)))
+                continue
+            values: Any = _block_source(block, sources)
+        elif c in _STRING_COLUMNS or c in _BOOL_COLUMNS:
+            arrays.append(_block_arrow(block, c, f.type))
+            continue
+        else:
+            values = block.array(c)  # NaN -> null (from_pandas), as of the dicts' floats
+        arrays.append(pa.array(values, type=f.type, from_pandas=True))
+    return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _block_arrow(block: RecordBlock, c: str, kind: Any) -> Any:
+    """A text or flag column of a block as Arrow, part by part (the values ``records_table``
+    takes of the dicts: for a flag, ``bool(v)`` of anything but a bool, an exceedance None
+    the alarm): a value constant over a part of columns repeated, a bool array as it is."""
+    import pyarrow as pa
+
+    from loopwatch.record_block import Const, Rows
+
+    flag = c in _BOOL_COLUMNS
+    chunks = []
+    for i, p in enumerate(block.parts):
+        if type(p) is Rows:
+            col = p.columns[c]
+            if type(col) is Const and type(col.value) is (bool if flag else str):
+                chunks.append(pa.repeat(pa.scalar(col.value, kind), p.n))
+                continue
+            if flag and isinstance(col, np.ndarray) and col.dtype == np.bool_:
+                chunks.append(pa.array(col, type=kind))
+                continue
+            values = p.column(c)
+        else:
+            values = list(block.part_values(i, c))
+        if flag:
+            if c == "exceedance" and None in values:  # saved before confirmation: the alarm
+                alarm = p.column("alarm") if type(p) is Rows else block.part_values(i, "alarm")
+                values = [a if v is None else v for v, a in zip(values, alarm)]
+            if set(map(type, values)) - {bool}:  # bool(v) of anything else (None: False)
+                values = [bool(v) for v in values]
+        chunks.append(pa.array(values, type=kind, from_pandas=True))
+    if not chunks:
+        return pa.array([], type=kind)
+    return chunks[0] if len(chunks) == 1 else pa.concat_arrays(chunks)
 
 
 def _record_value_columns(records: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, Sequence[Any]]:
@@ -412,21 +492,31 @@ def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: di
     with NaN as "" (na_rep) and the csv module stringifies a Python float by ``repr``,
     the same shortest round-trip digits as numpy's ``str`` (tests/core/test_records_table.py
     checks both on random bit patterns); bools and strings go to the csv module as
-    they are in both."""
+    they are in both. ``records`` may be a ``loopwatch.record_block.RecordBlock``: its
+    columns are read as they are (the same values as its dicts), no dict."""
     import csv
     import io
     from operator import itemgetter
 
     from loopwatch.monitor import record_columns
 
-    if not records:
+    if not len(records):
         return b""
     keys = record_columns(calibration)
-    try:
-        rows = list(map(itemgetter(*keys), records))
-    except KeyError:
-        return None
-    columns = dict(zip(keys, zip(*rows)))
+    block = records if isinstance(records, RecordBlock) and records.has_columns else None
+    if block is None:
+        if isinstance(records, RecordBlock):
+            records = records.records()
+        try:
+            rows = list(map(itemgetter(*keys), records))
+        except KeyError:
+            return None
+        columns = dict(zip(keys, zip(*rows)))
+    else:
+        try:
+            columns = {k: block.column(k) for k in dict.fromkeys(keys)}
+        except KeyError:
+            return None
     out: list[Any] = []
     for c in keys:
         values = columns[c]
@@ -446,10 +536,13 @@ def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: di
                 for i in nan.tolist():
                     values[i] = ""
         out.append(values)
-    names = columns["recording"]
-    distinct = set(names)
-    source = ([sources.get(next(iter(distinct)), "")] * len(names) if len(distinct) == 1 else
-              [sources.get(n, "") for n in names])
+    if block is not None:
+        source = _block_source(block, sources)
+    else:
+        names = columns["recording"]
+        distinct = set(names)
+        source = ([sources.get(next(iter(distinct)), "")] * len(names) if len(distinct) == 1 else
+                  [sources.get(n, "") for n in names])
     if set(map(type, source)) != {str}:
         return None
     out.append(source)
@@ -705,13 +798,20 @@ class SlicedCoverage(Sink):
         self._open_kept: Any | None = None  # restored: the open slice's records (WindowColumns)
 
     def add_records(self, records: Sequence[dict[str, Any]]) -> None:
-        """Records just produced (in window order): the few fields coverage reads are
-        kept, as columns (``_window_columns``)."""
-        if records:
-            self._new.append(_window_columns(records))
-            self._last_end = float(records[-1]["t_end"])
+        """Records just produced (in window order; dicts or a ``RecordBlock``): the few
+        fields coverage reads are kept, as columns (``_window_columns``)."""
+        if len(records):
+            windows = _window_columns(records)
+            self._new.append(windows)
+            self._last_end = float(windows.t_end[-1])
 
     # as a session's sink (loopwatch.session): records as they come, a slice once fed
+    def on_record_block(self, block: RecordBlock, session: Any) -> None:
+        if type(self).on_records is not SlicedCoverage.on_records:  # a subclass reading dicts
+            self.on_records(block.records(), session)
+        else:
+            self.add_records(block)
+
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
         self.add_records(records)
 
@@ -814,6 +914,25 @@ class _RecordsSink(Sink):
                  isolator: Any | None, chart: ChartColumns | None):
         self.run, self.writer, self.calibration, self.sources, self.isolator = run, writer, calibration, sources, isolator
         self.chart = chart
+
+    def on_record_block(self, block: RecordBlock, session: Any) -> None:
+        """Without signatures or a chart, a block held as columns goes to the output and
+        the summary as columns (``records_table``, ``records_csv``, ``summarise`` of the
+        block: the same table, bytes and counts as of its dicts); else ``on_records``."""
+        if not block.has_columns or self.isolator is not None or self.chart is not None:
+            self.on_records(block.records(), session)
+            return
+        writer = self.writer
+        if writer is not None:
+            if writer.parquet:
+                writer.write_table(records_table(block, self.calibration, self.sources))
+            else:
+                data = records_csv(block, self.calibration, self.sources, header=writer.needs_header)
+                if data is not None:
+                    writer.append_csv(data)
+                else:
+                    writer.write(records_piece(block.records(), self.calibration, self.sources))
+        self.run.summary.add(block)
 
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
         run, writer, isolator = self.run, self.writer, self.isolator
@@ -1086,6 +1205,15 @@ def _window_columns(records: Sequence[dict[str, Any]]) -> Any:
 
     from loopwatch.coverage import WindowColumns
 
+    if isinstance(records, RecordBlock):
+        if records.has_columns:
+            try:
+                return WindowColumns(records.column("recording"), records.array("t_start"),
+                                     records.array("t_end"), records.column("skipped"), records.column("regime"),
+                                     records.column("skip_reason"))
+            except KeyError:
+                pass
+        records = records.records()
     n = len(records)
     try:  # the monitor's records have every field
         cols = list(zip(*map(itemgetter("recording", "t_start", "t_end", "skipped", "regime", "skip_reason"),

@@ -105,7 +105,7 @@ def child(samples: int, repeat: int, profile: bool = False, stream: bool = False
             passes = []
             for _ in range(repeat):
                 prof = StageTimes()
-                records = run_all.stream_pass(cal, rec, prof)
+                records = run_all.stream_records(run_all.stream_pass(cal, rec, prof))
                 passes.append(prof.seconds)
             out["profile_us_per_window"] = {k: 1e6 * float(np.median([p.get(k, 0.0) for p in passes])) / len(records)
                                             for k in passes[0]}

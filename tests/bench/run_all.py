@@ -154,12 +154,19 @@ def stream_pass(cal, rec, profile=None):
     (``loopwatch.streaming.monitor_files``' loop): ``Monitor.feed`` in FEED_SAMPLES feeds over
     SLICE_SAMPLES slices; each feed's records to the Arrow table the writer writes
     (``records_table``), the summary and the sliced coverage. ``profile``: a StageTimes,
-    which the monitor's stages and the three output stages lap into. Returns the records."""
+    which the monitor's stages and the three output stages lap into. Returns each feed's
+    records (``stream_records`` makes them one list of dicts, outside the timing).
+
+    A tree whose monitor has ``feed_block`` (the records as columns, what its session
+    feeds by) is fed by it and its block goes to the three outputs as it is, as in
+    ``loopwatch monitor``; an older tree by ``feed`` (dicts), as its session did; so
+    ``bench_against.py --stream`` times each tree's own path."""
     from loopwatch.monitor import Monitor
     from loopwatch.streaming import FEED_SAMPLES, SLICE_SAMPLES, SlicedCoverage, SummaryAccumulator, records_table
 
     mon = Monitor(cal, "flight")
     mon.profile = profile
+    feed = getattr(mon, "feed_block", mon.feed)
     summary, sliced, sources = SummaryAccumulator(), SlicedCoverage(cal, "flight", rec.dt), {"flight": "bench"}
     out = []
     n = len(rec)
@@ -167,7 +174,7 @@ def stream_pass(cal, rec, profile=None):
         part = W.piece(rec, s0, min(n, s0 + SLICE_SAMPLES))
         for a in range(0, len(part), FEED_SAMPLES):
             b = min(len(part), a + FEED_SAMPLES)
-            new = mon.feed(part.time[a:b], part.y[a:b], part.x[a:b], part.context[a:b], part.regime_signal[a:b])
+            new = feed(part.time[a:b], part.y[a:b], part.x[a:b], part.context[a:b], part.regime_signal[a:b])
             records_table(new, cal, sources)
             if profile is not None:
                 profile.lap("records table (Arrow)")
@@ -177,13 +184,21 @@ def stream_pass(cal, rec, profile=None):
             sliced.add_records(new)
             if profile is not None:
                 profile.lap("coverage")
-            out.extend(new)
+            out.append(new)
         sliced.add_slice(part)
         if profile is not None:
             profile.lap("coverage")
     sliced.finish()
     if profile is not None:
         profile.lap("coverage")
+    return out
+
+
+def stream_records(feeds) -> list:
+    """``stream_pass``'s feeds as one list of record dicts (a block's ``records()``)."""
+    out = []
+    for new in feeds:
+        out.extend(new.records() if hasattr(new, "records") else new)
     return out
 
 
@@ -217,6 +232,7 @@ def bench_monitor(quick: bool) -> dict:
         t = time.perf_counter()
         streamed = stream_pass(cal, rec)
         t_stream.append(time.perf_counter() - t)
+        streamed = stream_records(streamed)
         prof = StageTimes()
         t = time.perf_counter()
         stream_pass(cal, rec, prof)

@@ -171,7 +171,7 @@ def test_the_window_loop_is_in_one_place_no_module_but_the_session_feeds_a_monit
         for path in sorted(folder.rglob("*.py")):
             if path.parent == CORE and path.name in ("monitor.py", "session.py"):
                 continue
-            found += _calls(path, {"feed", "feed_recording"})
+            found += _calls(path, {"feed", "feed_block", "feed_recording"})
     assert found == []
     # and nobody but the session builds the Monitor it monitors with
     built = []

@@ -255,15 +255,32 @@ class WindowColumns:
     def statuses(self) -> tuple[np.ndarray, list[tuple[str, str]]]:
         """(code of each window's status, the distinct statuses in order of first
         appearance): ``_status`` once per distinct (skipped, regime, reason)."""
-        keys = list(zip(map(bool, self.skipped), self.regime, self.skip_reason))
+        n = len(self.skipped)
         if set(map(type, self.regime)) | set(map(type, self.skip_reason)) <= _TEXT:
-            # texts: equal keys have the same status (not so for 1 and 1.0, say); the
-            # statuses in order of first appearance are those of the distinct keys in theirs
-            status_of = {k: _status(*k) for k in dict.fromkeys(keys)}
-            labels = list(dict.fromkeys(status_of.values()))
+            # texts: equal keys have the same status (not so for 1 and 1.0, say). Each
+            # field coded by its distinct values (a text's hash is kept: no tuple per
+            # window), the keys' codes combined; the statuses in order of first
+            # appearance are those of the distinct keys in theirs.
+            flags = np.fromiter(map(bool, self.skipped), bool, n).astype(np.intp)
+            regimes = dict.fromkeys(self.regime)
+            reasons = dict.fromkeys(self.skip_reason)
+            r_code = {v: i for i, v in enumerate(regimes)}
+            k_code = {v: i for i, v in enumerate(reasons)}
+            combined = ((flags * len(r_code) + np.fromiter(map(r_code.__getitem__, self.regime), np.intp, n))
+                        * len(k_code) + np.fromiter(map(k_code.__getitem__, self.skip_reason), np.intp, n))
+            distinct, first, inverse = np.unique(combined, return_index=True, return_inverse=True)
+            order = np.argsort(first, kind="stable")  # distinct keys in order of first appearance
+            regime_l, reason_l = list(regimes), list(reasons)
+            status_of = []  # per distinct key, sorted by value
+            for c in distinct.tolist():
+                rest, k = divmod(c, len(k_code))
+                f, r = divmod(rest, len(r_code))
+                status_of.append(_status(bool(f), regime_l[r], reason_l[k]))
+            labels = list(dict.fromkeys(status_of[i] for i in order.tolist()))
             code_of = {lab: k for k, lab in enumerate(labels)}
-            key_code = {k: code_of[st] for k, st in status_of.items()}
-            return np.fromiter(map(key_code.__getitem__, keys), np.intp, len(keys)), labels
+            key_code = np.array([code_of[st] for st in status_of], dtype=np.intp)
+            return key_code[inverse.reshape(-1)] if n else np.empty(0, dtype=np.intp), labels
+        keys = list(zip(map(bool, self.skipped), self.regime, self.skip_reason))
         statuses = [_status(*k) for k in keys]
         labels = list(dict.fromkeys(statuses))
         code_of = {lab: k for k, lab in enumerate(labels)}

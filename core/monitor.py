@@ -1200,7 +1200,9 @@ def summarise(records: Iterable[dict[str, Any]]) -> list[RecordingSummary]:
     if isinstance(records, RecordBlock):
         if records.has_columns:
             try:
-                return _summarise_columns([records.column(k) for k in _SUMMARY_KEYS], records.record)
+                got = _summarise_block(records)
+                return got if got is not None else _summarise_columns([records.column(k) for k in _SUMMARY_KEYS],
+                                                                      records.record)
             except (KeyError, TypeError, OverflowError, _NotPlainScores):
                 pass
         records = records.records()
@@ -1266,6 +1268,75 @@ def _summarise_columns(cols: list[Sequence[Any]], record_at: Any) -> list[Record
             max_score=max_score, exceedances=sum(map(bool, exceedance)),
         ))
     return out
+
+
+def _summarise_block(block: RecordBlock) -> list[RecordingSummary] | None:
+    """``_summarise_columns`` of a block of one recording, part by part: a part of columns
+    (scored windows, ``skipped`` the constant False) counted on its arrays, the dict parts
+    as ``_summarise_columns`` counts them; the same summary. None when the block names more
+    than one recording or a part of columns is not so (``_summarise_columns`` then)."""
+    names = set(block.column("recording"))
+    if len(names) != 1:
+        return None
+    raw: Counter = Counter()  # skip reasons, in order of first appearance
+    n = alarms = exceedances = 0
+    first: int | None = None
+    values: list[np.ndarray] = []  # the scored windows' scores, as floats, in order
+    objects: list[Any] = []  # per entry of values: its scores as the records hold them (a getter)
+    for i, p in enumerate(block.parts):
+        if type(p) is Rows:
+            cols = p.columns
+            sk = cols["skipped"]
+            if type(sk) is not Const or sk.value is not False:
+                return None
+            alarm = p.column("alarm")
+            exc = p.column("exceedance")
+            score = cols["score"]
+            if isinstance(score, np.ndarray):
+                if score.dtype.kind != "f":
+                    return None
+                values.append(np.asarray(score, dtype=float))
+                objects.append(score)
+            else:
+                if type(score) is Const or set(map(type, score)) - _PLAIN_SCORES:
+                    return None
+                values.append(np.array(score, dtype=float))
+                objects.append(score)
+            m = p.n
+        else:
+            skipped, reasons, alarm, score, exc = (block.part_values(i, k) for k in _SUMMARY_KEYS[1:])
+            raw.update(compress(reasons, skipped))
+            kept = list(compress(score, map(not_, skipped)))
+            if set(map(type, kept)) - _PLAIN_SCORES:
+                raise _NotPlainScores
+            if kept:
+                values.append(np.array(kept, dtype=float))
+                objects.append(kept)
+            m = len(skipped)
+        at = list(compress(range(m), alarm))
+        if at and first is None:
+            first = n + at[0]
+        alarms += len(at)
+        exceedances += sum(map(bool, exc))
+        n += m
+    kinds: Counter = Counter()
+    for reason, count in raw.items():
+        kinds[reason_kind(reason)] += count
+    max_score: Any = float("nan")
+    if values:
+        allv = values[0] if len(values) == 1 else np.concatenate(values)
+        finite = np.isfinite(allv)
+        if finite.any():  # the first largest finite score, the element max() gives
+            k = int(np.argmax(np.where(finite, allv, -np.inf)))
+            for v, obj in zip(values, objects):
+                if k < v.shape[0]:
+                    max_score = obj[k].item() if isinstance(obj, np.ndarray) else obj[k]
+                    break
+                k -= v.shape[0]
+    rec = None if first is None else block.record(first)
+    return [RecordingSummary(recording=names.pop(), windows=n, skipped=kinds, alarms=alarms,
+                             first_alarm=None if rec is None else rec["t_end"], first_alarm_local=_largest_local(rec),
+                             max_score=max_score, exceedances=exceedances)]
 
 
 def _largest_local(first: dict[str, Any] | None) -> str | None:

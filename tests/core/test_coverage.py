@@ -317,3 +317,20 @@ def test_regimes_that_compare_equal_but_print_differently_keep_their_own_text():
     records = windows(time, 10, 10, [(False, "", 1), (False, "", 1.0)])
     cov = recording_coverage(records, time, 1.0)
     assert dict(cov.samples) == {(SCORED, "1"): 20, (SCORED, "1.0"): 20}
+
+
+@given(st.lists(st.tuples(st.sampled_from([False, True, 0, 1]), st.sampled_from(["", "cruise", "idle", None]),
+                          st.sampled_from(("", None) + REASONS)), max_size=40))
+@settings(max_examples=200, deadline=None)
+def test_window_statuses_coded_by_field_are_each_windows_status_in_order_of_first_appearance(keys):
+    """WindowColumns.statuses codes each text field by its distinct values and combines
+    the codes: the same status per window and the same labels, in the same order, as
+    ``_status`` of each window's (skipped, regime, reason) in turn."""
+    from loopwatch.coverage import WindowColumns, _status
+
+    cols = WindowColumns(["r"] * len(keys), np.zeros(len(keys)), np.zeros(len(keys)), [k[0] for k in keys],
+                         [k[1] for k in keys], [k[2] for k in keys])
+    codes, labels = cols.statuses()
+    want = [_status(bool(s), r, k) for s, r, k in keys]
+    assert labels == list(dict.fromkeys(want))
+    assert codes.dtype == np.intp and [labels[c] for c in codes.tolist()] == want

@@ -116,3 +116,52 @@ def test_records_without_an_exceedance_are_summarised_record_by_record():
         del r["exceedance"]
     (s,) = summarise(records)
     assert s.exceedances == 1 and s.alarms == 1 and s.first_alarm == 1.0
+
+
+@given(data=st.data())
+@settings(max_examples=150, deadline=None)
+def test_the_summary_of_a_record_block_equals_the_summary_record_by_record(data):
+    """summarise of a RecordBlock (parts of columns counted on their arrays, dict parts
+    between them: loopwatch.monitor._summarise_block) against the reference loop over its
+    dicts: the same summaries, kinds in the same order, the largest score the same value
+    and type (NaN, infinities and ties of 0.0 / -0.0 included)."""
+    import numpy as np
+
+    from loopwatch.monitor import _summarise_by_record
+    from loopwatch.record_block import Const, RecordBlock, Rows
+
+    keys = ("recording", "t_end", "skipped", "skip_reason", "alarm", "score", "exceedance", "local[a]", "local[b]")
+    reasons = ["gap: time jump", "gap: non-finite value in y", "settling: regime 'a' held 3 s", "transient", ""]
+    parts, t = [], 0
+    for _ in range(data.draw(st.integers(0, 4))):
+        n = data.draw(st.integers(0, 5))
+        if data.draw(st.booleans()):  # a part of columns: scored windows
+            floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+            score = [data.draw(floats) for _ in range(n)]
+            alarm = [data.draw(st.booleans()) for _ in range(n)]
+            exc = [a or data.draw(st.booleans()) for a in alarm]
+            parts.append(Rows(t, n, {
+                "recording": Const("f1"), "t_end": np.arange(t, t + n, dtype=float), "skipped": Const(False),
+                "skip_reason": Const(""), "alarm": alarm,
+                "score": np.array(score) if data.draw(st.booleans()) else score,
+                "exceedance": np.array(exc, dtype=bool) if data.draw(st.booleans()) else exc,
+                "local[a]": np.array([data.draw(floats) for _ in range(n)]), "local[b]": Const(0.5)}))
+        else:
+            part = []
+            for i in range(n):
+                skipped = data.draw(st.booleans())
+                alarm = not skipped and data.draw(st.booleans())
+                part.append({"recording": "f1", "t_end": float(t + i), "skipped": skipped,
+                             "skip_reason": data.draw(st.sampled_from(reasons)) if skipped else "",
+                             "alarm": alarm, "score": data.draw(score_values),
+                             "exceedance": data.draw(st.booleans()) or alarm,
+                             "local[a]": data.draw(st.floats(width=64)), "local[b]": data.draw(st.floats(-2, 2))})
+            parts.append(part)
+        t += n
+    block = RecordBlock(keys, parts)
+    fast, ref = summarise(block), _summarise_by_record(RecordBlock(keys, parts).records())
+    assert len(fast) == len(ref)
+    for a, b in zip(fast, ref):
+        assert _same_summary(a, b)
+        assert list(a.skipped.items()) == list(b.skipped.items())
+        assert type(a.max_score) is type(b.max_score) and repr(a.max_score) == repr(b.max_score)

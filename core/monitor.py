@@ -24,7 +24,7 @@ import copy
 from collections import Counter
 from dataclasses import dataclass, field
 from itertools import chain, compress
-from operator import attrgetter, itemgetter, not_
+from operator import attrgetter, is_, itemgetter, not_
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Iterable
 
@@ -675,10 +675,11 @@ class Monitor:
             incomplete = np.isnan(E_p).any(axis=1)
             whole = np.flatnonzero(~incomplete).tolist()
             all_scores: list[Any] = [None] * len(pending)
+            got: Any = None  # score_many's list (a ScoresList keeps the block's local matrix)
             if whole:
                 E = E_p[whole]  # a copy: the scorer cannot alter the rows the records are built from
-                for r, scores in zip(whole, score_many(E) if score_many is not None else
-                                     [rt.scorer.score(e) for e in E]):
+                got = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
+                for r, scores in zip(whole, got):
                     all_scores[r] = scores
             for r in np.flatnonzero(incomplete).tolist():
                 try:  # the marginal law of the available indicators (specs/method.md)
@@ -691,7 +692,8 @@ class Monitor:
             decisions = self._decisions(rt.alarm_rule, items, ok, pending, all_scores)
             if prof is not None:
                 prof.lap("alarm")
-            scored_fields = self._scored_records(rc, items, ok, E_p, pending, all_scores, decisions, regime, done)
+            scored_fields = self._scored_records(rc, items, ok, E_p, pending, all_scores, decisions, regime, done,
+                                                 got if len(whole) == len(pending) else None)
             if prof is not None:
                 prof.lap("record assembly")
             if scored_fields:
@@ -736,8 +738,8 @@ class Monitor:
 
     def _scored_records(self, rc: Any, items: list[tuple[int, int, int, Any]], ok: list[int], E_p: np.ndarray,
                         pending: list[int], all_scores: list[Any], decisions: "list[Any] | AlarmDecisions",
-                        regime: str,
-                        done: list[tuple[int, dict[str, Any]]]) -> list[dict[str, Any]]:
+                        regime: str, done: list[tuple[int, dict[str, Any]]],
+                        block_scores: Any = None) -> list[dict[str, Any]]:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
         pooled. Built by columns: the block's columns (arrays and lists whose ``tolist``
@@ -747,7 +749,10 @@ class Monitor:
         dicts (``Rows.dicts``): the same keys in the same order and the same values as
         ``_scored_record`` of each window's fields. A scorer whose local scores are not
         float64 arrays of one per indicator (or an indicator named like a base or tail
-        column) takes the window-by-window assembly (``_scored_record``)."""
+        column) takes the window-by-window assembly (``_scored_record``). ``block_scores``:
+        the scorer's list for every row (``score_many``'s): a ``ScoresList`` still holding
+        the Scores it made gives the local scores and Z^2 as its arrays (copied), not by
+        stacking each window's."""
         names_ind = rc.indicator_names
         pool = self.confirmation.pool
         failed = [r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
@@ -768,7 +773,14 @@ class Monitor:
         its = items if len(rows) == len(items) else [items[ok[pending[r]]] for r in rows]
         m = len(names_ind)
         keys = self._record_keys()
-        L_s = _local_matrix(scores_l, m)
+        L_s = z2 = None
+        made = getattr(block_scores, "made", None) if not failed else None
+        if made and len(made) == len(scores_l) and all(map(is_, scores_l, made)):
+            loc = block_scores.local
+            if isinstance(loc, np.ndarray) and loc.dtype == np.float64 and loc.shape == (len(made), m):
+                L_s, z2 = np.array(loc), np.array(block_scores.z2, dtype=float)  # the Scores' rows and values
+        if L_s is None:
+            L_s = _local_matrix(scores_l, m)
         if L_s is None or keys is None:
             return self._scored_records_by_window(names_ind, E_p, rows, scores_l, decisions_l, its, regime, pool, done)
         E_s = E_p[rows] if len(rows) < len(E_p) else E_p
@@ -791,9 +803,10 @@ class Monitor:
                 columns[col] = E_s[:, at[col]]
             else:
                 columns[col] = nan
-        columns["z2"] = np.fromiter(map(float, map(attrgetter("z2"), scores_l)), float, n)
-        if batch is not None:
-            columns.update(score=batch.score, threshold=batch.threshold, exceedance=batch.alarm)
+        columns["z2"] = z2 if z2 is not None else np.fromiter(map(float, map(attrgetter("z2"), scores_l)), float, n)
+        if batch is not None:  # copies: the rule's arrays are its own
+            columns.update(score=np.array(batch.score), threshold=np.array(batch.threshold),
+                           exceedance=np.array(batch.alarm))
         else:
             columns.update(score=[float(d.score) for d in decisions_l],
                            threshold=[float(d.threshold) for d in decisions_l],

@@ -423,8 +423,11 @@ def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> An
         elif c in _STRING_COLUMNS or c in _BOOL_COLUMNS:
             arrays.append(_block_arrow(block, c, f.type))
             continue
-        else:
-            values = block.array(c)  # NaN -> null (from_pandas), as of the dicts' floats
+        else:  # NaN -> null, as from_pandas makes it of the dicts' floats (a mask: ~3x cheaper)
+            values = np.ascontiguousarray(block.array(c))
+            nan = np.isnan(values)
+            arrays.append(pa.array(values, type=f.type, mask=nan) if nan.any() else pa.array(values, type=f.type))
+            continue
         arrays.append(pa.array(values, type=f.type, from_pandas=True))
     return pa.Table.from_arrays(arrays, schema=schema)
 

@@ -190,14 +190,33 @@ class Scores:
     def many(cls, z: np.ndarray, local: np.ndarray, z2: np.ndarray, dof: int) -> list["Scores"]:
         """``[Scores(z[i], local[i], float(z2[i]), dof) for i]`` of (W, m) rows, built
         without the frozen dataclass's per-field ``object.__setattr__`` (the same
-        objects: the fields in the instance dict; a batched scorer's rows, one per window)."""
+        objects: the fields in the instance dict; a batched scorer's rows, one per window).
+        The list is a ``ScoresList``: it also keeps the arrays the rows were taken from."""
         new = object.__new__
-        out = []
-        for zr, lr, v in zip(z, local, np.asarray(z2, dtype=float).tolist()):
+        out = ScoresList()
+        z2 = np.asarray(z2, dtype=float)
+        for zr, lr, v in zip(z, local, z2.tolist()):
             s = new(cls)
             s.__dict__.update(z=zr, local=lr, z2=v, dof=dof)
             out.append(s)
+        if isinstance(local, np.ndarray) and local.ndim == 2:
+            out.local, out.z2, out.made = local, z2, tuple(out)
         return out
+
+
+class ScoresList(list):
+    """``Scores.many``'s list of Scores, with the (W, m) ``local`` matrix and the (W,)
+    float64 ``z2`` their fields are rows / values of, and the Scores it was made with
+    (``made``): while the list, or a list of the same objects, holds exactly those, the
+    monitor reads the block's local scores as that matrix (no stacking of W rows)."""
+
+    __slots__ = ("local", "z2", "made")
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        self.local: np.ndarray | None = None
+        self.z2: np.ndarray | None = None
+        self.made: tuple[Any, ...] = ()
 
 
 @dataclass(frozen=True)

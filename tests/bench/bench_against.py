@@ -18,7 +18,9 @@ measures that commit instead of the working tree (both extracted the same way).
 ``--profile --stream`` profiles, instead of one engine pass, ``--repeat`` stream passes
 (``run_all.stream_pass``: the engine and the outputs' records table, summary and
 coverage, as ``loopwatch monitor`` runs them) with the lap clock on the process's CPU
-time, and reports each stage's median.
+time, and reports each stage's median. Each tree runs its own path: a tree whose
+monitor has ``feed_block`` hands the outputs its records as columns (a RecordBlock),
+an older tree its record dicts (``run_all.stream_pass``).
 
 ``--demo`` runs ``loopwatch demo`` with each tree and compares records.csv (and the
 coverage and transition tables) byte for byte, but for the output folder's path in the

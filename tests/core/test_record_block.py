@@ -272,3 +272,43 @@ def test_scored_windows_split_by_skips_inside_a_run_are_rows_in_window_order(cal
     rows = [p for b in blocks for p in b.parts if type(p) is Rows]
     assert len(rows) > 20 and max(p.n for p in rows) <= 4
     assert _record_bits([r for b in blocks for r in b.records()]) == _record_bits(want)
+
+
+class _Swapped:
+    """A scorer whose batch list has its first Scores replaced after Scores.many made it."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def score(self, e):
+        return self.inner.score(e)
+
+    def score_many(self, E):
+        from loopwatch.types import Scores
+
+        out = self.inner.score_many(E)
+        if len(out):
+            s = out[0]
+            out[0] = Scores(z=s.z, local=s.local + 1.0, z2=s.z2 + 1.0, dof=s.dof)
+        return out
+
+
+def test_the_local_scores_are_read_from_the_scores_list_only_while_it_holds_what_it_made(cal, flight):
+    """The scorer's ScoresList gives the block's local matrix and Z^2 when it still holds
+    the Scores it made; a list changed since is read score by score: the records are
+    those of the window-by-window build on the same Scores, bit for bit."""
+    from loopwatch.types import ScoresList
+
+    plain, swapped, by_window = (Monitor(cal, "flight") for _ in range(3))
+    for mon, wrap in ((swapped, _Swapped), (by_window, lambda s: _ListLocals(_Swapped(s)))):
+        for rt in mon._runtime.values():
+            if rt.scorer is not None:
+                rt.scorer = wrap(rt.scorer)
+    scorer = next(rt.scorer for rt in plain._runtime.values() if rt.scorer is not None)
+    assert isinstance(scorer.score_many(np.zeros((2, len(next(iter(cal.regimes.values())).indicator_names)))),
+                      ScoresList)
+    got = [r for args in _chunks(flight, 5_000) for r in swapped.feed(*args)]
+    want = [r for args in _chunks(flight, 5_000) for r in by_window.feed(*args)]
+    base = [r for args in _chunks(flight, 5_000) for r in plain.feed(*args)]
+    assert _record_bits(got) == _record_bits(want)
+    assert _record_bits(got) != _record_bits(base)  # the swapped Scores are in the records

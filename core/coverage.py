@@ -248,8 +248,9 @@ class WindowColumns:
 
     def names(self) -> set[str]:
         """The recordings the records name (as ``str``)."""
-        if set(map(type, self.recording)) <= {str}:  # names (the usual): each distinct one once
-            return set(self.recording)
+        distinct = set(self.recording)
+        if all(type(v) is str for v in distinct):  # names (the usual): each distinct one once
+            return distinct
         return {str(v) for v in self.recording if v is not _ABSENT}
 
     def statuses(self) -> tuple[np.ndarray, list[tuple[str, str]]]:
@@ -268,7 +269,16 @@ class WindowColumns:
             k_code = {v: i for i, v in enumerate(reasons)}
             combined = ((flags * len(r_code) + np.fromiter(map(r_code.__getitem__, self.regime), np.intp, n))
                         * len(k_code) + np.fromiter(map(k_code.__getitem__, self.skip_reason), np.intp, n))
-            distinct, first, inverse = np.unique(combined, return_index=True, return_inverse=True)
+            size = 2 * len(r_code) * len(k_code)
+            if size <= 4 * n + 64:  # the distinct combined codes by a presence table
+                present = np.zeros(size, dtype=bool)
+                present[combined] = True
+                distinct = np.flatnonzero(present)
+                inverse = (np.cumsum(present) - 1)[combined]
+                first = np.full(distinct.shape[0], n, dtype=np.intp)
+                np.minimum.at(first, inverse, np.arange(n, dtype=np.intp))
+            else:
+                distinct, first, inverse = np.unique(combined, return_index=True, return_inverse=True)
             order = np.argsort(first, kind="stable")  # distinct keys in order of first appearance
             regime_l, reason_l = list(regimes), list(reasons)
             status_of = []  # per distinct key, sorted by value
@@ -327,10 +337,7 @@ def _covering(starts: np.ndarray, ends: np.ndarray, n: int) -> tuple[np.ndarray,
 
 def _span_mask(spans: Iterable[tuple[int, int]], n: int, recording: str) -> np.ndarray:
     """Samples inside the union of [start, stop) spans, by a difference array."""
-    spans = [(int(a), int(b)) for a, b in spans]
-    for a, b in spans:
-        if not 0 <= a <= b <= n:
-            raise DataError(f"{recording}: plateau span [{a}, {b}) is not inside the recording's {n} samples")
+    spans = _checked_spans(spans, n, recording)
     if not spans:
         return np.zeros(n, dtype=bool)
     a = np.array([s[0] for s in spans], dtype=np.intp)
@@ -400,25 +407,86 @@ def window_coverage(windows: WindowColumns, time: np.ndarray, dt: float,
                         "coverage needs the monitor's windows, every one the same number of samples")
     scored = np.array([category == SCORED for category, _ in labels], dtype=bool)[codes]
 
-    first_scored, in_scored = _covering(starts[scored], ends[scored], n)
-    first_any, in_any = _covering(starts, ends, n)
     after = AFTER_LAST_WINDOW, NOT_IN_ANY_WINDOW
     labels_all = labels + [(UNATTRIBUTED, after[0]), (UNATTRIBUTED, after[1])]
-    after_last = np.arange(n) > ends[-1] if m else np.zeros(n, dtype=bool)
-    sample_code = np.where(after_last, len(labels), len(labels) + 1)
-    sample_code = np.where(in_any, codes[first_any] if m else 0, sample_code)
-    if scored.any():
-        sample_code = np.where(in_scored, codes[scored][first_scored], sample_code)
-
-    counts = np.bincount(sample_code, minlength=len(labels_all))
+    spans = None if plateaus is None else _checked_spans(plateaus, n, name)
+    counts, p_counts = _code_counts(starts, ends, codes, scored, n, len(labels), spans)
     ledger = {lab: int(c) for lab, c in zip(labels_all, counts)}
     ledger[(MISSING, TIME_GAP)] = missing_periods(time, dt)
     in_plateau = None
-    if plateaus is not None:
-        mask = _span_mask(plateaus, n, name)
-        p_counts = np.bincount(sample_code[mask], minlength=len(labels_all))
+    if p_counts is not None:
         in_plateau = {lab: int(c) for lab, c in zip(labels_all, p_counts)}
     return _ordered(name, float(dt), ledger, in_plateau)
+
+
+def _code_counts(starts: np.ndarray, ends: np.ndarray, codes: np.ndarray, scored: np.ndarray, n: int, k: int,
+                 spans: list[tuple[int, int]] | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Samples per status code (k codes, then "after the last window", then "in no
+    window"), and the same inside the plateau ``spans`` (None: not counted), of windows
+    [starts, ends] (inclusive sample indices; sorted by start, ends sorted too): each
+    sample's status is that of the first scored window containing it, else of the first
+    window containing it (``_sample_codes``, the per-sample definition).
+
+    Counted on the elementary intervals between every window's first sample and the
+    sample after its last, the plateau spans' ends and the recording's: inside one, the
+    first window containing a sample and whether a plateau does are the same for every
+    sample, so each interval's length goes to one code. O(windows + spans), not O(samples)."""
+    m = starts.shape[0]
+    bounds = [np.array([0, n], dtype=np.intp), starts, ends + 1]
+    if spans:
+        a_s = np.sort(np.array([a for a, _ in spans], dtype=np.intp))
+        b_s = np.sort(np.array([b for _, b in spans], dtype=np.intp))
+        bounds += [a_s, b_s]
+    edges = np.sort(np.concatenate(bounds))
+    edges = edges[np.concatenate(([True], edges[1:] != edges[:-1])) & (edges >= 0) & (edges <= n)]
+    xs, lengths = edges[:-1], np.diff(edges)
+    code = np.full(xs.shape[0], k + 1, dtype=np.intp)  # in no window
+    if m:
+        code[xs > ends[-1]] = k  # after the last window
+        first = np.searchsorted(ends, xs, side="left")  # the first window ending at or after x
+        safe = np.minimum(first, m - 1)
+        inside = (first < m) & (starts[safe] <= xs)
+        code[inside] = codes[safe[inside]]
+        if scored.any():
+            s_starts, s_ends, s_codes = starts[scored], ends[scored], codes[scored]
+            first = np.searchsorted(s_ends, xs, side="left")
+            safe = np.minimum(first, s_starts.shape[0] - 1)
+            inside = (first < s_starts.shape[0]) & (s_starts[safe] <= xs)
+            code[inside] = s_codes[safe[inside]]
+    counts = np.bincount(code, weights=lengths, minlength=k + 2)
+    p_counts = None
+    if spans is not None:
+        if spans:  # inside a plateau: more spans started at or before x than stopped
+            depth = np.searchsorted(a_s, xs, side="right") - np.searchsorted(b_s, xs, side="right")
+            inside = depth > 0
+            p_counts = np.bincount(code[inside], weights=lengths[inside], minlength=k + 2)
+        else:
+            p_counts = np.zeros(k + 2)
+    return np.rint(counts).astype(np.int64), None if p_counts is None else np.rint(p_counts).astype(np.int64)
+
+
+def _sample_codes(starts: np.ndarray, ends: np.ndarray, codes: np.ndarray, scored: np.ndarray, n: int, k: int
+                  ) -> np.ndarray:
+    """Each sample's status code (``_code_counts``' definition), sample by sample: the
+    reference its counts are tested against."""
+    m = starts.shape[0]
+    first_scored, in_scored = _covering(starts[scored], ends[scored], n)
+    first_any, in_any = _covering(starts, ends, n)
+    after_last = np.arange(n) > ends[-1] if m else np.zeros(n, dtype=bool)
+    sample_code = np.where(after_last, k, k + 1)
+    sample_code = np.where(in_any, codes[first_any] if m else 0, sample_code)
+    if scored.any():
+        sample_code = np.where(in_scored, codes[scored][first_scored], sample_code)
+    return sample_code
+
+
+def _checked_spans(spans: Iterable[tuple[int, int]], n: int, recording: str) -> list[tuple[int, int]]:
+    """[start, stop) sample spans as ints, each refused unless inside the recording's n samples."""
+    spans = [(int(a), int(b)) for a, b in spans]
+    for a, b in spans:
+        if not 0 <= a <= b <= n:
+            raise DataError(f"{recording}: plateau span [{a}, {b}) is not inside the recording's {n} samples")
+    return spans
 
 
 def _ordered(name: str, dt: float, ledger: dict[tuple[str, str], int],

@@ -407,9 +407,18 @@ def _block_source(block: RecordBlock, sources: dict[str, str]) -> list[Any]:
 
 
 def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> Any:
-    """``records_table`` of a block held as columns (the same values as of its dicts)."""
+    """``records_table`` of a block held as columns (the same values as of its dicts): the
+    number columns as one float64 matrix (each column contiguous; NaN -> null by a mask,
+    as from_pandas makes it), the texts as codes into their distinct values, the flags as
+    one bool array; a few calls per column whatever the block's parts."""
     import pyarrow as pa
 
+    numbers = [f.name for f in schema if f.name != "source" and f.name not in _STRING_COLUMNS
+               and f.name not in _BOOL_COLUMNS]
+    matrix = _block_numbers(block, numbers)
+    nan = np.isnan(matrix)
+    has_nan = nan.any(axis=0).tolist()
+    at = {c: j for j, c in enumerate(numbers)}
     arrays = []
     for f in schema:
         c = f.name
@@ -418,18 +427,88 @@ def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> An
             source = sources.get(name, "") if one else None
             if type(source) is str:
                 arrays.append(pa.repeat(pa.scalar(source, f.type), len(block)))
-                continue
-            values: Any = _block_source(block, sources)
-        elif c in _STRING_COLUMNS or c in _BOOL_COLUMNS:
-            arrays.append(_block_arrow(block, c, f.type))
-            continue
-        else:  # NaN -> null, as from_pandas makes it of the dicts' floats (a mask: ~3x cheaper)
-            values = np.ascontiguousarray(block.array(c))
-            nan = np.isnan(values)
-            arrays.append(pa.array(values, type=f.type, mask=nan) if nan.any() else pa.array(values, type=f.type))
-            continue
-        arrays.append(pa.array(values, type=f.type, from_pandas=True))
+            else:
+                arrays.append(pa.array(_block_source(block, sources), type=f.type, from_pandas=True))
+        elif c in _STRING_COLUMNS:
+            arrays.append(_block_text(block, c, f.type))
+        elif c in _BOOL_COLUMNS:
+            arrays.append(_block_flags(block, c, f.type))
+        else:
+            j = at[c]
+            arrays.append(pa.array(matrix[:, j], type=f.type, mask=nan[:, j]) if has_nan[j] else
+                          pa.array(matrix[:, j], type=f.type))
     return pa.Table.from_arrays(arrays, schema=schema)
+
+
+def _block_numbers(block: RecordBlock, keys: Sequence[str]) -> np.ndarray:
+    """The number columns ``keys`` of a block as an (n, len(keys)) float64 matrix in
+    column-major order: ``np.array(block.column(k), dtype=float)`` in column k."""
+    from loopwatch.record_block import Const, Rows
+
+    out = np.empty((len(block), len(keys)), order="F")
+    a = 0
+    for i, p in enumerate(block.parts):
+        if type(p) is Rows:
+            b = a + p.n
+            for j, k in enumerate(keys):
+                col = p.columns[k]
+                out[a:b, j] = col.value if type(col) is Const else col
+        else:
+            b = a + len(p)
+            out[a:b] = np.array([block.part_values(i, k) for k in keys], dtype=float).T
+        a = b
+    return out
+
+
+def _block_text(block: RecordBlock, c: str, kind: Any) -> Any:
+    """A text column of a block as Arrow: codes into the distinct texts, taken from them
+    (one string per distinct value built); anything but texts: ``_block_arrow``."""
+    import pyarrow as pa
+
+    from loopwatch.record_block import Const, Rows
+
+    labels: dict[str, int] = {}
+    codes = []
+    for i, p in enumerate(block.parts):
+        col = p.columns[c] if type(p) is Rows else None
+        if type(col) is Const:
+            if type(col.value) is not str:
+                return _block_arrow(block, c, kind)
+            codes.append(np.full(p.n, labels.setdefault(col.value, len(labels)), dtype=np.int64))
+            continue
+        values = p.column(c) if type(p) is Rows else block.part_values(i, c)
+        if set(map(type, values)) - {str}:
+            return _block_arrow(block, c, kind)
+        for v in dict.fromkeys(values):
+            labels.setdefault(v, len(labels))
+        codes.append(np.fromiter(map(labels.__getitem__, values), np.int64, len(values)))
+    texts = pa.array(list(labels), type=kind)
+    return texts.take(pa.array(np.concatenate(codes) if codes else np.empty(0, np.int64)))
+
+
+def _block_flags(block: RecordBlock, c: str, kind: Any) -> Any:
+    """A flag column of a block as Arrow, from one bool array; a part holding anything
+    but bools (an exceedance saved before confirmation): ``_block_arrow``."""
+    import pyarrow as pa
+
+    from loopwatch.record_block import Const, Rows
+
+    chunks = []
+    for i, p in enumerate(block.parts):
+        col = p.columns[c] if type(p) is Rows else None
+        if type(col) is Const:
+            if type(col.value) is not bool:
+                return _block_arrow(block, c, kind)
+            chunks.append(np.full(p.n, col.value, dtype=bool))
+            continue
+        if isinstance(col, np.ndarray) and col.dtype == np.bool_:
+            chunks.append(col)
+            continue
+        values = p.column(c) if type(p) is Rows else block.part_values(i, c)
+        if set(map(type, values)) - {bool}:
+            return _block_arrow(block, c, kind)
+        chunks.append(np.array(values, dtype=bool))
+    return pa.array(np.concatenate(chunks) if chunks else np.empty(0, dtype=bool), type=kind)
 
 
 def _block_arrow(block: RecordBlock, c: str, kind: Any) -> Any:

@@ -334,3 +334,31 @@ def test_window_statuses_coded_by_field_are_each_windows_status_in_order_of_firs
     want = [_status(bool(s), r, k) for s, r, k in keys]
     assert labels == list(dict.fromkeys(want))
     assert codes.dtype == np.intp and [labels[c] for c in codes.tolist()] == want
+
+
+@given(n=st.integers(1, 200), length=st.integers(1, 40), data=st.data())
+@settings(max_examples=300, deadline=None)
+def test_counts_on_elementary_intervals_are_the_per_sample_counts(n, length, data):
+    """coverage._code_counts (lengths of the intervals between window and span ends, one
+    code each) against the per-sample definition (_sample_codes, bincount; plateau spans
+    by _span_mask's difference array): the same counts, exactly, overlapping windows,
+    duplicate windows, overlapping and empty spans included."""
+    from loopwatch.coverage import _code_counts, _sample_codes, _span_mask
+
+    length = min(length, n)
+    starts = np.array(sorted(data.draw(st.lists(st.integers(0, n - length), max_size=30))), dtype=np.intp)
+    ends = starts + length - 1
+    k = data.draw(st.integers(1, 4))
+    codes = np.array([data.draw(st.integers(0, k - 1)) for _ in starts], dtype=np.intp)
+    scored_codes = data.draw(st.sets(st.integers(0, k - 1)))
+    scored = np.array([c in scored_codes for c in codes.tolist()], dtype=bool)
+    spans = data.draw(st.none() | st.lists(st.tuples(st.integers(0, n), st.integers(0, n)).map(sorted).map(tuple),
+                                           max_size=6))
+    counts, p_counts = _code_counts(starts, ends, codes, scored, n, k, spans)
+    sample = _sample_codes(starts, ends, codes, scored, n, k)
+    assert counts.tolist() == np.bincount(sample, minlength=k + 2).tolist()
+    if spans is None:
+        assert p_counts is None
+    else:
+        mask = _span_mask(spans, n, "r")
+        assert p_counts.tolist() == np.bincount(sample[mask], minlength=k + 2).tolist()

@@ -151,7 +151,7 @@ def _median(values):
 
 def stream_pass(cal, rec, profile=None):
     """The pass ``loopwatch monitor`` runs on a loaded flight, reading aside
-    (``loopwatch.streaming.monitor_files``' loop): ``Monitor.feed`` in FEED_SAMPLES feeds over
+    (``loopwatch.streaming.monitor_files``' loop): ``Monitor.feed_block`` in FEED_SAMPLES feeds over
     SLICE_SAMPLES slices; each feed's records to the Arrow table the writer writes
     (``records_table``), the summary and the sliced coverage. ``profile``: a StageTimes,
     which the monitor's stages and the three output stages lap into. Returns each feed's

@@ -153,7 +153,7 @@ def test_a_failure_while_writing_removes_the_temporary_file(demo, tmp_path, monk
     from loopwatch import monitor
 
     calls = {"n": 0}
-    feed = monitor.Monitor.feed
+    feed = monitor.Monitor.feed_block  # what the session feeds by
 
     def failing(self, *args, **kwargs):
         calls["n"] += 1
@@ -162,7 +162,7 @@ def test_a_failure_while_writing_removes_the_temporary_file(demo, tmp_path, monk
         return feed(self, *args, **kwargs)
 
     monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
-    monkeypatch.setattr(monitor.Monitor, "feed", failing)
+    monkeypatch.setattr(monitor.Monitor, "feed_block", failing)
     out = tmp_path / "records.parquet"
     code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "3000",
                  str(demo.full_flight_csv)])

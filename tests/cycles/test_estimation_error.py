@@ -127,15 +127,18 @@ def test_limits_do_not_depend_on_the_indicators_units_or_order(setting, seed, da
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(11, 40), transform=st.sampled_from(["cube-root", "none"]))
 def test_closed_form_leave_one_out_equals_the_refits(seed, n, transform):
-    # Sherman-Morrison against n refits; tolerance 1e-8 relative: the refits' regressions
-    # and Cholesky round differently from the closed form (measured <= 3e-12 at n = 20).
+    # Sherman-Morrison against n refits. The two round differently, by about eps x the
+    # condition number of the indicators' covariance (measured 0.5-1.1e-16 x cond, cond
+    # 3.6e2 - 3.9e8: a random mixing matrix can be nearly singular): tolerance 1e-14 x
+    # cond relative (a 100x margin), at least 1e-12.
     rng = np.random.default_rng(seed)
     m = 6
     X = 1.0 + 0.1 * rng.standard_normal((n, m)) @ rng.standard_normal((m, m))
     names = [f"e{j}" for j in range(m)]
     scorer = CrossProjectionScorer(keep=1.0, outlier_iterations=0, transform=transform)
     refits = [clone(scorer).fit(np.delete(X, i, 0), names).score(X[i]).z2 for i in range(n)]
-    np.testing.assert_allclose(scorer.leave_one_out_z2(X, names), refits, rtol=1e-8)
+    cond = float(np.linalg.cond(np.cov(X, rowvar=False)))
+    np.testing.assert_allclose(scorer.leave_one_out_z2(X, names), refits, rtol=max(1e-12, 1e-14 * cond))
 
 
 def test_leave_one_out_falls_back_to_refits_where_no_closed_form_holds():

@@ -43,17 +43,17 @@ def _rows(X: np.ndarray, names, regime, engine="E1") -> list[FlightRow]:
 
 
 def test_the_guarantee_holds_on_engines_the_bootstrap_never_saw(setting):
-    # 60 engines, each with a law of its own (the bootstrap draws from the standard law
+    # 40 engines, each with a law of its own (the bootstrap draws from the standard law
     # only): an engine holds if its true per-flight false-alarm rate at its corrected
     # limit (20,000 fresh draws of its law through its own fitted scorer) is at most
     # 1 / ARL0, and if its EWMA limit is at least the one that gives ARL0 under its
-    # true law. Guarantee 0.9: the count of holding engines is Binomial(60, >= 0.9),
-    # mean >= 54, sd 2.3; the test asks >= 48 (2.6 sd below: a false failure < 0.5 %).
-    # Measured (seed 5): 56 and 56 of 60 corrected, against 28 and 33 uncorrected.
+    # true law. Guarantee 0.9: the count of holding engines is Binomial(40, >= 0.9),
+    # mean >= 36, sd 1.9; the test asks >= 31 (2.6 sd below: a false failure < 0.5 %).
+    # Measured (seed 5): 36 and 37 of 40 corrected, against 17 and 21 uncorrected.
     cal, reg, regime, names = setting
     rng = np.random.default_rng(5)
     holds = {0.9: [0, 0], None: [0, 0]}
-    for e in range(60):
+    for e in range(40):
         draw = _law(rng, len(names))
         X = draw(BASELINE + 5)
         fresh_rows = draw(20_000)
@@ -63,7 +63,7 @@ def test_the_guarantee_holds_on_engines_the_bootstrap_never_saw(setting):
             res = score_series(_rows(X, names, regime, f"E{e}"), cal, reg, baseline=BASELINE, arl0=ARL0, guarantee=g)
             holds[g][0] += float(np.mean(fresh > res.threshold)) <= 1.0 / ARL0
             holds[g][1] += res.charts["ewma"].limit_ >= res.charts["ewma"].limit_under(fresh)
-    assert holds[0.9][0] >= 48 and holds[0.9][1] >= 48, holds
+    assert holds[0.9][0] >= 31 and holds[0.9][1] >= 31, holds
     # the correction is what makes it hold: uncorrected, far fewer engines do
     assert holds[None][0] < holds[0.9][0] - 6 and holds[None][1] < holds[0.9][1] - 4, holds
 

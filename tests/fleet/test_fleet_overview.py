@@ -8,6 +8,7 @@ runs only with ``LOOPWATCH_SLOW_TESTS=1`` (the ``bundled_fleet_run`` fixture).""
 
 from __future__ import annotations
 
+import functools
 import re
 from pathlib import Path
 
@@ -292,6 +293,7 @@ def test_the_engine_table_shows_each_engines_limit_model_check_and_the_run_names
 
     monkeypatch.setattr(ee, "MODEL_ALPHA", 1.01)
     monkeypatch.setattr(ee, "SUGGEST_MIN_ENGINES", 2)  # the pooled test of the baselines, on this fleet's two
+    monkeypatch.setattr(ee, "tail_nulls", functools.partial(ee.tail_nulls, pseudo_baselines=50))  # a test's cost
     run_fleet(tiny_fleet["flights"], tmp_path / "out", calibration=tiny_fleet["calibration"], baseline=9,
               progress=False, registry=get_registry(autoload=False), report=False)
     said = capsys.readouterr().out

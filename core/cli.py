@@ -203,26 +203,25 @@ def cmd_cycles(args: argparse.Namespace) -> int:
     return 0
 
 
-def guarantee_option(text: str | None) -> float | None:
-    """``--guarantee``: a number or 'none' (the limits not corrected); its range is the
-    options' check (``estimation_error.check_guarantee``, shown as ``--guarantee``)."""
+def _number_or_none(text: str | None, option: str, expected: str) -> float | None:
+    """A number or 'none' (None); its range is the options' check, shown as ``option``."""
     if text is None or str(text).strip().lower() == "none":
         return None
     try:
         return float(text)
     except ValueError:
-        raise UsageError(f"--guarantee: expected a probability in (0, 1) or 'none', got {text!r}") from None
+        raise UsageError(f"{option}: expected {expected} or 'none', got {text!r}") from None
+
+
+def guarantee_option(text: str | None) -> float | None:
+    """``--guarantee``: a number or 'none' (the limits not corrected); its range is
+    ``estimation_error.check_guarantee``'s."""
+    return _number_or_none(text, "--guarantee", "a probability in (0, 1)")
 
 
 def tail_dof_option(text: str | None) -> float | None:
-    """``--tail-dof``: a number or 'none' (Gaussian); its range is the options' check
-    (``estimation_error.check_tail_dof``, shown as ``--tail-dof``)."""
-    if text is None or str(text).strip().lower() == "none":
-        return None
-    try:
-        return float(text)
-    except ValueError:
-        raise UsageError(f"--tail-dof: expected degrees of freedom > 2 or 'none', got {text!r}") from None
+    """``--tail-dof``: a number or 'none' (Gaussian); its range is ``estimation_error.check_tail_dof``'s."""
+    return _number_or_none(text, "--tail-dof", "degrees of freedom > 2")
 
 
 def flight_confirmation(text: str | None) -> Any:

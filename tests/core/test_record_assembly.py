@@ -12,29 +12,12 @@ import numpy as np
 import pytest
 
 from loopwatch.monitor import BASE_COLUMNS, TAIL_COLUMNS, Monitor, record_columns
-from loopwatch.types import Scores
+from scorer_wrappers import ListLocals
 
 
 @pytest.fixture(scope="module")
 def demo(demo_calibration):
     return demo_calibration
-
-
-class _ListLocals:
-    """A scorer's results with ``local`` as a Python list of the same floats."""
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    @staticmethod
-    def _listed(s):
-        return Scores(z=s.z, local=[float(v) for v in s.local], z2=s.z2, dof=s.dof)
-
-    def score(self, e):
-        return self._listed(self.inner.score(e))
-
-    def score_many(self, E):
-        return [self._listed(s) for s in self.inner.score_many(E)]
 
 
 def _bits(records):
@@ -48,7 +31,7 @@ def _run(calibration, flight, *, batched=True, listed=False, chunk=None):
     if listed:
         for rt in mon._runtime.values():
             if rt.scorer is not None:
-                rt.scorer = _ListLocals(rt.scorer)
+                rt.scorer = ListLocals(rt.scorer)
     return mon.feed_recording(flight, chunk=chunk)
 
 

@@ -20,6 +20,7 @@ from loopwatch.record_block import Const, RecordBlock, Rows
 from loopwatch.recording import load_recording
 from loopwatch.session import Collect, MonitorSession, Sink, session_records
 from loopwatch.streaming import (SlicedCoverage, _window_columns, records_csv, records_table)
+from scorer_wrappers import ListLocals
 
 TEXT = ("recording", "regime", "skip_reason")
 FLAGS = ("skipped", "exceedance", "alarm")
@@ -228,25 +229,6 @@ def test_pooled_evidence_keeps_dicts_and_its_records(cal, flight):
     assert all("_pool" not in r for b in blocks for r in b.records())
 
 
-class _ListLocals:
-    """A scorer's results with ``local`` as a Python list: the window-by-window assembly."""
-
-    def __init__(self, inner):
-        self.inner = inner
-
-    @staticmethod
-    def _listed(s):
-        from loopwatch.types import Scores
-
-        return Scores(z=s.z, local=[float(v) for v in s.local], z2=s.z2, dof=s.dof)
-
-    def score(self, e):
-        return self._listed(self.inner.score(e))
-
-    def score_many(self, E):
-        return [self._listed(s) for s in self.inner.score_many(E)]
-
-
 def test_scored_windows_split_by_skips_inside_a_run_are_rows_in_window_order(cal, flight, monkeypatch):
     """Every 5th window of a run with a non-finite indicator: skips inside one evaluated
     run, the scored windows around them one Rows per stretch; the records are those of
@@ -265,7 +247,7 @@ def test_scored_windows_split_by_skips_inside_a_run_are_rows_in_window_order(cal
     by_window = Monitor(cal, "flight")
     for rt in by_window._runtime.values():
         if rt.scorer is not None:
-            rt.scorer = _ListLocals(rt.scorer)
+            rt.scorer = ListLocals(rt.scorer)
     blocks = [columnar.feed_block(*args) for args in _chunks(flight, 4_000)]
     want = [r for args in _chunks(flight, 4_000) for r in by_window.feed(*args)]
     assert sum(r["skip_reason"].startswith("non-finite indicator") for r in want) > 20
@@ -300,7 +282,7 @@ def test_the_local_scores_are_read_from_the_scores_list_only_while_it_holds_what
     from loopwatch.types import ScoresList
 
     plain, swapped, by_window = (Monitor(cal, "flight") for _ in range(3))
-    for mon, wrap in ((swapped, _Swapped), (by_window, lambda s: _ListLocals(_Swapped(s)))):
+    for mon, wrap in ((swapped, _Swapped), (by_window, lambda s: ListLocals(_Swapped(s)))):
         for rt in mon._runtime.values():
             if rt.scorer is not None:
                 rt.scorer = wrap(rt.scorer)

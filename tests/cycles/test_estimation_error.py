@@ -202,13 +202,15 @@ def test_guarantee_values_are_checked():
         CyclesOptions(guarantee=1.0)
 
 
-@pytest.mark.parametrize("value", ["1", "0", "abc", "nan"])
-def test_cli_refuses_a_bad_guarantee_naming_the_option(paper_calibration, demo_data, tmp_path, capsys, value):
+@pytest.mark.parametrize("option, value", [("--guarantee", v) for v in ("1", "0", "abc", "nan")]
+                         + [("--tail-dof", v) for v in ("2", "x", "inf")])
+def test_cli_refuses_a_bad_guarantee_or_tail_dof_naming_the_option(paper_calibration, demo_data, tmp_path, capsys,
+                                                                   option, value):
     flight = next(p for name, p in demo_data["paths"].items() if name.startswith("flight"))
     code = main(["cycles", "--calibration", str(paper_calibration), "--history", str(tmp_path / "h.db"),
-                 "--guarantee", value, str(flight)])
+                 option, value, str(flight)])
     assert code == 2
-    assert "--guarantee" in capsys.readouterr().err
+    assert option in capsys.readouterr().err
     assert not (tmp_path / "h.db").exists()
 
 
@@ -295,16 +297,6 @@ def test_a_bad_tail_dof_is_refused_naming_it(bad):
         check_tail_dof(bad)
     with pytest.raises(ParamError, match="tail_dof"):
         CyclesOptions(tail_dof=bad)
-
-
-@pytest.mark.parametrize("value", ["2", "x", "inf"])
-def test_cli_refuses_a_bad_tail_dof_naming_the_option(paper_calibration, demo_data, tmp_path, capsys, value):
-    flight = next(p for name, p in demo_data["paths"].items() if name.startswith("flight"))
-    code = main(["cycles", "--calibration", str(paper_calibration), "--history", str(tmp_path / "h.db"),
-                 "--tail-dof", value, str(flight)])
-    assert code == 2
-    assert "--tail-dof" in capsys.readouterr().err
-    assert not (tmp_path / "h.db").exists()
 
 
 def test_a_series_scored_under_another_tail_law_is_scored_again(setting, monkeypatch):

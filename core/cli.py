@@ -203,6 +203,17 @@ def cmd_cycles(args: argparse.Namespace) -> int:
     return 0
 
 
+def _limit_correction_arguments(s: argparse.ArgumentParser) -> None:
+    """``--guarantee`` and ``--tail-dof``, the flight-cycle limits' correction (cycles, fleet)."""
+    s.add_argument("--guarantee", default="0.9", metavar="P",
+                   help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
+                        "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
+    s.add_argument("--tail-dof", default="none", metavar="NU",
+                   help="the correction's in-control law is a multivariate t with NU > 2 degrees of freedom "
+                        "(default 'none': Gaussian; a run of 10 or more engines says when its baselines call for "
+                        "it; specs/cycles.md)")
+
+
 def _number_or_none(text: str | None, option: str, expected: str) -> float | None:
     """A number or 'none' (None); its range is the options' check, shown as ``option``."""
     if text is None or str(text).strip().lower() == "none":
@@ -431,13 +442,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--baseline", type=int, default=20, metavar="P", help="in-control baseline flights (default 20)")
     s.add_argument("--scores", choices=("baseline", "calibration"), default="baseline")
     s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
-    s.add_argument("--guarantee", default="0.9", metavar="P",
-                   help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
-                        "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
-    s.add_argument("--tail-dof", default="none", metavar="NU",
-                   help="the correction's in-control law is a multivariate t with NU > 2 degrees of freedom "
-                        "(default 'none': Gaussian; a run of 10 or more engines says when its baselines call for "
-                        "it; specs/cycles.md)")
+    _limit_correction_arguments(s)
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of trend_alarm")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--confirm", default=None, metavar="S/N",
@@ -492,13 +497,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--regime", default=None, help="standard condition (default: the regime with most calibration samples)")
     s.add_argument("--baseline", type=int, default=20, metavar="P", help="in-control baseline flights (default 20)")
     s.add_argument("--arl0", type=float, default=370.0, help="in-control average run length, flights (default 370)")
-    s.add_argument("--guarantee", default="0.9", metavar="P",
-                   help="limits corrected for the baseline's estimation error: in-control ARL >= ARL0 with "
-                        "probability P (default 0.9; 'none': not corrected; specs/cycles.md)")
-    s.add_argument("--tail-dof", default="none", metavar="NU",
-                   help="the correction's in-control law is a multivariate t with NU > 2 degrees of freedom "
-                        "(default 'none': Gaussian; a run of 10 or more engines says when its baselines call for "
-                        "it; specs/cycles.md)")
+    _limit_correction_arguments(s)
     s.add_argument("--trend", choices=("ewma", "cusum", "shewhart"), default="ewma", help="chart of the trend state")
     s.add_argument("--window", type=int, default=20, metavar="W", help="cycles regressed by the prognosis")
     s.add_argument("--retries", type=int, default=2, metavar="N",

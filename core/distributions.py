@@ -51,12 +51,17 @@ def chi2_ppf(q: Any, df: Any) -> Any:
 def chi2_cdf(x: Any, df: Any) -> Any:
     """chi^2(df) distribution function: ``scipy.stats.chi2.cdf(x, df)``."""
     x, df = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(df, dtype=float))
-    ok = df > 0
-    out = np.where(ok & ~np.isnan(x), 0.0, np.nan)
-    out[ok & (x >= np.inf)] = 1.0
-    inside = ok & (x > 0) & (x < np.inf)
+    return _on_support(x, df > 0, 0.0, 1.0, lambda m: special.chdtr(df[m], x[m]))
+
+
+def _on_support(z: np.ndarray, ok: np.ndarray, below: float, above: float, inner: Any) -> Any:
+    """rv_continuous.cdf / sf on the support [0, inf) at the standardised z: ``below`` at or
+    below 0, ``above`` at inf, ``inner`` strictly inside, NaN for NaN or a bad shape."""
+    out = np.where(ok & ~np.isnan(z), below, np.nan)
+    out[ok & (z >= np.inf)] = above
+    inside = ok & (z > 0) & (z < np.inf)
     if np.any(inside):
-        out[inside] = special.chdtr(df[inside], x[inside])
+        out[inside] = inner(inside)
     return _out(out)
 
 
@@ -114,12 +119,7 @@ def gamma_sf(x: Any, a: Any, scale: Any = 1.0) -> Any:
     x, a, scale = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (x, a, scale)))
     ok = (a > 0) & (scale > 0)
     z = (x - 0.0) / np.where(ok, scale, 1.0)
-    out = np.where(ok & ~np.isnan(z), 1.0, np.nan)
-    out[ok & (z >= np.inf)] = 0.0
-    inside = ok & (z > 0) & (z < np.inf)
-    if np.any(inside):
-        out[inside] = special.gammaincc(a[inside], z[inside])
-    return _out(out)
+    return _on_support(z, ok, 1.0, 0.0, lambda m: special.gammaincc(a[m], z[m]))
 
 
 def norm_isf(q: Any) -> Any:

@@ -23,7 +23,7 @@ probabilities = st.floats(0.0, 1.0)
 points = st.one_of(st.floats(-5.0, 2000.0), st.sampled_from(EDGES))
 
 
-def same(ours, theirs):
+def assert_same(ours, theirs):
     ours, theirs = np.asarray(ours, float), np.asarray(theirs, float)
     assert ours.shape == theirs.shape
     assert np.array_equal(np.isnan(ours), np.isnan(theirs))
@@ -35,54 +35,54 @@ def same(ours, theirs):
 @settings(max_examples=300, deadline=None)
 @given(q=st.one_of(probabilities, st.sampled_from(EDGES)), df=dfs)
 def test_chi2_ppf(q, df):
-    same(d.chi2_ppf(q, df), stats.chi2.ppf(q, df))
+    assert_same(d.chi2_ppf(q, df), stats.chi2.ppf(q, df))
 
 
 @settings(max_examples=300, deadline=None)
 @given(x=points, df=dfs)
 def test_chi2_cdf_and_logsf(x, df):
-    same(d.chi2_cdf(x, df), stats.chi2.cdf(x, df))
-    same(d.chi2_logsf(x, df), stats.chi2.logsf(x, df))
+    assert_same(d.chi2_cdf(x, df), stats.chi2.cdf(x, df))
+    assert_same(d.chi2_logsf(x, df), stats.chi2.logsf(x, df))
 
 
 @settings(max_examples=300, deadline=None)
 @given(q=st.one_of(probabilities, st.sampled_from(EDGES)), x=points, dfn=dfs, dfd=dfs)
 def test_f(q, x, dfn, dfd):
-    same(d.f_ppf(q, dfn, dfd), stats.f.ppf(q, dfn, dfd))
-    same(d.f_logsf(x, dfn, dfd), stats.f.logsf(x, dfn, dfd))
+    assert_same(d.f_ppf(q, dfn, dfd), stats.f.ppf(q, dfn, dfd))
+    assert_same(d.f_logsf(x, dfn, dfd), stats.f.logsf(x, dfn, dfd))
 
 
 @settings(max_examples=300, deadline=None)
 @given(q=st.one_of(probabilities, st.sampled_from(EDGES)), x=points, a=dfs, scale=st.floats(1e-3, 1e3))
 def test_gamma(q, x, a, scale):
-    same(d.gamma_isf(q, a, scale=scale), stats.gamma.isf(q, a, scale=scale))
-    same(d.gamma_sf(x, a, scale=scale), stats.gamma.sf(x, a, scale=scale))
+    assert_same(d.gamma_isf(q, a, scale=scale), stats.gamma.isf(q, a, scale=scale))
+    assert_same(d.gamma_sf(x, a, scale=scale), stats.gamma.sf(x, a, scale=scale))
 
 
 @settings(max_examples=300, deadline=None)
 @given(q=st.one_of(probabilities, st.sampled_from(EDGES)), x=st.one_of(st.floats(-40.0, 40.0), st.sampled_from(EDGES)))
 def test_norm(q, x):
-    same(d.norm_isf(q), stats.norm.isf(q))
-    same(d.norm_sf(x), stats.norm.sf(x))
+    assert_same(d.norm_isf(q), stats.norm.isf(q))
+    assert_same(d.norm_sf(x), stats.norm.sf(x))
 
 
 def test_arrays_broadcast_like_scipy():
     x = np.array([[0.0, 1.0, 5.0, np.inf], [np.nan, 30.0, 1e-3, -2.0]])
     df = np.array([1.0, 2.0, 7.0, 30.0])
-    same(d.chi2_logsf(x, df), stats.chi2.logsf(x, df))
-    same(d.chi2_cdf(x, df), stats.chi2.cdf(x, df))
-    same(d.f_logsf(x, df, 40.0 - df), stats.f.logsf(x, df, 40.0 - df))
+    assert_same(d.chi2_logsf(x, df), stats.chi2.logsf(x, df))
+    assert_same(d.chi2_cdf(x, df), stats.chi2.cdf(x, df))
+    assert_same(d.f_logsf(x, df, 40.0 - df), stats.f.logsf(x, df, 40.0 - df))
     q = np.array([0.0, 1e-9, 0.5, 1.0])
-    same(d.chi2_ppf(q, df), stats.chi2.ppf(q, df))
+    assert_same(d.chi2_ppf(q, df), stats.chi2.ppf(q, df))
 
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, np.nan])
 def test_bad_shape_gives_nan_like_scipy(bad):
-    same(d.chi2_ppf(0.3, bad), stats.chi2.ppf(0.3, bad))
-    same(d.chi2_logsf(2.0, bad), stats.chi2.logsf(2.0, bad))
-    same(d.f_ppf(0.3, bad, 5.0), stats.f.ppf(0.3, bad, 5.0))
-    same(d.gamma_sf(2.0, bad), stats.gamma.sf(2.0, bad))
-    same(d.gamma_isf(0.3, 2.0, scale=bad), stats.gamma.isf(0.3, 2.0, scale=bad))
+    assert_same(d.chi2_ppf(0.3, bad), stats.chi2.ppf(0.3, bad))
+    assert_same(d.chi2_logsf(2.0, bad), stats.chi2.logsf(2.0, bad))
+    assert_same(d.f_ppf(0.3, bad, 5.0), stats.f.ppf(0.3, bad, 5.0))
+    assert_same(d.gamma_sf(2.0, bad), stats.gamma.sf(2.0, bad))
+    assert_same(d.gamma_isf(0.3, 2.0, scale=bad), stats.gamma.isf(0.3, 2.0, scale=bad))
 
 
 def test_scalars_come_back_as_scalars():

@@ -37,7 +37,7 @@ from loopwatch.record_block import Const, RecordBlock, Rows
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import AlarmDecisions, SignalBlock, WindowBatch
-from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_many, span_windows
+from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_flags, span_windows
 from loopwatch.validity import exogenous_columns, window_means
 
 if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine_score_law)
@@ -355,8 +355,8 @@ class Monitor:
         prof = self.profile
         names = cal.config.signals
         bad = ~np.isfinite(self._y)
-        bad |= ~np.isfinite(self._x).all(axis=1) if self._x.shape[1] else False
-        bad |= ~np.isfinite(self._ctx).all(axis=1) if self._ctx.shape[1] else False
+        bad |= _rows_not_finite(self._x)
+        bad |= _rows_not_finite(self._ctx)
         if names.regime:
             bad |= ~np.isfinite(self._reg)
         bad_count = np.concatenate([[0], np.cumsum(bad)])  # integers: exact window counts
@@ -392,6 +392,9 @@ class Monitor:
         gap_l = gap.tolist()
         t_ends = self._time[stops - 1].tolist()  # each window's last time, as float(self._time[j - 1])
         window = self.window
+        held_step = window - self.hop
+        settle = self.settle
+        calibrated = cal.regimes
         for w, stop in enumerate(ends):
             start = stop - window
             if gap_l[w]:
@@ -401,6 +404,14 @@ class Monitor:
                 continue
             match = matches[w]
             if match is not _UNMATCHED:
+                # _classify_match's usual case inline: the held regime goes on, settled and
+                # calibrated (the same tests and state change; any other case through it).
+                if (match is not None and match.regime is not None and match.regime == self._held_regime
+                        and self._held_end == start + held_step
+                        and not (t_ends[w] - self._held_since < settle) and match.regime in calibrated):
+                    self._held_end = stop
+                    candidates.append((w, start, stop, match))
+                    continue
                 rec, match = self._classify_match(start, stop, match, t_ends[w])
             else:
                 rec, match = self._classify(start, stop)
@@ -481,11 +492,20 @@ class Monitor:
         a0 = run[0][1] - self._offset
         b0 = run[-1][2] - self._offset
         starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
-        raw = np.column_stack([self._y[a0:b0], self._x[a0:b0]])
-        outside = outside_domain_many(raw, starts, self.window, rc, self.domain_margin)
+        flagged = outside_domain_flags(self._y[a0:b0], self._x[a0:b0], starts, self.window, rc, self.domain_margin)
         context = self._outside_context(rc, a0, b0, starts)
         off_context = None if context is None else context[1].any(axis=1)  # per window, for the whole run
         prof = self.profile
+        if flagged is None and (off_context is None or not off_context.any()):
+            # The usual run: every window in both domains, one stretch (what the loop below gives).
+            if prof is not None:
+                prof.lap("domain checks")
+            return self._evaluate(run, list(range(len(run))), rc, rt)
+        # Signals out per window, as outside_domain_many gives them.
+        outside: list[list[int]] = [[] for _ in range(len(run))]
+        if flagged is not None:
+            for p in np.flatnonzero(flagged.any(axis=1)):
+                outside[p] = [int(j) for j in np.flatnonzero(flagged[p])]
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
@@ -1093,6 +1113,19 @@ def _record_parts(out: list[Any]) -> list[Any]:
                 parts.append(run)
             run.append(rec)
     return parts
+
+
+def _rows_not_finite(a: np.ndarray) -> np.ndarray | bool:
+    """Per row of (n, k) ``a``: any sample not finite (``~np.isfinite(a).all(axis=1)``);
+    False (for every row) when all are finite, the usual buffer, or k = 0: one reduction
+    over the contiguous flags instead of a row-by-row reduction of k values (~13x slower
+    at k = 5 with numpy 2.4)."""
+    if not a.shape[1]:
+        return False
+    finite = np.isfinite(a)
+    if finite.all():
+        return False
+    return ~finite.all(axis=1)
 
 
 def _available_part(e: np.ndarray, dropped: bool) -> bool:

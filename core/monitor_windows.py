@@ -20,8 +20,8 @@ from loopwatch.window_sums import sliding_block_sums
 if TYPE_CHECKING:
     from loopwatch.monitor import Monitor
 
-__all__ = ["RunWindows", "checked_models", "domain_bounds", "indicator_values", "outside_domain_many",
-           "span_windows"]
+__all__ = ["RunWindows", "checked_models", "domain_bounds", "indicator_values", "outside_domain_flags",
+           "outside_domain_many", "span_windows"]
 
 
 def domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -63,6 +63,25 @@ def outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: An
     for p in np.flatnonzero(flagged.any(axis=1)):
         out[p] = [int(j) for j in np.flatnonzero(flagged[p])]
     return out
+
+
+def outside_domain_flags(y: np.ndarray, x: np.ndarray, starts: np.ndarray, window: int, rc: Any,
+                         margin: float) -> np.ndarray | None:
+    """``outside_domain_many`` of the columns (y, x_1..x_k) as a (W, 1 + k) bool matrix
+    (signal j of window p outside: ``flagged[p, j]``), None when no sample of y or x is
+    outside the bounds (the usual run: no window flagged). The same comparisons and exact
+    counts, on y and x as they are (no (n, 1 + k) copy of the run)."""
+    lo, hi = domain_bounds(rc, margin)
+    flagged = None
+    for cols, sig in ((slice(0, 1), y[:, None]), (slice(1, None), x)):
+        for mask in (sig < lo[cols], sig > hi[cols]):
+            if not mask.any():
+                continue
+            counts = np.concatenate([np.zeros((1, mask.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
+            if flagged is None:
+                flagged = np.zeros((len(starts), 1 + x.shape[1]), dtype=bool)
+            flagged[:, cols] |= (counts[starts + window] - counts[starts]) > 0
+    return flagged
 
 
 class RunWindows(Sequence):

@@ -18,6 +18,7 @@ from loopwatch.config import DEFAULT_DOMAIN_MARGIN, parse_config, read_toml
 from loopwatch.errors import ConfigError
 from loopwatch.monitor import Monitor
 from loopwatch.monitor_windows import domain_bounds as _domain_bounds
+from loopwatch.monitor_windows import outside_domain_flags as _outside_domain_flags
 from loopwatch.monitor_windows import outside_domain_many as _outside_domain_many
 from shared_paths import CONFIGS
 
@@ -146,6 +147,24 @@ def test_batched_skip_check_equals_the_per_window_check():
     many = _outside_domain_many(raw, starts, 200, rc, 10.0)
     assert many == [_outside_domain(raw[s: s + 200], rc, 10.0) for s in starts]
     assert any(many) and not all(many)
+
+
+@pytest.mark.parametrize("spikes", [0.0, 0.002, 0.05])
+def test_flagged_form_of_the_skip_check_equals_the_list_form(spikes):
+    # outside_domain_flags (what the monitor runs, on y and x unstacked) gives the
+    # signals outside_domain_many lists, window by window; None when no sample is out.
+    rng = np.random.default_rng(1)
+    rc = _regime([0.0, -1.0, 2.0], [1.0, 1.0, 3.0])
+    raw = rng.normal(0.5, 0.3, (3000, 3)) * np.where(rng.random((3000, 3)) < spikes, -80.0, 1.0)
+    raw[7, 2] = np.nan  # NaN is neither below nor above: not flagged, as in the list form
+    starts = np.arange(0, 3000 - 200 + 1, 20)
+    flagged = _outside_domain_flags(raw[:, 0].copy(), raw[:, 1:].copy(), starts, 200, rc, 10.0)
+    many = _outside_domain_many(raw, starts, 200, rc, 10.0)
+    if not any(many):
+        assert flagged is None and spikes == 0.0
+        return
+    assert flagged.shape == (starts.size, 3) and flagged.dtype == bool
+    assert [np.flatnonzero(f).tolist() for f in flagged] == many
 
 
 # ----------------------------------------------------------------------------- the config key

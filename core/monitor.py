@@ -36,7 +36,7 @@ from loopwatch.errors import DataError, EstimationError, PluginError, moved_name
 from loopwatch.record_block import Const, RecordBlock, Rows
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
-from loopwatch.types import AlarmDecisions, SignalBlock, WindowBatch
+from loopwatch.types import AlarmDecisions, ScoreColumns, SignalBlock, WindowBatch
 from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_flags, span_windows
 from loopwatch.validity import exogenous_columns, window_means
 
@@ -696,11 +696,17 @@ class Monitor:
             whole = np.flatnonzero(~incomplete).tolist()
             all_scores: list[Any] = [None] * len(pending)
             got: Any = None  # score_many's list (a ScoresList keeps the block's local matrix)
+            columns: ScoreColumns | None = None  # or the scorer's score_columns (then no Scores)
             if whole:
                 E = E_p[whole]  # a copy: the scorer cannot alter the rows the records are built from
-                got = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
-                for r, scores in zip(whole, got):
-                    all_scores[r] = scores
+                # Every row complete, records as columns: the scores as columns when the scorer
+                # has a usable ``score_columns`` (no Scores per window; the same numbers).
+                columns = (self._score_columns(rt.scorer, E, len(names_ind))
+                           if score_many is not None and len(whole) == len(pending) else None)
+                if columns is None:
+                    got = score_many(E) if score_many is not None else [rt.scorer.score(e) for e in E]
+                    for r, scores in zip(whole, got):
+                        all_scores[r] = scores
             for r in np.flatnonzero(incomplete).tolist():
                 try:  # the marginal law of the available indicators (specs/method.md)
                     all_scores[r] = rt.scorer.score(E_p[r])
@@ -709,11 +715,19 @@ class Monitor:
             if prof is not None:
                 prof.lap("score")
             # In window order (a rule may count consecutive exceedances).
-            decisions = self._decisions(rt.alarm_rule, items, ok, pending, all_scores)
+            decisions = None
+            if columns is not None:
+                decisions = self._column_decisions(rt.alarm_rule, items, ok, pending, columns)
+                if decisions is None:  # no usable decide_many: the Scores after all, as score_many gives them
+                    got = columns.scores()
+                    all_scores = list(got)
+                    columns = None
+            if decisions is None:
+                decisions = self._decisions(rt.alarm_rule, items, ok, pending, all_scores)
             if prof is not None:
                 prof.lap("alarm")
             scored_fields = self._scored_records(rc, items, ok, E_p, pending, all_scores, decisions, regime, done,
-                                                 got if len(whole) == len(pending) else None)
+                                                 got if len(whole) == len(pending) else None, columns)
             if prof is not None:
                 prof.lap("record assembly")
             if scored_fields:
@@ -733,6 +747,51 @@ class Monitor:
         return done
 
 
+    def _score_columns(self, scorer: Any, E: np.ndarray, m: int) -> ScoreColumns | None:
+        """The scorer's ``score_columns`` of the block's complete rows E (a copy), when it
+        has a usable one (a twin of its ``score_many``: ``batched_method``) and the
+        records stay columns (no evidence pooling, record keys without repeats); None:
+        ``score_many`` instead. Anything but ``ScoreColumns`` of (W, m) float64 local
+        scores, (W,) Z^2 and an integer dof is a PluginError."""
+        if self.confirmation.pool or self._record_keys() is None:
+            return None
+        score_columns = batched_method(scorer, "score_many", "score_columns")
+        if score_columns is None:
+            return None
+        got = score_columns(E)
+        if got is None:
+            return None
+        n = E.shape[0]
+        dof = getattr(got, "dof", None)
+        if not (isinstance(got, ScoreColumns) and isinstance(got.local, np.ndarray) and got.local.dtype == np.float64
+                and got.local.shape == (n, m) and np.shape(got.z2) == (n,) and np.shape(got.z) == (n, m)
+                and (type(dof) is int or (isinstance(dof, np.integer) and not isinstance(dof, np.bool_)))):
+            raise PluginError(f"{type(scorer).__qualname__}.score_columns returned {type(got).__name__} for {n} "
+                              f"rows of {m} indicators; expected loopwatch.types.ScoreColumns of (W, m) float64 "
+                              "local scores, (W,) z2 and an integer dof, or None")
+        return got
+
+    def _column_decisions(self, rule: Any, items: list[tuple[int, int, int, Any]], ok: list[int],
+                          pending: list[int], columns: ScoreColumns) -> "AlarmDecisions | None":
+        """``_decisions`` of a block scored as columns: the rule's ``decide_many`` on the
+        columns' Z^2 (a copy) and dof, the very arguments ``_decisions`` gives it from the
+        Scores; None when the rule has no usable ``decide_many``."""
+        decide_many = batched_method(rule, "decide", "decide_many") if self.batched else None
+        if decide_many is None:
+            return None
+        n = len(pending)
+        quality = np.fromiter((items[ok[r]][3].quality for r in pending), dtype=float, count=n)
+        got = decide_many(np.array(columns.z2, dtype=float), np.full(n, columns.dof, dtype=np.int64), quality)
+        return self._checked_decisions(rule, got, n)
+
+    @staticmethod
+    def _checked_decisions(rule: Any, got: Any, n: int) -> AlarmDecisions:
+        if not isinstance(got, AlarmDecisions) or len(got) != n:
+            raise PluginError(f"{type(rule).__qualname__}.decide_many returned {type(got).__name__} for {n} "
+                              "windows; expected loopwatch.types.AlarmDecisions of one entry per window "
+                              "(specs/plugins.md, batched twins)")
+        return got
+
     def _decisions(self, rule: Any, items: list[tuple[int, int, int, Any]], ok: list[int], pending: list[int],
                    all_scores: list[Any]) -> "list[Any] | AlarmDecisions":
         """Step 6 of a block's scored windows, in window order: the alarm rule's declared
@@ -746,12 +805,7 @@ class Monitor:
             if all(type(d) is int or (isinstance(d, np.integer) and not isinstance(d, np.bool_)) for d in dofs):
                 z2 = np.fromiter((s.z2 for s in all_scores), dtype=float, count=n)
                 quality = np.fromiter((items[ok[r]][3].quality for r in pending), dtype=float, count=n)
-                got = decide_many(z2, np.array(dofs, dtype=np.int64), quality)
-                if not isinstance(got, AlarmDecisions) or len(got) != n:
-                    raise PluginError(f"{type(rule).__qualname__}.decide_many returned {type(got).__name__} for {n} "
-                                      "windows; expected loopwatch.types.AlarmDecisions of one entry per window "
-                                      "(specs/plugins.md, batched twins)")
-                return got
+                return self._checked_decisions(rule, decide_many(z2, np.array(dofs, dtype=np.int64), quality), n)
         decide = rule.decide
         return [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3].quality)
                 for r, scores in zip(pending, all_scores)]
@@ -759,7 +813,7 @@ class Monitor:
     def _scored_records(self, rc: Any, items: list[tuple[int, int, int, Any]], ok: list[int], E_p: np.ndarray,
                         pending: list[int], all_scores: list[Any], decisions: "list[Any] | AlarmDecisions",
                         regime: str, done: list[tuple[int, dict[str, Any]]],
-                        block_scores: Any = None) -> list[dict[str, Any]]:
+                        block_scores: Any = None, score_cols: ScoreColumns | None = None) -> list[dict[str, Any]]:
         """The records of a block's scored windows (and the skip records of those whose
         scoring failed) appended to ``done``; returns the records whose evidence is to be
         pooled. Built by columns: the block's columns (arrays and lists whose ``tolist``
@@ -772,7 +826,8 @@ class Monitor:
         column) takes the window-by-window assembly (``_scored_record``). ``block_scores``:
         the scorer's list for every row (``score_many``'s): a ``ScoresList`` still holding
         the Scores it made gives the local scores and Z^2 as its arrays (copied), not by
-        stacking each window's."""
+        stacking each window's; ``score_cols``: the block scored as columns (``_score_columns``,
+        every row scored, no pooling), whose arrays are read likewise."""
         names_ind = rc.indicator_names
         pool = self.confirmation.pool
         failed = [r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
@@ -795,7 +850,9 @@ class Monitor:
         keys = self._record_keys()
         L_s = z2 = None
         made = getattr(block_scores, "made", None) if not failed else None
-        if made and len(made) == len(scores_l) and all(map(is_, scores_l, made)):
+        if score_cols is not None:
+            L_s, z2 = np.array(score_cols.local), np.array(score_cols.z2, dtype=float)
+        elif made and len(made) == len(scores_l) and all(map(is_, scores_l, made)):
             loc = block_scores.local
             if isinstance(loc, np.ndarray) and loc.dtype == np.float64 and loc.shape == (len(made), m):
                 L_s, z2 = np.array(loc), np.array(block_scores.z2, dtype=float)  # the Scores' rows and values

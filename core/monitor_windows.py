@@ -72,6 +72,10 @@ def outside_domain_flags(y: np.ndarray, x: np.ndarray, starts: np.ndarray, windo
     outside the bounds (the usual run: no window flagged). The same comparisons and exact
     counts, on y and x as they are (no (n, 1 + k) copy of the run)."""
     lo, hi = domain_bounds(rc, margin)
+    if (_any_outside_compiled is not None and y.dtype == np.float64 and x.dtype == np.float64 and x.ndim == 2
+            and y.flags.c_contiguous and x.flags.c_contiguous and x.shape[1] + 1 == lo.shape[0]):
+        if not _any_outside_compiled(y, x, lo, hi):  # one pass over the run, stops at a sample out
+            return None
     flagged = None
     for cols, sig in ((slice(0, 1), y[:, None]), (slice(1, None), x)):
         for mask in (sig < lo[cols], sig > hi[cols]):
@@ -82,6 +86,31 @@ def outside_domain_flags(y: np.ndarray, x: np.ndarray, starts: np.ndarray, windo
                 flagged = np.zeros((len(starts), 1 + x.shape[1]), dtype=bool)
             flagged[:, cols] |= (counts[starts + window] - counts[starts]) > 0
     return flagged
+
+
+def _any_outside_loop(y, x, lo, hi):  # pragma: no cover - compiled by numba
+    """Whether any sample of y (bounds lo[0], hi[0]) or of x's column j (lo[1 + j],
+    hi[1 + j]) is below or above its bounds: the comparisons of the masks
+    ``outside_domain_flags`` counts (a NaN is neither), row by row in memory order."""
+    for i in range(y.shape[0]):
+        v = y[i]
+        if v < lo[0] or v > hi[0]:
+            return True
+    k = x.shape[1]
+    for i in range(x.shape[0]):
+        for j in range(k):
+            v = x[i, j]
+            if v < lo[1 + j] or v > hi[1 + j]:
+                return True
+    return False
+
+
+try:  # optional extra `loopwatch[fast]`: without numba, the masks alone
+    import numba as _numba
+
+    _any_outside_compiled = _numba.njit(cache=True, nogil=True)(_any_outside_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _any_outside_compiled = None
 
 
 class RunWindows(Sequence):
@@ -117,11 +146,14 @@ def span_windows(span: SignalBlock, starts: np.ndarray, window: int, centred: bo
     window's numbers do not depend on the span it is taken from."""
     if not centred:
         return WindowBatch(span, starts, window, "sample")
-    sig = np.column_stack([span.y, span.x])
     # No re-anchoring on the span (that would make the values span-dependent): the
     # normalised signals are near zero by construction, and the estimator refits
     # exactly any window whose centring identity would cancel too many digits.
-    offsets = sliding_block_sums(sig, window, starts, first_block=first_block) / window
+    # The sums of y and of x's columns taken apart (each column's sums are its own, in
+    # the same order), side by side as the columns (y, x_1..x_k): no (n, 1 + k) copy.
+    sums = np.concatenate([sliding_block_sums(np.asarray(span.y)[:, None], window, starts, first_block=first_block),
+                           sliding_block_sums(np.asarray(span.x), window, starts, first_block=first_block)], axis=1)
+    offsets = sums / window
     return WindowBatch(span, starts, window, "centred", offsets)
 
 

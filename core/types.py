@@ -204,6 +204,23 @@ class Scores:
         return out
 
 
+@dataclass(frozen=True, eq=False)
+class ScoreColumns:
+    """The Scores of a block of complete indicator rows as columns: (W, m) ``z`` and
+    ``local``, (W,) float64 ``z2``, one ``dof`` for every row; ``scores()`` is the list
+    the scorer's ``score_many`` gives for those rows (``Scores.many`` of these arrays).
+    What a scorer's optional ``score_columns`` returns: the monitor reads the block's
+    local scores and Z^2 from it without one Scores object per window."""
+
+    z: np.ndarray
+    local: np.ndarray
+    z2: np.ndarray
+    dof: int
+
+    def scores(self) -> list["Scores"]:
+        return Scores.many(self.z, self.local, self.z2, self.dof)
+
+
 class ScoresList(list):
     """``Scores.many``'s list of Scores, with the (W, m) ``local`` matrix and the (W,)
     float64 ``z2`` their fields are rows / values of, and the Scores it was made with

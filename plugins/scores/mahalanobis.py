@@ -33,7 +33,7 @@ from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase
 from loopwatch.stages import clone as clone_of
 from loopwatch.statistics import ledoit_wolf
-from loopwatch.types import Scores
+from loopwatch.types import ScoreColumns, Scores
 
 # Relative spread below which a calibration column counts as constant: its values then
 # carry only rounding noise (e.g. spectral_energy of an input absent from the model).
@@ -599,6 +599,21 @@ class CrossProjectionScorer(StageBase):
             for i in np.flatnonzero(incomplete):
                 out[i] = self.score(e[i])
             return out  # type: ignore[return-value]
+        return self._complete_rows(e).scores()
+
+    def score_columns(self, indicators: np.ndarray) -> ScoreColumns | None:
+        """``score_many`` of a (W, m) matrix as columns (``loopwatch.types.ScoreColumns``:
+        the same z, local scores and Z^2, to the bit, with no Scores per row); None when a
+        row has a NaN entry (``score_many`` scores those rows one by one)."""
+        if not hasattr(self, "whitening_"):
+            raise EstimationError("cross-projection scorer: score() called before fit()")
+        e = _as_indicator_rows(indicators, tuple(self.names_))
+        if np.isnan(e).any():
+            return None
+        return self._complete_rows(e)
+
+    def _complete_rows(self, e: np.ndarray) -> ScoreColumns:
+        """The scores of complete rows (``score_many``'s arithmetic, one block)."""
         e = self._transformed(e)
         used = np.asarray(self.used_, dtype=int)
         z_all = e - self.intercepts_ - _rows_times(e, self.coefficients_.T)
@@ -608,7 +623,7 @@ class CrossProjectionScorer(StageBase):
         local[:, used] = dev / self.sigma_[used]
         w = _rows_times(dev, self.whitening_.T)
         z2 = np.sum(w * w, axis=1)
-        return Scores.many(z, local, z2, self.dof_)
+        return ScoreColumns(z, local, z2, self.dof_)
 
 
 def _rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:

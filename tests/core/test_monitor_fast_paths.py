@@ -90,3 +90,104 @@ def test_inline_settle_check_gives_the_per_window_paths_skips(spoiled):
     keys = ("t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
     assert _bits([{k: r[k] for k in keys} for r in batched]) == _bits([{k: r[k] for k in keys} for r in per_window])
     assert any(r["skip_reason"].startswith("settling") for r in batched)
+
+
+def _with_scorer(calibration, wrap):
+    mon = Monitor(calibration, "flight")
+    for rt in mon._runtime.values():
+        if rt.scorer is not None:
+            rt.scorer = wrap(rt.scorer)
+    return mon
+
+
+@pytest.mark.parametrize("chunk", [None, 1777])
+def test_blocks_scored_as_columns_give_the_records_of_the_scores(spoiled, chunk):
+    """The cross-projection scorer's ``score_columns`` (no Scores per window) and its
+    ``score_many`` (a subclass overriding it: batched_method then refuses the columns)
+    give the same records, bit for bit."""
+    from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
+    from loopwatch.stages import batched_method
+
+    class OwnMany(CrossProjectionScorer):
+        def score_many(self, indicators):
+            return super().score_many(indicators)
+
+    def as_own_many(scorer):
+        own = OwnMany.__new__(OwnMany)
+        own.__dict__.update(scorer.__dict__)
+        return own
+
+    calibration, flight = spoiled
+    mon = _with_scorer(calibration, as_own_many)
+    scorer = next(rt.scorer for rt in mon._runtime.values() if rt.scorer is not None)
+    assert batched_method(scorer, "score_many", "score_columns") is None
+    assert batched_method(scorer, "score", "score_many") is not None
+    by_scores = mon.feed_recording(flight, chunk=chunk)
+    by_columns = Monitor(calibration, "flight").feed_recording(flight, chunk=chunk)
+    assert sum(not r["skipped"] for r in by_columns) > 100
+    assert _bits(by_columns) == _bits(by_scores)
+
+
+def test_score_columns_of_the_wrong_shape_is_a_plugin_error(demo_calibration):
+    from loopwatch.errors import PluginError
+    from loopwatch.plugins.scores.mahalanobis import CrossProjectionScorer
+    from loopwatch.types import ScoreColumns
+
+    class Short(CrossProjectionScorer):
+        def score_columns(self, indicators):
+            got = super().score_columns(indicators)
+            return None if got is None else ScoreColumns(got.z[:-1], got.local[:-1], got.z2[:-1], got.dof)
+
+    def as_short(scorer):
+        short = Short.__new__(Short)
+        short.__dict__.update(scorer.__dict__)
+        return short
+
+    calibration, flight = demo_calibration
+    with pytest.raises(PluginError, match="score_columns returned ScoreColumns"):
+        _with_scorer(calibration, as_short).feed_recording(flight)
+
+
+@given(arrays(np.float64, st.tuples(st.integers(1, 60), st.integers(1, 4)),
+              elements=st.one_of(st.floats(-3.0, 3.0), st.sampled_from([np.nan, np.inf, -np.inf, 1e9, -1e9]))),
+       st.floats(-2.0, 0.0), st.floats(0.0, 2.0))
+@settings(max_examples=200, deadline=None)
+def test_compiled_domain_screen_is_the_masks_any(raw, low, high):
+    """_any_outside_loop (compiled with numba) says True exactly when a mask of
+    outside_domain_flags' numpy form has a True: y against (lo[0], hi[0]), x's columns
+    against theirs."""
+    from loopwatch import monitor_windows as mw
+
+    if mw._any_outside_compiled is None:
+        pytest.skip("numba not installed (the `fast` extra): the masks alone run")
+    k = raw.shape[1]
+    lo = np.linspace(low, low / 2, k)
+    hi = np.linspace(high, 2 * high, k)
+    y, x = np.ascontiguousarray(raw[:, 0]), np.ascontiguousarray(raw[:, 1:])
+    want = bool((raw < lo).any() or (raw > hi).any())
+    assert mw._any_outside_compiled(y, x, lo, hi) is want
+    assert mw._any_outside_loop(y, x, lo, hi) is want
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("first_block", [0, 7, 1999])
+def test_centring_offsets_of_y_and_x_apart_are_those_of_the_stacked_columns(first_block, compiled, monkeypatch):
+    """span_windows' window means, summed for y and for x's columns apart, are the bits
+    of the sums over the (n, 1 + k) stack they were taken from before (with the compiled
+    window sums and with the numpy chunk grids)."""
+    from loopwatch import window_sums
+    from loopwatch.monitor_windows import span_windows
+
+    if not compiled:
+        monkeypatch.setattr(window_sums, "_window_sums_compiled", None)
+    from loopwatch.types import SignalBlock
+    from loopwatch.window_sums import sliding_block_sums
+
+    rng = np.random.default_rng(first_block)
+    n, window = 6000, 2000
+    y, x = rng.normal(size=n) * 1e3, rng.normal(size=(n, 5)) * np.array([1e-3, 1.0, 1e2, 1e4, 1e6])
+    span = SignalBlock(y=y, x=x, input_names=tuple("abcde"), start=0, t0=0.0, dt=0.05, recording="r")
+    starts = np.arange(0, n - window + 1, 20)
+    got = span_windows(span, starts, window, True, first_block).offsets
+    want = sliding_block_sums(np.column_stack([y, x]), window, starts, first_block=first_block) / window
+    assert got.shape == want.shape and got.tobytes() == want.tobytes()

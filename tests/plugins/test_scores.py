@@ -327,3 +327,27 @@ def test_cube_root_makes_chi2_like_indicators_score_closer_to_chi2_than_raw():
     q_raw = np.quantile(z2_of(raw_scorer(keep=1.0).fit(cal, NAMES), fresh), 0.999)
     assert abs(q_cbrt / nominal - 1) < 0.25
     assert q_raw / nominal > 1.5
+
+
+@pytest.mark.parametrize("transform", ["none", "log"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_score_columns_are_score_many_to_the_bit(transform, seed):
+    """score_columns (what the monitor reads a complete block from) gives the arrays
+    score_many's Scores hold, bit for bit; ``scores()`` is score_many's list; None when
+    a row is incomplete (score_many scores those rows one by one)."""
+    rng = np.random.default_rng(seed)
+    e = np.abs(gaussian_indicators(rng, 400, correlated=True)) + 0.1
+    scorer = CrossProjectionScorer(transform=transform).fit(e[:300], NAMES)
+    rows = e[300:]
+    cols = scorer.score_columns(rows)
+    many = scorer.score_many(rows)
+    assert cols.local.dtype == np.float64 and cols.local.shape == (100, 4) and cols.dof == many[0].dof
+    for i, s in enumerate(many):
+        assert np.array_equal(cols.z[i], s.z) and np.array_equal(cols.local[i], s.local)
+        assert np.float64(cols.z2[i]).tobytes() == np.float64(s.z2).tobytes()
+    again = cols.scores()
+    assert [(s.z.tobytes(), s.local.tobytes(), s.z2, s.dof) for s in again] == \
+        [(s.z.tobytes(), s.local.tobytes(), s.z2, s.dof) for s in many]
+    rows = rows.copy()
+    rows[3, 1] = np.nan
+    assert scorer.score_columns(rows) is None

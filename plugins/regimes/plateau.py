@@ -37,6 +37,13 @@ def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> n
     n = signal.shape[0]
     if n < length:
         return np.zeros(0, dtype=bool)
+    if (_window_extrema_compiled is not None and signal.dtype == np.float64 and signal.ndim == 1
+            and signal.flags.c_contiguous and length >= 1 and bool(np.isfinite(signal).all())):
+        # Finite samples: the same maxima and minima by the compiled running extrema (one
+        # pass, ~3x faster than the two filters); a NaN sample takes the filters, as before.
+        hi, lo = np.empty(n - length + 1), np.empty(n - length + 1)
+        _window_extrema_compiled(signal, np.arange(n - length + 1, dtype=np.int64), length, hi, lo)
+        return (hi - lo) <= 2.0 * tolerance
     # origin -(length // 2) aligns the filter window to [s, s + length - 1].
     hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
@@ -507,12 +514,17 @@ class PlateauDetector(StageBase):
         linear = self.quality == "linear"
         sigmas_l = [t / 3.0 for t in tols_l]
         exp = math.exp
+        # RegimeMatch(regime, quality, level) without the frozen dataclass's per-field
+        # object.__setattr__: the same objects, the fields in the instance dict in order.
+        new = object.__new__
         for r, b, h, lv, d in zip(rows_l, best_l, has, mean_l, dist_best.tolist()):
+            m = new(RegimeMatch)
             if h:
                 q = float(max(0.0, 1.0 - d / tols_l[b])) if linear else float(exp(-0.5 * (d / sigmas_l[b]) ** 2))
-                out[r] = RegimeMatch(names[b], q, lv)
+                m.__dict__.update(regime=names[b], quality=q, level=lv)
             else:
-                out[r] = RegimeMatch(None, 0.0, lv)
+                m.__dict__.update(regime=None, quality=0.0, level=lv)
+            out[r] = m
         return out
 
 

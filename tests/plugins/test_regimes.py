@@ -14,6 +14,7 @@ from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
 from loopwatch.plugins.regimes import plateau as plateau_module
 from loopwatch.plugins.regimes.plateau import PlateauDetector, plateaus, stable_window_starts
+from loopwatch.types import RegimeMatch
 
 RATE = 10.0  # Hz
 DT = 1.0 / RATE
@@ -216,6 +217,29 @@ def test_stable_window_starts_equal_brute_force_range_test(seed, length, tol):
     np.testing.assert_array_equal(fast, brute)
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), length=st.integers(1, 80), tol=st.floats(0.0, 2.0),
+       nan_at=st.one_of(st.none(), st.integers(0, 199)), steps=st.booleans())
+def test_stable_window_starts_compiled_extrema_are_the_filters_bits(seed, length, tol, nan_at, steps):
+    """The compiled running extrema (numba, finite signals) give the stable windows of
+    the scipy filters (the path without numba and for a signal holding a NaN), flags equal."""
+    import loopwatch.plugins.regimes.plateau as plateau_module
+
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(200)) * 0.3
+    if steps:  # exact ties and flat stretches (ranges of exactly 0 and 2 tol)
+        x = np.round(x) * tol
+    if nan_at is not None:
+        x[nan_at] = np.nan
+    got = stable_window_starts(x, length, tol)
+    compiled = plateau_module._window_extrema_compiled
+    try:
+        plateau_module._window_extrema_compiled = None
+        want = stable_window_starts(x, length, tol)
+    finally:
+        plateau_module._window_extrema_compiled = compiled
+    np.testing.assert_array_equal(got, want)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
 def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):
@@ -325,6 +349,11 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
     batch = det.classify_many(signal, starts, window)
     single = [det.classify(block_of(signal[s : s + window], start=int(s))) for s in starts]
     assert [_exact(m) for m in batch] == [_exact(m) for m in single]
+    # the same objects: RegimeMatch, its fields in the instance dict in order, equal, hashable
+    made = [m for m in batch if m is not None]
+    assert all(type(m) is RegimeMatch and list(vars(m)) == ["regime", "quality", "level"] for m in made)
+    assert [m for m in made if m.level == m.level] == [m for m in single if m is not None and m.level == m.level]
+    assert len({hash(m) for m in made}) <= len(made)
 
 
 def test_plateau_classify_many_finds_stable_and_unstable_windows():

@@ -38,7 +38,8 @@ from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
 from loopwatch.types import AlarmDecisions, ScoreColumns, SignalBlock, WindowBatch
 from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_flags, span_windows
-from loopwatch.validity import exogenous_columns, window_means
+from loopwatch.validity import exogenous_columns, signal_source, window_means
+from loopwatch.window_sums import sliding_block_sums_pair
 
 if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine_score_law)
     from loopwatch.calibration import Calibration
@@ -539,9 +540,30 @@ class Monitor:
         dom = rc.context_domain
         if dom is None:
             return None
-        cols = exogenous_columns(self._span_block(a0, b0), self.calibration.config, dom.signals)
-        means = window_means(cols, starts, self.window, a0 + self._offset)
+        at = self._exogenous_at(tuple(dom.signals))
+        if at is None:  # an input among the exogenous signals: its columns stacked
+            cols = exogenous_columns(self._span_block(a0, b0), self.calibration.config, dom.signals)
+            means = window_means(cols, starts, self.window, a0 + self._offset)
+        else:  # window_means' sums of (regime, context) in one pass, its columns picked
+            sums = sliding_block_sums_pair(self._reg[a0:b0, None], self._ctx[a0:b0], self.window, starts,
+                                           first_block=a0 + self._offset)
+            means = sums[:, at] / float(self.window)
         return means, dom.outside(means)
+
+    def _exogenous_at(self, names: tuple[str, ...]) -> list[int] | None:
+        """Columns of (regime signal, context) that ``exogenous_columns`` takes ``names``
+        from (loopwatch.validity.signal_source), None when one is an input."""
+        cache = self.__dict__.setdefault("_exogenous_cache", {})
+        if names not in cache:
+            at: list[int] | None = []
+            for name in names:
+                where, i = signal_source(self.calibration.config, name)
+                if where == "input":
+                    at = None
+                    break
+                at.append(0 if where == "regime" else 1 + i)
+            cache[names] = at
+        return cache[names]
 
     def _span_block(self, a: int, b: int) -> SignalBlock:
         names = self.calibration.config.signals

@@ -15,7 +15,7 @@ import numpy as np
 from loopwatch.errors import PluginError
 from loopwatch.stages import batched_method
 from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
-from loopwatch.window_sums import sliding_block_sums
+from loopwatch.window_sums import sliding_block_sums_pair
 
 if TYPE_CHECKING:
     from loopwatch.monitor import Monitor
@@ -149,10 +149,10 @@ def span_windows(span: SignalBlock, starts: np.ndarray, window: int, centred: bo
     # No re-anchoring on the span (that would make the values span-dependent): the
     # normalised signals are near zero by construction, and the estimator refits
     # exactly any window whose centring identity would cancel too many digits.
-    # The sums of y and of x's columns taken apart (each column's sums are its own, in
-    # the same order), side by side as the columns (y, x_1..x_k): no (n, 1 + k) copy.
-    sums = np.concatenate([sliding_block_sums(np.asarray(span.y)[:, None], window, starts, first_block=first_block),
-                           sliding_block_sums(np.asarray(span.x), window, starts, first_block=first_block)], axis=1)
+    # The sums of the columns (y, x_1..x_k) in one pass over y and x (each column's sums
+    # its own, in the same order): no (n, 1 + k) copy.
+    sums = sliding_block_sums_pair(np.asarray(span.y, dtype=float)[:, None], np.asarray(span.x, dtype=float),
+                                   window, starts, first_block=first_block)
     offsets = sums / window
     return WindowBatch(span, starts, window, "centred", offsets)
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["chunk_grid", "chunk_window_sums", "sliding_block_sums"]
+__all__ = ["chunk_grid", "chunk_window_sums", "sliding_block_sums", "sliding_block_sums_pair"]
 
 
 def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_block: int = 0,
@@ -55,6 +55,24 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_blo
         prefix, flat = chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
         flat[lead: lead + blocks.shape[0]] = prefix_blocks
     return chunk_window_sums(suffix, prefix, q, np.asarray(starts, dtype=np.intp) + lead)
+
+
+def sliding_block_sums_pair(first: np.ndarray, second: np.ndarray, q: int, starts: np.ndarray,
+                            first_block: int = 0) -> np.ndarray:
+    """``sliding_block_sums(np.column_stack([first, second]), ...)``, the same numbers
+    (each column's sums its own), without stacking the (n, k1 + k2) copy: with numba and
+    increasing starts, one compiled pass over both (n, k1) and (n, k2) arrays; else the
+    stack and ``sliding_block_sums``."""
+    starts = np.asarray(starts, dtype=np.intp)
+    if (_window_sums_pair_compiled is not None and first.ndim == 2 and second.ndim == 2
+            and first.dtype == np.float64 and second.dtype == np.float64 and first.shape[0] == second.shape[0]
+            and starts.size and _is_sorted(starts) and starts[0] >= 0 and int(starts[-1]) + q <= first.shape[0]):
+        lead = int(first_block) % q
+        out = np.empty((starts.size, first.shape[1] + second.shape[1]))
+        _window_sums_pair_compiled(np.ascontiguousarray(first), np.ascontiguousarray(second), q, lead,
+                                   starts.astype(np.int64) + lead, out)
+        return out
+    return sliding_block_sums(np.column_stack([first, second]), q, starts, first_block=first_block)
 
 
 def chunk_grid(n: int, q: int, lead: int, tail: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -119,7 +137,7 @@ def _is_sorted(starts: np.ndarray) -> bool:
     return bool(starts.size < 2 or np.all(starts[1:] >= starts[:-1]))
 
 
-def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compiled by numba
+def _window_sums_loop(blocks, extra, q, lead, starts, out):  # pragma: no cover - compiled by numba
     """``sliding_block_sums`` (no ``prefix_blocks``) of the windows at ``starts`` (positions
     on the padded grid, increasing), without building the grid: per chunk c of the padded
     sequence g (``lead`` zeros, the blocks, zeros to the end of the last chunk), the
@@ -127,8 +145,13 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
     P[j] = P[j - 1] + g[j] (P[0] = g[0]), each added in the order of ``_running_sums``
     (pads included: 0.0 + -0.0 is 0.0 there too), kept only where a window needs it; a
     window starting at position j of chunk c is S_c[j] + P_{c+1}[j - 1], or S_c[0] + 0.0
-    when j = 0, as ``chunk_window_sums`` adds them. The same numbers to the bit."""
-    n, width = blocks.shape
+    when j = 0, as ``chunk_window_sums`` adds them. The same numbers to the bit.
+
+    ``extra`` (n, k2): further columns after those of ``blocks`` (n, k1), summed in the
+    same pass (the sums of ``np.column_stack([blocks, extra])``: each column's own, in
+    the same order; the pass's time goes to its walk, not to its width)."""
+    n, width1 = blocks.shape
+    width = width1 + extra.shape[1]
     n_win = starts.shape[0]
     acc = np.empty(width)
     w = n_win - 1  # reversed sums: per chunk, from its end down to its first window's start
@@ -137,8 +160,10 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
         j = q - 1
         pos = base + j - lead
         if 0 <= pos < n:
-            for i in range(width):
+            for i in range(width1):
                 acc[i] = blocks[pos, i]
+            for i in range(width1, width):
+                acc[i] = extra[pos, i - width1]
         else:
             for i in range(width):
                 acc[i] = 0.0
@@ -148,8 +173,10 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
                 j -= 1
                 pos = base + j - lead
                 if 0 <= pos < n:
-                    for i in range(width):
+                    for i in range(width1):
                         acc[i] = blocks[pos, i] + acc[i]
+                    for i in range(width1, width):
+                        acc[i] = extra[pos, i - width1] + acc[i]
                 else:
                     for i in range(width):
                         acc[i] = 0.0 + acc[i]
@@ -167,8 +194,10 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
         j = 0
         pos = base - lead
         if 0 <= pos < n:
-            for i in range(width):
+            for i in range(width1):
                 acc[i] = blocks[pos, i]
+            for i in range(width1, width):
+                acc[i] = extra[pos, i - width1]
         else:
             for i in range(width):
                 acc[i] = 0.0
@@ -178,8 +207,10 @@ def _window_sums_loop(blocks, q, lead, starts, out):  # pragma: no cover - compi
                 j += 1
                 pos = base + j - lead
                 if 0 <= pos < n:
-                    for i in range(width):
+                    for i in range(width1):
                         acc[i] = acc[i] + blocks[pos, i]
+                    for i in range(width1, width):
+                        acc[i] = acc[i] + extra[pos, i - width1]
                 else:
                     for i in range(width):
                         acc[i] = acc[i] + 0.0
@@ -246,9 +277,14 @@ try:  # optional extra `loopwatch[fast]`
     import numba as _numba
 
     _running_sums_compiled = _numba.njit(cache=True, nogil=True)(_running_sums_loop)
-    _window_sums_compiled = _numba.njit(cache=True, nogil=True)(_window_sums_loop)
+    _window_sums_pair_compiled = _numba.njit(cache=True, nogil=True)(_window_sums_loop)
+
+    def _window_sums_compiled(blocks, q, lead, starts, out, _pair=_window_sums_pair_compiled):
+        """``_window_sums_loop`` of one array (no extra columns), compiled."""
+        _pair(blocks, np.empty((blocks.shape[0], 0)), q, lead, starts, out)
     _window_extrema_compiled = _numba.njit(cache=True, nogil=True)(_window_extrema_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _running_sums_compiled = None
     _window_sums_compiled = None
+    _window_sums_pair_compiled = None
     _window_extrema_compiled = None

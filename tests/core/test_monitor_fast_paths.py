@@ -1,5 +1,6 @@
 """The monitor's per-feed and per-run shortcuts (the gap check's finite-row test, the
-domain check of a run with no sample out, the settle check of a held regime inline)
+domain check of a run with no sample out, the context domain's window means without
+stacking the exogenous columns, the settle check of a held regime inline)
 give the records of the general code they stand for, to the bit: on a flight with
 non-finite samples in the inputs and the context, a unit error in one input and
 regime changes, in whole and in chunks."""
@@ -63,6 +64,8 @@ def _reference_monitor_module(monkeypatch):
         return flagged
 
     monkeypatch.setattr(monitor_module, "outside_domain_flags", flags)
+    # the context domain's window means from the stacked exogenous columns
+    monkeypatch.setattr(Monitor, "_exogenous_at", lambda self, names: None)
 
 
 @pytest.mark.parametrize("chunk", [None, 1777])
@@ -190,4 +193,29 @@ def test_centring_offsets_of_y_and_x_apart_are_those_of_the_stacked_columns(firs
     starts = np.arange(0, n - window + 1, 20)
     got = span_windows(span, starts, window, True, first_block).offsets
     want = sliding_block_sums(np.column_stack([y, x]), window, starts, first_block=first_block) / window
+    assert got.shape == want.shape and got.tobytes() == want.tobytes()
+
+
+@given(st.integers(1, 3), st.integers(0, 4), st.integers(1, 50), st.integers(0, 120), st.integers(0, 400),
+       st.booleans())
+@settings(max_examples=150, deadline=None)
+def test_window_sums_of_a_pair_are_those_of_the_stacked_columns(k1, k2, q, first_block, seed, compiled):
+    """sliding_block_sums_pair (one compiled pass over two arrays; the stack without numba)
+    gives the bits of sliding_block_sums of their column stack."""
+    from loopwatch import window_sums as ws
+
+    rng = np.random.default_rng(seed)
+    n = q + int(rng.integers(0, 300))
+    a = rng.normal(size=(n, k1)) * 10.0 ** rng.integers(-8, 8, size=k1)
+    b = rng.normal(size=(n, k2)) * 10.0 ** rng.integers(-8, 8, size=k2)
+    a[rng.random(a.shape) < 0.01] = -0.0
+    starts = np.unique(rng.integers(0, n - q + 1, size=int(rng.integers(1, 40))))
+    saved = ws._window_sums_pair_compiled
+    try:
+        if not compiled:
+            ws._window_sums_pair_compiled = None
+        got = ws.sliding_block_sums_pair(a, b, q, starts, first_block=first_block)
+    finally:
+        ws._window_sums_pair_compiled = saved
+    want = ws.sliding_block_sums(np.column_stack([a, b]), q, starts, first_block=first_block)
     assert got.shape == want.shape and got.tobytes() == want.tobytes()

@@ -116,8 +116,10 @@ def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[in
     starts = np.zeros(n, dtype=np.int64)
     starts[: ok.shape[0]] = ok
     csum = np.concatenate(([0], np.cumsum(starts)))
-    idx = np.arange(n)
-    covered = (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0
+    # covered[i] = csum[i + 1] - csum[max(i + 1 - length, 0)] > 0, by slices (the same
+    # integers): csum[0] = 0 for i < length, csum[i + 1 - length] after.
+    lag = min(length, n)
+    covered = (csum[1:] - np.concatenate((np.zeros(lag, dtype=csum.dtype), csum[1: n - lag + 1]))) > 0
     out: list[tuple[int, int]] = []
     for a, b in _runs(covered):  # at most n / length runs
         piece = signal[a:b]

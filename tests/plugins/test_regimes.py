@@ -240,6 +240,44 @@ def test_stable_window_starts_compiled_extrema_are_the_filters_bits(seed, length
     np.testing.assert_array_equal(got, want)
 
 
+def _plateaus_reference(signal, length, tolerance):
+    """plateaus() as first written: the covered samples by gathered prefix counts, the
+    stable windows by the scipy filters."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    from loopwatch.plugins.regimes.plateau import _runs
+
+    n = signal.shape[0]
+    if n < length:
+        return []
+    hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    ok = (hi - lo)[: n - length + 1] <= 2.0 * tolerance
+    if not ok.any():
+        return []
+    starts = np.zeros(n, dtype=np.int64)
+    starts[: ok.shape[0]] = ok
+    csum = np.concatenate(([0], np.cumsum(starts)))
+    idx = np.arange(n)
+    covered = (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0
+    out = []
+    for a, b in _runs(covered):
+        piece = signal[a:b]
+        inside = np.abs(piece - np.median(piece)) <= tolerance
+        out.extend((a + c, a + d) for c, d in _runs(inside) if d - c >= length)
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), length=st.integers(1, 120), tol=st.floats(0.0, 2.0),
+       steps=st.booleans())
+def test_plateaus_are_those_of_the_first_definition(seed, n, length, tol, steps):
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(n)) * 0.2
+    if steps:
+        x = np.round(x) * max(tol, 0.1)
+    assert plateaus(x, length, tol) == _plateaus_reference(x, length, tol)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
 def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):

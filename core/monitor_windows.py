@@ -15,13 +15,13 @@ import numpy as np
 from loopwatch.errors import PluginError
 from loopwatch.stages import batched_method
 from loopwatch.types import ModelBatch, SignalBlock, WindowBatch
-from loopwatch.window_sums import sliding_block_sums
+from loopwatch.window_sums import sliding_block_sums_pair
 
 if TYPE_CHECKING:
     from loopwatch.monitor import Monitor
 
-__all__ = ["RunWindows", "checked_models", "domain_bounds", "indicator_values", "outside_domain_many",
-           "span_windows"]
+__all__ = ["RunWindows", "checked_models", "domain_bounds", "indicator_values", "outside_domain_flags",
+           "outside_domain_many", "span_windows"]
 
 
 def domain_bounds(rc: Any, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +65,54 @@ def outside_domain_many(raw: np.ndarray, starts: np.ndarray, window: int, rc: An
     return out
 
 
+def outside_domain_flags(y: np.ndarray, x: np.ndarray, starts: np.ndarray, window: int, rc: Any,
+                         margin: float) -> np.ndarray | None:
+    """``outside_domain_many`` of the columns (y, x_1..x_k) as a (W, 1 + k) bool matrix
+    (signal j of window p outside: ``flagged[p, j]``), None when no sample of y or x is
+    outside the bounds (the usual run: no window flagged). The same comparisons and exact
+    counts, on y and x as they are (no (n, 1 + k) copy of the run)."""
+    lo, hi = domain_bounds(rc, margin)
+    if (_any_outside_compiled is not None and y.dtype == np.float64 and x.dtype == np.float64 and x.ndim == 2
+            and y.flags.c_contiguous and x.flags.c_contiguous and x.shape[1] + 1 == lo.shape[0]):
+        if not _any_outside_compiled(y, x, lo, hi):  # one pass over the run, stops at a sample out
+            return None
+    flagged = None
+    for cols, sig in ((slice(0, 1), y[:, None]), (slice(1, None), x)):
+        for mask in (sig < lo[cols], sig > hi[cols]):
+            if not mask.any():
+                continue
+            counts = np.concatenate([np.zeros((1, mask.shape[1]), dtype=np.int64), np.cumsum(mask, axis=0)])
+            if flagged is None:
+                flagged = np.zeros((len(starts), 1 + x.shape[1]), dtype=bool)
+            flagged[:, cols] |= (counts[starts + window] - counts[starts]) > 0
+    return flagged
+
+
+def _any_outside_loop(y, x, lo, hi):  # pragma: no cover - compiled by numba
+    """Whether any sample of y (bounds lo[0], hi[0]) or of x's column j (lo[1 + j],
+    hi[1 + j]) is below or above its bounds: the comparisons of the masks
+    ``outside_domain_flags`` counts (a NaN is neither), row by row in memory order."""
+    for i in range(y.shape[0]):
+        v = y[i]
+        if v < lo[0] or v > hi[0]:
+            return True
+    k = x.shape[1]
+    for i in range(x.shape[0]):
+        for j in range(k):
+            v = x[i, j]
+            if v < lo[1 + j] or v > hi[1 + j]:
+                return True
+    return False
+
+
+try:  # optional extra `loopwatch[fast]`: without numba, the masks alone
+    import numba as _numba
+
+    _any_outside_compiled = _numba.njit(cache=True, nogil=True)(_any_outside_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _any_outside_compiled = None
+
+
 class RunWindows(Sequence):
     """Normalised windows of a run, each transformed alone when asked for (the per-item
     path, for a normaliser that does not declare its sample-wise form; see
@@ -98,11 +146,14 @@ def span_windows(span: SignalBlock, starts: np.ndarray, window: int, centred: bo
     window's numbers do not depend on the span it is taken from."""
     if not centred:
         return WindowBatch(span, starts, window, "sample")
-    sig = np.column_stack([span.y, span.x])
     # No re-anchoring on the span (that would make the values span-dependent): the
     # normalised signals are near zero by construction, and the estimator refits
     # exactly any window whose centring identity would cancel too many digits.
-    offsets = sliding_block_sums(sig, window, starts, first_block=first_block) / window
+    # The sums of the columns (y, x_1..x_k) in one pass over y and x (each column's sums
+    # its own, in the same order): no (n, 1 + k) copy.
+    sums = sliding_block_sums_pair(np.asarray(span.y, dtype=float)[:, None], np.asarray(span.x, dtype=float),
+                                   window, starts, first_block=first_block)
+    offsets = sums / window
     return WindowBatch(span, starts, window, "centred", offsets)
 
 

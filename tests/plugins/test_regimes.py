@@ -14,6 +14,7 @@ from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
 from loopwatch.plugins.regimes import plateau as plateau_module
 from loopwatch.plugins.regimes.plateau import PlateauDetector, plateaus, stable_window_starts
+from loopwatch.types import RegimeMatch
 
 RATE = 10.0  # Hz
 DT = 1.0 / RATE
@@ -216,6 +217,67 @@ def test_stable_window_starts_equal_brute_force_range_test(seed, length, tol):
     np.testing.assert_array_equal(fast, brute)
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), length=st.integers(1, 80), tol=st.floats(0.0, 2.0),
+       nan_at=st.one_of(st.none(), st.integers(0, 199)), steps=st.booleans())
+def test_stable_window_starts_compiled_extrema_are_the_filters_bits(seed, length, tol, nan_at, steps):
+    """The compiled running extrema (numba, finite signals) give the stable windows of
+    the scipy filters (the path without numba and for a signal holding a NaN), flags equal."""
+    import loopwatch.plugins.regimes.plateau as plateau_module
+
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(200)) * 0.3
+    if steps:  # exact ties and flat stretches (ranges of exactly 0 and 2 tol)
+        x = np.round(x) * tol
+    if nan_at is not None:
+        x[nan_at] = np.nan
+    got = stable_window_starts(x, length, tol)
+    compiled = plateau_module._window_extrema_compiled
+    try:
+        plateau_module._window_extrema_compiled = None
+        want = stable_window_starts(x, length, tol)
+    finally:
+        plateau_module._window_extrema_compiled = compiled
+    np.testing.assert_array_equal(got, want)
+
+
+def _plateaus_reference(signal, length, tolerance):
+    """plateaus() as first written: the covered samples by gathered prefix counts, the
+    stable windows by the scipy filters."""
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+    from loopwatch.plugins.regimes.plateau import _runs
+
+    n = signal.shape[0]
+    if n < length:
+        return []
+    hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
+    ok = (hi - lo)[: n - length + 1] <= 2.0 * tolerance
+    if not ok.any():
+        return []
+    starts = np.zeros(n, dtype=np.int64)
+    starts[: ok.shape[0]] = ok
+    csum = np.concatenate(([0], np.cumsum(starts)))
+    idx = np.arange(n)
+    covered = (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0
+    out = []
+    for a, b in _runs(covered):
+        piece = signal[a:b]
+        inside = np.abs(piece - np.median(piece)) <= tolerance
+        out.extend((a + c, a + d) for c, d in _runs(inside) if d - c >= length)
+    return out
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), length=st.integers(1, 120), tol=st.floats(0.0, 2.0),
+       steps=st.booleans())
+def test_plateaus_are_those_of_the_first_definition(seed, n, length, tol, steps):
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(n)) * 0.2
+    if steps:
+        x = np.round(x) * max(tol, 0.1)
+    assert plateaus(x, length, tol) == _plateaus_reference(x, length, tol)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
 def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):
@@ -325,6 +387,11 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
     batch = det.classify_many(signal, starts, window)
     single = [det.classify(block_of(signal[s : s + window], start=int(s))) for s in starts]
     assert [_exact(m) for m in batch] == [_exact(m) for m in single]
+    # the same objects: RegimeMatch, its fields in the instance dict in order, equal, hashable
+    made = [m for m in batch if m is not None]
+    assert all(type(m) is RegimeMatch and list(vars(m)) == ["regime", "quality", "level"] for m in made)
+    assert [m for m in made if m.level == m.level] == [m for m in single if m is not None and m.level == m.level]
+    assert len({hash(m) for m in made}) <= len(made)
 
 
 def test_plateau_classify_many_finds_stable_and_unstable_windows():

@@ -145,6 +145,41 @@ def table_bytes(frame: Any, path: str | Path) -> bytes:
     return buf.getvalue()
 
 
+_COVERAGE_KINDS = {"recording": "str", "category": "str", "detail": "str", "seconds": "float", "fraction": "float",
+                   "plateau_seconds": "float", "plateau_fraction": "float"}
+_TRANSITION_KINDS = {"recording": "str", "t_start": "float", "t_end": "float", "from": "str", "to": "str",
+                     "gain": "float", "gain_se": "float", "reference": "float", "z": "float", "alarm": "bool",
+                     "skip_reason": "str"}
+
+
+def rows_table_bytes(rows: Sequence[dict], columns: Sequence[str], kinds: dict[str, str], path: str | Path) -> bytes:
+    """``table_bytes`` of ``pandas.DataFrame.from_records(rows, columns=columns)``: for a
+    Parquet file of plain columns (``loopwatch.arrow_tables``) without pandas, the same
+    bytes; otherwise through the frame."""
+    if Path(path).name.lower().endswith((".parquet", ".pq")):
+        from loopwatch.arrow_tables import frame_parquet_bytes, plain_columns
+
+        plain = plain_columns(rows, {c: kinds[c] for c in columns})
+        if plain is not None:
+            return frame_parquet_bytes(plain, {c: kinds[c] for c in columns})
+    import pandas as pd
+
+    return table_bytes(pd.DataFrame.from_records(rows, columns=list(columns)), path)
+
+
+def coverage_table_bytes(rows: Sequence[dict], path: str | Path) -> bytes:
+    """The coverage table's bytes at ``path`` (``coverage.coverage_rows``' rows)."""
+    from loopwatch.coverage import COVERAGE_COLUMNS
+
+    return rows_table_bytes(rows, COVERAGE_COLUMNS, _COVERAGE_KINDS, path)
+
+
+def transitions_table_bytes(results: Sequence[dict], path: str | Path) -> bytes:
+    """The transition table's bytes at ``path``: ``table_bytes(transitions_frame(results), path)``."""
+    return rows_table_bytes([{c: r.get(c) for c in TRANSITION_COLUMNS} for r in results], TRANSITION_COLUMNS,
+                            _TRANSITION_KINDS, path)
+
+
 def write_records(frame: Any, path: str | Path) -> Path:
     """``write_table`` for a records frame: Parquet of ``streaming.records_schema`` (the
     streamed writer's: the same rows give the same bytes on both paths), else as
@@ -299,8 +334,6 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     online learning (``score_windows = "online"``) learns it on its first P windows, and
     that law, frozen, scores the next files from their first window. The calibration with
     every law so learnt is written there (decision 13 of issue 26)."""
-    import pandas as pd
-
     from loopwatch.monitor import records_frame, summarise
     from loopwatch.progress import Progress
     from loopwatch.session import session_records
@@ -347,6 +380,8 @@ def run_monitor(calibration_path: str, files: Sequence[str], out: str | None, pl
     if stream:
         return cal, None, _monitor_streamed(cal, reg, calibration_path, files, out, plot_dir, chunk, quiet, signatures,
                                             save_calibration, checkpoint, resume)
+    import pandas as pd
+
     recs = _monitored_recordings(lambda: load_recordings(files, cal.config.signals), cal, calibration_path)
     records: list[dict] = []
     isolator = None
@@ -460,9 +495,7 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
     """``run_monitor`` with ``stream``: the same checks, records, tables, lines and charts.
     ``checkpoint`` / ``resume``: the run's state saved there after every chunk / the run
     continued from that state (``loopwatch.streaming.StreamCheckpoint``)."""
-    import pandas as pd
-
-    from loopwatch.coverage import COVERAGE_COLUMNS, coverage_rows
+    from loopwatch.coverage import coverage_rows
     from loopwatch.progress import Progress
     from loopwatch.streaming import monitor_files, scan_recording
 
@@ -485,15 +518,16 @@ def _monitor_streamed(cal: Any, reg: Any, calibration_path: str, files: Sequence
             outs.write(save_calibration, calibration_bytes(run.calibration))
         if out is not None:
             rows = [row for c in coverage.values() for row in coverage_rows(c)]
-            table = pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS))
-            outs.write(coverage_table_path(out), table_bytes(table, coverage_table_path(out)))
+            outs.write(coverage_table_path(out), coverage_table_bytes(rows, coverage_table_path(out)))
             if cal.transition_test is not None:
-                outs.write(transitions_table_path(out), table_bytes(transitions_frame(run.transitions),
-                                                                    transitions_table_path(out)))
+                outs.write(transitions_table_path(out), transitions_table_bytes(run.transitions,
+                                                                                transitions_table_path(out)))
         if not quiet:
             for s in summary.summaries():
                 top, first = None, None
                 if signatures is not None and s.alarms:
+                    import pandas as pd
+
                     top = pd.Series(summary.isolation.get(s.recording, []), dtype=object).value_counts()
                     first = summary.first_ranking.get(s.recording)
                 _print_summary(s, top, coverage.get(s.recording), first, isolator)

@@ -44,9 +44,12 @@ import csv
 import gzip
 import io
 import json
+import queue
 import re
+import sys
+import threading
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Iterator, Sequence, TypeVar
 
 import numpy as np
 
@@ -75,6 +78,12 @@ CSV_BLOCK_BYTES = 1 << 19
 CSV_THREADS = True
 #: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
 MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
+
+#: Chunks the reader thread of ``read_ahead`` parses ahead of the monitor (CSV blocks of
+#: ``CSV_BLOCK_BYTES``, Parquet batches of ``PARQUET_BATCH_ROWS``, text chunks): 2 keeps
+#: the thread busy while the monitor computes and adds ~1 MB (a CSV) to what is held.
+#: 0: no reader thread (chunks parsed in the calling thread, as before).
+READ_AHEAD = 2
 
 #: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.
 PARQUET_BATCH_ROWS = 65_536
@@ -125,21 +134,23 @@ def _open_bytes(path: Path) -> Any:
 @contextlib.contextmanager
 def csv_read_errors(path: Path) -> Iterator[None]:
     """What pandas raises on a file that is not a readable CSV, as a DataError naming the
-    file (one line, a short excerpt of the parser's message); DataErrors pass through."""
-    import pandas as pd
-
+    file (one line, a short excerpt of the parser's message); DataErrors pass through.
+    pandas is not imported for it: an error of pandas' comes from a pandas already imported."""
     try:
         yield
     except DataError:
         raise
     except UnicodeDecodeError:
         raise DataError(f"{path}: not a text CSV file (binary content?)") from None
-    except pd.errors.EmptyDataError:
-        raise DataError(f"{path}: file has no header and no data") from None
-    except pd.errors.ParserError as exc:
-        raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
     except (OSError, EOFError) as exc:
         raise DataError(f"{path}: cannot read: {excerpt(exc, 200)}") from None
+    except Exception as exc:
+        pd = sys.modules.get("pandas")
+        if pd is not None and isinstance(exc, pd.errors.EmptyDataError):
+            raise DataError(f"{path}: file has no header and no data") from None
+        if pd is not None and isinstance(exc, pd.errors.ParserError):
+            raise DataError(f"{path}: malformed CSV (truncated file?): {excerpt(exc, 200)}") from None
+        raise
 
 
 def refuse_nul_bytes(path: Path) -> None:
@@ -189,9 +200,8 @@ def _field_count(line: bytes, sep: str) -> int:
 def read_header(path: Path, sep: str) -> list[str]:
     """The header's names as written (pandas would rename a second ``LVDT`` to ``LVDT.1``),
     read from at most ``MAX_HEADER_BYTES`` bytes; DataError for a longer first line or more
-    than ``MAX_COLUMNS`` columns, before the parser sees them."""
-    import pandas as pd
-
+    than ``MAX_COLUMNS`` columns, before the parser sees them. A plain line (``_plain_names``)
+    is split here, else pandas' parser reads it."""
     with csv_read_errors(path), _open_bytes(path) as fh:
         head = fh.read(MAX_HEADER_BYTES + 1)
     end = _header_end(head)
@@ -204,10 +214,31 @@ def read_header(path: Path, sep: str) -> list[str]:
     if count > MAX_COLUMNS:
         raise DataError(f"{path}: the header has {count:,} columns, more than the {MAX_COLUMNS:,} a recording may "
                         "have; keep the signals used (and a few more) in the file")
+    names = _plain_names(head[:end], sep)
+    if names is not None:
+        return names
+    import pandas as pd
+
     with csv_read_errors(path):
         first = pd.read_csv(io.BytesIO(head[:end]), sep=sep, header=None, nrows=1, dtype=str,
                             keep_default_na=False, na_filter=False)
     return [str(c) for c in first.iloc[0].tolist()]
+
+
+def _plain_names(line: bytes, sep: str) -> list[str] | None:
+    """The names of a header line that pandas' parser splits at ``sep`` and nothing else
+    (ASCII, no quote, no line break inside, not starting with a blank, a one-character
+    separator; blank lines before it skipped as pandas skips them), None for any other
+    (pandas reads it: tests/core/test_recording_files.py checks both agree)."""
+    line = line.lstrip(b"\r\n")
+    if line.endswith(b"\n"):
+        line = line[:-1]
+    if line.endswith(b"\r"):
+        line = line[:-1]
+    if (len(sep) != 1 or sep in '"\r\n' or not line or not line.isascii() or b'"' in line or b"\r" in line
+            or b"\n" in line or b"\x00" in line or line[:1].isspace() or not line.strip()):
+        return None
+    return line.decode("ascii").split(sep)
 
 
 def chunk_rows(columns: int, rows: int) -> int:
@@ -248,6 +279,78 @@ def check_row_fields(path: Path, sep: str, header: Sequence[str]) -> None:
             raise _long_row_error(path, sep, len(header), line=long_rows[0]) from None
 
 
+_T = TypeVar("_T")
+_DONE = object()
+#: Seconds between a reader thread's / its consumer's checks of the other's state.
+_POLL = 0.05
+#: Seconds a closing consumer waits for its reader thread to stop (the thread is a daemon:
+#: a read stuck in the file system cannot keep the process alive).
+_JOIN = 5.0
+
+
+def read_ahead(items: Iterator[_T], depth: int | None = None) -> Iterator[_T]:
+    """``items``, each produced in a reader thread at most ``depth`` (``READ_AHEAD``) items
+    ahead of the consumer: pyarrow's parse of the next chunk releases the GIL and runs
+    while the monitor computes on this one. The consumer gets the same items in the same
+    order, and an exception raised in ``items`` (a DataError naming the file, row and
+    column; NotPlain) is raised here, the same object, after every item produced before it
+    and at the same point of the consumer's work: records written before a bad row are as
+    without the thread. Closing this iterator (the consumer done, failed, interrupted)
+    stops the thread at its next item and closes ``items`` in it; the thread never blocks
+    the process's exit. ``depth`` 0: ``items`` itself, no thread."""
+    depth = READ_AHEAD if depth is None else depth
+    if depth <= 0:
+        return items
+    return _read_ahead(items, depth)
+
+
+def _read_ahead(items: Iterator[_T], depth: int) -> Iterator[_T]:
+    handoff: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(entry: tuple[bool, Any]) -> bool:
+        while not stop.is_set():
+            try:
+                handoff.put(entry, timeout=_POLL)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in items:
+                if not put((True, item)):
+                    return
+            put((True, _DONE))
+        except BaseException as exc:  # handed over as it is: the consumer raises it
+            put((False, exc))
+        finally:
+            close = getattr(items, "close", None)
+            if close is not None:
+                close()
+
+    thread = threading.Thread(target=produce, name="loopwatch-read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            try:
+                ok, item = handoff.get(timeout=_POLL)
+            except queue.Empty:
+                if not thread.is_alive() and handoff.empty():
+                    raise RuntimeError("the reader thread stopped without a result") from None
+                continue
+            if not ok:
+                raise item
+            if item is _DONE:
+                return
+            yield item
+            del item  # not held by this frame while the consumer works
+    finally:
+        stop.set()
+        thread.join(_JOIN)
+
+
 class NotPlain(Exception):
     """The typed CSV reader cannot vouch for giving the text reader's values and verdict
     here (module docstring): the caller reads with the text reader instead."""
@@ -269,14 +372,30 @@ def _arrow_stream(path: Path) -> Any:
     return pa.input_stream(str(path), compression="gzip" if path.name.lower().endswith(".gz") else None)
 
 
+def arrow_floats(values: Any) -> np.ndarray:
+    """A float64 Arrow array as a new, writable numpy array, a null as NaN (the bits of
+    np.nan): the values of ``values.to_numpy(zero_copy_only=False)`` copied (the text
+    reader's arrays are writable, and a slice must not pin a block), read from the
+    buffers (``to_numpy`` imports pandas on its first call: ~0.7 s, ~50 MB). A chunked
+    array: its chunks' values end to end."""
+    chunks = getattr(values, "chunks", None)
+    if chunks is not None:
+        return np.concatenate([arrow_floats(c) for c in chunks]) if chunks else np.empty(0)
+    n, offset = len(values), values.offset
+    if n == 0:
+        return np.empty(0)
+    validity, data = values.buffers()[:2]
+    out = np.frombuffer(data, dtype=np.float64, count=n, offset=offset * 8).copy()
+    if values.null_count:
+        bits = np.unpackbits(np.frombuffer(validity, dtype=np.uint8), count=offset + n, bitorder="little")
+        out[bits[offset:] == 0] = np.nan
+    return out
+
+
 def _plain_floats(values: Any) -> np.ndarray:
     """A float64 column of the typed reader as a numpy array (a null, a missing cell: NaN);
     NotPlain for a NaN or a negative zero written otherwise (module docstring)."""
-    # A null is NaN (the bits of np.nan); without nulls a read-only view of Arrow's buffer,
-    # copied (the text reader's arrays are writable, and a slice must not pin a block).
-    out = values.to_numpy(zero_copy_only=False)
-    if not out.flags.writeable:
-        out = out.copy()
+    out = arrow_floats(values)
     if int(np.count_nonzero(np.isnan(out))) != values.null_count:
         raise NotPlain
     zero = out == 0
@@ -517,6 +636,9 @@ def parquet_float_batches(path: Path, columns: Sequence[str]) -> Iterator[dict[s
                 values = batch.column(c)
                 if values.null_count and not pa.types.is_floating(values.type):
                     raise NotPlain
+                if values.type == pa.float64():
+                    out[c] = arrow_floats(values)
+                    continue
                 array = np.asarray(values.to_numpy(zero_copy_only=False), dtype=np.float64)
                 out[c] = array if array.flags.writeable else array.copy()
             first += batch.num_rows

@@ -38,6 +38,7 @@ that point, to the bit (tests/core/test_session.py). A sink with its own memory
 
 from __future__ import annotations
 
+import sys
 from typing import Any, Iterable, Iterator, Sequence
 
 import numpy as np
@@ -129,9 +130,8 @@ class MonitorSession:
         if isinstance(source, Recording):
             yield source
             return
-        import pandas as pd
-
-        if isinstance(source, pd.DataFrame):
+        pd = sys.modules.get("pandas")  # not imported: the source is no DataFrame (pandas costs ~0.7 s, ~50 MB)
+        if pd is not None and isinstance(source, pd.DataFrame):
             from loopwatch.recording import recording_from_frame
 
             yield recording_from_frame(source, self.calibration.config.signals, name=self.recording,

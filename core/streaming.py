@@ -65,7 +65,7 @@ from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refu
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
 from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
                                        csv_frames, file_kind, parquet_columns, parquet_float_batches,
-                                       parquet_frames, read_header, refuse_nul_bytes)
+                                       parquet_frames, read_ahead, read_header, refuse_nul_bytes)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
@@ -153,11 +153,13 @@ def scan_recording(source: str | Path, signals: Any, name: str | None = None) ->
     column = signals.time or signals.columns()[0]
     timed = signals.time is not None
     try:  # the typed reader; its verdict stands only for a plain file (recording_files)
-        rows, dt = _scan_time(label, column, signals, _typed_time(path, kind, sep, columns, column, timed))
+        with contextlib.closing(read_ahead(_typed_time(path, kind, sep, columns, column, timed))) as chunks:
+            rows, dt = _scan_time(label, column, signals, chunks)
     except (NotPlain, DataError):
         if kind == "csv":  # the text reader's verdict, in its order: a row longer than the header first
             check_row_fields(path, sep, columns)
-        rows, dt = _scan_time(label, column, signals, _text_time(path, kind, sep, column, label, timed))
+        with contextlib.closing(read_ahead(_text_time(path, kind, sep, column, label, timed))) as chunks:
+            rows, dt = _scan_time(label, column, signals, chunks)
     return RecordingScan(rec_name, label, path, kind, sep, rows, dt)
 
 
@@ -239,19 +241,21 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     done = 0
     try:
         header = read_header(scan.path, scan.sep) if scan.kind == "csv" else []
-        for arrays in _typed_chunks(scan.path, scan.kind, scan.sep, header, columns):
-            yield arrays
-            done += len(arrays[columns[0]])
+        with contextlib.closing(read_ahead(_typed_chunks(scan.path, scan.kind, scan.sep, header, columns))) as chunks:
+            for arrays in chunks:
+                yield arrays
+                done += len(arrays[columns[0]])
         return
     except NotPlain:
         pass
     row = 0
-    for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
-        n = len(frame)
-        if row + n > done:  # rows before `done` were given by the typed reader, the same values
-            arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
-            yield {c: a[max(0, done - row):] for c, a in arrays.items()}
-        row += n
+    with contextlib.closing(read_ahead(_column_frames(scan.path, scan.kind, scan.sep, columns))) as frames:
+        for frame in frames:
+            n = len(frame)
+            if row + n > done:  # rows before `done` were given by the typed reader, the same values
+                arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
+                yield {c: a[max(0, done - row):] for c, a in arrays.items()}
+            row += n
 
 
 def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES) -> Iterator[tuple[int, Recording]]:
@@ -323,23 +327,58 @@ def records_piece(records: Sequence[dict[str, Any]], calibration: Any, sources: 
     return frame
 
 
+class RecordsHeader:
+    """The records table of no record, as the writers read it (``RecordsWriter``,
+    ``RecordsSpool``: its columns, its CSV header), without pandas: ``records_piece([])``'s
+    columns and its ``to_csv`` (pandas writes a header with the csv module, as here)."""
+
+    def __init__(self, columns: Sequence[str]):
+        self.columns = tuple(columns)
+
+    def __len__(self) -> int:
+        return 0
+
+    def to_csv(self, index: bool = False, lineterminator: str = "\n") -> str:
+        import csv
+        import io
+
+        text = io.StringIO()
+        csv.writer(text, lineterminator=lineterminator).writerow(self.columns)
+        return text.getvalue()
+
+
+def records_header(calibration: Any, isolator: Any | None = None) -> RecordsHeader:
+    """The ``RecordsHeader`` of ``records_piece([], calibration, ..., isolator)``."""
+    from loopwatch.monitor import record_columns
+
+    columns = [*record_columns(calibration), "source"]
+    if isolator is not None:
+        from loopwatch.isolation import isolation_column_names
+
+        columns += isolation_column_names()
+    return RecordsHeader(columns)
+
+
 def records_schema(columns: Sequence[str]) -> Any:
     """The Arrow schema of a records table (``RecordsWriter``'s): string, bool and
     float64 columns, with the pandas metadata ``pyarrow.Table.from_pandas`` gives a
-    records frame (so a reader gets the frame ``records_piece`` builds)."""
+    records frame (so a reader gets the frame ``records_piece`` builds), made without
+    pandas (``loopwatch.arrow_tables``; tests/core/test_arrow_tables.py: the schema
+    ``from_pandas`` gives an empty frame of these dtypes)."""
     return _records_schema(tuple(columns))
 
 
 @functools.lru_cache(maxsize=64)  # one per configuration in practice
 def _records_schema(columns: tuple[str, ...]) -> Any:
-    import pandas as pd
     import pyarrow as pa
+
+    from loopwatch.arrow_tables import pandas_metadata
 
     fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
                        else pa.float64()) for c in columns]
-    empty = pd.DataFrame({c: pd.Series([], dtype="str" if c in _STRING_COLUMNS else bool if c in _BOOL_COLUMNS
-                                       else float) for c in columns})
-    return pa.Table.from_pandas(empty, schema=pa.schema(fields), preserve_index=False).schema
+    meta = pandas_metadata([(c, *(("unicode", "str") if c in _STRING_COLUMNS else ("bool", "bool")
+                                  if c in _BOOL_COLUMNS else ("float64", "float64"))) for c in columns])
+    return pa.schema(fields, metadata={b"pandas": meta})
 
 
 def records_table(records: Sequence[dict[str, Any]], calibration: Any, sources: dict[str, str]) -> Any:
@@ -413,6 +452,8 @@ def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> An
     one bool array; a few calls per column whatever the block's parts."""
     import pyarrow as pa
 
+    from loopwatch.arrow_tables import float_array, repeated_string, texts_array
+
     numbers = [f.name for f in schema if f.name != "source" and f.name not in _STRING_COLUMNS
                and f.name not in _BOOL_COLUMNS]
     matrix = _block_numbers(block, numbers)
@@ -426,17 +467,18 @@ def _block_table(block: RecordBlock, schema: Any, sources: dict[str, str]) -> An
             one, name = block.constant("recording")
             source = sources.get(name, "") if one else None
             if type(source) is str:
-                arrays.append(pa.repeat(pa.scalar(source, f.type), len(block)))
+                arrays.append(repeated_string(source, len(block), f.type))
             else:
-                arrays.append(pa.array(_block_source(block, sources), type=f.type, from_pandas=True))
+                values = _block_source(block, sources)
+                texts = texts_array(values, f.type)
+                arrays.append(pa.array(values, type=f.type, from_pandas=True) if texts is None else texts)
         elif c in _STRING_COLUMNS:
             arrays.append(_block_text(block, c, f.type))
         elif c in _BOOL_COLUMNS:
             arrays.append(_block_flags(block, c, f.type))
         else:
             j = at[c]
-            arrays.append(pa.array(matrix[:, j], type=f.type, mask=nan[:, j]) if has_nan[j] else
-                          pa.array(matrix[:, j], type=f.type))
+            arrays.append(float_array(matrix[:, j], nan[:, j] if has_nan[j] else None))
     return pa.Table.from_arrays(arrays, schema=schema)
 
 
@@ -463,8 +505,7 @@ def _block_numbers(block: RecordBlock, keys: Sequence[str]) -> np.ndarray:
 def _block_text(block: RecordBlock, c: str, kind: Any) -> Any:
     """A text column of a block as Arrow: codes into the distinct texts, taken from them
     (one string per distinct value built); anything but texts: ``_block_arrow``."""
-    import pyarrow as pa
-
+    from loopwatch.arrow_tables import int_array, string_array
     from loopwatch.record_block import Const, Rows
 
     labels: dict[str, int] = {}
@@ -482,15 +523,14 @@ def _block_text(block: RecordBlock, c: str, kind: Any) -> Any:
         for v in dict.fromkeys(values):
             labels.setdefault(v, len(labels))
         codes.append(np.fromiter(map(labels.__getitem__, values), np.int64, len(values)))
-    texts = pa.array(list(labels), type=kind)
-    return texts.take(pa.array(np.concatenate(codes) if codes else np.empty(0, np.int64)))
+    texts = string_array(list(labels), kind)
+    return texts.take(int_array(np.concatenate(codes) if codes else np.empty(0, np.int64)))
 
 
 def _block_flags(block: RecordBlock, c: str, kind: Any) -> Any:
     """A flag column of a block as Arrow, from one bool array; a part holding anything
     but bools (an exceedance saved before confirmation): ``_block_arrow``."""
-    import pyarrow as pa
-
+    from loopwatch.arrow_tables import bool_array
     from loopwatch.record_block import Const, Rows
 
     chunks = []
@@ -508,7 +548,7 @@ def _block_flags(block: RecordBlock, c: str, kind: Any) -> Any:
         if set(map(type, values)) - {bool}:
             return _block_arrow(block, c, kind)
         chunks.append(np.array(values, dtype=bool))
-    return pa.array(np.concatenate(chunks) if chunks else np.empty(0, dtype=bool), type=kind)
+    return bool_array(np.concatenate(chunks) if chunks else np.empty(0, dtype=bool))
 
 
 def _block_arrow(block: RecordBlock, c: str, kind: Any) -> Any:
@@ -1062,7 +1102,7 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
 
     signals = calibration.config.signals
     sources = {scan.name: scan.source for scan in scans}
-    empty = records_piece([], calibration, sources, isolator)
+    empty = records_header(calibration, isolator)
     writer = None if out is None else RecordsWriter(out, empty)
     run = StreamedRun(SummaryAccumulator(), {}, ChartColumns() if chart else None, calibration=calibration)
     spool = None
@@ -1087,7 +1127,8 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
             if checkpoint is not None:
                 checkpoint.resume_file(fi, session, sliced)
                 sinks.append(checkpoint.saver(fi, len(scan), run, sliced, spool))
-            session.run((rec for _, rec in iter_slices(scan, signals, samples)), sinks)
+            with contextlib.closing(iter_slices(scan, signals, samples)) as slices:  # its reader thread stopped
+                session.run((rec for _, rec in slices), sinks)
             if sliced is not None:
                 run.coverage[scan.name] = sliced.finish()
             run.transitions.extend(session.transitions)

@@ -5,6 +5,11 @@ and ~170 MB with what it pulls (specs/performance.md, "Start-up and memory"). Th
 command line, the plugin registry and `loopwatch monitor` on a paper.toml calibration
 (its transition test included) need none of them; these tests keep it so. Each runs a
 fresh interpreter (the test process itself has imported them all).
+
+pandas (~0.7 s, ~50 MB) is not imported by ``loopwatch monitor`` of a CSV recording to
+Parquet records (specs/performance.md, "CLI end to end"): the streamed path reads,
+monitors and writes its three tables with numpy and pyarrow alone. A CSV output, a
+chart or signatures still import it.
 """
 
 import json
@@ -15,8 +20,8 @@ NOT_NEEDED = ("scipy.stats", "scipy.signal", "scipy.optimize", "scipy.interpolat
               "statsmodels", "matplotlib", "dask", "jinja2")
 
 
-def _imported_after(code: str) -> list[str]:
-    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in {NOT_NEEDED!r} if m in sys.modules)))"
+def _imported_after(code: str, modules: tuple[str, ...] = NOT_NEEDED) -> list[str]:
+    probe = f"{code}\nimport json, sys\nprint(json.dumps(sorted(m for m in {modules!r} if m in sys.modules)))"
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -35,3 +40,17 @@ def test_monitoring_a_flight_imports_none_of_the_heavy_libraries(paper_calibrati
             f"{str(flight)!r}]) == 0")
     assert _imported_after(code) == []
     assert out.stat().st_size > 0
+
+
+def test_monitoring_a_csv_to_parquet_imports_no_pandas(paper_calibration, demo_data, tmp_path):
+    import pyarrow.parquet as pq
+
+    flight = demo_data["paths"]["flight-healthy"]
+    out = tmp_path / "records.parquet"
+    code = ("from loopwatch.cli import main\n"
+            f"assert main(['monitor', '--calibration', {str(paper_calibration)!r}, '--out', {str(out)!r}, "
+            f"{str(flight)!r}]) == 0")
+    assert _imported_after(code, NOT_NEEDED + ("pandas",)) == []
+    assert pq.read_metadata(out).num_rows > 0
+    for table in ("coverage", "transitions"):  # written too, pandas' metadata in them
+        assert b"pandas" in pq.read_schema(tmp_path / f"records.{table}.parquet").metadata

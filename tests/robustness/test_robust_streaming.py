@@ -223,3 +223,33 @@ def test_a_config_without_context_signals_is_fed_without_context_or_with_zero_co
 
     assert _feed_array("context", np.empty((7, 0)), 7, ()).shape == (7, 0)
     assert _feed_array("y", np.ones((7, 1)), 7, None).shape == (7,)
+
+
+def test_the_reader_thread_changes_no_message_and_no_record_written_before_a_bad_row(demo, tmp_path, monkeypatch,
+                                                                                     capsys):
+    """A checkpointed run (its records durable in pieces as they come) of a flight with a
+    bad cell at row 30001, slices of 5,000 samples: with the reader thread (``READ_AHEAD``,
+    the chunks parsed ahead) and without it, the same exit, the same message and the same
+    pieces."""
+    import loopwatch.recording_files as recording_files
+    from loopwatch.streaming import spool_folder
+
+    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
+
+    frame = pd.read_csv(demo.full_flight_csv).astype({"N2": object})
+    frame.loc[30_000, "N2"] = "#REF!"
+    bad = tmp_path / "flight-bad.csv"
+    frame.to_csv(bad, index=False, float_format="%.9g")
+    got = {}
+    for depth in (0, 2):
+        monkeypatch.setattr(recording_files, "READ_AHEAD", depth)
+        state = tmp_path / f"run-{depth}.lwstate"
+        code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / f"r-{depth}.csv"),
+                     "--checkpoint", str(state), "--chunk", "3000", str(bad)])
+        pieces = sorted(spool_folder(state).iterdir())
+        got[depth] = (code, capsys.readouterr().err.replace(f"run-{depth}", "run").replace(f"r-{depth}", "r"),
+                      [(p.name, p.read_bytes()) for p in pieces])
+    assert got[2] == got[0]
+    code, err, pieces = got[2]
+    assert code == 2 and f"{bad}: column 'N2', row 30001: not a number: '#REF!'" in err
+    assert pieces  # records before the bad row were written (and kept)

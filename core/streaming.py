@@ -21,13 +21,18 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
    ``load_recording``; ``ParquetFile.iter_batches`` to pandas), assembled into
    ``Recording`` slices of ``SLICE_SAMPLES`` samples checked by
    ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
-   found when its chunk is read; the error names the file, column and row.
+   found when its chunk is read; the error names the file, column and row. Both passes
+   parse in a reader thread (``recording_files.read_ahead``), ``READ_AHEAD`` chunks ahead
+   of the monitor (pyarrow releases the GIL while it parses): the same chunks, and an
+   error raised where the monitor reaches it, after the records of the rows before.
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
    over it when the run ends (removed if it fails). CSV: the bytes of writing the
    whole table at once. Parquet: one row group per ``ROW_GROUP`` records, of the schema
    ``records_schema`` (string, bool, float64 columns); the tables (``records_table``) and
    the CSV bytes (``records_csv``) come straight from the records' columns where no pandas
-   frame is needed for anything else (no signatures, no chart).
+   frame is needed for anything else (no signatures, no chart). A CSV recording monitored
+   to Parquet imports no pandas at all (``loopwatch.arrow_tables``: the Arrow arrays from
+   their buffers, the schemas' pandas metadata as pyarrow writes it; ``RecordsHeader``).
 4. ``SlicedCoverage``, ``SummaryAccumulator``, ``ChartColumns``: the coverage, the
    per-recording summary and the control chart's few columns, built as records come
    (the coverage and the summary on each feed's columns, not record by record).

@@ -76,12 +76,14 @@ def write_long_recording(template: Path, rows: int, path: Path) -> None:
         fh.close()
 
 
-def run_script(script: str, mode: str, cal: Path, path: Path, out: Path, folder: Path) -> tuple[dict, float]:
+def run_script(script: str, mode: str, cal: Path, path: Path, out: Path, folder: Path,
+               python: str | None = None) -> tuple[dict, float]:
     """``script`` in a fresh process with (mode, cal, path, out, report): the JSON it wrote
-    to the report and the process's wall seconds; SystemExit naming the run on a failure."""
+    to the report and the process's wall seconds; SystemExit naming the run on a failure.
+    ``python``: the interpreter (another install, the reference; default this one)."""
     report = folder / "report.json"
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-c", script, mode, str(cal), str(path), str(out), str(report)],
+    proc = subprocess.run([python or sys.executable, "-c", script, mode, str(cal), str(path), str(out), str(report)],
                           capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if proc.returncode != 0:

@@ -21,10 +21,11 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
    ``load_recording``; ``ParquetFile.iter_batches`` to pandas), assembled into
    ``Recording`` slices of ``SLICE_SAMPLES`` samples checked by
    ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
-   found when its chunk is read; the error names the file, column and row. Both passes
-   parse in a reader thread (``recording_files.read_ahead``), ``READ_AHEAD`` chunks ahead
-   of the monitor (pyarrow releases the GIL while it parses): the same chunks, and an
-   error raised where the monitor reaches it, after the records of the rows before.
+   found when its chunk is read; the error names the file, column and row. The typed
+   readers parse in a reader thread (``recording_files.read_ahead``; pyarrow releases
+   the GIL while it parses), ``CHUNKS_AHEAD`` blocks ahead of the slices (the first
+   pass: ``READ_AHEAD`` ahead of its checks): the same chunks, and an error raised where
+   the monitor reaches it, after the records of the rows before.
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
    over it when the run ends (removed if it fails). CSV: the bytes of writing the
    whole table at once. Parquet: one row group per ``ROW_GROUP`` records, of the schema
@@ -76,6 +77,13 @@ READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per c
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
 ROW_GROUP = 65_536  # records per Parquet row group
 FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records do not depend on it)
+#: Chunks (typed reader blocks) ``iter_slices`` has parsed ahead in its reader thread
+#: (``read_ahead``): more than a slice of the demo's 9-column CSV (~5,700 rows a block,
+#: 23 blocks a slice), so that the next slice's text is parsed while the monitor computes
+#: on this one; ~12 MB of float columns at most for the demo (measured on 2 M rows: peak
+#: RSS 361-374 MB, against 346-353 MB 2 blocks ahead and 377-383 MB whole slices read
+#: ahead in the thread). 0: no thread.
+CHUNKS_AHEAD = 32
 
 
 # ------------------------------------------------------------------ reading
@@ -246,7 +254,8 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     done = 0
     try:
         header = read_header(scan.path, scan.sep) if scan.kind == "csv" else []
-        with contextlib.closing(read_ahead(_typed_chunks(scan.path, scan.kind, scan.sep, header, columns))) as chunks:
+        with contextlib.closing(read_ahead(_typed_chunks(scan.path, scan.kind, scan.sep, header, columns),
+                                           CHUNKS_AHEAD)) as chunks:
             for arrays in chunks:
                 yield arrays
                 done += len(arrays[columns[0]])
@@ -254,13 +263,12 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     except NotPlain:
         pass
     row = 0
-    with contextlib.closing(read_ahead(_column_frames(scan.path, scan.kind, scan.sep, columns))) as frames:
-        for frame in frames:
-            n = len(frame)
-            if row + n > done:  # rows before `done` were given by the typed reader, the same values
-                arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
-                yield {c: a[max(0, done - row):] for c, a in arrays.items()}
-            row += n
+    for frame in _column_frames(scan.path, scan.kind, scan.sep, columns):
+        n = len(frame)
+        if row + n > done:  # rows before `done` were given by the typed reader, the same values
+            arrays = {c: _column_to_float(frame, c, scan.source, first_row=row) for c in columns}
+            yield {c: a[max(0, done - row):] for c, a in arrays.items()}
+        row += n
 
 
 def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES) -> Iterator[tuple[int, Recording]]:

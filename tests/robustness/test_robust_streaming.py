@@ -228,9 +228,9 @@ def test_a_config_without_context_signals_is_fed_without_context_or_with_zero_co
 def test_the_reader_thread_changes_no_message_and_no_record_written_before_a_bad_row(demo, tmp_path, monkeypatch,
                                                                                      capsys):
     """A checkpointed run (its records durable in pieces as they come) of a flight with a
-    bad cell at row 30001, slices of 5,000 samples: with the reader thread (``READ_AHEAD``,
-    the chunks parsed ahead) and without it, the same exit, the same message and the same
-    pieces."""
+    bad cell at row 30001, slices of 5,000 samples: with the reader threads (``READ_AHEAD``,
+    ``CHUNKS_AHEAD``: the chunks parsed ahead) and without them, the same exit, the same
+    message and the same pieces."""
     import loopwatch.recording_files as recording_files
     from loopwatch.streaming import spool_folder
 
@@ -241,8 +241,9 @@ def test_the_reader_thread_changes_no_message_and_no_record_written_before_a_bad
     bad = tmp_path / "flight-bad.csv"
     frame.to_csv(bad, index=False, float_format="%.9g")
     got = {}
-    for depth in (0, 2):
+    for depth in (0, 2):  # 2: the defaults (the scan 2 chunks ahead, the slices CHUNKS_AHEAD blocks)
         monkeypatch.setattr(recording_files, "READ_AHEAD", depth)
+        monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 0 if depth == 0 else streaming.CHUNKS_AHEAD)
         state = tmp_path / f"run-{depth}.lwstate"
         code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(tmp_path / f"r-{depth}.csv"),
                      "--checkpoint", str(state), "--chunk", "3000", str(bad)])

@@ -14,6 +14,9 @@ is left to pandas by the callers.
 
 Kinds: ``"str"`` (a large_string column of ``str`` values, as pandas 3's ``str`` dtype
 gives), ``"float"`` (float64, NaN written as null as ``from_pandas`` does), ``"bool"``.
+The metadata is pandas 3's (``pandas_free``): with an older pandas (the project allows
+2.1+: its text columns are ``object`` columns of another Arrow type) the callers write
+through pandas as before.
 """
 
 from __future__ import annotations
@@ -37,6 +40,15 @@ def _versions() -> tuple[str, str]:
     import pyarrow as pa
 
     return pa.__version__, version("pandas")
+
+
+def pandas_free() -> bool:
+    """The tables may be written here: pandas 3 or later installed (whose dtypes and
+    metadata this module writes; tests/core/test_arrow_tables.py checks the bytes)."""
+    try:
+        return int(_versions()[1].split(".")[0]) >= 3
+    except (ValueError, ImportError, LookupError):  # no or an odd pandas distribution: its own path
+        return False
 
 
 def pandas_metadata(columns: Sequence[tuple[str, str, str]]) -> bytes:

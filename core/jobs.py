@@ -156,9 +156,9 @@ def rows_table_bytes(rows: Sequence[dict], columns: Sequence[str], kinds: dict[s
     """``table_bytes`` of ``pandas.DataFrame.from_records(rows, columns=columns)``: for a
     Parquet file of plain columns (``loopwatch.arrow_tables``) without pandas, the same
     bytes; otherwise through the frame."""
-    if Path(path).name.lower().endswith((".parquet", ".pq")):
-        from loopwatch.arrow_tables import frame_parquet_bytes, plain_columns
+    from loopwatch.arrow_tables import frame_parquet_bytes, pandas_free, plain_columns
 
+    if Path(path).name.lower().endswith((".parquet", ".pq")) and pandas_free():
         plain = plain_columns(rows, {c: kinds[c] for c in columns})
         if plain is not None:
             return frame_parquet_bytes(plain, {c: kinds[c] for c in columns})

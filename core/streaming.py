@@ -385,10 +385,16 @@ def records_schema(columns: Sequence[str]) -> Any:
 def _records_schema(columns: tuple[str, ...]) -> Any:
     import pyarrow as pa
 
-    from loopwatch.arrow_tables import pandas_metadata
+    from loopwatch.arrow_tables import pandas_free, pandas_metadata
 
     fields = [pa.field(c, pa.string() if c in _STRING_COLUMNS else pa.bool_() if c in _BOOL_COLUMNS
                        else pa.float64()) for c in columns]
+    if not pandas_free():  # an older pandas: the metadata of its own empty frame
+        import pandas as pd
+
+        empty = pd.DataFrame({c: pd.Series([], dtype="str" if c in _STRING_COLUMNS else bool if c in _BOOL_COLUMNS
+                                           else float) for c in columns})
+        return pa.Table.from_pandas(empty, schema=pa.schema(fields), preserve_index=False).schema
     meta = pandas_metadata([(c, *(("unicode", "str") if c in _STRING_COLUMNS else ("bool", "bool")
                                   if c in _BOOL_COLUMNS else ("float64", "float64"))) for c in columns])
     return pa.schema(fields, metadata={b"pandas": meta})

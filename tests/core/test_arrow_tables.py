@@ -131,3 +131,27 @@ def test_the_parquet_bytes_read_back_as_the_frame(rows):
     kinds = {c: "str" if c in ("recording", "category", "detail") else "float" for c in COVERAGE_COLUMNS}
     back = pq.read_table(io.BytesIO(frame_parquet_bytes(plain_columns(records, kinds), kinds))).to_pandas()
     pd.testing.assert_frame_equal(back, pd.DataFrame.from_records(records, columns=list(COVERAGE_COLUMNS)))
+
+
+def test_with_an_older_pandas_the_tables_are_pandas_own(monkeypatch):
+    """pandas 2 types text columns otherwise: there the callers write through pandas."""
+    import loopwatch.arrow_tables as arrow_tables
+    import loopwatch.streaming as streaming
+
+    monkeypatch.setattr(arrow_tables, "pandas_free", lambda: False)
+
+    def refuse(*args):
+        raise AssertionError("written without pandas")
+
+    monkeypatch.setattr(arrow_tables, "frame_parquet_bytes", refuse)
+    rows = [{"recording": "r", "category": "scored", "detail": "", "seconds": 1.0, "fraction": 1.0,
+             "plateau_seconds": math.nan, "plateau_fraction": math.nan}]
+    assert coverage_table_bytes(rows, "t.parquet") == table_bytes(
+        pd.DataFrame.from_records(rows, columns=list(COVERAGE_COLUMNS)), "t.parquet")
+    streaming._records_schema.cache_clear()
+    try:
+        columns = ("recording", "t", "alarm", "source")
+        assert records_schema(columns).metadata == _pandas_schema(columns).metadata
+    finally:
+        streaming._records_schema.cache_clear()
+    assert arrow_tables._versions()[1] == pd.__version__  # the version the metadata names is pandas' own

@@ -227,10 +227,9 @@ def read_header(path: Path, sep: str) -> list[str]:
 
 def _plain_names(line: bytes, sep: str) -> list[str] | None:
     """The names of a header line that pandas' parser splits at ``sep`` and nothing else
-    (ASCII, no quote, no line break inside, not starting with a blank, a one-character
-    separator; blank lines before it skipped as pandas skips them), None for any other
-    (pandas reads it: tests/core/test_recording_files.py checks both agree)."""
-    line = line.lstrip(b"\r\n")
+    (ASCII, no quote, no line break inside nor blank line before it, not starting with a
+    blank, a one-character separator), None for any other (pandas reads it:
+    tests/core/test_recording_files.py checks both agree)."""
     if line.endswith(b"\n"):
         line = line[:-1]
     if line.endswith(b"\r"):

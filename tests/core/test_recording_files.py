@@ -112,7 +112,7 @@ names = st.one_of(st.text(alphabet="abcXYZ019_ .-:", max_size=8),  # plain names
                   st.text(alphabet=st.sampled_from(list("abcXYZ019_ .;\t-é\r\n\"'") + [","]), max_size=10))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=1000, deadline=None)
 @given(st.lists(names, min_size=1, max_size=6), st.sampled_from([",", ";", "\t", " "]),
        st.sampled_from(["\n", "\r\n", ""]), st.sampled_from(["", "\n", "\r\n\n"]))
 def test_a_plain_header_is_split_as_pandas_reads_it(fields, sep, end, before):
@@ -127,13 +127,13 @@ def test_a_plain_header_is_split_as_pandas_reads_it(fields, sep, end, before):
 
 def test_the_demo_header_is_plain_and_an_odd_one_is_left_to_pandas():
     assert _plain_names(b"time,N1,N2,PS3\n", ",") == ["time", "N1", "N2", "PS3"]
-    for odd in (b'"a,b",c\n', b" time,N1\n", b"\xc3\xa9,x\n", b"   \n", b""):
+    for odd in (b'"a,b",c\n', b" time,N1\n", b"\xc3\xa9,x\n", b"   \n", b"", b"\r,,\n", b"\n\ntime,N1\n"):
         assert _plain_names(odd, ",") is None
 
 
 def test_a_header_read_without_pandas_is_the_one_read_with_it(tmp_path, monkeypatch):
     path = tmp_path / "r.csv"
-    path.write_text("\n\ntime;N1;;PS3 \r\n1;2;3;4\n")
+    path.write_text("time;N1;;PS3 \r\n1;2;3;4\n")
     plain = rf.read_header(path, ";")
     monkeypatch.setattr(rf, "_plain_names", lambda line, sep: None)
     assert plain == rf.read_header(path, ";") == ["time", "N1", "", "PS3 "]

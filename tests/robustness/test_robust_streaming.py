@@ -254,3 +254,34 @@ def test_the_reader_thread_changes_no_message_and_no_record_written_before_a_bad
     code, err, pieces = got[2]
     assert code == 2 and f"{bad}: column 'N2', row 30001: not a number: '#REF!'" in err
     assert pieces  # records before the bad row were written (and kept)
+
+
+def test_ctrl_c_while_the_reader_thread_reads_ahead_stops_it(demo, tmp_path, monkeypatch):
+    """Ctrl-C in the monitor (the main thread) while the reader thread has blocks queued:
+    exit 130, nothing left in the folder, and no reader thread left running."""
+    import threading
+    import time
+
+    from loopwatch import monitor
+
+    feed = monitor.Monitor.feed_block
+    calls = {"n": 0}
+
+    def interrupted(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return feed(self, *args, **kwargs)
+
+    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
+    monkeypatch.setattr(monitor.Monitor, "feed_block", interrupted)
+    out = tmp_path / "records.parquet"
+    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "3000",
+                 str(demo.full_flight_csv)])
+    assert code == 130 and calls["n"] == 3
+    assert list(tmp_path.iterdir()) == []
+    for _ in range(300):
+        if not any(t.name == "loopwatch-read-ahead" for t in threading.enumerate()):
+            break
+        time.sleep(0.01)
+    assert not any(t.name == "loopwatch-read-ahead" for t in threading.enumerate())

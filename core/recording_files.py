@@ -79,10 +79,11 @@ CSV_THREADS = True
 #: Cells that are a missing value (NaN, a gap) as written, after stripping spaces.
 MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
 
-#: Chunks the reader thread of ``read_ahead`` parses ahead of the monitor (CSV blocks of
-#: ``CSV_BLOCK_BYTES``, Parquet batches of ``PARQUET_BATCH_ROWS``, text chunks): 2 keeps
-#: the thread busy while the monitor computes and adds ~1 MB (a CSV) to what is held.
-#: 0: no reader thread (chunks parsed in the calling thread, as before).
+#: Items the reader thread of ``read_ahead`` produces ahead of its consumer by default
+#: (the scan's time chunks: CSV blocks of ``CSV_BLOCK_BYTES``, Parquet batches of
+#: ``PARQUET_BATCH_ROWS``, text chunks; ~50 KB each), the thread parsing while the
+#: consumer counts the steps; ``streaming.CHUNKS_AHEAD`` for the monitored slices.
+#: 0: no reader thread (items produced in the calling thread, as before).
 READ_AHEAD = 2
 
 #: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.

@@ -6,7 +6,9 @@
 In a temporary folder: ``loopwatch demo`` (its calibration and healthy flight), then a
 recording of ``--rows`` rows made of the flight repeated end to end on one 20 Hz time
 axis (``bench_cli_memory.write_long_recording``: 9 columns, 92 bytes a row of CSV), then
-per round, in a fresh process each, alternating:
+after one untimed run per interpreter on a 50,000-row file (the compiled kernels' cache
+filled: a first run after a change compiles them), per round, in a fresh process each,
+alternating:
 
 * ``new``: ``loopwatch monitor --calibration demo.lwcal --out records.parquet FILE``;
 * ``old``: the same with ``loopwatch.recording_files.FAST_CSV = False``: the text
@@ -44,6 +46,7 @@ sys.path.insert(0, str(HERE))
 import bench_cli_memory  # noqa: E402
 
 TARGET_SAMPLES_PER_S = 800_000
+WARM_UP_ROWS = 50_000
 
 _RUN = r"""
 import json, resource, sys, time
@@ -107,6 +110,15 @@ def run(rows: int = 2_000_000, formats=("csv",), rounds: int = 1, read_only: boo
             modes = (["ref"] if ref else []) + ["new"] + (["old"] if old else []) + (
                 ["read-new", "read-old"] if read_only else [])
             runs: dict[str, list[dict]] = {m: [] for m in modes}
+            # One untimed run per interpreter on a short file first: the first run after a
+            # change to a compiled kernel compiles it and fills numba's on-disk cache (seconds
+            # that no later run pays), which a one-round figure would otherwise include.
+            warm = folder / f"warm-up.{fmt}"
+            bench_cli_memory.write_long_recording(template, WARM_UP_ROWS, warm)
+            for mode in modes:
+                if not mode.startswith("read"):
+                    run_one(mode, cal, warm, folder, ref)
+            warm.unlink()
             for i in range(rounds):
                 order = modes if i % 2 == 0 or not ref else ["new", "ref", *modes[2:]]  # who goes first alternates
                 for mode in order:

@@ -27,29 +27,29 @@ def _imported_after(code: str, modules: tuple[str, ...] = NOT_NEEDED) -> list[st
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def _monitor_code(calibration, flight, out) -> str:
+    """A fresh interpreter's script: ``loopwatch monitor`` of ``flight`` to ``out``."""
+    return ("from loopwatch.cli import main\n"
+            f"assert main(['monitor', '--calibration', {str(calibration)!r}, '--out', {str(out)!r}, "
+            f"{str(flight)!r}]) == 0")
+
+
 def test_the_command_line_and_the_plugins_import_none_of_the_heavy_libraries():
     code = "import loopwatch.cli\nfrom loopwatch.registry import get_registry\nget_registry().names('indicator')"
     assert _imported_after(code) == []
 
 
 def test_monitoring_a_flight_imports_none_of_the_heavy_libraries(paper_calibration, demo_data, tmp_path):
-    flight = demo_data["paths"]["flight-healthy"]
     out = tmp_path / "records.csv"
-    code = ("from loopwatch.cli import main\n"
-            f"assert main(['monitor', '--calibration', {str(paper_calibration)!r}, '--out', {str(out)!r}, "
-            f"{str(flight)!r}]) == 0")
-    assert _imported_after(code) == []
+    assert _imported_after(_monitor_code(paper_calibration, demo_data["paths"]["flight-healthy"], out)) == []
     assert out.stat().st_size > 0
 
 
 def test_monitoring_a_csv_to_parquet_imports_no_pandas(paper_calibration, demo_data, tmp_path):
     import pyarrow.parquet as pq
 
-    flight = demo_data["paths"]["flight-healthy"]
     out = tmp_path / "records.parquet"
-    code = ("from loopwatch.cli import main\n"
-            f"assert main(['monitor', '--calibration', {str(paper_calibration)!r}, '--out', {str(out)!r}, "
-            f"{str(flight)!r}]) == 0")
+    code = _monitor_code(paper_calibration, demo_data["paths"]["flight-healthy"], out)
     assert _imported_after(code, NOT_NEEDED + ("pandas",)) == []
     assert pq.read_metadata(out).num_rows > 0
     for table in ("coverage", "transitions"):  # written too, pandas' metadata in them

@@ -149,23 +149,30 @@ def test_a_bad_cell_found_mid_run_leaves_no_output_and_keeps_the_previous_one(de
     assert sorted(p.name for p in tmp_path.iterdir()) == ["flight-bad.csv", "records.csv"]
 
 
-def test_a_failure_while_writing_removes_the_temporary_file(demo, tmp_path, monkeypatch):
+def _monitor_interrupted_at_feed(n: int, demo, tmp_path, monkeypatch) -> tuple[int, int]:
+    """``loopwatch monitor`` of the demo's full flight to Parquet in 5,000-sample slices,
+    Ctrl-C at the session's ``n``-th feed: (exit code, feeds made)."""
     from loopwatch import monitor
 
     calls = {"n": 0}
     feed = monitor.Monitor.feed_block  # what the session feeds by
 
-    def failing(self, *args, **kwargs):
+    def interrupted(self, *args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 2:
+        if calls["n"] == n:
             raise KeyboardInterrupt
         return feed(self, *args, **kwargs)
 
     monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
-    monkeypatch.setattr(monitor.Monitor, "feed_block", failing)
+    monkeypatch.setattr(monitor.Monitor, "feed_block", interrupted)
     out = tmp_path / "records.parquet"
     code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "3000",
                  str(demo.full_flight_csv)])
+    return code, calls["n"]
+
+
+def test_a_failure_while_writing_removes_the_temporary_file(demo, tmp_path, monkeypatch):
+    code, _ = _monitor_interrupted_at_feed(2, demo, tmp_path, monkeypatch)
     assert code == 130
     assert list(tmp_path.iterdir()) == []
 
@@ -262,23 +269,8 @@ def test_ctrl_c_while_the_reader_thread_reads_ahead_stops_it(demo, tmp_path, mon
     import threading
     import time
 
-    from loopwatch import monitor
-
-    feed = monitor.Monitor.feed_block
-    calls = {"n": 0}
-
-    def interrupted(self, *args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt
-        return feed(self, *args, **kwargs)
-
-    monkeypatch.setattr(streaming, "SLICE_SAMPLES", 5000)
-    monkeypatch.setattr(monitor.Monitor, "feed_block", interrupted)
-    out = tmp_path / "records.parquet"
-    code = main(["monitor", "--calibration", str(demo.artifact), "--out", str(out), "--chunk", "3000",
-                 str(demo.full_flight_csv)])
-    assert code == 130 and calls["n"] == 3
+    code, feeds = _monitor_interrupted_at_feed(3, demo, tmp_path, monkeypatch)
+    assert code == 130 and feeds == 3
     assert list(tmp_path.iterdir()) == []
     for _ in range(300):
         if not any(t.name == "loopwatch-read-ahead" for t in threading.enumerate()):

@@ -44,6 +44,7 @@ import csv
 import gzip
 import io
 import json
+import os
 import queue
 import re
 import sys
@@ -83,8 +84,27 @@ MISSING_CELLS = ("", "nan", "NaN", "NAN", "NA", "N/A", "null", "NULL", "None")
 #: (the scan's time chunks: CSV blocks of ``CSV_BLOCK_BYTES``, Parquet batches of
 #: ``PARQUET_BATCH_ROWS``, text chunks; ~50 KB each), the thread parsing while the
 #: consumer counts the steps; ``streaming.CHUNKS_AHEAD`` for the monitored slices.
-#: 0: no reader thread (items produced in the calling thread, as before).
+#: 0: no reader thread (items produced in the calling thread, as before), the default
+#: where the process may run on one core only (``SPARE_CORE``).
 READ_AHEAD = 2
+
+
+def cores_available() -> int:
+    """The cores this process may run on (its CPU affinity; ``os.cpu_count()`` where the
+    platform has none)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+#: Whether a reader thread can parse on a core of its own. On one core the parse cannot
+#: overlap the monitor's work, and the thread's hand-offs cost CPU (~15 % more on two
+#: cores for ~5 % less wall, specs/performance.md): the readers then keep to the calling
+#: thread (``read_ahead`` with the default depth, ``streaming.CHUNKS_AHEAD``).
+SPARE_CORE = cores_available() > 1
+if not SPARE_CORE:
+    READ_AHEAD = 0
 
 #: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.
 PARQUET_BATCH_ROWS = 65_536

@@ -71,7 +71,7 @@ from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refu
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
 from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
                                        csv_frames, file_kind, parquet_columns, parquet_float_batches,
-                                       parquet_frames, read_ahead, read_header, refuse_nul_bytes)
+                                       parquet_frames, read_ahead, read_header, refuse_nul_bytes, SPARE_CORE)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
@@ -82,8 +82,9 @@ FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records d
 #: 23 blocks a slice), so that the next slice's text is parsed while the monitor computes
 #: on this one; ~12 MB of float columns at most for the demo (measured on 2 M rows: peak
 #: RSS 361-374 MB, against 346-353 MB 2 blocks ahead and 377-383 MB whole slices read
-#: ahead in the thread). 0: no thread.
-CHUNKS_AHEAD = 32
+#: ahead in the thread). 0: no thread, the default on one core
+#: (``recording_files.SPARE_CORE``).
+CHUNKS_AHEAD = 32 if SPARE_CORE else 0
 
 
 # ------------------------------------------------------------------ reading

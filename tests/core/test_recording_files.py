@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -137,3 +140,20 @@ def test_a_header_read_without_pandas_is_the_one_read_with_it(tmp_path, monkeypa
     plain = rf.read_header(path, ";")
     monkeypatch.setattr(rf, "_plain_names", lambda line, sep: None)
     assert plain == rf.read_header(path, ";") == ["time", "N1", "", "PS3 "]
+
+
+def test_cores_available_is_the_processs_affinity():
+    expected = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    assert rf.cores_available() == expected
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_a_process_on_one_core_reads_without_a_reader_thread():
+    """On one core the parse cannot overlap the monitor's work: the defaults are no thread
+    (a fresh interpreter pinned to one core imports the modules)."""
+    code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})\n"
+            "import loopwatch.recording_files as rf, loopwatch.streaming as st\n"
+            "print(rf.SPARE_CORE, rf.READ_AHEAD, st.CHUNKS_AHEAD)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["False", "0", "0"]

@@ -105,3 +105,14 @@ def test_the_committed_reference_run_holds_every_figure_of_the_benchmarks_it_ran
     assert statuses and set(statuses.values()) == {"ok"}, statuses
     assert {"monitor.speedup", "batch_estimation.speedup_vs_statsmodels"} <= set(statuses)
     assert [s for s, _, _ in c.stages][:2] == ["input checks and buffers", "gap check"]
+
+
+def test_a_ratio_the_bench_refused_on_a_loaded_machine_is_reported_and_not_flagged():
+    old = {**_run(), "dask": {"ratio": 0.55}}
+    new = {**_run(), "dask": {"ratio": None, "refused": "load average 2.40 > 1.5 before the runs"}}
+    c = compare_runs(new, old)
+    fig = _status(c, "dask", "ratio")
+    assert fig.status == "refused" and not fig.flagged and not c.flagged
+    assert "refused" in format_comparison(c)
+    del new["dask"]["refused"]  # a ratio gone without the bench saying why is still missing
+    assert _status(compare_runs(new, old), "dask", "ratio").flagged

@@ -8,7 +8,9 @@ Each is compared as a performance ratio (> 1: better than the stored run):
 new / old when higher is better, old / new when lower is better. A figure whose ratio
 is below 1 - tolerance (default 0.20: a drop of more than 20 %) is flagged; so is a
 figure the stored run has and the new run lacks although it ran that benchmark
-("missing"). A benchmark the new run did not run is "not run", not flagged. The
+("missing"). A benchmark the new run did not run is "not run", and a figure the
+benchmark declined to report (the Dask ratio on a loaded machine) is "refused": neither is
+flagged. The
 per-stage profile of the monitor benchmark is printed beside its stored one (µs per
 window), for the reader to see which stage moved; its rows are not flagged (absolute
 times of single stages move with the machine's load more than the figures do).
@@ -53,7 +55,7 @@ class FigureComparison:
     better: str  # "higher" or "lower"
     old: float | None
     new: float | None
-    status: str  # "ok", "better", "drop", "missing", "not run", "new", "no baseline"
+    status: str  # "ok", "better", "drop", "missing", "refused", "not run", "new", "no baseline"
 
     @property
     def ratio(self) -> float | None:
@@ -102,6 +104,8 @@ def compare_runs(new: Mapping[str, Any], old: Mapping[str, Any], tolerance: floa
         b = _lookup(new[bench], key) if ran_new else None
         if not ran_new:
             status = "not run"
+        elif b is None and new[bench].get("refused"):
+            status = "refused"  # the bench declined to report it (a loaded machine): not a drop
         elif b is None:
             status = "missing" if a is not None else "no baseline"
         elif a is None:

@@ -324,11 +324,7 @@ def bench_dask(quick: bool) -> dict:
     """16-job evaluation grid: 2-worker LocalCluster vs 1 worker (bench_dask.py)."""
     import bench_dask
 
-    jobs = 4 if quick else 16
-    one, two = bench_dask.run(1, jobs), bench_dask.run(2, jobs)
-    ratio = two["seconds"] / one["seconds"]
-    return {"jobs": jobs, "one_worker_s": one["seconds"], "two_workers_s": two["seconds"],
-            "ratio": ratio, "target": 0.65, "met": ratio <= 0.65}
+    return bench_dask.measure(4 if quick else 16)
 
 
 def bench_cli_speed(quick: bool) -> dict:

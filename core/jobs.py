@@ -159,9 +159,10 @@ def rows_table_bytes(rows: Sequence[dict], columns: Sequence[str], kinds: dict[s
     from loopwatch.arrow_tables import frame_parquet_bytes, pandas_free, plain_columns
 
     if Path(path).name.lower().endswith((".parquet", ".pq")) and pandas_free():
-        plain = plain_columns(rows, {c: kinds[c] for c in columns})
+        column_kinds = {c: kinds[c] for c in columns}
+        plain = plain_columns(rows, column_kinds)
         if plain is not None:
-            return frame_parquet_bytes(plain, {c: kinds[c] for c in columns})
+            return frame_parquet_bytes(plain, column_kinds)
     import pandas as pd
 
     return table_bytes(pd.DataFrame.from_records(rows, columns=list(columns)), path)

@@ -145,15 +145,17 @@ class RecordBlock(Sequence):
         values = cols.get(key)
         return list(map(itemgetter(key), self.parts[i])) if values is None else values
 
+    def part_column(self, i: int, key: str) -> Sequence[Any]:
+        """The values of ``key`` in part ``i``, whichever its kind (columns or dicts)."""
+        p = self.parts[i]
+        return p.column(key) if type(p) is Rows else self.part_values(i, key)
+
     def column(self, key: str) -> list[Any]:
         """Every record's value of ``key`` (a record without it: KeyError), in order: the
         Python values ``[r[key] for r in records()]`` holds."""
-        parts = self.parts
-        if len(parts) == 1:
-            p = parts[0]
-            return p.column(key) if type(p) is Rows else list(self.part_values(0, key))
-        return list(chain.from_iterable(p.column(key) if type(p) is Rows else self.part_values(i, key)
-                                        for i, p in enumerate(parts)))
+        if len(self.parts) == 1:
+            return list(self.part_column(0, key))
+        return list(chain.from_iterable(self.part_column(i, key) for i in range(len(self.parts))))
 
     def array(self, key: str) -> np.ndarray:
         """A number column as float64: ``np.array(column(key), dtype=float)``, without the lists."""

@@ -458,7 +458,11 @@ def _block_source(block: RecordBlock, sources: dict[str, str]) -> list[Any]:
     one, name = block.constant("recording")
     if one:
         return [sources.get(name, "")] * len(block)
-    names = block.column("recording")
+    return _sources_of(block.column("recording"), sources)
+
+
+def _sources_of(names: Sequence[str], sources: dict[str, str]) -> list[Any]:
+    """The source of each recording name ("" if unknown), one lookup when all are one."""
     distinct = set(names)
     if len(distinct) == 1:
         return [sources.get(next(iter(distinct)), "")] * len(names)
@@ -537,7 +541,7 @@ def _block_text(block: RecordBlock, c: str, kind: Any) -> Any:
                 return _block_arrow(block, c, kind)
             codes.append(np.full(p.n, labels.setdefault(col.value, len(labels)), dtype=np.int64))
             continue
-        values = p.column(c) if type(p) is Rows else block.part_values(i, c)
+        values = block.part_column(i, c)
         if set(map(type, values)) - {str}:
             return _block_arrow(block, c, kind)
         for v in dict.fromkeys(values):
@@ -564,7 +568,7 @@ def _block_flags(block: RecordBlock, c: str, kind: Any) -> Any:
         if isinstance(col, np.ndarray) and col.dtype == np.bool_:
             chunks.append(col)
             continue
-        values = p.column(c) if type(p) is Rows else block.part_values(i, c)
+        values = block.part_column(i, c)
         if set(map(type, values)) - {bool}:
             return _block_arrow(block, c, kind)
         chunks.append(np.array(values, dtype=bool))
@@ -595,7 +599,7 @@ def _block_arrow(block: RecordBlock, c: str, kind: Any) -> Any:
             values = list(block.part_values(i, c))
         if flag:
             if c == "exceedance" and None in values:  # saved before confirmation: the alarm
-                alarm = p.column("alarm") if type(p) is Rows else block.part_values(i, "alarm")
+                alarm = block.part_column(i, "alarm")
                 values = [a if v is None else v for v, a in zip(values, alarm)]
             if set(map(type, values)) - {bool}:  # bool(v) of anything else (None: False)
                 values = [bool(v) for v in values]
@@ -681,10 +685,7 @@ def records_csv(records: Sequence[dict[str, Any]], calibration: Any, sources: di
     if block is not None:
         source = _block_source(block, sources)
     else:
-        names = columns["recording"]
-        distinct = set(names)
-        source = ([sources.get(next(iter(distinct)), "")] * len(names) if len(distinct) == 1 else
-                  [sources.get(n, "") for n in names])
+        source = _sources_of(columns["recording"], sources)
     if set(map(type, source)) != {str}:
         return None
     out.append(source)

@@ -18,7 +18,8 @@ from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.least_squares import RANK_RCOND, least_squares, pooled_design
-from loopwatch.plugins.estimators.batch_windows import ModelStack, sliding_block_sums, windows_least_squares
+from loopwatch.plugins.estimators.batch_windows import (ModelStack, all_finite, sliding_block_sums,
+                                                         windows_least_squares)
 from loopwatch.plugins.estimators.window_fit import (
     check_blocks,
     constant_signals,
@@ -185,7 +186,7 @@ class BatchArxTracker:
         """
         if tuple(block.input_names) != self._names:
             raise DataError(f"block has inputs {tuple(block.input_names)}, the reference model has {self._names}")
-        if not (np.all(np.isfinite(block.y)) and np.all(np.isfinite(block.x))):
+        if not (all_finite(block.y) and all_finite(block.x)):
             raise DataError(non_finite_message(block, 0))
         return windows_least_squares(self, block, window, hop, first_end, offsets)
 

@@ -13,6 +13,7 @@ terms in the same order (the same numbers to the bit; specs/performance.md, "fit
 
 from __future__ import annotations
 
+import math
 import threading
 from typing import TYPE_CHECKING, Any
 
@@ -71,7 +72,7 @@ class _Workspace:
         return sum(b.nbytes for b in self._buffers.values())
 
     def take(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        size = int(np.prod(shape))
+        size = math.prod(shape)  # not np.prod: ~4 µs a call, ~8 calls a batch
         buf = self._buffers.get(name)
         if buf is None or buf.size < size:
             buf = self._buffers[name] = np.empty(max(size, 1))
@@ -126,6 +127,22 @@ class _FastWindows:
     max_condition = 1e7
     max_rss_loss = 1e9
     batch_groups = 4  # window groups (q windows each) per vectorised batch: arrays stay in cache
+
+
+def all_finite(values: np.ndarray) -> bool:
+    """``np.all(np.isfinite(values))``; with numba, of a C-contiguous float64 array, by one
+    compiled pass that stops at the first non-finite value (no boolean temporary)."""
+    if (_all_finite_compiled is not None and isinstance(values, np.ndarray) and values.dtype == np.float64
+            and values.flags.c_contiguous):
+        return bool(_all_finite_compiled(values.reshape(-1)))
+    return bool(np.all(np.isfinite(values)))
+
+
+def _all_finite_loop(values):  # pragma: no cover - compiled by numba
+    for v in values:
+        if not np.isfinite(v):
+            return False
+    return True
 
 
 def _lag_differences(orders: ArxOrders) -> tuple[np.ndarray, bool]:
@@ -250,37 +267,59 @@ def windows_least_squares(
         g0 = first_block // q - 1
         n_groups = (first_block + n_win - 1 + q - 1) // q - g0 + 1
         anchors = np.zeros((n_groups, d + 1))
-        for g in range(n_groups):
-            t = ((g0 + g + 1) * q - 1) * hop + phase - int(block.start)
-            if 0 <= t < n:
-                sample = np.concatenate([[block.y[t]], block.x[t]])
-                anchors[g] = sample[cols] * level
+        at = ((g0 + 1 + np.arange(n_groups)) * q - 1) * hop + phase - int(block.start)
+        inside = (at >= 0) & (at < n)
+        at = at[inside]
+        samples = np.concatenate([block.y[at][:, None], block.x[at]], axis=1)
+        anchors[inside] = samples[:, cols] * level
         c = np.asarray(offsets, float)[:, cols] * level
     # Windows in batches of whole groups (absolute, so a window's batch-mates never change
     # its numbers: every step is per window or per absolute chunk).
     group_of = (first_block + np.arange(n_win)) // q
     per_batch = _FastWindows.batch_groups
-    cuts = np.flatnonzero(np.diff(group_of // per_batch)) + 1
+    cuts = (np.flatnonzero(np.diff(group_of // per_batch)) + 1).tolist()
     ok = np.zeros(n_win, dtype=bool)
-    batches = np.split(np.arange(n_win), cuts)
+    batches = list(zip([0] + cuts, cuts + [n_win]))  # [first, stop) of each batch
     kept: list[tuple[np.ndarray, np.ndarray]] = []  # per batch (cmat, norms), for covariances on demand
     work = _workspace() if _grams_compiled is not None and _solve_compiled is not None else None
-    for idx in batches:
-        a = int(starts[idx[0]])
-        n_blocks = idx.size - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
+    source = None
+    if work is not None:
+        minus_next = np.zeros(d, dtype=np.bool_)
+        minus_next[diff - 1] = True  # theta_i = theta'_i - theta'_(i+1)
+        if anchors is not None:
+            # the compiled centred path writes the anchored blocks straight from the signals
+            source = (block.y, block.x, sources.astype(np.int64), orders._columns()[1].astype(np.int64), level,
+                      difference_target)
+    for first, stop in batches:
+        idx = slice(first, stop)
+        a = int(starts[first])
+        n_blocks = stop - first - 1 + q + (1 if rem else 0)  # hop blocks of rows the batch's windows use
         b = min(n, a + lag + n_blocks * hop)
-        if work is None:
-            rows = np.zeros((n_blocks * hop, d + 1))
-        else:
-            rows = work.take("rows", (n_blocks * hop, d + 1))
-            rows[b - a - lag:] = 0.0
-        _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
-        fb = first_block + int(idx[0])
+        fb = first_block + first
         part_anchors = None
         if anchors is not None:
             part_anchors = anchors[fb // q - first_block // q:]
-        theta_p, rss, nrm, cm, good = _normal_fits(rows.reshape(n_blocks, hop, d + 1), fb, q, rem, m, d,
-                                                   None if c is None else c[idx], part_anchors, work)
+        if source is not None:
+            rows = None
+            rows_of = (*source, a + lag, b - a - lag, n_blocks, hop)
+        else:
+            if work is None:
+                rows = np.zeros((n_blocks * hop, d + 1))
+            else:
+                rows = work.take("rows", (n_blocks * hop, d + 1))
+                rows[b - a - lag:] = 0.0
+            _differenced_rows(orders, block, a, b, level, difference_target, rows[: b - a - lag])
+            rows = rows.reshape(n_blocks, hop, d + 1)
+            rows_of = None
+        theta_p, rss, nrm, cm, good = _normal_fits(rows, fb, q, rem, m, d, None if c is None else c[idx],
+                                                   part_anchors, work, rows_of)
+        if work is not None:
+            # theta_p is the solve's theta_s (not yet over the norms): the steps below in one loop
+            _finish_compiled(theta_p, nrm, rss, good, held, first, minus_next, difference_target, float(m),
+                             thetas, nv, ok)
+            kept.append((cm, nrm))
+            continue
+        idx = np.arange(first, stop)
         good &= ~held[idx]  # fitted by update instead (see above)
         # back to eq. (2)'s parameters: theta_i = theta'_i - theta'_(i+1) within a lag run
         theta = theta_p.copy()
@@ -296,7 +335,7 @@ def windows_least_squares(
     transform = np.eye(d)
     transform[diff - 1, diff] = -1.0  # theta = T theta' (+ e_1): cov(theta) = T cov(theta') T'
 
-    firsts = np.array([int(idx[0]) for idx in batches])
+    firsts = np.array([first for first, _ in batches])
 
     def covariance(i: int) -> np.ndarray:
         k = int(np.searchsorted(firsts, i, side="right")) - 1
@@ -328,20 +367,28 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
     signals = [block.y] + [block.x[:, j] for j in range(orders.k)]
     n_win = starts.shape[0]
     held = np.zeros(n_win, dtype=bool)
+    at = None
+    offs = np.zeros((1, 1)) if offsets is None else np.ascontiguousarray(offsets, dtype=float)
     for i, (span, values) in enumerate(zip(regressor_spans(orders, window), signals)):
         if span is None:
             continue
         q = (span[1] - span[0]) // hop  # >= 1: a window has at least hop rows
         base = int(starts[0]) + span[0]
         if _block_extrema_compiled is not None:
-            # the same extrema (numba): per hop block, then running extrema over q blocks
+            # the same extrema (numba): per hop block, then running extrema over q blocks,
+            # then the same test window by window
             n_blocks = n_win - 1 + q
             block_max, block_min = np.empty(n_blocks), np.empty(n_blocks)
             _block_extrema_compiled(values[base: base + n_blocks * hop], hop, block_max, block_min)
             high, low, spare = np.empty(n_win), np.empty(n_win), np.empty(n_win)
-            at = np.arange(n_win)
+            if at is None:
+                at = np.arange(n_win)
             _window_extrema_compiled(block_max, at, q, high, spare)
             _window_extrema_compiled(block_min, at, q, spare, low)
+            scale = 0.0 if scales is None else float(scales[i])
+            _constant_flags_compiled(high, low, offs, i, offsets is not None,
+                                     scale, 1e3 * CONSTANT_RTOL, held)
+            continue
         else:
             blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
             at = np.arange(n_win) + q // 2
@@ -354,9 +401,9 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
     return held
 
 
-def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d: int,
+def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m: int, d: int,
                  c: np.ndarray | None, anchors: np.ndarray | None,
-                 work: _Workspace | None = None) -> tuple[np.ndarray, ...]:
+                 work: _Workspace | None = None, rows_of: tuple | None = None) -> tuple[np.ndarray, ...]:
     """Normal-equation fits of consecutive windows from their hop blocks of rows (n_blocks, hop, d + 1).
 
     Window i = blocks i .. i + q - 1 + the first ``rem`` rows of block i + q (so
@@ -376,9 +423,13 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     (``_Workspace``). Returns (theta', rss, norms,
     cmat, ok) in the lag-difference parametrisation: ``cmat`` the equilibrated Gram
     matrices (for covariances on demand), ``ok`` the windows passing the checks of
-    ``_FastWindows``.
+    ``_FastWindows``. With ``work`` (the compiled path) theta' is returned not yet divided by
+    the norms (``_finish_loop`` divides it), and, centred, ``rows`` may be None and ``rows_of``
+    (y, x, sources, lags, level, difference_target, first target, rows, n_blocks, hop) say
+    where ``_anchored_rows_loop`` takes the anchored blocks from (the same numbers as the
+    rows array minus the anchors).
     """
-    n_blocks = rows.shape[0]
+    n_blocks = rows.shape[0] if rows is not None else rows_of[-2]
     n_win = n_blocks - q + 1 - (1 if rem else 0)
     n_full = n_win - 1 + q
     lead = first_block % q
@@ -388,10 +439,9 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         # in one compiled pass (_window_grams_loop: the same numbers without the chunk grids
         # and the identity's temporaries)
         work = _Workspace() if work is None else work
-        full = rows[:n_full]
         centred = c is not None
         width = d + 1
-        hop = rows.shape[1]
+        hop = rows.shape[1] if rows is not None else rows_of[-1]
         tail = work.take("tail", (n_win if rem else 0, width, width))
         if centred:
             # each role's Gram matrices only where a window reads them: the own-anchor ones up
@@ -400,20 +450,28 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
             anchors = np.ascontiguousarray(anchors, dtype=float)
             own_end = min(n_full, ((lead + n_win - 1) // q + 1) * q - lead)
             prev_start = (lead // q + 1) * q - lead
-            flat_rows = rows.reshape(-1, width)
             own_rows = work.take("own rows", (own_end, hop, width))
-            _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
+            # the previous-anchor blocks up to the last window's tail block (q + n_win - 1 = n_full):
+            # window w's tail rows are the first rem rows of block q + w about window w's anchor,
+            # (lead + w) // q + 1 = (lead + q + w) // q, that block's previous anchor
+            n_prev = n_full - prev_start + (1 if rem else 0)
+            prev_rows = work.take("prev rows", (n_prev, hop, width))
+            if rows is None:
+                y, x, sources, lags, level, difference_target, first, n_rows = rows_of[:8]
+                _anchored_rows_compiled(y, x, sources, lags, level, difference_target, first, n_rows, hop, q, lead,
+                                        anchors, own_rows, prev_start, prev_rows)
+            else:
+                flat_rows = rows.reshape(-1, width)
+                _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
+                _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
             own = _rows_gram(own_rows, work.take("own", (own_end, width, width)))
-            prev_rows = work.take("prev rows", (n_full - prev_start, hop, width))
-            _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
-            prev = _rows_gram(prev_rows, work.take("prev", (n_full - prev_start, width, width)))
+            prev = _rows_gram(prev_rows[: n_full - prev_start], work.take("prev", (n_full - prev_start, width, width)))
             if rem:
-                tail_rows = work.take("tail rows", (n_win, rem, width))
-                # block q + w about window w's anchor, (lead + w) // q + 1 = (lead + q + w) // q + 1 - 1
-                _anchored_compiled(flat_rows, hop, q, lead, anchors, q, 1, tail_rows)
-                _rows_gram(tail_rows, tail)
+                _rows_gram(prev_rows[q - prev_start: q - prev_start + n_win, :rem], tail)
         else:
+            full = rows[:n_full]
             own = prev = _rows_gram(full, work.take("own", (n_full, width, width)))
+            own_rows = prev_rows = work.take("no rows", (1, 1, width))  # read, unused: no offsets
             prev_start = 0
             if rem:
                 _rows_gram(rows[q: q + n_win, :rem], tail)
@@ -423,9 +481,9 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
         loss, target_loss = np.empty(n_win), np.empty(n_win)
         flat = width * width
         _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat),
-                        np.ascontiguousarray(rows.reshape(-1, width)), hop, q, rem, lead, centred, anchors,
+                        own_rows, prev_rows, hop, q, rem, lead, centred, anchors,
                         np.ascontiguousarray(c, dtype=float), m, grams.reshape(n_win, flat), loss, target_loss)
-        return _compiled_solve(grams, loss, target_loss, d)
+        return _compiled_solve(grams, loss, target_loss, d, divide=False)
     tail = rows[q: q + n_win, :rem] if rem else None
     full = rows[:n_full]
     amplification = None
@@ -491,8 +549,10 @@ def _normal_fits(rows: np.ndarray, first_block: int, q: int, rem: int, m: int, d
     return theta_s / norms, rss, norms, cmat, ok
 
 
-def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int) -> tuple[np.ndarray, ...]:
-    """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)."""
+def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int,
+                    divide: bool = True) -> tuple[np.ndarray, ...]:
+    """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)
+    (theta' = theta_s / norms; theta_s itself when not ``divide``)."""
     n_win = grams.shape[0]
     theta_s = np.empty((n_win, d))
     rss = np.empty(n_win)
@@ -503,7 +563,7 @@ def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray
     _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
                     np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
                     _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
-    return theta_s / norms, rss, norms, cmat, ok
+    return (theta_s / norms if divide else theta_s), rss, norms, cmat, ok
 
 
 def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
@@ -555,9 +615,25 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                 good = False
                 break
             chol[j, j] = np.sqrt(s)
-            # below the diagonal, two rows at a time: two independent sums, each in the order
-            # of the one-row loop (the same numbers, twice the instruction-level parallelism)
+            # below the diagonal, four then two rows at a time: independent sums, each in the
+            # order of the one-row loop (the same numbers, more instruction-level parallelism)
             i = j + 1
+            while i + 3 < d:
+                s1 = cmat[w, i, j]
+                s2 = cmat[w, i + 1, j]
+                s3 = cmat[w, i + 2, j]
+                s4 = cmat[w, i + 3, j]
+                for k in range(j):
+                    cjk = chol[j, k]
+                    s1 -= chol[i, k] * cjk
+                    s2 -= chol[i + 1, k] * cjk
+                    s3 -= chol[i + 2, k] * cjk
+                    s4 -= chol[i + 3, k] * cjk
+                chol[i, j] = s1 / chol[j, j]
+                chol[i + 1, j] = s2 / chol[j, j]
+                chol[i + 2, j] = s3 / chol[j, j]
+                chol[i + 3, j] = s4 / chol[j, j]
+                i += 4
             while i + 1 < d:
                 s1 = cmat[w, i, j]
                 s2 = cmat[w, i + 1, j]
@@ -579,9 +655,28 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         inv_frob = 0.0
         for i in range(d):  # M = L^-1, row by row
             inv[i, i] = 1.0 / chol[i, i]
-            # inv[i, j] = -(sum_(k = j)^(i - 1) L_ik M_kj) / L_ii, from 0.0 in k order; two
-            # entries at a time (the sums of j and j + 1 share k >= j + 1)
+            # inv[i, j] = -(sum_(k = j)^(i - 1) L_ik M_kj) / L_ii, from 0.0 in k order; four
+            # then two entries at a time (the sums of j .. j + 3 share k >= j + 3)
             j = 0
+            while j + 3 < i:
+                s1 = 0.0 + chol[i, j] * inv[j, j]
+                s1 += chol[i, j + 1] * inv[j + 1, j]
+                s1 += chol[i, j + 2] * inv[j + 2, j]
+                s2 = 0.0 + chol[i, j + 1] * inv[j + 1, j + 1]
+                s2 += chol[i, j + 2] * inv[j + 2, j + 1]
+                s3 = 0.0 + chol[i, j + 2] * inv[j + 2, j + 2]
+                s4 = 0.0
+                for k in range(j + 3, i):
+                    cik = chol[i, k]
+                    s1 += cik * inv[k, j]
+                    s2 += cik * inv[k, j + 1]
+                    s3 += cik * inv[k, j + 2]
+                    s4 += cik * inv[k, j + 3]
+                inv[i, j] = -s1 * inv[i, i]
+                inv[i, j + 1] = -s2 * inv[i, i]
+                inv[i, j + 2] = -s3 * inv[i, i]
+                inv[i, j + 3] = -s4 * inv[i, i]
+                j += 4
             while j + 1 < i:
                 s1 = 0.0 + chol[i, j] * inv[j, j]
                 s2 = 0.0
@@ -666,19 +761,133 @@ def _anchored_blocks_loop(rows, hop, q, lead, anchors, first_block, shift, out):
                 out[b, k, i] = rows[r0 + k, i] - anchor[i]
 
 
-def _block_row_sums(rows, r0, nrows, anchor, out):  # pragma: no cover - compiled by numba
-    """out[i] = sum_k (rows[r0 + k, i] - anchor[i]), k = 0..nrows - 1 in row order (``_row_sums``
-    of the rows minus the anchor)."""
-    width = rows.shape[1]
+def _anchored_row_sums(blocks, b, nrows, out):  # pragma: no cover - compiled by numba
+    """out[i] = sum_k blocks[b, k, i], k = 0..nrows - 1 in row order (``_block_row_sums`` of rows
+    already taken minus their anchor: the same numbers)."""
+    width = blocks.shape[2]
     for i in range(width):
-        out[i] = rows[r0, i] - anchor[i]
+        out[i] = blocks[b, 0, i]
     for k in range(1, nrows):
         for i in range(width):
-            out[i] += rows[r0 + k, i] - anchor[i]
+            out[i] += blocks[b, k, i]
 
 
-def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, offsets, anchors, c, m, grams, loss,
-                       target_loss):  # pragma: no cover - compiled by numba
+def _anchored_rows_loop(y, x, sources, lags, level, difference_target, first, n_rows, hop, q, lead, anchors,
+                        own_rows, prev_start, prev_rows):  # pragma: no cover - compiled by numba
+    """``_differenced_rows_loop``'s rows then ``_anchored_blocks_loop``'s anchored blocks in one
+    pass, without the rows array: row r = b hop + k (target t = first + r; 0.0 for r >= n_rows,
+    the zero padding of the rows array) minus its block's own anchor
+    ``anchors[(lead + b) // q + 1]`` into ``own_rows[b, k]`` (b < len(own_rows)), minus the
+    previous group's ``anchors[(lead + b) // q]`` into ``prev_rows[b - prev_start, k]``
+    (prev_start <= b < prev_start + len(prev_rows)). Each entry the same single subtraction
+    (or copy) of the signals, then the same subtraction of the anchor."""
+    d = sources.shape[0]
+    width = d + 1
+    n_own = own_rows.shape[0]
+    n_prev = prev_rows.shape[0]
+    n_blocks = max(n_own, prev_start + n_prev)
+    v = np.empty((hop, width))  # one block's rows
+    for b in range(n_blocks):
+        r0 = b * hop
+        if r0 + hop <= n_rows:  # a whole block: column by column (no branch per entry)
+            t0 = first + r0
+            for col in range(d):
+                src = sources[col]
+                i0 = t0 - lags[col]
+                if src == 0:
+                    if level[col]:
+                        for k in range(hop):
+                            v[k, col] = y[i0 + k]
+                    else:
+                        for k in range(hop):
+                            v[k, col] = y[i0 + k] - y[i0 + k + 1]
+                else:
+                    j = src - 1
+                    if level[col]:
+                        for k in range(hop):
+                            v[k, col] = x[i0 + k, j]
+                    else:
+                        for k in range(hop):
+                            v[k, col] = x[i0 + k, j] - x[i0 + k + 1, j]
+            if difference_target:
+                for k in range(hop):
+                    v[k, d] = y[t0 + k] - y[t0 + k - 1]
+            else:
+                for k in range(hop):
+                    v[k, d] = y[t0 + k]
+        else:  # the last block: row by row, 0.0 past the rows
+            for k in range(hop):
+                r = r0 + k
+                if r < n_rows:
+                    t = first + r
+                    for col in range(d):
+                        src = sources[col]
+                        i = t - lags[col]
+                        if src == 0:
+                            v[k, col] = y[i] if level[col] else y[i] - y[i + 1]
+                        else:
+                            v[k, col] = x[i, src - 1] if level[col] else x[i, src - 1] - x[i + 1, src - 1]
+                    v[k, d] = y[t] - y[t - 1] if difference_target else y[t]
+                else:
+                    for col in range(width):
+                        v[k, col] = 0.0
+        if b < n_own:
+            own_anchor = anchors[(lead + b) // q + 1]
+            for k in range(hop):
+                for col in range(width):
+                    own_rows[b, k, col] = v[k, col] - own_anchor[col]
+        if prev_start <= b < prev_start + n_prev:
+            prev_anchor = anchors[(lead + b) // q]
+            for k in range(hop):
+                for col in range(width):
+                    prev_rows[b - prev_start, k, col] = v[k, col] - prev_anchor[col]
+
+
+def _finish_loop(theta_s, norms, rss, good, held, first, minus_next, difference_target, m, thetas, nv,
+                 ok):  # pragma: no cover - compiled by numba
+    """``windows_least_squares``' per-batch steps after the solve, window by window: theta' =
+    theta_s / norms, back to eq. (2)'s parameters (theta_i = theta'_i - theta'_(i+1) where
+    ``minus_next[i]``, then + 1.0 on the first AR coefficient), written to window first + w's
+    row of ``thetas`` with its noise variance rss / m when the window passed the solve's checks
+    and is not ``held`` (else its row is left as it is); ``ok`` says which. The numpy steps'
+    operations, each entry the same."""
+    n_win, d = theta_s.shape
+    tp = np.empty(d)
+    for w in range(n_win):
+        g = good[w] and not held[first + w]
+        ok[first + w] = g
+        if not g:
+            continue
+        for i in range(d):
+            tp[i] = theta_s[w, i] / norms[w, i]
+        for i in range(d):
+            t = tp[i]
+            if minus_next[i]:
+                t = t - tp[i + 1]
+            if i == 0 and difference_target:
+                t = t + 1.0
+            thetas[first + w, i] = t
+        nv[first + w] = rss[w] / m
+
+
+def _constant_flags_loop(high, low, offsets, col, centred, scale, rtol, held):  # pragma: no cover - compiled
+    """held[w] |= ``is_constant_range``(high[w], low[w], scale, rtol), both taken minus
+    offsets[w, col] first when ``centred``: the same operations per window as the numpy
+    expression (a NaN makes high - low NaN and the test false either way)."""
+    for w in range(high.shape[0]):
+        hi = high[w]
+        lo = low[w]
+        if centred:
+            hi = hi - offsets[w, col]
+            lo = lo - offsets[w, col]
+        a_hi = abs(hi)
+        a_lo = abs(lo)
+        if hi - lo <= rtol * ((a_hi if a_hi >= a_lo else a_lo) + scale):
+            held[w] = True
+
+
+def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q, rem, lead, offsets, anchors, c, m,
+                       grams, loss, target_loss):  # pragma: no cover - compiled by numba
     """``_normal_fits``' window Gram matrices (centred when ``offsets``), ``loss`` and
     ``target_loss`` from the hop blocks' Gram matrices (``own``: about their own chunk
     group's anchor, ``prev``: the previous group's, from block ``prev_start`` on; the same
@@ -686,7 +895,10 @@ def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, off
     tail rows' (``tail``, for rem > 0), all flattened to (n, (d + 1)^2), in one compiled
     pass: the same numbers as the numpy steps (``chunk_window_sums`` / ``sliding_block_sums``'
     suffix + prefix sums on the absolute chunk grid, the centring identity), each added in
-    the same order, without the chunk grids and the identity's temporaries.
+    the same order, without the chunk grids and the identity's temporaries. The column
+    sums are taken over the anchored rows of the blocks (``own_rows``, (n_own, hop, d + 1),
+    and ``prev_rows``, from block ``prev_start`` on, whose block q + w's first ``rem`` rows
+    are window w's tail rows): the numbers ``rows - anchor`` gives, summed in row order.
 
     Window w (padded start p = lead + w, chunk p // q, position j = p % q) is the suffix of
     its chunk's blocks from j (reversed running sums S[j] = g[j] + S[j + 1]) plus, for
@@ -696,7 +908,7 @@ def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, off
     numpy does it: G_ij - c_i u_j - c_j u_i, u = s - (m / 2) c.
     """
     n_win = grams.shape[0]
-    width = rows.shape[1]
+    width = own_rows.shape[2]
     size = width * width
     d = width - 1
     acc = np.empty(size)
@@ -718,7 +930,7 @@ def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, off
                 for e in range(size):
                     acc[e] = own[b, e] + acc[e]
             if offsets:
-                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                _anchored_row_sums_compiled(own_rows, b, hop, vs)
                 if b == top:
                     for i in range(width):
                         vacc[i] = vs[i]
@@ -749,7 +961,7 @@ def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, off
                 for e in range(size):
                     acc[e] = acc[e] + prev[b - prev_start, e]
             if offsets:
-                _block_row_sums_compiled(rows, b * hop, hop, anchor, vs)
+                _anchored_row_sums_compiled(prev_rows, b - prev_start, hop, vs)
                 if t == 0:
                     for i in range(width):
                         vacc[i] = vs[i]
@@ -772,7 +984,7 @@ def _window_grams_loop(own, prev, prev_start, tail, rows, hop, q, rem, lead, off
             for e in range(size):
                 grams[w, e] = grams[w, e] + tail[w, e]
             if offsets:
-                _block_row_sums_compiled(rows, (q + w) * hop, rem, anchor, vs)
+                _anchored_row_sums_compiled(prev_rows, q + w - prev_start, rem, vs)
                 for i in range(width):
                     sums[w, i] = sums[w, i] + vs[i]
         if not offsets:
@@ -804,13 +1016,19 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
-    _block_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_block_row_sums)
     _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
     _anchored_compiled = _numba.njit(cache=True, nogil=True)(_anchored_blocks_loop)
     _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
+    _anchored_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_anchored_row_sums)
+    _anchored_rows_compiled = _numba.njit(cache=True, nogil=True)(_anchored_rows_loop)
+    _finish_compiled = _numba.njit(cache=True, nogil=True)(_finish_loop)
+    _constant_flags_compiled = _numba.njit(cache=True, nogil=True)(_constant_flags_loop)
     _grams_compiled = _numba.njit(cache=True, nogil=True)(_window_grams_loop)
+    _all_finite_compiled = _numba.njit(cache=True, nogil=True)(_all_finite_loop)
 except ImportError:  # pragma: no cover - depends on the installation
+    _all_finite_compiled = None
     _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = _block_extrema_compiled = None
+    _anchored_row_sums_compiled = _anchored_rows_compiled = _finish_compiled = _constant_flags_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

@@ -456,14 +456,12 @@ def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m:
             # (lead + w) // q + 1 = (lead + q + w) // q, that block's previous anchor
             n_prev = n_full - prev_start + (1 if rem else 0)
             prev_rows = work.take("prev rows", (n_prev, hop, width))
-            if rows is None:
-                y, x, sources, lags, level, difference_target, first, n_rows = rows_of[:8]
-                _anchored_rows_compiled(y, x, sources, lags, level, difference_target, first, n_rows, hop, q, lead,
-                                        anchors, own_rows, prev_start, prev_rows)
-            else:
-                flat_rows = rows.reshape(-1, width)
-                _anchored_compiled(flat_rows, hop, q, lead, anchors, 0, 0, own_rows)
-                _anchored_compiled(flat_rows, hop, q, lead, anchors, prev_start, 1, prev_rows)
+            own_sums = work.take("own sums", (own_end, width))
+            prev_sums = work.take("prev sums", (n_prev, width))
+            tail_sums = work.take("tail sums", (n_prev, width))
+            y, x, sources, lags, level, difference_target, first, n_rows = rows_of[:8]
+            _anchored_rows_compiled(y, x, sources, lags, level, difference_target, first, n_rows, hop, q, lead,
+                                    anchors, own_rows, prev_start, prev_rows, rem, own_sums, prev_sums, tail_sums)
             own = _rows_gram(own_rows, work.take("own", (own_end, width, width)))
             prev = _rows_gram(prev_rows[: n_full - prev_start], work.take("prev", (n_full - prev_start, width, width)))
             if rem:
@@ -471,7 +469,7 @@ def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m:
         else:
             full = rows[:n_full]
             own = prev = _rows_gram(full, work.take("own", (n_full, width, width)))
-            own_rows = prev_rows = work.take("no rows", (1, 1, width))  # read, unused: no offsets
+            own_sums = prev_sums = tail_sums = work.take("no sums", (1, width))  # read, unused: no offsets
             prev_start = 0
             if rem:
                 _rows_gram(rows[q: q + n_win, :rem], tail)
@@ -481,7 +479,7 @@ def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m:
         loss, target_loss = np.empty(n_win), np.empty(n_win)
         flat = width * width
         _grams_compiled(own.reshape(-1, flat), prev.reshape(-1, flat), prev_start, tail.reshape(-1, flat),
-                        own_rows, prev_rows, hop, q, rem, lead, centred, anchors,
+                        own_sums, prev_sums, tail_sums, q, rem, lead, centred, anchors,
                         np.ascontiguousarray(c, dtype=float), m, grams.reshape(n_win, flat), loss, target_loss)
         return _compiled_solve(grams, loss, target_loss, d, divide=False)
     tail = rows[q: q + n_win, :rem] if rem else None
@@ -747,40 +745,19 @@ def _differenced_rows_loop(y, x, sources, lags, level, difference_target, first,
         aug[r, d] = y[t] - y[t - 1] if difference_target else y[t]
 
 
-def _anchored_blocks_loop(rows, hop, q, lead, anchors, first_block, shift, out):  # pragma: no cover
-    """out[b, k] = rows[(first_block + b) hop + k] - anchors[(lead + first_block + b) // q + 1 - shift],
-    k < out.shape[1] (the hop blocks, or their first rows, minus their chunk group's anchor,
-    shift 0, or the previous group's, shift 1): numpy's ``full - anchors[chunk][:, None, :]``
-    without the gathered anchors."""
-    n_blocks, n_rows, width = out.shape
-    for b in range(n_blocks):
-        anchor = anchors[(lead + first_block + b) // q + 1 - shift]
-        r0 = (first_block + b) * hop
-        for k in range(n_rows):
-            for i in range(width):
-                out[b, k, i] = rows[r0 + k, i] - anchor[i]
-
-
-def _anchored_row_sums(blocks, b, nrows, out):  # pragma: no cover - compiled by numba
-    """out[i] = sum_k blocks[b, k, i], k = 0..nrows - 1 in row order (``_block_row_sums`` of rows
-    already taken minus their anchor: the same numbers)."""
-    width = blocks.shape[2]
-    for i in range(width):
-        out[i] = blocks[b, 0, i]
-    for k in range(1, nrows):
-        for i in range(width):
-            out[i] += blocks[b, k, i]
-
-
 def _anchored_rows_loop(y, x, sources, lags, level, difference_target, first, n_rows, hop, q, lead, anchors,
-                        own_rows, prev_start, prev_rows):  # pragma: no cover - compiled by numba
-    """``_differenced_rows_loop``'s rows then ``_anchored_blocks_loop``'s anchored blocks in one
+                        own_rows, prev_start, prev_rows, rem, own_sums, prev_sums,
+                        tail_sums):  # pragma: no cover - compiled by numba
+    """``_differenced_rows_loop``'s rows, then each minus its chunk group's anchor, in one
     pass, without the rows array: row r = b hop + k (target t = first + r; 0.0 for r >= n_rows,
     the zero padding of the rows array) minus its block's own anchor
     ``anchors[(lead + b) // q + 1]`` into ``own_rows[b, k]`` (b < len(own_rows)), minus the
     previous group's ``anchors[(lead + b) // q]`` into ``prev_rows[b - prev_start, k]``
     (prev_start <= b < prev_start + len(prev_rows)). Each entry the same single subtraction
-    (or copy) of the signals, then the same subtraction of the anchor."""
+    (or copy) of the signals, then the same subtraction of the anchor. And each anchored
+    block's column sums in row order (row 0, + row 1, ...: the numpy steps' ``_row_sums`` of the rows
+    minus the anchor), into ``own_sums`` / ``prev_sums``, and of its first ``rem`` rows into
+    ``tail_sums`` (previous-anchor blocks; rem > 0)."""
     d = sources.shape[0]
     width = d + 1
     n_own = own_rows.shape[0]
@@ -833,14 +810,30 @@ def _anchored_rows_loop(y, x, sources, lags, level, difference_target, first, n_
                         v[k, col] = 0.0
         if b < n_own:
             own_anchor = anchors[(lead + b) // q + 1]
-            for k in range(hop):
+            for col in range(width):
+                e = v[0, col] - own_anchor[col]
+                own_rows[b, 0, col] = e
+                own_sums[b, col] = e
+            for k in range(1, hop):
                 for col in range(width):
-                    own_rows[b, k, col] = v[k, col] - own_anchor[col]
+                    e = v[k, col] - own_anchor[col]
+                    own_rows[b, k, col] = e
+                    own_sums[b, col] += e
         if prev_start <= b < prev_start + n_prev:
             prev_anchor = anchors[(lead + b) // q]
-            for k in range(hop):
+            bp = b - prev_start
+            for col in range(width):
+                e = v[0, col] - prev_anchor[col]
+                prev_rows[bp, 0, col] = e
+                prev_sums[bp, col] = e
+            for k in range(1, hop):
+                if k == rem:
+                    for col in range(width):
+                        tail_sums[bp, col] = prev_sums[bp, col]
                 for col in range(width):
-                    prev_rows[b - prev_start, k, col] = v[k, col] - prev_anchor[col]
+                    e = v[k, col] - prev_anchor[col]
+                    prev_rows[bp, k, col] = e
+                    prev_sums[bp, col] += e
 
 
 def _finish_loop(theta_s, norms, rss, good, held, first, minus_next, difference_target, m, thetas, nv,
@@ -886,8 +879,8 @@ def _constant_flags_loop(high, low, offsets, col, centred, scale, rtol, held):  
             held[w] = True
 
 
-def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q, rem, lead, offsets, anchors, c, m,
-                       grams, loss, target_loss):  # pragma: no cover - compiled by numba
+def _window_grams_loop(own, prev, prev_start, tail, own_sums, prev_sums, tail_sums, q, rem, lead, offsets, anchors,
+                       c, m, grams, loss, target_loss):  # pragma: no cover - compiled by numba
     """``_normal_fits``' window Gram matrices (centred when ``offsets``), ``loss`` and
     ``target_loss`` from the hop blocks' Gram matrices (``own``: about their own chunk
     group's anchor, ``prev``: the previous group's, from block ``prev_start`` on; the same
@@ -896,9 +889,10 @@ def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q,
     pass: the same numbers as the numpy steps (``chunk_window_sums`` / ``sliding_block_sums``'
     suffix + prefix sums on the absolute chunk grid, the centring identity), each added in
     the same order, without the chunk grids and the identity's temporaries. The column
-    sums are taken over the anchored rows of the blocks (``own_rows``, (n_own, hop, d + 1),
-    and ``prev_rows``, from block ``prev_start`` on, whose block q + w's first ``rem`` rows
-    are window w's tail rows): the numbers ``rows - anchor`` gives, summed in row order.
+    sums are those of the anchored blocks' rows (``_anchored_rows_loop``: ``own_sums``,
+    ``prev_sums`` from block ``prev_start`` on, and ``tail_sums``, of the first ``rem`` rows,
+    window w's tail rows being block q + w's about its previous anchor): the numbers
+    ``rows - anchor`` gives, summed in row order.
 
     Window w (padded start p = lead + w, chunk p // q, position j = p % q) is the suffix of
     its chunk's blocks from j (reversed running sums S[j] = g[j] + S[j + 1]) plus, for
@@ -908,11 +902,10 @@ def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q,
     numpy does it: G_ij - c_i u_j - c_j u_i, u = s - (m / 2) c.
     """
     n_win = grams.shape[0]
-    width = own_rows.shape[2]
+    width = own_sums.shape[1]
     size = width * width
     d = width - 1
     acc = np.empty(size)
-    vs = np.empty(width)
     vacc = np.empty(width)
     sums = np.zeros((n_win if offsets else 0, width))
     half_m = 0.5 * m
@@ -930,13 +923,12 @@ def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q,
                 for e in range(size):
                     acc[e] = own[b, e] + acc[e]
             if offsets:
-                _anchored_row_sums_compiled(own_rows, b, hop, vs)
                 if b == top:
                     for i in range(width):
-                        vacc[i] = vs[i]
+                        vacc[i] = own_sums[b, i]
                 else:
                     for i in range(width):
-                        vacc[i] = vs[i] + vacc[i]
+                        vacc[i] = own_sums[b, i] + vacc[i]
             if b <= w_hi:
                 for e in range(size):
                     grams[b, e] = acc[e]
@@ -961,13 +953,12 @@ def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q,
                 for e in range(size):
                     acc[e] = acc[e] + prev[b - prev_start, e]
             if offsets:
-                _anchored_row_sums_compiled(prev_rows, b - prev_start, hop, vs)
                 if t == 0:
                     for i in range(width):
-                        vacc[i] = vs[i]
+                        vacc[i] = prev_sums[b - prev_start, i]
                 else:
                     for i in range(width):
-                        vacc[i] = vacc[i] + vs[i]
+                        vacc[i] = vacc[i] + prev_sums[b - prev_start, i]
             w = b + 1 - q  # the window whose prefix ends at this block
             if w >= w_first:
                 for e in range(size):
@@ -984,9 +975,8 @@ def _window_grams_loop(own, prev, prev_start, tail, own_rows, prev_rows, hop, q,
             for e in range(size):
                 grams[w, e] = grams[w, e] + tail[w, e]
             if offsets:
-                _anchored_row_sums_compiled(prev_rows, q + w - prev_start, rem, vs)
                 for i in range(width):
-                    sums[w, i] = sums[w, i] + vs[i]
+                    sums[w, i] = sums[w, i] + tail_sums[q + w - prev_start, i]
         if not offsets:
             loss[w] = 1.0
             target_loss[w] = 1.0
@@ -1017,9 +1007,7 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
     _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
-    _anchored_compiled = _numba.njit(cache=True, nogil=True)(_anchored_blocks_loop)
     _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
-    _anchored_row_sums_compiled = _numba.njit(cache=True, nogil=True)(_anchored_row_sums)
     _anchored_rows_compiled = _numba.njit(cache=True, nogil=True)(_anchored_rows_loop)
     _finish_compiled = _numba.njit(cache=True, nogil=True)(_finish_loop)
     _constant_flags_compiled = _numba.njit(cache=True, nogil=True)(_constant_flags_loop)
@@ -1027,8 +1015,8 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
     _all_finite_compiled = _numba.njit(cache=True, nogil=True)(_all_finite_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _all_finite_compiled = None
-    _solve_compiled = _grams_compiled = _rows_compiled = _anchored_compiled = _block_extrema_compiled = None
-    _anchored_row_sums_compiled = _anchored_rows_compiled = _finish_compiled = _constant_flags_compiled = None
+    _solve_compiled = _grams_compiled = _rows_compiled = _block_extrema_compiled = None
+    _anchored_rows_compiled = _finish_compiled = _constant_flags_compiled = None
 
 
 def _lower_triangular_inverse(chol: np.ndarray) -> np.ndarray:

@@ -739,3 +739,48 @@ def test_compiled_solve_gives_the_bits_of_the_one_sum_at_a_time_loops(seed, d, n
     reference = _compiled_reference()
     for got, want in zip(solve(batch._solve_compiled), solve(reference)):
         assert np.array_equal(got, want, equal_nan=True)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(0, 50), cols=st.integers(1, 4),
+       bad=st.sampled_from([None, np.nan, np.inf, -np.inf]), layout=st.sampled_from(["c", "f", "strided", "float32"]))
+def test_all_finite_is_numpys_test(seed, n, cols, bad, layout):
+    """``all_finite`` (the fits' input check: a compiled pass over a C-contiguous float64
+    array, numpy's test otherwise) says what ``np.all(np.isfinite(a))`` says, for any
+    layout and dtype, with a NaN or an infinity anywhere or none."""
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((n, cols)) * 1e300
+    if bad is not None and n:
+        a[rng.integers(0, n), rng.integers(0, cols)] = bad
+    if layout == "f":
+        a = np.asfortranarray(a)
+    elif layout == "strided":
+        a = a[::2]
+    elif layout == "float32":
+        with np.errstate(over="ignore"):
+            a = a.astype(np.float32)  # 1e300 overflows to inf: the test must say so
+    assert batch.all_finite(a) == bool(np.all(np.isfinite(a)))
+    assert batch.all_finite(a[:, 0]) == bool(np.all(np.isfinite(a[:, 0])))
+
+
+@pytest.mark.skipif(batch._constant_flags_compiled is None, reason="numba not installed (optional extra loopwatch[fast])")
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n_win=st.integers(1, 60), centred=st.booleans(),
+       scale=st.sampled_from([0.0, 1e-3, 1.0]), level=st.sampled_from([0.0, 1.0, 1e6]))
+def test_compiled_constant_test_flags_the_windows_of_is_constant_range(seed, n_win, centred, scale, level):
+    """The constant screen's compiled test (``_constant_flags_loop``) flags exactly the windows
+    of the numpy expression (``is_constant_range`` after the offsets' subtraction): spreads
+    far inside, far outside and exactly at the tolerance, NaN extrema, large levels."""
+    rng = np.random.default_rng(seed)
+    rtol = 1e3 * batch.CONSTANT_RTOL
+    low = level + rng.standard_normal(n_win)
+    spread = np.abs(low) * rng.choice([0.0, 1e-9, 1e-6, rtol, 1e-3, 1.0], n_win)
+    high = low + spread
+    if n_win > 2:
+        high[rng.integers(0, n_win)] = np.nan
+    offsets = rng.standard_normal((n_win, 3)) * level
+    col = int(rng.integers(0, 3))
+    held = np.zeros(n_win, dtype=bool)
+    batch._constant_flags_compiled(high, low, offsets, col, centred, scale, rtol, held)
+    h, lo = (high - offsets[:, col], low - offsets[:, col]) if centred else (high, low)
+    assert np.array_equal(held, batch.is_constant_range(h, lo, scale, rtol))

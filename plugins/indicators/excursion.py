@@ -181,10 +181,102 @@ def _window_variance_loop(signal, starts, offsets, n, out):  # pragma: no cover 
             w += 1
 
 
+# Windows summed side by side by ``_window_variance_hop_loop``: up to 64 consecutive windows,
+# one hop apart, whose running sums are 64 independent chains the compiler vectorises.
+_LANES = 64
+
+
+def _window_variance_hop_loop(signal, starts, offsets, n, out):  # pragma: no cover - compiled by numba
+    """``_window_variance_loop``'s numbers (each window's two sequential sums, in its order),
+    many windows at once: the monitor's windows are one hop apart, so with the signal laid
+    out by hop (``table[b, c] = signal[j, phase + hop c + b]``), sample t of the windows
+    w, w + 1, ... is one contiguous stretch of a row (``table[t % hop, c_w + t // hop + g]``).
+    A run of up to ``_LANES`` such windows is summed lane by lane in one loop over t
+    (``_hop_group_variances``: one chain per window, the same additions in the same order,
+    their lanes side by side in vector registers); a window outside such a run (a start off
+    the hop grid, a run shorter than 8) goes through ``_window_variance_loop``. The same
+    numbers to the bit in either, whatever the batch."""
+    n_win = starts.shape[0]
+    hop = starts[1] - starts[0] if n_win >= 2 else 0
+    if hop < 1 or n < 2:
+        _window_variance_loop(signal, starts, offsets, n, out)
+        return
+    phase = starts[0] % hop
+    cols = (signal.shape[1] - phase + hop - 1) // hop
+    table = np.zeros((hop, cols))
+    acc = np.empty(_LANES)
+    off = np.empty(_LANES)
+    mean = np.empty(_LANES)
+    single = np.zeros(n_win, np.bool_)
+    for j in range(signal.shape[0]):
+        row = signal[j]
+        for c in range(cols):
+            for b in range(hop):
+                t = phase + c * hop + b
+                if t < row.shape[0]:
+                    table[b, c] = row[t]
+        w = 0
+        while w < n_win:
+            lanes = 0
+            if starts[w] >= phase and (starts[w] - phase) % hop == 0:
+                lanes = 1
+                while lanes < _LANES and w + lanes < n_win and starts[w + lanes] - starts[w + lanes - 1] == hop:
+                    lanes += 1
+            if lanes >= 8:
+                _hop_group_variances(table, (starts[w] - phase) // hop, offsets, j, n, hop, w, lanes, acc, off,
+                                     mean, out)
+                w += lanes
+            else:
+                single[w] = True
+                w += 1
+    if single.any():
+        idx = np.flatnonzero(single)
+        sub = np.empty((idx.shape[0], out.shape[1]))
+        _window_variance_loop(signal, starts[idx], offsets[idx], n, sub)
+        for i in range(idx.shape[0]):
+            out[idx[i]] = sub[i]
+
+
+def _hop_group_variances(table, first, offsets, j, n, hop, w, lanes, acc, off, mean, out):  # pragma: no cover - compiled by numba
+    """out[w + g, j], g < lanes: s^2 of the windows whose samples are column first + g on
+    of ``table`` (``_window_variance_hop_loop``): x_t = table[t % hop, first + t // hop + g]
+    - offsets[w + g, j]; the sum x_0 + x_1 + ... left to right, mean = sum / n, then
+    (x_0 - mean)^2 + (x_1 - mean)^2 + ... left to right, / n: ``_window_variance_loop``'s
+    operations, a window per lane. Each sample's lanes are read through one 1-D slice
+    (unit-stride loads, no index arithmetic whose sign the compiler would test)."""
+    for g in range(lanes):
+        off[g] = offsets[w + g, j]
+    x = table[0, first: first + lanes]
+    for g in range(lanes):
+        acc[g] = x[g] - off[g]
+    blocks = (n + hop - 1) // hop
+    for q in range(blocks):
+        for b in range(1 if q == 0 else 0, min(hop, n - q * hop)):
+            x = table[b, first + q: first + q + lanes]
+            for g in range(lanes):
+                acc[g] = acc[g] + (x[g] - off[g])
+    for g in range(lanes):
+        mean[g] = acc[g] / n
+    x = table[0, first: first + lanes]
+    for g in range(lanes):
+        d = (x[g] - off[g]) - mean[g]
+        acc[g] = d * d
+    for q in range(blocks):
+        for b in range(1 if q == 0 else 0, min(hop, n - q * hop)):
+            x = table[b, first + q: first + q + lanes]
+            for g in range(lanes):
+                d = (x[g] - off[g]) - mean[g]
+                acc[g] = acc[g] + d * d
+    for g in range(lanes):
+        out[w + g, j] = acc[g] / n
+
+
 try:  # optional extra `loopwatch[fast]`: the window variances of a batch without stacking them
     import numba as _numba
 
-    _window_variance_compiled = _numba.njit(cache=True, nogil=True)(_window_variance_loop)
+    _window_variance_loop = _numba.njit(cache=True, nogil=True)(_window_variance_loop)
+    _hop_group_variances = _numba.njit(cache=True, nogil=True)(_hop_group_variances)
+    _window_variance_compiled = _numba.njit(cache=True, nogil=True)(_window_variance_hop_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _window_variance_compiled = None
 

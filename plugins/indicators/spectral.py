@@ -338,6 +338,15 @@ class SpectralEnergy(StageBase):
         offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)])
         energy_variation = self.variant == "energy-variation"
         terms = self._band_terms(reference, orders, rows, rows0)
+        fused = self._fused_tables(orders, rows, terms)
+        if fused is not None and bool(np.isfinite(thetas).all()):
+            # One compiled pass: the matrix products' sums as the BLAS does them (checked
+            # on this BLAS by _fused_tables' probe), A shared by the inputs; see _fused_energy_loop.
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                _fused_energy_compiled(np.ascontiguousarray(thetas[:n_win]), r0, *fused, energy_variation, out)
+            out = finite(out)
+            out[dropped_mask(models, names)] = np.nan  # not available in those windows
+            return out
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             for out_col, (j, term) in enumerate(zip(rows, terms)):
                 if term is None:
@@ -397,10 +406,118 @@ class SpectralEnergy(StageBase):
         self._band_terms_cache = (reference, key, terms)
         return terms
 
+    def _fused_tables(self, orders, rows, terms) -> tuple | None:
+        """The arrays ``_fused_energy_loop`` reads, built from ``terms`` (the bases the BLAS
+        products multiply), or None where the compiled pass must not replace the products:
+        numba missing, a basis whose A columns are not the shared ones (-cos / sin of the AR
+        taps, zeros, then 1 and 0), or a product this BLAS does not sum as
+        ``_fused_energy_loop`` does (``_blas_sums_in_row_order``). Kept with the terms."""
+        if _fused_energy_compiled is None:
+            return None
+        cached = self.__dict__.get("_band_terms_cache")
+        if cached is not None and cached[2] is terms and len(cached) > 3:
+            return cached[3]
+        fused = _build_fused_tables(self.weights_, orders, rows, terms)
+        if cached is not None and cached[2] is terms:
+            self._band_terms_cache = cached[:3] + (fused,)
+        return fused
+
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state.pop("_band_terms_cache", None)  # derived from the reference: recomputed on use
         return state
+
+
+def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | None:
+    """``SpectralEnergy._fused_tables``: per input with a band (J of them) its first
+    coefficient column, rb, output column, band size, P rows of its basis (flat), band
+    positions among the union of the bands' grid points, kernel and |F0|^2 (flat); the A
+    rows (-cos, sin of the AR taps) on the union, taken from the bases themselves (equal
+    bit for bit where two bands share a point, else None)."""
+    r0 = orders.r0
+    offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)]).astype(np.int64)
+    used = [(out_col, j, term) for out_col, (j, term) in enumerate(zip(rows, terms)) if term is not None]
+    if not used:
+        return None
+    bands = [np.flatnonzero(weights[out_col] > 0) for out_col, _, _ in used]
+    union = np.unique(np.concatenate(bands))
+    a_cos = np.full((r0, union.size), np.nan)
+    a_sin = np.full((r0, union.size), np.nan)
+    seen = np.zeros(union.size, dtype=bool)
+    col_start, rb, out_cols, n_band, pos_start, pos, p_rows, p_off, kernels, f0e = ([] for _ in range(10))
+    p_at = 0
+    for (out_col, j, (n, kernel, f0_energy, basis)), band in zip(used, bands):
+        r = int(orders.rb[j])
+        if basis.shape != (r0 + r + 1, 4 * n) or band.size != n:
+            return None
+        at = np.searchsorted(union, band)
+        re_a, im_a = basis[:, 2 * n: 3 * n], basis[:, 3 * n:]
+        # The A columns: the AR rows, zero b rows, the constant row's 1 and 0.
+        if not (np.all(re_a[r0: r0 + r] == 0.0) and np.all(im_a[r0: r0 + r] == 0.0)
+                and np.all(re_a[-1] == 1.0) and np.all(im_a[-1] == 0.0)):
+            return None
+        old = seen[at]
+        if not (np.array_equal(a_cos[:, at][:, old].view(np.int64), re_a[:r0][:, old].view(np.int64))
+                and np.array_equal(a_sin[:, at][:, old].view(np.int64), im_a[:r0][:, old].view(np.int64))):
+            return None
+        a_cos[:, at] = re_a[:r0]
+        a_sin[:, at] = im_a[:r0]
+        seen[at] = True
+        if not _blas_sums_in_row_order(basis, n):
+            return None
+        contiguous = bool(np.all(np.diff(at) == 1))
+        col_start.append(offsets[j])
+        rb.append(r)
+        out_cols.append(out_col)
+        n_band.append(n)
+        pos_start.append(int(at[0]) if contiguous else -1)
+        pos.append(at)
+        if basis.shape[0] > _FUSED_ROWS:
+            return None
+        padded = np.zeros((_FUSED_ROWS, 2 * n))  # rows after the constant's: 0 x 0 adds exactly 0
+        padded[: basis.shape[0]] = basis[:, : 2 * n]
+        p_rows.append(padded.ravel())
+        p_off.append(p_at)
+        p_at += p_rows[-1].size
+        kernels.append(kernel)
+        f0e.append(f0_energy)
+    ints = lambda v: np.array(v, dtype=np.int64)  # noqa: E731
+    pos_off = ints(np.concatenate([[0], np.cumsum(n_band)[:-1]]))
+    return (ints(col_start), ints(rb), ints(out_cols), ints(n_band), np.concatenate(p_rows), ints(p_off),
+            ints(np.concatenate(pos)), pos_off, ints(pos_start), np.ascontiguousarray(a_cos),
+            np.ascontiguousarray(a_sin), np.concatenate(kernels), np.concatenate(f0e))
+
+
+def _blas_sums_in_row_order(basis: np.ndarray, n: int) -> bool:
+    """Whether this BLAS sums ``coefs @ basis`` as ``_product_loop`` does (each entry
+    c_0 b_0, then one fused multiply-add per row in row order), on the shapes
+    ``compute_many``'s BLAS path multiplies (tiles of 2, 3, 5, ``tile`` and ``tile + 1``
+    rows; this basis), with coefficients of random signs and magnitudes: any other order
+    or rounding (separate products, a split accumulator, another kernel for these
+    sizes) would show in some of these thousands of entries. Answered once per basis
+    shape and BLAS kernel size class (kept: ``_PROBED``)."""
+    tile = max(2, _SPECTRAL_TILE_ELEMENTS // (4 * n))
+    key = (basis.shape[0], basis.shape[1])
+    if key in _PROBED:
+        return _PROBED[key]
+    rng = np.random.default_rng(basis.shape[0] * 7919 + basis.shape[1])
+    ok = True
+    for m in (2, 3, 5, tile, tile + 1):
+        coefs = rng.standard_normal((m, basis.shape[0])) * 10.0 ** rng.integers(-3, 4, size=(m, basis.shape[0]))
+        coefs[:, -1] = 1.0
+        out = np.empty((m, basis.shape[1]))
+        _product_compiled(coefs, basis, out)
+        if not np.array_equal(coefs @ basis, out):  # a zero's sign aside (the squares drop it)
+            ok = False
+            break
+    _PROBED[key] = ok
+    return ok
+
+
+# Rows of the fused pass's sums (_fused_energy_loop, unrolled): r0 + r_j + 1 <= 7; more rows
+# take the BLAS path (OpenBLAS's kernel sums 8 rows and more otherwise: probed).
+_FUSED_ROWS = 7
+_PROBED: dict = {}  # (basis rows, columns) -> whether the BLAS sums in row order (_blas_sums_in_row_order)
 
 
 _SPECTRAL_TILE_ELEMENTS = 1 << 16  # doubles per (tile, 4 n) product: 512 kB, within a core's L2
@@ -521,14 +638,156 @@ def _band_energy_loop(parts, n, kernel, f0_energy, energy_variation, out):  # pr
         out[w] = _pairwise_sum(values, n, stack_lo, stack_n, stack_left, stack_state)
 
 
+def _product_loop(coefs, basis, out):  # pragma: no cover - compiled by numba
+    """out = coefs @ basis, each entry c_0 b_0 then, row by row in order, one fused
+    multiply-add (a single rounding) c_k b_k + acc: how OpenBLAS's gemm kernels sum a
+    short inner dimension (probed, ``_blas_sums_in_row_order``)."""
+    m, k = coefs.shape
+    for w in range(m):
+        c = coefs[w, 0]
+        for i in range(basis.shape[1]):
+            out[w, i] = c * basis[0, i]
+        for r in range(1, k):
+            c = coefs[w, r]
+            for i in range(basis.shape[1]):
+                out[w, i] = _fma(c, basis[r, i], out[w, i])
+
+
+def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_basis, p_off, pos, pos_off, pos_start,
+                       a_cos, a_sin, kernel, f0_energy, energy_variation, out):  # pragma: no cover - compiled by numba
+    """``compute_many``'s BLAS path (products, then ``_band_energy_loop``) in one pass, the
+    same numbers: per window w, A = 1 - sum a_p w^p on the union of the bands' points,
+    once for every input (the BLAS path forms it per input, with the same sums: the AR
+    rows' multiply-adds in row order, the b rows' zero entries, which add exactly 0 to a
+    finite sum (a zero's sign aside, which the squares drop), then + 1 x 1), |A|^2; per
+    input, Re P and Im P as ``_product_loop`` sums the basis rows (a_1..a_r0, b_1..b_r,
+    1), then ``_band_energy_loop``'s integrand and numpy's pairwise sum of the band.
+    Loops along the band points (vectorised by the compiler; no (tile, 4 n) array)."""
+    n_win = thetas.shape[0]
+    n_union = a_cos.shape[1]
+    n_max = 1
+    for j in range(n_band.shape[0]):
+        n_max = max(n_max, n_band[j])
+    re_a = np.empty(n_union)
+    im_a = np.empty(n_union)
+    re_p = np.empty(n_max)
+    im_p = np.empty(n_max)
+    values = np.empty(n_max)
+    coef = np.empty(_FUSED_ROWS)
+    stack_lo = np.empty(64, np.int64)
+    stack_n = np.empty(64, np.int64)
+    stack_left = np.empty(64)
+    stack_state = np.empty(64, np.int64)
+    den = np.empty(n_union)
+    for w in range(n_win):
+        if r0 > 0:  # A on the union of the bands' points, then |A|^2
+            c = thetas[w, 0]
+            for m in range(n_union):
+                re_a[m] = c * a_cos[0, m]
+                im_a[m] = c * a_sin[0, m]
+            for p in range(1, r0):
+                c = thetas[w, p]
+                for m in range(n_union):
+                    re_a[m] = _fma(c, a_cos[p, m], re_a[m])
+                    im_a[m] = _fma(c, a_sin[p, m], im_a[m])
+        else:
+            for m in range(n_union):
+                re_a[m] = 0.0
+                im_a[m] = 0.0
+        for m in range(n_union):
+            ra = re_a[m] + 1.0
+            den[m] = ra * ra + im_a[m] * im_a[m]
+        for j in range(n_band.shape[0]):
+            n = n_band[j]
+            k = r0 + rb[j] + 1
+            for r in range(_FUSED_ROWS):  # the coefficients (a, b_j, 1), zeros after them
+                if r < r0:
+                    coef[r] = thetas[w, r]
+                elif r < k - 1:
+                    coef[r] = thetas[w, col_start[j] + r - r0]
+                elif r == k - 1:
+                    coef[r] = 1.0
+                else:
+                    coef[r] = 0.0
+            c0, c1, c2, c3, c4, c5, c6 = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5], coef[6]
+            # Each row's Re and Im parts, the band's denominators, kernel and |F0|^2 as 1-D
+            # slices, indexed by the loops' i alone (an offset in the index, whose sign the
+            # compiler would test at every load, keeps the loops from vectorising).
+            b = p_off[j]
+            m2 = 2 * n
+            p0, p1, p2, p3 = p_basis[b: b + n], p_basis[b + m2: b + m2 + n], \
+                p_basis[b + 2 * m2: b + 2 * m2 + n], p_basis[b + 3 * m2: b + 3 * m2 + n]
+            p4, p5, p6 = p_basis[b + 4 * m2: b + 4 * m2 + n], p_basis[b + 5 * m2: b + 5 * m2 + n], \
+                p_basis[b + 6 * m2: b + 6 * m2 + n]
+            b += n
+            q0, q1, q2, q3 = p_basis[b: b + n], p_basis[b + m2: b + m2 + n], \
+                p_basis[b + 2 * m2: b + 2 * m2 + n], p_basis[b + 3 * m2: b + 3 * m2 + n]
+            q4, q5, q6 = p_basis[b + 4 * m2: b + 4 * m2 + n], p_basis[b + 5 * m2: b + 5 * m2 + n], \
+                p_basis[b + 6 * m2: b + 6 * m2 + n]
+            for i in range(n):  # Re P, Im P: c_0 b_0, then a multiply-add per row (0 x 0 after row k)
+                x = c0 * p0[i]
+                x = _fma(c1, p1[i], x)
+                x = _fma(c2, p2[i], x)
+                x = _fma(c3, p3[i], x)
+                x = _fma(c4, p4[i], x)
+                x = _fma(c5, p5[i], x)
+                re_p[i] = _fma(c6, p6[i], x)
+                y = c0 * q0[i]
+                y = _fma(c1, q1[i], y)
+                y = _fma(c2, q2[i], y)
+                y = _fma(c3, q3[i], y)
+                y = _fma(c4, q4[i], y)
+                y = _fma(c5, q5[i], y)
+                im_p[i] = _fma(c6, q6[i], y)
+            q = pos_off[j]
+            ker = kernel[q: q + n]
+            f0e = f0_energy[q: q + n]
+            start = pos_start[j]
+            if start >= 0:  # the band's points are consecutive in the union (the usual [0, omega_c])
+                dj = den[start: start + n]
+                if energy_variation:
+                    for i in range(n):
+                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / dj[i] - f0e[i]) * ker[i]
+                else:
+                    for i in range(n):
+                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / dj[i]) * ker[i]
+            else:
+                at = pos[q: q + n]
+                for i in range(n):
+                    v = (re_p[i] * re_p[i] + im_p[i] * im_p[i]) / den[at[i]]
+                    if energy_variation:
+                        v = v - f0e[i]
+                    values[i] = v * ker[i]
+            out[w, out_col[j]] = _pairwise_sum(values, n, stack_lo, stack_n, stack_left, stack_state)
+
+
 try:  # optional extra `loopwatch[fast]`
     import numba as _numba
+    from llvmlite import ir as _ir
+    from numba.core import types as _nb_types
+    from numba.extending import intrinsic as _intrinsic
+
+    @_intrinsic
+    def _fma(typingctx, a, b, c):
+        """a * b + c with one rounding (LLVM's llvm.fma.f64: the FMA instruction, or an
+        exact software form where the CPU has none)."""
+        sig = _nb_types.float64(_nb_types.float64, _nb_types.float64, _nb_types.float64)
+
+        def codegen(context, builder, signature, args):
+            double = _ir.DoubleType()
+            fn = builder.module.declare_intrinsic("llvm.fma", [double], _ir.FunctionType(double, [double] * 3))
+            return builder.call(fn, args)
+        return sig, codegen
 
     _block_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_block_sum)
     _pairwise_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_pairwise_sum)
     _band_energy_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_band_energy_loop)
+    _product_compiled = _numba.njit(cache=True, nogil=True)(_product_loop)
+    _fused_energy_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_fused_energy_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _band_energy_compiled = None
+    _product_compiled = None
+    _fused_energy_compiled = None
 
 
 def _response_basis(omega: np.ndarray, r0: int, delay: int, r: int, f0: np.ndarray | None) -> np.ndarray:

@@ -236,3 +236,32 @@ def test_compute_many_without_numba_takes_the_stacked_path_with_the_same_bits(mo
     fast = stage.compute_many(models, REFERENCE, windows)
     monkeypatch.setattr(excursion, "_window_variance_compiled", None)
     assert np.array_equal(stage.compute_many(models, REFERENCE, windows), fast)
+
+
+@pytest.mark.skipif(excursion._window_variance_compiled is None, reason="numba not installed (the `fast` extra)")
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 400), hop=st.integers(1, 45),
+       runs=st.lists(st.tuples(st.integers(0, 3), st.integers(1, 150)), min_size=1, max_size=4),
+       level=st.floats(-1e6, 1e6), scale=st.floats(1e-6, 1e6), centred=st.booleans())
+def test_window_variances_of_windows_a_hop_apart_are_the_stacked_sequential_sums_to_the_bit(
+        seed, n, hop, runs, level, scale, centred):
+    # Runs of windows one hop apart (the monitor's batches) go through the lanes of
+    # _hop_group_variances, up to 64 windows side by side, the rest (runs shorter than 8,
+    # starts off the first start's hop grid) one by one: each window's two sums in the
+    # numpy path's order whatever its lane, run length (1..150, across several groups of
+    # 64), gap, phase, hop (1 = every sample, above n = no overlap), length, level, scale.
+    rng = np.random.default_rng(seed)
+    starts, at = [], int(rng.integers(0, 3 * hop + 1))
+    for gap, count in runs:
+        at += gap * hop + (int(rng.integers(1, hop)) if gap == 3 and hop > 1 else 0)  # 3: a start off the grid
+        starts.extend(at + hop * np.arange(count))
+        at = starts[-1] + hop
+    starts = np.array(starts, dtype=np.int64)
+    signal = np.ascontiguousarray(level + scale * rng.standard_normal((2, int(starts[-1]) + n + int(rng.integers(0, 30)))))
+    offsets = (level + scale * rng.standard_normal((starts.size, 2))) if centred else np.zeros((starts.size, 2))
+    stack = signal[:, starts[:, None] + np.arange(n)[None, :]].transpose(1, 0, 2)
+    if centred:
+        stack = stack - offsets[:, :, None]
+    out = np.empty((starts.size, 2))
+    excursion._window_variance_compiled(signal, starts, np.ascontiguousarray(offsets), n, out)
+    assert out.tobytes() == excursion._window_variances(stack).tobytes()

@@ -430,10 +430,12 @@ class SpectralEnergy(StageBase):
 
 def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | None:
     """``SpectralEnergy._fused_tables``: per input with a band (J of them) its first
-    coefficient column, rb, output column, band size, P rows of its basis (flat), band
-    positions among the union of the bands' grid points, kernel and |F0|^2 (flat); the A
-    rows (-cos, sin of the AR taps) on the union, taken from the bases themselves (equal
-    bit for bit where two bands share a point, else None)."""
+    coefficient column, rb, output column and band size; the Re P and Im P rows of its
+    basis (2 x 7 rows, zero padded), its band's positions among the union of the bands'
+    grid points (and whether they are 0..n-1), its kernel and |F0|^2, each padded to the
+    longest band: 2-D tables whose rows the compiled loops index by the band point alone;
+    the A rows (-cos, sin of the AR taps) on the union, taken from the bases themselves
+    (equal bit for bit where two bands share a point, else None)."""
     r0 = orders.r0
     offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)]).astype(np.int64)
     used = [(out_col, j, term) for out_col, (j, term) in enumerate(zip(rows, terms)) if term is not None]
@@ -444,11 +446,15 @@ def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | Non
     a_cos = np.full((r0, union.size), np.nan)
     a_sin = np.full((r0, union.size), np.nan)
     seen = np.zeros(union.size, dtype=bool)
-    col_start, rb, out_cols, n_band, pos_start, pos, p_rows, p_off, kernels, f0e = ([] for _ in range(10))
-    p_at = 0
-    for (out_col, j, (n, kernel, f0_energy, basis)), band in zip(used, bands):
+    n_max = max(band.size for band in bands)
+    count = len(used)
+    p_rows = np.zeros((2 * _FUSED_ROWS * count, n_max))  # rows after the constant's: 0 x 0 adds exactly 0
+    kernels, f0e = np.zeros((count, n_max)), np.zeros((count, n_max))
+    pos = np.zeros((count, n_max), dtype=np.int64)
+    col_start, rb, out_cols, n_band, prefix = (np.zeros(count, dtype=np.int64) for _ in range(5))
+    for c, ((out_col, j, (n, kernel, f0_energy, basis)), band) in enumerate(zip(used, bands)):
         r = int(orders.rb[j])
-        if basis.shape != (r0 + r + 1, 4 * n) or band.size != n:
+        if basis.shape != (r0 + r + 1, 4 * n) or band.size != n or basis.shape[0] > _FUSED_ROWS:
             return None
         at = np.searchsorted(union, band)
         re_a, im_a = basis[:, 2 * n: 3 * n], basis[:, 3 * n:]
@@ -465,27 +471,14 @@ def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | Non
         seen[at] = True
         if not _blas_sums_in_row_order(basis, n):
             return None
-        contiguous = bool(np.all(np.diff(at) == 1))
-        col_start.append(offsets[j])
-        rb.append(r)
-        out_cols.append(out_col)
-        n_band.append(n)
-        pos_start.append(int(at[0]) if contiguous else -1)
-        pos.append(at)
-        if basis.shape[0] > _FUSED_ROWS:
-            return None
-        padded = np.zeros((_FUSED_ROWS, 2 * n))  # rows after the constant's: 0 x 0 adds exactly 0
-        padded[: basis.shape[0]] = basis[:, : 2 * n]
-        p_rows.append(padded.ravel())
-        p_off.append(p_at)
-        p_at += p_rows[-1].size
-        kernels.append(kernel)
-        f0e.append(f0_energy)
-    ints = lambda v: np.array(v, dtype=np.int64)  # noqa: E731
-    pos_off = ints(np.concatenate([[0], np.cumsum(n_band)[:-1]]))
-    return (ints(col_start), ints(rb), ints(out_cols), ints(n_band), np.concatenate(p_rows), ints(p_off),
-            ints(np.concatenate(pos)), pos_off, ints(pos_start), np.ascontiguousarray(a_cos),
-            np.ascontiguousarray(a_sin), np.concatenate(kernels), np.concatenate(f0e))
+        top = 2 * _FUSED_ROWS * c
+        p_rows[top: top + basis.shape[0], :n] = basis[:, :n]  # Re P rows
+        p_rows[top + _FUSED_ROWS: top + _FUSED_ROWS + basis.shape[0], :n] = basis[:, n: 2 * n]  # Im P rows
+        kernels[c, :n], f0e[c, :n], pos[c, :n] = kernel, f0_energy, at
+        col_start[c], rb[c], out_cols[c], n_band[c] = offsets[j], r, out_col, n
+        prefix[c] = int(np.array_equal(at, np.arange(n)))
+    return (col_start, rb, out_cols, n_band, p_rows, pos, prefix, np.ascontiguousarray(a_cos),
+            np.ascontiguousarray(a_sin), kernels, f0e)
 
 
 def _blas_sums_in_row_order(basis: np.ndarray, n: int) -> bool:
@@ -653,23 +646,23 @@ def _product_loop(coefs, basis, out):  # pragma: no cover - compiled by numba
                 out[w, i] = _fma(c, basis[r, i], out[w, i])
 
 
-def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_basis, p_off, pos, pos_off, pos_start,
-                       a_cos, a_sin, kernel, f0_energy, energy_variation, out):  # pragma: no cover - compiled by numba
+def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_rows, pos, prefix, a_cos, a_sin, kernel,
+                       f0_energy, energy_variation, out):  # pragma: no cover - compiled by numba
     """``compute_many``'s BLAS path (products, then ``_band_energy_loop``) in one pass, the
     same numbers: per window w, A = 1 - sum a_p w^p on the union of the bands' points,
     once for every input (the BLAS path forms it per input, with the same sums: the AR
     rows' multiply-adds in row order, the b rows' zero entries, which add exactly 0 to a
     finite sum (a zero's sign aside, which the squares drop), then + 1 x 1), |A|^2; per
     input, Re P and Im P as ``_product_loop`` sums the basis rows (a_1..a_r0, b_1..b_r,
-    1), then ``_band_energy_loop``'s integrand and numpy's pairwise sum of the band.
-    Loops along the band points (vectorised by the compiler; no (tile, 4 n) array)."""
+    1, then 0 x 0 up to 7 rows), then ``_band_energy_loop``'s integrand and numpy's
+    pairwise sum of the band. Loops along the band points, every table indexed by the
+    loop's point alone (vectorised by the compiler); no (tile, 4 n) array."""
     n_win = thetas.shape[0]
     n_union = a_cos.shape[1]
-    n_max = 1
-    for j in range(n_band.shape[0]):
-        n_max = max(n_max, n_band[j])
+    n_max = max(1, p_rows.shape[1])
     re_a = np.empty(n_union)
     im_a = np.empty(n_union)
+    den = np.empty(n_union)
     re_p = np.empty(n_max)
     im_p = np.empty(n_max)
     values = np.empty(n_max)
@@ -678,7 +671,7 @@ def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_basis, p_of
     stack_n = np.empty(64, np.int64)
     stack_left = np.empty(64)
     stack_state = np.empty(64, np.int64)
-    den = np.empty(n_union)
+    rows = _FUSED_ROWS
     for w in range(n_win):
         if r0 > 0:  # A on the union of the bands' points, then |A|^2
             c = thetas[w, 0]
@@ -700,7 +693,7 @@ def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_basis, p_of
         for j in range(n_band.shape[0]):
             n = n_band[j]
             k = r0 + rb[j] + 1
-            for r in range(_FUSED_ROWS):  # the coefficients (a, b_j, 1), zeros after them
+            for r in range(rows):  # the coefficients (a, b_j, 1), zeros after them
                 if r < r0:
                     coef[r] = thetas[w, r]
                 elif r < k - 1:
@@ -710,54 +703,51 @@ def _fused_energy_loop(thetas, r0, col_start, rb, out_col, n_band, p_basis, p_of
                 else:
                     coef[r] = 0.0
             c0, c1, c2, c3, c4, c5, c6 = coef[0], coef[1], coef[2], coef[3], coef[4], coef[5], coef[6]
-            # Each row's Re and Im parts, the band's denominators, kernel and |F0|^2 as 1-D
-            # slices, indexed by the loops' i alone (an offset in the index, whose sign the
-            # compiler would test at every load, keeps the loops from vectorising).
-            b = p_off[j]
-            m2 = 2 * n
-            p0, p1, p2, p3 = p_basis[b: b + n], p_basis[b + m2: b + m2 + n], \
-                p_basis[b + 2 * m2: b + 2 * m2 + n], p_basis[b + 3 * m2: b + 3 * m2 + n]
-            p4, p5, p6 = p_basis[b + 4 * m2: b + 4 * m2 + n], p_basis[b + 5 * m2: b + 5 * m2 + n], \
-                p_basis[b + 6 * m2: b + 6 * m2 + n]
-            b += n
-            q0, q1, q2, q3 = p_basis[b: b + n], p_basis[b + m2: b + m2 + n], \
-                p_basis[b + 2 * m2: b + 2 * m2 + n], p_basis[b + 3 * m2: b + 3 * m2 + n]
-            q4, q5, q6 = p_basis[b + 4 * m2: b + 4 * m2 + n], p_basis[b + 5 * m2: b + 5 * m2 + n], \
-                p_basis[b + 6 * m2: b + 6 * m2 + n]
-            for i in range(n):  # Re P, Im P: c_0 b_0, then a multiply-add per row (0 x 0 after row k)
-                x = c0 * p0[i]
-                x = _fma(c1, p1[i], x)
-                x = _fma(c2, p2[i], x)
-                x = _fma(c3, p3[i], x)
-                x = _fma(c4, p4[i], x)
-                x = _fma(c5, p5[i], x)
-                re_p[i] = _fma(c6, p6[i], x)
-                y = c0 * q0[i]
-                y = _fma(c1, q1[i], y)
-                y = _fma(c2, q2[i], y)
-                y = _fma(c3, q3[i], y)
-                y = _fma(c4, q4[i], y)
-                y = _fma(c5, q5[i], y)
-                im_p[i] = _fma(c6, q6[i], y)
-            q = pos_off[j]
-            ker = kernel[q: q + n]
-            f0e = f0_energy[q: q + n]
-            start = pos_start[j]
-            if start >= 0:  # the band's points are consecutive in the union (the usual [0, omega_c])
-                dj = den[start: start + n]
+            t = 2 * rows * j  # this input's Re P rows, then its Im P rows
+            u = t + rows
+            if k == 6:  # the same sums without the 7th row's 0 x 0 (r0 + r_j = 5: the workload's)
+                for i in range(n):
+                    x = c0 * p_rows[t, i]
+                    x = _fma(c1, p_rows[t + 1, i], x)
+                    x = _fma(c2, p_rows[t + 2, i], x)
+                    x = _fma(c3, p_rows[t + 3, i], x)
+                    x = _fma(c4, p_rows[t + 4, i], x)
+                    re_p[i] = _fma(c5, p_rows[t + 5, i], x)
+                    y = c0 * p_rows[u, i]
+                    y = _fma(c1, p_rows[u + 1, i], y)
+                    y = _fma(c2, p_rows[u + 2, i], y)
+                    y = _fma(c3, p_rows[u + 3, i], y)
+                    y = _fma(c4, p_rows[u + 4, i], y)
+                    im_p[i] = _fma(c5, p_rows[u + 5, i], y)
+            else:
+                for i in range(n):  # Re P, Im P: c_0 b_0, then a multiply-add per row (0 x 0 after row k)
+                    x = c0 * p_rows[t, i]
+                    x = _fma(c1, p_rows[t + 1, i], x)
+                    x = _fma(c2, p_rows[t + 2, i], x)
+                    x = _fma(c3, p_rows[t + 3, i], x)
+                    x = _fma(c4, p_rows[t + 4, i], x)
+                    x = _fma(c5, p_rows[t + 5, i], x)
+                    re_p[i] = _fma(c6, p_rows[t + 6, i], x)
+                    y = c0 * p_rows[u, i]
+                    y = _fma(c1, p_rows[u + 1, i], y)
+                    y = _fma(c2, p_rows[u + 2, i], y)
+                    y = _fma(c3, p_rows[u + 3, i], y)
+                    y = _fma(c4, p_rows[u + 4, i], y)
+                    y = _fma(c5, p_rows[u + 5, i], y)
+                    im_p[i] = _fma(c6, p_rows[u + 6, i], y)
+            if prefix[j]:  # the band is the union's first n points (the usual [0, omega_c])
                 if energy_variation:
                     for i in range(n):
-                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / dj[i] - f0e[i]) * ker[i]
+                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / den[i] - f0_energy[j, i]) * kernel[j, i]
                 else:
                     for i in range(n):
-                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / dj[i]) * ker[i]
+                        values[i] = ((re_p[i] * re_p[i] + im_p[i] * im_p[i]) / den[i]) * kernel[j, i]
             else:
-                at = pos[q: q + n]
                 for i in range(n):
-                    v = (re_p[i] * re_p[i] + im_p[i] * im_p[i]) / den[at[i]]
+                    v = (re_p[i] * re_p[i] + im_p[i] * im_p[i]) / den[pos[j, i]]
                     if energy_variation:
-                        v = v - f0e[i]
-                    values[i] = v * ker[i]
+                        v = v - f0_energy[j, i]
+                    values[i] = v * kernel[j, i]
             out[w, out_col[j]] = _pairwise_sum(values, n, stack_lo, stack_n, stack_left, stack_state)
 
 

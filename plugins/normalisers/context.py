@@ -250,32 +250,55 @@ class _AffineNormaliser(StageBase):
 def _affine_loop(y, x, context, used, coef, mean, scale, y_out, x_out):  # pragma: no cover - compiled by numba
     """(signal_i - c_i0 - sum_j ctx_j c_ij - m_i) / s_i of every sample, signal 0 = y, then
     x_1..x_k: ``_AffineNormaliser.transform``'s numpy form (``_residuals``, then the mean and
-    the scale) operation by operation, in its order: the same numbers to the bit. One
-    signal at a time through a buffer (loops along the samples, which the compiler
-    vectorises). ``used``: the columns of ``context`` in the regression, in ``coef_``'s
-    row order."""
+    the scale) operation by operation, in its order: the same numbers to the bit. By
+    stretches of ``_AFFINE_STRETCH`` samples (every buffer stays in the L1 cache across
+    the passes), one signal at a time through a buffer; the used context columns and each
+    input column are first copied to contiguous buffers, so that every loop with
+    arithmetic runs along unit-stride arrays (vectorised by the compiler, the divisions
+    included), whose results are then written to ``x_out``'s column. ``used``: the columns
+    of ``context`` in the regression, in ``coef_``'s row order."""
     n, k = x.shape
-    buf = np.empty(n)
-    for i in range(k + 1):
-        c0 = coef[0, i]
-        if i == 0:
-            for t in range(n):
-                buf[t] = y[t] - c0
-        else:
-            for t in range(n):
-                buf[t] = x[t, i - 1] - c0
+    size = _AFFINE_STRETCH
+    buf = np.empty(size)
+    col = np.empty(size)
+    ctx = np.empty((used.shape[0], size))
+    for t0 in range(0, n, size):
+        m = min(size, n - t0)
+        # the stretch's rows as arrays of their own: indexed by u alone below
+        ys, xs, cs, ys_out, xs_out = y[t0: t0 + m], x[t0: t0 + m], context[t0: t0 + m], y_out[t0: t0 + m], \
+            x_out[t0: t0 + m]
         for j in range(used.shape[0]):
-            cj = coef[j + 1, i]
-            col = used[j]
-            for t in range(n):
-                buf[t] = buf[t] - context[t, col] * cj
-        m, s = mean[i], scale[i]
-        if i == 0:
-            for t in range(n):
-                y_out[t] = (buf[t] - m) / s
-        else:
-            for t in range(n):
-                x_out[t, i - 1] = (buf[t] - m) / s
+            c = used[j]
+            row = ctx[j]
+            for u in range(m):
+                row[u] = cs[u, c]
+        for i in range(k + 1):
+            c0 = coef[0, i]
+            if i == 0:
+                for u in range(m):
+                    buf[u] = ys[u] - c0
+            else:
+                for u in range(m):
+                    col[u] = xs[u, i - 1]
+                for u in range(m):
+                    buf[u] = col[u] - c0
+            for j in range(used.shape[0]):
+                cj = coef[j + 1, i]
+                row = ctx[j]
+                for u in range(m):
+                    buf[u] = buf[u] - row[u] * cj
+            mi, si = mean[i], scale[i]
+            if i == 0:
+                for u in range(m):
+                    ys_out[u] = (buf[u] - mi) / si
+            else:
+                for u in range(m):
+                    buf[u] = (buf[u] - mi) / si
+                for u in range(m):
+                    xs_out[u, i - 1] = buf[u]
+
+
+_AFFINE_STRETCH = 512  # samples per stretch of _affine_loop: its buffers (4 kB each) stay in L1
 
 
 try:  # optional extra `loopwatch[fast]`: one pass instead of numpy's temporaries

@@ -261,12 +261,13 @@ def test_centred_transform_has_zero_mean_per_block_and_differs_from_the_affine_m
 
 @pytest.mark.skipif(context_module._affine_compiled is None, reason="numba not installed (the `fast` extra)")
 @settings(max_examples=30, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 700), center=st.booleans(),
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 1300), center=st.booleans(),
        name=st.sampled_from(["context-regression", "standardise"]), strided=st.booleans(),
        constant=st.booleans())
 def test_compiled_transform_gives_the_numpy_forms_bits(seed, n, center, name, strided, constant):
     # The compiled affine map (one pass per signal) must do the numpy form's operations in
-    # its order: the same bits, centred or not, with a constant signal, on strided inputs.
+    # its order: the same bits, centred or not, with a constant signal, on strided inputs,
+    # over one to three of its stretches of 512 samples.
     calibration = make_block(seed, n=400)
     if constant:
         x = calibration.x.copy()

@@ -35,8 +35,9 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_blo
     versions of each block, e.g. taken about two different anchors).
 
     Without ``prefix_blocks``, with numba (the ``fast`` extra) and increasing starts, one
-    compiled pass (``_window_sums_loop``) adds the same terms in the same order without
-    building the chunk grids (the monitor's window means: ~6x faster); else the grids.
+    compiled pass (``_window_sums_loop``'s sums, four columns per walk:
+    ``_window_sums_by_columns``) adds the same terms in the same order without building
+    the chunk grids (the monitor's window means: ~12x faster); else the grids.
     """
     lead = int(first_block) % q
     starts = np.asarray(starts, dtype=np.intp)
@@ -46,7 +47,8 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_blo
         # The same sums without the chunk grids (_window_sums_loop).
         flat_blocks = np.ascontiguousarray(blocks).reshape(blocks.shape[0], -1)
         out = np.empty((starts.size, flat_blocks.shape[1]))
-        _window_sums_compiled(flat_blocks, q, lead, starts.astype(np.int64) + lead, out)
+        _window_sums_columns_compiled(flat_blocks, np.empty((flat_blocks.shape[0], 0)), q, lead,
+                                      starts.astype(np.int64) + lead, out)
         return out.reshape((starts.size,) + blocks.shape[1:])
     suffix, flat = chunk_grid(blocks.shape[0], q, lead, blocks.shape[1:])
     flat[lead: lead + blocks.shape[0]] = blocks
@@ -61,16 +63,16 @@ def sliding_block_sums_pair(first: np.ndarray, second: np.ndarray, q: int, start
                             first_block: int = 0) -> np.ndarray:
     """``sliding_block_sums(np.column_stack([first, second]), ...)``, the same numbers
     (each column's sums its own), without stacking the (n, k1 + k2) copy: with numba and
-    increasing starts, one compiled pass over both (n, k1) and (n, k2) arrays; else the
-    stack and ``sliding_block_sums``."""
+    increasing starts, compiled walks over the (n, k1) and (n, k2) arrays' columns, four
+    at a time (``_window_sums_by_columns``); else the stack and ``sliding_block_sums``."""
     starts = np.asarray(starts, dtype=np.intp)
     if (_window_sums_pair_compiled is not None and first.ndim == 2 and second.ndim == 2
             and first.dtype == np.float64 and second.dtype == np.float64 and first.shape[0] == second.shape[0]
             and starts.size and _is_sorted(starts) and starts[0] >= 0 and int(starts[-1]) + q <= first.shape[0]):
         lead = int(first_block) % q
         out = np.empty((starts.size, first.shape[1] + second.shape[1]))
-        _window_sums_pair_compiled(np.ascontiguousarray(first), np.ascontiguousarray(second), q, lead,
-                                   starts.astype(np.int64) + lead, out)
+        _window_sums_columns_compiled(np.ascontiguousarray(first), np.ascontiguousarray(second), q, lead,
+                                      starts.astype(np.int64) + lead, out)
         return out
     return sliding_block_sums(np.column_stack([first, second]), q, starts, first_block=first_block)
 
@@ -217,6 +219,110 @@ def _window_sums_loop(blocks, extra, q, lead, starts, out):  # pragma: no cover 
             for i in range(width):
                 out[w, i] = out[w, i] + acc[i]
             w += 1
+
+
+def _window_sums_by_columns(blocks, extra, q, lead, starts, out):  # pragma: no cover - compiled by numba
+    """``_window_sums_loop``'s numbers, four columns per walk: each column's running sums are
+    the same additions in the same order (the reversed sums S[j] = g[j] + S[j + 1] from a
+    chunk's end, pads as 0.0, then + the next chunk's running sum P, or + 0.0 on a chunk
+    start), each column's own chain, held in a register (``_window_sums_four``) rather
+    than in an array written and read back at every sample: the walk is bound by the
+    additions' latency, four chains at a time, instead of by the store-to-load round trip."""
+    width1 = blocks.shape[1]
+    width = width1 + extra.shape[1]
+    for k0 in range(0, width, 4):
+        c0 = blocks[:, k0] if k0 < width1 else extra[:, k0 - width1]
+        k = min(k0 + 1, width - 1)
+        c1 = blocks[:, k] if k < width1 else extra[:, k - width1]
+        k = min(k0 + 2, width - 1)
+        c2 = blocks[:, k] if k < width1 else extra[:, k - width1]
+        k = min(k0 + 3, width - 1)
+        c3 = blocks[:, k] if k < width1 else extra[:, k - width1]
+        _window_sums_four(c0, c1, c2, c3, blocks.shape[0], q, lead, starts, out, k0, min(4, width - k0))
+
+
+def _window_sums_four(c0, c1, c2, c3, n, q, lead, starts, out, k0, count):  # pragma: no cover - compiled by numba
+    """Columns k0..k0 + count - 1 of ``_window_sums_loop``'s ``out`` from the columns c0..c3
+    (beyond ``count``, repeats of the last, summed and not stored)."""
+    n_win = starts.shape[0]
+    w = n_win - 1  # reversed sums: per chunk, from its end down to its first window's start
+    while w >= 0:
+        base = (starts[w] // q) * q
+        j = q - 1
+        pos = base + j - lead
+        if 0 <= pos < n:
+            a0, a1, a2, a3 = c0[pos], c1[pos], c2[pos], c3[pos]
+        else:
+            a0, a1, a2, a3 = 0.0, 0.0, 0.0, 0.0
+        while w >= 0 and starts[w] >= base:
+            target = starts[w] - base
+            while j > target:
+                j -= 1
+                pos = base + j - lead
+                if 0 <= pos < n:
+                    a0 = c0[pos] + a0
+                    a1 = c1[pos] + a1
+                    a2 = c2[pos] + a2
+                    a3 = c3[pos] + a3
+                else:
+                    a0 = 0.0 + a0
+                    a1 = 0.0 + a1
+                    a2 = 0.0 + a2
+                    a3 = 0.0 + a3
+            out[w, k0] = a0
+            if count > 1:
+                out[w, k0 + 1] = a1
+            if count > 2:
+                out[w, k0 + 2] = a2
+            if count > 3:
+                out[w, k0 + 3] = a3
+            w -= 1
+    w = 0  # running sums: the chunk after each window's first, up to the window's end
+    while w < n_win:
+        if starts[w] % q == 0:
+            for i in range(count):
+                out[w, k0 + i] = out[w, k0 + i] + 0.0
+            w += 1
+            continue
+        base = (starts[w] // q + 1) * q
+        j = 0
+        pos = base - lead
+        if 0 <= pos < n:
+            a0, a1, a2, a3 = c0[pos], c1[pos], c2[pos], c3[pos]
+        else:
+            a0, a1, a2, a3 = 0.0, 0.0, 0.0, 0.0
+        while w < n_win and starts[w] % q != 0 and (starts[w] // q + 1) * q == base:
+            target = starts[w] % q - 1
+            while j < target:
+                j += 1
+                pos = base + j - lead
+                if 0 <= pos < n:
+                    a0 = a0 + c0[pos]
+                    a1 = a1 + c1[pos]
+                    a2 = a2 + c2[pos]
+                    a3 = a3 + c3[pos]
+                else:
+                    a0 = a0 + 0.0
+                    a1 = a1 + 0.0
+                    a2 = a2 + 0.0
+                    a3 = a3 + 0.0
+            out[w, k0] = out[w, k0] + a0
+            if count > 1:
+                out[w, k0 + 1] = out[w, k0 + 1] + a1
+            if count > 2:
+                out[w, k0 + 2] = out[w, k0 + 2] + a2
+            if count > 3:
+                out[w, k0 + 3] = out[w, k0 + 3] + a3
+            w += 1
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _window_sums_four = _numba.njit(cache=True, nogil=True)(_window_sums_four)
+    _window_sums_columns_compiled = _numba.njit(cache=True, nogil=True)(_window_sums_by_columns)
+except ImportError:  # pragma: no cover - depends on the installation
+    _window_sums_columns_compiled = None
 
 
 def _window_extrema_loop(signal, starts, window, hi, lo):  # pragma: no cover - compiled by numba

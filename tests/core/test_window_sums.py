@@ -55,7 +55,7 @@ def test_window_sums_are_the_same_numbers_without_numba(n, q, first, seed, cols)
 @pytest.mark.skipif(ws._window_sums_compiled is None, reason="numba not installed (loopwatch[fast])")
 @settings(max_examples=200, deadline=None)
 @given(n=st.integers(1, 300), q=st.integers(1, 40), first=st.integers(0, 100), seed=st.integers(0, 2**32 - 1),
-       tail=st.sampled_from([(), (1,), (3,), (2, 2)]), spacing=st.sampled_from(["every", "hop", "random"]),
+       tail=st.sampled_from([(), (1,), (3,), (2, 2), (5,), (9,)]), spacing=st.sampled_from(["every", "hop", "random"]),
        zeros=st.booleans())
 def test_window_sums_without_the_grid_are_the_grid_sums_bit_for_bit(n, q, first, seed, tail, spacing, zeros):
     # The compiled pass (_window_sums_loop) keeps only the running sums the windows need;
@@ -81,3 +81,34 @@ def test_window_sums_without_the_grid_are_the_grid_sums_bit_for_bit(n, q, first,
         ws._window_sums_compiled = compiled
     assert fast.shape == grid.shape == (starts.size,) + tail
     assert fast.tobytes() == grid.tobytes()
+
+
+@pytest.mark.skipif(ws._window_sums_pair_compiled is None, reason="numba not installed (loopwatch[fast])")
+@settings(max_examples=150, deadline=None)
+@given(n=st.integers(1, 300), q=st.integers(1, 40), lead=st.integers(0, 39), k1=st.integers(0, 5),
+       k2=st.integers(0, 6), seed=st.integers(0, 2**32 - 1), spacing=st.sampled_from(["every", "hop", "random"]),
+       zeros=st.booleans())
+def test_window_sums_four_columns_a_walk_are_the_one_walk_sums_bit_for_bit(n, q, lead, k1, k2, seed, spacing, zeros):
+    # _window_sums_by_columns (the columns four by four, each chain in a register) against
+    # _window_sums_loop (every column per sample, the chains in an array): the same
+    # additions in the same order, pads and -0.0 included, any widths of the two arrays
+    # (a last group of 1..4 columns), spacing and chunk alignment.
+    if n < q or k1 + k2 == 0:
+        return
+    lead = lead % q
+    rng = np.random.default_rng(seed)
+    first, second = _values((n, k1), seed), _values((n, k2), seed + 1)
+    if zeros:
+        first[rng.random(first.shape) < 0.3] = -0.0
+        second[rng.random(second.shape) < 0.3] = -0.0
+    if spacing == "every":
+        starts = np.arange(0, n - q + 1)
+    elif spacing == "hop":
+        starts = np.arange(0, n - q + 1, int(rng.integers(1, 25)))
+    else:
+        starts = np.sort(rng.integers(0, n - q + 1, size=int(rng.integers(1, 30))))
+    starts = starts.astype(np.int64) + lead
+    walks, one = np.empty((starts.size, k1 + k2)), np.empty((starts.size, k1 + k2))
+    ws._window_sums_columns_compiled(first, second, q, lead, starts, walks)
+    ws._window_sums_pair_compiled(first, second, q, lead, starts, one)
+    assert walks.tobytes() == one.tobytes()

@@ -541,30 +541,31 @@ def _band_energies(parts: np.ndarray, n: int, kernel: np.ndarray, f0_energy: np.
 def _block_sum(a, lo, n):  # pragma: no cover - compiled by numba
     """sum(a[lo: lo + n]), n <= 128, in numpy's order (its ``pairwise_sum`` on a block:
     below 8 terms left to right; else eight running sums over the multiples of 8,
-    combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), then the rest left to right)."""
+    combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), then the rest left to right).
+    Read through slices indexed from 0 (no offset whose sign the compiler would test at
+    every load: ~1.5x faster, the same additions)."""
+    b = a[lo: lo + n]
     if n < 8:
         res = 0.0
         for i in range(n):
-            res += a[lo + i]
+            res += b[i]
         return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = 8
+    r0, r1, r2, r3 = b[0], b[1], b[2], b[3]
+    r4, r5, r6, r7 = b[4], b[5], b[6], b[7]
     end = n - n % 8
-    while i < end:
-        r0 += a[lo + i]
-        r1 += a[lo + i + 1]
-        r2 += a[lo + i + 2]
-        r3 += a[lo + i + 3]
-        r4 += a[lo + i + 4]
-        r5 += a[lo + i + 5]
-        r6 += a[lo + i + 6]
-        r7 += a[lo + i + 7]
-        i += 8
+    for i in range(8, end, 8):
+        c = b[i: i + 8]
+        r0 += c[0]
+        r1 += c[1]
+        r2 += c[2]
+        r3 += c[3]
+        r4 += c[4]
+        r5 += c[5]
+        r6 += c[6]
+        r7 += c[7]
     res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        res += a[lo + i]
-        i += 1
+    for i in range(end, n):
+        res += b[i]
     return res
 
 

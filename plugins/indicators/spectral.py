@@ -312,6 +312,14 @@ class SpectralEnergy(StageBase):
         row of a BLAS product (M >= 2 rows; one row is padded to two, a one-row product
         takes another kernel) depends on that row alone, and the rest is elementwise or a
         reduction along one row.
+
+        With numba, where the products have at most 7 rows and this BLAS sums them as
+        ``_product_loop`` does (probed once per basis shape, ``_blas_sums_in_row_order``),
+        one compiled pass (``_fused_energy_loop``) gives the same numbers without the
+        products: P_j by fused multiply-adds in the kernel's order, A once per window for
+        every input (the zero b rows the products add are exact no-ops), then the same
+        integrand and band sum; any other case (more rows, another summation order, a
+        non-finite parameter) keeps the products.
         """
         n_win = len(models)
         names = self.input_names_

@@ -318,8 +318,8 @@ class SpectralEnergy(StageBase):
         one compiled pass (``_fused_energy_loop``) gives the same numbers without the
         products: P_j by fused multiply-adds in the kernel's order, A once per window for
         every input (the zero b rows the products add are exact no-ops), then the same
-        integrand and band sum; any other case (more rows, another summation order, a
-        non-finite parameter) keeps the products.
+        integrand and band sum; an input of more rows or of another summation order keeps
+        its product, and a batch with a non-finite parameter keeps them all.
         """
         n_win = len(models)
         names = self.input_names_
@@ -347,17 +347,16 @@ class SpectralEnergy(StageBase):
         energy_variation = self.variant == "energy-variation"
         terms = self._band_terms(reference, orders, rows, rows0)
         fused = self._fused_tables(orders, rows, terms)
+        by_blas = None  # the output columns the products below give (None: all)
         if fused is not None and bool(np.isfinite(thetas).all()):
             # One compiled pass: the matrix products' sums as the BLAS does them (checked
             # on this BLAS by _fused_tables' probe), A shared by the inputs; see _fused_energy_loop.
+            tables, by_blas = fused
             with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-                _fused_energy_compiled(np.ascontiguousarray(thetas[:n_win]), r0, *fused, energy_variation, out)
-            out = finite(out)
-            out[dropped_mask(models, names)] = np.nan  # not available in those windows
-            return out
+                _fused_energy_compiled(np.ascontiguousarray(thetas[:n_win]), r0, *tables, energy_variation, out)
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             for out_col, (j, term) in enumerate(zip(rows, terms)):
-                if term is None:
+                if term is None or (by_blas is not None and out_col not in by_blas):
                     continue
                 n, kernel, f0_energy, basis = term
                 r = orders.rb[j]
@@ -415,11 +414,12 @@ class SpectralEnergy(StageBase):
         return terms
 
     def _fused_tables(self, orders, rows, terms) -> tuple | None:
-        """The arrays ``_fused_energy_loop`` reads, built from ``terms`` (the bases the BLAS
-        products multiply), or None where the compiled pass must not replace the products:
-        numba missing, a basis whose A columns are not the shared ones (-cos / sin of the AR
-        taps, zeros, then 1 and 0), or a product this BLAS does not sum as
-        ``_fused_energy_loop`` does (``_blas_sums_in_row_order``). Kept with the terms."""
+        """(the arrays ``_fused_energy_loop`` reads, the output columns left to the BLAS
+        products), built from ``terms`` (the bases the products multiply): an input whose
+        product has more than 7 rows or is not summed by this BLAS as ``_fused_energy_loop``
+        sums it (``_blas_sums_in_row_order``) is left to its product; None where the pass
+        takes no input, numba is missing or a basis's A columns are not the shared ones
+        (-cos / sin of the AR taps, zeros, then 1 and 0). Kept with the terms."""
         if _fused_energy_compiled is None:
             return None
         cached = self.__dict__.get("_band_terms_cache")
@@ -446,7 +446,13 @@ def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | Non
     (equal bit for bit where two bands share a point, else None)."""
     r0 = orders.r0
     offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)]).astype(np.int64)
-    used = [(out_col, j, term) for out_col, (j, term) in enumerate(zip(rows, terms)) if term is not None]
+    used, rest = [], []  # inputs the pass takes; those whose products it must leave to the BLAS
+    for out_col, (j, term) in enumerate(zip(rows, terms)):
+        if term is None:
+            continue
+        n, basis = term[0], term[3]
+        fits = basis.shape == (r0 + int(orders.rb[j]) + 1, 4 * n) and basis.shape[0] <= _FUSED_ROWS
+        (used if fits and _blas_sums_in_row_order(basis, n) else rest).append((out_col, j, term))
     if not used:
         return None
     bands = [np.flatnonzero(weights[out_col] > 0) for out_col, _, _ in used]
@@ -462,7 +468,7 @@ def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | Non
     col_start, rb, out_cols, n_band, prefix = (np.zeros(count, dtype=np.int64) for _ in range(5))
     for c, ((out_col, j, (n, kernel, f0_energy, basis)), band) in enumerate(zip(used, bands)):
         r = int(orders.rb[j])
-        if basis.shape != (r0 + r + 1, 4 * n) or band.size != n or basis.shape[0] > _FUSED_ROWS:
+        if band.size != n:
             return None
         at = np.searchsorted(union, band)
         re_a, im_a = basis[:, 2 * n: 3 * n], basis[:, 3 * n:]
@@ -477,16 +483,15 @@ def _build_fused_tables(weights: np.ndarray, orders, rows, terms) -> tuple | Non
         a_cos[:, at] = re_a[:r0]
         a_sin[:, at] = im_a[:r0]
         seen[at] = True
-        if not _blas_sums_in_row_order(basis, n):
-            return None
         top = 2 * _FUSED_ROWS * c
         p_rows[top: top + basis.shape[0], :n] = basis[:, :n]  # Re P rows
         p_rows[top + _FUSED_ROWS: top + _FUSED_ROWS + basis.shape[0], :n] = basis[:, n: 2 * n]  # Im P rows
         kernels[c, :n], f0e[c, :n], pos[c, :n] = kernel, f0_energy, at
         col_start[c], rb[c], out_cols[c], n_band[c] = offsets[j], r, out_col, n
         prefix[c] = int(np.array_equal(at, np.arange(n)))
-    return (col_start, rb, out_cols, n_band, p_rows, pos, prefix, np.ascontiguousarray(a_cos),
-            np.ascontiguousarray(a_sin), kernels, f0e)
+    tables = (col_start, rb, out_cols, n_band, p_rows, pos, prefix, np.ascontiguousarray(a_cos),
+              np.ascontiguousarray(a_sin), kernels, f0e)
+    return tables, frozenset(out_col for out_col, _, _ in rest)
 
 
 def _blas_sums_in_row_order(basis: np.ndarray, n: int) -> bool:

@@ -89,7 +89,23 @@ def test_the_fused_pass_runs_on_this_blas_for_the_reference_orders():
     stage.compute_many(models, REFERENCE, [calibration_block()] * 3)
     rows = [0, 1]
     terms = stage._band_terms(REFERENCE, REFERENCE.orders, rows, rows)
-    assert stage._fused_tables(REFERENCE.orders, rows, terms) is not None
+    fused = stage._fused_tables(REFERENCE.orders, rows, terms)
+    assert fused is not None and fused[1] == frozenset()  # every input in the pass
+
+
+def test_an_input_of_eight_rows_keeps_its_product_beside_the_fused_inputs(monkeypatch):
+    # r0 = 4: input 0 with 3 taps sums 8 rows (OpenBLAS sums those otherwise), input 1 with
+    # 2 taps 7 rows: the pass takes input 1 only, the product gives input 0.
+    local = ArxModel.from_polynomials([0.5, -0.2, 0.1, 0.05], [[0.3, 0.1, 0.05], [0.5, 0.2]], NAMES)
+    rng = np.random.default_rng(4)
+    models = [local.with_theta(local.theta + 0.01 * rng.standard_normal(local.theta.size)) for _ in range(40)]
+    windows = [calibration_block()] * len(models)
+    stage = SpectralEnergy(max_lag=64).fit(REFERENCE, [calibration_block()])
+    values = stage.compute_many(models, REFERENCE, windows)
+    rows = [0, 1]
+    fused = stage._fused_tables(local.orders, rows, stage._band_terms(REFERENCE, local.orders, rows, rows))
+    assert fused is not None and fused[1] == frozenset({0})
+    assert values.tobytes() == blas_path(stage, models, REFERENCE, windows, monkeypatch).tobytes()
 
 
 def test_a_blas_that_sums_otherwise_keeps_the_blas_path(monkeypatch):

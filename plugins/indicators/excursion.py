@@ -237,7 +237,8 @@ def _window_variance_hop_loop(signal, starts, offsets, n, out):  # pragma: no co
             out[idx[i]] = sub[i]
 
 
-def _hop_group_variances(table, first, offsets, j, n, hop, w, lanes, acc, off, mean, out):  # pragma: no cover - compiled by numba
+def _hop_group_variances(table, first, offsets, j, n, hop, w, lanes, acc, off, mean,
+                         out):  # pragma: no cover - compiled by numba
     """out[w + g, j], g < lanes: s^2 of the windows whose samples are column first + g on
     of ``table`` (``_window_variance_hop_loop``): x_t = table[t % hop, first + t // hop + g]
     - offsets[w + g, j]; the sum x_0 + x_1 + ... left to right, mean = sum / n, then

@@ -257,7 +257,8 @@ def test_window_variances_of_windows_a_hop_apart_are_the_stacked_sequential_sums
         starts.extend(at + hop * np.arange(count))
         at = starts[-1] + hop
     starts = np.array(starts, dtype=np.int64)
-    signal = np.ascontiguousarray(level + scale * rng.standard_normal((2, int(starts[-1]) + n + int(rng.integers(0, 30)))))
+    length = int(starts[-1]) + n + int(rng.integers(0, 30))
+    signal = np.ascontiguousarray(level + scale * rng.standard_normal((2, length)))
     offsets = (level + scale * rng.standard_normal((starts.size, 2))) if centred else np.zeros((starts.size, 2))
     stack = signal[:, starts[:, None] + np.arange(n)[None, :]].transpose(1, 0, 2)
     if centred:

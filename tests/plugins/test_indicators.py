@@ -18,7 +18,7 @@ from loopwatch.errors import DataError, EstimationError, ParamError
 from loopwatch.registry import get_registry
 from loopwatch.types import SignalBlock
 from loopwatch.plugins.indicators.loss_ratio import VALUE_CAP, LossRatio
-from loopwatch.plugins.indicators import spectral
+from loopwatch.plugins.indicators import spectral_passes
 from loopwatch.plugins.indicators.roots import PolesZeros
 from loopwatch.plugins.indicators.spectral import EnergyVariation, SpectralEnergy, input_spectra
 
@@ -326,7 +326,7 @@ def test_batched_spectral_energy_of_a_pole_on_the_unit_circle_is_capped_finite()
     np.testing.assert_array_equal(values[0], stage.compute(integrator, REFERENCE, calibration_block()))
 
 
-@pytest.mark.skipif(spectral._band_energy_compiled is None, reason="numba not installed (the `fast` extra)")
+@pytest.mark.skipif(spectral_passes._band_energy_compiled is None, reason="numba not installed (the `fast` extra)")
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 2100), rows=st.integers(1, 9),
        energy_variation=st.booleans(), zeros=st.booleans())
@@ -339,14 +339,14 @@ def test_compiled_band_energies_are_the_numpy_forms_to_the_bit(seed, n, rows, en
     if zeros:
         parts[:, 2 * n: 4 * n][rng.random((rows, 2 * n)) < 0.05] = 0.0
     kernel, f0_energy = rng.random(n), rng.random(n)
-    fast = spectral._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
-    compiled = spectral._band_energy_compiled
+    fast = spectral_passes._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
+    compiled = spectral_passes._band_energy_compiled
     try:
-        spectral._band_energy_compiled = None
+        spectral_passes._band_energy_compiled = None
         with np.errstate(divide="ignore", invalid="ignore"):
-            plain = spectral._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
+            plain = spectral_passes._band_energies(parts.copy(), n, kernel, f0_energy, energy_variation)
     finally:
-        spectral._band_energy_compiled = compiled
+        spectral_passes._band_energy_compiled = compiled
     assert fast.tobytes() == plain.tobytes()
 
 
@@ -355,7 +355,9 @@ def test_batched_spectral_energy_without_numba_gives_the_same_bits(monkeypatch):
     models = _perturbed(REFERENCE, 40, 5)
     windows = [calibration_block()] * len(models)
     fast = stage.compute_many(models, REFERENCE, windows)
-    monkeypatch.setattr(spectral, "_band_energy_compiled", None)
+    monkeypatch.setattr(spectral_passes, "_band_energy_compiled", None)  # without numba: neither
+    monkeypatch.setattr(spectral_passes, "_fused_energy_compiled", None)  # compiled pass
+    stage.__dict__.pop("_band_terms_cache", None)
     assert stage.compute_many(models, REFERENCE, windows).tobytes() == fast.tobytes()
 
 

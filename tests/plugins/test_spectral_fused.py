@@ -11,11 +11,11 @@ from hypothesis import strategies as st
 from scipy import signal as sps
 
 from loopwatch.arx import ArxModel
-from loopwatch.plugins.indicators import spectral
+from loopwatch.plugins.indicators import spectral_passes
 from loopwatch.plugins.indicators.spectral import SpectralEnergy
 from loopwatch.types import SignalBlock
 
-pytestmark = pytest.mark.skipif(spectral._fused_energy_compiled is None,
+pytestmark = pytest.mark.skipif(spectral_passes._fused_energy_compiled is None,
                                 reason="numba not installed (the `fast` extra)")
 
 NAMES = ("N2", "u")
@@ -57,7 +57,7 @@ def models_of_one_order(draw):
 
 def blas_path(stage: SpectralEnergy, models, reference, windows, monkeypatch) -> np.ndarray:
     with monkeypatch.context() as m:
-        m.setattr(spectral, "_fused_energy_compiled", None)
+        m.setattr(spectral_passes, "_fused_energy_compiled", None)
         stage.__dict__.pop("_band_terms_cache", None)
         return stage.compute_many(models, reference, windows)
 
@@ -112,7 +112,7 @@ def test_a_blas_that_sums_otherwise_keeps_the_blas_path(monkeypatch):
     stage = SpectralEnergy(max_lag=64).fit(REFERENCE, [calibration_block()])
     models = [REFERENCE.with_theta(REFERENCE.theta * (1 + 0.01 * i)) for i in range(9)]
     windows = [calibration_block()] * len(models)
-    monkeypatch.setattr(spectral, "_blas_sums_in_row_order", lambda basis, n: False)
+    monkeypatch.setattr(spectral_passes, "_blas_sums_in_row_order", lambda basis, n: False)
     values = stage.compute_many(models, REFERENCE, windows)
     rows = [0, 1]
     assert stage._fused_tables(REFERENCE.orders, rows, stage._band_terms(REFERENCE, REFERENCE.orders, rows, rows)) \
@@ -139,12 +139,12 @@ def test_product_loop_sums_as_this_blas_for_up_to_seven_rows(rows, m, cols, seed
     # sums a short inner dimension as c_0 b_0 then a multiply-add per row, in order.
     # Another BLAS may not: this machine's answer, which the fused pass then relies on.
     # (A basis has 4 n >= 4 columns: one column would be a gemv.)
-    if not spectral._blas_sums_in_row_order(np.ones((rows, 4)), 1):
+    if not spectral_passes._blas_sums_in_row_order(np.ones((rows, 4)), 1):
         pytest.skip("this BLAS sums short products in another order (the fused pass is off)")
     rng = np.random.default_rng(seed)
     coefs = rng.standard_normal((m, rows)) * 10.0 ** rng.integers(-4, 5, size=(m, rows))
     basis = rng.standard_normal((rows, cols))
     out = np.empty((m, cols))
-    spectral._product_compiled(coefs, basis, out)
+    spectral_passes._product_compiled(coefs, basis, out)
     reference = coefs @ basis if m > 1 else (np.vstack([coefs, coefs]) @ basis)[:1]  # one row: gemv, not gemm
     assert np.array_equal(out, reference)

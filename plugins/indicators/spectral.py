@@ -31,6 +31,7 @@ from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.indicator_support import calibration_input_columns, dropped_mask, finite, input_columns
+from loopwatch.plugins.indicators import spectral_passes as _passes
 from loopwatch.stages import StageBase
 from loopwatch.types import ModelBatch, SignalBlock
 
@@ -312,6 +313,14 @@ class SpectralEnergy(StageBase):
         row of a BLAS product (M >= 2 rows; one row is padded to two, a one-row product
         takes another kernel) depends on that row alone, and the rest is elementwise or a
         reduction along one row.
+
+        With numba, where the products have at most 7 rows and this BLAS sums them as
+        ``_product_loop`` does (probed once per basis shape, ``_blas_sums_in_row_order``),
+        one compiled pass (``_fused_energy_loop``) gives the same numbers without the
+        products: P_j by fused multiply-adds in the kernel's order, A once per window for
+        every input (the zero b rows the products add are exact no-ops), then the same
+        integrand and band sum; an input of more rows or of another summation order keeps
+        its product, and a batch with a non-finite parameter keeps them all.
         """
         n_win = len(models)
         names = self.input_names_
@@ -338,9 +347,18 @@ class SpectralEnergy(StageBase):
         offsets = np.concatenate([[r0], r0 + np.cumsum(orders.rb)])
         energy_variation = self.variant == "energy-variation"
         terms = self._band_terms(reference, orders, rows, rows0)
+        fused = self._fused_tables(orders, rows, terms)
+        by_blas = None  # the output columns the products below give (None: all)
+        if fused is not None and bool(np.isfinite(thetas).all()):
+            # One compiled pass: the matrix products' sums as the BLAS does them (checked
+            # on this BLAS by _fused_tables' probe), A shared by the inputs; see _fused_energy_loop.
+            tables, by_blas = fused
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+                _passes._fused_energy_compiled(np.ascontiguousarray(thetas[:n_win]), r0, *tables,
+                                               energy_variation, out)
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             for out_col, (j, term) in enumerate(zip(rows, terms)):
-                if term is None:
+                if term is None or (by_blas is not None and out_col not in by_blas):
                     continue
                 n, kernel, f0_energy, basis = term
                 r = orders.rb[j]
@@ -350,14 +368,14 @@ class SpectralEnergy(StageBase):
                 coefs[:, -1] = 1.0
                 # Tiles of windows keep the (tile, 4 n) products in cache; a tile of one row
                 # would take the gemv kernel, so the last tile is never shorter than two.
-                tile = max(2, _SPECTRAL_TILE_ELEMENTS // (4 * n))
+                tile = max(2, _passes._SPECTRAL_TILE_ELEMENTS // (4 * n))
                 cuts = list(range(0, coefs.shape[0], tile))
                 if len(cuts) > 1 and coefs.shape[0] - cuts[-1] < 2:
                     cuts.pop()
                 for a, b in zip(cuts, cuts[1:] + [coefs.shape[0]]):
                     parts = coefs[a:b] @ basis  # (tile, 4 n): Re P, Im P, Re A, Im A
                     rows_out = max(0, min(b, n_win) - a)
-                    out[a: a + rows_out, out_col] = _band_energies(parts, n, kernel, f0_energy,
+                    out[a: a + rows_out, out_col] = _passes._band_energies(parts, n, kernel, f0_energy,
                                                                    energy_variation)[:rows_out]
         out = finite(out)
         out[dropped_mask(models, names)] = np.nan  # not available in those windows
@@ -397,138 +415,27 @@ class SpectralEnergy(StageBase):
         self._band_terms_cache = (reference, key, terms)
         return terms
 
+    def _fused_tables(self, orders, rows, terms) -> tuple | None:
+        """(the arrays ``_fused_energy_loop`` reads, the output columns left to the BLAS
+        products), built from ``terms`` (the bases the products multiply): an input whose
+        product has more than 7 rows or is not summed by this BLAS as ``_fused_energy_loop``
+        sums it (``_blas_sums_in_row_order``) is left to its product; None where the pass
+        takes no input, numba is missing or a basis's A columns are not the shared ones
+        (-cos / sin of the AR taps, zeros, then 1 and 0). Kept with the terms."""
+        if _passes._fused_energy_compiled is None:
+            return None
+        cached = self.__dict__.get("_band_terms_cache")
+        if cached is not None and cached[2] is terms and len(cached) > 3:
+            return cached[3]
+        fused = _passes._build_fused_tables(self.weights_, orders, rows, terms)
+        if cached is not None and cached[2] is terms:
+            self._band_terms_cache = cached[:3] + (fused,)
+        return fused
+
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state.pop("_band_terms_cache", None)  # derived from the reference: recomputed on use
         return state
-
-
-_SPECTRAL_TILE_ELEMENTS = 1 << 16  # doubles per (tile, 4 n) product: 512 kB, within a core's L2
-
-
-def _band_energies(parts: np.ndarray, n: int, kernel: np.ndarray, f0_energy: np.ndarray,
-                   energy_variation: bool) -> np.ndarray:
-    """(tile,): sum over the band of (|P_j|^2 / |A|^2 [- |F0_j|^2]) * kernel, row by row,
-    from ``parts`` (tile, 4 n) = Re P, Im P, Re A, Im A. With numba (the ``fast`` extra)
-    one compiled pass, ``_band_energy_loop``, without the numpy form's five temporaries;
-    the same operations in the same order (squares, the two sums, the quotient, the
-    difference, the product, then numpy's pairwise summation of each row, replicated
-    by ``_pairwise_sum``): the same numbers to the bit."""
-    if _band_energy_compiled is not None and parts.dtype == np.float64 and parts.flags.c_contiguous:
-        out = np.empty(parts.shape[0])
-        _band_energy_compiled(parts, n, kernel, f0_energy, energy_variation, out)
-        return out
-    np.square(parts, out=parts)
-    num = parts[:, :n] + parts[:, n: 2 * n]  # |P_j|^2
-    den = parts[:, 2 * n: 3 * n] + parts[:, 3 * n:]  # |A|^2
-    np.divide(num, den, out=num)
-    if energy_variation:
-        num -= f0_energy  # |F_j|^2 - |F0_j|^2
-    num *= kernel
-    return np.sum(num, axis=-1)
-
-
-def _block_sum(a, lo, n):  # pragma: no cover - compiled by numba
-    """sum(a[lo: lo + n]), n <= 128, in numpy's order (its ``pairwise_sum`` on a block:
-    below 8 terms left to right; else eight running sums over the multiples of 8,
-    combined as ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7)), then the rest left to right)."""
-    if n < 8:
-        res = 0.0
-        for i in range(n):
-            res += a[lo + i]
-        return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = 8
-    end = n - n % 8
-    while i < end:
-        r0 += a[lo + i]
-        r1 += a[lo + i + 1]
-        r2 += a[lo + i + 2]
-        r3 += a[lo + i + 3]
-        r4 += a[lo + i + 4]
-        r5 += a[lo + i + 5]
-        r6 += a[lo + i + 6]
-        r7 += a[lo + i + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        res += a[lo + i]
-        i += 1
-    return res
-
-
-def _pairwise_sum(a, n, stack_lo, stack_n, stack_left, stack_state):  # pragma: no cover - compiled by numba
-    """sum(a[:n]) in the order of numpy's add reduction of a contiguous row (its
-    ``pairwise_sum``): a block of at most 128 terms as ``_block_sum``; a longer run split
-    in two at half its length rounded down to a multiple of 8, left sum + right sum.
-    The recursion unrolled on explicit stacks (scratch arrays of >= 64 entries; the
-    depth is log2(n / 128) + 1): numba's cache does not reload recursive functions."""
-    if n <= 128:
-        return _block_sum(a, 0, n)
-    half = n // 2
-    half -= half % 8
-    if n - half <= 128:  # one split (n <= 256 or so, the usual band): no stack
-        return _block_sum(a, 0, half) + _block_sum(a, half, n - half)
-    top = 0
-    stack_lo[0], stack_n[0], stack_state[0] = 0, n, 0
-    while True:
-        lo, m = stack_lo[top], stack_n[top]
-        if m > 128:  # a split not yet entered: its left half next
-            half = m // 2
-            half -= half % 8
-            stack_state[top] = 1
-            top += 1
-            stack_lo[top], stack_n[top], stack_state[top] = lo, half, 0
-            continue
-        value = _block_sum(a, lo, m)
-        top -= 1
-        while top >= 0 and stack_state[top] == 2:  # right halves done: close their splits
-            value = stack_left[top] + value
-            top -= 1
-        if top < 0:
-            return value
-        # a left half done: keep it, then the right half
-        stack_left[top] = value
-        stack_state[top] = 2
-        half = stack_n[top] // 2
-        half -= half % 8
-        lo, m = stack_lo[top] + half, stack_n[top] - half
-        top += 1
-        stack_lo[top], stack_n[top], stack_state[top] = lo, m, 0
-
-
-def _band_energy_loop(parts, n, kernel, f0_energy, energy_variation, out):  # pragma: no cover - compiled by numba
-    """out[w] = _pairwise_sum of ((pr^2 + pi^2) / (ar^2 + ai^2) [- f0_energy]) * kernel over
-    the n band points of row w of ``parts`` (Re P, Im P, Re A, Im A side by side), each
-    operation as ``_band_energies``' numpy form does it (IEEE: a quotient by 0 is inf or
-    nan, as numpy's, with numba's numpy error model)."""
-    values = np.empty(n)
-    stack_lo = np.empty(64, np.int64)
-    stack_n = np.empty(64, np.int64)
-    stack_left = np.empty(64)
-    stack_state = np.empty(64, np.int64)
-    for w in range(parts.shape[0]):
-        for i in range(n):
-            pr = parts[w, i]
-            pim = parts[w, n + i]
-            ar = parts[w, 2 * n + i]
-            aim = parts[w, 3 * n + i]
-            v = (pr * pr + pim * pim) / (ar * ar + aim * aim)
-            if energy_variation:
-                v = v - f0_energy[i]
-            values[i] = v * kernel[i]
-        out[w] = _pairwise_sum(values, n, stack_lo, stack_n, stack_left, stack_state)
-
-
-try:  # optional extra `loopwatch[fast]`
-    import numba as _numba
-
-    _block_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_block_sum)
-    _pairwise_sum = _numba.njit(cache=True, nogil=True, error_model="numpy")(_pairwise_sum)
-    _band_energy_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_band_energy_loop)
-except ImportError:  # pragma: no cover - depends on the installation
-    _band_energy_compiled = None
 
 
 def _response_basis(omega: np.ndarray, r0: int, delay: int, r: int, f0: np.ndarray | None) -> np.ndarray:

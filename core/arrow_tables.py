@@ -166,10 +166,8 @@ def repeated_string(text: str, n: int, kind: Any) -> Any:
 def texts_array(values: Sequence[Any], kind: Any) -> Any | None:
     """``pyarrow.array(values, type=kind)`` of ``str`` values (codes into the distinct
     ones, taken from them); None if a value is not a ``str``."""
-    labels: dict[str, int] = {}
-    for v in values:
-        if type(v) is not str:
-            return None
-        labels.setdefault(v, len(labels))
+    if not set(map(type, values)) <= {str}:  # (one C pass; the distinct values in first-seen order below)
+        return None
+    labels = {v: i for i, v in enumerate(dict.fromkeys(values))}
     codes = np.fromiter(map(labels.__getitem__, values), np.int64, len(values))
     return string_array(list(labels), kind).take(int_array(codes))

@@ -36,7 +36,7 @@ from loopwatch.errors import DataError, EstimationError, PluginError, moved_name
 from loopwatch.record_block import Const, RecordBlock, Rows
 from loopwatch.recording import Recording
 from loopwatch.stages import batched_method, clone, declares_window_normaliser
-from loopwatch.types import AlarmDecisions, ScoreColumns, SignalBlock, WindowBatch
+from loopwatch.types import AlarmDecisions, RegimeColumns, ScoreColumns, SignalBlock, WindowBatch
 from loopwatch.monitor_windows import RunWindows, checked_models, indicator_values, outside_domain_flags, span_windows
 from loopwatch.validity import exogenous_columns, signal_source, window_means
 from loopwatch.window_sums import sliding_block_sums_pair
@@ -364,23 +364,79 @@ class Monitor:
         jump_count = np.concatenate([[0], np.cumsum(~self._cont)])
         out: list[Any] = [None] * len(ends)
         entry = (self._last_regime, self._last_end)
-        candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
         stops = np.asarray(ends, dtype=np.intp) - self._offset
         begins = stops - self.window
         gap = ((bad_count[stops] - bad_count[begins]) != 0) | ((jump_count[stops] - jump_count[begins + 1]) != 0)
+        ahead = None  # the windows whose only gap is in the look-ahead (``_gap_record`` resets the held regime)
         if self.lookahead:  # as _ahead_gap: a bad regime sample or a time jump in the look-ahead
             L = self.lookahead
             reg_bad = np.concatenate([[0], np.cumsum(~np.isfinite(self._reg))]) if names.regime else None
             ahead = (jump_count[stops + L] - jump_count[stops]) != 0
             if reg_bad is not None:
                 ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
+            ahead &= ~gap
             gap = gap | ahead
         if prof is not None:
             prof.lap("gap check")
         # Step 2 of every gap-free window at once when the detector can (same matches as classify).
-        classify_many = batched_method(cal.regime_detector, "classify", "classify_many") if self.batched else None
+        detector = cal.regime_detector
+        classify_many = batched_method(detector, "classify", "classify_many") if self.batched else None
+        classify_columns = (batched_method(detector, "classify_many", "classify_columns")
+                            if classify_many is not None else None)
+        if classify_columns is not None:  # the matches as columns: no RegimeMatch per window
+            clean = np.flatnonzero(~gap)
+            found = None
+            if clean.size:
+                found = self._checked_regime_columns(
+                    detector, classify_columns(self._reg if names.regime else None, begins[clean],
+                                               self.window + self.lookahead), clean.size)
+            if prof is not None:
+                prof.lap("regime detection")
+            runs = self._settle_columns(out, ends, stops, gap, ahead, clean, found)
+            if prof is not None:
+                prof.lap("settle and regime skips")
+        else:
+            runs = self._settle_matches(out, ends, stops, gap, classify_many)
+        # The sequential pass's skips set _last_regime; the runs below replay the chain in order.
+        self._last_regime, self._last_end = entry
+        # Runs of consecutive windows of one regime, evaluated together, in order.
+        position = 0
+        for regime, run in runs:
+            self._skips_before(out, position, run[0][0])
+            for w, rec in self._process_run(run, regime):
+                out[w] = rec
+            position = run[-1][0] + 1
+        self._skips_before(out, position, len(ends))
+        return out
+
+    @staticmethod
+    def _checked_regime_columns(detector: Any, got: Any, n: int) -> RegimeColumns:
+        """A detector's ``classify_columns`` for n windows, or a PluginError saying what it gave."""
+        ok = isinstance(got, RegimeColumns) and isinstance(got.regimes, tuple)
+        if ok:
+            code, quality, level = (np.asarray(a) for a in (got.code, got.quality, got.level))
+            ok = (code.shape == (n,) and quality.shape == (n,) and level.shape == (n,)
+                  and code.dtype.kind in "iu" and quality.dtype == np.float64 and level.dtype == np.float64
+                  and all(isinstance(r, str) for r in got.regimes)
+                  and (n == 0 or (int(code.min()) >= RegimeColumns.NO_REGIME and int(code.max()) < len(got.regimes))))
+        if not ok:
+            raise PluginError(f"{type(detector).__qualname__}.classify_columns returned {type(got).__name__} for {n} "
+                              "windows; expected loopwatch.types.RegimeColumns of a tuple of regime names, (W,) "
+                              "integer codes in -2 .. len(regimes) - 1 and (W,) float64 quality and level")
+        return got
+
+    def _settle_matches(self, out: list[Any], ends: list[int], stops: np.ndarray, gap: np.ndarray,
+                        classify_many: Any) -> list[tuple[str, list[tuple[int, int, int, Any]]]]:
+        """The settle and calibrated-regime checks window by window, on the matches of
+        ``classify_many`` (or of ``classify`` per window when it is None): the skip
+        records into ``out``, and the runs of windows to evaluate, (regime, [(w, start,
+        stop, quality), ...]), consecutive windows of one regime, at most ``max_batch``."""
+        cal = self.calibration
+        prof = self.profile
+        names = cal.config.signals
         # matches[w]: window w's match from classify_many, _UNMATCHED where it was not asked.
         matches: list[Any] = [_UNMATCHED] * len(ends)
+        begins = stops - self.window
         if classify_many is not None:
             clean = np.flatnonzero(~gap)
             if clean.size:
@@ -390,6 +446,7 @@ class Monitor:
                     matches[w] = match
         if prof is not None:
             prof.lap("regime detection")
+        candidates: list[tuple[int, int, int, Any]] = []  # (index, start, stop, match)
         gap_l = gap.tolist()
         t_ends = self._time[stops - 1].tolist()  # each window's last time, as float(self._time[j - 1])
         window = self.window
@@ -422,23 +479,118 @@ class Monitor:
                 candidates.append((w, start, stop, match))
         if prof is not None:
             prof.lap("settle and regime skips")
-        # The sequential pass's skips set _last_regime; the runs below replay the chain in order.
-        self._last_regime, self._last_end = entry
-        # Runs of consecutive windows of one regime, evaluated together, in order.
+        runs: list[tuple[str, list[tuple[int, int, int, Any]]]] = []
         run: list[tuple[int, int, int, Any]] = []
-        position = 0
-        for item in candidates + [None]:
-            if run and (item is None or item[0] != run[-1][0] + 1 or item[3].regime != run[-1][3].regime
-                        or len(run) >= self.max_batch):
-                self._skips_before(out, position, run[0][0])
-                for w, rec in self._process_run(run):
-                    out[w] = rec
-                position = run[-1][0] + 1
+        regime = None
+        for w, start, stop, match in candidates:
+            if run and (w != run[-1][0] + 1 or match.regime != regime or len(run) >= self.max_batch):
+                runs.append((regime, run))
                 run = []
-            if item is not None:
-                run.append(item)
-        self._skips_before(out, position, len(ends))
-        return out
+            regime = match.regime
+            run.append((w, start, stop, match.quality))
+        if run:
+            runs.append((regime, run))
+        return runs
+
+    def _settle_columns(self, out: list[Any], ends: list[int], stops: np.ndarray, gap: np.ndarray,
+                        ahead: np.ndarray | None, clean: np.ndarray, found: RegimeColumns | None
+                        ) -> list[tuple[str, list[tuple[int, int, int, Any]]]]:
+        """``_settle_matches`` on the block's matches as columns (``found``: those of the
+        windows ``clean``, the others gaps), the sequential checks as one pass over the
+        columns: a window of a stable, named regime whose previous window had the same
+        one goes on holding it (else it starts holding it at its end time), and is
+        settling while its end time minus that start is below ``settle``; the same skips,
+        the same runs and the same held state at the end as window by window (the same
+        floating-point operations: one subtraction and one comparison per window).
+        ``ahead``: the gaps of the look-ahead only, which reset the held regime."""
+        cal = self.calibration
+        n = len(ends)
+        window = self.window
+        code = np.full(n, -3, dtype=np.intp)  # -3: a gap (not classified)
+        quality = np.full(n, np.nan)
+        level = np.full(n, np.nan)
+        regimes: tuple[str, ...] = ()
+        if found is not None:
+            regimes = found.regimes
+            canon = np.array([regimes.index(r) for r in regimes], dtype=np.intp)  # one code per distinct name
+            c = np.asarray(found.code).astype(np.intp)
+            code[clean] = np.where(c >= 0, canon[np.maximum(c, 0)], c)
+            quality[clean] = found.quality
+            level[clean] = found.level
+        named = code >= 0
+        t_end = self._time[stops - 1]  # each window's last time
+        prev_same = np.zeros(n, dtype=bool)
+        prev_same[1:] = named[:-1] & (code[:-1] == code[1:])
+        held = self._held_regime
+        if n and named[0] and held is not None and held == regimes[code[0]] \
+                and self._held_end == ends[0] - self.hop:
+            prev_same[0] = True
+        fresh = named & ~prev_same
+        first = np.maximum.accumulate(np.where(fresh, np.arange(n), -1)) if n else np.zeros(0, dtype=np.intp)
+        # since[w]: the end time of the first window of w's holding (the held state's before this feed)
+        since = np.where(first >= 0, t_end[np.maximum(first, 0)], self._held_since)
+        held_for = t_end - since
+        settling = named & (held_for < self.settle)
+        in_cal = np.array([r in cal.regimes for r in regimes] + [False], dtype=bool)
+        evaluate = named & ~settling & in_cal[np.where(named, code, len(regimes))]
+        # The skip records, window by window (their texts), in any order: the state is set below.
+        skip = np.flatnonzero(~evaluate).tolist()
+        if skip:
+            code_l, gap_l = code.tolist(), gap.tolist()
+            settling_l = settling.tolist()
+            quality_l, level_l, held_l = quality.tolist(), level.tolist(), held_for.tolist()
+            for w in skip:
+                stop = ends[w]
+                start = stop - window
+                c = code_l[w]
+                if gap_l[w]:
+                    out[w] = self._gap_record(start, stop)
+                elif c == RegimeColumns.NOT_STABLE:
+                    out[w] = self._skip(start, stop, "transient: regime signal not stable")
+                elif c == RegimeColumns.NO_REGIME:
+                    out[w] = self._skip(start, stop, f"no calibrated regime near this level ({level_l[w]:.4g})",
+                                        quality=0.0)
+                elif settling_l[w]:
+                    out[w] = self._skip(start, stop, f"settling: regime {regimes[c]!r} held {held_l[w]:.0f} s "
+                                        f"< settle {self.settle:g} s", regime=regimes[c], quality=quality_l[w])
+                else:
+                    why = cal.skipped_regimes.get(regimes[c], "not in the calibration")
+                    out[w] = self._skip(start, stop, f"regime {regimes[c]!r} not calibrated ({why})",
+                                        regime=regimes[c], quality=quality_l[w])
+        # The held state after the feed, as the window-by-window checks leave it: the last
+        # named window's holding; no regime held after a window that is not stable, of no
+        # regime or with a gap in its look-ahead (a gap inside a window changes nothing).
+        resets = (code == RegimeColumns.NOT_STABLE) | (code == RegimeColumns.NO_REGIME)
+        if ahead is not None:
+            resets |= ahead
+        last_named = int(np.flatnonzero(named)[-1]) if named.any() else -1
+        last_reset = int(np.flatnonzero(resets)[-1]) if resets.any() else -1
+        if last_named >= 0:
+            self._held_end = ends[last_named]
+            if first[last_named] >= 0:
+                self._held_since = float(t_end[first[last_named]])
+        if last_named > last_reset:
+            self._held_regime = regimes[code[last_named]]
+        elif last_reset >= 0:
+            self._held_regime = None
+        # Runs: consecutive evaluated windows of one regime, at most max_batch each.
+        runs: list[tuple[str, list[tuple[int, int, int, Any]]]] = []
+        ws = np.flatnonzero(evaluate)
+        if ws.size:
+            cut = np.flatnonzero((np.diff(ws) != 1) | (np.diff(code[ws]) != 0)) + 1
+            bounds = [0, *cut.tolist(), int(ws.size)]
+            ws_l = ws.tolist()
+            stops_l = [ends[w] for w in ws_l]
+            starts_l = [stop - window for stop in stops_l]
+            q_l = quality[ws].tolist()
+            code_l = code[ws].tolist()
+            size = self.max_batch
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                regime = regimes[code_l[a]]
+                for c in range(a, b, size):
+                    d = min(b, c + size)
+                    runs.append((regime, list(zip(ws_l[c:d], starts_l[c:d], stops_l[c:d], q_l[c:d]))))
+        return runs
 
     def _skips_before(self, out: list[Any], a: int, b: int) -> None:
         """Windows a..b-1 were skipped by the sequential pass: the tracker chain breaks."""
@@ -483,16 +635,16 @@ class Monitor:
                               regime=match.regime, quality=match.quality), None
         return None, match
 
-    def _process_run(self, run: list[tuple[int, int, int, Any]]) -> list[tuple[int, dict[str, Any]]]:
-        """Records of consecutive windows (hop apart) classified in one calibrated regime."""
+    def _process_run(self, run: list[tuple[int, int, int, Any]], regime: str) -> list[tuple[int, dict[str, Any]]]:
+        """Records of consecutive windows (hop apart) classified in one calibrated regime:
+        ``run`` their (index, start, stop, Q_FR)."""
         cal = self.calibration
         names = cal.config.signals
-        regime = run[0][3].regime
         rc = cal.regimes[regime]
         rt = self._runtime[regime]
         a0 = run[0][1] - self._offset
         b0 = run[-1][2] - self._offset
-        starts = np.array([start - self._offset for _, start, _, _ in run], dtype=np.intp) - a0
+        starts = np.fromiter(map(itemgetter(1), run), dtype=np.intp, count=len(run)) - self._offset - a0
         flagged = outside_domain_flags(self._y[a0:b0], self._x[a0:b0], starts, self.window, rc, self.domain_margin)
         context = self._outside_context(rc, a0, b0, starts)
         off_context = None if context is None else context[1].any(axis=1)  # per window, for the whole run
@@ -501,7 +653,7 @@ class Monitor:
             # The usual run: every window in both domains, one stretch (what the loop below gives).
             if prof is not None:
                 prof.lap("domain checks")
-            return self._evaluate(run, list(range(len(run))), rc, rt)
+            return self._evaluate(run, list(range(len(run))), rc, rt, regime)
         # Signals out per window, as outside_domain_many gives them.
         outside: list[list[int]] = [[] for _ in range(len(run))]
         if flagged is not None:
@@ -510,7 +662,7 @@ class Monitor:
         names_all = (names.output, *names.inputs)
         done: list[tuple[int, dict[str, Any]]] = []
         sub: list[int] = []  # positions in run of the current in-domain stretch
-        for p, (w, start, stop, match) in enumerate(run):
+        for p, (w, start, stop, quality) in enumerate(run):
             reason = ""
             if outside[p]:
                 reason = f"out of calibration domain: {', '.join(names_all[i] for i in outside[p])}"
@@ -520,15 +672,15 @@ class Monitor:
                 if sub:
                     if prof is not None:
                         prof.lap("domain checks")
-                    done.extend(self._evaluate(run, sub, rc, rt))
+                    done.extend(self._evaluate(run, sub, rc, rt, regime))
                     sub = []
-                done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality)))
+                done.append((w, self._skip(start, stop, reason, regime=regime, quality=quality)))
             else:
                 sub.append(p)
         if prof is not None:
             prof.lap("domain checks")
         if sub:
-            done.extend(self._evaluate(run, sub, rc, rt))
+            done.extend(self._evaluate(run, sub, rc, rt, regime))
         return done
 
     def _outside_context(self, rc: Any, a0: int, b0: int, starts: np.ndarray
@@ -605,15 +757,15 @@ class Monitor:
         cache.append((norm, uncentred))
         return uncentred
 
-    def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime
-                  ) -> list[tuple[int, dict[str, Any]]]:
-        """Estimation, indicators, scores and alarms of in-domain consecutive windows."""
+    def _evaluate(self, run: list[tuple[int, int, int, Any]], sub: list[int], rc: Any, rt: _RegimeRuntime,
+                  regime: str) -> list[tuple[int, dict[str, Any]]]:
+        """Estimation, indicators, scores and alarms of in-domain consecutive windows
+        (``run``'s (index, start, stop, Q_FR) at positions ``sub``)."""
         cal = self.calibration
-        regime = run[0][3].regime
-        items = [run[p] for p in sub]
+        items = run if len(sub) == len(run) else [run[p] for p in sub]  # (sub is increasing)
         a = items[0][1] - self._offset
         b = items[-1][2] - self._offset
-        starts = np.array([start - self._offset - a for _, start, _, _ in items], dtype=np.intp)
+        starts = np.fromiter(map(itemgetter(1), items), dtype=np.intp, count=len(items)) - (self._offset + a)
         prof = self.profile
         windows = self._normalised_windows(rc, a, b, starts)
         if prof is not None:
@@ -630,11 +782,11 @@ class Monitor:
                 prof.lap("fits")
             models = checked_models(rt.tracker, models, len(items))
             errors = models.errors
-            valid = [p for p in range(len(items)) if p not in errors]
+            valid = [p for p in range(len(items)) if p not in errors] if errors else list(range(len(items)))
             for p, exc in sorted(errors.items()):
-                w, start, stop, match = items[p]
+                w, start, stop, quality = items[p]
                 done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
-                                           quality=match.quality)))
+                                           quality=quality)))
             if valid:
                 sel = models.subset(valid) if errors else models
                 wins = windows.subset(valid) if errors else windows
@@ -654,7 +806,7 @@ class Monitor:
                                    [bool(np.any(held[p])) for p in valid])
         else:
             pend_left = cal.config.online_windows - len(rt.pending) if rt.scorer is None else 0
-            for p, (w, start, stop, match) in enumerate(items):
+            for p, (w, start, stop, quality) in enumerate(items):
                 fresh = self._last_regime != regime or self._last_end != stop - self.hop
                 if fresh:
                     rt.tracker.reset()
@@ -664,7 +816,7 @@ class Monitor:
                 except EstimationError as exc:
                     self._last_regime = None
                     done.append((w, self._skip(start, stop, f"estimation failed: {exc}", regime=regime,
-                                               quality=match.quality)))
+                                               quality=quality)))
                     continue
                 e = np.concatenate([np.asarray(ind.compute(model, rc.reference, window), float)
                                     for ind in rc.indicators])
@@ -684,29 +836,30 @@ class Monitor:
         E_ok = values_rows if isinstance(values_rows, np.ndarray) else (
             np.vstack(values_rows) if values_rows else np.empty((0, len(rc.indicator_names))))
         names_ind = rc.indicator_names
-        finite_a = np.isfinite(E_ok).all(axis=1)
-        if rt.scorer is not None and bool(finite_a.all()):
+        all_finite = bool(np.isfinite(E_ok).all())  # the usual block: no row reduction (see _rows_not_finite)
+        if rt.scorer is not None and all_finite:
             pending = list(range(len(ok)))  # rows of E_ok to score: all of them (the usual block)
         else:
             pending = []
-            for r, (p, e, finite, dropped) in enumerate(zip(ok, E_ok, finite_a.tolist(), dropped_any)):
+            finite_l = [True] * len(ok) if all_finite else np.isfinite(E_ok).all(axis=1).tolist()
+            for r, (p, e, finite, dropped) in enumerate(zip(ok, E_ok, finite_l, dropped_any)):
                 partial = not finite and _available_part(e, dropped)
                 if finite and rt.scorer is not None:
                     pending.append(r)
                     continue
-                w, start, stop, match = items[p]
+                w, start, stop, quality = items[p]
                 values = dict(zip(names_ind, e.tolist()))  # tolist: the Python floats float(v) gives
                 if not finite and not partial:
                     bad_ind = [n for n, v in values.items() if not np.isfinite(v)]
                     done.append((w, self._skip(start, stop, f"non-finite indicator {', '.join(bad_ind)}",
-                                               regime=regime, quality=match.quality)))
+                                               regime=regime, quality=quality)))
                     continue
                 if rt.scorer is None:
                     if partial:  # online score calibration learns from complete vectors only
                         reason = _not_buffered(values)
                     else:
-                        reason = self._calibrate_online(regime, rt, e, match.quality)
-                    done.append((w, self._skip(start, stop, reason, regime=regime, quality=match.quality, **values)))
+                        reason = self._calibrate_online(regime, rt, e, quality)
+                    done.append((w, self._skip(start, stop, reason, regime=regime, quality=quality, **values)))
                     continue
                 pending.append(r)
         if prof is not None:
@@ -714,8 +867,9 @@ class Monitor:
         if pending:
             score_many = batched_method(rt.scorer, "score", "score_many") if self.batched else None
             E_p = E_ok[pending] if len(pending) < len(E_ok) else E_ok
-            incomplete = np.isnan(E_p).any(axis=1)
-            whole = np.flatnonzero(~incomplete).tolist()
+            nan_p = np.isnan(E_p)
+            incomplete = nan_p.any(axis=1) if nan_p.any() else np.zeros(len(E_p), dtype=bool)
+            whole = list(range(len(E_p))) if not incomplete.any() else np.flatnonzero(~incomplete).tolist()
             all_scores: list[Any] = [None] * len(pending)
             got: Any = None  # score_many's list (a ScoresList keeps the block's local matrix)
             columns: ScoreColumns | None = None  # or the scorer's score_columns (then no Scores)
@@ -802,7 +956,7 @@ class Monitor:
         if decide_many is None:
             return None
         n = len(pending)
-        quality = np.fromiter((items[ok[r]][3].quality for r in pending), dtype=float, count=n)
+        quality = np.fromiter((items[ok[r]][3] for r in pending), dtype=float, count=n)
         got = decide_many(np.array(columns.z2, dtype=float), np.full(n, columns.dof, dtype=np.int64), quality)
         return self._checked_decisions(rule, got, n)
 
@@ -826,10 +980,10 @@ class Monitor:
             dofs = [s.dof for s in all_scores]
             if all(type(d) is int or (isinstance(d, np.integer) and not isinstance(d, np.bool_)) for d in dofs):
                 z2 = np.fromiter((s.z2 for s in all_scores), dtype=float, count=n)
-                quality = np.fromiter((items[ok[r]][3].quality for r in pending), dtype=float, count=n)
+                quality = np.fromiter((items[ok[r]][3] for r in pending), dtype=float, count=n)
                 return self._checked_decisions(rule, decide_many(z2, np.array(dofs, dtype=np.int64), quality), n)
         decide = rule.decide
-        return [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3].quality)
+        return [None if isinstance(scores, EstimationError) else decide(scores, items[ok[r]][3])
                 for r, scores in zip(pending, all_scores)]
 
     def _scored_records(self, rc: Any, items: list[tuple[int, int, int, Any]], ok: list[int], E_p: np.ndarray,
@@ -852,12 +1006,13 @@ class Monitor:
         every row scored, no pooling), whose arrays are read likewise."""
         names_ind = rc.indicator_names
         pool = self.confirmation.pool
-        failed = [r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
+        failed = [] if score_cols is not None else [  # (scored as columns: every row scored, no Scores)
+            r for r, scores in enumerate(all_scores) if isinstance(scores, EstimationError)]
         for r in failed:
-            w, start, stop, match = items[ok[pending[r]]]
+            w, start, stop, quality = items[ok[pending[r]]]
             values = dict(zip(names_ind, E_p[r].tolist()))
             done.append((w, self._skip(start, stop, f"not scored: {all_scores[r]}", regime=regime,
-                                       quality=match.quality, **values)))
+                                       quality=quality, **values)))
         rows = [r for r in range(len(pending)) if not isinstance(all_scores[r], EstimationError)] if failed else \
             list(range(len(pending)))
         if not rows:
@@ -893,7 +1048,7 @@ class Monitor:
         columns: dict[str, Any] = {
             "recording": Const(self.recording), "t_start": self._time[starts], "t_end": self._time[stops - 1],
             "regime": Const(regime),
-            "quality": np.fromiter(map(float, map(attrgetter("quality"), map(itemgetter(3), its))), float, n),
+            "quality": np.fromiter(map(float, map(itemgetter(3), its)), float, n),
             "skipped": Const(False), "skip_reason": Const("")}
         for col in self.indicator_columns:
             if col.startswith("local[") and col.endswith("]") and col[6:-1] in at:
@@ -939,7 +1094,7 @@ class Monitor:
         """``_scored_records`` window by window (any scorer's local scores)."""
         local_keys = [f"local[{n}]" for n in names_ind]
         scored_fields: list[dict[str, Any]] = []
-        for r, scores, decision, (w, start, stop, match) in zip(rows, scores_l, decisions_l, its):
+        for r, scores, decision, (w, start, stop, quality) in zip(rows, scores_l, decisions_l, its):
             loc = scores.local
             local_v = loc.tolist() if isinstance(loc, np.ndarray) and loc.dtype == np.float64 else \
                 [float(v) for v in loc]
@@ -949,7 +1104,7 @@ class Monitor:
             fields["score"] = float(decision.score)
             fields["threshold"] = float(decision.threshold)
             fields["exceedance"] = bool(decision.alarm)
-            rec = self._scored_record(start, stop, regime, float(match.quality), fields)
+            rec = self._scored_record(start, stop, regime, float(quality), fields)
             if pool:
                 rec["_pool"] = (start, stop, int(scores.dof))
                 scored_fields.append(rec)

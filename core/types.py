@@ -172,6 +172,50 @@ class RegimeMatch:
 
 
 @dataclass(frozen=True, eq=False)
+class RegimeColumns:
+    """The matches of a block of windows as columns: what a regime detector's optional
+    ``classify_columns`` returns (the monitor reads a block's regimes, qualities and
+    levels from it without one ``RegimeMatch`` per window).
+
+    ``regimes``: the names the codes index; ``code`` (W,) integer: window w's regime is
+    ``regimes[code[w]]`` when ``code[w] >= 0``, ``NOT_STABLE`` (-1) where ``classify``
+    gives None, ``NO_REGIME`` (-2) where it gives a match whose regime is None;
+    ``quality`` and ``level`` (W,) float64: the matches' fields (any value where
+    ``code`` is ``NOT_STABLE``). ``matches()`` is the list ``classify_many`` gives for
+    those windows: the same RegimeMatch values (Python floats, as ``tolist`` gives)."""
+
+    NOT_STABLE = -1
+    NO_REGIME = -2
+
+    regimes: tuple[str, ...]
+    code: np.ndarray
+    quality: np.ndarray
+    level: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.code.shape[0])
+
+    def matches(self) -> list["RegimeMatch | None"]:
+        names = self.regimes
+        new = object.__new__
+        out: list[RegimeMatch | None] = []
+        append = out.append
+        # RegimeMatch(regime, quality, level) without the frozen dataclass's per-field
+        # object.__setattr__: the same objects, the fields in the instance dict in order.
+        for c, q, lv in zip(self.code.tolist(), self.quality.tolist(), self.level.tolist()):
+            if c == -1:
+                append(None)
+                continue
+            m = new(RegimeMatch)
+            if c >= 0:
+                m.__dict__.update(regime=names[c], quality=q, level=lv)
+            else:
+                m.__dict__.update(regime=None, quality=0.0, level=lv)
+            append(m)
+        return out
+
+
+@dataclass(frozen=True, eq=False)
 class Scores:
     """Scores of one indicator vector (paper, eqs. 7-8).
 

@@ -17,7 +17,7 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase, inlines
-from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
+from loopwatch.types import Plateau, RegimeColumns, RegimeMatch, Segment, SignalBlock
 from loopwatch.window_sums import _window_extrema_compiled  # the running extrema (van Herk), compiled with numba
 
 _CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
@@ -486,48 +486,56 @@ class PlateauDetector(StageBase):
         computed as in ``match``). It inlines ``match``, ``_signal`` and ``_quality`` (declared: a
         subclass overriding one of them, or ``classify``, is classified window by window by
         the core, ``loopwatch.stages.batched_method``, unless it overrides this too).
+        ``classify_columns(...).matches()``.
         """
+        return self.classify_columns(regime_signal, starts, window).matches()
+
+    @inlines("match", "_signal", "_quality")
+    def classify_columns(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
+                         ) -> RegimeColumns:
+        """``classify_many``'s matches as columns (``loopwatch.types.RegimeColumns``: a
+        regime code, Q_FR and level per window, no RegimeMatch per window): what the
+        monitor reads a block's regimes from (``batched_method(detector, "classify_many",
+        "classify_columns")``, so a subclass overriding ``classify_many`` keeps its own)."""
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None:
             raise DataError(
                 "the plateau regime detector needs a regime_signal (signals.regime, e.g. N2); "
                 "use the 'single' detector for data without one"
             )
-        if window < 1:
-            return [None] * starts.shape[0]
+        n = starts.shape[0]
+        names, levels, tols = self._references() if window >= 1 else ((), None, None)
+        if window < 1 or not names:
+            return RegimeColumns(tuple(names), np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp),
+                                 np.full(n, np.nan), np.full(n, np.nan))
         hi, lo, mean = window_reductions(regime_signal, starts, window)
-        names, levels, tols = self._references()
-        out: list[RegimeMatch | None] = [None] * starts.shape[0]
-        if not names:
-            return out
+        code = np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp)
+        quality = np.full(n, np.nan)
         # classify: None when max - min > 2 tol (a NaN range is not > and goes on to match)
         stable = ~((hi - lo) > 2.0 * self.tolerance)
         rows = np.flatnonzero(stable)
         if rows.size == 0:
-            return out
+            return RegimeColumns(tuple(names), code, quality, mean)
         dist = np.abs(levels[None, :] - mean[rows, None])  # as match: |levels - level|
         best = np.argmin(dist, axis=1)
         dist_best = dist[np.arange(rows.size), best]
-        has = (dist_best <= tols[best]).tolist()
-        rows_l, best_l, mean_l = rows.tolist(), best.tolist(), mean[rows].tolist()
-        tols_l = tols.tolist()
-        # _quality inline, the same operations: linear max(0, 1 - d / tol); gaussian
-        # exp(-0.5 (d / sigma)^2), sigma = tol / 3
-        linear = self.quality == "linear"
-        sigmas_l = [t / 3.0 for t in tols_l]
-        exp = math.exp
-        # RegimeMatch(regime, quality, level) without the frozen dataclass's per-field
-        # object.__setattr__: the same objects, the fields in the instance dict in order.
-        new = object.__new__
-        for r, b, h, lv, d in zip(rows_l, best_l, has, mean_l, dist_best.tolist()):
-            m = new(RegimeMatch)
-            if h:
-                q = float(max(0.0, 1.0 - d / tols_l[b])) if linear else float(exp(-0.5 * (d / sigmas_l[b]) ** 2))
-                m.__dict__.update(regime=names[b], quality=q, level=lv)
+        has = dist_best <= tols[best]
+        code[rows] = np.where(has, best, RegimeColumns.NO_REGIME)
+        quality[rows] = 0.0
+        inside = rows[has]
+        if inside.size:
+            # _quality inline, the same Python float operations: linear max(0, 1 - d / tol);
+            # gaussian exp(-0.5 (d / sigma)^2), sigma = tol / 3
+            d_l, b_l = dist_best[has].tolist(), best[has].tolist()
+            tols_l = tols.tolist()
+            if self.quality == "linear":
+                q = [max(0.0, 1.0 - d / tols_l[b]) for d, b in zip(d_l, b_l)]
             else:
-                m.__dict__.update(regime=None, quality=0.0, level=lv)
-            out[r] = m
-        return out
+                sigmas_l = [t / 3.0 for t in tols_l]
+                exp = math.exp
+                q = [exp(-0.5 * (d / sigmas_l[b]) ** 2) for d, b in zip(d_l, b_l)]
+            quality[inside] = q
+        return RegimeColumns(tuple(names), code, quality, mean)
 
 
 @hookimpl

@@ -122,6 +122,8 @@ def test_string_arrays_are_pyarrow_arrays(values, n):
         assert texts_array(values, kind).equals(pa.array(values, type=kind))
         assert repeated_string("src/é.csv", n, kind).equals(pa.repeat(pa.scalar("src/é.csv", kind), n))
     assert texts_array(["a", None], pa.string()) is None
+    assert texts_array([*values, np.str_("a")], pa.string()) is None  # a str subclass: not a text here
+    assert texts_array([], pa.string()).equals(pa.array([], type=pa.string()))
 
 
 @pytest.mark.parametrize("rows", [1, 3])

@@ -219,3 +219,107 @@ def test_window_sums_of_a_pair_are_those_of_the_stacked_columns(k1, k2, q, first
         ws._window_sums_pair_compiled = saved
     want = ws.sliding_block_sums(np.column_stack([a, b]), q, starts, first_block=first_block)
     assert got.shape == want.shape and got.tobytes() == want.tobytes()
+
+
+@pytest.fixture(scope="module")
+def regime_spoiled(demo_calibration):
+    """The demo's flight with NaN samples in the regime signal (gap records, gaps in the
+    look-ahead), a stretch of it far from every regime level (stable, no regime) and a
+    calibration without the regime 'climb' (not calibrated): every skip of the settle pass."""
+    calibration, flight = demo_calibration
+    reg = flight.regime_signal.copy()
+    n = len(flight)
+    for f in (0.12, 0.41, 0.77):
+        reg[int(f * n)] = np.nan
+    a = int(0.55 * n)
+    reg[a: a + 2500] = 140.0 + 0.01 * np.sin(np.arange(2500))
+    regimes = {k: v for k, v in calibration.regimes.items() if k != "climb"}
+    cal = dataclasses.replace(calibration, regimes=regimes,
+                              skipped_regimes={**calibration.skipped_regimes, "climb": "dropped by the test"})
+    return cal, dataclasses.replace(flight, regime_signal=reg)
+
+
+def _by_matches(calibration):
+    """The calibration with a detector whose ``classify_many`` is its own (``batched_method``
+    then refuses ``classify_columns``): the settle checks window by window on RegimeMatch."""
+    from loopwatch.plugins.regimes.plateau import PlateauDetector
+    from loopwatch.stages import batched_method
+
+    class OwnMany(PlateauDetector):
+        def classify_many(self, regime_signal, starts, window):
+            return super().classify_many(regime_signal, starts, window)
+
+    own = OwnMany.__new__(OwnMany)
+    own.__dict__.update(calibration.regime_detector.__dict__)
+    assert batched_method(own, "classify_many", "classify_columns") is None
+    assert batched_method(own, "classify", "classify_many") is not None
+    assert batched_method(calibration.regime_detector, "classify_many", "classify_columns") is not None
+    return dataclasses.replace(calibration, regime_detector=own)
+
+
+def _run(calibration, flight, chunk):
+    mon = Monitor(calibration, "flight")
+    records = mon.feed_recording(flight, chunk=chunk)
+    return records, mon.get_state()
+
+
+@pytest.mark.parametrize("chunk", [None, 1777, 613])
+def test_settle_pass_on_columns_gives_the_records_and_state_of_the_matches(regime_spoiled, chunk):
+    """The settle and calibrated-regime checks on the block's regime columns (one pass over
+    arrays, no RegimeMatch per window) against the same checks window by window on the
+    matches: every record and the held state after each feed, bit for bit."""
+    import pickle
+
+    calibration, flight = regime_spoiled
+    fast, fast_state = _run(calibration, flight, chunk)
+    slow, slow_state = _run(_by_matches(calibration), flight, chunk)
+    kinds = {r["skip_reason"].split(" ")[0] for r in fast}
+    assert {"gap:", "transient:", "settling:", "no", "regime"} <= kinds, kinds
+    assert sum(not r["skipped"] for r in fast) > 100
+    assert _bits(fast) == _bits(slow)
+    assert pickle.dumps(fast_state["scalars"]) == pickle.dumps(slow_state["scalars"])
+    # and the per-window path (classify per window, _classify_match) gives the same skips
+    mon = Monitor(calibration, "flight")
+    mon.batched = False
+    per_window = mon.feed_recording(flight, chunk=chunk)
+    keys = ("t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
+    assert _bits([{k: r[k] for k in keys} for r in fast]) == _bits([{k: r[k] for k in keys} for r in per_window])
+
+
+def test_settle_state_carries_over_feeds_on_columns(regime_spoiled):
+    """Fed one hop at a time around a plateau's start (the held regime continued from the
+    state at each feed's first window), the records are those of one feed."""
+    calibration, flight = regime_spoiled
+    whole, _ = _run(calibration, flight, None)
+    mon = Monitor(calibration, "flight")
+    n = len(flight)
+    cut = 9000
+    parts = [(0, cut)] + [(a, min(n, a + 20)) for a in range(cut, cut + 4000, 20)] + [(cut + 4000, n)]
+    got = []
+    for a, b in parts:
+        got.extend(mon.feed(flight.time[a:b], flight.y[a:b], flight.x[a:b], flight.context[a:b],
+                            flight.regime_signal[a:b]))
+    assert _bits(got) == _bits(whole)
+
+
+@pytest.mark.parametrize("bad", ["not columns", "short", "codes"])
+def test_classify_columns_of_the_wrong_kind_is_a_plugin_error(demo_calibration, bad):
+    from loopwatch.errors import PluginError
+    from loopwatch.plugins.regimes.plateau import PlateauDetector
+    from loopwatch.types import RegimeColumns
+
+    class Wrong(PlateauDetector):
+        def classify_columns(self, regime_signal, starts, window):
+            got = super().classify_columns(regime_signal, starts, window)
+            if bad == "not columns":
+                return got.matches()
+            if bad == "short":
+                return RegimeColumns(got.regimes, got.code[1:], got.quality[1:], got.level[1:])
+            return RegimeColumns(got.regimes, got.code + len(got.regimes), got.quality, got.level)
+
+    calibration, flight = demo_calibration
+    wrong = Wrong.__new__(Wrong)
+    wrong.__dict__.update(calibration.regime_detector.__dict__)
+    mon = Monitor(dataclasses.replace(calibration, regime_detector=wrong), "flight")
+    with pytest.raises(PluginError, match="classify_columns returned"):
+        mon.feed_recording(flight)

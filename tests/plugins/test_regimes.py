@@ -394,6 +394,57 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
     assert len({hash(m) for m in made}) <= len(made)
 
 
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    window=st.integers(1, 300),
+    quality=st.sampled_from(["gaussian", "linear"]),
+    tol=st.floats(0.1, 3.0),
+    nan_at=st.one_of(st.none(), st.integers(0, 1499)),
+)
+def test_plateau_classify_columns_are_the_per_window_matches_bit_for_bit(seed, window, quality, tol, nan_at):
+    """classify_columns (what the monitor reads a block's regimes from): code, quality and
+    level of each window as ``classify`` gives them (NOT_STABLE where it gives None,
+    NO_REGIME where its match has no regime), a NaN sample included; ``matches()`` is
+    classify_many's list."""
+    from loopwatch.types import RegimeColumns
+
+    rng = np.random.default_rng(seed)
+    n = 1500
+    levels = rng.uniform(40.0, 120.0, size=5)  # some near no reference: NO_REGIME
+    signal, _ = n2_profile(list(levels), [30.0] * 5, ramp_rate=rng.uniform(0.5, 8.0), seed=seed)
+    signal = (signal[:n] + rng.uniform(0.0, 1.0) * rng.standard_normal(min(n, signal.size))).copy()
+    if nan_at is not None and nan_at < signal.size:
+        signal[nan_at] = np.nan
+    det = fixed(tolerance=tol, quality=quality).fit([])
+    starts = np.arange(int(rng.integers(0, 20)), signal.size - window + 1, int(rng.integers(1, 40)))
+    cols = det.classify_columns(signal, starts, window)
+    single = [det.classify(block_of(signal[s : s + window], start=int(s))) for s in starts]
+    assert isinstance(cols, RegimeColumns) and len(cols) == starts.size
+    assert cols.code.shape == cols.quality.shape == cols.level.shape == starts.shape
+    for c, q, lv, m in zip(cols.code.tolist(), cols.quality.tolist(), cols.level.tolist(), single):
+        if m is None:
+            assert c == RegimeColumns.NOT_STABLE
+        elif m.regime is None:
+            assert c == RegimeColumns.NO_REGIME and q == 0.0 and float(lv).hex() == float(m.level).hex()
+        else:
+            assert cols.regimes[c] == m.regime
+            assert (float(q).hex(), float(lv).hex()) == (float(m.quality).hex(), float(m.level).hex())
+    assert [_exact(m) for m in cols.matches()] == [_exact(m) for m in det.classify_many(signal, starts, window)]
+    assert [_exact(m) for m in cols.matches()] == [_exact(m) for m in single]
+
+
+def test_plateau_classify_columns_of_no_window_and_of_a_short_window():
+    from loopwatch.types import RegimeColumns
+
+    det = fixed().fit([])
+    signal = np.full(50, 62.0)
+    empty = det.classify_columns(signal, np.array([], dtype=np.intp), 10)
+    assert len(empty) == 0 and empty.matches() == []
+    none = det.classify_columns(signal, np.array([0, 5]), 0)
+    assert none.code.tolist() == [RegimeColumns.NOT_STABLE] * 2 and none.matches() == [None, None]
+
+
 def test_plateau_classify_many_finds_stable_and_unstable_windows():
     signal, spans = n2_profile([62.0, 92.0], [60.0, 60.0], seed=3)
     det = fixed().fit([])

@@ -121,11 +121,17 @@ def float_array(values: np.ndarray, mask: np.ndarray | None = None) -> Any:
     import pyarrow as pa
 
     data = np.ascontiguousarray(values, dtype=np.float64)
-    if mask is None or not mask.any():
+    nulls = 0 if mask is None else int(np.count_nonzero(mask))
+    if not nulls:
         return pa.Array.from_buffers(pa.float64(), data.size, [None, pa.py_buffer(data)], null_count=0)
-    valid = np.packbits(~np.asarray(mask, dtype=bool), bitorder="little")
+    # the validity bits: the mask packed, then inverted byte by byte (8x fewer than the
+    # flags), the padding bits after the last value cleared (as packing ~mask leaves them)
+    valid = np.packbits(np.asarray(mask, dtype=bool), bitorder="little")
+    np.invert(valid, out=valid)
+    if data.size % 8:
+        valid[-1] &= (1 << (data.size % 8)) - 1
     return pa.Array.from_buffers(pa.float64(), data.size, [pa.py_buffer(valid), pa.py_buffer(data)],
-                                 null_count=int(np.count_nonzero(mask)))
+                                 null_count=nulls)
 
 
 def bool_array(values: np.ndarray) -> Any:

@@ -236,6 +236,38 @@ class ConfirmationCounter:
             self._spans.extend([(0, 0)] * min(j - i, n_of))
         return out
 
+    def decide_blocks(self, blocks: Sequence[tuple[np.ndarray, str | None]]) -> list[np.ndarray]:
+        """``decide_many`` of blocks of decisions each of one regime, given as (bool array
+        of exceedances, regime), in order: each block's confirmed alarms as a bool array
+        (the same flags as ``decide_many`` of the blocks' decisions one after another, the
+        memory left the same), without a Python value per decision."""
+        out: list[np.ndarray] = []
+        n_of, need = self.rule.of, self.rule.windows
+        for flags, regime in blocks:
+            flags = np.asarray(flags, dtype=bool)
+            m = flags.shape[0]
+            if not m:
+                out.append(np.zeros(0, dtype=bool))
+                continue
+            if regime != self._regime:
+                self._memory.clear()
+                self._evidence.clear()
+                self._spans.clear()
+                self._regime = regime
+            held = len(self._memory)
+            counts = np.empty(held + m + 1, dtype=np.int64)
+            counts[0] = 0
+            counts[1: held + 1] = np.fromiter(self._memory, dtype=np.int64, count=held)
+            counts[held + 1:] = flags
+            np.cumsum(counts, out=counts)
+            ends = np.arange(held + 1, held + 1 + m)
+            out.append((counts[ends] - counts[np.maximum(ends - n_of, 0)]) >= need)
+            tail = min(m, n_of)
+            self._memory.extend(flags[m - tail:].tolist())
+            self._evidence.extend([math.nan] * tail)
+            self._spans.extend([(0, 0)] * tail)
+        return out
+
     def get_state(self) -> dict[str, Any]:
         state: dict[str, Any] = {"regime": self._regime, "memory": [bool(v) for v in self._memory]}
         if self.pool:

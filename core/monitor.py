@@ -256,6 +256,8 @@ class Monitor:
         with evidence pooling, from its evidence: loopwatch.confirmation). ``parts``: the
         feed's records, lists of dicts and ``Rows`` (scored windows as columns), in order."""
         counter = self.confirmation
+        if not counter.pool and self._confirm_blocks(parts):
+            return
         if not counter.pool:  # counts only: the block's scored windows at once, the same alarms
             exceedances: list[Any] = []
             regimes: list[Any] = []
@@ -291,6 +293,28 @@ class Monitor:
                 else:
                     rec["alarm"] = counter.decide(rec["exceedance"], rec["regime"], evidence=pool[0],
                                                   threshold_evidence=pool[1], span=pool[2])
+
+    def _confirm_blocks(self, parts: list[Any]) -> bool:
+        """``_confirm`` without evidence pooling when every scored window is in a ``Rows``
+        of one regime (a constant) with a bool array of exceedances, the usual feed: the
+        counter's ``decide_blocks`` on those arrays (the alarms ``decide_many`` gives, as
+        arrays). False, nothing done, otherwise."""
+        blocks: list[tuple[np.ndarray, Any]] = []
+        targets: list[Rows] = []
+        for part in parts:
+            if type(part) is Rows:
+                reg, exc = part.columns["regime"], part.columns["exceedance"]
+                if not (type(reg) is Const and isinstance(exc, np.ndarray) and exc.dtype == np.bool_
+                        and exc.shape == (part.n,)):
+                    return False
+                blocks.append((exc, reg.value))
+                targets.append(part)
+            elif not all(map(itemgetter("skipped"), part)):
+                return False
+        if blocks:
+            for part, alarms in zip(targets, self.confirmation.decide_blocks(blocks)):
+                part.columns["alarm"] = alarms
+        return True
 
     @staticmethod
     def _attach_evidence(rule: Any, fields: list[dict[str, Any]]) -> None:
@@ -534,29 +558,44 @@ class Monitor:
         in_cal = np.array([r in cal.regimes for r in regimes] + [False], dtype=bool)
         evaluate = named & ~settling & in_cal[np.where(named, code, len(regimes))]
         # The skip records, window by window (their texts), in any order: the state is set below.
-        skip = np.flatnonzero(~evaluate).tolist()
-        if skip:
-            code_l, gap_l = code.tolist(), gap.tolist()
-            settling_l = settling.tolist()
-            quality_l, level_l, held_l = quality.tolist(), level.tolist(), held_for.tolist()
-            for w in skip:
-                stop = ends[w]
-                start = stop - window
-                c = code_l[w]
-                if gap_l[w]:
-                    out[w] = self._gap_record(start, stop)
-                elif c == RegimeColumns.NOT_STABLE:
-                    out[w] = self._skip(start, stop, "transient: regime signal not stable")
+        skip = np.flatnonzero(~evaluate)
+        if skip.size:
+            # The skip records as ``_skip`` makes them (the same keys in the same order, the
+            # same values), each a copy of one template: ~4x cheaper than ``_record``'s updates.
+            template = {"recording": self.recording, "t_start": None, "t_end": None, "regime": "",
+                        "quality": float("nan"), "skipped": True, "skip_reason": "", **self._blank_fields()}
+            copy_template = template.copy
+            t_start_l = self._time[stops[skip] - window].tolist()
+            t_end_l = t_end[skip].tolist()
+            code_l, gap_l = code[skip].tolist(), gap[skip].tolist()
+            settling_l = settling[skip].tolist()
+            quality_l, level_l, held_l = quality[skip].tolist(), level[skip].tolist(), held_for[skip].tolist()
+            settle_text = f"< settle {self.settle:g} s"
+            for k, w in enumerate(skip.tolist()):
+                c = code_l[k]
+                if gap_l[k]:
+                    stop = ends[w]
+                    out[w] = self._gap_record(stop - window, stop)
+                    continue
+                rec = copy_template()
+                rec["t_start"] = t_start_l[k]
+                rec["t_end"] = t_end_l[k]
+                if c == RegimeColumns.NOT_STABLE:
+                    rec["skip_reason"] = "transient: regime signal not stable"
                 elif c == RegimeColumns.NO_REGIME:
-                    out[w] = self._skip(start, stop, f"no calibrated regime near this level ({level_l[w]:.4g})",
-                                        quality=0.0)
-                elif settling_l[w]:
-                    out[w] = self._skip(start, stop, f"settling: regime {regimes[c]!r} held {held_l[w]:.0f} s "
-                                        f"< settle {self.settle:g} s", regime=regimes[c], quality=quality_l[w])
+                    rec["quality"] = 0.0
+                    rec["skip_reason"] = f"no calibrated regime near this level ({level_l[k]:.4g})"
                 else:
-                    why = cal.skipped_regimes.get(regimes[c], "not in the calibration")
-                    out[w] = self._skip(start, stop, f"regime {regimes[c]!r} not calibrated ({why})",
-                                        regime=regimes[c], quality=quality_l[w])
+                    name = regimes[c]
+                    rec["regime"] = name
+                    rec["quality"] = quality_l[k]
+                    if settling_l[k]:
+                        rec["skip_reason"] = f"settling: regime {name!r} held {held_l[k]:.0f} s {settle_text}"
+                    else:
+                        why = cal.skipped_regimes.get(name, "not in the calibration")
+                        rec["skip_reason"] = f"regime {name!r} not calibrated ({why})"
+                out[w] = rec
+            self._last_regime = None  # (as _skip leaves it)
         # The held state after the feed, as the window-by-window checks leave it: the last
         # named window's holding; no regime held after a window that is not stable, of no
         # regime or with a gap in its look-ahead (a gap inside a window changes nothing).

@@ -103,6 +103,9 @@ def test_arrays_from_buffers_are_pyarrow_arrays(values, cut):
     mask = np.array([m for _, m in values], dtype=bool)
     assert _same_floats(float_array(x, mask), pa.array(x, type=pa.float64(), mask=mask))
     assert _same_floats(float_array(x), pa.array(x, type=pa.float64()))
+    bits = float_array(x, mask).buffers()[0]  # the validity bytes, padding included: ~mask packed
+    assert (bits is None) == (not mask.any())
+    assert bits is None or bits.to_pybytes() == np.packbits(~mask, bitorder="little").tobytes()
     assert bool_array(mask).equals(pa.array(mask, type=pa.bool_()))
     codes = np.arange(len(x), dtype=np.int64)[::-1]
     assert int_array(codes).equals(pa.array(codes))

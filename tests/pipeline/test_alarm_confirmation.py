@@ -102,6 +102,30 @@ def test_decide_many_is_decide_one_after_the_other_alarms_and_state(rule, items,
     np.testing.assert_array_equal(np.asarray(got, dtype=bool), _sliding_oracle(flags, regimes, s, n))
 
 
+@settings(max_examples=200, deadline=None)
+@given(rule=rules, items=series, cuts=st.lists(st.integers(0, 120), max_size=4), evidence=st.booleans())
+def test_decide_blocks_is_decide_many_alarms_and_state(rule, items, cuts, evidence):
+    """The monitor's form for blocks of columns (ConfirmationCounter.decide_blocks: (bool
+    array, regime) per stretch of one regime) gives decide_many's alarms, as bool arrays,
+    and leaves its state, over any cutting of the series into feeds."""
+    s, n = rule
+    kw = {"window": 600, "evidence": "fisher"} if evidence else {}
+    many, blocks = ConfirmationCounter(AlarmConfirmation(s, n), **kw), ConfirmationCounter(AlarmConfirmation(s, n), **kw)
+    bounds = sorted({0, len(items), *[min(c, len(items)) for c in cuts]})
+    for a, b in zip(bounds, bounds[1:]):
+        feed = items[a:b]
+        want = many.decide_many([e for e, _ in feed], [r for _, r in feed])
+        runs, i = [], 0
+        for j in range(1, len(feed) + 1):  # stretches of one regime (split at random places too)
+            if j == len(feed) or feed[j][1] != feed[i][1] or (j * 7919 + a) % 5 == 0:
+                runs.append((np.array([e for e, _ in feed[i:j]], dtype=bool), feed[i][1]))
+                i = j
+        got = blocks.decide_blocks(runs)
+        assert all(isinstance(g, np.ndarray) and g.dtype == np.bool_ for g in got)
+        assert [bool(v) for g in got for v in g] == want
+        assert repr(blocks.get_state()) == repr(many.get_state())
+
+
 @settings(max_examples=100, deadline=None)
 @given(rule=rules, flags=st.lists(st.booleans(), max_size=80))
 def test_a_confirmed_alarm_has_at_least_s_exceedances_in_its_last_n_decisions_and_starts_on_one(rule, flags):

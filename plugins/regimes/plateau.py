@@ -50,6 +50,80 @@ def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> n
     return (hi - lo)[: n - length + 1] <= 2.0 * tolerance
 
 
+def _stable_spans_loop(signal, length, band, ok, covered):  # pragma: no cover - compiled by numba
+    """ok[s] = max - min of signal[s: s + length] <= band (s = 0 .. n - length), covered[i]
+    = some s in [i - length + 1, i] is ok, for a finite signal: running extrema (van Herk /
+    Gil-Werman, chunks of ``length`` from sample 0; a window is the suffix of its first
+    chunk and the prefix of the next, a window on a chunk's start that chunk's prefix
+    too), then the last ok start seen. The maxima and minima are the samples' (any order
+    of comparison gives them, a tie of -0.0 and 0.0 either zero, whose range is the same
+    0), so ``ok`` is ``stable_window_starts``' and ``covered`` the union ``plateaus`` takes."""
+    n = signal.shape[0]
+    m = n - length + 1
+    pre_hi = np.empty(n)
+    pre_lo = np.empty(n)
+    suf_hi = np.empty(n)
+    suf_lo = np.empty(n)
+    for a in range(0, n, length):
+        b = min(a + length, n)
+        h = signal[a]
+        g = h
+        for i in range(a, b):
+            v = signal[i]
+            if v > h:
+                h = v
+            if v < g:
+                g = v
+            pre_hi[i] = h
+            pre_lo[i] = g
+        h = signal[b - 1]
+        g = h
+        for i in range(b - 1, a - 1, -1):
+            v = signal[i]
+            if v > h:
+                h = v
+            if v < g:
+                g = v
+            suf_hi[i] = h
+            suf_lo[i] = g
+    last = -length
+    for i in range(n):
+        if i < m:
+            e = i + length - 1
+            h = suf_hi[i]
+            g = suf_lo[i]
+            if pre_hi[e] > h:
+                h = pre_hi[e]
+            if pre_lo[e] < g:
+                g = pre_lo[e]
+            ok[i] = (h - g) <= band
+            if ok[i]:
+                last = i
+        covered[i] = i - last < length
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _stable_spans_compiled = _numba.njit(cache=True, nogil=True)(_stable_spans_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _stable_spans_compiled = None
+
+
+def _stable_spans(signal: np.ndarray, length: int, tolerance: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(``stable_window_starts``, the samples covered by a stable window) of a finite
+    float64 signal of at least ``length`` samples in one compiled pass; None without numba
+    or for any other signal (the numpy forms then)."""
+    n = signal.shape[0]
+    if (_stable_spans_compiled is None or signal.dtype != np.float64 or signal.ndim != 1 or length < 1
+            or n < length or not bool(np.isfinite(signal).all())):
+        return None
+    ok = np.empty(n - length + 1, dtype=bool)
+    covered = np.empty(n, dtype=bool)
+    _stable_spans_compiled(np.ascontiguousarray(signal), int(length), 2.0 * tolerance, ok, covered)
+    return ok, covered
+
+
 def window_reductions(
     signal: np.ndarray, starts: np.ndarray, window: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -92,10 +166,15 @@ def window_reductions(
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs [a, b) of True in a boolean array."""
-    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1)
-    return list(zip(starts.tolist(), stops.tolist()))
+    mask = np.asarray(mask, dtype=bool)
+    n = mask.shape[0]
+    if not n:
+        return []
+    change = np.flatnonzero(mask[1:] != mask[:-1]) + 1  # where a run of one value starts
+    starts = np.concatenate(([0], change))
+    stops = np.concatenate((change, [n]))
+    true = mask[starts]
+    return list(zip(starts[true].tolist(), stops[true].tolist()))
 
 
 def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[int, int]]:
@@ -108,18 +187,24 @@ def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[in
     """
     signal = np.asarray(signal, dtype=float)
     n = signal.shape[0]
-    ok = stable_window_starts(signal, length, tolerance)
-    if not ok.any():
-        return []
-    # Union of the stable windows: sample i is covered when some stable window starts
-    # in [i - length + 1, i]; a cumulative count makes that O(n).
-    starts = np.zeros(n, dtype=np.int64)
-    starts[: ok.shape[0]] = ok
-    csum = np.concatenate(([0], np.cumsum(starts)))
-    # covered[i] = csum[i + 1] - csum[max(i + 1 - length, 0)] > 0, by slices (the same
-    # integers): csum[0] = 0 for i < length, csum[i + 1 - length] after.
-    lag = min(length, n)
-    covered = (csum[1:] - np.concatenate((np.zeros(lag, dtype=csum.dtype), csum[1: n - lag + 1]))) > 0
+    fast = _stable_spans(signal, length, tolerance)  # the two steps below in one compiled pass
+    if fast is not None:
+        ok, covered = fast
+        if not ok.any():
+            return []
+    else:
+        ok = stable_window_starts(signal, length, tolerance)
+        if not ok.any():
+            return []
+        # Union of the stable windows: sample i is covered when some stable window starts
+        # in [i - length + 1, i]; a cumulative count makes that O(n).
+        starts = np.zeros(n, dtype=np.int64)
+        starts[: ok.shape[0]] = ok
+        csum = np.concatenate(([0], np.cumsum(starts)))
+        # covered[i] = csum[i + 1] - csum[max(i + 1 - length, 0)] > 0, by slices (the same
+        # integers): csum[0] = 0 for i < length, csum[i + 1 - length] after.
+        lag = min(length, n)
+        covered = (csum[1:] - np.concatenate((np.zeros(lag, dtype=csum.dtype), csum[1: n - lag + 1]))) > 0
     out: list[tuple[int, int]] = []
     for a, b in _runs(covered):  # at most n / length runs
         piece = signal[a:b]

@@ -278,6 +278,51 @@ def test_plateaus_are_those_of_the_first_definition(seed, n, length, tol, steps)
     assert plateaus(x, length, tol) == _plateaus_reference(x, length, tol)
 
 
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), length=st.integers(1, 120), tol=st.floats(0.0, 2.0),
+       steps=st.booleans(), zeros=st.booleans())
+def test_compiled_stable_spans_are_the_numpy_forms(seed, n, length, tol, steps, zeros):
+    """The one-pass compiled survey (numba; finite signals) gives the stable windows of
+    ``stable_window_starts`` and the covered samples of the prefix counts, flags equal,
+    exact ties, flat stretches and signed zeros included; ``plateaus`` the same spans
+    with it and without it."""
+    import loopwatch.plugins.regimes.plateau as plateau_module
+
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(n)) * 0.2
+    if steps:
+        x = np.round(x) * max(tol, 0.1)
+    if zeros:  # -0.0 and 0.0 side by side
+        x = np.where(np.abs(x) < 0.3, np.where(np.arange(n) % 2 == 0, 0.0, -0.0), x)
+    got = plateau_module._stable_spans(x, length, tol)
+    if plateau_module._stable_spans_compiled is None or n < length:
+        assert got is None
+    else:
+        ok, covered = got
+        np.testing.assert_array_equal(ok, stable_window_starts(x, length, tol))
+        starts = np.zeros(n, dtype=np.int64)
+        starts[: ok.shape[0]] = ok
+        csum = np.concatenate(([0], np.cumsum(starts)))
+        idx = np.arange(n)
+        np.testing.assert_array_equal(covered, (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0)
+    compiled = plateau_module._stable_spans_compiled
+    try:
+        plateau_module._stable_spans_compiled = None
+        want = plateaus(x, length, tol)
+    finally:
+        plateau_module._stable_spans_compiled = compiled
+    assert plateaus(x, length, tol) == want
+
+
+@given(st.lists(st.booleans(), max_size=60))
+def test_runs_are_those_of_the_edges(flags):
+    from loopwatch.plugins.regimes.plateau import _runs
+
+    mask = np.array(flags, dtype=bool)
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))  # the first definition
+    want = list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    assert _runs(mask) == want and all(type(v) is int for r in _runs(mask) for v in r)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
 def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):

@@ -382,22 +382,32 @@ class Monitor:
         bad = ~np.isfinite(self._y)
         bad |= _rows_not_finite(self._x)
         bad |= _rows_not_finite(self._ctx)
-        if names.regime:
-            bad |= ~np.isfinite(self._reg)
-        bad_count = np.concatenate([[0], np.cumsum(bad)])  # integers: exact window counts
-        jump_count = np.concatenate([[0], np.cumsum(~self._cont)])
+        reg_bad = ~np.isfinite(self._reg) if names.regime else None
+        if reg_bad is not None:
+            bad |= reg_bad
+        jumps = ~self._cont
         out: list[Any] = [None] * len(ends)
         entry = (self._last_regime, self._last_end)
         stops = np.asarray(ends, dtype=np.intp) - self._offset
         begins = stops - self.window
-        gap = ((bad_count[stops] - bad_count[begins]) != 0) | ((jump_count[stops] - jump_count[begins + 1]) != 0)
+        # Window counts of non-finite samples and time jumps by prefix counts (integers:
+        # exact); a buffer without any (the usual) has none in any window, no count taken.
+        gap = np.zeros(len(ends), dtype=bool)
+        if bad.any():
+            bad_count = np.concatenate([[0], np.cumsum(bad)])
+            gap |= (bad_count[stops] - bad_count[begins]) != 0
+        jump_count = np.concatenate([[0], np.cumsum(jumps)]) if jumps.any() else None
+        if jump_count is not None:
+            gap |= (jump_count[stops] - jump_count[begins + 1]) != 0
         ahead = None  # the windows whose only gap is in the look-ahead (``_gap_record`` resets the held regime)
         if self.lookahead:  # as _ahead_gap: a bad regime sample or a time jump in the look-ahead
             L = self.lookahead
-            reg_bad = np.concatenate([[0], np.cumsum(~np.isfinite(self._reg))]) if names.regime else None
-            ahead = (jump_count[stops + L] - jump_count[stops]) != 0
-            if reg_bad is not None:
-                ahead |= (reg_bad[stops + L] - reg_bad[stops]) != 0
+            ahead = np.zeros(len(ends), dtype=bool)
+            if jump_count is not None:
+                ahead |= (jump_count[stops + L] - jump_count[stops]) != 0
+            if reg_bad is not None and reg_bad.any():
+                reg_count = np.concatenate([[0], np.cumsum(reg_bad)])
+                ahead |= (reg_count[stops + L] - reg_count[stops]) != 0
             ahead &= ~gap
             gap = gap | ahead
         if prof is not None:
@@ -1594,7 +1604,7 @@ def _summarise_block(block: RecordBlock) -> list[RecordingSummary] | None:
     (scored windows, ``skipped`` the constant False) counted on its arrays, the dict parts
     as ``_summarise_columns`` counts them; the same summary. None when the block names more
     than one recording or a part of columns is not so (``_summarise_columns`` then)."""
-    names = set(block.column("recording"))
+    names = block.distinct("recording")
     if len(names) != 1:
         return None
     raw: Counter = Counter()  # skip reasons, in order of first appearance
@@ -1608,8 +1618,9 @@ def _summarise_block(block: RecordBlock) -> list[RecordingSummary] | None:
             sk = cols["skipped"]
             if type(sk) is not Const or sk.value is not False:
                 return None
-            alarm = p.column("alarm")
-            exc = p.column("exceedance")
+            alarm, exc = cols["alarm"], cols["exceedance"]  # bool arrays (the usual), else their values
+            alarm = alarm if isinstance(alarm, np.ndarray) and alarm.dtype == np.bool_ else p.column("alarm")
+            exc = exc if isinstance(exc, np.ndarray) and exc.dtype == np.bool_ else p.column("exceedance")
             score = cols["score"]
             if isinstance(score, np.ndarray):
                 if score.dtype.kind != "f":
@@ -1632,11 +1643,11 @@ def _summarise_block(block: RecordBlock) -> list[RecordingSummary] | None:
                 values.append(np.array(kept, dtype=float))
                 objects.append(kept)
             m = len(skipped)
-        at = list(compress(range(m), alarm))
+        at = np.flatnonzero(alarm).tolist() if isinstance(alarm, np.ndarray) else list(compress(range(m), alarm))
         if at and first is None:
             first = n + at[0]
         alarms += len(at)
-        exceedances += sum(map(bool, exc))
+        exceedances += int(np.count_nonzero(exc)) if isinstance(exc, np.ndarray) else sum(map(bool, exc))
         n += m
     kinds: Counter = Counter()
     for reason, count in raw.items():

@@ -157,6 +157,17 @@ class RecordBlock(Sequence):
             return list(self.part_column(0, key))
         return list(chain.from_iterable(self.part_column(i, key) for i in range(len(self.parts))))
 
+    def distinct(self, key: str) -> set[Any]:
+        """``set(column(key))`` without the list: a constant column of a part is one value."""
+        out: set[Any] = set()
+        for i, p in enumerate(self.parts):
+            col = p.columns[key] if type(p) is Rows else None
+            if type(col) is Const:
+                out.add(col.value)
+            else:
+                out.update(self.part_column(i, key))
+        return out
+
     def array(self, key: str) -> np.ndarray:
         """A number column as float64: ``np.array(column(key), dtype=float)``, without the lists."""
         parts = self.parts

@@ -85,6 +85,8 @@ def test_a_blocks_columns_and_dicts_are_feeds_records_bit_for_bit(cal, flight, c
         # columns and single records first (before the block has built its dicts)...
         for k in keys:
             assert _bits(block.column(k)) == _bits([r[k] for r in records]), k
+            if k in TEXT + FLAGS:
+                assert block.distinct(k) == {r[k] for r in records}, k
             if k not in TEXT + FLAGS:
                 got, want = block.array(k), np.array([r[k] for r in records], dtype=float)
                 assert got.dtype == np.float64 and got.tobytes() == want.tobytes(), k

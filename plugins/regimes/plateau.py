@@ -164,6 +164,27 @@ def window_reductions(
     return hi, lo, mean
 
 
+def _window_means_at(signal: np.ndarray, starts: np.ndarray, window: int, rows: np.ndarray) -> np.ndarray:
+    """``window_reductions``' mean of the windows ``rows`` (indices into ``starts``) only:
+    each stretch of consecutive rows with equally spaced starts summed on a strided view
+    (the rows ``window_reductions`` sums), others gathered ``_CHUNK`` at a time; every
+    window with numpy's pairwise sum along its row, divided by ``window``: the same bits."""
+    view = np.lib.stride_tricks.sliding_window_view(signal, window)
+    if rows.size == 0:
+        return np.empty(0)
+    cut = np.flatnonzero(np.diff(rows) != 1) + 1
+    pieces = []
+    for a, b in zip([0, *cut.tolist()], [*cut.tolist(), rows.size]):
+        s = starts[rows[a]: rows[b - 1] + 1]
+        steps = np.diff(s)
+        if s.size == 1 or (steps[0] > 0 and np.all(steps == steps[0])):
+            step = int(steps[0]) if s.size > 1 else 1
+            pieces.append(np.add.reduce(view[int(s[0]):: step][: s.size], axis=-1))
+        else:
+            pieces.extend(np.add.reduce(view[s[c: c + _CHUNK]], axis=-1) for c in range(0, s.size, _CHUNK))
+    return (pieces[0] if len(pieces) == 1 else np.concatenate(pieces)) / window
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs [a, b) of True in a boolean array."""
     mask = np.asarray(mask, dtype=bool)
@@ -593,12 +614,25 @@ class PlateauDetector(StageBase):
         if window < 1 or not names:
             return RegimeColumns(tuple(names), np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp),
                                  np.full(n, np.nan), np.full(n, np.nan))
-        hi, lo, mean = window_reductions(regime_signal, starts, window)
+        signal = np.asarray(regime_signal, dtype=float)
+        mean = None
+        if (n and _window_extrema_compiled is not None and signal.flags.c_contiguous and window >= 1
+                and starts.min() >= 0 and starts.max() + window <= signal.shape[0]
+                and int(starts.max()) + window - int(starts.min()) <= n * window):
+            # window_reductions' extrema, then the means of the stable windows only (the
+            # level of a window that is not stable is not a match's)
+            hi, lo = np.empty(n), np.empty(n)
+            _window_extrema_compiled(signal, starts.astype(np.int64), window, hi, lo)
+        else:
+            hi, lo, mean = window_reductions(signal, starts, window)
         code = np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp)
         quality = np.full(n, np.nan)
         # classify: None when max - min > 2 tol (a NaN range is not > and goes on to match)
         stable = ~((hi - lo) > 2.0 * self.tolerance)
         rows = np.flatnonzero(stable)
+        if mean is None:
+            mean = np.full(n, np.nan)
+            mean[rows] = _window_means_at(signal, starts, window, rows)
         if rows.size == 0:
             return RegimeColumns(tuple(names), code, quality, mean)
         dist = np.abs(levels[None, :] - mean[rows, None])  # as match: |levels - level|

@@ -479,6 +479,26 @@ def test_plateau_classify_columns_are_the_per_window_matches_bit_for_bit(seed, w
     assert [_exact(m) for m in cols.matches()] == [_exact(m) for m in single]
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(1, 300), regular=st.booleans(), keep=st.floats(0.0, 1.0))
+def test_window_means_of_some_windows_are_window_reductions_means_bit_for_bit(seed, window, regular, keep):
+    """The means classify_columns takes of the stable windows only (strided stretches,
+    gathered others) are window_reductions' of all windows, at those windows, to the bit."""
+    from loopwatch.plugins.regimes.plateau import _window_means_at, window_reductions
+
+    rng = np.random.default_rng(seed)
+    signal = 60.0 + np.cumsum(rng.standard_normal(1200)) * rng.uniform(0.01, 3.0)
+    last = signal.size - window
+    if regular:
+        starts = np.arange(int(rng.integers(0, 20)), last + 1, int(rng.integers(1, 40)))
+    else:
+        starts = np.sort(rng.integers(0, last + 1, size=int(rng.integers(1, 300))))
+    rows = np.flatnonzero(rng.random(starts.size) < keep)
+    got = _window_means_at(signal, starts.astype(np.intp), window, rows)
+    want = window_reductions(signal, starts, window)[2][rows]
+    assert got.tobytes() == want.tobytes()
+
+
 def test_plateau_classify_columns_of_no_window_and_of_a_short_window():
     from loopwatch.types import RegimeColumns
 

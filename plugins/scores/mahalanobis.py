@@ -629,10 +629,17 @@ class CrossProjectionScorer(StageBase):
 def _rows_times(rows: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """(W, p) x (p, n) -> (W, n), accumulated in order over p with elementwise operations,
     so row w's result depends on row w alone (BLAS uses gemv for one row, gemm for more)."""
-    out = np.zeros((rows.shape[0], matrix.shape[1]))
+    # Accumulated transposed, (n, W): each product and sum runs along the W rows (one
+    # inner loop of W per output column, not one of n per row); the same operations on
+    # each element (a product's operands swapped: the same IEEE product), returned
+    # C-ordered as before (a later reduction along a row sums in the same order).
+    cols = np.ascontiguousarray(rows.T)
+    out = np.zeros((matrix.shape[1], rows.shape[0]))
+    term = np.empty_like(out)
     for i in range(rows.shape[1]):
-        out += rows[:, i, None] * matrix[i]
-    return out
+        np.multiply(matrix[i][:, None], cols[i], out=term)
+        out += term
+    return np.ascontiguousarray(out.T)
 
 
 class SingleIndicatorScorer(StageBase):

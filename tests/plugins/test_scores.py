@@ -351,3 +351,22 @@ def test_score_columns_are_score_many_to_the_bit(transform, seed):
     rows = rows.copy()
     rows[3, 1] = np.nan
     assert scorer.score_columns(rows) is None
+
+
+@settings(max_examples=80, deadline=None)
+@given(w=st.integers(0, 60), p=st.integers(0, 12), n=st.integers(1, 12), seed=st.integers(0, 10_000),
+       strided=st.booleans())
+def test_rows_times_is_the_row_by_row_accumulation_to_the_bit(w, p, n, seed, strided):
+    """The scorer's row-wise product accumulated along the rows (transposed) gives the
+    first form's numbers (0 + r_0 m_0 + r_1 m_1 + ..., per element, in order), C-ordered."""
+    from loopwatch.plugins.scores.mahalanobis import _rows_times
+
+    rng = np.random.default_rng(seed)
+    rows = rng.standard_normal((w, p + 2))[:, 1: p + 1] if strided else rng.standard_normal((w, p))
+    rows = rows * np.exp(rng.uniform(-30, 30, size=rows.shape))  # magnitudes where rounding shows
+    matrix = rng.standard_normal((p, n)) * np.exp(rng.uniform(-30, 30, size=(p, n)))
+    want = np.zeros((w, n))
+    for i in range(p):
+        want += rows[:, i, None] * matrix[i]
+    got = _rows_times(rows, matrix)
+    assert got.flags.c_contiguous and got.shape == want.shape and got.tobytes() == want.tobytes()

@@ -696,7 +696,9 @@ class Monitor:
         starts = np.fromiter(map(itemgetter(1), run), dtype=np.intp, count=len(run)) - self._offset - a0
         flagged = outside_domain_flags(self._y[a0:b0], self._x[a0:b0], starts, self.window, rc, self.domain_margin)
         context = self._outside_context(rc, a0, b0, starts)
-        off_context = None if context is None else context[1].any(axis=1)  # per window, for the whole run
+        # per window, for the whole run (no row reduction when no window is off: the usual run)
+        off_context = None if context is None else (
+            context[1].any(axis=1) if context[1].any() else np.zeros(len(run), dtype=bool))
         prof = self.profile
         if flagged is None and (off_context is None or not off_context.any()):
             # The usual run: every window in both domains, one stretch (what the loop below gives).

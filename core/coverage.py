@@ -351,7 +351,11 @@ def missing_periods(time: np.ndarray, dt: float) -> int:
     steps = np.diff(np.asarray(time, dtype=float))
     if steps.size == 0:
         return 0
-    k = np.rint(steps / dt).astype(np.int64)
+    x = steps / dt
+    jump = ~(x < 1.5)  # rint(x) - 1 > 0 only from x = 1.5 on (NaN kept: counted as before)
+    if not jump.any():  # a regular grid (the usual): no period missing
+        return 0
+    k = np.rint(x[jump]).astype(np.int64)
     return int(np.maximum(k - 1, 0).sum())
 
 

@@ -362,3 +362,17 @@ def test_counts_on_elementary_intervals_are_the_per_sample_counts(n, length, dat
     else:
         mask = _span_mask(spans, n, "r")
         assert p_counts.tolist() == np.bincount(sample[mask], minlength=k + 2).tolist()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(-1e3, 1e3), max_size=40), st.floats(0.001, 10.0), st.booleans())
+def test_missing_periods_are_those_of_every_step(steps, dt, regular):
+    """missing_periods counts rint(step / dt) - 1 only where a step is 1.5 periods or more:
+    the sum over every step (the first form), a regular grid included."""
+    from loopwatch.coverage import missing_periods
+
+    if regular:
+        steps = [dt] * len(steps)
+    time = np.concatenate([[0.0], np.cumsum(steps)])
+    k = np.rint(np.diff(time) / dt).astype(np.int64)
+    assert missing_periods(time, dt) == int(np.maximum(k - 1, 0).sum())

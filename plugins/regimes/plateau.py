@@ -17,7 +17,7 @@ from scipy.ndimage import maximum_filter1d, minimum_filter1d
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
 from loopwatch.stages import StageBase, inlines
-from loopwatch.types import Plateau, RegimeMatch, Segment, SignalBlock
+from loopwatch.types import Plateau, RegimeColumns, RegimeMatch, Segment, SignalBlock
 from loopwatch.window_sums import _window_extrema_compiled  # the running extrema (van Herk), compiled with numba
 
 _CHUNK = 256  # windows per gathered copy in ``window_reductions`` (bounds its memory)
@@ -48,6 +48,80 @@ def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> n
     hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     return (hi - lo)[: n - length + 1] <= 2.0 * tolerance
+
+
+def _stable_spans_loop(signal, length, band, ok, covered):  # pragma: no cover - compiled by numba
+    """ok[s] = max - min of signal[s: s + length] <= band (s = 0 .. n - length), covered[i]
+    = some s in [i - length + 1, i] is ok, for a finite signal: running extrema (van Herk /
+    Gil-Werman, chunks of ``length`` from sample 0; a window is the suffix of its first
+    chunk and the prefix of the next, a window on a chunk's start that chunk's prefix
+    too), then the last ok start seen. The maxima and minima are the samples' (any order
+    of comparison gives them, a tie of -0.0 and 0.0 either zero, whose range is the same
+    0), so ``ok`` is ``stable_window_starts``' and ``covered`` the union ``plateaus`` takes."""
+    n = signal.shape[0]
+    m = n - length + 1
+    pre_hi = np.empty(n)
+    pre_lo = np.empty(n)
+    suf_hi = np.empty(n)
+    suf_lo = np.empty(n)
+    for a in range(0, n, length):
+        b = min(a + length, n)
+        h = signal[a]
+        g = h
+        for i in range(a, b):
+            v = signal[i]
+            if v > h:
+                h = v
+            if v < g:
+                g = v
+            pre_hi[i] = h
+            pre_lo[i] = g
+        h = signal[b - 1]
+        g = h
+        for i in range(b - 1, a - 1, -1):
+            v = signal[i]
+            if v > h:
+                h = v
+            if v < g:
+                g = v
+            suf_hi[i] = h
+            suf_lo[i] = g
+    last = -length
+    for i in range(n):
+        if i < m:
+            e = i + length - 1
+            h = suf_hi[i]
+            g = suf_lo[i]
+            if pre_hi[e] > h:
+                h = pre_hi[e]
+            if pre_lo[e] < g:
+                g = pre_lo[e]
+            ok[i] = (h - g) <= band
+            if ok[i]:
+                last = i
+        covered[i] = i - last < length
+
+
+try:  # optional extra `loopwatch[fast]`
+    import numba as _numba
+
+    _stable_spans_compiled = _numba.njit(cache=True, nogil=True)(_stable_spans_loop)
+except ImportError:  # pragma: no cover - depends on the installation
+    _stable_spans_compiled = None
+
+
+def _stable_spans(signal: np.ndarray, length: int, tolerance: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """(``stable_window_starts``, the samples covered by a stable window) of a finite
+    float64 signal of at least ``length`` samples in one compiled pass; None without numba
+    or for any other signal (the numpy forms then)."""
+    n = signal.shape[0]
+    if (_stable_spans_compiled is None or signal.dtype != np.float64 or signal.ndim != 1 or length < 1
+            or n < length or not bool(np.isfinite(signal).all())):
+        return None
+    ok = np.empty(n - length + 1, dtype=bool)
+    covered = np.empty(n, dtype=bool)
+    _stable_spans_compiled(np.ascontiguousarray(signal), int(length), 2.0 * tolerance, ok, covered)
+    return ok, covered
 
 
 def window_reductions(
@@ -90,12 +164,38 @@ def window_reductions(
     return hi, lo, mean
 
 
+def _window_means_at(signal: np.ndarray, starts: np.ndarray, window: int, rows: np.ndarray) -> np.ndarray:
+    """``window_reductions``' mean of the windows ``rows`` (indices into ``starts``) only:
+    each stretch of consecutive rows with equally spaced starts summed on a strided view
+    (the rows ``window_reductions`` sums), others gathered ``_CHUNK`` at a time; every
+    window with numpy's pairwise sum along its row, divided by ``window``: the same bits."""
+    view = np.lib.stride_tricks.sliding_window_view(signal, window)
+    if rows.size == 0:
+        return np.empty(0)
+    cut = np.flatnonzero(np.diff(rows) != 1) + 1
+    pieces = []
+    for a, b in zip([0, *cut.tolist()], [*cut.tolist(), rows.size]):
+        s = starts[rows[a]: rows[b - 1] + 1]
+        steps = np.diff(s)
+        if s.size == 1 or (steps[0] > 0 and np.all(steps == steps[0])):
+            step = int(steps[0]) if s.size > 1 else 1
+            pieces.append(np.add.reduce(view[int(s[0]):: step][: s.size], axis=-1))
+        else:
+            pieces.extend(np.add.reduce(view[s[c: c + _CHUNK]], axis=-1) for c in range(0, s.size, _CHUNK))
+    return (pieces[0] if len(pieces) == 1 else np.concatenate(pieces)) / window
+
+
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs [a, b) of True in a boolean array."""
-    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    starts = np.flatnonzero(edges == 1)
-    stops = np.flatnonzero(edges == -1)
-    return list(zip(starts.tolist(), stops.tolist()))
+    mask = np.asarray(mask, dtype=bool)
+    n = mask.shape[0]
+    if not n:
+        return []
+    change = np.flatnonzero(mask[1:] != mask[:-1]) + 1  # where a run of one value starts
+    starts = np.concatenate(([0], change))
+    stops = np.concatenate((change, [n]))
+    true = mask[starts]
+    return list(zip(starts[true].tolist(), stops[true].tolist()))
 
 
 def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[int, int]]:
@@ -108,18 +208,24 @@ def plateaus(signal: np.ndarray, length: int, tolerance: float) -> list[tuple[in
     """
     signal = np.asarray(signal, dtype=float)
     n = signal.shape[0]
-    ok = stable_window_starts(signal, length, tolerance)
-    if not ok.any():
-        return []
-    # Union of the stable windows: sample i is covered when some stable window starts
-    # in [i - length + 1, i]; a cumulative count makes that O(n).
-    starts = np.zeros(n, dtype=np.int64)
-    starts[: ok.shape[0]] = ok
-    csum = np.concatenate(([0], np.cumsum(starts)))
-    # covered[i] = csum[i + 1] - csum[max(i + 1 - length, 0)] > 0, by slices (the same
-    # integers): csum[0] = 0 for i < length, csum[i + 1 - length] after.
-    lag = min(length, n)
-    covered = (csum[1:] - np.concatenate((np.zeros(lag, dtype=csum.dtype), csum[1: n - lag + 1]))) > 0
+    fast = _stable_spans(signal, length, tolerance)  # the two steps below in one compiled pass
+    if fast is not None:
+        ok, covered = fast
+        if not ok.any():
+            return []
+    else:
+        ok = stable_window_starts(signal, length, tolerance)
+        if not ok.any():
+            return []
+        # Union of the stable windows: sample i is covered when some stable window starts
+        # in [i - length + 1, i]; a cumulative count makes that O(n).
+        starts = np.zeros(n, dtype=np.int64)
+        starts[: ok.shape[0]] = ok
+        csum = np.concatenate(([0], np.cumsum(starts)))
+        # covered[i] = csum[i + 1] - csum[max(i + 1 - length, 0)] > 0, by slices (the same
+        # integers): csum[0] = 0 for i < length, csum[i + 1 - length] after.
+        lag = min(length, n)
+        covered = (csum[1:] - np.concatenate((np.zeros(lag, dtype=csum.dtype), csum[1: n - lag + 1]))) > 0
     out: list[tuple[int, int]] = []
     for a, b in _runs(covered):  # at most n / length runs
         piece = signal[a:b]
@@ -486,48 +592,69 @@ class PlateauDetector(StageBase):
         computed as in ``match``). It inlines ``match``, ``_signal`` and ``_quality`` (declared: a
         subclass overriding one of them, or ``classify``, is classified window by window by
         the core, ``loopwatch.stages.batched_method``, unless it overrides this too).
+        ``classify_columns(...).matches()``.
         """
+        return self.classify_columns(regime_signal, starts, window).matches()
+
+    @inlines("match", "_signal", "_quality")
+    def classify_columns(self, regime_signal: np.ndarray | None, starts: np.ndarray, window: int
+                         ) -> RegimeColumns:
+        """``classify_many``'s matches as columns (``loopwatch.types.RegimeColumns``: a
+        regime code, Q_FR and level per window, no RegimeMatch per window): what the
+        monitor reads a block's regimes from (``batched_method(detector, "classify_many",
+        "classify_columns")``, so a subclass overriding ``classify_many`` keeps its own)."""
         starts = np.asarray(starts, dtype=np.intp)
         if regime_signal is None:
             raise DataError(
                 "the plateau regime detector needs a regime_signal (signals.regime, e.g. N2); "
                 "use the 'single' detector for data without one"
             )
-        if window < 1:
-            return [None] * starts.shape[0]
-        hi, lo, mean = window_reductions(regime_signal, starts, window)
-        names, levels, tols = self._references()
-        out: list[RegimeMatch | None] = [None] * starts.shape[0]
-        if not names:
-            return out
+        n = starts.shape[0]
+        names, levels, tols = self._references() if window >= 1 else ((), None, None)
+        if window < 1 or not names:
+            return RegimeColumns(tuple(names), np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp),
+                                 np.full(n, np.nan), np.full(n, np.nan))
+        signal = np.asarray(regime_signal, dtype=float)
+        mean = None
+        if (n and _window_extrema_compiled is not None and signal.flags.c_contiguous and window >= 1
+                and starts.min() >= 0 and starts.max() + window <= signal.shape[0]
+                and int(starts.max()) + window - int(starts.min()) <= n * window):
+            # window_reductions' extrema, then the means of the stable windows only (the
+            # level of a window that is not stable is not a match's)
+            hi, lo = np.empty(n), np.empty(n)
+            _window_extrema_compiled(signal, starts.astype(np.int64), window, hi, lo)
+        else:
+            hi, lo, mean = window_reductions(signal, starts, window)
+        code = np.full(n, RegimeColumns.NOT_STABLE, dtype=np.intp)
+        quality = np.full(n, np.nan)
         # classify: None when max - min > 2 tol (a NaN range is not > and goes on to match)
         stable = ~((hi - lo) > 2.0 * self.tolerance)
         rows = np.flatnonzero(stable)
+        if mean is None:
+            mean = np.full(n, np.nan)
+            mean[rows] = _window_means_at(signal, starts, window, rows)
         if rows.size == 0:
-            return out
+            return RegimeColumns(tuple(names), code, quality, mean)
         dist = np.abs(levels[None, :] - mean[rows, None])  # as match: |levels - level|
         best = np.argmin(dist, axis=1)
         dist_best = dist[np.arange(rows.size), best]
-        has = (dist_best <= tols[best]).tolist()
-        rows_l, best_l, mean_l = rows.tolist(), best.tolist(), mean[rows].tolist()
-        tols_l = tols.tolist()
-        # _quality inline, the same operations: linear max(0, 1 - d / tol); gaussian
-        # exp(-0.5 (d / sigma)^2), sigma = tol / 3
-        linear = self.quality == "linear"
-        sigmas_l = [t / 3.0 for t in tols_l]
-        exp = math.exp
-        # RegimeMatch(regime, quality, level) without the frozen dataclass's per-field
-        # object.__setattr__: the same objects, the fields in the instance dict in order.
-        new = object.__new__
-        for r, b, h, lv, d in zip(rows_l, best_l, has, mean_l, dist_best.tolist()):
-            m = new(RegimeMatch)
-            if h:
-                q = float(max(0.0, 1.0 - d / tols_l[b])) if linear else float(exp(-0.5 * (d / sigmas_l[b]) ** 2))
-                m.__dict__.update(regime=names[b], quality=q, level=lv)
+        has = dist_best <= tols[best]
+        code[rows] = np.where(has, best, RegimeColumns.NO_REGIME)
+        quality[rows] = 0.0
+        inside = rows[has]
+        if inside.size:
+            # _quality inline, the same Python float operations: linear max(0, 1 - d / tol);
+            # gaussian exp(-0.5 (d / sigma)^2), sigma = tol / 3
+            d_l, b_l = dist_best[has].tolist(), best[has].tolist()
+            tols_l = tols.tolist()
+            if self.quality == "linear":
+                q = [max(0.0, 1.0 - d / tols_l[b]) for d, b in zip(d_l, b_l)]
             else:
-                m.__dict__.update(regime=None, quality=0.0, level=lv)
-            out[r] = m
-        return out
+                sigmas_l = [t / 3.0 for t in tols_l]
+                exp = math.exp
+                q = [exp(-0.5 * (d / sigmas_l[b]) ** 2) for d, b in zip(d_l, b_l)]
+            quality[inside] = q
+        return RegimeColumns(tuple(names), code, quality, mean)
 
 
 @hookimpl

@@ -278,6 +278,51 @@ def test_plateaus_are_those_of_the_first_definition(seed, n, length, tol, steps)
     assert plateaus(x, length, tol) == _plateaus_reference(x, length, tol)
 
 
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), length=st.integers(1, 120), tol=st.floats(0.0, 2.0),
+       steps=st.booleans(), zeros=st.booleans())
+def test_compiled_stable_spans_are_the_numpy_forms(seed, n, length, tol, steps, zeros):
+    """The one-pass compiled survey (numba; finite signals) gives the stable windows of
+    ``stable_window_starts`` and the covered samples of the prefix counts, flags equal,
+    exact ties, flat stretches and signed zeros included; ``plateaus`` the same spans
+    with it and without it."""
+    import loopwatch.plugins.regimes.plateau as plateau_module
+
+    x = np.cumsum(np.random.default_rng(seed).standard_normal(n)) * 0.2
+    if steps:
+        x = np.round(x) * max(tol, 0.1)
+    if zeros:  # -0.0 and 0.0 side by side
+        x = np.where(np.abs(x) < 0.3, np.where(np.arange(n) % 2 == 0, 0.0, -0.0), x)
+    got = plateau_module._stable_spans(x, length, tol)
+    if plateau_module._stable_spans_compiled is None or n < length:
+        assert got is None
+    else:
+        ok, covered = got
+        np.testing.assert_array_equal(ok, stable_window_starts(x, length, tol))
+        starts = np.zeros(n, dtype=np.int64)
+        starts[: ok.shape[0]] = ok
+        csum = np.concatenate(([0], np.cumsum(starts)))
+        idx = np.arange(n)
+        np.testing.assert_array_equal(covered, (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0)
+    compiled = plateau_module._stable_spans_compiled
+    try:
+        plateau_module._stable_spans_compiled = None
+        want = plateaus(x, length, tol)
+    finally:
+        plateau_module._stable_spans_compiled = compiled
+    assert plateaus(x, length, tol) == want
+
+
+@given(st.lists(st.booleans(), max_size=60))
+def test_runs_are_those_of_the_edges(flags):
+    from loopwatch.plugins.regimes.plateau import _runs
+
+    mask = np.array(flags, dtype=bool)
+    edges = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))  # the first definition
+    want = list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist()))
+    assert _runs(mask) == want and all(type(v) is int for r in _runs(mask) for v in r)
+
+
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 10_000), length=st.integers(2, 40), tol=st.floats(0.1, 2.0))
 def test_every_plateau_is_long_enough_and_within_tolerance_of_a_common_level(seed, length, tol):
@@ -392,6 +437,77 @@ def test_plateau_classify_many_equals_per_window_classify_bit_for_bit(seed, wind
     assert all(type(m) is RegimeMatch and list(vars(m)) == ["regime", "quality", "level"] for m in made)
     assert [m for m in made if m.level == m.level] == [m for m in single if m is not None and m.level == m.level]
     assert len({hash(m) for m in made}) <= len(made)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    window=st.integers(1, 300),
+    quality=st.sampled_from(["gaussian", "linear"]),
+    tol=st.floats(0.1, 3.0),
+    nan_at=st.one_of(st.none(), st.integers(0, 1499)),
+)
+def test_plateau_classify_columns_are_the_per_window_matches_bit_for_bit(seed, window, quality, tol, nan_at):
+    """classify_columns (what the monitor reads a block's regimes from): code, quality and
+    level of each window as ``classify`` gives them (NOT_STABLE where it gives None,
+    NO_REGIME where its match has no regime), a NaN sample included; ``matches()`` is
+    classify_many's list."""
+    from loopwatch.types import RegimeColumns
+
+    rng = np.random.default_rng(seed)
+    n = 1500
+    levels = rng.uniform(40.0, 120.0, size=5)  # some near no reference: NO_REGIME
+    signal, _ = n2_profile(list(levels), [30.0] * 5, ramp_rate=rng.uniform(0.5, 8.0), seed=seed)
+    signal = (signal[:n] + rng.uniform(0.0, 1.0) * rng.standard_normal(min(n, signal.size))).copy()
+    if nan_at is not None and nan_at < signal.size:
+        signal[nan_at] = np.nan
+    det = fixed(tolerance=tol, quality=quality).fit([])
+    starts = np.arange(int(rng.integers(0, 20)), signal.size - window + 1, int(rng.integers(1, 40)))
+    cols = det.classify_columns(signal, starts, window)
+    single = [det.classify(block_of(signal[s : s + window], start=int(s))) for s in starts]
+    assert isinstance(cols, RegimeColumns) and len(cols) == starts.size
+    assert cols.code.shape == cols.quality.shape == cols.level.shape == starts.shape
+    for c, q, lv, m in zip(cols.code.tolist(), cols.quality.tolist(), cols.level.tolist(), single):
+        if m is None:
+            assert c == RegimeColumns.NOT_STABLE
+        elif m.regime is None:
+            assert c == RegimeColumns.NO_REGIME and q == 0.0 and float(lv).hex() == float(m.level).hex()
+        else:
+            assert cols.regimes[c] == m.regime
+            assert (float(q).hex(), float(lv).hex()) == (float(m.quality).hex(), float(m.level).hex())
+    assert [_exact(m) for m in cols.matches()] == [_exact(m) for m in det.classify_many(signal, starts, window)]
+    assert [_exact(m) for m in cols.matches()] == [_exact(m) for m in single]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), window=st.integers(1, 300), regular=st.booleans(), keep=st.floats(0.0, 1.0))
+def test_window_means_of_some_windows_are_window_reductions_means_bit_for_bit(seed, window, regular, keep):
+    """The means classify_columns takes of the stable windows only (strided stretches,
+    gathered others) are window_reductions' of all windows, at those windows, to the bit."""
+    from loopwatch.plugins.regimes.plateau import _window_means_at, window_reductions
+
+    rng = np.random.default_rng(seed)
+    signal = 60.0 + np.cumsum(rng.standard_normal(1200)) * rng.uniform(0.01, 3.0)
+    last = signal.size - window
+    if regular:
+        starts = np.arange(int(rng.integers(0, 20)), last + 1, int(rng.integers(1, 40)))
+    else:
+        starts = np.sort(rng.integers(0, last + 1, size=int(rng.integers(1, 300))))
+    rows = np.flatnonzero(rng.random(starts.size) < keep)
+    got = _window_means_at(signal, starts.astype(np.intp), window, rows)
+    want = window_reductions(signal, starts, window)[2][rows]
+    assert got.tobytes() == want.tobytes()
+
+
+def test_plateau_classify_columns_of_no_window_and_of_a_short_window():
+    from loopwatch.types import RegimeColumns
+
+    det = fixed().fit([])
+    signal = np.full(50, 62.0)
+    empty = det.classify_columns(signal, np.array([], dtype=np.intp), 10)
+    assert len(empty) == 0 and empty.matches() == []
+    none = det.classify_columns(signal, np.array([0, 5]), 0)
+    assert none.code.tolist() == [RegimeColumns.NOT_STABLE] * 2 and none.matches() == [None, None]
 
 
 def test_plateau_classify_many_finds_stable_and_unstable_windows():

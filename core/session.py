@@ -141,6 +141,7 @@ class MonitorSession:
             if not isinstance(block, Recording):
                 raise DataError(f"monitoring source: a block is a {type(block).__name__}, expected a Recording")
             yield block
+            del block  # not kept while the source makes the next one
 
     def run(self, source: Any, sinks: Sequence[Sink] = ()) -> "MonitorSession":
         """Feed ``source`` from sample ``consumed`` on, handing everything to ``sinks``
@@ -171,6 +172,7 @@ class MonitorSession:
                 for sink in sinks:
                     sink.on_feed(self)
             first += n
+            block = reg = new = None  # not kept while the source makes the next block
         for sink in sinks:
             sink.on_end(self)
         return self

@@ -53,6 +53,7 @@ A ``.mat`` file (scipy reads it whole) is one slice.
 from __future__ import annotations
 
 import contextlib
+import operator
 import functools
 import os
 import tempfile
@@ -300,13 +301,19 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
             held += take
             at += take
             if held == samples:
-                rec = assemble()
-                yield first, rec
+                # Nothing of this slice is kept here while the monitor works on it and the
+                # next one is assembled (its chunks, the Recording): ~1 slice of memory each.
+                box = [assemble()]
+                pending = []
+                previous = float(box[0].time[-1]) if signals.time is not None else None
+                yield first, box.pop()
                 first += held
-                previous = float(rec.time[-1]) if signals.time is not None else None
-                pending, held = [], 0
+                held = 0
+        del arrays
     if held:
-        yield first, assemble()
+        box = [assemble()]
+        pending = []
+        yield first, box.pop()
     if first + held != scan.rows:
         raise DataError(f"{scan.source}: {first + held} rows read, {scan.rows} when the file was first read "
                         "(is the file being written?)")
@@ -918,6 +925,23 @@ class ChartColumns:
         return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(CHART_COLUMNS))
 
 
+@dataclass(frozen=True)
+class _SliceShape:
+    """What the coverage of a slice reads of it once its records are in: its times, its
+    period and its plateau spans (``plateau_spans``, a function of the slice alone), not
+    its signals: a slice's samples are not kept until the next slice is fed."""
+
+    time: np.ndarray
+    dt: float
+    spans: list[tuple[int, int]]
+
+    @classmethod
+    def of(cls, calibration: Any, rec: Recording) -> "_SliceShape":
+        from loopwatch.coverage import plateau_spans
+
+        return cls(rec.time, rec.dt, plateau_spans(calibration, rec))
+
+
 class SlicedCoverage(Sink):
     """The coverage of one streamed recording, slice by slice (``recording_coverage`` on
     each slice with the records of the windows overlapping it, cut at its ends).
@@ -932,7 +956,7 @@ class SlicedCoverage(Sink):
     def __init__(self, calibration: Any, name: str, dt: float):
         self.calibration, self.name = calibration, name
         self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
-        self._open: tuple[Recording, Any] | None = None  # (slice, its records' WindowColumns)
+        self._open: tuple[_SliceShape, Any] | None = None  # (slice, its records' WindowColumns)
         self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
         self._last_time: float | None = None
         self._last_end: float | None = None
@@ -964,7 +988,7 @@ class SlicedCoverage(Sink):
     def on_replay(self, block: Recording, session: Any) -> None:
         """Resumed: the slices fed before the checkpoint come again; the last is the open one."""
         if self._open_kept is not None:
-            self._open = (block, self._open_kept)
+            self._open = (_SliceShape.of(self.calibration, block), self._open_kept)
 
     def get_state(self) -> dict[str, Any]:
         """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
@@ -988,19 +1012,19 @@ class SlicedCoverage(Sink):
         if self._open is not None:
             prev, kept = self._open
             self._close(prev, _joined([kept, _select(new, new.t_start <= prev.time[-1])]))
-        self._open = (rec, _select(new, new.t_end >= rec.time[0]))
+        self._open = (_SliceShape.of(self.calibration, rec), _select(new, new.t_end >= rec.time[0]))
 
-    def _close(self, rec: Recording, records: Any) -> None:
+    def _close(self, rec: _SliceShape, records: Any) -> None:
         from dataclasses import replace
 
-        from loopwatch.coverage import missing_periods, plateau_spans, window_coverage
+        from loopwatch.coverage import missing_periods, window_coverage
 
         t0, t1 = float(rec.time[0]), float(rec.time[-1])
         cut = replace(records, t_start=np.maximum(records.t_start, t0), t_end=np.minimum(records.t_end, t1))
         if self._last_time is not None:
             self._gap_periods += missing_periods(np.array([self._last_time, t0]), self.dt)
         self._last_time = t1
-        cov = window_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
+        cov = window_coverage(cut, rec.time, rec.dt, rec.spans, recording=self.name)
         self._pieces.append((t0, t1, cov))
 
     def finish(self) -> Any:
@@ -1149,7 +1173,7 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
                 checkpoint.resume_file(fi, session, sliced)
                 sinks.append(checkpoint.saver(fi, len(scan), run, sliced, spool))
             with contextlib.closing(iter_slices(scan, signals, samples)) as slices:  # its reader thread stopped
-                session.run((rec for _, rec in slices), sinks)
+                session.run(map(operator.itemgetter(1), slices), sinks)  # (map keeps no slice fed before)
             if sliced is not None:
                 run.coverage[scan.name] = sliced.finish()
             run.transitions.extend(session.transitions)

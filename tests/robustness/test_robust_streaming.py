@@ -277,3 +277,29 @@ def test_ctrl_c_while_the_reader_thread_reads_ahead_stops_it(demo, tmp_path, mon
             break
         time.sleep(0.01)
     assert not any(t.name == "loopwatch-read-ahead" for t in threading.enumerate())
+
+
+def test_no_slice_is_kept_while_the_next_one_is_read(demo, tmp_path, small_slices, monkeypatch):
+    """Memory: once a slice is fed, nothing of the reading or of the session keeps it (nor
+    its chunks) while the next slice is parsed and assembled: at each new slice, every
+    slice before it is garbage (the coverage keeps its times and plateau spans only).
+    A slice is ~9 MB at the default size: each reference kept was one more in the peak."""
+    import gc
+    import weakref
+
+    seen: list[weakref.ref] = []
+    alive_at_next: list[int] = []
+    original = streaming.recording_from_arrays
+
+    def assembled(*args, **kwargs):
+        gc.collect()
+        alive_at_next.append(sum(r() is not None for r in seen))  # before this slice exists
+        rec = original(*args, **kwargs)
+        seen.append(weakref.ref(rec.y))
+        return rec
+
+    monkeypatch.setattr(streaming, "recording_from_arrays", assembled)
+    out = tmp_path / "records.parquet"
+    run_monitor(str(demo.artifact), [str(demo.folder / "flight-healthy.csv")], str(out), stream=True, quiet=True)
+    assert len(alive_at_next) > 5  # many slices
+    assert alive_at_next == [0] * len(alive_at_next)

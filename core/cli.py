@@ -167,6 +167,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    from loopwatch.recording_files import lean_memory_pool
+
+    lean_memory_pool()  # this process's: the command's peak memory (specs/performance.md)
     run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
                 checkpoint=args.checkpoint, resume=args.resume, stream=True,
                 save_calibration=args.save_calibration)

@@ -106,6 +106,28 @@ SPARE_CORE = cores_available() > 1
 if not SPARE_CORE:
     READ_AHEAD = 0
 
+
+def lean_memory_pool() -> str:
+    """Make pyarrow's jemalloc pool the process's default, where pyarrow has one and the
+    user did not choose a pool (``ARROW_DEFAULT_MEMORY_POOL``); the pool's name.
+
+    For ``loopwatch monitor``'s own process only (the Python API leaves a user's process as
+    it is). pyarrow's default, mimalloc, keeps more of what the parse and the Parquet
+    writer free: on 2 M rows of CSV to Parquet the command's peak RSS was 333-342 MB with
+    it against 317-320 MB with jemalloc (and 318-326 with the system allocator), the same
+    CPU (specs/performance.md). Only where memory comes from changes, not a byte written."""
+    import pyarrow as pa
+
+    if os.environ.get("ARROW_DEFAULT_MEMORY_POOL"):
+        return pa.default_memory_pool().backend_name
+    try:
+        pool = pa.jemalloc_memory_pool()
+    except (NotImplementedError, pa.ArrowException):  # a pyarrow built without it
+        return pa.default_memory_pool().backend_name
+    pa.set_memory_pool(pool)
+    return pool.backend_name
+
+
 #: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.
 PARQUET_BATCH_ROWS = 65_536
 

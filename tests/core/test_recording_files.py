@@ -157,3 +157,31 @@ def test_a_process_on_one_core_reads_without_a_reader_thread():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.split() == ["False", "0", "0"]
+
+
+@pytest.mark.parametrize("chosen", [None, "system"])
+def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen):
+    """``lean_memory_pool``: pyarrow's jemalloc pool for ``loopwatch monitor``'s process
+    (less peak memory than mimalloc for the same bytes), never over a pool the user chose
+    with ARROW_DEFAULT_MEMORY_POOL; a fresh interpreter each, as the command runs."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "ARROW_DEFAULT_MEMORY_POOL"}
+    if chosen is not None:
+        env["ARROW_DEFAULT_MEMORY_POOL"] = chosen
+    code = ("import pyarrow as pa\n"
+            "from loopwatch.recording_files import lean_memory_pool\n"
+            "try:\n    pa.jemalloc_memory_pool(); has = True\nexcept NotImplementedError:\n    has = False\n"
+            "got = lean_memory_pool()\n"
+            "print(got, pa.default_memory_pool().backend_name, has)")
+    got, default, has = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                       check=True).stdout.split()
+    assert got == default
+    if chosen is not None:
+        assert got == chosen
+    elif has == "True":
+        assert got == "jemalloc"
+    else:
+        pytest.skip("this pyarrow has no jemalloc pool: the default is kept")

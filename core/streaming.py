@@ -247,7 +247,20 @@ def _scan_time(label: str, column: str, signals: Any, chunks: Iterator[tuple[int
     return rows, dt
 
 
-def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str, np.ndarray]]:
+def _blocks_ahead(kind: str, samples: int) -> int:
+    """How many typed-reader blocks ``_float_chunks`` parses ahead: ``CHUNKS_AHEAD`` for a
+    CSV (blocks of ``CSV_BLOCK_BYTES`` of text), and for Parquet (batches of
+    ``PARQUET_BATCH_ROWS`` rows) the batches of 1.5 slices, about what 32 blocks of the
+    demo's CSV hold; 32 of those batches were 2 M rows, a whole file read ahead."""
+    if kind != "parquet" or not CHUNKS_AHEAD:
+        return CHUNKS_AHEAD
+    import loopwatch.recording_files as files
+
+    return max(1, -(-3 * samples // (2 * files.PARQUET_BATCH_ROWS)))
+
+
+def _float_chunks(scan: RecordingScan, columns: list[str], samples: int = SLICE_SAMPLES
+                  ) -> Iterator[dict[str, np.ndarray]]:
     """The used columns as floats, chunk by chunk: a CSV by the typed reader
     (``csv_float_batches``) and, from where it cannot vouch for the text reader's values
     or verdict (``NotPlain``), by the text reader, from the start of its chunk holding
@@ -257,7 +270,7 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     try:
         header = read_header(scan.path, scan.sep) if scan.kind == "csv" else []
         with contextlib.closing(read_ahead(_typed_chunks(scan.path, scan.kind, scan.sep, header, columns),
-                                           CHUNKS_AHEAD)) as chunks:
+                                           _blocks_ahead(scan.kind, samples))) as chunks:
             for arrays in chunks:
                 yield arrays
                 done += len(arrays[columns[0]])
@@ -292,7 +305,7 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
         return recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
                                      previous_time=previous)
 
-    for arrays in _float_chunks(scan, columns):
+    for arrays in _float_chunks(scan, columns, samples):
         n = len(arrays[columns[0]])
         at = 0
         while at < n:

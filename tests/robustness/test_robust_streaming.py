@@ -303,3 +303,19 @@ def test_no_slice_is_kept_while_the_next_one_is_read(demo, tmp_path, small_slice
     run_monitor(str(demo.artifact), [str(demo.folder / "flight-healthy.csv")], str(out), stream=True, quiet=True)
     assert len(alive_at_next) > 5  # many slices
     assert alive_at_next == [0] * len(alive_at_next)
+
+
+def test_a_parquet_file_is_read_ahead_by_slices_not_by_thirty_two_batches(monkeypatch):
+    """The read-ahead of the slices: CHUNKS_AHEAD CSV blocks (512 KB of text each), and for
+    Parquet the batches of 1.5 slices (32 batches of 65,536 rows were a whole 2 M-row file
+    parsed ahead: 443 MB peak against 364); none on one core (CHUNKS_AHEAD 0)."""
+    import loopwatch.recording_files as files
+
+    monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 32)
+    assert streaming._blocks_ahead("csv", 131_072) == 32
+    assert streaming._blocks_ahead("parquet", 131_072) == 3  # 196,608 rows >= 1.5 slices
+    assert streaming._blocks_ahead("parquet", 1_000) == 1
+    monkeypatch.setattr(files, "PARQUET_BATCH_ROWS", 1_000)
+    assert streaming._blocks_ahead("parquet", 5_000) == 8  # 8,000 rows >= 7,500
+    monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 0)
+    assert streaming._blocks_ahead("parquet", 131_072) == 0

@@ -23,7 +23,8 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
    ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
    found when its chunk is read; the error names the file, column and row. The typed
    readers parse in a reader thread (``recording_files.read_ahead``; pyarrow releases
-   the GIL while it parses), ``CHUNKS_AHEAD`` blocks ahead of the slices (the first
+   the GIL while it parses), ``CHUNKS_AHEAD`` CSV blocks or 1.5 slices of Parquet
+   batches (``_blocks_ahead``) ahead of the slices (the first
    pass: ``READ_AHEAD`` ahead of its checks): the same chunks, and an error raised where
    the monitor reaches it, after the records of the rows before.
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
@@ -84,7 +85,8 @@ FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records d
 #: on this one; ~12 MB of float columns at most for the demo (measured on 2 M rows: peak
 #: RSS 361-374 MB, against 346-353 MB 2 blocks ahead and 377-383 MB whole slices read
 #: ahead in the thread). 0: no thread, the default on one core
-#: (``recording_files.SPARE_CORE``).
+#: (``recording_files.SPARE_CORE``). A CSV's blocks: Parquet batches are counted by
+#: ``_blocks_ahead`` (1.5 slices of them: 32 were a whole 2 M-row file).
 CHUNKS_AHEAD = 32 if SPARE_CORE else 0
 
 

@@ -112,20 +112,43 @@ def lean_memory_pool() -> str:
     user did not choose a pool (``ARROW_DEFAULT_MEMORY_POOL``); the pool's name.
 
     For ``loopwatch monitor``'s own process only (the Python API leaves a user's process as
-    it is). pyarrow's default, mimalloc, keeps more of what the parse and the Parquet
-    writer free: on 2 M rows of CSV to Parquet the command's peak RSS was 333-342 MB with
-    it against 317-320 MB with jemalloc (and 318-326 with the system allocator), the same
-    CPU (specs/performance.md). Only where memory comes from changes, not a byte written."""
+    it is). pyarrow's default, mimalloc, keeps more of what the CSV parse and the Parquet
+    writer's encoders free. Before pyarrow is imported the choice is made through
+    ``ARROW_DEFAULT_MEMORY_POOL``, which Arrow's C++ parts (the Parquet writer's
+    dictionary encoders) also follow, where libarrow has the jemalloc allocator (else
+    Arrow would warn and keep its default); once imported, only pyarrow's calls can be
+    moved (``set_memory_pool``). On 2 M rows of CSV to Parquet the command's peak RSS was
+    339-341 MB with mimalloc, 329-331 with ``set_memory_pool`` alone, 316-318 with jemalloc
+    throughout and 324-326 with the system allocator, the same CPU (specs/performance.md).
+    Only where memory comes from changes, not a byte written."""
+    chosen = os.environ.get("ARROW_DEFAULT_MEMORY_POOL")
+    if not chosen and "pyarrow" not in sys.modules and _libarrow_has_jemalloc():
+        os.environ["ARROW_DEFAULT_MEMORY_POOL"] = chosen = "jemalloc"
     import pyarrow as pa
 
-    if os.environ.get("ARROW_DEFAULT_MEMORY_POOL"):
-        return pa.default_memory_pool().backend_name
+    if not chosen:
+        try:
+            pa.set_memory_pool(pa.jemalloc_memory_pool())
+        except (NotImplementedError, pa.ArrowException):  # a pyarrow built without it
+            pass
+    return pa.default_memory_pool().backend_name
+
+
+def _libarrow_has_jemalloc() -> bool:
+    """Whether the libarrow pyarrow would load was built with jemalloc (an exported symbol
+    of its jemalloc allocator), found without importing pyarrow; False where unsure."""
+    import ctypes
+    import importlib.util
+
     try:
-        pool = pa.jemalloc_memory_pool()
-    except (NotImplementedError, pa.ArrowException):  # a pyarrow built without it
-        return pa.default_memory_pool().backend_name
-    pa.set_memory_pool(pool)
-    return pool.backend_name
+        spec = importlib.util.find_spec("pyarrow")
+        folders = list(spec.submodule_search_locations or []) if spec is not None else []
+        libs = sorted(p for f in folders for p in Path(f).glob("libarrow.so.*") if p.name[len("libarrow.so."):].isdigit())
+        if len(libs) != 1:
+            return False
+        return hasattr(ctypes.CDLL(str(libs[0])), "_ZN5arrow11memory_pool8internal17JemallocAllocator13ReleaseUnusedEv")
+    except (OSError, ImportError, ValueError):
+        return False
 
 
 #: Rows per batch of the typed Parquet read (``parquet_float_batches``): ~0.5 MB per column.

@@ -159,11 +159,13 @@ def test_a_process_on_one_core_reads_without_a_reader_thread():
     assert run.stdout.split() == ["False", "0", "0"]
 
 
-@pytest.mark.parametrize("chosen", [None, "system"])
-def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen):
+@pytest.mark.parametrize("chosen, imported", [(None, False), (None, True), ("system", False)])
+def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen, imported):
     """``lean_memory_pool``: pyarrow's jemalloc pool for ``loopwatch monitor``'s process
-    (less peak memory than mimalloc for the same bytes), never over a pool the user chose
-    with ARROW_DEFAULT_MEMORY_POOL; a fresh interpreter each, as the command runs."""
+    (less peak memory than mimalloc for the same bytes), through ARROW_DEFAULT_MEMORY_POOL
+    before pyarrow is imported (so that Arrow's C++ parts follow it too), by
+    ``set_memory_pool`` after; never over a pool the user chose. A fresh interpreter each,
+    as the command runs; Arrow prints nothing."""
     import os
     import subprocess
     import sys
@@ -171,17 +173,23 @@ def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen)
     env = {k: v for k, v in os.environ.items() if k != "ARROW_DEFAULT_MEMORY_POOL"}
     if chosen is not None:
         env["ARROW_DEFAULT_MEMORY_POOL"] = chosen
-    code = ("import pyarrow as pa\n"
-            "from loopwatch.recording_files import lean_memory_pool\n"
-            "try:\n    pa.jemalloc_memory_pool(); has = True\nexcept NotImplementedError:\n    has = False\n"
+    code = ("import os, sys\n"
+            + ("import pyarrow\n" if imported else "")
+            + "from loopwatch.recording_files import lean_memory_pool, _libarrow_has_jemalloc\n"
+            "before = 'pyarrow' in sys.modules\n"
+            "has = _libarrow_has_jemalloc()\n"
             "got = lean_memory_pool()\n"
-            "print(got, pa.default_memory_pool().backend_name, has)")
-    got, default, has = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                                       check=True).stdout.split()
+            "import pyarrow as pa\n"
+            "print(got, pa.default_memory_pool().backend_name, has, before, os.environ.get('ARROW_DEFAULT_MEMORY_POOL'))")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert done.stderr == ""
+    got, default, has, before, variable = done.stdout.split()
     assert got == default
+    assert before == str(imported)  # loopwatch.recording_files itself imports no pyarrow
     if chosen is not None:
-        assert got == chosen
-    elif has == "True":
-        assert got == "jemalloc"
+        assert (got, variable) == (chosen, chosen)
+    elif has != "True":
+        pytest.skip("this pyarrow's libarrow has no jemalloc allocator: the default pool is kept")
     else:
-        pytest.skip("this pyarrow has no jemalloc pool: the default is kept")
+        assert got == "jemalloc"
+        assert variable == ("None" if imported else "jemalloc")

@@ -79,6 +79,7 @@ READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per c
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
 ROW_GROUP = 65_536  # records per Parquet row group
 FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records do not depend on it)
+TABLE_RECORDS = 8_192  # records per Arrow table of a Parquet output (_RecordsSink; the bytes do not depend on it)
 #: Chunks (typed reader blocks) ``iter_slices`` has parsed ahead in its reader thread
 #: (``read_ahead``): more than a slice of the demo's 9-column CSV (~5,700 rows a block,
 #: 23 blocks a slice), so that the next slice's text is parsed while the monitor computes
@@ -1096,6 +1097,14 @@ class _RecordsSink(Sink):
                  isolator: Any | None, chart: ChartColumns | None):
         self.run, self.writer, self.calibration, self.sources, self.isolator = run, writer, calibration, sources, isolator
         self.chart = chart
+        # Blocks held as columns for a Parquet RecordsWriter, made into one Arrow table
+        # every TABLE_RECORDS records (``_write_held``) rather than one per feed: the
+        # table's cost is mostly per column and per call (~2 us a window per feed of ~1,000
+        # records), and the Parquet file's bytes do not depend on how its input table is
+        # chunked (tests/robustness/test_robust_streaming.py). A checkpointed run's spool
+        # keeps one piece per feed (its pieces are what a resume reads).
+        self._held: list[RecordBlock] = []
+        self._held_n = 0
 
     def on_record_block(self, block: RecordBlock, session: Any) -> None:
         """Without signatures or a chart, a block held as columns goes to the output and
@@ -1106,7 +1115,14 @@ class _RecordsSink(Sink):
             return
         writer = self.writer
         if writer is not None:
-            if writer.parquet:
+            if writer.parquet and type(writer) is RecordsWriter:
+                if self._held and self._held[0].keys != block.keys:
+                    self._write_held()
+                self._held.append(block)
+                self._held_n += len(block)
+                if self._held_n >= TABLE_RECORDS:
+                    self._write_held()
+            elif writer.parquet:
                 writer.write_table(records_table(block, self.calibration, self.sources))
             else:
                 data = records_csv(block, self.calibration, self.sources, header=writer.needs_header)
@@ -1116,7 +1132,20 @@ class _RecordsSink(Sink):
                     writer.write(records_piece(block.records(), self.calibration, self.sources))
         self.run.summary.add(block)
 
+    def _write_held(self) -> None:
+        """The blocks held, in order, as one Arrow table to the writer."""
+        if not self._held:
+            return
+        held = self._held
+        block = held[0] if len(held) == 1 else RecordBlock(held[0].keys, [p for b in held for p in b.parts])
+        self._held, self._held_n = [], 0
+        self.writer.write_table(records_table(block, self.calibration, self.sources))
+
+    def on_end(self, session: Any) -> None:
+        self._write_held()  # a file's records written before the next file's
+
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
+        self._write_held()  # in order, before these
         run, writer, isolator = self.run, self.writer, self.isolator
         # Without signatures or a chart: the Arrow table (Parquet) or the CSV bytes
         # straight from the records (records_table, records_csv: the same table, the same

@@ -161,8 +161,28 @@ def stream_pass(cal, rec, profile=None):
     feeds by) is fed by it and its block goes to the three outputs as it is, as in
     ``loopwatch monitor``; an older tree by ``feed`` (dicts), as its session did; so
     ``bench_against.py --stream`` times each tree's own path."""
+    import loopwatch.streaming as streaming
     from loopwatch.monitor import Monitor
     from loopwatch.streaming import FEED_SAMPLES, SLICE_SAMPLES, SlicedCoverage, SummaryAccumulator, records_table
+
+    # A tree whose Parquet sink makes a table of several feeds' records (TABLE_RECORDS,
+    # ``_RecordsSink``) is timed so; an older tree's, one table per feed.
+    table_records = getattr(streaming, "TABLE_RECORDS", 0)
+    held: list = []
+
+    def tables(block, last=False):
+        if not table_records or not hasattr(block, "parts"):
+            if block is not None:
+                records_table(block, cal, sources)
+            return
+        if block is not None:
+            held.append(block)
+        if held and (last or sum(len(b) for b in held) >= table_records):
+            from loopwatch.record_block import RecordBlock
+
+            one = held[0] if len(held) == 1 else RecordBlock(held[0].keys, [p for b in held for p in b.parts])
+            held.clear()
+            records_table(one, cal, sources)
 
     mon = Monitor(cal, "flight")
     mon.profile = profile
@@ -175,7 +195,7 @@ def stream_pass(cal, rec, profile=None):
         for a in range(0, len(part), FEED_SAMPLES):
             b = min(len(part), a + FEED_SAMPLES)
             new = feed(part.time[a:b], part.y[a:b], part.x[a:b], part.context[a:b], part.regime_signal[a:b])
-            records_table(new, cal, sources)
+            tables(new)
             if profile is not None:
                 profile.lap("records table (Arrow)")
             summary.add(new)
@@ -188,6 +208,9 @@ def stream_pass(cal, rec, profile=None):
         sliced.add_slice(part)
         if profile is not None:
             profile.lap("coverage")
+    tables(None, last=True)
+    if profile is not None:
+        profile.lap("records table (Arrow)")
     sliced.finish()
     if profile is not None:
         profile.lap("coverage")

@@ -319,3 +319,20 @@ def test_a_parquet_file_is_read_ahead_by_slices_not_by_thirty_two_batches(monkey
     assert streaming._blocks_ahead("parquet", 5_000) == 8  # 8,000 rows >= 7,500
     monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 0)
     assert streaming._blocks_ahead("parquet", 131_072) == 0
+
+
+@pytest.mark.parametrize("held", [1, 7, 10 ** 9])
+def test_the_records_parquet_does_not_depend_on_how_many_records_make_a_table(demo, tmp_path, small_slices,
+                                                                              monkeypatch, held):
+    """``TABLE_RECORDS``: the Parquet output's records are made into Arrow tables several
+    feeds at a time (one table per feed cost ~2 us a window); the file is the same bytes
+    whether a table holds one feed's records, a few, or a whole file's, over row groups
+    (small_slices: 300 records) and both flights."""
+    files = [str(demo.folder / f"{n}.csv") for n in ("flight-healthy", "flight-leak")]
+    got = []
+    for size in (streaming.TABLE_RECORDS, held):
+        monkeypatch.setattr(streaming, "TABLE_RECORDS", size)
+        out = tmp_path / f"records-{size}.parquet"
+        run_monitor(str(demo.artifact), files, str(out), stream=True, quiet=True, chunk=777)
+        got.append(out.read_bytes())
+    assert got[0] == got[1]

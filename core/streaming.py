@@ -23,7 +23,8 @@ file (issue 17, item 10: 10 M rows took 5.2 GB):
    ``recording_from_arrays`` with the file's period and row numbers. A bad cell is
    found when its chunk is read; the error names the file, column and row. The typed
    readers parse in a reader thread (``recording_files.read_ahead``; pyarrow releases
-   the GIL while it parses), ``CHUNKS_AHEAD`` blocks ahead of the slices (the first
+   the GIL while it parses), ``CHUNKS_AHEAD`` CSV blocks or 1.5 slices of Parquet
+   batches (``_blocks_ahead``) ahead of the slices (the first
    pass: ``READ_AHEAD`` ahead of its checks): the same chunks, and an error raised where
    the monitor reaches it, after the records of the rows before.
 3. ``RecordsWriter``: records appended to a temporary file beside the output, renamed
@@ -53,6 +54,7 @@ A ``.mat`` file (scipy reads it whole) is one slice.
 from __future__ import annotations
 
 import contextlib
+import operator
 import functools
 import os
 import tempfile
@@ -77,13 +79,15 @@ READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per c
 SLICE_SAMPLES = 131_072  # samples per Recording slice fed to the monitor (~1.8 h at 20 Hz)
 ROW_GROUP = 65_536  # records per Parquet row group
 FEED_SAMPLES = 20_000  # samples per Monitor.feed without --chunk (the records do not depend on it)
+TABLE_RECORDS = 8_192  # records per Arrow table of a Parquet output (_RecordsSink; the bytes do not depend on it)
 #: Chunks (typed reader blocks) ``iter_slices`` has parsed ahead in its reader thread
 #: (``read_ahead``): more than a slice of the demo's 9-column CSV (~5,700 rows a block,
 #: 23 blocks a slice), so that the next slice's text is parsed while the monitor computes
 #: on this one; ~12 MB of float columns at most for the demo (measured on 2 M rows: peak
 #: RSS 361-374 MB, against 346-353 MB 2 blocks ahead and 377-383 MB whole slices read
 #: ahead in the thread). 0: no thread, the default on one core
-#: (``recording_files.SPARE_CORE``).
+#: (``recording_files.SPARE_CORE``). A CSV's blocks: Parquet batches are counted by
+#: ``_blocks_ahead`` (1.5 slices of them: 32 were a whole 2 M-row file).
 CHUNKS_AHEAD = 32 if SPARE_CORE else 0
 
 
@@ -246,7 +250,20 @@ def _scan_time(label: str, column: str, signals: Any, chunks: Iterator[tuple[int
     return rows, dt
 
 
-def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str, np.ndarray]]:
+def _blocks_ahead(kind: str, samples: int) -> int:
+    """How many typed-reader blocks ``_float_chunks`` parses ahead: ``CHUNKS_AHEAD`` for a
+    CSV (blocks of ``CSV_BLOCK_BYTES`` of text), and for Parquet (batches of
+    ``PARQUET_BATCH_ROWS`` rows) the batches of 1.5 slices, about what 32 blocks of the
+    demo's CSV hold; 32 of those batches were 2 M rows, a whole file read ahead."""
+    if kind != "parquet" or not CHUNKS_AHEAD:
+        return CHUNKS_AHEAD
+    import loopwatch.recording_files as files
+
+    return max(1, -(-3 * samples // (2 * files.PARQUET_BATCH_ROWS)))
+
+
+def _float_chunks(scan: RecordingScan, columns: list[str], samples: int = SLICE_SAMPLES
+                  ) -> Iterator[dict[str, np.ndarray]]:
     """The used columns as floats, chunk by chunk: a CSV by the typed reader
     (``csv_float_batches``) and, from where it cannot vouch for the text reader's values
     or verdict (``NotPlain``), by the text reader, from the start of its chunk holding
@@ -256,7 +273,7 @@ def _float_chunks(scan: RecordingScan, columns: list[str]) -> Iterator[dict[str,
     try:
         header = read_header(scan.path, scan.sep) if scan.kind == "csv" else []
         with contextlib.closing(read_ahead(_typed_chunks(scan.path, scan.kind, scan.sep, header, columns),
-                                           CHUNKS_AHEAD)) as chunks:
+                                           _blocks_ahead(scan.kind, samples))) as chunks:
             for arrays in chunks:
                 yield arrays
                 done += len(arrays[columns[0]])
@@ -291,7 +308,7 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
         return recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
                                      previous_time=previous)
 
-    for arrays in _float_chunks(scan, columns):
+    for arrays in _float_chunks(scan, columns, samples):
         n = len(arrays[columns[0]])
         at = 0
         while at < n:
@@ -300,13 +317,19 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
             held += take
             at += take
             if held == samples:
-                rec = assemble()
-                yield first, rec
+                # Nothing of this slice is kept here while the monitor works on it and the
+                # next one is assembled (its chunks, the Recording): ~1 slice of memory each.
+                box = [assemble()]
+                pending = []
+                previous = float(box[0].time[-1]) if signals.time is not None else None
+                yield first, box.pop()
                 first += held
-                previous = float(rec.time[-1]) if signals.time is not None else None
-                pending, held = [], 0
+                held = 0
+        del arrays
     if held:
-        yield first, assemble()
+        box = [assemble()]
+        pending = []
+        yield first, box.pop()
     if first + held != scan.rows:
         raise DataError(f"{scan.source}: {first + held} rows read, {scan.rows} when the file was first read "
                         "(is the file being written?)")
@@ -918,6 +941,23 @@ class ChartColumns:
         return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(CHART_COLUMNS))
 
 
+@dataclass(frozen=True)
+class _SliceShape:
+    """What the coverage of a slice reads of it once its records are in: its times, its
+    period and its plateau spans (``plateau_spans``, a function of the slice alone), not
+    its signals: a slice's samples are not kept until the next slice is fed."""
+
+    time: np.ndarray
+    dt: float
+    spans: list[tuple[int, int]]
+
+    @classmethod
+    def of(cls, calibration: Any, rec: Recording) -> "_SliceShape":
+        from loopwatch.coverage import plateau_spans
+
+        return cls(rec.time, rec.dt, plateau_spans(calibration, rec))
+
+
 class SlicedCoverage(Sink):
     """The coverage of one streamed recording, slice by slice (``recording_coverage`` on
     each slice with the records of the windows overlapping it, cut at its ends).
@@ -932,7 +972,7 @@ class SlicedCoverage(Sink):
     def __init__(self, calibration: Any, name: str, dt: float):
         self.calibration, self.name = calibration, name
         self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
-        self._open: tuple[Recording, Any] | None = None  # (slice, its records' WindowColumns)
+        self._open: tuple[_SliceShape, Any] | None = None  # (slice, its records' WindowColumns)
         self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
         self._last_time: float | None = None
         self._last_end: float | None = None
@@ -964,7 +1004,7 @@ class SlicedCoverage(Sink):
     def on_replay(self, block: Recording, session: Any) -> None:
         """Resumed: the slices fed before the checkpoint come again; the last is the open one."""
         if self._open_kept is not None:
-            self._open = (block, self._open_kept)
+            self._open = (_SliceShape.of(self.calibration, block), self._open_kept)
 
     def get_state(self) -> dict[str, Any]:
         """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
@@ -988,19 +1028,19 @@ class SlicedCoverage(Sink):
         if self._open is not None:
             prev, kept = self._open
             self._close(prev, _joined([kept, _select(new, new.t_start <= prev.time[-1])]))
-        self._open = (rec, _select(new, new.t_end >= rec.time[0]))
+        self._open = (_SliceShape.of(self.calibration, rec), _select(new, new.t_end >= rec.time[0]))
 
-    def _close(self, rec: Recording, records: Any) -> None:
+    def _close(self, rec: _SliceShape, records: Any) -> None:
         from dataclasses import replace
 
-        from loopwatch.coverage import missing_periods, plateau_spans, window_coverage
+        from loopwatch.coverage import missing_periods, window_coverage
 
         t0, t1 = float(rec.time[0]), float(rec.time[-1])
         cut = replace(records, t_start=np.maximum(records.t_start, t0), t_end=np.minimum(records.t_end, t1))
         if self._last_time is not None:
             self._gap_periods += missing_periods(np.array([self._last_time, t0]), self.dt)
         self._last_time = t1
-        cov = window_coverage(cut, rec.time, rec.dt, plateau_spans(self.calibration, rec), recording=self.name)
+        cov = window_coverage(cut, rec.time, rec.dt, rec.spans, recording=self.name)
         self._pieces.append((t0, t1, cov))
 
     def finish(self) -> Any:
@@ -1057,6 +1097,14 @@ class _RecordsSink(Sink):
                  isolator: Any | None, chart: ChartColumns | None):
         self.run, self.writer, self.calibration, self.sources, self.isolator = run, writer, calibration, sources, isolator
         self.chart = chart
+        # Blocks held as columns for a Parquet RecordsWriter, made into one Arrow table
+        # every TABLE_RECORDS records (``_write_held``) rather than one per feed: the
+        # table's cost is mostly per column and per call (~2 us a window per feed of ~1,000
+        # records), and the Parquet file's bytes do not depend on how its input table is
+        # chunked (tests/robustness/test_robust_streaming.py). A checkpointed run's spool
+        # keeps one piece per feed (its pieces are what a resume reads).
+        self._held: list[RecordBlock] = []
+        self._held_n = 0
 
     def on_record_block(self, block: RecordBlock, session: Any) -> None:
         """Without signatures or a chart, a block held as columns goes to the output and
@@ -1067,7 +1115,14 @@ class _RecordsSink(Sink):
             return
         writer = self.writer
         if writer is not None:
-            if writer.parquet:
+            if writer.parquet and type(writer) is RecordsWriter:
+                if self._held and self._held[0].keys != block.keys:
+                    self._write_held()
+                self._held.append(block)
+                self._held_n += len(block)
+                if self._held_n >= TABLE_RECORDS:
+                    self._write_held()
+            elif writer.parquet:
                 writer.write_table(records_table(block, self.calibration, self.sources))
             else:
                 data = records_csv(block, self.calibration, self.sources, header=writer.needs_header)
@@ -1077,7 +1132,20 @@ class _RecordsSink(Sink):
                     writer.write(records_piece(block.records(), self.calibration, self.sources))
         self.run.summary.add(block)
 
+    def _write_held(self) -> None:
+        """The blocks held, in order, as one Arrow table to the writer."""
+        if not self._held:
+            return
+        held = self._held
+        block = held[0] if len(held) == 1 else RecordBlock(held[0].keys, [p for b in held for p in b.parts])
+        self._held, self._held_n = [], 0
+        self.writer.write_table(records_table(block, self.calibration, self.sources))
+
+    def on_end(self, session: Any) -> None:
+        self._write_held()  # a file's records written before the next file's
+
     def on_records(self, records: list[dict[str, Any]], session: Any) -> None:
+        self._write_held()  # in order, before these
         run, writer, isolator = self.run, self.writer, self.isolator
         # Without signatures or a chart: the Arrow table (Parquet) or the CSV bytes
         # straight from the records (records_table, records_csv: the same table, the same
@@ -1149,7 +1217,7 @@ def monitor_files(calibration: Any, scans: Sequence[RecordingScan], out: str | P
                 checkpoint.resume_file(fi, session, sliced)
                 sinks.append(checkpoint.saver(fi, len(scan), run, sliced, spool))
             with contextlib.closing(iter_slices(scan, signals, samples)) as slices:  # its reader thread stopped
-                session.run((rec for _, rec in slices), sinks)
+                session.run(map(operator.itemgetter(1), slices), sinks)  # (map keeps no slice fed before)
             if sliced is not None:
                 run.coverage[scan.name] = sliced.finish()
             run.transitions.extend(session.transitions)

@@ -277,3 +277,62 @@ def test_ctrl_c_while_the_reader_thread_reads_ahead_stops_it(demo, tmp_path, mon
             break
         time.sleep(0.01)
     assert not any(t.name == "loopwatch-read-ahead" for t in threading.enumerate())
+
+
+def test_no_slice_is_kept_while_the_next_one_is_read(demo, tmp_path, small_slices, monkeypatch):
+    """Memory: once a slice is fed, nothing of the reading or of the session keeps it (nor
+    its chunks) while the next slice is parsed and assembled: at each new slice, every
+    slice before it is garbage (the coverage keeps its times and plateau spans only).
+    A slice is ~9 MB at the default size: each reference kept was one more in the peak."""
+    import gc
+    import weakref
+
+    seen: list[weakref.ref] = []
+    alive_at_next: list[int] = []
+    original = streaming.recording_from_arrays
+
+    def assembled(*args, **kwargs):
+        gc.collect()
+        alive_at_next.append(sum(r() is not None for r in seen))  # before this slice exists
+        rec = original(*args, **kwargs)
+        seen.append(weakref.ref(rec.y))
+        return rec
+
+    monkeypatch.setattr(streaming, "recording_from_arrays", assembled)
+    out = tmp_path / "records.parquet"
+    run_monitor(str(demo.artifact), [str(demo.folder / "flight-healthy.csv")], str(out), stream=True, quiet=True)
+    assert len(alive_at_next) > 5  # many slices
+    assert alive_at_next == [0] * len(alive_at_next)
+
+
+def test_a_parquet_file_is_read_ahead_by_slices_not_by_thirty_two_batches(monkeypatch):
+    """The read-ahead of the slices: CHUNKS_AHEAD CSV blocks (512 KB of text each), and for
+    Parquet the batches of 1.5 slices (32 batches of 65,536 rows were a whole 2 M-row file
+    parsed ahead: 443 MB peak against 364); none on one core (CHUNKS_AHEAD 0)."""
+    import loopwatch.recording_files as files
+
+    monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 32)
+    assert streaming._blocks_ahead("csv", 131_072) == 32
+    assert streaming._blocks_ahead("parquet", 131_072) == 3  # 196,608 rows >= 1.5 slices
+    assert streaming._blocks_ahead("parquet", 1_000) == 1
+    monkeypatch.setattr(files, "PARQUET_BATCH_ROWS", 1_000)
+    assert streaming._blocks_ahead("parquet", 5_000) == 8  # 8,000 rows >= 7,500
+    monkeypatch.setattr(streaming, "CHUNKS_AHEAD", 0)
+    assert streaming._blocks_ahead("parquet", 131_072) == 0
+
+
+@pytest.mark.parametrize("held", [1, 7, 10 ** 9])
+def test_the_records_parquet_does_not_depend_on_how_many_records_make_a_table(demo, tmp_path, small_slices,
+                                                                              monkeypatch, held):
+    """``TABLE_RECORDS``: the Parquet output's records are made into Arrow tables several
+    feeds at a time (one table per feed cost ~2 us a window); the file is the same bytes
+    whether a table holds one feed's records, a few, or a whole file's, over row groups
+    (small_slices: 300 records) and both flights."""
+    files = [str(demo.folder / f"{n}.csv") for n in ("flight-healthy", "flight-leak")]
+    got = []
+    for size in (streaming.TABLE_RECORDS, held):
+        monkeypatch.setattr(streaming, "TABLE_RECORDS", size)
+        out = tmp_path / f"records-{size}.parquet"
+        run_monitor(str(demo.artifact), files, str(out), stream=True, quiet=True, chunk=777)
+        got.append(out.read_bytes())
+    assert got[0] == got[1]

@@ -183,11 +183,7 @@ class ConfirmationCounter:
     def decide(self, exceedance: bool, regime: str | None = None, evidence: float = math.nan,
                threshold_evidence: float = math.nan, span: tuple[int, int] | None = None) -> bool:
         """The confirmed alarm of one decision (a scored window of ``regime``)."""
-        if regime != self._regime:
-            self._memory.clear()
-            self._evidence.clear()
-            self._spans.clear()
-            self._regime = regime
+        self._enter(regime)
         self._memory.append(bool(exceedance))
         self._evidence.append(float(evidence))
         self._spans.append((0, 0) if span is None else (int(span[0]), int(span[1])))
@@ -219,12 +215,7 @@ class ConfirmationCounter:
         for i, j in zip([0, *changes], [*changes, len(flags)]):
             if i == j:  # no decision at all
                 break
-            regime = regs[i]
-            if regime != self._regime:
-                self._memory.clear()
-                self._evidence.clear()
-                self._spans.clear()
-                self._regime = regime
+            self._enter(regs[i])
             held = len(self._memory)
             run = np.concatenate([np.fromiter(self._memory, dtype=np.int64, count=held),
                                   np.array(flags[i:j], dtype=np.int64)])
@@ -235,6 +226,14 @@ class ConfirmationCounter:
             self._evidence.extend([math.nan] * min(j - i, n_of))
             self._spans.extend([(0, 0)] * min(j - i, n_of))
         return out
+
+    def _enter(self, regime: str | None) -> None:
+        """Decisions of ``regime`` follow: a change of regime forgets the memory."""
+        if regime != self._regime:
+            self._memory.clear()
+            self._evidence.clear()
+            self._spans.clear()
+            self._regime = regime
 
     def decide_blocks(self, blocks: Sequence[tuple[np.ndarray, str | None]]) -> list[np.ndarray]:
         """``decide_many`` of blocks of decisions each of one regime, given as (bool array
@@ -249,11 +248,7 @@ class ConfirmationCounter:
             if not m:
                 out.append(np.zeros(0, dtype=bool))
                 continue
-            if regime != self._regime:
-                self._memory.clear()
-                self._evidence.clear()
-                self._spans.clear()
-                self._regime = regime
+            self._enter(regime)
             held = len(self._memory)
             counts = np.empty(held + m + 1, dtype=np.int64)
             counts[0] = 0

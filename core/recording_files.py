@@ -478,13 +478,38 @@ def _typed_options(sep: str, header: Sequence[str], columns: Sequence[str], thre
     names = [f"f{i}" for i in range(len(header))]  # the header is refused before if names repeat
     index = {c: i for i, c in enumerate(header)}
     picked = {c: names[index[c]] for c in dict.fromkeys(columns)}
+    types = {n: pa.float64() for n in picked.values()}
+    # The last column is read too (as text, when not one of the floats): a quote opened in
+    # it and never closed takes the rest of the file into that one cell, a row that still
+    # has every field (a quote left open in any other column leaves its row short, which
+    # the parser refuses). Such a cell holds a line break (``_guard_rows``).
+    guard = names[-1] if names and names[-1] not in types else None
+    if guard is not None:
+        types[guard] = pa.binary()  # no UTF-8 check: only its bytes are looked at
     return (pacsv.ReadOptions(use_threads=threads, block_size=CSV_BLOCK_BYTES, column_names=names, skip_rows=1),
             pacsv.ParseOptions(delimiter=sep, newlines_in_values=True),
-            pacsv.ConvertOptions(include_columns=list(picked.values()),
-                                 column_types={n: pa.float64() for n in picked.values()},
+            pacsv.ConvertOptions(include_columns=list(types),
+                                 column_types=types,
                                  null_values=list(MISSING_CELLS), strings_can_be_null=False,
                                  quoted_strings_can_be_null=True),
-            picked)
+            picked, guard)
+
+
+def _guard_rows(values: Any) -> None:
+    """NotPlain where the typed reader's text column ``values`` (the file's last, see
+    ``_typed_options``) has a cell holding a line break: a quoted cell, for the text
+    reader to read (or refuse, if its quote is never closed)."""
+    for chunk in getattr(values, "chunks", [values]):
+        n = len(chunk)
+        if not n:
+            continue
+        offsets, data = chunk.buffers()[1:3]
+        if data is None:
+            continue
+        at = np.frombuffer(offsets, dtype=np.int32, count=n + 1, offset=chunk.offset * 4)
+        text = np.frombuffer(data, dtype=np.uint8)[int(at[0]): int(at[-1])]
+        if text.size and bool(((text == 10) | (text == 13)).any()):
+            raise NotPlain
 
 
 def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequence[str]) -> Iterator[dict[str, np.ndarray]]:
@@ -497,11 +522,13 @@ def csv_float_batches(path: Path, sep: str, header: Sequence[str], columns: Sequ
 
     if not _plain_header(path):
         raise NotPlain
-    read, parse, convert, picked = _typed_options(sep, header, columns, threads=CSV_THREADS)
+    read, parse, convert, picked, guard = _typed_options(sep, header, columns, threads=CSV_THREADS)
     try:
         reader = pacsv.open_csv(_arrow_stream(path), read_options=read,
                                 parse_options=parse, convert_options=convert)
         for batch in reader:
+            if guard is not None:
+                _guard_rows(batch.column(guard))
             yield {c: _plain_floats(batch.column(n)) for c, n in picked.items()}
     except (pa.ArrowException, OSError, ValueError, EOFError):
         raise NotPlain from None
@@ -515,12 +542,14 @@ def csv_float_table(path: Path, sep: str, header: Sequence[str], columns: Sequen
 
     if not _plain_header(path):
         raise NotPlain
-    read, parse, convert, picked = _typed_options(sep, header, columns, threads=True)
+    read, parse, convert, picked, guard = _typed_options(sep, header, columns, threads=True)
     try:
         table = pacsv.read_csv(_arrow_stream(path), read_options=read,
                                parse_options=parse, convert_options=convert)
     except (pa.ArrowException, OSError, ValueError, EOFError):
         raise NotPlain from None
+    if guard is not None:
+        _guard_rows(table.column(guard))
     return {c: _plain_floats(table.column(n)) for c, n in picked.items()}
 
 

@@ -193,3 +193,27 @@ def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen,
     else:
         assert got == "jemalloc"
         assert variable == ("None" if imported else "jemalloc")
+
+
+@pytest.mark.parametrize("last", ['"open', '"a\nb"'])
+def test_a_line_break_in_the_unread_last_column_is_no_plain_file(tmp_path, last):
+    """The typed reader reads a CSV's last column even when no float is asked of it: a
+    quote opened there and never closed takes the rest of the file into one cell of a
+    full row (pyarrow then gave one row of the whole file), and a quoted line break
+    is the text reader's to read; both are NotPlain. A plain last column is not."""
+    from loopwatch.recording_files import NotPlain, csv_float_batches, csv_float_table
+
+    rows = [f"{i * 0.05:.2f},{i},note" for i in range(200)]
+    rows[1] = rows[1].rsplit(",", 1)[0] + "," + last
+    path = tmp_path / "f.csv"
+    path.write_text("time,y,note\n" + "\n".join(rows) + "\n")
+    header = ["time", "y", "note"]
+    with pytest.raises(NotPlain):
+        csv_float_table(path, ",", header, ["time", "y"])
+    with pytest.raises(NotPlain):
+        list(csv_float_batches(path, ",", header, ["time"]))
+    plain = tmp_path / "plain.csv"
+    plain.write_text("time,y,note\n" + "\n".join(f"{i * 0.05:.2f},{i},note" for i in range(200)) + "\n")
+    got = csv_float_table(plain, ",", header, ["time", "y"])
+    assert got["y"].tolist() == [float(i) for i in range(200)]
+    assert sum(len(b["time"]) for b in csv_float_batches(plain, ",", header, ["time"])) == 200

@@ -110,6 +110,7 @@ KINDS = ("extra field", "two extra fields", "trailing separator", "quoted separa
 @example(kind="extra field", row=1, column=2, paths=PATHS)  # pandas took a longer first row's cells as an index
 @example(kind="trailing separator", row=ROWS, column=0, paths=PATHS)
 @example(kind="open quote", row=ROWS, column=8, paths=PATHS)  # a file cut inside a quoted last cell
+@example(kind="open quote", row=1, column=8, paths=PATHS)  # the rest of the file in the last cell: a full row (the scan read 1 row)
 def test_a_malformed_row_anywhere_is_refused_by_every_path_naming_the_same_row(demo, tmp_path_factory, kind, row,
                                                                                column, paths):
     folder = tmp_path_factory.mktemp("malformed")

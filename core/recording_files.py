@@ -28,7 +28,9 @@ round correctly; a missing cell is one of ``MISSING_CELLS`` as written), and any
 else raises ``NotPlain`` and the caller reads the file (or the rest of a streamed file)
 with the text reader above, whose errors are the messages users see: a cell pyarrow
 refuses (text, a padded or spaced missing marker, a short or long row, a quote left
-open), a NaN not written as a missing cell (``nAn``: the text reader refuses it), a
+open), a line break in the file's last column (read as bytes even when no float is asked
+of it: a quote opened there and never closed makes one full row of the rest of the
+file, which pyarrow accepts), a NaN not written as a missing cell (``nAn``: the text reader refuses it), a
 negative zero (the text reader gives ``-0`` as +0.0 in a chunk of integers, -0.0
 otherwise). ``FAST_CSV = False`` turns it off (the benchmark's baseline).
 

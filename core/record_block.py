@@ -104,6 +104,14 @@ class RecordBlock(Sequence):
         block._records = records if isinstance(records, list) else list(records)
         return block
 
+    @classmethod
+    def joined(cls, blocks: Sequence["RecordBlock"]) -> "RecordBlock":
+        """One block of the records of ``blocks`` (of the same keys), in order: their parts
+        end to end (a single block is returned as it is)."""
+        if len(blocks) == 1:
+            return blocks[0]
+        return cls(blocks[0].keys, [p for b in blocks for p in b.parts])
+
     @property
     def has_columns(self) -> bool:
         """Some records are held as columns (else the block is its dicts, ``records()``)."""

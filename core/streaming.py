@@ -972,7 +972,9 @@ class SlicedCoverage(Sink):
     def __init__(self, calibration: Any, name: str, dt: float):
         self.calibration, self.name = calibration, name
         self.dt = float(f"{float(dt):.12g}")  # as recording_coverage rounds it
-        self._open: tuple[_SliceShape, Any] | None = None  # (slice, its records' WindowColumns)
+        # (slice, its records' WindowColumns); a slice replayed on resume stays a Recording
+        # until the next one comes (only the last replayed is the open one: _shape then)
+        self._open: tuple[_SliceShape | Recording, Any] | None = None
         self._pieces: list[tuple[float, float, Any]] = []  # (first time, last time, Coverage)
         self._last_time: float | None = None
         self._last_end: float | None = None
@@ -1004,7 +1006,7 @@ class SlicedCoverage(Sink):
     def on_replay(self, block: Recording, session: Any) -> None:
         """Resumed: the slices fed before the checkpoint come again; the last is the open one."""
         if self._open_kept is not None:
-            self._open = (_SliceShape.of(self.calibration, block), self._open_kept)
+            self._open = (block, self._open_kept)
 
     def get_state(self) -> dict[str, Any]:
         """Everything but the open slice's samples (read again on resume: ``on_replay``)."""
@@ -1030,11 +1032,13 @@ class SlicedCoverage(Sink):
             self._close(prev, _joined([kept, _select(new, new.t_start <= prev.time[-1])]))
         self._open = (_SliceShape.of(self.calibration, rec), _select(new, new.t_end >= rec.time[0]))
 
-    def _close(self, rec: _SliceShape, records: Any) -> None:
+    def _close(self, rec: _SliceShape | Recording, records: Any) -> None:
         from dataclasses import replace
 
         from loopwatch.coverage import missing_periods, window_coverage
 
+        if not isinstance(rec, _SliceShape):  # the last slice replayed on resume
+            rec = _SliceShape.of(self.calibration, rec)
         t0, t1 = float(rec.time[0]), float(rec.time[-1])
         cut = replace(records, t_start=np.maximum(records.t_start, t0), t_end=np.minimum(records.t_end, t1))
         if self._last_time is not None:
@@ -1136,8 +1140,7 @@ class _RecordsSink(Sink):
         """The blocks held, in order, as one Arrow table to the writer."""
         if not self._held:
             return
-        held = self._held
-        block = held[0] if len(held) == 1 else RecordBlock(held[0].keys, [p for b in held for p in b.parts])
+        block = RecordBlock.joined(self._held)
         self._held, self._held_n = [], 0
         self.writer.write_table(records_table(block, self.calibration, self.sources))
 

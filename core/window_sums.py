@@ -41,7 +41,7 @@ def sliding_block_sums(blocks: np.ndarray, q: int, starts: np.ndarray, first_blo
     """
     lead = int(first_block) % q
     starts = np.asarray(starts, dtype=np.intp)
-    if (prefix_blocks is None and _window_sums_compiled is not None and blocks.dtype == np.float64
+    if (prefix_blocks is None and _window_sums_columns_compiled is not None and blocks.dtype == np.float64
             and blocks.ndim >= 1 and starts.size and _is_sorted(starts) and starts[0] >= 0
             and int(starts[-1]) + q <= blocks.shape[0]):
         # The same sums without the chunk grids (_window_sums_loop).
@@ -66,7 +66,7 @@ def sliding_block_sums_pair(first: np.ndarray, second: np.ndarray, q: int, start
     increasing starts, compiled walks over the (n, k1) and (n, k2) arrays' columns, four
     at a time (``_window_sums_by_columns``); else the stack and ``sliding_block_sums``."""
     starts = np.asarray(starts, dtype=np.intp)
-    if (_window_sums_pair_compiled is not None and first.ndim == 2 and second.ndim == 2
+    if (_window_sums_columns_compiled is not None and first.ndim == 2 and second.ndim == 2
             and first.dtype == np.float64 and second.dtype == np.float64 and first.shape[0] == second.shape[0]
             and starts.size and _is_sorted(starts) and starts[0] >= 0 and int(starts[-1]) + q <= first.shape[0]):
         lead = int(first_block) % q
@@ -383,14 +383,10 @@ try:  # optional extra `loopwatch[fast]`
     import numba as _numba
 
     _running_sums_compiled = _numba.njit(cache=True, nogil=True)(_running_sums_loop)
+    # the one-walk form, compiled: the reference the four-column walks are tested against
     _window_sums_pair_compiled = _numba.njit(cache=True, nogil=True)(_window_sums_loop)
-
-    def _window_sums_compiled(blocks, q, lead, starts, out, _pair=_window_sums_pair_compiled):
-        """``_window_sums_loop`` of one array (no extra columns), compiled."""
-        _pair(blocks, np.empty((blocks.shape[0], 0)), q, lead, starts, out)
     _window_extrema_compiled = _numba.njit(cache=True, nogil=True)(_window_extrema_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _running_sums_compiled = None
-    _window_sums_compiled = None
     _window_sums_pair_compiled = None
     _window_extrema_compiled = None

@@ -180,7 +180,7 @@ def stream_pass(cal, rec, profile=None):
         if held and (last or sum(len(b) for b in held) >= table_records):
             from loopwatch.record_block import RecordBlock
 
-            one = held[0] if len(held) == 1 else RecordBlock(held[0].keys, [p for b in held for p in b.parts])
+            one = RecordBlock.joined(held)
             held.clear()
             records_table(one, cal, sources)
 

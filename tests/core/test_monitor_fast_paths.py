@@ -182,7 +182,7 @@ def test_centring_offsets_of_y_and_x_apart_are_those_of_the_stacked_columns(firs
     from loopwatch.monitor_windows import span_windows
 
     if not compiled:
-        monkeypatch.setattr(window_sums, "_window_sums_compiled", None)
+        monkeypatch.setattr(window_sums, "_window_sums_columns_compiled", None)
     from loopwatch.types import SignalBlock
     from loopwatch.window_sums import sliding_block_sums
 
@@ -210,13 +210,13 @@ def test_window_sums_of_a_pair_are_those_of_the_stacked_columns(k1, k2, q, first
     b = rng.normal(size=(n, k2)) * 10.0 ** rng.integers(-8, 8, size=k2)
     a[rng.random(a.shape) < 0.01] = -0.0
     starts = np.unique(rng.integers(0, n - q + 1, size=int(rng.integers(1, 40))))
-    saved = ws._window_sums_pair_compiled
+    saved = ws._window_sums_columns_compiled
     try:
         if not compiled:
-            ws._window_sums_pair_compiled = None
+            ws._window_sums_columns_compiled = None
         got = ws.sliding_block_sums_pair(a, b, q, starts, first_block=first_block)
     finally:
-        ws._window_sums_pair_compiled = saved
+        ws._window_sums_columns_compiled = saved
     want = ws.sliding_block_sums(np.column_stack([a, b]), q, starts, first_block=first_block)
     assert got.shape == want.shape and got.tobytes() == want.tobytes()
 

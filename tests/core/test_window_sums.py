@@ -43,16 +43,16 @@ def test_window_sums_are_the_same_numbers_without_numba(n, q, first, seed, cols)
     starts = np.arange(0, max(1, n - q + 1))
     starts = starts[starts + q <= n] if n >= q else np.zeros(0, dtype=np.intp)
     fast = ws.sliding_block_sums(blocks, q, starts, first_block=first)
-    compiled = ws._running_sums_compiled, ws._window_sums_compiled
-    ws._running_sums_compiled = ws._window_sums_compiled = None
+    compiled = ws._running_sums_compiled, ws._window_sums_columns_compiled
+    ws._running_sums_compiled = ws._window_sums_columns_compiled = None
     try:
         plain = ws.sliding_block_sums(blocks, q, starts, first_block=first)
     finally:
-        ws._running_sums_compiled, ws._window_sums_compiled = compiled
+        ws._running_sums_compiled, ws._window_sums_columns_compiled = compiled
     assert fast.tobytes() == plain.tobytes()
 
 
-@pytest.mark.skipif(ws._window_sums_compiled is None, reason="numba not installed (loopwatch[fast])")
+@pytest.mark.skipif(ws._window_sums_columns_compiled is None, reason="numba not installed (loopwatch[fast])")
 @settings(max_examples=200, deadline=None)
 @given(n=st.integers(1, 300), q=st.integers(1, 40), first=st.integers(0, 100), seed=st.integers(0, 2**32 - 1),
        tail=st.sampled_from([(), (1,), (3,), (2, 2), (5,), (9,)]), spacing=st.sampled_from(["every", "hop", "random"]),
@@ -74,11 +74,11 @@ def test_window_sums_without_the_grid_are_the_grid_sums_bit_for_bit(n, q, first,
     else:
         starts = np.sort(rng.integers(0, n - q + 1, size=int(rng.integers(1, 30))))
     fast = ws.sliding_block_sums(blocks, q, starts, first_block=first)
-    compiled, ws._window_sums_compiled = ws._window_sums_compiled, None
+    compiled, ws._window_sums_columns_compiled = ws._window_sums_columns_compiled, None
     try:
         grid = ws.sliding_block_sums(blocks, q, starts, first_block=first)
     finally:
-        ws._window_sums_compiled = compiled
+        ws._window_sums_columns_compiled = compiled
     assert fast.shape == grid.shape == (starts.size,) + tail
     assert fast.tobytes() == grid.tobytes()
 

@@ -47,6 +47,20 @@ if TYPE_CHECKING:  # an annotation only: calibration imports the monitor (refine
 BASE_COLUMNS = ("recording", "t_start", "t_end", "regime", "quality", "skipped", "skip_reason")
 TAIL_COLUMNS = ("z2", "score", "threshold", "exceedance", "alarm")
 _UNMATCHED = object()  # a window classify_many was not asked about (None is a match: not stable)
+# The skip reasons of the settle and calibrated-regime checks (window by window or on columns).
+_NOT_STABLE = "transient: regime signal not stable"
+
+
+def _no_regime_reason(level: float) -> str:
+    return f"no calibrated regime near this level ({level:.4g})"
+
+
+def _settling_reason(regime: str, held: float, settle: float) -> str:
+    return f"settling: regime {regime!r} held {held:.0f} s < settle {settle:g} s"
+
+
+def _uncalibrated_reason(cal: Any, regime: str) -> str:
+    return f"regime {regime!r} not calibrated ({cal.skipped_regimes.get(regime, 'not in the calibration')})"
 
 
 @dataclass
@@ -580,7 +594,6 @@ class Monitor:
             code_l, gap_l = code[skip].tolist(), gap[skip].tolist()
             settling_l = settling[skip].tolist()
             quality_l, level_l, held_l = quality[skip].tolist(), level[skip].tolist(), held_for[skip].tolist()
-            settle_text = f"< settle {self.settle:g} s"
             for k, w in enumerate(skip.tolist()):
                 c = code_l[k]
                 if gap_l[k]:
@@ -591,19 +604,18 @@ class Monitor:
                 rec["t_start"] = t_start_l[k]
                 rec["t_end"] = t_end_l[k]
                 if c == RegimeColumns.NOT_STABLE:
-                    rec["skip_reason"] = "transient: regime signal not stable"
+                    rec["skip_reason"] = _NOT_STABLE
                 elif c == RegimeColumns.NO_REGIME:
                     rec["quality"] = 0.0
-                    rec["skip_reason"] = f"no calibrated regime near this level ({level_l[k]:.4g})"
+                    rec["skip_reason"] = _no_regime_reason(level_l[k])
                 else:
                     name = regimes[c]
                     rec["regime"] = name
                     rec["quality"] = quality_l[k]
                     if settling_l[k]:
-                        rec["skip_reason"] = f"settling: regime {name!r} held {held_l[k]:.0f} s {settle_text}"
+                        rec["skip_reason"] = _settling_reason(name, held_l[k], self.settle)
                     else:
-                        why = cal.skipped_regimes.get(name, "not in the calibration")
-                        rec["skip_reason"] = f"regime {name!r} not calibrated ({why})"
+                        rec["skip_reason"] = _uncalibrated_reason(cal, name)
                 out[w] = rec
             self._last_regime = None  # (as _skip leaves it)
         # The held state after the feed, as the window-by-window checks leave it: the last
@@ -665,22 +677,20 @@ class Monitor:
         cal = self.calibration
         if match is None:
             self._held_regime = None
-            return self._skip(start, stop, "transient: regime signal not stable"), None
+            return self._skip(start, stop, _NOT_STABLE), None
         if match.regime is None:
             self._held_regime = None
-            return self._skip(start, stop, f"no calibrated regime near this level ({match.level:.4g})",
-                              quality=0.0), None
+            return self._skip(start, stop, _no_regime_reason(match.level), quality=0.0), None
         if t_end is None:
             t_end = float(self._time[stop - self._offset - 1])
         if match.regime != self._held_regime or self._held_end != start + self.window - self.hop:
             self._held_regime, self._held_since = match.regime, t_end
         self._held_end = stop
         if t_end - self._held_since < self.settle:
-            return self._skip(start, stop, f"settling: regime {match.regime!r} held {t_end - self._held_since:.0f} s "
-                              f"< settle {self.settle:g} s", regime=match.regime, quality=match.quality), None
+            return self._skip(start, stop, _settling_reason(match.regime, t_end - self._held_since, self.settle),
+                              regime=match.regime, quality=match.quality), None
         if match.regime not in cal.regimes:
-            why = cal.skipped_regimes.get(match.regime, "not in the calibration")
-            return self._skip(start, stop, f"regime {match.regime!r} not calibrated ({why})",
+            return self._skip(start, stop, _uncalibrated_reason(cal, match.regime),
                               regime=match.regime, quality=match.quality), None
         return None, match
 

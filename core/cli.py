@@ -167,9 +167,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from loopwatch.recording_files import lean_memory_pool
+    from loopwatch.recording_files import lean_compiler_pages, lean_memory_pool
 
     lean_memory_pool()  # this process's: the command's peak memory (specs/performance.md)
+    lean_compiler_pages()
     run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
                 checkpoint=args.checkpoint, resume=args.resume, stream=True,
                 save_calibration=args.save_calibration)

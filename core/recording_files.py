@@ -136,6 +136,93 @@ def lean_memory_pool() -> str:
     return pa.default_memory_pool().backend_name
 
 
+#: Whether ``after_slice`` hands the compiler's code pages back (``release_compiler_pages``):
+#: set by ``loopwatch monitor`` for its own process (``lean_compiler_pages``); off for the
+#: Python API, which leaves a user's process as it is.
+RELEASE_COMPILER_PAGES = False
+
+_SMAPS_HEAD = re.compile(r"^(?P<start>[0-9a-f]+)-(?P<stop>[0-9a-f]+) (?P<perms>\S+) \S+ \S+ \S+(?P<path>[^\n]*)$", re.M)
+_SMAPS_NO_ANONYMOUS = re.compile(r"^Anonymous: +0 kB$", re.M)
+#: The spans ``release_compiler_pages`` advises, found once (a loaded library's mappings do
+#: not move, and one that is not writable gains no private page).
+_compiler_spans: list[tuple[int, int]] | None = None
+
+
+def lean_compiler_pages() -> None:
+    """Let the streamed reader release LLVM's code pages after each slice (``after_slice``):
+    for ``loopwatch monitor``'s own process, like ``lean_memory_pool``."""
+    global RELEASE_COMPILER_PAGES
+    RELEASE_COMPILER_PAGES = True
+
+
+def after_slice() -> None:
+    """Called by ``streaming.iter_slices`` when the monitor comes back for the next slice:
+    ``release_compiler_pages`` where ``RELEASE_COMPILER_PAGES`` is set and numba's compiler
+    is loaded."""
+    if RELEASE_COMPILER_PAGES and "llvmlite.binding" in sys.modules:
+        release_compiler_pages()
+
+
+def release_compiler_pages() -> int:
+    """Hand LLVM's resident code pages back to the page cache; the bytes of the mappings
+    advised (0 where there is nothing to do or no way to do it).
+
+    numba's compiler (llvmlite's LLVM library) runs when a cached kernel is first loaded,
+    and not again once the kernels a run uses are loaded: after a monitor's first slice its
+    pages are ~50-70 MB of the process's peak RSS (of ~330 MB for 2 M rows of CSV to
+    Parquet) that nothing reads. Only mappings of llvmlite's package folder that are not
+    writable and hold no private page (smaps ``Anonymous: 0 kB``: every resident page a
+    clean page of the file) are advised ``MADV_DONTNEED``; for those the kernel reads the
+    pages back from the page cache on their next use, as after it reclaimed them itself:
+    LLVM still works if it runs again (a kernel first needed on a later slice), and nothing
+    computed changes. The mappings are read once (``/proc/self/smaps``, ~20 ms), then only
+    advised (microseconds). Linux only; elsewhere nothing is done."""
+    import ctypes
+
+    global _compiler_spans
+    if _compiler_spans is None:
+        _compiler_spans = _compiler_mappings()
+    if not _compiler_spans:
+        return 0
+    try:
+        madvise = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return 0
+    madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    madvise.restype = ctypes.c_int
+    import mmap
+
+    return sum(stop - start for start, stop in _compiler_spans
+               if madvise(start, stop - start, mmap.MADV_DONTNEED) == 0)
+
+
+def _compiler_mappings() -> list[tuple[int, int]]:
+    """The mappings of llvmlite's package folder that are not writable and hold no private
+    page (``release_compiler_pages``); none where that cannot be told."""
+    import importlib.util
+    import mmap
+
+    spec = importlib.util.find_spec("llvmlite")
+    folders = tuple(os.path.realpath(f) + os.sep for f in (spec.submodule_search_locations or [])) if spec else ()
+    if not hasattr(mmap, "MADV_DONTNEED") or not folders:
+        return []
+    try:
+        with open("/proc/self/smaps", encoding="utf-8", errors="replace") as fh:
+            text = fh.read()
+    except OSError:
+        return []
+    spans = []
+    heads = list(_SMAPS_HEAD.finditer(text))
+    for k, head in enumerate(heads):
+        path = head["path"].strip()  # the kernel's paths are resolved already
+        if "w" in head["perms"] or not path.startswith(folders):
+            continue
+        block = text[head.end():heads[k + 1].start() if k + 1 < len(heads) else len(text)]
+        if _SMAPS_NO_ANONYMOUS.search(block):
+            spans.append((int(head["start"], 16), int(head["stop"], 16)))
+    return spans
+
+
 def _libarrow_has_jemalloc() -> bool:
     """Whether the libarrow pyarrow would load was built with jemalloc (an exported symbol
     of its jemalloc allocator), found without importing pyarrow; False where unsure."""

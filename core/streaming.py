@@ -71,8 +71,8 @@ from loopwatch.errors import DataError
 from loopwatch.session import Sink
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
-from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
-                                       csv_frames, file_kind, parquet_columns, parquet_float_batches,
+from loopwatch.recording_files import (NotPlain, after_slice, check_file, check_row_fields, chunk_rows,
+                                       csv_float_batches, csv_frames, file_kind, parquet_columns, parquet_float_batches,
                                        parquet_frames, read_ahead, read_header, refuse_nul_bytes, SPARE_CORE)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)
@@ -323,6 +323,7 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
                 pending = []
                 previous = float(box[0].time[-1]) if signals.time is not None else None
                 yield first, box.pop()
+                after_slice()
                 first += held
                 held = 0
         del arrays
@@ -330,6 +331,7 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
         box = [assemble()]
         pending = []
         yield first, box.pop()
+        after_slice()
     if first + held != scan.rows:
         raise DataError(f"{scan.source}: {first + held} rows read, {scan.rows} when the file was first read "
                         "(is the file being written?)")

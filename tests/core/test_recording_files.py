@@ -22,6 +22,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import loopwatch.recording_files as rf
+from process_pages import LLVM_RESIDENT
 from loopwatch.errors import DataError
 from loopwatch.recording_files import _plain_names, read_ahead
 
@@ -193,6 +194,41 @@ def test_the_monitor_command_takes_jemalloc_unless_the_user_chose_a_pool(chosen,
     else:
         assert got == "jemalloc"
         assert variable == ("None" if imported else "jemalloc")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="no /proc/self/smaps: nothing is released here")
+def test_released_compiler_pages_come_back_when_llvm_runs_again():
+    """``release_compiler_pages``: LLVM's resident pages (numba's compiler) handed back to
+    the page cache. The kernel compiled before still runs, and LLVM compiles a new one
+    afterwards (its pages read back); only mappings that are not writable and hold no
+    private page are advised, and advising them again is the same spans. A fresh
+    interpreter: no other test's kernels."""
+    pytest.importorskip("numba")
+    code = (LLVM_RESIDENT
+            + "import numba, re\n"
+            "import loopwatch.recording_files as rf\n"
+            "twice = numba.njit(lambda x: 2.0 * x)\n"
+            "assert twice(2.0) == 4.0\n"
+            "before = llvm_resident()\n"
+            "advised = rf.release_compiler_pages()\n"
+            "after = llvm_resident()\n"
+            "spans = list(rf._compiler_spans)\n"
+            "text = open('/proc/self/smaps').read()\n"
+            "for start, stop in spans:\n"
+            "    head = re.search(r'(?m)^%x-%x (\\S+) ' % (start, stop), text)\n"
+            "    assert head and 'w' not in head.group(1), head\n"
+            "assert twice(3.0) == 6.0\n"
+            "thrice = numba.njit(lambda x: 3.0 * x)\n"
+            "assert thrice(2.0) == 6.0\n"
+            "again = rf.release_compiler_pages()\n"
+            "assert list(rf._compiler_spans) == spans\n"
+            "print(before, advised, after, again, llvm_resident())")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    before, advised, after, again, last = (int(v) for v in done.stdout.split())
+    assert advised > 0 and again == advised
+    assert before > 10_000 and after < before / 4  # kB: most of LLVM's resident pages went back
+    assert last < before
 
 
 @pytest.mark.parametrize("last", ['"open', '"a\nb"'])

@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -336,3 +339,30 @@ def test_the_records_parquet_does_not_depend_on_how_many_records_make_a_table(de
         run_monitor(str(demo.artifact), files, str(out), stream=True, quiet=True, chunk=777)
         got.append(out.read_bytes())
     assert got[0] == got[1]
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/smaps"), reason="no /proc/self/smaps: nothing is released here")
+def test_only_the_monitor_command_releases_the_compiler_pages(demo, tmp_path):
+    """The Python API leaves a user's process as it is (``RELEASE_COMPILER_PAGES`` off,
+    LLVM's pages resident); ``loopwatch monitor`` turns it on for its own process and hands
+    LLVM's pages back after each slice, with the same records as the API (fresh
+    interpreters: no other test's kernels)."""
+    pytest.importorskip("numba")
+    from process_pages import LLVM_RESIDENT
+
+    common = LLVM_RESIDENT + "import loopwatch.recording_files as rf\n"
+    api = (common + "import loopwatch as lw\n"
+           f"frame = lw.FittedPipeline.load({str(demo.artifact)!r}).monitor({str(demo.flight_csv)!r})\n"
+           f"frame.to_csv({str(tmp_path / 'api.csv')!r}, index=False)\n"
+           "print(rf.RELEASE_COMPILER_PAGES, llvm_resident())")
+    cli = (common + "from loopwatch.cli import main\n"
+           f"main(['monitor', '--calibration', {str(demo.artifact)!r}, '--out', {str(tmp_path / 'cli.csv')!r}, "
+           f"{str(demo.flight_csv)!r}])\n"
+           "print(rf.RELEASE_COMPILER_PAGES, llvm_resident())")
+    runs = [subprocess.run([sys.executable, "-c", c], capture_output=True, text=True, timeout=300) for c in (api, cli)]
+    for run in runs:
+        assert run.returncode == 0, run.stderr
+    (api_flag, api_kb), (cli_flag, cli_kb) = (r.stdout.split()[-2:] for r in runs)
+    assert (api_flag, cli_flag) == ("False", "True")
+    assert int(cli_kb) < int(api_kb) / 4
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "cli.csv"), pd.read_csv(tmp_path / "api.csv"))

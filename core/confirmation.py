@@ -62,7 +62,6 @@ from operator import ne
 from typing import Any, Iterable, Sequence
 
 import numpy as np
-from scipy import special
 
 
 @dataclass(frozen=True)
@@ -120,6 +119,8 @@ def _chi2_log_sf(t: float, dof: float) -> float:
     """ln P(chi^2(dof) >= t), exact in the far tail (no underflow to log 0 before t ~ 1e308)."""
     if not math.isfinite(t):
         return -math.inf if t > 0 else 0.0
+    from scipy import special  # here: scipy costs a monitor ~0.3 s to import
+
     sf = float(special.gammaincc(dof / 2.0, t / 2.0))
     if sf > 1e-300:
         return math.log(sf)

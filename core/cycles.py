@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any, Literal, Mapping, Sequence
 
 import numpy as np
-from scipy import special
 
 from loopwatch.confirmation import AlarmConfirmation, ConfirmationCounter
 from loopwatch.errors import ConfigError, DataError, EstimationError, LoopwatchError, Param, ParamError, moved_names
@@ -192,6 +191,8 @@ def cycles_left(
     resid = y - (intercept + slope * c)
     s = math.sqrt(float(resid @ resid) / (n - 2)) if n > 2 else 0.0
     se_slope = s / math.sqrt(sxx) if s > 0 else 0.0
+    from scipy import special  # here: scipy costs a monitoring process ~0.3 s to import
+
     # Student's t by its special functions (sf(x) = stdtr(df, -x), ppf(q) = stdtrit(df, q),
     # what scipy.stats.t evaluates): the same numbers without the distribution
     # framework's argument handling, ~0.3 ms a call, once per flight of a long history.

@@ -18,7 +18,20 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from scipy import special
+
+
+class _LazySpecial:
+    """``scipy.special``, imported at its first use: a monitoring process that evaluates
+    none of these laws (the usual case once calibrated) does not import scipy, ~0.3 s and
+    ~20 MB of its start-up (specs/performance.md)."""
+
+    def __getattr__(self, name: str) -> Any:
+        from scipy import special
+
+        return getattr(special, name)
+
+
+special = _LazySpecial()
 
 __all__ = ["chi2_cdf", "chi2_logsf", "chi2_ppf", "f_logsf", "f_ppf", "gamma_isf", "gamma_sf", "norm_isf", "norm_sf"]
 

@@ -18,10 +18,11 @@ it is never solved silently.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
@@ -57,6 +58,8 @@ def _rank_deficiency_message(
     """Name the columns a pivoted QR puts beyond the numerical rank, in domain terms."""
     names = orders.parameter_names(input_names)
     sources, _ = orders._columns()  # (source per theta entry: 0 = y, j = x_j)
+    import scipy.linalg  # here: scipy costs a monitoring process ~0.3 s to import
+
     _, r, piv = scipy.linalg.qr(scaled, mode="economic", pivoting=True)
     diag = np.abs(np.diag(r))
     rank = int(np.sum(diag > rcond * max(diag[0], np.finfo(float).tiny))) if diag.size else 0
@@ -104,7 +107,13 @@ def _source_is_constant(source: int, blocks: Sequence[SignalBlock] | None) -> bo
     return float(np.ptp(joined)) <= 1e-12 * scale
 
 
-_geqrf = scipy.linalg.get_lapack_funcs("geqrf", dtype=np.float64)
+@functools.cache
+def _geqrf() -> Any:
+    """LAPACK's dgeqrf from scipy, looked up at the first exact fit (not at import: scipy
+    costs a monitoring process ~0.3 s to import, and most monitors fit no window exactly)."""
+    import scipy.linalg
+
+    return scipy.linalg.get_lapack_funcs("geqrf", dtype=np.float64)
 
 
 
@@ -140,7 +149,7 @@ def least_squares(
     augmented = np.empty((m, d + 1), order="F")
     np.divide(phi, norms, out=augmented[:, :d])
     augmented[:, d] = target
-    factored, _tau, _work, info = _geqrf(augmented, lwork=64 * (d + 1), overwrite_a=True)
+    factored, _tau, _work, info = _geqrf()(augmented, lwork=64 * (d + 1), overwrite_a=True)
     if info != 0:  # pragma: no cover - LAPACK argument error, a bug here
         raise EstimationError(f"QR factorisation failed (LAPACK geqrf info = {info}) for orders {orders}")
     r = np.triu(factored[: d + 1])

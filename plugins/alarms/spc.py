@@ -56,7 +56,6 @@ import math
 from typing import Literal
 
 import numpy as np
-from scipy import special
 
 from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
@@ -132,6 +131,8 @@ class _SpcChart(StageBase):
 
     def _cdf(self) -> Cdf:
         """The in-control model's CDF of the score, F(x) = P(s <= x), vectorised."""
+        from scipy import special  # here: scipy costs a monitor ~0.3 s to import
+
         if self.distribution == "gamma":
             shape, scale = self.gamma_shape_, self.mean_ / self.gamma_shape_
             return lambda x: special.gammainc(shape, np.maximum(x, 0.0) / scale)

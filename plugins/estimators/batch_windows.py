@@ -18,7 +18,6 @@ import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.ndimage
 
 from loopwatch.arx import ArxModel, ArxOrders
 from loopwatch.errors import EstimationError
@@ -390,6 +389,8 @@ def _maybe_constant(tracker: "BatchArxTracker", block: SignalBlock, starts: np.n
                                      scale, 1e3 * CONSTANT_RTOL, held)
             continue
         else:
+            import scipy.ndimage  # here: scipy costs a monitor ~0.3 s to import
+
             blocks = values[base: base + (n_win - 1 + q) * hop].reshape(-1, hop)
             at = np.arange(n_win) + q // 2
             high = scipy.ndimage.maximum_filter1d(blocks.max(axis=1), q)[at]

@@ -12,7 +12,6 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-import scipy.linalg
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import DataError
@@ -119,6 +118,8 @@ def _quadratic_form(cov: np.ndarray, delta: np.ndarray) -> float:
     """delta' cov^-1 delta by Cholesky; least squares (minimum-norm) if cov is not PD."""
     if delta.shape[0] == 0:
         return 0.0
+    import scipy.linalg  # here: scipy costs a monitor ~0.3 s to import
+
     try:
         factor = scipy.linalg.cho_factor(cov, lower=True, check_finite=True)
         value = float(delta @ scipy.linalg.cho_solve(factor, delta))

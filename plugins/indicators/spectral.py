@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
-from scipy import fft as sfft
 
 from loopwatch.arx import ArxModel
 from loopwatch.errors import ParamError
@@ -52,6 +51,8 @@ def frequency_grid(n_freq: int) -> np.ndarray:
 def lag_products(z: np.ndarray) -> np.ndarray:
     """sum_t z(t) z(t + tau), tau = 0..n-1, of each column of z (n, k), by a real FFT
     zero-padded to >= 2 n - 1 samples (so the circular correlation is the linear one)."""
+    from scipy import fft as sfft  # here: scipy costs a monitor ~0.3 s to import
+
     n = z.shape[0]
     n_fft = sfft.next_fast_len(2 * n - 1, real=True)
     spec = np.fft.rfft(z, n=n_fft, axis=0)

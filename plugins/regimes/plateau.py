@@ -12,7 +12,6 @@ import math
 from typing import Literal, Mapping, Sequence
 
 import numpy as np
-from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from loopwatch.errors import DataError, ParamError
 from loopwatch.hookspecs import hookimpl
@@ -44,6 +43,8 @@ def stable_window_starts(signal: np.ndarray, length: int, tolerance: float) -> n
         hi, lo = np.empty(n - length + 1), np.empty(n - length + 1)
         _window_extrema_compiled(signal, np.arange(n - length + 1, dtype=np.int64), length, hi, lo)
         return (hi - lo) <= 2.0 * tolerance
+    from scipy.ndimage import maximum_filter1d, minimum_filter1d  # here: scipy costs a monitor ~0.3 s to import
+
     # origin -(length // 2) aligns the filter window to [s, s + length - 1].
     hi = maximum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))
     lo = minimum_filter1d(signal, size=length, mode="nearest", origin=-(length // 2))

@@ -25,7 +25,6 @@ import math
 from typing import Literal, Sequence
 
 import numpy as np
-from scipy import linalg
 
 from loopwatch import distributions
 from loopwatch.errors import DataError, EstimationError, ParamError
@@ -436,6 +435,8 @@ class CrossProjectionScorer(StageBase):
                 chol = None
             if chol is not None:
                 # R = L L' => R^{-1} = L^{-T} L^{-1}: W = L^{-1}.
+                from scipy import linalg  # here: scipy costs a monitor ~0.3 s to import
+
                 return linalg.solve_triangular(chol, np.eye(corr.shape[0]), lower=True)
         keep = eigval > top / self.max_condition
         return eigvec[:, keep].T / np.sqrt(eigval[keep])[:, None]
@@ -558,6 +559,8 @@ class CrossProjectionScorer(StageBase):
         u = t - t.mean(axis=0)
         cov = u.T @ u / (p - 1)
         chol = np.linalg.cholesky(cov)
+        from scipy import linalg  # here: scipy costs a monitor ~0.3 s to import
+
         w = linalg.solve_triangular(chol, u.T, lower=True)
         d2 = np.sum(w * w, axis=0)
         b = p / (p - 1)

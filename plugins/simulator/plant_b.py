@@ -69,7 +69,6 @@ from dataclasses import asdict, dataclass, replace
 from typing import Any, Mapping
 
 import numpy as np
-from scipy.linalg import expm
 
 from loopwatch.errors import ParamError
 from loopwatch.types import SimulatedRecording
@@ -185,6 +184,8 @@ class DemodulatorFilter:
 
     def discretise(self, h: float) -> tuple[np.ndarray, ...]:
         """(Phi, Gw0, Gw1, Gd0, Gd1) of the Hermite-input step h."""
+        from scipy.linalg import expm  # here: scipy costs a monitor ~0.3 s to import
+
         f, g = self.continuous()
         m = np.zeros((6, 6))
         m[:2, :2], m[:2, 2] = f * h, g * h

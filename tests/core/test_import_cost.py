@@ -1,7 +1,8 @@
 """What a monitoring process imports: not the libraries it does not need.
 
 scipy.stats and scipy.signal cost a process ~1.4 s and ~70 MB to import, statsmodels ~2 s
-and ~170 MB with what it pulls (specs/performance.md, "Start-up and memory"). The
+and ~170 MB with what it pulls (specs/performance.md, "Start-up and memory"); scipy's other
+subpackages ~0.3 s and ~20 MB, which `import loopwatch` and the registry no longer pay. The
 command line, the plugin registry and `loopwatch monitor` on a paper.toml calibration
 (its transition test included) need none of them; these tests keep it so. Each runs a
 fresh interpreter (the test process itself has imported them all).
@@ -34,9 +35,15 @@ def _monitor_code(calibration, flight, out) -> str:
             f"{str(flight)!r}]) == 0")
 
 
+#: scipy's subpackages, ~0.3 s and ~20 MB together (their array-API layer): imported where a
+#: function of theirs is first called, not by loopwatch's imports. numba's CPU target, set up
+#: at the first compiled kernel a monitor runs, imports scipy.linalg itself (its BLAS check).
+SCIPY_SUBPACKAGES = ("scipy.linalg", "scipy.special", "scipy.fft", "scipy.ndimage", "scipy._lib._array_api")
+
+
 def test_the_command_line_and_the_plugins_import_none_of_the_heavy_libraries():
     code = "import loopwatch.cli\nfrom loopwatch.registry import get_registry\nget_registry().names('indicator')"
-    assert _imported_after(code) == []
+    assert _imported_after(code, NOT_NEEDED + SCIPY_SUBPACKAGES) == []
 
 
 def test_monitoring_a_flight_imports_none_of_the_heavy_libraries(paper_calibration, demo_data, tmp_path):

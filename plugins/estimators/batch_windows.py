@@ -558,9 +558,16 @@ def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray
     cmat = np.empty((n_win, d, d))
     ok = np.empty(n_win, dtype=np.bool_)
     # contiguous float arrays always: one compiled signature (numba caches per signature)
-    _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
-                    np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
-                    _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
+    args = (np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
+            np.ascontiguousarray(target_loss, dtype=float))
+    limits = (_FastWindows.max_condition, _FastWindows.max_rss_loss)
+    outs = (theta_s, rss, norms, cmat, ok)
+    # SOLVE_LANES windows at a time (the same numbers), the last n_win % SOLVE_LANES one by one
+    lanes = n_win - n_win % SOLVE_LANES if _solve_lanes_compiled is not None else 0
+    if lanes:
+        _solve_lanes_compiled(*args, *limits, *outs)
+    if lanes < n_win:
+        _solve_compiled(*(a[lanes:] for a in args), *limits, *(o[lanes:] for o in outs))
     return (theta_s / norms if divide else theta_s), rss, norms, cmat, ok
 
 
@@ -710,6 +717,151 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         kappa = np.sqrt(frob) * inv_frob * loss[w]
         ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
                  and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+#: windows solved together by ``_solve_lanes_loop`` (four doubles: one AVX2 register)
+SOLVE_LANES = 4
+
+
+def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
+                      theta, rss, norms, cmat, ok):  # pragma: no cover - compiled by numba
+    """``_solve_windows_loop`` on four windows at a time (the first n_win - n_win % 4 windows;
+    the others are left as they are).
+
+    The four windows' numbers sit side by side in scratch arrays whose last axis is the
+    window (g[i, j, lane], a[i, k, lane], ...), and each step is one operation on the four
+    as an LLVM vector of four doubles (``_vload``, ``_vdiv``, ...: AVX2 vdivpd, vsqrtpd,
+    vmulpd, vsubpd, vaddpd, IEEE operations lane by lane, no FMA contraction). Each window
+    gets the operations of ``_solve_windows_loop`` on the same operands in the same order,
+    so the same numbers to the bit:
+
+    - Cholesky right-looking (column j divided by L_jj, then the trailing entries updated,
+      a_ik = a_ik - L_ij L_kj): each entry receives c_ik - L_i0 L_k0 - L_i1 L_k1 - ... in
+      k order, the scalar loop's left-looking sums;
+    - M = L^-1 row by row, each entry's sum 0.0 + L_ij M_jj + L_i,j+1 M_j+1,j + ...
+      accumulated with k outermost (the same terms in k order), then -sum * M_ii;
+    - the Frobenius sums, M b, |M b|^2 and M'(M b) in the scalar loop's order.
+
+    A window failing the Gram checks (a non-finite entry, a diagonal entry not > 0) or a
+    Cholesky pivot is computed along (its lane's numbers are read by no other lane; division
+    by 0.0 gives inf or NaN: compiled with numpy's error model) and its outputs are then
+    written as the scalar loop leaves them: theta and rss NaN, ok False; the norms 1 and
+    cmat the identity after a failed Gram check, the equilibrated ones after a failed pivot.
+    """
+    n_win = grams.shape[0]
+    d = grams.shape[1] - 1
+    e = d + 1
+    g = np.empty((e, e, 4))  # the Gram matrices, then (top-left d x d) C
+    a = np.zeros((d, d, 4))  # C's lower triangle, factored in place into L
+    inv = np.zeros((d, d, 4))  # M = L^-1
+    acc = np.zeros((d, 4))
+    nrm = np.empty((d, 4))
+    b = np.empty((d, 4))
+    z = np.empty((d, 4))
+    t = np.empty((d, 4))
+    sums = np.empty((3, 4))  # ||C||_F^2, ||M||_F^2, |M b|^2
+    good = np.empty(4, dtype=np.bool_)
+    factored = np.empty(4, dtype=np.bool_)
+    zero = _vsplat(0.0)
+    one = _vsplat(1.0)
+    for w0 in range(0, n_win - 3, 4):
+        for ln in range(4):
+            w = w0 + ln
+            fine = True
+            for i in range(e):
+                for j in range(e):
+                    v = grams[w, i, j]
+                    g[i, j, ln] = v
+                    if not np.isfinite(v):
+                        fine = False
+            for i in range(d):
+                if not g[i, i, ln] > 0.0:
+                    fine = False
+            good[ln] = fine
+            factored[ln] = True
+        for i in range(d):
+            _vstore(nrm, 4 * i, _vsqrt(_vload(g, 4 * (i * e + i))))
+        frob = zero
+        for i in range(d):
+            ni = _vload(nrm, 4 * i)
+            _vstore(b, 4 * i, _vdiv(_vload(g, 4 * (i * e + d)), ni))
+            for j in range(d):
+                cij = _vdiv(_vload(g, 4 * (i * e + j)), _vmul(ni, _vload(nrm, 4 * j)))
+                _vstore(g, 4 * (i * e + j), cij)
+                frob = _vadd(frob, _vmul(cij, cij))
+        _vstore(sums, 0, frob)
+        for i in range(d):
+            for j in range(i + 1):
+                _vstore(a, 4 * (i * d + j), _vload(g, 4 * (i * e + j)))
+        for j in range(d):  # C = L L', right-looking
+            for ln in range(4):
+                if not a[j, j, ln] > 0.0:
+                    factored[ln] = False
+            ljj = _vsqrt(_vload(a, 4 * (j * d + j)))
+            _vstore(a, 4 * (j * d + j), ljj)
+            for i in range(j + 1, d):
+                _vstore(a, 4 * (i * d + j), _vdiv(_vload(a, 4 * (i * d + j)), ljj))
+            for i in range(j + 1, d):
+                lij = _vload(a, 4 * (i * d + j))
+                for k in range(j + 1, i + 1):
+                    _vstore(a, 4 * (i * d + k), _vsub(_vload(a, 4 * (i * d + k)), _vmul(lij, _vload(a, 4 * (k * d + j)))))
+        inv_frob = zero
+        for i in range(d):  # M = L^-1, row by row
+            mii = _vdiv(one, _vload(a, 4 * (i * d + i)))
+            _vstore(inv, 4 * (i * d + i), mii)
+            for j in range(i):
+                _vstore(acc, 4 * j, zero)
+            for k in range(i):
+                lik = _vload(a, 4 * (i * d + k))
+                for j in range(k + 1):
+                    _vstore(acc, 4 * j, _vadd(_vload(acc, 4 * j), _vmul(lik, _vload(inv, 4 * (k * d + j)))))
+            for j in range(i):
+                mij = _vmul(_vneg(_vload(acc, 4 * j)), mii)
+                _vstore(inv, 4 * (i * d + j), mij)
+                inv_frob = _vadd(inv_frob, _vmul(mij, mij))
+            inv_frob = _vadd(inv_frob, _vmul(mii, mii))
+        _vstore(sums, 4, inv_frob)
+        zz = zero
+        for i in range(d):  # z = M b
+            s = zero
+            for j in range(i + 1):
+                s = _vadd(s, _vmul(_vload(inv, 4 * (i * d + j)), _vload(b, 4 * j)))
+            _vstore(z, 4 * i, s)
+            zz = _vadd(zz, _vmul(s, s))
+        _vstore(sums, 8, zz)
+        for i in range(d):  # theta = M' z
+            s = zero
+            for j in range(i, d):
+                s = _vadd(s, _vmul(_vload(inv, 4 * (j * d + i)), _vload(z, 4 * j)))
+            _vstore(t, 4 * i, s)
+        for ln in range(4):
+            w = w0 + ln
+            if not good[ln]:
+                norms[w, :] = 1.0
+                cmat[w, :, :] = 0.0
+                for i in range(d):
+                    cmat[w, i, i] = 1.0
+                theta[w, :] = np.nan
+                rss[w] = np.nan
+                ok[w] = False
+                continue
+            for i in range(d):
+                norms[w, i] = nrm[i, ln]
+                for j in range(d):
+                    cmat[w, i, j] = g[i, j, ln]
+            if not factored[ln]:
+                theta[w, :] = np.nan
+                rss[w] = np.nan
+                ok[w] = False
+                continue
+            for i in range(d):
+                theta[w, i] = t[i, ln]
+            yy = grams[w, d, d]
+            r = yy - sums[2, ln]
+            rss[w] = r
+            kappa = np.sqrt(sums[0, ln]) * sums[1, ln] * loss[w]
+            ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
+                     and kappa * yy * target_loss[w] <= max_rss_loss * r)
 
 
 def _block_extrema_loop(values, hop, block_max, block_min):  # pragma: no cover - compiled by numba
@@ -1002,10 +1154,88 @@ def _window_grams_loop(own, prev, prev_start, tail, own_sums, prev_sums, tail_su
         loss[w] = worst
 
 
+def _lane_operations(numba):
+    """The four-window vector operations of ``_solve_lanes_loop``: numba intrinsics on an
+    LLVM ``<4 x double>`` value (a numba type of its own). ``_vload(a, k)`` / ``_vstore(a, k, v)``:
+    a[k : k + 4] of a C-contiguous float64 array's flat data (unaligned); ``_vsplat(x)``;
+    ``_vadd``, ``_vsub``, ``_vmul``, ``_vdiv``: LLVM's fadd, fsub, fmul, fdiv without fast-math
+    flags (IEEE, lane by lane: the scalar loop's operations); ``_vneg``: -x as numba writes it
+    (-0.0 - x); ``_vsqrt``: ``llvm.sqrt.v4f64`` (correctly rounded, as numba's np.sqrt)."""
+    from llvmlite import ir
+    from numba.core import cgutils, types
+    from numba.extending import intrinsic, models, register_model
+
+    vec = ir.VectorType(ir.DoubleType(), 4)
+
+    class Lanes(types.Type):
+        def __init__(self) -> None:
+            super().__init__(name="loopwatch.lanes4xf64")
+
+    lanes = Lanes()
+
+    @register_model(Lanes)
+    class LanesModel(models.PrimitiveModel):
+        def __init__(self, dmm, fe_type):
+            super().__init__(dmm, fe_type, vec)
+
+    def address(context, builder, arrty, arr, k):
+        data = context.make_array(arrty)(context, builder, arr).data
+        return builder.bitcast(builder.gep(data, [k]), vec.as_pointer())
+
+    @intrinsic
+    def vload(typingctx, arr, k):
+        def codegen(context, builder, sig, args):
+            return builder.load(address(context, builder, sig.args[0], args[0], args[1]), align=8)
+        return lanes(arr, types.intp), codegen
+
+    @intrinsic
+    def vstore(typingctx, arr, k, v):
+        def codegen(context, builder, sig, args):
+            builder.store(args[2], address(context, builder, sig.args[0], args[0], args[1]), align=8)
+            return context.get_dummy_value()
+        return types.void(arr, types.intp, lanes), codegen
+
+    @intrinsic
+    def vsplat(typingctx, x):
+        def codegen(context, builder, sig, args):
+            v = ir.Constant(vec, ir.Undefined)
+            for k in range(4):
+                v = builder.insert_element(v, args[0], ir.Constant(ir.IntType(32), k))
+            return v
+        return lanes(types.float64), codegen
+
+    def binary(name):
+        @intrinsic
+        def op(typingctx, x, y):
+            def codegen(context, builder, sig, args):
+                return getattr(builder, name)(args[0], args[1])
+            return lanes(lanes, lanes), codegen
+        return op
+
+    @intrinsic
+    def vneg(typingctx, x):
+        def codegen(context, builder, sig, args):
+            return builder.fsub(ir.Constant(vec, [-0.0] * 4), args[0])
+        return lanes(lanes), codegen
+
+    @intrinsic
+    def vsqrt(typingctx, x):
+        def codegen(context, builder, sig, args):
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec]), "llvm.sqrt.v4f64")
+            return builder.call(fn, [args[0]])
+        return lanes(lanes), codegen
+
+    return (vload, vstore, vsplat, binary("fadd"), binary("fsub"), binary("fmul"), binary("fdiv"), vneg, vsqrt)
+
+
 try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
+    (_vload, _vstore, _vsplat, _vadd, _vsub, _vmul, _vdiv, _vneg, _vsqrt) = _lane_operations(_numba)
+    # error_model="numpy": a failing lane may divide by 0.0 (inf, NaN, never read) where the
+    # scalar loop stops first; the other divisions are the same IEEE divisions
+    _solve_lanes_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_solve_lanes_loop)
     _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
     _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
     _anchored_rows_compiled = _numba.njit(cache=True, nogil=True)(_anchored_rows_loop)
@@ -1015,7 +1245,7 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
     _all_finite_compiled = _numba.njit(cache=True, nogil=True)(_all_finite_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _all_finite_compiled = None
-    _solve_compiled = _grams_compiled = _rows_compiled = _block_extrema_compiled = None
+    _solve_compiled = _solve_lanes_compiled = _grams_compiled = _rows_compiled = _block_extrema_compiled = None
     _anchored_rows_compiled = _finish_compiled = _constant_flags_compiled = None
 
 

@@ -751,6 +751,8 @@ def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
     n_win = grams.shape[0]
     d = grams.shape[1] - 1
     e = d + 1
+    ee = e * e
+    dd = d * d
     g = np.empty((e, e, 4))  # the Gram matrices, then (top-left d x d) C
     a = np.zeros((d, d, 4))  # C's lower triangle, factored in place into L
     inv = np.zeros((d, d, 4))  # M = L^-1
@@ -759,21 +761,30 @@ def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
     b = np.empty((d, 4))
     z = np.empty((d, 4))
     t = np.empty((d, 4))
-    sums = np.empty((3, 4))  # ||C||_F^2, ||M||_F^2, |M b|^2
+    sums = np.empty((4, 4))  # ||C||_F^2, ||M||_F^2, |M b|^2, the finiteness sum
     good = np.empty(4, dtype=np.bool_)
     factored = np.empty(4, dtype=np.bool_)
     zero = _vsplat(0.0)
     one = _vsplat(1.0)
     for w0 in range(0, n_win - 3, 4):
+        # the four Gram matrices across (4 x 4 blocks of their flat entries), then the checks
+        for f0 in range(0, ee - 3, 4):
+            _vtranspose(grams, w0 * ee + f0, ee, g, 4 * f0, 4)
+        for f in range(ee - ee % 4, ee):
+            for ln in range(4):
+                g[f // e, f % e, ln] = grams[w0 + ln, f // e, f % e]
+        # x * 0.0 is NaN for x infinite or NaN, +-0.0 otherwise (four sums: a test, in any order)
+        fin0 = fin1 = fin2 = fin3 = zero
+        for f0 in range(0, ee - 3, 4):
+            fin0 = _vadd(fin0, _vmul(_vload(g, 4 * f0), zero))
+            fin1 = _vadd(fin1, _vmul(_vload(g, 4 * f0 + 4), zero))
+            fin2 = _vadd(fin2, _vmul(_vload(g, 4 * f0 + 8), zero))
+            fin3 = _vadd(fin3, _vmul(_vload(g, 4 * f0 + 12), zero))
+        for f in range(ee - ee % 4, ee):
+            fin0 = _vadd(fin0, _vmul(_vload(g, 4 * f), zero))
+        _vstore(sums, 12, _vadd(_vadd(fin0, fin1), _vadd(fin2, fin3)))
         for ln in range(4):
-            w = w0 + ln
-            fine = True
-            for i in range(e):
-                for j in range(e):
-                    v = grams[w, i, j]
-                    g[i, j, ln] = v
-                    if not np.isfinite(v):
-                        fine = False
+            fine = sums[3, ln] == 0.0
             for i in range(d):
                 if not g[i, i, ln] > 0.0:
                     fine = False
@@ -834,6 +845,20 @@ def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
             for j in range(i, d):
                 s = _vadd(s, _vmul(_vload(inv, 4 * (j * d + i)), _vload(z, 4 * j)))
             _vstore(t, 4 * i, s)
+        # norms, theta and cmat of the four windows back (4 x 4 blocks), then each window's end
+        for i0 in range(0, d - 3, 4):
+            _vtranspose(nrm, 4 * i0, 4, norms, w0 * d + i0, d)
+            _vtranspose(t, 4 * i0, 4, theta, w0 * d + i0, d)
+        for i in range(d - d % 4, d):
+            for ln in range(4):
+                norms[w0 + ln, i] = nrm[i, ln]
+                theta[w0 + ln, i] = t[i, ln]
+        for i in range(d):
+            for j0 in range(0, d - 3, 4):
+                _vtranspose(g, 4 * (i * e + j0), 4, cmat, w0 * dd + i * d + j0, dd)
+            for j in range(d - d % 4, d):
+                for ln in range(4):
+                    cmat[w0 + ln, i, j] = g[i, j, ln]
         for ln in range(4):
             w = w0 + ln
             if not good[ln]:
@@ -841,21 +866,11 @@ def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
                 cmat[w, :, :] = 0.0
                 for i in range(d):
                     cmat[w, i, i] = 1.0
+            if not (good[ln] and factored[ln]):
                 theta[w, :] = np.nan
                 rss[w] = np.nan
                 ok[w] = False
                 continue
-            for i in range(d):
-                norms[w, i] = nrm[i, ln]
-                for j in range(d):
-                    cmat[w, i, j] = g[i, j, ln]
-            if not factored[ln]:
-                theta[w, :] = np.nan
-                rss[w] = np.nan
-                ok[w] = False
-                continue
-            for i in range(d):
-                theta[w, i] = t[i, ln]
             yy = grams[w, d, d]
             r = yy - sums[2, ln]
             rss[w] = r
@@ -1225,14 +1240,42 @@ def _lane_operations(numba):
             return builder.call(fn, [args[0]])
         return lanes(lanes), codegen
 
-    return (vload, vstore, vsplat, binary("fadd"), binary("fsub"), binary("fmul"), binary("fdiv"), vneg, vsqrt)
+    @intrinsic
+    def vtranspose(typingctx, src, src_at, src_step, dst, dst_at, dst_step):
+        """dst[dst_at + c * dst_step + r] = src[src_at + r * src_step + c], r, c < 4: a 4 x 4
+        block moved across (four vector loads, eight shuffles, four vector stores)."""
+        def codegen(context, builder, sig, args):
+            def mask(*picks):
+                return ir.Constant(ir.VectorType(ir.IntType(32), 4), list(picks))
+
+            s, s_at, s_step, t, t_at, t_step = args
+            rows = [builder.load(address(context, builder, sig.args[0], s,
+                                         builder.add(s_at, builder.mul(s_step, ir.Constant(s_step.type, r)))),
+                                 align=8) for r in range(4)]
+            lo01 = builder.shuffle_vector(rows[0], rows[1], mask(0, 4, 2, 6))
+            hi01 = builder.shuffle_vector(rows[0], rows[1], mask(1, 5, 3, 7))
+            lo23 = builder.shuffle_vector(rows[2], rows[3], mask(0, 4, 2, 6))
+            hi23 = builder.shuffle_vector(rows[2], rows[3], mask(1, 5, 3, 7))
+            first = mask(0, 1, 4, 5)
+            second = mask(2, 3, 6, 7)
+            cols = [builder.shuffle_vector(lo01, lo23, first), builder.shuffle_vector(hi01, hi23, first),
+                    builder.shuffle_vector(lo01, lo23, second), builder.shuffle_vector(hi01, hi23, second)]
+            for c in range(4):
+                at = builder.add(t_at, builder.mul(t_step, ir.Constant(t_step.type, c)))
+                builder.store(cols[c], address(context, builder, sig.args[3], t, at), align=8)
+            return context.get_dummy_value()
+        return types.void(src, types.intp, types.intp, dst, types.intp, types.intp), codegen
+
+    return (vload, vstore, vsplat, binary("fadd"), binary("fsub"), binary("fmul"), binary("fdiv"), vneg, vsqrt,
+            vtranspose)
 
 
 try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
-    (_vload, _vstore, _vsplat, _vadd, _vsub, _vmul, _vdiv, _vneg, _vsqrt) = _lane_operations(_numba)
+    (_vload, _vstore, _vsplat, _vadd, _vsub, _vmul, _vdiv, _vneg, _vsqrt,
+     _vtranspose) = _lane_operations(_numba)
     # error_model="numpy": a failing lane may divide by 0.0 (inf, NaN, never read) where the
     # scalar loop stops first; the other divisions are the same IEEE divisions
     _solve_lanes_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_solve_lanes_loop)

@@ -126,10 +126,12 @@ def test_the_fits_solve_runs_on_lanes_and_gives_the_scalar_numbers(monkeypatch):
 def test_the_lane_solve_is_compiled_without_fused_multiply_adds():
     """The bits above rest on LLVM keeping each multiply and add separate (no fast-math
     flags, no contraction): its IR holds the vector divisions and no fma / fmuladd."""
-    batch._solve_lanes_compiled(np.eye(3)[None].repeat(4, axis=0), np.ones(4), np.ones(4), 1e7, 1e9,
-                                np.empty((4, 2)), np.empty(4), np.empty((4, 2)), np.empty((4, 2, 2)),
-                                np.empty(4, dtype=np.bool_))
-    ir = "\n".join(batch._solve_lanes_compiled.inspect_llvm().values())
+    import numba
+
+    fresh = numba.njit(nogil=True, error_model="numpy")(batch._solve_lanes_loop)  # not from the cache: its IR
+    fresh(np.eye(3)[None].repeat(4, axis=0), np.ones(4), np.ones(4), 1e7, 1e9, np.empty((4, 2)), np.empty(4),
+          np.empty((4, 2)), np.empty((4, 2, 2)), np.empty(4, dtype=np.bool_))
+    ir = "\n".join(fresh.inspect_llvm().values())
     assert "fdiv <4 x double>" in ir and "llvm.sqrt.v4f64" in ir
     assert "llvm.fma" not in ir and "llvm.fmuladd" not in ir
     assert " fast " not in ir and "contract" not in ir

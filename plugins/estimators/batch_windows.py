@@ -550,7 +550,9 @@ def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m:
 def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int,
                     divide: bool = True) -> tuple[np.ndarray, ...]:
     """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)
-    (theta' = theta_s / norms; theta_s itself when not ``divide``)."""
+    (theta' = theta_s / norms; theta_s itself when not ``divide``). The windows run
+    ``SOLVE_LANES`` at a time through ``_solve_lanes_loop`` (the same numbers to the bit), the
+    last n_win % ``SOLVE_LANES`` through ``_solve_windows_loop``."""
     n_win = grams.shape[0]
     theta_s = np.empty((n_win, d))
     rss = np.empty(n_win)

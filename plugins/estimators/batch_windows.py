@@ -8,7 +8,8 @@ window the bound does not clear is refitted by the tracker's exact ``update``
 (specs/performance.md, "Accuracy of the fast paths"). With numba (the ``fast`` extra)
 the steps after the BLAS block Gram matrices run as compiled loops adding the same
 terms in the same order (the same numbers to the bit; specs/performance.md, "fits
-(helper, 24 December, afternoon)").
+(helper, 24 December, afternoon)"), the solve four windows at a time on vector lanes
+("the solve on lanes of windows", specs/performance.md).
 """
 
 from __future__ import annotations
@@ -817,7 +818,8 @@ def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
             for i in range(j + 1, d):
                 lij = _vload(a, 4 * (i * d + j))
                 for k in range(j + 1, i + 1):
-                    _vstore(a, 4 * (i * d + k), _vsub(_vload(a, 4 * (i * d + k)), _vmul(lij, _vload(a, 4 * (k * d + j)))))
+                    aik = _vsub(_vload(a, 4 * (i * d + k)), _vmul(lij, _vload(a, 4 * (k * d + j))))
+                    _vstore(a, 4 * (i * d + k), aik)
         inv_frob = zero
         for i in range(d):  # M = L^-1, row by row
             mii = _vdiv(one, _vload(a, 4 * (i * d + i)))

@@ -8,7 +8,8 @@ window the bound does not clear is refitted by the tracker's exact ``update``
 (specs/performance.md, "Accuracy of the fast paths"). With numba (the ``fast`` extra)
 the steps after the BLAS block Gram matrices run as compiled loops adding the same
 terms in the same order (the same numbers to the bit; specs/performance.md, "fits
-(helper, 24 December, afternoon)").
+(helper, 24 December, afternoon)"), the solve four windows at a time on vector lanes
+("the solve on lanes of windows", specs/performance.md).
 """
 
 from __future__ import annotations
@@ -551,7 +552,9 @@ def _normal_fits(rows: np.ndarray | None, first_block: int, q: int, rem: int, m:
 def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray, d: int,
                     divide: bool = True) -> tuple[np.ndarray, ...]:
     """``_normal_fits``' solve by ``_solve_windows_loop`` compiled: (theta', rss, norms, cmat, ok)
-    (theta' = theta_s / norms; theta_s itself when not ``divide``)."""
+    (theta' = theta_s / norms; theta_s itself when not ``divide``). The windows run
+    ``SOLVE_LANES`` at a time through ``_solve_lanes_loop`` (the same numbers to the bit), the
+    last n_win % ``SOLVE_LANES`` through ``_solve_windows_loop``."""
     n_win = grams.shape[0]
     theta_s = np.empty((n_win, d))
     rss = np.empty(n_win)
@@ -559,9 +562,16 @@ def _compiled_solve(grams: np.ndarray, loss: np.ndarray, target_loss: np.ndarray
     cmat = np.empty((n_win, d, d))
     ok = np.empty(n_win, dtype=np.bool_)
     # contiguous float arrays always: one compiled signature (numba caches per signature)
-    _solve_compiled(np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
-                    np.ascontiguousarray(target_loss, dtype=float), _FastWindows.max_condition,
-                    _FastWindows.max_rss_loss, theta_s, rss, norms, cmat, ok)
+    args = (np.ascontiguousarray(grams), np.ascontiguousarray(loss, dtype=float),
+            np.ascontiguousarray(target_loss, dtype=float))
+    limits = (_FastWindows.max_condition, _FastWindows.max_rss_loss)
+    outs = (theta_s, rss, norms, cmat, ok)
+    # SOLVE_LANES windows at a time (the same numbers), the last n_win % SOLVE_LANES one by one
+    lanes = n_win - n_win % SOLVE_LANES if _solve_lanes_compiled is not None else 0
+    if lanes:
+        _solve_lanes_compiled(*args, *limits, *outs)
+    if lanes < n_win:
+        _solve_compiled(*(a[lanes:] for a in args), *limits, *(o[lanes:] for o in outs))
     return (theta_s / norms if divide else theta_s), rss, norms, cmat, ok
 
 
@@ -711,6 +721,167 @@ def _solve_windows_loop(grams, loss, target_loss, max_condition, max_rss_loss,
         kappa = np.sqrt(frob) * inv_frob * loss[w]
         ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
                  and kappa * yy * target_loss[w] <= max_rss_loss * r)
+
+
+#: windows solved together by ``_solve_lanes_loop`` (four doubles: one AVX2 register)
+SOLVE_LANES = 4
+
+
+def _solve_lanes_loop(grams, loss, target_loss, max_condition, max_rss_loss,
+                      theta, rss, norms, cmat, ok):  # pragma: no cover - compiled by numba
+    """``_solve_windows_loop`` on four windows at a time (the first n_win - n_win % 4 windows;
+    the others are left as they are).
+
+    The four windows' numbers sit side by side in scratch arrays whose last axis is the
+    window (g[i, j, lane], a[i, k, lane], ...), and each step is one operation on the four
+    as an LLVM vector of four doubles (``_vload``, ``_vdiv``, ...: AVX2 vdivpd, vsqrtpd,
+    vmulpd, vsubpd, vaddpd, IEEE operations lane by lane, no FMA contraction). Each window
+    gets the operations of ``_solve_windows_loop`` on the same operands in the same order,
+    so the same numbers to the bit:
+
+    - Cholesky right-looking (column j divided by L_jj, then the trailing entries updated,
+      a_ik = a_ik - L_ij L_kj): each entry receives c_ik - L_i0 L_k0 - L_i1 L_k1 - ... in
+      k order, the scalar loop's left-looking sums;
+    - M = L^-1 row by row, each entry's sum 0.0 + L_ij M_jj + L_i,j+1 M_j+1,j + ...
+      accumulated with k outermost (the same terms in k order), then -sum * M_ii;
+    - the Frobenius sums, M b, |M b|^2 and M'(M b) in the scalar loop's order.
+
+    A window failing the Gram checks (a non-finite entry, a diagonal entry not > 0) or a
+    Cholesky pivot is computed along (its lane's numbers are read by no other lane; division
+    by 0.0 gives inf or NaN: compiled with numpy's error model) and its outputs are then
+    written as the scalar loop leaves them: theta and rss NaN, ok False; the norms 1 and
+    cmat the identity after a failed Gram check, the equilibrated ones after a failed pivot.
+    """
+    n_win = grams.shape[0]
+    d = grams.shape[1] - 1
+    e = d + 1
+    ee = e * e
+    dd = d * d
+    g = np.empty((e, e, 4))  # the Gram matrices, then (top-left d x d) C
+    a = np.zeros((d, d, 4))  # C's lower triangle, factored in place into L
+    inv = np.zeros((d, d, 4))  # M = L^-1
+    acc = np.zeros((d, 4))
+    nrm = np.empty((d, 4))
+    b = np.empty((d, 4))
+    z = np.empty((d, 4))
+    t = np.empty((d, 4))
+    sums = np.empty((4, 4))  # ||C||_F^2, ||M||_F^2, |M b|^2, the finiteness sum
+    good = np.empty(4, dtype=np.bool_)
+    factored = np.empty(4, dtype=np.bool_)
+    zero = _vsplat(0.0)
+    one = _vsplat(1.0)
+    for w0 in range(0, n_win - 3, 4):
+        # the four Gram matrices across (4 x 4 blocks of their flat entries), then the checks
+        for f0 in range(0, ee - 3, 4):
+            _vtranspose(grams, w0 * ee + f0, ee, g, 4 * f0, 4)
+        for f in range(ee - ee % 4, ee):
+            for ln in range(4):
+                g[f // e, f % e, ln] = grams[w0 + ln, f // e, f % e]
+        # x * 0.0 is NaN for x infinite or NaN, +-0.0 otherwise (four sums: a test, in any order)
+        fin0 = fin1 = fin2 = fin3 = zero
+        for f0 in range(0, ee - 3, 4):
+            fin0 = _vadd(fin0, _vmul(_vload(g, 4 * f0), zero))
+            fin1 = _vadd(fin1, _vmul(_vload(g, 4 * f0 + 4), zero))
+            fin2 = _vadd(fin2, _vmul(_vload(g, 4 * f0 + 8), zero))
+            fin3 = _vadd(fin3, _vmul(_vload(g, 4 * f0 + 12), zero))
+        for f in range(ee - ee % 4, ee):
+            fin0 = _vadd(fin0, _vmul(_vload(g, 4 * f), zero))
+        _vstore(sums, 12, _vadd(_vadd(fin0, fin1), _vadd(fin2, fin3)))
+        for ln in range(4):
+            fine = sums[3, ln] == 0.0
+            for i in range(d):
+                if not g[i, i, ln] > 0.0:
+                    fine = False
+            good[ln] = fine
+            factored[ln] = True
+        for i in range(d):
+            _vstore(nrm, 4 * i, _vsqrt(_vload(g, 4 * (i * e + i))))
+        frob = zero
+        for i in range(d):
+            ni = _vload(nrm, 4 * i)
+            _vstore(b, 4 * i, _vdiv(_vload(g, 4 * (i * e + d)), ni))
+            for j in range(d):
+                cij = _vdiv(_vload(g, 4 * (i * e + j)), _vmul(ni, _vload(nrm, 4 * j)))
+                _vstore(g, 4 * (i * e + j), cij)
+                frob = _vadd(frob, _vmul(cij, cij))
+        _vstore(sums, 0, frob)
+        for i in range(d):
+            for j in range(i + 1):
+                _vstore(a, 4 * (i * d + j), _vload(g, 4 * (i * e + j)))
+        for j in range(d):  # C = L L', right-looking
+            for ln in range(4):
+                if not a[j, j, ln] > 0.0:
+                    factored[ln] = False
+            ljj = _vsqrt(_vload(a, 4 * (j * d + j)))
+            _vstore(a, 4 * (j * d + j), ljj)
+            for i in range(j + 1, d):
+                _vstore(a, 4 * (i * d + j), _vdiv(_vload(a, 4 * (i * d + j)), ljj))
+            for i in range(j + 1, d):
+                lij = _vload(a, 4 * (i * d + j))
+                for k in range(j + 1, i + 1):
+                    aik = _vsub(_vload(a, 4 * (i * d + k)), _vmul(lij, _vload(a, 4 * (k * d + j))))
+                    _vstore(a, 4 * (i * d + k), aik)
+        inv_frob = zero
+        for i in range(d):  # M = L^-1, row by row
+            mii = _vdiv(one, _vload(a, 4 * (i * d + i)))
+            _vstore(inv, 4 * (i * d + i), mii)
+            for j in range(i):
+                _vstore(acc, 4 * j, zero)
+            for k in range(i):
+                lik = _vload(a, 4 * (i * d + k))
+                for j in range(k + 1):
+                    _vstore(acc, 4 * j, _vadd(_vload(acc, 4 * j), _vmul(lik, _vload(inv, 4 * (k * d + j)))))
+            for j in range(i):
+                mij = _vmul(_vneg(_vload(acc, 4 * j)), mii)
+                _vstore(inv, 4 * (i * d + j), mij)
+                inv_frob = _vadd(inv_frob, _vmul(mij, mij))
+            inv_frob = _vadd(inv_frob, _vmul(mii, mii))
+        _vstore(sums, 4, inv_frob)
+        zz = zero
+        for i in range(d):  # z = M b
+            s = zero
+            for j in range(i + 1):
+                s = _vadd(s, _vmul(_vload(inv, 4 * (i * d + j)), _vload(b, 4 * j)))
+            _vstore(z, 4 * i, s)
+            zz = _vadd(zz, _vmul(s, s))
+        _vstore(sums, 8, zz)
+        for i in range(d):  # theta = M' z
+            s = zero
+            for j in range(i, d):
+                s = _vadd(s, _vmul(_vload(inv, 4 * (j * d + i)), _vload(z, 4 * j)))
+            _vstore(t, 4 * i, s)
+        # norms, theta and cmat of the four windows back (4 x 4 blocks), then each window's end
+        for i0 in range(0, d - 3, 4):
+            _vtranspose(nrm, 4 * i0, 4, norms, w0 * d + i0, d)
+            _vtranspose(t, 4 * i0, 4, theta, w0 * d + i0, d)
+        for i in range(d - d % 4, d):
+            for ln in range(4):
+                norms[w0 + ln, i] = nrm[i, ln]
+                theta[w0 + ln, i] = t[i, ln]
+        for i in range(d):
+            for j0 in range(0, d - 3, 4):
+                _vtranspose(g, 4 * (i * e + j0), 4, cmat, w0 * dd + i * d + j0, dd)
+            for j in range(d - d % 4, d):
+                for ln in range(4):
+                    cmat[w0 + ln, i, j] = g[i, j, ln]
+        for ln in range(4):
+            w = w0 + ln
+            if not good[ln]:
+                norms[w, :] = 1.0
+                cmat[w, :, :] = 0.0
+                for i in range(d):
+                    cmat[w, i, i] = 1.0
+            if not (good[ln] and factored[ln]):
+                theta[w, :] = np.nan
+                rss[w] = np.nan
+                ok[w] = False
+                continue
+            yy = grams[w, d, d]
+            r = yy - sums[2, ln]
+            rss[w] = r
+            kappa = np.sqrt(sums[0, ln]) * sums[1, ln] * loss[w]
+            ok[w] = (np.isfinite(kappa) and kappa <= max_condition and r > 0.0
+                     and kappa * yy * target_loss[w] <= max_rss_loss * r)
 
 
 def _block_extrema_loop(values, hop, block_max, block_min):  # pragma: no cover - compiled by numba
@@ -1003,10 +1174,116 @@ def _window_grams_loop(own, prev, prev_start, tail, own_sums, prev_sums, tail_su
         loss[w] = worst
 
 
+def _lane_operations(numba):
+    """The four-window vector operations of ``_solve_lanes_loop``: numba intrinsics on an
+    LLVM ``<4 x double>`` value (a numba type of its own). ``_vload(a, k)`` / ``_vstore(a, k, v)``:
+    a[k : k + 4] of a C-contiguous float64 array's flat data (unaligned); ``_vsplat(x)``;
+    ``_vadd``, ``_vsub``, ``_vmul``, ``_vdiv``: LLVM's fadd, fsub, fmul, fdiv without fast-math
+    flags (IEEE, lane by lane: the scalar loop's operations); ``_vneg``: -x as numba writes it
+    (-0.0 - x); ``_vsqrt``: ``llvm.sqrt.v4f64`` (correctly rounded, as numba's np.sqrt)."""
+    from llvmlite import ir
+    from numba.core import cgutils, types
+    from numba.extending import intrinsic, models, register_model
+
+    vec = ir.VectorType(ir.DoubleType(), 4)
+
+    class Lanes(types.Type):
+        def __init__(self) -> None:
+            super().__init__(name="loopwatch.lanes4xf64")
+
+    lanes = Lanes()
+
+    @register_model(Lanes)
+    class LanesModel(models.PrimitiveModel):
+        def __init__(self, dmm, fe_type):
+            super().__init__(dmm, fe_type, vec)
+
+    def address(context, builder, arrty, arr, k):
+        data = context.make_array(arrty)(context, builder, arr).data
+        return builder.bitcast(builder.gep(data, [k]), vec.as_pointer())
+
+    @intrinsic
+    def vload(typingctx, arr, k):
+        def codegen(context, builder, sig, args):
+            return builder.load(address(context, builder, sig.args[0], args[0], args[1]), align=8)
+        return lanes(arr, types.intp), codegen
+
+    @intrinsic
+    def vstore(typingctx, arr, k, v):
+        def codegen(context, builder, sig, args):
+            builder.store(args[2], address(context, builder, sig.args[0], args[0], args[1]), align=8)
+            return context.get_dummy_value()
+        return types.void(arr, types.intp, lanes), codegen
+
+    @intrinsic
+    def vsplat(typingctx, x):
+        def codegen(context, builder, sig, args):
+            v = ir.Constant(vec, ir.Undefined)
+            for k in range(4):
+                v = builder.insert_element(v, args[0], ir.Constant(ir.IntType(32), k))
+            return v
+        return lanes(types.float64), codegen
+
+    def binary(name):
+        @intrinsic
+        def op(typingctx, x, y):
+            def codegen(context, builder, sig, args):
+                return getattr(builder, name)(args[0], args[1])
+            return lanes(lanes, lanes), codegen
+        return op
+
+    @intrinsic
+    def vneg(typingctx, x):
+        def codegen(context, builder, sig, args):
+            return builder.fsub(ir.Constant(vec, [-0.0] * 4), args[0])
+        return lanes(lanes), codegen
+
+    @intrinsic
+    def vsqrt(typingctx, x):
+        def codegen(context, builder, sig, args):
+            fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec]), "llvm.sqrt.v4f64")
+            return builder.call(fn, [args[0]])
+        return lanes(lanes), codegen
+
+    @intrinsic
+    def vtranspose(typingctx, src, src_at, src_step, dst, dst_at, dst_step):
+        """dst[dst_at + c * dst_step + r] = src[src_at + r * src_step + c], r, c < 4: a 4 x 4
+        block moved across (four vector loads, eight shuffles, four vector stores)."""
+        def codegen(context, builder, sig, args):
+            def mask(*picks):
+                return ir.Constant(ir.VectorType(ir.IntType(32), 4), list(picks))
+
+            s, s_at, s_step, t, t_at, t_step = args
+            rows = [builder.load(address(context, builder, sig.args[0], s,
+                                         builder.add(s_at, builder.mul(s_step, ir.Constant(s_step.type, r)))),
+                                 align=8) for r in range(4)]
+            lo01 = builder.shuffle_vector(rows[0], rows[1], mask(0, 4, 2, 6))
+            hi01 = builder.shuffle_vector(rows[0], rows[1], mask(1, 5, 3, 7))
+            lo23 = builder.shuffle_vector(rows[2], rows[3], mask(0, 4, 2, 6))
+            hi23 = builder.shuffle_vector(rows[2], rows[3], mask(1, 5, 3, 7))
+            first = mask(0, 1, 4, 5)
+            second = mask(2, 3, 6, 7)
+            cols = [builder.shuffle_vector(lo01, lo23, first), builder.shuffle_vector(hi01, hi23, first),
+                    builder.shuffle_vector(lo01, lo23, second), builder.shuffle_vector(hi01, hi23, second)]
+            for c in range(4):
+                at = builder.add(t_at, builder.mul(t_step, ir.Constant(t_step.type, c)))
+                builder.store(cols[c], address(context, builder, sig.args[3], t, at), align=8)
+            return context.get_dummy_value()
+        return types.void(src, types.intp, types.intp, dst, types.intp, types.intp), codegen
+
+    return (vload, vstore, vsplat, binary("fadd"), binary("fsub"), binary("fmul"), binary("fdiv"), vneg, vsqrt,
+            vtranspose)
+
+
 try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the numpy steps)
     import numba as _numba
 
     _solve_compiled = _numba.njit(cache=True, nogil=True)(_solve_windows_loop)
+    (_vload, _vstore, _vsplat, _vadd, _vsub, _vmul, _vdiv, _vneg, _vsqrt,
+     _vtranspose) = _lane_operations(_numba)
+    # error_model="numpy": a failing lane may divide by 0.0 (inf, NaN, never read) where the
+    # scalar loop stops first; the other divisions are the same IEEE divisions
+    _solve_lanes_compiled = _numba.njit(cache=True, nogil=True, error_model="numpy")(_solve_lanes_loop)
     _rows_compiled = _numba.njit(cache=True, nogil=True)(_differenced_rows_loop)
     _block_extrema_compiled = _numba.njit(cache=True, nogil=True)(_block_extrema_loop)
     _anchored_rows_compiled = _numba.njit(cache=True, nogil=True)(_anchored_rows_loop)
@@ -1016,7 +1293,7 @@ try:  # optional extra `loopwatch[fast]`: the per-window solve compiled (~3x the
     _all_finite_compiled = _numba.njit(cache=True, nogil=True)(_all_finite_loop)
 except ImportError:  # pragma: no cover - depends on the installation
     _all_finite_compiled = None
-    _solve_compiled = _grams_compiled = _rows_compiled = _block_extrema_compiled = None
+    _solve_compiled = _solve_lanes_compiled = _grams_compiled = _rows_compiled = _block_extrema_compiled = None
     _anchored_rows_compiled = _finish_compiled = _constant_flags_compiled = None
 
 

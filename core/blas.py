@@ -94,6 +94,29 @@ def single_threaded_blas() -> Iterator[None]:
                 _blas_saved.clear()
 
 
+def one_thread_for_the_command() -> bool:
+    """One BLAS thread for the command line's own process (``loopwatch.cli.main``), unless
+    the user chose a count (any of ``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS``,
+    ``MKL_NUM_THREADS`` set): whether it was set.
+
+    A multi-threaded BLAS rounds some small products otherwise than one thread (module
+    docstring): `loopwatch monitor`'s records moved in their last bits with the machine's
+    core count, and differed from those of the same flight monitored in a pool worker
+    (``loopwatch fleet``, ``evaluate``). At one thread the command's numbers are the
+    workers' on any machine, and its small products lose nothing (specs/performance.md,
+    "One BLAS thread for the command line"). The variables are set for a library loaded
+    later and for the command's child processes, the loaded OpenBLAS libraries by their
+    own call; the process is not marked a pool worker (``single_threaded_blas`` keeps its
+    scoped behaviour)."""
+    if any(os.environ.get(var) for var in _BLAS_THREAD_VARS):
+        return False
+    for var in _BLAS_THREAD_VARS:
+        os.environ[var] = "1"
+    for setter, _ in _loaded_openblas():
+        setter(1)
+    return True
+
+
 def limit_worker_threads() -> None:
     """One BLAS thread for the worker's lifetime: the variables for a library loaded
     later (OpenBLAS reads them when it loads), the ctypes call for one loaded already

@@ -658,6 +658,9 @@ def cli_message(exc: LoopwatchError) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from loopwatch.blas import one_thread_for_the_command
+
+    one_thread_for_the_command()  # the command's numbers those of a pool worker (loopwatch.blas)
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)

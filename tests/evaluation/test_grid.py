@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import base64
+import json
 import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -325,6 +328,48 @@ def test_single_threaded_blas_changes_only_what_is_not_one_thread_and_puts_back_
     with executors.single_threaded_blas():
         busy.set(2)  # someone else's change inside the block is left as it is
     assert busy.n == 2
+
+
+def test_the_command_line_runs_at_one_blas_thread_unless_the_user_chose_a_count(monkeypatch):
+    """``one_thread_for_the_command``: the CLI's process at one BLAS thread (its numbers a
+    pool worker's on any machine), the variables set for libraries loaded later and child
+    processes; the process not marked a worker (scoped blocks keep restoring); a count the
+    user set (any of the variables) kept."""
+    from loopwatch import blas as executors
+
+    blas = _FakeBlas(4)
+    monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(blas.set, blas.get)])
+    monkeypatch.setattr(executors, "_blas_worker", False)
+    for var in executors._BLAS_THREAD_VARS:
+        monkeypatch.delenv(var, raising=False)
+    assert executors.one_thread_for_the_command() is True
+    assert blas.calls == [1] and not executors._blas_worker
+    assert all(os.environ[var] == "1" for var in executors._BLAS_THREAD_VARS)
+
+    chosen = _FakeBlas(3)
+    monkeypatch.setattr(executors, "_loaded_openblas", lambda: [(chosen.set, chosen.get)])
+    for var in executors._BLAS_THREAD_VARS:
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert executors.one_thread_for_the_command() is False
+    assert chosen.calls == [] and "OPENBLAS_NUM_THREADS" not in os.environ
+
+
+def test_a_command_run_leaves_every_loaded_openblas_at_one_thread():
+    """A fresh interpreter without the variables: after ``main`` every OpenBLAS loaded
+    (numpy's, and scipy's loaded after the command started) runs one thread."""
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                                            "MKL_NUM_THREADS")}
+    code = ("from loopwatch.cli import main\n"
+            "assert main(['plugins']) == 0\n"
+            "import scipy.linalg\n"
+            "from loopwatch.blas import _loaded_openblas\n"
+            "import sys\n"
+            "print('threads', [get() for _, get in _loaded_openblas()], file=sys.stderr)")
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    counts = json.loads(done.stderr.strip().splitlines()[-1].split(" ", 1)[1])
+    assert counts and set(counts) == {1}
 
 
 def test_a_pool_worker_sets_one_blas_thread_once_and_jobs_leave_it(monkeypatch):

@@ -209,24 +209,11 @@ class ConfirmationCounter:
         regs = list(regimes)
         if len(regs) != len(flags):
             raise ValueError(f"{len(flags)} exceedances but {len(regs)} regimes")
-        out: list[bool] = []
-        n_of, need = self.rule.of, self.rule.windows
         # The runs of one regime: a run ends where the next decision's regime differs.
         changes = [k + 1 for k in compress(range(len(regs) - 1), map(ne, regs[1:], regs[:-1]))]
-        for i, j in zip([0, *changes], [*changes, len(flags)]):
-            if i == j:  # no decision at all
-                break
-            self._enter(regs[i])
-            held = len(self._memory)
-            run = np.concatenate([np.fromiter(self._memory, dtype=np.int64, count=held),
-                                  np.array(flags[i:j], dtype=np.int64)])
-            counts = np.concatenate([[0], np.cumsum(run)])
-            ends = np.arange(held + 1, held + 1 + (j - i))
-            out.extend(((counts[ends] - counts[np.maximum(ends - n_of, 0)]) >= need).tolist())
-            self._memory.extend(flags[i:j])
-            self._evidence.extend([math.nan] * min(j - i, n_of))
-            self._spans.extend([(0, 0)] * min(j - i, n_of))
-        return out
+        runs = [(np.array(flags[i:j], dtype=bool), regs[i])
+                for i, j in zip([0, *changes], [*changes, len(flags)]) if i < j]
+        return [a for alarms in self.decide_blocks(runs) for a in alarms.tolist()]
 
     def _enter(self, regime: str | None) -> None:
         """Decisions of ``regime`` follow: a change of regime forgets the memory."""

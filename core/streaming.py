@@ -304,9 +304,17 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
     previous: float | None = None
 
     def assemble() -> Recording:
+        """The pending chunks as the slice's Recording; nothing of it is kept here (the
+        chunks are let go, only its last time is), so that no slice is held while the
+        monitor works on it and the next one is read: ~1 slice of memory each."""
+        nonlocal pending, previous
         arrays = {c: np.concatenate([p[c] for p in pending]) for c in columns}
-        return recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
-                                     previous_time=previous)
+        pending = []
+        rec = recording_from_arrays(arrays, signals, scan.name, scan.source, dt=scan.dt, first_row=first,
+                                    previous_time=previous)
+        if signals.time is not None:
+            previous = float(rec.time[-1])
+        return rec
 
     for arrays in _float_chunks(scan, columns, samples):
         n = len(arrays[columns[0]])
@@ -317,20 +325,13 @@ def iter_slices(scan: RecordingScan, signals: Any, samples: int = SLICE_SAMPLES)
             held += take
             at += take
             if held == samples:
-                # Nothing of this slice is kept here while the monitor works on it and the
-                # next one is assembled (its chunks, the Recording): ~1 slice of memory each.
-                box = [assemble()]
-                pending = []
-                previous = float(box[0].time[-1]) if signals.time is not None else None
-                yield first, box.pop()
+                yield first, assemble()
                 after_slice()
                 first += held
                 held = 0
         del arrays
     if held:
-        box = [assemble()]
-        pending = []
-        yield first, box.pop()
+        yield first, assemble()
         after_slice()
     if first + held != scan.rows:
         raise DataError(f"{scan.source}: {first + held} rows read, {scan.rows} when the file was first read "

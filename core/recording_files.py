@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
 import gzip
 import io
 import json
@@ -177,23 +178,30 @@ def release_compiler_pages() -> int:
     LLVM still works if it runs again (a kernel first needed on a later slice), and nothing
     computed changes. The mappings are read once (``/proc/self/smaps``, ~20 ms), then only
     advised (microseconds). Linux only; elsewhere nothing is done."""
-    import ctypes
+    import mmap
 
     global _compiler_spans
     if _compiler_spans is None:
         _compiler_spans = _compiler_mappings()
-    if not _compiler_spans:
+    madvise = _madvise() if _compiler_spans else None
+    if madvise is None:
         return 0
+    return sum(stop - start for start, stop in _compiler_spans
+               if madvise(start, stop - start, mmap.MADV_DONTNEED) == 0)
+
+
+@functools.cache
+def _madvise() -> Any:
+    """libc's madvise through ctypes (looked up once); None where there is none."""
+    import ctypes
+
     try:
         madvise = ctypes.CDLL(None, use_errno=True).madvise
     except (OSError, AttributeError):
-        return 0
+        return None
     madvise.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     madvise.restype = ctypes.c_int
-    import mmap
-
-    return sum(stop - start for start, stop in _compiler_spans
-               if madvise(start, stop - start, mmap.MADV_DONTNEED) == 0)
+    return madvise
 
 
 def _compiler_mappings() -> list[tuple[int, int]]:

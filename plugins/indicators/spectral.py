@@ -253,6 +253,7 @@ class SpectralEnergy(StageBase):
     def fit(self, reference: ArxModel, blocks: Sequence[SignalBlock]) -> "SpectralEnergy":
         self.check_params()
         self.__dict__.pop("_band_terms_cache", None)  # terms of the former fit's spectra
+        self.__dict__.pop("_fused_tables_cache", None)
         blocks = list(blocks)
         names, columns = calibration_input_columns("spectral-energy", reference, blocks,
                                                    "estimate the input spectra (eq. 5)")
@@ -422,20 +423,20 @@ class SpectralEnergy(StageBase):
         product has more than 7 rows or is not summed by this BLAS as ``_fused_energy_loop``
         sums it (``_blas_sums_in_row_order``) is left to its product; None where the pass
         takes no input, numba is missing or a basis's A columns are not the shared ones
-        (-cos / sin of the AR taps, zeros, then 1 and 0). Kept with the terms."""
+        (-cos / sin of the AR taps, zeros, then 1 and 0). Kept for the last ``terms`` asked."""
         if _passes._fused_energy_compiled is None:
             return None
-        cached = self.__dict__.get("_band_terms_cache")
-        if cached is not None and cached[2] is terms and len(cached) > 3:
-            return cached[3]
+        cached = self.__dict__.get("_fused_tables_cache")
+        if cached is not None and cached[0] is terms:
+            return cached[1]
         fused = _passes._build_fused_tables(self.weights_, orders, rows, terms)
-        if cached is not None and cached[2] is terms:
-            self._band_terms_cache = cached[:3] + (fused,)
+        self._fused_tables_cache = (terms, fused)
         return fused
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state.pop("_band_terms_cache", None)  # derived from the reference: recomputed on use
+        state.pop("_fused_tables_cache", None)  # derived from the terms: likewise
         return state
 
 

@@ -21,6 +21,15 @@ def _values(shape, seed):
     return rng.standard_normal(shape) * 10.0 ** rng.uniform(-8, 8, shape)
 
 
+def _starts(rng, n: int, q: int, spacing: str) -> np.ndarray:
+    """Increasing window starts in [0, n - q]: every one, a hop apart, or drawn (repeats)."""
+    if spacing == "every":
+        return np.arange(0, n - q + 1)
+    if spacing == "hop":
+        return np.arange(0, n - q + 1, int(rng.integers(1, 25)))
+    return np.sort(rng.integers(0, n - q + 1, size=int(rng.integers(1, 30))))
+
+
 @needs_numba
 @settings(max_examples=150, deadline=None)
 @given(shape=shapes, reverse=st.booleans(), seed=st.integers(0, 2**32 - 1))
@@ -67,12 +76,7 @@ def test_window_sums_without_the_grid_are_the_grid_sums_bit_for_bit(n, q, first,
     blocks = _values((n,) + tail, seed)
     if zeros:
         blocks[rng.random(blocks.shape) < 0.3] = -0.0
-    if spacing == "every":
-        starts = np.arange(0, n - q + 1)
-    elif spacing == "hop":
-        starts = np.arange(0, n - q + 1, int(rng.integers(1, 25)))
-    else:
-        starts = np.sort(rng.integers(0, n - q + 1, size=int(rng.integers(1, 30))))
+    starts = _starts(rng, n, q, spacing)
     fast = ws.sliding_block_sums(blocks, q, starts, first_block=first)
     compiled, ws._window_sums_columns_compiled = ws._window_sums_columns_compiled, None
     try:
@@ -101,12 +105,7 @@ def test_window_sums_four_columns_a_walk_are_the_one_walk_sums_bit_for_bit(n, q,
     if zeros:
         first[rng.random(first.shape) < 0.3] = -0.0
         second[rng.random(second.shape) < 0.3] = -0.0
-    if spacing == "every":
-        starts = np.arange(0, n - q + 1)
-    elif spacing == "hop":
-        starts = np.arange(0, n - q + 1, int(rng.integers(1, 25)))
-    else:
-        starts = np.sort(rng.integers(0, n - q + 1, size=int(rng.integers(1, 30))))
+    starts = _starts(rng, n, q, spacing)
     starts = starts.astype(np.int64) + lead
     walks, one = np.empty((starts.size, k1 + k2)), np.empty((starts.size, k1 + k2))
     ws._window_sums_columns_compiled(first, second, q, lead, starts, walks)

@@ -231,12 +231,9 @@ def test_stable_window_starts_compiled_extrema_are_the_filters_bits(seed, length
     if nan_at is not None:
         x[nan_at] = np.nan
     got = stable_window_starts(x, length, tol)
-    compiled = plateau_module._window_extrema_compiled
-    try:
-        plateau_module._window_extrema_compiled = None
+    with pytest.MonkeyPatch.context() as mp:  # the numpy form
+        mp.setattr(plateau_module, "_window_extrema_compiled", None)
         want = stable_window_starts(x, length, tol)
-    finally:
-        plateau_module._window_extrema_compiled = compiled
     np.testing.assert_array_equal(got, want)
 
 
@@ -304,12 +301,9 @@ def test_compiled_stable_spans_are_the_numpy_forms(seed, n, length, tol, steps, 
         csum = np.concatenate(([0], np.cumsum(starts)))
         idx = np.arange(n)
         np.testing.assert_array_equal(covered, (csum[idx + 1] - csum[np.maximum(idx + 1 - length, 0)]) > 0)
-    compiled = plateau_module._stable_spans_compiled
-    try:
-        plateau_module._stable_spans_compiled = None
+    with pytest.MonkeyPatch.context() as mp:  # the numpy form
+        mp.setattr(plateau_module, "_stable_spans_compiled", None)
         want = plateaus(x, length, tol)
-    finally:
-        plateau_module._stable_spans_compiled = compiled
     assert plateaus(x, length, tol) == want
 
 

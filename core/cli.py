@@ -167,7 +167,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
-    from loopwatch.recording_files import lean_compiler_pages, lean_memory_pool
+    from loopwatch.process_memory import lean_compiler_pages, lean_memory_pool
 
     lean_memory_pool()  # this process's: the command's peak memory (specs/performance.md)
     lean_compiler_pages()

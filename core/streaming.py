@@ -71,8 +71,9 @@ from loopwatch.errors import DataError
 from loopwatch.session import Sink
 from loopwatch.recording import (Recording, _column_to_float, _read_frame, _refuse_duplicated_columns, _stem,
                                  recording_from_arrays, recording_from_frame, refuse_missing_columns)
-from loopwatch.recording_files import (NotPlain, after_slice, check_file, check_row_fields, chunk_rows,
-                                       csv_float_batches, csv_frames, file_kind, parquet_columns, parquet_float_batches,
+from loopwatch.process_memory import after_slice
+from loopwatch.recording_files import (NotPlain, check_file, check_row_fields, chunk_rows, csv_float_batches,
+                                       csv_frames, file_kind, parquet_columns, parquet_float_batches,
                                        parquet_frames, read_ahead, read_header, refuse_nul_bytes, SPARE_CORE)
 
 READ_ROWS = 8_192  # rows parsed at a time (a CSV chunk is text: ~60 bytes per cell)

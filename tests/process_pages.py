@@ -1,5 +1,5 @@
 """A fresh interpreter's measure of LLVM's resident pages, for the tests of
-``loopwatch.recording_files.release_compiler_pages`` (run as code by ``python -c``)."""
+``loopwatch.process_memory.release_compiler_pages`` (run as code by ``python -c``)."""
 
 #: Defines ``llvm_resident()``: the kB resident in the mappings of llvmlite's package
 #: folder (``/proc/self/smaps``' ``Rss``), where numba's compiler lives.

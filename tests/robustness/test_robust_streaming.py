@@ -350,7 +350,7 @@ def test_only_the_monitor_command_releases_the_compiler_pages(demo, tmp_path):
     pytest.importorskip("numba")
     from process_pages import LLVM_RESIDENT
 
-    common = LLVM_RESIDENT + "import loopwatch.recording_files as rf\n"
+    common = LLVM_RESIDENT + "import loopwatch.process_memory as rf\n"
     api = (common + "import loopwatch as lw\n"
            f"frame = lw.FittedPipeline.load({str(demo.artifact)!r}).monitor({str(demo.flight_csv)!r})\n"
            f"frame.to_csv({str(tmp_path / 'api.csv')!r}, index=False)\n"

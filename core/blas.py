@@ -7,13 +7,20 @@ could differ in their last bits. Every job whose results are compared bit for bi
 executors runs its work single-threaded (``loopwatch.executors``), and so does the
 flight-cycle limits' bootstrap (``loopwatch.estimation_error``), whose factors a process
 keeps and reuses: computed once with every core, they would differ from a worker's.
+
+``numba_target_without_scipy_linalg``: numba's CPU target set up by the command line
+without importing scipy.linalg for numba's check that a BLAS is there (a start-up cost,
+not a number).
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import importlib.machinery
+import importlib.util
 import os
+import sys
 import threading
 from typing import Any, Iterator
 
@@ -133,3 +140,45 @@ def limit_worker_threads() -> None:
     for setter, _ in _loaded_openblas():
         setter(1)
     _blas_worker = True
+
+
+_CYTHON_BLAS = "scipy.linalg.cython_blas"
+
+
+def numba_target_without_scipy_linalg() -> bool:
+    """Set up numba's CPU target (what its first compile or cached-kernel load does) with
+    scipy's ``cython_blas`` module alone standing for scipy.linalg; whether it was done.
+
+    For the command line's own process (``loopwatch monitor``; the Python API leaves a
+    user's process as it is). numba checks that a BLAS is there when its target is set up,
+    by ``import scipy.linalg.cython_blas``, which runs scipy.linalg's ``__init__``: 0.15-0.2
+    s of a command's start-up (about 12 % of monitoring one flight), for a package the
+    monitor never calls. Here the extension module is loaded on its own (4 ms) and is in
+    ``sys.modules`` only while the target is set up; then it is taken out again, so that a
+    later ``import scipy.linalg`` (a ``.mat`` file, a calibration) is scipy's own import,
+    which finds the same module object (Cython keeps it) and binds it as its attribute. A
+    kernel compiled later that calls BLAS imports scipy.linalg then, as numba does anyway.
+    Nothing is done where numba is not installed, its target is set up already, scipy.linalg
+    or its module is imported already, or the module cannot be found: numba then does its
+    own import. Not a number computed changes (specs/performance.md, "Start-up of a
+    command")."""
+    if "scipy.linalg" in sys.modules or _CYTHON_BLAS in sys.modules or "numba.np.arraymath" in sys.modules:
+        return False
+    try:
+        import numba  # noqa: F401  (an optional dependency: the `fast` extra)
+        import scipy
+        from numba.core.registry import cpu_target
+    except ImportError:
+        return False
+    spec = importlib.machinery.PathFinder.find_spec(_CYTHON_BLAS, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
+    if spec is None or spec.loader is None:
+        return False
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[_CYTHON_BLAS] = module
+    try:
+        spec.loader.exec_module(module)
+        cpu_target.target_context.refresh()
+    finally:
+        if sys.modules.get(_CYTHON_BLAS) is module and "scipy.linalg" not in sys.modules:
+            del sys.modules[_CYTHON_BLAS]
+    return True

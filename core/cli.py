@@ -167,10 +167,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 
 def cmd_monitor(args: argparse.Namespace) -> int:
+    from loopwatch.blas import numba_target_without_scipy_linalg
     from loopwatch.process_memory import lean_compiler_pages, lean_memory_pool
 
     lean_memory_pool()  # this process's: the command's peak memory (specs/performance.md)
     lean_compiler_pages()
+    numba_target_without_scipy_linalg()  # this process's start-up (loopwatch.blas)
     run_monitor(args.calibration, args.files, args.out, args.plot, chunk=args.chunk, signatures=args.signatures,
                 checkpoint=args.checkpoint, resume=args.resume, stream=True,
                 save_calibration=args.save_calibration)

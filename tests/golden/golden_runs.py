@@ -5,7 +5,9 @@ Every table is a CSV read back with every cell a string (``dtype=str``, no NA pa
 "the same text" is "the same bits" (pandas writes a float as its shortest round-trip repr).
 A cell whose text differs is accepted when both sides parse as floats within
 ``RTOL`` / ``ATOL`` (another BLAS or CPU may change the last bits of a least-squares fit);
-every other cell (names, reasons, booleans, counts, orders) must be identical."""
+and so is a cell of several numbers (a JSON object or list, floats separated by spaces)
+whose numbers are, element by element; every other cell (names, reasons, booleans,
+counts, orders) must be identical."""
 
 from __future__ import annotations
 
@@ -104,6 +106,22 @@ def _json(s: object) -> object | None:
         return None
 
 
+def _float_words(s: object) -> list[float] | None:
+    """A cell of two or more floats separated by single spaces (the history's ``local``:
+    one chart's scores per flight), as floats; None for any other cell."""
+    if not isinstance(s, str) or " " not in s:
+        return None
+    values = [_float(w) for w in s.split(" ")]
+    return None if any(v is None for v in values) else values  # type: ignore[return-value]
+
+
+def _composite(s: object) -> object | None:
+    """A cell holding several numbers (a JSON object or list, or floats separated by
+    spaces), parsed; None for any other cell."""
+    parsed = _json(s)
+    return parsed if parsed is not None else _float_words(s)
+
+
 def compare(expected: pd.DataFrame, actual: pd.DataFrame, rtol: float = RTOL, atol: float = ATOL) -> list[str]:
     """The differences of two string tables, one line each (empty: the same within the
     tolerance). Also says how many cells differ in their bits but agree within it."""
@@ -130,7 +148,7 @@ def compare(expected: pd.DataFrame, actual: pd.DataFrame, rtol: float = RTOL, at
                 if x != y:
                     worst = max(worst, abs(x - y) / max(abs(x), abs(y)))
                 continue
-            u, v = _json(a[i]), _json(b[i])
+            u, v = _composite(a[i]), _composite(b[i])
             if u is not None and v is not None and _close(u, v, rtol, atol):
                 inexact += 1
                 continue

@@ -61,6 +61,21 @@ def test_compare_accepts_last_bit_noise_and_names_the_first_changed_cell():
     assert runs.compare(base, base.iloc[:1]) == ["rows: 2 expected, 1 now"]
 
 
+def test_compare_takes_a_cell_of_spaced_floats_number_by_number():
+    """The cycles history's ``local`` cell (one chart's scores, spaced): last-bit noise in
+    any of its numbers is within the tolerance, a changed number or count is not."""
+    base = runs.read_text_table("engine,local\ne1,125.780635789401 0.0 33.71257637896094\n")
+    noisy = runs.read_text_table("engine,local\ne1,125.78063578940102 0.0 33.71257637896091\n")
+    moved = runs.read_text_table("engine,local\ne1,125.79 0.0 33.71257637896094\n")
+    shorter = runs.read_text_table("engine,local\ne1,125.780635789401 0.0\n")
+    words = runs.read_text_table("engine,local\ne1,a b c\n")
+    assert runs.compare(base, noisy)[0].startswith("(within tolerance: 1 cell(s)")
+    assert runs.compare(base, moved) == ["column 'local': 1 cell(s) differ, first at row 0: "
+                                         "'125.780635789401 0.0 33.71257637896094' -> '125.79 0.0 33.71257637896094'"]
+    assert runs.compare(base, shorter)[0].startswith("column 'local': 1 cell(s) differ")
+    assert runs.compare(words, runs.read_text_table("engine,local\ne1,a b d\n"))[0].startswith("column 'local'")
+
+
 def test_compare_looks_inside_json_cells_with_the_same_tolerance():
     """A history row's ``extra`` is a JSON object: its numbers get the plain cells'
     tolerance (BLAS threads move a CUSUM limit's last bits), its keys and flags none."""

@@ -2,6 +2,6 @@
 
 import sys
 
-from loopwatch.cli import main
+from loopwatch.cli import command
 
-sys.exit(main())
+sys.exit(command())

@@ -160,8 +160,8 @@ def numba_target_without_scipy_linalg() -> bool:
     kernel compiled later that calls BLAS imports scipy.linalg then, as numba does anyway.
     Nothing is done where numba is not installed, its target is set up already, scipy.linalg
     or its module is imported already, or the module cannot be found: numba then does its
-    own import. Not a number computed changes (specs/performance.md, "Start-up of a
-    command")."""
+    own import. Not a number computed changes (specs/performance.md, "Start-up and
+    exit of a command")."""
     if "scipy.linalg" in sys.modules or _CYTHON_BLAS in sys.modules or "numba.np.arraymath" in sys.modules:
         return False
     try:

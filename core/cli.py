@@ -707,6 +707,32 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+def command(argv: Sequence[str] | None = None) -> int:
+    """The ``loopwatch`` console script and ``python -m loopwatch``: ``main``, then the
+    process made ready to exit (``_frozen_for_exit``). The Python API and the tests call
+    ``main``, which leaves the process's garbage collector as it is."""
+    code = main(argv)
+    _frozen_for_exit()
+    return code
+
+
+def _frozen_for_exit() -> None:
+    """The finished command's garbage collected (the finalizers of its reference cycles
+    run, as the interpreter's shutdown would run them), then every object left moved to the collector's
+    permanent generation (``gc.freeze``), so that the interpreter's shutdown no longer
+    traverses them in its collections: 0.13-0.18 s of every command with numba, pyarrow
+    and pandas loaded (specs/performance.md, "Start-up and exit of a command"). At
+    shutdown the objects left are freed by their reference counts as the modules are
+    cleared, and atexit handlers and ``weakref.finalize`` (temporary folders) run as
+    before; an object alive now and in a reference cycle goes with the process, its
+    finalizer not run, which Python does not promise at exit anyway. Only in the command
+    line's own process, right before it exits."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 # The calibrate / monitor jobs' helpers live in loopwatch.jobs; ``from loopwatch.cli import
 # write_table`` still works, with a LoopwatchDeprecationWarning naming their home.
 __getattr__ = moved_names("loopwatch.cli", {
@@ -718,4 +744,4 @@ __getattr__ = moved_names("loopwatch.cli", {
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(command())

@@ -10,7 +10,9 @@ after one untimed run per interpreter on a 50,000-row file (the compiled kernels
 filled: a first run after a change compiles them), per round, in a fresh process each,
 alternating:
 
-* ``new``: ``loopwatch monitor --calibration demo.lwcal --out records.parquet FILE``;
+* ``new``: ``loopwatch monitor --calibration demo.lwcal --out records.parquet FILE``, by
+  the console script's function (``loopwatch.cli.command``: ``main``, then the objects
+  frozen for the exit; ``main`` in a tree without it);
 * ``old``: the same with ``loopwatch.recording_files.FAST_CSV = False``: the text
   readers only, what the command did at a13b83d (the baseline, in the same run);
 * ``read-new`` / ``read-old``: ``scan_recording`` + ``iter_slices`` alone, the reading's
@@ -63,9 +65,10 @@ if mode.startswith("read"):
     rows = sum(len(rec) for _, rec in iter_slices(scan, signals))
     code = 0 if rows == scan.rows else 1
 else:
-    from loopwatch.cli import main
+    import loopwatch.cli as cli
+    run = getattr(cli, "command", cli.main)  # the console script's function (an older tree: main)
     t0 = time.perf_counter()
-    code = main(["monitor", "--calibration", cal, "--out", out, path])
+    code = run(["monitor", "--calibration", cal, "--out", out, path])
 inner = time.perf_counter() - t0
 use = resource.getrusage(resource.RUSAGE_SELF)
 with open("/proc/self/status") as status:

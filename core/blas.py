@@ -117,11 +117,18 @@ def one_thread_for_the_command() -> bool:
     scoped behaviour)."""
     if any(os.environ.get(var) for var in _BLAS_THREAD_VARS):
         return False
+    _one_blas_thread()
+    return True
+
+
+def _one_blas_thread() -> None:
+    """The thread variables at 1 (for a library loaded later and for child processes, as
+    OpenBLAS reads them when it loads), and every loaded OpenBLAS at one thread by its own
+    call."""
     for var in _BLAS_THREAD_VARS:
         os.environ[var] = "1"
     for setter, _ in _loaded_openblas():
         setter(1)
-    return True
 
 
 def limit_worker_threads() -> None:
@@ -131,14 +138,13 @@ def limit_worker_threads() -> None:
     pool's, so this is not hidden state for anyone; ``single_threaded_blas`` is then a
     no-op in it."""
     global _blas_worker
-    for var in _BLAS_THREAD_VARS:
+    for var in _BLAS_THREAD_VARS:  # before scipy's BLAS loads: it starts at one thread
         os.environ[var] = "1"
     try:
         import scipy.linalg  # noqa: F401  (load scipy's BLAS too, before limiting it)
     except ImportError:  # scipy is a dependency; without it numpy's BLAS alone is limited
         pass
-    for setter, _ in _loaded_openblas():
-        setter(1)
+    _one_blas_thread()
     _blas_worker = True
 
 
@@ -165,9 +171,8 @@ def numba_target_without_scipy_linalg() -> bool:
     if "scipy.linalg" in sys.modules or _CYTHON_BLAS in sys.modules or "numba.np.arraymath" in sys.modules:
         return False
     try:
-        import numba  # noqa: F401  (an optional dependency: the `fast` extra)
         import scipy
-        from numba.core.registry import cpu_target
+        from numba.core.registry import cpu_target  # numba: an optional dependency (the `fast` extra)
     except ImportError:
         return False
     spec = importlib.machinery.PathFinder.find_spec(_CYTHON_BLAS, [os.path.join(os.path.dirname(scipy.__file__), "linalg")])
